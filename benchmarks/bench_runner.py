@@ -74,6 +74,7 @@ def main() -> int:
         conf = {"max_keypoints": args.max_keypoints}
         if args.weights_dir:
             conf["weights_dir"] = args.weights_dir
+        load_start = os.getloadavg()[0]
         t0 = time.perf_counter()
         res = run_benchmark_detailed(ps_path, args.baseline, conf,
                                      out_dir=tmp / "results", max_pairs=args.pairs, progress=False)
@@ -96,8 +97,9 @@ def main() -> int:
         print(f"harness       {wall_s - model_s:8.2f} s  (export stage: image reads, cache writes {export_overhead_s:.2f} "
               f"+ evaluation: depth labels, metrics, summary {eval_overhead_s:.2f} "
               f"+ rest: planning, tables, provenance {rest_s:.2f})")
-        print(f"machine       {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} "
-              f"(other processes slow model and harness alike; compare ratios at similar load)")
+        print(f"machine       {os.cpu_count()} CPUs, load average {load_start:.2f} at the start, "
+              f"{os.getloadavg()[0]:.2f} at the end (1 min; other processes slow model and harness alike: "
+              f"compare ratios at similar load)")
         verdict = "OK" if overhead <= TARGET_OVERHEAD else "ABOVE TARGET"
         print(f"harness overhead {100 * overhead:5.1f} % of wall time "
               f"(target <= {100 * TARGET_OVERHEAD:.0f} %): {verdict}")

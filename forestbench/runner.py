@@ -201,8 +201,12 @@ class ExportStats:
     warmup: dict = field(default_factory=dict)
 
 
-def _is_done(group, key: str) -> bool:
-    return key in group and bool(group[key].attrs.get("done", False))
+def _is_done(group, key: str, existing=None) -> bool:
+    """Whether item ``key`` of a cache group is complete; existing: the group's keys, listed once."""
+    gid = _gid(group)
+    if not (key in existing if existing is not None else gid.links.exists(key.encode())):
+        return False
+    return bool(_attr_read(_open_group(gid, key), "done", False, bool))
 
 
 def _open_cache(plan: RunPlan, overwrite: bool):
@@ -250,6 +254,104 @@ def _timed(baseline, fn, *args):
 
 #: Array kinds written and read through h5py's low-level API (plain numbers; others take the high-level path).
 _LOW_LEVEL_KINDS = "iuf"
+_MISSING = object()
+
+
+def _gid(obj):
+    """The low-level id of an h5py object (the helpers below take either)."""
+    from h5py._objects import ObjectID
+
+    return obj if isinstance(obj, ObjectID) else obj.id
+
+
+def _hl(obj):
+    """The high-level h5py group of a low-level group id (for the rare non-numeric item)."""
+    import h5py
+    from h5py._objects import ObjectID
+
+    return h5py.Group(obj) if isinstance(obj, ObjectID) else obj
+
+
+@functools.lru_cache(maxsize=None)
+def _plists():
+    """Property lists of the cache items, made once: (link creation: UTF-8 names as h5py makes them,
+    dataset creation: no timestamps)."""
+    from h5py import h5p, h5t
+
+    lcpl = h5p.create(h5p.LINK_CREATE)
+    lcpl.set_create_intermediate_group(True)
+    lcpl.set_char_encoding(h5t.CSET_UTF8)
+    dcpl = h5p.create(h5p.DATASET_CREATE)
+    dcpl.set_obj_track_times(False)
+    return lcpl, dcpl
+
+
+@functools.lru_cache(maxsize=64)
+def _h5_types(dtype: np.dtype):
+    """(file type, memory type) of a numpy dtype, as h5py's high-level API derives them."""
+    from h5py import h5t
+
+    return h5t.py_create(dtype, logical=True), h5t.py_create(dtype)
+
+
+def _create_group(parent, key: str):
+    """``parent.create_group(key)`` through the low-level API; returns the group's id."""
+    from h5py import h5g
+
+    return h5g.create(_gid(parent), key.encode(), lcpl=_plists()[0])
+
+
+def _open_group(parent, key: str):
+    """The id of group ``key`` of ``parent`` (KeyError when absent)."""
+    from h5py import h5g
+
+    return h5g.open(_gid(parent), key.encode())
+
+
+def _attr_write(obj, name: str, value) -> None:
+    """``obj.attrs[name] = value`` for a *new* attribute (numbers, bools, str, small arrays).
+
+    The same stored type and dataspace as h5py's ``attrs.create`` (a str becomes a scalar
+    variable-length UTF-8 string), without its per-call Python work. A cache item gets 4-5
+    attributes, written once each, so the few microseconds add up.
+    """
+    import h5py
+    from h5py import h5a, h5s
+
+    data = np.array(value, dtype=h5py.string_dtype()) if isinstance(value, str) else np.asarray(value)
+    ftype, mtype = _h5_types(data.dtype)
+    attr = h5a.create(_gid(obj), name.encode(), ftype, h5s.create_simple(data.shape))
+    attr.write(data, mtype=mtype)
+
+
+def _attr_read(obj, name: str, default=_MISSING, dtype=None):
+    """``obj.attrs[name]`` (``.get(name, default)`` with a default) of a number, bool or numeric array.
+
+    dtype: the type the cache writes there (np.float64 for times, bool for flags); an attribute
+    stored as exactly that scalar type is read without asking HDF5 for its type (the costly
+    part of a read), anything else takes the general path.
+    """
+    from h5py import h5a, h5s
+
+    gid = _gid(obj)
+    try:
+        attr = h5a.open(gid, name.encode())
+    except KeyError:
+        if default is _MISSING:
+            raise KeyError(f"no attribute {name!r}") from None
+        return default
+    if dtype is not None:
+        ftype, mtype = _h5_types(np.dtype(dtype))
+        if attr.get_type() == ftype and attr.get_space().get_simple_extent_type() == h5s.SCALAR:
+            out = np.empty((), dtype=dtype)
+            attr.read(out, mtype=mtype)
+            return out[()]
+    dtype = attr.dtype
+    if dtype.kind not in _LOW_LEVEL_KINDS + "b" or dtype.metadata or dtype.subdtype is not None:
+        return _hl(gid).attrs[name]
+    out = np.empty(attr.shape, dtype=dtype)
+    attr.read(out, mtype=_h5_types(dtype)[1])
+    return out[()] if out.ndim == 0 else out
 
 
 def _h5_write(group, name: str, data) -> None:
@@ -259,35 +361,50 @@ def _h5_write(group, name: str, data) -> None:
     (property lists, wrappers) costs more than the write: numbers go through the
     low-level API, which stores the same dataset.
     """
-    from h5py import h5d, h5p, h5s, h5t
+    from h5py import h5d, h5s
 
     data = np.asarray(data)
     if data.dtype.kind not in _LOW_LEVEL_KINDS or data.ndim == 0:
-        group.create_dataset(name, data=data)
+        _hl(_gid(group)).create_dataset(name, data=data)
         return
     data = np.ascontiguousarray(data)
-    dcpl = h5p.create(h5p.DATASET_CREATE)
-    dcpl.set_obj_track_times(False)
-    lcpl = h5p.create(h5p.LINK_CREATE)
-    lcpl.set_char_encoding(h5t.CSET_UTF8)
-    dset = h5d.create(group.id, name.encode(), h5t.py_create(data.dtype, logical=True),
-                      h5s.create_simple(data.shape), dcpl=dcpl, lcpl=lcpl)
+    lcpl, dcpl = _plists()
+    dset = h5d.create(_gid(group), name.encode(), _h5_types(data.dtype)[0], h5s.create_simple(data.shape),
+                      dcpl=dcpl, lcpl=lcpl)
     if data.size:
         dset.write(h5s.ALL, h5s.ALL, data)
 
 
-def _h5_read(group, name: str) -> np.ndarray:
-    """``group[name][()]`` of a numeric dataset through the low-level API (see :func:`_h5_write`)."""
+def _h5_read(group, name: str, dtype=None) -> np.ndarray:
+    """``group[name][()]`` of a numeric dataset through the low-level API (see :func:`_h5_write`).
+
+    dtype: the type the cache writes there; a dataset of exactly that type is read without
+    asking HDF5 for its numpy dtype (the costly part of opening it).
+    """
     from h5py import h5d, h5s
 
-    dset = h5d.open(group.id, name.encode())
+    dset = h5d.open(_gid(group), name.encode())
+    if dtype is not None:
+        ftype, mtype = _h5_types(np.dtype(dtype))
+        if dset.get_type() == ftype:
+            out = np.empty(dset.shape, dtype=dtype)
+            if out.size:
+                dset.read(h5s.ALL, h5s.ALL, out, mtype=mtype)
+            return out
     dtype = dset.dtype
     if dtype.kind not in _LOW_LEVEL_KINDS or dset.shape == () or dtype.metadata:
-        return group[name][()]
+        return _hl(_gid(group))[name][()]
     out = np.empty(dset.shape, dtype=dtype)
     if out.size:
         dset.read(h5s.ALL, h5s.ALL, out)
     return out
+
+
+def _flush(obj) -> None:
+    """Flush the file holding ``obj`` (``h5py.File.flush``)."""
+    from h5py import h5f
+
+    h5f.flush(_gid(obj))
 
 
 def _write_features(group, feats: Features, ms: float, warmup: bool, session: str) -> None:
@@ -295,10 +412,10 @@ def _write_features(group, feats: Features, ms: float, warmup: bool, session: st
     _h5_write(group, "scores", np.asarray(feats.scores, dtype=np.float32))
     _h5_write(group, "descriptors", np.asarray(feats.descriptors))
     if feats.extra:
-        extra = group.create_group("extra")
+        extra = _create_group(group, "extra")
         for k, v in feats.extra.items():
             _h5_write(extra, k, np.asarray(v))
-    group.attrs["image_size_wh"] = np.asarray(feats.image_size_wh, dtype=np.int64)
+    _attr_write(group, "image_size_wh", np.asarray(feats.image_size_wh, dtype=np.int64))
     _finish(group, ms, "extract_ms", warmup, session)
 
 
@@ -313,27 +430,36 @@ def _write_matches(group, m: Matches, ms: float, warmup: bool, session: str) -> 
 
 
 def _finish(group, ms: float, key: str, warmup: bool, session: str) -> None:
-    group.attrs[key] = float(ms)
-    group.attrs["warmup"] = bool(warmup)
-    group.attrs["session"] = session
+    _attr_write(group, key, float(ms))
+    _attr_write(group, "warmup", bool(warmup))
+    _attr_write(group, "session", session)
     # Flag last and flush: a reader that sees done=True sees the whole group on disk.
-    group.attrs["done"] = True
-    group.file.flush()
+    _attr_write(group, "done", True)
+    _flush(group)
+
+
+def _has(group, name: str) -> bool:
+    return _gid(group).links.exists(name.encode())
 
 
 def read_features(group) -> Features:
-    """Features of one cached frame group."""
-    extra = {k: np.asarray(_h5_read(group["extra"], k)) for k in group["extra"]} if "extra" in group else {}
-    wh = tuple(int(x) for x in group.attrs.get("image_size_wh", (0, 0)))
-    return Features(_h5_read(group, "keypoints"), _h5_read(group, "scores"), _h5_read(group, "descriptors"), wh,
-                    extra)
+    """Features of one cached frame group (an h5py group or its low-level id)."""
+    extra = {}
+    if _has(group, "extra"):
+        eg = _open_group(group, "extra")
+        extra = {k: np.asarray(_h5_read(eg, k)) for k in _hl(eg)}
+    wh = tuple(int(x) for x in _attr_read(group, "image_size_wh", (0, 0)))
+    return Features(_h5_read(group, "keypoints", np.float32), _h5_read(group, "scores", np.float32),
+                    _h5_read(group, "descriptors"), wh, extra)
 
 
 def read_matches(group) -> Matches:
-    """Matches of one cached pair group."""
-    idx0 = _h5_read(group, "idx0") if "idx0" in group else None
-    idx1 = _h5_read(group, "idx1") if "idx1" in group else None
-    return Matches(_h5_read(group, "kpts0"), _h5_read(group, "kpts1"), _h5_read(group, "scores"), idx0, idx1)
+    """Matches of one cached pair group (an h5py group or its low-level id)."""
+    f4, i8 = np.float32, np.int64
+    idx0 = _h5_read(group, "idx0", i8) if _has(group, "idx0") else None
+    idx1 = _h5_read(group, "idx1", i8) if _has(group, "idx1") else None
+    return Matches(_h5_read(group, "kpts0", f4), _h5_read(group, "kpts1", f4), _h5_read(group, "scores", f4), idx0,
+                   idx1)
 
 
 def _tqdm(it, progress: bool, **kw):
@@ -353,8 +479,11 @@ def export_predictions(plan: RunPlan, *, overwrite: bool = False, progress: bool
     try:
         feats_g, matches_g = h5.require_group("features"), h5.require_group("matches")
         frames = plan.frame_indices if plan.kind == "sparse" else np.zeros(0, np.int64)
-        todo_frames = [int(f) for f in frames if not _is_done(feats_g, str(int(f)))]
-        todo_pairs = [int(p) for p in plan.pair_indices if not _is_done(matches_g, str(int(p)))]
+        # Each group's keys are listed once: a fresh cache has none, and a resumed one is checked
+        # (and its half-written items replaced) without a lookup per item.
+        feats_keys, matches_keys = set(feats_g), set(matches_g)
+        todo_frames = [int(f) for f in frames if not _is_done(feats_g, str(int(f)), feats_keys)]
+        todo_pairs = [int(p) for p in plan.pair_indices if not _is_done(matches_g, str(int(p)), matches_keys)]
         stats.frames_cached = len(frames) - len(todo_frames)
         stats.pairs_cached = len(plan.pair_indices) - len(todo_pairs)
         log.info("%s on %s: %d/%d frames and %d/%d pairs cached in %s; computing %d frames, %d pairs",
@@ -367,10 +496,10 @@ def export_predictions(plan: RunPlan, *, overwrite: bool = False, progress: bool
         stats.build_s = time.perf_counter() - t_build
         if plan.kind == "sparse":
             lru = _LRU(FEATURE_LRU_SIZE)
-            _export_features(plan, model, feats_g, todo_frames, stats, progress, lru)
-            _export_sparse_matches(plan, model, feats_g, matches_g, todo_pairs, stats, progress, lru)
+            _export_features(plan, model, feats_g, todo_frames, stats, progress, lru, feats_keys)
+            _export_sparse_matches(plan, model, feats_g, matches_g, todo_pairs, stats, progress, lru, matches_keys)
         else:
-            _export_dense_matches(plan, model, matches_g, todo_pairs, stats, progress)
+            _export_dense_matches(plan, model, matches_g, todo_pairs, stats, progress, matches_keys)
     finally:
         h5.close()
         stats.wall_s = time.perf_counter() - t_start
@@ -386,10 +515,12 @@ def _build_baseline(plan: RunPlan):
     return model
 
 
-def _replace_group(parent, key: str):
-    if key in parent:  # an item a killed run left half-written
-        del parent[key]
-    return parent.create_group(key)
+def _replace_group(parent, key: str, existing=None):
+    """A new, empty group ``key`` of ``parent`` (low-level id); an item a killed run left
+    half-written is deleted first. existing: the parent's keys, listed once by the caller."""
+    if key in existing if existing is not None else _has(parent, key):
+        _gid(parent).unlink(key.encode())
+    return _create_group(parent, key)
 
 
 def make_view(ps, frame_idx: int, requires=frozenset()) -> View:
@@ -428,6 +559,9 @@ class _LRU:
 
         self.size, self._d = size, OrderedDict()
 
+    def __contains__(self, key) -> bool:
+        return key in self._d
+
     def get(self, key, make):
         if key in self._d:
             self._d.move_to_end(key)
@@ -454,17 +588,26 @@ _FRAMES = _LRU(FRAME_CACHE_SIZE)
 EVAL_FRAME_CACHE_SIZE = 32
 
 
+def _frame_key(ps, what: str, f: int) -> tuple:
+    return (str(ps.path), ps.config_hash, what, int(f))
+
+
 def cached_image(ps, f: int) -> np.ndarray:
     """``ps.image(f)`` through the per-process frame cache (callers must not modify it)."""
-    return _FRAMES.get((str(ps.path), ps.config_hash, "image", int(f)), lambda k: ps.image(k[3]))
+    return _FRAMES.get(_frame_key(ps, "image", f), lambda k: ps.image(k[3]))
 
 
 def cached_depth(ps, f: int) -> np.ndarray | None:
     """``ps.depth(f)`` through the per-process frame cache (callers must not modify it)."""
-    return _FRAMES.get((str(ps.path), ps.config_hash, "depth", int(f)), lambda k: ps.depth(k[3]))
+    return _FRAMES.get(_frame_key(ps, "depth", f), lambda k: ps.depth(k[3]))
 
 
-def _export_features(plan, model, feats_g, todo_frames, stats, progress, lru) -> None:
+def cached_depth_stored(ps, f: int) -> np.ndarray | None:
+    """``ps.depth_stored(f)`` (float16 as stored) through the per-process frame cache, for stage 2."""
+    return _FRAMES.get(_frame_key(ps, "depth_stored", f), lambda k: ps.depth_stored(k[3]))
+
+
+def _export_features(plan, model, feats_g, todo_frames, stats, progress, lru, existing=None) -> None:
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
     views = _prefetched(lambda f: make_view(ps, f, requires), todo_frames)
     for n, (f, view) in enumerate(_tqdm(views, progress, total=len(todo_frames), desc=f"extract {plan.baseline}",
@@ -476,41 +619,41 @@ def _export_features(plan, model, feats_g, todo_frames, stats, progress, lru) ->
             stats.warmup["extract_ms"] = ms
         else:
             stats.extract_ms += ms
-        _write_features(_replace_group(feats_g, str(f)), feats, ms, warm, stats.session)
+        _write_features(_replace_group(feats_g, str(f), existing), feats, ms, warm, stats.session)
         lru.get(f, lambda _k: feats)
         stats.frames_computed += 1
         log.debug("extracted frame %d: %d keypoints in %.1f ms%s", f, len(feats), ms, " (warm-up)" if warm else "")
 
 
-def _record_match(matches_g, p, m, ms, warm, stats) -> None:
+def _record_match(matches_g, p, m, ms, warm, stats, existing=None) -> None:
     """Store pair p's matches and account its time (the first match call of a run is warm-up)."""
     stats.match_calls += 1
     if warm:
         stats.warmup["match_ms"] = ms
     else:
         stats.match_ms += ms
-    _write_matches(_replace_group(matches_g, str(p)), m, ms, warm, stats.session)
+    _write_matches(_replace_group(matches_g, str(p), existing), m, ms, warm, stats.session)
     stats.pairs_computed += 1
     log.debug("matched pair %d: %d matches in %.1f ms%s", p, len(m), ms, " (warm-up)" if warm else "")
 
 
-def _export_sparse_matches(plan, model, feats_g, matches_g, todo_pairs, stats, progress, lru) -> None:
+def _export_sparse_matches(plan, model, feats_g, matches_g, todo_pairs, stats, progress, lru, existing=None) -> None:
     pf = np.asarray(plan.pairset.pair_frames)
     for n, p in enumerate(_tqdm(todo_pairs, progress, desc=f"match {plan.baseline}", unit="pair")):
         i0, i1 = (int(x) for x in pf[p])
-        f0, f1 = (lru.get(i, lambda k: read_features(feats_g[str(k)])) for i in (i0, i1))
+        f0, f1 = (lru.get(i, lambda k: read_features(_open_group(feats_g, str(k)))) for i in (i0, i1))
         m, ms = _timed(model, model.match, f0, f1)
-        _record_match(matches_g, p, m, ms, n == 0, stats)
+        _record_match(matches_g, p, m, ms, n == 0, stats, existing)
 
 
-def _export_dense_matches(plan, model, matches_g, todo_pairs, stats, progress) -> None:
+def _export_dense_matches(plan, model, matches_g, todo_pairs, stats, progress, existing=None) -> None:
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
     pf = np.asarray(ps.pair_frames)
     views = _prefetched(lambda q: tuple(make_view(ps, i, requires) for i in pf[q]), todo_pairs)
     for n, (p, (v0, v1)) in enumerate(_tqdm(views, progress, total=len(todo_pairs), desc=f"match {plan.baseline}",
                                             unit="pair")):
         m, ms = _timed(model, model.match_pair, v0, v1)
-        _record_match(matches_g, p, m, ms, n == 0, stats)
+        _record_match(matches_g, p, m, ms, n == 0, stats, existing)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -548,6 +691,98 @@ def _pair_gt(ps, p: int, depth0: np.ndarray | None) -> PairGT:
                   tuple(int(x) for x in size_wh[pair.idx0]), tuple(int(x) for x in size_wh[pair.idx1]), depth0)
 
 
+class _Background:
+    """One worker thread that decodes frames for stage 2, paused while the estimator is timed.
+
+    ``submit(key, fn, *args)`` queues a job, ``take(key)`` returns its value (running the job
+    in the calling thread when the worker has not started it), ``pause()`` is the barrier: it
+    returns once the worker is idle and keeps it from starting a job until ``resume()``. The
+    jobs (zlib, numpy copies and casts, image decoding) release the GIL, so they run while the
+    main thread does the evaluation's own work -- never beside the pose estimation.
+    """
+
+    def __init__(self):
+        import threading
+        from collections import OrderedDict
+
+        self._cv = threading.Condition()
+        self._queue: OrderedDict = OrderedDict()  # key -> (fn, args), not started
+        self._done: dict = {}  # key -> (ok, value or exception)
+        self._running = None  # key of the job in flight
+        self._paused = self._closed = False
+        self._thread = threading.Thread(target=self._work, name="forestbench-eval-decode", daemon=True)
+        self._thread.start()
+
+    def __contains__(self, key) -> bool:
+        with self._cv:
+            return key in self._queue or key in self._done or key == self._running
+
+    def submit(self, key, fn, *args) -> None:
+        with self._cv:
+            if not (key in self._queue or key in self._done or key == self._running):
+                self._queue[key] = (fn, args)
+                self._cv.notify_all()
+
+    def take(self, key):
+        """The value of job ``key`` (submitted before), removed from the worker's hands."""
+        with self._cv:
+            job = self._queue.pop(key, None)
+            if job is None:
+                while key == self._running:
+                    self._cv.wait()
+                ok, value = self._done.pop(key)
+                if not ok:
+                    raise value
+                return value
+        return job[0](*job[1])
+
+    def pause(self) -> None:
+        with self._cv:
+            self._paused = True
+            while self._running is not None:
+                self._cv.wait()
+
+    def resume(self) -> None:
+        with self._cv:
+            self._paused = False
+            self._cv.notify_all()
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._queue.clear()
+            self._cv.notify_all()
+        self._thread.join()
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while not self._closed and (self._paused or not self._queue):
+                    self._cv.wait()
+                if self._closed:
+                    return
+                key, (fn, args) = self._queue.popitem(last=False)
+                self._running = key
+            try:
+                out = (True, fn(*args))
+            except BaseException as exc:  # noqa: BLE001 - handed to the thread that takes the value
+                out = (False, exc)
+            with self._cv:
+                self._done[key] = out
+                self._running = None
+                self._cv.notify_all()
+
+
+def _decode_depth(raw: bytes, dtype, shape):
+    """Background job: (depth in its stored dtype, cleaned) of one stored depth chunk."""
+    from forestbench.loaders.labels import clean_depth
+    from forestbench.loaders.pairset import decode_depth_chunk
+
+    depth = decode_depth_chunk(raw, dtype, shape, stored=True)
+    return depth, clean_depth(depth)
+
+
+
 class _FrameData:
     """Per-frame inputs of the metrics, read and prepared once for all the pairs of a frame.
 
@@ -556,42 +791,85 @@ class _FrameData:
     cached keypoints, their extract time and their unprojection (``DepthFrame``: depth at
     the keypoints, camera points, KD-tree). Kept for the most recent frames only (pairs
     come in frame order, so a frame's pairs are near each other).
+
+    Depth maps stay in the pair set's dtype (float16 by default): the labels and metrics
+    only sample them in float64, so the numbers equal those of ``PairSet.depth``'s float32
+    maps without converting every pixel. With a :class:`_Background` worker, :meth:`prefetch`
+    has the depth maps (and the images missing from the frame cache) of coming frames decoded
+    there; the values are the same.
     """
 
-    def __init__(self, ps, feats_g=None, size: int = EVAL_FRAME_CACHE_SIZE):
-        self.ps, self.feats_g = ps, feats_g
+    def __init__(self, ps, feats_g=None, size: int = EVAL_FRAME_CACHE_SIZE, background: _Background | None = None,
+                 images: bool = False):
+        self.ps, self.feats_g, self.bg, self.images = ps, feats_g, background, images
         self._lru = _LRU(size)
 
+    def _items(self, f: int) -> dict:
+        return self._lru.get(int(f), lambda _k: {})
+
     def _item(self, f: int, what: str, make):
-        items = self._lru.get(int(f), lambda _k: {})
+        items = self._items(f)
         if what not in items:
             items[what] = make(int(f))
         return items[what]
 
+    def prefetch(self, frame_indices) -> None:
+        """Queue the decoding of these frames' depth maps (and images) that are not decoded yet."""
+        if self.bg is None:
+            return
+        ps = self.ps
+        info = ps._depth_info
+        for f in dict.fromkeys(int(x) for x in frame_indices):
+            if info is not None and ("depth", f) not in self.bg and _frame_key(ps, "depth_stored", f) not in _FRAMES:
+                raw = ps.depth_chunk(f)
+                if raw is not None:
+                    self.bg.submit(("depth", f), _decode_depth, raw, info[0], info[1][1:])
+            if self.images and ("image", f) not in self.bg and _frame_key(ps, "image", f) not in _FRAMES:
+                self.bg.submit(("image", f), ps.image, f)
+
     def depth(self, f: int):
-        return cached_depth(self.ps, f)
+        f = int(f)
+        if self.bg is not None and ("depth", f) in self.bg:
+            depth, clean = self.bg.take(("depth", f))
+            _FRAMES.put(_frame_key(self.ps, "depth_stored", f), depth)
+            self._items(f)["clean_depth"] = clean
+            return depth
+        return cached_depth_stored(self.ps, f)
 
     def image(self, f: int):
+        f = int(f)
+        if self.bg is not None and ("image", f) in self.bg:
+            image = self.bg.take(("image", f))
+            _FRAMES.put(_frame_key(self.ps, "image", f), image)
+            return image
         return cached_image(self.ps, f)
 
     def clean_depth(self, f: int):
         from forestbench.loaders.labels import clean_depth
 
-        return self._item(f, "clean_depth", lambda k: clean_depth(self.depth(k)))
+        items = self._items(f)
+        if "clean_depth" not in items:
+            depth = self.depth(f)  # fills clean_depth when the background worker decoded it
+            if "clean_depth" not in items:
+                items["clean_depth"] = clean_depth(depth)
+        return items["clean_depth"]
+
+    def _group(self, f: int):
+        return self._item(f, "group", lambda k: _open_group(self.feats_g, str(k)))
 
     def keypoints(self, f: int) -> np.ndarray:
         """(N, 2) float32 keypoints of frame f from the prediction cache."""
-        return self._item(f, "kpts", lambda k: _h5_read(self.feats_g[str(k)], "keypoints"))
+        return self._item(f, "kpts", lambda k: _h5_read(self._group(k), "keypoints", np.float32))
 
     def extract_ms(self, f: int) -> float:
         """Extraction time of frame f; NaN for a warm-up call."""
-        return self._item(f, "extract_ms", lambda k: _ms_attr(self.feats_g[str(k)], "extract_ms"))
+        return self._item(f, "extract_ms", lambda k: _ms_attr(self._group(k), "extract_ms"))
 
     def depth_frame(self, f: int, kpts: np.ndarray):
         """The ``DepthFrame`` of frame f's keypoints ``kpts`` (rebuilt when other keypoints are asked for)."""
         from forestbench.loaders.labels import DepthFrame
 
-        items = self._lru.get(int(f), lambda _k: {})
+        items = self._items(f)
         src, frame = items.get("depth_frame", (None, None))
         if src is None or not (src is kpts or np.array_equal(src, kpts)):
             src, frame = kpts, DepthFrame(kpts, self.clean_depth(f), self.ps.K[int(f)], clean=False)
@@ -681,15 +959,17 @@ def evaluate_pair(m: Matches, gt: PairGT, *, estimator: str, ransac_th_px: float
 
 
 def _ms_attr(group, key: str) -> float:
-    """A timing attribute of a cached item; NaN where the item was a warm-up call."""
-    return float("nan") if bool(group.attrs.get("warmup", False)) else float(group.attrs[key])
+    """A timing attribute of a cached item (group or its id); NaN where the item was a warm-up call."""
+    if bool(_attr_read(group, "warmup", False, bool)):
+        return float("nan")
+    return float(_attr_read(group, key, dtype=np.float64))
 
 
 def _pair_inputs(plan: RunPlan, matches_g, frames: _FrameData, p: int):
     """Everything of pair p but the pose: (row without the pose columns, matches, GT)."""
     ps = plan.pairset
-    g = matches_g.get(str(p))
-    if g is None or not bool(g.attrs.get("done", False)):
+    g = _open_group(matches_g, str(p)) if _has(matches_g, str(p)) else None
+    if g is None or not bool(_attr_read(g, "done", False, bool)):
         raise CacheExistsError(f"{plan.cache_path}: pair {p} is not exported; rerun the export stage")
     i0, i1 = (int(x) for x in ps.pair_frames[p])
     m = read_matches(g)
@@ -711,24 +991,50 @@ def _pair_inputs(plan: RunPlan, matches_g, frames: _FrameData, p: int):
     return row, m, gt
 
 
+#: Pairs ahead of the current one whose frames stage 2 has decoded in the background.
+DECODE_AHEAD_PAIRS = 2
+
+
 def evaluate(plan: RunPlan, *, progress: bool = True):
     """Stage 2: per-pair metrics (DataFrame) from the cache and the pair set's GT only.
 
-    Serial on purpose: metric work run in a thread beside the estimator competes with it for
-    the CPU and would show up in estimate_ms, which the tables report as model time.
+    The pairs are scored one after the other. One background thread decodes the depth maps
+    (and images missing from the frame cache) of the next pairs' frames while this thread
+    computes the labels and metrics of the current pair; before each pose estimation this
+    thread waits until that worker is idle (``_Background.pause``), so nothing of the harness
+    runs beside the estimator and ``estimate_ms``, reported as model time, is measured alone
+    (docs/running.md, "Timing and the harness overhead").
     """
     import h5py
     import pandas as pd
 
+    from forestbench.loaders import DEFAULT_LABEL_CONF
+
+    ps = plan.pairset
+    pairs = plan.pair_indices.tolist()
+    pf = np.asarray(ps.pair_frames)
+    sparse_labels = plan.kind == "sparse" and ps.has_depth
+    images = sparse_labels and DEFAULT_LABEL_CONF["colour_th"] is not None
     rows = []
     with h5py.File(plan.cache_path, "r") as h5:
         check_header(h5, plan.cache_path, CACHE_KIND, CACHE_SCHEMA_VERSION)
-        frames = _FrameData(plan.pairset, h5["features"])
-        matches_g = h5["matches"]
-        for p in _tqdm(plan.pair_indices.tolist(), progress, desc=f"evaluate {plan.baseline}", unit="pair"):
-            row, m, gt = _pair_inputs(plan, matches_g, frames, p)
-            row.update(pose_metrics(m, gt, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px, seed=plan.seed))
-            rows.append(row)
+        bg = _Background() if ps.has_depth else None
+        try:
+            frames = _FrameData(ps, h5["features"].id, background=bg, images=images)
+            matches_g = h5["matches"].id
+            for n, p in enumerate(_tqdm(pairs, progress, desc=f"evaluate {plan.baseline}", unit="pair")):
+                if bg is not None:
+                    bg.resume()
+                    frames.prefetch(pf[pairs[n:n + 1 + DECODE_AHEAD_PAIRS]].reshape(-1))
+                row, m, gt = _pair_inputs(plan, matches_g, frames, p)
+                if bg is not None:
+                    bg.pause()  # the barrier: the estimator is timed with nothing else of ours running
+                row.update(pose_metrics(m, gt, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px,
+                                        seed=plan.seed))
+                rows.append(row)
+        finally:
+            if bg is not None:
+                bg.close()
     df = pd.DataFrame(rows, columns=PER_PAIR_COLUMNS)
     for c in ("pair_idx", "n_kpts0", "n_kpts1", "n_matches", "n_inliers"):
         df[c] = df[c].astype("int64")
@@ -752,9 +1058,50 @@ def set_threads(n: int) -> None:
     torch.set_num_threads(int(n))
 
 
+def _git_sha_from_files(start: Path) -> str | None:
+    """HEAD's commit read from the ``.git`` folder above ``start`` (loose or packed ref, or a
+    detached HEAD); None for anything else (worktrees, missing refs), which asks git itself."""
+    import re
+
+    sha = re.compile(r"[0-9a-f]{40}")
+    for d in (start, *start.parents):
+        git = d / ".git"
+        if not git.exists():
+            continue
+        if not git.is_dir():
+            return None
+        try:
+            head = (git / "HEAD").read_text().strip()
+            if sha.fullmatch(head):
+                return head
+            if not head.startswith("ref: "):
+                return None
+            ref = head[5:].strip()
+            loose = git / ref
+            if loose.is_file():
+                value = loose.read_text().strip()
+                return value if sha.fullmatch(value) else None
+            packed = git / "packed-refs"
+            if packed.is_file():
+                for line in packed.read_text().splitlines():
+                    parts = line.split()
+                    if len(parts) == 2 and parts[1] == ref and sha.fullmatch(parts[0]):
+                        return parts[0]
+        except OSError:
+            pass
+        return None
+    return None
+
+
 def _git_sha() -> str:
+    """``git rev-parse HEAD`` of the checkout holding forestbench ("" outside one); read from the
+    files when they are plain (a subprocess costs tens of milliseconds on a loaded machine)."""
     import subprocess
 
+    here = Path(__file__).resolve().parent
+    fast = _git_sha_from_files(here)
+    if fast is not None:
+        return fast
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
                              text=True, timeout=5)
@@ -765,7 +1112,22 @@ def _git_sha() -> str:
 
 @functools.lru_cache(maxsize=1)
 def _installed_torch_version() -> str:
-    """Version of the installed torch without importing it; the package scan is done once a process."""
+    """Version of the installed torch without importing it (``torch.__version__``, read from the
+    package's version.py; the package metadata scan, ~10-40 ms, only where that file is unusual)."""
+    import importlib.util
+    import re
+
+    try:
+        spec = importlib.util.find_spec("torch")
+        if spec is None:
+            return ""
+        if spec.origin:
+            text = (Path(spec.origin).parent / "version.py").read_text()
+            found = re.search(r"^__version__\s*=\s*['\"]([^'\"]+)['\"]", text, re.M)
+            if found:
+                return found.group(1)
+    except (OSError, ImportError, ValueError):
+        pass
     try:
         from importlib.metadata import version
 

@@ -51,6 +51,8 @@ def clean_depth(depth) -> np.ndarray | None:
     if depth is None:
         return None
     depth = np.asarray(depth)
+    if depth.size and _all_valid_or_nan(depth):
+        return depth
     with np.errstate(invalid="ignore"):
         bad = ~(depth > 0) | (depth > SKY_DEPTH_M)
     if not bad.any():
@@ -59,6 +61,28 @@ def clean_depth(depth) -> np.ndarray | None:
     if depth.dtype.kind == "f" and np.count_nonzero(bad) == np.count_nonzero(np.isnan(depth)):
         return depth
     return np.where(bad, np.float32(np.nan), depth).astype(depth.dtype if depth.dtype.kind == "f" else np.float32)
+
+
+#: float16 bit patterns: the sky cut-off (exactly representable), the magnitude mask, +inf.
+_F16_SKY = int(np.float16(SKY_DEPTH_M).view(np.uint16)) if float(np.float16(SKY_DEPTH_M)) == SKY_DEPTH_M else None
+_F16_MAG, _F16_INF = 0x7FFF, 0x7C00
+
+
+def _all_valid_or_nan(depth: np.ndarray) -> bool:
+    """True when every pixel is NaN or in (0, SKY_DEPTH_M] (then clean_depth returns depth as is);
+    False means "maybe not" and leaves the decision to the exact mask."""
+    if depth.dtype == np.float16 and _F16_SKY is not None:
+        # numpy reduces float16 one value at a time; the bit patterns answer with integer passes.
+        # Positive values sort like their patterns: (0, sky] is [1, sky] (u - 1 wraps 0 to 0xFFFF),
+        # and a NaN has a magnitude above +inf's pattern.
+        u = depth.view(np.uint16)
+        outside = (u - np.uint16(1)) >= np.uint16(_F16_SKY)
+        return not (outside & ((u & np.uint16(_F16_MAG)) <= np.uint16(_F16_INF))).any()
+    if depth.dtype.kind == "f":
+        # Two NaN-ignoring reductions (NaN only when every pixel is NaN, which is left to the mask).
+        lo, hi = np.fmin.reduce(depth, axis=None), np.fmax.reduce(depth, axis=None)
+        return bool(lo > 0 and hi <= SKY_DEPTH_M)
+    return False
 
 
 class DepthFrame:
@@ -184,10 +208,22 @@ def assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid1
     return _assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid1, pos_th_px, neg_th_px)
 
 
+#: Neighbours per reprojected keypoint fetched by the labels' one bounded k-NN search; a row
+#: whose LABEL_KNN neighbours all lie within pos_th_px ("saturated") gets the exhaustive search.
+LABEL_KNN = 8
+
+
 def _assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid1, pos_th_px, neg_th_px,
-                   tree_k0=None, tree_k1=None, unmatched1: bool = True):
+                   tree_k0=None, tree_k1=None, unmatched1: bool = True, knn: int = LABEL_KNN):
     """:func:`assign_labels`; tree_k0/tree_k1: KD-trees of kpts0/kpts1 when the caller has them;
-    unmatched1=False leaves matches1's unmatched (-1) entries at -2 (for callers that use matches0 only)."""
+    unmatched1=False leaves matches1's unmatched (-1) entries at -2 (for callers that use matches0 only).
+
+    knn > 0: one k-NN search of proj0 in kpts1's tree, bounded just above neg_th, gives both the
+    unmatched test (nearest distance) and the positive candidates (neighbours within pos_th); rows
+    with all knn neighbours within pos_th may have more and take the exhaustive radius search.
+    knn = 0: the radius search (two KD-trees, ``sparse_distance_matrix``) for every row. Both
+    give the same labels: candidates are only a superset filtered by the exact test below.
+    """
     from scipy.spatial import cKDTree
 
     kpts0 = np.asarray(kpts0, dtype=np.float64).reshape(-1, 2)
@@ -202,7 +238,8 @@ def _assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid
     fin0 = np.isfinite(proj0).all(1)
     fin1 = np.isfinite(proj1).all(1)
     tree_k1 = cKDTree(kpts1) if tree_k1 is None else tree_k1
-    tree_k0 = cKDTree(kpts0) if tree_k0 is None else tree_k0
+    vis0 = np.asarray(visible0, bool) & fin0
+    vis1 = np.asarray(visible1, bool) & fin1
 
     # Unmatched: own reprojection farther than neg_th from every keypoint (inf when undefined).
     # Only "nearer than neg_th or not" matters: a search bounded a little above neg_th prunes the
@@ -210,24 +247,41 @@ def _assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid
     bound = neg_th_px * 1.01 + 1e-6
     near0 = np.full(n0, np.inf)
     near1 = np.full(n1, np.inf)
-    if fin0.any():
-        near0[fin0] = tree_k1.query(proj0[fin0], k=1, distance_upper_bound=bound)[0]
+    rows0 = np.flatnonzero(fin0)
+    cand_i = cand_j = np.zeros(0, np.int64)
+    exhaustive = vis0  # rows whose positive candidates come from the radius search
+    if len(rows0) and knn > 0:
+        d, j = tree_k1.query(proj0[rows0], k=knn, distance_upper_bound=bound)
+        d, j = d.reshape(len(rows0), knn), j.reshape(len(rows0), knn)
+        near0[rows0] = d[:, 0]
+        # sqrt(d^2) <= pos_th (1 + 1e-9) keeps every pair the exact test below can accept.
+        within = d <= pos_th_px * (1.0 + 1e-9)
+        saturated = np.zeros(n0, bool)
+        saturated[rows0] = within[:, -1]
+        exhaustive = vis0 & saturated
+        r, c = np.nonzero(within & ~saturated[rows0][:, None] & vis0[rows0][:, None])
+        cand_i, cand_j = rows0[r], j[r, c]
+        keep_j = vis1[cand_j]
+        cand_i, cand_j = cand_i[keep_j], cand_j[keep_j]
+    elif len(rows0):
+        near0[rows0] = tree_k1.query(proj0[rows0], k=1, distance_upper_bound=bound)[0]
     if fin1.any() and unmatched1:
+        tree_k0 = cKDTree(kpts0) if tree_k0 is None else tree_k0
         near1[fin1] = tree_k0.query(proj1[fin1], k=1, distance_upper_bound=bound)[0]
     m0[np.asarray(valid0, bool) & (near0 > neg_th_px)] = UNMATCHED
     if unmatched1:
         m1[np.asarray(valid1, bool) & (near1 > neg_th_px)] = UNMATCHED
 
     # Positive candidates: visible pairs with |proj0(i) - kp1_j| <= pos_th.
-    vis0 = np.flatnonzero(np.asarray(visible0, bool) & fin0)
-    vis1 = np.flatnonzero(np.asarray(visible1, bool) & fin1)
-    if len(vis0) == 0 or len(vis1) == 0:
+    ex0 = np.flatnonzero(exhaustive)
+    ex1 = np.flatnonzero(vis1)
+    if len(ex0) and len(ex1):
+        pairs = cKDTree(proj0[ex0]).sparse_distance_matrix(cKDTree(kpts1[ex1]), pos_th_px, output_type="ndarray")
+        cand_i = np.concatenate([cand_i, ex0[pairs["i"]]])
+        cand_j = np.concatenate([cand_j, ex1[pairs["j"]]])
+    if len(cand_i) == 0:
         return m0, m1
-    pairs = cKDTree(proj0[vis0]).sparse_distance_matrix(cKDTree(kpts1[vis1]), pos_th_px, output_type="ndarray")
-    if len(pairs) == 0:
-        return m0, m1
-    i = vis0[pairs["i"]]
-    j = vis1[pairs["j"]]
+    i, j = cand_i, cand_j
     d0 = np.sum((proj0[i] - kpts1[j]) ** 2, axis=1)
     d1 = np.sum((kpts0[i] - proj1[j]) ** 2, axis=1)
     dist = np.maximum(d0, d1)

@@ -183,3 +183,42 @@ def test_raw_depth_with_sky_and_zeros_is_cleaned():
     k = np.array([[20.0, 40.0], [45.0, 40.0], [80.0, 40.0]], np.float32)
     m0, _ = label_depth(k, k.copy(), depth, depth, K, K, np.eye(4))
     assert m0.tolist() == [IGNORED, IGNORED, 2]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_knn_candidates_equal_the_radius_search(seed):
+    """The one bounded k-NN search (with the exhaustive fallback for saturated rows) labels exactly
+    like the radius search of every row (knn=0), on dense, clustered and duplicated keypoints."""
+    from scipy.spatial import cKDTree
+
+    from loaders.labels import LABEL_KNN, _assign_labels
+
+    rng = np.random.default_rng(seed)
+    w, h, n0, n1 = 640, 480, 2048, 1900
+    centres = rng.uniform(0, [w, h], (120, 2))
+
+    def points(n):
+        clustered = centres[rng.integers(0, len(centres), n // 2)] + rng.normal(0, 1.2, (n // 2, 2))
+        pts = np.concatenate([clustered, rng.uniform(0, [w, h], (n - n // 2, 2))]).astype(np.float32)
+        pts[:60] = pts[60:120]  # one location, several orientations (as SIFT reports them)
+        return pts.astype(np.float64)
+
+    k0, k1 = points(n0), points(n1)
+    proj0 = k0 + rng.normal(0, 1.0, (n0, 2)) + [0.7, -0.4]
+    proj1 = k1 + rng.normal(0, 1.0, (n1, 2)) - [0.7, -0.4]
+    proj0[rng.random(n0) < 0.05] = np.nan
+    proj1[rng.random(n1) < 0.05] = np.nan
+    vis0, vis1 = rng.random(n0) < 0.9, rng.random(n1) < 0.9
+    val0, val1 = rng.random(n0) < 0.95, rng.random(n1) < 0.95
+    args = (k0, k1, proj0, proj1, vis0, vis1, val0, val1, 3.0, 5.0)
+    fin0 = np.isfinite(proj0).all(1)
+    crowded = cKDTree(k1).query_ball_point(proj0[fin0], 3.0, return_length=True)
+    assert (crowded >= LABEL_KNN).sum() > 50  # saturated rows: the fallback is exercised
+    for unmatched1 in (True, False):
+        ref0, ref1 = _assign_labels(*args, unmatched1=unmatched1, knn=0)
+        assert (ref0 >= 0).sum() > 200 and (ref0 == UNMATCHED).sum() > 20 and (ref0 == IGNORED).sum() > 200
+        for knn in (1, 2, LABEL_KNN, 64):
+            trees = {"tree_k0": cKDTree(k0), "tree_k1": cKDTree(k1)} if knn == LABEL_KNN else {}
+            got0, got1 = _assign_labels(*args, unmatched1=unmatched1, knn=knn, **trees)
+            np.testing.assert_array_equal(got0, ref0)
+            np.testing.assert_array_equal(got1, ref1)

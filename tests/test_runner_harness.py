@@ -1,0 +1,235 @@
+"""The runner's harness shortcuts store and compute exactly what the plain paths do: low-level HDF5
+attributes, the raw depth-chunk decoder, the background decoding of stage 2 and its barrier before
+each pose estimation, resuming over half-written items, and the provenance read from files."""
+
+import shutil
+import subprocess
+import threading
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from forestbench import runner
+from forestbench.runner import run_benchmark_detailed
+
+SIFT = {"max_keypoints": 256}
+
+
+@pytest.fixture(scope="module")
+def synth_data(tmp_path_factory):
+    from forestbench.loaders.synthetic import generate
+
+    root = tmp_path_factory.mktemp("synth_harness")
+    generate(root / "data", sequences=1, frames=6, width=320, height=240, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def synth_pairset(synth_data):
+    from forestbench.loaders import build_tartanair_pairset
+
+    return build_tartanair_pairset(synth_data / "data", synth_data / "synth.h5", max_gap=2, progress=False)
+
+
+@pytest.mark.parametrize("value", [1.5, 0.0, float("nan"), True, False, "3f2a9c01bb7e", "ünï-cödé", "",
+                                   np.asarray([640, 480], dtype=np.int64)])
+def test_low_level_attributes_equal_h5py(tmp_path, value):
+    with h5py.File(tmp_path / "a.h5", "w") as h5:
+        h5.create_group("hl").attrs["x"] = value
+        runner._attr_write(runner._create_group(h5, "ll"), "x", value)
+    with h5py.File(tmp_path / "a.h5", "r") as h5:
+        a, b = h5["hl"].attrs.get_id("x"), h5["ll"].attrs.get_id("x")
+        assert a.get_type() == b.get_type() and a.dtype == b.dtype and a.shape == b.shape
+        assert a.get_space().get_simple_extent_type() == b.get_space().get_simple_extent_type()
+        ref, got = h5["hl"].attrs["x"], h5["ll"].attrs["x"]
+        assert type(ref) is type(got)
+        np.testing.assert_array_equal(got, ref)
+        if not isinstance(value, str):
+            for dtype in (None, np.float64, bool):
+                back = runner._attr_read(h5["ll"].id, "x", dtype=dtype)
+                assert type(back) is type(ref)
+                np.testing.assert_array_equal(back, ref)
+        assert runner._attr_read(h5["ll"], "missing", "default", bool) == "default"
+        with pytest.raises(KeyError):
+            runner._attr_read(h5["ll"], "missing")
+
+
+def test_items_written_by_the_high_level_api_read_the_same(tmp_path):
+    """Caches written before the low-level writer (same schema version) stay readable as they were."""
+    rng = np.random.default_rng(0)
+    k = rng.uniform(0, 300, (50, 2)).astype(np.float32)
+    idx = np.arange(10, dtype=np.int64)
+    with h5py.File(tmp_path / "c.h5", "w") as h5:
+        f = h5.create_group("features/3")
+        f.create_dataset("keypoints", data=k)
+        f.create_dataset("scores", data=k[:, 0])
+        f.create_dataset("descriptors", data=rng.integers(0, 255, (50, 32), dtype=np.uint8))
+        f.attrs["image_size_wh"] = np.asarray([320, 240], dtype=np.int64)
+        f.attrs["extract_ms"], f.attrs["warmup"], f.attrs["session"], f.attrs["done"] = 12.5, False, "s", True
+        m = h5.create_group("matches/7")
+        for name, data in (("kpts0", k[:10]), ("kpts1", k[10:20]), ("scores", k[:10, 1]), ("idx0", idx),
+                           ("idx1", idx + 10)):
+            m.create_dataset(name, data=data)
+        m.attrs["match_ms"], m.attrs["warmup"], m.attrs["session"], m.attrs["done"] = 3.0, True, "s", True
+    with h5py.File(tmp_path / "c.h5", "r") as h5:
+        feats = runner.read_features(h5["features/3"])
+        np.testing.assert_array_equal(feats.keypoints, k)
+        assert feats.descriptors.dtype == np.uint8 and feats.image_size_wh == (320, 240)
+        m = runner.read_matches(runner._open_group(h5["matches"], "7"))
+        np.testing.assert_array_equal(m.kpts1, k[10:20])
+        np.testing.assert_array_equal(m.idx1, idx + 10)
+        assert runner._ms_attr(h5["features/3"], "extract_ms") == 12.5
+        assert np.isnan(runner._ms_attr(h5["matches/7"], "match_ms"))  # warm-up
+        assert runner._is_done(h5["matches"], "7") and runner._is_done(h5["matches"], "7", {"7"})
+        assert not runner._is_done(h5["matches"], "8") and not runner._is_done(h5["matches"], "7", set())
+
+
+@pytest.mark.parametrize("depth_dtype", ["float16", "float32"])
+def test_depth_chunk_decoder_equals_pairset_depth(synth_data, tmp_path, depth_dtype):
+    from forestbench.loaders import PairSet, build_tartanair_pairset
+    from forestbench.loaders.pairset import decode_depth_chunk
+
+    path = build_tartanair_pairset(synth_data / "data", tmp_path / "ps.h5", max_gap=1, depth_dtype=depth_dtype,
+                                   progress=False)
+    ps = PairSet.open(path)
+    dtype, shape = ps._depth_info[0], ps._depth_info[1][1:]
+    assert dtype == np.dtype(depth_dtype)
+    for f in range(ps.num_frames):
+        raw = ps.depth_chunk(f)
+        assert raw is not None
+        ref = ps.depth(f)
+        assert np.isnan(ref).any() and np.isfinite(ref).any()
+        got = decode_depth_chunk(raw, dtype, shape)
+        assert got.dtype == ref.dtype == np.float32
+        np.testing.assert_array_equal(got.view(np.uint32), ref.view(np.uint32))  # bit for bit, NaNs too
+        stored = decode_depth_chunk(raw, dtype, shape, stored=True)
+        assert stored.dtype == dtype
+        np.testing.assert_array_equal(stored.view(np.uint8), ps.depth_stored(f).view(np.uint8))
+        np.testing.assert_array_equal(stored.astype(np.float32).view(np.uint32), ref.view(np.uint32))
+    ps.close()
+
+
+def test_depth_chunk_is_none_for_other_layouts(tmp_path, synth_pairset):
+    from forestbench.loaders import PairSet
+
+    other = tmp_path / "other.h5"
+    shutil.copy(synth_pairset, other)
+    with h5py.File(other, "a") as h5:
+        d = h5["frames/depth"][()]
+        del h5["frames/depth"]
+        h5["frames"].create_dataset("depth", data=d, chunks=(1, *d.shape[1:]), compression="gzip")  # no shuffle
+    ps = PairSet.open(other)
+    assert ps.depth_chunk(0) is None
+    np.testing.assert_array_equal(ps.depth_stored(0).astype(np.float32), ps.depth(0))
+    ps.close()
+
+
+def test_background_worker_pause_is_a_barrier():
+    bg = runner._Background()
+    try:
+        started, release = threading.Event(), threading.Event()
+        log = []
+
+        def slow(x):
+            started.set()
+            release.wait(5)
+            log.append(("slow", x))
+            return x * 2
+
+        def quick(x):
+            log.append(("quick", x))
+            return x + 1
+
+        bg.submit("a", slow, 1)
+        assert started.wait(5)
+        bg.submit("b", quick, 1)
+        bg.submit("c", quick, 2)
+        paused = threading.Event()
+        t = threading.Thread(target=lambda: (bg.pause(), paused.set()))
+        t.start()
+        time.sleep(0.05)
+        assert not paused.is_set()  # waits for the job in flight
+        release.set()
+        assert paused.wait(5)
+        t.join()
+        time.sleep(0.05)
+        assert log == [("slow", 1)]  # paused: nothing else starts
+        assert bg.take("c") == 3  # not started: runs in the taking thread
+        bg.resume()
+        assert bg.take("b") == 2 and bg.take("a") == 2
+        assert "a" not in bg and "b" not in bg
+        bg.submit("e", lambda: 1 / 0)
+        with pytest.raises(ZeroDivisionError):
+            bg.take("e")
+    finally:
+        bg.close()
+
+
+def test_estimation_never_runs_beside_the_background_decoding(synth_pairset, tmp_path, monkeypatch):
+    busy = {"decoding": 0, "decoded": 0, "overlaps": 0, "estimates": 0}
+    decode, estimate = runner._decode_depth, runner.estimate_relative_pose
+
+    def counting_decode(*args):
+        busy["decoding"] += 1
+        try:
+            time.sleep(0.01)  # long enough that an estimate started beside it would be seen
+            return decode(*args)
+        finally:
+            busy["decoding"] -= 1
+            busy["decoded"] += 1
+
+    def checked_estimate(*args, **kw):
+        busy["estimates"] += 1
+        busy["overlaps"] += busy["decoding"] > 0
+        out = estimate(*args, **kw)
+        busy["overlaps"] += busy["decoding"] > 0
+        return out
+
+    runner._FRAMES._d.clear()  # no depth map decoded by an earlier test
+    monkeypatch.setattr(runner, "_decode_depth", counting_decode)
+    monkeypatch.setattr(runner, "estimate_relative_pose", checked_estimate)
+    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path / "bg", progress=False)
+    assert busy["estimates"] == len(res.plan.pair_indices)
+    assert busy["decoded"] >= len(res.plan.frame_indices) - 1  # the first frame may be decoded in place
+    assert busy["overlaps"] == 0
+
+    monkeypatch.setattr(runner, "_Background", lambda: None)  # the plain serial path: the same table
+    runner._FRAMES._d.clear()
+    decoded = busy["decoded"]
+    plain = runner.evaluate(res.plan, progress=False)
+    assert busy["decoded"] == decoded  # nothing decoded in the background
+    assert res.per_pair.drop(columns="estimate_ms").equals(plain.drop(columns="estimate_ms"))
+
+
+def test_half_written_items_are_replaced(synth_pairset, tmp_path):
+    first = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False)
+    with h5py.File(first.plan.cache_path, "a") as h5:
+        del h5["features/1"].attrs["done"]  # as a kill between the datasets and the flag leaves it
+        del h5["matches/2"].attrs["done"]
+        del h5["matches/3/scores"]
+        del h5["matches/3"].attrs["done"]
+    again = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False)
+    assert again.export.frames_computed == 1 and again.export.pairs_computed == 2
+    with h5py.File(first.plan.cache_path, "r") as h5:
+        assert h5["matches/3"].attrs["session"] == again.export.session and "scores" in h5["matches/3"]
+        assert h5["matches/4"].attrs["session"] == first.export.session
+    timing = ["extract_ms", "match_ms", "estimate_ms"]
+    assert again.per_pair.drop(columns=timing).equals(first.per_pair.drop(columns=timing))
+
+
+def test_provenance_read_from_files_equals_the_tools():
+    from importlib.metadata import PackageNotFoundError, version
+
+    git = shutil.which("git")
+    if git is not None:
+        out = subprocess.run([git, "rev-parse", "HEAD"], cwd=runner.Path(runner.__file__).parent, capture_output=True,
+                             text=True)
+        if out.returncode == 0:
+            assert runner._git_sha() == out.stdout.strip()
+    try:
+        expected = version("torch")
+    except PackageNotFoundError:
+        expected = ""
+    assert runner._installed_torch_version() == expected
