@@ -691,96 +691,14 @@ def _pair_gt(ps, p: int, depth0: np.ndarray | None) -> PairGT:
                   tuple(int(x) for x in size_wh[pair.idx0]), tuple(int(x) for x in size_wh[pair.idx1]), depth0)
 
 
-class _Background:
-    """One worker thread that decodes frames for stage 2, paused while the estimator is timed.
-
-    ``submit(key, fn, *args)`` queues a job, ``take(key)`` returns its value (running the job
-    in the calling thread when the worker has not started it), ``pause()`` is the barrier: it
-    returns once the worker is idle and keeps it from starting a job until ``resume()``. The
-    jobs (zlib, numpy copies and casts, image decoding) release the GIL, so they run while the
-    main thread does the evaluation's own work -- never beside the pose estimation.
-    """
-
-    def __init__(self):
-        import threading
-        from collections import OrderedDict
-
-        self._cv = threading.Condition()
-        self._queue: OrderedDict = OrderedDict()  # key -> (fn, args), not started
-        self._done: dict = {}  # key -> (ok, value or exception)
-        self._running = None  # key of the job in flight
-        self._paused = self._closed = False
-        self._thread = threading.Thread(target=self._work, name="forestbench-eval-decode", daemon=True)
-        self._thread.start()
-
-    def __contains__(self, key) -> bool:
-        with self._cv:
-            return key in self._queue or key in self._done or key == self._running
-
-    def submit(self, key, fn, *args) -> None:
-        with self._cv:
-            if not (key in self._queue or key in self._done or key == self._running):
-                self._queue[key] = (fn, args)
-                self._cv.notify_all()
-
-    def take(self, key):
-        """The value of job ``key`` (submitted before), removed from the worker's hands."""
-        with self._cv:
-            job = self._queue.pop(key, None)
-            if job is None:
-                while key == self._running:
-                    self._cv.wait()
-                ok, value = self._done.pop(key)
-                if not ok:
-                    raise value
-                return value
-        return job[0](*job[1])
-
-    def pause(self) -> None:
-        with self._cv:
-            self._paused = True
-            while self._running is not None:
-                self._cv.wait()
-
-    def resume(self) -> None:
-        with self._cv:
-            self._paused = False
-            self._cv.notify_all()
-
-    def close(self) -> None:
-        with self._cv:
-            self._closed = True
-            self._queue.clear()
-            self._cv.notify_all()
-        self._thread.join()
-
-    def _work(self) -> None:
-        while True:
-            with self._cv:
-                while not self._closed and (self._paused or not self._queue):
-                    self._cv.wait()
-                if self._closed:
-                    return
-                key, (fn, args) = self._queue.popitem(last=False)
-                self._running = key
-            try:
-                out = (True, fn(*args))
-            except BaseException as exc:  # noqa: BLE001 - handed to the thread that takes the value
-                out = (False, exc)
-            with self._cv:
-                self._done[key] = out
-                self._running = None
-                self._cv.notify_all()
-
-
-def _decode_depth(raw: bytes, dtype, shape):
-    """Background job: (depth in its stored dtype, cleaned) of one stored depth chunk."""
+def decode_depth_job(raw: bytes, dtype, shape):
+    """(depth in its stored dtype, cleaned depth) of one stored depth chunk; zlib and numpy
+    release the GIL, so stage 2 runs it in a worker thread while it scores other pairs."""
     from forestbench.loaders.labels import clean_depth
     from forestbench.loaders.pairset import decode_depth_chunk
 
     depth = decode_depth_chunk(raw, dtype, shape, stored=True)
     return depth, clean_depth(depth)
-
 
 
 class _FrameData:
@@ -794,14 +712,14 @@ class _FrameData:
 
     Depth maps stay in the pair set's dtype (float16 by default): the labels and metrics
     only sample them in float64, so the numbers equal those of ``PairSet.depth``'s float32
-    maps without converting every pixel. With a :class:`_Background` worker, :meth:`prefetch`
-    has the depth maps (and the images missing from the frame cache) of coming frames decoded
-    there; the values are the same.
+    maps without converting every pixel. :meth:`prepare` does all of a frame's work at once
+    (stage 2 runs it for the frames of a chunk in worker threads); the accessors compute
+    whatever was not prepared, so a plain serial caller gets the same values.
     """
 
-    def __init__(self, ps, feats_g=None, size: int = EVAL_FRAME_CACHE_SIZE, background: _Background | None = None,
+    def __init__(self, ps, feats_g=None, size: int = EVAL_FRAME_CACHE_SIZE, *, sparse: bool = False,
                  images: bool = False):
-        self.ps, self.feats_g, self.bg, self.images = ps, feats_g, background, images
+        self.ps, self.feats_g, self.sparse, self.images = ps, feats_g, sparse, images
         self._lru = _LRU(size)
 
     def _items(self, f: int) -> dict:
@@ -813,46 +731,49 @@ class _FrameData:
             items[what] = make(int(f))
         return items[what]
 
-    def prefetch(self, frame_indices) -> None:
-        """Queue the decoding of these frames' depth maps (and images) that are not decoded yet."""
-        if self.bg is None:
-            return
-        ps = self.ps
-        info = ps._depth_info
-        for f in dict.fromkeys(int(x) for x in frame_indices):
-            if info is not None and ("depth", f) not in self.bg and _frame_key(ps, "depth_stored", f) not in _FRAMES:
-                raw = ps.depth_chunk(f)
-                if raw is not None:
-                    self.bg.submit(("depth", f), _decode_depth, raw, info[0], info[1][1:])
-            if self.images and ("image", f) not in self.bg and _frame_key(ps, "image", f) not in _FRAMES:
-                self.bg.submit(("image", f), ps.image, f)
+    def read_depth_chunk(self, f: int):
+        """The stored bytes of frame f's depth map (h5py serialises its calls: done in one thread);
+        None when it needs no decoding (no depth, already prepared, or decoded by an earlier run of
+        this process: the frame cache)."""
+        f = int(f)
+        if not self.ps.has_depth or "depth" in self._items(f) or _frame_key(self.ps, "depth_stored", f) in _FRAMES:
+            return None
+        return self.ps.depth_chunk(f)
+
+    def prepare(self, f: int, decoded=None) -> None:
+        """Everything of frame f the metrics use: depth and its cleaned copy (``decoded``, from
+        :func:`decode_depth_job`, when given), the image for the colour filter, and for sparse
+        runs the keypoints, their ``DepthFrame`` with its KD-tree and the extract time."""
+        from forestbench.loaders.labels import clean_depth
+
+        f = int(f)
+        items = self._items(f)
+        if self.ps.has_depth and "depth" not in items:
+            if decoded is not None:
+                items["depth"], items["clean_depth"] = decoded
+                # the next run of a matrix on this pair set reuses it
+                _FRAMES.put(_frame_key(self.ps, "depth_stored", f), items["depth"])
+            else:
+                items["depth"] = cached_depth_stored(self.ps, f)
+                items["clean_depth"] = clean_depth(items["depth"])
+        if self.images:
+            self.image(f)
+        if self.sparse:
+            kpts = self.keypoints(f)
+            self.extract_ms(f)
+            if self.ps.has_depth:
+                _ = self.depth_frame(f, kpts).tree
 
     def depth(self, f: int):
-        f = int(f)
-        if self.bg is not None and ("depth", f) in self.bg:
-            depth, clean = self.bg.take(("depth", f))
-            _FRAMES.put(_frame_key(self.ps, "depth_stored", f), depth)
-            self._items(f)["clean_depth"] = clean
-            return depth
-        return cached_depth_stored(self.ps, f)
+        return self._item(f, "depth", lambda k: cached_depth_stored(self.ps, k))
 
     def image(self, f: int):
-        f = int(f)
-        if self.bg is not None and ("image", f) in self.bg:
-            image = self.bg.take(("image", f))
-            _FRAMES.put(_frame_key(self.ps, "image", f), image)
-            return image
-        return cached_image(self.ps, f)
+        return self._item(f, "image", lambda k: cached_image(self.ps, k))
 
     def clean_depth(self, f: int):
         from forestbench.loaders.labels import clean_depth
 
-        items = self._items(f)
-        if "clean_depth" not in items:
-            depth = self.depth(f)  # fills clean_depth when the background worker decoded it
-            if "clean_depth" not in items:
-                items["clean_depth"] = clean_depth(depth)
-        return items["clean_depth"]
+        return self._item(f, "clean_depth", lambda k: clean_depth(self.depth(k)))
 
     def _group(self, f: int):
         return self._item(f, "group", lambda k: _open_group(self.feats_g, str(k)))
@@ -991,20 +912,45 @@ def _pair_inputs(plan: RunPlan, matches_g, frames: _FrameData, p: int):
     return row, m, gt
 
 
-#: Pairs ahead of the current one whose frames stage 2 has decoded in the background.
-DECODE_AHEAD_PAIRS = 2
+#: Distinct frames whose inputs one chunk of stage 2 prepares together (at most
+#: EVAL_FRAME_CACHE_SIZE, so none is evicted before its chunk's pairs are scored); the first
+#: chunk is smaller because its depth maps cannot be decoded ahead of it.
+EVAL_CHUNK_FRAMES = 16
+EVAL_FIRST_CHUNK_FRAMES = 4
 
 
-def evaluate(plan: RunPlan, *, progress: bool = True):
+def eval_chunks(pairs: list[int], pair_frames: np.ndarray, max_frames: int | None = None,
+                first_max_frames: int | None = None) -> list[list[int]]:
+    """Consecutive runs of ``pairs`` touching at most ``max_frames`` distinct frames (the first
+    run ``first_max_frames``); every run holds at least one pair."""
+    max_frames = EVAL_CHUNK_FRAMES if max_frames is None else max_frames
+    limit = min(max_frames, EVAL_FIRST_CHUNK_FRAMES if first_max_frames is None else first_max_frames)
+    chunks, cur, seen = [], [], set()
+    for p in pairs:
+        fr = {int(x) for x in pair_frames[p]}
+        if cur and len(seen | fr) > limit:
+            chunks.append(cur)
+            cur, seen, limit = [], set(), max_frames
+        cur.append(p)
+        seen |= fr
+    if cur:
+        chunks.append(cur)
+    return chunks
+
+
+def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True):
     """Stage 2: per-pair metrics (DataFrame) from the cache and the pair set's GT only.
 
-    The pairs are scored one after the other. One background thread decodes the depth maps
-    (and images missing from the frame cache) of the next pairs' frames while this thread
-    computes the labels and metrics of the current pair; before each pose estimation this
-    thread waits until that worker is idle (``_Background.pause``), so nothing of the harness
-    runs beside the estimator and ``estimate_ms``, reported as model time, is measured alone
-    (docs/running.md, "Timing and the harness overhead").
+    Pairs are scored in chunks of consecutive pairs (:func:`eval_chunks`). For each chunk this
+    thread prepares its frames, computes its pairs' labels and metrics, then estimates each
+    pair's pose; meanwhile one worker thread decodes the depth maps of the *next* chunk (zlib,
+    GIL-free), and before the first estimate of a chunk this thread waits for that worker to
+    finish. So nothing of the harness runs beside the estimator and ``estimate_ms``, reported
+    as model time, is measured alone (docs/running.md, "Timing and the harness overhead").
+    ``decode_ahead=False`` decodes in this thread: the same table.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     import h5py
     import pandas as pd
 
@@ -1013,28 +959,44 @@ def evaluate(plan: RunPlan, *, progress: bool = True):
     ps = plan.pairset
     pairs = plan.pair_indices.tolist()
     pf = np.asarray(ps.pair_frames)
-    sparse_labels = plan.kind == "sparse" and ps.has_depth
-    images = sparse_labels and DEFAULT_LABEL_CONF["colour_th"] is not None
+    sparse = plan.kind == "sparse"
+    images = sparse and ps.has_depth and DEFAULT_LABEL_CONF["colour_th"] is not None
     rows = []
-    with h5py.File(plan.cache_path, "r") as h5:
+    bar = _tqdm(None, progress, total=len(pairs), desc=f"evaluate {plan.baseline}", unit="pair")
+    chunks = eval_chunks(pairs, pf)
+    with h5py.File(plan.cache_path, "r") as h5, \
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="forestbench-decode") as pool:
         check_header(h5, plan.cache_path, CACHE_KIND, CACHE_SCHEMA_VERSION)
-        bg = _Background() if ps.has_depth else None
-        try:
-            frames = _FrameData(ps, h5["features"].id, background=bg, images=images)
-            matches_g = h5["matches"].id
-            for n, p in enumerate(_tqdm(pairs, progress, desc=f"evaluate {plan.baseline}", unit="pair")):
-                if bg is not None:
-                    bg.resume()
-                    frames.prefetch(pf[pairs[n:n + 1 + DECODE_AHEAD_PAIRS]].reshape(-1))
-                row, m, gt = _pair_inputs(plan, matches_g, frames, p)
-                if bg is not None:
-                    bg.pause()  # the barrier: the estimator is timed with nothing else of ours running
+        frames = _FrameData(ps, h5["features"].id if sparse else None, sparse=sparse, images=images)
+        matches_g = h5["matches"].id
+
+        def submit_decodes(chunk, skip=()) -> dict:
+            """Frame -> future of its decoded depth; the raw bytes are read here (h5py's lock)."""
+            jobs = {}
+            for f in dict.fromkeys(int(x) for x in pf[chunk].reshape(-1)):
+                raw = frames.read_depth_chunk(f) if decode_ahead and f not in skip else None
+                if raw is not None:
+                    info = ps._depth_info
+                    jobs[f] = pool.submit(decode_depth_job, raw, info[0], info[1][1:])
+            return jobs
+
+        ahead = submit_decodes(chunks[0]) if chunks else {}
+        for c, chunk in enumerate(chunks):
+            decoded, ahead = ahead, (submit_decodes(chunks[c + 1], ahead) if c + 1 < len(chunks) else {})
+            for f in dict.fromkeys(int(x) for x in pf[chunk].reshape(-1)):
+                job = decoded.get(f)
+                frames.prepare(f, job.result() if job is not None else None)
+            inputs = [_pair_inputs(plan, matches_g, frames, q) for q in chunk]
+            for job in ahead.values():  # the barrier: the worker is idle while the estimator runs
+                job.exception()
+            for row, m, gt in inputs:
                 row.update(pose_metrics(m, gt, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px,
                                         seed=plan.seed))
                 rows.append(row)
-        finally:
-            if bg is not None:
-                bg.close()
+                if bar is not None:
+                    bar.update(1)
+    if bar is not None:
+        bar.close()
     df = pd.DataFrame(rows, columns=PER_PAIR_COLUMNS)
     for c in ("pair_idx", "n_kpts0", "n_kpts1", "n_matches", "n_inliers"):
         df[c] = df[c].astype("int64")

@@ -1,6 +1,6 @@
 """The runner's harness shortcuts store and compute exactly what the plain paths do: low-level HDF5
-attributes, the raw depth-chunk decoder, the background decoding of stage 2 and its barrier before
-each pose estimation, resuming over half-written items, and the provenance read from files."""
+attributes, the raw depth-chunk decoder, stage 2's depth decoding in a worker thread (idle during every pose
+estimation, the same table as decoding in place), resuming over half-written items, and the provenance read from files."""
 
 import shutil
 import subprocess
@@ -126,81 +126,58 @@ def test_depth_chunk_is_none_for_other_layouts(tmp_path, synth_pairset):
     ps.close()
 
 
-def test_background_worker_pause_is_a_barrier():
-    bg = runner._Background()
-    try:
-        started, release = threading.Event(), threading.Event()
-        log = []
-
-        def slow(x):
-            started.set()
-            release.wait(5)
-            log.append(("slow", x))
-            return x * 2
-
-        def quick(x):
-            log.append(("quick", x))
-            return x + 1
-
-        bg.submit("a", slow, 1)
-        assert started.wait(5)
-        bg.submit("b", quick, 1)
-        bg.submit("c", quick, 2)
-        paused = threading.Event()
-        t = threading.Thread(target=lambda: (bg.pause(), paused.set()))
-        t.start()
-        time.sleep(0.05)
-        assert not paused.is_set()  # waits for the job in flight
-        release.set()
-        assert paused.wait(5)
-        t.join()
-        time.sleep(0.05)
-        assert log == [("slow", 1)]  # paused: nothing else starts
-        assert bg.take("c") == 3  # not started: runs in the taking thread
-        bg.resume()
-        assert bg.take("b") == 2 and bg.take("a") == 2
-        assert "a" not in bg and "b" not in bg
-        bg.submit("e", lambda: 1 / 0)
-        with pytest.raises(ZeroDivisionError):
-            bg.take("e")
-    finally:
-        bg.close()
+def test_eval_chunks_bound_the_frames_of_each_chunk():
+    pf = np.array([[0, 1], [0, 2], [1, 2], [1, 3], [2, 3], [2, 4], [3, 4], [5, 9]])
+    assert runner.eval_chunks(list(range(8)), pf, max_frames=3, first_max_frames=3) == [[0, 1, 2], [3, 4], [5, 6],
+                                                                                          [7]]
+    assert runner.eval_chunks(list(range(8)), pf, max_frames=4, first_max_frames=2) == [[0], [1, 2, 3, 4],
+                                                                                        [5, 6], [7]]
+    assert runner.eval_chunks([7, 0], pf, max_frames=1) == [[7], [0]]  # one pair even above the bound
+    assert runner.eval_chunks(list(range(8)), pf, max_frames=99, first_max_frames=99) == [list(range(8))]
+    assert runner.eval_chunks([], pf) == []
 
 
-def test_estimation_never_runs_beside_the_background_decoding(synth_pairset, tmp_path, monkeypatch):
-    busy = {"decoding": 0, "decoded": 0, "overlaps": 0, "estimates": 0}
-    decode, estimate = runner._decode_depth, runner.estimate_relative_pose
+def test_estimation_never_runs_beside_the_depth_decoding(synth_pairset, tmp_path, monkeypatch):
+    lock = threading.Lock()
+    busy = {"in_flight": 0, "decoded": 0, "threads": set(), "overlaps": 0, "estimates": 0}
+    decode, estimate = runner.decode_depth_job, runner.estimate_relative_pose
 
-    def counting_decode(*args):
-        busy["decoding"] += 1
+    def tracked_decode(*args):
+        with lock:
+            busy["in_flight"] += 1
+            busy["threads"].add(threading.get_ident())
         try:
             time.sleep(0.01)  # long enough that an estimate started beside it would be seen
             return decode(*args)
         finally:
-            busy["decoding"] -= 1
-            busy["decoded"] += 1
+            with lock:
+                busy["in_flight"] -= 1
+                busy["decoded"] += 1
 
     def checked_estimate(*args, **kw):
         busy["estimates"] += 1
-        busy["overlaps"] += busy["decoding"] > 0
+        busy["overlaps"] += busy["in_flight"] > 0
         out = estimate(*args, **kw)
-        busy["overlaps"] += busy["decoding"] > 0
+        busy["overlaps"] += busy["in_flight"] > 0
         return out
 
     runner._FRAMES._d.clear()  # no depth map decoded by an earlier test
-    monkeypatch.setattr(runner, "_decode_depth", counting_decode)
+    monkeypatch.setattr(runner, "EVAL_CHUNK_FRAMES", 3)  # several chunks on the small pair set
+    monkeypatch.setattr(runner, "decode_depth_job", tracked_decode)
     monkeypatch.setattr(runner, "estimate_relative_pose", checked_estimate)
-    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path / "bg", progress=False)
+    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path / "decode", progress=False)
     assert busy["estimates"] == len(res.plan.pair_indices)
-    assert busy["decoded"] >= len(res.plan.frame_indices) - 1  # the first frame may be decoded in place
+    assert busy["decoded"] == len(res.plan.frame_indices)  # each frame decoded once, all in the worker
+    assert threading.get_ident() not in busy["threads"]
     assert busy["overlaps"] == 0
 
-    monkeypatch.setattr(runner, "_Background", lambda: None)  # the plain serial path: the same table
     runner._FRAMES._d.clear()
-    decoded = busy["decoded"]
-    plain = runner.evaluate(res.plan, progress=False)
-    assert busy["decoded"] == decoded  # nothing decoded in the background
+    plain = runner.evaluate(res.plan, progress=False, decode_ahead=False)  # decoded in place: the same table
+    assert busy["decoded"] == len(res.plan.frame_indices)
     assert res.per_pair.drop(columns="estimate_ms").equals(plain.drop(columns="estimate_ms"))
+    again = runner.evaluate(res.plan, progress=False)  # depth maps from the frame cache: nothing decoded
+    assert busy["decoded"] == len(res.plan.frame_indices)
+    assert res.per_pair.drop(columns="estimate_ms").equals(again.drop(columns="estimate_ms"))
 
 
 def test_half_written_items_are_replaced(synth_pairset, tmp_path):
