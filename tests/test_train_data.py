@@ -197,3 +197,26 @@ def test_colour_filter_removes_moving_leaf_labels(tmp_path):
     assert counts[False][0] >= 10  # without the filter, leaf keypoints get (wrong) positives
     assert counts[True][0] <= 0.1 * counts[False][0]
     assert counts[True][1] >= 0.5 * counts[False][1]  # most static positives survive
+
+
+def test_kaiming_random_superpoint_descriptors_are_less_degenerate():
+    import torch
+
+    from forestbench.train.glue_data import FrozenExtractor
+    from forestbench.types import View
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    img = (rng.random((120, 160, 3)) * 255).astype(np.uint8)
+    mean_cos = {}
+    for init in ("torch", "kaiming"):
+        ex = FrozenExtractor({"name": "superpoint", "weights": "random", "random_init": init, "max_keypoints": 64})
+        d = ex(View(image=img, name="noise")).descriptors
+        n = len(d)
+        assert n > 10
+        mean_cos[init] = float(((d @ d.T).sum() - n) / (n * (n - 1)))  # off-diagonal mean
+        assert ex.weights_id.endswith(init)
+    assert mean_cos["torch"] > 0.999  # PyTorch's default init: nearly one descriptor for all keypoints
+    assert mean_cos["kaiming"] < mean_cos["torch"] - 0.01
+    with pytest.raises(ConfigError, match="random_init"):
+        FrozenExtractor({"name": "superpoint", "weights": "random", "random_init": "xavier"})

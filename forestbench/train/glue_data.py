@@ -37,10 +37,29 @@ extractor_default_conf = {
     "input_mode": "gray",  # SuperPoint input: gray | rgb | rgbd | stereo (ALIKED is always rgb)
     "weights": None,  # weight file path; None: the official file from the weights dir; "random": seeded random
     "random_seed": 0,  # seed of "random" weights
+    # SuperPoint's "random" weights: "torch" (PyTorch's default layer init) | "kaiming" (He-normal
+    # convolutions, zero biases; PyTorch's small default gains make the descriptors nearly identical)
+    "random_init": "torch",
     "max_keypoints": 512,  # top-K keypoints per image (paper: 512 for depth fine-tuning)
     "detection_threshold": -1.0,  # ALIKED: <= 0 selects top-K mode; SuperPoint: heatmap threshold (0.005 if <= 0)
     "nms_radius": 2,  # non-maximum suppression radius in pixels (SuperPoint's default is 4)
 }
+
+
+#: Values of ``extractor.random_init``.
+RANDOM_INITS = ("torch", "kaiming")
+
+
+def _kaiming_init(model) -> None:
+    """He-normal weights (fan-in, ReLU gain) for every convolution and zero biases, in place."""
+    import torch
+
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.Conv2d):
+                torch.nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                if m.bias is not None:
+                    m.bias.zero_()
 
 
 class FrozenExtractor:
@@ -104,8 +123,14 @@ class FrozenExtractor:
                    "detection_threshold": th, "nms_radius": int(c["nms_radius"])}
         sp_conf = {k: v for k, v in sp_conf.items() if k in SuperPoint.default_conf}
         if c["weights"] == "random":
+            if c["random_init"] not in RANDOM_INITS:
+                raise ConfigError(f"extractor.random_init must be one of {', '.join(RANDOM_INITS)}, "
+                                  f"got {c['random_init']!r}")
             torch.manual_seed(int(c["random_seed"]))
-            return SuperPoint(**sp_conf), f"random:{c['random_seed']}"
+            model = SuperPoint(**sp_conf)
+            if c["random_init"] == "kaiming":
+                _kaiming_init(model)
+            return model, f"random:{c['random_seed']}:{c['random_init']}"
         path = self._weight_file("superpoint_v1.pth", weights_dir)
         state = safe_torch_load(path)
         if isinstance(state, dict) and state.get("format") == "forestglue":  # a ForestGlue checkpoint's extractor
