@@ -71,12 +71,10 @@ def precision_at_recall(correct: np.ndarray, judged: np.ndarray, scores: np.ndar
     return float(c[:k].sum() / max(j[:k].sum(), 1)), float(rec[k - 1])
 
 
-def evaluate(model, data, conf, device="cpu", rerank: list | None = None):
-    """Pooled (ForestGlue precision, recall) and the per-match arrays of MNN.
-
-    rerank: if a list, gets one array appended: the trained matcher's log-assignment score of
-    every MNN match (same order as the MNN arrays), to rank MNN's own matches by it.
-    """
+def evaluate(model, data, conf, device="cpu"):
+    """Pooled (ForestGlue precision, recall), the per-match arrays of MNN (correct, judged,
+    similarity), the number of GT positives, and the trained matcher's log-assignment score of
+    every MNN match (same order), to rank MNN's own matches by it."""
     import torch
 
     from forestbench.conventions import IGNORED
@@ -104,10 +102,8 @@ def evaluate(model, data, conf, device="cpu", rerank: list | None = None):
             mnn_j.append(gt0[a] != IGNORED)
             mnn_s.append(s)
             mnn_fg.append(la[0, torch.as_tensor(a), torch.as_tensor(b)].cpu().numpy())
-    if rerank is not None:
-        rerank.append(np.concatenate(mnn_fg))
     return (fg_correct / max(fg_judged, 1), fg_rec / max(n_pos, 1), np.concatenate(mnn_c),
-            np.concatenate(mnn_j), np.concatenate(mnn_s), n_pos)
+            np.concatenate(mnn_j), np.concatenate(mnn_s), n_pos, np.concatenate(mnn_fg))
 
 
 #: Match-score thresholds of the precision-recall sweep (the last line uses the config's own).
@@ -183,13 +179,12 @@ def main(argv=None) -> int:
     test_pairs = HomographyPairs(list_images(work / "test_frames"), conf["data"]["homography"], seed=12345,
                                  augment_conf=conf["data"]["augment"], length=args.test_pairs)
     data = HomographyFeatureData(test_pairs, extractor, fixed=True, cache_dir=work / f"test_cache-{args.extractor}")
-    rerank: list = []
-    fg_prec, fg_rec, c, j, s, n_pos = evaluate(model, data, conf, rerank=rerank)
+    fg_prec, fg_rec, c, j, s, n_pos, fg_of_mnn = evaluate(model, data, conf)
     mnn_prec, mnn_rec = precision_at_recall(c, j, s, n_pos, fg_rec)
     print(f"held-out pairs: {len(data)}, GT positives: {n_pos}, MNN max recall {c.sum() / max(n_pos, 1):.3f}, "
           f"MNN recall at the cut {mnn_rec:.3f}", file=sys.stderr)
     # Ranking quality apart from the match set: MNN's own matches ordered by the trained score.
-    rr_prec, _ = precision_at_recall(c, j, rerank[0], n_pos, fg_rec)
+    rr_prec, _ = precision_at_recall(c, j, fg_of_mnn, n_pos, fg_rec)
     print(f"MNN's matches ranked by the trained matcher's score: precision {rr_prec:.4f} at recall {fg_rec:.4f} "
           f"(ranked by descriptor similarity: {mnn_prec:.4f})", file=sys.stderr)
     print_sweep(model, data, conf, c, j, s, n_pos)

@@ -691,13 +691,13 @@ def _pair_gt(ps, p: int, depth0: np.ndarray | None) -> PairGT:
                   tuple(int(x) for x in size_wh[pair.idx0]), tuple(int(x) for x in size_wh[pair.idx1]), depth0)
 
 
-def decode_depth_job(raw: bytes, dtype, shape):
+def decode_depth_job(raw: bytes, dtype, shape, where: str = "depth chunk"):
     """(depth in its stored dtype, cleaned depth) of one stored depth chunk; zlib and numpy
     release the GIL, so stage 2 runs it in a worker thread while it scores other pairs."""
     from forestbench.loaders.labels import clean_depth
     from forestbench.loaders.pairset import decode_depth_chunk
 
-    depth = decode_depth_chunk(raw, dtype, shape, stored=True)
+    depth = decode_depth_chunk(raw, dtype, shape, stored=True, where=where)
     return depth, clean_depth(depth)
 
 
@@ -977,7 +977,8 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
                 raw = frames.read_depth_chunk(f) if decode_ahead and f not in skip else None
                 if raw is not None:
                     info = ps._depth_info
-                    jobs[f] = pool.submit(decode_depth_job, raw, info[0], info[1][1:])
+                    jobs[f] = pool.submit(decode_depth_job, raw, info[0], info[1][1:],
+                                          f"{ps.path}: /frames/depth[{f}]")
             return jobs
 
         ahead = submit_decodes(chunks[0]) if chunks else {}

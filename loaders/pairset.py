@@ -101,19 +101,24 @@ def _encode_depth_chunk(d: np.ndarray) -> bytes:
     return zlib.compress(np.ascontiguousarray(b.T).tobytes(), 1)
 
 
-def decode_depth_chunk(raw: bytes, dtype, shape, *, stored: bool = False) -> np.ndarray:
+def decode_depth_chunk(raw: bytes, dtype, shape, *, stored: bool = False, where: str = "depth chunk") -> np.ndarray:
     """Inverse of :func:`_encode_depth_chunk`: the (H, W) float32 depth of one stored chunk.
 
     Equals :meth:`PairSet.depth` of that frame bit for bit (stored=True: in the stored dtype,
     as :meth:`PairSet.depth_stored`). zlib and numpy's copies release the GIL, so a background
     thread can decode while the caller works (the bytes come from :meth:`PairSet.depth_chunk`,
-    read in the caller's thread: h5py serialises its calls).
+    read in the caller's thread: h5py serialises its calls). ``where`` names the chunk in errors
+    (e.g. "FILE.h5: /frames/depth[12]"); a corrupt chunk raises SchemaError.
     """
     dtype = np.dtype(dtype)
     n = int(np.prod(shape))
-    planes = np.frombuffer(zlib.decompress(raw), np.uint8)
+    try:
+        planes = np.frombuffer(zlib.decompress(raw), np.uint8)
+    except zlib.error as exc:
+        raise SchemaError(f"{where}: corrupt deflate stream ({exc}); rebuild the pair set") from None
     if planes.size != n * dtype.itemsize:
-        raise SchemaError(f"depth chunk holds {planes.size} bytes, expected {n * dtype.itemsize}")
+        raise SchemaError(f"{where}: holds {planes.size} bytes, expected {n * dtype.itemsize} "
+                          f"({'x'.join(map(str, shape))} {dtype.name}); rebuild the pair set")
     planes = planes.reshape(dtype.itemsize, n)  # byte-shuffled: byte plane k holds byte k of every value
     if dtype.itemsize == 2:
         u = planes[1].astype(np.uint16)

@@ -39,3 +39,16 @@ def eval_sample() -> Path:
 @pytest.fixture(scope="session")
 def aliked_weights_dir() -> Path:
     return _need(SHARED / "weights" / "aliked", "real ALIKED weights")
+
+
+def build_synth_pairset(root: Path, *, frames: int, dynamic: bool = True, max_gap: int | None = None) -> Path:
+    """A small synthetic-forest pair set (320x240) under ``root``: one static sequence and, with
+    ``dynamic``, one with falling leaves; ``max_gap`` as in build_tartanair_pairset. Shared by
+    the runner tests' module fixtures."""
+    from forestbench.loaders import build_tartanair_pairset
+    from forestbench.loaders.synthetic import generate
+
+    generate(root / "data", sequences=1, frames=frames, width=320, height=240, progress=False)
+    if dynamic:
+        generate(root / "data", sequences=1, frames=frames, width=320, height=240, dynamic=True, progress=False)
+    return build_tartanair_pairset(root / "data", root / "synth.h5", max_gap=max_gap, progress=False)

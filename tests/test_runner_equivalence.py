@@ -6,6 +6,7 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import build_synth_pairset
 
 from forestbench.loaders import DEFAULT_LABEL_CONF, label_depth, project_with_depth
 from forestbench.metrics.matching import (
@@ -25,14 +26,8 @@ SIFT = {"max_keypoints": 512}
 
 @pytest.fixture(scope="module")
 def synth_pairset(tmp_path_factory):
-    from forestbench.loaders import build_tartanair_pairset
-    from forestbench.loaders.synthetic import generate
-
-    root = tmp_path_factory.mktemp("synth_eq")
-    generate(root / "data", sequences=1, frames=5, width=320, height=240, progress=False)
-    generate(root / "data", sequences=1, frames=5, width=320, height=240, dynamic=True, progress=False)
     # Gaps 1 and 2: most frames are in several pairs, so the per-frame caches are exercised.
-    return build_tartanair_pairset(root / "data", root / "synth.h5", max_gap=2, progress=False)
+    return build_synth_pairset(tmp_path_factory.mktemp("synth_eq"), frames=5, max_gap=2)
 
 
 def _reference_per_pair(res) -> pd.DataFrame:

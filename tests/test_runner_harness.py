@@ -10,6 +10,7 @@ import time
 import h5py
 import numpy as np
 import pytest
+from conftest import build_synth_pairset
 
 from forestbench import runner
 from forestbench.runner import run_benchmark_detailed
@@ -19,18 +20,15 @@ SIFT = {"max_keypoints": 256}
 
 @pytest.fixture(scope="module")
 def synth_data(tmp_path_factory):
-    from forestbench.loaders.synthetic import generate
-
+    """Folder holding the rendered frames (``data/``) and their pair set (``synth.h5``, gaps 1-2)."""
     root = tmp_path_factory.mktemp("synth_harness")
-    generate(root / "data", sequences=1, frames=6, width=320, height=240, progress=False)
+    build_synth_pairset(root, frames=6, dynamic=False, max_gap=2)
     return root
 
 
 @pytest.fixture(scope="module")
 def synth_pairset(synth_data):
-    from forestbench.loaders import build_tartanair_pairset
-
-    return build_tartanair_pairset(synth_data / "data", synth_data / "synth.h5", max_gap=2, progress=False)
+    return synth_data / "synth.h5"
 
 
 @pytest.mark.parametrize("value", [1.5, 0.0, float("nan"), True, False, "3f2a9c01bb7e", "ünï-cödé", "",
@@ -108,7 +106,14 @@ def test_depth_chunk_decoder_equals_pairset_depth(synth_data, tmp_path, depth_dt
         assert stored.dtype == dtype
         np.testing.assert_array_equal(stored.view(np.uint8), ps.depth_stored(f).view(np.uint8))
         np.testing.assert_array_equal(stored.astype(np.float32).view(np.uint32), ref.view(np.uint32))
+    raw = ps.depth_chunk(0)
     ps.close()
+    from forestbench.errors import SchemaError
+
+    with pytest.raises(SchemaError, match=r"ps\.h5: /frames/depth\[0\]: corrupt deflate"):
+        decode_depth_chunk(raw[:10] + bytes(20), dtype, shape, where=f"{path}: /frames/depth[0]")
+    with pytest.raises(SchemaError, match=r"X: holds \d+ bytes, expected"):
+        decode_depth_chunk(raw, dtype, (shape[0] + 1, shape[1]), where="X")
 
 
 def test_depth_chunk_is_none_for_other_layouts(tmp_path, synth_pairset):

@@ -6,6 +6,7 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import build_synth_pairset
 
 from forestbench.errors import ConfigError, InputError, WeightsError
 from forestbench.metrics import pose_auc
@@ -17,13 +18,7 @@ SIFT = {"max_keypoints": 256}
 
 @pytest.fixture(scope="module")
 def synth_pairset(tmp_path_factory):
-    from forestbench.loaders import build_tartanair_pairset
-    from forestbench.loaders.synthetic import generate
-
-    root = tmp_path_factory.mktemp("synth")
-    generate(root / "data", sequences=1, frames=6, width=320, height=240, progress=False)
-    generate(root / "data", sequences=1, frames=6, width=320, height=240, dynamic=True, progress=False)
-    return build_tartanair_pairset(root / "data", root / "synth.h5", progress=False)
+    return build_synth_pairset(tmp_path_factory.mktemp("synth"), frames=6)
 
 
 def _metrics(df):

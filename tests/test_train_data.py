@@ -220,3 +220,5 @@ def test_kaiming_random_superpoint_descriptors_are_less_degenerate():
     assert mean_cos["kaiming"] < mean_cos["torch"] - 0.01
     with pytest.raises(ConfigError, match="random_init"):
         FrozenExtractor({"name": "superpoint", "weights": "random", "random_init": "xavier"})
+    with pytest.raises(ConfigError, match="SuperPoint with weights = 'random' only"):
+        FrozenExtractor({"name": "aliked", "weights": "random", "random_init": "kaiming"})

@@ -69,6 +69,12 @@ class FrozenExtractor:
         self.conf = merge_config(extractor_default_conf, conf, "extractor")
         self.device = device
         name = self.conf["name"]
+        if self.conf["random_init"] not in RANDOM_INITS:
+            raise ConfigError(f"extractor.random_init must be one of {', '.join(RANDOM_INITS)}, "
+                              f"got {self.conf['random_init']!r}")
+        if self.conf["random_init"] != "torch" and (name != "superpoint" or self.conf["weights"] != "random"):
+            raise ConfigError("extractor.random_init applies to SuperPoint with weights = 'random' only "
+                              f"(got name {name!r}, weights {self.conf['weights']!r})")
         if name == "aliked":
             self.model, ident = self._build_aliked(weights_dir)
             self.input_mode = "rgb"
@@ -123,9 +129,6 @@ class FrozenExtractor:
                    "detection_threshold": th, "nms_radius": int(c["nms_radius"])}
         sp_conf = {k: v for k, v in sp_conf.items() if k in SuperPoint.default_conf}
         if c["weights"] == "random":
-            if c["random_init"] not in RANDOM_INITS:
-                raise ConfigError(f"extractor.random_init must be one of {', '.join(RANDOM_INITS)}, "
-                                  f"got {c['random_init']!r}")
             torch.manual_seed(int(c["random_seed"]))
             model = SuperPoint(**sp_conf)
             if c["random_init"] == "kaiming":
