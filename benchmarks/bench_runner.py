@@ -52,9 +52,16 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=16, help="synthetic frames (default 16)")
     ap.add_argument("--sample", action="store_true", help="use ../shared's TartanAir sample instead")
     ap.add_argument("--weights-dir", default=None, help="for baselines with weights")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="CPU threads of the model (OpenCV and torch; default: theirs, every core). Below the "
+                         "core count the image decoding runs beside the model on a free core")
     args = ap.parse_args()
 
-    from forestbench.runner import run_benchmark_detailed
+    from forestbench.runner import harness_may_overlap, model_cpu_threads, run_benchmark_detailed, set_threads, \
+        usable_cores
+
+    if args.threads is not None:
+        set_threads(args.threads)
 
     # One-off import costs of the process are not harness overhead of a run: pay them first
     # (the baseline's own module too: REGISTRY.get imports it).
@@ -97,6 +104,10 @@ def main() -> int:
         print(f"harness       {wall_s - model_s:8.2f} s  (export stage: image reads, cache writes {export_overhead_s:.2f} "
               f"+ evaluation: depth labels, metrics, summary {eval_overhead_s:.2f} "
               f"+ rest: planning, tables, provenance {rest_s:.2f})")
+        device = conf.get("device", "cpu")
+        print(f"threads       model {model_cpu_threads(device)} of {usable_cores()} cores: image decoding "
+              + ("beside the model (a core is free)" if harness_may_overlap(device)
+                 else "between the model's calls (it would take a core from the model)"))
         print(f"machine       {os.cpu_count()} CPUs, load average {load_start:.2f} at the start, "
               f"{os.getloadavg()[0]:.2f} at the end (1 min; other processes slow model and harness alike: "
               f"compare ratios at similar load)")

@@ -532,23 +532,74 @@ def make_view(ps, frame_idx: int, requires=frozenset()) -> View:
                 name=ps.frame_names[f])
 
 
-def _prefetched(load, keys):
-    """Yield (key, load(key)) with the next item loaded in a background thread.
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
-    Image decoding releases the GIL, so reading frame k+1 overlaps the model's work on frame k.
+
+def model_cpu_threads(device: str | None) -> int:
+    """CPU threads a baseline's timed calls may keep busy: 1 on a GPU (the host thread that
+    launches its kernels), else the larger of OpenCV's and torch's thread pools (both are used:
+    SIFT and the matchers' distance matrices run in OpenCV and numpy, the networks in torch)."""
+    import sys
+
+    if str(device or "cpu").startswith("cuda"):
+        return 1
+    import cv2
+
+    n = int(cv2.getNumThreads())
+    torch = sys.modules.get("torch")
+    return max(n, int(torch.get_num_threads())) if torch is not None else n
+
+
+def harness_may_overlap(device: str | None) -> bool:
+    """Whether harness work (image decoding) may run beside the model's timed calls: only when
+    the model leaves a core free. Otherwise the decoding would take cores the model uses, slow
+    it down and move harness time into the timing columns (docs/running.md)."""
+    return model_cpu_threads(device) < usable_cores()
+
+
+def _overlap_loading(plan: RunPlan, model) -> bool:
+    overlap = harness_may_overlap(getattr(model, "device", plan.conf.get("device")))
+    log.debug("images of %s load %s", plan.baseline, "beside the model (a core is free)" if overlap
+              else f"between the model's calls, {usable_cores()} at a time (the model uses every core)")
+    return overlap
+
+
+def _loaded(load, keys, *, overlap: bool, workers: int | None = None):
+    """Yield (key, load(key)) in the order of ``keys``.
+
+    overlap=True: the next item loads in one background thread while the caller works on this
+    one (image decoding releases the GIL). overlap=False: the items load ``workers`` at a time
+    (default: every usable core) in parallel threads, each block before the caller works on
+    it, so nothing of the loading runs beside the caller's timed model calls.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     keys = list(keys)
     if not keys:
         return
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        nxt = pool.submit(load, keys[0])
-        for n, k in enumerate(keys):
-            item = nxt.result()
-            if n + 1 < len(keys):
-                nxt = pool.submit(load, keys[n + 1])
-            yield k, item
+    if overlap:
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="forestbench-prefetch") as pool:
+            nxt = pool.submit(load, keys[0])
+            for n, k in enumerate(keys):
+                item = nxt.result()
+                if n + 1 < len(keys):
+                    nxt = pool.submit(load, keys[n + 1])
+                yield k, item
+        return
+    workers = max(1, usable_cores() if workers is None else int(workers))
+    if workers == 1:
+        for k in keys:
+            yield k, load(k)
+        return
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="forestbench-load") as pool:
+        for b in range(0, len(keys), workers):
+            block = keys[b:b + workers]
+            yield from zip(block, list(pool.map(load, block)))
 
 
 class _LRU:
@@ -609,7 +660,7 @@ def cached_depth_stored(ps, f: int) -> np.ndarray | None:
 
 def _export_features(plan, model, feats_g, todo_frames, stats, progress, lru, existing=None) -> None:
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
-    views = _prefetched(lambda f: make_view(ps, f, requires), todo_frames)
+    views = _loaded(lambda f: make_view(ps, f, requires), todo_frames, overlap=_overlap_loading(plan, model))
     for n, (f, view) in enumerate(_tqdm(views, progress, total=len(todo_frames), desc=f"extract {plan.baseline}",
                                         unit="frame")):
         feats, ms = _timed(model, model.extract, view)
@@ -649,7 +700,8 @@ def _export_sparse_matches(plan, model, feats_g, matches_g, todo_pairs, stats, p
 def _export_dense_matches(plan, model, matches_g, todo_pairs, stats, progress, existing=None) -> None:
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
     pf = np.asarray(ps.pair_frames)
-    views = _prefetched(lambda q: tuple(make_view(ps, i, requires) for i in pf[q]), todo_pairs)
+    views = _loaded(lambda q: tuple(make_view(ps, i, requires) for i in pf[q]), todo_pairs,
+                    overlap=_overlap_loading(plan, model))
     for n, (p, (v0, v1)) in enumerate(_tqdm(views, progress, total=len(todo_pairs), desc=f"match {plan.baseline}",
                                             unit="pair")):
         m, ms = _timed(model, model.match_pair, v0, v1)
@@ -912,25 +964,22 @@ def _pair_inputs(plan: RunPlan, matches_g, frames: _FrameData, p: int):
     return row, m, gt
 
 
-#: Distinct frames whose inputs one chunk of stage 2 prepares together (at most
-#: EVAL_FRAME_CACHE_SIZE, so none is evicted before its chunk's pairs are scored); the first
-#: chunk is smaller because its depth maps cannot be decoded ahead of it.
+#: Distinct frames one chunk of stage 2 touches (at most EVAL_FRAME_CACHE_SIZE, so none is
+#: evicted before its chunk's pairs are scored). A chunk's pose estimates run together, with
+#: the depth decoding paused; its labels and metrics run beside the decoding.
 EVAL_CHUNK_FRAMES = 16
-EVAL_FIRST_CHUNK_FRAMES = 4
 
 
-def eval_chunks(pairs: list[int], pair_frames: np.ndarray, max_frames: int | None = None,
-                first_max_frames: int | None = None) -> list[list[int]]:
-    """Consecutive runs of ``pairs`` touching at most ``max_frames`` distinct frames (the first
-    run ``first_max_frames``); every run holds at least one pair."""
+def eval_chunks(pairs: list[int], pair_frames: np.ndarray, max_frames: int | None = None) -> list[list[int]]:
+    """Consecutive runs of ``pairs`` touching at most ``max_frames`` distinct frames; every run
+    holds at least one pair."""
     max_frames = EVAL_CHUNK_FRAMES if max_frames is None else max_frames
-    limit = min(max_frames, EVAL_FIRST_CHUNK_FRAMES if first_max_frames is None else first_max_frames)
     chunks, cur, seen = [], [], set()
     for p in pairs:
         fr = {int(x) for x in pair_frames[p]}
-        if cur and len(seen | fr) > limit:
+        if cur and len(seen | fr) > max_frames:
             chunks.append(cur)
-            cur, seen, limit = [], set(), max_frames
+            cur, seen = [], set()
         cur.append(p)
         seen |= fr
     if cur:
@@ -938,16 +987,72 @@ def eval_chunks(pairs: list[int], pair_frames: np.ndarray, max_frames: int | Non
     return chunks
 
 
+class _DepthDecoder:
+    """Stage 2's depth maps, decoded by one worker thread ahead of the pairs that need them.
+
+    :meth:`queue` reads a frame's raw chunk (in the caller's thread: h5py serialises its calls)
+    and hands it to the worker; :meth:`take` returns the decoded map, decoding it in the
+    caller's thread instead when the worker has not started on it yet (so the caller never
+    waits behind a queue: both threads decode at once). :meth:`pause` cancels what the worker
+    has not started and waits for the one frame it is on; :meth:`resume` queues the cancelled
+    frames again. Stage 2 pauses the worker for its pose estimates, so nothing of the harness
+    runs beside the estimator. Every queued frame is decoded exactly once.
+    """
+
+    def __init__(self, ps, frames: _FrameData, pool, enabled: bool = True):
+        self.ps, self.frames, self.pool, self.enabled = ps, frames, pool, enabled
+        self._jobs: dict[int, list] = {}  # frame -> [raw bytes, future or None while paused]
+
+    def _submit(self, f: int, raw: bytes):
+        dtype, shape = self.ps._depth_info[0], self.ps._depth_info[1][1:]
+        return self.pool.submit(decode_depth_job, raw, dtype, shape, f"{self.ps.path}: /frames/depth[{f}]")
+
+    def queue(self, frames) -> None:
+        for f in dict.fromkeys(int(x) for x in frames):
+            if f in self._jobs or not self.enabled:
+                continue
+            raw = self.frames.read_depth_chunk(f)
+            if raw is not None:
+                self._jobs[f] = [raw, self._submit(f, raw)]
+
+    def take(self, f: int):
+        """(depth, cleaned depth) of a queued frame f, or None when f was not queued."""
+        job = self._jobs.pop(int(f), None)
+        if job is None:
+            return None
+        raw, fut = job
+        if fut is None or fut.cancel():
+            ps = self.ps
+            return decode_depth_job(raw, ps._depth_info[0], ps._depth_info[1][1:], f"{ps.path}: /frames/depth[{f}]")
+        return fut.result()
+
+    def pause(self) -> None:
+        running = []
+        for job in self._jobs.values():
+            if job[1] is not None and not job[1].cancel():
+                running.append(job[1])
+            elif job[1] is not None:
+                job[1] = None
+        for fut in running:
+            fut.exception()  # waits; an error is raised by take()
+
+    def resume(self) -> None:
+        for f, job in self._jobs.items():
+            if job[1] is None:
+                job[1] = self._submit(f, job[0])
+
+
 def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True):
     """Stage 2: per-pair metrics (DataFrame) from the cache and the pair set's GT only.
 
     Pairs are scored in chunks of consecutive pairs (:func:`eval_chunks`). For each chunk this
-    thread prepares its frames, computes its pairs' labels and metrics, then estimates each
-    pair's pose; meanwhile one worker thread decodes the depth maps of the *next* chunk (zlib,
-    GIL-free), and before the first estimate of a chunk this thread waits for that worker to
-    finish. So nothing of the harness runs beside the estimator and ``estimate_ms``, reported
-    as model time, is measured alone (docs/running.md, "Timing and the harness overhead").
-    ``decode_ahead=False`` decodes in this thread: the same table.
+    thread prepares each pair's frames and computes its labels and metrics, then estimates each
+    pair's pose; meanwhile a worker thread decodes the depth maps of this chunk and the next
+    (:class:`_DepthDecoder`: zlib, GIL-free; this thread decodes a frame itself when the worker
+    has not reached it). The worker is paused for the estimates, so nothing of the harness runs
+    beside the estimator and ``estimate_ms``, reported as model time, is measured alone
+    (docs/running.md, "Timing and the harness overhead"). ``decode_ahead=False`` decodes in
+    this thread: the same table.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -969,33 +1074,28 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
         check_header(h5, plan.cache_path, CACHE_KIND, CACHE_SCHEMA_VERSION)
         frames = _FrameData(ps, h5["features"].id if sparse else None, sparse=sparse, images=images)
         matches_g = h5["matches"].id
-
-        def submit_decodes(chunk, skip=()) -> dict:
-            """Frame -> future of its decoded depth; the raw bytes are read here (h5py's lock)."""
-            jobs = {}
-            for f in dict.fromkeys(int(x) for x in pf[chunk].reshape(-1)):
-                raw = frames.read_depth_chunk(f) if decode_ahead and f not in skip else None
-                if raw is not None:
-                    info = ps._depth_info
-                    jobs[f] = pool.submit(decode_depth_job, raw, info[0], info[1][1:],
-                                          f"{ps.path}: /frames/depth[{f}]")
-            return jobs
-
-        ahead = submit_decodes(chunks[0]) if chunks else {}
+        decoder = _DepthDecoder(ps, frames, pool, enabled=decode_ahead)
+        for chunk in chunks[:2]:
+            decoder.queue(pf[chunk].reshape(-1))
+        prepared: set[int] = set()
         for c, chunk in enumerate(chunks):
-            decoded, ahead = ahead, (submit_decodes(chunks[c + 1], ahead) if c + 1 < len(chunks) else {})
-            for f in dict.fromkeys(int(x) for x in pf[chunk].reshape(-1)):
-                job = decoded.get(f)
-                frames.prepare(f, job.result() if job is not None else None)
-            inputs = [_pair_inputs(plan, matches_g, frames, q) for q in chunk]
-            for job in ahead.values():  # the barrier: the worker is idle while the estimator runs
-                job.exception()
+            inputs = []
+            for q in chunk:
+                for f in (int(x) for x in pf[q]):
+                    if f not in prepared:
+                        frames.prepare(f, decoder.take(f))
+                        prepared.add(f)
+                inputs.append(_pair_inputs(plan, matches_g, frames, q))
+            decoder.pause()  # the worker is idle while the estimator runs
             for row, m, gt in inputs:
                 row.update(pose_metrics(m, gt, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px,
                                         seed=plan.seed))
                 rows.append(row)
                 if bar is not None:
                     bar.update(1)
+            decoder.resume()
+            if c + 2 < len(chunks):
+                decoder.queue(pf[chunks[c + 2]].reshape(-1))
     if bar is not None:
         bar.close()
     df = pd.DataFrame(rows, columns=PER_PAIR_COLUMNS)

@@ -1,6 +1,7 @@
 """The runner's harness shortcuts store and compute exactly what the plain paths do: low-level HDF5
 attributes, the raw depth-chunk decoder, stage 2's depth decoding in a worker thread (idle during every pose
-estimation, the same table as decoding in place), resuming over half-written items, and the provenance read from files."""
+estimation, the same table as decoding in place), stage 1's image loading (beside the model only when a core is
+free), resuming over half-written items, and the provenance read from files."""
 
 import shutil
 import subprocess
@@ -133,31 +134,29 @@ def test_depth_chunk_is_none_for_other_layouts(tmp_path, synth_pairset):
 
 def test_eval_chunks_bound_the_frames_of_each_chunk():
     pf = np.array([[0, 1], [0, 2], [1, 2], [1, 3], [2, 3], [2, 4], [3, 4], [5, 9]])
-    assert runner.eval_chunks(list(range(8)), pf, max_frames=3, first_max_frames=3) == [[0, 1, 2], [3, 4], [5, 6],
-                                                                                          [7]]
-    assert runner.eval_chunks(list(range(8)), pf, max_frames=4, first_max_frames=2) == [[0], [1, 2, 3, 4],
-                                                                                        [5, 6], [7]]
+    assert runner.eval_chunks(list(range(8)), pf, max_frames=3) == [[0, 1, 2], [3, 4], [5, 6], [7]]
+    assert runner.eval_chunks(list(range(8)), pf, max_frames=4) == [[0, 1, 2, 3, 4], [5, 6], [7]]
     assert runner.eval_chunks([7, 0], pf, max_frames=1) == [[7], [0]]  # one pair even above the bound
-    assert runner.eval_chunks(list(range(8)), pf, max_frames=99, first_max_frames=99) == [list(range(8))]
+    assert runner.eval_chunks(list(range(8)), pf, max_frames=99) == [list(range(8))]
     assert runner.eval_chunks([], pf) == []
 
 
 def test_estimation_never_runs_beside_the_depth_decoding(synth_pairset, tmp_path, monkeypatch):
     lock = threading.Lock()
-    busy = {"in_flight": 0, "decoded": 0, "threads": set(), "overlaps": 0, "estimates": 0}
+    busy = {"in_flight": 0, "decoded": [], "threads": set(), "overlaps": 0, "estimates": 0}
     decode, estimate = runner.decode_depth_job, runner.estimate_relative_pose
 
-    def tracked_decode(*args):
+    def tracked_decode(raw, dtype, shape, where):
         with lock:
             busy["in_flight"] += 1
             busy["threads"].add(threading.get_ident())
         try:
             time.sleep(0.01)  # long enough that an estimate started beside it would be seen
-            return decode(*args)
+            return decode(raw, dtype, shape, where)
         finally:
             with lock:
                 busy["in_flight"] -= 1
-                busy["decoded"] += 1
+                busy["decoded"].append(where)
 
     def checked_estimate(*args, **kw):
         busy["estimates"] += 1
@@ -171,18 +170,120 @@ def test_estimation_never_runs_beside_the_depth_decoding(synth_pairset, tmp_path
     monkeypatch.setattr(runner, "decode_depth_job", tracked_decode)
     monkeypatch.setattr(runner, "estimate_relative_pose", checked_estimate)
     res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path / "decode", progress=False)
+    n_frames = len(res.plan.frame_indices)
     assert busy["estimates"] == len(res.plan.pair_indices)
-    assert busy["decoded"] == len(res.plan.frame_indices)  # each frame decoded once, all in the worker
-    assert threading.get_ident() not in busy["threads"]
+    assert sorted(busy["decoded"]) == sorted(set(busy["decoded"])) and len(busy["decoded"]) == n_frames  # once each
+    assert busy["threads"] - {threading.get_ident()}  # the worker decoded (this thread may take some itself)
     assert busy["overlaps"] == 0
 
     runner._FRAMES._d.clear()
     plain = runner.evaluate(res.plan, progress=False, decode_ahead=False)  # decoded in place: the same table
-    assert busy["decoded"] == len(res.plan.frame_indices)
+    assert len(busy["decoded"]) == n_frames
     assert res.per_pair.drop(columns="estimate_ms").equals(plain.drop(columns="estimate_ms"))
     again = runner.evaluate(res.plan, progress=False)  # depth maps from the frame cache: nothing decoded
-    assert busy["decoded"] == len(res.plan.frame_indices)
+    assert len(busy["decoded"]) == n_frames
     assert res.per_pair.drop(columns="estimate_ms").equals(again.drop(columns="estimate_ms"))
+
+
+def test_depth_decoder_takes_unstarted_frames_itself_and_pauses(synth_pairset):
+    """A frame the worker has not started is decoded by the caller; pause() leaves the worker idle and
+    resume() hands it the rest; every frame comes back equal to the pair set's own depth."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from forestbench.loaders import PairSet
+
+    ps = PairSet.open(synth_pairset)
+    runner._FRAMES._d.clear()
+    frames = runner._FrameData(ps)
+    gate = threading.Event()
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        blocker = pool.submit(gate.wait)  # the worker is busy: everything queued stays pending
+        dec = runner._DepthDecoder(ps, frames, pool)
+        dec.queue([0, 1, 2, 1])
+        assert sorted(dec._jobs) == [0, 1, 2]
+        main = threading.get_ident()
+        seen = []
+        orig = runner.decode_depth_job
+        try:
+            runner.decode_depth_job = lambda *a: (seen.append(threading.get_ident()), orig(*a))[1]
+            depth1, _ = dec.take(1)  # pending: decoded here, not waited for
+            assert seen == [main]
+            dec.pause()  # cancels 0 and 2 (not started)
+            assert all(job[1] is None for job in dec._jobs.values())
+            gate.set()
+            blocker.result()
+            dec.resume()
+            depth0, _ = dec.take(0)
+            depth2, _ = dec.take(2)
+        finally:
+            runner.decode_depth_job = orig
+        assert dec.take(0) is None and not dec._jobs  # each frame handed out once
+    for f, d in ((0, depth0), (1, depth1), (2, depth2)):
+        assert np.array_equal(d, ps.depth_stored(f), equal_nan=True)
+
+
+@pytest.mark.parametrize("free_core", [False, True])
+def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_path, monkeypatch, free_core):
+    """A model using every core is timed with no image decoding beside it (the loads run in
+    parallel blocks between its calls); with a core free the next frame loads during the call."""
+    lock = threading.Lock()
+    seen = {"in_flight": 0, "loads": 0, "threads": set(), "overlaps": 0, "calls": 0}
+    make_view, timed = runner.make_view, runner._timed
+
+    def tracked_view(*args, **kw):
+        with lock:
+            seen["in_flight"] += 1
+            seen["threads"].add(threading.get_ident())
+        try:
+            time.sleep(0.02)  # long enough that a model call started beside it is seen
+            return make_view(*args, **kw)
+        finally:
+            with lock:
+                seen["in_flight"] -= 1
+                seen["loads"] += 1
+
+    def checked_timed(model, fn, *args):
+        seen["calls"] += 1
+        time.sleep(0.005)  # a prefetch submitted just before the call has started by now
+        seen["overlaps"] += seen["in_flight"] > 0
+        out = timed(model, fn, *args)
+        seen["overlaps"] += seen["in_flight"] > 0
+        return out
+
+    monkeypatch.setattr(runner, "usable_cores", lambda: 2)
+    monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if free_core else 2)
+    monkeypatch.setattr(runner, "make_view", tracked_view)
+    monkeypatch.setattr(runner, "_timed", checked_timed)
+    runner._FRAMES._d.clear()
+    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
+    n_frames = len(res.plan.frame_indices)
+    assert seen["loads"] == n_frames == res.export.extract_calls
+    assert threading.get_ident() not in seen["threads"]  # loaded in worker threads either way
+    if free_core:
+        assert seen["overlaps"] > 0
+    else:
+        assert seen["overlaps"] == 0
+        assert len(seen["threads"]) == 2  # blocks of two frames, one per core
+
+
+def test_loaded_yields_every_item_in_order():
+    keys = list(range(7))
+    for overlap, workers in [(True, None), (False, 1), (False, 3), (False, 8)]:
+        assert list(runner._loaded(lambda k: k * k, keys, overlap=overlap, workers=workers)) == \
+            [(k, k * k) for k in keys]
+        assert list(runner._loaded(lambda k: k, [], overlap=overlap, workers=workers)) == []
+
+
+def test_model_threads_and_overlap_policy(monkeypatch):
+    import cv2
+
+    assert runner.model_cpu_threads("cuda:0") == 1
+    assert runner.model_cpu_threads("cpu") >= cv2.getNumThreads()
+    monkeypatch.setattr(runner, "usable_cores", lambda: 4)
+    assert runner.harness_may_overlap("cuda")
+    monkeypatch.setattr(runner, "usable_cores", lambda: 1)
+    assert not runner.harness_may_overlap("cuda")
+    assert not runner.harness_may_overlap("cpu")
 
 
 def test_half_written_items_are_replaced(synth_pairset, tmp_path):
