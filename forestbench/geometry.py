@@ -111,8 +111,10 @@ def sample_depth(depth: np.ndarray, kpts: np.ndarray) -> np.ndarray:
     y0 = np.minimum(np.floor(y).astype(np.int64), h - 2)
     ax, ay = x - x0, y - y0
     f8 = np.float64
-    d00, d01 = depth[y0, x0].astype(f8), depth[y0, x0 + 1].astype(f8)
-    d10, d11 = depth[y0 + 1, x0].astype(f8), depth[y0 + 1, x0 + 1].astype(f8)
+    # Four gathers from the flat map by one base index (cheaper than four 2-D fancy indexings).
+    flat, base = depth.reshape(-1), y0 * w + x0
+    d00, d01 = flat[base].astype(f8), flat[base + 1].astype(f8)
+    d10, d11 = flat[base + w].astype(f8), flat[base + (w + 1)].astype(f8)
     val = (d00 * (1 - ax) + d01 * ax) * (1 - ay) + (d10 * (1 - ax) + d11 * ax) * ay
     # NaN in any neighbour already poisons val (NaN * 0 is NaN), which is the rule we want.
     out[ok] = val

@@ -103,6 +103,7 @@ class DepthFrame:
         self.valid = np.isfinite(self.z)
         self.X = unproject(self.kpts, self.z, K)
         self._tree = None
+        self._colours = (None, None)
 
     @property
     def size_wh(self) -> tuple[int, int]:
@@ -116,11 +117,20 @@ class DepthFrame:
             self._tree = cKDTree(self.kpts)
         return self._tree
 
+    def colours(self, image) -> np.ndarray:
+        """(N, C) float64 nearest-pixel colours of the keypoints in ``image`` (kept for the last image
+        asked for: every pair of the frame filters its positives by them)."""
+        src, colours = self._colours
+        if src is not image:
+            colours = sample_image(image, self.kpts)
+            self._colours = (image, colours)
+        return colours
+
     def subset(self, index) -> "DepthFrame":
         """The frame restricted to keypoints ``index`` (the same numbers as a frame built from them)."""
         sub = object.__new__(DepthFrame)
         sub.kpts, sub.z, sub.valid, sub.X = self.kpts[index], self.z[index], self.valid[index], self.X[index]
-        sub.depth, sub.K, sub._tree = self.depth, self.K, None
+        sub.depth, sub.K, sub._tree, sub._colours = self.depth, self.K, None, (None, None)
         return sub
 
 
@@ -349,18 +359,26 @@ def label_depth_frames(frame0: DepthFrame, frame1: DepthFrame, T_0to1, *, image0
     m0, m1 = _assign_labels(frame0.kpts, frame1.kpts, proj0, proj1, vis0, vis1, valid0, valid1, pos_th_px,
                             neg_th_px, tree_k0=frame0.tree, tree_k1=frame1.tree, unmatched1=matches1)
     if image0 is not None and image1 is not None and colour_th is not None:
-        colour_filter(m0, m1, frame0.kpts, frame1.kpts, image0, image1, colour_th)
+        colour_filter(m0, m1, frame0.kpts, frame1.kpts, image0, image1, colour_th,
+                      colours0=frame0.colours(image0), colours1=frame1.colours(image1))
     return m0, (m1 if matches1 else None)
 
 
-def colour_filter(m0: np.ndarray, m1: np.ndarray, kpts0, kpts1, image0, image1, colour_th: float) -> None:
-    """In place: positives whose RGB (0-255) Euclidean difference exceeds colour_th become -2 on both sides."""
+def colour_filter(m0: np.ndarray, m1: np.ndarray, kpts0, kpts1, image0, image1, colour_th: float, *,
+                  colours0: np.ndarray | None = None, colours1: np.ndarray | None = None) -> None:
+    """In place: positives whose RGB (0-255) Euclidean difference exceeds colour_th become -2 on both sides.
+
+    colours0/colours1 (optional): ``sample_image`` of image0/image1 at every keypoint, when the
+    caller has them (:meth:`DepthFrame.colours`); the same numbers as sampling the positives here.
+    """
     i = np.flatnonzero(m0 >= 0)
     if len(i) == 0:
         return
     j = m0[i]
-    c0 = sample_image(image0, np.asarray(kpts0, dtype=np.float64).reshape(-1, 2)[i])
-    c1 = sample_image(image1, np.asarray(kpts1, dtype=np.float64).reshape(-1, 2)[j])
+    c0 = (sample_image(image0, np.asarray(kpts0, dtype=np.float64).reshape(-1, 2)[i]) if colours0 is None
+          else colours0[i])
+    c1 = (sample_image(image1, np.asarray(kpts1, dtype=np.float64).reshape(-1, 2)[j]) if colours1 is None
+          else colours1[j])
     bad = np.linalg.norm(c0 - c1, axis=1) > colour_th
     m0[i[bad]] = IGNORED
     m1[j[bad]] = IGNORED

@@ -113,6 +113,26 @@ def test_colour_change_removes_positive_on_both_sides():
     np.testing.assert_array_equal(m0, np.arange(len(k0)))
 
 
+def test_colour_filter_with_per_frame_colours_equals_sampling_the_positives():
+    from forestbench.geometry import sample_image
+    from loaders.labels import colour_filter
+
+    rng = np.random.default_rng(3)
+    img0, img1 = (rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for _ in range(2))
+    k0 = rng.uniform(0, [W - 1, H - 1], (200, 2))
+    k1 = rng.uniform(0, [W - 1, H - 1], (180, 2))
+    m0 = np.full(200, UNMATCHED)
+    m0[:150] = rng.permutation(180)[:150]
+    m1 = np.full(180, UNMATCHED)
+    m1[m0[:150]] = np.arange(150)
+    a0, a1, b0, b1 = m0.copy(), m1.copy(), m0.copy(), m1.copy()
+    colour_filter(a0, a1, k0, k1, img0, img1, 60.0)
+    colour_filter(b0, b1, k0, k1, img0, img1, 60.0, colours0=sample_image(img0, k0), colours1=sample_image(img1, k1))
+    assert 0 < (a0 == IGNORED).sum() < 150  # the threshold splits the random colours
+    np.testing.assert_array_equal(a0, b0)
+    np.testing.assert_array_equal(a1, b1)
+
+
 def _dense_reference(k0, k1, proj0, proj1, vis0, vis1, valid0, valid1, pos=3.0, neg=5.0):
     """The rule of REFERENCE.md s5 written with the full N0 x N1 matrix (as the LightGlue authors do)."""
     d0 = ((proj0[:, None] - k1[None]) ** 2).sum(-1)
