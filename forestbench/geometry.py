@@ -103,20 +103,23 @@ def sample_depth(depth: np.ndarray, kpts: np.ndarray) -> np.ndarray:
     h, w = depth.shape
     out = np.full(len(kpts), np.nan)
     ok = inside_image(kpts, (w, h))
-    if w < 2 or h < 2 or not ok.any():
+    n_ok = int(np.count_nonzero(ok))
+    if w < 2 or h < 2 or not n_ok:
         return out
-    x, y = kpts[ok, 0], kpts[ok, 1]
+    sel = kpts if n_ok == len(kpts) else kpts[ok]
+    x, y = sel[:, 0], sel[:, 1]
     # Clip the base index so that the last row/column (x == W-1) uses weight 1 on its right neighbour.
     x0 = np.minimum(np.floor(x).astype(np.int64), w - 2)
     y0 = np.minimum(np.floor(y).astype(np.int64), h - 2)
     ax, ay = x - x0, y - y0
-    f8 = np.float64
-    # Four gathers from the flat map by one base index (cheaper than four 2-D fancy indexings).
-    flat, base = depth.reshape(-1), y0 * w + x0
-    d00, d01 = flat[base].astype(f8), flat[base + 1].astype(f8)
-    d10, d11 = flat[base + w].astype(f8), flat[base + (w + 1)].astype(f8)
-    val = (d00 * (1 - ax) + d01 * ax) * (1 - ay) + (d10 * (1 - ax) + d11 * ax) * ay
+    # The four neighbours in one gather from the flat map (cheaper than four 2-D fancy indexings).
+    base = y0 * w + x0
+    d00, d01, d10, d11 = depth.reshape(-1)[np.stack((base, base + 1, base + w, base + (w + 1)))].astype(np.float64)
+    bx = 1 - ax
+    val = (d00 * bx + d01 * ax) * (1 - ay) + (d10 * bx + d11 * ax) * ay
     # NaN in any neighbour already poisons val (NaN * 0 is NaN), which is the rule we want.
+    if n_ok == len(kpts):
+        return val
     out[ok] = val
     return out
 

@@ -850,12 +850,14 @@ class _FrameData:
         return frame
 
 
-def depth_labels(ps, frames: _FrameData, p: int, kpts0: np.ndarray, kpts1: np.ndarray) -> np.ndarray:
+def depth_labels(ps, frames: _FrameData, p: int, kpts0: np.ndarray, kpts1: np.ndarray,
+                 reprojection0=None) -> np.ndarray:
     """GT matches0 of pair p for these keypoints: ``PairSet.label``'s computation with its defaults.
 
     Calls ``loaders.labels.label_depth_frames`` with ``DEFAULT_LABEL_CONF`` directly so the
     depth maps, images and keypoint unprojections of a frame are prepared once for all its
-    pairs (tests check the result equals ``ps.label``).
+    pairs (tests check the result equals ``ps.label``). reprojection0: frame 0's keypoints
+    reprojected into image 1 (``loaders.labels.reproject_frame``), shared with the metrics.
     """
     from forestbench.loaders import DEFAULT_LABEL_CONF
     from forestbench.loaders.labels import label_depth_frames
@@ -867,37 +869,42 @@ def depth_labels(ps, frames: _FrameData, p: int, kpts0: np.ndarray, kpts1: np.nd
                                frames.depth_frame(i1, np.asarray(kpts1, np.float32)), ps.T_0to1[p],
                                image0=frames.image(i0) if rgb else None, image1=frames.image(i1) if rgb else None,
                                pos_th_px=c["pos_th_px"], neg_th_px=c["neg_th_px"], occlusion=c["occlusion"],
-                               occlusion_rel_tol=c["occlusion_rel_tol"], colour_th=c["colour_th"], matches1=False)
+                               occlusion_rel_tol=c["occlusion_rel_tol"], colour_th=c["colour_th"], matches1=False,
+                               reprojection0=reprojection0)
     return m0
 
 
-def _reprojected_kpts0(m: Matches, gt: PairGT, frame0=None, kpts0_all: np.ndarray | None = None) -> np.ndarray:
+def _reprojected_kpts0(m: Matches, gt: PairGT, frame0=None, kpts0_all: np.ndarray | None = None,
+                       reprojection0=None) -> np.ndarray:
     """GT projection of the matches' kpts0 into image 1 (no occlusion test), NaN where undefined.
 
     With frame 0's ``DepthFrame`` (built from kpts0_all) and sparse matches that index
-    those keypoints, its cached unprojection is reused; otherwise the depth is sampled.
+    those keypoints, its cached unprojection is reused (and its reprojection into image 1,
+    reprojection0, when given); otherwise the depth is sampled.
     """
     from forestbench.loaders.labels import project_frame, project_with_depth
 
     if (frame0 is not None and m.idx0 is not None and kpts0_all is not None
             and np.array_equal(m.kpts0, kpts0_all[m.idx0])):
-        return project_frame(frame0, gt.K1, gt.T_0to1, index=m.idx0, size1_wh=gt.size1_wh)
+        return project_frame(frame0, gt.K1, gt.T_0to1, index=m.idx0, size1_wh=gt.size1_wh,
+                             reprojection=reprojection0)
     return project_with_depth(m.kpts0, gt.depth0, gt.K0, gt.K1, gt.T_0to1, size1_wh=gt.size1_wh, occlusion=False)
 
 
 def match_metrics(m: Matches, gt: PairGT, *, gt_matches0: np.ndarray | None = None, frame0=None,
-                  kpts0_all: np.ndarray | None = None) -> dict:
+                  kpts0_all: np.ndarray | None = None, reprojection0=None) -> dict:
     """Match counts and precisions of one pair against the GT geometry (no estimation).
 
     frame0, kpts0_all (optional): frame 0's ``DepthFrame`` and the keypoints it was built
-    from, whose unprojection the reprojection metric then reuses; the numbers are the same.
+    from, whose unprojection the reprojection metric then reuses (with reprojection0, frame
+    0's ``reproject_frame`` into image 1, its reprojection too); the numbers are the same.
     """
     row: dict = {"n_matches": len(m)}
     row.update(precision_at(sym_epipolar_error(m.kpts0, m.kpts1, gt.K0, gt.K1, gt.T_0to1), EPI_THRESHOLDS,
                             epi_metric_name))
     if gt.depth0 is not None:
         # One-way projection without the occlusion test: reprojection precision judges geometry only.
-        row.update(reprojection_precision(m.kpts1, _reprojected_kpts0(m, gt, frame0, kpts0_all),
+        row.update(reprojection_precision(m.kpts1, _reprojected_kpts0(m, gt, frame0, kpts0_all, reprojection0),
                                           REPROJ_THRESHOLDS_PX))
     else:
         row.update({reproj_metric_name(t): float("nan") for t in REPROJ_THRESHOLDS_PX})
@@ -948,17 +955,20 @@ def _pair_inputs(plan: RunPlan, matches_g, frames: _FrameData, p: int):
     m = read_matches(g)
     gt = _pair_gt(ps, p, frames.depth(i0) if ps.has_depth else None)
     sparse = plan.kind == "sparse"
-    gt_matches0 = frame0 = k0 = None
+    gt_matches0 = frame0 = k0 = reproj0 = None
     n0 = n1 = len(m)  # a dense matcher's keypoints are its matches
     if sparse:
         k0, k1 = frames.keypoints(i0), frames.keypoints(i1)
         n0, n1 = len(k0), len(k1)
         if ps.has_depth:
-            gt_matches0 = depth_labels(ps, frames, p, k0, k1)
-            frame0 = frames.depth_frame(i0, k0)
+            from forestbench.loaders.labels import reproject_frame
+
+            frame0, frame1 = frames.depth_frame(i0, k0), frames.depth_frame(i1, k1)
+            reproj0 = reproject_frame(frame0, frame1.K, ps.T_0to1[p], frame1.size_wh)
+            gt_matches0 = depth_labels(ps, frames, p, k0, k1, reproj0)
     row = {"run_id": plan.run_id, "pair_idx": p, "name0": gt.name0, "name1": gt.name1, "group": gt.group,
            "n_kpts0": n0, "n_kpts1": n1}
-    row.update(match_metrics(m, gt, gt_matches0=gt_matches0, frame0=frame0, kpts0_all=k0))
+    row.update(match_metrics(m, gt, gt_matches0=gt_matches0, frame0=frame0, kpts0_all=k0, reprojection0=reproj0))
     row["extract_ms"] = frames.extract_ms(i0) + frames.extract_ms(i1) if sparse else 0.0
     row["match_ms"] = _ms_attr(g, "match_ms")
     return row, m, gt

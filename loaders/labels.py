@@ -34,6 +34,8 @@ computation on one pair (it builds the two frames and calls it).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from forestbench.conventions import IGNORED, INDEX_DTYPE, UNMATCHED, inv_T
@@ -134,20 +136,52 @@ class DepthFrame:
         return sub
 
 
-def _reproject_frame(frame0: DepthFrame, K1, T_0to1, depth1, size1_wh, occlusion, occlusion_rel_tol):
+@dataclass(frozen=True)
+class FrameReprojection:
+    """A frame's keypoints reprojected into another image, before any occlusion test.
+
+    proj (N, 2) float64 pixels of image 1 (NaN behind the camera); z1 (N,) depth in camera 1;
+    visible (N,) valid depth in frame 0, in front of camera 1 and inside image 1; K1, T_0to1 and
+    size1_wh: what it was computed for (a reuse with other values recomputes). Read-only.
+    """
+
+    proj: np.ndarray
+    z1: np.ndarray
+    visible: np.ndarray
+    K1: np.ndarray
+    T_0to1: np.ndarray
+    size1_wh: tuple[int, int]
+
+    def is_for(self, K1, T_0to1, size1_wh) -> bool:
+        return (tuple(size1_wh) == self.size1_wh and np.array_equal(np.asarray(K1, np.float64), self.K1)
+                and np.array_equal(np.asarray(T_0to1, np.float64), self.T_0to1))
+
+
+def reproject_frame(frame0: DepthFrame, K1, T_0to1, size1_wh) -> FrameReprojection:
+    """frame0's keypoints in image 1 (size1_wh = (W, H)) through the relative pose T_0to1 (4, 4) and
+    K1 (3, 3), without the occlusion test: shared by a pair's labels and its reprojection metric."""
+    K1, T_0to1 = np.asarray(K1, np.float64), np.asarray(T_0to1, np.float64)
+    size1_wh = (int(size1_wh[0]), int(size1_wh[1]))
+    proj, z1 = project(transform(T_0to1, frame0.X), K1)
+    visible = frame0.valid & (z1 > MIN_Z) & inside_image(proj, size1_wh)
+    return FrameReprojection(proj, z1, visible, K1, T_0to1, size1_wh)
+
+
+def _reproject_frame(frame0: DepthFrame, K1, T_0to1, depth1, size1_wh, occlusion, occlusion_rel_tol, reprojection=None):
     """Return (proj (N,2) with NaN where undefined, valid (N,) depth-0 valid, visible (N,)) of frame0's
-    keypoints in image 1; depth1 must be cleaned (or None)."""
-    X1 = transform(T_0to1, frame0.X)
-    proj, z1 = project(X1, K1)
+    keypoints in image 1; depth1 must be cleaned (or None). reprojection: :func:`reproject_frame`'s
+    result for these K1, T_0to1 and size, when the caller has it."""
     if size1_wh is None:
         ref = depth1 if depth1 is not None else frame0.depth
         size1_wh = (ref.shape[1], ref.shape[0])
-    visible = frame0.valid & (z1 > MIN_Z) & inside_image(proj, size1_wh)
+    if reprojection is None or not reprojection.is_for(K1, T_0to1, size1_wh):
+        reprojection = reproject_frame(frame0, K1, T_0to1, size1_wh)
+    proj, z1, visible = reprojection.proj, reprojection.z1, reprojection.visible
     if occlusion and depth1 is not None:
         d1 = sample_depth(depth1, np.where(visible[:, None], proj, 0.0))
         with np.errstate(invalid="ignore"):
             # A missing depth at the target cannot confirm visibility, so it counts as occluded.
-            visible &= np.isfinite(d1) & (np.abs(z1 - d1) <= occlusion_rel_tol * d1)
+            visible = visible & np.isfinite(d1) & (np.abs(z1 - d1) <= occlusion_rel_tol * d1)
     return proj, frame0.valid, visible
 
 
@@ -178,13 +212,21 @@ def project_with_depth(kpts0, depth0, K0, K1, T_0to1, depth1=None, *, size1_wh=N
     return proj
 
 
-def project_frame(frame0: DepthFrame, K1, T_0to1, *, index=None, size1_wh=None) -> np.ndarray:
+def project_frame(frame0: DepthFrame, K1, T_0to1, *, index=None, size1_wh=None,
+                  reprojection: FrameReprojection | None = None) -> np.ndarray:
     """:func:`project_with_depth` without the occlusion test, from a frame's cached unprojection.
 
     Equals ``project_with_depth(frame0.kpts[index], depth0, frame0.K, K1, T_0to1,
     size1_wh=size1_wh, occlusion=False)`` (index None: every keypoint) without sampling the
     depth again: (M, 2) float64 with NaN rows where the projection is undefined.
+    reprojection: frame0's :func:`reproject_frame` for the same K1, T_0to1 and size, when the
+    caller has it (its rows at ``index``).
     """
+    if reprojection is not None and size1_wh is not None and reprojection.is_for(K1, T_0to1, size1_wh):
+        proj, visible = reprojection.proj, reprojection.visible
+        if index is not None:
+            proj, visible = proj[index], visible[index]
+        return np.where(visible[:, None], proj, np.nan)
     sub = frame0 if index is None else frame0.subset(index)
     proj, _, visible = _reproject_frame(sub, K1, T_0to1, None, size1_wh, False, 0.0)
     proj[~visible] = np.nan
@@ -344,16 +386,19 @@ def label_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_0to1, *, image0=None, im
 def label_depth_frames(frame0: DepthFrame, frame1: DepthFrame, T_0to1, *, image0=None, image1=None,
                        pos_th_px: float = 3.0, neg_th_px: float = 5.0, occlusion: bool = True,
                        occlusion_rel_tol: float = 0.1, colour_th: float | None = 10.0,
-                       matches1: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+                       matches1: bool = True, reprojection0: FrameReprojection | None = None,
+                       ) -> tuple[np.ndarray, np.ndarray | None]:
     """:func:`label_depth` of a pair from its two :class:`DepthFrame` (reusable across pairs).
 
     T_0to1 (4, 4) with X_cam1 = T_0to1 @ X_cam0; image0/image1 (H, W, 3) uint8 RGB for the
     colour filter. Returns (matches0 (N0,), matches1 (N1,)) int64, identical to label_depth;
     matches1=False returns (matches0, None) and skips the work only matches1 needs.
+    reprojection0: ``reproject_frame(frame0, frame1.K, T_0to1, frame1.size_wh)`` when the
+    caller has it (the runner shares it with the reprojection metric); the same labels.
     """
     T_0to1 = np.asarray(T_0to1, dtype=np.float64)
     proj0, valid0, vis0 = _reproject_frame(frame0, frame1.K, T_0to1, frame1.depth, frame1.size_wh, occlusion,
-                                           occlusion_rel_tol)
+                                           occlusion_rel_tol, reprojection0)
     proj1, valid1, vis1 = _reproject_frame(frame1, frame0.K, inv_T(T_0to1), frame0.depth, frame0.size_wh, occlusion,
                                            occlusion_rel_tol)
     m0, m1 = _assign_labels(frame0.kpts, frame1.kpts, proj0, proj1, vis0, vis1, valid0, valid1, pos_th_px,

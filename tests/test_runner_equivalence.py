@@ -83,12 +83,23 @@ def test_per_pair_table_equals_plain_recomputation(synth_pairset, tmp_path, monk
         made.append(len(kpts))
         orig_init(self, kpts, depth, K, **kw)
 
+    reprojected = []
+    orig_reproject = labels.reproject_frame
+
+    def counting_reproject(*args, **kw):
+        reprojected.append(1)
+        return orig_reproject(*args, **kw)
+
     monkeypatch.setattr(labels.DepthFrame, "__init__", counting_init)
+    monkeypatch.setattr(labels, "reproject_frame", counting_reproject)
     res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
     n_frames = len(res.plan.frame_indices)
     # Each frame's keypoints are unprojected once for all its pairs, not twice per pair.
     assert len(made) == n_frames < 2 * len(res.plan.pair_indices)
+    # Per pair: frame 0 into image 1 once (labels and reprojection metric share it), frame 1 into image 0 once.
+    assert len(reprojected) == 2 * len(res.plan.pair_indices)
     monkeypatch.setattr(labels.DepthFrame, "__init__", orig_init)
+    monkeypatch.setattr(labels, "reproject_frame", orig_reproject)
 
     ref = _reference_per_pair(res)
     got = res.per_pair.reset_index(drop=True)
@@ -112,7 +123,8 @@ def test_per_pair_table_equals_plain_recomputation(synth_pairset, tmp_path, monk
 
 
 def test_frame_reuse_helpers_equal_the_one_pair_functions():
-    from forestbench.loaders.labels import DepthFrame, clean_depth, label_depth_frames, project_frame
+    from forestbench.loaders.labels import (DepthFrame, clean_depth, label_depth_frames, project_frame,
+                                            reproject_frame)
 
     rng = np.random.default_rng(3)
     K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
@@ -149,6 +161,20 @@ def test_frame_reuse_helpers_equal_the_one_pair_functions():
     got = project_frame(f0, K, T, index=idx, size1_wh=(160, 120))
     assert np.isnan(ref).any()
     np.testing.assert_array_equal(got, ref)
+    # One reprojection shared by the labels and the reprojection metric: the same numbers.
+    r0 = reproject_frame(f0, K, T, (160, 120))
+    c0, _ = label_depth_frames(f0, f1, T, image0=img0, image1=img1, matches1=False, reprojection0=r0)
+    np.testing.assert_array_equal(c0, m0)
+    np.testing.assert_array_equal(project_frame(f0, K, T, index=idx, size1_wh=(160, 120), reprojection=r0), ref)
+    # A reprojection made for another pose, camera or size is not reused.
+    T2 = T.copy()
+    T2[0, 3] = -0.5
+    ref2 = project_with_depth(k0[idx], depth0, K, K, T2, size1_wh=(160, 120), occlusion=False)
+    np.testing.assert_array_equal(project_frame(f0, K, T2, index=idx, size1_wh=(160, 120), reprojection=r0), ref2)
+    assert not np.array_equal(ref2, ref, equal_nan=True)
+    assert not r0.is_for(K * 2, T, (160, 120)) and not r0.is_for(K, T, (160, 121)) and r0.is_for(K, T, (160, 120))
+    d0, _ = label_depth_frames(f0, f1, T2, image0=img0, image1=img1, matches1=False, reprojection0=r0)
+    np.testing.assert_array_equal(d0, label_depth_frames(f0, f1, T2, image0=img0, image1=img1, matches1=False)[0])
 
 
 @pytest.mark.parametrize("data", [np.arange(12, dtype=np.float32).reshape(6, 2), np.zeros((0, 2), np.float32),
