@@ -51,7 +51,9 @@ def register(sub) -> None:
                    help="folder with weight files (default: $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights)")
     p.add_argument("--device", default=None, help="cpu or cuda[:N] (default: the baseline's, cpu)")
     p.add_argument("--threads", type=int, metavar="N", default=None,
-                   help="CPU threads for torch and OpenCV (default: their own choice; recorded in runs.parquet)")
+                   help="CPU threads for torch and OpenCV (default: their own choice, every core; recorded in "
+                        "runs.parquet). Below the core count, images are decoded beside the model on a free "
+                        "core; otherwise between its calls, so the timings hold the model's time only")
     p.add_argument("--source-root", metavar="DIR", default=None,
                    help="with --pairset: the dataset folder, when the images moved since the pair set was built")
     p.add_argument("--dataset-label", metavar="NAME", default=None,
