@@ -537,7 +537,7 @@ def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = Fa
 
     from .cache import config_hash
     from .errors import ForestbenchError
-    from .metrics.trajectory import evaluate_trajectory
+    from .metrics.trajectory import evaluate_trajectory, parse_lengths
 
     mx = load_matrix(matrix_path)
     bench, base, out_dir = mx["bench"], mx["path"].parent, Path(out_dir)
@@ -581,9 +581,12 @@ def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = Fa
                 rows.append({"run_id": run_id, "method": entry["name"], "sequence": seq_name, "frames": len(seq),
                              **{k: d[k] for k in PER_SEQUENCE_COLUMNS if k in d}, "fps": fps,
                              "rpe_scale": d["rpe_scale"]})
+                kitti = (f"kitti {met.kitti_trans_pct:.2f} % / {met.kitti_rot_deg_per_m:.3f} deg/m"
+                         if np.isfinite(met.kitti_trans_pct) else
+                         f"kitti n/a (GT path shorter than the shortest segment, "
+                         f"{min(parse_lengths(bench['kitti_lengths'])):g} m)")
                 print(f"  {seq_name}: ATE {met.ate_m:.3f} m, RPE1 {met.rpe1_trans_m:.3f} m / "
-                      f"{met.rpe1_rot_deg:.2f} deg, kitti {met.kitti_trans_pct:.2f} % / "
-                      f"{met.kitti_rot_deg_per_m:.3f} deg/m, {fps:.1f} frames/s", flush=True)
+                      f"{met.rpe1_rot_deg:.2f} deg, {kitti}, {fps:.1f} frames/s", flush=True)
             run_rows.append(_run_row(run_id, entry, conf_row, device, started,
                                      ",".join(sorted({_dataset_of(p) for _, p in seqs}))))
         except (ForestbenchError, ImportError) as exc:

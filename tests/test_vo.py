@@ -279,3 +279,41 @@ n_val = 16
     # A rerun reuses the finished trajectories and replaces (not duplicates) the rows.
     vo.run_bench(matrix, tmp_path / "res")
     assert len(pd.read_parquet(tmp_path / "res" / "per_sequence.parquet")) == 2
+
+
+def test_vo_bench_matrix_end_to_end_and_resumes(tmp_path, capsys):
+    """`forestbench vo bench`: a synthetic sequence rendered from the matrix, a geometric method, an
+    optional forestvo method without checkpoint (skipped with a message) and an optional missing
+    sequence; Parquet rows with finite metrics; a rerun reuses the finished trajectories."""
+    _need_sift()
+    import pandas as pd
+
+    matrix = tmp_path / "vo.toml"
+    matrix.write_text(
+        '[bench]\nscale = true\nmax_frames = 8\nkitti_lengths = "5..40"\n'
+        '[[sequence]]\nname = "synth"\nsynthetic = { frames = 8, width = 240, height = 180, seed = 1 }\n'
+        '[[sequence]]\nname = "absent"\npath = "no/such/folder"\noptional = true\n'
+        '[[method]]\nname = "geo"\nmethod = "geometric"\nbaseline = "sift-nn"\nset = { max_keypoints = 256 }\n'
+        '[[method]]\nname = "fvo"\nmethod = "forestvo"\nbaseline = "sift-nn"\noptional = true\n')
+    out = tmp_path / "vo_out"
+    assert _cli("vo", "bench", "--matrix", matrix, "--out", out) == 0
+    text = capsys.readouterr().out
+    assert "geo on synth (8 frames) ..." in text
+    assert "method 'fvo' skipped" in text and "1 methods skipped" in text
+    # 8 frames of a forest walk are far shorter than the shortest kitti segment (5 m).
+    assert "kitti n/a (GT path shorter than the shortest segment, 5 m)" in text
+    per_seq = pd.read_parquet(out / "per_sequence.parquet")
+    assert list(per_seq["method"]) == ["geo"] and list(per_seq["sequence"]) == ["synth"]
+    row = per_seq.iloc[0]
+    assert row["frames"] == 8 and np.isfinite(row["ate_m"]) and row["ate_m"] < 0.5 and row["fps"] > 0
+    assert np.isnan(row["kitti_trans_pct"])
+    runs = pd.read_parquet(out / "runs.parquet")
+    assert list(runs["baseline"]) == ["geo"] and runs.iloc[0]["kind"] == "vo"
+    est = out / "vo" / runs.iloc[0]["run_id"] / "synth.txt"
+    assert est.is_file()
+    mtime = est.stat().st_mtime_ns
+    assert _cli("vo", "bench", "--matrix", matrix, "--out", out) == 0
+    assert "geo on synth" not in capsys.readouterr().out  # reused, not recomputed
+    assert est.stat().st_mtime_ns == mtime
+    again = pd.read_parquet(out / "per_sequence.parquet")
+    pd.testing.assert_frame_equal(again, per_seq)
