@@ -603,29 +603,37 @@ def _loaded(load, keys, *, overlap: bool, workers: int | None = None):
 
 
 class _LRU:
-    """A small least-recently-used map (frames are visited in near-sequential order)."""
+    """A small least-recently-used map (frames are visited in near-sequential order).
+
+    Thread-safe: stage 1's image loaders fill it from several threads at once; ``make`` runs
+    outside the lock, so two threads decode two frames in parallel.
+    """
 
     def __init__(self, size: int):
+        import threading
         from collections import OrderedDict
 
-        self.size, self._d = size, OrderedDict()
+        self.size, self._d, self._lock = size, OrderedDict(), threading.Lock()
 
     def __contains__(self, key) -> bool:
-        return key in self._d
+        with self._lock:
+            return key in self._d
 
     def get(self, key, make):
-        if key in self._d:
-            self._d.move_to_end(key)
-            return self._d[key]
+        with self._lock:
+            if key in self._d:
+                self._d.move_to_end(key)
+                return self._d[key]
         value = make(key)
         self.put(key, value)
         return value
 
     def put(self, key, value) -> None:
-        self._d[key] = value
-        self._d.move_to_end(key)
-        if len(self._d) > self.size:
-            self._d.popitem(last=False)
+        with self._lock:
+            self._d[key] = value
+            self._d.move_to_end(key)
+            if len(self._d) > self.size:
+                self._d.popitem(last=False)
 
 
 #: Frames of features kept in memory between extraction and matching.
@@ -697,11 +705,31 @@ def _export_sparse_matches(plan, model, feats_g, matches_g, todo_pairs, stats, p
         _record_match(matches_g, p, m, ms, n == 0, stats, existing)
 
 
+def _pair_views(load, pair_frames: np.ndarray, pairs: list[int], *, overlap: bool):
+    """Yield (pair, (view0, view1)) for ``pairs`` with each distinct frame loaded once, by
+    :func:`_loaded` in the order the pairs first need them; a view is dropped after its last pair."""
+    frames = [[int(i) for i in pair_frames[q]] for q in pairs]
+    last_use = {f: n for n, fs in enumerate(frames) for f in fs}
+    loaded = _loaded(load, list(dict.fromkeys(f for fs in frames for f in fs)), overlap=overlap)
+    views: dict[int, object] = {}
+    try:
+        for n, (q, fs) in enumerate(zip(pairs, frames)):
+            for f in fs:
+                while f not in views:
+                    k, v = next(loaded)
+                    views[k] = v
+            yield q, (views[fs[0]], views[fs[1]])
+            for f in fs:
+                if last_use[f] == n:
+                    views.pop(f, None)
+    finally:
+        loaded.close()
+
+
 def _export_dense_matches(plan, model, matches_g, todo_pairs, stats, progress, existing=None) -> None:
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
-    pf = np.asarray(ps.pair_frames)
-    views = _loaded(lambda q: tuple(make_view(ps, i, requires) for i in pf[q]), todo_pairs,
-                    overlap=_overlap_loading(plan, model))
+    views = _pair_views(lambda f: make_view(ps, f, requires), np.asarray(ps.pair_frames), todo_pairs,
+                        overlap=_overlap_loading(plan, model))
     for n, (p, (v0, v1)) in enumerate(_tqdm(views, progress, total=len(todo_pairs), desc=f"match {plan.baseline}",
                                             unit="pair")):
         m, ms = _timed(model, model.match_pair, v0, v1)

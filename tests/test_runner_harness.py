@@ -274,6 +274,48 @@ def test_loaded_yields_every_item_in_order():
         assert list(runner._loaded(lambda k: k, [], overlap=overlap, workers=workers)) == []
 
 
+@pytest.mark.parametrize("overlap", [True, False])
+def test_pair_views_load_each_frame_once(overlap):
+    pf = np.array([[0, 1], [0, 2], [1, 2], [2, 3], [5, 5], [3, 4]])
+    loads = []
+
+    def load(f):
+        loads.append(f)
+        return f"view{f}"
+
+    got = list(runner._pair_views(load, pf, [0, 1, 2, 3, 4, 5], overlap=overlap))
+    assert got == [(q, (f"view{pf[q][0]}", f"view{pf[q][1]}")) for q in range(6)]
+    assert sorted(loads) == [0, 1, 2, 3, 4, 5]  # once each, a frame paired with itself too
+    assert list(runner._pair_views(load, pf, [], overlap=overlap)) == []
+
+
+def test_frame_cache_is_safe_across_threads():
+    lru = runner._LRU(4)
+    errors = []
+
+    def hammer(seed):
+        rng = np.random.default_rng(seed)
+        try:
+            for k in rng.integers(0, 12, 3000):
+                assert lru.get(int(k), lambda key: key * 10) == int(k) * 10
+        except Exception as exc:  # noqa: BLE001 - any failure in a thread fails the test
+            errors.append(exc)
+
+    import sys
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads often: an unlocked OrderedDict fails here (KeyError)
+    try:
+        threads = [threading.Thread(target=hammer, args=(s,)) for s in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(interval)
+    assert not errors and len(lru._d) <= 4
+
+
 def test_model_threads_and_overlap_policy(monkeypatch):
     import cv2
 
