@@ -136,15 +136,16 @@ class DepthFrame:
         return sub
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FrameReprojection:
     """A frame's keypoints reprojected into another image, before any occlusion test.
 
     proj (N, 2) float64 pixels of image 1 (NaN behind the camera); z1 (N,) depth in camera 1;
-    visible (N,) valid depth in frame 0, in front of camera 1 and inside image 1; K1, T_0to1 and
-    size1_wh: what it was computed for (a reuse with other values recomputes). Read-only.
+    visible (N,) valid depth in frame 0, in front of camera 1 and inside image 1; frame0, K1,
+    T_0to1 and size1_wh: what it was computed for (a reuse for anything else recomputes). Read-only.
     """
 
+    frame0: DepthFrame
     proj: np.ndarray
     z1: np.ndarray
     visible: np.ndarray
@@ -152,8 +153,9 @@ class FrameReprojection:
     T_0to1: np.ndarray
     size1_wh: tuple[int, int]
 
-    def is_for(self, K1, T_0to1, size1_wh) -> bool:
-        return (tuple(size1_wh) == self.size1_wh and np.array_equal(np.asarray(K1, np.float64), self.K1)
+    def is_for(self, frame0: DepthFrame, K1, T_0to1, size1_wh) -> bool:
+        return (frame0 is self.frame0 and tuple(size1_wh) == self.size1_wh
+                and np.array_equal(np.asarray(K1, np.float64), self.K1)
                 and np.array_equal(np.asarray(T_0to1, np.float64), self.T_0to1))
 
 
@@ -164,7 +166,7 @@ def reproject_frame(frame0: DepthFrame, K1, T_0to1, size1_wh) -> FrameReprojecti
     size1_wh = (int(size1_wh[0]), int(size1_wh[1]))
     proj, z1 = project(transform(T_0to1, frame0.X), K1)
     visible = frame0.valid & (z1 > MIN_Z) & inside_image(proj, size1_wh)
-    return FrameReprojection(proj, z1, visible, K1, T_0to1, size1_wh)
+    return FrameReprojection(frame0, proj, z1, visible, K1, T_0to1, size1_wh)
 
 
 def _reproject_frame(frame0: DepthFrame, K1, T_0to1, depth1, size1_wh, occlusion, occlusion_rel_tol, reprojection=None):
@@ -174,7 +176,7 @@ def _reproject_frame(frame0: DepthFrame, K1, T_0to1, depth1, size1_wh, occlusion
     if size1_wh is None:
         ref = depth1 if depth1 is not None else frame0.depth
         size1_wh = (ref.shape[1], ref.shape[0])
-    if reprojection is None or not reprojection.is_for(K1, T_0to1, size1_wh):
+    if reprojection is None or not reprojection.is_for(frame0, K1, T_0to1, size1_wh):
         reprojection = reproject_frame(frame0, K1, T_0to1, size1_wh)
     proj, z1, visible = reprojection.proj, reprojection.z1, reprojection.visible
     if occlusion and depth1 is not None:
@@ -222,7 +224,7 @@ def project_frame(frame0: DepthFrame, K1, T_0to1, *, index=None, size1_wh=None,
     reprojection: frame0's :func:`reproject_frame` for the same K1, T_0to1 and size, when the
     caller has it (its rows at ``index``).
     """
-    if reprojection is not None and size1_wh is not None and reprojection.is_for(K1, T_0to1, size1_wh):
+    if reprojection is not None and size1_wh is not None and reprojection.is_for(frame0, K1, T_0to1, size1_wh):
         proj, visible = reprojection.proj, reprojection.visible
         if index is not None:
             proj, visible = proj[index], visible[index]

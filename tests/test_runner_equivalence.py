@@ -172,7 +172,10 @@ def test_frame_reuse_helpers_equal_the_one_pair_functions():
     ref2 = project_with_depth(k0[idx], depth0, K, K, T2, size1_wh=(160, 120), occlusion=False)
     np.testing.assert_array_equal(project_frame(f0, K, T2, index=idx, size1_wh=(160, 120), reprojection=r0), ref2)
     assert not np.array_equal(ref2, ref, equal_nan=True)
-    assert not r0.is_for(K * 2, T, (160, 120)) and not r0.is_for(K, T, (160, 121)) and r0.is_for(K, T, (160, 120))
+    assert r0.is_for(f0, K, T, (160, 120)) and not r0.is_for(f1, K, T, (160, 120))
+    assert not r0.is_for(f0, K * 2, T, (160, 120)) and not r0.is_for(f0, K, T, (160, 121))
+    np.testing.assert_array_equal(project_frame(f1, K, T, size1_wh=(160, 120), reprojection=r0),
+                                  project_frame(f1, K, T, size1_wh=(160, 120)))  # another frame's: not used
     d0, _ = label_depth_frames(f0, f1, T2, image0=img0, image1=img1, matches1=False, reprojection0=r0)
     np.testing.assert_array_equal(d0, label_depth_frames(f0, f1, T2, image0=img0, image1=img1, matches1=False)[0])
 
