@@ -564,8 +564,8 @@ def harness_may_overlap(device: str | None) -> bool:
 
 def _overlap_loading(plan: RunPlan, model) -> bool:
     overlap = harness_may_overlap(getattr(model, "device", plan.conf.get("device")))
-    log.debug("images of %s load %s", plan.baseline, "beside the model (a core is free)" if overlap
-              else f"between the model's calls, {usable_cores()} at a time (the model uses every core)")
+    log.info("images of %s decode %s", plan.baseline, "beside the model (a core is free)" if overlap
+             else f"between the model's calls, {usable_cores()} at a time (the model uses every core)")
     return overlap
 
 
