@@ -16,6 +16,16 @@ import numpy as np
 from .errors import ConfigError, EstimationError
 
 ESTIMATORS = ("poselib", "opencv")
+#: CPU threads each estimator keeps busy (PoseLib's RANSAC is single-threaded; OpenCV's runs in its pool,
+#: counted as cv2.getNumThreads()), so the runner knows whether a core is left free beside it.
+def estimator_cpu_threads(method: str) -> int:
+    if method == "opencv":
+        import cv2
+
+        return int(cv2.getNumThreads())
+    return 1
+
+
 #: Fewest matches either minimal solver needs; fewer is a failed estimate.
 MIN_MATCHES = 5
 #: RANSAC threshold (px) of the paper's protocol per pair-set dataset.

@@ -35,7 +35,7 @@ import numpy as np
 from . import __version__
 from .cache import canonical_json, check_header, config_hash, file_digest, write_header
 from .errors import CacheExistsError, ConfigError, InputError, WeightsError
-from .estimation import ESTIMATORS, default_ransac_th, estimate_relative_pose
+from .estimation import ESTIMATORS, default_ransac_th, estimate_relative_pose, estimator_cpu_threads
 from .metrics.matching import (
     EPI_THRESHOLDS,
     REPROJ_THRESHOLDS_PX,
@@ -771,6 +771,13 @@ def _pair_gt(ps, p: int, depth0: np.ndarray | None) -> PairGT:
                   tuple(int(x) for x in size_wh[pair.idx0]), tuple(int(x) for x in size_wh[pair.idx1]), depth0)
 
 
+def decode_frame_job(raw: bytes | None, dtype, shape, where: str, load_image=None):
+    """(depth, cleaned depth, image) of one frame for stage 2's worker: the depth of a stored chunk
+    (None, None without raw bytes) and ``load_image()`` (None without it). Reads no HDF5."""
+    depth, clean = decode_depth_job(raw, dtype, shape, where) if raw is not None else (None, None)
+    return depth, clean, load_image() if load_image is not None else None
+
+
 def decode_depth_job(raw: bytes, dtype, shape, where: str = "depth chunk"):
     """(depth in its stored dtype, cleaned depth) of one stored depth chunk; zlib and numpy
     release the GIL, so stage 2 runs it in a worker thread while it scores other pairs."""
@@ -821,21 +828,26 @@ class _FrameData:
         return self.ps.depth_chunk(f)
 
     def prepare(self, f: int, decoded=None) -> None:
-        """Everything of frame f the metrics use: depth and its cleaned copy (``decoded``, from
-        :func:`decode_depth_job`, when given), the image for the colour filter, and for sparse
-        runs the keypoints, their ``DepthFrame`` with its KD-tree and the extract time."""
+        """Everything of frame f the metrics use: depth and its cleaned copy, the image for the
+        colour filter (``decoded``: :func:`decode_frame_job`'s (depth, cleaned depth, image),
+        each None where it was not decoded), and for sparse runs the keypoints, their
+        ``DepthFrame`` with its KD-tree and the extract time."""
         from forestbench.loaders.labels import clean_depth
 
         f = int(f)
         items = self._items(f)
+        depth, clean, image = decoded if decoded is not None else (None, None, None)
         if self.ps.has_depth and "depth" not in items:
-            if decoded is not None:
-                items["depth"], items["clean_depth"] = decoded
+            if depth is not None:
+                items["depth"], items["clean_depth"] = depth, clean
                 # the next run of a matrix on this pair set reuses it
-                _FRAMES.put(_frame_key(self.ps, "depth_stored", f), items["depth"])
+                _FRAMES.put(_frame_key(self.ps, "depth_stored", f), depth)
             else:
                 items["depth"] = cached_depth_stored(self.ps, f)
                 items["clean_depth"] = clean_depth(items["depth"])
+        if image is not None and "image" not in items:
+            items["image"] = image
+            _FRAMES.put(_frame_key(self.ps, "image", f), image)
         if self.images:
             self.image(f)
         if self.sparse:
@@ -1025,43 +1037,51 @@ def eval_chunks(pairs: list[int], pair_frames: np.ndarray, max_frames: int | Non
     return chunks
 
 
-class _DepthDecoder:
-    """Stage 2's depth maps, decoded by one worker thread ahead of the pairs that need them.
+class _FrameDecoder:
+    """Stage 2's per-frame decoding (depth maps; images for the colour filter when they are no
+    longer in the frame cache), done by one worker thread ahead of the pairs that need it.
 
-    :meth:`queue` reads a frame's raw chunk (in the caller's thread: h5py serialises its calls)
-    and hands it to the worker; :meth:`take` returns the decoded map, decoding it in the
-    caller's thread instead when the worker has not started on it yet (so the caller never
-    waits behind a queue: both threads decode at once). :meth:`pause` cancels what the worker
-    has not started and waits for the one frame it is on; :meth:`resume` queues the cancelled
-    frames again. Stage 2 pauses the worker for its pose estimates, so nothing of the harness
-    runs beside the estimator. Every queued frame is decoded exactly once.
+    :meth:`queue` reads a frame's raw depth chunk (in the caller's thread: h5py serialises its
+    calls) and hands the decoding to the worker (zlib and image decoding release the GIL);
+    :meth:`take` returns a frame's (depth, cleaned depth, image), decoding it in the caller's
+    thread instead when the worker has not started on it (so the caller never waits behind a
+    queue: both threads decode at once). :meth:`pause` takes back what the worker has not started
+    and waits for the frame it is on; :meth:`resume` queues those again. Every queued frame is
+    decoded exactly once.
     """
 
-    def __init__(self, ps, frames: _FrameData, pool, enabled: bool = True):
-        self.ps, self.frames, self.pool, self.enabled = ps, frames, pool, enabled
-        self._jobs: dict[int, list] = {}  # frame -> [raw bytes, future or None while paused]
+    def __init__(self, ps, frames: _FrameData, pool, enabled: bool = True, images: bool = False):
+        self.ps, self.frames, self.pool, self.enabled, self.images = ps, frames, pool, enabled, images
+        self._jobs: dict[int, list] = {}  # frame -> [job arguments, future or None while paused]
 
-    def _submit(self, f: int, raw: bytes):
-        dtype, shape = self.ps._depth_info[0], self.ps._depth_info[1][1:]
-        return self.pool.submit(decode_depth_job, raw, dtype, shape, f"{self.ps.path}: /frames/depth[{f}]")
+    def _args(self, f: int):
+        raw = self.frames.read_depth_chunk(f)
+        image = None
+        if self.images and _frame_key(self.ps, "image", f) not in _FRAMES:
+            image = functools.partial(self.ps.image, f)
+        if raw is None and image is None:
+            return None
+        info = self.ps._depth_info
+        dtype, shape = (info[0], info[1][1:]) if info is not None else (None, None)
+        return raw, dtype, shape, f"{self.ps.path}: /frames/depth[{f}]", image
 
     def queue(self, frames) -> None:
         for f in dict.fromkeys(int(x) for x in frames):
             if f in self._jobs or not self.enabled:
                 continue
-            raw = self.frames.read_depth_chunk(f)
-            if raw is not None:
-                self._jobs[f] = [raw, self._submit(f, raw)]
+            args = self._args(f)
+            if args is not None:
+                self._jobs[f] = [args, self.pool.submit(decode_frame_job, *args)]
 
     def take(self, f: int):
-        """(depth, cleaned depth) of a queued frame f, or None when f was not queued."""
+        """(depth, cleaned depth, image) of a queued frame f (None for what it did not need), or
+        None when f was not queued."""
         job = self._jobs.pop(int(f), None)
         if job is None:
             return None
-        raw, fut = job
+        args, fut = job
         if fut is None or fut.cancel():
-            ps = self.ps
-            return decode_depth_job(raw, ps._depth_info[0], ps._depth_info[1][1:], f"{ps.path}: /frames/depth[{f}]")
+            return decode_frame_job(*args)
         return fut.result()
 
     def pause(self) -> None:
@@ -1075,9 +1095,9 @@ class _DepthDecoder:
             fut.exception()  # waits; an error is raised by take()
 
     def resume(self) -> None:
-        for f, job in self._jobs.items():
+        for job in self._jobs.values():
             if job[1] is None:
-                job[1] = self._submit(f, job[0])
+                job[1] = self.pool.submit(decode_frame_job, *job[0])
 
 
 def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True):
@@ -1085,12 +1105,13 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
 
     Pairs are scored in chunks of consecutive pairs (:func:`eval_chunks`). For each chunk this
     thread prepares each pair's frames and computes its labels and metrics, then estimates each
-    pair's pose; meanwhile a worker thread decodes the depth maps of this chunk and the next
-    (:class:`_DepthDecoder`: zlib, GIL-free; this thread decodes a frame itself when the worker
-    has not reached it). The worker is paused for the estimates, so nothing of the harness runs
-    beside the estimator and ``estimate_ms``, reported as model time, is measured alone
-    (docs/running.md, "Timing and the harness overhead"). ``decode_ahead=False`` decodes in
-    this thread: the same table.
+    pair's pose; meanwhile a worker thread decodes the depth maps (and images no longer cached)
+    of this chunk and the next (:class:`_FrameDecoder`: GIL-free; this thread decodes a frame
+    itself when the worker has not reached it). The worker goes on beside the estimator only
+    when the estimator leaves a core free (PoseLib: one thread); otherwise it is paused for the
+    estimates, so ``estimate_ms``, reported as model time, never shares its cores with the
+    harness (docs/running.md, "Timing and the harness overhead"). ``decode_ahead=False``
+    decodes in this thread: the same table.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -1112,7 +1133,8 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
         check_header(h5, plan.cache_path, CACHE_KIND, CACHE_SCHEMA_VERSION)
         frames = _FrameData(ps, h5["features"].id if sparse else None, sparse=sparse, images=images)
         matches_g = h5["matches"].id
-        decoder = _DepthDecoder(ps, frames, pool, enabled=decode_ahead)
+        decoder = _FrameDecoder(ps, frames, pool, enabled=decode_ahead, images=images)
+        pause = estimator_cpu_threads(plan.estimator) >= usable_cores()
         for chunk in chunks[:2]:
             decoder.queue(pf[chunk].reshape(-1))
         prepared: set[int] = set()
@@ -1124,14 +1146,16 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
                         frames.prepare(f, decoder.take(f))
                         prepared.add(f)
                 inputs.append(_pair_inputs(plan, matches_g, frames, q))
-            decoder.pause()  # the worker is idle while the estimator runs
+            if pause:  # the estimator uses every core: the worker waits
+                decoder.pause()
             for row, m, gt in inputs:
                 row.update(pose_metrics(m, gt, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px,
                                         seed=plan.seed))
                 rows.append(row)
                 if bar is not None:
                     bar.update(1)
-            decoder.resume()
+            if pause:
+                decoder.resume()
             if c + 2 < len(chunks):
                 decoder.queue(pf[chunks[c + 2]].reshape(-1))
     if bar is not None:

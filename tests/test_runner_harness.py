@@ -141,22 +141,26 @@ def test_eval_chunks_bound_the_frames_of_each_chunk():
     assert runner.eval_chunks([], pf) == []
 
 
-def test_estimation_never_runs_beside_the_depth_decoding(synth_pairset, tmp_path, monkeypatch):
+@pytest.mark.parametrize("free_core", [False, True])
+def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset, tmp_path, monkeypatch, free_core):
+    """Stage 2's worker decodes each frame's depth (and, when the frame cache lost them, its image)
+    once; beside an estimator that uses every core it is paused, beside PoseLib on a machine with a
+    core to spare it goes on. Decoding in place gives the same table either way."""
     lock = threading.Lock()
-    busy = {"in_flight": 0, "decoded": [], "threads": set(), "overlaps": 0, "estimates": 0}
+    busy = {"in_flight": 0, "decoded": [], "images": [], "threads": set(), "overlaps": 0, "estimates": 0}
     decode, estimate = runner.decode_depth_job, runner.estimate_relative_pose
 
-    def tracked_decode(raw, dtype, shape, where):
+    def tracked(kind, fn, *args):
         with lock:
             busy["in_flight"] += 1
             busy["threads"].add(threading.get_ident())
         try:
             time.sleep(0.01)  # long enough that an estimate started beside it would be seen
-            return decode(raw, dtype, shape, where)
+            return fn(*args)
         finally:
             with lock:
                 busy["in_flight"] -= 1
-                busy["decoded"].append(where)
+                busy[kind].append(args[-1])
 
     def checked_estimate(*args, **kw):
         busy["estimates"] += 1
@@ -166,28 +170,45 @@ def test_estimation_never_runs_beside_the_depth_decoding(synth_pairset, tmp_path
         return out
 
     runner._FRAMES._d.clear()  # no depth map decoded by an earlier test
+    monkeypatch.setattr(runner, "usable_cores", lambda: 2 if free_core else 1)
     monkeypatch.setattr(runner, "EVAL_CHUNK_FRAMES", 3)  # several chunks on the small pair set
-    monkeypatch.setattr(runner, "decode_depth_job", tracked_decode)
+    monkeypatch.setattr(runner, "decode_depth_job", lambda raw, dt, sh, where: tracked("decoded", decode, raw, dt, sh,
+                                                                                     where))
     monkeypatch.setattr(runner, "estimate_relative_pose", checked_estimate)
     res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path / "decode", progress=False)
     n_frames = len(res.plan.frame_indices)
     assert busy["estimates"] == len(res.plan.pair_indices)
     assert sorted(busy["decoded"]) == sorted(set(busy["decoded"])) and len(busy["decoded"]) == n_frames  # once each
     assert busy["threads"] - {threading.get_ident()}  # the worker decoded (this thread may take some itself)
-    assert busy["overlaps"] == 0
+    if not free_core:
+        assert busy["overlaps"] == 0
+
+    # Images the frame cache no longer holds are decoded by the worker too, once each.
+    from forestbench.loaders import PairSet
+
+    image = PairSet.image
+    monkeypatch.setattr(PairSet, "image", lambda ps, f: tracked("images", image, ps, f))
+    runner._FRAMES._d.clear()
+    busy["overlaps"] = 0
+    again = runner.evaluate(res.plan, progress=False)
+    assert sorted(busy["images"]) == sorted(int(f) for f in res.plan.frame_indices)
+    assert len(busy["decoded"]) == 2 * n_frames
+    if not free_core:
+        assert busy["overlaps"] == 0
+    assert res.per_pair.drop(columns="estimate_ms").equals(again.drop(columns="estimate_ms"))
 
     runner._FRAMES._d.clear()
     plain = runner.evaluate(res.plan, progress=False, decode_ahead=False)  # decoded in place: the same table
-    assert len(busy["decoded"]) == n_frames
+    assert len(busy["decoded"]) == 2 * n_frames  # the plain path reads PairSet.depth_stored
     assert res.per_pair.drop(columns="estimate_ms").equals(plain.drop(columns="estimate_ms"))
-    again = runner.evaluate(res.plan, progress=False)  # depth maps from the frame cache: nothing decoded
-    assert len(busy["decoded"]) == n_frames
-    assert res.per_pair.drop(columns="estimate_ms").equals(again.drop(columns="estimate_ms"))
+    cached = runner.evaluate(res.plan, progress=False)  # everything from the frame cache: nothing decoded
+    assert len(busy["decoded"]) == 2 * n_frames and len(busy["images"]) == 2 * n_frames
+    assert res.per_pair.drop(columns="estimate_ms").equals(cached.drop(columns="estimate_ms"))
 
 
-def test_depth_decoder_takes_unstarted_frames_itself_and_pauses(synth_pairset):
+def test_frame_decoder_takes_unstarted_frames_itself_and_pauses(synth_pairset):
     """A frame the worker has not started is decoded by the caller; pause() leaves the worker idle and
-    resume() hands it the rest; every frame comes back equal to the pair set's own depth."""
+    resume() hands it the rest; every frame comes back equal to the pair set's own depth and image."""
     from concurrent.futures import ThreadPoolExecutor
 
     from forestbench.loaders import PairSet
@@ -198,7 +219,7 @@ def test_depth_decoder_takes_unstarted_frames_itself_and_pauses(synth_pairset):
     gate = threading.Event()
     with ThreadPoolExecutor(max_workers=1) as pool:
         blocker = pool.submit(gate.wait)  # the worker is busy: everything queued stays pending
-        dec = runner._DepthDecoder(ps, frames, pool)
+        dec = runner._FrameDecoder(ps, frames, pool, images=True)
         dec.queue([0, 1, 2, 1])
         assert sorted(dec._jobs) == [0, 1, 2]
         main = threading.get_ident()
@@ -206,20 +227,20 @@ def test_depth_decoder_takes_unstarted_frames_itself_and_pauses(synth_pairset):
         orig = runner.decode_depth_job
         try:
             runner.decode_depth_job = lambda *a: (seen.append(threading.get_ident()), orig(*a))[1]
-            depth1, _ = dec.take(1)  # pending: decoded here, not waited for
+            got = {1: dec.take(1)}  # pending: decoded here, not waited for
             assert seen == [main]
             dec.pause()  # cancels 0 and 2 (not started)
             assert all(job[1] is None for job in dec._jobs.values())
             gate.set()
             blocker.result()
             dec.resume()
-            depth0, _ = dec.take(0)
-            depth2, _ = dec.take(2)
+            got[0], got[2] = dec.take(0), dec.take(2)
         finally:
             runner.decode_depth_job = orig
         assert dec.take(0) is None and not dec._jobs  # each frame handed out once
-    for f, d in ((0, depth0), (1, depth1), (2, depth2)):
-        assert np.array_equal(d, ps.depth_stored(f), equal_nan=True)
+    for f, (depth, _, img) in got.items():
+        assert np.array_equal(depth, ps.depth_stored(f), equal_nan=True)
+        assert np.array_equal(img, ps.image(f))
 
 
 @pytest.mark.parametrize("free_core", [False, True])
