@@ -1,6 +1,6 @@
 """Harness overhead of the benchmark runner: wall time of a run vs the model compute inside it.
 
-    .venv/bin/python benchmarks/bench_runner.py [--baseline sift-nn] [--pairs 40] [--max-keypoints 2048]
+    .venv/bin/python benchmarks/bench_runner.py [--baseline sift-nn] [--pairs 40] [--max-keypoints 2048] [--threads N]
 
 Runs one baseline on a pair set (by default a synthetic forest of 16 frames at 640x480 rendered into a
 temporary folder, textured like a forest; --sample: the real TartanAir sample in ../shared, an indoor
@@ -13,6 +13,8 @@ large) into a fresh results folder and prints
   split into export stage / evaluation / rest, with the target of <= 10 %,
 
 and checks that the number of extract calls equals the number of distinct frames (exit 1 if not).
+Images are decoded beside the model only when it leaves a core free (--threads below the core
+count): otherwise the decoding would slow the model and count as model time.
 """
 
 from __future__ import annotations

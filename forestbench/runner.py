@@ -1015,8 +1015,9 @@ def _pair_inputs(plan: RunPlan, matches_g, frames: _FrameData, p: int):
 
 
 #: Distinct frames one chunk of stage 2 touches (at most EVAL_FRAME_CACHE_SIZE, so none is
-#: evicted before its chunk's pairs are scored). A chunk's pose estimates run together, with
-#: the depth decoding paused; its labels and metrics run beside the decoding.
+#: evicted before its chunk's pairs are scored). A chunk's labels and metrics run beside the
+#: frame decoding, then its pose estimates (with the decoding paused where the estimator uses
+#: every core).
 EVAL_CHUNK_FRAMES = 16
 
 
