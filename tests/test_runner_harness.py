@@ -287,6 +287,29 @@ def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_p
         assert len(seen["threads"]) == 2  # blocks of two frames, one per core
 
 
+@pytest.mark.parametrize("free_core", [False, True])
+def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path, monkeypatch, free_core):
+    """An image that vanishes mid-run stops the export with an InputError naming it (whether it was
+    being decoded beside the model or in a block between its calls); the frames extracted before it
+    stay in the cache and a rerun computes only the rest."""
+    from forestbench.errors import InputError
+    from forestbench.loaders import PairSet
+
+    pairset = build_synth_pairset(tmp_path, frames=6, dynamic=False, max_gap=1)
+    ps = PairSet.open(pairset)
+    victim = ps.image_path(4)
+    moved = victim.with_name(victim.name + ".away")
+    victim.rename(moved)
+    monkeypatch.setattr(runner, "usable_cores", lambda: 2)
+    monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if free_core else 2)
+    runner._FRAMES._d.clear()
+    with pytest.raises(InputError, match=victim.name):
+        run_benchmark_detailed(pairset, "sift-nn", SIFT, out_dir=tmp_path / "out", progress=False)
+    moved.rename(victim)
+    res = run_benchmark_detailed(pairset, "sift-nn", SIFT, out_dir=tmp_path / "out", progress=False)
+    assert res.export.frames_cached == 4 and res.export.frames_computed == 2  # frames 0-3 kept
+
+
 def test_loaded_yields_every_item_in_order():
     keys = list(range(7))
     for overlap, workers in [(True, None), (False, 1), (False, 3), (False, 8)]:
