@@ -59,8 +59,7 @@ def main() -> int:
                          "core count the image decoding runs beside the model on a free core")
     args = ap.parse_args()
 
-    from forestbench.runner import harness_may_overlap, model_cpu_threads, run_benchmark_detailed, set_threads, \
-        usable_cores
+    from forestbench.runner import free_cores, model_cpu_threads, run_benchmark_detailed, set_threads, usable_cores
 
     if args.threads is not None:
         set_threads(args.threads)
@@ -108,8 +107,8 @@ def main() -> int:
               f"+ rest: planning, tables, provenance {rest_s:.2f})")
         device = conf.get("device", "cpu")
         print(f"threads       model {model_cpu_threads(device)} of {usable_cores()} cores: image decoding "
-              + ("beside the model (a core is free)" if harness_may_overlap(device)
-                 else "between the model's calls (it would take a core from the model)"))
+              + (f"beside the model in {free_cores(device)} thread(s) (the cores it leaves free)"
+                 if free_cores(device) else "between the model's calls (it would take a core from the model)"))
         print(f"machine       {os.cpu_count()} CPUs, load average {load_start:.2f} at the start, "
               f"{os.getloadavg()[0]:.2f} at the end (1 min; other processes slow model and harness alike: "
               f"compare ratios at similar load)")

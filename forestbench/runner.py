@@ -555,40 +555,52 @@ def model_cpu_threads(device: str | None) -> int:
     return max(n, int(torch.get_num_threads())) if torch is not None else n
 
 
+def free_cores(device: str | None) -> int:
+    """Cores the model's timed calls leave free (0 when it uses every core)."""
+    return max(0, usable_cores() - model_cpu_threads(device))
+
+
 def harness_may_overlap(device: str | None) -> bool:
     """Whether harness work (image decoding) may run beside the model's timed calls: only when
     the model leaves a core free. Otherwise the decoding would take cores the model uses, slow
     it down and move harness time into the timing columns (docs/running.md)."""
-    return model_cpu_threads(device) < usable_cores()
+    return free_cores(device) > 0
 
 
-def _overlap_loading(plan: RunPlan, model) -> bool:
-    overlap = harness_may_overlap(getattr(model, "device", plan.conf.get("device")))
-    log.info("images of %s decode %s", plan.baseline, "beside the model (a core is free)" if overlap
-             else f"between the model's calls, {usable_cores()} at a time (the model uses every core)")
-    return overlap
+def _overlap_loading(plan: RunPlan, model) -> int:
+    """Threads that may load images beside the model (0: load between its calls)."""
+    n = free_cores(getattr(model, "device", plan.conf.get("device")))
+    log.info("images of %s decode %s", plan.baseline, f"beside the model in {n} thread(s) (cores it leaves free)"
+             if n else f"between the model's calls, {usable_cores()} at a time (the model uses every core)")
+    return n
 
 
-def _loaded(load, keys, *, overlap: bool, workers: int | None = None):
+def _loaded(load, keys, *, overlap: bool | int, workers: int | None = None):
     """Yield (key, load(key)) in the order of ``keys``.
 
-    overlap=True: the next item loads in one background thread while the caller works on this
-    one (image decoding releases the GIL). overlap=False: the items load ``workers`` at a time
-    (default: every usable core) in parallel threads, each block before the caller works on
-    it, so nothing of the loading runs beside the caller's timed model calls.
+    overlap (True or a thread count; True is 1): the next items load in that many background
+    threads while the caller works on this one (image decoding releases the GIL), so a fast
+    model on a GPU is not held up by a single decoder. overlap=False (or 0): the items load
+    ``workers`` at a time (default: every usable core) in parallel threads, each block before
+    the caller works on it, so nothing of the loading runs beside the caller's timed model calls.
     """
+    from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
     keys = list(keys)
     if not keys:
         return
     if overlap:
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="forestbench-prefetch") as pool:
-            nxt = pool.submit(load, keys[0])
-            for n, k in enumerate(keys):
-                item = nxt.result()
-                if n + 1 < len(keys):
-                    nxt = pool.submit(load, keys[n + 1])
+        ahead = max(1, int(overlap))
+        with ThreadPoolExecutor(max_workers=ahead, thread_name_prefix="forestbench-prefetch") as pool:
+            pending = deque((k, pool.submit(load, k)) for k in keys[:ahead])
+            rest = iter(keys[ahead:])
+            while pending:
+                k, fut = pending.popleft()
+                item = fut.result()
+                for nxt in rest:  # keep `ahead` loads in flight
+                    pending.append((nxt, pool.submit(load, nxt)))
+                    break
                 yield k, item
         return
     workers = max(1, usable_cores() if workers is None else int(workers))
@@ -705,7 +717,7 @@ def _export_sparse_matches(plan, model, feats_g, matches_g, todo_pairs, stats, p
         _record_match(matches_g, p, m, ms, n == 0, stats, existing)
 
 
-def _pair_views(load, pair_frames: np.ndarray, pairs: list[int], *, overlap: bool):
+def _pair_views(load, pair_frames: np.ndarray, pairs: list[int], *, overlap: bool | int):
     """Yield (pair, (view0, view1)) for ``pairs`` with each distinct frame loaded once, by
     :func:`_loaded` in the order the pairs first need them; a view is dropped after its last pair."""
     frames = [[int(i) for i in pair_frames[q]] for q in pairs]

@@ -312,7 +312,7 @@ def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path, monkey
 
 def test_loaded_yields_every_item_in_order():
     keys = list(range(7))
-    for overlap, workers in [(True, None), (False, 1), (False, 3), (False, 8)]:
+    for overlap, workers in [(True, None), (3, None), (20, None), (False, 1), (False, 3), (False, 8)]:
         assert list(runner._loaded(lambda k: k * k, keys, overlap=overlap, workers=workers)) == \
             [(k, k * k) for k in keys]
         assert list(runner._loaded(lambda k: k, [], overlap=overlap, workers=workers)) == []
@@ -360,13 +360,32 @@ def test_frame_cache_is_safe_across_threads():
     assert not errors and len(lru._d) <= 4
 
 
+def test_prefetch_keeps_one_load_per_free_core_in_flight():
+    lock, state = threading.Lock(), {"now": 0, "max": 0}
+
+    def load(k):
+        with lock:
+            state["now"] += 1
+            state["max"] = max(state["max"], state["now"])
+        time.sleep(0.02)
+        with lock:
+            state["now"] -= 1
+        return k
+
+    got = []
+    for k, v in runner._loaded(load, range(8), overlap=3):
+        time.sleep(0.03)  # a slow consumer: the loaders run ahead, three at a time
+        got.append(v)
+    assert got == list(range(8)) and state["max"] == 3
+
+
 def test_model_threads_and_overlap_policy(monkeypatch):
     import cv2
 
     assert runner.model_cpu_threads("cuda:0") == 1
     assert runner.model_cpu_threads("cpu") >= cv2.getNumThreads()
     monkeypatch.setattr(runner, "usable_cores", lambda: 4)
-    assert runner.harness_may_overlap("cuda")
+    assert runner.harness_may_overlap("cuda") and runner.free_cores("cuda") == 3
     monkeypatch.setattr(runner, "usable_cores", lambda: 1)
     assert not runner.harness_may_overlap("cuda")
     assert not runner.harness_may_overlap("cpu")
