@@ -556,15 +556,10 @@ def model_cpu_threads(device: str | None) -> int:
 
 
 def free_cores(device: str | None) -> int:
-    """Cores the model's timed calls leave free (0 when it uses every core)."""
+    """Cores the model's timed calls leave free (0 when it uses every core). Harness work (image
+    decoding) runs beside the model only on these: on a core the model uses it would slow the
+    model down and move harness time into the timing columns (docs/running.md)."""
     return max(0, usable_cores() - model_cpu_threads(device))
-
-
-def harness_may_overlap(device: str | None) -> bool:
-    """Whether harness work (image decoding) may run beside the model's timed calls: only when
-    the model leaves a core free. Otherwise the decoding would take cores the model uses, slow
-    it down and move harness time into the timing columns (docs/running.md)."""
-    return free_cores(device) > 0
 
 
 def _overlap_loading(plan: RunPlan, model) -> int:
@@ -812,8 +807,8 @@ class _FrameData:
     Depth maps stay in the pair set's dtype (float16 by default): the labels and metrics
     only sample them in float64, so the numbers equal those of ``PairSet.depth``'s float32
     maps without converting every pixel. :meth:`prepare` does all of a frame's work at once
-    (stage 2 runs it for the frames of a chunk in worker threads); the accessors compute
-    whatever was not prepared, so a plain serial caller gets the same values.
+    (with what stage 2's frame decoder decoded for it); the accessors compute whatever was not
+    prepared, so a plain serial caller gets the same values.
     """
 
     def __init__(self, ps, feats_g=None, size: int = EVAL_FRAME_CACHE_SIZE, *, sparse: bool = False,

@@ -385,10 +385,10 @@ def test_model_threads_and_overlap_policy(monkeypatch):
     assert runner.model_cpu_threads("cuda:0") == 1
     assert runner.model_cpu_threads("cpu") >= cv2.getNumThreads()
     monkeypatch.setattr(runner, "usable_cores", lambda: 4)
-    assert runner.harness_may_overlap("cuda") and runner.free_cores("cuda") == 3
+    assert runner.free_cores("cuda") == 3
     monkeypatch.setattr(runner, "usable_cores", lambda: 1)
-    assert not runner.harness_may_overlap("cuda")
-    assert not runner.harness_may_overlap("cpu")
+    assert runner.free_cores("cuda") == 0
+    assert runner.free_cores("cpu") == 0
 
 
 def test_half_written_items_are_replaced(synth_pairset, tmp_path):
