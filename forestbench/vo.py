@@ -117,13 +117,9 @@ class LazyViews:
         return len(self.seq)
 
     def __getitem__(self, i: int) -> View:
-        import cv2
+        from forestbench.loaders.tartanair import read_image
 
-        path = self.seq.image_paths[i]
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError("cannot read image", path)
-        return View(image=cv2.cvtColor(img, cv2.COLOR_BGR2RGB), K=self.seq.K, name=f"{self.seq.name}/{i:06d}")
+        return View(image=read_image(self.seq.image_paths[i]), K=self.seq.K, name=f"{self.seq.name}/{i:06d}")
 
 
 def views_and_start(sequence, T0_c2w_ned: np.ndarray | None = None):

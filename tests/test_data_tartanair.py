@@ -105,6 +105,30 @@ def test_fewer_pose_lines_than_images(tmp_path):
         read_trajectory(root)
 
 
+@pytest.mark.parametrize("direct_rgb", [True, False], ids=["IMREAD_COLOR_RGB", "cvtColor-fallback"])
+def test_read_image_is_rgb_of_every_stored_layout(tmp_path, monkeypatch, direct_rgb):
+    """RGB uint8 (H, W, 3), C-contiguous, equal to OpenCV's BGR decode flipped, for colour, grey,
+    RGBA and 16-bit PNGs and a JPEG; both the direct-RGB decode and the older OpenCV fallback."""
+    import cv2
+
+    if not direct_rgb:
+        monkeypatch.delattr(cv2, "IMREAD_COLOR_RGB", raising=False)
+    elif not hasattr(cv2, "IMREAD_COLOR_RGB"):
+        pytest.skip("OpenCV < 4.10 has no IMREAD_COLOR_RGB")
+    rng = np.random.default_rng(3)
+    bgr = rng.integers(0, 256, (21, 34, 3), dtype=np.uint8)
+    stored = {"colour.png": bgr, "grey.png": bgr[..., 0], "rgba.png": np.dstack([bgr, bgr[..., :1]]),
+              "deep.png": bgr.astype(np.uint16) * 257, "photo.jpg": bgr}
+    for name, data in stored.items():
+        path = tmp_path / name
+        assert cv2.imwrite(str(path), data)
+        img = read_image(path)
+        assert img.dtype == np.uint8 and img.shape == (21, 34, 3) and img.flags.c_contiguous, name
+        np.testing.assert_array_equal(img, cv2.imread(str(path), cv2.IMREAD_COLOR)[..., ::-1], err_msg=name)
+    # The colour PNG is lossless: its RGB decode is the written BGR array reversed.
+    np.testing.assert_array_equal(read_image(tmp_path / "colour.png"), bgr[..., ::-1])
+
+
 def test_truncated_png_is_refused(tmp_path):
     root = make_tartanair_traj(tmp_path / "P000", n=2)
     p = root / "image_left" / "000001_left.png"

@@ -137,12 +137,9 @@ def make_pair(image: np.ndarray, rng: np.random.Generator, conf: dict | None = N
 
 def read_rgb(path: str | Path) -> np.ndarray:
     """An image file as (H, W, 3) uint8 RGB; InputError if unreadable."""
-    import cv2
+    from forestbench.loaders.tartanair import read_image
 
-    im = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if im is None:
-        raise InputError("cannot read image (corrupt or unsupported format)", path=path)
-    return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
+    return read_image(path)
 
 
 class HomographyPairs:
