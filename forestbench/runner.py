@@ -562,22 +562,87 @@ def free_cores(device: str | None) -> int:
     return max(0, usable_cores() - model_cpu_threads(device))
 
 
-def _overlap_loading(plan: RunPlan, model) -> int:
-    """Threads that may load images beside the model (0: load between its calls)."""
-    n = free_cores(getattr(model, "device", plan.conf.get("device")))
-    log.info("images of %s decode %s", plan.baseline, f"beside the model in {n} thread(s) (cores it leaves free)"
-             if n else f"between the model's calls, {usable_cores()} at a time (the model uses every core)")
-    return n
+#: Decode images beside a model that uses every core in threads of idle scheduling priority
+#: (Linux SCHED_IDLE), which only run on a core no other thread wants; False: decode them
+#: between the model's calls instead.
+IDLE_PREFETCH = True
 
 
-def _loaded(load, keys, *, overlap: bool | int, workers: int | None = None):
+def _set_idle_priority() -> None:
+    """Put the calling thread (not the process) on Linux's SCHED_IDLE policy; OSError where refused."""
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    if os.sched_getscheduler(0) != os.SCHED_IDLE:
+        raise OSError("SCHED_IDLE was not applied")
+
+
+@functools.lru_cache(maxsize=1)
+def idle_threads_available() -> bool:
+    """Whether this OS runs threads at idle priority (Linux SCHED_IDLE): probed once, in a
+    throwaway thread, so no thread of the caller changes."""
+    import threading
+
+    if not hasattr(os, "SCHED_IDLE") or not hasattr(os, "sched_setscheduler"):
+        return False
+    ok: list[bool] = []
+
+    def probe() -> None:
+        try:
+            _set_idle_priority()
+            ok.append(True)
+        except OSError:
+            ok.append(False)
+
+    t = threading.Thread(target=probe, name="forestbench-idle-probe")
+    t.start()
+    t.join()
+    return bool(ok and ok[0])
+
+
+@dataclass(frozen=True)
+class Prefetch:
+    """How stage 1 loads the next frames: ``threads`` background loaders (0: in parallel blocks
+    between the model's calls), ``idle``: at idle priority (beside a model that uses every core)."""
+
+    threads: int
+    idle: bool = False
+
+    def describe(self) -> str:
+        if not self.threads:
+            return f"between the model's calls, {usable_cores()} at a time (the model uses every core)"
+        if self.idle:
+            return (f"beside the model in {self.threads} idle-priority thread(s) (SCHED_IDLE: only on "
+                    f"CPU time the model leaves unused)")
+        return f"beside the model in {self.threads} thread(s) (the cores it leaves free)"
+
+
+def prefetch_policy(device: str | None) -> Prefetch:
+    """Stage 1's loading beside a model on ``device``: normal threads on the cores it leaves free;
+    where it uses every core, idle-priority threads (one per core) if the OS has them and
+    IDLE_PREFETCH is on, else none (docs/running.md, "Timing and the harness overhead")."""
+    n = free_cores(device)
+    if n:
+        return Prefetch(n)
+    if IDLE_PREFETCH and idle_threads_available():
+        return Prefetch(usable_cores(), idle=True)
+    return Prefetch(0)
+
+
+def _overlap_loading(plan: RunPlan, model) -> Prefetch:
+    """How the images of this run load (:func:`prefetch_policy` for the model's device)."""
+    policy = prefetch_policy(getattr(model, "device", plan.conf.get("device")))
+    log.info("images of %s decode %s", plan.baseline, policy.describe())
+    return policy
+
+
+def _loaded(load, keys, *, overlap: bool | int | Prefetch, workers: int | None = None):
     """Yield (key, load(key)) in the order of ``keys``.
 
-    overlap (True or a thread count; True is 1): the next items load in that many background
-    threads while the caller works on this one (image decoding releases the GIL), so a fast
-    model on a GPU is not held up by a single decoder. overlap=False (or 0): the items load
-    ``workers`` at a time (default: every usable core) in parallel threads, each block before
-    the caller works on it, so nothing of the loading runs beside the caller's timed model calls.
+    overlap (True, a thread count or a :class:`Prefetch`; True is 1): the next items load in that
+    many background threads while the caller works on this one (image decoding releases the GIL),
+    so a fast model on a GPU is not held up by a single decoder; with ``Prefetch(idle=True)`` the
+    threads run at idle priority. overlap=False (or 0): the items load ``workers`` at a time
+    (default: every usable core) in parallel threads, each block before the caller works on it,
+    so nothing of the loading runs beside the caller's timed model calls.
     """
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
@@ -585,9 +650,11 @@ def _loaded(load, keys, *, overlap: bool | int, workers: int | None = None):
     keys = list(keys)
     if not keys:
         return
-    if overlap:
-        ahead = max(1, int(overlap))
-        with ThreadPoolExecutor(max_workers=ahead, thread_name_prefix="forestbench-prefetch") as pool:
+    policy = overlap if isinstance(overlap, Prefetch) else Prefetch(int(overlap))
+    if policy.threads:
+        ahead = policy.threads
+        with ThreadPoolExecutor(max_workers=ahead, thread_name_prefix="forestbench-prefetch",
+                                initializer=_set_idle_priority if policy.idle else None) as pool:
             pending = deque((k, pool.submit(load, k)) for k in keys[:ahead])
             rest = iter(keys[ahead:])
             while pending:
@@ -712,7 +779,7 @@ def _export_sparse_matches(plan, model, feats_g, matches_g, todo_pairs, stats, p
         _record_match(matches_g, p, m, ms, n == 0, stats, existing)
 
 
-def _pair_views(load, pair_frames: np.ndarray, pairs: list[int], *, overlap: bool | int):
+def _pair_views(load, pair_frames: np.ndarray, pairs: list[int], *, overlap: bool | int | Prefetch):
     """Yield (pair, (view0, view1)) for ``pairs`` with each distinct frame loaded once, by
     :func:`_loaded` in the order the pairs first need them; a view is dropped after its last pair."""
     frames = [[int(i) for i in pair_frames[q]] for q in pairs]
@@ -992,15 +1059,23 @@ def _ms_attr(group, key: str) -> float:
     return float(_attr_read(group, key, dtype=np.float64))
 
 
-def _pair_inputs(plan: RunPlan, matches_g, frames: _FrameData, p: int):
-    """Everything of pair p but the pose: (row without the pose columns, matches, GT)."""
-    ps = plan.pairset
+def _pair_pose_inputs(plan: RunPlan, matches_g, p: int):
+    """(matches, GT without its depth map, cache group) of pair p: all its pose estimate needs."""
     g = _open_group(matches_g, str(p)) if _has(matches_g, str(p)) else None
     if g is None or not bool(_attr_read(g, "done", False, bool)):
         raise CacheExistsError(f"{plan.cache_path}: pair {p} is not exported; rerun the export stage")
+    return read_matches(g), _pair_gt(plan.pairset, p, None), g
+
+
+def _pair_metric_row(plan: RunPlan, frames: _FrameData, p: int, m: Matches, gt: PairGT, g) -> dict:
+    """Pair p's row without the pose columns: counts, labels, precisions, timings (frames of p
+    prepared or computed on demand by ``frames``)."""
+    import dataclasses
+
+    ps = plan.pairset
     i0, i1 = (int(x) for x in ps.pair_frames[p])
-    m = read_matches(g)
-    gt = _pair_gt(ps, p, frames.depth(i0) if ps.has_depth else None)
+    if ps.has_depth:
+        gt = dataclasses.replace(gt, depth0=frames.depth(i0))
     sparse = plan.kind == "sparse"
     gt_matches0 = frame0 = k0 = reproj0 = None
     n0 = n1 = len(m)  # a dense matcher's keypoints are its matches
@@ -1018,7 +1093,13 @@ def _pair_inputs(plan: RunPlan, matches_g, frames: _FrameData, p: int):
     row.update(match_metrics(m, gt, gt_matches0=gt_matches0, frame0=frame0, kpts0_all=k0, reprojection0=reproj0))
     row["extract_ms"] = frames.extract_ms(i0) + frames.extract_ms(i1) if sparse else 0.0
     row["match_ms"] = _ms_attr(g, "match_ms")
-    return row, m, gt
+    return row
+
+
+def _pair_inputs(plan: RunPlan, matches_g, frames: _FrameData, p: int):
+    """Everything of pair p but the pose: (row without the pose columns, matches, GT)."""
+    m, gt, g = _pair_pose_inputs(plan, matches_g, p)
+    return _pair_metric_row(plan, frames, p, m, gt, g), m, gt
 
 
 #: Distinct frames one chunk of stage 2 touches (at most EVAL_FRAME_CACHE_SIZE, so none is
@@ -1045,6 +1126,21 @@ def eval_chunks(pairs: list[int], pair_frames: np.ndarray, max_frames: int | Non
     return chunks
 
 
+def frame_job_args(ps, frames: _FrameData, f: int, images: bool):
+    """Arguments of :func:`decode_frame_job` for frame f (the raw depth chunk is read here, in the
+    caller's thread), or None when it needs no decoding (depth prepared or in the frame cache, and
+    no image needed or the image in the frame cache)."""
+    raw = frames.read_depth_chunk(f)
+    image = None
+    if images and _frame_key(ps, "image", f) not in _FRAMES:
+        image = functools.partial(ps.image, f)
+    if raw is None and image is None:
+        return None
+    info = ps._depth_info
+    dtype, shape = (info[0], info[1][1:]) if info is not None else (None, None)
+    return raw, dtype, shape, f"{ps.path}: /frames/depth[{f}]", image
+
+
 class _FrameDecoder:
     """Stage 2's per-frame decoding (depth maps; images for the colour filter when they are no
     longer in the frame cache), done by one worker thread ahead of the pairs that need it.
@@ -1062,22 +1158,11 @@ class _FrameDecoder:
         self.ps, self.frames, self.pool, self.enabled, self.images = ps, frames, pool, enabled, images
         self._jobs: dict[int, list] = {}  # frame -> [job arguments, future or None while paused]
 
-    def _args(self, f: int):
-        raw = self.frames.read_depth_chunk(f)
-        image = None
-        if self.images and _frame_key(self.ps, "image", f) not in _FRAMES:
-            image = functools.partial(self.ps.image, f)
-        if raw is None and image is None:
-            return None
-        info = self.ps._depth_info
-        dtype, shape = (info[0], info[1][1:]) if info is not None else (None, None)
-        return raw, dtype, shape, f"{self.ps.path}: /frames/depth[{f}]", image
-
     def queue(self, frames) -> None:
         for f in dict.fromkeys(int(x) for x in frames):
             if f in self._jobs or not self.enabled:
                 continue
-            args = self._args(f)
+            args = frame_job_args(self.ps, self.frames, f, self.images)
             if args is not None:
                 self._jobs[f] = [args, self.pool.submit(decode_frame_job, *args)]
 
@@ -1108,21 +1193,139 @@ class _FrameDecoder:
                 job[1] = self.pool.submit(decode_frame_job, *job[0])
 
 
+#: Pairs whose metric inputs stage 2's scoring thread may hold ahead of the estimator (bounds memory).
+EVAL_AHEAD_PAIRS = 64
+#: Python's thread switch interval while the scoring thread runs beside the estimator: when a
+#: PoseLib call (which releases the GIL) returns, its thread waits at most about this long for the
+#: GIL instead of up to Python's default 5 ms, so ``estimate_ms`` holds no harness time.
+EVAL_SWITCH_INTERVAL_S = 0.0005
+
+
+def _prepare_frames(plan, frames: _FrameData, p: int, prepared: set, *, decode_raw: bool = False, take=None):
+    """Prepare the frames of pair p not yet in ``prepared`` (:meth:`_FrameData.prepare`) with what
+    ``take(f)`` decoded, or decoding here from the raw chunks (decode_raw: :func:`decode_frame_job`,
+    GIL-free, for a thread beside the estimator), else through ``PairSet.depth_stored``."""
+    for f in (int(x) for x in plan.pairset.pair_frames[p]):
+        if f in prepared:
+            continue
+        if take is not None:
+            decoded = take(f)
+        else:
+            args = frame_job_args(plan.pairset, frames, f, frames.images) if decode_raw else None
+            decoded = decode_frame_job(*args) if args is not None else None
+        frames.prepare(f, decoded)
+        prepared.add(f)
+
+
+def _inputs_serial(plan, matches_g, frames: _FrameData, pairs):
+    """Yield (row, matches, GT) of each pair (:func:`_pair_inputs`), preparing each frame once, in
+    this thread."""
+    prepared: set[int] = set()
+    for q in pairs:
+        _prepare_frames(plan, frames, q, prepared)
+        yield _pair_inputs(plan, matches_g, frames, q)
+
+
+def _inputs_in_chunks(plan, matches_g, frames: _FrameData, pairs):
+    """:func:`_inputs_serial` for an estimator that uses every core: chunk by chunk, this thread
+    prepares the frames and computes the labels and metrics while a worker decodes the frames of
+    this chunk and the next (:class:`_FrameDecoder`); the worker is paused while the caller
+    estimates the chunk's poses (between the chunk's first and last yield)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pf = np.asarray(plan.pairset.pair_frames)
+    chunks = eval_chunks(pairs, pf)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="forestbench-decode") as pool:
+        decoder = _FrameDecoder(plan.pairset, frames, pool, images=frames.images)
+        for chunk in chunks[:2]:
+            decoder.queue(pf[chunk].reshape(-1))
+        prepared: set[int] = set()
+        for c, chunk in enumerate(chunks):
+            inputs = []
+            for q in chunk:
+                _prepare_frames(plan, frames, q, prepared, take=decoder.take)
+                inputs.append(_pair_inputs(plan, matches_g, frames, q))
+            decoder.pause()
+            yield from inputs
+            decoder.resume()
+            if c + 2 < len(chunks):
+                decoder.queue(pf[chunks[c + 2]].reshape(-1))
+
+
+def _score_beside_estimator(plan, matches_g, frames: _FrameData, pairs, estimate, bar=None) -> list[dict]:
+    """Rows of ``pairs``: this thread estimates the poses (``estimate(m, gt)``: the pose columns)
+    while one scoring thread reads each pair's matches for it and then computes the pair's labels
+    and metrics (:func:`_pair_metric_row`, decoding GIL-free from raw chunks), so the first
+    estimate starts as soon as the first pair is read. For an estimator that leaves a core free
+    (PoseLib is single-threaded) and releases the GIL. At most EVAL_AHEAD_PAIRS are held ahead."""
+    import queue
+    import sys
+    import threading
+
+    items: queue.Queue = queue.Queue(maxsize=2 * EVAL_AHEAD_PAIRS)
+    stop = threading.Event()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                items.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            prepared: set[int] = set()
+            for q in pairs:
+                m, gt, g = _pair_pose_inputs(plan, matches_g, q)
+                if not put(("pose", q, (m, gt))):
+                    return
+                _prepare_frames(plan, frames, q, prepared, decode_raw=True)
+                if not put(("metrics", q, _pair_metric_row(plan, frames, q, m, gt, g))):
+                    return
+            put(("done", None, None))
+        except BaseException as exc:  # handed to the caller, raised there
+            put(("error", None, exc))
+
+    metric_rows: dict[int, dict] = {}
+    pose_rows: dict[int, dict] = {}
+    old_interval = sys.getswitchinterval()
+    sys.setswitchinterval(min(old_interval, EVAL_SWITCH_INTERVAL_S))
+    worker = threading.Thread(target=produce, name="forestbench-score", daemon=True)
+    worker.start()
+    try:
+        while True:
+            kind, q, item = items.get()
+            if kind == "done":
+                break
+            if kind == "error":
+                raise item
+            if kind == "pose":
+                pose_rows[q] = estimate(*item)
+                if bar is not None:
+                    bar.update(1)
+            else:
+                metric_rows[q] = item
+    finally:
+        stop.set()
+        worker.join()
+        sys.setswitchinterval(old_interval)
+    return [{**metric_rows[q], **pose_rows[q]} for q in pairs]
+
+
 def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True):
     """Stage 2: per-pair metrics (DataFrame) from the cache and the pair set's GT only.
 
-    Pairs are scored in chunks of consecutive pairs (:func:`eval_chunks`). For each chunk this
-    thread prepares each pair's frames and computes its labels and metrics, then estimates each
-    pair's pose; meanwhile a worker thread decodes the depth maps (and images no longer cached)
-    of this chunk and the next (:class:`_FrameDecoder`: GIL-free; this thread decodes a frame
-    itself when the worker has not reached it). The worker goes on beside the estimator only
-    when the estimator leaves a core free (PoseLib: one thread); otherwise it is paused for the
-    estimates, so ``estimate_ms``, reported as model time, never shares its cores with the
-    harness (docs/running.md, "Timing and the harness overhead"). ``decode_ahead=False``
-    decodes in this thread: the same table.
+    Every pair's labels and match metrics (:func:`_pair_inputs`, each frame prepared once) and then
+    its pose estimate (:func:`pose_metrics`, timed as ``estimate_ms``). Where the estimator leaves a
+    core free (PoseLib: one thread), a scoring thread reads the matches and computes the labels,
+    metrics and decoding while this thread estimates (:func:`_score_beside_estimator`); where it uses
+    every core, the labels and metrics run in this thread between the estimates, chunk by chunk,
+    with a decoder paused during the estimates (:func:`_inputs_in_chunks`), so ``estimate_ms``,
+    reported as model time, never shares its cores with the harness (docs/running.md, "Timing and
+    the harness overhead"). ``decode_ahead=False`` does everything in this thread: the same table.
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     import h5py
     import pandas as pd
 
@@ -1130,42 +1333,28 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
 
     ps = plan.pairset
     pairs = plan.pair_indices.tolist()
-    pf = np.asarray(ps.pair_frames)
     sparse = plan.kind == "sparse"
     images = sparse and ps.has_depth and DEFAULT_LABEL_CONF["colour_th"] is not None
     rows = []
     bar = _tqdm(None, progress, total=len(pairs), desc=f"evaluate {plan.baseline}", unit="pair")
-    chunks = eval_chunks(pairs, pf)
-    with h5py.File(plan.cache_path, "r") as h5, \
-            ThreadPoolExecutor(max_workers=1, thread_name_prefix="forestbench-decode") as pool:
+    with h5py.File(plan.cache_path, "r") as h5:
         check_header(h5, plan.cache_path, CACHE_KIND, CACHE_SCHEMA_VERSION)
         frames = _FrameData(ps, h5["features"].id if sparse else None, sparse=sparse, images=images)
         matches_g = h5["matches"].id
-        decoder = _FrameDecoder(ps, frames, pool, enabled=decode_ahead, images=images)
-        pause = estimator_cpu_threads(plan.estimator) >= usable_cores()
-        for chunk in chunks[:2]:
-            decoder.queue(pf[chunk].reshape(-1))
-        prepared: set[int] = set()
-        for c, chunk in enumerate(chunks):
-            inputs = []
-            for q in chunk:
-                for f in (int(x) for x in pf[q]):
-                    if f not in prepared:
-                        frames.prepare(f, decoder.take(f))
-                        prepared.add(f)
-                inputs.append(_pair_inputs(plan, matches_g, frames, q))
-            if pause:  # the estimator uses every core: the worker waits
-                decoder.pause()
-            for row, m, gt in inputs:
-                row.update(pose_metrics(m, gt, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px,
-                                        seed=plan.seed))
-                rows.append(row)
-                if bar is not None:
-                    bar.update(1)
-            if pause:
-                decoder.resume()
-            if c + 2 < len(chunks):
-                decoder.queue(pf[chunks[c + 2]].reshape(-1))
+        estimate = functools.partial(pose_metrics, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px,
+                                     seed=plan.seed)
+        if decode_ahead and estimator_cpu_threads(plan.estimator) < usable_cores():
+            rows = _score_beside_estimator(plan, matches_g, frames, pairs, estimate, bar)
+        else:
+            inputs = (_inputs_in_chunks if decode_ahead else _inputs_serial)(plan, matches_g, frames, pairs)
+            try:
+                for row, m, gt in inputs:
+                    row.update(estimate(m, gt))
+                    rows.append(row)
+                    if bar is not None:
+                        bar.update(1)
+            finally:
+                inputs.close()  # joins the decoder before the file closes
     if bar is not None:
         bar.close()
     df = pd.DataFrame(rows, columns=PER_PAIR_COLUMNS)

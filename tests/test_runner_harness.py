@@ -143,12 +143,16 @@ def test_eval_chunks_bound_the_frames_of_each_chunk():
 
 @pytest.mark.parametrize("free_core", [False, True])
 def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset, tmp_path, monkeypatch, free_core):
-    """Stage 2's worker decodes each frame's depth (and, when the frame cache lost them, its image)
-    once; beside an estimator that uses every core it is paused, beside PoseLib on a machine with a
-    core to spare it goes on. Decoding in place gives the same table either way."""
+    """Stage 2 decodes each frame's depth (and, when the frame cache lost them, its image) once, in
+    a worker. Beside an estimator that uses every core the worker is paused and the labels and
+    metrics run in this thread between the estimates; beside PoseLib on a machine with a core to
+    spare, a scoring thread decodes and computes the labels and metrics while this thread
+    estimates. Doing everything in this thread gives the same table either way."""
     lock = threading.Lock()
-    busy = {"in_flight": 0, "decoded": [], "images": [], "threads": set(), "overlaps": 0, "estimates": 0}
+    busy = {"in_flight": 0, "decoded": [], "images": [], "threads": set(), "overlaps": 0, "estimates": 0,
+            "scored": [], "metric_threads": set()}
     decode, estimate = runner.decode_depth_job, runner.estimate_relative_pose
+    metric_row = runner._pair_metric_row
 
     def tracked(kind, fn, *args):
         with lock:
@@ -175,9 +179,18 @@ def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset,
     monkeypatch.setattr(runner, "decode_depth_job", lambda raw, dt, sh, where: tracked("decoded", decode, raw, dt, sh,
                                                                                      where))
     monkeypatch.setattr(runner, "estimate_relative_pose", checked_estimate)
+
+    def tracked_metric_row(plan, frames, p, *args):
+        busy["metric_threads"].add(threading.get_ident())
+        return tracked("scored", lambda *a: metric_row(*a[:-1]), plan, frames, p, *args, p)
+
+    monkeypatch.setattr(runner, "_pair_metric_row", tracked_metric_row)
     res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path / "decode", progress=False)
     n_frames = len(res.plan.frame_indices)
     assert busy["estimates"] == len(res.plan.pair_indices)
+    assert busy["scored"] == res.plan.pair_indices.tolist()  # each pair scored once, in order
+    main = {threading.get_ident()}
+    assert busy["metric_threads"] == main if not free_core else not busy["metric_threads"] & main
     assert sorted(busy["decoded"]) == sorted(set(busy["decoded"])) and len(busy["decoded"]) == n_frames  # once each
     assert busy["threads"] - {threading.get_ident()}  # the worker decoded (this thread may take some itself)
     if not free_core:
@@ -243,18 +256,27 @@ def test_frame_decoder_takes_unstarted_frames_itself_and_pauses(synth_pairset):
         assert np.array_equal(img, ps.image(f))
 
 
-@pytest.mark.parametrize("free_core", [False, True])
-def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_path, monkeypatch, free_core):
-    """A model using every core is timed with no image decoding beside it (the loads run in
-    parallel blocks between its calls); with a core free the next frame loads during the call."""
+@pytest.mark.parametrize("mode", ["free-core", "idle-threads", "between-calls"])
+def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_path, monkeypatch, mode):
+    """With a core free the next frame loads during the model's call, at normal priority. Beside a
+    model using every core it loads only in idle-priority threads (SCHED_IDLE, where the OS has it),
+    and with those off (or absent) nothing is decoded beside the model: the loads run in parallel
+    blocks between its calls."""
+    import os
+
+    free_core = mode == "free-core"
+    if mode == "idle-threads" and not runner.idle_threads_available():
+        pytest.skip("no SCHED_IDLE threads on this OS")
     lock = threading.Lock()
-    seen = {"in_flight": 0, "loads": 0, "threads": set(), "overlaps": 0, "calls": 0}
+    seen = {"in_flight": 0, "loads": 0, "threads": set(), "overlaps": 0, "calls": 0, "policies": set()}
     make_view, timed = runner.make_view, runner._timed
 
     def tracked_view(*args, **kw):
         with lock:
             seen["in_flight"] += 1
             seen["threads"].add(threading.get_ident())
+            if hasattr(os, "sched_getscheduler"):
+                seen["policies"].add(os.sched_getscheduler(0))
         try:
             time.sleep(0.02)  # long enough that a model call started beside it is seen
             return make_view(*args, **kw)
@@ -273,6 +295,7 @@ def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_p
 
     monkeypatch.setattr(runner, "usable_cores", lambda: 2)
     monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if free_core else 2)
+    monkeypatch.setattr(runner, "IDLE_PREFETCH", mode != "between-calls")
     monkeypatch.setattr(runner, "make_view", tracked_view)
     monkeypatch.setattr(runner, "_timed", checked_timed)
     runner._FRAMES._d.clear()
@@ -280,18 +303,24 @@ def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_p
     n_frames = len(res.plan.frame_indices)
     assert seen["loads"] == n_frames == res.export.extract_calls
     assert threading.get_ident() not in seen["threads"]  # loaded in worker threads either way
-    if free_core:
-        assert seen["overlaps"] > 0
-    else:
+    if mode == "between-calls":
         assert seen["overlaps"] == 0
         assert len(seen["threads"]) == 2  # blocks of two frames, one per core
+    else:
+        assert seen["overlaps"] > 0
+    if mode == "idle-threads":
+        assert seen["policies"] == {os.SCHED_IDLE}
+    elif seen["policies"]:
+        assert os.SCHED_IDLE not in seen["policies"]
+    if hasattr(os, "sched_getscheduler"):
+        assert os.sched_getscheduler(0) != getattr(os, "SCHED_IDLE", None)  # this thread keeps its priority
 
 
-@pytest.mark.parametrize("free_core", [False, True])
-def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path, monkeypatch, free_core):
+@pytest.mark.parametrize("mode", ["free-core", "idle-threads", "between-calls"])
+def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path, monkeypatch, mode):
     """An image that vanishes mid-run stops the export with an InputError naming it (whether it was
-    being decoded beside the model or in a block between its calls); the frames extracted before it
-    stay in the cache and a rerun computes only the rest."""
+    being decoded beside the model, at normal or idle priority, or in a block between its calls);
+    the frames extracted before it stay in the cache and a rerun computes only the rest."""
     from forestbench.errors import InputError
     from forestbench.loaders import PairSet
 
@@ -301,7 +330,8 @@ def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path, monkey
     moved = victim.with_name(victim.name + ".away")
     victim.rename(moved)
     monkeypatch.setattr(runner, "usable_cores", lambda: 2)
-    monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if free_core else 2)
+    monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if mode == "free-core" else 2)
+    monkeypatch.setattr(runner, "IDLE_PREFETCH", mode == "idle-threads")
     runner._FRAMES._d.clear()
     with pytest.raises(InputError, match=victim.name):
         run_benchmark_detailed(pairset, "sift-nn", SIFT, out_dir=tmp_path / "out", progress=False)
@@ -389,6 +419,36 @@ def test_model_threads_and_overlap_policy(monkeypatch):
     monkeypatch.setattr(runner, "usable_cores", lambda: 1)
     assert runner.free_cores("cuda") == 0
     assert runner.free_cores("cpu") == 0
+
+    # Normal threads on the free cores; idle-priority ones beside a model that uses every core.
+    monkeypatch.setattr(runner, "usable_cores", lambda: 4)
+    monkeypatch.setattr(runner, "idle_threads_available", lambda: True)
+    assert runner.prefetch_policy("cuda") == runner.Prefetch(3)
+    monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 4)
+    assert runner.prefetch_policy("cpu") == runner.Prefetch(4, idle=True)
+    monkeypatch.setattr(runner, "IDLE_PREFETCH", False)
+    assert runner.prefetch_policy("cpu") == runner.Prefetch(0)
+    monkeypatch.setattr(runner, "IDLE_PREFETCH", True)
+    monkeypatch.setattr(runner, "idle_threads_available", lambda: False)
+    assert runner.prefetch_policy("cpu") == runner.Prefetch(0)
+    assert "between" in runner.Prefetch(0).describe() and "idle" in runner.Prefetch(2, True).describe()
+
+
+def test_idle_priority_applies_to_the_calling_thread_only():
+    """The probe and the loaders' initializer change only their own thread's scheduling policy."""
+    import os
+
+    if not runner.idle_threads_available():
+        pytest.skip("no SCHED_IDLE threads on this OS")
+    before = os.sched_getscheduler(0)
+    seen = []
+    t = threading.Thread(target=lambda: (runner._set_idle_priority(), seen.append(os.sched_getscheduler(0))))
+    t.start()
+    t.join()
+    assert seen == [os.SCHED_IDLE] and os.sched_getscheduler(0) == before != os.SCHED_IDLE
+    got = [(k, v) for k, v in runner._loaded(lambda k: os.sched_getscheduler(0), range(5),
+                                              overlap=runner.Prefetch(2, idle=True))]
+    assert got == [(k, os.SCHED_IDLE) for k in range(5)] and os.sched_getscheduler(0) == before
 
 
 def test_half_written_items_are_replaced(synth_pairset, tmp_path):
