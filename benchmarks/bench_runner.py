@@ -13,11 +13,8 @@ large) into a fresh results folder and prints
   split into export stage / evaluation / rest, with the target of <= 10 %,
 
 and checks that the number of extract calls equals the number of distinct frames (exit 1 if not).
-Images are decoded beside the model on the cores it leaves free (--threads below the core count,
-a GPU), and beside a model that uses every core only in idle-priority threads (Linux SCHED_IDLE:
-they get CPU time the model leaves unused and never slow it; --no-idle-prefetch decodes between
-its calls instead). Decoding at normal priority beside such a model would slow it and count as
-model time; benchmarks/bench_prefetch.py measures both.
+Images are decoded beside the model only when it leaves a core free (--threads below the core
+count): otherwise the decoding would slow the model and count as model time.
 """
 
 from __future__ import annotations
@@ -60,18 +57,12 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=None,
                     help="CPU threads of the model (OpenCV and torch; default: theirs, every core). Below the "
                          "core count the image decoding runs beside the model on a free core")
-    ap.add_argument("--no-idle-prefetch", action="store_true",
-                    help="decode images between the model's calls where it uses every core, instead of in "
-                         "idle-priority threads beside it (for comparison)")
     args = ap.parse_args()
 
-    from forestbench import runner
-    from forestbench.runner import model_cpu_threads, prefetch_policy, run_benchmark_detailed, set_threads, usable_cores
+    from forestbench.runner import free_cores, model_cpu_threads, run_benchmark_detailed, set_threads, usable_cores
 
     if args.threads is not None:
         set_threads(args.threads)
-    if args.no_idle_prefetch:
-        runner.IDLE_PREFETCH = False
 
     # One-off import costs of the process are not harness overhead of a run: pay them first
     # (the baseline's own module too: REGISTRY.get imports it).
@@ -116,7 +107,8 @@ def main() -> int:
               f"+ rest: planning, tables, provenance {rest_s:.2f})")
         device = conf.get("device", "cpu")
         print(f"threads       model {model_cpu_threads(device)} of {usable_cores()} cores: image decoding "
-              + prefetch_policy(device).describe())
+              + (f"beside the model in {free_cores(device)} thread(s) (the cores it leaves free)"
+                 if free_cores(device) else "between the model's calls (it would take a core from the model)"))
         print(f"machine       {os.cpu_count()} CPUs, load average {load_start:.2f} at the start, "
               f"{os.getloadavg()[0]:.2f} at the end (1 min; other processes slow model and harness alike: "
               f"compare ratios at similar load)")

@@ -555,94 +555,67 @@ def model_cpu_threads(device: str | None) -> int:
     return max(n, int(torch.get_num_threads())) if torch is not None else n
 
 
-def free_cores(device: str | None) -> int:
-    """Cores the model's timed calls leave free (0 when it uses every core). Harness work (image
-    decoding) runs beside the model only on these: on a core the model uses it would slow the
-    model down and move harness time into the timing columns (docs/running.md)."""
-    return max(0, usable_cores() - model_cpu_threads(device))
+#: The kernel's counts of runnable and all tasks (the 4th field, "R/T"), machine-wide.
+_LOADAVG = "/proc/loadavg"
+#: This process's threads, each with its scheduler state (the field after the name in its stat).
+_OWN_TASKS = "/proc/self/task"
 
 
-#: Decode images beside a model that uses every core in threads of idle scheduling priority
-#: (Linux SCHED_IDLE), which only run on a core no other thread wants; False: decode them
-#: between the model's calls instead.
-IDLE_PREFETCH = True
-
-
-def _set_idle_priority() -> None:
-    """Put the calling thread (not the process) on Linux's SCHED_IDLE policy; OSError where refused."""
-    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    if os.sched_getscheduler(0) != os.SCHED_IDLE:
-        raise OSError("SCHED_IDLE was not applied")
-
-
-@functools.lru_cache(maxsize=1)
-def idle_threads_available() -> bool:
-    """Whether this OS runs threads at idle priority (Linux SCHED_IDLE): probed once, in a
-    throwaway thread, so no thread of the caller changes."""
-    import threading
-
-    if not hasattr(os, "SCHED_IDLE") or not hasattr(os, "sched_setscheduler"):
-        return False
-    ok: list[bool] = []
-
-    def probe() -> None:
+def _own_running_threads() -> int:
+    """Threads of this process that are runnable now (this one included)."""
+    n = 0
+    for tid in os.listdir(_OWN_TASKS):
         try:
-            _set_idle_priority()
-            ok.append(True)
-        except OSError:
-            ok.append(False)
-
-    t = threading.Thread(target=probe, name="forestbench-idle-probe")
-    t.start()
-    t.join()
-    return bool(ok and ok[0])
+            with open(f"{_OWN_TASKS}/{tid}/stat", "rb") as f:
+                n += f.read().rsplit(b")", 1)[1].split()[0] == b"R"
+        except (OSError, IndexError):
+            continue  # the thread ended
+    return n
 
 
-@dataclass(frozen=True)
-class Prefetch:
-    """How stage 1 loads the next frames: ``threads`` background loaders (0: in parallel blocks
-    between the model's calls), ``idle``: at idle priority (beside a model that uses every core)."""
-
-    threads: int
-    idle: bool = False
-
-    def describe(self) -> str:
-        if not self.threads:
-            return f"between the model's calls, {usable_cores()} at a time (the model uses every core)"
-        if self.idle:
-            return (f"beside the model in {self.threads} idle-priority thread(s) (SCHED_IDLE: only on "
-                    f"CPU time the model leaves unused)")
-        return f"beside the model in {self.threads} thread(s) (the cores it leaves free)"
-
-
-def prefetch_policy(device: str | None) -> Prefetch:
-    """Stage 1's loading beside a model on ``device``: normal threads on the cores it leaves free;
-    where it uses every core, idle-priority threads (one per core) if the OS has them and
-    IDLE_PREFETCH is on, else none (docs/running.md, "Timing and the harness overhead")."""
-    n = free_cores(device)
-    if n:
-        return Prefetch(n)
-    if IDLE_PREFETCH and idle_threads_available():
-        return Prefetch(usable_cores(), idle=True)
-    return Prefetch(0)
+def busy_cores_elsewhere(samples: int = 5) -> int:
+    """Cores that other processes keep busy right now: the median, over a few reads (~2 ms), of the
+    kernel's count of runnable tasks less this process's runnable threads (numpy's BLAS threads,
+    say, spin for a while after each product); 0 where the OS does not say. In a container that sees
+    the host's count this errs towards "busy", i.e. towards running the harness between the timed
+    calls."""
+    counts = []
+    try:
+        for k in range(samples):
+            with open(_LOADAVG, "rb") as f:
+                running = int(f.read().split()[3].split(b"/")[0])
+            counts.append(running - _own_running_threads())
+            if k + 1 < samples:
+                time.sleep(0.0005)
+    except (OSError, ValueError, IndexError):
+        return 0
+    return max(0, int(np.median(counts)))
 
 
-def _overlap_loading(plan: RunPlan, model) -> Prefetch:
-    """How the images of this run load (:func:`prefetch_policy` for the model's device)."""
-    policy = prefetch_policy(getattr(model, "device", plan.conf.get("device")))
-    log.info("images of %s decode %s", plan.baseline, policy.describe())
-    return policy
+def free_cores(device: str | None) -> int:
+    """Cores that neither the model's timed calls nor other processes use (0 when none is left).
+    Harness work (image decoding) runs beside the model only on these: on a core the model uses it
+    would slow the model down and move harness time into the timing columns; on a core another
+    process uses it would do the same by taking the core the model would get (docs/running.md)."""
+    return max(0, usable_cores() - model_cpu_threads(device) - busy_cores_elsewhere())
 
 
-def _loaded(load, keys, *, overlap: bool | int | Prefetch, workers: int | None = None):
+def _overlap_loading(plan: RunPlan, model) -> int:
+    """Threads that may load images beside the model (0: load between its calls)."""
+    n = free_cores(getattr(model, "device", plan.conf.get("device")))
+    log.info("images of %s decode %s", plan.baseline, f"beside the model in {n} thread(s) (cores it leaves free)"
+             if n else f"between the model's calls, {usable_cores()} at a time (the model uses every core)")
+    return n
+
+
+def _loaded(load, keys, *, overlap: bool | int, workers: int | None = None):
     """Yield (key, load(key)) in the order of ``keys``.
 
-    overlap (True, a thread count or a :class:`Prefetch`; True is 1): the next items load in that
-    many background threads while the caller works on this one (image decoding releases the GIL),
-    so a fast model on a GPU is not held up by a single decoder; with ``Prefetch(idle=True)`` the
-    threads run at idle priority. overlap=False (or 0): the items load ``workers`` at a time
-    (default: every usable core) in parallel threads, each block before the caller works on it,
-    so nothing of the loading runs beside the caller's timed model calls.
+    overlap (True or a thread count; True is 1): the next items load in that many background
+    threads while the caller works on this one (image decoding releases the GIL), so a fast
+    model on a GPU is not held up by a single decoder. overlap=False (or 0): the items load
+    ``workers`` at a time (default: every usable core) in parallel threads, each block before
+    the caller works on it, so nothing of the loading runs beside the caller's timed model calls.
     """
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
@@ -650,11 +623,9 @@ def _loaded(load, keys, *, overlap: bool | int | Prefetch, workers: int | None =
     keys = list(keys)
     if not keys:
         return
-    policy = overlap if isinstance(overlap, Prefetch) else Prefetch(int(overlap))
-    if policy.threads:
-        ahead = policy.threads
-        with ThreadPoolExecutor(max_workers=ahead, thread_name_prefix="forestbench-prefetch",
-                                initializer=_set_idle_priority if policy.idle else None) as pool:
+    if overlap:
+        ahead = max(1, int(overlap))
+        with ThreadPoolExecutor(max_workers=ahead, thread_name_prefix="forestbench-prefetch") as pool:
             pending = deque((k, pool.submit(load, k)) for k in keys[:ahead])
             rest = iter(keys[ahead:])
             while pending:
@@ -779,7 +750,7 @@ def _export_sparse_matches(plan, model, feats_g, matches_g, todo_pairs, stats, p
         _record_match(matches_g, p, m, ms, n == 0, stats, existing)
 
 
-def _pair_views(load, pair_frames: np.ndarray, pairs: list[int], *, overlap: bool | int | Prefetch):
+def _pair_views(load, pair_frames: np.ndarray, pairs: list[int], *, overlap: bool | int):
     """Yield (pair, (view0, view1)) for ``pairs`` with each distinct frame loaded once, by
     :func:`_loaded` in the order the pairs first need them; a view is dropped after its last pair."""
     frames = [[int(i) for i in pair_frames[q]] for q in pairs]
@@ -1319,9 +1290,10 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
 
     Every pair's labels and match metrics (:func:`_pair_inputs`, each frame prepared once) and then
     its pose estimate (:func:`pose_metrics`, timed as ``estimate_ms``). Where the estimator leaves a
-    core free (PoseLib: one thread), a scoring thread reads the matches and computes the labels,
-    metrics and decoding while this thread estimates (:func:`_score_beside_estimator`); where it uses
-    every core, the labels and metrics run in this thread between the estimates, chunk by chunk,
+    core free (PoseLib: one thread; a core other processes keep busy is not free:
+    :func:`busy_cores_elsewhere`), a scoring thread reads the matches and computes the labels,
+    metrics and decoding while this thread estimates (:func:`_score_beside_estimator`); where no
+    core is free, the labels and metrics run in this thread between the estimates, chunk by chunk,
     with a decoder paused during the estimates (:func:`_inputs_in_chunks`), so ``estimate_ms``,
     reported as model time, never shares its cores with the harness (docs/running.md, "Timing and
     the harness overhead"). ``decode_ahead=False`` does everything in this thread: the same table.
@@ -1343,7 +1315,10 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
         matches_g = h5["matches"].id
         estimate = functools.partial(pose_metrics, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px,
                                      seed=plan.seed)
-        if decode_ahead and estimator_cpu_threads(plan.estimator) < usable_cores():
+        beside = decode_ahead and estimator_cpu_threads(plan.estimator) + busy_cores_elsewhere() < usable_cores()
+        log.info("evaluating %s: labels and metrics %s", plan.baseline, "beside the estimator (a core is free)"
+                 if beside else "between the estimates (no core is free beside the estimator)")
+        if beside:
             rows = _score_beside_estimator(plan, matches_g, frames, pairs, estimate, bar)
         else:
             inputs = (_inputs_in_chunks if decode_ahead else _inputs_serial)(plan, matches_g, frames, pairs)

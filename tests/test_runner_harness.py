@@ -1,7 +1,9 @@
 """The runner's harness shortcuts store and compute exactly what the plain paths do: low-level HDF5
-attributes, the raw depth-chunk decoder, stage 2's depth decoding in a worker thread (idle during every pose
-estimation, the same table as decoding in place), stage 1's image loading (beside the model only when a core is
-free), resuming over half-written items, and the provenance read from files."""
+attributes, the raw depth-chunk decoder, stage 2's labels, metrics and decoding (beside the estimator only
+when a core is free, else between the estimates; the same table as doing everything in place), stage 1's
+image loading (beside the model only when a core is free), resuming over half-written items, and the
+provenance read from files. Other processes' load is taken as none (``busy_cores_elsewhere``) except where
+a test says otherwise, so the policies do not depend on what else the test machine runs."""
 
 import shutil
 import subprocess
@@ -17,6 +19,11 @@ from forestbench import runner
 from forestbench.runner import run_benchmark_detailed
 
 SIFT = {"max_keypoints": 256}
+
+
+@pytest.fixture(autouse=True)
+def quiet_machine(monkeypatch):
+    monkeypatch.setattr(runner, "busy_cores_elsewhere", lambda: 0)
 
 
 @pytest.fixture(scope="module")
@@ -141,7 +148,7 @@ def test_eval_chunks_bound_the_frames_of_each_chunk():
     assert runner.eval_chunks([], pf) == []
 
 
-@pytest.mark.parametrize("free_core", [False, True])
+@pytest.mark.parametrize("free_core", [False, True, "busy-elsewhere"])
 def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset, tmp_path, monkeypatch, free_core):
     """Stage 2 decodes each frame's depth (and, when the frame cache lost them, its image) once, in
     a worker. Beside an estimator that uses every core the worker is paused and the labels and
@@ -175,6 +182,9 @@ def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset,
 
     runner._FRAMES._d.clear()  # no depth map decoded by an earlier test
     monkeypatch.setattr(runner, "usable_cores", lambda: 2 if free_core else 1)
+    if free_core == "busy-elsewhere":  # another process keeps the second core busy: none is free
+        monkeypatch.setattr(runner, "busy_cores_elsewhere", lambda: 1)
+        free_core = False
     monkeypatch.setattr(runner, "EVAL_CHUNK_FRAMES", 3)  # several chunks on the small pair set
     monkeypatch.setattr(runner, "decode_depth_job", lambda raw, dt, sh, where: tracked("decoded", decode, raw, dt, sh,
                                                                                      where))
@@ -256,27 +266,18 @@ def test_frame_decoder_takes_unstarted_frames_itself_and_pauses(synth_pairset):
         assert np.array_equal(img, ps.image(f))
 
 
-@pytest.mark.parametrize("mode", ["free-core", "idle-threads", "between-calls"])
-def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_path, monkeypatch, mode):
-    """With a core free the next frame loads during the model's call, at normal priority. Beside a
-    model using every core it loads only in idle-priority threads (SCHED_IDLE, where the OS has it),
-    and with those off (or absent) nothing is decoded beside the model: the loads run in parallel
-    blocks between its calls."""
-    import os
-
-    free_core = mode == "free-core"
-    if mode == "idle-threads" and not runner.idle_threads_available():
-        pytest.skip("no SCHED_IDLE threads on this OS")
+@pytest.mark.parametrize("free_core", [False, True])
+def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_path, monkeypatch, free_core):
+    """A model using every core is timed with no image decoding beside it (the loads run in
+    parallel blocks between its calls); with a core free the next frame loads during the call."""
     lock = threading.Lock()
-    seen = {"in_flight": 0, "loads": 0, "threads": set(), "overlaps": 0, "calls": 0, "policies": set()}
+    seen = {"in_flight": 0, "loads": 0, "threads": set(), "overlaps": 0, "calls": 0}
     make_view, timed = runner.make_view, runner._timed
 
     def tracked_view(*args, **kw):
         with lock:
             seen["in_flight"] += 1
             seen["threads"].add(threading.get_ident())
-            if hasattr(os, "sched_getscheduler"):
-                seen["policies"].add(os.sched_getscheduler(0))
         try:
             time.sleep(0.02)  # long enough that a model call started beside it is seen
             return make_view(*args, **kw)
@@ -295,7 +296,6 @@ def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_p
 
     monkeypatch.setattr(runner, "usable_cores", lambda: 2)
     monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if free_core else 2)
-    monkeypatch.setattr(runner, "IDLE_PREFETCH", mode != "between-calls")
     monkeypatch.setattr(runner, "make_view", tracked_view)
     monkeypatch.setattr(runner, "_timed", checked_timed)
     runner._FRAMES._d.clear()
@@ -303,24 +303,18 @@ def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_p
     n_frames = len(res.plan.frame_indices)
     assert seen["loads"] == n_frames == res.export.extract_calls
     assert threading.get_ident() not in seen["threads"]  # loaded in worker threads either way
-    if mode == "between-calls":
+    if free_core:
+        assert seen["overlaps"] > 0
+    else:
         assert seen["overlaps"] == 0
         assert len(seen["threads"]) == 2  # blocks of two frames, one per core
-    else:
-        assert seen["overlaps"] > 0
-    if mode == "idle-threads":
-        assert seen["policies"] == {os.SCHED_IDLE}
-    elif seen["policies"]:
-        assert os.SCHED_IDLE not in seen["policies"]
-    if hasattr(os, "sched_getscheduler"):
-        assert os.sched_getscheduler(0) != getattr(os, "SCHED_IDLE", None)  # this thread keeps its priority
 
 
-@pytest.mark.parametrize("mode", ["free-core", "idle-threads", "between-calls"])
-def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path, monkeypatch, mode):
+@pytest.mark.parametrize("free_core", [False, True])
+def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path, monkeypatch, free_core):
     """An image that vanishes mid-run stops the export with an InputError naming it (whether it was
-    being decoded beside the model, at normal or idle priority, or in a block between its calls);
-    the frames extracted before it stay in the cache and a rerun computes only the rest."""
+    being decoded beside the model or in a block between its calls); the frames extracted before it
+    stay in the cache and a rerun computes only the rest."""
     from forestbench.errors import InputError
     from forestbench.loaders import PairSet
 
@@ -330,8 +324,7 @@ def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path, monkey
     moved = victim.with_name(victim.name + ".away")
     victim.rename(moved)
     monkeypatch.setattr(runner, "usable_cores", lambda: 2)
-    monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if mode == "free-core" else 2)
-    monkeypatch.setattr(runner, "IDLE_PREFETCH", mode == "idle-threads")
+    monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if free_core else 2)
     runner._FRAMES._d.clear()
     with pytest.raises(InputError, match=victim.name):
         run_benchmark_detailed(pairset, "sift-nn", SIFT, out_dir=tmp_path / "out", progress=False)
@@ -409,6 +402,48 @@ def test_prefetch_keeps_one_load_per_free_core_in_flight():
     assert got == list(range(8)) and state["max"] == 3
 
 
+def test_busy_cores_elsewhere_reads_the_runnable_count(tmp_path, monkeypatch):
+    """The median runnable count of /proc/loadavg less the reading thread; 0 where it cannot be read;
+    free_cores leaves those cores out."""
+    monkeypatch.undo()  # the real function, not the quiet-machine stand-in
+    fake = tmp_path / "loadavg"
+    fake.write_text("3.10 2.05 1.50 3/412 98765\n")
+    monkeypatch.setattr(runner, "_LOADAVG", str(fake))
+    tasks = tmp_path / "task"
+    for tid, state in [(101, "R"), (102, "S"), (103, "R")]:  # this process: two threads runnable
+        (tasks / str(tid)).mkdir(parents=True)
+        (tasks / str(tid) / "stat").write_text(f"{tid} (py thr (x)) {state} 1 2 3\n")
+    monkeypatch.setattr(runner, "_OWN_TASKS", str(tasks))
+    assert runner._own_running_threads() == 2
+    assert runner.busy_cores_elsewhere() == 1  # 3 runnable, 2 of them ours
+    fake.write_text("0.00 0.00 0.00 1/80 1\n")
+    assert runner.busy_cores_elsewhere() == 0
+    fake.write_text("garbage\n")
+    assert runner.busy_cores_elsewhere() == 0
+    monkeypatch.setattr(runner, "_LOADAVG", str(tmp_path / "missing"))
+    assert runner.busy_cores_elsewhere() == 0
+    monkeypatch.setattr(runner, "usable_cores", lambda: 4)
+    monkeypatch.setattr(runner, "busy_cores_elsewhere", lambda: 2)
+    assert runner.free_cores("cuda") == 1 and runner.free_cores("cpu") == 0
+
+
+def test_busy_cores_elsewhere_sees_a_busy_process(monkeypatch):
+    import os
+    import sys
+
+    monkeypatch.undo()  # the real function
+
+    if not os.path.exists("/proc/loadavg"):
+        pytest.skip("no /proc/loadavg on this OS")
+    burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)
+        assert runner.busy_cores_elsewhere() >= 1
+    finally:
+        burner.kill()
+        burner.wait()
+
+
 def test_model_threads_and_overlap_policy(monkeypatch):
     import cv2
 
@@ -419,36 +454,6 @@ def test_model_threads_and_overlap_policy(monkeypatch):
     monkeypatch.setattr(runner, "usable_cores", lambda: 1)
     assert runner.free_cores("cuda") == 0
     assert runner.free_cores("cpu") == 0
-
-    # Normal threads on the free cores; idle-priority ones beside a model that uses every core.
-    monkeypatch.setattr(runner, "usable_cores", lambda: 4)
-    monkeypatch.setattr(runner, "idle_threads_available", lambda: True)
-    assert runner.prefetch_policy("cuda") == runner.Prefetch(3)
-    monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 4)
-    assert runner.prefetch_policy("cpu") == runner.Prefetch(4, idle=True)
-    monkeypatch.setattr(runner, "IDLE_PREFETCH", False)
-    assert runner.prefetch_policy("cpu") == runner.Prefetch(0)
-    monkeypatch.setattr(runner, "IDLE_PREFETCH", True)
-    monkeypatch.setattr(runner, "idle_threads_available", lambda: False)
-    assert runner.prefetch_policy("cpu") == runner.Prefetch(0)
-    assert "between" in runner.Prefetch(0).describe() and "idle" in runner.Prefetch(2, True).describe()
-
-
-def test_idle_priority_applies_to_the_calling_thread_only():
-    """The probe and the loaders' initializer change only their own thread's scheduling policy."""
-    import os
-
-    if not runner.idle_threads_available():
-        pytest.skip("no SCHED_IDLE threads on this OS")
-    before = os.sched_getscheduler(0)
-    seen = []
-    t = threading.Thread(target=lambda: (runner._set_idle_priority(), seen.append(os.sched_getscheduler(0))))
-    t.start()
-    t.join()
-    assert seen == [os.SCHED_IDLE] and os.sched_getscheduler(0) == before != os.SCHED_IDLE
-    got = [(k, v) for k, v in runner._loaded(lambda k: os.sched_getscheduler(0), range(5),
-                                              overlap=runner.Prefetch(2, idle=True))]
-    assert got == [(k, os.SCHED_IDLE) for k in range(5)] and os.sched_getscheduler(0) == before
 
 
 def test_half_written_items_are_replaced(synth_pairset, tmp_path):
