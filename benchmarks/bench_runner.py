@@ -14,7 +14,9 @@ large) into a fresh results folder and prints
 
 and checks that the number of extract calls equals the number of distinct frames (exit 1 if not).
 Images are decoded beside the model only when it leaves a core free (--threads below the core
-count): otherwise the decoding would slow the model and count as model time.
+count): otherwise the decoding would slow the model and count as model time. The labels and
+metrics run beside PoseLib (single-threaded) where a core is free; --strict-timing runs no
+harness work beside any timed call. benchmarks/bench_overlap.py measures what the overlap costs.
 """
 
 from __future__ import annotations
@@ -46,6 +48,14 @@ def make_pairset(tmp: Path, use_sample: bool, frames: int) -> Path:
     return build_tartanair_pairset(tmp / "synth", tmp / "synth.h5", max_gap=2, progress=False)
 
 
+def runner_busy(estimator: str) -> bool:
+    """Whether stage 2 finds no core free beside the estimator (then it scores between the estimates)."""
+    from forestbench.estimation import estimator_cpu_threads
+    from forestbench.runner import busy_cores_elsewhere, usable_cores
+
+    return estimator_cpu_threads(estimator) + busy_cores_elsewhere() >= usable_cores()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--baseline", default="sift-nn")
@@ -57,12 +67,18 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=None,
                     help="CPU threads of the model (OpenCV and torch; default: theirs, every core). Below the "
                          "core count the image decoding runs beside the model on a free core")
+    ap.add_argument("--strict-timing", action="store_true",
+                    help="no harness work beside any timed call, even on free cores (forestbench run --strict-timing)")
     args = ap.parse_args()
 
     from forestbench.runner import free_cores, model_cpu_threads, run_benchmark_detailed, set_threads, usable_cores
 
     if args.threads is not None:
         set_threads(args.threads)
+    if args.strict_timing:
+        from forestbench.runner import set_strict_timing
+
+        set_strict_timing()
 
     # One-off import costs of the process are not harness overhead of a run: pay them first
     # (the baseline's own module too: REGISTRY.get imports it).
@@ -108,7 +124,9 @@ def main() -> int:
         device = conf.get("device", "cpu")
         print(f"threads       model {model_cpu_threads(device)} of {usable_cores()} cores: image decoding "
               + (f"beside the model in {free_cores(device)} thread(s) (the cores it leaves free)"
-                 if free_cores(device) else "between the model's calls (it would take a core from the model)"))
+                 if free_cores(device) else "between the model's calls (no core is free beside it)")
+              + "; labels and metrics " + ("between the estimates" if args.strict_timing or runner_busy("poselib")
+                                            else "beside PoseLib (one thread)"))
         print(f"machine       {os.cpu_count()} CPUs, load average {load_start:.2f} at the start, "
               f"{os.getloadavg()[0]:.2f} at the end (1 min; other processes slow model and harness alike: "
               f"compare ratios at similar load)")

@@ -592,11 +592,28 @@ def busy_cores_elsewhere(samples: int = 5) -> int:
     return max(0, int(np.median(counts)))
 
 
+#: Whether harness work may run beside a timed call on a core it leaves free (stage 1's image
+#: decoding beside a GPU model, stage 2's labels and metrics beside PoseLib). False
+#: (``forestbench run --strict-timing``, :func:`set_strict_timing`): never, at the cost of wall time.
+OVERLAP_HARNESS = True
+
+
+def set_strict_timing(strict: bool = True) -> None:
+    """Run no harness work beside any timed call, even on free cores (recorded in runs.parquet as
+    ``harness_overlap``). A core that looks free may still slow the timed call a little: a
+    hyperthread sibling, shared caches, a VM's host (docs/running.md)."""
+    global OVERLAP_HARNESS
+    OVERLAP_HARNESS = not strict
+
+
 def free_cores(device: str | None) -> int:
-    """Cores that neither the model's timed calls nor other processes use (0 when none is left).
+    """Cores that neither the model's timed calls nor other processes use (0 when none is left, or
+    with strict timing: :data:`OVERLAP_HARNESS`).
     Harness work (image decoding) runs beside the model only on these: on a core the model uses it
     would slow the model down and move harness time into the timing columns; on a core another
     process uses it would do the same by taking the core the model would get (docs/running.md)."""
+    if not OVERLAP_HARNESS:
+        return 0
     return max(0, usable_cores() - model_cpu_threads(device) - busy_cores_elsewhere())
 
 
@@ -1315,7 +1332,8 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
         matches_g = h5["matches"].id
         estimate = functools.partial(pose_metrics, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px,
                                      seed=plan.seed)
-        beside = decode_ahead and estimator_cpu_threads(plan.estimator) + busy_cores_elsewhere() < usable_cores()
+        beside = (decode_ahead and OVERLAP_HARNESS
+                  and estimator_cpu_threads(plan.estimator) + busy_cores_elsewhere() < usable_cores())
         log.info("evaluating %s: labels and metrics %s", plan.baseline, "beside the estimator (a core is free)"
                  if beside else "between the estimates (no core is free beside the estimator)")
         if beside:
@@ -1475,6 +1493,7 @@ def run_row(plan: RunPlan, started_at: str, stats: ExportStats | None = None) ->
         "git_sha": _git_sha(),
         "device": str(plan.conf.get("device", "cpu")),
         "threads": threads,
+        "harness_overlap": bool(OVERLAP_HARNESS),
         "torch_version": torch_version,
         "started_at": started_at,
     }

@@ -229,6 +229,45 @@ def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset,
     assert res.per_pair.drop(columns="estimate_ms").equals(cached.drop(columns="estimate_ms"))
 
 
+def test_strict_timing_runs_no_harness_beside_timed_calls(synth_pairset, tmp_path, monkeypatch):
+    """`forestbench run --strict-timing`: with cores free for both stages, the images still load
+    between the model's calls and the labels and metrics run in this thread between the estimates;
+    runs.parquet records it. The table equals that of a run with the overlap."""
+    from forestbench.cli import main as cli
+    from forestbench.results import read_results
+
+    monkeypatch.setattr(runner, "OVERLAP_HARNESS", True)  # restored after the test
+    monkeypatch.setattr(runner, "usable_cores", lambda: 4)
+    monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1)
+    threads = {"metrics": set(), "prefetch": []}
+    metric_row, loaded = runner._pair_metric_row, runner._loaded
+
+    def tracked_row(*args):
+        threads["metrics"].add(threading.get_ident())
+        return metric_row(*args)
+
+    def tracked_loaded(load, keys, *, overlap, workers=None):
+        threads["prefetch"].append(overlap)
+        return loaded(load, keys, overlap=overlap, workers=workers)
+
+    monkeypatch.setattr(runner, "_pair_metric_row", tracked_row)
+    monkeypatch.setattr(runner, "_loaded", tracked_loaded)
+    args = ["run", "--pairset", str(synth_pairset), "--baseline", "sift-nn", "--max-keypoints", "256", "--no-progress"]
+    assert cli(args + ["--out", str(tmp_path / "overlap")]) == 0
+    assert threads["prefetch"] == [3] and threading.get_ident() not in threads["metrics"]
+    threads["metrics"].clear()
+    threads["prefetch"].clear()
+    runner._FRAMES._d.clear()
+    assert cli(args + ["--strict-timing", "--out", str(tmp_path / "strict")]) == 0
+    assert runner.OVERLAP_HARNESS is False and runner.free_cores("cuda") == 0
+    assert threads["prefetch"] == [0] and threads["metrics"] == {threading.get_ident()}
+    strict, overlap = read_results(tmp_path / "strict"), read_results(tmp_path / "overlap")
+    assert strict["runs"]["harness_overlap"].tolist() == [False]
+    assert overlap["runs"]["harness_overlap"].tolist() == [True]
+    cols = [c for c in strict["per_pair"].columns if not c.endswith("_ms")]
+    assert strict["per_pair"][cols].equals(overlap["per_pair"][cols])
+
+
 def test_frame_decoder_takes_unstarted_frames_itself_and_pauses(synth_pairset):
     """A frame the worker has not started is decoded by the caller; pause() leaves the worker idle and
     resume() hands it the rest; every frame comes back equal to the pair set's own depth and image."""

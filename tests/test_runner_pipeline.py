@@ -56,8 +56,9 @@ def test_tables_schema_and_summary(synth_pairset, tmp_path):
     assert run["run_id"] == run_id and run["dataset"] == "tartanair" and run["ransac_th_px"] == 0.5
     assert run["max_keypoints"] == 256 and run["estimator"] == "poselib"
     for col in ("config_json", "config_hash", "pairset_hash", "weights_sha256", "licences", "git_sha", "device",
-                "threads", "torch_version", "started_at", "forestbench_version"):
+                "threads", "torch_version", "started_at", "forestbench_version", "harness_overlap"):
         assert col in t["runs"].columns
+    assert bool(run["harness_overlap"]) is True  # the default: harness work on free cores
     pp = t["per_pair"]
     for col in ("pair_idx", "pose_err_deg", "R_err_deg", "t_err_deg", "n_matches", "n_inliers", "extract_ms",
                 "match_ms", "estimate_ms", "epi_prec@1e-4", "reproj_prec@3px", "label_precision", "label_recall"):

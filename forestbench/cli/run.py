@@ -54,6 +54,10 @@ def register(sub) -> None:
                    help="CPU threads for torch and OpenCV (default: their own choice, every core; recorded in "
                         "runs.parquet). Below the core count, images are decoded beside the model on a free "
                         "core; otherwise between its calls, so the timings hold the model's time only")
+    p.add_argument("--strict-timing", action="store_true",
+                   help="run no harness work (image decoding, labels, metrics) beside any timed call, even on "
+                        "cores the model or the estimator leaves free: the strictest timing columns, a slower "
+                        "run (recorded in runs.parquet as harness_overlap)")
     p.add_argument("--source-root", metavar="DIR", default=None,
                    help="with --pairset: the dataset folder, when the images moved since the pair set was built")
     p.add_argument("--dataset-label", metavar="NAME", default=None,
@@ -75,6 +79,10 @@ def _run(args) -> int:
         from ..runner import set_threads
 
         set_threads(args.threads)
+    if args.strict_timing:
+        from ..runner import set_strict_timing
+
+        set_strict_timing()
     if args.matrix:
         bad = [f for f, v in (("--baseline", args.baseline), ("--set", args.overrides),
                               ("--max-keypoints", args.max_keypoints), ("--ransac-th", args.ransac_th),
