@@ -462,6 +462,7 @@ def test_busy_cores_elsewhere_reads_the_runnable_count(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "_LOADAVG", str(tmp_path / "missing"))
     assert runner.busy_cores_elsewhere() == 0
     monkeypatch.setattr(runner, "usable_cores", lambda: 4)
+    monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if device == "cuda" else 2)
     monkeypatch.setattr(runner, "busy_cores_elsewhere", lambda: 2)
     assert runner.free_cores("cuda") == 1 and runner.free_cores("cpu") == 0
 
