@@ -48,14 +48,6 @@ def make_pairset(tmp: Path, use_sample: bool, frames: int) -> Path:
     return build_tartanair_pairset(tmp / "synth", tmp / "synth.h5", max_gap=2, progress=False)
 
 
-def runner_busy(estimator: str) -> bool:
-    """Whether stage 2 finds no core free beside the estimator (then it scores between the estimates)."""
-    from forestbench.estimation import estimator_cpu_threads
-    from forestbench.runner import busy_cores_elsewhere, usable_cores
-
-    return estimator_cpu_threads(estimator) + busy_cores_elsewhere() >= usable_cores()
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--baseline", default="sift-nn")
@@ -125,8 +117,8 @@ def main() -> int:
         print(f"threads       model {model_cpu_threads(device)} of {usable_cores()} cores: image decoding "
               + (f"beside the model in {free_cores(device)} thread(s) (the cores it leaves free)"
                  if free_cores(device) else "between the model's calls (no core is free beside it)")
-              + "; labels and metrics " + ("between the estimates" if args.strict_timing or runner_busy("poselib")
-                                            else "beside PoseLib (one thread)"))
+              + "; labels and metrics " + ("beside PoseLib (one thread)" if res.per_pair.attrs.get(
+                  "scored_beside_estimator") else "between the estimates (no core was free beside PoseLib)"))
         print(f"machine       {os.cpu_count()} CPUs, load average {load_start:.2f} at the start, "
               f"{os.getloadavg()[0]:.2f} at the end (1 min; other processes slow model and harness alike: "
               f"compare ratios at similar load)")

@@ -1353,6 +1353,7 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
     df = pd.DataFrame(rows, columns=PER_PAIR_COLUMNS)
     for c in ("pair_idx", "n_kpts0", "n_kpts1", "n_matches", "n_inliers"):
         df[c] = df[c].astype("int64")
+    df.attrs["scored_beside_estimator"] = beside  # how this evaluation ran (benchmarks/bench_runner.py)
     return df
 
 

@@ -199,6 +199,7 @@ def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset,
     n_frames = len(res.plan.frame_indices)
     assert busy["estimates"] == len(res.plan.pair_indices)
     assert busy["scored"] == res.plan.pair_indices.tolist()  # each pair scored once, in order
+    assert res.per_pair.attrs["scored_beside_estimator"] is bool(free_core)
     main = {threading.get_ident()}
     assert busy["metric_threads"] == main if not free_core else not busy["metric_threads"] & main
     assert sorted(busy["decoded"]) == sorted(set(busy["decoded"])) and len(busy["decoded"]) == n_frames  # once each
