@@ -1325,7 +1325,6 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
     sparse = plan.kind == "sparse"
     images = sparse and ps.has_depth and DEFAULT_LABEL_CONF["colour_th"] is not None
     rows = []
-    bar = _tqdm(None, progress, total=len(pairs), desc=f"evaluate {plan.baseline}", unit="pair")
     with h5py.File(plan.cache_path, "r") as h5:
         check_header(h5, plan.cache_path, CACHE_KIND, CACHE_SCHEMA_VERSION)
         frames = _FrameData(ps, h5["features"].id if sparse else None, sparse=sparse, images=images)
@@ -1336,6 +1335,7 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
                   and estimator_cpu_threads(plan.estimator) + busy_cores_elsewhere() < usable_cores())
         log.info("evaluating %s: labels and metrics %s", plan.baseline, "beside the estimator (a core is free)"
                  if beside else "between the estimates (no core is free beside the estimator)")
+        bar = _tqdm(None, progress, total=len(pairs), desc=f"evaluate {plan.baseline}", unit="pair")
         if beside:
             rows = _score_beside_estimator(plan, matches_g, frames, pairs, estimate, bar)
         else:
