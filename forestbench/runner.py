@@ -1185,7 +1185,8 @@ class _FrameDecoder:
 EVAL_AHEAD_PAIRS = 64
 #: Python's thread switch interval while the scoring thread runs beside the estimator: when a
 #: PoseLib call (which releases the GIL) returns, its thread waits at most about this long for the
-#: GIL instead of up to Python's default 5 ms, so ``estimate_ms`` holds no harness time.
+#: GIL instead of up to Python's default 5 ms (what sharing the machine costs the estimates
+#: besides: docs/running.md, benchmarks/bench_overlap.py).
 EVAL_SWITCH_INTERVAL_S = 0.0005
 
 
@@ -1215,7 +1216,7 @@ def _inputs_serial(plan, matches_g, frames: _FrameData, pairs):
 
 
 def _inputs_in_chunks(plan, matches_g, frames: _FrameData, pairs):
-    """:func:`_inputs_serial` for an estimator that uses every core: chunk by chunk, this thread
+    """:func:`_inputs_serial` where no core is free beside the estimator: chunk by chunk, this thread
     prepares the frames and computes the labels and metrics while a worker decodes the frames of
     this chunk and the next (:class:`_FrameDecoder`); the worker is paused while the caller
     estimates the chunk's poses (between the chunk's first and last yield)."""
