@@ -269,6 +269,42 @@ def test_strict_timing_runs_no_harness_beside_timed_calls(synth_pairset, tmp_pat
     assert strict["per_pair"][cols].equals(overlap["per_pair"][cols])
 
 
+@pytest.mark.parametrize("free_core", [True, False])
+def test_stage2_errors_reach_the_caller_and_stop_the_scoring_thread(synth_pairset, tmp_path, monkeypatch, free_core):
+    """A pair missing from the cache raises CacheExistsError naming the cache and the pair, whether
+    it was read by the scoring thread or in this thread; an error of the estimator stops the scoring
+    thread and restores Python's switch interval. Nothing is left running either way."""
+    import sys
+
+    from forestbench.errors import CacheExistsError
+
+    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
+    monkeypatch.setattr(runner, "usable_cores", lambda: 2 if free_core else 1)
+    interval = sys.getswitchinterval()
+    victim = int(res.plan.pair_indices[3])
+    with h5py.File(res.plan.cache_path, "a") as h5:
+        h5["matches"][str(victim)].attrs["done"] = False  # as a run killed while writing it leaves it
+    with pytest.raises(CacheExistsError, match=rf"pair {victim} is not exported") as ei:
+        runner.evaluate(res.plan, progress=False)
+    assert res.plan.cache_path.name in str(ei.value)
+    with h5py.File(res.plan.cache_path, "a") as h5:
+        h5["matches"][str(victim)].attrs["done"] = True
+    calls = {"n": 0}
+    pose_metrics = runner.pose_metrics
+
+    def failing(*args, **kw):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("estimator failed")
+        return pose_metrics(*args, **kw)
+
+    monkeypatch.setattr(runner, "pose_metrics", failing)
+    with pytest.raises(RuntimeError, match="estimator failed"):
+        runner.evaluate(res.plan, progress=False)
+    assert not [t for t in threading.enumerate() if t.name.startswith("forestbench-")]
+    assert sys.getswitchinterval() == interval
+
+
 def test_frame_decoder_takes_unstarted_frames_itself_and_pauses(synth_pairset):
     """A frame the worker has not started is decoded by the caller; pause() leaves the worker idle and
     resume() hands it the rest; every frame comes back equal to the pair set's own depth and image."""
