@@ -146,8 +146,8 @@ def main() -> int:
         model.extract(views[0])
         side = Beside(lambda k: read_image(paths[k % len(paths)]))
         try:
-            part1 = round_robin(lambda i: model.extract(views[i % len(views)]), {"alone": None, "beside a decoder": side},
-                                args.calls)
+            part1 = round_robin(lambda i: model.extract(views[i % len(views)]),
+                                {"alone": None, "beside a decoder": side}, args.calls)
         finally:
             side.close()
         report(f"1. sift-nn extract ({args.max_keypoints} keypoints, OpenCV {runner.model_cpu_threads('cpu')} "

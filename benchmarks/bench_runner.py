@@ -1,6 +1,7 @@
 """Harness overhead of the benchmark runner: wall time of a run vs the model compute inside it.
 
-    .venv/bin/python benchmarks/bench_runner.py [--baseline sift-nn] [--pairs 40] [--max-keypoints 2048] [--threads N] [--strict-timing]
+    .venv/bin/python benchmarks/bench_runner.py [--baseline sift-nn] [--pairs 40] [--max-keypoints 2048]
+                                                [--threads N] [--strict-timing]
 
 Runs one baseline on a pair set (by default a synthetic forest of 16 frames at 640x480 rendered into a
 temporary folder, textured like a forest; --sample: the real TartanAir sample in ../shared, an indoor

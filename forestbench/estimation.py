@@ -16,9 +16,11 @@ import numpy as np
 from .errors import ConfigError, EstimationError
 
 ESTIMATORS = ("poselib", "opencv")
-#: CPU threads each estimator keeps busy (PoseLib's RANSAC is single-threaded; OpenCV's runs in its pool,
-#: counted as cv2.getNumThreads()), so the runner knows whether a core is left free beside it.
+
+
 def estimator_cpu_threads(method: str) -> int:
+    """CPU threads an estimator keeps busy, so the runner knows whether a core is left free beside
+    it: PoseLib's RANSAC is single-threaded, OpenCV's runs in its pool (cv2.getNumThreads())."""
     if method == "opencv":
         import cv2
 

@@ -27,7 +27,7 @@ import logging
 import os
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -621,7 +621,7 @@ def _overlap_loading(plan: RunPlan, model) -> int:
     """Threads that may load images beside the model (0: load between its calls)."""
     n = free_cores(getattr(model, "device", plan.conf.get("device")))
     log.info("images of %s decode %s", plan.baseline, f"beside the model in {n} thread(s) (cores it leaves free)"
-             if n else f"between the model's calls, {usable_cores()} at a time (the model uses every core)")
+             if n else f"between the model's calls, {usable_cores()} at a time (no core is free beside the model)")
     return n
 
 
@@ -1058,12 +1058,10 @@ def _pair_pose_inputs(plan: RunPlan, matches_g, p: int):
 def _pair_metric_row(plan: RunPlan, frames: _FrameData, p: int, m: Matches, gt: PairGT, g) -> dict:
     """Pair p's row without the pose columns: counts, labels, precisions, timings (frames of p
     prepared or computed on demand by ``frames``)."""
-    import dataclasses
-
     ps = plan.pairset
     i0, i1 = (int(x) for x in ps.pair_frames[p])
     if ps.has_depth:
-        gt = dataclasses.replace(gt, depth0=frames.depth(i0))
+        gt = replace(gt, depth0=frames.depth(i0))
     sparse = plan.kind == "sparse"
     gt_matches0 = frame0 = k0 = reproj0 = None
     n0 = n1 = len(m)  # a dense matcher's keypoints are its matches
@@ -1091,9 +1089,9 @@ def _pair_inputs(plan: RunPlan, matches_g, frames: _FrameData, p: int):
 
 
 #: Distinct frames one chunk of stage 2 touches (at most EVAL_FRAME_CACHE_SIZE, so none is
-#: evicted before its chunk's pairs are scored). A chunk's labels and metrics run beside the
-#: frame decoding, then its pose estimates (with the decoding paused where the estimator uses
-#: every core).
+#: evicted before its chunk's pairs are scored) where stage 2 scores between the estimates: a
+#: chunk's labels and metrics run beside the frame decoding, then its pose estimates with the
+#: decoding paused.
 EVAL_CHUNK_FRAMES = 16
 
 
@@ -1142,13 +1140,13 @@ class _FrameDecoder:
     decoded exactly once.
     """
 
-    def __init__(self, ps, frames: _FrameData, pool, enabled: bool = True, images: bool = False):
-        self.ps, self.frames, self.pool, self.enabled, self.images = ps, frames, pool, enabled, images
+    def __init__(self, ps, frames: _FrameData, pool, images: bool = False):
+        self.ps, self.frames, self.pool, self.images = ps, frames, pool, images
         self._jobs: dict[int, list] = {}  # frame -> [job arguments, future or None while paused]
 
     def queue(self, frames) -> None:
         for f in dict.fromkeys(int(x) for x in frames):
-            if f in self._jobs or not self.enabled:
+            if f in self._jobs:
                 continue
             args = frame_job_args(self.ps, self.frames, f, self.images)
             if args is not None:
