@@ -34,7 +34,7 @@ import numpy as np
 
 from . import __version__
 from .cache import canonical_json, check_header, config_hash, file_digest, write_header
-from .errors import CacheExistsError, ConfigError, InputError, WeightsError
+from .errors import CacheExistsError, ConfigError, InputError, SchemaError, WeightsError
 from .estimation import ESTIMATORS, default_ransac_th, estimate_relative_pose, estimator_cpu_threads
 from .metrics.matching import (
     EPI_THRESHOLDS,
@@ -52,7 +52,7 @@ from .types import Features, Matches, View
 log = logging.getLogger(__name__)
 
 CACHE_KIND = "predictions"
-CACHE_SCHEMA_VERSION = 1
+CACHE_SCHEMA_VERSION = 2
 #: Config keys that locate things on this machine and never change a prediction.
 UNHASHED_CONF_KEYS = ("weights_dir",)
 
@@ -206,7 +206,7 @@ def _is_done(group, key: str, existing=None) -> bool:
     gid = _gid(group)
     if not (key in existing if existing is not None else gid.links.exists(key.encode())):
         return False
-    return bool(_attr_read(_open_group(gid, key), "done", False, bool))
+    return bool(_attr_read(_open_item(gid, key), "done", False, bool))
 
 
 def _open_cache(plan: RunPlan, overwrite: bool):
@@ -237,7 +237,11 @@ def _open_cache(plan: RunPlan, overwrite: bool):
         h5.require_group("matches")
         h5.flush()
     else:
-        stored = check_header(h5, path, CACHE_KIND, CACHE_SCHEMA_VERSION)
+        try:
+            stored = check_header(h5, path, CACHE_KIND, CACHE_SCHEMA_VERSION)
+        except SchemaError as exc:
+            h5.close()
+            raise SchemaError(f"{exc}; pass --overwrite to recompute it") from None
         if canonical_json(stored) != canonical_json(plan.cache_config):
             h5.close()
             raise CacheExistsError(f"{path} was made by another config; pass --overwrite to recompute it")
@@ -299,6 +303,13 @@ def _create_group(parent, key: str):
     from h5py import h5g
 
     return h5g.create(_gid(parent), key.encode(), lcpl=_plists()[0])
+
+
+def _open_item(parent, key: str):
+    """The id of item ``key`` of ``parent``, a group (frame) or a dataset (pair's match table)."""
+    from h5py import h5o
+
+    return h5o.open(_gid(parent), key.encode())
 
 
 def _open_group(parent, key: str):
@@ -419,23 +430,46 @@ def _write_features(group, feats: Features, ms: float, warmup: bool, session: st
     _finish(group, ms, "extract_ms", warmup, session)
 
 
-def _write_matches(group, m: Matches, ms: float, warmup: bool, session: str) -> None:
-    _h5_write(group, "kpts0", np.asarray(m.kpts0, dtype=np.float32))
-    _h5_write(group, "kpts1", np.asarray(m.kpts1, dtype=np.float32))
-    _h5_write(group, "scores", np.asarray(m.scores, dtype=np.float32))
+#: A pair's matches as one table (a compound dataset, one row per match): one HDF5 object per
+#: pair instead of a group of five datasets (~0.6 ms less per pair, schema version 2).
+#: Sparse matchers add the keypoint indices; dense ones (LoFTR) have none.
+MATCH_FIELDS = [("kpts0", "<f4", (2,)), ("kpts1", "<f4", (2,)), ("scores", "<f4")]
+MATCH_DTYPE_DENSE = np.dtype(MATCH_FIELDS)
+MATCH_DTYPE_SPARSE = np.dtype(MATCH_FIELDS + [("idx0", "<i8"), ("idx1", "<i8")])
+
+
+def match_table(m: Matches) -> np.ndarray:
+    """The structured array of a pair's matches as the cache stores it (MATCH_DTYPE_*)."""
+    table = np.empty(len(m.kpts0), MATCH_DTYPE_DENSE if m.idx0 is None else MATCH_DTYPE_SPARSE)
+    table["kpts0"], table["kpts1"], table["scores"] = m.kpts0, m.kpts1, m.scores
     if m.idx0 is not None:
-        _h5_write(group, "idx0", np.asarray(m.idx0, dtype=np.int64))
-        _h5_write(group, "idx1", np.asarray(m.idx1, dtype=np.int64))
-    _finish(group, ms, "match_ms", warmup, session)
+        table["idx0"], table["idx1"] = m.idx0, m.idx1
+    return table
 
 
-def _finish(group, ms: float, key: str, warmup: bool, session: str) -> None:
-    _attr_write(group, key, float(ms))
-    _attr_write(group, "warmup", bool(warmup))
-    _attr_write(group, "session", session)
-    # Flag last and flush: a reader that sees done=True sees the whole group on disk.
-    _attr_write(group, "done", True)
-    _flush(group)
+def _write_matches(matches_g, key: str, m: Matches, ms: float, warmup: bool, session: str, existing=None) -> None:
+    """Pair ``key``'s item: its match table with the timing and flags as attributes (an item a
+    killed run left half-written is replaced)."""
+    from h5py import h5d, h5s
+
+    if key in existing if existing is not None else _has(matches_g, key):
+        _gid(matches_g).unlink(key.encode())
+    table = match_table(m)
+    lcpl, dcpl = _plists()
+    dset = h5d.create(_gid(matches_g), key.encode(), _h5_types(table.dtype)[0], h5s.create_simple(table.shape),
+                      dcpl=dcpl, lcpl=lcpl)
+    if table.size:
+        dset.write(h5s.ALL, h5s.ALL, table, mtype=_h5_types(table.dtype)[1])
+    _finish(dset, ms, "match_ms", warmup, session)
+
+
+def _finish(item, ms: float, key: str, warmup: bool, session: str) -> None:
+    _attr_write(item, key, float(ms))
+    _attr_write(item, "warmup", bool(warmup))
+    _attr_write(item, "session", session)
+    # Flag last and flush: a reader that sees done=True sees the whole item on disk.
+    _attr_write(item, "done", True)
+    _flush(item)
 
 
 def _has(group, name: str) -> bool:
@@ -453,13 +487,37 @@ def read_features(group) -> Features:
                     _h5_read(group, "descriptors"), wh, extra)
 
 
-def read_matches(group) -> Matches:
-    """Matches of one cached pair group (an h5py group or its low-level id)."""
+def read_matches(item) -> Matches:
+    """Matches of one cached pair (its table: an h5py dataset or its low-level id)."""
+    from h5py import h5s
+
+    dset = _gid(item)
+    for dtype in (MATCH_DTYPE_SPARSE, MATCH_DTYPE_DENSE):
+        ftype, mtype = _h5_types(dtype)
+        if dset.get_type() == ftype:
+            table = np.empty(dset.shape, dtype=dtype)
+            if table.size:
+                dset.read(h5s.ALL, h5s.ALL, table, mtype=mtype)
+            break
+    else:
+        table = _hl_dataset(dset)[()]
+        missing = {"kpts0", "kpts1", "scores"} - set(table.dtype.names or ())
+        if missing:
+            raise SchemaError(f"matches table {_hl_dataset(dset).name} has no field(s) {sorted(missing)}")
+    sparse = "idx0" in table.dtype.names
+
+    def field(name, dtype):
+        return np.ascontiguousarray(table[name], dtype=dtype)
+
     f4, i8 = np.float32, np.int64
-    idx0 = _h5_read(group, "idx0", i8) if _has(group, "idx0") else None
-    idx1 = _h5_read(group, "idx1", i8) if _has(group, "idx1") else None
-    return Matches(_h5_read(group, "kpts0", f4), _h5_read(group, "kpts1", f4), _h5_read(group, "scores", f4), idx0,
-                   idx1)
+    return Matches(field("kpts0", f4), field("kpts1", f4), field("scores", f4),
+                   field("idx0", i8) if sparse else None, field("idx1", i8) if sparse else None)
+
+
+def _hl_dataset(dset_id):
+    import h5py
+
+    return h5py.Dataset(dset_id)
 
 
 def _tqdm(it, progress: bool, **kw):
@@ -573,23 +631,33 @@ def _own_running_threads() -> int:
     return n
 
 
-def busy_cores_elsewhere(samples: int = 5) -> int:
-    """Cores that other processes keep busy right now: the median, over a few reads (~2 ms), of the
-    kernel's count of runnable tasks less this process's runnable threads (numpy's BLAS threads,
-    say, spin for a while after each product); 0 where the OS does not say. In a container that sees
-    the host's count this errs towards "busy", i.e. towards running the harness between the timed
-    calls."""
+def _runnable_elsewhere(samples: int, interval_s: float) -> int:
+    """Median over ``samples`` reads of the kernel's runnable tasks less this process's."""
     counts = []
+    for k in range(samples):
+        with open(_LOADAVG, "rb") as f:
+            running = int(f.read().split()[3].split(b"/")[0])
+        counts.append(running - _own_running_threads())
+        if k + 1 < samples:
+            time.sleep(interval_s)
+    return int(np.median(counts))
+
+
+def busy_cores_elsewhere() -> int:
+    """Cores that other processes keep busy right now: the median, over a few reads (~1 ms), of the
+    kernel's count of runnable tasks less this process's runnable threads (numpy's BLAS threads,
+    say, spin for a while after each product); where that says busy, the median over ~10 ms more
+    decides (a kernel thread can be runnable for a millisecond or two: 4 in 300 quick checks on an
+    idle machine said busy, none of the longer ones). 0 where the OS does not say. In a container
+    that sees the host's count this errs towards "busy", i.e. towards running the harness between
+    the timed calls."""
     try:
-        for k in range(samples):
-            with open(_LOADAVG, "rb") as f:
-                running = int(f.read().split()[3].split(b"/")[0])
-            counts.append(running - _own_running_threads())
-            if k + 1 < samples:
-                time.sleep(0.0005)
+        busy = _runnable_elsewhere(5, 0.0002)
+        if busy > 0:
+            busy = _runnable_elsewhere(10, 0.001)
     except (OSError, ValueError, IndexError):
         return 0
-    return max(0, int(np.median(counts)))
+    return max(0, busy)
 
 
 #: Whether harness work may run beside a timed call on a core it leaves free (stage 1's image
@@ -606,15 +674,22 @@ def set_strict_timing(strict: bool = True) -> None:
     OVERLAP_HARNESS = not strict
 
 
+def cores_free_beside(timed_threads: int) -> int:
+    """Cores that neither a timed call keeping ``timed_threads`` threads busy nor other processes
+    use (0 when none is left, or with strict timing: :data:`OVERLAP_HARNESS`)."""
+    if not OVERLAP_HARNESS:
+        return 0
+    left = usable_cores() - int(timed_threads)
+    # Other processes' load is sampled (~1 ms) only where the timed call leaves a core to check.
+    return max(0, left - busy_cores_elsewhere()) if left > 0 else 0
+
+
 def free_cores(device: str | None) -> int:
-    """Cores that neither the model's timed calls nor other processes use (0 when none is left, or
-    with strict timing: :data:`OVERLAP_HARNESS`).
+    """Cores that neither the model's timed calls nor other processes use (:func:`cores_free_beside`).
     Harness work (image decoding) runs beside the model only on these: on a core the model uses it
     would slow the model down and move harness time into the timing columns; on a core another
     process uses it would do the same by taking the core the model would get (docs/running.md)."""
-    if not OVERLAP_HARNESS:
-        return 0
-    return max(0, usable_cores() - model_cpu_threads(device) - busy_cores_elsewhere())
+    return cores_free_beside(model_cpu_threads(device))
 
 
 def _overlap_loading(plan: RunPlan, model) -> int:
@@ -625,17 +700,25 @@ def _overlap_loading(plan: RunPlan, model) -> int:
     return n
 
 
+#: Items (frames) decoded in one go between the model's calls where no core is free beside it
+#: (~15 MB of 640x480 images): decoding right after a model call runs on caches the model has
+#: just filled with its own data, so a long run of decodes is faster per frame than one or two
+#: (60 vs 72 ms per 16 frames on 2 cores, docs/running.md).
+LOAD_BLOCK_ITEMS = 16
+
+
 def _loaded(load, keys, *, overlap: bool | int, workers: int | None = None):
     """Yield (key, load(key)) in the order of ``keys``.
 
     overlap (True or a thread count; True is 1): the next items load in that many background
     threads while the caller works on this one (image decoding releases the GIL), so a fast
-    model on a GPU is not held up by a single decoder. overlap=False (or 0): the items load
-    ``workers`` at a time (default: every usable core) in parallel threads, each block before
-    the caller works on it, so nothing of the loading runs beside the caller's timed model calls.
+    model on a GPU is not held up by a single decoder. overlap=False (or 0): the items load in
+    blocks of :data:`LOAD_BLOCK_ITEMS` by ``workers`` parallel threads (default: every usable
+    core), each block before the caller works on it, so nothing of the loading runs beside the
+    caller's timed model calls.
     """
     from collections import deque
-    from concurrent.futures import ThreadPoolExecutor
+    from concurrent.futures import ThreadPoolExecutor, wait
 
     keys = list(keys)
     if not keys:
@@ -658,10 +741,16 @@ def _loaded(load, keys, *, overlap: bool | int, workers: int | None = None):
         for k in keys:
             yield k, load(k)
         return
+    block = max(workers, LOAD_BLOCK_ITEMS)
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="forestbench-load") as pool:
-        for b in range(0, len(keys), workers):
-            block = keys[b:b + workers]
-            yield from zip(block, list(pool.map(load, block)))
+        for b in range(0, len(keys), block):
+            part = keys[b:b + block]
+            futures = [pool.submit(load, k) for k in part]
+            # The whole block, failed items too, is done before the caller's next timed call;
+            # a failure is raised at its own place, after the items before it.
+            wait(futures)
+            for k, fut in zip(part, futures):
+                yield k, fut.result()
 
 
 class _LRU:
@@ -753,7 +842,7 @@ def _record_match(matches_g, p, m, ms, warm, stats, existing=None) -> None:
         stats.warmup["match_ms"] = ms
     else:
         stats.match_ms += ms
-    _write_matches(_replace_group(matches_g, str(p), existing), m, ms, warm, stats.session)
+    _write_matches(matches_g, str(p), m, ms, warm, stats.session, existing)
     stats.pairs_computed += 1
     log.debug("matched pair %d: %d matches in %.1f ms%s", p, len(m), ms, " (warm-up)" if warm else "")
 
@@ -808,6 +897,21 @@ PER_PAIR_COLUMNS = (
     + ["label_precision", "label_recall", "R_err_deg", "t_err_deg", "pose_err_deg", "n_inliers",
        "inlier_ratio", "extract_ms", "match_ms", "estimate_ms"]
 )
+
+
+#: Per-pair columns stored as int64 (counts and the pair index); the others are float64 or str.
+PER_PAIR_INT_COLUMNS = ("pair_idx", "n_kpts0", "n_kpts1", "n_matches", "n_inliers")
+
+
+def per_pair_frame(rows: list[dict]):
+    """The per-pair DataFrame of metric rows (dicts keyed by PER_PAIR_COLUMNS), column by column
+    (a list of dicts makes pandas infer every cell: ~4x slower)."""
+    import pandas as pd
+
+    cols = {c: [r[c] for r in rows] for c in PER_PAIR_COLUMNS}
+    for c in PER_PAIR_INT_COLUMNS:
+        cols[c] = np.asarray(cols[c], dtype=np.int64)
+    return pd.DataFrame(cols, columns=PER_PAIR_COLUMNS)
 
 
 @dataclass
@@ -1049,7 +1153,7 @@ def _ms_attr(group, key: str) -> float:
 
 def _pair_pose_inputs(plan: RunPlan, matches_g, p: int):
     """(matches, GT without its depth map, cache group) of pair p: all its pose estimate needs."""
-    g = _open_group(matches_g, str(p)) if _has(matches_g, str(p)) else None
+    g = _open_item(matches_g, str(p)) if _has(matches_g, str(p)) else None
     if g is None or not bool(_attr_read(g, "done", False, bool)):
         raise CacheExistsError(f"{plan.cache_path}: pair {p} is not exported; rerun the export stage")
     return read_matches(g), _pair_gt(plan.pairset, p, None), g
@@ -1315,7 +1419,6 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
     the harness overhead"). ``decode_ahead=False`` does everything in this thread: the same table.
     """
     import h5py
-    import pandas as pd
 
     from forestbench.loaders import DEFAULT_LABEL_CONF
 
@@ -1330,8 +1433,7 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
         matches_g = h5["matches"].id
         estimate = functools.partial(pose_metrics, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px,
                                      seed=plan.seed)
-        beside = (decode_ahead and OVERLAP_HARNESS
-                  and estimator_cpu_threads(plan.estimator) + busy_cores_elsewhere() < usable_cores())
+        beside = decode_ahead and cores_free_beside(estimator_cpu_threads(plan.estimator)) > 0
         log.info("evaluating %s: labels and metrics %s", plan.baseline, "beside the estimator (a core is free)"
                  if beside else "between the estimates (no core is free beside the estimator)")
         bar = _tqdm(None, progress, total=len(pairs), desc=f"evaluate {plan.baseline}", unit="pair")
@@ -1349,9 +1451,7 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
                 inputs.close()  # joins the decoder before the file closes
     if bar is not None:
         bar.close()
-    df = pd.DataFrame(rows, columns=PER_PAIR_COLUMNS)
-    for c in ("pair_idx", "n_kpts0", "n_kpts1", "n_matches", "n_inliers"):
-        df[c] = df[c].astype("int64")
+    df = per_pair_frame(rows)
     df.attrs["scored_beside_estimator"] = beside  # how this evaluation ran (benchmarks/bench_runner.py)
     return df
 

@@ -69,7 +69,7 @@ def test_table_matches_independent_poselib(baseline, conf, kw, sample_pairset, a
     assert (pp["pose_err_deg"] < 10).mean() >= 0.5
     with h5py.File(res.plan.cache_path, "r") as h5:
         for p in pp.index:
-            assert pp.loc[p, "n_matches"] == len(h5[f"matches/{p}/kpts0"])
+            assert pp.loc[p, "n_matches"] == len(h5[f"matches/{p}"])
     run = read_results(out)["runs"].iloc[0]
     digests = json.loads(run["weights_sha256"])
     if baseline == "aliked-nn":

@@ -16,6 +16,7 @@ import pytest
 from conftest import build_synth_pairset
 
 from forestbench import runner
+from forestbench.errors import SchemaError
 from forestbench.runner import run_benchmark_detailed
 
 SIFT = {"max_keypoints": 256}
@@ -63,7 +64,8 @@ def test_low_level_attributes_equal_h5py(tmp_path, value):
 
 
 def test_items_written_by_the_high_level_api_read_the_same(tmp_path):
-    """Caches written before the low-level writer (same schema version) stay readable as they were."""
+    """Items written by h5py's high-level API (or another tool) read as the low-level writer's do;
+    a match table is read by its field names, whatever their order and widths."""
     rng = np.random.default_rng(0)
     k = rng.uniform(0, 300, (50, 2)).astype(np.float32)
     idx = np.arange(10, dtype=np.int64)
@@ -74,22 +76,36 @@ def test_items_written_by_the_high_level_api_read_the_same(tmp_path):
         f.create_dataset("descriptors", data=rng.integers(0, 255, (50, 32), dtype=np.uint8))
         f.attrs["image_size_wh"] = np.asarray([320, 240], dtype=np.int64)
         f.attrs["extract_ms"], f.attrs["warmup"], f.attrs["session"], f.attrs["done"] = 12.5, False, "s", True
-        m = h5.create_group("matches/7")
-        for name, data in (("kpts0", k[:10]), ("kpts1", k[10:20]), ("scores", k[:10, 1]), ("idx0", idx),
-                           ("idx1", idx + 10)):
-            m.create_dataset(name, data=data)
+        table = np.empty(10, runner.MATCH_DTYPE_SPARSE)
+        table["kpts0"], table["kpts1"], table["scores"], table["idx0"], table["idx1"] = \
+            k[:10], k[10:20], k[:10, 1], idx, idx + 10
+        m = h5.create_dataset("matches/7", data=table)
         m.attrs["match_ms"], m.attrs["warmup"], m.attrs["session"], m.attrs["done"] = 3.0, True, "s", True
+        # another field order and wider types (written by another tool): read by name
+        other = np.empty(10, [("idx1", "<i4"), ("scores", "<f8"), ("kpts1", "<f8", (2,)), ("kpts0", "<f8", (2,)),
+                              ("idx0", "<i4")])
+        for name in table.dtype.names:
+            other[name] = table[name]
+        h5.create_dataset("matches/8", data=other)
+        h5.create_dataset("matches/9", data=table[["kpts0", "scores"]])  # no kpts1
     with h5py.File(tmp_path / "c.h5", "r") as h5:
         feats = runner.read_features(h5["features/3"])
         np.testing.assert_array_equal(feats.keypoints, k)
         assert feats.descriptors.dtype == np.uint8 and feats.image_size_wh == (320, 240)
-        m = runner.read_matches(runner._open_group(h5["matches"], "7"))
+        m = runner.read_matches(runner._open_item(h5["matches"], "7"))
         np.testing.assert_array_equal(m.kpts1, k[10:20])
         np.testing.assert_array_equal(m.idx1, idx + 10)
+        m8 = runner.read_matches(h5["matches/8"])
+        for name in ("kpts0", "kpts1", "scores", "idx0", "idx1"):
+            np.testing.assert_array_equal(getattr(m8, name), getattr(m, name))
+            assert getattr(m8, name).dtype == getattr(m, name).dtype and getattr(m8, name).flags.c_contiguous
+        with pytest.raises(SchemaError, match=r"matches/9 has no field\(s\) \['kpts1'\]"):
+            runner.read_matches(h5["matches/9"])
         assert runner._ms_attr(h5["features/3"], "extract_ms") == 12.5
         assert np.isnan(runner._ms_attr(h5["matches/7"], "match_ms"))  # warm-up
         assert runner._is_done(h5["matches"], "7") and runner._is_done(h5["matches"], "7", {"7"})
         assert not runner._is_done(h5["matches"], "8") and not runner._is_done(h5["matches"], "7", set())
+        assert not runner._is_done(h5["matches"], "10") and runner._is_done(h5["features"], "3")
 
 
 @pytest.mark.parametrize("depth_dtype", ["float16", "float32"])
@@ -383,7 +399,7 @@ def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_p
         assert seen["overlaps"] > 0
     else:
         assert seen["overlaps"] == 0
-        assert len(seen["threads"]) == 2  # blocks of two frames, one per core
+        assert len(seen["threads"]) == 2  # blocks decoded by one thread per core
 
 
 @pytest.mark.parametrize("free_core", [False, True])
@@ -504,6 +520,36 @@ def test_busy_cores_elsewhere_reads_the_runnable_count(tmp_path, monkeypatch):
     assert runner.free_cores("cuda") == 1 and runner.free_cores("cpu") == 0
 
 
+def test_busy_cores_elsewhere_rechecks_longer_before_saying_busy(monkeypatch):
+    """A quick check that says busy is confirmed by a longer one (a kernel thread runnable for a
+    millisecond is not a busy core); a quick check that says idle is the answer."""
+    monkeypatch.undo()
+    calls = []
+
+    def fake(answers):
+        def runnable(samples, interval_s):
+            calls.append(samples)
+            return answers[len(calls) - 1]
+        return runnable
+
+    for answers, busy, n_checks in [([0], 0, 1), ([-1], 0, 1), ([1, 0], 0, 2), ([2, 1], 1, 2), ([1, 1], 1, 2)]:
+        calls.clear()
+        monkeypatch.setattr(runner, "_runnable_elsewhere", fake(answers))
+        assert runner.busy_cores_elsewhere() == busy and len(calls) == n_checks, answers
+        assert calls[0] < calls[-1] or n_checks == 1  # the second check reads more samples
+
+
+def test_free_cores_samples_other_processes_only_when_a_core_is_left(monkeypatch):
+    """Where the timed call uses every core, nothing is sampled (~1 ms saved between every stage)."""
+    sampled = []
+    monkeypatch.setattr(runner, "busy_cores_elsewhere", lambda: sampled.append(1) or 0)
+    monkeypatch.setattr(runner, "usable_cores", lambda: 2)
+    assert runner.cores_free_beside(2) == 0 and runner.cores_free_beside(3) == 0 and not sampled
+    assert runner.cores_free_beside(1) == 1 and sampled == [1]
+    monkeypatch.setattr(runner, "OVERLAP_HARNESS", False)
+    assert runner.cores_free_beside(1) == 0 and sampled == [1]
+
+
 def test_busy_cores_elsewhere_sees_a_busy_process(monkeypatch):
     import os
     import sys
@@ -537,13 +583,16 @@ def test_half_written_items_are_replaced(synth_pairset, tmp_path):
     first = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False)
     with h5py.File(first.plan.cache_path, "a") as h5:
         del h5["features/1"].attrs["done"]  # as a kill between the datasets and the flag leaves it
+        del h5["features/2/descriptors"]  # ... or between two of its datasets
+        del h5["features/2"].attrs["done"]
         del h5["matches/2"].attrs["done"]
-        del h5["matches/3/scores"]
+        del h5["matches/3"].attrs["session"]  # ... or between the table and its attributes
         del h5["matches/3"].attrs["done"]
     again = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False)
-    assert again.export.frames_computed == 1 and again.export.pairs_computed == 2
+    assert again.export.frames_computed == 2 and again.export.pairs_computed == 2
     with h5py.File(first.plan.cache_path, "r") as h5:
-        assert h5["matches/3"].attrs["session"] == again.export.session and "scores" in h5["matches/3"]
+        assert h5["matches/3"].attrs["session"] == again.export.session and h5["matches/3"].attrs["done"]
+        assert "descriptors" in h5["features/2"] and h5["features/2"].attrs["session"] == again.export.session
         assert h5["matches/4"].attrs["session"] == first.export.session
     timing = ["extract_ms", "match_ms", "estimate_ms"]
     assert again.per_pair.drop(columns=timing).equals(first.per_pair.drop(columns=timing))

@@ -11,7 +11,7 @@ from conftest import build_synth_pairset
 from forestbench.errors import ConfigError, InputError, WeightsError
 from forestbench.metrics import pose_auc
 from forestbench.results import read_results, remove_run, write_run
-from forestbench.runner import load_matrix, plan_run, run_benchmark, run_benchmark_detailed, run_matrix
+from forestbench.runner import MATCH_DTYPE_DENSE, load_matrix, plan_run, run_benchmark, run_benchmark_detailed, run_matrix
 
 SIFT = {"max_keypoints": 256}
 
@@ -95,6 +95,23 @@ def test_changed_config_new_cache_and_overwrite(synth_pairset, tmp_path):
     assert remove_run(out, c.run_id) > 0 and len(read_results(out)["runs"]) == 2
 
 
+def test_cache_of_an_older_schema_is_refused_until_overwrite(synth_pairset, tmp_path):
+    """A prediction cache of another schema version is never read as this one: the run stops
+    naming the file and --overwrite; the file is left as it was, and is free (closed) for it."""
+    from forestbench.errors import SchemaError
+
+    a = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=2, progress=False)
+    with h5py.File(a.plan.cache_path, "a") as h5:
+        h5.attrs["schema_version"] = 1
+    before = a.plan.cache_path.read_bytes()
+    with pytest.raises(SchemaError, match=rf"{a.plan.cache_path.name}.*schema_version 1.*--overwrite"):
+        run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=2, progress=False)
+    assert a.plan.cache_path.read_bytes() == before
+    b = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=2, overwrite=True,
+                               progress=False)
+    assert b.export.match_calls == 2 and _metrics(b.per_pair).equals(_metrics(a.per_pair))
+
+
 def test_bad_input_errors(synth_pairset, tmp_path):
     with pytest.raises(ConfigError, match="unknown config key 'nope'"):
         plan_run(synth_pairset, "sift-nn", {"nope": 1}, out_dir=tmp_path)
@@ -160,7 +177,7 @@ def test_runner_labels_equal_pairset_label(synth_pairset, tmp_path):
             np.testing.assert_array_equal(got, ref)
             assert (ref >= 0).sum() > 10  # a textured forest pair has positives
             idx = res.per_pair.set_index("pair_idx").loc[p]
-            with_pos = h5[f"matches/{p}/idx0"][()]
+            with_pos = h5[f"matches/{p}"]["idx0"]
             assert idx["n_matches"] == len(with_pos)
 
 
@@ -226,7 +243,7 @@ def test_dense_path(synth_pairset, tmp_path, oracle_registered):
     assert (pp["reproj_prec@1px"] == 1.0).all()  # perfect matches by construction
     assert (pp["pose_err_deg"] < 0.5).all() and (pp["extract_ms"] == 0).all()
     with h5py.File(res.plan.cache_path, "r") as h5:
-        assert len(h5["features"]) == 0 and "idx0" not in h5["matches/0"]
+        assert len(h5["features"]) == 0 and h5["matches/0"].dtype == MATCH_DTYPE_DENSE
 
 
 def test_cache_in_use_is_refused_not_moved(synth_pairset, tmp_path):

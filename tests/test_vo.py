@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from forestbench import vo
-from forestbench.conventions import T_to_pose7, inv_T
+from forestbench.conventions import T_to_pose7
 from forestbench.errors import ConfigError, InputError
 from forestbench.metrics.trajectory import evaluate_files, read_pose_file
 from forestbench.train import forestvo as trainer
