@@ -817,43 +817,100 @@ def cached_depth_stored(ps, f: int) -> np.ndarray | None:
     return _FRAMES.get(_frame_key(ps, "depth_stored", f), lambda k: ps.depth_stored(k[3]))
 
 
+class _WriteBehind:
+    """Finished cache items held back and stored together. An item stored right after a model
+    call runs on CPU caches the model has just filled with its own data (~0.6 ms a pair then,
+    ~0.2 ms in a run of stores; 25-30 ms less harness per 16 frames and 29 pairs). Items are held
+    for at most :data:`WRITE_BEHIND_MS` of model time and :data:`WRITE_BEHIND_ITEMS` items, and
+    stored when the stage ends, fails or is interrupted (Ctrl-C), so only a killed process
+    (SIGKILL, power loss) loses finished work, at most that much; its rerun computes it again."""
+
+    def __init__(self, store, what: str):
+        self.store, self.what, self.items, self.ms = store, what, [], 0.0
+
+    def add(self, key, item, ms: float) -> None:
+        self.items.append((key, item, ms))
+        self.ms += ms
+        if self.ms >= WRITE_BEHIND_MS or len(self.items) >= WRITE_BEHIND_ITEMS:
+            self.flush()
+
+    def flush(self) -> None:
+        """Store the held items (each complete and flagged done on its own). Items are handed
+        over first: a store that fails is not retried by the flush of the failing stage."""
+        items, self.items, self.ms = self.items, [], 0.0
+        for key, item, ms in items:
+            self.store(key, item, ms)
+        if items:
+            log.debug("stored %d %s in the cache: %s", len(items), self.what, " ".join(str(k) for k, _, _ in items))
+
+
+#: Model time (ms) and number of finished items stage 1 may hold before storing them
+#: (:class:`_WriteBehind`): what a SIGKILL can cost a rerun.
+WRITE_BEHIND_MS = 1000.0
+WRITE_BEHIND_ITEMS = 16
+
+
 def _export_features(plan, model, feats_g, todo_frames, stats, progress, lru, existing=None) -> None:
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
     views = _loaded(lambda f: make_view(ps, f, requires), todo_frames, overlap=_overlap_loading(plan, model))
-    for n, (f, view) in enumerate(_tqdm(views, progress, total=len(todo_frames), desc=f"extract {plan.baseline}",
-                                        unit="frame")):
-        feats, ms = _timed(model, model.extract, view)
-        stats.extract_calls += 1
-        warm = n == 0
-        if warm:
-            stats.warmup["extract_ms"] = ms
-        else:
-            stats.extract_ms += ms
+
+    def store(f, item, ms):
+        feats, warm = item
         _write_features(_replace_group(feats_g, str(f), existing), feats, ms, warm, stats.session)
-        lru.get(f, lambda _k: feats)
         stats.frames_computed += 1
-        log.debug("extracted frame %d: %d keypoints in %.1f ms%s", f, len(feats), ms, " (warm-up)" if warm else "")
+
+    pending = _WriteBehind(store, "frames")
+    try:
+        for n, (f, view) in enumerate(_tqdm(views, progress, total=len(todo_frames),
+                                            desc=f"extract {plan.baseline}", unit="frame")):
+            feats, ms = _timed(model, model.extract, view)
+            stats.extract_calls += 1
+            warm = n == 0
+            if warm:
+                stats.warmup["extract_ms"] = ms
+            else:
+                stats.extract_ms += ms
+            lru.get(f, lambda _k: feats)
+            log.debug("extracted frame %d: %d keypoints in %.1f ms%s", f, len(feats), ms,
+                      " (warm-up)" if warm else "")
+            pending.add(f, (feats, warm), ms)
+    finally:
+        pending.flush()
 
 
-def _record_match(matches_g, p, m, ms, warm, stats, existing=None) -> None:
-    """Store pair p's matches and account its time (the first match call of a run is warm-up)."""
+def _match_store(matches_g, stats, existing=None) -> _WriteBehind:
+    """Where the matches of a stage-1 loop go (:func:`_record_match`): held, then stored."""
+    def store(p, item, ms):
+        m, warm = item
+        _write_matches(matches_g, str(p), m, ms, warm, stats.session, existing)
+        stats.pairs_computed += 1
+
+    return _WriteBehind(store, "pairs")
+
+
+def _record_match(pending: _WriteBehind, p, m, ms, warm, stats) -> None:
+    """Account pair p's match time (the first match call of a run is warm-up) and hand its
+    matches to the store."""
     stats.match_calls += 1
     if warm:
         stats.warmup["match_ms"] = ms
     else:
         stats.match_ms += ms
-    _write_matches(matches_g, str(p), m, ms, warm, stats.session, existing)
-    stats.pairs_computed += 1
     log.debug("matched pair %d: %d matches in %.1f ms%s", p, len(m), ms, " (warm-up)" if warm else "")
+    pending.add(p, (m, warm), ms)
 
 
 def _export_sparse_matches(plan, model, feats_g, matches_g, todo_pairs, stats, progress, lru, existing=None) -> None:
     pf = np.asarray(plan.pairset.pair_frames)
-    for n, p in enumerate(_tqdm(todo_pairs, progress, desc=f"match {plan.baseline}", unit="pair")):
-        i0, i1 = (int(x) for x in pf[p])
-        f0, f1 = (lru.get(i, lambda k: read_features(_open_group(feats_g, str(k)))) for i in (i0, i1))
-        m, ms = _timed(model, model.match, f0, f1)
-        _record_match(matches_g, p, m, ms, n == 0, stats, existing)
+    pending = _match_store(matches_g, stats, existing)
+    try:
+        for n, p in enumerate(_tqdm(todo_pairs, progress, desc=f"match {plan.baseline}", unit="pair")):
+            i0, i1 = (int(x) for x in pf[p])
+            f0, f1 = (lru.get(i, lambda k: read_features(_open_group(feats_g, str(k)))) for i in (i0, i1))
+            m, ms = _timed(model, model.match, f0, f1)
+            _record_match(pending, p, m, ms, n == 0, stats)
+    finally:
+        pending.flush()
 
 
 def _pair_views(load, pair_frames: np.ndarray, pairs: list[int], *, overlap: bool | int):
@@ -881,10 +938,14 @@ def _export_dense_matches(plan, model, matches_g, todo_pairs, stats, progress, e
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
     views = _pair_views(lambda f: make_view(ps, f, requires), np.asarray(ps.pair_frames), todo_pairs,
                         overlap=_overlap_loading(plan, model))
-    for n, (p, (v0, v1)) in enumerate(_tqdm(views, progress, total=len(todo_pairs), desc=f"match {plan.baseline}",
-                                            unit="pair")):
-        m, ms = _timed(model, model.match_pair, v0, v1)
-        _record_match(matches_g, p, m, ms, n == 0, stats, existing)
+    pending = _match_store(matches_g, stats, existing)
+    try:
+        for n, (p, (v0, v1)) in enumerate(_tqdm(views, progress, total=len(todo_pairs),
+                                                desc=f"match {plan.baseline}", unit="pair")):
+            m, ms = _timed(model, model.match_pair, v0, v1)
+            _record_match(pending, p, m, ms, n == 0, stats)
+    finally:
+        pending.flush()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -612,3 +612,56 @@ def test_provenance_read_from_files_equals_the_tools():
     except PackageNotFoundError:
         expected = ""
     assert runner._installed_torch_version() == expected
+
+
+def test_write_behind_holds_at_most_its_bounds_and_never_retries_a_failed_store(monkeypatch):
+    """Finished items are stored in runs: when WRITE_BEHIND_ITEMS are held, when they hold
+    WRITE_BEHIND_MS of model time (a slow model's item is stored at once), and on flush."""
+    monkeypatch.setattr(runner, "WRITE_BEHIND_ITEMS", 3)
+    monkeypatch.setattr(runner, "WRITE_BEHIND_MS", 100.0)
+    stored = []
+    wb = runner._WriteBehind(lambda k, item, ms: stored.append((k, item, ms)), "frames")
+    for k in range(5):
+        wb.add(k, f"item{k}", 1.0)
+    assert [k for k, _, _ in stored] == [0, 1, 2] and stored[0] == (0, "item0", 1.0)
+    wb.add(5, "slow", 150.0)  # over the time bound: stored with the two held before it
+    assert [k for k, _, _ in stored] == [0, 1, 2, 3, 4, 5]
+    wb.add(6, "x", 1.0)
+    wb.flush()
+    wb.flush()  # nothing held: nothing stored twice
+    assert [k for k, _, _ in stored] == [0, 1, 2, 3, 4, 5, 6]
+
+    def failing(k, item, ms):
+        if k == 1:
+            raise OSError("disk full")
+        stored.append((k, item, ms))
+
+    stored.clear()
+    wb = runner._WriteBehind(failing, "pairs")
+    wb.add(0, "a", 1.0)
+    wb.add(1, "b", 1.0)
+    with pytest.raises(OSError, match="disk full"):
+        wb.add(2, "c", 1.0)
+    wb.flush()  # the stage's final flush: the failed run of stores is not tried again
+    assert [k for k, _, _ in stored] == [0]
+
+
+def test_interrupted_export_stores_every_finished_item(synth_pairset, tmp_path):
+    """Ctrl-C during an extract call: the frames extracted before it are in the cache (the held
+    ones stored on the way out), and the rerun computes only the rest."""
+    from forestbench.baselines import get_baseline
+
+    model = get_baseline("sift-nn", **SIFT)
+    extract, calls = model.extract, []
+
+    def interrupted(view):
+        calls.append(view.name)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return extract(view)
+
+    model.extract = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False, baseline_obj=model)
+    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
+    assert res.export.frames_cached == 3 and res.export.frames_computed == len(res.plan.frame_indices) - 3

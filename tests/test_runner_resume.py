@@ -1,6 +1,7 @@
 """Kill a run midway (SIGKILL, separate process), rerun it: finished items are kept, tables identical."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -28,24 +29,25 @@ def test_kill_and_resume(tartanair_sample, tmp_path):
            "--no-progress"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
-    extracted = 0
+    stored = 0
     deadline = time.monotonic() + 120
     try:
         for line in proc.stderr:
-            extracted += "extracted frame" in line
-            if extracted >= 5 or time.monotonic() > deadline:
+            found = re.search(r"stored (\d+) frames in the cache", line)
+            stored += int(found.group(1)) if found else 0
+            if stored >= 5 or time.monotonic() > deadline:
                 break
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.wait(timeout=30)
-    assert extracted >= 5, "the run never got going"
+    assert stored >= 5, "the run never got going"
     assert proc.returncode == -signal.SIGKILL
     assert not (out / "per_pair.parquet").exists()  # killed before the tables were written
 
     res = run_benchmark_detailed(ps_path, "sift-nn", {"max_keypoints": 512}, out_dir=out, max_pairs=16,
                                  progress=False)
     before = res.export.frames_cached
-    assert before >= 5 and res.export.frames_computed == res.export.extract_calls == 18 - before
+    assert before >= stored and res.export.frames_computed == res.export.extract_calls == 18 - before
     sessions = _done_sessions(res.plan.cache_path, "features")
     assert len(sessions) == 18
     # the frames finished before the kill keep the killed process's session: they were not recomputed
