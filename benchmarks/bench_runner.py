@@ -155,7 +155,7 @@ def measure_run(ps_path: Path, args, conf: dict, out_dir: Path) -> dict:
             "extract_ms": e.extract_ms, "match_ms": e.match_ms, "warmup_ms": warm_ms,
             "estimate_ms": estimate_ms, "build_ms": e.build_s * 1e3, "harness_ms": wall_ms - model_ms,
             "export_ms": export_ms, "eval_ms": eval_ms, "rest_ms": wall_ms - model_ms - export_ms - eval_ms,
-            "beside": bool(res.per_pair.attrs.get("scored_beside_estimator")), "load_start": load_start,
+            "beside": res.scored_beside_estimator, "load_start": load_start,
             "overhead_pct": 100 * (wall_ms - model_ms) / wall_ms}
 
 

@@ -696,7 +696,8 @@ def _overlap_loading(plan: RunPlan, model) -> int:
     """Threads that may load images beside the model (0: load between its calls)."""
     n = free_cores(getattr(model, "device", plan.conf.get("device")))
     log.info("images of %s decode %s", plan.baseline, f"beside the model in {n} thread(s) (cores it leaves free)"
-             if n else f"between the model's calls, {usable_cores()} at a time (no core is free beside the model)")
+             if n else f"between the model's calls, {LOAD_BLOCK_ITEMS} at a time in {usable_cores()} thread(s) "
+                       f"(no core is free beside the model)")
     return n
 
 
@@ -1466,7 +1467,7 @@ def _score_beside_estimator(plan, matches_g, frames: _FrameData, pairs, estimate
     return [{**metric_rows[q], **pose_rows[q]} for q in pairs]
 
 
-def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True):
+def evaluate(plan: RunPlan, *, progress: bool = True, overlap: bool = True):
     """Stage 2: per-pair metrics (DataFrame) from the cache and the pair set's GT only.
 
     Every pair's labels and match metrics (:func:`_pair_inputs`, each frame prepared once) and then
@@ -1477,7 +1478,8 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
     core is free, the labels and metrics run in this thread between the estimates, chunk by chunk,
     with a decoder paused during the estimates (:func:`_inputs_in_chunks`), so ``estimate_ms``,
     reported as model time, never shares its cores with the harness (docs/running.md, "Timing and
-    the harness overhead"). ``decode_ahead=False`` does everything in this thread: the same table.
+    the harness overhead"). ``overlap=False`` does everything in this thread: the same table.
+    ``df.attrs["scored_beside_estimator"]`` says whether the scoring thread ran.
     """
     import h5py
 
@@ -1494,14 +1496,14 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
         matches_g = h5["matches"].id
         estimate = functools.partial(pose_metrics, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px,
                                      seed=plan.seed)
-        beside = decode_ahead and cores_free_beside(estimator_cpu_threads(plan.estimator)) > 0
+        beside = overlap and cores_free_beside(estimator_cpu_threads(plan.estimator)) > 0
         log.info("evaluating %s: labels and metrics %s", plan.baseline, "beside the estimator (a core is free)"
                  if beside else "between the estimates (no core is free beside the estimator)")
         bar = _tqdm(None, progress, total=len(pairs), desc=f"evaluate {plan.baseline}", unit="pair")
         if beside:
             rows = _score_beside_estimator(plan, matches_g, frames, pairs, estimate, bar)
         else:
-            inputs = (_inputs_in_chunks if decode_ahead else _inputs_serial)(plan, matches_g, frames, pairs)
+            inputs = (_inputs_in_chunks if overlap else _inputs_serial)(plan, matches_g, frames, pairs)
             try:
                 for row, m, gt in inputs:
                     row.update(estimate(m, gt))
@@ -1513,7 +1515,7 @@ def evaluate(plan: RunPlan, *, progress: bool = True, decode_ahead: bool = True)
     if bar is not None:
         bar.close()
     df = per_pair_frame(rows)
-    df.attrs["scored_beside_estimator"] = beside  # how this evaluation ran (benchmarks/bench_runner.py)
+    df.attrs["scored_beside_estimator"] = beside  # execute_plan moves it to RunResult
     return df
 
 
@@ -1668,6 +1670,9 @@ class RunResult:
     evaluate_s: float
     per_pair: object  # pandas DataFrame
     summary: object  # pandas DataFrame
+    #: Whether stage 2's labels and metrics ran in a thread beside the estimator (how, not what:
+    #: the tables are the same either way; runs.parquet's harness_overlap holds the policy).
+    scored_beside_estimator: bool = False
 
 
 def execute_plan(plan: RunPlan, *, overwrite: bool = False, progress: bool = True,
@@ -1683,11 +1688,13 @@ def execute_plan(plan: RunPlan, *, overwrite: bool = False, progress: bool = Tru
     stats = export_predictions(plan, overwrite=overwrite, progress=progress, baseline_obj=baseline_obj)
     t0 = time.perf_counter()
     per_pair = evaluate(plan, progress=progress)
+    # How the evaluation ran is not part of the table (pandas would store attrs in the Parquet file).
+    beside = bool(per_pair.attrs.pop("scored_beside_estimator", False))
     summary = summarise(per_pair, plan.run_id, plan.dataset)
     evaluate_s = time.perf_counter() - t0
     write_run(plan.out_dir, run_row(plan, started, stats), per_pair, summary)
     log.info("run %s written to %s", plan.run_id, plan.out_dir)
-    return RunResult(plan.run_id, plan, stats, evaluate_s, per_pair, summary)
+    return RunResult(plan.run_id, plan, stats, evaluate_s, per_pair, summary, beside)
 
 
 def run_benchmark_detailed(pairset_path, baseline: str, conf: dict | None = None, estimator: str = "poselib",

@@ -17,6 +17,7 @@ from conftest import build_synth_pairset
 
 from forestbench import runner
 from forestbench.errors import SchemaError
+from forestbench.results import read_results
 from forestbench.runner import run_benchmark_detailed
 
 SIFT = {"max_keypoints": 256}
@@ -215,7 +216,8 @@ def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset,
     n_frames = len(res.plan.frame_indices)
     assert busy["estimates"] == len(res.plan.pair_indices)
     assert busy["scored"] == res.plan.pair_indices.tolist()  # each pair scored once, in order
-    assert res.per_pair.attrs["scored_beside_estimator"] is bool(free_core)
+    assert res.scored_beside_estimator is bool(free_core) and not res.per_pair.attrs
+    assert not read_results(tmp_path / "decode")["per_pair"].attrs  # nothing of how it ran in the Parquet
     main = {threading.get_ident()}
     assert busy["metric_threads"] == main if not free_core else not busy["metric_threads"] & main
     assert sorted(busy["decoded"]) == sorted(set(busy["decoded"])) and len(busy["decoded"]) == n_frames  # once each
@@ -238,7 +240,7 @@ def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset,
     assert res.per_pair.drop(columns="estimate_ms").equals(again.drop(columns="estimate_ms"))
 
     runner._FRAMES._d.clear()
-    plain = runner.evaluate(res.plan, progress=False, decode_ahead=False)  # decoded in place: the same table
+    plain = runner.evaluate(res.plan, progress=False, overlap=False)  # decoded in place: the same table
     assert len(busy["decoded"]) == 2 * n_frames  # the plain path reads PairSet.depth_stored
     assert res.per_pair.drop(columns="estimate_ms").equals(plain.drop(columns="estimate_ms"))
     cached = runner.evaluate(res.plan, progress=False)  # everything from the frame cache: nothing decoded
@@ -251,7 +253,6 @@ def test_strict_timing_runs_no_harness_beside_timed_calls(synth_pairset, tmp_pat
     between the model's calls and the labels and metrics run in this thread between the estimates;
     runs.parquet records it. The table equals that of a run with the overlap."""
     from forestbench.cli import main as cli
-    from forestbench.results import read_results
 
     monkeypatch.setattr(runner, "OVERLAP_HARNESS", True)  # restored after the test
     monkeypatch.setattr(runner, "usable_cores", lambda: 4)
