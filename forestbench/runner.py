@@ -500,10 +500,12 @@ def read_matches(item) -> Matches:
                 dset.read(h5s.ALL, h5s.ALL, table, mtype=mtype)
             break
     else:
-        table = _hl_dataset(dset)[()]
+        ds = _hl_dataset(dset)
+        table = ds[()]
         missing = {"kpts0", "kpts1", "scores"} - set(table.dtype.names or ())
         if missing:
-            raise SchemaError(f"matches table {_hl_dataset(dset).name} has no field(s) {sorted(missing)}")
+            raise SchemaError(f"{ds.file.filename}: matches table {ds.name} has no field(s) {sorted(missing)}; "
+                              f"expected {', '.join(MATCH_DTYPE_SPARSE.names)}")
     sparse = "idx0" in table.dtype.names
 
     def field(name, dtype):

@@ -100,7 +100,7 @@ def test_items_written_by_the_high_level_api_read_the_same(tmp_path):
         for name in ("kpts0", "kpts1", "scores", "idx0", "idx1"):
             np.testing.assert_array_equal(getattr(m8, name), getattr(m, name))
             assert getattr(m8, name).dtype == getattr(m, name).dtype and getattr(m8, name).flags.c_contiguous
-        with pytest.raises(SchemaError, match=r"matches/9 has no field\(s\) \['kpts1'\]"):
+        with pytest.raises(SchemaError, match=r"c\.h5: matches table /matches/9 has no field\(s\) \['kpts1'\]"):
             runner.read_matches(h5["matches/9"])
         assert runner._ms_attr(h5["features/3"], "extract_ms") == 12.5
         assert np.isnan(runner._ms_attr(h5["matches/7"], "match_ms"))  # warm-up
