@@ -189,7 +189,7 @@ def main() -> int:
             for r in range(args.runs):
                 for beside in ((True, False) if r % 2 == 0 else (False, True)):
                     runner.estimator_cpu_threads = orig_threads if beside else (lambda method: 10 ** 6)
-                    runner._FRAMES._d.clear()
+                    runner.clear_frame_cache()
                     t0 = time.perf_counter()
                     df = runner.evaluate(plan, progress=False)
                     eval_wall[beside].append(time.perf_counter() - t0)

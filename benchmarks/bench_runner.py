@@ -103,9 +103,10 @@ def main() -> int:
     print(f"pair set      {ps_path.name}: {r['n_pairs']} pairs, {r['n_frames']} distinct frames")
     print(f"baseline      {args.baseline} (max_keypoints {args.max_keypoints})")
     device = conf.get("device", "cpu")
+    free = free_cores(device)
     print(f"threads       model {model_cpu_threads(device)} of {usable_cores()} cores: image decoding "
-          + (f"beside the model in {free_cores(device)} thread(s) (the cores it leaves free)"
-             if free_cores(device) else "between the model's calls (no core is free beside it)"))
+          + (f"beside the model in {free} thread(s) (the cores it leaves free)"
+             if free else "between the model's calls (no core is free beside it)"))
     print("parts         model = extract + match + warm-up (first calls) + estimate + model build; harness = "
           "export stage (image reads, cache writes) + evaluation (depth labels, metrics, summary) + rest "
           "(planning, tables, provenance); all in ms")
@@ -137,7 +138,7 @@ def measure_run(ps_path: Path, args, conf: dict, out_dir: Path) -> dict:
 
     # Every run decodes its images, as the first run of a process does (the frame cache would
     # otherwise serve the repeats' images and hide the decoding).
-    runner._FRAMES._d.clear()
+    runner.clear_frame_cache()
     load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
     res = runner.run_benchmark_detailed(ps_path, args.baseline, conf, out_dir=out_dir, max_pairs=args.pairs,

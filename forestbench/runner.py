@@ -365,25 +365,26 @@ def _attr_read(obj, name: str, default=_MISSING, dtype=None):
     return out[()] if out.ndim == 0 else out
 
 
-def _h5_write(group, name: str, data) -> None:
-    """``group.create_dataset(name, data=data)`` (contiguous, no timestamps, as h5py makes it).
+def _h5_write(group, name: str, data):
+    """``group.create_dataset(name, data=data)`` (contiguous, no timestamps, as h5py makes it);
+    returns the dataset's low-level id.
 
     A cache item holds a handful of small arrays, so h5py's per-dataset Python work
-    (property lists, wrappers) costs more than the write: numbers go through the
-    low-level API, which stores the same dataset.
+    (property lists, wrappers) costs more than the write: numbers and tables of numbers
+    (structured arrays) go through the low-level API, which stores the same dataset.
     """
     from h5py import h5d, h5s
 
     data = np.asarray(data)
-    if data.dtype.kind not in _LOW_LEVEL_KINDS or data.ndim == 0:
-        _hl(_gid(group)).create_dataset(name, data=data)
-        return
+    if (data.dtype.kind not in _LOW_LEVEL_KINDS and data.dtype.names is None) or data.ndim == 0:
+        return _hl(_gid(group)).create_dataset(name, data=data).id
     data = np.ascontiguousarray(data)
+    ftype, mtype = _h5_types(data.dtype)
     lcpl, dcpl = _plists()
-    dset = h5d.create(_gid(group), name.encode(), _h5_types(data.dtype)[0], h5s.create_simple(data.shape),
-                      dcpl=dcpl, lcpl=lcpl)
+    dset = h5d.create(_gid(group), name.encode(), ftype, h5s.create_simple(data.shape), dcpl=dcpl, lcpl=lcpl)
     if data.size:
-        dset.write(h5s.ALL, h5s.ALL, data)
+        dset.write(h5s.ALL, h5s.ALL, data, mtype=mtype)
+    return dset
 
 
 def _h5_read(group, name: str, dtype=None) -> np.ndarray:
@@ -450,17 +451,8 @@ def match_table(m: Matches) -> np.ndarray:
 def _write_matches(matches_g, key: str, m: Matches, ms: float, warmup: bool, session: str, existing=None) -> None:
     """Pair ``key``'s item: its match table with the timing and flags as attributes (an item a
     killed run left half-written is replaced)."""
-    from h5py import h5d, h5s
-
-    if key in existing if existing is not None else _has(matches_g, key):
-        _gid(matches_g).unlink(key.encode())
-    table = match_table(m)
-    lcpl, dcpl = _plists()
-    dset = h5d.create(_gid(matches_g), key.encode(), _h5_types(table.dtype)[0], h5s.create_simple(table.shape),
-                      dcpl=dcpl, lcpl=lcpl)
-    if table.size:
-        dset.write(h5s.ALL, h5s.ALL, table, mtype=_h5_types(table.dtype)[1])
-    _finish(dset, ms, "match_ms", warmup, session)
+    _unlink_stale(matches_g, key, existing)
+    _finish(_h5_write(matches_g, key, match_table(m)), ms, "match_ms", warmup, session)
 
 
 def _finish(item, ms: float, key: str, warmup: bool, session: str) -> None:
@@ -575,11 +567,16 @@ def _build_baseline(plan: RunPlan):
     return model
 
 
-def _replace_group(parent, key: str, existing=None):
-    """A new, empty group ``key`` of ``parent`` (low-level id); an item a killed run left
-    half-written is deleted first. existing: the parent's keys, listed once by the caller."""
+def _unlink_stale(parent, key: str, existing=None) -> None:
+    """Delete item ``key`` of ``parent`` where one exists (a killed run left it half-written).
+    existing: the parent's keys, listed once by the caller."""
     if key in existing if existing is not None else _has(parent, key):
         _gid(parent).unlink(key.encode())
+
+
+def _replace_group(parent, key: str, existing=None):
+    """A new, empty group ``key`` of ``parent`` (low-level id), any stale item deleted first."""
+    _unlink_stale(parent, key, existing)
     return _create_group(parent, key)
 
 
@@ -756,6 +753,11 @@ def _loaded(load, keys, *, overlap: bool | int, workers: int | None = None):
                 yield k, fut.result()
 
 
+def clear_frame_cache() -> None:
+    """Forget the decoded images and depth maps of this process (the next run decodes them again)."""
+    _FRAMES.clear()
+
+
 class _LRU:
     """A small least-recently-used map (frames are visited in near-sequential order).
 
@@ -781,6 +783,10 @@ class _LRU:
         value = make(key)
         self.put(key, value)
         return value
+
+    def clear(self) -> None:
+        with self._lock:
+            self._d.clear()
 
     def put(self, key, value) -> None:
         with self._lock:

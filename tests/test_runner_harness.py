@@ -197,7 +197,7 @@ def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset,
         busy["overlaps"] += busy["in_flight"] > 0
         return out
 
-    runner._FRAMES._d.clear()  # no depth map decoded by an earlier test
+    runner.clear_frame_cache()  # no depth map decoded by an earlier test
     monkeypatch.setattr(runner, "usable_cores", lambda: 2 if free_core else 1)
     if free_core == "busy-elsewhere":  # another process keeps the second core busy: none is free
         monkeypatch.setattr(runner, "busy_cores_elsewhere", lambda: 1)
@@ -230,7 +230,7 @@ def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset,
 
     image = PairSet.image
     monkeypatch.setattr(PairSet, "image", lambda ps, f: tracked("images", image, ps, f))
-    runner._FRAMES._d.clear()
+    runner.clear_frame_cache()
     busy["overlaps"] = 0
     again = runner.evaluate(res.plan, progress=False)
     assert sorted(busy["images"]) == sorted(int(f) for f in res.plan.frame_indices)
@@ -239,7 +239,7 @@ def test_stage2_decoding_beside_the_estimator_only_on_a_free_core(synth_pairset,
         assert busy["overlaps"] == 0
     assert res.per_pair.drop(columns="estimate_ms").equals(again.drop(columns="estimate_ms"))
 
-    runner._FRAMES._d.clear()
+    runner.clear_frame_cache()
     plain = runner.evaluate(res.plan, progress=False, overlap=False)  # decoded in place: the same table
     assert len(busy["decoded"]) == 2 * n_frames  # the plain path reads PairSet.depth_stored
     assert res.per_pair.drop(columns="estimate_ms").equals(plain.drop(columns="estimate_ms"))
@@ -275,7 +275,7 @@ def test_strict_timing_runs_no_harness_beside_timed_calls(synth_pairset, tmp_pat
     assert threads["prefetch"] == [3] and threading.get_ident() not in threads["metrics"]
     threads["metrics"].clear()
     threads["prefetch"].clear()
-    runner._FRAMES._d.clear()
+    runner.clear_frame_cache()
     assert cli(args + ["--strict-timing", "--out", str(tmp_path / "strict")]) == 0
     assert runner.OVERLAP_HARNESS is False and runner.free_cores("cuda") == 0
     assert threads["prefetch"] == [0] and threads["metrics"] == {threading.get_ident()}
@@ -330,7 +330,7 @@ def test_frame_decoder_takes_unstarted_frames_itself_and_pauses(synth_pairset):
     from forestbench.loaders import PairSet
 
     ps = PairSet.open(synth_pairset)
-    runner._FRAMES._d.clear()
+    runner.clear_frame_cache()
     frames = runner._FrameData(ps)
     gate = threading.Event()
     with ThreadPoolExecutor(max_workers=1) as pool:
@@ -391,7 +391,7 @@ def test_image_loading_beside_the_model_only_on_a_free_core(synth_pairset, tmp_p
     monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if free_core else 2)
     monkeypatch.setattr(runner, "make_view", tracked_view)
     monkeypatch.setattr(runner, "_timed", checked_timed)
-    runner._FRAMES._d.clear()
+    runner.clear_frame_cache()
     res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
     n_frames = len(res.plan.frame_indices)
     assert seen["loads"] == n_frames == res.export.extract_calls
@@ -418,7 +418,7 @@ def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path, monkey
     victim.rename(moved)
     monkeypatch.setattr(runner, "usable_cores", lambda: 2)
     monkeypatch.setattr(runner, "model_cpu_threads", lambda device: 1 if free_core else 2)
-    runner._FRAMES._d.clear()
+    runner.clear_frame_cache()
     with pytest.raises(InputError, match=victim.name):
         run_benchmark_detailed(pairset, "sift-nn", SIFT, out_dir=tmp_path / "out", progress=False)
     moved.rename(victim)
