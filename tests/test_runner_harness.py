@@ -666,3 +666,31 @@ def test_interrupted_export_stores_every_finished_item(synth_pairset, tmp_path):
         run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False, baseline_obj=model)
     res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
     assert res.export.frames_cached == 3 and res.export.frames_computed == len(res.plan.frame_indices) - 3
+
+
+def test_a_pair_without_matches_is_stored_and_scored_as_a_failure(synth_pairset, tmp_path):
+    """An empty match table round-trips through the cache (sparse layout, 0 rows) and the pair is
+    a pose failure: 0 matches, 0 inliers, infinite pose error; the other pairs are unaffected."""
+    from forestbench.baselines import get_baseline
+    from forestbench.types import Matches
+
+    model = get_baseline("sift-nn", **SIFT)
+    match, calls = model.match, []
+
+    def none_for_the_second(f0, f1):
+        calls.append(1)
+        m = match(f0, f1)
+        if len(calls) != 2:
+            return m
+        e2, e = np.zeros((0, 2), np.float32), np.zeros(0, np.int64)
+        return Matches(e2, e2.copy(), np.zeros(0, np.float32), e, e.copy())
+
+    model.match = none_for_the_second
+    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=3, progress=False,
+                                 baseline_obj=model)
+    row = res.per_pair.set_index("pair_idx").loc[1]
+    assert row["n_matches"] == 0 and row["n_inliers"] == 0 and np.isinf(row["pose_err_deg"])
+    assert (res.per_pair.set_index("pair_idx").loc[[0, 2], "pose_err_deg"] < 10).all()
+    with h5py.File(res.plan.cache_path, "r") as h5:
+        assert h5["matches/1"].shape == (0,) and h5["matches/1"].dtype == runner.MATCH_DTYPE_SPARSE
+        assert h5["matches/1"].attrs["done"]
