@@ -95,6 +95,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         ps_path = make_pairset(tmp, args.sample, args.frames)
+        # The frames just written would otherwise be written back to disk during the first run,
+        # by kernel threads taking CPU from the model (its extract calls were ~40 % slower).
+        os.sync()
         conf = {"max_keypoints": args.max_keypoints}
         if args.weights_dir:
             conf["weights_dir"] = args.weights_dir
