@@ -67,18 +67,38 @@ def write_run(results_dir: str | Path, run_row: dict, per_pair, summary) -> None
     new = {"runs": pd.DataFrame([run_row]), "per_pair": per_pair, "summary": summary}
     with _locked(results_dir):
         for table in TABLES:
-            old = read_table(results_dir, table)
-            if len(old) and "run_id" in old.columns:
-                kept = old[old["run_id"] != run_id]
-                n_replaced = len(old) - len(kept)
-                if n_replaced:
-                    log.debug("%s: replacing %d rows of run %s", table, n_replaced, run_id)
-            else:
-                kept = old
-            frames = [df for df in (kept, new[table]) if len(df)]
-            merged = pd.concat(frames, ignore_index=True) if frames else new[table]
-            with atomic_path(table_path(results_dir, table), overwrite=True) as tmp:
-                merged.to_parquet(tmp, index=False)
+            _replace_rows(table_path(results_dir, table), new[table], {run_id})
+
+
+def upsert_rows(results_dir: str | Path, table: str, df, run_ids) -> Path:
+    """Replace the rows of ``run_ids`` in RESULTS_DIR/<table>.parquet with ``df``, keep every other row.
+
+    For tables beside the three of :data:`TABLES` too (``per_sequence`` of VO runs); atomic
+    and serialised by the same lock as :func:`write_run`. Returns the table's path.
+    """
+    if not table.replace("_", "").isalnum():
+        raise ValueError(f"table name {table!r} is not a plain name")
+    results_dir = Path(results_dir)
+    path = results_dir / f"{table}.parquet"
+    with _locked(results_dir):
+        _replace_rows(path, df, set(run_ids))
+    return path
+
+
+def _replace_rows(path: Path, df, run_ids: set) -> None:
+    import pandas as pd
+
+    old = pd.read_parquet(path) if path.exists() else pd.DataFrame()
+    if len(old) and "run_id" in old.columns:
+        kept = old[~old["run_id"].isin(run_ids)]
+        if len(old) > len(kept):
+            log.debug("%s: replacing %d rows of runs %s", path.name, len(old) - len(kept), sorted(run_ids))
+    else:
+        kept = old
+    frames = [f for f in (kept, df) if len(f)]
+    merged = pd.concat(frames, ignore_index=True) if frames else df
+    with atomic_path(path, overwrite=True) as tmp:
+        merged.to_parquet(tmp, index=False)
 
 
 def remove_run(results_dir: str | Path, run_id: str) -> int:

@@ -1,19 +1,21 @@
 """Dataset readers and the pair set (installed as ``forestbench.loaders``).
 
 ``from forestbench.loaders import PairSet`` is the entry point for benchmark code;
-``read_trajectory`` / ``read_sequence`` read TartanAir / FinnForest folders; the
+``read_trajectory`` / ``read_sequence`` read TartanAir / FinnForest folders and
+``read_any_sequence`` (loaders/sequence.py) either layout; the
 ``build_*_pairset`` functions are what ``forestbench data build`` runs.
 """
 
 from .finnforest import build_finnforest_pairset, read_sequence
 from .labels import label_depth, label_homography, project_with_depth, reprojection_errors
 from .pairset import DEFAULT_LABEL_CONF, Pair, PairSet, build_pairset
+from .sequence import read_any_sequence
 from .tartanair import (Trajectory, build_tartanair_pairset, find_trajectories, read_depth, read_image,
                         read_pose_file, read_trajectory)
 
 __all__ = [
     "PairSet", "Pair", "build_pairset", "DEFAULT_LABEL_CONF",
     "Trajectory", "read_trajectory", "find_trajectories", "read_pose_file", "read_depth", "read_image",
-    "build_tartanair_pairset", "read_sequence", "build_finnforest_pairset",
+    "build_tartanair_pairset", "read_sequence", "build_finnforest_pairset", "read_any_sequence",
     "label_depth", "label_homography", "project_with_depth", "reprojection_errors",
 ]

@@ -8,6 +8,7 @@ Per sequence folder, e.g. ``S01_13Hz/``::
     images_cam3_sr22555660/*.png    right camera (cam3)
     stereoParam_cam23.YAML          rectified intrinsics (see read_stereo_yaml for the keys)
     times_S01.txt                   optional timestamps, first number of each line in seconds
+    timestampSecNanoSec_S01.txt     the same as two integers (sec nsec), read when times_*.txt is absent
 
 The public FinnForest YAML layout could not be checked here, so :func:`read_stereo_yaml`
 is deliberately tolerant: it accepts OpenCV FileStorage YAML (``%YAML:1.0`` with
@@ -27,10 +28,9 @@ import numpy as np
 
 from forestbench.conventions import cv_to_ned
 from forestbench.errors import CacheExistsError, InputError
-
 from forestbench.textio import read_number_rows
 
-from .tartanair import Trajectory, png_size_wh
+from .frames import Trajectory, png_size_wh
 
 logger = logging.getLogger(__name__)
 
@@ -231,19 +231,48 @@ def _images(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in _IMG_EXT)
 
 
-def _read_times(seq: Path, n: int) -> np.ndarray | None:
-    hits = sorted(seq.glob("times_*.txt"))
-    if not hits:
+def _check_one_image_per_line(images: list[Path], n_lines: int, img_dir: Path, gt_path: Path) -> None:
+    """Images numbered 000000, 000001, ... must match the ground-truth lines one to one."""
+    if images and all(p.stem.isdigit() for p in images):
+        gap = next((k for k, p in enumerate(images) if int(p.stem) != k), None)
+        if gap is not None and gap < n_lines:
+            raise InputError(f"image {gap:06d}{images[0].suffix} missing in {img_dir.name}/ for ground-truth "
+                             f"line {gap + 1} (images are numbered in frame order from 000000)", gt_path, gap + 1)
+    if len(images) != n_lines:
+        raise InputError(f"{n_lines} ground-truth lines but {len(images)} images in {img_dir.name}/; "
+                         f"expected one line per left image", gt_path,
+                         n_lines + 1 if n_lines < len(images) else None)
+
+
+def read_times(seq: Path, n: int) -> np.ndarray | None:
+    """(n,) seconds per frame of a sequence folder, or None when it has no timestamp file.
+
+    ``times_XX.txt`` (first number of each line, seconds) is preferred, else
+    ``timestampSecNanoSec_XX.txt`` (sec nsec). InputError naming the file and line for a
+    non-number, a line count other than ``n`` (one per image) or a time not after the one before.
+    """
+    for pattern, columns in (("times_*.txt", tuple(range(1, 17))), ("timestampSecNanoSec_*.txt", (2,))):
+        hits = sorted(seq.glob(pattern))
+        if hits:
+            break
+    else:
         return None
-    try:
-        vals = [float(line.split()[0]) for line in hits[0].read_text().splitlines() if line.strip()]
-    except (ValueError, OSError):
-        logger.warning("%s: timestamps unreadable; ignoring them", hits[0])
-        return None
-    if len(vals) != n:
-        logger.warning("%s: %d timestamps for %d images; ignoring them", hits[0], len(vals), n)
-        return None
-    return np.asarray(vals, dtype=np.float64)
+    path = hits[0]
+    rows, linenos = read_number_rows(path, columns, "time in seconds first" if len(columns) > 1 else "sec nsec",
+                                     "timestamp file")
+    t = rows[:, 0] + (rows[:, 1] * 1e-9 if len(columns) == 1 else 0.0)
+    if len(t) < n:
+        raise InputError(f"{len(t)} timestamps for {n} images; expected one line per image", path,
+                         linenos[-1] + 1)
+    if len(t) > n:
+        raise InputError(f"{len(t)} timestamps for {n} images; expected one line per image (first extra line)",
+                         path, linenos[n])
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if len(back):
+        k = int(back[0]) + 1
+        raise InputError(f"timestamp {t[k]:.9f} s is not after the previous line's {t[k - 1]:.9f} s; "
+                         f"expected increasing times", path, linenos[k])
+    return t
 
 
 def read_sequence(seq_dir: str | Path, camera: str = "left") -> Trajectory:
@@ -263,9 +292,7 @@ def read_sequence(seq_dir: str | Path, camera: str = "left") -> Trajectory:
     img_dir = _one(seq, CAMERA_FOLDERS[camera] + "*", f"{camera} image folder")
     images = _images(img_dir)
     T_c2w = read_gt_file(gt_path)
-    if len(images) != len(T_c2w):
-        raise InputError(f"{len(T_c2w)} ground-truth lines but {len(images)} images in {img_dir.name}/; "
-                         f"expected one line per left image", gt_path)
+    _check_one_image_per_line(images, len(T_c2w), img_dir, gt_path)
     K = calib["K_left"]
     if camera == "right":
         if calib["baseline_m"] is None:
@@ -288,7 +315,7 @@ def read_sequence(seq_dir: str | Path, camera: str = "left") -> Trajectory:
     return Trajectory(root=seq, name=seq.name, image_paths=images, depth_paths=None, T_c2w_ned=cv_to_ned(T_c2w),
                       T_c2w=T_c2w, K=K, size_wh=png_size_wh(images[0]), camera=camera,
                       frame_ids=[p.stem for p in images], image_right_paths=right,
-                      timestamps=_read_times(seq, len(images)))
+                      timestamps=read_times(seq, len(images)), dataset="finnforest")
 
 
 def find_sequences(root: str | Path, sequences: Iterable[str] | None = None) -> list[Path]:

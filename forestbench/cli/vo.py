@@ -6,7 +6,11 @@ import argparse
 
 EVAL_HELP = """\
 Score an estimated trajectory against ground truth with the TartanAir evaluator's semantics.
-Both files are TartanAir rows `tx ty tz qx qy qz qw` (camera-to-world; NED for TartanAir), one per frame.
+GT is a pose file or a sequence folder (any layout `vo run` reads; its own ground truth and
+timestamps are used). Files are TartanAir rows `tx ty tz qx qy qz qw` or TUM rows
+`t tx ty tz qx qy qz qw` (camera-to-world, the axes of the sequence's ground truth). When both
+sides carry timestamps (TUM file, FinnForest folder) poses are paired by time with evo's
+nearest-time association (--max-diff); otherwise row by row, and the counts must be equal.
 
   ATE        Horn alignment of GT onto the estimate, RMSE of positions (m); --scale adds the
              evaluator's scale (sum|gt|^2 / sum est.(R gt)), reported as `scale`.
@@ -19,9 +23,15 @@ Both files are TartanAir rows `tx ty tz qx qy qz qw` (camera-to-world; NED for T
 """
 
 RUN_HELP = """\
-Run VO over a TartanAir-layout sequence folder (image_left/, pose_left.txt) and write
-EST.txt (TartanAir 7 columns, NED, chained from the first GT pose), EST_tum.txt (TUM,
-timestamps at 10 Hz since TartanAir v1 has none) and EST_timing.json (per-frame times).
+Run VO over one sequence folder: TartanAir layout (image_left/, pose_left.txt; depth_left/ is
+not needed), a synthetic forest (the same layout) or a FinnForest sequence (GT_XX.txt,
+images_cam2_*/, stereoParam_cam23.YAML; camera 2 unless --camera 3). Writes
+
+  TartanAir layout  EST.txt (TartanAir 7 columns, NED, chained from the first GT pose) and
+                    EST_tum.txt (TUM, timestamps at 10 Hz since TartanAir v1 has none);
+  FinnForest        EST.txt (TUM with the sequence's times_XX.txt timestamps, in GT_XX.txt's axes);
+
+and EST_timing.json (per-frame times).
 
   geometric  MATCHER + PoseLib LO-RANSAC essential matrix per pair. The translation of each
              step is scaled to the ground-truth step norm (the usual monocular protocol:
@@ -35,6 +45,10 @@ and write RESULTS_DIR/per_sequence.parquet, runs.parquet (rows of the VO runs; o
 and plots/traj_<run_id>_<sequence>.png (GT vs estimate, top view). Finished trajectories are reused.
 """
 
+WEIGHTS_HELP = "folder with weight files (default: $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights)"
+THREADS_HELP = "CPU threads for torch and OpenCV (default: their own choice; recorded in runs.parquet)"
+CAMERA_HELP = "left or right (TartanAir layout); FinnForest: 2 (left, the default) or 3"
+
 
 def register(sub) -> None:
     p = sub.add_parser("vo", help="visual odometry: eval (metrics), run (one sequence), bench (matrix)",
@@ -42,42 +56,67 @@ def register(sub) -> None:
     vsub = p.add_subparsers(dest="vo_command", metavar="VO_COMMAND")
     vsub.required = True
     fmt = argparse.RawDescriptionHelpFormatter
-
-    e = vsub.add_parser("eval", help="ATE / RPE / kitti_score of EST against GT", description=EVAL_HELP,
-                        formatter_class=fmt)
-    e.add_argument("gt", metavar="GT.txt", help="ground-truth poses (TartanAir 7 columns)")
-    e.add_argument("est", metavar="EST.txt", help="estimated poses, same length and axes as GT")
-    e.add_argument("--scale", action="store_true", help="monocular protocol (ATE scale and RPE/kitti rescale)")
-    e.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    e.add_argument("--seed", type=int, default=0, help="seed of RPE's random frame pairs (default 0)")
-    e.add_argument("--kitti-lengths", default="5..40", metavar="A..B",
-                   help="kitti segment lengths in m: 'A..B' (step A), 'A..B:STEP' or 'a,b,c' (default 5..40)")
-    e.set_defaults(func=_eval)
-
-    r = vsub.add_parser("run", help="run VO over one sequence folder", description=RUN_HELP, formatter_class=fmt)
-    r.add_argument("--sequence", required=True, metavar="DIR", help="TartanAir-layout trajectory folder")
-    r.add_argument("--method", required=True, choices=("geometric", "forestvo"))
-    r.add_argument("--baseline", default="superpoint-lightglue", metavar="MATCHER",
-                   help="registry matcher (default superpoint-lightglue, the paper's); e.g. sift-nn, aliked-nn")
-    r.add_argument("--checkpoint", metavar="F", help="pose transformer checkpoint (method forestvo)")
-    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a matcher config key, e.g. max_keypoints=1024; repeatable")
-    r.add_argument("--out", required=True, metavar="EST.txt", help="output trajectory (TartanAir format)")
-    r.add_argument("--ransac-th", type=float, default=0.5, metavar="PX",
-                   help="PoseLib epipolar threshold in pixels (geometric; default 0.5, the paper's TartanAir value)")
-    r.add_argument("--max-frames", type=int, default=0, help="use the first N frames only (0: all)")
-    r.add_argument("--device", default="cpu", help="cpu or cuda")
-    r.add_argument("--overwrite", action="store_true", help="replace an existing EST.txt")
-    r.add_argument("--scale", action="store_true", help="evaluate with the monocular protocol when GT exists")
-    r.set_defaults(func=_run)
-
+    _register_eval(vsub.add_parser("eval", help="ATE / RPE / kitti_score of EST against GT", description=EVAL_HELP,
+                                   formatter_class=fmt))
+    _register_run(vsub.add_parser("run", help="run VO over one sequence folder", description=RUN_HELP,
+                                  formatter_class=fmt))
     b = vsub.add_parser("bench", help="methods x sequences from a matrix TOML", description=BENCH_HELP,
                         formatter_class=fmt)
     b.add_argument("--matrix", required=True, metavar="VO.toml", help="matrix file ([bench], [[method]], [[sequence]])")
     b.add_argument("--out", required=True, metavar="RESULTS_DIR", help="results folder")
     b.add_argument("--device", default=None, help="override [bench] device")
     b.add_argument("--overwrite", action="store_true", help="rerun trajectories that already exist")
+    _add_shared(b)
     b.set_defaults(func=_bench)
+
+
+def _register_eval(e) -> None:
+    e.add_argument("gt", metavar="GT", help="ground truth: a pose file (TartanAir 7 or TUM 8 columns) or a sequence folder")
+    e.add_argument("est", metavar="EST.txt", help="estimated poses (TartanAir 7 or TUM 8 columns), GT's axes")
+    e.add_argument("--scale", action="store_true", help="monocular protocol (ATE scale and RPE/kitti rescale)")
+    e.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    e.add_argument("--seed", type=int, default=0, help="seed of RPE's random frame pairs (default 0)")
+    e.add_argument("--kitti-lengths", default="5..40", metavar="A..B",
+                   help="kitti segment lengths in m: 'A..B' (step A), 'A..B:STEP' or 'a,b,c' (default 5..40)")
+    e.add_argument("--camera", default="left", help="with a sequence folder as GT: " + CAMERA_HELP)
+    e.add_argument("--max-diff", type=float, default=0.01, metavar="S",
+                   help="largest time difference of an associated pose pair in seconds (default 0.01, evo's)")
+    e.set_defaults(func=_eval)
+
+
+def _register_run(r) -> None:
+    r.add_argument("--sequence", required=True, metavar="DIR",
+                   help="sequence folder: TartanAir layout, synthetic forest or FinnForest")
+    r.add_argument("--camera", default="left", help=CAMERA_HELP)
+    r.add_argument("--method", required=True, choices=("geometric", "forestvo"))
+    r.add_argument("--baseline", default="superpoint-lightglue", metavar="MATCHER",
+                   help="registry matcher (default superpoint-lightglue, the paper's); e.g. sift-nn, aliked-nn")
+    r.add_argument("--checkpoint", metavar="F", help="pose transformer checkpoint (method forestvo)")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a matcher config key, e.g. max_keypoints=1024; repeatable")
+    r.add_argument("--out", required=True, metavar="EST.txt", help="output trajectory")
+    r.add_argument("--ransac-th", type=float, default=0.5, metavar="PX",
+                   help="PoseLib epipolar threshold in pixels (geometric; default 0.5, the paper's TartanAir value)")
+    r.add_argument("--max-frames", type=int, default=0, help="use the first N frames only (0: all)")
+    r.add_argument("--device", default="cpu", help="cpu or cuda")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing EST.txt")
+    r.add_argument("--scale", action="store_true", help="evaluate with the monocular protocol")
+    _add_shared(r)
+    r.set_defaults(func=_run)
+
+
+def _add_shared(p) -> None:
+    """The flags `forestbench run` has too, with the same meaning."""
+    p.add_argument("--weights-dir", metavar="DIR", default=None, help=WEIGHTS_HELP)
+    p.add_argument("--threads", type=int, metavar="N", default=None, help=THREADS_HELP)
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _set_threads(args) -> None:
+    if args.threads is not None:
+        from ..runner import set_threads
+
+        set_threads(args.threads)
 
 
 def _print_metrics(d: dict, as_json: bool) -> None:
@@ -95,9 +134,10 @@ def _print_metrics(d: dict, as_json: bool) -> None:
 
 
 def _eval(args) -> int:
-    from ..metrics.trajectory import evaluate_files
+    from ..vo import evaluate_paths
 
-    m = evaluate_files(args.gt, args.est, scale=args.scale, seed=args.seed, kitti_lengths=args.kitti_lengths)
+    m = evaluate_paths(args.gt, args.est, args.camera, scale=args.scale, seed=args.seed,
+                       kitti_lengths=args.kitti_lengths, max_diff_s=args.max_diff)
     _print_metrics(m.to_dict(), args.json)
     return 0
 
@@ -114,29 +154,34 @@ def _run(args) -> int:
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise CacheExistsError(f"{out} exists; pass --overwrite to replace it")
-    seq = vo.read_sequence(args.sequence, max_frames=args.max_frames or None)
-    T, tim = vo.run_sequence(seq, args.method, args.baseline, parse_set_args(args.set), args.checkpoint,
-                             args.ransac_th, args.device)
-    files = vo.write_run(out, T, tim)
+    _set_threads(args)
+    seq = vo.read_sequence(args.sequence, args.camera, max_frames=args.max_frames or None)
+    conf = parse_set_args(args.set)
+    if args.weights_dir is not None:
+        conf["weights_dir"] = args.weights_dir
+    T, tim = vo.run_sequence(seq, args.method, args.baseline, conf, args.checkpoint, args.ransac_th, args.device,
+                             progress=not args.no_progress)
+    files = vo.write_run(out, T, tim, seq)
     sh = tim.stage_shares()
-    print(f"{args.method} ({args.baseline}) on {seq.name}: {tim.frames} frames, {tim.fps:.2f} frames/s "
-          f"(extract {sh['extract']:.0%}, match {sh['match']:.0%}, pose {sh['pose']:.0%}, read {sh['load']:.0%})")
+    print(f"{args.method} ({args.baseline}) on {seq.name} ({seq.dataset}): {tim.frames} frames, "
+          f"{tim.fps:.2f} frames/s (extract {sh['extract']:.0%}, match {sh['match']:.0%}, pose {sh['pose']:.0%}, "
+          f"read {sh['load']:.0%})")
     if args.method == "geometric":
-        print("note: geometric VO scales each step's translation to the ground-truth step norm "
-              "(monocular protocol)" if seq.T_c2w_ned is not None else "note: no ground truth; unit steps")
+        print("note: geometric VO scales each step's translation to the ground-truth step norm (monocular protocol)")
     if tim.n_fallback:
         print(f"note: {tim.n_fallback} pairs gave no pose; the previous motion was reused")
     print("wrote " + ", ".join(files.values()))
-    if seq.T_c2w_ned is not None:
-        m = evaluate_trajectory(T_to_pose7(seq.T_c2w_ned), T_to_pose7(T), scale=args.scale)
-        _print_metrics(m.to_dict(), False)
+    m = evaluate_trajectory(T_to_pose7(seq.T_c2w_ned), T_to_pose7(T), scale=args.scale)
+    _print_metrics(m.to_dict(), False)
     return 0
 
 
 def _bench(args) -> int:
     from .. import vo
 
-    res = vo.run_bench(args.matrix, args.out, overwrite=args.overwrite, device=args.device)
+    _set_threads(args)
+    res = vo.run_bench(args.matrix, args.out, overwrite=args.overwrite, device=args.device,
+                       weights_dir=args.weights_dir, progress=not args.no_progress)
     print(f"{len(res['rows'])} (method, sequence) rows written to {args.out}/per_sequence.parquet"
           + (f"; {len(res['skipped'])} methods skipped" if res["skipped"] else ""))
     return 0

@@ -49,6 +49,8 @@ RPE_MAX_PAIRS = 10_000
 RESCALE_MIN_STEP_M = 1e-4
 #: Quaternions whose norm is further than this from 1 are refused (files store float32 rows).
 QUAT_NORM_TOL = 1e-3
+#: Largest time difference (s) of an associated ground-truth / estimate pair (evo's default).
+ASSOCIATION_MAX_DIFF_S = 0.01
 
 
 @dataclass
@@ -84,6 +86,45 @@ def read_pose_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> np.ndar
     from ..textio import read_pose7_file
 
     return read_pose7_file(path, quat_tol)
+
+
+def read_timed_pose_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> tuple[np.ndarray, np.ndarray | None]:
+    """A pose file as ((N, 7) rows ``tx ty tz qx qy qz qw``, (N,) seconds or None).
+
+    7 columns: TartanAir rows, no timestamps. 8 columns: TUM rows ``t tx ty tz qx qy qz qw``
+    whose times must increase. InputError naming the file and line otherwise.
+    """
+    from ..textio import read_number_rows
+
+    arr, lines = read_number_rows(path, (7, 8), "tx ty tz qx qy qz qw, or TUM t tx ty tz qx qy qz qw")
+    if arr.shape[1] == 7:
+        return read_pose_file(path, quat_tol), None
+    t, pose7 = arr[:, 0], arr[:, 1:]
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if len(back):
+        k = int(back[0]) + 1
+        raise InputError(f"timestamp {t[k]:.9f} is not after the previous row's {t[k - 1]:.9f}; expected "
+                         f"increasing times", path, lines[k])
+    qn = np.linalg.norm(pose7[:, 3:7], axis=1)
+    bad = np.flatnonzero(np.abs(qn - 1.0) > quat_tol)
+    if len(bad):
+        raise InputError(f"quaternion (qx qy qz qw) has norm {qn[bad[0]]:.6g}, expected 1 (tolerance {quat_tol:g})",
+                         path, lines[bad[0]])
+    return pose7, t
+
+
+def associate_by_time(gt_times: np.ndarray, est_times: np.ndarray,
+                      max_diff_s: float = ASSOCIATION_MAX_DIFF_S) -> tuple[np.ndarray, np.ndarray]:
+    """(gt indices, est indices) of the pose pairs whose times differ by at most ``max_diff_s``.
+
+    evo's nearest-time association (``evo.core.sync.matching_time_indices``, which
+    ``associate_trajectories`` runs), so a result equals what evo compares.
+    """
+    from evo.core.sync import matching_time_indices
+
+    i_gt, i_est = matching_time_indices(np.asarray(gt_times, dtype=np.float64),
+                                        np.asarray(est_times, dtype=np.float64), max_diff=float(max_diff_s))
+    return np.asarray(i_gt, dtype=np.int64), np.asarray(i_est, dtype=np.int64)
 
 
 def check_pair(gt_pose7: np.ndarray, est_pose7: np.ndarray, gt_name: str = "ground truth",
@@ -285,11 +326,29 @@ def evaluate_trajectory(gt_pose7: np.ndarray, est_pose7: np.ndarray, scale: bool
 
 
 def evaluate_files(gt_path: str | Path, est_path: str | Path, scale: bool = False, seed: int = 0,
-                   kitti_lengths: Sequence[float] | str | None = None) -> TrajectoryMetrics:
-    """:func:`evaluate_trajectory` on two TartanAir pose files; errors name the file."""
-    gt = read_pose_file(gt_path)
-    est = read_pose_file(est_path)
-    if len(gt) != len(est):
-        raise InputError(f"{len(est)} poses but the ground truth {gt_path} has {len(gt)}; "
-                         f"files must have one row per frame", est_path)
-    return evaluate_trajectory(gt, est, scale=scale, seed=seed, kitti_lengths=kitti_lengths)
+                   kitti_lengths: Sequence[float] | str | None = None,
+                   max_diff_s: float = ASSOCIATION_MAX_DIFF_S) -> TrajectoryMetrics:
+    """:func:`evaluate_trajectory` on two pose files (:func:`read_timed_pose_file`); errors name the file."""
+    gt, gt_t = read_timed_pose_file(gt_path)
+    est, est_t = read_timed_pose_file(est_path)
+    return evaluate_timed(gt, gt_t, est, est_t, gt_name=str(gt_path), est_name=str(est_path), scale=scale,
+                          seed=seed, kitti_lengths=kitti_lengths, max_diff_s=max_diff_s)
+
+
+def evaluate_timed(gt_pose7: np.ndarray, gt_times: np.ndarray | None, est_pose7: np.ndarray,
+                   est_times: np.ndarray | None, *, gt_name: str = "ground truth", est_name: str = "estimate",
+                   max_diff_s: float = ASSOCIATION_MAX_DIFF_S, **kwargs) -> TrajectoryMetrics:
+    """Evaluate poses that may carry times: when both do, the pairs are associated by time
+    (:func:`associate_by_time`) and ``n_poses`` counts the associated pairs; otherwise the
+    rows pair up one to one and must be as many. ``kwargs`` go to :func:`evaluate_trajectory`.
+    """
+    if gt_times is not None and est_times is not None:
+        i_gt, i_est = associate_by_time(gt_times, est_times, max_diff_s)
+        if len(i_gt) < 2:
+            raise InputError(f"{len(i_gt)} of its {len(est_pose7)} poses match a ground-truth time within "
+                             f"{max_diff_s:g} s; need at least 2 (do the files use the same clock?)", est_name)
+        gt_pose7, est_pose7 = np.asarray(gt_pose7)[i_gt], np.asarray(est_pose7)[i_est]
+    elif len(gt_pose7) != len(est_pose7):
+        raise InputError(f"{len(est_pose7)} poses but the ground truth {gt_name} has {len(gt_pose7)}; "
+                         f"files must have one row per frame (or both carry timestamps)", est_name)
+    return evaluate_trajectory(gt_pose7, est_pose7, **kwargs)

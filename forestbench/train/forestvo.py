@@ -207,7 +207,7 @@ def build_trainset(traj_dirs: Sequence[str | Path], out_path: str | Path | None 
     from tqdm import tqdm
 
     from forestbench.loaders.tartanair import read_trajectory
-    from forestbench.vo import synthetic_K
+    from forestbench.loaders.sequence import synthetic_K
 
     matcher_conf = dict(matcher_conf or {})
     conf = trainset_config(traj_dirs, matcher, matcher_conf, camera)
@@ -258,7 +258,7 @@ def build_trainset(traj_dirs: Sequence[str | Path], out_path: str | Path | None 
 def _match_trajectory(traj, net, progress: bool):
     from tqdm import tqdm
 
-    from forestbench.loaders.tartanair import read_image
+    from forestbench.loaders.frames import read_image
     from forestbench.types import View
 
     coords, T_rel = [], []

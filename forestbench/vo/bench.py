@@ -1,0 +1,245 @@
+"""`forestbench vo bench`: every [[method]] of a matrix TOML on every [[sequence]].
+
+Writes RESULTS_DIR/per_sequence.parquet and runs.parquet (rows of other runs are kept,
+forestbench.results.upsert_rows), plots/traj_<run_id>_<sequence>.png and the estimates under
+vo/<run_id>/ (reused by a rerun). A [[sequence]] is any folder the loaders read or a
+synthetic forest rendered on the spot.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from ..conventions import T_to_pose7
+from ..errors import ConfigError, InputError
+from .files import plot_top_view, read_estimate, timing_path_for, write_run
+from .sequences import read_sequence
+from .tracking import run_sequence
+
+logger = logging.getLogger(__name__)
+
+PER_SEQUENCE_COLUMNS = ("run_id", "method", "sequence", "frames", "ate_m", "rpe_trans_m", "rpe_rot_deg",
+                        "rpe1_trans_m", "rpe1_rot_deg", "kitti_trans_pct", "kitti_rot_deg_per_m", "fps", "scale")
+
+BENCH_DEFAULTS = {
+    "scale": True,  # evaluate with the monocular protocol (the evaluator's scale=True)
+    "seed": 0,  # RPE random-pair seed
+    "max_frames": 0,  # keep the first frames of each sequence only (0: all)
+    "device": "cpu",  # device of every method
+    "kitti_lengths": "5..40",  # kitti_score segment lengths (m)
+}
+METHOD_KEYS = {"name", "method", "baseline", "set", "checkpoint", "train_config", "train_set", "ransac_th_px",
+               "optional"}
+SEQUENCE_KEYS = {"name", "path", "synthetic", "camera", "optional"}
+
+
+def load_matrix(path: str | Path) -> dict:
+    """Read a VO bench matrix (TOML: [bench], [[method]], [[sequence]]); see docs/vo.md."""
+    from ..config import read_toml
+
+    path = Path(path)
+    m = read_toml(path, "matrix file")
+    unknown = set(m) - {"bench", "method", "sequence"}
+    if unknown:
+        raise InputError(f"unknown tables {sorted(unknown)}; expected bench, method, sequence", path)
+    from ..registry import merge_config
+
+    bench = merge_config(BENCH_DEFAULTS, m.get("bench", {}), f"{path} [bench]")
+    methods, seqs = m.get("method", []), m.get("sequence", [])
+    if not methods or not seqs:
+        raise InputError("a matrix needs at least one [[method]] and one [[sequence]]", path)
+    for k, e in enumerate(methods):
+        bad = set(e) - METHOD_KEYS
+        if bad or "name" not in e or e.get("method") not in ("geometric", "forestvo"):
+            raise InputError(f"[[method]] #{k + 1}: needs name and method = geometric|forestvo; "
+                             f"unknown keys {sorted(bad)} (valid: {sorted(METHOD_KEYS)})", path)
+    for k, e in enumerate(seqs):
+        bad = set(e) - SEQUENCE_KEYS
+        if bad or "name" not in e or ("path" in e) == ("synthetic" in e):
+            raise InputError(f"[[sequence]] #{k + 1}: needs name and exactly one of path, synthetic; "
+                             f"unknown keys {sorted(bad)} (valid: {sorted(SEQUENCE_KEYS)})", path)
+    return {"bench": bench, "method": methods, "sequence": seqs, "path": path}
+
+
+def _resolve(p: str, base: Path) -> Path:
+    q = Path(p).expanduser()
+    if q.is_absolute() or q.exists():
+        return q
+    return (base / q) if (base / q).exists() else q
+
+
+def _prepare_sequence(entry: dict, base: Path, out_dir: Path) -> Path | None:
+    if "path" in entry:
+        p = _resolve(entry["path"], base)
+        if not p.is_dir():
+            if entry.get("optional"):
+                logger.warning("sequence %s: %s not found; skipped (optional)", entry["name"], p)
+                return None
+            raise InputError(f"sequence {entry['name']!r}: folder not found", p)
+        return p
+    from ..cache import config_hash
+    from forestbench.loaders.synthetic import generate
+
+    kw = dict(entry["synthetic"])
+    root = out_dir / "synthetic" / config_hash(kw)
+    level = "Hard" if kw.get("dynamic") else "Easy"
+    env = kw.get("env", "synthforest")
+    target = root / env / level / "P000"
+    if not target.is_dir():
+        logger.info("rendering synthetic sequence %s into %s", entry["name"], root)
+        generate(root, **{**kw, "sequences": 1}, progress=False)
+    return target
+
+
+def _method_row(entry: dict, bench: dict) -> dict:
+    keep = {k: entry.get(k) for k in ("method", "baseline", "set", "checkpoint", "train_config", "train_set",
+                                      "ransac_th_px")}
+    return {"name": entry["name"], **keep, "bench": {k: bench[k] for k in ("scale", "max_frames", "kitti_lengths")}}
+
+
+def _ensure_checkpoint(entry: dict, base: Path, out_dir: Path, device: str) -> str | None:
+    """The method's checkpoint; trains it from ``train_config`` when missing (tiny configs)."""
+    ck = entry.get("checkpoint")
+    ck_path = _resolve(ck, base) if ck else None
+    if ck_path is not None and ck_path.is_file():
+        return str(ck_path)
+    if not entry.get("train_config"):
+        return None
+    from ..cache import config_hash
+    from ..train import forestvo as trainer
+
+    conf = trainer.load_config(_resolve(entry["train_config"], base), entry.get("train_set") or {})
+    conf["train"]["progress"] = False  # a resumable key: it does not enter the training's identity
+    train_dir = (ck_path.parent if ck_path is not None else out_dir / "train" / config_hash(conf))
+    last = train_dir / trainer.CHECKPOINT_NAME
+    if not (train_dir / "final_metrics.json").is_file():  # absent or interrupted: (re)start or resume
+        print(f"training {entry['name']} from {entry['train_config']} into {train_dir} "
+              f"({conf['train']['steps']} steps) ...", flush=True)
+        res = trainer.train(conf, train_dir, resume=last.is_file(), device=device)
+        v, c = res["val"], res["constant_motion"]
+        print(f"  held-out: t {v['t_err_m']:.3f} m, R {v['R_err_deg']:.2f} deg "
+              f"(constant motion: {c['t_err_m']:.3f} m, {c['R_err_deg']:.2f} deg)", flush=True)
+    return str(last)
+
+
+def _run_row(run_id: str, entry: dict, conf_row: dict, device: str, started_at: str, dataset: str) -> dict:
+    import torch
+
+    from .. import __version__
+    from ..cache import canonical_json, config_hash
+
+    mconf = entry.get("set") or {}
+    # The provenance columns below (forestbench_version, git_sha, threads, torch_version) are to come
+    # from forestbench/run/provenance.py, as the runner's run row does.
+    return {"run_id": run_id, "baseline": entry["name"], "config_json": canonical_json(conf_row),
+            "config_hash": config_hash(conf_row), "pairset": None, "pairset_hash": None, "dataset": dataset,
+            "weights_sha256": "{}", "licences": None,
+            "estimator": "poselib" if entry["method"] == "geometric" else "pose-transformer",
+            "ransac_th_px": float(entry.get("ransac_th_px", 0.5)) if entry["method"] == "geometric" else None,
+            "max_keypoints": mconf.get("max_keypoints"), "forestbench_version": __version__, "git_sha": None,
+            "device": device, "threads": int(torch.get_num_threads()), "torch_version": torch.__version__,
+            "started_at": started_at, "kind": "vo", "method": entry["method"], "matcher": entry.get("baseline")}
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = False, device: str | None = None,
+              weights_dir: str | Path | None = None, progress: bool = False) -> dict:
+    """Run every method on every sequence; write per_sequence/runs Parquet and plots.
+
+    Finished (run, sequence) trajectories under OUT/vo/<run_id>/ are reused unless
+    ``overwrite``; a method whose weights or checkpoint are missing is skipped with a message
+    when it is ``optional``. ``weights_dir`` is every matcher's weight folder unless its
+    ``set`` names one (it does not enter the run ids). Returns {"rows": [...], "skipped": [...]}.
+    """
+    import pandas as pd
+
+    from ..errors import ForestbenchError
+    from ..results import upsert_rows
+
+    mx = load_matrix(matrix_path)
+    bench, base, out_dir = mx["bench"], mx["path"].parent, Path(out_dir)
+    device = device or bench["device"]
+    seqs = [(e, p) for e in mx["sequence"] if (p := _prepare_sequence(e, base, out_dir)) is not None]
+    rows, run_rows, skipped = [], [], []
+    for entry in mx["method"]:
+        try:
+            method_rows, run_row = _bench_method(entry, seqs, mx, out_dir, device, overwrite, weights_dir,
+                                                 progress)
+        except (ForestbenchError, ImportError) as exc:
+            if not entry.get("optional"):
+                raise
+            msg = f"method {entry['name']!r} skipped: {exc}"
+            print(msg, flush=True)
+            skipped.append(msg)
+            continue
+        rows += method_rows
+        run_rows.append(run_row)
+    if rows:
+        per_seq = pd.DataFrame(rows)
+        upsert_rows(out_dir, "per_sequence", per_seq, set(per_seq["run_id"]))
+        upsert_rows(out_dir, "runs", pd.DataFrame(run_rows), set(per_seq["run_id"]))
+    return {"rows": rows, "skipped": skipped}
+
+
+def _bench_method(entry: dict, seqs: list, mx: dict, out_dir: Path, device: str, overwrite: bool,
+                  weights_dir, progress: bool) -> tuple[list, dict]:
+    """(per_sequence rows, runs row) of one [[method]] on every sequence."""
+    import datetime
+
+    from ..cache import config_hash
+
+    bench, base = mx["bench"], mx["path"].parent
+    conf_row = _method_row(entry, bench)
+    run_id = f"vo-{_slug(entry['name'])}-{config_hash(conf_row)[:8]}"
+    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    ckpt = _ensure_checkpoint(entry, base, out_dir, device) if entry["method"] == "forestvo" else None
+    if entry["method"] == "forestvo" and ckpt is None:
+        raise ConfigError(f"method {entry['name']!r}: checkpoint {entry.get('checkpoint')!r} not found "
+                          f"and no train_config to train one")
+    matcher_conf = dict(entry.get("set") or {})
+    if weights_dir is not None:
+        matcher_conf.setdefault("weights_dir", str(weights_dir))
+    rows, datasets = [], set()
+    for seq_entry, seq_dir in seqs:
+        seq = read_sequence(seq_dir, seq_entry.get("camera", "left"), max_frames=bench["max_frames"] or None)
+        datasets.add(seq.dataset)
+        est_path = out_dir / "vo" / run_id / f"{_slug(seq_entry['name'])}.txt"
+        if est_path.exists() and timing_path_for(est_path).exists() and not overwrite:
+            T = read_estimate(est_path, seq)
+            fps = float(json.loads(timing_path_for(est_path).read_text())["fps"])
+        else:
+            print(f"{entry['name']} on {seq_entry['name']} ({len(seq)} frames) ...", flush=True)
+            T, timings = run_sequence(seq, entry["method"], entry.get("baseline") or "superpoint-lightglue",
+                                      matcher_conf, ckpt, float(entry.get("ransac_th_px", 0.5)), device,
+                                      progress=progress)
+            write_run(est_path, T, timings, seq)
+            fps = timings.fps
+        rows.append(_sequence_row(run_id, entry["name"], seq_entry["name"], seq, T, fps, bench, out_dir))
+    return rows, _run_row(run_id, entry, conf_row, device, started, ",".join(sorted(datasets)))
+
+
+def _sequence_row(run_id: str, method: str, seq_name: str, seq, T: np.ndarray, fps: float, bench: dict,
+                  out_dir: Path) -> dict:
+    """Score one estimate (NED; the metrics do not depend on the axes), plot it, print a line."""
+    from ..metrics.trajectory import evaluate_trajectory, parse_lengths
+
+    met = evaluate_trajectory(T_to_pose7(seq.T_c2w_ned), T_to_pose7(T), scale=bench["scale"],
+                              seed=bench["seed"], kitti_lengths=bench["kitti_lengths"])
+    plot_top_view(out_dir / "plots" / f"traj_{run_id}_{_slug(seq_name)}.png", seq.T_c2w_ned, T,
+                  f"{method} on {seq_name}: ATE {met.ate_m:.3f} m")
+    d = met.to_dict()
+    kitti = (f"kitti {met.kitti_trans_pct:.2f} % / {met.kitti_rot_deg_per_m:.3f} deg/m"
+             if np.isfinite(met.kitti_trans_pct) else
+             f"kitti n/a (GT path shorter than the shortest segment, "
+             f"{min(parse_lengths(bench['kitti_lengths'])):g} m)")
+    print(f"  {seq_name}: ATE {met.ate_m:.3f} m, RPE1 {met.rpe1_trans_m:.3f} m / "
+          f"{met.rpe1_rot_deg:.2f} deg, {kitti}, {fps:.1f} frames/s", flush=True)
+    return {"run_id": run_id, "method": method, "sequence": seq_name, "frames": len(seq),
+            **{k: d[k] for k in PER_SEQUENCE_COLUMNS if k in d}, "fps": fps, "rpe_scale": d["rpe_scale"]}

@@ -1,0 +1,193 @@
+"""The tracking loop: match consecutive frames, estimate each relative pose, chain them.
+
+Everything is in TartanAir's NED axes (x forward, y right, z down), camera-to-world: a
+relative pose ``T_rel = inv(T_c2w_i) @ T_c2w_{i+1}`` (camera i+1 seen from camera i) is
+chained as ``T_c2w_{i+1} = T_c2w_i @ T_rel`` from the first ground-truth pose.
+
+* ``geometric``: PoseLib LO-RANSAC essential matrix per pair (PINHOLE cameras, pixel
+  threshold), its OpenCV-axes pose converted to NED. A monocular essential matrix has no
+  scale, so **each step's translation is scaled to the ground-truth step norm** (the usual
+  monocular protocol; it uses ground truth).
+* ``forestvo``: the registry baseline (matcher + pose transformer, baselines/forestvo.py).
+
+Each frame's features are extracted once and serve pairs (i-1, i) and (i, i+1).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..conventions import cv_to_ned, inv_T
+from ..errors import ConfigError, InputError
+from ..types import Matches, View
+from .sequences import LazyViews
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class VOTimings:
+    """Per-frame times in milliseconds. Pair arrays have N-1 entries (pair i = frames i, i+1)."""
+
+    load_ms: np.ndarray
+    extract_ms: np.ndarray  # (N,) zeros for dense matchers
+    match_ms: np.ndarray  # (N-1,)
+    pose_ms: np.ndarray  # (N-1,)
+    n_matches: np.ndarray  # (N-1,)
+    n_fallback: int = 0  # pairs where the estimator failed and the previous motion was reused
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def frames(self) -> int:
+        return len(self.extract_ms)
+
+    @property
+    def compute_s(self) -> float:
+        return float(self.extract_ms.sum() + self.match_ms.sum() + self.pose_ms.sum()) / 1e3
+
+    @property
+    def fps(self) -> float:
+        """Frames per second of extraction + matching + pose (image reading excluded)."""
+        return self.frames / self.compute_s if self.compute_s > 0 else float("inf")
+
+    def stage_shares(self) -> dict:
+        tot = {"load": self.load_ms.sum(), "extract": self.extract_ms.sum(), "match": self.match_ms.sum(),
+               "pose": self.pose_ms.sum()}
+        s = sum(tot.values()) or 1.0
+        return {k: float(v / s) for k, v in tot.items()}
+
+    def to_dict(self) -> dict:
+        return {"frames": self.frames, "fps": self.fps, "compute_s": self.compute_s,
+                "n_fallback": self.n_fallback, "stage_shares": self.stage_shares(), **self.meta,
+                "load_ms": self.load_ms.tolist(), "extract_ms": self.extract_ms.tolist(),
+                "match_ms": self.match_ms.tolist(), "pose_ms": self.pose_ms.tolist(),
+                "n_matches": self.n_matches.tolist()}
+
+
+#: estimate(matches, pair_index) -> (T_rel_ned (4,4) or None when it failed, pose_ms)
+Estimator = Callable[[Matches, int], tuple]
+
+
+def track(views: Sequence[View], matcher, estimate: Estimator, T0_c2w_ned: np.ndarray,
+          progress: bool = True) -> tuple[np.ndarray, VOTimings]:
+    """Chain relative poses over consecutive frames; features are extracted once per frame.
+
+    A failed estimate (None) reuses the previous relative pose (identity for the first pair).
+    Returns (T_c2w_ned (N, 4, 4), VOTimings).
+    """
+    from tqdm import tqdm
+
+    n = len(views)
+    if n < 2:
+        raise InputError(f"a VO run needs at least 2 frames, got {n}")
+    dense = getattr(matcher, "kind", "sparse") == "dense"
+    T = np.zeros((n, 4, 4))
+    T[0] = T0_c2w_ned
+    load_ms, extract_ms = np.zeros(n), np.zeros(n)
+    match_ms, pose_ms, n_matches = np.zeros(n - 1), np.zeros(n - 1), np.zeros(n - 1, dtype=np.int64)
+    prev_view = prev_feat = None
+    T_rel_prev = np.eye(4)
+    n_fallback = 0
+    for i in tqdm(range(n), desc="vo", unit="frame", disable=not progress, leave=False):
+        t = time.perf_counter()
+        view = views[i]
+        load_ms[i] = (time.perf_counter() - t) * 1e3
+        feat = None
+        if not dense:
+            t = time.perf_counter()
+            feat = matcher.extract(view)
+            matcher.synchronize()
+            extract_ms[i] = (time.perf_counter() - t) * 1e3
+        if i > 0:
+            t = time.perf_counter()
+            m = matcher.match_pair(prev_view, view) if dense else matcher.match(prev_feat, feat)
+            matcher.synchronize()
+            match_ms[i - 1] = (time.perf_counter() - t) * 1e3
+            n_matches[i - 1] = len(m)
+            T_rel, pose_ms[i - 1] = estimate(m, i - 1)
+            if T_rel is None:
+                n_fallback += 1
+                T_rel = T_rel_prev
+            T[i] = T[i - 1] @ T_rel
+            T_rel_prev = T_rel
+        prev_view, prev_feat = view, feat
+    if n_fallback:
+        logger.warning("%d of %d pairs failed to give a pose; the previous motion was reused", n_fallback, n - 1)
+    return T, VOTimings(load_ms, extract_ms, match_ms, pose_ms, n_matches, n_fallback)
+
+
+def geometric_estimator(K: np.ndarray, image_size_wh: tuple[int, int], gt_T_c2w_ned: np.ndarray | None,
+                        ransac_th_px: float = 0.5, min_matches: int = 8) -> Estimator:
+    """PoseLib essential-matrix estimator whose translation is scaled to the GT step norm.
+
+    Without ground truth each step gets unit length (a warning says so).
+    """
+    import poselib
+
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    cam = {"model": "PINHOLE", "width": int(image_size_wh[0]), "height": int(image_size_wh[1]),
+           "params": [fx, fy, cx, cy]}
+    if gt_T_c2w_ned is None:
+        logger.warning("geometric VO without ground truth: every step has unit length")
+
+    def estimate(m: Matches, i: int):
+        t0 = time.perf_counter()
+        if len(m) < min_matches:
+            return None, (time.perf_counter() - t0) * 1e3
+        pose, info = poselib.estimate_relative_pose(m.kpts0.astype(np.float64), m.kpts1.astype(np.float64),
+                                                    cam, cam, {"max_epipolar_error": float(ransac_th_px)}, {})
+        T_0to1_cv = np.eye(4)
+        T_0to1_cv[:3, :3] = pose.R
+        T_0to1_cv[:3, 3] = pose.t
+        T_rel = cv_to_ned(inv_T(T_0to1_cv))  # camera i+1 in camera i, NED axes
+        norm = np.linalg.norm(T_rel[:3, 3])
+        if info.get("num_inliers", 0) < 5 or not np.isfinite(T_rel).all() or norm < 1e-12:
+            return None, (time.perf_counter() - t0) * 1e3
+        step = 1.0
+        if gt_T_c2w_ned is not None:
+            step = float(np.linalg.norm((inv_T(gt_T_c2w_ned[i]) @ gt_T_c2w_ned[i + 1])[:3, 3]))
+        T_rel[:3, 3] *= step / norm
+        return T_rel, (time.perf_counter() - t0) * 1e3
+
+    return estimate
+
+
+# --------------------------------------------------------------------------------------------
+# one run
+# --------------------------------------------------------------------------------------------
+def run_sequence(seq, method: str, matcher_name: str, matcher_conf: dict | None = None,
+                 checkpoint: str | None = None, ransac_th_px: float = 0.5, device: str = "cpu",
+                 progress: bool = True) -> tuple[np.ndarray, VOTimings]:
+    """Run ``method`` ("geometric" or "forestvo") over a loaders Trajectory; returns (T_c2w_ned, timings).
+
+    ``matcher_conf`` is the matcher's config (``weights_dir`` included); the trajectory is
+    chained from the sequence's first ground-truth pose.
+    """
+    from forestbench.baselines import get_baseline
+
+    matcher_conf = dict(matcher_conf or {})
+    views = LazyViews(seq)
+    T0 = seq.T_c2w_ned[0]
+    if method == "geometric":
+        matcher = get_baseline(matcher_name, device=device, **matcher_conf)
+        est = geometric_estimator(seq.K, seq.size_wh, seq.T_c2w_ned, ransac_th_px)
+        T, tim = track(views, matcher, est, T0, progress)
+        tim.meta["scale_note"] = "translation of each step scaled to the ground-truth step norm"
+    elif method == "forestvo":
+        vo_conf = {"matcher": matcher_name, "matcher_conf": matcher_conf, "checkpoint": checkpoint,
+                   "device": device}
+        if "max_keypoints" in matcher_conf:
+            vo_conf["max_keypoints"] = matcher_conf["max_keypoints"]
+        if not checkpoint:
+            raise ConfigError("method forestvo needs --checkpoint (train one with `forestbench train forestvo`)")
+        model = get_baseline("forestvo", **vo_conf)
+        T, tim = model.track(views, T0, progress)
+    else:
+        raise ConfigError(f"unknown VO method {method!r}; valid: geometric, forestvo")
+    tim.meta.update({"method": method, "matcher": matcher_name, "sequence": seq.name})
+    return T, tim
