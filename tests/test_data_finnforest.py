@@ -103,3 +103,24 @@ def test_gt_errors(tmp_path):
     (seq / "stereoParam_cam23.YAML").unlink()
     with pytest.raises(InputError, match="stereo calibration YAML missing"):
         read_sequence(seq)
+
+
+def test_timestamps(tmp_path):
+    """times_XX.txt first; timestampSecNanoSec_XX.txt (sec nsec) when it is absent; bad lines are errors."""
+    from loaders.finnforest import read_times
+
+    seq = make_finnforest_seq(tmp_path / "S01_13Hz", n=3)
+    (seq / "times_S01.txt").unlink()
+    assert read_sequence(seq).timestamps is None
+    ns = seq / "timestampSecNanoSec_S01.txt"
+    ns.write_text("1600000000 500000000\n1600000000 576923077\n1600000000 653846154\n")
+    np.testing.assert_allclose(read_times(seq, 3) - 1.6e9, [0.5, 0.576923077, 0.653846154], atol=1e-6)
+    ns.write_text("1600000000 500000000\n1600000000 400000000\n1600000000 653846154\n")
+    with pytest.raises(InputError, match=r"timestampSecNanoSec_S01.txt, line 2: .* not after"):
+        read_sequence(seq)
+    ns.write_text("1600000000 x\n")
+    with pytest.raises(InputError, match=r"line 1: expected 2 numbers"):
+        read_sequence(seq)
+    ns.write_text("1 0\n2 0\n3 0\n4 0\n")
+    with pytest.raises(InputError, match=r"line 4: 4 timestamps for 3 images"):
+        read_sequence(seq)
