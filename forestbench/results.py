@@ -1,7 +1,8 @@
 """The Parquet result tables of a results directory (schema: docs/results.md).
 
 ``runs.parquet`` (one row per run), ``per_pair.parquet`` (run x pair) and
-``summary.parquet`` (long: run_id, dataset, group, metric, value, n). Writing a
+``summary.parquet`` (long: run_id, dataset, group, metric, value, ci_low, ci_high, n,
+ci_method; tables written before the interval columns lack the three). Writing a
 run replaces the rows of the same run_id and keeps every other run, so one
 results directory collects a whole matrix and reruns are idempotent. Writes are
 atomic (temporary file + rename) and serialised by a lock file, so two runs
@@ -23,7 +24,7 @@ from .cache import atomic_path
 log = logging.getLogger(__name__)
 
 TABLES = ("runs", "per_pair", "summary")
-SUMMARY_COLUMNS = ("run_id", "dataset", "group", "metric", "value", "n")
+SUMMARY_COLUMNS = ("run_id", "dataset", "group", "metric", "value", "ci_low", "ci_high", "n", "ci_method")
 
 
 def table_path(results_dir: str | Path, table: str) -> Path:
@@ -125,16 +126,59 @@ def _summary_columns() -> list[str]:
             + ["n_kpts0", "n_kpts1", "n_matches", "inlier_ratio", "extract_ms", "match_ms", "estimate_ms"])
 
 
-def _summary_rows(cols: dict, run_id: str, dataset: str, group: str) -> list[dict]:
-    """Summary rows of one group; cols: {per-pair column: float64 array of the group's pairs}."""
+def _interval_metrics(cols: dict) -> tuple[list[str], list[float], list[str], np.ndarray]:
+    """Metrics with a bootstrap interval: (AUC names, their thresholds, mean names, (n, k) values)."""
+    from .metrics.matching import EPI_THRESHOLDS, REPROJ_THRESHOLDS_PX, epi_metric_name, reproj_metric_name
+    from .metrics.pose import AUC_THRESHOLDS_PLOT_DEG, auc_metric_name
+
+    means = {epi_metric_name(t): cols[epi_metric_name(t)] for t in EPI_THRESHOLDS}
+    means.update({reproj_metric_name(t): cols[reproj_metric_name(t)] for t in REPROJ_THRESHOLDS_PX})
+    means.update({name: cols[name] for name in MEAN_COLUMNS})
+    means["inlier_pct"] = cols["inlier_ratio"] * 100.0
+    means["failure_pct"] = 100.0 * (~np.isfinite(cols["pose_err_deg"])).astype(np.float64)
+    n = len(cols["pose_err_deg"])
+    values = np.column_stack(list(means.values())) if n else np.zeros((0, len(means)))
+    return ([auc_metric_name(t) for t in AUC_THRESHOLDS_PLOT_DEG], list(AUC_THRESHOLDS_PLOT_DEG),
+            list(means), values)
+
+
+def summary_intervals(cols: dict, groups: np.ndarray, key: str, config=None) -> dict:
+    """{metric: bootstrap.Interval} of the metrics that average over pairs (docs/statistics.md).
+
+    cols: {per-pair column: (n,) float64} of one summary group; groups: (n,) pair group of
+    each pair, pairs in pair order; key seeds the resampling (the summary group's name).
+    """
+    from .metrics import bootstrap
+
+    config = bootstrap.DEFAULT_CONFIG if config is None else config
+    auc_names, auc_th, mean_names, values = _interval_metrics(cols)
+    errors = cols["pose_err_deg"]
+
+    def statistic(w):
+        return np.column_stack([bootstrap.weighted_pose_auc(errors, w, auc_th),
+                                bootstrap.weighted_mean(values, w).reshape(len(w), -1)])
+
+    return dict(zip(auc_names + mean_names, bootstrap.intervals(statistic, groups, key, config)))
+
+
+def _summary_rows(cols: dict, run_id: str, dataset: str, group: str, groups: np.ndarray,
+                  config=None) -> list[dict]:
+    """Summary rows of one group; cols: {per-pair column: float64 array of the group's pairs}.
+
+    groups: the pair group of each of those pairs (for the resampling of the intervals).
+    """
+    from .metrics.bootstrap import NO_INTERVAL
     from .metrics.matching import EPI_THRESHOLDS, REPROJ_THRESHOLDS_PX, epi_metric_name, reproj_metric_name
     from .metrics.pose import AUC_THRESHOLDS_PLOT_DEG, pose_auc
 
     rows = []
+    cis = summary_intervals(cols, groups, group, config)
 
     def add(metric: str, value, n: int) -> None:
+        ci = cis.get(metric, NO_INTERVAL)
         rows.append({"run_id": run_id, "dataset": dataset, "group": group, "metric": metric,
-                     "value": as_float(value), "n": int(n)})
+                     "value": as_float(value), "ci_low": ci.low, "ci_high": ci.high, "n": int(n),
+                     "ci_method": ci.scheme})
 
     def add_mean(metric: str, values) -> None:
         v = np.asarray(values, dtype=np.float64)
@@ -165,24 +209,31 @@ def _summary_rows(cols: dict, run_id: str, dataset: str, group: str) -> list[dic
     return rows
 
 
-def summarise(per_pair, run_id: str, dataset: str):
+def summarise(per_pair, run_id: str, dataset: str, bootstrap=None):
     """Long summary table of one run: group "all", each difficulty level present, each group.
 
     Metric definitions: docs/results.md. ``n`` is the number of pairs that entered the
     value (pairs with a NaN metric, e.g. no match or no depth, are left out of means).
+    ``ci_low``/``ci_high``: 95 % bootstrap interval of the metrics that average over pairs
+    (docs/statistics.md), NaN for the others; bootstrap: a metrics.bootstrap.BootstrapConfig
+    (None: DEFAULT_CONFIG).
     """
     import pandas as pd
 
+    # Pair order (pair_idx) is temporal within a group: the block bootstrap relies on it.
+    order = (np.argsort(per_pair["pair_idx"].to_numpy(), kind="stable") if "pair_idx" in per_pair.columns
+             else np.arange(len(per_pair)))
     # Columns as float64 arrays once; each group then selects its rows from them.
-    cols = {c: per_pair[c].to_numpy(np.float64) for c in _summary_columns()}
-    rows = _summary_rows(cols, run_id, dataset, "all")
-    groups = np.asarray(per_pair["group"].astype(str).to_numpy(), dtype=object)
+    cols = {c: per_pair[c].to_numpy(np.float64)[order] for c in _summary_columns()}
+    groups = np.asarray(per_pair["group"].astype(str).to_numpy(), dtype=object)[order]
+    rows = _summary_rows(cols, run_id, dataset, "all", groups, bootstrap)
     levels = np.asarray([group_level(g) for g in groups], dtype=object)
     for level in LEVELS:
         sel = levels == level
         if sel.any():
-            rows += _summary_rows({c: v[sel] for c, v in cols.items()}, run_id, dataset, level)
+            rows += _summary_rows({c: v[sel] for c, v in cols.items()}, run_id, dataset, level, groups[sel],
+                                  bootstrap)
     for g in sorted(set(groups.tolist())):
         sel = groups == g
-        rows += _summary_rows({c: v[sel] for c, v in cols.items()}, run_id, dataset, g)
+        rows += _summary_rows({c: v[sel] for c, v in cols.items()}, run_id, dataset, g, groups[sel], bootstrap)
     return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))

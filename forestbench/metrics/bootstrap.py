@@ -1,0 +1,322 @@
+"""Bootstrap confidence intervals and paired comparisons for per-pair metrics (pure numpy).
+
+Consecutive pairs of one trajectory share frames and scenery, so their errors are
+correlated; resampling single pairs (the iid bootstrap) then gives intervals that are far
+too narrow. Resampling therefore keeps correlated pairs together (docs/statistics.md):
+
+- ``"groups"``: when the pairs come from at least ``min_groups`` groups (trajectories), a
+  resample draws whole groups with replacement (the cluster bootstrap);
+- ``"blocks"``: otherwise each group is resampled on its own by the circular block
+  bootstrap: contiguous runs of ``block_len`` pairs (in pair order, wrapping at the end of
+  the group) are drawn with replacement and concatenated up to the group's length.
+
+A resample is represented by the multiplicity of every pair, a ``(B, n)`` weight matrix,
+so every statistic is a weighted sum (a matrix product) and two methods evaluated on the
+same pairs are resampled identically for a paired comparison. Intervals are percentile
+intervals of ``n_resamples`` resamples from a generator seeded by ``seed`` and a key (the
+summary group), so reruns give identical intervals.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+#: Fewest sequences for which the VO tables give a bootstrap interval of a mean over sequences.
+VO_MIN_SEQUENCES = 5
+#: Every group is cut into at least this many blocks (shorter blocks for short groups).
+MIN_BLOCKS_PER_GROUP = 4
+# Upper bound on the elements of one weight chunk (keeps memory flat for large pair sets).
+_CHUNK_ELEMENTS = 1 << 22
+
+
+@dataclass(frozen=True)
+class BootstrapConfig:
+    """How intervals are computed; the defaults are what summary.parquet uses."""
+
+    n_resamples: int = 2000  # resamples per interval
+    block_len: int = 20  # pairs per block when resampling within groups ("blocks")
+    min_groups: int = 10  # at least this many groups: resample whole groups ("groups")
+    level: float = 0.95  # coverage of the interval
+    seed: int = 0  # base seed; each interval also seeds with its key
+
+    def __post_init__(self) -> None:
+        if self.n_resamples < 1 or self.block_len < 1 or self.min_groups < 1:
+            raise ValueError(f"bootstrap: n_resamples, block_len and min_groups must be >= 1, got {self}")
+        if not 0.0 < self.level < 1.0:
+            raise ValueError(f"bootstrap: level must be in (0, 1), got {self.level}")
+
+    def describe(self) -> dict:
+        """The configuration as a JSON-ready dict (for runs.parquet or a report)."""
+        return {"method": "percentile bootstrap", **asdict(self)}
+
+
+DEFAULT_CONFIG = BootstrapConfig()
+
+
+@dataclass(frozen=True)
+class Interval:
+    low: float
+    high: float
+    scheme: str  # "groups", "blocks:<len>" or "" when there is none
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """Statistic of A minus statistic of B on the same pairs, with its bootstrap interval."""
+
+    diff: float
+    low: float
+    high: float
+    scheme: str
+
+    @property
+    def significant(self) -> bool:
+        """True when the interval excludes 0 (a tie of identical inputs has interval [0, 0])."""
+        return bool(self.low > 0.0 or self.high < 0.0)
+
+
+NO_INTERVAL = Interval(float("nan"), float("nan"), "")
+
+
+def rng_for(key: str, seed: int = 0) -> np.random.Generator:
+    """A generator seeded by ``seed`` and a stable hash of ``key`` (independent of call order)."""
+    return np.random.default_rng([int(seed), zlib.crc32(str(key).encode("utf-8"))])
+
+
+# ---------------------------------------------------------------------------------------------
+# Resampling: (B, n) multiplicities
+# ---------------------------------------------------------------------------------------------
+
+def circular_block_counts(m: int, block_len: int, n_resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """(n_resamples, m) multiplicities of a circular block bootstrap of m ordered items."""
+    n_blocks = -(-m // block_len)
+    starts = rng.integers(0, m, size=(n_resamples, n_blocks))
+    idx = (starts[:, :, None] + np.arange(block_len)).reshape(n_resamples, -1)[:, :m] % m
+    flat = idx + (np.arange(n_resamples) * m)[:, None]
+    return np.bincount(flat.ravel(), minlength=n_resamples * m).reshape(n_resamples, m)
+
+
+def group_block_len(m: int, block_len: int) -> int:
+    """The block length used for a group of m pairs: block_len, or m // 4 for a short group."""
+    return max(1, min(block_len, m // MIN_BLOCKS_PER_GROUP))
+
+
+def scheme(groups: np.ndarray, config: BootstrapConfig = DEFAULT_CONFIG) -> str:
+    """``"groups"`` or ``"blocks:<len>"`` (``"blocks:<min>-<max>"`` when short groups shorten it)."""
+    _, sizes = np.unique(np.asarray(groups), return_counts=True)
+    if len(sizes) >= config.min_groups:
+        return "groups"
+    lens = sorted({group_block_len(int(m), config.block_len) for m in sizes})
+    return f"blocks:{lens[0]}" if len(lens) == 1 else f"blocks:{lens[0]}-{lens[-1]}"
+
+
+def resample_weights(groups: np.ndarray, n_resamples: int, rng: np.random.Generator,
+                     config: BootstrapConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """(n_resamples, n) multiplicity of every pair in each resample.
+
+    groups: (n,) group label of every pair, pairs of a group in their temporal order.
+    """
+    labels, inv = np.unique(np.asarray(groups), return_inverse=True)
+    inv = inv.reshape(-1)
+    n_groups = len(labels)
+    if n_groups >= config.min_groups:
+        draws = rng.integers(0, n_groups, size=(n_resamples, n_groups))
+        flat = draws + (np.arange(n_resamples) * n_groups)[:, None]
+        counts = np.bincount(flat.ravel(), minlength=n_resamples * n_groups).reshape(n_resamples, n_groups)
+        return counts[:, inv].astype(np.float64)
+    w = np.empty((n_resamples, len(inv)), dtype=np.float64)
+    for g in range(n_groups):
+        pos = np.flatnonzero(inv == g)
+        w[:, pos] = circular_block_counts(len(pos), group_block_len(len(pos), config.block_len), n_resamples, rng)
+    return w
+
+
+# ---------------------------------------------------------------------------------------------
+# Weighted statistics: weights (B, n) -> (B,)
+# ---------------------------------------------------------------------------------------------
+
+def weighted_mean(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """NaN-aware mean of each resample (NaN values are left out, as in the summary).
+
+    values: (n,) or (n, k) for k metrics at once; returns (b,) or (b, k).
+    """
+    v = np.asarray(values, dtype=np.float64)
+    cols = v.reshape(len(v), -1)
+    ok = np.isfinite(cols)
+    k = cols.shape[1]
+    both = weights @ np.hstack([np.where(ok, cols, 0.0), ok.astype(np.float64)])  # one product: sums, counts
+    num, den = both[:, :k], both[:, k:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+    return out[:, 0] if v.ndim == 1 else out
+
+
+def weighted_pose_auc(errors: np.ndarray, weights: np.ndarray, thresholds_deg) -> np.ndarray:
+    """``pose_auc`` (forestbench.metrics.pose) of each resample, without sorting the resamples.
+
+    The trapezoid AUC of the recall curve up to T equals
+    ``(sum_j max(0, T - e_j) + max_{e_j < T} e_j / 2) / (n T)``: the area under the recall
+    step function plus, on every segment below T, half a recall step (1/n); those segments
+    telescope to the largest error below T. A pair drawn twice counts twice (its weight).
+    thresholds_deg: one threshold (returns (b,)) or several (returns (b, k)).
+    """
+    scalar = np.ndim(thresholds_deg) == 0
+    t = np.atleast_1d(np.asarray(thresholds_deg, dtype=np.float64))
+    e = np.asarray(errors, dtype=np.float64).reshape(-1)
+    area = weights @ np.where(e[:, None] < t, t - e[:, None], 0.0)  # (b, k)
+    # largest drawn error below each T: index of the last drawn pair in error order before T
+    order = np.argsort(e, kind="stable")
+    e_sorted = e[order]
+    drawn = weights[:, order] > 0
+    last = np.maximum.accumulate(np.where(drawn, np.arange(len(e)), -1), axis=1) if len(e) else drawn
+    n_below = np.searchsorted(e_sorted, t, side="left")
+    top = np.zeros_like(area)
+    for k, c in enumerate(n_below):
+        if c:
+            j = last[:, c - 1]
+            top[:, k] = np.where(j >= 0, e_sorted[np.maximum(j, 0)], 0.0)
+    n = weights.sum(axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(n > 0, (area + top / 2.0) / (np.where(n > 0, n, 1.0) * t), np.nan)
+    return out[:, 0] if scalar else out
+
+
+# ---------------------------------------------------------------------------------------------
+# Intervals
+# ---------------------------------------------------------------------------------------------
+
+Statistic = Callable[[np.ndarray], np.ndarray]  # weights (b, n) -> (b, k) or (b,)
+
+
+def bootstrap_samples(statistic: Statistic, groups: np.ndarray, key: str,
+                      config: BootstrapConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """(n_resamples, k) statistic of every resample (k = 1 for a scalar statistic)."""
+    groups = np.asarray(groups)
+    rng = rng_for(key, config.seed)
+    per_chunk = max(1, _CHUNK_ELEMENTS // max(1, len(groups)))
+    out, done = [], 0
+    while done < config.n_resamples:
+        b = min(per_chunk, config.n_resamples - done)
+        w = resample_weights(groups, b, rng, config)
+        out.append(np.asarray(statistic(w), dtype=np.float64).reshape(b, -1))
+        done += b
+    return np.concatenate(out, axis=0)
+
+
+def percentile_interval(samples: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """Per column of (B, k) samples: the (1-level)/2 and (1+level)/2 quantiles of the finite ones.
+
+    NaN for a column where fewer than half of the resamples are finite (e.g. no pair with a value).
+    """
+    s = np.asarray(samples, dtype=np.float64)
+    s = s.reshape(len(s), -1)
+    ok = np.isfinite(s)
+    lo = np.full(s.shape[1], np.nan)
+    hi = np.full(s.shape[1], np.nan)
+    a = (1.0 - level) / 2.0
+    for k in range(s.shape[1]):
+        if ok[:, k].sum() * 2 >= len(s) and len(s):
+            lo[k], hi[k] = np.quantile(s[ok[:, k], k], [a, 1.0 - a])
+    return lo, hi
+
+
+def n_units(groups: np.ndarray, config: BootstrapConfig = DEFAULT_CONFIG) -> float:
+    """Independent units a resample draws: the groups, or the blocks (sum of m / block length)."""
+    _, sizes = np.unique(np.asarray(groups), return_counts=True)
+    if len(sizes) >= config.min_groups:
+        return float(len(sizes))
+    return float(sum(m / group_block_len(int(m), config.block_len) for m in sizes))
+
+
+def t_quantile(p: float, df: float) -> float:
+    """Quantile p of Student's t with df degrees of freedom (exact for df 1, 2; Cornish-Fisher above)."""
+    if df <= 1.0:
+        return float(np.tan(np.pi * (p - 0.5)))
+    if df <= 2.0:
+        return float((2 * p - 1) * np.sqrt(2.0 / (4 * p * (1 - p))))
+    z = normal_quantile(p)
+    return float(z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+                 + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3))
+
+
+def normal_quantile(p: float) -> float:
+    """Quantile p of the standard normal (bisection on erf; exact to 1e-12)."""
+    from math import erf, sqrt
+
+    lo, hi = -40.0, 40.0
+    for _ in range(100):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if 0.5 * (1 + erf(mid / sqrt(2))) < p else (lo, mid)
+    return (lo + hi) / 2
+
+
+def widening(k: float, level: float) -> float:
+    """Factor by which the resamples are spread around the estimate for k independent units.
+
+    The bootstrap variance of a mean of k units is (k-1)/k of the unbiased one, and the
+    variance itself is estimated from k units, so the interval uses t_{k-1} instead of the
+    normal quantile: sqrt(k / (k-1)) * t_{k-1} / z. It tends to 1 for many units.
+    """
+    if k <= 1.0:
+        return float("nan")
+    p = (1.0 + level) / 2.0
+    return float(np.sqrt(k / (k - 1.0)) * t_quantile(p, k - 1.0) / normal_quantile(p))
+
+
+def intervals(statistic: Statistic, groups: np.ndarray, key: str,
+              config: BootstrapConfig = DEFAULT_CONFIG) -> list[Interval]:
+    """One Interval per column of ``statistic``: the widened percentile interval (docs/statistics.md).
+
+    NaN (no interval) for fewer than 2 pairs or fewer than 2 independent units.
+    """
+    groups = np.asarray(groups)
+    estimate = np.asarray(statistic(np.ones((1, len(groups)))), dtype=np.float64).reshape(1, -1)
+    factor = widening(n_units(groups, config), config.level) if len(groups) >= 2 else float("nan")
+    if not np.isfinite(factor):
+        return [NO_INTERVAL] * estimate.shape[1]
+    samples = bootstrap_samples(statistic, groups, key, config)
+    lo, hi = percentile_interval(estimate + factor * (samples - estimate), config.level)
+    name = scheme(groups, config)
+    return [Interval(float(a), float(b), name if np.isfinite(a) else "") for a, b in zip(lo, hi)]
+
+
+def mean_interval(values: Sequence[float], key: str, config: BootstrapConfig = DEFAULT_CONFIG,
+                  min_items: int = VO_MIN_SEQUENCES) -> tuple[float, Interval]:
+    """Mean of independent items (e.g. VO sequences) and its iid bootstrap interval.
+
+    No interval (NaN) with fewer than ``min_items`` finite values.
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return float("nan"), NO_INTERVAL
+    mean = float(v.mean())
+    if len(v) < min_items:
+        return mean, NO_INTERVAL
+    iid = replace(config, min_groups=1)  # every item its own group: plain resampling of items
+    (iv,) = intervals(lambda w: weighted_mean(v, w), np.arange(len(v)), key, iid)
+    return mean, Interval(iv.low, iv.high, "items" if iv.scheme else "")
+
+
+def paired_difference(values_a: np.ndarray, values_b: np.ndarray, groups: np.ndarray,
+                      statistic: Callable[[np.ndarray, np.ndarray], np.ndarray], key: str,
+                      config: BootstrapConfig = DEFAULT_CONFIG) -> PairedDifference:
+    """``statistic(A) - statistic(B)`` over the same pairs, resampled together.
+
+    values_a, values_b: (n,) per-pair values of two methods on the same pairs, in the same
+    order as ``groups``. statistic(values, weights (b, n)) -> (b,), e.g.
+    ``lambda v, w: weighted_pose_auc(v, w, 10.0)``.
+    """
+    a = np.asarray(values_a, dtype=np.float64)
+    b = np.asarray(values_b, dtype=np.float64)
+    groups = np.asarray(groups)
+    if a.shape != b.shape or a.shape != groups.shape:
+        raise ValueError(f"paired_difference: shapes differ ({a.shape}, {b.shape}, groups {groups.shape})")
+    ones = np.ones((1, len(a)))
+    diff = float((statistic(a, ones) - statistic(b, ones))[0]) if len(a) else float("nan")
+    (iv,) = intervals(lambda w: statistic(a, w) - statistic(b, w), groups, key, config)
+    return PairedDifference(diff, iv.low, iv.high, iv.scheme)
