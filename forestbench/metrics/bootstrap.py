@@ -92,12 +92,25 @@ def rng_for(key: str, seed: int = 0) -> np.random.Generator:
 # ---------------------------------------------------------------------------------------------
 
 def circular_block_counts(m: int, block_len: int, n_resamples: int, rng: np.random.Generator) -> np.ndarray:
-    """(n_resamples, m) multiplicities of a circular block bootstrap of m ordered items."""
+    """(n_resamples, m) multiplicities of a circular block bootstrap of m ordered items.
+
+    Each resample draws ceil(m / block_len) block starts; the blocks (the last one cut so that
+    the resample has m items) wrap around the end. Counts are built from +1/-1 marks at the
+    block ends and a cumulative sum, so the cost is O(n_resamples * m).
+    """
     n_blocks = -(-m // block_len)
     starts = rng.integers(0, m, size=(n_resamples, n_blocks))
-    idx = (starts[:, :, None] + np.arange(block_len)).reshape(n_resamples, -1)[:, :m] % m
-    flat = idx + (np.arange(n_resamples) * m)[:, None]
-    return np.bincount(flat.ravel(), minlength=n_resamples * m).reshape(n_resamples, m)
+    lens = np.full(n_blocks, block_len)
+    lens[-1] = m - block_len * (n_blocks - 1)
+    ends = starts + lens  # exclusive; beyond m the block wraps to the front
+    row = (np.arange(n_resamples) * (m + 1))[:, None]
+    wraps = ends > m
+    marks = np.concatenate([(starts + row).ravel(), (np.minimum(ends, m) + row).ravel(),
+                            (row + 0 * starts)[wraps], (ends - m + row)[wraps]])
+    signs = np.concatenate([np.ones(starts.size), -np.ones(starts.size),
+                            np.ones(int(wraps.sum())), -np.ones(int(wraps.sum()))])
+    diff = np.bincount(marks, weights=signs, minlength=n_resamples * (m + 1)).reshape(n_resamples, m + 1)
+    return np.cumsum(diff[:, :m], axis=1)
 
 
 def group_block_len(m: int, block_len: int) -> int:
@@ -139,6 +152,15 @@ def resample_weights(groups: np.ndarray, n_resamples: int, rng: np.random.Genera
 # Weighted statistics: weights (B, n) -> (B,)
 # ---------------------------------------------------------------------------------------------
 
+def _weighted_sums(weights: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(b, n) x (n, k) -> (b, k) in one thread with a fixed summation order.
+
+    Not ``@``: a multi-threaded BLAS may sum in another order on another machine (intervals
+    must be identical across reruns) and crawls on a loaded machine.
+    """
+    return np.einsum("bn,nk->bk", weights, values, optimize=False)
+
+
 def weighted_mean(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """NaN-aware mean of each resample (NaN values are left out, as in the summary).
 
@@ -148,7 +170,7 @@ def weighted_mean(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     cols = v.reshape(len(v), -1)
     ok = np.isfinite(cols)
     k = cols.shape[1]
-    both = weights @ np.hstack([np.where(ok, cols, 0.0), ok.astype(np.float64)])  # one product: sums, counts
+    both = _weighted_sums(weights, np.hstack([np.where(ok, cols, 0.0), ok.astype(np.float64)]))  # sums, counts
     num, den = both[:, :k], both[:, k:]
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
@@ -167,18 +189,20 @@ def weighted_pose_auc(errors: np.ndarray, weights: np.ndarray, thresholds_deg) -
     scalar = np.ndim(thresholds_deg) == 0
     t = np.atleast_1d(np.asarray(thresholds_deg, dtype=np.float64))
     e = np.asarray(errors, dtype=np.float64).reshape(-1)
-    area = weights @ np.where(e[:, None] < t, t - e[:, None], 0.0)  # (b, k)
-    # largest drawn error below each T: index of the last drawn pair in error order before T
+    area = _weighted_sums(weights, np.where(e[:, None] < t, t - e[:, None], 0.0))  # (b, k)
+    # largest drawn error below each T: walk down from the largest error below T until every
+    # resample has found a drawn pair (a few steps: most pairs are drawn in most resamples)
     order = np.argsort(e, kind="stable")
     e_sorted = e[order]
-    drawn = weights[:, order] > 0
-    last = np.maximum.accumulate(np.where(drawn, np.arange(len(e)), -1), axis=1) if len(e) else drawn
-    n_below = np.searchsorted(e_sorted, t, side="left")
     top = np.zeros_like(area)
-    for k, c in enumerate(n_below):
-        if c:
-            j = last[:, c - 1]
-            top[:, k] = np.where(j >= 0, e_sorted[np.maximum(j, 0)], 0.0)
+    for k, c in enumerate(np.searchsorted(e_sorted, t, side="left")):
+        todo = np.ones(len(weights), dtype=bool)
+        for j in range(c - 1, -1, -1):
+            hit = todo & (weights[:, order[j]] > 0)
+            top[hit, k] = e_sorted[j]
+            todo &= ~hit
+            if not todo.any():
+                break
     n = weights.sum(axis=1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.where(n > 0, (area + top / 2.0) / (np.where(n > 0, n, 1.0) * t), np.nan)
@@ -267,6 +291,14 @@ def widening(k: float, level: float) -> float:
     return float(np.sqrt(k / (k - 1.0)) * t_quantile(p, k - 1.0) / normal_quantile(p))
 
 
+def widened_interval(samples: np.ndarray, estimate: np.ndarray, factor: float,
+                     level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """Percentile interval of (B, k) resamples spread by ``factor`` around the (k,) estimate."""
+    estimate = np.asarray(estimate, dtype=np.float64).reshape(1, -1)
+    samples = np.asarray(samples, dtype=np.float64).reshape(len(samples), -1)
+    return percentile_interval(estimate + factor * (samples - estimate), level)
+
+
 def intervals(statistic: Statistic, groups: np.ndarray, key: str,
               config: BootstrapConfig = DEFAULT_CONFIG) -> list[Interval]:
     """One Interval per column of ``statistic``: the widened percentile interval (docs/statistics.md).
@@ -278,8 +310,7 @@ def intervals(statistic: Statistic, groups: np.ndarray, key: str,
     factor = widening(n_units(groups, config), config.level) if len(groups) >= 2 else float("nan")
     if not np.isfinite(factor):
         return [NO_INTERVAL] * estimate.shape[1]
-    samples = bootstrap_samples(statistic, groups, key, config)
-    lo, hi = percentile_interval(estimate + factor * (samples - estimate), config.level)
+    lo, hi = widened_interval(bootstrap_samples(statistic, groups, key, config), estimate, factor, config.level)
     name = scheme(groups, config)
     return [Interval(float(a), float(b), name if np.isfinite(a) else "") for a, b in zip(lo, hi)]
 
