@@ -12,7 +12,7 @@ import html
 
 from .reported import PAPER, REPORTED_LABEL
 from .results import RUNS_COLUMNS, Results
-from .tables import MISSING, REPORTED, Table, _isna, pretty_json
+from .tables import INTERVALS_NOTE, MISSING, REPORTED, Table, _isna, pretty_json
 
 CSP = ("default-src 'none'; img-src 'self' file: data:; style-src 'unsafe-inline'; "
        "script-src 'unsafe-inline'; base-uri 'none'; form-action 'none'")
@@ -32,6 +32,7 @@ h1 { margin: 0 0 4px; font-size: 24px; color: var(--acc); }
 h2 { margin: 32px 0 8px; font-size: 20px; border-bottom: 2px solid var(--acc); padding-bottom: 4px; }
 h3 { margin: 22px 0 4px; font-size: 16px; }
 p.caption, .meta { color: var(--muted); margin: 2px 0 8px; }
+p.note { color: var(--muted); margin: 4px 0 8px; font-size: 12px; }
 nav ul { display: flex; flex-wrap: wrap; gap: 4px 16px; padding: 0; list-style: none; margin: 8px 0 12px; }
 nav a, a { color: var(--acc); }
 .badge { display: inline-block; padding: 0 6px; border-radius: 8px; font-size: 12px; border: 1px solid var(--line); }
@@ -211,7 +212,7 @@ def render_html(tables: list[Table], provenance: Table, results: Results,
     src = ", ".join(f"<code>{esc(s)}</code>" for s in sources) or "no results folders"
     parts.append(f'<p class="meta">Generated {esc(generated_at)} from {src}. '
                  'Measured numbers come unchanged from the Parquet tables; "—" marks a missing value. '
-                 "Click a column header to sort.</p>")
+                 f"Click a column header to sort. {esc(INTERVALS_NOTE)}</p>")
     if reported:
         parts.append(
             f'<p class="meta"><span class="badge measured">measured</span> rows were measured by forestbench. '
@@ -226,6 +227,8 @@ def render_html(tables: list[Table], provenance: Table, results: Results,
         for t in ts:
             parts.append(f'<h3 id="h-{esc(t.id)}">{esc(t.title)}</h3><p class="caption">{esc(t.caption)}</p>')
             parts.append(render_table(t, anchors))
+            if t.note:
+                parts.append(f'<p class="note">{esc(t.note)}</p>')
             parts.append(_figures([p for p in plots if p[0] == t.id]))
         parts.append("</section>")
     table_ids = {t.id for t in tables}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import html
 
 from .reported import PAPER, REPORTED_LABEL
-from .tables import REPORTED, Table
+from .tables import INTERVALS_NOTE, REPORTED, Table
 
 
 def md_escape(text: str) -> str:
@@ -41,13 +41,16 @@ def render_markdown(tables: list[Table], plots: list[tuple[str, str, str]], *, s
         out += [f"Rows in *italics* whose Source is \"{REPORTED_LABEL}\" are the published numbers of "
                 f"{PAPER['authors']}, *{PAPER['title']}*, arXiv:{PAPER['arxiv']} ({PAPER['url']}); "
                 "forestbench did not measure them. Their hardware is the paper's, not this machine's.", ""]
-    out += ["Measured rows come unchanged from the results' Parquet tables; \"—\" marks a value that is missing.", ""]
+    out += ["Measured rows come unchanged from the results' Parquet tables; \"—\" marks a value that is missing.",
+            "", INTERVALS_NOTE, ""]
     section = None
     for t in tables:
         if t.section != section:
             section = t.section
             out += [f"## {md_escape(section)}", ""]
         out += [f"### {md_escape(t.title)}", "", md_escape(t.caption), "", render_table(t), ""]
+        if t.note:
+            out += [md_escape(t.note), ""]
         for sec, title, path in plots:
             if sec == t.id:
                 out += [f"![{md_escape(title)}]({path})", ""]

@@ -1,10 +1,12 @@
 """Read the Parquet tables of one or more results folders into one set of frames.
 
 The leaderboard only reads what the runner and the VO bench wrote (schema in
-docs/architecture.md); it never recomputes a metric. Missing files and missing
-optional columns are tolerated (the renderers show "—"); a table that cannot be
-read, or lacks a column without which it means nothing, is an InputError that
-names the file.
+docs/results.md); it never recomputes a metric. The per-pair pose errors of
+``per_pair.parquet`` are read only for the paired comparisons (docs/statistics.md).
+Missing files and missing optional columns are tolerated (the renderers show "—";
+summary tables written before the interval columns have no intervals); a table that
+cannot be read, or lacks a column without which it means nothing, is an InputError
+that names the file.
 """
 
 from __future__ import annotations
@@ -25,6 +27,10 @@ RUNS_COLUMNS = (
     "forestbench_version", "git_sha", "started_at", "licences", "weights_sha256",
 )
 SUMMARY_COLUMNS = ("run_id", "dataset", "group", "metric", "value", "n")
+# Interval columns (docs/results.md); absent in tables written before them: NaN, without a warning.
+SUMMARY_CI_COLUMNS = ("ci_low", "ci_high")
+# What the paired comparisons need of per_pair.parquet (the rest of it is never read).
+PER_PAIR_COLUMNS = ("run_id", "pair_idx", "group", "pose_err_deg")
 PER_SEQUENCE_COLUMNS = (
     "run_id", "method", "sequence", "frames", "ate_m", "rpe_trans_m", "rpe_rot_deg",
     "rpe1_trans_m", "rpe1_rot_deg", "kitti_trans_pct", "kitti_rot_deg_per_m", "fps", "scale",
@@ -41,6 +47,7 @@ _KEYS = {
     "runs.parquet": ["run_id"],
     "summary.parquet": ["run_id", "dataset", "group", "metric"],
     "per_sequence.parquet": ["run_id", "method", "sequence"],
+    "per_pair.parquet": ["run_id", "pair_idx"],
 }
 
 
@@ -48,14 +55,16 @@ _KEYS = {
 class Results:
     """All measured results of a leaderboard build.
 
-    runs: one row per run (RUNS_COLUMNS). summary: long table (SUMMARY_COLUMNS).
+    runs: one row per run (RUNS_COLUMNS). summary: long table (SUMMARY_COLUMNS + SUMMARY_CI_COLUMNS).
     per_sequence: one row per VO run x sequence (PER_SEQUENCE_COLUMNS).
+    per_pair: PER_PAIR_COLUMNS of per_pair.parquet (empty where no folder has one).
     plots: trajectory PNGs found under ``<results>/plots/`` as (results dir, path).
     """
 
     runs: pd.DataFrame
     summary: pd.DataFrame
     per_sequence: pd.DataFrame
+    per_pair: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=list(PER_PAIR_COLUMNS)))
     plots: list[tuple[Path, Path]] = field(default_factory=list)
     sources: list[Path] = field(default_factory=list)
 
@@ -109,8 +118,28 @@ def _concat(frames: list[pd.DataFrame], columns: tuple[str, ...], name: str) -> 
     return df.drop_duplicates(subset=keys, keep="first").reset_index(drop=True)
 
 
+def _read_per_pair(path: Path) -> pd.DataFrame | None:
+    """The columns of per_pair.parquet that the paired comparisons use (None: no usable table)."""
+    if not path.is_file():
+        return None
+    try:
+        import pyarrow.parquet as pq
+
+        present = set(pq.read_schema(path).names)
+        if not set(PER_PAIR_COLUMNS) <= present:
+            log.warning("%s lacks %s; its runs are not compared", path, sorted(set(PER_PAIR_COLUMNS) - present))
+            return None
+        df = pd.read_parquet(path, columns=list(PER_PAIR_COLUMNS))
+    except Exception as exc:  # pyarrow raises several types for a corrupt or foreign file
+        raise InputError(f"cannot read Parquet table ({type(exc).__name__}: {exc})", path=path) from exc
+    df["run_id"] = df["run_id"].map(lambda v: "—" if _isna(v) else str(v))
+    return df
+
+
 def _fill_summary_defaults(df: pd.DataFrame) -> pd.DataFrame:
     df = df.copy()
+    for col in SUMMARY_CI_COLUMNS:
+        df[col] = pd.to_numeric(df[col], errors="coerce") if col in df.columns else float("nan")
     df["group"] = df["group"].map(lambda g: "all" if _isna(g) else str(g))
     df["dataset"] = df["dataset"].map(lambda d: "unknown" if _isna(d) else str(d))
     df["metric"] = df["metric"].astype(str)
@@ -123,7 +152,7 @@ def load_results(results_dirs: list[Path]) -> Results:
 
     Raises InputError when a folder does not exist or a table is unreadable.
     """
-    runs, summary, per_seq, plots = [], [], [], []
+    runs, summary, per_seq, per_pair, plots = [], [], [], [], []
     for d in map(Path, results_dirs):
         if not d.is_dir():
             raise InputError("results folder does not exist (expected a folder with *.parquet)", path=d)
@@ -133,12 +162,14 @@ def load_results(results_dirs: list[Path]) -> Results:
         runs.append(_read_table(d / "runs.parquet", RUNS_COLUMNS))
         summary.append(_read_table(d / "summary.parquet", SUMMARY_COLUMNS))
         per_seq.append(_read_table(d / "per_sequence.parquet", PER_SEQUENCE_COLUMNS))
+        per_pair.append(_read_per_pair(d / "per_pair.parquet"))
         if (d / "plots").is_dir():
             plots.extend((d, p) for p in sorted((d / "plots").rglob("*.png")) if p.is_file())
     res = Results(
         runs=_concat(runs, RUNS_COLUMNS, "runs.parquet"),
         summary=_fill_summary_defaults(_concat(summary, SUMMARY_COLUMNS, "summary.parquet")),
         per_sequence=_concat(per_seq, PER_SEQUENCE_COLUMNS, "per_sequence.parquet"),
+        per_pair=_concat(per_pair, PER_PAIR_COLUMNS, "per_pair.parquet"),
         plots=plots,
         sources=[Path(d) for d in results_dirs],
     )

@@ -1,9 +1,12 @@
 """Leaderboard tables in the paper's shape, as format-neutral rows (rendered by markdown.py / html.py).
 
-Every number comes straight from a Parquet cell or from the paper's csv; nothing is
-recomputed here (no averages across runs or sequences, no metric derivations). Measured
-rows and rows "reported in the paper" live in the same table, distinguished by their
-``source`` and a Source column, so they sit side by side and are never mixed up.
+Every matching number comes straight from a Parquet cell or from the paper's csv, with its
+bootstrap interval (``ci_low``/``ci_high``) where summary.parquet has one; nothing is
+recomputed here. Two statistics are derived (docs/statistics.md): the paired comparison of
+each run with the best one of the pose table (compare.py, from per_pair.parquet) and the VO
+mean over sequences with its interval. Measured rows and rows "reported in the paper" live
+in the same table, distinguished by their ``source`` and a Source column, so they sit side
+by side and are never mixed up; reported rows have no interval (the paper gives none).
 """
 
 from __future__ import annotations
@@ -65,6 +68,7 @@ class Table:
     caption: str
     columns: list[Column]
     rows: list[Row] = field(default_factory=list)
+    note: str = ""  # one sentence shown under the table (what a mark means)
 
     def column_texts(self, key: str) -> list[str]:
         return [r.cells.get(key, Cell(MISSING)).text for r in self.rows]
@@ -96,6 +100,16 @@ def fmt_number(value, decimals: int = DEFAULT_DECIMALS) -> Cell:
 
 def fmt_metric(metric: str, value) -> Cell:
     return fmt_number(value, DECIMALS.get(metric, DEFAULT_DECIMALS))
+
+
+def fmt_interval(metric: str, value, low, high) -> Cell:
+    """``0.605 [0.55, 0.66]``: the value, then its interval with one decimal less; the value alone
+    where there is no interval (NaN bounds, tables written before intervals)."""
+    cell = fmt_metric(metric, value)
+    if cell.text == MISSING or _isna(low) or _isna(high):
+        return cell
+    d = max(0, DECIMALS.get(metric, DEFAULT_DECIMALS) - 1)
+    return Cell(f"{cell.text} [{float(low):.{d}f}, {float(high):.{d}f}]", cell.sort)
 
 
 def fmt_text(value) -> Cell:
@@ -149,12 +163,12 @@ def _method(info: dict, run_id: str) -> Cell:
     return fmt_text(run_id if _isna(b) else b)
 
 
-def _metric_lookup(summary: pd.DataFrame) -> dict[tuple[str, str, str], dict[str, tuple[float, float]]]:
-    """(run_id, dataset, group) -> {metric: (value, n)}."""
-    out: dict[tuple[str, str, str], dict[str, tuple[float, float]]] = {}
+def _metric_lookup(summary: pd.DataFrame) -> dict[tuple[str, str, str], dict[str, tuple]]:
+    """(run_id, dataset, group) -> {metric: (value, n, ci_low, ci_high)}."""
+    out: dict[tuple[str, str, str], dict[str, tuple]] = {}
     for rec in summary.itertuples(index=False):
         key = (rec.run_id, rec.dataset, rec.group)
-        out.setdefault(key, {})[rec.metric] = (rec.value, rec.n)
+        out.setdefault(key, {})[rec.metric] = (rec.value, rec.n, rec.ci_low, rec.ci_high)
     return out
 
 
@@ -185,8 +199,9 @@ def _budget(info: dict) -> Cell:
 
 
 def _m(metrics: dict, name: str) -> Cell:
+    """A summary value with its interval where it has one."""
     v = metrics.get(name)
-    return fmt_metric(name, None if v is None else v[0])
+    return fmt_metric(name, None) if v is None else fmt_interval(name, v[0], v[2], v[3])
 
 
 def _pairs(metrics: dict) -> Cell:
@@ -212,9 +227,16 @@ POSE_COLUMNS = [
     Column("estimator", "Estimator"), Column("budget", "Keypoint budget", True),
     Column("kpts", "Keypoints (mean)", True), Column("matches", "Matches (mean)", True),
     Column("auc5", "AUC@5°", True), Column("auc10", "AUC@10°", True), Column("auc20", "AUC@20°", True),
+    Column("vs_best", "vs best (AUC@10°)", True),
     Column("time", "Time per pair (ms)", True), Column("pairs", "Pairs", True),
     Column("hardware", "Hardware"), Column("run", "Run"),
 ]
+TIE_MARK = "≈"
+INTERVALS_NOTE = ("A measured value followed by [low, high] carries its 95 % bootstrap confidence interval "
+                  "(docs/statistics.md); the paper's reported numbers carry none, and timings and counts have none.")
+VS_BEST_NOTE = (f"vs best: AUC@10° of the run minus that of the best measured run, on the same pairs, with its 95 % "
+                f"paired-bootstrap interval; {TIE_MARK} marks a run tied with the best (the interval contains 0, so "
+                "the gap may be noise), and runs on other pairs are not compared (docs/statistics.md).")
 PRECISION_COLUMNS = [
     Column("source", "Source"), Column("method", "Method"), Column("training", "Training"),
     *[Column(f"p{t}", f"P@{t}", True) for t in EPI_THRESHOLDS],
@@ -238,15 +260,20 @@ def _pose_table(results: Results, dkey: str, dname: str, reported: list[Reported
     t = Table(f"pose-{_slug(dkey)}", dname, f"{dname}: relative pose",
               "LO-RANSAC pose AUC at 5/10/20 degrees (fraction), mean keypoints and matches per pair, "
               "median time per pair (extract + match + estimate).", POSE_COLUMNS)
-    for run_id, _, info, met in _measured_rows(results, dkey):
+    measured = list(_measured_rows(results, dkey))
+    vs_best = _vs_best_cells(results, {run_id: met for run_id, _, _, met in measured})
+    for run_id, _, info, met in measured:
         t.rows.append(Row(MEASURED, {
             "source": _source_cell(MEASURED), "method": _method(info, run_id), "training": Cell(MISSING),
             "estimator": _estimator(info), "budget": _budget(info),
             "kpts": _m(met, "mean_n_kpts"), "matches": _m(met, "mean_n_matches"),
             "auc5": _m(met, "pose_auc@5deg"), "auc10": _m(met, "pose_auc@10deg"), "auc20": _m(met, "pose_auc@20deg"),
+            "vs_best": vs_best.get(run_id, Cell(MISSING)),
             "time": _m(met, "median_time_per_pair_ms"), "pairs": _pairs(met),
             "hardware": _hardware(info), "run": fmt_text(run_id),
         }, run_id))
+    if vs_best:
+        t.note = VS_BEST_NOTE
     pose_tables = ("pretrained_pose", "refined_pose", "epipolar_loss")
     vals = [v for v in reported if v.table in pose_tables and _dataset_key(v.dataset) == dkey]
     for first, met in pivot(vals, ("table", "extractor", "matcher", "training", "keypoints", "matches")):
@@ -256,10 +283,29 @@ def _pose_table(results: Results, dkey: str, dname: str, reported: list[Reported
             "budget": _reported_int_text(first.keypoints), "kpts": Cell(MISSING),
             "matches": _reported_int_text(first.matches),
             "auc5": fmt_reported(met.get("pose_auc@5deg")), "auc10": fmt_reported(met.get("pose_auc@10deg")),
-            "auc20": fmt_reported(met.get("pose_auc@20deg")), "time": fmt_reported(met.get("time_per_pair")),
+            "auc20": fmt_reported(met.get("pose_auc@20deg")), "vs_best": Cell(MISSING),
+            "time": fmt_reported(met.get("time_per_pair")),
             "pairs": Cell(MISSING), "hardware": fmt_text(first.hardware or "not stated"), "run": Cell(MISSING),
         }))
     return t
+
+
+def _vs_best_cells(results: Results, metrics: dict[str, dict]) -> dict[str, Cell]:
+    """run_id -> its "vs best" cell: "best", "≈ -0.012 [-0.03, +0.01]" (tied), "-0.080 [...]", "not compared"."""
+    from .compare import BEST, COMPARE_METRIC, TIED, compare_to_best
+
+    values = {r: float(m[COMPARE_METRIC][0]) for r, m in metrics.items()
+              if COMPARE_METRIC in m and not _isna(m[COMPARE_METRIC][0])}
+    cells = {}
+    for run_id, c in compare_to_best(results, values).items():
+        if c.status == BEST:
+            cells[run_id] = Cell("best", 0.0)
+        elif _isna(c.low):
+            cells[run_id] = Cell(f"not compared ({c.status})", None)
+        else:
+            text = f"{c.diff:+.3f} [{c.low:+.2f}, {c.high:+.2f}]"
+            cells[run_id] = Cell(f"{TIE_MARK} {text}" if c.status == TIED else text, c.diff)
+    return cells
 
 
 def _precision_table(results: Results, dkey: str, dname: str, reported: list[ReportedValue]) -> Table:
@@ -365,6 +411,40 @@ def _vo_pipeline(info: dict) -> Cell:
     """"geometric + sift-nn" from the VO bench's runs row (its method and matcher columns)."""
     parts = [str(info[k]) for k in ("method", "matcher") if not _isna(info.get(k)) and str(info.get(k))]
     return Cell(" + ".join(parts), " + ".join(parts).casefold()) if parts else Cell(MISSING, None)
+
+
+VO_MEAN_METRICS = [("ate_m", "ATE (m)"), ("rpe_trans_m", "RPE t (m)"), ("rpe_rot_deg", "RPE r (°)"),
+                   ("rpe1_trans_m", "RPE Δt (m, consecutive)"), ("rpe1_rot_deg", "RPE Δr (°, consecutive)")]
+VO_MEAN_COLUMNS = [Column("method", "Method"), Column("pipeline", "Pipeline"), Column("sequences", "Sequences", True),
+                   *[Column(k, label, True) for k, label in VO_MEAN_METRICS], Column("interval", "Interval"),
+                   Column("run", "Run")]
+
+
+def _vo_mean_table(results: Results) -> Table:
+    """Per VO run: the mean of each metric over its sequences, with an interval over sequences."""
+    from forestbench.metrics.bootstrap import VO_MIN_SEQUENCES, mean_interval
+
+    t = Table("vo-mean", "Visual odometry", "Visual odometry: mean over sequences (measured)",
+              f"Mean of the per-sequence values of each run; the 95 % interval is a bootstrap over sequences "
+              f"(each sequence one independent draw), given only for runs with at least {VO_MIN_SEQUENCES} "
+              "sequences: with fewer, an interval over sequences says nothing.", VO_MEAN_COLUMNS)
+    df = results.per_sequence
+    if df.empty:
+        return t
+    for run_id in sorted(set(df["run_id"].astype(str))):
+        rows = df[df["run_id"].astype(str) == run_id]
+        info, rec = results.run_info(run_id), rows.iloc[0].to_dict()
+        n_seq = int(rows["sequence"].astype(str).nunique())
+        cells = {"method": _vo_method(rec, info), "pipeline": _vo_pipeline(info),
+                 "sequences": fmt_number(n_seq, 0), "run": fmt_text(run_id)}
+        for key, _ in VO_MEAN_METRICS:
+            mean, iv = mean_interval(pd.to_numeric(rows[key], errors="coerce").to_numpy(float), f"{run_id}/{key}")
+            cells[key] = fmt_interval(key, mean, iv.low, iv.high)
+        why = (f"bootstrap over {n_seq} sequences" if n_seq >= VO_MIN_SEQUENCES
+               else f"none: {n_seq} sequence{'s' if n_seq != 1 else ''} (< {VO_MIN_SEQUENCES})")
+        cells["interval"] = Cell(why, why)
+        t.rows.append(Row(MEASURED, cells, run_id))
+    return t
 
 
 def _vo_rpe_table(results: Results, reported: list[ReportedValue]) -> Table:
@@ -520,7 +600,7 @@ def build_tables(results: Results, reported: list[ReportedValue]) -> list[Table]
             mm = _multimodal_table(dname, reported)
             if mm.rows:
                 tables.append(mm)
-    for t in (_vo_rpe_table(results, reported), _vo_ate_table(results, reported)):
+    for t in (_vo_mean_table(results), _vo_rpe_table(results, reported), _vo_ate_table(results, reported)):
         if t.rows:
             tables.append(t)
     for t in tables:  # two display names may slug alike ("Tartan Air", "tartan-air")
