@@ -1,7 +1,8 @@
 """PNG plots of the leaderboard (matplotlib, Agg canvas, imported lazily).
 
 Each function reads values that are already in the tables (summary.parquet, per_sequence.parquet,
-the paper's csv) and draws them; none computes a metric. Each returns the plots it wrote as
+the paper's csv) and draws them; none computes a metric. Measured values with a bootstrap
+interval (summary ``ci_low``/``ci_high``) get error bars or a band; reported points have none. Each returns the plots it wrote as
 ``(anchor table id, title, path relative to the site)``; nothing is written when there is
 nothing to draw.
 """
@@ -50,12 +51,25 @@ def _run_label(results: Results, run_id: str) -> str:
 
 
 def _metrics_by_run(results: Results, dkey: str) -> dict[str, dict[str, float]]:
+    return _by_run(results, dkey, "value")
+
+
+def _by_run(results: Results, dkey: str, column: str) -> dict[str, dict[str, float]]:
+    """run_id -> {metric: the summary column (value, ci_low or ci_high) of group "all"}, NaN where missing."""
     df = results.summary
     df = df[(df["dataset"].map(_dataset_key) == dkey) & (df["group"] == "all")]
     out: dict[str, dict[str, float]] = {}
-    for rec in df.itertuples(index=False):
-        out.setdefault(rec.run_id, {})[rec.metric] = float(rec.value) if not _isna(rec.value) else float("nan")
+    for run_id, metric, v in zip(df["run_id"], df["metric"], df[column]):
+        out.setdefault(run_id, {})[metric] = float(v) if not _isna(v) else float("nan")
     return out
+
+
+def _yerr(ys, lows, highs):
+    """Asymmetric error-bar lengths (2, k); 0 where a point has no interval."""
+    import numpy as np
+
+    ys, lo, hi = (np.asarray(a, dtype=float) for a in (ys, lows, highs))
+    return np.nan_to_num(np.vstack([ys - lo, hi - ys]), nan=0.0).clip(min=0.0)
 
 
 def precision_vs_threshold(results: Results, reported: list[ReportedValue], site: Path) -> list[PlotRef]:
@@ -64,11 +78,15 @@ def precision_vs_threshold(results: Results, reported: list[ReportedValue], site
     for dkey, dname in datasets(results, reported):
         fig, (ax,) = _figure()
         drawn = 0
+        lows, highs = _by_run(results, dkey, "ci_low"), _by_run(results, dkey, "ci_high")
         for run_id, met in _metrics_by_run(results, dkey).items():
-            ys = [met.get(f"epi_prec@{t}", float("nan")) for t in EPI_THRESHOLDS]
+            names = [f"epi_prec@{t}" for t in EPI_THRESHOLDS]
+            ys = [met.get(m, float("nan")) for m in names]
             if all(pd.isna(ys)):
                 continue
-            ax.plot(xs, ys, marker="o", label=_run_label(results, run_id))
+            yerr = _yerr(ys, [lows[run_id].get(m, float("nan")) for m in names],
+                         [highs[run_id].get(m, float("nan")) for m in names])
+            ax.errorbar(xs, ys, yerr=yerr, marker="o", capsize=2, label=_run_label(results, run_id))
             drawn += 1
         rep: dict[str, dict[str, float]] = {}
         for v in reported:
@@ -88,9 +106,13 @@ def precision_vs_threshold(results: Results, reported: list[ReportedValue], site
     return refs
 
 
-def _series_by_baseline(results: Results, met_by_run: dict[str, dict[str, float]], y: str, x: str | None):
-    """{baseline label: sorted [(x, y)]} where x is the run's keypoint budget (x=None) or a metric."""
-    series: dict[str, list[tuple[float, float]]] = {}
+def _series_by_baseline(results: Results, met_by_run: dict[str, dict[str, float]], y: str, x: str | None,
+                        bounds: tuple[dict, dict] | None = None):
+    """{baseline label: sorted [(x, y, y_low, y_high)]}; x is the run's keypoint budget (x=None) or a metric.
+
+    bounds: (ci_low, ci_high) by run (``_by_run``); without, the bounds are NaN.
+    """
+    series: dict[str, list[tuple[float, float, float, float]]] = {}
     for run_id, met in met_by_run.items():
         info = results.run_info(run_id)
         xv = info.get("max_keypoints") if x is None else met.get(x)
@@ -101,7 +123,9 @@ def _series_by_baseline(results: Results, met_by_run: dict[str, dict[str, float]
         label = run_id if _isna(name) else str(name)
         est = info.get("estimator")
         label = label if _isna(est) else f"{label} / {est}"
-        series.setdefault(label, []).append((float(xv), float(yv)))
+        lo, hi = ((float("nan"), float("nan")) if bounds is None
+                  else (bounds[0].get(run_id, {}).get(y, float("nan")), bounds[1].get(run_id, {}).get(y, float("nan"))))
+        series.setdefault(label, []).append((float(xv), float(yv), lo, hi))
     return {k: sorted(v) for k, v in series.items()}
 
 
@@ -139,12 +163,15 @@ def auc_vs_budget(results: Results, reported: list[ReportedValue], site: Path) -
     refs = []
     for dkey, dname in datasets(results, reported):
         met = _metrics_by_run(results, dkey)
+        bounds = (_by_run(results, dkey, "ci_low"), _by_run(results, dkey, "ci_high"))
         fig, axes = _figure(ncols=3, width=4.4, height=4.6)
         drawn = 0
         for ax, th in zip(axes, AUC_THRESHOLDS_MAIN):
             metric = f"pose_auc@{th}deg"
-            for label, pts in _series_by_baseline(results, met, metric, None).items():
-                ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=label)
+            for label, pts in _series_by_baseline(results, met, metric, None, bounds).items():
+                ys = [p[1] for p in pts]
+                ax.errorbar([p[0] for p in pts], ys, yerr=_yerr(ys, [p[2] for p in pts], [p[3] for p in pts]),
+                            marker="o", capsize=2, label=label)
                 drawn += 1
             rep_pts = _reported_points(reported, dkey, metric)
             _scatter_reported(ax, rep_pts)
@@ -157,7 +184,7 @@ def auc_vs_budget(results: Results, reported: list[ReportedValue], site: Path) -
                 if ax.get_legend_handles_labels()[0]:
                     ax.legend(fontsize=6)
                     break
-            fig.suptitle(f"{dname}: pose AUC vs keypoint budget (hollow: reported in the paper)")
+            fig.suptitle(f"{dname}: pose AUC vs keypoint budget (bars: 95 % interval; hollow: reported in the paper)")
             refs.append((f"pose-{_slug(dkey)}", f"{dname}: pose AUC vs keypoint budget",
                          _save(fig, site, f"plots/auc_vs_keypoints_{_slug(dkey)}.png")))
     return refs
@@ -188,16 +215,22 @@ def auc_vs_threshold(results: Results, reported: list[ReportedValue], site: Path
     for dkey, dname in datasets(results, reported):
         fig, (ax,) = _figure()  # measured only: the paper reports AUC at 5/10/20 deg alone
         drawn = 0
+        lows, highs = _by_run(results, dkey, "ci_low"), _by_run(results, dkey, "ci_high")
         for run_id, met in _metrics_by_run(results, dkey).items():
-            pts = [(x, met[f"pose_auc@{t}deg"]) for x, t in zip(xs, AUC_THRESHOLDS_ALL)
-                   if not _isna(met.get(f"pose_auc@{t}deg"))]
+            names = [(x, f"pose_auc@{t}deg") for x, t in zip(xs, AUC_THRESHOLDS_ALL)]
+            pts = [(x, met[m], lows[run_id].get(m, float("nan")), highs[run_id].get(m, float("nan")))
+                   for x, m in names if not _isna(met.get(m))]
             if len(pts) < 2:
                 continue
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=_run_label(results, run_id))
+            (line,) = ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=_run_label(results, run_id))
+            band = [p for p in pts if not (_isna(p[2]) or _isna(p[3]))]
+            if len(band) >= 2:  # the 95 % interval as a band in the line's colour
+                ax.fill_between([p[0] for p in band], [p[2] for p in band], [p[3] for p in band],
+                                color=line.get_color(), alpha=0.15, linewidth=0)
             drawn += 1
         if drawn:
             ax.set(xlabel="pose error threshold (°)", ylabel="pose AUC", ylim=(0, 1),
-                   title=f"{dname}: pose AUC vs threshold")
+                   title=f"{dname}: pose AUC vs threshold (bands: 95 % interval)")
             ax.grid(True, alpha=0.3)
             ax.legend(fontsize=7)
             refs.append((f"pose-{_slug(dkey)}", f"{dname}: pose AUC vs threshold",

@@ -441,7 +441,7 @@ def _vo_mean_table(results: Results) -> Table:
             mean, iv = mean_interval(pd.to_numeric(rows[key], errors="coerce").to_numpy(float), f"{run_id}/{key}")
             cells[key] = fmt_interval(key, mean, iv.low, iv.high)
         why = (f"bootstrap over {n_seq} sequences" if n_seq >= VO_MIN_SEQUENCES
-               else f"none: {n_seq} sequence{'s' if n_seq != 1 else ''} (< {VO_MIN_SEQUENCES})")
+               else f"none: {n_seq} sequence{'s' if n_seq != 1 else ''}, fewer than {VO_MIN_SEQUENCES}")
         cells["interval"] = Cell(why, why)
         t.rows.append(Row(MEASURED, cells, run_id))
     return t

@@ -7,6 +7,7 @@ fixture values; reported rows are checked against the csv read independently.
 from __future__ import annotations
 
 import csv
+import html
 import json
 import re
 from html.parser import HTMLParser
@@ -554,3 +555,145 @@ def test_empty_results_folder_gives_the_reported_tables_only(tmp_path):
         assert all(r["Source"].startswith("reported in the paper") for r in rows)
     n_vo_rpe = sum(1 for c in _csv_rows("vo_rpe") if c["metric"] == "rpe_t")
     assert len(tables["Visual odometry: per-sequence RPE and kitti_score"]) == n_vo_rpe == 7
+
+
+# ------------------------------------------------------------------ intervals and paired comparisons
+
+def _ci_results(root: Path) -> tuple[Path, pd.DataFrame, dict]:
+    """A results folder made by results.summarise from per-pair errors (intervals included).
+
+    strong: good poses; strong-again: the same per-pair values under another run id (the same
+    method run twice); weak: every pair clearly worse; other-set: a run on another pair set.
+    VO: a run over 6 sequences (with an interval) and one over 3 (without).
+    """
+    from forestbench.results import _summary_columns, summarise
+
+    rng = np.random.default_rng(4)
+    n_groups, per_group = 12, 25
+    n = n_groups * per_group
+    base = pd.DataFrame({c: rng.random(n) for c in _summary_columns()})
+    base["pair_idx"] = np.arange(n)
+    base["group"] = [f"env{i // per_group}/Easy/P000" for i in range(n)]
+    good = rng.exponential(6.0, n)
+    errs = {"strong": good, "strong-again": good.copy(), "weak": good * 2.0 + 3.0,
+            "other-set": rng.exponential(6.0, n)}
+    per_pair, summary = [], []
+    for run_id, e in errs.items():
+        df = base.assign(run_id=run_id, pose_err_deg=e)
+        per_pair.append(df)
+        summary.append(summarise(df, run_id, "tartanair"))
+    runs = _runs_frame([(r, EVIL_NAME if r == "weak" else f"m-{r}", "tartanair", 1024, "poselib", 0.5, "cpu", 2)
+                        for r in errs])
+    runs.loc[runs["run_id"] == "other-set", "pairset_hash"] = "psother"
+    root.mkdir(parents=True, exist_ok=True)
+    runs_vo = _runs_frame([("vo-six", "forestvo", "tartanair", None, None, None, "cpu", 2),
+                           ("vo-three", "geometric", "tartanair", None, None, None, "cpu", 2)])
+    pd.concat([runs, runs_vo], ignore_index=True).to_parquet(root / "runs.parquet", index=False)
+    pd.concat(per_pair, ignore_index=True).to_parquet(root / "per_pair.parquet", index=False)
+    summary = pd.concat(summary, ignore_index=True)
+    summary.to_parquet(root / "summary.parquet", index=False)
+    ate = {"vo-six": [1.0, 2.0, 1.5, 3.0, 2.5, 0.5], "vo-three": [1.0, 2.0, 4.0]}
+    vo_rows = [(run_id, run_id[3:], f"seq{k}", 100, a, 0.1 * a, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0)
+               for run_id, vals in ate.items() for k, a in enumerate(vals)]
+    _per_sequence_frame(vo_rows).to_parquet(root / "per_sequence.parquet", index=False)
+    return root, summary, ate
+
+
+@pytest.fixture(scope="module")
+def ci_site(tmp_path_factory):
+    from forestbench.leaderboard import build_site
+
+    root = tmp_path_factory.mktemp("lbci")
+    res, summary, ate = _ci_results(root / "results")
+    return build_site([res], root / "site").parent, summary, ate
+
+
+def _md_text(cell: str) -> str:
+    """A Markdown cell as rendered (md_escape backslash-escapes brackets)."""
+    return re.sub(r"\\(.)", r"\1", cell)
+
+
+def _expected_cell(summary: pd.DataFrame, run_id: str, metric: str) -> str:
+    r = summary[(summary["run_id"] == run_id) & (summary["group"] == "all") & (summary["metric"] == metric)].iloc[0]
+    assert np.isfinite(r["ci_low"]) and np.isfinite(r["ci_high"])
+    return f"{r['value']:.3f} [{r['ci_low']:.2f}, {r['ci_high']:.2f}]"
+
+
+def test_values_show_their_intervals(ci_site):
+    site, summary, _ = ci_site
+    tables = _md(site)
+    pose = {r["Run"]: r for r in tables["TartanAir: relative pose"] if r["Source"] == "measured"}
+    for run_id in ("strong", "weak", "other-set"):
+        for th in ("5", "10", "20"):
+            assert _md_text(pose[run_id][f"AUC@{th}°"]) == _expected_cell(summary, run_id, f"pose_auc@{th}deg")
+        assert "[" not in pose[run_id]["Time per pair (ms)"]  # timings have no interval
+    prec = {r["Run"]: r for r in tables["TartanAir: epipolar precision"] if r["Source"] == "measured"}
+    assert _md_text(prec["strong"]["P@1e-3"]) == _expected_cell(summary, "strong", "epi_prec@1e-3")
+    # the paper's rows carry no interval
+    reported = [r for r in tables["TartanAir: relative pose"] if r["Source"] != "measured"]
+    assert reported and not any("[" in r["AUC@10°"] for r in reported)
+    # HTML shows the same text, escaped, and sorts on the value
+    parsed = parse_html((site / "index.html").read_text(encoding="utf-8"))
+    rows = {r["Run"][1]: r for r in html_rows(parsed, "pose-tartanair") if r["_class"] == "measured"}
+    auc = summary[(summary["run_id"] == "strong") & (summary["group"] == "all")
+                  & (summary["metric"] == "pose_auc@10deg")].iloc[0]
+    assert rows["strong"]["AUC@10°"] == (repr(float(auc["value"])), _expected_cell(summary, "strong", "pose_auc@10deg"))
+
+
+def test_paired_comparison_marks_ties_with_the_best(ci_site):
+    site, summary, _ = ci_site
+    md = (site / "leaderboard.md").read_text(encoding="utf-8")
+    rows = {r["Run"]: r for r in parse_md_tables(md)["TartanAir: relative pose"] if r["Source"] == "measured"}
+    vs = {run_id: _md_text(r["vs best (AUC@10°)"]) for run_id, r in rows.items()}
+    # strong and strong-again have equal values; the first in table order is the best, the other tied at 0
+    assert sorted([vs["strong"], vs["strong-again"]]) == ["best", "≈ +0.000 [+0.00, +0.00]"]
+    weak = re.fullmatch(r"([+-]\d\.\d{3}) \[([+-]\d\.\d{2}), ([+-]\d\.\d{2})\]", vs["weak"])
+    assert weak, vs["weak"]  # no tie mark: clearly worse
+    diff, lo, hi = map(float, weak.groups())
+    auc = summary[(summary["group"] == "all") & (summary["metric"] == "pose_auc@10deg")].set_index("run_id")["value"]
+    assert diff == pytest.approx(auc["weak"] - auc["strong"], abs=6e-4) and lo <= diff <= hi < 0
+    assert vs["other-set"] == "not compared (other pairs)"
+    # the one sentence under the table, in both renderings
+    from forestbench.leaderboard.markdown import md_escape
+    from forestbench.leaderboard.tables import VS_BEST_NOTE
+
+    assert md_escape(VS_BEST_NOTE) in md
+    html_text = (site / "index.html").read_text(encoding="utf-8")
+    assert html.escape(VS_BEST_NOTE) in html_text and EVIL not in html_text
+
+
+def test_vo_mean_over_sequences(ci_site):
+    from forestbench.metrics.bootstrap import mean_interval
+
+    site, _, ate = ci_site
+    rows = {r["Run"]: r for r in _md(site)["Visual odometry: mean over sequences (measured)"]}
+    mean, iv = mean_interval(ate["vo-six"], "vo-six/ate_m")
+    assert _md_text(rows["vo-six"]["ATE (m)"]) == f"{mean:.3f} [{iv.low:.2f}, {iv.high:.2f}]"
+    assert mean == pytest.approx(np.mean(ate["vo-six"])) and iv.low < mean < iv.high
+    assert rows["vo-six"]["Interval"] == "bootstrap over 6 sequences" and rows["vo-six"]["Sequences"] == "6"
+    assert rows["vo-three"]["ATE (m)"] == f"{np.mean(ate['vo-three']):.3f}"  # no interval with 3 sequences
+    assert rows["vo-three"]["Interval"] == "none: 3 sequences, fewer than 5"
+
+
+def test_old_summary_schema_and_no_per_pair(site):
+    """The module fixture is written in the schema before intervals, without per_pair.parquet."""
+    rows = {r["Run"]: r for r in _md(site)["TartanAir: relative pose"] if r["Source"] == "measured"}
+    assert not any("[" in r["AUC@10°"] for r in rows.values())
+    assert rows["r-loftr"]["vs best (AUC@10°)"] == "best"  # highest AUC@10deg of the table
+    assert rows["r-sift-1024"]["vs best (AUC@10°)"] == "not compared (no per-pair table)"
+
+
+def test_plots_draw_the_intervals(ci_site, tmp_path):
+    """The same results without interval columns give different AUC plots (the bars and bands)."""
+    from forestbench.leaderboard import build_site
+
+    site, summary, _ = ci_site
+    res = tmp_path / "res"
+    res.mkdir()
+    for name in ("runs", "per_pair", "per_sequence"):
+        pd.read_parquet(site.parent / "results" / f"{name}.parquet").to_parquet(res / f"{name}.parquet")
+    summary.drop(columns=["ci_low", "ci_high", "ci_method"]).to_parquet(res / "summary.parquet")
+    bare = build_site([res], tmp_path / "site").parent
+    for name in ("auc_vs_keypoints_tartanair.png", "auc_vs_threshold_tartanair.png",
+                 "precision_vs_threshold_tartanair.png"):
+        assert (site / "plots" / name).read_bytes() != (bare / "plots" / name).read_bytes(), name
