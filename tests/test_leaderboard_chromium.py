@@ -107,3 +107,32 @@ def test_run_link_opens_its_provenance(built):
     opened = re.findall(r'<details class="run" id="(run-[0-9]+)" data-run="([^"]*)"( open="")?', proc.stdout)
     assert [(a, bool(o)) for a, _, o in opened if o] == [("run-0", True)]
     assert opened[0][1] == RUNS[0][0]
+
+
+def test_intervals_and_comparisons_sort_on_their_values(tmp_path):
+    """Cells "0.605 [0.55, 0.66]" sort by the value; the "vs best" column by the difference."""
+    from test_leaderboard import _ci_results
+
+    from forestbench.leaderboard import build_site
+    from forestbench.leaderboard.tables import VS_BEST_NOTE
+
+    res, summary, _ = _ci_results(tmp_path / "results")
+    index = build_site([res], tmp_path / "site")
+    from forestbench.leaderboard import load_reported, load_results
+    from forestbench.leaderboard.tables import build_tables
+
+    pose = next(t for t in build_tables(load_results([res]), load_reported()) if t.id == "pose-tartanair")
+    keys = [c.key for c in pose.columns]
+    col, auc = keys.index("vs_best"), keys.index("auc10")
+    proc = _run(tmp_path, f"{index.as_uri()}#sort=pose-tartanair:{col}:desc", "--dump-dom")
+    assert proc.returncode == 0 and _console_errors(proc.stderr) == []
+    dom = proc.stdout
+    assert 'data-ready="1"' in dom and html.escape(VS_BEST_NOTE) in dom
+    section = dom[dom.index('id="pose-tartanair"'):]
+    section = section[:section.index("</table>")]
+    rows = re.findall(r'<tr class="measured"[^>]*>(.*?)</tr>', section, flags=re.S)
+    cells = [re.findall(r'<td[^>]*data-sort="([^"]*)"[^>]*>(.*?)</td>', r, flags=re.S) for r in rows]
+    texts = [html.unescape(c[col][1]) for c in cells]
+    assert texts[:2] == ["best", "≈ +0.000 [+0.00, +0.00]"] or texts[:2] == ["≈ +0.000 [+0.00, +0.00]", "best"]
+    assert texts[2].startswith("-") and texts[3] == "not compared (other pairs)"  # compared first, then the rest
+    assert any(re.fullmatch(r"0\.\d{3} \[0\.\d{2}, 0\.\d{2}\]", html.unescape(c[auc][1])) for c in cells)
