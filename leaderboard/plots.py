@@ -2,9 +2,9 @@
 
 Each function reads values that are already in the tables (summary.parquet, per_sequence.parquet,
 the paper's csv) and draws them; none computes a metric. Measured values with a bootstrap
-interval (summary ``ci_low``/``ci_high``) get error bars or a band; reported points have none. Each returns the plots it wrote as
-``(anchor table id, title, path relative to the site)``; nothing is written when there is
-nothing to draw.
+interval (summary ``ci_low``/``ci_high``) get error bars or a band; reported points have none.
+Each returns the plots it wrote as ``(anchor table id, title, path relative to the site)``;
+nothing is written when there is nothing to draw.
 """
 
 from __future__ import annotations

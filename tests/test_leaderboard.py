@@ -637,7 +637,8 @@ def test_values_show_their_intervals(ci_site):
     rows = {r["Run"][1]: r for r in html_rows(parsed, "pose-tartanair") if r["_class"] == "measured"}
     auc = summary[(summary["run_id"] == "strong") & (summary["group"] == "all")
                   & (summary["metric"] == "pose_auc@10deg")].iloc[0]
-    assert rows["strong"]["AUC@10°"] == (repr(float(auc["value"])), _expected_cell(summary, "strong", "pose_auc@10deg"))
+    expected = _expected_cell(summary, "strong", "pose_auc@10deg")
+    assert rows["strong"]["AUC@10°"] == (repr(float(auc["value"])), expected)
 
 
 def test_paired_comparison_marks_ties_with_the_best(ci_site):
