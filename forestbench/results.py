@@ -158,7 +158,10 @@ def summary_intervals(cols: dict, groups: np.ndarray, key: str, config=None) -> 
         return np.column_stack([bootstrap.weighted_pose_auc(errors, w, auc_th),
                                 bootstrap.weighted_mean(values, w).reshape(len(w), -1)])
 
-    return dict(zip(auc_names + mean_names, bootstrap.intervals(statistic, groups, key, config)))
+    # fractions lie in [0, 1], the *_pct metrics in [0, 100]
+    high = np.array([1.0] * len(auc_names) + [100.0 if m.endswith("_pct") else 1.0 for m in mean_names])
+    ivs = bootstrap.intervals(statistic, groups, key, config, limits=(0.0, high))
+    return dict(zip(auc_names + mean_names, ivs))
 
 
 def _summary_rows(cols: dict, run_id: str, dataset: str, group: str, groups: np.ndarray,

@@ -80,7 +80,8 @@ def compare_to_best(results: Results, values: dict[str, float],
         elif not np.array_equal(errors[run_id][0], errors[best][0]):
             out[run_id] = Comparison(OTHER_PAIRS)
         else:
-            d = bootstrap.paired_difference(errors[run_id][1], errors[best][1], errors[best][2], _auc, "all", config)
+            d = bootstrap.paired_difference(errors[run_id][1], errors[best][1], errors[best][2], _auc, "all", config,
+                                            limits=(-1.0, 1.0))
             status = (TOO_FEW if np.isnan(d.low) else TIED if not d.significant
                       else WORSE if d.high < 0 else BETTER)
             out[run_id] = Comparison(status, d.diff, d.low, d.high)

@@ -232,6 +232,15 @@ def test_mean_interval_needs_five_items():
     assert bs.mean_interval(vals, "ate") == (mean, iv)
 
 
+def test_widened_intervals_stay_in_the_metric_range():
+    """Few units widen a lot (t with few degrees of freedom); an AUC interval still stays in [0, 1]."""
+    e = np.array([0.5, 30.0, 40.0, 50.0, 35.0, 45.0, 60.0, 33.0])  # 8 pairs: blocks of 2, 4 units
+    stat = lambda w: bs.weighted_pose_auc(e, w, 10.0)  # noqa: E731
+    (free,) = bs.intervals(stat, np.zeros(8), "k")
+    (held,) = bs.intervals(stat, np.zeros(8), "k", limits=(0.0, 1.0))
+    assert free.low < 0.0 and held.low == 0.0 and held.high == min(free.high, 1.0)
+
+
 def test_config_is_checked():
     with pytest.raises(ValueError, match="block_len"):
         bs.BootstrapConfig(block_len=0)
@@ -279,6 +288,18 @@ def test_summary_has_intervals_for_pair_averages_only():
     assert one["ci_method"] == "blocks:10" and one["ci_low"] < one["value"] < one["ci_high"]
     # the point values are those of pose_auc on the same pairs
     assert all_.loc["pose_auc@10deg", "value"] == pytest.approx(pose_auc(df["pose_err_deg"], [10.0])["pose_auc@10deg"])
+
+
+@pytest.mark.parametrize("n", [0, 1])
+def test_summary_of_no_or_one_pair_has_no_interval(n):
+    from forestbench.results import summarise
+
+    df = _per_pair(n_groups=1, per_group=n)
+    s = summarise(df, "run", "tartanair")
+    auc = s[(s["group"] == "all") & (s["metric"] == "pose_auc@10deg")].iloc[0]
+    assert np.isnan(auc["ci_low"]) and np.isnan(auc["ci_high"]) and auc["ci_method"] == ""
+    assert (np.isnan(auc["value"]) if n == 0 else auc["value"] == pytest.approx(
+        pose_auc(df["pose_err_deg"], [10.0])["pose_auc@10deg"]))
 
 
 def test_summary_is_identical_across_reruns_and_row_order():

@@ -167,7 +167,7 @@ def weighted_mean(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     values: (n,) or (n, k) for k metrics at once; returns (b,) or (b, k).
     """
     v = np.asarray(values, dtype=np.float64)
-    cols = v.reshape(len(v), -1)
+    cols = v[:, None] if v.ndim == 1 else v
     ok = np.isfinite(cols)
     k = cols.shape[1]
     both = _weighted_sums(weights, np.hstack([np.where(ok, cols, 0.0), ok.astype(np.float64)]))  # sums, counts
@@ -300,10 +300,12 @@ def widened_interval(samples: np.ndarray, estimate: np.ndarray, factor: float,
 
 
 def intervals(statistic: Statistic, groups: np.ndarray, key: str,
-              config: BootstrapConfig = DEFAULT_CONFIG) -> list[Interval]:
+              config: BootstrapConfig = DEFAULT_CONFIG, limits=None) -> list[Interval]:
     """One Interval per column of ``statistic``: the widened percentile interval (docs/statistics.md).
 
-    NaN (no interval) for fewer than 2 pairs or fewer than 2 independent units.
+    limits: (low, high), scalars or one per column: the range of the statistic (e.g. 0 and 1
+    for an AUC); the widening may not carry an interval beyond it. NaN (no interval) for fewer
+    than 2 pairs or fewer than 2 independent units.
     """
     groups = np.asarray(groups)
     estimate = np.asarray(statistic(np.ones((1, len(groups)))), dtype=np.float64).reshape(1, -1)
@@ -311,15 +313,18 @@ def intervals(statistic: Statistic, groups: np.ndarray, key: str,
     if not np.isfinite(factor):
         return [NO_INTERVAL] * estimate.shape[1]
     lo, hi = widened_interval(bootstrap_samples(statistic, groups, key, config), estimate, factor, config.level)
+    if limits is not None:
+        lo, hi = np.clip(lo, limits[0], limits[1]), np.clip(hi, limits[0], limits[1])
     name = scheme(groups, config)
     return [Interval(float(a), float(b), name if np.isfinite(a) else "") for a, b in zip(lo, hi)]
 
 
 def mean_interval(values: Sequence[float], key: str, config: BootstrapConfig = DEFAULT_CONFIG,
-                  min_items: int = VO_MIN_SEQUENCES) -> tuple[float, Interval]:
+                  min_items: int = VO_MIN_SEQUENCES, limits=(0.0, np.inf)) -> tuple[float, Interval]:
     """Mean of independent items (e.g. VO sequences) and its iid bootstrap interval.
 
-    No interval (NaN) with fewer than ``min_items`` finite values.
+    No interval (NaN) with fewer than ``min_items`` finite values. limits: the range of the
+    values (errors: non-negative).
     """
     v = np.asarray(values, dtype=np.float64).reshape(-1)
     v = v[np.isfinite(v)]
@@ -329,18 +334,19 @@ def mean_interval(values: Sequence[float], key: str, config: BootstrapConfig = D
     if len(v) < min_items:
         return mean, NO_INTERVAL
     iid = replace(config, min_groups=1)  # every item its own group: plain resampling of items
-    (iv,) = intervals(lambda w: weighted_mean(v, w), np.arange(len(v)), key, iid)
+    (iv,) = intervals(lambda w: weighted_mean(v, w), np.arange(len(v)), key, iid, limits)
     return mean, Interval(iv.low, iv.high, "items" if iv.scheme else "")
 
 
 def paired_difference(values_a: np.ndarray, values_b: np.ndarray, groups: np.ndarray,
                       statistic: Callable[[np.ndarray, np.ndarray], np.ndarray], key: str,
-                      config: BootstrapConfig = DEFAULT_CONFIG) -> PairedDifference:
+                      config: BootstrapConfig = DEFAULT_CONFIG, limits=None) -> PairedDifference:
     """``statistic(A) - statistic(B)`` over the same pairs, resampled together.
 
     values_a, values_b: (n,) per-pair values of two methods on the same pairs, in the same
     order as ``groups``. statistic(values, weights (b, n)) -> (b,), e.g.
-    ``lambda v, w: weighted_pose_auc(v, w, 10.0)``.
+    ``lambda v, w: weighted_pose_auc(v, w, 10.0)``; limits: the range of the difference
+    (e.g. (-1, 1) for an AUC).
     """
     a = np.asarray(values_a, dtype=np.float64)
     b = np.asarray(values_b, dtype=np.float64)
@@ -349,5 +355,5 @@ def paired_difference(values_a: np.ndarray, values_b: np.ndarray, groups: np.nda
         raise ValueError(f"paired_difference: shapes differ ({a.shape}, {b.shape}, groups {groups.shape})")
     ones = np.ones((1, len(a)))
     diff = float((statistic(a, ones) - statistic(b, ones))[0]) if len(a) else float("nan")
-    (iv,) = intervals(lambda w: statistic(a, w) - statistic(b, w), groups, key, config)
+    (iv,) = intervals(lambda w: statistic(a, w) - statistic(b, w), groups, key, config, limits)
     return PairedDifference(diff, iv.low, iv.high, iv.scheme)
