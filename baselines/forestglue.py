@@ -28,7 +28,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import re
 from pathlib import Path
 
 import torch
@@ -39,7 +38,9 @@ from forestbench.types import Features, Matches, View
 from .base import Baseline
 from .catalog import BASELINES
 from .catalog import spec as catalog_spec
-from .superglue import SUPERGLUE_WEIGHTS, SuperGlue, superglue_match
+from . import lightglue
+from .lightglue import lightglue_match
+from .superglue import SUPERGLUE_WEIGHTS, build_superglue, superglue_match
 from .superpoint import (INPUT_CHANNELS, SUPERPOINT_WEIGHTS, SuperPoint, input_channels, load_state_strict,
                          multimodal_from_pretrained, superpoint_features)
 from .weights import WeightSpec, find_weight, safe_torch_load
@@ -54,33 +55,11 @@ EXTRACTORS = ("superpoint", "aliked")
 ALIKED_CONF_KEYS = ("model_name", "max_num_keypoints", "detection_threshold", "nms_radius")
 SUPERPOINT_LIGHTGLUE_WEIGHTS: WeightSpec = catalog_spec("superpoint_lightglue.pth")
 
-#: LightGlue architecture for SuperPoint descriptors, as in the v0.1 release (kornia's names).
-LIGHTGLUE_SUPERPOINT_CONF = {
-    "input_dim": 256,  # SuperPoint descriptor size
-    "descriptor_dim": 256,  # width of the transformer
-    "n_layers": 9,  # transformer layers
-    "num_heads": 4,  # attention heads
-    "depth_confidence": 0.95,  # early stopping (adaptive depth); -1 disables
-    "width_confidence": 0.99,  # point pruning (adaptive width); -1 disables
-    "filter_threshold": 0.1,  # minimum match probability
-    "flash": False,  # FlashAttention (CUDA only; kornia ignores it on CPU)
-    "mp": False,  # mixed precision
-}
-
-#: Derived buffers the v0.1 files may lack; kornia recomputes them in the constructor.
-_LIGHTGLUE_DERIVED = ("confidence_thresholds",)
+#: LightGlue architecture of superpoint_lightglue.pth (kornia's names), from the one LightGlue home.
+LIGHTGLUE_SUPERPOINT_CONF = lightglue.official_conf("superpoint")
 
 
 # -- models ------------------------------------------------------------------------------------
-def rename_lightglue_keys(state_dict: dict) -> dict:
-    """v0.1 release names ``self_attn.{i}.`` / ``cross_attn.{i}.`` -> kornia's ``transformers.{i}.*``.
-
-    Keys already in kornia's layout are unchanged (the pattern is anchored at the start of the key).
-    """
-    pat = re.compile(r"^(self_attn|cross_attn)\.(\d+)\.")
-    return {pat.sub(lambda m: f"transformers.{m.group(2)}.{m.group(1)}.", k): v for k, v in state_dict.items()}
-
-
 def _known(conf: dict, valid: dict, what: str) -> dict:
     extra = sorted(set(conf) - set(valid))
     if extra:
@@ -121,46 +100,13 @@ def _build_aliked(input_mode, conf, state_dict, where):
 
 
 def build_matcher(matcher_type: str, conf: dict | None = None, state_dict: dict | None = None,
-                  where: str = "matcher") -> torch.nn.Module:
-    """kornia LightGlue (built offline, ``features=None``) or our SuperGlue; state loaded strictly."""
+                  where: str = "matcher", device: str = "cpu") -> torch.nn.Module:
+    """kornia LightGlue (``baselines/lightglue.py``'s builder) or our SuperGlue; state loaded strictly."""
     if matcher_type == "superglue":
-        model = SuperGlue(**_known(dict(conf or {}), SuperGlue.default_conf, f"{where}.conf"))
-        if state_dict is not None:
-            load_state_strict(model, state_dict, where)
-        return model
+        return build_superglue(conf, state_dict, where=where).to(device)
     if matcher_type != "lightglue":
         raise ConfigError(f"{where}: matcher type must be one of {', '.join(MATCHERS)}, got {matcher_type!r}")
-    from kornia.feature.lightglue import LightGlue
-
-    # "weights" would make kornia read a file from its own package folder; "name" is a label.
-    valid = {k: v for k, v in LightGlue.default_conf.items() if k not in ("weights", "name")}
-    conf = {k: v for k, v in (conf or {}).items() if k != "name"}
-    arch = {**LIGHTGLUE_SUPERPOINT_CONF, **_known(conf, valid, f"{where}.conf")}
-    # features=None: kornia builds from the conf and downloads nothing.
-    model = LightGlue(features=None, **arch)
-    if state_dict is not None:
-        sd = rename_lightglue_keys(state_dict)
-        own = model.state_dict()
-        for k in _LIGHTGLUE_DERIVED:
-            sd.setdefault(k, own[k])
-        load_state_strict(model, sd, where)
-    return model
-
-
-def lightglue_match(model, f0: Features, f1: Features, device="cpu") -> Matches:
-    """Run kornia LightGlue on two Features."""
-    def side(f):
-        w, h = f.image_size_wh
-        return {"keypoints": torch.from_numpy(f.keypoints)[None].to(device),
-                "descriptors": torch.from_numpy(f.descriptors.astype("float32", copy=False))[None].to(device),
-                "image_size": torch.tensor([[float(w), float(h)]], device=device)}
-
-    if len(f0) == 0 or len(f1) == 0:
-        return Matches.from_indices(f0, f1, [], [], [])
-    with torch.inference_mode():
-        out = model({"image0": side(f0), "image1": side(f1)})
-    pairs = out["matches"][0].cpu().numpy()
-    return Matches.from_indices(f0, f1, pairs[:, 0], pairs[:, 1], out["scores"][0].float().cpu().numpy())
+    return lightglue.build_lightglue(conf, state_dict, where=where, device=device)
 
 
 # -- checkpoint format ----------------------------------------------------------------------
@@ -358,7 +304,7 @@ def build_forestglue_models(ckpt_or_conf, *, extractor_overrides: dict | None = 
     sp = build_extractor(ex["input_mode"], {**ex["conf"], **(extractor_overrides or {})}, ex["state_dict"],
                          f"{where}: extractor", ex["name"])
     matcher = build_matcher(ma["type"], {**ma["conf"], **(matcher_overrides or {})}, ma["state_dict"],
-                            f"{where}: matcher")
+                            f"{where}: matcher", device=device)
     return sp.eval().to(device), matcher.eval().to(device)
 
 
@@ -439,7 +385,7 @@ class ForestGlue(Baseline):
                               f"matcher; its options are {', '.join(own)}")
         m_over = {k: c[k] for k in own if c[k] is not None}
         if self.matcher_type == "lightglue" and c["flash"] is None:
-            m_over["flash"] = self.device.startswith("cuda")
+            m_over["flash"] = True  # an inference option: on where it can run (the builder keeps it off on CPU)
         e_over = {k: c[k] for k in _SUPERPOINT_OPTIONS if c[k] is not None}
         if self.extractor_name == "aliked" and "remove_borders" in e_over:
             raise ConfigError("baseline 'forestglue': remove_borders is a SuperPoint option; this checkpoint's "

@@ -20,6 +20,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from forestbench.errors import ConfigError
 from forestbench.types import Features, Matches, View
 
 from . import catalog
@@ -28,12 +29,28 @@ from .weights import load_state_dict_strict, safe_torch_load
 
 logger = logging.getLogger(__name__)
 
-#: LightGlue settings that depend on the local feature (input descriptor size).
+#: The one LightGlue config: kornia ``LightGlue`` keywords, defaulting to the official v0.1 architecture
+#: for SuperPoint. The baselines, the forestglue baseline and ForestGlue training all start from it.
+default_conf = {
+    "input_dim": 256,  # descriptor size of the local feature (SuperPoint 256, DISK/ALIKED-n16 128)
+    "descriptor_dim": 256,  # width of the transformer
+    "n_layers": 9,  # transformer layers
+    "num_heads": 4,  # attention heads
+    "depth_confidence": 0.95,  # adaptive depth: stop early when this share of points is confident; -1 disables
+    "width_confidence": 0.99,  # adaptive width: prune points confidently unmatchable; -1 disables
+    "filter_threshold": 0.1,  # minimum match score
+    "flash": True,  # float16 FlashAttention where it can run (CUDA); always off on CPU
+}
+#: Keys kornia's constructor accepts beyond default_conf (passed through when given).
+_EXTRA_KEYS = ("add_scale_ori", "add_laf", "scale_coef", "mp")
+#: LightGlue settings that depend on the local feature of an official file (input descriptor size).
 FEATURES = {
     "superpoint": {"input_dim": 256},
     "disk": {"input_dim": 128},
     "aliked": {"input_dim": 128},
 }
+#: Architecture keys an official v0.1 file fixes (besides input_dim, which FEATURES gives).
+OFFICIAL_ARCH = {"descriptor_dim": 256, "n_layers": 9, "num_heads": 4}
 #: Buffers computed from the config, absent from (or redundant in) the official files.
 _DERIVED = ("confidence_thresholds",)
 _V01_KEY = re.compile(r"^(self_attn|cross_attn)\.(\d+)\.")
@@ -41,7 +58,10 @@ _KORNIA_KEY = re.compile(r"^transformers\.(\d+)\.(self_attn|cross_attn)\.")
 
 
 def v01_to_kornia(state: dict) -> dict:
-    """Rename official v0.1 keys ``self_attn.3.Wqkv.weight`` -> ``transformers.3.self_attn.Wqkv.weight``."""
+    """Rename official v0.1 keys ``self_attn.3.Wqkv.weight`` -> ``transformers.3.self_attn.Wqkv.weight``.
+
+    Keys already in kornia's layout are unchanged (the pattern is anchored at the start of the key).
+    """
     return {_V01_KEY.sub(r"transformers.\2.\1.", k): v for k, v in state.items()}
 
 
@@ -51,25 +71,57 @@ def kornia_to_v01(state: dict) -> dict:
 
 
 def lightglue_weight_spec(features: str):
+    """The official v0.1 file for ``features`` (``<features>_lightglue.pth``), from the catalog."""
+    if features not in FEATURES:
+        raise ConfigError(f"no official LightGlue file for features {features!r}; known: {', '.join(FEATURES)}")
     return catalog.spec(f"{features}_lightglue.pth")
 
 
-def _lightglue_module(features: str, flash: bool, **conf):
+def official_conf(features: str, **options) -> dict:
+    """:data:`default_conf` with the architecture of the official file for ``features``, plus ``options``."""
+    lightglue_weight_spec(features)
+    return lightglue_conf({**OFFICIAL_ARCH, **FEATURES[features], **options}, where=f"{features}_lightglue")
+
+
+def lightglue_conf(conf: dict | None = None, *, where: str = "lightglue") -> dict:
+    """:data:`default_conf` <- ``conf``; keys kornia does not know are logged and ignored.
+
+    ("name" is a label and "weights" would make kornia read a file of its own, so both are dropped.)
+    """
+    conf = dict(conf or {})
+    valid = set(default_conf) | set(_EXTRA_KEYS)
+    extra = sorted(k for k in conf if k not in valid)
+    if extra:
+        logger.warning("%s: ignoring config keys LightGlue does not use: %s", where, ", ".join(extra))
+    return {**default_conf, **{k: v for k, v in conf.items() if k in valid}}
+
+
+def build_lightglue(conf: dict | None = None, state_dict: dict | None = None, *, where: str = "lightglue",
+                    device: str = "cpu"):
+    """kornia LightGlue on ``device`` from :func:`lightglue_conf` (``features=None``: downloads nothing).
+
+    ``flash`` is honoured on CUDA only. ``state_dict`` (kornia or v0.1 names) is loaded strictly;
+    only derived buffers (``confidence_thresholds``) may be absent. The mode is left to the caller.
+    """
     from kornia.feature import LightGlue
 
-    return LightGlue(features=None, flash=flash, mp=False, **FEATURES[features], **conf)
+    arch = lightglue_conf(conf, where=where)
+    arch["flash"] = bool(arch["flash"]) and str(device).startswith("cuda")
+    model = LightGlue(features=None, **arch)
+    if state_dict is not None:
+        load_state_dict_strict(model, v01_to_kornia(state_dict), where, allow_missing=_DERIVED)
+    return model.to(device)
 
 
-def build_lightglue(path: str | Path, features: str, *, depth_confidence: float = 0.95,
-                    width_confidence: float = 0.99, filter_threshold: float = 0.1, flash: bool = False,
-                    device: str = "cpu"):
-    """kornia LightGlue for ``features`` with the official v0.1 file ``path`` loaded strictly, in eval mode."""
-    state = v01_to_kornia(safe_torch_load(path))
-    model = _lightglue_module(features, flash, depth_confidence=float(depth_confidence),
-                              width_confidence=float(width_confidence), filter_threshold=float(filter_threshold))
-    load_state_dict_strict(model, state, path, allow_missing=_DERIVED)
+def load_official_lightglue(path: str | Path, features: str, *, device: str = "cpu", **options):
+    """kornia LightGlue for ``features`` with the official v0.1 file ``path`` loaded strictly, in eval mode.
+
+    ``options``: inference keys of :data:`default_conf` (depth/width confidence, filter_threshold, flash).
+    """
+    model = build_lightglue(official_conf(features, **options), safe_torch_load(path), where=str(path),
+                            device=device)
     logger.info("loaded LightGlue (%s) weights from %s", features, path)
-    return model.eval().to(device)
+    return model.eval()
 
 
 def save_random_weights(path: str | Path, features: str, seed: int = 0) -> Path:
@@ -77,7 +129,7 @@ def save_random_weights(path: str | Path, features: str, seed: int = 0) -> Path:
     import torch
 
     torch.manual_seed(seed)
-    state = _lightglue_module(features, False).state_dict()
+    state = build_lightglue(official_conf(features)).state_dict()
     state = kornia_to_v01({k: v for k, v in state.items() if k not in _DERIVED})
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -96,12 +148,22 @@ def _as_input(f: Features, device: str) -> dict:
     }
 
 
-_LG_CONF = {
-    "depth_confidence": 0.95,  # adaptive depth: stop early when this share of points is confident; -1 disables
-    "width_confidence": 0.99,  # adaptive width: prune points confidently unmatchable; -1 disables
-    "filter_threshold": 0.1,  # minimum match score
-    "flash": True,  # use FlashAttention on CUDA (always off on CPU)
-}
+def lightglue_match(model, f0: Features, f1: Features, device: str = "cpu") -> Matches:
+    """Run a kornia LightGlue on two Features; mutual matches above its filter_threshold, with scores."""
+    import torch
+
+    empty = np.empty(0, np.int64)
+    if len(f0) == 0 or len(f1) == 0:
+        return Matches.from_indices(f0, f1, empty, empty, np.empty(0, np.float32))
+    with torch.inference_mode():
+        out = model({"image0": _as_input(f0, device), "image1": _as_input(f1, device)})
+    pairs = out["matches"][0].cpu().numpy().reshape(-1, 2)
+    scores = out["scores"][0].float().cpu().numpy().reshape(-1)
+    return Matches.from_indices(f0, f1, pairs[:, 0], pairs[:, 1], scores)
+
+
+#: The inference keys of :data:`default_conf`, as options of the ``*-lightglue`` baselines.
+_LG_CONF = {k: default_conf[k] for k in ("depth_confidence", "width_confidence", "filter_threshold", "flash")}
 
 
 class _LightGlueBaseline(Baseline):
@@ -113,28 +175,16 @@ class _LightGlueBaseline(Baseline):
 
     def _setup(self) -> None:
         c = self.conf
-        self.matcher = build_lightglue(
-            self.weight_path(lightglue_weight_spec(self.features)), self.features,
-            depth_confidence=c["depth_confidence"], width_confidence=c["width_confidence"],
-            filter_threshold=c["filter_threshold"], flash=bool(c["flash"]) and self.device.startswith("cuda"),
-            device=self.device,
-        )
+        self.matcher = load_official_lightglue(
+            self.weight_path(lightglue_weight_spec(self.features)), self.features, device=self.device,
+            **{k: c[k] for k in _LG_CONF})
         self._setup_extractor()
 
     def _setup_extractor(self) -> None:
         raise NotImplementedError
 
     def match(self, f0: Features, f1: Features) -> Matches:
-        import torch
-
-        empty = np.empty(0, np.int64)
-        if len(f0) == 0 or len(f1) == 0:
-            return Matches.from_indices(f0, f1, empty, empty, np.empty(0, np.float32))
-        with torch.inference_mode():
-            out = self.matcher({"image0": _as_input(f0, self.device), "image1": _as_input(f1, self.device)})
-        pairs = out["matches"][0].cpu().numpy().reshape(-1, 2)
-        scores = out["scores"][0].float().cpu().numpy().reshape(-1)
-        return Matches.from_indices(f0, f1, pairs[:, 0], pairs[:, 1], scores)
+        return lightglue_match(self.matcher, f0, f1, self.device)
 
 
 class DiskLightGlue(_LightGlueBaseline):

@@ -283,6 +283,26 @@ class SuperGlue(nn.Module):
                 "log_assignment": la}
 
 
+def build_superglue(conf: dict | None = None, state_dict: dict | None = None, *, where: str = "superglue",
+                    unknown: str = "warn") -> SuperGlue:
+    """Our SuperGlue from ``conf`` (``SuperGlue.default_conf`` keys), ``state_dict`` loaded strictly.
+
+    The one SuperGlue builder (superpoint-superglue, the forestglue baseline and ForestGlue training).
+    ``unknown="warn"`` logs and drops keys SuperGlue does not know (stored checkpoint confs);
+    ``"error"`` refuses them.
+    """
+    conf = dict(conf or {})
+    extra = sorted(set(conf) - set(SuperGlue.default_conf))
+    if extra and unknown == "error":
+        raise ConfigError(f"{where}: unknown SuperGlue config keys {extra}; valid: {', '.join(SuperGlue.default_conf)}")
+    if extra:
+        logger.warning("%s: ignoring config keys SuperGlue does not use: %s", where, ", ".join(extra))
+    model = SuperGlue(**{k: v for k, v in conf.items() if k in SuperGlue.default_conf})
+    if state_dict is not None:
+        load_state_strict(model, state_dict, where)
+    return model
+
+
 def features_to_superglue_input(f: Features, device="cpu") -> dict:
     """One Features object -> the nested SuperGlue input of one image (batch of 1)."""
     w, h = f.image_size_wh
@@ -343,9 +363,9 @@ class SuperPointSuperGlue(Baseline):
             max_num_keypoints=self.conf["max_keypoints"], nms_radius=self.conf["nms_radius"],
             detection_threshold=self.conf["detection_threshold"], remove_borders=self.conf["remove_borders"])
         load_state_strict(self.superpoint, safe_torch_load(sp_path), sp_path)
-        self.superglue = SuperGlue(weights=variant, sinkhorn_iterations=self.conf["sinkhorn_iterations"],
-                                   match_threshold=self.conf["match_threshold"])
-        load_state_strict(self.superglue, safe_torch_load(sg_path), sg_path)
+        self.superglue = build_superglue({"weights": variant, "sinkhorn_iterations": self.conf["sinkhorn_iterations"],
+                                          "match_threshold": self.conf["match_threshold"]},
+                                         safe_torch_load(sg_path), where=str(sg_path))
         self.superpoint.eval().to(self.device)
         self.superglue.eval().to(self.device)
         logger.debug("superpoint-superglue: loaded %s and %s", sp_path, sg_path)

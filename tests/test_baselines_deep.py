@@ -180,10 +180,10 @@ def test_lightglue_missing_layer_is_refused(random_weights, tmp_path):
     del state["self_attn.3.Wqkv.weight"]
     torch.save(state, tmp_path / "aliked_lightglue.pth")
     with pytest.raises(WeightsError, match="missing keys.*transformers.3.self_attn.Wqkv.weight"):
-        lightglue.build_lightglue(tmp_path / "aliked_lightglue.pth", "aliked")
+        lightglue.load_official_lightglue(tmp_path / "aliked_lightglue.pth", "aliked")
     # SuperPoint's 256-D descriptors need no input projection; DISK's 128-D ones do.
     with pytest.raises(WeightsError, match="missing keys.*input_proj.weight"):
-        lightglue.build_lightglue(random_weights / "superpoint_lightglue.pth", "disk")
+        lightglue.load_official_lightglue(random_weights / "superpoint_lightglue.pth", "disk")
 
 
 def test_superpoint_lightglue_with_random_official_weights(random_weights, images, tmp_path):

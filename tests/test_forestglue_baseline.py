@@ -3,7 +3,6 @@ every input mode through get_baseline, and the loud failures."""
 
 from __future__ import annotations
 
-import re
 
 import numpy as np
 import pytest
@@ -12,8 +11,9 @@ import torch
 from forestbench.baselines import get_baseline
 from forestbench.baselines.forestglue import (
     build_extractor, build_forestglue_models, build_matcher, convert_official, load_forestglue_checkpoint,
-    rename_lightglue_keys, save_forestglue_checkpoint,
+    save_forestglue_checkpoint,
 )
+from forestbench.baselines.lightglue import save_random_weights, v01_to_kornia
 from forestbench.baselines.superglue import SuperGlue
 from forestbench.baselines.superpoint import SuperPoint
 from forestbench.errors import ConfigError, InputError, WeightsError
@@ -24,22 +24,13 @@ TINY_LG = {"input_dim": 256, "descriptor_dim": 64, "n_layers": 2, "num_heads": 4
 TINY_SG = {"GNN_layers": ["self", "cross"], "keypoint_encoder": [32], "sinkhorn_iterations": 10}
 
 
-def _to_v01(state: dict) -> dict:
-    """kornia LightGlue names -> the names of the v0.1 release files (inverse of the load-time renaming)."""
-    pat = re.compile(r"^transformers\.(\d+)\.(self_attn|cross_attn)\.")
-    return {pat.sub(lambda m: f"{m.group(2)}.{m.group(1)}.", k): v for k, v in state.items()
-            if k != "confidence_thresholds"}
-
-
 @pytest.fixture(scope="module")
 def official_dir(tmp_path_factory):
     """Random weights in the official layouts, saved as the official files are (plain state dicts)."""
-    from kornia.feature.lightglue import LightGlue
-
     d = tmp_path_factory.mktemp("weights")
     torch.manual_seed(0)
     torch.save(SuperPoint().state_dict(), d / "superpoint_v1.pth")
-    torch.save(_to_v01(LightGlue(features=None, flash=False).state_dict()), d / "superpoint_lightglue.pth")
+    save_random_weights(d / "superpoint_lightglue.pth", "superpoint")
     torch.save(SuperGlue().state_dict(), d / "superglue_outdoor.pth")
     return d
 
@@ -153,7 +144,7 @@ def test_pickled_objects_refused(tmp_path):
 def test_rename_lightglue_keys():
     sd = {"self_attn.0.Wqkv.weight": 1, "cross_attn.11.to_qk.bias": 2, "transformers.3.self_attn.ffn.0.weight": 3,
           "log_assignment.0.final_proj.weight": 4}
-    assert rename_lightglue_keys(sd) == {
+    assert v01_to_kornia(sd) == {
         "transformers.0.self_attn.Wqkv.weight": 1, "transformers.11.cross_attn.to_qk.bias": 2,
         "transformers.3.self_attn.ffn.0.weight": 3, "log_assignment.0.final_proj.weight": 4}
 

@@ -230,7 +230,7 @@ def test_cache_dir_does_not_change_the_run_hash():
 
 def test_freeze_parameters_by_prefix():
     from forestbench.train.forestglue import freeze_parameters
-    from forestbench.train.lightglue_train import build_lightglue
+    from forestbench.baselines.lightglue import build_lightglue
 
     model = build_lightglue({"input_dim": 32, "descriptor_dim": 32, "n_layers": 2, "flash": False})
     n_transformer = sum(1 for n, _ in model.named_parameters() if n.startswith("transformers."))

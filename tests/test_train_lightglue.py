@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from forestbench.train.lightglue_train import build_lightglue, extract_matches, train_forward
+from forestbench.baselines.lightglue import build_lightglue
+from forestbench.train.lightglue_train import extract_matches, train_forward
 
 CONF = {"input_dim": 32, "descriptor_dim": 32, "n_layers": 3, "num_heads": 2, "flash": False,
         "depth_confidence": -1, "width_confidence": -1}

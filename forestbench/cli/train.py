@@ -13,7 +13,9 @@ TRAINERS = {
 
 def register(sub) -> None:
     p = sub.add_parser("train", help="train ForestVO's pose transformer or a ForestGlue matcher",
-                       description="Train a model from a TOML config; --set key=value overrides config keys.")
+                       description="Train a model from a TOML config; --set key=value overrides config keys. "
+                                   "Under `torchrun --nproc-per-node N` the N processes train together "
+                                   "(DistributedDataParallel; docs/training.md).")
     tsub = p.add_subparsers(dest="model", metavar="MODEL")
     tsub.required = True
     for model in TRAINERS:
@@ -28,6 +30,10 @@ def register(sub) -> None:
             tp.add_argument("--overwrite", action="store_true",
                             help="start afresh in an --out that already holds a run (its checkpoints and curves "
                                  "are replaced; cached features of the same config are reused)")
+            tp.add_argument("--init", choices=("random", "official", "checkpoint", "scratch"), default=None,
+                            help="train.init: 'official' refines the official LightGlue file of the extractor "
+                                 "(superpoint_lightglue.pth / aliked_lightglue.pth, or superglue_outdoor.pth) "
+                                 "found in the weights folder (default: from config)")
         tp.set_defaults(func=_run, _trainer=model)
 
 

@@ -19,6 +19,7 @@ import copy
 import logging
 import math
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +29,13 @@ from forestbench.errors import CacheExistsError, ConfigError, InputError
 from forestbench.registry import merge_config, parse_set_args
 
 from . import augment, glue_data, homography, lightglue_train
+from .glue_data import FeatureCache
 
 logger = logging.getLogger(__name__)
 
 RESUME_FORMAT = "forestglue_resume"
+#: Values of train.init (and of ``--init``).
+INITS = ("random", "official", "checkpoint", "scratch")
 
 default_conf = {
     "train": {
@@ -124,8 +128,7 @@ def load_config(path: str | Path | None, overrides: dict | None = None) -> dict:
     conf = merge_config(default_conf, file_conf, f"config {path}" if path else "config")
     conf = merge_config(conf, overrides or {}, "--set")
     t = conf["train"]
-    for key, valid in (("matcher", ("lightglue", "superglue")),
-                       ("init", ("random", "official", "checkpoint", "scratch")), ("best_mode", ("min", "max"))):
+    for key, valid in (("matcher", ("lightglue", "superglue")), ("init", INITS), ("best_mode", ("min", "max"))):
         if t[key] not in valid:
             raise ConfigError(f"train.{key} must be one of {valid}, got {t[key]!r}")
     if t["matcher_init"] not in lightglue_train.MATCHER_INITS:
@@ -163,34 +166,68 @@ def superglue_conf(conf: dict) -> dict:
             "sinkhorn_iterations": int(s["sinkhorn_iterations"]), "match_threshold": float(s["match_threshold"])}
 
 
-def build_matcher(conf: dict, input_dim: int):
-    """(model, matcher_conf) with random weights for train.matcher."""
+def build_matcher(conf: dict, input_dim: int, device: str = "cpu"):
+    """(model on ``device``, matcher_conf) with random weights for train.matcher.
+
+    Both matchers come from their one builder (``baselines/lightglue.py``, ``baselines/superglue.py``).
+    With train.init = "official" the configured architecture must be the official file's.
+    """
     if conf["train"]["matcher"] == "lightglue":
-        from .lightglue_train import build_lightglue
+        from forestbench.baselines.lightglue import build_lightglue
 
         mc = lightglue_conf(conf, input_dim)
-        return build_lightglue(mc), mc
-    from forestbench.baselines.superglue import SuperGlue
+        if conf["train"]["init"] == "official":
+            _check_official_architecture(mc, conf)
+        return build_lightglue(mc, where="lightglue", device=device), mc
+    from forestbench.baselines.superglue import build_superglue
 
     mc = superglue_conf(conf)
     if mc["descriptor_dim"] != int(input_dim):
         raise ConfigError(f"superglue.descriptor_dim {mc['descriptor_dim']} != extractor descriptor size {input_dim}")
-    return SuperGlue(**mc), mc
+    return build_superglue(mc, where="superglue", unknown="error").to(device), mc
 
 
-def _rename_official_lightglue(state: dict, n_layers: int) -> dict:
-    out = {}
-    for k, v in state.items():
-        for i in range(n_layers):
-            k = k.replace(f"self_attn.{i}.", f"transformers.{i}.self_attn.")
-            k = k.replace(f"cross_attn.{i}.", f"transformers.{i}.cross_attn.")
-        out[k] = v
-    return out
+def official_lightglue_features(conf: dict) -> str:
+    """The feature whose official LightGlue file train.init = "official" starts from."""
+    return {"superpoint": "superpoint", "aliked": "aliked"}[conf["extractor"]["name"]]
+
+
+def _check_official_architecture(mc: dict, conf: dict) -> None:
+    from forestbench.baselines.lightglue import lightglue_weight_spec, official_conf
+
+    features = official_lightglue_features(conf)
+    official = official_conf(features)
+    wrong = {k: mc[k] for k in ("input_dim", "descriptor_dim", "n_layers", "num_heads") if mc[k] != official[k]}
+    if wrong:
+        fname = lightglue_weight_spec(features).filename
+        note = " (aliked_lightglue.pth was trained on aliked-n16's 128-D descriptors)" if features == "aliked" else ""
+        raise ConfigError(
+            f"train.init = 'official' starts from {fname}, whose architecture is "
+            + ", ".join(f"lightglue.{k}={official[k]}" for k in wrong) + "; the config has "
+            + ", ".join(f"lightglue.{k}={v}" for k, v in wrong.items()) + note
+            + ". Set these keys to the official values (--set lightglue.KEY=VALUE)")
+
+
+def official_matcher_state(conf: dict, weights_dir) -> tuple[Path, dict]:
+    """(path, state dict in the builder's names) of the official matcher file train.init = "official" reads.
+
+    The file is found by its official name in the weights folder (``baselines/weights.py``); a missing
+    file is a WeightsError naming it, where it is published and where to put it.
+    """
+    from forestbench.baselines.lightglue import lightglue_weight_spec, v01_to_kornia
+    from forestbench.baselines.superglue import SUPERGLUE_WEIGHTS
+    from forestbench.baselines.weights import find_weight, safe_torch_load
+
+    if conf["train"]["matcher"] == "lightglue":
+        path = find_weight(lightglue_weight_spec(official_lightglue_features(conf)), weights_dir)
+        return path, v01_to_kornia(safe_torch_load(path))
+    path = find_weight(SUPERGLUE_WEIGHTS["outdoor"], weights_dir)
+    return path, safe_torch_load(path)
 
 
 def init_matcher(model, conf: dict, extractor, weights_dir) -> str:
     """Load the initial matcher weights per train.init; returns a provenance string."""
-    from forestbench.baselines.weights import WeightSpec, find_weight, safe_torch_load
+    from forestbench.baselines.weights import safe_torch_load
 
     t = conf["train"]
     init = t["init"]
@@ -203,16 +240,7 @@ def init_matcher(model, conf: dict, extractor, weights_dir) -> str:
             return "random:residual_identity"
         return "random"
     if init == "official":
-        if t["matcher"] == "lightglue":
-            ex = extractor.conf["name"]
-            fname = {"superpoint": "superpoint_lightglue.pth", "aliked": "aliked_lightglue.pth"}[ex]
-            path = find_weight(WeightSpec(fname, None, "Apache-2.0",
-                                          "https://github.com/cvg/LightGlue/releases/tag/v0.1_arxiv"), weights_dir)
-            state = _rename_official_lightglue(safe_torch_load(path), len(model.transformers))
-        else:
-            path = find_weight(WeightSpec("superglue_outdoor.pth", None, "Magic Leap non-commercial",
-                                          "https://github.com/magicleap/SuperGluePretrainedNetwork"), weights_dir)
-            state = safe_torch_load(path)
+        path, state = official_matcher_state(conf, weights_dir)
         _load_matcher_state(model, state, path)
         return f"official:{path.name}"
     # checkpoint (also the second stage of scratch)
@@ -254,14 +282,10 @@ def freeze_parameters(model, prefixes) -> int:
 
 
 def _load_matcher_state(model, state: dict, path) -> None:
-    from forestbench.errors import WeightsError
+    """Strict load; only derived buffers (kornia's confidence_thresholds) may be absent from older files."""
+    from forestbench.baselines.weights import load_state_dict_strict
 
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    # derived buffers (kornia's confidence_thresholds) may be absent from older files
-    missing = [k for k in missing if "confidence_thresholds" not in k]
-    if missing or unexpected:
-        raise WeightsError(f"{path}: matcher weights do not fit the configured architecture; missing "
-                           f"{missing[:5]}, unexpected {list(unexpected)[:5]} (check n_layers / dims)")
+    load_state_dict_strict(model, state, path, allow_missing=("confidence_thresholds",))
 
 
 # -- data -------------------------------------------------------------------------------------
@@ -325,11 +349,20 @@ def forward(model, batch: dict, conf: dict) -> dict:
     return {"log_assignment": [model(data)["log_assignment"].float()], "tokens": []}
 
 
-def compute_loss(out: dict, batch: dict, conf: dict) -> dict:
-    """Scalar losses: "total" (to backpropagate), "main", "nll", "conf", "epipolar"."""
+def compute_loss(out: dict, batch: dict, conf: dict, *, norm: float | None = None, world_size: int = 1) -> dict:
+    """Scalar losses: "total" (to backpropagate), "main", "nll", "conf", "epipolar".
+
+    Per-pair terms are averaged over the batch; with ``norm`` they are summed and multiplied by it
+    instead (multi-process training passes world size / global batch size, so that DDP's gradient
+    average is the gradient of the global batch mean) and the batch-summed epipolar term is
+    multiplied by ``world_size`` for the same reason.
+    """
     import torch
 
     from .losses import epipolar_hinge, lightglue_loss, superglue_nll
+
+    def reduce(per_pair):
+        return per_pair.mean() if norm is None else per_pair.sum() * norm
 
     t = conf["train"]
     las = out["log_assignment"]
@@ -337,15 +370,19 @@ def compute_loss(out: dict, batch: dict, conf: dict) -> dict:
     if t["matcher"] == "lightglue":
         lg = lightglue_loss(las, out["tokens"], g0, g1, m0, m1, conf_weight=float(t["conf_weight"]),
                             balance=float(t["nll_balance"]))
-        main, nll, cl = lg["total"].mean(), lg["nll"].mean(), lg["conf"].mean()
+        per_pair, nll, cl = lg["total"], reduce(lg["nll"]), reduce(lg["conf"])
     else:
-        main = nll = superglue_nll(las[-1], g0, g1, m0, m1).mean()
-        cl = torch.zeros_like(main)
+        per_pair = superglue_nll(las[-1], g0, g1, m0, m1)
+        nll = reduce(per_pair)
+        cl = torch.zeros_like(nll)
+    main = reduce(per_pair)
     epi = torch.zeros_like(main)
     if t["epipolar_loss"] and bool(batch["has_pose"].any()):
+        # the hinge is clipped at alpha x the main loss of this process's batch
         epi = epipolar_hinge(las[-1], batch["kpts0"], batch["kpts1"], batch["K0"], batch["K1"], batch["T_0to1"],
-                             main, mask0=m0, mask1=m1, pair_valid=batch["has_pose"],
+                             per_pair.mean(), mask0=m0, mask1=m1, pair_valid=batch["has_pose"],
                              alpha=float(t["epipolar_alpha"])).sum()  # the paper sums over the batch
+        epi = epi * world_size
     return {"total": main + epi, "main": main, "nll": nll, "conf": cl, "epipolar": epi}
 
 
@@ -479,130 +516,266 @@ def _config_for_hash(conf: dict) -> dict:
     return c
 
 
+#: Per-step losses averaged into the curves' train_* columns.
+LOSS_KEYS = ("total", "nll", "conf", "epipolar")
+
+
+@dataclass
+class _Run:
+    """Everything one training process holds: models, optimiser, where it runs and what it is."""
+
+    conf: dict
+    dist: object  # distributed.Dist
+    device: str
+    use_amp: bool
+    extractor: object  # glue_data.FrozenExtractor
+    model: object  # the matcher (what checkpoints store)
+    matcher_conf: dict
+    provenance: str
+    opt: object
+    scaler: object
+    run_hash: str
+    step_module: object = None  # the training forward, in DistributedDataParallel when multi-process
+    t0: float = field(default_factory=time.time)
+
+
 def train(conf: dict, out: str | Path, *, resume: bool = False, overwrite: bool = False) -> dict:
-    """Run a training; returns {"best": path, "last": path, "curves": DataFrame, "best_value": float}."""
+    """Run a training; returns {"best": path, "last": path, "curves": DataFrame, "best_value": float}.
+
+    Under torchrun every process calls it (after :func:`forestbench.train.distributed.init_from_env`);
+    they train one model together and rank 0 validates and writes every file in ``out``.
+    """
     import pandas as pd
-    import torch
-    from tqdm import tqdm
 
-    from .glue_data import FrozenExtractor, collate
+    from . import distributed
 
-    t = conf["train"]
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out, dist = Path(out), distributed.current()
     resume_path = out / "resume.pt"
     if resume_path.exists() and not resume and not overwrite:
         raise CacheExistsError(f"{out} already holds a training run (resume.pt); pass --resume to continue it "
                                f"or choose another --out")
-    handler = _setup_logging(out)
+    out.mkdir(parents=True, exist_ok=True)
+    handler = _setup_logging(out) if dist.is_main else None
     try:
-        if t["init"] == "scratch":
+        if conf["train"]["init"] == "scratch":
             conf = _run_scratch_pretraining(conf, out, resume)
-            t = conf["train"]
-        if int(t["num_threads"]) > 0:
-            torch.set_num_threads(int(t["num_threads"]))
-        device = str(t["device"])
-        if device.startswith("cuda") and not torch.cuda.is_available():
-            raise ConfigError("train.device is cuda but no CUDA device is available")
-        # SuperGlue's log-space Sinkhorn loses too much in float16: it always trains in float32
-        use_amp = bool(t["mixed_precision"]) and device.startswith("cuda") and t["matcher"] == "lightglue"
-        torch.manual_seed(int(t["seed"]))
-        weights_dir = t["weights_dir"] or None
-        extractor = FrozenExtractor(conf["extractor"], weights_dir=weights_dir, device=device)
-        model, matcher_conf = build_matcher(conf, extractor.descriptor_dim)
-        provenance = init_matcher(model, conf, extractor, weights_dir)
-        freeze_parameters(model, t["frozen_prefixes"])
-        model.to(device).train()
-        opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr_at(conf, 0))
-        scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
-        run_hash = config_hash(_config_for_hash(conf))
-        start_epoch, rows, best = 0, [], None
+        run = _build_run(conf, dist)
+        start_epoch, rows, best = (0, [], None)
         if resume and resume_path.exists():
-            from forestbench.baselines.weights import safe_torch_load
-
-            st = safe_torch_load(resume_path, map_location=device)
-            if st.get("format") != RESUME_FORMAT:
-                raise InputError("not a ForestGlue resume file", path=resume_path)
-            if st["run_hash"] != run_hash:
-                raise ConfigError(f"{resume_path}: made by another config (hash {st['run_hash']} != {run_hash}); "
-                                  f"resume with the same config or choose another --out")
-            model.load_state_dict(st["model"])
-            opt.load_state_dict(st["optimizer"])
-            scaler.load_state_dict(st["scaler"])
-            start_epoch, rows, best = int(st["epoch"]) + 1, list(st["rows"]), st["best"]
-            logger.info("resumed %s at epoch %d", out, start_epoch)
-        train_data, val_data, pose_val = build_datasets(conf, extractor, out)
-        logger.info("run %s: %d training pairs, %s validation pairs, matcher %s (%s), extractor %s, device %s",
-                    t["name"], len(train_data), len(val_data) if val_data is not None else 0, t["matcher"],
-                    provenance, extractor.conf["name"], device)
-        for d, what in ((train_data, "training"), (val_data, "validation"), (pose_val, "pose validation")):
-            _prepare(d, what, bool(t["progress"]))
-        bs = int(t["batch_size"])
-        steps = math.ceil(len(train_data) / bs)
-        if int(t["max_steps_per_epoch"]) > 0:
-            steps = min(steps, int(t["max_steps_per_epoch"]))
-        t0 = time.time()
-        sign = 1.0 if t["best_mode"] == "min" else -1.0
-        info = {"name": t["name"], "config": _json_safe(conf), "run_hash": run_hash, "init": provenance,
-                "extractor_hash": extractor.hash}
-        for epoch in range(start_epoch, int(t["epochs"])):
-            lr = lr_at(conf, epoch)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            order = np.random.default_rng([int(t["seed"]), epoch]).permutation(len(train_data))
-            sums = {"total": 0.0, "nll": 0.0, "conf": 0.0, "epipolar": 0.0}
-            bar = tqdm(range(steps), desc=f"epoch {epoch}", disable=not t["progress"], leave=False)
-            for s in bar:
-                idx = order[s * bs:(s + 1) * bs]
-                batch = collate([train_data.get(int(i), epoch) for i in idx], device)
-                with torch.autocast("cuda", dtype=torch.float16, enabled=use_amp):
-                    losses = compute_loss(forward(model, batch, conf), batch, conf)
-                opt.zero_grad(set_to_none=True)
-                scaler.scale(losses["total"]).backward()
-                if float(t["grad_clip"]) > 0:
-                    scaler.unscale_(opt)
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), float(t["grad_clip"]))
-                scaler.step(opt)
-                scaler.update()
-                for k in sums:
-                    sums[k] += float(losses[k].detach())
-                bar.set_postfix(loss=f"{float(losses['total'].detach()):.3f}")
-            row = {"epoch": epoch, "lr": lr, **{f"train_{k}": v / max(steps, 1) for k, v in sums.items()}}
-            row.update(validate(model, val_data, conf, device, pose=val_data is pose_val))
-            if pose_val is not None and pose_val is not val_data:
-                pv = validate(model, pose_val, conf, device, pose=True)
-                row.update({k if k.startswith("pose_auc") else f"pose_{k}": v for k, v in pv.items()})
-            row["time_s"] = time.time() - t0
-            rows.append(row)
-            logger.info("epoch %d: %s", epoch, ", ".join(f"{k}={v:.4g}" for k, v in row.items()
-                                                          if isinstance(v, float)))
-            info_e = {**info, "epoch": epoch, "metrics": _json_safe(row)}
-            save_checkpoint(out / "last.pt", model, extractor, t["matcher"], matcher_conf, info_e)
-            value = row.get(t["best_metric"])
-            if value is None:
-                raise ConfigError(f"train.best_metric {t['best_metric']!r} is not a curve column; "
-                                  f"available: {', '.join(row)}")
-            if best is None or (np.isfinite(value) and sign * value < sign * best):
-                best = float(value)
-                save_checkpoint(out / "best.pt", model, extractor, t["matcher"], matcher_conf, info_e)
-            df = pd.DataFrame(rows)
-            df.to_csv(out / "curves.csv", index=False)
-            df.to_parquet(out / "curves.parquet", index=False)
-            torch.save({"format": RESUME_FORMAT, "run_hash": run_hash, "epoch": epoch, "rows": rows, "best": best,
-                        "model": model.state_dict(), "optimizer": opt.state_dict(), "scaler": scaler.state_dict()},
-                       out / "resume.pt.tmp")
-            (out / "resume.pt.tmp").replace(resume_path)
-            if float(t["time_limit_s"]) > 0 and time.time() - t0 > float(t["time_limit_s"]):
-                logger.info("time limit %.0f s reached after epoch %d", float(t["time_limit_s"]), epoch)
+            start_epoch, rows, best = _load_resume(run, resume_path)
+        run.step_module = _wrap_forward(run)
+        datasets = _prepare_datasets(run, out)
+        for epoch in range(start_epoch, int(conf["train"]["epochs"])):
+            row = _train_epoch(run, datasets[0], epoch)
+            stop = False
+            if dist.is_main:
+                best = _finish_epoch(run, datasets, row, rows, best, out)
+                stop = _time_is_up(run, epoch)
+            row, best, stop = distributed.from_main((row, best, stop), dist)
+            if not dist.is_main:
+                rows.append(row)
+            if stop:
                 break
-        for d in (train_data, val_data, pose_val):
+        for d in datasets:
             if d is not None and getattr(d, "cache", None) is not None:
                 d.cache.close()
         return {"best": out / "best.pt", "last": out / "last.pt", "curves": pd.DataFrame(rows), "best_value": best,
                 "out": out}
     finally:
-        logging.getLogger("forestbench").removeHandler(handler)
-        handler.close()
+        if handler is not None:
+            logging.getLogger("forestbench").removeHandler(handler)
+            handler.close()
+
+
+def _build_run(conf: dict, dist) -> _Run:
+    """Extractor, matcher (initialised per train.init), optimiser and scaler of one process."""
+    import torch
+
+    from .glue_data import FrozenExtractor
+
+    t = conf["train"]
+    if int(t["num_threads"]) > 0:
+        torch.set_num_threads(int(t["num_threads"]))
+    device = dist.device(str(t["device"]))
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("train.device is cuda but no CUDA device is available")
+    # SuperGlue's log-space Sinkhorn loses too much in float16: it always trains in float32
+    use_amp = bool(t["mixed_precision"]) and device.startswith("cuda") and t["matcher"] == "lightglue"
+    torch.manual_seed(int(t["seed"]))
+    weights_dir = t["weights_dir"] or None
+    extractor = FrozenExtractor(conf["extractor"], weights_dir=weights_dir, device=device)
+    model, matcher_conf = build_matcher(conf, extractor.descriptor_dim, device)
+    provenance = init_matcher(model, conf, extractor, weights_dir)
+    freeze_parameters(model, t["frozen_prefixes"])
+    model.train()
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr_at(conf, 0))
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    return _Run(conf, dist, device, use_amp, extractor, model, matcher_conf, provenance, opt, scaler,
+                config_hash(_config_for_hash(conf)))
+
+
+def _load_resume(run: _Run, resume_path: Path) -> tuple[int, list, float | None]:
+    """Restore matcher, optimiser and scaler from resume.pt; (next epoch, curve rows, best value)."""
+    from forestbench.baselines.weights import safe_torch_load
+
+    st = safe_torch_load(resume_path, map_location=run.device)
+    if st.get("format") != RESUME_FORMAT:
+        raise InputError("not a ForestGlue resume file", path=resume_path)
+    if st["run_hash"] != run.run_hash:
+        raise ConfigError(f"{resume_path}: made by another config (hash {st['run_hash']} != {run.run_hash}); "
+                          f"resume with the same config or choose another --out")
+    run.model.load_state_dict(st["model"])
+    run.opt.load_state_dict(st["optimizer"])
+    run.scaler.load_state_dict(st["scaler"])
+    logger.info("resumed %s at epoch %d", resume_path.parent, int(st["epoch"]) + 1)
+    return int(st["epoch"]) + 1, list(st["rows"]), st["best"]
+
+
+def _wrap_forward(run: _Run):
+    """The training forward as a module; in DistributedDataParallel when multi-process."""
+    from . import distributed
+
+    conf = run.conf
+    module = distributed.ForwardModule(run.model, lambda model, batch: forward(model, batch, conf))
+    # LightGlue's last token-confidence head never enters the loss (no early stop after the last layer)
+    return distributed.wrap(module, run.dist, run.device,
+                            find_unused_parameters=conf["train"]["matcher"] == "lightglue")
+
+
+class _ReadOnlyCache(FeatureCache):
+    """A prepared feature cache opened read-only, so that every process can read it at once."""
+
+    def __init__(self, path):
+        import h5py
+
+        self.path, self.config = Path(path), None
+        self._h5 = h5py.File(self.path, "r")
+
+    def put(self, key: str, item: dict) -> None:
+        raise InputError(f"item {key!r} is missing from the prepared feature cache", path=self.path)
+
+
+def _prepare_datasets(run: _Run, out: Path) -> tuple:
+    """(train, val, pose val). Rank 0 fills the feature caches before training; in a multi-process run
+    every process then reads the training cache read-only (the others build their data uncached)."""
+    from . import distributed
+
+    conf, dist, t = run.conf, run.dist, run.conf["train"]
+    if dist.is_main:
+        datasets = build_datasets(conf, run.extractor, out)
+        for d, what in zip(datasets, ("training", "validation", "pose validation")):
+            _prepare(d, what, bool(t["progress"]))
+        logger.info("run %s: %d training pairs, %s validation pairs, matcher %s (%s), extractor %s, device %s, "
+                    "%d process(es)", t["name"], len(datasets[0]), len(datasets[1]) if datasets[1] is not None
+                    else 0, t["matcher"], run.provenance, run.extractor.conf["name"], run.device, dist.world_size)
+    else:
+        uncached = copy.deepcopy(conf)
+        uncached["data"]["cache"] = False
+        datasets = build_datasets(uncached, run.extractor, out)
+    if not dist.active:
+        return datasets
+    train_data = datasets[0]
+    path = distributed.from_main(str(train_data.cache.path) if getattr(train_data, "cache", None) else None, dist)
+    if path is not None:
+        if dist.is_main:
+            train_data.cache.close()
+        train_data.cache = _ReadOnlyCache(path)
+    return datasets
+
+
+def _train_epoch(run: _Run, data, epoch: int) -> dict:
+    """One pass over this process's share of the training batches; the curve row (global means)."""
+    from tqdm import tqdm
+
+    from . import distributed
+
+    t, dist = run.conf["train"], run.dist
+    lr = lr_at(run.conf, epoch)
+    for g in run.opt.param_groups:
+        g["lr"] = lr
+    sampler = distributed.DistributedBatchSampler(len(data), int(t["batch_size"]), int(t["seed"]), dist,
+                                                  int(t["max_steps_per_epoch"]))
+    sums = np.zeros(len(LOSS_KEYS))
+    bar = tqdm(sampler.epoch(epoch), desc=f"epoch {epoch}", disable=not (t["progress"] and dist.is_main),
+               leave=False)
+    for idx, n_global in bar:
+        losses = _train_step(run, [data.get(int(i), epoch) for i in idx], n_global)
+        sums += [float(losses[k].detach()) for k in LOSS_KEYS]
+        bar.set_postfix(loss=f"{float(losses['total'].detach()):.3f}")
+    # each process's losses carry a factor world_size / global batch: their sum over processes / world
+    # size is the global batch mean
+    sums = distributed.sum_over_ranks(sums, dist, run.device) / dist.world_size
+    return {"epoch": epoch, "lr": lr, **{f"train_{k}": float(v) / max(len(sampler), 1) for k, v in zip(LOSS_KEYS, sums)}}
+
+
+def _train_step(run: _Run, items: list, n_global: int) -> dict:
+    """Forward, loss (normalised by the global batch), backward and optimiser step on one batch share."""
+    import torch
+
+    from .glue_data import collate
+
+    t, dist = run.conf["train"], run.dist
+    batch = collate(items, run.device)
+    norm = dist.world_size / n_global if dist.active else None
+    with torch.autocast("cuda", dtype=torch.float16, enabled=run.use_amp):
+        losses = compute_loss(run.step_module(batch), batch, run.conf, norm=norm, world_size=dist.world_size)
+    run.opt.zero_grad(set_to_none=True)
+    run.scaler.scale(losses["total"]).backward()
+    if float(t["grad_clip"]) > 0:
+        run.scaler.unscale_(run.opt)
+        torch.nn.utils.clip_grad_norm_(run.model.parameters(), float(t["grad_clip"]))
+    run.scaler.step(run.opt)
+    run.scaler.update()
+    return losses
+
+
+def _finish_epoch(run: _Run, datasets: tuple, row: dict, rows: list, best, out: Path):
+    """Rank 0: validate, log, write last/best checkpoints, curves and resume.pt; returns the best value."""
+    t = run.conf["train"]
+    _, val_data, pose_val = datasets
+    row.update(validate(run.model, val_data, run.conf, run.device, pose=val_data is pose_val))
+    if pose_val is not None and pose_val is not val_data:
+        pv = validate(run.model, pose_val, run.conf, run.device, pose=True)
+        row.update({k if k.startswith("pose_auc") else f"pose_{k}": v for k, v in pv.items()})
+    row["time_s"] = time.time() - run.t0
+    rows.append(row)
+    logger.info("epoch %d: %s", row["epoch"], ", ".join(f"{k}={v:.4g}" for k, v in row.items()
+                                                        if isinstance(v, float)))
+    info = {"name": t["name"], "config": _json_safe(run.conf), "run_hash": run.run_hash, "init": run.provenance,
+            "extractor_hash": run.extractor.hash, "epoch": row["epoch"], "metrics": _json_safe(row)}
+    save_checkpoint(out / "last.pt", run.model, run.extractor, t["matcher"], run.matcher_conf, info)
+    value = row.get(t["best_metric"])
+    if value is None:
+        raise ConfigError(f"train.best_metric {t['best_metric']!r} is not a curve column; "
+                          f"available: {', '.join(row)}")
+    sign = 1.0 if t["best_mode"] == "min" else -1.0
+    if best is None or (np.isfinite(value) and sign * value < sign * best):
+        best = float(value)
+        save_checkpoint(out / "best.pt", run.model, run.extractor, t["matcher"], run.matcher_conf, info)
+    _write_curves_and_resume(run, rows, best, out)
+    return best
+
+
+def _write_curves_and_resume(run: _Run, rows: list, best, out: Path) -> None:
+    import pandas as pd
+    import torch
+
+    df = pd.DataFrame(rows)
+    df.to_csv(out / "curves.csv", index=False)
+    df.to_parquet(out / "curves.parquet", index=False)
+    tmp = out / "resume.pt.tmp"
+    torch.save({"format": RESUME_FORMAT, "run_hash": run.run_hash, "epoch": rows[-1]["epoch"], "rows": rows,
+                "best": best, "model": run.model.state_dict(), "optimizer": run.opt.state_dict(),
+                "scaler": run.scaler.state_dict()}, tmp)
+    tmp.replace(out / "resume.pt")
+
+
+def _time_is_up(run: _Run, epoch: int) -> bool:
+    limit = float(run.conf["train"]["time_limit_s"])
+    if limit > 0 and time.time() - run.t0 > limit:
+        logger.info("time limit %.0f s reached after epoch %d", limit, epoch)
+        return True
+    return False
 
 
 def _prepare(data, what: str, progress: bool) -> None:
@@ -643,16 +816,28 @@ def _run_scratch_pretraining(conf: dict, out: Path, resume: bool) -> dict:
 
 
 def main(args) -> int:
-    """Entry point of ``forestbench train forestglue`` (args: config, set, out, resume, overwrite, device)."""
+    """Entry point of ``forestbench train forestglue`` (args: config, set, out, resume, overwrite, device, init).
+
+    Under ``torchrun`` each process joins the process group first; only rank 0 prints.
+    """
+    from . import distributed
+
     overrides = parse_set_args(getattr(args, "set", None))
     conf = load_config(args.config, overrides)
     if getattr(args, "device", None):
         conf["train"]["device"] = args.device
+    if getattr(args, "init", None):  # the CLI offers only the values of INITS
+        conf["train"]["init"] = args.init
     out = args.out or conf["train"]["out"]
     resume, overwrite = bool(getattr(args, "resume", False)), bool(getattr(args, "overwrite", False))
     if resume and overwrite:
         raise ConfigError("--resume continues the run in --out and --overwrite replaces it: give one of them")
-    res = train(conf, out, resume=resume, overwrite=overwrite)
-    print(f"best checkpoint: {res['best']} ({conf['train']['best_metric']}={res['best_value']})")
-    print(f"last checkpoint: {res['last']}")
+    dist = distributed.init_from_env(conf["train"]["device"])
+    try:
+        res = train(conf, out, resume=resume, overwrite=overwrite)
+    finally:
+        distributed.shutdown()
+    if dist.is_main:
+        print(f"best checkpoint: {res['best']} ({conf['train']['best_metric']}={res['best_value']})")
+        print(f"last checkpoint: {res['last']}")
     return 0

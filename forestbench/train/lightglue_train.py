@@ -12,29 +12,14 @@ from __future__ import annotations
 
 import torch
 
-default_conf = {
-    "input_dim": 256,  # descriptor dimension of the extractor (SuperPoint 256, ALIKED-t16 64, ALIKED-n16 128)
-    "descriptor_dim": 256,  # width of the transformer
-    "n_layers": 9,  # transformer layers (each supervised)
-    "num_heads": 4,  # attention heads
-    "flash": True,  # half-precision attention on CUDA, where FlashAttention can run (ignored on CPU)
-    "filter_threshold": 0.1,  # match score threshold at inference
-    "depth_confidence": 0.95,  # early stopping at inference (-1 off); never used in train_forward
-    "width_confidence": 0.99,  # point pruning at inference (-1 off); never used in train_forward
-}
+from forestbench.baselines import lightglue as _home
+
+#: The ``[lightglue]`` table of a training config: the one LightGlue config of ``baselines/lightglue.py``
+#: (kornia keywords; defaults = the official v0.1 architecture for SuperPoint; ALIKED-t16 needs input_dim 64).
+default_conf = dict(_home.default_conf)
 
 #: Fill for padded entries of the similarity matrix: exp() of it is 0 even in float16.
 _MASK_FILL = -1e4
-
-
-def build_lightglue(conf: dict | None = None):
-    """A kornia LightGlue with random weights and the given architecture; downloads nothing."""
-    from kornia.feature import LightGlue
-
-    from forestbench.registry import merge_config
-
-    conf = merge_config(default_conf, conf, "lightglue")
-    return LightGlue(features=None, **conf)
 
 
 #: Values of ``train.matcher_init``: kornia's random initialisation, or :func:`residual_identity_init`.
