@@ -28,6 +28,7 @@ import logging
 import math
 import os
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -454,99 +455,182 @@ def _strip_resumable(conf: dict) -> dict:
     return c
 
 
+@dataclass
+class _VORun:
+    """One training process's state: model, optimiser, sampler generator, progress."""
+
+    conf: dict
+    dist: object  # distributed.Dist
+    device: str
+    model: object  # the PoseTransformer (what checkpoints store)
+    opt: object
+    gen: object  # torch.Generator drawing batches and match subsets (the same on every rank)
+    step: int = 0
+    history: list = field(default_factory=list)
+    best: float = math.inf
+    ddp: object = None  # the model in DistributedDataParallel when multi-process, else the model
+
+
 def train(conf: dict, out_dir: str | Path | None = None, resume: bool = False, device: str | None = None,
           data: tuple[list, list] | None = None) -> dict:
     """Train a PoseTransformer; returns the final metrics dict (also written to final_metrics.json).
 
-    ``data`` passes (train, val) sample lists directly (tests, benchmarks).
+    ``data`` passes (train, val) sample lists directly (tests, benchmarks). Under torchrun every
+    process calls it; rank 0 validates and writes every file.
     """
-    import torch
-    from tqdm import tqdm
+    from . import distributed
 
-    from forestbench.baselines.forestvo import PoseTransformer, count_parameters
-    from forestbench.baselines.weights import safe_torch_load
-
-    conf = copy.deepcopy(conf)
-    out_dir = Path(out_dir or conf["out"])
-    conf["out"] = str(out_dir)
-    if device:
-        conf["device"] = device
-    device = conf["device"]
-    tc = conf["train"]
-    if tc["num_threads"]:
-        torch.set_num_threads(int(tc["num_threads"]))
+    conf, out_dir = _run_config(conf, out_dir, device)
+    dist = distributed.current()
     ckpt_path = out_dir / CHECKPOINT_NAME
     if ckpt_path.exists() and not resume:
         raise CacheExistsError(f"{ckpt_path} exists; pass --resume to continue it or choose another --out")
     if resume and not ckpt_path.exists():
         raise InputError("--resume given but there is no checkpoint to resume", ckpt_path)
     out_dir.mkdir(parents=True, exist_ok=True)
-
-    torch.manual_seed(conf["seed"])
-    gen = torch.Generator().manual_seed(conf["seed"])
-    train_set, val_set = data if data is not None else make_datasets(conf, out_dir, tc["progress"])
+    run = _build_vo_run(conf, dist)
+    train_set, val_set = data if data is not None else make_datasets(conf, out_dir, conf["train"]["progress"])
     if not train_set or not val_set:
         raise InputError(f"empty training ({len(train_set)}) or validation ({len(val_set)}) set")
+    if resume:
+        _load_vo_checkpoint(run, ckpt_path)
+    run.ddp = distributed.wrap(run.model, dist, run.device)
+    if dist.is_main:
+        with open(out_dir / "config.json", "w") as f:
+            json.dump(conf, f, indent=2)
+    logger.info("PoseTransformer with %d parameters; %d training / %d validation pairs, %d process(es)",
+                _n_parameters(run.model), len(train_set), len(val_set), dist.world_size)
+    _train_steps(run, train_set, val_set, out_dir)
+    return _final_metrics(run, train_set, val_set, out_dir)
+
+
+def _run_config(conf: dict, out_dir, device) -> tuple[dict, Path]:
+    conf = copy.deepcopy(conf)
+    out_dir = Path(out_dir or conf["out"])
+    conf["out"] = str(out_dir)
+    if device:
+        conf["device"] = device
+    return conf, out_dir
+
+
+def _n_parameters(model) -> int:
+    from forestbench.baselines.forestvo import count_parameters
+
+    return count_parameters(model)
+
+
+def _build_vo_run(conf: dict, dist) -> _VORun:
+    import torch
+
+    from forestbench.baselines.forestvo import PoseTransformer
+
+    from . import distributed
+
+    tc = conf["train"]
+    distributed.check_batch_size(tc["batch_size"], dist, "train.batch_size")
+    if tc["num_threads"]:
+        torch.set_num_threads(int(tc["num_threads"]))
+    device = dist.device(conf["device"])
+    torch.manual_seed(conf["seed"])
+    gen = torch.Generator().manual_seed(conf["seed"])
     model = PoseTransformer(conf["model"]).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
-    step, history, best = 0, [], math.inf
-    if resume:
-        ck = safe_torch_load(ckpt_path, map_location=device)
-        if canonical_json(_strip_resumable(ck["config"])) != canonical_json(_strip_resumable(conf)):
-            raise ConfigError(f"{ckpt_path}: the checkpoint was trained with another config; only "
-                              f"{', '.join('.'.join(k) for k in RESUMABLE_KEYS)} may change on --resume")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        step, history, best = int(ck["step"]), list(ck["history"]), float(ck["best_val_loss"])
-        _set_rng_state(ck["rng"], gen)
-        logger.info("resumed %s at step %d", ckpt_path, step)
-    with open(out_dir / "config.json", "w") as f:
-        json.dump(conf, f, indent=2)
-    logger.info("PoseTransformer with %d parameters; %d training / %d validation pairs",
-                count_parameters(model), len(train_set), len(val_set))
+    return _VORun(conf, dist, device, model, opt, gen)
 
-    def checkpoint(path):
-        _save(path, {"model": model.state_dict(), "model_conf": model.conf, "optimizer": opt.state_dict(),
-                     "step": step, "config": conf, "rng": _rng_state(gen), "history": history,
-                     "best_val_loss": best, "n_parameters": count_parameters(model)})
 
-    bar = tqdm(total=tc["steps"], initial=step, desc="train forestvo", unit="step", disable=not tc["progress"])
+def _load_vo_checkpoint(run: _VORun, ckpt_path: Path) -> None:
+    from forestbench.baselines.weights import safe_torch_load
+
+    ck = safe_torch_load(ckpt_path, map_location=run.device)
+    if canonical_json(_strip_resumable(ck["config"])) != canonical_json(_strip_resumable(run.conf)):
+        raise ConfigError(f"{ckpt_path}: the checkpoint was trained with another config; only "
+                          f"{', '.join('.'.join(k) for k in RESUMABLE_KEYS)} may change on --resume")
+    run.model.load_state_dict(ck["model"])
+    run.opt.load_state_dict(ck["optimizer"])
+    run.step, run.history, run.best = int(ck["step"]), list(ck["history"]), float(ck["best_val_loss"])
+    _set_rng_state(ck["rng"], run.gen)
+    logger.info("resumed %s at step %d", ckpt_path, run.step)
+
+
+def _save_vo_checkpoint(run: _VORun, path: Path) -> None:
+    _save(path, {"model": run.model.state_dict(), "model_conf": run.model.conf, "optimizer": run.opt.state_dict(),
+                 "step": run.step, "config": run.conf, "rng": _rng_state(run.gen), "history": run.history,
+                 "best_val_loss": run.best, "n_parameters": _n_parameters(run.model)})
+
+
+def _train_steps(run: _VORun, train_set, val_set, out_dir: Path) -> None:
+    """Optimiser steps up to train.steps, validating and checkpointing (rank 0) on schedule."""
+    from tqdm import tqdm
+
+    tc = run.conf["train"]
+    bar = tqdm(total=tc["steps"], initial=run.step, desc="train forestvo", unit="step",
+               disable=not (tc["progress"] and run.dist.is_main))
     running = []
-    while step < tc["steps"]:
-        model.train()
-        idx = torch.randint(0, len(train_set), (tc["batch_size"],), generator=gen)
-        coords, mask, t, r = _batch(train_set, idx, conf["data"]["max_matches"], gen)
-        out = model(coords.to(device), mask.to(device))
-        loss, _, _ = pose_loss(out, t.to(device), r.to(device), tc["beta"])
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if tc["grad_clip"]:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), tc["grad_clip"])
-        opt.step()
-        step += 1
-        running.append(float(loss.detach()))
+    while run.step < tc["steps"]:
+        running.append(_vo_step(run, train_set))
         bar.update(1)
-        if step % tc["val_every"] == 0 or step == tc["steps"]:
-            ev = evaluate_model(model, val_set, tc["beta"], tc["val_batch_size"], conf["data"]["max_matches"], device)
-            rec = {"step": step, "train_loss": float(np.mean(running)), "val_loss": ev["loss"],
-                   "val_t_err_m": ev["t_err_m"], "val_R_err_deg": ev["R_err_deg"]}
+        if run.step % tc["val_every"] == 0 or run.step == tc["steps"]:
+            val_loss = _validate_and_log(run, val_set, running, out_dir)
             running = []
-            history.append(rec)
-            with open(out_dir / "log.jsonl", "a") as f:
-                f.write(json.dumps(rec) + "\n")
-            bar.set_postfix(val_loss=f"{ev['loss']:.4g}")
-            if ev["loss"] < best:
-                best = ev["loss"]
-                checkpoint(out_dir / BEST_NAME)
-        if step % tc["ckpt_every"] == 0 or step == tc["steps"]:
-            checkpoint(ckpt_path)
+            bar.set_postfix(val_loss=f"{val_loss:.4g}")
+        if (run.step % tc["ckpt_every"] == 0 or run.step == tc["steps"]) and run.dist.is_main:
+            _save_vo_checkpoint(run, out_dir / CHECKPOINT_NAME)
     bar.close()
 
-    final = evaluate_model(model, val_set, tc["beta"], tc["val_batch_size"], conf["data"]["max_matches"], device)
-    result = {"step": step, "val": final, "constant_motion": constant_motion_errors(train_set, val_set),
-              "history": history, "checkpoint": str(ckpt_path), "n_parameters": count_parameters(model)}
-    with open(out_dir / "final_metrics.json", "w") as f:
-        json.dump(result, f, indent=2)
+
+def _vo_step(run: _VORun, train_set) -> float:
+    """One optimiser step on this process's share of a global batch; its loss (the share's mean)."""
+    import torch
+
+    tc, dist = run.conf["train"], run.dist
+    run.model.train()
+    # every rank draws the same global batch (same generator), then keeps its share of it
+    idx = torch.randint(0, len(train_set), (tc["batch_size"],), generator=run.gen)
+    coords, mask, t, r = (x[dist.rank::dist.world_size]
+                          for x in _batch(train_set, idx, run.conf["data"]["max_matches"], run.gen))
+    out = run.ddp(coords.to(run.device), mask.to(run.device))
+    loss, _, _ = pose_loss(out, t.to(run.device), r.to(run.device), tc["beta"])
+    run.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if tc["grad_clip"]:
+        torch.nn.utils.clip_grad_norm_(run.model.parameters(), tc["grad_clip"])
+    run.opt.step()
+    run.step += 1
+    return float(loss.detach())
+
+
+def _validate_and_log(run: _VORun, val_set, running: list, out_dir: Path) -> float:
+    """Mean training loss over all ranks since the last validation; rank 0 validates, logs, keeps best.pt."""
+    from . import distributed
+
+    tc, dist = run.conf["train"], run.dist
+    train_loss = float(distributed.sum_over_ranks([np.mean(running)], dist, run.device)[0]) / dist.world_size
+    val_loss = math.nan
+    if dist.is_main:
+        ev = evaluate_model(run.model, val_set, tc["beta"], tc["val_batch_size"], run.conf["data"]["max_matches"],
+                            run.device)
+        rec = {"step": run.step, "train_loss": train_loss, "val_loss": ev["loss"], "val_t_err_m": ev["t_err_m"],
+               "val_R_err_deg": ev["R_err_deg"]}
+        run.history.append(rec)
+        with open(out_dir / "log.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        val_loss = ev["loss"]
+        if ev["loss"] < run.best:
+            run.best = ev["loss"]
+            _save_vo_checkpoint(run, out_dir / BEST_NAME)
+    return val_loss
+
+
+def _final_metrics(run: _VORun, train_set, val_set, out_dir: Path) -> dict:
+    tc = run.conf["train"]
+    final = evaluate_model(run.model, val_set, tc["beta"], tc["val_batch_size"], run.conf["data"]["max_matches"],
+                           run.device)
+    result = {"step": run.step, "val": final, "constant_motion": constant_motion_errors(train_set, val_set),
+              "history": run.history, "checkpoint": str(out_dir / CHECKPOINT_NAME),
+              "n_parameters": _n_parameters(run.model)}
+    if run.dist.is_main:
+        with open(out_dir / "final_metrics.json", "w") as f:
+            json.dump(result, f, indent=2)
     return result
 
 
@@ -554,11 +638,22 @@ def train(conf: dict, out_dir: str | Path | None = None, resume: bool = False, d
 # CLI entry point (forestbench train forestvo)
 # --------------------------------------------------------------------------------------------
 def main(args) -> int:
-    """``forestbench train forestvo --config C [--set k=v] [--out D] [--resume] [--device D]``."""
+    """``forestbench train forestvo --config C [--set k=v] [--out D] [--resume] [--device D]``.
+
+    Under ``torchrun`` each process joins the process group first; only rank 0 prints.
+    """
+    from . import distributed
+
     conf = load_config(args.config, parse_set_args(getattr(args, "set", None)))
     t0 = time.perf_counter()
-    res = train(conf, out_dir=getattr(args, "out", None), resume=bool(getattr(args, "resume", False)),
-                device=getattr(args, "device", None))
+    dist = distributed.init_from_env(getattr(args, "device", None) or conf["device"])
+    try:
+        res = train(conf, out_dir=getattr(args, "out", None), resume=bool(getattr(args, "resume", False)),
+                    device=getattr(args, "device", None))
+    finally:
+        distributed.shutdown()
+    if not dist.is_main:
+        return 0
     v, c = res["val"], res["constant_motion"]
     print(f"trained {res['step']} steps in {time.perf_counter() - t0:.1f} s; checkpoint {res['checkpoint']}")
     print(f"held-out pairs: translation error {v['t_err_m']:.4f} m, rotation error {v['R_err_deg']:.3f} deg "

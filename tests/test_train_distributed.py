@@ -1,0 +1,144 @@
+"""Multi-process training (torchrun, gloo on CPU): 2 processes sharing each global batch follow the
+single-process run, resume included; rank 0 alone writes the files."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from forestbench.errors import ConfigError
+from forestbench.train.distributed import Dist, DistributedBatchSampler
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _torchrun(args: list[str], nproc: int = 2, timeout: float = 180) -> str:
+    """``torchrun --nproc-per-node nproc -m forestbench ARGS`` on 127.0.0.1; its output. The process group
+    it started is killed if it overruns."""
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(nproc), "--nnodes", "1",
+           "--master-addr", "127.0.0.1", "--master-port", str(_free_port()), "-m", "forestbench", *args]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=REPO,
+                            start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)  # the session it leads: torchrun and its workers
+            proc.wait()
+    assert proc.returncode == 0, out[-4000:]
+    return out
+
+
+# -- the sampler --------------------------------------------------------------------------------
+def test_sampler_shares_are_the_single_process_batches():
+    one = DistributedBatchSampler(22, 8, seed=3)
+    ranks = [DistributedBatchSampler(22, 8, seed=3, dist=Dist(r, 2)) for r in range(2)]
+    order = np.random.default_rng([3, 5]).permutation(22)
+    single = one.epoch(5)
+    assert [list(b) for b, _ in single] == [list(order[:8]), list(order[8:16]), list(order[16:])]
+    assert [n for _, n in single] == [8, 8, 6]
+    shares = [r.epoch(5) for r in ranks]
+    for s, (batch, n) in enumerate(single):
+        (b0, n0), (b1, n1) = shares[0][s], shares[1][s]
+        assert n0 == n1 == n and len(b0) == len(b1)
+        assert sorted([*b0, *b1]) == sorted(batch)  # the same global batch, split in two equal shares
+    # a last batch of 5 over 2 processes is cut to 4; one of 1 is dropped
+    assert DistributedBatchSampler(21, 8, 0, Dist(0, 2)).epoch(0)[-1][1] == 4
+    assert len(DistributedBatchSampler(17, 8, 0, Dist(1, 2))) == 2
+    assert len(DistributedBatchSampler(100, 8, 0, Dist(1, 2), max_steps=3)) == 3
+    with pytest.raises(ConfigError, match="divisible by the number of processes"):
+        DistributedBatchSampler(22, 7, 0, Dist(0, 2))
+
+
+# -- ForestVO -------------------------------------------------------------------------------------
+VO_SETS = ["train.batch_size=8", "train.val_every=1", "train.ckpt_every=2", "train.progress=false",
+           "train.num_threads=1", "data.synthetic.n_train=64", "data.synthetic.n_val=16",
+           "data.synthetic.min_points=24", "data.synthetic.max_points=48", "model.d_model=32", "model.ff_dim=64"]
+
+
+def _vo_args(out: Path, steps: int, *extra: str) -> list[str]:
+    args = ["train", "forestvo", "--config", str(REPO / "configs" / "train" / "forestvo_tiny.toml"),
+            "--out", str(out)]
+    for s in [*VO_SETS, f"train.steps={steps}"]:
+        args += ["--set", s]
+    return args + list(extra)
+
+
+def _history(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+
+
+def test_forestvo_two_processes_follow_single_process_and_resume(tmp_path):
+    from forestbench.cli import main as cli
+    from forestbench.baselines.weights import safe_torch_load
+
+    torch.set_num_threads(1)
+    assert cli(_vo_args(tmp_path / "single", 4)) == 0
+    _torchrun(_vo_args(tmp_path / "ddp", 2))
+    assert not (tmp_path / "ddp" / "best.pt.tmp").exists()
+    _torchrun(_vo_args(tmp_path / "ddp", 4, "--resume"))
+    ref, got = _history(tmp_path / "single"), _history(tmp_path / "ddp")
+    assert [r["step"] for r in got] == [1, 2, 3, 4]  # one writer: rank 0 logged each step once
+    for key in ("train_loss", "val_loss", "val_t_err_m", "val_R_err_deg"):
+        np.testing.assert_allclose([r[key] for r in got], [r[key] for r in ref], rtol=1e-4, err_msg=key)
+    # (the weights themselves are not compared: attention key biases get only rounding noise as
+    # gradient, which Adam scales to steps of size lr, so they differ while every output agrees)
+    assert safe_torch_load(tmp_path / "ddp" / "last.pt")["step"] == 4
+
+
+# -- ForestGlue -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    from forestbench.loaders.synthetic import generate
+
+    root = tmp_path_factory.mktemp("synth")
+    generate(root, frames=4, width=320, height=240, progress=False)
+    return next(root.rglob("image_left"))
+
+
+def _fg_args(out: Path, frames: Path, epochs: int, *extra: str) -> list[str]:
+    sets = [f"data.images={frames}", "data.n_train=12", "data.n_val=4", "data.val_fraction=0.34",
+            "data.homography.patch_wh=[160,120]", f"train.epochs={epochs}", "train.batch_size=4",
+            "train.max_steps_per_epoch=2", "train.progress=false", "train.num_threads=1",
+            "extractor.name=superpoint", "extractor.weights=random", "extractor.max_keypoints=48",
+            "extractor.nms_radius=3", "lightglue.input_dim=256", "lightglue.descriptor_dim=32",
+            "lightglue.n_layers=2", "lightglue.num_heads=2"]
+    args = ["train", "forestglue", "--config", str(REPO / "configs" / "train" / "forestglue_tiny.toml"),
+            "--out", str(out)]
+    for s in sets:
+        args += ["--set", s]
+    return args + list(extra)
+
+
+def test_forestglue_two_processes_follow_single_process_and_resume(tmp_path, frames):
+    import pandas as pd
+
+    from forestbench.baselines.weights import safe_torch_load
+    from forestbench.cli import main as cli
+
+    torch.set_num_threads(1)
+    assert cli(_fg_args(tmp_path / "single", frames, 2)) == 0
+    _torchrun(_fg_args(tmp_path / "ddp", frames, 1))
+    _torchrun(_fg_args(tmp_path / "ddp", frames, 2, "--resume"))
+    ref, got = (pd.read_csv(tmp_path / d / "curves.csv") for d in ("single", "ddp"))
+    assert got["epoch"].tolist() == [0, 1]
+    for key in ("train_total", "train_nll", "train_conf", "val_loss", "val_precision", "val_recall"):
+        np.testing.assert_allclose(got[key], ref[key], rtol=1e-4, atol=1e-6, err_msg=key)
+    assert safe_torch_load(tmp_path / "ddp" / "last.pt")["train"]["epoch"] == 1
+    assert not any(p.name.endswith(".tmp") for p in (tmp_path / "ddp").iterdir())
