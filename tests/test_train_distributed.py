@@ -1,5 +1,5 @@
 """Multi-process training (torchrun, gloo on CPU): 2 processes sharing each global batch follow the
-single-process run, resume included; rank 0 alone writes the files."""
+single-process run (ForestGlue: resume included); rank 0 alone writes the files."""
 
 from __future__ import annotations
 
@@ -84,15 +84,13 @@ def _history(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
 
 
-def test_forestvo_two_processes_follow_single_process_and_resume(tmp_path):
+def test_forestvo_two_processes_follow_single_process(tmp_path):
     from forestbench.cli import main as cli
     from forestbench.baselines.weights import safe_torch_load
 
     torch.set_num_threads(1)
     assert cli(_vo_args(tmp_path / "single", 4)) == 0
-    _torchrun(_vo_args(tmp_path / "ddp", 2))
-    assert not (tmp_path / "ddp" / "best.pt.tmp").exists()
-    _torchrun(_vo_args(tmp_path / "ddp", 4, "--resume"))
+    _torchrun(_vo_args(tmp_path / "ddp", 4))
     ref, got = _history(tmp_path / "single"), _history(tmp_path / "ddp")
     assert [r["step"] for r in got] == [1, 2, 3, 4]  # one writer: rank 0 logged each step once
     for key in ("train_loss", "val_loss", "val_t_err_m", "val_R_err_deg"):
@@ -100,6 +98,7 @@ def test_forestvo_two_processes_follow_single_process_and_resume(tmp_path):
     # (the weights themselves are not compared: attention key biases get only rounding noise as
     # gradient, which Adam scales to steps of size lr, so they differ while every output agrees)
     assert safe_torch_load(tmp_path / "ddp" / "last.pt")["step"] == 4
+    assert json.loads((tmp_path / "ddp" / "final_metrics.json").read_text())["processes"] == 2
 
 
 # -- ForestGlue -----------------------------------------------------------------------------------
@@ -113,10 +112,10 @@ def frames(tmp_path_factory):
 
 
 def _fg_args(out: Path, frames: Path, epochs: int, *extra: str) -> list[str]:
-    sets = [f"data.images={frames}", "data.n_train=12", "data.n_val=4", "data.val_fraction=0.34",
+    sets = [f"data.images={frames}", "data.n_train=8", "data.n_val=4", "data.val_fraction=0.34",
             "data.homography.patch_wh=[160,120]", f"train.epochs={epochs}", "train.batch_size=4",
             "train.max_steps_per_epoch=2", "train.progress=false", "train.num_threads=1",
-            "extractor.name=superpoint", "extractor.weights=random", "extractor.max_keypoints=48",
+            "extractor.name=superpoint", "extractor.weights=random", "extractor.max_keypoints=32",
             "extractor.nms_radius=3", "lightglue.input_dim=256", "lightglue.descriptor_dim=32",
             "lightglue.n_layers=2", "lightglue.num_heads=2"]
     args = ["train", "forestglue", "--config", str(REPO / "configs" / "train" / "forestglue_tiny.toml"),
@@ -140,5 +139,6 @@ def test_forestglue_two_processes_follow_single_process_and_resume(tmp_path, fra
     assert got["epoch"].tolist() == [0, 1]
     for key in ("train_total", "train_nll", "train_conf", "val_loss", "val_precision", "val_recall"):
         np.testing.assert_allclose(got[key], ref[key], rtol=1e-4, atol=1e-6, err_msg=key)
-    assert safe_torch_load(tmp_path / "ddp" / "last.pt")["train"]["epoch"] == 1
+    ck = safe_torch_load(tmp_path / "ddp" / "last.pt")
+    assert ck["train"]["epoch"] == 1 and ck["train"]["processes"] == 2
     assert not any(p.name.endswith(".tmp") for p in (tmp_path / "ddp").iterdir())

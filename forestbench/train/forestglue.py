@@ -742,7 +742,8 @@ def _finish_epoch(run: _Run, datasets: tuple, row: dict, rows: list, best, out: 
     logger.info("epoch %d: %s", row["epoch"], ", ".join(f"{k}={v:.4g}" for k, v in row.items()
                                                         if isinstance(v, float)))
     info = {"name": t["name"], "config": _json_safe(run.conf), "run_hash": run.run_hash, "init": run.provenance,
-            "extractor_hash": run.extractor.hash, "epoch": row["epoch"], "metrics": _json_safe(row)}
+            "extractor_hash": run.extractor.hash, "epoch": row["epoch"], "metrics": _json_safe(row),
+            "processes": run.dist.world_size}
     save_checkpoint(out / "last.pt", run.model, run.extractor, t["matcher"], run.matcher_conf, info)
     value = row.get(t["best_metric"])
     if value is None:

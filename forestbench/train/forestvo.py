@@ -627,7 +627,7 @@ def _final_metrics(run: _VORun, train_set, val_set, out_dir: Path) -> dict:
                            run.device)
     result = {"step": run.step, "val": final, "constant_motion": constant_motion_errors(train_set, val_set),
               "history": run.history, "checkpoint": str(out_dir / CHECKPOINT_NAME),
-              "n_parameters": _n_parameters(run.model)}
+              "n_parameters": _n_parameters(run.model), "processes": run.dist.world_size}
     if run.dist.is_main:
         with open(out_dir / "final_metrics.json", "w") as f:
             json.dump(result, f, indent=2)
