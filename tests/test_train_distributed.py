@@ -1,5 +1,5 @@
 """Multi-process training (torchrun, gloo on CPU): 2 processes sharing each global batch follow the
-single-process run (ForestGlue: resume included); rank 0 alone writes the files."""
+single-process run, resume included; rank 0 alone writes the files."""
 
 from __future__ import annotations
 
@@ -84,13 +84,14 @@ def _history(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
 
 
-def test_forestvo_two_processes_follow_single_process(tmp_path):
+def test_forestvo_two_processes_follow_single_process_and_resume(tmp_path):
     from forestbench.cli import main as cli
     from forestbench.baselines.weights import safe_torch_load
 
     torch.set_num_threads(1)
     assert cli(_vo_args(tmp_path / "single", 4)) == 0
-    _torchrun(_vo_args(tmp_path / "ddp", 4))
+    _torchrun(_vo_args(tmp_path / "ddp", 2))
+    _torchrun(_vo_args(tmp_path / "ddp", 4, "--resume"))
     ref, got = _history(tmp_path / "single"), _history(tmp_path / "ddp")
     assert [r["step"] for r in got] == [1, 2, 3, 4]  # one writer: rank 0 logged each step once
     for key in ("train_loss", "val_loss", "val_t_err_m", "val_R_err_deg"):
