@@ -11,6 +11,10 @@ Stages of one run, all in ``--out``:
 ``init = "scratch"`` is the paper's "Scratch" row: a homography pre-training run from random
 weights (``scratch_config``) into ``<out>/pretrain/``, then this config's training from its
 best checkpoint. Both stages resume.
+
+Under ``torchrun --nproc-per-node N`` the N processes train one matcher together
+(``forestbench/train/distributed.py``): each takes its share of every global batch, DDP averages
+the gradients, rank 0 fills the feature caches, validates and writes every file above.
 """
 
 from __future__ import annotations
@@ -34,8 +38,6 @@ from .glue_data import FeatureCache
 logger = logging.getLogger(__name__)
 
 RESUME_FORMAT = "forestglue_resume"
-#: Values of train.init (and of ``--init``).
-INITS = ("random", "official", "checkpoint", "scratch")
 
 default_conf = {
     "train": {
@@ -128,7 +130,8 @@ def load_config(path: str | Path | None, overrides: dict | None = None) -> dict:
     conf = merge_config(default_conf, file_conf, f"config {path}" if path else "config")
     conf = merge_config(conf, overrides or {}, "--set")
     t = conf["train"]
-    for key, valid in (("matcher", ("lightglue", "superglue")), ("init", INITS), ("best_mode", ("min", "max"))):
+    for key, valid in (("matcher", ("lightglue", "superglue")),
+                       ("init", ("random", "official", "checkpoint", "scratch")), ("best_mode", ("min", "max"))):
         if t[key] not in valid:
             raise ConfigError(f"train.{key} must be one of {valid}, got {t[key]!r}")
     if t["matcher_init"] not in lightglue_train.MATCHER_INITS:
@@ -827,7 +830,7 @@ def main(args) -> int:
     conf = load_config(args.config, overrides)
     if getattr(args, "device", None):
         conf["train"]["device"] = args.device
-    if getattr(args, "init", None):  # the CLI offers only the values of INITS
+    if getattr(args, "init", None):  # argparse offers only valid values of train.init
         conf["train"]["init"] = args.init
     out = args.out or conf["train"]["out"]
     resume, overwrite = bool(getattr(args, "resume", False)), bool(getattr(args, "overwrite", False))

@@ -17,7 +17,9 @@ Data sources (``data.source``):
 Loss (paper): ``MSE(t) + beta * MSE(r6d)``, beta = 100; Adam lr 1e-3, weight decay 1e-5,
 batch 128 padded and masked, 28K steps. Checkpoints hold plain dicts and tensors only
 (``weights_only=True``-loadable): model state, model conf, optimiser state, step, config
-and RNG states, so ``--resume`` continues exactly where the run stopped.
+and RNG states, so ``--resume`` continues exactly where the run stopped. Under ``torchrun`` the
+processes share each global batch (DDP, ``forestbench/train/distributed.py``); rank 0 validates
+and writes the files.
 """
 
 from __future__ import annotations
