@@ -112,7 +112,8 @@ def test_official_init_errors_name_the_file_and_the_keys(official_dir, tmp_path)
     conf = _train_conf(tmp_path)  # an empty weights folder
     model, _ = build_matcher(conf, 256)
     with pytest.raises(WeightsError, match=r"superpoint_lightglue\.pth.*not found under .*"
-                                           r"github\.com/cvg/LightGlue.*put it in"):
+                                           r"github\.com/cvg/LightGlue.*put it in.*train\.weights_dir.*"
+                                           r"weights fetch superpoint_lightglue\.pth"):
         init_matcher(model, conf, None, str(tmp_path))
     with pytest.raises(ConfigError, match=r"superpoint_lightglue\.pth.*lightglue\.n_layers=9.*lightglue\.n_layers=3"):
         build_matcher(_train_conf(official_dir, n_layers=3), 256)

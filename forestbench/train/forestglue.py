@@ -220,12 +220,18 @@ def official_matcher_state(conf: dict, weights_dir) -> tuple[Path, dict]:
     from forestbench.baselines.lightglue import lightglue_weight_spec, v01_to_kornia
     from forestbench.baselines.superglue import SUPERGLUE_WEIGHTS
     from forestbench.baselines.weights import find_weight, safe_torch_load
+    from forestbench.errors import WeightsError
 
-    if conf["train"]["matcher"] == "lightglue":
-        path = find_weight(lightglue_weight_spec(official_lightglue_features(conf)), weights_dir)
-        return path, v01_to_kornia(safe_torch_load(path))
-    path = find_weight(SUPERGLUE_WEIGHTS["outdoor"], weights_dir)
-    return path, safe_torch_load(path)
+    lightglue = conf["train"]["matcher"] == "lightglue"
+    spec = lightglue_weight_spec(official_lightglue_features(conf)) if lightglue else SUPERGLUE_WEIGHTS["outdoor"]
+    try:
+        path = find_weight(spec, weights_dir)
+    except WeightsError as exc:
+        raise WeightsError(f"train.init = 'official': {exc}; in a training config the folder is train.weights_dir "
+                           f"(--set train.weights_dir=DIR), and `forestbench weights fetch {spec.filename}` "
+                           f"downloads the file on a machine with network") from None
+    state = safe_torch_load(path)
+    return path, v01_to_kornia(state) if lightglue else state
 
 
 def init_matcher(model, conf: dict, extractor, weights_dir) -> str:
