@@ -68,6 +68,14 @@ def test_sampler_shares_are_the_single_process_batches():
         DistributedBatchSampler(22, 7, 0, Dist(0, 2))
 
 
+def test_device_per_process():
+    assert Dist(1, 2, local_rank=1).device("cuda") == "cuda:1"
+    assert Dist(1, 2, local_rank=1).device("cpu") == "cpu"
+    assert Dist().device("cuda:3") == "cuda:3"  # single-process: as given
+    with pytest.raises(ConfigError, match="CUDA_VISIBLE_DEVICES"):
+        Dist(0, 2).device("cuda:0")
+
+
 # -- ForestVO -------------------------------------------------------------------------------------
 VO_SETS = ["train.batch_size=8", "train.val_every=1", "train.ckpt_every=2", "train.progress=false",
            "train.num_threads=1", "data.synthetic.n_train=64", "data.synthetic.n_val=16",

@@ -49,6 +49,9 @@ class Dist:
 
     def device(self, device: str) -> str:
         """``cuda`` -> ``cuda:LOCAL_RANK`` in a multi-process run; anything else unchanged."""
+        if self.active and str(device).startswith("cuda:"):
+            raise ConfigError(f"device {device!r}: in a multi-process run give 'cuda' (process r of a node then "
+                              f"uses cuda:LOCAL_RANK; choose GPUs with CUDA_VISIBLE_DEVICES) or 'cpu'")
         if self.active and str(device) == "cuda":
             return f"cuda:{self.local_rank}"
         return str(device)
