@@ -847,7 +847,10 @@ def main(args) -> int:
         res = train(conf, out, resume=resume, overwrite=overwrite)
     finally:
         distributed.shutdown()
-    if dist.is_main:
+    if dist.is_main and not res["last"].exists():  # train.epochs = 0: only the feature caches were filled
+        print(f"no epoch trained, no checkpoint written (train.epochs = {conf['train']['epochs']}); "
+              f"feature caches are filled")
+    elif dist.is_main:
         print(f"best checkpoint: {res['best']} ({conf['train']['best_metric']}={res['best_value']})")
         print(f"last checkpoint: {res['last']}")
     return 0
