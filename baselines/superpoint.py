@@ -31,6 +31,9 @@ logger = logging.getLogger(__name__)
 #: superpoint_v1.pth (Magic Leap non-commercial); the spec lives in the weights catalog.
 SUPERPOINT_WEIGHTS: WeightSpec = catalog_spec("superpoint_v1.pth")
 
+#: Keypoint scores closer than this are tied and ordered by raster position (see strongest_first).
+SCORE_RESOLUTION = 2.0 ** -16
+
 #: Input channels of each ForestGlue input mode.
 INPUT_CHANNELS = {"gray": 1, "rgb": 3, "rgbd": 4, "stereo": 6}
 
@@ -127,7 +130,8 @@ class SuperPoint(nn.Module):
                 "keypoint_mask": mask}
 
     def _select(self, scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(H, W) suppressed heatmap -> keypoints (N, 2) (x, y) and their scores, best first."""
+        """(H, W) suppressed heatmap -> keypoints (N, 2) (x, y) and their scores, best first
+        (:func:`strongest_first`: ties by raster position)."""
         h, w = scores.shape
         r = int(self.conf["remove_borders"])
         if r > 0:
@@ -135,13 +139,32 @@ class SuperPoint(nn.Module):
             inner[r: h - r, r: w - r] = True
             scores = scores.masked_fill(~inner, 0.0)
         yx = torch.nonzero(scores > float(self.conf["detection_threshold"]))
+        xy = yx.flip(1).to(scores.dtype)
         s = scores[yx[:, 0], yx[:, 1]]
+        # Not topk: its order of (near-)tied scores differs between batched and single runs.
+        order = strongest_first(xy, s)
         k = self.conf["max_num_keypoints"]
-        if k is not None and int(k) >= 0 and len(s) > int(k):
-            s, order = torch.topk(s, int(k))
-        else:
-            s, order = torch.sort(s, descending=True)
-        return yx[order].flip(1).to(scores.dtype), s
+        if k is not None and int(k) >= 0:
+            order = order[: int(k)]
+        return xy[order], s[order]
+
+
+def strongest_first(kpts: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+    """Permutation ordering keypoints by score (descending, on the SCORE_RESOLUTION grid), then by
+    y, then by x (ascending).
+
+    kpts: (N, 2) (x, y) pixels; scores: (N,). Returns (N,) int64 indices.
+    Convolutions give scores that differ in their last bits between a batched and a single-image
+    run (and between CPUs); sorting on the raw float would let that noise reorder near-equal
+    keypoints, and with them the match tables and every RANSAC draw. A grid of 2**-16 is far below
+    a meaningful score difference and far above float32 rounding of a probability.
+    """
+    order = torch.arange(len(scores), device=scores.device)
+    # Least significant key first; each stable sort keeps the previous order among ties.
+    for key in (kpts[:, 0], kpts[:, 1]):
+        order = order[torch.sort(key[order], stable=True).indices]
+    cells = torch.round(scores.double() / SCORE_RESOLUTION)
+    return order[torch.sort(cells[order], descending=True, stable=True).indices]
 
 
 def nms(scores: torch.Tensor, radius: int, rounds: int = 2) -> torch.Tensor:

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from forestbench.baselines.superpoint import (
-    SuperPoint, load_superpoint, multimodal_from_pretrained, nms, normalise_depth, sample_descriptors,
-    superpoint_features, view_to_input,
+    SCORE_RESOLUTION, SuperPoint, load_superpoint, multimodal_from_pretrained, nms, normalise_depth,
+    sample_descriptors, strongest_first, superpoint_features, view_to_input,
 )
 from forestbench.errors import ConfigError, InputError, WeightsError
 from forestbench.types import View
@@ -93,7 +93,8 @@ def test_forward_outputs_are_well_formed():
     assert k.dtype == torch.float32 and k.shape[1] == 2 and 0 < len(k) <= 64
     assert d.shape == (len(k), 256)
     np.testing.assert_allclose(d.norm(dim=1).numpy(), 1.0, atol=1e-5)
-    assert (s[:-1] >= s[1:]).all() and (s > 0.005).all()  # sorted, above threshold
+    cells = torch.round(s.double() / SCORE_RESOLUTION)
+    assert (cells[:-1] >= cells[1:]).all() and (s > 0.005).all()  # strongest first, above threshold
     assert (k >= 4).all() and (k[:, 0] < 160 - 4).all() and (k[:, 1] < 120 - 4).all()  # borders removed
     assert torch.equal(k, k.round())  # pixel centres
 
@@ -110,6 +111,32 @@ def test_batch_is_padded_with_mask():
     assert mask[1].sum() == n1 and mask[0].all()
     assert torch.allclose(out["keypoints"][1, :n1], single["keypoints"][0])
     assert (out["keypoint_scores"][1, n1:] == 0).all() and (out["descriptors"][1, n1:] == 0).all()
+
+
+def test_strongest_first_breaks_ties_by_raster_position():
+    kpts = torch.tensor([[5.0, 2.0], [1.0, 2.0], [9.0, 0.0], [3.0, 7.0], [0.0, 0.0]])
+    # 0.5 and 0.5 + 1e-7 share a grid cell (a float32 rounding difference, not a real one)
+    scores = torch.tensor([0.5, 0.5 + 1e-7, 0.5, 0.9, 0.1])
+    # 0.9 first; then the three ~0.5 by row (y=0 before y=2), then column (x=1 before x=5); then 0.1
+    assert strongest_first(kpts, scores).tolist() == [3, 2, 1, 0, 4]
+    assert strongest_first(kpts[:0], scores[:0]).tolist() == []
+
+
+def test_keypoint_order_ignores_last_bit_score_noise():
+    """The order a batched run gives when its scores differ from a single run's in the last bits."""
+    sp = _model()
+    img = torch.from_numpy(view_to_input(View(image=_textured(seed=3)), "gray"))
+    heat = nms(sp.heatmap(sp.encode(img[None])), 4)[0].detach()
+    # every other pixel one float32 step up or down, as a differently blocked convolution rounds
+    step = torch.randint(-1, 2, heat.shape, generator=torch.Generator().manual_seed(1))
+    noisy = torch.where(step > 0, torch.nextafter(heat, torch.ones_like(heat)),
+                        torch.where(step < 0, torch.nextafter(heat, torch.zeros_like(heat)), heat))
+    k0, s0 = sp._select(heat)
+    k1, _ = sp._select(noisy)
+    cells = torch.round(s0.double() / SCORE_RESOLUTION)
+    assert len(k0) > 50 and (cells[:-1] == cells[1:]).sum() > 10  # ties exist: the tie-break is exercised
+    assert not torch.equal(noisy, heat)
+    assert torch.equal(k0, k1)
 
 
 @pytest.mark.parametrize("mode,channels", [("rgb", 3), ("rgbd", 4), ("stereo", 6)])
