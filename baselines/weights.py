@@ -2,8 +2,10 @@
 
 Weights live in one local directory: the ``weights_dir`` argument (``--weights-dir``),
 else ``$FORESTBENCH_WEIGHTS``, else ``~/.cache/forestbench/weights``. A file is found
-by its official name at the top level or in any subfolder. Nothing here touches the
-network; ``forestbench weights fetch`` is the only command that may download.
+by its official name at the top level or in any subfolder; a file that folder lacks is
+then taken from the copies bundled with the package (the ALIKED t16/n16 files, BSD-3-Clause,
+in ``bundled/``), so ALIKED runs on a fresh install. Nothing here touches the network;
+``forestbench weights fetch`` is the only command that may download.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from pathlib import Path
 from forestbench.errors import WeightsError
 
 DEFAULT_WEIGHTS_DIR = Path("~/.cache/forestbench/weights")
+#: Where ``find_weight`` reports a file was found (``weight_status(...)["source"]``).
+SOURCE_FOLDER, SOURCE_BUNDLED = "folder", "bundled"
 
 
 @dataclass(frozen=True)
@@ -38,22 +42,45 @@ def resolve_weights_dir(weights_dir: str | os.PathLike | None = None) -> Path:
     return DEFAULT_WEIGHTS_DIR.expanduser()
 
 
-def find_weight(spec: WeightSpec, weights_dir: str | os.PathLike | None = None) -> Path:
-    """Path of ``spec.filename`` in the weights directory (top level first, then subfolders)."""
-    root = resolve_weights_dir(weights_dir)
-    direct = root / spec.filename
+def bundled_weights_dir() -> Path:
+    """The folder of weight files shipped inside the package (package data ``bundled/``)."""
+    from importlib.resources import files
+
+    return Path(str(files(__package__) / "bundled"))
+
+
+def _find_in(root: Path, filename: str) -> Path | None:
+    direct = root / filename
     if direct.is_file():
         return direct
     if root.is_dir():
-        found = sorted(p for p in root.rglob(spec.filename) if p.is_file())
+        found = sorted(p for p in root.rglob(filename) if p.is_file())
         if found:
             return found[0]
+    return None
+
+
+def locate_weight(spec: WeightSpec, weights_dir: str | os.PathLike | None = None) -> tuple[Path, str]:
+    """(path, source) of ``spec.filename``: the weights directory first (top level, then
+    subfolders), then the bundled files; source is SOURCE_FOLDER or SOURCE_BUNDLED."""
+    root = resolve_weights_dir(weights_dir)
+    path = _find_in(root, spec.filename)
+    if path is not None:
+        return path, SOURCE_FOLDER
+    path = _find_in(bundled_weights_dir(), spec.filename)
+    if path is not None:
+        return path, SOURCE_BUNDLED
     sha = f" (sha256 {spec.sha256})" if spec.sha256 else ""
     raise WeightsError(
         f"weight file {spec.filename}{sha} not found under {root}. It is published at {spec.url} "
         f"({spec.licence}). Download it there and put it in {root}/ (or any subfolder), or point "
         f"--weights-dir / $FORESTBENCH_WEIGHTS at the folder that holds it"
     )
+
+
+def find_weight(spec: WeightSpec, weights_dir: str | os.PathLike | None = None) -> Path:
+    """Path of ``spec.filename``: the weights directory, else the bundled copy (:func:`locate_weight`)."""
+    return locate_weight(spec, weights_dir)[0]
 
 
 def safe_torch_load(path: str | os.PathLike, map_location: str = "cpu"):
@@ -78,17 +105,20 @@ def weight_status(spec: WeightSpec, weights_dir: str | os.PathLike | None = None
                   check_sha: bool = True) -> dict:
     """Where ``spec`` is, and whether its sha256 matches: a dict for listings.
 
-    ``sha256_ok`` is True/False when both the file and the expected checksum exist, None otherwise.
+    ``sha256_ok`` is True/False when both the file and the expected checksum exist, None otherwise;
+    ``source`` is SOURCE_FOLDER, SOURCE_BUNDLED or None (missing).
     """
     from forestbench.cache import file_digest
 
     try:
-        path = find_weight(spec, weights_dir)
+        path, source = locate_weight(spec, weights_dir)
     except WeightsError:
-        return {"file": spec.filename, "present": False, "path": None, "sha256": None, "sha256_ok": None}
+        return {"file": spec.filename, "present": False, "path": None, "source": None, "sha256": None,
+                "sha256_ok": None}
     digest = file_digest(path) if check_sha else None
     ok = None if (spec.sha256 is None or digest is None) else digest == spec.sha256
-    return {"file": spec.filename, "present": True, "path": str(path), "sha256": digest, "sha256_ok": ok}
+    return {"file": spec.filename, "present": True, "path": str(path), "source": source, "sha256": digest,
+            "sha256_ok": ok}
 
 
 def fetch_weight(spec: WeightSpec, weights_dir: str | os.PathLike | None = None, *, overwrite: bool = False,

@@ -38,7 +38,10 @@ def eval_sample() -> Path:
 
 @pytest.fixture(scope="session")
 def aliked_weights_dir() -> Path:
-    return _need(SHARED / "weights" / "aliked", "real ALIKED weights")
+    """The real ALIKED t16/n16 weights (with LICENSE and SHA256SUMS), bundled with the package."""
+    from forestbench.baselines.weights import bundled_weights_dir
+
+    return _need(bundled_weights_dir() / "aliked", "bundled ALIKED weights")
 
 
 def build_synth_pairset(root: Path, *, frames: int, dynamic: bool = True, max_gap: int | None = None) -> Path:

@@ -91,7 +91,9 @@ def test_listing_baselines_imports_no_torch():
     by_name = {row["name"]: row for row in rows}
     assert set(NAMES) <= set(by_name)
     assert by_name["loftr"]["kind"] == "dense"
-    assert by_name["aliked-nn"]["ready"] is False and by_name["sift-nn"]["ready"] is True
+    # aliked-nn runs from the bundled weights; disk-nn needs a download
+    assert by_name["aliked-nn"]["ready"] is True and by_name["disk-nn"]["ready"] is False
+    assert by_name["sift-nn"]["ready"] is True
     assert [w["file"] for w in by_name["disk-lightglue"]["weights"]] == ["depth-save.pth", "disk_lightglue.pth"]
 
 

@@ -121,14 +121,14 @@ def test_bad_input_errors(synth_pairset, tmp_path):
         plan_run(synth_pairset, "sift-nn", estimator="magsac", out_dir=tmp_path)
     with pytest.raises(InputError, match="not found"):
         plan_run(tmp_path / "missing.h5", "sift-nn", out_dir=tmp_path)
-    with pytest.raises(WeightsError, match="aliked-n16.pth"):
-        plan_run(synth_pairset, "aliked-nn", {"weights_dir": str(tmp_path / "empty")}, out_dir=tmp_path)
+    with pytest.raises(WeightsError, match="depth-save.pth"):  # (ALIKED's weights are bundled)
+        plan_run(synth_pairset, "disk-nn", {"weights_dir": str(tmp_path / "empty")}, out_dir=tmp_path)
 
 
 def test_matrix_skips_missing_weights(synth_pairset, tmp_path, caplog):
     toml = tmp_path / "m.toml"
     toml.write_text(
-        f'[matrix]\npairsets = ["{synth_pairset.name}"]\nbaselines = ["orb-nn", "aliked-nn"]\n'
+        f'[matrix]\npairsets = ["{synth_pairset.name}"]\nbaselines = ["orb-nn", "disk-nn"]\n'
         f'max_keypoints = [64, 128]\nmax_pairs = 2\n\n[conf.orb-nn]\nfast_threshold = 20\n'
     )
     m = load_matrix(toml)
@@ -136,7 +136,7 @@ def test_matrix_skips_missing_weights(synth_pairset, tmp_path, caplog):
     with caplog.at_level(logging.WARNING):
         ids = run_matrix(toml, tmp_path / "res", pairset_root=synth_pairset.parent,
                          weights_dir=str(tmp_path / "no-weights"), progress=False)
-    assert len(ids) == 2 and "SKIPPED aliked-nn" in caplog.text
+    assert len(ids) == 2 and "SKIPPED disk-nn" in caplog.text
     runs = read_results(tmp_path / "res")["runs"]
     assert sorted(runs["max_keypoints"]) == [64, 128] and set(runs["baseline"]) == {"orb-nn"}
     bad = tmp_path / "bad.toml"

@@ -9,8 +9,8 @@ import pytest
 
 from forestbench.baselines import catalog, get_baseline
 from forestbench.baselines.weights import (
-    WeightSpec, fetch_weight, find_weight, load_state_dict_strict, resolve_weights_dir, safe_torch_load,
-    weight_status,
+    SOURCE_BUNDLED, SOURCE_FOLDER, WeightSpec, bundled_weights_dir, fetch_weight, find_weight, load_state_dict_strict,
+    locate_weight, resolve_weights_dir, safe_torch_load, weight_status,
 )
 from forestbench.cli import main
 from forestbench.errors import WeightsError
@@ -43,8 +43,49 @@ def test_missing_weight_message_names_file_sha_source_and_place(tmp_path):
     msg = str(exc.value)
     assert "depth-save.pth" in msg and "github.com/cvlab-epfl/disk" in msg and str(tmp_path) in msg
     with pytest.raises(WeightsError) as exc:
-        find_weight(catalog.spec("aliked-n16.pth"), tmp_path)
-    assert catalog.spec("aliked-n16.pth").sha256 in str(exc.value)
+        find_weight(SPEC, tmp_path)
+    assert SPEC.sha256 in str(exc.value) and SPEC.url in str(exc.value)
+
+
+def test_bundled_aliked_weights_are_the_official_files():
+    from forestbench.cache import file_digest
+
+    root = bundled_weights_dir()
+    assert sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()) == [
+        "aliked/LICENSE", "aliked/SHA256SUMS", "aliked/aliked-n16.pth", "aliked/aliked-t16.pth"]
+    sums = dict(line.split()[::-1] for line in (root / "aliked" / "SHA256SUMS").read_text().splitlines() if line)
+    for name in ("aliked-t16.pth", "aliked-n16.pth"):
+        assert file_digest(root / "aliked" / name) == catalog.spec(name).sha256 == sums[name]
+    assert "BSD 3-Clause" in (root / "aliked" / "LICENSE").read_text()
+
+
+def test_folder_first_then_bundled(tmp_path, monkeypatch):
+    spec = catalog.spec("aliked-t16.pth")
+    monkeypatch.delenv("FORESTBENCH_WEIGHTS", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))  # no user cache
+    assert locate_weight(spec) == (bundled_weights_dir() / "aliked" / spec.filename, SOURCE_BUNDLED)
+    env_dir = tmp_path / "env"
+    (env_dir / "x").mkdir(parents=True)
+    (env_dir / "x" / spec.filename).write_bytes(b"env copy")
+    monkeypatch.setenv("FORESTBENCH_WEIGHTS", str(env_dir))
+    assert locate_weight(spec) == (env_dir / "x" / spec.filename, SOURCE_FOLDER)
+    cli_dir = tmp_path / "cli"
+    cli_dir.mkdir()
+    assert locate_weight(spec, cli_dir)[1] == SOURCE_BUNDLED  # an explicit folder without it: bundled
+    (cli_dir / spec.filename).write_bytes(b"cli copy")
+    assert locate_weight(spec, cli_dir) == (cli_dir / spec.filename, SOURCE_FOLDER)
+    with pytest.raises(WeightsError, match="superpoint_v1.pth"):  # nothing else is bundled
+        find_weight(catalog.spec("superpoint_v1.pth"), cli_dir)
+
+
+def test_weights_list_says_bundled(tmp_path, capsys):
+    assert main(["weights", "list", "--dir", str(tmp_path), "--json"]) == 0
+    rows = {r["file"]: r for r in json.loads(capsys.readouterr().out)}
+    assert {f for f, r in rows.items() if r["source"] == "bundled"} == {"aliked-t16.pth", "aliked-n16.pth"}
+    assert rows["aliked-n16.pth"]["sha256_ok"] is True and rows["superpoint_v1.pth"]["source"] is None
+    assert main(["weights", "list", "--dir", str(tmp_path)]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("aliked-t16.pth"))
+    assert line.split()[1:3] == ["ok", "bundled"]
 
 
 def test_pickle_with_custom_class_is_refused(tmp_path):
@@ -125,7 +166,7 @@ def test_fetch_uses_the_given_opener_only(tmp_path):
         fetch_weight(WeightSpec("y.pth", None, "MIT", "page"), tmp_path, opener=opener)
 
 
-def test_weights_list_and_verify_on_shared_aliked(aliked_weights_dir, capsys):
+def test_weights_list_and_verify_on_aliked_folder(aliked_weights_dir, capsys):
     assert main(["weights", "list", "--dir", str(aliked_weights_dir), "--json"]) == 0
     rows = {r["file"]: r for r in json.loads(capsys.readouterr().out)}
     assert set(rows) == set(catalog.WEIGHTS)

@@ -10,7 +10,8 @@ import argparse
 _EPILOG = """\
 Weights live in one folder: --dir, else $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights.
 Files are found by their official names at the top level or in any subfolder, so a tree such as
-weights/aliked/aliked-n16.pth works. Examples:
+weights/aliked/aliked-n16.pth works. A file the folder lacks is taken from the copies bundled with
+forestbench (aliked-t16.pth, aliked-n16.pth; "bundled" in the list). Examples:
   forestbench weights list --dir ../shared/weights
   forestbench weights verify --dir ../shared/weights        (exit 1 if a sha256 differs)
   forestbench weights fetch aliked-n16.pth                  (one file)
@@ -72,18 +73,19 @@ def _sha_word(row: dict) -> str:
 def run_list(args) -> int:
     import json
 
-    from forestbench.baselines.weights import resolve_weights_dir
+    from forestbench.baselines.weights import bundled_weights_dir, resolve_weights_dir
 
     rows = list_weights(args.dir, check_sha=not args.no_sha)
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    print(f"weights directory: {resolve_weights_dir(args.dir)}")
-    table = [("file", "status", "used by", "licence")]
-    table += [(r["file"], _sha_word(r), ", ".join(r["used_by"]) or "-", r["licence"]) for r in rows]
-    widths = [max(len(t[i]) for t in table) for i in range(3)]
+    print(f"weights directory: {resolve_weights_dir(args.dir)} (then the bundled files: {bundled_weights_dir()})")
+    table = [("file", "status", "from", "used by", "licence")]
+    table += [(r["file"], _sha_word(r), r["source"] or "-", ", ".join(r["used_by"]) or "-", r["licence"])
+              for r in rows]
+    widths = [max(len(t[i]) for t in table) for i in range(4)]
     for t in table:
-        print("  ".join(c.ljust(w) for c, w in zip(t, widths)) + "  " + t[3])
+        print("  ".join(c.ljust(w) for c, w in zip(t, widths)) + "  " + t[4])
     missing = [r for r in rows if not r["present"]]
     if missing:
         print(f"\n{len(missing)} missing; published at:")
