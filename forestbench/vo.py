@@ -520,7 +520,7 @@ def _slug(name: str) -> str:
 
 
 def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = False,
-              device: str | None = None) -> dict:
+              device: str | None = None, progress: bool = False) -> dict:
     """Run every method on every sequence; write per_sequence/runs Parquet and plots.
 
     Finished (run, sequence) trajectories under OUT/vo/<run_id>/ are reused unless
@@ -566,7 +566,7 @@ def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = Fa
                     print(f"{entry['name']} on {seq_name} ({len(seq)} frames) ...", flush=True)
                     T, timings = run_sequence(seq, entry["method"], entry.get("baseline") or "superpoint-lightglue",
                                               entry.get("set") or {}, ckpt, float(entry.get("ransac_th_px", 0.5)),
-                                              device, progress=False)
+                                              device, progress=progress)
                     write_run(est_path, T, timings)
                     fps = timings.fps
                 met = evaluate_trajectory(T_to_pose7(seq.T_c2w_ned), T_to_pose7(T), scale=bench["scale"],

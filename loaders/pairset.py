@@ -169,10 +169,21 @@ def _prefetch(jobs, depth_dtype, workers: int | None = None, ahead: int = 8):
 
 
 def _rel(path: Path, root: Path) -> str:
+    """``path`` relative to ``root`` as the user laid the dataset out: symlinks are not resolved,
+    so a trajectory folder linked in from another disk stays inside the root; ``..`` is
+    collapsed first, so a path that climbs out of the root is refused."""
     try:
-        return Path(path).resolve().relative_to(root).as_posix()
+        return Path(os.path.abspath(path)).relative_to(os.path.abspath(root)).as_posix()
     except ValueError:
         raise InputError(f"file is outside the dataset root {root}", path) from None
+
+
+def _check_stored_path(rel: str, where: str) -> None:
+    """A stored frame path must stay inside source_root: relative, without ``..``."""
+    parts = Path(rel).parts
+    if Path(rel).is_absolute() or ".." in parts:
+        raise SchemaError(f"{where}: frame path {rel!r} escapes the dataset root (absolute or with '..'); "
+                          f"rebuild the pair set")
 
 
 def overlap_fraction(depth0, depth1, K0, K1, T_0to1, step: int = OVERLAP_STEP_PX,
@@ -204,17 +215,42 @@ def build_pairset(trajectories: Sequence[Trajectory], out: str | Path, *, datase
     Pairs are (i, i+g) for every frame i and every gap g of :func:`pair_gaps`; with depth,
     pairs whose overlap is below ``min_overlap`` are dropped. ``config`` (the caller's
     build arguments) is stored with the file and hashed. The file appears only when
-    complete; an existing ``out`` is refused unless ``overwrite``.
+    complete; an existing ``out`` is refused unless ``overwrite``. Frame paths are stored
+    relative to ``source_root`` as given (symlinks inside it are kept, see :func:`_rel`).
     """
     import h5py
-    from tqdm import tqdm
 
+    has_depth, size_wh = _check_build_inputs(trajectories, depth_dtype, min_overlap)
+    gaps = pair_gaps(stride, max_gap)
+    source_root = Path(os.path.abspath(source_root))
+    full_config = {**config, "dataset": dataset, "gaps": gaps, "min_overlap": min_overlap,
+                   "depth_dtype": depth_dtype if has_depth else None, "overlap_step_px": OVERLAP_STEP_PX,
+                   "overlap_occlusion_tol": OVERLAP_OCCLUSION_TOL, "schema_version": SCHEMA_VERSION}
+    n_frames = sum(len(t) for t in trajectories)
+    with atomic_path(out, overwrite=overwrite) as tmp, h5py.File(tmp, "w") as h5:
+        fr = h5.create_group("frames")
+        depth_ds = _create_depth_dataset(fr, n_frames, size_wh, depth_dtype) if has_depth else None
+        frames, pairs = _read_frames_and_pairs(trajectories, gaps, source_root, depth_ds, min_overlap,
+                                               f"pair set {Path(out).name}", progress)
+        _write_frames(fr, frames)
+        if not pairs["idx"]:
+            logger.warning("%s: no pair passed the filters (min_overlap=%s)", out, min_overlap)
+        _write_pairs(h5.create_group("pairs"), pairs)
+        full_config["content_sha1"] = _content_sha1(frames)
+        write_header(h5, KIND, SCHEMA_VERSION, full_config, dataset=dataset, source_root=str(source_root))
+        h5.attrs["num_frames"] = len(frames["name"])
+        h5.attrs["num_pairs"] = len(pairs["idx"])
+        h5.attrs["complete"] = True
+    logger.info("wrote %s: %d frames, %d pairs", out, len(frames["name"]), len(pairs["idx"]))
+    return Path(out)
+
+
+def _check_build_inputs(trajectories, depth_dtype: str, min_overlap) -> tuple[bool, tuple[int, int] | None]:
+    """(has_depth, the one image size (w, h) when there is depth) or an error for unbuildable input."""
     if depth_dtype not in DEPTH_DTYPES:
         raise ConfigError(f"depth_dtype must be one of {DEPTH_DTYPES}, got {depth_dtype!r}")
     if not trajectories:
         raise InputError("no trajectories to build a pair set from")
-    gaps = pair_gaps(stride, max_gap)
-    source_root = Path(source_root).resolve()
     has_depth = all(t.depth_paths is not None for t in trajectories)
     if not has_depth and any(t.depth_paths is not None for t in trajectories):
         raise InputError("some trajectories have depth and others do not; build them separately")
@@ -223,98 +259,114 @@ def build_pairset(trajectories: Sequence[Trajectory], out: str | Path, *, datase
     sizes = {tuple(t.size_wh) for t in trajectories}
     if has_depth and len(sizes) > 1:
         raise InputError(f"trajectories have different image sizes {sorted(sizes)}; the depth array needs one")
-    full_config = {**config, "dataset": dataset, "gaps": gaps, "min_overlap": min_overlap,
-                   "depth_dtype": depth_dtype if has_depth else None, "overlap_step_px": OVERLAP_STEP_PX,
-                   "overlap_occlusion_tol": OVERLAP_OCCLUSION_TOL, "schema_version": SCHEMA_VERSION}
-    n_frames = sum(len(t) for t in trajectories)
-    str_dt = h5py.string_dtype()
+    return has_depth, (next(iter(sizes)) if has_depth else None)
 
-    with atomic_path(out, overwrite=overwrite) as tmp, h5py.File(tmp, "w") as h5:
-        fr = h5.create_group("frames")
-        depth_ds = None
-        if has_depth:
-            w, h = next(iter(sizes))
-            # Chunk per frame so a lazy read decompresses exactly one depth map; level 1 gzip with
-            # shuffle compresses float16 depth nearly as well as level 9 at a fraction of the time.
-            depth_ds = fr.create_dataset("depth", (n_frames, h, w), dtype=np.dtype(depth_dtype),
-                                         chunks=(1, h, w), compression="gzip", compression_opts=1, shuffle=True)
-        names, paths, paths_r, sha1s, groups = [], [], [], [], []
-        Ks, Ts, sizes_wh = [], [], []
-        p_idx, p_T, p_overlap, p_gap, p_group = [], [], [], [], []
-        bar = tqdm(total=n_frames, desc=f"pair set {Path(out).name}", unit="frame", disable=not progress)
-        jobs = [(t, i) for t in trajectories for i in range(len(t))]
-        dd = depth_dtype if has_depth else None
-        offset = 0
-        for frame_k, (traj, i, data_sha1, size, d, chunk) in enumerate(_prefetch(jobs, dd)):
+
+def _create_depth_dataset(fr, n_frames: int, size_wh: tuple[int, int], depth_dtype: str):
+    """/frames/depth (F, H, W), filled chunk by chunk as frames are read."""
+    w, h = size_wh
+    # Chunk per frame so a lazy read decompresses exactly one depth map; level 1 gzip with
+    # shuffle compresses float16 depth nearly as well as level 9 at a fraction of the time.
+    return fr.create_dataset(
+        "depth", (n_frames, h, w), dtype=np.dtype(depth_dtype), chunks=(1, h, w), compression="gzip",
+        compression_opts=1, shuffle=True)
+
+
+_FRAME_COLUMNS = ("name", "path", "path_right", "sha1", "group", "K", "T_c2w", "size_wh")
+_PAIR_COLUMNS = ("idx", "T_0to1", "overlap", "gap", "group")
+
+
+def _read_frames_and_pairs(trajectories, gaps, source_root: Path, depth_ds, min_overlap, desc: str,
+                           progress: bool) -> tuple[dict, dict]:
+    """Every frame's row (and depth chunk into ``depth_ds``, None without depth) and every pair's row,
+    as column lists."""
+    from tqdm import tqdm
+
+    frames = {k: [] for k in _FRAME_COLUMNS}
+    pairs = {k: [] for k in _PAIR_COLUMNS}
+    jobs = [(t, i) for t in trajectories for i in range(len(t))]
+    offset = 0
+    with tqdm(total=len(jobs), desc=desc, unit="frame", disable=not progress) as bar:
+        for frame_k, (traj, i, data_sha1, size, d, chunk) in enumerate(
+                _prefetch(jobs, str(depth_ds.dtype) if depth_ds is not None else None)):
             if i == 0:
                 recent: dict[int, np.ndarray] = {}  # local frame index -> depth, for the next pairs' overlap
                 offset = frame_k
-            p = traj.image_paths[i]
-            names.append(traj.frame_name(i))
-            paths.append(_rel(p, source_root))
-            rp = traj.image_right_paths[i] if traj.image_right_paths else None
-            paths_r.append(_rel(rp, source_root) if rp and str(rp) not in ("", ".") else "")
-            sha1s.append(data_sha1)
-            groups.append(traj.name)
-            Ks.append(traj.K)
-            Ts.append(traj.T_c2w[i])
-            sizes_wh.append(size)
+            _append_frame(frames, traj, i, data_sha1, size, source_root)
             if depth_ds is not None:
                 depth_ds.id.write_direct_chunk((frame_k, 0, 0), chunk, filter_mask=0)
                 # Overlap uses the full-precision depth (float16 rounding moves points < 0.05 %).
                 recent[i] = d
-            # Pairs ending at frame i: (i - g, i).
-            for g in gaps:
-                j0 = i - g
-                if j0 < 0:
-                    continue
-                T = relative_pose_0to1(traj.T_c2w[j0], traj.T_c2w[i])
-                ov = np.nan
-                if depth_ds is not None:
-                    ov = overlap_fraction(recent[j0], recent[i], traj.K, traj.K, T, clean=True)
-                    if min_overlap is not None and ov < min_overlap:
-                        continue
-                p_idx.append((offset + j0, offset + i))
-                p_T.append(T)
-                p_overlap.append(ov)
-                p_gap.append(g)
-                p_group.append(traj.name)
-            if depth_ds is not None:
-                for k in [k for k in recent if k <= i - max(gaps)]:
-                    del recent[k]
+            _append_pairs_ending_at(pairs, traj, i, offset, gaps, recent if depth_ds is not None else None,
+                                    min_overlap)
+            for k in [k for k in recent if k <= i - max(gaps)]:
+                del recent[k]
             bar.update(1)
-        bar.close()
-        fr.create_dataset("name", data=np.array(names, dtype=object), dtype=str_dt)
-        fr.create_dataset("path", data=np.array(paths, dtype=object), dtype=str_dt)
-        fr.create_dataset("path_right", data=np.array(paths_r, dtype=object), dtype=str_dt)
-        fr.create_dataset("sha1", data=np.array(sha1s, dtype=object), dtype=str_dt)
-        fr.create_dataset("group", data=np.array(groups, dtype=object), dtype=str_dt)
-        fr.create_dataset("K", data=np.asarray(Ks, dtype=np.float64).reshape(-1, 3, 3))
-        fr.create_dataset("T_c2w", data=np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4))
-        fr.create_dataset("size_wh", data=np.asarray(sizes_wh, dtype=np.int32).reshape(-1, 2))
-        # Pairs were collected by their second frame; store them sorted by (idx0, idx1).
-        order = sorted(range(len(p_idx)), key=lambda k: p_idx[k])
-        p_idx, p_T, p_overlap, p_gap, p_group = ([seq[k] for k in order]
-                                                 for seq in (p_idx, p_T, p_overlap, p_gap, p_group))
-        if not p_idx:
-            logger.warning("%s: no pair passed the filters (min_overlap=%s)", out, min_overlap)
-        pr = h5.create_group("pairs")
-        pr.create_dataset("idx", data=np.asarray(p_idx, dtype=np.int32).reshape(-1, 2))
-        pr.create_dataset("T_0to1", data=np.asarray(p_T, dtype=np.float64).reshape(-1, 4, 4))
-        pr.create_dataset("overlap", data=np.asarray(p_overlap, dtype=np.float32).reshape(-1))
-        pr.create_dataset("gap", data=np.asarray(p_gap, dtype=np.int32).reshape(-1))
-        pr.create_dataset("group", data=np.array(p_group, dtype=object), dtype=str_dt)
-        # The hash must tell apart two datasets built with the same arguments (two "P000" folders),
-        # since later caches are named by it: fold in the image digests and the poses.
-        content = hashlib.sha1("\n".join(f"{n} {h}" for n, h in zip(names, sha1s)).encode())
-        content.update(np.ascontiguousarray(Ts, dtype=np.float64).tobytes())
-        full_config["content_sha1"] = content.hexdigest()
-        write_header(h5, KIND, SCHEMA_VERSION, full_config, dataset=dataset, source_root=str(source_root))
-        h5.attrs["num_frames"] = len(names)
-        h5.attrs["num_pairs"] = len(p_idx)
-        h5.attrs["complete"] = True
-    logger.info("wrote %s: %d frames, %d pairs", out, len(names), len(p_idx))
-    return Path(out)
+    return frames, _sorted_pairs(pairs)
+
+
+def _append_frame(frames: dict, traj: Trajectory, i: int, data_sha1: str, size, source_root: Path) -> None:
+    rp = traj.image_right_paths[i] if traj.image_right_paths else None
+    frames["name"].append(traj.frame_name(i))
+    frames["path"].append(_rel(traj.image_paths[i], source_root))
+    frames["path_right"].append(_rel(rp, source_root) if rp and str(rp) not in ("", ".") else "")
+    frames["sha1"].append(data_sha1)
+    frames["group"].append(traj.name)
+    frames["K"].append(traj.K)
+    frames["T_c2w"].append(traj.T_c2w[i])
+    frames["size_wh"].append(size)
+
+
+def _append_pairs_ending_at(pairs: dict, traj: Trajectory, i: int, offset: int, gaps, depth: dict | None,
+                            min_overlap) -> None:
+    """The pairs (i - g, i) of one trajectory; ``depth`` (local index -> map) gives their overlap."""
+    for g in gaps:
+        j0 = i - g
+        if j0 < 0:
+            continue
+        T = relative_pose_0to1(traj.T_c2w[j0], traj.T_c2w[i])
+        ov = np.nan
+        if depth is not None:
+            ov = overlap_fraction(depth[j0], depth[i], traj.K, traj.K, T, clean=True)
+            if min_overlap is not None and ov < min_overlap:
+                continue
+        for key, value in zip(_PAIR_COLUMNS, ((offset + j0, offset + i), T, ov, g, traj.name)):
+            pairs[key].append(value)
+
+
+def _sorted_pairs(pairs: dict) -> dict:
+    """Pairs were collected by their second frame; store them sorted by (idx0, idx1)."""
+    order = sorted(range(len(pairs["idx"])), key=lambda k: pairs["idx"][k])
+    return {key: [col[k] for k in order] for key, col in pairs.items()}
+
+
+def _write_frames(fr, frames: dict) -> None:
+    import h5py
+
+    str_dt = h5py.string_dtype()
+    for key in ("name", "path", "path_right", "sha1", "group"):
+        fr.create_dataset(key, data=np.array(frames[key], dtype=object), dtype=str_dt)
+    fr.create_dataset("K", data=np.asarray(frames["K"], dtype=np.float64).reshape(-1, 3, 3))
+    fr.create_dataset("T_c2w", data=np.asarray(frames["T_c2w"], dtype=np.float64).reshape(-1, 4, 4))
+    fr.create_dataset("size_wh", data=np.asarray(frames["size_wh"], dtype=np.int32).reshape(-1, 2))
+
+
+def _write_pairs(pr, pairs: dict) -> None:
+    import h5py
+
+    pr.create_dataset("idx", data=np.asarray(pairs["idx"], dtype=np.int32).reshape(-1, 2))
+    pr.create_dataset("T_0to1", data=np.asarray(pairs["T_0to1"], dtype=np.float64).reshape(-1, 4, 4))
+    pr.create_dataset("overlap", data=np.asarray(pairs["overlap"], dtype=np.float32).reshape(-1))
+    pr.create_dataset("gap", data=np.asarray(pairs["gap"], dtype=np.int32).reshape(-1))
+    pr.create_dataset("group", data=np.array(pairs["group"], dtype=object), dtype=h5py.string_dtype())
+
+
+def _content_sha1(frames: dict) -> str:
+    """The hash must tell apart two datasets built with the same arguments (two "P000" folders),
+    since later caches are named by it: fold in the image digests and the poses."""
+    content = hashlib.sha1("\n".join(f"{n} {h}" for n, h in zip(frames["name"], frames["sha1"])).encode())
+    content.update(np.ascontiguousarray(frames["T_c2w"], dtype=np.float64).tobytes())
+    return content.hexdigest()
 
 
 # --------------------------------------------------------------------------------------------
@@ -411,6 +463,8 @@ class PairSet:
         self.frame_names = _read_str(fr["name"])
         self.frame_paths = _read_str(fr["path"])
         self.frame_paths_right = _read_str(fr["path_right"]) if "path_right" in fr else [""] * len(self.frame_names)
+        for rel in (*self.frame_paths, *self.frame_paths_right):
+            _check_stored_path(rel, str(self.path))
         self.frame_sha1 = _read_str(fr["sha1"])
         self.frame_groups = _read_str(fr["group"])
         self.K = fr["K"][()]

@@ -283,3 +283,15 @@ def test_right_camera_pairset(tiny, tmp_path):
         assert ps.frame_paths[0] == "forest/Easy/P000/image_right/000000_right.png"
         assert ps.view(0).image_right is None and ps.config["camera"] == "right"
         np.testing.assert_allclose(ps.T_c2w[0][:3, 3], [0.25, 0, 0])
+
+
+@pytest.mark.parametrize("bad", ["../elsewhere/000000_left.png", "forest/../../x.png", "/etc/passwd"])
+def test_stored_path_escaping_the_root_is_refused_on_read(tiny, tmp_path, bad):
+    out = build_tartanair_pairset(tiny, tmp_path / "ps.h5", progress=False)
+    with h5py.File(out, "r+") as h5:
+        paths = h5["frames/path"][()].astype(object)
+        paths[1] = bad
+        del h5["frames/path"]
+        h5["frames"].create_dataset("path", data=paths, dtype=h5py.string_dtype())
+    with pytest.raises(SchemaError, match="escapes the dataset root"):
+        PairSet.open(out)

@@ -153,3 +153,43 @@ def test_real_sample_reads(tartanair_sample):
     assert len(t) == 60 and t.name == "P000" and t.size_wh == (640, 480) and t.depth_paths is not None
     d = read_depth(t.depth_paths[0], expected_shape=(480, 640))
     assert np.isfinite(d).mean() > 0.5
+
+
+def test_symlinked_trajectory_folders_are_built_as_laid_out(tmp_path, capsys):
+    """Datasets on another disk are linked in: ROOT/hospital/Easy/P000 -> /elsewhere/P000."""
+    import os
+
+    from forestbench.cli import main
+    from loaders.pairset import PairSet
+
+    elsewhere = tmp_path / "other_disk"
+    make_tartanair_traj(elsewhere / "P000", n=3)
+    make_tartanair_traj(elsewhere / "winter" / "Hard" / "P001", n=2, seed=3)
+    root = tmp_path / "root"
+    (root / "hospital" / "Easy").mkdir(parents=True)
+    os.symlink(elsewhere / "P000", root / "hospital" / "Easy" / "P000")  # a trajectory folder
+    os.symlink(elsewhere / "winter", root / "winter")  # a whole environment
+    out = tmp_path / "ps.h5"
+    assert main(["-q", "data", "build", "tartanair", str(root), "--out", str(out)]) == 0, capsys.readouterr().err
+    with PairSet.open(out) as ps:
+        assert ps.source_root == root
+        assert ps.frame_paths[0] == "hospital/Easy/P000/image_left/000000_left.png"
+        assert ps.frame_paths[-1] == "winter/Hard/P001/image_left/000001_left.png"
+        assert ps.groups == ["hospital/Easy/P000", "winter/Hard/P001"] and len(ps) == 3
+        assert ps.image(0).shape == (48, 64, 3)
+        ps.verify()
+
+
+def test_frames_outside_the_root_are_refused(tmp_path):
+    from loaders.pairset import build_pairset
+
+    t = read_trajectory(make_tartanair_traj(tmp_path / "outside" / "Easy" / "P000", n=2))
+    (tmp_path / "root").mkdir()
+    with pytest.raises(InputError, match="outside the dataset root"):
+        build_pairset([t], tmp_path / "o.h5", dataset="tartanair", source_root=tmp_path / "root", config={},
+                      progress=False)
+    # ``..`` is collapsed before the check: a path that climbs out of the root stays refused.
+    climbing = read_trajectory(tmp_path / "root" / ".." / "outside" / "Easy" / "P000")
+    with pytest.raises(InputError, match="outside the dataset root"):
+        build_pairset([climbing], tmp_path / "o.h5", dataset="tartanair", source_root=tmp_path / "root",
+                      config={}, progress=False)

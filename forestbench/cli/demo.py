@@ -14,25 +14,16 @@ DESCRIPTION = """\
 Run forestbench end to end on a synthetic forest, offline:
   1. render static (Easy) and dynamic (Hard, falling leaves) sequences into OUT/data
   2. build the pair set OUT/pairsets/synthforest.h5 (consecutive frames and gap 2)
-  3. run the matrix configs/demo.toml into OUT/results (baselines without weights are skipped;
-     sift-nn and orb-nn always run)
+  3. run the demo matrix (forestbench/cli/demo.toml, shipped with the package) into OUT/results:
+     sift-nn, orb-nn and aliked-nn (bundled weights) always run; baselines whose weights are
+     not found are skipped
   4. run the VO demo (configs/vo_demo.toml) into OUT/vo, when the VO module is installed
   5. build the leaderboard into OUT/site (leaderboard.md, index.html, plots/)
 Every step reuses what a previous demo left in OUT, so a rerun (or a run after an
-interruption) only computes what is missing. Weights: --weights-dir, else $FORESTBENCH_WEIGHTS.
+interruption) only computes what is missing. Weights: --weights-dir, else $FORESTBENCH_WEIGHTS,
+else ~/.cache/forestbench/weights; then the bundled ALIKED files.
 """
 
-#: Copy of configs/demo.toml for installs without the configs/ folder (tests keep them equal).
-DEMO_MATRIX = {
-    "matrix": {
-        "pairsets": ["pairsets/synthforest.h5"],
-        "baselines": ["sift-nn", "orb-nn", "aliked-nn", "disk-nn", "superpoint-lightglue", "aliked-lightglue",
-                      "disk-lightglue", "superpoint-superglue"],
-        "max_keypoints": [512, 1024],
-        "estimators": ["poselib"],
-        "dataset_label": "synthforest",
-    }
-}
 PAIRSET_NAME = "synthforest.h5"
 SYNTH_ENV = "synthforest"
 
@@ -46,9 +37,10 @@ def register(sub) -> None:
     p.add_argument("--width", type=int, default=640, metavar="W", help="image width (default 640)")
     p.add_argument("--height", type=int, default=480, metavar="H", help="image height (default 480)")
     p.add_argument("--matrix", default=None, metavar="MATRIX.toml",
-                   help="matrix to run (default configs/demo.toml; pair-set paths relative to --out)")
+                   help="matrix to run (default: the packaged demo.toml; pair-set paths relative to --out)")
     p.add_argument("--weights-dir", default=None, metavar="DIR",
-                   help="weight files (default $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights)")
+                   help="weight files (default $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights; "
+                        "then the bundled ALIKED files)")
     p.add_argument("--threads", type=int, default=None, metavar="N", help="CPU threads for torch and OpenCV")
     p.add_argument("--no-vo", action="store_true", help="skip the VO part")
     p.add_argument("--overwrite", action="store_true", help="recompute the prediction caches")
@@ -62,15 +54,15 @@ def repo_config(name: str) -> Path:
 
 
 def demo_matrix(path: str | Path | None = None) -> dict:
-    """The validated demo matrix: ``path``, else configs/demo.toml, else the embedded copy."""
-    from ..runner import load_matrix, validate_matrix
+    """The validated demo matrix: ``path``, else the demo.toml shipped in this package."""
+    from importlib.resources import as_file, files
+
+    from ..runner import load_matrix
 
     if path is not None:
         return load_matrix(path)
-    toml = repo_config("demo.toml")
-    if toml.exists():
+    with as_file(files(__package__) / "demo.toml") as toml:
         return load_matrix(toml)
-    return validate_matrix(DEMO_MATRIX, "forestbench/cli/demo.py:DEMO_MATRIX")
 
 
 def loud(msg: str) -> None:
@@ -111,23 +103,26 @@ def build_demo_pairset(data: Path, out: Path, progress: bool) -> Path:
     return build_tartanair_pairset(data, out, max_gap=2, overwrite=True, progress=progress)
 
 
-def _run_vo(out: Path, missing: list[str]) -> Path | None:
+def _run_vo(out: Path, missing: list[str], progress: bool) -> Path | None:
     vo_toml = repo_config("vo_demo.toml")
     try:
-        from .. import vo  # noqa: F401 - availability check only
+        from .. import vo
     except ImportError as exc:
         missing.append(f"VO (forestbench.vo does not import: {exc})")
         return None
     if not vo_toml.exists():
         missing.append(f"VO ({vo_toml} not found)")
         return None
-    from . import main
+    from ..errors import ForestbenchError
 
     vo_out = out / "vo"
-    rc = main(["vo", "bench", "--matrix", str(vo_toml), "--out", str(vo_out)])
-    if rc != 0:
-        missing.append(f"VO (`forestbench vo bench` exited with {rc}; see the error above)")
+    try:
+        res = vo.run_bench(vo_toml, vo_out, progress=progress)
+    except ForestbenchError as exc:
+        missing.append(f"VO (`forestbench vo bench --matrix {vo_toml}` failed: {exc})")
         return None
+    print(f"{len(res['rows'])} (method, sequence) rows in {vo_out}/per_sequence.parquet"
+          + (f"; {len(res['skipped'])} methods skipped" if res["skipped"] else ""))
     return vo_out
 
 
@@ -186,7 +181,7 @@ def _demo(args) -> int:
         print("[4/5] VO: skipped (--no-vo)")
     else:
         print(f"[4/5] visual odometry -> {out / 'vo'}", flush=True)
-        vo_out = _run_vo(out, missing)
+        vo_out = _run_vo(out, missing, progress)
         if vo_out is not None:
             results_dirs.append(vo_out)
     print(f"[5/5] leaderboard -> {out / 'site'}", flush=True)

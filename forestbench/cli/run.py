@@ -32,7 +32,7 @@ def register(sub) -> None:
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--pairset", metavar="FILE.h5", help="pair set built by `forestbench data build`")
     what.add_argument("--matrix", metavar="MATRIX.toml",
-                      help="pair sets x baselines x keypoint budgets x estimators (see configs/demo.toml); "
+                      help="pair sets x baselines x keypoint budgets x estimators (see configs/paper.toml); "
                            "baselines whose weights are missing are skipped with a warning")
     p.add_argument("--baseline", metavar="NAME", help="baseline name (`forestbench baselines` lists them)")
     p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE", default=[],
