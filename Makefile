@@ -3,7 +3,8 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 # Weights are looked up here when the variable is not set by the caller (../shared/weights on the
-# development machines; see docs/weights.md).
+# development machines, else the user cache); a file not found there is taken from the copies
+# bundled with the package (aliked-t16/n16), so a fresh clone runs ALIKED too (docs/weights.md).
 export FORESTBENCH_WEIGHTS ?= $(if $(wildcard ../shared/weights),$(abspath ../shared/weights),$(HOME)/.cache/forestbench/weights)
 DEMO_OUT ?= demo_out
 
