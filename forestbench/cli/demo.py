@@ -153,6 +153,28 @@ def _print_table(results: Path) -> None:
               f"{v['pose_auc@20deg']:6.3f} {v['mean_n_matches']:8.1f} {v['median_time_per_pair_ms']:8.1f}")
 
 
+class _Stages:
+    """Prints "[k/5] what -> where" as each stage starts and, at the end, how long each took."""
+
+    def __init__(self, n: int):
+        self.n, self.times, self._t = n, [], None
+
+    def start(self, label: str) -> None:
+        self._stop()
+        self.times.append([label.split(" ->")[0], 0.0])
+        self._t = time.perf_counter()
+        print(f"[{len(self.times)}/{self.n}] {label}", flush=True)
+
+    def _stop(self) -> None:
+        if self._t is not None:
+            self.times[-1][1] = time.perf_counter() - self._t
+            self._t = None
+
+    def summary(self) -> str:
+        self._stop()
+        return ", ".join(f"{label} {sec:.0f} s" for label, sec in self.times)
+
+
 def _demo(args) -> int:
     from ..runner import run_matrix, set_threads
 
@@ -164,12 +186,13 @@ def _demo(args) -> int:
         set_threads(args.threads)
     missing: list[str] = []
     matrix = demo_matrix(args.matrix)
+    stages = _Stages(5)
 
-    print(f"[1/5] synthetic forest -> {out / 'data'}", flush=True)
+    stages.start(f"synthetic forest -> {out / 'data'}")
     generate_forest(out / "data", args.sequences, args.frames, args.width, args.height, progress)
-    print(f"[2/5] pair set -> {out / 'pairsets' / PAIRSET_NAME}", flush=True)
+    stages.start(f"pair set -> {out / 'pairsets' / PAIRSET_NAME}")
     build_demo_pairset(out / "data", out / "pairsets" / PAIRSET_NAME, progress)
-    print(f"[3/5] matching benchmark -> {out / 'results'}", flush=True)
+    stages.start(f"matching benchmark -> {out / 'results'}")
     skipped: list[str] = []
     run_ids = run_matrix(matrix, out / "results", overwrite=args.overwrite, pairset_root=out,
                          weights_dir=args.weights_dir, progress=progress, skipped=skipped)
@@ -178,17 +201,18 @@ def _demo(args) -> int:
         print(f"skipped (weight files not found): {', '.join(sorted(set(skipped)))}")
     results_dirs = [out / "results"]
     if args.no_vo:
-        print("[4/5] VO: skipped (--no-vo)")
+        stages.start("visual odometry: skipped (--no-vo)")
     else:
-        print(f"[4/5] visual odometry -> {out / 'vo'}", flush=True)
+        stages.start(f"visual odometry -> {out / 'vo'}")
         vo_out = _run_vo(out, missing, progress)
         if vo_out is not None:
             results_dirs.append(vo_out)
-    print(f"[5/5] leaderboard -> {out / 'site'}", flush=True)
+    stages.start(f"leaderboard -> {out / 'site'}")
     index = _build_leaderboard(results_dirs, out / "site", missing)
     for part in missing:
         loud(f"NOT RUN: {part}")
-    print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s: {len(run_ids)} matching runs in {out / 'results'}")
+    print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s ({stages.summary()}): "
+          f"{len(run_ids)} matching runs in {out / 'results'}")
     if index is not None:
         md = index.parent / "leaderboard.md"
         print(f"leaderboard: {index}" + (f" and {md}" if md.exists() else ""))
