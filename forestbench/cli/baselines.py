@@ -10,7 +10,7 @@ import argparse
 _EPILOG = """\
 A baseline is "ready" when every weight file its default config loads is found in the weights
 directory (--weights-dir, else $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights), at the top
-level or in any subfolder. Get missing files with `forestbench weights fetch NAME` or by hand from
+level or in any subfolder, or among the files bundled with forestbench (aliked-t16/n16). Get missing files with `forestbench weights fetch NAME` or by hand from
 the page `forestbench weights list` prints. Examples:
   forestbench baselines
   forestbench baselines --json --weights-dir ../shared/weights
