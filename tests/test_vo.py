@@ -244,9 +244,9 @@ train_config = "{tmp_path / 'tiny.toml'}"
 train_set = {{ train = {{ steps = 4, batch_size = 8, val_every = 4, ckpt_every = 4, progress = false }} }}
 
 [[method]]
-name = "aliked-missing-weights"
+name = "disk-missing-weights"
 method = "geometric"
-baseline = "aliked-nn"
+baseline = "disk-nn"  # (ALIKED's weights are bundled)
 set = {{ weights_dir = "{tmp_path / 'no-weights'}" }}
 optional = true
 """)
