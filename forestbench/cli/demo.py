@@ -126,13 +126,19 @@ def _run_vo(out: Path, missing: list[str], progress: bool) -> Path | None:
     return vo_out
 
 
-def _build_leaderboard(results_dirs: list[Path], site: Path, missing: list[str]) -> Path | None:
+def _build_leaderboard(results_dirs: list[Path], site: Path, missing: list[str], progress: bool) -> Path | None:
+    from tqdm import tqdm
+
     try:
         from forestbench.leaderboard import build_site
     except ImportError as exc:
         missing.append(f"leaderboard (forestbench.leaderboard.build_site does not import: {exc})")
         return None
-    return Path(build_site(results_dirs, site))
+    # One step (build_site reports no progress of its own), so this stage has a bar like the others.
+    with tqdm(total=1, desc="leaderboard", unit="site", disable=not progress) as bar:
+        index = Path(build_site(results_dirs, site))
+        bar.update(1)
+    return index
 
 
 def _print_table(results: Path) -> None:
@@ -208,7 +214,7 @@ def _demo(args) -> int:
         if vo_out is not None:
             results_dirs.append(vo_out)
     stages.start(f"leaderboard -> {out / 'site'}")
-    index = _build_leaderboard(results_dirs, out / "site", missing)
+    index = _build_leaderboard(results_dirs, out / "site", missing, progress)
     for part in missing:
         loud(f"NOT RUN: {part}")
     print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s ({stages.summary()}): "
