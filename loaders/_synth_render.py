@@ -205,6 +205,9 @@ class Scene:
     ell_colour: np.ndarray      # (M, 3) base colour of each blob
     palette: Palette
     noise: Noise
+    #: Difficulty knobs (all absent by default, see loaders/synthetic.py PRESETS): "cloud_shadow"
+    #: (darkening), "cloud_velocity" (2,) and "cloud_offset" (2,) m; "haze_dist_m"; "wind_m";
+    #: "ground_texture" (contrast in [0, 1]); "same_bark" (every trunk gets one bark pattern).
     extra: dict = field(default_factory=dict)
 
 
@@ -417,9 +420,13 @@ def _smoothstep(e0, e1, x):
 
 
 def shade(scene: Scene, o: np.ndarray, d: np.ndarray, t: np.ndarray, kind: np.ndarray, idx: np.ndarray,
-          f_px: float) -> np.ndarray:
-    """Linear RGB (N, 3) float32 of the hits returned by :func:`cast`. f_px: focal length in pixels."""
-    pal = scene.palette
+          f_px: float, frame: int = 0) -> np.ndarray:
+    """Linear RGB (N, 3) float32 of the hits returned by :func:`cast`. f_px: focal length in pixels.
+
+    ``frame`` (the frame index) drives the time-dependent knobs of ``scene.extra`` (wind, cloud
+    shadows); without them the result does not depend on it.
+    """
+    pal, ex = scene.palette, scene.extra
     rgb = np.zeros((len(d), 3), np.float32)
     dn = d / np.linalg.norm(d, axis=1, keepdims=True)
     for k, fn in ((KIND_GROUND, _shade_ground), (KIND_TRUNK, _shade_trunk), (KIND_LEAF, _shade_leaf)):
@@ -429,14 +436,37 @@ def shade(scene: Scene, o: np.ndarray, d: np.ndarray, t: np.ndarray, kind: np.nd
         P = o + t[sel, None] * d[sel]
         # Metres covered by one pixel at the hit, before the incidence-angle stretch.
         fp = (t[sel] * np.linalg.norm(d[sel], axis=1) / f_px).astype(np.float32)
-        col = fn(scene, P, dn[sel], fp, idx[sel])
+        col = fn(scene, P, dn[sel], fp, idx[sel], frame) if k == KIND_LEAF else fn(scene, P, dn[sel], fp, idx[sel])
+        if "cloud_shadow" in ex:
+            col = col * cloud_light(scene, P, frame)[:, None]
         rng = np.linalg.norm(P - o, axis=1)
         fog = (1.0 - np.exp(-((rng / pal.fog_dist_m) ** 2))).astype(np.float32)
+        if "haze_dist_m" in ex:
+            # Exponential haze on top of the far fog: it also flattens contrast at mid range.
+            fog = 1.0 - (1.0 - fog) * np.exp(-rng / ex["haze_dist_m"]).astype(np.float32)
         rgb[sel] = _lerp(col, pal.fog.astype(np.float32), fog)
     sel = np.nonzero(kind == KIND_SKY)[0]
     if len(sel):
         rgb[sel] = _shade_sky(scene, dn[sel])
     return np.clip(rgb * pal.tint.astype(np.float32), 0.0, 1.0)
+
+
+def cloud_light(scene: Scene, P: np.ndarray, frame: int) -> np.ndarray:
+    """Light factor (N,) float32 in [1 - cloud_shadow, 1] of drifting cloud shadows at points P (N, 3).
+
+    The shadow pattern lies on the ground, cast along the sun direction (so a trunk and the
+    ground under the same cloud agree) and drifts by cloud_velocity per frame.
+    """
+    ex, sun = scene.extra, scene.palette.sun
+    q = P[:, :2] - P[:, 2:3] * (sun[:2] / sun[2])
+    q = q - ex["cloud_velocity"] * float(frame) + ex["cloud_offset"]
+    cover = _smoothstep(0.42, 0.58, scene.noise.fbm(q * 0.05 + 600.0, (1.0, 2.0, 4.0), None))
+    return (1.0 - ex["cloud_shadow"] * cover).astype(np.float32)
+
+
+def _contrast(x: np.ndarray, g: float) -> np.ndarray:
+    """Pull a [0, 1] texture value x towards 0.5 by the factor g (1: unchanged)."""
+    return (0.5 + (x - 0.5) * np.float32(g)).astype(np.float32)
 
 
 def _lambert(pal: Palette, n: np.ndarray, wrap: float = 0.0) -> np.ndarray:
@@ -450,6 +480,9 @@ def _shade_ground(scene: Scene, P, dn, fp, idx):
     # Grazing rays stretch the footprint along the ground.
     fp = fp / np.maximum(np.abs(dn[:, 2]), 0.12).astype(np.float32)
     base = nz.fbm(xy, (0.35, 1.1, 3.3, 9.0, 23.0, 55.0), fp, gain=0.75)
+    g = scene.extra.get("ground_texture", 1.0)
+    if g != 1.0:
+        base = _contrast(base, g)
     col = _lerp(np.broadcast_to(pal.soil[0], (len(P), 3)), pal.soil[1], base)
     patches = _smoothstep(0.66, 0.74, nz.fbm(xy + 311.0, (0.12, 0.4, 1.3, 4.0), fp, gain=0.6))
     # Moss and grass get their own fine, high-contrast texture (tufts), only where there is moss.
@@ -457,6 +490,8 @@ def _shade_ground(scene: Scene, P, dn, fp, idx):
     mossy = np.nonzero(patches > 0.0)[0]
     if len(mossy):
         tufts[mossy] = nz.fbm(xy[mossy] + 53.0, (6.0, 15.0, 37.0, 80.0), fp[mossy], gain=0.85)
+    if g != 1.0:
+        tufts = _contrast(tufts, g)
     col = _lerp(col, pal.moss * (0.2 + 1.6 * tufts[:, None]) * (0.6 + 0.8 * base[:, None]), patches * 0.85)
     for salt, cell, dens, size, elong, colour in (
             (10, 0.42, 0.7, (0.18, 0.3), (0.35, 0.8), None),     # leaves
@@ -474,8 +509,12 @@ def _shade_ground(scene: Scene, P, dn, fp, idx):
             c = np.broadcast_to(pal.twig * 1.5, (len(P), 3)) * (0.7 + 0.5 * pick[:, None])
         # A darker rim makes each blob a strong, localisable corner for detectors.
         c = c * (1.0 - 0.35 * (r[:, None] ** 4))
+        if g != 1.0:
+            cover = cover * np.float32(g)
         col = _lerp(col, c, cover * (1.0 - 0.3 * patches))
     grain = nz.fbm(xy + 7.0, (40.0, 90.0), fp, gain=0.8)
+    if g != 1.0:
+        grain = _contrast(grain, g)
     col = col * (0.7 + 0.6 * grain)[:, None]
     # Dappled light under the canopy, fixed on the ground like the shadows it imitates.
     dapple = 0.62 + 0.55 * _smoothstep(0.3, 0.7, nz.fbm(xy * 0.8 + 97.0, (0.25, 0.7), None))
@@ -498,7 +537,8 @@ def _shade_trunk(scene: Scene, P, dn, fp, idx):
     e2 = np.cross(a, e1)
     cx = np.einsum("ij,ij->i", n, e1) * r
     cy = np.einsum("ij,ij->i", n, e2) * r
-    off = idx.astype(np.float64)[:, None] * np.array([13.7, 7.1, 29.3])
+    # A per-tree texture offset, unless every tree is to look the same (repetitive trunks).
+    off = (0.0 * idx if scene.extra.get("same_bark") else idx).astype(np.float64)[:, None] * np.array([13.7, 7.1, 29.3])
     inc = np.maximum(np.abs(np.einsum("ij,ij->i", n, dn)), 0.15).astype(np.float32)
     fpe = fp / inc
     # Ridges: fine across the trunk, stretched along it.
@@ -527,7 +567,7 @@ def _shade_trunk(scene: Scene, P, dn, fp, idx):
     return col * (_lambert(pal, n) * ao)[:, None]
 
 
-def _shade_leaf(scene: Scene, P, dn, fp, idx):
+def _shade_leaf(scene: Scene, P, dn, fp, idx, frame: int = 0):
     pal, nz = scene.palette, scene.noise
     c = scene.ell_center[idx]
     rr = scene.ell_radii[idx]
@@ -535,8 +575,9 @@ def _shade_leaf(scene: Scene, P, dn, fp, idx):
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     inc = np.maximum(np.abs(np.einsum("ij,ij->i", n, dn)), 0.2).astype(np.float32)
     fpe = fp / inc
-    clumps = nz.fbm(P * 1.6 + 3.0, (1.0, 2.0, 4.0, 8.0), fpe * 1.6, gain=0.65)
-    leaves = nz.fbm(P * 10.0 + 71.0, (1.0, 2.0, 4.0), fpe * 10.0, gain=0.75)
+    Pt = _wind(scene, P, frame) if "wind_m" in scene.extra else P
+    clumps = nz.fbm(Pt * 1.6 + 3.0, (1.0, 2.0, 4.0, 8.0), fpe * 1.6, gain=0.65)
+    leaves = nz.fbm(Pt * 10.0 + 71.0, (1.0, 2.0, 4.0), fpe * 10.0, gain=0.75)
     v = 0.5 * clumps + 0.5 * leaves
     col = scene.ell_colour[idx] * (0.2 + 1.6 * v)[:, None]
     # Small dark gaps between leaves, fewer large ones between clumps; a few sunlit leaf tips.
@@ -545,6 +586,19 @@ def _shade_leaf(scene: Scene, P, dn, fp, idx):
     col = col * (1.0 - 0.85 * np.clip(holes, 0.0, 1.0))[:, None]
     # Wrapped diffuse: light scatters through foliage, so the shadow side is not black.
     return col * _lambert(pal, n, wrap=0.6)[:, None]
+
+
+def _wind(scene: Scene, P: np.ndarray, frame: int) -> np.ndarray:
+    """Foliage texture coordinates (N, 3) swayed by wind: the leaves move, the ellipsoid (and depth) do not.
+
+    Each part of a crown sways horizontally by up to wind_m with its own phase (a smooth
+    function of position, so neighbouring leaves move together).
+    """
+    amp, nz = scene.extra["wind_m"], scene.noise
+    ph = 2.0 * np.pi * nz.value3(P * 0.7 + 900.0)
+    t = float(frame)
+    sway = np.stack([np.sin(1.3 * t + ph), np.cos(1.1 * t + 1.7 * ph), np.zeros_like(ph)], axis=1)
+    return P + amp * sway
 
 
 def _shade_sky(scene: Scene, dn):
@@ -571,12 +625,15 @@ def pixel_grid(wh: tuple[int, int]) -> np.ndarray:
     return np.stack([u.ravel(), v.ravel()], axis=1)
 
 
-def render_static(scene: Scene, T_c2w_ned: np.ndarray, K: np.ndarray, wh: tuple[int, int]):
-    """Render the static scene: linear RGB (H, W, 3) float32 and planar depth (H, W) float32 (sky 1e4)."""
+def render_static(scene: Scene, T_c2w_ned: np.ndarray, K: np.ndarray, wh: tuple[int, int], frame: int = 0):
+    """Render the static scene: linear RGB (H, W, 3) float32 and planar depth (H, W) float32 (sky 1e4).
+
+    ``frame`` only matters with time-dependent knobs (wind, cloud shadows), see :func:`shade`.
+    """
     w, h = wh
     uv = pixel_grid(wh)
     d, t, kind, idx = cast(scene, T_c2w_ned, K, wh, uv, grid=True)
-    rgb = shade(scene, T_c2w_ned[:3, 3], d, t, kind, idx, float(K[0, 0]))
+    rgb = shade(scene, T_c2w_ned[:3, 3], d, t, kind, idx, float(K[0, 0]), frame)
     depth = np.where(np.isfinite(t), t, SKY_DEPTH_M).astype(np.float32)
     return rgb.reshape(h, w, 3), depth.reshape(h, w)
 

@@ -56,6 +56,30 @@ default_conf = {
     "height_m": (1.6, 2.6),       # mean camera height above the ground (range)
     "leaves_per_m3": 0.06,        # falling leaves (dynamic=True) in the volume around the path
     "leaf_radius_m": (0.035, 0.09),  # falling-leaf size (range)
+    # Difficulty knobs (docs/synthetic.md, "Difficulty presets"). At these neutral values the
+    # generator draws no extra random numbers and runs no extra code: output is unchanged.
+    "turn_scale": 1.0,            # look-around yaw/pitch/roll amplitude multiplier
+    "turn_period": 1.0,           # look-around period multiplier (< 1: faster turning)
+    "exposure_jitter": 0.0,       # std of the per-frame exposure, log2 units (global light change)
+    "cloud_shadow": 0.0,          # darkening by drifting cloud shadows (0: none, 1: black)
+    "cloud_speed_m": 0.0,         # cloud-shadow drift per frame (m)
+    "motion_blur": 0.0,           # exposure time as a fraction of the frame interval
+    "haze_dist_m": float("inf"),  # extra exponential haze: reaches 1 - 1/e at this distance
+    "wind_m": 0.0,                # foliage texture sway amplitude (m)
+    "ground_texture": 1.0,        # ground litter/grain contrast (1: full, 0: plain soil)
+    "repetitive_trunks": False,   # one bark, one species, one size, trunks on a jittered grid
+}
+#: Bumped whenever a change alters the rendered bytes of a knob at non-neutral values; recorded
+#: in synth.json of preset / knob outputs (GENERATOR_VERSION stays in the seed of the default).
+KNOBS_VERSION = 1
+#: Named difficulty presets: generator config overrides plus falling leaves and the level folder.
+#: "easy" is the plain generator (bit-identical to generate() without a preset).
+PRESETS = {
+    "easy": {"level": "Easy", "dynamic": False, "conf": {}},
+    "hard": {"level": "Hard", "dynamic": True, "conf": {
+        "step_m": (0.6, 0.9), "turn_scale": 2.5, "turn_period": 0.6, "exposure_jitter": 0.35,
+        "cloud_shadow": 0.45, "cloud_speed_m": 0.8, "motion_blur": 0.5, "haze_dist_m": 45.0,
+        "wind_m": 0.05, "ground_texture": 0.35, "repetitive_trunks": True}},
 }
 
 
@@ -101,6 +125,8 @@ class Sequence:
     K: np.ndarray                   # (3, 3)
     size_wh: tuple[int, int]
     particles: Particles | None = None
+    exposure: np.ndarray | None = None   # (F,) linear gain per frame (exposure_jitter), None: 1
+    motion_blur: float = 0.0             # exposure time as a fraction of the frame interval
 
     def camera_pose(self, i: int, camera: str = "left") -> np.ndarray:
         """Camera-to-world NED pose (4, 4) of frame i for "left" or "right"."""
@@ -113,14 +139,36 @@ class Sequence:
         return T
 
     def render(self, i: int, camera: str = "left"):
-        """Frame i: RGB (H, W, 3) uint8, depth (H, W) float32 (metres, sky 1e4), leaf mask (H, W) uint8 or None."""
+        """Frame i: RGB (H, W, 3) uint8, depth (H, W) float32 (metres, sky 1e4), leaf mask (H, W) uint8 or None.
+
+        Depth is always the sharp static scene at frame i's pose: motion blur is centred on that
+        pose, and exposure, cloud shadows, haze and wind change colours only.
+        """
         T = self.camera_pose(i, camera)
-        rgb, depth = R.render_static(self.scene, T, self.K, self.size_wh)
+        rgb, depth = R.render_static(self.scene, T, self.K, self.size_wh, frame=i)
+        if self.motion_blur > 0.0 and len(self.T_c2w_ned) > 1:
+            rgb = _motion_blur(rgb, depth, T, [self.subframe_pose(i, tau, camera) for tau in
+                                                (-0.5 * self.motion_blur, 0.5 * self.motion_blur)], self.K)
         mask = None
         if self.particles is not None:
             mask = _draw_leaves(rgb, depth, self.particles, i, T, self.K)
+        if self.exposure is not None:
+            rgb = rgb * np.float32(self.exposure[i])
         img = np.round(_to_srgb(rgb) * 255.0).astype(np.uint8)
         return img, depth, mask
+
+    def subframe_pose(self, i: int, tau: float, camera: str = "left") -> np.ndarray:
+        """Pose (4, 4) at time i + tau (|tau| <= 1), on the constant-velocity screw towards the neighbour frame."""
+        n = len(self.T_c2w_ned)
+        j = i + 1 if (tau >= 0.0 and i + 1 < n) or i == 0 else i - 1
+        s = tau if j == i + 1 else -tau
+        T_i, T_j = self.camera_pose(i, camera), self.camera_pose(j, camera)
+        D = np.linalg.inv(T_i) @ T_j
+        rvec = _rotvec(D[:3, :3]) * s
+        step = np.eye(4)
+        step[:3, :3] = _rotmat(rvec)
+        step[:3, 3] = D[:3, 3] * s
+        return T_i @ step
 
     def depth_at(self, i: int, uv: np.ndarray, camera: str = "left") -> np.ndarray:
         """Exact static planar depth (N,) along rays through sub-pixel points uv (N, 2) of frame i (inf: sky)."""
@@ -136,28 +184,75 @@ def _check_args(frames: int, width: int, height: int, seed: int) -> None:
         raise ConfigError(f"image size must be integers of at least 8x8, got {width!r}x{height!r}")
 
 
+def preset_conf(preset: str | None) -> dict:
+    """The generator config overrides of a named preset ({} for None); ConfigError for an unknown name."""
+    if preset is None:
+        return {}
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown synthetic preset {preset!r}; expected one of {sorted(PRESETS)}")
+    return dict(PRESETS[preset]["conf"])
+
+
 def make_sequence(seed: int, index: int, *, frames: int = 30, dynamic: bool = False, width: int = 640,
-                  height: int = 480, conf: dict | None = None) -> Sequence:
-    """Build (without rendering) sequence ``index`` of ``seed``: the same inputs give the same scene."""
-    cfg = {**default_conf, **(conf or {})}
+                  height: int = 480, conf: dict | None = None, preset: str | None = None) -> Sequence:
+    """Build (without rendering) sequence ``index`` of ``seed``: the same inputs give the same scene.
+
+    ``preset`` (a PRESETS name) supplies config overrides and falling leaves; ``conf`` overrides
+    it key by key.
+    """
+    cfg = {**default_conf, **preset_conf(preset), **(conf or {})}
     unknown = set(cfg) - set(default_conf)
     if unknown:
         raise ConfigError(f"unknown synthetic-forest config keys {sorted(unknown)}; expected {sorted(default_conf)}")
     _check_args(frames, width, height, seed)
+    dynamic = dynamic or (preset is not None and PRESETS[preset]["dynamic"])
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index), GENERATOR_VERSION]))
     palette = _palette(rng)
     noise = R.Noise(rng)
     T, path = _trajectory(rng, frames, cfg)
     scene = _forest(rng, path, cfg, palette, noise)
     particles = _particles(rng, path, cfg) if dynamic else None
-    return Sequence(scene=scene, T_c2w_ned=T, K=intrinsics(width, height), size_wh=(width, height),
-                    particles=particles)
+    seq = Sequence(scene=scene, T_c2w_ned=T, K=intrinsics(width, height), size_wh=(width, height),
+                   particles=particles, motion_blur=float(cfg["motion_blur"]))
+    _apply_knobs(seq, cfg, np.random.default_rng(
+        np.random.SeedSequence([int(seed), int(index), GENERATOR_VERSION, KNOBS_VERSION])))
+    return seq
+
+
+def _apply_knobs(seq: Sequence, cfg: dict, rng: np.random.Generator) -> None:
+    """Per-frame exposure and the shading knobs (Scene.extra); nothing is set at neutral values.
+
+    ``rng`` is a stream of its own, so the knobs never shift the scene's random numbers.
+    """
+    if cfg["motion_blur"] < 0.0 or cfg["motion_blur"] > 1.0:
+        raise ConfigError(f"motion_blur must be in [0, 1], got {cfg['motion_blur']!r}")
+    if not 0.0 <= cfg["ground_texture"] <= 1.0:
+        raise ConfigError(f"ground_texture must be in [0, 1], got {cfg['ground_texture']!r}")
+    ex = seq.scene.extra
+    if cfg["exposure_jitter"] > 0.0:
+        seq.exposure = np.power(2.0, rng.normal(0.0, cfg["exposure_jitter"], len(seq.T_c2w_ned)))
+    if cfg["cloud_shadow"] > 0.0:
+        az = rng.uniform(0.0, 2.0 * np.pi)
+        ex["cloud_shadow"] = float(cfg["cloud_shadow"])
+        ex["cloud_velocity"] = cfg["cloud_speed_m"] * np.array([np.cos(az), np.sin(az)])
+        ex["cloud_offset"] = rng.uniform(0.0, 200.0, 2)
+    if np.isfinite(cfg["haze_dist_m"]):
+        ex["haze_dist_m"] = float(cfg["haze_dist_m"])
+    if cfg["wind_m"] > 0.0:
+        ex["wind_m"] = float(cfg["wind_m"])
+    if cfg["ground_texture"] != 1.0:
+        ex["ground_texture"] = float(cfg["ground_texture"])
+    if cfg["repetitive_trunks"]:
+        ex["same_bark"] = True
 
 
 def generate(out_root, *, sequences: int = 1, frames: int = 30, seed: int = 0, dynamic: bool = False,
              stereo: bool = False, width: int = 640, height: int = 480, env: str = "synthforest",
-             overwrite: bool = False, progress: bool = True) -> list[Path]:
+             overwrite: bool = False, progress: bool = True, preset: str | None = None) -> list[Path]:
     """Render ``sequences`` trajectories of ``frames`` frames into OUT/ENV/{Easy|Hard}/Pxxx; return their folders.
+
+    ``preset`` (None or a PRESETS name) picks a difficulty; its level ("Easy"/"Hard") names the
+    folder. Without one, ``dynamic`` picks Hard (falling leaves) or Easy, as before presets.
 
     Raises CacheExistsError (before rendering anything) if a target trajectory folder exists
     and ``overwrite`` is false. Each trajectory is written to a temporary folder beside the
@@ -168,7 +263,8 @@ def generate(out_root, *, sequences: int = 1, frames: int = 30, seed: int = 0, d
     if not env or "/" in env or "\\" in env or env.startswith("."):
         raise ConfigError(f"env must be a plain folder name, got {env!r}")
     _check_args(frames, width, height, seed)
-    level = "Hard" if dynamic else "Easy"
+    preset_conf(preset)
+    level = PRESETS[preset]["level"] if preset is not None else ("Hard" if dynamic else "Easy")
     level_dir = Path(out_root) / env / level
     targets = [level_dir / f"P{k:03d}" for k in range(sequences)]
     existing = [p for p in targets if p.exists()]
@@ -177,8 +273,12 @@ def generate(out_root, *, sequences: int = 1, frames: int = 30, seed: int = 0, d
     level_dir.mkdir(parents=True, exist_ok=True)
     args = dict(frames=frames, seed=seed, dynamic=dynamic, stereo=stereo, width=width, height=height,
                 env=env, generator_version=GENERATOR_VERSION)
+    if preset is not None:
+        # Only preset outputs record these, so the default's synth.json keeps its old bytes.
+        args.update(preset=preset, knobs_version=KNOBS_VERSION, conf=preset_conf(preset),
+                    dynamic=dynamic or PRESETS[preset]["dynamic"])
     for k, target in enumerate(targets):
-        seq = make_sequence(seed, k, frames=frames, dynamic=dynamic, width=width, height=height)
+        seq = make_sequence(seed, k, frames=frames, dynamic=dynamic, width=width, height=height, preset=preset)
         tmp = level_dir / f".{target.name}.tmp-{os.getpid()}"
         if tmp.exists():
             shutil.rmtree(tmp)
@@ -229,6 +329,51 @@ def _replace_dir(tmp: Path, target: Path, overwrite: bool):
         shutil.rmtree(old)
     else:
         tmp.rename(target)
+
+
+def _rotvec(Rm: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (3,) of a rotation matrix (angles well below pi, as between nearby frames)."""
+    ang = np.arccos(np.clip((np.trace(Rm) - 1.0) / 2.0, -1.0, 1.0))
+    w = np.array([Rm[2, 1] - Rm[1, 2], Rm[0, 2] - Rm[2, 0], Rm[1, 0] - Rm[0, 1]])
+    return w * (0.5 if ang < 1e-9 else ang / (2.0 * np.sin(ang)))
+
+
+def _rotmat(rvec: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula: rotation matrix (3, 3) of an axis-angle vector (3,)."""
+    ang = np.linalg.norm(rvec)
+    k = rvec / ang if ang > 0 else rvec
+    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(ang) * Kx + (1.0 - np.cos(ang)) * Kx @ Kx
+
+
+def _motion_blur(rgb: np.ndarray, depth: np.ndarray, T: np.ndarray, T_ends: list, K: np.ndarray) -> np.ndarray:
+    """Average of the image over the exposure, T_ends = poses at its start and end (T at its middle).
+
+    Each pixel's static point (from the depth) is projected into a sub-frame pose, giving the
+    image motion f; the sub-frame image at x is approximated by the sharp one at x - f (locally
+    constant flow). Symmetric about T, so keypoints stay centred on frame T's geometry.
+    """
+    import cv2
+
+    h, w = depth.shape
+    uv = R.pixel_grid((w, h))
+    z = depth.reshape(-1).astype(np.float64)
+    X_cv = np.c_[(uv - K[:2, 2]) / np.diag(K)[:2] * z[:, None], z]
+    X_w = (X_cv @ R.C_NED2CV) @ T[:3, :3].T + T[:3, 3]
+    flows = []
+    for Te in T_ends:
+        Xe = R.world_to_cv(Te, X_w)
+        flows.append(Xe[:, :2] / np.maximum(Xe[:, 2:], 1e-6) * np.diag(K)[:2] + K[:2, 2] - uv)
+    # About one sample per pixel of motion (99th percentile), 3 to 13 samples.
+    span = max(np.percentile(np.linalg.norm(f, axis=1), 99) for f in flows)
+    n = 2 * int(np.clip(np.ceil(span), 1, 6)) + 1
+    acc = np.zeros_like(rgb)
+    for a in np.linspace(0.0, 1.0, n):
+        # The flow grows linearly in time from the middle of the exposure to either end.
+        f = flows[0] * (1.0 - 2.0 * a) if a < 0.5 else flows[1] * (2.0 * a - 1.0)
+        m = (uv - f).astype(np.float32).reshape(h, w, 2)
+        acc += cv2.remap(rgb, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return acc / np.float32(n)
 
 
 def _to_srgb(rgb: np.ndarray) -> np.ndarray:
@@ -313,9 +458,11 @@ def _trajectory(rng, frames: int, cfg: dict):
     y = np.cumsum(ds * np.sin(hd))
     h = rng.uniform(*cfg["height_m"]) + _sines(rng, tau, (0.3,), (45.0,))
     path = np.stack([x, y, -h], axis=1)
-    yaw = heading + _sines(rng, tau, (0.1, 0.04), (40.0, 17.0))
-    pitch = rng.uniform(-0.12, 0.04) + _sines(rng, tau, (0.07, 0.03), (37.0, 11.0))
-    roll = _sines(rng, tau, (0.03,), (23.0,))
+    # turn_scale/turn_period are 1.0 by default, which leaves these products exact.
+    ts, tp = cfg["turn_scale"], cfg["turn_period"]
+    yaw = heading + _sines(rng, tau, (0.1 * ts, 0.04 * ts), (40.0 * tp, 17.0 * tp))
+    pitch = rng.uniform(-0.12, 0.04) + _sines(rng, tau, (0.07 * ts, 0.03 * ts), (37.0 * tp, 11.0 * tp))
+    roll = _sines(rng, tau, (0.03 * ts,), (23.0 * tp,))
     f = np.arange(frames) * sub
     T = np.tile(np.eye(4), (frames, 1, 1))
     T[:, :3, :3] = _rot_zyx(yaw[f], pitch[f], roll[f])
@@ -349,6 +496,24 @@ def _sample_xy(rng, path, n_per_m2, radius):
     return xy[keep]
 
 
+def _grid_xy(rng, path, n_per_m2, radius):
+    """Trees of a plantation: a rotated square grid of density n_per_m2, jittered by 10 % of its spacing."""
+    a = 1.0 / np.sqrt(n_per_m2)
+    ang = rng.uniform(0.0, np.pi / 2)
+    centre = path[:, :2].mean(0)
+    half = np.abs(path[:, :2] - centre).max() + radius
+    k = np.arange(-np.ceil(half / a), np.ceil(half / a) + 1) * a
+    g = np.stack(np.meshgrid(k, k), axis=-1).reshape(-1, 2)
+    g = g + rng.uniform(-0.1 * a, 0.1 * a, g.shape)
+    rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+    xy = centre + g @ rot.T
+    pts = path[::4, :2]
+    keep = np.ones(len(xy), bool)
+    for s in range(0, len(xy), 512):
+        keep[s:s + 512] = np.linalg.norm(xy[s:s + 512, None] - pts[None], axis=2).min(1) <= radius
+    return xy[keep]
+
+
 def _forest(rng, path, cfg, palette, noise) -> R.Scene:
     """Trunks, logs, canopies and bushes around ``path`` (M, 3), none closer than CLEARANCE_M to it."""
     cam_top = float((-path[:, 2]).max())
@@ -366,7 +531,8 @@ def _forest(rng, path, cfg, palette, noise) -> R.Scene:
 def _trunks(rng, path, pts, cfg, cam_top) -> dict:
     """Standing trees (log-uniform radius, small lean) and fallen logs that keep the path clear."""
     radius = cfg["forest_radius_m"]
-    xy = _sample_xy(rng, path, cfg["trees_per_m2"], radius)
+    repeat = bool(cfg["repetitive_trunks"])
+    xy = (_grid_xy if repeat else _sample_xy)(rng, path, cfg["trees_per_m2"], radius)
     n = len(xy)
     r = np.exp(rng.uniform(np.log(0.07), np.log(0.45), n))
     lean = np.minimum(np.abs(rng.normal(0.0, 0.08, n)), 0.3)
@@ -389,6 +555,12 @@ def _trunks(rng, path, pts, cfg, cam_top) -> dict:
     standing = np.arange(len(lens)) < n
     tone = rng.uniform(0.75, 1.25, len(lens))
     species = np.where(standing, rng.choice(3, len(lens), p=(0.5, 0.3, 0.2)), rng.choice(2, len(lens)))
+    if repeat:
+        # A plantation: one species, one size, upright; with Scene.extra["same_bark"] one bark pattern.
+        rads[standing] = 0.2
+        axes[standing] = np.array([0.0, 0.0, -1.0])
+        tone[:] = 1.0
+        species[standing] = 0
     keep = _seg_point_dist(bases, bases + axes * lens[:, None], pts) - rads >= CLEARANCE_M
     return {"standing": standing[keep], "scene": dict(
         trunk_base=bases[keep], trunk_axis=axes[keep], trunk_len=lens[keep], trunk_radius=rads[keep],
