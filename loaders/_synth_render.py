@@ -485,6 +485,8 @@ def _shade_ground(scene: Scene, P, dn, fp, idx):
         base = _contrast(base, g)
     col = _lerp(np.broadcast_to(pal.soil[0], (len(P), 3)), pal.soil[1], base)
     patches = _smoothstep(0.66, 0.74, nz.fbm(xy + 311.0, (0.12, 0.4, 1.3, 4.0), fp, gain=0.6))
+    if g != 1.0:
+        patches = patches * np.float32(g)
     # Moss and grass get their own fine, high-contrast texture (tufts), only where there is moss.
     tufts = np.full(len(P), 0.5, np.float32)
     mossy = np.nonzero(patches > 0.0)[0]
@@ -518,6 +520,8 @@ def _shade_ground(scene: Scene, P, dn, fp, idx):
     col = col * (0.7 + 0.6 * grain)[:, None]
     # Dappled light under the canopy, fixed on the ground like the shadows it imitates.
     dapple = 0.62 + 0.55 * _smoothstep(0.3, 0.7, nz.fbm(xy * 0.8 + 97.0, (0.25, 0.7), None))
+    if g != 1.0:
+        dapple = 0.895 + (dapple - 0.895) * np.float32(g)     # around its mean
     n = np.broadcast_to(np.array([0.0, 0.0, -1.0]), P.shape)
     return col * (_lambert(pal, n) * dapple)[:, None]
 

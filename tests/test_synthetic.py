@@ -492,3 +492,222 @@ def test_bad_arguments():
         S.generate("/nonexistent-never-written", env="../x")
     with pytest.raises(ConfigError, match="camera"):
         S.make_sequence(0, 0, frames=2, width=32, height=24).camera_pose(0, "middle")
+
+
+# ------------------------------------------------------------------------------------------ difficulty knobs
+def _render_pose(conf, frame=0, seed=2, pose_frame=None, frames=4):
+    """Linear RGB and depth of one frame of a conf; ``pose_frame`` renders frame's time at another frame's pose."""
+    seq = S.make_sequence(seed, 0, frames=frames, width=W, height=H, conf=conf)
+    T = seq.camera_pose(frame if pose_frame is None else pose_frame)
+    rgb, depth = R.render_static(seq.scene, T, seq.K, seq.size_wh, frame=frame)
+    return seq, rgb, depth
+
+
+def _grad_energy(img):
+    g = img.astype(np.float64).mean(-1) if img.ndim == 3 else img.astype(np.float64)
+    return float(np.mean(np.diff(g, axis=0) ** 2) + np.mean(np.diff(g, axis=1) ** 2))
+
+
+def test_easy_preset_and_neutral_knobs_are_the_default(tmp_path):
+    """preset="easy" and explicit neutral knob values give the default generator's bytes."""
+    kw = dict(frames=2, seed=4, width=64, height=48, progress=False)
+    a = S.generate(tmp_path / "a", **kw)[0]
+    b = S.generate(tmp_path / "b", preset="easy", **kw)[0]
+    assert b.parent.name == "Easy"
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file() and p.name != "synth.json")
+    assert len(files) == 2 * 2 + 1
+    for rel in files:
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    meta_a, meta_b = (json.loads((d / "synth.json").read_text()) for d in (a, b))
+    assert "preset" not in meta_a and "knobs_version" not in meta_a
+    assert meta_b["preset"] == "easy" and meta_b["knobs_version"] == S.KNOBS_VERSION
+    neutral = {k: S.default_conf[k] for k in ("turn_scale", "exposure_jitter", "cloud_shadow", "motion_blur",
+                                              "haze_dist_m", "wind_m", "ground_texture", "repetitive_trunks")}
+    seq = S.make_sequence(4, 0, frames=2, width=64, height=48, conf=neutral)
+    assert seq.scene.extra == {} and seq.exposure is None and seq.motion_blur == 0.0
+    np.testing.assert_array_equal(seq.render(1)[0], S.make_sequence(4, 0, frames=2, width=64, height=48).render(1)[0])
+
+
+def test_hard_preset_layout_metadata_and_cli(tmp_path):
+    from forestbench.cli import main
+
+    assert main(["-q", "data", "synth", str(tmp_path), "--preset", "hard", "--frames", "2", "--width", "64",
+                 "--height", "48"]) == 0
+    d = tmp_path / "synthforest" / "Hard" / "P000"
+    meta = json.loads((d / "synth.json").read_text())
+    assert meta["preset"] == "hard" and meta["dynamic"] is True and meta["knobs_version"] == S.KNOBS_VERSION
+    assert meta["conf"]["motion_blur"] == S.PRESETS["hard"]["conf"]["motion_blur"]
+    assert (d / "dynamic_mask" / "000001_left_mask.png").exists()
+    with pytest.raises(ConfigError, match="preset"):
+        S.generate(tmp_path / "x", preset="medium")
+    with pytest.raises(ConfigError, match="motion_blur"):
+        S.make_sequence(0, 0, frames=2, conf={"motion_blur": 2.0})
+
+
+def test_hard_preset_keeps_depth_and_poses_exact():
+    """Blur, exposure, clouds, haze and wind change colours only: the written depth is the sharp
+    static scene at the frame's pose, and depth-projected points land on their true pixels."""
+    seq = S.make_sequence(5, 0, frames=6, width=W, height=H, preset="hard")
+    K, T_cv = seq.K, ned_to_cv(seq.T_c2w_ned)
+    for i in (0, 3):
+        img, depth, _ = seq.render(i)
+        _, depth_static = R.render_static(seq.scene, seq.camera_pose(i), K, seq.size_wh)
+        np.testing.assert_array_equal(depth, depth_static)
+    _, d0, _ = seq.render(0)
+    v, u = np.mgrid[0:H:3, 0:W:3]
+    z0 = d0[v, u].astype(np.float64).ravel()
+    uv0 = np.c_[u.ravel(), v.ravel()].astype(np.float64)
+    keep = z0 < 1000.0
+    T_01 = relative_pose_0to1(T_cv[0], T_cv[1])
+    X1 = _unproject(uv0[keep], z0[keep], K) @ T_01[:3, :3].T + T_01[:3, 3]
+    uv1 = _project(X1, K)
+    inside = (X1[:, 2] > 0.1) & (uv1[:, 0] >= 0) & (uv1[:, 0] <= W - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= H - 1)
+    z1 = seq.depth_at(1, uv1[inside])
+    visible = np.abs(z1 - X1[inside, 2]) < 1e-4 * X1[inside, 2]
+    assert visible.sum() > 300 and visible.mean() > 0.5
+
+
+def test_faster_motion_and_turning():
+    easy = S.make_sequence(0, 0, frames=30, width=W, height=H)
+    hard = S.make_sequence(0, 0, frames=30, width=W, height=H, preset="hard")
+
+    def per_frame(T):
+        fwd = T[:, :3, 0]
+        turn = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", fwd[1:], fwd[:-1]), -1, 1)))
+        return np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1), turn
+
+    (s_e, r_e), (s_h, r_h) = per_frame(easy.T_c2w_ned), per_frame(hard.T_c2w_ned)
+    lo, hi = S.PRESETS["hard"]["conf"]["step_m"]
+    assert np.median(s_h) > lo * 0.85 and s_h.max() < hi * 1.3 and np.median(s_h) > 1.5 * np.median(s_e)
+    assert np.mean(r_h) > 1.5 * np.mean(r_e)
+
+
+def test_haze_brightens_far_pixels_towards_the_haze_colour():
+    seq, rgb0, depth = _render_pose({})
+    _, rgb1, depth1 = _render_pose({"haze_dist_m": 20.0})
+    np.testing.assert_array_equal(depth, depth1)
+    fog = seq.scene.palette.fog * seq.scene.palette.tint     # the white balance applies to the haze too
+    far = (depth > 25.0) & (depth < 1000.0)
+    assert far.sum() > 50
+    assert rgb1[far].mean() > rgb0[far].mean()
+    # Hand-computed: the haze keeps exp(-range / 20 m) of each surface's difference from the haze
+    # colour (range = depth times the ray's length per unit depth), wherever no channel clips.
+    K = seq.K
+    v, u = np.mgrid[0:H, 0:W]
+    rng = depth * np.sqrt(1 + ((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2)
+    ok = (depth < 1000.0) & (rgb0 < 0.999).all(-1) & (np.abs(rgb0 - fog).max(-1) > 0.02)
+    expect = fog + (rgb0[ok] - fog) * np.exp(-rng[ok] / 20.0)[:, None]
+    assert ok.sum() > 1000
+    np.testing.assert_allclose(rgb1[ok], expect, atol=2e-5)
+
+
+def test_motion_blur_smears_along_the_motion_and_stays_centred():
+    base = S.make_sequence(2, 0, frames=4, width=W, height=H)
+    blur = S.make_sequence(2, 0, frames=4, width=W, height=H, conf={"motion_blur": 0.8})
+    sharp, d_s, _ = base.render(1)
+    smeared, d_b, _ = blur.render(1)
+    np.testing.assert_array_equal(d_s, d_b)
+    np.testing.assert_array_equal(base.T_c2w_ned, blur.T_c2w_ned)
+    assert _grad_energy(smeared) < 0.8 * _grad_energy(sharp)
+    # Sub-frame poses interpolate the trajectory: tau 0 / +1 / -1 are the frame and its neighbours.
+    np.testing.assert_allclose(blur.subframe_pose(1, 0.0), blur.camera_pose(1), atol=1e-12)
+    np.testing.assert_allclose(blur.subframe_pose(1, 1.0), blur.camera_pose(2), atol=1e-9)
+    np.testing.assert_allclose(blur.subframe_pose(1, -1.0), blur.camera_pose(0), atol=1e-9)
+    # The flow-warp blur approximates the true average of renders over the exposure.
+    taus = np.linspace(-0.4, 0.4, 9)
+    truth = np.mean([R.render_static(blur.scene, blur.subframe_pose(1, t), blur.K, blur.size_wh)[0] for t in taus], 0)
+    truth = np.round(S._to_srgb(truth) * 255.0)
+    err_blur = np.abs(smeared.astype(float) - truth).mean()
+    err_sharp = np.abs(sharp.astype(float) - truth).mean()
+    assert err_blur < 0.6 * err_sharp
+
+
+def test_exposure_changes_brightness_per_frame_only():
+    plain = S.make_sequence(3, 0, frames=6, width=W, height=H)
+    lit = S.make_sequence(3, 0, frames=6, width=W, height=H, conf={"exposure_jitter": 0.4})
+    assert lit.exposure.shape == (6,) and np.ptp(np.log2(lit.exposure)) > 0.3
+    for i in range(6):
+        a, da, _ = plain.render(i)
+        b, db, _ = lit.render(i)
+        np.testing.assert_array_equal(da, db)
+        if abs(np.log2(lit.exposure[i])) > 0.1:
+            assert (b.mean() > a.mean()) == (lit.exposure[i] > 1.0)
+
+
+def test_cloud_shadows_drift_and_follow_the_sun():
+    seq = S.make_sequence(1, 0, frames=4, width=W, height=H, conf={"cloud_shadow": 0.5, "cloud_speed_m": 2.0})
+    P = np.random.default_rng(0).uniform([-40, -40, -8], [40, 40, 0], (4000, 3))
+    l0 = R.cloud_light(seq.scene, P, 0)
+    assert l0.min() >= 0.5 - 1e-6 and l0.max() <= 1.0 and l0.std() > 0.05
+    assert np.mean(np.abs(R.cloud_light(seq.scene, P, 3) - l0) > 0.05) > 0.1     # it moves
+    # Points on one ray towards the sun share a cloud shadow.
+    sun = seq.scene.palette.sun
+    np.testing.assert_allclose(R.cloud_light(seq.scene, P + 3.0 * sun, 0), l0, atol=1e-5)
+    # Rendering the same pose at another time changes the light, not the depth.
+    _, rgb0, d0 = _render_pose({"cloud_shadow": 0.5, "cloud_speed_m": 2.0}, frame=0)
+    _, rgb3, d3 = _render_pose({"cloud_shadow": 0.5, "cloud_speed_m": 2.0}, frame=3, pose_frame=0)
+    np.testing.assert_array_equal(d0, d3)
+    change = np.abs(rgb3 - rgb0).max(-1)
+    assert np.mean(change > 0.01) > 0.03 and (change[d0 == R.SKY_DEPTH_M] == 0).all()
+
+
+def test_wind_moves_foliage_texture_only():
+    """A bush 4 m ahead: with wind its leaves change between frames, its outline (depth) and the ground do not."""
+    ball = ((np.array([5.0, 0.0, -1.5]), np.array([1.0, 1.0, 1.0])),)
+    scene = _hand_scene(ellipsoids=ball)
+    scene.extra["wind_m"] = 0.05
+    K = S.intrinsics(W, H)
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, -1.5]
+    rgb0, d0 = R.render_static(scene, T, K, (W, H), frame=0)
+    rgb1, d1 = R.render_static(scene, T, K, (W, H), frame=1)
+    np.testing.assert_array_equal(d0, d1)
+    kind = R.cast(scene, T, K, (W, H), R.pixel_grid((W, H)), grid=True)[2].reshape(H, W)
+    leaf = kind == R.KIND_LEAF
+    assert leaf.sum() > 500
+    diff = np.abs(rgb1 - rgb0).max(-1)
+    assert np.mean(diff[leaf] > 1e-3) > 0.5
+    assert diff[~leaf].max() == 0.0
+    scene.extra.pop("wind_m")
+    np.testing.assert_array_equal(R.render_static(scene, T, K, (W, H), frame=0)[0],
+                                  R.render_static(scene, T, K, (W, H), frame=1)[0])
+
+
+def test_low_texture_ground_has_less_contrast():
+    seq, full, _ = _render_pose({})
+    _, flat, _ = _render_pose({"ground_texture": 0.3})
+    uv = R.pixel_grid(seq.size_wh)
+    kind = R.cast(seq.scene, seq.camera_pose(0), seq.K, seq.size_wh, uv, grid=True)[2].reshape(H, W)
+    ground = (kind == R.KIND_GROUND)
+    rows = ground[1:] & ground[:-1]
+    g_full = np.diff(full.mean(-1), axis=0)[rows]
+    g_flat = np.diff(flat.mean(-1), axis=0)[rows]
+    assert rows.sum() > 1000 and np.mean(g_flat ** 2) < 0.4 * np.mean(g_full ** 2)
+    np.testing.assert_array_equal(full[~ground], flat[~ground])     # trunks, foliage, sky untouched
+
+
+def test_repetitive_trunks_are_a_plantation_of_identical_trees():
+    seq = S.make_sequence(0, 0, frames=10, width=W, height=H, conf={"repetitive_trunks": True})
+    sc = seq.scene
+    up = sc.trunk_axis[:, 2] < -0.99
+    standing = up & (sc.trunk_len > 5.0)
+    assert standing.sum() > 50
+    np.testing.assert_array_equal(sc.trunk_radius[standing], 0.2)
+    assert set(sc.trunk_species[standing].tolist()) == {0}
+    # A grid: nearest-neighbour spacing is nearly constant (uniform random spacing is not).
+    xy = sc.trunk_base[standing, :2]
+    dist = np.linalg.norm(xy[:, None] - xy[None], axis=2) + np.eye(len(xy)) * 1e9
+    nn = dist.min(1)
+    a = 1.0 / np.sqrt(S.default_conf["trees_per_m2"])
+    assert np.median(np.abs(nn - a)) < 0.25 * a
+    # Same bark: two trees show the same colour at the same height and angle.
+    j, k = np.nonzero(standing)[0][:2]
+    ang = np.linspace(0, 2 * np.pi, 50, endpoint=False)
+    e1 = np.cross(sc.trunk_axis[j], [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(sc.trunk_axis[j], e1)
+    ring = 0.2 * (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2) + np.array([0.0, 0.0, -1.5])
+    fp = np.full(len(ang), 0.01, np.float32)
+    dn = np.tile([1.0, 0.0, 0.0], (len(ang), 1))
+    cols = [R._shade_trunk(sc, sc.trunk_base[t] * [1, 1, 0] + ring, dn, fp, np.full(len(ang), t)) for t in (j, k)]
+    np.testing.assert_allclose(cols[0], cols[1], atol=1e-5)

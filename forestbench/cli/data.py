@@ -74,6 +74,10 @@ def register(sub) -> None:
     s.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     s.add_argument("--dynamic", action="store_true",
                    help="'Hard' level: add falling leaves that do not follow the static depth")
+    s.add_argument("--preset", choices=("easy", "hard"), default=None,
+                   help="difficulty preset (docs/synthetic.md): easy = the plain generator in Easy/; hard = "
+                        "fast motion, blur, light changes, haze, wind, low-texture ground, repetitive trunks "
+                        "and falling leaves in Hard/ (default: no preset, --dynamic picks the level)")
     s.add_argument("--stereo", action="store_true", help="also render the right camera (image_right, pose_right)")
     s.add_argument("--width", type=int, default=640, metavar="W", help="image width (default 640)")
     s.add_argument("--height", type=int, default=480, metavar="H", help="image height (default 480)")
@@ -140,7 +144,7 @@ def _synth(args) -> int:
 
     paths = generate(args.out, sequences=args.sequences, frames=args.frames, seed=args.seed, dynamic=args.dynamic,
                      stereo=args.stereo, width=args.width, height=args.height, overwrite=args.overwrite,
-                     progress=not getattr(args, "quiet", False))
+                     progress=not getattr(args, "quiet", False), preset=args.preset)
     for p in paths:
         print(p)
     return 0
