@@ -1,11 +1,12 @@
 """Per-frame render time of the synthetic forest generator (target: < 1 s at 640x480 on one core).
 
     .venv/bin/python benchmarks/bench_synth.py [--frames 10] [--width 640 --height 480] [--dynamic]
+                                               [--preset easy|hard]
 
-Prints the scene build time, then per frame the ray casting, shading and (with --dynamic)
-falling-leaf time, and the median/max over the frames, as wall time and as this process's CPU
-time (the fair number on a shared machine). File writing is not included: it is
-PNG/.npy encoding, the same for any renderer.
+Prints the scene build time, then per frame the ray casting, shading, motion blur (presets
+with motion_blur) and falling-leaf time (--dynamic or a preset with leaves), and the
+median/max over the frames, as wall time and as this process's CPU time (the fair number on a
+shared machine). File writing is not included: it is PNG/.npy encoding, the same for any renderer.
 """
 
 from __future__ import annotations
@@ -31,11 +32,14 @@ def main() -> int:
     ap.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
     ap.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     ap.add_argument("--dynamic", action="store_true", help="also draw falling leaves")
+    ap.add_argument("--preset", choices=sorted(S.PRESETS), default=None, help="difficulty preset (default none)")
     a = ap.parse_args()
 
     t = time.perf_counter()
-    seq = S.make_sequence(a.seed, 0, frames=a.frames, dynamic=a.dynamic, width=a.width, height=a.height)
+    seq = S.make_sequence(a.seed, 0, frames=a.frames, dynamic=a.dynamic, width=a.width, height=a.height,
+                          preset=a.preset)
     build = time.perf_counter() - t
+    print(f"preset: {a.preset or 'none (default generator)'}")
     sc = seq.scene
     print(f"scene: {len(sc.trunk_len)} trunks, {len(sc.ell_center)} foliage blobs, "
           f"{0 if seq.particles is None else len(seq.particles.radius)} leaves; built in {build:.3f} s")
@@ -47,16 +51,21 @@ def main() -> int:
         t0 = time.perf_counter()
         d, tt, kind, idx = R.cast(sc, T, seq.K, seq.size_wh, uv, grid=True)
         t1 = time.perf_counter()
-        rgb = R.shade(sc, T[:3, 3], d, tt, kind, idx, float(seq.K[0, 0]))
+        rgb = R.shade(sc, T[:3, 3], d, tt, kind, idx, float(seq.K[0, 0]), i).reshape(a.height, a.width, 3)
+        depth = np.where(np.isfinite(tt), tt, R.SKY_DEPTH_M).astype(np.float32).reshape(a.height, a.width)
         t2 = time.perf_counter()
-        if seq.particles is not None:
-            depth = np.where(np.isfinite(tt), tt, R.SKY_DEPTH_M).astype(np.float32).reshape(a.height, a.width)
-            S._draw_leaves(rgb.reshape(a.height, a.width, 3), depth, seq.particles, i, T, seq.K)
+        if seq.motion_blur > 0.0 and a.frames > 1:
+            ends = [seq.subframe_pose(i, s * 0.5 * seq.motion_blur) for s in (-1.0, 1.0)]
+            rgb = S._motion_blur(rgb, depth, T, ends, seq.K)
         t3 = time.perf_counter()
-        totals.append(t3 - t0)
+        if seq.particles is not None:
+            S._draw_leaves(rgb, depth, seq.particles, i, T, seq.K)
+        t4 = time.perf_counter()
+        totals.append(t4 - t0)
         cpus.append(time.process_time() - c0)
-        print(f"frame {i:3d}: cast {1e3 * (t1 - t0):6.1f} ms  shade {1e3 * (t2 - t1):6.1f} ms  "
-              f"leaves {1e3 * (t3 - t2):5.1f} ms  total {1e3 * (t3 - t0):6.1f} ms  (cpu {1e3 * cpus[-1]:6.1f} ms)")
+        print(f"frame {i:3d}: cast {1e3 * (t1 - t0):6.1f} ms  shade {1e3 * (t2 - t1):6.1f} ms  blur "
+              f"{1e3 * (t3 - t2):5.1f} ms  leaves {1e3 * (t4 - t3):5.1f} ms  total {1e3 * (t4 - t0):6.1f} ms  "
+              f"(cpu {1e3 * cpus[-1]:6.1f} ms)")
     tot, cpu = np.array(totals), np.array(cpus)
     verdict = "OK" if np.median(cpu) < 1.0 else "SLOWER than the 1 s target"
     print(f"{a.width}x{a.height}: median {1e3 * np.median(tot):.1f} ms/frame, max {1e3 * tot.max():.1f} ms "

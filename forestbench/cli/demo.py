@@ -81,33 +81,60 @@ def loud(msg: str) -> None:
 
 def generate_forest(data: Path, sequences: int, frames: int, width: int, height: int,
                     progress: bool) -> list[Path]:
-    """Render the static (Easy) and dynamic (Hard) sequences that are not there yet."""
-    from forestbench.loaders.synthetic import generate
+    """Render the Easy and Hard sequences (synthetic presets "easy" and "hard") that are not there yet.
+
+    A folder is reused only when its synth.json says it was rendered with the same preset, knob
+    version, frame count and size; anything else (e.g. an older demo's Hard level) is re-rendered.
+    """
+    from forestbench.loaders.synthetic import PRESETS, generate
 
     dirs = []
-    for dynamic, level in ((False, "Easy"), (True, "Hard")):
-        level_dir = data / SYNTH_ENV / level
+    for preset in ("easy", "hard"):
+        level_dir = data / SYNTH_ENV / PRESETS[preset]["level"]
         wanted = [level_dir / f"P{k:03d}" for k in range(sequences)]
-        if all(d.is_dir() for d in wanted):
-            log.info("reusing the %s sequences in %s", level, level_dir)
+        if all(_synth_matches(d, preset, frames, width, height) for d in wanted):
+            log.info("reusing the %s sequences in %s", preset, level_dir)
             dirs += wanted
             continue
-        log.info("rendering %d %s sequences of %d frames (%dx%d)", sequences, level, frames, width, height)
-        dirs += generate(data, sequences=sequences, frames=frames, dynamic=dynamic, width=width, height=height,
-                         env=SYNTH_ENV, overwrite=True, progress=progress)
+        log.info("rendering %d %s sequences of %d frames (%dx%d)", sequences, preset, frames, width, height)
+        dirs += generate(data, sequences=sequences, frames=frames, width=width, height=height, env=SYNTH_ENV,
+                         overwrite=True, progress=progress, preset=preset)
     return dirs
 
 
+def _synth_matches(folder: Path, preset: str, frames: int, width: int, height: int) -> bool:
+    """Whether ``folder`` holds a complete trajectory rendered by the current generator with these arguments."""
+    import json
+
+    from forestbench.loaders.synthetic import GENERATOR_VERSION, KNOBS_VERSION
+
+    try:
+        meta = json.loads((folder / "synth.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return (meta.get("preset"), meta.get("knobs_version"), meta.get("generator_version"), meta.get("frames"),
+            meta.get("width"), meta.get("height")) == (preset, KNOBS_VERSION, GENERATOR_VERSION, frames, width,
+                                                       height)
+
+
 def build_demo_pairset(data: Path, out: Path, progress: bool) -> Path:
+    """The demo's pair set over every trajectory in ``data``; an existing one is reused only if it
+    covers exactly those trajectories and its images' sha1 still match (else it is rebuilt)."""
     from forestbench.loaders import PairSet, build_tartanair_pairset
 
     if out.exists():
         try:
-            PairSet.open(out).close()
-            log.info("reusing pair set %s", out)
-            return out
-        except Exception as exc:  # noqa: BLE001 - any unreadable file is rebuilt
-            log.warning("pair set %s unreadable (%s); rebuilding it", out, exc)
+            with PairSet.open(out) as ps:
+                ps.verify()
+                groups = set(ps.frame_groups)
+            on_disk = {f"{d.parent.parent.name}/{d.parent.name}/{d.name}" for d in data.glob(f"{SYNTH_ENV}/*/P*")
+                       if d.is_dir()}
+            if groups == on_disk:
+                log.info("reusing pair set %s", out)
+                return out
+            log.info("pair set %s covers other trajectories than %s; rebuilding it", out, data)
+        except Exception as exc:  # noqa: BLE001 - any unreadable or stale file is rebuilt
+            log.warning("pair set %s unreadable or stale (%s); rebuilding it", out, exc)
     return build_tartanair_pairset(data, out, max_gap=2, overwrite=True, progress=progress)
 
 
