@@ -41,7 +41,8 @@ def figures(wh) -> dict[str, list[np.ndarray]]:
         "synth_presets": [_frame({}, wh), _frame({}, wh, preset="hard")],
         "synth_motion": [_frame({}, wh, 0), _frame({}, wh, 2), _frame(motion, wh, 0), _frame(motion, wh, 2)],
         "synth_exposure": [_frame({"exposure_jitter": hard["exposure_jitter"]}, wh, f) for f in (1, 2)],
-        "synth_clouds": [_frame(clouds, wh, f, pose_frame=1) for f in (1, 3)],
+        # Six frames apart: the drift of two consecutive frames is hard to see at this size.
+        "synth_clouds": [_frame(clouds, wh, f, pose_frame=1, frames=8) for f in (1, 7)],
         "synth_blur": [_frame({}, wh), _frame({"motion_blur": hard["motion_blur"], "step_m": hard["step_m"]}, wh)],
         "synth_haze": [_frame({}, wh), _frame({"haze_dist_m": hard["haze_dist_m"]}, wh)],
         "synth_wind": [_frame({"wind_m": 0.3}, wh, f, pose_frame=1) for f in (1, 2)],

@@ -79,3 +79,42 @@ def test_colour_filter_removes_leaves_keeps_static(hard_pairset):
             assert kept > 0.8
         else:
             assert kept < 0.3
+
+
+@pytest.fixture(scope="module")
+def hard_preset_pairset(tmp_path_factory):
+    loaders = pytest.importorskip("forestbench.loaders")
+    if not hasattr(loaders, "build_tartanair_pairset"):
+        pytest.skip("forestbench.loaders.build_tartanair_pairset not available yet")
+    out = tmp_path_factory.mktemp("synth_hard_preset")
+    d = S.generate(out, frames=2, seed=1, preset="hard", width=W, height=H, progress=False)[0]
+    ps_path = loaders.build_tartanair_pairset(out, out / "ps.h5", progress=False)
+    return d, loaders.PairSet.open(ps_path)
+
+
+def test_hard_preset_labels_stay_exact(hard_preset_pairset):
+    """Motion blur, exposure, clouds, haze and wind leave the depth-projected labels' geometry exact:
+    static pixels moved with the true depth and pose are labelled as each other's matches."""
+    import cv2
+
+    d, ps = hard_preset_pairset
+    p = ps[0]
+    assert ps.pair_groups[0].endswith("Hard/P000")
+    T_cv = ned_to_cv(pose7_to_T(np.loadtxt(d / "pose_left.txt")))
+    np.testing.assert_allclose(p.T_0to1, inv_T(T_cv[1]) @ T_cv[0], atol=1e-9)
+    depth = np.load(d / "depth_left" / "000000_left_depth.npy")
+    leaf = cv2.imread(str(d / "dynamic_mask" / "000000_left_mask.png"), cv2.IMREAD_UNCHANGED) > 0
+    near_leaf = cv2.dilate(leaf.astype(np.uint8), np.ones((11, 11), np.uint8)) > 0
+    kp0 = _grid_pixels((depth < 1000) & ~near_leaf, 24)
+    kp1 = _reproject(kp0, depth, p.T_0to1, p.K0)
+    inside = (kp1[:, 0] >= 0) & (kp1[:, 0] <= W - 1) & (kp1[:, 1] >= 0) & (kp1[:, 1] <= H - 1)
+    kp0, kp1 = kp0[inside], kp1[inside]
+    assert len(kp0) > 100
+    m_geo, _ = ps.label(0, kp0, kp1, colour_th=None)
+    positive = m_geo >= 0
+    assert positive.mean() > 0.7
+    np.testing.assert_array_equal(m_geo[positive], np.nonzero(positive)[0])
+    # The colour filter only ever turns positives into "ignore" (-2), never into other matches.
+    m_col, _ = ps.label(0, kp0, kp1)
+    kept = m_col[positive]
+    assert ((kept == -2) | (kept == np.nonzero(positive)[0])).all()
