@@ -77,9 +77,9 @@ KNOBS_VERSION = 1
 PRESETS = {
     "easy": {"level": "Easy", "dynamic": False, "conf": {}},
     "hard": {"level": "Hard", "dynamic": True, "conf": {
-        "step_m": (0.6, 0.9), "turn_scale": 2.5, "turn_period": 0.6, "exposure_jitter": 0.35,
-        "cloud_shadow": 0.45, "cloud_speed_m": 0.8, "motion_blur": 0.5, "haze_dist_m": 45.0,
-        "wind_m": 0.05, "ground_texture": 0.35, "repetitive_trunks": True}},
+        "step_m": (0.6, 0.85), "turn_scale": 2.5, "turn_period": 0.6, "exposure_jitter": 0.25,
+        "cloud_shadow": 0.35, "cloud_speed_m": 0.6, "motion_blur": 0.25, "haze_dist_m": 150.0,
+        "wind_m": 0.1, "ground_texture": 0.7, "repetitive_trunks": True}},
 }
 
 

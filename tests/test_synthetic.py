@@ -580,6 +580,12 @@ def test_faster_motion_and_turning():
     lo, hi = S.PRESETS["hard"]["conf"]["step_m"]
     assert np.median(s_h) > lo * 0.85 and s_h.max() < hi * 1.3 and np.median(s_h) > 1.5 * np.median(s_e)
     assert np.mean(r_h) > 1.5 * np.mean(r_e)
+    # The plantation still keeps clear of the (faster) path.
+    sc, T = hard.scene, hard.T_c2w_ned
+    c = T[:, None, :3, 3] - sc.trunk_base[None]
+    s = np.clip(np.einsum("fnk,nk->fn", c, sc.trunk_axis), 0, sc.trunk_len[None])
+    dist = np.linalg.norm(c - s[..., None] * sc.trunk_axis[None], axis=2) - sc.trunk_radius[None]
+    assert dist.min() >= S.CLEARANCE_M - 1e-6
 
 
 def test_haze_brightens_far_pixels_towards_the_haze_colour():
