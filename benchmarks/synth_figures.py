@@ -4,7 +4,7 @@
 
 Each figure is two (or four) panels of the same seed side by side, rendered by the real
 generator: the knob off and on, or two consecutive frames where the knob acts over time. PNGs
-are written with the strongest zlib level; at 256x192 per panel each is well under 150 kB.
+are written with the strongest zlib level; at 192x144 per panel each is under 100 kB.
 """
 
 from __future__ import annotations
@@ -36,13 +36,12 @@ def figures(wh) -> dict[str, list[np.ndarray]]:
     """name -> panels (left to right; four panels make a 2 x 2 grid)."""
     hard = S.PRESETS["hard"]["conf"]
     motion = {k: hard[k] for k in ("step_m", "turn_scale", "turn_period")}
-    clouds = {k: hard[k] for k in ("cloud_shadow", "cloud_speed_m")}
+    clouds = {"cloud_shadow": 0.6, "cloud_speed_m": 3.0}     # stronger than "hard", to be visible here
     return {
         "synth_presets": [_frame({}, wh), _frame({}, wh, preset="hard")],
         "synth_motion": [_frame({}, wh, 0), _frame({}, wh, 2), _frame(motion, wh, 0), _frame(motion, wh, 2)],
         "synth_exposure": [_frame({"exposure_jitter": hard["exposure_jitter"]}, wh, f) for f in (1, 2)],
-        # Six frames apart: the drift of two consecutive frames is hard to see at this size.
-        "synth_clouds": [_frame(clouds, wh, f, pose_frame=1, frames=8) for f in (1, 7)],
+        "synth_clouds": [_frame(clouds, wh, f, pose_frame=1, frames=20) for f in (1, 19)],
         "synth_blur": [_frame({}, wh), _frame({"motion_blur": hard["motion_blur"], "step_m": hard["step_m"]}, wh)],
         "synth_haze": [_frame({}, wh), _frame({"haze_dist_m": hard["haze_dist_m"]}, wh)],
         "synth_wind": [_frame({"wind_m": 0.3}, wh, f, pose_frame=1) for f in (1, 2)],
@@ -69,8 +68,8 @@ def main() -> int:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="docs/figures", help="output folder (default docs/figures)")
-    ap.add_argument("--width", type=int, default=256, help="panel width (default 256)")
-    ap.add_argument("--height", type=int, default=192, help="panel height (default 192)")
+    ap.add_argument("--width", type=int, default=192, help="panel width (default 192)")
+    ap.add_argument("--height", type=int, default=144, help="panel height (default 144)")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
