@@ -717,3 +717,30 @@ def test_repetitive_trunks_are_a_plantation_of_identical_trees():
     dn = np.tile([1.0, 0.0, 0.0], (len(ang), 1))
     cols = [R._shade_trunk(sc, sc.trunk_base[t] * [1, 1, 0] + ring, dn, fp, np.full(len(ang), t)) for t in (j, k)]
     np.testing.assert_allclose(cols[0], cols[1], atol=1e-5)
+
+
+def test_demo_renders_presets_and_replaces_stale_levels(tmp_path):
+    """forestbench demo's data stage: Easy/Hard from the presets; an older Hard level (plain
+    generator with leaves) or another size is re-rendered, a matching one is reused, and the pair
+    set is rebuilt when its images changed."""
+    from forestbench.cli.demo import build_demo_pairset, generate_forest
+
+    data = tmp_path / "data"
+    old = S.generate(data, frames=2, width=48, height=36, dynamic=True, progress=False)[0]
+    stamp = (old / "image_left" / "000001_left.png").read_bytes()
+    ps = build_demo_pairset(data, tmp_path / "ps.h5", False)
+    dirs = generate_forest(data, 1, 2, 48, 36, False)
+    assert [d.parent.name for d in dirs] == ["Easy", "Hard"]
+    assert json.loads((dirs[1] / "synth.json").read_text())["preset"] == "hard"
+    assert (dirs[1] / "image_left" / "000001_left.png").read_bytes() != stamp
+    mtimes = [(d / "synth.json").stat().st_mtime_ns for d in dirs]
+    assert generate_forest(data, 1, 2, 48, 36, False) == dirs
+    assert [(d / "synth.json").stat().st_mtime_ns for d in dirs] == mtimes       # reused
+    from forestbench.loaders import PairSet
+
+    ps = build_demo_pairset(data, tmp_path / "ps.h5", False)          # stale (old Hard images): rebuilt
+    with PairSet.open(ps) as p:
+        p.verify()
+        assert sorted(set(p.pair_groups)) == ["synthforest/Easy/P000", "synthforest/Hard/P000"]
+    generate_forest(data, 1, 2, 64, 48, False)                          # another size: re-rendered
+    assert json.loads((dirs[0] / "synth.json").read_text())["width"] == 64
