@@ -12,7 +12,8 @@ log = logging.getLogger(__name__)
 
 DESCRIPTION = """\
 Run forestbench end to end on a synthetic forest, offline:
-  1. render static (Easy) and dynamic (Hard, falling leaves) sequences into OUT/data
+  1. render the synthetic presets "easy" (Easy) and "hard" (Hard: wider motion, exposure change,
+     blur, haze, wind, low-texture ground, repetitive trunks, falling leaves) into OUT/data
   2. build the pair set OUT/pairsets/synthforest.h5 (consecutive frames and gap 2)
   3. run the demo matrix (forestbench/cli/demo.toml, shipped with the package) into OUT/results:
      sift-nn, orb-nn and aliked-nn (bundled weights) always run; baselines whose weights are
