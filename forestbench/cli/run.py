@@ -68,7 +68,37 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, metavar="RESULTS_DIR", help="results directory (tables + cache/)")
     p.add_argument("--overwrite", action="store_true", help="recompute the prediction cache(s) from scratch")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _engine_args(p)
     p.set_defaults(func=_run)
+
+
+def _engine_args(p) -> None:
+    """Where a matrix runs (docs/distributed.md); none of these enters a cache hash."""
+    g = p.add_argument_group("engine (docs/distributed.md)")
+    g.add_argument("--engine", choices=("serial", "ray"), default="serial",
+                   help="serial (default, the reference) or ray: shard the matrix over a Ray cluster")
+    g.add_argument("--address", default="local", metavar="local|auto|HOST:PORT",
+                   help="with --engine ray: local starts Ray on this machine and stops it at the end (default); "
+                        "auto uses $RAY_ADDRESS; HOST:PORT joins a running cluster")
+    g.add_argument("--shard-pairs", type=int, default=256, metavar="N",
+                   help="with --engine ray: a trajectory with more pairs is cut into frame blocks of ~N pairs")
+    g.add_argument("--gpus-per-task", type=float, default=0.0, metavar="G",
+                   help="with --engine ray: GPUs per export task (use device = \"cuda\" in the matrix)")
+    g.add_argument("--cpus-per-task", type=int, default=1, metavar="C",
+                   help="with --engine ray: CPUs per task (its torch/OpenCV threads)")
+    g.add_argument("--max-retries", type=int, default=3, metavar="K",
+                   help="with --engine ray: retries of a task whose worker died (errors are not retried)")
+
+
+def _run_ray(args) -> int:
+    from ..distributed.engine import EngineOptions, run_matrix_ray
+
+    opts = EngineOptions(args.address, args.shard_pairs, args.gpus_per_task, args.cpus_per_task, args.max_retries)
+    report = run_matrix_ray(args.matrix, args.out, overwrite=args.overwrite, pairset_root=args.pairset_root,
+                            weights_dir=args.weights_dir, progress=not args.no_progress, options=opts)
+    print(f"{len(report.run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet); "
+          f"{len(report.exports)} export tasks, engine start {report.startup_s:.1f} s, merge {report.merge_s:.1f} s")
+    return 0
 
 
 def _run(args) -> int:
@@ -90,12 +120,16 @@ def _run(args) -> int:
                               ("--source-root", args.source_root), ("--dataset-label", args.dataset_label)) if v]
         if bad:
             raise ConfigError(f"with --matrix, set {', '.join(bad)} in the matrix file instead")
+        if args.engine == "ray":
+            return _run_ray(args)
         from ..runner import run_matrix
 
         run_ids = run_matrix(args.matrix, args.out, overwrite=args.overwrite, pairset_root=args.pairset_root,
                              weights_dir=args.weights_dir, progress=not args.no_progress)
         print(f"{len(run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet)")
         return 0
+    if args.engine != "serial":
+        raise ConfigError("--engine ray runs a --matrix (a one-cell matrix runs one baseline)")
     if not args.baseline:
         raise ConfigError("--baseline NAME is required with --pairset")
     conf = parse_set_args(args.overrides)

@@ -1,0 +1,5 @@
+"""Scale-out of `forestbench run` and `forestbench vo bench` over a Ray cluster (docs/distributed.md).
+
+``shards`` (units of work and the merge of their files) and ``tasks`` (what a worker runs) are
+plain Python; only ``engine`` and ``vo_bench`` import ray, and only when ``--engine ray`` is used.
+"""

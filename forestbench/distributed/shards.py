@@ -1,0 +1,228 @@
+"""Units of work of a distributed export and the merge of their shard files into a cache.
+
+A run's prediction cache is filled by *shards*: each task writes the items it computes to its
+own HDF5 file beside the cache (``<cache stem>.shard-<id>.h5``, the cache's schema and header),
+and only the driver copies finished items into the cache, verifies them and deletes the shard.
+
+Work is split per pair-set group (trajectory or sequence): a group with more pairs than
+``shard_pairs`` is cut into contiguous blocks of frames; a block task extracts its frames and
+matches the pairs inside it, and pairs that cross a block boundary (or need a frame an earlier run
+stored) are matched by a follow-up task whose shard is seeded with those features from the cache.
+Every frame is extracted once per cache.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..cache import canonical_json, check_header, config_hash
+from ..errors import CacheExistsError
+
+log = logging.getLogger(__name__)
+
+#: Root attribute of a cache or shard: json list of the hosts that exported its items.
+HOSTS_ATTR = "export_hosts"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What a worker needs to plan a run again (paths and config only: picklable, no open file)."""
+
+    pairset_path: str
+    baseline: str
+    conf: dict  # merged baseline config, weights_dir included
+    estimator: str
+    ransac_th_px: float
+    out_dir: str
+    max_pairs: int | None
+    pair_stride: int
+    seed: int
+    dataset_label: str | None
+    # What the driver planned; a worker whose plan differs refuses the task.
+    run_hash: str
+    run_id: str
+    weights_sha256: dict
+    forestbench_version: str
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """One export task: extract ``frames`` and match ``pairs`` of a run into ``shard_path``.
+
+    ``seed_frames`` are frames the pairs need whose features the driver copied into the shard
+    from the cache before submitting it (they are never extracted again)."""
+
+    run: RunSpec
+    shard_path: str
+    frames: tuple
+    pairs: tuple
+    seed_frames: tuple = ()
+    threads: int = 1
+
+    @property
+    def items(self) -> int:
+        return len(self.frames) + len(self.pairs)
+
+
+def shard_path(cache_path: Path, frames, pairs) -> Path:
+    """Where the shard of these items lives: named by them, so a retry or a rerun finds it."""
+    key = config_hash({"frames": [int(f) for f in frames], "pairs": [int(p) for p in pairs]})[:12]
+    return cache_path.with_name(f"{cache_path.stem}.shard-{key}.h5")
+
+
+def leftover_shards(cache_path: Path) -> list[Path]:
+    """Shard files of a cache that an interrupted run left behind (merged before planning)."""
+    return sorted(cache_path.parent.glob(f"{cache_path.stem}.shard-*.h5*"))
+
+
+def _blocks(frames: np.ndarray, n_blocks: int) -> list[np.ndarray]:
+    return [b for b in np.array_split(frames, n_blocks) if len(b)]
+
+
+def split_group(pair_frames: np.ndarray, pairs: np.ndarray, todo_frames: set, done_frames: set,
+                shard_pairs: int) -> tuple[list, list]:
+    """Cut one group's work into ``(frames, pairs)`` blocks and the pairs left for follow-ups.
+
+    pair_frames: (N, 2) frame indices of the whole pair set; pairs: the group's pairs still to match;
+    todo_frames: frames of the run still to extract; done_frames: frames already in the cache.
+    A pair belongs to a block when both its frames are extracted in that block; a pair needing a
+    frame from another block or from the cache is returned as a follow-up pair.
+    """
+    pf = pair_frames[pairs] if len(pairs) else np.zeros((0, 2), np.int64)
+    group_frames = np.unique(pf.reshape(-1))
+    own = np.array(sorted(todo_frames.intersection(group_frames.tolist())), np.int64)
+    n_blocks = max(1, -(-len(pairs) // max(1, shard_pairs)))
+    blocks, placed = [], np.zeros(len(pairs), bool)
+    for block in _blocks(own, n_blocks):
+        inside = np.isin(pf, block).all(axis=1) & ~placed
+        placed |= inside
+        blocks.append((block.tolist(), pairs[inside].tolist()))
+    follow = pairs[~placed].tolist()
+    unknown = set(pf[~placed].reshape(-1).tolist()) - done_frames - todo_frames
+    assert not unknown, f"frames {sorted(unknown)} are neither planned nor cached"
+    return blocks, follow
+
+
+def chunks(items: list, size: int) -> list[list]:
+    size = max(1, int(size))
+    return [items[i:i + size] for i in range(0, len(items), size)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Cache items: which are done, copy one (done flagged last), merge a shard
+# ---------------------------------------------------------------------------------------------
+def done_keys(group) -> set[int]:
+    """Indices of the items of a cache group (``features`` or ``matches``) flagged done."""
+    return {int(k) for k, item in group.items() if bool(item.attrs.get("done", False))}
+
+
+def copy_item(src_item, dst_parent, key: str) -> None:
+    """Copy one cache item (a frame's group or a pair's table) into ``dst_parent[key]``.
+
+    The data and every attribute but ``done`` are copied first, then ``done`` is set and the
+    file flushed: a reader that sees the flag sees the whole item, as for an item a model wrote."""
+    if key in dst_parent:
+        del dst_parent[key]  # a half-copied item of a merge that was interrupted
+    dst_parent.copy(src_item, key, without_attrs=True)
+    _copy_child_attrs(src_item, dst_parent[key])
+    dst = dst_parent[key]
+    for name, value in src_item.attrs.items():
+        if name != "done":
+            dst.attrs[name] = value
+    dst.attrs["done"] = True
+    dst.file.flush()
+
+
+def _copy_child_attrs(src, dst) -> None:
+    if not hasattr(src, "items"):
+        return
+    for name, child in src.items():
+        for attr, value in child.attrs.items():
+            dst[name].attrs[attr] = value
+        _copy_child_attrs(child, dst[name])
+
+
+def items_equal(a, b) -> bool:
+    """Whether two cache items hold the same data, attributes and children."""
+    if hasattr(a, "keys") != hasattr(b, "keys"):
+        return False
+    if set(a.attrs) != set(b.attrs) or any(not np.array_equal(np.asarray(a.attrs[k]), np.asarray(b.attrs[k]))
+                                           for k in a.attrs):
+        return False
+    if hasattr(a, "keys"):
+        return set(a) == set(b) and all(items_equal(a[k], b[k]) for k in a)
+    return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a[()], b[()])
+
+
+def read_hosts(h5) -> list:
+    raw = h5.attrs.get(HOSTS_ATTR)
+    return json.loads(raw) if raw is not None else []
+
+
+def add_hosts(h5, hosts: list) -> None:
+    """Record hosts (dicts) that exported items of a cache or shard, each once."""
+    known = read_hosts(h5)
+    for host in hosts:
+        if host not in known:
+            known.append(host)
+    h5.attrs[HOSTS_ATTR] = canonical_json(known)
+
+
+@dataclass
+class Merged:
+    frames: int = 0  # items copied into the cache
+    pairs: int = 0
+    skipped: int = 0  # done in the shard and already done in the cache
+
+
+def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, schema_version: int) -> Merged:
+    """Copy a shard's done items into the cache (opened by the caller's process only), verify each
+    copy, then delete the shard. An unreadable shard (its writer was killed) is deleted: it holds
+    only that task's work, which is planned again. A shard made by another config raises."""
+    import h5py
+
+    merged = Merged()
+    try:
+        src = h5py.File(shard, "r")
+    except BlockingIOError:
+        raise CacheExistsError(f"shard {shard} is open in another process (a task of another run still "
+                               f"writes it); wait for it to finish") from None
+    except OSError as exc:
+        log.warning("shard %s is unreadable (%s; its task was killed); deleting it", shard, exc)
+        os.unlink(shard)
+        return merged
+    with src, h5py.File(cache_path, "a") as dst:
+        stored = check_header(src, shard, kind, schema_version)
+        if canonical_json(stored) != canonical_json(cache_config):
+            raise CacheExistsError(f"shard {shard} was made by another config than its cache {cache_path}")
+        for group in ("features", "matches"):
+            _merge_group(src.get(group), dst.require_group(group), group, merged)
+        add_hosts(dst, read_hosts(src))
+        dst.flush()
+    os.unlink(shard)
+    log.info("merged %s: %d frames, %d pairs (%d already cached)", shard.name, merged.frames, merged.pairs,
+             merged.skipped)
+    return merged
+
+
+def _merge_group(src_g, dst_g, group: str, merged: Merged) -> None:
+    if src_g is None:
+        return
+    have = done_keys(dst_g)
+    for key in sorted(done_keys(src_g)):
+        if key in have:
+            merged.skipped += 1
+            continue
+        copy_item(src_g[str(key)], dst_g, str(key))
+        if not items_equal(src_g[str(key)], dst_g[str(key)]):
+            raise CacheExistsError(f"{dst_g.file.filename}: {group}/{key} differs from its shard after the copy")
+        if group == "features":
+            merged.frames += 1
+        else:
+            merged.pairs += 1
