@@ -41,7 +41,8 @@ class EngineReport:
 
     run_ids: list = field(default_factory=list)
     exports: list = field(default_factory=list)  # one dict per finished export task (tasks.export_shard)
-    merged: list = field(default_factory=list)  # shards.Merged per merged shard, leftovers included
+    merged: list = field(default_factory=list)  # shards.Merged per shard of this run's tasks
+    leftovers: list = field(default_factory=list)  # shards.Merged per shard an earlier run left
     startup_s: float = 0.0
     merge_s: float = 0.0
     wall_s: float = 0.0
@@ -157,7 +158,7 @@ def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> tuple
     _open_cache(job.plan, overwrite).close()
     t0 = time.perf_counter()
     for shard in [] if overwrite else leftovers:
-        report.merged.append(sh.merge_shard(job.plan.cache_path, shard, job.plan.cache_config, CACHE_KIND,
+        report.leftovers.append(sh.merge_shard(job.plan.cache_path, shard, job.plan.cache_config, CACHE_KIND,
                                             CACHE_SCHEMA_VERSION))
     report.merge_s += time.perf_counter() - t0
     with h5py.File(job.plan.cache_path, "r") as h5:

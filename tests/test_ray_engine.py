@@ -1,0 +1,351 @@
+"""`forestbench run --matrix --engine ray` on a real two-node Ray cluster on 127.0.0.1 (no mocks).
+
+One cluster serves the module: a head with 2 CPUs and 2 logical GPUs and a second node with 2 CPUs,
+started with ray.cluster_utils.Cluster and stopped (by its process ids) at the end. Usage stats are
+off, the temp dir is short, and every address is 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+# Ray turns 127.0.0.1 into the machine's routable address on Linux (services.resolve_ip_for_localhost)
+# unless its "cluster mode" switch is off; off, every node, driver and worker uses the loopback address.
+os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+ray = pytest.importorskip("ray", reason="the Ray engine's tests need ray (pinned in requirements.lock)")
+
+from conftest import REPO, build_synth_pairset  # noqa: E402
+
+from forestbench.distributed.engine import EngineOptions, run_matrix_ray  # noqa: E402
+
+pytestmark = pytest.mark.slow
+BUDGETS = [128, 256]
+TIMING_COLUMNS = {"runs": ["started_at", "threads", "engine", "export_hosts"],
+                  "per_pair": ["extract_ms", "match_ms", "estimate_ms"], "summary": []}
+STORE_MB = 80 * 1024 * 1024
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from ray.cluster_utils import Cluster
+
+    tmp = tempfile.mkdtemp(prefix="fbray", dir="/tmp")  # Unix socket paths must stay short
+    old_tmp = os.environ.get("RAY_TMPDIR")
+    os.environ["RAY_TMPDIR"] = tmp  # Ray's address file too, instead of the shared /tmp/ray
+    os.mkdir(os.path.join(tmp, "ray"))
+    node = {"node_ip_address": "127.0.0.1", "temp_dir": os.path.join(tmp, "ray"), "object_store_memory": STORE_MB,
+            "include_dashboard": False}
+    c = Cluster(initialize_head=True, head_node_args={**node, "num_cpus": 2, "num_gpus": 2})
+    try:
+        c.add_node(**{k: v for k, v in node.items() if k != "include_dashboard"}, num_cpus=2)
+        ray.init(address=c.address, log_to_driver=False)
+        yield c
+    finally:
+        ray.shutdown()
+        c.shutdown()
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old_tmp is None:
+            os.environ.pop("RAY_TMPDIR", None)
+        else:
+            os.environ["RAY_TMPDIR"] = old_tmp
+
+
+@pytest.fixture(scope="module")
+def pairset(tmp_path_factory) -> Path:
+    """Two trajectories (static, dynamic) of 12 frames: 24 frames, 22 pairs."""
+    return build_synth_pairset(tmp_path_factory.mktemp("ray_ps"), frames=12)
+
+
+def write_matrix(folder: Path, pairset: Path, baselines, budgets) -> Path:
+    path = folder / "matrix.toml"
+    path.write_text(f'[matrix]\npairsets = ["{pairset}"]\nbaselines = {list(baselines)!r}\n'
+                    f'max_keypoints = {list(budgets)!r}\ndataset_label = "synthforest"\n'.replace("'", '"'))
+    return path
+
+
+@pytest.fixture(scope="module")
+def serial(pairset, tmp_path_factory) -> Path:
+    from forestbench.runner import run_matrix
+
+    out = tmp_path_factory.mktemp("ray_serial")
+    run_matrix(write_matrix(out, pairset, ["sift-nn", "orb-nn"], BUDGETS), out / "results", progress=False)
+    return out / "results"
+
+
+@pytest.fixture(scope="module")
+def sharded(cluster, pairset, tmp_path_factory):
+    """The demo's matrix shape (sift-nn, orb-nn, two budgets) with 8-pair shards: 4+ per cache."""
+    out = tmp_path_factory.mktemp("ray_sharded")
+    report = run_matrix_ray(write_matrix(out, pairset, ["sift-nn", "orb-nn"], BUDGETS), out / "results",
+                            progress=False, options=EngineOptions(address=cluster.address, shard_pairs=8))
+    return out / "results", report
+
+
+def comparable(results: Path, table: str, run_ids=None):
+    """A table without its timing and host columns (summary: without the timing metrics), sorted."""
+    import pandas as pd
+
+    df = pd.read_parquet(results / f"{table}.parquet")
+    df = df.drop(columns=[c for c in TIMING_COLUMNS[table] if c in df.columns])
+    if table == "summary":
+        df = df[~df["metric"].str.endswith("_ms")]
+    if run_ids is not None:
+        df = df[df["run_id"].isin(run_ids)]
+    key = [c for c in ("run_id", "pair_idx", "group", "metric") if c in df.columns]
+    return df.sort_values(key).reset_index(drop=True)
+
+
+def assert_same_tables(results: Path, reference: Path, run_ids) -> None:
+    from pandas.testing import assert_frame_equal
+
+    for table in TIMING_COLUMNS:
+        got = comparable(results, table)
+        assert sorted(set(got["run_id"])) == sorted(run_ids), table
+        assert_frame_equal(got, comparable(reference, table, run_ids), obj=table)
+
+
+def distinct_frames(pairset: Path) -> int:
+    from forestbench.loaders import PairSet
+
+    return len(np.unique(PairSet.open(pairset).pair_frames))
+
+
+def cache_files(results: Path) -> list[str]:
+    return sorted(p.name for p in (results / "cache").iterdir())
+
+
+# ---------------------------------------------------------------------------------------------
+def test_same_tables_as_serial(sharded, serial, pairset):
+    results, report = sharded
+    assert len(report.run_ids) == 2 * len(BUDGETS)
+    assert_same_tables(results, serial, report.run_ids)
+    per_cache: dict = {}
+    for e in report.exports:
+        per_cache.setdefault(Path(e["shard"]).name.split(".shard-")[0], []).append(e)
+    assert len(per_cache) == 4 and all(len(v) >= 3 for v in per_cache.values())
+    for exports in per_cache.values():  # every frame extracted exactly once per cache
+        assert sum(e["extract_calls"] for e in exports) == distinct_frames(pairset)
+        assert sum(e["pairs_computed"] for e in exports) == 22
+    assert all(n.endswith(".h5") and ".shard-" not in n and ".broken-" not in n for n in cache_files(results))
+
+
+def test_tasks_ran_on_both_nodes_and_runs_record_the_engine(sharded):
+    import pandas as pd
+
+    results, report = sharded
+    assert len({e["node"] for e in report.exports}) == 2
+    runs = pd.read_parquet(results / "runs.parquet")
+    assert set(runs["engine"]) == {"ray"}
+    import json
+
+    hosts = json.loads(runs["export_hosts"].iloc[0])
+    assert hosts and all(h["host"] and h["gpus"] == [] for h in hosts)
+
+
+def test_rerun_computes_nothing_and_a_serial_run_reuses_the_cache(sharded, pairset, cluster):
+    from forestbench.runner import run_benchmark_detailed
+
+    results, report = sharded
+    again = run_matrix_ray(results.parent / "matrix.toml", results, progress=False,
+                           options=EngineOptions(address=cluster.address, shard_pairs=8))
+    assert again.exports == [] and again.run_ids == report.run_ids
+    res = run_benchmark_detailed(pairset, "sift-nn", {"max_keypoints": BUDGETS[0]}, out_dir=results, progress=False,
+                                 dataset_label="synthforest")
+    assert res.run_id in report.run_ids
+    assert (res.export.frames_computed, res.export.pairs_computed) == (0, 0)
+    assert res.export.frames_cached == distinct_frames(pairset) and res.export.pairs_cached == 22
+
+
+def test_gpu_tasks_never_outnumber_the_logical_gpus(cluster, pairset, serial, tmp_path):
+    """The head declares 2 logical GPUs: export tasks asking for 1 each run at most 2 at a time, all
+    on the head, each with its own CUDA_VISIBLE_DEVICES."""
+    report = run_matrix_ray(write_matrix(tmp_path, pairset, ["orb-nn"], BUDGETS[:1]), tmp_path / "results",
+                            progress=False, options=EngineOptions(address=cluster.address, shard_pairs=4,
+                                                                  gpus_per_task=1))
+    assert_same_tables(tmp_path / "results", serial, report.run_ids)
+    exports = report.exports
+    assert len(exports) >= 4 and all(e["cuda_visible_devices"] in ("0", "1") for e in exports)
+    assert len({e["node"] for e in exports}) == 1  # the second node has no GPU
+    for e in exports:
+        beside = [o for o in exports if o is not e and o["t_start"] < e["t_end"] and e["t_start"] < o["t_end"]]
+        assert len(beside) <= 1
+        assert all(o["cuda_visible_devices"] != e["cuda_visible_devices"] for o in beside)
+
+
+def test_a_task_refuses_a_path_its_node_cannot_see(cluster, pairset, tmp_path):
+    """Errors a task raises are ForestbenchErrors on the driver (not retried), naming node and path."""
+    from dataclasses import replace
+
+    from forestbench.distributed.engine import plan_cells
+    from forestbench.distributed.tasks import replan
+    from forestbench.errors import ConfigError, InputError
+    from forestbench.runner import load_matrix
+
+    (plan, spec), = plan_cells(load_matrix(write_matrix(tmp_path, pairset, ["orb-nn"], [128])), tmp_path, None,
+                               None, [])
+    missing = replace(spec, pairset_path=str(tmp_path / "elsewhere" / "synth.h5"))
+    with pytest.raises(InputError, match=r"pair set is not visible on .*\(node [0-9a-f]{8}\).*elsewhere"):
+        ray.get(ray.remote(replan).options(max_retries=2).remote(missing))
+    with pytest.raises(ConfigError, match="another run hash"):
+        replan(replace(spec, run_hash="0" * 16))
+    assert replan(spec).run_id == plan.run_id
+
+
+# ---------------------------------------------------------------------------------------------
+# Killed processes
+# ---------------------------------------------------------------------------------------------
+def _children() -> dict:
+    """{pid: parent pid} of every process."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                out[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+def _descendants(root: int) -> set[int]:
+    parents, found, todo = _children(), set(), [root]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parents.items() if pp == p]
+        found.update(kids)
+        todo += kids
+    return found
+
+
+def _holder_of(path: Path, root: int) -> int | None:
+    """The descendant of ``root`` that has ``path`` open (a Ray worker writing a shard)."""
+    for pid in _descendants(root):
+        try:
+            fds = list(Path(f"/proc/{pid}/fd").iterdir())
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                if os.readlink(fd) == str(path):
+                    return pid
+            except OSError:
+                pass
+    return None
+
+
+def _done_in_copy(h5_path: Path, scratch: Path, group: str = "features") -> int:
+    """Done items of a cache file another process is writing, read from a copy (0 when unreadable)."""
+    import h5py
+
+    from forestbench.distributed.shards import done_keys
+
+    copy = scratch / f"copy-{h5_path.name}"
+    try:
+        shutil.copyfile(h5_path, copy)
+        with h5py.File(copy, "r") as h5:
+            return len(done_keys(h5[group])) if group in h5 else 0
+    except (OSError, KeyError):
+        return 0
+    finally:
+        copy.unlink(missing_ok=True)
+
+
+def test_a_killed_worker_is_retried_without_recomputing_what_it_stored(cluster, pairset, serial, tmp_path):
+    out = tmp_path / "results"
+    matrix = write_matrix(tmp_path, pairset, ["sift-nn"], BUDGETS[:1])
+    box: dict = {}
+    opts = EngineOptions(address=cluster.address, shard_pairs=100, max_retries=2)
+    thread = threading.Thread(target=lambda: box.update(report=run_matrix_ray(matrix, out, progress=False,
+                                                                              options=opts)))
+    thread.start()
+    killed = None
+    while thread.is_alive() and killed is None:
+        for shard in (out / "cache").glob("*.shard-*.h5") if (out / "cache").is_dir() else []:
+            stored = _done_in_copy(shard, tmp_path)
+            pid = _holder_of(shard.resolve(), os.getpid()) if stored else None
+            if pid is not None:  # the worker has stored items and still writes the shard
+                os.kill(pid, signal.SIGKILL)
+                killed = (shard.name, stored, pid)
+                break
+        time.sleep(0.01)
+    thread.join(timeout=300)
+    assert killed is not None, "no shard was caught mid-write"
+    report = box["report"]
+    assert_same_tables(out, serial, report.run_ids)
+    retry = [e for e in report.exports if Path(e["shard"]).name == killed[0]]
+    assert len(retry) == 1 and retry[0]["pid"] != killed[2]
+    assert retry[0]["frames_cached"] >= killed[1]  # what the killed worker stored was kept ...
+    # ... and never extracted again: every frame once, by the tasks that returned or the killed one.
+    assert sum(e["extract_calls"] for e in report.exports) + retry[0]["frames_cached"] == distinct_frames(pairset)
+    assert not [n for n in cache_files(out) if ".shard-" in n or ".broken-" in n]
+
+
+def _ray_processes(temp_dir: str) -> set[int]:
+    """Processes of the Ray instance whose files live under ``temp_dir`` (its session folder)."""
+    found = set()
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and temp_dir.encode() in (d / "cmdline").read_bytes():
+                found.add(int(d.name))
+        except OSError:
+            pass
+    return found
+
+
+def _cli(matrix: Path, out: Path, env: dict, *extra) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "forestbench", "run", "--matrix", str(matrix), "--out", str(out), "--engine",
+           "ray", "--shard-pairs", "4", "--no-progress", *extra]
+    return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, serial, tmp_path):
+    """`--address local` (the default) started and stopped by the CLI; SIGKILL of the driver while
+    tasks run takes its Ray instance down; the rerun merges what was left and does the rest once."""
+    import h5py
+
+    from forestbench.distributed.shards import done_keys
+
+    ray_tmp = tempfile.mkdtemp(prefix="fbrd", dir="/tmp")
+    env = {**os.environ, "RAY_TMPDIR": ray_tmp}
+    out = tmp_path / "results"
+    matrix = write_matrix(tmp_path, pairset, ["orb-nn"], BUDGETS)
+    try:
+        driver = _cli(matrix, out, env)
+        while driver.poll() is None:  # kill once the cache holds merged items and shards are in flight
+            caches = [p for p in (out / "cache").glob("*.h5") if ".shard-" not in p.name] if out.exists() else []
+            if any(_done_in_copy(c, tmp_path) for c in caches) and list((out / "cache").glob("*.shard-*")):
+                break
+            time.sleep(0.02)
+        assert driver.poll() is None, "the driver finished before it could be killed:\n" + driver.stdout.read()
+        driver.kill()
+        driver.wait()
+        deadline = time.time() + 60
+        while _ray_processes(ray_tmp) and time.time() < deadline:
+            time.sleep(0.5)
+        assert not _ray_processes(ray_tmp), "the killed driver's Ray processes outlived it"
+        rerun = _cli(matrix, out, env)
+        log = rerun.communicate(timeout=300)[0]
+        assert rerun.returncode == 0, log
+        assert f"{2} runs in" in log
+    finally:
+        for pid in _ray_processes(ray_tmp):  # only if an assertion above failed
+            os.kill(pid, signal.SIGKILL)
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+    assert not [n for n in cache_files(out) if ".shard-" in n or ".broken-" in n]
+    run_ids = sorted(set(comparable(out, "runs")["run_id"]))
+    assert_same_tables(out, serial, run_ids)
+    for cache in (out / "cache").glob("*.h5"):
+        with h5py.File(cache, "r") as h5:
+            assert len(done_keys(h5["features"])) == len(h5["features"]) == distinct_frames(pairset)
+            assert len(done_keys(h5["matches"])) == len(h5["matches"]) == 22
