@@ -8,6 +8,7 @@ off, the temp dir is short, and every address is 127.0.0.1.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -178,10 +179,10 @@ def test_gpu_tasks_never_outnumber_the_logical_gpus(cluster, pairset, serial, tm
     exports = report.exports
     assert len(exports) >= 4 and all(e["cuda_visible_devices"] in ("0", "1") for e in exports)
     assert len({e["node"] for e in exports}) == 1  # the second node has no GPU
-    for e in exports:
-        beside = [o for o in exports if o is not e and o["t_start"] < e["t_end"] and e["t_start"] < o["t_end"]]
-        assert len(beside) <= 1
-        assert all(o["cuda_visible_devices"] != e["cuda_visible_devices"] for o in beside)
+    for e in exports:  # the tasks running when each one started
+        running = [o for o in exports if o["t_start"] <= e["t_start"] < o["t_end"]]
+        assert len(running) <= 2
+        assert len({o["cuda_visible_devices"] for o in running}) == len(running)
 
 
 def test_a_task_refuses_a_path_its_node_cannot_see(cluster, pairset, tmp_path):
@@ -195,9 +196,15 @@ def test_a_task_refuses_a_path_its_node_cannot_see(cluster, pairset, tmp_path):
 
     (plan, spec), = plan_cells(load_matrix(write_matrix(tmp_path, pairset, ["orb-nn"], [128])), tmp_path, None,
                                None, [])
+    from forestbench.distributed.engine import _cause
+
     missing = replace(spec, pairset_path=str(tmp_path / "elsewhere" / "synth.h5"))
-    with pytest.raises(InputError, match=r"pair set is not visible on .*\(node [0-9a-f]{8}\).*elsewhere"):
+    with pytest.raises(InputError) as info:  # Ray's wrapper is also an InputError; the engine raises its cause
         ray.get(ray.remote(replan).options(max_retries=2).remote(missing))
+    cause = _cause(info.value)
+    assert type(cause) is InputError
+    assert re.fullmatch(r".*elsewhere/synth\.h5: pair set is not visible on \S+ \(node [0-9a-f]{8}\): every node "
+                        r"must see .*", str(cause))
     with pytest.raises(ConfigError, match="another run hash"):
         replan(replace(spec, run_hash="0" * 16))
     assert replan(spec).run_id == plan.run_id
@@ -349,3 +356,44 @@ def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, seri
         with h5py.File(cache, "r") as h5:
             assert len(done_keys(h5["features"])) == len(h5["features"]) == distinct_frames(pairset)
             assert len(done_keys(h5["matches"])) == len(h5["matches"]) == 22
+
+
+# ---------------------------------------------------------------------------------------------
+# VO bench
+# ---------------------------------------------------------------------------------------------
+VO_MATRIX = """[bench]
+scale = true
+max_frames = 8
+[[sequence]]
+name = "synth-a"
+synthetic = { frames = 8, width = 240, height = 180, seed = 1 }
+[[sequence]]
+name = "synth-b"
+synthetic = { frames = 8, width = 240, height = 180, seed = 2 }
+[[method]]
+name = "geo-orb"
+method = "geometric"
+baseline = "orb-nn"
+set = { max_keypoints = 256 }
+[[method]]
+name = "fvo"
+method = "forestvo"
+baseline = "orb-nn"
+optional = true
+"""
+
+
+def test_vo_bench_one_task_per_trajectory_same_rows_as_serial(cluster, tmp_path):
+    import pandas as pd
+
+    from forestbench import vo
+    from forestbench.distributed.vo_bench import run_bench_ray
+
+    matrix = tmp_path / "vo.toml"
+    matrix.write_text(VO_MATRIX)
+    serial_res = vo.run_bench(matrix, tmp_path / "serial")
+    res = run_bench_ray(matrix, tmp_path / "ray", options=EngineOptions(address=cluster.address))
+    assert len(res["tasks"]) == 2 and res["skipped"] == serial_res["skipped"] and len(res["skipped"]) == 1
+    got, want = (pd.read_parquet(tmp_path / d / "per_sequence.parquet").drop(columns="fps") for d in ("ray", "serial"))
+    pd.testing.assert_frame_equal(got, want)
+    assert run_bench_ray(matrix, tmp_path / "ray", options=EngineOptions(address=cluster.address))["tasks"] == []

@@ -68,22 +68,23 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, metavar="RESULTS_DIR", help="results directory (tables + cache/)")
     p.add_argument("--overwrite", action="store_true", help="recompute the prediction cache(s) from scratch")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    _engine_args(p)
+    engine_args(p)
     p.set_defaults(func=_run)
 
 
-def _engine_args(p) -> None:
+def engine_args(p, shards: bool = True) -> None:
     """Where a matrix runs (docs/distributed.md); none of these enters a cache hash."""
     g = p.add_argument_group("engine (docs/distributed.md)")
     g.add_argument("--engine", choices=("serial", "ray"), default="serial",
-                   help="serial (default, the reference) or ray: shard the matrix over a Ray cluster")
+                   help="serial (default, the reference) or ray: run the matrix's tasks on a Ray cluster")
     g.add_argument("--address", default="local", metavar="local|auto|HOST:PORT",
                    help="with --engine ray: local starts Ray on this machine and stops it at the end (default); "
                         "auto uses $RAY_ADDRESS; HOST:PORT joins a running cluster")
-    g.add_argument("--shard-pairs", type=int, default=256, metavar="N",
-                   help="with --engine ray: a trajectory with more pairs is cut into frame blocks of ~N pairs")
+    if shards:
+        g.add_argument("--shard-pairs", type=int, default=256, metavar="N",
+                       help="with --engine ray: a trajectory with more pairs is cut into frame blocks of ~N pairs")
     g.add_argument("--gpus-per-task", type=float, default=0.0, metavar="G",
-                   help="with --engine ray: GPUs per export task (use device = \"cuda\" in the matrix)")
+                   help="with --engine ray: GPUs per model task (use device = \"cuda\" in the matrix)")
     g.add_argument("--cpus-per-task", type=int, default=1, metavar="C",
                    help="with --engine ray: CPUs per task (its torch/OpenCV threads)")
     g.add_argument("--max-retries", type=int, default=3, metavar="K",

@@ -77,6 +77,9 @@ def register(sub) -> None:
     b.add_argument("--out", required=True, metavar="RESULTS_DIR", help="results folder")
     b.add_argument("--device", default=None, help="override [bench] device")
     b.add_argument("--overwrite", action="store_true", help="rerun trajectories that already exist")
+    from .run import engine_args
+
+    engine_args(b, shards=False)  # --engine ray: one task per (method, sequence)
     b.set_defaults(func=_bench)
 
 
@@ -136,7 +139,15 @@ def _run(args) -> int:
 def _bench(args) -> int:
     from .. import vo
 
-    res = vo.run_bench(args.matrix, args.out, overwrite=args.overwrite, device=args.device)
+    if args.engine == "ray":
+        from ..distributed.engine import EngineOptions
+        from ..distributed.vo_bench import run_bench_ray
+
+        opts = EngineOptions(args.address, gpus_per_task=args.gpus_per_task, cpus_per_task=args.cpus_per_task,
+                             max_retries=args.max_retries)
+        res = run_bench_ray(args.matrix, args.out, overwrite=args.overwrite, device=args.device, options=opts)
+    else:
+        res = vo.run_bench(args.matrix, args.out, overwrite=args.overwrite, device=args.device)
     print(f"{len(res['rows'])} (method, sequence) rows written to {args.out}/per_sequence.parquet"
           + (f"; {len(res['skipped'])} methods skipped" if res["skipped"] else ""))
     return 0

@@ -1,0 +1,110 @@
+"""`forestbench vo bench --engine ray`: one Ray task per (method, sequence) trajectory.
+
+The driver renders the matrix's synthetic sequences and trains missing forestvo checkpoints as the
+serial bench does, then submits a task for every trajectory that is not on disk yet; each task
+writes its own trajectory and timing files (OUT/vo/<run_id>/<sequence>.txt). The serial
+:func:`forestbench.vo.run_bench` then finds every trajectory done, evaluates them, draws the plots
+and writes the tables, so the two engines give the same per_sequence rows (fps aside) and share
+the trajectories. A task that fails is handled by that serial pass: an optional method is skipped
+with its message, any other error stops the bench.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..errors import ForestbenchError
+from .engine import EngineOptions, _cause, _validate, connected
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrajectorySpec:
+    """One VO task: run ``method`` over the sequence at ``seq_dir`` into ``est_path``."""
+
+    seq_dir: str
+    max_frames: int | None
+    method: str
+    matcher: str
+    matcher_conf: dict
+    checkpoint: str | None
+    ransac_th_px: float
+    device: str
+    est_path: str
+    threads: int = 1
+
+
+def vo_trajectory(spec: TrajectorySpec) -> dict:
+    """Worker side: compute and write one trajectory with its timings."""
+    from ..runner import set_threads
+    from ..vo import read_sequence, run_sequence, write_run
+    from .tasks import check_visible, node_label
+
+    check_visible({"sequence": spec.seq_dir, "results folder": str(Path(spec.est_path).parent.parent)})
+    set_threads(spec.threads)
+    seq = read_sequence(spec.seq_dir, max_frames=spec.max_frames)
+    T, timings = run_sequence(seq, spec.method, spec.matcher, spec.matcher_conf, spec.checkpoint,
+                              spec.ransac_th_px, spec.device, progress=False)
+    write_run(spec.est_path, T, timings)
+    return {"est_path": spec.est_path, "node": node_label(), "frames": len(seq)}
+
+
+def trajectory_specs(matrix_path, out_dir: Path, overwrite: bool, device: str | None, threads: int) -> list:
+    """The specs of every (method, sequence) trajectory missing under ``out_dir`` (all with overwrite)."""
+    from .. import vo
+    from ..cache import config_hash
+
+    mx = vo.load_matrix(matrix_path)
+    bench, base = mx["bench"], mx["path"].parent
+    device = device or bench["device"]
+    seqs = [(e["name"], p) for e in mx["sequence"] if (p := vo._prepare_sequence(e, base, out_dir)) is not None]
+    specs = []
+    for entry in mx["method"]:
+        run_id = f"vo-{vo._slug(entry['name'])}-{config_hash(vo._method_row(entry, bench))[:8]}"
+        try:
+            ckpt = vo._ensure_checkpoint(entry, base, out_dir, device) if entry["method"] == "forestvo" else None
+        except (ForestbenchError, ImportError):
+            continue  # the serial pass reports it (or skips an optional method)
+        if entry["method"] == "forestvo" and ckpt is None:
+            continue  # no checkpoint and nothing to train it from: the serial pass says so
+        for seq_name, seq_dir in seqs:
+            est = out_dir / "vo" / run_id / f"{vo._slug(seq_name)}.txt"
+            if not overwrite and est.exists() and vo.timing_path_for(est).exists():
+                continue
+            specs.append(TrajectorySpec(str(seq_dir), bench["max_frames"] or None, entry["method"],
+                                        entry.get("baseline") or "superpoint-lightglue", dict(entry.get("set") or {}),
+                                        ckpt, float(entry.get("ransac_th_px", 0.5)), device, str(est), threads))
+    return specs
+
+
+def run_bench_ray(matrix_path, out_dir, *, overwrite: bool = False, device: str | None = None,
+                  options: EngineOptions | None = None) -> dict:
+    """:func:`forestbench.vo.run_bench` with its trajectories computed as Ray tasks; returns its result
+    with ``"tasks"`` (one dict per finished task) and ``"startup_s"`` added."""
+    from .. import vo
+
+    opts = options or EngineOptions()
+    _validate(opts)
+    out_dir = Path(out_dir)
+    specs = trajectory_specs(matrix_path, out_dir, overwrite, device, opts.cpus_per_task)
+    finished = []
+    t0 = time.perf_counter()
+    with connected(opts) as ray:
+        startup_s = time.perf_counter() - t0
+        task = ray.remote(vo_trajectory).options(num_cpus=opts.cpus_per_task, num_gpus=opts.gpus_per_task,
+                                                 max_retries=opts.max_retries, retry_exceptions=False)
+        refs = {task.remote(s): s for s in specs}
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            spec = refs.pop(ready[0])
+            try:
+                finished.append(ray.get(ready[0]))
+            except Exception as exc:  # noqa: BLE001 - the serial pass below reports it
+                log.warning("trajectory %s failed on the cluster (%s); the serial pass handles it",
+                            spec.est_path, _cause(exc))
+    res = vo.run_bench(matrix_path, out_dir, overwrite=False, device=device)
+    return {**res, "tasks": finished, "startup_s": startup_s}
