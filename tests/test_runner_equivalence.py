@@ -178,21 +178,3 @@ def test_frame_reuse_helpers_equal_the_one_pair_functions():
                                   project_frame(f1, K, T, size1_wh=(160, 120)))  # another frame's: not used
     d0, _ = label_depth_frames(f0, f1, T2, image0=img0, image1=img1, matches1=False, reprojection0=r0)
     np.testing.assert_array_equal(d0, label_depth_frames(f0, f1, T2, image0=img0, image1=img1, matches1=False)[0])
-
-
-@pytest.mark.parametrize("data", [np.arange(12, dtype=np.float32).reshape(6, 2), np.zeros((0, 2), np.float32),
-                                  np.arange(5, dtype=np.int64), np.ones((3, 128), np.uint8),
-                                  np.arange(6, dtype=np.float64).reshape(3, 2)[:, ::-1], np.array([True, False])])
-def test_low_level_hdf5_io_equals_h5py(tmp_path, data):
-    from forestbench.runner import _h5_read, _h5_write
-
-    with h5py.File(tmp_path / "t.h5", "w") as h5:
-        h5.create_dataset("ref", data=data)
-        _h5_write(h5, "ll", data)
-    with h5py.File(tmp_path / "t.h5", "r") as h5:
-        ref, ll = h5["ref"], h5["ll"]
-        assert ll.dtype == ref.dtype and ll.shape == ref.shape and ll.chunks == ref.chunks is None
-        np.testing.assert_array_equal(ll[()], ref[()])
-        back = _h5_read(h5, "ll")
-        assert back.dtype == data.dtype
-        np.testing.assert_array_equal(back, data)

@@ -58,7 +58,7 @@ def test_tables_schema_and_summary(synth_pairset, tmp_path):
     for col in ("config_json", "config_hash", "pairset_hash", "weights_sha256", "licences", "git_sha", "device",
                 "threads", "torch_version", "started_at", "forestbench_version", "harness_overlap"):
         assert col in t["runs"].columns
-    assert bool(run["harness_overlap"]) is True  # the default: harness work on free cores
+    assert bool(run["harness_overlap"]) is False  # a CPU run: nothing runs beside the timed calls
     pp = t["per_pair"]
     for col in ("pair_idx", "pose_err_deg", "R_err_deg", "t_err_deg", "n_matches", "n_inliers", "extract_ms",
                 "match_ms", "estimate_ms", "epi_prec@1e-4", "reproj_prec@3px", "label_precision", "label_recall"):
@@ -163,17 +163,19 @@ def test_write_run_keeps_other_runs(tmp_path):
 
 def test_runner_labels_equal_pairset_label(synth_pairset, tmp_path):
     from forestbench.loaders import PairSet
-    from forestbench.runner import _FrameData, depth_labels
+    from forestbench.metrics.pairs import depth_labels
+    from forestbench.run.evaluate import FrameInputs
 
     res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=3, progress=False)
     ps = PairSet.open(synth_pairset)
-    frames = _FrameData(ps)
     with h5py.File(res.plan.cache_path, "r") as h5:
+        frames = FrameInputs(ps, h5["features"])
         for p in range(3):
             i0, i1 = ps.pair_frames[p]
             k0, k1 = h5[f"features/{i0}/keypoints"][()], h5[f"features/{i1}/keypoints"][()]
             ref, _ = ps.label(p, k0, k1)
-            got = depth_labels(ps, frames, p, k0, k1)
+            got = depth_labels(frames.depth_frame(i0), frames.depth_frame(i1), ps.T_0to1[p],
+                               image0=ps.image(i0), image1=ps.image(i1))
             np.testing.assert_array_equal(got, ref)
             assert (ref >= 0).sum() > 10  # a textured forest pair has positives
             idx = res.per_pair.set_index("pair_idx").loc[p]

@@ -52,12 +52,13 @@ def register(sub) -> None:
     p.add_argument("--device", default=None, help="cpu or cuda[:N] (default: the baseline's, cpu)")
     p.add_argument("--threads", type=int, metavar="N", default=None,
                    help="CPU threads for torch and OpenCV (default: their own choice, every core; recorded in "
-                        "runs.parquet). Below the core count, images are decoded beside the model on a free "
-                        "core; otherwise between its calls, so the timings hold the model's time only")
+                        "runs.parquet)")
+    p.add_argument("--workers", type=int, metavar="N", default=1,
+                   help="processes for stage 2's untimed labels and metrics (default 1; the same table for "
+                        "any N, the pose estimates are always timed alone in the main process)")
     p.add_argument("--strict-timing", action="store_true",
-                   help="run no harness work (image decoding, labels, metrics) beside any timed call, even on "
-                        "cores the model or the estimator leaves free: the strictest timing columns, a slower "
-                        "run (recorded in runs.parquet as harness_overlap)")
+                   help="accepted for old scripts and ignored: strict timing is the only mode (nothing of the "
+                        "harness runs beside a CPU model's or the estimator's timed call)")
     p.add_argument("--source-root", metavar="DIR", default=None,
                    help="with --pairset: the dataset folder, when the images moved since the pair set was built")
     p.add_argument("--dataset-label", metavar="NAME", default=None,
@@ -76,13 +77,9 @@ def _run(args) -> int:
     from ..registry import parse_set_args
 
     if args.threads is not None:
-        from ..runner import set_threads
+        from ..run import set_threads
 
         set_threads(args.threads)
-    if args.strict_timing:
-        from ..runner import set_strict_timing
-
-        set_strict_timing()
     if args.matrix:
         bad = [f for f, v in (("--baseline", args.baseline), ("--set", args.overrides),
                               ("--max-keypoints", args.max_keypoints), ("--ransac-th", args.ransac_th),
@@ -90,10 +87,10 @@ def _run(args) -> int:
                               ("--source-root", args.source_root), ("--dataset-label", args.dataset_label)) if v]
         if bad:
             raise ConfigError(f"with --matrix, set {', '.join(bad)} in the matrix file instead")
-        from ..runner import run_matrix
+        from ..run import run_matrix
 
         run_ids = run_matrix(args.matrix, args.out, overwrite=args.overwrite, pairset_root=args.pairset_root,
-                             weights_dir=args.weights_dir, progress=not args.no_progress)
+                             weights_dir=args.weights_dir, progress=not args.no_progress, workers=args.workers)
         print(f"{len(run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet)")
         return 0
     if not args.baseline:
@@ -103,12 +100,12 @@ def _run(args) -> int:
                        ("device", args.device)):
         if value is not None:
             conf[key] = value
-    from ..runner import run_benchmark_detailed
+    from ..run import run_benchmark_detailed
 
     res = run_benchmark_detailed(args.pairset, args.baseline, conf, args.estimator, args.ransac_th, args.out,
                                  args.overwrite, max_pairs=args.max_pairs, pair_stride=args.pair_stride,
                                  seed=args.seed, progress=not args.no_progress, source_root=args.source_root,
-                                 dataset_label=args.dataset_label)
+                                 dataset_label=args.dataset_label, workers=args.workers)
     _print_summary(res)
     return 0
 

@@ -1,0 +1,70 @@
+"""One run end to end: plan, export (resuming), evaluate, store the tables."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .evaluate import evaluate
+from .export import ExportStats, export_predictions
+from .plan import RunPlan, plan_run
+from .provenance import run_row
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunResult:
+    """A finished run: its plan, what stage 1 did, stage 2's time and the two tables it stored."""
+
+    run_id: str
+    plan: RunPlan
+    export: ExportStats
+    evaluate_s: float
+    per_pair: object  # pandas DataFrame (PER_PAIR_COLUMNS)
+    summary: object  # pandas DataFrame (results.summarise)
+
+
+def execute_plan(plan: RunPlan, *, overwrite: bool = False, progress: bool = True, baseline_obj=None,
+                 workers: int = 1) -> RunResult:
+    """Export (resuming), evaluate and store one planned run in ``plan.out_dir``."""
+    from datetime import datetime, timezone
+
+    from ..results import summarise, write_run
+
+    started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    log.info("run %s: %s on %s (%d pairs, %s %.2g px), cache %s", plan.run_id, plan.baseline, plan.pairset_path,
+             len(plan.pair_indices), plan.estimator, plan.ransac_th_px, plan.cache_path)
+    stats = export_predictions(plan, overwrite=overwrite, progress=progress, baseline_obj=baseline_obj)
+    t0 = time.perf_counter()
+    per_pair = evaluate(plan, progress=progress, workers=workers)
+    summary = summarise(per_pair, plan.run_id, plan.dataset)
+    evaluate_s = time.perf_counter() - t0
+    write_run(plan.out_dir, run_row(plan, started, stats), per_pair, summary)
+    log.info("run %s written to %s", plan.run_id, plan.out_dir)
+    return RunResult(plan.run_id, plan, stats, evaluate_s, per_pair, summary)
+
+
+def run_benchmark_detailed(pairset_path, baseline: str, conf: dict | None = None, estimator: str = "poselib",
+                           ransac_th: float | None = None, out_dir="results", overwrite: bool = False, *,
+                           max_pairs: int | None = None, pair_stride: int = 1, seed: int = 0,
+                           progress: bool = True, baseline_obj=None, source_root: str | Path | None = None,
+                           dataset_label: str | None = None, workers: int = 1) -> RunResult:
+    """:func:`run_benchmark` returning the plan, stage statistics and tables as well."""
+    plan = plan_run(pairset_path, baseline, conf, estimator, ransac_th, out_dir, max_pairs=max_pairs,
+                    pair_stride=pair_stride, seed=seed, source_root=source_root, dataset_label=dataset_label)
+    return execute_plan(plan, overwrite=overwrite, progress=progress, baseline_obj=baseline_obj, workers=workers)
+
+
+def run_benchmark(pairset_path, baseline: str, conf: dict | None = None, estimator: str = "poselib",
+                  ransac_th: float | None = None, out_dir="results", overwrite: bool = False, **kw) -> str:
+    """Run one baseline on one pair set, store its tables in ``out_dir``; returns the run id.
+
+    conf overrides the baseline's default_conf (unknown keys raise ConfigError); ransac_th None
+    uses the paper's threshold of the pair set's dataset. Keyword options: max_pairs,
+    pair_stride, seed, progress, baseline_obj, source_root, dataset_label, workers.
+    """
+    return run_benchmark_detailed(pairset_path, baseline, conf, estimator, ransac_th, out_dir, overwrite,
+                                  **kw).run_id

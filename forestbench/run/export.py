@@ -1,0 +1,216 @@
+"""Stage 1: run the baseline and fill the prediction cache (``predictions``), resuming a killed run.
+
+Every distinct frame of the selected pairs is extracted once, every pair matched once. Each model
+call is timed alone (``synchronize()`` before and after it) and its item is stored and flagged
+done before the loop calls the model again, so a killed run loses at most the item in flight.
+The first extract and the first match call of an export are warm-up (lazy initialisation): their
+times are stored but left out of the timing columns.
+
+Images are read between the model's calls on a CPU model, so nothing of the harness runs beside a
+timed call; beside a GPU model (whose timed call keeps one host thread busy) a single thread
+prefetches the next ``PREFETCH_VIEWS`` views.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CacheExistsError
+from ..types import View
+from .predictions import done_items, open_cache, read_features, write_features, write_matches
+
+log = logging.getLogger(__name__)
+
+#: Views a GPU model's export reads ahead of the model in one background thread.
+PREFETCH_VIEWS = 2
+#: Frames whose features stay in memory between extraction and matching (pairs come in frame order).
+FEATURES_IN_MEMORY = 64
+
+
+@dataclass
+class ExportStats:
+    """What stage 1 did in this call. Times are milliseconds of model compute (warm-up calls apart)."""
+
+    session: str = ""  # stored on every item this call wrote
+    frames_cached: int = 0
+    frames_computed: int = 0
+    pairs_cached: int = 0
+    pairs_computed: int = 0
+    extract_calls: int = 0
+    match_calls: int = 0
+    extract_ms: float = 0.0
+    match_ms: float = 0.0
+    wall_s: float = 0.0
+    build_s: float = 0.0  # building the model (loading weights)
+    warmup: dict = field(default_factory=dict)  # {"extract_ms": ..., "match_ms": ...} of the warm-up calls
+
+
+def export_predictions(plan, *, frames=None, pairs=None, cache_path: str | Path | None = None,
+                       overwrite: bool = False, progress: bool = True, baseline_obj=None) -> ExportStats:
+    """Stage 1: compute and store every planned item not yet done in the cache; returns what it did.
+
+    frames, pairs: restrict the export to these frame / pair indices (None: all of the plan's;
+    a sparse pair needs its two frames done, here or before). cache_path: write this file
+    instead of ``plan.cache_path`` (the same header and config check). baseline_obj: a built
+    model to use (else built here, only when something is left to compute).
+    """
+    stats = ExportStats(session=uuid.uuid4().hex[:12])
+    t_start = time.perf_counter()
+    sparse = plan.kind == "sparse"
+    frames = [int(f) for f in (plan.frame_indices if frames is None else frames)] if sparse else []
+    pairs = [int(p) for p in (plan.pair_indices if pairs is None else pairs)]
+    path = Path(cache_path) if cache_path is not None else plan.cache_path
+    with open_cache(path, plan.cache_config, overwrite=overwrite) as h5:
+        done_f, done_p = done_items(h5["features"]), done_items(h5["matches"])
+        todo_frames = [f for f in frames if f not in done_f]
+        todo_pairs = [p for p in pairs if p not in done_p]
+        stats.frames_cached, stats.pairs_cached = len(frames) - len(todo_frames), len(pairs) - len(todo_pairs)
+        log.info("%s on %s: %d/%d frames and %d/%d pairs cached in %s; computing %d frames, %d pairs",
+                 plan.baseline, plan.pairset_path.name, stats.frames_cached, len(frames), stats.pairs_cached,
+                 len(pairs), path.name, len(todo_frames), len(todo_pairs))
+        if todo_frames or todo_pairs:
+            t_build = time.perf_counter()
+            model = baseline_obj if baseline_obj is not None else _build_baseline(plan)
+            stats.build_s = time.perf_counter() - t_build
+            if sparse:
+                feats = _extract_frames(plan, model, h5, todo_frames, stats, progress)
+                _match_sparse(plan, model, h5, todo_pairs, feats, stats, progress)
+            else:
+                _match_dense(plan, model, h5, todo_pairs, stats, progress)
+    stats.wall_s = time.perf_counter() - t_start
+    return stats
+
+
+def _build_baseline(plan):
+    from forestbench.baselines import get_baseline
+
+    t0 = time.perf_counter()
+    model = get_baseline(plan.baseline, **plan.conf)
+    log.info("built %s in %.2f s (device %s)", plan.baseline, time.perf_counter() - t0, plan.conf.get("device"))
+    return model
+
+
+def _timed(model, fn, *args):
+    """fn(*args) and its time in ms, the model's device synchronised on both sides."""
+    model.synchronize()
+    t0 = time.perf_counter()
+    out = fn(*args)
+    model.synchronize()
+    return out, (time.perf_counter() - t0) * 1e3
+
+
+def _account(stats: ExportStats, what: str, ms: float, first: bool) -> None:
+    setattr(stats, f"{what}_calls", getattr(stats, f"{what}_calls") + 1)
+    if first:
+        stats.warmup[f"{what}_ms"] = ms
+    else:
+        setattr(stats, f"{what}_ms", getattr(stats, f"{what}_ms") + ms)
+
+
+def make_view(ps, frame_idx: int, requires=frozenset()) -> View:
+    """The View of a frame with only the inputs the baseline needs (depth, right image)."""
+    f = int(frame_idx)
+    return View(image=ps.image(f), K=np.asarray(ps.K[f], dtype=np.float64).copy(),
+                depth=ps.depth(f) if "depth" in requires else None,
+                image_right=ps.image_right(f) if "image_right" in requires else None, name=ps.frame_names[f])
+
+
+def _views(plan, model, frames: list[int]):
+    """Yield (frame, View) in order: read between the model's calls, or one thread ahead on a GPU."""
+    ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
+    device = str(getattr(model, "device", plan.conf.get("device")) or "cpu")
+    if not device.startswith("cuda"):
+        for f in frames:
+            yield f, make_view(ps, f, requires)
+        return
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="forestbench-prefetch") as pool:
+        ahead = deque()
+        for f in frames + [None] * PREFETCH_VIEWS:
+            if f is not None:
+                ahead.append((f, pool.submit(make_view, ps, f, requires)))
+            if len(ahead) > PREFETCH_VIEWS or (f is None and ahead):
+                g, fut = ahead.popleft()
+                yield g, fut.result()
+
+
+def _progress(it, progress: bool, **kw):
+    if not progress:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, **kw)
+
+
+def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, progress: bool) -> OrderedDict:
+    """Extract and store every frame; returns the features of the last FEATURES_IN_MEMORY of them."""
+    kept: OrderedDict = OrderedDict()
+    views = _progress(_views(plan, model, frames), progress, total=len(frames), desc=f"extract {plan.baseline}",
+                      unit="frame")
+    for n, (f, view) in enumerate(views):
+        feats, ms = _timed(model, model.extract, view)
+        _account(stats, "extract", ms, n == 0)
+        log.debug("extracted frame %d: %d keypoints in %.1f ms", f, len(feats), ms)
+        write_features(h5, f, feats, ms, warmup=n == 0, session=stats.session)
+        stats.frames_computed += 1
+        log.debug("stored frame %d", f)
+        kept[f] = feats
+        if len(kept) > FEATURES_IN_MEMORY:
+            kept.popitem(last=False)
+    return kept
+
+
+def _features(h5, kept: OrderedDict, f: int):
+    if f not in kept:
+        if str(f) not in h5["features"] or not h5[f"features/{f}"].attrs.get("done", False):
+            raise CacheExistsError(f"{h5.filename}: frame {f} is not exported; export its frames before its pairs")
+        kept[f] = read_features(h5[f"features/{f}"])
+        if len(kept) > FEATURES_IN_MEMORY:
+            kept.popitem(last=False)
+    kept.move_to_end(f)
+    return kept[f]
+
+
+def _store_match(h5, p: int, m, ms: float, n: int, stats: ExportStats) -> None:
+    _account(stats, "match", ms, n == 0)
+    log.debug("matched pair %d: %d matches in %.1f ms", p, len(m), ms)
+    write_matches(h5, p, m, ms, warmup=n == 0, session=stats.session)
+    stats.pairs_computed += 1
+    log.debug("stored pair %d", p)
+
+
+def _match_sparse(plan, model, h5, pairs: list[int], kept: OrderedDict, stats: ExportStats, progress: bool) -> None:
+    pf = np.asarray(plan.pairset.pair_frames)
+    for n, p in enumerate(_progress(pairs, progress, desc=f"match {plan.baseline}", unit="pair")):
+        f0, f1 = (_features(h5, kept, int(i)) for i in pf[p])
+        m, ms = _timed(model, model.match, f0, f1)
+        _store_match(h5, p, m, ms, n, stats)
+
+
+def _match_dense(plan, model, h5, pairs: list[int], stats: ExportStats, progress: bool) -> None:
+    """match_pair on each pair's two views; each distinct frame is read once, dropped after its last pair."""
+    pf = np.asarray(plan.pairset.pair_frames)
+    frames = [[int(i) for i in pf[p]] for p in pairs]
+    last_use = {f: n for n, fs in enumerate(frames) for f in fs}
+    loaded = _views(plan, model, list(dict.fromkeys(f for fs in frames for f in fs)))
+    views: dict = {}
+    for n, (p, fs) in enumerate(_progress(list(zip(pairs, frames)), progress, desc=f"match {plan.baseline}",
+                                          unit="pair")):
+        for f in fs:
+            while f not in views:
+                k, v = next(loaded)
+                views[k] = v
+        m, ms = _timed(model, model.match_pair, views[fs[0]], views[fs[1]])
+        _store_match(h5, p, m, ms, n, stats)
+        for f in fs:
+            if last_use[f] == n:
+                views.pop(f, None)

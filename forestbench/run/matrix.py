@@ -1,0 +1,127 @@
+"""Matrices: a TOML file naming pair sets x baselines x keypoint budgets x estimators, and running it."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+from ..errors import InputError, WeightsError
+from ..estimation import ESTIMATORS
+from .benchmark import execute_plan
+from .plan import open_pairset, plan_run
+
+log = logging.getLogger(__name__)
+
+MATRIX_KEYS = {
+    "pairsets": "list of pair-set files (relative to pairset_root, else to the TOML file; $VARS expanded)",
+    "baselines": "list of baseline names",
+    "max_keypoints": "list of keypoint budgets (one run per budget)",
+    "estimators": "list of estimators: poselib, opencv",
+    "ransac_th_px": "RANSAC threshold in px; omit for the paper's per-dataset protocol",
+    "max_pairs": "evaluate at most this many pairs of each pair set",
+    "pair_stride": "evaluate every n-th pair",
+    "seed": "RANSAC seed",
+    "device": "cpu or cuda[:N]",
+    "dataset_label": "dataset name in the tables for every pair set of the matrix (default: each pair set's own)",
+}
+
+
+def load_matrix(path: str | Path) -> dict:
+    """Read and validate a matrix TOML (``[matrix]`` table plus optional ``[conf.<baseline>]`` tables)."""
+    from ..config import read_toml
+
+    return validate_matrix(read_toml(path, "matrix file"), path)
+
+
+def _nonempty_list(m: dict, key: str, path: Path) -> None:
+    if not isinstance(m.get(key), list) or not m[key]:
+        raise InputError("expected a non-empty list", path, key=f"matrix.{key}")
+
+
+def validate_matrix(data: dict, path: str | Path) -> dict:
+    """Check a parsed matrix (TOML tables as dicts) and fill defaults; ``path`` names it in errors."""
+    path = Path(path)
+    if "matrix" not in data:
+        raise InputError("missing the [matrix] table", path, key="matrix")
+    unknown_top = sorted(set(data) - {"matrix", "conf"})
+    if unknown_top:
+        raise InputError(f"unknown tables {unknown_top}; valid: matrix, conf", path)
+    m = dict(data["matrix"])
+    unknown = sorted(set(m) - set(MATRIX_KEYS))
+    if unknown:
+        raise InputError(f"unknown keys {unknown}; valid: {', '.join(MATRIX_KEYS)}", path, key="matrix")
+    m.setdefault("max_keypoints", [None])
+    m.setdefault("estimators", ["poselib"])
+    for key in ("pairsets", "baselines", "max_keypoints", "estimators"):
+        _nonempty_list(m, key, path)
+    bad = [e for e in m["estimators"] if e not in ESTIMATORS]
+    if bad:
+        raise InputError(f"unknown estimators {bad}; valid: {', '.join(ESTIMATORS)}", path, key="matrix.estimators")
+    conf = dict(data.get("conf", {}))
+    stray = sorted(set(conf) - set(m["baselines"]))
+    if stray:
+        raise InputError(f"[conf.*] tables for baselines not in matrix.baselines: {stray}", path, key="conf")
+    m["conf"] = conf
+    m["_path"] = path
+    return m
+
+
+def _resolve_pairset(entry: str, root: Path, matrix_path: Path) -> Path:
+    expanded = os.path.expandvars(os.path.expanduser(entry))
+    p = Path(expanded)
+    if not p.is_absolute():
+        p = root / p
+    if not p.exists():
+        hint = " (an unset $VARIABLE: see docs/running.md)" if "$" in expanded else ""
+        raise InputError(f"pair set {entry!r} -> {p} not found{hint}", matrix_path, key="matrix.pairsets")
+    return p
+
+
+def _run_conf(m: dict, baseline: str, budget, weights_dir) -> dict:
+    conf = dict(m["conf"].get(baseline, {}))
+    if budget is not None:
+        conf["max_keypoints"] = int(budget)
+    if weights_dir is not None:
+        conf["weights_dir"] = str(weights_dir)
+    if m.get("device") is not None:
+        conf["device"] = m["device"]
+    return conf
+
+
+def run_matrix(matrix, out_dir, *, overwrite: bool = False, pairset_root: str | Path | None = None,
+               weights_dir: str | None = None, progress: bool = True, skipped: list | None = None,
+               workers: int = 1) -> list[str]:
+    """Run every (pair set x baseline x keypoint budget x estimator) of a matrix; returns the run ids.
+
+    matrix: a TOML path or a :func:`validate_matrix` dict. A baseline whose weight files are
+    missing is skipped with a warning naming the file (a single run raises instead) and appended
+    to ``skipped`` when given; every other error stops the matrix. workers: as in ``evaluate``.
+    """
+    m = load_matrix(matrix) if not isinstance(matrix, dict) else matrix
+    mpath = Path(m.get("_path", "matrix.toml"))
+    root = Path(pairset_root) if pairset_root is not None else mpath.parent
+    pairsets = [_resolve_pairset(e, root, mpath) for e in m["pairsets"]]
+    run_ids, overwritten = [], set()
+    skipped = skipped if skipped is not None else []
+    for ps_path in pairsets:
+        ps = open_pairset(ps_path)
+        for baseline in m["baselines"]:
+            for budget in m["max_keypoints"]:
+                for estimator in m["estimators"]:
+                    try:
+                        plan = plan_run(ps_path, baseline, _run_conf(m, baseline, budget, weights_dir), estimator,
+                                        m.get("ransac_th_px"), out_dir, max_pairs=m.get("max_pairs"),
+                                        pair_stride=int(m.get("pair_stride", 1)), seed=int(m.get("seed", 0)),
+                                        pairset=ps, dataset_label=m.get("dataset_label"))
+                        # Runs that share a cache (e.g. two estimators) must not recompute it twice.
+                        fresh = overwrite and plan.cache_path not in overwritten
+                        overwritten.add(plan.cache_path)
+                        run_ids.append(execute_plan(plan, overwrite=fresh, progress=progress,
+                                                    workers=workers).run_id)
+                    except WeightsError as exc:  # at planning, or when the model is built
+                        log.warning("SKIPPED %s (max_keypoints=%s): %s", baseline, budget, exc)
+                        skipped.append(baseline)
+    if skipped:
+        log.warning("skipped for missing weights: %s", ", ".join(sorted(set(skipped))))
+    return run_ids

@@ -1,0 +1,187 @@
+"""The prediction cache (schema 2): what stage 1 writes and stage 2 reads, nothing else.
+
+One HDF5 file per (pair set, baseline, config, weights)::
+
+    / attrs: kind="predictions", schema_version=2, config (JSON), config_hash, baseline,
+             pairset_hash, weights_sha256, forestbench_version
+    /features/<frame>  group: keypoints (N, 2) f4, scores (N,) f4, descriptors (N, D),
+                       [extra/<name>]; attrs image_size_wh (2,) i8, extract_ms f8, warmup, session, done
+    /matches/<pair>    compound dataset, one row per match (MATCH_DTYPE_SPARSE: kpts0, kpts1,
+                       scores, idx0, idx1; MATCH_DTYPE_DENSE without the indices);
+                       attrs match_ms f8, warmup, session, done
+
+An item counts only once its ``done`` flag is set; the flag is written last and the file flushed
+right after, so a killed process loses at most the item it was writing, and a half-written item
+is replaced when the item is written again. Every write goes through h5py's high-level API.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..cache import canonical_json, check_header, write_header
+from ..errors import CacheExistsError, SchemaError
+from ..types import Features, Matches
+
+log = logging.getLogger(__name__)
+
+CACHE_KIND = "predictions"
+CACHE_SCHEMA_VERSION = 2
+MATCH_FIELDS = [("kpts0", "<f4", (2,)), ("kpts1", "<f4", (2,)), ("scores", "<f4")]
+MATCH_DTYPE_DENSE = np.dtype(MATCH_FIELDS)
+MATCH_DTYPE_SPARSE = np.dtype(MATCH_FIELDS + [("idx0", "<i8"), ("idx1", "<i8")])
+
+
+def open_cache(path: str | Path, cache_config: dict, *, overwrite: bool = False):
+    """Open the prediction cache at ``path`` for appending (created when absent); an h5py File.
+
+    cache_config: the plan's (``RunPlan.cache_config``); an existing cache made by another
+    config or schema raises (pass overwrite). A cache locked by another process raises
+    CacheExistsError; an unreadable one (killed during a metadata write) is moved aside to
+    ``<name>.broken-<time>`` and started again.
+    """
+    import h5py
+
+    path = Path(path)
+    if overwrite and path.exists():
+        log.info("--overwrite: removing cache %s", path)
+        path.unlink()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fresh = not path.exists()
+    try:
+        h5 = h5py.File(path, "a")
+    except BlockingIOError:
+        raise CacheExistsError(f"{path} is open in another process (HDF5 file lock); wait for that run to "
+                               f"finish, or stop it (a rerun resumes its work)") from None
+    except OSError as exc:
+        broken = path.with_name(path.name + f".broken-{int(time.time())}")
+        os.replace(path, broken)
+        log.warning("cache %s is unreadable (%s); moved to %s and starting it again", path, exc, broken)
+        h5, fresh = h5py.File(path, "a"), True
+    try:
+        _init_or_check(h5, path, cache_config, fresh)
+    except BaseException:
+        h5.close()
+        raise
+    return h5
+
+
+def _init_or_check(h5, path: Path, cache_config: dict, fresh: bool) -> None:
+    if fresh:
+        write_header(h5, CACHE_KIND, CACHE_SCHEMA_VERSION, cache_config, baseline=cache_config["baseline"],
+                     pairset_hash=cache_config["pairset_hash"], weights_sha256=cache_config["weights_sha256"])
+        h5.require_group("features")
+        h5.require_group("matches")
+        h5.flush()
+        return
+    try:
+        stored = check_header(h5, path, CACHE_KIND, CACHE_SCHEMA_VERSION)
+    except SchemaError as exc:
+        raise SchemaError(f"{exc}; pass --overwrite to recompute it") from None
+    if canonical_json(stored) != canonical_json(cache_config):
+        raise CacheExistsError(f"{path} was made by another config; pass --overwrite to recompute it")
+
+
+def read_cache(path: str | Path):
+    """The prediction cache at ``path`` opened read-only (an h5py File), its header checked."""
+    import h5py
+
+    h5 = h5py.File(path, "r")
+    try:
+        check_header(h5, path, CACHE_KIND, CACHE_SCHEMA_VERSION)
+    except BaseException:
+        h5.close()
+        raise
+    return h5
+
+
+def is_done(group, key) -> bool:
+    """Whether item ``key`` (a frame or pair index) of ``group`` ("features" or "matches") is complete."""
+    key = str(key)
+    return key in group and bool(group[key].attrs.get("done", False))
+
+
+def done_items(group) -> set[int]:
+    """Indices of the complete items of a cache group."""
+    return {int(k) for k, item in group.items() if bool(item.attrs.get("done", False))}
+
+
+def _new_item_slot(group, key: str) -> None:
+    if key in group:  # half-written by a killed run (or replaced on purpose)
+        del group[key]
+
+
+def _finish(item, ms_key: str, ms: float, warmup: bool, session: str) -> None:
+    item.attrs[ms_key] = float(ms)
+    item.attrs["warmup"] = bool(warmup)
+    item.attrs["session"] = str(session)
+    item.attrs["done"] = True  # last, then flushed: done=True means the whole item is on disk
+    item.file.flush()
+
+
+def write_features(h5, frame: int, feats: Features, ms: float, *, warmup: bool, session: str) -> None:
+    """Store frame ``frame``'s features with its extract time and flag it done (replaces a stale item)."""
+    fg = h5["features"]
+    _new_item_slot(fg, str(int(frame)))
+    g = fg.create_group(str(int(frame)))
+    g.create_dataset("keypoints", data=np.asarray(feats.keypoints, np.float32), track_times=False)
+    g.create_dataset("scores", data=np.asarray(feats.scores, np.float32), track_times=False)
+    g.create_dataset("descriptors", data=np.asarray(feats.descriptors), track_times=False)
+    for k, v in (feats.extra or {}).items():
+        g.create_dataset(f"extra/{k}", data=np.asarray(v), track_times=False)
+    g.attrs["image_size_wh"] = np.asarray(feats.image_size_wh, dtype=np.int64)
+    _finish(g, "extract_ms", ms, warmup, session)
+
+
+def match_table(m: Matches) -> np.ndarray:
+    """The structured array of a pair's matches as the cache stores it (MATCH_DTYPE_*)."""
+    table = np.empty(len(m.kpts0), MATCH_DTYPE_DENSE if m.idx0 is None else MATCH_DTYPE_SPARSE)
+    table["kpts0"], table["kpts1"], table["scores"] = m.kpts0, m.kpts1, m.scores
+    if m.idx0 is not None:
+        table["idx0"], table["idx1"] = m.idx0, m.idx1
+    return table
+
+
+def write_matches(h5, pair: int, m: Matches, ms: float, *, warmup: bool, session: str) -> None:
+    """Store pair ``pair``'s match table with its match time and flag it done (replaces a stale item)."""
+    mg = h5["matches"]
+    _new_item_slot(mg, str(int(pair)))
+    _finish(mg.create_dataset(str(int(pair)), data=match_table(m), track_times=False), "match_ms", ms, warmup,
+            session)
+
+
+def read_features(group) -> Features:
+    """Features of one cached frame (its h5py group, e.g. ``h5["features/12"]``)."""
+    extra = {k: np.asarray(v[()]) for k, v in group["extra"].items()} if "extra" in group else {}
+    wh = tuple(int(x) for x in group.attrs.get("image_size_wh", (0, 0)))
+    return Features(np.asarray(group["keypoints"][()], np.float32), np.asarray(group["scores"][()], np.float32),
+                    group["descriptors"][()], wh, extra)
+
+
+def read_matches(dset) -> Matches:
+    """Matches of one cached pair (its h5py dataset, e.g. ``h5["matches/7"]``), read by field name."""
+    table = dset[()]
+    missing = {"kpts0", "kpts1", "scores"} - set(table.dtype.names or ())
+    if missing:
+        raise SchemaError(f"{dset.file.filename}: matches table {dset.name} has no field(s) {sorted(missing)}; "
+                          f"expected {', '.join(MATCH_DTYPE_SPARSE.names)}")
+    sparse = "idx0" in table.dtype.names
+
+    def field(name, dtype):
+        return np.ascontiguousarray(table[name], dtype=dtype)
+
+    f4, i8 = np.float32, np.int64
+    return Matches(field("kpts0", f4), field("kpts1", f4), field("scores", f4),
+                   field("idx0", i8) if sparse else None, field("idx1", i8) if sparse else None)
+
+
+def item_ms(item, key: str) -> float:
+    """A cached item's model time (``extract_ms`` or ``match_ms``); NaN for a warm-up call."""
+    if bool(item.attrs.get("warmup", False)):
+        return float("nan")
+    return float(item.attrs[key])
