@@ -1,4 +1,5 @@
-"""Kill a run midway (SIGKILL, separate process), rerun it: finished items are kept, tables identical."""
+"""Kill a run during its export (SIGKILL, separate process), rerun it: every item the killed process
+stored is kept, at most the one in flight is computed again, and the tables are identical."""
 
 import os
 import re
@@ -19,6 +20,31 @@ def _done_sessions(cache_path, group):
         return {k: str(g.attrs["session"]) for k, g in h5[group].items() if g.attrs.get("done", False)}
 
 
+def _kill_after_stored(cmd, n_stored: int) -> tuple[set, set]:
+    """Run cmd, SIGKILL it once it logged n_stored stored frames; (frames extracted, frames stored)
+    as its log says (extracted: the model call returned; stored: the item is flagged done)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+    extracted, stored = set(), set()
+    deadline = time.monotonic() + 120
+    try:
+        for line in proc.stderr:
+            if found := re.search(r"extracted frame (\d+)", line):
+                extracted.add(int(found.group(1)))
+            if found := re.search(r"stored frame (\d+)", line):
+                stored.add(int(found.group(1)))
+            if len(stored) >= n_stored or time.monotonic() > deadline:
+                break
+        proc.send_signal(signal.SIGKILL)
+        rest = proc.stderr.read()  # what it logged before the signal arrived
+    finally:
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    extracted |= {int(x) for x in re.findall(r"extracted frame (\d+)", rest)}
+    stored |= {int(x) for x in re.findall(r"stored frame (\d+)", rest)}
+    return extracted, stored
+
+
 def test_kill_and_resume(tartanair_sample, tmp_path):
     from forestbench.loaders import build_tartanair_pairset
 
@@ -27,32 +53,19 @@ def test_kill_and_resume(tartanair_sample, tmp_path):
     cmd = [sys.executable, "-u", "-m", "forestbench", "-v", "run", "--pairset", str(ps_path), "--baseline",
            "sift-nn", "--max-keypoints", "512", "--max-pairs", "16", "--threads", "1", "--out", str(out),
            "--no-progress"]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
-    stored = 0
-    deadline = time.monotonic() + 120
-    try:
-        for line in proc.stderr:
-            found = re.search(r"stored (\d+) frames in the cache", line)
-            stored += int(found.group(1)) if found else 0
-            if stored >= 5 or time.monotonic() > deadline:
-                break
-        proc.send_signal(signal.SIGKILL)
-    finally:
-        proc.wait(timeout=30)
-    assert stored >= 5, "the run never got going"
-    assert proc.returncode == -signal.SIGKILL
+    extracted, stored = _kill_after_stored(cmd, 5)
+    assert len(stored) >= 5, "the run never got going"
     assert not (out / "per_pair.parquet").exists()  # killed before the tables were written
 
     res = run_benchmark_detailed(ps_path, "sift-nn", {"max_keypoints": 512}, out_dir=out, max_pairs=16,
                                  progress=False)
-    before = res.export.frames_cached
-    assert before >= stored and res.export.frames_computed == res.export.extract_calls == 18 - before
     sessions = _done_sessions(res.plan.cache_path, "features")
-    assert len(sessions) == 18
-    # the frames finished before the kill keep the killed process's session: they were not recomputed
-    assert sum(s != res.export.session for s in sessions.values()) == before
-    assert len(set(sessions.values())) == 2
+    kept = {int(k) for k, s in sessions.items() if s != res.export.session}  # done by the killed process
+    assert stored <= kept <= extracted  # a logged store is on disk; only a finished call can be
+    assert len(extracted - kept) <= 1  # at most the item in flight is computed again
+    assert res.export.frames_cached == len(kept)
+    assert res.export.frames_computed == res.export.extract_calls == 18 - len(kept)
+    assert len(sessions) == 18 and len(set(sessions.values())) == 2
 
     fresh = run_benchmark_detailed(ps_path, "sift-nn", {"max_keypoints": 512}, out_dir=tmp_path / "fresh",
                                    max_pairs=16, progress=False)

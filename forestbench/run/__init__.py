@@ -11,20 +11,9 @@ from .evaluate import evaluate
 from .export import ExportStats, export_predictions
 from .matrix import MATRIX_KEYS, load_matrix, run_matrix, validate_matrix
 from .plan import RunPlan, plan_run, select_pairs, weights_digests
-from .predictions import (
-    CACHE_KIND,
-    CACHE_SCHEMA_VERSION,
-    MATCH_DTYPE_DENSE,
-    MATCH_DTYPE_SPARSE,
-    done_items,
-    is_done,
-    open_cache,
-    read_cache,
-    read_features,
-    read_matches,
-    write_features,
-    write_matches,
-)
+from .predictions import CACHE_KIND, CACHE_SCHEMA_VERSION, MATCH_DTYPE_DENSE, MATCH_DTYPE_SPARSE
+from .predictions import done_items, is_done, open_cache, read_cache, read_features, read_matches
+from .predictions import write_features, write_matches
 from .provenance import run_row, set_threads
 
 __all__ = [

@@ -19,6 +19,7 @@ import numpy as np
 
 from ..errors import CacheExistsError, ConfigError
 from ..metrics.pairs import depth_labels, match_metrics, pair_gt, per_pair_frame, pose_metrics
+from .export import progress_bar
 from .predictions import item_ms, read_cache, read_matches
 
 log = logging.getLogger(__name__)
@@ -55,19 +56,10 @@ def _matches(h5, path, p: int):
 def _estimate_poses(plan, h5, pairs: list[int], progress: bool) -> list[dict]:
     """Pass 1: the pose columns of every pair, each estimate timed alone."""
     rows = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(pairs), desc=f"estimate {plan.baseline}", unit="pair")
-    for p in pairs:
+    for p in progress_bar(pairs, progress, desc=f"estimate {plan.baseline}", unit="pair"):
         m, _ = _matches(h5, h5.filename, p)
-        gt = pair_gt(plan.pairset, p)
-        rows.append(pose_metrics(m, gt, estimator=plan.estimator, ransac_th_px=plan.ransac_th_px, seed=plan.seed))
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+        rows.append(pose_metrics(m, pair_gt(plan.pairset, p), estimator=plan.estimator,
+                                 ransac_th_px=plan.ransac_th_px, seed=plan.seed))
     return rows
 
 

@@ -143,7 +143,8 @@ def _views(plan, model, frames: list[int]):
                 yield g, fut.result()
 
 
-def _progress(it, progress: bool, **kw):
+def progress_bar(it, progress: bool, **kw):
+    """``it`` wrapped in a tqdm progress bar when progress is on."""
     if not progress:
         return it
     from tqdm import tqdm
@@ -154,7 +155,7 @@ def _progress(it, progress: bool, **kw):
 def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, progress: bool) -> OrderedDict:
     """Extract and store every frame; returns the features of the last FEATURES_IN_MEMORY of them."""
     kept: OrderedDict = OrderedDict()
-    views = _progress(_views(plan, model, frames), progress, total=len(frames), desc=f"extract {plan.baseline}",
+    views = progress_bar(_views(plan, model, frames), progress, total=len(frames), desc=f"extract {plan.baseline}",
                       unit="frame")
     for n, (f, view) in enumerate(views):
         feats, ms = _timed(model, model.extract, view)
@@ -190,7 +191,7 @@ def _store_match(h5, p: int, m, ms: float, n: int, stats: ExportStats) -> None:
 
 def _match_sparse(plan, model, h5, pairs: list[int], kept: OrderedDict, stats: ExportStats, progress: bool) -> None:
     pf = np.asarray(plan.pairset.pair_frames)
-    for n, p in enumerate(_progress(pairs, progress, desc=f"match {plan.baseline}", unit="pair")):
+    for n, p in enumerate(progress_bar(pairs, progress, desc=f"match {plan.baseline}", unit="pair")):
         f0, f1 = (_features(h5, kept, int(i)) for i in pf[p])
         m, ms = _timed(model, model.match, f0, f1)
         _store_match(h5, p, m, ms, n, stats)
@@ -203,7 +204,7 @@ def _match_dense(plan, model, h5, pairs: list[int], stats: ExportStats, progress
     last_use = {f: n for n, fs in enumerate(frames) for f in fs}
     loaded = _views(plan, model, list(dict.fromkeys(f for fs in frames for f in fs)))
     views: dict = {}
-    for n, (p, fs) in enumerate(_progress(list(zip(pairs, frames)), progress, desc=f"match {plan.baseline}",
+    for n, (p, fs) in enumerate(progress_bar(list(zip(pairs, frames)), progress, desc=f"match {plan.baseline}",
                                           unit="pair")):
         for f in fs:
             while f not in views:

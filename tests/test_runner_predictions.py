@@ -1,0 +1,116 @@
+"""The prediction cache's primitives (forestbench.run.predictions): what they write, what they read,
+when an item counts as done; and the size rule of the runner's code (issue #13)."""
+
+import ast
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from forestbench.errors import CacheExistsError, SchemaError
+from forestbench.run import predictions as pr
+from forestbench.types import Features, Matches
+
+CONFIG = {"pairset_hash": "p" * 16, "baseline": "sift-nn", "conf": {"max_keypoints": 8}, "weights_sha256": {}}
+
+
+def _feats(n=5, extra=False):
+    rng = np.random.default_rng(n)
+    return Features(rng.uniform(0, 300, (n, 2)).astype(np.float32), rng.uniform(0, 1, n).astype(np.float32),
+                    rng.integers(0, 255, (n, 32), dtype=np.uint8), (320, 240),
+                    {"sizes": np.arange(n, dtype=np.float32)} if extra else {})
+
+
+def _matches(n=4, sparse=True):
+    k = np.arange(2 * n, dtype=np.float32).reshape(n, 2)
+    idx = np.arange(n, dtype=np.int64)
+    return Matches(k, k + 1, np.ones(n, np.float32), idx if sparse else None, idx + 1 if sparse else None)
+
+
+def test_written_items_round_trip_with_the_schema_types(tmp_path):
+    path = tmp_path / "c.h5"
+    with pr.open_cache(path, CONFIG) as h5:
+        pr.write_features(h5, 3, _feats(extra=True), 12.5, warmup=False, session="s1")
+        pr.write_matches(h5, 7, _matches(), 3.0, warmup=True, session="s1")
+        pr.write_matches(h5, 8, _matches(3, sparse=False), 2.0, warmup=False, session="s1")
+        pr.write_matches(h5, 9, _matches(0), 1.0, warmup=False, session="s1")  # no matches: 0 rows
+    with pr.read_cache(path) as h5:
+        g, m7 = h5["features/3"], h5["matches/7"]
+        assert h5.attrs["kind"] == "predictions" and int(h5.attrs["schema_version"]) == 2
+        assert g.attrs["extract_ms"].dtype == np.float64 and g.attrs["image_size_wh"].dtype == np.int64
+        assert isinstance(g.attrs["session"], str) and g.attrs["done"].dtype == np.bool_
+        assert m7.dtype == pr.MATCH_DTYPE_SPARSE and h5["matches/8"].dtype == pr.MATCH_DTYPE_DENSE
+        assert h5py.h5o.get_info(g["keypoints"].id).ctime == h5py.h5o.get_info(m7.id).ctime == 0  # no timestamps
+        feats = pr.read_features(g)
+        np.testing.assert_array_equal(feats.keypoints, _feats().keypoints)
+        np.testing.assert_array_equal(feats.extra["sizes"], np.arange(5, dtype=np.float32))
+        assert feats.descriptors.dtype == np.uint8 and feats.image_size_wh == (320, 240)
+        m = pr.read_matches(m7)
+        np.testing.assert_array_equal(m.idx1, _matches().idx1)
+        assert pr.read_matches(h5["matches/8"]).idx0 is None and len(pr.read_matches(h5["matches/9"])) == 0
+        assert pr.item_ms(g, "extract_ms") == 12.5 and np.isnan(pr.item_ms(m7, "match_ms"))  # warm-up
+        assert pr.done_items(h5["matches"]) == {7, 8, 9} and pr.is_done(h5["features"], 3)
+        assert not pr.is_done(h5["features"], 4)
+
+
+def test_items_of_another_writer_are_read_by_field_name(tmp_path):
+    """A match table with another field order and wider types reads the same; one without kpts1
+    raises a SchemaError naming the file and the item; an item without its done flag is not done."""
+    table = pr.match_table(_matches(10))
+    other = np.empty(10, [("idx1", "<i4"), ("scores", "<f8"), ("kpts1", "<f8", (2,)), ("kpts0", "<f8", (2,)),
+                          ("idx0", "<i4")])
+    for name in table.dtype.names:
+        other[name] = table[name]
+    with h5py.File(tmp_path / "c.h5", "w") as h5:
+        h5.create_dataset("matches/8", data=other)
+        h5.create_dataset("matches/9", data=table[["kpts0", "scores"]])
+    with h5py.File(tmp_path / "c.h5", "r") as h5:
+        m8, ref = pr.read_matches(h5["matches/8"]), _matches(10)
+        for name in ("kpts0", "kpts1", "scores", "idx0", "idx1"):
+            np.testing.assert_array_equal(getattr(m8, name), getattr(ref, name))
+            assert getattr(m8, name).dtype == getattr(ref, name).dtype and getattr(m8, name).flags.c_contiguous
+        with pytest.raises(SchemaError, match=r"c\.h5: matches table /matches/9 has no field\(s\) \['kpts1'\]"):
+            pr.read_matches(h5["matches/9"])
+        assert not pr.is_done(h5["matches"], 8) and pr.done_items(h5["matches"]) == set()
+
+
+def test_rewriting_an_item_replaces_it(tmp_path):
+    with pr.open_cache(tmp_path / "c.h5", CONFIG) as h5:
+        pr.write_features(h5, 1, _feats(5), 1.0, warmup=False, session="a")
+        del h5["features/1"].attrs["done"]  # as a kill before the flag leaves it
+        pr.write_features(h5, 1, _feats(7), 2.0, warmup=False, session="b")
+        assert len(h5["features/1/keypoints"]) == 7 and h5["features/1"].attrs["session"] == "b"
+        assert pr.done_items(h5["features"]) == {1}
+
+
+def test_cache_header_checks(tmp_path):
+    path = tmp_path / "c.h5"
+    pr.open_cache(path, CONFIG).close()
+    with pytest.raises(CacheExistsError, match="another config; pass --overwrite"):
+        pr.open_cache(path, {**CONFIG, "conf": {"max_keypoints": 9}})
+    with pr.open_cache(path, {**CONFIG, "conf": {"max_keypoints": 9}}, overwrite=True) as h5:
+        assert h5.attrs["baseline"] == "sift-nn"
+    with h5py.File(path, "a") as h5:
+        h5.attrs["schema_version"] = 1
+    with pytest.raises(SchemaError, match="schema_version 1"):
+        pr.open_cache(path, CONFIG)
+    with pytest.raises(SchemaError, match="schema_version 1"):
+        pr.read_cache(path)
+    path.write_bytes(b"not hdf5")  # e.g. killed during a metadata write: kept aside, started again
+    pr.open_cache(path, CONFIG).close()
+    assert len(list(tmp_path.glob("c.h5.broken-*"))) == 1
+
+
+RUN_CODE = Path(__file__).resolve().parents[1] / "forestbench"
+
+
+def test_runner_code_stays_small():
+    """runner.py and forestbench/run/ together ~1000 lines at most, no function over 60 lines."""
+    files = [RUN_CODE / "runner.py", *sorted((RUN_CODE / "run").glob("*.py"))]
+    assert sum(len(f.read_text().splitlines()) for f in files) <= 1050
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                length = node.end_lineno - node.lineno + 1
+                assert length <= 60, f"{f.name}:{node.lineno} {node.name} has {length} lines"

@@ -1,0 +1,168 @@
+"""The runner's stages on a small synthetic forest: stage 1 on a subset and into another file,
+resuming over interrupted and half-written items, failures that name their cause, stage 2 in
+worker processes, provenance, and the --strict-timing alias."""
+
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import build_synth_pairset
+
+from forestbench.run import evaluate, export_predictions, plan_run, run_benchmark_detailed
+from forestbench.run.predictions import MATCH_DTYPE_SPARSE, done_items, read_cache
+
+SIFT = {"max_keypoints": 256}
+TIMING = ["extract_ms", "match_ms", "estimate_ms"]
+
+
+@pytest.fixture(scope="module")
+def synth_pairset(tmp_path_factory):
+    return build_synth_pairset(tmp_path_factory.mktemp("synth_stages"), frames=6, dynamic=False, max_gap=2)
+
+
+def test_export_a_subset_into_another_file_then_the_rest(synth_pairset, tmp_path):
+    """Stage 1 on chosen frames and pairs into a file of the caller's: only those are computed;
+    finishing the rest there and evaluating from it gives the table of a plain run."""
+    plan = plan_run(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path / "a")
+    other = tmp_path / "elsewhere.h5"
+    frames = [int(f) for f in plan.frame_indices[:3]]
+    pf = np.asarray(plan.pairset.pair_frames)
+    pairs = [int(p) for p in plan.pair_indices if set(pf[p]) <= set(frames)]
+    part = export_predictions(plan, frames=frames, pairs=pairs, cache_path=other, progress=False)
+    assert part.extract_calls == 3 and part.match_calls == len(pairs) > 0
+    assert not plan.cache_path.exists()
+    with read_cache(other) as h5:
+        assert done_items(h5["features"]) == set(frames) and done_items(h5["matches"]) == set(pairs)
+    rest = export_predictions(plan, cache_path=other, progress=False)
+    assert rest.frames_cached == 3 and rest.pairs_cached == len(pairs)
+    assert rest.extract_calls == len(plan.frame_indices) - 3
+    got = evaluate(plan, cache_path=other, progress=False).drop(columns=TIMING)
+    ref = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path / "b", progress=False)
+    pd.testing.assert_frame_equal(got, ref.per_pair.drop(columns=TIMING), check_exact=True)
+
+
+def test_a_pair_before_its_frames_is_refused(synth_pairset, tmp_path):
+    from forestbench.errors import CacheExistsError
+
+    plan = plan_run(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path)
+    with pytest.raises(CacheExistsError, match="frame 0 is not exported"):
+        export_predictions(plan, frames=[], pairs=[0], progress=False)
+    with pytest.raises(CacheExistsError, match="pair 0 is not exported"):
+        evaluate(plan, progress=False)
+
+
+def test_workers_give_the_same_table(synth_pairset, tmp_path):
+    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
+    two = evaluate(res.plan, progress=False, workers=2)
+    pd.testing.assert_frame_equal(two.drop(columns=["estimate_ms"]), res.per_pair.drop(columns=["estimate_ms"]),
+                                  check_exact=True)
+
+
+def test_half_written_items_are_replaced(synth_pairset, tmp_path):
+    first = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False)
+    with h5py.File(first.plan.cache_path, "a") as h5:
+        del h5["features/1"].attrs["done"]  # as a kill between the datasets and the flag leaves it
+        del h5["features/2/descriptors"]  # ... or between two of its datasets
+        del h5["features/2"].attrs["done"]
+        del h5["matches/2"].attrs["done"]
+        del h5["matches/3"].attrs["session"]  # ... or between the table and its attributes
+        del h5["matches/3"].attrs["done"]
+    again = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False)
+    assert again.export.frames_computed == 2 and again.export.pairs_computed == 2
+    with h5py.File(first.plan.cache_path, "r") as h5:
+        assert h5["matches/3"].attrs["session"] == again.export.session and h5["matches/3"].attrs["done"]
+        assert "descriptors" in h5["features/2"] and h5["features/2"].attrs["session"] == again.export.session
+        assert h5["matches/4"].attrs["session"] == first.export.session
+    assert again.per_pair.drop(columns=TIMING).equals(first.per_pair.drop(columns=TIMING))
+
+
+def test_interrupted_export_keeps_every_finished_item(synth_pairset, tmp_path):
+    """Ctrl-C during the 4th extract call: the 3 frames before it are in the cache, the rerun
+    computes only the rest."""
+    from forestbench.baselines import get_baseline
+
+    model = get_baseline("sift-nn", **SIFT)
+    extract, calls = model.extract, []
+
+    def interrupted(view):
+        calls.append(view.name)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return extract(view)
+
+    model.extract = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False, baseline_obj=model)
+    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
+    assert res.export.frames_cached == 3 and res.export.frames_computed == len(res.plan.frame_indices) - 3
+
+
+def test_a_pair_without_matches_is_stored_and_scored_as_a_failure(synth_pairset, tmp_path):
+    from forestbench.baselines import get_baseline
+    from forestbench.types import Matches
+
+    model = get_baseline("sift-nn", **SIFT)
+    match, calls = model.match, []
+
+    def none_for_the_second(f0, f1):
+        calls.append(1)
+        if len(calls) != 2:
+            return match(f0, f1)
+        e2, e = np.zeros((0, 2), np.float32), np.zeros(0, np.int64)
+        return Matches(e2, e2.copy(), np.zeros(0, np.float32), e, e.copy())
+
+    model.match = none_for_the_second
+    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=3, progress=False,
+                                 baseline_obj=model)
+    row = res.per_pair.set_index("pair_idx").loc[1]
+    assert row["n_matches"] == 0 and row["n_inliers"] == 0 and np.isinf(row["pose_err_deg"])
+    assert (res.per_pair.set_index("pair_idx").loc[[0, 2], "pose_err_deg"] < 10).all()
+    with h5py.File(res.plan.cache_path, "r") as h5:
+        assert h5["matches/1"].shape == (0,) and h5["matches/1"].dtype == MATCH_DTYPE_SPARSE
+
+
+def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path):
+    from forestbench.errors import InputError
+    from forestbench.loaders import PairSet
+
+    pairset = build_synth_pairset(tmp_path, frames=6, dynamic=False, max_gap=1)
+    victim = PairSet.open(pairset).image_path(4)
+    moved = victim.with_name(victim.name + ".away")
+    victim.rename(moved)
+    with pytest.raises(InputError, match=victim.name):
+        run_benchmark_detailed(pairset, "sift-nn", SIFT, out_dir=tmp_path / "out", progress=False)
+    moved.rename(victim)
+    res = run_benchmark_detailed(pairset, "sift-nn", SIFT, out_dir=tmp_path / "out", progress=False)
+    assert res.export.frames_cached == 4 and res.export.frames_computed == 2  # frames 0-3 kept
+
+
+def test_provenance_equals_the_tools():
+    import shutil
+    from importlib.metadata import version
+    from pathlib import Path
+
+    from forestbench.run import provenance
+
+    git = shutil.which("git")
+    if git is not None:
+        out = subprocess.run([git, "rev-parse", "HEAD"], cwd=Path(provenance.__file__).parent, capture_output=True,
+                             text=True)
+        if out.returncode == 0:
+            assert provenance.git_sha() == out.stdout.strip()
+    assert provenance.package_version("numpy") == version("numpy")
+    assert provenance.package_version("no-such-distribution-xyz") == ""
+
+
+def test_strict_timing_is_an_accepted_no_op(synth_pairset, tmp_path):
+    from forestbench.results import read_results
+
+    cmd = [sys.executable, "-m", "forestbench", "run", "--pairset", str(synth_pairset), "--baseline", "sift-nn",
+           "--max-keypoints", "256", "--max-pairs", "2", "--no-progress"]
+    for name, extra in (("strict", ["--strict-timing"]), ("plain", ["--workers", "1"])):
+        subprocess.run(cmd + extra + ["--out", str(tmp_path / name)], check=True, capture_output=True)
+    a, b = (read_results(tmp_path / n) for n in ("strict", "plain"))
+    pd.testing.assert_frame_equal(a["per_pair"].drop(columns=TIMING), b["per_pair"].drop(columns=TIMING))
+    assert a["runs"]["run_id"].tolist() == b["runs"]["run_id"].tolist()
