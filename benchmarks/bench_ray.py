@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     from forestbench.distributed.engine import EngineOptions, run_matrix_ray
-    from forestbench.runner import run_matrix
+    from forestbench.run import run_matrix
 
     with tempfile.TemporaryDirectory(prefix="fbbr", dir="/tmp") as tmp:
         root = Path(tmp)

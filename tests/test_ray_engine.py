@@ -78,7 +78,7 @@ def write_matrix(folder: Path, pairset: Path, baselines, budgets) -> Path:
 
 @pytest.fixture(scope="module")
 def serial(pairset, tmp_path_factory) -> Path:
-    from forestbench.runner import run_matrix
+    from forestbench.run import run_matrix
 
     out = tmp_path_factory.mktemp("ray_serial")
     run_matrix(write_matrix(out, pairset, ["sift-nn", "orb-nn"], BUDGETS), out / "results", progress=False)
@@ -156,7 +156,7 @@ def test_tasks_ran_on_both_nodes_and_runs_record_the_engine(sharded):
 
 
 def test_rerun_computes_nothing_and_a_serial_run_reuses_the_cache(sharded, pairset, cluster):
-    from forestbench.runner import run_benchmark_detailed
+    from forestbench.run import run_benchmark_detailed
 
     results, report = sharded
     again = run_matrix_ray(results.parent / "matrix.toml", results, progress=False,
@@ -192,7 +192,7 @@ def test_a_task_refuses_a_path_its_node_cannot_see(cluster, pairset, tmp_path):
     from forestbench.distributed.engine import plan_cells
     from forestbench.distributed.tasks import replan
     from forestbench.errors import ConfigError, InputError
-    from forestbench.runner import load_matrix
+    from forestbench.run import load_matrix
 
     (plan, spec), = plan_cells(load_matrix(write_matrix(tmp_path, pairset, ["orb-nn"], [128])), tmp_path, None,
                                None, [])
@@ -255,13 +255,13 @@ def _done_in_copy(h5_path: Path, scratch: Path, group: str = "features") -> int:
     """Done items of a cache file another process is writing, read from a copy (0 when unreadable)."""
     import h5py
 
-    from forestbench.distributed.shards import done_keys
+    from forestbench.run import done_items
 
     copy = scratch / f"copy-{h5_path.name}"
     try:
         shutil.copyfile(h5_path, copy)
         with h5py.File(copy, "r") as h5:
-            return len(done_keys(h5[group])) if group in h5 else 0
+            return len(done_items(h5[group])) if group in h5 else 0
     except (OSError, KeyError):
         return 0
     finally:
@@ -321,7 +321,7 @@ def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, seri
     tasks run takes its Ray instance down; the rerun merges what was left and does the rest once."""
     import h5py
 
-    from forestbench.distributed.shards import done_keys
+    from forestbench.run import done_items
 
     ray_tmp = tempfile.mkdtemp(prefix="fbrd", dir="/tmp")
     env = {**os.environ, "RAY_TMPDIR": ray_tmp}
@@ -354,8 +354,8 @@ def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, seri
     assert_same_tables(out, serial, run_ids)
     for cache in (out / "cache").glob("*.h5"):
         with h5py.File(cache, "r") as h5:
-            assert len(done_keys(h5["features"])) == len(h5["features"]) == distinct_frames(pairset)
-            assert len(done_keys(h5["matches"])) == len(h5["matches"]) == 22
+            assert len(done_items(h5["features"])) == len(h5["features"]) == distinct_frames(pairset)
+            assert len(done_items(h5["matches"])) == len(h5["matches"]) == 22
 
 
 # ---------------------------------------------------------------------------------------------

@@ -78,19 +78,18 @@ def connected(opts: EngineOptions):
 # ---------------------------------------------------------------------------------------------
 def plan_cells(m: dict, out_dir, weights_dir, pairset_root, skipped: list) -> list:
     """(plan, RunSpec) of every matrix cell whose weights exist, in the serial runner's order."""
-    from ..runner import _open_pairset, _resolve_pairset, plan_run
+    from ..run import plan_run
+    from ..run.matrix import _resolve_pairset, _run_conf
+    from ..run.plan import open_pairset
 
     mpath = Path(m.get("_path", "matrix.toml"))
     root = Path(pairset_root) if pairset_root is not None else mpath.parent
     cells = []
     for ps_path in [_resolve_pairset(e, root, mpath) for e in m["pairsets"]]:
-        ps = _open_pairset(ps_path)
+        ps = open_pairset(ps_path)
         for baseline in m["baselines"]:
             for budget in m["max_keypoints"]:
-                conf = dict(m["conf"].get(baseline, {}))
-                conf.update({k: v for k, v in (("max_keypoints", None if budget is None else int(budget)),
-                                               ("weights_dir", weights_dir), ("device", m.get("device")))
-                             if v is not None})
+                conf = _run_conf(m, baseline, budget, weights_dir)
                 for estimator in m["estimators"]:
                     kw = {"max_pairs": m.get("max_pairs"), "pair_stride": int(m.get("pair_stride", 1)),
                           "seed": int(m.get("seed", 0)), "dataset_label": m.get("dataset_label")}
@@ -149,20 +148,20 @@ def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> tuple
     returns the (frames, pairs) indices done in it."""
     import h5py
 
-    from ..runner import CACHE_KIND, CACHE_SCHEMA_VERSION, _open_cache
+    from ..run import CACHE_KIND, CACHE_SCHEMA_VERSION, done_items, open_cache
 
     leftovers = sh.leftover_shards(job.plan.cache_path)
     if overwrite:
         for shard in leftovers:
             shard.unlink()
-    _open_cache(job.plan, overwrite).close()
+    open_cache(job.plan.cache_path, job.plan.cache_config, overwrite=overwrite).close()
     t0 = time.perf_counter()
     for shard in [] if overwrite else leftovers:
         report.leftovers.append(sh.merge_shard(job.plan.cache_path, shard, job.plan.cache_config, CACHE_KIND,
                                             CACHE_SCHEMA_VERSION))
     report.merge_s += time.perf_counter() - t0
     with h5py.File(job.plan.cache_path, "r") as h5:
-        return sh.done_keys(h5["features"]), sh.done_keys(h5["matches"])
+        return done_items(h5["features"]), done_items(h5["matches"])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -219,13 +218,11 @@ class _Driver:
 
     def seed_shard(self, job: CacheJob, shard: Path, frames) -> None:
         """Create ``shard`` holding the cached features of ``frames`` (copied from the cache)."""
-        import dataclasses
-
         import h5py
 
-        from ..runner import _open_cache
+        from ..run import open_cache
 
-        with _open_cache(dataclasses.replace(job.plan, cache_path=shard), False) as dst, \
+        with open_cache(shard, job.plan.cache_config) as dst, \
                 h5py.File(job.plan.cache_path, "r") as src:
             for f in frames:
                 sh.copy_item(src["features"][str(f)], dst["features"], str(f))
@@ -279,7 +276,7 @@ class _Driver:
             self.write_tables(job, *payload, result)
 
     def merged(self, job: CacheJob, result: dict) -> None:
-        from ..runner import CACHE_KIND, CACHE_SCHEMA_VERSION
+        from ..run import CACHE_KIND, CACHE_SCHEMA_VERSION
 
         self.report.exports.append(result)
         job.pending -= 1
@@ -292,7 +289,7 @@ class _Driver:
         import h5py
 
         from ..results import summarise, write_run
-        from ..runner import run_row
+        from ..run import run_row
 
         with h5py.File(plan.cache_path, "r") as h5:
             hosts = h5.attrs.get(sh.HOSTS_ATTR, "[]")
@@ -306,10 +303,10 @@ class _Driver:
 def run_matrix_ray(matrix, out_dir, *, overwrite: bool = False, pairset_root=None, weights_dir=None,
                    progress: bool = True, skipped: list | None = None,
                    options: EngineOptions | None = None) -> EngineReport:
-    """:func:`forestbench.runner.run_matrix` on a Ray cluster: the same tables, the same caches."""
+    """:func:`forestbench.run.run_matrix` on a Ray cluster: the same tables, the same caches."""
     from datetime import datetime, timezone
 
-    from ..runner import load_matrix
+    from ..run import load_matrix
 
     t0 = time.perf_counter()
     opts = options or EngineOptions()

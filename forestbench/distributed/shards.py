@@ -23,6 +23,7 @@ import numpy as np
 
 from ..cache import canonical_json, check_header, config_hash
 from ..errors import CacheExistsError
+from ..run.predictions import done_items
 
 log = logging.getLogger(__name__)
 
@@ -115,13 +116,8 @@ def chunks(items: list, size: int) -> list[list]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Cache items: which are done, copy one (done flagged last), merge a shard
+# Cache items: copy one (done flagged last), compare two, merge a shard
 # ---------------------------------------------------------------------------------------------
-def done_keys(group) -> set[int]:
-    """Indices of the items of a cache group (``features`` or ``matches``) flagged done."""
-    return {int(k) for k, item in group.items() if bool(item.attrs.get("done", False))}
-
-
 def copy_item(src_item, dst_parent, key: str) -> None:
     """Copy one cache item (a frame's group or a pair's table) into ``dst_parent[key]``.
 
@@ -214,8 +210,8 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
 def _merge_group(src_g, dst_g, group: str, merged: Merged) -> None:
     if src_g is None:
         return
-    have = done_keys(dst_g)
-    for key in sorted(done_keys(src_g)):
+    have = done_items(dst_g)
+    for key in sorted(done_items(src_g)):
         if key in have:
             merged.skipped += 1
             continue

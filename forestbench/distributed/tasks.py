@@ -8,13 +8,10 @@ one filesystem: docs/distributed.md).
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import socket
 import time
 from pathlib import Path
-
-import numpy as np
 
 from .. import __version__
 from ..errors import ConfigError, InputError
@@ -42,7 +39,7 @@ def check_visible(paths: dict) -> None:
 
 def replan(spec: RunSpec):
     """The worker's own plan of ``spec``; ConfigError when it differs from the driver's."""
-    from ..runner import plan_run
+    from ..run import plan_run
 
     check_visible({"pair set": spec.pairset_path, "results folder": spec.out_dir,
                    "weights folder": spec.conf.get("weights_dir")})
@@ -59,23 +56,6 @@ def replan(spec: RunSpec):
     return plan
 
 
-def items_plan(plan, frames, pairs, cache_path: Path):
-    """``plan`` restricted to extracting ``frames`` and matching ``pairs`` into ``cache_path``."""
-    from ..runner import RunPlan
-
-    @dataclasses.dataclass
-    class ItemsPlan(RunPlan):
-        frames: np.ndarray = None
-
-        @property
-        def frame_indices(self) -> np.ndarray:
-            return self.frames
-
-    base = {f.name: getattr(plan, f.name) for f in dataclasses.fields(plan)}
-    base.update(pair_indices=np.asarray(pairs, np.int64), cache_path=Path(cache_path))
-    return ItemsPlan(**base, frames=np.asarray(sorted(frames), np.int64))
-
-
 def _gpu_names(device: str) -> list[str]:
     if not str(device).startswith("cuda"):
         return []
@@ -88,14 +68,17 @@ def export_shard(spec: ShardSpec) -> dict:
     """Fill one shard (resuming what an earlier attempt stored) and report what was done."""
     import h5py
 
-    from ..runner import export_predictions, set_threads
+    from ..run import export_predictions, set_threads
 
     t0 = time.time()
     set_threads(spec.threads)
     plan = replan(spec.run)
     shard = Path(spec.shard_path)
     _discard_unreadable(shard)
-    stats = export_predictions(items_plan(plan, spec.frames + spec.seed_frames, spec.pairs, shard), progress=False)
+    # The seeded frames are done in the shard (not extracted); listed so that a shard lost to a
+    # kill is refilled whole.
+    stats = export_predictions(plan, frames=spec.frames + spec.seed_frames, pairs=spec.pairs, cache_path=shard,
+                               progress=False)
     host = {"host": socket.gethostname(), "gpus": _gpu_names(plan.conf.get("device", "cpu"))}
     with h5py.File(shard, "a") as h5:
         add_hosts(h5, [host])
@@ -123,11 +106,9 @@ def _discard_unreadable(shard: Path) -> None:
 
 def evaluate_run(spec: RunSpec, threads: int = 1):
     """Stage 2 of one run from its merged cache: the per-pair table (the driver writes it)."""
-    from ..runner import evaluate, set_threads
+    from ..run import evaluate, set_threads
 
     set_threads(threads)
     plan = replan(spec)
     check_visible({"prediction cache": plan.cache_path})
-    per_pair = evaluate(plan, progress=False)
-    per_pair.attrs.pop("scored_beside_estimator", None)
-    return per_pair
+    return evaluate(plan, progress=False)

@@ -40,7 +40,7 @@ class TrajectorySpec:
 
 def vo_trajectory(spec: TrajectorySpec) -> dict:
     """Worker side: compute and write one trajectory with its timings."""
-    from ..runner import set_threads
+    from ..run import set_threads
     from ..vo import read_sequence, run_sequence, write_run
     from .tasks import check_visible, node_label
 
