@@ -337,6 +337,8 @@ def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, seri
         assert driver.poll() is None, "the driver finished before it could be killed:\n" + driver.stdout.read()
         driver.kill()
         driver.wait()
+        caches = [p for p in (out / "cache").glob("*.h5") if ".shard-" not in p.name]
+        stored = sum(_done_in_copy(c, tmp_path, g) for c in caches for g in ("features", "matches"))
         deadline = time.time() + 60
         while _ray_processes(ray_tmp) and time.time() < deadline:
             time.sleep(0.5)
@@ -344,7 +346,11 @@ def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, seri
         rerun = _cli(matrix, out, env)
         log = rerun.communicate(timeout=300)[0]
         assert rerun.returncode == 0, log
-        assert f"{2} runs in" in log
+        assert "2 runs in" in log
+        # Every planned item once: what the cache held, what the shards left held, what was computed.
+        counts = re.search(r"computed (\d+) frames and (\d+) pairs; (\d+) frames and (\d+) pairs merged", log)
+        assert counts, log
+        assert sum(int(n) for n in counts.groups()) + stored == 2 * (distinct_frames(pairset) + 22)
     finally:
         for pid in _ray_processes(ray_tmp):  # only if an assertion above failed
             os.kill(pid, signal.SIGKILL)

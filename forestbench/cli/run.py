@@ -98,8 +98,12 @@ def _run_ray(args) -> int:
     opts = EngineOptions(args.address, args.shard_pairs, args.gpus_per_task, args.cpus_per_task, args.max_retries)
     report = run_matrix_ray(args.matrix, args.out, overwrite=args.overwrite, pairset_root=args.pairset_root,
                             weights_dir=args.weights_dir, progress=not args.no_progress, options=opts)
-    print(f"{len(report.run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet); "
-          f"{len(report.exports)} export tasks, engine start {report.startup_s:.1f} s, merge {report.merge_s:.1f} s")
+    done = {k: sum(e[k] for e in report.exports) for k in ("frames_computed", "pairs_computed")}
+    print(f"{len(report.run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet)")
+    print(f"  {len(report.exports)} export tasks computed {done['frames_computed']} frames and "
+          f"{done['pairs_computed']} pairs; {sum(m.frames for m in report.leftovers)} frames and "
+          f"{sum(m.pairs for m in report.leftovers)} pairs merged from the shards of an earlier run; "
+          f"engine start {report.startup_s:.1f} s, merges {report.merge_s:.1f} s")
     return 0
 
 

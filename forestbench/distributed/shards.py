@@ -23,7 +23,7 @@ import numpy as np
 
 from ..cache import canonical_json, check_header, config_hash
 from ..errors import CacheExistsError
-from ..run.predictions import done_items
+from ..run.predictions import done_items, open_cache
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +193,7 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
         log.warning("shard %s is unreadable (%s; its task was killed); deleting it", shard, exc)
         os.unlink(shard)
         return merged
-    with src, h5py.File(cache_path, "a") as dst:
+    with src, open_cache(cache_path, cache_config) as dst:
         stored = check_header(src, shard, kind, schema_version)
         if canonical_json(stored) != canonical_json(cache_config):
             raise CacheExistsError(f"shard {shard} was made by another config than its cache {cache_path}")

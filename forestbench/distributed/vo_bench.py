@@ -44,7 +44,7 @@ def vo_trajectory(spec: TrajectorySpec) -> dict:
     from ..vo import read_sequence, run_sequence, write_run
     from .tasks import check_visible, node_label
 
-    check_visible({"sequence": spec.seq_dir, "results folder": str(Path(spec.est_path).parent.parent)})
+    check_visible({"sequence": spec.seq_dir, "results folder": str(Path(spec.est_path).parents[2])})
     set_threads(spec.threads)
     seq = read_sequence(spec.seq_dir, max_frames=spec.max_frames)
     T, timings = run_sequence(seq, spec.method, spec.matcher, spec.matcher_conf, spec.checkpoint,
@@ -90,6 +90,7 @@ def run_bench_ray(matrix_path, out_dir, *, overwrite: bool = False, device: str 
     opts = options or EngineOptions()
     _validate(opts)
     out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)  # the folder every task checks that it sees
     specs = trajectory_specs(matrix_path, out_dir, overwrite, device, opts.cpus_per_task)
     finished = []
     t0 = time.perf_counter()
