@@ -262,8 +262,10 @@ class _Driver:
             result = self.ray.get(ref)
         except Exception as exc:  # noqa: BLE001 - re-raised unless it is a missing weight file
             cause = _cause(exc)
+            if cause is exc:  # Ray's own error (e.g. a worker that died more than --max-retries times)
+                raise
             if not isinstance(cause, WeightsError):
-                raise cause from None if cause is not exc else exc
+                raise cause from None  # the task's error, without Ray's wrapper (the CLI prints it in one line)
             if not job.skipped:  # as the serial runner does: skip the baseline, run the rest
                 log.warning("SKIPPED %s: %s", job.plan.baseline, cause)
                 self.skipped.append(job.plan.baseline)
