@@ -25,8 +25,7 @@ os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
 # Ray turns 127.0.0.1 into the machine's routable address on Linux (services.resolve_ip_for_localhost)
 # unless its "cluster mode" switch is off; off, every node, driver and worker uses the loopback address.
 os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
-ray = pytest.importorskip("ray", reason="the Ray engine's tests need ray (pinned in requirements.lock)")
-
+import ray  # noqa: E402 - pinned in requirements.lock: these tests never skip (CI runs them)
 from conftest import REPO, build_synth_pairset  # noqa: E402
 
 from forestbench.distributed.engine import EngineOptions, run_matrix_ray  # noqa: E402

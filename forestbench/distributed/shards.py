@@ -23,7 +23,7 @@ import numpy as np
 
 from ..cache import canonical_json, check_header, config_hash
 from ..errors import CacheExistsError
-from ..run.predictions import done_items, open_cache
+from ..run.predictions import done_items, is_done, open_cache
 
 log = logging.getLogger(__name__)
 
@@ -119,40 +119,26 @@ def chunks(items: list, size: int) -> list[list]:
 # Cache items: copy one (done flagged last), compare two, merge a shard
 # ---------------------------------------------------------------------------------------------
 def copy_item(src_item, dst_parent, key: str) -> None:
-    """Copy one cache item (a frame's group or a pair's table) into ``dst_parent[key]``.
-
-    The data and every attribute but ``done`` are copied first, then ``done`` is set and the
-    file flushed: a reader that sees the flag sees the whole item, as for an item a model wrote."""
+    """Copy one cache item (a frame's group or a pair's table, with its attributes) into
+    ``dst_parent[key]``, compare the copy's data with the source, then flag it done and flush: a
+    reader that sees the flag sees the whole, verified item."""
     if key in dst_parent:
         del dst_parent[key]  # a half-copied item of a merge that was interrupted
-    dst_parent.copy(src_item, key, without_attrs=True)
-    _copy_child_attrs(src_item, dst_parent[key])
+    dst_parent.copy(src_item, key)
     dst = dst_parent[key]
-    for name, value in src_item.attrs.items():
-        if name != "done":
-            dst.attrs[name] = value
+    dst.attrs["done"] = False
+    if not same_data(src_item, dst):
+        raise CacheExistsError(f"{dst.file.filename}: {dst.name} differs from {src_item.file.filename} after the copy")
     dst.attrs["done"] = True
     dst.file.flush()
 
 
-def _copy_child_attrs(src, dst) -> None:
-    if not hasattr(src, "items"):
-        return
-    for name, child in src.items():
-        for attr, value in child.attrs.items():
-            dst[name].attrs[attr] = value
-        _copy_child_attrs(child, dst[name])
-
-
-def items_equal(a, b) -> bool:
-    """Whether two cache items hold the same data, attributes and children."""
+def same_data(a, b) -> bool:
+    """Whether two cache items hold the same datasets (names, dtypes, shapes, values)."""
     if hasattr(a, "keys") != hasattr(b, "keys"):
         return False
-    if set(a.attrs) != set(b.attrs) or any(not np.array_equal(np.asarray(a.attrs[k]), np.asarray(b.attrs[k]))
-                                           for k in a.attrs):
-        return False
     if hasattr(a, "keys"):
-        return set(a) == set(b) and all(items_equal(a[k], b[k]) for k in a)
+        return set(a) == set(b) and all(same_data(a[k], b[k]) for k in a)
     return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a[()], b[()])
 
 
@@ -178,8 +164,7 @@ class Merged:
 
 
 def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, schema_version: int) -> Merged:
-    """Copy a shard's done items into the cache (opened by the caller's process only), verify each
-    copy, then delete the shard. An unreadable shard (its writer was killed) is deleted: it holds
+    """Copy a shard's done items that the cache lacks into it (each verified), then delete the shard. An unreadable shard (its writer was killed) is deleted: it holds
     only that task's work, which is planned again. A shard made by another config raises."""
     import h5py
 
@@ -210,14 +195,11 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
 def _merge_group(src_g, dst_g, group: str, merged: Merged) -> None:
     if src_g is None:
         return
-    have = done_items(dst_g)
     for key in sorted(done_items(src_g)):
-        if key in have:
+        if is_done(dst_g, key):  # only the shard's keys are looked up: a merge costs its own items
             merged.skipped += 1
             continue
         copy_item(src_g[str(key)], dst_g, str(key))
-        if not items_equal(src_g[str(key)], dst_g[str(key)]):
-            raise CacheExistsError(f"{dst_g.file.filename}: {group}/{key} differs from its shard after the copy")
         if group == "features":
             merged.frames += 1
         else:
