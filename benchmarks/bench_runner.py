@@ -1,25 +1,20 @@
 """Harness overhead of the benchmark runner: wall time of a run vs the model compute inside it.
 
-    .venv/bin/python benchmarks/bench_runner.py [--baseline sift-nn] [--pairs 40] [--max-keypoints 2048]
-                                                [--threads N] [--strict-timing] [--repeat 3]
+    .venv/bin/python benchmarks/bench_runner.py [--baselines sift-nn aliked-nn] [--pairs 40]
+        [--max-keypoints 2048] [--frames 16] [--threads N] [--repeat 3] [--workers 1] [--sample]
 
-Runs one baseline on a pair set (by default a synthetic forest of 16 frames at 640x480 rendered into a
-temporary folder, textured like a forest; --sample: the real TartanAir sample in ../shared, an indoor
-low-texture scene where SIFT finds ~120 keypoints, so the model work is tiny and the overhead share
-large) into a fresh results folder and prints
+For each baseline, runs it on a pair set (default: a synthetic forest of --frames frames at 640x480,
+gaps 1-2, rendered into a temporary folder; --sample: ../shared's real TartanAir sample) into a
+fresh results folder --repeat times and prints, per run and as the median:
 
-* total wall time of run_benchmark (export + evaluate + tables),
-* model compute = extract + match (incl. warm-up calls) + robust estimation,
-* harness overhead = wall - compute (image/depth reading, HDF5 cache, metrics, labels, Parquet),
-  split into export stage / evaluation / rest, with the target of <= 10 %,
+* wall: run_benchmark's wall time (export + evaluate + tables),
+* model: extract + match (warm-up calls included) + robust estimation + building the model,
+* harness = wall - model (image reading, HDF5 cache, labels, metrics, Parquet), split into the
+  export stage, the evaluation and the rest, with the issue's targets (#13): <= 15 % for sift-nn
+  and <= 3 % for aliked-nn on 2 CPU cores.
 
-for each of --repeat runs (one after the other, each decoding its images again into a fresh results
-folder; the verdict takes the median: one run on a shared VM varies by a point or two), and checks
-that the number of extract calls equals the number of distinct frames (exit 1 if not).
-Images are decoded beside the model only when it leaves a core free (--threads below the core
-count): otherwise the decoding would slow the model and count as model time. The labels and
-metrics run beside PoseLib (single-threaded) where a core is free; --strict-timing runs no
-harness work beside any timed call. benchmarks/bench_overlap.py measures what the overlap costs.
+Exits 1 if a run's extract calls differ from its number of distinct frames. Weights of aliked-nn
+come from $FORESTBENCH_WEIGHTS, else ../shared/weights; a baseline without them is skipped.
 """
 
 from __future__ import annotations
@@ -34,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-SAMPLE = Path(os.environ.get("FORESTBENCH_SHARED", REPO.parent / "shared")) / "data" / "tartanair-v1-sample" / "P000"
-TARGET_OVERHEAD = 0.10
+SHARED = Path(os.environ.get("FORESTBENCH_SHARED", REPO.parent / "shared"))
+SAMPLE = SHARED / "data" / "tartanair-v1-sample" / "P000"
+TARGETS_PCT = {"sift-nn": 15.0, "aliked-nn": 3.0}
 
 
 def make_pairset(tmp: Path, use_sample: bool, frames: int) -> Path:
@@ -48,119 +44,80 @@ def make_pairset(tmp: Path, use_sample: bool, frames: int) -> Path:
     from forestbench.loaders.synthetic import generate
 
     generate(tmp / "synth", sequences=1, frames=frames, progress=False)
-    return build_tartanair_pairset(tmp / "synth", tmp / "synth.h5", max_gap=2, progress=False)
+    path = build_tartanair_pairset(tmp / "synth", tmp / "synth.h5", max_gap=2, progress=False)
+    os.sync()  # the rendered frames' writeback must not run during the first measured run
+    return path
+
+
+def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -> dict:
+    """One run into a fresh results folder; its times in ms."""
+    from forestbench.run import run_benchmark_detailed
+
+    t0 = time.perf_counter()
+    res = run_benchmark_detailed(ps_path, baseline, conf, out_dir=out_dir, max_pairs=args.pairs, progress=False,
+                                 workers=args.workers)
+    wall = (time.perf_counter() - t0) * 1e3
+    e = res.export
+    stage1_model = e.extract_ms + e.match_ms + sum(e.warmup.values())
+    estimate = float(np.nansum(res.per_pair["estimate_ms"]))
+    model = stage1_model + estimate + e.build_s * 1e3
+    export_h = e.wall_s * 1e3 - stage1_model - e.build_s * 1e3
+    eval_h = res.evaluate_s * 1e3 - estimate
+    return {"wall": wall, "model": model, "harness": wall - model, "export": export_h, "eval": eval_h,
+            "rest": wall - model - export_h - eval_h, "pct": 100 * (wall - model) / wall,
+            "extract_calls": e.extract_calls, "n_frames": len(res.plan.frame_indices),
+            "n_pairs": len(res.plan.pair_indices), "load": os.getloadavg()[0]}
+
+
+def bench_baseline(ps_path: Path, baseline: str, args, tmp: Path) -> bool:
+    """Measure one baseline; prints its lines; False when its extract calls != distinct frames."""
+    conf = {"max_keypoints": args.max_keypoints, "weights_dir": args.weights_dir}
+    try:
+        from forestbench.run import plan_run
+
+        plan_run(ps_path, baseline, conf, out_dir=tmp / "probe")
+    except Exception as exc:  # noqa: BLE001 - missing weights: say so and go on
+        print(f"{baseline}: skipped ({exc})")
+        return True
+    runs = [measure_run(ps_path, baseline, conf, tmp / f"{baseline}-{k}", args) for k in range(args.repeat)]
+    for k, r in enumerate(runs):
+        print(f"{baseline} run {k + 1}: wall {r['wall']:7.0f} ms, model {r['model']:7.0f} ms, harness "
+              f"{r['harness']:6.0f} ms = export {r['export']:5.0f} + evaluate {r['eval']:5.0f} + rest "
+              f"{r['rest']:5.0f} ({r['pct']:4.1f} %; load average {r['load']:.1f})")
+    med = float(np.median([r["pct"] for r in runs]))
+    target = TARGETS_PCT.get(baseline)
+    verdict = "" if target is None else f" (target <= {target:.0f} %: {'OK' if med <= target else 'ABOVE'})"
+    r = runs[0]
+    print(f"{baseline}: {r['n_pairs']} pairs, {r['n_frames']} frames: harness overhead {med:.1f} % of wall time, "
+          f"median of {len(runs)}{verdict}")
+    ok = all(x["extract_calls"] == x["n_frames"] for x in runs)
+    print(f"{baseline}: extract calls {r['extract_calls']} for {r['n_frames']} distinct frames: "
+          f"{'OK' if ok else 'MISMATCH'}")
+    return ok
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--baseline", default="sift-nn")
+    ap.add_argument("--baselines", nargs="+", default=["sift-nn", "aliked-nn"])
     ap.add_argument("--pairs", type=int, default=40, help="pairs to run (default 40)")
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--frames", type=int, default=16, help="synthetic frames (default 16)")
     ap.add_argument("--sample", action="store_true", help="use ../shared's TartanAir sample instead")
-    ap.add_argument("--weights-dir", default=None, help="for baselines with weights")
-    ap.add_argument("--threads", type=int, default=None,
-                    help="CPU threads of the model (OpenCV and torch; default: theirs, every core). Below the "
-                         "core count the image decoding runs beside the model on a free core")
-    ap.add_argument("--repeat", type=int, default=3,
-                    help="runs to measure, one after the other in this process, each from a cold frame cache "
-                         "into a fresh results folder; the verdict takes their median (default 3)")
-    ap.add_argument("--strict-timing", action="store_true",
-                    help="no harness work beside any timed call, even on free cores (forestbench run --strict-timing)")
+    ap.add_argument("--weights-dir", default=os.environ.get("FORESTBENCH_WEIGHTS", str(SHARED / "weights")))
+    ap.add_argument("--threads", type=int, default=None, help="CPU threads of OpenCV and torch (default: theirs)")
+    ap.add_argument("--workers", type=int, default=1, help="stage 2 worker processes (default 1)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per baseline; the verdict takes the median")
     args = ap.parse_args()
-    if args.repeat < 1:
-        ap.error("--repeat must be >= 1")
-
-    from forestbench.runner import free_cores, model_cpu_threads, set_threads, usable_cores
-
     if args.threads is not None:
+        from forestbench.run import set_threads
+
         set_threads(args.threads)
-    if args.strict_timing:
-        from forestbench.runner import set_strict_timing
-
-        set_strict_timing()
-
-    # One-off import costs of the process are not harness overhead of a run: pay them first
-    # (the baseline's own module too: REGISTRY.get imports it).
-    import pandas  # noqa: F401
-    import poselib  # noqa: F401
-    import pyarrow.parquet  # noqa: F401
-    import scipy.spatial  # noqa: F401
-
-    import forestbench.loaders.labels  # noqa: F401
-    from forestbench.baselines import REGISTRY
-
-    REGISTRY.get(args.baseline)
-
-    with tempfile.TemporaryDirectory() as td:
-        tmp = Path(td)
+    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the start")
+    with tempfile.TemporaryDirectory(prefix="bench_runner-") as d:
+        tmp = Path(d)
         ps_path = make_pairset(tmp, args.sample, args.frames)
-        # The frames just written would otherwise be written back to disk during the first run,
-        # by kernel threads taking CPU from the model (its extract calls were ~40 % slower).
-        os.sync()
-        conf = {"max_keypoints": args.max_keypoints}
-        if args.weights_dir:
-            conf["weights_dir"] = args.weights_dir
-        runs = [measure_run(ps_path, args, conf, tmp / f"results-{k}") for k in range(args.repeat)]
-    r = runs[0]
-    print(f"pair set      {ps_path.name}: {r['n_pairs']} pairs, {r['n_frames']} distinct frames")
-    print(f"baseline      {args.baseline} (max_keypoints {args.max_keypoints})")
-    device = conf.get("device", "cpu")
-    free = free_cores(device)
-    print(f"threads       model {model_cpu_threads(device)} of {usable_cores()} cores: image decoding "
-          + (f"beside the model in {free} thread(s) (the cores it leaves free)"
-             if free else "between the model's calls (no core is free beside it)"))
-    print("parts         model = extract + match + warm-up (first calls) + estimate + model build; harness = "
-          "export stage (image reads, cache writes) + evaluation (depth labels, metrics, summary) + rest "
-          "(planning, tables, provenance); all in ms")
-    for k, r in enumerate(runs):
-        label = f"run {k + 1}/{len(runs)}" if len(runs) > 1 else "run"
-        print(f"{label:<13} wall {r['wall_ms']:5.0f} = model {r['model_ms']:5.0f} ({r['extract_ms']:.0f} + "
-              f"{r['match_ms']:.0f} + {r['warmup_ms']:.0f} + {r['estimate_ms']:.0f} + {r['build_ms']:.0f}) + harness "
-              f"{r['harness_ms']:4.0f} ({r['export_ms']:.0f} + {r['eval_ms']:.0f} + {r['rest_ms']:.0f}): "
-              f"{r['overhead_pct']:4.1f} %; labels and metrics "
-              + ("beside PoseLib" if r["beside"] else "between the estimates (no core was free beside PoseLib)")
-              + f"; load {r['load_start']:.2f}")
-    print(f"machine       {os.cpu_count()} CPUs (load: 1-min average as each run began; other processes slow "
-          f"model and harness alike: compare ratios at similar load)")
-    overhead = float(np.median([r["overhead_pct"] for r in runs]))
-    spread = (f" (median of {len(runs)} runs, {min(r['overhead_pct'] for r in runs):.1f}-"
-              f"{max(r['overhead_pct'] for r in runs):.1f} %)" if len(runs) > 1 else "")
-    verdict = "OK" if overhead <= 100 * TARGET_OVERHEAD else "ABOVE TARGET"
-    print(f"harness overhead {overhead:5.1f} % of wall time{spread} (target <= {100 * TARGET_OVERHEAD:.0f} %): "
-          f"{verdict}")
-    bad = [r for r in runs if r["extract_calls"] != r["n_frames"]]
-    print(f"extract calls {r['extract_calls']} for {r['n_frames']} distinct frames"
-          + (f" in each of {len(runs)} runs" if len(runs) > 1 else "") + f": {'MISMATCH' if bad else 'OK'}")
-    return 1 if bad else 0
-
-
-def measure_run(ps_path: Path, args, conf: dict, out_dir: Path) -> dict:
-    """One run of the baseline into a fresh results folder, from a cold frame cache; its times (ms)."""
-    from forestbench import runner
-
-    # Every run decodes its images, as the first run of a process does (the frame cache would
-    # otherwise serve the repeats' images and hide the decoding).
-    runner.clear_frame_cache()
-    load_start = os.getloadavg()[0]
-    t0 = time.perf_counter()
-    res = runner.run_benchmark_detailed(ps_path, args.baseline, conf, out_dir=out_dir, max_pairs=args.pairs,
-                                        progress=False)
-    wall_ms = (time.perf_counter() - t0) * 1e3
-    e = res.export
-    warm_ms = sum(e.warmup.values())
-    estimate_ms = float(np.nansum(res.per_pair["estimate_ms"]))
-    # Building the model (reading weights) is the model's one-off cost, reported apart.
-    model_ms = e.extract_ms + e.match_ms + warm_ms + estimate_ms + e.build_s * 1e3
-    export_ms = e.wall_s * 1e3 - (e.extract_ms + e.match_ms + warm_ms) - e.build_s * 1e3
-    eval_ms = res.evaluate_s * 1e3 - estimate_ms
-    return {"n_pairs": len(res.plan.pair_indices), "n_frames": len(res.plan.frame_indices),
-            "extract_calls": e.extract_calls, "wall_ms": wall_ms, "model_ms": model_ms,
-            "extract_ms": e.extract_ms, "match_ms": e.match_ms, "warmup_ms": warm_ms,
-            "estimate_ms": estimate_ms, "build_ms": e.build_s * 1e3, "harness_ms": wall_ms - model_ms,
-            "export_ms": export_ms, "eval_ms": eval_ms, "rest_ms": wall_ms - model_ms - export_ms - eval_ms,
-            "beside": res.scored_beside_estimator, "load_start": load_start,
-            "overhead_pct": 100 * (wall_ms - model_ms) / wall_ms}
+        ok = [bench_baseline(ps_path, b, args, tmp) for b in args.baselines]
+    return 0 if all(ok) else 1
 
 
 if __name__ == "__main__":

@@ -124,6 +124,41 @@ def match_metrics(m: Matches, gt: PairGT, *, gt_matches0: np.ndarray | None = No
     return row
 
 
+def _sparse_labels(ps, frames, p: int, i0: int, i1: int):
+    """(DepthFrame 0, depth labels matches0, frame 0's reprojection into image 1) of a sparse pair."""
+    from forestbench.loaders import DEFAULT_LABEL_CONF
+    from forestbench.loaders.labels import reproject_frame
+
+    frame0, frame1 = frames.depth_frame(i0), frames.depth_frame(i1)
+    reproj0 = reproject_frame(frame0, frame1.K, ps.T_0to1[p], frame1.size_wh)
+    rgb = DEFAULT_LABEL_CONF["colour_th"] is not None
+    gt_matches0 = depth_labels(frame0, frame1, ps.T_0to1[p], image0=frames.image(i0) if rgb else None,
+                               image1=frames.image(i1) if rgb else None, reprojection0=reproj0)
+    return frame0, gt_matches0, reproj0
+
+
+def pair_metric_row(ps, frames, p: int, m: Matches, *, sparse: bool) -> dict:
+    """Pair p's identity, keypoint counts, labels and match metrics (no pose, no times).
+
+    ps: the PairSet; frames: its per-frame inputs, prepared once per frame
+    (``forestbench.run.evaluate.FrameInputs``: ``depth(f)``, ``image(f)``, ``keypoints(f)``
+    (N, 2) f4 and ``depth_frame(f)``, the DepthFrame of those keypoints); sparse: m indexes
+    the frames' keypoints (labels are computed), else a dense matcher's keypoints are its matches.
+    """
+    i0, i1 = (int(x) for x in ps.pair_frames[p])
+    gt = pair_gt(ps, p, frames.depth(i0) if ps.has_depth else None)
+    gt_matches0 = frame0 = k0 = reproj0 = None
+    n0 = n1 = len(m)
+    if sparse:
+        k0, k1 = frames.keypoints(i0), frames.keypoints(i1)
+        n0, n1 = len(k0), len(k1)
+        if ps.has_depth:
+            frame0, gt_matches0, reproj0 = _sparse_labels(ps, frames, p, i0, i1)
+    row = {"pair_idx": p, "name0": gt.name0, "name1": gt.name1, "group": gt.group, "n_kpts0": n0, "n_kpts1": n1}
+    row.update(match_metrics(m, gt, gt_matches0=gt_matches0, frame0=frame0, kpts0_all=k0, reprojection0=reproj0))
+    return row
+
+
 def pose_metrics(m: Matches, gt: PairGT, *, estimator: str, ransac_th_px: float, seed: int) -> dict:
     """Robust relative pose of one pair (timed: estimate_ms) and its errors against the GT."""
     from ..estimation import estimate_relative_pose

@@ -10,7 +10,7 @@ contiguous run of pairs; the table is the same either way, in the plan's pair or
 
 from __future__ import annotations
 
-import logging
+import os
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,14 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CacheExistsError, ConfigError
-from ..metrics.pairs import depth_labels, match_metrics, pair_gt, per_pair_frame, pose_metrics
+from ..metrics.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
 from .export import progress_bar
 from .predictions import item_ms, read_cache, read_matches
 
-log = logging.getLogger(__name__)
-
 #: Frames whose prepared inputs pass 2 keeps (pairs come in frame order: gaps 1..k of a sequence).
 FRAMES_IN_MEMORY = 32
+#: Pairs whose frames pass 2 reads in one go (their frames stay well within FRAMES_IN_MEMORY).
+READ_PAIRS = 8
 
 
 def evaluate(plan, *, progress: bool = True, workers: int = 1, cache_path: str | Path | None = None):
@@ -92,13 +92,24 @@ def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
     """Pass 2 of ``job.pairs``: every column but the pose ones, one dict per pair in order.
 
     pairset: the open PairSet of ``job.pairset_path`` (opened here when None, as in a worker).
+    Frames are read READ_PAIRS pairs at a time by one thread per core (pass 2 is untimed).
     """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from forestbench.loaders import DEFAULT_LABEL_CONF
+
     from .plan import open_pairset
 
     ps = pairset if pairset is not None else open_pairset(job.pairset_path, job.source_root)
-    with read_cache(job.cache_path) as h5:
+    images = job.sparse and ps.has_depth and DEFAULT_LABEL_CONF["colour_th"] is not None
+    pf, rows = np.asarray(ps.pair_frames), []
+    with read_cache(job.cache_path) as h5, ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:
         frames = FrameInputs(ps, h5["features"] if job.sparse else None)
-        return [_pair_row(job, ps, h5, frames, p) for p in job.pairs]
+        for b in range(0, len(job.pairs), READ_PAIRS):
+            part = job.pairs[b:b + READ_PAIRS]
+            frames.read_ahead(pf[part].reshape(-1), pool, images)
+            rows += [_pair_row(job, ps, h5, frames, p) for p in part]
+    return rows
 
 
 class FrameInputs:
@@ -120,6 +131,26 @@ class FrameInputs:
         if what not in items:
             items[what] = make(int(f))
         return items[what]
+
+    def read_ahead(self, frames, pool, images: bool) -> None:
+        """Read the depth maps (cleaned too) and, with ``images``, the images of these frames in the
+        pool's threads (HDF5's zlib and image decoding release the GIL)."""
+        from forestbench.loaders.labels import clean_depth
+
+        def depth_job(f):
+            depth = self.ps.depth_stored(f)
+            return {"depth": depth, "clean_depth": clean_depth(depth)}
+
+        jobs = []
+        for f in dict.fromkeys(int(x) for x in frames):
+            have = self._items.get(f, {})
+            if self.ps.has_depth and "depth" not in have:
+                jobs.append((f, pool.submit(depth_job, f)))
+            if images and "image" not in have:
+                jobs.append((f, pool.submit(lambda k: {"image": self.ps.image(k)}, f)))
+        for f, fut in jobs:
+            for what, value in fut.result().items():
+                self._get(f, what, lambda _k, v=value: v)
 
     def depth(self, f: int):
         return self._get(f, "depth", self.ps.depth_stored)
@@ -148,34 +179,11 @@ class FrameInputs:
                                                                   self.ps.K[k], clean=False))
 
 
-def _labels(ps, frames: FrameInputs, p: int, i0: int, i1: int):
-    """(DepthFrame 0, depth labels matches0, frame 0's reprojection into image 1) of a sparse pair."""
-    from forestbench.loaders import DEFAULT_LABEL_CONF
-    from forestbench.loaders.labels import reproject_frame
-
-    frame0, frame1 = frames.depth_frame(i0), frames.depth_frame(i1)
-    reproj0 = reproject_frame(frame0, frame1.K, ps.T_0to1[p], frame1.size_wh)
-    rgb = DEFAULT_LABEL_CONF["colour_th"] is not None
-    gt_matches0 = depth_labels(frame0, frame1, ps.T_0to1[p], image0=frames.image(i0) if rgb else None,
-                               image1=frames.image(i1) if rgb else None, reprojection0=reproj0)
-    return frame0, gt_matches0, reproj0
-
-
 def _pair_row(job: ScoreJob, ps, h5, frames: FrameInputs, p: int) -> dict:
     """Pair p's row without the pose columns: counts, labels, precisions and cached model times."""
     m, item = _matches(h5, job.cache_path, p)
     i0, i1 = (int(x) for x in ps.pair_frames[p])
-    gt = pair_gt(ps, p, frames.depth(i0) if ps.has_depth else None)
-    gt_matches0 = frame0 = k0 = reproj0 = None
-    n0 = n1 = len(m)  # a dense matcher's keypoints are its matches
-    if job.sparse:
-        k0, k1 = frames.keypoints(i0), frames.keypoints(i1)
-        n0, n1 = len(k0), len(k1)
-        if ps.has_depth:
-            frame0, gt_matches0, reproj0 = _labels(ps, frames, p, i0, i1)
-    row = {"run_id": job.run_id, "pair_idx": p, "name0": gt.name0, "name1": gt.name1, "group": gt.group,
-           "n_kpts0": n0, "n_kpts1": n1}
-    row.update(match_metrics(m, gt, gt_matches0=gt_matches0, frame0=frame0, kpts0_all=k0, reprojection0=reproj0))
+    row = {"run_id": job.run_id, **pair_metric_row(ps, frames, p, m, sparse=job.sparse)}
     row["extract_ms"] = frames.extract_ms(i0) + frames.extract_ms(i1) if job.sparse else 0.0
     row["match_ms"] = item_ms(item, "match_ms")
     return row

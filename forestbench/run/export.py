@@ -6,14 +6,14 @@ done before the loop calls the model again, so a killed run loses at most the it
 The first extract and the first match call of an export are warm-up (lazy initialisation): their
 times are stored but left out of the timing columns.
 
-Images are read between the model's calls on a CPU model, so nothing of the harness runs beside a
-timed call; beside a GPU model (whose timed call keeps one host thread busy) a single thread
-prefetches the next ``PREFETCH_VIEWS`` views.
+Images are read between the model's calls (a block of ``READ_BLOCK`` at once, one thread per
+core), so nothing of the harness runs beside a timed call, on a CPU or a GPU.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import time
 import uuid
 from collections import OrderedDict
@@ -24,12 +24,12 @@ import numpy as np
 
 from ..errors import CacheExistsError
 from ..types import View
-from .predictions import done_items, open_cache, read_features, write_features, write_matches
+from .predictions import done_items, is_done, open_cache, read_features, write_features, write_matches
 
 log = logging.getLogger(__name__)
 
-#: Views a GPU model's export reads ahead of the model in one background thread.
-PREFETCH_VIEWS = 2
+#: Views read in one go, in parallel, between the model's calls.
+READ_BLOCK = 16
 #: Frames whose features stay in memory between extraction and matching (pairs come in frame order).
 FEATURES_IN_MEMORY = 64
 
@@ -122,25 +122,20 @@ def make_view(ps, frame_idx: int, requires=frozenset()) -> View:
                 image_right=ps.image_right(f) if "image_right" in requires else None, name=ps.frame_names[f])
 
 
-def _views(plan, model, frames: list[int]):
-    """Yield (frame, View) in order: read between the model's calls, or one thread ahead on a GPU."""
-    ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
-    device = str(getattr(model, "device", plan.conf.get("device")) or "cpu")
-    if not device.startswith("cuda"):
-        for f in frames:
-            yield f, make_view(ps, f, requires)
-        return
-    from collections import deque
-    from concurrent.futures import ThreadPoolExecutor
+def _views(plan, frames: list[int]):
+    """Yield (frame, View) in order, READ_BLOCK views at a time read by one thread per core, each
+    block before the caller's next model call (nothing runs beside it); a failed read is raised
+    after the views before it."""
+    from concurrent.futures import ThreadPoolExecutor, wait
 
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="forestbench-prefetch") as pool:
-        ahead = deque()
-        for f in frames + [None] * PREFETCH_VIEWS:
-            if f is not None:
-                ahead.append((f, pool.submit(make_view, ps, f, requires)))
-            if len(ahead) > PREFETCH_VIEWS or (f is None and ahead):
-                g, fut = ahead.popleft()
-                yield g, fut.result()
+    ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
+    with ThreadPoolExecutor(max_workers=len(os.sched_getaffinity(0)), thread_name_prefix="forestbench-read") as pool:
+        for b in range(0, len(frames), READ_BLOCK):
+            part = frames[b:b + READ_BLOCK]
+            futures = [pool.submit(make_view, ps, f, requires) for f in part]
+            wait(futures)
+            for f, fut in zip(part, futures):
+                yield f, fut.result()
 
 
 def progress_bar(it, progress: bool, **kw):
@@ -152,11 +147,18 @@ def progress_bar(it, progress: bool, **kw):
     return tqdm(it, **kw)
 
 
+def _keep(kept: OrderedDict, f: int, feats) -> None:
+    kept[f] = feats
+    kept.move_to_end(f)
+    if len(kept) > FEATURES_IN_MEMORY:
+        kept.popitem(last=False)
+
+
 def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, progress: bool) -> OrderedDict:
     """Extract and store every frame; returns the features of the last FEATURES_IN_MEMORY of them."""
     kept: OrderedDict = OrderedDict()
-    views = progress_bar(_views(plan, model, frames), progress, total=len(frames), desc=f"extract {plan.baseline}",
-                      unit="frame")
+    views = progress_bar(_views(plan, frames), progress, total=len(frames), desc=f"extract {plan.baseline}",
+                         unit="frame")
     for n, (f, view) in enumerate(views):
         feats, ms = _timed(model, model.extract, view)
         _account(stats, "extract", ms, n == 0)
@@ -164,20 +166,15 @@ def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, prog
         write_features(h5, f, feats, ms, warmup=n == 0, session=stats.session)
         stats.frames_computed += 1
         log.debug("stored frame %d", f)
-        kept[f] = feats
-        if len(kept) > FEATURES_IN_MEMORY:
-            kept.popitem(last=False)
+        _keep(kept, f, feats)
     return kept
 
 
 def _features(h5, kept: OrderedDict, f: int):
     if f not in kept:
-        if str(f) not in h5["features"] or not h5[f"features/{f}"].attrs.get("done", False):
+        if not is_done(h5["features"], f):
             raise CacheExistsError(f"{h5.filename}: frame {f} is not exported; export its frames before its pairs")
-        kept[f] = read_features(h5[f"features/{f}"])
-        if len(kept) > FEATURES_IN_MEMORY:
-            kept.popitem(last=False)
-    kept.move_to_end(f)
+        _keep(kept, f, read_features(h5[f"features/{f}"]))
     return kept[f]
 
 
@@ -202,7 +199,7 @@ def _match_dense(plan, model, h5, pairs: list[int], stats: ExportStats, progress
     pf = np.asarray(plan.pairset.pair_frames)
     frames = [[int(i) for i in pf[p]] for p in pairs]
     last_use = {f: n for n, fs in enumerate(frames) for f in fs}
-    loaded = _views(plan, model, list(dict.fromkeys(f for fs in frames for f in fs)))
+    loaded = _views(plan, list(dict.fromkeys(f for fs in frames for f in fs)))
     views: dict = {}
     for n, (p, fs) in enumerate(progress_bar(list(zip(pairs, frames)), progress, desc=f"match {plan.baseline}",
                                           unit="pair")):
