@@ -18,16 +18,6 @@ from .errors import ConfigError, EstimationError
 ESTIMATORS = ("poselib", "opencv")
 
 
-def estimator_cpu_threads(method: str) -> int:
-    """CPU threads an estimator keeps busy, so the runner knows whether a core is left free beside
-    it: PoseLib's RANSAC is single-threaded, OpenCV's runs in its pool (cv2.getNumThreads())."""
-    if method == "opencv":
-        import cv2
-
-        return int(cv2.getNumThreads())
-    return 1
-
-
 #: Fewest matches either minimal solver needs; fewer is a failed estimate.
 MIN_MATCHES = 5
 #: RANSAC threshold (px) of the paper's protocol per pair-set dataset.
