@@ -69,6 +69,21 @@ def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -
             "n_pairs": len(res.plan.pair_indices), "load": os.getloadavg()[0]}
 
 
+def import_once(baselines) -> None:
+    """Pay the process's one-off import costs (tables, estimator, KD-tree, the baselines' modules)
+    before the first measured run: they are not the harness overhead of a run."""
+    import pandas  # noqa: F401
+    import poselib  # noqa: F401
+    import pyarrow.parquet  # noqa: F401
+    import scipy.spatial  # noqa: F401
+
+    import forestbench.loaders.labels  # noqa: F401
+    from forestbench.baselines import REGISTRY
+
+    for name in baselines:
+        REGISTRY.get(name)
+
+
 def bench_baseline(ps_path: Path, baseline: str, args, tmp: Path) -> bool:
     """Measure one baseline; prints its lines; False when its extract calls != distinct frames."""
     conf = {"max_keypoints": args.max_keypoints, "weights_dir": args.weights_dir}
@@ -112,6 +127,7 @@ def main() -> int:
         from forestbench.run import set_threads
 
         set_threads(args.threads)
+    import_once(args.baselines)
     print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the start")
     with tempfile.TemporaryDirectory(prefix="bench_runner-") as d:
         tmp = Path(d)

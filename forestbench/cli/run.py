@@ -76,6 +76,8 @@ def _run(args) -> int:
     from ..errors import ConfigError
     from ..registry import parse_set_args
 
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     if args.threads is not None:
         from ..run import set_threads
 
