@@ -1,8 +1,5 @@
-"""The runner's public names in one place; the code is in :mod:`forestbench.run` (one job per module).
-
-``from forestbench.runner import run_benchmark`` (and every name of ``forestbench.run.__all__``,
-plus ``PER_PAIR_COLUMNS``) keeps working for scripts and other modules.
-"""
+"""The runner's public names (every name of ``forestbench.run.__all__``, plus ``PER_PAIR_COLUMNS``) for
+scripts and other modules that import ``forestbench.runner``; the code is in :mod:`forestbench.run`."""
 
 from .metrics.pairs import PER_PAIR_COLUMNS  # noqa: F401
 from .run import *  # noqa: F401,F403

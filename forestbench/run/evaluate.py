@@ -10,7 +10,6 @@ contiguous run of pairs; the table is the same either way, in the plan's pair or
 
 from __future__ import annotations
 
-import os
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +18,7 @@ import numpy as np
 
 from ..errors import CacheExistsError, ConfigError
 from ..metrics.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
-from .export import progress_bar
+from .export import progress_bar, usable_cores
 from .predictions import item_ms, read_cache, read_matches
 
 #: Frames whose prepared inputs pass 2 keeps (pairs come in frame order: gaps 1..k of a sequence).
@@ -103,7 +102,7 @@ def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
     ps = pairset if pairset is not None else open_pairset(job.pairset_path, job.source_root)
     images = job.sparse and ps.has_depth and DEFAULT_LABEL_CONF["colour_th"] is not None
     pf, rows = np.asarray(ps.pair_frames), []
-    with read_cache(job.cache_path) as h5, ThreadPoolExecutor(len(os.sched_getaffinity(0))) as pool:
+    with read_cache(job.cache_path) as h5, ThreadPoolExecutor(usable_cores()) as pool:
         frames = FrameInputs(ps, h5["features"] if job.sparse else None)
         for b in range(0, len(job.pairs), READ_PAIRS):
             part = job.pairs[b:b + READ_PAIRS]

@@ -123,19 +123,23 @@ def make_view(ps, frame_idx: int, requires=frozenset()) -> View:
 
 
 def _views(plan, frames: list[int]):
-    """Yield (frame, View) in order, READ_BLOCK views at a time read by one thread per core, each
-    block before the caller's next model call (nothing runs beside it); a failed read is raised
-    after the views before it."""
+    """Yield (frame, View) in order, READ_BLOCK views at a time read by one thread per core before the
+    caller's next model call (nothing runs beside it); a failed read is raised after the views before it."""
     from concurrent.futures import ThreadPoolExecutor, wait
 
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
-    with ThreadPoolExecutor(max_workers=len(os.sched_getaffinity(0)), thread_name_prefix="forestbench-read") as pool:
+    with ThreadPoolExecutor(max_workers=usable_cores(), thread_name_prefix="forestbench-read") as pool:
         for b in range(0, len(frames), READ_BLOCK):
             part = frames[b:b + READ_BLOCK]
             futures = [pool.submit(make_view, ps, f, requires) for f in part]
             wait(futures)
             for f, fut in zip(part, futures):
                 yield f, fut.result()
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def progress_bar(it, progress: bool, **kw):
