@@ -269,7 +269,7 @@ def _done_in_copy(h5_path: Path, scratch: Path, group: str = "features") -> int:
 
 def test_a_killed_worker_is_retried_without_recomputing_what_it_stored(cluster, pairset, serial, tmp_path):
     out = tmp_path / "results"
-    matrix = write_matrix(tmp_path, pairset, ["sift-nn"], BUDGETS[:1])
+    matrix = write_matrix(tmp_path, pairset, ["sift-nn"], BUDGETS[1:])  # the slower budget: a wider window
     box: dict = {}
     opts = EngineOptions(address=cluster.address, shard_pairs=100, max_retries=2)
     thread = threading.Thread(target=lambda: box.update(report=run_matrix_ray(matrix, out, progress=False,
