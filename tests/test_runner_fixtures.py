@@ -7,9 +7,11 @@ skipped without it), every 2nd frame, first 10 pairs; (b) a synthetic forest gen
 explicit arguments below. Baselines: sift-nn and orb-nn (OpenCV), aliked-nn (torch on the CPU,
 real weights from ../shared/weights/aliked).
 
-aliked-nn's numbers come from torch's CPU kernels, which may round differently on another CPU
-(other SIMD paths); these fixtures were recorded on this project's x86-64 machine. The OpenCV
-baselines and every metric are deterministic.
+aliked-nn's numbers come from torch's CPU kernels, whose rounding depends on the thread count
+(the order of their sums) and may differ on another CPU (other SIMD paths): the fixtures were
+recorded on this project's x86-64 machine with 2 torch and OpenCV threads, and the test runs
+with 2 (tests elsewhere in the suite change the process's thread count). The OpenCV baselines and
+every metric are deterministic.
 """
 
 from __future__ import annotations
@@ -27,6 +29,25 @@ DROPPED = ["run_id", "extract_ms", "match_ms", "estimate_ms"]
 BASELINES = {"sift-nn": {"max_keypoints": 512}, "orb-nn": {"max_keypoints": 512},
              "aliked-nn": {"max_keypoints": 512, "model_name": "aliked-t16"}}
 SYNTH_ARGS = dict(sequences=1, frames=6, seed=3, width=320, height=240, progress=False)
+
+
+#: torch and OpenCV threads the fixtures were recorded with.
+THREADS = 2
+
+
+@pytest.fixture(autouse=True)
+def recorded_threads():
+    """Run with the recording's thread count; restore the process's afterwards."""
+    import cv2
+    import torch
+
+    from forestbench.run import set_threads
+
+    before = cv2.getNumThreads(), torch.get_num_threads()
+    set_threads(THREADS)
+    yield
+    cv2.setNumThreads(before[0])
+    torch.set_num_threads(before[1])
 
 
 def build_real(tmp: Path, sample: Path) -> Path:
@@ -79,6 +100,9 @@ def record(out_dir: Path) -> None:
     """Write the fixtures with the current code (run once, by hand, before changing the runner)."""
     import tempfile
 
+    from forestbench.run import set_threads
+
+    set_threads(THREADS)
     shared = Path(os.environ.get("FORESTBENCH_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
     weights = shared / "weights" / "aliked"
     out_dir.mkdir(parents=True, exist_ok=True)
