@@ -297,12 +297,17 @@ def test_a_killed_worker_is_retried_without_recomputing_what_it_stored(cluster, 
     assert not [n for n in cache_files(out) if ".shard-" in n or ".broken-" in n]
 
 
-def _ray_processes(temp_dir: str) -> set[int]:
-    """Processes of the Ray instance whose files live under ``temp_dir`` (its session folder)."""
+def _ray_processes(temp_dir: str, *, open_files: bool = False) -> set[int]:
+    """Processes of the Ray instance whose files live under ``temp_dir`` (its session folder): named
+    in their command line (GCS, raylet, workers), or with ``open_files`` also holding a file there
+    (Ray's agents, which rename themselves and exit a while after their raylet)."""
     found = set()
     for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
         try:
-            if d.name.isdigit() and temp_dir.encode() in (d / "cmdline").read_bytes():
+            if temp_dir.encode() in (d / "cmdline").read_bytes() or (
+                    open_files and any(os.readlink(fd).startswith(temp_dir) for fd in (d / "fd").iterdir())):
                 found.add(int(d.name))
         except OSError:
             pass
@@ -351,8 +356,11 @@ def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, seri
         assert counts, log
         assert sum(int(n) for n in counts.groups()) + stored == 2 * (distinct_frames(pairset) + 22)
     finally:
-        for pid in _ray_processes(ray_tmp):  # only if an assertion above failed
-            os.kill(pid, signal.SIGKILL)
+        for pid in _ray_processes(ray_tmp, open_files=True):  # e.g. agents still shutting down
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
         shutil.rmtree(ray_tmp, ignore_errors=True)
     assert not [n for n in cache_files(out) if ".shard-" in n or ".broken-" in n]
     run_ids = sorted(set(comparable(out, "runs")["run_id"]))
