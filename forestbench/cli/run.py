@@ -52,12 +52,13 @@ def register(sub) -> None:
     p.add_argument("--device", default=None, help="cpu or cuda[:N] (default: the baseline's, cpu)")
     p.add_argument("--threads", type=int, metavar="N", default=None,
                    help="CPU threads for torch and OpenCV (default: their own choice, every core; recorded in "
-                        "runs.parquet). Below the core count, images are decoded beside the model on a free "
-                        "core; otherwise between its calls, so the timings hold the model's time only")
+                        "runs.parquet)")
+    p.add_argument("--workers", type=int, metavar="N", default=1,
+                   help="processes for stage 2's untimed labels and metrics (default 1; the same table for "
+                        "any N, the pose estimates are always timed alone in the main process)")
     p.add_argument("--strict-timing", action="store_true",
-                   help="run no harness work (image decoding, labels, metrics) beside any timed call, even on "
-                        "cores the model or the estimator leaves free: the strictest timing columns, a slower "
-                        "run (recorded in runs.parquet as harness_overlap)")
+                   help="accepted for old scripts and ignored: strict timing is the only mode (nothing of the "
+                        "harness runs beside a CPU model's or the estimator's timed call)")
     p.add_argument("--source-root", metavar="DIR", default=None,
                    help="with --pairset: the dataset folder, when the images moved since the pair set was built")
     p.add_argument("--dataset-label", metavar="NAME", default=None,
@@ -68,21 +69,54 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, metavar="RESULTS_DIR", help="results directory (tables + cache/)")
     p.add_argument("--overwrite", action="store_true", help="recompute the prediction cache(s) from scratch")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    engine_args(p)
     p.set_defaults(func=_run)
+
+
+def engine_args(p, shards: bool = True) -> None:
+    """Where a matrix runs (docs/distributed.md); none of these enters a cache hash."""
+    g = p.add_argument_group("engine (docs/distributed.md)")
+    g.add_argument("--engine", choices=("serial", "ray"), default="serial",
+                   help="serial (default, the reference) or ray: run the matrix's tasks on a Ray cluster")
+    g.add_argument("--address", default="local", metavar="local|auto|HOST:PORT",
+                   help="with --engine ray: local starts Ray on this machine and stops it at the end (default); "
+                        "auto uses $RAY_ADDRESS; HOST:PORT joins a running cluster")
+    if shards:
+        g.add_argument("--shard-pairs", type=int, default=256, metavar="N",
+                       help="with --engine ray: a trajectory with more pairs is cut into frame blocks of ~N pairs")
+    g.add_argument("--gpus-per-task", type=float, default=0.0, metavar="G",
+                   help="with --engine ray: GPUs per model task (use device = \"cuda\" in the matrix)")
+    g.add_argument("--cpus-per-task", type=int, default=1, metavar="C",
+                   help="with --engine ray: CPUs per task (its torch/OpenCV threads)")
+    g.add_argument("--max-retries", type=int, default=3, metavar="K",
+                   help="with --engine ray: retries of a task whose worker died (errors are not retried)")
+
+
+def _run_ray(args) -> int:
+    from ..distributed.engine import EngineOptions, run_matrix_ray
+
+    opts = EngineOptions(args.address, args.shard_pairs, args.gpus_per_task, args.cpus_per_task, args.max_retries)
+    report = run_matrix_ray(args.matrix, args.out, overwrite=args.overwrite, pairset_root=args.pairset_root,
+                            weights_dir=args.weights_dir, progress=not args.no_progress, options=opts)
+    done = {k: sum(e[k] for e in report.exports) for k in ("frames_computed", "pairs_computed")}
+    print(f"{len(report.run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet)")
+    print(f"  {len(report.exports)} export tasks computed {done['frames_computed']} frames and "
+          f"{done['pairs_computed']} pairs; {sum(m.frames for m in report.leftovers)} frames and "
+          f"{sum(m.pairs for m in report.leftovers)} pairs merged from the shards of an earlier run; "
+          f"engine start {report.startup_s:.1f} s, merges {report.merge_s:.1f} s")
+    return 0
 
 
 def _run(args) -> int:
     from ..errors import ConfigError
     from ..registry import parse_set_args
 
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     if args.threads is not None:
-        from ..runner import set_threads
+        from ..run import set_threads
 
         set_threads(args.threads)
-    if args.strict_timing:
-        from ..runner import set_strict_timing
-
-        set_strict_timing()
     if args.matrix:
         bad = [f for f, v in (("--baseline", args.baseline), ("--set", args.overrides),
                               ("--max-keypoints", args.max_keypoints), ("--ransac-th", args.ransac_th),
@@ -90,12 +124,16 @@ def _run(args) -> int:
                               ("--source-root", args.source_root), ("--dataset-label", args.dataset_label)) if v]
         if bad:
             raise ConfigError(f"with --matrix, set {', '.join(bad)} in the matrix file instead")
-        from ..runner import run_matrix
+        if args.engine == "ray":
+            return _run_ray(args)
+        from ..run import run_matrix
 
         run_ids = run_matrix(args.matrix, args.out, overwrite=args.overwrite, pairset_root=args.pairset_root,
-                             weights_dir=args.weights_dir, progress=not args.no_progress)
+                             weights_dir=args.weights_dir, progress=not args.no_progress, workers=args.workers)
         print(f"{len(run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet)")
         return 0
+    if args.engine != "serial":
+        raise ConfigError("--engine ray runs a --matrix (a one-cell matrix runs one baseline)")
     if not args.baseline:
         raise ConfigError("--baseline NAME is required with --pairset")
     conf = parse_set_args(args.overrides)
@@ -103,12 +141,12 @@ def _run(args) -> int:
                        ("device", args.device)):
         if value is not None:
             conf[key] = value
-    from ..runner import run_benchmark_detailed
+    from ..run import run_benchmark_detailed
 
     res = run_benchmark_detailed(args.pairset, args.baseline, conf, args.estimator, args.ransac_th, args.out,
                                  args.overwrite, max_pairs=args.max_pairs, pair_stride=args.pair_stride,
                                  seed=args.seed, progress=not args.no_progress, source_root=args.source_root,
-                                 dataset_label=args.dataset_label)
+                                 dataset_label=args.dataset_label, workers=args.workers)
     _print_summary(res)
     return 0
 

@@ -67,6 +67,9 @@ def register(sub) -> None:
     b.add_argument("--device", default=None, help="override [bench] device")
     b.add_argument("--overwrite", action="store_true", help="rerun trajectories that already exist")
     _add_shared(b)
+    from .run import engine_args
+
+    engine_args(b, shards=False)  # --engine ray: one task per (method, sequence)
     b.set_defaults(func=_bench)
 
 
@@ -114,7 +117,7 @@ def _add_shared(p) -> None:
 
 def _set_threads(args) -> None:
     if args.threads is not None:
-        from ..runner import set_threads
+        from ..run import set_threads
 
         set_threads(args.threads)
 
@@ -180,8 +183,17 @@ def _bench(args) -> int:
     from .. import vo
 
     _set_threads(args)
-    res = vo.run_bench(args.matrix, args.out, overwrite=args.overwrite, device=args.device,
-                       weights_dir=args.weights_dir, progress=not args.no_progress)
+    if args.engine == "ray":
+        from ..distributed.engine import EngineOptions
+        from ..distributed.vo_bench import run_bench_ray
+
+        opts = EngineOptions(args.address, gpus_per_task=args.gpus_per_task, cpus_per_task=args.cpus_per_task,
+                             max_retries=args.max_retries)
+        res = run_bench_ray(args.matrix, args.out, overwrite=args.overwrite, device=args.device,
+                            weights_dir=args.weights_dir, progress=not args.no_progress, options=opts)
+    else:
+        res = vo.run_bench(args.matrix, args.out, overwrite=args.overwrite, device=args.device,
+                           weights_dir=args.weights_dir, progress=not args.no_progress)
     print(f"{len(res['rows'])} (method, sequence) rows written to {args.out}/per_sequence.parquet"
           + (f"; {len(res['skipped'])} methods skipped" if res["skipped"] else ""))
     return 0

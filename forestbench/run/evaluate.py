@@ -1,0 +1,188 @@
+"""Stage 2: the per-pair table of a run, from the prediction cache and the pair set's GT only.
+
+Pass 1 estimates every pair's relative pose (``metrics.pairs.pose_metrics``, timed as
+``estimate_ms``) with nothing else running in the process. Pass 2 computes the untimed columns:
+depth labels, match precisions, keypoint counts and the cached model times, preparing each frame
+once for all its pairs (depth map, cleaned depth, image, keypoints and their unprojection with
+its KD-tree). Pass 2 runs here or, with ``workers > 1``, in that many processes, each scoring a
+contiguous run of pairs; the table is the same either way, in the plan's pair order.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CacheExistsError, ConfigError
+from ..metrics.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
+from .export import progress_bar, usable_cores
+from .predictions import item_ms, read_cache, read_matches
+
+#: Frames whose prepared inputs pass 2 keeps (pairs come in frame order: gaps 1..k of a sequence).
+FRAMES_IN_MEMORY = 32
+#: Pairs whose frames pass 2 reads in one go (their frames stay well within FRAMES_IN_MEMORY).
+READ_PAIRS = 8
+
+
+def evaluate(plan, *, progress: bool = True, workers: int = 1, cache_path: str | Path | None = None):
+    """Stage 2: the per-pair DataFrame (PER_PAIR_COLUMNS) of ``plan`` from its cache (or ``cache_path``).
+
+    Every planned pair must be exported (CacheExistsError names the first that is not).
+    workers: processes for pass 2 (labels and metrics); 1 runs it in this process.
+    """
+    if int(workers) < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    path = Path(cache_path) if cache_path is not None else plan.cache_path
+    pairs = [int(p) for p in plan.pair_indices]
+    with read_cache(path) as h5:
+        poses = _estimate_poses(plan, h5, pairs, progress)
+    job = ScoreJob(str(plan.pairset_path), str(plan.pairset.source_root), str(path), plan.kind == "sparse",
+                   plan.run_id, pairs)
+    rows = score_pairs(job, plan.pairset) if workers == 1 else _score_in_processes(job, int(workers))
+    return per_pair_frame([{**row, **pose} for row, pose in zip(rows, poses)])
+
+
+def _matches(h5, path, p: int):
+    key = f"matches/{p}"
+    if key not in h5 or not bool(h5[key].attrs.get("done", False)):
+        raise CacheExistsError(f"{path}: pair {p} is not exported; rerun the export stage")
+    return read_matches(h5[key]), h5[key]
+
+
+def _estimate_poses(plan, h5, pairs: list[int], progress: bool) -> list[dict]:
+    """Pass 1: the pose columns of every pair, each estimate timed alone."""
+    rows = []
+    for p in progress_bar(pairs, progress, desc=f"estimate {plan.baseline}", unit="pair"):
+        m, _ = _matches(h5, h5.filename, p)
+        rows.append(pose_metrics(m, pair_gt(plan.pairset, p), estimator=plan.estimator,
+                                 ransac_th_px=plan.ransac_th_px, seed=plan.seed))
+    return rows
+
+
+@dataclass
+class ScoreJob:
+    """Pass 2's work on a run of pairs, in a form another process can take (paths, no open files)."""
+
+    pairset_path: str
+    source_root: str
+    cache_path: str
+    sparse: bool
+    run_id: str
+    pairs: list
+
+
+def _score_in_processes(job: ScoreJob, workers: int) -> list[dict]:
+    """Pass 2 split into ``workers`` contiguous runs of pairs, scored in spawned processes, joined in order."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from dataclasses import replace
+
+    parts = [list(a) for a in np.array_split(np.asarray(job.pairs, np.int64), workers) if len(a)]
+    jobs = [replace(job, pairs=[int(p) for p in part]) for part in parts]
+    ctx = multiprocessing.get_context("spawn")  # a fork would copy this process's open HDF5 handles
+    with ProcessPoolExecutor(max_workers=len(jobs), mp_context=ctx) as pool:
+        return [row for rows in pool.map(score_pairs, jobs) for row in rows]
+
+
+def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
+    """Pass 2 of ``job.pairs``: every column but the pose ones, one dict per pair in order.
+
+    pairset: the open PairSet of ``job.pairset_path`` (opened here when None, as in a worker).
+    Frames are read READ_PAIRS pairs at a time by one thread per core (pass 2 is untimed).
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from forestbench.loaders import DEFAULT_LABEL_CONF
+
+    from .plan import open_pairset
+
+    ps = pairset if pairset is not None else open_pairset(job.pairset_path, job.source_root)
+    images = job.sparse and ps.has_depth and DEFAULT_LABEL_CONF["colour_th"] is not None
+    pf, rows = np.asarray(ps.pair_frames), []
+    with read_cache(job.cache_path) as h5, ThreadPoolExecutor(usable_cores()) as pool:
+        frames = FrameInputs(ps, h5["features"] if job.sparse else None)
+        for b in range(0, len(job.pairs), READ_PAIRS):
+            part = job.pairs[b:b + READ_PAIRS]
+            frames.read_ahead(pf[part].reshape(-1), pool, images)
+            rows += [_pair_row(job, ps, h5, frames, p) for p in part]
+    return rows
+
+
+class FrameInputs:
+    """Per-frame inputs of the metrics, prepared once for all the pairs of a frame (most recent frames).
+
+    Depth maps stay in the pair set's stored dtype (float16 by default): the labels and metrics
+    sample them in float64, so the numbers equal those of ``PairSet.depth``'s float32 maps.
+    """
+
+    def __init__(self, ps, feats_g=None, size: int = FRAMES_IN_MEMORY):
+        self.ps, self.feats_g, self.size = ps, feats_g, size
+        self._items: OrderedDict = OrderedDict()
+
+    def _get(self, f: int, what: str, make):
+        items = self._items.setdefault(int(f), {})
+        self._items.move_to_end(int(f))
+        if len(self._items) > self.size:
+            self._items.popitem(last=False)
+        if what not in items:
+            items[what] = make(int(f))
+        return items[what]
+
+    def read_ahead(self, frames, pool, images: bool) -> None:
+        """Read the depth maps (cleaned too) and, with ``images``, the images of these frames in the
+        pool's threads (HDF5's zlib and image decoding release the GIL)."""
+        from forestbench.loaders.labels import clean_depth
+
+        def depth_job(f):
+            depth = self.ps.depth_stored(f)
+            return {"depth": depth, "clean_depth": clean_depth(depth)}
+
+        jobs = []
+        for f in dict.fromkeys(int(x) for x in frames):
+            have = self._items.get(f, {})
+            if self.ps.has_depth and "depth" not in have:
+                jobs.append((f, pool.submit(depth_job, f)))
+            if images and "image" not in have:
+                jobs.append((f, pool.submit(lambda k: {"image": self.ps.image(k)}, f)))
+        for f, fut in jobs:
+            for what, value in fut.result().items():
+                self._get(f, what, lambda _k, v=value: v)
+
+    def depth(self, f: int):
+        return self._get(f, "depth", self.ps.depth_stored)
+
+    def clean_depth(self, f: int):
+        from forestbench.loaders.labels import clean_depth
+
+        return self._get(f, "clean_depth", lambda k: clean_depth(self.depth(k)))
+
+    def image(self, f: int):
+        return self._get(f, "image", self.ps.image)
+
+    def keypoints(self, f: int) -> np.ndarray:
+        """(N, 2) float32 keypoints of frame f from the prediction cache."""
+        return self._get(f, "kpts", lambda k: np.asarray(self.feats_g[str(k)]["keypoints"][()], np.float32))
+
+    def extract_ms(self, f: int) -> float:
+        """Extraction time of frame f; NaN for a warm-up call."""
+        return self._get(f, "extract_ms", lambda k: item_ms(self.feats_g[str(k)], "extract_ms"))
+
+    def depth_frame(self, f: int):
+        """The ``DepthFrame`` of frame f's cached keypoints (depth at them, camera points, KD-tree)."""
+        from forestbench.loaders.labels import DepthFrame
+
+        return self._get(f, "depth_frame", lambda k: DepthFrame(self.keypoints(k), self.clean_depth(k),
+                                                                  self.ps.K[k], clean=False))
+
+
+def _pair_row(job: ScoreJob, ps, h5, frames: FrameInputs, p: int) -> dict:
+    """Pair p's row without the pose columns: counts, labels, precisions and cached model times."""
+    m, item = _matches(h5, job.cache_path, p)
+    i0, i1 = (int(x) for x in ps.pair_frames[p])
+    row = {"run_id": job.run_id, **pair_metric_row(ps, frames, p, m, sparse=job.sparse)}
+    row["extract_ms"] = frames.extract_ms(i0) + frames.extract_ms(i1) if job.sparse else 0.0
+    row["match_ms"] = item_ms(item, "match_ms")
+    return row
