@@ -200,8 +200,9 @@ def test_tum_times_out_of_order(tmp_path, capsys):
 
 def test_weights_dir_flag_reaches_the_matcher(synth_seq, tmp_path, capsys):
     pytest.importorskip("torch")
+    # disk-nn: ALIKED's weights are bundled, so an empty folder would not stop aliked-nn.
     err = _one_line_error(capsys, "vo", "run", "--sequence", synth_seq, "--method", "geometric", "--baseline",
-                          "aliked-nn", "--weights-dir", tmp_path / "no-weights", "--out", tmp_path / "e.txt")
+                          "disk-nn", "--weights-dir", tmp_path / "no-weights", "--out", tmp_path / "e.txt")
     assert "no-weights" in err
 
 
