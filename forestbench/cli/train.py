@@ -28,9 +28,17 @@ def register(sub) -> None:
             tp.add_argument("--overwrite", action="store_true",
                             help="start afresh in an --out that already holds a run (its checkpoints and curves "
                                  "are replaced; cached features of the same config are reused)")
+            tp.add_argument("--eval", action="store_true",
+                            help="after training, evaluate best.pt on the held-out pairs of the config's "
+                                 "[evaluation] table against its controls; writes best.eval.parquet beside it")
         tp.set_defaults(func=_run, _trainer=model)
 
 
 def _run(args) -> int:
     mod = importlib.import_module(TRAINERS[args._trainer])
-    return mod.main(args)
+    rc = mod.main(args)
+    if rc == 0 and getattr(args, "eval", False):
+        from forestbench.train.evaluate import main_eval
+
+        rc = main_eval(args)
+    return rc

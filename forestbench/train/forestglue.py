@@ -27,7 +27,7 @@ from forestbench.cache import canonical_json, config_hash
 from forestbench.errors import CacheExistsError, ConfigError, InputError
 from forestbench.registry import merge_config, parse_set_args
 
-from . import augment, glue_data, homography, lightglue_train
+from . import augment, evaluate, glue_data, homography, lightglue_train
 
 logger = logging.getLogger(__name__)
 
@@ -72,8 +72,9 @@ default_conf = {
     "data": {
         "kind": "homography",  # "homography" (any image folder) or "depth" (a pair set)
         "images": "",  # homography: folder of training images (searched recursively)
-        "val_images": "",  # homography: held-out folder; "" holds out the last val_fraction of images
-        "val_fraction": 0.1,  # share of images held out for validation when val_images is ""
+        "val_images": "",  # homography: validation folder (another forest / trajectory than data.images)
+        "val_sequences": [],  # homography: trajectories under data.images held out for validation, by name
+        # (path parts relative to data.images, e.g. "P002" or "synthforest/Easy/P002"); one of the two is needed
         "n_train": 0,  # homography pairs per epoch; 0 = one per image
         "n_val": 64,  # homography validation pairs
         "fixed": True,  # homography: same pairs every epoch (features cached once) vs. new ones each epoch
@@ -103,6 +104,15 @@ default_conf = {
         "match_threshold": 0.1,  # LightGlue score threshold of validation matches (SuperGlue uses its own)
         "ransac_th_px": 0.5,  # PoseLib LO-RANSAC threshold for pose AUC (paper: 0.5 px on TartanAir)
         "auc_thresholds_deg": [5.0, 10.0, 20.0],  # pose AUC thresholds
+    },
+    "evaluation": {  # held-out evaluation of best.pt with --eval (forestbench/train/evaluate.py)
+        "images": "",  # folder of held-out frames (another forest seed / trajectory than data.images)
+        "sequences": [],  # only these trajectories under evaluation.images (names as data.val_sequences); [] = all
+        "n_pairs": 64,  # held-out homography pairs
+        "seed": 12345,  # seed of the held-out homographies and augmentation
+        "augment": True,  # apply data.augment to the held-out pairs as to the training pairs
+        "homography": copy.deepcopy(homography.default_conf),  # held-out homographies (see homography.py)
+        **copy.deepcopy(evaluate.default_conf),  # metrics, MAGSAC and bootstrap (see evaluate.py)
     },
 }
 
@@ -292,15 +302,13 @@ def build_datasets(conf: dict, extractor, out: Path):
         return train, pose_val, pose_val
     if not d["images"]:
         raise ConfigError("data.kind = 'homography' needs data.images (a folder of images)")
-    images = list_images(d["images"])
+    images, val_images = split_sequences(d["images"], d["val_sequences"])
     if d["val_images"]:
-        val_images = list_images(d["val_images"])
-    else:
-        n_val = max(1, int(round(len(images) * float(d["val_fraction"]))))
-        if len(images) < 2:
-            raise InputError(f"need at least 2 images to hold one out for validation, found {len(images)}",
-                             path=d["images"])
-        images, val_images = images[:-n_val], images[-n_val:]
+        val_images = val_images + list_images(d["val_images"])
+    if not val_images:
+        raise ConfigError("homography training needs validation frames from other sequences than the training "
+                          "frames: set data.val_sequences (trajectory names under data.images) or data.val_images "
+                          "(another folder); neighbouring frames of one trajectory would leak into validation")
     aug = d["augment"]
     hconf = d["homography"]
     train_pairs = HomographyPairs(images, hconf, seed=seed, augment_conf=aug, length=int(d["n_train"]) or None)
@@ -309,6 +317,41 @@ def build_datasets(conf: dict, extractor, out: Path):
     train = HomographyFeatureData(train_pairs, extractor, fixed=bool(d["fixed"]), **kw)
     val = HomographyFeatureData(val_pairs, extractor, fixed=True, **kw)
     return train, val, pose_val
+
+
+def split_sequences(root, names, *, key: str = "data.val_sequences", need_rest: bool = True) -> tuple[list, list]:
+    """(training images, validation images) of the images under ``root``: an image is held out when
+    its folder path (relative to root) contains the parts of one of ``names`` as a contiguous run.
+
+    Every name must hold out at least one image and (``need_rest``) some image must stay for training
+    (ConfigError naming ``key``).
+    """
+    from .homography import list_images
+
+    images = list_images(root)
+    if not names:
+        return images, []
+    if isinstance(names, str):
+        names = [names]
+    root = Path(root)
+    wanted = [tuple(Path(str(n)).parts) for n in names]
+    if any(not w for w in wanted):
+        raise ConfigError(f"{key}: empty name in {list(names)}")
+
+    def holds(folder: tuple, w: tuple) -> bool:
+        return any(folder[k:k + len(w)] == w for k in range(len(folder) - len(w) + 1))
+
+    folders = [p.relative_to(root).parts[:-1] for p in images]
+    hit = [[holds(f, w) for w in wanted] for f in folders]
+    unused = [str(n) for k, n in enumerate(names) if not any(h[k] for h in hit)]
+    if unused:
+        seqs = sorted({"/".join(f) for f in folders})
+        raise ConfigError(f"{key}: {unused} name no folder under {root}; folders: {seqs[:10]}")
+    train = [p for p, h in zip(images, hit) if not any(h)]
+    val = [p for p, h in zip(images, hit) if any(h)]
+    if need_rest and not train:
+        raise ConfigError(f"{key} {list(names)} hold out every image under {root}: none left to train on")
+    return train, val
 
 
 # -- forward + loss ---------------------------------------------------------------------------------
@@ -476,6 +519,7 @@ def _config_for_hash(conf: dict) -> dict:
     for k in ("out", "device", "progress", "num_threads", "time_limit_s", "epochs"):
         c["train"].pop(k, None)  # may change between a run and its resume
     c["data"].pop("cache_dir", None)  # where the features live does not change what they are
+    c.pop("evaluation", None)  # --eval settings do not change the training
     return c
 
 

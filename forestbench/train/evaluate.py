@@ -1,0 +1,487 @@
+"""Held-out evaluation of a ForestGlue checkpoint on homography pairs, against three controls.
+
+Every method matches the *same* keypoints and descriptors of each held-out pair:
+
+* ``forestglue``: the trained matcher; all mutual best matches of its final log-assignment
+  (dustbins left out, no threshold), scored by the assignment probability;
+* ``step0``: the same architecture and initialisation before any training step (for the
+  residual-identity start this is dual-softmax matching of the raw descriptors);
+* ``mnn_similarity``: mutual nearest neighbours of the descriptor dot product, scored by it;
+* ``mnn_ratio``: the same matches scored by Lowe's ratio (the larger of the two directions'
+  nearest / second-nearest descriptor distance; smaller is better).
+
+Ranking metrics pool all matches of all pairs and rank them by score (one global threshold
+sweep). A match (i, j) is *judged* when keypoint i is not labelled ignored and *correct* when
+its label is j; precision counts judged matches, recall divides by the GT positives of image 0.
+At every distinct score (tied matches enter together) precision P_k and recall R_k give
+
+* ``ap``: sum_k (R_k - R_{k-1}) P_k with R_0 = 0 (non-interpolated; at most the maximum recall);
+* ``precision@recall<r>``: precision of the shortest prefix whose recall reaches r (NaN if never);
+* ``max_recall``: recall of all matches.
+
+Downstream, each method's operating-point matches (LightGlue: score >= the configured threshold;
+MNN: all; MNN with ratio: ratio <= ``ratio_th``) go to ``cv2.findHomography`` with MAGSAC
+(``ransac_th_px``). The corner error of a pair is the mean distance of the four patch corners
+warped by the estimate and by the GT homography (inf without an estimate); ``failure_rate``:
+error > ``failure_px``; ``corner_error_mean_px``: mean over the pairs that did not fail;
+``homography_auc@<t>px``: area under the recall-vs-error curve up to t, divided by t (the pose
+AUC formula). Confidence intervals: percentile bootstrap over *source frames* (all pairs cut
+from one frame are resampled together, since they are correlated), the same resamples for
+every method, so gains between methods get paired intervals.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from forestbench.conventions import IGNORED
+from forestbench.errors import ConfigError, InputError
+
+logger = logging.getLogger(__name__)
+
+METHODS = ("forestglue", "step0", "mnn_similarity", "mnn_ratio")
+CONTROLS = ("step0", "mnn_similarity", "mnn_ratio")
+
+default_conf = {
+    "recalls": [0.6, 0.7, 0.75],  # recalls of the precision@recall metrics
+    "ransac_th_px": 2.0,  # MAGSAC inlier threshold of cv2.findHomography
+    "ransac_max_iters": 10000,  # MAGSAC iterations
+    "ransac_confidence": 0.9999,  # MAGSAC confidence
+    "failure_px": 10.0,  # a pair whose mean corner error exceeds this is a homography failure
+    "auc_thresholds_px": [3.0, 5.0],  # corner-error AUC thresholds
+    "ratio_th": 0.8,  # MNN + ratio operating point for the homography (Lowe's 0.8)
+    "bootstrap": 1000,  # bootstrap resamples of the source frames (0: no intervals)
+    "bootstrap_seed": 0,  # seed of the resamples
+    "ci": 0.95,  # central coverage of the percentile intervals
+    "batch_size": 16,  # pairs per matcher forward
+}
+
+
+@dataclass
+class MethodMatches:
+    """Per pair: idx0, idx1 (int arrays), score (higher = better), and the operating-point mask."""
+
+    idx0: list = field(default_factory=list)
+    idx1: list = field(default_factory=list)
+    score: list = field(default_factory=list)
+    keep: list = field(default_factory=list)
+
+
+# -- matching -----------------------------------------------------------------------------------
+def mutual_best(S: np.ndarray):
+    """(idx0, idx1, S[idx0, idx1]) of the mutual row/column maxima of a score matrix (N0, N1)."""
+    S = np.asarray(S)
+    if S.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    nn01, nn10 = S.argmax(1), S.argmax(0)
+    idx0 = np.flatnonzero(nn10[nn01] == np.arange(S.shape[0]))
+    idx1 = nn01[idx0]
+    return idx0, idx1, S[idx0, idx1]
+
+
+def mnn_similarity(desc0, desc1):
+    """Mutual nearest neighbours of the descriptor dot product, scored by it."""
+    return mutual_best(np.asarray(desc0, np.float64) @ np.asarray(desc1, np.float64).T)
+
+
+def mnn_ratio(desc0, desc1):
+    """Mutual nearest neighbours scored by -ratio: the larger over both directions of
+    (nearest / second-nearest Euclidean descriptor distance). Returns (idx0, idx1, -ratio)."""
+    d0, d1 = np.asarray(desc0, np.float64), np.asarray(desc1, np.float64)
+    idx0, idx1, _ = mnn_similarity(d0, d1)
+    if len(idx0) == 0:
+        return idx0, idx1, np.zeros(0)
+    sq = (d0 ** 2).sum(1)[:, None] + (d1 ** 2).sum(1)[None] - 2.0 * d0 @ d1.T
+    dist = np.sqrt(np.clip(sq, 0.0, None))
+
+    def ratio(D, rows):  # nearest / second nearest of each row (1 where there is no second)
+        if D.shape[1] < 2:
+            return np.ones(len(rows))
+        part = np.partition(D[rows], 1, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = part[:, 0] / part[:, 1]
+        return np.where(part[:, 1] > 0, r, 1.0)
+
+    r = np.maximum(ratio(dist, idx0), ratio(dist.T, idx1))
+    return idx0, idx1, -r
+
+
+def judge(gt_matches0, idx0, idx1):
+    """(correct, judged) boolean arrays of matches (idx0[k], idx1[k]) against labels of image 0."""
+    gt = np.asarray(gt_matches0)[np.asarray(idx0, np.int64)]
+    return gt == np.asarray(idx1), gt != IGNORED
+
+
+# -- ranking metrics ------------------------------------------------------------------------------
+def ranking_metrics(scores, correct, judged, n_pos, recalls=(0.6, 0.7, 0.75), weights=None, weight_pos=None) -> dict:
+    """AP, precision@recall<r> and max_recall of matches pooled and ranked by ``scores``.
+
+    weights (B, M) / weight_pos (B,): bootstrap multiplicities of each match and the resampled
+    positive count; every value is then an array (B,). Without them, plain floats.
+    """
+    s = np.asarray(scores, np.float64).reshape(-1)
+    order = np.argsort(-s, kind="stable")
+    s = s[order]
+    c = np.asarray(correct, np.float64).reshape(-1)[order]
+    j = np.asarray(judged, np.float64).reshape(-1)[order]
+    single = weights is None
+    w = np.ones((1, len(s))) if single else np.asarray(weights, np.float64)[:, order]
+    npos = np.atleast_1d(np.asarray(n_pos if single else weight_pos, np.float64))
+    ends = np.flatnonzero(np.r_[s[1:] != s[:-1], True]) if len(s) else np.zeros(0, np.int64)
+    tp, jd = np.cumsum(w * c, 1)[:, ends], np.cumsum(w * j, 1)[:, ends]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rec = tp / npos[:, None]
+        prec = np.where(jd > 0, tp / np.where(jd > 0, jd, 1.0), 1.0)
+    out = {}
+    if len(ends) == 0:
+        zero = np.where(npos > 0, 0.0, np.nan)
+        out = {"ap": zero, "max_recall": zero, **{f"precision@recall{r:g}": np.full(len(npos), np.nan) for r in recalls}}
+    else:
+        d_rec = np.diff(np.concatenate([np.zeros((len(rec), 1)), rec], 1), axis=1)
+        out["ap"] = np.sum(d_rec * prec, 1)
+        out["max_recall"] = rec[:, -1]
+        for r in recalls:
+            hit = rec >= r - 1e-12
+            first = hit.argmax(1)
+            out[f"precision@recall{r:g}"] = np.where(hit.any(1), prec[np.arange(len(rec)), first], np.nan)
+        bad = ~(npos > 0)
+        for k in out:
+            out[k] = np.where(bad, np.nan, out[k])
+    return {k: float(v[0]) for k, v in out.items()} if single else out
+
+
+# -- homography -----------------------------------------------------------------------------------
+def corner_error(H_est, H_gt, size_wh) -> float:
+    """Mean distance (px) of the four corners of a (w, h) image warped by H_est and by H_gt."""
+    from .homography import warp_points
+
+    if H_est is None:
+        return float("inf")
+    w, h = float(size_wh[0]), float(size_wh[1])
+    corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+    e = np.linalg.norm(warp_points(H_est, corners) - warp_points(H_gt, corners), axis=1).mean()
+    return float(e) if np.isfinite(e) else float("inf")
+
+
+def estimate_homography(kpts0, kpts1, conf: dict):
+    """MAGSAC homography (3, 3) from matched points (N, 2), or None (fewer than 4 or no estimate)."""
+    import cv2
+
+    if len(kpts0) < 4:
+        return None
+    H, _ = cv2.findHomography(np.asarray(kpts0, np.float64), np.asarray(kpts1, np.float64), cv2.USAC_MAGSAC,
+                              float(conf["ransac_th_px"]), maxIters=int(conf["ransac_max_iters"]),
+                              confidence=float(conf["ransac_confidence"]))
+    return None if H is None or not np.all(np.isfinite(H)) else H
+
+
+def homography_metrics(errors, failure_px: float = 10.0, auc_thresholds_px=(3.0, 5.0)) -> dict:
+    """failure_rate, corner_error_mean_px (pairs that did not fail) and homography_auc@<t>px."""
+    from forestbench.metrics.pose import pose_auc
+
+    e = np.asarray(errors, np.float64).reshape(-1)
+    if len(e) == 0:
+        return {"failure_rate": float("nan"), "corner_error_mean_px": float("nan"),
+                **{f"homography_auc@{t:g}px": float("nan") for t in auc_thresholds_px}}
+    ok = e <= float(failure_px)
+    auc = pose_auc(e, auc_thresholds_px)
+    return {"failure_rate": float(1.0 - ok.mean()),
+            "corner_error_mean_px": float(e[ok].mean()) if ok.any() else float("nan"),
+            **{f"homography_auc@{t:g}px": auc[k] for t, k in zip(auc_thresholds_px, auc)}}
+
+
+# -- bootstrap --------------------------------------------------------------------------------------
+def frame_resamples(n_frames: int, n: int, seed: int) -> np.ndarray:
+    """(n, n_frames) multiplicity of each source frame in n resamples with replacement."""
+    rng = np.random.default_rng(seed)
+    return rng.multinomial(n_frames, np.full(n_frames, 1.0 / n_frames), size=n).astype(np.float64)
+
+
+def _interval(samples, ci: float):
+    s = np.asarray(samples, np.float64)
+    s = s[np.isfinite(s)]
+    if len(s) == 0:
+        return float("nan"), float("nan")
+    a = (1.0 - float(ci)) / 2.0
+    return float(np.quantile(s, a)), float(np.quantile(s, 1.0 - a))
+
+
+# -- evaluation of matches ----------------------------------------------------------------------------
+def _ranking_inputs(mm: MethodMatches, items):
+    scores, correct, judged, pair = [], [], [], []
+    for p, (it, i0, i1, sc) in enumerate(zip(items, mm.idx0, mm.idx1, mm.score)):
+        c, j = judge(it["gt_matches0"], i0, i1)
+        scores.append(np.asarray(sc, np.float64))
+        correct.append(c)
+        judged.append(j)
+        pair.append(np.full(len(i0), p))
+    cat = lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)  # noqa: E731
+    return cat(scores, np.float64), cat(correct, bool), cat(judged, bool), cat(pair, np.int64)
+
+
+def _corner_errors(mm: MethodMatches, items, conf: dict) -> np.ndarray:
+    errs = []
+    for it, i0, i1, keep in zip(items, mm.idx0, mm.idx1, mm.keep):
+        H = estimate_homography(it["kpts0"][i0[keep]], it["kpts1"][i1[keep]], conf)
+        errs.append(corner_error(H, it["H_0to1"], it["size0"]))
+    return np.asarray(errs, np.float64)
+
+
+def _method_samples(mm, items, frame_of_pair, n_pos_pair, resamples, conf):
+    """(point metrics, bootstrap metric samples {name: (B,)}) of one method."""
+    scores, correct, judged, pair = _ranking_inputs(mm, items)
+    recalls = [float(r) for r in conf["recalls"]]
+    point = ranking_metrics(scores, correct, judged, n_pos_pair.sum(), recalls)
+    errs = _corner_errors(mm, items, conf)
+    hom_kw = dict(failure_px=float(conf["failure_px"]), auc_thresholds_px=[float(t) for t in conf["auc_thresholds_px"]])
+    point.update(homography_metrics(errs, **hom_kw))
+    samples = {}
+    if resamples is not None and len(resamples):
+        w_pair = resamples[:, frame_of_pair]  # (B, n_pairs)
+        samples = ranking_metrics(scores, correct, judged, None, recalls, weights=w_pair[:, pair],
+                                  weight_pos=w_pair @ n_pos_pair)
+        hs = [homography_metrics(np.repeat(errs, w.astype(np.int64)), **hom_kw) for w in w_pair]
+        for k in hs[0]:
+            samples[k] = np.array([h[k] for h in hs])
+    return point, samples, errs
+
+
+def evaluate_matches(matches: dict, items: list, frames: list, conf: dict | None = None, split: str = ""):
+    """A long table (pandas DataFrame) of every method's metrics with bootstrap intervals.
+
+    matches: {method: MethodMatches}; items: labelled pairs (kpts0/1, gt_matches0, H_0to1, size0);
+    frames: the source frame of each pair (bootstrap unit). Gains of the first method over each
+    other method (``gain_vs_<other>:<metric>``) use the same resamples.
+    """
+    import pandas as pd
+
+    from forestbench.registry import merge_config
+
+    conf = merge_config(default_conf, conf, "evaluation")
+    if len(items) != len(frames):
+        raise ValueError(f"evaluate_matches: {len(items)} pairs but {len(frames)} source frames")
+    names = sorted(set(frames))
+    frame_of_pair = np.array([names.index(f) for f in frames], np.int64)
+    n_pos_pair = np.array([(np.asarray(it["gt_matches0"]) >= 0).sum() for it in items], np.float64)
+    B = int(conf["bootstrap"])
+    resamples = frame_resamples(len(names), B, int(conf["bootstrap_seed"])) if B > 0 and items else None
+    res = {m: _method_samples(mm, items, frame_of_pair, n_pos_pair, resamples, conf) for m, mm in matches.items()}
+    rows = []
+    base = dict(split=split, n_pairs=len(items), n_frames=len(names), n_pos=int(n_pos_pair.sum()))
+    for m, (point, samples, _) in res.items():
+        for k, v in point.items():
+            lo, hi = _interval(samples[k], conf["ci"]) if samples else (float("nan"), float("nan"))
+            rows.append({**base, "method": m, "metric": k, "value": v, "ci_low": lo, "ci_high": hi})
+    first = next(iter(matches), None)
+    for other in list(matches)[1:]:
+        p0, s0, _ = res[first]
+        p1, s1, _ = res[other]
+        for k in p0:
+            lo, hi = _interval(s0[k] - s1[k], conf["ci"]) if s0 else (float("nan"), float("nan"))
+            rows.append({**base, "method": first, "metric": f"gain_vs_{other}:{k}", "value": p0[k] - p1[k],
+                         "ci_low": lo, "ci_high": hi})
+    return pd.DataFrame(rows)
+
+
+def metric(table, method: str, name: str, split: str | None = None) -> float:
+    """One value of an evaluation table; KeyError naming what is missing."""
+    sel = (table["method"] == method) & (table["metric"] == name)
+    if split is not None:
+        sel &= table["split"] == split
+    if not sel.any():
+        raise KeyError(f"evaluation table has no {method}/{name}" + (f" in split {split!r}" if split else ""))
+    return float(table.loc[sel, "value"].iloc[0])
+
+
+# -- running the methods ----------------------------------------------------------------------------
+def lightglue_mutual_matches(model, items, train_conf: dict, threshold: float, batch_size: int = 16,
+                             device: str = "cpu") -> MethodMatches:
+    """All mutual best matches of the final log-assignment (dustbins left out), scored by exp(la);
+    ``keep``: score >= threshold (the matcher's own operating point)."""
+    import torch
+
+    from .forestglue import forward
+    from .glue_data import collate
+
+    mm = MethodMatches()
+    model.eval()
+    with torch.no_grad():
+        for start in range(0, len(items), batch_size):
+            chunk = items[start:start + batch_size]
+            la = forward(model, collate(chunk, device), train_conf)["log_assignment"][-1].float().cpu().numpy()
+            for b, it in enumerate(chunk):
+                n0, n1 = len(it["kpts0"]), len(it["kpts1"])
+                i0, i1, s = mutual_best(la[b, :n0, :n1])
+                s = np.exp(s)
+                mm.idx0.append(i0), mm.idx1.append(i1), mm.score.append(s), mm.keep.append(s >= threshold)
+    return mm
+
+
+def descriptor_matches(items, kind: str, ratio_th: float = 0.8) -> MethodMatches:
+    """MNN controls: ``mnn_similarity`` (keep all) or ``mnn_ratio`` (keep ratio <= ratio_th)."""
+    mm = MethodMatches()
+    for it in items:
+        if kind == "mnn_similarity":
+            i0, i1, s = mnn_similarity(it["desc0"], it["desc1"])
+            keep = np.ones(len(i0), bool)
+        else:
+            i0, i1, s = mnn_ratio(it["desc0"], it["desc1"])
+            keep = -s <= float(ratio_th)
+        mm.idx0.append(i0), mm.idx1.append(i1), mm.score.append(s), mm.keep.append(keep)
+    return mm
+
+
+def load_trained(checkpoint) -> tuple:
+    """(LightGlue model, training config) of a ForestGlue checkpoint."""
+    from forestbench.baselines.forestglue import build_matcher
+    from forestbench.baselines.weights import safe_torch_load
+
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise InputError("checkpoint not found", path=path)
+    ck = safe_torch_load(path)
+    if not isinstance(ck, dict) or ck.get("format") != "forestglue":
+        raise InputError("not a ForestGlue checkpoint (key 'format' != 'forestglue')", path=path)
+    if ck["matcher"]["type"] != "lightglue":
+        raise ConfigError(f"{path}: evaluation supports LightGlue checkpoints, got {ck['matcher']['type']!r}")
+    conf = ck["train"]["config"]
+    return build_matcher("lightglue", ck["matcher"]["conf"], ck["matcher"]["state_dict"]).eval(), conf
+
+
+def step0_model(train_conf: dict):
+    """The matcher as ``train()`` builds it before its first step: same seed, then the extractor
+    (whose construction draws random numbers too), then the matcher and its init."""
+    import torch
+
+    from .forestglue import build_matcher, init_matcher
+    from .glue_data import FrozenExtractor
+
+    t = train_conf["train"]
+    if t["init"] == "scratch":
+        raise ConfigError("the step-0 control of init = 'scratch' is the pre-training's checkpoint; evaluate "
+                          "with init = 'checkpoint' and its best.pt instead")
+    torch.manual_seed(int(t["seed"]))
+    weights_dir = t["weights_dir"] or None
+    extractor = FrozenExtractor(train_conf["extractor"], weights_dir=weights_dir)
+    model, _ = build_matcher(train_conf, extractor.descriptor_dim)
+    init_matcher(model, train_conf, extractor, weights_dir)
+    return model.eval()
+
+
+def run_methods(trained, untrained, items, train_conf: dict, conf: dict | None = None, device: str = "cpu") -> dict:
+    """{method: MethodMatches} of the trained matcher and the three controls on the same items."""
+    from forestbench.registry import merge_config
+
+    conf = merge_config(default_conf, conf, "evaluation")
+    th = float(train_conf["validation"]["match_threshold"])
+    bs = int(conf["batch_size"])
+    out = {"forestglue": lightglue_mutual_matches(trained, items, train_conf, th, bs, device)}
+    if untrained is not None:
+        out["step0"] = lightglue_mutual_matches(untrained, items, train_conf, th, bs, device)
+    out["mnn_similarity"] = descriptor_matches(items, "mnn_similarity")
+    out["mnn_ratio"] = descriptor_matches(items, "mnn_ratio", float(conf["ratio_th"]))
+    return out
+
+
+def heldout_data(images, homography_conf: dict, *, extractor, n_pairs: int, seed: int, augment_conf=None,
+                 cache_dir=None, pos_th_px: float = 3.0, neg_th_px: float = 5.0):
+    """Fixed held-out homography pairs (features cached under cache_dir) and each pair's source frame."""
+    from .glue_data import HomographyFeatureData
+    from .homography import HomographyPairs
+
+    pairs = HomographyPairs(list(images), homography_conf, seed=int(seed), augment_conf=augment_conf,
+                            length=int(n_pairs))
+    data = HomographyFeatureData(pairs, extractor, fixed=True, cache_dir=cache_dir, pos_th_px=pos_th_px,
+                                 neg_th_px=neg_th_px)
+    frames = [str(pairs.images[i % len(pairs.images)]) for i in range(len(pairs))]
+    return data, frames
+
+
+def evaluate_checkpoint(checkpoint, data, frames, conf: dict | None = None, *, split: str = "",
+                        device: str = "cpu"):
+    """Evaluation table of a checkpoint and its controls on held-out ``data``."""
+    trained, train_conf = load_trained(checkpoint)
+    untrained = step0_model(train_conf)
+    items = [data.get(i) for i in range(len(data))]
+    matches = run_methods(trained.to(device), untrained.to(device), items, train_conf, conf, device)
+    return evaluate_matches(matches, items, frames, conf, split=split)
+
+
+def table_path(checkpoint) -> Path:
+    """Where the evaluation table of a checkpoint goes: beside it, ``<stem>.eval.parquet``."""
+    p = Path(checkpoint)
+    return p.with_name(p.stem + ".eval.parquet")
+
+
+def write_table(table, path) -> Path:
+    """Atomic Parquet write."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    table.to_parquet(tmp, index=False)
+    tmp.replace(path)
+    return path
+
+
+def metric_conf(section: dict) -> dict:
+    """The metric keys (default_conf of this module) of a config's ``evaluation`` table."""
+    return {k: section[k] for k in default_conf if k in section}
+
+
+def evaluate_from_config(conf: dict, checkpoint, *, device: str = "cpu"):
+    """``--eval``: the table of ``checkpoint`` on the pairs of ``conf["evaluation"]``, written beside it."""
+    from .forestglue import split_sequences
+    from .glue_data import FrozenExtractor
+
+    e, d = conf["evaluation"], conf["data"]
+    if not e["images"]:
+        raise ConfigError("--eval needs evaluation.images: a folder of held-out frames (another forest seed or "
+                          "trajectory than data.images)")
+    rest, chosen = split_sequences(e["images"], e["sequences"], key="evaluation.sequences", need_rest=False)
+    images = chosen if e["sequences"] else rest
+    extractor = FrozenExtractor(conf["extractor"], weights_dir=conf["train"]["weights_dir"] or None, device=device)
+    cache = Path(checkpoint).parent / "cache" if d["cache"] else None
+    data, frames = heldout_data(images, e["homography"], extractor=extractor, n_pairs=int(e["n_pairs"]),
+                                seed=int(e["seed"]), augment_conf=d["augment"] if e["augment"] else None,
+                                cache_dir=cache, pos_th_px=float(d["pos_th_px"]), neg_th_px=float(d["neg_th_px"]))
+    table = evaluate_checkpoint(checkpoint, data, frames, metric_conf(e), split="heldout", device=device)
+    if data.cache is not None:
+        data.cache.close()
+    return table, write_table(table, table_path(checkpoint))
+
+
+def summary_lines(table) -> list[str]:
+    """Human-readable lines: one per method with AP, max recall and failure rate (95 % intervals)."""
+    lines = []
+    for split in table["split"].unique():
+        t = table[table["split"] == split]
+        for m in t["method"].unique():
+            parts = []
+            for k in ("ap", "max_recall", "failure_rate"):
+                r = t[(t["method"] == m) & (t["metric"] == k)]
+                if len(r):
+                    r = r.iloc[0]
+                    parts.append(f"{k}={r['value']:.4f} [{r['ci_low']:.4f}, {r['ci_high']:.4f}]")
+            lines.append(f"{split} {m}: " + " ".join(parts))
+    return lines
+
+
+def main_eval(args) -> int:
+    """``forestbench train forestglue ... --eval``: evaluate ``<out>/best.pt`` of the run just trained."""
+    from forestbench.registry import parse_set_args
+
+    from .forestglue import load_config
+
+    conf = load_config(args.config, parse_set_args(getattr(args, "set", None)))
+    if getattr(args, "device", None):
+        conf["train"]["device"] = args.device
+    checkpoint = Path(args.out or conf["train"]["out"]) / "best.pt"
+    table, path = evaluate_from_config(conf, checkpoint, device=str(conf["train"]["device"]))
+    for line in summary_lines(table):
+        print(line)
+    print(f"evaluation table: {path}")
+    return 0
