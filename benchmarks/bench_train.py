@@ -124,7 +124,8 @@ def main(argv=None) -> int:
     ap.add_argument("--minutes", type=float, default=5.0, help="training time budget after feature extraction")
     ap.add_argument("--out", default=None, help="work folder (default: a temporary folder); a rerun reuses "
                                                 "its frames, feature caches and finished run")
-    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch CPU threads (default 1: on a shared machine extra threads spin and run slower)")
     ap.add_argument("--test-pairs", type=int, default=64, help="held-out homography pairs per split (default 64)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a key of configs/train/forestglue_accept.toml (repeatable)")

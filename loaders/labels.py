@@ -451,3 +451,46 @@ def label_homography(H_0to1, kpts0, kpts1, size0_wh, size1_wh, *, pos_th_px: flo
     vis1 = inside_image(proj1, size0_wh)
     return assign_labels(kpts0, kpts1, proj0, proj1, vis0, vis1, np.ones(len(kpts0), bool),
                          np.ones(len(kpts1), bool), pos_th_px=pos_th_px, neg_th_px=neg_th_px)
+
+
+# --------------------------------------------------------------------------------------------
+# What the colour filter costs
+# --------------------------------------------------------------------------------------------
+#: Default of the colour-filter measurement: gaps of "static" pairs, corners per image.
+COLOUR_COST_MAX_GAP = 3
+COLOUR_COST_KEYPOINTS = 512
+
+
+def corner_keypoints(image, n: int = COLOUR_COST_KEYPOINTS, min_distance_px: int = 3) -> np.ndarray:
+    """(K, 2) float32 Shi-Tomasi corners of an RGB image, strongest first: a detector-independent
+    stand-in for learned keypoints, which also sit on strong gradients."""
+    import cv2
+
+    gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    pts = cv2.goodFeaturesToTrack(gray, maxCorners=int(n), qualityLevel=1e-3, minDistance=int(min_distance_px))
+    return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
+
+
+def colour_filter_cost(ps, *, colour_th: float = 10.0, max_gap: int = COLOUR_COST_MAX_GAP, max_pairs: int = 20,
+                       n_keypoints: int = COLOUR_COST_KEYPOINTS, keypoints=corner_keypoints) -> dict:
+    """Share of the geometrically exact positives (depth + pose + occlusion) that the colour filter
+    removes, on up to ``max_pairs`` pairs of a pair set with gap <= ``max_gap``, spread evenly.
+
+    ``ps``: a PairSet with depth; ``keypoints(image, n)``: the detector (default Shi-Tomasi).
+    Returns {"pairs", "positives" (before the filter), "removed", "fraction", "colour_th", "max_gap"}.
+    """
+    gaps = np.asarray(ps.gap)
+    candidates = np.flatnonzero(gaps <= int(max_gap))
+    if len(candidates) > int(max_pairs):
+        candidates = candidates[np.linspace(0, len(candidates) - 1, int(max_pairs)).round().astype(int)]
+    positives = removed = 0
+    for i in candidates:
+        p = ps[int(i)]
+        k0, k1 = keypoints(p.image0, n_keypoints), keypoints(p.image1, n_keypoints)
+        geometric, _ = ps.label(int(i), k0, k1, colour_th=None)
+        filtered, _ = ps.label(int(i), k0, k1, colour_th=float(colour_th))
+        positives += int((geometric >= 0).sum())
+        removed += int(((geometric >= 0) & (filtered < 0)).sum())
+    return {"pairs": int(len(candidates)), "positives": positives, "removed": removed,
+            "fraction": removed / positives if positives else float("nan"), "colour_th": float(colour_th),
+            "max_gap": int(max_gap)}

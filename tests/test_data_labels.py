@@ -242,3 +242,48 @@ def test_knn_candidates_equal_the_radius_search(seed):
             got0, got1 = _assign_labels(*args, unmatched1=unmatched1, knn=knn, **trees)
             np.testing.assert_array_equal(got0, ref0)
             np.testing.assert_array_equal(got1, ref1)
+
+
+class _FakePairs:
+    """Two pairs (gaps 1 and 5) whose geometric and colour-filtered labels are given by hand."""
+
+    gap = np.array([1, 5])
+
+    def __getitem__(self, i):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(image0=np.zeros((8, 8, 3), np.uint8), image1=np.zeros((8, 8, 3), np.uint8))
+
+    def label(self, i, kpts0, kpts1, colour_th=None):
+        assert i == 0, "the gap-5 pair is not static and must be skipped"
+        if colour_th is None:
+            return np.array([0, 1, 2, UNMATCHED, 4]), None
+        # two of the four geometric positives fail the colour check; -1 stays -1
+        return np.array([0, IGNORED, 2, UNMATCHED, IGNORED]), None
+
+
+def test_colour_filter_cost_counts_removed_geometric_positives():
+    from loaders.labels import colour_filter_cost
+
+    got = colour_filter_cost(_FakePairs(), colour_th=10.0, max_gap=3, keypoints=lambda img, n: np.zeros((5, 2)))
+    assert got == {"pairs": 1, "positives": 4, "removed": 2, "fraction": 0.5, "colour_th": 10.0, "max_gap": 3}
+
+
+def test_colour_filter_cost_on_a_static_synthetic_pair_set(tmp_path, capsys):
+    from conftest import build_synth_pairset
+    from forestbench.cli import main as cli
+    from forestbench.loaders.pairset import PairSet
+    from loaders.labels import colour_filter_cost
+
+    path = build_synth_pairset(tmp_path, frames=4, dynamic=False, max_gap=2)
+    with PairSet.open(path) as ps:
+        default = colour_filter_cost(ps, max_pairs=3)
+        never = colour_filter_cost(ps, colour_th=1e9, max_pairs=3)  # no colour difference is that large
+        always = colour_filter_cost(ps, colour_th=-1.0, max_pairs=3)  # every distance exceeds -1
+    assert default["pairs"] == 3 and default["positives"] > 50
+    assert never["removed"] == 0 and always["removed"] == always["positives"] == default["positives"]
+    assert 0.0 < default["fraction"] < 1.0  # keypoints on strong gradients: some exact positives fail
+    capsys.readouterr()
+    assert cli(["data", "info", str(path), "--colour-cost", "3"]) == 0
+    assert (f"colour filter   removes {100 * default['fraction']:.1f} % of {default['positives']} geometric "
+            f"positives (threshold 10, 3 pairs with gap <= 3") in capsys.readouterr().out

@@ -222,3 +222,59 @@ def test_kaiming_random_superpoint_descriptors_are_less_degenerate():
         FrozenExtractor({"name": "superpoint", "weights": "random", "random_init": "xavier"})
     with pytest.raises(ConfigError, match="SuperPoint with weights = 'random' only"):
         FrozenExtractor({"name": "aliked", "weights": "random", "random_init": "kaiming"})
+
+
+def _trajectories(root, names=("P000", "P001", "P002"), n=2):
+    import cv2
+
+    rng = np.random.default_rng(0)
+    for name in names:
+        folder = root / "forest" / "Easy" / name / "image_left"
+        folder.mkdir(parents=True)
+        for k in range(n):
+            cv2.imwrite(str(folder / f"{k:06d}_left.png"), _textured(rng, 64, 48))
+    return root
+
+
+def test_validation_sequences_are_held_out_by_name(tmp_path):
+    from forestbench.train.forestglue import split_sequences
+
+    root = _trajectories(tmp_path)
+    train, val = split_sequences(root, ["P002"])
+    assert len(train) == 4 and len(val) == 2
+    assert all("P002" in p.parts for p in val) and not any("P002" in p.parts for p in train)
+    # a longer name is matched as a run of path parts; two names hold out both
+    assert split_sequences(root, ["Easy/P001"])[1] == sorted((root / "forest/Easy/P001/image_left").iterdir())
+    assert len(split_sequences(root, ["P001", "P002"])[1]) == 4
+    # "P00" is not a folder name: no substring matches
+    with pytest.raises(ConfigError, match=r"data.val_sequences: \['P00'\] name no folder"):
+        split_sequences(root, ["P00"])
+    with pytest.raises(ConfigError, match="none left to train on"):
+        split_sequences(root, ["Easy"])
+
+
+def test_homography_training_refuses_validation_from_its_own_frames(tmp_path):
+    """Without val_sequences / val_images there is no held-out validation: a clear error, not a
+    split of neighbouring frames of one trajectory."""
+    from forestbench.train.forestglue import build_datasets, load_config
+
+    root = _trajectories(tmp_path)
+    conf = load_config(None, {"data": {"images": str(root), "n_train": 2, "n_val": 2, "cache": False}})
+    with pytest.raises(ConfigError, match="data.val_sequences"):
+        build_datasets(conf, extractor=None, out=tmp_path)
+    conf["data"]["val_sequences"] = ["P001"]
+    train, val, _ = build_datasets(conf, extractor=None, out=tmp_path)
+    assert {p.parts[-3] for p in train.pairs.images} == {"P000", "P002"}
+    assert {p.parts[-3] for p in val.pairs.images} == {"P001"}
+
+
+def test_feature_cache_is_created_whole_and_a_broken_one_is_named(tmp_path):
+    from forestbench.errors import InputError
+
+    cache = FeatureCache(tmp_path / "c.h5", {"a": 1})
+    cache.close()
+    assert [p.name for p in tmp_path.iterdir()] == ["c.h5"]  # no temporary file left beside it
+    FeatureCache(tmp_path / "c.h5", {"a": 1}).close()  # reopens its own header
+    (tmp_path / "broken.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(88))  # a stub a killed writer leaves
+    with pytest.raises(InputError, match="broken.h5.*delete it to rebuild"):
+        FeatureCache(tmp_path / "broken.h5", {"a": 1})

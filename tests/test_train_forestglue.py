@@ -19,24 +19,29 @@ TINY = REPO / "configs" / "train" / "forestglue_tiny.toml"
 
 @pytest.fixture(scope="module")
 def forest_root(tmp_path_factory):
-    """A short synthetic forest sequence (static) in the TartanAir layout."""
+    """Two short synthetic forest trajectories (static) in the TartanAir layout."""
     from forestbench.loaders.synthetic import generate
 
     root = tmp_path_factory.mktemp("synth")
-    generate(root, frames=6, width=320, height=240, progress=False)
+    generate(root, sequences=2, frames=6, width=320, height=240, progress=False)
     return root
 
 
 @pytest.fixture(scope="module")
 def forest_frames(forest_root):
-    """The sequence's images, used as homography sources."""
-    return next(forest_root.rglob("image_left"))
+    """The first trajectory's images, used as homography sources (the second validates)."""
+    return sorted(forest_root.rglob("image_left"))[0]
+
+
+def _val_frames(images) -> str:
+    """The validation frames of a training folder P000/image_left: the other trajectory's."""
+    return str(Path(images).parent.with_name("P001") / "image_left") if images else ""
 
 
 def _tiny(weights_dir, images, **sets) -> dict:
     over = {"train": {"epochs": 3, "batch_size": 8, "weights_dir": str(weights_dir), "progress": False,
                       "lr_decay_start": 100},
-            "data": {"images": str(images), "n_train": 16, "n_val": 8, "val_fraction": 0.34,
+            "data": {"images": str(images), "n_train": 16, "n_val": 8, "val_images": _val_frames(images),
                      "homography": {"patch_wh": [160, 120]}},
             "extractor": {"max_keypoints": 128}}
     for k, v in sets.items():
@@ -134,7 +139,7 @@ def test_superpoint_run_via_cli_loads_in_forestglue_baseline(tmp_path, forest_fr
     out = tmp_path / "sp"
     rc = cli(["train", "forestglue", "--config", str(TINY), "--out", str(out),
               "--set", f"data.images={forest_frames}", "--set", "data.n_train=8", "--set", "data.n_val=4",
-              "--set", "data.val_fraction=0.34", "--set", "data.homography.patch_wh=[160,120]",
+              "--set", f"data.val_images={_val_frames(forest_frames)}", "--set", "data.homography.patch_wh=[160,120]",
               "--set", "train.epochs=1", "--set", "train.progress=false",
               "--set", "extractor.name=superpoint", "--set", "extractor.weights=random",
               "--set", "extractor.max_keypoints=64", "--set", "extractor.nms_radius=3",
@@ -142,7 +147,7 @@ def test_superpoint_run_via_cli_loads_in_forestglue_baseline(tmp_path, forest_fr
               "--set", "lightglue.n_layers=2", "--set", "lightglue.num_heads=2"])
     assert rc == 0
     again = ["train", "forestglue", "--config", str(TINY), "--out", str(out), "--set", f"data.images={forest_frames}",
-             "--set", "data.n_train=4", "--set", "data.n_val=2", "--set", "data.val_fraction=0.34",
+             "--set", "data.n_train=4", "--set", "data.n_val=2", "--set", f"data.val_images={_val_frames(forest_frames)}",
              "--set", "data.homography.patch_wh=[160,120]", "--set", "train.epochs=1", "--set", "train.progress=false",
              "--set", "extractor.name=superpoint", "--set", "extractor.weights=random",
              "--set", "extractor.max_keypoints=64", "--set", "extractor.nms_radius=3",
@@ -197,10 +202,11 @@ def test_depth_finetuning_scratch_on_dynamic_synthetic(tmp_path, aliked_weights_
     from forestbench.loaders.synthetic import generate
 
     torch.set_num_threads(1)
-    traj = generate(tmp_path / "dyn", frames=4, width=160, height=120, dynamic=True, progress=False)[0]
+    traj, val_traj = generate(tmp_path / "dyn", sequences=2, frames=4, width=160, height=120, dynamic=True,
+                              progress=False)
     ps = build_tartanair_pairset(tmp_path / "dyn", tmp_path / "dyn.h5", progress=False)
     pre = tmp_path / "pre.toml"
-    pre.write_text(TINY.read_text().replace('images = ""', f'images = "{traj / "image_left"}"')
+    pre.write_text(TINY.read_text().replace('images = ""', f'images = "{traj / "image_left"}"\nval_images = "{val_traj / "image_left"}"')
                    .replace("n_train = 768", "n_train = 4").replace("n_val = 32", "n_val = 2")
                    .replace("epochs = 30", "epochs = 1").replace("patch_wh = [320, 240]", "patch_wh = [128, 96]"))
     conf = _tiny(aliked_weights_dir, "", train={"epochs": 1, "batch_size": 2, "init": "scratch",

@@ -63,6 +63,11 @@ def register(sub) -> None:
     i.add_argument("file", metavar="FILE.h5")
     i.add_argument("--json", action="store_true", help="print the full summary (and build config) as JSON")
     i.add_argument("--verify", action="store_true", help="also check every image's sha1 (reads all images)")
+    i.add_argument("--colour-cost", type=int, nargs="?", const=20, default=0, metavar="N",
+                   help="measure the share of geometrically exact positives the colour filter removes, on N "
+                        "pairs with gap <= 3 (default 20; Shi-Tomasi corners; needs depth)")
+    i.add_argument("--colour-th", type=float, default=10.0, metavar="T",
+                   help="colour threshold of --colour-cost (RGB 0-255 Euclidean; default 10, the paper's)")
     i.set_defaults(func=_info)
 
     s = dsub.add_parser("synth", help="render a synthetic forest in TartanAir v1 layout",
@@ -106,13 +111,17 @@ def _build_finnforest(args) -> int:
     return _print_summary(out)
 
 
-def _print_summary(path, as_json: bool = False, verify: bool = False) -> int:
+def _print_summary(path, as_json: bool = False, verify: bool = False, colour_cost: int = 0,
+                   colour_th: float = 10.0) -> int:
+    from forestbench.loaders.labels import colour_filter_cost
     from forestbench.loaders.pairset import PairSet
 
     with PairSet.open(path) as ps:
         if verify:
             ps.verify(progress=True)
         info = ps.info()
+        if colour_cost and ps.has_depth:
+            info["colour_filter_cost"] = colour_filter_cost(ps, colour_th=colour_th, max_pairs=colour_cost)
     if as_json:
         print(json.dumps(info, indent=2, sort_keys=True))
         return 0
@@ -128,11 +137,18 @@ def _print_summary(path, as_json: bool = False, verify: bool = False) -> int:
     print(f"source_root     {info['source_root']}")
     if verify:
         print("sha1            all images verified")
+    cc = info.get("colour_filter_cost")
+    if cc:
+        print(f"colour filter   removes {100 * cc['fraction']:.1f} % of {cc['positives']} geometric positives "
+              f"(threshold {cc['colour_th']:g}, {cc['pairs']} pairs with gap <= {cc['max_gap']}, Shi-Tomasi corners)")
+    elif colour_cost:
+        print("colour filter   n/a (no depth)")
     return 0
 
 
 def _info(args) -> int:
-    return _print_summary(args.file, as_json=args.json, verify=args.verify)
+    return _print_summary(args.file, as_json=args.json, verify=args.verify,
+                          colour_cost=getattr(args, "colour_cost", 0), colour_th=getattr(args, "colour_th", 10.0))
 
 
 def _synth(args) -> int:

@@ -15,6 +15,7 @@ from a feature cache (HDF5) keyed by the extractor config hash and the data conf
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 from typing import Sequence
 
@@ -191,7 +192,15 @@ class FeatureCache:
         self.path = Path(path)
         self.config = config
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._h5 = h5py.File(self.path, "a")
+        if not self.path.exists():  # created whole (header written, file closed) and renamed: a run
+            tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")  # killed here leaves no stub
+            with h5py.File(tmp, "w") as h5:
+                write_header(h5, FEATURE_CACHE_KIND, FEATURE_CACHE_VERSION, config)
+            tmp.replace(self.path)
+        try:
+            self._h5 = h5py.File(self.path, "a")
+        except OSError as exc:
+            raise InputError(f"unreadable feature cache ({exc}); delete it to rebuild", path=self.path) from None
         if "kind" in self._h5.attrs:
             got = check_header(self._h5, self.path, FEATURE_CACHE_KIND, FEATURE_CACHE_VERSION)
             if config_hash(got) != config_hash(config):
