@@ -1,11 +1,11 @@
-"""Helpers of benchmarks/bench_train.py (precision of MNN at the trained matcher's recall)."""
+"""benchmarks/bench_train.py: the final line's numbers and the pass rule, from a hand-made table."""
 
 from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
 
-import numpy as np
+import pandas as pd
 import pytest
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_train.py"
@@ -14,20 +14,42 @@ bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench)
 
 
-def test_mutual_nn_by_hand():
-    d0 = np.array([[1.0, 0.0], [0.0, 1.0], [0.9, 0.1]])
-    d1 = np.array([[0.0, 1.0], [1.0, 0.0]])
-    i0, i1, s = bench.mutual_nn(d0, d1)
-    assert i0.tolist() == [0, 1] and i1.tolist() == [1, 0]  # keypoint 2 loses image-1 kpt 1 to kpt 0
-    np.testing.assert_allclose(s, [1.0, 1.0])
+def _table(values: dict) -> pd.DataFrame:
+    """values: {(split, method): (ap, max_recall, failure_rate)}."""
+    rows = []
+    for (split, method), (ap, rec, fail) in values.items():
+        for metric, v in (("ap", ap), ("max_recall", rec), ("failure_rate", fail)):
+            rows.append({"split": split, "method": method, "metric": metric, "value": v})
+    return pd.DataFrame(rows)
 
 
-def test_precision_at_recall_by_hand():
-    correct = np.array([True, False, True, True, False])
-    judged = np.array([True, True, True, True, False])
-    scores = np.array([0.9, 0.8, 0.7, 0.1, 0.05])
-    # 4 GT positives: recall 0.25 after 1 match, 0.5 after 3 (precision 2/3), 0.75 after 4
-    assert bench.precision_at_recall(correct, judged, scores, 4, 0.5) == pytest.approx((2 / 3, 0.5))
-    assert bench.precision_at_recall(correct, judged, scores, 4, 0.25) == pytest.approx((1.0, 0.25))
-    # never reached: all matches, the unjudged one left out of the precision
-    assert bench.precision_at_recall(correct, judged, scores, 4, 0.9) == pytest.approx((3 / 4, 0.75))
+VALUES = {
+    ("hard_a", "forestglue"): (0.70, 0.80, 0.10), ("hard_a", "step0"): (0.60, 0.74, 0.10),
+    ("hard_a", "mnn_similarity"): (0.55, 0.72, 0.20), ("hard_a", "mnn_ratio"): (0.62, 0.72, 0.20),
+    ("hard_b", "forestglue"): (0.66, 0.78, 0.05), ("hard_b", "step0"): (0.61, 0.70, 0.05),
+    ("hard_b", "mnn_similarity"): (0.58, 0.71, 0.05), ("hard_b", "mnn_ratio"): (0.60, 0.71, 0.05),
+    ("easy", "forestglue"): (0.90, 0.97, 0.0), ("easy", "step0"): (0.93, 0.97, 0.0),
+    ("easy", "mnn_similarity"): (0.92, 0.98, 0.0), ("easy", "mnn_ratio"): (0.91, 0.98, 0.0),
+}
+
+
+def test_gains_by_hand():
+    g = bench.gains(_table(VALUES))
+    # draw A: 0.70 - max(0.60, 0.55, 0.62) = 0.08; draw B: 0.66 - 0.61 = 0.05 -> the smaller
+    assert g["ap_gain"] == pytest.approx(0.05)
+    # max recall against MNN: 0.80 - 0.72 = 0.08, 0.78 - 0.71 = 0.07
+    assert g["max_recall_gain"] == pytest.approx(0.07)
+    assert g["forestglue_ap"] == pytest.approx(0.68) and g["best_control_ap"] == pytest.approx(0.615)
+    assert g["saturated_ap_gain"] == pytest.approx(0.90 - 0.93)
+    assert g["failure_ok"] and g["passed"]
+
+
+def test_pass_needs_every_condition():
+    worse = dict(VALUES)
+    worse[("hard_b", "forestglue")] = (0.66, 0.78, 0.06)  # more homography failures than MNN
+    g = bench.gains(_table(worse))
+    assert not g["failure_ok"] and not g["passed"]
+    small = dict(VALUES)
+    small[("hard_b", "forestglue")] = (0.64, 0.78, 0.05)  # gain 0.03 on one draw
+    assert bench.gains(_table(small))["ap_gain"] == pytest.approx(0.03)
+    assert not bench.gains(_table(small))["passed"]
