@@ -206,7 +206,8 @@ def test_depth_finetuning_scratch_on_dynamic_synthetic(tmp_path, aliked_weights_
                               progress=False)
     ps = build_tartanair_pairset(tmp_path / "dyn", tmp_path / "dyn.h5", progress=False)
     pre = tmp_path / "pre.toml"
-    pre.write_text(TINY.read_text().replace('images = ""', f'images = "{traj / "image_left"}"\nval_images = "{val_traj / "image_left"}"')
+    pre.write_text(TINY.read_text().replace('val_images = ""', f'val_images = "{val_traj / "image_left"}"')
+                   .replace('\nimages = ""', f'\nimages = "{traj / "image_left"}"')
                    .replace("n_train = 768", "n_train = 4").replace("n_val = 32", "n_val = 2")
                    .replace("epochs = 30", "epochs = 1").replace("patch_wh = [320, 240]", "patch_wh = [128, 96]"))
     conf = _tiny(aliked_weights_dir, "", train={"epochs": 1, "batch_size": 2, "init": "scratch",
