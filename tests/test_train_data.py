@@ -266,6 +266,9 @@ def test_homography_training_refuses_validation_from_its_own_frames(tmp_path):
     train, val, _ = build_datasets(conf, extractor=None, out=tmp_path)
     assert {p.parts[-3] for p in train.pairs.images} == {"P000", "P002"}
     assert {p.parts[-3] for p in val.pairs.images} == {"P001"}
+    conf["data"]["val_images"] = str(root / "forest" / "Easy" / "P000")  # a training trajectory
+    with pytest.raises(ConfigError, match="shares 2 frames"):
+        build_datasets(conf, extractor=None, out=tmp_path)
 
 
 def test_feature_cache_is_created_whole_and_a_broken_one_is_named(tmp_path):

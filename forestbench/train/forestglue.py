@@ -309,6 +309,10 @@ def build_datasets(conf: dict, extractor, out: Path):
         raise ConfigError("homography training needs validation frames from other sequences than the training "
                           "frames: set data.val_sequences (trajectory names under data.images) or data.val_images "
                           "(another folder); neighbouring frames of one trajectory would leak into validation")
+    shared = set(map(str, images)) & set(map(str, val_images))
+    if shared:
+        raise ConfigError(f"data.val_images shares {len(shared)} frames with the training frames (e.g. "
+                          f"{sorted(shared)[0]}): validation must come from other sequences")
     aug = d["augment"]
     hconf = d["homography"]
     train_pairs = HomographyPairs(images, hconf, seed=seed, augment_conf=aug, length=int(d["n_train"]) or None)
