@@ -444,7 +444,7 @@ def evaluate_from_config(conf: dict, checkpoint, *, device: str = "cpu"):
     rest, chosen = split_sequences(e["images"], e["sequences"], key="evaluation.sequences", need_rest=False)
     images = chosen if e["sequences"] else rest
     extractor = FrozenExtractor(conf["extractor"], weights_dir=conf["train"]["weights_dir"] or None, device=device)
-    cache = Path(checkpoint).parent / "cache" if d["cache"] else None
+    cache = (Path(d["cache_dir"]) if d["cache_dir"] else Path(checkpoint).parent / "cache") if d["cache"] else None
     data, frames = heldout_data(images, e["homography"], extractor=extractor, n_pairs=int(e["n_pairs"]),
                                 seed=int(e["seed"]), augment_conf=d["augment"] if e["augment"] else None,
                                 cache_dir=cache, pos_th_px=float(d["pos_th_px"]), neg_th_px=float(d["neg_th_px"]))
