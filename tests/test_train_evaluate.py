@@ -159,8 +159,8 @@ def test_evaluation_table_gains_and_frame_bootstrap():
     # the point value is the pooled ranking of all matches
     scores, correct, judged, _ = ev._ranking_inputs(methods["forestglue"], items)
     assert ev.metric(t6, "forestglue", "ap") == pytest.approx(ev.ranking_metrics(scores, correct, judged, 48)["ap"])
-    # identity GT and 4+ kept correct matches on random points: homography exact where kept ones suffice
-    assert 0.0 <= ev.metric(t6, "forestglue", "failure_rate") <= 1.0
+    # random keypoints do not follow the identity GT homography: every estimate is far off
+    assert ev.metric(t6, "forestglue", "failure_rate") == 1.0
     with pytest.raises(KeyError, match="nothing"):
         ev.metric(t6, "forestglue", "nothing")
 
