@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 
 # model -> module exposing add_arguments(parser) and main(args) -> int
 TRAINERS = {
@@ -34,9 +35,18 @@ def register(sub) -> None:
                             help="train.init: 'official' refines the official LightGlue file of the extractor "
                                  "(superpoint_lightglue.pth / aliked_lightglue.pth, or superglue_outdoor.pth) "
                                  "found in the weights folder (default: from config)")
+            tp.add_argument("--eval", action="store_true",
+                            help="after training, evaluate best.pt on the held-out pairs of the config's "
+                                 "[evaluation] table against its controls; writes best.eval.parquet beside it")
         tp.set_defaults(func=_run, _trainer=model)
 
 
 def _run(args) -> int:
     mod = importlib.import_module(TRAINERS[args._trainer])
-    return mod.main(args)
+    rc = mod.main(args)
+    # Under torchrun only rank 0 evaluates: one process writes best.eval.parquet.
+    if rc == 0 and getattr(args, "eval", False) and os.environ.get("RANK", "0") == "0":
+        from forestbench.train.evaluate import main_eval
+
+        rc = main_eval(args)
+    return rc
