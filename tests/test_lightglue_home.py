@@ -128,10 +128,11 @@ def test_cli_init_official_refines_the_official_file(official_dir, tmp_path):
     from forestbench.cli import main as cli
     from forestbench.loaders.synthetic import generate
 
-    generate(tmp_path / "synth", frames=3, width=320, height=240, progress=False)
-    frames = next((tmp_path / "synth").rglob("image_left"))
+    generate(tmp_path / "synth", sequences=2, frames=3, width=320, height=240, progress=False)
+    frames = sorted((tmp_path / "synth").rglob("image_left"))[0]  # P000 trains, P001 validates
     args = ["train", "forestglue", "--config", str(TINY), "--out", str(tmp_path / "run"), "--init", "official"]
-    for s in (f"data.images={frames}", "data.n_train=4", "data.n_val=2", "data.val_fraction=0.34",
+    for s in (f"data.images={frames}", "data.n_train=4", "data.n_val=2",
+              f"data.val_images={frames.parent.with_name('P001') / 'image_left'}",
               "data.homography.patch_wh=[160,120]", "train.epochs=1", "train.batch_size=4", "train.progress=false",
               f"train.weights_dir={official_dir}", "extractor.name=superpoint", "extractor.weights=random",
               "extractor.max_keypoints=32", *(f"lightglue.{k}={v}" for k, v in OFFICIAL_LG.items())):

@@ -118,12 +118,13 @@ def frames(tmp_path_factory):
     from forestbench.loaders.synthetic import generate
 
     root = tmp_path_factory.mktemp("synth")
-    generate(root, frames=4, width=320, height=240, progress=False)
-    return next(root.rglob("image_left"))
+    generate(root, sequences=2, frames=4, width=320, height=240, progress=False)
+    return sorted(root.rglob("image_left"))[0]  # P000 trains; P001 validates (_fg_args)
 
 
 def _fg_args(out: Path, frames: Path, epochs: int, *extra: str) -> list[str]:
-    sets = [f"data.images={frames}", "data.n_train=8", "data.n_val=4", "data.val_fraction=0.34",
+    sets = [f"data.images={frames}", "data.n_train=8", "data.n_val=4",
+            f"data.val_images={frames.parent.with_name('P001') / 'image_left'}",
             "data.homography.patch_wh=[160,120]", f"train.epochs={epochs}", "train.batch_size=4",
             "train.max_steps_per_epoch=2", "train.progress=false", "train.num_threads=1",
             "extractor.name=superpoint", "extractor.weights=random", "extractor.max_keypoints=32",
