@@ -52,7 +52,7 @@ def main() -> int:
         d, tt, kind, idx = R.cast(sc, T, seq.K, seq.size_wh, uv, grid=True)
         t1 = time.perf_counter()
         rgb = R.shade(sc, T[:3, 3], d, tt, kind, idx, float(seq.K[0, 0]), i).reshape(a.height, a.width, 3)
-        depth = np.where(np.isfinite(tt), tt, R.SKY_DEPTH_M).astype(np.float32).reshape(a.height, a.width)
+        depth = np.where(np.isfinite(tt), tt, R.SKY_RENDER_DEPTH_M).astype(np.float32).reshape(a.height, a.width)
         t2 = time.perf_counter()
         if seq.motion_blur > 0.0 and a.frames > 1:
             ends = [seq.subframe_pose(i, s * 0.5 * seq.motion_blur) for s in (-1.0, 1.0)]

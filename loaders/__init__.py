@@ -9,9 +9,9 @@
 from .finnforest import build_finnforest_pairset, read_sequence
 from .labels import label_depth, label_homography, project_with_depth, reprojection_errors
 from .pairset import DEFAULT_LABEL_CONF, Pair, PairSet, build_pairset
+from .frames import Trajectory, read_depth, read_image, read_pose_file
 from .sequence import read_any_sequence
-from .tartanair import (Trajectory, build_tartanair_pairset, find_trajectories, read_depth, read_image,
-                        read_pose_file, read_trajectory)
+from .tartanair import build_tartanair_pairset, find_trajectories, read_trajectory
 
 __all__ = [
     "PairSet", "Pair", "build_pairset", "DEFAULT_LABEL_CONF",

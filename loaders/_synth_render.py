@@ -20,7 +20,7 @@ import numpy as np
 from forestbench.conventions import C_NED2CV
 
 #: Depth written for sky pixels (TartanAir stores ~1e4 there too).
-SKY_DEPTH_M = 1.0e4
+SKY_RENDER_DEPTH_M = 1.0e4
 KIND_SKY, KIND_GROUND, KIND_TRUNK, KIND_LEAF = 0, 1, 2, 3
 #: Bark look per species: (name, ridge smoothstep edges (low, high), crack darkening, strength of
 #: horizontal dark bands). Birch is mostly light with dark bands and marks; conifers have deep ridges.
@@ -638,7 +638,7 @@ def render_static(scene: Scene, T_c2w_ned: np.ndarray, K: np.ndarray, wh: tuple[
     uv = pixel_grid(wh)
     d, t, kind, idx = cast(scene, T_c2w_ned, K, wh, uv, grid=True)
     rgb = shade(scene, T_c2w_ned[:3, 3], d, t, kind, idx, float(K[0, 0]), frame)
-    depth = np.where(np.isfinite(t), t, SKY_DEPTH_M).astype(np.float32)
+    depth = np.where(np.isfinite(t), t, SKY_RENDER_DEPTH_M).astype(np.float32)
     return rgb.reshape(h, w, 3), depth.reshape(h, w)
 
 

@@ -41,7 +41,7 @@ import numpy as np
 from forestbench.conventions import IGNORED, INDEX_DTYPE, UNMATCHED, inv_T
 from forestbench.geometry import MIN_Z, inside_image, project, sample_depth, sample_image, transform, unproject
 
-from .tartanair import SKY_DEPTH_M
+from .frames import SKY_DEPTH_M
 
 
 # --------------------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ from forestbench.conventions import DEPTH_DTYPE, relative_pose_0to1
 from forestbench.errors import ConfigError, ForestbenchError, InputError, SchemaError
 from forestbench.types import View
 
-from .tartanair import Trajectory, read_depth, read_image
+from .frames import Trajectory, read_depth, read_image
 
 logger = logging.getLogger(__name__)
 
@@ -99,36 +99,6 @@ def _encode_depth_chunk(d: np.ndarray) -> bytes:
     """
     b = np.ascontiguousarray(d).view(np.uint8).reshape(-1, d.itemsize)
     return zlib.compress(np.ascontiguousarray(b.T).tobytes(), 1)
-
-
-def decode_depth_chunk(raw: bytes, dtype, shape, *, stored: bool = False, where: str = "depth chunk") -> np.ndarray:
-    """Inverse of :func:`_encode_depth_chunk`: the (H, W) float32 depth of one stored chunk.
-
-    Equals :meth:`PairSet.depth` of that frame bit for bit (stored=True: in the stored dtype,
-    as :meth:`PairSet.depth_stored`). zlib and numpy's copies release the GIL, so a background
-    thread can decode while the caller works (the bytes come from :meth:`PairSet.depth_chunk`,
-    read in the caller's thread: h5py serialises its calls). ``where`` names the chunk in errors
-    (e.g. "FILE.h5: /frames/depth[12]"); a corrupt chunk raises SchemaError.
-    """
-    dtype = np.dtype(dtype)
-    n = int(np.prod(shape))
-    try:
-        planes = np.frombuffer(zlib.decompress(raw), np.uint8)
-    except zlib.error as exc:
-        raise SchemaError(f"{where}: corrupt deflate stream ({exc}); rebuild the pair set") from None
-    if planes.size != n * dtype.itemsize:
-        raise SchemaError(f"{where}: holds {planes.size} bytes, expected {n * dtype.itemsize} "
-                          f"({'x'.join(map(str, shape))} {dtype.name}); rebuild the pair set")
-    planes = planes.reshape(dtype.itemsize, n)  # byte-shuffled: byte plane k holds byte k of every value
-    if dtype.itemsize == 2:
-        u = planes[1].astype(np.uint16)
-        u <<= 8
-        u |= planes[0]
-        values = u.view(dtype)
-    else:
-        values = np.ascontiguousarray(planes.T).view(dtype).reshape(n)
-    values = values.reshape(shape)
-    return values if stored else values.astype(DEPTH_DTYPE, copy=False)
 
 
 def _prepare_frame(traj: Trajectory, i: int, depth_dtype: str | None):
@@ -568,31 +538,6 @@ class PairSet:
         if self._depth_info is None:
             return None
         return self._file()["frames/depth"][int(frame_idx)]
-
-    def depth_chunk(self, frame_idx: int) -> bytes | None:
-        """The stored bytes of a frame's depth map, for :func:`decode_depth_chunk` (read-only helper).
-
-        None when the pair set has no depth or its depth is not laid out as the builder writes
-        it (one chunk per frame, shuffle then deflate, no filter skipped); use :meth:`depth` then.
-        """
-        layout = self.__dict__.get("_chunk_layout")
-        if layout is None:
-            layout = self.__dict__["_chunk_layout"] = self._builder_chunk_layout()
-        if not layout:
-            return None
-        mask, raw = self._file()["frames/depth"].id.read_direct_chunk((int(frame_idx), 0, 0))
-        return bytes(raw) if mask == 0 else None
-
-    def _builder_chunk_layout(self) -> bool:
-        from h5py import h5z
-
-        if self._depth_info is None:
-            return False
-        ds = self._file()["frames/depth"]
-        dcpl = ds.id.get_create_plist()
-        filters = [dcpl.get_filter(k)[0] for k in range(dcpl.get_nfilters())]
-        return (ds.chunks == (1, *ds.shape[1:]) and filters == [h5z.FILTER_SHUFFLE, h5z.FILTER_DEFLATE]
-                and ds.dtype.kind == "f" and ds.dtype.byteorder in "=<|")
 
     def view(self, frame_idx: int, *, with_right: bool = True) -> View:
         """What a baseline consumes for one frame (image, K, depth, image_right, name)."""

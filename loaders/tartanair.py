@@ -25,8 +25,7 @@ import numpy as np
 from forestbench.conventions import ned_to_cv, pose7_to_T, tartanair_K
 from forestbench.errors import InputError
 
-# The generic readers live in loaders/frames.py; re-exported here for code that imports them from this module.
-from .frames import SKY_DEPTH_M, Trajectory, png_size_wh, read_depth, read_image, read_pose_file  # noqa: F401
+from .frames import Trajectory, png_size_wh, read_pose_file
 
 logger = logging.getLogger(__name__)
 

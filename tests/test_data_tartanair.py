@@ -7,7 +7,8 @@ import pytest
 
 from forestbench.conventions import ned_to_cv, pose7_to_T
 from forestbench.errors import InputError
-from loaders.tartanair import find_trajectories, read_depth, read_image, read_pose_file, read_trajectory
+from loaders.frames import read_depth, read_image, read_pose_file
+from loaders.tartanair import find_trajectories, read_trajectory
 from test_data_fixtures import make_tartanair_traj
 
 

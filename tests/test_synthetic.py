@@ -127,7 +127,7 @@ def test_ray_casting_on_hand_computed_scenes():
     # Ground row v (below the horizon row cy): planar depth = height * fy / (v - cy).
     for v in (61, 70, 119):
         np.testing.assert_allclose(depth[v], 2.0 * K[1, 1] / (v - K[1, 2]), rtol=1e-6)
-    assert (depth[: int(K[1, 2]) + 1] == R.SKY_DEPTH_M).all()     # at and above the horizon: sky
+    assert (depth[: int(K[1, 2]) + 1] == R.SKY_RENDER_DEPTH_M).all()     # at and above the horizon: sky
     # A vertical trunk of radius 0.3 m, 10 m ahead: the centre column sees it at 9.7 m.
     trunk = ((np.array([10.0, 0.0, 0.4]), np.array([0.0, 0.0, -1.0]), 12.0, 0.3),)
     _, depth = R.render_static(_hand_scene(trunks=trunk), T, K, (W, H))
@@ -137,13 +137,13 @@ def test_ray_casting_on_hand_computed_scenes():
     half = K[0, 0] * 0.3 / np.sqrt(100 - 0.09)
     row = depth[30]
     assert (row[u - int(half) + 1: u + int(half)] < 10.0).all()
-    assert (row[: u - int(np.ceil(half)) - 1] == R.SKY_DEPTH_M).all()
+    assert (row[: u - int(np.ceil(half)) - 1] == R.SKY_RENDER_DEPTH_M).all()
     # A 4.4 m trunk from 0.4 m below ground ends 2 m above the camera: its top edge is at row
     # cy - fy * 2 / 9.7 in the centre column (sky above it, trunk below).
     short = ((np.array([10.0, 0.0, 0.4]), np.array([0.0, 0.0, -1.0]), 4.4, 0.3),)
     _, depth = R.render_static(_hand_scene(trunks=short), T, K, (W, H))
     v_top = K[1, 2] - K[1, 1] * 2.0 / 9.7
-    assert depth[int(np.floor(v_top)), u] == R.SKY_DEPTH_M
+    assert depth[int(np.floor(v_top)), u] == R.SKY_RENDER_DEPTH_M
     np.testing.assert_allclose(depth[int(np.ceil(v_top)), u], 9.7, rtol=1e-6)
     # A sphere of radius 1 m, 5 m ahead at camera height: 4 m at the centre pixel.
     ball = ((np.array([5.0, 0.0, -2.0]), np.array([1.0, 1.0, 1.0])),)
@@ -654,7 +654,7 @@ def test_cloud_shadows_drift_and_follow_the_sun():
     _, rgb3, d3 = _render_pose({"cloud_shadow": 0.5, "cloud_speed_m": 2.0}, frame=3, pose_frame=0)
     np.testing.assert_array_equal(d0, d3)
     change = np.abs(rgb3 - rgb0).max(-1)
-    assert np.mean(change > 0.01) > 0.03 and (change[d0 == R.SKY_DEPTH_M] == 0).all()
+    assert np.mean(change > 0.01) > 0.03 and (change[d0 == R.SKY_RENDER_DEPTH_M] == 0).all()
 
 
 def test_wind_moves_foliage_texture_only():

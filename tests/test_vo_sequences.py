@@ -271,8 +271,17 @@ def test_forestvo_training_does_not_import_vo():
         *(_imported_modules(p) for p in (REPO / "forestbench" / "vo").glob("*.py")))
 
 
-def test_tartanair_reexports_the_moved_readers():
-    from forestbench.loaders import frames, tartanair
+def test_generic_readers_live_in_loaders_frames():
+    """One home for the readers every loader uses: defined in loaders/frames.py, nowhere else."""
 
-    for name in ("Trajectory", "read_image", "read_depth", "read_pose_file", "png_size_wh", "SKY_DEPTH_M"):
-        assert getattr(tartanair, name) is getattr(frames, name), name
+    from forestbench.loaders import frames
+
+    generic = {"Trajectory", "read_image", "read_depth", "read_pose_file", "png_size_wh", "SKY_DEPTH_M"}
+    assert all(hasattr(frames, n) for n in generic)
+    for path in (REPO / "loaders").glob("*.py"):
+        if path.name == "frames.py":
+            continue
+        tree = ast.parse(path.read_text())
+        defined = {n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+        defined |= {t.id for n in tree.body if isinstance(n, ast.Assign) for t in n.targets if isinstance(t, ast.Name)}
+        assert not defined & generic, (path.name, defined & generic)

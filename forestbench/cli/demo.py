@@ -58,7 +58,7 @@ def demo_matrix(path: str | Path | None = None) -> dict:
     """The validated demo matrix: ``path``, else the demo.toml shipped in this package."""
     from importlib.resources import as_file, files
 
-    from ..runner import load_matrix
+    from ..run import load_matrix
 
     if path is not None:
         return load_matrix(path)
@@ -210,7 +210,7 @@ class _Stages:
 
 
 def _demo(args) -> int:
-    from ..runner import run_matrix, set_threads
+    from ..run import run_matrix, set_threads
 
     t0 = time.perf_counter()
     out = Path(args.out)

@@ -80,6 +80,7 @@ def run_row(plan, started_at: str, stats=None) -> dict:
         "ransac_th_px": float(plan.ransac_th_px), "seed": int(plan.seed),
         "max_keypoints": int(plan.conf.get("max_keypoints", -1) or -1), "cache": str(cache),
         "forestbench_version": __version__, "git_sha": git_sha(), "device": device, "threads": threads_used(),
+        "engine": "serial",  # the Ray engine writes "ray" and the export hosts (forestbench/distributed)
         "harness_overlap": False,  # nothing of the harness runs beside a timed call (kept for old readers)
         "torch_version": package_version("torch"), "started_at": started_at,
     }

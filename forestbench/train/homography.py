@@ -137,7 +137,7 @@ def make_pair(image: np.ndarray, rng: np.random.Generator, conf: dict | None = N
 
 def read_rgb(path: str | Path) -> np.ndarray:
     """An image file as (H, W, 3) uint8 RGB; InputError if unreadable."""
-    from forestbench.loaders.tartanair import read_image
+    from forestbench.loaders.frames import read_image
 
     return read_image(path)
 

@@ -127,21 +127,18 @@ def _ensure_checkpoint(entry: dict, base: Path, out_dir: Path, device: str) -> s
 
 
 def _run_row(run_id: str, entry: dict, conf_row: dict, device: str, started_at: str, dataset: str) -> dict:
-    import torch
-
     from .. import __version__
     from ..cache import canonical_json, config_hash
+    from ..run.provenance import git_sha, package_version, threads_used
 
     mconf = entry.get("set") or {}
-    # The provenance columns below (forestbench_version, git_sha, threads, torch_version) are to come
-    # from forestbench/run/provenance.py, as the runner's run row does.
     return {"run_id": run_id, "baseline": entry["name"], "config_json": canonical_json(conf_row),
             "config_hash": config_hash(conf_row), "pairset": None, "pairset_hash": None, "dataset": dataset,
             "weights_sha256": "{}", "licences": None,
             "estimator": "poselib" if entry["method"] == "geometric" else "pose-transformer",
             "ransac_th_px": float(entry.get("ransac_th_px", 0.5)) if entry["method"] == "geometric" else None,
-            "max_keypoints": mconf.get("max_keypoints"), "forestbench_version": __version__, "git_sha": None,
-            "device": device, "threads": int(torch.get_num_threads()), "torch_version": torch.__version__,
+            "max_keypoints": mconf.get("max_keypoints"), "forestbench_version": __version__, "git_sha": git_sha(),
+            "device": device, "threads": threads_used(), "torch_version": package_version("torch"),
             "started_at": started_at, "kind": "vo", "method": entry["method"], "matcher": entry.get("baseline")}
 
 
