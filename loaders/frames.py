@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import struct
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,12 +80,19 @@ def read_pose_file(path: str | Path) -> np.ndarray:
     return read_pose7_file(path, QUAT_NORM_TOL)
 
 
+#: np.load parses each .npy header with ast.literal_eval, and CPython 3.11 (seen with 3.11.7) can
+#: raise "SystemError: AST constructor recursion depth mismatch" when two threads build ASTs at once
+#: (CPython gh-106905). The pair-set builder reads depth in worker threads, so reads take turns here.
+_NPY_HEADER_LOCK = threading.Lock()
+
+
 def read_depth(path: str | Path, expected_shape: tuple[int, int] | None = None,
                sky_m: float = SKY_DEPTH_M) -> np.ndarray:
     """Read a TartanAir depth .npy: (H, W) float32 metres with NaN where <= 0, non-finite or > sky_m."""
     path = Path(path)
     try:
-        d = np.load(path, allow_pickle=False)
+        with _NPY_HEADER_LOCK:
+            d = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise InputError("depth file missing", path) from None
     except (OSError, ValueError) as exc:
