@@ -188,12 +188,12 @@ def test_a_task_refuses_a_path_its_node_cannot_see(cluster, pairset, tmp_path):
     """Errors a task raises are ForestbenchErrors on the driver (not retried), naming node and path."""
     from dataclasses import replace
 
-    from forestbench.distributed.engine import plan_cells
+    from forestbench.distributed.engine import plan_specs
     from forestbench.distributed.tasks import replan
     from forestbench.errors import ConfigError, InputError
     from forestbench.run import load_matrix
 
-    (plan, spec), = plan_cells(load_matrix(write_matrix(tmp_path, pairset, ["orb-nn"], [128])), tmp_path, None,
+    (plan, spec), = plan_specs(load_matrix(write_matrix(tmp_path, pairset, ["orb-nn"], [128])), tmp_path, None,
                                None, [])
     from forestbench.distributed.engine import _cause
 

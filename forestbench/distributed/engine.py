@@ -43,6 +43,7 @@ class EngineReport:
     exports: list = field(default_factory=list)  # one dict per finished export task (tasks.export_shard)
     merged: list = field(default_factory=list)  # shards.Merged per shard of this run's tasks
     leftovers: list = field(default_factory=list)  # shards.Merged per shard an earlier run left
+    weights_errors: list = field(default_factory=list)  # {"what", "cache", "error"}: tasks a missing weight failed
     startup_s: float = 0.0
     merge_s: float = 0.0
     wall_s: float = 0.0
@@ -76,32 +77,12 @@ def connected(opts: EngineOptions):
 # ---------------------------------------------------------------------------------------------
 # Planning: the serial runner's cells, grouped by cache
 # ---------------------------------------------------------------------------------------------
-def plan_cells(m: dict, out_dir, weights_dir, pairset_root, skipped: list) -> list:
-    """(plan, RunSpec) of every matrix cell whose weights exist, in the serial runner's order."""
-    from ..run import plan_run
-    from ..run.matrix import _resolve_pairset, _run_conf
-    from ..run.plan import open_pairset
+def plan_specs(m: dict, out_dir, weights_dir, pairset_root, skipped: list) -> list:
+    """(plan, RunSpec) of every cell :func:`forestbench.run.matrix.plan_cells` plans, in its order."""
+    from ..run.matrix import plan_cells, plan_options
 
-    mpath = Path(m.get("_path", "matrix.toml"))
-    root = Path(pairset_root) if pairset_root is not None else mpath.parent
-    cells = []
-    for ps_path in [_resolve_pairset(e, root, mpath) for e in m["pairsets"]]:
-        ps = open_pairset(ps_path)
-        for baseline in m["baselines"]:
-            for budget in m["max_keypoints"]:
-                conf = _run_conf(m, baseline, budget, weights_dir)
-                for estimator in m["estimators"]:
-                    kw = {"max_pairs": m.get("max_pairs"), "pair_stride": int(m.get("pair_stride", 1)),
-                          "seed": int(m.get("seed", 0)), "dataset_label": m.get("dataset_label")}
-                    try:
-                        plan = plan_run(ps_path, baseline, conf, estimator, m.get("ransac_th_px"), out_dir,
-                                        pairset=ps, **kw)
-                    except WeightsError as exc:
-                        log.warning("SKIPPED %s (max_keypoints=%s): %s", baseline, budget, exc)
-                        skipped.append(baseline)
-                        continue
-                    cells.append((plan, run_spec(plan, **kw)))
-    return cells
+    plans = plan_cells(m, out_dir, pairset_root=pairset_root, weights_dir=weights_dir, skipped=skipped)
+    return [(plan, run_spec(plan, **plan_options(m))) for plan in plans]
 
 
 def run_spec(plan, *, max_pairs, pair_stride, seed, dataset_label) -> sh.RunSpec:
@@ -266,9 +247,12 @@ class _Driver:
                 raise
             if not isinstance(cause, WeightsError):
                 raise cause from None  # the task's error, without Ray's wrapper (the CLI prints it in one line)
+            self.report.weights_errors.append({"what": what, "cache": str(path), "error": str(cause)})
             if not job.skipped:  # as the serial runner does: skip the baseline, run the rest
-                log.warning("SKIPPED %s: %s", job.plan.baseline, cause)
-                self.skipped.append(job.plan.baseline)
+                from ..run.matrix import skip_for_weights
+
+                for plan, _ in job.cells:  # one entry per cell, as a serial run records them
+                    skip_for_weights(self.skipped, plan.baseline, cause, plan.conf.get("max_keypoints"))
             job.skipped = True
             return
         if what == "export":
@@ -315,7 +299,7 @@ def run_matrix_ray(matrix, out_dir, *, overwrite: bool = False, pairset_root=Non
     _validate(opts)
     m = load_matrix(matrix) if not isinstance(matrix, dict) else matrix
     skipped = skipped if skipped is not None else []
-    cells = plan_cells(m, out_dir, weights_dir, pairset_root, skipped)
+    cells = plan_specs(m, out_dir, weights_dir, pairset_root, skipped)
     jobs, report = cache_jobs(cells), EngineReport()
     with connected(opts) as ray:
         report.startup_s = time.perf_counter() - t0

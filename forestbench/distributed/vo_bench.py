@@ -57,32 +57,25 @@ def vo_trajectory(spec: TrajectorySpec) -> dict:
 def trajectory_specs(matrix_path, out_dir: Path, overwrite: bool, device: str | None, threads: int,
                      weights_dir=None) -> list:
     """The specs of every (method, sequence) trajectory missing under ``out_dir`` (all with overwrite)."""
-    from ..cache import config_hash
     from ..vo import bench as vo
 
     mx = vo.load_matrix(matrix_path)
     bench, base = mx["bench"], mx["path"].parent
     device = device or bench["device"]
-    seqs = [(e, p) for e in mx["sequence"] if (p := vo._prepare_sequence(e, base, out_dir)) is not None]
+    seqs = vo.prepare_sequences(mx, out_dir)
     specs = []
     for entry in mx["method"]:
-        run_id = f"vo-{vo._slug(entry['name'])}-{config_hash(vo._method_row(entry, bench))[:8]}"
+        mp = vo.plan_method(entry, bench, out_dir, weights_dir)
         try:
-            ckpt = vo._ensure_checkpoint(entry, base, out_dir, device) if entry["method"] == "forestvo" else None
+            ckpt = vo.method_checkpoint(entry, base, out_dir, device)
         except (ForestbenchError, ImportError):
             continue  # the serial pass reports it (or skips an optional method)
-        if entry["method"] == "forestvo" and ckpt is None:
-            continue  # no checkpoint and nothing to train it from: the serial pass says so
-        matcher_conf = dict(entry.get("set") or {})
-        if weights_dir is not None:
-            matcher_conf.setdefault("weights_dir", str(weights_dir))
         for seq_entry, seq_dir in seqs:
-            est = out_dir / "vo" / run_id / f"{vo._slug(seq_entry['name'])}.txt"
+            est = mp.est_path(seq_entry["name"])
             if not overwrite and est.exists() and vo.timing_path_for(est).exists():
                 continue
-            specs.append(TrajectorySpec(str(seq_dir), bench["max_frames"] or None, entry["method"],
-                                        entry.get("baseline") or "superpoint-lightglue", matcher_conf,
-                                        ckpt, float(entry.get("ransac_th_px", 0.5)), device, str(est), threads,
+            specs.append(TrajectorySpec(str(seq_dir), bench["max_frames"] or None, entry["method"], mp.matcher,
+                                        mp.matcher_conf, ckpt, mp.ransac_th_px, device, str(est), threads,
                                         seq_entry.get("camera", "left")))
     return specs
 

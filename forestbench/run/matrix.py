@@ -9,7 +9,7 @@ from pathlib import Path
 from ..errors import InputError, WeightsError
 from ..estimation import ESTIMATORS
 from .benchmark import execute_plan
-from .plan import open_pairset, plan_run
+from .plan import RunPlan, open_pairset, plan_run
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +89,45 @@ def _run_conf(m: dict, baseline: str, budget, weights_dir) -> dict:
     return conf
 
 
+def plan_options(m: dict) -> dict:
+    """The keyword arguments of :func:`plan_run` that a matrix sets for every cell."""
+    return {"max_pairs": m.get("max_pairs"), "pair_stride": int(m.get("pair_stride", 1)),
+            "seed": int(m.get("seed", 0)), "dataset_label": m.get("dataset_label")}
+
+
+def skip_for_weights(skipped: list, baseline: str, exc: Exception, budget=None) -> None:
+    """The matrix rule for a missing weight file: warn with its message, record the baseline, go on."""
+    log.warning("SKIPPED %s (max_keypoints=%s): %s", baseline, budget, exc)
+    skipped.append(baseline)
+
+
+def plan_cells(matrix, out_dir, *, pairset_root: str | Path | None = None, weights_dir: str | None = None,
+               skipped: list | None = None) -> list[RunPlan]:
+    """The plan of every (pair set x baseline x keypoint budget x estimator) cell, in run order.
+
+    Both engines (``run_matrix`` and ``forestbench.distributed``) run exactly these cells. A cell
+    whose baseline misses a weight file is left out through :func:`skip_for_weights` (appended to
+    ``skipped`` when given); every other planning error is raised.
+    """
+    m = load_matrix(matrix) if not isinstance(matrix, dict) else matrix
+    mpath = Path(m.get("_path", "matrix.toml"))
+    root = Path(pairset_root) if pairset_root is not None else mpath.parent
+    skipped = skipped if skipped is not None else []
+    plans = []
+    for ps_path in [_resolve_pairset(e, root, mpath) for e in m["pairsets"]]:
+        ps = open_pairset(ps_path)
+        for baseline in m["baselines"]:
+            for budget in m["max_keypoints"]:
+                conf = _run_conf(m, baseline, budget, weights_dir)
+                for estimator in m["estimators"]:
+                    try:
+                        plans.append(plan_run(ps_path, baseline, conf, estimator, m.get("ransac_th_px"), out_dir,
+                                              pairset=ps, **plan_options(m)))
+                    except WeightsError as exc:
+                        skip_for_weights(skipped, baseline, exc, budget)
+    return plans
+
+
 def run_matrix(matrix, out_dir, *, overwrite: bool = False, pairset_root: str | Path | None = None,
                weights_dir: str | None = None, progress: bool = True, skipped: list | None = None,
                workers: int = 1) -> list[str]:
@@ -98,30 +137,16 @@ def run_matrix(matrix, out_dir, *, overwrite: bool = False, pairset_root: str | 
     missing is skipped with a warning naming the file (a single run raises instead) and appended
     to ``skipped`` when given; every other error stops the matrix. workers: as in ``evaluate``.
     """
-    m = load_matrix(matrix) if not isinstance(matrix, dict) else matrix
-    mpath = Path(m.get("_path", "matrix.toml"))
-    root = Path(pairset_root) if pairset_root is not None else mpath.parent
-    pairsets = [_resolve_pairset(e, root, mpath) for e in m["pairsets"]]
     run_ids, overwritten = [], set()
     skipped = skipped if skipped is not None else []
-    for ps_path in pairsets:
-        ps = open_pairset(ps_path)
-        for baseline in m["baselines"]:
-            for budget in m["max_keypoints"]:
-                for estimator in m["estimators"]:
-                    try:
-                        plan = plan_run(ps_path, baseline, _run_conf(m, baseline, budget, weights_dir), estimator,
-                                        m.get("ransac_th_px"), out_dir, max_pairs=m.get("max_pairs"),
-                                        pair_stride=int(m.get("pair_stride", 1)), seed=int(m.get("seed", 0)),
-                                        pairset=ps, dataset_label=m.get("dataset_label"))
-                        # Runs that share a cache (e.g. two estimators) must not recompute it twice.
-                        fresh = overwrite and plan.cache_path not in overwritten
-                        overwritten.add(plan.cache_path)
-                        run_ids.append(execute_plan(plan, overwrite=fresh, progress=progress,
-                                                    workers=workers).run_id)
-                    except WeightsError as exc:  # at planning, or when the model is built
-                        log.warning("SKIPPED %s (max_keypoints=%s): %s", baseline, budget, exc)
-                        skipped.append(baseline)
+    for plan in plan_cells(matrix, out_dir, pairset_root=pairset_root, weights_dir=weights_dir, skipped=skipped):
+        # Runs that share a cache (e.g. two estimators) must not recompute it twice.
+        fresh = overwrite and plan.cache_path not in overwritten
+        overwritten.add(plan.cache_path)
+        try:
+            run_ids.append(execute_plan(plan, overwrite=fresh, progress=progress, workers=workers).run_id)
+        except WeightsError as exc:  # when the model is built
+            skip_for_weights(skipped, plan.baseline, exc, plan.conf.get("max_keypoints"))
     if skipped:
         log.warning("skipped for missing weights: %s", ", ".join(sorted(set(skipped))))
     return run_ids

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -146,6 +147,54 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
+def prepare_sequences(mx: dict, out_dir: Path) -> list[tuple[dict, Path]]:
+    """(entry, folder) of every [[sequence]] of a loaded matrix; synthetic ones are rendered into
+    ``out_dir``, a missing optional one is left out with a message."""
+    base = mx["path"].parent
+    return [(e, p) for e in mx["sequence"] if (p := _prepare_sequence(e, base, Path(out_dir))) is not None]
+
+
+@dataclass(frozen=True)
+class MethodPlan:
+    """What names one [[method]]'s run and configures its matcher; both engines use it."""
+
+    run_id: str  # vo-<name>-<hash of conf_row>
+    conf_row: dict  # the method's identity (runs.parquet config_json); no path enters it
+    matcher: str  # the matcher baseline
+    matcher_conf: dict  # its config, weights_dir included
+    ransac_th_px: float
+    vo_dir: Path  # OUT/vo/<run_id>: one estimate (+ timing file) per sequence
+
+    def est_path(self, seq_name: str) -> Path:
+        """The estimate file of this run on the sequence named ``seq_name``."""
+        return self.vo_dir / f"{_slug(seq_name)}.txt"
+
+
+def plan_method(entry: dict, bench: dict, out_dir: Path, weights_dir=None) -> MethodPlan:
+    """The run id, estimate folder and matcher config of a [[method]] (builds and trains nothing)."""
+    from ..cache import config_hash
+
+    conf_row = _method_row(entry, bench)
+    run_id = f"vo-{_slug(entry['name'])}-{config_hash(conf_row)[:8]}"
+    matcher_conf = dict(entry.get("set") or {})
+    if weights_dir is not None:
+        matcher_conf.setdefault("weights_dir", str(weights_dir))
+    return MethodPlan(run_id, conf_row, entry.get("baseline") or "superpoint-lightglue", matcher_conf,
+                      float(entry.get("ransac_th_px", 0.5)), Path(out_dir) / "vo" / run_id)
+
+
+def method_checkpoint(entry: dict, base: Path, out_dir: Path, device: str) -> str | None:
+    """A forestvo method's checkpoint, trained first when missing (ConfigError when it cannot be);
+    None for a geometric method."""
+    if entry["method"] != "forestvo":
+        return None
+    ckpt = _ensure_checkpoint(entry, base, out_dir, device)
+    if ckpt is None:
+        raise ConfigError(f"method {entry['name']!r}: checkpoint {entry.get('checkpoint')!r} not found "
+                          f"and no train_config to train one")
+    return ckpt
+
+
 def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = False, device: str | None = None,
               weights_dir: str | Path | None = None, progress: bool = False) -> dict:
     """Run every method on every sequence; write per_sequence/runs Parquet and plots.
@@ -161,9 +210,9 @@ def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = Fa
     from ..results import upsert_rows
 
     mx = load_matrix(matrix_path)
-    bench, base, out_dir = mx["bench"], mx["path"].parent, Path(out_dir)
+    bench, out_dir = mx["bench"], Path(out_dir)
     device = device or bench["device"]
-    seqs = [(e, p) for e in mx["sequence"] if (p := _prepare_sequence(e, base, out_dir)) is not None]
+    seqs = prepare_sequences(mx, out_dir)
     rows, run_rows, skipped = [], [], []
     for entry in mx["method"]:
         try:
@@ -190,36 +239,26 @@ def _bench_method(entry: dict, seqs: list, mx: dict, out_dir: Path, device: str,
     """(per_sequence rows, runs row) of one [[method]] on every sequence."""
     import datetime
 
-    from ..cache import config_hash
-
     bench, base = mx["bench"], mx["path"].parent
-    conf_row = _method_row(entry, bench)
-    run_id = f"vo-{_slug(entry['name'])}-{config_hash(conf_row)[:8]}"
+    mp = plan_method(entry, bench, out_dir, weights_dir)
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    ckpt = _ensure_checkpoint(entry, base, out_dir, device) if entry["method"] == "forestvo" else None
-    if entry["method"] == "forestvo" and ckpt is None:
-        raise ConfigError(f"method {entry['name']!r}: checkpoint {entry.get('checkpoint')!r} not found "
-                          f"and no train_config to train one")
-    matcher_conf = dict(entry.get("set") or {})
-    if weights_dir is not None:
-        matcher_conf.setdefault("weights_dir", str(weights_dir))
+    ckpt = method_checkpoint(entry, base, out_dir, device)
     rows, datasets = [], set()
     for seq_entry, seq_dir in seqs:
         seq = read_sequence(seq_dir, seq_entry.get("camera", "left"), max_frames=bench["max_frames"] or None)
         datasets.add(seq.dataset)
-        est_path = out_dir / "vo" / run_id / f"{_slug(seq_entry['name'])}.txt"
+        est_path = mp.est_path(seq_entry["name"])
         if est_path.exists() and timing_path_for(est_path).exists() and not overwrite:
             T = read_estimate(est_path, seq)
             fps = float(json.loads(timing_path_for(est_path).read_text())["fps"])
         else:
             print(f"{entry['name']} on {seq_entry['name']} ({len(seq)} frames) ...", flush=True)
-            T, timings = run_sequence(seq, entry["method"], entry.get("baseline") or "superpoint-lightglue",
-                                      matcher_conf, ckpt, float(entry.get("ransac_th_px", 0.5)), device,
-                                      progress=progress)
+            T, timings = run_sequence(seq, entry["method"], mp.matcher, mp.matcher_conf, ckpt, mp.ransac_th_px,
+                                      device, progress=progress)
             write_run(est_path, T, timings, seq)
             fps = timings.fps
-        rows.append(_sequence_row(run_id, entry["name"], seq_entry["name"], seq, T, fps, bench, out_dir))
-    return rows, _run_row(run_id, entry, conf_row, device, started, ",".join(sorted(datasets)))
+        rows.append(_sequence_row(mp.run_id, entry["name"], seq_entry["name"], seq, T, fps, bench, out_dir))
+    return rows, _run_row(mp.run_id, entry, mp.conf_row, device, started, ",".join(sorted(datasets)))
 
 
 def _sequence_row(run_id: str, method: str, seq_name: str, seq, T: np.ndarray, fps: float, bench: dict,
