@@ -403,7 +403,7 @@ class PairSet:
 
         self.path = Path(path)
         if not self.path.is_file():
-            raise InputError("pair set file not found", self.path)
+            raise InputError("pair set file not found (build one with `forestbench data build`)", self.path)
         try:
             self._h5 = h5py.File(self.path, "r")
         except OSError as exc:

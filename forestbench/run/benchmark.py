@@ -5,8 +5,10 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 
+from ..results import summarise, write_run
 from .evaluate import evaluate
 from .export import ExportStats, export_predictions
 from .plan import RunPlan, plan_run
@@ -30,10 +32,6 @@ class RunResult:
 def execute_plan(plan: RunPlan, *, overwrite: bool = False, progress: bool = True, baseline_obj=None,
                  workers: int = 1) -> RunResult:
     """Export (resuming), evaluate and store one planned run in ``plan.out_dir``."""
-    from datetime import datetime, timezone
-
-    from ..results import summarise, write_run
-
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     log.info("run %s: %s on %s (%d pairs, %s %.2g px), cache %s", plan.run_id, plan.baseline, plan.pairset_path,
              len(plan.pair_indices), plan.estimator, plan.ransac_th_px, plan.cache_path)
@@ -42,7 +40,7 @@ def execute_plan(plan: RunPlan, *, overwrite: bool = False, progress: bool = Tru
     per_pair = evaluate(plan, progress=progress, workers=workers)
     summary = summarise(per_pair, plan.run_id, plan.dataset)
     evaluate_s = time.perf_counter() - t0
-    write_run(plan.out_dir, run_row(plan, started, stats), per_pair, summary)
+    write_run(plan.out_dir, run_row(plan, started), per_pair, summary)
     log.info("run %s written to %s", plan.run_id, plan.out_dir)
     return RunResult(plan.run_id, plan, stats, evaluate_s, per_pair, summary)
 

@@ -10,16 +10,20 @@ contiguous run of pairs; the table is the same either way, in the plan's pair or
 
 from __future__ import annotations
 
+import multiprocessing
 from collections import OrderedDict
-from dataclasses import dataclass
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from ..errors import CacheExistsError, ConfigError
 from ..metrics.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
-from .export import progress_bar, usable_cores
-from .predictions import item_ms, read_cache, read_matches
+from .export import usable_cores
+from .plan import open_pairset
+from .predictions import is_done, item_ms, read_cache, read_matches
 
 #: Frames whose prepared inputs pass 2 keeps (pairs come in frame order: gaps 1..k of a sequence).
 FRAMES_IN_MEMORY = 32
@@ -45,18 +49,18 @@ def evaluate(plan, *, progress: bool = True, workers: int = 1, cache_path: str |
     return per_pair_frame([{**row, **pose} for row, pose in zip(rows, poses)])
 
 
-def _matches(h5, path, p: int):
-    key = f"matches/{p}"
-    if key not in h5 or not bool(h5[key].attrs.get("done", False)):
-        raise CacheExistsError(f"{path}: pair {p} is not exported; rerun the export stage")
-    return read_matches(h5[key]), h5[key]
+def _matches(h5, p: int):
+    """Pair p's matches and their cache item; CacheExistsError when the pair is not exported."""
+    if not is_done(h5["matches"], p):
+        raise CacheExistsError(f"{h5.filename}: pair {p} is not exported; rerun the export stage")
+    return read_matches(h5[f"matches/{p}"]), h5[f"matches/{p}"]
 
 
 def _estimate_poses(plan, h5, pairs: list[int], progress: bool) -> list[dict]:
     """Pass 1: the pose columns of every pair, each estimate timed alone."""
     rows = []
-    for p in progress_bar(pairs, progress, desc=f"estimate {plan.baseline}", unit="pair"):
-        m, _ = _matches(h5, h5.filename, p)
+    for p in tqdm(pairs, desc=f"estimate {plan.baseline}", unit="pair", disable=not progress):
+        m, _ = _matches(h5, p)
         rows.append(pose_metrics(m, pair_gt(plan.pairset, p), estimator=plan.estimator,
                                  ransac_th_px=plan.ransac_th_px, seed=plan.seed))
     return rows
@@ -76,12 +80,8 @@ class ScoreJob:
 
 def _score_in_processes(job: ScoreJob, workers: int) -> list[dict]:
     """Pass 2 split into ``workers`` contiguous runs of pairs, scored in spawned processes, joined in order."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-    from dataclasses import replace
-
-    parts = [list(a) for a in np.array_split(np.asarray(job.pairs, np.int64), workers) if len(a)]
-    jobs = [replace(job, pairs=[int(p) for p in part]) for part in parts]
+    parts = np.array_split(np.asarray(job.pairs, np.int64), workers)
+    jobs = [replace(job, pairs=part.tolist()) for part in parts if len(part)]
     ctx = multiprocessing.get_context("spawn")  # a fork would copy this process's open HDF5 handles
     with ProcessPoolExecutor(max_workers=len(jobs), mp_context=ctx) as pool:
         return [row for rows in pool.map(score_pairs, jobs) for row in rows]
@@ -93,11 +93,7 @@ def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
     pairset: the open PairSet of ``job.pairset_path`` (opened here when None, as in a worker).
     Frames are read READ_PAIRS pairs at a time by one thread per core (pass 2 is untimed).
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     from forestbench.loaders import DEFAULT_LABEL_CONF
-
-    from .plan import open_pairset
 
     ps = pairset if pairset is not None else open_pairset(job.pairset_path, job.source_root)
     images = job.sparse and ps.has_depth and DEFAULT_LABEL_CONF["colour_th"] is not None
@@ -180,7 +176,7 @@ class FrameInputs:
 
 def _pair_row(job: ScoreJob, ps, h5, frames: FrameInputs, p: int) -> dict:
     """Pair p's row without the pose columns: counts, labels, precisions and cached model times."""
-    m, item = _matches(h5, job.cache_path, p)
+    m, item = _matches(h5, p)
     i0, i1 = (int(x) for x in ps.pair_frames[p])
     row = {"run_id": job.run_id, **pair_metric_row(ps, frames, p, m, sparse=job.sparse)}
     row["extract_ms"] = frames.extract_ms(i0) + frames.extract_ms(i1) if job.sparse else 0.0

@@ -17,10 +17,12 @@ import os
 import time
 import uuid
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from ..errors import CacheExistsError
 from ..types import View
@@ -76,9 +78,7 @@ def export_predictions(plan, *, frames=None, pairs=None, cache_path: str | Path 
                  plan.baseline, plan.pairset_path.name, stats.frames_cached, len(frames), stats.pairs_cached,
                  len(pairs), path.name, len(todo_frames), len(todo_pairs))
         if todo_frames or todo_pairs:
-            t_build = time.perf_counter()
-            model = baseline_obj if baseline_obj is not None else _build_baseline(plan)
-            stats.build_s = time.perf_counter() - t_build
+            model = baseline_obj if baseline_obj is not None else _build_baseline(plan, stats)
             if sparse:
                 feats = _extract_frames(plan, model, h5, todo_frames, stats, progress)
                 _match_sparse(plan, model, h5, todo_pairs, feats, stats, progress)
@@ -88,12 +88,13 @@ def export_predictions(plan, *, frames=None, pairs=None, cache_path: str | Path 
     return stats
 
 
-def _build_baseline(plan):
+def _build_baseline(plan, stats: ExportStats):
     from forestbench.baselines import get_baseline
 
     t0 = time.perf_counter()
     model = get_baseline(plan.baseline, **plan.conf)
-    log.info("built %s in %.2f s (device %s)", plan.baseline, time.perf_counter() - t0, plan.conf.get("device"))
+    stats.build_s = time.perf_counter() - t0
+    log.info("built %s in %.2f s (device %s)", plan.baseline, stats.build_s, plan.conf.get("device"))
     return model
 
 
@@ -123,10 +124,8 @@ def make_view(ps, frame_idx: int, requires=frozenset()) -> View:
 
 
 def _views(plan, frames: list[int]):
-    """Yield (frame, View) in order, READ_BLOCK views at a time read by one thread per core before the
-    caller's next model call (nothing runs beside it); a failed read is raised after the views before it."""
-    from concurrent.futures import ThreadPoolExecutor, wait
-
+    """Yield (frame, View) in order, read READ_BLOCK at a time between the caller's model calls (module
+    docstring); a failed read is raised after the views before it."""
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
     with ThreadPoolExecutor(max_workers=usable_cores(), thread_name_prefix="forestbench-read") as pool:
         for b in range(0, len(frames), READ_BLOCK):
@@ -142,15 +141,6 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def progress_bar(it, progress: bool, **kw):
-    """``it`` wrapped in a tqdm progress bar when progress is on."""
-    if not progress:
-        return it
-    from tqdm import tqdm
-
-    return tqdm(it, **kw)
-
-
 def _keep(kept: OrderedDict, f: int, feats) -> None:
     kept[f] = feats
     kept.move_to_end(f)
@@ -161,15 +151,14 @@ def _keep(kept: OrderedDict, f: int, feats) -> None:
 def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, progress: bool) -> OrderedDict:
     """Extract and store every frame; returns the features of the last FEATURES_IN_MEMORY of them."""
     kept: OrderedDict = OrderedDict()
-    views = progress_bar(_views(plan, frames), progress, total=len(frames), desc=f"extract {plan.baseline}",
-                         unit="frame")
+    views = tqdm(_views(plan, frames), total=len(frames), desc=f"extract {plan.baseline}", unit="frame",
+                 disable=not progress)
     for n, (f, view) in enumerate(views):
         feats, ms = _timed(model, model.extract, view)
         _account(stats, "extract", ms, n == 0)
-        log.debug("extracted frame %d: %d keypoints in %.1f ms", f, len(feats), ms)
         write_features(h5, f, feats, ms, warmup=n == 0, session=stats.session)
         stats.frames_computed += 1
-        log.debug("stored frame %d", f)
+        log.debug("stored frame %d: %d keypoints in %.1f ms", f, len(feats), ms)
         _keep(kept, f, feats)
     return kept
 
@@ -184,15 +173,14 @@ def _features(h5, kept: OrderedDict, f: int):
 
 def _store_match(h5, p: int, m, ms: float, n: int, stats: ExportStats) -> None:
     _account(stats, "match", ms, n == 0)
-    log.debug("matched pair %d: %d matches in %.1f ms", p, len(m), ms)
     write_matches(h5, p, m, ms, warmup=n == 0, session=stats.session)
     stats.pairs_computed += 1
-    log.debug("stored pair %d", p)
+    log.debug("stored pair %d: %d matches in %.1f ms", p, len(m), ms)
 
 
 def _match_sparse(plan, model, h5, pairs: list[int], kept: OrderedDict, stats: ExportStats, progress: bool) -> None:
     pf = np.asarray(plan.pairset.pair_frames)
-    for n, p in enumerate(progress_bar(pairs, progress, desc=f"match {plan.baseline}", unit="pair")):
+    for n, p in enumerate(tqdm(pairs, desc=f"match {plan.baseline}", unit="pair", disable=not progress)):
         f0, f1 = (_features(h5, kept, int(i)) for i in pf[p])
         m, ms = _timed(model, model.match, f0, f1)
         _store_match(h5, p, m, ms, n, stats)
@@ -200,17 +188,14 @@ def _match_sparse(plan, model, h5, pairs: list[int], kept: OrderedDict, stats: E
 
 def _match_dense(plan, model, h5, pairs: list[int], stats: ExportStats, progress: bool) -> None:
     """match_pair on each pair's two views; each distinct frame is read once, dropped after its last pair."""
-    pf = np.asarray(plan.pairset.pair_frames)
-    frames = [[int(i) for i in pf[p]] for p in pairs]
-    last_use = {f: n for n, fs in enumerate(frames) for f in fs}
-    loaded = _views(plan, list(dict.fromkeys(f for fs in frames for f in fs)))
-    views: dict = {}
-    for n, (p, fs) in enumerate(progress_bar(list(zip(pairs, frames)), progress, desc=f"match {plan.baseline}",
-                                          unit="pair")):
-        for f in fs:
-            while f not in views:
-                k, v = next(loaded)
-                views[k] = v
+    frames = np.asarray(plan.pairset.pair_frames)[pairs].tolist()  # [[i0, i1], ...] of the pairs
+    last_use = {f: n for n, fs in enumerate(frames) for f in fs}  # keys in first-use order: the read order
+    loaded, views = _views(plan, list(last_use)), {}
+    for n, (p, fs) in enumerate(tqdm(list(zip(pairs, frames)), desc=f"match {plan.baseline}", unit="pair",
+                                     disable=not progress)):
+        while not all(f in views for f in fs):
+            k, v = next(loaded)
+            views[k] = v
         m, ms = _timed(model, model.match_pair, views[fs[0]], views[fs[1]])
         _store_match(h5, p, m, ms, n, stats)
         for f in fs:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cache import config_hash, file_digest
-from ..errors import ConfigError, InputError, WeightsError
+from ..errors import ConfigError, WeightsError
 from ..estimation import ESTIMATORS, default_ransac_th
 
 #: Config keys that locate things on this machine and never change a prediction.
@@ -49,12 +49,9 @@ class RunPlan:
 
 
 def open_pairset(path: str | Path, source_root: str | Path | None = None):
-    """``PairSet.open`` with an InputError naming a missing file."""
+    """``PairSet.open``, importing the loaders only when a run opens a pair set."""
     from forestbench.loaders import PairSet
 
-    path = Path(path)
-    if not path.exists():
-        raise InputError("pair set file not found (build one with `forestbench data build`)", path)
     return PairSet.open(path, source_root=source_root)
 
 

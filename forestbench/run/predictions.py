@@ -111,9 +111,12 @@ def done_items(group) -> set[int]:
     return {int(k) for k, item in group.items() if bool(item.attrs.get("done", False))}
 
 
-def _new_item_slot(group, key: str) -> None:
-    if key in group:  # half-written by a killed run (or replaced on purpose)
+def _fresh_key(group, index: int) -> str:
+    """The key of item ``index`` in ``group``, freed of an older item (half-written by a killed run)."""
+    key = str(int(index))
+    if key in group:
         del group[key]
+    return key
 
 
 def _finish(item, ms_key: str, ms: float, warmup: bool, session: str) -> None:
@@ -126,9 +129,7 @@ def _finish(item, ms_key: str, ms: float, warmup: bool, session: str) -> None:
 
 def write_features(h5, frame: int, feats: Features, ms: float, *, warmup: bool, session: str) -> None:
     """Store frame ``frame``'s features with its extract time and flag it done (replaces a stale item)."""
-    fg = h5["features"]
-    _new_item_slot(fg, str(int(frame)))
-    g = fg.create_group(str(int(frame)))
+    g = h5["features"].create_group(_fresh_key(h5["features"], frame))
     g.create_dataset("keypoints", data=np.asarray(feats.keypoints, np.float32), track_times=False)
     g.create_dataset("scores", data=np.asarray(feats.scores, np.float32), track_times=False)
     g.create_dataset("descriptors", data=np.asarray(feats.descriptors), track_times=False)
@@ -149,10 +150,8 @@ def match_table(m: Matches) -> np.ndarray:
 
 def write_matches(h5, pair: int, m: Matches, ms: float, *, warmup: bool, session: str) -> None:
     """Store pair ``pair``'s match table with its match time and flag it done (replaces a stale item)."""
-    mg = h5["matches"]
-    _new_item_slot(mg, str(int(pair)))
-    _finish(mg.create_dataset(str(int(pair)), data=match_table(m), track_times=False), "match_ms", ms, warmup,
-            session)
+    dset = h5["matches"].create_dataset(_fresh_key(h5["matches"], pair), data=match_table(m), track_times=False)
+    _finish(dset, "match_ms", ms, warmup, session)
 
 
 def read_features(group) -> Features:
@@ -170,18 +169,12 @@ def read_matches(dset) -> Matches:
     if missing:
         raise SchemaError(f"{dset.file.filename}: matches table {dset.name} has no field(s) {sorted(missing)}; "
                           f"expected {', '.join(MATCH_DTYPE_SPARSE.names)}")
+    kpts0, kpts1, scores = (np.ascontiguousarray(table[k], np.float32) for k in ("kpts0", "kpts1", "scores"))
     sparse = "idx0" in table.dtype.names
-
-    def field(name, dtype):
-        return np.ascontiguousarray(table[name], dtype=dtype)
-
-    f4, i8 = np.float32, np.int64
-    return Matches(field("kpts0", f4), field("kpts1", f4), field("scores", f4),
-                   field("idx0", i8) if sparse else None, field("idx1", i8) if sparse else None)
+    idx0, idx1 = (np.ascontiguousarray(table[k], np.int64) if sparse else None for k in ("idx0", "idx1"))
+    return Matches(kpts0, kpts1, scores, idx0, idx1)
 
 
 def item_ms(item, key: str) -> float:
     """A cached item's model time (``extract_ms`` or ``match_ms``); NaN for a warm-up call."""
-    if bool(item.attrs.get("warmup", False)):
-        return float("nan")
-    return float(item.attrs[key])
+    return float("nan") if item.attrs.get("warmup", False) else float(item.attrs[key])

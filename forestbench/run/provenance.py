@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import functools
 import json
-import os
+import subprocess
 import sys
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from .. import __version__
 from ..cache import canonical_json
 from ..errors import ConfigError
-from .plan import UNHASHED_CONF_KEYS
 
 
 def set_threads(n: int) -> None:
@@ -19,20 +19,15 @@ def set_threads(n: int) -> None:
     if n < 1:
         raise ConfigError(f"--threads must be >= 1, got {n}")
     import cv2
+    import torch
 
     cv2.setNumThreads(int(n))
-    try:
-        import torch
-    except ImportError:
-        return
     torch.set_num_threads(int(n))
 
 
 @functools.lru_cache(maxsize=1)
 def git_sha() -> str:
     """``git rev-parse HEAD`` of the checkout holding forestbench, asked once per process ("" outside one)."""
-    import subprocess
-
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
                              text=True, timeout=10)
@@ -43,8 +38,6 @@ def git_sha() -> str:
 
 def package_version(name: str) -> str:
     """The installed version of a distribution ("" when it is not installed)."""
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version(name)
     except PackageNotFoundError:
@@ -56,22 +49,18 @@ def threads_used() -> int:
     torch = sys.modules.get("torch")
     if torch is not None:
         return int(torch.get_num_threads())
-    try:
-        import cv2
+    import cv2
 
-        return int(cv2.getNumThreads())
-    except ImportError:
-        return int(os.cpu_count() or 1)
+    return int(cv2.getNumThreads())
 
 
-def run_row(plan, started_at: str, stats=None) -> dict:
-    """The runs.parquet row of a run (stats: the ExportStats, unused by the row's columns today)."""
-    device = str(plan.conf.get("device", "cpu"))
+def run_row(plan, started_at: str) -> dict:
+    """The runs.parquet row of a run."""
     cache = (plan.cache_path.relative_to(plan.out_dir) if plan.cache_path.is_relative_to(plan.out_dir)
              else plan.cache_path)
     return {
         "run_id": plan.run_id, "baseline": plan.baseline, "kind": plan.kind,
-        "config_json": canonical_json({k: v for k, v in plan.conf.items() if k not in UNHASHED_CONF_KEYS}),
+        "config_json": canonical_json(plan.cache_config["conf"]),  # the hashed config (no weights_dir)
         "config_hash": plan.run_hash, "pairset": str(plan.pairset_path), "pairset_name": plan.pairset_path.stem,
         "pairset_hash": str(plan.pairset.config_hash), "dataset": plan.dataset,
         "pairset_dataset": str(plan.pairset.dataset), "n_pairs": int(len(plan.pair_indices)),
@@ -79,7 +68,8 @@ def run_row(plan, started_at: str, stats=None) -> dict:
         "licences": str(getattr(plan.baseline_cls, "licence", "")), "estimator": plan.estimator,
         "ransac_th_px": float(plan.ransac_th_px), "seed": int(plan.seed),
         "max_keypoints": int(plan.conf.get("max_keypoints", -1) or -1), "cache": str(cache),
-        "forestbench_version": __version__, "git_sha": git_sha(), "device": device, "threads": threads_used(),
+        "forestbench_version": __version__, "git_sha": git_sha(),
+        "device": str(plan.conf.get("device", "cpu")), "threads": threads_used(),
         "engine": "serial",  # the Ray engine writes "ray" and the export hosts (forestbench/distributed)
         "harness_overlap": False,  # nothing of the harness runs beside a timed call (kept for old readers)
         "torch_version": package_version("torch"), "started_at": started_at,
