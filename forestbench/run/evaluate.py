@@ -43,10 +43,9 @@ def evaluate(plan, *, progress: bool = True, workers: int = 1, cache_path: str |
     pairs = [int(p) for p in plan.pair_indices]
     with read_cache(path) as h5:
         poses = _estimate_poses(plan, h5, pairs, progress)
-    job = ScoreJob(str(plan.pairset_path), str(plan.pairset.source_root), str(path), plan.kind == "sparse",
-                   plan.run_id, pairs)
+    job = ScoreJob(str(plan.pairset_path), str(plan.pairset.source_root), str(path), plan.kind == "sparse", pairs)
     rows = score_pairs(job, plan.pairset) if workers == 1 else _score_in_processes(job, int(workers))
-    return per_pair_frame([{**row, **pose} for row, pose in zip(rows, poses)])
+    return per_pair_frame([{"run_id": plan.run_id, **row, **pose} for row, pose in zip(rows, poses)])
 
 
 def _matches(h5, p: int):
@@ -74,7 +73,6 @@ class ScoreJob:
     source_root: str
     cache_path: str
     sparse: bool
-    run_id: str
     pairs: list
 
 
@@ -88,7 +86,7 @@ def _score_in_processes(job: ScoreJob, workers: int) -> list[dict]:
 
 
 def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
-    """Pass 2 of ``job.pairs``: every column but the pose ones, one dict per pair in order.
+    """Pass 2 of ``job.pairs``: every column but run_id and the pose ones, one dict per pair in order.
 
     pairset: the open PairSet of ``job.pairset_path`` (opened here when None, as in a worker).
     Frames are read READ_PAIRS pairs at a time by one thread per core (pass 2 is untimed).
@@ -175,10 +173,10 @@ class FrameInputs:
 
 
 def _pair_row(job: ScoreJob, ps, h5, frames: FrameInputs, p: int) -> dict:
-    """Pair p's row without the pose columns: counts, labels, precisions and cached model times."""
+    """Pair p's row without run_id and the pose columns: counts, labels, precisions and cached model times."""
     m, item = _matches(h5, p)
     i0, i1 = (int(x) for x in ps.pair_frames[p])
-    row = {"run_id": job.run_id, **pair_metric_row(ps, frames, p, m, sparse=job.sparse)}
+    row = pair_metric_row(ps, frames, p, m, sparse=job.sparse)
     row["extract_ms"] = frames.extract_ms(i0) + frames.extract_ms(i1) if job.sparse else 0.0
     row["match_ms"] = item_ms(item, "match_ms")
     return row

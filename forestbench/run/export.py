@@ -156,9 +156,10 @@ def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, prog
     for n, (f, view) in enumerate(views):
         feats, ms = _timed(model, model.extract, view)
         _account(stats, "extract", ms, n == 0)
+        log.debug("extracted frame %d: %d keypoints in %.1f ms", f, len(feats), ms)
         write_features(h5, f, feats, ms, warmup=n == 0, session=stats.session)
         stats.frames_computed += 1
-        log.debug("stored frame %d: %d keypoints in %.1f ms", f, len(feats), ms)
+        log.debug("stored frame %d", f)  # the resume test reads these two lines: call returned / item on disk
         _keep(kept, f, feats)
     return kept
 
@@ -173,9 +174,10 @@ def _features(h5, kept: OrderedDict, f: int):
 
 def _store_match(h5, p: int, m, ms: float, n: int, stats: ExportStats) -> None:
     _account(stats, "match", ms, n == 0)
+    log.debug("matched pair %d: %d matches in %.1f ms", p, len(m), ms)
     write_matches(h5, p, m, ms, warmup=n == 0, session=stats.session)
     stats.pairs_computed += 1
-    log.debug("stored pair %d: %d matches in %.1f ms", p, len(m), ms)
+    log.debug("stored pair %d", p)
 
 
 def _match_sparse(plan, model, h5, pairs: list[int], kept: OrderedDict, stats: ExportStats, progress: bool) -> None:
