@@ -164,8 +164,10 @@ class Merged:
 
 
 def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, schema_version: int) -> Merged:
-    """Copy a shard's done items that the cache lacks into it (each verified), then delete the shard. An unreadable shard (its writer was killed) is deleted: it holds
-    only that task's work, which is planned again. A shard made by another config raises."""
+    """Copy a shard's done items that the cache lacks into it (each verified), then delete the shard.
+
+    An unreadable shard (its writer was killed) is deleted: it holds only that task's work, which
+    is planned again. A shard made by another config raises."""
     import h5py
 
     merged = Merged()
