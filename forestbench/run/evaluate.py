@@ -50,9 +50,10 @@ def evaluate(plan, *, progress: bool = True, workers: int = 1, cache_path: str |
 
 def _matches(h5, p: int):
     """Pair p's matches and their cache item; CacheExistsError when the pair is not exported."""
-    if not is_done(h5["matches"], p):
+    item = h5["matches"].get(str(p))  # opened once: each HDF5 open costs ~0.3 ms, twice per pair and pass
+    if item is None or not item.attrs.get("done", False):
         raise CacheExistsError(f"{h5.filename}: pair {p} is not exported; rerun the export stage")
-    return read_matches(h5[f"matches/{p}"]), h5[f"matches/{p}"]
+    return read_matches(item), item
 
 
 def _estimate_poses(plan, h5, pairs: list[int], progress: bool) -> list[dict]:

@@ -102,8 +102,8 @@ def read_cache(path: str | Path):
 
 def is_done(group, key) -> bool:
     """Whether item ``key`` (a frame or pair index) of ``group`` ("features" or "matches") is complete."""
-    key = str(key)
-    return key in group and bool(group[key].attrs.get("done", False))
+    item = group.get(str(key))
+    return item is not None and bool(item.attrs.get("done", False))
 
 
 def done_items(group) -> set[int]:
