@@ -51,38 +51,47 @@ def per_pair_errors(results: Results) -> dict[str, tuple[np.ndarray, np.ndarray,
     return out
 
 
-def _same_pair_set(results: Results, a: str, b: str) -> bool:
-    ha, hb = results.run_info(a).get("pairset_hash"), results.run_info(b).get("pairset_hash")
-    known = isinstance(ha, str) and isinstance(hb, str) and ha and hb
-    return bool(known and ha == hb)
-
-
 def compare_to_best(results: Results, values: dict[str, float],
                     errors: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
                     config: bootstrap.BootstrapConfig = bootstrap.DEFAULT_CONFIG) -> dict[str, Comparison]:
-    """Compare every run of ``values`` ({run_id: its COMPARE_METRIC}) with the one of highest value.
+    """Compare every run of ``values`` ({run_id: its COMPARE_METRIC}) with the best run it can be compared with.
 
-    Runs on another pair set or other pairs, or without per-pair rows, are not compared.
+    The best is chosen within each pair set, among the runs with per-pair rows, so a top run on
+    another pair set (or from a folder without per_pair.parquet) never leaves the others
+    uncompared. Runs without per-pair rows, or on other pairs of the same set, are not compared.
     """
     finite = {r: v for r, v in values.items() if v is not None and np.isfinite(v)}
     if not finite:
         return {}
-    best = max(finite, key=lambda r: finite[r])  # first of equal values (dict order)
     errors = per_pair_errors(results) if errors is None else errors
+    by_set: dict = {}
+    for run_id in finite:  # dict order: the first of equal values is the best
+        h = results.run_info(run_id).get("pairset_hash")
+        by_set.setdefault(h if isinstance(h, str) and h else ("unknown", run_id), []).append(run_id)
+    out = {}
+    for runs in by_set.values():
+        comparable = [r for r in runs if r in errors]
+        out.update({r: Comparison(NO_PER_PAIR) for r in runs if r not in errors})
+        if comparable:
+            out.update(_compare_group(comparable, finite, errors, config))
+        else:  # nothing to compare with (no per-pair rows): still mark the top run of the set
+            out[max(runs, key=lambda r: finite[r])] = Comparison(BEST, 0.0, 0.0, 0.0)
+    return out
+
+
+def _compare_group(runs: list[str], values: dict, errors: dict, config) -> dict[str, Comparison]:
+    """Runs of one pair set, all with per-pair rows, against the highest-valued of them."""
+    best = max(runs, key=lambda r: values[r])
     out = {best: Comparison(BEST, 0.0, 0.0, 0.0)}
-    for run_id in finite:
+    for run_id in runs:
         if run_id == best:
             continue
-        if not _same_pair_set(results, run_id, best):
+        if not np.array_equal(errors[run_id][0], errors[best][0]):
             out[run_id] = Comparison(OTHER_PAIRS)
-        elif run_id not in errors or best not in errors:
-            out[run_id] = Comparison(NO_PER_PAIR)
-        elif not np.array_equal(errors[run_id][0], errors[best][0]):
-            out[run_id] = Comparison(OTHER_PAIRS)
-        else:
-            d = bootstrap.paired_difference(errors[run_id][1], errors[best][1], errors[best][2], _auc, "all", config,
-                                            limits=(-1.0, 1.0))
-            status = (TOO_FEW if np.isnan(d.low) else TIED if not d.significant
-                      else WORSE if d.high < 0 else BETTER)
-            out[run_id] = Comparison(status, d.diff, d.low, d.high)
+            continue
+        d = bootstrap.paired_difference(errors[run_id][1], errors[best][1], errors[best][2], _auc, "all", config,
+                                        limits=(-1.0, 1.0))
+        status = (TOO_FEW if np.isnan(d.low) else TIED if not d.significant
+                  else WORSE if d.high < 0 else BETTER)
+        out[run_id] = Comparison(status, d.diff, d.low, d.high)
     return out

@@ -653,7 +653,7 @@ def test_paired_comparison_marks_ties_with_the_best(ci_site):
     diff, lo, hi = map(float, weak.groups())
     auc = summary[(summary["group"] == "all") & (summary["metric"] == "pose_auc@10deg")].set_index("run_id")["value"]
     assert diff == pytest.approx(auc["weak"] - auc["strong"], abs=6e-4) and lo <= diff <= hi < 0
-    assert vs["other-set"] == "not compared (other pairs)"
+    assert vs["other-set"] == "best"  # the only run of its pair set: the best there, compared with none
     # the one sentence under the table, in both renderings
     from forestbench.leaderboard.markdown import md_escape
     from forestbench.leaderboard.tables import VS_BEST_NOTE

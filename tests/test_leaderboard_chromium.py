@@ -133,6 +133,6 @@ def test_intervals_and_comparisons_sort_on_their_values(tmp_path):
     rows = re.findall(r'<tr class="measured"[^>]*>(.*?)</tr>', section, flags=re.S)
     cells = [re.findall(r'<td[^>]*data-sort="([^"]*)"[^>]*>(.*?)</td>', r, flags=re.S) for r in rows]
     texts = [html.unescape(c[col][1]) for c in cells]
-    assert texts[:2] == ["best", "≈ +0.000 [+0.00, +0.00]"] or texts[:2] == ["≈ +0.000 [+0.00, +0.00]", "best"]
-    assert texts[2].startswith("-") and texts[3] == "not compared (other pairs)"  # compared first, then the rest
+    # the best of each pair set first (other-set is alone on its pair set), then the tie, then the worse run
+    assert texts[:3] == ["best", "best", "≈ +0.000 [+0.00, +0.00]"] and texts[3].startswith("-")
     assert any(re.fullmatch(r"0\.\d{3} \[0\.\d{2}, 0\.\d{2}\]", html.unescape(c[auc][1])) for c in cells)

@@ -285,3 +285,23 @@ def test_generic_readers_live_in_loaders_frames():
         defined = {n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
         defined |= {t.id for n in tree.body if isinstance(n, ast.Assign) for t in n.targets if isinstance(t, ast.Name)}
         assert not defined & generic, (path.name, defined & generic)
+
+
+def test_association_pairs_each_pose_of_the_sparser_clock_once():
+    """Dense ground truth (200 Hz) against a 10 Hz estimate: as evo's associate_trajectories,
+    each estimate pose gets one partner (the nearest), never several ground-truth poses."""
+    gt_t = np.arange(200) * 0.005                 # 0 .. 0.995 s
+    est_t = np.arange(10) * 0.1 + 0.001           # 1 ms after every 20th GT pose
+    i_gt, i_est = associate_by_time(gt_t, est_t, max_diff_s=0.01)
+    assert list(i_est) == list(range(10)) and list(i_gt) == list(range(0, 200, 20))
+    i_gt2, i_est2 = associate_by_time(est_t, gt_t, max_diff_s=0.01)  # either order: the same pairs
+    assert list(i_gt2) == list(range(10)) and list(i_est2) == list(range(0, 200, 20))
+
+
+def test_vo_bench_renders_a_synthetic_preset_into_its_level(tmp_path):
+    from forestbench.vo.bench import _prepare_sequence
+
+    entry = {"name": "hard", "synthetic": {"frames": 3, "width": 64, "height": 48, "preset": "hard"}}
+    first = _prepare_sequence(entry, tmp_path, tmp_path)
+    assert first is not None and first.is_dir() and first.parent.name == "Hard"
+    assert _prepare_sequence(entry, tmp_path, tmp_path) == first  # a rerun reuses it

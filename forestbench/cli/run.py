@@ -125,6 +125,9 @@ def _run(args) -> int:
         if bad:
             raise ConfigError(f"with --matrix, set {', '.join(bad)} in the matrix file instead")
         if args.engine == "ray":
+            if args.workers != 1 or args.threads is not None:
+                raise ConfigError("--workers and --threads apply to --engine serial; with --engine ray each "
+                                  "task uses --cpus-per-task threads")
             return _run_ray(args)
         from ..run import run_matrix
 

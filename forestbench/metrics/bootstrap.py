@@ -51,7 +51,7 @@ class BootstrapConfig:
 
     def describe(self) -> dict:
         """The configuration as a JSON-ready dict (for runs.parquet or a report)."""
-        return {"method": "percentile bootstrap", **asdict(self)}
+        return {"method": "percentile bootstrap, t-widened (docs/statistics.md)", **asdict(self)}
 
 
 DEFAULT_CONFIG = BootstrapConfig()
@@ -189,6 +189,8 @@ def weighted_pose_auc(errors: np.ndarray, weights: np.ndarray, thresholds_deg) -
     scalar = np.ndim(thresholds_deg) == 0
     t = np.atleast_1d(np.asarray(thresholds_deg, dtype=np.float64))
     e = np.asarray(errors, dtype=np.float64).reshape(-1)
+    if np.isnan(e).any():  # as pose_auc: a failed estimate is inf, a NaN is a bug upstream
+        raise ValueError("weighted_pose_auc: NaN pose error (use inf for a failed estimate)")
     area = _weighted_sums(weights, np.where(e[:, None] < t, t - e[:, None], 0.0))  # (b, k)
     # largest drawn error below each T: walk down from the largest error below T until every
     # resample has found a drawn pair (a few steps: most pairs are drawn in most resamples)

@@ -172,10 +172,3 @@ def pose_metrics(m: Matches, gt: PairGT, *, estimator: str, ransac_th_px: float,
     row["inlier_ratio"] = est.inlier_ratio
     return row
 
-
-def evaluate_pair(m: Matches, gt: PairGT, *, estimator: str, ransac_th_px: float, seed: int,
-                  gt_matches0: np.ndarray | None = None, frame0=None, kpts0_all: np.ndarray | None = None) -> dict:
-    """:func:`match_metrics` and :func:`pose_metrics` of one pair together (keys as in PER_PAIR_COLUMNS)."""
-    row = match_metrics(m, gt, gt_matches0=gt_matches0, frame0=frame0, kpts0_all=kpts0_all)
-    row.update(pose_metrics(m, gt, estimator=estimator, ransac_th_px=ransac_th_px, seed=seed))
-    return row

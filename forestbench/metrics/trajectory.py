@@ -117,13 +117,17 @@ def associate_by_time(gt_times: np.ndarray, est_times: np.ndarray,
                       max_diff_s: float = ASSOCIATION_MAX_DIFF_S) -> tuple[np.ndarray, np.ndarray]:
     """(gt indices, est indices) of the pose pairs whose times differ by at most ``max_diff_s``.
 
-    evo's nearest-time association (``evo.core.sync.matching_time_indices``, which
-    ``associate_trajectories`` runs), so a result equals what evo compares.
+    evo's nearest-time association (``evo.core.sync.matching_time_indices``), called as
+    ``associate_trajectories`` calls it: the shorter trajectory's poses look for partners in the
+    longer one, so no pose of the sparser clock is paired twice.
     """
     from evo.core.sync import matching_time_indices
 
-    i_gt, i_est = matching_time_indices(np.asarray(gt_times, dtype=np.float64),
-                                        np.asarray(est_times, dtype=np.float64), max_diff=float(max_diff_s))
+    gt_t, est_t = np.asarray(gt_times, dtype=np.float64), np.asarray(est_times, dtype=np.float64)
+    if len(est_t) < len(gt_t):
+        i_est, i_gt = matching_time_indices(est_t, gt_t, max_diff=float(max_diff_s))
+    else:
+        i_gt, i_est = matching_time_indices(gt_t, est_t, max_diff=float(max_diff_s))
     return np.asarray(i_gt, dtype=np.int64), np.asarray(i_est, dtype=np.int64)
 
 

@@ -81,6 +81,8 @@ def _score_in_processes(job: ScoreJob, workers: int) -> list[dict]:
     """Pass 2 split into ``workers`` contiguous runs of pairs, scored in spawned processes, joined in order."""
     parts = np.array_split(np.asarray(job.pairs, np.int64), workers)
     jobs = [replace(job, pairs=part.tolist()) for part in parts if len(part)]
+    if not jobs:
+        return []
     ctx = multiprocessing.get_context("spawn")  # a fork would copy this process's open HDF5 handles
     with ProcessPoolExecutor(max_workers=len(jobs), mp_context=ctx) as pool:
         return [row for rows in pool.map(score_pairs, jobs) for row in rows]

@@ -137,8 +137,13 @@ def _views(plan, frames: list[int]):
 
 
 def usable_cores() -> int:
-    """CPU cores this process may run on (its affinity mask where the OS has one)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    """Threads for the untimed readers: the cores this process may run on (its affinity mask where
+    the OS has one), capped by OpenCV's thread count, so ``--threads N`` (and a Ray task's
+    ``--cpus-per-task``, which sets it) bounds them too."""
+    import cv2
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(cores, cv2.getNumThreads() or cores))
 
 
 def _keep(kept: OrderedDict, f: int, feats) -> None:

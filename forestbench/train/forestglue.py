@@ -807,7 +807,7 @@ def _finish_epoch(run: _Run, datasets: tuple, row: dict, rows: list, best, out: 
         raise ConfigError(f"train.best_metric {t['best_metric']!r} is not a curve column; "
                           f"available: {', '.join(row)}")
     sign = 1.0 if t["best_mode"] == "min" else -1.0
-    if best is None or (np.isfinite(value) and sign * value < sign * best):
+    if best is None or (np.isfinite(value) and (not np.isfinite(best) or sign * value < sign * best)):
         best = float(value)
         save_checkpoint(out / "best.pt", run.model, run.extractor, t["matcher"], run.matcher_conf, info)
     _write_curves_and_resume(run, rows, best, out)

@@ -87,7 +87,10 @@ def _prepare_sequence(entry: dict, base: Path, out_dir: Path) -> Path | None:
 
     kw = dict(entry["synthetic"])
     root = out_dir / "synthetic" / config_hash(kw)
-    level = "Hard" if kw.get("dynamic") else "Easy"
+    from forestbench.loaders.synthetic import PRESETS
+
+    preset = kw.get("preset")
+    level = PRESETS[preset]["level"] if preset in PRESETS else ("Hard" if kw.get("dynamic") else "Easy")
     env = kw.get("env", "synthforest")
     target = root / env / level / "P000"
     if not target.is_dir():
