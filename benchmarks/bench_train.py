@@ -123,7 +123,8 @@ def main(argv=None) -> int:
                     help="folder holding aliked-t16.pth (default: ../shared/weights)")
     ap.add_argument("--minutes", type=float, default=5.0, help="training time budget after feature extraction")
     ap.add_argument("--out", default=None, help="work folder (default: a temporary folder); a rerun reuses "
-                                                "its frames, feature caches and finished run")
+                                                "its frames and feature caches and continues the run for "
+                                                "another --minutes (use a new folder to reproduce a result)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch CPU threads (default 1: on a shared machine extra threads spin and run slower)")
     ap.add_argument("--test-pairs", type=int, default=64, help="held-out homography pairs per split (default 64)")

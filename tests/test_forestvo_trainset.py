@@ -98,3 +98,22 @@ progress = false
     assert "constant-motion predictor" in out
     assert (tmp_path / "run" / "last.pt").is_file()
     assert list((tmp_path / "run" / "cache").glob("vo_trainset-*.h5"))
+
+
+def test_read_only_datasets_are_what_rank_zero_built(synth_root, tmp_path):
+    """Under torchrun rank 0 builds the trainset and the other ranks read it (build=False): the same
+    samples, and reading writes nothing and refuses nothing."""
+    pytest.importorskip("forestbench.baselines.sift", reason="sift-nn baseline missing")
+    conf = trainer.load_config(overrides={"data": {"source": "trajectories", "roots": [str(synth_root)],
+                                                   "matcher": "sift-nn", "matcher_conf": {"max_keypoints": 128}}})
+    built = trainer.make_datasets(conf, tmp_path, progress=False)
+    cache = sorted((tmp_path / "cache").glob("vo_trainset-*.h5"))
+    assert len(cache) == 1
+    stamp = cache[0].stat().st_mtime_ns
+    read = trainer.make_datasets(conf, tmp_path, progress=False, build=False)
+    assert cache[0].stat().st_mtime_ns == stamp
+    for a, b in zip(built, read):
+        assert len(a) == len(b) and a
+        for (ca, Ta), (cb, Tb) in zip(a, b):
+            np.testing.assert_array_equal(ca, cb)
+            np.testing.assert_array_equal(Ta, Tb)

@@ -318,8 +318,11 @@ def _split_trajectories(trajs: list[dict], val_names: Sequence[str], val_fractio
     return pairs[:-n_val], pairs[-n_val:]
 
 
-def make_datasets(conf: dict, out_dir: Path, progress: bool = True) -> tuple[list, list]:
-    """(train, val) lists of (coords (N, 4) f32, T_rel (4, 4)) for the configured source."""
+def make_datasets(conf: dict, out_dir: Path, progress: bool = True, *, build: bool = True) -> tuple[list, list]:
+    """(train, val) lists of (coords (N, 4) f32, T_rel (4, 4)) for the configured source.
+
+    ``build=False`` only reads a trainset that an earlier call built (the other processes of a
+    torchrun group read what rank 0 built; one process writes the file)."""
     d = conf["data"]
     src = d["source"]
     if src == "synthetic":
@@ -336,8 +339,12 @@ def make_datasets(conf: dict, out_dir: Path, progress: bool = True) -> tuple[lis
         if not dirs:
             raise InputError(f"no training trajectory left after data.exclude_scenes {d['exclude_scenes']}",
                              d["roots"][0])
-        path = build_trainset(dirs, matcher=d["matcher"], matcher_conf=d["matcher_conf"], camera=d["camera"],
-                              cache_dir=d["cache_dir"] or out_dir / "cache", progress=progress)
+        cache_dir = d["cache_dir"] or out_dir / "cache"
+        if build:
+            path = build_trainset(dirs, matcher=d["matcher"], matcher_conf=d["matcher_conf"], camera=d["camera"],
+                                  cache_dir=cache_dir, progress=progress)
+        else:
+            path = trainset_path(cache_dir, trainset_config(dirs, d["matcher"], dict(d["matcher_conf"]), d["camera"]))
     elif src == "trainset":
         if not d["trainset"]:
             raise ConfigError("data.source = 'trainset' needs data.trainset (a vo_trainset .h5)")
@@ -491,7 +498,13 @@ def train(conf: dict, out_dir: str | Path | None = None, resume: bool = False, d
         raise InputError("--resume given but there is no checkpoint to resume", ckpt_path)
     out_dir.mkdir(parents=True, exist_ok=True)
     run = _build_vo_run(conf, dist)
-    train_set, val_set = data if data is not None else make_datasets(conf, out_dir, conf["train"]["progress"])
+    if data is None:  # rank 0 builds (and caches) the samples, then the others read them
+        if dist.is_main:
+            data = make_datasets(conf, out_dir, conf["train"]["progress"])
+        distributed.barrier(dist)
+        if not dist.is_main:
+            data = make_datasets(conf, out_dir, False, build=False)
+    train_set, val_set = data
     if not train_set or not val_set:
         raise InputError(f"empty training ({len(train_set)}) or validation ({len(val_set)}) set")
     if resume:
@@ -624,15 +637,17 @@ def _validate_and_log(run: _VORun, val_set, running: list, out_dir: Path) -> flo
 
 
 def _final_metrics(run: _VORun, train_set, val_set, out_dir: Path) -> dict:
+    """The held-out result, computed and written by rank 0 ({} in the other processes)."""
+    if not run.dist.is_main:
+        return {}
     tc = run.conf["train"]
     final = evaluate_model(run.model, val_set, tc["beta"], tc["val_batch_size"], run.conf["data"]["max_matches"],
                            run.device)
     result = {"step": run.step, "val": final, "constant_motion": constant_motion_errors(train_set, val_set),
               "history": run.history, "checkpoint": str(out_dir / CHECKPOINT_NAME),
               "n_parameters": _n_parameters(run.model), "processes": run.dist.world_size}
-    if run.dist.is_main:
-        with open(out_dir / "final_metrics.json", "w") as f:
-            json.dump(result, f, indent=2)
+    with open(out_dir / "final_metrics.json", "w") as f:
+        json.dump(result, f, indent=2)
     return result
 
 
