@@ -247,11 +247,11 @@ def _check_one_image_per_line(images: list[Path], n_lines: int, img_dir: Path, g
 def read_times(seq: Path, n: int) -> np.ndarray | None:
     """(n,) seconds per frame of a sequence folder, or None when it has no timestamp file.
 
-    ``times_XX.txt`` (first number of each line, seconds) is preferred, else
-    ``timestampSecNanoSec_XX.txt`` (sec nsec). InputError naming the file and line for a
+    ``timestampSecNanoSec_XX.txt`` (sec nsec: the frame clock the dataset defines) is preferred,
+    else ``times_XX.txt`` (first number of each line, seconds). InputError naming the file and line for a
     non-number, a line count other than ``n`` (one per image) or a time not after the one before.
     """
-    for pattern, columns in (("times_*.txt", tuple(range(1, 17))), ("timestampSecNanoSec_*.txt", (2,))):
+    for pattern, columns in (("timestampSecNanoSec_*.txt", (2,)), ("times_*.txt", tuple(range(1, 17)))):
         hits = sorted(seq.glob(pattern))
         if hits:
             break

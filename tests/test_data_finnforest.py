@@ -106,10 +106,14 @@ def test_gt_errors(tmp_path):
 
 
 def test_timestamps(tmp_path):
-    """times_XX.txt first; timestampSecNanoSec_XX.txt (sec nsec) when it is absent; bad lines are errors."""
+    """timestampSecNanoSec_XX.txt (sec nsec) first; times_XX.txt when it is absent; bad lines are errors."""
     from loaders.finnforest import read_times
 
     seq = make_finnforest_seq(tmp_path / "S01_13Hz", n=3)
+    ns = seq / "timestampSecNanoSec_S01.txt"
+    ns.write_text("1600000000 500000000\n1600000000 576923077\n1600000000 653846154\n")
+    assert read_times(seq, 3)[0] == pytest.approx(1.6e9 + 0.5)  # the dataset's own clock wins over times_XX.txt
+    ns.unlink()
     (seq / "times_S01.txt").unlink()
     assert read_sequence(seq).timestamps is None
     ns = seq / "timestampSecNanoSec_S01.txt"
