@@ -305,3 +305,19 @@ def test_vo_bench_renders_a_synthetic_preset_into_its_level(tmp_path):
     first = _prepare_sequence(entry, tmp_path, tmp_path)
     assert first is not None and first.is_dir() and first.parent.name == "Hard"
     assert _prepare_sequence(entry, tmp_path, tmp_path) == first  # a rerun reuses it
+
+
+def test_vo_bench_refuses_a_stale_estimate(synth_seq, tmp_path):
+    """A reused estimate whose length no longer fits the sequence (its folder changed) is named, with the way out."""
+    _need_sift()
+    seq = tmp_path / "P000"
+    shutil.copytree(synth_seq, seq)
+    matrix = tmp_path / "vo.toml"
+    matrix.write_text(f'[[sequence]]\nname = "s"\npath = "{seq}"\n[[method]]\nname = "geo"\n'
+                      'method = "geometric"\nbaseline = "sift-nn"\nset = { max_keypoints = 128 }\n')
+    vo.run_bench(matrix, tmp_path / "out")
+    sorted((seq / "image_left").glob("*.png"))[-1].unlink()  # one frame less
+    lines = (seq / "pose_left.txt").read_text().splitlines()
+    (seq / "pose_left.txt").write_text("\n".join(lines[:-1]) + "\n")
+    with pytest.raises(InputError, match=r"8 poses for the sequence's 7 frames.*--overwrite"):
+        vo.run_bench(matrix, tmp_path / "out")

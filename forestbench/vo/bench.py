@@ -253,6 +253,9 @@ def _bench_method(entry: dict, seqs: list, mx: dict, out_dir: Path, device: str,
         est_path = mp.est_path(seq_entry["name"])
         if est_path.exists() and timing_path_for(est_path).exists() and not overwrite:
             T = read_estimate(est_path, seq)
+            if len(T) != len(seq):  # the sequence changed (frames, max_frames) since it was written
+                raise InputError(f"{len(T)} poses for the sequence's {len(seq)} frames: a stale estimate; "
+                                 f"rerun with --overwrite", est_path)
             fps = float(json.loads(timing_path_for(est_path).read_text())["fps"])
         else:
             print(f"{entry['name']} on {seq_entry['name']} ({len(seq)} frames) ...", flush=True)
