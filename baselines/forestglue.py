@@ -32,6 +32,7 @@ from pathlib import Path
 
 import torch
 
+from forestbench.cache import atomic_path
 from forestbench.errors import ConfigError, WeightsError
 from forestbench.types import Features, Matches, View
 
@@ -175,16 +176,9 @@ def save_forestglue_checkpoint(path, *, input_mode: str, extractor_conf: dict, e
 
 
 def _write(ckpt: dict, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_path(path, overwrite=True) as tmp:
         torch.save(ckpt, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return Path(path)
 
 
 def validate_forestglue_checkpoint(ckpt, where: str = "<checkpoint>") -> dict:

@@ -25,19 +25,22 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="keep the run here instead of a temporary folder")
     args = ap.parse_args(argv)
 
-    from forestbench.train import forestvo as trainer
+    from forestbench.train.forestvo.config import load_config
+    from forestbench.train.forestvo.task import train
 
     over = {"train": {"progress": False}}
     if args.steps:
-        over["train"].update(steps=args.steps, val_every=args.steps, ckpt_every=args.steps)
-    conf = trainer.load_config(args.config, over)
+        over["train"].update(steps=args.steps, val_every=args.steps)
+    conf = load_config(args.config, over)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.out) if args.out else Path(tmp) / "run"
         t0 = time.perf_counter()
-        res = trainer.train(conf, out)
+        res = train(conf, out)
         dt = time.perf_counter() - t0
-    v, c = res["val"], res["constant_motion"]
-    print(f"{conf['train']['steps']} steps in {dt:.0f} s ({res['n_parameters']} parameters)")
+    last = res["metrics"].iloc[-1]  # the validation after the last step
+    v = {k: last[f"val_{k}"] for k in ("t_err_m", "R_err_deg")}
+    c = {k: last[f"constant_motion_{k}"] for k in ("t_err_m", "R_err_deg")}
+    print(f"{conf['train']['steps']} steps in {dt:.0f} s")
     print(f"{'predictor':<22}{'t_err_m':>10}{'R_err_deg':>11}")
     print(f"{'pose transformer':<22}{v['t_err_m']:>10.4f}{v['R_err_deg']:>11.3f}")
     print(f"{'constant motion':<22}{c['t_err_m']:>10.4f}{c['R_err_deg']:>11.3f}")

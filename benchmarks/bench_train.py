@@ -56,9 +56,8 @@ def evaluate_splits(checkpoint, conf: dict, work: Path, n_pairs: int):
 
     import pandas as pd
 
-    from forestbench.train import evaluate as ev
-    from forestbench.train.forestglue import split_sequences
-    from forestbench.train.glue_data import FrozenExtractor
+    from forestbench.train.forestglue import heldout as ev
+    from forestbench.train.forestglue.data import FrozenExtractor, split_sequences
 
     extractor = FrozenExtractor(conf["extractor"], weights_dir=conf["train"]["weights_dir"] or None)
     trained, train_conf = ev.load_trained(checkpoint)
@@ -79,7 +78,7 @@ def evaluate_splits(checkpoint, conf: dict, work: Path, n_pairs: int):
 
 def gains(table) -> dict:
     """The final line's numbers and the pass checks from an evaluation table over SPLITS."""
-    from forestbench.train.evaluate import CONTROLS, metric
+    from forestbench.train.forestglue.heldout import CONTROLS, metric
 
     def best_control(split):
         return max(metric(table, c, "ap", split) for c in CONTROLS)
@@ -102,7 +101,7 @@ def gains(table) -> dict:
 
 
 def print_summary(table) -> None:
-    from forestbench.train.evaluate import summary_lines
+    from forestbench.train.forestglue.heldout import summary_lines
 
     for line in summary_lines(table):
         print(line, file=sys.stderr)
@@ -135,10 +134,11 @@ def main(argv=None) -> int:
 
     import torch
 
-    from forestbench.cache import config_hash
     from forestbench.registry import merge_config, parse_set_args
-    from forestbench.train.evaluate import table_path, write_table
-    from forestbench.train.forestglue import _config_for_hash, load_config, train
+    from forestbench.train import checkpoint, loop
+    from forestbench.train.forestglue.config import RESUMABLE, load_config
+    from forestbench.train.forestglue.heldout import table_path, write_table
+    from forestbench.train.forestglue.task import train
 
     torch.set_num_threads(args.threads)
     work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_train_"))
@@ -150,11 +150,11 @@ def main(argv=None) -> int:
             "data": {"images": str(work / "train_frames"), "val_sequences": ["P002"],
                      "cache_dir": str(work / "cache")}}
     conf = merge_config(load_config(CONFIG, base), parse_set_args(args.set), "--set")
-    run = work / f"run-{config_hash(_config_for_hash(conf))[:8]}"
+    run = work / f"run-{checkpoint.run_identity(conf, loop.RESUMABLE + RESUMABLE)['hash'][:8]}"
     res = train(conf, run, resume=(run / "resume.pt").exists())
     t_train = time.time()
-    print(f"trained {len(res['curves'])} epochs; {t_train - t0:.0f} s so far", file=sys.stderr)
-    print(res["curves"][["epoch", "train_total", "val_loss", "val_precision", "val_recall", "time_s"]]
+    print(f"trained {len(res['metrics'])} epochs; {t_train - t0:.0f} s so far", file=sys.stderr)
+    print(res["metrics"][["epoch", "train_total", "val_loss", "val_precision", "val_recall", "time_s"]]
           .to_string(index=False), file=sys.stderr)
     table = evaluate_splits(res["best"], conf, work, args.test_pairs)
     write_table(table, table_path(res["best"]))

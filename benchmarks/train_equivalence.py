@@ -48,7 +48,7 @@ def _fg_sets(frames: Path, epochs: int) -> list[str]:
 
 
 def _vo_sets(steps: int) -> list[str]:
-    return ["train.batch_size=8", "train.val_every=5", "train.ckpt_every=5", "train.progress=false",
+    return ["train.batch_size=8", "train.val_every=5", "train.progress=false",
             "train.num_threads=1", "data.synthetic.n_train=64", "data.synthetic.n_val=16",
             "data.synthetic.min_points=24", "data.synthetic.max_points=48", "model.d_model=32",
             "model.ff_dim=64", f"train.steps={steps}"]
@@ -68,28 +68,9 @@ def install_hook(record: Path) -> None:
     """Wrap the tasks' loss so that each training step appends its value to ``record``-rank<r>.jsonl."""
     rank = int(os.environ.get("RANK", "0"))
     path = record.with_name(f"{record.name}-rank{rank}.jsonl")
-    try:
-        from forestbench.train.forestglue.task import ForestGlueTask
-        from forestbench.train.forestvo.task import ForestVOTask
-    except ImportError:  # OLD LAYOUT (recording before the redesign)
-        from forestbench.train import forestglue as fg, forestvo as vo
+    from forestbench.train.forestglue.task import ForestGlueTask
+    from forestbench.train.forestvo.task import ForestVOTask
 
-        def fg_step(run, items, n_global, _o=fg._train_step):
-            out = _o(run, items, n_global)
-            with open(path, "a") as f:
-                f.write(json.dumps({k: float(out[k].detach()) for k in fg.LOSS_KEYS}) + "\n")
-            return out
-
-        def vo_step(run, train_set, _o=vo._vo_step):
-            out = _o(run, train_set)
-            with open(path, "a") as f:
-                f.write(json.dumps({"total": out}) + "\n")
-            return out
-
-        fg._train_step, vo._vo_step = fg_step, vo_step
-        return
-    rank = int(os.environ.get("RANK", "0"))
-    path = record.with_name(f"{record.name}-rank{rank}.jsonl")
     for cls in (ForestGlueTask, ForestVOTask):
         original = cls.loss
 
@@ -165,12 +146,8 @@ def losses(work: Path, frames: Path) -> dict:
 def heldout_table(work: Path, frames: Path, checkpoint: Path):
     """The held-out evaluation table of ``checkpoint`` on the config of the single ForestGlue run."""
     from forestbench.registry import parse_set_args
-    try:
-        from forestbench.train.forestglue.config import load_config
-        from forestbench.train.forestglue.heldout import evaluate_from_config
-    except ImportError:  # OLD LAYOUT
-        from forestbench.train.evaluate import evaluate_from_config
-        from forestbench.train.forestglue import load_config
+    from forestbench.train.forestglue.config import load_config
+    from forestbench.train.forestglue.heldout import evaluate_from_config
 
     conf = load_config(REPO / "configs" / "train" / "forestglue_tiny.toml", parse_set_args(_fg_sets(frames, 1)))
     conf["data"]["cache_dir"] = str(work / "eval-cache")

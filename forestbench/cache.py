@@ -6,8 +6,9 @@ Every cache file carries three root attributes:
 * ``kind`` (str) -- "pairset", "predictions", "vo_trainset", ...
 * ``config`` (JSON str) and ``config_hash`` (hex str) -- of the config that made it.
 
-Files are written to ``<name>.tmp-<pid>`` beside the target and renamed on
-success, so an interrupted write never leaves a file that looks complete.
+Files are written to ``.<name>.tmp-<pid>`` beside the target and renamed on
+success (:func:`atomic_path`, the project's one atomic-write helper), so an
+interrupted write never leaves a file that looks complete.
 Stages that append (prediction caches) open the file in place and mark each
 finished item; a crash then loses at most the item in flight.
 """
@@ -18,6 +19,7 @@ import contextlib
 import hashlib
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -66,23 +68,37 @@ def file_digest(path: str | Path, algo: str = "sha256", chunk: int = 1 << 20) ->
 def atomic_path(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; rename it onto ``target`` when the block succeeds.
 
-    Raises CacheExistsError if ``target`` exists and ``overwrite`` is false. On any
-    exception the temporary file is removed and ``target`` is left untouched.
+    The project's one way to write an output: the block writes a file (or creates a folder) at the
+    temporary path. Raises CacheExistsError if ``target`` exists and ``overwrite`` is false. On any
+    exception the temporary file or folder is removed and ``target`` is left untouched. A folder
+    replaces an existing one by moving the old one aside first, then deleting it.
     """
     target = Path(target)
     if target.exists() and not overwrite:
         raise CacheExistsError(f"{target} exists; pass --overwrite to replace it")
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f"{target.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        tmp.unlink()
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")  # hidden: a killed write is no output
+    _remove(tmp)
     try:
         yield tmp
-        os.replace(tmp, target)
+        if tmp.is_dir() and target.exists():
+            old = target.with_name(f".{target.name}.old-{os.getpid()}")
+            os.replace(target, old)
+            os.replace(tmp, target)
+            _remove(old)
+        else:
+            os.replace(tmp, target)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+        _remove(tmp)
         raise
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
 
 
 def write_header(h5, kind: str, schema_version: int, config: Any, **extra: Any) -> None:

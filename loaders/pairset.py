@@ -17,7 +17,6 @@ relative to ``source_root`` (overridable on open, since datasets move).
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 import zlib
@@ -674,15 +673,5 @@ class LabelCache:
             g.attrs["done"] = True
 
 
-def read_info(path: str | Path) -> dict[str, Any]:
-    """`forestbench data info` payload of a pair-set file."""
-    with PairSet.open(path) as ps:
-        return ps.info()
-
-
-def config_json(ps: PairSet) -> str:
-    return json.dumps(ps.config, indent=2, sort_keys=True)
-
-
-__all__ = ["Pair", "PairSet", "LabelCache", "build_pairset", "overlap_fraction", "pair_gaps", "read_info",
+__all__ = ["Pair", "PairSet", "LabelCache", "build_pairset", "overlap_fraction", "pair_gaps",
            "DEFAULT_LABEL_CONF", "SCHEMA_VERSION"]

@@ -25,13 +25,12 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from forestbench.cache import atomic_path
 from forestbench.conventions import T_to_pose7, pose7_to_T
 from forestbench.errors import CacheExistsError, ConfigError
 
@@ -279,16 +278,9 @@ def generate(out_root, *, sequences: int = 1, frames: int = 30, seed: int = 0, d
                     dynamic=dynamic or PRESETS[preset]["dynamic"])
     for k, target in enumerate(targets):
         seq = make_sequence(seed, k, frames=frames, dynamic=dynamic, width=width, height=height, preset=preset)
-        tmp = level_dir / f".{target.name}.tmp-{os.getpid()}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        try:
+        with atomic_path(target, overwrite=overwrite) as tmp:
             _write_trajectory(seq, tmp, {**args, "sequence": k, "K": seq.K.tolist()}, stereo,
                               progress, f"{env}/{level}/{target.name}")
-            _replace_dir(tmp, target, overwrite)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         logger.info("wrote %s (%d frames)", target, frames)
     return targets
 
@@ -317,18 +309,6 @@ def _write_trajectory(seq: Sequence, folder: Path, meta: dict, stereo: bool, pro
             if mask is not None:
                 cv2.imwrite(str(folder / "dynamic_mask" / f"{i:06d}_{cam}_mask.png"), mask)
     (folder / "synth.json").write_text(json.dumps(meta, sort_keys=True, indent=1) + "\n")
-
-
-def _replace_dir(tmp: Path, target: Path, overwrite: bool):
-    if target.exists():
-        if not overwrite:
-            raise CacheExistsError(f"{target} exists; pass --overwrite to replace it")
-        old = target.with_name(f".{target.name}.old-{os.getpid()}")
-        target.rename(old)
-        tmp.rename(target)
-        shutil.rmtree(old)
-    else:
-        tmp.rename(target)
 
 
 def _rotvec(Rm: np.ndarray) -> np.ndarray:

@@ -228,7 +228,7 @@ def test_aliked_checkpoint_extension(tmp_path):
 
 def test_runner_hashes_the_checkpoint_file(tmp_path):
     from forestbench.cache import file_digest
-    from forestbench.runner import weights_digests
+    from forestbench.run import weights_digests
     from forestbench.baselines.forestglue import ForestGlue
 
     path, _, _ = _tiny_checkpoint(tmp_path / "fg.pth", "superglue", "gray")

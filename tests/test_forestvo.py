@@ -15,8 +15,10 @@ from forestbench.baselines.forestvo import (
     rotation_6d_to_matrix,
 )
 from forestbench.conventions import C_NED2CV, inv_T
-from forestbench.errors import CacheExistsError, ConfigError, InputError
-from forestbench.train import forestvo as trainer
+from forestbench.errors import CacheExistsError, ConfigError
+from forestbench.train.forestvo import config as vo_config
+from forestbench.train.forestvo import task as vo_task
+from forestbench.train.forestvo import trainset as vo_trainset
 
 TINY_MODEL = {"d_model": 16, "num_heads": 2, "num_layers": 1, "ff_dim": 32, "coord_norm": "image",
               "positional_encoding": False}
@@ -97,8 +99,8 @@ def test_6d_rotation_round_trip():
 
 def test_synthetic_pair_is_geometrically_exact():
     """Noise-free synthetic matches satisfy the epipolar constraint of the returned NED pose."""
-    conf = {**trainer.DEFAULT_CONFIG["data"]["synthetic"], "pixel_noise_px": 0.0, "outlier_ratio": 0.0}
-    coords, T_rel = trainer.synthetic_pair(np.random.default_rng(1), conf)
+    conf = {**vo_config.default_conf["data"]["synthetic"], "pixel_noise_px": 0.0, "outlier_ratio": 0.0}
+    coords, T_rel = vo_trainset.synthetic_pair(np.random.default_rng(1), conf)
     fx, fy, cx, cy = conf["K"]
     C = np.eye(4)
     C[:3, :3] = C_NED2CV
@@ -113,10 +115,10 @@ def test_synthetic_pair_is_geometrically_exact():
 
 
 def _tiny_conf(steps, **train):
-    return trainer.load_config(None, {
+    return vo_config.load_config(None, {
         "model": TINY_MODEL,
         "data": {"max_matches": 64, "synthetic": {"n_train": 256, "n_val": 64, "max_points": 96}},
-        "train": {"steps": steps, "batch_size": 16, "val_every": 10, "ckpt_every": 10, "progress": False,
+        "train": {"steps": steps, "batch_size": 16, "val_every": 10, "progress": False,
                   "lr": 3e-3, **train},
     })
 
@@ -124,56 +126,69 @@ def _tiny_conf(steps, **train):
 def test_tiny_training_reduces_validation_loss(tmp_path):
     torch.set_num_threads(1)
     conf = _tiny_conf(40)
-    res = trainer.train(conf, tmp_path / "run")
-    losses = [h["val_loss"] for h in res["history"]]
-    assert len(losses) == 4
+    res = vo_task.train(conf, tmp_path / "run")
+    losses = res["metrics"]["val_loss"].tolist()
+    assert len(losses) == 4 and res["metrics"]["step"].tolist() == [10, 20, 30, 40]
     assert losses[-1] < 0.7 * losses[0]
-    assert (tmp_path / "run" / "last.pt").is_file() and (tmp_path / "run" / "best.pt").is_file()
+    # the bar to beat (constant motion), on the same held-out pairs in every row
+    assert res["metrics"]["constant_motion_t_err_m"].nunique() == 1 and res["metrics"]["constant_motion_R_err_deg"][0] > 0
+    for name in ("last.pt", "best.pt", "resume.pt", "metrics.csv", "metrics.parquet", "config.json", "train.log"):
+        assert (tmp_path / "run" / name).is_file(), name
     # The checkpoint is plain tensors and containers: weights_only loading works and rebuilds the model.
     m = load_pose_transformer(tmp_path / "run" / "last.pt")
     assert m.conf["d_model"] == 16
     ck = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
-    assert ck["step"] == 40 and "optimizer" in ck and "rng" in ck and ck["config"]["train"]["steps"] == 40
+    assert ck["format"] == "forestvo" and ck["train"]["step"] == 40 and ck["train"]["config"]["train"]["steps"] == 40
+    state = torch.load(tmp_path / "run" / "resume.pt", weights_only=True)
+    assert state["format"] == "forestbench_resume" and "optimizer" in state and "sampler" in state["task"]
 
 
 def test_resume_gives_identical_continuation(tmp_path):
     torch.set_num_threads(1)
-    full = trainer.train(_tiny_conf(20), tmp_path / "full")
-    trainer.train(_tiny_conf(10), tmp_path / "split")
-    resumed = trainer.train(_tiny_conf(20), tmp_path / "split", resume=True)
+    full = vo_task.train(_tiny_conf(20), tmp_path / "full")
+    vo_task.train(_tiny_conf(10), tmp_path / "split")
+    resumed = vo_task.train(_tiny_conf(20), tmp_path / "split", resume=True)
     a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
     b = torch.load(tmp_path / "split" / "last.pt", weights_only=True)
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
-    assert full["val"]["loss"] == resumed["val"]["loss"]
-    assert [h["val_loss"] for h in a["history"]] == [h["val_loss"] for h in b["history"]]
+    cols = ["step", "train_total", "val_loss", "val_t_err_m"]
+    assert full["metrics"][cols].equals(resumed["metrics"][cols])
 
 
 def test_existing_run_needs_resume_and_same_config(tmp_path):
     torch.set_num_threads(1)
-    trainer.train(_tiny_conf(2, val_every=2, ckpt_every=2), tmp_path / "r")
+    vo_task.train(_tiny_conf(2, val_every=2), tmp_path / "r")
     with pytest.raises(CacheExistsError, match="--resume"):
-        trainer.train(_tiny_conf(2, val_every=2, ckpt_every=2), tmp_path / "r")
-    with pytest.raises(ConfigError, match="another config"):
-        trainer.train(_tiny_conf(4, val_every=2, ckpt_every=2, lr=1e-2), tmp_path / "r", resume=True)
-    with pytest.raises(InputError, match="no checkpoint"):
-        trainer.train(_tiny_conf(2), tmp_path / "none", resume=True)
+        vo_task.train(_tiny_conf(2, val_every=2), tmp_path / "r")
+    with pytest.raises(ConfigError, match=r"another config \(changed: train.lr\)"):
+        vo_task.train(_tiny_conf(4, val_every=2, lr=1e-2), tmp_path / "r", resume=True)
+    again = vo_task.train(_tiny_conf(2, val_every=2, lr=1e-2), tmp_path / "r", overwrite=True)  # replaced
+    assert again["metrics"]["step"].tolist() == [2]
+    assert torch.load(tmp_path / "r" / "last.pt", weights_only=True)["train"]["config"]["train"]["lr"] == 1e-2
 
 
 def test_config_files_load_and_reject_unknown_keys(tmp_path):
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1] / "configs" / "train"
-    paper = trainer.load_config(root / "forestvo_paper.toml")
+    paper = vo_config.load_config(root / "forestvo_paper.toml")
     t = paper["train"]
     assert (t["steps"], t["batch_size"], t["lr"], t["weight_decay"], t["beta"]) == (28000, 128, 1e-3, 1e-5, 100.0)
     assert count_parameters(PoseTransformer(paper["model"])) == 531_721
     assert paper["data"]["matcher"] == "superpoint-lightglue"
-    trainer.load_config(root / "forestvo_tiny.toml")
+    vo_config.load_config(root / "forestvo_tiny.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("[train]\nstepz = 3\n")
     with pytest.raises(ConfigError, match="stepz"):
-        trainer.load_config(bad)
+        vo_config.load_config(bad)
+    # configs written before the one-loop redesign are refused with one line naming the new place
+    old = tmp_path / "old.toml"
+    old.write_text('seed = 0\n[train]\nsteps = 3\n')
+    with pytest.raises(ConfigError, match=r"key 'seed' moved to \[train\] seed"):
+        vo_config.load_config(old)
+    with pytest.raises(ConfigError, match="train.ckpt_every' was removed"):
+        vo_config.load_config(None, {"train": {"ckpt_every": 5}})
 
 
 def test_coord_norms_keep_the_parameter_count_and_are_linear():

@@ -7,7 +7,8 @@ import pytest
 
 from forestbench.conventions import inv_T
 from forestbench.errors import CacheExistsError
-from forestbench.train import forestvo as trainer
+from forestbench.train.forestvo import config as vo_config
+from forestbench.train.forestvo import trainset as trainer
 
 
 @pytest.fixture(scope="module")
@@ -89,13 +90,12 @@ max_keypoints = 128
 steps = 3
 batch_size = 4
 val_every = 3
-ckpt_every = 3
 progress = false
 """)
-    rc = main(["train", "forestvo", "--config", str(cfg), "--out", str(tmp_path / "run"), "--set", "seed=2"])
+    rc = main(["train", "forestvo", "--config", str(cfg), "--out", str(tmp_path / "run"), "--set", "train.seed=2"])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "constant-motion predictor" in out
+    assert "constant_motion_t_err_m=" in out and "val_t_err_m=" in out
     assert (tmp_path / "run" / "last.pt").is_file()
     assert list((tmp_path / "run" / "cache").glob("vo_trainset-*.h5"))
 
@@ -104,7 +104,7 @@ def test_read_only_datasets_are_what_rank_zero_built(synth_root, tmp_path):
     """Under torchrun rank 0 builds the trainset and the other ranks read it (build=False): the same
     samples, and reading writes nothing and refuses nothing."""
     pytest.importorskip("forestbench.baselines.sift", reason="sift-nn baseline missing")
-    conf = trainer.load_config(overrides={"data": {"source": "trajectories", "roots": [str(synth_root)],
+    conf = vo_config.load_config(overrides={"data": {"source": "trajectories", "roots": [str(synth_root)],
                                                    "matcher": "sift-nn", "matcher_conf": {"max_keypoints": 128}}})
     built = trainer.make_datasets(conf, tmp_path, progress=False)
     cache = sorted((tmp_path / "cache").glob("vo_trainset-*.h5"))

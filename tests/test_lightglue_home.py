@@ -37,7 +37,7 @@ def official_dir(tmp_path_factory):
 
 
 def _train_conf(weights_dir, matcher="lightglue", **lightglue):
-    from forestbench.train.forestglue import load_config
+    from forestbench.train.forestglue.config import load_config
 
     return load_config(TINY, {"train": {"init": "official", "matcher": matcher, "matcher_init": "kornia",
                                         "weights_dir": str(weights_dir)},
@@ -46,7 +46,7 @@ def _train_conf(weights_dir, matcher="lightglue", **lightglue):
 
 
 def _training_matcher(weights_dir, matcher="lightglue"):
-    from forestbench.train.forestglue import build_matcher, init_matcher
+    from forestbench.train.forestglue.matcher import build_matcher, init_matcher
 
     conf = _train_conf(weights_dir, matcher)
     model, _ = build_matcher(conf, 256)
@@ -64,7 +64,7 @@ def _features(seed: int, n: int = 40) -> Features:
 
 def test_defaults_are_one_config():
     from forestbench.baselines.forestglue import LIGHTGLUE_SUPERPOINT_CONF
-    from forestbench.train.forestglue import load_config
+    from forestbench.train.forestglue.config import load_config
 
     assert load_config(None)["lightglue"] == home.default_conf  # the training table's defaults
     assert LIGHTGLUE_SUPERPOINT_CONF == home.official_conf("superpoint") == home.default_conf
@@ -107,7 +107,7 @@ def test_training_superglue_from_official_equals_the_baseline(official_dir):
 
 
 def test_official_init_errors_name_the_file_and_the_keys(official_dir, tmp_path):
-    from forestbench.train.forestglue import build_matcher, init_matcher
+    from forestbench.train.forestglue.matcher import build_matcher, init_matcher
 
     conf = _train_conf(tmp_path)  # an empty weights folder
     model, _ = build_matcher(conf, 256)

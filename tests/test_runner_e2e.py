@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from forestbench.results import read_results
-from forestbench.runner import run_benchmark_detailed
+from forestbench.run import run_benchmark_detailed
 
 
 @pytest.fixture(scope="module")

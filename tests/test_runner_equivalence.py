@@ -19,7 +19,8 @@ from forestbench.metrics.matching import (
     sym_epipolar_error,
 )
 from forestbench.metrics.pose import AUC_THRESHOLDS_PLOT_DEG, pose_auc, pose_error
-from forestbench.runner import PER_PAIR_COLUMNS, run_benchmark_detailed
+from forestbench.metrics.pairs import PER_PAIR_COLUMNS
+from forestbench.run import run_benchmark_detailed
 
 SIFT = {"max_keypoints": 512}
 

@@ -65,7 +65,7 @@ def build_synthetic(tmp: Path) -> Path:
 
 
 def per_pair(ps_path: Path, baseline: str, weights_dir: Path, out: Path, max_pairs: int | None) -> pd.DataFrame:
-    from forestbench.runner import run_benchmark_detailed
+    from forestbench.run import run_benchmark_detailed
 
     conf = {**BASELINES[baseline], "weights_dir": str(weights_dir)}
     res = run_benchmark_detailed(ps_path, baseline, conf, out_dir=out, max_pairs=max_pairs, progress=False)

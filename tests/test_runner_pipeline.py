@@ -11,7 +11,7 @@ from conftest import build_synth_pairset
 from forestbench.errors import ConfigError, InputError, WeightsError
 from forestbench.metrics import pose_auc
 from forestbench.results import read_results, remove_run, write_run
-from forestbench.runner import MATCH_DTYPE_DENSE, load_matrix, plan_run, run_benchmark, run_benchmark_detailed, run_matrix
+from forestbench.run import MATCH_DTYPE_DENSE, load_matrix, plan_run, run_benchmark, run_benchmark_detailed, run_matrix
 
 SIFT = {"max_keypoints": 256}
 
@@ -253,7 +253,7 @@ def test_cache_in_use_is_refused_not_moved(synth_pairset, tmp_path):
     import sys
 
     from forestbench.errors import CacheExistsError
-    from forestbench.runner import export_predictions
+    from forestbench.run import export_predictions
 
     plan = plan_run(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=1)
     export_predictions(plan, progress=False)

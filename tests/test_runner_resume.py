@@ -12,7 +12,7 @@ import h5py
 import pandas as pd
 
 from forestbench.results import read_results
-from forestbench.runner import run_benchmark_detailed
+from forestbench.run import run_benchmark_detailed
 
 
 def _done_sessions(cache_path, group):

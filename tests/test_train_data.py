@@ -7,9 +7,14 @@ import pytest
 
 from forestbench.conventions import IGNORED
 from forestbench.errors import ConfigError
-from forestbench.train import augment, homography
-from forestbench.train.glue_data import FeatureCache, HomographyFeatureData, collate
+from forestbench.train.forestglue import homography
+from forestbench.train.forestglue.data import FeatureCache, HomographyFeatureData, collate
 from forestbench.types import Features
+
+
+def _no_augmentation() -> dict:
+    """An augmentation config with every probability zero."""
+    return {op: {**c, "p": 0.0} for op, c in homography.augment_default_conf.items()}
 
 
 def _coord_image(w=400, h=300):
@@ -74,15 +79,15 @@ def test_difficulty_out_of_range_is_refused():
 
 def test_augment_seeded_and_each_op_acts():
     img = _textured(np.random.default_rng(1))
-    a = augment.photometric_augment(img, np.random.default_rng(5))
-    b = augment.photometric_augment(img, np.random.default_rng(5))
+    a = homography.photometric_augment(img, np.random.default_rng(5))
+    b = homography.photometric_augment(img, np.random.default_rng(5))
     np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(augment.photometric_augment(img, np.random.default_rng(5),
-                                                              augment.no_augmentation()), img)
-    for op in augment.default_conf:
-        conf = augment.no_augmentation()
+    np.testing.assert_array_equal(homography.photometric_augment(img, np.random.default_rng(5),
+                                                              _no_augmentation()), img)
+    for op in homography.augment_default_conf:
+        conf = _no_augmentation()
         conf[op]["p"] = 1.0
-        out = augment.photometric_augment(img, np.random.default_rng(3), conf)
+        out = homography.photometric_augment(img, np.random.default_rng(3), conf)
         assert out.shape == img.shape and out.dtype == np.uint8
         assert np.abs(out.astype(int) - img).mean() > 0.05, op
 
@@ -116,7 +121,7 @@ def test_homography_labels_and_feature_cache(tmp_path):
     (tmp_path / "img").mkdir()
     folder = _image_folder(tmp_path / "img")
     pairs = homography.HomographyPairs(homography.list_images(folder), {"patch_wh": [120, 90]}, seed=3,
-                                       augment_conf=augment.no_augmentation(), length=4)
+                                       augment_conf=_no_augmentation(), length=4)
     data = HomographyFeatureData(pairs, GridExtractor(), fixed=True, cache_dir=tmp_path / "cache")
     it = data.get(1)
     m0 = it["gt_matches0"]
@@ -174,7 +179,7 @@ def test_colour_filter_removes_moving_leaf_labels(tmp_path):
 
     from forestbench.loaders import build_tartanair_pairset
     from forestbench.loaders.synthetic import generate
-    from forestbench.train.glue_data import DepthFeatureData
+    from forestbench.train.forestglue.data import DepthFeatureData
 
     root = generate(tmp_path / "syn", frames=4, width=320, height=240, dynamic=True, progress=False)[0]
     ps_path = build_tartanair_pairset(tmp_path / "syn", tmp_path / "dyn.h5", progress=False)
@@ -202,7 +207,7 @@ def test_colour_filter_removes_moving_leaf_labels(tmp_path):
 def test_kaiming_random_superpoint_descriptors_are_less_degenerate():
     import torch
 
-    from forestbench.train.glue_data import FrozenExtractor
+    from forestbench.train.forestglue.data import FrozenExtractor
     from forestbench.types import View
 
     torch.set_num_threads(1)
@@ -237,7 +242,7 @@ def _trajectories(root, names=("P000", "P001", "P002"), n=2):
 
 
 def test_validation_sequences_are_held_out_by_name(tmp_path):
-    from forestbench.train.forestglue import split_sequences
+    from forestbench.train.forestglue.data import split_sequences
 
     root = _trajectories(tmp_path)
     train, val = split_sequences(root, ["P002"])
@@ -256,7 +261,8 @@ def test_validation_sequences_are_held_out_by_name(tmp_path):
 def test_homography_training_refuses_validation_from_its_own_frames(tmp_path):
     """Without val_sequences / val_images there is no held-out validation: a clear error, not a
     split of neighbouring frames of one trajectory."""
-    from forestbench.train.forestglue import build_datasets, load_config
+    from forestbench.train.forestglue.config import load_config
+    from forestbench.train.forestglue.data import build_datasets
 
     root = _trajectories(tmp_path)
     conf = load_config(None, {"data": {"images": str(root), "n_train": 2, "n_val": 2, "cache": False}})

@@ -3,7 +3,6 @@ single-process run, resume included; rank 0 alone writes the files."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -16,7 +15,7 @@ import pytest
 import torch
 
 from forestbench.errors import ConfigError
-from forestbench.train.distributed import Dist, DistributedBatchSampler
+from forestbench.train.ddp import Dist, DistributedBatchSampler
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -77,7 +76,7 @@ def test_device_per_process():
 
 
 # -- ForestVO -------------------------------------------------------------------------------------
-VO_SETS = ["train.batch_size=8", "train.val_every=1", "train.ckpt_every=2", "train.progress=false",
+VO_SETS = ["train.batch_size=8", "train.val_every=1", "train.progress=false",
            "train.num_threads=1", "data.synthetic.n_train=64", "data.synthetic.n_val=16",
            "data.synthetic.min_points=24", "data.synthetic.max_points=48", "model.d_model=32", "model.ff_dim=64"]
 
@@ -91,7 +90,9 @@ def _vo_args(out: Path, steps: int, *extra: str) -> list[str]:
 
 
 def _history(out: Path) -> list[dict]:
-    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    import pandas as pd
+
+    return pd.read_csv(out / "metrics.csv").to_dict(orient="records")
 
 
 def test_forestvo_two_processes_follow_single_process_and_resume(tmp_path):
@@ -104,12 +105,12 @@ def test_forestvo_two_processes_follow_single_process_and_resume(tmp_path):
     _torchrun(_vo_args(tmp_path / "ddp", 4, "--resume"))
     ref, got = _history(tmp_path / "single"), _history(tmp_path / "ddp")
     assert [r["step"] for r in got] == [1, 2, 3, 4]  # one writer: rank 0 logged each step once
-    for key in ("train_loss", "val_loss", "val_t_err_m", "val_R_err_deg"):
+    for key in ("train_total", "val_loss", "val_t_err_m", "val_R_err_deg"):
         np.testing.assert_allclose([r[key] for r in got], [r[key] for r in ref], rtol=1e-4, err_msg=key)
     # (the weights themselves are not compared: attention key biases get only rounding noise as
     # gradient, which Adam scales to steps of size lr, so they differ while every output agrees)
-    assert safe_torch_load(tmp_path / "ddp" / "last.pt")["step"] == 4
-    assert json.loads((tmp_path / "ddp" / "final_metrics.json").read_text())["processes"] == 2
+    ck = safe_torch_load(tmp_path / "ddp" / "last.pt")
+    assert ck["train"]["step"] == 4 and ck["train"]["processes"] == 2
 
 
 # -- ForestGlue -----------------------------------------------------------------------------------
@@ -147,10 +148,10 @@ def test_forestglue_two_processes_follow_single_process_and_resume(tmp_path, fra
     assert cli(_fg_args(tmp_path / "single", frames, 2)) == 0
     _torchrun(_fg_args(tmp_path / "ddp", frames, 1))
     _torchrun(_fg_args(tmp_path / "ddp", frames, 2, "--resume"))
-    ref, got = (pd.read_csv(tmp_path / d / "curves.csv") for d in ("single", "ddp"))
+    ref, got = (pd.read_csv(tmp_path / d / "metrics.csv") for d in ("single", "ddp"))
     assert got["epoch"].tolist() == [0, 1]
     for key in ("train_total", "train_nll", "train_conf", "val_loss", "val_precision", "val_recall"):
         np.testing.assert_allclose(got[key], ref[key], rtol=1e-4, atol=1e-6, err_msg=key)
     ck = safe_torch_load(tmp_path / "ddp" / "last.pt")
     assert ck["train"]["epoch"] == 1 and ck["train"]["processes"] == 2
-    assert not any(p.name.endswith(".tmp") for p in (tmp_path / "ddp").iterdir())
+    assert not any(".tmp" in p.name for p in (tmp_path / "ddp").iterdir())

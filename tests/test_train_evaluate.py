@@ -1,4 +1,4 @@
-"""forestbench.train.evaluate: every metric against hand-computed values, the controls, the bootstrap
+"""forestbench.train.forestglue.heldout: every metric against hand-computed values, the controls, the bootstrap
 over source frames, and `forestbench train forestglue --eval` end to end."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forestbench.train import evaluate as ev
+from forestbench.train.forestglue import heldout as ev
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -112,7 +112,7 @@ def test_magsac_recovers_homography_with_outliers():
     rng = np.random.default_rng(0)
     H = np.array([[0.9, -0.2, 30.0], [0.25, 1.1, -12.0], [1e-4, -2e-4, 1.0]])
     p0 = rng.uniform(0, 300, size=(120, 2))
-    from forestbench.train.homography import warp_points
+    from forestbench.train.forestglue.homography import warp_points
 
     p1 = warp_points(H, p0)
     p1[:40] = rng.uniform(0, 300, size=(40, 2))  # a third are outliers
@@ -165,10 +165,18 @@ def test_evaluation_table_gains_and_frame_bootstrap():
         ev.metric(t6, "forestglue", "nothing")
 
 
-def test_frame_resamples_are_multiplicities():
-    r = ev.frame_resamples(5, 100, 0)
-    assert r.shape == (100, 5) and np.all(r.sum(1) == 5)
-    np.testing.assert_array_equal(r, ev.frame_resamples(5, 100, 0))
+def test_pair_resamples_draw_whole_frames():
+    """The pairs cut from one frame are resampled together (metrics/bootstrap.py's cluster bootstrap)."""
+    frame_of_pair = np.array([0, 0, 1, 2, 2, 2, 3, 4])
+    r = ev.pair_resamples(frame_of_pair, 100, 0)
+    assert r.shape == (100, 8)
+    for f in range(5):  # every pair of a frame has its frame's multiplicity
+        same = r[:, frame_of_pair == f]
+        assert (same == same[:, :1]).all()
+    frames = np.stack([r[:, np.flatnonzero(frame_of_pair == f)[0]] for f in range(5)], 1)
+    assert np.all(frames.sum(1) == 5) and frames.std() > 0  # 5 frames drawn with replacement
+    np.testing.assert_array_equal(r, ev.pair_resamples(frame_of_pair, 100, 0))
+    assert not np.array_equal(r, ev.pair_resamples(frame_of_pair, 100, 1))
 
 
 # -- end to end: --eval on a run whose training changed nothing ----------------------------------------------
@@ -223,7 +231,7 @@ def test_cli_eval_writes_table_and_step0_equals_untrained_run(tmp_path, two_fore
 
 def test_eval_without_heldout_images_is_a_config_error(two_forests):
     from forestbench.errors import ConfigError
-    from forestbench.train.forestglue import load_config
+    from forestbench.train.forestglue.config import load_config
 
     conf = load_config(REPO / "configs/train/forestglue_accept.toml")
     with pytest.raises(ConfigError, match="evaluation.images"):

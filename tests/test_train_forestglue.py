@@ -11,7 +11,8 @@ import torch
 
 from forestbench.baselines.weights import safe_torch_load
 from forestbench.errors import CacheExistsError, ConfigError
-from forestbench.train.forestglue import load_config, lr_at, train
+from forestbench.train.forestglue.config import load_config, lr_at
+from forestbench.train.forestglue.task import train
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "train" / "forestglue_tiny.toml"
@@ -70,7 +71,7 @@ def test_homography_training_loss_falls_and_resumes(tmp_path, forest_frames, ali
     out = tmp_path / "run"
     conf = _tiny(aliked_weights_dir, forest_frames, train={"epochs": 2})
     first = train(conf, out)
-    for name in ("best.pt", "last.pt", "resume.pt", "curves.csv", "curves.parquet", "train.log"):
+    for name in ("best.pt", "last.pt", "resume.pt", "metrics.csv", "metrics.parquet", "train.log", "config.json"):
         assert (out / name).is_file(), name
     with pytest.raises(CacheExistsError):
         train(conf, out)  # an existing run is never silently overwritten
@@ -78,9 +79,9 @@ def test_homography_training_loss_falls_and_resumes(tmp_path, forest_frames, ali
     with pytest.raises(ConfigError, match="another config"):
         train(changed, out, resume=True)
     res = train(_tiny(aliked_weights_dir, forest_frames, train={"epochs": 3}), out, resume=True)
-    curves = res["curves"]
+    curves = res["metrics"]
     assert curves["epoch"].tolist() == [0, 1, 2]
-    np.testing.assert_allclose(curves["train_total"][:2], first["curves"]["train_total"])
+    np.testing.assert_allclose(curves["train_total"][:2], first["metrics"]["train_total"])
     assert curves["train_total"].iloc[-1] < curves["train_total"].iloc[0]
     assert curves["val_loss"].iloc[-1] < curves["val_loss"].iloc[0]
 
@@ -104,7 +105,7 @@ def test_aliked_checkpoint_is_benchmarked_by_forestbench_run(tmp_path, forest_ro
     from forestbench.baselines import get_baseline
     from forestbench.cli import main as cli
     from forestbench.loaders import build_tartanair_pairset
-    from forestbench.train.homography import read_rgb
+    from forestbench.train.forestglue.homography import read_rgb
 
     torch.set_num_threads(1)
     out = tmp_path / "run"
@@ -133,7 +134,7 @@ def test_superpoint_run_via_cli_loads_in_forestglue_baseline(tmp_path, forest_fr
     regular ForestGlue checkpoint that the forestglue baseline benchmarks."""
     from forestbench.baselines import get_baseline
     from forestbench.cli import main as cli
-    from forestbench.train.homography import read_rgb
+    from forestbench.train.forestglue.homography import read_rgb
 
     torch.set_num_threads(1)
     out = tmp_path / "sp"
@@ -155,7 +156,8 @@ def test_superpoint_run_via_cli_loads_in_forestglue_baseline(tmp_path, forest_fr
              "--set", "lightglue.n_layers=2", "--set", "lightglue.num_heads=2"]
     assert cli(again) == 1  # the run in --out is refused ...
     assert cli(again + ["--overwrite"]) == 0  # ... unless --overwrite replaces it
-    assert cli(again + ["--overwrite", "--resume"]) == 1  # contradictory
+    with pytest.raises(SystemExit):  # contradictory: argparse refuses the pair
+        cli(again + ["--overwrite", "--resume"])
     assert safe_torch_load(out / "last.pt")["train"]["config"]["data"]["n_train"] == 4
     bl = get_baseline("forestglue", checkpoint=str(out / "best.pt"), max_keypoints=64)
     img = read_rgb(sorted(forest_frames.iterdir())[0])
@@ -173,7 +175,7 @@ def test_superglue_training_runs(tmp_path, forest_frames, aliked_weights_dir):
                             "sinkhorn_iterations": 10},
                  data={"n_train": 8, "n_val": 4})
     res = train(conf, tmp_path / "sg")
-    assert math.isfinite(res["curves"]["train_total"].iloc[0])
+    assert math.isfinite(res["metrics"]["train_total"].iloc[0])
     ck = safe_torch_load(tmp_path / "sg" / "best.pt")
     assert ck["matcher"]["type"] == "superglue"
     build_matcher("superglue", ck["matcher"]["conf"], ck["matcher"]["state_dict"])  # strict load
@@ -189,7 +191,7 @@ def test_depth_finetuning_on_tartanair_sample(tmp_path, tartanair_sample, aliked
                  data={"kind": "depth", "pairset": str(ps), "max_pairs": 4, "max_val_pairs": 2},
                  extractor={"max_keypoints": 128})
     res = train(conf, tmp_path / "depth")
-    row = res["curves"].iloc[-1]
+    row = res["metrics"].iloc[-1]
     assert {"pose_auc@5deg", "pose_auc@10deg", "pose_auc@20deg", "val_precision", "val_recall"} <= set(row.index)
     assert math.isfinite(row["train_total"]) and row["train_epipolar"] >= 0.0
     assert (tmp_path / "depth" / "best.pt").is_file()
@@ -220,23 +222,27 @@ def test_depth_finetuning_scratch_on_dynamic_synthetic(tmp_path, aliked_weights_
     ck = safe_torch_load(tmp_path / "scratch" / "best.pt")
     assert ck["train"]["init"].endswith(str(Path("pretrain") / "best.pt"))
     assert ck["train"]["config"]["data"]["labels"]["colour_filter"] is True
-    assert math.isfinite(res["curves"]["train_total"].iloc[-1])
+    assert math.isfinite(res["metrics"]["train_total"].iloc[-1])
 
 
 def test_cache_dir_does_not_change_the_run_hash():
     """Moving the feature cache (data.cache_dir) must not make --resume refuse a run; other keys must."""
-    from forestbench.cache import config_hash
-    from forestbench.train.forestglue import _config_for_hash
+    from forestbench.train import checkpoint, loop
+    from forestbench.train.forestglue.config import RESUMABLE
+
+    def identity(conf):
+        return checkpoint.run_identity(conf, loop.RESUMABLE + RESUMABLE)
 
     base = load_config(TINY)
-    moved = load_config(TINY, {"data": {"cache_dir": "/elsewhere"}})
+    moved = load_config(TINY, {"data": {"cache_dir": "/elsewhere"}, "train": {"epochs": 99, "device": "cuda"}})
     other = load_config(TINY, {"train": {"init_temperature": 0.05}})
-    assert config_hash(_config_for_hash(base)) == config_hash(_config_for_hash(moved))
-    assert config_hash(_config_for_hash(base)) != config_hash(_config_for_hash(other))
+    assert identity(base)["hash"] == identity(moved)["hash"]
+    assert identity(base)["hash"] != identity(other)["hash"]
+    assert checkpoint.differing_keys(identity(base)["config"], identity(other)["config"]) == ["train.init_temperature"]
 
 
 def test_freeze_parameters_by_prefix():
-    from forestbench.train.forestglue import freeze_parameters
+    from forestbench.train.forestglue.matcher import freeze_parameters
     from forestbench.baselines.lightglue import build_lightglue
 
     model = build_lightglue({"input_dim": 32, "descriptor_dim": 32, "n_layers": 2, "flash": False})

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from forestbench.baselines.lightglue import build_lightglue
-from forestbench.train.lightglue_train import extract_matches, train_forward
+from forestbench.train.forestglue.matcher import extract_matches, train_forward
 
 CONF = {"input_dim": 32, "descriptor_dim": 32, "n_layers": 3, "num_heads": 2, "flash": False,
         "depth_confidence": -1, "width_confidence": -1}
@@ -98,7 +98,7 @@ def test_residual_identity_init_reproduces_dual_softmax_mnn():
     """Untrained, every layer is the identity and the head is dual softmax of the raw descriptors."""
     import numpy as np
 
-    from forestbench.train.lightglue_train import residual_identity_init
+    from forestbench.train.forestglue.matcher import residual_identity_init
 
     torch.set_num_threads(1)
     model, d = _model(), _inputs(M=40, N=35)
@@ -124,7 +124,7 @@ def test_residual_identity_init_reproduces_dual_softmax_mnn():
 
 def test_residual_identity_init_trains_every_branch():
     """The zeroed FFN outputs must not block learning: after one step every branch has moved."""
-    from forestbench.train.lightglue_train import residual_identity_init
+    from forestbench.train.forestglue.matcher import residual_identity_init
 
     torch.set_num_threads(1)
     model, d = _model(), _inputs()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from forestbench.train.losses import (confidence_bce, epipolar_hinge, lightglue_loss, lightglue_nll,
+from forestbench.train.forestglue.losses import (confidence_bce, epipolar_hinge, lightglue_loss, lightglue_nll,
                                       predicted_matches, superglue_nll, symmetric_epipolar_error)
 
 

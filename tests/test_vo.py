@@ -11,13 +11,15 @@ from forestbench import vo
 from forestbench.conventions import T_to_pose7
 from forestbench.errors import ConfigError, InputError
 from forestbench.metrics.trajectory import evaluate_files, read_pose_file
-from forestbench.train import forestvo as trainer
+from forestbench.train.forestvo import config as vo_config
+from forestbench.train.forestvo import task as vo_task
+from forestbench.train.forestvo import trainset as vo_trainset
 from forestbench.types import Matches, View
 
 
 def _synthetic_matches(seed=0, **over):
-    conf = {**trainer.DEFAULT_CONFIG["data"]["synthetic"], "pixel_noise_px": 0.0, "outlier_ratio": 0.0, **over}
-    coords, T_rel = trainer.synthetic_pair(np.random.default_rng(seed), conf)
+    conf = {**vo_config.default_conf["data"]["synthetic"], "pixel_noise_px": 0.0, "outlier_ratio": 0.0, **over}
+    coords, T_rel = vo_trainset.synthetic_pair(np.random.default_rng(seed), conf)
     return Matches(coords[:, :2], coords[:, 2:], np.ones(len(coords))), T_rel
 
 
@@ -161,13 +163,13 @@ def tiny_checkpoint(tmp_path_factory):
     import torch
 
     torch.set_num_threads(1)
-    conf = trainer.load_config(None, {
+    conf = vo_config.load_config(None, {
         "model": {"d_model": 16, "num_heads": 2, "num_layers": 1, "ff_dim": 32, "coord_norm": "image",
                   "positional_encoding": False},
         "data": {"max_matches": 64, "synthetic": {"n_train": 128, "n_val": 32, "max_points": 96}},
-        "train": {"steps": 10, "batch_size": 16, "val_every": 10, "ckpt_every": 10, "progress": False}})
+        "train": {"steps": 10, "batch_size": 16, "val_every": 10, "progress": False}})
     out = tmp_path_factory.mktemp("ck")
-    trainer.train(conf, out)
+    vo_task.train(conf, out)
     return out / "last.pt"
 
 
@@ -212,7 +214,7 @@ def test_read_sequence_errors(tmp_path):
         vo.read_sequence(tmp_path / "nope")
 
 
-def test_bench_writes_tables_and_plots(synth_seq, tmp_path):
+def test_bench_writes_tables_and_plots(synth_seq, tiny_checkpoint, tmp_path):
     _need_sift()
     pd = pytest.importorskip("pandas")
     matrix = tmp_path / "vo.toml"
@@ -240,8 +242,7 @@ set = {{ max_keypoints = 256 }}
 name = "fvo-tiny"
 method = "forestvo"
 baseline = "sift-nn"
-train_config = "{tmp_path / 'tiny.toml'}"
-train_set = {{ train = {{ steps = 4, batch_size = 8, val_every = 4, ckpt_every = 4, progress = false }} }}
+checkpoint = "{tiny_checkpoint}"
 
 [[method]]
 name = "disk-missing-weights"
@@ -249,19 +250,6 @@ method = "geometric"
 baseline = "disk-nn"  # (ALIKED's weights are bundled)
 set = {{ weights_dir = "{tmp_path / 'no-weights'}" }}
 optional = true
-""")
-    (tmp_path / "tiny.toml").write_text("""
-[model]
-d_model = 16
-num_heads = 2
-num_layers = 1
-ff_dim = 32
-coord_norm = "image"
-[data]
-max_matches = 32
-[data.synthetic]
-n_train = 64
-n_val = 16
 """)
     res = vo.run_bench(matrix, tmp_path / "res")
     assert len(res["rows"]) == 2 and len(res["skipped"]) == 1
@@ -300,6 +288,7 @@ def test_vo_bench_matrix_end_to_end_and_resumes(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "geo on synth (8 frames) ..." in text
     assert "method 'fvo' skipped" in text and "1 methods skipped" in text
+    assert "vo bench does not train: run `forestbench train forestvo --config" in text  # it never trains
     # 8 frames of a forest walk are far shorter than the shortest kitti segment (5 m).
     assert "kitti n/a (GT path shorter than the shortest segment, 5 m)" in text
     per_seq = pd.read_parquet(out / "per_sequence.parquet")

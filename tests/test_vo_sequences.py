@@ -263,12 +263,12 @@ def _imported_modules(path) -> set[str]:
 
 
 def test_forestvo_training_does_not_import_vo():
-    """forestbench.vo imports the trainer (to train a checkpoint for the matrix); the trainer must
-    not import forestbench.vo back."""
-    mods = _imported_modules(REPO / "forestbench" / "train" / "forestvo.py")
-    assert not {m for m in mods if m == "forestbench.vo" or m.startswith("forestbench.vo.")}, mods
-    assert "forestbench.train.forestvo" in set().union(
-        *(_imported_modules(p) for p in (REPO / "forestbench" / "vo").glob("*.py")))
+    """The trainer does not import forestbench.vo, and forestbench.vo never trains (nothing in it imports
+    forestbench.train: `vo bench` names the train command when a checkpoint is missing)."""
+    train = set().union(*(_imported_modules(p) for p in (REPO / "forestbench" / "train").rglob("*.py")))
+    assert not {m for m in train if m == "forestbench.vo" or m.startswith("forestbench.vo.")}
+    vo = set().union(*(_imported_modules(p) for p in (REPO / "forestbench" / "vo").glob("*.py")))
+    assert not {m for m in vo if m.startswith("forestbench.train")}, vo
 
 
 def test_generic_readers_live_in_loaders_frames():

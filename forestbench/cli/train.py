@@ -1,22 +1,24 @@
-"""`forestbench train forestvo|forestglue`: training entry points (lazy imports)."""
+"""`forestbench train forestvo|forestglue`: load the config, join torchrun's group, train, report.
+
+The trainers (``forestbench.train.<model>.task.train``) take a config dict and keyword arguments;
+this module maps the command line onto them and imports them only when a command runs.
+"""
 
 from __future__ import annotations
 
 import importlib
-import os
 
-# model -> module exposing add_arguments(parser) and main(args) -> int
-TRAINERS = {
-    "forestvo": "forestbench.train.forestvo",
-    "forestglue": "forestbench.train.forestglue",
-}
+#: model -> its package under forestbench.train (config.load_config, task.train)
+TRAINERS = ("forestvo", "forestglue")
+INITS = ("random", "official", "checkpoint", "scratch")
 
 
 def register(sub) -> None:
     p = sub.add_parser("train", help="train ForestVO's pose transformer or a ForestGlue matcher",
                        description="Train a model from a TOML config; --set key=value overrides config keys. "
-                                   "Under `torchrun --nproc-per-node N` the N processes train together "
-                                   "(DistributedDataParallel; docs/training.md).")
+                                   "Every run writes config.json, train.log, metrics.csv/.parquet, last.pt, "
+                                   "best.pt and resume.pt into --out. Under `torchrun --nproc-per-node N` the N "
+                                   "processes train together (DistributedDataParallel; docs/training.md).")
     tsub = p.add_subparsers(dest="model", metavar="MODEL")
     tsub.required = True
     for model in TRAINERS:
@@ -24,29 +26,69 @@ def register(sub) -> None:
         tp.add_argument("--config", required=True, help="TOML config file (see configs/train/)")
         tp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config key (dotted keys for nested tables); repeatable")
-        tp.add_argument("--out", help="output folder for checkpoints and logs (default: from config)")
-        tp.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
-        tp.add_argument("--device", default=None, help="cpu or cuda (default: from config)")
-        if model == "forestglue":  # forestvo's trainer has no overwrite mode: it only offers --resume
-            tp.add_argument("--overwrite", action="store_true",
-                            help="start afresh in an --out that already holds a run (its checkpoints and curves "
-                                 "are replaced; cached features of the same config are reused)")
-            tp.add_argument("--init", choices=("random", "official", "checkpoint", "scratch"), default=None,
+        tp.add_argument("--out", help="output folder (default: train.out of the config)")
+        mode = tp.add_mutually_exclusive_group()
+        mode.add_argument("--resume", action="store_true",
+                          help="continue the run in --out from its resume.pt (a new run when there is none)")
+        mode.add_argument("--overwrite", action="store_true",
+                          help="start afresh in an --out that already holds a run (its checkpoints and metrics "
+                               "are replaced; cached features and training sets of the same config are reused)")
+        tp.add_argument("--device", default=None, help="cpu or cuda (default: train.device of the config)")
+        if model == "forestglue":
+            tp.add_argument("--init", choices=INITS, default=None,
                             help="train.init: 'official' refines the official LightGlue file of the extractor "
                                  "(superpoint_lightglue.pth / aliked_lightglue.pth, or superglue_outdoor.pth) "
                                  "found in the weights folder (default: from config)")
             tp.add_argument("--eval", action="store_true",
                             help="after training, evaluate best.pt on the held-out pairs of the config's "
                                  "[evaluation] table against its controls; writes best.eval.parquet beside it")
-        tp.set_defaults(func=_run, _trainer=model)
+        tp.set_defaults(func=_run)
 
 
 def _run(args) -> int:
-    mod = importlib.import_module(TRAINERS[args._trainer])
-    rc = mod.main(args)
-    # Under torchrun only rank 0 evaluates: one process writes best.eval.parquet.
-    if rc == 0 and getattr(args, "eval", False) and os.environ.get("RANK", "0") == "0":
-        from forestbench.train.evaluate import main_eval
+    from forestbench.registry import parse_set_args
+    from forestbench.train import ddp
 
-        rc = main_eval(args)
-    return rc
+    config = importlib.import_module(f"forestbench.train.{args.model}.config")
+    conf = config.load_config(args.config, parse_set_args(args.set))
+    if args.device:
+        conf["train"]["device"] = args.device
+    if getattr(args, "init", None):  # argparse offers only valid values of train.init
+        conf["train"]["init"] = args.init
+    out = args.out or conf["train"]["out"]
+    dist = ddp.init_from_env(conf["train"]["device"])
+    try:
+        res = importlib.import_module(f"forestbench.train.{args.model}.task").train(
+            conf, out, resume=args.resume, overwrite=args.overwrite)
+    finally:
+        ddp.shutdown()
+    if not dist.is_main:  # under torchrun only rank 0 reports and evaluates
+        return 0
+    _report(res, conf)
+    if getattr(args, "eval", False):
+        return _evaluate(conf, res["best"])
+    return 0
+
+
+def _report(res: dict, conf: dict) -> None:
+    if not res["last"].exists():  # no epoch trained (e.g. train.epochs = 0): data caches are filled
+        print(f"no epoch trained, no checkpoint written (out: {res['out']}); data caches are filled")
+        return
+    last = res["metrics"].iloc[-1].to_dict() if len(res["metrics"]) else {}
+    print(f"best checkpoint: {res['best']} ({conf['train']['best_metric']}={res['best_value']})")
+    print(f"last checkpoint: {res['last']} (epoch {int(last.get('epoch', -1))}, step {int(last.get('step', 0))}"
+          f", {last.get('time_s', float('nan')):.1f} s of training)")
+    vals = [f"{k}={v:.4g}" for k, v in last.items() if k.startswith(("val_", "constant_motion_"))
+            and isinstance(v, float)]
+    if vals:
+        print("last validation: " + ", ".join(vals))
+
+
+def _evaluate(conf: dict, checkpoint) -> int:
+    from forestbench.train.forestglue.heldout import evaluate_from_config, summary_lines
+
+    table, path = evaluate_from_config(conf, checkpoint, device=str(conf["train"]["device"]))
+    for line in summary_lines(table):
+        print(line)
+    print(f"evaluation table: {path}")
+    return 0

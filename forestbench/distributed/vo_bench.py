@@ -67,7 +67,7 @@ def trajectory_specs(matrix_path, out_dir: Path, overwrite: bool, device: str | 
     for entry in mx["method"]:
         mp = vo.plan_method(entry, bench, out_dir, weights_dir)
         try:
-            ckpt = vo.method_checkpoint(entry, base, out_dir, device)
+            ckpt = vo.method_checkpoint(entry, base)
         except (ForestbenchError, ImportError):
             continue  # the serial pass reports it (or skips an optional method)
         for seq_entry, seq_dir in seqs:

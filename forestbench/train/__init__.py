@@ -1,0 +1,20 @@
+"""Training: one loop, two trainers (``forestbench train forestglue|forestvo``, ``cli/train.py``).
+
+Package map (each module imports only those above it):
+
+* ``ddp``: torchrun process group, rank-0 duties, the distributed batch sampler;
+* ``checkpoint``: atomic checkpoint files, ``resume.pt``, the run identity, RNG state;
+* ``config``: the one config loader (defaults <- TOML <- ``--set``; moved keys refused);
+* ``loop``: :func:`~forestbench.train.loop.fit` and the :class:`~forestbench.train.loop.Task` a
+  trainer supplies (build, prepare, batches, loss, validate, export); the ``[train]`` keys of
+  every trainer (``loop.default_conf``);
+* ``forestglue/``: ``homography`` (pairs, photometric augmentation), ``data`` (frozen extractors,
+  labelled feature datasets, feature cache), ``losses``, ``matcher`` (builders, initialisations,
+  training forward), ``heldout`` (evaluation of a checkpoint against its controls), ``config``,
+  ``task`` (``ForestGlueTask``, ``train``);
+* ``forestvo/``: ``trainset`` (synthetic samples, the trainset builder, the split), ``config``,
+  ``task`` (``ForestVOTask``, ``train``).
+
+Every run writes the same files (``loop``): config.json, train.log, metrics.csv/.parquet,
+last.pt, best.pt (the trainer's checkpoint, with its ``format`` tag) and resume.pt.
+"""

@@ -33,8 +33,7 @@ BENCH_DEFAULTS = {
     "device": "cpu",  # device of every method
     "kitti_lengths": "5..40",  # kitti_score segment lengths (m)
 }
-METHOD_KEYS = {"name", "method", "baseline", "set", "checkpoint", "train_config", "train_set", "ransac_th_px",
-               "optional"}
+METHOD_KEYS = {"name", "method", "baseline", "set", "checkpoint", "train_config", "ransac_th_px", "optional"}
 SEQUENCE_KEYS = {"name", "path", "synthetic", "camera", "optional"}
 
 
@@ -100,34 +99,10 @@ def _prepare_sequence(entry: dict, base: Path, out_dir: Path) -> Path | None:
 
 
 def _method_row(entry: dict, bench: dict) -> dict:
+    # train_config / train_set stay in the row so that run ids of earlier results are unchanged
     keep = {k: entry.get(k) for k in ("method", "baseline", "set", "checkpoint", "train_config", "train_set",
                                       "ransac_th_px")}
     return {"name": entry["name"], **keep, "bench": {k: bench[k] for k in ("scale", "max_frames", "kitti_lengths")}}
-
-
-def _ensure_checkpoint(entry: dict, base: Path, out_dir: Path, device: str) -> str | None:
-    """The method's checkpoint; trains it from ``train_config`` when missing (tiny configs)."""
-    ck = entry.get("checkpoint")
-    ck_path = _resolve(ck, base) if ck else None
-    if ck_path is not None and ck_path.is_file():
-        return str(ck_path)
-    if not entry.get("train_config"):
-        return None
-    from ..cache import config_hash
-    from ..train import forestvo as trainer
-
-    conf = trainer.load_config(_resolve(entry["train_config"], base), entry.get("train_set") or {})
-    conf["train"]["progress"] = False  # a resumable key: it does not enter the training's identity
-    train_dir = (ck_path.parent if ck_path is not None else out_dir / "train" / config_hash(conf))
-    last = train_dir / trainer.CHECKPOINT_NAME
-    if not (train_dir / "final_metrics.json").is_file():  # absent or interrupted: (re)start or resume
-        print(f"training {entry['name']} from {entry['train_config']} into {train_dir} "
-              f"({conf['train']['steps']} steps) ...", flush=True)
-        res = trainer.train(conf, train_dir, resume=last.is_file(), device=device)
-        v, c = res["val"], res["constant_motion"]
-        print(f"  held-out: t {v['t_err_m']:.3f} m, R {v['R_err_deg']:.2f} deg "
-              f"(constant motion: {c['t_err_m']:.3f} m, {c['R_err_deg']:.2f} deg)", flush=True)
-    return str(last)
 
 
 def _run_row(run_id: str, entry: dict, conf_row: dict, device: str, started_at: str, dataset: str) -> dict:
@@ -186,16 +161,20 @@ def plan_method(entry: dict, bench: dict, out_dir: Path, weights_dir=None) -> Me
                       float(entry.get("ransac_th_px", 0.5)), Path(out_dir) / "vo" / run_id)
 
 
-def method_checkpoint(entry: dict, base: Path, out_dir: Path, device: str) -> str | None:
-    """A forestvo method's checkpoint, trained first when missing (ConfigError when it cannot be);
-    None for a geometric method."""
+def method_checkpoint(entry: dict, base: Path) -> str | None:
+    """A forestvo method's checkpoint (ConfigError naming the train command when it is missing: the
+    bench never trains); None for a geometric method."""
     if entry["method"] != "forestvo":
         return None
-    ckpt = _ensure_checkpoint(entry, base, out_dir, device)
-    if ckpt is None:
-        raise ConfigError(f"method {entry['name']!r}: checkpoint {entry.get('checkpoint')!r} not found "
-                          f"and no train_config to train one")
-    return ckpt
+    ck = entry.get("checkpoint")
+    ck_path = _resolve(ck, base) if ck else None
+    if ck_path is not None and ck_path.is_file():
+        return str(ck_path)
+    config = entry.get("train_config") or "configs/train/forestvo_tiny.toml"
+    out = ck_path.parent if ck_path is not None else Path("runs/forestvo")
+    raise ConfigError(f"method {entry['name']!r}: checkpoint {ck!r} not found; vo bench does not train: run "
+                      f"`forestbench train forestvo --config {config} --out {out}` and set checkpoint = "
+                      f"\"{out / 'best.pt'}\"")
 
 
 def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = False, device: str | None = None,
@@ -245,7 +224,7 @@ def _bench_method(entry: dict, seqs: list, mx: dict, out_dir: Path, device: str,
     bench, base = mx["bench"], mx["path"].parent
     mp = plan_method(entry, bench, out_dir, weights_dir)
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    ckpt = method_checkpoint(entry, base, out_dir, device)
+    ckpt = method_checkpoint(entry, base)
     rows, datasets = [], set()
     for seq_entry, seq_dir in seqs:
         seq = read_sequence(seq_dir, seq_entry.get("camera", "left"), max_frames=bench["max_frames"] or None)

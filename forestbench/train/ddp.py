@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.distributed as tdist
+from torch.nn.parallel import DistributedDataParallel
 
 from forestbench.errors import ConfigError
 
@@ -63,8 +65,6 @@ def _env_world_size() -> int:
 
 def init_from_env(device: str) -> Dist:
     """Join the torchrun process group when ``WORLD_SIZE`` > 1 (idempotent); the process's :class:`Dist`."""
-    import torch.distributed as tdist
-
     if _env_world_size() <= 1 or tdist.is_initialized():
         return current()
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -82,8 +82,6 @@ def init_from_env(device: str) -> Dist:
 
 def current() -> Dist:
     """The :class:`Dist` of this process: from the initialised process group, else single-process."""
-    import torch.distributed as tdist
-
     if not (tdist.is_available() and tdist.is_initialized()):
         return Dist()
     return Dist(tdist.get_rank(), tdist.get_world_size(), int(os.environ.get("LOCAL_RANK", tdist.get_rank())))
@@ -91,16 +89,12 @@ def current() -> Dist:
 
 def shutdown() -> None:
     """Leave the process group if this process joined one."""
-    import torch.distributed as tdist
-
     if tdist.is_available() and tdist.is_initialized():
         tdist.destroy_process_group()
 
 
 def barrier(dist: Dist) -> None:
     if dist.active:
-        import torch.distributed as tdist
-
         tdist.barrier()
 
 
@@ -109,8 +103,6 @@ def sum_over_ranks(values, dist: Dist, device: str) -> np.ndarray:
     values = np.asarray(values, np.float64)
     if not dist.active:
         return values
-    import torch.distributed as tdist
-
     t = torch.as_tensor(values, dtype=torch.float64, device=device)
     tdist.all_reduce(t)
     return t.cpu().numpy()
@@ -120,8 +112,6 @@ def from_main(value, dist: Dist):
     """Rank 0's ``value`` on every rank (a picklable object, e.g. a stop decision)."""
     if not dist.active:
         return value
-    import torch.distributed as tdist
-
     box = [value if dist.is_main else None]
     tdist.broadcast_object_list(box, src=0)
     return box[0]
@@ -131,8 +121,6 @@ def wrap(module, dist: Dist, device: str, *, find_unused_parameters: bool = Fals
     """``module`` in DistributedDataParallel when multi-process; else ``module`` itself."""
     if not dist.active:
         return module
-    from torch.nn.parallel import DistributedDataParallel
-
     ids = [int(str(device).split(":")[1])] if str(device).startswith("cuda:") else None
     return DistributedDataParallel(module, device_ids=ids, find_unused_parameters=find_unused_parameters)
 

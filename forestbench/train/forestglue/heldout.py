@@ -26,21 +26,33 @@ warped by the estimate and by the GT homography (inf without an estimate); ``fai
 error > ``failure_px``; ``corner_error_mean_px``: mean over the pairs that did not fail;
 ``homography_auc@<t>px``: area under the recall-vs-error curve up to t, divided by t (the pose
 AUC formula). Confidence intervals: percentile bootstrap over *source frames* (all pairs cut
-from one frame are resampled together, since they are correlated), the same resamples for
-every method, so gains between methods get paired intervals.
+from one frame are resampled together, since they are correlated: the cluster bootstrap of
+``forestbench.metrics.bootstrap``), the same resamples for every method, so gains between
+methods get paired intervals.
 """
 
 from __future__ import annotations
 
-import copy
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
+import torch
 
+from forestbench.baselines.forestglue import build_matcher as build_trained_matcher
+from forestbench.cache import atomic_path
 from forestbench.conventions import IGNORED
-from forestbench.errors import ConfigError, InputError
+from forestbench.errors import ConfigError
+from forestbench.metrics import bootstrap
+from forestbench.metrics.pose import pose_auc
+from forestbench.registry import merge_config
+
+from .. import checkpoint
+from .data import FrozenExtractor, HomographyFeatureData, collate, split_sequences
+from .homography import HomographyPairs, warp_points
+from .matcher import build_matcher, forward, init_matcher
 
 logger = logging.getLogger(__name__)
 
@@ -158,8 +170,6 @@ def ranking_metrics(scores, correct, judged, n_pos, recalls=(0.6, 0.7, 0.75), we
 # -- homography -----------------------------------------------------------------------------------
 def corner_error(H_est, H_gt, size_wh) -> float:
     """Mean distance (px) of the four corners of a (w, h) image warped by H_est and by H_gt."""
-    from .homography import warp_points
-
     if H_est is None:
         return float("inf")
     w, h = float(size_wh[0]), float(size_wh[1])
@@ -170,8 +180,6 @@ def corner_error(H_est, H_gt, size_wh) -> float:
 
 def estimate_homography(kpts0, kpts1, conf: dict):
     """MAGSAC homography (3, 3) from matched points (N, 2), or None (fewer than 4 or no estimate)."""
-    import cv2
-
     if len(kpts0) < 4:
         return None
     H, _ = cv2.findHomography(np.asarray(kpts0, np.float64), np.asarray(kpts1, np.float64), cv2.USAC_MAGSAC,
@@ -182,8 +190,6 @@ def estimate_homography(kpts0, kpts1, conf: dict):
 
 def homography_metrics(errors, failure_px: float = 10.0, auc_thresholds_px=(3.0, 5.0)) -> dict:
     """failure_rate, corner_error_mean_px (pairs that did not fail) and homography_auc@<t>px."""
-    from forestbench.metrics.pose import pose_auc
-
     e = np.asarray(errors, np.float64).reshape(-1)
     if len(e) == 0:
         return {"failure_rate": float("nan"), "corner_error_mean_px": float("nan"),
@@ -196,19 +202,15 @@ def homography_metrics(errors, failure_px: float = 10.0, auc_thresholds_px=(3.0,
 
 
 # -- bootstrap --------------------------------------------------------------------------------------
-def frame_resamples(n_frames: int, n: int, seed: int) -> np.ndarray:
-    """(n, n_frames) multiplicity of each source frame in n resamples with replacement."""
-    rng = np.random.default_rng(seed)
-    return rng.multinomial(n_frames, np.full(n_frames, 1.0 / n_frames), size=n).astype(np.float64)
+def pair_resamples(frame_of_pair: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """(n, n_pairs) multiplicity of every pair when whole source frames are resampled with replacement."""
+    conf = bootstrap.BootstrapConfig(n_resamples=max(int(n), 1), min_groups=1, seed=int(seed))
+    return bootstrap.resample_weights(frame_of_pair, int(n), bootstrap.rng_for("heldout", conf.seed), conf)
 
 
 def _interval(samples, ci: float):
-    s = np.asarray(samples, np.float64)
-    s = s[np.isfinite(s)]
-    if len(s) == 0:
-        return float("nan"), float("nan")
-    a = (1.0 - float(ci)) / 2.0
-    return float(np.quantile(s, a)), float(np.quantile(s, 1.0 - a))
+    lo, hi = bootstrap.percentile_interval(np.asarray(samples, np.float64).reshape(-1, 1), float(ci))
+    return float(lo[0]), float(hi[0])
 
 
 # -- evaluation of matches ----------------------------------------------------------------------------
@@ -232,7 +234,7 @@ def _corner_errors(mm: MethodMatches, items, conf: dict) -> np.ndarray:
     return np.asarray(errs, np.float64)
 
 
-def _method_samples(mm, items, frame_of_pair, n_pos_pair, resamples, conf):
+def _method_samples(mm, items, n_pos_pair, w_pair, conf):
     """(point metrics, bootstrap metric samples {name: (B,)}) of one method."""
     scores, correct, judged, pair = _ranking_inputs(mm, items)
     recalls = [float(r) for r in conf["recalls"]]
@@ -241,8 +243,7 @@ def _method_samples(mm, items, frame_of_pair, n_pos_pair, resamples, conf):
     hom_kw = dict(failure_px=float(conf["failure_px"]), auc_thresholds_px=[float(t) for t in conf["auc_thresholds_px"]])
     point.update(homography_metrics(errs, **hom_kw))
     samples = {}
-    if resamples is not None and len(resamples):
-        w_pair = resamples[:, frame_of_pair]  # (B, n_pairs)
+    if w_pair is not None and len(w_pair):  # (B, n_pairs)
         samples = ranking_metrics(scores, correct, judged, None, recalls, weights=w_pair[:, pair],
                                   weight_pos=w_pair @ n_pos_pair)
         hs = [homography_metrics(np.repeat(errs, w.astype(np.int64)), **hom_kw) for w in w_pair]
@@ -260,8 +261,6 @@ def evaluate_matches(matches: dict, items: list, frames: list, conf: dict | None
     """
     import pandas as pd
 
-    from forestbench.registry import merge_config
-
     conf = merge_config(default_conf, conf, "evaluation")
     if len(items) != len(frames):
         raise ValueError(f"evaluate_matches: {len(items)} pairs but {len(frames)} source frames")
@@ -269,8 +268,8 @@ def evaluate_matches(matches: dict, items: list, frames: list, conf: dict | None
     frame_of_pair = np.array([names.index(f) for f in frames], np.int64)
     n_pos_pair = np.array([(np.asarray(it["gt_matches0"]) >= 0).sum() for it in items], np.float64)
     B = int(conf["bootstrap"])
-    resamples = frame_resamples(len(names), B, int(conf["bootstrap_seed"])) if B > 0 and items else None
-    res = {m: _method_samples(mm, items, frame_of_pair, n_pos_pair, resamples, conf) for m, mm in matches.items()}
+    w_pair = pair_resamples(frame_of_pair, B, int(conf["bootstrap_seed"])) if B > 0 and items else None
+    res = {m: _method_samples(mm, items, n_pos_pair, w_pair, conf) for m, mm in matches.items()}
     rows = []
     base = dict(split=split, n_pairs=len(items), n_frames=len(names), n_pos=int(n_pos_pair.sum()))
     for m, (point, samples, _) in res.items():
@@ -303,11 +302,6 @@ def lightglue_mutual_matches(model, items, train_conf: dict, threshold: float, b
                              device: str = "cpu") -> MethodMatches:
     """All mutual best matches of the final log-assignment (dustbins left out), scored by exp(la);
     ``keep``: score >= threshold (the matcher's own operating point)."""
-    import torch
-
-    from .forestglue import forward
-    from .glue_data import collate
-
     mm = MethodMatches()
     model.eval()
     with torch.no_grad():
@@ -336,31 +330,19 @@ def descriptor_matches(items, kind: str, ratio_th: float = 0.8) -> MethodMatches
     return mm
 
 
-def load_trained(checkpoint) -> tuple:
+def load_trained(path) -> tuple:
     """(LightGlue model, training config) of a ForestGlue checkpoint."""
-    from forestbench.baselines.forestglue import build_matcher
-    from forestbench.baselines.weights import safe_torch_load
-
-    path = Path(checkpoint)
-    if not path.is_file():
-        raise InputError("checkpoint not found", path=path)
-    ck = safe_torch_load(path)
-    if not isinstance(ck, dict) or ck.get("format") != "forestglue":
-        raise InputError("not a ForestGlue checkpoint (key 'format' != 'forestglue')", path=path)
+    path = Path(path)
+    ck = checkpoint.load(path, "forestglue")
     if ck["matcher"]["type"] != "lightglue":
         raise ConfigError(f"{path}: evaluation supports LightGlue checkpoints, got {ck['matcher']['type']!r}")
     conf = ck["train"]["config"]
-    return build_matcher("lightglue", ck["matcher"]["conf"], ck["matcher"]["state_dict"]).eval(), conf
+    return build_trained_matcher("lightglue", ck["matcher"]["conf"], ck["matcher"]["state_dict"]).eval(), conf
 
 
 def step0_model(train_conf: dict):
     """The matcher as ``train()`` builds it before its first step: same seed, then the extractor
     (whose construction draws random numbers too), then the matcher and its init."""
-    import torch
-
-    from .forestglue import build_matcher, init_matcher
-    from .glue_data import FrozenExtractor
-
     t = train_conf["train"]
     if t["init"] == "scratch":
         raise ConfigError("the step-0 control of init = 'scratch' is the pre-training's checkpoint; evaluate "
@@ -375,8 +357,6 @@ def step0_model(train_conf: dict):
 
 def run_methods(trained, untrained, items, train_conf: dict, conf: dict | None = None, device: str = "cpu") -> dict:
     """{method: MethodMatches} of the trained matcher and the three controls on the same items."""
-    from forestbench.registry import merge_config
-
     conf = merge_config(default_conf, conf, "evaluation")
     th = float(train_conf["validation"]["match_threshold"])
     bs = int(conf["batch_size"])
@@ -391,9 +371,6 @@ def run_methods(trained, untrained, items, train_conf: dict, conf: dict | None =
 def heldout_data(images, homography_conf: dict, *, extractor, n_pairs: int, seed: int, augment_conf=None,
                  cache_dir=None, pos_th_px: float = 3.0, neg_th_px: float = 5.0):
     """Fixed held-out homography pairs (features cached under cache_dir) and each pair's source frame."""
-    from .glue_data import HomographyFeatureData
-    from .homography import HomographyPairs
-
     pairs = HomographyPairs(list(images), homography_conf, seed=int(seed), augment_conf=augment_conf,
                             length=int(n_pairs))
     data = HomographyFeatureData(pairs, extractor, fixed=True, cache_dir=cache_dir, pos_th_px=pos_th_px,
@@ -402,29 +379,27 @@ def heldout_data(images, homography_conf: dict, *, extractor, n_pairs: int, seed
     return data, frames
 
 
-def evaluate_checkpoint(checkpoint, data, frames, conf: dict | None = None, *, split: str = "",
+def evaluate_checkpoint(path, data, frames, conf: dict | None = None, *, split: str = "",
                         device: str = "cpu"):
     """Evaluation table of a checkpoint and its controls on held-out ``data``."""
-    trained, train_conf = load_trained(checkpoint)
+    trained, train_conf = load_trained(path)
     untrained = step0_model(train_conf)
     items = [data.get(i) for i in range(len(data))]
     matches = run_methods(trained.to(device), untrained.to(device), items, train_conf, conf, device)
     return evaluate_matches(matches, items, frames, conf, split=split)
 
 
-def table_path(checkpoint) -> Path:
+def table_path(path) -> Path:
     """Where the evaluation table of a checkpoint goes: beside it, ``<stem>.eval.parquet``."""
-    p = Path(checkpoint)
+    p = Path(path)
     return p.with_name(p.stem + ".eval.parquet")
 
 
 def write_table(table, path) -> Path:
     """Atomic Parquet write."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    table.to_parquet(tmp, index=False)
-    tmp.replace(path)
-    return path
+    with atomic_path(path, overwrite=True) as tmp:
+        table.to_parquet(tmp, index=False)
+    return Path(path)
 
 
 def metric_conf(section: dict) -> dict:
@@ -432,11 +407,8 @@ def metric_conf(section: dict) -> dict:
     return {k: section[k] for k in default_conf if k in section}
 
 
-def evaluate_from_config(conf: dict, checkpoint, *, device: str = "cpu"):
-    """``--eval``: the table of ``checkpoint`` on the pairs of ``conf["evaluation"]``, written beside it."""
-    from .forestglue import split_sequences
-    from .glue_data import FrozenExtractor
-
+def evaluate_from_config(conf: dict, path, *, device: str = "cpu"):
+    """``--eval``: the table of checkpoint ``path`` on the pairs of ``conf["evaluation"]``, written beside it."""
     e, d = conf["evaluation"], conf["data"]
     if not e["images"]:
         raise ConfigError("--eval needs evaluation.images: a folder of held-out frames (another forest seed or "
@@ -444,14 +416,14 @@ def evaluate_from_config(conf: dict, checkpoint, *, device: str = "cpu"):
     rest, chosen = split_sequences(e["images"], e["sequences"], key="evaluation.sequences", need_rest=False)
     images = chosen if e["sequences"] else rest
     extractor = FrozenExtractor(conf["extractor"], weights_dir=conf["train"]["weights_dir"] or None, device=device)
-    cache = (Path(d["cache_dir"]) if d["cache_dir"] else Path(checkpoint).parent / "cache") if d["cache"] else None
+    cache = (Path(d["cache_dir"]) if d["cache_dir"] else Path(path).parent / "cache") if d["cache"] else None
     data, frames = heldout_data(images, e["homography"], extractor=extractor, n_pairs=int(e["n_pairs"]),
                                 seed=int(e["seed"]), augment_conf=d["augment"] if e["augment"] else None,
                                 cache_dir=cache, pos_th_px=float(d["pos_th_px"]), neg_th_px=float(d["neg_th_px"]))
-    table = evaluate_checkpoint(checkpoint, data, frames, metric_conf(e), split="heldout", device=device)
+    table = evaluate_checkpoint(path, data, frames, metric_conf(e), split="heldout", device=device)
     if data.cache is not None:
         data.cache.close()
-    return table, write_table(table, table_path(checkpoint))
+    return table, write_table(table, table_path(path))
 
 
 def summary_lines(table) -> list[str]:
@@ -468,20 +440,3 @@ def summary_lines(table) -> list[str]:
                     parts.append(f"{k}={r['value']:.4f} [{r['ci_low']:.4f}, {r['ci_high']:.4f}]")
             lines.append(f"{split} {m}: " + " ".join(parts))
     return lines
-
-
-def main_eval(args) -> int:
-    """``forestbench train forestglue ... --eval``: evaluate ``<out>/best.pt`` of the run just trained."""
-    from forestbench.registry import parse_set_args
-
-    from .forestglue import load_config
-
-    conf = load_config(args.config, parse_set_args(getattr(args, "set", None)))
-    if getattr(args, "device", None):
-        conf["train"]["device"] = args.device
-    checkpoint = Path(args.out or conf["train"]["out"]) / "best.pt"
-    table, path = evaluate_from_config(conf, checkpoint, device=str(conf["train"]["device"]))
-    for line in summary_lines(table):
-        print(line)
-    print(f"evaluation table: {path}")
-    return 0

@@ -15,17 +15,25 @@ from a feature cache (HDF5) keyed by the extractor config hash and the data conf
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 from typing import Sequence
 
+import h5py
 import numpy as np
+import torch
 
-from forestbench.cache import check_header, config_hash, file_digest, write_header
+from forestbench.baselines.aliked import aliked_features, build_aliked
+from forestbench.baselines.superpoint import SuperPoint, input_channels, multimodal_from_pretrained, superpoint_features
+from forestbench.baselines.weights import WeightSpec, find_weight, safe_torch_load
+from forestbench.cache import atomic_path, check_header, config_hash, file_digest, write_header
 from forestbench.conventions import IGNORED, INDEX_DTYPE, KPTS_DTYPE
 from forestbench.errors import ConfigError, InputError
+from forestbench.loaders import PairSet
+from forestbench.loaders.labels import label_depth, label_homography
 from forestbench.registry import merge_config
 from forestbench.types import Features, View
+
+from .homography import HomographyPairs, list_images
 
 logger = logging.getLogger(__name__)
 
@@ -53,8 +61,6 @@ RANDOM_INITS = ("torch", "kaiming")
 
 def _kaiming_init(model) -> None:
     """He-normal weights (fan-in, ReLU gain) for every convolution and zero biases, in place."""
-    import torch
-
     with torch.no_grad():
         for m in model.modules():
             if isinstance(m, torch.nn.Conv2d):
@@ -97,13 +103,10 @@ class FrozenExtractor:
             if not p.is_file():
                 raise InputError("extractor weight file not found", path=p)
             return p
-        from forestbench.baselines.weights import WeightSpec, find_weight
-
         return find_weight(WeightSpec(filename, None, "see baselines", "see forestbench weights list"), weights_dir)
 
     def _build_aliked(self, weights_dir):
-        import torch
-        from kornia.feature import ALIKED
+        from kornia.feature import ALIKED  # kornia's model class itself, only for random weights
 
         c = self.conf
         if c["weights"] == "random":
@@ -111,19 +114,12 @@ class FrozenExtractor:
             model = ALIKED(model_name=c["model_name"], max_num_keypoints=int(c["max_keypoints"]),
                            detection_threshold=float(c["detection_threshold"]), nms_radius=int(c["nms_radius"]))
             return model, f"random:{c['random_seed']}"
-        from forestbench.baselines.aliked import build_aliked
-
         path = self._weight_file(f"{c['model_name']}.pth", weights_dir)
         model = build_aliked(path, c["model_name"], int(c["max_keypoints"]), float(c["detection_threshold"]),
                              int(c["nms_radius"]))
         return model, file_digest(path)
 
     def _build_superpoint(self, weights_dir):
-        import torch
-
-        from forestbench.baselines.superpoint import SuperPoint, input_channels, multimodal_from_pretrained
-        from forestbench.baselines.weights import safe_torch_load
-
         c = self.conf
         th = float(c["detection_threshold"]) if float(c["detection_threshold"]) > 0 else 0.005
         sp_conf = {"input_channels": input_channels(c["input_mode"]), "max_num_keypoints": int(c["max_keypoints"]),
@@ -148,12 +144,8 @@ class FrozenExtractor:
     # -- use ------------------------------------------------------------------------------------
     def __call__(self, view: View) -> Features:
         if self.conf["name"] == "aliked":
-            from forestbench.baselines.aliked import aliked_features
-
             f = aliked_features(self.model, view, self.device)
         else:
-            from forestbench.baselines.superpoint import superpoint_features
-
             f = superpoint_features(self.model, view, self.input_mode, self.device)
         k = int(self.conf["max_keypoints"])
         if k > 0 and len(f) > k:  # both extractors sort best first
@@ -186,21 +178,17 @@ class FeatureCache:
     and a file whose header differs is refused (delete it or change ``cache_dir``).
     """
 
-    def __init__(self, path: str | Path, config: dict):
-        import h5py
-
-        self.path = Path(path)
-        self.config = config
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if not self.path.exists():  # created whole (header written, file closed) and renamed: a run
-            tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")  # killed here leaves no stub
-            with h5py.File(tmp, "w") as h5:
+    def __init__(self, path: str | Path, config: dict | None, *, read_only: bool = False):
+        self.path, self.config, self.read_only = Path(path), config, read_only
+        if not self.path.exists() and not read_only:  # created whole (header written, file closed): a run
+            with atomic_path(self.path) as tmp, h5py.File(tmp, "w") as h5:  # killed here leaves no stub
                 write_header(h5, FEATURE_CACHE_KIND, FEATURE_CACHE_VERSION, config)
-            tmp.replace(self.path)
         try:
-            self._h5 = h5py.File(self.path, "a")
+            self._h5 = h5py.File(self.path, "r" if read_only else "a")
         except OSError as exc:
             raise InputError(f"unreadable feature cache ({exc}); delete it to rebuild", path=self.path) from None
+        if read_only:  # a cache this run's rank 0 has just filled: every process reads it at once
+            return
         if "kind" in self._h5.attrs:
             got = check_header(self._h5, self.path, FEATURE_CACHE_KIND, FEATURE_CACHE_VERSION)
             if config_hash(got) != config_hash(config):
@@ -218,6 +206,8 @@ class FeatureCache:
         return out
 
     def put(self, key: str, item: dict) -> None:
+        if self.read_only:
+            raise InputError(f"item {key!r} is missing from the prepared feature cache", path=self.path)
         if key in self._h5:
             del self._h5[key]
         g = self._h5.create_group(key)
@@ -274,8 +264,6 @@ class HomographyFeatureData:
         return len(self.pairs)
 
     def get(self, i: int, epoch: int = 0) -> dict:
-        from forestbench.loaders.labels import label_homography
-
         e = 0 if self.fixed else int(epoch)
         key = f"{e}/{i}"
         if self.cache is not None:
@@ -309,8 +297,6 @@ class DepthFeatureData:
 
     def __init__(self, pairset_path: str | Path, extractor: FrozenExtractor, *, cache_dir=None,
                  label_conf: dict | None = None, max_pairs: int = 0):
-        from forestbench.loaders import PairSet
-
         self.path = Path(pairset_path)
         self.ps = PairSet.open(self.path)
         self.extractor = extractor
@@ -330,8 +316,6 @@ class DepthFeatureData:
         return len(self.indices)
 
     def get(self, i: int, epoch: int = 0) -> dict:
-        from forestbench.loaders.labels import label_depth
-
         key = f"pair/{self.indices[i]}"
         if self.cache is not None:
             hit = self.cache.get(key)
@@ -372,8 +356,6 @@ def collate(items: Sequence[dict], device="cpu") -> dict:
     T_0to1 (B, 4, 4) f64, has_pose (B,) bool. Padded keypoints sit at the image centre, so the
     positional encoding stays in range.
     """
-    import torch
-
     if not items:
         raise ValueError("collate: empty batch")
     B = len(items)
@@ -404,3 +386,82 @@ def collate(items: Sequence[dict], device="cpu") -> dict:
     out["T_0to1"] = torch.from_numpy(np.stack([np.asarray(it["T_0to1"], np.float64) for it in items]))
     out["has_pose"] = torch.tensor([bool(it["has_pose"]) for it in items])
     return {k: v.to(device) for k, v in out.items()}
+
+
+# -- the datasets of a training config ---------------------------------------------------------
+def build_datasets(conf: dict, extractor, out: Path):
+    """(train data, validation data or None, pose validation data or None)."""
+    d, seed = conf["data"], int(conf["train"]["seed"])
+    cache_dir = (Path(d["cache_dir"]) if d["cache_dir"] else out / "cache") if d["cache"] else None
+    pose_val = None
+    if d["val_pairset"]:
+        pose_val = DepthFeatureData(d["val_pairset"], extractor, cache_dir=cache_dir, label_conf=d["labels"],
+                                    max_pairs=int(d["max_val_pairs"]))
+    if d["kind"] == "depth":
+        if not d["pairset"]:
+            raise ConfigError("data.kind = 'depth' needs data.pairset (a pair set .h5 with depth)")
+        train = DepthFeatureData(d["pairset"], extractor, cache_dir=cache_dir, label_conf=d["labels"],
+                                 max_pairs=int(d["max_pairs"]))
+        if pose_val is None:
+            logger.warning("no data.val_pairset: validating on the first %d training pairs (not held out)",
+                           int(d["max_val_pairs"]))
+        if pose_val is None and int(d["max_val_pairs"]) == int(d["max_pairs"]):
+            pose_val = train
+        elif pose_val is None:
+            pose_val = DepthFeatureData(d["pairset"], extractor, cache_dir=cache_dir, label_conf=d["labels"],
+                                        max_pairs=int(d["max_val_pairs"]))
+        return train, pose_val, pose_val
+    if not d["images"]:
+        raise ConfigError("data.kind = 'homography' needs data.images (a folder of images)")
+    images, val_images = split_sequences(d["images"], d["val_sequences"])
+    if d["val_images"]:
+        val_images = val_images + list_images(d["val_images"])
+    if not val_images:
+        raise ConfigError("homography training needs validation frames from other sequences than the training "
+                          "frames: set data.val_sequences (trajectory names under data.images) or data.val_images "
+                          "(another folder); neighbouring frames of one trajectory would leak into validation")
+    shared = set(map(str, images)) & set(map(str, val_images))
+    if shared:
+        raise ConfigError(f"data.val_images shares {len(shared)} frames with the training frames (e.g. "
+                          f"{sorted(shared)[0]}): validation must come from other sequences")
+    aug = d["augment"]
+    hconf = d["homography"]
+    train_pairs = HomographyPairs(images, hconf, seed=seed, augment_conf=aug, length=int(d["n_train"]) or None)
+    val_pairs = HomographyPairs(val_images, hconf, seed=seed + 1_000_003, augment_conf=aug, length=int(d["n_val"]))
+    kw = dict(cache_dir=cache_dir, pos_th_px=float(d["pos_th_px"]), neg_th_px=float(d["neg_th_px"]))
+    train = HomographyFeatureData(train_pairs, extractor, fixed=bool(d["fixed"]), **kw)
+    val = HomographyFeatureData(val_pairs, extractor, fixed=True, **kw)
+    return train, val, pose_val
+
+
+def split_sequences(root, names, *, key: str = "data.val_sequences", need_rest: bool = True) -> tuple[list, list]:
+    """(training images, validation images) of the images under ``root``: an image is held out when
+    its folder path (relative to root) contains the parts of one of ``names`` as a contiguous run.
+
+    Every name must hold out at least one image and (``need_rest``) some image must stay for training
+    (ConfigError naming ``key``).
+    """
+    images = list_images(root)
+    if not names:
+        return images, []
+    if isinstance(names, str):
+        names = [names]
+    root = Path(root)
+    wanted = [tuple(Path(str(n)).parts) for n in names]
+    if any(not w for w in wanted):
+        raise ConfigError(f"{key}: empty name in {list(names)}")
+
+    def holds(folder: tuple, w: tuple) -> bool:
+        return any(folder[k:k + len(w)] == w for k in range(len(folder) - len(w) + 1))
+
+    folders = [p.relative_to(root).parts[:-1] for p in images]
+    hit = [[holds(f, w) for w in wanted] for f in folders]
+    unused = [str(n) for k, n in enumerate(names) if not any(h[k] for h in hit)]
+    if unused:
+        seqs = sorted({"/".join(f) for f in folders})
+        raise ConfigError(f"{key}: {unused} name no folder under {root}; folders: {seqs[:10]}")
+    train = [p for p, h in zip(images, hit) if not any(h)]
+    val = [p for p, h in zip(images, hit) if any(h)]
+    if need_rest and not train:
+        raise ConfigError(f"{key} {list(names)} hold out every image under {root}: none left to train on")
+    return train, val

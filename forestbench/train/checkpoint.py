@@ -1,0 +1,134 @@
+"""Checkpoints of a training run: the exports, resume.pt, the run identity and the RNG state.
+
+Every file is written through :func:`forestbench.cache.atomic_path` and holds plain containers and
+tensors only (``weights_only=True``-loadable), with a ``format`` tag:
+
+* exports (``last.pt`` / ``best.pt``): ``format`` = the trainer (``"forestglue"``, ``"forestvo"``),
+  the model's weights and conf and a ``train`` dict (run name, config, run identity, epoch, step,
+  metrics, processes), as the task writes them (:meth:`forestbench.train.loop.Task.export`);
+* ``resume.pt``: ``format`` = ``"forestbench_resume"``, the run identity, the loop's progress,
+  the model, optimiser and grad-scaler state, the task's sampler state and torch's RNG state.
+
+The run identity is the hash of the config without the keys that may change on ``--resume``
+(:data:`forestbench.train.loop.RESUMABLE` and the task's own); a resume with another config is
+refused with the keys that differ.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from forestbench.baselines.weights import safe_torch_load
+from forestbench.cache import atomic_path, canonical_json, config_hash
+from forestbench.errors import ConfigError, InputError
+
+RESUME_FORMAT = "forestbench_resume"
+
+
+def save(path: str | Path, payload: dict) -> None:
+    """torch.save ``payload`` atomically (an interrupted write leaves the old file)."""
+    with atomic_path(path, overwrite=True) as tmp:
+        torch.save(payload, tmp)
+
+
+def load(path: str | Path, fmt: str, device: str = "cpu") -> dict:
+    """A checkpoint whose ``format`` tag is ``fmt``; InputError naming the file otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("checkpoint not found", path=path)
+    ck = safe_torch_load(path, map_location=device)
+    if not isinstance(ck, dict) or ck.get("format") != fmt:
+        got = ck.get("format") if isinstance(ck, dict) else type(ck).__name__
+        raise InputError(f"not a {fmt} checkpoint (format {got!r}, expected {fmt!r})", path=path)
+    return ck
+
+
+def _drop(conf: dict, dotted: str) -> None:
+    node = conf
+    *parents, last = dotted.split(".")
+    for k in parents:
+        node = node.get(k, {})
+        if not isinstance(node, dict):
+            return
+    node.pop(last, None)
+
+
+def run_identity(conf: dict, resumable) -> dict:
+    """{"hash", "config"}: the config without the ``resumable`` dotted keys, and its hash."""
+    c = json_safe(copy.deepcopy(conf))
+    for key in resumable:
+        _drop(c, key)
+    return {"hash": config_hash(c), "config": c}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) and v else {f"{prefix}{k}": v})
+    return out
+
+
+def differing_keys(a: dict, b: dict) -> list[str]:
+    """Dotted keys whose values differ between two configs."""
+    fa, fb = _flat(a), _flat(b)
+    return sorted(k for k in set(fa) | set(fb) if canonical_json(fa.get(k)) != canonical_json(fb.get(k)))
+
+
+def rng_state() -> dict:
+    st = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        st["cuda"] = torch.cuda.get_rng_state_all()
+    return st
+
+
+def set_rng_state(st: dict) -> None:
+    torch.set_rng_state(st["torch"])
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def save_resume(path: Path, identity: dict, model, opt, scaler, task, progress: dict) -> None:
+    """resume.pt: everything --resume needs to continue exactly where the run stopped."""
+    save(path, {"format": RESUME_FORMAT, "identity": identity, "progress": copy.deepcopy(progress),
+                "model": model.state_dict(), "optimizer": opt.state_dict(), "scaler": scaler.state_dict(),
+                "task": task.state_dict(), "rng": rng_state()})
+
+
+def read_resume(path: Path, identity: dict, device: str) -> dict:
+    """resume.pt, checked against this run's identity (ConfigError naming the changed keys)."""
+    st = load(path, RESUME_FORMAT, device)
+    if st["identity"]["hash"] != identity["hash"]:
+        keys = differing_keys(st["identity"]["config"], identity["config"])
+        raise ConfigError(f"{path}: made by another config (changed: {', '.join(keys[:8])}); resume with the "
+                          f"same config, pass --overwrite to replace the run, or choose another --out")
+    return st
+
+
+def restore(st: dict, model, opt, scaler, task) -> dict:
+    """Load a :func:`read_resume` dict into the run's objects; returns the loop's progress."""
+    model.load_state_dict(st["model"])
+    opt.load_state_dict(st["optimizer"])
+    scaler.load_state_dict(st["scaler"])
+    task.load_state_dict(st["task"])
+    set_rng_state(st["rng"])
+    return st["progress"]
+
+
+def json_safe(obj):
+    """Plain JSON types, non-finite floats as None (checkpoints carry JSON, which has no NaN)."""
+
+    def fix(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, list):
+            return [fix(x) for x in v]
+        if isinstance(v, dict):
+            return {k: fix(x) for k, x in v.items()}
+        return v
+
+    return fix(json.loads(canonical_json(obj)))

@@ -1,0 +1,7 @@
+"""ForestGlue: LightGlue / SuperGlue trained on forest data on frozen-extractor features.
+
+``config`` (default_conf, load_config), ``homography`` (pairs + photometric augmentation),
+``data`` (frozen extractors, labelled feature datasets, feature cache, collate), ``matcher``
+(builders, initialisations, training forward), ``losses``, ``task`` (the loop's task and
+``train``), ``heldout`` (evaluation of a checkpoint against its controls).
+"""

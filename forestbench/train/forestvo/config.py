@@ -1,0 +1,72 @@
+"""The ForestVO training config: ``default_conf`` (every table of a TOML recipe) and its loader."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .. import config as train_config
+from .. import loop
+
+default_conf: dict = {
+    "train": {
+        **loop.default_conf,  # the keys of every trainer (forestbench/train/loop.py); ForestVO's values:
+        "name": "forestvo",  # run name (log, checkpoint metadata)
+        "out": "runs/forestvo",  # output folder; --out overrides
+        "lr": 1e-3,  # Adam learning rate (paper)
+        "weight_decay": 1e-5,  # Adam weight decay (paper)
+        "steps": 28000,  # optimiser steps (paper: 28K)
+        "batch_size": 128,  # pairs per step, the global batch under torchrun (paper: 128)
+        "beta": 100.0,  # weight of the rotation MSE (paper: 100)
+        "val_every": 1000,  # steps per epoch: validation, metrics row and checkpoints after each
+        "val_batch_size": 256,  # pairs per validation forward
+    },
+    "model": {},  # PoseTransformer conf overrides (empty: the paper's model; baselines/forestvo.py checks them)
+    "data": {
+        "source": "synthetic",  # "synthetic" | "trajectories" | "trainset"
+        "trainset": "",  # path of a vo_trainset .h5 (source "trainset")
+        "roots": [],  # TartanAir-layout dataset roots or trajectory folders (source "trajectories")
+        "scenes": [],  # filter, e.g. ["seasonsforest", "gascola/Easy"] (empty: all)
+        "exclude_scenes": [],  # trajectories never used (e.g. the paper's test sequences), path substrings
+        "val_scenes": [],  # trajectories used for validation, path substrings (empty: last val_fraction)
+        "val_fraction": 0.1,  # share of trajectories (or of pairs with one trajectory) held out
+        "camera": "left",  # camera whose images are matched
+        "matcher": "superpoint-lightglue",  # registry matcher for source "trajectories" (paper's)
+        "matcher_conf": {},  # overrides for the matcher (the matcher checks them)
+        "cache_dir": "",  # where the trainset cache goes ("" = <out>/cache)
+        "max_matches": 512,  # tokens per pair at training time (random subset beyond that)
+        "synthetic": {
+            "n_train": 20000,  # training pairs
+            "n_val": 1000,  # held-out pairs (another seed)
+            "min_points": 64,  # 3D points per pair before visibility filtering
+            "max_points": 256,  # 3D points per pair at most
+            "depth_range_m": [2.0, 40.0],  # depth of the points in camera i (log-uniform)
+            "speed_range_m": [0.2, 1.2],  # forward step length per frame
+            "lateral_std": 0.2,  # sideways/vertical step, as a fraction of the forward step
+            "rot_std_deg": [1.0, 1.5, 3.0],  # roll, pitch, yaw std per frame (NED x, y, z)
+            "pixel_noise_px": 0.5,  # Gaussian noise on matched pixels
+            "outlier_ratio": 0.05,  # share of matches replaced by random pixels
+            "K": [320.0, 320.0, 320.0, 240.0],  # fx fy cx cy (TartanAir)
+            "image_size_wh": [640, 480],  # image size of the projections
+        },
+    },
+}
+
+#: Keys that may change between a run and its --resume (with forestbench.train.loop.RESUMABLE).
+RESUMABLE = ("train.steps",)
+
+#: Keys of configs before the one-loop redesign, and where they went.
+MOVED = {
+    "seed": "moved to [train] seed",
+    "device": "moved to [train] device",
+    "out": "moved to [train] out",
+    "train.ckpt_every": "was removed: last.pt, best.pt and resume.pt are written after every validation "
+                        "(train.val_every)",
+}
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:
+    """``default_conf`` <- TOML file <- overrides (``--set``); unknown and moved keys raise ConfigError."""
+    conf = train_config.load(default_conf, path, overrides, moved=MOVED, free=("model", "data.matcher_conf"))
+    train_config.one_of(conf, "data.source", ("synthetic", "trajectories", "trainset"))
+    train_config.one_of(conf, "train.best_mode", ("min", "max"))
+    return conf

@@ -1,0 +1,243 @@
+"""ForestVO's training data: synthetic correspondences, the trainset builder and the (train, val) split.
+
+Data sources (``data.source``):
+
+* ``"synthetic"``: synthetic correspondences, exact and fast. Random 3D points in front
+  of camera i, a smooth random motion to camera i+1 (mostly forward, small yaw/pitch/roll),
+  both projected with TartanAir's intrinsics, pixel noise and a few outliers. Every
+  sample is generated from ``seed`` and its index, so a resumed run sees the same data.
+* ``"trajectories"``: TartanAir-layout trajectory folders (real or synthetic forests) under
+  ``data.roots``; a registry matcher (default: the paper's ``superpoint-lightglue``) is run on
+  consecutive frames, each frame's features extracted once, and the matched coordinates
+  ``(N, 4) = (x0, y0, x1, y1)`` plus the GT relative pose ``inv(T_i) @ T_{i+1}`` (NED) are
+  stored in an HDF5 cache (kind ``vo_trainset``) named by the hash of its build config.
+  The build is resumable: each trajectory is written completely, then flagged done.
+* ``"trainset"``: an existing ``vo_trainset`` file (``data.trainset``).
+
+A sample is ``(coords (N, 4) float32 pixels, T_rel (4, 4) NED)``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from forestbench.baselines import get_baseline
+from forestbench.cache import atomic_path, canonical_json, check_header, config_hash, write_header
+from forestbench.conventions import C_NED2CV, inv_T
+from forestbench.errors import CacheExistsError, ConfigError, InputError
+from forestbench.loaders.frames import read_image
+from forestbench.loaders.sequence import synthetic_K
+from forestbench.loaders.tartanair import find_trajectories, read_trajectory
+from forestbench.types import View
+
+TRAINSET_KIND = "vo_trainset"
+TRAINSET_SCHEMA = 1
+
+
+# -- samples ----------------------------------------------------------------------------------
+def _rot_xyz(angles_rad: np.ndarray) -> np.ndarray:
+    """Rotation from roll, pitch, yaw about x, y, z (applied z-y-x: R = Rz @ Ry @ Rx)."""
+    r, p, y = angles_rad
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def synthetic_pair(rng: np.random.Generator, conf: dict) -> tuple[np.ndarray, np.ndarray]:
+    """One synthetic sample: coords (M, 4) float32 pixels and T_rel (4, 4) NED (camera 1 in camera 0)."""
+    fx, fy, cx, cy = conf["K"]
+    w, h = conf["image_size_wh"]
+    speed = rng.uniform(*conf["speed_range_m"])
+    t_ned = np.array([speed, *(rng.normal(0.0, conf["lateral_std"] * speed, 2))])
+    R_ned = _rot_xyz(np.radians(rng.normal(0.0, 1.0, 3) * np.asarray(conf["rot_std_deg"])))
+    T_rel = np.eye(4)
+    T_rel[:3, :3], T_rel[:3, 3] = R_ned, t_ned
+    # Points live in camera 0's OpenCV frame; camera 1 is reached with inv(T_rel) in OpenCV axes.
+    C = np.eye(4)
+    C[:3, :3] = C_NED2CV
+    T_0to1_cv = inv_T(C @ T_rel @ C.T)
+    n = int(rng.integers(conf["min_points"], conf["max_points"] + 1))
+    lo, hi = np.log(conf["depth_range_m"])
+    z = np.exp(rng.uniform(lo, hi, n))
+    uv0 = rng.uniform([0, 0], [w, h], (n, 2))
+    X0 = np.stack([(uv0[:, 0] - cx) / fx * z, (uv0[:, 1] - cy) / fy * z, z], axis=1)
+    X1 = X0 @ T_0to1_cv[:3, :3].T + T_0to1_cv[:3, 3]
+    z1 = X1[:, 2]
+    ok = z1 > 0.1
+    uv1 = np.stack([fx * X1[:, 0] / np.where(ok, z1, 1) + cx, fy * X1[:, 1] / np.where(ok, z1, 1) + cy], axis=1)
+    ok &= (uv1[:, 0] >= 0) & (uv1[:, 0] < w) & (uv1[:, 1] >= 0) & (uv1[:, 1] < h)
+    uv0, uv1 = uv0[ok], uv1[ok]
+    noise = conf["pixel_noise_px"]
+    uv0 = uv0 + rng.normal(0, noise, uv0.shape)
+    uv1 = uv1 + rng.normal(0, noise, uv1.shape)
+    out = rng.random(len(uv1)) < conf["outlier_ratio"]
+    uv1[out] = rng.uniform([0, 0], [w, h], (int(out.sum()), 2))
+    return np.concatenate([uv0, uv1], axis=1).astype(np.float32), T_rel
+
+
+def synthetic_samples(n: int, seed: int, conf: dict) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` synthetic samples; sample k depends only on (seed, k)."""
+    return [synthetic_pair(np.random.default_rng([seed, k]), conf) for k in range(n)]
+
+
+def targets(T_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """T_rel (4, 4) -> translation (3,), r6d (6,) = (first column, second column) of R."""
+    R = T_rel[:3, :3]
+    return T_rel[:3, 3].astype(np.float32), np.concatenate([R[:, 0], R[:, 1]]).astype(np.float32)
+
+
+# -- training-set builder (HDF5, resumable) ---------------------------------------------------
+def trainset_config(traj_dirs: Sequence[str | Path], matcher: str, matcher_conf: dict, camera: str) -> dict:
+    return {"trajectories": [str(Path(p).resolve()) for p in traj_dirs], "matcher": matcher,
+            "matcher_conf": matcher_conf, "camera": camera}
+
+
+def trainset_path(cache_dir: str | Path, conf: dict) -> Path:
+    return Path(cache_dir) / f"vo_trainset-{config_hash(conf)}.h5"
+
+
+def build_trainset(traj_dirs: Sequence[str | Path], out_path: str | Path | None = None, *,
+                   matcher: str = "superpoint-lightglue", matcher_conf: dict | None = None,
+                   camera: str = "left", cache_dir: str | Path | None = None, matcher_obj=None,
+                   progress: bool = True) -> Path:
+    """Match consecutive frames of each trajectory and store coords + GT relative poses.
+
+    ``out_path`` defaults to ``<cache_dir>/vo_trainset-<config_hash>.h5``. An existing file
+    with the same config is resumed (finished trajectories are skipped); one with another
+    config is refused. ``matcher_obj`` passes a built matcher (tests); its name must still
+    be given as ``matcher`` because it enters the config hash.
+    """
+    matcher_conf = dict(matcher_conf or {})
+    conf = trainset_config(traj_dirs, matcher, matcher_conf, camera)
+    if out_path is None:
+        if cache_dir is None:
+            raise ConfigError("build_trainset: give out_path or cache_dir")
+        out_path = trainset_path(cache_dir, conf)
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    if out_path.exists():
+        with h5py.File(out_path, "r") as h5:
+            old = check_header(h5, out_path, TRAINSET_KIND, TRAINSET_SCHEMA)
+            if canonical_json(old) != canonical_json(conf):
+                raise CacheExistsError(f"{out_path} was built with another config; delete it or choose "
+                                       f"another path")
+    else:
+        with atomic_path(out_path) as tmp, h5py.File(tmp, "w") as h5:
+            write_header(h5, TRAINSET_KIND, TRAINSET_SCHEMA, conf)
+            h5.create_group("trajectories")
+    net = matcher_obj
+    with h5py.File(out_path, "a") as h5:
+        grp = h5["trajectories"]
+        for k, d in enumerate(tqdm(conf["trajectories"], desc="vo trainset", unit="traj", disable=not progress)):
+            key = f"{k:05d}"
+            if key in grp and grp[key].attrs.get("done", False):
+                continue
+            if net is None:
+                net = get_baseline(matcher, **matcher_conf)
+            traj = read_trajectory(d, camera=camera, K=synthetic_K(d))
+            coords, T_rel = _match_trajectory(traj, net, progress)
+            if key in grp:
+                del grp[key]  # an unfinished write from an interrupted build
+            g = grp.create_group(key)
+            offsets = np.concatenate([[0], np.cumsum([len(c) for c in coords])]).astype(np.int64)
+            flat = np.concatenate(coords, axis=0) if coords else np.zeros((0, 4), np.float32)
+            g.create_dataset("coords", data=flat.astype(np.float32), compression="gzip")
+            g.create_dataset("offsets", data=offsets)
+            g.create_dataset("T_rel_ned", data=np.asarray(T_rel, dtype=np.float64).reshape(-1, 4, 4))
+            g.attrs["path"] = str(d)
+            g.attrs["name"] = Path(d).name
+            g.attrs["done"] = True
+            h5.flush()
+    return out_path
+
+
+def _match_trajectory(traj, net, progress: bool):
+    coords, T_rel = [], []
+    prev = None
+    for i in tqdm(range(len(traj)), desc=traj.name, unit="frame", disable=not progress, leave=False):
+        view = View(image=read_image(traj.image_paths[i]), K=traj.K, name=traj.frame_name(i))
+        feat = net.extract(view) if net.kind != "dense" else view
+        if i > 0:
+            m = net.match_pair(prev, feat) if net.kind == "dense" else net.match(prev, feat)
+            coords.append(np.concatenate([m.kpts0, m.kpts1], axis=1).astype(np.float32))
+            T_rel.append(inv_T(traj.T_c2w_ned[i - 1]) @ traj.T_c2w_ned[i])
+        prev = feat
+    return coords, T_rel
+
+
+def read_trainset(path: str | Path) -> list[dict]:
+    """Per trajectory: {"name", "path", "coords": list of (N_i, 4) f32, "T_rel": (P, 4, 4)}."""
+    out = []
+    with h5py.File(path, "r") as h5:
+        check_header(h5, path, TRAINSET_KIND, TRAINSET_SCHEMA)
+        for key in sorted(h5["trajectories"]):
+            g = h5["trajectories"][key]
+            if not g.attrs.get("done", False):
+                continue
+            flat, off = g["coords"][()], g["offsets"][()]
+            out.append({"name": str(g.attrs["name"]), "path": str(g.attrs["path"]),
+                        "coords": [flat[off[k]:off[k + 1]] for k in range(len(off) - 1)],
+                        "T_rel": g["T_rel_ned"][()]})
+    return out
+
+
+# -- datasets ---------------------------------------------------------------------------------
+def _split_trajectories(trajs: list[dict], val_names: Sequence[str], val_fraction: float):
+    def flat(ts):
+        return [(c, T) for t in ts for c, T in zip(t["coords"], t["T_rel"])]
+
+    if val_names:
+        val = [t for t in trajs if any(v in t["path"] for v in val_names)]
+        train = [t for t in trajs if t not in val]
+        if not val or not train:
+            raise ConfigError(f"data.val_scenes {list(val_names)} leaves an empty training or validation set")
+        return flat(train), flat(val)
+    if len(trajs) >= 2:
+        n_val = max(1, int(round(len(trajs) * val_fraction)))
+        return flat(trajs[:-n_val]), flat(trajs[-n_val:])
+    pairs = flat(trajs)
+    n_val = max(1, int(round(len(pairs) * val_fraction)))
+    if len(pairs) < 2:
+        raise InputError("training set has fewer than 2 pairs")
+    return pairs[:-n_val], pairs[-n_val:]
+
+
+def make_datasets(conf: dict, out_dir: Path, progress: bool = True, *, build: bool = True) -> tuple[list, list]:
+    """(train, val) lists of (coords (N, 4) f32, T_rel (4, 4)) for the configured source.
+
+    ``build=False`` only reads a trainset that an earlier call built (the other processes of a
+    torchrun group read what rank 0 built; one process writes the file)."""
+    d = conf["data"]
+    src = d["source"]
+    seed = int(conf["train"]["seed"])
+    if src == "synthetic":
+        s = d["synthetic"]
+        return synthetic_samples(s["n_train"], seed, s), synthetic_samples(s["n_val"], seed + 1_000_003, s)
+    if src == "trajectories":
+        if not d["roots"]:
+            raise ConfigError("data.source = 'trajectories' needs data.roots")
+        dirs = [p for r in d["roots"] for p in find_trajectories(r, d["scenes"] or None)]
+        dirs = [p for p in dirs if not any(x in str(p) for x in d["exclude_scenes"])]
+        if not dirs:
+            raise InputError(f"no training trajectory left after data.exclude_scenes {d['exclude_scenes']}",
+                             d["roots"][0])
+        cache_dir = d["cache_dir"] or out_dir / "cache"
+        if build:
+            path = build_trainset(dirs, matcher=d["matcher"], matcher_conf=d["matcher_conf"], camera=d["camera"],
+                                  cache_dir=cache_dir, progress=progress)
+        else:
+            path = trainset_path(cache_dir, trainset_config(dirs, d["matcher"], dict(d["matcher_conf"]), d["camera"]))
+    elif src == "trainset":
+        if not d["trainset"]:
+            raise ConfigError("data.source = 'trainset' needs data.trainset (a vo_trainset .h5)")
+        path = Path(d["trainset"])
+    else:
+        raise ConfigError(f"data.source must be synthetic, trajectories or trainset, got {src!r}")
+    return _split_trajectories(read_trainset(path), d["val_scenes"], d["val_fraction"])

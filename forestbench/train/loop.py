@@ -1,0 +1,288 @@
+"""The one training loop of forestbench: :func:`fit` runs a :class:`Task` into an output folder.
+
+The loop owns what every trainer does the same way: the output-folder guard (``--resume`` /
+``--overwrite``), the log, epochs of optimiser steps (Adam, float16 autocast with grad scaling on
+CUDA, gradient clipping), DistributedDataParallel under ``torchrun``, rank-0 validation after each
+epoch, the metrics table, ``last.pt`` / ``best.pt`` (the task's export) and ``resume.pt`` (the
+training state, :mod:`forestbench.train.checkpoint`), the time limit and the stop broadcast.
+
+A task supplies the model and owns its loss (as in glue-factory's trainer):
+
+* ``build(dist)`` -> the module to train, seeded, on its device;
+* ``prepare(out)``: data preparation (feature extraction, a training set), excluded from
+  ``train.time_limit_s``;
+* ``batches(epoch)`` -> this process's batches of the epoch (its share of every global batch);
+* ``loss(model, batch)`` -> {name: scalar tensor}; ``"total"`` is backpropagated;
+* ``validate(model)`` -> {metric: float} (rank 0);
+* ``export(model, path, info)``: the loadable checkpoint (``last.pt`` / ``best.pt``).
+
+Files in ``out`` (rank 0 writes them): ``config.json``, ``train.log``, ``metrics.csv`` /
+``metrics.parquet`` (one row per epoch), ``last.pt``, ``best.pt``, ``resume.pt``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from forestbench.cache import atomic_path
+from forestbench.errors import CacheExistsError, ConfigError
+
+from . import checkpoint, ddp
+
+logger = logging.getLogger(__name__)
+
+#: The [train] keys of every trainer (each trainer's default_conf adds its own).
+default_conf = {
+    "name": "run",  # run name (log, checkpoint metadata)
+    "out": "runs/train",  # output folder; --out overrides
+    "device": "cpu",  # "cpu" or "cuda[:N]"; --device overrides
+    "seed": 0,  # seeds weights, data order and sampling
+    "lr": 1e-3,  # Adam learning rate
+    "weight_decay": 0.0,  # Adam weight decay
+    "grad_clip": 0.0,  # max gradient norm; 0 disables clipping
+    "mixed_precision": False,  # float16 autocast + grad scaling (CUDA only; ignored on CPU)
+    "time_limit_s": 0.0,  # 0: none; else stop after the epoch that crosses this training time
+    "best_metric": "val_loss",  # metrics column selecting best.pt
+    "best_mode": "min",  # "min" or "max" for best_metric
+    "num_threads": 0,  # torch CPU threads; 0 leaves torch's default
+    "progress": True,  # tqdm progress bars
+}
+
+#: [train] keys that may change between a run and its --resume (every trainer adds its own).
+RESUMABLE = ("train.out", "train.device", "train.progress", "train.num_threads", "train.time_limit_s")
+
+
+class Task:
+    """What a trainer supplies to :func:`fit`; see the module docstring. ``conf`` is its full config."""
+
+    name = "task"  # the checkpoint ``format`` tag of its exports
+    resumable: tuple = ()  # dotted config keys that may change on --resume, beyond RESUMABLE
+    find_unused_parameters = False  # DDP: some parameters get no gradient in a step
+    use_amp = True  # float16 autocast may be used (train.mixed_precision on CUDA)
+
+    def __init__(self, conf: dict):
+        self.conf = conf
+
+    def n_epochs(self) -> int:
+        raise NotImplementedError
+
+    def lr(self, epoch: int) -> float:
+        return float(self.conf["train"]["lr"])
+
+    def build(self, dist: ddp.Dist) -> torch.nn.Module:
+        raise NotImplementedError
+
+    def prepare(self, out: Path) -> None:
+        pass
+
+    def batches(self, epoch: int):
+        raise NotImplementedError
+
+    def loss(self, model, batch) -> dict:
+        raise NotImplementedError
+
+    def validate(self, model) -> dict:
+        raise NotImplementedError
+
+    def export(self, model, path: Path, info: dict) -> None:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict:
+        """Sampler state that --resume restores (beyond torch's RNG, which the loop keeps)."""
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
+
+
+@dataclass
+class _State:
+    """Progress of a run: what resume.pt restores."""
+
+    epoch: int = 0  # next epoch to train
+    step: int = 0  # optimiser steps done
+    rows: list = field(default_factory=list)
+    best: float | None = None
+    train_s: float = 0.0  # training time of the finished epochs (time_limit_s counts this)
+
+
+def fit(task: Task, conf: dict, out: str | Path, *, resume: bool = False, overwrite: bool = False) -> dict:
+    """Train ``task`` into ``out``; {"out", "last", "best", "best_value", "metrics" (DataFrame)}.
+
+    Under torchrun every process calls it (after :func:`ddp.init_from_env`); they train one model
+    together and rank 0 validates and writes every file.
+    """
+    import pandas as pd
+
+    out, dist = Path(out), ddp.current()
+    if resume and overwrite:
+        raise ConfigError("--resume continues the run in --out and --overwrite replaces it: give one of them")
+    if (out / "resume.pt").exists() and not (resume or overwrite):
+        raise CacheExistsError(f"{out} already holds a training run (resume.pt); pass --resume to continue it, "
+                               f"--overwrite to replace it, or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    handler = _log_to(out / "train.log") if dist.is_main else None
+    try:
+        return _fit(task, conf, out, dist, resume, pd)
+    finally:
+        if handler is not None:
+            logging.getLogger("forestbench").removeHandler(handler)
+            handler.close()
+
+
+def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool, pd) -> dict:
+    t = conf["train"]
+    if int(t["num_threads"]) > 0:
+        torch.set_num_threads(int(t["num_threads"]))
+    model = task.build(dist)
+    device = str(next(model.parameters()).device)
+    use_amp = bool(t["mixed_precision"]) and device.startswith("cuda") and task.use_amp
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=task.lr(0),
+                           weight_decay=float(t["weight_decay"]))
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    identity = checkpoint.run_identity(conf, RESUMABLE + tuple(task.resumable))
+    saved = None  # read (and its config checked) before the data preparation, restored after it
+    if resume and (out / "resume.pt").exists():
+        saved = checkpoint.read_resume(out / "resume.pt", identity, device)
+    elif resume:
+        logger.info("nothing to resume in %s: starting a new run", out)
+    task.prepare(out)  # before the clock starts: extraction is not training time
+    state = _State(**checkpoint.restore(saved, model, opt, scaler, task)) if saved else _State()
+    if dist.is_main:
+        with atomic_path(out / "config.json", overwrite=True) as tmp:
+            tmp.write_text(json.dumps(checkpoint.json_safe(conf), indent=2))
+    wrapped = ddp.wrap(model, dist, device, find_unused_parameters=task.find_unused_parameters)
+    run = _Run(task, conf, dist, device, model, wrapped, opt, scaler, use_amp, identity, out)
+    for epoch in range(state.epoch, task.n_epochs()):
+        t0 = time.time()
+        row = _train_epoch(run, state, epoch)
+        stop = False
+        if dist.is_main:
+            _finish_epoch(run, state, row, t0)
+            stop = _time_is_up(t, state, epoch)
+        row, state.best, stop = ddp.from_main((row, state.best, stop), dist)
+        if not dist.is_main:
+            state.rows.append(row)
+        if stop:
+            break
+    return {"out": out, "last": out / "last.pt", "best": out / "best.pt", "best_value": state.best,
+            "metrics": pd.DataFrame(state.rows)}
+
+
+@dataclass
+class _Run:
+    task: Task
+    conf: dict
+    dist: ddp.Dist
+    device: str
+    model: torch.nn.Module  # what checkpoints store
+    wrapped: torch.nn.Module  # the model in DistributedDataParallel when multi-process
+    opt: torch.optim.Optimizer
+    scaler: torch.amp.GradScaler
+    use_amp: bool
+    identity: dict
+    out: Path
+
+
+def _train_epoch(run: _Run, state: _State, epoch: int) -> dict:
+    """One epoch of optimiser steps; the metrics row (loss means over steps and processes)."""
+    from tqdm import tqdm
+
+    t, dist = run.conf["train"], run.dist
+    lr = run.task.lr(epoch)
+    for g in run.opt.param_groups:
+        g["lr"] = lr
+    run.wrapped.train()
+    sums, n = {}, 0
+    bar = tqdm(run.task.batches(epoch), desc=f"epoch {epoch}", disable=not (t["progress"] and dist.is_main),
+               leave=False)
+    for batch in bar:
+        losses = _step(run, batch, float(t["grad_clip"]))
+        for k, v in losses.items():
+            sums[k] = sums.get(k, 0.0) + float(v.detach())
+        n += 1
+        state.step += 1
+        bar.set_postfix(loss=f"{float(losses['total'].detach()):.3f}")
+    keys = sorted(sums)
+    # the mean over steps of each process's loss, averaged over the processes
+    means = ddp.sum_over_ranks([sums[k] / max(n, 1) for k in keys], dist, run.device) / dist.world_size
+    return {"epoch": epoch, "step": state.step, "lr": lr, **{f"train_{k}": float(v) for k, v in zip(keys, means)}}
+
+
+def _step(run: _Run, batch, grad_clip: float) -> dict:
+    """Forward + loss, backward (scaled under AMP), clipping and one optimiser step."""
+    with torch.autocast("cuda", dtype=torch.float16, enabled=run.use_amp):
+        losses = run.task.loss(run.wrapped, batch)
+    run.opt.zero_grad(set_to_none=True)
+    run.scaler.scale(losses["total"]).backward()
+    if grad_clip > 0:
+        run.scaler.unscale_(run.opt)
+        torch.nn.utils.clip_grad_norm_(run.model.parameters(), grad_clip)
+    run.scaler.step(run.opt)
+    run.scaler.update()
+    return losses
+
+
+def _finish_epoch(run: _Run, state: _State, row: dict, t0: float) -> None:
+    """Rank 0: validate, log, export last.pt (and best.pt), write the metrics table and resume.pt.
+
+    ``t0``: when the epoch started; ``time_s`` is the training time so far (steps and validation)."""
+    t = run.conf["train"]
+    row.update(run.task.validate(run.model))
+    run.model.train()
+    state.train_s += time.time() - t0
+    row["time_s"] = state.train_s
+    state.rows.append(row)
+    state.epoch = row["epoch"] + 1
+    logger.info("epoch %d: %s", row["epoch"], ", ".join(f"{k}={v:.4g}" for k, v in row.items()
+                                                        if isinstance(v, float)))
+    info = {"name": t["name"], "config": checkpoint.json_safe(run.conf), "run_identity": run.identity["hash"],
+            "epoch": row["epoch"], "step": state.step, "metrics": checkpoint.json_safe(row),
+            "processes": run.dist.world_size}
+    run.task.export(run.model, run.out / "last.pt", info)
+    if t["best_metric"] not in row:
+        raise ConfigError(f"train.best_metric {t['best_metric']!r} is not a metrics column; available: "
+                          f"{', '.join(row)}")
+    value, best = float(row[t["best_metric"]]), state.best
+    sign = 1.0 if t["best_mode"] == "min" else -1.0
+    if best is None or (np.isfinite(value) and (not np.isfinite(best) or sign * value < sign * best)):
+        state.best = value
+        run.task.export(run.model, run.out / "best.pt", info)
+    _write_metrics(state.rows, run.out)
+    checkpoint.save_resume(run.out / "resume.pt", run.identity, run.model, run.opt, run.scaler, run.task,
+                           vars(state))
+
+
+def _write_metrics(rows: list, out: Path) -> None:
+    import pandas as pd
+
+    df = pd.DataFrame(rows)
+    with atomic_path(out / "metrics.csv", overwrite=True) as tmp:
+        df.to_csv(tmp, index=False)
+    with atomic_path(out / "metrics.parquet", overwrite=True) as tmp:
+        df.to_parquet(tmp, index=False)
+
+
+def _time_is_up(t: dict, state: _State, epoch: int) -> bool:
+    limit = float(t["time_limit_s"])
+    if limit > 0 and state.train_s > limit:
+        logger.info("time limit %.0f s reached after epoch %d (%.0f s of training)", limit, epoch, state.train_s)
+        return True
+    return False
+
+
+def _log_to(path: Path) -> logging.Handler:
+    h = logging.FileHandler(path)
+    h.setFormatter(logging.Formatter("%(asctime)s %(levelname).1s %(name)s: %(message)s"))
+    root = logging.getLogger("forestbench")
+    root.addHandler(h)
+    if root.getEffectiveLevel() > logging.INFO:
+        root.setLevel(logging.INFO)
+    return h

@@ -1,0 +1,186 @@
+"""The project's import graph, from an AST walk of every module: no cycle, and no project import inside
+a function except the deferrals listed here (each with its reason in a comment at the import).
+
+An import of ``a.b.c`` runs ``a/__init__``, ``a.b/__init__`` and ``a.b.c``; the packages above the
+importing module are already initialised when it runs, so they add no edge. Imports inside functions
+count as edges (they run whenever the function does); ``if TYPE_CHECKING:`` blocks do not run.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+#: package -> folder (pyproject.toml's package-dir)
+ROOTS = {"forestbench": REPO / "forestbench", "forestbench.loaders": REPO / "loaders",
+         "forestbench.baselines": REPO / "baselines", "forestbench.leaderboard": REPO / "leaderboard"}
+
+
+def project_modules() -> dict[str, Path]:
+    """{dotted module name: file} of every module of the installed packages (a package is its __init__)."""
+    mods = {}
+    for pkg, root in ROOTS.items():
+        for path in root.rglob("*.py"):
+            rel = path.relative_to(root).with_suffix("").parts
+            if rel[-1] == "__init__":
+                rel = rel[:-1]
+            name = ".".join((pkg, *rel))
+            if pkg == "forestbench" and rel and f"forestbench.{rel[0]}" in ROOTS:
+                continue  # (no such folder today; a nested copy would shadow the mapping)
+            mods[name] = path
+    return mods
+
+
+def _is_type_checking(node: ast.If) -> bool:
+    t = node.test
+    return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or \
+        (isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING")
+
+
+def imports(name: str, path: Path, mods: dict) -> list[tuple[str, int, bool]]:
+    """(imported project module, line, inside a function) of every import statement of one module."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = []
+
+    def add(target: str, node, in_function: bool):
+        # "from a.b import c": the module a.b.c when it is one, else the module a.b
+        while target and target not in mods:
+            target = target.rpartition(".")[0]
+        if target:
+            found.append((target, node.lineno, in_function))
+
+    def walk(node, in_function: bool):
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.If) and _is_type_checking(child):
+                continue
+            inner = in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
+            if isinstance(child, ast.Import):
+                for a in child.names:
+                    add(a.name, child, in_function)
+            elif isinstance(child, ast.ImportFrom):
+                base = child.module or ""
+                if child.level:
+                    parts = package.split(".")
+                    parts = parts[:len(parts) - child.level + 1]
+                    base = ".".join(parts + ([base] if base else []))
+                for a in child.names:
+                    add(f"{base}.{a.name}" if a.name != "*" else base, child, in_function)
+            walk(child, inner)
+
+    walk(ast.parse(path.read_text()), False)
+    return found
+
+
+def runs(importer: str, target: str) -> list[str]:
+    """The modules an import of ``target`` executes from ``importer``: target and its packages, less the
+    packages above the importer (already initialised)."""
+    parts = target.split(".")
+    chain = [".".join(parts[:k]) for k in range(1, len(parts) + 1)]
+    above = {".".join(importer.split(".")[:k]) for k in range(1, len(importer.split(".")) + 1)}
+    return [m for m in chain if m not in above]
+
+
+def graph(mods: dict) -> dict[str, set]:
+    g = {m: set() for m in mods}
+    for m, path in mods.items():
+        for target, _, _ in imports(m, path, mods):
+            g[m].update(t for t in runs(m, target) if t in mods and t != m)
+    return g
+
+
+def cycles(g: dict) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan, iterative)."""
+    index, low, on, stack, out, counter = {}, {}, set(), [], [], [0]
+    for root in g:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(g[root])))]
+        index[root] = low[root] = counter[0]
+        counter[0] += 1
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is None:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[v])
+                if low[v] == index[v]:
+                    comp = []
+                    while True:
+                        x = stack.pop()
+                        on.discard(x)
+                        comp.append(x)
+                        if x == v:
+                            break
+                    if len(comp) > 1:
+                        out.append(sorted(comp))
+            elif w not in index:
+                index[w] = low[w] = counter[0]
+                counter[0] += 1
+                stack.append(w)
+                on.add(w)
+                work.append((w, iter(sorted(g[w]))))
+            elif w in on:
+                low[v] = min(low[v], index[w])
+    return out
+
+
+def test_the_walk_finds_a_cycle_through_a_function_import(tmp_path):
+    """The checker itself: a cycle closed by an import inside a function, and one through a package
+    __init__, are both found; a child importing its own package is not a cycle."""
+    mods = {"p": tmp_path / "p" / "__init__.py", "p.a": tmp_path / "p" / "a.py", "p.b": tmp_path / "p" / "b.py",
+            "q": tmp_path / "q" / "__init__.py", "q.c": tmp_path / "q" / "c.py"}
+    for path in mods.values():
+        path.parent.mkdir(exist_ok=True)
+    mods["p"].write_text("from . import a\n")
+    mods["p.a"].write_text("from p import b\n")  # its own package: initialised already
+    mods["p.b"].write_text("def f():\n    from q.c import g\n")
+    mods["q"].write_text("")
+    mods["q.c"].write_text("import p.a\n")  # runs p/__init__ -> p.a -> p.b -> (in f) q.c
+    got = cycles(graph(mods))
+    assert got == [["p", "p.a", "p.b", "q.c"]]
+    mods["p.b"].write_text("import q\n")
+    assert cycles(graph(mods)) == []
+
+
+def test_no_import_cycle_in_the_project():
+    mods = project_modules()
+    assert len(mods) > 80 and "forestbench.train.loop" in mods and "forestbench.baselines.forestvo" in mods
+    assert cycles(graph(mods)) == []
+
+
+#: Project imports inside functions that defer a heavy or optional dependency; each has its reason in a
+#: comment at the import. Everything else imports at module level.
+DEFERRED_OK = {
+    "forestbench.cli.train",  # the trainers and torch load only when `forestbench train` runs
+}
+
+
+@pytest.mark.parametrize("package", ["forestbench.train", "forestbench.cli.train"])
+def test_no_project_import_inside_functions(package):
+    mods = project_modules()
+    inside = [(m, line, t) for m, path in mods.items() if m == package or m.startswith(package + ".")
+              for t, line, in_function in imports(m, path, mods) if in_function and m not in DEFERRED_OK]
+    assert inside == []
+
+
+def test_train_layers():
+    """train/ imports only downwards: ddp, checkpoint, config < loop < the trainers; no trainer imports
+    the other, and nothing under train/ imports the CLI or forestbench.vo."""
+    mods = project_modules()
+    g = graph(mods)
+    train = {m for m in mods if m.startswith("forestbench.train.")}
+    for m in train:
+        deps = g[m]
+        assert not {d for d in deps if d.startswith(("forestbench.cli", "forestbench.vo"))}, m
+        if m.startswith("forestbench.train.forestglue"):
+            assert not {d for d in deps if d.startswith("forestbench.train.forestvo")}, m
+        if m.startswith("forestbench.train.forestvo"):
+            assert not {d for d in deps if d.startswith("forestbench.train.forestglue")}, m
+    for low in ("forestbench.train.ddp", "forestbench.train.checkpoint", "forestbench.train.config"):
+        assert not {d for d in g[low] if d.startswith("forestbench.train.") and d != "forestbench.train.ddp"}, low

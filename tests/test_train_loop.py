@@ -1,0 +1,98 @@
+"""forestbench.train.loop.fit on a toy task (a linear regression): files, best/last, resume, the time limit."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import torch
+
+from forestbench.baselines.weights import safe_torch_load
+from forestbench.errors import CacheExistsError, ConfigError
+from forestbench.train import checkpoint, config, loop
+
+
+class Line(loop.Task):
+    """y = 3 x + 1 from 4 fixed batches per epoch; ``prepare_s`` / ``step_s`` sleep to test the clock."""
+
+    name = "line"
+    resumable = ("train.epochs",)
+
+    def __init__(self, conf, *, prepare_s=0.0, step_s=0.0, val=None):
+        super().__init__(conf)
+        self.prepare_s, self.step_s, self.val = prepare_s, step_s, val
+
+    def n_epochs(self):
+        return int(self.conf["train"]["epochs"])
+
+    def build(self, dist):
+        torch.manual_seed(int(self.conf["train"]["seed"]))
+        return torch.nn.Linear(1, 1)
+
+    def prepare(self, out):
+        time.sleep(self.prepare_s)
+        g = torch.Generator().manual_seed(0)
+        self.x = torch.rand(4, 8, 1, generator=g)
+
+    def batches(self, epoch):
+        for x in self.x:
+            time.sleep(self.step_s)
+            yield x
+
+    def loss(self, model, x):
+        return {"total": ((model(x) - (3 * x + 1)) ** 2).mean()}
+
+    def validate(self, model):
+        with torch.no_grad():
+            mse = float(self.loss(model, self.x[0])["total"])
+        return {"val_loss": mse if self.val is None else self.val.pop(0)}
+
+    def export(self, model, path, info):
+        checkpoint.save(path, {"format": self.name, "model": model.state_dict(), "train": info})
+
+
+def _conf(**train):
+    return config.load({"train": {**loop.default_conf, "epochs": 3}}, None,
+                       {"train": {"progress": False, "lr": 0.1, **train}})
+
+
+def test_fit_writes_the_files_and_keeps_the_best(tmp_path):
+    res = loop.fit(Line(_conf(), val=[2.0, 1.0, 1.5]), _conf(), tmp_path / "run")
+    for name in ("config.json", "train.log", "metrics.csv", "metrics.parquet", "last.pt", "best.pt", "resume.pt"):
+        assert (tmp_path / "run" / name).is_file(), name
+    m = res["metrics"]
+    assert m["epoch"].tolist() == [0, 1, 2] and m["step"].tolist() == [4, 8, 12]
+    assert m["train_total"].iloc[-1] < m["train_total"].iloc[0]
+    assert res["best_value"] == 1.0
+    assert safe_torch_load(tmp_path / "run" / "best.pt")["train"]["epoch"] == 1  # the best epoch, not the last
+    assert safe_torch_load(tmp_path / "run" / "last.pt")["train"]["epoch"] == 2
+    assert not [p for p in (tmp_path / "run").iterdir() if ".tmp" in p.name]
+
+
+def test_resume_continues_exactly_and_refuses_another_config(tmp_path):
+    full = loop.fit(Line(_conf(epochs=3)), _conf(epochs=3), tmp_path / "full")
+    loop.fit(Line(_conf(epochs=1)), _conf(epochs=1), tmp_path / "split")
+    with pytest.raises(CacheExistsError, match="--resume"):
+        loop.fit(Line(_conf(epochs=3)), _conf(epochs=3), tmp_path / "split")
+    with pytest.raises(ConfigError, match=r"changed: train.lr"):
+        loop.fit(Line(_conf(epochs=3, lr=0.2)), _conf(epochs=3, lr=0.2), tmp_path / "split", resume=True)
+    with pytest.raises(ConfigError, match="give one of them"):
+        loop.fit(Line(_conf()), _conf(), tmp_path / "split", resume=True, overwrite=True)
+    resumed = loop.fit(Line(_conf(epochs=3)), _conf(epochs=3), tmp_path / "split", resume=True)
+    cols = ["epoch", "step", "train_total", "val_loss"]
+    assert resumed["metrics"][cols].equals(full["metrics"][cols])
+    a, b = (safe_torch_load(tmp_path / d / "last.pt")["model"] for d in ("full", "split"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_time_limit_counts_training_only(tmp_path):
+    """A slow data preparation (feature extraction) does not count: with 2 s of preparation and a
+    1.5 s limit every epoch still trains; a slow epoch stops the run after the epoch that crosses it."""
+    conf = _conf(epochs=3, time_limit_s=1.5)
+    res = loop.fit(Line(conf, prepare_s=2.0), conf, tmp_path / "slow_prepare")
+    assert res["metrics"]["epoch"].tolist() == [0, 1, 2]
+    assert res["metrics"]["time_s"].iloc[-1] < 2.0  # the training clock, without the preparation
+    conf = _conf(epochs=3, time_limit_s=0.3)
+    res = loop.fit(Line(conf, step_s=0.1), conf, tmp_path / "slow_steps")  # 0.4 s per epoch
+    assert res["metrics"]["epoch"].tolist() == [0]
+    assert res["metrics"]["time_s"].iloc[0] >= 0.4
