@@ -1,9 +1,8 @@
 """The runner's stages on a small synthetic forest: stage 1 on a subset and into another file,
 resuming over interrupted and half-written items, failures that name their cause, stage 2 in
-worker processes, provenance, and the --strict-timing alias."""
+worker processes and provenance."""
 
 import subprocess
-import sys
 
 import h5py
 import numpy as np
@@ -154,15 +153,3 @@ def test_provenance_equals_the_tools():
             assert provenance.git_sha() == out.stdout.strip()
     assert provenance.package_version("numpy") == version("numpy")
     assert provenance.package_version("no-such-distribution-xyz") == ""
-
-
-def test_strict_timing_is_an_accepted_no_op(synth_pairset, tmp_path):
-    from forestbench.results import read_results
-
-    cmd = [sys.executable, "-m", "forestbench", "run", "--pairset", str(synth_pairset), "--baseline", "sift-nn",
-           "--max-keypoints", "256", "--max-pairs", "2", "--no-progress"]
-    for name, extra in (("strict", ["--strict-timing"]), ("plain", ["--workers", "1"])):
-        subprocess.run(cmd + extra + ["--out", str(tmp_path / name)], check=True, capture_output=True)
-    a, b = (read_results(tmp_path / n) for n in ("strict", "plain"))
-    pd.testing.assert_frame_equal(a["per_pair"].drop(columns=TIMING), b["per_pair"].drop(columns=TIMING))
-    assert a["runs"]["run_id"].tolist() == b["runs"]["run_id"].tolist()

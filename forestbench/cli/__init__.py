@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
 
 from ..errors import ForestbenchError
@@ -19,10 +20,33 @@ from ..errors import ForestbenchError
 GROUPS = ("data", "baselines", "weights", "run", "leaderboard", "vo", "train", "demo")
 
 
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser without prefix abbreviations (``--max-keypoint`` is an error, not
+    ``--max-keypoints``); ``add_subparsers`` makes every subcommand's parser one too."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs["allow_abbrev"] = False
+        super().__init__(*args, **kwargs)
+
+
+def _subparsers(parser: argparse.ArgumentParser):
+    """Every parser below ``parser`` (subcommands, their subcommands, ...)."""
+    for action in parser._actions:  # argparse keeps no public list of them
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):
+                yield sub
+                yield from _subparsers(sub)
+
+
+def _add_log_flags(p: argparse.ArgumentParser, default) -> None:
+    p.add_argument("-v", "--verbose", action="store_true", default=default, help="debug logging")
+    p.add_argument("-q", "--quiet", action="store_true", default=default, help="warnings and errors only")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .. import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="forestbench",
         description=(
             "Benchmark feature matching and visual odometry in forests.\n"
@@ -31,28 +55,35 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"forestbench {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    _add_log_flags(parser, False)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in GROUPS:
         importlib.import_module(f"{__name__}.{name}").register(sub)
+    for p in _subparsers(parser):  # -v/-q after the subcommand too; SUPPRESS keeps a value given before it
+        _add_log_flags(p, argparse.SUPPRESS)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .. import stopping
+
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(levelname).1s %(name)s: %(message)s", stream=sys.stderr)
+    stopping.install()  # SIGTERM as Ctrl-C: an export stops once the item in flight is stored
     try:
         rc = args.func(args)
     except ForestbenchError as exc:
         print(f"forestbench: error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("forestbench: interrupted; finished work is kept and a rerun resumes", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        stopped = exc if isinstance(exc, stopping.Stopped) else stopping.Stopped(signal.SIGINT)
+        after = f" after storing {stopped.where}" if stopped.where else ""
+        print(f"forestbench: stopped by {signal.Signals(stopped.signum).name}{after}; every stored cache item and "
+              f"written table is kept; run the same command again to resume", file=sys.stderr)
+        return stopped.exit_code
     return int(rc or 0)
 
 

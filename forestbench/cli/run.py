@@ -56,9 +56,6 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, metavar="N", default=1,
                    help="processes for stage 2's untimed labels and metrics (default 1; the same table for "
                         "any N, the pose estimates are always timed alone in the main process)")
-    p.add_argument("--strict-timing", action="store_true",
-                   help="accepted for old scripts and ignored: strict timing is the only mode (nothing of the "
-                        "harness runs beside a CPU model's or the estimator's timed call)")
     p.add_argument("--source-root", metavar="DIR", default=None,
                    help="with --pairset: the dataset folder, when the images moved since the pair set was built")
     p.add_argument("--dataset-label", metavar="NAME", default=None,
@@ -80,7 +77,12 @@ def engine_args(p, shards: bool = True) -> None:
                    help="serial (default, the reference) or ray: run the matrix's tasks on a Ray cluster")
     g.add_argument("--address", default="local", metavar="local|auto|HOST:PORT",
                    help="with --engine ray: local starts Ray on this machine and stops it at the end (default); "
-                        "auto uses $RAY_ADDRESS; HOST:PORT joins a running cluster")
+                        "auto uses $RAY_ADDRESS, else the cluster `ray start` recorded in Ray's default temp dir; "
+                        "HOST:PORT joins the cluster whose head listens there (ray:// is not supported)")
+    g.add_argument("--connect-timeout", type=float, default=60.0, metavar="S",
+                   help="with auto or HOST:PORT: longest wait for the head (and --wait-nodes) in seconds (default 60)")
+    g.add_argument("--wait-nodes", type=int, default=0, metavar="N",
+                   help="with auto or HOST:PORT: start once N Ray nodes (head included) have joined (default 0: at once)")
     if shards:
         g.add_argument("--shard-pairs", type=int, default=256, metavar="N",
                        help="with --engine ray: a trajectory with more pairs is cut into frame blocks of ~N pairs")
@@ -95,7 +97,8 @@ def engine_args(p, shards: bool = True) -> None:
 def _run_ray(args) -> int:
     from ..distributed.engine import EngineOptions, run_matrix_ray
 
-    opts = EngineOptions(args.address, args.shard_pairs, args.gpus_per_task, args.cpus_per_task, args.max_retries)
+    opts = EngineOptions(args.address, args.shard_pairs, args.gpus_per_task, args.cpus_per_task, args.max_retries,
+                         connect_timeout_s=args.connect_timeout, wait_nodes=args.wait_nodes)
     report = run_matrix_ray(args.matrix, args.out, overwrite=args.overwrite, pairset_root=args.pairset_root,
                             weights_dir=args.weights_dir, progress=not args.no_progress, options=opts)
     done = {k: sum(e[k] for e in report.exports) for k in ("frames_computed", "pairs_computed")}

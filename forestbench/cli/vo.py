@@ -188,7 +188,8 @@ def _bench(args) -> int:
         from ..distributed.vo_bench import run_bench_ray
 
         opts = EngineOptions(args.address, gpus_per_task=args.gpus_per_task, cpus_per_task=args.cpus_per_task,
-                             max_retries=args.max_retries)
+                             max_retries=args.max_retries, connect_timeout_s=args.connect_timeout,
+                             wait_nodes=args.wait_nodes)
         res = run_bench_ray(args.matrix, args.out, overwrite=args.overwrite, device=args.device,
                             weights_dir=args.weights_dir, progress=not args.no_progress, options=opts)
     else:

@@ -10,6 +10,8 @@ runs share caches and resume each other's work; engine options never enter a has
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -20,6 +22,7 @@ import numpy as np
 from .. import __version__
 from ..errors import ConfigError, WeightsError
 from . import shards as sh
+from .connect import check_address, join
 from .tasks import evaluate_run, export_shard
 
 log = logging.getLogger(__name__)
@@ -33,6 +36,8 @@ class EngineOptions:
     cpus_per_task: int = 1  # CPUs reserved per task; its torch/OpenCV threads
     max_retries: int = 3  # retries of a task whose worker died (errors raised by the task are not retried)
     num_cpus: int | None = None  # with address "local": CPUs of the local instance (default: every core)
+    connect_timeout_s: float = 60.0  # HOST:PORT / auto: longest wait for the head (and --wait-nodes nodes)
+    wait_nodes: int = 0  # HOST:PORT / auto: start once this many Ray nodes are alive (0: at once)
 
 
 @dataclass
@@ -51,9 +56,13 @@ class EngineReport:
 
 def _validate(opts: EngineOptions) -> None:
     for name, value, low in (("--shard-pairs", opts.shard_pairs, 1), ("--cpus-per-task", opts.cpus_per_task, 1),
-                             ("--gpus-per-task", opts.gpus_per_task, 0), ("--max-retries", opts.max_retries, 0)):
+                             ("--gpus-per-task", opts.gpus_per_task, 0), ("--max-retries", opts.max_retries, 0),
+                             ("--wait-nodes", opts.wait_nodes, 0)):
         if value < low:
             raise ConfigError(f"{name} must be >= {low}, got {value}")
+    if not opts.connect_timeout_s > 0:
+        raise ConfigError(f"--connect-timeout must be > 0 seconds, got {opts.connect_timeout_s}")
+    check_address(opts.address)
 
 
 @contextmanager
@@ -66,8 +75,15 @@ def connected(opts: EngineOptions):
     if ray.is_initialized():  # a caller (a test, a notebook) connected already
         yield ray
         return
-    kw = {"num_cpus": opts.num_cpus, "include_dashboard": False} if opts.address == "local" else {}
-    ray.init(address=opts.address, configure_logging=False, **kw)
+    handler = signal.getsignal(signal.SIGTERM)  # ray.init installs its own (sys.exit): keep the CLI's
+    try:
+        if opts.address == "local":
+            ray.init(address="local", configure_logging=False, num_cpus=opts.num_cpus, include_dashboard=False)
+        else:
+            join(ray, opts.address, opts.connect_timeout_s, opts.wait_nodes)
+    finally:
+        if handler is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, handler)
     try:
         yield ray
     finally:

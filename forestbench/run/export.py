@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..errors import CacheExistsError
+from ..stopping import finishing_items, stop_if_requested
 from ..types import View
 from .predictions import done_items, is_done, open_cache, read_features, write_features, write_matches
 
@@ -79,11 +80,12 @@ def export_predictions(plan, *, frames=None, pairs=None, cache_path: str | Path 
                  len(pairs), path.name, len(todo_frames), len(todo_pairs))
         if todo_frames or todo_pairs:
             model = baseline_obj if baseline_obj is not None else _build_baseline(plan, stats)
-            if sparse:
-                feats = _extract_frames(plan, model, h5, todo_frames, stats, progress)
-                _match_sparse(plan, model, h5, todo_pairs, feats, stats, progress)
-            else:
-                _match_dense(plan, model, h5, todo_pairs, stats, progress)
+            with finishing_items():  # SIGTERM / Ctrl-C: stop once the item in flight is stored
+                if sparse:
+                    feats = _extract_frames(plan, model, h5, todo_frames, stats, progress)
+                    _match_sparse(plan, model, h5, todo_pairs, feats, stats, progress)
+                else:
+                    _match_dense(plan, model, h5, todo_pairs, stats, progress)
     stats.wall_s = time.perf_counter() - t_start
     return stats
 
@@ -165,6 +167,7 @@ def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, prog
         write_features(h5, f, feats, ms, warmup=n == 0, session=stats.session)
         stats.frames_computed += 1
         log.debug("stored frame %d", f)  # the resume test reads these two lines: call returned / item on disk
+        stop_if_requested(f"frame {f} in {h5.filename}")
         _keep(kept, f, feats)
     return kept
 
@@ -183,6 +186,7 @@ def _store_match(h5, p: int, m, ms: float, n: int, stats: ExportStats) -> None:
     write_matches(h5, p, m, ms, warmup=n == 0, session=stats.session)
     stats.pairs_computed += 1
     log.debug("stored pair %d", p)
+    stop_if_requested(f"pair {p} in {h5.filename}")
 
 
 def _match_sparse(plan, model, h5, pairs: list[int], kept: OrderedDict, stats: ExportStats, progress: bool) -> None:
