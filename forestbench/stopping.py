@@ -33,6 +33,7 @@ def _handler(signum, frame) -> None:
     if _held["depth"] and _held["signum"] is None:
         _held["signum"] = signum  # finish the item in flight first
         return
+    _held["signum"] = None
     raise Stopped(signum)
 
 
@@ -53,6 +54,10 @@ def finishing_items():
     _held["depth"] += 1
     try:
         yield
+    except BaseException:
+        if _held["depth"] == 1:  # the block ends with an error: a held signal is not raised later
+            _held["signum"] = None
+        raise
     finally:
         _held["depth"] -= 1
     if not _held["depth"]:
