@@ -64,10 +64,17 @@ def read_pose7_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> np.nda
     NaN/inf, or a quaternion whose norm differs from 1 by more than ``quat_tol``.
     """
     arr, lines = read_number_rows(path, (7,), "tx ty tz qx qy qz qw")
-    qn = np.linalg.norm(arr[:, 3:7], axis=1)
+    return check_quaternions(arr, lines, path, quat_tol)
+
+
+def check_quaternions(pose7: np.ndarray, lines: list[int], path: str | Path,
+                      quat_tol: float = QUAT_NORM_TOL) -> np.ndarray:
+    """``pose7`` (rows ``tx ty tz qx qy qz qw``) unchanged; InputError naming the file and line of the
+    first quaternion whose norm differs from 1 by more than ``quat_tol``."""
+    qn = np.linalg.norm(pose7[:, 3:7], axis=1)
     bad = np.abs(qn - 1.0) > quat_tol
     if bad.any():
         i = int(np.argmax(bad))
         raise InputError(f"quaternion (qx qy qz qw) has norm {qn[i]:.6g}, expected 1 (tolerance {quat_tol:g})",
                          path, lines[i])
-    return arr
+    return pose7

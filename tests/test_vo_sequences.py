@@ -192,7 +192,7 @@ def test_errors_tartanair_layout(synth_seq, tmp_path, capsys):
 def test_tum_times_out_of_order(tmp_path, capsys):
     rows = np.column_stack([[0.0, 0.2, 0.1], np.zeros((3, 3)), np.tile([0, 0, 0, 1.0], (3, 1))])
     np.savetxt(tmp_path / "est.txt", rows)
-    with pytest.raises(InputError, match=r"est.txt, line 3: timestamp .* not after"):
+    with pytest.raises(InputError, match=r"est.txt, line 3: timestamp .* is before the previous row's"):
         read_timed_pose_file(tmp_path / "est.txt")
     err = _one_line_error(capsys, "vo", "eval", tmp_path / "est.txt", tmp_path / "est.txt")
     assert "est.txt, line 3" in err

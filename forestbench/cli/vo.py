@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 EVAL_HELP = """\
 Score an estimated trajectory against ground truth with the TartanAir evaluator's semantics.
@@ -122,11 +123,18 @@ def _set_threads(args) -> None:
         set_threads(args.threads)
 
 
+def _json_value(v):
+    """NaN and inf as JSON null (json.dumps would write the non-JSON NaN), lists element-wise."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return [_json_value(x) for x in v] if isinstance(v, list) else v
+
+
 def _print_metrics(d: dict, as_json: bool) -> None:
     import json
 
     if as_json:
-        print(json.dumps(d))
+        print(json.dumps({k: _json_value(v) for k, v in d.items()}, allow_nan=False))
         return
     print(f"ATE           {d['ate_m']:.6f} m   (scale {d['scale']:.6g})")
     print(f"RPE (random)  {d['rpe_trans_m']:.6f} m   {d['rpe_rot_deg']:.6f} deg ({d['rpe_rot_rad']:.6f} rad), "

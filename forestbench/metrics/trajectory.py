@@ -29,6 +29,7 @@ length. What each number means (see REFERENCE.md section 3 and docs/vo.md):
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,6 +39,9 @@ import numpy as np
 
 from ..conventions import inv_T, pose7_to_T
 from ..errors import InputError
+from ..textio import QUAT_NORM_TOL  # the loaders' tolerance too: one rule for every pose file
+
+log = logging.getLogger(__name__)
 
 #: The evaluator's kitti_score segment lengths in metres.
 TARTANAIR_KITTI_LENGTHS_M = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
@@ -47,8 +51,6 @@ KITTI_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 RPE_MAX_PAIRS = 10_000
 #: Consecutive ground-truth steps shorter than this are left out of the monocular rescale.
 RESCALE_MIN_STEP_M = 1e-4
-#: Quaternions whose norm is further than this from 1 are refused (files store float32 rows).
-QUAT_NORM_TOL = 1e-3
 #: Largest time difference (s) of an associated ground-truth / estimate pair (evo's default).
 ASSOCIATION_MAX_DIFF_S = 0.01
 
@@ -91,26 +93,40 @@ def read_pose_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> np.ndar
 def read_timed_pose_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> tuple[np.ndarray, np.ndarray | None]:
     """A pose file as ((N, 7) rows ``tx ty tz qx qy qz qw``, (N,) seconds or None).
 
-    7 columns: TartanAir rows, no timestamps. 8 columns: TUM rows ``t tx ty tz qx qy qz qw``
-    whose times must increase. InputError naming the file and line otherwise.
+    7 columns: TartanAir rows, no timestamps. 8 columns: TUM rows ``t tx ty tz qx qy qz qw`` whose
+    times must not decrease; of rows sharing a time (TUM RGB-D's fr2_desk ground truth has two) the
+    last is kept, as :func:`drop_repeated_times` says, and one warning line counts the dropped ones.
+    InputError naming the file and line otherwise.
     """
-    from ..textio import read_number_rows
+    from ..textio import check_quaternions, read_number_rows
 
     arr, lines = read_number_rows(path, (7, 8), "tx ty tz qx qy qz qw, or TUM t tx ty tz qx qy qz qw")
     if arr.shape[1] == 7:
-        return read_pose_file(path, quat_tol), None
+        return check_quaternions(arr, lines, path, quat_tol), None
     t, pose7 = arr[:, 0], arr[:, 1:]
-    back = np.flatnonzero(np.diff(t) <= 0)
+    back = np.flatnonzero(np.diff(t) < 0)
     if len(back):
         k = int(back[0]) + 1
-        raise InputError(f"timestamp {t[k]:.9f} is not after the previous row's {t[k - 1]:.9f}; expected "
-                         f"increasing times", path, lines[k])
-    qn = np.linalg.norm(pose7[:, 3:7], axis=1)
-    bad = np.flatnonzero(np.abs(qn - 1.0) > quat_tol)
-    if len(bad):
-        raise InputError(f"quaternion (qx qy qz qw) has norm {qn[bad[0]]:.6g}, expected 1 (tolerance {quat_tol:g})",
-                         path, lines[bad[0]])
-    return pose7, t
+        raise InputError(f"timestamp {t[k]:.9f} is before the previous row's {t[k - 1]:.9f}; expected "
+                         f"non-decreasing times", path, lines[k])
+    check_quaternions(pose7, lines, path, quat_tol)
+    keep = drop_repeated_times(t)
+    if len(keep) < len(t):
+        first = lines[int(np.flatnonzero(np.diff(t) == 0)[0])]
+        log.warning("%s: %d rows repeat the timestamp of the next row (first at line %d) and were dropped; the last "
+                    "row of each time is kept, the one evo's association pairs", path, len(t) - len(keep), first)
+    return pose7[keep], t[keep]
+
+
+def drop_repeated_times(times: np.ndarray) -> np.ndarray:
+    """Indices of the rows to keep of non-decreasing ``times``: the last row of each time.
+
+    evo's nearest-time association (``matching_time_indices``, a ``searchsorted(side="right")``)
+    pairs an estimate time at or after a repeated ground-truth time with the last of its rows, so
+    that row is the one kept (an estimate time just before it would get the first row in evo).
+    """
+    t = np.asarray(times)
+    return np.flatnonzero(np.append(np.diff(t) != 0, True))
 
 
 def associate_by_time(gt_times: np.ndarray, est_times: np.ndarray,
