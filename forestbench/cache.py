@@ -15,15 +15,18 @@ finished item; a crash then loses at most the item in flight.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
 from pathlib import Path
 from typing import Any, Iterator
 
-from .errors import CacheExistsError, SchemaError
+from .errors import CacheExistsError, SchemaError, StorageError
 
 HASH_LEN = 16
+#: The first bytes of every HDF5 file forestbench writes (the superblock's signature, written at creation).
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 
 
 def canonical_json(obj: Any) -> str:
@@ -118,3 +121,37 @@ def _attr_str(v: Any) -> str | None:
     if isinstance(v, bytes):
         return v.decode()
     return str(v)
+
+
+def storage_error(path: str | Path, exc: OSError) -> StorageError:
+    """A StorageError naming ``path``, the system's reason and what to check; the file is not touched."""
+    reason = os.strerror(exc.errno) if exc.errno else str(exc).splitlines()[0]  # h5py's strerror is its whole text
+    if exc.errno in (errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP) or "lock" in str(exc).lower():
+        hint = ("its filesystem does not support HDF5's file locking: set HDF5_USE_FILE_LOCKING=FALSE "
+                "(docs/distributed.md, shared filesystem)")
+    elif exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        hint = "check the permissions of the file and its folder (and that the filesystem is writable)"
+    elif exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        hint = "the disk (or your quota) is full: free space and run the same command again"
+    else:
+        hint = "check the file and its filesystem"
+    return StorageError(f"{path}: cannot be opened or written ({reason}); {hint}; the file was left as it is")
+
+
+def refuse_unless_half_written(path: str | Path, exc: OSError) -> None:
+    """Return if ``path``, which h5py failed to open with ``exc``, is provably half-written (its writer
+    was killed): HDF5 itself failed (no OS errno) on a file that is empty or starts with the HDF5
+    signature. Otherwise raise: an OS error (permission, full disk, a lock the filesystem refuses)
+    as :func:`storage_error`; a file that is not HDF5 at all as a StorageError. Only a half-written
+    file may be moved aside or deleted by the caller."""
+    path = Path(path)
+    if exc.errno is not None:
+        raise storage_error(path, exc) from None
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(HDF5_SIGNATURE))
+    except OSError as err:
+        raise storage_error(path, err) from None
+    if head and head != HDF5_SIGNATURE:
+        raise StorageError(f"{path}: not an HDF5 file (no HDF5 signature at its start), so not a file forestbench "
+                           f"wrote; move it away or pass --overwrite (the file was left as it is)")

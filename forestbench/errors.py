@@ -55,3 +55,7 @@ class WeightsError(ForestbenchError):
 
 class EstimationError(ForestbenchError):
     """A robust estimator could not be run on the given input."""
+
+
+class StorageError(ForestbenchError):
+    """A file the system will not let us read or write (permission, full disk, unsupported locking)."""

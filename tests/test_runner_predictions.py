@@ -97,7 +97,7 @@ def test_cache_header_checks(tmp_path):
         pr.open_cache(path, CONFIG)
     with pytest.raises(SchemaError, match="schema_version 1"):
         pr.read_cache(path)
-    path.write_bytes(b"not hdf5")  # e.g. killed during a metadata write: kept aside, started again
+    path.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 64)  # killed during a metadata write: kept aside, started again
     pr.open_cache(path, CONFIG).close()
     assert len(list(tmp_path.glob("c.h5.broken-*"))) == 1
 

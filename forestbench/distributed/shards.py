@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import canonical_json, check_header, config_hash
+from ..cache import canonical_json, check_header, config_hash, refuse_unless_half_written
 from ..errors import CacheExistsError
 from ..run.predictions import done_items, is_done, open_cache
 
@@ -177,7 +177,8 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
         raise CacheExistsError(f"shard {shard} is open in another process (a task of another run still "
                                f"writes it); wait for it to finish") from None
     except OSError as exc:
-        log.warning("shard %s is unreadable (%s; its task was killed); deleting it", shard, exc)
+        refuse_unless_half_written(shard, exc)  # e.g. a permission error is refused, naming the shard
+        log.warning("shard %s is half-written (%s; its task was killed); deleting it", shard, exc)
         os.unlink(shard)
         return merged
     with src, open_cache(cache_path, cache_config) as dst:

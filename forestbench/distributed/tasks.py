@@ -90,9 +90,12 @@ def export_shard(spec: ShardSpec) -> dict:
 
 
 def _discard_unreadable(shard: Path) -> None:
-    """Delete a shard an earlier attempt left unreadable (killed mid-write): its items are computed
-    again, rather than moved aside as a broken cache would be."""
+    """Delete a shard an earlier attempt left half-written (killed mid-write): its items are computed
+    again, rather than moved aside as a broken cache would be. Any other unreadable shard
+    (permission, full disk, not HDF5) raises StorageError naming it."""
     import h5py
+
+    from ..cache import refuse_unless_half_written
 
     if not shard.exists():
         return
@@ -100,7 +103,8 @@ def _discard_unreadable(shard: Path) -> None:
         h5py.File(shard, "r").close()
     except BlockingIOError:
         raise
-    except OSError:
+    except OSError as exc:
+        refuse_unless_half_written(shard, exc)
         shard.unlink()
 
 

@@ -80,7 +80,7 @@ def export_predictions(plan, *, frames=None, pairs=None, cache_path: str | Path 
                  len(pairs), path.name, len(todo_frames), len(todo_pairs))
         if todo_frames or todo_pairs:
             model = baseline_obj if baseline_obj is not None else _build_baseline(plan, stats)
-            with finishing_items():  # SIGTERM / Ctrl-C: stop once the item in flight is stored
+            with finishing_items():  # SIGTERM, Ctrl-C: stop once the item in flight is stored
                 if sparse:
                     feats = _extract_frames(plan, model, h5, todo_frames, stats, progress)
                     _match_sparse(plan, model, h5, todo_pairs, feats, stats, progress)

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import canonical_json, check_header, write_header
+from ..cache import canonical_json, check_header, refuse_unless_half_written, storage_error, write_header
 from ..errors import CacheExistsError, SchemaError
 from ..types import Features, Matches
 
@@ -42,8 +42,8 @@ def open_cache(path: str | Path, cache_config: dict, *, overwrite: bool = False)
 
     cache_config: the plan's (``RunPlan.cache_config``); an existing cache made by another
     config or schema raises (pass overwrite). A cache locked by another process raises
-    CacheExistsError; an unreadable one (killed during a metadata write) is moved aside to
-    ``<name>.broken-<time>`` and started again.
+    CacheExistsError; a half-written one (``cache.refuse_unless_half_written``) is moved aside to
+    ``<name>.broken-<time>`` and started again; permission, full disk, not HDF5: StorageError.
     """
     import h5py
 
@@ -52,22 +52,23 @@ def open_cache(path: str | Path, cache_config: dict, *, overwrite: bool = False)
         log.info("--overwrite: removing cache %s", path)
         path.unlink()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fresh = not path.exists()
+    fresh = not path.exists() or path.stat().st_size == 0
     try:
         h5 = h5py.File(path, "a")
     except BlockingIOError:
         raise CacheExistsError(f"{path} is open in another process (HDF5 file lock); wait for that run to "
                                f"finish, or stop it (a rerun resumes its work)") from None
     except OSError as exc:
+        refuse_unless_half_written(path, exc)
         broken = path.with_name(path.name + f".broken-{int(time.time())}")
         os.replace(path, broken)
-        log.warning("cache %s is unreadable (%s); moved to %s and starting it again", path, exc, broken)
+        log.warning("cache %s is half-written (%s); moved to %s and starting it again", path, exc, broken)
         h5, fresh = h5py.File(path, "a"), True
     try:
         _init_or_check(h5, path, cache_config, fresh)
-    except BaseException:
+    except BaseException as exc:
         h5.close()
-        raise
+        raise storage_error(path, exc) if isinstance(exc, OSError) and exc.errno else exc  # e.g. a full disk
     return h5
 
 
