@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from forestbench.errors import ConfigError
+from forestbench.errors import ConfigError, did_you_mean
 from forestbench.types import Features, Matches, View
 
 from .base import Baseline
@@ -241,7 +241,8 @@ class SuperGlue(nn.Module):
         super().__init__()
         unknown = set(conf) - set(self.default_conf)
         if unknown:
-            raise ConfigError(f"SuperGlue: unknown config keys {sorted(unknown)}; "
+            raise ConfigError(f"SuperGlue: unknown config keys {sorted(unknown)}"
+                              f"{did_you_mean(sorted(unknown), self.default_conf)}; "
                               f"valid: {', '.join(self.default_conf)}")
         self.conf = {**copy.deepcopy(self.default_conf), **conf}
         d = int(self.conf["descriptor_dim"])

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from forestbench.errors import ConfigError, InputError
+from forestbench.errors import ConfigError, InputError, did_you_mean
 from forestbench.types import Features, View
 
 from .catalog import spec as catalog_spec
@@ -67,7 +67,8 @@ class SuperPoint(nn.Module):
         super().__init__()
         unknown = set(conf) - set(self.default_conf)
         if unknown:
-            raise ConfigError(f"SuperPoint: unknown config keys {sorted(unknown)}; "
+            raise ConfigError(f"SuperPoint: unknown config keys {sorted(unknown)}"
+                              f"{did_you_mean(sorted(unknown), self.default_conf)}; "
                               f"valid: {', '.join(self.default_conf)}")
         self.conf = {**self.default_conf, **conf}
         c_in = int(self.conf["input_channels"])

@@ -59,3 +59,18 @@ class EstimationError(ForestbenchError):
 
 class StorageError(ForestbenchError):
     """A file the system will not let us read or write (permission, full disk, unsupported locking)."""
+
+
+def did_you_mean(names, choices) -> str:
+    """``" (did you mean 'x'?)"`` for an unknown name (or each of several) close to one of ``choices``
+    (the standard library's difflib), else ``""``; appended to unknown-name and unknown-key errors."""
+    import difflib
+
+    names = [names] if isinstance(names, str) else [str(n) for n in names]
+    pool = [str(c) for c in choices]
+    hints = []
+    for name in names:
+        close = difflib.get_close_matches(name, pool, n=1, cutoff=0.6)
+        if close:
+            hints.append(repr(close[0]) if len(names) == 1 else f"{close[0]!r} for {name!r}")
+    return f" (did you mean {', '.join(hints)}?)" if hints else ""

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ConfigError, EstimationError
+from .errors import ConfigError, EstimationError, did_you_mean
 
 ESTIMATORS = ("poselib", "opencv")
 
@@ -72,7 +72,8 @@ def estimate_relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray,
     estimator that finds no model, gives ``success=False``.
     """
     if method not in ESTIMATORS:
-        raise ConfigError(f"unknown estimator {method!r}; valid: {', '.join(ESTIMATORS)}")
+        raise ConfigError(f"unknown estimator {method!r}{did_you_mean(method, ESTIMATORS)}; valid: "
+                          f"{', '.join(ESTIMATORS)}")
     if not th_px > 0:
         raise ConfigError(f"RANSAC threshold must be > 0 px, got {th_px}")
     kpts0 = np.asarray(kpts0, dtype=np.float64).reshape(-1, 2)

@@ -13,7 +13,7 @@ import importlib
 from dataclasses import dataclass
 from typing import Any
 
-from .errors import ConfigError
+from .errors import ConfigError, did_you_mean
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,8 @@ class Registry:
             return self._entries[name]
         except KeyError:
             raise ConfigError(
-                f"unknown {self.kind} {name!r}; valid: {', '.join(sorted(self._entries))}"
+                f"unknown {self.kind} {name!r}{did_you_mean(name, self._entries)}; valid: "
+                f"{', '.join(sorted(self._entries))}"
             ) from None
 
     def get(self, name: str) -> Any:
@@ -76,7 +77,8 @@ def merge_config(default_conf: dict, overrides: dict | None, what: str) -> dict:
     conf = copy.deepcopy(default_conf)
     for key, value in (overrides or {}).items():
         if key not in conf:
-            raise ConfigError(f"{what}: unknown config key {key!r}; valid: {', '.join(sorted(conf))}")
+            raise ConfigError(f"{what}: unknown config key {key!r}{did_you_mean(key, conf)}; valid: "
+                              f"{', '.join(sorted(conf))}")
         if isinstance(conf[key], dict) and isinstance(value, dict):
             conf[key] = merge_config(conf[key], value, f"{what}.{key}")
         else:

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from forestbench.conventions import T_to_pose7, pose7_to_T
-from forestbench.errors import CacheExistsError, ConfigError
+from forestbench.errors import CacheExistsError, ConfigError, did_you_mean
 
 from . import _synth_render as R
 
@@ -203,7 +203,8 @@ def make_sequence(seed: int, index: int, *, frames: int = 30, dynamic: bool = Fa
     cfg = {**default_conf, **preset_conf(preset), **(conf or {})}
     unknown = set(cfg) - set(default_conf)
     if unknown:
-        raise ConfigError(f"unknown synthetic-forest config keys {sorted(unknown)}; expected {sorted(default_conf)}")
+        raise ConfigError(f"unknown synthetic-forest config keys {sorted(unknown)}"
+                          f"{did_you_mean(sorted(unknown), default_conf)}; expected {sorted(default_conf)}")
     _check_args(frames, width, height, seed)
     dynamic = dynamic or (preset is not None and PRESETS[preset]["dynamic"])
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index), GENERATOR_VERSION]))

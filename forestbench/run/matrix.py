@@ -6,7 +6,7 @@ import logging
 import os
 from pathlib import Path
 
-from ..errors import InputError, WeightsError
+from ..errors import InputError, WeightsError, did_you_mean
 from ..estimation import ESTIMATORS
 from .benchmark import execute_plan
 from .plan import RunPlan, open_pairset, plan_run
@@ -46,18 +46,21 @@ def validate_matrix(data: dict, path: str | Path) -> dict:
         raise InputError("missing the [matrix] table", path, key="matrix")
     unknown_top = sorted(set(data) - {"matrix", "conf"})
     if unknown_top:
-        raise InputError(f"unknown tables {unknown_top}; valid: matrix, conf", path)
+        raise InputError(f"unknown tables {unknown_top}{did_you_mean(unknown_top, ('matrix', 'conf'))}; valid: "
+                         f"matrix, conf", path)
     m = dict(data["matrix"])
     unknown = sorted(set(m) - set(MATRIX_KEYS))
     if unknown:
-        raise InputError(f"unknown keys {unknown}; valid: {', '.join(MATRIX_KEYS)}", path, key="matrix")
+        raise InputError(f"unknown keys {unknown}{did_you_mean(unknown, MATRIX_KEYS)}; valid: {', '.join(MATRIX_KEYS)}",
+                         path, key="matrix")
     m.setdefault("max_keypoints", [None])
     m.setdefault("estimators", ["poselib"])
     for key in ("pairsets", "baselines", "max_keypoints", "estimators"):
         _nonempty_list(m, key, path)
     bad = [e for e in m["estimators"] if e not in ESTIMATORS]
     if bad:
-        raise InputError(f"unknown estimators {bad}; valid: {', '.join(ESTIMATORS)}", path, key="matrix.estimators")
+        raise InputError(f"unknown estimators {bad}{did_you_mean(bad, ESTIMATORS)}; valid: {', '.join(ESTIMATORS)}",
+                         path, key="matrix.estimators")
     conf = dict(data.get("conf", {}))
     stray = sorted(set(conf) - set(m["baselines"]))
     if stray:

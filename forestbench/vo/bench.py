@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..conventions import T_to_pose7
-from ..errors import ConfigError, InputError
+from ..errors import ConfigError, InputError, did_you_mean
 from .files import plot_top_view, read_estimate, timing_path_for, write_run
 from .sequences import read_sequence
 from .tracking import run_sequence
@@ -46,7 +46,8 @@ def load_matrix(path: str | Path) -> dict:
     m = read_toml(path, "matrix file")
     unknown = set(m) - {"bench", "method", "sequence"}
     if unknown:
-        raise InputError(f"unknown tables {sorted(unknown)}; expected bench, method, sequence", path)
+        raise InputError(f"unknown tables {sorted(unknown)}{did_you_mean(sorted(unknown), ('bench', 'method', 'sequence'))}; "
+                         f"expected bench, method, sequence", path)
     from ..registry import merge_config
 
     bench = merge_config(BENCH_DEFAULTS, m.get("bench", {}), f"{path} [bench]")
@@ -57,12 +58,14 @@ def load_matrix(path: str | Path) -> dict:
         bad = set(e) - METHOD_KEYS
         if bad or "name" not in e or e.get("method") not in ("geometric", "forestvo"):
             raise InputError(f"[[method]] #{k + 1}: needs name and method = geometric|forestvo; "
-                             f"unknown keys {sorted(bad)} (valid: {sorted(METHOD_KEYS)})", path)
+                             f"unknown keys {sorted(bad)}{did_you_mean(sorted(bad), METHOD_KEYS)} (valid: "
+                             f"{sorted(METHOD_KEYS)})", path)
     for k, e in enumerate(seqs):
         bad = set(e) - SEQUENCE_KEYS
         if bad or "name" not in e or ("path" in e) == ("synthetic" in e):
             raise InputError(f"[[sequence]] #{k + 1}: needs name and exactly one of path, synthetic; "
-                             f"unknown keys {sorted(bad)} (valid: {sorted(SEQUENCE_KEYS)})", path)
+                             f"unknown keys {sorted(bad)}{did_you_mean(sorted(bad), SEQUENCE_KEYS)} (valid: "
+                             f"{sorted(SEQUENCE_KEYS)})", path)
     return {"bench": bench, "method": methods, "sequence": seqs, "path": path}
 
 
