@@ -119,7 +119,8 @@ def bench_one(name: str, k: int, images, weights_dir, device: str, repeat: int, 
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--names", nargs="+", default=list(DEFAULT_NAMES), help="baselines to time")
     p.add_argument("--keypoints", nargs="+", type=int, default=[512, 1024, 2048], help="max_keypoints budgets")
     p.add_argument("--weights-dir", default=None, help="weights folder (default: $FORESTBENCH_WEIGHTS, ...)")

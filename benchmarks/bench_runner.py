@@ -112,7 +112,8 @@ def bench_baseline(ps_path: Path, baseline: str, args, tmp: Path) -> bool:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--baselines", nargs="+", default=["sift-nn", "aliked-nn"])
     ap.add_argument("--pairs", type=int, default=40, help="pairs to run (default 40)")
     ap.add_argument("--max-keypoints", type=int, default=2048)

@@ -26,7 +26,8 @@ from forestbench.loaders import synthetic as S  # noqa: E402
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=10, help="frames to render (default 10)")
     ap.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
     ap.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")

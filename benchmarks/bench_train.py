@@ -118,7 +118,8 @@ def print_summary(table) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights-dir", default=str(REPO.parent / "shared" / "weights"),
                     help="folder holding aliked-t16.pth (default: ../shared/weights)")
     ap.add_argument("--minutes", type=float, default=5.0, help="training time budget after feature extraction")

@@ -19,7 +19,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=20, help="frames per sequence")
     ap.add_argument("--sequence", action="append", default=[], help="extra TartanAir-layout folder(s)")
     ap.add_argument("--checkpoint", default=None, help="pose transformer checkpoint for forestvo")

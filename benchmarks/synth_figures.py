@@ -66,7 +66,8 @@ def _tile(panels: list[np.ndarray]) -> np.ndarray:
 def main() -> int:
     import cv2
 
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="docs/figures", help="output folder (default docs/figures)")
     ap.add_argument("--width", type=int, default=192, help="panel width (default 192)")
     ap.add_argument("--height", type=int, default=144, help="panel height (default 144)")

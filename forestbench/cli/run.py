@@ -82,7 +82,8 @@ def engine_args(p, shards: bool = True) -> None:
     g.add_argument("--connect-timeout", type=float, default=60.0, metavar="S",
                    help="with auto or HOST:PORT: longest wait for the head (and --wait-nodes) in seconds (default 60)")
     g.add_argument("--wait-nodes", type=int, default=0, metavar="N",
-                   help="with auto or HOST:PORT: start once N Ray nodes (head included) have joined (default 0: at once)")
+                   help="with auto or HOST:PORT: start once N Ray nodes (head included) have joined "
+                        "(default 0: at once)")
     if shards:
         g.add_argument("--shard-pairs", type=int, default=256, metavar="N",
                        help="with --engine ray: a trajectory with more pairs is cut into frame blocks of ~N pairs")

@@ -126,7 +126,8 @@ def wait_for_nodes(ray, address: str, nodes: int, deadline: float, timeout_s: fl
             return alive
         if time.monotonic() >= deadline:
             raise ClusterError(f"{alive} of the {nodes} nodes of --wait-nodes joined the Ray cluster at {address} "
-                               f"within {timeout_s:g} s (--connect-timeout); check `ray start --address {address}` on the others "
+                               f"within {timeout_s:g} s (--connect-timeout); check `ray start --address {address}` "
+                               f"on the others "
                                f"(its log, RAY_AUTH_MODE, the ports of docs/distributed.md)")
         time.sleep(0.5)
 
@@ -143,7 +144,7 @@ def join(ray, address: str, timeout_s: float, wait_nodes: int = 0) -> None:
     try:
         ray.init(address=target, configure_logging=False)
     except ConnectionError as exc:
-        raise ClusterError(f"cannot join the Ray cluster at {target} ({str(exc).splitlines()[0]}); {_checks(target)}; if "
-                           f"its log shows InvalidAuthToken, {_TOKEN_HINT}") from None
+        raise ClusterError(f"cannot join the Ray cluster at {target} ({str(exc).splitlines()[0]}); "
+                           f"{_checks(target)}; if its log shows InvalidAuthToken, {_TOKEN_HINT}") from None
     if wait_nodes:
         log.info("%d Ray nodes alive at %s", wait_for_nodes(ray, target, wait_nodes, deadline, timeout_s), target)

@@ -46,7 +46,8 @@ def load_matrix(path: str | Path) -> dict:
     m = read_toml(path, "matrix file")
     unknown = set(m) - {"bench", "method", "sequence"}
     if unknown:
-        raise InputError(f"unknown tables {sorted(unknown)}{did_you_mean(sorted(unknown), ('bench', 'method', 'sequence'))}; "
+        tables = ("bench", "method", "sequence")
+        raise InputError(f"unknown tables {sorted(unknown)}{did_you_mean(sorted(unknown), tables)}; "
                          f"expected bench, method, sequence", path)
     from ..registry import merge_config
 
