@@ -177,6 +177,30 @@ def overlap_fraction(depth0, depth1, K0, K1, T_0to1, step: int = OVERLAP_STEP_PX
     return float(visible.mean())
 
 
+def rebuild_command(h5, path: str | Path) -> str | None:
+    """The ``forestbench data build`` command that builds the pair set open in ``h5`` again, from
+    the build config stored in it (None when the file lacks what the command needs)."""
+    import shlex
+
+    try:
+        conf = json.loads(str(h5.attrs["config"]))
+        dataset, root = conf["dataset"], str(h5.attrs["source_root"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if dataset not in ("tartanair", "finnforest"):
+        return None
+    args = ["forestbench", "data", "build", dataset, root, "--out", str(path), "--overwrite"]
+    select = ("--scene", conf.get("scenes")) if dataset == "tartanair" else ("--sequence", conf.get("sequences"))
+    for name in select[1] or []:
+        args += [select[0], str(name)]
+    defaults = {"camera": "left", "stride": 1, "max_gap": None, "min_overlap": None, "depth_dtype": "float16"}
+    for key, default in defaults.items():
+        value = conf.get(key, default)
+        if value is not None and value != default and not (dataset == "finnforest" and key == "depth_dtype"):
+            args += ["--" + key.replace("_", "-"), str(value)]
+    return shlex.join(args)
+
+
 def build_pairset(trajectories: Sequence[Trajectory], out: str | Path, *, dataset: str, source_root: str | Path,
                   config: dict, stride: int = 1, max_gap: int | None = None, min_overlap: float | None = None,
                   depth_dtype: str = "float16", overwrite: bool = False, progress: bool = True) -> Path:
@@ -421,7 +445,15 @@ class PairSet:
 
     def _load(self, source_root) -> None:
         h5 = self._h5
-        self.config = check_header(h5, self.path, KIND, SCHEMA_VERSION)
+        try:
+            self.config = check_header(h5, self.path, KIND, SCHEMA_VERSION)
+        except SchemaError as exc:
+            command = rebuild_command(h5, self.path) if "schema_version" in str(exc) else None
+            if command is None:
+                raise
+            raise SchemaError(f"{self.path}: {KIND} schema_version {h5.attrs.get('schema_version')} but this "
+                              f"forestbench reads version {SCHEMA_VERSION}; rebuild it (the file was not modified) "
+                              f"with: {command}") from None
         for key in ("frames/name", "frames/path", "frames/K", "frames/T_c2w", "pairs/idx", "pairs/T_0to1"):
             if key not in h5:
                 raise SchemaError(f"{self.path}: dataset /{key} missing; the file is incomplete or not a pair set")
