@@ -448,7 +448,8 @@ class PairSet:
         try:
             self.config = check_header(h5, self.path, KIND, SCHEMA_VERSION)
         except SchemaError as exc:
-            command = rebuild_command(h5, self.path) if "schema_version" in str(exc) else None
+            same_kind = str(h5.attrs.get("kind", "")) == KIND  # then the version differs
+            command = rebuild_command(h5, self.path) if same_kind else None
             if command is None:
                 raise
             raise SchemaError(f"{self.path}: {KIND} schema_version {h5.attrs.get('schema_version')} but this "
