@@ -136,6 +136,7 @@ def token_head():
         shutil.rmtree(temp, ignore_errors=True)
 
 
+@pytest.mark.slow
 def test_a_driver_without_the_token_is_told_the_cause(token_head, matrix, tmp_path):
     t0 = time.monotonic()
     out = _cli("run", "--matrix", str(matrix), "--out", str(tmp_path / "r"), "--engine", "ray", "--address",
@@ -147,6 +148,7 @@ def test_a_driver_without_the_token_is_told_the_cause(token_head, matrix, tmp_pa
     assert "RAY_AUTH_MODE=token" in lines[0] and "on every node" in lines[0]
 
 
+@pytest.mark.slow
 def test_with_the_token_it_joins_and_waits_for_the_nodes_asked(token_head, matrix, tmp_path):
     """--wait-nodes 2 on a one-node cluster: it joined (the token is right), then waits out the timeout."""
     out = _cli("run", "--matrix", str(matrix), "--out", str(tmp_path / "r"), "--engine", "ray", "--address",
@@ -157,3 +159,34 @@ def test_with_the_token_it_joins_and_waits_for_the_nodes_asked(token_head, matri
     assert lines[-1].startswith("forestbench: error: 1 of the 2 nodes of --wait-nodes joined the Ray cluster at "
                                 f"{token_head} within 3 s"), out.stderr
     assert not (tmp_path / "r" / "runs.parquet").exists()
+
+
+@pytest.mark.slow
+def test_runs_record_node_ids_and_a_rerun_that_computes_nothing_keeps_the_provenance(token_head, matrix, tmp_path):
+    """On the token cluster: export_hosts names the Ray node id; a Ray rerun of a run a serial run
+    computed, and of one the Ray run computed, computes nothing and leaves all three tables as they were."""
+    import json
+    import re
+
+    import pandas as pd
+
+    env = _env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=TOKEN)
+    ray_run = ("run", "--matrix", str(matrix), "--engine", "ray", "--address", token_head, "--no-progress")
+    tables = ("runs", "per_pair", "summary")
+    for first_engine in ("serial", "ray"):
+        out = tmp_path / first_engine
+        first = _cli("run", "--matrix", str(matrix), "--out", str(out), "--no-progress", env=env) \
+            if first_engine == "serial" else _cli(*ray_run, "--out", str(out), env=env)
+        assert first.returncode == 0, first.stderr
+        before = {t: pd.read_parquet(out / f"{t}.parquet") for t in tables}
+        assert list(before["runs"]["engine"]) == [first_engine]
+        if first_engine == "ray":
+            hosts = json.loads(before["runs"]["export_hosts"].iloc[0])
+            assert len(hosts) == 1 and re.fullmatch(r"[0-9a-f]{56}", hosts[0]["node_id"]), hosts
+        time.sleep(1.1)  # started_at has a 1 s resolution: a rewrite would show
+        again = _cli(*ray_run, "--out", str(out), env=env)
+        assert again.returncode == 0, again.stderr
+        assert "1 runs in" in again.stdout and "1 had nothing to compute" in again.stdout, again.stdout
+        assert "0 export tasks" in again.stdout
+        for t in tables:
+            pd.testing.assert_frame_equal(pd.read_parquet(out / f"{t}.parquet"), before[t], obj=t)

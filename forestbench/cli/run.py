@@ -103,7 +103,8 @@ def _run_ray(args) -> int:
     report = run_matrix_ray(args.matrix, args.out, overwrite=args.overwrite, pairset_root=args.pairset_root,
                             weights_dir=args.weights_dir, progress=not args.no_progress, options=opts)
     done = {k: sum(e[k] for e in report.exports) for k in ("frames_computed", "pairs_computed")}
-    print(f"{len(report.run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet)")
+    kept = f"; {len(report.kept)} had nothing to compute (stored rows kept)" if report.kept else ""
+    print(f"{len(report.run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet){kept}")
     print(f"  {len(report.exports)} export tasks computed {done['frames_computed']} frames and "
           f"{done['pairs_computed']} pairs; {sum(m.frames for m in report.leftovers)} frames and "
           f"{sum(m.pairs for m in report.leftovers)} pairs merged from the shards of an earlier run; "

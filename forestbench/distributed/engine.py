@@ -48,6 +48,7 @@ class EngineReport:
     exports: list = field(default_factory=list)  # one dict per finished export task (tasks.export_shard)
     merged: list = field(default_factory=list)  # shards.Merged per shard of this run's tasks
     leftovers: list = field(default_factory=list)  # shards.Merged per shard an earlier run left
+    kept: list = field(default_factory=list)  # run ids whose stored tables were complete and kept as they are
     weights_errors: list = field(default_factory=list)  # {"what", "cache", "error"}: tasks a missing weight failed
     startup_s: float = 0.0
     merge_s: float = 0.0
@@ -117,6 +118,7 @@ class CacheJob:
     pending: int = 0  # export tasks in flight
     follow: list = field(default_factory=list)  # pairs for follow-up tasks, after the block tasks
     skipped: bool = False
+    computed: bool = False  # this run exported or merged items into the cache
 
     @property
     def plan(self):
@@ -156,6 +158,7 @@ def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> tuple
     for shard in [] if overwrite else leftovers:
         report.leftovers.append(sh.merge_shard(job.plan.cache_path, shard, job.plan.cache_config, CACHE_KIND,
                                             CACHE_SCHEMA_VERSION))
+        job.computed = job.computed or bool(report.leftovers[-1].frames or report.leftovers[-1].pairs)
     report.merge_s += time.perf_counter() - t0
     with h5py.File(job.plan.cache_path, "r") as h5:
         return done_items(h5["features"]), done_items(h5["matches"])
@@ -164,6 +167,22 @@ def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> tuple
 # ---------------------------------------------------------------------------------------------
 # Driving the tasks: submit, wait, merge, follow up, evaluate, write
 # ---------------------------------------------------------------------------------------------
+def stored_runs(out_dirs) -> dict:
+    """{run_id: forestbench_version} of the runs whose rows are in runs.parquet and per_pair.parquet."""
+    import pandas as pd
+
+    from ..results import table_path
+
+    found: dict = {}
+    for out in out_dirs:
+        runs, per_pair = table_path(out, "runs"), table_path(out, "per_pair")
+        if runs.exists() and per_pair.exists():
+            ids = set(pd.read_parquet(per_pair, columns=["run_id"])["run_id"])
+            rows = pd.read_parquet(runs, columns=["run_id", "forestbench_version"])
+            found.update({r: v for r, v in zip(rows["run_id"], rows["forestbench_version"]) if r in ids})
+    return found
+
+
 def _cause(exc: BaseException) -> BaseException:
     """The exception a task raised, out of Ray's wrapper (RayTaskError.cause)."""
     return getattr(exc, "cause", None) or exc
@@ -178,6 +197,7 @@ class _Driver:
         self.export_task = ray.remote(export_shard)
         self.evaluate_task = ray.remote(evaluate_run)
         self.inflight: dict = {}  # ObjectRef -> (what, cache path, payload)
+        self.stored = stored_runs({plan.out_dir for job in jobs.values() for plan, _ in job.cells})
 
     def start(self, path: Path, done_frames: set, done_pairs: set) -> None:
         """Submit the block tasks of one cache (follow-ups and stage 2 come when they finish)."""
@@ -212,6 +232,7 @@ class _Driver:
                                        max_retries=self.opts.max_retries, retry_exceptions=False).remote(spec)
         self.inflight[ref] = ("export", path, spec)
         job.pending += 1
+        job.computed = True
 
     def seed_shard(self, job: CacheJob, shard: Path, frames) -> None:
         """Create ``shard`` holding the cached features of ``frames`` (copied from the cache)."""
@@ -237,6 +258,13 @@ class _Driver:
                 self.submit_export(path, (), chunk, seed)
             return
         for plan, spec in job.cells:
+            if not job.computed and self.stored.get(plan.run_id) == __version__:
+                # Nothing new in the cache: the stored tables and the provenance of the run that made
+                # them stay as they are (a rewrite would name this engine, time and threads instead).
+                log.info("run %s: nothing to compute, its stored tables are kept", plan.run_id)
+                self.report.run_ids.append(plan.run_id)
+                self.report.kept.append(plan.run_id)
+                continue
             ref = self.evaluate_task.options(num_cpus=self.opts.cpus_per_task, max_retries=self.opts.max_retries,
                                              retry_exceptions=False).remote(spec, self.opts.cpus_per_task)
             self.inflight[ref] = ("evaluate", path, (plan, spec))

@@ -18,14 +18,19 @@ from ..errors import ConfigError, InputError
 from .shards import RunSpec, ShardSpec, add_hosts
 
 
-def node_label() -> str:
-    """This node for messages and provenance: host name, and the Ray node id when in a Ray worker."""
+def node_id() -> str:
+    """The Ray node id (hex) of this worker, "" outside Ray."""
     try:
         import ray
 
-        node = ray.get_runtime_context().get_node_id()[:8] if ray.is_initialized() else ""
+        return ray.get_runtime_context().get_node_id() if ray.is_initialized() else ""
     except ImportError:
-        node = ""
+        return ""
+
+
+def node_label() -> str:
+    """This node for messages and provenance: host name, and the Ray node id when in a Ray worker."""
+    node = node_id()[:8]
     return f"{socket.gethostname()} (node {node})" if node else socket.gethostname()
 
 
@@ -79,7 +84,7 @@ def export_shard(spec: ShardSpec) -> dict:
     # kill is refilled whole.
     stats = export_predictions(plan, frames=spec.frames + spec.seed_frames, pairs=spec.pairs, cache_path=shard,
                                progress=False)
-    host = {"host": socket.gethostname(), "gpus": _gpu_names(plan.conf.get("device", "cpu"))}
+    host = {"host": socket.gethostname(), "node_id": node_id(), "gpus": _gpu_names(plan.conf.get("device", "cpu"))}
     with h5py.File(shard, "a") as h5:
         add_hosts(h5, [host])
     return {"shard": str(shard), "node": node_label(), "pid": os.getpid(), **host,
