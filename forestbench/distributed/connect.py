@@ -141,8 +141,8 @@ def join(ray, address: str, timeout_s: float, wait_nodes: int = 0) -> None:
     wait_for_port(target, host, port, deadline, timeout_s)
     if address != "auto":  # auto may switch token mode on by itself (as ray.init does for a local cluster)
         ask_head(target, deadline, timeout_s)
-    try:
-        ray.init(address=target, configure_logging=False)
+    try:  # "auto" as given: then Ray itself switches token mode on where it finds a token
+        ray.init(address="auto" if address == "auto" else target, configure_logging=False)
     except ConnectionError as exc:
         raise ClusterError(f"cannot join the Ray cluster at {target} ({str(exc).splitlines()[0]}); "
                            f"{_checks(target)}; if its log shows InvalidAuthToken, {_TOKEN_HINT}") from None
