@@ -84,6 +84,30 @@ def test_nothing_listening_ends_at_the_connect_timeout_in_one_line(matrix, tmp_p
     assert not (tmp_path / "r" / "runs.parquet").exists()
 
 
+def test_the_default_connect_timeout_is_60_s():
+    from forestbench.cli import build_parser
+
+    for argv in (["run", "--matrix", "m.toml", "--out", "r"], ["vo", "bench", "--matrix", "m.toml", "--out", "r"]):
+        args = build_parser().parse_args(argv)
+        assert (args.connect_timeout, args.wait_nodes) == (60.0, 0)
+
+
+def test_sigterm_while_waiting_for_the_head_stops_at_once(matrix, tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "forestbench", "-v", "run", "--matrix", str(matrix), "--out",
+                             str(tmp_path / "r"), "--engine", "ray", "--address", "127.0.0.1:1",
+                             "--connect-timeout", "60"], cwd=REPO, env=_env(), stderr=subprocess.PIPE, text=True)
+    lines = []
+    for line in proc.stderr:
+        lines.append(line.rstrip("\n"))
+        if "waiting for the Ray head at 127.0.0.1:1" in line:
+            break
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    rest = proc.communicate(timeout=30)[1]
+    assert proc.returncode == 143 and time.monotonic() - t0 < 10, lines + rest.splitlines()
+    assert rest.strip().splitlines()[-1].startswith("forestbench: stopped by SIGTERM; ")
+
+
 def test_auto_without_a_cluster_names_where_it_looked(matrix, tmp_path):
     ray_tmp = tempfile.mkdtemp(prefix="fbauto", dir="/tmp")
     try:
@@ -92,7 +116,7 @@ def test_auto_without_a_cluster_names_where_it_looked(matrix, tmp_path):
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     if "no Ray cluster found" not in out.stderr:
-        pytest.skip("a Ray cluster of another user runs on this machine (auto's fallback finds its GCS)")
+        pytest.skip("another Ray cluster runs on this machine (auto's fallback finds its GCS)")
     assert out.returncode == 1 and out.stderr.splitlines() == [out.stderr.strip()]
     assert "$RAY_TMPDIR/ray" in out.stderr
 
