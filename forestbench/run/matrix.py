@@ -46,8 +46,7 @@ def validate_matrix(data: dict, path: str | Path) -> dict:
         raise InputError("missing the [matrix] table", path, key="matrix")
     unknown_top = sorted(set(data) - {"matrix", "conf"})
     if unknown_top:
-        raise InputError(f"unknown tables {unknown_top}{did_you_mean(unknown_top, ('matrix', 'conf'))}; valid: "
-                         f"matrix, conf", path)
+        raise InputError(f"unknown tables {unknown_top}; valid: matrix, conf", path)
     m = dict(data["matrix"])
     unknown = sorted(set(m) - set(MATRIX_KEYS))
     if unknown:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cache import config_hash, file_digest
-from ..errors import ConfigError, WeightsError, did_you_mean
+from ..errors import ConfigError, WeightsError
 from ..estimation import ESTIMATORS, default_ransac_th
 
 #: Config keys that locate things on this machine and never change a prediction.
@@ -119,8 +119,7 @@ def plan_run(pairset_path: str | Path, baseline: str, conf: dict | None = None, 
     in the tables (e.g. "synthforest"); the RANSAC default still follows the pair set's dataset.
     """
     if estimator not in ESTIMATORS:
-        raise ConfigError(f"unknown estimator {estimator!r}{did_you_mean(estimator, ESTIMATORS)}; valid: "
-                          f"{', '.join(ESTIMATORS)}")
+        raise ConfigError(f"unknown estimator {estimator!r}; valid: {', '.join(ESTIMATORS)}")
     pairset_path = Path(pairset_path).resolve()
     ps = pairset if pairset is not None else open_pairset(pairset_path, source_root)
     cls, merged = _baseline_config(baseline, conf)
