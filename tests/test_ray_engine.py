@@ -86,7 +86,11 @@ def serial(pairset, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def sharded(cluster, pairset, tmp_path_factory):
-    """The demo's matrix shape (sift-nn, orb-nn, two budgets) with 8-pair shards: 4+ per cache."""
+    """The demo's matrix shape (sift-nn, orb-nn, two budgets) with 8-pair shards: 4+ per cache; the
+    driver at 2 threads, its tasks at --cpus-per-task 1."""
+    from forestbench.run import set_threads
+
+    set_threads(2)
     out = tmp_path_factory.mktemp("ray_sharded")
     report = run_matrix_ray(write_matrix(out, pairset, ["sift-nn", "orb-nn"], BUDGETS), out / "results",
                             progress=False, options=EngineOptions(address=cluster.address, shard_pairs=8))
@@ -151,7 +155,9 @@ def test_tasks_ran_on_both_nodes_and_runs_record_the_engine(sharded):
     import json
 
     hosts = json.loads(runs["export_hosts"].iloc[0])
-    assert hosts and all(h["host"] and h["gpus"] == [] for h in hosts)
+    assert hosts and all(h["host"] and h["gpus"] == [] and h["threads"] == 1 for h in hosts)
+    # The threads the tasks ran with (--cpus-per-task 1), not the driver's 2.
+    assert {e["threads"] for e in report.exports} == {1} and set(runs["threads"]) == {1}
 
 
 def test_rerun_computes_nothing_and_a_serial_run_reuses_the_cache(sharded, pairset, cluster):
@@ -442,11 +448,20 @@ def test_vo_bench_one_task_per_trajectory_same_rows_as_serial(cluster, tmp_path)
     from forestbench import vo
     from forestbench.distributed.vo_bench import run_bench_ray
 
+    from forestbench.run import set_threads
+
     matrix = tmp_path / "vo.toml"
     matrix.write_text(VO_MATRIX)
+    set_threads(1)  # the serial run at the tasks' count (--cpus-per-task 1)
     serial_res = vo.run_bench(matrix, tmp_path / "serial")
+    fresh = pd.read_parquet(tmp_path / "serial" / "per_sequence.parquet")
+    set_threads(2)  # the driver's threads do not matter: the tasks compute, the file is scored
     res = run_bench_ray(matrix, tmp_path / "ray", options=EngineOptions(address=cluster.address))
     assert len(res["tasks"]) == 2 and res["skipped"] == serial_res["skipped"] and len(res["skipped"]) == 1
-    got, want = (pd.read_parquet(tmp_path / d / "per_sequence.parquet").drop(columns="fps") for d in ("ray", "serial"))
-    pd.testing.assert_frame_equal(got, want)
+    vo.run_bench(matrix, tmp_path / "serial")  # resumed: every trajectory is read back
+    resumed = pd.read_parquet(tmp_path / "serial" / "per_sequence.parquet")
+    pd.testing.assert_frame_equal(resumed, fresh, check_exact=True)
+    ray_rows = pd.read_parquet(tmp_path / "ray" / "per_sequence.parquet")
+    pd.testing.assert_frame_equal(ray_rows.drop(columns="fps"), fresh.drop(columns="fps"), check_exact=True)
+    assert set(pd.read_parquet(tmp_path / "ray" / "runs.parquet")["threads"]) == {1}
     assert run_bench_ray(matrix, tmp_path / "ray", options=EngineOptions(address=cluster.address))["tasks"] == []

@@ -11,6 +11,7 @@ from forestbench import vo
 from forestbench.conventions import T_to_pose7
 from forestbench.errors import ConfigError, InputError
 from forestbench.metrics.trajectory import evaluate_files, read_pose_file
+from forestbench.run.provenance import DEFAULT_THREADS
 from forestbench.train import forestvo as trainer
 from forestbench.types import Matches, View
 
@@ -311,9 +312,13 @@ def test_vo_bench_matrix_end_to_end_and_resumes(tmp_path, capsys):
     assert list(runs["baseline"]) == ["geo"] and runs.iloc[0]["kind"] == "vo"
     est = out / "vo" / runs.iloc[0]["run_id"] / "synth.txt"
     assert est.is_file()
+    # No --threads: the fixed default, recorded with the trajectory and in runs.parquet.
+    assert runs.iloc[0]["threads"] == DEFAULT_THREADS == json.loads(vo.timing_path_for(est).read_text())["threads"]
     mtime = est.stat().st_mtime_ns
-    assert _cli("vo", "bench", "--matrix", matrix, "--out", out) == 0
+    assert _cli("vo", "bench", "--matrix", matrix, "--out", out, "--threads", "2") == 0
     assert "geo on synth" not in capsys.readouterr().out  # reused, not recomputed
     assert est.stat().st_mtime_ns == mtime
+    # Fresh and resumed runs score the same file: bit-identical rows; the threads are the file's.
     again = pd.read_parquet(out / "per_sequence.parquet")
-    pd.testing.assert_frame_equal(again, per_seq)
+    pd.testing.assert_frame_equal(again, per_seq, check_exact=True)
+    assert pd.read_parquet(out / "runs.parquet").iloc[0]["threads"] == DEFAULT_THREADS

@@ -42,7 +42,7 @@ def register(sub) -> None:
     p.add_argument("--weights-dir", default=None, metavar="DIR",
                    help="weight files (default $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights; "
                         "then the bundled ALIKED files)")
-    p.add_argument("--threads", type=int, default=None, metavar="N", help="CPU threads for torch and OpenCV")
+    p.add_argument("--threads", type=int, default=None, metavar="N", help="CPU threads for torch and OpenCV (default 1, as forestbench run)")
     p.add_argument("--no-vo", action="store_true", help="skip the VO part")
     p.add_argument("--overwrite", action="store_true", help="recompute the prediction caches")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -216,8 +216,7 @@ def _demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
-    if args.threads is not None:
-        set_threads(args.threads)
+    set_threads(args.threads)  # None: DEFAULT_THREADS
     missing: list[str] = []
     matrix = demo_matrix(args.matrix)
     stages = _Stages(5)

@@ -51,8 +51,8 @@ def register(sub) -> None:
                    help="folder with weight files (default: $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights)")
     p.add_argument("--device", default=None, help="cpu or cuda[:N] (default: the baseline's, cpu)")
     p.add_argument("--threads", type=int, metavar="N", default=None,
-                   help="CPU threads for torch and OpenCV (default: their own choice, every core; recorded in "
-                        "runs.parquet)")
+                   help="CPU threads for torch and OpenCV (default 1, not every core: the numbers depend on the "
+                        "count; recorded in runs.parquet; docs/running.md, Reproducibility)")
     p.add_argument("--workers", type=int, metavar="N", default=1,
                    help="processes for stage 2's untimed labels and metrics (default 1; the same table for "
                         "any N, the pose estimates are always timed alone in the main process)")
@@ -113,10 +113,9 @@ def _run(args) -> int:
 
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-    if args.threads is not None:
-        from ..run import set_threads
+    from ..run import set_threads
 
-        set_threads(args.threads)
+    set_threads(args.threads)  # None: DEFAULT_THREADS
     if args.matrix:
         bad = [f for f, v in (("--baseline", args.baseline), ("--set", args.overrides),
                               ("--max-keypoints", args.max_keypoints), ("--ransac-th", args.ransac_th),

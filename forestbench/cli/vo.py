@@ -46,7 +46,8 @@ and plots/traj_<run_id>_<sequence>.png (GT vs estimate, top view). Finished traj
 """
 
 WEIGHTS_HELP = "folder with weight files (default: $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights)"
-THREADS_HELP = "CPU threads for torch and OpenCV (default: their own choice; recorded in runs.parquet)"
+THREADS_HELP = ("CPU threads for torch and OpenCV (default 1, not every core: the numbers depend on the count; "
+                "recorded in runs.parquet; docs/running.md, Reproducibility)")
 CAMERA_HELP = "left or right (TartanAir layout); FinnForest: 2 (left, the default) or 3"
 
 
@@ -116,10 +117,9 @@ def _add_shared(p) -> None:
 
 
 def _set_threads(args) -> None:
-    if args.threads is not None:
-        from ..run import set_threads
+    from ..run import set_threads
 
-        set_threads(args.threads)
+    set_threads(args.threads)  # None: DEFAULT_THREADS
 
 
 def _print_metrics(d: dict, as_json: bool) -> None:

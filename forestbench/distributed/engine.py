@@ -279,8 +279,9 @@ class _Driver:
 
         with h5py.File(plan.cache_path, "r") as h5:
             hosts = h5.attrs.get(sh.HOSTS_ATTR, "[]")
+            threads = sh.export_threads(sh.read_hosts(h5), self.opts.cpus_per_task, plan.cache_path)
         row = run_row(plan, self.started)
-        row.update(engine="ray", export_hosts=str(hosts))
+        row.update(engine="ray", export_hosts=str(hosts), threads=threads)  # the tasks', not the driver's
         write_run(plan.out_dir, row, per_pair, summarise(per_pair, plan.run_id, plan.dataset))
         self.report.run_ids.append(plan.run_id)
         log.info("run %s written to %s", plan.run_id, plan.out_dir)

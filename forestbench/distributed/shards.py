@@ -156,6 +156,16 @@ def add_hosts(h5, hosts: list) -> None:
     h5.attrs[HOSTS_ATTR] = canonical_json(known)
 
 
+def export_threads(hosts: list, default: int, cache) -> int:
+    """The threads the tasks that exported a cache's items used (its hosts record them); ``default``
+    for a cache from before that record. Several counts (runs with other ``--cpus-per-task`` filled
+    one cache) give the largest, with a warning: its numbers mix thread counts."""
+    counts = sorted({int(h["threads"]) for h in hosts if "threads" in h})
+    if len(counts) > 1:
+        log.warning("%s: items exported with %s threads; runs.parquet records %d", cache, counts, counts[-1])
+    return counts[-1] if counts else int(default)
+
+
 @dataclass
 class Merged:
     frames: int = 0  # items copied into the cache

@@ -69,6 +69,7 @@ def export_shard(spec: ShardSpec) -> dict:
     import h5py
 
     from ..run import export_predictions, set_threads
+    from ..run.provenance import threads_used
 
     t0 = time.time()
     set_threads(spec.threads)
@@ -79,7 +80,8 @@ def export_shard(spec: ShardSpec) -> dict:
     # kill is refilled whole.
     stats = export_predictions(plan, frames=spec.frames + spec.seed_frames, pairs=spec.pairs, cache_path=shard,
                                progress=False)
-    host = {"host": socket.gethostname(), "gpus": _gpu_names(plan.conf.get("device", "cpu"))}
+    host = {"host": socket.gethostname(), "gpus": _gpu_names(plan.conf.get("device", "cpu")),
+            "threads": threads_used()}  # as set for this task: runs.parquet's threads of a Ray run
     with h5py.File(shard, "a") as h5:
         add_hosts(h5, [host])
     return {"shard": str(shard), "node": node_label(), "pid": os.getpid(), **host,

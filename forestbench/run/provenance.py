@@ -14,15 +14,24 @@ from ..cache import canonical_json
 from ..errors import ConfigError
 
 
-def set_threads(n: int) -> None:
-    """Limit torch and OpenCV to n CPU threads (recorded in runs.parquet)."""
+#: torch's and OpenCV's threads when a command names none (``--threads``). Fixed, not every core:
+#: a model's sums are split across threads, so its numbers depend on the count (docs/running.md,
+#: Reproducibility). 1 is a Ray task's default ``--cpus-per-task``, so both engines agree by default.
+DEFAULT_THREADS = 1
+
+
+def set_threads(n: int | None = None) -> int:
+    """Limit torch and OpenCV to n CPU threads (DEFAULT_THREADS when None); returns n. The count
+    is part of a run: runs.parquet records it (``threads``)."""
+    n = DEFAULT_THREADS if n is None else int(n)
     if n < 1:
         raise ConfigError(f"--threads must be >= 1, got {n}")
     import cv2
     import torch
 
-    cv2.setNumThreads(int(n))
-    torch.set_num_threads(int(n))
+    cv2.setNumThreads(n)
+    torch.set_num_threads(n)
+    return n
 
 
 @functools.lru_cache(maxsize=1)

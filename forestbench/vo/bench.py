@@ -130,20 +130,27 @@ def _ensure_checkpoint(entry: dict, base: Path, out_dir: Path, device: str) -> s
     return str(last)
 
 
-def _run_row(run_id: str, entry: dict, conf_row: dict, device: str, started_at: str, dataset: str) -> dict:
+def _run_row(run_id: str, entry: dict, conf_row: dict, device: str, started_at: str, dataset: str,
+             threads: set) -> dict:
+    """The runs.parquet row; ``threads``: the counts the timing files record (this process's for
+    files written before they did; the largest, with a warning, when they differ)."""
     from .. import __version__
     from ..cache import canonical_json, config_hash
     from ..run.provenance import git_sha, package_version, threads_used
 
     mconf = entry.get("set") or {}
+    counts = sorted({threads_used() if t is None else int(t) for t in threads})
+    if len(counts) > 1:
+        logger.warning("run %s: trajectories computed with %s threads; runs.parquet records %d", run_id, counts,
+                       counts[-1])
     return {"run_id": run_id, "baseline": entry["name"], "config_json": canonical_json(conf_row),
             "config_hash": config_hash(conf_row), "pairset": None, "pairset_hash": None, "dataset": dataset,
             "weights_sha256": "{}", "licences": None,
             "estimator": "poselib" if entry["method"] == "geometric" else "pose-transformer",
             "ransac_th_px": float(entry.get("ransac_th_px", 0.5)) if entry["method"] == "geometric" else None,
             "max_keypoints": mconf.get("max_keypoints"), "forestbench_version": __version__, "git_sha": git_sha(),
-            "device": device, "threads": threads_used(), "torch_version": package_version("torch"),
-            "started_at": started_at, "kind": "vo", "method": entry["method"], "matcher": entry.get("baseline")}
+            "device": device, "threads": counts[-1] if counts else threads_used(),
+            "torch_version": package_version("torch"), "started_at": started_at, "kind": "vo", "method": entry["method"], "matcher": entry.get("baseline")}
 
 
 def _slug(name: str) -> str:
@@ -246,25 +253,27 @@ def _bench_method(entry: dict, seqs: list, mx: dict, out_dir: Path, device: str,
     mp = plan_method(entry, bench, out_dir, weights_dir)
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     ckpt = method_checkpoint(entry, base, out_dir, device)
-    rows, datasets = [], set()
+    rows, datasets, threads = [], set(), set()
     for seq_entry, seq_dir in seqs:
         seq = read_sequence(seq_dir, seq_entry.get("camera", "left"), max_frames=bench["max_frames"] or None)
         datasets.add(seq.dataset)
         est_path = mp.est_path(seq_entry["name"])
-        if est_path.exists() and timing_path_for(est_path).exists() and not overwrite:
-            T = read_estimate(est_path, seq)
-            if len(T) != len(seq):  # the sequence changed (frames, max_frames) since it was written
-                raise InputError(f"{len(T)} poses for the sequence's {len(seq)} frames: a stale estimate; "
-                                 f"rerun with --overwrite", est_path)
-            fps = float(json.loads(timing_path_for(est_path).read_text())["fps"])
-        else:
+        if not (est_path.exists() and timing_path_for(est_path).exists()) or overwrite:
             print(f"{entry['name']} on {seq_entry['name']} ({len(seq)} frames) ...", flush=True)
             T, timings = run_sequence(seq, entry["method"], mp.matcher, mp.matcher_conf, ckpt, mp.ransac_th_px,
                                       device, progress=progress)
             write_run(est_path, T, timings, seq)
-            fps = timings.fps
+        # Scored from the file in every path (fresh, resumed, Ray): the text rounds the poses (%.9e),
+        # so scoring the array in memory would make a fresh table differ from a resumed one.
+        T = read_estimate(est_path, seq)
+        if len(T) != len(seq):  # the sequence changed (frames, max_frames) since it was written
+            raise InputError(f"{len(T)} poses for the sequence's {len(seq)} frames: a stale estimate; "
+                             f"rerun with --overwrite", est_path)
+        timing = json.loads(timing_path_for(est_path).read_text())
+        fps = float(timing["fps"])
+        threads.add(timing.get("threads"))
         rows.append(_sequence_row(mp.run_id, entry["name"], seq_entry["name"], seq, T, fps, bench, out_dir))
-    return rows, _run_row(mp.run_id, entry, mp.conf_row, device, started, ",".join(sorted(datasets)))
+    return rows, _run_row(mp.run_id, entry, mp.conf_row, device, started, ",".join(sorted(datasets)), threads)
 
 
 def _sequence_row(run_id: str, method: str, seq_name: str, seq, T: np.ndarray, fps: float, bench: dict,

@@ -8,7 +8,7 @@ compared with that file directly:
 * FinnForest: ``EST.txt`` in TUM rows ``t tx ty tz qx qy qz qw`` with the sequence's own
   times (``times_XX.txt``), in GT_XX.txt's axes (OpenCV camera axes, camera-to-world).
 
-``EST_timing.json`` holds the per-frame times of either.
+``EST_timing.json`` holds the per-frame times of either and the torch/OpenCV threads it ran with.
 """
 
 from __future__ import annotations
@@ -89,8 +89,10 @@ def write_run(est_path: str | Path, T_c2w_ned: np.ndarray, timings, seq=None) ->
     else:
         files["tartanair"] = str(write_tartanair(est_path, T_c2w_ned))
         files["tum"] = str(write_tum(tum_path_for(est_path), T_c2w_ned))
-    with open(timing_path_for(est_path), "w") as f:
-        json.dump(timings.to_dict(), f)
+    from ..run.provenance import threads_used
+
+    with open(timing_path_for(est_path), "w") as f:  # threads: what computed it (runs.parquet's threads)
+        json.dump({**timings.to_dict(), "threads": threads_used()}, f)
     files["timing"] = str(timing_path_for(est_path))
     return files
 
