@@ -92,6 +92,15 @@ def test_merge_skips_items_the_cache_has_and_records_hosts_once(tmp_path):
         assert sh.read_hosts(h5) == [{"host": "a", "gpus": []}, {"host": "b", "gpus": ["H100"]}]
 
 
+def test_export_threads_are_the_hosts_counts(caplog):
+    """runs.parquet's threads of a Ray run: what the exporting tasks recorded, not the driver's."""
+    assert sh.export_threads([{"host": "a", "threads": 1}, {"host": "b", "threads": 1}], 4, "c.h5") == 1
+    assert sh.export_threads([{"host": "a", "gpus": []}], 4, "c.h5") == 4  # a cache from before the record
+    with caplog.at_level("WARNING"):
+        assert sh.export_threads([{"host": "a", "threads": 1}, {"host": "a", "threads": 2}], 1, "c.h5") == 2
+    assert "c.h5: items exported with [1, 2] threads" in caplog.text
+
+
 def test_merge_deletes_an_unreadable_shard_and_refuses_another_config(tmp_path):
     cache = tmp_path / "c.h5"
     open_cache(cache, CONFIG).close()

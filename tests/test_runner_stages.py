@@ -139,6 +139,23 @@ def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path):
     assert res.export.frames_cached == 4 and res.export.frames_computed == 2  # frames 0-3 kept
 
 
+def test_the_cli_runs_at_a_fixed_default_thread_count_and_records_it(synth_pairset, tmp_path):
+    """No --threads: DEFAULT_THREADS (1), not the process's or every core; runs.parquet says so."""
+    import torch
+
+    from forestbench.cli import main
+    from forestbench.results import read_results
+    from forestbench.run.provenance import DEFAULT_THREADS
+
+    cmd = ["run", "--pairset", str(synth_pairset), "--baseline", "orb-nn", "--max-keypoints", "64", "--max-pairs",
+           "2", "--no-progress", "--out", str(tmp_path)]
+    torch.set_num_threads(2)
+    assert main(cmd) == 0 and torch.get_num_threads() == DEFAULT_THREADS == 1
+    assert read_results(tmp_path)["runs"]["threads"].tolist() == [1]
+    assert main(cmd + ["--threads", "2"]) == 0
+    assert read_results(tmp_path)["runs"]["threads"].tolist() == [2]  # the same run, replaced
+
+
 def test_provenance_equals_the_tools():
     import shutil
     from importlib.metadata import version

@@ -322,3 +322,18 @@ def test_vo_bench_matrix_end_to_end_and_resumes(tmp_path, capsys):
     again = pd.read_parquet(out / "per_sequence.parquet")
     pd.testing.assert_frame_equal(again, per_seq, check_exact=True)
     assert pd.read_parquet(out / "runs.parquet").iloc[0]["threads"] == DEFAULT_THREADS
+
+
+def test_runs_row_threads_come_from_the_trajectory_files(caplog):
+    """A VO run records the threads its trajectories were computed with (their timing files);
+    files from before that record count as this process's; mixed counts give the largest, warned."""
+    from forestbench.run import set_threads
+    from forestbench.vo.bench import _run_row
+
+    entry = {"name": "geo", "method": "geometric", "baseline": "sift-nn"}
+    row = lambda threads: _run_row("vo-geo-0", entry, {"name": "geo"}, "cpu", "now", "tartanair", threads)  # noqa: E731
+    set_threads(2)
+    assert row({1})["threads"] == 1 and row({None})["threads"] == 2 and row(set())["threads"] == 2
+    with caplog.at_level("WARNING"):
+        assert row({1, 3})["threads"] == 3
+    assert "vo-geo-0: trajectories computed with [1, 3] threads" in caplog.text
