@@ -14,6 +14,7 @@ from forestbench.metrics.trajectory import evaluate_files, read_pose_file
 from forestbench.train.forestvo import config as vo_config
 from forestbench.train.forestvo import task as vo_task
 from forestbench.train.forestvo import trainset as vo_trainset
+from forestbench.run.provenance import DEFAULT_THREADS
 from forestbench.types import Matches, View
 
 
@@ -300,9 +301,28 @@ def test_vo_bench_matrix_end_to_end_and_resumes(tmp_path, capsys):
     assert list(runs["baseline"]) == ["geo"] and runs.iloc[0]["kind"] == "vo"
     est = out / "vo" / runs.iloc[0]["run_id"] / "synth.txt"
     assert est.is_file()
+    # No --threads: the fixed default, recorded with the trajectory and in runs.parquet.
+    assert runs.iloc[0]["threads"] == DEFAULT_THREADS == json.loads(vo.timing_path_for(est).read_text())["threads"]
     mtime = est.stat().st_mtime_ns
-    assert _cli("vo", "bench", "--matrix", matrix, "--out", out) == 0
+    assert _cli("vo", "bench", "--matrix", matrix, "--out", out, "--threads", "2") == 0
     assert "geo on synth" not in capsys.readouterr().out  # reused, not recomputed
     assert est.stat().st_mtime_ns == mtime
+    # Fresh and resumed runs score the same file: bit-identical rows; the threads are the file's.
     again = pd.read_parquet(out / "per_sequence.parquet")
-    pd.testing.assert_frame_equal(again, per_seq)
+    pd.testing.assert_frame_equal(again, per_seq, check_exact=True)
+    assert pd.read_parquet(out / "runs.parquet").iloc[0]["threads"] == DEFAULT_THREADS
+
+
+def test_runs_row_threads_come_from_the_trajectory_files(caplog):
+    """A VO run records the threads its trajectories were computed with (their timing files);
+    files from before that record count as this process's; mixed counts give the largest, warned."""
+    from forestbench.run import set_threads
+    from forestbench.vo.bench import _run_row
+
+    entry = {"name": "geo", "method": "geometric", "baseline": "sift-nn"}
+    row = lambda threads: _run_row("vo-geo-0", entry, {"name": "geo"}, "cpu", "now", "tartanair", threads)  # noqa: E731
+    set_threads(2)
+    assert row({1})["threads"] == 1 and row({None})["threads"] == 2 and row(set())["threads"] == 2
+    with caplog.at_level("WARNING"):
+        assert row({1, 3})["threads"] == 3
+    assert "vo-geo-0: trajectories computed with [1, 3] threads" in caplog.text
