@@ -180,7 +180,9 @@ def summary_intervals(cols: dict, groups: np.ndarray, key: str, config=None) -> 
 
     # fractions lie in [0, 1], the *_pct metrics in [0, 100]
     high = np.array([1.0] * len(auc_names) + [100.0 if m.endswith("_pct") else 1.0 for m in mean_names])
-    ivs = bootstrap.intervals(statistic, groups, key, config, limits=(0.0, high))
+    # block lengths follow the autocorrelation of the per-pair contributions to each metric
+    series = np.column_stack([bootstrap.auc_scores(errors, auc_th), values])
+    ivs = bootstrap.intervals(statistic, groups, key, config, limits=(0.0, high), series=series)
     return dict(zip(auc_names + mean_names, ivs))
 
 
