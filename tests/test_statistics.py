@@ -44,27 +44,29 @@ def ar1(rng: np.random.Generator, rows: int, n: int, rho: float) -> np.ndarray:
 def coverage(errors: np.ndarray, groups: np.ndarray, config: bs.BootstrapConfig) -> float:
     """Fraction of simulated benchmarks (rows of errors) whose AUC@10deg interval holds the true AUC.
 
-    This is what ``bs.intervals`` does for each benchmark, except that all benchmarks share one
-    set of resamples (drawing them is most of the cost; the benchmarks stay independent).
+    This is what ``bs.intervals`` does for each benchmark with a fixed block length, except
+    that all benchmarks share one set of resamples (drawing them is most of the cost; the
+    benchmarks stay independent).
     """
     truth = true_auc()
-    weights = bs.resample_weights(groups, config.n_resamples, bs.rng_for("coverage"), config)
-    factor = bs.widening(bs.n_units(groups, config), config.level)
+    lens = bs.block_lengths(groups, None, config)
+    weights, draws = bs.two_stage_weights(groups, lens, config.n_resamples, bs.rng_for("coverage", config.seed))
+    units = bs.n_units(groups, lens)
     ones = np.ones((1, len(groups)))
-    hits = 0
-    for e in errors:
-        lo, hi = bs.widened_interval(bs.weighted_pose_auc(e, weights, T_DEG), bs.weighted_pose_auc(e, ones, T_DEG),
-                                     factor, config.level)
-        hits += lo[0] <= truth <= hi[0]
-    return hits / len(errors)
+    samples = np.column_stack([bs.weighted_pose_auc(e, weights, T_DEG) for e in errors])  # one column each
+    estimates = np.array([bs.weighted_pose_auc(e, ones, T_DEG)[0] for e in errors])
+    factor = bs.variance_factor(samples, draws, units, config.level).factor
+    lo, hi = bs.widened_interval(samples, estimates, factor, config.level)
+    return float(np.mean((lo <= truth) & (truth <= hi)))
 
 
 def test_coverage_helper_is_intervals():
     rng = np.random.default_rng(2)
     e = rng.exponential(10.0, 80)
     g = np.repeat(np.arange(4), 20)
-    cfg = replace(bs.DEFAULT_CONFIG, n_resamples=300)
+    cfg = replace(bs.DEFAULT_CONFIG, n_resamples=300, block_len=4)
     (iv,) = bs.intervals(lambda w: bs.weighted_pose_auc(e, w, T_DEG), g, "coverage", cfg)
+    assert iv.scheme == "two-stage:4"
     truth = true_auc()
     assert coverage(e[None], g, cfg) == float(iv.low <= truth <= iv.high)
 
@@ -114,31 +116,99 @@ def test_circular_blocks_are_contiguous_and_wrap():
     assert (bs.circular_block_counts(6, 6, 20, rng) == 1).all()
 
 
-def test_resample_weights_groups_and_blocks():
-    cfg = bs.BootstrapConfig(min_groups=3, block_len=4)
+def test_two_stage_weights_draw_groups_then_blocks():
     rng = np.random.default_rng(0)
-    groups = np.repeat(["a", "b", "c"], [2, 3, 5])
-    w = bs.resample_weights(groups, 50, rng, cfg)
-    for g in "abc":  # whole groups: one multiplicity per group
-        assert (w[:, groups == g] == w[:, groups == g][:, :1]).all()
-    np.testing.assert_array_equal(w[:, [0, 2, 5]].sum(axis=1), 3)  # 3 groups drawn per resample
-    assert bs.scheme(groups, cfg) == "groups"
-    few = replace(cfg, min_groups=4)  # 3 < 4 groups: blocks inside each group, sizes kept
-    w = bs.resample_weights(groups, 50, rng, few)
-    for g in "abc":
-        assert (w[:, groups == g].sum(axis=1) == (groups == g).sum()).all()
-    assert bs.scheme(groups, few) == "blocks:1"  # every group cut into >= 4 blocks
-    assert bs.scheme(np.zeros(200), bs.DEFAULT_CONFIG) == f"blocks:{bs.DEFAULT_CONFIG.block_len}"
+    groups = np.repeat(["a", "b", "c"], [4, 6, 9])
+    lens = np.array([2, 3, 3])
+    w, draws = bs.two_stage_weights(groups, lens, 400, rng)
+    assert draws.shape == (400, 3) and (draws.sum(axis=1) == 3).all()  # stage 1: 3 groups with replacement
+    assert (draws == 0).any() and (draws >= 2).any()
+    for g, m in zip("abc", [4, 6, 9]):  # stage 2: every drawn copy is a full-length block resample
+        sel = groups == g
+        np.testing.assert_array_equal(w[:, sel].sum(axis=1), draws[:, "abc".index(g)] * m)
+    # a group drawn once holds one circular block resample: its counts come in runs of whole blocks
+    once = np.flatnonzero(draws[:, 2] == 1)
+    assert not (w[once][:, groups == "c"] == 1).all()  # blocks, not the group itself
+    # one group: the circular block bootstrap alone, every resample of the group's size
+    w1, d1 = bs.two_stage_weights(np.zeros(10), np.array([3]), 50, rng)
+    assert (d1 == 1).all() and (w1.sum(axis=1) == 10).all()
+    # groups of one pair with blocks of 1: plain resampling of items
+    wi, di = bs.two_stage_weights(np.arange(5), np.ones(5, dtype=int), 50, rng)
+    np.testing.assert_array_equal(wi, di)
+
+
+def test_schemes_and_fixed_block_lengths():
+    cfg = bs.BootstrapConfig(block_len=4)
+    groups = np.repeat(["a", "b", "c"], [2, 12, 40])
+    np.testing.assert_array_equal(bs.block_lengths(groups, None, cfg), [1, 3, 4])  # >= 4 blocks per group
+    assert bs.scheme(groups, cfg) == "two-stage:1-4"
+    assert bs.scheme(np.zeros(200), bs.BootstrapConfig(block_len=20)) == "blocks:20"
+    with pytest.raises(ValueError, match="per-pair series"):
+        bs.block_lengths(groups, None, bs.DEFAULT_CONFIG)  # automatic lengths need the per-pair series
+
+
+def _tdist_quantile_by_integration(p: float, df: float) -> float:
+    """Student's t quantile from its density by quadrature and bisection (independent of scipy.stats)."""
+    from scipy.integrate import quad
+
+    c = math.gamma((df + 1) / 2) / (math.sqrt(df * math.pi) * math.gamma(df / 2))
+
+    def cdf(x):
+        return 0.5 + quad(lambda u: c * (1 + u * u / df) ** (-(df + 1) / 2), 0.0, x)[0]
+
+    lo, hi = 0.0, 100.0
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if cdf(mid) < p else (lo, mid)
+    return (lo + hi) / 2
 
 
 def test_t_quantiles_and_widening():
-    # Student's t table values
+    # Student's t table values, and between df 1 and 2 (where a series expansion fails)
     for df, t in [(1, 12.706), (2, 4.303), (4, 2.776), (9, 2.262), (29, 2.045)]:
-        assert abs(bs.t_quantile(0.975, df) - t) < 0.01, df
+        assert abs(bs.t_quantile(0.975, df) - t) < 0.001, df
+    for df in (1.2, 1.5, 1.8, 3.7):
+        assert bs.t_quantile(0.975, df) == pytest.approx(_tdist_quantile_by_integration(0.975, df), rel=1e-6), df
+    assert bs.t_quantile(0.975, np.inf) == pytest.approx(1.959964, abs=1e-6)
     assert abs(bs.normal_quantile(0.975) - 1.959964) < 1e-6
     assert abs(bs.widening(1e6, 0.95) - 1.0) < 1e-4
     assert bs.widening(5, 0.95) == pytest.approx(math.sqrt(5 / 4) * 2.776 / 1.96, rel=0.005)
     assert math.isnan(bs.widening(1, 0.95))
+
+
+def test_variance_factor_reduces_to_the_one_level_bootstraps():
+    """One group: sqrt(K/(K-1)) t_{K-1}/z of K blocks; single-pair groups: the same for G items."""
+    rng = np.random.default_rng(4)
+    s = rng.standard_normal((500, 1))
+    parts = bs.variance_factor(s, np.ones((500, 1)), 12.0, 0.95)
+    assert parts.df[0] == 11 and parts.factor[0] == pytest.approx(bs.widening(12, 0.95))
+    v = rng.exponential(1.0, 7)
+    w, draws = bs.two_stage_weights(np.arange(7), np.ones(7, dtype=int), 2000, rng)
+    parts = bs.variance_factor(bs.weighted_mean(v, w), draws, 7.0, 0.95)
+    assert parts.df[0] == 6 and parts.within[0] < 1e-20
+    assert parts.factor[0] == pytest.approx(bs.widening(7, 0.95), rel=1e-6)
+
+
+def test_variance_parts_split_within_and_between():
+    """The within part is what a block bootstrap with the groups held fixed shows, the population
+    variance what a bootstrap of whole groups shows (each corrected for its shrinkage); 2,000
+    resamples estimate a variance to about 3 % (sd), so 12 % is four sd."""
+    rng = np.random.default_rng(7)
+    groups = np.repeat(np.arange(6), 50)
+    lens = np.full(6, 5)
+    w, draws = bs.two_stage_weights(groups, lens, 2000, rng)
+    units = bs.n_units(groups, lens)  # 60 blocks
+    noise = rng.standard_normal(300)
+    within_only = np.hstack([bs.circular_block_counts(50, 5, 2000, rng) for _ in range(6)])
+    whole = np.repeat(rng.multinomial(6, np.full(6, 1 / 6), 2000), 50, axis=1).astype(np.float64)
+    for values in (noise, noise + 3.0 * groups):
+        parts = bs.variance_factor(bs.weighted_mean(values, w), draws, units, 0.95)
+        v_w = np.var(bs.weighted_mean(values, within_only), ddof=1) * units / (units - 6)
+        v_g = np.var(bs.weighted_mean(values, whole), ddof=1) * 6 / 5
+        assert parts.within[0] == pytest.approx(v_w, rel=0.12)
+        assert parts.within[0] + parts.between[0] == pytest.approx(max(v_g, v_w), rel=0.12)
+    # groups shifted apart: the between part dominates and rests on G - 1 = 5 degrees of freedom
+    assert parts.between[0] > 50 * parts.within[0] and parts.df[0] == 5
 
 
 # ------------------------------------------------------------------ coverage (known answer)
@@ -148,11 +218,11 @@ def test_block_bootstrap_covers_the_true_auc_on_one_correlated_trajectory():
     rng = np.random.default_rng(11)
     n = 600
     errors = np.exp(MU + SIGMA * ar1(rng, 1000, n, 0.3))
-    cfg = replace(bs.DEFAULT_CONFIG, n_resamples=1000)
+    cfg = replace(bs.DEFAULT_CONFIG, n_resamples=1000, block_len=20)
     assert bs.scheme(np.zeros(n), cfg) == "blocks:20"
     assert 0.93 <= coverage(errors, np.zeros(n), cfg) <= 0.97
-    # the iid bootstrap (every pair its own group) ignores the correlation: too narrow
-    assert coverage(errors, np.arange(n), replace(cfg, min_groups=1)) < 0.88
+    # the iid bootstrap (blocks of one pair) ignores the correlation: too narrow
+    assert coverage(errors, np.zeros(n), replace(cfg, block_len=1)) < 0.88
 
 
 def test_group_bootstrap_covers_the_true_auc_on_strongly_correlated_trajectories():
@@ -163,10 +233,10 @@ def test_group_bootstrap_covers_the_true_auc_on_strongly_correlated_trajectories
     u = rng.standard_normal((1000, n_traj, 1))  # a per-trajectory difficulty
     errors = np.exp(MU + SIGMA * (math.sqrt(1 - shared) * z + math.sqrt(shared) * u)).reshape(1000, -1)
     groups = np.repeat(np.arange(n_traj), m)
-    cfg = replace(bs.DEFAULT_CONFIG, n_resamples=1000)
-    assert bs.scheme(groups, cfg) == "groups"
+    cfg = replace(bs.DEFAULT_CONFIG, n_resamples=1000, block_len=20)
+    assert bs.scheme(groups, cfg) == "two-stage:5"
     assert 0.93 <= coverage(errors, groups, cfg) <= 0.97
-    assert coverage(errors, np.arange(n_traj * m), replace(cfg, min_groups=1)) < 0.6
+    assert coverage(errors, np.zeros(n_traj * m), replace(cfg, block_len=1)) < 0.6
 
 
 # ------------------------------------------------------------------ paired comparisons
@@ -236,8 +306,9 @@ def test_widened_intervals_stay_in_the_metric_range():
     """Few units widen a lot (t with few degrees of freedom); an AUC interval still stays in [0, 1]."""
     e = np.array([0.5, 30.0, 40.0, 50.0, 35.0, 45.0, 60.0, 33.0])  # 8 pairs: blocks of 2, 4 units
     stat = lambda w: bs.weighted_pose_auc(e, w, 10.0)  # noqa: E731
-    (free,) = bs.intervals(stat, np.zeros(8), "k")
-    (held,) = bs.intervals(stat, np.zeros(8), "k", limits=(0.0, 1.0))
+    cfg = bs.BootstrapConfig(block_len=2)
+    (free,) = bs.intervals(stat, np.zeros(8), "k", cfg)
+    (held,) = bs.intervals(stat, np.zeros(8), "k", cfg, limits=(0.0, 1.0))
     assert free.low < 0.0 and held.low == 0.0 and held.high == min(free.high, 1.0)
 
 
@@ -279,13 +350,13 @@ def test_summary_has_intervals_for_pair_averages_only():
                "label_precision", "label_recall", "inlier_pct", "failure_pct"]
     for m in with_ci:
         assert all_.loc[m, "ci_low"] < all_.loc[m, "value"] < all_.loc[m, "ci_high"], m
-        assert all_.loc[m, "ci_method"] == "groups", m  # 12 groups >= min_groups
+        assert all_.loc[m, "ci_method"].startswith("two-stage:"), m  # 12 groups
     for m in ["n_pairs", "mean_n_kpts", "mean_n_matches", "median_extract_ms", "median_time_per_pair_ms"]:
         assert np.isnan(all_.loc[m, "ci_low"]) and np.isnan(all_.loc[m, "ci_high"]) and all_.loc[m, "ci_method"] == ""
     easy = s[(s["group"] == "Easy") & (s["metric"] == "pose_auc@10deg")].iloc[0]
-    assert easy["ci_method"] == "blocks:10"  # 6 groups of 40 pairs: blocks of 40 // 4 inside each
+    assert easy["ci_method"].startswith("two-stage:")  # 6 groups: groups, then blocks inside each
     one = s[(s["group"] == "env0/Hard/P000") & (s["metric"] == "pose_auc@10deg")].iloc[0]
-    assert one["ci_method"] == "blocks:10" and one["ci_low"] < one["value"] < one["ci_high"]
+    assert one["ci_method"].startswith("blocks:") and one["ci_low"] < one["value"] < one["ci_high"]
     # the point values are those of pose_auc on the same pairs
     assert all_.loc["pose_auc@10deg", "value"] == pytest.approx(pose_auc(df["pose_err_deg"], [10.0])["pose_auc@10deg"])
 

@@ -145,8 +145,8 @@ def _pw_ratio(pieces: list[np.ndarray]) -> float:
         return 0.0
     small = np.abs(acov[1:] / acov[0]) < 2.0 * math.sqrt(math.log10(n) / n)  # small[j]: lag j + 1
     m = max_lag
-    for lag in range(1, max_lag + 1):  # the first m >= 1 after which k_n lags in a row are insignificant
-        if small[lag: lag + k_n].all():
+    for lag in range(1, max_lag + 1):  # the first lag m >= 1 that starts k_n insignificant ones in a row
+        if small[lag - 1: lag - 1 + k_n].all():
             m = lag
             break
     big_m = min(2 * m, max_lag)
@@ -171,8 +171,9 @@ def politis_white_block_length(x: np.ndarray) -> float:
     The rule (Politis & White 2004, corrected by Patton, Politis & White 2009):
     b = (2 G^2 / D)^(1/3) n^(1/3) with G = sum_k w(k/M) |k| R(k), D = 4/3 g(0)^2,
     g(0) = sum_k w(k/M) R(k) (R the sample autocovariances, w the flat-top window) and
-    M = 2 m, m >= 1 the first lag after which K_N = max(5, sqrt(log10 n)) autocorrelations in
-    a row are insignificant (|rho| < 2 sqrt(log10(n) / n)); b is kept in
+    M = 2 m, m >= 1 the first lag that starts K_N = max(5, sqrt(log10 n)) insignificant
+    autocorrelations in a row (|rho| < 2 sqrt(log10(n) / n); as Patton's reference code and
+    arch count it); b is kept in
     [1, ceil(min(3 sqrt(n), n / 3))]. NaN values are left out; a constant or very short series gives 1.
     """
     v = np.asarray(x, dtype=np.float64).reshape(-1)
@@ -195,6 +196,8 @@ def block_lengths(groups: np.ndarray, series: np.ndarray | None, config: Bootstr
     sizes = np.bincount(inv, minlength=len(labels))
     if config.block_len is not None:
         return np.array([max(1, min(config.block_len, int(m) // MIN_BLOCKS_PER_GROUP)) for m in sizes])
+    if series is None or len(series) != len(inv):
+        raise ValueError(f"block_lengths: automatic block lengths need a per-pair series of {len(inv)} rows")
     s = np.asarray(series, dtype=np.float64)
     s = s.reshape(len(s), -1)
     members = [np.flatnonzero(inv == g) for g in range(len(labels))]
@@ -457,6 +460,19 @@ class VarianceParts:
     factor: np.ndarray  # sqrt((within + between) / total) * t_df / z
 
 
+def _least_squares_rss(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, int]:
+    """(residual sum of squares of each column of y (b, k) fitted on x (b, g), rank of x).
+
+    Through the (g, g) normal equations built with einsum: no multi-threaded BLAS on the
+    (b, g) matrices (it crawls on a loaded machine and may sum in another order elsewhere).
+    """
+    xtx = np.einsum("bi,bj->ij", x, x, optimize=False)
+    xty = np.einsum("bi,bk->ik", x, y, optimize=False)
+    coef, _, rank, _ = np.linalg.lstsq(xtx, xty, rcond=None)
+    resid = y - np.einsum("bi,ik->bk", x, coef, optimize=False)
+    return np.einsum("bk,bk->k", resid, resid, optimize=False), int(rank)
+
+
 def variance_factor(samples: np.ndarray, draws: np.ndarray, units: float, level: float) -> VarianceParts:
     """How far to spread two-stage resamples so that the interval is for the population of groups.
 
@@ -479,8 +495,13 @@ def variance_factor(samples: np.ndarray, draws: np.ndarray, units: float, level:
     k = s.shape[1]
     total, within, between, df, factor = (np.full(k, np.nan) for _ in range(5))
     p = (1.0 + level) / 2.0
+    finite = np.isfinite(s)
+    full = finite.all(axis=0)
+    rss_full = np.zeros(k)
+    if n_groups > 1 and full.any():  # one least-squares fit for every column without a NaN resample
+        rss_full[full], rank_full = _least_squares_rss(c, s[:, full])
     for j in range(k):
-        ok = np.isfinite(s[:, j])
+        ok = finite[:, j]
         y = s[ok, j]
         if len(y) < max(3, n_groups + 2):
             continue
@@ -488,9 +509,12 @@ def variance_factor(samples: np.ndarray, draws: np.ndarray, units: float, level:
         if n_groups == 1:
             v_res, v_fit = v_tot, 0.0
         else:
-            coef, *_ = np.linalg.lstsq(c[ok], y, rcond=None)
-            rss = float(np.sum((y - c[ok] @ coef) ** 2))
-            rank = int(np.linalg.matrix_rank(c[ok]))  # the constant sum of draws is in the span
+            if full[j]:
+                rss, rank = float(rss_full[j]), int(rank_full)
+            else:
+                rss_j, rank = _least_squares_rss(c[ok], y[:, None])
+                rss = float(rss_j[0])
+            # the constant sum of draws is in the span of c: rank - 1 fitted directions beyond the mean
             v_res = rss / max(1, len(y) - rank)
             v_fit = max(0.0, (v_tot * (len(y) - 1) - rss - (rank - 1) * v_res) / (len(y) - 1))
         if n_groups == 1 and units < 2.0:
