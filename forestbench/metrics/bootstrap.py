@@ -595,13 +595,15 @@ def mean_interval(values: Sequence[float], key: str, config: BootstrapConfig = D
 
 def paired_difference(values_a: np.ndarray, values_b: np.ndarray, groups: np.ndarray,
                       statistic: Callable[[np.ndarray, np.ndarray], np.ndarray], key: str,
-                      config: BootstrapConfig = DEFAULT_CONFIG, limits=None) -> PairedDifference:
+                      config: BootstrapConfig = DEFAULT_CONFIG, limits=None,
+                      series: np.ndarray | None = None) -> PairedDifference:
     """``statistic(A) - statistic(B)`` over the same pairs, resampled together (one comparison).
 
     values_a, values_b: (n,) per-pair values of two methods on the same pairs, in the same
     order as ``groups``. statistic(values, weights (b, n)) -> (b,), e.g.
     ``lambda v, w: weighted_pose_auc(v, w, 10.0)``; limits: the range of the difference
-    (e.g. (-1, 1) for an AUC). For a run against the best of several, use :func:`compare_with_best`.
+    (e.g. (-1, 1) for an AUC); series: as in :func:`intervals` (e.g. the difference of the
+    two runs' :func:`auc_scores`). For runs against the best of several, use :func:`compare_with_best`.
     """
     a = np.asarray(values_a, dtype=np.float64)
     b = np.asarray(values_b, dtype=np.float64)
@@ -610,7 +612,7 @@ def paired_difference(values_a: np.ndarray, values_b: np.ndarray, groups: np.nda
         raise ValueError(f"paired_difference: shapes differ ({a.shape}, {b.shape}, groups {groups.shape})")
     ones = np.ones((1, len(a)))
     diff = float((statistic(a, ones) - statistic(b, ones))[0]) if len(a) else float("nan")
-    (iv,) = intervals(lambda w: statistic(a, w) - statistic(b, w), groups, key, config, limits)
+    (iv,) = intervals(lambda w: statistic(a, w) - statistic(b, w), groups, key, config, limits, series)
     return PairedDifference(diff, iv.low, iv.high, iv.scheme)
 
 
@@ -626,7 +628,7 @@ class BestComparison:
 def compare_with_best(values: Sequence[np.ndarray], groups: np.ndarray,
                       statistic: Callable[[np.ndarray, np.ndarray], np.ndarray], key: str,
                       config: BootstrapConfig = DEFAULT_CONFIG, limits=None,
-                      names: Sequence[str] | None = None) -> BestComparison:
+                      names: Sequence[str] | None = None, series: np.ndarray | None = None) -> BestComparison:
     """Compare R runs on the same pairs with the best of them, accounting for picking the best.
 
     values: R arrays (n,) of per-pair values (e.g. pose errors) in the order of ``groups``;
@@ -637,7 +639,9 @@ def compare_with_best(values: Sequence[np.ndarray], groups: np.ndarray,
     studentised deviation of all R (R - 1) / 2 differences. So with R equally good runs, the
     chance that *any* of them is marked different from the best is at most about 1 - level,
     whichever run came out best. Intervals are symmetric: diff +- critical * factor * sd.
-    names: one per run, for errors (a NaN pose error names its run).
+    names: one per run, for errors (a NaN pose error names its run). series: (n,) or (n, k)
+    per-pair values that set the block lengths (e.g. every run's :func:`auc_scores`); None:
+    the runs' statistics' :func:`influence` (n evaluations).
     """
     names = [f"run {k}" for k in range(len(values))] if names is None else list(names)
     groups = np.asarray(groups)
@@ -657,10 +661,9 @@ def compare_with_best(values: Sequence[np.ndarray], groups: np.ndarray,
     def stat_all(w):
         return np.column_stack([np.asarray(statistic(v, w), dtype=np.float64).reshape(len(w)) for v in vals])
 
-    if config.block_len is None:
-        lens = block_lengths(groups, influence(stat_all, len(groups)), config)
-    else:
-        lens = block_lengths(groups, None, config)
+    if config.block_len is None and series is None:
+        series = influence(stat_all, len(groups))
+    lens = block_lengths(groups, series, config)
     samples, draws = bootstrap_samples(stat_all, groups, key, config, lens=lens)
     ia, ib = np.triu_indices(r, 1)
     d_est = est[ia] - est[ib]

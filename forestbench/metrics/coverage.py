@@ -87,6 +87,18 @@ def simulate(p: Process, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     return np.concatenate(errors), np.concatenate(groups)
 
 
+def simulate_runs(p: Process, n_runs: int, run_noise: float, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Equally good runs on one benchmark: ((n_runs, n) errors, (n,) groups).
+
+    The runs share the benchmark's pairs (its log-error series and failures) and each adds its
+    own noise of sd ``run_noise`` to the log error, so every run has the same population AUC.
+    """
+    e, groups = simulate(p, rng)
+    noise = np.exp(p.sigma * run_noise * rng.standard_normal((n_runs, len(e))))
+    return e[None, :] * noise, groups
+
+
 @lru_cache(maxsize=32)
 def population_auc(p: Process, threshold_deg: float = 10.0, n: int = 2_000_000, seed: int = 12345) -> float:
     """AUC@threshold of one pair's marginal error distribution: (1 - failure rate) E[max(0, 1 - e/T)].
