@@ -42,7 +42,8 @@ and EST_timing.json (per-frame times).
 BENCH_HELP = """\
 Run every [[method]] on every [[sequence]] of a matrix TOML (see configs/vo_demo.toml and docs/vo.md)
 and write RESULTS_DIR/per_sequence.parquet, runs.parquet (rows of the VO runs; other runs are kept)
-and plots/traj_<run_id>_<sequence>.png (GT vs estimate, top view). Finished trajectories are reused.
+and plots/traj_<run_id>_<sequence>.png (top view of GT and the aligned estimate; error along the
+path). Finished trajectories are reused.
 """
 
 WEIGHTS_HELP = "folder with weight files (default: $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights)"
@@ -84,6 +85,12 @@ def _register_eval(e) -> None:
     e.add_argument("--camera", default="left", help="with a sequence folder as GT: " + CAMERA_HELP)
     e.add_argument("--max-diff", type=float, default=0.01, metavar="S",
                    help="largest time difference of an associated pose pair in seconds (default 0.01, evo's)")
+    e.add_argument("--plot", metavar="FILE", default=None,
+                   help="write the figure: top view of GT and the estimate aligned onto it (coloured by its "
+                        "error) and the error along the path (PNG, or .svg/.pdf)")
+    e.add_argument("--export-tum", metavar="DIR", default=None,
+                   help="write DIR/groundtruth.txt and DIR/estimate.txt: the scored pose pairs as TUM files "
+                        "with the same timestamps (evo_ape tum DIR/groundtruth.txt DIR/estimate.txt -a)")
     e.set_defaults(func=_eval)
 
 
@@ -142,7 +149,29 @@ def _eval(args) -> int:
     m = evaluate_paths(args.gt, args.est, args.camera, scale=args.scale, seed=args.seed,
                        kitti_lengths=args.kitti_lengths, max_diff_s=args.max_diff)
     _print_metrics(m.to_dict(), args.json)
+    if args.plot or args.export_tum:
+        _eval_files(args)
     return 0
+
+
+def _eval_files(args) -> None:
+    """--plot and --export-tum of `vo eval` (messages on stderr: --json keeps stdout one object)."""
+    import sys
+
+    from ..metrics.trajectory import read_timed_pose_file
+    from ..vo import export_tum, paired_poses, plot_trajectory, read_ground_truth
+
+    gt7, gt_t = read_ground_truth(args.gt, args.camera)
+    est7, est_t = read_timed_pose_file(args.est)
+    gt7, est7, times = paired_poses(gt7, gt_t, est7, est_t, args.max_diff, str(args.gt), str(args.est))
+    if args.plot:
+        from pathlib import Path
+
+        title = f"{Path(args.est).name} vs {Path(args.gt).name}"
+        print(f"wrote {plot_trajectory(args.plot, gt7, est7, scale=args.scale, title=title)}", file=sys.stderr)
+    if args.export_tum:
+        gt_path, est_path = export_tum(args.export_tum, gt7, est7, times)
+        print(f"wrote {gt_path} and {est_path} ({len(times)} pose pairs, one clock)", file=sys.stderr)
 
 
 def _run(args) -> int:

@@ -1,7 +1,8 @@
 """`forestbench vo bench`: every [[method]] of a matrix TOML on every [[sequence]].
 
 Writes RESULTS_DIR/per_sequence.parquet and runs.parquet (rows of other runs are kept,
-forestbench.results.upsert_rows), plots/traj_<run_id>_<sequence>.png and the estimates under
+forestbench.results.upsert_rows), plots/traj_<run_id>_<sequence>.png (top view of GT and the
+aligned estimate, and the error along the path: forestbench.vo.plots) and the estimates under
 vo/<run_id>/ (reused by a rerun). A [[sequence]] is any folder the loaders read or a
 synthetic forest rendered on the spot.
 """
@@ -17,11 +18,14 @@ import numpy as np
 
 from ..conventions import T_to_pose7
 from ..errors import ConfigError, InputError
-from .files import plot_top_view, read_estimate, timing_path_for, write_run
+from .files import read_estimate, timing_path_for, write_run
+from .plots import plot_trajectory
 from .sequences import read_sequence
 from .tracking import run_sequence
 
 logger = logging.getLogger(__name__)
+
+NED_AXIS_NAMES = ("north x", "east y", "down z")
 
 PER_SEQUENCE_COLUMNS = ("run_id", "method", "sequence", "frames", "ate_m", "rpe_trans_m", "rpe_rot_deg",
                         "rpe1_trans_m", "rpe1_rot_deg", "kitti_trans_pct", "kitti_rot_deg_per_m", "fps", "scale")
@@ -274,8 +278,9 @@ def _sequence_row(run_id: str, method: str, seq_name: str, seq, T: np.ndarray, f
 
     met = evaluate_trajectory(T_to_pose7(seq.T_c2w_ned), T_to_pose7(T), scale=bench["scale"],
                               seed=bench["seed"], kitti_lengths=bench["kitti_lengths"])
-    plot_top_view(out_dir / "plots" / f"traj_{run_id}_{_slug(seq_name)}.png", seq.T_c2w_ned, T,
-                  f"{method} on {seq_name}: ATE {met.ate_m:.3f} m")
+    plot_trajectory(out_dir / "plots" / f"traj_{run_id}_{_slug(seq_name)}.png", T_to_pose7(seq.T_c2w_ned),
+                    T_to_pose7(T), scale=bench["scale"], title=f"{method} on {seq_name}: ATE {met.ate_m:.3f} m",
+                    axis_names=NED_AXIS_NAMES, axes=(1, 0))
     d = met.to_dict()
     kitti = (f"kitti {met.kitti_trans_pct:.2f} % / {met.kitti_rot_deg_per_m:.3f} deg/m"
              if np.isfinite(met.kitti_trans_pct) else

@@ -1,4 +1,4 @@
-"""VO files: estimates in the format of their sequence, timings, ground truth, plots.
+"""VO files: estimates in the format of their sequence, timings, ground truth (figures: .plots).
 
 An estimate keeps the format and axes of its sequence's own ground truth, so it can be
 compared with that file directly:
@@ -128,29 +128,3 @@ def evaluate_paths(gt: str | Path, est: str | Path, camera: str = "left", **kwar
     gt7, gt_t = read_ground_truth(gt, camera)
     est7, est_t = read_timed_pose_file(est)
     return evaluate_timed(gt7, gt_t, est7, est_t, gt_name=str(gt), est_name=str(est), **kwargs)
-
-
-def plot_top_view(path: str | Path, gt_T: np.ndarray | None, est_T: np.ndarray, title: str = "") -> Path:
-    """GT vs estimate seen from above (NED: east to the right, north up), PNG via matplotlib Agg."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(5, 5))
-    if gt_T is not None:
-        ax.plot(gt_T[:, 1, 3], gt_T[:, 0, 3], "k-", lw=1.5, label="ground truth")
-        ax.plot(gt_T[0, 1, 3], gt_T[0, 0, 3], "ko", ms=4)
-    ax.plot(est_T[:, 1, 3], est_T[:, 0, 3], "r-", lw=1.2, label="estimate")
-    ax.set_xlabel("east y [m]")
-    ax.set_ylabel("north x [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(title, fontsize=9)
-    ax.legend(loc="best", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path

@@ -1,0 +1,110 @@
+"""VO figures and TUM exports (forestbench.vo.plots, `vo eval --plot/--export-tum`), checked with evo."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from forestbench.conventions import T_to_pose7, pose7_to_T
+from forestbench.metrics.trajectory import evaluate_trajectory
+from forestbench.vo import plots
+
+
+def _curve(n=90, seed=0):
+    """A planar-ish curvy path (NED: x north, y east, z small) as (N, 7) pose rows."""
+    rng = np.random.default_rng(seed)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    yaw = np.cumsum(rng.normal(0.0, 0.05, n))
+    for i in range(1, n):
+        c, s = np.cos(yaw[i]), np.sin(yaw[i])
+        T[i, :3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+        T[i, :3, 3] = T[i - 1, :3, 3] + T[i, :3, :3] @ np.array([0.4, 0.0, 0.01 * np.sin(i / 5)])
+    return T_to_pose7(T)
+
+
+def _moved(pose7, scale=1.0, seed=1):
+    """The path seen in another frame (rotated, shifted, scaled), with noise: what a VO estimate looks like."""
+    rng = np.random.default_rng(seed)
+    T = pose7_to_T(pose7)
+    G = np.eye(4)
+    a = 0.7
+    G[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    G[:3, 3] = [5.0, -3.0, 1.0]
+    out = G @ T
+    out[:, :3, 3] = scale * out[:, :3, 3] + rng.normal(0.0, 0.05, (len(T), 3))
+    return T_to_pose7(out)
+
+
+@pytest.mark.parametrize("scale", [False, True])
+def test_aligned_estimate_lies_on_the_ground_truth_and_its_rmse_is_the_ate(scale):
+    gt = _curve()
+    est = _moved(gt, scale=0.5 if scale else 1.0)
+    pair = plots.align_onto_ground_truth(gt, est, scale)
+    m = evaluate_trajectory(gt, est, scale=scale)
+    assert float(np.sqrt(np.mean(pair.ape_m ** 2))) == pytest.approx(m.ate_m, rel=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(pair.est_xyz - pair.gt_xyz, axis=1), pair.ape_m, atol=1e-9)
+    assert pair.ape_m.max() < 0.5  # noise of 0.05 m per axis; unaligned it is metres off
+    assert np.linalg.norm(est[:, :3] - gt[:, :3], axis=1).mean() > 5.0
+    assert pair.dist_m[0] == 0.0 and pair.dist_m[-1] == pytest.approx(0.4 * 89, rel=0.01)
+    assert pair.scale == pytest.approx(m.scale)
+
+
+def test_top_view_is_the_plane_of_largest_motion():
+    gt = _curve()
+    assert plots.top_view_axes(gt[:, :3]) == (0, 1)  # north, east; not down
+    assert plots.top_view_axes(gt[:, [0, 2, 1]]) == (0, 2)  # camera axes: x and z
+
+
+def _tum(path, times, pose7):
+    np.savetxt(path, np.column_stack([times, pose7]), fmt="%.9f")
+    return path
+
+
+def test_vo_eval_plot_and_export_tum_are_read_by_evo_with_the_same_ape(tmp_path, capsys):
+    """Timed files on two clocks (estimate 4 ms late, one extra pose): the export puts the scored
+    pairs on one clock; evo's reader reads both files, and evo's APE on them equals our ATE."""
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    from forestbench.cli import main
+
+    gt = _curve(120)
+    est = _moved(gt)
+    t = 1000.0 + np.arange(120) * 0.1
+    gt_file = _tum(tmp_path / "gt.txt", t, gt)
+    est_file = _tum(tmp_path / "est.txt", np.r_[t + 0.004, t[-1] + 0.1], np.vstack([est, est[-1:]]))
+    fig = tmp_path / "figs" / "traj.png"
+    out = tmp_path / "tum"
+    assert main(["vo", "eval", str(gt_file), str(est_file), "--json", "--plot", str(fig),
+                 "--export-tum", str(out)]) == 0
+    captured = capsys.readouterr()
+    ours = json.loads(captured.out)  # --json keeps stdout one object; the file messages go to stderr
+    assert "groundtruth.txt" in captured.err and str(fig) in captured.err
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 20_000
+    ref = file_interface.read_tum_trajectory_file(str(out / "groundtruth.txt"))
+    traj = file_interface.read_tum_trajectory_file(str(out / "estimate.txt"))
+    assert ref.num_poses == traj.num_poses == ours["n_poses"] == 120
+    np.testing.assert_array_equal(ref.timestamps, traj.timestamps)  # one clock
+    ref, traj = sync.associate_trajectories(ref, traj)
+    traj.align(ref, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, traj))
+    assert ape.get_statistic(metrics.StatisticsType.rmse) == pytest.approx(ours["ate_m"], rel=1e-6)
+
+
+def test_vo_eval_export_of_untimed_files_uses_ten_hertz(tmp_path):
+    from evo.tools import file_interface
+
+    from forestbench.cli import main
+
+    gt = _curve(40)
+    np.savetxt(tmp_path / "gt.txt", gt)
+    np.savetxt(tmp_path / "est.txt", _moved(gt))
+    svg = tmp_path / "traj.svg"
+    assert main(["vo", "eval", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"), "--export-tum",
+                 str(tmp_path / "x"), "--plot", str(svg)]) == 0
+    est = file_interface.read_tum_trajectory_file(str(tmp_path / "x" / "estimate.txt"))
+    np.testing.assert_allclose(est.timestamps, np.arange(40) / 10.0)
+    assert svg.read_text().count("<g id=\"axes_") >= 3  # two panels and the colour bar
