@@ -24,7 +24,7 @@ def _sessions(cache_dir):
     return out
 
 
-def test_demo_end_to_end_and_idempotent(tmp_path, capsys):
+def test_demo_end_to_end_and_idempotent(tmp_path, capsys, caplog):
     matrix = tmp_path / "tiny.toml"
     matrix.write_text('[matrix]\npairsets = ["pairsets/synthforest.h5"]\nbaselines = ["sift-nn", "orb-nn", '
                       '"aliked-nn", "superpoint-lightglue"]\nmax_keypoints = [128]\n')
@@ -37,7 +37,12 @@ def test_demo_end_to_end_and_idempotent(tmp_path, capsys):
     # an empty weights folder: aliked-nn runs from the bundled weights, superpoint-lightglue is skipped
     assert sorted(t["runs"]["baseline"]) == ["aliked-nn", "orb-nn", "sift-nn"]
     assert set(t["summary"]["group"]) >= {"all", "Easy", "Hard"}
-    assert "skipped (weight files not found): superpoint-lightglue" in text
+    # one line names the skipped baseline and its files, in the stage and again in the end summary;
+    # the matrix's per-cell warnings are not shown
+    line = [t for t in text.splitlines() if t.startswith("skipped (weight files not found): ")]
+    assert len(line) == 2 and line[0] == line[1]
+    assert "superpoint-lightglue needs superpoint_v1.pth, superpoint_lightglue.pth" in line[0]
+    assert not [r for r in caplog.records if "SKIPPED" in r.getMessage() or "missing weights" in r.getMessage()]
     assert "demo finished" in text
     assert text.rstrip().splitlines()[-1].startswith("leaderboard: ")  # the last thing printed
     try:
@@ -53,3 +58,33 @@ def test_demo_end_to_end_and_idempotent(tmp_path, capsys):
     assert main(args) == 0
     assert _sessions(out / "results" / "cache") == before  # nothing recomputed
     assert len(read_results(out / "results")["runs"]) == 3
+
+
+def test_vo_table_of_the_end_summary():
+    from forestbench.cli.demo import vo_table
+
+    rows = [{"run_id": "vo-a", "method": "geometric-sift", "sequence": s, "ate_m": ate, "rpe1_trans_m": 0.01,
+             "rpe1_rot_deg": 0.5, "fps": 4.0} for s, ate in (("synth", 0.2), ("real", 0.4))]
+    lines = vo_table(rows)
+    assert lines[0].split()[:2] == ["VO", "method"] and len(lines) == 4
+    assert lines[1].split()[:3] == ["geometric-sift", "synth", "0.200"]
+    assert lines[3].split()[:5] == ["geometric-sift", "mean", "of", "2", "0.300"]
+    assert vo_table([]) == []
+
+
+def test_third_party_info_lines_are_silenced(tmp_path):
+    """numexpr's "NumExpr defaulting to N threads" (INFO) is not printed; forestbench's INFO and
+    everyone's warnings are, and --verbose shows all."""
+    import subprocess
+    import sys
+
+    code = ("import logging, sys\n"
+            "from forestbench.cli import configure_logging\n"
+            "configure_logging(verbose=sys.argv[1] == 'v')\n"
+            "logging.getLogger('numexpr.utils').info('NumExpr defaulting to 2 threads.')\n"
+            "logging.getLogger('forestbench.run').info('own info')\n"
+            "logging.getLogger('numexpr.utils').warning('third-party warning')\n")
+    err = subprocess.run([sys.executable, "-c", code, "-"], capture_output=True, text=True, check=True).stderr
+    assert "NumExpr" not in err and "I forestbench.run: own info" in err and "third-party warning" in err
+    err = subprocess.run([sys.executable, "-c", code, "v"], capture_output=True, text=True, check=True).stderr
+    assert "I numexpr.utils: NumExpr defaulting" in err

@@ -40,11 +40,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class OwnInfoOnly(logging.Filter):
+    """Below WARNING, only forestbench's own records: third-party INFO lines (numexpr's thread
+    count, evo's "Trajectory saved") are not the user's business; --verbose shows everything."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno >= logging.WARNING or record.name == "forestbench" or record.name.startswith(
+            "forestbench.")
+
+
+def configure_logging(verbose: bool = False, quiet: bool = False) -> None:
+    """The CLI's logging: one letter, the logger, the message, on stderr (a no-op when logging is set up already)."""
+    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
+    handler = logging.StreamHandler(sys.stderr)
+    if not verbose:
+        handler.addFilter(OwnInfoOnly())
+    logging.basicConfig(level=level, format="%(levelname).1s %(name)s: %(message)s", handlers=[handler])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
-    logging.basicConfig(level=level, format="%(levelname).1s %(name)s: %(message)s", stream=sys.stderr)
+    configure_logging(args.verbose, args.quiet)
     try:
         rc = args.func(args)
     except ForestbenchError as exc:

@@ -131,7 +131,7 @@ def build_demo_pairset(data: Path, out: Path, progress: bool) -> Path:
     return build_tartanair_pairset(data, out, max_gap=2, overwrite=True, progress=progress)
 
 
-def _run_vo(out: Path, missing: list[str], progress: bool) -> Path | None:
+def _run_vo(out: Path, missing: list[str], progress: bool) -> tuple[Path, list[dict]] | None:
     vo_toml = repo_config("vo_demo.toml")
     try:
         from .. import vo
@@ -151,7 +151,66 @@ def _run_vo(out: Path, missing: list[str], progress: bool) -> Path | None:
         return None
     print(f"{len(res['rows'])} (method, sequence) rows in {vo_out}/per_sequence.parquet"
           + (f"; {len(res['skipped'])} methods skipped" if res["skipped"] else ""))
-    return vo_out
+    return vo_out, res["rows"]
+
+
+def vo_table(rows: list[dict]) -> list[str]:
+    """Lines of the VO part of the end summary: one per (method, sequence), then each method's mean."""
+    if not rows:
+        return []
+    lines = ["{:20s} {:24s} {:>7s} {:>8s} {:>9s} {:>8s}".format("VO method", "sequence", "ATE m", "RPE1 m",
+                                                              "RPE1 deg", "frames/s")]
+    by_method: dict[str, list[dict]] = {}
+    for r in rows:
+        by_method.setdefault(r["method"], []).append(r)
+        lines.append(f"{r['method']:20s} {r['sequence']:24s} {r['ate_m']:7.3f} {r['rpe1_trans_m']:8.3f} "
+                     f"{r['rpe1_rot_deg']:9.2f} {r['fps']:8.1f}")
+    for method, rs in by_method.items():
+        if len(rs) > 1:
+            mean = {k: sum(float(r[k]) for r in rs) / len(rs) for k in ("ate_m", "rpe1_trans_m", "rpe1_rot_deg", "fps")}
+            lines.append(f"{method:20s} {f'mean of {len(rs)}':24s} {mean['ate_m']:7.3f} {mean['rpe1_trans_m']:8.3f} "
+                         f"{mean['rpe1_rot_deg']:9.2f} {mean['fps']:8.1f}")
+    return lines
+
+
+def missing_weight_files(baseline: str, weights_dir: str | None) -> list[str]:
+    """The weight files of ``baseline`` (baselines.catalog) that are neither in the weights folder nor bundled."""
+    from forestbench.baselines import catalog
+    from forestbench.baselines.weights import locate_weight
+
+    from ..errors import WeightsError
+
+    info = catalog.BASELINES.get(baseline)
+    out = []
+    for name in (info.weights if info is not None else ()):
+        try:
+            locate_weight(catalog.spec(name), weights_dir)
+        except WeightsError:
+            out.append(name)
+    return out
+
+
+def skipped_line(skipped: list[str], weights_dir: str | None) -> str:
+    """One line naming every skipped baseline and the weight files it needs."""
+    from forestbench.baselines.weights import resolve_weights_dir
+
+    parts = []
+    for baseline in sorted(set(skipped)):
+        files = missing_weight_files(baseline, weights_dir)
+        parts.append(f"{baseline} needs {', '.join(files)}" if files else baseline)
+    return (f"skipped (weight files not found): {'; '.join(parts)} (looked in {resolve_weights_dir(weights_dir)} "
+            f"and the bundled files; docs/weights.md)")
+
+
+class _WeightSkipWarnings(logging.Filter):
+    """Drops the matrix's per-cell "skipped for missing weights" warnings: the demo prints one line instead."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        from ..errors import WeightsError
+
+        args = record.args if isinstance(record.args, tuple) else ()
+        return not (record.levelno == logging.WARNING and (any(isinstance(a, WeightsError) for a in args)
+                                                           or record.getMessage().startswith("skipped for missing")))
 
 
 def _build_leaderboard(results_dirs: list[Path], site: Path, missing: list[str], progress: bool) -> Path | None:
@@ -228,25 +287,39 @@ def _demo(args) -> int:
     build_demo_pairset(out / "data", out / "pairsets" / PAIRSET_NAME, progress)
     stages.start(f"matching benchmark -> {out / 'results'}")
     skipped: list[str] = []
-    run_ids = run_matrix(matrix, out / "results", overwrite=args.overwrite, pairset_root=out,
-                         weights_dir=args.weights_dir, progress=progress, skipped=skipped)
+    quiet_skips = _WeightSkipWarnings()
+    matrix_log = logging.getLogger("forestbench.run.matrix")
+    matrix_log.addFilter(quiet_skips)
+    try:
+        run_ids = run_matrix(matrix, out / "results", overwrite=args.overwrite, pairset_root=out,
+                             weights_dir=args.weights_dir, progress=progress, skipped=skipped)
+    finally:
+        matrix_log.removeFilter(quiet_skips)
     _print_table(out / "results")
-    if skipped:
-        print(f"skipped (weight files not found): {', '.join(sorted(set(skipped)))}")
-    results_dirs = [out / "results"]
+    skip_line = skipped_line(skipped, args.weights_dir) if skipped else ""
+    if skip_line:
+        print(skip_line)
+    results_dirs, vo_rows = [out / "results"], []
     if args.no_vo:
         stages.start("visual odometry: skipped (--no-vo)")
     else:
         stages.start(f"visual odometry -> {out / 'vo'}")
-        vo_out = _run_vo(out, missing, progress)
-        if vo_out is not None:
-            results_dirs.append(vo_out)
+        vo = _run_vo(out, missing, progress)
+        if vo is not None:
+            results_dirs.append(vo[0])
+            vo_rows = vo[1]
     stages.start(f"leaderboard -> {out / 'site'}")
     index = _build_leaderboard(results_dirs, out / "site", missing, progress)
     for part in missing:
         loud(f"NOT RUN: {part}")
+    n_vo = len({r["run_id"] for r in vo_rows})
     print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s ({stages.summary()}): "
-          f"{len(run_ids)} matching runs in {out / 'results'}")
+          f"{len(run_ids)} matching runs in {out / 'results'}"
+          + (f", {n_vo} VO runs in {out / 'vo'}" if vo_rows else ""))
+    for line in vo_table(vo_rows):
+        print(line)
+    if skip_line:
+        print(skip_line)
     if index is not None:
         md = index.parent / "leaderboard.md"
         print(f"leaderboard: {index}" + (f" and {md}" if md.exists() else ""))
