@@ -3,8 +3,9 @@
 Two runs evaluated on the same pairs of the same pair set are compared by a paired bootstrap
 of their pose AUC difference (forestbench.metrics.bootstrap.paired_difference, resampled like
 the summary's intervals: docs/statistics.md). The per-pair pose errors come from
-per_pair.parquet; nothing else is recomputed. A run whose difference from the best has a 95 %
-interval containing 0 is "tied with the best".
+per_pair.parquet; nothing else is recomputed. A run whose difference from the best has an
+interval containing 0 is "tied with the best"; the intervals hold for all runs compared with
+the best at once (a max-type critical value), since the best is picked from the same data.
 """
 
 from __future__ import annotations
@@ -80,17 +81,23 @@ def compare_to_best(results: Results, values: dict[str, float],
 
 
 def _compare_group(runs: list[str], values: dict, errors: dict, config) -> dict[str, Comparison]:
-    """Runs of one pair set, all with per-pair rows, against the highest-valued of them."""
+    """Runs of one pair set, all with per-pair rows, against the highest-valued of them.
+
+    The runs on the best run's pairs are compared together (bootstrap.compare_with_best): the
+    intervals account for the best being the maximum of them (docs/statistics.md).
+    """
     best = max(runs, key=lambda r: values[r])
     out = {best: Comparison(BEST, 0.0, 0.0, 0.0)}
-    for run_id in runs:
-        if run_id == best:
-            continue
-        if not np.array_equal(errors[run_id][0], errors[best][0]):
-            out[run_id] = Comparison(OTHER_PAIRS)
-            continue
-        d = bootstrap.paired_difference(errors[run_id][1], errors[best][1], errors[best][2], _auc, "all", config,
-                                        limits=(-1.0, 1.0))
+    same = [r for r in runs if r != best and np.array_equal(errors[r][0], errors[best][0])]
+    out.update({r: Comparison(OTHER_PAIRS) for r in runs if r != best and r not in same})
+    if not same:
+        return out
+    compared = [best] + same
+    series = np.column_stack([bootstrap.auc_scores(errors[r][1], COMPARE_THRESHOLD_DEG) for r in compared])
+    res = bootstrap.compare_with_best([errors[r][1] for r in compared], errors[best][2], _auc, "all", config,
+                                      limits=(-1.0, 1.0), names=[f"run {r}" for r in compared], series=series,
+                                      best=0)
+    for run_id, d in zip(compared[1:], res.differences[1:]):
         status = (TOO_FEW if np.isnan(d.low) else TIED if not d.significant
                   else WORSE if d.high < 0 else BETTER)
         out[run_id] = Comparison(status, d.diff, d.low, d.high)

@@ -628,7 +628,8 @@ class BestComparison:
 def compare_with_best(values: Sequence[np.ndarray], groups: np.ndarray,
                       statistic: Callable[[np.ndarray, np.ndarray], np.ndarray], key: str,
                       config: BootstrapConfig = DEFAULT_CONFIG, limits=None,
-                      names: Sequence[str] | None = None, series: np.ndarray | None = None) -> BestComparison:
+                      names: Sequence[str] | None = None, series: np.ndarray | None = None,
+                      best: int | None = None) -> BestComparison:
     """Compare R runs on the same pairs with the best of them, accounting for picking the best.
 
     values: R arrays (n,) of per-pair values (e.g. pose errors) in the order of ``groups``;
@@ -641,7 +642,8 @@ def compare_with_best(values: Sequence[np.ndarray], groups: np.ndarray,
     whichever run came out best. Intervals are symmetric: diff +- critical * factor * sd.
     names: one per run, for errors (a NaN pose error names its run). series: (n,) or (n, k)
     per-pair values that set the block lengths (e.g. every run's :func:`auc_scores`); None:
-    the runs' statistics' :func:`influence` (n evaluations).
+    the runs' statistics' :func:`influence` (n evaluations). best: the index of the best run
+    when the caller has chosen it already (e.g. from the summary values), else the argmax.
     """
     names = [f"run {k}" for k in range(len(values))] if names is None else list(names)
     groups = np.asarray(groups)
@@ -652,7 +654,8 @@ def compare_with_best(values: Sequence[np.ndarray], groups: np.ndarray,
     r = len(vals)
     ones = np.ones((1, len(groups)))
     est = np.array([float(np.asarray(statistic(v, ones)).reshape(-1)[0]) for v in vals])
-    best = int(np.argmax(np.where(np.isfinite(est), est, -np.inf))) if r else 0
+    if best is None:
+        best = int(np.argmax(np.where(np.isfinite(est), est, -np.inf))) if r else 0
     if r < 2 or len(groups) < 2:
         none = [PairedDifference(0.0, 0.0, 0.0, "") if k == best else
                 PairedDifference(float(est[k] - est[best]), np.nan, np.nan, "") for k in range(r)]
@@ -685,7 +688,7 @@ def compare_with_best(values: Sequence[np.ndarray], groups: np.ndarray,
             continue
         j = int(np.flatnonzero((ia == min(k, best)) & (ib == max(k, best)))[0])
         sign = 1.0 if k < best else -1.0  # column j holds min - max
-        diff = sign * float(d_est[j])
+        diff = sign * float(d_est[j]) + 0.0  # + 0.0: an exact tie is 0.0, not -0.0
         if parts.total[j] == 0:
             lo = hi = diff
         elif live[j]:
