@@ -167,8 +167,11 @@ def test_t_quantiles_and_widening():
     # Student's t table values, and between df 1 and 2 (where a series expansion fails)
     for df, t in [(1, 12.706), (2, 4.303), (4, 2.776), (9, 2.262), (29, 2.045)]:
         assert abs(bs.t_quantile(0.975, df) - t) < 0.001, df
+    from scipy import stats
+
     for df in (1.2, 1.5, 1.8, 3.7):
         assert bs.t_quantile(0.975, df) == pytest.approx(_tdist_quantile_by_integration(0.975, df), rel=1e-6), df
+        assert bs.t_quantile(0.9, df) == stats.t.ppf(0.9, df)
     assert bs.t_quantile(0.975, np.inf) == pytest.approx(1.959964, abs=1e-6)
     assert abs(bs.normal_quantile(0.975) - 1.959964) < 1e-6
     assert abs(bs.widening(1e6, 0.95) - 1.0) < 1e-4

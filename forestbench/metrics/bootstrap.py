@@ -1,4 +1,4 @@
-"""Bootstrap confidence intervals and paired comparisons for per-pair metrics (numpy, scipy).
+"""Bootstrap confidence intervals and paired comparisons for per-pair metrics (numpy, scipy.special).
 
 Consecutive pairs of one trajectory share frames and scenery, so their errors are
 correlated; resampling single pairs (the iid bootstrap) then gives intervals that are far
@@ -32,7 +32,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 from ..errors import InputError
 
@@ -427,13 +427,17 @@ def n_units(groups: np.ndarray, lens: np.ndarray) -> float:
 
 
 def t_quantile(p: float, df: float) -> float:
-    """Quantile p of Student's t with df degrees of freedom (scipy.stats.t.ppf; the normal for df = inf)."""
-    return float(stats.norm.ppf(p)) if not np.isfinite(df) else float(stats.t.ppf(p, df))
+    """Quantile p of Student's t with df degrees of freedom; the normal's for df = inf.
+
+    scipy.special.stdtrit, the function behind scipy.stats.t.ppf (scipy.stats itself takes
+    seconds to import on a loaded machine).
+    """
+    return normal_quantile(p) if not np.isfinite(df) else float(special.stdtrit(df, p))
 
 
 def normal_quantile(p: float) -> float:
-    """Quantile p of the standard normal (scipy.stats.norm.ppf)."""
-    return float(stats.norm.ppf(p))
+    """Quantile p of the standard normal (scipy.special.ndtri, behind scipy.stats.norm.ppf)."""
+    return float(special.ndtri(p))
 
 
 def widening(k: float, level: float) -> float:
