@@ -7,7 +7,7 @@ coverage test runs 40-150 seeded replications; its tolerance is three binomial s
 deviations (sqrt(c (1 - c) / reps)) below the nominal 95 % or below the coverage the full
 benchmark measured, and a contrast shows that the test fails for a scheme that is known to
 be wrong on the same data. The full table (400
-replications, 2,000 resamples) comes from benchmarks/bench_coverage.py (docs/statistics.md).
+replications, 1,000 resamples) comes from benchmarks/coverage_table.py (docs/statistics.md).
 
 arch (a test-only dependency, pinned in requirements.lock) checks the Politis-White block
 length and the circular block bootstrap; the two-stage scheme is rebuilt from arch's iid
@@ -96,7 +96,7 @@ def test_simulated_benchmarks_are_hard():
 
 # ------------------------------------------------------------------ coverage
 
-#: Coverage measured with 3 trajectories by benchmarks/bench_coverage.py (94.5 % +- 1.1 %, 400
+#: Coverage measured with 3 trajectories by benchmarks/coverage_table.py (94.5 % +- 1.1 %, 400
 #: replications); the tests hold the method to its lower end, 93 %.
 MEASURED_3_TRAJECTORIES = 0.93
 

@@ -1,7 +1,7 @@
 """Simulated benchmarks whose population pose AUC is known, to measure how often intervals cover it.
 
 Used by tests/test_statistics_coverage.py (few replications, in CI) and
-benchmarks/bench_coverage.py (the table in docs/statistics.md). A benchmark is a set of
+benchmarks/coverage_table.py (the table in docs/statistics.md). A benchmark is a set of
 trajectories (groups) of unequal length; along each, the log pose error follows a stationary
 AR(1) series with Student-t innovations (heavy tails), shifted by a per-trajectory effect
 (some trajectories are harder than others), and pose estimation fails (error inf) in bursts

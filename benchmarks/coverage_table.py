@@ -6,9 +6,12 @@ each case, the share of simulated benchmarks whose 95 % interval holds it, with 
 standard error, and the mean interval width. Then the false-mark rate of "vs best" with 10
 equally good runs, per comparison and with the max-type critical value.
 
-    python benchmarks/bench_coverage.py [--reps 400] [--resamples 1000] [--quick]
+    python benchmarks/coverage_table.py [--reps 400] [--resamples 1000] [--quick]
 
-About 10 minutes on an idle 2-core machine at the defaults; --quick (60 replications) in one.
+Not a speed benchmark, so `make bench` does not run it.
+
+About 30 minutes on the shared 2-core development machine at the defaults; --quick (60 replications)
+in a few.
 """
 
 from __future__ import annotations
