@@ -85,7 +85,8 @@ def test_simulated_benchmarks_are_hard():
     fail = ~np.isfinite(e)
     same = g[1:] == g[:-1]
     after_fail = fail[1:][same & fail[:-1]].mean()
-    assert fail.mean() == pytest.approx(p.failure_rate, abs=0.03) and after_fail == pytest.approx(p.burst_stay, abs=0.08)
+    assert fail.mean() == pytest.approx(p.failure_rate, abs=0.03)
+    assert after_fail == pytest.approx(p.burst_stay, abs=0.08)
     z = (np.log(e[~fail]) - p.mu) / p.sigma
     traj = np.array([z[g[~fail] == k].mean() for k in range(p.n_groups)])
     within = z - traj[g[~fail]]

@@ -8,14 +8,17 @@ both levels of the data:
 - **two-stage** (two or more groups, i.e. trajectories): a resample draws as many groups as
   there are, with replacement, and then resamples the pairs of every drawn group by the
   circular block bootstrap; the variance it shows is split into a between-group and a
-  within-group part, and the interval uses Student's t with Satterthwaite's degrees of
-  freedom for their sum, so it is for the population of trajectories and widens smoothly
-  as the number of groups falls (:func:`variance_factor`);
+  within-group part, and the interval uses Student's t with G - 1 degrees of freedom when
+  the groups differ by more than their pairs' noise (else those of the blocks), so it is for
+  the population of trajectories and widens as the number of groups falls, with no switch
+  at any number of groups (:func:`variance_factor`);
 - **blocks** (one group): the circular block bootstrap of that group alone; the interval
   is then conditional on this one trajectory.
 
 Block lengths come from the data: the Politis-White rule (:func:`politis_white_block_length`)
-on every group's own series of per-pair contributions; a fixed ``block_len`` overrides it.
+on the per-pair contributions, autocovariances pooled over the groups (:func:`block_lengths`);
+a fixed ``block_len`` overrides it. :func:`compare_with_best` compares several runs with the
+best of them, accounting for the best being picked from the same data (max-type intervals).
 
 A resample is represented by the multiplicity of every pair, a ``(B, n)`` weight matrix,
 so every statistic is a weighted sum (a matrix product) and methods evaluated on the same
