@@ -66,9 +66,9 @@ def test_vo_table_of_the_end_summary():
     rows = [{"run_id": "vo-a", "method": "geometric-sift", "sequence": s, "ate_m": ate, "rpe1_trans_m": 0.01,
              "rpe1_rot_deg": 0.5, "fps": 4.0} for s, ate in (("synth", 0.2), ("real", 0.4))]
     lines = vo_table(rows)
-    assert lines[0].split()[:2] == ["VO", "method"] and len(lines) == 4
-    assert lines[1].split()[:3] == ["geometric-sift", "synth", "0.200"]
-    assert lines[3].split()[:5] == ["geometric-sift", "mean", "of", "2", "0.300"]
+    assert lines[0].split()[:2] == ["VO", "method"] and len(lines) == 3  # no mean across datasets
+    assert lines[1].split() == ["geometric-sift", "synth", "0.200", "0.010", "0.50", "4.0"]
+    assert lines[2].split()[:3] == ["geometric-sift", "real", "0.400"]
     assert vo_table([]) == []
 
 

@@ -155,22 +155,16 @@ def _run_vo(out: Path, missing: list[str], progress: bool) -> tuple[Path, list[d
 
 
 def vo_table(rows: list[dict]) -> list[str]:
-    """Lines of the VO part of the end summary: one per (method, sequence), then each method's mean."""
+    """Lines of the VO part of the end summary, one per (method, sequence).
+
+    No mean over sequences: the demo's sequences come from different datasets (synthetic, real).
+    """
     if not rows:
         return []
-    lines = ["{:20s} {:24s} {:>7s} {:>8s} {:>9s} {:>8s}".format("VO method", "sequence", "ATE m", "RPE1 m",
-                                                              "RPE1 deg", "frames/s")]
-    by_method: dict[str, list[dict]] = {}
-    for r in rows:
-        by_method.setdefault(r["method"], []).append(r)
-        lines.append(f"{r['method']:20s} {r['sequence']:24s} {r['ate_m']:7.3f} {r['rpe1_trans_m']:8.3f} "
-                     f"{r['rpe1_rot_deg']:9.2f} {r['fps']:8.1f}")
-    for method, rs in by_method.items():
-        if len(rs) > 1:
-            mean = {k: sum(float(r[k]) for r in rs) / len(rs) for k in ("ate_m", "rpe1_trans_m", "rpe1_rot_deg", "fps")}
-            lines.append(f"{method:20s} {f'mean of {len(rs)}':24s} {mean['ate_m']:7.3f} {mean['rpe1_trans_m']:8.3f} "
-                         f"{mean['rpe1_rot_deg']:9.2f} {mean['fps']:8.1f}")
-    return lines
+    head = "{:20s} {:24s} {:>7s} {:>8s} {:>9s} {:>8s}".format("VO method", "sequence", "ATE m", "RPE1 m", "RPE1 deg",
+                                                            "frames/s")
+    return [head] + [f"{r['method']:20s} {r['sequence']:24s} {r['ate_m']:7.3f} {r['rpe1_trans_m']:8.3f} "
+                     f"{r['rpe1_rot_deg']:9.2f} {r['fps']:8.1f}" for r in rows]
 
 
 def missing_weight_files(baseline: str, weights_dir: str | None) -> list[str]:
