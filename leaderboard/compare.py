@@ -1,15 +1,18 @@
-"""Paired comparisons of measured runs with the best run of a leaderboard table.
+"""Paired comparisons of measured runs with the best run evaluated on the same pairs.
 
-Two runs evaluated on the same pairs of the same pair set are compared by a paired bootstrap
-of their pose AUC difference (forestbench.metrics.bootstrap.paired_difference, resampled like
-the summary's intervals: docs/statistics.md). The per-pair pose errors come from
-per_pair.parquet; nothing else is recomputed. A run whose difference from the best has a 95 %
+Two runs evaluated on the same set of pairs (the same pair set, the same ``pair_idx``) are
+compared by a paired bootstrap of their pose AUC difference
+(forestbench.metrics.bootstrap.paired_difference, resampled like the summary's intervals:
+docs/statistics.md). The per-pair pose errors come from per_pair.parquet; nothing else is
+recomputed. The best run is chosen among the runs on exactly the same pairs, so a smoke run
+on the first 50 pairs (``--max-pairs``) or on every 4th pair (``--pair-stride``) is never the
+"best" that full runs are measured against. A run whose difference from the best has a 95 %
 interval containing 0 is "tied with the best".
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -21,7 +24,7 @@ COMPARE_METRIC = "pose_auc@10deg"
 COMPARE_THRESHOLD_DEG = 10.0
 
 BEST, TIED, WORSE, BETTER = "best", "tied", "worse", "better"
-OTHER_PAIRS, NO_PER_PAIR, TOO_FEW = "other pairs", "no per-pair table", "too few pairs"
+ALONE, NO_PER_PAIR, TOO_FEW = "only run on its pairs", "no per-pair table", "too few pairs"
 
 
 @dataclass(frozen=True)
@@ -32,6 +35,15 @@ class Comparison:
     diff: float = float("nan")
     low: float = float("nan")
     high: float = float("nan")
+
+
+@dataclass
+class CompareGroup:
+    """Runs evaluated on one set of pairs: ``pairset_hash``, the number of pairs, the runs (best first)."""
+
+    pairset_hash: str
+    n_pairs: int
+    runs: list[str] = field(default_factory=list)
 
 
 def _auc(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -51,44 +63,49 @@ def per_pair_errors(results: Results) -> dict[str, tuple[np.ndarray, np.ndarray,
     return out
 
 
+def compare_groups(results: Results, run_ids, errors: dict | None = None) -> list[CompareGroup]:
+    """The runs of ``run_ids`` that have per-pair rows, grouped by (pair set, exact pair_idx set)."""
+    errors = per_pair_errors(results) if errors is None else errors
+    groups: dict[tuple, CompareGroup] = {}
+    for run_id in run_ids:
+        if run_id not in errors:
+            continue
+        h = results.run_info(run_id).get("pairset_hash")
+        h = h if isinstance(h, str) and h else f"unknown:{run_id}"
+        idx = errors[run_id][0]
+        key = (h, len(idx), idx.tobytes())
+        groups.setdefault(key, CompareGroup(h, len(idx))).runs.append(run_id)
+    return list(groups.values())
+
+
 def compare_to_best(results: Results, values: dict[str, float],
                     errors: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
-                    config: bootstrap.BootstrapConfig = bootstrap.DEFAULT_CONFIG) -> dict[str, Comparison]:
-    """Compare every run of ``values`` ({run_id: its COMPARE_METRIC}) with the best run it can be compared with.
+                    config: bootstrap.BootstrapConfig = bootstrap.DEFAULT_CONFIG
+                    ) -> tuple[dict[str, Comparison], list[CompareGroup]]:
+    """Compare every run of ``values`` ({run_id: its COMPARE_METRIC}) with the best run on the same pairs.
 
-    The best is chosen within each pair set, among the runs with per-pair rows, so a top run on
-    another pair set (or from a folder without per_pair.parquet) never leaves the others
-    uncompared. Runs without per-pair rows, or on other pairs of the same set, are not compared.
+    Returns ({run_id: Comparison}, the compared groups with their runs, best first). Runs are
+    compared only with runs of the same pair set evaluated on exactly the same ``pair_idx``; a
+    run alone on its pairs is ``ALONE``, one without per-pair rows ``NO_PER_PAIR``.
     """
     finite = {r: v for r, v in values.items() if v is not None and np.isfinite(v)}
-    if not finite:
-        return {}
     errors = per_pair_errors(results) if errors is None else errors
-    by_set: dict = {}
-    for run_id in finite:  # dict order: the first of equal values is the best
-        h = results.run_info(run_id).get("pairset_hash")
-        by_set.setdefault(h if isinstance(h, str) and h else ("unknown", run_id), []).append(run_id)
-    out = {}
-    for runs in by_set.values():
-        comparable = [r for r in runs if r in errors]
-        out.update({r: Comparison(NO_PER_PAIR) for r in runs if r not in errors})
-        if comparable:
-            out.update(_compare_group(comparable, finite, errors, config))
-        else:  # nothing to compare with (no per-pair rows): still mark the top run of the set
-            out[max(runs, key=lambda r: finite[r])] = Comparison(BEST, 0.0, 0.0, 0.0)
-    return out
+    out = {r: Comparison(NO_PER_PAIR) for r in finite if r not in errors}
+    groups = compare_groups(results, list(finite), errors)
+    for g in groups:
+        g.runs.sort(key=lambda r: -finite[r])  # stable: the first of equal values is the best
+        if len(g.runs) == 1:
+            out[g.runs[0]] = Comparison(ALONE)
+        else:
+            out.update(_compare_group(g.runs, errors, config))
+    return out, groups
 
 
-def _compare_group(runs: list[str], values: dict, errors: dict, config) -> dict[str, Comparison]:
-    """Runs of one pair set, all with per-pair rows, against the highest-valued of them."""
-    best = max(runs, key=lambda r: values[r])
+def _compare_group(runs: list[str], errors: dict, config) -> dict[str, Comparison]:
+    """Runs on the same pairs, best first, against the first."""
+    best = runs[0]
     out = {best: Comparison(BEST, 0.0, 0.0, 0.0)}
-    for run_id in runs:
-        if run_id == best:
-            continue
-        if not np.array_equal(errors[run_id][0], errors[best][0]):
-            out[run_id] = Comparison(OTHER_PAIRS)
-            continue
+    for run_id in runs[1:]:
         d = bootstrap.paired_difference(errors[run_id][1], errors[best][1], errors[best][2], _auc, "all", config,
                                         limits=(-1.0, 1.0))
         status = (TOO_FEW if np.isnan(d.low) else TIED if not d.significant

@@ -12,7 +12,7 @@ import html
 
 from .reported import PAPER, REPORTED_LABEL
 from .results import RUNS_COLUMNS, Results
-from .tables import INTERVALS_NOTE, MISSING, REPORTED, Table, _isna, pretty_json
+from .tables import INTERVALS_NOTE, MISSING, REPORTED, REPORTED_SECTION, Cell, Row, Table, plain, pretty_json
 
 CSP = ("default-src 'none'; img-src 'self' file: data:; style-src 'unsafe-inline'; "
        "script-src 'unsafe-inline'; base-uri 'none'; form-action 'none'")
@@ -42,11 +42,21 @@ nav a, a { color: var(--acc); }
 table.lb { border-collapse: collapse; width: 100%; font-variant-numeric: tabular-nums; }
 table.lb th, table.lb td { padding: 3px 7px; border-bottom: 1px solid var(--line); white-space: nowrap; text-align: left; }
 table.lb td.num, table.lb th.num { text-align: right; }
+table.lb td.method { white-space: normal; min-width: 180px; max-width: 340px; }
+table.lb td strong { font-weight: 700; }
+table.lb .ci { color: var(--muted); font-size: 12px; }
+table.lb tr.detail td { background: #f7faf8; white-space: normal; }
+table.lb tr.detail dl { margin: 4px 0; }
+table.lb tr.detail pre { margin: 4px 0; white-space: pre-wrap; word-break: break-all; }
+table.lb button.more { all: unset; cursor: pointer; color: var(--acc); font-size: 12px; }
+table.lb button.more:focus-visible { outline: 2px solid var(--acc); }
+p.pairs { margin: 2px 0 6px; }
+p.links { margin: 4px 0 10px; font-size: 12px; }
 table.lb thead th { background: var(--head); position: sticky; top: 0; }
-table.lb th button { all: unset; cursor: pointer; font-weight: 600; }
-table.lb th button::after { content: " \\2195"; color: #9aa6a0; font-size: 11px; }
-table.lb th[aria-sort=ascending] button::after { content: " \\25B2"; color: var(--acc); }
-table.lb th[aria-sort=descending] button::after { content: " \\25BC"; color: var(--acc); }
+table.lb th button.sort { all: unset; cursor: pointer; font-weight: 600; }
+table.lb th button.sort::after { content: " \\2195"; color: #9aa6a0; font-size: 11px; }
+table.lb th[aria-sort=ascending] button.sort::after { content: " \\25B2"; color: var(--acc); }
+table.lb th[aria-sort=descending] button.sort::after { content: " \\25BC"; color: var(--acc); }
 table.lb tr.reported td { background: var(--rep); font-style: italic; }
 table.lb tr.reported td:first-child { border-left: 4px solid var(--repline); }
 table.lb tr.measured td:first-child { border-left: 4px solid #9cc8aa; }
@@ -64,10 +74,12 @@ pre { background: #f3f5f4; padding: 8px; border-radius: 4px; overflow-x: auto; f
 footer { color: var(--muted); padding: 24px; font-size: 12px; }
 """
 
-# Sorting: click a header (toggles ascending/descending; missing values stay last). A URL hash
-# "#sort=<table id>:<column index>:<asc|desc>" sorts on load, so a sorted view can be linked.
-# A link to "#run-<k>" opens that run's provenance details.
-# Errors are written into the DOM (body[data-js-error]) so a headless check can see them.
+# Sorting: click a header (toggles ascending/descending; missing values stay last); a row's details
+# row moves with it. A URL hash "#sort=<table id>:<column index>:<asc|desc>" sorts on load, so a
+# sorted view can be linked. A link to "#run-<k>" opens that run's provenance details.
+# After load, each table wrapper records how far its table overflows (data-overflow-px) and each
+# header its right edge (data-right), and errors go into body[data-js-error], so a headless
+# check can read the layout from the DOM.
 JS = """
 (function () {
   "use strict";
@@ -77,10 +89,13 @@ JS = """
     if (v === null || v === "") return null;
     return numeric ? parseFloat(v) : v;
   }
+  function mainRows(tbody) {
+    return Array.prototype.filter.call(tbody.rows, function (r) { return !r.classList.contains("detail"); });
+  }
   function sortTable(table, col, dir) {
     var head = table.tHead.rows[0], th = head.cells[col], tbody = table.tBodies[0];
     var numeric = th.getAttribute("data-type") === "num";
-    var rows = Array.prototype.slice.call(tbody.rows);
+    var rows = mainRows(tbody);
     rows.forEach(function (r, i) { r.setAttribute("data-pos", String(i)); });
     rows.sort(function (a, b) {
       var x = key(a.cells[col], numeric), y = key(b.cells[col], numeric);
@@ -89,17 +104,31 @@ JS = """
       var c = x < y ? -1 : (x > y ? 1 : 0);
       return c === 0 ? ia - ib : (dir === "asc" ? c : -c);
     });
-    rows.forEach(function (r) { tbody.appendChild(r); });
+    rows.forEach(function (r) {
+      var d = r.nextElementSibling;
+      tbody.appendChild(r);
+      if (d && d.classList.contains("detail")) tbody.appendChild(d);
+    });
     Array.prototype.forEach.call(head.cells, function (h) { h.removeAttribute("aria-sort"); });
     th.setAttribute("aria-sort", dir === "asc" ? "ascending" : "descending");
   }
   Array.prototype.forEach.call(document.querySelectorAll("table.sortable"), function (table) {
     Array.prototype.forEach.call(table.tHead.rows[0].cells, function (th, col) {
-      var btn = th.querySelector("button");
+      var btn = th.querySelector("button.sort");
       if (!btn) return;
       btn.addEventListener("click", function () {
         sortTable(table, col, th.getAttribute("aria-sort") === "ascending" ? "desc" : "asc");
       });
+    });
+  });
+  Array.prototype.forEach.call(document.querySelectorAll("button.more"), function (btn) {
+    btn.addEventListener("click", function () {
+      var d = document.getElementById(btn.getAttribute("aria-controls"));
+      if (!d) return;
+      var open = btn.getAttribute("aria-expanded") !== "true";
+      btn.setAttribute("aria-expanded", open ? "true" : "false");
+      btn.textContent = open ? "hide" : "details";
+      if (open) d.removeAttribute("hidden"); else d.setAttribute("hidden", "");
     });
   });
   var m = /^#sort=([A-Za-z0-9_-]+):([0-9]+):(asc|desc)$/.exec(window.location.hash);
@@ -113,8 +142,21 @@ JS = """
   }
   window.addEventListener("hashchange", openRun);
   openRun();
+  function layout() {
+    document.body.setAttribute("data-viewport", String(document.documentElement.clientWidth));
+    Array.prototype.forEach.call(document.querySelectorAll("div.scroll"), function (w) {
+      var t = w.querySelector("table");
+      if (!t) return;
+      w.setAttribute("data-overflow-px", String(Math.max(0, t.scrollWidth - w.clientWidth)));
+      Array.prototype.forEach.call(t.tHead.rows[0].cells, function (th) {
+        th.setAttribute("data-right", String(Math.round(th.getBoundingClientRect().right)));
+      });
+    });
+  }
+  layout();
   document.body.setAttribute("data-ready", "1");
   window.addEventListener("load", function () {
+    layout();
     var broken = 0;
     Array.prototype.forEach.call(document.images, function (im) {
       if (!im.complete || im.naturalWidth === 0) broken += 1;
@@ -136,62 +178,121 @@ def run_anchors(results: Results) -> dict[str, str]:
     return {str(rid): f"run-{k}" for k, rid in enumerate(results.runs["run_id"])}
 
 
+def _cell_html(cell: Cell | None) -> str:
+    """The value (bold where it is the column's best) and its interval in a quieter span."""
+    text = cell.text if cell else MISSING
+    value, sep, rest = text.partition(" [")
+    out = f"<strong>{esc(value)}</strong>" if cell is not None and cell.bold else esc(value)
+    if sep:
+        out += f' <span class="ci">[{esc(rest)}</span>'
+    return out
+
+
+def _details_html(t: Table, r: Row, anchors: dict[str, str]) -> str:
+    items = []
+    for c in t.columns:
+        if not c.detail:
+            continue
+        cell = r.cells.get(c.key)
+        content = esc(cell.text if cell else MISSING)
+        if c.key == "run" and r.run_id in anchors:
+            content = f'<a href="#{anchors[r.run_id]}">{content}</a> (provenance)'
+        items.append(f"<dt>{esc(c.label)}</dt><dd>{content}</dd>")
+    items += [f"<dt>{esc(k)}</dt><dd>{esc(v)}</dd>" for k, v in r.extra]
+    if r.command:
+        items.append(f"<dt>Reproduce</dt><dd><pre>{esc(r.command)}</pre></dd>")
+    return f"<dl>{''.join(items)}</dl>" if items else ""
+
+
 def render_table(t: Table, anchors: dict[str, str] | None = None) -> str:
-    """One sortable table; the Run cell of a measured row links to that run's provenance."""
+    """One sortable table of the main columns; each row's details (the detail columns, the pairs,
+    the command that reproduces it) sit in a hidden row under it, opened by its "details" button."""
     anchors = anchors or {}
+    main = [c for c in t.columns if not c.detail]
+    has_details = any(c.detail for c in t.columns) or any(r.extra or r.command for r in t.rows)
     num_attr, text_attr = ' class="num" data-type="num"', ' data-type="text"'
     head = "".join(f'<th scope="col"{num_attr if c.numeric else text_attr}>'
-                   f'<button type="button">{esc(c.label)}</button></th>' for c in t.columns)
+                   f'<button type="button" class="sort">{esc(c.label)}</button></th>' for c in main)
+    if has_details:
+        head += '<th scope="col" class="dcol">Details</th>'
     body = []
-    for r in t.rows:
+    for k, r in enumerate(t.rows):
         cls = "reported" if r.source == REPORTED else "measured"
         run = f' data-run="{esc(r.run_id)}"' if r.run_id else ""
         tds = []
-        for c in t.columns:
+        for c in main:
             cell = r.cells.get(c.key)
             text = cell.text if cell else MISSING
-            classes = " ".join(x for x in ("num" if c.numeric else "", "missing" if text == MISSING else "") if x)
+            classes = " ".join(x for x in ("num" if c.numeric else "", "missing" if text == MISSING else "",
+                                           "method" if c.key == "method" else "") if x)
             cls_attr = f' class="{classes}"' if classes else ""
             sort_attr = esc(_sort_attr(cell.sort if cell else None))
-            content = esc(text)
+            content = _cell_html(cell)
             if c.key == "run" and r.run_id in anchors:
                 content = f'<a href="#{anchors[r.run_id]}">{content}</a>'
             tds.append(f'<td{cls_attr} data-sort="{sort_attr}">{content}</td>')
-        body.append(f'<tr class="{cls}"{run}>{"".join(tds)}</tr>')
+        detail = ""
+        if has_details:
+            did = f"{t.id}-d{k}"
+            tds.append(f'<td class="dcell"><button type="button" class="more" aria-expanded="false" '
+                       f'aria-controls="{esc(did)}">details</button></td>')
+            detail = (f'<tr class="detail" id="{esc(did)}" hidden><td colspan="{len(main) + 1}">'
+                      f"{_details_html(t, r, anchors)}</td></tr>")
+        body.append(f'<tr class="{cls}"{run}>{"".join(tds)}</tr>{detail}')
     return (f'<div class="scroll"><table class="lb sortable" id="{esc(t.id)}">'
             f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>")
 
 
-def _figures(plots: list[tuple[str, str, str]]) -> str:
+def _figures(plots: list) -> str:
     if not plots:
         return ""
-    figs = "".join(f'<figure><a href="{esc(p)}"><img src="{esc(p)}" alt="{esc(title)}" loading="eager"></a>'
-                   f'<figcaption><a href="{esc(p)}">{esc(title)}</a></figcaption></figure>' for _, title, p in plots)
-    return f'<div class="figs">{figs}</div>'
+    figs = []
+    for _, title, p, svg in plots:
+        alt = f' · <a href="{esc(svg)}">SVG</a>' if svg else ""
+        figs.append(f'<figure><a href="{esc(p)}"><img src="{esc(p)}" alt="{esc(title)}" loading="eager"></a>'
+                    f'<figcaption><a href="{esc(p)}">{esc(title)}</a> (<a href="{esc(p)}">PNG</a>{alt})'
+                    "</figcaption></figure>")
+    return f'<div class="figs">{"".join(figs)}</div>'
+
+
+def _links(t: Table) -> str:
+    if not t.links:
+        return ""
+    return ('<p class="links">Take the rows away: '
+            + " · ".join(f'<a href="{esc(href)}">{esc(label)}</a>' for label, href in t.links) + "</p>")
 
 
 def _provenance_details(results: Results, anchors: dict[str, str]) -> str:
     out = []
     for rec in results.runs.to_dict("records"):
-        fields = "".join(f"<dt>{esc(k)}</dt><dd>{esc(_plain(rec.get(k)))}</dd>"
+        fields = "".join(f"<dt>{esc(k)}</dt><dd>{esc(plain(rec.get(k)))}</dd>"
                          for k in RUNS_COLUMNS if k not in ("config_json", "weights_sha256"))
-        extra = "".join(f"<dt>{esc(k)}</dt><dd>{esc(_plain(v))}</dd>" for k, v in rec.items() if k not in RUNS_COLUMNS)
+        extra = "".join(f"<dt>{esc(k)}</dt><dd>{esc(plain(v))}</dd>" for k, v in rec.items() if k not in RUNS_COLUMNS)
         run_id = rec.get("run_id")
         out.append(
             f'<details class="run" id="{anchors.get(str(run_id), "")}" data-run="{esc(run_id)}">'
             f"<summary>{esc(run_id)} — "
-            f"{esc(_plain(rec.get('baseline')))}</summary><dl>{fields}{extra}</dl>"
+            f"{esc(plain(rec.get('baseline')))}</summary><dl>{fields}{extra}</dl>"
             f"<div>config</div><pre>{esc(pretty_json(rec.get('config_json')))}</pre>"
             f"<div>weights sha256</div><pre>{esc(pretty_json(rec.get('weights_sha256')))}</pre></details>")
     return "".join(out)
 
 
-def _plain(v) -> str:
-    return MISSING if _isna(v) else str(v)
+def _table_block(t: Table, plots: list, anchors: dict[str, str]) -> list[str]:
+    parts = [f'<h3 id="h-{esc(t.id)}">{esc(t.title)}</h3>']
+    parts += [f'<p class="pairs"><strong>Pairs:</strong> {esc(line)}</p>' for line in t.pairsets]
+    parts.append(f'<p class="caption">{esc(t.caption)}</p>')
+    parts.append(render_table(t, anchors))
+    if t.note:
+        parts.append(f'<p class="note">{esc(t.note)}</p>')
+    parts.append(_links(t))
+    parts.append(_figures([p for p in plots if t.plot_key and p[0] == t.plot_key]))
+    return parts
 
 
 def render_html(tables: list[Table], provenance: Table, results: Results,
-                plots: list[tuple[str, str, str]], *, sources: list[str], reported: bool, generated_at: str) -> str:
+                plots: list, *, sources: list[str], reported: bool, generated_at: str) -> str:
+    """plots: (anchor, title, PNG path, SVG path or "") relative to the site."""
     sections: list[tuple[str, list[Table]]] = []
     for t in tables:
         if not sections or sections[-1][0] != t.section:
@@ -212,27 +313,27 @@ def render_html(tables: list[Table], provenance: Table, results: Results,
     src = ", ".join(f"<code>{esc(s)}</code>" for s in sources) or "no results folders"
     parts.append(f'<p class="meta">Generated {esc(generated_at)} from {src}. '
                  'Measured numbers come unchanged from the Parquet tables; "—" marks a missing value. '
-                 f"Click a column header to sort. {esc(INTERVALS_NOTE)}</p>")
+                 "Each table is ordered by its primary metric (pose: AUC@10°, precision: P@1e-3) and ranks its "
+                 "measured rows; the best measured value of a column is bold. Click a column header to sort, "
+                 f'"details" for the rest of a row and the command that reproduces it. {esc(INTERVALS_NOTE)}</p>')
     if reported:
         parts.append(
             f'<p class="meta"><span class="badge measured">measured</span> rows were measured by forestbench. '
             f'<span class="badge reported">{esc(REPORTED_LABEL)}</span> rows (shaded, italic) are the published '
             'numbers of '
             f'{esc(PAPER["authors"])}, <em>{esc(PAPER["title"])}</em>, '
-            f'<a href="{esc(PAPER["url"])}">arXiv:{esc(PAPER["arxiv"])}</a>; their hardware is the paper\'s.</p>')
+            f'<a href="{esc(PAPER["url"])}">arXiv:{esc(PAPER["arxiv"])}</a>; their hardware is the paper\'s. They '
+            "share a table with measured rows only where those were measured on the paper's scenes; the rest "
+            f'are in the part "{esc(REPORTED_SECTION)}".</p>')
     links = "".join(f'<li><a href="#{a}">{esc(n)}</a></li>' for a, n in nav)
     parts.append(f"<nav><ul>{links}</ul></nav></header><main>")
     for i, (name, ts) in enumerate(sections):
         parts.append(f'<section id="sec-{i}"><h2>{esc(name)}</h2>')
         for t in ts:
-            parts.append(f'<h3 id="h-{esc(t.id)}">{esc(t.title)}</h3><p class="caption">{esc(t.caption)}</p>')
-            parts.append(render_table(t, anchors))
-            if t.note:
-                parts.append(f'<p class="note">{esc(t.note)}</p>')
-            parts.append(_figures([p for p in plots if p[0] == t.id]))
+            parts += _table_block(t, plots, anchors)
         parts.append("</section>")
-    table_ids = {t.id for t in tables}
-    orphans = [p for p in plots if p[0] not in table_ids and p[0] != "trajectories"]
+    keys = {t.plot_key for t in tables if t.plot_key}
+    orphans = [p for p in plots if p[0] not in keys and p[0] != "trajectories"]
     if orphans:
         parts.append(f'<section id="plots"><h2>Plots</h2>{_figures(orphans)}</section>')
     if trajectories:
@@ -243,6 +344,7 @@ def render_html(tables: list[Table], provenance: Table, results: Results,
     parts.append(f'<p class="caption">{esc(provenance.caption)}</p>')
     parts.append(render_table(provenance, anchors) if provenance.rows
                  else '<p class="meta">No runs.parquet was found.</p>')
+    parts.append(_links(provenance))
     parts.append(_provenance_details(results, anchors))
     parts.append("</section></main>")
     parts.append('<footer>forestbench leaderboard · a static page, no network resources · '

@@ -1,4 +1,8 @@
-"""Render leaderboard tables as ``leaderboard.md`` (GitHub-flavoured pipe tables)."""
+"""Render leaderboard tables as ``leaderboard.md`` (GitHub-flavoured pipe tables).
+
+Markdown has no row details, so every column (the page's detail columns too) is a column here;
+the pairs, the note and the take-away links follow each table.
+"""
 
 from __future__ import annotations
 
@@ -11,9 +15,19 @@ from .tables import INTERVALS_NOTE, REPORTED, Table
 def md_escape(text: str) -> str:
     """Make a data string inert inside a pipe table: no HTML, no column breaks, one line."""
     s = html.escape(str(text), quote=False)
-    for ch in ("\\", "|", "`", "[", "]"):  # backslash first, so the escapes added later stay single
+    for ch in ("\\", "|", "`", "[", "]", "*", "_"):  # backslash first, so the escapes added later stay single
         s = s.replace(ch, "\\" + ch)
     return " ".join(s.splitlines())
+
+
+def _cell(cell) -> str:
+    if cell is None:
+        return "—"
+    value, sep, rest = cell.text.partition(" [")
+    out = md_escape(value)
+    if cell.bold:
+        out = f"**{out}**"
+    return out + (" " + md_escape("[" + rest) if sep else "")
 
 
 def render_table(t: Table) -> str:
@@ -23,16 +37,16 @@ def render_table(t: Table) -> str:
     for r in t.rows:
         cells = []
         for c in t.columns:
-            text = md_escape(r.cells[c.key].text) if c.key in r.cells else "—"
+            text = _cell(r.cells.get(c.key))
             # reported rows in italics so they stand apart even where the Source column is cut off
             cells.append(f"*{text}*" if r.source == REPORTED and text != "—" else text)
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def render_markdown(tables: list[Table], plots: list[tuple[str, str, str]], *, sources: list[str],
+def render_markdown(tables: list[Table], plots: list, *, sources: list[str],
                     reported: bool, generated_at: str) -> str:
-    """plots: (section, title, relative path). Returns the whole document."""
+    """plots: (anchor, title, PNG path, SVG path or ""). Returns the whole document."""
     out = ["# forestbench leaderboard", ""]
     out.append(f"Generated {md_escape(generated_at)} from: " + ", ".join(f"`{md_escape(s)}`" for s in sources)
                if sources else f"Generated {md_escape(generated_at)} (no results folders).")
@@ -41,20 +55,27 @@ def render_markdown(tables: list[Table], plots: list[tuple[str, str, str]], *, s
         out += [f"Rows in *italics* whose Source is \"{REPORTED_LABEL}\" are the published numbers of "
                 f"{PAPER['authors']}, *{PAPER['title']}*, arXiv:{PAPER['arxiv']} ({PAPER['url']}); "
                 "forestbench did not measure them. Their hardware is the paper's, not this machine's.", ""]
-    out += ["Measured rows come unchanged from the results' Parquet tables; \"—\" marks a value that is missing.",
-            "", INTERVALS_NOTE, ""]
+    out += ["Measured rows come unchanged from the results' Parquet tables; \"—\" marks a value that is missing. "
+            "Each table is ordered by its primary metric (pose: AUC@10°, precision: P@1e-3); the best measured "
+            "value of a column is in **bold**.", "", INTERVALS_NOTE, ""]
     section = None
+    keys = {t.plot_key for t in tables if t.plot_key}
     for t in tables:
         if t.section != section:
             section = t.section
             out += [f"## {md_escape(section)}", ""]
-        out += [f"### {md_escape(t.title)}", "", md_escape(t.caption), "", render_table(t), ""]
+        out += [f"### {md_escape(t.title)}", ""]
+        out += [f"Pairs: {md_escape(line)}" + "  " for line in t.pairsets]
+        out += [md_escape(t.caption), "", render_table(t), ""]
         if t.note:
             out += [md_escape(t.note), ""]
-        for sec, title, path in plots:
-            if sec == t.id:
-                out += [f"![{md_escape(title)}]({path})", ""]
-    extra = [(title, path) for sec, title, path in plots if sec not in {t.id for t in tables}]
+        if t.links:
+            out += ["Take the rows away: " + " · ".join(f"[{md_escape(label)}]({href})" for label, href in t.links),
+                    ""]
+        for anchor, title, path, svg in plots:
+            if t.plot_key and anchor == t.plot_key:
+                out += [f"![{md_escape(title)}]({path})" + (f" ([SVG]({svg}))" if svg else ""), ""]
+    extra = [(title, path) for anchor, title, path, _ in plots if anchor not in keys]
     if extra:
         out += ["## Plots", ""]
         out += [f"![{md_escape(title)}]({path})\n" for title, path in extra]

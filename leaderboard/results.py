@@ -59,6 +59,7 @@ class Results:
     per_sequence: one row per VO run x sequence (PER_SEQUENCE_COLUMNS).
     per_pair: PER_PAIR_COLUMNS of per_pair.parquet (empty where no folder has one).
     plots: trajectory PNGs found under ``<results>/plots/`` as (results dir, path).
+    Columns beyond the documented ones (runs.parquet gains some over time) are kept as read.
     """
 
     runs: pd.DataFrame
@@ -67,6 +68,10 @@ class Results:
     per_pair: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=list(PER_PAIR_COLUMNS)))
     plots: list[tuple[Path, Path]] = field(default_factory=list)
     sources: list[Path] = field(default_factory=list)
+    # run_id -> the results folder it was first read from (the --out of the command that made it)
+    run_dirs: dict[str, Path] = field(default_factory=dict)
+    # the Parquet tables read, as (results folder, file)
+    files: list[tuple[Path, Path]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self._by_run = {str(r["run_id"]): r for r in self.runs.to_dict("records")}
@@ -152,7 +157,8 @@ def load_results(results_dirs: list[Path]) -> Results:
 
     Raises InputError when a folder does not exist or a table is unreadable.
     """
-    runs, summary, per_seq, per_pair, plots = [], [], [], [], []
+    runs, summary, per_seq, per_pair, plots, files = [], [], [], [], [], []
+    run_dirs: dict[str, Path] = {}
     for d in map(Path, results_dirs):
         if not d.is_dir():
             raise InputError("results folder does not exist (expected a folder with *.parquet)", path=d)
@@ -160,6 +166,10 @@ def load_results(results_dirs: list[Path]) -> Results:
         if not found:
             log.warning("%s holds no Parquet tables", d)
         runs.append(_read_table(d / "runs.parquet", RUNS_COLUMNS))
+        if runs[-1] is not None:
+            for run_id in runs[-1]["run_id"]:
+                run_dirs.setdefault(str(run_id), d)
+        files.extend((d, d / name) for name in sorted(found) if name in _KEYS)
         summary.append(_read_table(d / "summary.parquet", SUMMARY_COLUMNS))
         per_seq.append(_read_table(d / "per_sequence.parquet", PER_SEQUENCE_COLUMNS))
         per_pair.append(_read_per_pair(d / "per_pair.parquet"))
@@ -172,6 +182,8 @@ def load_results(results_dirs: list[Path]) -> Results:
         per_pair=_concat(per_pair, PER_PAIR_COLUMNS, "per_pair.parquet"),
         plots=plots,
         sources=[Path(d) for d in results_dirs],
+        run_dirs=run_dirs,
+        files=files,
     )
     log.info("read %d runs, %d summary rows, %d VO sequences, %d trajectory plots from %d folder(s)",
              len(res.runs), len(res.summary), len(res.per_sequence), len(plots), len(results_dirs))

@@ -43,8 +43,9 @@ def _prepare_out(out_dir: Path, results_dirs: list[Path]) -> None:
         if any(out_dir.iterdir()) and not (out_dir / MARKER).exists():
             raise CacheExistsError(f"{out_dir} is not empty and was not made by `forestbench leaderboard build`; "
                                    "choose an empty or new folder")
-        # plots of an earlier build may be gone from the new results
+        # plots and data of an earlier build may be gone from the new results
         shutil.rmtree(out_dir / "plots", ignore_errors=True)
+        shutil.rmtree(out_dir / "data", ignore_errors=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / MARKER).write_text("made by forestbench leaderboard build; rebuilt in full each time\n")
 
@@ -54,8 +55,58 @@ def _write_text(path: Path, text: str) -> None:
         tmp.write_text(text, encoding="utf-8")
 
 
+def _csv_text(t) -> str:
+    """The table's rows with every column (details too): numbers as full-precision values, an
+    interval as two more columns ``<label> low``/``<label> high``, text as printed."""
+    import csv
+    import io
+
+    with_iv = [c for c in t.columns if any(r.cells.get(c.key) is not None and r.cells[c.key].low is not None
+                                           for r in t.rows)]
+    header = ["source"] + [c.label for c in t.columns] + [f"{c.label} {b}" for c in with_iv for b in ("low", "high")]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in t.rows:
+        row = [r.source]
+        for c in t.columns:
+            cell = r.cells.get(c.key)
+            if cell is None or cell.text == "—":
+                row.append("")
+            elif c.numeric and isinstance(cell.sort, float) and c.key not in ("vs_best",) and \
+                    not cell.text.startswith("not"):
+                row.append(repr(cell.sort))
+            else:
+                row.append(cell.text)
+        for c in with_iv:
+            cell = r.cells.get(c.key)
+            row += ["" if cell is None or cell.low is None else repr(cell.low),
+                    "" if cell is None or cell.high is None else repr(cell.high)]
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def _take_away(tables, provenance, results, out_dir: Path) -> None:
+    """Write each table as ``data/<id>.csv``, copy the results' Parquet files to ``data/results-<k>/``
+    and link both from every table (the Parquet files its rows come from)."""
+    copied: dict[str, list[tuple[str, str]]] = {}
+    dirs = {str(d): k for k, d in enumerate(results.sources)}
+    for d, f in results.files:
+        rel = f"data/results-{dirs[str(d)]}/{f.name}"
+        (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(f, out_dir / rel)
+        copied.setdefault(f.name, []).append((f"{d.name or d}/{f.name}", rel))
+    for t in [*tables, provenance]:
+        rel = f"data/{t.id}.csv"
+        _write_text(out_dir / rel, _csv_text(t))
+        t.links = [("rows as CSV", rel)]
+        if any(r.source == "measured" for r in t.rows):
+            t.links += [link for name in t.parquet for link in copied.get(name, [])]
+
+
 def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True) -> Path:
-    """Build ``leaderboard.md``, ``index.html`` and ``plots/`` in ``out_dir``; return the index.html path.
+    """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG) and ``data/`` (each table as CSV,
+    copies of the results' Parquet files) in ``out_dir``; return the index.html path.
 
     results_dirs: folders holding runs/summary/per_sequence Parquet tables (any may be absent) and
     trajectory PNGs under ``plots/``. reported: add the paper's published numbers as labelled rows.
@@ -71,13 +122,15 @@ def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True
     paper = load_reported() if reported else []
     _prepare_out(out_dir, results_dirs)
     tables = build_tables(results, paper)
+    provenance = provenance_table(results)
+    _take_away(tables, provenance, results, out_dir)
     plots = make_plots(results, paper, out_dir)
     stamp = _generated_at()
     sources = [str(d) for d in results_dirs]
     _write_text(out_dir / "leaderboard.md",
                 render_markdown(tables, plots, sources=sources, reported=reported, generated_at=stamp))
     index = out_dir / "index.html"
-    _write_text(index, render_html(tables, provenance_table(results), results, plots, sources=sources,
+    _write_text(index, render_html(tables, provenance, results, plots, sources=sources,
                                    reported=reported, generated_at=stamp))
     log.info("leaderboard: %d tables, %d plots -> %s", len(tables), len(plots), index)
     return index

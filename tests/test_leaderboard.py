@@ -135,14 +135,13 @@ def parse_md_tables(text: str) -> dict[str, list[dict[str, str]]]:
     while i < len(lines):
         line = lines[i]
         if line.startswith("### "):
-            title = line[4:].strip()
+            title = _md_plain(line[4:].strip())
         elif line.startswith("| ") and title is not None and i + 1 < len(lines) and lines[i + 1].startswith("|-"):
             header = _split_row(line)
             rows = []
             i += 2
             while i < len(lines) and lines[i].startswith("| "):
-                cells = [c[1:-1] if len(c) > 1 and c.startswith("*") and c.endswith("*") else c
-                         for c in _split_row(lines[i])]
+                cells = [_md_plain(c) for c in _split_row(lines[i])]
                 assert len(cells) == len(header), lines[i]
                 rows.append(dict(zip(header, cells)))
                 i += 1
@@ -151,6 +150,14 @@ def parse_md_tables(text: str) -> dict[str, list[dict[str, str]]]:
             continue
         i += 1
     return tables
+
+
+def _md_plain(cell: str) -> str:
+    """A Markdown cell as read: italics of reported rows, bold of best values and escapes removed."""
+    if len(cell) > 1 and cell.startswith("*") and cell.endswith("*") and not cell.startswith("**"):
+        cell = cell[1:-1]
+    cell = re.sub(r"(?<!\\)\*\*(.*?)\*\*", r"\1", cell)
+    return re.sub(r"\\(.)", r"\1", cell)
 
 
 def _split_row(line: str) -> list[str]:
@@ -176,7 +183,7 @@ class _Cells(HTMLParser):
             self.tables[self._table] = []
             self.headers[self._table] = []
         elif tag == "tr" and self._table:
-            self._row = (a.get("class", ""), [])
+            self._row = (a.get("class", ""), [], a.get("data-run"))
         elif tag == "td" and self._row is not None:
             self._cell = [a.get("data-sort"), ""]
         elif tag == "th" and self._table:
@@ -209,8 +216,10 @@ def parse_html(text: str) -> _Cells:
 
 
 def html_rows(parsed: _Cells, table_id: str) -> list[dict[str, tuple[str, str]]]:
+    """The main rows of a table (the hidden details rows left out) as {header: (data-sort, text)}."""
     head = parsed.headers[table_id]
-    return [dict(zip(head, cells)) | {"_class": row_cls} for row_cls, cells in parsed.tables[table_id]]
+    return [dict(zip(head, cells)) | {"_class": row_cls, "_run": run} for row_cls, cells, run in parsed.tables[table_id]
+            if row_cls != "detail"]
 
 
 # ------------------------------------------------------------------ fixtures
@@ -244,7 +253,7 @@ def _close(text: str, value: float, decimals: int) -> bool:
 # ------------------------------------------------------------------ tests
 
 def test_pose_table_numbers_equal_fixture(site):
-    rows = [r for r in _md(site)["TartanAir: relative pose"] if r["Source"] == "measured"]
+    rows = [r for r in _md(site)["TartanAir: relative pose"] if r.get("Source", "measured") == "measured"]
     by_run = {r["Run"]: r for r in rows}
     assert set(by_run) == set(SUMMARY), "every measured run appears exactly once"
     for run_id, met in SUMMARY.items():
@@ -260,13 +269,19 @@ def test_pose_table_numbers_equal_fixture(site):
     assert by_run["r-aliked-1024"]["Hardware"] == f"{info['r-aliked-1024'][6]}, 16 threads"
     assert by_run["r-evil"]["Estimator"] == "opencv, 1 px"
     assert by_run["r-loftr"]["Keypoint budget"] == "no cap"
-    # ordered by baseline then budget
-    methods = [r["Run"] for r in rows]
-    assert methods.index("r-aliked-512") < methods.index("r-aliked-1024")
+    # ordered by AUC@10 (the primary metric), best first, and ranked
+    by_auc = sorted(SUMMARY, key=lambda r: -SUMMARY[r]["pose_auc@10deg"])
+    assert [r["Run"] for r in rows] == by_auc and [r["Rank"] for r in rows] == ["1", "2", "3", "4", "5"]
+    # the best measured value of each column is bold: AUC@10 of r-loftr, the time of r-sift-1024
+    md = (site / "leaderboard.md").read_text(encoding="utf-8")
+    line = next(ln for ln in md.splitlines() if ln.startswith("| 1 |") and "r-loftr" in ln)
+    assert "**0.800**" in line and "**0.900**" in line and "**900" not in line
+    sift = next(ln for ln in md.splitlines() if ln.startswith("| ") and "| r-sift-1024 |" in ln)
+    assert "**55.5**" in sift
 
 
 def test_missing_metrics_show_dash(site):
-    rows = {r["Run"]: r for r in _md(site)["TartanAir: relative pose"] if r["Source"] == "measured"}
+    rows = {r["Run"]: r for r in _md(site)["TartanAir: relative pose"] if r.get("Source", "measured") == "measured"}
     assert rows["r-evil"]["Time per pair (ms)"] == "—"
     assert rows["r-evil"]["Keypoints (mean)"] == "—"
     details = {r["Run"]: r for r in _md(site)["TartanAir: depth metrics and timings (measured)"]}
@@ -275,13 +290,13 @@ def test_missing_metrics_show_dash(site):
     assert _close(details["r-sift-1024"]["Label recall"], 0.3333, 3)
     assert details["r-sift-1024"]["Pose failures %"] == "3.4" and details["r-aliked-512"]["Pose failures %"] == "—"
     # r-evil has no precision metrics at all: it is left out of the precision table rather than all dashes
-    prec = {r["Run"] for r in _md(site)["TartanAir: epipolar precision"] if r["Source"] == "measured"}
+    prec = {r["Run"] for r in _md(site)["TartanAir: epipolar precision"] if r.get("Source", "measured") == "measured"}
     assert "r-evil" not in prec and "r-sift-1024" in prec
 
 
 def test_precision_table_and_groups(site):
     tables = _md(site)
-    rows = {r["Run"]: r for r in tables["TartanAir: epipolar precision"] if r["Source"] == "measured"}
+    rows = {r["Run"]: r for r in tables["TartanAir: epipolar precision"] if r.get("Source", "measured") == "measured"}
     for run_id in ("r-sift-1024", "r-aliked-512", "r-aliked-1024"):
         for th in ("1e-4", "5e-4", "1e-3", "5e-3", "1e-2"):
             assert _close(rows[run_id][f"P@{th}"], SUMMARY[run_id][f"epi_prec@{th}"], 3)
@@ -301,10 +316,13 @@ def _csv_rows(table: str) -> list[dict[str, str]]:
 
 def test_reported_rows_present_and_labelled(site):
     tables = _md(site)
-    pose = tables["TartanAir: relative pose"]
-    rep = [r for r in pose if r["Source"] != "measured"]
+    # the fixture's runs are on abandonedfactory, not the paper's forest scenes: no paper row beside them
+    assert all(r.get("Source", "measured") == "measured" for r in tables["TartanAir: relative pose"])
+    assert all(r.get("Source", "measured") == "measured" for r in tables["FinnForest: relative pose"])
+    pose = tables["TartanAir: relative pose (paper, all forest scenes)"]
+    rep = [r for r in pose if r.get("Source", "measured") != "measured"]
     assert rep and all(r["Source"].startswith("reported in the paper (") for r in rep)
-    assert all(r["Run"] == "—" for r in rep), "a reported row never claims a measured run"
+    assert len(rep) == len(pose)
     # every Table I number appears in the row of its method, exactly as printed
     t1 = [r for r in rep if r["Source"] == "reported in the paper (Table I)"]
     expect = {}
@@ -319,12 +337,14 @@ def test_reported_rows_present_and_labelled(site):
             assert r[col[metric]] == value
             assert r["Hardware"] == hw == "GTX 1080"
             assert r["Matches (mean)"] == matches
-    # FinnForest: a measured run from the second folder plus the paper's Tables II-IV
+    aucs = [float(r["AUC@10°"]) for r in pose]
+    assert aucs == sorted(aucs, reverse=True), "the paper's rows are ordered by AUC@10 too"
+    # FinnForest: a measured run from the second folder; the paper's Tables II-IV in the paper part
     ff = tables["FinnForest: relative pose"]
-    assert [r["Run"] for r in ff if r["Source"] == "measured"] == ["r-ff"]
-    assert {r["Source"] for r in ff if r["Source"] != "measured"} == {
-        "reported in the paper (Table III)", "reported in the paper (Table IV)"}
-    prec = [r for r in tables["FinnForest: epipolar precision"] if r["Source"] != "measured"]
+    assert [r["Run"] for r in ff] == ["r-ff"]
+    ff_paper = tables["FinnForest: relative pose (paper, sequences S01, S02, W07)"]
+    assert {r["Source"] for r in ff_paper} == {"reported in the paper (Table III)", "reported in the paper (Table IV)"}
+    prec = tables["FinnForest: epipolar precision (paper, sequences S01, S02, W07)"]
     refined_lg = next(r for r in prec if r["Method"] == "SuperPoint + LightGlue" and r["Training"] == "refined")
     assert (refined_lg["P@1e-4"], refined_lg["P@1e-2"], refined_lg["Inliers %"]) == ("0.053", "0.940", "67.5")
     mm_table = tables["TartanAir: multi-modal SuperPoint (reported in the paper only)"]
@@ -335,7 +355,7 @@ def test_reported_rows_present_and_labelled(site):
 def test_vo_tables(site):
     tables = _md(site)
     rpe = tables["Visual odometry: per-sequence RPE and kitti_score"]
-    measured = {r["Run"]: r for r in rpe if r["Source"] == "measured"}
+    measured = {r["Run"]: r for r in rpe if r.get("Source", "measured") == "measured"}
     for run_id, method, seq, frames, ate, rpe_t, rpe_r, rpe1_t, rpe1_r, kt, kr, fps, scale in PER_SEQUENCE:
         r = measured[run_id]
         assert r["Sequence"] == seq and r["Frames"] == str(frames) and r["Pipeline"] == f"{method} + sift-nn"
@@ -346,11 +366,14 @@ def test_vo_tables(site):
                 if r["Source"] == "reported in the paper (Table V)" and r["Sequence"] == "gascola/Easy/P008")
     assert (p008["RPE Δt (m, consecutive)"], p008["RPE Δr (°, consecutive)"], p008["kitti Δt (%)"],
             p008["kitti Δr (°/m)"], p008["Hardware"]) == ("1.895", "32.591", "3.448", "0.365", "RTX 3080 laptop")
+    assert len([r for r in rpe if r.get("Source", "measured") != "measured"]) == 1, "only the paper's rows of measured sequences"
+    paper_rpe = tables["Visual odometry: per-sequence RPE and kitti_score (paper)"]
+    assert "gascola/Easy/P008" not in {r["Sequence"] for r in paper_rpe} and len(paper_rpe) == 6
     ate = tables["Visual odometry: ATE per sequence"]
-    am = {r["Run"]: r for r in ate if r["Source"] == "measured"}
+    am = {r["Run"]: r for r in ate if r.get("Source", "measured") == "measured"}
     assert _close(am["vo-geometric"]["ATE (m)"], 1.2345, 3) and _close(am["vo-geometric"]["Scale"], 1.0781, 4)
     assert _close(am["vo-forestvo"]["RPE r (°)"], 12.345, 3)
-    reported = {(r["Method"], r["Sequence"]): r for r in ate if r["Source"] != "measured"}
+    reported = {(r["Method"], r["Sequence"]): r for r in tables["Visual odometry: ATE per sequence (paper)"]}
     assert reported[("DSO", "winter+dynamic")]["ATE (m)"] == "3.707"
     assert reported[("TartanVO", "all (forest only for ForestVO)")]["ATE (m)"] == "1.92"
     assert reported[("TartanVO", "all (forest only for ForestVO)")]["RPE t (m)"] == "—"
@@ -380,8 +403,9 @@ def test_html_escapes_data_strings(site):
     # Markdown: no raw HTML either
     md = (site / "leaderboard.md").read_text(encoding="utf-8")
     assert EVIL not in md
-    rows = {r["Run"]: r for r in parse_md_tables(md)["TartanAir: relative pose"] if r["Source"] == "measured"}
-    assert rows["r-evil"]["Method"] == "&lt;script&gt;alert(1)&lt;/script&gt; \\| \\`x\\`"
+    rows = {r["Run"]: r for r in parse_md_tables(md)["TartanAir: relative pose"] if r.get("Source", "measured") == "measured"}
+    assert rows["r-evil"]["Method"] == "&lt;script&gt;alert(1)&lt;/script&gt; | `x`"
+    assert "&lt;script&gt;alert(1)&lt;/script&gt; \\| \\`x\\`" in md  # the pipe and backticks escaped
 
 
 def test_html_has_no_network_resources(site):
@@ -409,19 +433,20 @@ def test_run_cells_link_to_their_provenance(site):
 
 def test_html_sort_keys_keep_full_precision(site):
     parsed = parse_html((site / "index.html").read_text(encoding="utf-8"))
-    rows = {r["Run"][1]: r for r in html_rows(parsed, "pose-tartanair") if r["_class"] == "measured"}
+    rows = {r["_run"]: r for r in html_rows(parsed, "pose-tartanair") if r["_class"] == "measured"}
     assert float(rows["r-sift-1024"]["AUC@10°"][0]) == SUMMARY["r-sift-1024"]["pose_auc@10deg"]
     assert rows["r-sift-1024"]["AUC@10°"][1] == "0.234"
     assert rows["r-evil"]["Time per pair (ms)"] == ("", "—")  # missing sorts last (empty key)
-    reported = [r for r in html_rows(parsed, "pose-tartanair") if r["_class"] == "reported"]
+    reported = html_rows(parsed, "paper-pose-tartanair")
     assert reported and all("reported in the paper" in r["Source"][1] for r in reported)
+    assert all(r["_class"] == "reported" for r in reported)
 
 
 def test_plots_are_valid_pngs(site):
     import cv2
 
     expected = ["precision_vs_threshold_tartanair.png", "auc_vs_keypoints_tartanair.png",
-                "auc_vs_threshold_tartanair.png", "time_vs_keypoints_tartanair.png", "vo_ate_per_sequence.png",
+                "auc_vs_threshold_tartanair.png", "runtime_vs_accuracy_tartanair.png", "vo_ate_per_sequence.png",
                 "precision_vs_threshold_finnforest.png"]
     for name in expected:
         data = (site / "plots" / name).read_bytes()
@@ -549,12 +574,17 @@ def test_empty_results_folder_gives_the_reported_tables_only(tmp_path):
 
     (tmp_path / "res").mkdir()
     build_site([tmp_path / "res"], tmp_path / "site")
-    tables = parse_md_tables((tmp_path / "site" / "leaderboard.md").read_text(encoding="utf-8"))
-    assert tables["TartanAir: relative pose"] and tables["Visual odometry: ATE per sequence"]
+    md = (tmp_path / "site" / "leaderboard.md").read_text(encoding="utf-8")
+    tables = parse_md_tables(md)
+    assert tables["TartanAir: relative pose (paper, all forest scenes)"]
+    assert tables["Visual odometry: ATE per sequence (paper)"]
     for rows in tables.values():
         assert all(r["Source"].startswith("reported in the paper") for r in rows)
     n_vo_rpe = sum(1 for c in _csv_rows("vo_rpe") if c["metric"] == "rpe_t")
-    assert len(tables["Visual odometry: per-sequence RPE and kitti_score"]) == n_vo_rpe == 7
+    assert len(tables["Visual odometry: per-sequence RPE and kitti_score (paper)"]) == n_vo_rpe == 7
+    # no measured section and no plot: the paper's numbers are one part of the page
+    assert [ln for ln in md.splitlines() if ln.startswith("## ")] == ["## Reported in the paper"]
+    assert not (tmp_path / "site" / "plots").exists() or not list((tmp_path / "site" / "plots").iterdir())
 
 
 # ------------------------------------------------------------------ intervals and paired comparisons
@@ -616,72 +646,213 @@ def _md_text(cell: str) -> str:
 def _expected_cell(summary: pd.DataFrame, run_id: str, metric: str) -> str:
     r = summary[(summary["run_id"] == run_id) & (summary["group"] == "all") & (summary["metric"] == metric)].iloc[0]
     assert np.isfinite(r["ci_low"]) and np.isfinite(r["ci_high"])
-    return f"{r['value']:.3f} [{r['ci_low']:.2f}, {r['ci_high']:.2f}]"
+    return f"{r['value']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]"
+
+
+def _titled(tables: dict, prefix: str) -> dict[str, dict[str, str]]:
+    """{run: row} of every table whose title starts with ``prefix`` (one per set of pairs)."""
+    found = [rows for title, rows in tables.items() if title.startswith(prefix)]
+    assert found, (prefix, list(tables))
+    return {r["Run"]: r for rows in found for r in rows if r.get("Source", "measured") == "measured"}
 
 
 def test_values_show_their_intervals(ci_site):
     site, summary, _ = ci_site
     tables = _md(site)
-    pose = {r["Run"]: r for r in tables["TartanAir: relative pose"] if r["Source"] == "measured"}
+    pose = _titled(tables, "TartanAir: relative pose")
     for run_id in ("strong", "weak", "other-set"):
         for th in ("5", "10", "20"):
-            assert _md_text(pose[run_id][f"AUC@{th}°"]) == _expected_cell(summary, run_id, f"pose_auc@{th}deg")
+            assert pose[run_id][f"AUC@{th}°"] == _expected_cell(summary, run_id, f"pose_auc@{th}deg")
         assert "[" not in pose[run_id]["Time per pair (ms)"]  # timings have no interval
-    prec = {r["Run"]: r for r in tables["TartanAir: epipolar precision"] if r["Source"] == "measured"}
-    assert _md_text(prec["strong"]["P@1e-3"]) == _expected_cell(summary, "strong", "epi_prec@1e-3")
+    prec = _titled(tables, "TartanAir: epipolar precision")
+    assert prec["strong"]["P@1e-3"] == _expected_cell(summary, "strong", "epi_prec@1e-3")
     # the paper's rows carry no interval
-    reported = [r for r in tables["TartanAir: relative pose"] if r["Source"] != "measured"]
+    reported = tables["TartanAir: relative pose (paper, all forest scenes)"]
     assert reported and not any("[" in r["AUC@10°"] for r in reported)
     # HTML shows the same text, escaped, and sorts on the value
     parsed = parse_html((site / "index.html").read_text(encoding="utf-8"))
-    rows = {r["Run"][1]: r for r in html_rows(parsed, "pose-tartanair") if r["_class"] == "measured"}
+    rows = {r["_run"]: r for r in html_rows(parsed, "pose-tartanair") if r["_class"] == "measured"}
     auc = summary[(summary["run_id"] == "strong") & (summary["group"] == "all")
                   & (summary["metric"] == "pose_auc@10deg")].iloc[0]
     expected = _expected_cell(summary, "strong", "pose_auc@10deg")
     assert rows["strong"]["AUC@10°"] == (repr(float(auc["value"])), expected)
+    # the CSV of the table holds the full-precision value and its interval
+    with open(site / "data" / "pose-tartanair.csv", newline="", encoding="utf-8") as f:
+        csv_rows = {r["Run"]: r for r in csv.DictReader(f)}
+    assert float(csv_rows["strong"]["AUC@10°"]) == auc["value"]
+    assert (float(csv_rows["strong"]["AUC@10° low"]), float(csv_rows["strong"]["AUC@10° high"])) == (
+        auc["ci_low"], auc["ci_high"])
 
 
 def test_paired_comparison_marks_ties_with_the_best(ci_site):
     site, summary, _ = ci_site
     md = (site / "leaderboard.md").read_text(encoding="utf-8")
-    rows = {r["Run"]: r for r in parse_md_tables(md)["TartanAir: relative pose"] if r["Source"] == "measured"}
-    vs = {run_id: _md_text(r["vs best (AUC@10°)"]) for run_id, r in rows.items()}
+    tables = parse_md_tables(md)
+    rows = _titled(tables, "TartanAir: relative pose")
+    vs = {run_id: r["vs best (AUC@10°)"] for run_id, r in rows.items()}
     # strong and strong-again have equal values; the first in table order is the best, the other tied at 0
-    assert sorted([vs["strong"], vs["strong-again"]]) == ["best", "≈ +0.000 [+0.00, +0.00]"]
-    weak = re.fullmatch(r"([+-]\d\.\d{3}) \[([+-]\d\.\d{2}), ([+-]\d\.\d{2})\]", vs["weak"])
+    assert sorted([vs["strong"], vs["strong-again"]]) == ["best", "≈ +0.000 [+0.000, +0.000]"]
+    weak = re.fullmatch(r"([+-]\d\.\d{3}) \[([+-]\d\.\d{3}), ([+-]\d\.\d{3})\]", vs["weak"])
     assert weak, vs["weak"]  # no tie mark: clearly worse
     diff, lo, hi = map(float, weak.groups())
     auc = summary[(summary["group"] == "all") & (summary["metric"] == "pose_auc@10deg")].set_index("run_id")["value"]
     assert diff == pytest.approx(auc["weak"] - auc["strong"], abs=6e-4) and lo <= diff <= hi < 0
-    assert vs["other-set"] == "best"  # the only run of its pair set: the best there, compared with none
-    # the one sentence under the table, in both renderings
+    # the only run of its pair set: in a table of its own, compared with none
+    assert vs["other-set"] == "not compared (only run on its pairs)"
+    other = [t for t, rs in tables.items() if t.startswith("TartanAir: relative pose (tartanair") and
+             [r["Run"] for r in rs] == ["other-set"]]
+    assert len(other) == 1 and "300 pairs" in other[0]
+    # the sentence under the table says what the mark means and which runs were compared
     from forestbench.leaderboard.markdown import md_escape
     from forestbench.leaderboard.tables import VS_BEST_NOTE
 
     assert md_escape(VS_BEST_NOTE) in md
     html_text = (site / "index.html").read_text(encoding="utf-8")
     assert html.escape(VS_BEST_NOTE) in html_text and EVIL not in html_text
+    assert "compared on the same 300 pairs: m-strong (1024 kp) (best), m-strong-again (1024 kp)" in html_text
+
+
+def test_smoke_run_is_not_the_best_of_full_runs(tmp_path):
+    """A 50-pair smoke run (--max-pairs 50) scoring higher than two full runs: the full runs are
+    compared with each other, the smoke run with none, and the page says who was compared."""
+    from forestbench.leaderboard import build_site, load_results
+    from forestbench.leaderboard.compare import ALONE, BEST, WORSE, compare_to_best
+    from forestbench.results import _summary_columns, summarise
+
+    rng = np.random.default_rng(7)
+    n, per_group = 300, 25
+    base = pd.DataFrame({c: rng.random(n) for c in _summary_columns()})
+    base["pair_idx"] = np.arange(n)
+    base["group"] = [f"env{i // per_group}/Easy/P000" for i in range(n)]
+    good = rng.exponential(6.0, n)
+    runs = {"full-good": good, "full-bad": good * 2.0 + 3.0, "smoke": good[:50] * 0.2}
+    per_pair, summary = [], []
+    for run_id, e in runs.items():
+        df = base.iloc[:len(e)].assign(run_id=run_id, pose_err_deg=e)
+        per_pair.append(df)
+        summary.append(summarise(df, run_id, "tartanair"))
+    runs_df = _runs_frame([(r, "sift-nn", "tartanair", 1024, "poselib", 0.5, "cpu", 2) for r in runs])
+    runs_df.loc[runs_df["run_id"] == "full-bad", "config_json"] = json.dumps({"max_keypoints": 1024, "ratio_th": 0.9,
+                                                                              "root_sift": True})
+    runs_df.loc[runs_df["run_id"] == "smoke", "config_json"] = json.dumps({"max_keypoints": 1024, "sigma": 2.0})
+    res = tmp_path / "res"
+    res.mkdir()
+    runs_df.to_parquet(res / "runs.parquet", index=False)
+    pd.concat(per_pair, ignore_index=True).to_parquet(res / "per_pair.parquet", index=False)
+    summary = pd.concat(summary, ignore_index=True)
+    summary.to_parquet(res / "summary.parquet", index=False)
+    auc = summary[(summary["group"] == "all") & (summary["metric"] == "pose_auc@10deg")].set_index("run_id")["value"]
+    assert auc["smoke"] > auc["full-good"] > auc["full-bad"]  # the situation of the issue
+
+    comps, groups = compare_to_best(load_results([res]), auc.to_dict())
+    assert (comps["full-good"].status, comps["full-bad"].status, comps["smoke"].status) == (BEST, WORSE, ALONE)
+    assert sorted((g.n_pairs, g.runs) for g in groups) == [(50, ["smoke"]), (300, ["full-good", "full-bad"])]
+
+    site = build_site([res], tmp_path / "site").parent
+    md = (site / "leaderboard.md").read_text(encoding="utf-8")
+    tables = parse_md_tables(md)
+    full = tables["TartanAir: relative pose (tartanair-demo.h5, 300 pairs)"]
+    smoke = tables["TartanAir: relative pose (tartanair-demo.h5, 50 pairs)"]
+    assert [r["Run"] for r in full] == ["full-good", "full-bad"] and [r["Rank"] for r in full] == ["1", "2"]
+    assert full[0]["vs best (AUC@10°)"] == "best" and full[1]["vs best (AUC@10°)"].startswith("-")
+    assert [r["Method"] for r in full] == ["sift-nn", "sift-nn (ratio_th=0.9, root_sift)"]
+    assert smoke[0]["vs best (AUC@10°)"] == "not compared (only run on its pairs)"
+    assert smoke[0]["Method"] == "sift-nn (sigma=2)"
+    plain = md.replace("\\", "")
+    assert "compared on the same 300 pairs: sift-nn (1024 kp) (best), sift-nn (ratio_th=0.9, root_sift) (1024 kp)" in plain
+    assert "sift-nn (sigma=2) (1024 kp) alone on its 50 pairs (not compared)" in plain
+    # each row's details reproduce it: the smoke run's command selects its 50 pairs
+    html_text = (site / "index.html").read_text(encoding="utf-8")
+    assert "--max-pairs 50" in html_text and html_text.count("--max-pairs") == html_text.count("--max-pairs 50")
+    assert html.escape("--set ratio_th=0.9") in html_text and html.escape("--set root_sift=true") in html_text
+
+
+def test_runs_on_other_pair_indices_are_not_compared(tmp_path):
+    """Equal pair counts but other pairs (--pair-stride 2 vs --max-pairs): never compared."""
+    from forestbench.leaderboard import load_results
+    from forestbench.leaderboard.compare import ALONE, compare_to_best
+
+    res = tmp_path / "res"
+    res.mkdir()
+    _runs_frame([(r, "sift-nn", "tartanair", 1024, "poselib", 0.5, "cpu", 2) for r in ("a", "b")]).to_parquet(
+        res / "runs.parquet", index=False)
+    pp = pd.DataFrame({"run_id": ["a"] * 20 + ["b"] * 20, "pair_idx": list(range(0, 40, 2)) + list(range(20)),
+                       "group": "g/Easy/P000", "pose_err_deg": np.linspace(0.5, 20.0, 40)})
+    pp.to_parquet(res / "per_pair.parquet", index=False)
+    comps, groups = compare_to_best(load_results([res]), {"a": 0.5, "b": 0.4})
+    assert comps["a"].status == comps["b"].status == ALONE and len(groups) == 2
+
+
+def test_paper_rows_share_a_table_only_on_the_papers_scenes(tmp_path):
+    """A run on the three TartanAir forest scenes sits beside the paper's Table I rows; the same run
+    on an indoor trajectory does not, and the paper's rows are labelled "paper, all forest scenes"."""
+    from forestbench.leaderboard import build_site
+
+    def build(groups: list[str], name: str) -> dict:
+        res = tmp_path / name
+        write_results(res, runs=RUNS[:1], summary={"r-sift-1024": SUMMARY["r-sift-1024"]}, per_sequence=(),
+                      trajectories=False)
+        s = pd.read_parquet(res / "summary.parquet")
+        s = pd.concat([s[s["group"] == "all"]] + [s[s["group"] == GROUP].assign(group=g) for g in groups])
+        s.to_parquet(res / "summary.parquet", index=False)
+        return parse_md_tables((build_site([res], tmp_path / f"site-{name}").parent / "leaderboard.md").read_text())
+
+    forest = build(["gascola/Easy/P001", "seasonsforest/Hard/P002", "seasonsforest_winter/Easy/P003"], "forest")
+    pose = forest["TartanAir: relative pose"]
+    assert {r["Source"] for r in pose} == {"measured", "reported in the paper (Table I)", "reported in the paper (Table IV)"}
+    assert pose[0]["Source"] == "measured" and pose[0]["Rank"] == "1"
+    assert not any(t.startswith("TartanAir: relative pose (paper") for t in forest)
+    indoor = build(["abandonedfactory/Easy/P000"], "indoor")
+    assert [r["Run"] for r in indoor["TartanAir: relative pose"]] == ["r-sift-1024"]
+    assert "Source" not in indoor["TartanAir: relative pose"][0]
+    assert indoor["TartanAir: relative pose (paper, all forest scenes)"]
 
 
 def test_vo_mean_over_sequences(ci_site):
     from forestbench.metrics.bootstrap import mean_interval
 
     site, _, ate = ci_site
-    rows = {r["Run"]: r for r in _md(site)["Visual odometry: mean over sequences (measured)"]}
+    rows = {r["Run"]: r for r in _md(site)["Visual odometry: mean over tartanair sequences (measured)"]}
     mean, iv = mean_interval(ate["vo-six"], "vo-six/ate_m")
-    assert _md_text(rows["vo-six"]["ATE (m)"]) == f"{mean:.3f} [{iv.low:.2f}, {iv.high:.2f}]"
+    assert rows["vo-six"]["ATE (m)"] == f"{mean:.3f} [{iv.low:.3f}, {iv.high:.3f}]"
     assert mean == pytest.approx(np.mean(ate["vo-six"])) and iv.low < mean < iv.high
     assert rows["vo-six"]["Interval"] == "bootstrap over 6 sequences" and rows["vo-six"]["Sequences"] == "6"
     assert rows["vo-three"]["ATE (m)"] == f"{np.mean(ate['vo-three']):.3f}"  # no interval with 3 sequences
     assert rows["vo-three"]["Interval"] == "none: 3 sequences, fewer than 5"
 
 
+def test_vo_mean_stays_within_one_dataset(tmp_path):
+    """A VO run over TartanAir and FinnForest sequences gets one mean per dataset, never one over both."""
+    from forestbench.leaderboard import build_site
+
+    res = tmp_path / "res"
+    res.mkdir()
+    _runs_frame([("vo-x", "forestvo", "finnforest,tartanair", None, None, None, "cpu", 2),
+                 ("vo-y", "geometric", "tartanair", None, None, None, "cpu", 2)]).to_parquet(res / "runs.parquet")
+    rows = [("vo-x", "forestvo", f"ta{k}", 100, 1.0 + k, 0.1, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0) for k in range(3)]
+    rows += [("vo-x", "forestvo", f"ff{k}", 100, 10.0 + k, 0.1, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0) for k in range(2)]
+    rows += [("vo-y", "geometric", "ta0", 100, 0.5, 0.1, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0)]
+    df = _per_sequence_frame(rows)
+    df["dataset"] = ["tartanair"] * 3 + ["finnforest"] * 2 + ["tartanair"]  # the sequence's own dataset
+    df.to_parquet(res / "per_sequence.parquet", index=False)
+    tables = parse_md_tables((build_site([res], tmp_path / "site").parent / "leaderboard.md").read_text())
+    ta = {r["Run"]: r for r in tables["Visual odometry: mean over tartanair sequences (measured)"]}
+    ff = {r["Run"]: r for r in tables["Visual odometry: mean over finnforest sequences (measured)"]}
+    assert ta["vo-x"]["ATE (m)"] == "2.000" and ta["vo-x"]["Sequences"] == "3"
+    assert ff["vo-x"]["ATE (m)"] == "10.500" and set(ff) == {"vo-x"}
+    assert [r["Run"] for r in tables["Visual odometry: mean over tartanair sequences (measured)"]] == ["vo-y", "vo-x"]
+    # without the per-sequence column, a run over two datasets gets no mean
+    df.drop(columns=["dataset"]).to_parquet(res / "per_sequence.parquet", index=False)
+    tables = parse_md_tables((build_site([res], tmp_path / "site").parent / "leaderboard.md").read_text())
+    mixed = {r["Run"]: r for r in tables["Visual odometry: mean over finnforest,tartanair sequences (measured)"]}
+    assert mixed["vo-x"]["ATE (m)"] == "—" and mixed["vo-x"]["Interval"] == "none: sequences of several datasets"
+
+
 def test_old_summary_schema_and_no_per_pair(site):
     """The module fixture is written in the schema before intervals, without per_pair.parquet."""
-    rows = {r["Run"]: r for r in _md(site)["TartanAir: relative pose"] if r["Source"] == "measured"}
+    rows = {r["Run"]: r for r in _md(site)["TartanAir: relative pose"] if r.get("Source", "measured") == "measured"}
     assert not any("[" in r["AUC@10°"] for r in rows.values())
-    assert rows["r-loftr"]["vs best (AUC@10°)"] == "best"  # highest AUC@10deg of the table
-    assert rows["r-sift-1024"]["vs best (AUC@10°)"] == "not compared (no per-pair table)"
+    assert {r["vs best (AUC@10°)"] for r in rows.values()} == {"not compared (no per-pair table)"}
 
 
 def test_plots_draw_the_intervals(ci_site, tmp_path):

@@ -1,0 +1,253 @@
+"""What a reader needs to tell runs apart and redo them: variant labels, pair sets, commands.
+
+* :func:`variant_label` names a run by its difference from the baseline's defaults
+  (``sift-nn (ratio_th=0.9, root_sift)``), so two runs of one baseline never differ only by a hash.
+* :func:`pair_key` / :func:`describe_pairs` say which pairs a run was evaluated on (pair set,
+  trajectories, number of pairs).
+* :func:`run_command` / :func:`vo_command` give the command line that reproduces a row.
+
+Everything is read from runs.parquet / per_pair.parquet / summary.parquet; a value that is
+missing there is left out, never guessed.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import shlex
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .results import Results
+
+# Keys of a baseline config that a label never shows: the budget has its own column, the
+# device is the hardware, and weights_dir is where files were found (not what was run).
+_UNLABELLED = ("max_keypoints", "device", "weights_dir")
+
+
+def isna(v) -> bool:
+    if v is None:
+        return True
+    try:
+        return bool(pd.isna(v))
+    except (TypeError, ValueError):
+        return False
+
+
+@functools.lru_cache(maxsize=None)
+def baseline_defaults(name: str) -> dict | None:
+    """The merged default config of a registered baseline (None: unknown, or its module does not import)."""
+    try:
+        from forestbench.baselines import REGISTRY
+        from forestbench.baselines.base import COMMON_CONF
+
+        if name not in REGISTRY:
+            return None
+        return {**COMMON_CONF, **REGISTRY.get(name).default_conf}
+    except Exception:  # a baseline whose optional dependency is missing: shown without a variant
+        return None
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def run_config(info: dict) -> dict:
+    """The run's config (runs.config_json) as a dict ({} when missing or not JSON)."""
+    raw = info.get("config_json")
+    if isinstance(raw, dict):
+        return raw
+    if not isinstance(raw, str):
+        return {}
+    try:
+        conf = json.loads(raw)
+    except ValueError:
+        return {}
+    return conf if isinstance(conf, dict) else {}
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, float) and isinstance(b, (int, float)) and not isinstance(b, bool):
+        return math.isclose(a, b, rel_tol=1e-12, abs_tol=0.0) or (math.isnan(a) and math.isnan(float(b)))
+    return a == b
+
+
+def config_diff(baseline: str, conf: dict) -> dict:
+    """{dotted key: value} of ``conf`` that differ from the baseline's defaults (labelled keys only)."""
+    defaults = baseline_defaults(baseline)
+    if defaults is None:
+        return {}
+    flat, dflat = _flatten(conf), _flatten(defaults)
+    return {k: v for k, v in sorted(flat.items())
+            if k.split(".")[0] not in _UNLABELLED and (k not in dflat or not _same(v, dflat[k]))}
+
+
+def _value_text(v) -> str:
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, str):
+        return v
+    return json.dumps(v)
+
+
+def diff_text(diff: dict) -> str:
+    """``ratio_th=0.9, root_sift``: a true flag by its name, everything else key=value."""
+    return ", ".join(k if v is True else f"{k}={_value_text(v)}" for k, v in diff.items())
+
+
+def variant_label(info: dict, run_id: str) -> str:
+    """``sift-nn`` for the defaults, ``sift-nn (ratio_th=0.9, root_sift)`` for a variant."""
+    b = info.get("baseline")
+    name = str(run_id) if isna(b) else str(b)
+    diff = config_diff(name, run_config(info)) if not isna(b) else {}
+    return f"{name} ({diff_text(diff)})" if diff else name
+
+
+# ---------------------------------------------------------------- pairs
+
+def n_pairs(results: Results, run_id: str, metrics: dict | None = None) -> int | None:
+    """Pairs the run evaluated: runs.n_pairs, else the summary's n_pairs, else the n of its pose AUC."""
+    v = results.run_info(run_id).get("n_pairs")
+    if not isna(v):
+        return int(float(v))
+    for name, col in (("n_pairs", 0), ("pose_auc@10deg", 1), ("mean_n_matches", 1)):
+        if metrics and name in metrics and not isna(metrics[name][col]):
+            return int(float(metrics[name][col]))
+    return None
+
+
+def pair_key(results: Results, run_id: str, metrics: dict | None = None) -> tuple[str, int]:
+    """(pair-set hash, number of pairs): runs with equal keys share a table."""
+    h = results.run_info(run_id).get("pairset_hash")
+    n = n_pairs(results, run_id, metrics)
+    return ("" if isna(h) else str(h), -1 if n is None else n)
+
+
+def pairset_name(info: dict) -> str:
+    name = info.get("pairset_name")
+    if not isna(name) and str(name):
+        return f"{name}.h5" if not str(name).endswith(".h5") else str(name)
+    path = info.get("pairset")
+    return "unknown pair set" if isna(path) else str(path).replace("\\", "/").rstrip("/").rsplit("/", 1)[-1]
+
+
+def trajectories(results: Results, run_ids) -> list[str]:
+    """The pair groups (trajectories / sequences) the runs were evaluated on, from per_pair or the summary."""
+    ids = {str(r) for r in run_ids}
+    pp = results.per_pair
+    groups: set[str] = set()
+    if not pp.empty:
+        groups = set(pp.loc[pp["run_id"].isin(ids), "group"].dropna().astype(str))
+    if not groups:
+        s = results.summary
+        names = set(s.loc[s["run_id"].isin(ids), "group"].astype(str)) - {"all"}
+        levels = {g.split("/")[1] for g in names if g.count("/") >= 2}
+        groups = {g for g in names if g not in levels}
+    return sorted(groups)
+
+
+def scenes(groups: list[str]) -> set[str]:
+    """Environments of TartanAir-style groups ("ENV/Easy/P011" -> "ENV"); other names as they are."""
+    return {g.split("/")[0] for g in groups}
+
+
+def _list_text(items: list[str], limit: int = 8) -> str:
+    if len(items) <= limit:
+        return ", ".join(items)
+    return ", ".join(items[:limit]) + f", … ({len(items) - limit} more)"
+
+
+def describe_pairs(results: Results, run_ids: list[str], dataset: str, n: int | None) -> str:
+    """One line: pair set file(s), dataset, trajectories, number of pairs."""
+    infos = [results.run_info(r) for r in run_ids]
+    names = sorted({pairset_name(i) for i in infos})
+    hashes = sorted({str(i.get("pairset_hash"))[:12] for i in infos if not isna(i.get("pairset_hash"))})
+    groups = trajectories(results, run_ids)
+    parts = [f"dataset {dataset}"]
+    if groups:
+        parts.append(f"{len(groups)} trajector{'ies' if len(groups) != 1 else 'y'} / sequence"
+                     f"{'s' if len(groups) != 1 else ''}: {_list_text(groups)}")
+    parts.append(f"{n} pairs" if n is not None and n >= 0 else "number of pairs not recorded")
+    if hashes:
+        parts.append(f"pair-set hash {', '.join(hashes)}")
+    return f"Pair set {', '.join(names)} ({'; '.join(parts)})"
+
+
+# ---------------------------------------------------------------- commands
+
+def _q(v) -> str:
+    return shlex.quote(str(v))
+
+
+def _set_value(v) -> str:
+    return v if isinstance(v, str) else json.dumps(v)
+
+
+def _selection_flags(results: Results, run_id: str) -> list[str]:
+    """--pair-stride/--max-pairs that select the run's pair_idx (from per_pair.parquet), when not all pairs."""
+    pp = results.per_pair
+    if pp.empty:
+        return []
+    idx = np.sort(pp.loc[pp["run_id"] == run_id, "pair_idx"].to_numpy(np.int64))
+    if not len(idx):
+        return []
+    step = int(idx[1] - idx[0]) if len(idx) > 1 else 1
+    flags = []
+    if idx[0] != 0 or (len(idx) > 1 and not np.all(np.diff(idx) == step)):
+        return ["# (its pairs are not a stride/prefix selection; see per_pair.parquet)"]
+    if step > 1:
+        flags.append(f"--pair-stride {step}")
+    # --max-pairs shows when another run of the same pair set saw more pairs (else the set may be this size)
+    h = results.run_info(run_id).get("pairset_hash")
+    counts = pp.groupby("run_id")["pair_idx"].max()
+    others = [int(counts[r]) + 1 for r in counts.index
+              if r != run_id and results.run_info(r).get("pairset_hash") == h]
+    if any(-(-o // step) > len(idx) for o in others):
+        flags.append(f"--max-pairs {len(idx)}")
+    return flags
+
+
+def run_command(results: Results, run_id: str) -> str:
+    """The `forestbench run` command line that reproduces a matching run ("" where runs.parquet lacks it)."""
+    info = results.run_info(run_id)
+    if not info or isna(info.get("baseline")) or isna(info.get("pairset")):
+        return ""
+    parts = ["forestbench run", f"--pairset {_q(info['pairset'])}", f"--baseline {_q(info['baseline'])}"]
+    for k, v in config_diff(str(info["baseline"]), run_config(info)).items():
+        parts.append(f"--set {_q(f'{k}={_set_value(v)}')}")
+    mk = info.get("max_keypoints")
+    if not isna(mk) and float(mk) >= 0:
+        parts.append(f"--max-keypoints {int(float(mk))}")
+    for flag, col in (("--estimator", "estimator"), ("--ransac-th", "ransac_th_px"), ("--seed", "seed")):
+        v = info.get(col)
+        if not isna(v):
+            parts.append(f"{flag} {_q(f'{v:g}' if isinstance(v, float) else v)}")
+    dev = info.get("device")
+    if not isna(dev) and str(dev) != "cpu":
+        parts.append(f"--device {_q(str(dev).split(' ')[0])}")
+    parts += _selection_flags(results, run_id)
+    if not isna(info.get("dataset")):
+        parts.append(f"--dataset-label {_q(info['dataset'])}")
+    out = results.run_dirs.get(str(run_id))
+    parts.append(f"--out {_q(out if out is not None else 'RESULTS_DIR')}")
+    return " \\\n    ".join(parts)
+
+
+def vo_command(results: Results, run_id: str) -> str:
+    """`forestbench vo bench` with the matrix entry ([[method]]) the VO run was made from."""
+    info = results.run_info(run_id)
+    out = results.run_dirs.get(str(run_id), Path("RESULTS_DIR"))
+    conf = run_config(info)
+    entry = json.dumps(conf, sort_keys=True) if conf else "(runs.parquet has no config for this run)"
+    return (f"forestbench vo bench --matrix MATRIX.toml --out {_q(out)}\n"
+            f"# MATRIX.toml holds the sequences and this [[method]] entry (runs.config_json):\n# {entry}")
