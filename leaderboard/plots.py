@@ -394,7 +394,7 @@ def vo_ate_bars(results: Results, site: Path, style: Style) -> list[PlotRef]:
         ys = [float(by_seq.get(s, float("nan"))) for s in seqs]
         name = str(rows["name"].iloc[0])
         ax.bar([i + (j - (len(labels) - 1) / 2) * width for i in range(len(seqs))], ys, width=width, label=lab,
-               color=style.colour(name), edgecolor="black", linewidth=0.4, gid=style.gid(name))
+               color=style.colour(name), linewidth=0, gid=style.gid(name))
     ax.set_xticks(range(len(seqs)), seqs, rotation=30, ha="right", fontsize=7)
     ax.set(ylabel="ATE (m)", title="Visual odometry: ATE per sequence")
     ax.grid(True, axis="y", alpha=0.3)

@@ -1,4 +1,5 @@
-"""The leaderboard page in headless Chromium: loads without console errors, scripts run, rows shown.
+"""The leaderboard page in headless Chromium: loads without console errors, scripts run, rows shown,
+and a demo-like site read at 1400 px shows who wins, on what, and by how much.
 
 Skips (with the reason) where no Chromium is installed; on Debian: `apt-get install chromium`.
 """
@@ -13,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from test_leaderboard import EVIL, EVIL_NAME, RUNS, write_results
+from test_leaderboard import EVIL, EVIL_NAME, RUNS, _per_sequence_frame, _runs_frame, write_results
 
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -38,6 +39,15 @@ def _run(tmp: Path, url: str, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
 
 
+def _strip_tags(s: str) -> str:
+    return html.unescape(re.sub(r"<[^>]+>", "", s))
+
+
+def _main_index(table, key: str) -> int:
+    """Column index of ``key`` among the table's visible columns (the th order)."""
+    return [c.key for c in table.columns if not c.detail].index(key)
+
+
 def _console_errors(stderr: str) -> list[str]:
     """Console messages of the page (Chromium logs them as CONSOLE lines) and blocked loads."""
     return [ln for ln in stderr.splitlines()
@@ -60,7 +70,7 @@ def test_page_runs_without_console_errors_and_shows_every_row(built):
 
     tables = build_tables(load_results([root / "results"]), load_reported())
     pose = next(t for t in tables if t.id == "pose-tartanair")
-    col = [c.key for c in pose.columns].index("auc10")
+    col = _main_index(pose, "auc10")
     proc = _run(root, f"{index.as_uri()}#sort=pose-tartanair:{col}:desc", "--dump-dom")
     assert proc.returncode == 0, proc.stderr[-2000:]
     dom = proc.stdout
@@ -75,15 +85,19 @@ def test_page_runs_without_console_errors_and_shows_every_row(built):
     section = section[:section.index("</table>")]
     rows = re.findall(r'<tr class="(measured|reported)"[^>]*>(.*?)</tr>', section, flags=re.S)
     cells = [re.findall(r'<td[^>]*data-sort="([^"]*)"[^>]*>(.*?)</td>', r[1], flags=re.S) for r in rows]
-    methods = {html.unescape(c[1][1]) for c in cells}
+    methods = {_strip_tags(c[1][1]) for c in cells}
     assert {r[1] for r in RUNS} <= methods and EVIL_NAME in methods
-    assert {"SuperPoint + LightGlue", "SuperPoint + LoFTR", "DISK + NN"} <= methods
     assert len(rows) == len(pose.rows)
+    # the paper's rows (not on the fixture's scenes) are in the reported part of the page
+    paper = dom[dom.index('id="paper-pose-tartanair"'):]
+    paper = paper[:paper.index("</table>")]
+    assert {"SuperPoint + LightGlue", "SuperPoint + LoFTR", "DISK + NN"} <= {
+        _strip_tags(m) for m in re.findall(r'<tr class="reported"[^>]*><td[^>]*>.*?</td><td[^>]*>(.*?)</td>', paper)}
     # the #sort= hash sorted the table by AUC@10 descending, missing values last
     keys = [c[col][0] for c in cells]
     nums = [float(k) for k in keys if k]
     assert nums == sorted(nums, reverse=True) and keys[len(nums):] == [""] * (len(keys) - len(nums))
-    assert html.unescape(cells[0][1][1]) in ("SuperPoint + LoFTR", "SIFT + LoFTR")  # 0.890, the largest
+    assert _strip_tags(cells[0][1][1]) == "loftr"  # 0.800, the largest
     assert EVIL not in dom, "the name became live markup"
 
 
@@ -122,8 +136,7 @@ def test_intervals_and_comparisons_sort_on_their_values(tmp_path):
     from forestbench.leaderboard.tables import build_tables
 
     pose = next(t for t in build_tables(load_results([res]), load_reported()) if t.id == "pose-tartanair")
-    keys = [c.key for c in pose.columns]
-    col, auc = keys.index("vs_best"), keys.index("auc10")
+    col, auc = _main_index(pose, "vs_best"), _main_index(pose, "auc10")
     proc = _run(tmp_path, f"{index.as_uri()}#sort=pose-tartanair:{col}:desc", "--dump-dom")
     assert proc.returncode == 0 and _console_errors(proc.stderr) == []
     dom = proc.stdout
@@ -132,7 +145,167 @@ def test_intervals_and_comparisons_sort_on_their_values(tmp_path):
     section = section[:section.index("</table>")]
     rows = re.findall(r'<tr class="measured"[^>]*>(.*?)</tr>', section, flags=re.S)
     cells = [re.findall(r'<td[^>]*data-sort="([^"]*)"[^>]*>(.*?)</td>', r, flags=re.S) for r in rows]
-    texts = [html.unescape(c[col][1]) for c in cells]
-    # the best of each pair set first (other-set is alone on its pair set), then the tie, then the worse run
-    assert texts[:3] == ["best", "best", "≈ +0.000 [+0.00, +0.00]"] and texts[3].startswith("-")
-    assert any(re.fullmatch(r"0\.\d{3} \[0\.\d{2}, 0\.\d{2}\]", html.unescape(c[auc][1])) for c in cells)
+    texts = [_strip_tags(c[col][1]) for c in cells]
+    # the best first, then the tie, then the worse run (other-set is alone on its pair set, in its own table)
+    assert texts == ["best", "≈ +0.000 [+0.000, +0.000]", texts[2]] and texts[2].startswith("-")
+    assert all(re.fullmatch(r"0\.\d{3} \[0\.\d{3}, 0\.\d{3}\]", _strip_tags(c[auc][1])) for c in cells)
+
+
+# ------------------------------------------------------------------ the demo site read at 1400 px
+
+DEMO_RUNS = [  # run_id, baseline, budget, device, config beyond the defaults, scale of the pose errors
+    ("d-sift-512", "sift-nn", 512, "cpu", {}, 5.0), ("d-sift-1024", "sift-nn", 1024, "cpu", {}, 4.0),
+    ("d-sift-var", "sift-nn", 1024, "cpu", {"ratio_th": 0.9, "root_sift": True, "contrast_threshold": 0.02}, 3.5),
+    ("d-orb-512", "orb-nn", 512, "cpu", {}, 9.0), ("d-orb-1024", "orb-nn", 1024, "cpu", {}, 7.0),
+    ("d-aliked-512", "aliked-nn", 512, "cpu", {}, 3.0), ("d-aliked-1024", "aliked-nn", 1024, "cpu", {}, 2.5),
+    ("d-aliked-lg", "aliked-lightglue", 1024, "cuda:0 (NVIDIA H100)", {}, 1.5),
+]
+
+
+def demo_like_results(root: Path) -> Path:
+    """A results folder shaped like `make demo`'s: dataset synthforest, 4 trajectories, 68 pairs,
+    eight runs (one a variant, one on a GPU) summarised with intervals, and two VO runs."""
+    import json
+
+    import numpy as np
+    import pandas as pd
+
+    from forestbench.results import _summary_columns, summarise
+
+    rng = np.random.default_rng(11)
+    groups = [f"synthforest/{lvl}/P00{k}" for lvl in ("Easy", "Hard") for k in (0, 1)]
+    n = 68
+    base = pd.DataFrame({c: rng.random(n) for c in _summary_columns()})
+    base["pair_idx"] = np.arange(n)
+    base["group"] = [groups[i * len(groups) // n] for i in range(n)]
+    base["extract_ms"] = rng.uniform(200, 11000, n)
+    per_pair, summary = [], []
+    for run_id, _, budget, dev, _, scale in DEMO_RUNS:
+        ms = 80.0 if dev != "cpu" else 400.0 + 10.0 * budget
+        df = base.assign(run_id=run_id, pose_err_deg=rng.exponential(scale, n), extract_ms=ms * (1 + 0.1 * rng.random(n)),
+                         match_ms=ms * 0.1)
+        per_pair.append(df)
+        summary.append(summarise(df, run_id, "synthforest"))
+    runs = _runs_frame([(r, b, "synthforest", k, "poselib", 0.5, dev, 2) for r, b, k, dev, _, _ in DEMO_RUNS])
+    runs["config_json"] = [json.dumps({"max_keypoints": k, **conf}) for _, _, k, _, conf, _ in DEMO_RUNS]
+    runs["pairset"] = "/work/demo_out/pairsets/synthforest.h5"
+    runs["pairset_name"] = "synthforest"
+    runs["n_pairs"] = n
+    vo = _runs_frame([("vo-geometric-sift", "geometric-sift", "tartanair", 1024, "poselib", 0.5, "cpu", 2),
+                      ("vo-geometric-aliked", "geometric-aliked", "tartanair", 512, "poselib", 0.5, "cpu", 2)])
+    vo["method"], vo["matcher"], vo["kind"] = "geometric", ["sift-nn", "aliked-nn"], "vo"
+    root.mkdir(parents=True, exist_ok=True)
+    pd.concat([runs, vo], ignore_index=True).to_parquet(root / "runs.parquet", index=False)
+    pd.concat(per_pair, ignore_index=True).to_parquet(root / "per_pair.parquet", index=False)
+    pd.concat(summary, ignore_index=True).to_parquet(root / "summary.parquet", index=False)
+    _per_sequence_frame([
+        (rid, name, seq, 20, ate, 0.1 * ate, 1.0, 0.02, 0.3, 3.0, 0.05, 1.5, 1.0)
+        for rid, name, ates in (("vo-geometric-sift", "geometric-sift", (0.8, 1.9)),
+                                ("vo-geometric-aliked", "geometric-aliked", (0.6, 2.4)))
+        for seq, ate in zip(("synthforest-P000", "tartanair-sample-P000"), ates)]).to_parquet(
+        root / "per_sequence.parquet", index=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def demo_site(tmp_path_factory):
+    from forestbench.leaderboard import build_site
+
+    root = tmp_path_factory.mktemp("lb_demo")
+    index = build_site([demo_like_results(root / "results")], root / "site")
+    proc = _run(root, index.as_uri(), "--dump-dom", "--window-size=1400,1000", "--hide-scrollbars")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert _console_errors(proc.stderr) == []
+    return index.parent, proc.stdout
+
+
+def _table_html(dom: str, table_id: str) -> str:
+    start = dom.rindex('<div class="scroll"', 0, dom.index(f'id="{table_id}"'))
+    return dom[start:dom.index("</table>", start)]
+
+
+def test_demo_site_at_1400px_shows_who_wins(demo_site):
+    """Best row first in each pose table and its value bold; AUC@10 with its interval, vs best and
+    time inside the 1400 px viewport; every measured table names its pair set and pair count."""
+    site, dom = demo_site
+    body = re.search(r"<body([^>]*)>", dom).group(1)
+    assert 'data-ready="1"' in body and "data-js-error" not in body
+    viewport = int(re.search(r'data-viewport="(\d+)"', body).group(1))
+    assert 1300 <= viewport <= 1400, viewport
+    pose_ids = re.findall(r'<table class="lb sortable" id="(pose-[^"]+)"', dom)
+    assert pose_ids == ["pose-synthforest"]
+    for tid in pose_ids:
+        block = _table_html(dom, tid)
+        heads = re.findall(r'<th scope="col"[^>]*data-right="(\d+)"[^>]*>(.*?)</th>', block, flags=re.S)
+        right = {_strip_tags(label): int(r) for r, label in heads}
+        for label in ("Rank", "Method", "AUC@10°", "vs best (AUC@10°)", "Time per pair (ms)", "Details"):
+            assert right[label] <= viewport, (label, right, viewport)
+        assert "Hardware" not in right and "Run" not in right  # in the row's details
+        assert re.search(r'data-overflow-px="0"', block), "the table scrolls sideways at 1400 px"
+        rows = re.findall(r'<tr class="measured"[^>]*>(.*?)</tr>', block, flags=re.S)
+        cells = [re.findall(r'<td[^>]*data-sort="([^"]*)"[^>]*>(.*?)</td>', r, flags=re.S) for r in rows]
+        labels = [_strip_tags(label) for _, label in heads]
+        auc = labels.index("AUC@10°")
+        values = [float(c[auc][0]) for c in cells]
+        assert values == sorted(values, reverse=True), "ordered by the primary metric"
+        assert _strip_tags(cells[0][0][1]) == "1" and "<strong>" in cells[0][auc][1], "best first, bold"
+        assert not any("<strong>" in c[auc][1] for c in cells[1:] if float(c[auc][0]) < values[0])
+        assert re.fullmatch(r"\d\.\d{3} \[\d\.\d{3}, \d\.\d{3}\]", _strip_tags(cells[0][auc][1]))
+        assert _strip_tags(cells[0][labels.index("vs best (AUC@10°)")][1]) == "best"
+        assert "sift-nn (contrast_threshold=0.02, ratio_th=0.9, root_sift)" in {_strip_tags(c[1][1]) for c in cells}
+    # every measured table names its pair set, its trajectories and the number of pairs
+    measured = re.findall(r'<table class="lb sortable" id="((?:pose|precision|details|groups)-[^"]+)"', dom)
+    assert len(measured) == 4
+    for tid in measured:
+        head = dom[dom.index(f'<h3 id="h-{tid}"'):dom.index(f'id="{tid}"')]
+        assert re.search(r'<p class="pairs">.*Pair set synthforest\.h5 \(dataset synthforest; 4 trajectories.*'
+                         r'synthforest/Easy/P000.*; 68 pairs', head), head
+    # the VO means stay within one dataset; the paper's numbers are one part at the end
+    assert re.findall(r'<table class="lb sortable" id="(vo-mean-[^"]+)"', dom) == ["vo-mean-tartanair"]
+    sections = [_strip_tags(h) for h in re.findall(r"<h2>(.*?)</h2>", dom)]
+    assert sections == ["synthforest", "Visual odometry", "Reported in the paper", "Provenance"]
+
+
+def test_demo_site_row_details_and_take_away(demo_site):
+    site, dom = demo_site
+    block = _table_html(dom, "pose-synthforest")
+    details = re.findall(r'<tr class="detail" id="([^"]+)" hidden=""><td colspan="\d+">(.*?)</td></tr>', block, re.S)
+    assert len(details) == len(DEMO_RUNS)
+    text = _strip_tags(details[0][1])
+    assert "Hardware" in text and "Run" in text and "Pairs evaluated on" in text
+    assert "forestbench run" in text and "--pairset /work/demo_out/pairsets/synthforest.h5" in text
+    links = re.findall(r'href="(data/[^"]+)"', dom[dom.index('id="pose-synthforest"'):][:200000].split("<h3")[0])
+    assert "data/pose-synthforest.csv" in links and "data/results-0/per_pair.parquet" in links
+    for link in links:
+        assert (site / link).is_file(), link
+
+
+def _svg_colours(svg: str) -> dict[str, set[str]]:
+    """method -> colours of the marks drawn for it (the artists' ids are fb-<method>-<k>)."""
+    out: dict[str, set[str]] = {}
+    for m in re.finditer(r'<g id="fb-([a-z0-9._-]+?)-\d+"[^>]*>(.*?)</g>', svg, flags=re.S):
+        colours = set(re.findall(r"(?:stroke|fill): ?(#[0-9a-f]{6})", m.group(2)))
+        out.setdefault(m.group(1), set()).update(colours)
+    return out
+
+
+def test_demo_site_one_colour_per_method_in_every_svg(demo_site):
+    site, dom = demo_site
+    svgs = sorted((site / "plots").glob("*.svg"))
+    assert {p.stem for p in svgs} == {"precision_vs_threshold_synthforest", "auc_vs_keypoints_synthforest",
+                                       "auc_vs_threshold_synthforest", "runtime_vs_accuracy_synthforest",
+                                       "vo_ate_per_sequence"}
+    for p in svgs:  # an SVG beside every PNG, linked from the page
+        assert p.with_suffix(".png").is_file() and f'href="plots/{p.name}"' in dom
+    per_plot = {p.stem: _svg_colours(p.read_text(encoding="utf-8")) for p in svgs}
+    seen: dict[str, set[str]] = {}
+    for plot, colours in per_plot.items():
+        for method, cs in colours.items():
+            assert len(cs) == 1, (plot, method, cs)
+            seen.setdefault(method, set()).update(cs)
+    assert {"sift-nn", "orb-nn", "aliked-nn", "aliked-lightglue", "geometric-sift"} <= set(seen)
+    assert all(len(cs) == 1 for cs in seen.values()), seen  # the same colour in every plot
+    assert len({next(iter(cs)) for cs in seen.values()}) == len(seen), "two methods share a colour"
+    # runtime vs accuracy: log time axis, the GPU run marked apart from the CPU runs
+    rt = (site / "plots" / "runtime_vs_accuracy_synthforest.svg").read_text(encoding="utf-8")
+    assert "log scale" in rt and "marker: GPU" in rt and "marker: CPU" in rt
