@@ -7,8 +7,10 @@ interval (summary ``ci_low``/``ci_high``) get error bars or a band; reported poi
 One :class:`Style` is made per site: a method (``sift-nn``; the paper's ``SuperPoint + LightGlue``
 is ``superpoint-lightglue``) has one colour in every plot, a keypoint budget one line style, and
 every drawn artist carries the id ``fb-<method>-<k>`` in the SVG, so a reader (or a test) can
-tell which marks belong to which method. Only measured datasets get plots; the paper's points
-join a plot only where its rows share the dataset's table (the same scenes).
+tell which marks belong to which method. Only measured datasets get plots, drawn from the runs of
+the dataset's first table (the set with the most pairs; a smoke run on fewer pairs is not a point
+of the same curve); the paper's points join a plot only where its rows share the dataset's table
+(the same scenes).
 Each function returns ``(anchor table id, title, PNG path, SVG path)`` relative to the site.
 """
 
@@ -25,7 +27,8 @@ import pandas as pd
 
 from .reported import ReportedValue
 from .results import Results
-from .tables import AUC_THRESHOLDS_MAIN, EPI_THRESHOLDS, _dataset_key, _isna, _slug, datasets, paper_matched
+from .tables import (AUC_THRESHOLDS_MAIN, EPI_THRESHOLDS, _dataset_key, _isna, _slug, datasets, pair_groups,
+                     paper_matched)
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +64,9 @@ class Style:
 
     colours: dict[str, str] = field(default_factory=dict)
     linestyles: dict[float, object] = field(default_factory=dict)
+    # dataset -> the runs its plots show: those of its first table (the most pairs), so a smoke run
+    # on fewer pairs is never drawn as a point of the same curve
+    plotted: dict[str, set[str]] = field(default_factory=dict)
     _gid: int = 0
 
     def colour(self, method: str) -> str:
@@ -87,6 +93,10 @@ def make_style(results: Results, reported: list[ReportedValue]) -> Style:
     budgets = pd.to_numeric(results.runs.get("max_keypoints", pd.Series(dtype=float)), errors="coerce")
     for b in sorted({float(b) for b in budgets.dropna() if b >= 0}):
         style.linestyle(b)
+    for dkey, dname in datasets(results):
+        groups = pair_groups(results, dkey, dname, False)
+        if groups:
+            style.plotted[dkey] = {r[0] for r in groups[0].runs}
     return style
 
 
@@ -146,7 +156,8 @@ class _Runs:
 
     def __init__(self, results: Results, dkey: str, style: Style):
         self.results, self.style = results, style
-        self.values = _by_run(results, dkey, "value")
+        keep = style.plotted.get(dkey)
+        self.values = {r: v for r, v in _by_run(results, dkey, "value").items() if keep is None or r in keep}
         self.lows, self.highs = _by_run(results, dkey, "ci_low"), _by_run(results, dkey, "ci_high")
         # a marker per variant of one method and budget, so equal curves stay apart
         seen: dict[tuple, int] = {}

@@ -869,3 +869,26 @@ def test_plots_draw_the_intervals(ci_site, tmp_path):
     for name in ("auc_vs_keypoints_tartanair.png", "auc_vs_threshold_tartanair.png",
                  "precision_vs_threshold_tartanair.png"):
         assert (site / "plots" / name).read_bytes() != (bare / "plots" / name).read_bytes(), name
+
+
+def test_plot_style_one_colour_per_method_one_line_style_per_budget():
+    from forestbench.leaderboard.plots import Style, device_class, method_key
+
+    style = Style()
+    assert method_key("SuperPoint + LightGlue") == method_key("superpoint-lightglue") == "superpoint-lightglue"
+    first = style.colour("sift-nn")
+    assert style.colour("orb-nn") != first and style.colour("SIFT-NN") == first  # one colour, whatever the plot
+    assert style.linestyle(512) == style.linestyle(512.0) != style.linestyle(1024)
+    assert style.linestyle(-1) == "-" and style.linestyle(None) == "-"  # no cap: solid
+    assert [device_class(d) for d in ("cpu", "cuda:0 (NVIDIA H100)", "GTX 1080", "RTX 3080 laptop", "", None,
+                                      "not stated")] == ["CPU", "GPU", "GPU", "GPU", "unknown", "unknown", "unknown"]
+
+
+def test_numbers_fractions_times_and_counts():
+    from forestbench.leaderboard.tables import fmt_interval, fmt_metric, plain
+
+    assert fmt_metric("pose_auc@10deg", 0.73314).text == "0.733"
+    assert fmt_interval("pose_auc@10deg", 0.612, 0.55, 0.6666).text == "0.612 [0.550, 0.667]"
+    assert [fmt_metric("median_time_per_pair_ms", v).text for v in (5.254, 88.04, 11234.4)] == ["5.25", "88.0", "11234"]
+    assert fmt_metric("mean_n_matches", 321.6).text == "322"
+    assert (plain(68.0), plain(0.0), plain(0.5), plain("x"), plain(float("nan"))) == ("68", "0", "0.5", "x", "—")
