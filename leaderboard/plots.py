@@ -115,6 +115,7 @@ def _save(fig, site: Path, rel: str) -> tuple[str, str]:
     path = site / rel
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png", metadata={"Software": None})
+    fig.set_layout_engine("none")  # the layout of the PNG stays: the SVG is the same figure, laid out once
     svg = str(Path(rel).with_suffix(".svg"))
     with matplotlib.rc_context({"svg.hashsalt": "forestbench", "svg.fonttype": "none"}):
         fig.savefig(site / svg, format="svg", metadata={"Date": None, "Creator": None})

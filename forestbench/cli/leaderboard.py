@@ -1,4 +1,4 @@
-"""`forestbench leaderboard build`: publish results as Markdown, a static HTML page and PNG plots."""
+"""`forestbench leaderboard build`: publish results as Markdown, a static HTML page and plots."""
 
 from __future__ import annotations
 
@@ -10,13 +10,17 @@ Build a leaderboard site from one or more results folders (written by `forestben
 folder (any may be missing; a run found in two folders is shown once) and the trajectory PNGs
 under RESULTS_DIR/plots/. Writes into SITE_DIR:
 
-  leaderboard.md   tables in the paper's shape (pose AUC, precision, VO RPE/kitti/ATE)
-  index.html       one static page: sortable tables, provenance per run, no network resources
-  plots/*.png      precision vs threshold, AUC vs keypoint budget, time vs keypoints, VO ATE,
-                   and the copied trajectory plots
+  leaderboard.md   tables in the paper's shape (pose AUC, precision, VO RPE/kitti/ATE), each
+                   ranked by its primary metric (AUC@10, P@1e-3) and naming its pair set
+  index.html       one static page: sortable tables with row details (the command that
+                   reproduces a row), provenance per run, no network resources
+  plots/           PNG + SVG: precision vs threshold, AUC vs keypoint budget, AUC vs threshold,
+                   accuracy vs runtime (log time), VO ATE, and the copied trajectory plots
+  data/            every table as CSV and copies of the Parquet files
 
 The paper's published numbers appear as rows labelled "reported in the paper" (their hardware
-is the paper's); --no-reported leaves them out. No metric is recomputed: every measured number
+is the paper's), beside measured rows only when those are on the paper's scenes, else in one
+"reported in the paper" part; --no-reported leaves them out. No metric is recomputed: every measured number
 is read unchanged from the Parquet tables.
 """
 
