@@ -707,48 +707,28 @@ def _vo_mean_tables(results: Results) -> list[Table]:
     return tables
 
 
-def _vo_rpe_row(rec: dict, info: dict, run_id, results: Results) -> Row:
-    return Row(MEASURED, {
-        "source": _source_cell(MEASURED), "method": _vo_method(rec, info),
-        "pipeline": _vo_pipeline(info), "sequence": fmt_text(rec.get("sequence")),
-        "frames": fmt_metric("frames", rec.get("frames")),
-        "rpe1_t": fmt_metric("rpe1_trans_m", rec.get("rpe1_trans_m")),
-        "rpe1_r": fmt_metric("rpe1_rot_deg", rec.get("rpe1_rot_deg")),
-        "kitti_t": fmt_metric("kitti_trans_pct", rec.get("kitti_trans_pct")),
-        "kitti_r": fmt_metric("kitti_rot_deg_per_m", rec.get("kitti_rot_deg_per_m")),
-        "fps": fmt_metric("fps", rec.get("fps")), "hardware": _hardware(info), "run": fmt_text(run_id),
-    }, run_id, command=runinfo.vo_command(results, run_id))
+# table column -> per_sequence.parquet column, and -> the paper's csv metric
+VO_RPE_FIELDS = {"rpe1_t": "rpe1_trans_m", "rpe1_r": "rpe1_rot_deg", "kitti_t": "kitti_trans_pct",
+                 "kitti_r": "kitti_rot_deg_per_m", "fps": "fps"}
+VO_RPE_PAPER = {"rpe1_t": "rpe_t", "rpe1_r": "rpe_r", "kitti_t": "kitti_t", "kitti_r": "kitti_r"}
+VO_ATE_FIELDS = {"ate": "ate_m", "rpe_t": "rpe_trans_m", "rpe_r": "rpe_rot_deg", "scale": "scale"}
+VO_ATE_PAPER = {"ate": "ate", "rpe_t": "rpe_t", "rpe_r": "rpe_r"}
 
 
-def _reported_vo_rpe_row(first: ReportedValue, met: dict) -> Row:
-    return Row(REPORTED, {
-        "source": _source_cell(REPORTED, first.paper_table), "method": fmt_text(first.method),
-        "pipeline": Cell(MISSING), "sequence": fmt_text(first.sequence), "frames": Cell(MISSING),
-        "rpe1_t": fmt_reported(met.get("rpe_t")), "rpe1_r": fmt_reported(met.get("rpe_r")),
-        "kitti_t": fmt_reported(met.get("kitti_t")), "kitti_r": fmt_reported(met.get("kitti_r")),
-        "fps": Cell(MISSING), "hardware": fmt_text(first.hardware or "not stated"), "run": Cell(MISSING),
-    })
+def _vo_row(rec: dict, info: dict, run_id, results: Results, fields: dict[str, str]) -> Row:
+    cells = {"source": _source_cell(MEASURED), "method": _vo_method(rec, info), "pipeline": _vo_pipeline(info),
+             "sequence": fmt_text(rec.get("sequence")), "frames": fmt_metric("frames", rec.get("frames")),
+             "hardware": _hardware(info), "run": fmt_text(run_id)}
+    cells.update({key: fmt_metric(col, rec.get(col)) for key, col in fields.items()})
+    return Row(MEASURED, cells, run_id, command=runinfo.vo_command(results, run_id))
 
 
-def _vo_ate_row(rec: dict, info: dict, run_id, results: Results) -> Row:
-    return Row(MEASURED, {
-        "source": _source_cell(MEASURED), "method": _vo_method(rec, info),
-        "pipeline": _vo_pipeline(info), "sequence": fmt_text(rec.get("sequence")),
-        "frames": fmt_metric("frames", rec.get("frames")), "ate": fmt_metric("ate_m", rec.get("ate_m")),
-        "rpe_t": fmt_metric("rpe_trans_m", rec.get("rpe_trans_m")),
-        "rpe_r": fmt_metric("rpe_rot_deg", rec.get("rpe_rot_deg")),
-        "scale": fmt_metric("scale", rec.get("scale")), "hardware": _hardware(info), "run": fmt_text(run_id),
-    }, run_id, command=runinfo.vo_command(results, run_id))
-
-
-def _reported_vo_ate_row(first: ReportedValue, met: dict) -> Row:
-    return Row(REPORTED, {
-        "source": _source_cell(REPORTED, first.paper_table), "method": fmt_text(first.method),
-        "pipeline": Cell(MISSING), "sequence": fmt_text(first.sequence), "frames": Cell(MISSING),
-        "ate": fmt_reported(met.get("ate")),
-        "rpe_t": fmt_reported(met.get("rpe_t")), "rpe_r": fmt_reported(met.get("rpe_r")), "scale": Cell(MISSING),
-        "hardware": fmt_text(first.hardware or "not stated"), "run": Cell(MISSING),
-    })
+def _reported_vo_row(first: ReportedValue, met: dict, fields: dict[str, str], columns: list[Column]) -> Row:
+    cells = {c.key: Cell(MISSING) for c in columns}
+    cells.update({"source": _source_cell(REPORTED, first.paper_table), "method": fmt_text(first.method),
+                  "sequence": fmt_text(first.sequence), "hardware": fmt_text(first.hardware or "not stated")})
+    cells.update({key: fmt_reported(met.get(metric)) for key, metric in fields.items()})
+    return Row(REPORTED, cells)
 
 
 _VO_RPE_CAPTION = ("TartanAir evaluator semantics. RPE between consecutive frames (the paper's rpe_score); "
@@ -766,25 +746,27 @@ def _vo_tables(results: Results, reported: list[ReportedValue]) -> tuple[list[Ta
     order = " Ordered by sequence, then the error (lowest first)."
     rpe = Table("vo-rpe", VO_SECTION, "Visual odometry: per-sequence RPE and kitti_score", _VO_RPE_CAPTION + order,
                 VO_RPE_COLUMNS, parquet=VO_PARQUET)
-    rpe.rows = [_vo_rpe_row(rec, info, rid, results) for rec, info, rid in _vo_measured(results)]
+    rpe.rows = [_vo_row(rec, info, rid, results, VO_RPE_FIELDS) for rec, info, rid in _vo_measured(results)]
     rpe.rows.sort(key=lambda r: (r.cells["sequence"].text, _num(r.cells["rpe1_t"].sort)))
     ate = Table("vo-ate", VO_SECTION, "Visual odometry: ATE per sequence", _VO_ATE_CAPTION + order, VO_ATE_COLUMNS,
                 parquet=VO_PARQUET, plot_key="vo-ate")
-    ate.rows = [_vo_ate_row(rec, info, rid, results) for rec, info, rid in _vo_measured(results)]
+    ate.rows = [_vo_row(rec, info, rid, results, VO_ATE_FIELDS) for rec, info, rid in _vo_measured(results)]
     shared = [(f, m) for f, m in rpe_paper if f.sequence in measured_seqs]
-    rpe.rows += [_reported_vo_rpe_row(f, m) for f, m in shared]
+    rpe.rows += [_reported_vo_row(f, m, VO_RPE_PAPER, VO_RPE_COLUMNS) for f, m in shared]
     ate_shared = [(f, m) for f, m in ate_paper if f.sequence in measured_seqs]
-    ate.rows += [_reported_vo_ate_row(f, m) for f, m in ate_shared]
+    ate.rows += [_reported_vo_row(f, m, VO_ATE_PAPER, VO_ATE_COLUMNS) for f, m in ate_shared]
     rpe.rows.sort(key=lambda r: (r.cells["sequence"].text, r.source != MEASURED, _num(r.cells["rpe1_t"].sort)))
     ate.rows.sort(key=lambda r: (r.cells["sequence"].text, r.source != MEASURED, _num(r.cells["ate"].sort)))
     p_rpe = Table("paper-vo-rpe", REPORTED_SECTION, "Visual odometry: per-sequence RPE and kitti_score (paper)",
                   _VO_RPE_CAPTION + " ForestVO on the paper's TartanAir forest test sequences (Table V).",
                   VO_RPE_COLUMNS)
-    p_rpe.rows = [_reported_vo_rpe_row(f, m) for f, m in rpe_paper if f.sequence not in measured_seqs]
+    p_rpe.rows = [_reported_vo_row(f, m, VO_RPE_PAPER, VO_RPE_COLUMNS) for f, m in rpe_paper
+                  if f.sequence not in measured_seqs]
     p_ate = Table("paper-vo-ate", REPORTED_SECTION, "Visual odometry: ATE per sequence (paper)",
                   _VO_ATE_CAPTION + " ForestVO vs DSO on 200-frame sequences (Table VI) and the paper's ATE "
                   "comparison (Table VII).", VO_ATE_COLUMNS)
-    p_ate.rows = [_reported_vo_ate_row(f, m) for f, m in ate_paper if f.sequence not in measured_seqs]
+    p_ate.rows = [_reported_vo_row(f, m, VO_ATE_PAPER, VO_ATE_COLUMNS) for f, m in ate_paper
+                  if f.sequence not in measured_seqs]
     return [*_vo_mean_tables(results), rpe, ate], [p_rpe, p_ate]
 
 
