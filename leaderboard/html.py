@@ -52,7 +52,7 @@ table.lb button.more { all: unset; cursor: pointer; color: var(--acc); font-size
 table.lb button.more:focus-visible { outline: 2px solid var(--acc); }
 p.pairs { margin: 2px 0 6px; }
 p.links { margin: 4px 0 10px; font-size: 12px; }
-table.lb thead th { background: var(--head); position: sticky; top: 0; }
+table.lb thead th { background: var(--head); position: sticky; top: 0; white-space: normal; vertical-align: bottom; }
 table.lb th button.sort { all: unset; cursor: pointer; font-weight: 600; }
 table.lb th button.sort::after { content: " \\2195"; color: #9aa6a0; font-size: 11px; }
 table.lb th[aria-sort=ascending] button.sort::after { content: " \\25B2"; color: var(--acc); }

@@ -322,12 +322,12 @@ PRECISION_MAIN = [
     Column("inliers", "Inliers %", True, better="high"),
 ]
 PRECISION_DETAIL = [Column("hardware", "Hardware", detail=True), Column("run", "Run", detail=True)]
-DETAIL_METRICS = [
-    ("reproj_prec@1px", "Reproj P@1px", "high"), ("reproj_prec@3px", "Reproj P@3px", "high"),
-    ("reproj_prec@5px", "Reproj P@5px", "high"),
-    ("label_precision", "Label precision", "high"), ("label_recall", "Label recall", "high"),
-    ("median_extract_ms", "Extract (ms)", "low"), ("median_match_ms", "Match (ms)", "low"),
-    ("median_estimate_ms", "Estimate (ms)", "low"), ("failure_pct", "Pose failures %", "low"),
+DETAIL_METRICS = [  # metric, label, which value is best, shown in the row's details only (the page fits 1400 px)
+    ("reproj_prec@3px", "Reproj P@3px", "high", False), ("label_precision", "Label precision", "high", False),
+    ("label_recall", "Label recall", "high", False), ("median_extract_ms", "Extract (ms)", "low", False),
+    ("median_match_ms", "Match (ms)", "low", False), ("failure_pct", "Pose failures %", "low", False),
+    ("reproj_prec@1px", "Reproj P@1px", "high", True), ("reproj_prec@5px", "Reproj P@5px", "high", True),
+    ("median_estimate_ms", "Estimate (ms)", "low", True),
 ]
 GROUP_COLUMNS = [
     Column("method", "Method"), Column("group", "Group"), Column("budget", "Keypoint budget", True),
@@ -505,7 +505,8 @@ def _reported_precision_row(first: ReportedValue, met: dict) -> Row:
 
 def _detail_table(results: Results, g: PairGroup) -> Table:
     cols = [RANK, Column("method", "Method"), Column("budget", "Keypoint budget", True)]
-    cols += [Column(m, label, True, better=b) for m, label, b in DETAIL_METRICS] + [Column("run", "Run", detail=True)]
+    cols += [Column(m, label, True, detail=d, better=b) for m, label, b, d in DETAIL_METRICS]
+    cols.append(Column("run", "Run", detail=True))
     t = Table(f"details-{_slug(g.dkey)}{g.id_suffix}", g.dname,
               f"{g.dname}: depth metrics and timings (measured){g.title_suffix}",
               "Reprojection precision and label precision/recall need depth (absent: —); median stage times. "
@@ -513,7 +514,7 @@ def _detail_table(results: Results, g: PairGroup) -> Table:
               pairsets=[g.describe], parquet=MATCHING_PARQUET)
     for run_id, info, met in _by_metric(g.runs, lambda r: _value(r[2], "pose_auc@10deg")):
         cells = {"method": _method(info, run_id), "budget": _budget(info), "run": fmt_text(run_id)}
-        cells.update({m: _m(met, m) for m, _, _ in DETAIL_METRICS})
+        cells.update({m: _m(met, m) for m, _, _, _ in DETAIL_METRICS})
         cells["_rank_key"] = _m(met, "pose_auc@10deg")
         t.rows.append(Row(MEASURED, cells, run_id, command=runinfo.run_command(results, run_id)))
     rank_and_bold(t)
@@ -549,8 +550,7 @@ def _reported_pose_table(dkey: str, dname: str, reported: list[ReportedValue]) -
     cols = [SOURCE, Column("method", "Method"), TRAINING, Column("budget", "Keypoint budget", True),
             Column("matches", "Matches (mean)", True), Column("auc10", "AUC@10°", True),
             Column("auc5", "AUC@5°", True), Column("auc20", "AUC@20°", True),
-            Column("time", "Time per pair (ms)", True), Column("hardware", "Hardware"),
-            Column("estimator", "Estimator", detail=True)]
+            Column("time", "Time per pair (ms)", True), Column("hardware", "Hardware")]
     t = Table(f"paper-pose-{_slug(dkey)}", REPORTED_SECTION, f"{dname}: relative pose ({label})",
               "The paper's LO-RANSAC pose AUC at 5/10/20 degrees and time per pair on its own hardware, as "
               "printed; ordered by AUC@10°. Not measured by forestbench, and not on the pairs of any measured "
@@ -604,6 +604,12 @@ VO_ATE_COLUMNS = [
     Column("rpe_t", "RPE t (m)", True), Column("rpe_r", "RPE r (°)", True), Column("scale", "Scale", True),
     Column("hardware", "Hardware", detail=True), Column("run", "Run", detail=True),
 ]
+
+
+def _paper_columns(columns: list[Column]) -> list[Column]:
+    """A VO table's columns for the paper's rows alone: nothing it does not print, hardware shown."""
+    return [Column(c.key, c.label, c.numeric) for c in columns if c.key not in ("pipeline", "frames", "fps", "run",
+                                                                                   "scale")]
 
 
 def _vo_dataset(rec: dict, info: dict) -> str:
@@ -759,12 +765,12 @@ def _vo_tables(results: Results, reported: list[ReportedValue]) -> tuple[list[Ta
     ate.rows.sort(key=lambda r: (r.cells["sequence"].text, r.source != MEASURED, _num(r.cells["ate"].sort)))
     p_rpe = Table("paper-vo-rpe", REPORTED_SECTION, "Visual odometry: per-sequence RPE and kitti_score (paper)",
                   _VO_RPE_CAPTION + " ForestVO on the paper's TartanAir forest test sequences (Table V).",
-                  VO_RPE_COLUMNS)
+                  _paper_columns(VO_RPE_COLUMNS))
     p_rpe.rows = [_reported_vo_row(f, m, VO_RPE_PAPER, VO_RPE_COLUMNS) for f, m in rpe_paper
                   if f.sequence not in measured_seqs]
     p_ate = Table("paper-vo-ate", REPORTED_SECTION, "Visual odometry: ATE per sequence (paper)",
                   _VO_ATE_CAPTION + " ForestVO vs DSO on 200-frame sequences (Table VI) and the paper's ATE "
-                  "comparison (Table VII).", VO_ATE_COLUMNS)
+                  "comparison (Table VII).", _paper_columns(VO_ATE_COLUMNS))
     p_ate.rows = [_reported_vo_row(f, m, VO_ATE_PAPER, VO_ATE_COLUMNS) for f, m in ate_paper
                   if f.sequence not in measured_seqs]
     return [*_vo_mean_tables(results), rpe, ate], [p_rpe, p_ate]
