@@ -234,6 +234,10 @@ def test_demo_site_at_1400px_shows_who_wins(demo_site):
     assert 1300 <= viewport <= 1400, viewport
     pose_ids = re.findall(r'<table class="lb sortable" id="(pose-[^"]+)"', dom)
     assert pose_ids == ["pose-synthforest"]
+    # no leaderboard table scrolls sideways at 1400 px (the provenance table may: it lists every field)
+    overflow = dict((t, int(px)) for px, t in re.findall(
+        r'<div class="scroll" data-overflow-px="(\d+)"><table class="lb sortable" id="([^"]+)"', dom))
+    assert len(overflow) > 10 and {t: px for t, px in overflow.items() if px and t != "provenance"} == {}
     for tid in pose_ids:
         block = _table_html(dom, tid)
         heads = re.findall(r'<th scope="col"[^>]*data-right="(\d+)"[^>]*>(.*?)</th>', block, flags=re.S)
