@@ -193,8 +193,9 @@ def _set_value(v) -> str:
     return v if isinstance(v, str) else json.dumps(v)
 
 
-def _selection_flags(results: Results, run_id: str) -> list[str]:
-    """--pair-stride/--max-pairs that select the run's pair_idx (from per_pair.parquet), when not all pairs."""
+def _selection_flags(results: Results, run_id: str) -> list[str] | None:
+    """--pair-stride/--max-pairs that select the run's pair_idx (from per_pair.parquet), when not all
+    pairs; None when no such flags select them."""
     pp = results.per_pair
     if pp.empty:
         return []
@@ -204,7 +205,7 @@ def _selection_flags(results: Results, run_id: str) -> list[str]:
     step = int(idx[1] - idx[0]) if len(idx) > 1 else 1
     flags = []
     if idx[0] != 0 or (len(idx) > 1 and not np.all(np.diff(idx) == step)):
-        return ["# (its pairs are not a stride/prefix selection; see per_pair.parquet)"]
+        return None
     if step > 1:
         flags.append(f"--pair-stride {step}")
     # --max-pairs shows when another run of the same pair set saw more pairs (else the set may be this size)
@@ -235,12 +236,14 @@ def run_command(results: Results, run_id: str) -> str:
     dev = info.get("device")
     if not isna(dev) and str(dev) != "cpu":
         parts.append(f"--device {_q(str(dev).split(' ')[0])}")
-    parts += _selection_flags(results, run_id)
+    selection = _selection_flags(results, run_id)
+    parts += selection or []
     if not isna(info.get("dataset")):
         parts.append(f"--dataset-label {_q(info['dataset'])}")
     out = results.run_dirs.get(str(run_id))
     parts.append(f"--out {_q(out if out is not None else 'RESULTS_DIR')}")
-    return " \\\n    ".join(parts)
+    note = "" if selection is not None else "\n# its pairs are no --pair-stride/--max-pairs selection: see per_pair.parquet"
+    return " \\\n    ".join(parts) + note
 
 
 def vo_command(results: Results, run_id: str) -> str:

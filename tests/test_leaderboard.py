@@ -779,8 +779,14 @@ def test_runs_on_other_pair_indices_are_not_compared(tmp_path):
     pp = pd.DataFrame({"run_id": ["a"] * 20 + ["b"] * 20, "pair_idx": list(range(0, 40, 2)) + list(range(20)),
                        "group": "g/Easy/P000", "pose_err_deg": np.linspace(0.5, 20.0, 40)})
     pp.to_parquet(res / "per_pair.parquet", index=False)
-    comps, groups = compare_to_best(load_results([res]), {"a": 0.5, "b": 0.4})
+    results = load_results([res])
+    comps, groups = compare_to_best(results, {"a": 0.5, "b": 0.4})
     assert comps["a"].status == comps["b"].status == ALONE and len(groups) == 2
+    # the reproducing commands select those pairs: every 2nd of the set's (at least 39) pairs, the first 20
+    from forestbench.leaderboard.runinfo import run_command
+
+    assert "--pair-stride 2" in run_command(results, "a") and "--max-pairs" not in run_command(results, "a")
+    assert "--pair-stride" not in run_command(results, "b") and "--max-pairs 20" in run_command(results, "b")
 
 
 def test_paper_rows_share_a_table_only_on_the_papers_scenes(tmp_path):
