@@ -898,3 +898,20 @@ def test_numbers_fractions_times_and_counts():
     assert [fmt_metric("median_time_per_pair_ms", v).text for v in (5.254, 88.04, 11234.4)] == ["5.25", "88.0", "11234"]
     assert fmt_metric("mean_n_matches", 321.6).text == "322"
     assert (plain(68.0), plain(0.0), plain(0.5), plain("x"), plain(float("nan"))) == ("68", "0", "0.5", "x", "—")
+
+
+def test_run_summary_prints_the_page_formats(capsys):
+    """`forestbench run`'s closing line: fractions with 3 decimals, counts as integers, plain times."""
+    from types import SimpleNamespace
+
+    from forestbench.cli.run import _print_summary
+
+    values = {"pose_auc@5deg": 0.6121, "pose_auc@10deg": 0.73314, "pose_auc@20deg": 0.8, "mean_n_kpts": 1011.4,
+              "mean_n_matches": 321.6, "inlier_pct": 44.44, "median_time_per_pair_ms": 11234.4}
+    summary = pd.DataFrame({"group": "all", "metric": list(values), "value": list(values.values())})
+    plan = SimpleNamespace(baseline="sift-nn", pairset_path=Path("ps.h5"), pair_indices=range(68), out_dir="out")
+    export = SimpleNamespace(frames_computed=1, pairs_computed=2, frames_cached=3, pairs_cached=4)
+    _print_summary(SimpleNamespace(summary=summary, run_id="r", plan=plan, export=export))
+    line = capsys.readouterr().out.splitlines()[1]
+    assert line.split() == ["pose_auc@5deg=0.612", "pose_auc@10deg=0.733", "pose_auc@20deg=0.800", "mean_n_kpts=1011",
+                            "mean_n_matches=322", "inlier_pct=44.4", "median_time_per_pair_ms=11234"]

@@ -163,5 +163,7 @@ def _print_summary(res) -> None:
     print(f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, {len(res.plan.pair_indices)} pairs "
           f"({e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames and "
           f"{e.pairs_cached} pairs from the cache)")
-    print("  " + "  ".join(f"{k}={alls.get(k, float('nan')):.4g}" for k in keys))
+    from ..leaderboard.tables import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
+
+    print("  " + "  ".join(f"{k}={fmt_metric(k, alls.get(k)).text}" for k in keys))
     print(f"  tables in {res.plan.out_dir}")
