@@ -94,9 +94,6 @@ class Table:
     links: list[tuple[str, str]] = field(default_factory=list)  # (label, href): filled in by the site
     plot_key: str = ""  # plots drawn for this table's rows are anchored here
 
-    def column_texts(self, key: str) -> list[str]:
-        return [r.cells.get(key, Cell(MISSING)).text for r in self.rows]
-
 
 # ---------------------------------------------------------------- formatting
 
@@ -620,15 +617,12 @@ def _vo_dataset(rec: dict, info: dict) -> str:
     return "unknown"
 
 
-def _vo_measured(results: Results, sequences: set[str] | None = None):
+def _vo_measured(results: Results):
     df = results.per_sequence
-    if df.empty:
-        return
     recs = [df.iloc[i].to_dict() for i in range(len(df))]
     recs.sort(key=lambda r: (str(r.get("sequence")), _num(r.get("ate_m")), str(r.get("method")), str(r.get("run_id"))))
     for rec in recs:
-        if sequences is None or str(rec.get("sequence")) in sequences:
-            yield rec, results.run_info(rec.get("run_id")), rec.get("run_id")
+        yield rec, results.run_info(rec.get("run_id")), rec.get("run_id")
 
 
 def _num(v) -> float:
@@ -753,7 +747,6 @@ def _vo_tables(results: Results, reported: list[ReportedValue]) -> tuple[list[Ta
     rpe = Table("vo-rpe", VO_SECTION, "Visual odometry: per-sequence RPE and kitti_score", _VO_RPE_CAPTION + order,
                 VO_RPE_COLUMNS, parquet=VO_PARQUET)
     rpe.rows = [_vo_row(rec, info, rid, results, VO_RPE_FIELDS) for rec, info, rid in _vo_measured(results)]
-    rpe.rows.sort(key=lambda r: (r.cells["sequence"].text, _num(r.cells["rpe1_t"].sort)))
     ate = Table("vo-ate", VO_SECTION, "Visual odometry: ATE per sequence", _VO_ATE_CAPTION + order, VO_ATE_COLUMNS,
                 parquet=VO_PARQUET, plot_key="vo-ate")
     ate.rows = [_vo_row(rec, info, rid, results, VO_ATE_FIELDS) for rec, info, rid in _vo_measured(results)]
@@ -852,7 +845,7 @@ def _slug(s: str) -> str:
 PRETTY_DATASETS = {"tartanair": "TartanAir", "finnforest": "FinnForest", "synthetic": "Synthetic forest"}
 
 
-def datasets(results: Results, reported: list[ReportedValue] = ()) -> list[tuple[str, str]]:
+def datasets(results: Results) -> list[tuple[str, str]]:
     """(key, display name) of every measured matching dataset, in the order of the summary."""
     out: dict[str, str] = {}
     for d in results.summary["dataset"]:
