@@ -915,3 +915,28 @@ def test_run_summary_prints_the_page_formats(capsys):
     line = capsys.readouterr().out.splitlines()[1]
     assert line.split() == ["pose_auc@5deg=0.612", "pose_auc@10deg=0.733", "pose_auc@20deg=0.800", "mean_n_kpts=1011",
                             "mean_n_matches=322", "inlier_pct=44.4", "median_time_per_pair_ms=11234"]
+
+
+def test_pair_set_lines_notes_and_commands_are_escaped(tmp_path):
+    """Trajectory names, pair-set paths and variant values reach the pair-set line, the note and the
+    command: all of them stay text."""
+    from forestbench.leaderboard import build_site
+
+    res = write_results(tmp_path / "res", runs=RUNS[:2], summary={k: SUMMARY[k] for k in ("r-sift-1024", "r-aliked-512")},
+                        per_sequence=(), trajectories=False)
+    runs = pd.read_parquet(res / "runs.parquet")
+    runs["pairset"] = f"/data/{EVIL}.h5"
+    runs.loc[runs["run_id"] == "r-sift-1024", "config_json"] = json.dumps({"max_keypoints": 1024,
+                                                                           "contrast_threshold": EVIL})
+    runs.to_parquet(res / "runs.parquet", index=False)
+    s = pd.read_parquet(res / "summary.parquet")
+    s.loc[s["group"] == GROUP, "group"] = f"{EVIL}/Easy/P000"
+    s.to_parquet(res / "summary.parquet", index=False)
+    site = build_site([res], tmp_path / "site").parent
+    text = (site / "index.html").read_text(encoding="utf-8")
+    assert EVIL not in text and text.count("<script>") == 1
+    assert html.escape(f"{EVIL}/Easy/P000") in text  # the trajectory, named in the pair-set line
+    assert html.escape(f"sift-nn (contrast_threshold={EVIL})") in text  # the variant label
+    assert html.escape(f"--set 'contrast_threshold={EVIL}'") in text  # shell-quoted, then escaped
+    md = (site / "leaderboard.md").read_text(encoding="utf-8")
+    assert EVIL not in md
