@@ -51,15 +51,17 @@ def _auc(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 
 def per_pair_errors(results: Results) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """run_id -> (pair_idx, pose_err_deg, group), sorted by pair_idx (the summary's pair order)."""
+    """run_id -> (pair_idx, pose_err_deg, group), sorted by pair_idx (the summary's pair order);
+    computed once per build (kept in ``results.cache``)."""
+    if "per_pair_errors" in results.cache:
+        return results.cache["per_pair_errors"]
     df = results.per_pair
     out = {}
-    if df.empty:
-        return out
-    for run_id, rows in df.groupby("run_id", sort=False):
+    for run_id, rows in (df.groupby("run_id", sort=False) if not df.empty else ()):
         rows = rows.sort_values("pair_idx", kind="stable")
         out[str(run_id)] = (rows["pair_idx"].to_numpy(np.int64), rows["pose_err_deg"].to_numpy(np.float64),
                             rows["group"].astype(str).to_numpy())
+    results.cache["per_pair_errors"] = out
     return out
 
 

@@ -72,6 +72,8 @@ class Results:
     run_dirs: dict[str, Path] = field(default_factory=dict)
     # the Parquet tables read, as (results folder, file)
     files: list[tuple[Path, Path]] = field(default_factory=list)
+    # values derived once per build (e.g. each run's sorted pair_idx), keyed by what they are
+    cache: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         self._by_run = {str(r["run_id"]): r for r in self.runs.to_dict("records")}

@@ -193,14 +193,21 @@ def _set_value(v) -> str:
     return v if isinstance(v, str) else json.dumps(v)
 
 
+def _pair_indices(results: Results) -> dict[str, np.ndarray]:
+    """run_id -> its sorted pair_idx from per_pair.parquet (computed once per build)."""
+    if "pair_idx" not in results.cache:
+        pp = results.per_pair
+        results.cache["pair_idx"] = {str(r): np.sort(g.to_numpy(np.int64))
+                                     for r, g in pp.groupby("run_id")["pair_idx"]} if not pp.empty else {}
+    return results.cache["pair_idx"]
+
+
 def _selection_flags(results: Results, run_id: str) -> list[str] | None:
     """--pair-stride/--max-pairs that select the run's pair_idx (from per_pair.parquet), when not all
     pairs; None when no such flags select them."""
-    pp = results.per_pair
-    if pp.empty:
-        return []
-    idx = np.sort(pp.loc[pp["run_id"] == run_id, "pair_idx"].to_numpy(np.int64))
-    if not len(idx):
+    pairs = _pair_indices(results)
+    idx = pairs.get(run_id)
+    if idx is None or not len(idx):
         return []
     step = int(idx[1] - idx[0]) if len(idx) > 1 else 1
     flags = []
@@ -210,9 +217,8 @@ def _selection_flags(results: Results, run_id: str) -> list[str] | None:
         flags.append(f"--pair-stride {step}")
     # --max-pairs shows when another run of the same pair set saw more pairs (else the set may be this size)
     h = results.run_info(run_id).get("pairset_hash")
-    counts = pp.groupby("run_id")["pair_idx"].max()
-    others = [int(counts[r]) + 1 for r in counts.index
-              if r != run_id and results.run_info(r).get("pairset_hash") == h]
+    others = [int(i[-1]) + 1 for r, i in pairs.items()
+              if r != run_id and len(i) and results.run_info(r).get("pairset_hash") == h]
     if any(-(-o // step) > len(idx) for o in others):
         flags.append(f"--max-pairs {len(idx)}")
     return flags
