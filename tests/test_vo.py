@@ -269,6 +269,7 @@ n_val = 16
     for col in vo.PER_SEQUENCE_COLUMNS:
         assert col in ps.columns, col
     assert set(ps["method"]) == {"geo-sift", "fvo-tiny"} and (ps["frames"] == 6).all()
+    assert set(ps["dataset"]) == {"synthetic"}  # each sequence's dataset (the leaderboard's VO means use it)
     runs = pd.read_parquet(tmp_path / "res" / "runs.parquet")
     for col in ("run_id", "baseline", "config_json", "config_hash", "device", "threads", "torch_version",
                 "forestbench_version", "started_at"):

@@ -284,4 +284,5 @@ def _sequence_row(run_id: str, method: str, seq_name: str, seq, T: np.ndarray, f
     print(f"  {seq_name}: ATE {met.ate_m:.3f} m, RPE1 {met.rpe1_trans_m:.3f} m / "
           f"{met.rpe1_rot_deg:.2f} deg, {kitti}, {fps:.1f} frames/s", flush=True)
     return {"run_id": run_id, "method": method, "sequence": seq_name, "frames": len(seq),
-            **{k: d[k] for k in PER_SEQUENCE_COLUMNS if k in d}, "fps": fps, "rpe_scale": d["rpe_scale"]}
+            **{k: d[k] for k in PER_SEQUENCE_COLUMNS if k in d}, "fps": fps, "rpe_scale": d["rpe_scale"],
+            "dataset": seq.dataset}  # the sequence's own (a run's sequences may span datasets)
