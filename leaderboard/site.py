@@ -89,19 +89,19 @@ def _csv_text(t) -> str:
 def _take_away(tables, provenance, results, out_dir: Path) -> None:
     """Write each table as ``data/<id>.csv``, copy the results' Parquet files to ``data/results-<k>/``
     and link both from every table (the Parquet files its rows come from)."""
-    copied: dict[str, list[tuple[str, str]]] = {}
+    copied: dict[str, list[tuple[str, str, str]]] = {}  # file name -> (folder, label, href)
     dirs = {str(d): k for k, d in enumerate(results.sources)}
     for d, f in results.files:
         rel = f"data/results-{dirs[str(d)]}/{f.name}"
         (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(f, out_dir / rel)
-        copied.setdefault(f.name, []).append((f"{d.name or d}/{f.name}", rel))
+        copied.setdefault(f.name, []).append((str(d), f"{d.name or d}/{f.name}", rel))
     for t in [*tables, provenance]:
         rel = f"data/{t.id}.csv"
         _write_text(out_dir / rel, _csv_text(t))
         t.links = [("rows as CSV", rel)]
-        if any(r.source == "measured" for r in t.rows):
-            t.links += [link for name in t.parquet for link in copied.get(name, [])]
+        folders = {str(results.run_dirs[r.run_id]) for r in t.rows if r.run_id in results.run_dirs}
+        t.links += [(label, href) for name in t.parquet for d, label, href in copied.get(name, []) if d in folders]
 
 
 def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True) -> Path:
