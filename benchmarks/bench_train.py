@@ -5,7 +5,7 @@
 2. trains configs/train/forestglue_accept.toml (3-layer 64-dim LightGlue, residual-identity
    start, frozen real ALIKED-t16 features) on a few hundred hard homography pairs (difficulty
    1.0, rotations up to 45 deg) for ``--minutes`` after feature extraction;
-3. evaluates best.pt with forestbench.train.evaluate on three held-out splits of the other
+3. evaluates best.pt with forestbench.train.forestglue.heldout on three held-out splits of the other
    forest: two independent hard draws (draw A from P000, draw B from P001, different homography
    seeds) and the saturated easy split (difficulty 0.5, 10 deg, both trajectories), against
    MNN by similarity, MNN by Lowe's ratio and the untrained matcher (step 0), on the same keypoints.

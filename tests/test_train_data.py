@@ -7,6 +7,7 @@ import pytest
 
 from forestbench.conventions import IGNORED
 from forestbench.errors import ConfigError
+from forestbench.geometry import warp_homography
 from forestbench.train.forestglue import homography
 from forestbench.train.forestglue.data import FeatureCache, HomographyFeatureData, collate
 from forestbench.types import Features
@@ -50,7 +51,7 @@ def test_H_0to1_maps_patch0_pixels_to_patch1():
         pair = homography.make_pair(img, rng, {"difficulty": 1.0, "patch_wh": [160, 120]})
         ys, xs = np.mgrid[10:110:7, 10:150:7]
         p0 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
-        p1 = homography.warp_points(pair.H_0to1, p0)
+        p1 = warp_homography(pair.H_0to1, p0)
         inside = (p1[:, 0] > 1) & (p1[:, 0] < 158) & (p1[:, 1] > 1) & (p1[:, 1] < 118)
         assert inside.sum() > 50
         q0, q1 = np.rint(p0[inside]).astype(int), np.rint(p1[inside]).astype(int)
@@ -127,7 +128,7 @@ def test_homography_labels_and_feature_cache(tmp_path):
     m0 = it["gt_matches0"]
     pos = np.flatnonzero(m0 >= 0)
     assert len(pos) > 20
-    proj = homography.warp_points(it["H_0to1"], it["kpts0"][pos])
+    proj = warp_homography(it["H_0to1"], it["kpts0"][pos])
     assert np.linalg.norm(proj - it["kpts1"][m0[pos]], axis=1).max() < 3.0
     assert it["gt_matches1"][m0[pos]].tolist() == pos.tolist()  # labels are mutual
     # a second dataset with the same config reads the cache (same arrays, no extraction)

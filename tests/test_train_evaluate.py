@@ -112,7 +112,7 @@ def test_magsac_recovers_homography_with_outliers():
     rng = np.random.default_rng(0)
     H = np.array([[0.9, -0.2, 30.0], [0.25, 1.1, -12.0], [1e-4, -2e-4, 1.0]])
     p0 = rng.uniform(0, 300, size=(120, 2))
-    from forestbench.train.forestglue.homography import warp_points
+    from forestbench.geometry import warp_homography as warp_points
 
     p1 = warp_points(H, p0)
     p1[:40] = rng.uniform(0, 300, size=(40, 2))  # a third are outliers

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 
 from forestbench.cache import atomic_path
@@ -119,8 +120,6 @@ def fit(task: Task, conf: dict, out: str | Path, *, resume: bool = False, overwr
     Under torchrun every process calls it (after :func:`ddp.init_from_env`); they train one model
     together and rank 0 validates and writes every file.
     """
-    import pandas as pd
-
     out, dist = Path(out), ddp.current()
     if resume and overwrite:
         raise ConfigError("--resume continues the run in --out and --overwrite replaces it: give one of them")
@@ -130,14 +129,14 @@ def fit(task: Task, conf: dict, out: str | Path, *, resume: bool = False, overwr
     out.mkdir(parents=True, exist_ok=True)
     handler = _log_to(out / "train.log") if dist.is_main else None
     try:
-        return _fit(task, conf, out, dist, resume, pd)
+        return _fit(task, conf, out, dist, resume)
     finally:
         if handler is not None:
             logging.getLogger("forestbench").removeHandler(handler)
             handler.close()
 
 
-def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool, pd) -> dict:
+def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool) -> dict:
     t = conf["train"]
     if int(t["num_threads"]) > 0:
         torch.set_num_threads(int(t["num_threads"]))
@@ -261,8 +260,6 @@ def _finish_epoch(run: _Run, state: _State, row: dict, t0: float) -> None:
 
 
 def _write_metrics(rows: list, out: Path) -> None:
-    import pandas as pd
-
     df = pd.DataFrame(rows)
     with atomic_path(out / "metrics.csv", overwrite=True) as tmp:
         df.to_csv(tmp, index=False)

@@ -92,14 +92,6 @@ def _not_photo(folder: str) -> bool:
     return f.startswith(("depth", "seg_", "flow")) or "mask" in f
 
 
-def warp_points(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Apply a homography (3, 3) to points (N, 2); returns (N, 2) float64 (inf where w == 0)."""
-    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
-    h = np.concatenate([pts, np.ones((len(pts), 1))], axis=1) @ np.asarray(H, dtype=np.float64).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return h[:, :2] / h[:, 2:3]
-
-
 def _rotation(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s], [s, c]])
