@@ -135,6 +135,8 @@ def fetch_weight(spec: WeightSpec, weights_dir: str | os.PathLike | None = None,
 
     from tqdm import tqdm
 
+    from forestbench.cache import atomic_path
+
     if not spec.download_url:
         raise WeightsError(
             f"{spec.filename} has no direct download link; get it from {spec.url} ({spec.licence}) and put it "
@@ -145,11 +147,10 @@ def fetch_weight(spec: WeightSpec, weights_dir: str | os.PathLike | None = None,
     if target.exists() and not overwrite:
         raise WeightsError(f"{target} exists; pass --overwrite to download it again")
     root.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f"{target.name}.part-{os.getpid()}")
     opener = opener or urllib.request.urlopen
     h = hashlib.sha256()
     try:
-        with opener(spec.download_url) as resp, open(tmp, "wb") as out:
+        with atomic_path(target, overwrite=True) as tmp, opener(spec.download_url) as resp, open(tmp, "wb") as out:
             length = resp.headers.get("Content-Length") if hasattr(resp, "headers") else None
             # disable=None: a bar on a terminal only, so logs and tests stay clean.
             with tqdm(total=int(length) if length else None, unit="B", unit_scale=True, desc=spec.filename,
@@ -161,17 +162,13 @@ def fetch_weight(spec: WeightSpec, weights_dir: str | os.PathLike | None = None,
                     h.update(block)
                     out.write(block)
                     bar.update(len(block))
-        if spec.sha256 is not None and h.hexdigest() != spec.sha256:
-            raise WeightsError(
-                f"{spec.download_url}: downloaded file has sha256 {h.hexdigest()}, expected {spec.sha256}; "
-                f"nothing was written to {target}"
-            )
-        os.replace(tmp, target)
+            if spec.sha256 is not None and h.hexdigest() != spec.sha256:  # atomic_path then removes the file
+                raise WeightsError(
+                    f"{spec.download_url}: downloaded file has sha256 {h.hexdigest()}, expected {spec.sha256}; "
+                    f"nothing was written to {target}"
+                )
     except OSError as exc:
         raise WeightsError(f"{spec.download_url}: download failed: {exc}") from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return target
 
 

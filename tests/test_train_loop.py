@@ -96,3 +96,29 @@ def test_time_limit_counts_training_only(tmp_path):
     res = loop.fit(Line(conf, step_s=0.1), conf, tmp_path / "slow_steps")  # 0.4 s per epoch
     assert res["metrics"]["epoch"].tolist() == [0]
     assert res["metrics"]["time_s"].iloc[0] >= 0.4
+
+
+def test_atomic_path_writes_files_and_folders_whole(tmp_path):
+    """The one atomic-write helper (checkpoints, tables, feature caches, rendered trajectories): nothing
+    appears before the block succeeds, a failed block leaves the old target, a folder replaces a folder."""
+    from forestbench.cache import atomic_path
+
+    target = tmp_path / "f.txt"
+    with atomic_path(target) as tmp:
+        tmp.write_text("one")
+        assert not target.exists() and tmp.name.startswith(".")  # a killed write leaves no visible file
+    with pytest.raises(CacheExistsError):
+        with atomic_path(target):
+            pass
+    with pytest.raises(RuntimeError):
+        with atomic_path(target, overwrite=True) as tmp:
+            tmp.write_text("two")
+            raise RuntimeError("interrupted")
+    assert target.read_text() == "one" and sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]
+    folder = tmp_path / "P000"
+    for text in ("old", "new"):
+        with atomic_path(folder, overwrite=True) as tmp:
+            tmp.mkdir()
+            (tmp / "frame.txt").write_text(text)
+    assert (folder / "frame.txt").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["P000", "f.txt"]  # the old folder is gone
