@@ -120,10 +120,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights-dir", default=str(REPO.parent / "shared" / "weights"),
                     help="folder holding aliked-t16.pth (default: ../shared/weights)")
-    ap.add_argument("--minutes", type=float, default=5.0, help="training time budget after feature extraction")
+    ap.add_argument("--minutes", type=float, default=5.0,
+                    help="training time budget (train.time_limit_s; feature extraction is not counted)")
     ap.add_argument("--out", default=None, help="work folder (default: a temporary folder); a rerun reuses "
-                                                "its frames and feature caches and continues the run for "
-                                                "another --minutes (use a new folder to reproduce a result)")
+                                                "its frames and feature caches and resumes the run, whose "
+                                                "budget counts the training of every session: give a larger "
+                                                "--minutes to train on (use a new folder to reproduce a result)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch CPU threads (default 1: on a shared machine extra threads spin and run slower)")
     ap.add_argument("--test-pairs", type=int, default=64, help="held-out homography pairs per split (default 64)")

@@ -46,6 +46,7 @@ def register(sub) -> None:
 
 
 def _run(args) -> int:
+    # deferred: torch and the trainers load only when `forestbench train` runs (`forestbench --help` stays fast)
     from forestbench.registry import parse_set_args
     from forestbench.train import ddp
 
@@ -85,7 +86,7 @@ def _report(res: dict, conf: dict) -> None:
 
 
 def _evaluate(conf: dict, checkpoint) -> int:
-    from forestbench.train.forestglue.heldout import evaluate_from_config, summary_lines
+    from forestbench.train.forestglue.heldout import evaluate_from_config, summary_lines  # deferred: as in _run
 
     table, path = evaluate_from_config(conf, checkpoint, device=str(conf["train"]["device"]))
     for line in summary_lines(table):

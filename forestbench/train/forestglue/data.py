@@ -21,6 +21,7 @@ from typing import Sequence
 import h5py
 import numpy as np
 import torch
+from kornia.feature import ALIKED
 
 from forestbench.baselines.aliked import aliked_features, build_aliked
 from forestbench.baselines.superpoint import SuperPoint, input_channels, multimodal_from_pretrained, superpoint_features
@@ -106,8 +107,6 @@ class FrozenExtractor:
         return find_weight(WeightSpec(filename, None, "see baselines", "see forestbench weights list"), weights_dir)
 
     def _build_aliked(self, weights_dir):
-        from kornia.feature import ALIKED  # kornia's model class itself, only for random weights
-
         c = self.conf
         if c["weights"] == "random":
             torch.manual_seed(int(c["random_seed"]))
@@ -282,16 +281,6 @@ class HomographyFeatureData:
         return item
 
 
-def _pair_views(ps, i: int) -> tuple[View, View, object]:
-    """The two Views of pair ``i`` of a PairSet (with depth / right image when the set has them)."""
-    p = ps[i]
-    if hasattr(p, "idx0") and hasattr(ps, "view"):
-        return ps.view(int(p.idx0)), ps.view(int(p.idx1)), p
-    v0 = View(image=p.image0, K=p.K0, depth=p.depth0, name=getattr(p, "name0", ""))
-    v1 = View(image=p.image1, K=p.K1, depth=p.depth1, name=getattr(p, "name1", ""))
-    return v0, v1, p
-
-
 class DepthFeatureData:
     """Labelled feature pairs from a pair set: depth + pose labels with occlusion check and colour filter."""
 
@@ -321,7 +310,8 @@ class DepthFeatureData:
             hit = self.cache.get(key)
             if hit is not None:
                 return hit
-        v0, v1, p = _pair_views(self.ps, self.indices[i])
+        p = self.ps[self.indices[i]]  # views with depth (and the right image when the set has it)
+        v0, v1 = self.ps.view(int(p.idx0)), self.ps.view(int(p.idx1))
         if v0.depth is None or v1.depth is None:
             raise InputError("depth fine-tuning needs a pair set with depth", path=self.path)
         f0, f1 = self.extractor(v0), self.extractor(v1)
