@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
+from tqdm import tqdm
 
 from forestbench.cache import atomic_path
 from forestbench.errors import CacheExistsError, ConfigError
@@ -192,8 +193,6 @@ class _Run:
 
 def _train_epoch(run: _Run, state: _State, epoch: int) -> dict:
     """One epoch of optimiser steps; the metrics row (loss means over steps and processes)."""
-    from tqdm import tqdm
-
     t, dist = run.conf["train"], run.dist
     lr = run.task.lr(epoch)
     for g in run.opt.param_groups:
