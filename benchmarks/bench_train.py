@@ -5,7 +5,7 @@
 2. trains configs/train/forestglue_accept.toml (3-layer 64-dim LightGlue, residual-identity
    start, frozen real ALIKED-t16 features) on a few hundred hard homography pairs (difficulty
    1.0, rotations up to 45 deg) for ``--minutes`` after feature extraction;
-3. evaluates best.pt with forestbench.train.evaluate on three held-out splits of the other
+3. evaluates best.pt with forestbench.train.forestglue.heldout on three held-out splits of the other
    forest: two independent hard draws (draw A from P000, draw B from P001, different homography
    seeds) and the saturated easy split (difficulty 0.5, 10 deg, both trajectories), against
    MNN by similarity, MNN by Lowe's ratio and the untrained matcher (step 0), on the same keypoints.
@@ -121,10 +121,12 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights-dir", default=str(REPO.parent / "shared" / "weights"),
                     help="folder holding aliked-t16.pth (default: ../shared/weights)")
-    ap.add_argument("--minutes", type=float, default=5.0, help="training time budget after feature extraction")
+    ap.add_argument("--minutes", type=float, default=5.0,
+                    help="training time budget (train.time_limit_s; feature extraction is not counted)")
     ap.add_argument("--out", default=None, help="work folder (default: a temporary folder); a rerun reuses "
-                                                "its frames and feature caches and continues the run for "
-                                                "another --minutes (use a new folder to reproduce a result)")
+                                                "its frames and feature caches and resumes the run, whose "
+                                                "budget counts the training of every session: give a larger "
+                                                "--minutes to train on (use a new folder to reproduce a result)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch CPU threads (default 1: on a shared machine extra threads spin and run slower)")
     ap.add_argument("--test-pairs", type=int, default=64, help="held-out homography pairs per split (default 64)")
