@@ -17,6 +17,7 @@ relative to ``source_root`` (overridable on open, since datasets move).
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
 import zlib

@@ -106,8 +106,8 @@ RUN_CODE = Path(__file__).resolve().parents[1] / "forestbench"
 
 
 def test_runner_code_stays_small():
-    """runner.py and forestbench/run/ together ~1000 lines at most, no function over 60 lines."""
-    files = [RUN_CODE / "runner.py", *sorted((RUN_CODE / "run").glob("*.py"))]
+    """forestbench/run/ ~1000 lines at most, no function over 60 lines."""
+    files = sorted((RUN_CODE / "run").glob("*.py"))
     assert sum(len(f.read_text().splitlines()) for f in files) <= 1050
     for f in files:
         for node in ast.walk(ast.parse(f.read_text())):

@@ -71,9 +71,15 @@ class MethodMatches:
 
 # -- bootstrap --------------------------------------------------------------------------------------
 def pair_resamples(frame_of_pair: np.ndarray, n: int, seed: int) -> np.ndarray:
-    """(n, n_pairs) multiplicity of every pair when whole source frames are resampled with replacement."""
-    conf = bootstrap.BootstrapConfig(n_resamples=max(int(n), 1), min_groups=1, seed=int(seed))
-    return bootstrap.resample_weights(frame_of_pair, int(n), bootstrap.rng_for("heldout", conf.seed), conf)
+    """(n, n_pairs) multiplicity of every pair when whole source frames are resampled with replacement.
+
+    The two-stage bootstrap with one block as long as each frame's run of pairs: stage 2 then
+    keeps every pair of a drawn frame once, so frames are drawn whole (the pairs cut from one
+    image share its texture and are not independent).
+    """
+    _, sizes = np.unique(np.asarray(frame_of_pair), return_counts=True)
+    rng = bootstrap.rng_for("heldout", int(seed))
+    return bootstrap.two_stage_weights(np.asarray(frame_of_pair), sizes, max(int(n), 1), rng)[0]
 
 
 def _interval(samples, ci: float):
