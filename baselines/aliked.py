@@ -86,6 +86,15 @@ class AlikedNN(NearestNeighbourMatching, Baseline):
     weights = catalog.specs(*catalog.BASELINES["aliked-nn"].weights)
     licence = catalog.BASELINES["aliked-nn"].licence
     needs_gpu = False
+    extractor, extractor_input = "aliked", "rgb"
+    extractor_keys = ("model_name", "detection_threshold", "nms_radius")
+
+    @classmethod
+    def required_weights(cls, conf: dict) -> tuple[WeightSpec, ...]:
+        """The one variant file a (merged) config loads."""
+        return (aliked_weight_spec(conf["model_name"]),)
+
+    extractor_weights = required_weights
 
     def _setup(self) -> None:
         c = self.conf

@@ -34,11 +34,32 @@ class Baseline:
     needs_gpu: ClassVar[bool] = False  # True when CPU runs are impractical (still allowed)
     #: Inputs a view must carry beyond the RGB image: subset of {"depth", "image_right"}.
     requires: ClassVar[frozenset] = frozenset()
+    #: Sparse baselines whose features come from a named extractor: its name ("aliked", "sift", ...),
+    #: the image it reads ("rgb" or "gray") and the keys of the conf it reads besides max_keypoints
+    #: and device; every other key configures the matcher. Two configs with the same
+    #: ``extractor_config`` must give the same features (the runner shares them; a test checks it).
+    extractor: ClassVar[str] = ""
+    extractor_input: ClassVar[str] = ""
+    extractor_keys: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, **conf):
         self.conf = merge_config({**COMMON_CONF, **self.default_conf}, conf, f"baseline {self.name!r}")
         self.device = str(self.conf["device"])
         self._setup()
+
+    @classmethod
+    def extractor_config(cls, conf: dict) -> dict | None:
+        """What decides the features of a merged config (its weight files apart); None when the
+        baseline names no extractor (dense matchers, or features that only this baseline makes)."""
+        if cls.kind != "sparse" or not cls.extractor:
+            return None
+        keys = ("max_keypoints", "device", *cls.extractor_keys)
+        return {"extractor": cls.extractor, "input": cls.extractor_input, **{k: conf[k] for k in keys}}
+
+    @classmethod
+    def extractor_weights(cls, conf: dict) -> tuple[WeightSpec, ...]:
+        """The weight files the extractor of a merged config loads (a subset of the baseline's)."""
+        return ()
 
     # -- to implement -------------------------------------------------------------------------
     def _setup(self) -> None:

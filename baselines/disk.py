@@ -82,6 +82,12 @@ class DiskNN(NearestNeighbourMatching, Baseline):
     weights = (DISK_WEIGHTS,)
     licence = catalog.BASELINES["disk-nn"].licence
     needs_gpu = False
+    extractor, extractor_input = "disk", "rgb"
+    extractor_keys = ("nms_window", "score_threshold")
+
+    @classmethod
+    def extractor_weights(cls, conf: dict):
+        return (DISK_WEIGHTS,)
 
     def _setup(self) -> None:
         self.model = build_disk(self.weight_path(DISK_WEIGHTS), self.device)

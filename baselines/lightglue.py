@@ -197,6 +197,13 @@ class DiskLightGlue(_LightGlueBaseline):
     }
     weights = catalog.specs(*catalog.BASELINES["disk-lightglue"].weights)
     licence = catalog.BASELINES["disk-lightglue"].licence
+    extractor, extractor_input, extractor_keys = "disk", "rgb", ("nms_window", "score_threshold")  # disk-nn's
+
+    @classmethod
+    def extractor_weights(cls, conf: dict):
+        from .disk import DISK_WEIGHTS
+
+        return (DISK_WEIGHTS,)
 
     def _setup_extractor(self) -> None:
         from .disk import DISK_WEIGHTS, build_disk
@@ -224,6 +231,17 @@ class AlikedLightGlue(_LightGlueBaseline):
     licence = catalog.BASELINES["aliked-lightglue"].licence
     #: aliked_lightglue.pth was trained on aliked-n16 descriptors (128-D); other variants do not fit it.
     model_name = "aliked-n16"
+    extractor, extractor_input, extractor_keys = "aliked", "rgb", ("detection_threshold", "nms_radius")
+
+    @classmethod
+    def extractor_config(cls, conf: dict) -> dict:
+        return {**super().extractor_config(conf), "model_name": cls.model_name}  # as aliked-nn's
+
+    @classmethod
+    def extractor_weights(cls, conf: dict):
+        from .aliked import aliked_weight_spec
+
+        return (aliked_weight_spec(cls.model_name),)
 
     def _setup_extractor(self) -> None:
         from .aliked import aliked_weight_spec, build_aliked
@@ -249,6 +267,14 @@ class SuperPointLightGlue(_LightGlueBaseline):
     }
     weights = catalog.specs(*catalog.BASELINES["superpoint-lightglue"].weights)
     licence = catalog.BASELINES["superpoint-lightglue"].licence
+    extractor, extractor_input = "superpoint", "gray"
+    extractor_keys = ("nms_radius", "detection_threshold", "remove_borders")
+
+    @classmethod
+    def extractor_weights(cls, conf: dict):
+        from .superpoint import SUPERPOINT_WEIGHTS
+
+        return (SUPERPOINT_WEIGHTS,)
 
     def _setup_extractor(self) -> None:
         from .superpoint import SUPERPOINT_WEIGHTS, load_superpoint

@@ -26,6 +26,8 @@ class OrbNN(NearestNeighbourMatching, Baseline):
         "ratio_th": None,  # Lowe's ratio test on Hamming distances; null disables it
         "max_distance": None,  # drop matches at or beyond this many differing bits (of 256); null disables
     }
+    extractor, extractor_input = "orb", "gray"
+    extractor_keys = ("scale_factor", "n_levels", "edge_threshold", "patch_size", "fast_threshold")
     weights = ()
     licence = catalog.BASELINES["orb-nn"].licence
     needs_gpu = False

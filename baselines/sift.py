@@ -52,6 +52,8 @@ class SiftNN(NearestNeighbourMatching, Baseline):
         "mutual": True,  # keep only mutual nearest neighbours
         "max_distance": None,  # drop matches at or beyond this L2 descriptor distance; null disables it
     }
+    extractor, extractor_input = "sift", "gray"
+    extractor_keys = ("n_octave_layers", "contrast_threshold", "edge_threshold", "sigma", "root_sift")
     weights = ()
     licence = catalog.BASELINES["sift-nn"].licence
     needs_gpu = False

@@ -344,6 +344,12 @@ class SuperPointSuperGlue(Baseline):
     }
     # Class-level: the default (outdoor) files; an instance lists the files it really loaded.
     weights = (SUPERPOINT_WEIGHTS, SUPERGLUE_WEIGHTS["outdoor"])
+    extractor, extractor_input = "superpoint", "gray"  # as superpoint-lightglue's
+    extractor_keys = ("nms_radius", "detection_threshold", "remove_borders")
+
+    @classmethod
+    def extractor_weights(cls, conf: dict) -> tuple[WeightSpec, ...]:
+        return (SUPERPOINT_WEIGHTS,)
 
     @classmethod
     def required_weights(cls, conf: dict) -> tuple[WeightSpec, ...]:

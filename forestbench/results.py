@@ -71,6 +71,24 @@ def write_run(results_dir: str | Path, run_row: dict, per_pair, summary) -> None
             _replace_rows(table_path(results_dir, table), new[table], {run_id})
 
 
+def stored_run(results_dir: str | Path, run_id: str, pair_indices, version: str):
+    """(per_pair, summary) of ``run_id`` as stored in ``results_dir``, or None unless runs.parquet
+    records the run with forestbench ``version`` and per_pair.parquet holds exactly its pairs, in order."""
+    import pandas as pd
+
+    paths = {t: table_path(results_dir, t) for t in TABLES}
+    if not all(p.exists() for p in paths.values()):
+        return None
+    # Writes replace a table by a rename, so a read sees a whole table without the lock.
+    tables = {t: pd.read_parquet(p, filters=[("run_id", "==", run_id)]) for t, p in paths.items()}
+    runs, per_pair, summary = tables["runs"], tables["per_pair"], tables["summary"]
+    if len(runs) != 1 or str(runs["forestbench_version"].iloc[0]) != version or not len(summary):
+        return None
+    if per_pair["pair_idx"].tolist() != [int(p) for p in pair_indices]:
+        return None
+    return per_pair.reset_index(drop=True), summary.reset_index(drop=True)
+
+
 def upsert_rows(results_dir: str | Path, table: str, df, run_ids) -> Path:
     """Replace the rows of ``run_ids`` in RESULTS_DIR/<table>.parquet with ``df``, keep every other row.
 

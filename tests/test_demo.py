@@ -12,6 +12,11 @@ def test_demo_matrix_is_package_data():
     assert str(m["_path"]).endswith("forestbench/cli/demo.toml")
     assert {"sift-nn", "orb-nn", "aliked-nn"} <= set(m["baselines"])
     assert m["pairsets"] == ["pairsets/synthforest.h5"] and m["dataset_label"] == "synthforest"
+    from forestbench.run.matrix import _budgets
+
+    for paper in ("aliked-lightglue", "disk-nn", "disk-lightglue"):  # at 1024, on aliked-nn's / one DISK extraction
+        assert paper in m["baselines"] and _budgets(m, paper) == [1024]
+    assert 1024 in _budgets(m, "aliked-nn")
 
 
 def _sessions(cache_dir):

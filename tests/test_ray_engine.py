@@ -123,7 +123,8 @@ def distinct_frames(pairset: Path) -> int:
 
 
 def cache_files(results: Path) -> list[str]:
-    return sorted(p.name for p in (results / "cache").iterdir())
+    """Names of the files of the matches caches (cache/) and the features caches (cache/features/)."""
+    return sorted(p.name for p in (results / "cache").rglob("*") if p.is_file())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -133,11 +134,14 @@ def test_same_tables_as_serial(sharded, serial, pairset):
     assert_same_tables(results, serial, report.run_ids)
     per_cache: dict = {}
     for e in report.exports:
-        per_cache.setdefault(Path(e["shard"]).name.split(".shard-")[0], []).append(e)
-    assert len(per_cache) == 4 and all(len(v) >= 3 for v in per_cache.values())
-    for exports in per_cache.values():  # every frame extracted exactly once per cache
-        assert sum(e["extract_calls"] for e in exports) == distinct_frames(pairset)
-        assert sum(e["pairs_computed"] for e in exports) == 22
+        shard = Path(e["shard"])
+        per_cache.setdefault((shard.parent.name, shard.name.split(".shard-")[0]), []).append(e)
+    # A features cache and a matches cache per (baseline, budget), each filled by 3+ shards.
+    assert sorted(k[0] for k in per_cache) == ["cache"] * 4 + ["features"] * 4
+    assert all(len(v) >= 3 for v in per_cache.values())
+    for (folder, _), exports in per_cache.items():  # every frame extracted exactly once per extractor config
+        extracted, matched = (sum(e[k] for e in exports) for k in ("extract_calls", "pairs_computed"))
+        assert (extracted, matched) == ((distinct_frames(pairset), 0) if folder == "features" else (0, 22))
     assert all(n.endswith(".h5") and ".shard-" not in n and ".broken-" not in n for n in cache_files(results))
 
 
@@ -161,9 +165,12 @@ def test_rerun_computes_nothing_and_a_serial_run_reuses_the_cache(sharded, pairs
     again = run_matrix_ray(results.parent / "matrix.toml", results, progress=False,
                            options=EngineOptions(address=cluster.address, shard_pairs=8))
     assert again.exports == [] and again.run_ids == report.run_ids
-    res = run_benchmark_detailed(pairset, "sift-nn", {"max_keypoints": BUDGETS[0]}, out_dir=results, progress=False,
-                                 dataset_label="synthforest")
-    assert res.run_id in report.run_ids
+    same = run_benchmark_detailed(pairset, "sift-nn", {"max_keypoints": BUDGETS[0]}, out_dir=results,
+                                  progress=False, dataset_label="synthforest")
+    assert same.run_id in report.run_ids and same.reused  # the tables the Ray run stored
+    res = run_benchmark_detailed(pairset, "sift-nn", {"max_keypoints": BUDGETS[0]}, "opencv", out_dir=results,
+                                 progress=False, dataset_label="synthforest")  # another run on the same caches
+    assert res.run_id not in report.run_ids
     assert (res.export.frames_computed, res.export.pairs_computed) == (0, 0)
     assert res.export.frames_cached == distinct_frames(pairset) and res.export.pairs_cached == 22
 
@@ -239,10 +246,12 @@ def test_weights_missing_only_on_the_workers_skip_the_baseline_as_a_serial_run(c
     assert skipped == ["disk-nn"]
     warnings = [r.getMessage() for r in caplog.records if r.getMessage().startswith("SKIPPED disk-nn")]
     assert len(warnings) == 1 and f"weight file {spec.filename}" in warnings[0]
-    # One block task per trajectory (2), each failing once; no export of disk-nn finished.
-    assert [e["what"] for e in report.weights_errors] == ["export", "export"]
-    assert all(spec.filename in e["error"] and "-disk-nn-" in e["cache"] for e in report.weights_errors)
-    assert not [e for e in report.exports if "-disk-nn-" in e["shard"]]
+    # One features task (24 frames, 100 a shard), failing once; no export of disk-nn finished, none of
+    # its matches submitted.
+    assert [e["what"] for e in report.weights_errors] == ["export"]
+    assert all(spec.filename in e["error"] and "/features/" in e["cache"] and "-disk-" in e["cache"]
+               for e in report.weights_errors)
+    assert not [e for e in report.exports if "-disk-" in e["shard"]]
     runs = pd.read_parquet(tmp_path / "results" / "runs.parquet")
     assert list(runs["baseline"]) == ["orb-nn"] and report.run_ids == list(runs["run_id"])
     assert_same_tables(tmp_path / "results", serial, report.run_ids)
@@ -317,7 +326,7 @@ def test_a_killed_worker_is_retried_without_recomputing_what_it_stored(cluster, 
     thread.start()
     killed = None
     while thread.is_alive() and killed is None:
-        for shard in (out / "cache").glob("*.shard-*.h5") if (out / "cache").is_dir() else []:
+        for shard in (out / "cache").rglob("*.shard-*.h5") if (out / "cache").is_dir() else []:
             stored = _done_in_copy(shard, tmp_path)
             pid = _holder_of(shard.resolve(), os.getpid()) if stored else None
             if pid is not None:  # the worker has stored items and still writes the shard
@@ -373,15 +382,15 @@ def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, seri
     matrix = write_matrix(tmp_path, pairset, ["orb-nn"], BUDGETS)
     try:
         driver = _cli(matrix, out, env)
-        while driver.poll() is None:  # kill once the cache holds merged items and shards are in flight
-            caches = [p for p in (out / "cache").glob("*.h5") if ".shard-" not in p.name] if out.exists() else []
-            if any(_done_in_copy(c, tmp_path) for c in caches) and list((out / "cache").glob("*.shard-*")):
+        while driver.poll() is None:  # kill once a cache holds merged items and shards are in flight
+            caches = [p for p in (out / "cache").rglob("*.h5") if ".shard-" not in p.name] if out.exists() else []
+            if any(_done_in_copy(c, tmp_path) for c in caches) and list((out / "cache").rglob("*.shard-*")):
                 break
             time.sleep(0.02)
         assert driver.poll() is None, "the driver finished before it could be killed:\n" + driver.stdout.read()
         driver.kill()
         driver.wait()
-        caches = [p for p in (out / "cache").glob("*.h5") if ".shard-" not in p.name]
+        caches = [p for p in (out / "cache").rglob("*.h5") if ".shard-" not in p.name]
         stored = sum(_done_in_copy(c, tmp_path, g) for c in caches for g in ("features", "matches"))
         deadline = time.time() + 60
         while _ray_processes(ray_tmp) and time.time() < deadline:
@@ -407,8 +416,10 @@ def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, seri
     assert_same_tables(out, serial, run_ids)
     for cache in (out / "cache").glob("*.h5"):
         with h5py.File(cache, "r") as h5:
-            assert len(done_items(h5["features"])) == len(h5["features"]) == distinct_frames(pairset)
             assert len(done_items(h5["matches"])) == len(h5["matches"]) == 22
+    for cache in (out / "cache" / "features").glob("*.h5"):
+        with h5py.File(cache, "r") as h5:
+            assert len(done_items(h5["features"])) == len(h5["features"]) == distinct_frames(pairset)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -450,3 +461,22 @@ def test_vo_bench_one_task_per_trajectory_same_rows_as_serial(cluster, tmp_path)
     got, want = (pd.read_parquet(tmp_path / d / "per_sequence.parquet").drop(columns="fps") for d in ("ray", "serial"))
     pd.testing.assert_frame_equal(got, want)
     assert run_bench_ray(matrix, tmp_path / "ray", options=EngineOptions(address=cluster.address))["tasks"] == []
+
+
+def test_matchers_of_one_extractor_share_its_features_on_ray(cluster, pairset, tmp_path):
+    """aliked-nn + aliked-lightglue at one budget (random weights): one features cache, each frame
+    extracted once across both baselines' tasks, the matches tasks reading it."""
+    from forestbench.baselines import aliked, lightglue
+
+    weights = tmp_path / "weights"
+    aliked.save_random_weights(weights / "aliked-n16.pth", "aliked-n16")
+    lightglue.save_random_weights(weights / "aliked_lightglue.pth", "aliked")
+    report = run_matrix_ray(write_matrix(tmp_path, pairset, ["aliked-nn", "aliked-lightglue"], [64]),
+                            tmp_path / "results", progress=False, weights_dir=str(weights),
+                            options=EngineOptions(address=cluster.address, shard_pairs=12))
+    assert len(report.run_ids) == 2
+    features = [e for e in report.exports if Path(e["shard"]).parent.name == "features"]
+    assert len({Path(e["shard"]).name.split(".shard-")[0] for e in features}) == 1
+    assert sum(e["extract_calls"] for e in report.exports) == distinct_frames(pairset)
+    assert sum(e["pairs_computed"] for e in report.exports) == 2 * 22
+    assert len([n for n in cache_files(tmp_path / "results") if n.endswith(".h5")]) == 3

@@ -7,72 +7,66 @@ import numpy as np
 import pytest
 
 from forestbench.distributed import shards as sh
-from forestbench.errors import CacheExistsError
-from forestbench.run import CACHE_KIND, CACHE_SCHEMA_VERSION, done_items, open_cache, read_features, read_matches
+from forestbench.errors import CacheExistsError, SchemaError
+from forestbench.run import CACHE_KIND, CACHE_SCHEMA_VERSION, FEATURES_KIND, done_items, open_cache, read_features
+from forestbench.run import read_matches
 from forestbench.run.predictions import write_features, write_matches
 from forestbench.types import Features, Matches
 
 CONFIG = {"pairset_hash": "p" * 16, "baseline": "orb-nn", "conf": {"max_keypoints": 8}, "weights_sha256": {}}
+FEATURES_CONFIG = {"pairset_hash": "p" * 16, "extractor": {"extractor": "orb", "max_keypoints": 8},
+                   "weights_sha256": {}}
 
 
-def test_split_group_assigns_every_pair_once_and_frames_in_contiguous_blocks():
-    # One trajectory of 10 frames: consecutive pairs and gap-2 pairs (17 pairs).
-    pair_frames = np.array([(i, i + 1) for i in range(9)] + [(i, i + 2) for i in range(8)], np.int64)
-    pairs = np.arange(len(pair_frames))
-    blocks, follow = sh.split_group(pair_frames, pairs, set(range(10)), set(), shard_pairs=6)
-    assert len(blocks) == 3  # ceil(17 / 6)
-    frames = [f for b, _ in blocks for f in b]
-    assert frames == list(range(10))  # each frame in exactly one block, in order
-    assert all(b == list(range(b[0], b[-1] + 1)) for b, _ in blocks)
-    inside = [p for _, ps in blocks for p in ps]
-    assert sorted(inside + follow) == pairs.tolist() and len(set(inside)) == len(inside)
-    for b, ps in blocks:
-        assert all(set(pair_frames[p]) <= set(b) for p in ps)
-    assert follow and all(not any(set(pair_frames[p]) <= set(b) for b, _ in blocks) for p in follow)
-
-
-def test_split_group_sends_pairs_of_cached_frames_to_follow_ups():
-    pair_frames = np.array([(0, 1), (1, 2), (2, 3)], np.int64)
-    blocks, follow = sh.split_group(pair_frames, np.array([0, 1, 2]), {2, 3}, {0, 1}, shard_pairs=10)
-    assert blocks == [([2, 3], [2])] and follow == [0, 1]
-
-
-def _item_files(tmp_path, n_frames=3, pairs=(0, 1)):
+def _features_shard(tmp_path, n_frames=3):
     rng = np.random.default_rng(0)
-    shard = tmp_path / "c.shard-aa.h5"
-    with open_cache(shard, CONFIG) as h5:
+    shard = tmp_path / "f.shard-aa.h5"
+    with open_cache(shard, FEATURES_CONFIG, kind=FEATURES_KIND) as h5:
         for f in range(n_frames):
             feats = Features(rng.random((5, 2), np.float32), rng.random(5, np.float32),
                              rng.integers(0, 255, (5, 32)).astype(np.uint8), (64, 48), {})
             write_features(h5, f, feats, 1.5, warmup=f == 0, session="s1")
-        for p in pairs:
-            m = Matches(rng.random((2, 2), np.float32), rng.random((2, 2), np.float32), rng.random(2, np.float32),
-                        np.array([0, 1]), np.array([1, 2]))
-            write_matches(h5, p, m, 0.5, warmup=False, session="s1")
         h5["features"].create_group("9")  # a half-written item: not done, never merged
     return shard
 
 
+def _item_files(tmp_path, pairs=(0, 1)):
+    rng = np.random.default_rng(0)
+    shard = tmp_path / "c.shard-aa.h5"
+    with open_cache(shard, CONFIG) as h5:
+        for p in pairs:
+            m = Matches(rng.random((2, 2), np.float32), rng.random((2, 2), np.float32), rng.random(2, np.float32),
+                        np.array([0, 1]), np.array([1, 2]))
+            write_matches(h5, p, m, 0.5, warmup=False, session="s1")
+        h5["matches"].create_group("9")  # a half-written item: not done, never merged
+    return shard
+
+
 def test_merge_copies_done_items_with_their_attributes_then_deletes_the_shard(tmp_path):
-    shard = _item_files(tmp_path)
-    cache = tmp_path / "c.h5"
-    with h5py.File(shard, "r") as src:
-        want = {f: read_features(src["features"][str(f)]) for f in range(3)}
+    shard, fshard = _item_files(tmp_path), _features_shard(tmp_path)
+    cache, fcache = tmp_path / "c.h5", tmp_path / "f.h5"
+    with h5py.File(shard, "r") as src, h5py.File(fshard, "r") as fsrc:
+        want = {f: read_features(fsrc["features"][str(f)]) for f in range(3)}
         want_m = read_matches(src["matches"]["1"])
-        attrs = dict(src["features"]["0"].attrs)
+        attrs = dict(fsrc["features"]["0"].attrs)
     open_cache(cache, CONFIG).close()
+    with pytest.raises(SchemaError, match="is a features file, expected a predictions file"):
+        sh.merge_shard(cache, fshard, CONFIG, CACHE_KIND, CACHE_SCHEMA_VERSION)
+    merged = sh.merge_shard(fcache, fshard, FEATURES_CONFIG, FEATURES_KIND, CACHE_SCHEMA_VERSION)
+    assert (merged.frames, merged.pairs, merged.skipped) == (3, 0, 0)
     merged = sh.merge_shard(cache, shard, CONFIG, CACHE_KIND, CACHE_SCHEMA_VERSION)
-    assert (merged.frames, merged.pairs, merged.skipped) == (3, 2, 0)
-    assert not shard.exists()
-    with h5py.File(cache, "r") as h5:
-        assert done_items(h5["features"]) == {0, 1, 2} and "9" not in h5["features"]
-        assert done_items(h5["matches"]) == {0, 1}
+    assert (merged.frames, merged.pairs, merged.skipped) == (0, 2, 0)
+    assert not shard.exists() and not fshard.exists()
+    with h5py.File(cache, "r") as h5, h5py.File(fcache, "r") as fh5:
+        assert set(h5) == {"matches"} and set(fh5) == {"features"}
+        assert done_items(fh5["features"]) == {0, 1, 2} and "9" not in fh5["features"]
+        assert done_items(h5["matches"]) == {0, 1} and "9" not in h5["matches"]
         for f, feats in want.items():
-            got = read_features(h5["features"][str(f)])
+            got = read_features(fh5["features"][str(f)])
             assert np.array_equal(got.keypoints, feats.keypoints) and np.array_equal(got.descriptors,
                                                                                      feats.descriptors)
         assert np.array_equal(read_matches(h5["matches"]["1"]).idx1, want_m.idx1)
-        assert {k: np.asarray(v).tolist() for k, v in h5["features"]["0"].attrs.items()} == \
+        assert {k: np.asarray(v).tolist() for k, v in fh5["features"]["0"].attrs.items()} == \
             {k: np.asarray(v).tolist() for k, v in attrs.items()}
 
 
@@ -87,7 +81,7 @@ def test_merge_skips_items_the_cache_has_and_records_hosts_once(tmp_path):
     with h5py.File(second, "a") as h5:
         sh.add_hosts(h5, [{"host": "a", "gpus": []}, {"host": "b", "gpus": ["H100"]}])
     merged = sh.merge_shard(cache, second, CONFIG, CACHE_KIND, CACHE_SCHEMA_VERSION)
-    assert (merged.frames, merged.pairs, merged.skipped) == (0, 1, 4)
+    assert (merged.frames, merged.pairs, merged.skipped) == (0, 1, 1)
     with h5py.File(cache, "r") as h5:
         assert sh.read_hosts(h5) == [{"host": "a", "gpus": []}, {"host": "b", "gpus": ["H100"]}]
 

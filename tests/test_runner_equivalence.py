@@ -36,11 +36,11 @@ def _reference_per_pair(res) -> pd.DataFrame:
 
     plan, ps = res.plan, res.plan.pairset
     rows = []
-    with h5py.File(plan.cache_path, "r") as h5:
+    with h5py.File(plan.cache_path, "r") as h5, h5py.File(plan.features_path, "r") as fh5:
         for p in plan.pair_indices.tolist():
             pair, g = ps[p], h5[f"matches/{p}"]
             k0m, k1m, idx0, idx1 = (g[k][()] for k in ("kpts0", "kpts1", "idx0", "idx1"))
-            k0, k1 = (h5[f"features/{i}/keypoints"][()] for i in (pair.idx0, pair.idx1))
+            k0, k1 = (fh5[f"features/{i}/keypoints"][()] for i in (pair.idx0, pair.idx1))
             w1, h1 = (int(x) for x in ps.size_wh[pair.idx1])
             gt0, _ = label_depth(k0, k1, ps.depth(pair.idx0), ps.depth(pair.idx1), pair.K0, pair.K1, pair.T_0to1,
                                  image0=ps.image(pair.idx0), image1=ps.image(pair.idx1), **DEFAULT_LABEL_CONF)
@@ -62,8 +62,8 @@ def _reference_per_pair(res) -> pd.DataFrame:
             def ms(grp, key):
                 return float("nan") if grp.attrs["warmup"] else float(grp.attrs[key])
 
-            row["extract_ms"] = ms(h5[f"features/{pair.idx0}"], "extract_ms") + ms(h5[f"features/{pair.idx1}"],
-                                                                                   "extract_ms")
+            row["extract_ms"] = ms(fh5[f"features/{pair.idx0}"], "extract_ms") + ms(fh5[f"features/{pair.idx1}"],
+                                                                                     "extract_ms")
             row["match_ms"] = ms(g, "match_ms")
             row["estimate_ms"] = np.nan
             rows.append(row)

@@ -32,20 +32,24 @@ def test_export_once_per_frame_and_full_cache_hit(synth_pairset, tmp_path):
     n_frames = len(np.unique(np.asarray(r1.plan.pairset.pair_frames)[r1.plan.pair_indices]))
     assert r1.export.extract_calls == n_frames == r1.export.frames_computed
     assert r1.export.match_calls == len(r1.plan.pair_indices) == 10
-    with h5py.File(r1.plan.cache_path, "r") as h5:
-        assert h5.attrs["kind"] == "predictions" and h5.attrs["baseline"] == "sift-nn"
-        assert sorted(int(k) for k in h5["features"]) == sorted(np.unique(r1.plan.pairset.pair_frames).tolist())
+    with h5py.File(r1.plan.cache_path, "r") as h5, h5py.File(r1.plan.features_path, "r") as fh5:
+        assert h5.attrs["kind"] == "predictions" and h5.attrs["baseline"] == "sift-nn" and "features" not in h5
+        assert fh5.attrs["kind"] == "features" and "matches" not in fh5
+        assert sorted(int(k) for k in fh5["features"]) == sorted(np.unique(r1.plan.pairset.pair_frames).tolist())
         g = h5["matches/3"]
         assert g.attrs["done"] and g["kpts0"].dtype == np.float32 and g["idx0"].dtype == np.int64
         # first extract/match of a process are warm-up calls and flagged
-        assert sum(bool(h5[f"features/{k}"].attrs["warmup"]) for k in h5["features"]) == 1
-    r2 = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=out, progress=False)
-    assert r2.run_id == r1.run_id
+        assert sum(bool(fh5[f"features/{k}"].attrs["warmup"]) for k in fh5["features"]) == 1
+    # Another estimator: a new run id on the same caches, every item of which is a cache hit.
+    r2 = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, "opencv", out_dir=out, progress=False)
+    assert r2.run_id != r1.run_id and r2.plan.cache_path == r1.plan.cache_path
     assert r2.export.extract_calls == 0 and r2.export.match_calls == 0
     assert r2.export.frames_cached == n_frames and r2.export.pairs_cached == 10
-    pd.testing.assert_frame_equal(_metrics(r1.per_pair), _metrics(r2.per_pair))
+    r3 = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=out, overwrite=True, progress=False)
+    assert r3.run_id == r1.run_id and r3.export.extract_calls == n_frames
+    pd.testing.assert_frame_equal(_metrics(r1.per_pair), _metrics(r3.per_pair))
     tables = read_results(out)
-    assert len(tables["runs"]) == 1 and len(tables["per_pair"]) == 10  # replaced, not appended
+    assert len(tables["runs"]) == 2 and len(tables["per_pair"]) == 20  # replaced, not appended
 
 
 def test_tables_schema_and_summary(synth_pairset, tmp_path):
@@ -101,12 +105,15 @@ def test_cache_of_an_older_schema_is_refused_until_overwrite(synth_pairset, tmp_
     from forestbench.errors import SchemaError
 
     a = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=2, progress=False)
-    with h5py.File(a.plan.cache_path, "a") as h5:
-        h5.attrs["schema_version"] = 1
-    before = a.plan.cache_path.read_bytes()
-    with pytest.raises(SchemaError, match=rf"{a.plan.cache_path.name}.*schema_version 1.*--overwrite"):
-        run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=2, progress=False)
-    assert a.plan.cache_path.read_bytes() == before
+    for path in (a.plan.cache_path, a.plan.features_path):
+        with h5py.File(path, "a") as h5:
+            h5.attrs["schema_version"] = 2  # features and matches in one file, before issue #21
+        before = path.read_bytes()
+        # another estimator: a run that reads the caches (a rerun of `a` reuses its stored tables)
+        with pytest.raises(SchemaError, match=rf"{path.name}.*schema_version 2.*--overwrite"):
+            run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, "opencv", out_dir=tmp_path, max_pairs=2,
+                                   progress=False)
+        assert path.read_bytes() == before
     b = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=2, overwrite=True,
                                progress=False)
     assert b.export.match_calls == 2 and _metrics(b.per_pair).equals(_metrics(a.per_pair))
@@ -168,11 +175,11 @@ def test_runner_labels_equal_pairset_label(synth_pairset, tmp_path):
 
     res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=3, progress=False)
     ps = PairSet.open(synth_pairset)
-    with h5py.File(res.plan.cache_path, "r") as h5:
-        frames = FrameInputs(ps, h5["features"])
+    with h5py.File(res.plan.cache_path, "r") as h5, h5py.File(res.plan.features_path, "r") as fh5:
+        frames = FrameInputs(ps, fh5["features"])
         for p in range(3):
             i0, i1 = ps.pair_frames[p]
-            k0, k1 = h5[f"features/{i0}/keypoints"][()], h5[f"features/{i1}/keypoints"][()]
+            k0, k1 = fh5[f"features/{i0}/keypoints"][()], fh5[f"features/{i1}/keypoints"][()]
             ref, _ = ps.label(p, k0, k1)
             got = depth_labels(frames.depth_frame(i0), frames.depth_frame(i1), ps.T_0to1[p],
                                image0=ps.image(i0), image1=ps.image(i1))
@@ -245,7 +252,8 @@ def test_dense_path(synth_pairset, tmp_path, oracle_registered):
     assert (pp["reproj_prec@1px"] == 1.0).all()  # perfect matches by construction
     assert (pp["pose_err_deg"] < 0.5).all() and (pp["extract_ms"] == 0).all()
     with h5py.File(res.plan.cache_path, "r") as h5:
-        assert len(h5["features"]) == 0 and h5["matches/0"].dtype == MATCH_DTYPE_DENSE
+        assert "features" not in h5 and h5["matches/0"].dtype == MATCH_DTYPE_DENSE
+    assert res.plan.features_path is None and not (tmp_path / "cache" / "features").exists()
 
 
 def test_cache_in_use_is_refused_not_moved(synth_pairset, tmp_path):

@@ -28,16 +28,26 @@ def _matches(n=4, sparse=True):
     return Matches(k, k + 1, np.ones(n, np.float32), idx if sparse else None, idx + 1 if sparse else None)
 
 
+FEATURES_CONFIG = {"pairset_hash": "p" * 16, "extractor": {"extractor": "sift", "max_keypoints": 8},
+                   "weights_sha256": {}}
+
+
 def test_written_items_round_trip_with_the_schema_types(tmp_path):
-    path = tmp_path / "c.h5"
-    with pr.open_cache(path, CONFIG) as h5:
+    path, fpath = tmp_path / "c.h5", tmp_path / "f.h5"
+    with pr.open_cache(fpath, FEATURES_CONFIG, kind=pr.FEATURES_KIND) as h5:
+        assert set(h5) == {"features"} and "baseline" not in h5.attrs
         pr.write_features(h5, 3, _feats(extra=True), 12.5, warmup=False, session="s1")
+    with pr.open_cache(path, CONFIG) as h5:
+        assert set(h5) == {"matches"} and h5.attrs["baseline"] == "sift-nn"
         pr.write_matches(h5, 7, _matches(), 3.0, warmup=True, session="s1")
         pr.write_matches(h5, 8, _matches(3, sparse=False), 2.0, warmup=False, session="s1")
         pr.write_matches(h5, 9, _matches(0), 1.0, warmup=False, session="s1")  # no matches: 0 rows
-    with pr.read_cache(path) as h5:
-        g, m7 = h5["features/3"], h5["matches/7"]
-        assert h5.attrs["kind"] == "predictions" and int(h5.attrs["schema_version"]) == 2
+    with pytest.raises(SchemaError, match=r"f\.h5: is a features file, expected a predictions file"):
+        pr.read_cache(fpath)
+    with pr.read_cache(path) as h5, pr.read_cache(fpath, pr.FEATURES_KIND) as fh5:
+        g, m7 = fh5["features/3"], h5["matches/7"]
+        assert h5.attrs["kind"] == "predictions" and int(h5.attrs["schema_version"]) == 3
+        assert fh5.attrs["kind"] == "features" and int(fh5.attrs["schema_version"]) == 3
         assert g.attrs["extract_ms"].dtype == np.float64 and g.attrs["image_size_wh"].dtype == np.int64
         assert isinstance(g.attrs["session"], str) and g.attrs["done"].dtype == np.bool_
         assert m7.dtype == pr.MATCH_DTYPE_SPARSE and h5["matches/8"].dtype == pr.MATCH_DTYPE_DENSE
@@ -50,8 +60,8 @@ def test_written_items_round_trip_with_the_schema_types(tmp_path):
         np.testing.assert_array_equal(m.idx1, _matches().idx1)
         assert pr.read_matches(h5["matches/8"]).idx0 is None and len(pr.read_matches(h5["matches/9"])) == 0
         assert pr.item_ms(g, "extract_ms") == 12.5 and np.isnan(pr.item_ms(m7, "match_ms"))  # warm-up
-        assert pr.done_items(h5["matches"]) == {7, 8, 9} and pr.is_done(h5["features"], 3)
-        assert not pr.is_done(h5["features"], 4)
+        assert pr.done_items(h5["matches"]) == {7, 8, 9} and pr.is_done(fh5["features"], 3)
+        assert not pr.is_done(fh5["features"], 4)
 
 
 def test_items_of_another_writer_are_read_by_field_name(tmp_path):
@@ -76,7 +86,7 @@ def test_items_of_another_writer_are_read_by_field_name(tmp_path):
 
 
 def test_rewriting_an_item_replaces_it(tmp_path):
-    with pr.open_cache(tmp_path / "c.h5", CONFIG) as h5:
+    with pr.open_cache(tmp_path / "c.h5", FEATURES_CONFIG, kind=pr.FEATURES_KIND) as h5:
         pr.write_features(h5, 1, _feats(5), 1.0, warmup=False, session="a")
         del h5["features/1"].attrs["done"]  # as a kill before the flag leaves it
         pr.write_features(h5, 1, _feats(7), 2.0, warmup=False, session="b")
@@ -92,10 +102,10 @@ def test_cache_header_checks(tmp_path):
     with pr.open_cache(path, {**CONFIG, "conf": {"max_keypoints": 9}}, overwrite=True) as h5:
         assert h5.attrs["baseline"] == "sift-nn"
     with h5py.File(path, "a") as h5:
-        h5.attrs["schema_version"] = 1
-    with pytest.raises(SchemaError, match="schema_version 1"):
+        h5.attrs["schema_version"] = 2  # a cache of before the features/matches split
+    with pytest.raises(SchemaError, match=r"c\.h5: predictions schema_version 2 .* reads version 3.*--overwrite"):
         pr.open_cache(path, CONFIG)
-    with pytest.raises(SchemaError, match="schema_version 1"):
+    with pytest.raises(SchemaError, match="schema_version 2"):
         pr.read_cache(path)
     path.write_bytes(b"not hdf5")  # e.g. killed during a metadata write: kept aside, started again
     pr.open_cache(path, CONFIG).close()
@@ -106,9 +116,10 @@ RUN_CODE = Path(__file__).resolve().parents[1] / "forestbench"
 
 
 def test_runner_code_stays_small():
-    """runner.py and forestbench/run/ together ~1000 lines at most, no function over 60 lines."""
+    """runner.py and forestbench/run/ together ~1100 lines at most (1050 before the features cache
+    was split from the matches cache and stored tables reused, issue #21), no function over 60 lines."""
     files = [RUN_CODE / "runner.py", *sorted((RUN_CODE / "run").glob("*.py"))]
-    assert sum(len(f.read_text().splitlines()) for f in files) <= 1050
+    assert sum(len(f.read_text().splitlines()) for f in files) <= 1150
     for f in files:
         for node in ast.walk(ast.parse(f.read_text())):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):

@@ -59,7 +59,7 @@ def test_kill_and_resume(tartanair_sample, tmp_path):
 
     res = run_benchmark_detailed(ps_path, "sift-nn", {"max_keypoints": 512}, out_dir=out, max_pairs=16,
                                  progress=False)
-    sessions = _done_sessions(res.plan.cache_path, "features")
+    sessions = _done_sessions(res.plan.features_path, "features")
     kept = {int(k) for k, s in sessions.items() if s != res.export.session}  # done by the killed process
     assert stored <= kept <= extracted  # a logged store is on disk; only a finished call can be
     assert len(extracted - kept) <= 1  # at most the item in flight is computed again

@@ -12,7 +12,7 @@ import pytest
 from conftest import build_synth_pairset
 
 from forestbench.run import evaluate, export_predictions, plan_run, run_benchmark_detailed
-from forestbench.run.predictions import MATCH_DTYPE_SPARSE, done_items, read_cache
+from forestbench.run.predictions import FEATURES_KIND, MATCH_DTYPE_SPARSE, done_items, read_cache
 
 SIFT = {"max_keypoints": 256}
 TIMING = ["extract_ms", "match_ms", "estimate_ms"]
@@ -27,19 +27,20 @@ def test_export_a_subset_into_another_file_then_the_rest(synth_pairset, tmp_path
     """Stage 1 on chosen frames and pairs into a file of the caller's: only those are computed;
     finishing the rest there and evaluating from it gives the table of a plain run."""
     plan = plan_run(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path / "a")
-    other = tmp_path / "elsewhere.h5"
+    other, other_features = tmp_path / "elsewhere.h5", tmp_path / "elsewhere-features.h5"
     frames = [int(f) for f in plan.frame_indices[:3]]
     pf = np.asarray(plan.pairset.pair_frames)
     pairs = [int(p) for p in plan.pair_indices if set(pf[p]) <= set(frames)]
-    part = export_predictions(plan, frames=frames, pairs=pairs, cache_path=other, progress=False)
+    part = export_predictions(plan, frames=frames, pairs=pairs, cache_path=other, features_path=other_features,
+                              progress=False)
     assert part.extract_calls == 3 and part.match_calls == len(pairs) > 0
-    assert not plan.cache_path.exists()
-    with read_cache(other) as h5:
-        assert done_items(h5["features"]) == set(frames) and done_items(h5["matches"]) == set(pairs)
-    rest = export_predictions(plan, cache_path=other, progress=False)
+    assert not plan.cache_path.exists() and not plan.features_path.exists()
+    with read_cache(other) as h5, read_cache(other_features, FEATURES_KIND) as fh5:
+        assert done_items(fh5["features"]) == set(frames) and done_items(h5["matches"]) == set(pairs)
+    rest = export_predictions(plan, cache_path=other, features_path=other_features, progress=False)
     assert rest.frames_cached == 3 and rest.pairs_cached == len(pairs)
     assert rest.extract_calls == len(plan.frame_indices) - 3
-    got = evaluate(plan, cache_path=other, progress=False).drop(columns=TIMING)
+    got = evaluate(plan, cache_path=other, features_path=other_features, progress=False).drop(columns=TIMING)
     ref = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path / "b", progress=False)
     pd.testing.assert_frame_equal(got, ref.per_pair.drop(columns=TIMING), check_exact=True)
 
@@ -48,7 +49,9 @@ def test_a_pair_before_its_frames_is_refused(synth_pairset, tmp_path):
     from forestbench.errors import CacheExistsError
 
     plan = plan_run(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path)
-    with pytest.raises(CacheExistsError, match="frame 0 is not exported"):
+    export_predictions(plan, frames=[1], pairs=[], progress=False)  # the features cache, without frame 0
+    assert not plan.cache_path.exists()  # pairs=[]: the matches cache is not touched
+    with pytest.raises(CacheExistsError, match=r"features/.*\.h5: frame 0 is not exported"):
         export_predictions(plan, frames=[], pairs=[0], progress=False)
     with pytest.raises(CacheExistsError, match="pair 0 is not exported"):
         evaluate(plan, progress=False)
@@ -63,18 +66,20 @@ def test_workers_give_the_same_table(synth_pairset, tmp_path):
 
 def test_half_written_items_are_replaced(synth_pairset, tmp_path):
     first = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False)
-    with h5py.File(first.plan.cache_path, "a") as h5:
+    with h5py.File(first.plan.features_path, "a") as h5:
         del h5["features/1"].attrs["done"]  # as a kill between the datasets and the flag leaves it
         del h5["features/2/descriptors"]  # ... or between two of its datasets
         del h5["features/2"].attrs["done"]
+    with h5py.File(first.plan.cache_path, "a") as h5:
         del h5["matches/2"].attrs["done"]
         del h5["matches/3"].attrs["session"]  # ... or between the table and its attributes
         del h5["matches/3"].attrs["done"]
+    (tmp_path / "runs.parquet").unlink()  # else the rerun reuses the stored tables
     again = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False)
     assert again.export.frames_computed == 2 and again.export.pairs_computed == 2
-    with h5py.File(first.plan.cache_path, "r") as h5:
+    with h5py.File(first.plan.cache_path, "r") as h5, h5py.File(first.plan.features_path, "r") as fh5:
         assert h5["matches/3"].attrs["session"] == again.export.session and h5["matches/3"].attrs["done"]
-        assert "descriptors" in h5["features/2"] and h5["features/2"].attrs["session"] == again.export.session
+        assert "descriptors" in fh5["features/2"] and fh5["features/2"].attrs["session"] == again.export.session
         assert h5["matches/4"].attrs["session"] == first.export.session
     assert again.per_pair.drop(columns=TIMING).equals(first.per_pair.drop(columns=TIMING))
 

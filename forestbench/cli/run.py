@@ -10,14 +10,17 @@ log = logging.getLogger(__name__)
 DESCRIPTION = """\
 Run one baseline on one pair set, or a whole matrix, and write Parquet tables.
 
-Stage 1 exports predictions (features once per frame, matches per pair) to
-RESULTS_DIR/cache/<pairset>-<baseline>-<hash>.h5; the hash covers the pair set,
-the baseline, its merged config and its weight files, so a changed config gets a
-new cache. An interrupted run resumes where it stopped; --overwrite recomputes.
-Stage 2 estimates relative poses (PoseLib LO-RANSAC by default; the paper's
-threshold is 0.5 px on TartanAir, 1.0 px on FinnForest) and writes
-runs.parquet, per_pair.parquet and summary.parquet (docs/results.md). Rerunning a
-run replaces its rows; other runs in RESULTS_DIR are kept.
+Stage 1 exports features, once per frame, to RESULTS_DIR/cache/features/
+<pairset>-<extractor>-<hash>.h5 (shared by every matcher with the same extractor
+config) and matches, once per pair, to RESULTS_DIR/cache/<pairset>-<baseline>-<hash>.h5;
+the hashes cover the pair set, the config and the weight files, so a changed config
+gets new caches. Missing weight files stop a run before any work. An interrupted run
+resumes where it stopped; --overwrite recomputes. Stage 2 estimates relative poses
+(PoseLib LO-RANSAC by default; the paper's threshold is 0.5 px on TartanAir, 1.0 px
+on FinnForest) and writes runs.parquet, per_pair.parquet and summary.parquet
+(docs/results.md). A run whose tables RESULTS_DIR holds (same run id and
+forestbench version) is not computed again (--overwrite recomputes it and replaces
+its rows); other runs in RESULTS_DIR are kept.
 
 examples:
   forestbench run --pairset tartanair.h5 --baseline sift-nn --max-keypoints 2048 --out results
@@ -160,8 +163,10 @@ def _print_summary(res) -> None:
     keys = ["pose_auc@5deg", "pose_auc@10deg", "pose_auc@20deg", "mean_n_kpts", "mean_n_matches", "inlier_pct",
             "median_time_per_pair_ms"]
     e = res.export
+    done = ("its stored tables reused; --overwrite recomputes them" if res.reused else
+            f"{e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames and "
+            f"{e.pairs_cached} pairs from the caches")
     print(f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, {len(res.plan.pair_indices)} pairs "
-          f"({e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames and "
-          f"{e.pairs_cached} pairs from the cache)")
+          f"({done})")
     print("  " + "  ".join(f"{k}={alls.get(k, float('nan')):.4g}" for k in keys))
     print(f"  tables in {res.plan.out_dir}")

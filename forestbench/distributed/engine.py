@@ -1,8 +1,10 @@
 """`forestbench run --matrix M.toml --engine ray`: a matrix's stages as Ray tasks (docs/distributed.md).
 
 The driver (this process) plans every cell as the serial runner does, groups the plans that share
-a prediction cache, merges shard files an interrupted run left, and submits what is not done:
-export shards (:mod:`.shards`), follow-up match shards, then one stage-2 task per run. Only the
+a features cache and those that share a matches cache, merges shard files an interrupted run
+left, and submits what is not done: feature shards (:mod:`.shards`), the match shards of a
+matches cache once its features cache is complete, then one stage-2 task per run (a run whose
+tables are stored is not computed again). Only the
 driver writes the caches (merging finished shards) and the Parquet tables, so serial and Ray
 runs share caches and resume each other's work; engine options never enter a hash.
 """
@@ -18,7 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..cache import canonical_json
 from ..errors import ConfigError, WeightsError
+from ..run.predictions import CACHE_KIND, CACHE_SCHEMA_VERSION, FEATURES_KIND, done_items, open_cache
 from . import shards as sh
 from .tasks import evaluate_run, export_shard
 
@@ -93,13 +97,15 @@ def run_spec(plan, *, max_pairs, pair_stride, seed, dataset_label) -> sh.RunSpec
 
 @dataclass
 class CacheJob:
-    """The export work of one prediction cache, shared by the runs (cells) that read it."""
+    """The export work of one cache: a features cache (shared by the matches caches of one
+    extractor config) or a matches cache (shared by the runs, cells, that read it)."""
 
-    cells: list  # [(plan, RunSpec)]
-    frames: np.ndarray  # every frame the runs need (sparse baselines), sorted
-    pairs: np.ndarray  # every pair the runs evaluate, sorted
+    path: Path
+    cells: list  # [(plan, RunSpec)] of the runs that read this cache
+    kind: str  # FEATURES_KIND or CACHE_KIND (matches)
+    items: np.ndarray  # frames (features) or pairs (matches) the runs need, sorted
+    features: Path | None = None  # a matches cache's features cache (None: dense)
     pending: int = 0  # export tasks in flight
-    follow: list = field(default_factory=list)  # pairs for follow-up tasks, after the block tasks
     skipped: bool = False
 
     @property
@@ -110,43 +116,48 @@ class CacheJob:
     def spec(self) -> sh.RunSpec:
         return self.cells[0][1]
 
+    @property
+    def config(self) -> dict:
+        return self.plan.features_config if self.kind == FEATURES_KIND else self.plan.cache_config
 
-def cache_jobs(cells: list) -> dict:
-    jobs: dict = {}
+
+def cache_jobs(cells: list) -> tuple[dict, dict]:
+    """({features cache: CacheJob}, {matches cache: CacheJob}) of the cells, in first-use order."""
+    features, matches = {}, {}
     for plan, spec in cells:
-        jobs.setdefault(plan.cache_path, []).append((plan, spec))
-    out = {}
-    for path, group in jobs.items():
-        pairs = np.unique(np.concatenate([p.pair_indices for p, _ in group])).astype(np.int64)
-        sparse = group[0][0].kind == "sparse"
-        frames = np.unique(group[0][0].pairset.pair_frames[pairs].reshape(-1)) if sparse else np.zeros(0, np.int64)
-        out[path] = CacheJob(group, frames.astype(np.int64), pairs)
-    return out
+        matches.setdefault(plan.cache_path, []).append((plan, spec))
+        if plan.kind == "sparse":
+            features.setdefault(plan.features_path, []).append((plan, spec))
+
+    def union(group, what):
+        return np.unique(np.concatenate([what(p) for p, _ in group])).astype(np.int64)
+
+    return ({path: CacheJob(path, g, FEATURES_KIND, union(g, lambda p: p.frame_indices))
+             for path, g in features.items()},
+            {path: CacheJob(path, g, CACHE_KIND, union(g, lambda p: p.pair_indices), g[0][0].features_path)
+             for path, g in matches.items()})
 
 
-def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> tuple[set, set]:
+def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> set:
     """Create or check the cache, merge leftover shards (or delete them with ``overwrite``);
-    returns the (frames, pairs) indices done in it."""
+    returns the indices of the items done in it."""
     import h5py
 
-    from ..run import CACHE_KIND, CACHE_SCHEMA_VERSION, done_items, open_cache
-
-    leftovers = sh.leftover_shards(job.plan.cache_path)
+    leftovers = sh.leftover_shards(job.path)
     if overwrite:
         for shard in leftovers:
             shard.unlink()
-    open_cache(job.plan.cache_path, job.plan.cache_config, overwrite=overwrite).close()
+    open_cache(job.path, job.config, overwrite=overwrite, kind=job.kind).close()
     t0 = time.perf_counter()
     for shard in [] if overwrite else leftovers:
-        report.leftovers.append(sh.merge_shard(job.plan.cache_path, shard, job.plan.cache_config, CACHE_KIND,
-                                            CACHE_SCHEMA_VERSION))
+        report.leftovers.append(sh.merge_shard(job.path, shard, job.config, job.kind, CACHE_SCHEMA_VERSION))
     report.merge_s += time.perf_counter() - t0
-    with h5py.File(job.plan.cache_path, "r") as h5:
-        return done_items(h5["features"]), done_items(h5["matches"])
+    with h5py.File(job.path, "r") as h5:
+        return done_items(h5["features" if job.kind == FEATURES_KIND else "matches"])
 
 
 # ---------------------------------------------------------------------------------------------
-# Driving the tasks: submit, wait, merge, follow up, evaluate, write
+# Driving the tasks: submit, wait, merge, match once the features are in, evaluate, write
 # ---------------------------------------------------------------------------------------------
 def _cause(exc: BaseException) -> BaseException:
     """The exception a task raised, out of Ray's wrapper (RayTaskError.cause)."""
@@ -156,74 +167,43 @@ def _cause(exc: BaseException) -> BaseException:
 class _Driver:
     """The loop of one engine run; the only writer of the caches and the tables."""
 
-    def __init__(self, ray, opts: EngineOptions, jobs: dict, report: EngineReport, skipped: list, started: str):
-        self.ray, self.opts, self.jobs, self.report, self.skipped = ray, opts, jobs, report, skipped
+    def __init__(self, ray, opts: EngineOptions, features: dict, matches: dict, report: EngineReport, skipped: list,
+                 started: str):
+        self.ray, self.opts, self.report, self.skipped = ray, opts, report, skipped
+        self.features, self.matches = features, matches
         self.started = started  # runs.parquet's started_at of every run
         self.export_task = ray.remote(export_shard)
         self.evaluate_task = ray.remote(evaluate_run)
-        self.inflight: dict = {}  # ObjectRef -> (what, cache path, payload)
+        self.inflight: dict = {}  # ObjectRef -> (what, CacheJob, payload)
+        self.done: dict = {}  # cache path -> indices done in it
 
-    def start(self, path: Path, done_frames: set, done_pairs: set) -> None:
-        """Submit the block tasks of one cache (follow-ups and stage 2 come when they finish)."""
-        job = self.jobs[path]
-        todo = np.array([p for p in job.pairs.tolist() if p not in done_pairs], np.int64)
-        if job.plan.kind != "sparse":
-            job.follow = todo.tolist()
-        else:
-            ps = job.plan.pairset
-            todo_frames = set(job.frames.tolist()) - done_frames
-            groups = np.asarray(ps.pair_groups, dtype=object)[todo] if len(todo) else np.zeros(0, object)
-            for g in dict.fromkeys(groups.tolist()):
-                blocks, follow = sh.split_group(ps.pair_frames, todo[groups == g], todo_frames, done_frames,
-                                                self.opts.shard_pairs)
-                for frames, pairs in blocks:
-                    self.submit_export(path, frames, pairs)
-                job.follow += follow
-            # Frames whose pairs are all done (a cache a run left so) still need features for stage 2.
-            rest = sorted(todo_frames - set(ps.pair_frames[todo].reshape(-1).tolist()))
-            for frames in sh.chunks(rest, self.opts.shard_pairs) if rest else []:
-                self.submit_export(path, frames, [])
-        self.advance(path)
+    def start(self, job: CacheJob) -> None:
+        """Submit the export tasks of a cache: blocks of frames, or (once its features are in) of pairs."""
+        todo = [int(i) for i in job.items if int(i) not in self.done[job.path]]
+        for block in sh.chunks(todo, self.opts.shard_pairs) if todo else []:
+            frames, pairs = (block, ()) if job.kind == FEATURES_KIND else ((), block)
+            shard = sh.shard_path(job.path, frames, pairs)
+            spec = sh.ShardSpec(job.spec, str(shard), tuple(frames), tuple(pairs), self.opts.cpus_per_task)
+            ref = self.export_task.options(num_cpus=self.opts.cpus_per_task, num_gpus=self.opts.gpus_per_task,
+                                           max_retries=self.opts.max_retries, retry_exceptions=False).remote(spec)
+            self.inflight[ref] = ("export", job, spec)
+            job.pending += 1
+        self.advance(job)
 
-    def submit_export(self, path: Path, frames, pairs, seed=()) -> None:
-        job = self.jobs[path]
-        shard = sh.shard_path(path, frames, pairs)
-        if seed:
-            self.seed_shard(job, shard, seed)
-        spec = sh.ShardSpec(job.spec, str(shard), tuple(int(f) for f in frames), tuple(int(p) for p in pairs),
-                            tuple(int(f) for f in seed), self.opts.cpus_per_task)
-        ref = self.export_task.options(num_cpus=self.opts.cpus_per_task, num_gpus=self.opts.gpus_per_task,
-                                       max_retries=self.opts.max_retries, retry_exceptions=False).remote(spec)
-        self.inflight[ref] = ("export", path, spec)
-        job.pending += 1
-
-    def seed_shard(self, job: CacheJob, shard: Path, frames) -> None:
-        """Create ``shard`` holding the cached features of ``frames`` (copied from the cache)."""
-        import h5py
-
-        from ..run import open_cache
-
-        with open_cache(shard, job.plan.cache_config) as dst, \
-                h5py.File(job.plan.cache_path, "r") as src:
-            for f in frames:
-                sh.copy_item(src["features"][str(f)], dst["features"], str(f))
-
-    def advance(self, path: Path) -> None:
-        """After a cache's export tasks: submit its follow-up tasks, else its stage-2 tasks."""
-        job = self.jobs[path]
+    def advance(self, job: CacheJob) -> None:
+        """After a cache's export tasks: start the matches caches that wait for these features, or
+        the stage-2 tasks of a matches cache."""
         if job.pending or job.skipped:
             return
-        if job.follow:
-            follow, job.follow = job.follow, []
-            sparse = job.plan.kind == "sparse"
-            for chunk in sh.chunks(follow, self.opts.shard_pairs):
-                seed = sorted(set(job.plan.pairset.pair_frames[chunk].reshape(-1).tolist())) if sparse else ()
-                self.submit_export(path, (), chunk, seed)
+        if job.kind == FEATURES_KIND:
+            for m in self.matches.values():
+                if m.features == job.path:
+                    self.start(m)
             return
         for plan, spec in job.cells:
             ref = self.evaluate_task.options(num_cpus=self.opts.cpus_per_task, max_retries=self.opts.max_retries,
                                              retry_exceptions=False).remote(spec, self.opts.cpus_per_task)
-            self.inflight[ref] = ("evaluate", path, (plan, spec))
+            self.inflight[ref] = ("evaluate", job, (plan, spec))
 
     def drain(self) -> None:
         """Wait for every task, handling each as it finishes; on an error, cancel the rest."""
@@ -237,8 +217,7 @@ class _Driver:
             raise
 
     def finish(self, ref) -> None:
-        what, path, payload = self.inflight.pop(ref)
-        job = self.jobs[path]
+        what, job, payload = self.inflight.pop(ref)
         try:
             result = self.ray.get(ref)
         except Exception as exc:  # noqa: BLE001 - re-raised unless it is a missing weight file
@@ -247,43 +226,65 @@ class _Driver:
                 raise
             if not isinstance(cause, WeightsError):
                 raise cause from None  # the task's error, without Ray's wrapper (the CLI prints it in one line)
-            self.report.weights_errors.append({"what": what, "cache": str(path), "error": str(cause)})
-            if not job.skipped:  # as the serial runner does: skip the baseline, run the rest
-                from ..run.matrix import skip_for_weights
-
-                for plan, _ in job.cells:  # one entry per cell, as a serial run records them
-                    skip_for_weights(self.skipped, plan.baseline, cause, plan.conf.get("max_keypoints"))
-            job.skipped = True
+            self.report.weights_errors.append({"what": what, "cache": str(job.path), "error": str(cause)})
+            self.skip(job, cause)
             return
         if what == "export":
             self.merged(job, result)
-            self.advance(path)
+            self.advance(job)
         else:
-            self.write_tables(job, *payload, result)
+            self.write_tables(*payload, result)
+
+    def skip(self, job: CacheJob, cause: WeightsError) -> None:
+        """As the serial runner does: skip the baseline of every run that reads this cache, run the rest."""
+        from ..run.matrix import skip_for_weights
+
+        readers = [m for m in self.matches.values() if m.features == job.path] if job.kind == FEATURES_KIND else []
+        for m in [job, *readers]:
+            if m.kind == CACHE_KIND and not m.skipped:
+                for plan, _ in m.cells:  # one entry per cell, as a serial run records them
+                    skip_for_weights(self.skipped, plan.baseline, cause, plan.conf.get("max_keypoints"))
+            m.skipped = True
 
     def merged(self, job: CacheJob, result: dict) -> None:
-        from ..run import CACHE_KIND, CACHE_SCHEMA_VERSION
-
         self.report.exports.append(result)
         job.pending -= 1
         t0 = time.perf_counter()
-        self.report.merged.append(sh.merge_shard(job.plan.cache_path, Path(result["shard"]), job.plan.cache_config,
-                                                 CACHE_KIND, CACHE_SCHEMA_VERSION))
+        self.report.merged.append(sh.merge_shard(job.path, Path(result["shard"]), job.config, job.kind,
+                                                 CACHE_SCHEMA_VERSION))
         self.report.merge_s += time.perf_counter() - t0
 
-    def write_tables(self, job: CacheJob, plan, spec, per_pair) -> None:
+    def write_tables(self, plan, spec, per_pair) -> None:
         import h5py
 
         from ..results import summarise, write_run
         from ..run import run_row
 
-        with h5py.File(plan.cache_path, "r") as h5:
-            hosts = h5.attrs.get(sh.HOSTS_ATTR, "[]")
+        hosts = []
+        for path in (plan.cache_path, plan.features_path):
+            if path is not None:
+                with h5py.File(path, "r") as h5:
+                    hosts += [h for h in sh.read_hosts(h5) if h not in hosts]
         row = run_row(plan, self.started)
-        row.update(engine="ray", export_hosts=str(hosts))
+        row.update(engine="ray", export_hosts=canonical_json(hosts))
         write_run(plan.out_dir, row, per_pair, summarise(per_pair, plan.run_id, plan.dataset))
         self.report.run_ids.append(plan.run_id)
         log.info("run %s written to %s", plan.run_id, plan.out_dir)
+
+
+def stored_cells(cells: list, report: EngineReport) -> list:
+    """The cells whose tables are not stored yet; the run ids of the others go to the report."""
+    from ..results import stored_run
+
+    todo = []
+    for plan, spec in cells:
+        if stored_run(plan.out_dir, plan.run_id, plan.pair_indices, __version__) is None:
+            todo.append((plan, spec))
+        else:
+            log.info("run %s: %s: its tables are stored in %s; reused (--overwrite recomputes)", plan.run_id,
+                     plan.baseline, plan.out_dir)
+            report.run_ids.append(plan.run_id)
+    return todo
 
 
 def run_matrix_ray(matrix, out_dir, *, overwrite: bool = False, pairset_root=None, weights_dir=None,
@@ -299,14 +300,16 @@ def run_matrix_ray(matrix, out_dir, *, overwrite: bool = False, pairset_root=Non
     _validate(opts)
     m = load_matrix(matrix) if not isinstance(matrix, dict) else matrix
     skipped = skipped if skipped is not None else []
-    cells = plan_specs(m, out_dir, weights_dir, pairset_root, skipped)
-    jobs, report = cache_jobs(cells), EngineReport()
+    cells, report = plan_specs(m, out_dir, weights_dir, pairset_root, skipped), EngineReport()
+    features, matches = cache_jobs(cells if overwrite else stored_cells(cells, report))
     with connected(opts) as ray:
         report.startup_s = time.perf_counter() - t0
         started = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        driver = _Driver(ray, opts, jobs, report, skipped, started)
-        for path, job in jobs.items():
-            driver.start(path, *prepare_cache(job, overwrite, report))
+        driver = _Driver(ray, opts, features, matches, report, skipped, started)
+        for job in [*features.values(), *matches.values()]:
+            driver.done[job.path] = prepare_cache(job, overwrite, report)
+        for job in [*features.values(), *[m for m in matches.values() if m.features is None]]:
+            driver.start(job)
         driver.drain()
     order = {spec.run_id: k for k, (_, spec) in enumerate(cells)}
     report.run_ids.sort(key=order.get)

@@ -1,14 +1,11 @@
 """Units of work of a distributed export and the merge of their shard files into a cache.
 
-A run's prediction cache is filled by *shards*: each task writes the items it computes to its
-own HDF5 file beside the cache (``<cache stem>.shard-<id>.h5``, the cache's schema and header),
-and only the driver copies finished items into the cache, verifies them and deletes the shard.
-
-Work is split per pair-set group (trajectory or sequence): a group with more pairs than
-``shard_pairs`` is cut into contiguous blocks of frames; a block task extracts its frames and
-matches the pairs inside it, and pairs that cross a block boundary (or need a frame an earlier run
-stored) are matched by a follow-up task whose shard is seeded with those features from the cache.
-Every frame is extracted once per cache.
+A features or matches cache is filled by *shards*: each task writes the items it computes to its
+own HDF5 file beside the cache (``<cache stem>.shard-<id>.h5``, the cache's kind, schema and
+header), and only the driver copies finished items into the cache, verifies them and deletes
+the shard. A features task extracts a block of contiguous frames; a matches task matches a block
+of pairs, reading their features from the (complete) features cache. Every frame is extracted
+once per extractor config.
 """
 
 from __future__ import annotations
@@ -54,16 +51,13 @@ class RunSpec:
 
 @dataclass(frozen=True)
 class ShardSpec:
-    """One export task: extract ``frames`` and match ``pairs`` of a run into ``shard_path``.
-
-    ``seed_frames`` are frames the pairs need whose features the driver copied into the shard
-    from the cache before submitting it (they are never extracted again)."""
+    """One export task: extract ``frames`` (into a features shard) or match ``pairs`` (into a
+    matches shard, the frames' features read from the features cache) of a run."""
 
     run: RunSpec
     shard_path: str
-    frames: tuple
-    pairs: tuple
-    seed_frames: tuple = ()
+    frames: tuple = ()
+    pairs: tuple = ()
     threads: int = 1
 
     @property
@@ -80,34 +74,6 @@ def shard_path(cache_path: Path, frames, pairs) -> Path:
 def leftover_shards(cache_path: Path) -> list[Path]:
     """Shard files of a cache that an interrupted run left behind (merged before planning)."""
     return sorted(cache_path.parent.glob(f"{cache_path.stem}.shard-*.h5*"))
-
-
-def _blocks(frames: np.ndarray, n_blocks: int) -> list[np.ndarray]:
-    return [b for b in np.array_split(frames, n_blocks) if len(b)]
-
-
-def split_group(pair_frames: np.ndarray, pairs: np.ndarray, todo_frames: set, done_frames: set,
-                shard_pairs: int) -> tuple[list, list]:
-    """Cut one group's work into ``(frames, pairs)`` blocks and the pairs left for follow-ups.
-
-    pair_frames: (N, 2) frame indices of the whole pair set; pairs: the group's pairs still to match;
-    todo_frames: frames of the run still to extract; done_frames: frames already in the cache.
-    A pair belongs to a block when both its frames are extracted in that block; a pair needing a
-    frame from another block or from the cache is returned as a follow-up pair.
-    """
-    pf = pair_frames[pairs] if len(pairs) else np.zeros((0, 2), np.int64)
-    group_frames = np.unique(pf.reshape(-1))
-    own = np.array(sorted(todo_frames.intersection(group_frames.tolist())), np.int64)
-    n_blocks = max(1, -(-len(pairs) // max(1, shard_pairs)))
-    blocks, placed = [], np.zeros(len(pairs), bool)
-    for block in _blocks(own, n_blocks):
-        inside = np.isin(pf, block).all(axis=1) & ~placed
-        placed |= inside
-        blocks.append((block.tolist(), pairs[inside].tolist()))
-    follow = pairs[~placed].tolist()
-    unknown = set(pf[~placed].reshape(-1).tolist()) - done_frames - todo_frames
-    assert not unknown, f"frames {sorted(unknown)} are neither planned nor cached"
-    return blocks, follow
 
 
 def chunks(items: list, size: int) -> list[list]:
@@ -180,12 +146,13 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
         log.warning("shard %s is unreadable (%s; its task was killed); deleting it", shard, exc)
         os.unlink(shard)
         return merged
-    with src, open_cache(cache_path, cache_config) as dst:
+    with src, open_cache(cache_path, cache_config, kind=kind) as dst:
         stored = check_header(src, shard, kind, schema_version)
         if canonical_json(stored) != canonical_json(cache_config):
             raise CacheExistsError(f"shard {shard} was made by another config than its cache {cache_path}")
         for group in ("features", "matches"):
-            _merge_group(src.get(group), dst.require_group(group), group, merged)
+            if group in src:
+                _merge_group(src[group], dst.require_group(group), group, merged)
         add_hosts(dst, read_hosts(src))
         dst.flush()
     os.unlink(shard)
@@ -195,8 +162,6 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
 
 
 def _merge_group(src_g, dst_g, group: str, merged: Merged) -> None:
-    if src_g is None:
-        return
     for key in sorted(done_items(src_g)):
         if is_done(dst_g, key):  # only the shard's keys are looked up: a merge costs its own items
             merged.skipped += 1

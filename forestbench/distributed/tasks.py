@@ -75,10 +75,9 @@ def export_shard(spec: ShardSpec) -> dict:
     plan = replan(spec.run)
     shard = Path(spec.shard_path)
     _discard_unreadable(shard)
-    # The seeded frames are done in the shard (not extracted); listed so that a shard lost to a
-    # kill is refilled whole.
-    stats = export_predictions(plan, frames=spec.frames + spec.seed_frames, pairs=spec.pairs, cache_path=shard,
-                               progress=False)
+    # A features shard (frames) or a matches shard (pairs, their features read from the features cache).
+    stats = export_predictions(plan, frames=spec.frames, pairs=spec.pairs, progress=False,
+                               features_path=shard if spec.frames else None, cache_path=shard if spec.pairs else None)
     host = {"host": socket.gethostname(), "gpus": _gpu_names(plan.conf.get("device", "cpu"))}
     with h5py.File(shard, "a") as h5:
         add_hosts(h5, [host])

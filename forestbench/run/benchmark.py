@@ -8,7 +8,8 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
-from ..results import summarise, write_run
+from .. import __version__
+from ..results import stored_run, summarise, write_run
 from .evaluate import evaluate
 from .export import ExportStats, export_predictions
 from .plan import RunPlan, plan_run
@@ -27,15 +28,26 @@ class RunResult:
     evaluate_s: float
     per_pair: object  # pandas DataFrame (PER_PAIR_COLUMNS)
     summary: object  # pandas DataFrame (results.summarise)
+    reused: bool = False  # the tables were stored already (nothing computed)
 
 
-def execute_plan(plan: RunPlan, *, overwrite: bool = False, progress: bool = True, baseline_obj=None,
+def execute_plan(plan: RunPlan, *, overwrite: bool = False, overwrite_features: bool | None = None,
+                 recompute: bool | None = None, progress: bool = True, baseline_obj=None,
                  workers: int = 1) -> RunResult:
-    """Export (resuming), evaluate and store one planned run in ``plan.out_dir``."""
+    """Export (resuming), evaluate and store one planned run in ``plan.out_dir``; a run whose tables
+    are stored there (same run id and forestbench version) is reused unless ``recompute`` (default:
+    ``overwrite``). overwrite, overwrite_features: as in :func:`export_predictions`."""
+    if not (overwrite if recompute is None else recompute):
+        stored = stored_run(plan.out_dir, plan.run_id, plan.pair_indices, __version__)
+        if stored is not None:
+            log.info("run %s: %s on %s: its tables are stored in %s (forestbench %s); reused (--overwrite "
+                     "recomputes)", plan.run_id, plan.baseline, plan.pairset_path.name, plan.out_dir, __version__)
+            return RunResult(plan.run_id, plan, ExportStats(), 0.0, *stored, reused=True)
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     log.info("run %s: %s on %s (%d pairs, %s %.2g px), cache %s", plan.run_id, plan.baseline, plan.pairset_path,
              len(plan.pair_indices), plan.estimator, plan.ransac_th_px, plan.cache_path)
-    stats = export_predictions(plan, overwrite=overwrite, progress=progress, baseline_obj=baseline_obj)
+    stats = export_predictions(plan, overwrite=overwrite, overwrite_features=overwrite_features, progress=progress,
+                               baseline_obj=baseline_obj)
     t0 = time.perf_counter()
     per_pair = evaluate(plan, progress=progress, workers=workers)
     summary = summarise(per_pair, plan.run_id, plan.dataset)

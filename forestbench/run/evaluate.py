@@ -13,6 +13,7 @@ from __future__ import annotations
 import multiprocessing
 from collections import OrderedDict
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -23,7 +24,7 @@ from ..errors import CacheExistsError, ConfigError
 from ..metrics.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
 from .export import usable_cores
 from .plan import open_pairset
-from .predictions import is_done, item_ms, read_cache, read_matches
+from .predictions import FEATURES_KIND, item_ms, read_cache, read_matches
 
 #: Frames whose prepared inputs pass 2 keeps (pairs come in frame order: gaps 1..k of a sequence).
 FRAMES_IN_MEMORY = 32
@@ -31,8 +32,10 @@ FRAMES_IN_MEMORY = 32
 READ_PAIRS = 8
 
 
-def evaluate(plan, *, progress: bool = True, workers: int = 1, cache_path: str | Path | None = None):
-    """Stage 2: the per-pair DataFrame (PER_PAIR_COLUMNS) of ``plan`` from its cache (or ``cache_path``).
+def evaluate(plan, *, progress: bool = True, workers: int = 1, cache_path: str | Path | None = None,
+             features_path: str | Path | None = None):
+    """Stage 2: the per-pair DataFrame (PER_PAIR_COLUMNS) of ``plan`` from its caches (or from
+    ``cache_path`` and ``features_path``).
 
     Every planned pair must be exported (CacheExistsError names the first that is not).
     workers: processes for pass 2 (labels and metrics); 1 runs it in this process.
@@ -43,7 +46,9 @@ def evaluate(plan, *, progress: bool = True, workers: int = 1, cache_path: str |
     pairs = [int(p) for p in plan.pair_indices]
     with read_cache(path) as h5:
         poses = _estimate_poses(plan, h5, pairs, progress)
-    job = ScoreJob(str(plan.pairset_path), str(plan.pairset.source_root), str(path), plan.kind == "sparse", pairs)
+    fpath = features_path if features_path is not None else plan.features_path
+    job = ScoreJob(str(plan.pairset_path), str(plan.pairset.source_root), str(path),
+                   str(fpath) if plan.kind == "sparse" else "", pairs)
     rows = score_pairs(job, plan.pairset) if workers == 1 else _score_in_processes(job, int(workers))
     return per_pair_frame([{"run_id": plan.run_id, **row, **pose} for row, pose in zip(rows, poses)])
 
@@ -73,8 +78,12 @@ class ScoreJob:
     pairset_path: str
     source_root: str
     cache_path: str
-    sparse: bool
+    features_path: str  # "" for a dense baseline (no features cache)
     pairs: list
+
+    @property
+    def sparse(self) -> bool:
+        return bool(self.features_path)
 
 
 def _score_in_processes(job: ScoreJob, workers: int) -> list[dict]:
@@ -99,8 +108,9 @@ def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
     ps = pairset if pairset is not None else open_pairset(job.pairset_path, job.source_root)
     images = job.sparse and ps.has_depth and DEFAULT_LABEL_CONF["colour_th"] is not None
     pf, rows = np.asarray(ps.pair_frames), []
-    with read_cache(job.cache_path) as h5, ThreadPoolExecutor(usable_cores()) as pool:
-        frames = FrameInputs(ps, h5["features"] if job.sparse else None)
+    with read_cache(job.cache_path) as h5, ThreadPoolExecutor(usable_cores()) as pool, \
+            (read_cache(job.features_path, FEATURES_KIND) if job.sparse else nullcontext()) as features:
+        frames = FrameInputs(ps, features["features"] if job.sparse else None)
         for b in range(0, len(job.pairs), READ_PAIRS):
             part = job.pairs[b:b + READ_PAIRS]
             frames.read_ahead(pf[part].reshape(-1), pool, images)

@@ -1,6 +1,7 @@
-"""Stage 1: run the baseline and fill the prediction cache (``predictions``), resuming a killed run.
+"""Stage 1: run the baseline and fill the prediction caches (``predictions``), resuming a killed run.
 
-Every distinct frame of the selected pairs is extracted once, every pair matched once. Each model
+Every distinct frame of the selected pairs is extracted once per extractor config (the features
+cache is shared by the baselines and configs that have it), every pair matched once. Each model
 call is timed alone (``synchronize()`` before and after it) and its item is stored and flagged
 done before the loop calls the model again, so a killed run loses at most the item in flight.
 The first extract and the first match call of an export are warm-up (lazy initialisation): their
@@ -26,7 +27,8 @@ from tqdm import tqdm
 
 from ..errors import CacheExistsError
 from ..types import View
-from .predictions import done_items, is_done, open_cache, read_features, write_features, write_matches
+from .predictions import FEATURES_KIND, done_items, is_done, open_cache, read_cache, read_features, write_features
+from .predictions import write_matches
 
 log = logging.getLogger(__name__)
 
@@ -55,37 +57,79 @@ class ExportStats:
 
 
 def export_predictions(plan, *, frames=None, pairs=None, cache_path: str | Path | None = None,
-                       overwrite: bool = False, progress: bool = True, baseline_obj=None) -> ExportStats:
-    """Stage 1: compute and store every planned item not yet done in the cache; returns what it did.
+                       features_path: str | Path | None = None, overwrite: bool = False,
+                       overwrite_features: bool | None = None, progress: bool = True,
+                       baseline_obj=None) -> ExportStats:
+    """Stage 1: compute and store every planned item not yet done in the caches; returns what it did.
 
-    frames, pairs: restrict the export to these frame / pair indices (None: all of the plan's;
-    a sparse pair needs its two frames done, here or before). cache_path: write this file
-    instead of ``plan.cache_path`` (the same header and config check). baseline_obj: a built
-    model to use (else built here, only when something is left to compute).
+    A sparse run extracts into its features cache (``plan.features_path``, shared by every config
+    with its extractor config), then matches into its matches cache (``plan.cache_path``).
+    frames, pairs: restrict the export to these frame / pair indices (None: all of the plan's; []
+    skips that cache; a sparse pair needs its frames done). cache_path, features_path: write these
+    files instead (the same header and config check). overwrite: recompute the matches cache;
+    overwrite_features (default: overwrite) the features cache. baseline_obj: a built model to use.
     """
     stats = ExportStats(session=uuid.uuid4().hex[:12])
     t_start = time.perf_counter()
-    sparse = plan.kind == "sparse"
-    frames = [int(f) for f in (plan.frame_indices if frames is None else frames)] if sparse else []
-    pairs = [int(p) for p in (plan.pair_indices if pairs is None else pairs)]
-    path = Path(cache_path) if cache_path is not None else plan.cache_path
-    with open_cache(path, plan.cache_config, overwrite=overwrite) as h5:
-        done_f, done_p = done_items(h5["features"]), done_items(h5["matches"])
-        todo_frames = [f for f in frames if f not in done_f]
-        todo_pairs = [p for p in pairs if p not in done_p]
-        stats.frames_cached, stats.pairs_cached = len(frames) - len(todo_frames), len(pairs) - len(todo_pairs)
-        log.info("%s on %s: %d/%d frames and %d/%d pairs cached in %s; computing %d frames, %d pairs",
-                 plan.baseline, plan.pairset_path.name, stats.frames_cached, len(frames), stats.pairs_cached,
-                 len(pairs), path.name, len(todo_frames), len(todo_pairs))
-        if todo_frames or todo_pairs:
-            model = baseline_obj if baseline_obj is not None else _build_baseline(plan, stats)
-            if sparse:
-                feats = _extract_frames(plan, model, h5, todo_frames, stats, progress)
-                _match_sparse(plan, model, h5, todo_pairs, feats, stats, progress)
-            else:
-                _match_dense(plan, model, h5, todo_pairs, stats, progress)
+    model = _Model(plan, stats, baseline_obj)
+    kept: OrderedDict = OrderedDict()
+    fpath = Path(features_path) if features_path is not None else plan.features_path
+    if plan.kind == "sparse" and (frames is None or len(frames)):
+        frames = [int(f) for f in (plan.frame_indices if frames is None else frames)]
+        fresh = overwrite if overwrite_features is None else overwrite_features
+        kept = _export_features(plan, model, frames, fpath, fresh, stats, progress)
+    if pairs is None or len(pairs):
+        pairs = [int(p) for p in (plan.pair_indices if pairs is None else pairs)]
+        path = Path(cache_path) if cache_path is not None else plan.cache_path
+        _export_matches(plan, model, pairs, path, fpath, kept, overwrite, stats, progress)
     stats.wall_s = time.perf_counter() - t_start
     return stats
+
+
+class _Model:
+    """The baseline, built on first use (a run whose items are all cached builds none), and before a
+    cache is created (``before_creating``): a weight file the model refuses leaves no empty cache."""
+
+    def __init__(self, plan, stats: ExportStats, built=None):
+        self.plan, self.stats, self.built = plan, stats, built
+
+    def get(self):
+        self.built = self.built or _build_baseline(self.plan, self.stats)
+        return self.built
+
+    def before_creating(self, path: Path, overwrite: bool) -> None:
+        if overwrite or not path.exists():
+            self.get()
+
+
+def _export_features(plan, model: _Model, frames: list[int], path: Path, overwrite: bool, stats: ExportStats,
+                     progress: bool) -> OrderedDict:
+    model.before_creating(path, overwrite)
+    with open_cache(path, plan.features_config, overwrite=overwrite, kind=FEATURES_KIND) as h5:
+        done = done_items(h5["features"])
+        todo = [f for f in frames if f not in done]
+        stats.frames_cached = len(frames) - len(todo)
+        log.info("%s on %s: features of %d frames: %d from the shared features cache %s, computing %d",
+                 plan.baseline, plan.pairset_path.name, len(frames), stats.frames_cached, path.name, len(todo))
+        return _extract_frames(plan, model.get(), h5, todo, stats, progress) if todo else OrderedDict()
+
+
+def _export_matches(plan, model: _Model, pairs: list[int], path: Path, features_path: Path | None,
+                    kept: OrderedDict, overwrite: bool, stats: ExportStats, progress: bool) -> None:
+    model.before_creating(path, overwrite)
+    with open_cache(path, plan.cache_config, overwrite=overwrite) as h5:
+        done = done_items(h5["matches"])
+        todo = [p for p in pairs if p not in done]
+        stats.pairs_cached = len(pairs) - len(todo)
+        log.info("%s on %s: %d/%d pairs cached in %s; computing %d pairs", plan.baseline, plan.pairset_path.name,
+                 stats.pairs_cached, len(pairs), path.name, len(todo))
+        if not todo:
+            return
+        if plan.kind != "sparse":
+            _match_dense(plan, model.get(), h5, todo, stats, progress)
+            return
+        with read_cache(features_path, FEATURES_KIND) as features:
+            _match_sparse(plan, model.get(), h5, features, todo, kept, stats, progress)
 
 
 def _build_baseline(plan, stats: ExportStats):
@@ -169,11 +213,12 @@ def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, prog
     return kept
 
 
-def _features(h5, kept: OrderedDict, f: int):
+def _features(features_h5, kept: OrderedDict, f: int):
     if f not in kept:
-        if not is_done(h5["features"], f):
-            raise CacheExistsError(f"{h5.filename}: frame {f} is not exported; export its frames before its pairs")
-        _keep(kept, f, read_features(h5[f"features/{f}"]))
+        if not is_done(features_h5["features"], f):
+            raise CacheExistsError(f"{features_h5.filename}: frame {f} is not exported; export its frames before "
+                                   f"its pairs")
+        _keep(kept, f, read_features(features_h5[f"features/{f}"]))
     return kept[f]
 
 
@@ -185,10 +230,11 @@ def _store_match(h5, p: int, m, ms: float, n: int, stats: ExportStats) -> None:
     log.debug("stored pair %d", p)
 
 
-def _match_sparse(plan, model, h5, pairs: list[int], kept: OrderedDict, stats: ExportStats, progress: bool) -> None:
+def _match_sparse(plan, model, h5, features_h5, pairs: list[int], kept: OrderedDict, stats: ExportStats,
+                  progress: bool) -> None:
     pf = np.asarray(plan.pairset.pair_frames)
     for n, p in enumerate(tqdm(pairs, desc=f"match {plan.baseline}", unit="pair", disable=not progress)):
-        f0, f1 = (_features(h5, kept, int(i)) for i in pf[p])
+        f0, f1 = (_features(features_h5, kept, int(i)) for i in pf[p])
         m, ms = _timed(model, model.match, f0, f1)
         _store_match(h5, p, m, ms, n, stats)
 

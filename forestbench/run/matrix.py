@@ -62,6 +62,12 @@ def validate_matrix(data: dict, path: str | Path) -> dict:
     stray = sorted(set(conf) - set(m["baselines"]))
     if stray:
         raise InputError(f"[conf.*] tables for baselines not in matrix.baselines: {stray}", path, key="conf")
+    for baseline, table in conf.items():  # a baseline's own budgets replace matrix.max_keypoints
+        budgets = table.get("max_keypoints", [1])
+        budgets = budgets if isinstance(budgets, list) else [budgets]
+        if not budgets or not all(isinstance(b, int) and b > 0 for b in budgets):
+            raise InputError(f"expected a keypoint budget or a non-empty list of them (positive integers), got "
+                             f"{table['max_keypoints']!r}", path, key=f"conf.{baseline}.max_keypoints")
     m["conf"] = conf
     m["_path"] = path
     return m
@@ -78,8 +84,14 @@ def _resolve_pairset(entry: str, root: Path, matrix_path: Path) -> Path:
     return p
 
 
+def _budgets(m: dict, baseline: str) -> list:
+    """The keypoint budgets of a baseline: its [conf.<baseline>] max_keypoints, else matrix.max_keypoints."""
+    own = m["conf"].get(baseline, {}).get("max_keypoints")
+    return m["max_keypoints"] if own is None else own if isinstance(own, list) else [own]
+
+
 def _run_conf(m: dict, baseline: str, budget, weights_dir) -> dict:
-    conf = dict(m["conf"].get(baseline, {}))
+    conf = {k: v for k, v in m["conf"].get(baseline, {}).items() if k != "max_keypoints"}
     if budget is not None:
         conf["max_keypoints"] = int(budget)
     if weights_dir is not None:
@@ -117,7 +129,7 @@ def plan_cells(matrix, out_dir, *, pairset_root: str | Path | None = None, weigh
     for ps_path in [_resolve_pairset(e, root, mpath) for e in m["pairsets"]]:
         ps = open_pairset(ps_path)
         for baseline in m["baselines"]:
-            for budget in m["max_keypoints"]:
+            for budget in _budgets(m, baseline):
                 conf = _run_conf(m, baseline, budget, weights_dir)
                 for estimator in m["estimators"]:
                     try:
@@ -140,11 +152,12 @@ def run_matrix(matrix, out_dir, *, overwrite: bool = False, pairset_root: str | 
     run_ids, overwritten = [], set()
     skipped = skipped if skipped is not None else []
     for plan in plan_cells(matrix, out_dir, pairset_root=pairset_root, weights_dir=weights_dir, skipped=skipped):
-        # Runs that share a cache (e.g. two estimators) must not recompute it twice.
-        fresh = overwrite and plan.cache_path not in overwritten
-        overwritten.add(plan.cache_path)
+        # Runs that share a cache (two estimators, two matchers of one extractor) recompute it once.
+        fresh, fresh_features = (overwrite and p not in overwritten for p in (plan.cache_path, plan.features_path))
+        overwritten |= {plan.cache_path, plan.features_path}
         try:
-            run_ids.append(execute_plan(plan, overwrite=fresh, progress=progress, workers=workers).run_id)
+            run_ids.append(execute_plan(plan, overwrite=fresh, overwrite_features=fresh_features, recompute=overwrite,
+                                        progress=progress, workers=workers).run_id)
         except WeightsError as exc:  # when the model is built
             skip_for_weights(skipped, plan.baseline, exc, plan.conf.get("max_keypoints"))
     if skipped:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cache import config_hash, file_digest
-from ..errors import ConfigError, WeightsError
+from ..errors import ConfigError
 from ..estimation import ESTIMATORS, default_ransac_th
 
 #: Config keys that locate things on this machine and never change a prediction.
@@ -35,6 +35,8 @@ class RunPlan:
     run_id: str
     out_dir: Path
     dataset: str = ""  # label of the tables' dataset column: dataset_label, else the pair set's dataset
+    features_config: dict | None = None  # the features cache's header config (sparse baselines)
+    features_path: Path | None = None  # the features cache, shared by configs with one extractor config
 
     @property
     def kind(self) -> str:
@@ -58,28 +60,29 @@ def open_pairset(path: str | Path, source_root: str | Path | None = None):
 def weights_digests(baseline_cls, conf: dict) -> dict:
     """sha256 of the weight files a baseline config loads; WeightsError names a missing one.
 
-    A baseline class may define ``required_weights(conf) -> specs`` (the files this config
-    loads). Without it, every present file of ``cls.weights`` is hashed (a class may list several
-    variants of which a config loads one), and a class with weights of which none is present
-    raises for the one its ``model_name`` names, else the first.
+    Every file the config loads must be there, so a run with a missing file stops at planning,
+    before any work: ``required_weights(conf) -> specs`` where the class defines it (a class may
+    list variants of which a config loads one), else every file of ``cls.weights``.
     """
     from forestbench.baselines.weights import find_weight
 
-    weights_dir = conf.get("weights_dir")
     required = getattr(baseline_cls, "required_weights", None)
-    if required is not None:
-        return {s.filename: file_digest(find_weight(s, weights_dir)) for s in required(conf)}
-    digests, errors = {}, {}
-    for spec in baseline_cls.weights:
-        try:
-            digests[spec.filename] = file_digest(find_weight(spec, weights_dir))
-        except WeightsError as exc:
-            errors[spec.filename] = exc
-    if baseline_cls.weights and not digests:
-        wanted = str(conf.get("model_name", "")) or "\0"
-        named = [e for f, e in errors.items() if f.startswith(wanted)]
-        raise (named or list(errors.values()))[0]
-    return digests
+    specs = required(conf) if required is not None else baseline_cls.weights
+    return {s.filename: file_digest(find_weight(s, conf.get("weights_dir"))) for s in specs}
+
+
+def features_cache_config(cls, baseline: str, hashed: dict, pairset_hash: str, weights: dict) -> dict | None:
+    """The features cache's config of a sparse run (None for a dense one): the pair set, the
+    extractor config and the extractor's weight digests; a baseline that names no extractor keys
+    its features by its whole config."""
+    if getattr(cls, "kind", "sparse") != "sparse":
+        return None
+    extractor = getattr(cls, "extractor_config", lambda conf: None)(hashed)
+    if extractor is None:
+        return {"pairset_hash": pairset_hash, "extractor": {"baseline": baseline, "conf": hashed},
+                "weights_sha256": weights}
+    return {"pairset_hash": pairset_hash, "extractor": extractor,
+            "weights_sha256": {s.filename: weights[s.filename] for s in cls.extractor_weights(hashed)}}
 
 
 def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) -> np.ndarray:
@@ -112,8 +115,10 @@ def plan_run(pairset_path: str | Path, baseline: str, conf: dict | None = None, 
              dataset_label: str | None = None) -> RunPlan:
     """Resolve a run: merged config, weight digests, cache path and run id (builds no model).
 
-    The cache file is ``out_dir/cache/<pairset hash>-<baseline>-<run hash>.h5``, the run hash
-    covering the pair set, the baseline, its merged config and its weight digests.
+    The matches cache is ``out_dir/cache/<pairset hash>-<baseline>-<run hash>.h5``, the run hash
+    covering the pair set, the baseline, its merged config, its weight digests and the features
+    cache's hash; a sparse run's features cache is ``out_dir/cache/features/<pairset hash>-
+    <extractor>-<features hash>.h5`` (:func:`features_cache_config`).
     pairset: an open PairSet of ``pairset_path`` (else it is opened). source_root: where the pair
     set's images are now, when they moved since it was built. dataset_label: name of the dataset
     in the tables (e.g. "synthforest"); the RANSAC default still follows the pair set's dataset.
@@ -125,14 +130,21 @@ def plan_run(pairset_path: str | Path, baseline: str, conf: dict | None = None, 
     cls, merged = _baseline_config(baseline, conf)
     weights = weights_digests(cls, merged)
     hashed = {k: v for k, v in merged.items() if k not in UNHASHED_CONF_KEYS}
-    cache_config = {"pairset_hash": str(ps.config_hash), "baseline": baseline, "conf": hashed,
-                    "weights_sha256": weights}
-    run_hash = config_hash(cache_config)
     out_dir = Path(out_dir)
+    features_config = features_cache_config(cls, baseline, hashed, str(ps.config_hash), weights)
+    features_hash, features_path = None, None
+    if features_config is not None:
+        features_hash = config_hash(features_config)
+        name = features_config["extractor"].get("extractor", baseline)
+        features_path = out_dir / "cache" / "features" / f"{ps.config_hash}-{name}-{features_hash}.h5"
+    cache_config = {"pairset_hash": str(ps.config_hash), "baseline": baseline, "conf": hashed,
+                    "weights_sha256": weights, "features_hash": features_hash}
+    run_hash = config_hash(cache_config)
     cache_path = out_dir / "cache" / f"{ps.config_hash}-{baseline}-{run_hash}.h5"
     th = float(ransac_th) if ransac_th is not None else default_ransac_th(ps.dataset)
     pairs = select_pairs(len(ps), max_pairs, pair_stride)
     run_id = config_hash({"run_hash": run_hash, "estimator": estimator, "ransac_th_px": th, "seed": int(seed),
                           "pairs": config_hash(pairs.tolist())})
     return RunPlan(pairset_path, ps, baseline, cls, merged, weights, estimator, th, int(seed), pairs,
-                   cache_config, run_hash, cache_path, run_id, out_dir, str(dataset_label or ps.dataset))
+                   cache_config, run_hash, cache_path, run_id, out_dir, str(dataset_label or ps.dataset),
+                   features_config, features_path)

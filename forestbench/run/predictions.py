@@ -1,9 +1,11 @@
-"""The prediction cache (schema 2): what stage 1 writes and stage 2 reads, nothing else.
+"""The prediction caches (schema 3): what stage 1 writes and stage 2 reads, nothing else.
 
-One HDF5 file per (pair set, baseline, config, weights)::
+Features and matches live in separate files (hloc's layout): a features cache per (pair set,
+extractor config, extractor weights), shared by the baselines of that extractor config, and a
+matches cache per (features cache, baseline, config, weights); a dense baseline has no features::
 
-    / attrs: kind="predictions", schema_version=2, config (JSON), config_hash, baseline,
-             pairset_hash, weights_sha256, forestbench_version
+    / attrs: kind="features"|"predictions" (matches), schema_version=3, config (JSON), config_hash,
+             pairset_hash, weights_sha256, forestbench_version; matches: baseline
     /features/<frame>  group: keypoints (N, 2) f4, scores (N,) f4, descriptors (N, D),
                        [extra/<name>]; attrs image_size_wh (2,) i8, extract_ms f8, warmup, session, done
     /matches/<pair>    compound dataset, one row per match (MATCH_DTYPE_SPARSE: kpts0, kpts1,
@@ -30,17 +32,22 @@ from ..types import Features, Matches
 
 log = logging.getLogger(__name__)
 
-CACHE_KIND = "predictions"
-CACHE_SCHEMA_VERSION = 2
+CACHE_KIND = "predictions"  # the matches cache
+FEATURES_KIND = "features"
+#: 3: features apart from matches (2: both in one file; 1: a pair's matches as five datasets).
+CACHE_SCHEMA_VERSION = 3
+#: The header attributes copied from a cache's config (besides config and config_hash).
+_HEADER_KEYS = ("baseline", "pairset_hash", "weights_sha256")
 MATCH_FIELDS = [("kpts0", "<f4", (2,)), ("kpts1", "<f4", (2,)), ("scores", "<f4")]
 MATCH_DTYPE_DENSE = np.dtype(MATCH_FIELDS)
 MATCH_DTYPE_SPARSE = np.dtype(MATCH_FIELDS + [("idx0", "<i8"), ("idx1", "<i8")])
 
 
-def open_cache(path: str | Path, cache_config: dict, *, overwrite: bool = False):
+def open_cache(path: str | Path, cache_config: dict, *, overwrite: bool = False, kind: str = CACHE_KIND):
     """Open the prediction cache at ``path`` for appending (created when absent); an h5py File.
 
-    cache_config: the plan's (``RunPlan.cache_config``); an existing cache made by another
+    kind: CACHE_KIND (matches) or FEATURES_KIND. cache_config: the plan's (``RunPlan.cache_config``
+    or ``RunPlan.features_config``); an existing cache made by another
     config or schema raises (pass overwrite). A cache locked by another process raises
     CacheExistsError; an unreadable one (killed during a metadata write) is moved aside to
     ``<name>.broken-<time>`` and started again.
@@ -64,36 +71,35 @@ def open_cache(path: str | Path, cache_config: dict, *, overwrite: bool = False)
         log.warning("cache %s is unreadable (%s); moved to %s and starting it again", path, exc, broken)
         h5, fresh = h5py.File(path, "a"), True
     try:
-        _init_or_check(h5, path, cache_config, fresh)
+        _init_or_check(h5, path, cache_config, fresh, kind)
     except BaseException:
         h5.close()
         raise
     return h5
 
 
-def _init_or_check(h5, path: Path, cache_config: dict, fresh: bool) -> None:
+def _init_or_check(h5, path: Path, cache_config: dict, fresh: bool, kind: str) -> None:
     if fresh:
-        write_header(h5, CACHE_KIND, CACHE_SCHEMA_VERSION, cache_config, baseline=cache_config["baseline"],
-                     pairset_hash=cache_config["pairset_hash"], weights_sha256=cache_config["weights_sha256"])
-        h5.require_group("features")
-        h5.require_group("matches")
+        write_header(h5, kind, CACHE_SCHEMA_VERSION, cache_config,
+                     **{k: cache_config[k] for k in _HEADER_KEYS if k in cache_config})
+        h5.require_group("features" if kind == FEATURES_KIND else "matches")
         h5.flush()
         return
     try:
-        stored = check_header(h5, path, CACHE_KIND, CACHE_SCHEMA_VERSION)
+        stored = check_header(h5, path, kind, CACHE_SCHEMA_VERSION)
     except SchemaError as exc:
         raise SchemaError(f"{exc}; pass --overwrite to recompute it") from None
     if canonical_json(stored) != canonical_json(cache_config):
         raise CacheExistsError(f"{path} was made by another config; pass --overwrite to recompute it")
 
 
-def read_cache(path: str | Path):
-    """The prediction cache at ``path`` opened read-only (an h5py File), its header checked."""
+def read_cache(path: str | Path, kind: str = CACHE_KIND):
+    """The prediction cache of ``kind`` at ``path`` opened read-only (an h5py File), its header checked."""
     import h5py
 
     h5 = h5py.File(path, "r")
     try:
-        check_header(h5, path, CACHE_KIND, CACHE_SCHEMA_VERSION)
+        check_header(h5, path, kind, CACHE_SCHEMA_VERSION)
     except BaseException:
         h5.close()
         raise
