@@ -5,7 +5,7 @@
 2. trains configs/train/forestglue_accept.toml (3-layer 64-dim LightGlue, residual-identity
    start, frozen real ALIKED-t16 features) on a few hundred hard homography pairs (difficulty
    1.0, rotations up to 45 deg) for ``--minutes`` after feature extraction;
-3. evaluates best.pt with forestbench.train.evaluate on three held-out splits of the other
+3. evaluates best.pt with forestbench.train.forestglue.heldout on three held-out splits of the other
    forest: two independent hard draws (draw A from P000, draw B from P001, different homography
    seeds) and the saturated easy split (difficulty 0.5, 10 deg, both trajectories), against
    MNN by similarity, MNN by Lowe's ratio and the untrained matcher (step 0), on the same keypoints.
@@ -56,9 +56,8 @@ def evaluate_splits(checkpoint, conf: dict, work: Path, n_pairs: int):
 
     import pandas as pd
 
-    from forestbench.train import evaluate as ev
-    from forestbench.train.forestglue import split_sequences
-    from forestbench.train.glue_data import FrozenExtractor
+    from forestbench.train.forestglue import heldout as ev
+    from forestbench.train.forestglue.data import FrozenExtractor, split_sequences
 
     extractor = FrozenExtractor(conf["extractor"], weights_dir=conf["train"]["weights_dir"] or None)
     trained, train_conf = ev.load_trained(checkpoint)
@@ -79,7 +78,7 @@ def evaluate_splits(checkpoint, conf: dict, work: Path, n_pairs: int):
 
 def gains(table) -> dict:
     """The final line's numbers and the pass checks from an evaluation table over SPLITS."""
-    from forestbench.train.evaluate import CONTROLS, metric
+    from forestbench.train.forestglue.heldout import CONTROLS, metric
 
     def best_control(split):
         return max(metric(table, c, "ap", split) for c in CONTROLS)
@@ -102,7 +101,7 @@ def gains(table) -> dict:
 
 
 def print_summary(table) -> None:
-    from forestbench.train.evaluate import summary_lines
+    from forestbench.train.forestglue.heldout import summary_lines
 
     for line in summary_lines(table):
         print(line, file=sys.stderr)
@@ -118,13 +117,16 @@ def print_summary(table) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights-dir", default=str(REPO.parent / "shared" / "weights"),
                     help="folder holding aliked-t16.pth (default: ../shared/weights)")
-    ap.add_argument("--minutes", type=float, default=5.0, help="training time budget after feature extraction")
+    ap.add_argument("--minutes", type=float, default=5.0,
+                    help="training time budget (train.time_limit_s; feature extraction is not counted)")
     ap.add_argument("--out", default=None, help="work folder (default: a temporary folder); a rerun reuses "
-                                                "its frames and feature caches and continues the run for "
-                                                "another --minutes (use a new folder to reproduce a result)")
+                                                "its frames and feature caches and resumes the run, whose "
+                                                "budget counts the training of every session: give a larger "
+                                                "--minutes to train on (use a new folder to reproduce a result)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch CPU threads (default 1: on a shared machine extra threads spin and run slower)")
     ap.add_argument("--test-pairs", type=int, default=64, help="held-out homography pairs per split (default 64)")
@@ -135,10 +137,11 @@ def main(argv=None) -> int:
 
     import torch
 
-    from forestbench.cache import config_hash
     from forestbench.registry import merge_config, parse_set_args
-    from forestbench.train.evaluate import table_path, write_table
-    from forestbench.train.forestglue import _config_for_hash, load_config, train
+    from forestbench.train import checkpoint, loop
+    from forestbench.train.forestglue.config import RESUMABLE, load_config
+    from forestbench.train.forestglue.heldout import table_path, write_table
+    from forestbench.train.forestglue.task import train
 
     torch.set_num_threads(args.threads)
     work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_train_"))
@@ -150,11 +153,11 @@ def main(argv=None) -> int:
             "data": {"images": str(work / "train_frames"), "val_sequences": ["P002"],
                      "cache_dir": str(work / "cache")}}
     conf = merge_config(load_config(CONFIG, base), parse_set_args(args.set), "--set")
-    run = work / f"run-{config_hash(_config_for_hash(conf))[:8]}"
+    run = work / f"run-{checkpoint.run_identity(conf, loop.RESUMABLE + RESUMABLE)['hash'][:8]}"
     res = train(conf, run, resume=(run / "resume.pt").exists())
     t_train = time.time()
-    print(f"trained {len(res['curves'])} epochs; {t_train - t0:.0f} s so far", file=sys.stderr)
-    print(res["curves"][["epoch", "train_total", "val_loss", "val_precision", "val_recall", "time_s"]]
+    print(f"trained {len(res['metrics'])} epochs; {t_train - t0:.0f} s so far", file=sys.stderr)
+    print(res["metrics"][["epoch", "train_total", "val_loss", "val_precision", "val_recall", "time_s"]]
           .to_string(index=False), file=sys.stderr)
     table = evaluate_splits(res["best"], conf, work, args.test_pairs)
     write_table(table, table_path(res["best"]))

@@ -1,9 +1,8 @@
 """The runner's stages on a small synthetic forest: stage 1 on a subset and into another file,
 resuming over interrupted and half-written items, failures that name their cause, stage 2 in
-worker processes, provenance, and the --strict-timing alias."""
+worker processes and provenance."""
 
 import subprocess
-import sys
 
 import h5py
 import numpy as np
@@ -144,6 +143,23 @@ def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path):
     assert res.export.frames_cached == 4 and res.export.frames_computed == 2  # frames 0-3 kept
 
 
+def test_the_cli_runs_at_a_fixed_default_thread_count_and_records_it(synth_pairset, tmp_path):
+    """No --threads: DEFAULT_THREADS (1), not the process's or every core; runs.parquet says so."""
+    import torch
+
+    from forestbench.cli import main
+    from forestbench.results import read_results
+    from forestbench.run.provenance import DEFAULT_THREADS
+
+    cmd = ["run", "--pairset", str(synth_pairset), "--baseline", "orb-nn", "--max-keypoints", "64", "--max-pairs",
+           "2", "--no-progress", "--out", str(tmp_path)]
+    torch.set_num_threads(2)
+    assert main(cmd) == 0 and torch.get_num_threads() == DEFAULT_THREADS == 1
+    assert read_results(tmp_path)["runs"]["threads"].tolist() == [1]
+    assert main(cmd + ["--threads", "2"]) == 0
+    assert read_results(tmp_path)["runs"]["threads"].tolist() == [2]  # the same run, replaced
+
+
 def test_provenance_equals_the_tools():
     import shutil
     from importlib.metadata import version
@@ -159,15 +175,3 @@ def test_provenance_equals_the_tools():
             assert provenance.git_sha() == out.stdout.strip()
     assert provenance.package_version("numpy") == version("numpy")
     assert provenance.package_version("no-such-distribution-xyz") == ""
-
-
-def test_strict_timing_is_an_accepted_no_op(synth_pairset, tmp_path):
-    from forestbench.results import read_results
-
-    cmd = [sys.executable, "-m", "forestbench", "run", "--pairset", str(synth_pairset), "--baseline", "sift-nn",
-           "--max-keypoints", "256", "--max-pairs", "2", "--no-progress"]
-    for name, extra in (("strict", ["--strict-timing"]), ("plain", ["--workers", "1"])):
-        subprocess.run(cmd + extra + ["--out", str(tmp_path / name)], check=True, capture_output=True)
-    a, b = (read_results(tmp_path / n) for n in ("strict", "plain"))
-    pd.testing.assert_frame_equal(a["per_pair"].drop(columns=TIMING), b["per_pair"].drop(columns=TIMING))
-    assert a["runs"]["run_id"].tolist() == b["runs"]["run_id"].tolist()

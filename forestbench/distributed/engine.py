@@ -12,6 +12,8 @@ runs share caches and resume each other's work; engine options never enter a has
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -24,6 +26,7 @@ from ..cache import canonical_json
 from ..errors import ConfigError, WeightsError
 from ..run.predictions import CACHE_KIND, CACHE_SCHEMA_VERSION, FEATURES_KIND, done_items, open_cache
 from . import shards as sh
+from .connect import check_address, join
 from .tasks import evaluate_run, export_shard
 
 log = logging.getLogger(__name__)
@@ -37,6 +40,8 @@ class EngineOptions:
     cpus_per_task: int = 1  # CPUs reserved per task; its torch/OpenCV threads
     max_retries: int = 3  # retries of a task whose worker died (errors raised by the task are not retried)
     num_cpus: int | None = None  # with address "local": CPUs of the local instance (default: every core)
+    connect_timeout_s: float = 60.0  # HOST:PORT / auto: longest wait for the head (and --wait-nodes nodes)
+    wait_nodes: int = 0  # HOST:PORT / auto: start once this many Ray nodes are alive (0: at once)
 
 
 @dataclass
@@ -47,6 +52,7 @@ class EngineReport:
     exports: list = field(default_factory=list)  # one dict per finished export task (tasks.export_shard)
     merged: list = field(default_factory=list)  # shards.Merged per shard of this run's tasks
     leftovers: list = field(default_factory=list)  # shards.Merged per shard an earlier run left
+    kept: list = field(default_factory=list)  # run ids whose stored tables were complete and kept as they are
     weights_errors: list = field(default_factory=list)  # {"what", "cache", "error"}: tasks a missing weight failed
     startup_s: float = 0.0
     merge_s: float = 0.0
@@ -55,9 +61,13 @@ class EngineReport:
 
 def _validate(opts: EngineOptions) -> None:
     for name, value, low in (("--shard-pairs", opts.shard_pairs, 1), ("--cpus-per-task", opts.cpus_per_task, 1),
-                             ("--gpus-per-task", opts.gpus_per_task, 0), ("--max-retries", opts.max_retries, 0)):
+                             ("--gpus-per-task", opts.gpus_per_task, 0), ("--max-retries", opts.max_retries, 0),
+                             ("--wait-nodes", opts.wait_nodes, 0)):
         if value < low:
             raise ConfigError(f"{name} must be >= {low}, got {value}")
+    if not opts.connect_timeout_s > 0:
+        raise ConfigError(f"--connect-timeout must be > 0 seconds, got {opts.connect_timeout_s}")
+    check_address(opts.address)
 
 
 @contextmanager
@@ -70,8 +80,15 @@ def connected(opts: EngineOptions):
     if ray.is_initialized():  # a caller (a test, a notebook) connected already
         yield ray
         return
-    kw = {"num_cpus": opts.num_cpus, "include_dashboard": False} if opts.address == "local" else {}
-    ray.init(address=opts.address, configure_logging=False, **kw)
+    handler = signal.getsignal(signal.SIGTERM)  # ray.init installs its own (sys.exit): keep the CLI's
+    try:
+        if opts.address == "local":
+            ray.init(address="local", configure_logging=False, num_cpus=opts.num_cpus, include_dashboard=False)
+        else:
+            join(ray, opts.address, opts.connect_timeout_s, opts.wait_nodes)
+    finally:
+        if handler is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, handler)
     try:
         yield ray
     finally:
@@ -265,8 +282,9 @@ class _Driver:
             if path is not None:
                 with h5py.File(path, "r") as h5:
                     hosts += [h for h in sh.read_hosts(h5) if h not in hosts]
+        threads = sh.export_threads(hosts, self.opts.cpus_per_task, plan.cache_path)
         row = run_row(plan, self.started)
-        row.update(engine="ray", export_hosts=canonical_json(hosts))
+        row.update(engine="ray", export_hosts=canonical_json(hosts), threads=threads)  # the tasks', not the driver's
         write_run(plan.out_dir, row, per_pair, summarise(per_pair, plan.run_id, plan.dataset))
         self.report.run_ids.append(plan.run_id)
         log.info("run %s written to %s", plan.run_id, plan.out_dir)
@@ -281,9 +299,10 @@ def stored_cells(cells: list, report: EngineReport) -> list:
         if stored_run(plan.out_dir, plan.run_id, plan.pair_indices, __version__) is None:
             todo.append((plan, spec))
         else:
-            log.info("run %s: %s: its tables are stored in %s; reused (--overwrite recomputes)", plan.run_id,
-                     plan.baseline, plan.out_dir)
+            log.info("run %s: %s: its tables are stored in %s; kept as they are (--overwrite recomputes)",
+                     plan.run_id, plan.baseline, plan.out_dir)
             report.run_ids.append(plan.run_id)
+            report.kept.append(plan.run_id)
     return todo
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import canonical_json, check_header, config_hash
+from ..cache import canonical_json, check_header, config_hash, refuse_unless_half_written
 from ..errors import CacheExistsError
 from ..run.predictions import done_items, is_done, open_cache
 
@@ -122,6 +122,16 @@ def add_hosts(h5, hosts: list) -> None:
     h5.attrs[HOSTS_ATTR] = canonical_json(known)
 
 
+def export_threads(hosts: list, default: int, cache) -> int:
+    """The threads the tasks that exported a cache's items used (its hosts record them); ``default``
+    for a cache from before that record. Several counts (runs with other ``--cpus-per-task`` filled
+    one cache) give the largest, with a warning: its numbers mix thread counts."""
+    counts = sorted({int(h["threads"]) for h in hosts if "threads" in h})
+    if len(counts) > 1:
+        log.warning("%s: items exported with %s threads; runs.parquet records %d", cache, counts, counts[-1])
+    return counts[-1] if counts else int(default)
+
+
 @dataclass
 class Merged:
     frames: int = 0  # items copied into the cache
@@ -143,7 +153,8 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
         raise CacheExistsError(f"shard {shard} is open in another process (a task of another run still "
                                f"writes it); wait for it to finish") from None
     except OSError as exc:
-        log.warning("shard %s is unreadable (%s; its task was killed); deleting it", shard, exc)
+        refuse_unless_half_written(shard, exc)  # e.g. a permission error is refused, naming the shard
+        log.warning("shard %s is half-written (%s; its task was killed); deleting it", shard, exc)
         os.unlink(shard)
         return merged
     with src, open_cache(cache_path, cache_config, kind=kind) as dst:

@@ -26,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..errors import CacheExistsError
+from ..stopping import finishing_items, stop_if_requested
 from ..types import View
 from .predictions import FEATURES_KIND, done_items, is_done, open_cache, read_cache, read_features, write_features
 from .predictions import write_matches
@@ -111,7 +112,10 @@ def _export_features(plan, model: _Model, frames: list[int], path: Path, overwri
         stats.frames_cached = len(frames) - len(todo)
         log.info("%s on %s: features of %d frames: %d from the shared features cache %s, computing %d",
                  plan.baseline, plan.pairset_path.name, len(frames), stats.frames_cached, path.name, len(todo))
-        return _extract_frames(plan, model.get(), h5, todo, stats, progress) if todo else OrderedDict()
+        if not todo:
+            return OrderedDict()
+        with finishing_items():  # SIGTERM, Ctrl-C: stop once the item in flight is stored
+            return _extract_frames(plan, model.get(), h5, todo, stats, progress)
 
 
 def _export_matches(plan, model: _Model, pairs: list[int], path: Path, features_path: Path | None,
@@ -125,11 +129,12 @@ def _export_matches(plan, model: _Model, pairs: list[int], path: Path, features_
                  stats.pairs_cached, len(pairs), path.name, len(todo))
         if not todo:
             return
-        if plan.kind != "sparse":
-            _match_dense(plan, model.get(), h5, todo, stats, progress)
-            return
-        with read_cache(features_path, FEATURES_KIND) as features:
-            _match_sparse(plan, model.get(), h5, features, todo, kept, stats, progress)
+        with finishing_items():  # SIGTERM, Ctrl-C: stop once the item in flight is stored
+            if plan.kind != "sparse":
+                _match_dense(plan, model.get(), h5, todo, stats, progress)
+                return
+            with read_cache(features_path, FEATURES_KIND) as features:
+                _match_sparse(plan, model.get(), h5, features, todo, kept, stats, progress)
 
 
 def _build_baseline(plan, stats: ExportStats):
@@ -209,6 +214,7 @@ def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, prog
         write_features(h5, f, feats, ms, warmup=n == 0, session=stats.session)
         stats.frames_computed += 1
         log.debug("stored frame %d", f)  # the resume test reads these two lines: call returned / item on disk
+        stop_if_requested(f"frame {f} in {h5.filename}")
         _keep(kept, f, feats)
     return kept
 
@@ -228,6 +234,7 @@ def _store_match(h5, p: int, m, ms: float, n: int, stats: ExportStats) -> None:
     write_matches(h5, p, m, ms, warmup=n == 0, session=stats.session)
     stats.pairs_computed += 1
     log.debug("stored pair %d", p)
+    stop_if_requested(f"pair {p} in {h5.filename}")
 
 
 def _match_sparse(plan, model, h5, features_h5, pairs: list[int], kept: OrderedDict, stats: ExportStats,

@@ -1,7 +1,8 @@
 """`forestbench vo bench`: every [[method]] of a matrix TOML on every [[sequence]].
 
 Writes RESULTS_DIR/per_sequence.parquet and runs.parquet (rows of other runs are kept,
-forestbench.results.upsert_rows), plots/traj_<run_id>_<sequence>.png and the estimates under
+forestbench.results.upsert_rows), plots/traj_<run_id>_<sequence>.png (top view of GT and the
+aligned estimate, and the error along the path: forestbench.vo.plots) and the estimates under
 vo/<run_id>/ (reused by a rerun). A [[sequence]] is any folder the loaders read or a
 synthetic forest rendered on the spot.
 """
@@ -16,12 +17,15 @@ from pathlib import Path
 import numpy as np
 
 from ..conventions import T_to_pose7
-from ..errors import ConfigError, InputError
-from .files import plot_top_view, read_estimate, timing_path_for, write_run
+from ..errors import ConfigError, InputError, did_you_mean
+from .files import read_estimate, timing_path_for, write_run
+from .plots import plot_trajectory
 from .sequences import read_sequence
 from .tracking import run_sequence
 
 logger = logging.getLogger(__name__)
+
+NED_AXIS_NAMES = ("north x", "east y", "down z")
 
 PER_SEQUENCE_COLUMNS = ("run_id", "method", "sequence", "frames", "ate_m", "rpe_trans_m", "rpe_rot_deg",
                         "rpe1_trans_m", "rpe1_rot_deg", "kitti_trans_pct", "kitti_rot_deg_per_m", "fps", "scale")
@@ -33,8 +37,7 @@ BENCH_DEFAULTS = {
     "device": "cpu",  # device of every method
     "kitti_lengths": "5..40",  # kitti_score segment lengths (m)
 }
-METHOD_KEYS = {"name", "method", "baseline", "set", "checkpoint", "train_config", "train_set", "ransac_th_px",
-               "optional"}
+METHOD_KEYS = {"name", "method", "baseline", "set", "checkpoint", "train_config", "ransac_th_px", "optional"}
 SEQUENCE_KEYS = {"name", "path", "synthetic", "camera", "optional"}
 
 
@@ -46,7 +49,9 @@ def load_matrix(path: str | Path) -> dict:
     m = read_toml(path, "matrix file")
     unknown = set(m) - {"bench", "method", "sequence"}
     if unknown:
-        raise InputError(f"unknown tables {sorted(unknown)}; expected bench, method, sequence", path)
+        tables = ("bench", "method", "sequence")
+        raise InputError(f"unknown tables {sorted(unknown)}{did_you_mean(sorted(unknown), tables)}; "
+                         f"expected bench, method, sequence", path)
     from ..registry import merge_config
 
     bench = merge_config(BENCH_DEFAULTS, m.get("bench", {}), f"{path} [bench]")
@@ -57,12 +62,14 @@ def load_matrix(path: str | Path) -> dict:
         bad = set(e) - METHOD_KEYS
         if bad or "name" not in e or e.get("method") not in ("geometric", "forestvo"):
             raise InputError(f"[[method]] #{k + 1}: needs name and method = geometric|forestvo; "
-                             f"unknown keys {sorted(bad)} (valid: {sorted(METHOD_KEYS)})", path)
+                             f"unknown keys {sorted(bad)}{did_you_mean(sorted(bad), METHOD_KEYS)} (valid: "
+                             f"{sorted(METHOD_KEYS)})", path)
     for k, e in enumerate(seqs):
         bad = set(e) - SEQUENCE_KEYS
         if bad or "name" not in e or ("path" in e) == ("synthetic" in e):
             raise InputError(f"[[sequence]] #{k + 1}: needs name and exactly one of path, synthetic; "
-                             f"unknown keys {sorted(bad)} (valid: {sorted(SEQUENCE_KEYS)})", path)
+                             f"unknown keys {sorted(bad)}{did_you_mean(sorted(bad), SEQUENCE_KEYS)} (valid: "
+                             f"{sorted(SEQUENCE_KEYS)})", path)
     return {"bench": bench, "method": methods, "sequence": seqs, "path": path}
 
 
@@ -100,50 +107,33 @@ def _prepare_sequence(entry: dict, base: Path, out_dir: Path) -> Path | None:
 
 
 def _method_row(entry: dict, bench: dict) -> dict:
+    # train_config / train_set stay in the row so that run ids of earlier results are unchanged
     keep = {k: entry.get(k) for k in ("method", "baseline", "set", "checkpoint", "train_config", "train_set",
                                       "ransac_th_px")}
     return {"name": entry["name"], **keep, "bench": {k: bench[k] for k in ("scale", "max_frames", "kitti_lengths")}}
 
 
-def _ensure_checkpoint(entry: dict, base: Path, out_dir: Path, device: str) -> str | None:
-    """The method's checkpoint; trains it from ``train_config`` when missing (tiny configs)."""
-    ck = entry.get("checkpoint")
-    ck_path = _resolve(ck, base) if ck else None
-    if ck_path is not None and ck_path.is_file():
-        return str(ck_path)
-    if not entry.get("train_config"):
-        return None
-    from ..cache import config_hash
-    from ..train import forestvo as trainer
-
-    conf = trainer.load_config(_resolve(entry["train_config"], base), entry.get("train_set") or {})
-    conf["train"]["progress"] = False  # a resumable key: it does not enter the training's identity
-    train_dir = (ck_path.parent if ck_path is not None else out_dir / "train" / config_hash(conf))
-    last = train_dir / trainer.CHECKPOINT_NAME
-    if not (train_dir / "final_metrics.json").is_file():  # absent or interrupted: (re)start or resume
-        print(f"training {entry['name']} from {entry['train_config']} into {train_dir} "
-              f"({conf['train']['steps']} steps) ...", flush=True)
-        res = trainer.train(conf, train_dir, resume=last.is_file(), device=device)
-        v, c = res["val"], res["constant_motion"]
-        print(f"  held-out: t {v['t_err_m']:.3f} m, R {v['R_err_deg']:.2f} deg "
-              f"(constant motion: {c['t_err_m']:.3f} m, {c['R_err_deg']:.2f} deg)", flush=True)
-    return str(last)
-
-
-def _run_row(run_id: str, entry: dict, conf_row: dict, device: str, started_at: str, dataset: str) -> dict:
+def _run_row(run_id: str, entry: dict, conf_row: dict, device: str, started_at: str, dataset: str,
+             threads: set) -> dict:
+    """The runs.parquet row; ``threads``: the counts the timing files record (this process's for
+    files written before they did; the largest, with a warning, when they differ)."""
     from .. import __version__
     from ..cache import canonical_json, config_hash
     from ..run.provenance import git_sha, package_version, threads_used
 
     mconf = entry.get("set") or {}
+    counts = sorted({threads_used() if t is None else int(t) for t in threads})
+    if len(counts) > 1:
+        logger.warning("run %s: trajectories computed with %s threads; runs.parquet records %d", run_id, counts,
+                       counts[-1])
     return {"run_id": run_id, "baseline": entry["name"], "config_json": canonical_json(conf_row),
             "config_hash": config_hash(conf_row), "pairset": None, "pairset_hash": None, "dataset": dataset,
             "weights_sha256": "{}", "licences": None,
             "estimator": "poselib" if entry["method"] == "geometric" else "pose-transformer",
             "ransac_th_px": float(entry.get("ransac_th_px", 0.5)) if entry["method"] == "geometric" else None,
             "max_keypoints": mconf.get("max_keypoints"), "forestbench_version": __version__, "git_sha": git_sha(),
-            "device": device, "threads": threads_used(), "torch_version": package_version("torch"),
-            "started_at": started_at, "kind": "vo", "method": entry["method"], "matcher": entry.get("baseline")}
+            "device": device, "threads": counts[-1] if counts else threads_used(),
+            "torch_version": package_version("torch"), "started_at": started_at, "kind": "vo", "method": entry["method"], "matcher": entry.get("baseline")}
 
 
 def _slug(name: str) -> str:
@@ -186,16 +176,20 @@ def plan_method(entry: dict, bench: dict, out_dir: Path, weights_dir=None) -> Me
                       float(entry.get("ransac_th_px", 0.5)), Path(out_dir) / "vo" / run_id)
 
 
-def method_checkpoint(entry: dict, base: Path, out_dir: Path, device: str) -> str | None:
-    """A forestvo method's checkpoint, trained first when missing (ConfigError when it cannot be);
-    None for a geometric method."""
+def method_checkpoint(entry: dict, base: Path) -> str | None:
+    """A forestvo method's checkpoint (ConfigError naming the train command when it is missing: the
+    bench never trains); None for a geometric method."""
     if entry["method"] != "forestvo":
         return None
-    ckpt = _ensure_checkpoint(entry, base, out_dir, device)
-    if ckpt is None:
-        raise ConfigError(f"method {entry['name']!r}: checkpoint {entry.get('checkpoint')!r} not found "
-                          f"and no train_config to train one")
-    return ckpt
+    ck = entry.get("checkpoint")
+    ck_path = _resolve(ck, base) if ck else None
+    if ck_path is not None and ck_path.is_file():
+        return str(ck_path)
+    config = entry.get("train_config") or "configs/train/forestvo_tiny.toml"
+    out = ck_path.parent if ck_path is not None else Path("runs/forestvo")
+    raise ConfigError(f"method {entry['name']!r}: checkpoint {ck!r} not found; vo bench does not train: run "
+                      f"`forestbench train forestvo --config {config} --out {out}` and set checkpoint = "
+                      f"\"{out / 'best.pt'}\"")
 
 
 def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = False, device: str | None = None,
@@ -245,26 +239,28 @@ def _bench_method(entry: dict, seqs: list, mx: dict, out_dir: Path, device: str,
     bench, base = mx["bench"], mx["path"].parent
     mp = plan_method(entry, bench, out_dir, weights_dir)
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    ckpt = method_checkpoint(entry, base, out_dir, device)
-    rows, datasets = [], set()
+    ckpt = method_checkpoint(entry, base)
+    rows, datasets, threads = [], set(), set()
     for seq_entry, seq_dir in seqs:
         seq = read_sequence(seq_dir, seq_entry.get("camera", "left"), max_frames=bench["max_frames"] or None)
         datasets.add(seq.dataset)
         est_path = mp.est_path(seq_entry["name"])
-        if est_path.exists() and timing_path_for(est_path).exists() and not overwrite:
-            T = read_estimate(est_path, seq)
-            if len(T) != len(seq):  # the sequence changed (frames, max_frames) since it was written
-                raise InputError(f"{len(T)} poses for the sequence's {len(seq)} frames: a stale estimate; "
-                                 f"rerun with --overwrite", est_path)
-            fps = float(json.loads(timing_path_for(est_path).read_text())["fps"])
-        else:
+        if not (est_path.exists() and timing_path_for(est_path).exists()) or overwrite:
             print(f"{entry['name']} on {seq_entry['name']} ({len(seq)} frames) ...", flush=True)
             T, timings = run_sequence(seq, entry["method"], mp.matcher, mp.matcher_conf, ckpt, mp.ransac_th_px,
                                       device, progress=progress)
             write_run(est_path, T, timings, seq)
-            fps = timings.fps
+        # Scored from the file in every path (fresh, resumed, Ray): the text rounds the poses (%.9e),
+        # so scoring the array in memory would make a fresh table differ from a resumed one.
+        T = read_estimate(est_path, seq)
+        if len(T) != len(seq):  # the sequence changed (frames, max_frames) since it was written
+            raise InputError(f"{len(T)} poses for the sequence's {len(seq)} frames: a stale estimate; "
+                             f"rerun with --overwrite", est_path)
+        timing = json.loads(timing_path_for(est_path).read_text())
+        fps = float(timing["fps"])
+        threads.add(timing.get("threads"))
         rows.append(_sequence_row(mp.run_id, entry["name"], seq_entry["name"], seq, T, fps, bench, out_dir))
-    return rows, _run_row(mp.run_id, entry, mp.conf_row, device, started, ",".join(sorted(datasets)))
+    return rows, _run_row(mp.run_id, entry, mp.conf_row, device, started, ",".join(sorted(datasets)), threads)
 
 
 def _sequence_row(run_id: str, method: str, seq_name: str, seq, T: np.ndarray, fps: float, bench: dict,
@@ -274,8 +270,9 @@ def _sequence_row(run_id: str, method: str, seq_name: str, seq, T: np.ndarray, f
 
     met = evaluate_trajectory(T_to_pose7(seq.T_c2w_ned), T_to_pose7(T), scale=bench["scale"],
                               seed=bench["seed"], kitti_lengths=bench["kitti_lengths"])
-    plot_top_view(out_dir / "plots" / f"traj_{run_id}_{_slug(seq_name)}.png", seq.T_c2w_ned, T,
-                  f"{method} on {seq_name}: ATE {met.ate_m:.3f} m")
+    plot_trajectory(out_dir / "plots" / f"traj_{run_id}_{_slug(seq_name)}.png", T_to_pose7(seq.T_c2w_ned),
+                    T_to_pose7(T), scale=bench["scale"], title=f"{method} on {seq_name}: ATE {met.ate_m:.3f} m",
+                    axis_names=NED_AXIS_NAMES, axes=(1, 0))
     d = met.to_dict()
     kitti = (f"kitti {met.kitti_trans_pct:.2f} % / {met.kitti_rot_deg_per_m:.3f} deg/m"
              if np.isfinite(met.kitti_trans_pct) else
@@ -284,4 +281,5 @@ def _sequence_row(run_id: str, method: str, seq_name: str, seq, T: np.ndarray, f
     print(f"  {seq_name}: ATE {met.ate_m:.3f} m, RPE1 {met.rpe1_trans_m:.3f} m / "
           f"{met.rpe1_rot_deg:.2f} deg, {kitti}, {fps:.1f} frames/s", flush=True)
     return {"run_id": run_id, "method": method, "sequence": seq_name, "frames": len(seq),
-            **{k: d[k] for k in PER_SEQUENCE_COLUMNS if k in d}, "fps": fps, "rpe_scale": d["rpe_scale"]}
+            **{k: d[k] for k in PER_SEQUENCE_COLUMNS if k in d}, "fps": fps, "rpe_scale": d["rpe_scale"],
+            "dataset": seq.dataset}  # the sequence's own (a run's sequences may span datasets)
