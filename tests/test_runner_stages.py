@@ -156,7 +156,9 @@ def test_the_cli_runs_at_a_fixed_default_thread_count_and_records_it(synth_pairs
     torch.set_num_threads(2)
     assert main(cmd) == 0 and torch.get_num_threads() == DEFAULT_THREADS == 1
     assert read_results(tmp_path)["runs"]["threads"].tolist() == [1]
-    assert main(cmd + ["--threads", "2"]) == 0
+    assert main(cmd + ["--threads", "2"]) == 0  # the threads are not in the run id: its stored tables are kept
+    assert read_results(tmp_path)["runs"]["threads"].tolist() == [1]
+    assert main(cmd + ["--threads", "2", "--overwrite"]) == 0
     assert read_results(tmp_path)["runs"]["threads"].tolist() == [2]  # the same run, replaced
 
 
