@@ -31,7 +31,7 @@ def _cache(tmp_path, items: int = 20):
     path = tmp_path / "c.h5"
     with open_cache(path, CONFIG) as h5:
         for i in range(items):
-            h5["features"].create_dataset(str(i), data=np.arange(2000, dtype=np.float32))
+            h5["matches"].create_dataset(str(i), data=np.arange(2000, dtype=np.float32))
     return path
 
 
@@ -44,7 +44,7 @@ def test_a_truncated_cache_is_moved_aside_and_started_again(tmp_path, caplog):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])  # a kill mid-write leaves a truncated file
     with open_cache(path, CONFIG) as h5:
-        assert len(h5["features"]) == 0
+        assert len(h5["matches"]) == 0
     assert len(_aside(tmp_path)) == 1
     assert any("half-written" in r.getMessage() for r in caplog.records)
 

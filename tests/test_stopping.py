@@ -56,7 +56,7 @@ def _model_signalling_at(call: int, times: int = 1):
 
 
 def _done_frames(plan) -> int:
-    with h5py.File(plan.cache_path, "r") as h5:
+    with h5py.File(plan.features_path, "r") as h5:
         return len(done_items(h5["features"]))
 
 
@@ -108,7 +108,7 @@ def test_cli_sigterm_rc_143_one_line_and_the_rerun_resumes(pairset, tmp_path, al
     proc = subprocess.Popen(cmd + ["-q"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
     while proc.poll() is None and time.monotonic() < deadline:
-        caches = list((out / "cache").glob("*.h5")) if (out / "cache").is_dir() else []
+        caches = list((out / "cache" / "features").glob("*.h5")) if (out / "cache" / "features").is_dir() else []
         if caches and _done_in_copy(caches[0], tmp_path):
             break
         time.sleep(0.02)
@@ -121,5 +121,5 @@ def test_cli_sigterm_rc_143_one_line_and_the_rerun_resumes(pairset, tmp_path, al
                         r"cache item and written table is kept; run the same command again to resume", stderr.strip())
     rerun = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
-    cached = re.search(r"computed, (\d+) frames and (\d+) pairs from the cache\)", rerun.stdout)
+    cached = re.search(r"computed, (\d+) frames and (\d+) pairs from the caches\)", rerun.stdout)
     assert cached and int(cached[1]) >= 2, rerun.stdout

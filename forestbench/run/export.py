@@ -114,8 +114,9 @@ def _export_features(plan, model: _Model, frames: list[int], path: Path, overwri
                  plan.baseline, plan.pairset_path.name, len(frames), stats.frames_cached, path.name, len(todo))
         if not todo:
             return OrderedDict()
+        built = model.get()
         with finishing_items():  # SIGTERM, Ctrl-C: stop once the item in flight is stored
-            return _extract_frames(plan, model.get(), h5, todo, stats, progress)
+            return _extract_frames(plan, built, h5, todo, stats, progress)
 
 
 def _export_matches(plan, model: _Model, pairs: list[int], path: Path, features_path: Path | None,
@@ -129,12 +130,13 @@ def _export_matches(plan, model: _Model, pairs: list[int], path: Path, features_
                  stats.pairs_cached, len(pairs), path.name, len(todo))
         if not todo:
             return
+        built = model.get()
         with finishing_items():  # SIGTERM, Ctrl-C: stop once the item in flight is stored
             if plan.kind != "sparse":
-                _match_dense(plan, model.get(), h5, todo, stats, progress)
+                _match_dense(plan, built, h5, todo, stats, progress)
                 return
             with read_cache(features_path, FEATURES_KIND) as features:
-                _match_sparse(plan, model.get(), h5, features, todo, kept, stats, progress)
+                _match_sparse(plan, built, h5, features, todo, kept, stats, progress)
 
 
 def _build_baseline(plan, stats: ExportStats):
