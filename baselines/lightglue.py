@@ -4,7 +4,8 @@ The matcher is built with ``LightGlue(features=None, ...)`` (kornia then downloa
 official v0.1 file (``<features>_lightglue.pth`` from cvg/LightGlue's v0.1_arxiv release) is loaded
 strictly after renaming its ``self_attn.{i}`` / ``cross_attn.{i}`` keys to kornia's
 ``transformers.{i}.self_attn`` / ``.cross_attn``. The only key an official file may lack is
-``confidence_thresholds``, a buffer derived from the number of layers.
+``confidence_thresholds``, a buffer derived from the number of layers; the only keys it may carry
+beyond the model's are the vestigial ones of :data:`VESTIGIAL`, each checked against its value.
 
 Features come from the extractors of ``disk-nn`` / ``aliked-nn`` and from our SuperPoint
 (``baselines/superpoint.py``); all a match needs (keypoints, descriptors, image size) is in
@@ -20,7 +21,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from forestbench.errors import ConfigError
+from forestbench.errors import ConfigError, WeightsError
 from forestbench.types import Features, Matches, View
 
 from . import catalog
@@ -53,6 +54,12 @@ FEATURES = {
 OFFICIAL_ARCH = {"descriptor_dim": 256, "n_layers": 9, "num_heads": 4}
 #: Buffers computed from the config, absent from (or redundant in) the official files.
 _DERIVED = ("confidence_thresholds",)
+#: Keys an official file may carry that the model has no parameter for, with the value each must hold.
+#: disk_lightglue.pth has ``log_assignment.{i}.r`` (a 1-element tensor equal to 1.0) for each of its 9
+#: layers: a leftover of an earlier MatchAssignment. The official LightGlue code loads that file with
+#: strict=False and its MatchAssignment has no ``r``, so the value never enters a computation. We check
+#: that it is the inert 1.0 and drop it; any other unexpected key is still refused.
+VESTIGIAL = {f"log_assignment.{i}.r": 1.0 for i in range(OFFICIAL_ARCH["n_layers"])}
 _V01_KEY = re.compile(r"^(self_attn|cross_attn)\.(\d+)\.")
 _KORNIA_KEY = re.compile(r"^transformers\.(\d+)\.(self_attn|cross_attn)\.")
 
@@ -68,6 +75,20 @@ def v01_to_kornia(state: dict) -> dict:
 def kornia_to_v01(state: dict) -> dict:
     """Inverse of :func:`v01_to_kornia` (used to write files in the official layout)."""
     return {_KORNIA_KEY.sub(r"\2.\1.", k): v for k, v in state.items()}
+
+
+def drop_vestigial(state: dict, path) -> dict:
+    """``state`` without the keys of :data:`VESTIGIAL`; WeightsError naming the file and key if one
+    of them is not a 1-element tensor holding its expected value."""
+    for key in VESTIGIAL.keys() & state.keys():
+        value, expected = state[key], VESTIGIAL[key]
+        ok = hasattr(value, "numel") and value.numel() == 1 and float(value.reshape(-1)[0]) == expected
+        if not ok:
+            got = value.reshape(-1)[:3].tolist() if hasattr(value, "reshape") else type(value).__name__
+            raise WeightsError(f"{path}: key {key!r} is a vestigial LightGlue key expected to be a 1-element "
+                               f"tensor equal to {expected}, got {got}; this is not a file the official code "
+                               f"would run unchanged")
+    return {k: v for k, v in state.items() if k not in VESTIGIAL}
 
 
 def lightglue_weight_spec(features: str):
@@ -101,7 +122,8 @@ def build_lightglue(conf: dict | None = None, state_dict: dict | None = None, *,
     """kornia LightGlue on ``device`` from :func:`lightglue_conf` (``features=None``: downloads nothing).
 
     ``flash`` is honoured on CUDA only. ``state_dict`` (kornia or v0.1 names) is loaded strictly;
-    only derived buffers (``confidence_thresholds``) may be absent. The mode is left to the caller.
+    only derived buffers (``confidence_thresholds``) may be absent and only the :data:`VESTIGIAL`
+    keys, holding their expected values, may be extra. The mode is left to the caller.
     """
     from kornia.feature import LightGlue
 
@@ -109,7 +131,8 @@ def build_lightglue(conf: dict | None = None, state_dict: dict | None = None, *,
     arch["flash"] = bool(arch["flash"]) and str(device).startswith("cuda")
     model = LightGlue(features=None, **arch)
     if state_dict is not None:
-        load_state_dict_strict(model, v01_to_kornia(state_dict), where, allow_missing=_DERIVED)
+        state = drop_vestigial(v01_to_kornia(state_dict), where)
+        load_state_dict_strict(model, state, where, allow_missing=_DERIVED)
     return model.to(device)
 
 

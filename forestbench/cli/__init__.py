@@ -40,12 +40,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _check_weights_dir(args) -> None:
+    """A --weights-dir that does not exist is an error naming it, before any work (every command)."""
+    if getattr(args, "weights_dir", None) is not None:
+        from ..baselines.weights import resolve_weights_dir
+
+        resolve_weights_dir(args.weights_dir)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(levelname).1s %(name)s: %(message)s", stream=sys.stderr)
     try:
+        _check_weights_dir(args)
         rc = args.func(args)
     except ForestbenchError as exc:
         print(f"forestbench: error: {exc}", file=sys.stderr)
