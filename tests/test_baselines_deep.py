@@ -79,9 +79,12 @@ def test_sparse_nn_with_random_official_weights(random_weights, images, name, di
     _check_matches(m, f0, f1)
 
 
-def test_aliked_variant_is_selectable(random_weights, images):
+def test_aliked_variant_is_selectable(random_weights, images, monkeypatch):
+    from forestbench.baselines import weights
+
     b = get_baseline("aliked-nn", weights_dir=random_weights, max_keypoints=32, model_name="aliked-t16")
     _check_features(b.extract(View(images[0])), 64, 32)
+    monkeypatch.setattr(weights, "weights_package", lambda: None)  # else aliked-n32.pth comes from the package
     with pytest.raises(WeightsError, match="aliked-n32.pth"):
         get_baseline("aliked-nn", weights_dir=random_weights, model_name="aliked-n32")
 

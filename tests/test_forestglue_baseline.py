@@ -232,5 +232,6 @@ def test_runner_hashes_the_checkpoint_file(tmp_path):
     from forestbench.baselines.forestglue import ForestGlue
 
     path, _, _ = _tiny_checkpoint(tmp_path / "fg.pth", "superglue", "gray")
+    (tmp_path / "none").mkdir()  # an empty weights folder
     digests = weights_digests(ForestGlue, {"checkpoint": str(path), "weights_dir": str(tmp_path / "none")})
     assert digests == {str(path.resolve()): file_digest(path)}

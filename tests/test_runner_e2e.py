@@ -73,8 +73,7 @@ def test_table_matches_independent_poselib(baseline, conf, kw, sample_pairset, a
     run = read_results(out)["runs"].iloc[0]
     digests = json.loads(run["weights_sha256"])
     if baseline == "aliked-nn":
-        sums = dict(line.split()[::-1] for line in (aliked_weights_dir / "SHA256SUMS").read_text().splitlines()
-                    if line.strip())
-        assert digests["aliked-t16.pth"] == sums["aliked-t16.pth"]
+        # the official file's sha256 (issue #21, the SHA256SUMS of the ALIKED release)
+        assert digests["aliked-t16.pth"] == "56782336919db220144a884e710e2b6af13b3b8f8da15b915a239078ab471085"
     else:
         assert digests == {}
