@@ -98,3 +98,80 @@ def test_paper_matrix_plans_every_baseline_whose_weights_are_here(tmp_path, monk
     assert set(skipped) == {"superpoint-lightglue", "superpoint-superglue", "loftr"}
     assert planned | set(skipped) == set(m["baselines"])
     assert len(plans) == 2 * len(planned)  # both pair sets
+
+
+# -- pose AUC of the official weights on the real TartanAir sample ------------------------------------------
+#: The first N_PAIRS pairs of the sample's default build (consecutive frames 0..N_PAIRS), 1024 keypoints,
+#: PoseLib at the TartanAir threshold. 20 pairs (21 frames) keep the four runs short on CI's 2 cores and
+#: still rank the methods as all 59 do for ALIKED (on the first 10, disk-lightglue falls below disk-nn).
+N_PAIRS = 20
+#: pose_auc@10deg measured with these files (sha256 in baselines/catalog.py) at --threads 1 and at 2, on
+#: this project's x86-64 machine (the 1-thread values are the first 20 pairs of a 59-pair run: each pair
+#: is extracted, matched and estimated on its own, with the same RANSAC seed).
+MEASURED_AUC10 = {
+    "aliked-nn": (0.75425, 0.75420),
+    "aliked-lightglue": (0.89409, 0.89400),
+    "disk-nn": (0.39697, 0.39697),
+    "disk-lightglue": (0.55664, 0.55664),
+}
+#: Tolerance on pose_auc@10deg. torch's CPU kernels and PoseLib's RANSAC are not bit-stable across thread
+#: counts and CPUs: from 1 to 2 threads n_matches changed on up to 2 of the 20 pairs, pose errors by at most
+#: 0.036 deg and the AUC by at most 0.0001. AUC@10 moves by at most max|change of a pair's error| / 10 deg,
+#: so 0.01 accepts every change of up to 0.1 deg on all pairs (about 3x the measured one; or 2 deg on one
+#: pair), while a real change, one pair going from a good pose (< 2 deg here) to a failure (> 30 deg),
+#: moves it by about 0.045, and the closest two recorded values are 0.14 apart.
+AUC10_TOL = 0.01
+
+
+@pytest.fixture(scope="module")
+def sample_auc10(tartanair_sample, tmp_path_factory):
+    """pose_auc@10deg of each baseline, all four run into one results folder with an empty weights folder
+    (every file comes from the package), at 2 threads (CI's cores); the process's counts are restored."""
+    import cv2
+
+    from forestbench.baselines.catalog import BASELINES, spec
+    from forestbench.loaders import build_tartanair_pairset
+    from forestbench.run import set_threads
+    from forestbench.runner import run_benchmark_detailed
+
+    tmp = tmp_path_factory.mktemp("official")
+    (tmp / "empty").mkdir()
+    ps = build_tartanair_pairset(tartanair_sample, tmp / "p000.h5", progress=False)
+    before = cv2.getNumThreads(), torch.get_num_threads()
+    set_threads(2)
+    try:
+        out = {}
+        for name in MEASURED_AUC10:
+            res = run_benchmark_detailed(ps, name, {"max_keypoints": 1024, "weights_dir": str(tmp / "empty")},
+                                         out_dir=tmp / "res", max_pairs=N_PAIRS, progress=False)
+            digests = res.plan.weights_sha256  # the run's record: the package's official files
+            assert set(BASELINES[name].default_weights) <= set(digests)
+            assert all(sha == spec(f).sha256 for f, sha in digests.items()), digests
+            s = res.summary
+            out[name] = float(s[(s["group"] == "all") & (s["metric"] == "pose_auc@10deg")]["value"].iloc[0])
+    finally:
+        cv2.setNumThreads(before[0])
+        torch.set_num_threads(before[1])
+    return out
+
+
+def test_expected_values_are_told_apart_by_the_tolerance():
+    """Each recorded value is further than 2 tolerances from every other, so a run that measured another
+    baseline's numbers (weights swapped, another extractor or matcher) cannot pass."""
+    mean = {b: sum(v) / 2 for b, v in MEASURED_AUC10.items()}
+    for b, (t1, t2) in MEASURED_AUC10.items():
+        assert abs(t1 - t2) <= AUC10_TOL
+    values = sorted(mean.values())
+    assert min(b - a for a, b in zip(values, values[1:])) > 2 * AUC10_TOL
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(MEASURED_AUC10))
+def test_official_weights_pose_auc_on_tartanair(sample_auc10, name):
+    t1, t2 = MEASURED_AUC10[name]
+    assert abs(sample_auc10[name] - (t1 + t2) / 2) <= AUC10_TOL, (name, sample_auc10[name], (t1, t2))
+
+
+@pytest.mark.slow
+def test_lightglue_beats_nearest_neighbour_on_aliked(sample_auc10):
+    assert sample_auc10["aliked-lightglue"] - sample_auc10["aliked-nn"] >= 0.05, sample_auc10
