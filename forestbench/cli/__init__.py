@@ -83,6 +83,14 @@ def configure_logging(verbose: bool = False, quiet: bool = False) -> None:
     logging.basicConfig(level=level, format="%(levelname).1s %(name)s: %(message)s", handlers=[handler])
 
 
+def _check_weights_dir(args) -> None:
+    """A --weights-dir that does not exist is an error naming it, before any work (every command)."""
+    if getattr(args, "weights_dir", None) is not None:
+        from ..baselines.weights import resolve_weights_dir
+
+        resolve_weights_dir(args.weights_dir)
+
+
 def main(argv: list[str] | None = None) -> int:
     from .. import stopping
 
@@ -91,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging(args.verbose, args.quiet)
     stopping.install()  # SIGTERM as Ctrl-C: an export stops once the item in flight is stored
     try:
+        _check_weights_dir(args)
         rc = args.func(args)
     except ForestbenchError as exc:
         print(f"forestbench: error: {exc}", file=sys.stderr)
