@@ -132,7 +132,7 @@ def sample_auc10(tartanair_sample, tmp_path_factory):
     from forestbench.baselines.catalog import BASELINES, spec
     from forestbench.loaders import build_tartanair_pairset
     from forestbench.run import set_threads
-    from forestbench.runner import run_benchmark_detailed
+    from forestbench.run import run_benchmark_detailed
 
     tmp = tmp_path_factory.mktemp("official")
     (tmp / "empty").mkdir()

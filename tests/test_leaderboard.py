@@ -911,7 +911,7 @@ def test_run_summary_prints_the_page_formats(capsys):
     summary = pd.DataFrame({"group": "all", "metric": list(values), "value": list(values.values())})
     plan = SimpleNamespace(baseline="sift-nn", pairset_path=Path("ps.h5"), pair_indices=range(68), out_dir="out")
     export = SimpleNamespace(frames_computed=1, pairs_computed=2, frames_cached=3, pairs_cached=4)
-    _print_summary(SimpleNamespace(summary=summary, run_id="r", plan=plan, export=export))
+    _print_summary(SimpleNamespace(summary=summary, run_id="r", plan=plan, export=export, reused=False))
     line = capsys.readouterr().out.splitlines()[1]
     assert line.split() == ["pose_auc@5deg=0.612", "pose_auc@10deg=0.733", "pose_auc@20deg=0.800", "mean_n_kpts=1011",
                             "mean_n_matches=322", "inlier_pct=44.4", "median_time_per_pair_ms=11234"]
