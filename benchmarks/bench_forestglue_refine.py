@@ -37,7 +37,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "train" / "forestglue_refine.toml"
-REAL_SAMPLE = REPO.parent / "shared" / "data" / "tartanair-v1-sample"
+REAL_SAMPLE = REPO.parent / "shared" / "data" / "tartanair-v1-sample" / "P000"
 
 #: The bench's forests (pose_pairs keys): 3 training seeds x Easy/Hard, 12 frames each (pairs up to 3
 #: frames apart); held-out: 10 frames per level, pairs up to 2 apart (2048-keypoint matching is slow on CPU).

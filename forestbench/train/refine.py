@@ -55,7 +55,8 @@ default_conf = {
     "l2_init": 0.0,  # weight of sum ||theta - theta_0||^2 over trained parameters (L2-SP); 0 = off
     "mix_homography": 0.0,  # share of every batch drawn from homography pairs of the training frames
     "n_homography": 256,  # fixed homography pairs (cached once) that mixing draws from
-    "val_every": 50,  # validate on data.val_pairset every this many steps (and after the last)
+    "val_every": 50,  # validate on data.val_pairset before the first step, every this many steps and after
+    # the last (0: only after the last)
     "save_every": 50,  # write last.pt / resume.pt / curves every this many steps (and after the last)
 }
 
@@ -243,6 +244,11 @@ def fit(conf: dict, out: str | Path, *, resume: bool = False, overwrite: bool = 
                 state.hidden(src, i)
         n_steps, limit = int(conf["refine"]["steps"]), float(t["time_limit_s"])
         sums, n_in_row = np.zeros(3), 0
+        if step == 0 and data["val"] is not None and int(conf["refine"]["val_every"]) > 0:
+            # the initial (official) model on the validation forest: the row every later one is compared with
+            row = {"step": 0, "lr": 0.0, "train_s": 0.0, "train_total": float("nan"), "train_main": float("nan"),
+                   "train_l2": 0.0, "drift": 0.0, **fg.validate(model, data["val"], conf, device, pose=True)}
+            rows.append({k: v if isinstance(v, int) else float(v) for k, v in row.items()})
         while step < n_steps and not (limit > 0 and train_s >= limit):
             t0 = time.perf_counter()
             losses = _train_step(state, step)
@@ -253,7 +259,8 @@ def fit(conf: dict, out: str | Path, *, resume: bool = False, overwrite: bool = 
             last = step >= n_steps or (limit > 0 and train_s >= limit)
             if last or _every(step, conf["refine"]["val_every"]) or _every(step, conf["refine"]["save_every"]):
                 row = {"step": step, "lr": lr_at_step(conf, step - 1), "train_s": train_s,
-                       **dict(zip(("train_total", "train_main", "train_l2"), sums / n_in_row))}
+                       **dict(zip(("train_total", "train_main", "train_l2"), sums / n_in_row)),
+                       "drift": weight_drift(model, theta0)}
                 sums, n_in_row = np.zeros(3), 0
                 if data["val"] is not None and (last or _every(step, conf["refine"]["val_every"])):
                     row.update(fg.validate(model, data["val"], conf, device, pose=True))
@@ -286,6 +293,16 @@ class FrameMemo:
         if view.name not in self._memo:
             self._memo[view.name] = self.extractor(view)
         return self._memo[view.name]
+
+
+def weight_drift(model, theta0: dict) -> float:
+    """||theta - theta_0|| / ||theta_0|| over the trained parameters (how far the refinement moved)."""
+    import torch
+
+    with torch.no_grad():
+        num = sum(float(((p - theta0[n]) ** 2).sum()) for n, p in model.named_parameters() if n in theta0)
+        den = sum(float((theta0[n] ** 2).sum()) for n in theta0)
+    return (num / den) ** 0.5 if den > 0 else 0.0
 
 
 def _every(step: int, n) -> bool:
