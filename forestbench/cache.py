@@ -6,8 +6,9 @@ Every cache file carries three root attributes:
 * ``kind`` (str) -- "pairset", "predictions", "vo_trainset", ...
 * ``config`` (JSON str) and ``config_hash`` (hex str) -- of the config that made it.
 
-Files are written to ``<name>.tmp-<pid>`` beside the target and renamed on
-success, so an interrupted write never leaves a file that looks complete.
+Files are written to ``.<name>.tmp-<pid>`` beside the target and renamed on
+success (:func:`atomic_path`, the project's one atomic-write helper), so an
+interrupted write never leaves a file that looks complete.
 Stages that append (prediction caches) open the file in place and mark each
 finished item; a crash then loses at most the item in flight.
 """
@@ -15,15 +16,19 @@ finished item; a crash then loses at most the item in flight.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any, Iterator
 
-from .errors import CacheExistsError, SchemaError
+from .errors import CacheExistsError, SchemaError, StorageError
 
 HASH_LEN = 16
+#: The first bytes of every HDF5 file forestbench writes (the superblock's signature, written at creation).
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 
 
 def canonical_json(obj: Any) -> str:
@@ -66,23 +71,37 @@ def file_digest(path: str | Path, algo: str = "sha256", chunk: int = 1 << 20) ->
 def atomic_path(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; rename it onto ``target`` when the block succeeds.
 
-    Raises CacheExistsError if ``target`` exists and ``overwrite`` is false. On any
-    exception the temporary file is removed and ``target`` is left untouched.
+    The project's one way to write an output: the block writes a file (or creates a folder) at the
+    temporary path. Raises CacheExistsError if ``target`` exists and ``overwrite`` is false. On any
+    exception the temporary file or folder is removed and ``target`` is left untouched. A folder
+    replaces an existing one by moving the old one aside first, then deleting it.
     """
     target = Path(target)
     if target.exists() and not overwrite:
         raise CacheExistsError(f"{target} exists; pass --overwrite to replace it")
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f"{target.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        tmp.unlink()
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")  # hidden: a killed write is no output
+    _remove(tmp)
     try:
         yield tmp
-        os.replace(tmp, target)
+        if tmp.is_dir() and target.exists():
+            old = target.with_name(f".{target.name}.old-{os.getpid()}")
+            os.replace(target, old)
+            os.replace(tmp, target)
+            _remove(old)
+        else:
+            os.replace(tmp, target)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+        _remove(tmp)
         raise
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
 
 
 def write_header(h5, kind: str, schema_version: int, config: Any, **extra: Any) -> None:
@@ -118,3 +137,37 @@ def _attr_str(v: Any) -> str | None:
     if isinstance(v, bytes):
         return v.decode()
     return str(v)
+
+
+def storage_error(path: str | Path, exc: OSError) -> StorageError:
+    """A StorageError naming ``path``, the system's reason and what to check; the file is not touched."""
+    reason = os.strerror(exc.errno) if exc.errno else str(exc).splitlines()[0]  # h5py's strerror is its whole text
+    if exc.errno in (errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP) or "lock" in str(exc).lower():
+        hint = ("its filesystem does not support HDF5's file locking: set HDF5_USE_FILE_LOCKING=FALSE "
+                "(docs/distributed.md, shared filesystem)")
+    elif exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        hint = "check the permissions of the file and its folder (and that the filesystem is writable)"
+    elif exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        hint = "the disk (or your quota) is full: free space and run the same command again"
+    else:
+        hint = "check the file and its filesystem"
+    return StorageError(f"{path}: cannot be opened or written ({reason}); {hint}; the file was left as it is")
+
+
+def refuse_unless_half_written(path: str | Path, exc: OSError) -> None:
+    """Return if ``path``, which h5py failed to open with ``exc``, is provably half-written (its writer
+    was killed): HDF5 itself failed (no OS errno) on a file that is empty or starts with the HDF5
+    signature. Otherwise raise: an OS error (permission, full disk, a lock the filesystem refuses)
+    as :func:`storage_error`; a file that is not HDF5 at all as a StorageError. Only a half-written
+    file may be moved aside or deleted by the caller."""
+    path = Path(path)
+    if exc.errno is not None:
+        raise storage_error(path, exc) from None
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(HDF5_SIGNATURE))
+    except OSError as err:
+        raise storage_error(path, err) from None
+    if head and head != HDF5_SIGNATURE:
+        raise StorageError(f"{path}: not an HDF5 file (no HDF5 signature at its start), so not a file forestbench "
+                           f"wrote; move it away or pass --overwrite (the file was left as it is)")

@@ -192,7 +192,7 @@ def test_errors_tartanair_layout(synth_seq, tmp_path, capsys):
 def test_tum_times_out_of_order(tmp_path, capsys):
     rows = np.column_stack([[0.0, 0.2, 0.1], np.zeros((3, 3)), np.tile([0, 0, 0, 1.0], (3, 1))])
     np.savetxt(tmp_path / "est.txt", rows)
-    with pytest.raises(InputError, match=r"est.txt, line 3: timestamp .* not after"):
+    with pytest.raises(InputError, match=r"est.txt, line 3: timestamp .* is before the previous row's"):
         read_timed_pose_file(tmp_path / "est.txt")
     err = _one_line_error(capsys, "vo", "eval", tmp_path / "est.txt", tmp_path / "est.txt")
     assert "est.txt, line 3" in err
@@ -263,12 +263,12 @@ def _imported_modules(path) -> set[str]:
 
 
 def test_forestvo_training_does_not_import_vo():
-    """forestbench.vo imports the trainer (to train a checkpoint for the matrix); the trainer must
-    not import forestbench.vo back."""
-    mods = _imported_modules(REPO / "forestbench" / "train" / "forestvo.py")
-    assert not {m for m in mods if m == "forestbench.vo" or m.startswith("forestbench.vo.")}, mods
-    assert "forestbench.train.forestvo" in set().union(
-        *(_imported_modules(p) for p in (REPO / "forestbench" / "vo").glob("*.py")))
+    """The trainer does not import forestbench.vo, and forestbench.vo never trains (nothing in it imports
+    forestbench.train: `vo bench` names the train command when a checkpoint is missing)."""
+    train = set().union(*(_imported_modules(p) for p in (REPO / "forestbench" / "train").rglob("*.py")))
+    assert not {m for m in train if m == "forestbench.vo" or m.startswith("forestbench.vo.")}
+    vo = set().union(*(_imported_modules(p) for p in (REPO / "forestbench" / "vo").glob("*.py")))
+    assert not {m for m in vo if m.startswith("forestbench.train")}, vo
 
 
 def test_generic_readers_live_in_loaders_frames():

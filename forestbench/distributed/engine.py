@@ -10,6 +10,8 @@ runs share caches and resume each other's work; engine options never enter a has
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -20,6 +22,7 @@ import numpy as np
 from .. import __version__
 from ..errors import ConfigError, WeightsError
 from . import shards as sh
+from .connect import check_address, join
 from .tasks import evaluate_run, export_shard
 
 log = logging.getLogger(__name__)
@@ -33,6 +36,8 @@ class EngineOptions:
     cpus_per_task: int = 1  # CPUs reserved per task; its torch/OpenCV threads
     max_retries: int = 3  # retries of a task whose worker died (errors raised by the task are not retried)
     num_cpus: int | None = None  # with address "local": CPUs of the local instance (default: every core)
+    connect_timeout_s: float = 60.0  # HOST:PORT / auto: longest wait for the head (and --wait-nodes nodes)
+    wait_nodes: int = 0  # HOST:PORT / auto: start once this many Ray nodes are alive (0: at once)
 
 
 @dataclass
@@ -43,6 +48,7 @@ class EngineReport:
     exports: list = field(default_factory=list)  # one dict per finished export task (tasks.export_shard)
     merged: list = field(default_factory=list)  # shards.Merged per shard of this run's tasks
     leftovers: list = field(default_factory=list)  # shards.Merged per shard an earlier run left
+    kept: list = field(default_factory=list)  # run ids whose stored tables were complete and kept as they are
     weights_errors: list = field(default_factory=list)  # {"what", "cache", "error"}: tasks a missing weight failed
     startup_s: float = 0.0
     merge_s: float = 0.0
@@ -51,9 +57,13 @@ class EngineReport:
 
 def _validate(opts: EngineOptions) -> None:
     for name, value, low in (("--shard-pairs", opts.shard_pairs, 1), ("--cpus-per-task", opts.cpus_per_task, 1),
-                             ("--gpus-per-task", opts.gpus_per_task, 0), ("--max-retries", opts.max_retries, 0)):
+                             ("--gpus-per-task", opts.gpus_per_task, 0), ("--max-retries", opts.max_retries, 0),
+                             ("--wait-nodes", opts.wait_nodes, 0)):
         if value < low:
             raise ConfigError(f"{name} must be >= {low}, got {value}")
+    if not opts.connect_timeout_s > 0:
+        raise ConfigError(f"--connect-timeout must be > 0 seconds, got {opts.connect_timeout_s}")
+    check_address(opts.address)
 
 
 @contextmanager
@@ -66,8 +76,15 @@ def connected(opts: EngineOptions):
     if ray.is_initialized():  # a caller (a test, a notebook) connected already
         yield ray
         return
-    kw = {"num_cpus": opts.num_cpus, "include_dashboard": False} if opts.address == "local" else {}
-    ray.init(address=opts.address, configure_logging=False, **kw)
+    handler = signal.getsignal(signal.SIGTERM)  # ray.init installs its own (sys.exit): keep the CLI's
+    try:
+        if opts.address == "local":
+            ray.init(address="local", configure_logging=False, num_cpus=opts.num_cpus, include_dashboard=False)
+        else:
+            join(ray, opts.address, opts.connect_timeout_s, opts.wait_nodes)
+    finally:
+        if handler is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, handler)
     try:
         yield ray
     finally:
@@ -101,6 +118,7 @@ class CacheJob:
     pending: int = 0  # export tasks in flight
     follow: list = field(default_factory=list)  # pairs for follow-up tasks, after the block tasks
     skipped: bool = False
+    computed: bool = False  # this run exported or merged items into the cache
 
     @property
     def plan(self):
@@ -140,6 +158,7 @@ def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> tuple
     for shard in [] if overwrite else leftovers:
         report.leftovers.append(sh.merge_shard(job.plan.cache_path, shard, job.plan.cache_config, CACHE_KIND,
                                             CACHE_SCHEMA_VERSION))
+        job.computed = job.computed or bool(report.leftovers[-1].frames or report.leftovers[-1].pairs)
     report.merge_s += time.perf_counter() - t0
     with h5py.File(job.plan.cache_path, "r") as h5:
         return done_items(h5["features"]), done_items(h5["matches"])
@@ -148,6 +167,22 @@ def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> tuple
 # ---------------------------------------------------------------------------------------------
 # Driving the tasks: submit, wait, merge, follow up, evaluate, write
 # ---------------------------------------------------------------------------------------------
+def stored_runs(out_dirs) -> dict:
+    """{run_id: forestbench_version} of the runs whose rows are in runs.parquet and per_pair.parquet."""
+    import pandas as pd
+
+    from ..results import table_path
+
+    found: dict = {}
+    for out in out_dirs:
+        runs, per_pair = table_path(out, "runs"), table_path(out, "per_pair")
+        if runs.exists() and per_pair.exists():
+            ids = set(pd.read_parquet(per_pair, columns=["run_id"])["run_id"])
+            rows = pd.read_parquet(runs, columns=["run_id", "forestbench_version"])
+            found.update({r: v for r, v in zip(rows["run_id"], rows["forestbench_version"]) if r in ids})
+    return found
+
+
 def _cause(exc: BaseException) -> BaseException:
     """The exception a task raised, out of Ray's wrapper (RayTaskError.cause)."""
     return getattr(exc, "cause", None) or exc
@@ -162,6 +197,7 @@ class _Driver:
         self.export_task = ray.remote(export_shard)
         self.evaluate_task = ray.remote(evaluate_run)
         self.inflight: dict = {}  # ObjectRef -> (what, cache path, payload)
+        self.stored = stored_runs({plan.out_dir for job in jobs.values() for plan, _ in job.cells})
 
     def start(self, path: Path, done_frames: set, done_pairs: set) -> None:
         """Submit the block tasks of one cache (follow-ups and stage 2 come when they finish)."""
@@ -196,6 +232,7 @@ class _Driver:
                                        max_retries=self.opts.max_retries, retry_exceptions=False).remote(spec)
         self.inflight[ref] = ("export", path, spec)
         job.pending += 1
+        job.computed = True
 
     def seed_shard(self, job: CacheJob, shard: Path, frames) -> None:
         """Create ``shard`` holding the cached features of ``frames`` (copied from the cache)."""
@@ -221,6 +258,13 @@ class _Driver:
                 self.submit_export(path, (), chunk, seed)
             return
         for plan, spec in job.cells:
+            if not job.computed and self.stored.get(plan.run_id) == __version__:
+                # Nothing new in the cache: the stored tables and the provenance of the run that made
+                # them stay as they are (a rewrite would name this engine, time and threads instead).
+                log.info("run %s: nothing to compute, its stored tables are kept", plan.run_id)
+                self.report.run_ids.append(plan.run_id)
+                self.report.kept.append(plan.run_id)
+                continue
             ref = self.evaluate_task.options(num_cpus=self.opts.cpus_per_task, max_retries=self.opts.max_retries,
                                              retry_exceptions=False).remote(spec, self.opts.cpus_per_task)
             self.inflight[ref] = ("evaluate", path, (plan, spec))
