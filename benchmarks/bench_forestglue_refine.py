@@ -1,13 +1,14 @@
 """Does refining the official ALIKED LightGlue on forest pose pairs reproduce the paper's claims?
 
-1. renders synthetic forests (``forestbench.train.pose_pairs``): training forests (several seeds,
+1. renders synthetic forests (``forestbench.train.forestglue.pose_pairs``): training forests (several seeds,
    Easy and Hard presets), a validation forest (selects best.pt) and a held-out forest (another
    seed, Easy and Hard; never seen by training or validation), and builds their pair sets;
 2. refines ``aliked_lightglue.pth`` on the training pairs with ``configs/train/forestglue_refine.toml``
-   (``forestbench.train.refine``: depth labels of the benchmark, frozen ALIKED-n16 features at 512
-   keypoints cached once, low lr with warm-up, only the last layers train) for ``--minutes`` of
-   training (extraction and validation are outside the budget);
-3. evaluates through the benchmark runner (``forestbench.train.refine_eval``), all results in
+   (``forestbench.train.forestglue.refine``, a task of the one training loop: depth labels of the
+   benchmark, frozen ALIKED-n16 features at 512 keypoints cached once, low lr with warm-up, only the
+   last layers train) for ``--minutes`` of training (steps and validation; feature extraction and
+   the frozen layers' outputs are outside the budget);
+3. evaluates through the benchmark runner (``forestbench.train.forestglue.refine_eval``), all results in
    ``<out>/results`` (``forestbench leaderboard <out>/results`` shows them): the refined model at
    512 keypoints against the official ALIKED LightGlue at 512 and 2048 on the held-out pairs, and
    refined@512 against official@512 on the real TartanAir sample (``../shared/data/
@@ -62,7 +63,7 @@ def build_real(work: Path):
 
 def evaluate(best: Path, splits: dict, real, work: Path, options: dict, progress: bool):
     """(held-out comparison table, real-sample table or None)."""
-    from forestbench.train import refine_eval as ev
+    from forestbench.train.forestglue import refine_eval as ev
 
     runs = {k: (b, {**c, **options}) for k, (b, c) in ev.methods(best).items()}
     results = work / "results"
@@ -76,6 +77,14 @@ def evaluate(best: Path, splits: dict, real, work: Path, options: dict, progress
         real_pp = ev.run_methods(real, real_runs, results, dataset_label="tartanair-sample", progress=progress)
         real_table = ev.paired_table(real_pp, ev.REFINED, ev.OFFICIAL_512, "real:all")
     return table, real_table
+
+
+def _merged(base: dict, over: dict) -> dict:
+    """``over`` onto ``base``, nested tables merged key by key (load_config checks every key)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def main(argv=None) -> int:
@@ -100,8 +109,9 @@ def main(argv=None) -> int:
     import torch
 
     from forestbench.registry import parse_set_args
-    from forestbench.train import pose_pairs, refine
-    from forestbench.train import refine_eval as ev
+    from forestbench.train import checkpoint, loop
+    from forestbench.train.forestglue import pose_pairs, refine
+    from forestbench.train.forestglue import refine_eval as ev
 
     if args.weights_dir:
         os.environ["FORESTBENCH_WEIGHTS"] = str(Path(args.weights_dir).resolve())
@@ -116,14 +126,15 @@ def main(argv=None) -> int:
                       args.threads, "device": args.device, "progress": args.progress},
             "data": {"pairset": str(splits["train"]), "val_pairset": str(splits["val"]),
                      "cache_dir": str(work / "cache")}}
-    overrides = parse_set_args(args.set)
-    conf = refine.load_config(CONFIG, refine.merge_config_loose(base, overrides))
-    run = work / f"run-{refine.run_hash(conf)[:8]}"
+    conf = refine.load_config(CONFIG, _merged(base, parse_set_args(args.set)))
+    run = work / f"run-{checkpoint.run_identity(conf, loop.RESUMABLE + refine.RESUMABLE)['hash'][:8]}"
     t1 = time.time()
-    res = refine.fit(conf, run, resume=(run / "resume.pt").exists())
-    print(f"refined {res['steps']} steps, {res['train_time_s']:.0f} s of training, {time.time() - t1:.0f} s wall "
-          f"(extraction, frozen layers, validation included)", file=sys.stderr)
-    print(res["curves"].to_string(index=False), file=sys.stderr)
+    res = refine.train(conf, run, resume=True)
+    m = res["metrics"]
+    print(f"refined {int(m['step'].iloc[-1])} steps, {m['time_s'].iloc[-1]:.0f} s of training (steps and "
+          f"validation), {time.time() - t1:.0f} s wall (with extraction and the frozen layers); initial model: "
+          f"{(run / 'initial_validation.json').read_text()}", file=sys.stderr)
+    print(m.to_string(index=False), file=sys.stderr)
     options = {**EVAL_OPTIONS, **parse_set_args(args.eval_set)}
     t2 = time.time()
     table, real_table = evaluate(res["best"], splits, real, work, options, args.progress)

@@ -1,5 +1,5 @@
-"""Refining the official ALIKED LightGlue on forest pose pairs (forestbench/train/refine.py, pose_pairs.py,
-refine_eval.py). Tiny data: one synthetic trajectory of 4 frames at 160x120, 64 keypoints; the matcher file
+"""Refining the official ALIKED LightGlue on forest pose pairs (forestbench/train/forestglue/refine.py,
+pose_pairs.py, refine_eval.py). Tiny data: one synthetic trajectory of 4 frames at 160x120, 64 keypoints; the matcher file
 is random weights in the official layout (aliked_lightglue.pth is not obtainable in CI), ALIKED-n16 the
 bundled real one."""
 
@@ -44,114 +44,132 @@ def pairset(tmp_path_factory):
 
 
 def _conf(weights, pairset, **refine):
-    from forestbench.train import refine as rf
+    from forestbench.train.forestglue import refine as rf
 
     over = {"train": {"weights_dir": str(weights), "progress": False, "batch_size": 2, "lr": 1e-4,
                       "num_threads": 1},
-            "data": {"pairset": str(pairset), "val_pairset": "", "max_val_pairs": 2,
+            "data": {"pairset": str(pairset), "val_pairset": str(pairset), "max_val_pairs": 2,
                      "homography": {"patch_wh": [128, 96]}},
             "extractor": {"max_keypoints": KPTS},
-            "refine": {"steps": 4, "warmup_steps": 2, "train_layers": 2, "val_every": 0, "save_every": 2,
-                       "n_homography": 2, **refine}}
+            "refine": {"steps": 4, "steps_per_epoch": 2, "warmup_steps": 2, "train_layers": 2, "n_homography": 2,
+                       **refine}}
     return rf.load_config(CONFIG, over)
 
 
+def _steps(res) -> int:
+    return int(res["metrics"]["step"].iloc[-1])
+
+
 def test_resume_is_bit_identical(weights, pairset, tmp_path):
-    """4 steps in one go == 2 steps, stop, resume for 2 more: every weight and curve value equal (same
-    process and machine). Covers the L2-SP penalty, homography mixing and the frozen-layer cache."""
+    """4 steps in one go == 2 steps, stop, resume for 2 more: every weight and metric equal (same
+    process and machine). Covers the L2-SP penalty, homography mixing, the frozen-layer cache and the
+    per-step warm-up."""
+    from forestbench.baselines.lightglue import v01_to_kornia
     from forestbench.baselines.weights import safe_torch_load
-    from forestbench.train import refine as rf
+    from forestbench.train.forestglue import refine as rf
 
     kw = dict(l2_init=1e-2, mix_homography=0.5)
     conf = _conf(weights, pairset, **kw)
     conf["data"]["cache_dir"] = str(tmp_path / "cache")
-    whole = rf.fit(conf, tmp_path / "whole")
+    whole = rf.train(conf, tmp_path / "whole")
     conf2 = _conf(weights, pairset, **{**kw, "steps": 2})
     conf2["data"]["cache_dir"] = str(tmp_path / "cache")
-    first = rf.fit(conf2, tmp_path / "split")
-    assert first["steps"] == 2
+    first = rf.train(conf2, tmp_path / "split")
+    assert _steps(first) == 2
+    # the warm-up is applied per step: step 1 of a 2-step warm-up runs at the full lr (epoch-level: lr / 2)
+    opt = safe_torch_load(tmp_path / "split" / "resume.pt")["optimizer"]
+    assert opt["param_groups"][0]["lr"] == pytest.approx(rf.lr_at_step(conf, 1)) == 1e-4
     with pytest.raises(CacheExistsError, match="--resume"):
-        rf.fit(conf, tmp_path / "split")
-    resumed = rf.fit(conf, tmp_path / "split", resume=True)
-    assert resumed["steps"] == whole["steps"] == 4
+        rf.train(conf, tmp_path / "split")
+    resumed = rf.train(conf, tmp_path / "split", resume=True)
+    assert _steps(resumed) == _steps(whole) == 4
     a = safe_torch_load(tmp_path / "whole" / "last.pt")["matcher"]["state_dict"]
     b = safe_torch_load(tmp_path / "split" / "last.pt")["matcher"]["state_dict"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    init = safe_torch_load(tmp_path / "whole" / "resume.pt")["theta0"]
-    moved = [k for k in init if not torch.equal(init[k], a[k])]
-    assert moved, "the trained layers must have changed (else the test could not fail)"
-    frozen = "transformers.0.self_attn.Wqkv.weight"
-    assert frozen not in init  # frozen layers are no trained parameters...
+    init = v01_to_kornia(safe_torch_load(weights / "aliked_lightglue.pth"))
+    assert [k for k in init if not torch.equal(init[k], a[k])], "training must change weights (else this cannot fail)"
     ck = safe_torch_load(tmp_path / "whole" / "last.pt")
     assert ck["train"]["data"]["depth"]["trajectories"] == ["synth_s5/Easy/P000"]
-    assert ck["train"]["init"] == "official:aliked_lightglue.pth" and len(ck["train"]["init_record"]["init_sha256"]) == 64
-    cols = ["step", "train_total", "train_main", "train_l2"]
-    pd.testing.assert_frame_equal(whole["curves"][cols], resumed["curves"][cols])
-    assert (whole["curves"]["train_l2"].iloc[1:] > 0).all()
-    # ... and another config is refused on resume
+    assert ck["train"]["data"]["homography"]["n_pairs"] == 2 and ck["train"]["recipe"]["l2_init"] == 1e-2
+    assert ck["train"]["init"] == "official:aliked_lightglue.pth"
+    assert len(ck["train"]["init_record"]["init_sha256"]) == 64
+    cols = ["step", "train_total", "train_main", "train_l2", "val_loss", "drift"]
+    pd.testing.assert_frame_equal(whole["metrics"][cols], resumed["metrics"][cols])
+    assert (whole["metrics"]["train_l2"] > 0).all() and (whole["metrics"]["drift"] > 0).all()
+    assert (tmp_path / "whole" / "initial_validation.json").exists()
     with pytest.raises(ConfigError, match="another config"):
-        rf.fit(_conf(weights, pairset, l2_init=0.5, mix_homography=0.5), tmp_path / "split", resume=True)
+        rf.train(_conf(weights, pairset, l2_init=0.5, mix_homography=0.5), tmp_path / "split", resume=True)
 
 
 def test_frozen_layers_keep_the_official_weights(weights, pairset, tmp_path):
     """train_layers = 2 of 9: the first 7 layers (and input projection, encoding) are bit-identical after training."""
-    from forestbench.baselines.weights import safe_torch_load
-    from forestbench.train import refine as rf
-
-    res = rf.fit(_conf(weights, pairset, steps=2), tmp_path / "run")
-    st = safe_torch_load(tmp_path / "run" / "last.pt")["matcher"]["state_dict"]
     from forestbench.baselines.lightglue import v01_to_kornia
+    from forestbench.baselines.weights import safe_torch_load
+    from forestbench.train.forestglue import refine as rf
 
+    res = rf.train(_conf(weights, pairset, steps=2), tmp_path / "run")
+    st = safe_torch_load(tmp_path / "run" / "last.pt")["matcher"]["state_dict"]
     off = v01_to_kornia(safe_torch_load(weights / "aliked_lightglue.pth"))
     same = [k for k in off if torch.equal(off[k], st[k])]
     changed = [k for k in off if not torch.equal(off[k], st[k])]
     assert all(k.startswith(("transformers.7", "transformers.8", "log_assignment.7", "log_assignment.8",
                              "token_confidence.7")) for k in changed) and changed
-    assert any(k.startswith("transformers.0.") for k in same) and res["steps"] == 2
+    assert any(k.startswith("transformers.0.") for k in same) and _steps(res) == 2
 
 
 def test_time_limit_counts_training_only(weights, pairset, tmp_path, monkeypatch):
-    """Extraction that takes longer than time_limit_s does not stop the run: the clock starts after it."""
-    from forestbench.train import glue_data
-    from forestbench.train import refine as rf
+    """The loop's training clock (what time_limit_s compares with) leaves out the extraction in prepare."""
+    from forestbench.train.forestglue import data
+    from forestbench.train.forestglue import refine as rf
 
-    slow = 0.4
-    real_call = glue_data.FrozenExtractor.__call__
+    slow = 0.5
+    real_call = data.FrozenExtractor.__call__
 
     def slow_call(self, view):
         time.sleep(slow)
         return real_call(self, view)
 
-    monkeypatch.setattr(glue_data.FrozenExtractor, "__call__", slow_call)
-    conf = _conf(weights, pairset, steps=3, train_layers=1)
-    conf["train"]["time_limit_s"] = 1.5  # < extraction (4 frames x 0.4 s): counted, it would stop after 1 step
+    monkeypatch.setattr(data.FrozenExtractor, "__call__", slow_call)
+    conf = _conf(weights, pairset, steps=2, steps_per_epoch=1, train_layers=1)
     t0 = time.perf_counter()
-    res = rf.fit(conf, tmp_path / "run")
+    res = rf.train(conf, tmp_path / "run")
     wall = time.perf_counter() - t0
-    assert res["steps"] == 3
-    assert res["train_time_s"] < wall - 4 * slow
-    assert res["curves"]["train_s"].iloc[-1] == pytest.approx(res["train_time_s"])
+    assert _steps(res) == 2
+    # 4 frames x 0.5 s of extraction (each frame once); counted, time_s would exceed wall - 2 s
+    assert res["metrics"]["time_s"].iloc[-1] < wall - 4 * slow
 
 
 def test_time_limit_stops_training(weights, pairset, tmp_path):
-    from forestbench.train import refine as rf
+    from forestbench.train.forestglue import refine as rf
 
-    conf = _conf(weights, pairset, steps=50, train_layers=1)
+    conf = _conf(weights, pairset, steps=50, steps_per_epoch=1, train_layers=1)
     conf["train"]["time_limit_s"] = 1e-6
-    res = rf.fit(conf, tmp_path / "run")
-    assert res["steps"] == 1 and (tmp_path / "run" / "last.pt").exists()
+    res = rf.train(conf, tmp_path / "run")
+    assert _steps(res) == 1 and (tmp_path / "run" / "last.pt").exists()
+
+
+def test_config_errors(weights, pairset, tmp_path):
+    from forestbench.train.forestglue import refine as rf
+
+    with pytest.raises(ConfigError, match="mix_homography must be in"):
+        _conf(weights, pairset, mix_homography=1.5)
+    with pytest.raises(ConfigError, match="unknown|refine.warmup"):
+        _conf(weights, pairset, warmup=3)
+    conf = _conf(weights, pairset, train_layers=12)
+    with pytest.raises(ConfigError, match="train_layers must be in 1..9"):
+        rf.train(conf, tmp_path / "run")
 
 
 def test_lr0_refinement_reproduces_the_official_per_pair_table(weights, pairset, tmp_path, monkeypatch):
     """A refinement with lr 0, benchmarked as the forestglue baseline, gives exactly aliked-lightglue's
     per-pair table (same machine, same process): the pipeline adds nothing of its own."""
-    from forestbench.train import refine as rf
-    from forestbench.train import refine_eval as ev
+    from forestbench.train.forestglue import refine as rf
+    from forestbench.train.forestglue import refine_eval as ev
 
     monkeypatch.setenv("FORESTBENCH_WEIGHTS", str(weights))
     conf = _conf(weights, pairset, steps=2)
     conf["train"]["lr"] = 0.0
-    res = rf.fit(conf, tmp_path / "run")
+    res = rf.train(conf, tmp_path / "run")
     runs = {k: (b, {**c, **OPTIONS}) for k, (b, c) in ev.methods(res["best"], refined_kpts=KPTS,
                                                                   official_kpts=(KPTS,)).items()}
     pp = ev.run_methods(pairset, runs, tmp_path / "results")
@@ -175,7 +193,7 @@ def test_lr0_refinement_reproduces_the_official_per_pair_table(weights, pairset,
 
 
 def test_pose_pairs_refuse_shared_forests():
-    from forestbench.train import pose_pairs
+    from forestbench.train.forestglue import pose_pairs
 
     with pytest.raises(ConfigError, match="heldout_seed = 10 is also a training seed"):
         pose_pairs.load_conf({"train_seeds": [10], "heldout_seed": 10})
@@ -186,7 +204,7 @@ def test_pose_pairs_refuse_shared_forests():
 
 
 def test_lr_warmup():
-    from forestbench.train import refine as rf
+    from forestbench.train.forestglue import refine as rf
 
     conf = {"train": {"lr": 1e-4}, "refine": {"warmup_steps": 4}}
     assert [rf.lr_at_step(conf, s) for s in range(6)] == pytest.approx([2.5e-5, 5e-5, 7.5e-5, 1e-4, 1e-4, 1e-4])
@@ -197,14 +215,14 @@ def test_lr_warmup():
 def _per_pair(values: dict, groups, errors=None):
     n = len(groups)
     df = pd.DataFrame({"pair_idx": np.arange(n), "group": groups})
-    for name, col, _ in __import__("forestbench.train.refine_eval", fromlist=["METRICS"]).METRICS:
+    for name, col, _ in __import__("forestbench.train.forestglue.refine_eval", fromlist=["METRICS"]).METRICS:
         df[col] = values.get(col, np.zeros(n))
     return df
 
 
 def test_paired_table_against_hand_values():
     """Differences of means / AUCs computed by hand; identical runs tie with interval [0, 0]."""
-    from forestbench.train import refine_eval as ev
+    from forestbench.train.forestglue import refine_eval as ev
 
     g = np.array(["synth_s1/Easy/P000"] * 10 + ["synth_s1/Hard/P000"] * 10)
     err_a = np.r_[np.full(10, 1.0), np.full(10, 4.0)]
@@ -229,7 +247,7 @@ def test_paired_table_against_hand_values():
 
 
 def test_verdict_rule():
-    from forestbench.train import refine_eval as ev
+    from forestbench.train.forestglue import refine_eval as ev
 
     def table(prec, prec_low, inl, auc2048_high):
         rows = []
@@ -251,3 +269,14 @@ def test_verdict_rule():
     assert not v["passed"] and v["checks"] == {"precision": True, "inliers": True, "auc_vs_2048": True, "real": False}
     line = ev.verdict_line(v)
     assert line.startswith("precision_gain_1e-4=+0.0200 inlier_gain_pct=+10.00 ") and line.endswith("verdict=FAIL")
+
+
+def test_cli_routes_to_the_refinement(tmp_path, capsys):
+    """`forestbench train forestglue-refine` loads the refinement config (its [refine] checks run) and trains."""
+    from forestbench.cli import main as cli
+
+    rc = cli(["train", "forestglue-refine", "--config", str(CONFIG), "--out", str(tmp_path / "run"),
+              "--set", "refine.mix_homography=2", "--set", "data.val_pairset=x.h5"])
+    assert rc == 1 and "refine.mix_homography must be in [0, 1]" in capsys.readouterr().err
+    assert cli(["train", "forestglue-refine", "--config", str(CONFIG), "--set", "data.pairset=x.h5"]) == 1
+    assert "needs data.val_pairset" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""`forestbench train forestvo|forestglue`: load the config, join torchrun's group, train, report.
+"""`forestbench train forestvo|forestglue|forestglue-refine`: load the config, join torchrun's group, train, report.
 
 The trainers (``forestbench.train.<model>.task.train``) take a config dict and keyword arguments;
 this module maps the command line onto them and imports them only when a command runs.
@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import importlib
 
-#: model -> its package under forestbench.train (config.load_config, task.train)
-TRAINERS = ("forestvo", "forestglue")
+#: model -> (module with load_config, module with train) under forestbench.train
+TRAINERS = {"forestvo": ("forestvo.config", "forestvo.task"), "forestglue": ("forestglue.config", "forestglue.task"),
+            "forestglue-refine": ("forestglue.refine", "forestglue.refine")}
 INITS = ("random", "official", "checkpoint", "scratch")
 
 
@@ -22,7 +23,9 @@ def register(sub) -> None:
     tsub = p.add_subparsers(dest="model", metavar="MODEL")
     tsub.required = True
     for model in TRAINERS:
-        tp = tsub.add_parser(model, help=f"train {model}")
+        tp = tsub.add_parser(model, help="refine a pretrained matcher on depth-supervised pose pairs "
+                                          "(configs/train/forestglue_refine.toml)" if model == "forestglue-refine"
+                             else f"train {model}")
         tp.add_argument("--config", required=True, help="TOML config file (see configs/train/)")
         tp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config key (dotted keys for nested tables); repeatable")
@@ -34,11 +37,12 @@ def register(sub) -> None:
                           help="start afresh in an --out that already holds a run (its checkpoints and metrics "
                                "are replaced; cached features and training sets of the same config are reused)")
         tp.add_argument("--device", default=None, help="cpu or cuda (default: train.device of the config)")
-        if model == "forestglue":
+        if model.startswith("forestglue"):
             tp.add_argument("--init", choices=INITS, default=None,
                             help="train.init: 'official' refines the official LightGlue file of the extractor "
                                  "(superpoint_lightglue.pth / aliked_lightglue.pth, or superglue_outdoor.pth) "
                                  "found in the weights folder (default: from config)")
+        if model == "forestglue":
             tp.add_argument("--eval", action="store_true",
                             help="after training, evaluate best.pt on the held-out pairs of the config's "
                                  "[evaluation] table against its controls; writes best.eval.parquet beside it")
@@ -49,7 +53,8 @@ def _run(args) -> int:
     from forestbench.registry import parse_set_args
     from forestbench.train import ddp
 
-    config = importlib.import_module(f"forestbench.train.{args.model}.config")
+    config_module, task_module = TRAINERS[args.model]
+    config = importlib.import_module(f"forestbench.train.{config_module}")
     conf = config.load_config(args.config, parse_set_args(args.set))
     if args.device:
         conf["train"]["device"] = args.device
@@ -58,7 +63,7 @@ def _run(args) -> int:
     out = args.out or conf["train"]["out"]
     dist = ddp.init_from_env(conf["train"]["device"])
     try:
-        res = importlib.import_module(f"forestbench.train.{args.model}.task").train(
+        res = importlib.import_module(f"forestbench.train.{task_module}").train(
             conf, out, resume=args.resume, overwrite=args.overwrite)
     finally:
         ddp.shutdown()

@@ -11,7 +11,9 @@ Package map (each module imports only those above it):
 * ``forestglue/``: ``homography`` (pairs, photometric augmentation), ``data`` (frozen extractors,
   labelled feature datasets, feature cache), ``losses``, ``matcher`` (builders, initialisations,
   training forward), ``heldout`` (evaluation of a checkpoint against its controls), ``config``,
-  ``task`` (``ForestGlueTask``, ``train``);
+  ``task`` (``ForestGlueTask``, ``train``), ``pose_pairs`` (synthetic forest pose pair sets),
+  ``refine`` (``RefineTask``: refining a pretrained matcher on them), ``refine_eval`` (its paper-form
+  evaluation through the benchmark runner);
 * ``forestvo/``: ``trainset`` (synthetic samples, the trainset builder, the split), ``config``,
   ``task`` (``ForestVOTask``, ``train``).
 

@@ -12,6 +12,8 @@ A task supplies the model and owns its loss (as in glue-factory's trainer):
 * ``prepare(out)``: data preparation (feature extraction, a training set), excluded from
   ``train.time_limit_s``;
 * ``batches(epoch)`` -> this process's batches of the epoch (its share of every global batch);
+* ``lr(epoch)``, ``lr_at_step(epoch, step)`` -> the learning rate (per epoch by default; a warm-up
+  varies it per step);
 * ``loss(model, batch)`` -> {name: scalar tensor}; ``"total"`` is backpropagated;
 * ``validate(model)`` -> {metric: float} (rank 0);
 * ``export(model, path, info)``: the loadable checkpoint (``last.pt`` / ``best.pt``).
@@ -75,6 +77,10 @@ class Task:
 
     def lr(self, epoch: int) -> float:
         return float(self.conf["train"]["lr"])
+
+    def lr_at_step(self, epoch: int, step: int) -> float:
+        """Learning rate of optimiser step ``step`` (0-based, counted over the run) in ``epoch``."""
+        return self.lr(epoch)
 
     def build(self, dist: ddp.Dist) -> torch.nn.Module:
         raise NotImplementedError
@@ -204,6 +210,8 @@ def _train_epoch(run: _Run, state: _State, epoch: int) -> dict:
     bar = tqdm(run.task.batches(epoch), desc=f"epoch {epoch}", disable=not (t["progress"] and dist.is_main),
                leave=False)
     for batch in bar:
+        for g in run.opt.param_groups:  # a task may change the lr within an epoch (a warm-up)
+            g["lr"] = run.task.lr_at_step(epoch, state.step)
         losses = _step(run, batch, float(t["grad_clip"]))
         for k, v in losses.items():
             sums[k] = sums.get(k, 0.0) + float(v.detach())

@@ -3,5 +3,7 @@
 ``config`` (default_conf, load_config), ``homography`` (pairs + photometric augmentation),
 ``data`` (frozen extractors, labelled feature datasets, feature cache, collate), ``matcher``
 (builders, initialisations, training forward), ``losses``, ``task`` (the loop's task and
-``train``), ``heldout`` (evaluation of a checkpoint against its controls).
+``train``), ``heldout`` (evaluation of a checkpoint against its controls), ``pose_pairs`` (synthetic
+forest pose pair sets), ``refine`` (refining a pretrained matcher on pose pairs: ``RefineTask``),
+``refine_eval`` (its evaluation in the paper's form through the benchmark runner).
 """

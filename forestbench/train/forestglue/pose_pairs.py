@@ -23,6 +23,9 @@ import logging
 from pathlib import Path
 
 from forestbench.errors import ConfigError
+from forestbench.loaders import PairSet
+from forestbench.loaders.synthetic import PRESETS, generate
+from forestbench.loaders.tartanair import build_tartanair_pairset
 from forestbench.registry import merge_config
 
 logger = logging.getLogger(__name__)
@@ -76,16 +79,12 @@ def seeds_of(conf: dict, split: str) -> list[int]:
 
 def render(root: str | Path, conf: dict, split: str, progress: bool = False) -> list[Path]:
     """Render (or keep) the trajectories of ``split`` under ``root``; their folders."""
-    from forestbench.loaders.synthetic import generate
-
     root = Path(root)
     frames = int(conf.get(f"{split}_frames", 0) or 0) or int(conf["frames"])
     out = []
     for seed in seeds_of(conf, split):
         env = f"{conf['env_prefix']}{seed}"
         for preset in conf["presets"]:
-            from forestbench.loaders.synthetic import PRESETS
-
             if preset not in PRESETS:
                 raise ConfigError(f"pose_pairs.presets: unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
             level_dir = root / env / PRESETS[preset]["level"]
@@ -102,8 +101,6 @@ def render(root: str | Path, conf: dict, split: str, progress: bool = False) -> 
 
 def build(root: str | Path, out: str | Path, conf: dict, split: str, progress: bool = False) -> Path:
     """The pair set of ``split`` (rendered first if needed) at ``out``; an existing file is kept."""
-    from forestbench.loaders.tartanair import build_tartanair_pairset
-
     out = Path(out)
     render(root, conf, split, progress)
     if out.exists():
@@ -129,8 +126,6 @@ def build_all(work: str | Path, conf: dict | None = None, progress: bool = False
 
 def check_disjoint(paths: dict[str, Path]) -> None:
     """ConfigError if two splits' pair sets share a trajectory (a frame the training saw)."""
-    from forestbench.loaders import PairSet
-
     groups = {}
     for split, path in paths.items():
         ps = PairSet.open(path)

@@ -19,8 +19,12 @@ import logging
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 from forestbench.errors import InputError
+from forestbench.metrics import bootstrap
+from forestbench.results import group_level
+from forestbench.run.benchmark import run_benchmark_detailed
 
 logger = logging.getLogger(__name__)
 
@@ -52,8 +56,6 @@ def methods(checkpoint, *, refined_kpts: int = 512, official_kpts=(512, 2048)) -
 def run_methods(pairset, runs: dict[str, tuple[str, dict]], results_dir, *, max_pairs: int | None = None,
                 dataset_label: str | None = None, progress: bool = False) -> dict:
     """{label: per-pair DataFrame} of benchmark runs stored in ``results_dir`` (a finished run resumes)."""
-    from forestbench.run.benchmark import run_benchmark_detailed
-
     out = {}
     for label, (baseline, conf) in runs.items():
         logger.info("benchmark %s (%s %s) on %s", label, baseline, conf, pairset)
@@ -64,8 +66,6 @@ def run_methods(pairset, runs: dict[str, tuple[str, dict]], results_dir, *, max_
 
 
 def _statistic(kind: tuple):
-    from forestbench.metrics import bootstrap
-
     what, arg = kind
     if what == "auc":
         return lambda v, w: bootstrap.weighted_pose_auc(v, w, float(arg))
@@ -83,10 +83,6 @@ def _aligned(a, b):
 
 def paired_table(per_pair: dict, a: str, b: str, split: str, config=None):
     """Rows (split, metric, a, b, value_a, value_b, diff, ci_low, ci_high, scheme, n_pairs) of a - b."""
-    import pandas as pd
-
-    from forestbench.metrics import bootstrap
-
     config = bootstrap.DEFAULT_CONFIG if config is None else config
     ta, tb = _aligned(per_pair[a], per_pair[b])
     groups = ta["group"].astype(str).to_numpy()
@@ -104,8 +100,6 @@ def paired_table(per_pair: dict, a: str, b: str, split: str, config=None):
 
 def split_by_level(per_pair: dict) -> dict[str, dict]:
     """{"all": per_pair, "Easy": ..., "Hard": ...}: the levels present in the pair groups."""
-    from forestbench.results import group_level
-
     out = {"all": per_pair}
     first = next(iter(per_pair.values()))
     levels = sorted({lv for lv in map(group_level, first["group"].astype(str)) if lv})
@@ -116,8 +110,6 @@ def split_by_level(per_pair: dict) -> dict[str, dict]:
 
 def comparison_tables(per_pair: dict, pairs_of: list[tuple[str, str]], prefix: str = ""):
     """paired_table for every (a, b) of ``pairs_of`` on all pairs and on each level."""
-    import pandas as pd
-
     tables = []
     for split, sub in split_by_level(per_pair).items():
         for a, b in pairs_of:
