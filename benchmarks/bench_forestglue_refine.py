@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights-dir", default=os.environ.get("FORESTBENCH_WEIGHTS", ""),
                     help="folder with aliked-n16.pth and aliked_lightglue.pth (default: $FORESTBENCH_WEIGHTS)")
-    ap.add_argument("--minutes", type=float, default=15.0, help="training budget (optimiser steps only)")
+    ap.add_argument("--minutes", type=float, default=15.0, help="training budget in minutes (the loop's clock: steps and validation; extraction excluded)")
     ap.add_argument("--out", default="runs/bench_refine", help="work folder; a rerun reuses its frames, pair "
                                                                "sets, feature caches and finished runs")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")

@@ -280,3 +280,22 @@ def test_cli_routes_to_the_refinement(tmp_path, capsys):
     assert rc == 1 and "refine.mix_homography must be in [0, 1]" in capsys.readouterr().err
     assert cli(["train", "forestglue-refine", "--config", str(CONFIG), "--set", "data.pairset=x.h5"]) == 1
     assert "needs data.val_pairset" in capsys.readouterr().err
+
+
+def test_pose_pairs_build_all_splits_forests(tmp_path):
+    """Three splits from three forests, Easy and Hard each; a rerun keeps what is there; shared trajectories
+    are refused."""
+    from forestbench.loaders import PairSet
+    from forestbench.train.forestglue import pose_pairs
+
+    conf = {"train_seeds": [1], "val_seed": 2, "heldout_seed": 3, "frames": 3, "width": 96, "height": 72,
+            "max_gap": 1}
+    paths = pose_pairs.build_all(tmp_path, conf)
+    with PairSet.open(paths["heldout"]) as ps:
+        assert ps.groups == ["synth_s3/Easy/P000", "synth_s3/Hard/P000"] and len(ps) == 4
+    with PairSet.open(paths["train"]) as ps:
+        assert ps.groups == ["synth_s1/Easy/P000", "synth_s1/Hard/P000"]
+    stamp = paths["train"].stat().st_mtime_ns
+    assert pose_pairs.build_all(tmp_path, conf) == paths and paths["train"].stat().st_mtime_ns == stamp
+    with pytest.raises(ConfigError, match="share trajectories"):
+        pose_pairs.check_disjoint({"train": paths["train"], "heldout": paths["train"]})
