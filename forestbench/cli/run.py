@@ -10,14 +10,17 @@ log = logging.getLogger(__name__)
 DESCRIPTION = """\
 Run one baseline on one pair set, or a whole matrix, and write Parquet tables.
 
-Stage 1 exports predictions (features once per frame, matches per pair) to
-RESULTS_DIR/cache/<pairset>-<baseline>-<hash>.h5; the hash covers the pair set,
-the baseline, its merged config and its weight files, so a changed config gets a
-new cache. An interrupted run resumes where it stopped; --overwrite recomputes.
-Stage 2 estimates relative poses (PoseLib LO-RANSAC by default; the paper's
-threshold is 0.5 px on TartanAir, 1.0 px on FinnForest) and writes
-runs.parquet, per_pair.parquet and summary.parquet (docs/results.md). Rerunning a
-run replaces its rows; other runs in RESULTS_DIR are kept.
+Stage 1 exports features, once per frame, to RESULTS_DIR/cache/features/
+<pairset>-<extractor>-<hash>.h5 (shared by every matcher with the same extractor
+config) and matches, once per pair, to RESULTS_DIR/cache/<pairset>-<baseline>-<hash>.h5;
+the hashes cover the pair set, the config and the weight files, so a changed config
+gets new caches. Missing weight files stop a run before any work. An interrupted run
+resumes where it stopped; --overwrite recomputes. Stage 2 estimates relative poses
+(PoseLib LO-RANSAC by default; the paper's threshold is 0.5 px on TartanAir, 1.0 px
+on FinnForest) and writes runs.parquet, per_pair.parquet and summary.parquet
+(docs/results.md). A run whose tables RESULTS_DIR holds (same run id and
+forestbench version) is not computed again (--overwrite recomputes it and replaces
+its rows); other runs in RESULTS_DIR are kept.
 
 examples:
   forestbench run --pairset tartanair.h5 --baseline sift-nn --max-keypoints 2048 --out results
@@ -51,8 +54,8 @@ def register(sub) -> None:
                    help="folder with weight files (default: $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights)")
     p.add_argument("--device", default=None, help="cpu or cuda[:N] (default: the baseline's, cpu)")
     p.add_argument("--threads", type=int, metavar="N", default=None,
-                   help="CPU threads for torch and OpenCV (default: their own choice, every core; recorded in "
-                        "runs.parquet)")
+                   help="CPU threads for torch and OpenCV (default 1, not every core: the numbers depend on the "
+                        "count; recorded in runs.parquet; docs/running.md, Reproducibility)")
     p.add_argument("--workers", type=int, metavar="N", default=1,
                    help="processes for stage 2's untimed labels and metrics (default 1; the same table for "
                         "any N, the pose estimates are always timed alone in the main process)")
@@ -118,10 +121,9 @@ def _run(args) -> int:
 
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-    if args.threads is not None:
-        from ..run import set_threads
+    from ..run import set_threads
 
-        set_threads(args.threads)
+    set_threads(args.threads)  # None: DEFAULT_THREADS
     if args.matrix:
         bad = [f for f, v in (("--baseline", args.baseline), ("--set", args.overrides),
                               ("--max-keypoints", args.max_keypoints), ("--ransac-th", args.ransac_th),
@@ -165,8 +167,12 @@ def _print_summary(res) -> None:
     keys = ["pose_auc@5deg", "pose_auc@10deg", "pose_auc@20deg", "mean_n_kpts", "mean_n_matches", "inlier_pct",
             "median_time_per_pair_ms"]
     e = res.export
+    done = ("its stored tables reused; --overwrite recomputes them" if res.reused else
+            f"{e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames and "
+            f"{e.pairs_cached} pairs from the caches")
     print(f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, {len(res.plan.pair_indices)} pairs "
-          f"({e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames and "
-          f"{e.pairs_cached} pairs from the cache)")
-    print("  " + "  ".join(f"{k}={alls.get(k, float('nan')):.4g}" for k in keys))
+          f"({done})")
+    from ..leaderboard.tables import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
+
+    print("  " + "  ".join(f"{k}={fmt_metric(k, alls.get(k)).text}" for k in keys))
     print(f"  tables in {res.plan.out_dir}")

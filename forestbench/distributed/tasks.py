@@ -74,17 +74,18 @@ def export_shard(spec: ShardSpec) -> dict:
     import h5py
 
     from ..run import export_predictions, set_threads
+    from ..run.provenance import threads_used
 
     t0 = time.time()
     set_threads(spec.threads)
     plan = replan(spec.run)
     shard = Path(spec.shard_path)
     _discard_unreadable(shard)
-    # The seeded frames are done in the shard (not extracted); listed so that a shard lost to a
-    # kill is refilled whole.
-    stats = export_predictions(plan, frames=spec.frames + spec.seed_frames, pairs=spec.pairs, cache_path=shard,
-                               progress=False)
-    host = {"host": socket.gethostname(), "node_id": node_id(), "gpus": _gpu_names(plan.conf.get("device", "cpu"))}
+    # A features shard (frames) or a matches shard (pairs, their features read from the features cache).
+    stats = export_predictions(plan, frames=spec.frames, pairs=spec.pairs, progress=False,
+                               features_path=shard if spec.frames else None, cache_path=shard if spec.pairs else None)
+    host = {"host": socket.gethostname(), "node_id": node_id(), "gpus": _gpu_names(plan.conf.get("device", "cpu")),
+            "threads": threads_used()}  # as set for this task: runs.parquet's threads of a Ray run
     with h5py.File(shard, "a") as h5:
         add_hosts(h5, [host])
     return {"shard": str(shard), "node": node_label(), "pid": os.getpid(), **host,
