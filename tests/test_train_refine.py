@@ -188,7 +188,7 @@ def test_lr0_refinement_reproduces_the_official_per_pair_table(weights, pairset,
     pose = next(t for t in tables if any(c.key == "vs_best" for c in t.columns))
     text = render_table(pose)
     assert "forestglue" in text and "aliked-lightglue" in text
-    cells = pose.column_texts("vs_best")
+    cells = [r.cells["vs_best"].text for r in pose.rows if "vs_best" in r.cells]
     assert len(cells) == 2 and "best" in cells and any(c.startswith("≈ +0.000") for c in cells), cells
 
 
