@@ -158,6 +158,10 @@ def test_config_errors(weights, pairset, tmp_path):
     conf = _conf(weights, pairset, train_layers=12)
     with pytest.raises(ConfigError, match="train_layers must be in 1..9"):
         rf.train(conf, tmp_path / "run")
+    from forestbench.train.ddp import Dist
+
+    with pytest.raises(ConfigError, match="one process"):  # the frozen layers' outputs live in its memory
+        rf.RefineTask(_conf(weights, pairset)).build(Dist(rank=0, world_size=2))
 
 
 def test_lr0_refinement_reproduces_the_official_per_pair_table(weights, pairset, tmp_path, monkeypatch):
