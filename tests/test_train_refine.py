@@ -51,7 +51,7 @@ def _conf(weights, pairset, **refine):
             "data": {"pairset": str(pairset), "val_pairset": str(pairset), "max_val_pairs": 2,
                      "homography": {"patch_wh": [128, 96]}},
             "extractor": {"max_keypoints": KPTS},
-            "refine": {"steps": 4, "steps_per_epoch": 2, "warmup_steps": 2, "train_layers": 2, "n_homography": 2,
+            "refine": {"steps": 4, "val_every": 2, "warmup_steps": 2, "train_layers": 2, "n_homography": 2,
                        **refine}}
     return rf.load_config(CONFIG, over)
 
@@ -130,7 +130,7 @@ def test_time_limit_counts_training_only(weights, pairset, tmp_path, monkeypatch
         return real_call(self, view)
 
     monkeypatch.setattr(data.FrozenExtractor, "__call__", slow_call)
-    conf = _conf(weights, pairset, steps=2, steps_per_epoch=1, train_layers=1)
+    conf = _conf(weights, pairset, steps=2, val_every=1, train_layers=1)
     t0 = time.perf_counter()
     res = rf.train(conf, tmp_path / "run")
     wall = time.perf_counter() - t0
@@ -142,7 +142,7 @@ def test_time_limit_counts_training_only(weights, pairset, tmp_path, monkeypatch
 def test_time_limit_stops_training(weights, pairset, tmp_path):
     from forestbench.train.forestglue import refine as rf
 
-    conf = _conf(weights, pairset, steps=50, steps_per_epoch=1, train_layers=1)
+    conf = _conf(weights, pairset, steps=50, val_every=1, train_layers=1)
     conf["train"]["time_limit_s"] = 1e-6
     res = rf.train(conf, tmp_path / "run")
     assert _steps(res) == 1 and (tmp_path / "run" / "last.pt").exists()

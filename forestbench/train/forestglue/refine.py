@@ -18,7 +18,7 @@ work does. What it adds are the anti-forgetting choices of ``[refine]``:
   optional stage 1 (homography refinement), whose best.pt a stage-2 run starts from with
   ``train.init = "checkpoint"``.
 
-A run is ``refine.steps`` optimiser steps in epochs of ``refine.steps_per_epoch`` (the loop
+A run is ``refine.steps`` optimiser steps in epochs of ``refine.val_every`` (the loop
 validates and writes checkpoints after each); batch ``s`` depends only on ``(train.seed, s)``, so a
 stopped run resumed is bit-identical to one that never stopped. ``train.time_limit_s`` is the
 loop's: feature extraction and the frozen layers' outputs (``prepare``) are outside it. Exports are
@@ -53,7 +53,7 @@ logger = logging.getLogger(__name__)
 
 default_conf = {
     "steps": 300,  # optimiser steps (train.time_limit_s may stop the run earlier, after an epoch)
-    "steps_per_epoch": 40,  # steps between validations / checkpoints (the loop's epoch)
+    "val_every": 40,  # steps per epoch: validation, metrics row and checkpoints after each (as ForestVO's)
     "warmup_steps": 20,  # linear lr warm-up: step s uses lr * min(1, (s + 1) / warmup_steps); 0 = none
     "train_layers": 3,  # LightGlue: train only the last this many transformer layers (and their heads); the
     # frozen layers' outputs are computed once per pair and kept in memory, so a step runs only the
@@ -82,8 +82,8 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     for key in ("steps", "warmup_steps", "n_homography", "train_layers"):
         if int(r[key]) < 0:
             raise ConfigError(f"refine.{key} must be >= 0, got {r[key]}")
-    if int(r["steps_per_epoch"]) < 1:
-        raise ConfigError(f"refine.steps_per_epoch must be >= 1, got {r['steps_per_epoch']}")
+    if int(r["val_every"]) < 1:
+        raise ConfigError(f"refine.val_every must be >= 1, got {r['val_every']}")
     if float(r["l2_init"]) < 0:
         raise ConfigError(f"refine.l2_init must be >= 0, got {r['l2_init']}")
     if not conf["data"]["val_pairset"]:
@@ -222,10 +222,10 @@ class RefineTask(ForestGlueTask):
 
     def n_epochs(self) -> int:
         r = self.conf["refine"]
-        return math.ceil(int(r["steps"]) / int(r["steps_per_epoch"]))
+        return math.ceil(int(r["steps"]) / int(r["val_every"]))
 
     def lr(self, epoch: int) -> float:
-        return lr_at_step(self.conf, int(epoch) * int(self.conf["refine"]["steps_per_epoch"]))
+        return lr_at_step(self.conf, int(epoch) * int(self.conf["refine"]["val_every"]))
 
     def lr_at_step(self, epoch: int, step: int) -> float:
         return lr_at_step(self.conf, step)
@@ -301,7 +301,7 @@ class RefineTask(ForestGlueTask):
 
     def batches(self, epoch: int):
         r = self.conf["refine"]
-        spe = int(r["steps_per_epoch"])
+        spe = int(r["val_every"])
         sizes = {s: len(d) for s, d in self.data.items() if d is not None}
         for step in range(epoch * spe, min(int(r["steps"]), (epoch + 1) * spe)):
             keys = batch_indices(self.conf, step, sizes)
