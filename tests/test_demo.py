@@ -94,3 +94,28 @@ def test_third_party_info_lines_are_silenced(tmp_path):
     assert "NumExpr" not in err and "I forestbench.run: own info" in err and "third-party warning" in err
     err = subprocess.run([sys.executable, "-c", code, "v"], capture_output=True, text=True, check=True).stderr
     assert "I numexpr.utils: NumExpr defaulting" in err
+
+
+def test_demo_trains_a_missing_forestvo_checkpoint_once(tmp_path, capsys):
+    """vo bench never trains: the demo's own step trains a forestvo method whose checkpoint is
+    missing (train_config into the checkpoint's folder), and does nothing once it exists; a method
+    whose training config is broken is left for vo bench to skip (no exception)."""
+    from forestbench.cli.demo import train_vo_methods
+
+    (tmp_path / "tiny.toml").write_text(
+        '[model]\nd_model = 16\nnum_heads = 2\nnum_layers = 1\nff_dim = 32\ndropout = 0.0\n'
+        '[data]\nmax_matches = 32\n[data.synthetic]\nn_train = 64\nn_val = 16\nmin_points = 24\nmax_points = 48\n'
+        '[train]\nsteps = 4\nbatch_size = 8\nval_every = 2\nnum_threads = 1\n')
+    (tmp_path / "broken.toml").write_text("[train]\nno_such_key = 1\n")
+    matrix = tmp_path / "vo.toml"
+    matrix.write_text(
+        '[[sequence]]\nname = "s"\nsynthetic = { frames = 4, width = 64, height = 48, seed = 0 }\n'
+        f'[[method]]\nname = "fvo"\nmethod = "forestvo"\ncheckpoint = "{tmp_path / "fvo" / "best.pt"}"\n'
+        f'train_config = "{tmp_path / "tiny.toml"}"\n'
+        f'[[method]]\nname = "bad"\nmethod = "forestvo"\ncheckpoint = "{tmp_path / "bad" / "best.pt"}"\n'
+        f'train_config = "{tmp_path / "broken.toml"}"\noptional = true\n'
+        '[[method]]\nname = "geo"\nmethod = "geometric"\nbaseline = "sift-nn"\n')
+    assert train_vo_methods(matrix, progress=False) == [tmp_path / "fvo"]
+    assert (tmp_path / "fvo" / "best.pt").is_file() and not (tmp_path / "bad").exists()
+    assert "forestbench train forestvo --config" in capsys.readouterr().out
+    assert train_vo_methods(matrix, progress=False) == []  # trained once

@@ -73,7 +73,9 @@ def load_matrix(path: str | Path) -> dict:
     return {"bench": bench, "method": methods, "sequence": seqs, "path": path}
 
 
-def _resolve(p: str, base: Path) -> Path:
+def resolve_path(p: str, base: Path) -> Path:
+    """A matrix path: as given when absolute or existing, else relative to the matrix file when it
+    exists there, else as given (relative to the working directory)."""
     q = Path(p).expanduser()
     if q.is_absolute() or q.exists():
         return q
@@ -82,7 +84,7 @@ def _resolve(p: str, base: Path) -> Path:
 
 def _prepare_sequence(entry: dict, base: Path, out_dir: Path) -> Path | None:
     if "path" in entry:
-        p = _resolve(entry["path"], base)
+        p = resolve_path(entry["path"], base)
         if not p.is_dir():
             if entry.get("optional"):
                 logger.warning("sequence %s: %s not found; skipped (optional)", entry["name"], p)
@@ -182,7 +184,7 @@ def method_checkpoint(entry: dict, base: Path) -> str | None:
     if entry["method"] != "forestvo":
         return None
     ck = entry.get("checkpoint")
-    ck_path = _resolve(ck, base) if ck else None
+    ck_path = resolve_path(ck, base) if ck else None
     if ck_path is not None and ck_path.is_file():
         return str(ck_path)
     config = entry.get("train_config") or "configs/train/forestvo_tiny.toml"
