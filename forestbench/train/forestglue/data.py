@@ -23,9 +23,10 @@ import numpy as np
 import torch
 from kornia.feature import ALIKED
 
+from forestbench.baselines import catalog
 from forestbench.baselines.aliked import aliked_features, build_aliked
 from forestbench.baselines.superpoint import SuperPoint, input_channels, multimodal_from_pretrained, superpoint_features
-from forestbench.baselines.weights import WeightSpec, find_weight, safe_torch_load
+from forestbench.baselines.weights import find_weight, safe_torch_load
 from forestbench.cache import atomic_path, check_header, config_hash, file_digest, write_header
 from forestbench.conventions import IGNORED, INDEX_DTYPE, KPTS_DTYPE
 from forestbench.errors import ConfigError, InputError
@@ -104,7 +105,7 @@ class FrozenExtractor:
             if not p.is_file():
                 raise InputError("extractor weight file not found", path=p)
             return p
-        return find_weight(WeightSpec(filename, None, "see baselines", "see forestbench weights list"), weights_dir)
+        return find_weight(catalog.spec(filename), weights_dir)  # the catalog's spec: its sha256, its package file
 
     def _build_aliked(self, weights_dir):
         c = self.conf
