@@ -154,19 +154,101 @@ def test_no_import_cycle_in_the_project():
     assert cycles(graph(mods)) == []
 
 
-#: Project imports inside functions that defer a heavy or optional dependency; each has its reason in a
-#: comment at the import. Everything else imports at module level.
-DEFERRED_OK = {
-    "forestbench.cli.train",  # the trainers and torch load only when `forestbench train` runs
-}
+#: Third-party libraries slow enough to import that a project import may be deferred into a function to
+#: keep them out of a path that does not need them (`forestbench --help` and `forestbench baselines` load
+#: none of torch, kornia, cv2, h5py, matplotlib: tests/test_packaging.py, test_baselines_registry.py).
+HEAVY = {"torch", "kornia", "cv2", "h5py", "matplotlib", "ray", "poselib", "evo", "pandas", "pyarrow", "scipy"}
 
 
-@pytest.mark.parametrize("package", ["forestbench.train", "forestbench.cli.train"])
-def test_no_project_import_inside_functions(package):
-    mods = project_modules()
-    inside = [(m, line, t) for m, path in mods.items() if m == package or m.startswith(package + ".")
-              for t, line, in_function in imports(m, path, mods) if in_function and m not in DEFERRED_OK]
-    assert inside == []
+def external_imports(path: Path) -> set[str]:
+    """Top-level names of the third-party modules a module imports when it is imported (not in functions)."""
+    found = set()
+
+    def walk(node):
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)) or (
+                    isinstance(child, ast.If) and _is_type_checking(child)):
+                continue
+            if isinstance(child, ast.Import):
+                found.update(a.name.split(".")[0] for a in child.names)
+            elif isinstance(child, ast.ImportFrom) and not child.level and child.module:
+                found.add(child.module.split(".")[0])
+            walk(child)
+
+    walk(ast.parse(path.read_text()))
+    return found - {"forestbench"}
+
+
+def loads_heavy(target: str, mods: dict) -> set[str]:
+    """The HEAVY libraries an import of project module ``target`` loads (module level, transitively)."""
+    seen, todo, heavy = set(), [m for m in runs("", target) if m in mods], set()
+    while todo:
+        m = todo.pop()
+        if m in seen:
+            continue
+        seen.add(m)
+        heavy |= external_imports(mods[m]) & HEAVY
+        todo += [t for tgt, _, inside in imports(m, mods[m], mods) if not inside for t in runs("", tgt) if t in mods]
+    return heavy
+
+
+def deferral_reason(path: Path, line: int) -> str:
+    """The text after ``# deferred:`` on the import's line, or on the comment line just above the block
+    of consecutive import lines it belongs to ("" when there is none)."""
+    lines = path.read_text().splitlines()
+    k = line - 1
+    if "# deferred:" in lines[k]:
+        return lines[k].split("# deferred:", 1)[1].strip()
+    while k > 0 and lines[k - 1].strip().startswith(("from ", "import ")):
+        k -= 1
+    above = lines[k - 1].strip() if k > 0 else ""
+    return above.split("# deferred:", 1)[1].strip() if above.startswith("# deferred:") else ""
+
+
+def undeclared_function_imports(mods: dict) -> list[str]:
+    """Project imports inside functions that are not a declared deferral of a heavy library: a deferral
+    carries ``# deferred: <why>`` at the import, and the module it imports must load a HEAVY library
+    (otherwise deferring buys nothing and the import belongs at the top of the module)."""
+    bad = []
+    for m, path in sorted(mods.items()):
+        for target, line, inside in imports(m, path, mods):
+            if not inside:
+                continue
+            where = f"{path.relative_to(REPO) if path.is_relative_to(REPO) else path}:{line} imports {target}"
+            if not deferral_reason(path, line):
+                bad.append(f"{where} inside a function without a '# deferred: <why>' comment")
+            elif not loads_heavy(target, mods):
+                bad.append(f"{where} deferred, but it loads none of {sorted(HEAVY)}: import it at the top")
+    return bad
+
+
+def test_the_deferral_check_itself(tmp_path):
+    mods = {"p": tmp_path / "p" / "__init__.py", "p.light": tmp_path / "p" / "light.py",
+            "p.heavy": tmp_path / "p" / "heavy.py", "p.user": tmp_path / "p" / "user.py"}
+    for path in mods.values():
+        path.parent.mkdir(exist_ok=True)
+    mods["p"].write_text("")
+    mods["p.light"].write_text("import json\n")
+    mods["p.heavy"].write_text("from . import light\nimport torch.nn\n")
+    mods["p.user"].write_text("def f():\n    # deferred: torch loads only when f runs\n    from . import heavy\n")
+    assert undeclared_function_imports(mods) == []
+    mods["p.user"].write_text("def f():\n    # deferred: torch\n    import json\n    from . import heavy\n")
+    assert undeclared_function_imports(mods) == []  # one comment above a block of imports
+    mods["p.user"].write_text("def f():\n    # deferred: torch\n    x = 1\n    from . import heavy\n")
+    assert len(undeclared_function_imports(mods)) == 1  # the comment is not above the import's block
+    mods["p.user"].write_text("def f():\n    from . import heavy\n")  # no reason given
+    assert len(undeclared_function_imports(mods)) == 1
+    mods["p.user"].write_text("def f():\n    from . import light  # deferred: nothing\n")  # buys nothing
+    assert "loads none of" in undeclared_function_imports(mods)[0]
+    mods["p.light"].write_text("from . import heavy\n")  # now it does, through heavy
+    assert undeclared_function_imports(mods) == []
+
+
+def test_no_project_import_inside_functions():
+    """Project imports sit at the top of their module; the only exceptions defer a heavy library, say why
+    at the import, and import a module that really loads one (the whole project, not only train/)."""
+    bad = undeclared_function_imports(project_modules())
+    assert bad == [], f"{len(bad)} function-level project imports:\n" + "\n".join(bad)
 
 
 def test_train_layers():
