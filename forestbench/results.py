@@ -20,6 +20,8 @@ from typing import Iterator
 import numpy as np
 
 from .cache import atomic_path
+from .metrics.matching import EPI_THRESHOLDS, REPROJ_THRESHOLDS_PX, epi_metric_name, reproj_metric_name
+from .metrics.pose import AUC_THRESHOLDS_PLOT_DEG, auc_metric_name, pose_auc
 
 log = logging.getLogger(__name__)
 
@@ -157,8 +159,6 @@ def group_level(group: str) -> str | None:
 
 
 def _summary_columns() -> list[str]:
-    from .metrics.matching import EPI_THRESHOLDS, REPROJ_THRESHOLDS_PX, epi_metric_name, reproj_metric_name
-
     return (["pose_err_deg"] + [epi_metric_name(t) for t in EPI_THRESHOLDS]
             + [reproj_metric_name(t) for t in REPROJ_THRESHOLDS_PX] + list(MEAN_COLUMNS)
             + ["n_kpts0", "n_kpts1", "n_matches", "inlier_ratio", "extract_ms", "match_ms", "estimate_ms"])
@@ -166,9 +166,6 @@ def _summary_columns() -> list[str]:
 
 def _interval_metrics(cols: dict) -> tuple[list[str], list[float], list[str], np.ndarray]:
     """Metrics with a bootstrap interval: (AUC names, their thresholds, mean names, (n, k) values)."""
-    from .metrics.matching import EPI_THRESHOLDS, REPROJ_THRESHOLDS_PX, epi_metric_name, reproj_metric_name
-    from .metrics.pose import AUC_THRESHOLDS_PLOT_DEG, auc_metric_name
-
     means = {epi_metric_name(t): cols[epi_metric_name(t)] for t in EPI_THRESHOLDS}
     means.update({reproj_metric_name(t): cols[reproj_metric_name(t)] for t in REPROJ_THRESHOLDS_PX})
     means.update({name: cols[name] for name in MEAN_COLUMNS})
@@ -186,6 +183,7 @@ def summary_intervals(cols: dict, groups: np.ndarray, key: str, config=None) -> 
     cols: {per-pair column: (n,) float64} of one summary group; groups: (n,) pair group of
     each pair, pairs in pair order; key seeds the resampling (the summary group's name).
     """
+    # deferred: bootstrap loads scipy, which only a summary needs (importing results stays free of it)
     from .metrics import bootstrap
 
     config = bootstrap.DEFAULT_CONFIG if config is None else config
@@ -210,9 +208,7 @@ def _summary_rows(cols: dict, run_id: str, dataset: str, group: str, groups: np.
 
     groups: the pair group of each of those pairs (for the resampling of the intervals).
     """
-    from .metrics.bootstrap import NO_INTERVAL
-    from .metrics.matching import EPI_THRESHOLDS, REPROJ_THRESHOLDS_PX, epi_metric_name, reproj_metric_name
-    from .metrics.pose import AUC_THRESHOLDS_PLOT_DEG, pose_auc
+    from .metrics.bootstrap import NO_INTERVAL  # deferred: scipy, as in summary_intervals
 
     rows = []
     cis = summary_intervals(cols, groups, group, config)

@@ -24,6 +24,9 @@ import numpy as np
 from .. import __version__
 from ..cache import canonical_json
 from ..errors import ConfigError, WeightsError
+from ..results import stored_run, summarise, write_run
+from ..run import load_matrix, run_row
+from ..run.matrix import plan_cells, plan_options, skip_for_weights
 from ..run.predictions import CACHE_KIND, CACHE_SCHEMA_VERSION, FEATURES_KIND, done_items, open_cache
 from . import shards as sh
 from .connect import check_address, join
@@ -100,8 +103,6 @@ def connected(opts: EngineOptions):
 # ---------------------------------------------------------------------------------------------
 def plan_specs(m: dict, out_dir, weights_dir, pairset_root, skipped: list) -> list:
     """(plan, RunSpec) of every cell :func:`forestbench.run.matrix.plan_cells` plans, in its order."""
-    from ..run.matrix import plan_cells, plan_options
-
     plans = plan_cells(m, out_dir, pairset_root=pairset_root, weights_dir=weights_dir, skipped=skipped)
     return [(plan, run_spec(plan, **plan_options(m))) for plan in plans]
 
@@ -254,8 +255,6 @@ class _Driver:
 
     def skip(self, job: CacheJob, cause: WeightsError) -> None:
         """As the serial runner does: skip the baseline of every run that reads this cache, run the rest."""
-        from ..run.matrix import skip_for_weights
-
         readers = [m for m in self.matches.values() if m.features == job.path] if job.kind == FEATURES_KIND else []
         for m in [job, *readers]:
             if m.kind == CACHE_KIND and not m.skipped:
@@ -274,9 +273,6 @@ class _Driver:
     def write_tables(self, plan, spec, per_pair) -> None:
         import h5py
 
-        from ..results import summarise, write_run
-        from ..run import run_row
-
         hosts = []
         for path in (plan.cache_path, plan.features_path):
             if path is not None:
@@ -292,8 +288,6 @@ class _Driver:
 
 def stored_cells(cells: list, report: EngineReport) -> list:
     """The cells whose tables are not stored yet; the run ids of the others go to the report."""
-    from ..results import stored_run
-
     todo = []
     for plan, spec in cells:
         if stored_run(plan.out_dir, plan.run_id, plan.pair_indices, __version__) is None:
@@ -311,8 +305,6 @@ def run_matrix_ray(matrix, out_dir, *, overwrite: bool = False, pairset_root=Non
                    options: EngineOptions | None = None) -> EngineReport:
     """:func:`forestbench.run.run_matrix` on a Ray cluster: the same tables, the same caches."""
     from datetime import datetime, timezone
-
-    from ..run import load_matrix
 
     t0 = time.perf_counter()
     opts = options or EngineOptions()

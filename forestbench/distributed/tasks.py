@@ -14,7 +14,10 @@ import time
 from pathlib import Path
 
 from .. import __version__
+from ..cache import refuse_unless_half_written
 from ..errors import ConfigError, InputError
+from ..run import evaluate, export_predictions, plan_run, set_threads
+from ..run.provenance import threads_used
 from .shards import RunSpec, ShardSpec, add_hosts
 
 
@@ -44,8 +47,6 @@ def check_visible(paths: dict) -> None:
 
 def replan(spec: RunSpec):
     """The worker's own plan of ``spec``; ConfigError when it differs from the driver's."""
-    from ..run import plan_run
-
     check_visible({"pair set": spec.pairset_path, "results folder": spec.out_dir,
                    "weights folder": spec.conf.get("weights_dir")})
     if spec.forestbench_version != __version__:
@@ -73,9 +74,6 @@ def export_shard(spec: ShardSpec) -> dict:
     """Fill one shard (resuming what an earlier attempt stored) and report what was done."""
     import h5py
 
-    from ..run import export_predictions, set_threads
-    from ..run.provenance import threads_used
-
     t0 = time.time()
     set_threads(spec.threads)
     plan = replan(spec.run)
@@ -101,8 +99,6 @@ def _discard_unreadable(shard: Path) -> None:
     (permission, full disk, not HDF5) raises StorageError naming it."""
     import h5py
 
-    from ..cache import refuse_unless_half_written
-
     if not shard.exists():
         return
     try:
@@ -116,8 +112,6 @@ def _discard_unreadable(shard: Path) -> None:
 
 def evaluate_run(spec: RunSpec, threads: int = 1):
     """Stage 2 of one run from its merged cache: the per-pair table (the driver writes it)."""
-    from ..run import evaluate, set_threads
-
     set_threads(threads)
     plan = replan(spec)
     check_visible({"prediction cache": plan.cache_path})

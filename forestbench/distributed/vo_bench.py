@@ -16,8 +16,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from .. import vo
 from ..errors import ForestbenchError
+from ..run import set_threads
+from ..vo import read_sequence, run_sequence, write_run
 from .engine import EngineOptions, _cause, _validate, connected
+from .tasks import check_visible, node_label
 
 log = logging.getLogger(__name__)
 
@@ -41,10 +45,6 @@ class TrajectorySpec:
 
 def vo_trajectory(spec: TrajectorySpec) -> dict:
     """Worker side: compute and write one trajectory with its timings."""
-    from ..run import set_threads
-    from ..vo import read_sequence, run_sequence, write_run
-    from .tasks import check_visible, node_label
-
     check_visible({"sequence": spec.seq_dir, "results folder": str(Path(spec.est_path).parents[2])})
     set_threads(spec.threads)
     seq = read_sequence(spec.seq_dir, spec.camera, max_frames=spec.max_frames)
@@ -57,17 +57,15 @@ def vo_trajectory(spec: TrajectorySpec) -> dict:
 def trajectory_specs(matrix_path, out_dir: Path, overwrite: bool, device: str | None, threads: int,
                      weights_dir=None) -> list:
     """The specs of every (method, sequence) trajectory missing under ``out_dir`` (all with overwrite)."""
-    from ..vo import bench as vo
-
     mx = vo.load_matrix(matrix_path)
     bench, base = mx["bench"], mx["path"].parent
     device = device or bench["device"]
-    seqs = vo.prepare_sequences(mx, out_dir)
+    seqs = vo.bench.prepare_sequences(mx, out_dir)
     specs = []
     for entry in mx["method"]:
-        mp = vo.plan_method(entry, bench, out_dir, weights_dir)
+        mp = vo.bench.plan_method(entry, bench, out_dir, weights_dir)
         try:
-            ckpt = vo.method_checkpoint(entry, base)
+            ckpt = vo.bench.method_checkpoint(entry, base)
         except (ForestbenchError, ImportError):
             continue  # the serial pass reports it (or skips an optional method)
         for seq_entry, seq_dir in seqs:
@@ -84,8 +82,6 @@ def run_bench_ray(matrix_path, out_dir, *, overwrite: bool = False, device: str 
                   weights_dir=None, progress: bool = False, options: EngineOptions | None = None) -> dict:
     """:func:`forestbench.vo.run_bench` with its trajectories computed as Ray tasks; returns its result
     with ``"tasks"`` (one dict per finished task) and ``"startup_s"`` added."""
-    from .. import vo
-
     opts = options or EngineOptions()
     _validate(opts)
     out_dir = Path(out_dir)

@@ -16,8 +16,17 @@ from pathlib import Path
 
 import numpy as np
 
+from forestbench.loaders.synthetic import PRESETS, generate
+
+from .. import __version__
+from ..cache import canonical_json, config_hash
+from ..config import read_toml
 from ..conventions import T_to_pose7
-from ..errors import ConfigError, InputError, did_you_mean
+from ..errors import ConfigError, ForestbenchError, InputError, did_you_mean
+from ..metrics.trajectory import evaluate_trajectory, parse_lengths
+from ..registry import merge_config
+from ..results import upsert_rows
+from ..run.provenance import git_sha, package_version, threads_used
 from .files import read_estimate, timing_path_for, write_run
 from .plots import plot_trajectory
 from .sequences import read_sequence
@@ -43,8 +52,6 @@ SEQUENCE_KEYS = {"name", "path", "synthetic", "camera", "optional"}
 
 def load_matrix(path: str | Path) -> dict:
     """Read a VO bench matrix (TOML: [bench], [[method]], [[sequence]]); see docs/vo.md."""
-    from ..config import read_toml
-
     path = Path(path)
     m = read_toml(path, "matrix file")
     unknown = set(m) - {"bench", "method", "sequence"}
@@ -52,7 +59,6 @@ def load_matrix(path: str | Path) -> dict:
         tables = ("bench", "method", "sequence")
         raise InputError(f"unknown tables {sorted(unknown)}{did_you_mean(sorted(unknown), tables)}; "
                          f"expected bench, method, sequence", path)
-    from ..registry import merge_config
 
     bench = merge_config(BENCH_DEFAULTS, m.get("bench", {}), f"{path} [bench]")
     methods, seqs = m.get("method", []), m.get("sequence", [])
@@ -91,13 +97,9 @@ def _prepare_sequence(entry: dict, base: Path, out_dir: Path) -> Path | None:
                 return None
             raise InputError(f"sequence {entry['name']!r}: folder not found", p)
         return p
-    from ..cache import config_hash
-    from forestbench.loaders.synthetic import generate
 
     kw = dict(entry["synthetic"])
     root = out_dir / "synthetic" / config_hash(kw)
-    from forestbench.loaders.synthetic import PRESETS
-
     preset = kw.get("preset")
     level = PRESETS[preset]["level"] if preset in PRESETS else ("Hard" if kw.get("dynamic") else "Easy")
     env = kw.get("env", "synthforest")
@@ -119,10 +121,6 @@ def _run_row(run_id: str, entry: dict, conf_row: dict, device: str, started_at: 
              threads: set) -> dict:
     """The runs.parquet row; ``threads``: the counts the timing files record (this process's for
     files written before they did; the largest, with a warning, when they differ)."""
-    from .. import __version__
-    from ..cache import canonical_json, config_hash
-    from ..run.provenance import git_sha, package_version, threads_used
-
     mconf = entry.get("set") or {}
     counts = sorted({threads_used() if t is None else int(t) for t in threads})
     if len(counts) > 1:
@@ -167,8 +165,6 @@ class MethodPlan:
 
 def plan_method(entry: dict, bench: dict, out_dir: Path, weights_dir=None) -> MethodPlan:
     """The run id, estimate folder and matcher config of a [[method]] (builds and trains nothing)."""
-    from ..cache import config_hash
-
     conf_row = _method_row(entry, bench)
     run_id = f"vo-{_slug(entry['name'])}-{config_hash(conf_row)[:8]}"
     matcher_conf = dict(entry.get("set") or {})
@@ -204,9 +200,6 @@ def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = Fa
     ``set`` names one (it does not enter the run ids). Returns {"rows": [...], "skipped": [...]}.
     """
     import pandas as pd
-
-    from ..errors import ForestbenchError
-    from ..results import upsert_rows
 
     mx = load_matrix(matrix_path)
     bench, out_dir = mx["bench"], Path(out_dir)
@@ -268,8 +261,6 @@ def _bench_method(entry: dict, seqs: list, mx: dict, out_dir: Path, device: str,
 def _sequence_row(run_id: str, method: str, seq_name: str, seq, T: np.ndarray, fps: float, bench: dict,
                   out_dir: Path) -> dict:
     """Score one estimate (NED; the metrics do not depend on the axes), plot it, print a line."""
-    from ..metrics.trajectory import evaluate_trajectory, parse_lengths
-
     met = evaluate_trajectory(T_to_pose7(seq.T_c2w_ned), T_to_pose7(T), scale=bench["scale"],
                               seed=bench["seed"], kitti_lengths=bench["kitti_lengths"])
     plot_trajectory(out_dir / "plots" / f"traj_{run_id}_{_slug(seq_name)}.png", T_to_pose7(seq.T_c2w_ned),

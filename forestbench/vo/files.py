@@ -20,6 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from ..conventions import T_to_pose7, cv_to_ned, ned_to_cv, pose7_to_T
+from ..metrics.trajectory import evaluate_timed, read_timed_pose_file
+from ..run.provenance import threads_used
+from .sequences import read_sequence
 
 logger = logging.getLogger(__name__)
 
@@ -89,8 +92,6 @@ def write_run(est_path: str | Path, T_c2w_ned: np.ndarray, timings, seq=None) ->
     else:
         files["tartanair"] = str(write_tartanair(est_path, T_c2w_ned))
         files["tum"] = str(write_tum(tum_path_for(est_path), T_c2w_ned))
-    from ..run.provenance import threads_used
-
     with open(timing_path_for(est_path), "w") as f:  # threads: what computed it (runs.parquet's threads)
         json.dump({**timings.to_dict(), "threads": threads_used()}, f)
     files["timing"] = str(timing_path_for(est_path))
@@ -99,8 +100,6 @@ def write_run(est_path: str | Path, T_c2w_ned: np.ndarray, timings, seq=None) ->
 
 def read_estimate(est_path: str | Path, seq) -> np.ndarray:
     """An estimate written by :func:`write_run` for ``seq``, back as T_c2w_ned (N, 4, 4)."""
-    from ..metrics.trajectory import read_timed_pose_file
-
     pose7, _ = read_timed_pose_file(est_path)
     T = pose7_to_T(pose7)
     return cv_to_ned(T) if has_own_times(seq) else T
@@ -113,9 +112,6 @@ def read_ground_truth(gt: str | Path, camera: str = "left") -> tuple[np.ndarray,
     ground-truth file and with its own timestamps (FinnForest), as :func:`write_run` writes
     estimates. A file: TartanAir 7 columns or TUM 8 columns.
     """
-    from ..metrics.trajectory import read_timed_pose_file
-    from .sequences import read_sequence
-
     if Path(gt).is_dir():
         seq = read_sequence(gt, camera)
         return T_to_pose7(to_native(seq, seq.T_c2w_ned)), seq.timestamps if has_own_times(seq) else None
@@ -125,8 +121,6 @@ def read_ground_truth(gt: str | Path, camera: str = "left") -> tuple[np.ndarray,
 def evaluate_paths(gt: str | Path, est: str | Path, camera: str = "left", **kwargs):
     """Metrics of an estimate file against a pose file or sequence folder; pairs associated by
     time when both carry timestamps (``forestbench.metrics.trajectory.evaluate_timed``)."""
-    from ..metrics.trajectory import evaluate_timed, read_timed_pose_file
-
     gt7, gt_t = read_ground_truth(gt, camera)
     est7, est_t = read_timed_pose_file(est)
     return evaluate_timed(gt7, gt_t, est7, est_t, gt_name=str(gt), est_name=str(est), **kwargs)

@@ -6,6 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from forestbench.loaders.frames import read_image
+from forestbench.loaders.sequence import read_any_sequence
+
 from ..types import View
 
 
@@ -16,8 +19,6 @@ def read_sequence(seq_dir: str | Path, camera: str = "left", max_frames: int | N
     FinnForest sequence (``camera`` "left"/"2" = cam2, "right"/"3" = cam3); see
     ``forestbench.loaders.sequence.read_any_sequence``. Returns a loaders Trajectory.
     """
-    from forestbench.loaders.sequence import read_any_sequence
-
     return read_any_sequence(seq_dir, camera, depth=False, max_frames=max_frames)
 
 
@@ -31,8 +32,6 @@ class LazyViews:
         return len(self.seq)
 
     def __getitem__(self, i: int) -> View:
-        from forestbench.loaders.frames import read_image
-
         return View(image=read_image(self.seq.image_paths[i]), K=self.seq.K, name=self.seq.frame_name(i))
 
 

@@ -22,6 +22,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from forestbench.baselines import get_baseline
+
 from ..conventions import cv_to_ned, inv_T
 from ..errors import ConfigError, InputError
 from ..types import Matches, View
@@ -168,8 +170,6 @@ def run_sequence(seq, method: str, matcher_name: str, matcher_conf: dict | None 
     ``matcher_conf`` is the matcher's config (``weights_dir`` included); the trajectory is
     chained from the sequence's first ground-truth pose.
     """
-    from forestbench.baselines import get_baseline
-
     matcher_conf = dict(matcher_conf or {})
     views = LazyViews(seq)
     T0 = seq.T_c2w_ned[0]
