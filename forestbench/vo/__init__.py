@@ -10,7 +10,8 @@ One module per job (the public names are importable from ``forestbench.vo``):
 * :mod:`.bench`: the VO matrix (methods x sequences -> Parquet tables and plots).
 
 Per-frame times are recorded; frames/s counts extraction + matching + pose, not image reading.
-Heavy libraries (poselib, evo, matplotlib, the baselines) are imported inside functions.
+Heavy libraries (poselib, evo, matplotlib) are imported inside functions; a matcher's model loads
+when the baseline registry builds it.
 """
 
 from .bench import BENCH_DEFAULTS, METHOD_KEYS, PER_SEQUENCE_COLUMNS, SEQUENCE_KEYS, load_matrix, run_bench
