@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from forestbench.errors import ConfigError
+
 from .weights import WeightSpec
 
 _LG_RELEASE = "https://github.com/cvg/LightGlue/releases/tag/v0.1_arxiv"
@@ -172,8 +174,6 @@ BASELINES: dict[str, BaselineInfo] = {
 
 def spec(filename: str) -> WeightSpec:
     """The WeightSpec of an official file name; ConfigError listing the known ones otherwise."""
-    from forestbench.errors import ConfigError
-
     try:
         return WEIGHTS[filename]
     except KeyError:

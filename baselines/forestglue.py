@@ -36,6 +36,7 @@ from forestbench.cache import atomic_path
 from forestbench.errors import ConfigError, WeightsError
 from forestbench.types import Features, Matches, View
 
+from .aliked import aliked_features
 from .base import Baseline
 from .catalog import BASELINES
 from .catalog import spec as catalog_spec
@@ -393,8 +394,6 @@ class ForestGlue(Baseline):
 
     def extract(self, view: View) -> Features:
         if self.extractor_name == "aliked":
-            from .aliked import aliked_features
-
             return aliked_features(self.extractor, view, self.device)
         return superpoint_features(self.extractor, view, self.input_mode, self.device)
 

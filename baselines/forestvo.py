@@ -35,9 +35,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from forestbench import vo
+from forestbench.baselines import get_baseline
+from forestbench.errors import ConfigError, WeightsError
 from forestbench.registry import merge_config
 
 from .base import Baseline
+from .weights import safe_torch_load
 
 logger = logging.getLogger(__name__)
 
@@ -94,8 +98,6 @@ class PoseTransformer(nn.Module):
         super().__init__()
         self.conf = conf = merge_config(self.default_conf, {**(conf or {}), **overrides}, "PoseTransformer")
         if conf["coord_norm"] not in ("none", "image", "flow"):
-            from forestbench.errors import ConfigError
-
             raise ConfigError(f"PoseTransformer: coord_norm must be 'none', 'image' or 'flow', "
                               f"got {conf['coord_norm']!r}")
         d = conf["d_model"]
@@ -181,10 +183,6 @@ def outputs_to_T(t: torch.Tensor, R: torch.Tensor) -> np.ndarray:
 
 def load_pose_transformer(path: str | Path, device: str = "cpu") -> PoseTransformer:
     """A PoseTransformer from a forestbench checkpoint (or a bare state dict; then the paper's conf)."""
-    from forestbench.errors import WeightsError
-
-    from .weights import safe_torch_load
-
     ckpt = safe_torch_load(path, map_location=device)
     if isinstance(ckpt, dict) and "model" in ckpt and isinstance(ckpt["model"], dict):
         state, conf = ckpt["model"], ckpt.get("model_conf") or {}
@@ -217,8 +215,6 @@ class ForestVO(Baseline):
     }
 
     def _setup(self) -> None:
-        from forestbench.baselines import get_baseline
-
         user = dict(self.conf["matcher_conf"] or {})
         mconf = {"device": self.device, "weights_dir": self.conf["weights_dir"], **user}
         if "max_keypoints" not in user:
@@ -258,8 +254,6 @@ class ForestVO(Baseline):
         Returns (T_c2w_ned (N, 4, 4), timings) where timings is a forestbench.vo.VOTimings.
         Chained from ``T0_c2w_ned``; default: the folder's first GT pose, else identity.
         """
-        from forestbench import vo
-
         views, T0 = vo.views_and_start(sequence, T0_c2w_ned)
         h, w = views[0].image.shape[:2]
 

@@ -24,7 +24,7 @@ import numpy as np
 from forestbench.errors import ConfigError, WeightsError
 from forestbench.types import Features, Matches, View
 
-from . import catalog
+from . import aliked, catalog, disk
 from .base import Baseline
 from .weights import load_state_dict_strict, safe_torch_load
 
@@ -224,21 +224,15 @@ class DiskLightGlue(_LightGlueBaseline):
 
     @classmethod
     def extractor_weights(cls, conf: dict):
-        from .disk import DISK_WEIGHTS
-
-        return (DISK_WEIGHTS,)
+        return (disk.DISK_WEIGHTS,)
 
     def _setup_extractor(self) -> None:
-        from .disk import DISK_WEIGHTS, build_disk
-
-        self.extractor = build_disk(self.weight_path(DISK_WEIGHTS), self.device)
+        self.extractor = disk.build_disk(self.weight_path(disk.DISK_WEIGHTS), self.device)
 
     def extract(self, view: View) -> Features:
-        from .disk import disk_features
-
         c = self.conf
-        return disk_features(self.extractor, view, c["max_keypoints"], c["nms_window"], c["score_threshold"],
-                             self.device)
+        return disk.disk_features(self.extractor, view, c["max_keypoints"], c["nms_window"], c["score_threshold"],
+                                  self.device)
 
 
 class AlikedLightGlue(_LightGlueBaseline):
@@ -262,21 +256,16 @@ class AlikedLightGlue(_LightGlueBaseline):
 
     @classmethod
     def extractor_weights(cls, conf: dict):
-        from .aliked import aliked_weight_spec
-
-        return (aliked_weight_spec(cls.model_name),)
+        return (aliked.aliked_weight_spec(cls.model_name),)
 
     def _setup_extractor(self) -> None:
-        from .aliked import aliked_weight_spec, build_aliked
-
         c = self.conf
-        self.extractor = build_aliked(self.weight_path(aliked_weight_spec(self.model_name)), self.model_name,
-                                      c["max_keypoints"], c["detection_threshold"], c["nms_radius"], self.device)
+        self.extractor = aliked.build_aliked(
+            self.weight_path(aliked.aliked_weight_spec(self.model_name)), self.model_name, c["max_keypoints"],
+            c["detection_threshold"], c["nms_radius"], self.device)
 
     def extract(self, view: View) -> Features:
-        from .aliked import aliked_features
-
-        return aliked_features(self.extractor, view, self.device)
+        return aliked.aliked_features(self.extractor, view, self.device)
 
 
 class SuperPointLightGlue(_LightGlueBaseline):
@@ -295,12 +284,13 @@ class SuperPointLightGlue(_LightGlueBaseline):
 
     @classmethod
     def extractor_weights(cls, conf: dict):
+        # deferred: superpoint.py imports torch; this module does not (planning a disk-/aliked-lightglue run)
         from .superpoint import SUPERPOINT_WEIGHTS
 
         return (SUPERPOINT_WEIGHTS,)
 
     def _setup_extractor(self) -> None:
-        from .superpoint import SUPERPOINT_WEIGHTS, load_superpoint
+        from .superpoint import SUPERPOINT_WEIGHTS, load_superpoint  # deferred: torch, as in extractor_weights
 
         c = self.conf
         self.extractor = load_superpoint(
@@ -310,6 +300,6 @@ class SuperPointLightGlue(_LightGlueBaseline):
         ).to(self.device)
 
     def extract(self, view: View) -> Features:
-        from .superpoint import superpoint_features
+        from .superpoint import superpoint_features  # deferred: torch, as in extractor_weights
 
         return superpoint_features(self.extractor, view, "gray", self.device)

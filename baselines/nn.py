@@ -15,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from forestbench.conventions import INDEX_DTYPE
+from forestbench.errors import ConfigError
+from forestbench.types import Matches
 
 
 def l2_distance_matrix(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarray:
@@ -66,8 +68,6 @@ def match_nearest_neighbour(
     elif distance == "hamming":
         dist = hamming_distance_matrix(desc0, desc1)
     else:
-        from forestbench.errors import ConfigError
-
         raise ConfigError(f"unknown descriptor distance {distance!r}; valid: hamming, l2")
 
     nn01 = dist.argmin(1)
@@ -104,8 +104,6 @@ class NearestNeighbourMatching:
     nn_distance = "l2"
 
     def match(self, f0, f1):
-        from forestbench.types import Matches
-
         c = self.conf
         idx0, idx1, scores = match_nearest_neighbour(
             f0.descriptors, f1.descriptors, distance=self.nn_distance, mutual=bool(c["mutual"]),

@@ -24,6 +24,7 @@ import shutil
 from pathlib import Path
 from typing import Any, Iterator
 
+from . import __version__
 from .errors import CacheExistsError, SchemaError, StorageError
 
 HASH_LEN = 16
@@ -106,8 +107,6 @@ def _remove(path: Path) -> None:
 
 def write_header(h5, kind: str, schema_version: int, config: Any, **extra: Any) -> None:
     """Write the standard root attributes onto an open h5py File."""
-    from . import __version__
-
     h5.attrs["kind"] = kind
     h5.attrs["schema_version"] = int(schema_version)
     h5.attrs["config"] = canonical_json(config)
