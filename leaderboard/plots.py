@@ -27,6 +27,7 @@ import pandas as pd
 
 from .reported import ReportedValue
 from .results import Results
+from .runinfo import variant_label
 from .tables import (AUC_THRESHOLDS_MAIN, EPI_THRESHOLDS, _dataset_key, _isna, _slug, datasets, pair_groups,
                      paper_matched)
 
@@ -128,8 +129,6 @@ def _run_method(results: Results, run_id: str) -> str:
 
 
 def _run_label(results: Results, run_id: str) -> str:
-    from .runinfo import variant_label
-
     info = results.run_info(run_id)
     name = variant_label(info, run_id)
     budget = info.get("max_keypoints")
@@ -243,8 +242,6 @@ def _budget_ticks(ax, budgets: list[float]) -> None:
 def auc_vs_budget(results: Results, reported: list[ReportedValue], site: Path, style: Style,
                   with_paper: set[str]) -> list[PlotRef]:
     """One line per method variant across its budgets (x: budget, so the line style is the method's solid)."""
-    from .runinfo import variant_label
-
     refs = []
     for dkey, dname in datasets(results):
         runs = _Runs(results, dkey, style)

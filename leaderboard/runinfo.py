@@ -21,6 +21,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from forestbench.baselines import REGISTRY
+from forestbench.baselines.base import COMMON_CONF
+
 from .results import Results
 
 # Keys of a baseline config that a label never shows: the budget has its own column, the
@@ -41,9 +44,6 @@ def isna(v) -> bool:
 def baseline_defaults(name: str) -> dict | None:
     """The merged default config of a registered baseline (None: unknown, or its module does not import)."""
     try:
-        from forestbench.baselines import REGISTRY
-        from forestbench.baselines.base import COMMON_CONF
-
         if name not in REGISTRY:
             return None
         return {**COMMON_CONF, **REGISTRY.get(name).default_conf}

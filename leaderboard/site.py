@@ -16,8 +16,12 @@ from pathlib import Path
 from forestbench.cache import atomic_path
 from forestbench.errors import CacheExistsError
 
+from .html import render_html
+from .markdown import render_markdown
+from .plots import make_plots
 from .reported import load_reported
 from .results import load_results
+from .tables import build_tables, provenance_table
 
 log = logging.getLogger(__name__)
 
@@ -111,11 +115,6 @@ def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True
     results_dirs: folders holding runs/summary/per_sequence Parquet tables (any may be absent) and
     trajectory PNGs under ``plots/``. reported: add the paper's published numbers as labelled rows.
     """
-    from .html import render_html
-    from .markdown import render_markdown
-    from .plots import make_plots
-    from .tables import build_tables, provenance_table
-
     results_dirs = [Path(d) for d in results_dirs]
     out_dir = Path(out_dir)
     results = load_results(results_dirs)

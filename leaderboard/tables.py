@@ -21,7 +21,10 @@ from dataclasses import dataclass, field
 
 import pandas as pd
 
+from forestbench.metrics.bootstrap import VO_MIN_SEQUENCES, mean_interval
+
 from . import runinfo
+from .compare import BEST, COMPARE_METRIC, NO_PER_PAIR, TIED, compare_to_best
 from .reported import REPORTED_LABEL, ReportedValue, pivot
 from .results import Results
 
@@ -431,8 +434,6 @@ def _reported_pose_row(first: ReportedValue, met: dict) -> Row:
 
 def _vs_best(results: Results, runs: list) -> tuple[dict[str, tuple[Cell, str]], str]:
     """run_id -> ("vs best" cell, whom it was compared with), and the note naming the compared runs."""
-    from .compare import BEST, COMPARE_METRIC, NO_PER_PAIR, TIED, compare_to_best
-
     values = {r: _value(m, COMPARE_METRIC) for r, _, m in runs}
     values = {r: v for r, v in values.items() if not math.isnan(v)}
     comps, groups = compare_to_best(results, values)
@@ -659,8 +660,6 @@ VO_MEAN_COLUMNS = [RANK, Column("method", "Method"), Column("pipeline", "Pipelin
 
 def _vo_mean_tables(results: Results) -> list[Table]:
     """Per dataset, per VO run: the mean of each metric over its sequences of that dataset, with an interval."""
-    from forestbench.metrics.bootstrap import VO_MIN_SEQUENCES, mean_interval
-
     df = results.per_sequence
     if df.empty:
         return []

@@ -31,6 +31,7 @@ from forestbench.errors import CacheExistsError, InputError
 from forestbench.textio import read_number_rows
 
 from .frames import Trajectory, png_size_wh
+from .pairset import build_pairset
 
 logger = logging.getLogger(__name__)
 
@@ -342,8 +343,6 @@ def build_finnforest_pairset(root: str | Path, out: str | Path, sequences: Itera
                              camera: str = "left", stride: int = 1, max_gap: int | None = None,
                              overwrite: bool = False, progress: bool = True) -> Path:
     """Build a FinnForest pair set (no depth, overlap NaN); returns ``out``."""
-    from .pairset import build_pairset
-
     if Path(out).exists() and not overwrite:
         raise CacheExistsError(f"{out} exists; pass --overwrite to replace it")
     root = Path(root)

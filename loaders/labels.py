@@ -39,7 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from forestbench.conventions import IGNORED, INDEX_DTYPE, UNMATCHED, inv_T
-from forestbench.geometry import MIN_Z, inside_image, project, sample_depth, sample_image, transform, unproject
+from forestbench.geometry import (MIN_Z, inside_image, project, sample_depth, sample_image, transform, unproject,
+                                  warp_homography)
 
 from .frames import SKY_DEPTH_M
 
@@ -440,8 +441,6 @@ def label_homography(H_0to1, kpts0, kpts1, size0_wh, size1_wh, *, pos_th_px: flo
     warps outside the other image (or farther than neg_th_px from every keypoint there)
     is -1; near misses are -2. Returns (matches0 (N0,), matches1 (N1,)) int64.
     """
-    from forestbench.geometry import warp_homography
-
     H = np.asarray(H_0to1, dtype=np.float64)
     kpts0 = np.asarray(kpts0, dtype=np.float64).reshape(-1, 2)
     kpts1 = np.asarray(kpts1, dtype=np.float64).reshape(-1, 2)

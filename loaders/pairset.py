@@ -28,11 +28,12 @@ from typing import Any, Sequence
 import numpy as np
 
 from forestbench.cache import atomic_path, canonical_json, check_header, write_header
-from forestbench.conventions import DEPTH_DTYPE, relative_pose_0to1
+from forestbench.conventions import DEPTH_DTYPE, inv_T, relative_pose_0to1
 from forestbench.errors import ConfigError, ForestbenchError, InputError, SchemaError
 from forestbench.types import View
 
 from .frames import Trajectory, read_depth, read_image
+from .labels import _reproject_depth, clean_depth, label_depth
 
 logger = logging.getLogger(__name__)
 
@@ -165,8 +166,6 @@ def overlap_fraction(depth0, depth1, K0, K1, T_0to1, step: int = OVERLAP_STEP_PX
     small overlap even when the little it shares is perfectly covisible. ``clean=True`` says
     the depth maps are already NaN-masked (as read_depth returns them) and skips re-masking.
     """
-    from .labels import _reproject_depth, clean_depth
-
     if not clean:
         depth0, depth1 = clean_depth(depth0), clean_depth(depth1)
     h, w = depth0.shape
@@ -405,8 +404,6 @@ class Pair:
 
     @property
     def T_1to0(self) -> np.ndarray:
-        from forestbench.conventions import inv_T
-
         return inv_T(self.T_0to1)
 
 
@@ -618,8 +615,6 @@ class PairSet:
         ``<pairset>.labels.h5`` (or ``cache_path``); an entry is reused only when the
         keypoints and label parameters are byte-identical.
         """
-        from .labels import label_depth
-
         unknown = set(label_conf) - set(DEFAULT_LABEL_CONF)
         if unknown:
             raise ConfigError(f"unknown label parameter(s) {sorted(unknown)}; valid: {sorted(DEFAULT_LABEL_CONF)}")

@@ -23,9 +23,10 @@ from typing import Iterable
 import numpy as np
 
 from forestbench.conventions import ned_to_cv, pose7_to_T, tartanair_K
-from forestbench.errors import InputError
+from forestbench.errors import CacheExistsError, InputError
 
 from .frames import Trajectory, png_size_wh, read_pose_file
+from .pairset import build_pairset
 
 logger = logging.getLogger(__name__)
 
@@ -196,13 +197,9 @@ def build_tartanair_pairset(root: str | Path, out: str | Path, scenes: Iterable[
     Reads every trajectory under ``root`` (filtered by ``scenes``), then writes frames,
     depth and pairs (i, i+g) with overlap; see loaders.pairset.build_pairset.
     """
-    from .pairset import build_pairset
-
     root = Path(root)
     # Refuse an existing output before reading a whole dataset.
     if Path(out).exists() and not overwrite:
-        from forestbench.errors import CacheExistsError
-
         raise CacheExistsError(f"{out} exists; pass --overwrite to replace it")
     dirs = find_trajectories(root, scenes)
     trajs = [read_trajectory(d, camera=camera) for d in dirs]

@@ -182,9 +182,8 @@ def test_label_cache_sidecar(tiny, tmp_path, monkeypatch):
         inside = (k1[:, 0] <= 63) & (k1[:, 0] >= 0)
         np.testing.assert_array_equal(m0[inside], np.flatnonzero(inside))
         assert (tmp_path / "ps.h5.labels.h5").is_file()
-        import loaders.labels as L
-
-        monkeypatch.setattr(L, "label_depth", lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
+        monkeypatch.setattr(pairset_mod, "label_depth",  # where PairSet.label looks it up
+                            lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
         c0, c1 = ps.label(0, k0, k1, colour_th=None, cache_key="extractorA")
         np.testing.assert_array_equal(c0, m0)
         np.testing.assert_array_equal(c1, m1)

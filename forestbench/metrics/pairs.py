@@ -13,6 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from forestbench.loaders import DEFAULT_LABEL_CONF, labels
+from forestbench.loaders.labels import label_depth_frames, project_frame, project_with_depth
+
+from ..estimation import estimate_relative_pose
 from ..types import Matches
 from .matching import (
     EPI_THRESHOLDS,
@@ -77,9 +81,6 @@ def depth_labels(frame0, frame1, T_0to1, *, image0=None, image1=None, reprojecti
     image0/image1: (H, W, 3) uint8, needed when the label config's colour filter is on;
     reprojection0: ``loaders.labels.reproject_frame`` of frame0 into image 1, shared with the metrics.
     """
-    from forestbench.loaders import DEFAULT_LABEL_CONF
-    from forestbench.loaders.labels import label_depth_frames
-
     c = DEFAULT_LABEL_CONF
     m0, _ = label_depth_frames(frame0, frame1, T_0to1, image0=image0, image1=image1, pos_th_px=c["pos_th_px"],
                                neg_th_px=c["neg_th_px"], occlusion=c["occlusion"],
@@ -91,8 +92,6 @@ def depth_labels(frame0, frame1, T_0to1, *, image0=None, image1=None, reprojecti
 def _reprojected_kpts0(m: Matches, gt: PairGT, frame0=None, kpts0_all=None, reprojection0=None) -> np.ndarray:
     """GT projection of the matches' kpts0 into image 1 (no occlusion test), NaN where undefined;
     reuses frame0's unprojection where the matches index the keypoints it was built from."""
-    from forestbench.loaders.labels import project_frame, project_with_depth
-
     if (frame0 is not None and m.idx0 is not None and kpts0_all is not None
             and np.array_equal(m.kpts0, kpts0_all[m.idx0])):
         return project_frame(frame0, gt.K1, gt.T_0to1, index=m.idx0, size1_wh=gt.size1_wh,
@@ -126,11 +125,8 @@ def match_metrics(m: Matches, gt: PairGT, *, gt_matches0: np.ndarray | None = No
 
 def _sparse_labels(ps, frames, p: int, i0: int, i1: int):
     """(DepthFrame 0, depth labels matches0, frame 0's reprojection into image 1) of a sparse pair."""
-    from forestbench.loaders import DEFAULT_LABEL_CONF
-    from forestbench.loaders.labels import reproject_frame
-
     frame0, frame1 = frames.depth_frame(i0), frames.depth_frame(i1)
-    reproj0 = reproject_frame(frame0, frame1.K, ps.T_0to1[p], frame1.size_wh)
+    reproj0 = labels.reproject_frame(frame0, frame1.K, ps.T_0to1[p], frame1.size_wh)
     rgb = DEFAULT_LABEL_CONF["colour_th"] is not None
     gt_matches0 = depth_labels(frame0, frame1, ps.T_0to1[p], image0=frames.image(i0) if rgb else None,
                                image1=frames.image(i1) if rgb else None, reprojection0=reproj0)
@@ -161,8 +157,6 @@ def pair_metric_row(ps, frames, p: int, m: Matches, *, sparse: bool) -> dict:
 
 def pose_metrics(m: Matches, gt: PairGT, *, estimator: str, ransac_th_px: float, seed: int) -> dict:
     """Robust relative pose of one pair (timed: estimate_ms) and its errors against the GT."""
-    from ..estimation import estimate_relative_pose
-
     t0 = time.perf_counter()
     est = estimate_relative_pose(m.kpts0, m.kpts1, gt.K0, gt.K1, method=estimator, th_px=ransac_th_px, seed=seed,
                                  image_size0_wh=gt.size0_wh, image_size1_wh=gt.size1_wh)

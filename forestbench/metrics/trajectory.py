@@ -38,8 +38,9 @@ from typing import Sequence
 import numpy as np
 
 from ..conventions import inv_T, pose7_to_T
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..textio import QUAT_NORM_TOL  # the loaders' tolerance too: one rule for every pose file
+from ..textio import check_quaternions, read_number_rows, read_pose7_file
 
 log = logging.getLogger(__name__)
 
@@ -85,8 +86,6 @@ class TrajectoryMetrics:
 # --------------------------------------------------------------------------------------------
 def read_pose_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> np.ndarray:
     """Read a TartanAir 7-column pose file as (N, 7) float64 (see forestbench.textio.read_pose7_file)."""
-    from ..textio import read_pose7_file
-
     return read_pose7_file(path, quat_tol)
 
 
@@ -98,8 +97,6 @@ def read_timed_pose_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> t
     last is kept, as :func:`drop_repeated_times` says, and one warning line counts the dropped ones.
     InputError naming the file and line otherwise.
     """
-    from ..textio import check_quaternions, read_number_rows
-
     arr, lines = read_number_rows(path, (7, 8), "tx ty tz qx qy qz qw, or TUM t tx ty tz qx qy qz qw")
     if arr.shape[1] == 7:
         return check_quaternions(arr, lines, path, quat_tol), None
@@ -295,8 +292,6 @@ def parse_lengths(text: str | Sequence[float] | None) -> tuple[float, ...]:
             raise ValueError
         return out
     except ValueError:
-        from ..errors import ConfigError
-
         raise ConfigError(f"kitti lengths: expected 'A..B', 'A..B:STEP' or 'a,b,c' (metres > 0), got {text!r}") from None
 
 

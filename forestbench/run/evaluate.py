@@ -20,6 +20,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from forestbench.loaders import DEFAULT_LABEL_CONF
+from forestbench.loaders.labels import DepthFrame, clean_depth
+
 from ..errors import CacheExistsError, ConfigError
 from ..metrics.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
 from .export import usable_cores
@@ -103,8 +106,6 @@ def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
     pairset: the open PairSet of ``job.pairset_path`` (opened here when None, as in a worker).
     Frames are read READ_PAIRS pairs at a time by one thread per core (pass 2 is untimed).
     """
-    from forestbench.loaders import DEFAULT_LABEL_CONF
-
     ps = pairset if pairset is not None else open_pairset(job.pairset_path, job.source_root)
     images = job.sparse and ps.has_depth and DEFAULT_LABEL_CONF["colour_th"] is not None
     pf, rows = np.asarray(ps.pair_frames), []
@@ -141,8 +142,6 @@ class FrameInputs:
     def read_ahead(self, frames, pool, images: bool) -> None:
         """Read the depth maps (cleaned too) and, with ``images``, the images of these frames in the
         pool's threads (HDF5's zlib and image decoding release the GIL)."""
-        from forestbench.loaders.labels import clean_depth
-
         def depth_job(f):
             depth = self.ps.depth_stored(f)
             return {"depth": depth, "clean_depth": clean_depth(depth)}
@@ -162,8 +161,6 @@ class FrameInputs:
         return self._get(f, "depth", self.ps.depth_stored)
 
     def clean_depth(self, f: int):
-        from forestbench.loaders.labels import clean_depth
-
         return self._get(f, "clean_depth", lambda k: clean_depth(self.depth(k)))
 
     def image(self, f: int):
@@ -179,8 +176,6 @@ class FrameInputs:
 
     def depth_frame(self, f: int):
         """The ``DepthFrame`` of frame f's cached keypoints (depth at them, camera points, KD-tree)."""
-        from forestbench.loaders.labels import DepthFrame
-
         return self._get(f, "depth_frame", lambda k: DepthFrame(self.keypoints(k), self.clean_depth(k),
                                                                   self.ps.K[k], clean=False))
 

@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from forestbench import baselines
+
 from ..errors import CacheExistsError
 from ..stopping import finishing_items, stop_if_requested
 from ..types import View
@@ -140,10 +142,8 @@ def _export_matches(plan, model: _Model, pairs: list[int], path: Path, features_
 
 
 def _build_baseline(plan, stats: ExportStats):
-    from forestbench.baselines import get_baseline
-
     t0 = time.perf_counter()
-    model = get_baseline(plan.baseline, **plan.conf)
+    model = baselines.get_baseline(plan.baseline, **plan.conf)
     stats.build_s = time.perf_counter() - t0
     log.info("built %s in %.2f s (device %s)", plan.baseline, stats.build_s, plan.conf.get("device"))
     return model

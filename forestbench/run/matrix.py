@@ -6,6 +6,7 @@ import logging
 import os
 from pathlib import Path
 
+from ..config import read_toml
 from ..errors import InputError, WeightsError, did_you_mean
 from ..estimation import ESTIMATORS
 from .benchmark import execute_plan
@@ -29,8 +30,6 @@ MATRIX_KEYS = {
 
 def load_matrix(path: str | Path) -> dict:
     """Read and validate a matrix TOML (``[matrix]`` table plus optional ``[conf.<baseline>]`` tables)."""
-    from ..config import read_toml
-
     return validate_matrix(read_toml(path, "matrix file"), path)
 
 

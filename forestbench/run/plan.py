@@ -7,9 +7,15 @@ from pathlib import Path
 
 import numpy as np
 
+from forestbench.baselines import REGISTRY
+from forestbench.baselines.base import COMMON_CONF
+from forestbench.baselines.weights import find_weight
+from forestbench.loaders import PairSet
+
 from ..cache import config_hash, file_digest
 from ..errors import ConfigError
 from ..estimation import ESTIMATORS, default_ransac_th
+from ..registry import merge_config
 
 #: Config keys that locate things on this machine and never change a prediction.
 UNHASHED_CONF_KEYS = ("weights_dir",)
@@ -51,9 +57,7 @@ class RunPlan:
 
 
 def open_pairset(path: str | Path, source_root: str | Path | None = None):
-    """``PairSet.open``, importing the loaders only when a run opens a pair set."""
-    from forestbench.loaders import PairSet
-
+    """``PairSet.open`` of the pair-set file ``path``."""
     return PairSet.open(path, source_root=source_root)
 
 
@@ -64,8 +68,6 @@ def weights_digests(baseline_cls, conf: dict) -> dict:
     before any work: ``required_weights(conf) -> specs`` where the class defines it (a class may
     list variants of which a config loads one), else every file of ``cls.weights``.
     """
-    from forestbench.baselines.weights import find_weight
-
     required = getattr(baseline_cls, "required_weights", None)
     specs = required(conf) if required is not None else baseline_cls.weights
     return {s.filename: file_digest(find_weight(s, conf.get("weights_dir"))) for s in specs}
@@ -98,10 +100,6 @@ def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) ->
 
 
 def _baseline_config(baseline: str, conf: dict | None) -> tuple[type, dict]:
-    from forestbench.baselines import REGISTRY
-    from forestbench.baselines.base import COMMON_CONF
-    from forestbench.registry import merge_config
-
     cls = REGISTRY.get(baseline)
     if getattr(cls, "kind", "sparse") not in ("sparse", "dense"):
         raise ConfigError(f"baseline {baseline!r} is a {cls.kind} method; `forestbench run` benchmarks "
