@@ -14,6 +14,8 @@ import logging
 import signal
 import sys
 
+from .. import __version__, stopping
+from ..baselines.weights import resolve_weights_dir
 from ..errors import ForestbenchError
 
 # Command groups in the order --help lists them.
@@ -44,8 +46,6 @@ def _add_log_flags(p: argparse.ArgumentParser, default) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .. import __version__
-
     parser = Parser(
         prog="forestbench",
         description=(
@@ -86,14 +86,10 @@ def configure_logging(verbose: bool = False, quiet: bool = False) -> None:
 def _check_weights_dir(args) -> None:
     """A --weights-dir that does not exist is an error naming it, before any work (every command)."""
     if getattr(args, "weights_dir", None) is not None:
-        from ..baselines.weights import resolve_weights_dir
-
         resolve_weights_dir(args.weights_dir)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .. import stopping
-
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_logging(args.verbose, args.quiet)

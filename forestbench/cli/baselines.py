@@ -7,6 +7,11 @@ from __future__ import annotations
 
 import argparse
 
+from forestbench.baselines import REGISTRY
+from forestbench.baselines.catalog import BASELINES, spec
+from forestbench.baselines.weights import find_weight, resolve_weights_dir
+from forestbench.errors import WeightsError
+
 _EPILOG = """\
 A baseline is "ready" when every weight file its default config loads is found in the weights
 directory (--weights-dir, else $FORESTBENCH_WEIGHTS, else ~/.cache/forestbench/weights), at the top
@@ -33,11 +38,6 @@ def register(sub) -> None:
 
 def describe_all(weights_dir=None) -> list[dict]:
     """One dict per registered baseline (registry order), from the catalog; imports no model."""
-    from forestbench.baselines import REGISTRY
-    from forestbench.baselines.catalog import BASELINES, spec
-    from forestbench.baselines.weights import find_weight, resolve_weights_dir
-    from forestbench.errors import WeightsError
-
     resolve_weights_dir(weights_dir)  # a missing explicit folder is an error, not "nothing present"
     rows = []
     for entry in REGISTRY:
@@ -65,8 +65,6 @@ def describe_all(weights_dir=None) -> list[dict]:
 
 def run(args) -> int:
     import json
-
-    from forestbench.baselines.weights import resolve_weights_dir
 
     rows = describe_all(args.weights_dir)
     if args.json:

@@ -97,6 +97,7 @@ def _pair_args(p) -> None:
 
 
 def _build_tartanair(args) -> int:
+    # deferred: numpy and the loaders stay out of `forestbench --help`
     from forestbench.loaders.tartanair import build_tartanair_pairset
 
     out = build_tartanair_pairset(args.root, args.out, scenes=args.scene, camera=args.camera, stride=args.stride,
@@ -107,6 +108,7 @@ def _build_tartanair(args) -> int:
 
 
 def _build_finnforest(args) -> int:
+    # deferred: numpy and the loaders stay out of `forestbench --help`
     from forestbench.loaders.finnforest import build_finnforest_pairset
 
     out = build_finnforest_pairset(args.root, args.out, sequences=args.sequence, camera=args.camera,
@@ -117,6 +119,7 @@ def _build_finnforest(args) -> int:
 
 def _print_summary(path, as_json: bool = False, verify: bool = False, colour_cost: int = 0,
                    colour_th: float = 10.0) -> int:
+    # deferred: numpy and the loaders stay out of `forestbench --help`
     from forestbench.loaders.labels import colour_filter_cost
     from forestbench.loaders.pairset import PairSet
 
@@ -156,6 +159,7 @@ def _info(args) -> int:
 
 
 def _synth(args) -> int:
+    # deferred: numpy and the loaders stay out of `forestbench --help`
     from forestbench.loaders.synthetic import generate
 
     paths = generate(args.out, sequences=args.sequences, frames=args.frames, seed=args.seed, dynamic=args.dynamic,

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import logging
 
+from ..errors import ConfigError
+from ..registry import parse_set_args
+
 log = logging.getLogger(__name__)
 
 DESCRIPTION = """\
@@ -100,6 +103,7 @@ def engine_args(p, shards: bool = True) -> None:
 
 
 def _run_ray(args) -> int:
+    # deferred: numpy and the engine stay out of `forestbench --help` (Ray itself loads inside the engine)
     from ..distributed.engine import EngineOptions, run_matrix_ray
 
     opts = EngineOptions(args.address, args.shard_pairs, args.gpus_per_task, args.cpus_per_task, args.max_retries,
@@ -117,12 +121,11 @@ def _run_ray(args) -> int:
 
 
 def _run(args) -> int:
-    from ..errors import ConfigError
-    from ..registry import parse_set_args
+    # deferred: numpy and the runner stay out of `forestbench --help`
+    from ..run import run_benchmark_detailed, run_matrix, set_threads
 
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-    from ..run import set_threads
 
     set_threads(args.threads)  # None: DEFAULT_THREADS
     if args.matrix:
@@ -137,8 +140,6 @@ def _run(args) -> int:
                 raise ConfigError("--workers and --threads apply to --engine serial; with --engine ray each "
                                   "task uses --cpus-per-task threads")
             return _run_ray(args)
-        from ..run import run_matrix
-
         run_ids = run_matrix(args.matrix, args.out, overwrite=args.overwrite, pairset_root=args.pairset_root,
                              weights_dir=args.weights_dir, progress=not args.no_progress, workers=args.workers)
         print(f"{len(run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet)")
@@ -152,8 +153,6 @@ def _run(args) -> int:
                        ("device", args.device)):
         if value is not None:
             conf[key] = value
-    from ..run import run_benchmark_detailed
-
     res = run_benchmark_detailed(args.pairset, args.baseline, conf, args.estimator, args.ransac_th, args.out,
                                  args.overwrite, max_pairs=args.max_pairs, pair_stride=args.pair_stride,
                                  seed=args.seed, progress=not args.no_progress, source_root=args.source_root,
@@ -173,6 +172,7 @@ def _print_summary(res) -> None:
             f"{e.pairs_cached} pairs from the caches")
     print(f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, {len(res.plan.pair_indices)} pairs "
           f"({done})")
+    # deferred: leaderboard.tables loads pandas, kept out of `forestbench --help`
     from ..leaderboard.tables import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
 
     print("  " + "  ".join(f"{k}={fmt_metric(k, alls.get(k)).text}" for k in keys))

@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import math
 
+from ..errors import CacheExistsError
+from ..registry import parse_set_args
+from .run import engine_args
+
 EVAL_HELP = """\
 Score an estimated trajectory against ground truth with the TartanAir evaluator's semantics.
 GT is a pose file or a sequence folder (any layout `vo run` reads; its own ground truth and
@@ -71,8 +75,6 @@ def register(sub) -> None:
     b.add_argument("--device", default=None, help="override [bench] device")
     b.add_argument("--overwrite", action="store_true", help="rerun trajectories that already exist")
     _add_shared(b)
-    from .run import engine_args
-
     engine_args(b, shards=False)  # --engine ray: one task per (method, sequence)
     b.set_defaults(func=_bench)
 
@@ -126,6 +128,7 @@ def _add_shared(p) -> None:
 
 
 def _set_threads(args) -> None:
+    # deferred: numpy and the runner stay out of `forestbench --help`
     from ..run import set_threads
 
     set_threads(args.threads)  # None: DEFAULT_THREADS
@@ -153,6 +156,7 @@ def _print_metrics(d: dict, as_json: bool) -> None:
 
 
 def _eval(args) -> int:
+    # deferred: numpy and forestbench.vo stay out of `forestbench --help`
     from ..vo import evaluate_paths
 
     m = evaluate_paths(args.gt, args.est, args.camera, scale=args.scale, seed=args.seed,
@@ -167,6 +171,7 @@ def _eval_files(args) -> None:
     """--plot and --export-tum of `vo eval` (messages on stderr: --json keeps stdout one object)."""
     import sys
 
+    # deferred: numpy and forestbench.vo stay out of `forestbench --help`
     from ..metrics.trajectory import read_timed_pose_file
     from ..vo import export_tum, paired_poses, plot_trajectory, read_ground_truth
 
@@ -186,11 +191,10 @@ def _eval_files(args) -> None:
 def _run(args) -> int:
     from pathlib import Path
 
+    # deferred: numpy and forestbench.vo stay out of `forestbench --help`
     from .. import vo
     from ..conventions import T_to_pose7
-    from ..errors import CacheExistsError
     from ..metrics.trajectory import evaluate_trajectory
-    from ..registry import parse_set_args
 
     out = Path(args.out)
     if out.exists() and not args.overwrite:
@@ -218,10 +222,12 @@ def _run(args) -> int:
 
 
 def _bench(args) -> int:
+    # deferred: numpy and forestbench.vo stay out of `forestbench --help`
     from .. import vo
 
     _set_threads(args)
     if args.engine == "ray":
+        # deferred: numpy and the engine stay out of `forestbench --help` (Ray itself loads inside the engine)
         from ..distributed.engine import EngineOptions
         from ..distributed.vo_bench import run_bench_ray
 
