@@ -1,9 +1,13 @@
 """The ``forestbench`` command line.
 
 Each command group lives in its own module of this package and exposes
-``register(subparsers)``; handlers import heavy libraries lazily so that
-``forestbench --help`` and ``forestbench baselines`` stay fast. Errors that a
-user can cause (ForestbenchError) print as one line and exit with code 1.
+``register(subparsers)``. Project modules are imported at the top of each
+command module; a module that loads a heavy library (torch, pandas, ...: the
+HEAVY set of tests/test_train_imports.py) is imported inside its handler with a
+``# deferred:`` comment, so that ``forestbench --help`` and ``forestbench
+baselines`` load no model (numpy and the runner, VO and loader modules do load).
+Errors that a user can cause (ForestbenchError) print as one line and exit with
+code 1.
 """
 
 from __future__ import annotations

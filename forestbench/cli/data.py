@@ -6,6 +6,12 @@ import argparse
 import json
 import logging
 
+from forestbench.loaders.finnforest import build_finnforest_pairset
+from forestbench.loaders.labels import colour_filter_cost
+from forestbench.loaders.pairset import PairSet
+from forestbench.loaders.synthetic import generate
+from forestbench.loaders.tartanair import build_tartanair_pairset
+
 logger = logging.getLogger(__name__)
 
 _BUILD_EPILOG = """\
@@ -97,9 +103,6 @@ def _pair_args(p) -> None:
 
 
 def _build_tartanair(args) -> int:
-    # deferred: numpy and the loaders stay out of `forestbench --help`
-    from forestbench.loaders.tartanair import build_tartanair_pairset
-
     out = build_tartanair_pairset(args.root, args.out, scenes=args.scene, camera=args.camera, stride=args.stride,
                                   max_gap=args.max_gap, min_overlap=args.min_overlap,
                                   depth_dtype=args.depth_dtype, overwrite=args.overwrite,
@@ -108,9 +111,6 @@ def _build_tartanair(args) -> int:
 
 
 def _build_finnforest(args) -> int:
-    # deferred: numpy and the loaders stay out of `forestbench --help`
-    from forestbench.loaders.finnforest import build_finnforest_pairset
-
     out = build_finnforest_pairset(args.root, args.out, sequences=args.sequence, camera=args.camera,
                                    stride=args.stride, max_gap=args.max_gap, overwrite=args.overwrite,
                                    progress=not getattr(args, "quiet", False))
@@ -119,10 +119,6 @@ def _build_finnforest(args) -> int:
 
 def _print_summary(path, as_json: bool = False, verify: bool = False, colour_cost: int = 0,
                    colour_th: float = 10.0) -> int:
-    # deferred: numpy and the loaders stay out of `forestbench --help`
-    from forestbench.loaders.labels import colour_filter_cost
-    from forestbench.loaders.pairset import PairSet
-
     with PairSet.open(path) as ps:
         if verify:
             ps.verify(progress=True)
@@ -159,9 +155,6 @@ def _info(args) -> int:
 
 
 def _synth(args) -> int:
-    # deferred: numpy and the loaders stay out of `forestbench --help`
-    from forestbench.loaders.synthetic import generate
-
     paths = generate(args.out, sequences=args.sequences, frames=args.frames, seed=args.seed, dynamic=args.dynamic,
                      stereo=args.stereo, width=args.width, height=args.height, overwrite=args.overwrite,
                      progress=not getattr(args, "quiet", False), preset=args.preset)

@@ -44,7 +44,7 @@ def register(sub) -> None:
 def _build(args) -> int:
     from pathlib import Path
 
-    # deferred: the leaderboard loads pandas and pyarrow, which `forestbench --help` does not need
+    # deferred: the leaderboard loads pandas and pyarrow, kept out of `forestbench --help`
     from ..leaderboard import build_site
 
     index = build_site([Path(d) for d in args.results_dirs], Path(args.out), reported=args.reported)

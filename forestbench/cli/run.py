@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import logging
 
+from ..distributed.engine import EngineOptions, run_matrix_ray
 from ..errors import ConfigError
 from ..registry import parse_set_args
+from ..run import run_benchmark_detailed, run_matrix, set_threads
 
 log = logging.getLogger(__name__)
 
@@ -103,9 +105,6 @@ def engine_args(p, shards: bool = True) -> None:
 
 
 def _run_ray(args) -> int:
-    # deferred: numpy and the engine stay out of `forestbench --help` (Ray itself loads inside the engine)
-    from ..distributed.engine import EngineOptions, run_matrix_ray
-
     opts = EngineOptions(args.address, args.shard_pairs, args.gpus_per_task, args.cpus_per_task, args.max_retries,
                          connect_timeout_s=args.connect_timeout, wait_nodes=args.wait_nodes)
     report = run_matrix_ray(args.matrix, args.out, overwrite=args.overwrite, pairset_root=args.pairset_root,
@@ -121,12 +120,8 @@ def _run_ray(args) -> int:
 
 
 def _run(args) -> int:
-    # deferred: numpy and the runner stay out of `forestbench --help`
-    from ..run import run_benchmark_detailed, run_matrix, set_threads
-
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-
     set_threads(args.threads)  # None: DEFAULT_THREADS
     if args.matrix:
         bad = [f for f, v in (("--baseline", args.baseline), ("--set", args.overrides),

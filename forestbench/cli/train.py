@@ -92,7 +92,8 @@ def _report(res: dict, conf: dict) -> None:
 
 
 def _evaluate(conf: dict, checkpoint) -> int:
-    from forestbench.train.forestglue.heldout import evaluate_from_config, summary_lines  # deferred: as in _run
+    # deferred: the held-out evaluation loads torch, kornia and cv2; only `train forestglue --eval` needs them
+    from forestbench.train.forestglue.heldout import evaluate_from_config, summary_lines
 
     table, path = evaluate_from_config(conf, checkpoint, device=str(conf["train"]["device"]))
     for line in summary_lines(table):

@@ -5,8 +5,14 @@ from __future__ import annotations
 import argparse
 import math
 
+from .. import vo
+from ..conventions import T_to_pose7
+from ..distributed.engine import EngineOptions
+from ..distributed.vo_bench import run_bench_ray
 from ..errors import CacheExistsError
+from ..metrics.trajectory import evaluate_trajectory, read_timed_pose_file
 from ..registry import parse_set_args
+from ..run import set_threads
 from .run import engine_args
 
 EVAL_HELP = """\
@@ -128,9 +134,6 @@ def _add_shared(p) -> None:
 
 
 def _set_threads(args) -> None:
-    # deferred: numpy and the runner stay out of `forestbench --help`
-    from ..run import set_threads
-
     set_threads(args.threads)  # None: DEFAULT_THREADS
 
 
@@ -156,11 +159,8 @@ def _print_metrics(d: dict, as_json: bool) -> None:
 
 
 def _eval(args) -> int:
-    # deferred: numpy and forestbench.vo stay out of `forestbench --help`
-    from ..vo import evaluate_paths
-
-    m = evaluate_paths(args.gt, args.est, args.camera, scale=args.scale, seed=args.seed,
-                       kitti_lengths=args.kitti_lengths, max_diff_s=args.max_diff)
+    m = vo.evaluate_paths(args.gt, args.est, args.camera, scale=args.scale, seed=args.seed,
+                          kitti_lengths=args.kitti_lengths, max_diff_s=args.max_diff)
     _print_metrics(m.to_dict(), args.json)
     if args.plot or args.export_tum:
         _eval_files(args)
@@ -171,30 +171,21 @@ def _eval_files(args) -> None:
     """--plot and --export-tum of `vo eval` (messages on stderr: --json keeps stdout one object)."""
     import sys
 
-    # deferred: numpy and forestbench.vo stay out of `forestbench --help`
-    from ..metrics.trajectory import read_timed_pose_file
-    from ..vo import export_tum, paired_poses, plot_trajectory, read_ground_truth
-
-    gt7, gt_t = read_ground_truth(args.gt, args.camera)
+    gt7, gt_t = vo.read_ground_truth(args.gt, args.camera)
     est7, est_t = read_timed_pose_file(args.est)
-    gt7, est7, times = paired_poses(gt7, gt_t, est7, est_t, args.max_diff, str(args.gt), str(args.est))
+    gt7, est7, times = vo.paired_poses(gt7, gt_t, est7, est_t, args.max_diff, str(args.gt), str(args.est))
     if args.plot:
         from pathlib import Path
 
         title = f"{Path(args.est).name} vs {Path(args.gt).name}"
-        print(f"wrote {plot_trajectory(args.plot, gt7, est7, scale=args.scale, title=title)}", file=sys.stderr)
+        print(f"wrote {vo.plot_trajectory(args.plot, gt7, est7, scale=args.scale, title=title)}", file=sys.stderr)
     if args.export_tum:
-        gt_path, est_path = export_tum(args.export_tum, gt7, est7, times)
+        gt_path, est_path = vo.export_tum(args.export_tum, gt7, est7, times)
         print(f"wrote {gt_path} and {est_path} ({len(times)} pose pairs, one clock)", file=sys.stderr)
 
 
 def _run(args) -> int:
     from pathlib import Path
-
-    # deferred: numpy and forestbench.vo stay out of `forestbench --help`
-    from .. import vo
-    from ..conventions import T_to_pose7
-    from ..metrics.trajectory import evaluate_trajectory
 
     out = Path(args.out)
     if out.exists() and not args.overwrite:
@@ -222,15 +213,8 @@ def _run(args) -> int:
 
 
 def _bench(args) -> int:
-    # deferred: numpy and forestbench.vo stay out of `forestbench --help`
-    from .. import vo
-
     _set_threads(args)
     if args.engine == "ray":
-        # deferred: numpy and the engine stay out of `forestbench --help` (Ray itself loads inside the engine)
-        from ..distributed.engine import EngineOptions
-        from ..distributed.vo_bench import run_bench_ray
-
         opts = EngineOptions(args.address, gpus_per_task=args.gpus_per_task, cpus_per_task=args.cpus_per_task,
                              max_retries=args.max_retries, connect_timeout_s=args.connect_timeout,
                              wait_nodes=args.wait_nodes)
