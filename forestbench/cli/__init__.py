@@ -1,9 +1,13 @@
 """The ``forestbench`` command line.
 
 Each command group lives in its own module of this package and exposes
-``register(subparsers)``; handlers import heavy libraries lazily so that
-``forestbench --help`` and ``forestbench baselines`` stay fast. Errors that a
-user can cause (ForestbenchError) print as one line and exit with code 1.
+``register(subparsers)``. Project modules are imported at the top of each
+command module; a module that loads a heavy library (torch, pandas, ...: the
+HEAVY set of tests/test_train_imports.py) is imported inside its handler with a
+``# deferred:`` comment, so that ``forestbench --help`` and ``forestbench
+baselines`` load no model (numpy and the runner, VO and loader modules do load).
+Errors that a user can cause (ForestbenchError) print as one line and exit with
+code 1.
 """
 
 from __future__ import annotations
@@ -14,6 +18,8 @@ import logging
 import signal
 import sys
 
+from .. import __version__, stopping
+from ..baselines.weights import resolve_weights_dir
 from ..errors import ForestbenchError
 
 # Command groups in the order --help lists them.
@@ -44,8 +50,6 @@ def _add_log_flags(p: argparse.ArgumentParser, default) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .. import __version__
-
     parser = Parser(
         prog="forestbench",
         description=(
@@ -86,14 +90,10 @@ def configure_logging(verbose: bool = False, quiet: bool = False) -> None:
 def _check_weights_dir(args) -> None:
     """A --weights-dir that does not exist is an error naming it, before any work (every command)."""
     if getattr(args, "weights_dir", None) is not None:
-        from ..baselines.weights import resolve_weights_dir
-
         resolve_weights_dir(args.weights_dir)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .. import stopping
-
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_logging(args.verbose, args.quiet)

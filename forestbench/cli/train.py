@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import importlib
 
+from forestbench.registry import parse_set_args
+
 #: model -> (module with load_config, module with train) under forestbench.train
 TRAINERS = {"forestvo": ("forestvo.config", "forestvo.task"), "forestglue": ("forestglue.config", "forestglue.task"),
             "forestglue-refine": ("forestglue.refine", "forestglue.refine")}
@@ -51,7 +53,6 @@ def register(sub) -> None:
 
 def _run(args) -> int:
     # deferred: torch and the trainers load only when `forestbench train` runs (`forestbench --help` stays fast)
-    from forestbench.registry import parse_set_args
     from forestbench.train import ddp
 
     config_module, task_module = TRAINERS[args.model]
@@ -91,7 +92,8 @@ def _report(res: dict, conf: dict) -> None:
 
 
 def _evaluate(conf: dict, checkpoint) -> int:
-    from forestbench.train.forestglue.heldout import evaluate_from_config, summary_lines  # deferred: as in _run
+    # deferred: the held-out evaluation loads torch, kornia and cv2; only `train forestglue --eval` needs them
+    from forestbench.train.forestglue.heldout import evaluate_from_config, summary_lines
 
     table, path = evaluate_from_config(conf, checkpoint, device=str(conf["train"]["device"]))
     for line in summary_lines(table):
