@@ -82,7 +82,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="60 replications per case")
     args = ap.parse_args()
     reps = 60 if args.quick else args.reps
-    auto = replace(bs.DEFAULT_CONFIG, n_resamples=args.resamples)
+    auto = bs.BootstrapConfig(n_resamples=args.resamples)
     fixed = replace(auto, block_len=20)
     hard = cov.Process()
     print(f"coverage of 95 % intervals for the population AUC@10deg, {reps} simulated benchmarks per row, "

@@ -188,7 +188,7 @@ def summary_intervals(cols: dict, groups: np.ndarray, key: str, config=None) -> 
     """
     from .metrics import bootstrap
 
-    config = bootstrap.DEFAULT_CONFIG if config is None else config
+    config = bootstrap.BootstrapConfig() if config is None else config
     auc_names, auc_th, mean_names, values = _interval_metrics(cols)
     errors = cols["pose_err_deg"]
 
@@ -259,7 +259,7 @@ def summarise(per_pair, run_id: str, dataset: str, bootstrap=None):
     value (pairs with a NaN metric, e.g. no match or no depth, are left out of means).
     ``ci_low``/``ci_high``: 95 % bootstrap interval of the metrics that average over pairs
     (docs/statistics.md), NaN for the others; bootstrap: a metrics.bootstrap.BootstrapConfig
-    (None: DEFAULT_CONFIG).
+    (None: its defaults).
     """
     import pandas as pd
 

@@ -83,7 +83,7 @@ def compare_groups(results: Results, run_ids, errors: dict | None = None) -> lis
 
 def compare_to_best(results: Results, values: dict[str, float],
                     errors: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
-                    config: bootstrap.BootstrapConfig = bootstrap.DEFAULT_CONFIG
+                    config: bootstrap.BootstrapConfig = bootstrap.BootstrapConfig()
                     ) -> tuple[dict[str, Comparison], list[CompareGroup]]:
     """Compare every run of ``values`` ({run_id: its COMPARE_METRIC}) with the best run on the same pairs.
 

@@ -49,7 +49,7 @@ DEPTH_DTYPES = ("float16", "float32")
 BUILD_THREADS = 2
 
 #: Label parameters of PairSet.label (see loaders/labels.py for their meaning).
-DEFAULT_LABEL_CONF = {
+default_conf = {
     "pos_th_px": 3.0,  # positive: mutual nearest with reprojection distance below this
     "neg_th_px": 5.0,  # unmatched (-1): nearest reprojection farther than this (and valid depth)
     "occlusion": True,  # reject reprojections whose depth disagrees with the other depth map
@@ -613,17 +613,17 @@ class PairSet:
         """Depth-projected, colour-filtered labels of pair i (see loaders/labels.py).
 
         kpts0 (N0, 2), kpts1 (N1, 2) pixels. Returns (matches0 (N0,), matches1 (N1,)) int64 with
-        -1 unmatched and -2 ignored. ``label_conf`` overrides DEFAULT_LABEL_CONF. With
+        -1 unmatched and -2 ignored. ``label_conf`` overrides default_conf. With
         ``cache_key`` (the extractor config hash) the result is cached in the sidecar
         ``<pairset>.labels.h5`` (or ``cache_path``); an entry is reused only when the
         keypoints and label parameters are byte-identical.
         """
         from .labels import label_depth
 
-        unknown = set(label_conf) - set(DEFAULT_LABEL_CONF)
+        unknown = set(label_conf) - set(default_conf)
         if unknown:
-            raise ConfigError(f"unknown label parameter(s) {sorted(unknown)}; valid: {sorted(DEFAULT_LABEL_CONF)}")
-        conf = {**DEFAULT_LABEL_CONF, **label_conf}
+            raise ConfigError(f"unknown label parameter(s) {sorted(unknown)}; valid: {sorted(default_conf)}")
+        conf = {**default_conf, **label_conf}
         if self._depth_info is None:
             raise ForestbenchError(f"{self.path}: pair set has no depth ({self.dataset}); depth labels are "
                                    f"unavailable, use pose-only (epipolar) metrics")
@@ -708,4 +708,4 @@ class LabelCache:
 
 
 __all__ = ["Pair", "PairSet", "LabelCache", "build_pairset", "overlap_fraction", "pair_gaps",
-           "DEFAULT_LABEL_CONF", "SCHEMA_VERSION"]
+           "default_conf", "SCHEMA_VERSION"]

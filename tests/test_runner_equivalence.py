@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 from conftest import build_synth_pairset
 
-from forestbench.loaders import DEFAULT_LABEL_CONF, label_depth, project_with_depth
+from forestbench.loaders import label_depth, pairset, project_with_depth
 from forestbench.metrics.matching import (
     EPI_THRESHOLDS,
     REPROJ_THRESHOLDS_PX,
@@ -44,7 +44,7 @@ def _reference_per_pair(res) -> pd.DataFrame:
             k0, k1 = (fh5[f"features/{i}/keypoints"][()] for i in (pair.idx0, pair.idx1))
             w1, h1 = (int(x) for x in ps.size_wh[pair.idx1])
             gt0, _ = label_depth(k0, k1, ps.depth(pair.idx0), ps.depth(pair.idx1), pair.K0, pair.K1, pair.T_0to1,
-                                 image0=ps.image(pair.idx0), image1=ps.image(pair.idx1), **DEFAULT_LABEL_CONF)
+                                 image0=ps.image(pair.idx0), image1=ps.image(pair.idx1), **pairset.default_conf)
             row = {"run_id": plan.run_id, "pair_idx": p, "name0": pair.name0, "name1": pair.name1,
                    "group": pair.group, "n_kpts0": len(k0), "n_kpts1": len(k1), "n_matches": len(k0m)}
             row.update(precision_at(sym_epipolar_error(k0m, k1m, pair.K0, pair.K1, pair.T_0to1), EPI_THRESHOLDS,

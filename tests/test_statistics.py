@@ -64,7 +64,7 @@ def test_coverage_helper_is_intervals():
     rng = np.random.default_rng(2)
     e = rng.exponential(10.0, 80)
     g = np.repeat(np.arange(4), 20)
-    cfg = replace(bs.DEFAULT_CONFIG, n_resamples=300, block_len=4)
+    cfg = bs.BootstrapConfig(n_resamples=300, block_len=4)
     (iv,) = bs.intervals(lambda w: bs.weighted_pose_auc(e, w, T_DEG), g, "coverage", cfg)
     assert iv.scheme == "two-stage:4"
     truth = true_auc()
@@ -144,7 +144,7 @@ def test_schemes_and_fixed_block_lengths():
     assert bs.scheme(groups, cfg) == "two-stage:1-4"
     assert bs.scheme(np.zeros(200), bs.BootstrapConfig(block_len=20)) == "blocks:20"
     with pytest.raises(ValueError, match="per-pair series"):
-        bs.block_lengths(groups, None, bs.DEFAULT_CONFIG)  # automatic lengths need the per-pair series
+        bs.block_lengths(groups, None, bs.BootstrapConfig())  # automatic lengths need the per-pair series
 
 
 def _tdist_quantile_by_integration(p: float, df: float) -> float:
@@ -221,7 +221,7 @@ def test_block_bootstrap_covers_the_true_auc_on_one_correlated_trajectory():
     rng = np.random.default_rng(11)
     n = 600
     errors = np.exp(MU + SIGMA * ar1(rng, 1000, n, 0.3))
-    cfg = replace(bs.DEFAULT_CONFIG, n_resamples=1000, block_len=20)
+    cfg = bs.BootstrapConfig(n_resamples=1000, block_len=20)
     assert bs.scheme(np.zeros(n), cfg) == "blocks:20"
     assert 0.93 <= coverage(errors, np.zeros(n), cfg) <= 0.97
     # the iid bootstrap (blocks of one pair) ignores the correlation: too narrow
@@ -236,7 +236,7 @@ def test_group_bootstrap_covers_the_true_auc_on_strongly_correlated_trajectories
     u = rng.standard_normal((1000, n_traj, 1))  # a per-trajectory difficulty
     errors = np.exp(MU + SIGMA * (math.sqrt(1 - shared) * z + math.sqrt(shared) * u)).reshape(1000, -1)
     groups = np.repeat(np.arange(n_traj), m)
-    cfg = replace(bs.DEFAULT_CONFIG, n_resamples=1000, block_len=20)
+    cfg = bs.BootstrapConfig(n_resamples=1000, block_len=20)
     assert bs.scheme(groups, cfg) == "two-stage:5"
     assert 0.93 <= coverage(errors, groups, cfg) <= 0.97
     assert coverage(errors, np.zeros(n_traj * m), replace(cfg, block_len=1)) < 0.6
@@ -274,7 +274,7 @@ def test_same_method_with_noise_is_rarely_different():
     """Two noisy runs of one method (same distribution): marked different in about 5 % of benchmarks."""
     rng = np.random.default_rng(8)
     groups = np.repeat(np.arange(15), 20)
-    cfg = replace(bs.DEFAULT_CONFIG, n_resamples=200)
+    cfg = bs.BootstrapConfig(n_resamples=200)
     flagged = 0
     for k in range(200):
         base = ar1(rng, 1, 300, 0.8)[0]
@@ -320,7 +320,7 @@ def test_config_is_checked():
         bs.BootstrapConfig(block_len=0)
     with pytest.raises(ValueError, match="level"):
         bs.BootstrapConfig(level=1.0)
-    assert bs.DEFAULT_CONFIG.describe()["block_len"] == bs.DEFAULT_CONFIG.block_len
+    assert bs.BootstrapConfig().describe()["block_len"] == bs.BootstrapConfig().block_len
 
 
 # ------------------------------------------------------------------ summary.parquet

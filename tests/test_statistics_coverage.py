@@ -28,7 +28,7 @@ from forestbench.metrics import coverage as cov
 
 arch_bootstrap = pytest.importorskip("arch.bootstrap")
 
-CFG = replace(bs.DEFAULT_CONFIG, n_resamples=300)
+CFG = bs.BootstrapConfig(n_resamples=300)
 T_DEG = 10.0
 
 
@@ -220,7 +220,7 @@ def test_politis_white_block_length_is_near_the_ar1_optimum():
     # pooled over groups: short trajectories borrow the others' lags
     g = np.repeat(np.arange(30), 60)
     short = series[:, :60].ravel()
-    lens = bs.block_lengths(g, short, bs.DEFAULT_CONFIG)
+    lens = bs.block_lengths(g, short, bs.BootstrapConfig())
     assert (lens == lens[0]).all() and lens[0] >= 3
 
 

@@ -67,8 +67,6 @@ class BootstrapConfig:
         return {"method": "two-stage percentile bootstrap, t-widened (docs/statistics.md)", **asdict(self)}
 
 
-DEFAULT_CONFIG = BootstrapConfig()
-
 
 @dataclass(frozen=True)
 class Interval:
@@ -184,7 +182,7 @@ def politis_white_block_length(x: np.ndarray) -> float:
     return _pw_length(_pw_ratio([v]), len(v)) if len(v) >= 4 else 1.0
 
 
-def block_lengths(groups: np.ndarray, series: np.ndarray | None, config: BootstrapConfig = DEFAULT_CONFIG
+def block_lengths(groups: np.ndarray, series: np.ndarray | None, config: BootstrapConfig = BootstrapConfig()
                   ) -> np.ndarray:
     """(G,) block length of every group (groups in ``np.unique`` order).
 
@@ -245,7 +243,7 @@ def _scheme_name(n_groups: int, lens: np.ndarray) -> str:
     return f"{kind}:{lo}" if lo == hi else f"{kind}:{lo}-{hi}"
 
 
-def scheme(groups: np.ndarray, config: BootstrapConfig = DEFAULT_CONFIG, series: np.ndarray | None = None) -> str:
+def scheme(groups: np.ndarray, config: BootstrapConfig = BootstrapConfig(), series: np.ndarray | None = None) -> str:
     """``"blocks:<len>"`` (one group) or ``"two-stage:<len>"`` (``<min>-<max>`` when the groups' lengths differ)."""
     groups = np.asarray(groups)
     lens = block_lengths(groups, series, config)
@@ -282,7 +280,7 @@ def two_stage_weights(groups: np.ndarray, lens: np.ndarray, n_resamples: int, rn
 
 
 def resample_weights(groups: np.ndarray, n_resamples: int, rng: np.random.Generator,
-                     config: BootstrapConfig = DEFAULT_CONFIG, series: np.ndarray | None = None) -> np.ndarray:
+                     config: BootstrapConfig = BootstrapConfig(), series: np.ndarray | None = None) -> np.ndarray:
     """(n_resamples, n) multiplicity of every pair in each resample (:func:`two_stage_weights`).
 
     series: per-pair values that set the automatic block lengths (ignored with a fixed block_len).
@@ -388,7 +386,7 @@ def influence(statistic: Statistic, n: int) -> np.ndarray:
     return np.where(np.isfinite(infl), infl, 0.0)
 
 
-def bootstrap_samples(statistic: Statistic, groups: np.ndarray, key: str, config: BootstrapConfig = DEFAULT_CONFIG,
+def bootstrap_samples(statistic: Statistic, groups: np.ndarray, key: str, config: BootstrapConfig = BootstrapConfig(),
                       series: np.ndarray | None = None, lens: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
     """((n_resamples, k) statistic of every resample, (n_resamples, G) group draws)."""
@@ -554,7 +552,7 @@ def widened_interval(samples: np.ndarray, estimate: np.ndarray, factor,
         return percentile_interval(estimate + f * (samples - estimate), level)
 
 
-def intervals(statistic: Statistic, groups: np.ndarray, key: str, config: BootstrapConfig = DEFAULT_CONFIG,
+def intervals(statistic: Statistic, groups: np.ndarray, key: str, config: BootstrapConfig = BootstrapConfig(),
               limits=None, series: np.ndarray | None = None) -> list[Interval]:
     """One Interval per column of ``statistic``: the widened percentile interval (docs/statistics.md).
 
@@ -581,7 +579,7 @@ def intervals(statistic: Statistic, groups: np.ndarray, key: str, config: Bootst
             for a, b in zip(lo, hi)]
 
 
-def mean_interval(values: Sequence[float], key: str, config: BootstrapConfig = DEFAULT_CONFIG,
+def mean_interval(values: Sequence[float], key: str, config: BootstrapConfig = BootstrapConfig(),
                   min_items: int = VO_MIN_SEQUENCES, limits=(0.0, np.inf)) -> tuple[float, Interval]:
     """Mean of independent items (e.g. VO sequences) and its iid bootstrap interval.
 
@@ -602,7 +600,7 @@ def mean_interval(values: Sequence[float], key: str, config: BootstrapConfig = D
 
 def paired_difference(values_a: np.ndarray, values_b: np.ndarray, groups: np.ndarray,
                       statistic: Callable[[np.ndarray, np.ndarray], np.ndarray], key: str,
-                      config: BootstrapConfig = DEFAULT_CONFIG, limits=None,
+                      config: BootstrapConfig = BootstrapConfig(), limits=None,
                       series: np.ndarray | None = None) -> PairedDifference:
     """``statistic(A) - statistic(B)`` over the same pairs, resampled together (one comparison).
 
@@ -634,7 +632,7 @@ class BestComparison:
 
 def compare_with_best(values: Sequence[np.ndarray], groups: np.ndarray,
                       statistic: Callable[[np.ndarray, np.ndarray], np.ndarray], key: str,
-                      config: BootstrapConfig = DEFAULT_CONFIG, limits=None,
+                      config: BootstrapConfig = BootstrapConfig(), limits=None,
                       names: Sequence[str] | None = None, series: np.ndarray | None = None,
                       best: int | None = None) -> BestComparison:
     """Compare R runs on the same pairs with the best of them, accounting for picking the best.

@@ -72,15 +72,15 @@ def pair_gt(ps, p: int, depth0: np.ndarray | None = None) -> PairGT:
 
 
 def depth_labels(frame0, frame1, T_0to1, *, image0=None, image1=None, reprojection0=None) -> np.ndarray:
-    """GT matches0 of a pair from its two ``DepthFrame``: ``PairSet.label`` with ``DEFAULT_LABEL_CONF``.
+    """GT matches0 of a pair from its two ``DepthFrame``: ``PairSet.label`` with its defaults (``loaders.pairset.default_conf``).
 
     image0/image1: (H, W, 3) uint8, needed when the label config's colour filter is on;
     reprojection0: ``loaders.labels.reproject_frame`` of frame0 into image 1, shared with the metrics.
     """
-    from forestbench.loaders import DEFAULT_LABEL_CONF
+    from forestbench.loaders import pairset
     from forestbench.loaders.labels import label_depth_frames
 
-    c = DEFAULT_LABEL_CONF
+    c = pairset.default_conf
     m0, _ = label_depth_frames(frame0, frame1, T_0to1, image0=image0, image1=image1, pos_th_px=c["pos_th_px"],
                                neg_th_px=c["neg_th_px"], occlusion=c["occlusion"],
                                occlusion_rel_tol=c["occlusion_rel_tol"], colour_th=c["colour_th"], matches1=False,
@@ -126,12 +126,12 @@ def match_metrics(m: Matches, gt: PairGT, *, gt_matches0: np.ndarray | None = No
 
 def _sparse_labels(ps, frames, p: int, i0: int, i1: int):
     """(DepthFrame 0, depth labels matches0, frame 0's reprojection into image 1) of a sparse pair."""
-    from forestbench.loaders import DEFAULT_LABEL_CONF
+    from forestbench.loaders import pairset
     from forestbench.loaders.labels import reproject_frame
 
     frame0, frame1 = frames.depth_frame(i0), frames.depth_frame(i1)
     reproj0 = reproject_frame(frame0, frame1.K, ps.T_0to1[p], frame1.size_wh)
-    rgb = DEFAULT_LABEL_CONF["colour_th"] is not None
+    rgb = pairset.default_conf["colour_th"] is not None
     gt_matches0 = depth_labels(frame0, frame1, ps.T_0to1[p], image0=frames.image(i0) if rgb else None,
                                image1=frames.image(i1) if rgb else None, reprojection0=reproj0)
     return frame0, gt_matches0, reproj0

@@ -103,10 +103,10 @@ def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
     pairset: the open PairSet of ``job.pairset_path`` (opened here when None, as in a worker).
     Frames are read READ_PAIRS pairs at a time by one thread per core (pass 2 is untimed).
     """
-    from forestbench.loaders import DEFAULT_LABEL_CONF
+    from forestbench.loaders import pairset as pairset_module
 
     ps = pairset if pairset is not None else open_pairset(job.pairset_path, job.source_root)
-    images = job.sparse and ps.has_depth and DEFAULT_LABEL_CONF["colour_th"] is not None
+    images = job.sparse and ps.has_depth and pairset_module.default_conf["colour_th"] is not None
     pf, rows = np.asarray(ps.pair_frames), []
     with read_cache(job.cache_path) as h5, ThreadPoolExecutor(usable_cores()) as pool, \
             (read_cache(job.features_path, FEATURES_KIND) if job.sparse else nullcontext()) as features:

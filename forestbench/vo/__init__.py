@@ -13,7 +13,7 @@ Per-frame times are recorded; frames/s counts extraction + matching + pose, not 
 Heavy libraries (poselib, evo, matplotlib, the baselines) are imported inside functions.
 """
 
-from .bench import BENCH_DEFAULTS, METHOD_KEYS, PER_SEQUENCE_COLUMNS, SEQUENCE_KEYS, load_matrix, run_bench
+from .bench import METHOD_KEYS, PER_SEQUENCE_COLUMNS, SEQUENCE_KEYS, load_matrix, run_bench
 from .files import (DEFAULT_RATE_HZ, evaluate_paths, read_estimate, read_ground_truth, timing_path_for, tum_path_for,
                     write_run, write_tartanair, write_tum)
 from .plots import export_tum, paired_poses, plot_trajectory
@@ -25,5 +25,5 @@ __all__ = [
     "VOTimings", "Estimator", "track", "geometric_estimator", "run_sequence",
     "DEFAULT_RATE_HZ", "write_tartanair", "write_tum", "tum_path_for", "timing_path_for", "write_run",
     "read_estimate", "read_ground_truth", "evaluate_paths", "paired_poses", "plot_trajectory", "export_tum",
-    "PER_SEQUENCE_COLUMNS", "BENCH_DEFAULTS", "METHOD_KEYS", "SEQUENCE_KEYS", "load_matrix", "run_bench",
+    "PER_SEQUENCE_COLUMNS", "METHOD_KEYS", "SEQUENCE_KEYS", "load_matrix", "run_bench",
 ]

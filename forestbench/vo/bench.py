@@ -30,7 +30,8 @@ NED_AXIS_NAMES = ("north x", "east y", "down z")
 PER_SEQUENCE_COLUMNS = ("run_id", "method", "sequence", "frames", "ate_m", "rpe_trans_m", "rpe_rot_deg",
                         "rpe1_trans_m", "rpe1_rot_deg", "kitti_trans_pct", "kitti_rot_deg_per_m", "fps", "scale")
 
-BENCH_DEFAULTS = {
+#: The [bench] table of a VO bench matrix.
+default_conf = {
     "scale": True,  # evaluate with the monocular protocol (the evaluator's scale=True)
     "seed": 0,  # RPE random-pair seed
     "max_frames": 0,  # keep the first frames of each sequence only (0: all)
@@ -54,7 +55,7 @@ def load_matrix(path: str | Path) -> dict:
                          f"expected bench, method, sequence", path)
     from ..registry import merge_config
 
-    bench = merge_config(BENCH_DEFAULTS, m.get("bench", {}), f"{path} [bench]")
+    bench = merge_config(default_conf, m.get("bench", {}), f"{path} [bench]")
     methods, seqs = m.get("method", []), m.get("sequence", [])
     if not methods or not seqs:
         raise InputError("a matrix needs at least one [[method]] and one [[sequence]]", path)

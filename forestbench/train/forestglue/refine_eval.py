@@ -83,7 +83,7 @@ def _aligned(a, b):
 
 def paired_table(per_pair: dict, a: str, b: str, split: str, config=None):
     """Rows (split, metric, a, b, value_a, value_b, diff, ci_low, ci_high, scheme, n_pairs) of a - b."""
-    config = bootstrap.DEFAULT_CONFIG if config is None else config
+    config = bootstrap.BootstrapConfig() if config is None else config
     ta, tb = _aligned(per_pair[a], per_pair[b])
     groups = ta["group"].astype(str).to_numpy()
     rows = []
