@@ -16,9 +16,9 @@ from forestbench.baselines.forestvo import (
 )
 from forestbench.conventions import C_NED2CV, inv_T
 from forestbench.errors import CacheExistsError, ConfigError
+from forestbench.loaders import synthetic_matches
 from forestbench.train.forestvo import config as vo_config
 from forestbench.train.forestvo import task as vo_task
-from forestbench.train.forestvo import trainset as vo_trainset
 
 TINY_MODEL = {"d_model": 16, "num_heads": 2, "num_layers": 1, "ff_dim": 32, "coord_norm": "image",
               "positional_encoding": False}
@@ -99,8 +99,8 @@ def test_6d_rotation_round_trip():
 
 def test_synthetic_pair_is_geometrically_exact():
     """Noise-free synthetic matches satisfy the epipolar constraint of the returned NED pose."""
-    conf = {**vo_config.default_conf["data"]["synthetic"], "pixel_noise_px": 0.0, "outlier_ratio": 0.0}
-    coords, T_rel = vo_trainset.synthetic_pair(np.random.default_rng(1), conf)
+    conf = {**synthetic_matches.default_conf, "pixel_noise_px": 0.0, "outlier_ratio": 0.0}
+    coords, T_rel = synthetic_matches.synthetic_pair(np.random.default_rng(1), conf)
     fx, fy, cx, cy = conf["K"]
     C = np.eye(4)
     C[:3, :3] = C_NED2CV

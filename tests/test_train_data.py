@@ -8,14 +8,14 @@ import pytest
 from forestbench.conventions import IGNORED
 from forestbench.errors import ConfigError
 from forestbench.geometry import warp_homography
-from forestbench.train.forestglue import homography
+from forestbench.loaders import augment, homography
 from forestbench.train.forestglue.data import FeatureCache, HomographyFeatureData, collate
 from forestbench.types import Features
 
 
 def _no_augmentation() -> dict:
     """An augmentation config with every probability zero."""
-    return {op: {**c, "p": 0.0} for op, c in homography.augment_default_conf.items()}
+    return {op: {**c, "p": 0.0} for op, c in augment.default_conf.items()}
 
 
 def _coord_image(w=400, h=300):
@@ -80,15 +80,15 @@ def test_difficulty_out_of_range_is_refused():
 
 def test_augment_seeded_and_each_op_acts():
     img = _textured(np.random.default_rng(1))
-    a = homography.photometric_augment(img, np.random.default_rng(5))
-    b = homography.photometric_augment(img, np.random.default_rng(5))
+    a = augment.photometric_augment(img, np.random.default_rng(5))
+    b = augment.photometric_augment(img, np.random.default_rng(5))
     np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(homography.photometric_augment(img, np.random.default_rng(5),
-                                                              _no_augmentation()), img)
-    for op in homography.augment_default_conf:
+    np.testing.assert_array_equal(augment.photometric_augment(img, np.random.default_rng(5),
+                                                           _no_augmentation()), img)
+    for op in augment.default_conf:
         conf = _no_augmentation()
         conf[op]["p"] = 1.0
-        out = homography.photometric_augment(img, np.random.default_rng(3), conf)
+        out = augment.photometric_augment(img, np.random.default_rng(3), conf)
         assert out.shape == img.shape and out.dtype == np.uint8
         assert np.abs(out.astype(int) - img).mean() > 0.05, op
 
@@ -208,7 +208,7 @@ def test_colour_filter_removes_moving_leaf_labels(tmp_path):
 def test_kaiming_random_superpoint_descriptors_are_less_degenerate():
     import torch
 
-    from forestbench.train.forestglue.data import FrozenExtractor
+    from forestbench.train.forestglue.extractor import FrozenExtractor
     from forestbench.types import View
 
     torch.set_num_threads(1)
@@ -298,7 +298,7 @@ def test_frozen_extractor_finds_the_official_aliked_file_in_the_package(tmp_path
     from forestbench.baselines.weights import locate_weight
     from forestbench.cache import file_digest
     from forestbench.errors import WeightsError
-    from forestbench.train.forestglue.data import FrozenExtractor
+    from forestbench.train.forestglue.extractor import FrozenExtractor
 
     try:
         path, _ = locate_weight(spec("aliked-n16.pth"), tmp_path)

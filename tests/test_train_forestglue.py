@@ -105,14 +105,14 @@ def test_aliked_checkpoint_is_benchmarked_by_forestbench_run(tmp_path, forest_ro
     from forestbench.baselines import get_baseline
     from forestbench.cli import main as cli
     from forestbench.loaders import build_tartanair_pairset
-    from forestbench.train.forestglue.homography import read_rgb
+    from forestbench.loaders.frames import read_image
 
     torch.set_num_threads(1)
     out = tmp_path / "run"
     train(_tiny(aliked_weights_dir, forest_frames, train={"epochs": 1}, data={"n_train": 8, "n_val": 4}), out)
     ck = str(out / "best.pt")
     bl = get_baseline("forestglue", checkpoint=ck, max_keypoints=128)
-    img = read_rgb(sorted(forest_frames.iterdir())[0])
+    img = read_image(sorted(forest_frames.iterdir())[0])
     m = bl.match_images(img, img)
     assert m.kpts0.dtype == np.float32 and m.idx0.dtype == np.int64
     # an image against itself: a matcher that starts as mutual nearest neighbour keeps its keypoints
@@ -134,7 +134,7 @@ def test_superpoint_run_via_cli_loads_in_forestglue_baseline(tmp_path, forest_fr
     regular ForestGlue checkpoint that the forestglue baseline benchmarks."""
     from forestbench.baselines import get_baseline
     from forestbench.cli import main as cli
-    from forestbench.train.forestglue.homography import read_rgb
+    from forestbench.loaders.frames import read_image
 
     torch.set_num_threads(1)
     out = tmp_path / "sp"
@@ -160,7 +160,7 @@ def test_superpoint_run_via_cli_loads_in_forestglue_baseline(tmp_path, forest_fr
         cli(again + ["--overwrite", "--resume"])
     assert safe_torch_load(out / "last.pt")["train"]["config"]["data"]["n_train"] == 4
     bl = get_baseline("forestglue", checkpoint=str(out / "best.pt"), max_keypoints=64)
-    img = read_rgb(sorted(forest_frames.iterdir())[0])
+    img = read_image(sorted(forest_frames.iterdir())[0])
     m = bl.match_images(img, img)
     assert m.kpts0.dtype == np.float32 and m.idx0.dtype == np.int64
     assert bl.train_info["config"]["lightglue"]["n_layers"] == 2

@@ -119,17 +119,17 @@ def test_frozen_layers_keep_the_official_weights(weights, pairset, tmp_path):
 
 def test_time_limit_counts_training_only(weights, pairset, tmp_path, monkeypatch):
     """The loop's training clock (what time_limit_s compares with) leaves out the extraction in prepare."""
-    from forestbench.train.forestglue import data
+    from forestbench.train.forestglue import extractor
     from forestbench.train.forestglue import refine as rf
 
     slow = 0.5
-    real_call = data.FrozenExtractor.__call__
+    real_call = extractor.FrozenExtractor.__call__
 
     def slow_call(self, view):
         time.sleep(slow)
         return real_call(self, view)
 
-    monkeypatch.setattr(data.FrozenExtractor, "__call__", slow_call)
+    monkeypatch.setattr(extractor.FrozenExtractor, "__call__", slow_call)
     conf = _conf(weights, pairset, steps=2, val_every=1, train_layers=1)
     t0 = time.perf_counter()
     res = rf.train(conf, tmp_path / "run")

@@ -11,16 +11,16 @@ from forestbench import vo
 from forestbench.conventions import T_to_pose7
 from forestbench.errors import ConfigError, InputError
 from forestbench.metrics.trajectory import evaluate_files, read_pose_file
+from forestbench.loaders import synthetic_matches
 from forestbench.train.forestvo import config as vo_config
 from forestbench.train.forestvo import task as vo_task
-from forestbench.train.forestvo import trainset as vo_trainset
 from forestbench.run.provenance import DEFAULT_THREADS
 from forestbench.types import Matches, View
 
 
 def _synthetic_matches(seed=0, **over):
-    conf = {**vo_config.default_conf["data"]["synthetic"], "pixel_noise_px": 0.0, "outlier_ratio": 0.0, **over}
-    coords, T_rel = vo_trainset.synthetic_pair(np.random.default_rng(seed), conf)
+    conf = {**synthetic_matches.default_conf, "pixel_noise_px": 0.0, "outlier_ratio": 0.0, **over}
+    coords, T_rel = synthetic_matches.synthetic_pair(np.random.default_rng(seed), conf)
     return Matches(coords[:, :2], coords[:, 2:], np.ones(len(coords))), T_rel
 
 

@@ -6,10 +6,11 @@ import copy
 from pathlib import Path
 
 from forestbench.errors import ConfigError
+from forestbench.loaders import homography
 
 from .. import config as train_config
 from .. import loop
-from . import data, heldout, homography, matcher
+from . import data, extractor, heldout, matcher
 
 default_conf = {
     "train": {
@@ -41,30 +42,9 @@ default_conf = {
         "max_steps_per_epoch": 0,  # 0: all batches; >0 caps steps per epoch (quick runs)
         "weights_dir": "",  # folder of official weight files; "" -> $FORESTBENCH_WEIGHTS or default
     },
-    "data": {
-        "kind": "homography",  # "homography" (any image folder) or "depth" (a pair set)
-        "images": "",  # homography: folder of training images (searched recursively)
-        "val_images": "",  # homography: validation folder (another forest / trajectory than data.images)
-        "val_sequences": [],  # homography: trajectories under data.images held out for validation, by name
-        # (path parts relative to data.images, e.g. "P002" or "synthforest/Easy/P002"); one of the two is needed
-        "n_train": 0,  # homography pairs per epoch; 0 = one per image
-        "n_val": 64,  # homography validation pairs
-        "fixed": True,  # homography: same pairs every epoch (features cached once) vs. new ones each epoch
-        "cache": True,  # cache features + labels of fixed data in cache_dir
-        "cache_dir": "",  # feature cache folder; "" = <out>/cache (files are named by config hash, so runs can share one)
-        "pairset": "",  # depth: training pair set (.h5)
-        "val_pairset": "",  # pair set for validation (pose AUC); "" -> no pose validation for homographies
-        "max_pairs": 0,  # depth: use at most this many training pairs (0 = all)
-        "max_val_pairs": 64,  # validation pairs from val_pairset
-        "homography": copy.deepcopy(homography.default_conf),  # homography sampling (see homography.py)
-        "augment": copy.deepcopy(homography.augment_default_conf),  # photometric augmentation (homography.py)
-        "labels": copy.deepcopy(data.label_default_conf),  # depth labels (see data.py)
-        "pos_th_px": 3.0,  # homography positives: mutual nearest within this many pixels
-        "neg_th_px": 5.0,  # homography unmatched: farther than this
-    },
-    "extractor": copy.deepcopy(data.extractor_default_conf),  # frozen extractor (see data.py)
-    "lightglue": copy.deepcopy(matcher.lightglue_default_conf),  # LightGlue architecture (see matcher.py)
-    "superglue": copy.deepcopy(matcher.superglue_default_conf),  # SuperGlue architecture (see matcher.py)
+    "data": copy.deepcopy(data.default_conf),  # training and validation data (see data.py)
+    "extractor": copy.deepcopy(extractor.default_conf),  # frozen extractor (see extractor.py)
+    **copy.deepcopy(matcher.default_conf),  # [lightglue] and [superglue] architectures (see matcher.py)
     "validation": {
         "match_threshold": 0.1,  # LightGlue score threshold of validation matches (SuperGlue uses its own)
         "ransac_th_px": 0.5,  # PoseLib LO-RANSAC threshold for pose AUC (paper: 0.5 px on TartanAir)
@@ -76,7 +56,7 @@ default_conf = {
         "n_pairs": 64,  # held-out homography pairs
         "seed": 12345,  # seed of the held-out homographies and augmentation
         "augment": True,  # apply data.augment to the held-out pairs as to the training pairs
-        "homography": copy.deepcopy(homography.default_conf),  # held-out homographies (see homography.py)
+        "homography": copy.deepcopy(homography.default_conf),  # held-out homographies (loaders/homography.py)
         **copy.deepcopy(heldout.default_conf),  # metrics, MAGSAC and bootstrap (see heldout.py)
     },
 }

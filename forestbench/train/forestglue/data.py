@@ -1,4 +1,4 @@
-"""Training data for ForestGlue: frozen extractors, pair datasets with labels, feature cache, batching.
+"""Training data for ForestGlue: labelled pair datasets on frozen-extractor features, feature cache, batching.
 
 An *item* is one labelled pair of feature sets (numpy):
 
@@ -6,14 +6,16 @@ An *item* is one labelled pair of feature sets (numpy):
     gt_matches0 (N0,) int64, gt_matches1 (N1,) int64 (partner, -1 unmatched, -2 ignored),
     K0, K1 (3, 3), T_0to1 (4, 4) float64 and has_pose (bool) -- identity/False for homographies.
 
-Labels always come from the data layer (``forestbench.loaders.labels``), so training and
-evaluation share one code path. Features come from a frozen extractor, either on the fly or
-from a feature cache (HDF5) keyed by the extractor config hash and the data config hash.
-:func:`collate` pads items to a batch with masks.
+Pairs come from the data layer (``loaders/homography.py`` for homographies of any image folder, a
+pair set for depth) and so do the labels (``forestbench.loaders.labels``): training and evaluation
+share one code path. Features come from a frozen extractor (``extractor.py``), either on the fly or
+from a feature cache (HDF5) keyed by the extractor hash and the data config hash.
+:func:`collate` pads items to a batch with masks. ``default_conf`` is the ``[data]`` table.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 from pathlib import Path
 from typing import Sequence
@@ -21,153 +23,49 @@ from typing import Sequence
 import h5py
 import numpy as np
 import torch
-from kornia.feature import ALIKED
 
-from forestbench.baselines import catalog
-from forestbench.baselines.aliked import aliked_features, build_aliked
-from forestbench.baselines.superpoint import SuperPoint, input_channels, multimodal_from_pretrained, superpoint_features
-from forestbench.baselines.weights import find_weight, safe_torch_load
 from forestbench.cache import atomic_path, check_header, config_hash, file_digest, write_header
 from forestbench.conventions import IGNORED, INDEX_DTYPE, KPTS_DTYPE
 from forestbench.errors import ConfigError, InputError
-from forestbench.loaders import PairSet
+from forestbench.loaders import PairSet, augment, homography
+from forestbench.loaders.homography import HomographyPairs, list_images
 from forestbench.loaders.labels import label_depth, label_homography
 from forestbench.registry import merge_config
 from forestbench.types import Features, View
-
-from .homography import HomographyPairs, list_images
 
 logger = logging.getLogger(__name__)
 
 FEATURE_CACHE_KIND = "forestglue_features"
 FEATURE_CACHE_VERSION = 1
 
-extractor_default_conf = {
-    "name": "aliked",  # "aliked" (kornia, real weights) or "superpoint" (forestbench's multi-modal SuperPoint)
-    "model_name": "aliked-t16",  # ALIKED variant (aliked-t16: 64-D descriptors, aliked-n16: 128-D)
-    "input_mode": "gray",  # SuperPoint input: gray | rgb | rgbd | stereo (ALIKED is always rgb)
-    "weights": None,  # weight file path; None: the official file from the weights dir; "random": seeded random
-    "random_seed": 0,  # seed of "random" weights
-    # SuperPoint's "random" weights: "torch" (PyTorch's default layer init) | "kaiming" (He-normal
-    # convolutions, zero biases; PyTorch's small default gains make the descriptors nearly identical)
-    "random_init": "torch",
-    "max_keypoints": 512,  # top-K keypoints per image (paper: 512 for depth fine-tuning)
-    "detection_threshold": -1.0,  # ALIKED: <= 0 selects top-K mode; SuperPoint: heatmap threshold (0.005 if <= 0)
-    "nms_radius": 2,  # non-maximum suppression radius in pixels (SuperPoint's default is 4)
+default_conf = {
+    "kind": "homography",  # "homography" (any image folder) or "depth" (a pair set)
+    "images": "",  # homography: folder of training images (searched recursively)
+    "val_images": "",  # homography: validation folder (another forest / trajectory than data.images)
+    "val_sequences": [],  # homography: trajectories under data.images held out for validation, by name
+    # (path parts relative to data.images, e.g. "P002" or "synthforest/Easy/P002"); one of the two is needed
+    "n_train": 0,  # homography pairs per epoch; 0 = one per image
+    "n_val": 64,  # homography validation pairs
+    "fixed": True,  # homography: same pairs every epoch (features cached once) vs. new ones each epoch
+    "cache": True,  # cache features + labels of fixed data in cache_dir
+    "cache_dir": "",  # feature cache folder; "" = <out>/cache (files are named by config hash, so runs can share one)
+    "pairset": "",  # depth: training pair set (.h5)
+    "val_pairset": "",  # pair set for validation (pose AUC); "" -> no pose validation for homographies
+    "max_pairs": 0,  # depth: use at most this many training pairs (0 = all)
+    "max_val_pairs": 64,  # validation pairs from val_pairset
+    "homography": copy.deepcopy(homography.default_conf),  # homography sampling (loaders/homography.py)
+    "augment": copy.deepcopy(augment.default_conf),  # photometric augmentation (loaders/augment.py)
+    "labels": {  # depth labels (forestbench.loaders.labels.label_depth)
+        "pos_th_px": 3.0,  # positive: mutual nearest reprojection within this many pixels
+        "neg_th_px": 5.0,  # unmatched: nearest reprojection farther than this (3-5 px is ignored)
+        "occlusion": True,  # reject projections that disagree with the other image's depth
+        "occlusion_rel_tol": 0.1,  # relative depth tolerance of the occlusion check
+        "colour_filter": True,  # drop positives whose RGB difference exceeds colour_th (paper: moving leaves)
+        "colour_th": 10.0,  # Euclidean RGB difference on the 0-255 scale
+    },
+    "pos_th_px": 3.0,  # homography positives: mutual nearest within this many pixels
+    "neg_th_px": 5.0,  # homography unmatched: farther than this
 }
-
-
-#: Values of ``extractor.random_init``.
-RANDOM_INITS = ("torch", "kaiming")
-
-
-def _kaiming_init(model) -> None:
-    """He-normal weights (fan-in, ReLU gain) for every convolution and zero biases, in place."""
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, torch.nn.Conv2d):
-                torch.nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
-                if m.bias is not None:
-                    m.bias.zero_()
-
-
-class FrozenExtractor:
-    """A feature extractor whose weights never train; ``hash`` names its feature caches."""
-
-    def __init__(self, conf: dict | None = None, *, weights_dir=None, device: str = "cpu"):
-        self.conf = merge_config(extractor_default_conf, conf, "extractor")
-        self.device = device
-        name = self.conf["name"]
-        if self.conf["random_init"] not in RANDOM_INITS:
-            raise ConfigError(f"extractor.random_init must be one of {', '.join(RANDOM_INITS)}, "
-                              f"got {self.conf['random_init']!r}")
-        if self.conf["random_init"] != "torch" and (name != "superpoint" or self.conf["weights"] != "random"):
-            raise ConfigError("extractor.random_init applies to SuperPoint with weights = 'random' only "
-                              f"(got name {name!r}, weights {self.conf['weights']!r})")
-        if name == "aliked":
-            self.model, ident = self._build_aliked(weights_dir)
-            self.input_mode = "rgb"
-        elif name == "superpoint":
-            self.model, ident = self._build_superpoint(weights_dir)
-            self.input_mode = self.conf["input_mode"]
-        else:
-            raise ConfigError(f"extractor.name must be 'aliked' or 'superpoint', got {name!r}")
-        self.model.eval().to(device)
-        for p in self.model.parameters():
-            p.requires_grad_(False)
-        self.weights_id = ident
-        self.hash = config_hash({"conf": self.conf, "weights": ident})
-
-    # -- construction ---------------------------------------------------------------------------
-    def _weight_file(self, filename: str, weights_dir) -> Path:
-        if self.conf["weights"]:
-            p = Path(self.conf["weights"]).expanduser()
-            if not p.is_file():
-                raise InputError("extractor weight file not found", path=p)
-            return p
-        return find_weight(catalog.spec(filename), weights_dir)  # the catalog's spec: its sha256, its package file
-
-    def _build_aliked(self, weights_dir):
-        c = self.conf
-        if c["weights"] == "random":
-            torch.manual_seed(int(c["random_seed"]))
-            model = ALIKED(model_name=c["model_name"], max_num_keypoints=int(c["max_keypoints"]),
-                           detection_threshold=float(c["detection_threshold"]), nms_radius=int(c["nms_radius"]))
-            return model, f"random:{c['random_seed']}"
-        path = self._weight_file(f"{c['model_name']}.pth", weights_dir)
-        model = build_aliked(path, c["model_name"], int(c["max_keypoints"]), float(c["detection_threshold"]),
-                             int(c["nms_radius"]))
-        return model, file_digest(path)
-
-    def _build_superpoint(self, weights_dir):
-        c = self.conf
-        th = float(c["detection_threshold"]) if float(c["detection_threshold"]) > 0 else 0.005
-        sp_conf = {"input_channels": input_channels(c["input_mode"]), "max_num_keypoints": int(c["max_keypoints"]),
-                   "detection_threshold": th, "nms_radius": int(c["nms_radius"])}
-        sp_conf = {k: v for k, v in sp_conf.items() if k in SuperPoint.default_conf}
-        if c["weights"] == "random":
-            torch.manual_seed(int(c["random_seed"]))
-            model = SuperPoint(**sp_conf)
-            if c["random_init"] == "kaiming":
-                _kaiming_init(model)
-            return model, f"random:{c['random_seed']}:{c['random_init']}"
-        path = self._weight_file("superpoint_v1.pth", weights_dir)
-        state = safe_torch_load(path)
-        if isinstance(state, dict) and state.get("format") == "forestglue":  # a ForestGlue checkpoint's extractor
-            state = state["extractor"]["state_dict"]
-        if state["conv1a.weight"].shape[1] == 1 and sp_conf["input_channels"] != 1:
-            state = multimodal_from_pretrained(state, c["input_mode"])
-        model = SuperPoint(**sp_conf)
-        model.load_state_dict(state, strict=True)
-        return model, file_digest(path)
-
-    # -- use ------------------------------------------------------------------------------------
-    def __call__(self, view: View) -> Features:
-        if self.conf["name"] == "aliked":
-            f = aliked_features(self.model, view, self.device)
-        else:
-            f = superpoint_features(self.model, view, self.input_mode, self.device)
-        k = int(self.conf["max_keypoints"])
-        if k > 0 and len(f) > k:  # both extractors sort best first
-            f = Features(f.keypoints[:k], f.scores[:k], f.descriptors[:k], f.image_size_wh, f.extra)
-        return f
-
-    @property
-    def descriptor_dim(self) -> int:
-        if self.conf["name"] == "aliked":
-            return 64 if self.conf["model_name"] == "aliked-t16" else 128
-        return int(getattr(self.model, "conf", {}).get("descriptor_dim", 256))
-
-    def checkpoint_entry(self) -> dict:
-        """The "extractor" entry of a ForestGlue checkpoint."""
-        c = self.conf
-        if c["name"] == "aliked":  # kornia ALIKED constructor keywords
-            model_conf = {"model_name": c["model_name"], "max_num_keypoints": int(c["max_keypoints"]),
-                          "detection_threshold": float(c["detection_threshold"]), "nms_radius": int(c["nms_radius"])}
-        else:  # forestbench SuperPoint constructor keywords
-            model_conf = dict(self.model.conf)
-        return {"name": c["name"], "input_mode": self.input_mode, "conf": model_conf,
-                "state_dict": {k: v.detach().cpu() for k, v in self.model.state_dict().items()}}
 
 
 # -- feature cache ---------------------------------------------------------------------------------
@@ -241,76 +139,80 @@ def _features_item(f0: Features, f1: Features, m0, m1, K0=None, K1=None, T_0to1=
 
 
 # -- datasets ----------------------------------------------------------------------------------------
-class HomographyFeatureData:
-    """Labelled feature pairs from :class:`forestbench.train.homography.HomographyPairs`.
+class _FeatureData:
+    """Labelled feature pairs; with a feature cache each item is computed once and read back after."""
+
+    cache = None
+
+    def _open_cache(self, cache_dir, data_conf: dict) -> None:
+        cfg = {"extractor": self.extractor.hash, "data": config_hash(data_conf)}
+        self.cache = FeatureCache(Path(cache_dir) / f"features-{config_hash(cfg)}.h5", cfg)
+
+    def get(self, i: int, epoch: int = 0) -> dict:
+        key = self._key(i, epoch)
+        item = self.cache.get(key) if self.cache is not None else None
+        if item is None:
+            item = self._item(i, epoch)
+            if self.cache is not None:
+                self.cache.put(key, item)
+        return item
+
+
+class HomographyFeatureData(_FeatureData):
+    """Labelled feature pairs from :class:`forestbench.loaders.homography.HomographyPairs`.
 
     ``fixed=True`` uses the same pairs every epoch (features cached once); otherwise epoch e
     draws new homographies and augmentations, extracted on the fly (the paper's setting).
     """
 
-    def __init__(self, pairs, extractor: FrozenExtractor, *, fixed: bool = True, cache_dir=None,
-                 pos_th_px: float = 3.0, neg_th_px: float = 5.0):
+    def __init__(self, pairs, extractor, *, fixed: bool = True, cache_dir=None, pos_th_px: float = 3.0,
+                 neg_th_px: float = 5.0):
         self.pairs, self.extractor, self.fixed = pairs, extractor, bool(fixed)
         self.pos_th_px, self.neg_th_px = float(pos_th_px), float(neg_th_px)
-        self.cache = None
         if cache_dir is not None and self.fixed:
-            data_conf = {"kind": "homography", "images": [str(p) for p in pairs.images], "length": len(pairs),
-                         "homography": pairs.conf, "augment": pairs.augment_conf, "seed": pairs.seed,
-                         "pos_th_px": self.pos_th_px, "neg_th_px": self.neg_th_px}
-            cfg = {"extractor": extractor.hash, "data": config_hash(data_conf)}
-            self.cache = FeatureCache(Path(cache_dir) / f"features-{config_hash(cfg)}.h5", cfg)
+            self._open_cache(cache_dir, {"kind": "homography", "images": [str(p) for p in pairs.images],
+                                         "length": len(pairs), "homography": pairs.conf, "augment": pairs.augment_conf,
+                                         "seed": pairs.seed, "pos_th_px": self.pos_th_px, "neg_th_px": self.neg_th_px})
 
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def get(self, i: int, epoch: int = 0) -> dict:
+    def _key(self, i: int, epoch: int) -> str:
+        return f"{0 if self.fixed else int(epoch)}/{i}"
+
+    def _item(self, i: int, epoch: int) -> dict:
         e = 0 if self.fixed else int(epoch)
-        key = f"{e}/{i}"
-        if self.cache is not None:
-            hit = self.cache.get(key)
-            if hit is not None:
-                return hit
         pair = self.pairs.get(i, e)
         f0 = self.extractor(View(image=pair.image0, name=f"{pair.source}#{e}/{i}/0"))
         f1 = self.extractor(View(image=pair.image1, name=f"{pair.source}#{e}/{i}/1"))
         m0, m1 = label_homography(pair.H_0to1, f0.keypoints, f1.keypoints, f0.image_size_wh, f1.image_size_wh,
                                   pos_th_px=self.pos_th_px, neg_th_px=self.neg_th_px)
-        item = _features_item(f0, f1, m0, m1)
-        item["H_0to1"] = pair.H_0to1
-        if self.cache is not None:
-            self.cache.put(key, item)
-        return item
+        return {**_features_item(f0, f1, m0, m1), "H_0to1": pair.H_0to1}
 
 
-class DepthFeatureData:
+class DepthFeatureData(_FeatureData):
     """Labelled feature pairs from a pair set: depth + pose labels with occlusion check and colour filter."""
 
-    def __init__(self, pairset_path: str | Path, extractor: FrozenExtractor, *, cache_dir=None,
-                 label_conf: dict | None = None, max_pairs: int = 0):
-        self.path = Path(pairset_path)
+    def __init__(self, pairset_path: str | Path, extractor, *, cache_dir=None, label_conf: dict | None = None,
+                 max_pairs: int = 0):
+        self.path, self.extractor = Path(pairset_path), extractor
         self.ps = PairSet.open(self.path)
-        self.extractor = extractor
-        self.label_conf = merge_config(label_default_conf, label_conf, "labels")
+        self.label_conf = merge_config(default_conf["labels"], label_conf, "labels")
         n = len(self.ps)
         self.indices = list(range(n if not max_pairs else min(n, int(max_pairs))))
-        self.cache = None
         if cache_dir is not None:
             # the pair set's own config hash names its content; hashing a multi-GB file would be slow
             ident = getattr(self.ps, "config_hash", None) or file_digest(self.path)
-            data_conf = {"kind": "depth", "pairset": str(self.path.resolve()), "pairset_id": ident,
-                         "labels": self.label_conf, "n": len(self.indices)}
-            cfg = {"extractor": extractor.hash, "data": config_hash(data_conf)}
-            self.cache = FeatureCache(Path(cache_dir) / f"features-{config_hash(cfg)}.h5", cfg)
+            self._open_cache(cache_dir, {"kind": "depth", "pairset": str(self.path.resolve()), "pairset_id": ident,
+                                         "labels": self.label_conf, "n": len(self.indices)})
 
     def __len__(self) -> int:
         return len(self.indices)
 
-    def get(self, i: int, epoch: int = 0) -> dict:
-        key = f"pair/{self.indices[i]}"
-        if self.cache is not None:
-            hit = self.cache.get(key)
-            if hit is not None:
-                return hit
+    def _key(self, i: int, epoch: int) -> str:
+        return f"pair/{self.indices[i]}"
+
+    def _item(self, i: int, epoch: int) -> dict:
         p = self.ps[self.indices[i]]  # views with depth (and the right image when the set has it)
         v0, v1 = self.ps.view(int(p.idx0)), self.ps.view(int(p.idx1))
         if v0.depth is None or v1.depth is None:
@@ -322,20 +224,7 @@ class DepthFeatureData:
                              image1=v1.image if lc["colour_filter"] else None,
                              pos_th_px=lc["pos_th_px"], neg_th_px=lc["neg_th_px"], occlusion=lc["occlusion"],
                              occlusion_rel_tol=lc["occlusion_rel_tol"], colour_th=lc["colour_th"])
-        item = _features_item(f0, f1, m0, m1, p.K0, p.K1, p.T_0to1)
-        if self.cache is not None:
-            self.cache.put(key, item)
-        return item
-
-
-label_default_conf = {
-    "pos_th_px": 3.0,  # positive: mutual nearest reprojection within this many pixels
-    "neg_th_px": 5.0,  # unmatched: nearest reprojection farther than this (3-5 px is ignored)
-    "occlusion": True,  # reject projections that disagree with the other image's depth
-    "occlusion_rel_tol": 0.1,  # relative depth tolerance of the occlusion check
-    "colour_filter": True,  # drop positives whose RGB difference exceeds colour_th (paper: moving leaves)
-    "colour_th": 10.0,  # Euclidean RGB difference on the 0-255 scale
-}
+        return _features_item(f0, f1, m0, m1, p.K0, p.K1, p.T_0to1)
 
 
 # -- batching ---------------------------------------------------------------------------------------
@@ -349,31 +238,22 @@ def collate(items: Sequence[dict], device="cpu") -> dict:
     """
     if not items:
         raise ValueError("collate: empty batch")
-    B = len(items)
-    out = {}
+    B, out = len(items), {}
     for s in ("0", "1"):
         n = max(len(it["kpts" + s]) for it in items)
         D = items[0]["desc" + s].shape[1] if items[0]["desc" + s].ndim == 2 else 0
-        kp = np.zeros((B, n, 2), np.float32)
-        de = np.zeros((B, n, D), np.float32)
-        sc = np.zeros((B, n), np.float32)
-        gt = np.full((B, n), IGNORED, np.int64)
-        mk = np.zeros((B, n), bool)
+        padded = {"kpts": np.zeros((B, n, 2), np.float32), "desc": np.zeros((B, n, D), np.float32),
+                  "scores": np.zeros((B, n), np.float32), "gt_matches": np.full((B, n), IGNORED, np.int64),
+                  "mask": np.zeros((B, n), bool)}
         for b, it in enumerate(items):
             k = len(it["kpts" + s])
-            kp[b] = np.asarray(it["size" + s], np.float32) / 2.0
-            kp[b, :k] = it["kpts" + s]
-            de[b, :k] = it["desc" + s]
-            sc[b, :k] = it["scores" + s]
-            gt[b, :k] = it["gt_matches" + s]
-            mk[b, :k] = True
-        out["kpts" + s] = torch.from_numpy(kp)
-        out["desc" + s] = torch.from_numpy(de)
-        out["scores" + s] = torch.from_numpy(sc)
-        out["gt_matches" + s] = torch.from_numpy(gt)
-        out["mask" + s] = torch.from_numpy(mk)
-        out["size" + s] = torch.from_numpy(np.stack([np.asarray(it["size" + s], np.float32) for it in items]))
-        out["K" + s] = torch.from_numpy(np.stack([np.asarray(it["K" + s], np.float64) for it in items]))
+            padded["kpts"][b] = np.asarray(it["size" + s], np.float32) / 2.0
+            for name in ("kpts", "desc", "scores", "gt_matches"):
+                padded[name][b, :k] = it[name + s]
+            padded["mask"][b, :k] = True
+        out.update({name + s: torch.from_numpy(a) for name, a in padded.items()})
+        for name, dtype in (("size", np.float32), ("K", np.float64)):
+            out[name + s] = torch.from_numpy(np.stack([np.asarray(it[name + s], dtype) for it in items]))
     out["T_0to1"] = torch.from_numpy(np.stack([np.asarray(it["T_0to1"], np.float64) for it in items]))
     out["has_pose"] = torch.tensor([bool(it["has_pose"]) for it in items])
     return {k: v.to(device) for k, v in out.items()}
@@ -384,24 +264,33 @@ def build_datasets(conf: dict, extractor, out: Path):
     """(train data, validation data or None, pose validation data or None)."""
     d, seed = conf["data"], int(conf["train"]["seed"])
     cache_dir = (Path(d["cache_dir"]) if d["cache_dir"] else out / "cache") if d["cache"] else None
-    pose_val = None
-    if d["val_pairset"]:
-        pose_val = DepthFeatureData(d["val_pairset"], extractor, cache_dir=cache_dir, label_conf=d["labels"],
-                                    max_pairs=int(d["max_val_pairs"]))
+
+    def depth(path, max_pairs):
+        return DepthFeatureData(path, extractor, cache_dir=cache_dir, label_conf=d["labels"], max_pairs=int(max_pairs))
+
+    pose_val = depth(d["val_pairset"], d["max_val_pairs"]) if d["val_pairset"] else None
     if d["kind"] == "depth":
         if not d["pairset"]:
             raise ConfigError("data.kind = 'depth' needs data.pairset (a pair set .h5 with depth)")
-        train = DepthFeatureData(d["pairset"], extractor, cache_dir=cache_dir, label_conf=d["labels"],
-                                 max_pairs=int(d["max_pairs"]))
+        train = depth(d["pairset"], d["max_pairs"])
         if pose_val is None:
             logger.warning("no data.val_pairset: validating on the first %d training pairs (not held out)",
                            int(d["max_val_pairs"]))
-        if pose_val is None and int(d["max_val_pairs"]) == int(d["max_pairs"]):
-            pose_val = train
-        elif pose_val is None:
-            pose_val = DepthFeatureData(d["pairset"], extractor, cache_dir=cache_dir, label_conf=d["labels"],
-                                        max_pairs=int(d["max_val_pairs"]))
+            same = int(d["max_val_pairs"]) == int(d["max_pairs"])
+            pose_val = train if same else depth(d["pairset"], d["max_val_pairs"])
         return train, pose_val, pose_val
+    images, val_images = _homography_images(d)
+    aug, hconf = d["augment"], d["homography"]
+    train_pairs = HomographyPairs(images, hconf, seed=seed, augment_conf=aug, length=int(d["n_train"]) or None)
+    val_pairs = HomographyPairs(val_images, hconf, seed=seed + 1_000_003, augment_conf=aug, length=int(d["n_val"]))
+    kw = dict(cache_dir=cache_dir, pos_th_px=float(d["pos_th_px"]), neg_th_px=float(d["neg_th_px"]))
+    train = HomographyFeatureData(train_pairs, extractor, fixed=bool(d["fixed"]), **kw)
+    val = HomographyFeatureData(val_pairs, extractor, fixed=True, **kw)
+    return train, val, pose_val
+
+
+def _homography_images(d: dict) -> tuple[list, list]:
+    """(training images, validation images) of homography data: validation from other sequences."""
     if not d["images"]:
         raise ConfigError("data.kind = 'homography' needs data.images (a folder of images)")
     images, val_images = split_sequences(d["images"], d["val_sequences"])
@@ -415,14 +304,7 @@ def build_datasets(conf: dict, extractor, out: Path):
     if shared:
         raise ConfigError(f"data.val_images shares {len(shared)} frames with the training frames (e.g. "
                           f"{sorted(shared)[0]}): validation must come from other sequences")
-    aug = d["augment"]
-    hconf = d["homography"]
-    train_pairs = HomographyPairs(images, hconf, seed=seed, augment_conf=aug, length=int(d["n_train"]) or None)
-    val_pairs = HomographyPairs(val_images, hconf, seed=seed + 1_000_003, augment_conf=aug, length=int(d["n_val"]))
-    kw = dict(cache_dir=cache_dir, pos_th_px=float(d["pos_th_px"]), neg_th_px=float(d["neg_th_px"]))
-    train = HomographyFeatureData(train_pairs, extractor, fixed=bool(d["fixed"]), **kw)
-    val = HomographyFeatureData(val_pairs, extractor, fixed=True, **kw)
-    return train, val, pose_val
+    return images, val_images
 
 
 def split_sequences(root, names, *, key: str = "data.val_sequences", need_rest: bool = True) -> tuple[list, list]:

@@ -24,20 +24,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 
 from forestbench.baselines.forestglue import build_matcher as build_trained_matcher
 from forestbench.cache import atomic_path
 from forestbench.errors import ConfigError
+from forestbench.loaders.homography import HomographyPairs
 from forestbench.metrics import bootstrap
 from forestbench.metrics.ranking import (corner_error, estimate_homography, homography_metrics, judge, mnn_ratio,
                                          mnn_similarity, mutual_best, ranking_metrics)
 from forestbench.registry import merge_config
 
 from .. import checkpoint
-from .data import FrozenExtractor, HomographyFeatureData, collate, split_sequences
-from .homography import HomographyPairs
-from .matcher import build_matcher, forward, init_matcher
+from .data import HomographyFeatureData, collate, split_sequences
+from .extractor import FrozenExtractor
+from .matcher import forward, initial_models
 
 logger = logging.getLogger(__name__)
 
@@ -67,6 +69,9 @@ class MethodMatches:
     idx1: list = field(default_factory=list)
     score: list = field(default_factory=list)
     keep: list = field(default_factory=list)
+
+    def add(self, idx0, idx1, score, keep) -> None:
+        self.idx0.append(idx0), self.idx1.append(idx1), self.score.append(score), self.keep.append(keep)
 
 
 # -- bootstrap --------------------------------------------------------------------------------------
@@ -133,8 +138,6 @@ def evaluate_matches(matches: dict, items: list, frames: list, conf: dict | None
     frames: the source frame of each pair (bootstrap unit). Gains of the first method over each
     other method (``gain_vs_<other>:<metric>``) use the same resamples.
     """
-    import pandas as pd
-
     conf = merge_config(default_conf, conf, "evaluation")
     if len(items) != len(frames):
         raise ValueError(f"evaluate_matches: {len(items)} pairs but {len(frames)} source frames")
@@ -186,7 +189,7 @@ def lightglue_mutual_matches(model, items, train_conf: dict, threshold: float, b
                 n0, n1 = len(it["kpts0"]), len(it["kpts1"])
                 i0, i1, s = mutual_best(la[b, :n0, :n1])
                 s = np.exp(s)
-                mm.idx0.append(i0), mm.idx1.append(i1), mm.score.append(s), mm.keep.append(s >= threshold)
+                mm.add(i0, i1, s, s >= threshold)
     return mm
 
 
@@ -200,7 +203,7 @@ def descriptor_matches(items, kind: str, ratio_th: float = 0.8) -> MethodMatches
         else:
             i0, i1, s = mnn_ratio(it["desc0"], it["desc1"])
             keep = -s <= float(ratio_th)
-        mm.idx0.append(i0), mm.idx1.append(i1), mm.score.append(s), mm.keep.append(keep)
+        mm.add(i0, i1, s, keep)
     return mm
 
 
@@ -215,18 +218,11 @@ def load_trained(path) -> tuple:
 
 
 def step0_model(train_conf: dict):
-    """The matcher as ``train()`` builds it before its first step: same seed, then the extractor
-    (whose construction draws random numbers too), then the matcher and its init."""
-    t = train_conf["train"]
-    if t["init"] == "scratch":
+    """The matcher as ``train()`` builds it before its first step (:func:`matcher.initial_models`)."""
+    if train_conf["train"]["init"] == "scratch":
         raise ConfigError("the step-0 control of init = 'scratch' is the pre-training's checkpoint; evaluate "
                           "with init = 'checkpoint' and its best.pt instead")
-    torch.manual_seed(int(t["seed"]))
-    weights_dir = t["weights_dir"] or None
-    extractor = FrozenExtractor(train_conf["extractor"], weights_dir=weights_dir)
-    model, _ = build_matcher(train_conf, extractor.descriptor_dim)
-    init_matcher(model, train_conf, extractor, weights_dir)
-    return model.eval()
+    return initial_models(train_conf)[1].eval()
 
 
 def run_methods(trained, untrained, items, train_conf: dict, conf: dict | None = None, device: str = "cpu") -> dict:

@@ -3,6 +3,7 @@
 :func:`build_matcher` builds LightGlue or SuperGlue through their one builder each
 (``baselines/lightglue.py``, ``baselines/superglue.py``); :func:`init_matcher` loads the initial
 weights per ``train.init``; :func:`forward` is the training forward of either matcher.
+``default_conf`` holds the ``[lightglue]`` and ``[superglue]`` tables of a training config.
 
 kornia's ``LightGlue.forward`` is an inference path (early stopping, point pruning,
 one log-assignment). Training needs deep supervision, so :func:`train_forward` runs the
@@ -18,26 +19,33 @@ import logging
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
+from kornia.feature.lightglue import filter_matches, normalize_keypoints
+from torch import nn
+from torch.utils.checkpoint import checkpoint as recompute
 
 from forestbench.baselines import lightglue as lightglue_home
 from forestbench.baselines.superglue import SUPERGLUE_WEIGHTS, build_superglue
 from forestbench.baselines.weights import find_weight, load_state_dict_strict, safe_torch_load
-from forestbench.errors import ConfigError, InputError, WeightsError
+from forestbench.errors import ConfigError, WeightsError
+
+from .. import checkpoint
+from .extractor import FrozenExtractor
 
 logger = logging.getLogger(__name__)
 
-#: The ``[lightglue]`` table of a training config: the one LightGlue config of ``baselines/lightglue.py``
-#: (kornia keywords; defaults = the official v0.1 architecture for SuperPoint; ALIKED-t16 needs input_dim 64).
-lightglue_default_conf = dict(lightglue_home.default_conf)
-
-#: The ``[superglue]`` table of a training config.
-superglue_default_conf = {
-    "descriptor_dim": 256,  # must equal the extractor's descriptor size
-    "n_layers": 9,  # self+cross layer pairs (official: 9)
-    "keypoint_encoder": [32, 64, 128, 256],  # hidden widths of the keypoint encoder
-    "num_heads": 4,  # attention heads
-    "sinkhorn_iterations": 100,  # Sinkhorn iterations of the optimal transport
-    "match_threshold": 0.2,  # assignment probability threshold at inference
+default_conf = {
+    # the one LightGlue config of baselines/lightglue.py (kornia keywords, each commented there; defaults:
+    # the official v0.1 architecture for SuperPoint; ALIKED-t16 needs input_dim 64)
+    "lightglue": dict(lightglue_home.default_conf),
+    "superglue": {
+        "descriptor_dim": 256,  # must equal the extractor's descriptor size
+        "n_layers": 9,  # self+cross layer pairs (official: 9)
+        "keypoint_encoder": [32, 64, 128, 256],  # hidden widths of the keypoint encoder
+        "num_heads": 4,  # attention heads
+        "sinkhorn_iterations": 100,  # Sinkhorn iterations of the optimal transport
+        "match_threshold": 0.2,  # assignment probability threshold at inference
+    },
 }
 
 #: Fill for padded entries of the similarity matrix: exp() of it is 0 even in float16.
@@ -64,8 +72,6 @@ def residual_identity_init(model, *, temperature: float = 0.1, matchability_bias
     Token-confidence heads keep kornia's initialisation (they only steer inference-time
     early stopping). The gradients of the zeroed layers are not zero, so all of it trains.
     """
-    import torch.nn as nn
-
     if float(temperature) <= 0:
         raise ConfigError(f"train.init_temperature must be > 0, got {temperature}")
     if isinstance(model.input_proj, nn.Linear):
@@ -98,8 +104,6 @@ def masked_log_assignment(head, desc0: torch.Tensor, desc1: torch.Tensor, mask0:
     before the two softmaxes so that real keypoints never share mass with padding.
     desc0: (B, M, D), desc1: (B, N, D), masks (B, M) / (B, N) bool.
     """
-    import torch.nn.functional as F
-
     d = desc0.shape[-1]
     md0 = head.final_proj(desc0) / d ** 0.25
     md1 = head.final_proj(desc1) / d ** 0.25
@@ -123,27 +127,35 @@ def train_forward(model, data: dict, *, checkpointing: bool = False) -> dict:
     size0, size1 (B, 2) image (W, H); optional mask0 (B, M), mask1 (B, N) bool (True = real).
     Returns {"log_assignment": [L x (B, M+1, N+1)], "tokens": [(L-1) x ((B, M), (B, N))]}.
     """
-    from kornia.feature.lightglue import normalize_keypoints
-
-    mask0, mask1 = data.get("mask0"), data.get("mask1")
-    if mask0 is not None and mask1 is not None and bool(mask0.all()) and bool(mask1.all()):
-        mask0 = mask1 = None  # no padding: the unmasked attention is faster
-    k0 = normalize_keypoints(data["kpts0"], data["size0"])
-    k1 = normalize_keypoints(data["kpts1"], data["size1"])
-    pe_dtype = model.posenc.Wr.weight.dtype
-    enc0, enc1 = model.posenc(k0.to(pe_dtype)), model.posenc(k1.to(pe_dtype))
+    enc0, enc1 = positional_encodings(model, data)
     desc0 = model.input_proj(data["desc0"].contiguous())
     desc1 = model.input_proj(data["desc1"].contiguous())
+    return layers_forward(model, desc0, desc1, enc0, enc1, data.get("mask0"), data.get("mask1"),
+                          checkpointing=checkpointing)
+
+
+def positional_encodings(model, data: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """LightGlue's rotary encodings of both images' keypoints (normalised by their image sizes)."""
+    dtype = model.posenc.Wr.weight.dtype
+    return tuple(model.posenc(normalize_keypoints(data[f"kpts{s}"], data[f"size{s}"]).to(dtype)) for s in "01")
+
+
+def layers_forward(model, desc0, desc1, enc0, enc1, mask0=None, mask1=None, *, start: int = 0,
+                   checkpointing: bool = False) -> dict:
+    """Transformer layers ``start, start + 1, ...`` of a kornia LightGlue on hidden states (B, M, D), (B, N, D).
+
+    Returns {"log_assignment": [one per layer run], "tokens": [one per layer run but the last layer]}.
+    """
+    if mask0 is not None and mask1 is not None and bool(mask0.all()) and bool(mask1.all()):
+        mask0 = mask1 = None  # no padding: the unmasked attention is faster
     # kornia's masked attention broadcasts (B, 1, M, 1) masks to (B, heads, M, N)
     am0 = None if mask0 is None else mask0[:, None, :, None]
     am1 = None if mask1 is None else mask1[:, None, :, None]
-    las, tokens = [], []
-    n_layers = len(model.transformers)
-    for i, layer in enumerate(model.transformers):
+    las, tokens, n_layers = [], [], len(model.transformers)
+    for i in range(start, n_layers):
+        layer = model.transformers[i]
         if checkpointing and torch.is_grad_enabled():
-            from torch.utils.checkpoint import checkpoint
-
-            desc0, desc1 = checkpoint(layer, desc0, desc1, enc0, enc1, am0, am1, use_reentrant=False)
+            desc0, desc1 = recompute(layer, desc0, desc1, enc0, enc1, am0, am1, use_reentrant=False)
         else:
             desc0, desc1 = layer(desc0, desc1, enc0, enc1, mask0=am0, mask1=am1)
         las.append(masked_log_assignment(model.log_assignment[i], desc0, desc1, mask0, mask1))
@@ -157,8 +169,6 @@ def extract_matches(la: torch.Tensor, threshold: float) -> tuple[torch.Tensor, t
 
     Returns matches0 (B, M) int64 (-1 unmatched), matches1 (B, N), scores0 (B, M) float32.
     """
-    from kornia.feature.lightglue import filter_matches
-
     m0, m1, s0, _ = filter_matches(la, threshold)
     return m0.long(), m1.long(), s0.float()
 
@@ -197,13 +207,8 @@ def build_matcher(conf: dict, input_dim: int, device: str = "cpu"):
     return build_superglue(mc, where="superglue", unknown="error").to(device), mc
 
 
-def official_lightglue_features(conf: dict) -> str:
-    """The feature whose official LightGlue file train.init = "official" starts from."""
-    return {"superpoint": "superpoint", "aliked": "aliked"}[conf["extractor"]["name"]]
-
-
 def _check_official_architecture(mc: dict, conf: dict) -> None:
-    features = official_lightglue_features(conf)
+    features = conf["extractor"]["name"]  # the official LightGlue file of that feature
     official = lightglue_home.official_conf(features)
     wrong = {k: mc[k] for k in ("input_dim", "descriptor_dim", "n_layers", "num_heads") if mc[k] != official[k]}
     if wrong:
@@ -223,7 +228,7 @@ def official_matcher_state(conf: dict, weights_dir) -> tuple[Path, dict]:
     file is a WeightsError naming it, where it is published and where to put it.
     """
     lightglue = conf["train"]["matcher"] == "lightglue"
-    spec = lightglue_home.lightglue_weight_spec(official_lightglue_features(conf)) if lightglue else SUPERGLUE_WEIGHTS["outdoor"]
+    spec = lightglue_home.lightglue_weight_spec(conf["extractor"]["name"]) if lightglue else SUPERGLUE_WEIGHTS["outdoor"]
     try:
         path = find_weight(spec, weights_dir)
     except WeightsError as exc:
@@ -250,16 +255,23 @@ def init_matcher(model, conf: dict, extractor, weights_dir) -> str:
         return f"official:{path.name}"
     # checkpoint (also the second stage of scratch)
     path = Path(t["init_checkpoint"])
-    if not path.is_file():
-        raise InputError("train.init_checkpoint not found (needed by init = 'checkpoint')", path=path)
-    ck = safe_torch_load(path)
-    if not isinstance(ck, dict) or ck.get("format") != "forestglue":
-        raise InputError("not a ForestGlue checkpoint (key 'format' != 'forestglue')", path=path)
+    ck = checkpoint.load(path, "forestglue")
     if ck["matcher"]["type"] != t["matcher"]:
         raise ConfigError(f"{path}: checkpoint matcher is {ck['matcher']['type']!r} but train.matcher is "
                           f"{t['matcher']!r}")
     _load_matcher_state(model, ck["matcher"]["state_dict"], path)
     return f"checkpoint:{path}"
+
+
+def initial_models(conf: dict, device: str = "cpu") -> tuple:
+    """(frozen extractor, matcher, matcher conf, provenance) as training builds them before its first step:
+    seeded, then the extractor (whose construction draws random numbers too), then the matcher and its init."""
+    t = conf["train"]
+    torch.manual_seed(int(t["seed"]))
+    weights_dir = t["weights_dir"] or None
+    extractor = FrozenExtractor(conf["extractor"], weights_dir=weights_dir, device=device)
+    model, matcher_conf = build_matcher(conf, extractor.descriptor_dim, device)
+    return extractor, model, matcher_conf, init_matcher(model, conf, extractor, weights_dir)
 
 
 def freeze_parameters(model, prefixes) -> int:

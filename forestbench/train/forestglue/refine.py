@@ -40,13 +40,13 @@ from tqdm import tqdm
 from forestbench.cache import atomic_path, file_digest
 from forestbench.errors import ConfigError
 from forestbench.loaders import PairSet
+from forestbench.loaders.homography import HomographyPairs, list_images
 
 from .. import checkpoint, ddp, loop
 from .. import config as train_config
 from . import config as fg_config
 from .data import DepthFeatureData, HomographyFeatureData, collate
-from .homography import HomographyPairs, list_images
-from .matcher import freeze_parameters, masked_log_assignment, official_matcher_state
+from .matcher import freeze_parameters, layers_forward, official_matcher_state, positional_encodings
 from .task import ForestGlueTask, compute_loss, save_checkpoint, validate
 
 logger = logging.getLogger(__name__)
@@ -138,19 +138,11 @@ def prefix_parameter_names(model, n_frozen: int) -> list[str]:
     return names
 
 
-def _encodings(model, kpts0, kpts1, size0, size1):
-    from kornia.feature.lightglue import normalize_keypoints
-
-    dt = model.posenc.Wr.weight.dtype
-    return (model.posenc(normalize_keypoints(kpts0, size0).to(dt)),
-            model.posenc(normalize_keypoints(kpts1, size1).to(dt)))
-
-
 def prefix_forward(model, item: dict, n_frozen: int, device: str) -> tuple:
     """(hidden0 (N0, D), hidden1 (N1, D)) tensors: one pair through the first ``n_frozen`` layers."""
     with torch.no_grad():
-        b = collate([_collatable(item)], device)
-        enc0, enc1 = _encodings(model, b["kpts0"], b["kpts1"], b["size0"], b["size1"])
+        b = collate([item], device)
+        enc0, enc1 = positional_encodings(model, b)
         d0, d1 = model.input_proj(b["desc0"].contiguous()), model.input_proj(b["desc1"].contiguous())
         for layer in list(model.transformers)[:n_frozen]:
             d0, d1 = layer(d0, d1, enc0, enc1)
@@ -158,10 +150,7 @@ def prefix_forward(model, item: dict, n_frozen: int, device: str) -> tuple:
 
 
 def suffix_forward(model, batch: dict, hidden: list, n_frozen: int) -> dict:
-    """The trained layers on cached hidden states: ``matcher.train_forward`` from layer ``n_frozen`` on.
-
-    Returns {"log_assignment": [one per trained layer], "tokens": [one per trained layer but the last]}.
-    """
+    """The trained layers on cached hidden states: ``matcher.layers_forward`` from layer ``n_frozen`` on."""
     mask0, mask1 = batch["mask0"], batch["mask1"]
     B, M, N = mask0.shape[0], mask0.shape[1], mask1.shape[1]
     D, dt = hidden[0][0].shape[-1], hidden[0][0].dtype
@@ -169,24 +158,9 @@ def suffix_forward(model, batch: dict, hidden: list, n_frozen: int) -> dict:
     d1 = torch.zeros((B, N, D), dtype=dt, device=mask0.device)
     for b, (h0, h1) in enumerate(hidden):
         d0[b, :len(h0)], d1[b, :len(h1)] = h0, h1
-    if bool(mask0.all()) and bool(mask1.all()):
-        mask0 = mask1 = None  # no padding: the unmasked attention is faster
     with torch.no_grad():
-        enc0, enc1 = _encodings(model, batch["kpts0"], batch["kpts1"], batch["size0"], batch["size1"])
-    am0 = None if mask0 is None else mask0[:, None, :, None]
-    am1 = None if mask1 is None else mask1[:, None, :, None]
-    las, tokens, n = [], [], len(model.transformers)
-    for i in range(n_frozen, n):
-        d0, d1 = model.transformers[i](d0, d1, enc0, enc1, mask0=am0, mask1=am1)
-        las.append(masked_log_assignment(model.log_assignment[i], d0, d1, mask0, mask1))
-        if i < n - 1:
-            tokens.append(model.token_confidence[i](d0, d1))
-    return {"log_assignment": las, "tokens": tokens}
-
-
-def _collatable(item: dict) -> dict:
-    """The item without the keys ``collate`` does not read (homography items carry an H_0to1)."""
-    return {k: v for k, v in item.items() if k != "H_0to1"}
+        enc0, enc1 = positional_encodings(model, batch)
+    return layers_forward(model, d0, d1, enc0, enc1, mask0, mask1, start=n_frozen)
 
 
 def weight_drift(model, theta0: dict) -> float:
@@ -305,7 +279,7 @@ class RefineTask(ForestGlueTask):
         sizes = {s: len(d) for s, d in self.data.items() if d is not None}
         for step in range(epoch * spe, min(int(r["steps"]), (epoch + 1) * spe)):
             keys = batch_indices(self.conf, step, sizes)
-            batch = collate([_collatable(self.data[s].get(i)) for s, i in keys], self.device)
+            batch = collate([self.data[s].get(i) for s, i in keys], self.device)
             batch["hidden"] = [self.hidden[k] for k in keys] if self.n_frozen else None
             yield batch
 

@@ -32,9 +32,9 @@ from forestbench.metrics.pose import pose_auc, pose_error
 
 from .. import checkpoint, ddp, loop
 from .config import RESUMABLE, load_config, lr_at
-from .data import FeatureCache, FrozenExtractor, build_datasets, collate
+from .data import FeatureCache, build_datasets, collate
 from .losses import epipolar_hinge, lightglue_loss, superglue_nll
-from .matcher import build_matcher, forward, freeze_parameters, init_matcher, predict_matches
+from .matcher import forward, freeze_parameters, initial_models, predict_matches
 
 logger = logging.getLogger(__name__)
 
@@ -149,11 +149,7 @@ class ForestGlueTask(loop.Task):
         self.device = dist.device(str(t["device"]))
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError("train.device is cuda but no CUDA device is available")
-        torch.manual_seed(int(t["seed"]))
-        weights_dir = t["weights_dir"] or None
-        self.extractor = FrozenExtractor(self.conf["extractor"], weights_dir=weights_dir, device=self.device)
-        self.matcher, self.matcher_conf = build_matcher(self.conf, self.extractor.descriptor_dim, self.device)
-        self.provenance = init_matcher(self.matcher, self.conf, self.extractor, weights_dir)
+        self.extractor, self.matcher, self.matcher_conf, self.provenance = initial_models(self.conf, self.device)
         freeze_parameters(self.matcher, t["frozen_prefixes"])
         conf = self.conf
         return ddp.ForwardModule(self.matcher, lambda model, batch: forward(model, batch, conf)).train()

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
+
+from forestbench.loaders import synthetic_matches
 
 from .. import config as train_config
 from .. import loop
@@ -37,16 +40,7 @@ default_conf: dict = {
         "synthetic": {
             "n_train": 20000,  # training pairs
             "n_val": 1000,  # held-out pairs (another seed)
-            "min_points": 64,  # 3D points per pair before visibility filtering
-            "max_points": 256,  # 3D points per pair at most
-            "depth_range_m": [2.0, 40.0],  # depth of the points in camera i (log-uniform)
-            "speed_range_m": [0.2, 1.2],  # forward step length per frame
-            "lateral_std": 0.2,  # sideways/vertical step, as a fraction of the forward step
-            "rot_std_deg": [1.0, 1.5, 3.0],  # roll, pitch, yaw std per frame (NED x, y, z)
-            "pixel_noise_px": 0.5,  # Gaussian noise on matched pixels
-            "outlier_ratio": 0.05,  # share of matches replaced by random pixels
-            "K": [320.0, 320.0, 320.0, 240.0],  # fx fy cx cy (TartanAir)
-            "image_size_wh": [640, 480],  # image size of the projections
+            **copy.deepcopy(synthetic_matches.default_conf),  # the generator (loaders/synthetic_matches.py)
         },
     },
 }

@@ -1,11 +1,9 @@
-"""ForestVO's training data: synthetic correspondences, the trainset builder and the (train, val) split.
+"""ForestVO's training data: the sources, the trainset builder and the (train, val) split.
 
 Data sources (``data.source``):
 
-* ``"synthetic"``: synthetic correspondences, exact and fast. Random 3D points in front
-  of camera i, a smooth random motion to camera i+1 (mostly forward, small yaw/pitch/roll),
-  both projected with TartanAir's intrinsics, pixel noise and a few outliers. Every
-  sample is generated from ``seed`` and its index, so a resumed run sees the same data.
+* ``"synthetic"``: synthetic correspondences (``loaders/synthetic_matches.py``), exact and fast;
+  sample k of a split depends only on (seed, k), so a resumed run sees the same data.
 * ``"trajectories"``: TartanAir-layout trajectory folders (real or synthetic forests) under
   ``data.roots``; a registry matcher (default: the paper's ``superpoint-lightglue``) is run on
   consecutive frames, each frame's features extracted once, and the matched coordinates
@@ -28,63 +26,16 @@ from tqdm import tqdm
 
 from forestbench.baselines import get_baseline
 from forestbench.cache import atomic_path, canonical_json, check_header, config_hash, write_header
-from forestbench.conventions import C_NED2CV, inv_T
+from forestbench.conventions import inv_T
 from forestbench.errors import CacheExistsError, ConfigError, InputError
 from forestbench.loaders.frames import read_image
 from forestbench.loaders.sequence import synthetic_K
+from forestbench.loaders.synthetic_matches import synthetic_samples
 from forestbench.loaders.tartanair import find_trajectories, read_trajectory
 from forestbench.types import View
 
 TRAINSET_KIND = "vo_trainset"
 TRAINSET_SCHEMA = 1
-
-
-# -- samples ----------------------------------------------------------------------------------
-def _rot_xyz(angles_rad: np.ndarray) -> np.ndarray:
-    """Rotation from roll, pitch, yaw about x, y, z (applied z-y-x: R = Rz @ Ry @ Rx)."""
-    r, p, y = angles_rad
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
-
-
-def synthetic_pair(rng: np.random.Generator, conf: dict) -> tuple[np.ndarray, np.ndarray]:
-    """One synthetic sample: coords (M, 4) float32 pixels and T_rel (4, 4) NED (camera 1 in camera 0)."""
-    fx, fy, cx, cy = conf["K"]
-    w, h = conf["image_size_wh"]
-    speed = rng.uniform(*conf["speed_range_m"])
-    t_ned = np.array([speed, *(rng.normal(0.0, conf["lateral_std"] * speed, 2))])
-    R_ned = _rot_xyz(np.radians(rng.normal(0.0, 1.0, 3) * np.asarray(conf["rot_std_deg"])))
-    T_rel = np.eye(4)
-    T_rel[:3, :3], T_rel[:3, 3] = R_ned, t_ned
-    # Points live in camera 0's OpenCV frame; camera 1 is reached with inv(T_rel) in OpenCV axes.
-    C = np.eye(4)
-    C[:3, :3] = C_NED2CV
-    T_0to1_cv = inv_T(C @ T_rel @ C.T)
-    n = int(rng.integers(conf["min_points"], conf["max_points"] + 1))
-    lo, hi = np.log(conf["depth_range_m"])
-    z = np.exp(rng.uniform(lo, hi, n))
-    uv0 = rng.uniform([0, 0], [w, h], (n, 2))
-    X0 = np.stack([(uv0[:, 0] - cx) / fx * z, (uv0[:, 1] - cy) / fy * z, z], axis=1)
-    X1 = X0 @ T_0to1_cv[:3, :3].T + T_0to1_cv[:3, 3]
-    z1 = X1[:, 2]
-    ok = z1 > 0.1
-    uv1 = np.stack([fx * X1[:, 0] / np.where(ok, z1, 1) + cx, fy * X1[:, 1] / np.where(ok, z1, 1) + cy], axis=1)
-    ok &= (uv1[:, 0] >= 0) & (uv1[:, 0] < w) & (uv1[:, 1] >= 0) & (uv1[:, 1] < h)
-    uv0, uv1 = uv0[ok], uv1[ok]
-    noise = conf["pixel_noise_px"]
-    uv0 = uv0 + rng.normal(0, noise, uv0.shape)
-    uv1 = uv1 + rng.normal(0, noise, uv1.shape)
-    out = rng.random(len(uv1)) < conf["outlier_ratio"]
-    uv1[out] = rng.uniform([0, 0], [w, h], (int(out.sum()), 2))
-    return np.concatenate([uv0, uv1], axis=1).astype(np.float32), T_rel
-
-
-def synthetic_samples(n: int, seed: int, conf: dict) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``n`` synthetic samples; sample k depends only on (seed, k)."""
-    return [synthetic_pair(np.random.default_rng([seed, k]), conf) for k in range(n)]
 
 
 def targets(T_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
