@@ -57,7 +57,7 @@ def evaluate_splits(checkpoint, conf: dict, work: Path, n_pairs: int):
     import pandas as pd
 
     from forestbench.train.forestglue import heldout as ev
-    from forestbench.train.forestglue.data import split_sequences
+    from forestbench.loaders.homography import split_sequences
     from forestbench.train.forestglue.extractor import FrozenExtractor
 
     extractor = FrozenExtractor(conf["extractor"], weights_dir=conf["train"]["weights_dir"] or None)

@@ -243,7 +243,7 @@ def _trajectories(root, names=("P000", "P001", "P002"), n=2):
 
 
 def test_validation_sequences_are_held_out_by_name(tmp_path):
-    from forestbench.train.forestglue.data import split_sequences
+    from forestbench.loaders.homography import split_sequences
 
     root = _trajectories(tmp_path)
     train, val = split_sequences(root, ["P002"])

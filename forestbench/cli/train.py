@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import importlib
 
+from forestbench.registry import parse_set_args
+
 #: model -> (module with load_config, module with train) under forestbench.train
 TRAINERS = {"forestvo": ("forestvo.config", "forestvo.task"), "forestglue": ("forestglue.config", "forestglue.task"),
             "forestglue-refine": ("forestglue.refine", "forestglue.refine")}
@@ -51,7 +53,6 @@ def register(sub) -> None:
 
 def _run(args) -> int:
     # deferred: torch and the trainers load only when `forestbench train` runs (`forestbench --help` stays fast)
-    from forestbench.registry import parse_set_args
     from forestbench.train import ddp
 
     config_module, task_module = TRAINERS[args.model]

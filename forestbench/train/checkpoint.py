@@ -27,8 +27,6 @@ from forestbench.baselines.weights import safe_torch_load
 from forestbench.cache import atomic_path, canonical_json, config_hash
 from forestbench.errors import ConfigError, InputError
 
-from .config import pop_key
-
 RESUME_FORMAT = "forestbench_resume"
 
 
@@ -50,11 +48,21 @@ def load(path: str | Path, fmt: str, device: str = "cpu") -> dict:
     return ck
 
 
+def _drop(conf: dict, dotted: str) -> None:
+    node = conf
+    *parents, last = dotted.split(".")
+    for k in parents:
+        node = node.get(k, {})
+        if not isinstance(node, dict):
+            return
+    node.pop(last, None)
+
+
 def run_identity(conf: dict, resumable) -> dict:
     """{"hash", "config"}: the config without the ``resumable`` dotted keys, and its hash."""
     c = json_safe(copy.deepcopy(conf))
     for key in resumable:
-        pop_key(c, key)
+        _drop(c, key)
     return {"hash": config_hash(c), "config": c}
 
 

@@ -25,8 +25,7 @@ def _get(conf: dict, dotted: str):
     return node, True
 
 
-def pop_key(conf: dict, dotted: str):
-    """Remove the value at ``dotted`` (a.b.c) if present; returns it (None if absent)."""
+def _pop(conf: dict, dotted: str):
     *parents, last = dotted.split(".")
     node = conf
     for k in parents:
@@ -44,7 +43,7 @@ def check_moved(conf: dict, moved: dict, what: str) -> None:
 def merge(base: dict, over: dict, what: str, free: tuple = ()) -> dict:
     """``over`` onto ``base``: unknown keys refused except inside the ``free`` dotted tables."""
     over = copy.deepcopy(over)
-    loose = {key: pop_key(over, key) for key in free}
+    loose = {key: _pop(over, key) for key in free}
     out = merge_config(base, over, what)
     for key, value in loose.items():
         if value is None:

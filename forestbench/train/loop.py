@@ -16,7 +16,8 @@ A task supplies the model and owns its loss (as in glue-factory's trainer):
   varies it per step);
 * ``loss(model, batch)`` -> {name: scalar tensor}; ``"total"`` is backpropagated;
 * ``validate(model)`` -> {metric: float} (rank 0);
-* ``export(model, path, info)``: the loadable checkpoint (``last.pt`` / ``best.pt``).
+* ``export(model, path, info)``: the loadable checkpoint (``last.pt`` / ``best.pt``);
+* ``close()``: release what ``prepare`` opened (feature caches); :func:`fit` calls it however it ends.
 
 Files in ``out`` (rank 0 writes them): ``config.json``, ``train.log``, ``metrics.csv`` /
 ``metrics.parquet`` (one row per epoch), ``last.pt``, ``best.pt``, ``resume.pt``.
@@ -109,6 +110,9 @@ class Task:
     def load_state_dict(self, state: dict) -> None:
         pass
 
+    def close(self) -> None:
+        pass
+
 
 @dataclass
 class _State:
@@ -138,6 +142,7 @@ def fit(task: Task, conf: dict, out: str | Path, *, resume: bool = False, overwr
     try:
         return _fit(task, conf, out, dist, resume)
     finally:
+        task.close()
         if handler is not None:
             logging.getLogger("forestbench").removeHandler(handler)
             handler.close()

@@ -1,8 +1,8 @@
 """ForestGlue: LightGlue / SuperGlue trained on forest data on frozen-extractor features.
 
-``config`` (default_conf, load_config), ``homography`` (pairs + photometric augmentation),
-``data`` (frozen extractors, labelled feature datasets, feature cache, collate), ``matcher``
-(builders, initialisations, training forward), ``losses``, ``task`` (the loop's task and
+``config`` (default_conf, load_config), ``extractor`` (the frozen extractor), ``data`` (labelled
+feature datasets on homography pairs or pair sets, feature cache, collate), ``matcher`` (builders,
+initialisations, training forward), ``losses``, ``task`` (the loop's task and
 ``train``), ``heldout`` (evaluation of a checkpoint against its controls), ``pose_pairs`` (synthetic
 forest pose pair sets), ``refine`` (refining a pretrained matcher on pose pairs: ``RefineTask``),
 ``refine_eval`` (its evaluation in the paper's form through the benchmark runner).

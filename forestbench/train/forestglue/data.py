@@ -28,7 +28,7 @@ from forestbench.cache import atomic_path, check_header, config_hash, file_diges
 from forestbench.conventions import IGNORED, INDEX_DTYPE, KPTS_DTYPE
 from forestbench.errors import ConfigError, InputError
 from forestbench.loaders import PairSet, augment, homography
-from forestbench.loaders.homography import HomographyPairs, list_images
+from forestbench.loaders.homography import HomographyPairs, list_images, split_sequences
 from forestbench.loaders.labels import label_depth, label_homography
 from forestbench.registry import merge_config
 from forestbench.types import Features, View
@@ -305,36 +305,3 @@ def _homography_images(d: dict) -> tuple[list, list]:
         raise ConfigError(f"data.val_images shares {len(shared)} frames with the training frames (e.g. "
                           f"{sorted(shared)[0]}): validation must come from other sequences")
     return images, val_images
-
-
-def split_sequences(root, names, *, key: str = "data.val_sequences", need_rest: bool = True) -> tuple[list, list]:
-    """(training images, validation images) of the images under ``root``: an image is held out when
-    its folder path (relative to root) contains the parts of one of ``names`` as a contiguous run.
-
-    Every name must hold out at least one image and (``need_rest``) some image must stay for training
-    (ConfigError naming ``key``).
-    """
-    images = list_images(root)
-    if not names:
-        return images, []
-    if isinstance(names, str):
-        names = [names]
-    root = Path(root)
-    wanted = [tuple(Path(str(n)).parts) for n in names]
-    if any(not w for w in wanted):
-        raise ConfigError(f"{key}: empty name in {list(names)}")
-
-    def holds(folder: tuple, w: tuple) -> bool:
-        return any(folder[k:k + len(w)] == w for k in range(len(folder) - len(w) + 1))
-
-    folders = [p.relative_to(root).parts[:-1] for p in images]
-    hit = [[holds(f, w) for w in wanted] for f in folders]
-    unused = [str(n) for k, n in enumerate(names) if not any(h[k] for h in hit)]
-    if unused:
-        seqs = sorted({"/".join(f) for f in folders})
-        raise ConfigError(f"{key}: {unused} name no folder under {root}; folders: {seqs[:10]}")
-    train = [p for p, h in zip(images, hit) if not any(h)]
-    val = [p for p, h in zip(images, hit) if any(h)]
-    if need_rest and not train:
-        raise ConfigError(f"{key} {list(names)} hold out every image under {root}: none left to train on")
-    return train, val

@@ -30,14 +30,14 @@ import torch
 from forestbench.baselines.forestglue import build_matcher as build_trained_matcher
 from forestbench.cache import atomic_path
 from forestbench.errors import ConfigError
-from forestbench.loaders.homography import HomographyPairs
+from forestbench.loaders.homography import HomographyPairs, split_sequences
 from forestbench.metrics import bootstrap
 from forestbench.metrics.ranking import (corner_error, estimate_homography, homography_metrics, judge, mnn_ratio,
                                          mnn_similarity, mutual_best, ranking_metrics)
 from forestbench.registry import merge_config
 
 from .. import checkpoint
-from .data import HomographyFeatureData, collate, split_sequences
+from .data import HomographyFeatureData, collate
 from .extractor import FrozenExtractor
 from .matcher import forward, initial_models
 

@@ -327,8 +327,4 @@ def _pairset_images(pairset) -> list[Path]:
 
 def train(conf: dict, out: str | Path | None = None, *, resume: bool = False, overwrite: bool = False) -> dict:
     """Refine into ``out`` (default ``train.out``); the result of :func:`forestbench.train.loop.fit`."""
-    task = RefineTask(conf)
-    try:
-        return loop.fit(task, conf, Path(out or conf["train"]["out"]), resume=resume, overwrite=overwrite)
-    finally:
-        task.close()
+    return loop.fit(RefineTask(conf), conf, Path(out or conf["train"]["out"]), resume=resume, overwrite=overwrite)

@@ -219,11 +219,7 @@ def train(conf: dict, out: str | Path | None = None, *, resume: bool = False, ov
     out = Path(out or conf["train"]["out"])
     if conf["train"]["init"] == "scratch":
         conf = _run_scratch_pretraining(conf, out, resume)
-    task = ForestGlueTask(conf)
-    try:
-        return loop.fit(task, conf, out, resume=resume, overwrite=overwrite)
-    finally:
-        task.close()
+    return loop.fit(ForestGlueTask(conf), conf, out, resume=resume, overwrite=overwrite)
 
 
 def _run_scratch_pretraining(conf: dict, out: Path, resume: bool) -> dict:
