@@ -1,6 +1,6 @@
 """Does refining the official ALIKED LightGlue on forest pose pairs reproduce the paper's claims?
 
-1. renders synthetic forests (``forestbench.train.forestglue.pose_pairs``): training forests (several seeds,
+1. renders synthetic forests (``forestbench.loaders.pose_pairs``): training forests (several seeds,
    Easy and Hard presets), a validation forest (selects best.pt) and a held-out forest (another
    seed, Easy and Hard; never seen by training or validation), and builds their pair sets;
 2. refines ``aliked_lightglue.pth`` on the training pairs with ``configs/train/forestglue_refine.toml``
@@ -111,7 +111,8 @@ def main(argv=None) -> int:
 
     from forestbench.registry import parse_set_args
     from forestbench.train import checkpoint, loop
-    from forestbench.train.forestglue import pose_pairs, refine
+    from forestbench.loaders import pose_pairs
+    from forestbench.train.forestglue import refine
     from forestbench.train.forestglue import refine_eval as ev
 
     if args.weights_dir:

@@ -197,7 +197,7 @@ def test_lr0_refinement_reproduces_the_official_per_pair_table(weights, pairset,
 
 
 def test_pose_pairs_refuse_shared_forests():
-    from forestbench.train.forestglue import pose_pairs
+    from forestbench.loaders import pose_pairs
 
     with pytest.raises(ConfigError, match="heldout_seed = 10 is also a training seed"):
         pose_pairs.load_conf({"train_seeds": [10], "heldout_seed": 10})
@@ -290,7 +290,7 @@ def test_pose_pairs_build_all_splits_forests(tmp_path):
     """Three splits from three forests, Easy and Hard each; a rerun keeps what is there; shared trajectories
     are refused."""
     from forestbench.loaders import PairSet
-    from forestbench.train.forestglue import pose_pairs
+    from forestbench.loaders import pose_pairs
 
     conf = {"train_seeds": [1], "val_seed": 2, "heldout_seed": 3, "frames": 3, "width": 96, "height": 72,
             "max_gap": 1}

@@ -11,16 +11,17 @@ Package map (each module imports only those above it):
 * ``forestglue/``: ``extractor`` (the frozen ALIKED / SuperPoint of the baselines), ``data``
   (labelled feature datasets, feature cache, ``collate``), ``losses``, ``matcher`` (builders,
   initialisations, the training forward layer by layer), ``heldout`` (evaluation of a checkpoint
-  against its controls), ``config``, ``task`` (``ForestGlueTask``, ``train``), ``pose_pairs``
-  (synthetic forest pose pair sets), ``refine`` (``RefineTask``: refining a pretrained matcher on
-  them), ``refine_eval`` (its paper-form evaluation through the benchmark runner);
+  against its controls), ``config``, ``task`` (``ForestGlueTask``, ``train``), ``refine``
+  (``RefineTask``: refining a pretrained matcher on synthetic forest pose pairs), ``refine_eval``
+  (its paper-form evaluation through the benchmark runner);
 * ``forestvo/``: ``trainset`` (the data sources, the trainset builder, the split), ``config``,
   ``task`` (``ForestVOTask``, ``train``).
 
 Every module holds at most one ``default_conf`` (a comment on every key); a trainer's config
 nests them. The synthetic data the trainers draw from is the data layer's:
 ``loaders/homography.py`` (homography pairs of any image folder), ``loaders/augment.py``
-(photometric augmentation), ``loaders/synthetic_matches.py`` (ForestVO's correspondences).
+(photometric augmentation), ``loaders/synthetic_matches.py`` (ForestVO's correspondences),
+``loaders/pose_pairs.py`` (the refinement's synthetic forest pose pair sets, split by forest).
 
 Every run writes the same files (``loop``): config.json, train.log, metrics.csv/.parquet,
 last.pt, best.pt (the trainer's checkpoint, with its ``format`` tag) and resume.pt.

@@ -224,7 +224,7 @@ class RefineTask(ForestGlueTask):
         if float(r["mix_homography"]) < 1.0:
             if not d["pairset"]:
                 raise ConfigError("refinement needs data.pairset (a pair set with depth, e.g. "
-                                  "forestbench.train.forestglue.pose_pairs.build_all)")
+                                  "forestbench.loaders.pose_pairs.build_all)")
             self.data["depth"] = DepthFeatureData(d["pairset"], self.extractor, cache_dir=cache_dir,
                                                   label_conf=d["labels"], max_pairs=int(d["max_pairs"]))
         if float(r["mix_homography"]) > 0.0:

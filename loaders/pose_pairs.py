@@ -23,9 +23,9 @@ import logging
 from pathlib import Path
 
 from forestbench.errors import ConfigError
-from forestbench.loaders import PairSet
-from forestbench.loaders.synthetic import PRESETS, generate
-from forestbench.loaders.tartanair import build_tartanair_pairset
+from .pairset import PairSet
+from .synthetic import PRESETS, generate
+from .tartanair import build_tartanair_pairset
 from forestbench.registry import merge_config
 
 logger = logging.getLogger(__name__)
@@ -106,12 +106,11 @@ def build(root: str | Path, out: str | Path, conf: dict, split: str, progress: b
     if out.exists():
         return out
     scenes = [f"{conf['env_prefix']}{s}" for s in seeds_of(conf, split)]
-    tmp = out.with_name(f".{out.name}.tmp")
     max_gap = int(conf["heldout_max_gap"]) if split == "heldout" and int(conf["heldout_max_gap"]) \
         else int(conf["max_gap"])
-    build_tartanair_pairset(root, tmp, scenes=scenes, stride=int(conf["stride"]), max_gap=max_gap or None,
-                            overwrite=True, progress=progress)
-    tmp.replace(out)
+    # the pair-set writer is atomic (cache.atomic_path): a killed build leaves no file at out
+    build_tartanair_pairset(root, out, scenes=scenes, stride=int(conf["stride"]), max_gap=max_gap or None,
+                            progress=progress)
     return out
 
 
