@@ -3,7 +3,7 @@
 Each command group lives in its own module of this package and exposes
 ``register(subparsers)``. Project modules are imported at the top of each
 command module; a module that loads a heavy library (torch, pandas, ...: the
-HEAVY set of tests/test_train_imports.py) is imported inside its handler with a
+HEAVY set of tests/test_imports.py) is imported inside its handler with a
 ``# deferred:`` comment, so that ``forestbench --help`` and ``forestbench
 baselines`` load no model (numpy and the runner, VO and loader modules do load).
 Errors that a user can cause (ForestbenchError) print as one line and exit with
