@@ -79,24 +79,14 @@ def differing_keys(a: dict, b: dict) -> list[str]:
     return sorted(k for k in set(fa) | set(fb) if canonical_json(fa.get(k)) != canonical_json(fb.get(k)))
 
 
-def rng_state() -> dict:
-    st = {"torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        st["cuda"] = torch.cuda.get_rng_state_all()
-    return st
-
-
-def set_rng_state(st: dict) -> None:
-    torch.set_rng_state(st["torch"])
-    if "cuda" in st and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(st["cuda"])
-
-
 def save_resume(path: Path, identity: dict, model, opt, scaler, task, progress: dict) -> None:
     """resume.pt: everything --resume needs to continue exactly where the run stopped."""
+    rng = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        rng["cuda"] = torch.cuda.get_rng_state_all()
     save(path, {"format": RESUME_FORMAT, "identity": identity, "progress": copy.deepcopy(progress),
                 "model": model.state_dict(), "optimizer": opt.state_dict(), "scaler": scaler.state_dict(),
-                "task": task.state_dict(), "rng": rng_state()})
+                "task": task.state_dict(), "rng": rng})
 
 
 def read_resume(path: Path, identity: dict, device: str) -> dict:
@@ -115,7 +105,9 @@ def restore(st: dict, model, opt, scaler, task) -> dict:
     opt.load_state_dict(st["optimizer"])
     scaler.load_state_dict(st["scaler"])
     task.load_state_dict(st["task"])
-    set_rng_state(st["rng"])
+    torch.set_rng_state(st["rng"]["torch"])
+    if "cuda" in st["rng"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["rng"]["cuda"])
     return st["progress"]
 
 

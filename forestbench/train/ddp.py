@@ -59,13 +59,9 @@ class Dist:
         return str(device)
 
 
-def _env_world_size() -> int:
-    return int(os.environ.get("WORLD_SIZE", "1") or 1)
-
-
 def init_from_env(device: str) -> Dist:
     """Join the torchrun process group when ``WORLD_SIZE`` > 1 (idempotent); the process's :class:`Dist`."""
-    if _env_world_size() <= 1 or tdist.is_initialized():
+    if int(os.environ.get("WORLD_SIZE", "1") or 1) <= 1 or tdist.is_initialized():
         return current()
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     cuda = str(device).startswith("cuda")

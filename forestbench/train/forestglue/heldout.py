@@ -209,7 +209,6 @@ def descriptor_matches(items, kind: str, ratio_th: float = 0.8) -> MethodMatches
 
 def load_trained(path) -> tuple:
     """(LightGlue model, training config) of a ForestGlue checkpoint."""
-    path = Path(path)
     ck = checkpoint.load(path, "forestglue")
     if ck["matcher"]["type"] != "lightglue":
         raise ConfigError(f"{path}: evaluation supports LightGlue checkpoints, got {ck['matcher']['type']!r}")
@@ -249,16 +248,6 @@ def heldout_data(images, homography_conf: dict, *, extractor, n_pairs: int, seed
     return data, frames
 
 
-def evaluate_checkpoint(path, data, frames, conf: dict | None = None, *, split: str = "",
-                        device: str = "cpu"):
-    """Evaluation table of a checkpoint and its controls on held-out ``data``."""
-    trained, train_conf = load_trained(path)
-    untrained = step0_model(train_conf)
-    items = [data.get(i) for i in range(len(data))]
-    matches = run_methods(trained.to(device), untrained.to(device), items, train_conf, conf, device)
-    return evaluate_matches(matches, items, frames, conf, split=split)
-
-
 def table_path(path) -> Path:
     """Where the evaluation table of a checkpoint goes: beside it, ``<stem>.eval.parquet``."""
     p = Path(path)
@@ -290,7 +279,11 @@ def evaluate_from_config(conf: dict, path, *, device: str = "cpu"):
     data, frames = heldout_data(images, e["homography"], extractor=extractor, n_pairs=int(e["n_pairs"]),
                                 seed=int(e["seed"]), augment_conf=d["augment"] if e["augment"] else None,
                                 cache_dir=cache, pos_th_px=float(d["pos_th_px"]), neg_th_px=float(d["neg_th_px"]))
-    table = evaluate_checkpoint(path, data, frames, metric_conf(e), split="heldout", device=device)
+    trained, train_conf = load_trained(path)
+    items = [data.get(i) for i in range(len(data))]
+    matches = run_methods(trained.to(device), step0_model(train_conf).to(device), items, train_conf, metric_conf(e),
+                          device)
+    table = evaluate_matches(matches, items, frames, metric_conf(e), split="heldout")
     if data.cache is not None:
         data.cache.close()
     return table, write_table(table, table_path(path))

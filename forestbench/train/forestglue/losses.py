@@ -71,14 +71,6 @@ def superglue_nll(la: torch.Tensor, gt_matches0: torch.Tensor, gt_matches1: torc
     return (t["pos"] + t["neg0"] + t["neg1"]) / n
 
 
-def row_argmax(la: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Best column of each row of image 0 and best row of each column of image 1, dustbin included.
-
-    Returns (B, M) in [0, N] and (B, N) in [0, M]; N (resp. M) means "unmatched".
-    """
-    return la[:, :-1, :].argmax(-1), la[:, :, :-1].argmax(1)
-
-
 def _bce(p: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     p = p.float().clamp(1e-6, 1.0 - 1e-6)
     t = target.float()
@@ -92,9 +84,9 @@ def confidence_bce(token0: torch.Tensor, token1: torch.Tensor, la_layer: torch.T
     """
     mask0, mask1 = _masks(la_layer, mask0, mask1)
     with torch.no_grad():
-        a0, a1 = row_argmax(la_layer)
-        f0, f1 = row_argmax(la_final)
-        t0, t1 = (a0 == f0).to(token0.dtype), (a1 == f1).to(token1.dtype)
+        # best column of each row of image 0, best row of each column of image 1 (the dustbin is "unmatched")
+        t0 = (la_layer[:, :-1, :].argmax(-1) == la_final[:, :-1, :].argmax(-1)).to(token0.dtype)
+        t1 = (la_layer[:, :, :-1].argmax(1) == la_final[:, :, :-1].argmax(1)).to(token1.dtype)
     # written out in float32: autocast refuses F.binary_cross_entropy inside autocast regions
     b0, b1 = _bce(token0, t0), _bce(token1, t1)
     num = (b0 * mask0).sum(-1) + (b1 * mask1).sum(-1)

@@ -50,8 +50,8 @@ default_conf = {
 
 #: Fill for padded entries of the similarity matrix: exp() of it is 0 even in float16.
 _MASK_FILL = -1e4
-
-
+#: Strict matcher loads: only derived buffers (kornia's confidence_thresholds) may be absent from older files.
+_DERIVED_BUFFERS = ("confidence_thresholds",)
 #: Values of ``train.matcher_init``: kornia's random initialisation, or :func:`residual_identity_init`.
 MATCHER_INITS = ("kornia", "residual_identity")
 
@@ -251,7 +251,7 @@ def init_matcher(model, conf: dict, extractor, weights_dir) -> str:
         return "random"
     if init == "official":
         path, state = official_matcher_state(conf, weights_dir)
-        _load_matcher_state(model, state, path)
+        load_state_dict_strict(model, state, path, allow_missing=_DERIVED_BUFFERS)
         return f"official:{path.name}"
     # checkpoint (also the second stage of scratch)
     path = Path(t["init_checkpoint"])
@@ -259,7 +259,7 @@ def init_matcher(model, conf: dict, extractor, weights_dir) -> str:
     if ck["matcher"]["type"] != t["matcher"]:
         raise ConfigError(f"{path}: checkpoint matcher is {ck['matcher']['type']!r} but train.matcher is "
                           f"{t['matcher']!r}")
-    _load_matcher_state(model, ck["matcher"]["state_dict"], path)
+    load_state_dict_strict(model, ck["matcher"]["state_dict"], path, allow_missing=_DERIVED_BUFFERS)
     return f"checkpoint:{path}"
 
 
@@ -296,11 +296,6 @@ def freeze_parameters(model, prefixes) -> int:
     if n:
         logger.info("froze %d parameter tensors (%s)", n, ", ".join(prefixes))
     return n
-
-
-def _load_matcher_state(model, state: dict, path) -> None:
-    """Strict load; only derived buffers (kornia's confidence_thresholds) may be absent from older files."""
-    load_state_dict_strict(model, state, path, allow_missing=("confidence_thresholds",))
 
 
 def forward(model, batch: dict, conf: dict) -> dict:

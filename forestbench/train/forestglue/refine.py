@@ -47,7 +47,7 @@ from .. import config as train_config
 from . import config as fg_config
 from .data import DepthFeatureData, HomographyFeatureData, collate
 from .matcher import freeze_parameters, layers_forward, official_matcher_state, positional_encodings
-from .task import ForestGlueTask, compute_loss, save_checkpoint, validate
+from .task import ForestGlueTask, compute_loss, validate
 
 logger = logging.getLogger(__name__)
 
@@ -297,10 +297,6 @@ class RefineTask(ForestGlueTask):
     def validate(self, model) -> dict:
         return {**validate(self.matcher, self.val, self.conf, self.device, pose=True),
                 "drift": weight_drift(self.matcher, self.theta0)}
-
-    def export(self, model, path: Path, info: dict) -> None:
-        info = {**info, **self.record, "extractor_hash": self.extractor.hash}
-        save_checkpoint(path, self.matcher, self.extractor, self.conf["train"]["matcher"], self.matcher_conf, info)
 
 
 def _init_record(provenance: str, conf: dict) -> dict:

@@ -114,16 +114,6 @@ def _pose_error(item: dict, idx0, idx1, conf: dict) -> float:
     return float(pose_error(est.R, est.t, item["T_0to1"])[2])
 
 
-def save_checkpoint(path: Path, model, extractor, matcher_type: str, matcher_conf: dict, train_info: dict) -> None:
-    """A ForestGlue checkpoint (the layout ``baselines/forestglue.py`` documents), written atomically."""
-    ex = extractor.checkpoint_entry()
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    checkpoint.save(path, make_forestglue_checkpoint(
-        input_mode=ex["input_mode"], extractor_conf=ex["conf"], extractor_state=ex["state_dict"],
-        matcher_type=matcher_type, matcher_conf=matcher_conf, matcher_state=state, train=train_info,
-        extractor_name=ex["name"]))
-
-
 class ForestGlueTask(loop.Task):
     """A matcher on frozen-extractor features; the batches are ``collate``d labelled pairs."""
 
@@ -151,6 +141,7 @@ class ForestGlueTask(loop.Task):
             raise ConfigError("train.device is cuda but no CUDA device is available")
         self.extractor, self.matcher, self.matcher_conf, self.provenance = initial_models(self.conf, self.device)
         freeze_parameters(self.matcher, t["frozen_prefixes"])
+        self.record = {"init": self.provenance}  # what exports add to the loop's train info
         conf = self.conf
         return ddp.ForwardModule(self.matcher, lambda model, batch: forward(model, batch, conf)).train()
 
@@ -202,8 +193,13 @@ class ForestGlueTask(loop.Task):
         return row
 
     def export(self, model, path: Path, info: dict) -> None:
-        info = {**info, "init": self.provenance, "extractor_hash": self.extractor.hash}
-        save_checkpoint(path, self.matcher, self.extractor, self.conf["train"]["matcher"], self.matcher_conf, info)
+        """A ForestGlue checkpoint (the layout ``baselines/forestglue.py`` documents)."""
+        ex = self.extractor.checkpoint_entry()
+        state = {k: v.detach().cpu() for k, v in self.matcher.state_dict().items()}
+        checkpoint.save(path, make_forestglue_checkpoint(
+            input_mode=ex["input_mode"], extractor_conf=ex["conf"], extractor_state=ex["state_dict"],
+            matcher_type=self.conf["train"]["matcher"], matcher_conf=self.matcher_conf, matcher_state=state,
+            train={**info, **self.record, "extractor_hash": self.extractor.hash}, extractor_name=ex["name"]))
 
     def close(self) -> None:
         for d in getattr(self, "datasets", ()):
@@ -212,10 +208,7 @@ class ForestGlueTask(loop.Task):
 
 
 def train(conf: dict, out: str | Path | None = None, *, resume: bool = False, overwrite: bool = False) -> dict:
-    """Train a ForestGlue matcher into ``out`` (default ``train.out``); the result of :func:`loop.fit`.
-
-    Under torchrun every process calls it (after :func:`forestbench.train.ddp.init_from_env`).
-    """
+    """Train a ForestGlue matcher into ``out`` (default ``train.out``); the result of :func:`loop.fit`."""
     out = Path(out or conf["train"]["out"])
     if conf["train"]["init"] == "scratch":
         conf = _run_scratch_pretraining(conf, out, resume)

@@ -162,8 +162,6 @@ def train(conf: dict, out: str | Path | None = None, *, resume: bool = False, ov
           data: tuple[list, list] | None = None) -> dict:
     """Train a PoseTransformer into ``out`` (default ``train.out``); the result of :func:`loop.fit`.
 
-    ``data`` passes (train, val) sample lists directly (tests, benchmarks). Under torchrun every
-    process calls it (after :func:`forestbench.train.ddp.init_from_env`).
-    """
+    ``data`` passes (train, val) sample lists directly (tests, benchmarks)."""
     return loop.fit(ForestVOTask(conf, data), conf, Path(out or conf["train"]["out"]), resume=resume,
                     overwrite=overwrite)
