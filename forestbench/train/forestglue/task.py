@@ -24,13 +24,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from forestbench.baselines.forestglue import make_forestglue_checkpoint
+from forestbench.baselines.forestglue import save_forestglue_checkpoint
 from forestbench.conventions import IGNORED
 from forestbench.errors import CacheExistsError, ConfigError
 from forestbench.estimation import estimate_relative_pose
 from forestbench.metrics.pose import pose_auc, pose_error
 
-from .. import checkpoint, ddp, loop
+from .. import ddp, loop
 from .config import RESUMABLE, load_config, lr_at
 from .data import FeatureCache, build_datasets, collate
 from .losses import epipolar_hinge, lightglue_loss, superglue_nll
@@ -193,13 +193,13 @@ class ForestGlueTask(loop.Task):
         return row
 
     def export(self, model, path: Path, info: dict) -> None:
-        """A ForestGlue checkpoint (the layout ``baselines/forestglue.py`` documents)."""
+        """A ForestGlue checkpoint (the layout ``baselines/forestglue.py`` documents; it detaches the states)."""
         ex = self.extractor.checkpoint_entry()
-        state = {k: v.detach().cpu() for k, v in self.matcher.state_dict().items()}
-        checkpoint.save(path, make_forestglue_checkpoint(
-            input_mode=ex["input_mode"], extractor_conf=ex["conf"], extractor_state=ex["state_dict"],
-            matcher_type=self.conf["train"]["matcher"], matcher_conf=self.matcher_conf, matcher_state=state,
-            train={**info, **self.record, "extractor_hash": self.extractor.hash}, extractor_name=ex["name"]))
+        save_forestglue_checkpoint(
+            path, input_mode=ex["input_mode"], extractor_conf=ex["conf"], extractor_state=ex["state_dict"],
+            matcher_type=self.conf["train"]["matcher"], matcher_conf=self.matcher_conf,
+            matcher_state=self.matcher.state_dict(), extractor_name=ex["name"],
+            train={**info, **self.record, "extractor_hash": self.extractor.hash})
 
     def close(self) -> None:
         for d in getattr(self, "datasets", ()):

@@ -1,5 +1,1 @@
-"""ForestVO: the pose transformer trained on matched coordinates.
-
-``config`` (default_conf, load_config), ``trainset`` (synthetic samples, the trainset builder,
-the train/val split), ``task`` (the loop's task and ``train``).
-"""
+"""ForestVO: the pose transformer trained on matched coordinates (modules: see :mod:`forestbench.train`)."""

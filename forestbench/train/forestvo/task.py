@@ -20,6 +20,7 @@ import torch.nn.functional as F
 
 from forestbench.baselines.forestvo import PoseTransformer, count_parameters, pad_batch, rotation_6d_to_matrix
 from forestbench.errors import InputError
+from forestbench.metrics.pose import angle_error_R
 
 from .. import checkpoint, ddp, loop
 from .config import RESUMABLE
@@ -48,16 +49,11 @@ def _batch(samples, idx, max_matches, gen):
     return coords, mask, torch.as_tensor(np.stack(ts)), torch.as_tensor(np.stack(rs))
 
 
-def _angle_deg(R_pred: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
-    cos = (np.trace(np.swapaxes(R_pred, -1, -2) @ R_gt, axis1=-2, axis2=-1) - 1) / 2
-    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
-
-
 def evaluate_model(model, samples, beta: float, batch_size: int = 256, max_matches: int | None = None,
                    device: str = "cpu") -> dict:
     """Mean loss, translation error (m) and rotation error (deg) of ``model`` on ``samples``."""
     model.eval()
-    tot, n, t_err, r_err = 0.0, 0, [], []
+    tot, t_err, r_err = 0.0, [], []
     with torch.no_grad():
         for s in range(0, len(samples), batch_size):
             chunk = samples[s:s + batch_size]
@@ -68,12 +64,11 @@ def evaluate_model(model, samples, beta: float, batch_size: int = 256, max_match
             out = model(coords.to(device), mask.to(device))
             loss, _, _ = pose_loss(out, t, r, beta)
             tot += float(loss) * len(chunk)
-            n += len(chunk)
             T_gt = np.stack([T for _, T in chunk])
             t_err.append(np.linalg.norm(out["t"].cpu().double().numpy() - T_gt[:, :3, 3], axis=1))
-            r_err.append(_angle_deg(out["R"].cpu().double().numpy(), T_gt[:, :3, :3]))
-    return {"loss": tot / max(n, 1), "t_err_m": float(np.mean(np.concatenate(t_err))),
-            "R_err_deg": float(np.mean(np.concatenate(r_err)))}
+            r_err += [angle_error_R(R, R_gt) for R, R_gt in zip(out["R"].cpu().double().numpy(), T_gt[:, :3, :3])]
+    return {"loss": tot / max(len(samples), 1), "t_err_m": float(np.mean(np.concatenate(t_err))),
+            "R_err_deg": float(np.mean(r_err))}
 
 
 def constant_motion_errors(train, val) -> dict:
@@ -83,7 +78,7 @@ def constant_motion_errors(train, val) -> dict:
     R_mean = rotation_6d_to_matrix(torch.as_tensor(np.mean(rs, axis=0))).double().numpy()
     T_gt = np.stack([T for _, T in val])
     return {"t_err_m": float(np.mean(np.linalg.norm(T_gt[:, :3, 3] - t_mean, axis=1))),
-            "R_err_deg": float(np.mean(_angle_deg(np.broadcast_to(R_mean, T_gt[:, :3, :3].shape), T_gt[:, :3, :3])))}
+            "R_err_deg": float(np.mean([angle_error_R(R_mean, R_gt) for R_gt in T_gt[:, :3, :3]]))}
 
 
 class ForestVOTask(loop.Task):
