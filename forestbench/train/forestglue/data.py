@@ -124,7 +124,6 @@ class FeatureCache:
 
 
 def _features_item(f0: Features, f1: Features, m0, m1, K0=None, K1=None, T_0to1=None) -> dict:
-    has_pose = T_0to1 is not None
     return {
         "kpts0": f0.keypoints.astype(KPTS_DTYPE), "kpts1": f1.keypoints.astype(KPTS_DTYPE),
         "scores0": f0.scores.astype(np.float32), "scores1": f1.scores.astype(np.float32),
@@ -134,7 +133,7 @@ def _features_item(f0: Features, f1: Features, m0, m1, K0=None, K1=None, T_0to1=
         "K0": np.eye(3) if K0 is None else np.asarray(K0, np.float64),
         "K1": np.eye(3) if K1 is None else np.asarray(K1, np.float64),
         "T_0to1": np.eye(4) if T_0to1 is None else np.asarray(T_0to1, np.float64),
-        "has_pose": has_pose,
+        "has_pose": T_0to1 is not None,
     }
 
 

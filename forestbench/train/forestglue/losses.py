@@ -104,7 +104,7 @@ def lightglue_loss(log_assignments: list[torch.Tensor], tokens: list[tuple[torch
     """
     nlls = torch.stack([lightglue_nll(la, gt_matches0, gt_matches1, mask0, mask1, balance)
                         for la in log_assignments])  # (L, B)
-    out = {"nll": nlls.mean(0), "nll_last": nlls[-1]}
+    out = {"nll": nlls.mean(0)}
     if tokens:
         confs = torch.stack([confidence_bce(t0, t1, la, log_assignments[-1], mask0, mask1)
                              for (t0, t1), la in zip(tokens, log_assignments[:-1])])

@@ -1,8 +1,6 @@
 """The matchers ForestGlue trains: builders, initialisations, and the training forward.
 
-:func:`build_matcher` builds LightGlue or SuperGlue through their one builder each
-(``baselines/lightglue.py``, ``baselines/superglue.py``); :func:`init_matcher` loads the initial
-weights per ``train.init``; :func:`forward` is the training forward of either matcher.
+Both matchers come from their one builder each (``baselines/lightglue.py``, ``baselines/superglue.py``);
 ``default_conf`` holds the ``[lightglue]`` and ``[superglue]`` tables of a training config.
 
 kornia's ``LightGlue.forward`` is an inference path (early stopping, point pruning,
@@ -173,35 +171,24 @@ def extract_matches(la: torch.Tensor, threshold: float) -> tuple[torch.Tensor, t
     return m0.long(), m1.long(), s0.float()
 
 
-def lightglue_conf(conf: dict, input_dim: int) -> dict:
-    """kornia LightGlue keywords; input_dim must equal the extractor's descriptor size."""
-    lg = dict(conf["lightglue"])
-    if int(lg["input_dim"]) != int(input_dim):
-        raise ConfigError(f"lightglue.input_dim {lg['input_dim']} != extractor descriptor size {input_dim} "
-                          f"({conf['extractor']['name']})")
-    return lg
-
-
-def superglue_conf(conf: dict) -> dict:
-    """SuperGlue constructor keywords (forestbench.baselines.superglue.SuperGlue)."""
-    s = conf["superglue"]
-    return {"descriptor_dim": int(s["descriptor_dim"]), "keypoint_encoder": list(s["keypoint_encoder"]),
-            "GNN_layers": ["self", "cross"] * int(s["n_layers"]), "num_heads": int(s["num_heads"]),
-            "sinkhorn_iterations": int(s["sinkhorn_iterations"]), "match_threshold": float(s["match_threshold"])}
-
-
 def build_matcher(conf: dict, input_dim: int, device: str = "cpu"):
-    """(model on ``device``, matcher_conf) with random weights for train.matcher.
+    """(model on ``device``, matcher_conf: its builder's keywords) with random weights for train.matcher.
 
-    Both matchers come from their one builder (``baselines/lightglue.py``, ``baselines/superglue.py``).
-    With train.init = "official" the configured architecture must be the official file's.
+    ``input_dim`` (the extractor's descriptor size) must be the matcher's. With train.init =
+    "official" the configured architecture must be the official file's.
     """
     if conf["train"]["matcher"] == "lightglue":
-        mc = lightglue_conf(conf, input_dim)
+        mc = dict(conf["lightglue"])
+        if int(mc["input_dim"]) != int(input_dim):
+            raise ConfigError(f"lightglue.input_dim {mc['input_dim']} != extractor descriptor size {input_dim} "
+                              f"({conf['extractor']['name']})")
         if conf["train"]["init"] == "official":
             _check_official_architecture(mc, conf)
         return lightglue_home.build_lightglue(mc, where="lightglue", device=device), mc
-    mc = superglue_conf(conf)
+    s = conf["superglue"]
+    mc = {"descriptor_dim": int(s["descriptor_dim"]), "keypoint_encoder": list(s["keypoint_encoder"]),
+          "GNN_layers": ["self", "cross"] * int(s["n_layers"]), "num_heads": int(s["num_heads"]),
+          "sinkhorn_iterations": int(s["sinkhorn_iterations"]), "match_threshold": float(s["match_threshold"])}
     if mc["descriptor_dim"] != int(input_dim):
         raise ConfigError(f"superglue.descriptor_dim {mc['descriptor_dim']} != extractor descriptor size {input_dim}")
     return build_superglue(mc, where="superglue", unknown="error").to(device), mc
@@ -281,14 +268,13 @@ def freeze_parameters(model, prefixes) -> int:
     """
     prefixes = [str(p) for p in (prefixes or [])]
     hit = {p: 0 for p in prefixes}
-    n = 0
     for name, param in model.named_parameters():
         for p in prefixes:
             if name == p or name.startswith(p + "."):
                 param.requires_grad_(False)
                 hit[p] += 1
-                n += 1
                 break
+    n = sum(hit.values())
     unknown = [p for p, k in hit.items() if k == 0]
     if unknown:
         tops = sorted({name.split(".")[0] for name, _ in model.named_parameters()})
@@ -309,9 +295,7 @@ def forward(model, batch: dict, conf: dict) -> dict:
     return {"log_assignment": [model(data)["log_assignment"].float()], "tokens": []}
 
 
-def predict_matches(model, la, conf: dict):
-    """(matches0 (B, M), scores0 (B, M)) from the final log-assignment."""
-    th = float(conf["validation"]["match_threshold"]) if conf["train"]["matcher"] == "lightglue" \
-        else float(conf["superglue"]["match_threshold"])
-    m0, _, s0 = extract_matches(la, th)
-    return m0, s0
+def predict_matches(la, conf: dict) -> torch.Tensor:
+    """matches0 (B, M) from the final log-assignment at the validation threshold (SuperGlue: its own)."""
+    lightglue = conf["train"]["matcher"] == "lightglue"
+    return extract_matches(la, float(conf["validation" if lightglue else "superglue"]["match_threshold"]))[0]

@@ -8,10 +8,6 @@ baseline with ``weights_only=True``).
 ``init = "scratch"`` is the paper's "Scratch" row: a homography pre-training run from random
 weights (``scratch_config``) into ``<out>/pretrain/``, then this config's training from its best
 checkpoint. Both stages resume.
-
-Under ``torchrun`` rank 0 fills the feature caches and every process then reads the training
-cache read-only; each process takes its share of every global batch
-(:class:`forestbench.train.ddp.DistributedBatchSampler`).
 """
 
 from __future__ import annotations
@@ -85,7 +81,7 @@ def validate(model, data, conf: dict, device: str, *, pose: bool = False) -> dic
             batch = collate(items, device)
             out = forward(model, batch, conf)
             losses.append(float(compute_loss(out, batch, conf)["main"]) * len(items))
-            m0, _ = predict_matches(model, out["log_assignment"][-1], conf)
+            m0 = predict_matches(out["log_assignment"][-1], conf)
             for b, it in enumerate(items):
                 pred = m0[b, :len(it["kpts0"])].cpu().numpy()
                 gt, idx0 = it["gt_matches0"], np.flatnonzero(pred >= 0)
@@ -142,12 +138,12 @@ class ForestGlueTask(loop.Task):
         self.extractor, self.matcher, self.matcher_conf, self.provenance = initial_models(self.conf, self.device)
         freeze_parameters(self.matcher, t["frozen_prefixes"])
         self.record = {"init": self.provenance}  # what exports add to the loop's train info
-        conf = self.conf
-        return ddp.ForwardModule(self.matcher, lambda model, batch: forward(model, batch, conf)).train()
+        return ddp.ForwardModule(self.matcher, lambda model, batch: forward(model, batch, self.conf)).train()
 
     def prepare(self, out: Path) -> None:
         """(train, val, pose val) data. Rank 0 fills the feature caches; in a multi-process run every
-        process then reads the training cache read-only (the others build their data uncached)."""
+        process then reads the training cache read-only (the others build their data uncached) and
+        takes its share of every global batch (:class:`forestbench.train.ddp.DistributedBatchSampler`)."""
         conf, dist, t = self.conf, self.dist, self.conf["train"]
         if not dist.is_main:
             conf = copy.deepcopy(conf)

@@ -102,9 +102,7 @@ def build_trainset(traj_dirs: Sequence[str | Path], out_path: str | Path | None 
             g.create_dataset("coords", data=flat.astype(np.float32), compression="gzip")
             g.create_dataset("offsets", data=offsets)
             g.create_dataset("T_rel_ned", data=np.asarray(T_rel, dtype=np.float64).reshape(-1, 4, 4))
-            g.attrs["path"] = str(d)
-            g.attrs["name"] = Path(d).name
-            g.attrs["done"] = True
+            g.attrs.update({"path": str(d), "name": Path(d).name, "done": True})  # done: the trajectory is whole
             h5.flush()
     return out_path
 
