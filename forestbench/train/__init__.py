@@ -22,7 +22,5 @@ nests them. The synthetic data the trainers draw from is the data layer's:
 ``loaders/homography.py`` (homography pairs of any image folder), ``loaders/augment.py``
 (photometric augmentation), ``loaders/synthetic_matches.py`` (ForestVO's correspondences),
 ``loaders/pose_pairs.py`` (the refinement's synthetic forest pose pair sets, split by forest).
-
-Every run writes the same files (``loop``): config.json, train.log, metrics.csv/.parquet,
-last.pt, best.pt (the trainer's checkpoint, with its ``format`` tag) and resume.pt.
+Every run writes the same files (listed in ``loop``).
 """

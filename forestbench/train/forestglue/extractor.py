@@ -39,16 +39,6 @@ default_conf = {
 RANDOM_INITS = ("torch", "kaiming")
 
 
-def _kaiming_init(model) -> None:
-    """He-normal weights (fan-in, ReLU gain) for every convolution and zero biases, in place."""
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, torch.nn.Conv2d):
-                torch.nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
-                if m.bias is not None:
-                    m.bias.zero_()
-
-
 class FrozenExtractor:
     """A feature extractor whose weights never train; ``hash`` names its feature caches."""
 
@@ -68,8 +58,12 @@ class FrozenExtractor:
         if c["weights"] == "random":
             torch.manual_seed(int(c["random_seed"]))
         self.model = build_extractor(self.input_mode, self._model_conf(), state, "extractor", name)
-        if c["random_init"] == "kaiming":
-            _kaiming_init(self.model)
+        if c["random_init"] == "kaiming":  # He-normal convolutions (fan-in, ReLU gain), zero biases
+            for m in self.model.modules():
+                if isinstance(m, torch.nn.Conv2d):
+                    torch.nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                    if m.bias is not None:
+                        torch.nn.init.zeros_(m.bias)
         self.model.eval().to(device)
         for p in self.model.parameters():
             p.requires_grad_(False)

@@ -96,7 +96,6 @@ def validate(model, data, conf: dict, device: str, *, pose: bool = False) -> dic
            "val_matches": float(np.mean(n_matches)) if n_matches else 0.0}
     if errors:
         res.update(pose_auc(errors, conf["validation"]["auc_thresholds_deg"]))
-    model.train()
     return {k: float(v) for k, v in res.items()}
 
 
