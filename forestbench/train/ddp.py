@@ -136,10 +136,10 @@ class ForwardModule(torch.nn.Module):
         return self.fn(self.module, *args)
 
 
-def check_batch_size(batch_size: int, dist: Dist, key: str) -> None:
+def check_batch_size(batch_size: int, dist: Dist) -> None:
     if int(batch_size) % dist.world_size:
-        raise ConfigError(f"{key} = {batch_size} is the global batch; it must be divisible by the number of "
-                          f"processes ({dist.world_size}) so that every process gets the same share")
+        raise ConfigError(f"train.batch_size = {batch_size} is the global batch; it must be divisible by the number "
+                          f"of processes ({dist.world_size}) so that every process gets the same share")
 
 
 class DistributedBatchSampler:
@@ -154,7 +154,7 @@ class DistributedBatchSampler:
     """
 
     def __init__(self, n_items: int, batch_size: int, seed: int, dist: Dist = Dist(), max_steps: int = 0):
-        check_batch_size(batch_size, dist, "train.batch_size")
+        check_batch_size(batch_size, dist)
         self.n, self.bs, self.seed, self.dist = int(n_items), int(batch_size), int(seed), dist
         full, rest = divmod(self.n, self.bs)
         w = dist.world_size

@@ -97,7 +97,7 @@ class ForestVOTask(loop.Task):
 
     def build(self, dist: ddp.Dist) -> torch.nn.Module:
         tc, self.dist = self.conf["train"], dist
-        ddp.check_batch_size(tc["batch_size"], dist, "train.batch_size")
+        ddp.check_batch_size(tc["batch_size"], dist)
         self.device = dist.device(str(tc["device"]))
         torch.manual_seed(int(tc["seed"]))
         self.gen = torch.Generator().manual_seed(int(tc["seed"]))
