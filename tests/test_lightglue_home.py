@@ -51,7 +51,7 @@ def _training_matcher(weights_dir, matcher="lightglue"):
     conf = _train_conf(weights_dir, matcher)
     model, _ = build_matcher(conf, 256)
     official = {"lightglue": "superpoint_lightglue.pth", "superglue": "superglue_outdoor.pth"}[matcher]
-    assert init_matcher(model, conf, None, weights_dir) == f"official:{official}"
+    assert init_matcher(model, conf, weights_dir) == f"official:{official}"
     return model.eval()
 
 
@@ -114,7 +114,7 @@ def test_official_init_errors_name_the_file_and_the_keys(official_dir, tmp_path)
     with pytest.raises(WeightsError, match=r"superpoint_lightglue\.pth.*not found under .*"
                                            r"github\.com/cvg/LightGlue.*put it in.*train\.weights_dir.*"
                                            r"weights fetch superpoint_lightglue\.pth"):
-        init_matcher(model, conf, None, str(tmp_path))
+        init_matcher(model, conf, str(tmp_path))
     with pytest.raises(ConfigError, match=r"superpoint_lightglue\.pth.*lightglue\.n_layers=9.*lightglue\.n_layers=3"):
         build_matcher(_train_conf(official_dir, n_layers=3), 256)
     aliked = _train_conf(official_dir, input_dim=64)

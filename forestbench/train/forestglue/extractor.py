@@ -14,7 +14,7 @@ import torch
 from forestbench.baselines import catalog
 from forestbench.baselines.aliked import aliked_features
 from forestbench.baselines.forestglue import build_extractor
-from forestbench.baselines.superpoint import SuperPoint, input_channels, multimodal_from_pretrained, superpoint_features
+from forestbench.baselines.superpoint import input_channels, multimodal_from_pretrained, superpoint_features
 from forestbench.baselines.weights import find_weight, safe_torch_load
 from forestbench.cache import config_hash, file_digest
 from forestbench.errors import ConfigError, InputError
@@ -76,9 +76,8 @@ class FrozenExtractor:
             return {"model_name": c["model_name"], "max_num_keypoints": int(c["max_keypoints"]),
                     "detection_threshold": float(c["detection_threshold"]), "nms_radius": int(c["nms_radius"])}
         th = float(c["detection_threshold"]) if float(c["detection_threshold"]) > 0 else 0.005
-        sp_conf = {"input_channels": input_channels(c["input_mode"]), "max_num_keypoints": int(c["max_keypoints"]),
-                   "detection_threshold": th, "nms_radius": int(c["nms_radius"])}
-        return {k: v for k, v in sp_conf.items() if k in SuperPoint.default_conf}
+        return {"input_channels": input_channels(c["input_mode"]), "max_num_keypoints": int(c["max_keypoints"]),
+                "detection_threshold": th, "nms_radius": int(c["nms_radius"])}
 
     def _initial_state(self, weights_dir) -> tuple[dict | None, str]:
         """(state dict or None for random weights, weight identity)."""

@@ -128,7 +128,7 @@ def _method_samples(mm, items, n_pos_pair, w_pair, conf):
         hs = [homography_metrics(np.repeat(errs, w.astype(np.int64)), **hom_kw) for w in w_pair]
         for k in hs[0]:
             samples[k] = np.array([h[k] for h in hs])
-    return point, samples, errs
+    return point, samples
 
 
 def evaluate_matches(matches: dict, items: list, frames: list, conf: dict | None = None, split: str = ""):
@@ -149,14 +149,14 @@ def evaluate_matches(matches: dict, items: list, frames: list, conf: dict | None
     res = {m: _method_samples(mm, items, n_pos_pair, w_pair, conf) for m, mm in matches.items()}
     rows = []
     base = dict(split=split, n_pairs=len(items), n_frames=len(names), n_pos=int(n_pos_pair.sum()))
-    for m, (point, samples, _) in res.items():
+    for m, (point, samples) in res.items():
         for k, v in point.items():
             lo, hi = _interval(samples[k], conf["ci"]) if samples else (float("nan"), float("nan"))
             rows.append({**base, "method": m, "metric": k, "value": v, "ci_low": lo, "ci_high": hi})
     first = next(iter(matches), None)
     for other in list(matches)[1:]:
-        p0, s0, _ = res[first]
-        p1, s1, _ = res[other]
+        p0, s0 = res[first]
+        p1, s1 = res[other]
         for k in p0:
             lo, hi = _interval(s0[k] - s1[k], conf["ci"]) if s0 else (float("nan"), float("nan"))
             rows.append({**base, "method": first, "metric": f"gain_vs_{other}:{k}", "value": p0[k] - p1[k],

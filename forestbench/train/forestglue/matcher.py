@@ -226,7 +226,7 @@ def official_matcher_state(conf: dict, weights_dir) -> tuple[Path, dict]:
     return path, lightglue_home.v01_to_kornia(state) if lightglue else state
 
 
-def init_matcher(model, conf: dict, extractor, weights_dir) -> str:
+def init_matcher(model, conf: dict, weights_dir) -> str:
     """Load the initial matcher weights per train.init; returns a provenance string."""
     t = conf["train"]
     init = t["init"]
@@ -258,7 +258,7 @@ def initial_models(conf: dict, device: str = "cpu") -> tuple:
     weights_dir = t["weights_dir"] or None
     extractor = FrozenExtractor(conf["extractor"], weights_dir=weights_dir, device=device)
     model, matcher_conf = build_matcher(conf, extractor.descriptor_dim, device)
-    return extractor, model, matcher_conf, init_matcher(model, conf, extractor, weights_dir)
+    return extractor, model, matcher_conf, init_matcher(model, conf, weights_dir)
 
 
 def freeze_parameters(model, prefixes) -> int:
