@@ -148,16 +148,15 @@ class ForestGlueTask(loop.Task):
             conf = copy.deepcopy(conf)
             conf["data"]["cache"] = False
         self.datasets = build_datasets(conf, self.extractor, out)
+        train, val, _ = self.datasets
         if dist.is_main:
             for d, what in zip(self.datasets, ("training", "validation", "pose validation")):
                 if d is not None and d.cache is not None:
                     for i in tqdm(range(len(d)), desc=f"features ({what})", disable=not t["progress"], leave=False):
                         d.get(i)
-            train, val = self.datasets[:2]
             logger.info("run %s: %d training pairs, %d validation pairs, matcher %s (%s), extractor %s, device %s, "
                         "%d process(es)", t["name"], len(train), len(val) if val is not None else 0, t["matcher"],
                         self.provenance, self.extractor.conf["name"], self.device, dist.world_size)
-        train = self.datasets[0]
         if dist.active:  # rank 0 closes its writable handle before any process opens the file to read
             path = str(train.cache.path) if train.cache is not None else None
             if train.cache is not None:
