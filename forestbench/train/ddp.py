@@ -59,13 +59,9 @@ class Dist:
         return str(device)
 
 
-def _env_world_size() -> int:
-    return int(os.environ.get("WORLD_SIZE", "1") or 1)
-
-
 def init_from_env(device: str) -> Dist:
     """Join the torchrun process group when ``WORLD_SIZE`` > 1 (idempotent); the process's :class:`Dist`."""
-    if _env_world_size() <= 1 or tdist.is_initialized():
+    if int(os.environ.get("WORLD_SIZE", "1") or 1) <= 1 or tdist.is_initialized():
         return current()
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     cuda = str(device).startswith("cuda")
@@ -140,10 +136,10 @@ class ForwardModule(torch.nn.Module):
         return self.fn(self.module, *args)
 
 
-def check_batch_size(batch_size: int, dist: Dist, key: str) -> None:
+def check_batch_size(batch_size: int, dist: Dist) -> None:
     if int(batch_size) % dist.world_size:
-        raise ConfigError(f"{key} = {batch_size} is the global batch; it must be divisible by the number of "
-                          f"processes ({dist.world_size}) so that every process gets the same share")
+        raise ConfigError(f"train.batch_size = {batch_size} is the global batch; it must be divisible by the number "
+                          f"of processes ({dist.world_size}) so that every process gets the same share")
 
 
 class DistributedBatchSampler:
@@ -158,7 +154,7 @@ class DistributedBatchSampler:
     """
 
     def __init__(self, n_items: int, batch_size: int, seed: int, dist: Dist = Dist(), max_steps: int = 0):
-        check_batch_size(batch_size, dist, "train.batch_size")
+        check_batch_size(batch_size, dist)
         self.n, self.bs, self.seed, self.dist = int(n_items), int(batch_size), int(seed), dist
         full, rest = divmod(self.n, self.bs)
         w = dist.world_size

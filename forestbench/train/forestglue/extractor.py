@@ -14,7 +14,7 @@ import torch
 from forestbench.baselines import catalog
 from forestbench.baselines.aliked import aliked_features
 from forestbench.baselines.forestglue import build_extractor
-from forestbench.baselines.superpoint import SuperPoint, input_channels, multimodal_from_pretrained, superpoint_features
+from forestbench.baselines.superpoint import input_channels, multimodal_from_pretrained, superpoint_features
 from forestbench.baselines.weights import find_weight, safe_torch_load
 from forestbench.cache import config_hash, file_digest
 from forestbench.errors import ConfigError, InputError
@@ -39,16 +39,6 @@ default_conf = {
 RANDOM_INITS = ("torch", "kaiming")
 
 
-def _kaiming_init(model) -> None:
-    """He-normal weights (fan-in, ReLU gain) for every convolution and zero biases, in place."""
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, torch.nn.Conv2d):
-                torch.nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
-                if m.bias is not None:
-                    m.bias.zero_()
-
-
 class FrozenExtractor:
     """A feature extractor whose weights never train; ``hash`` names its feature caches."""
 
@@ -68,8 +58,12 @@ class FrozenExtractor:
         if c["weights"] == "random":
             torch.manual_seed(int(c["random_seed"]))
         self.model = build_extractor(self.input_mode, self._model_conf(), state, "extractor", name)
-        if c["random_init"] == "kaiming":
-            _kaiming_init(self.model)
+        if c["random_init"] == "kaiming":  # He-normal convolutions (fan-in, ReLU gain), zero biases
+            for m in self.model.modules():
+                if isinstance(m, torch.nn.Conv2d):
+                    torch.nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                    if m.bias is not None:
+                        torch.nn.init.zeros_(m.bias)
         self.model.eval().to(device)
         for p in self.model.parameters():
             p.requires_grad_(False)
@@ -82,9 +76,8 @@ class FrozenExtractor:
             return {"model_name": c["model_name"], "max_num_keypoints": int(c["max_keypoints"]),
                     "detection_threshold": float(c["detection_threshold"]), "nms_radius": int(c["nms_radius"])}
         th = float(c["detection_threshold"]) if float(c["detection_threshold"]) > 0 else 0.005
-        sp_conf = {"input_channels": input_channels(c["input_mode"]), "max_num_keypoints": int(c["max_keypoints"]),
-                   "detection_threshold": th, "nms_radius": int(c["nms_radius"])}
-        return {k: v for k, v in sp_conf.items() if k in SuperPoint.default_conf}
+        return {"input_channels": input_channels(c["input_mode"]), "max_num_keypoints": int(c["max_keypoints"]),
+                "detection_threshold": th, "nms_radius": int(c["nms_radius"])}
 
     def _initial_state(self, weights_dir) -> tuple[dict | None, str]:
         """(state dict or None for random weights, weight identity)."""

@@ -128,7 +128,7 @@ def _method_samples(mm, items, n_pos_pair, w_pair, conf):
         hs = [homography_metrics(np.repeat(errs, w.astype(np.int64)), **hom_kw) for w in w_pair]
         for k in hs[0]:
             samples[k] = np.array([h[k] for h in hs])
-    return point, samples, errs
+    return point, samples
 
 
 def evaluate_matches(matches: dict, items: list, frames: list, conf: dict | None = None, split: str = ""):
@@ -149,14 +149,14 @@ def evaluate_matches(matches: dict, items: list, frames: list, conf: dict | None
     res = {m: _method_samples(mm, items, n_pos_pair, w_pair, conf) for m, mm in matches.items()}
     rows = []
     base = dict(split=split, n_pairs=len(items), n_frames=len(names), n_pos=int(n_pos_pair.sum()))
-    for m, (point, samples, _) in res.items():
+    for m, (point, samples) in res.items():
         for k, v in point.items():
             lo, hi = _interval(samples[k], conf["ci"]) if samples else (float("nan"), float("nan"))
             rows.append({**base, "method": m, "metric": k, "value": v, "ci_low": lo, "ci_high": hi})
     first = next(iter(matches), None)
     for other in list(matches)[1:]:
-        p0, s0, _ = res[first]
-        p1, s1, _ = res[other]
+        p0, s0 = res[first]
+        p1, s1 = res[other]
         for k in p0:
             lo, hi = _interval(s0[k] - s1[k], conf["ci"]) if s0 else (float("nan"), float("nan"))
             rows.append({**base, "method": first, "metric": f"gain_vs_{other}:{k}", "value": p0[k] - p1[k],
@@ -209,7 +209,6 @@ def descriptor_matches(items, kind: str, ratio_th: float = 0.8) -> MethodMatches
 
 def load_trained(path) -> tuple:
     """(LightGlue model, training config) of a ForestGlue checkpoint."""
-    path = Path(path)
     ck = checkpoint.load(path, "forestglue")
     if ck["matcher"]["type"] != "lightglue":
         raise ConfigError(f"{path}: evaluation supports LightGlue checkpoints, got {ck['matcher']['type']!r}")
@@ -249,16 +248,6 @@ def heldout_data(images, homography_conf: dict, *, extractor, n_pairs: int, seed
     return data, frames
 
 
-def evaluate_checkpoint(path, data, frames, conf: dict | None = None, *, split: str = "",
-                        device: str = "cpu"):
-    """Evaluation table of a checkpoint and its controls on held-out ``data``."""
-    trained, train_conf = load_trained(path)
-    untrained = step0_model(train_conf)
-    items = [data.get(i) for i in range(len(data))]
-    matches = run_methods(trained.to(device), untrained.to(device), items, train_conf, conf, device)
-    return evaluate_matches(matches, items, frames, conf, split=split)
-
-
 def table_path(path) -> Path:
     """Where the evaluation table of a checkpoint goes: beside it, ``<stem>.eval.parquet``."""
     p = Path(path)
@@ -290,7 +279,11 @@ def evaluate_from_config(conf: dict, path, *, device: str = "cpu"):
     data, frames = heldout_data(images, e["homography"], extractor=extractor, n_pairs=int(e["n_pairs"]),
                                 seed=int(e["seed"]), augment_conf=d["augment"] if e["augment"] else None,
                                 cache_dir=cache, pos_th_px=float(d["pos_th_px"]), neg_th_px=float(d["neg_th_px"]))
-    table = evaluate_checkpoint(path, data, frames, metric_conf(e), split="heldout", device=device)
+    trained, train_conf = load_trained(path)
+    items = [data.get(i) for i in range(len(data))]
+    matches = run_methods(trained.to(device), step0_model(train_conf).to(device), items, train_conf, metric_conf(e),
+                          device)
+    table = evaluate_matches(matches, items, frames, metric_conf(e), split="heldout")
     if data.cache is not None:
         data.cache.close()
     return table, write_table(table, table_path(path))

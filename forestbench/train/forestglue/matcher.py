@@ -1,8 +1,6 @@
 """The matchers ForestGlue trains: builders, initialisations, and the training forward.
 
-:func:`build_matcher` builds LightGlue or SuperGlue through their one builder each
-(``baselines/lightglue.py``, ``baselines/superglue.py``); :func:`init_matcher` loads the initial
-weights per ``train.init``; :func:`forward` is the training forward of either matcher.
+Both matchers come from their one builder each (``baselines/lightglue.py``, ``baselines/superglue.py``);
 ``default_conf`` holds the ``[lightglue]`` and ``[superglue]`` tables of a training config.
 
 kornia's ``LightGlue.forward`` is an inference path (early stopping, point pruning,
@@ -50,8 +48,8 @@ default_conf = {
 
 #: Fill for padded entries of the similarity matrix: exp() of it is 0 even in float16.
 _MASK_FILL = -1e4
-
-
+#: Strict matcher loads: only derived buffers (kornia's confidence_thresholds) may be absent from older files.
+_DERIVED_BUFFERS = ("confidence_thresholds",)
 #: Values of ``train.matcher_init``: kornia's random initialisation, or :func:`residual_identity_init`.
 MATCHER_INITS = ("kornia", "residual_identity")
 
@@ -173,35 +171,24 @@ def extract_matches(la: torch.Tensor, threshold: float) -> tuple[torch.Tensor, t
     return m0.long(), m1.long(), s0.float()
 
 
-def lightglue_conf(conf: dict, input_dim: int) -> dict:
-    """kornia LightGlue keywords; input_dim must equal the extractor's descriptor size."""
-    lg = dict(conf["lightglue"])
-    if int(lg["input_dim"]) != int(input_dim):
-        raise ConfigError(f"lightglue.input_dim {lg['input_dim']} != extractor descriptor size {input_dim} "
-                          f"({conf['extractor']['name']})")
-    return lg
-
-
-def superglue_conf(conf: dict) -> dict:
-    """SuperGlue constructor keywords (forestbench.baselines.superglue.SuperGlue)."""
-    s = conf["superglue"]
-    return {"descriptor_dim": int(s["descriptor_dim"]), "keypoint_encoder": list(s["keypoint_encoder"]),
-            "GNN_layers": ["self", "cross"] * int(s["n_layers"]), "num_heads": int(s["num_heads"]),
-            "sinkhorn_iterations": int(s["sinkhorn_iterations"]), "match_threshold": float(s["match_threshold"])}
-
-
 def build_matcher(conf: dict, input_dim: int, device: str = "cpu"):
-    """(model on ``device``, matcher_conf) with random weights for train.matcher.
+    """(model on ``device``, matcher_conf: its builder's keywords) with random weights for train.matcher.
 
-    Both matchers come from their one builder (``baselines/lightglue.py``, ``baselines/superglue.py``).
-    With train.init = "official" the configured architecture must be the official file's.
+    ``input_dim`` (the extractor's descriptor size) must be the matcher's. With train.init =
+    "official" the configured architecture must be the official file's.
     """
     if conf["train"]["matcher"] == "lightglue":
-        mc = lightglue_conf(conf, input_dim)
+        mc = dict(conf["lightglue"])
+        if int(mc["input_dim"]) != int(input_dim):
+            raise ConfigError(f"lightglue.input_dim {mc['input_dim']} != extractor descriptor size {input_dim} "
+                              f"({conf['extractor']['name']})")
         if conf["train"]["init"] == "official":
             _check_official_architecture(mc, conf)
         return lightglue_home.build_lightglue(mc, where="lightglue", device=device), mc
-    mc = superglue_conf(conf)
+    s = conf["superglue"]
+    mc = {"descriptor_dim": int(s["descriptor_dim"]), "keypoint_encoder": list(s["keypoint_encoder"]),
+          "GNN_layers": ["self", "cross"] * int(s["n_layers"]), "num_heads": int(s["num_heads"]),
+          "sinkhorn_iterations": int(s["sinkhorn_iterations"]), "match_threshold": float(s["match_threshold"])}
     if mc["descriptor_dim"] != int(input_dim):
         raise ConfigError(f"superglue.descriptor_dim {mc['descriptor_dim']} != extractor descriptor size {input_dim}")
     return build_superglue(mc, where="superglue", unknown="error").to(device), mc
@@ -239,7 +226,7 @@ def official_matcher_state(conf: dict, weights_dir) -> tuple[Path, dict]:
     return path, lightglue_home.v01_to_kornia(state) if lightglue else state
 
 
-def init_matcher(model, conf: dict, extractor, weights_dir) -> str:
+def init_matcher(model, conf: dict, weights_dir) -> str:
     """Load the initial matcher weights per train.init; returns a provenance string."""
     t = conf["train"]
     init = t["init"]
@@ -251,7 +238,7 @@ def init_matcher(model, conf: dict, extractor, weights_dir) -> str:
         return "random"
     if init == "official":
         path, state = official_matcher_state(conf, weights_dir)
-        _load_matcher_state(model, state, path)
+        load_state_dict_strict(model, state, path, allow_missing=_DERIVED_BUFFERS)
         return f"official:{path.name}"
     # checkpoint (also the second stage of scratch)
     path = Path(t["init_checkpoint"])
@@ -259,7 +246,7 @@ def init_matcher(model, conf: dict, extractor, weights_dir) -> str:
     if ck["matcher"]["type"] != t["matcher"]:
         raise ConfigError(f"{path}: checkpoint matcher is {ck['matcher']['type']!r} but train.matcher is "
                           f"{t['matcher']!r}")
-    _load_matcher_state(model, ck["matcher"]["state_dict"], path)
+    load_state_dict_strict(model, ck["matcher"]["state_dict"], path, allow_missing=_DERIVED_BUFFERS)
     return f"checkpoint:{path}"
 
 
@@ -271,7 +258,7 @@ def initial_models(conf: dict, device: str = "cpu") -> tuple:
     weights_dir = t["weights_dir"] or None
     extractor = FrozenExtractor(conf["extractor"], weights_dir=weights_dir, device=device)
     model, matcher_conf = build_matcher(conf, extractor.descriptor_dim, device)
-    return extractor, model, matcher_conf, init_matcher(model, conf, extractor, weights_dir)
+    return extractor, model, matcher_conf, init_matcher(model, conf, weights_dir)
 
 
 def freeze_parameters(model, prefixes) -> int:
@@ -281,14 +268,13 @@ def freeze_parameters(model, prefixes) -> int:
     """
     prefixes = [str(p) for p in (prefixes or [])]
     hit = {p: 0 for p in prefixes}
-    n = 0
     for name, param in model.named_parameters():
         for p in prefixes:
             if name == p or name.startswith(p + "."):
                 param.requires_grad_(False)
                 hit[p] += 1
-                n += 1
                 break
+    n = sum(hit.values())
     unknown = [p for p, k in hit.items() if k == 0]
     if unknown:
         tops = sorted({name.split(".")[0] for name, _ in model.named_parameters()})
@@ -296,11 +282,6 @@ def freeze_parameters(model, prefixes) -> int:
     if n:
         logger.info("froze %d parameter tensors (%s)", n, ", ".join(prefixes))
     return n
-
-
-def _load_matcher_state(model, state: dict, path) -> None:
-    """Strict load; only derived buffers (kornia's confidence_thresholds) may be absent from older files."""
-    load_state_dict_strict(model, state, path, allow_missing=("confidence_thresholds",))
 
 
 def forward(model, batch: dict, conf: dict) -> dict:
@@ -314,9 +295,7 @@ def forward(model, batch: dict, conf: dict) -> dict:
     return {"log_assignment": [model(data)["log_assignment"].float()], "tokens": []}
 
 
-def predict_matches(model, la, conf: dict):
-    """(matches0 (B, M), scores0 (B, M)) from the final log-assignment."""
-    th = float(conf["validation"]["match_threshold"]) if conf["train"]["matcher"] == "lightglue" \
-        else float(conf["superglue"]["match_threshold"])
-    m0, _, s0 = extract_matches(la, th)
-    return m0, s0
+def predict_matches(la, conf: dict) -> torch.Tensor:
+    """matches0 (B, M) from the final log-assignment at the validation threshold (SuperGlue: its own)."""
+    lightglue = conf["train"]["matcher"] == "lightglue"
+    return extract_matches(la, float(conf["validation" if lightglue else "superglue"]["match_threshold"]))[0]

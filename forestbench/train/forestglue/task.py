@@ -8,10 +8,6 @@ baseline with ``weights_only=True``).
 ``init = "scratch"`` is the paper's "Scratch" row: a homography pre-training run from random
 weights (``scratch_config``) into ``<out>/pretrain/``, then this config's training from its best
 checkpoint. Both stages resume.
-
-Under ``torchrun`` rank 0 fills the feature caches and every process then reads the training
-cache read-only; each process takes its share of every global batch
-(:class:`forestbench.train.ddp.DistributedBatchSampler`).
 """
 
 from __future__ import annotations
@@ -24,13 +20,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from forestbench.baselines.forestglue import make_forestglue_checkpoint
+from forestbench.baselines.forestglue import save_forestglue_checkpoint
 from forestbench.conventions import IGNORED
 from forestbench.errors import CacheExistsError, ConfigError
 from forestbench.estimation import estimate_relative_pose
 from forestbench.metrics.pose import pose_auc, pose_error
 
-from .. import checkpoint, ddp, loop
+from .. import ddp, loop
 from .config import RESUMABLE, load_config, lr_at
 from .data import FeatureCache, build_datasets, collate
 from .losses import epipolar_hinge, lightglue_loss, superglue_nll
@@ -85,7 +81,7 @@ def validate(model, data, conf: dict, device: str, *, pose: bool = False) -> dic
             batch = collate(items, device)
             out = forward(model, batch, conf)
             losses.append(float(compute_loss(out, batch, conf)["main"]) * len(items))
-            m0, _ = predict_matches(model, out["log_assignment"][-1], conf)
+            m0 = predict_matches(out["log_assignment"][-1], conf)
             for b, it in enumerate(items):
                 pred = m0[b, :len(it["kpts0"])].cpu().numpy()
                 gt, idx0 = it["gt_matches0"], np.flatnonzero(pred >= 0)
@@ -100,7 +96,6 @@ def validate(model, data, conf: dict, device: str, *, pose: bool = False) -> dic
            "val_matches": float(np.mean(n_matches)) if n_matches else 0.0}
     if errors:
         res.update(pose_auc(errors, conf["validation"]["auc_thresholds_deg"]))
-    model.train()
     return {k: float(v) for k, v in res.items()}
 
 
@@ -112,16 +107,6 @@ def _pose_error(item: dict, idx0, idx1, conf: dict) -> float:
     if not est.success:
         return float("inf")
     return float(pose_error(est.R, est.t, item["T_0to1"])[2])
-
-
-def save_checkpoint(path: Path, model, extractor, matcher_type: str, matcher_conf: dict, train_info: dict) -> None:
-    """A ForestGlue checkpoint (the layout ``baselines/forestglue.py`` documents), written atomically."""
-    ex = extractor.checkpoint_entry()
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    checkpoint.save(path, make_forestglue_checkpoint(
-        input_mode=ex["input_mode"], extractor_conf=ex["conf"], extractor_state=ex["state_dict"],
-        matcher_type=matcher_type, matcher_conf=matcher_conf, matcher_state=state, train=train_info,
-        extractor_name=ex["name"]))
 
 
 class ForestGlueTask(loop.Task):
@@ -151,27 +136,27 @@ class ForestGlueTask(loop.Task):
             raise ConfigError("train.device is cuda but no CUDA device is available")
         self.extractor, self.matcher, self.matcher_conf, self.provenance = initial_models(self.conf, self.device)
         freeze_parameters(self.matcher, t["frozen_prefixes"])
-        conf = self.conf
-        return ddp.ForwardModule(self.matcher, lambda model, batch: forward(model, batch, conf)).train()
+        self.record = {"init": self.provenance}  # what exports add to the loop's train info
+        return ddp.ForwardModule(self.matcher, lambda model, batch: forward(model, batch, self.conf)).train()
 
     def prepare(self, out: Path) -> None:
         """(train, val, pose val) data. Rank 0 fills the feature caches; in a multi-process run every
-        process then reads the training cache read-only (the others build their data uncached)."""
+        process then reads the training cache read-only (the others build their data uncached) and
+        takes its share of every global batch (:class:`forestbench.train.ddp.DistributedBatchSampler`)."""
         conf, dist, t = self.conf, self.dist, self.conf["train"]
         if not dist.is_main:
             conf = copy.deepcopy(conf)
             conf["data"]["cache"] = False
         self.datasets = build_datasets(conf, self.extractor, out)
+        train, val, _ = self.datasets
         if dist.is_main:
             for d, what in zip(self.datasets, ("training", "validation", "pose validation")):
                 if d is not None and d.cache is not None:
                     for i in tqdm(range(len(d)), desc=f"features ({what})", disable=not t["progress"], leave=False):
                         d.get(i)
-            train, val = self.datasets[:2]
             logger.info("run %s: %d training pairs, %d validation pairs, matcher %s (%s), extractor %s, device %s, "
                         "%d process(es)", t["name"], len(train), len(val) if val is not None else 0, t["matcher"],
                         self.provenance, self.extractor.conf["name"], self.device, dist.world_size)
-        train = self.datasets[0]
         if dist.active:  # rank 0 closes its writable handle before any process opens the file to read
             path = str(train.cache.path) if train.cache is not None else None
             if train.cache is not None:
@@ -202,8 +187,13 @@ class ForestGlueTask(loop.Task):
         return row
 
     def export(self, model, path: Path, info: dict) -> None:
-        info = {**info, "init": self.provenance, "extractor_hash": self.extractor.hash}
-        save_checkpoint(path, self.matcher, self.extractor, self.conf["train"]["matcher"], self.matcher_conf, info)
+        """A ForestGlue checkpoint (the layout ``baselines/forestglue.py`` documents; it detaches the states)."""
+        ex = self.extractor.checkpoint_entry()
+        save_forestglue_checkpoint(
+            path, input_mode=ex["input_mode"], extractor_conf=ex["conf"], extractor_state=ex["state_dict"],
+            matcher_type=self.conf["train"]["matcher"], matcher_conf=self.matcher_conf,
+            matcher_state=self.matcher.state_dict(), extractor_name=ex["name"],
+            train={**info, **self.record, "extractor_hash": self.extractor.hash})
 
     def close(self) -> None:
         for d in getattr(self, "datasets", ()):
@@ -212,10 +202,7 @@ class ForestGlueTask(loop.Task):
 
 
 def train(conf: dict, out: str | Path | None = None, *, resume: bool = False, overwrite: bool = False) -> dict:
-    """Train a ForestGlue matcher into ``out`` (default ``train.out``); the result of :func:`loop.fit`.
-
-    Under torchrun every process calls it (after :func:`forestbench.train.ddp.init_from_env`).
-    """
+    """Train a ForestGlue matcher into ``out`` (default ``train.out``); the result of :func:`loop.fit`."""
     out = Path(out or conf["train"]["out"])
     if conf["train"]["init"] == "scratch":
         conf = _run_scratch_pretraining(conf, out, resume)
