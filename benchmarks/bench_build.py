@@ -7,8 +7,8 @@ Target (issue 2): build within 2x of read+decode. Single-threaded numbers.
 
 from __future__ import annotations
 
+import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -18,9 +18,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 
-def _dataset(tmp: Path) -> Path:
-    if len(sys.argv) > 1:
-        return Path(sys.argv[1])
+def _dataset(tmp: Path, given: str | None) -> Path:
+    if given:
+        return Path(given)
     sample = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tartanair-v1-sample" / "P000"
     if sample.is_dir():
         return sample
@@ -43,6 +43,10 @@ def read_decode_s(trajs) -> float:
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] + " (single-threaded)")
+    ap.add_argument("root", nargs="?", help="a TartanAir trajectory or dataset root (default: ../shared's "
+                                             "tartanair-v1-sample/P000, else a rendered 40-frame synthetic forest)")
+    args = ap.parse_args()
     import cv2
 
     cv2.setNumThreads(1)
@@ -51,7 +55,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        root = _dataset(tmp)
+        root = _dataset(tmp, args.root)
         trajs = [read_trajectory(d) for d in find_trajectories(root)]
         n = sum(len(t) for t in trajs)
         read_decode_s(trajs)  # warm the page cache so both timings read from memory
