@@ -7,7 +7,7 @@ unknown config keys raise ConfigError listing the valid ones.
 
 from __future__ import annotations
 
-from forestbench.registry import Registry
+from forestbench.core.registry import Registry
 
 REGISTRY = Registry("baseline")
 _B = "forestbench.baselines"
@@ -16,11 +16,15 @@ REGISTRY.register("orb-nn", f"{_B}.orb:OrbNN", "OpenCV ORB + Hamming mutual near
 REGISTRY.register("disk-nn", f"{_B}.disk:DiskNN", "kornia DISK + mutual nearest neighbour")
 REGISTRY.register("aliked-nn", f"{_B}.aliked:AlikedNN", "kornia ALIKED + mutual nearest neighbour")
 REGISTRY.register("loftr", f"{_B}.loftr:LoFTRBaseline", "kornia LoFTR (outdoor), dense")
-REGISTRY.register("superpoint-superglue", f"{_B}.superglue:SuperPointSuperGlue", "SuperPoint + SuperGlue (outdoor)")
+REGISTRY.register(
+    "superpoint-superglue", f"{_B}.superglue:SuperPointSuperGlue", "SuperPoint + SuperGlue (outdoor)"
+)
 REGISTRY.register("superpoint-lightglue", f"{_B}.lightglue:SuperPointLightGlue", "SuperPoint + LightGlue")
 REGISTRY.register("disk-lightglue", f"{_B}.lightglue:DiskLightGlue", "DISK + LightGlue")
 REGISTRY.register("aliked-lightglue", f"{_B}.lightglue:AlikedLightGlue", "ALIKED + LightGlue")
-REGISTRY.register("forestglue", f"{_B}.forestglue:ForestGlue", "multi-modal SuperPoint + retrained LightGlue/SuperGlue")
+REGISTRY.register(
+    "forestglue", f"{_B}.forestglue:ForestGlue", "multi-modal SuperPoint + retrained LightGlue/SuperGlue"
+)
 REGISTRY.register("forestvo", f"{_B}.forestvo:ForestVO", "matcher + pose transformer (visual odometry)")
 
 

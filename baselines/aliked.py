@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from forestbench.errors import ConfigError
-from forestbench.types import Features, View
+from forestbench.core.errors import ConfigError
+from forestbench.core.types import Features, View
 
 from . import catalog
 from .base import Baseline, image_size_wh, image_to_tensor
@@ -31,13 +31,23 @@ def aliked_weight_spec(model_name: str) -> WeightSpec:
     return catalog.spec(f"{model_name}.pth")
 
 
-def build_aliked(path: str | Path, model_name: str, max_keypoints: int, detection_threshold: float,
-                 nms_radius: int, device: str = "cpu"):
+def build_aliked(
+    path: str | Path,
+    model_name: str,
+    max_keypoints: int,
+    detection_threshold: float,
+    nms_radius: int,
+    device: str = "cpu",
+):
     """kornia ALIKED with the state dict of ``path`` loaded strictly, in eval mode on ``device``."""
     from kornia.feature import ALIKED
 
-    model = ALIKED(model_name=model_name, max_num_keypoints=int(max_keypoints),
-                   detection_threshold=float(detection_threshold), nms_radius=int(nms_radius))
+    model = ALIKED(
+        model_name=model_name,
+        max_num_keypoints=int(max_keypoints),
+        detection_threshold=float(detection_threshold),
+        nms_radius=int(nms_radius),
+    )
     load_state_dict_strict(model, safe_torch_load(path), path)
     logger.info("loaded %s weights from %s", model_name, path)
     return model.eval().to(device)
@@ -99,8 +109,14 @@ class AlikedNN(NearestNeighbourMatching, Baseline):
     def _setup(self) -> None:
         c = self.conf
         spec = aliked_weight_spec(c["model_name"])
-        self.model = build_aliked(self.weight_path(spec), c["model_name"], c["max_keypoints"],
-                                  c["detection_threshold"], c["nms_radius"], self.device)
+        self.model = build_aliked(
+            self.weight_path(spec),
+            c["model_name"],
+            c["max_keypoints"],
+            c["detection_threshold"],
+            c["nms_radius"],
+            self.device,
+        )
 
     def extract(self, view: View) -> Features:
         return aliked_features(self.model, view, self.device)

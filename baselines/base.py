@@ -12,8 +12,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from forestbench.registry import merge_config
-from forestbench.types import Features, Matches, View
+from forestbench.core.registry import merge_config
+from forestbench.core.types import Features, Matches, View
 
 from .weights import WeightSpec, find_weight
 
@@ -86,8 +86,18 @@ class Baseline:
 
             torch.cuda.synchronize()
 
-    def match_images(self, image0: np.ndarray, image1: np.ndarray, *, depth0=None, depth1=None,
-                     image_right0=None, image_right1=None, K0=None, K1=None) -> Matches:
+    def match_images(
+        self,
+        image0: np.ndarray,
+        image1: np.ndarray,
+        *,
+        depth0=None,
+        depth1=None,
+        image_right0=None,
+        image_right1=None,
+        K0=None,
+        K1=None,
+    ) -> Matches:
         v0 = View(image=image0, K=K0, depth=depth0, image_right=image_right0)
         v1 = View(image=image1, K=K1, depth=depth1, image_right=image_right1)
         return self.match_pair(v0, v1)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from forestbench.errors import ConfigError
+from forestbench.core.errors import ConfigError
 
 from .weights import WeightSpec
 
@@ -114,7 +114,7 @@ WEIGHTS: dict[str, WeightSpec] = {
             sha256=None,
             licence="Apache-2.0",
             url="https://github.com/zju3dv/LoFTR (Google Drive link in its README; mirrored by kornia on "
-                "huggingface.co/kornia/loftr)",
+            "huggingface.co/kornia/loftr)",
             note="PyTorch Lightning checkpoint: weights under 'state_dict' with keys prefixed 'matcher.'",
             download_url="https://huggingface.co/kornia/loftr/resolve/main/loftr_outdoor.ckpt",
         ),
@@ -140,34 +140,56 @@ BASELINES: dict[str, BaselineInfo] = {
     "orb-nn": BaselineInfo("sparse", "Apache-2.0 (OpenCV)", False, (), ()),
     "disk-nn": BaselineInfo("sparse", "Apache-2.0", False, ("depth-save.pth",), ("depth-save.pth",)),
     "aliked-nn": BaselineInfo(
-        "sparse", "BSD-3-Clause", False,
-        ("aliked-t16.pth", "aliked-n16.pth", "aliked-n16rot.pth", "aliked-n32.pth"), ("aliked-n16.pth",),
+        "sparse",
+        "BSD-3-Clause",
+        False,
+        ("aliked-t16.pth", "aliked-n16.pth", "aliked-n16rot.pth", "aliked-n32.pth"),
+        ("aliked-n16.pth",),
     ),
     "loftr": BaselineInfo("dense", "Apache-2.0", False, ("loftr_outdoor.ckpt",), ("loftr_outdoor.ckpt",)),
     "superpoint-superglue": BaselineInfo(
-        "sparse", _MAGIC_LEAP, False, ("superpoint_v1.pth", "superglue_outdoor.pth", "superglue_indoor.pth"),
+        "sparse",
+        _MAGIC_LEAP,
+        False,
+        ("superpoint_v1.pth", "superglue_outdoor.pth", "superglue_indoor.pth"),
         ("superpoint_v1.pth", "superglue_outdoor.pth"),
     ),
     "superpoint-lightglue": BaselineInfo(
-        "sparse", f"{_MAGIC_LEAP} (SuperPoint) + Apache-2.0 (LightGlue)", False,
-        ("superpoint_v1.pth", "superpoint_lightglue.pth"), ("superpoint_v1.pth", "superpoint_lightglue.pth"),
+        "sparse",
+        f"{_MAGIC_LEAP} (SuperPoint) + Apache-2.0 (LightGlue)",
+        False,
+        ("superpoint_v1.pth", "superpoint_lightglue.pth"),
+        ("superpoint_v1.pth", "superpoint_lightglue.pth"),
     ),
     "disk-lightglue": BaselineInfo(
-        "sparse", "Apache-2.0", False, ("depth-save.pth", "disk_lightglue.pth"),
+        "sparse",
+        "Apache-2.0",
+        False,
+        ("depth-save.pth", "disk_lightglue.pth"),
         ("depth-save.pth", "disk_lightglue.pth"),
     ),
     "aliked-lightglue": BaselineInfo(
-        "sparse", "BSD-3-Clause (ALIKED) + Apache-2.0 (LightGlue)", False,
-        ("aliked-n16.pth", "aliked_lightglue.pth"), ("aliked-n16.pth", "aliked_lightglue.pth"),
+        "sparse",
+        "BSD-3-Clause (ALIKED) + Apache-2.0 (LightGlue)",
+        False,
+        ("aliked-n16.pth", "aliked_lightglue.pth"),
+        ("aliked-n16.pth", "aliked_lightglue.pth"),
     ),
     # Trained checkpoints of ForestGlue/ForestVO come from our own training code, not from a
     # publisher; the files listed are the published ones they start from.
     "forestglue": BaselineInfo(
-        "sparse", f"{_MAGIC_LEAP} (SuperPoint init) + GPL-3.0-or-later", False,
-        ("superpoint_v1.pth", "superpoint_lightglue.pth"), ("superpoint_v1.pth", "superpoint_lightglue.pth"),
+        "sparse",
+        f"{_MAGIC_LEAP} (SuperPoint init) + GPL-3.0-or-later",
+        False,
+        ("superpoint_v1.pth", "superpoint_lightglue.pth"),
+        ("superpoint_v1.pth", "superpoint_lightglue.pth"),
     ),
     "forestvo": BaselineInfo(
-        "vo", "GPL-3.0-or-later (code); the matcher's own licence applies to its weights", False, (), (),
+        "vo",
+        "GPL-3.0-or-later (code); the matcher's own licence applies to its weights",
+        False,
+        (),
+        (),
     ),
 }
 

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from forestbench.errors import WeightsError
-from forestbench.types import Features, View
+from forestbench.core.errors import WeightsError
+from forestbench.core.types import Features, View
 
 from . import catalog
 from .base import Baseline, image_size_wh, image_to_tensor
@@ -39,16 +39,27 @@ def build_disk(path: str | Path, device: str = "cpu"):
     return model.eval().to(device)
 
 
-def disk_features(model, view: View, max_keypoints: int, nms_window: int = 5, score_threshold: float = 0.0,
-                  device: str = "cpu") -> Features:
+def disk_features(
+    model,
+    view: View,
+    max_keypoints: int,
+    nms_window: int = 5,
+    score_threshold: float = 0.0,
+    device: str = "cpu",
+) -> Features:
     """Run DISK on one RGB view: integer-pixel keypoints (N, 2) sorted by score, descriptors (N, 128)."""
     import torch
 
     x = image_to_tensor(view.image, device)
     with torch.inference_mode():
         # Padding to a multiple of 16 is cropped back before NMS, so keypoints never fall in it.
-        f = model(x, n=int(max_keypoints), window_size=int(nms_window), score_threshold=float(score_threshold),
-                  pad_if_not_divisible=True)[0]
+        f = model(
+            x,
+            n=int(max_keypoints),
+            window_size=int(nms_window),
+            score_threshold=float(score_threshold),
+            pad_if_not_divisible=True,
+        )[0]
     kpts = f.keypoints.float().cpu().numpy()
     scores = f.detection_scores.float().cpu().numpy()
     desc = f.descriptors.float().cpu().numpy()
@@ -94,5 +105,6 @@ class DiskNN(NearestNeighbourMatching, Baseline):
 
     def extract(self, view: View) -> Features:
         c = self.conf
-        return disk_features(self.model, view, c["max_keypoints"], c["nms_window"], c["score_threshold"],
-                             self.device)
+        return disk_features(
+            self.model, view, c["max_keypoints"], c["nms_window"], c["score_threshold"], self.device
+        )

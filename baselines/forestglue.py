@@ -32,19 +32,26 @@ from pathlib import Path
 
 import torch
 
-from forestbench.cache import atomic_path
-from forestbench.errors import ConfigError, WeightsError
-from forestbench.types import Features, Matches, View
+from forestbench.core.cache import atomic_path
+from forestbench.core.errors import ConfigError, WeightsError
+from forestbench.core.types import Features, Matches, View
 
+from . import lightglue
 from .aliked import aliked_features
 from .base import Baseline
 from .catalog import BASELINES
 from .catalog import spec as catalog_spec
-from . import lightglue
 from .lightglue import lightglue_match
 from .superglue import SUPERGLUE_WEIGHTS, build_superglue, superglue_match
-from .superpoint import (INPUT_CHANNELS, SUPERPOINT_WEIGHTS, SuperPoint, input_channels, load_state_strict,
-                         multimodal_from_pretrained, superpoint_features)
+from .superpoint import (
+    INPUT_CHANNELS,
+    SUPERPOINT_WEIGHTS,
+    SuperPoint,
+    input_channels,
+    load_state_strict,
+    multimodal_from_pretrained,
+    superpoint_features,
+)
 from .weights import WeightSpec, find_weight, safe_torch_load
 
 logger = logging.getLogger(__name__)
@@ -69,8 +76,13 @@ def _known(conf: dict, valid: dict, what: str) -> dict:
     return {k: v for k, v in conf.items() if k in valid}
 
 
-def build_extractor(input_mode: str, conf: dict | None = None, state_dict: dict | None = None,
-                    where: str = "extractor", name: str = "superpoint") -> torch.nn.Module:
+def build_extractor(
+    input_mode: str,
+    conf: dict | None = None,
+    state_dict: dict | None = None,
+    where: str = "extractor",
+    name: str = "superpoint",
+) -> torch.nn.Module:
     """A SuperPoint with the input channels of ``input_mode`` (or a kornia ALIKED when ``name`` is
     "aliked"); ``state_dict`` loaded strictly if given."""
     if name == "aliked":
@@ -80,8 +92,10 @@ def build_extractor(input_mode: str, conf: dict | None = None, state_dict: dict 
     c = input_channels(input_mode)
     conf = _known(dict(conf or {}), SuperPoint.default_conf, f"{where}.conf")
     if int(conf.get("input_channels", c)) != c:
-        raise WeightsError(f"{where}: conf input_channels {conf['input_channels']} does not match input_mode "
-                           f"{input_mode!r} ({c} channels)")
+        raise WeightsError(
+            f"{where}: conf input_channels {conf['input_channels']} does not match input_mode "
+            f"{input_mode!r} ({c} channels)"
+        )
     conf["input_channels"] = c
     model = SuperPoint(**conf)
     if state_dict is not None:
@@ -101,8 +115,13 @@ def _build_aliked(input_mode, conf, state_dict, where):
     return model
 
 
-def build_matcher(matcher_type: str, conf: dict | None = None, state_dict: dict | None = None,
-                  where: str = "matcher", device: str = "cpu") -> torch.nn.Module:
+def build_matcher(
+    matcher_type: str,
+    conf: dict | None = None,
+    state_dict: dict | None = None,
+    where: str = "matcher",
+    device: str = "cpu",
+) -> torch.nn.Module:
     """kornia LightGlue (``baselines/lightglue.py``'s builder) or our SuperGlue; state loaded strictly."""
     if matcher_type == "superglue":
         return build_superglue(conf, state_dict, where=where).to(device)
@@ -129,8 +148,10 @@ def _jsonable(value, key: str):
                 raise ConfigError(f"checkpoint {key}: keys must be str, got {k!r}")
             out[k] = _jsonable(v, f"{key}.{k}")
         return out
-    raise ConfigError(f"checkpoint {key}: {type(value).__name__} is not allowed (only str/int/float/bool/None, "
-                      f"lists and dicts, so the file loads with weights_only=True and the config is JSON)")
+    raise ConfigError(
+        f"checkpoint {key}: {type(value).__name__} is not allowed (only str/int/float/bool/None, "
+        f"lists and dicts, so the file loads with weights_only=True and the config is JSON)"
+    )
 
 
 def _plain_state(state: dict, key: str) -> dict:
@@ -144,9 +165,17 @@ def _plain_state(state: dict, key: str) -> dict:
     return out
 
 
-def make_forestglue_checkpoint(*, input_mode: str, extractor_conf: dict, extractor_state: dict,
-                               matcher_type: str, matcher_conf: dict, matcher_state: dict,
-                               train: dict | None = None, extractor_name: str = "superpoint") -> dict:
+def make_forestglue_checkpoint(
+    *,
+    input_mode: str,
+    extractor_conf: dict,
+    extractor_state: dict,
+    matcher_type: str,
+    matcher_conf: dict,
+    matcher_state: dict,
+    train: dict | None = None,
+    extractor_name: str = "superpoint",
+) -> dict:
     """The checkpoint dict (see the module docstring), validated; nothing is written."""
     input_channels(input_mode)
     if extractor_name not in EXTRACTORS:
@@ -156,23 +185,44 @@ def make_forestglue_checkpoint(*, input_mode: str, extractor_conf: dict, extract
     return {
         "format": FORMAT,
         "version": VERSION,
-        "extractor": {"name": extractor_name, "input_mode": input_mode,
-                      "conf": _jsonable(dict(extractor_conf), "extractor.conf"),
-                      "state_dict": _plain_state(extractor_state, "extractor.state_dict")},
-        "matcher": {"type": matcher_type, "conf": _jsonable(dict(matcher_conf), "matcher.conf"),
-                    "state_dict": _plain_state(matcher_state, "matcher.state_dict")},
+        "extractor": {
+            "name": extractor_name,
+            "input_mode": input_mode,
+            "conf": _jsonable(dict(extractor_conf), "extractor.conf"),
+            "state_dict": _plain_state(extractor_state, "extractor.state_dict"),
+        },
+        "matcher": {
+            "type": matcher_type,
+            "conf": _jsonable(dict(matcher_conf), "matcher.conf"),
+            "state_dict": _plain_state(matcher_state, "matcher.state_dict"),
+        },
         "train": _jsonable(dict(train or {}), "train"),
     }
 
 
-def save_forestglue_checkpoint(path, *, input_mode: str, extractor_conf: dict, extractor_state: dict,
-                               matcher_type: str, matcher_conf: dict, matcher_state: dict,
-                               train: dict | None = None, extractor_name: str = "superpoint") -> Path:
+def save_forestglue_checkpoint(
+    path,
+    *,
+    input_mode: str,
+    extractor_conf: dict,
+    extractor_state: dict,
+    matcher_type: str,
+    matcher_conf: dict,
+    matcher_state: dict,
+    train: dict | None = None,
+    extractor_name: str = "superpoint",
+) -> Path:
     """Write a ForestGlue checkpoint atomically (temporary file, then rename); returns the path."""
-    ckpt = make_forestglue_checkpoint(input_mode=input_mode, extractor_conf=extractor_conf,
-                                      extractor_state=extractor_state, matcher_type=matcher_type,
-                                      matcher_conf=matcher_conf, matcher_state=matcher_state, train=train,
-                                      extractor_name=extractor_name)
+    ckpt = make_forestglue_checkpoint(
+        input_mode=input_mode,
+        extractor_conf=extractor_conf,
+        extractor_state=extractor_state,
+        matcher_type=matcher_type,
+        matcher_conf=matcher_conf,
+        matcher_state=matcher_state,
+        train=train,
+        extractor_name=extractor_name,
+    )
     return _write(ckpt, path)
 
 
@@ -184,48 +234,65 @@ def _write(ckpt: dict, path) -> Path:
 
 def validate_forestglue_checkpoint(ckpt, where: str = "<checkpoint>") -> dict:
     """Check format, version and every required key; WeightsError naming the first problem."""
+
     def need(d, key, typ, prefix):
         if not isinstance(d, dict) or key not in d:
-            raise WeightsError(f"{where}: missing key {prefix + key!r} (not a ForestGlue checkpoint version "
-                               f"{VERSION}?)")
+            raise WeightsError(
+                f"{where}: missing key {prefix + key!r} (not a ForestGlue checkpoint version {VERSION}?)"
+            )
         if not isinstance(d[key], typ):
-            raise WeightsError(f"{where}: key {prefix + key!r} must be {typ.__name__ if isinstance(typ, type) else typ}"
-                               f", got {type(d[key]).__name__}")
+            raise WeightsError(
+                f"{where}: key {prefix + key!r} must be {typ.__name__ if isinstance(typ, type) else typ}"
+                f", got {type(d[key]).__name__}"
+            )
         return d[key]
 
     if not isinstance(ckpt, dict):
         raise WeightsError(f"{where}: a ForestGlue checkpoint is a dict, got {type(ckpt).__name__}")
     if ckpt.get("format") != FORMAT:
-        raise WeightsError(f"{where}: key 'format' is {ckpt.get('format')!r}, expected {FORMAT!r} "
-                           f"(write checkpoints with save_forestglue_checkpoint)")
+        raise WeightsError(
+            f"{where}: key 'format' is {ckpt.get('format')!r}, expected {FORMAT!r} "
+            f"(write checkpoints with save_forestglue_checkpoint)"
+        )
     if ckpt.get("version") != VERSION:
-        raise WeightsError(f"{where}: ForestGlue checkpoint version {ckpt.get('version')!r}; this forestbench "
-                           f"reads version {VERSION}")
+        raise WeightsError(
+            f"{where}: ForestGlue checkpoint version {ckpt.get('version')!r}; this forestbench "
+            f"reads version {VERSION}"
+        )
     ex = need(ckpt, "extractor", dict, "")
     if need(ex, "name", str, "extractor.") not in EXTRACTORS:
-        raise WeightsError(f"{where}: key 'extractor.name' is {ex['name']!r}, expected one of {', '.join(EXTRACTORS)}")
+        raise WeightsError(
+            f"{where}: key 'extractor.name' is {ex['name']!r}, expected one of {', '.join(EXTRACTORS)}"
+        )
     if need(ex, "input_mode", str, "extractor.") not in INPUT_CHANNELS:
-        raise WeightsError(f"{where}: key 'extractor.input_mode' is {ex['input_mode']!r}, expected one of "
-                           f"{', '.join(INPUT_CHANNELS)}")
+        raise WeightsError(
+            f"{where}: key 'extractor.input_mode' is {ex['input_mode']!r}, expected one of "
+            f"{', '.join(INPUT_CHANNELS)}"
+        )
     need(ex, "conf", dict, "extractor.")
     need(ex, "state_dict", dict, "extractor.")
     ma = need(ckpt, "matcher", dict, "")
     if need(ma, "type", str, "matcher.") not in MATCHERS:
-        raise WeightsError(f"{where}: key 'matcher.type' is {ma['type']!r}, expected one of {', '.join(MATCHERS)}")
+        raise WeightsError(
+            f"{where}: key 'matcher.type' is {ma['type']!r}, expected one of {', '.join(MATCHERS)}"
+        )
     need(ma, "conf", dict, "matcher.")
     need(ma, "state_dict", dict, "matcher.")
     need(ckpt, "train", dict, "")
     if ex["name"] == "aliked":
         if ex["input_mode"] != "rgb":
-            raise WeightsError(f"{where}: key 'extractor.input_mode' must be 'rgb' for ALIKED, "
-                               f"got {ex['input_mode']!r}")
+            raise WeightsError(
+                f"{where}: key 'extractor.input_mode' must be 'rgb' for ALIKED, got {ex['input_mode']!r}"
+            )
         return ckpt
     w = ex["state_dict"].get("conv1a.weight")
     c = INPUT_CHANNELS[ex["input_mode"]]
     if not isinstance(w, torch.Tensor) or w.ndim != 4 or w.shape[1] != c:
         got = tuple(w.shape) if isinstance(w, torch.Tensor) else type(w).__name__
-        raise WeightsError(f"{where}: extractor.state_dict['conv1a.weight'] is {got}; input_mode "
-                           f"{ex['input_mode']!r} needs (64, {c}, 3, 3)")
+        raise WeightsError(
+            f"{where}: extractor.state_dict['conv1a.weight'] is {got}; input_mode "
+            f"{ex['input_mode']!r} needs (64, {c}, 3, 3)"
+        )
     return ckpt
 
 
@@ -233,8 +300,10 @@ def load_forestglue_checkpoint(path) -> dict:
     """Read (weights_only=True) and validate a ForestGlue checkpoint."""
     path = Path(path).expanduser()
     if not path.is_file():
-        raise WeightsError(f"ForestGlue checkpoint {path} does not exist (write one with `forestbench train "
-                           f"forestglue` or convert_official)")
+        raise WeightsError(
+            f"ForestGlue checkpoint {path} does not exist (write one with `forestbench train "
+            f"forestglue` or convert_official)"
+        )
     return validate_forestglue_checkpoint(safe_torch_load(path), str(path))
 
 
@@ -262,9 +331,14 @@ def official_checkpoint(weights_dir, input_mode: str = "gray", matcher: str = "l
     sp_conf = {k: v for k, v in SuperPoint.default_conf.items()}
     sp_conf["input_channels"] = INPUT_CHANNELS[input_mode]
     return make_forestglue_checkpoint(
-        input_mode=input_mode, extractor_conf=sp_conf, extractor_state=sp_state, matcher_type=matcher,
-        matcher_conf=m_conf, matcher_state=m_state,
-        train={"init": "official", "sources": [sp_path.name, m_path.name], "epoch": 0})
+        input_mode=input_mode,
+        extractor_conf=sp_conf,
+        extractor_state=sp_state,
+        matcher_type=matcher,
+        matcher_conf=m_conf,
+        matcher_state=m_state,
+        train={"init": "official", "sources": [sp_path.name, m_path.name], "epoch": 0},
+    )
 
 
 def convert_official(weights_dir, out, input_mode: str = "gray", matcher: str = "lightglue") -> Path:
@@ -272,8 +346,13 @@ def convert_official(weights_dir, out, input_mode: str = "gray", matcher: str = 
     return _write(official_checkpoint(weights_dir, input_mode, matcher), out)
 
 
-def build_forestglue_models(ckpt_or_conf, *, extractor_overrides: dict | None = None,
-                            matcher_overrides: dict | None = None, device="cpu"):
+def build_forestglue_models(
+    ckpt_or_conf,
+    *,
+    extractor_overrides: dict | None = None,
+    matcher_overrides: dict | None = None,
+    device="cpu",
+):
     """(extractor, matcher) in eval mode on ``device`` from a checkpoint or a build conf.
 
     The extractor is our SuperPoint (or kornia ALIKED for an "aliked" checkpoint); the matcher is
@@ -290,16 +369,29 @@ def build_forestglue_models(ckpt_or_conf, *, extractor_overrides: dict | None = 
         ckpt, where = validate_forestglue_checkpoint(ckpt_or_conf), "<checkpoint>"
     elif isinstance(ckpt_or_conf, dict) and ckpt_or_conf.get("from_official"):
         c = ckpt_or_conf
-        ckpt = official_checkpoint(c.get("weights_dir"), c.get("input_mode") or "gray", c.get("matcher") or "lightglue")
+        ckpt = official_checkpoint(
+            c.get("weights_dir"), c.get("input_mode") or "gray", c.get("matcher") or "lightglue"
+        )
         where = "official weights"
     else:
-        raise ConfigError("build_forestglue_models: give a checkpoint (dict or path) or a dict with "
-                          "from_official=True")
+        raise ConfigError(
+            "build_forestglue_models: give a checkpoint (dict or path) or a dict with from_official=True"
+        )
     ex, ma = ckpt["extractor"], ckpt["matcher"]
-    sp = build_extractor(ex["input_mode"], {**ex["conf"], **(extractor_overrides or {})}, ex["state_dict"],
-                         f"{where}: extractor", ex["name"])
-    matcher = build_matcher(ma["type"], {**ma["conf"], **(matcher_overrides or {})}, ma["state_dict"],
-                            f"{where}: matcher", device=device)
+    sp = build_extractor(
+        ex["input_mode"],
+        {**ex["conf"], **(extractor_overrides or {})},
+        ex["state_dict"],
+        f"{where}: extractor",
+        ex["name"],
+    )
+    matcher = build_matcher(
+        ma["type"],
+        {**ma["conf"], **(matcher_overrides or {})},
+        ma["state_dict"],
+        f"{where}: matcher",
+        device=device,
+    )
     return sp.eval().to(device), matcher.eval().to(device)
 
 
@@ -352,20 +444,29 @@ class ForestGlue(Baseline):
     def _setup(self) -> None:
         c = self.conf
         if c["checkpoint"] is None and not c["from_official"]:
-            raise ConfigError("baseline 'forestglue': set checkpoint=PATH (a ForestGlue checkpoint) or "
-                              "from_official=true (official SuperPoint + LightGlue/SuperGlue files)")
+            raise ConfigError(
+                "baseline 'forestglue': set checkpoint=PATH (a ForestGlue checkpoint) or "
+                "from_official=true (official SuperPoint + LightGlue/SuperGlue files)"
+            )
         if c["checkpoint"] is not None and c["from_official"]:
             raise ConfigError("baseline 'forestglue': checkpoint and from_official exclude each other")
         if c["checkpoint"] is not None:
             path = Path(c["checkpoint"]).expanduser()
             ckpt = load_forestglue_checkpoint(path)
             self.weights = self.required_weights(c)
-            for key, stored in (("input_mode", ckpt["extractor"]["input_mode"]), ("matcher", ckpt["matcher"]["type"])):
+            for key, stored in (
+                ("input_mode", ckpt["extractor"]["input_mode"]),
+                ("matcher", ckpt["matcher"]["type"]),
+            ):
                 if c[key] is not None and c[key] != stored:
-                    raise ConfigError(f"baseline 'forestglue': {key}={c[key]!r} but checkpoint {path} is "
-                                      f"{stored!r}; leave {key} unset or use a matching checkpoint")
+                    raise ConfigError(
+                        f"baseline 'forestglue': {key}={c[key]!r} but checkpoint {path} is "
+                        f"{stored!r}; leave {key} unset or use a matching checkpoint"
+                    )
         else:
-            ckpt = official_checkpoint(c["weights_dir"], c["input_mode"] or "gray", c["matcher"] or "lightglue")
+            ckpt = official_checkpoint(
+                c["weights_dir"], c["input_mode"] or "gray", c["matcher"] or "lightglue"
+            )
             self.weights = self.required_weights(c)
         self.input_mode = ckpt["extractor"]["input_mode"]
         self.extractor_name = ckpt["extractor"]["name"]
@@ -376,21 +477,33 @@ class ForestGlue(Baseline):
         other = _LIGHTGLUE_OPTIONS if self.matcher_type == "superglue" else _SUPERGLUE_OPTIONS
         wrong = [k for k in other if c[k] is not None]
         if wrong:
-            raise ConfigError(f"baseline 'forestglue': {', '.join(wrong)} do not apply to the {self.matcher_type} "
-                              f"matcher; its options are {', '.join(own)}")
+            raise ConfigError(
+                f"baseline 'forestglue': {', '.join(wrong)} do not apply to the {self.matcher_type} "
+                f"matcher; its options are {', '.join(own)}"
+            )
         m_over = {k: c[k] for k in own if c[k] is not None}
         if self.matcher_type == "lightglue" and c["flash"] is None:
-            m_over["flash"] = True  # an inference option: on where it can run (the builder keeps it off on CPU)
+            m_over["flash"] = (
+                True  # an inference option: on where it can run (the builder keeps it off on CPU)
+            )
         e_over = {k: c[k] for k in _SUPERPOINT_OPTIONS if c[k] is not None}
         if self.extractor_name == "aliked" and "remove_borders" in e_over:
-            raise ConfigError("baseline 'forestglue': remove_borders is a SuperPoint option; this checkpoint's "
-                              "extractor is ALIKED")
+            raise ConfigError(
+                "baseline 'forestglue': remove_borders is a SuperPoint option; this checkpoint's "
+                "extractor is ALIKED"
+            )
         e_over["max_num_keypoints"] = c["max_keypoints"]
         self.extractor, self.matcher = build_forestglue_models(
-            ckpt, extractor_overrides=e_over, matcher_overrides=m_over, device=self.device)
+            ckpt, extractor_overrides=e_over, matcher_overrides=m_over, device=self.device
+        )
         self.train_info = ckpt["train"]
-        logger.info("forestglue: %s %s + %s from %s", self.input_mode, self.extractor_name,
-                    self.matcher_type, c["checkpoint"] or "the official weights")
+        logger.info(
+            "forestglue: %s %s + %s from %s",
+            self.input_mode,
+            self.extractor_name,
+            self.matcher_type,
+            c["checkpoint"] or "the official weights",
+        )
 
     def extract(self, view: View) -> Features:
         if self.extractor_name == "aliked":

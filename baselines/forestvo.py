@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from pathlib import Path
 from typing import Sequence
 
@@ -35,10 +34,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from forestbench import vo
 from forestbench.baselines import get_baseline
-from forestbench.errors import ConfigError, WeightsError
-from forestbench.registry import merge_config
+from forestbench.core.errors import ConfigError, WeightsError
+from forestbench.core.registry import merge_config
 
 from .base import Baseline
 from .weights import safe_torch_load
@@ -98,12 +96,20 @@ class PoseTransformer(nn.Module):
         super().__init__()
         self.conf = conf = merge_config(self.default_conf, {**(conf or {}), **overrides}, "PoseTransformer")
         if conf["coord_norm"] not in ("none", "image", "flow"):
-            raise ConfigError(f"PoseTransformer: coord_norm must be 'none', 'image' or 'flow', "
-                              f"got {conf['coord_norm']!r}")
+            raise ConfigError(
+                f"PoseTransformer: coord_norm must be 'none', 'image' or 'flow', got {conf['coord_norm']!r}"
+            )
         d = conf["d_model"]
         self.input_proj = nn.Linear(conf["input_dim"], d)
-        layer = nn.TransformerEncoderLayer(d, conf["num_heads"], conf["ff_dim"], conf["dropout"],
-                                           activation="relu", batch_first=True, norm_first=False)
+        layer = nn.TransformerEncoderLayer(
+            d,
+            conf["num_heads"],
+            conf["ff_dim"],
+            conf["dropout"],
+            activation="relu",
+            batch_first=True,
+            norm_first=False,
+        )
         # Nested tensors would drop padded tokens, which mean_over_padding needs to keep.
         self.encoder = nn.TransformerEncoder(layer, conf["num_layers"], enable_nested_tensor=False)
         self.head_t = nn.Linear(d, 3)
@@ -120,8 +126,12 @@ class PoseTransformer(nn.Module):
             x = torch.cat([x[..., :2], (x[..., 2:] - x[..., :2]) * float(self.conf["flow_scale"])], dim=-1)
         return x
 
-    def forward(self, coords: torch.Tensor, mask: torch.Tensor | None = None,
-                image_size_wh: tuple[int, int] | None = None) -> dict:
+    def forward(
+        self,
+        coords: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        image_size_wh: tuple[int, int] | None = None,
+    ) -> dict:
         """Predict the relative pose of a batch of match sets.
 
         coords: (B, N, 4) pixels (x0, y0, x1, y1), padded rows arbitrary.
@@ -192,8 +202,9 @@ def load_pose_transformer(path: str | Path, device: str = "cpu") -> PoseTransfor
     try:
         model.load_state_dict(state)
     except RuntimeError as exc:
-        raise WeightsError(f"{path}: not a PoseTransformer state dict for conf {conf}: "
-                           f"{str(exc).splitlines()[0]}") from None
+        raise WeightsError(
+            f"{path}: not a PoseTransformer state dict for conf {conf}: {str(exc).splitlines()[0]}"
+        ) from None
     return model.to(device).eval()
 
 
@@ -236,8 +247,13 @@ class ForestVO(Baseline):
         return self.matcher.match_pair(view0, view1)
 
     @torch.no_grad()
-    def relative_pose(self, kpts0: np.ndarray, kpts1: np.ndarray, scores: np.ndarray | None = None,
-                      image_size_wh: tuple[int, int] | None = None) -> np.ndarray:
+    def relative_pose(
+        self,
+        kpts0: np.ndarray,
+        kpts1: np.ndarray,
+        scores: np.ndarray | None = None,
+        image_size_wh: tuple[int, int] | None = None,
+    ) -> np.ndarray:
         """T_rel (4, 4) NED (camera i+1 in camera i) from matched pixels kpts0, kpts1 (M, 2)."""
         coords = np.concatenate([kpts0, kpts1], axis=1).astype(np.float32)
         if len(coords) > self.conf["max_matches"]:
@@ -247,19 +263,3 @@ class ForestVO(Baseline):
         out = self.model(c.to(self.device), m.to(self.device), image_size_wh)
         self.synchronize()
         return outputs_to_T(out["t"], out["R"])[0]
-
-    def track(self, sequence, T0_c2w_ned: np.ndarray | None = None, progress: bool = True):
-        """Run VO over a sequence folder (TartanAir layout) or a list of Views.
-
-        Returns (T_c2w_ned (N, 4, 4), timings) where timings is a forestbench.vo.VOTimings.
-        Chained from ``T0_c2w_ned``; default: the folder's first GT pose, else identity.
-        """
-        views, T0 = vo.views_and_start(sequence, T0_c2w_ned)
-        h, w = views[0].image.shape[:2]
-
-        def estimate(m, i):
-            t = time.perf_counter()
-            T = self.relative_pose(m.kpts0, m.kpts1, m.scores, (w, h))
-            return T, (time.perf_counter() - t) * 1e3
-
-        return vo.track(views, self.matcher, estimate, T0, progress)

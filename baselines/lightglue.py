@@ -21,8 +21,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from forestbench.errors import ConfigError, WeightsError
-from forestbench.types import Features, Matches, View
+from forestbench.core.errors import ConfigError, WeightsError
+from forestbench.core.types import Features, Matches, View
 
 from . import aliked, catalog, disk
 from .base import Baseline
@@ -85,16 +85,20 @@ def drop_vestigial(state: dict, path) -> dict:
         ok = hasattr(value, "numel") and value.numel() == 1 and float(value.reshape(-1)[0]) == expected
         if not ok:
             got = value.reshape(-1)[:3].tolist() if hasattr(value, "reshape") else type(value).__name__
-            raise WeightsError(f"{path}: key {key!r} is a vestigial LightGlue key expected to be a 1-element "
-                               f"tensor equal to {expected}, got {got}; this is not a file the official code "
-                               f"would run unchanged")
+            raise WeightsError(
+                f"{path}: key {key!r} is a vestigial LightGlue key expected to be a 1-element "
+                f"tensor equal to {expected}, got {got}; this is not a file the official code "
+                f"would run unchanged"
+            )
     return {k: v for k, v in state.items() if k not in VESTIGIAL}
 
 
 def lightglue_weight_spec(features: str):
     """The official v0.1 file for ``features`` (``<features>_lightglue.pth``), from the catalog."""
     if features not in FEATURES:
-        raise ConfigError(f"no official LightGlue file for features {features!r}; known: {', '.join(FEATURES)}")
+        raise ConfigError(
+            f"no official LightGlue file for features {features!r}; known: {', '.join(FEATURES)}"
+        )
     return catalog.spec(f"{features}_lightglue.pth")
 
 
@@ -117,8 +121,9 @@ def lightglue_conf(conf: dict | None = None, *, where: str = "lightglue") -> dic
     return {**default_conf, **{k: v for k, v in conf.items() if k in valid}}
 
 
-def build_lightglue(conf: dict | None = None, state_dict: dict | None = None, *, where: str = "lightglue",
-                    device: str = "cpu"):
+def build_lightglue(
+    conf: dict | None = None, state_dict: dict | None = None, *, where: str = "lightglue", device: str = "cpu"
+):
     """kornia LightGlue on ``device`` from :func:`lightglue_conf` (``features=None``: downloads nothing).
 
     ``flash`` is honoured on CUDA only. ``state_dict`` (kornia or v0.1 names) is loaded strictly;
@@ -141,8 +146,9 @@ def load_official_lightglue(path: str | Path, features: str, *, device: str = "c
 
     ``options``: inference keys of :data:`default_conf` (depth/width confidence, filter_threshold, flash).
     """
-    model = build_lightglue(official_conf(features, **options), safe_torch_load(path), where=str(path),
-                            device=device)
+    model = build_lightglue(
+        official_conf(features, **options), safe_torch_load(path), where=str(path), device=device
+    )
     logger.info("loaded LightGlue (%s) weights from %s", features, path)
     return model.eval()
 
@@ -199,8 +205,11 @@ class _LightGlueBaseline(Baseline):
     def _setup(self) -> None:
         c = self.conf
         self.matcher = load_official_lightglue(
-            self.weight_path(lightglue_weight_spec(self.features)), self.features, device=self.device,
-            **{k: c[k] for k in _LG_CONF})
+            self.weight_path(lightglue_weight_spec(self.features)),
+            self.features,
+            device=self.device,
+            **{k: c[k] for k in _LG_CONF},
+        )
         self._setup_extractor()
 
     def _setup_extractor(self) -> None:
@@ -231,8 +240,9 @@ class DiskLightGlue(_LightGlueBaseline):
 
     def extract(self, view: View) -> Features:
         c = self.conf
-        return disk.disk_features(self.extractor, view, c["max_keypoints"], c["nms_window"], c["score_threshold"],
-                                  self.device)
+        return disk.disk_features(
+            self.extractor, view, c["max_keypoints"], c["nms_window"], c["score_threshold"], self.device
+        )
 
 
 class AlikedLightGlue(_LightGlueBaseline):
@@ -261,8 +271,13 @@ class AlikedLightGlue(_LightGlueBaseline):
     def _setup_extractor(self) -> None:
         c = self.conf
         self.extractor = aliked.build_aliked(
-            self.weight_path(aliked.aliked_weight_spec(self.model_name)), self.model_name, c["max_keypoints"],
-            c["detection_threshold"], c["nms_radius"], self.device)
+            self.weight_path(aliked.aliked_weight_spec(self.model_name)),
+            self.model_name,
+            c["max_keypoints"],
+            c["detection_threshold"],
+            c["nms_radius"],
+            self.device,
+        )
 
     def extract(self, view: View) -> Features:
         return aliked.aliked_features(self.extractor, view, self.device)
@@ -290,12 +305,15 @@ class SuperPointLightGlue(_LightGlueBaseline):
         return (SUPERPOINT_WEIGHTS,)
 
     def _setup_extractor(self) -> None:
-        from .superpoint import SUPERPOINT_WEIGHTS, load_superpoint  # deferred: torch, as in extractor_weights
+        # deferred: torch, as in extractor_weights
+        from .superpoint import SUPERPOINT_WEIGHTS, load_superpoint
 
         c = self.conf
         self.extractor = load_superpoint(
-            self.weight_path(SUPERPOINT_WEIGHTS), max_num_keypoints=int(c["max_keypoints"]),
-            nms_radius=int(c["nms_radius"]), detection_threshold=float(c["detection_threshold"]),
+            self.weight_path(SUPERPOINT_WEIGHTS),
+            max_num_keypoints=int(c["max_keypoints"]),
+            nms_radius=int(c["nms_radius"]),
+            detection_threshold=float(c["detection_threshold"]),
             remove_borders=int(c["remove_borders"]),
         ).to(self.device)
 

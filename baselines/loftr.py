@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from forestbench.errors import WeightsError
-from forestbench.types import Matches, View
+from forestbench.core.errors import WeightsError
+from forestbench.core.types import Matches, View
 
 from . import catalog
 from .base import Baseline, image_to_tensor
@@ -38,7 +38,7 @@ def build_loftr(path: str | Path, match_threshold: float = 0.2, device: str = "c
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         keys = sorted(ckpt)[:5] if isinstance(ckpt, dict) else type(ckpt).__name__
         raise WeightsError(f"{path}: expected a Lightning checkpoint with key 'state_dict', found {keys}")
-    state = {k[len(_PREFIX):] if k.startswith(_PREFIX) else k: v for k, v in ckpt["state_dict"].items()}
+    state = {k[len(_PREFIX) :] if k.startswith(_PREFIX) else k: v for k, v in ckpt["state_dict"].items()}
     cfg = copy.deepcopy(default_cfg)
     cfg["match_coarse"]["thr"] = float(match_threshold)
     model = LoFTR(pretrained=None, config=cfg)
@@ -99,8 +99,10 @@ class LoFTRBaseline(Baseline):
         long_side = self.conf["resize_long_side"]
         img0, s0 = resize_to_multiple(view0.image, long_side)
         img1, s1 = resize_to_multiple(view1.image, long_side)
-        data = {"image0": image_to_tensor(img0, self.device, gray=True),
-                "image1": image_to_tensor(img1, self.device, gray=True)}
+        data = {
+            "image0": image_to_tensor(img0, self.device, gray=True),
+            "image1": image_to_tensor(img1, self.device, gray=True),
+        }
         with torch.inference_mode():
             out = self.model(data)
         k0 = out["keypoints0"].float().cpu().numpy().reshape(-1, 2)

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from forestbench.conventions import INDEX_DTYPE
-from forestbench.errors import ConfigError
-from forestbench.types import Matches
+from forestbench.core.conventions import INDEX_DTYPE
+from forestbench.core.errors import ConfigError
+from forestbench.core.types import Matches
 
 
 def l2_distance_matrix(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarray:
@@ -106,7 +106,11 @@ class NearestNeighbourMatching:
     def match(self, f0, f1):
         c = self.conf
         idx0, idx1, scores = match_nearest_neighbour(
-            f0.descriptors, f1.descriptors, distance=self.nn_distance, mutual=bool(c["mutual"]),
-            ratio_th=c["ratio_th"], max_distance=c["max_distance"],
+            f0.descriptors,
+            f1.descriptors,
+            distance=self.nn_distance,
+            mutual=bool(c["mutual"]),
+            ratio_th=c["ratio_th"],
+            max_distance=c["max_distance"],
         )
         return Matches.from_indices(f0, f1, idx0, idx1, scores)

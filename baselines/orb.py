@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from forestbench.types import Features, View
+from forestbench.core.types import Features, View
 
 from . import catalog
 from .base import Baseline
@@ -37,12 +37,17 @@ class OrbNN(NearestNeighbourMatching, Baseline):
 
         c = self.conf
         self._orb = cv2.ORB_create(
-            nfeatures=int(c["max_keypoints"]), scaleFactor=float(c["scale_factor"]), nlevels=int(c["n_levels"]),
-            edgeThreshold=int(c["edge_threshold"]), patchSize=int(c["patch_size"]),
+            nfeatures=int(c["max_keypoints"]),
+            scaleFactor=float(c["scale_factor"]),
+            nlevels=int(c["n_levels"]),
+            edgeThreshold=int(c["edge_threshold"]),
+            patchSize=int(c["patch_size"]),
             fastThreshold=int(c["fast_threshold"]),
         )
 
     def extract(self, view: View) -> Features:
         """Keypoints (N, 2) px, scores = Harris response, descriptors (N, 32) uint8 packed bits."""
         kps, desc = self._orb.detectAndCompute(_gray(view.image), None)
-        return opencv_features(kps, desc, np.zeros((0, 32), np.uint8), int(self.conf["max_keypoints"]), view.image)
+        return opencv_features(
+            kps, desc, np.zeros((0, 32), np.uint8), int(self.conf["max_keypoints"]), view.image
+        )

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from forestbench.types import Features, View
+from forestbench.core.types import Features, View
 
 from . import catalog
 from .base import Baseline, image_size_wh
@@ -35,8 +35,13 @@ def opencv_features(kps, desc, empty_desc: np.ndarray, max_keypoints: int, image
     pts = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)[order]
     scales = np.array([k.size for k in kps], dtype=np.float32)[order]
     oris = np.deg2rad(np.array([k.angle for k in kps], dtype=np.float32))[order].astype(np.float32)
-    return Features(pts, response[order], np.asarray(desc, dtype=empty_desc.dtype)[order], image_size_wh(image),
-                    extra={"scales": scales, "oris": oris})
+    return Features(
+        pts,
+        response[order],
+        np.asarray(desc, dtype=empty_desc.dtype)[order],
+        image_size_wh(image),
+        extra={"scales": scales, "oris": oris},
+    )
 
 
 class SiftNN(NearestNeighbourMatching, Baseline):
@@ -63,15 +68,19 @@ class SiftNN(NearestNeighbourMatching, Baseline):
 
         c = self.conf
         self._sift = cv2.SIFT_create(
-            nfeatures=int(c["max_keypoints"]), nOctaveLayers=int(c["n_octave_layers"]),
-            contrastThreshold=float(c["contrast_threshold"]), edgeThreshold=float(c["edge_threshold"]),
+            nfeatures=int(c["max_keypoints"]),
+            nOctaveLayers=int(c["n_octave_layers"]),
+            contrastThreshold=float(c["contrast_threshold"]),
+            edgeThreshold=float(c["edge_threshold"]),
             sigma=float(c["sigma"]),
         )
 
     def extract(self, view: View) -> Features:
         """Keypoints (N, 2) px, scores = DoG response, descriptors (N, 128) float32; extra: scales, oris (rad)."""
         kps, desc = self._sift.detectAndCompute(_gray(view.image), None)
-        f = opencv_features(kps, desc, np.zeros((0, 128), np.float32), int(self.conf["max_keypoints"]), view.image)
+        f = opencv_features(
+            kps, desc, np.zeros((0, 128), np.float32), int(self.conf["max_keypoints"]), view.image
+        )
         if self.conf["root_sift"] and len(f):
             f.descriptors = np.sqrt(f.descriptors / np.maximum(f.descriptors.sum(1, keepdims=True), 1e-12))
         return f

@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from forestbench.errors import ConfigError, did_you_mean
-from forestbench.types import Features, Matches, View
+from forestbench.core.errors import ConfigError, did_you_mean
+from forestbench.core.types import Features, Matches, View
 
 from .base import Baseline
 from .catalog import BASELINES
@@ -79,8 +79,10 @@ class MultiHeadedAttention(nn.Module):
         """query (B, D, N), key/value (B, D, M), key_mask (B, M) bool or None -> (B, D, N)."""
         B = query.shape[0]
         # Channels are split head-minor (channel = d * heads + h), the layout the released weights use.
-        q, k, v = (p(x).view(B, self.head_dim, self.num_heads, -1).permute(0, 2, 3, 1)
-                   for p, x in zip(self.proj, (query, key, value)))  # (B, H, N, head_dim)
+        q, k, v = (
+            p(x).view(B, self.head_dim, self.num_heads, -1).permute(0, 2, 3, 1)
+            for p, x in zip(self.proj, (query, key, value))
+        )  # (B, H, N, head_dim)
         bias = None
         if key_mask is not None:  # additive, so a pair without valid keys gives no NaN
             bias = torch.zeros(key_mask.shape, dtype=q.dtype, device=q.device).masked_fill(~key_mask, _MASKED)
@@ -123,8 +125,13 @@ class AttentionalGNN(nn.Module):
         return desc0, desc1
 
 
-def log_optimal_transport(scores: torch.Tensor, bin_score: torch.Tensor, iters: int,
-                          mask0: torch.Tensor | None = None, mask1: torch.Tensor | None = None) -> torch.Tensor:
+def log_optimal_transport(
+    scores: torch.Tensor,
+    bin_score: torch.Tensor,
+    iters: int,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Log-space Sinkhorn on scores (B, M, N) augmented with a dustbin row and column.
 
     Target marginals (before the final rescaling) are 1/(M+N) for each real point, N/(M+N) for
@@ -143,10 +150,13 @@ def log_optimal_transport(scores: torch.Tensor, bin_score: torch.Tensor, iters: 
     ms = mask0.sum(1).to(dt)  # (B,)
     ns = mask1.sum(1).to(dt)
     alpha = bin_score.to(dt)
-    couplings = torch.cat([
-        torch.cat([scores, alpha.expand(B, M, 1)], dim=2),
-        torch.cat([alpha.expand(B, 1, N), alpha.expand(B, 1, 1)], dim=2),
-    ], dim=1)
+    couplings = torch.cat(
+        [
+            torch.cat([scores, alpha.expand(B, M, 1)], dim=2),
+            torch.cat([alpha.expand(B, 1, N), alpha.expand(B, 1, 1)], dim=2),
+        ],
+        dim=1,
+    )
     rows = torch.cat([mask0, mask0.new_ones(B, 1)], 1)  # the dustbins are always valid
     cols = torch.cat([mask1, mask1.new_ones(B, 1)], 1)
     valid = rows[:, :, None] & cols[:, None, :]
@@ -179,8 +189,12 @@ def assignment_to_matches(log_assignment: torch.Tensor, threshold: float):
     P = log_assignment[:, :-1, :-1]
     B, M, N = P.shape
     if M == 0 or N == 0:
-        return (P.new_full((B, M), -1, dtype=torch.int64), P.new_full((B, N), -1, dtype=torch.int64),
-                P.new_zeros(B, M), P.new_zeros(B, N))
+        return (
+            P.new_full((B, M), -1, dtype=torch.int64),
+            P.new_full((B, N), -1, dtype=torch.int64),
+            P.new_zeros(B, M),
+            P.new_zeros(B, N),
+        )
     max0, max1 = P.max(2), P.max(1)
     idx0, idx1 = max0.indices, max1.indices
     mutual0 = torch.arange(M, device=P.device)[None] == idx1.gather(1, idx0)
@@ -210,14 +224,23 @@ def _inputs(data: dict, i: int) -> dict:
     if f"image{i}" in data and isinstance(data[f"image{i}"], dict):
         d = data[f"image{i}"]
         get = d.get
-        names = {"keypoints": "keypoints", "descriptors": "descriptors", "image_size": "image_size",
-                 "mask": "keypoint_mask" if "keypoint_mask" in d else "mask",
-                 "scores": "keypoint_scores" if "keypoint_scores" in d else "scores"}
+        names = {
+            "keypoints": "keypoints",
+            "descriptors": "descriptors",
+            "image_size": "image_size",
+            "mask": "keypoint_mask" if "keypoint_mask" in d else "mask",
+            "scores": "keypoint_scores" if "keypoint_scores" in d else "scores",
+        }
         where = f"data['image{i}']"
     else:
         get = data.get
-        names = {"keypoints": f"keypoints{i}", "descriptors": f"descriptors{i}", "image_size": f"image_size{i}",
-                 "mask": f"mask{i}", "scores": f"keypoint_scores{i}" if f"keypoint_scores{i}" in data else f"scores{i}"}
+        names = {
+            "keypoints": f"keypoints{i}",
+            "descriptors": f"descriptors{i}",
+            "image_size": f"image_size{i}",
+            "mask": f"mask{i}",
+            "scores": f"keypoint_scores{i}" if f"keypoint_scores{i}" in data else f"scores{i}",
+        }
         where = "data"
     out = {k: get(v) for k, v in names.items()}
     for k in ("keypoints", "descriptors", "scores", "image_size"):
@@ -241,9 +264,11 @@ class SuperGlue(nn.Module):
         super().__init__()
         unknown = set(conf) - set(self.default_conf)
         if unknown:
-            raise ConfigError(f"SuperGlue: unknown config keys {sorted(unknown)}"
-                              f"{did_you_mean(sorted(unknown), self.default_conf)}; "
-                              f"valid: {', '.join(self.default_conf)}")
+            raise ConfigError(
+                f"SuperGlue: unknown config keys {sorted(unknown)}"
+                f"{did_you_mean(sorted(unknown), self.default_conf)}; "
+                f"valid: {', '.join(self.default_conf)}"
+            )
         self.conf = {**copy.deepcopy(self.default_conf), **conf}
         d = int(self.conf["descriptor_dim"])
         self.kenc = KeypointEncoder(d, self.conf["keypoint_encoder"])
@@ -268,8 +293,13 @@ class SuperGlue(nn.Module):
         if N0 == 0 or N1 == 0:
             la = kpts0.new_zeros(B, N0 + 1, N1 + 1)
             m0, m1, s0, s1 = assignment_to_matches(la, float(self.conf["match_threshold"]))
-            return {"matches0": m0, "matches1": m1, "matching_scores0": s0, "matching_scores1": s1,
-                    "log_assignment": la}
+            return {
+                "matches0": m0,
+                "matches1": m1,
+                "matching_scores0": s0,
+                "matching_scores1": s1,
+                "log_assignment": la,
+            }
         mask0, mask1 = a["mask"], b["mask"]
         desc0 = a["descriptors"].transpose(1, 2)
         desc1 = b["descriptors"].transpose(1, 2)
@@ -278,14 +308,26 @@ class SuperGlue(nn.Module):
         desc0, desc1 = self.gnn(desc0, desc1, mask0, mask1)
         mdesc0, mdesc1 = self.final_proj(desc0), self.final_proj(desc1)
         scores = torch.einsum("bdn,bdm->bnm", mdesc0, mdesc1) / mdesc0.shape[1] ** 0.5
-        la = log_optimal_transport(scores, self.bin_score, int(self.conf["sinkhorn_iterations"]), mask0, mask1)
+        la = log_optimal_transport(
+            scores, self.bin_score, int(self.conf["sinkhorn_iterations"]), mask0, mask1
+        )
         m0, m1, s0, s1 = assignment_to_matches(la, float(self.conf["match_threshold"]))
-        return {"matches0": m0, "matches1": m1, "matching_scores0": s0, "matching_scores1": s1,
-                "log_assignment": la}
+        return {
+            "matches0": m0,
+            "matches1": m1,
+            "matching_scores0": s0,
+            "matching_scores1": s1,
+            "log_assignment": la,
+        }
 
 
-def build_superglue(conf: dict | None = None, state_dict: dict | None = None, *, where: str = "superglue",
-                    unknown: str = "warn") -> SuperGlue:
+def build_superglue(
+    conf: dict | None = None,
+    state_dict: dict | None = None,
+    *,
+    where: str = "superglue",
+    unknown: str = "warn",
+) -> SuperGlue:
     """Our SuperGlue from ``conf`` (``SuperGlue.default_conf`` keys), ``state_dict`` loaded strictly.
 
     The one SuperGlue builder (superpoint-superglue, the forestglue baseline and ForestGlue training).
@@ -295,7 +337,9 @@ def build_superglue(conf: dict | None = None, state_dict: dict | None = None, *,
     conf = dict(conf or {})
     extra = sorted(set(conf) - set(SuperGlue.default_conf))
     if extra and unknown == "error":
-        raise ConfigError(f"{where}: unknown SuperGlue config keys {extra}; valid: {', '.join(SuperGlue.default_conf)}")
+        raise ConfigError(
+            f"{where}: unknown SuperGlue config keys {extra}; valid: {', '.join(SuperGlue.default_conf)}"
+        )
     if extra:
         logger.warning("%s: ignoring config keys SuperGlue does not use: %s", where, ", ".join(extra))
     model = SuperGlue(**{k: v for k, v in conf.items() if k in SuperGlue.default_conf})
@@ -308,8 +352,9 @@ def features_to_superglue_input(f: Features, device="cpu") -> dict:
     """One Features object -> the nested SuperGlue input of one image (batch of 1)."""
     w, h = f.image_size_wh
     if w <= 0 or h <= 0:
-        raise ConfigError("SuperGlue needs Features.image_size_wh (to normalise keypoints); got "
-                          f"{f.image_size_wh}")
+        raise ConfigError(
+            f"SuperGlue needs Features.image_size_wh (to normalise keypoints); got {f.image_size_wh}"
+        )
     return {
         "keypoints": torch.from_numpy(f.keypoints)[None].to(device),
         "keypoint_scores": torch.from_numpy(f.scores)[None].to(device),
@@ -321,8 +366,9 @@ def features_to_superglue_input(f: Features, device="cpu") -> dict:
 @torch.inference_mode()
 def superglue_match(model: SuperGlue, f0: Features, f1: Features, device="cpu") -> Matches:
     """Run SuperGlue on two Features and return the mutual matches above its threshold."""
-    out = model({"image0": features_to_superglue_input(f0, device),
-                 "image1": features_to_superglue_input(f1, device)})
+    out = model(
+        {"image0": features_to_superglue_input(f0, device), "image1": features_to_superglue_input(f1, device)}
+    )
     m0 = out["matches0"][0].cpu().numpy()
     s0 = out["matching_scores0"][0].float().cpu().numpy()
     idx0 = (m0 > -1).nonzero()[0]
@@ -357,8 +403,10 @@ class SuperPointSuperGlue(Baseline):
         """The two files a (merged) config reads: SuperPoint and the chosen SuperGlue release."""
         variant = conf.get("weights", "outdoor")
         if variant not in SUPERGLUE_WEIGHTS:
-            raise ConfigError(f"baseline 'superpoint-superglue': weights must be one of "
-                              f"{', '.join(SUPERGLUE_WEIGHTS)}, got {variant!r}")
+            raise ConfigError(
+                f"baseline 'superpoint-superglue': weights must be one of "
+                f"{', '.join(SUPERGLUE_WEIGHTS)}, got {variant!r}"
+            )
         return (SUPERPOINT_WEIGHTS, SUPERGLUE_WEIGHTS[variant])
 
     def _setup(self) -> None:
@@ -367,12 +415,21 @@ class SuperPointSuperGlue(Baseline):
         sp_path = self.weight_path(SUPERPOINT_WEIGHTS)
         sg_path = self.weight_path(SUPERGLUE_WEIGHTS[variant])
         self.superpoint = SuperPoint(
-            max_num_keypoints=self.conf["max_keypoints"], nms_radius=self.conf["nms_radius"],
-            detection_threshold=self.conf["detection_threshold"], remove_borders=self.conf["remove_borders"])
+            max_num_keypoints=self.conf["max_keypoints"],
+            nms_radius=self.conf["nms_radius"],
+            detection_threshold=self.conf["detection_threshold"],
+            remove_borders=self.conf["remove_borders"],
+        )
         load_state_strict(self.superpoint, safe_torch_load(sp_path), sp_path)
-        self.superglue = build_superglue({"weights": variant, "sinkhorn_iterations": self.conf["sinkhorn_iterations"],
-                                          "match_threshold": self.conf["match_threshold"]},
-                                         safe_torch_load(sg_path), where=str(sg_path))
+        self.superglue = build_superglue(
+            {
+                "weights": variant,
+                "sinkhorn_iterations": self.conf["sinkhorn_iterations"],
+                "match_threshold": self.conf["match_threshold"],
+            },
+            safe_torch_load(sg_path),
+            where=str(sg_path),
+        )
         self.superpoint.eval().to(self.device)
         self.superglue.eval().to(self.device)
         logger.debug("superpoint-superglue: loaded %s and %s", sp_path, sg_path)

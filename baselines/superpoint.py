@@ -20,8 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from forestbench.errors import ConfigError, InputError, WeightsError, did_you_mean
-from forestbench.types import Features, View
+from forestbench.core.errors import ConfigError, InputError, WeightsError, did_you_mean
+from forestbench.core.types import Features, View
 
 from .catalog import spec as catalog_spec
 from .weights import WeightSpec, safe_torch_load
@@ -32,7 +32,7 @@ logger = logging.getLogger(__name__)
 SUPERPOINT_WEIGHTS: WeightSpec = catalog_spec("superpoint_v1.pth")
 
 #: Keypoint scores closer than this are tied and ordered by raster position (see strongest_first).
-SCORE_RESOLUTION = 2.0 ** -16
+SCORE_RESOLUTION = 2.0**-16
 
 #: Input channels of each ForestGlue input mode.
 INPUT_CHANNELS = {"gray": 1, "rgb": 3, "rgbd": 4, "stereo": 6}
@@ -41,8 +41,16 @@ INPUT_CHANNELS = {"gray": 1, "rgb": 3, "rgbd": 4, "stereo": 6}
 MAX_VALID_DEPTH_M = 1000.0
 
 # (name, in, out, kernel) of every convolution, in the order of the official state dict.
-_ENCODER = (("conv1a", None, 64), ("conv1b", 64, 64), ("conv2a", 64, 64), ("conv2b", 64, 64),
-            ("conv3a", 64, 128), ("conv3b", 128, 128), ("conv4a", 128, 128), ("conv4b", 128, 128))
+_ENCODER = (
+    ("conv1a", None, 64),
+    ("conv1b", 64, 64),
+    ("conv2a", 64, 64),
+    ("conv2b", 64, 64),
+    ("conv3a", 64, 128),
+    ("conv3b", 128, 128),
+    ("conv4a", 128, 128),
+    ("conv4b", 128, 128),
+)
 
 
 def input_channels(input_mode: str) -> int:
@@ -67,9 +75,11 @@ class SuperPoint(nn.Module):
         super().__init__()
         unknown = set(conf) - set(self.default_conf)
         if unknown:
-            raise ConfigError(f"SuperPoint: unknown config keys {sorted(unknown)}"
-                              f"{did_you_mean(sorted(unknown), self.default_conf)}; "
-                              f"valid: {', '.join(self.default_conf)}")
+            raise ConfigError(
+                f"SuperPoint: unknown config keys {sorted(unknown)}"
+                f"{did_you_mean(sorted(unknown), self.default_conf)}; "
+                f"valid: {', '.join(self.default_conf)}"
+            )
         self.conf = {**self.default_conf, **conf}
         c_in = int(self.conf["input_channels"])
         for name, cin, cout in _ENCODER:
@@ -111,8 +121,9 @@ class SuperPoint(nn.Module):
         """
         image = data["image"]
         if image.ndim != 4 or image.shape[1] != self.conv1a.in_channels:
-            raise ConfigError(f"SuperPoint expects image (B, {self.conv1a.in_channels}, H, W), "
-                              f"got {tuple(image.shape)}")
+            raise ConfigError(
+                f"SuperPoint expects image (B, {self.conv1a.in_channels}, H, W), got {tuple(image.shape)}"
+            )
         feats = self.encode(image)
         scores = nms(self.heatmap(feats), int(self.conf["nms_radius"]))
         desc_map = self.dense_descriptors(feats)
@@ -127,8 +138,12 @@ class SuperPoint(nn.Module):
             kscores[b, : len(k)] = s
             mask[b, : len(k)] = True
         desc = sample_descriptors(kpts, desc_map, self.cell) * mask[..., None]
-        return {"keypoints": kpts.float(), "keypoint_scores": kscores, "descriptors": desc.reshape(B, n_max, D),
-                "keypoint_mask": mask}
+        return {
+            "keypoints": kpts.float(),
+            "keypoint_scores": kscores,
+            "descriptors": desc.reshape(B, n_max, D),
+            "keypoint_mask": mask,
+        }
 
     def _select(self, scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(H, W) suppressed heatmap -> keypoints (N, 2) (x, y) and their scores, best first
@@ -137,7 +152,7 @@ class SuperPoint(nn.Module):
         r = int(self.conf["remove_borders"])
         if r > 0:
             inner = torch.zeros_like(scores, dtype=torch.bool)
-            inner[r: h - r, r: w - r] = True
+            inner[r : h - r, r : w - r] = True
             scores = scores.masked_fill(~inner, 0.0)
         yx = torch.nonzero(scores > float(self.conf["detection_threshold"]))
         xy = yx.flip(1).to(scores.dtype)
@@ -219,8 +234,10 @@ def multimodal_from_pretrained(state_dict: dict, input_mode: str) -> dict:
     if w is None or w.ndim != 4:
         raise ConfigError("multimodal_from_pretrained: state dict has no 4-D 'conv1a.weight'")
     if w.shape[1] != 1:
-        raise ConfigError(f"multimodal_from_pretrained: conv1a.weight has {w.shape[1]} input channels; "
-                          f"expected the 1-channel pretrained kernel (64, 1, 3, 3)")
+        raise ConfigError(
+            f"multimodal_from_pretrained: conv1a.weight has {w.shape[1]} input channels; "
+            f"expected the 1-channel pretrained kernel (64, 1, 3, 3)"
+        )
     out = dict(state_dict)
     out["conv1a.weight"] = w.repeat(1, c, 1, 1) / c
     return out
@@ -266,16 +283,22 @@ def view_to_input(view: View, input_mode: str = "gray") -> np.ndarray:
         planes = [rgb[..., i] for i in range(3)]
     elif input_mode == "rgbd":
         if view.depth is None:
-            raise InputError("input_mode 'rgbd' needs view.depth (H, W) metres, but the view has no depth; "
-                             "use a pair set built with depth", path=name)
+            raise InputError(
+                "input_mode 'rgbd' needs view.depth (H, W) metres, but the view has no depth; "
+                "use a pair set built with depth",
+                path=name,
+            )
         d = np.asarray(view.depth)
         if d.shape != rgb.shape[:2]:
             raise InputError(f"depth shape {d.shape} differs from image shape {rgb.shape[:2]}", path=name)
         planes = [rgb[..., i] for i in range(3)] + [normalise_depth(d)]
     else:  # stereo
         if view.image_right is None:
-            raise InputError("input_mode 'stereo' needs view.image_right (the rectified right image), but "
-                             "the view has none; use a pair set with right images", path=name)
+            raise InputError(
+                "input_mode 'stereo' needs view.image_right (the rectified right image), but "
+                "the view has none; use a pair set with right images",
+                path=name,
+            )
         right = _rgb01(view.image_right, "view.image_right", name)
         if right.shape != rgb.shape:
             raise InputError(f"right image shape {right.shape} differs from left {rgb.shape}", path=name)
@@ -293,8 +316,10 @@ def superpoint_features(model: SuperPoint, view: View, input_mode: str = "gray",
     """
     c = input_channels(input_mode)
     if model.conv1a.in_channels != c:
-        raise ConfigError(f"input_mode {input_mode!r} gives {c} channels but the SuperPoint model takes "
-                          f"{model.conv1a.in_channels}")
+        raise ConfigError(
+            f"input_mode {input_mode!r} gives {c} channels but the SuperPoint model takes "
+            f"{model.conv1a.in_channels}"
+        )
     x = torch.from_numpy(view_to_input(view, input_mode))[None].to(device)
     out = model({"image": x})
     h, w = x.shape[-2:]
@@ -316,7 +341,9 @@ def load_superpoint(path, **conf) -> SuperPoint:
 def load_state_strict(model: nn.Module, state_dict, path) -> None:
     """``load_state_dict(strict=True)`` whose failure is a WeightsError naming the file and keys."""
     if not isinstance(state_dict, dict):
-        raise WeightsError(f"{path}: expected a state dict (dict of tensors), got {type(state_dict).__name__}")
+        raise WeightsError(
+            f"{path}: expected a state dict (dict of tensors), got {type(state_dict).__name__}"
+        )
     try:
         model.load_state_dict(state_dict, strict=True)
     except RuntimeError as exc:

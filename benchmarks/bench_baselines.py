@@ -29,8 +29,17 @@ SHARED = REPO.parent / "shared"
 logger = logging.getLogger("bench_baselines")
 
 #: Baselines benchmarked by default (VO is timed by `forestbench vo bench`).
-DEFAULT_NAMES = ("sift-nn", "orb-nn", "disk-nn", "aliked-nn", "loftr", "superpoint-superglue",
-                 "superpoint-lightglue", "disk-lightglue", "aliked-lightglue")
+DEFAULT_NAMES = (
+    "sift-nn",
+    "orb-nn",
+    "disk-nn",
+    "aliked-nn",
+    "loftr",
+    "superpoint-superglue",
+    "superpoint-lightglue",
+    "disk-lightglue",
+    "aliked-lightglue",
+)
 
 
 def _images(size_wh=(640, 480)):
@@ -99,7 +108,7 @@ def _median_ms(fn, repeat: int, sync) -> tuple[float, object]:
 
 def bench_one(name: str, k: int, images, weights_dir, device: str, repeat: int, warmup: int) -> dict:
     from forestbench.baselines import get_baseline
-    from forestbench.types import View
+    from forestbench.core.types import View
 
     b = get_baseline(name, weights_dir=weights_dir, max_keypoints=k, device=device)
     v0, v1 = View(images[0]), View(images[1])
@@ -107,28 +116,48 @@ def bench_one(name: str, k: int, images, weights_dir, device: str, repeat: int, 
         for _ in range(warmup):
             b.match_pair(v0, v1)
         match_ms, m = _median_ms(lambda: b.match_pair(v0, v1), repeat, b.synchronize)
-        return {"baseline": name, "max_keypoints": k, "n_kpts0": None, "n_matches": len(m),
-                "extract_ms": None, "match_ms": match_ms}
+        return {
+            "baseline": name,
+            "max_keypoints": k,
+            "n_kpts0": None,
+            "n_matches": len(m),
+            "extract_ms": None,
+            "match_ms": match_ms,
+        }
     for _ in range(warmup):
         b.match(b.extract(v0), b.extract(v1))
     extract_ms, f0 = _median_ms(lambda: b.extract(v0), repeat, b.synchronize)
     f1 = b.extract(v1)
     match_ms, m = _median_ms(lambda: b.match(f0, f1), repeat, b.synchronize)
-    return {"baseline": name, "max_keypoints": k, "n_kpts0": len(f0), "n_matches": len(m),
-            "extract_ms": extract_ms, "match_ms": match_ms}
+    return {
+        "baseline": name,
+        "max_keypoints": k,
+        "n_kpts0": len(f0),
+        "n_matches": len(m),
+        "extract_ms": extract_ms,
+        "match_ms": match_ms,
+    }
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--names", nargs="+", default=list(DEFAULT_NAMES), help="baselines to time")
-    p.add_argument("--keypoints", nargs="+", type=int, default=[512, 1024, 2048], help="max_keypoints budgets")
+    p.add_argument(
+        "--keypoints", nargs="+", type=int, default=[512, 1024, 2048], help="max_keypoints budgets"
+    )
     p.add_argument("--weights-dir", default=None, help="weights folder (default: $FORESTBENCH_WEIGHTS, ...)")
-    p.add_argument("--random-weights", action="store_true",
-                   help="time baselines whose weights are absent with random weights in the official layout")
+    p.add_argument(
+        "--random-weights",
+        action="store_true",
+        help="time baselines whose weights are absent with random weights in the official layout",
+    )
     p.add_argument("--repeat", type=int, default=3, help="timed runs per measurement (median reported)")
     p.add_argument("--warmup", type=int, default=1, help="untimed runs first")
-    p.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: library default)")
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch and OpenCV threads (default: library default)"
+    )
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--size", default="640x480", help="image size WxH")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
@@ -139,16 +168,18 @@ def main(argv=None) -> int:
     import torch
 
     from forestbench.baselines.weights import resolve_weights_dir
-    from forestbench.errors import WeightsError
+    from forestbench.core.errors import WeightsError
 
     if args.threads:
         torch.set_num_threads(args.threads)
         cv2.setNumThreads(args.threads)
     size = tuple(int(x) for x in args.size.lower().split("x"))
     images, source = _images(size)
-    print(f"images: {source}, {size[0]}x{size[1]}; device {args.device}; torch threads "
-          f"{torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}; torch {torch.__version__}; "
-          f"median of {args.repeat} after {args.warmup} warm-up")
+    print(
+        f"images: {source}, {size[0]}x{size[1]}; device {args.device}; torch threads "
+        f"{torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}; torch {torch.__version__}; "
+        f"median of {args.repeat} after {args.warmup} warm-up"
+    )
     real_dir = resolve_weights_dir(args.weights_dir)
     tmp = tempfile.TemporaryDirectory(prefix="fb-bench-weights-")
     rows = []
@@ -176,12 +207,21 @@ def main(argv=None) -> int:
             row["weights"] = note or "real"
             rows.append(row)
             ext = "-" if row["extract_ms"] is None else f"{row['extract_ms']:.1f}"
-            print(f"{name:22s} K={k:5d}  kpts={row['n_kpts0'] if row['n_kpts0'] is not None else '-':>5}  "
-                  f"matches={row['n_matches']:5d}  extract_ms={ext:>8}  match_ms={row['match_ms']:8.1f}  "
-                  f"({row['weights']})", flush=True)
+            print(
+                f"{name:22s} K={k:5d}  kpts={row['n_kpts0'] if row['n_kpts0'] is not None else '-':>5}  "
+                f"matches={row['n_matches']:5d}  extract_ms={ext:>8}  match_ms={row['match_ms']:8.1f}  "
+                f"({row['weights']})",
+                flush=True,
+            )
     if args.json:
-        meta = {"images": source, "size_wh": size, "device": args.device, "torch_threads": torch.get_num_threads(),
-                "cv2_threads": cv2.getNumThreads(), "torch_version": torch.__version__}
+        meta = {
+            "images": source,
+            "size_wh": size,
+            "device": args.device,
+            "torch_threads": torch.get_num_threads(),
+            "cv2_threads": cv2.getNumThreads(),
+            "torch_version": torch.__version__,
+        }
         Path(args.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     tmp.cleanup()
     return 0

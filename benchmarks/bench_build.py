@@ -44,8 +44,12 @@ def read_decode_s(trajs) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] + " (single-threaded)")
-    ap.add_argument("root", nargs="?", help="a TartanAir trajectory or dataset root (default: ../shared's "
-                                             "tartanair-v1-sample/P000, else a rendered 40-frame synthetic forest)")
+    ap.add_argument(
+        "root",
+        nargs="?",
+        help="a TartanAir trajectory or dataset root (default: ../shared's "
+        "tartanair-v1-sample/P000, else a rendered 40-frame synthetic forest)",
+    )
     args = ap.parse_args()
     import cv2
 
@@ -61,14 +65,16 @@ def main() -> None:
         read_decode_s(trajs)  # warm the page cache so both timings read from memory
         t_read = min(read_decode_s(trajs) for _ in range(2))
         t_build = np.inf
-        for k in range(2):
+        for _ in range(2):
             t = time.perf_counter()
             out = build_tartanair_pairset(root, tmp / "bench.h5", overwrite=True, progress=False)
             t_build = min(t_build, time.perf_counter() - t)
         size_mb = out.stat().st_size / 2**20
         print(f"frames                 {n}")
         print(f"read+decode            {t_read:.3f} s  ({1e3 * t_read / n:.1f} ms/frame)")
-        print(f"pair-set build         {t_build:.3f} s  ({1e3 * t_build / n:.1f} ms/frame, {size_mb:.1f} MiB)")
+        print(
+            f"pair-set build         {t_build:.3f} s  ({1e3 * t_build / n:.1f} ms/frame, {size_mb:.1f} MiB)"
+        )
         print(f"build / read+decode    {t_build / t_read:.2f}x   (target <= 2x)")
 
         with PairSet.open(out) as ps:

@@ -19,8 +19,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--config", default=str(REPO / "configs" / "train" / "forestvo_tiny.toml"))
     ap.add_argument("--steps", type=int, default=None, help="override train.steps")
     ap.add_argument("--out", default=None, help="keep the run here instead of a temporary folder")

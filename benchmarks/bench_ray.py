@@ -34,8 +34,11 @@ def build(root: Path, frames: int) -> Path:
 def same_tables(a: Path, b: Path) -> bool:
     import pandas as pd
 
-    drop = {"runs": ["started_at", "threads", "engine", "export_hosts"],
-            "per_pair": ["extract_ms", "match_ms", "estimate_ms"], "summary": []}
+    drop = {
+        "runs": ["started_at", "threads", "engine", "export_hosts"],
+        "per_pair": ["extract_ms", "match_ms", "estimate_ms"],
+        "summary": [],
+    }
     for table, cols in drop.items():
         x, y = (pd.read_parquet(d / f"{table}.parquet") for d in (a, b))
         x, y = (df.drop(columns=[c for c in cols if c in df.columns]) for df in (x, y))
@@ -49,8 +52,9 @@ def same_tables(a: Path, b: Path) -> bool:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--frames", type=int, default=12, help="frames per trajectory")
     ap.add_argument("--workers", type=int, default=2, help="CPUs of the local Ray instance")
     ap.add_argument("--shard-pairs", type=int, default=8, help="--shard-pairs of the Ray run")
@@ -64,8 +68,10 @@ def main(argv=None) -> int:
         root = Path(tmp)
         ps = build(root, args.frames)
         matrix = root / "matrix.toml"
-        matrix.write_text(f'[matrix]\npairsets = ["{ps}"]\nbaselines = ["sift-nn", "orb-nn"]\n'
-                          f'max_keypoints = {args.budgets}\ndataset_label = "synthforest"\n')
+        matrix.write_text(
+            f'[matrix]\npairsets = ["{ps}"]\nbaselines = ["sift-nn", "orb-nn"]\n'
+            f'max_keypoints = {args.budgets}\ndataset_label = "synthforest"\n'
+        )
         t0 = time.perf_counter()
         run_matrix(matrix, root / "serial", progress=False)
         serial_s = time.perf_counter() - t0
@@ -76,8 +82,10 @@ def main(argv=None) -> int:
     work_s = report.wall_s - report.startup_s - report.merge_s
     print(f"demo matrix (sift-nn, orb-nn x {args.budgets}), {2 * args.frames} frames, {os.cpu_count()} cores")
     print(f"  serial                   {serial_s:8.2f} s")
-    print(f"  ray, {args.workers} local workers     {report.wall_s:8.2f} s   ratio ray/serial "
-          f"{report.wall_s / serial_s:.2f}   ({len(report.exports)} export tasks)")
+    print(
+        f"  ray, {args.workers} local workers     {report.wall_s:8.2f} s   ratio ray/serial "
+        f"{report.wall_s / serial_s:.2f}   ({len(report.exports)} export tasks)"
+    )
     print(f"    engine start-up        {report.startup_s:8.2f} s")
     print(f"    shard merges           {report.merge_s:8.2f} s")
     print(f"    tasks and the rest     {work_s:8.2f} s   ratio to serial {work_s / serial_s:.2f}")

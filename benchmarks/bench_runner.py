@@ -54,8 +54,9 @@ def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -
     from forestbench.run import run_benchmark_detailed
 
     t0 = time.perf_counter()
-    res = run_benchmark_detailed(ps_path, baseline, conf, out_dir=out_dir, max_pairs=args.pairs, progress=False,
-                                 workers=args.workers)
+    res = run_benchmark_detailed(
+        ps_path, baseline, conf, out_dir=out_dir, max_pairs=args.pairs, progress=False, workers=args.workers
+    )
     wall = (time.perf_counter() - t0) * 1e3
     e = res.export
     stage1_model = e.extract_ms + e.match_ms + sum(e.warmup.values())
@@ -63,10 +64,19 @@ def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -
     model = stage1_model + estimate + e.build_s * 1e3
     export_h = e.wall_s * 1e3 - stage1_model - e.build_s * 1e3
     eval_h = res.evaluate_s * 1e3 - estimate
-    return {"wall": wall, "model": model, "harness": wall - model, "export": export_h, "eval": eval_h,
-            "rest": wall - model - export_h - eval_h, "pct": 100 * (wall - model) / wall,
-            "extract_calls": e.extract_calls, "n_frames": len(res.plan.frame_indices),
-            "n_pairs": len(res.plan.pair_indices), "load": os.getloadavg()[0]}
+    return {
+        "wall": wall,
+        "model": model,
+        "harness": wall - model,
+        "export": export_h,
+        "eval": eval_h,
+        "rest": wall - model - export_h - eval_h,
+        "pct": 100 * (wall - model) / wall,
+        "extract_calls": e.extract_calls,
+        "n_frames": len(res.plan.frame_indices),
+        "n_pairs": len(res.plan.pair_indices),
+        "load": os.getloadavg()[0],
+    }
 
 
 def import_once(baselines) -> None:
@@ -96,31 +106,40 @@ def bench_baseline(ps_path: Path, baseline: str, args, tmp: Path) -> bool:
         return True
     runs = [measure_run(ps_path, baseline, conf, tmp / f"{baseline}-{k}", args) for k in range(args.repeat)]
     for k, r in enumerate(runs):
-        print(f"{baseline} run {k + 1}: wall {r['wall']:7.0f} ms, model {r['model']:7.0f} ms, harness "
-              f"{r['harness']:6.0f} ms = export {r['export']:5.0f} + evaluate {r['eval']:5.0f} + rest "
-              f"{r['rest']:5.0f} ({r['pct']:4.1f} %; load average {r['load']:.1f})")
+        print(
+            f"{baseline} run {k + 1}: wall {r['wall']:7.0f} ms, model {r['model']:7.0f} ms, harness "
+            f"{r['harness']:6.0f} ms = export {r['export']:5.0f} + evaluate {r['eval']:5.0f} + rest "
+            f"{r['rest']:5.0f} ({r['pct']:4.1f} %; load average {r['load']:.1f})"
+        )
     med = float(np.median([r["pct"] for r in runs]))
     target = TARGETS_PCT.get(baseline)
     verdict = "" if target is None else f" (target <= {target:.0f} %: {'OK' if med <= target else 'ABOVE'})"
     r = runs[0]
-    print(f"{baseline}: {r['n_pairs']} pairs, {r['n_frames']} frames: harness overhead {med:.1f} % of wall time, "
-          f"median of {len(runs)}{verdict}")
+    print(
+        f"{baseline}: {r['n_pairs']} pairs, {r['n_frames']} frames: harness overhead {med:.1f} % of wall time, "
+        f"median of {len(runs)}{verdict}"
+    )
     ok = all(x["extract_calls"] == x["n_frames"] for x in runs)
-    print(f"{baseline}: extract calls {r['extract_calls']} for {r['n_frames']} distinct frames: "
-          f"{'OK' if ok else 'MISMATCH'}")
+    print(
+        f"{baseline}: extract calls {r['extract_calls']} for {r['n_frames']} distinct frames: "
+        f"{'OK' if ok else 'MISMATCH'}"
+    )
     return ok
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--baselines", nargs="+", default=["sift-nn", "aliked-nn"])
     ap.add_argument("--pairs", type=int, default=40, help="pairs to run (default 40)")
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--frames", type=int, default=16, help="synthetic frames (default 16)")
     ap.add_argument("--sample", action="store_true", help="use ../shared's TartanAir sample instead")
     ap.add_argument("--weights-dir", default=os.environ.get("FORESTBENCH_WEIGHTS", str(SHARED / "weights")))
-    ap.add_argument("--threads", type=int, default=None, help="CPU threads of OpenCV and torch (default: theirs)")
+    ap.add_argument(
+        "--threads", type=int, default=None, help="CPU threads of OpenCV and torch (default: theirs)"
+    )
     ap.add_argument("--workers", type=int, default=1, help="stage 2 worker processes (default 1)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per baseline; the verdict takes the median")
     args = ap.parse_args()

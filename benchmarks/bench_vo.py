@@ -19,8 +19,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--frames", type=int, default=20, help="frames per sequence")
     ap.add_argument("--sequence", action="append", default=[], help="extra TartanAir-layout folder(s)")
     ap.add_argument("--checkpoint", default=None, help="pose transformer checkpoint for forestvo")
@@ -37,7 +38,7 @@ def main(argv=None) -> int:
         os.environ["FORESTBENCH_WEIGHTS"] = str(shared_weights)  # as `make bench` does
     from forestbench import vo
     from forestbench.baselines import get_baseline
-    from forestbench.errors import ForestbenchError
+    from forestbench.core.errors import ForestbenchError
 
     tmp = tempfile.TemporaryDirectory()
     seqs = []
@@ -53,7 +54,9 @@ def main(argv=None) -> int:
     seqs += [Path(s) for s in args.sequence]
 
     methods = [("geometric", "sift-nn"), ("geometric", "aliked-nn"), ("forestvo", "sift-nn")]
-    print(f"{'method':<22}{'sequence':<28}{'frames':>7}{'fps':>8}{'read':>7}{'extract':>9}{'match':>7}{'pose':>7}")
+    print(
+        f"{'method':<22}{'sequence':<28}{'frames':>7}{'fps':>8}{'read':>7}{'extract':>9}{'match':>7}{'pose':>7}"
+    )
     for seq_dir in seqs:
         seq = vo.read_sequence(seq_dir, max_frames=args.frames)
         for method, matcher in methods:
@@ -61,15 +64,21 @@ def main(argv=None) -> int:
                 if method == "geometric":
                     T, tim = vo.run_sequence(seq, method, matcher, {"max_keypoints": 1024}, progress=False)
                 else:
-                    b = get_baseline("forestvo", matcher=matcher, checkpoint=args.checkpoint, max_keypoints=1024)
-                    T, tim = b.track(vo.LazyViews(seq), seq.T_c2w_ned[0], progress=False)
+                    b = get_baseline(
+                        "forestvo", matcher=matcher, checkpoint=args.checkpoint, max_keypoints=1024
+                    )
+                    T, tim = vo.track_forestvo(b, vo.LazyViews(seq), seq.T_c2w_ned[0], progress=False)
             except (ForestbenchError, ImportError) as exc:
                 print(f"{method + '/' + matcher:<22}{seq.name:<28} skipped: {str(exc).splitlines()[0][:90]}")
                 continue
             sh = tim.stage_shares()
-            print(f"{method + '/' + matcher:<22}{seq.name[-27:]:<28}{tim.frames:>7}{tim.fps:>8.2f}"
-                  f"{sh['load']:>7.0%}{sh['extract']:>9.0%}{sh['match']:>7.0%}{sh['pose']:>7.0%}")
-    print(f"(CPU, {args.threads} torch thread(s); fps counts extract+match+pose, shares include image reading)")
+            print(
+                f"{method + '/' + matcher:<22}{seq.name[-27:]:<28}{tim.frames:>7}{tim.fps:>8.2f}"
+                f"{sh['load']:>7.0%}{sh['extract']:>9.0%}{sh['match']:>7.0%}{sh['pose']:>7.0%}"
+            )
+    print(
+        f"(CPU, {args.threads} torch thread(s); fps counts extract+match+pose, shares include image reading)"
+    )
     tmp.cleanup()
     return 0
 

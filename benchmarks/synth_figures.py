@@ -20,8 +20,9 @@ from forestbench.loaders import synthetic as S
 SEED = 0
 
 
-def _frame(conf: dict, wh, frame: int = 1, pose_frame: int | None = None, preset: str | None = None,
-           frames: int = 4) -> np.ndarray:
+def _frame(
+    conf: dict, wh, frame: int = 1, pose_frame: int | None = None, preset: str | None = None, frames: int = 4
+) -> np.ndarray:
     """One uint8 RGB frame: ``frame``'s time (wind, clouds, exposure) at ``pose_frame``'s pose."""
     seq = S.make_sequence(SEED, 0, frames=frames, width=wh[0], height=wh[1], conf=conf, preset=preset)
     if pose_frame is None or pose_frame == frame:
@@ -36,13 +37,16 @@ def figures(wh) -> dict[str, list[np.ndarray]]:
     """name -> panels (left to right; four panels make a 2 x 2 grid)."""
     hard = S.PRESETS["hard"]["conf"]
     motion = {k: hard[k] for k in ("step_m", "turn_scale", "turn_period")}
-    clouds = {"cloud_shadow": 0.6, "cloud_speed_m": 3.0}     # stronger than "hard", to be visible here
+    clouds = {"cloud_shadow": 0.6, "cloud_speed_m": 3.0}  # stronger than "hard", to be visible here
     return {
         "synth_presets": [_frame({}, wh), _frame({}, wh, preset="hard")],
         "synth_motion": [_frame({}, wh, 0), _frame({}, wh, 2), _frame(motion, wh, 0), _frame(motion, wh, 2)],
         "synth_exposure": [_frame({"exposure_jitter": hard["exposure_jitter"]}, wh, f) for f in (1, 2)],
         "synth_clouds": [_frame(clouds, wh, f, pose_frame=1, frames=20) for f in (1, 19)],
-        "synth_blur": [_frame({}, wh), _frame({"motion_blur": hard["motion_blur"], "step_m": hard["step_m"]}, wh)],
+        "synth_blur": [
+            _frame({}, wh),
+            _frame({"motion_blur": hard["motion_blur"], "step_m": hard["step_m"]}, wh),
+        ],
         "synth_haze": [_frame({}, wh), _frame({"haze_dist_m": hard["haze_dist_m"]}, wh)],
         "synth_wind": [_frame({"wind_m": 0.3}, wh, f, pose_frame=1) for f in (1, 2)],
         "synth_ground": [_frame({}, wh), _frame({"ground_texture": hard["ground_texture"]}, wh)],
@@ -66,8 +70,9 @@ def _tile(panels: list[np.ndarray]) -> np.ndarray:
 def main() -> int:
     import cv2
 
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--out", default="docs/figures", help="output folder (default docs/figures)")
     ap.add_argument("--width", type=int, default=192, help="panel width (default 192)")
     ap.add_argument("--height", type=int, default=144, help="panel height (default 144)")

@@ -37,21 +37,46 @@ VO_STEPS, VO_FIRST = 20, 10
 
 
 def _fg_sets(frames: Path, epochs: int) -> list[str]:
-    return [f"data.images={frames}", "data.n_train=16", "data.n_val=4",
-            f"data.val_images={frames.parent.with_name('P001') / 'image_left'}", f"evaluation.images={frames.parent.with_name('P001') / 'image_left'}",
-            "evaluation.n_pairs=8", "evaluation.bootstrap=200",
-            "data.homography.patch_wh=[160,120]", f"train.epochs={epochs}", "train.batch_size=4",
-            "train.progress=false", "train.num_threads=1", "train.lr=1e-3", "extractor.name=superpoint",
-            "extractor.weights=random", "extractor.random_init=kaiming", "extractor.max_keypoints=32",
-            "extractor.nms_radius=3", "lightglue.input_dim=256", "lightglue.descriptor_dim=32",
-            "lightglue.n_layers=2", "lightglue.num_heads=2"]
+    return [
+        f"data.images={frames}",
+        "data.n_train=16",
+        "data.n_val=4",
+        f"data.val_images={frames.parent.with_name('P001') / 'image_left'}",
+        f"evaluation.images={frames.parent.with_name('P001') / 'image_left'}",
+        "evaluation.n_pairs=8",
+        "evaluation.bootstrap=200",
+        "data.homography.patch_wh=[160,120]",
+        f"train.epochs={epochs}",
+        "train.batch_size=4",
+        "train.progress=false",
+        "train.num_threads=1",
+        "train.lr=1e-3",
+        "extractor.name=superpoint",
+        "extractor.weights=random",
+        "extractor.random_init=kaiming",
+        "extractor.max_keypoints=32",
+        "extractor.nms_radius=3",
+        "lightglue.input_dim=256",
+        "lightglue.descriptor_dim=32",
+        "lightglue.n_layers=2",
+        "lightglue.num_heads=2",
+    ]
 
 
 def _vo_sets(steps: int) -> list[str]:
-    return ["train.batch_size=8", "train.val_every=5", "train.progress=false",
-            "train.num_threads=1", "data.synthetic.n_train=64", "data.synthetic.n_val=16",
-            "data.synthetic.min_points=24", "data.synthetic.max_points=48", "model.d_model=32",
-            "model.ff_dim=64", f"train.steps={steps}"]
+    return [
+        "train.batch_size=8",
+        "train.val_every=5",
+        "train.progress=false",
+        "train.num_threads=1",
+        "data.synthetic.n_train=64",
+        "data.synthetic.n_val=16",
+        "data.synthetic.min_points=24",
+        "data.synthetic.max_points=48",
+        "model.d_model=32",
+        "model.ff_dim=64",
+        f"train.steps={steps}",
+    ]
 
 
 def cli_args(trainer: str, out: Path, frames: Path, length: int, resume: bool) -> list[str]:
@@ -103,13 +128,32 @@ def _run(record: Path, args: list[str], nproc: int) -> None:
     if nproc == 1:
         cmd = [sys.executable, *me]
     else:
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(nproc), "--nnodes", "1",
-               "--master-addr", "127.0.0.1", "--master-port", str(_free_port()), *me]
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc-per-node",
+            str(nproc),
+            "--nnodes",
+            "1",
+            "--master-addr",
+            "127.0.0.1",
+            "--master-port",
+            str(_free_port()),
+            *me,
+        ]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     if Path("/sys/class/net/lo").exists():
         env["GLOO_SOCKET_IFNAME"] = "lo"
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=REPO,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        cwd=REPO,
+        start_new_session=True,
+    )
     try:
         out, _ = proc.communicate(timeout=900)
     finally:
@@ -121,8 +165,13 @@ def _run(record: Path, args: list[str], nproc: int) -> None:
 
 
 def _read(record: Path, nproc: int) -> list[list[dict]]:
-    return [[json.loads(line) for line in record.with_name(f"{record.name}-rank{r}.jsonl").read_text().splitlines()]
-            for r in range(nproc)]
+    return [
+        [
+            json.loads(line)
+            for line in record.with_name(f"{record.name}-rank{r}.jsonl").read_text().splitlines()
+        ]
+        for r in range(nproc)
+    ]
 
 
 def losses(work: Path, frames: Path) -> dict:
@@ -145,11 +194,13 @@ def losses(work: Path, frames: Path) -> dict:
 
 def heldout_table(work: Path, frames: Path, checkpoint: Path):
     """The held-out evaluation table of ``checkpoint`` on the config of the single ForestGlue run."""
-    from forestbench.registry import parse_set_args
+    from forestbench.core.registry import parse_set_args
     from forestbench.train.forestglue.config import load_config
     from forestbench.train.forestglue.heldout import evaluate_from_config
 
-    conf = load_config(REPO / "configs" / "train" / "forestglue_tiny.toml", parse_set_args(_fg_sets(frames, 1)))
+    conf = load_config(
+        REPO / "configs" / "train" / "forestglue_tiny.toml", parse_set_args(_fg_sets(frames, 1))
+    )
     conf["data"]["cache_dir"] = str(work / "eval-cache")
     table, _ = evaluate_from_config(conf, checkpoint)
     return table
@@ -204,8 +255,9 @@ def compare(ref: dict, got: dict) -> int:
     ref_t = {(row["split"], row["method"], row["metric"]): row for row in ref["table"]}
     got_t = {(row["split"], row["method"], row["metric"]): row for row in got["table"]}
     same_keys = set(ref_t) == set(got_t)
-    values = same_keys and all(np.array_equal([ref_t[k]["value"]], [got_t[k]["value"]], equal_nan=True)
-                               for k in ref_t)
+    values = same_keys and all(
+        np.array_equal([ref_t[k]["value"]], [got_t[k]["value"]], equal_nan=True) for k in ref_t
+    )
     print(f"held-out table: {len(got_t)} rows, same rows {same_keys}, identical values {values}")
     ok &= bool(values)
     print("PASS" if ok else "FAIL")

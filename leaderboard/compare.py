@@ -58,10 +58,13 @@ def per_pair_errors(results: Results) -> dict[str, tuple[np.ndarray, np.ndarray,
         return results.cache["per_pair_errors"]
     df = results.per_pair
     out = {}
-    for run_id, rows in (df.groupby("run_id", sort=False) if not df.empty else ()):
+    for run_id, rows in df.groupby("run_id", sort=False) if not df.empty else ():
         rows = rows.sort_values("pair_idx", kind="stable")
-        out[str(run_id)] = (rows["pair_idx"].to_numpy(np.int64), rows["pose_err_deg"].to_numpy(np.float64),
-                            rows["group"].astype(str).to_numpy())
+        out[str(run_id)] = (
+            rows["pair_idx"].to_numpy(np.int64),
+            rows["pose_err_deg"].to_numpy(np.float64),
+            rows["group"].astype(str).to_numpy(),
+        )
     results.cache["per_pair_errors"] = out
     return out
 
@@ -81,10 +84,12 @@ def compare_groups(results: Results, run_ids, errors: dict | None = None) -> lis
     return list(groups.values())
 
 
-def compare_to_best(results: Results, values: dict[str, float],
-                    errors: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
-                    config: bootstrap.BootstrapConfig = bootstrap.BootstrapConfig()
-                    ) -> tuple[dict[str, Comparison], list[CompareGroup]]:
+def compare_to_best(
+    results: Results,
+    values: dict[str, float],
+    errors: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+    config: bootstrap.BootstrapConfig | None = None,
+) -> tuple[dict[str, Comparison], list[CompareGroup]]:
     """Compare every run of ``values`` ({run_id: its COMPARE_METRIC}) with the best run on the same pairs.
 
     Returns ({run_id: Comparison}, the compared groups with their runs, best first). Runs are
@@ -93,6 +98,7 @@ def compare_to_best(results: Results, values: dict[str, float],
     """
     finite = {r: v for r, v in values.items() if v is not None and np.isfinite(v)}
     errors = per_pair_errors(results) if errors is None else errors
+    config = bootstrap.BootstrapConfig() if config is None else config
     out = {r: Comparison(NO_PER_PAIR) for r in finite if r not in errors}
     groups = compare_groups(results, list(finite), errors)
     for g in groups:
@@ -113,11 +119,20 @@ def _compare_group(runs: list[str], errors: dict, config) -> dict[str, Compariso
     best = runs[0]
     out = {best: Comparison(BEST, 0.0, 0.0, 0.0)}
     series = np.column_stack([bootstrap.auc_scores(errors[r][1], COMPARE_THRESHOLD_DEG) for r in runs])
-    res = bootstrap.compare_with_best([errors[r][1] for r in runs], errors[best][2], _auc, "all", config,
-                                      limits=(-1.0, 1.0), names=[f"run {r}" for r in runs], series=series,
-                                      best=0)
+    res = bootstrap.compare_with_best(
+        [errors[r][1] for r in runs],
+        errors[best][2],
+        _auc,
+        "all",
+        config,
+        limits=(-1.0, 1.0),
+        names=[f"run {r}" for r in runs],
+        series=series,
+        best=0,
+    )
     for run_id, d in zip(runs[1:], res.differences[1:]):
-        status = (TOO_FEW if np.isnan(d.low) else TIED if not d.significant
-                  else WORSE if d.high < 0 else BETTER)
+        status = (
+            TOO_FEW if np.isnan(d.low) else TIED if not d.significant else WORSE if d.high < 0 else BETTER
+        )
         out[run_id] = Comparison(status, d.diff, d.low, d.high)
     return out

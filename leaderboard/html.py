@@ -14,8 +14,10 @@ from .reported import PAPER, REPORTED_LABEL
 from .results import RUNS_COLUMNS, Results
 from .tables import INTERVALS_NOTE, MISSING, REPORTED, REPORTED_SECTION, Cell, Row, Table, plain, pretty_json
 
-CSP = ("default-src 'none'; img-src 'self' file: data:; style-src 'unsafe-inline'; "
-       "script-src 'unsafe-inline'; base-uri 'none'; form-action 'none'")
+CSP = (
+    "default-src 'none'; img-src 'self' file: data:; style-src 'unsafe-inline'; "
+    "script-src 'unsafe-inline'; base-uri 'none'; form-action 'none'"
+)
 
 
 def esc(s) -> str:
@@ -211,8 +213,11 @@ def render_table(t: Table, anchors: dict[str, str] | None = None) -> str:
     main = [c for c in t.columns if not c.detail]
     has_details = any(c.detail for c in t.columns) or any(r.extra or r.command for r in t.rows)
     num_attr, text_attr = ' class="num" data-type="num"', ' data-type="text"'
-    head = "".join(f'<th scope="col"{num_attr if c.numeric else text_attr}>'
-                   f'<button type="button" class="sort">{esc(c.label)}</button></th>' for c in main)
+    head = "".join(
+        f'<th scope="col"{num_attr if c.numeric else text_attr}>'
+        f'<button type="button" class="sort">{esc(c.label)}</button></th>'
+        for c in main
+    )
     if has_details:
         head += '<th scope="col" class="dcol">Details</th>'
     body = []
@@ -223,8 +228,15 @@ def render_table(t: Table, anchors: dict[str, str] | None = None) -> str:
         for c in main:
             cell = r.cells.get(c.key)
             text = cell.text if cell else MISSING
-            classes = " ".join(x for x in ("num" if c.numeric else "", "missing" if text == MISSING else "",
-                                           "method" if c.key == "method" else "") if x)
+            classes = " ".join(
+                x
+                for x in (
+                    "num" if c.numeric else "",
+                    "missing" if text == MISSING else "",
+                    "method" if c.key == "method" else "",
+                )
+                if x
+            )
             cls_attr = f' class="{classes}"' if classes else ""
             sort_attr = esc(_sort_attr(cell.sort if cell else None))
             content = _cell_html(cell)
@@ -234,13 +246,19 @@ def render_table(t: Table, anchors: dict[str, str] | None = None) -> str:
         detail = ""
         if has_details:
             did = f"{t.id}-d{k}"
-            tds.append(f'<td class="dcell"><button type="button" class="more" aria-expanded="false" '
-                       f'aria-controls="{esc(did)}">details</button></td>')
-            detail = (f'<tr class="detail" id="{esc(did)}" hidden><td colspan="{len(main) + 1}">'
-                      f"{_details_html(t, r, anchors)}</td></tr>")
+            tds.append(
+                f'<td class="dcell"><button type="button" class="more" aria-expanded="false" '
+                f'aria-controls="{esc(did)}">details</button></td>'
+            )
+            detail = (
+                f'<tr class="detail" id="{esc(did)}" hidden><td colspan="{len(main) + 1}">'
+                f"{_details_html(t, r, anchors)}</td></tr>"
+            )
         body.append(f'<tr class="{cls}"{run}>{"".join(tds)}</tr>{detail}')
-    return (f'<div class="scroll"><table class="lb sortable" id="{esc(t.id)}">'
-            f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>")
+    return (
+        f'<div class="scroll"><table class="lb sortable" id="{esc(t.id)}">'
+        f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>"
+    )
 
 
 def _figures(plots: list) -> str:
@@ -249,32 +267,43 @@ def _figures(plots: list) -> str:
     figs = []
     for _, title, p, svg in plots:
         alt = f' · <a href="{esc(svg)}">SVG</a>' if svg else ""
-        figs.append(f'<figure><a href="{esc(p)}"><img src="{esc(p)}" alt="{esc(title)}" loading="eager"></a>'
-                    f'<figcaption><a href="{esc(p)}">{esc(title)}</a> (<a href="{esc(p)}">PNG</a>{alt})'
-                    "</figcaption></figure>")
+        figs.append(
+            f'<figure><a href="{esc(p)}"><img src="{esc(p)}" alt="{esc(title)}" loading="eager"></a>'
+            f'<figcaption><a href="{esc(p)}">{esc(title)}</a> (<a href="{esc(p)}">PNG</a>{alt})'
+            "</figcaption></figure>"
+        )
     return f'<div class="figs">{"".join(figs)}</div>'
 
 
 def _links(t: Table) -> str:
     if not t.links:
         return ""
-    return ('<p class="links">Take the rows away: '
-            + " · ".join(f'<a href="{esc(href)}">{esc(label)}</a>' for label, href in t.links) + "</p>")
+    return (
+        '<p class="links">Take the rows away: '
+        + " · ".join(f'<a href="{esc(href)}">{esc(label)}</a>' for label, href in t.links)
+        + "</p>"
+    )
 
 
 def _provenance_details(results: Results, anchors: dict[str, str]) -> str:
     out = []
     for rec in results.runs.to_dict("records"):
-        fields = "".join(f"<dt>{esc(k)}</dt><dd>{esc(plain(rec.get(k)))}</dd>"
-                         for k in RUNS_COLUMNS if k not in ("config_json", "weights_sha256"))
-        extra = "".join(f"<dt>{esc(k)}</dt><dd>{esc(plain(v))}</dd>" for k, v in rec.items() if k not in RUNS_COLUMNS)
+        fields = "".join(
+            f"<dt>{esc(k)}</dt><dd>{esc(plain(rec.get(k)))}</dd>"
+            for k in RUNS_COLUMNS
+            if k not in ("config_json", "weights_sha256")
+        )
+        extra = "".join(
+            f"<dt>{esc(k)}</dt><dd>{esc(plain(v))}</dd>" for k, v in rec.items() if k not in RUNS_COLUMNS
+        )
         run_id = rec.get("run_id")
         out.append(
             f'<details class="run" id="{anchors.get(str(run_id), "")}" data-run="{esc(run_id)}">'
             f"<summary>{esc(run_id)} — "
             f"{esc(plain(rec.get('baseline')))}</summary><dl>{fields}{extra}</dl>"
             f"<div>config</div><pre>{esc(pretty_json(rec.get('config_json')))}</pre>"
-            f"<div>weights sha256</div><pre>{esc(pretty_json(rec.get('weights_sha256')))}</pre></details>")
+            f"<div>weights sha256</div><pre>{esc(pretty_json(rec.get('weights_sha256')))}</pre></details>"
+        )
     return "".join(out)
 
 
@@ -290,8 +319,16 @@ def _table_block(t: Table, plots: list, anchors: dict[str, str]) -> list[str]:
     return parts
 
 
-def render_html(tables: list[Table], provenance: Table, results: Results,
-                plots: list, *, sources: list[str], reported: bool, generated_at: str) -> str:
+def render_html(
+    tables: list[Table],
+    provenance: Table,
+    results: Results,
+    plots: list,
+    *,
+    sources: list[str],
+    reported: bool,
+    generated_at: str,
+) -> str:
     """plots: (anchor, title, PNG path, SVG path or "") relative to the site."""
     sections: list[tuple[str, list[Table]]] = []
     for t in tables:
@@ -305,26 +342,32 @@ def render_html(tables: list[Table], provenance: Table, results: Results,
     nav.append(("provenance", "Provenance"))
 
     anchors = run_anchors(results)
-    parts = ['<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">',
-             f'<meta http-equiv="Content-Security-Policy" content="{esc(CSP)}">',
-             '<meta name="viewport" content="width=device-width, initial-scale=1">',
-             "<title>forestbench leaderboard</title>", f"<style>{CSS}</style></head>",
-             '<body data-ready="0"><header><h1>forestbench leaderboard</h1>']
+    parts = [
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">',
+        f'<meta http-equiv="Content-Security-Policy" content="{esc(CSP)}">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        "<title>forestbench leaderboard</title>",
+        f"<style>{CSS}</style></head>",
+        '<body data-ready="0"><header><h1>forestbench leaderboard</h1>',
+    ]
     src = ", ".join(f"<code>{esc(s)}</code>" for s in sources) or "no results folders"
-    parts.append(f'<p class="meta">Generated {esc(generated_at)} from {src}. '
-                 'Measured numbers come unchanged from the Parquet tables; "—" marks a missing value. '
-                 "Each table is ordered by its primary metric (pose: AUC@10°, precision: P@1e-3) and ranks its "
-                 "measured rows; the best measured value of a column is bold. Click a column header to sort, "
-                 f'"details" for the rest of a row and the command that reproduces it. {esc(INTERVALS_NOTE)}</p>')
+    parts.append(
+        f'<p class="meta">Generated {esc(generated_at)} from {src}. '
+        'Measured numbers come unchanged from the Parquet tables; "—" marks a missing value. '
+        "Each table is ordered by its primary metric (pose: AUC@10°, precision: P@1e-3) and ranks its "
+        "measured rows; the best measured value of a column is bold. Click a column header to sort, "
+        f'"details" for the rest of a row and the command that reproduces it. {esc(INTERVALS_NOTE)}</p>'
+    )
     if reported:
         parts.append(
             f'<p class="meta"><span class="badge measured">measured</span> rows were measured by forestbench. '
             f'<span class="badge reported">{esc(REPORTED_LABEL)}</span> rows (shaded, italic) are the published '
-            'numbers of '
-            f'{esc(PAPER["authors"])}, <em>{esc(PAPER["title"])}</em>, '
+            "numbers of "
+            f"{esc(PAPER['authors'])}, <em>{esc(PAPER['title'])}</em>, "
             f'<a href="{esc(PAPER["url"])}">arXiv:{esc(PAPER["arxiv"])}</a>; their hardware is the paper\'s. They '
             "share a table with measured rows only where those were measured on the paper's scenes; the rest "
-            f'are in the part "{esc(REPORTED_SECTION)}".</p>')
+            f'are in the part "{esc(REPORTED_SECTION)}".</p>'
+        )
     links = "".join(f'<li><a href="#{a}">{esc(n)}</a></li>' for a, n in nav)
     parts.append(f"<nav><ul>{links}</ul></nav></header><main>")
     for i, (name, ts) in enumerate(sections):
@@ -337,17 +380,24 @@ def render_html(tables: list[Table], provenance: Table, results: Results,
     if orphans:
         parts.append(f'<section id="plots"><h2>Plots</h2>{_figures(orphans)}</section>')
     if trajectories:
-        parts.append('<section id="trajectories"><h2>Trajectories</h2>'
-                     '<p class="caption">Ground truth vs estimate, as written by the VO bench.</p>'
-                     f"{_figures(trajectories)}</section>")
+        parts.append(
+            '<section id="trajectories"><h2>Trajectories</h2>'
+            '<p class="caption">Ground truth vs estimate, as written by the VO bench.</p>'
+            f"{_figures(trajectories)}</section>"
+        )
     parts.append('<section id="provenance"><h2>Provenance</h2>')
     parts.append(f'<p class="caption">{esc(provenance.caption)}</p>')
-    parts.append(render_table(provenance, anchors) if provenance.rows
-                 else '<p class="meta">No runs.parquet was found.</p>')
+    parts.append(
+        render_table(provenance, anchors)
+        if provenance.rows
+        else '<p class="meta">No runs.parquet was found.</p>'
+    )
     parts.append(_links(provenance))
     parts.append(_provenance_details(results, anchors))
     parts.append("</section></main>")
-    parts.append('<footer>forestbench leaderboard · a static page, no network resources · '
-                 'licence of forestbench: GPL-3.0-or-later</footer>')
+    parts.append(
+        "<footer>forestbench leaderboard · a static page, no network resources · "
+        "licence of forestbench: GPL-3.0-or-later</footer>"
+    )
     parts.append(f"<script>{JS}</script></body></html>\n")
     return "\n".join(parts)

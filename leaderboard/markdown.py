@@ -44,20 +44,32 @@ def render_table(t: Table) -> str:
     return "\n".join(lines)
 
 
-def render_markdown(tables: list[Table], plots: list, *, sources: list[str],
-                    reported: bool, generated_at: str) -> str:
+def render_markdown(
+    tables: list[Table], plots: list, *, sources: list[str], reported: bool, generated_at: str
+) -> str:
     """plots: (anchor, title, PNG path, SVG path or ""). Returns the whole document."""
     out = ["# forestbench leaderboard", ""]
-    out.append(f"Generated {md_escape(generated_at)} from: " + ", ".join(f"`{md_escape(s)}`" for s in sources)
-               if sources else f"Generated {md_escape(generated_at)} (no results folders).")
+    out.append(
+        f"Generated {md_escape(generated_at)} from: " + ", ".join(f"`{md_escape(s)}`" for s in sources)
+        if sources
+        else f"Generated {md_escape(generated_at)} (no results folders)."
+    )
     out.append("")
     if reported:
-        out += [f"Rows in *italics* whose Source is \"{REPORTED_LABEL}\" are the published numbers of "
-                f"{PAPER['authors']}, *{PAPER['title']}*, arXiv:{PAPER['arxiv']} ({PAPER['url']}); "
-                "forestbench did not measure them. Their hardware is the paper's, not this machine's.", ""]
-    out += ["Measured rows come unchanged from the results' Parquet tables; \"—\" marks a value that is missing. "
-            "Each table is ordered by its primary metric (pose: AUC@10°, precision: P@1e-3); the best measured "
-            "value of a column is in **bold**.", "", INTERVALS_NOTE, ""]
+        out += [
+            f'Rows in *italics* whose Source is "{REPORTED_LABEL}" are the published numbers of '
+            f"{PAPER['authors']}, *{PAPER['title']}*, arXiv:{PAPER['arxiv']} ({PAPER['url']}); "
+            "forestbench did not measure them. Their hardware is the paper's, not this machine's.",
+            "",
+        ]
+    out += [
+        'Measured rows come unchanged from the results\' Parquet tables; "—" marks a value that is missing. '
+        "Each table is ordered by its primary metric (pose: AUC@10°, precision: P@1e-3); the best measured "
+        "value of a column is in **bold**.",
+        "",
+        INTERVALS_NOTE,
+        "",
+    ]
     section = None
     keys = {t.plot_key for t in tables if t.plot_key}
     for t in tables:
@@ -70,8 +82,11 @@ def render_markdown(tables: list[Table], plots: list, *, sources: list[str],
         if t.note:
             out += [md_escape(t.note), ""]
         if t.links:
-            out += ["Take the rows away: " + " · ".join(f"[{md_escape(label)}]({href})" for label, href in t.links),
-                    ""]
+            out += [
+                "Take the rows away: "
+                + " · ".join(f"[{md_escape(label)}]({href})" for label, href in t.links),
+                "",
+            ]
         for anchor, title, path, svg in plots:
             if t.plot_key and anchor == t.plot_key:
                 out += [f"![{md_escape(title)}]({path})" + (f" ([SVG]({svg}))" if svg else ""), ""]

@@ -28,17 +28,44 @@ import pandas as pd
 from .reported import ReportedValue
 from .results import Results
 from .runinfo import variant_label
-from .tables import (AUC_THRESHOLDS_MAIN, EPI_THRESHOLDS, _dataset_key, _isna, _slug, datasets, pair_groups,
-                     paper_matched)
+from .tables import (
+    AUC_THRESHOLDS_MAIN,
+    EPI_THRESHOLDS,
+    _dataset_key,
+    _isna,
+    _slug,
+    datasets,
+    pair_groups,
+    paper_matched,
+)
 
 log = logging.getLogger(__name__)
 
 PlotRef = tuple[str, str, str, str]
 AUC_THRESHOLDS_ALL = ("1", "2.5", "5", "7.5", "10", "15", "20")
 # Qualitative colours, distinguishable in print (tab10, then the darker tab20 halves).
-PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
-           "#bcbd22", "#17becf", "#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182bd",
-           "#e6550d", "#31a354", "#756bb1", "#636363")
+PALETTE = (
+    "#1f77b4",
+    "#ff7f0e",
+    "#2ca02c",
+    "#d62728",
+    "#9467bd",
+    "#8c564b",
+    "#e377c2",
+    "#7f7f7f",
+    "#bcbd22",
+    "#17becf",
+    "#393b79",
+    "#637939",
+    "#8c6d31",
+    "#843c39",
+    "#7b4173",
+    "#3182bd",
+    "#e6550d",
+    "#31a354",
+    "#756bb1",
+    "#636363",
+)
 LINESTYLES = ("-", "--", ":", "-.", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 3)))
 VARIANT_MARKERS = ("o", "s", "D", "v", "P", "X", "*", "h")
 DEVICE_MARKERS = {"CPU": "o", "GPU": "^", "unknown": "s"}
@@ -52,7 +79,7 @@ def method_key(name: str) -> str:
 
 
 def device_class(device) -> str:
-    """"CPU", "GPU" or "unknown" from a device string ("cpu", "cuda:0 (NVIDIA H100)", "GTX 1080")."""
+    """ "CPU", "GPU" or "unknown" from a device string ("cpu", "cuda:0 (NVIDIA H100)", "GTX 1080")."""
     if _isna(device) or not str(device).strip() or str(device).strip().casefold() == "not stated":
         return "unknown"
     d = str(device).casefold()
@@ -88,7 +115,9 @@ def make_style(results: Results, reported: list[ReportedValue]) -> Style:
     """Assign colours in sorted method order and styles in budget order, before any plot is drawn."""
     style = Style()
     measured = {method_key(b) for b in results.runs.get("baseline", pd.Series(dtype=object)) if not _isna(b)}
-    measured |= {method_key(m) for m in results.per_sequence.get("method", pd.Series(dtype=object)) if not _isna(m)}
+    measured |= {
+        method_key(m) for m in results.per_sequence.get("method", pd.Series(dtype=object)) if not _isna(m)
+    }
     for n in sorted(measured) + sorted({method_key(v.method) for v in reported} - measured):
         style.colour(n)  # measured methods take the first (most distinct) colours
     budgets = pd.to_numeric(results.runs.get("max_keypoints", pd.Series(dtype=float)), errors="coerce")
@@ -172,13 +201,22 @@ class _Runs:
 
     def line_kw(self, run_id: str) -> dict:
         method = _run_method(self.results, run_id)
-        return {"color": self.style.colour(method), "linestyle": self.style.linestyle(self.budget(run_id)),
-                "marker": self.marker[run_id], "label": _run_label(self.results, run_id),
-                "gid": self.style.gid(method), "alpha": 0.85, "linewidth": 1.6, "markersize": 5}
+        return {
+            "color": self.style.colour(method),
+            "linestyle": self.style.linestyle(self.budget(run_id)),
+            "marker": self.marker[run_id],
+            "label": _run_label(self.results, run_id),
+            "gid": self.style.gid(method),
+            "alpha": 0.85,
+            "linewidth": 1.6,
+            "markersize": 5,
+        }
 
     def bounds(self, run_id: str, names: list[str]):
-        return ([self.lows.get(run_id, {}).get(m, float("nan")) for m in names],
-                [self.highs.get(run_id, {}).get(m, float("nan")) for m in names])
+        return (
+            [self.lows.get(run_id, {}).get(m, float("nan")) for m in names],
+            [self.highs.get(run_id, {}).get(m, float("nan")) for m in names],
+        )
 
 
 def _dodge(xs, k: int, n: int, log: bool = True) -> list[float]:
@@ -192,8 +230,9 @@ def _legend(ax, fontsize: int = 6) -> None:
         ax.legend(fontsize=fontsize, framealpha=0.85)
 
 
-def precision_vs_threshold(results: Results, reported: list[ReportedValue], site: Path, style: Style,
-                           with_paper: set[str]) -> list[PlotRef]:
+def precision_vs_threshold(
+    results: Results, reported: list[ReportedValue], site: Path, style: Style, with_paper: set[str]
+) -> list[PlotRef]:
     refs = []
     xs = [float(t) for t in EPI_THRESHOLDS]
     names = [f"epi_prec@{t}" for t in EPI_THRESHOLDS]
@@ -204,31 +243,55 @@ def precision_vs_threshold(results: Results, reported: list[ReportedValue], site
         for k, run_id in enumerate(drawn):
             ys = [runs.values[run_id].get(m, float("nan")) for m in names]
             lo, hi = runs.bounds(run_id, names)
-            ax.errorbar(_dodge(xs, k, len(drawn)), ys, yerr=_yerr(ys, lo, hi), capsize=2, **runs.line_kw(run_id))
+            ax.errorbar(
+                _dodge(xs, k, len(drawn)), ys, yerr=_yerr(ys, lo, hi), capsize=2, **runs.line_kw(run_id)
+            )
         if dkey in with_paper:
             rep: dict[str, dict[str, float]] = {}
             for v in reported:
                 if v.table == "refined_precision" and _dataset_key(v.dataset) == dkey and v.metric in names:
                     rep.setdefault((v.method, v.training), {})[v.metric] = v.value
             for (method, training), met in rep.items():
-                ax.plot(xs, [met.get(m, float("nan")) for m in names], linestyle=(0, (2, 2)), marker="x",
-                        color=style.colour(method), alpha=0.7, label=f"{method} ({training}) [paper]",
-                        gid=style.gid(method))
+                ax.plot(
+                    xs,
+                    [met.get(m, float("nan")) for m in names],
+                    linestyle=(0, (2, 2)),
+                    marker="x",
+                    color=style.colour(method),
+                    alpha=0.7,
+                    label=f"{method} ({training}) [paper]",
+                    gid=style.gid(method),
+                )
         if drawn:
-            ax.set(xscale="log", xlabel="epipolar threshold (normalised coordinates)", ylabel="precision",
-                   title=f"{dname}: precision vs epipolar threshold", ylim=(0, 1.02))
+            ax.set(
+                xscale="log",
+                xlabel="epipolar threshold (normalised coordinates)",
+                ylabel="precision",
+                title=f"{dname}: precision vs epipolar threshold",
+                ylim=(0, 1.02),
+            )
             ax.grid(True, alpha=0.3)
             _legend(ax, 7)
-            refs.append((f"precision-{_slug(dkey)}", f"{dname}: precision vs epipolar threshold",
-                         *_save(fig, site, f"plots/precision_vs_threshold_{_slug(dkey)}.png")))
+            refs.append(
+                (
+                    f"precision-{_slug(dkey)}",
+                    f"{dname}: precision vs epipolar threshold",
+                    *_save(fig, site, f"plots/precision_vs_threshold_{_slug(dkey)}.png"),
+                )
+            )
     return refs
 
 
 def _reported_points(reported: list[ReportedValue], dkey: str, metric: str):
     """(keypoints, value, method, training, hardware) of the paper's pose tables."""
-    return [(float(v.keypoints), v.value, v.method, v.training, v.hardware) for v in reported
-            if v.table in ("pretrained_pose", "refined_pose") and _dataset_key(v.dataset) == dkey
-            and v.metric == metric and v.keypoints]
+    return [
+        (float(v.keypoints), v.value, v.method, v.training, v.hardware)
+        for v in reported
+        if v.table in ("pretrained_pose", "refined_pose")
+        and _dataset_key(v.dataset) == dkey
+        and v.metric == metric
+        and v.keypoints
+    ]
 
 
 def _budget_ticks(ax, budgets: list[float]) -> None:
@@ -239,8 +302,9 @@ def _budget_ticks(ax, budgets: list[float]) -> None:
         ax.minorticks_off()
 
 
-def auc_vs_budget(results: Results, reported: list[ReportedValue], site: Path, style: Style,
-                  with_paper: set[str]) -> list[PlotRef]:
+def auc_vs_budget(
+    results: Results, reported: list[ReportedValue], site: Path, style: Style, with_paper: set[str]
+) -> list[PlotRef]:
     """One line per method variant across its budgets (x: budget, so the line style is the method's solid)."""
     refs = []
     for dkey, dname in datasets(results):
@@ -255,23 +319,39 @@ def auc_vs_budget(results: Results, reported: list[ReportedValue], site: Path, s
         for ax, th in zip(axes, AUC_THRESHOLDS_MAIN):
             metric = f"pose_auc@{th}deg"
             for k, (label, ids) in enumerate(sorted(series.items())):
-                pts = sorted((float(runs.budget(r)), runs.values[r].get(metric, float("nan")), r) for r in ids)
+                pts = sorted(
+                    (float(runs.budget(r)), runs.values[r].get(metric, float("nan")), r) for r in ids
+                )
                 pts = [p for p in pts if not _isna(p[1])]
                 if not pts:
                     continue
                 ys = [p[1] for p in pts]
                 lo, hi = zip(*(runs.bounds(p[2], [metric]) for p in pts))
                 method = _run_method(results, ids[0])
-                ax.errorbar(_dodge([p[0] for p in pts], k, len(series)), ys,
-                            yerr=_yerr(ys, [v[0] for v in lo], [v[0] for v in hi]), capsize=2,
-                            color=style.colour(method), marker=runs.marker[ids[0]], alpha=0.85, label=label,
-                            gid=style.gid(method))
+                ax.errorbar(
+                    _dodge([p[0] for p in pts], k, len(series)),
+                    ys,
+                    yerr=_yerr(ys, [v[0] for v in lo], [v[0] for v in hi]),
+                    capsize=2,
+                    color=style.colour(method),
+                    marker=runs.marker[ids[0]],
+                    alpha=0.85,
+                    label=label,
+                    gid=style.gid(method),
+                )
                 budgets += [p[0] for p in pts]
             if dkey in with_paper:
                 rep = _reported_points(reported, dkey, metric)
                 for x, y, method, training, _ in rep:
-                    ax.scatter([x], [y], marker="D", facecolors="none", edgecolors=style.colour(method),
-                               label=f"{method} ({training}) [paper]", gid=style.gid(method))
+                    ax.scatter(
+                        [x],
+                        [y],
+                        marker="D",
+                        facecolors="none",
+                        edgecolors=style.colour(method),
+                        label=f"{method} ({training}) [paper]",
+                        gid=style.gid(method),
+                    )
                 budgets += [p[0] for p in rep]
             ax.set(xscale="log", xlabel="keypoint budget", ylabel=f"pose AUC@{th}°", ylim=(0, 1))
             ax.grid(True, alpha=0.3)
@@ -279,9 +359,16 @@ def auc_vs_budget(results: Results, reported: list[ReportedValue], site: Path, s
             _budget_ticks(ax, budgets)
         if series:
             _dedupe_legend(axes[0])
-            fig.suptitle(f"{dname}: pose AUC vs keypoint budget (bars: 95 % interval; hollow: reported in the paper)")
-            refs.append((f"pose-{_slug(dkey)}", f"{dname}: pose AUC vs keypoint budget",
-                         *_save(fig, site, f"plots/auc_vs_keypoints_{_slug(dkey)}.png")))
+            fig.suptitle(
+                f"{dname}: pose AUC vs keypoint budget (bars: 95 % interval; hollow: reported in the paper)"
+            )
+            refs.append(
+                (
+                    f"pose-{_slug(dkey)}",
+                    f"{dname}: pose AUC vs keypoint budget",
+                    *_save(fig, site, f"plots/auc_vs_keypoints_{_slug(dkey)}.png"),
+                )
+            )
     return refs
 
 
@@ -294,8 +381,9 @@ def _dedupe_legend(ax, fontsize: int = 6) -> None:
         ax.legend(list(seen.values()), list(seen), fontsize=fontsize, framealpha=0.85)
 
 
-def runtime_vs_accuracy(results: Results, reported: list[ReportedValue], site: Path, style: Style,
-                        with_paper: set[str]) -> list[PlotRef]:
+def runtime_vs_accuracy(
+    results: Results, reported: list[ReportedValue], site: Path, style: Style, with_paper: set[str]
+) -> list[PlotRef]:
     """AUC@10° against median time per pair on a log axis; marker shape by CPU/GPU, hollow: the paper's."""
     from matplotlib.lines import Line2D
 
@@ -303,9 +391,13 @@ def runtime_vs_accuracy(results: Results, reported: list[ReportedValue], site: P
     metric = "pose_auc@10deg"
     for dkey, dname in datasets(results):
         runs = _Runs(results, dkey, style)
-        pts = [(r, met["median_time_per_pair_ms"], met[metric]) for r, met in sorted(runs.values.items())
-               if not _isna(met.get("median_time_per_pair_ms")) and not _isna(met.get(metric))
-               and met["median_time_per_pair_ms"] > 0]
+        pts = [
+            (r, met["median_time_per_pair_ms"], met[metric])
+            for r, met in sorted(runs.values.items())
+            if not _isna(met.get("median_time_per_pair_ms"))
+            and not _isna(met.get(metric))
+            and met["median_time_per_pair_ms"] > 0
+        ]
         if not pts:
             continue
         fig, (ax,) = _figure()
@@ -315,33 +407,64 @@ def runtime_vs_accuracy(results: Results, reported: list[ReportedValue], site: P
             kinds.add(kind)
             method = _run_method(results, run_id)
             lo, hi = runs.bounds(run_id, [metric])
-            ax.errorbar([ms], [auc], yerr=_yerr([auc], lo, hi), fmt=DEVICE_MARKERS[kind], color=style.colour(method),
-                        markersize=7, capsize=2, alpha=0.85, label=_run_label(results, run_id),
-                        gid=style.gid(method))
+            ax.errorbar(
+                [ms],
+                [auc],
+                yerr=_yerr([auc], lo, hi),
+                fmt=DEVICE_MARKERS[kind],
+                color=style.colour(method),
+                markersize=7,
+                capsize=2,
+                alpha=0.85,
+                label=_run_label(results, run_id),
+                gid=style.gid(method),
+            )
         if dkey in with_paper:
-            times = {(v.method, v.training, v.keypoints): v for v in reported
-                     if v.table in ("pretrained_pose", "refined_pose") and _dataset_key(v.dataset) == dkey
-                     and v.metric == "time_per_pair"}
+            times = {
+                (v.method, v.training, v.keypoints): v
+                for v in reported
+                if v.table in ("pretrained_pose", "refined_pose")
+                and _dataset_key(v.dataset) == dkey
+                and v.metric == "time_per_pair"
+            }
             for x, y, method, training, hw in _reported_points(reported, dkey, metric):
                 t = times.get((method, training, f"{x:g}"))
                 if t is None or t.value <= 0:
                     continue
                 kind = device_class(hw)
                 kinds.add(kind)
-                ax.scatter([t.value], [y], marker=DEVICE_MARKERS[kind], s=49, facecolors="none",
-                           edgecolors=style.colour(method), label=f"{method} ({training}) [paper, {hw}]",
-                           gid=style.gid(method))
+                ax.scatter(
+                    [t.value],
+                    [y],
+                    marker=DEVICE_MARKERS[kind],
+                    s=49,
+                    facecolors="none",
+                    edgecolors=style.colour(method),
+                    label=f"{method} ({training}) [paper, {hw}]",
+                    gid=style.gid(method),
+                )
         _plain_log_ticks(ax)
-        ax.set(xlabel="median time per pair (ms, log scale)", ylabel="pose AUC@10°", ylim=(0, 1),
-               title=f"{dname}: accuracy vs runtime")
+        ax.set(
+            xlabel="median time per pair (ms, log scale)",
+            ylabel="pose AUC@10°",
+            ylim=(0, 1),
+            title=f"{dname}: accuracy vs runtime",
+        )
         ax.grid(True, which="both", alpha=0.3)
         handles, labels = ax.get_legend_handles_labels()
-        handles += [Line2D([], [], linestyle="none", marker=DEVICE_MARKERS[k], color="black", fillstyle="none")
-                    for k in sorted(kinds)]
+        handles += [
+            Line2D([], [], linestyle="none", marker=DEVICE_MARKERS[k], color="black", fillstyle="none")
+            for k in sorted(kinds)
+        ]
         labels += [f"marker: {k}" for k in sorted(kinds)]
         ax.legend(handles, labels, fontsize=6, framealpha=0.85, loc="best")
-        refs.append((f"pose-{_slug(dkey)}", f"{dname}: pose AUC@10° vs time per pair (log time; ○ CPU, △ GPU)",
-                     *_save(fig, site, f"plots/runtime_vs_accuracy_{_slug(dkey)}.png")))
+        refs.append(
+            (
+                f"pose-{_slug(dkey)}",
+                f"{dname}: pose AUC@10° vs time per pair (log time; ○ CPU, △ GPU)",
+                *_save(fig, site, f"plots/runtime_vs_accuracy_{_slug(dkey)}.png"),
+            )
+        )
     return refs
 
 
@@ -355,8 +478,9 @@ def _plain_log_ticks(ax) -> None:
     ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: ""))
 
 
-def auc_vs_threshold(results: Results, reported: list[ReportedValue], site: Path, style: Style,
-                     with_paper: set[str]) -> list[PlotRef]:
+def auc_vs_threshold(
+    results: Results, reported: list[ReportedValue], site: Path, style: Style, with_paper: set[str]
+) -> list[PlotRef]:
     refs = []
     xs = [float(t) for t in AUC_THRESHOLDS_ALL]
     names = [f"pose_auc@{t}deg" for t in AUC_THRESHOLDS_ALL]
@@ -373,16 +497,32 @@ def auc_vs_threshold(results: Results, reported: list[ReportedValue], site: Path
             ax.plot([p[0] for p in pts], [p[1] for p in pts], **kw)
             band = [p for p in pts if not (_isna(p[2]) or _isna(p[3]))]
             if len(band) >= 2:  # the 95 % interval as a band in the line's colour
-                ax.fill_between([p[0] for p in band], [p[2] for p in band], [p[3] for p in band],
-                                color=kw["color"], alpha=0.12, linewidth=0, gid=style.gid(_run_method(results, run_id)))
+                ax.fill_between(
+                    [p[0] for p in band],
+                    [p[2] for p in band],
+                    [p[3] for p in band],
+                    color=kw["color"],
+                    alpha=0.12,
+                    linewidth=0,
+                    gid=style.gid(_run_method(results, run_id)),
+                )
             drawn += 1
         if drawn:
-            ax.set(xlabel="pose error threshold (°)", ylabel="pose AUC", ylim=(0, 1),
-                   title=f"{dname}: pose AUC vs threshold (bands: 95 % interval)")
+            ax.set(
+                xlabel="pose error threshold (°)",
+                ylabel="pose AUC",
+                ylim=(0, 1),
+                title=f"{dname}: pose AUC vs threshold (bands: 95 % interval)",
+            )
             ax.grid(True, alpha=0.3)
             _legend(ax, 7)
-            refs.append((f"pose-{_slug(dkey)}", f"{dname}: pose AUC vs threshold",
-                         *_save(fig, site, f"plots/auc_vs_threshold_{_slug(dkey)}.png")))
+            refs.append(
+                (
+                    f"pose-{_slug(dkey)}",
+                    f"{dname}: pose AUC vs threshold",
+                    *_save(fig, site, f"plots/auc_vs_threshold_{_slug(dkey)}.png"),
+                )
+            )
     return refs
 
 
@@ -390,9 +530,11 @@ def vo_ate_bars(results: Results, site: Path, style: Style) -> list[PlotRef]:
     df = results.per_sequence
     if df.empty or pd.to_numeric(df["ate_m"], errors="coerce").isna().all():
         return []
-    df = df.assign(ate=pd.to_numeric(df["ate_m"], errors="coerce"),
-                   name=df["method"].map(lambda m: "—" if _isna(m) else str(m)),
-                   label=df["method"].map(lambda m: "—" if _isna(m) else str(m)) + " " + df["run_id"].astype(str))
+    df = df.assign(
+        ate=pd.to_numeric(df["ate_m"], errors="coerce"),
+        name=df["method"].map(lambda m: "—" if _isna(m) else str(m)),
+        label=df["method"].map(lambda m: "—" if _isna(m) else str(m)) + " " + df["run_id"].astype(str),
+    )
     seqs = sorted(df["sequence"].astype(str).unique())
     labels = list(dict.fromkeys(df["label"]))
     fig, (ax,) = _figure(width=max(6.4, 0.9 * len(seqs) * max(1, len(labels)) ** 0.5 + 3))
@@ -402,13 +544,22 @@ def vo_ate_bars(results: Results, site: Path, style: Style) -> list[PlotRef]:
         by_seq = dict(zip(rows["sequence"].astype(str), rows["ate"]))
         ys = [float(by_seq.get(s, float("nan"))) for s in seqs]
         name = str(rows["name"].iloc[0])
-        ax.bar([i + (j - (len(labels) - 1) / 2) * width for i in range(len(seqs))], ys, width=width, label=lab,
-               color=style.colour(name), linewidth=0, gid=style.gid(name))
+        ax.bar(
+            [i + (j - (len(labels) - 1) / 2) * width for i in range(len(seqs))],
+            ys,
+            width=width,
+            label=lab,
+            color=style.colour(name),
+            linewidth=0,
+            gid=style.gid(name),
+        )
     ax.set_xticks(range(len(seqs)), seqs, rotation=30, ha="right", fontsize=7)
     ax.set(ylabel="ATE (m)", title="Visual odometry: ATE per sequence")
     ax.grid(True, axis="y", alpha=0.3)
     _legend(ax, 7)
-    return [("vo-ate", "Visual odometry: ATE per sequence", *_save(fig, site, "plots/vo_ate_per_sequence.png"))]
+    return [
+        ("vo-ate", "Visual odometry: ATE per sequence", *_save(fig, site, "plots/vo_ate_per_sequence.png"))
+    ]
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -433,7 +584,9 @@ def copy_trajectories(results: Results, site: Path) -> list[PlotRef]:
         if svg.is_file():  # the VO bench may write an SVG beside its PNG
             shutil.copyfile(svg, dest.with_suffix(".svg"))
             svg_rel = f"plots/trajectories/{Path(name).with_suffix('.svg')}"
-        refs.append(("trajectories", f"trajectory: {'/'.join(rel_parts)}", f"plots/trajectories/{name}", svg_rel))
+        refs.append(
+            ("trajectories", f"trajectory: {'/'.join(rel_parts)}", f"plots/trajectories/{name}", svg_rel)
+        )
     return refs
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from forestbench.errors import InputError
+from forestbench.core.errors import InputError
 
 PAPER = {
     "title": "ForestVO: Enhancing Visual Odometry in Forest Environments through ForestGlue",
@@ -34,8 +34,20 @@ PAPER_TABLES = {
     "vo_ate": "Table VII",
     "multimodal_max_pose": "Sec. multi-modal",
 }
-CSV_COLUMNS = ("table", "dataset", "sequence", "extractor", "matcher", "training", "keypoints",
-               "matches", "metric", "value", "unit", "hardware")
+CSV_COLUMNS = (
+    "table",
+    "dataset",
+    "sequence",
+    "extractor",
+    "matcher",
+    "training",
+    "keypoints",
+    "matches",
+    "metric",
+    "value",
+    "unit",
+    "hardware",
+)
 
 
 @dataclass(frozen=True)
@@ -58,7 +70,7 @@ class ReportedValue:
 
     @property
     def method(self) -> str:
-        """"SuperPoint + LightGlue", or the one name where there is no separate matcher."""
+        """ "SuperPoint + LightGlue", or the one name where there is no separate matcher."""
         return f"{self.extractor} + {self.matcher}" if self.matcher else self.extractor
 
     @property
@@ -79,7 +91,9 @@ def load_reported(path: str | Path | None = None) -> list[ReportedValue]:
         raise InputError(f"cannot read reported results ({exc})", path=path) from exc
     reader = csv.DictReader(io.StringIO(text))
     if tuple(reader.fieldnames or ()) != CSV_COLUMNS:
-        raise InputError(f"expected header {','.join(CSV_COLUMNS)}, found {reader.fieldnames}", path=path, line=1)
+        raise InputError(
+            f"expected header {','.join(CSV_COLUMNS)}, found {reader.fieldnames}", path=path, line=1
+        )
     out = []
     for lineno, row in enumerate(reader, start=2):
         raw = (row.get("value") or "").strip()

@@ -17,14 +17,29 @@ from pathlib import Path
 
 import pandas as pd
 
-from forestbench.errors import InputError
+from forestbench.core.errors import InputError
 
 log = logging.getLogger(__name__)
 
 RUNS_COLUMNS = (
-    "run_id", "baseline", "config_json", "config_hash", "pairset", "pairset_hash", "dataset",
-    "max_keypoints", "estimator", "ransac_th_px", "device", "threads", "torch_version",
-    "forestbench_version", "git_sha", "started_at", "licences", "weights_sha256",
+    "run_id",
+    "baseline",
+    "config_json",
+    "config_hash",
+    "pairset",
+    "pairset_hash",
+    "dataset",
+    "max_keypoints",
+    "estimator",
+    "ransac_th_px",
+    "device",
+    "threads",
+    "torch_version",
+    "forestbench_version",
+    "git_sha",
+    "started_at",
+    "licences",
+    "weights_sha256",
 )
 SUMMARY_COLUMNS = ("run_id", "dataset", "group", "metric", "value", "n")
 # Interval columns (docs/results.md); absent in tables written before them: NaN, without a warning.
@@ -32,8 +47,19 @@ SUMMARY_CI_COLUMNS = ("ci_low", "ci_high")
 # What the paired comparisons need of per_pair.parquet (the rest of it is never read).
 PER_PAIR_COLUMNS = ("run_id", "pair_idx", "group", "pose_err_deg")
 PER_SEQUENCE_COLUMNS = (
-    "run_id", "method", "sequence", "frames", "ate_m", "rpe_trans_m", "rpe_rot_deg",
-    "rpe1_trans_m", "rpe1_rot_deg", "kitti_trans_pct", "kitti_rot_deg_per_m", "fps", "scale",
+    "run_id",
+    "method",
+    "sequence",
+    "frames",
+    "ate_m",
+    "rpe_trans_m",
+    "rpe_rot_deg",
+    "rpe1_trans_m",
+    "rpe1_rot_deg",
+    "kitti_trans_pct",
+    "kitti_rot_deg_per_m",
+    "fps",
+    "scale",
 )
 
 # Columns without which a table cannot be shown at all.
@@ -92,8 +118,11 @@ def _read_table(path: Path, columns: tuple[str, ...]) -> pd.DataFrame | None:
         raise InputError(f"cannot read Parquet table ({type(exc).__name__}: {exc})", path=path) from exc
     for col in _REQUIRED.get(path.name, ()):
         if col not in df.columns:
-            raise InputError(f"missing column; expected columns {list(columns)}, found {list(df.columns)}",
-                             path=path, key=col)
+            raise InputError(
+                f"missing column; expected columns {list(columns)}, found {list(df.columns)}",
+                path=path,
+                key=col,
+            )
     for col in columns:
         if col not in df.columns:
             log.warning("%s has no column %r; shown as missing", path, col)
@@ -120,7 +149,9 @@ def _concat(frames: list[pd.DataFrame], columns: tuple[str, ...], name: str) -> 
     if name == "runs.parquet" and "config_hash" in df.columns:
         clash = df.groupby("run_id")["config_hash"].nunique(dropna=True)
         for run_id in clash[clash > 1].index:
-            log.warning("run %s appears with different config hashes in two folders; the first is shown", run_id)
+            log.warning(
+                "run %s appears with different config hashes in two folders; the first is shown", run_id
+            )
     # The same run listed in two folders is one run: keep its first occurrence.
     return df.drop_duplicates(subset=keys, keep="first").reset_index(drop=True)
 
@@ -134,7 +165,9 @@ def _read_per_pair(path: Path) -> pd.DataFrame | None:
 
         present = set(pq.read_schema(path).names)
         if not set(PER_PAIR_COLUMNS) <= present:
-            log.warning("%s lacks %s; its runs are not compared", path, sorted(set(PER_PAIR_COLUMNS) - present))
+            log.warning(
+                "%s lacks %s; its runs are not compared", path, sorted(set(PER_PAIR_COLUMNS) - present)
+            )
             return None
         df = pd.read_parquet(path, columns=list(PER_PAIR_COLUMNS))
     except Exception as exc:  # pyarrow raises several types for a corrupt or foreign file
@@ -187,6 +220,12 @@ def load_results(results_dirs: list[Path]) -> Results:
         run_dirs=run_dirs,
         files=files,
     )
-    log.info("read %d runs, %d summary rows, %d VO sequences, %d trajectory plots from %d folder(s)",
-             len(res.runs), len(res.summary), len(res.per_sequence), len(plots), len(results_dirs))
+    log.info(
+        "read %d runs, %d summary rows, %d VO sequences, %d trajectory plots from %d folder(s)",
+        len(res.runs),
+        len(res.summary),
+        len(res.per_sequence),
+        len(plots),
+        len(results_dirs),
+    )
     return res

@@ -88,8 +88,11 @@ def config_diff(baseline: str, conf: dict) -> dict:
     if defaults is None:
         return {}
     flat, dflat = _flatten(conf), _flatten(defaults)
-    return {k: v for k, v in sorted(flat.items())
-            if k.split(".")[0] not in _UNLABELLED and (k not in dflat or not _same(v, dflat[k]))}
+    return {
+        k: v
+        for k, v in sorted(flat.items())
+        if k.split(".")[0] not in _UNLABELLED and (k not in dflat or not _same(v, dflat[k]))
+    }
 
 
 def _value_text(v) -> str:
@@ -114,6 +117,7 @@ def variant_label(info: dict, run_id: str) -> str:
 
 
 # ---------------------------------------------------------------- pairs
+
 
 def n_pairs(results: Results, run_id: str, metrics: dict | None = None) -> int | None:
     """Pairs the run evaluated: runs.n_pairs, else the summary's n_pairs, else the n of its pose AUC."""
@@ -175,8 +179,10 @@ def describe_pairs(results: Results, run_ids: list[str], dataset: str, n: int | 
     groups = trajectories(results, run_ids)
     parts = [f"dataset {dataset}"]
     if groups:
-        parts.append(f"{len(groups)} trajector{'ies' if len(groups) != 1 else 'y'} / sequence"
-                     f"{'s' if len(groups) != 1 else ''}: {_list_text(groups)}")
+        parts.append(
+            f"{len(groups)} trajector{'ies' if len(groups) != 1 else 'y'} / sequence"
+            f"{'s' if len(groups) != 1 else ''}: {_list_text(groups)}"
+        )
     parts.append(f"{n} pairs" if n is not None and n >= 0 else "number of pairs not recorded")
     if hashes:
         parts.append(f"pair-set hash {', '.join(hashes)}")
@@ -184,6 +190,7 @@ def describe_pairs(results: Results, run_ids: list[str], dataset: str, n: int | 
 
 
 # ---------------------------------------------------------------- commands
+
 
 def _q(v) -> str:
     return shlex.quote(str(v))
@@ -197,8 +204,11 @@ def _pair_indices(results: Results) -> dict[str, np.ndarray]:
     """run_id -> its sorted pair_idx from per_pair.parquet (computed once per build)."""
     if "pair_idx" not in results.cache:
         pp = results.per_pair
-        results.cache["pair_idx"] = {str(r): np.sort(g.to_numpy(np.int64))
-                                     for r, g in pp.groupby("run_id")["pair_idx"]} if not pp.empty else {}
+        results.cache["pair_idx"] = (
+            {str(r): np.sort(g.to_numpy(np.int64)) for r, g in pp.groupby("run_id")["pair_idx"]}
+            if not pp.empty
+            else {}
+        )
     return results.cache["pair_idx"]
 
 
@@ -217,8 +227,11 @@ def _selection_flags(results: Results, run_id: str) -> list[str] | None:
         flags.append(f"--pair-stride {step}")
     # --max-pairs shows when another run of the same pair set saw more pairs (else the set may be this size)
     h = results.run_info(run_id).get("pairset_hash")
-    others = [int(i[-1]) + 1 for r, i in pairs.items()
-              if r != run_id and len(i) and results.run_info(r).get("pairset_hash") == h]
+    others = [
+        int(i[-1]) + 1
+        for r, i in pairs.items()
+        if r != run_id and len(i) and results.run_info(r).get("pairset_hash") == h
+    ]
     if any(-(-o // step) > len(idx) for o in others):
         flags.append(f"--max-pairs {len(idx)}")
     return flags
@@ -248,7 +261,11 @@ def run_command(results: Results, run_id: str) -> str:
         parts.append(f"--dataset-label {_q(info['dataset'])}")
     out = results.run_dirs.get(str(run_id))
     parts.append(f"--out {_q(out if out is not None else 'RESULTS_DIR')}")
-    note = "" if selection is not None else "\n# its pairs are no --pair-stride/--max-pairs selection: see per_pair.parquet"
+    note = (
+        ""
+        if selection is not None
+        else "\n# its pairs are no --pair-stride/--max-pairs selection: see per_pair.parquet"
+    )
     return " \\\n    ".join(parts) + note
 
 
@@ -258,5 +275,7 @@ def vo_command(results: Results, run_id: str) -> str:
     out = results.run_dirs.get(str(run_id), Path("RESULTS_DIR"))
     conf = run_config(info)
     entry = json.dumps(conf, sort_keys=True) if conf else "(runs.parquet has no config for this run)"
-    return (f"forestbench vo bench --matrix MATRIX.toml --out {_q(out)}\n"
-            f"# MATRIX.toml holds the sequences and this [[method]] entry (runs.config_json):\n# {entry}")
+    return (
+        f"forestbench vo bench --matrix MATRIX.toml --out {_q(out)}\n"
+        f"# MATRIX.toml holds the sequences and this [[method]] entry (runs.config_json):\n# {entry}"
+    )

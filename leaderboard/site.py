@@ -13,8 +13,8 @@ import os
 import shutil
 from pathlib import Path
 
-from forestbench.cache import atomic_path
-from forestbench.errors import CacheExistsError
+from forestbench.core.cache import atomic_path
+from forestbench.core.errors import CacheExistsError
 
 from .html import render_html
 from .markdown import render_markdown
@@ -31,8 +31,11 @@ MARKER = ".forestbench-site"
 def _generated_at() -> str:
     # SOURCE_DATE_EPOCH (reproducible-builds convention) pins the stamp for byte-identical rebuilds
     epoch = os.environ.get("SOURCE_DATE_EPOCH")
-    now = (_dt.datetime.fromtimestamp(int(epoch), _dt.timezone.utc) if epoch and epoch.isdigit()
-           else _dt.datetime.now(_dt.timezone.utc))
+    now = (
+        _dt.datetime.fromtimestamp(int(epoch), _dt.timezone.utc)
+        if epoch and epoch.isdigit()
+        else _dt.datetime.now(_dt.timezone.utc)
+    )
     return now.strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
@@ -45,8 +48,10 @@ def _prepare_out(out_dir: Path, results_dirs: list[Path]) -> None:
         if not out_dir.is_dir():
             raise CacheExistsError(f"{out_dir} exists and is not a folder")
         if any(out_dir.iterdir()) and not (out_dir / MARKER).exists():
-            raise CacheExistsError(f"{out_dir} is not empty and was not made by `forestbench leaderboard build`; "
-                                   "choose an empty or new folder")
+            raise CacheExistsError(
+                f"{out_dir} is not empty and was not made by `forestbench leaderboard build`; "
+                "choose an empty or new folder"
+            )
         # plots and data of an earlier build may be gone from the new results
         shutil.rmtree(out_dir / "plots", ignore_errors=True)
         shutil.rmtree(out_dir / "data", ignore_errors=True)
@@ -65,9 +70,16 @@ def _csv_text(t) -> str:
     import csv
     import io
 
-    with_iv = [c for c in t.columns if any(r.cells.get(c.key) is not None and r.cells[c.key].low is not None
-                                           for r in t.rows)]
-    header = ["source"] + [c.label for c in t.columns] + [f"{c.label} {b}" for c in with_iv for b in ("low", "high")]
+    with_iv = [
+        c
+        for c in t.columns
+        if any(r.cells.get(c.key) is not None and r.cells[c.key].low is not None for r in t.rows)
+    ]
+    header = (
+        ["source"]
+        + [c.label for c in t.columns]
+        + [f"{c.label} {b}" for c in with_iv for b in ("low", "high")]
+    )
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
@@ -77,15 +89,21 @@ def _csv_text(t) -> str:
             cell = r.cells.get(c.key)
             if cell is None or cell.text == "—":
                 row.append("")
-            elif c.numeric and isinstance(cell.sort, float) and c.key not in ("vs_best",) and \
-                    not cell.text.startswith("not"):
+            elif (
+                c.numeric
+                and isinstance(cell.sort, float)
+                and c.key not in ("vs_best",)
+                and not cell.text.startswith("not")
+            ):
                 row.append(repr(cell.sort))
             else:
                 row.append(cell.text)
         for c in with_iv:
             cell = r.cells.get(c.key)
-            row += ["" if cell is None or cell.low is None else repr(cell.low),
-                    "" if cell is None or cell.high is None else repr(cell.high)]
+            row += [
+                "" if cell is None or cell.low is None else repr(cell.low),
+                "" if cell is None or cell.high is None else repr(cell.high),
+            ]
         w.writerow(row)
     return buf.getvalue()
 
@@ -105,7 +123,9 @@ def _take_away(tables, provenance, results, out_dir: Path) -> None:
         _write_text(out_dir / rel, _csv_text(t))
         t.links = [("rows as CSV", rel)]
         folders = {str(results.run_dirs[r.run_id]) for r in t.rows if r.run_id in results.run_dirs}
-        t.links += [(label, href) for name in t.parquet for d, label, href in copied.get(name, []) if d in folders]
+        t.links += [
+            (label, href) for name in t.parquet for d, label, href in copied.get(name, []) if d in folders
+        ]
 
 
 def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True) -> Path:
@@ -126,10 +146,16 @@ def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True
     plots = make_plots(results, paper, out_dir)
     stamp = _generated_at()
     sources = [str(d) for d in results_dirs]
-    _write_text(out_dir / "leaderboard.md",
-                render_markdown(tables, plots, sources=sources, reported=reported, generated_at=stamp))
+    _write_text(
+        out_dir / "leaderboard.md",
+        render_markdown(tables, plots, sources=sources, reported=reported, generated_at=stamp),
+    )
     index = out_dir / "index.html"
-    _write_text(index, render_html(tables, provenance, results, plots, sources=sources,
-                                   reported=reported, generated_at=stamp))
+    _write_text(
+        index,
+        render_html(
+            tables, provenance, results, plots, sources=sources, reported=reported, generated_at=stamp
+        ),
+    )
     log.info("leaderboard: %d tables, %d plots -> %s", len(tables), len(plots), index)
     return index

@@ -38,10 +38,23 @@ AUC_THRESHOLDS_MAIN = ("5", "10", "20")
 
 # metric -> decimals shown: fractions 3 (the paper's), percentages 1, counts 0; times: fmt_time
 DECIMALS = {
-    "mean_n_kpts": 0, "mean_n_matches": 0, "inlier_pct": 1,
-    "max_keypoints": 0, "frames": 0, "n": 0, "n_pairs": 0, "failure_pct": 1,
-    "ate_m": 3, "rpe_trans_m": 3, "rpe_rot_deg": 3, "rpe1_trans_m": 3, "rpe1_rot_deg": 3,
-    "kitti_trans_pct": 3, "kitti_rot_deg_per_m": 3, "fps": 2, "scale": 4,
+    "mean_n_kpts": 0,
+    "mean_n_matches": 0,
+    "inlier_pct": 1,
+    "max_keypoints": 0,
+    "frames": 0,
+    "n": 0,
+    "n_pairs": 0,
+    "failure_pct": 1,
+    "ate_m": 3,
+    "rpe_trans_m": 3,
+    "rpe_rot_deg": 3,
+    "rpe1_trans_m": 3,
+    "rpe1_rot_deg": 3,
+    "kitti_trans_pct": 3,
+    "kitti_rot_deg_per_m": 3,
+    "fps": 2,
+    "scale": 4,
 }
 TIME_METRICS = {"median_extract_ms", "median_match_ms", "median_estimate_ms", "median_time_per_pair_ms"}
 DEFAULT_DECIMALS = 3  # fractions: pose_auc@*, epi_prec@*, reproj_prec@*, label_*
@@ -49,7 +62,10 @@ DEFAULT_DECIMALS = 3  # fractions: pose_auc@*, epi_prec@*, reproj_prec@*, label_
 # The scenes of the paper's matching evaluations (REFERENCE.md §1-2): a measured table shows
 # the paper's rows only when its pairs come from exactly these scenes.
 PAPER_SCENES = {
-    "tartanair": (frozenset({"gascola", "seasonsforest", "seasonsforest_winter"}), "paper, all forest scenes"),
+    "tartanair": (
+        frozenset({"gascola", "seasonsforest", "seasonsforest_winter"}),
+        "paper, all forest scenes",
+    ),
     "finnforest": (frozenset({"S01_13Hz", "S02_13Hz", "W07_10Hz"}), "paper, sequences S01, S02, W07"),
 }
 
@@ -178,6 +194,7 @@ def plain(v) -> str:
 
 # ---------------------------------------------------------------- measured helpers
 
+
 def _hardware(info: dict) -> Cell:
     device = info.get("device")
     if _isna(device):
@@ -256,8 +273,9 @@ def _source_cell(source: str, paper_table: str = "") -> Cell:
 
 def _by_metric(rows: list, metric_of) -> list:
     """Rows ordered by a metric, highest first, missing last (stable)."""
-    return sorted(rows, key=lambda r: (math.isnan(metric_of(r)), -metric_of(r) if not math.isnan(metric_of(r))
-                                       else 0.0))
+    return sorted(
+        rows, key=lambda r: (math.isnan(metric_of(r)), -metric_of(r) if not math.isnan(metric_of(r)) else 0.0)
+    )
 
 
 def rank_and_bold(t: Table) -> None:
@@ -281,8 +299,11 @@ def rank_and_bold(t: Table) -> None:
         if not c.better:
             continue
         vals = [(r, r.cells.get(c.key)) for r in measured]
-        nums = [(r, cell) for r, cell in vals if cell is not None and isinstance(cell.sort, float)
-                and math.isfinite(cell.sort)]
+        nums = [
+            (r, cell)
+            for r, cell in vals
+            if cell is not None and isinstance(cell.sort, float) and math.isfinite(cell.sort)
+        ]
         if len(nums) < 2:
             continue
         best = (max if c.better == "high" else min)(cell.sort for _, cell in nums)
@@ -295,46 +316,73 @@ def rank_and_bold(t: Table) -> None:
 
 RANK = Column("rank", "Rank", True)
 POSE_MAIN = [
-    RANK, Column("method", "Method"), Column("budget", "Keypoint budget", True),
-    Column("auc10", "AUC@10°", True, better="high"), Column("vs_best", "vs best (AUC@10°)", True),
-    Column("auc5", "AUC@5°", True, better="high"), Column("auc20", "AUC@20°", True, better="high"),
+    RANK,
+    Column("method", "Method"),
+    Column("budget", "Keypoint budget", True),
+    Column("auc10", "AUC@10°", True, better="high"),
+    Column("vs_best", "vs best (AUC@10°)", True),
+    Column("auc5", "AUC@5°", True, better="high"),
+    Column("auc20", "AUC@20°", True, better="high"),
     Column("time", "Time per pair (ms)", True, better="low"),
 ]
 POSE_DETAIL = [
-    Column("estimator", "Estimator", detail=True), Column("kpts", "Keypoints (mean)", True, detail=True),
-    Column("matches", "Matches (mean)", True, detail=True), Column("pairs", "Pairs", True, detail=True),
-    Column("hardware", "Hardware", detail=True), Column("run", "Run", detail=True),
+    Column("estimator", "Estimator", detail=True),
+    Column("kpts", "Keypoints (mean)", True, detail=True),
+    Column("matches", "Matches (mean)", True, detail=True),
+    Column("pairs", "Pairs", True, detail=True),
+    Column("hardware", "Hardware", detail=True),
+    Column("run", "Run", detail=True),
 ]
 SOURCE = Column("source", "Source")
 TRAINING = Column("training", "Training")
 TIE_MARK = "≈"
-INTERVALS_NOTE = ("A measured value followed by [low, high] carries its 95 % bootstrap confidence interval "
-                  "(docs/statistics.md); the paper's reported numbers carry none, and timings and counts have none.")
-VS_BEST_NOTE = (f"vs best: AUC@10° of the run minus that of the best run evaluated on exactly the same pairs "
-                f"(same pair set, same pair_idx), with its 95 % paired-bootstrap interval, "
-                f"all compared runs tested together (the best is picked from the same data); {TIE_MARK} marks a run "
-                "tied with the best (the interval contains 0, so the gap may be noise); a run without another on "
-                "its pairs, or without per-pair rows, is not compared (docs/statistics.md).")
-POSE_ORDER = "Ordered by AUC@10° (the primary metric), best first; the best measured value of each column is bold."
-PRECISION_ORDER = "Ordered by P@1e-3 (the primary metric), best first; the best measured value of each column is bold."
+INTERVALS_NOTE = (
+    "A measured value followed by [low, high] carries its 95 % bootstrap confidence interval "
+    "(docs/statistics.md); the paper's reported numbers carry none, and timings and counts have none."
+)
+VS_BEST_NOTE = (
+    f"vs best: AUC@10° of the run minus that of the best run evaluated on exactly the same pairs "
+    f"(same pair set, same pair_idx), with its 95 % paired-bootstrap interval, "
+    f"all compared runs tested together (the best is picked from the same data); {TIE_MARK} marks a run "
+    "tied with the best (the interval contains 0, so the gap may be noise); a run without another on "
+    "its pairs, or without per-pair rows, is not compared (docs/statistics.md)."
+)
+POSE_ORDER = (
+    "Ordered by AUC@10° (the primary metric), best first; the best measured value of each column is bold."
+)
+PRECISION_ORDER = (
+    "Ordered by P@1e-3 (the primary metric), best first; the best measured value of each column is bold."
+)
 PRECISION_MAIN = [
-    RANK, Column("method", "Method"), Column("budget", "Keypoint budget", True),
+    RANK,
+    Column("method", "Method"),
+    Column("budget", "Keypoint budget", True),
     *[Column(f"p{t}", f"P@{t}", True, better="high") for t in EPI_THRESHOLDS],
     Column("inliers", "Inliers %", True, better="high"),
 ]
 PRECISION_DETAIL = [Column("hardware", "Hardware", detail=True), Column("run", "Run", detail=True)]
 DETAIL_METRICS = [  # metric, label, which value is best, shown in the row's details only (the page fits 1400 px)
-    ("reproj_prec@3px", "Reproj P@3px", "high", False), ("label_precision", "Label precision", "high", False),
-    ("label_recall", "Label recall", "high", False), ("median_extract_ms", "Extract (ms)", "low", False),
-    ("median_match_ms", "Match (ms)", "low", False), ("failure_pct", "Pose failures %", "low", False),
-    ("reproj_prec@1px", "Reproj P@1px", "high", True), ("reproj_prec@5px", "Reproj P@5px", "high", True),
+    ("reproj_prec@3px", "Reproj P@3px", "high", False),
+    ("label_precision", "Label precision", "high", False),
+    ("label_recall", "Label recall", "high", False),
+    ("median_extract_ms", "Extract (ms)", "low", False),
+    ("median_match_ms", "Match (ms)", "low", False),
+    ("failure_pct", "Pose failures %", "low", False),
+    ("reproj_prec@1px", "Reproj P@1px", "high", True),
+    ("reproj_prec@5px", "Reproj P@5px", "high", True),
     ("median_estimate_ms", "Estimate (ms)", "low", True),
 ]
 GROUP_COLUMNS = [
-    Column("method", "Method"), Column("group", "Group"), Column("budget", "Keypoint budget", True),
+    Column("method", "Method"),
+    Column("group", "Group"),
+    Column("budget", "Keypoint budget", True),
     Column("matches", "Matches (mean)", True),
-    Column("auc5", "AUC@5°", True), Column("auc10", "AUC@10°", True), Column("auc20", "AUC@20°", True),
-    Column("p1e-3", "P@1e-3", True), Column("pairs", "Pairs", True), Column("run", "Run", detail=True),
+    Column("auc5", "AUC@5°", True),
+    Column("auc10", "AUC@10°", True),
+    Column("auc20", "AUC@20°", True),
+    Column("p1e-3", "P@1e-3", True),
+    Column("pairs", "Pairs", True),
+    Column("run", "Run", detail=True),
 ]
 MATCHING_PARQUET = ("runs.parquet", "summary.parquet", "per_pair.parquet")
 VO_PARQUET = ("runs.parquet", "per_sequence.parquet")
@@ -363,7 +411,8 @@ def pair_groups(results: Results, dkey: str, dname: str, paper_rows: bool) -> li
         if _dataset_key(ds) != dkey or group != "all":
             continue
         by_key.setdefault(runinfo.pair_key(results, run_id, met), []).append(
-            (run_id, results.run_info(run_id), met))
+            (run_id, results.run_info(run_id), met)
+        )
     out = []
     keys = sorted(by_key, key=lambda k: (-k[1], k[0]))
     names = {k: ", ".join(sorted({runinfo.pairset_name(r[1]) for r in by_key[k]})) for k in keys}
@@ -374,35 +423,67 @@ def pair_groups(results: Results, dkey: str, dname: str, paper_rows: bool) -> li
         name = names[key]
         if sum(1 for k in keys if names[k] == name and k[0] != key[0]):  # one file name, two pair sets
             name += f" {key[0][:8] or 'no hash'}"
-        g = PairGroup(dkey, dname, runs, key[1], runinfo.describe_pairs(results, ids, dname, n),
-                      id_suffix="" if i == 0 else f"-{i + 1}",
-                      title_suffix="" if len(keys) == 1 else f" ({name}, {n if n is not None else '?'} pairs)")
+        g = PairGroup(
+            dkey,
+            dname,
+            runs,
+            key[1],
+            runinfo.describe_pairs(results, ids, dname, n),
+            id_suffix="" if i == 0 else f"-{i + 1}",
+            title_suffix="" if len(keys) == 1 else f" ({name}, {n if n is not None else '?'} pairs)",
+        )
         want = PAPER_SCENES.get(dkey)
-        g.paper = bool(paper_rows and want and runinfo.scenes(runinfo.trajectories(results, ids)) == set(want[0]))
+        g.paper = bool(
+            paper_rows and want and runinfo.scenes(runinfo.trajectories(results, ids)) == set(want[0])
+        )
         out.append(g)
     return out
 
 
 def _pose_table(results: Results, g: PairGroup, reported: list[ReportedValue]) -> Table:
-    vals = [v for v in reported if v.table in _POSE_PAPER_TABLES and _dataset_key(v.dataset) == g.dkey] \
-        if g.paper else []
-    cols = POSE_MAIN[:1] + ([SOURCE] if vals else []) + POSE_MAIN[1:] + ([TRAINING] if vals else []) + POSE_DETAIL
-    t = Table(f"pose-{_slug(g.dkey)}{g.id_suffix}", g.dname, f"{g.dname}: relative pose{g.title_suffix}",
-              "LO-RANSAC pose AUC at 5/10/20 degrees (fraction), median time per pair (extract + match); "
-              "the row's details hold the estimator, mean keypoints and matches, pairs, hardware, run and "
-              f"the command that reproduces it. {POSE_ORDER}", cols, pairsets=[g.describe],
-              parquet=MATCHING_PARQUET, plot_key=f"pose-{_slug(g.dkey)}" if not g.id_suffix else "")
+    vals = (
+        [v for v in reported if v.table in _POSE_PAPER_TABLES and _dataset_key(v.dataset) == g.dkey]
+        if g.paper
+        else []
+    )
+    cols = (
+        POSE_MAIN[:1]
+        + ([SOURCE] if vals else [])
+        + POSE_MAIN[1:]
+        + ([TRAINING] if vals else [])
+        + POSE_DETAIL
+    )
+    t = Table(
+        f"pose-{_slug(g.dkey)}{g.id_suffix}",
+        g.dname,
+        f"{g.dname}: relative pose{g.title_suffix}",
+        "LO-RANSAC pose AUC at 5/10/20 degrees (fraction), median time per pair (extract + match); "
+        "the row's details hold the estimator, mean keypoints and matches, pairs, hardware, run and "
+        f"the command that reproduces it. {POSE_ORDER}",
+        cols,
+        pairsets=[g.describe],
+        parquet=MATCHING_PARQUET,
+        plot_key=f"pose-{_slug(g.dkey)}" if not g.id_suffix else "",
+    )
     runs = _by_metric(g.runs, lambda r: _value(r[2], "pose_auc@10deg"))
     vs_best, note = _vs_best(results, runs)
     for run_id, info, met in runs:
         cells = {
-            "source": _source_cell(MEASURED), "method": _method(info, run_id), "training": Cell(MISSING),
-            "estimator": _estimator(info), "budget": _budget(info),
-            "kpts": _m(met, "mean_n_kpts"), "matches": _m(met, "mean_n_matches"),
-            "auc5": _m(met, "pose_auc@5deg"), "auc10": _m(met, "pose_auc@10deg"), "auc20": _m(met, "pose_auc@20deg"),
+            "source": _source_cell(MEASURED),
+            "method": _method(info, run_id),
+            "training": Cell(MISSING),
+            "estimator": _estimator(info),
+            "budget": _budget(info),
+            "kpts": _m(met, "mean_n_kpts"),
+            "matches": _m(met, "mean_n_matches"),
+            "auc5": _m(met, "pose_auc@5deg"),
+            "auc10": _m(met, "pose_auc@10deg"),
+            "auc20": _m(met, "pose_auc@20deg"),
             "vs_best": vs_best.get(run_id, (Cell(MISSING), ""))[0],
-            "time": _m(met, "median_time_per_pair_ms"), "pairs": _pairs(met),
-            "hardware": _hardware(info), "run": fmt_text(run_id),
+            "time": _m(met, "median_time_per_pair_ms"),
+            "pairs": _pairs(met),
+            "hardware": _hardware(info),
+            "run": fmt_text(run_id),
         }
         cells["_rank_key"] = Cell(cells["auc10"].text.split(" ")[0])
         extra = [("Pairs evaluated on", g.describe)]
@@ -410,26 +491,40 @@ def _pose_table(results: Results, g: PairGroup, reported: list[ReportedValue]) -
             extra.append(("Compared with", vs_best[run_id][1]))
         t.rows.append(Row(MEASURED, cells, run_id, extra, runinfo.run_command(results, run_id)))
     t.note = note
-    for first, met in _by_metric(pivot(vals, ("table", "extractor", "matcher", "training", "keypoints", "matches")),
-                                 lambda r: r[1]["pose_auc@10deg"].value if "pose_auc@10deg" in r[1] else math.nan):
+    for first, met in _by_metric(
+        pivot(vals, ("table", "extractor", "matcher", "training", "keypoints", "matches")),
+        lambda r: r[1]["pose_auc@10deg"].value if "pose_auc@10deg" in r[1] else math.nan,
+    ):
         t.rows.append(_reported_pose_row(first, met))
     if vals:
-        t.caption += f" Rows {REPORTED_LABEL} were measured by the paper on the same scenes, not on these pairs."
+        t.caption += (
+            f" Rows {REPORTED_LABEL} were measured by the paper on the same scenes, not on these pairs."
+        )
     rank_and_bold(t)
     return t
 
 
 def _reported_pose_row(first: ReportedValue, met: dict) -> Row:
-    return Row(REPORTED, {
-        "source": _source_cell(REPORTED, first.paper_table), "method": fmt_text(first.method),
-        "training": fmt_text(first.training), "estimator": Cell("LO-RANSAC", "lo-ransac"),
-        "budget": _reported_int_text(first.keypoints), "kpts": Cell(MISSING),
-        "matches": _reported_int_text(first.matches),
-        "auc5": fmt_reported(met.get("pose_auc@5deg")), "auc10": fmt_reported(met.get("pose_auc@10deg")),
-        "auc20": fmt_reported(met.get("pose_auc@20deg")), "vs_best": Cell(MISSING),
-        "time": fmt_reported(met.get("time_per_pair")),
-        "pairs": Cell(MISSING), "hardware": fmt_text(first.hardware or "not stated"), "run": Cell(MISSING),
-    })
+    return Row(
+        REPORTED,
+        {
+            "source": _source_cell(REPORTED, first.paper_table),
+            "method": fmt_text(first.method),
+            "training": fmt_text(first.training),
+            "estimator": Cell("LO-RANSAC", "lo-ransac"),
+            "budget": _reported_int_text(first.keypoints),
+            "kpts": Cell(MISSING),
+            "matches": _reported_int_text(first.matches),
+            "auc5": fmt_reported(met.get("pose_auc@5deg")),
+            "auc10": fmt_reported(met.get("pose_auc@10deg")),
+            "auc20": fmt_reported(met.get("pose_auc@20deg")),
+            "vs_best": Cell(MISSING),
+            "time": fmt_reported(met.get("time_per_pair")),
+            "pairs": Cell(MISSING),
+            "hardware": fmt_text(first.hardware or "not stated"),
+            "run": Cell(MISSING),
+        },
+    )
 
 
 def _vs_best(results: Results, runs: list) -> tuple[dict[str, tuple[Cell, str]], str]:
@@ -437,16 +532,20 @@ def _vs_best(results: Results, runs: list) -> tuple[dict[str, tuple[Cell, str]],
     values = {r: _value(m, COMPARE_METRIC) for r, _, m in runs}
     values = {r: v for r, v in values.items() if not math.isnan(v)}
     comps, groups = compare_to_best(results, values)
-    labels = {r: f"{runinfo.variant_label(i, r)}" + (f" ({_budget(i).text} kp)" if _budget(i).text not in
-                                                      (MISSING, "no cap") else "") for r, i, _ in runs}
+    labels = {
+        r: f"{runinfo.variant_label(i, r)}"
+        + (f" ({_budget(i).text} kp)" if _budget(i).text not in (MISSING, "no cap") else "")
+        for r, i, _ in runs
+    }
     cells: dict[str, tuple[Cell, str]] = {}
     best_of = {r: g for g in groups for r in g.runs}
     for run_id, c in comps.items():
         g = best_of.get(run_id)
         whom = ""
         if g is not None and len(g.runs) > 1:
-            whom = (f"the best of {len(g.runs)} runs on the same {g.n_pairs} pairs: "
-                    + ", ".join(f"{labels[r]} [{r}]" for r in g.runs))
+            whom = f"the best of {len(g.runs)} runs on the same {g.n_pairs} pairs: " + ", ".join(
+                f"{labels[r]} [{r}]" for r in g.runs
+            )
         if c.status == BEST:
             cells[run_id] = (Cell("best", 0.0), whom)
         elif _isna(c.low):
@@ -459,8 +558,10 @@ def _vs_best(results: Results, runs: list) -> tuple[dict[str, tuple[Cell, str]],
     parts = []
     for g in groups:
         if len(g.runs) > 1:
-            parts.append(f"compared on the same {g.n_pairs} pairs: " + ", ".join(
-                labels[r] + (" (best)" if k == 0 else "") for k, r in enumerate(g.runs)))
+            parts.append(
+                f"compared on the same {g.n_pairs} pairs: "
+                + ", ".join(labels[r] + (" (best)" if k == 0 else "") for k, r in enumerate(g.runs))
+            )
         else:
             parts.append(f"{labels[g.runs[0]]} alone on its {g.n_pairs} pairs (not compared)")
     no_pairs = [r for r, c in comps.items() if c.status == NO_PER_PAIR]
@@ -470,34 +571,72 @@ def _vs_best(results: Results, runs: list) -> tuple[dict[str, tuple[Cell, str]],
 
 
 def _precision_table(results: Results, g: PairGroup, reported: list[ReportedValue]) -> Table:
-    vals = [v for v in reported if v.table == "refined_precision" and _dataset_key(v.dataset) == g.dkey] \
-        if g.paper else []
-    cols = PRECISION_MAIN[:1] + ([SOURCE] if vals else []) + PRECISION_MAIN[1:] + ([TRAINING] if vals else []) \
+    vals = (
+        [v for v in reported if v.table == "refined_precision" and _dataset_key(v.dataset) == g.dkey]
+        if g.paper
+        else []
+    )
+    cols = (
+        PRECISION_MAIN[:1]
+        + ([SOURCE] if vals else [])
+        + PRECISION_MAIN[1:]
+        + ([TRAINING] if vals else [])
         + PRECISION_DETAIL
-    t = Table(f"precision-{_slug(g.dkey)}{g.id_suffix}", g.dname, f"{g.dname}: epipolar precision{g.title_suffix}",
-              "Fraction of matches whose symmetric epipolar error (normalised coordinates) is below each "
-              f"threshold, and RANSAC inliers as % of matches. {PRECISION_ORDER}", cols, pairsets=[g.describe],
-              parquet=MATCHING_PARQUET, plot_key=f"precision-{_slug(g.dkey)}" if not g.id_suffix else "")
-    runs = [r for r in g.runs if any(f"epi_prec@{th}" in r[2] for th in EPI_THRESHOLDS) or "inlier_pct" in r[2]]
+    )
+    t = Table(
+        f"precision-{_slug(g.dkey)}{g.id_suffix}",
+        g.dname,
+        f"{g.dname}: epipolar precision{g.title_suffix}",
+        "Fraction of matches whose symmetric epipolar error (normalised coordinates) is below each "
+        f"threshold, and RANSAC inliers as % of matches. {PRECISION_ORDER}",
+        cols,
+        pairsets=[g.describe],
+        parquet=MATCHING_PARQUET,
+        plot_key=f"precision-{_slug(g.dkey)}" if not g.id_suffix else "",
+    )
+    runs = [
+        r for r in g.runs if any(f"epi_prec@{th}" in r[2] for th in EPI_THRESHOLDS) or "inlier_pct" in r[2]
+    ]
     for run_id, info, met in _by_metric(runs, lambda r: _value(r[2], "epi_prec@1e-3")):
-        cells = {"source": _source_cell(MEASURED), "method": _method(info, run_id), "training": Cell(MISSING),
-                 "budget": _budget(info), "inliers": _m(met, "inlier_pct"), "hardware": _hardware(info),
-                 "run": fmt_text(run_id)}
+        cells = {
+            "source": _source_cell(MEASURED),
+            "method": _method(info, run_id),
+            "training": Cell(MISSING),
+            "budget": _budget(info),
+            "inliers": _m(met, "inlier_pct"),
+            "hardware": _hardware(info),
+            "run": fmt_text(run_id),
+        }
         cells.update({f"p{th}": _m(met, f"epi_prec@{th}") for th in EPI_THRESHOLDS})
         cells["_rank_key"] = Cell(cells["p1e-3"].text.split(" ")[0])
-        t.rows.append(Row(MEASURED, cells, run_id, [("Pairs evaluated on", g.describe)],
-                          runinfo.run_command(results, run_id)))
-    for first, met in _by_metric(pivot(vals, ("table", "extractor", "matcher", "training")),
-                                 lambda r: r[1]["epi_prec@1e-3"].value if "epi_prec@1e-3" in r[1] else math.nan):
+        t.rows.append(
+            Row(
+                MEASURED,
+                cells,
+                run_id,
+                [("Pairs evaluated on", g.describe)],
+                runinfo.run_command(results, run_id),
+            )
+        )
+    for first, met in _by_metric(
+        pivot(vals, ("table", "extractor", "matcher", "training")),
+        lambda r: r[1]["epi_prec@1e-3"].value if "epi_prec@1e-3" in r[1] else math.nan,
+    ):
         t.rows.append(_reported_precision_row(first, met))
     rank_and_bold(t)
     return t
 
 
 def _reported_precision_row(first: ReportedValue, met: dict) -> Row:
-    cells = {"source": _source_cell(REPORTED, first.paper_table), "method": fmt_text(first.method),
-             "training": fmt_text(first.training), "inliers": fmt_reported(met.get("ransac_inliers")),
-             "budget": Cell(MISSING), "hardware": fmt_text(first.hardware or "not stated"), "run": Cell(MISSING)}
+    cells = {
+        "source": _source_cell(REPORTED, first.paper_table),
+        "method": fmt_text(first.method),
+        "training": fmt_text(first.training),
+        "inliers": fmt_reported(met.get("ransac_inliers")),
+        "budget": Cell(MISSING),
+        "hardware": fmt_text(first.hardware or "not stated"),
+        "run": Cell(MISSING),
+    }
     cells.update({f"p{th}": fmt_reported(met.get(f"epi_prec@{th}")) for th in EPI_THRESHOLDS})
     return Row(REPORTED, cells)
 
@@ -506,11 +645,16 @@ def _detail_table(results: Results, g: PairGroup) -> Table:
     cols = [RANK, Column("method", "Method"), Column("budget", "Keypoint budget", True)]
     cols += [Column(m, label, True, detail=d, better=b) for m, label, b, d in DETAIL_METRICS]
     cols.append(Column("run", "Run", detail=True))
-    t = Table(f"details-{_slug(g.dkey)}{g.id_suffix}", g.dname,
-              f"{g.dname}: depth metrics and timings (measured){g.title_suffix}",
-              "Reprojection precision and label precision/recall need depth (absent: —); median stage times. "
-              "Ranked as the pose table (by AUC@10°); the best value of each column is bold.", cols,
-              pairsets=[g.describe], parquet=MATCHING_PARQUET)
+    t = Table(
+        f"details-{_slug(g.dkey)}{g.id_suffix}",
+        g.dname,
+        f"{g.dname}: depth metrics and timings (measured){g.title_suffix}",
+        "Reprojection precision and label precision/recall need depth (absent: —); median stage times. "
+        "Ranked as the pose table (by AUC@10°); the best value of each column is bold.",
+        cols,
+        pairsets=[g.describe],
+        parquet=MATCHING_PARQUET,
+    )
     for run_id, info, met in _by_metric(g.runs, lambda r: _value(r[2], "pose_auc@10deg")):
         cells = {"method": _method(info, run_id), "budget": _budget(info), "run": fmt_text(run_id)}
         cells.update({m: _m(met, m) for m, _, _, _ in DETAIL_METRICS})
@@ -521,69 +665,138 @@ def _detail_table(results: Results, g: PairGroup) -> Table:
 
 
 def _group_table(results: Results, g: PairGroup) -> Table:
-    t = Table(f"groups-{_slug(g.dkey)}{g.id_suffix}", g.dname,
-              f"{g.dname}: per difficulty / sequence group (measured){g.title_suffix}",
-              "The same metrics restricted to each group of pairs; ordered by group, then AUC@10°.", GROUP_COLUMNS,
-              pairsets=[g.describe], parquet=MATCHING_PARQUET)
+    t = Table(
+        f"groups-{_slug(g.dkey)}{g.id_suffix}",
+        g.dname,
+        f"{g.dname}: per difficulty / sequence group (measured){g.title_suffix}",
+        "The same metrics restricted to each group of pairs; ordered by group, then AUC@10°.",
+        GROUP_COLUMNS,
+        pairsets=[g.describe],
+        parquet=MATCHING_PARQUET,
+    )
     lookup = _metric_lookup(results.summary)
     ids = {r[0] for r in g.runs}
     keys = [k for k in lookup if k[0] in ids and _dataset_key(k[1]) == g.dkey and k[2] != "all"]
-    keys.sort(key=lambda k: (k[2], -_value(lookup[k], "pose_auc@10deg") if not math.isnan(
-        _value(lookup[k], "pose_auc@10deg")) else math.inf, k[0]))
+    keys.sort(
+        key=lambda k: (
+            k[2],
+            -_value(lookup[k], "pose_auc@10deg")
+            if not math.isnan(_value(lookup[k], "pose_auc@10deg"))
+            else math.inf,
+            k[0],
+        )
+    )
     for run_id, _, group in keys:
         info, met = results.run_info(run_id), lookup[(run_id, _, group)]
-        t.rows.append(Row(MEASURED, {
-            "method": _method(info, run_id), "group": fmt_text(group),
-            "budget": _budget(info),
-            "matches": _m(met, "mean_n_matches"), "auc5": _m(met, "pose_auc@5deg"),
-            "auc10": _m(met, "pose_auc@10deg"), "auc20": _m(met, "pose_auc@20deg"),
-            "p1e-3": _m(met, "epi_prec@1e-3"), "pairs": _pairs(met), "run": fmt_text(run_id),
-        }, run_id))
+        t.rows.append(
+            Row(
+                MEASURED,
+                {
+                    "method": _method(info, run_id),
+                    "group": fmt_text(group),
+                    "budget": _budget(info),
+                    "matches": _m(met, "mean_n_matches"),
+                    "auc5": _m(met, "pose_auc@5deg"),
+                    "auc10": _m(met, "pose_auc@10deg"),
+                    "auc20": _m(met, "pose_auc@20deg"),
+                    "p1e-3": _m(met, "epi_prec@1e-3"),
+                    "pairs": _pairs(met),
+                    "run": fmt_text(run_id),
+                },
+                run_id,
+            )
+        )
     return t
 
 
 # ---------------------------------------------------------------- the paper's matching tables
 
+
 def _reported_pose_table(dkey: str, dname: str, reported: list[ReportedValue]) -> Table:
     label = PAPER_SCENES.get(dkey, (None, "paper"))[1]
-    cols = [SOURCE, Column("method", "Method"), TRAINING, Column("budget", "Keypoint budget", True),
-            Column("matches", "Matches (mean)", True), Column("auc10", "AUC@10°", True),
-            Column("auc5", "AUC@5°", True), Column("auc20", "AUC@20°", True),
-            Column("time", "Time per pair (ms)", True), Column("hardware", "Hardware")]
-    t = Table(f"paper-pose-{_slug(dkey)}", REPORTED_SECTION, f"{dname}: relative pose ({label})",
-              "The paper's LO-RANSAC pose AUC at 5/10/20 degrees and time per pair on its own hardware, as "
-              "printed; ordered by AUC@10°. Not measured by forestbench, and not on the pairs of any measured "
-              "table.", cols)
+    cols = [
+        SOURCE,
+        Column("method", "Method"),
+        TRAINING,
+        Column("budget", "Keypoint budget", True),
+        Column("matches", "Matches (mean)", True),
+        Column("auc10", "AUC@10°", True),
+        Column("auc5", "AUC@5°", True),
+        Column("auc20", "AUC@20°", True),
+        Column("time", "Time per pair (ms)", True),
+        Column("hardware", "Hardware"),
+    ]
+    t = Table(
+        f"paper-pose-{_slug(dkey)}",
+        REPORTED_SECTION,
+        f"{dname}: relative pose ({label})",
+        "The paper's LO-RANSAC pose AUC at 5/10/20 degrees and time per pair on its own hardware, as "
+        "printed; ordered by AUC@10°. Not measured by forestbench, and not on the pairs of any measured "
+        "table.",
+        cols,
+    )
     vals = [v for v in reported if v.table in _POSE_PAPER_TABLES and _dataset_key(v.dataset) == dkey]
-    for first, met in _by_metric(pivot(vals, ("table", "extractor", "matcher", "training", "keypoints", "matches")),
-                                 lambda r: r[1]["pose_auc@10deg"].value if "pose_auc@10deg" in r[1] else math.nan):
+    for first, met in _by_metric(
+        pivot(vals, ("table", "extractor", "matcher", "training", "keypoints", "matches")),
+        lambda r: r[1]["pose_auc@10deg"].value if "pose_auc@10deg" in r[1] else math.nan,
+    ):
         t.rows.append(_reported_pose_row(first, met))
     return t
 
 
 def _reported_precision_table(dkey: str, dname: str, reported: list[ReportedValue]) -> Table:
     label = PAPER_SCENES.get(dkey, (None, "paper"))[1]
-    cols = [SOURCE, Column("method", "Method"), TRAINING,
-            *[Column(f"p{t}", f"P@{t}", True) for t in EPI_THRESHOLDS], Column("inliers", "Inliers %", True),
-            Column("hardware", "Hardware")]
-    t = Table(f"paper-precision-{_slug(dkey)}", REPORTED_SECTION, f"{dname}: epipolar precision ({label})",
-              "The paper's epipolar precision and RANSAC inliers, as printed; ordered by P@1e-3.", cols)
+    cols = [
+        SOURCE,
+        Column("method", "Method"),
+        TRAINING,
+        *[Column(f"p{t}", f"P@{t}", True) for t in EPI_THRESHOLDS],
+        Column("inliers", "Inliers %", True),
+        Column("hardware", "Hardware"),
+    ]
+    t = Table(
+        f"paper-precision-{_slug(dkey)}",
+        REPORTED_SECTION,
+        f"{dname}: epipolar precision ({label})",
+        "The paper's epipolar precision and RANSAC inliers, as printed; ordered by P@1e-3.",
+        cols,
+    )
     vals = [v for v in reported if v.table == "refined_precision" and _dataset_key(v.dataset) == dkey]
-    for first, met in _by_metric(pivot(vals, ("table", "extractor", "matcher", "training")),
-                                 lambda r: r[1]["epi_prec@1e-3"].value if "epi_prec@1e-3" in r[1] else math.nan):
+    for first, met in _by_metric(
+        pivot(vals, ("table", "extractor", "matcher", "training")),
+        lambda r: r[1]["epi_prec@1e-3"].value if "epi_prec@1e-3" in r[1] else math.nan,
+    ):
         t.rows.append(_reported_precision_row(first, met))
     return t
 
 
 def _multimodal_table(dname: str, reported: list[ReportedValue]) -> Table:
-    t = Table("multimodal-reported", REPORTED_SECTION, f"{dname}: multi-modal SuperPoint ({REPORTED_LABEL} only)",
-              "Maximum relative pose score per input modality, as stated in the paper's text.",
-              [Column("source", "Source"), Column("method", "Method"), Column("training", "Training"),
-               Column("auc_max", "Max pose AUC", True)])
-    for first, met in pivot([v for v in reported if v.table == "multimodal_max_pose"], ("extractor", "matcher")):
-        t.rows.append(Row(REPORTED, {"source": _source_cell(REPORTED, first.paper_table),
-                                     "method": fmt_text(first.method), "training": fmt_text(first.training),
-                                     "auc_max": fmt_reported(met.get("pose_auc_max"))}))
+    t = Table(
+        "multimodal-reported",
+        REPORTED_SECTION,
+        f"{dname}: multi-modal SuperPoint ({REPORTED_LABEL} only)",
+        "Maximum relative pose score per input modality, as stated in the paper's text.",
+        [
+            Column("source", "Source"),
+            Column("method", "Method"),
+            Column("training", "Training"),
+            Column("auc_max", "Max pose AUC", True),
+        ],
+    )
+    for first, met in pivot(
+        [v for v in reported if v.table == "multimodal_max_pose"], ("extractor", "matcher")
+    ):
+        t.rows.append(
+            Row(
+                REPORTED,
+                {
+                    "source": _source_cell(REPORTED, first.paper_table),
+                    "method": fmt_text(first.method),
+                    "training": fmt_text(first.training),
+                    "auc_max": fmt_reported(met.get("pose_auc_max")),
+                },
+            )
+        )
     return t
 
 
@@ -591,24 +804,41 @@ def _multimodal_table(dname: str, reported: list[ReportedValue]) -> Table:
 
 VO_SECTION = "Visual odometry"
 VO_RPE_COLUMNS = [
-    Column("source", "Source"), Column("method", "Method"), Column("pipeline", "Pipeline"),
-    Column("sequence", "Sequence"), Column("frames", "Frames", True),
-    Column("rpe1_t", "RPE Δt (m, consecutive)", True), Column("rpe1_r", "RPE Δr (°, consecutive)", True),
-    Column("kitti_t", "kitti Δt (%)", True), Column("kitti_r", "kitti Δr (°/m)", True),
-    Column("fps", "Frames/s", True), Column("hardware", "Hardware", detail=True), Column("run", "Run", detail=True),
+    Column("source", "Source"),
+    Column("method", "Method"),
+    Column("pipeline", "Pipeline"),
+    Column("sequence", "Sequence"),
+    Column("frames", "Frames", True),
+    Column("rpe1_t", "RPE Δt (m, consecutive)", True),
+    Column("rpe1_r", "RPE Δr (°, consecutive)", True),
+    Column("kitti_t", "kitti Δt (%)", True),
+    Column("kitti_r", "kitti Δr (°/m)", True),
+    Column("fps", "Frames/s", True),
+    Column("hardware", "Hardware", detail=True),
+    Column("run", "Run", detail=True),
 ]
 VO_ATE_COLUMNS = [
-    Column("source", "Source"), Column("method", "Method"), Column("pipeline", "Pipeline"),
-    Column("sequence", "Sequence"), Column("frames", "Frames", True), Column("ate", "ATE (m)", True),
-    Column("rpe_t", "RPE t (m)", True), Column("rpe_r", "RPE r (°)", True), Column("scale", "Scale", True),
-    Column("hardware", "Hardware", detail=True), Column("run", "Run", detail=True),
+    Column("source", "Source"),
+    Column("method", "Method"),
+    Column("pipeline", "Pipeline"),
+    Column("sequence", "Sequence"),
+    Column("frames", "Frames", True),
+    Column("ate", "ATE (m)", True),
+    Column("rpe_t", "RPE t (m)", True),
+    Column("rpe_r", "RPE r (°)", True),
+    Column("scale", "Scale", True),
+    Column("hardware", "Hardware", detail=True),
+    Column("run", "Run", detail=True),
 ]
 
 
 def _paper_columns(columns: list[Column]) -> list[Column]:
     """A VO table's columns for the paper's rows alone: nothing it does not print, hardware shown."""
-    return [Column(c.key, c.label, c.numeric) for c in columns if c.key not in ("pipeline", "frames", "fps", "run",
-                                                                                   "scale")]
+    return [
+        Column(c.key, c.label, c.numeric)
+        for c in columns
+        if c.key not in ("pipeline", "frames", "fps", "run", "scale")
+    ]
 
 
 def _vo_dataset(rec: dict, info: dict) -> str:
@@ -622,7 +852,14 @@ def _vo_dataset(rec: dict, info: dict) -> str:
 def _vo_measured(results: Results):
     df = results.per_sequence
     recs = [df.iloc[i].to_dict() for i in range(len(df))]
-    recs.sort(key=lambda r: (str(r.get("sequence")), _num(r.get("ate_m")), str(r.get("method")), str(r.get("run_id"))))
+    recs.sort(
+        key=lambda r: (
+            str(r.get("sequence")),
+            _num(r.get("ate_m")),
+            str(r.get("method")),
+            str(r.get("run_id")),
+        )
+    )
     for rec in recs:
         yield rec, results.run_info(rec.get("run_id")), rec.get("run_id")
 
@@ -644,18 +881,28 @@ def _vo_method(rec: dict, info: dict) -> Cell:
 
 
 def _vo_pipeline(info: dict) -> Cell:
-    """"geometric + sift-nn" from the VO bench's runs row (its method and matcher columns)."""
+    """ "geometric + sift-nn" from the VO bench's runs row (its method and matcher columns)."""
     parts = [str(info[k]) for k in ("method", "matcher") if not _isna(info.get(k)) and str(info.get(k))]
     return Cell(" + ".join(parts), " + ".join(parts).casefold()) if parts else Cell(MISSING, None)
 
 
-VO_MEAN_METRICS = [("ate_m", "ATE (m)"), ("rpe_trans_m", "RPE t (m)"), ("rpe_rot_deg", "RPE r (°)"),
-                   ("rpe1_trans_m", "RPE Δt (m, consecutive)"), ("rpe1_rot_deg", "RPE Δr (°, consecutive)")]
-VO_MEAN_COLUMNS = [RANK, Column("method", "Method"), Column("pipeline", "Pipeline"),
-                   Column("sequences", "Sequences", True),
-                   *[Column(k, label, True, better="low") for k, label in VO_MEAN_METRICS],
-                   Column("interval", "Interval"), Column("hardware", "Hardware", detail=True),
-                   Column("run", "Run", detail=True)]
+VO_MEAN_METRICS = [
+    ("ate_m", "ATE (m)"),
+    ("rpe_trans_m", "RPE t (m)"),
+    ("rpe_rot_deg", "RPE r (°)"),
+    ("rpe1_trans_m", "RPE Δt (m, consecutive)"),
+    ("rpe1_rot_deg", "RPE Δr (°, consecutive)"),
+]
+VO_MEAN_COLUMNS = [
+    RANK,
+    Column("method", "Method"),
+    Column("pipeline", "Pipeline"),
+    Column("sequences", "Sequences", True),
+    *[Column(k, label, True, better="low") for k, label in VO_MEAN_METRICS],
+    Column("interval", "Interval"),
+    Column("hardware", "Hardware", detail=True),
+    Column("run", "Run", detail=True),
+]
 
 
 def _vo_mean_tables(results: Results) -> list[Table]:
@@ -671,21 +918,33 @@ def _vo_mean_tables(results: Results) -> list[Table]:
     tables = []
     for ds in sorted(by_ds):
         mixed = "," in ds
-        t = Table(f"vo-mean-{_slug(ds)}", VO_SECTION, f"Visual odometry: mean over {ds} sequences (measured)",
-                  f"Mean of the per-sequence values of each run over its sequences of dataset {ds} only; the 95 % "
-                  "interval is a bootstrap over sequences (each sequence one independent draw), given only for "
-                  f"runs with at least {VO_MIN_SEQUENCES} sequences: with fewer, an interval over sequences says "
-                  "nothing. Ordered by ATE (lowest first); the best value of each column is bold.",
-                  VO_MEAN_COLUMNS, parquet=VO_PARQUET)
+        t = Table(
+            f"vo-mean-{_slug(ds)}",
+            VO_SECTION,
+            f"Visual odometry: mean over {ds} sequences (measured)",
+            f"Mean of the per-sequence values of each run over its sequences of dataset {ds} only; the 95 % "
+            "interval is a bootstrap over sequences (each sequence one independent draw), given only for "
+            f"runs with at least {VO_MIN_SEQUENCES} sequences: with fewer, an interval over sequences says "
+            "nothing. Ordered by ATE (lowest first); the best value of each column is bold.",
+            VO_MEAN_COLUMNS,
+            parquet=VO_PARQUET,
+        )
         if mixed:
-            t.caption += (f" These runs list several datasets ({ds}) and per_sequence.parquet does not say which "
-                          "sequence is which, so no mean is taken.")
+            t.caption += (
+                f" These runs list several datasets ({ds}) and per_sequence.parquet does not say which "
+                "sequence is which, so no mean is taken."
+            )
         rows = []
         for run_id, recs in by_ds[ds].items():
             info = results.run_info(run_id)
             seqs = sorted({str(r.get("sequence")) for r in recs})
-            cells = {"method": _vo_method(recs[0], info), "pipeline": _vo_pipeline(info),
-                     "sequences": fmt_number(len(seqs), 0), "run": fmt_text(run_id), "hardware": _hardware(info)}
+            cells = {
+                "method": _vo_method(recs[0], info),
+                "pipeline": _vo_pipeline(info),
+                "sequences": fmt_number(len(seqs), 0),
+                "run": fmt_text(run_id),
+                "hardware": _hardware(info),
+            }
             for key, _ in VO_MEAN_METRICS:
                 if mixed:
                     cells[key] = Cell(MISSING, None)
@@ -694,13 +953,24 @@ def _vo_mean_tables(results: Results) -> list[Table]:
                 mean, iv = mean_interval(vals, f"{run_id}/{key}")
                 cells[key] = fmt_interval(key, mean, iv.low, iv.high)
             n = len(seqs)
-            why = ("none: sequences of several datasets" if mixed else f"bootstrap over {n} sequences"
-                   if n >= VO_MIN_SEQUENCES else f"none: {n} sequence{'s' if n != 1 else ''}, fewer than "
-                   f"{VO_MIN_SEQUENCES}")
+            why = (
+                "none: sequences of several datasets"
+                if mixed
+                else f"bootstrap over {n} sequences"
+                if n >= VO_MIN_SEQUENCES
+                else f"none: {n} sequence{'s' if n != 1 else ''}, fewer than {VO_MIN_SEQUENCES}"
+            )
             cells["interval"] = Cell(why, why)
             cells["_rank_key"] = Cell(cells["ate_m"].text.split(" ")[0])
-            rows.append(Row(MEASURED, cells, run_id, [("Sequences", ", ".join(seqs))],
-                            runinfo.vo_command(results, run_id)))
+            rows.append(
+                Row(
+                    MEASURED,
+                    cells,
+                    run_id,
+                    [("Sequences", ", ".join(seqs))],
+                    runinfo.vo_command(results, run_id),
+                )
+            )
         t.rows = sorted(rows, key=lambda r: (_num(r.cells["ate_m"].sort), r.run_id))
         rank_and_bold(t)
         tables.append(t)
@@ -708,93 +978,176 @@ def _vo_mean_tables(results: Results) -> list[Table]:
 
 
 # table column -> per_sequence.parquet column, and -> the paper's csv metric
-VO_RPE_FIELDS = {"rpe1_t": "rpe1_trans_m", "rpe1_r": "rpe1_rot_deg", "kitti_t": "kitti_trans_pct",
-                 "kitti_r": "kitti_rot_deg_per_m", "fps": "fps"}
+VO_RPE_FIELDS = {
+    "rpe1_t": "rpe1_trans_m",
+    "rpe1_r": "rpe1_rot_deg",
+    "kitti_t": "kitti_trans_pct",
+    "kitti_r": "kitti_rot_deg_per_m",
+    "fps": "fps",
+}
 VO_RPE_PAPER = {"rpe1_t": "rpe_t", "rpe1_r": "rpe_r", "kitti_t": "kitti_t", "kitti_r": "kitti_r"}
 VO_ATE_FIELDS = {"ate": "ate_m", "rpe_t": "rpe_trans_m", "rpe_r": "rpe_rot_deg", "scale": "scale"}
 VO_ATE_PAPER = {"ate": "ate", "rpe_t": "rpe_t", "rpe_r": "rpe_r"}
 
 
 def _vo_row(rec: dict, info: dict, run_id, results: Results, fields: dict[str, str]) -> Row:
-    cells = {"source": _source_cell(MEASURED), "method": _vo_method(rec, info), "pipeline": _vo_pipeline(info),
-             "sequence": fmt_text(rec.get("sequence")), "frames": fmt_metric("frames", rec.get("frames")),
-             "hardware": _hardware(info), "run": fmt_text(run_id)}
+    cells = {
+        "source": _source_cell(MEASURED),
+        "method": _vo_method(rec, info),
+        "pipeline": _vo_pipeline(info),
+        "sequence": fmt_text(rec.get("sequence")),
+        "frames": fmt_metric("frames", rec.get("frames")),
+        "hardware": _hardware(info),
+        "run": fmt_text(run_id),
+    }
     cells.update({key: fmt_metric(col, rec.get(col)) for key, col in fields.items()})
     return Row(MEASURED, cells, run_id, command=runinfo.vo_command(results, run_id))
 
 
 def _reported_vo_row(first: ReportedValue, met: dict, fields: dict[str, str], columns: list[Column]) -> Row:
     cells = {c.key: Cell(MISSING) for c in columns}
-    cells.update({"source": _source_cell(REPORTED, first.paper_table), "method": fmt_text(first.method),
-                  "sequence": fmt_text(first.sequence), "hardware": fmt_text(first.hardware or "not stated")})
+    cells.update(
+        {
+            "source": _source_cell(REPORTED, first.paper_table),
+            "method": fmt_text(first.method),
+            "sequence": fmt_text(first.sequence),
+            "hardware": fmt_text(first.hardware or "not stated"),
+        }
+    )
     cells.update({key: fmt_reported(met.get(metric)) for key, metric in fields.items()})
     return Row(REPORTED, cells)
 
 
-_VO_RPE_CAPTION = ("TartanAir evaluator semantics. RPE between consecutive frames (the paper's rpe_score); "
-                   "kitti_score over 5..40 m segments (translation in %, rotation in °/m).")
-_VO_ATE_CAPTION = ("ATE after Horn alignment (the evaluator's scale when Scale ≠ 1); RPE over the evaluator's "
-                   "seeded random frame pairs.")
+_VO_RPE_CAPTION = (
+    "TartanAir evaluator semantics. RPE between consecutive frames (the paper's rpe_score); "
+    "kitti_score over 5..40 m segments (translation in %, rotation in °/m)."
+)
+_VO_ATE_CAPTION = (
+    "ATE after Horn alignment (the evaluator's scale when Scale ≠ 1); RPE over the evaluator's "
+    "seeded random frame pairs."
+)
 
 
 def _vo_tables(results: Results, reported: list[ReportedValue]) -> tuple[list[Table], list[Table]]:
     """(measured VO tables, the paper's VO tables); the paper's per-sequence rows join a measured
     table only for the sequences measured there."""
-    measured_seqs = set(results.per_sequence["sequence"].astype(str)) if not results.per_sequence.empty else set()
+    measured_seqs = (
+        set(results.per_sequence["sequence"].astype(str)) if not results.per_sequence.empty else set()
+    )
     rpe_paper = pivot([v for v in reported if v.table == "vo_rpe"], ("extractor", "sequence"))
-    ate_paper = pivot([v for v in reported if v.table in ("vo_direct", "vo_ate")], ("table", "extractor", "sequence"))
+    ate_paper = pivot(
+        [v for v in reported if v.table in ("vo_direct", "vo_ate")], ("table", "extractor", "sequence")
+    )
     order = " Ordered by sequence, then the error (lowest first)."
-    rpe = Table("vo-rpe", VO_SECTION, "Visual odometry: per-sequence RPE and kitti_score", _VO_RPE_CAPTION + order,
-                VO_RPE_COLUMNS, parquet=VO_PARQUET)
+    rpe = Table(
+        "vo-rpe",
+        VO_SECTION,
+        "Visual odometry: per-sequence RPE and kitti_score",
+        _VO_RPE_CAPTION + order,
+        VO_RPE_COLUMNS,
+        parquet=VO_PARQUET,
+    )
     rpe.rows = [_vo_row(rec, info, rid, results, VO_RPE_FIELDS) for rec, info, rid in _vo_measured(results)]
-    ate = Table("vo-ate", VO_SECTION, "Visual odometry: ATE per sequence", _VO_ATE_CAPTION + order, VO_ATE_COLUMNS,
-                parquet=VO_PARQUET, plot_key="vo-ate")
+    ate = Table(
+        "vo-ate",
+        VO_SECTION,
+        "Visual odometry: ATE per sequence",
+        _VO_ATE_CAPTION + order,
+        VO_ATE_COLUMNS,
+        parquet=VO_PARQUET,
+        plot_key="vo-ate",
+    )
     ate.rows = [_vo_row(rec, info, rid, results, VO_ATE_FIELDS) for rec, info, rid in _vo_measured(results)]
     shared = [(f, m) for f, m in rpe_paper if f.sequence in measured_seqs]
     rpe.rows += [_reported_vo_row(f, m, VO_RPE_PAPER, VO_RPE_COLUMNS) for f, m in shared]
     ate_shared = [(f, m) for f, m in ate_paper if f.sequence in measured_seqs]
     ate.rows += [_reported_vo_row(f, m, VO_ATE_PAPER, VO_ATE_COLUMNS) for f, m in ate_shared]
-    rpe.rows.sort(key=lambda r: (r.cells["sequence"].text, r.source != MEASURED, _num(r.cells["rpe1_t"].sort)))
+    rpe.rows.sort(
+        key=lambda r: (r.cells["sequence"].text, r.source != MEASURED, _num(r.cells["rpe1_t"].sort))
+    )
     ate.rows.sort(key=lambda r: (r.cells["sequence"].text, r.source != MEASURED, _num(r.cells["ate"].sort)))
-    p_rpe = Table("paper-vo-rpe", REPORTED_SECTION, "Visual odometry: per-sequence RPE and kitti_score (paper)",
-                  _VO_RPE_CAPTION + " ForestVO on the paper's TartanAir forest test sequences (Table V).",
-                  _paper_columns(VO_RPE_COLUMNS))
-    p_rpe.rows = [_reported_vo_row(f, m, VO_RPE_PAPER, VO_RPE_COLUMNS) for f, m in rpe_paper
-                  if f.sequence not in measured_seqs]
-    p_ate = Table("paper-vo-ate", REPORTED_SECTION, "Visual odometry: ATE per sequence (paper)",
-                  _VO_ATE_CAPTION + " ForestVO vs DSO on 200-frame sequences (Table VI) and the paper's ATE "
-                  "comparison (Table VII).", _paper_columns(VO_ATE_COLUMNS))
-    p_ate.rows = [_reported_vo_row(f, m, VO_ATE_PAPER, VO_ATE_COLUMNS) for f, m in ate_paper
-                  if f.sequence not in measured_seqs]
+    p_rpe = Table(
+        "paper-vo-rpe",
+        REPORTED_SECTION,
+        "Visual odometry: per-sequence RPE and kitti_score (paper)",
+        _VO_RPE_CAPTION + " ForestVO on the paper's TartanAir forest test sequences (Table V).",
+        _paper_columns(VO_RPE_COLUMNS),
+    )
+    p_rpe.rows = [
+        _reported_vo_row(f, m, VO_RPE_PAPER, VO_RPE_COLUMNS)
+        for f, m in rpe_paper
+        if f.sequence not in measured_seqs
+    ]
+    p_ate = Table(
+        "paper-vo-ate",
+        REPORTED_SECTION,
+        "Visual odometry: ATE per sequence (paper)",
+        _VO_ATE_CAPTION + " ForestVO vs DSO on 200-frame sequences (Table VI) and the paper's ATE "
+        "comparison (Table VII).",
+        _paper_columns(VO_ATE_COLUMNS),
+    )
+    p_ate.rows = [
+        _reported_vo_row(f, m, VO_ATE_PAPER, VO_ATE_COLUMNS)
+        for f, m in ate_paper
+        if f.sequence not in measured_seqs
+    ]
     return [*_vo_mean_tables(results), rpe, ate], [p_rpe, p_ate]
 
 
 # ---------------------------------------------------------------- provenance
 
 PROVENANCE_COLUMNS = [
-    Column("run", "Run"), Column("method", "Baseline"), Column("dataset", "Dataset"), Column("pairset", "Pair set"),
-    Column("budget", "Keypoint budget", True), Column("estimator", "Estimator"), Column("device", "Device"),
-    Column("threads", "Threads", True), Column("torch", "torch"), Column("forestbench", "forestbench"),
-    Column("git", "git sha"), Column("config_hash", "Config hash"), Column("pairset_hash", "Pair-set hash"),
-    Column("started", "Started"), Column("licences", "Licences"),
+    Column("run", "Run"),
+    Column("method", "Baseline"),
+    Column("dataset", "Dataset"),
+    Column("pairset", "Pair set"),
+    Column("budget", "Keypoint budget", True),
+    Column("estimator", "Estimator"),
+    Column("device", "Device"),
+    Column("threads", "Threads", True),
+    Column("torch", "torch"),
+    Column("forestbench", "forestbench"),
+    Column("git", "git sha"),
+    Column("config_hash", "Config hash"),
+    Column("pairset_hash", "Pair-set hash"),
+    Column("started", "Started"),
+    Column("licences", "Licences"),
 ]
 
 
 def provenance_table(results: Results) -> Table:
-    t = Table("provenance", "Provenance", "Provenance of every measured run",
-              "Where and how each run was made; the full config and weight checksums are listed below.",
-              PROVENANCE_COLUMNS, parquet=("runs.parquet",))
+    t = Table(
+        "provenance",
+        "Provenance",
+        "Provenance of every measured run",
+        "Where and how each run was made; the full config and weight checksums are listed below.",
+        PROVENANCE_COLUMNS,
+        parquet=("runs.parquet",),
+    )
     for rec in results.runs.to_dict("records"):
-        t.rows.append(Row(MEASURED, {
-            "run": fmt_text(rec.get("run_id")), "method": fmt_text(rec.get("baseline")),
-            "dataset": fmt_text(rec.get("dataset")), "pairset": fmt_text(_basename(rec.get("pairset"))),
-            "budget": _budget(rec), "estimator": _estimator(rec),
-            "device": fmt_text(rec.get("device")), "threads": fmt_number(rec.get("threads"), 0),
-            "torch": fmt_text(rec.get("torch_version")), "forestbench": fmt_text(rec.get("forestbench_version")),
-            "git": fmt_text(rec.get("git_sha")), "config_hash": fmt_text(rec.get("config_hash")),
-            "pairset_hash": fmt_text(rec.get("pairset_hash")), "started": fmt_text(rec.get("started_at")),
-            "licences": fmt_text(_flat(rec.get("licences"))),
-        }, str(rec.get("run_id"))))
+        t.rows.append(
+            Row(
+                MEASURED,
+                {
+                    "run": fmt_text(rec.get("run_id")),
+                    "method": fmt_text(rec.get("baseline")),
+                    "dataset": fmt_text(rec.get("dataset")),
+                    "pairset": fmt_text(_basename(rec.get("pairset"))),
+                    "budget": _budget(rec),
+                    "estimator": _estimator(rec),
+                    "device": fmt_text(rec.get("device")),
+                    "threads": fmt_number(rec.get("threads"), 0),
+                    "torch": fmt_text(rec.get("torch_version")),
+                    "forestbench": fmt_text(rec.get("forestbench_version")),
+                    "git": fmt_text(rec.get("git_sha")),
+                    "config_hash": fmt_text(rec.get("config_hash")),
+                    "pairset_hash": fmt_text(rec.get("pairset_hash")),
+                    "started": fmt_text(rec.get("started_at")),
+                    "licences": fmt_text(_flat(rec.get("licences"))),
+                },
+                str(rec.get("run_id")),
+            )
+        )
     return t
 
 
@@ -836,6 +1189,7 @@ def pretty_json(v) -> str:
 
 # ---------------------------------------------------------------- assembly
 
+
 def _slug(s: str) -> str:
     out = "".join(c if c.isascii() and c.isalnum() else "-" for c in s.casefold()).strip("-")
     return out or "x"
@@ -865,8 +1219,11 @@ def paper_datasets(reported: list[ReportedValue]) -> list[tuple[str, str]]:
 
 def paper_matched(results: Results, reported: list[ReportedValue]) -> set[str]:
     """Datasets whose first measured pose table shares its rows with the paper's (the same scenes)."""
-    return {dkey for dkey, dname in datasets(results)
-            if any(g.paper for g in pair_groups(results, dkey, dname, bool(reported)))}
+    return {
+        dkey
+        for dkey, dname in datasets(results)
+        if any(g.paper for g in pair_groups(results, dkey, dname, bool(reported)))
+    }
 
 
 def build_tables(results: Results, reported: list[ReportedValue]) -> list[Table]:
@@ -879,8 +1236,16 @@ def build_tables(results: Results, reported: list[ReportedValue]) -> list[Table]
     shared_pose, shared_precision = set(), set()
     for dkey, dname in datasets(results):
         for g in pair_groups(results, dkey, dname, bool(reported)):
-            tables += [t for t in (_pose_table(results, g, reported), _precision_table(results, g, reported),
-                                   _detail_table(results, g), _group_table(results, g)) if t.rows]
+            tables += [
+                t
+                for t in (
+                    _pose_table(results, g, reported),
+                    _precision_table(results, g, reported),
+                    _detail_table(results, g),
+                    _group_table(results, g),
+                )
+                if t.rows
+            ]
             if g.paper:
                 shared_pose.add(dkey)
                 shared_precision.add(dkey)

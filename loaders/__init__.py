@@ -7,15 +7,28 @@
 """
 
 from .finnforest import build_finnforest_pairset, read_sequence
+from .frames import Trajectory, read_depth, read_image, read_pose_file
 from .labels import label_depth, label_homography, project_with_depth, reprojection_errors
 from .pairset import Pair, PairSet, build_pairset
-from .frames import Trajectory, read_depth, read_image, read_pose_file
 from .sequence import read_any_sequence
 from .tartanair import build_tartanair_pairset, find_trajectories, read_trajectory
 
 __all__ = [
-    "PairSet", "Pair", "build_pairset",
-    "Trajectory", "read_trajectory", "find_trajectories", "read_pose_file", "read_depth", "read_image",
-    "build_tartanair_pairset", "read_sequence", "build_finnforest_pairset", "read_any_sequence",
-    "label_depth", "label_homography", "project_with_depth", "reprojection_errors",
+    "PairSet",
+    "Pair",
+    "build_pairset",
+    "Trajectory",
+    "read_trajectory",
+    "find_trajectories",
+    "read_pose_file",
+    "read_depth",
+    "read_image",
+    "build_tartanair_pairset",
+    "read_sequence",
+    "build_finnforest_pairset",
+    "read_any_sequence",
+    "label_depth",
+    "label_homography",
+    "project_with_depth",
+    "reprojection_errors",
 ]

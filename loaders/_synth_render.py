@@ -17,14 +17,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from forestbench.conventions import C_NED2CV
+from forestbench.core.conventions import C_NED2CV
 
 #: Depth written for sky pixels (TartanAir stores ~1e4 there too).
 SKY_RENDER_DEPTH_M = 1.0e4
 KIND_SKY, KIND_GROUND, KIND_TRUNK, KIND_LEAF = 0, 1, 2, 3
 #: Bark look per species: (name, ridge smoothstep edges (low, high), crack darkening, strength of
 #: horizontal dark bands). Birch is mostly light with dark bands and marks; conifers have deep ridges.
-BARK_SPECIES = (("pine", (0.25, 0.75), 0.6, 0.0), ("spruce", (0.3, 0.8), 0.5, 0.0), ("birch", (0.05, 0.3), 0.9, 0.85))
+BARK_SPECIES = (
+    ("pine", (0.25, 0.75), 0.6, 0.0),
+    ("spruce", (0.3, 0.8), 0.5, 0.0),
+    ("birch", (0.05, 0.3), 0.9, 0.85),
+)
 #: Hits closer than this along a ray are ignored (the camera never gets that close to a surface).
 T_MIN = 1e-3
 
@@ -97,7 +101,7 @@ class Noise:
         acc = np.zeros(len(p), np.float32)
         total = 0.0
         for o, fr in enumerate(freqs):
-            w = gain ** o
+            w = gain**o
             total += w * w
             # A fixed, irrational-ish shift per octave decorrelates the octaves' lattices.
             if footprint is None:
@@ -119,8 +123,16 @@ class Noise:
         h = h ^ (h >> 16)
         return ((h & 0xFFFFFF).astype(np.float32)) / np.float32(16777216.0)
 
-    def cells(self, xy: np.ndarray, cell: float, density: float, size: tuple[float, float],
-              elong: tuple[float, float], footprint: np.ndarray, salt: int):
+    def cells(
+        self,
+        xy: np.ndarray,
+        cell: float,
+        density: float,
+        size: tuple[float, float],
+        elong: tuple[float, float],
+        footprint: np.ndarray,
+        salt: int,
+    ):
         """Scattered elliptic blobs (leaves, twigs, stones), at most one per square cell.
 
         xy: (N, 2) metres; cell: cell size (m); density: probability a cell holds a blob;
@@ -169,19 +181,19 @@ class Noise:
 class Palette:
     """Per-sequence colours (linear RGB in [0, 1]) and lighting."""
 
-    soil: np.ndarray            # (2, 3) dark and light soil
-    moss: np.ndarray            # (3,) ground moss / grass patches
-    litter: np.ndarray          # (K, 3) leaf-litter colours
-    twig: np.ndarray            # (3,) twigs and stones
-    bark: np.ndarray            # (S, 2, 3) dark and light bark of each species (see BARK_SPECIES)
-    lichen: np.ndarray          # (3,) light spots on bark
-    sky: np.ndarray             # (2, 3) horizon and zenith
-    fog: np.ndarray             # (3,) colour far surfaces fade to (the horizon sky colour: no seam)
-    sun: np.ndarray             # (3,) unit vector towards the sun (world NED)
-    ambient: float              # light from the sky hemisphere
-    sun_strength: float         # direct light scale
-    tint: np.ndarray            # (3,) per-sequence white balance
-    fog_dist_m: float           # distance at which fog reaches 1 - 1/e
+    soil: np.ndarray  # (2, 3) dark and light soil
+    moss: np.ndarray  # (3,) ground moss / grass patches
+    litter: np.ndarray  # (K, 3) leaf-litter colours
+    twig: np.ndarray  # (3,) twigs and stones
+    bark: np.ndarray  # (S, 2, 3) dark and light bark of each species (see BARK_SPECIES)
+    lichen: np.ndarray  # (3,) light spots on bark
+    sky: np.ndarray  # (2, 3) horizon and zenith
+    fog: np.ndarray  # (3,) colour far surfaces fade to (the horizon sky colour: no seam)
+    sun: np.ndarray  # (3,) unit vector towards the sun (world NED)
+    ambient: float  # light from the sky hemisphere
+    sun_strength: float  # direct light scale
+    tint: np.ndarray  # (3,) per-sequence white balance
+    fog_dist_m: float  # distance at which fog reaches 1 - 1/e
 
     def __post_init__(self):
         # Colour maths runs in float32 (half the memory traffic of float64, ample precision).
@@ -194,15 +206,15 @@ class Palette:
 class Scene:
     """The static forest: leaning trunks (capped cylinders) and foliage ellipsoids over a ground plane."""
 
-    trunk_base: np.ndarray      # (N, 3) axis point at s = 0 (slightly below the ground)
-    trunk_axis: np.ndarray      # (N, 3) unit axis, pointing up (negative z)
-    trunk_len: np.ndarray       # (N,) axis length (m)
-    trunk_radius: np.ndarray    # (N,) radius (m)
-    trunk_tone: np.ndarray      # (N,) per-tree brightness factor
-    trunk_species: np.ndarray   # (N,) int index into BARK_SPECIES / palette.bark
-    ell_center: np.ndarray      # (M, 3) foliage ellipsoid centres
-    ell_radii: np.ndarray       # (M, 3) semi-axes along world x, y, z
-    ell_colour: np.ndarray      # (M, 3) base colour of each blob
+    trunk_base: np.ndarray  # (N, 3) axis point at s = 0 (slightly below the ground)
+    trunk_axis: np.ndarray  # (N, 3) unit axis, pointing up (negative z)
+    trunk_len: np.ndarray  # (N,) axis length (m)
+    trunk_radius: np.ndarray  # (N,) radius (m)
+    trunk_tone: np.ndarray  # (N,) per-tree brightness factor
+    trunk_species: np.ndarray  # (N,) int index into BARK_SPECIES / palette.bark
+    ell_center: np.ndarray  # (M, 3) foliage ellipsoid centres
+    ell_radii: np.ndarray  # (M, 3) semi-axes along world x, y, z
+    ell_colour: np.ndarray  # (M, 3) base colour of each blob
     palette: Palette
     noise: Noise
     #: Difficulty knobs (all absent by default, see loaders/synthetic.py PRESETS): "cloud_shadow"
@@ -249,7 +261,7 @@ def sphere_bboxes(Xc: np.ndarray, rad: np.ndarray, K: np.ndarray, wh: tuple[int,
     """
     X, Y, Z = Xc[..., 0], Xc[..., 1], Xc[..., 2]
     planes = _frustum_planes(K, wh)
-    dist = Xc @ planes.T                                       # (..., 4)
+    dist = Xc @ planes.T  # (..., 4)
     outside = (dist < -rad[..., None]).any(axis=-1) | (Z < -rad)
     front = Z > rad * 1.0001 + 1e-6
     state = np.where(outside, 0, np.where(front, 1, 2)).astype(np.int8)
@@ -294,8 +306,9 @@ def _merge_boxes(box, state):
 # --------------------------------------------------------------------------------------------
 # Ray-primitive intersections (one primitive, many rays)
 # --------------------------------------------------------------------------------------------
-def ray_cylinder(o: np.ndarray, d: np.ndarray, base: np.ndarray, axis: np.ndarray, length: float,
-                 radius: float) -> np.ndarray:
+def ray_cylinder(
+    o: np.ndarray, d: np.ndarray, base: np.ndarray, axis: np.ndarray, length: float, radius: float
+) -> np.ndarray:
     """Nearest t > T_MIN where o + t d (d: (N, 3)) hits the outside of a finite cylinder, else inf."""
     w = o - base
     wa = w @ axis
@@ -360,8 +373,7 @@ class _Pixels:
         return (np.arange(y0, y1 + 1)[:, None] * w + np.arange(x0, x1 + 1)[None, :]).ravel()
 
 
-def cast(scene: Scene, T_c2w_ned: np.ndarray, K: np.ndarray, wh: tuple[int, int],
-         uv: np.ndarray, grid: bool):
+def cast(scene: Scene, T_c2w_ned: np.ndarray, K: np.ndarray, wh: tuple[int, int], uv: np.ndarray, grid: bool):
     """Cast rays through pixels uv (N, 2) of a camera; returns (dirs (N,3), t (N,), kind (N,) int8, idx (N,) int32).
 
     t is the planar depth of the nearest static hit (inf for sky). With ``grid`` the rays are
@@ -393,12 +405,14 @@ def cast(scene: Scene, T_c2w_ned: np.ndarray, K: np.ndarray, wh: tuple[int, int]
     for j in np.nonzero(states)[0]:
         sel = px.select(boxes[j], states[j])
         if sel is not None:
-            tj = ray_cylinder(o, d[sel], scene.trunk_base[j], scene.trunk_axis[j], scene.trunk_len[j],
-                              scene.trunk_radius[j])
+            tj = ray_cylinder(
+                o, d[sel], scene.trunk_base[j], scene.trunk_axis[j], scene.trunk_len[j], scene.trunk_radius[j]
+            )
             update(sel, tj, KIND_TRUNK, j)
     if len(scene.ell_center):
-        eb, es = sphere_bboxes(world_to_cv(T_c2w_ned, scene.ell_center), scene.ell_radii.max(1) * 1.0001 + 1e-3,
-                               K, wh)
+        eb, es = sphere_bboxes(
+            world_to_cv(T_c2w_ned, scene.ell_center), scene.ell_radii.max(1) * 1.0001 + 1e-3, K, wh
+        )
         for j in np.nonzero(es)[0]:
             sel = px.select(eb[j], es[j])
             if sel is not None:
@@ -419,8 +433,16 @@ def _smoothstep(e0, e1, x):
     return x * x * (3.0 - 2.0 * x)
 
 
-def shade(scene: Scene, o: np.ndarray, d: np.ndarray, t: np.ndarray, kind: np.ndarray, idx: np.ndarray,
-          f_px: float, frame: int = 0) -> np.ndarray:
+def shade(
+    scene: Scene,
+    o: np.ndarray,
+    d: np.ndarray,
+    t: np.ndarray,
+    kind: np.ndarray,
+    idx: np.ndarray,
+    f_px: float,
+    frame: int = 0,
+) -> np.ndarray:
     """Linear RGB (N, 3) float32 of the hits returned by :func:`cast`. f_px: focal length in pixels.
 
     ``frame`` (the frame index) drives the time-dependent knobs of ``scene.extra`` (wind, cloud
@@ -436,7 +458,11 @@ def shade(scene: Scene, o: np.ndarray, d: np.ndarray, t: np.ndarray, kind: np.nd
         P = o + t[sel, None] * d[sel]
         # Metres covered by one pixel at the hit, before the incidence-angle stretch.
         fp = (t[sel] * np.linalg.norm(d[sel], axis=1) / f_px).astype(np.float32)
-        col = fn(scene, P, dn[sel], fp, idx[sel], frame) if k == KIND_LEAF else fn(scene, P, dn[sel], fp, idx[sel])
+        col = (
+            fn(scene, P, dn[sel], fp, idx[sel], frame)
+            if k == KIND_LEAF
+            else fn(scene, P, dn[sel], fp, idx[sel])
+        )
         if "cloud_shadow" in ex:
             col = col * cloud_light(scene, P, frame)[:, None]
         rng = np.linalg.norm(P - o, axis=1)
@@ -496,11 +522,12 @@ def _shade_ground(scene: Scene, P, dn, fp, idx):
         tufts = _contrast(tufts, g)
     col = _lerp(col, pal.moss * (0.2 + 1.6 * tufts[:, None]) * (0.6 + 0.8 * base[:, None]), patches * 0.85)
     for salt, cell, dens, size, elong, colour in (
-            (10, 0.42, 0.7, (0.18, 0.3), (0.35, 0.8), None),     # leaves
-            (20, 0.23, 0.6, (0.15, 0.3), (0.4, 0.9), None),      # small leaves / needle clumps
-            (50, 0.12, 0.5, (0.15, 0.3), (0.3, 0.7), None),      # fine debris
-            (30, 0.9, 0.22, (0.22, 0.3), (0.05, 0.12), "twig"),  # twigs
-            (40, 0.16, 0.18, (0.15, 0.28), (0.7, 1.0), "stone")):
+        (10, 0.42, 0.7, (0.18, 0.3), (0.35, 0.8), None),  # leaves
+        (20, 0.23, 0.6, (0.15, 0.3), (0.4, 0.9), None),  # small leaves / needle clumps
+        (50, 0.12, 0.5, (0.15, 0.3), (0.3, 0.7), None),  # fine debris
+        (30, 0.9, 0.22, (0.22, 0.3), (0.05, 0.12), "twig"),  # twigs
+        (40, 0.16, 0.18, (0.15, 0.28), (0.7, 1.0), "stone"),
+    ):
         cover, pick, r = nz.cells(xy, cell, dens, size, elong, fp, salt)
         if colour is None:
             k = np.minimum((pick * len(pal.litter)).astype(np.int64), len(pal.litter) - 1)
@@ -521,7 +548,7 @@ def _shade_ground(scene: Scene, P, dn, fp, idx):
     # Dappled light under the canopy, fixed on the ground like the shadows it imitates.
     dapple = 0.62 + 0.55 * _smoothstep(0.3, 0.7, nz.fbm(xy * 0.8 + 97.0, (0.25, 0.7), None))
     if g != 1.0:
-        dapple = 0.895 + (dapple - 0.895) * np.float32(g)     # around its mean
+        dapple = 0.895 + (dapple - 0.895) * np.float32(g)  # around its mean
     n = np.broadcast_to(np.array([0.0, 0.0, -1.0]), P.shape)
     return col * (_lambert(pal, n) * dapple)[:, None]
 
@@ -542,7 +569,9 @@ def _shade_trunk(scene: Scene, P, dn, fp, idx):
     cx = np.einsum("ij,ij->i", n, e1) * r
     cy = np.einsum("ij,ij->i", n, e2) * r
     # A per-tree texture offset, unless every tree is to look the same (repetitive trunks).
-    off = (0.0 * idx if scene.extra.get("same_bark") else idx).astype(np.float64)[:, None] * np.array([13.7, 7.1, 29.3])
+    off = (0.0 * idx if scene.extra.get("same_bark") else idx).astype(np.float64)[:, None] * np.array(
+        [13.7, 7.1, 29.3]
+    )
     inc = np.maximum(np.abs(np.einsum("ij,ij->i", n, dn)), 0.15).astype(np.float32)
     fpe = fp / inc
     # Ridges: fine across the trunk, stretched along it.
@@ -553,7 +582,9 @@ def _shade_trunk(scene: Scene, P, dn, fp, idx):
     crack_k = np.array([b[2] for b in BARK_SPECIES], np.float32)[sp]
     band_k = np.array([b[3] for b in BARK_SPECIES], np.float32)[sp]
     col = _lerp(pal.bark[sp, 0], pal.bark[sp, 1], _smoothstep(edges[:, 0], edges[:, 1], ridges))
-    cracks = nz.fbm(np.stack([cx * 30.0, cy * 30.0, s * 3.0], axis=1) + off + 50.0, (1.0, 2.0, 4.0), fpe * 30.0)
+    cracks = nz.fbm(
+        np.stack([cx * 30.0, cy * 30.0, s * 3.0], axis=1) + off + 50.0, (1.0, 2.0, 4.0), fpe * 30.0
+    )
     col = col * (1.0 - crack_k * _smoothstep(0.6, 0.75, cracks))[:, None]
     if band_k.any():
         # Lenticel-like bands: short across the axis, thin along it.
@@ -608,7 +639,7 @@ def _wind(scene: Scene, P: np.ndarray, frame: int) -> np.ndarray:
 def _shade_sky(scene: Scene, dn):
     pal, nz = scene.palette, scene.noise
     up = np.clip(-dn[:, 2], 0.0, 1.0)
-    col = _lerp(np.broadcast_to(pal.sky[0], (len(dn), 3)), pal.sky[1], (up ** 0.6).astype(np.float32))
+    col = _lerp(np.broadcast_to(pal.sky[0], (len(dn), 3)), pal.sky[1], (up**0.6).astype(np.float32))
     # Clouds depend on the direction only (they are at infinity, like the 1e4 m sky depth).
     q = dn[:, :2] / (up[:, None] + 0.15)
     clouds = _smoothstep(0.5, 0.85, nz.fbm(q * 1.5 + 400.0, (1.0, 2.0, 4.0), None))
@@ -642,7 +673,9 @@ def render_static(scene: Scene, T_c2w_ned: np.ndarray, K: np.ndarray, wh: tuple[
     return rgb.reshape(h, w, 3), depth.reshape(h, w)
 
 
-def depth_at(scene: Scene, T_c2w_ned: np.ndarray, K: np.ndarray, wh: tuple[int, int], uv: np.ndarray) -> np.ndarray:
+def depth_at(
+    scene: Scene, T_c2w_ned: np.ndarray, K: np.ndarray, wh: tuple[int, int], uv: np.ndarray
+) -> np.ndarray:
     """Exact planar depth (N,) float64 of the static scene along rays through sub-pixel points uv (N, 2).
 
     inf where the ray sees the sky. Used to check consistency at non-integer reprojections.

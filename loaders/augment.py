@@ -9,29 +9,45 @@ from __future__ import annotations
 
 import numpy as np
 
-from forestbench.registry import merge_config
+from forestbench.core.registry import merge_config
 
 default_conf = {  # each operation fires with probability p
-    "brightness_contrast": {"p": 0.5,  # probability of the operation
-                            "brightness": 0.2,  # additive shift range, fraction of 255
-                            "contrast": 0.3},  # multiplicative range: factor in [1-c, 1+c]
-    "gamma": {"p": 0.3,  # probability
-              "range": [0.7, 1.5]},  # gamma exponent range (on [0, 1] intensities)
-    "hsv": {"p": 0.3,  # probability
-            "hue_deg": 10.0,  # hue shift range +- degrees
-            "saturation": 0.3,  # saturation factor in [1-s, 1+s]
-            "value": 0.2},  # value factor in [1-v, 1+v]
-    "clahe": {"p": 0.1,  # probability
-              "clip_limit": [1.0, 4.0],  # CLAHE clip limit range
-              "tile": 8},  # tiles per side
-    "blur": {"p": 0.2,  # probability of a Gaussian blur
-             "sigma": [0.3, 1.5]},  # sigma range in pixels
-    "motion_blur": {"p": 0.2,  # probability of a linear motion blur
-                    "max_kernel": 7},  # longest kernel in pixels (odd)
-    "noise": {"p": 0.3,  # probability of additive Gaussian noise
-              "sigma": [2.0, 10.0]},  # standard deviation range on the 0-255 scale
-    "jpeg": {"p": 0.2,  # probability of a JPEG round trip
-             "quality": [40, 95]},  # JPEG quality range
+    "brightness_contrast": {
+        "p": 0.5,  # probability of the operation
+        "brightness": 0.2,  # additive shift range, fraction of 255
+        "contrast": 0.3,
+    },  # multiplicative range: factor in [1-c, 1+c]
+    "gamma": {
+        "p": 0.3,  # probability
+        "range": [0.7, 1.5],
+    },  # gamma exponent range (on [0, 1] intensities)
+    "hsv": {
+        "p": 0.3,  # probability
+        "hue_deg": 10.0,  # hue shift range +- degrees
+        "saturation": 0.3,  # saturation factor in [1-s, 1+s]
+        "value": 0.2,
+    },  # value factor in [1-v, 1+v]
+    "clahe": {
+        "p": 0.1,  # probability
+        "clip_limit": [1.0, 4.0],  # CLAHE clip limit range
+        "tile": 8,
+    },  # tiles per side
+    "blur": {
+        "p": 0.2,  # probability of a Gaussian blur
+        "sigma": [0.3, 1.5],
+    },  # sigma range in pixels
+    "motion_blur": {
+        "p": 0.2,  # probability of a linear motion blur
+        "max_kernel": 7,
+    },  # longest kernel in pixels (odd)
+    "noise": {
+        "p": 0.3,  # probability of additive Gaussian noise
+        "sigma": [2.0, 10.0],
+    },  # standard deviation range on the 0-255 scale
+    "jpeg": {
+        "p": 0.2,  # probability of a JPEG round trip
+        "quality": [40, 95],
+    },  # JPEG quality range
 }
 
 
@@ -61,14 +77,18 @@ def photometric_augment(image: np.ndarray, rng: np.random.Generator, conf: dict 
     if fire("hsv"):
         c = conf["hsv"]
         hsv = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2HSV).astype(np.float32)
-        hsv[..., 0] = (hsv[..., 0] + rng.uniform(-1, 1) * float(c["hue_deg"]) / 2.0) % 180.0  # OpenCV hue is deg/2
+        hsv[..., 0] = (
+            hsv[..., 0] + rng.uniform(-1, 1) * float(c["hue_deg"]) / 2.0
+        ) % 180.0  # OpenCV hue is deg/2
         hsv[..., 1] *= 1.0 + rng.uniform(-1, 1) * float(c["saturation"])
         hsv[..., 2] *= 1.0 + rng.uniform(-1, 1) * float(c["value"])
         hsv[..., 1:] = np.clip(hsv[..., 1:], 0, 255)
         img = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB).astype(np.float32)
     if fire("clahe"):
         c = conf["clahe"]
-        clahe = cv2.createCLAHE(clipLimit=_u(rng, c["clip_limit"]), tileGridSize=(int(c["tile"]), int(c["tile"])))
+        clahe = cv2.createCLAHE(
+            clipLimit=_u(rng, c["clip_limit"]), tileGridSize=(int(c["tile"]), int(c["tile"]))
+        )
         lab = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2LAB)
         lab[..., 0] = clahe.apply(lab[..., 0])
         img = cv2.cvtColor(lab, cv2.COLOR_LAB2RGB).astype(np.float32)

@@ -26,9 +26,9 @@ from typing import Iterable
 
 import numpy as np
 
-from forestbench.conventions import cv_to_ned
-from forestbench.errors import CacheExistsError, InputError
-from forestbench.textio import read_number_rows
+from forestbench.core.conventions import cv_to_ned
+from forestbench.core.errors import CacheExistsError, InputError
+from forestbench.core.textio import read_number_rows
 
 from .frames import Trajectory, png_size_wh
 from .pairset import build_pairset
@@ -36,11 +36,38 @@ from .pairset import build_pairset
 logger = logging.getLogger(__name__)
 
 #: Keys tried, in order, for the rectified left (cam2) intrinsics.
-LEFT_K_KEYS = ("K1", "K_1", "M1", "cameraMatrix1", "camera_matrix_1", "camera_matrix_left", "K_left", "left_K",
-               "K_cam2", "cam2_K", "IntrinsicMatrix1", "P1", "K", "camera_matrix", "cameraMatrix")
+LEFT_K_KEYS = (
+    "K1",
+    "K_1",
+    "M1",
+    "cameraMatrix1",
+    "camera_matrix_1",
+    "camera_matrix_left",
+    "K_left",
+    "left_K",
+    "K_cam2",
+    "cam2_K",
+    "IntrinsicMatrix1",
+    "P1",
+    "K",
+    "camera_matrix",
+    "cameraMatrix",
+)
 #: Keys tried for the right (cam3) intrinsics.
-RIGHT_K_KEYS = ("K2", "K_2", "M2", "cameraMatrix2", "camera_matrix_2", "camera_matrix_right", "K_right",
-                "right_K", "K_cam3", "cam3_K", "IntrinsicMatrix2", "P2")
+RIGHT_K_KEYS = (
+    "K2",
+    "K_2",
+    "M2",
+    "cameraMatrix2",
+    "camera_matrix_2",
+    "camera_matrix_right",
+    "K_right",
+    "right_K",
+    "K_cam3",
+    "cam3_K",
+    "IntrinsicMatrix2",
+    "P2",
+)
 #: Keys tried for the stereo translation (a 3-vector, metres or millimetres) or the baseline (scalar).
 BASELINE_KEYS = ("T", "TranslationOfCamera2", "translation", "t", "baseline", "Baseline")
 CAMERA_FOLDERS = {"left": "images_cam2_", "right": "images_cam3_"}
@@ -71,8 +98,9 @@ def _load_yaml_any(path: Path) -> dict:
         data = yaml.safe_load(cleaned)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
-        raise InputError(f"unreadable YAML ({getattr(exc, 'problem', exc)})", path,
-                         None if mark is None else mark.line + 1) from None
+        raise InputError(
+            f"unreadable YAML ({getattr(exc, 'problem', exc)})", path, None if mark is None else mark.line + 1
+        ) from None
     if not isinstance(data, dict):
         raise InputError("calibration YAML holds no mapping of keys", path)
     return data
@@ -162,7 +190,9 @@ def _to_K(arr: np.ndarray, path: Path, key: str) -> np.ndarray:
     else:
         raise InputError("not an intrinsic matrix (no (0, 0, 1) row or column)", path, key=key)
     if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.isfinite(K).all():
-        raise InputError(f"intrinsics with non-positive or non-finite focal length: {K.tolist()}", path, key=key)
+        raise InputError(
+            f"intrinsics with non-positive or non-finite focal length: {K.tolist()}", path, key=key
+        )
     return K
 
 
@@ -178,8 +208,11 @@ def read_stereo_yaml(path: str | Path) -> dict:
     key, val = _find(flat, LEFT_K_KEYS)
     arr = None if val is None else _as_array(val)
     if arr is None:
-        raise InputError(f"no left-camera intrinsics found; expected one of the keys {list(LEFT_K_KEYS)} "
-                         f"(found keys {sorted(flat)[:20]})", path)
+        raise InputError(
+            f"no left-camera intrinsics found; expected one of the keys {list(LEFT_K_KEYS)} "
+            f"(found keys {sorted(flat)[:20]})",
+            path,
+        )
     K_left = _to_K(arr, path, key)
     rkey, rval = _find(flat, RIGHT_K_KEYS)
     K_right = _to_K(_as_array(rval), path, rkey) if rval is not None and _as_array(rval) is not None else None
@@ -237,12 +270,19 @@ def _check_one_image_per_line(images: list[Path], n_lines: int, img_dir: Path, g
     if images and all(p.stem.isdigit() for p in images):
         gap = next((k for k, p in enumerate(images) if int(p.stem) != k), None)
         if gap is not None and gap < n_lines:
-            raise InputError(f"image {gap:06d}{images[0].suffix} missing in {img_dir.name}/ for ground-truth "
-                             f"line {gap + 1} (images are numbered in frame order from 000000)", gt_path, gap + 1)
+            raise InputError(
+                f"image {gap:06d}{images[0].suffix} missing in {img_dir.name}/ for ground-truth "
+                f"line {gap + 1} (images are numbered in frame order from 000000)",
+                gt_path,
+                gap + 1,
+            )
     if len(images) != n_lines:
-        raise InputError(f"{n_lines} ground-truth lines but {len(images)} images in {img_dir.name}/; "
-                         f"expected one line per left image", gt_path,
-                         n_lines + 1 if n_lines < len(images) else None)
+        raise InputError(
+            f"{n_lines} ground-truth lines but {len(images)} images in {img_dir.name}/; "
+            f"expected one line per left image",
+            gt_path,
+            n_lines + 1 if n_lines < len(images) else None,
+        )
 
 
 def read_times(seq: Path, n: int) -> np.ndarray | None:
@@ -252,27 +292,36 @@ def read_times(seq: Path, n: int) -> np.ndarray | None:
     else ``times_XX.txt`` (first number of each line, seconds). InputError naming the file and line for a
     non-number, a line count other than ``n`` (one per image) or a time not after the one before.
     """
-    for pattern, columns in (("timestampSecNanoSec_*.txt", (2,)), ("times_*.txt", tuple(range(1, 17)))):
+    for pattern, columns in (("timestampSecNanoSec_*.txt", (2,)), ("times_*.txt", tuple(range(1, 17)))):  # noqa: B007
         hits = sorted(seq.glob(pattern))
         if hits:
             break
     else:
         return None
     path = hits[0]
-    rows, linenos = read_number_rows(path, columns, "time in seconds first" if len(columns) > 1 else "sec nsec",
-                                     "timestamp file")
+    rows, linenos = read_number_rows(
+        path, columns, "time in seconds first" if len(columns) > 1 else "sec nsec", "timestamp file"
+    )
     t = rows[:, 0] + (rows[:, 1] * 1e-9 if len(columns) == 1 else 0.0)
     if len(t) < n:
-        raise InputError(f"{len(t)} timestamps for {n} images; expected one line per image", path,
-                         linenos[-1] + 1)
+        raise InputError(
+            f"{len(t)} timestamps for {n} images; expected one line per image", path, linenos[-1] + 1
+        )
     if len(t) > n:
-        raise InputError(f"{len(t)} timestamps for {n} images; expected one line per image (first extra line)",
-                         path, linenos[n])
+        raise InputError(
+            f"{len(t)} timestamps for {n} images; expected one line per image (first extra line)",
+            path,
+            linenos[n],
+        )
     back = np.flatnonzero(np.diff(t) <= 0)
     if len(back):
         k = int(back[0]) + 1
-        raise InputError(f"timestamp {t[k]:.9f} s is not after the previous line's {t[k - 1]:.9f} s; "
-                         f"expected increasing times", path, linenos[k])
+        raise InputError(
+            f"timestamp {t[k]:.9f} s is not after the previous line's {t[k - 1]:.9f} s; "
+            f"expected increasing times",
+            path,
+            linenos[k],
+        )
     return t
 
 
@@ -297,8 +346,9 @@ def read_sequence(seq_dir: str | Path, camera: str = "left") -> Trajectory:
     K = calib["K_left"]
     if camera == "right":
         if calib["baseline_m"] is None:
-            raise InputError("the right camera needs the stereo baseline (key T or P2) in the calibration YAML",
-                             seq)
+            raise InputError(
+                "the right camera needs the stereo baseline (key T or P2) in the calibration YAML", seq
+            )
         T_l2r = np.eye(4)
         T_l2r[0, 3] = calib["baseline_m"]  # right camera centre at +baseline along the left x axis
         T_c2w = T_c2w @ T_l2r
@@ -311,12 +361,27 @@ def read_sequence(seq_dir: str | Path, camera: str = "left") -> Trajectory:
             if len(r_images) == len(images):
                 right = r_images
             else:
-                logger.warning("%s: %d right images for %d left images; stereo disabled", rdirs[0],
-                               len(r_images), len(images))
-    return Trajectory(root=seq, name=seq.name, image_paths=images, depth_paths=None, T_c2w_ned=cv_to_ned(T_c2w),
-                      T_c2w=T_c2w, K=K, size_wh=png_size_wh(images[0]), camera=camera,
-                      frame_ids=[p.stem for p in images], image_right_paths=right,
-                      timestamps=read_times(seq, len(images)), dataset="finnforest")
+                logger.warning(
+                    "%s: %d right images for %d left images; stereo disabled",
+                    rdirs[0],
+                    len(r_images),
+                    len(images),
+                )
+    return Trajectory(
+        root=seq,
+        name=seq.name,
+        image_paths=images,
+        depth_paths=None,
+        T_c2w_ned=cv_to_ned(T_c2w),
+        T_c2w=T_c2w,
+        K=K,
+        size_wh=png_size_wh(images[0]),
+        camera=camera,
+        frame_ids=[p.stem for p in images],
+        image_right_paths=right,
+        timestamps=read_times(seq, len(images)),
+        dataset="finnforest",
+    )
 
 
 def find_sequences(root: str | Path, sequences: Iterable[str] | None = None) -> list[Path]:
@@ -339,15 +404,36 @@ def find_sequences(root: str | Path, sequences: Iterable[str] | None = None) -> 
     return found
 
 
-def build_finnforest_pairset(root: str | Path, out: str | Path, sequences: Iterable[str] | None = None,
-                             camera: str = "left", stride: int = 1, max_gap: int | None = None,
-                             overwrite: bool = False, progress: bool = True) -> Path:
+def build_finnforest_pairset(
+    root: str | Path,
+    out: str | Path,
+    sequences: Iterable[str] | None = None,
+    camera: str = "left",
+    stride: int = 1,
+    max_gap: int | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
     """Build a FinnForest pair set (no depth, overlap NaN); returns ``out``."""
     if Path(out).exists() and not overwrite:
         raise CacheExistsError(f"{out} exists; pass --overwrite to replace it")
     root = Path(root)
     seqs = [read_sequence(d, camera=camera) for d in find_sequences(root, sequences)]
-    config = {"root_name": root.resolve().name, "sequences": [s.name for s in seqs], "camera": camera,
-              "stride": stride, "max_gap": max_gap}
-    return build_pairset(seqs, out, dataset="finnforest", source_root=root, config=config, stride=stride,
-                         max_gap=max_gap, overwrite=overwrite, progress=progress)
+    config = {
+        "root_name": root.resolve().name,
+        "sequences": [s.name for s in seqs],
+        "camera": camera,
+        "stride": stride,
+        "max_gap": max_gap,
+    }
+    return build_pairset(
+        seqs,
+        out,
+        dataset="finnforest",
+        source_root=root,
+        config=config,
+        stride=stride,
+        max_gap=max_gap,
+        overwrite=overwrite,
+        progress=progress,
+    )

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from forestbench.conventions import DEPTH_DTYPE
-from forestbench.errors import InputError
-from forestbench.textio import QUAT_NORM_TOL, read_pose7_file
+from forestbench.core.conventions import DEPTH_DTYPE
+from forestbench.core.errors import InputError
+from forestbench.core.textio import QUAT_NORM_TOL, read_pose7_file
 
 #: Depth above this (metres) is sky or "infinitely far" and is treated as invalid.
 SKY_DEPTH_M = 1000.0
@@ -62,9 +62,15 @@ class Trajectory:
             return None if x is None else x[:n]
 
         return dataclasses.replace(
-            self, image_paths=self.image_paths[:n], depth_paths=head(self.depth_paths),
-            T_c2w_ned=self.T_c2w_ned[:n], T_c2w=self.T_c2w[:n], frame_ids=self.frame_ids[:n],
-            image_right_paths=head(self.image_right_paths), timestamps=head(self.timestamps))
+            self,
+            image_paths=self.image_paths[:n],
+            depth_paths=head(self.depth_paths),
+            T_c2w_ned=self.T_c2w_ned[:n],
+            T_c2w=self.T_c2w[:n],
+            frame_ids=self.frame_ids[:n],
+            image_right_paths=head(self.image_right_paths),
+            timestamps=head(self.timestamps),
+        )
 
     def frame_name(self, i: int) -> str:
         """Name of frame i, e.g. "seasonsforest/Easy/P011/000123"."""
@@ -86,8 +92,9 @@ def read_pose_file(path: str | Path) -> np.ndarray:
 _NPY_HEADER_LOCK = threading.Lock()
 
 
-def read_depth(path: str | Path, expected_shape: tuple[int, int] | None = None,
-               sky_m: float = SKY_DEPTH_M) -> np.ndarray:
+def read_depth(
+    path: str | Path, expected_shape: tuple[int, int] | None = None, sky_m: float = SKY_DEPTH_M
+) -> np.ndarray:
     """Read a TartanAir depth .npy: (H, W) float32 metres with NaN where <= 0, non-finite or > sky_m."""
     path = Path(path)
     try:
@@ -102,7 +109,9 @@ def read_depth(path: str | Path, expected_shape: tuple[int, int] | None = None,
     if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
         raise InputError(f"expected a 2-D numeric depth array, found shape {d.shape} dtype {d.dtype}", path)
     if expected_shape is not None and tuple(d.shape) != tuple(expected_shape):
-        raise InputError(f"depth has shape {d.shape}, expected {tuple(expected_shape)} (H, W of the image)", path)
+        raise InputError(
+            f"depth has shape {d.shape}, expected {tuple(expected_shape)} (H, W of the image)", path
+        )
     d = d.astype(DEPTH_DTYPE, copy=True)
     with np.errstate(invalid="ignore"):
         bad = ~np.isfinite(d) | (d <= 0) | (d > sky_m)

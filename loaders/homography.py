@@ -19,8 +19,8 @@ from typing import Sequence
 
 import numpy as np
 
-from forestbench.errors import ConfigError, InputError
-from forestbench.registry import merge_config
+from forestbench.core.errors import ConfigError, InputError
+from forestbench.core.registry import merge_config
 
 from .augment import photometric_augment
 from .frames import read_image
@@ -55,8 +55,13 @@ def list_images(root: str | Path, recursive: bool = True) -> list[Path]:
         raise InputError("image folder does not exist", path=root)
     it = root.rglob("*") if recursive else root.iterdir()
     # depth / mask PNGs of TartanAir-style trees are not photographs
-    files = sorted(p for p in it if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
-                   and not any(_not_photo(part) for part in p.relative_to(root).parts[:-1]))
+    files = sorted(
+        p
+        for p in it
+        if p.suffix.lower() in IMAGE_SUFFIXES
+        and p.is_file()
+        and not any(_not_photo(part) for part in p.relative_to(root).parts[:-1])
+    )
     if not files:
         raise InputError(f"no images ({', '.join(IMAGE_SUFFIXES)}) found", path=root)
     return files
@@ -67,7 +72,9 @@ def _not_photo(folder: str) -> bool:
     return f.startswith(("depth", "seg_", "flow")) or "mask" in f
 
 
-def split_sequences(root, names, *, key: str = "data.val_sequences", need_rest: bool = True) -> tuple[list, list]:
+def split_sequences(
+    root, names, *, key: str = "data.val_sequences", need_rest: bool = True
+) -> tuple[list, list]:
     """(training images, validation images) of the images under ``root``: an image is held out when
     its folder path (relative to root) contains the parts of one of ``names`` as a contiguous run.
 
@@ -85,7 +92,7 @@ def split_sequences(root, names, *, key: str = "data.val_sequences", need_rest: 
         raise ConfigError(f"{key}: empty name in {list(names)}")
 
     def holds(folder: tuple, w: tuple) -> bool:
-        return any(folder[k:k + len(w)] == w for k in range(len(folder) - len(w) + 1))
+        return any(folder[k : k + len(w)] == w for k in range(len(folder) - len(w) + 1))
 
     folders = [p.relative_to(root).parts[:-1] for p in images]
     hit = [[holds(f, w) for w in wanted] for f in folders]
@@ -105,7 +112,9 @@ def _rotation(a: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def sample_quads(rng: np.random.Generator, image_wh: Sequence[int], conf: dict) -> tuple[np.ndarray, np.ndarray]:
+def sample_quads(
+    rng: np.random.Generator, image_wh: Sequence[int], conf: dict
+) -> tuple[np.ndarray, np.ndarray]:
     """Corners (4, 2) in source-image pixels of patch 0 and of patch 1 (order TL, TR, BR, BL).
 
     Patch 1's quad is patch 0's rectangle zoomed by 2**u (|u| <= d*max_scale), rotated by
@@ -148,8 +157,9 @@ def patch_homography(quad: np.ndarray, patch_wh: Sequence[int]) -> np.ndarray:
     return cv2.getPerspectiveTransform(quad.astype(np.float32), dst.astype(np.float32)).astype(np.float64)
 
 
-def make_pair(image: np.ndarray, rng: np.random.Generator, conf: dict | None = None,
-              source: str = "") -> HomographyPair:
+def make_pair(
+    image: np.ndarray, rng: np.random.Generator, conf: dict | None = None, source: str = ""
+) -> HomographyPair:
     """Cut a homography pair from an RGB image (H, W, 3) uint8."""
     import cv2
 
@@ -173,8 +183,15 @@ class HomographyPairs:
     independently when ``augment_conf`` is given.
     """
 
-    def __init__(self, images: Sequence[str | Path], conf: dict | None = None, *, seed: int = 0,
-                 augment_conf: dict | None = None, length: int | None = None):
+    def __init__(
+        self,
+        images: Sequence[str | Path],
+        conf: dict | None = None,
+        *,
+        seed: int = 0,
+        augment_conf: dict | None = None,
+        length: int | None = None,
+    ):
         self.images = [Path(p) for p in images]
         if not self.images:
             raise InputError("no images given for homography pairs")

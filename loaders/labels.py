@@ -38,9 +38,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from forestbench.conventions import IGNORED, INDEX_DTYPE, UNMATCHED, inv_T
-from forestbench.geometry import (MIN_Z, inside_image, project, sample_depth, sample_image, transform, unproject,
-                                  warp_homography)
+from forestbench.core.conventions import IGNORED, INDEX_DTYPE, UNMATCHED, inv_T
+from forestbench.core.geometry import (
+    MIN_Z,
+    inside_image,
+    project,
+    sample_depth,
+    sample_image,
+    transform,
+    unproject,
+    warp_homography,
+)
 
 from .frames import SKY_DEPTH_M
 
@@ -63,11 +71,15 @@ def clean_depth(depth) -> np.ndarray | None:
     # NaN counts as bad, so equal counts mean every bad pixel is NaN already (PairSet.depth's maps).
     if depth.dtype.kind == "f" and np.count_nonzero(bad) == np.count_nonzero(np.isnan(depth)):
         return depth
-    return np.where(bad, np.float32(np.nan), depth).astype(depth.dtype if depth.dtype.kind == "f" else np.float32)
+    return np.where(bad, np.float32(np.nan), depth).astype(
+        depth.dtype if depth.dtype.kind == "f" else np.float32
+    )
 
 
 #: float16 bit patterns: the sky cut-off (exactly representable), the magnitude mask, +inf.
-_F16_SKY = int(np.float16(SKY_DEPTH_M).view(np.uint16)) if float(np.float16(SKY_DEPTH_M)) == SKY_DEPTH_M else None
+_F16_SKY = (
+    int(np.float16(SKY_DEPTH_M).view(np.uint16)) if float(np.float16(SKY_DEPTH_M)) == SKY_DEPTH_M else None
+)
 _F16_MAG, _F16_INF = 0x7FFF, 0x7C00
 
 
@@ -155,9 +167,12 @@ class FrameReprojection:
     size1_wh: tuple[int, int]
 
     def is_for(self, frame0: DepthFrame, K1, T_0to1, size1_wh) -> bool:
-        return (frame0 is self.frame0 and tuple(size1_wh) == self.size1_wh
-                and np.array_equal(np.asarray(K1, np.float64), self.K1)
-                and np.array_equal(np.asarray(T_0to1, np.float64), self.T_0to1))
+        return (
+            frame0 is self.frame0
+            and tuple(size1_wh) == self.size1_wh
+            and np.array_equal(np.asarray(K1, np.float64), self.K1)
+            and np.array_equal(np.asarray(T_0to1, np.float64), self.T_0to1)
+        )
 
 
 def reproject_frame(frame0: DepthFrame, K1, T_0to1, size1_wh) -> FrameReprojection:
@@ -170,7 +185,9 @@ def reproject_frame(frame0: DepthFrame, K1, T_0to1, size1_wh) -> FrameReprojecti
     return FrameReprojection(frame0, proj, z1, visible, K1, T_0to1, size1_wh)
 
 
-def _reproject_frame(frame0: DepthFrame, K1, T_0to1, depth1, size1_wh, occlusion, occlusion_rel_tol, reprojection=None):
+def _reproject_frame(
+    frame0: DepthFrame, K1, T_0to1, depth1, size1_wh, occlusion, occlusion_rel_tol, reprojection=None
+):
     """Return (proj (N,2) with NaN where undefined, valid (N,) depth-0 valid, visible (N,)) of frame0's
     keypoints in image 1; depth1 must be cleaned (or None). reprojection: :func:`reproject_frame`'s
     result for these K1, T_0to1 and size, when the caller has it."""
@@ -188,19 +205,32 @@ def _reproject_frame(frame0: DepthFrame, K1, T_0to1, depth1, size1_wh, occlusion
     return proj, frame0.valid, visible
 
 
-def _reproject_depth(kpts0, depth0, K0, K1, T_0to1, depth1, size1_wh, occlusion, occlusion_rel_tol, clean=True):
+def _reproject_depth(
+    kpts0, depth0, K0, K1, T_0to1, depth1, size1_wh, occlusion, occlusion_rel_tol, clean=True
+):
     """Return (proj (N,2) with NaN where undefined, valid (N,) depth-0 valid, visible (N,)).
 
     clean=False skips clean_depth for callers whose depth is already NaN-masked (the builder).
     """
     if clean:
         depth0, depth1 = clean_depth(depth0), clean_depth(depth1)
-    return _reproject_frame(DepthFrame(kpts0, depth0, K0, clean=False), K1, T_0to1, depth1, size1_wh, occlusion,
-                            occlusion_rel_tol)
+    return _reproject_frame(
+        DepthFrame(kpts0, depth0, K0, clean=False), K1, T_0to1, depth1, size1_wh, occlusion, occlusion_rel_tol
+    )
 
 
-def project_with_depth(kpts0, depth0, K0, K1, T_0to1, depth1=None, *, size1_wh=None, occlusion=True,
-                       occlusion_rel_tol: float = 0.1) -> np.ndarray:
+def project_with_depth(
+    kpts0,
+    depth0,
+    K0,
+    K1,
+    T_0to1,
+    depth1=None,
+    *,
+    size1_wh=None,
+    occlusion=True,
+    occlusion_rel_tol: float = 0.1,
+) -> np.ndarray:
     """Reproject image-0 keypoints into image 1 with depth 0 and the relative pose.
 
     kpts0: (N, 2); depth0 (H0, W0) metres NaN invalid; K0, K1 (3, 3); T_0to1 (4, 4);
@@ -208,15 +238,23 @@ def project_with_depth(kpts0, depth0, K0, K1, T_0to1, depth1=None, *, size1_wh=N
     ``size1_wh``, else depth1's, else depth0's. Returns (N, 2) float64 with NaN rows where
     there is no valid depth, the point leaves image 1, is behind it, or is occluded.
     """
-    proj, _, visible = _reproject_depth(kpts0, depth0, K0, K1, T_0to1, depth1, size1_wh, occlusion,
-                                        occlusion_rel_tol)
+    proj, _, visible = _reproject_depth(
+        kpts0, depth0, K0, K1, T_0to1, depth1, size1_wh, occlusion, occlusion_rel_tol
+    )
     proj = proj.copy()
     proj[~visible] = np.nan
     return proj
 
 
-def project_frame(frame0: DepthFrame, K1, T_0to1, *, index=None, size1_wh=None,
-                  reprojection: FrameReprojection | None = None) -> np.ndarray:
+def project_frame(
+    frame0: DepthFrame,
+    K1,
+    T_0to1,
+    *,
+    index=None,
+    size1_wh=None,
+    reprojection: FrameReprojection | None = None,
+) -> np.ndarray:
     """:func:`project_with_depth` without the occlusion test, from a frame's cached unprojection.
 
     Equals ``project_with_depth(frame0.kpts[index], depth0, frame0.K, K1, T_0to1,
@@ -225,7 +263,11 @@ def project_frame(frame0: DepthFrame, K1, T_0to1, *, index=None, size1_wh=None,
     reprojection: frame0's :func:`reproject_frame` for the same K1, T_0to1 and size, when the
     caller has it (its rows at ``index``).
     """
-    if reprojection is not None and size1_wh is not None and reprojection.is_for(frame0, K1, T_0to1, size1_wh):
+    if (
+        reprojection is not None
+        and size1_wh is not None
+        and reprojection.is_for(frame0, K1, T_0to1, size1_wh)
+    ):
         proj, visible = reprojection.proj, reprojection.visible
         if index is not None:
             proj, visible = proj[index], visible[index]
@@ -236,31 +278,46 @@ def project_frame(frame0: DepthFrame, K1, T_0to1, *, index=None, size1_wh=None,
     return proj
 
 
-def reprojection_errors(kpts0, kpts1, depth0, K0, K1, T_0to1, depth1=None, *, occlusion=True,
-                        occlusion_rel_tol: float = 0.1) -> np.ndarray:
+def reprojection_errors(
+    kpts0, kpts1, depth0, K0, K1, T_0to1, depth1=None, *, occlusion=True, occlusion_rel_tol: float = 0.1
+) -> np.ndarray:
     """Per-match reprojection error in pixels of image 1.
 
     kpts0, kpts1: (M, 2) matched points. Returns (M,) float64: |proj(kpts0) - kpts1|, NaN
     where the projection is undefined (see :func:`project_with_depth`), so callers choose
     whether such matches count as wrong or are skipped.
     """
-    proj = project_with_depth(kpts0, depth0, K0, K1, T_0to1, depth1, occlusion=occlusion,
-                              occlusion_rel_tol=occlusion_rel_tol)
+    proj = project_with_depth(
+        kpts0, depth0, K0, K1, T_0to1, depth1, occlusion=occlusion, occlusion_rel_tol=occlusion_rel_tol
+    )
     return np.linalg.norm(proj - np.asarray(kpts1, dtype=np.float64).reshape(-1, 2), axis=1)
 
 
 # --------------------------------------------------------------------------------------------
 # Assignment (shared by depth and homography labels)
 # --------------------------------------------------------------------------------------------
-def assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid1, *, pos_th_px: float = 3.0,
-                  neg_th_px: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
+def assign_labels(
+    kpts0,
+    kpts1,
+    proj0,
+    proj1,
+    visible0,
+    visible1,
+    valid0,
+    valid1,
+    *,
+    pos_th_px: float = 3.0,
+    neg_th_px: float = 5.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Mutual-nearest assignment given both reprojections.
 
     kpts0 (N0, 2), kpts1 (N1, 2): keypoints; proj0 (N0, 2): kpts0 in image 1 (NaN undefined);
     proj1 (N1, 2): kpts1 in image 0; visible*/valid* (N*,) bool. Returns (matches0 (N0,),
     matches1 (N1,)) int64 with -1 / -2 as described in the module docstring.
     """
-    return _assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid1, pos_th_px, neg_th_px)
+    return _assign_labels(
+        kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid1, pos_th_px, neg_th_px
+    )
 
 
 #: Neighbours per reprojected keypoint fetched by the labels' one bounded k-NN search; a row
@@ -268,8 +325,22 @@ def assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid1
 LABEL_KNN = 8
 
 
-def _assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid1, pos_th_px, neg_th_px,
-                   tree_k0=None, tree_k1=None, unmatched1: bool = True, knn: int = LABEL_KNN):
+def _assign_labels(
+    kpts0,
+    kpts1,
+    proj0,
+    proj1,
+    visible0,
+    visible1,
+    valid0,
+    valid1,
+    pos_th_px,
+    neg_th_px,
+    tree_k0=None,
+    tree_k1=None,
+    unmatched1: bool = True,
+    knn: int = LABEL_KNN,
+):
     """:func:`assign_labels`; tree_k0/tree_k1: KD-trees of kpts0/kpts1 when the caller has them;
     unmatched1=False leaves matches1's unmatched (-1) entries at -2 (for callers that use matches0 only).
 
@@ -331,7 +402,9 @@ def _assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid
     ex0 = np.flatnonzero(exhaustive)
     ex1 = np.flatnonzero(vis1)
     if len(ex0) and len(ex1):
-        pairs = cKDTree(proj0[ex0]).sparse_distance_matrix(cKDTree(kpts1[ex1]), pos_th_px, output_type="ndarray")
+        pairs = cKDTree(proj0[ex0]).sparse_distance_matrix(
+            cKDTree(kpts1[ex1]), pos_th_px, output_type="ndarray"
+        )
         cand_i = np.concatenate([cand_i, ex0[pairs["i"]]])
         cand_j = np.concatenate([cand_j, ex1[pairs["j"]]])
     if len(cand_i) == 0:
@@ -340,7 +413,7 @@ def _assign_labels(kpts0, kpts1, proj0, proj1, visible0, visible1, valid0, valid
     d0 = np.sum((proj0[i] - kpts1[j]) ** 2, axis=1)
     d1 = np.sum((kpts0[i] - proj1[j]) ** 2, axis=1)
     dist = np.maximum(d0, d1)
-    keep = dist < pos_th_px ** 2
+    keep = dist < pos_th_px**2
     i, j, dist = i[keep], j[keep], dist[keep]
     if len(i) == 0:
         return m0, m1
@@ -369,9 +442,23 @@ def _argmin_per_key(key, other, dist, n):
 # --------------------------------------------------------------------------------------------
 # Public labelers
 # --------------------------------------------------------------------------------------------
-def label_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_0to1, *, image0=None, image1=None, pos_th_px: float = 3.0,
-                neg_th_px: float = 5.0, occlusion: bool = True, occlusion_rel_tol: float = 0.1,
-                colour_th: float | None = 10.0) -> tuple[np.ndarray, np.ndarray]:
+def label_depth(
+    kpts0,
+    kpts1,
+    depth0,
+    depth1,
+    K0,
+    K1,
+    T_0to1,
+    *,
+    image0=None,
+    image1=None,
+    pos_th_px: float = 3.0,
+    neg_th_px: float = 5.0,
+    occlusion: bool = True,
+    occlusion_rel_tol: float = 0.1,
+    colour_th: float | None = 10.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Depth-projected, colour-filtered labels for one pair.
 
     kpts0 (N0, 2), kpts1 (N1, 2) pixels; depth0 (H0, W0), depth1 (H1, W1) metres, NaN invalid;
@@ -381,16 +468,35 @@ def label_depth(kpts0, kpts1, depth0, depth1, K0, K1, T_0to1, *, image0=None, im
     """
     depth0 = clean_depth(depth0)
     depth1 = clean_depth(depth1)
-    return label_depth_frames(DepthFrame(kpts0, depth0, K0, clean=False), DepthFrame(kpts1, depth1, K1, clean=False),
-                              T_0to1, image0=image0, image1=image1, pos_th_px=pos_th_px, neg_th_px=neg_th_px,
-                              occlusion=occlusion, occlusion_rel_tol=occlusion_rel_tol, colour_th=colour_th)
+    return label_depth_frames(
+        DepthFrame(kpts0, depth0, K0, clean=False),
+        DepthFrame(kpts1, depth1, K1, clean=False),
+        T_0to1,
+        image0=image0,
+        image1=image1,
+        pos_th_px=pos_th_px,
+        neg_th_px=neg_th_px,
+        occlusion=occlusion,
+        occlusion_rel_tol=occlusion_rel_tol,
+        colour_th=colour_th,
+    )
 
 
-def label_depth_frames(frame0: DepthFrame, frame1: DepthFrame, T_0to1, *, image0=None, image1=None,
-                       pos_th_px: float = 3.0, neg_th_px: float = 5.0, occlusion: bool = True,
-                       occlusion_rel_tol: float = 0.1, colour_th: float | None = 10.0,
-                       matches1: bool = True, reprojection0: FrameReprojection | None = None,
-                       ) -> tuple[np.ndarray, np.ndarray | None]:
+def label_depth_frames(
+    frame0: DepthFrame,
+    frame1: DepthFrame,
+    T_0to1,
+    *,
+    image0=None,
+    image1=None,
+    pos_th_px: float = 3.0,
+    neg_th_px: float = 5.0,
+    occlusion: bool = True,
+    occlusion_rel_tol: float = 0.1,
+    colour_th: float | None = 10.0,
+    matches1: bool = True,
+    reprojection0: FrameReprojection | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """:func:`label_depth` of a pair from its two :class:`DepthFrame` (reusable across pairs).
 
     T_0to1 (4, 4) with X_cam1 = T_0to1 @ X_cam0; image0/image1 (H, W, 3) uint8 RGB for the
@@ -400,20 +506,54 @@ def label_depth_frames(frame0: DepthFrame, frame1: DepthFrame, T_0to1, *, image0
     caller has it (the runner shares it with the reprojection metric); the same labels.
     """
     T_0to1 = np.asarray(T_0to1, dtype=np.float64)
-    proj0, valid0, vis0 = _reproject_frame(frame0, frame1.K, T_0to1, frame1.depth, frame1.size_wh, occlusion,
-                                           occlusion_rel_tol, reprojection0)
-    proj1, valid1, vis1 = _reproject_frame(frame1, frame0.K, inv_T(T_0to1), frame0.depth, frame0.size_wh, occlusion,
-                                           occlusion_rel_tol)
-    m0, m1 = _assign_labels(frame0.kpts, frame1.kpts, proj0, proj1, vis0, vis1, valid0, valid1, pos_th_px,
-                            neg_th_px, tree_k0=frame0.tree, tree_k1=frame1.tree, unmatched1=matches1)
+    proj0, valid0, vis0 = _reproject_frame(
+        frame0, frame1.K, T_0to1, frame1.depth, frame1.size_wh, occlusion, occlusion_rel_tol, reprojection0
+    )
+    proj1, valid1, vis1 = _reproject_frame(
+        frame1, frame0.K, inv_T(T_0to1), frame0.depth, frame0.size_wh, occlusion, occlusion_rel_tol
+    )
+    m0, m1 = _assign_labels(
+        frame0.kpts,
+        frame1.kpts,
+        proj0,
+        proj1,
+        vis0,
+        vis1,
+        valid0,
+        valid1,
+        pos_th_px,
+        neg_th_px,
+        tree_k0=frame0.tree,
+        tree_k1=frame1.tree,
+        unmatched1=matches1,
+    )
     if image0 is not None and image1 is not None and colour_th is not None:
-        colour_filter(m0, m1, frame0.kpts, frame1.kpts, image0, image1, colour_th,
-                      colours0=frame0.colours(image0), colours1=frame1.colours(image1))
+        colour_filter(
+            m0,
+            m1,
+            frame0.kpts,
+            frame1.kpts,
+            image0,
+            image1,
+            colour_th,
+            colours0=frame0.colours(image0),
+            colours1=frame1.colours(image1),
+        )
     return m0, (m1 if matches1 else None)
 
 
-def colour_filter(m0: np.ndarray, m1: np.ndarray, kpts0, kpts1, image0, image1, colour_th: float, *,
-                  colours0: np.ndarray | None = None, colours1: np.ndarray | None = None) -> None:
+def colour_filter(
+    m0: np.ndarray,
+    m1: np.ndarray,
+    kpts0,
+    kpts1,
+    image0,
+    image1,
+    colour_th: float,
+    *,
+    colours0: np.ndarray | None = None,
+    colours1: np.ndarray | None = None,
+) -> None:
     """In place: positives whose RGB (0-255) Euclidean difference exceeds colour_th become -2 on both sides.
 
     colours0/colours1 (optional): ``sample_image`` of image0/image1 at every keypoint, when the
@@ -423,17 +563,24 @@ def colour_filter(m0: np.ndarray, m1: np.ndarray, kpts0, kpts1, image0, image1, 
     if len(i) == 0:
         return
     j = m0[i]
-    c0 = (sample_image(image0, np.asarray(kpts0, dtype=np.float64).reshape(-1, 2)[i]) if colours0 is None
-          else colours0[i])
-    c1 = (sample_image(image1, np.asarray(kpts1, dtype=np.float64).reshape(-1, 2)[j]) if colours1 is None
-          else colours1[j])
+    c0 = (
+        sample_image(image0, np.asarray(kpts0, dtype=np.float64).reshape(-1, 2)[i])
+        if colours0 is None
+        else colours0[i]
+    )
+    c1 = (
+        sample_image(image1, np.asarray(kpts1, dtype=np.float64).reshape(-1, 2)[j])
+        if colours1 is None
+        else colours1[j]
+    )
     bad = np.linalg.norm(c0 - c1, axis=1) > colour_th
     m0[i[bad]] = IGNORED
     m1[j[bad]] = IGNORED
 
 
-def label_homography(H_0to1, kpts0, kpts1, size0_wh, size1_wh, *, pos_th_px: float = 3.0,
-                     neg_th_px: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
+def label_homography(
+    H_0to1, kpts0, kpts1, size0_wh, size1_wh, *, pos_th_px: float = 3.0, neg_th_px: float = 5.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Labels for a homography pair (pre-training), same assignment as :func:`label_depth`.
 
     H_0to1 (3, 3) maps image-0 pixels to image-1 pixels; kpts0 (N0, 2), kpts1 (N1, 2);
@@ -448,8 +595,18 @@ def label_homography(H_0to1, kpts0, kpts1, size0_wh, size1_wh, *, pos_th_px: flo
     proj1 = warp_homography(np.linalg.inv(H), kpts1)
     vis0 = inside_image(proj0, size1_wh)
     vis1 = inside_image(proj1, size0_wh)
-    return assign_labels(kpts0, kpts1, proj0, proj1, vis0, vis1, np.ones(len(kpts0), bool),
-                         np.ones(len(kpts1), bool), pos_th_px=pos_th_px, neg_th_px=neg_th_px)
+    return assign_labels(
+        kpts0,
+        kpts1,
+        proj0,
+        proj1,
+        vis0,
+        vis1,
+        np.ones(len(kpts0), bool),
+        np.ones(len(kpts1), bool),
+        pos_th_px=pos_th_px,
+        neg_th_px=neg_th_px,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -466,12 +623,21 @@ def corner_keypoints(image, n: int = COLOUR_COST_KEYPOINTS, min_distance_px: int
     import cv2
 
     gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
-    pts = cv2.goodFeaturesToTrack(gray, maxCorners=int(n), qualityLevel=1e-3, minDistance=int(min_distance_px))
+    pts = cv2.goodFeaturesToTrack(
+        gray, maxCorners=int(n), qualityLevel=1e-3, minDistance=int(min_distance_px)
+    )
     return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
 
 
-def colour_filter_cost(ps, *, colour_th: float = 10.0, max_gap: int = COLOUR_COST_MAX_GAP, max_pairs: int = 20,
-                       n_keypoints: int = COLOUR_COST_KEYPOINTS, keypoints=corner_keypoints) -> dict:
+def colour_filter_cost(
+    ps,
+    *,
+    colour_th: float = 10.0,
+    max_gap: int = COLOUR_COST_MAX_GAP,
+    max_pairs: int = 20,
+    n_keypoints: int = COLOUR_COST_KEYPOINTS,
+    keypoints=corner_keypoints,
+) -> dict:
     """Share of the geometrically exact positives (depth + pose + occlusion) that the colour filter
     removes, on up to ``max_pairs`` pairs of a pair set with gap <= ``max_gap``, spread evenly.
 
@@ -490,6 +656,11 @@ def colour_filter_cost(ps, *, colour_th: float = 10.0, max_gap: int = COLOUR_COS
         filtered, _ = ps.label(int(i), k0, k1, colour_th=float(colour_th))
         positives += int((geometric >= 0).sum())
         removed += int(((geometric >= 0) & (filtered < 0)).sum())
-    return {"pairs": int(len(candidates)), "positives": positives, "removed": removed,
-            "fraction": removed / positives if positives else float("nan"), "colour_th": float(colour_th),
-            "max_gap": int(max_gap)}
+    return {
+        "pairs": int(len(candidates)),
+        "positives": positives,
+        "removed": removed,
+        "fraction": removed / positives if positives else float("nan"),
+        "colour_th": float(colour_th),
+        "max_gap": int(max_gap),
+    }

@@ -27,10 +27,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from forestbench.cache import atomic_path, canonical_json, check_header, write_header
-from forestbench.conventions import DEPTH_DTYPE, inv_T, relative_pose_0to1
-from forestbench.errors import ConfigError, ForestbenchError, InputError, SchemaError
-from forestbench.types import View
+from forestbench.core.cache import atomic_path, canonical_json, check_header, write_header
+from forestbench.core.conventions import DEPTH_DTYPE, inv_T, relative_pose_0to1
+from forestbench.core.errors import ConfigError, ForestbenchError, InputError, SchemaError
+from forestbench.core.types import View
 
 from .frames import Trajectory, read_depth, read_image
 from .labels import _reproject_depth, clean_depth, label_depth
@@ -87,8 +87,9 @@ def _check_png(data: bytes, path: Path, size_wh: tuple[int, int] | None) -> tupl
     if len(data) < 12 or data[-8:-4] != b"IEND":
         raise InputError("truncated PNG (no IEND chunk at the end of the file)", path)
     if size_wh is not None and (w, h) != tuple(size_wh):
-        raise InputError(f"image is {w}x{h}, expected {size_wh[0]}x{size_wh[1]} like the rest of its trajectory",
-                         path)
+        raise InputError(
+            f"image is {w}x{h}, expected {size_wh[0]}x{size_wh[1]} like the rest of its trajectory", path
+        )
     return w, h
 
 
@@ -153,12 +154,23 @@ def _check_stored_path(rel: str, where: str) -> None:
     """A stored frame path must stay inside source_root: relative, without ``..``."""
     parts = Path(rel).parts
     if Path(rel).is_absolute() or ".." in parts:
-        raise SchemaError(f"{where}: frame path {rel!r} escapes the dataset root (absolute or with '..'); "
-                          f"rebuild the pair set")
+        raise SchemaError(
+            f"{where}: frame path {rel!r} escapes the dataset root (absolute or with '..'); "
+            f"rebuild the pair set"
+        )
 
 
-def overlap_fraction(depth0, depth1, K0, K1, T_0to1, step: int = OVERLAP_STEP_PX,
-                     occlusion_rel_tol: float = OVERLAP_OCCLUSION_TOL, *, clean: bool = False) -> float:
+def overlap_fraction(
+    depth0,
+    depth1,
+    K0,
+    K1,
+    T_0to1,
+    step: int = OVERLAP_STEP_PX,
+    occlusion_rel_tol: float = OVERLAP_OCCLUSION_TOL,
+    *,
+    clean: bool = False,
+) -> float:
     """Fraction of frame-0 grid pixels (every ``step``-th, both axes) whose depth is valid and that
     reproject inside frame 1 in front of it and pass the occlusion check against depth1.
 
@@ -171,8 +183,18 @@ def overlap_fraction(depth0, depth1, K0, K1, T_0to1, step: int = OVERLAP_STEP_PX
     h, w = depth0.shape
     ys, xs = np.mgrid[0:h:step, 0:w:step]
     grid = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
-    _, _, visible = _reproject_depth(grid, depth0, K0, K1, T_0to1, depth1, (depth1.shape[1], depth1.shape[0]),
-                                     True, occlusion_rel_tol, clean=False)
+    _, _, visible = _reproject_depth(
+        grid,
+        depth0,
+        K0,
+        K1,
+        T_0to1,
+        depth1,
+        (depth1.shape[1], depth1.shape[0]),
+        True,
+        occlusion_rel_tol,
+        clean=False,
+    )
     return float(visible.mean())
 
 
@@ -189,7 +211,9 @@ def rebuild_command(h5, path: str | Path) -> str | None:
     if dataset not in ("tartanair", "finnforest"):
         return None
     args = ["forestbench", "data", "build", dataset, root, "--out", str(path), "--overwrite"]
-    select = ("--scene", conf.get("scenes")) if dataset == "tartanair" else ("--sequence", conf.get("sequences"))
+    select = (
+        ("--scene", conf.get("scenes")) if dataset == "tartanair" else ("--sequence", conf.get("sequences"))
+    )
     for name in select[1] or []:
         args += [select[0], str(name)]
     defaults = {"camera": "left", "stride": 1, "max_gap": None, "min_overlap": None, "depth_dtype": "float16"}
@@ -200,9 +224,20 @@ def rebuild_command(h5, path: str | Path) -> str | None:
     return shlex.join(args)
 
 
-def build_pairset(trajectories: Sequence[Trajectory], out: str | Path, *, dataset: str, source_root: str | Path,
-                  config: dict, stride: int = 1, max_gap: int | None = None, min_overlap: float | None = None,
-                  depth_dtype: str = "float16", overwrite: bool = False, progress: bool = True) -> Path:
+def build_pairset(
+    trajectories: Sequence[Trajectory],
+    out: str | Path,
+    *,
+    dataset: str,
+    source_root: str | Path,
+    config: dict,
+    stride: int = 1,
+    max_gap: int | None = None,
+    min_overlap: float | None = None,
+    depth_dtype: str = "float16",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
     """Write a pair set from trajectories (all frames of each; pairs within a trajectory only).
 
     Pairs are (i, i+g) for every frame i and every gap g of :func:`pair_gaps`; with depth,
@@ -216,15 +251,23 @@ def build_pairset(trajectories: Sequence[Trajectory], out: str | Path, *, datase
     has_depth, size_wh = _check_build_inputs(trajectories, depth_dtype, min_overlap)
     gaps = pair_gaps(stride, max_gap)
     source_root = Path(os.path.abspath(source_root))
-    full_config = {**config, "dataset": dataset, "gaps": gaps, "min_overlap": min_overlap,
-                   "depth_dtype": depth_dtype if has_depth else None, "overlap_step_px": OVERLAP_STEP_PX,
-                   "overlap_occlusion_tol": OVERLAP_OCCLUSION_TOL, "schema_version": SCHEMA_VERSION}
+    full_config = {
+        **config,
+        "dataset": dataset,
+        "gaps": gaps,
+        "min_overlap": min_overlap,
+        "depth_dtype": depth_dtype if has_depth else None,
+        "overlap_step_px": OVERLAP_STEP_PX,
+        "overlap_occlusion_tol": OVERLAP_OCCLUSION_TOL,
+        "schema_version": SCHEMA_VERSION,
+    }
     n_frames = sum(len(t) for t in trajectories)
     with atomic_path(out, overwrite=overwrite) as tmp, h5py.File(tmp, "w") as h5:
         fr = h5.create_group("frames")
         depth_ds = _create_depth_dataset(fr, n_frames, size_wh, depth_dtype) if has_depth else None
-        frames, pairs = _read_frames_and_pairs(trajectories, gaps, source_root, depth_ds, min_overlap,
-                                               f"pair set {Path(out).name}", progress)
+        frames, pairs = _read_frames_and_pairs(
+            trajectories, gaps, source_root, depth_ds, min_overlap, f"pair set {Path(out).name}", progress
+        )
         _write_frames(fr, frames)
         if not pairs["idx"]:
             logger.warning("%s: no pair passed the filters (min_overlap=%s)", out, min_overlap)
@@ -251,7 +294,9 @@ def _check_build_inputs(trajectories, depth_dtype: str, min_overlap) -> tuple[bo
         raise ConfigError("--min-overlap needs depth, and this dataset has none (overlap is NaN)")
     sizes = {tuple(t.size_wh) for t in trajectories}
     if has_depth and len(sizes) > 1:
-        raise InputError(f"trajectories have different image sizes {sorted(sizes)}; the depth array needs one")
+        raise InputError(
+            f"trajectories have different image sizes {sorted(sizes)}; the depth array needs one"
+        )
     return has_depth, (next(iter(sizes)) if has_depth else None)
 
 
@@ -261,16 +306,23 @@ def _create_depth_dataset(fr, n_frames: int, size_wh: tuple[int, int], depth_dty
     # Chunk per frame so a lazy read decompresses exactly one depth map; level 1 gzip with
     # shuffle compresses float16 depth nearly as well as level 9 at a fraction of the time.
     return fr.create_dataset(
-        "depth", (n_frames, h, w), dtype=np.dtype(depth_dtype), chunks=(1, h, w), compression="gzip",
-        compression_opts=1, shuffle=True)
+        "depth",
+        (n_frames, h, w),
+        dtype=np.dtype(depth_dtype),
+        chunks=(1, h, w),
+        compression="gzip",
+        compression_opts=1,
+        shuffle=True,
+    )
 
 
 _FRAME_COLUMNS = ("name", "path", "path_right", "sha1", "group", "K", "T_c2w", "size_wh")
 _PAIR_COLUMNS = ("idx", "T_0to1", "overlap", "gap", "group")
 
 
-def _read_frames_and_pairs(trajectories, gaps, source_root: Path, depth_ds, min_overlap, desc: str,
-                           progress: bool) -> tuple[dict, dict]:
+def _read_frames_and_pairs(
+    trajectories, gaps, source_root: Path, depth_ds, min_overlap, desc: str, progress: bool
+) -> tuple[dict, dict]:
     """Every frame's row (and depth chunk into ``depth_ds``, None without depth) and every pair's row,
     as column lists."""
     from tqdm import tqdm
@@ -281,7 +333,8 @@ def _read_frames_and_pairs(trajectories, gaps, source_root: Path, depth_ds, min_
     offset = 0
     with tqdm(total=len(jobs), desc=desc, unit="frame", disable=not progress) as bar:
         for frame_k, (traj, i, data_sha1, size, d, chunk) in enumerate(
-                _prefetch(jobs, str(depth_ds.dtype) if depth_ds is not None else None)):
+            _prefetch(jobs, str(depth_ds.dtype) if depth_ds is not None else None)
+        ):
             if i == 0:
                 recent: dict[int, np.ndarray] = {}  # local frame index -> depth, for the next pairs' overlap
                 offset = frame_k
@@ -290,8 +343,9 @@ def _read_frames_and_pairs(trajectories, gaps, source_root: Path, depth_ds, min_
                 depth_ds.id.write_direct_chunk((frame_k, 0, 0), chunk, filter_mask=0)
                 # Overlap uses the full-precision depth (float16 rounding moves points < 0.05 %).
                 recent[i] = d
-            _append_pairs_ending_at(pairs, traj, i, offset, gaps, recent if depth_ds is not None else None,
-                                    min_overlap)
+            _append_pairs_ending_at(
+                pairs, traj, i, offset, gaps, recent if depth_ds is not None else None, min_overlap
+            )
             for k in [k for k in recent if k <= i - max(gaps)]:
                 del recent[k]
             bar.update(1)
@@ -310,8 +364,9 @@ def _append_frame(frames: dict, traj: Trajectory, i: int, data_sha1: str, size, 
     frames["size_wh"].append(size)
 
 
-def _append_pairs_ending_at(pairs: dict, traj: Trajectory, i: int, offset: int, gaps, depth: dict | None,
-                            min_overlap) -> None:
+def _append_pairs_ending_at(
+    pairs: dict, traj: Trajectory, i: int, offset: int, gaps, depth: dict | None, min_overlap
+) -> None:
     """The pairs (i - g, i) of one trajectory; ``depth`` (local index -> map) gives their overlap."""
     for g in gaps:
         j0 = i - g
@@ -444,17 +499,21 @@ class PairSet:
         h5 = self._h5
         try:
             self.config = check_header(h5, self.path, KIND, SCHEMA_VERSION)
-        except SchemaError as exc:
+        except SchemaError:
             same_kind = str(h5.attrs.get("kind", "")) == KIND  # then the version differs
             command = rebuild_command(h5, self.path) if same_kind else None
             if command is None:
                 raise
-            raise SchemaError(f"{self.path}: {KIND} schema_version {h5.attrs.get('schema_version')} but this "
-                              f"forestbench reads version {SCHEMA_VERSION}; rebuild it (the file was not modified) "
-                              f"with: {command}") from None
+            raise SchemaError(
+                f"{self.path}: {KIND} schema_version {h5.attrs.get('schema_version')} but this "
+                f"forestbench reads version {SCHEMA_VERSION}; rebuild it (the file was not modified) "
+                f"with: {command}"
+            ) from None
         for key in ("frames/name", "frames/path", "frames/K", "frames/T_c2w", "pairs/idx", "pairs/T_0to1"):
             if key not in h5:
-                raise SchemaError(f"{self.path}: dataset /{key} missing; the file is incomplete or not a pair set")
+                raise SchemaError(
+                    f"{self.path}: dataset /{key} missing; the file is incomplete or not a pair set"
+                )
         self.config_hash = str(h5.attrs["config_hash"])
         self.dataset = str(h5.attrs.get("dataset", ""))
         stored_root = Path(str(h5.attrs.get("source_root", "")))
@@ -462,7 +521,9 @@ class PairSet:
         fr, pr = h5["frames"], h5["pairs"]
         self.frame_names = _read_str(fr["name"])
         self.frame_paths = _read_str(fr["path"])
-        self.frame_paths_right = _read_str(fr["path_right"]) if "path_right" in fr else [""] * len(self.frame_names)
+        self.frame_paths_right = (
+            _read_str(fr["path_right"]) if "path_right" in fr else [""] * len(self.frame_names)
+        )
         for rel in (*self.frame_paths, *self.frame_paths_right):
             _check_stored_path(rel, str(self.path))
         self.frame_sha1 = _read_str(fr["sha1"])
@@ -488,8 +549,20 @@ class PairSet:
             raise IndexError(f"pair {i} out of range for {n} pairs")
         i = int(i) % n
         a, b = (int(x) for x in self.pair_frames[i])
-        return Pair(self, i, a, b, self.frame_names[a], self.frame_names[b], self.K[a], self.K[b],
-                    self.T_0to1[i], float(self.overlap[i]), int(self.gap[i]), self.pair_groups[i])
+        return Pair(
+            self,
+            i,
+            a,
+            b,
+            self.frame_names[a],
+            self.frame_names[b],
+            self.K[a],
+            self.K[b],
+            self.T_0to1[i],
+            float(self.overlap[i]),
+            int(self.gap[i]),
+            self.pair_groups[i],
+        )
 
     def __iter__(self):
         return (self[i] for i in range(len(self)))
@@ -521,8 +594,10 @@ class PairSet:
         return state
 
     def __repr__(self) -> str:
-        return (f"PairSet({str(self.path)!r}, dataset={self.dataset!r}, frames={self.num_frames}, "
-                f"pairs={len(self)}, depth={self.has_depth})")
+        return (
+            f"PairSet({str(self.path)!r}, dataset={self.dataset!r}, frames={self.num_frames}, "
+            f"pairs={len(self)}, depth={self.has_depth})"
+        )
 
     # -- frames --------------------------------------------------------------------------------
     @property
@@ -545,8 +620,11 @@ class PairSet:
         """(H, W, 3) uint8 RGB of a frame, read from source_root."""
         p = self.image_path(frame_idx)
         if not p.is_file():
-            raise InputError(f"image of frame {self.frame_names[frame_idx]!r} missing; if the dataset moved, "
-                             f"open the pair set with source_root=NEW_ROOT", p)
+            raise InputError(
+                f"image of frame {self.frame_names[frame_idx]!r} missing; if the dataset moved, "
+                f"open the pair set with source_root=NEW_ROOT",
+                p,
+            )
         return read_image(p)
 
     def image_right(self, frame_idx: int) -> np.ndarray | None:
@@ -572,9 +650,13 @@ class PairSet:
     def view(self, frame_idx: int, *, with_right: bool = True) -> View:
         """What a baseline consumes for one frame (image, K, depth, image_right, name)."""
         frame_idx = int(frame_idx)
-        return View(image=self.image(frame_idx), K=self.K[frame_idx].copy(), depth=self.depth(frame_idx),
-                    image_right=self.image_right(frame_idx) if with_right else None,
-                    name=self.frame_names[frame_idx])
+        return View(
+            image=self.image(frame_idx),
+            K=self.K[frame_idx].copy(),
+            depth=self.depth(frame_idx),
+            image_right=self.image_right(frame_idx) if with_right else None,
+            name=self.frame_names[frame_idx],
+        )
 
     def verify(self, progress: bool = False) -> None:
         """Check every image's sha1 against the stored one; InputError on the first mismatch."""
@@ -587,26 +669,43 @@ class PairSet:
             except FileNotFoundError:
                 raise InputError(f"image of frame {self.frame_names[k]!r} missing", p) from None
             if digest != self.frame_sha1[k]:
-                raise InputError(f"sha1 {digest} differs from the pair set's {self.frame_sha1[k]} "
-                                 f"(the file changed since the build)", p)
+                raise InputError(
+                    f"sha1 {digest} differs from the pair set's {self.frame_sha1[k]} "
+                    f"(the file changed since the build)",
+                    p,
+                )
 
     def info(self) -> dict[str, Any]:
         """Summary for `forestbench data info`."""
         ov = self.overlap[np.isfinite(self.overlap)]
         return {
-            "path": str(self.path), "dataset": self.dataset, "frames": self.num_frames, "pairs": len(self),
-            "schema_version": SCHEMA_VERSION, "config_hash": self.config_hash,
-            "source_root": str(self.source_root), "depth": self.has_depth,
+            "path": str(self.path),
+            "dataset": self.dataset,
+            "frames": self.num_frames,
+            "pairs": len(self),
+            "schema_version": SCHEMA_VERSION,
+            "config_hash": self.config_hash,
+            "source_root": str(self.source_root),
+            "depth": self.has_depth,
             "depth_dtype": str(self._depth_info[0]) if self._depth_info is not None else None,
             "groups": {g: int(sum(1 for x in self.pair_groups if x == g)) for g in self.groups},
             "gaps": sorted({int(g) for g in self.gap}),
             "overlap_mean": float(ov.mean()) if len(ov) else None,
-            "stereo": any(self.frame_paths_right), "config": self.config,
+            "stereo": any(self.frame_paths_right),
+            "config": self.config,
         }
 
     # -- labels --------------------------------------------------------------------------------
-    def label(self, i: int, kpts0, kpts1, *, cache_key: str | None = None, cache_path: str | Path | None = None,
-              **label_conf) -> tuple[np.ndarray, np.ndarray]:
+    def label(
+        self,
+        i: int,
+        kpts0,
+        kpts1,
+        *,
+        cache_key: str | None = None,
+        cache_path: str | Path | None = None,
+        **label_conf,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Depth-projected, colour-filtered labels of pair i (see loaders/labels.py).
 
         kpts0 (N0, 2), kpts1 (N1, 2) pixels. Returns (matches0 (N0,), matches1 (N1,)) int64 with
@@ -620,30 +719,46 @@ class PairSet:
             raise ConfigError(f"unknown label parameter(s) {sorted(unknown)}; valid: {sorted(default_conf)}")
         conf = {**default_conf, **label_conf}
         if self._depth_info is None:
-            raise ForestbenchError(f"{self.path}: pair set has no depth ({self.dataset}); depth labels are "
-                                   f"unavailable, use pose-only (epipolar) metrics")
+            raise ForestbenchError(
+                f"{self.path}: pair set has no depth ({self.dataset}); depth labels are "
+                f"unavailable, use pose-only (epipolar) metrics"
+            )
         kpts0 = np.ascontiguousarray(kpts0, dtype=np.float32).reshape(-1, 2)
         kpts1 = np.ascontiguousarray(kpts1, dtype=np.float32).reshape(-1, 2)
         entry_key = None
         if cache_key is not None:
-            entry_key = hashlib.sha1(kpts0.tobytes() + b"|" + kpts1.tobytes() + b"|"
-                                     + canonical_json(conf).encode()).hexdigest()
+            entry_key = hashlib.sha1(
+                kpts0.tobytes() + b"|" + kpts1.tobytes() + b"|" + canonical_json(conf).encode()
+            ).hexdigest()
             hit = self._labels_cache(cache_path).get(cache_key, i, entry_key)
             if hit is not None:
                 return hit
         p = self[i]
         need_rgb = conf["colour_th"] is not None
-        m0, m1 = label_depth(kpts0, kpts1, p.depth0, p.depth1, p.K0, p.K1, p.T_0to1,
-                             image0=p.image0 if need_rgb else None, image1=p.image1 if need_rgb else None,
-                             pos_th_px=conf["pos_th_px"], neg_th_px=conf["neg_th_px"],
-                             occlusion=conf["occlusion"], occlusion_rel_tol=conf["occlusion_rel_tol"],
-                             colour_th=conf["colour_th"])
+        m0, m1 = label_depth(
+            kpts0,
+            kpts1,
+            p.depth0,
+            p.depth1,
+            p.K0,
+            p.K1,
+            p.T_0to1,
+            image0=p.image0 if need_rgb else None,
+            image1=p.image1 if need_rgb else None,
+            pos_th_px=conf["pos_th_px"],
+            neg_th_px=conf["neg_th_px"],
+            occlusion=conf["occlusion"],
+            occlusion_rel_tol=conf["occlusion_rel_tol"],
+            colour_th=conf["colour_th"],
+        )
         if cache_key is not None:
             self._labels_cache(cache_path).put(cache_key, i, entry_key, m0, m1)
         return m0, m1
 
     def _labels_cache(self, cache_path) -> "LabelCache":
-        path = Path(cache_path) if cache_path is not None else self.path.with_name(self.path.name + ".labels.h5")
+        path = (
+            Path(cache_path) if cache_path is not None else self.path.with_name(self.path.name + ".labels.h5")
+        )
         caches = self.__dict__.setdefault("_label_caches", {})
         if path not in caches:
             caches[path] = LabelCache(path, self.config_hash)
@@ -674,8 +789,10 @@ class LabelCache:
             conf = check_header(h5, self.path, LABELS_KIND, LABELS_SCHEMA_VERSION)
             if conf.get("pairset_config_hash") != self.pairset_hash:
                 h5.close()
-                raise SchemaError(f"{self.path}: label cache belongs to pair set {conf.get('pairset_config_hash')}, "
-                                  f"not {self.pairset_hash}; delete it (it is recomputed on demand)")
+                raise SchemaError(
+                    f"{self.path}: label cache belongs to pair set {conf.get('pairset_config_hash')}, "
+                    f"not {self.pairset_hash}; delete it (it is recomputed on demand)"
+                )
         return h5
 
     def get(self, cache_key: str, pair_idx: int, entry_key: str):
@@ -702,5 +819,13 @@ class LabelCache:
             g.attrs["done"] = True
 
 
-__all__ = ["Pair", "PairSet", "LabelCache", "build_pairset", "overlap_fraction", "pair_gaps",
-           "default_conf", "SCHEMA_VERSION"]
+__all__ = [
+    "Pair",
+    "PairSet",
+    "LabelCache",
+    "build_pairset",
+    "overlap_fraction",
+    "pair_gaps",
+    "default_conf",
+    "SCHEMA_VERSION",
+]

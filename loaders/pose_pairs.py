@@ -22,11 +22,12 @@ import copy
 import logging
 from pathlib import Path
 
-from forestbench.errors import ConfigError
+from forestbench.core.errors import ConfigError
+from forestbench.core.registry import merge_config
+
 from .pairset import PairSet
 from .synthetic import PRESETS, generate
 from .tartanair import build_tartanair_pairset
-from forestbench.registry import merge_config
 
 logger = logging.getLogger(__name__)
 
@@ -58,11 +59,15 @@ def load_conf(conf: dict | None) -> dict:
         raise ConfigError("pose_pairs.train_seeds: give at least one training seed")
     for key in ("val_seed", "heldout_seed"):
         if int(c[key]) in train:
-            raise ConfigError(f"pose_pairs.{key} = {c[key]} is also a training seed {train}: held-out and "
-                              f"validation forests must be other forests than the training ones")
+            raise ConfigError(
+                f"pose_pairs.{key} = {c[key]} is also a training seed {train}: held-out and "
+                f"validation forests must be other forests than the training ones"
+            )
     if int(c["val_seed"]) == int(c["heldout_seed"]):
-        raise ConfigError(f"pose_pairs.val_seed and heldout_seed are both {c['val_seed']}: best.pt would be "
-                          f"chosen on the evaluation forest")
+        raise ConfigError(
+            f"pose_pairs.val_seed and heldout_seed are both {c['val_seed']}: best.pt would be "
+            f"chosen on the evaluation forest"
+        )
     if not c["presets"]:
         raise ConfigError("pose_pairs.presets: give at least one preset ('easy', 'hard')")
     return c
@@ -86,16 +91,27 @@ def render(root: str | Path, conf: dict, split: str, progress: bool = False) -> 
         env = f"{conf['env_prefix']}{seed}"
         for preset in conf["presets"]:
             if preset not in PRESETS:
-                raise ConfigError(f"pose_pairs.presets: unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
+                raise ConfigError(
+                    f"pose_pairs.presets: unknown preset {preset!r}; expected one of {sorted(PRESETS)}"
+                )
             level_dir = root / env / PRESETS[preset]["level"]
             targets = [level_dir / f"P{k:03d}" for k in range(int(conf["sequences"]))]
             if all(t.is_dir() for t in targets):
                 out += targets
                 continue
             logger.info("rendering %s %s (seed %d, %d x %d frames)", env, preset, seed, len(targets), frames)
-            out += generate(root, sequences=int(conf["sequences"]), frames=frames, seed=seed, preset=preset,
-                            width=int(conf["width"]), height=int(conf["height"]), env=env, overwrite=True,
-                            progress=progress)
+            out += generate(
+                root,
+                sequences=int(conf["sequences"]),
+                frames=frames,
+                seed=seed,
+                preset=preset,
+                width=int(conf["width"]),
+                height=int(conf["height"]),
+                env=env,
+                overwrite=True,
+                progress=progress,
+            )
     return out
 
 
@@ -106,11 +122,15 @@ def build(root: str | Path, out: str | Path, conf: dict, split: str, progress: b
     if out.exists():
         return out
     scenes = [f"{conf['env_prefix']}{s}" for s in seeds_of(conf, split)]
-    max_gap = int(conf["heldout_max_gap"]) if split == "heldout" and int(conf["heldout_max_gap"]) \
+    max_gap = (
+        int(conf["heldout_max_gap"])
+        if split == "heldout" and int(conf["heldout_max_gap"])
         else int(conf["max_gap"])
+    )
     # the pair-set writer is atomic (cache.atomic_path): a killed build leaves no file at out
-    build_tartanair_pairset(root, out, scenes=scenes, stride=int(conf["stride"]), max_gap=max_gap or None,
-                            progress=progress)
+    build_tartanair_pairset(
+        root, out, scenes=scenes, stride=int(conf["stride"]), max_gap=max_gap or None, progress=progress
+    )
     return out
 
 
@@ -134,11 +154,13 @@ def check_disjoint(paths: dict[str, Path]) -> None:
             ps.close()
     names = list(groups)
     for i, a in enumerate(names):
-        for b in names[i + 1:]:
+        for b in names[i + 1 :]:
             shared = groups[a] & groups[b]
             if shared:
-                raise ConfigError(f"pair sets {paths[a]} ({a}) and {paths[b]} ({b}) share trajectories "
-                                  f"{sorted(shared)[:3]}: held-out frames must never be seen in training")
+                raise ConfigError(
+                    f"pair sets {paths[a]} ({a}) and {paths[b]} ({b}) share trajectories "
+                    f"{sorted(shared)[:3]}: held-out frames must never be seen in training"
+                )
 
 
 def with_defaults(conf: dict | None) -> dict:

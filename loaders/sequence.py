@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from forestbench.errors import InputError
+from forestbench.core.errors import InputError
 
 from .finnforest import read_sequence as read_finnforest_sequence
 from .frames import Trajectory
@@ -25,11 +25,18 @@ from .tartanair import is_trajectory_dir, read_trajectory, trajectory_K
 #: Layouts read_any_sequence recognises (Trajectory.dataset).
 FORMATS = ("tartanair", "synthetic", "finnforest")
 #: FinnForest's camera numbers: cam2 is the left camera, cam3 the right one.
-FINNFOREST_CAMERAS = {"2": "left", "cam2": "left", "left": "left", "3": "right", "cam3": "right", "right": "right"}
+FINNFOREST_CAMERAS = {
+    "2": "left",
+    "cam2": "left",
+    "left": "left",
+    "3": "right",
+    "cam3": "right",
+    "right": "right",
+}
 
 
 def sequence_format(seq_dir: str | Path) -> str:
-    """"finnforest" (a GT_*.txt), "synthetic" (TartanAir layout with synth.json) or "tartanair"."""
+    """ "finnforest" (a GT_*.txt), "synthetic" (TartanAir layout with synth.json) or "tartanair"."""
     seq = Path(seq_dir)
     if not seq.is_dir():
         raise InputError("sequence folder not found", seq)
@@ -37,8 +44,11 @@ def sequence_format(seq_dir: str | Path) -> str:
         return "finnforest"
     if is_trajectory_dir(seq):
         return "synthetic" if (seq / "synth.json").is_file() else "tartanair"
-    raise InputError("not a sequence folder; expected image_left/ and pose_left.txt (TartanAir layout) or "
-                     "GT_XX.txt and images_cam2_*/ (FinnForest)", seq)
+    raise InputError(
+        "not a sequence folder; expected image_left/ and pose_left.txt (TartanAir layout) or "
+        "GT_XX.txt and images_cam2_*/ (FinnForest)",
+        seq,
+    )
 
 
 def synthetic_K(seq_dir: str | Path) -> np.ndarray | None:
@@ -49,8 +59,9 @@ def synthetic_K(seq_dir: str | Path) -> np.ndarray | None:
     return trajectory_K(seq, (0, 0))  # the size only scales TartanAir's default K, unused here
 
 
-def read_any_sequence(seq_dir: str | Path, camera: str = "left", *, depth: bool = False,
-                      max_frames: int | None = None) -> Trajectory:
+def read_any_sequence(
+    seq_dir: str | Path, camera: str = "left", *, depth: bool = False, max_frames: int | None = None
+) -> Trajectory:
     """Read one sequence folder of any layout in :data:`FORMATS` for ``camera``.
 
     ``camera``: "left" or "right" (TartanAir layout); FinnForest also takes "2"/"cam2" (left,
@@ -63,14 +74,18 @@ def read_any_sequence(seq_dir: str | Path, camera: str = "left", *, depth: bool 
     cam = str(camera).lower()
     if fmt == "finnforest":
         if cam not in FINNFOREST_CAMERAS:
-            raise InputError(f"camera must be one of {sorted(FINNFOREST_CAMERAS)} for a FinnForest sequence, "
-                             f"got {camera!r}", seq_dir)
+            raise InputError(
+                f"camera must be one of {sorted(FINNFOREST_CAMERAS)} for a FinnForest sequence, "
+                f"got {camera!r}",
+                seq_dir,
+            )
         if depth:
             raise InputError("FinnForest has no depth; this step needs a sequence with depth", seq_dir)
         traj = read_finnforest_sequence(seq_dir, camera=FINNFOREST_CAMERAS[cam])
     else:
         if cam not in ("left", "right"):
-            raise InputError(f"camera must be 'left' or 'right' for a TartanAir-layout folder, got {camera!r}",
-                             seq_dir)
+            raise InputError(
+                f"camera must be 'left' or 'right' for a TartanAir-layout folder, got {camera!r}", seq_dir
+            )
         traj = read_trajectory(seq_dir, camera=cam, depth=depth)
     return dataclasses.replace(traj, dataset=fmt).first(max_frames)

@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from forestbench.cache import atomic_path
-from forestbench.conventions import T_to_pose7, pose7_to_T
-from forestbench.errors import CacheExistsError, ConfigError, did_you_mean
+from forestbench.core.cache import atomic_path
+from forestbench.core.conventions import T_to_pose7, pose7_to_T
+from forestbench.core.errors import CacheExistsError, ConfigError, did_you_mean
 
 from . import _synth_render as R
 
@@ -47,26 +47,26 @@ CONTRAST = 1.3
 CLEARANCE_M = 1.2
 
 default_conf = {
-    "trees_per_m2": 0.045,        # trunk density over the forest area
-    "bushes_per_m2": 0.02,        # low foliage ellipsoids on the ground
-    "logs_per_m2": 0.006,         # fallen trunks lying on the ground
-    "forest_radius_m": 70.0,      # trees exist within this distance of the path (fog hides the edge)
-    "step_m": (0.25, 0.45),       # forward motion per frame (range; drawn per sequence)
-    "height_m": (1.6, 2.6),       # mean camera height above the ground (range)
-    "leaves_per_m3": 0.06,        # falling leaves (dynamic=True) in the volume around the path
+    "trees_per_m2": 0.045,  # trunk density over the forest area
+    "bushes_per_m2": 0.02,  # low foliage ellipsoids on the ground
+    "logs_per_m2": 0.006,  # fallen trunks lying on the ground
+    "forest_radius_m": 70.0,  # trees exist within this distance of the path (fog hides the edge)
+    "step_m": (0.25, 0.45),  # forward motion per frame (range; drawn per sequence)
+    "height_m": (1.6, 2.6),  # mean camera height above the ground (range)
+    "leaves_per_m3": 0.06,  # falling leaves (dynamic=True) in the volume around the path
     "leaf_radius_m": (0.035, 0.09),  # falling-leaf size (range)
     # Difficulty knobs (docs/synthetic.md, "Difficulty presets"). At these neutral values the
     # generator draws no extra random numbers and runs no extra code: output is unchanged.
-    "turn_scale": 1.0,            # look-around yaw/pitch/roll amplitude multiplier
-    "turn_period": 1.0,           # look-around period multiplier (< 1: faster turning)
-    "exposure_jitter": 0.0,       # std of the per-frame exposure, log2 units (global light change)
-    "cloud_shadow": 0.0,          # darkening by drifting cloud shadows (0: none, 1: black)
-    "cloud_speed_m": 0.0,         # cloud-shadow drift per frame (m)
-    "motion_blur": 0.0,           # exposure time as a fraction of the frame interval
+    "turn_scale": 1.0,  # look-around yaw/pitch/roll amplitude multiplier
+    "turn_period": 1.0,  # look-around period multiplier (< 1: faster turning)
+    "exposure_jitter": 0.0,  # std of the per-frame exposure, log2 units (global light change)
+    "cloud_shadow": 0.0,  # darkening by drifting cloud shadows (0: none, 1: black)
+    "cloud_speed_m": 0.0,  # cloud-shadow drift per frame (m)
+    "motion_blur": 0.0,  # exposure time as a fraction of the frame interval
     "haze_dist_m": float("inf"),  # extra exponential haze: reaches 1 - 1/e at this distance
-    "wind_m": 0.0,                # foliage texture sway amplitude (m)
-    "ground_texture": 1.0,        # ground litter/grain contrast (1: full, 0: plain soil)
-    "repetitive_trunks": False,   # one bark, one species, one size, trunks on a jittered grid
+    "wind_m": 0.0,  # foliage texture sway amplitude (m)
+    "ground_texture": 1.0,  # ground litter/grain contrast (1: full, 0: plain soil)
+    "repetitive_trunks": False,  # one bark, one species, one size, trunks on a jittered grid
 }
 #: Bumped whenever a change alters the rendered bytes of a knob at non-neutral values; recorded
 #: in synth.json of preset / knob outputs (GENERATOR_VERSION stays in the seed of the default).
@@ -75,10 +75,23 @@ KNOBS_VERSION = 1
 #: "easy" is the plain generator (bit-identical to generate() without a preset).
 PRESETS = {
     "easy": {"level": "Easy", "dynamic": False, "conf": {}},
-    "hard": {"level": "Hard", "dynamic": True, "conf": {
-        "step_m": (0.6, 0.85), "turn_scale": 2.5, "turn_period": 0.6, "exposure_jitter": 0.25,
-        "cloud_shadow": 0.35, "cloud_speed_m": 0.6, "motion_blur": 0.25, "haze_dist_m": 150.0,
-        "wind_m": 0.1, "ground_texture": 0.7, "repetitive_trunks": True}},
+    "hard": {
+        "level": "Hard",
+        "dynamic": True,
+        "conf": {
+            "step_m": (0.6, 0.85),
+            "turn_scale": 2.5,
+            "turn_period": 0.6,
+            "exposure_jitter": 0.25,
+            "cloud_shadow": 0.35,
+            "cloud_speed_m": 0.6,
+            "motion_blur": 0.25,
+            "haze_dist_m": 150.0,
+            "wind_m": 0.1,
+            "ground_texture": 0.7,
+            "repetitive_trunks": True,
+        },
+    },
 }
 
 
@@ -95,16 +108,16 @@ def intrinsics(width: int, height: int) -> np.ndarray:
 class Particles:
     """Falling leaves: positions are a closed-form function of the frame index."""
 
-    p0: np.ndarray          # (P, 3) position at frame 0 (NED; heights as -z)
-    drift: np.ndarray       # (P, 2) horizontal drift per frame (m)
-    fall: np.ndarray        # (P,) fall per frame (m)
-    sway: np.ndarray        # (P, 2) horizontal sway amplitude (m)
-    sway_w: np.ndarray      # (P,) angular frequency per frame
-    phase: np.ndarray       # (P,) phase
-    radius: np.ndarray      # (P,) semi-major axis (m)
-    colour: np.ndarray      # (P, 3) linear RGB
-    spin_w: np.ndarray      # (P,) tumbling rate per frame
-    top_m: float            # leaves wrap from the ground back up to this height
+    p0: np.ndarray  # (P, 3) position at frame 0 (NED; heights as -z)
+    drift: np.ndarray  # (P, 2) horizontal drift per frame (m)
+    fall: np.ndarray  # (P,) fall per frame (m)
+    sway: np.ndarray  # (P, 2) horizontal sway amplitude (m)
+    sway_w: np.ndarray  # (P,) angular frequency per frame
+    phase: np.ndarray  # (P,) phase
+    radius: np.ndarray  # (P,) semi-major axis (m)
+    colour: np.ndarray  # (P, 3) linear RGB
+    spin_w: np.ndarray  # (P,) tumbling rate per frame
+    top_m: float  # leaves wrap from the ground back up to this height
 
     def positions(self, frame: int) -> np.ndarray:
         """World positions (P, 3) at ``frame``."""
@@ -120,12 +133,12 @@ class Sequence:
     """One synthetic trajectory: its scene, left-camera poses and (optionally) falling leaves."""
 
     scene: R.Scene
-    T_c2w_ned: np.ndarray           # (F, 4, 4) left camera, camera-to-world, NED body axes
-    K: np.ndarray                   # (3, 3)
+    T_c2w_ned: np.ndarray  # (F, 4, 4) left camera, camera-to-world, NED body axes
+    K: np.ndarray  # (3, 3)
     size_wh: tuple[int, int]
     particles: Particles | None = None
-    exposure: np.ndarray | None = None   # (F,) linear gain per frame (exposure_jitter), None: 1
-    motion_blur: float = 0.0             # exposure time as a fraction of the frame interval
+    exposure: np.ndarray | None = None  # (F,) linear gain per frame (exposure_jitter), None: 1
+    motion_blur: float = 0.0  # exposure time as a fraction of the frame interval
 
     def camera_pose(self, i: int, camera: str = "left") -> np.ndarray:
         """Camera-to-world NED pose (4, 4) of frame i for "left" or "right"."""
@@ -146,8 +159,16 @@ class Sequence:
         T = self.camera_pose(i, camera)
         rgb, depth = R.render_static(self.scene, T, self.K, self.size_wh, frame=i)
         if self.motion_blur > 0.0 and len(self.T_c2w_ned) > 1:
-            rgb = _motion_blur(rgb, depth, T, [self.subframe_pose(i, tau, camera) for tau in
-                                                (-0.5 * self.motion_blur, 0.5 * self.motion_blur)], self.K)
+            rgb = _motion_blur(
+                rgb,
+                depth,
+                T,
+                [
+                    self.subframe_pose(i, tau, camera)
+                    for tau in (-0.5 * self.motion_blur, 0.5 * self.motion_blur)
+                ],
+                self.K,
+            )
         mask = None
         if self.particles is not None:
             mask = _draw_leaves(rgb, depth, self.particles, i, T, self.K)
@@ -192,8 +213,17 @@ def preset_conf(preset: str | None) -> dict:
     return dict(PRESETS[preset]["conf"])
 
 
-def make_sequence(seed: int, index: int, *, frames: int = 30, dynamic: bool = False, width: int = 640,
-                  height: int = 480, conf: dict | None = None, preset: str | None = None) -> Sequence:
+def make_sequence(
+    seed: int,
+    index: int,
+    *,
+    frames: int = 30,
+    dynamic: bool = False,
+    width: int = 640,
+    height: int = 480,
+    conf: dict | None = None,
+    preset: str | None = None,
+) -> Sequence:
     """Build (without rendering) sequence ``index`` of ``seed``: the same inputs give the same scene.
 
     ``preset`` (a PRESETS name) supplies config overrides and falling leaves; ``conf`` overrides
@@ -202,8 +232,10 @@ def make_sequence(seed: int, index: int, *, frames: int = 30, dynamic: bool = Fa
     cfg = {**default_conf, **preset_conf(preset), **(conf or {})}
     unknown = set(cfg) - set(default_conf)
     if unknown:
-        raise ConfigError(f"unknown synthetic-forest config keys {sorted(unknown)}"
-                          f"{did_you_mean(sorted(unknown), default_conf)}; expected {sorted(default_conf)}")
+        raise ConfigError(
+            f"unknown synthetic-forest config keys {sorted(unknown)}"
+            f"{did_you_mean(sorted(unknown), default_conf)}; expected {sorted(default_conf)}"
+        )
     _check_args(frames, width, height, seed)
     dynamic = dynamic or (preset is not None and PRESETS[preset]["dynamic"])
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index), GENERATOR_VERSION]))
@@ -212,10 +244,21 @@ def make_sequence(seed: int, index: int, *, frames: int = 30, dynamic: bool = Fa
     T, path = _trajectory(rng, frames, cfg)
     scene = _forest(rng, path, cfg, palette, noise)
     particles = _particles(rng, path, cfg) if dynamic else None
-    seq = Sequence(scene=scene, T_c2w_ned=T, K=intrinsics(width, height), size_wh=(width, height),
-                   particles=particles, motion_blur=float(cfg["motion_blur"]))
-    _apply_knobs(seq, cfg, np.random.default_rng(
-        np.random.SeedSequence([int(seed), int(index), GENERATOR_VERSION, KNOBS_VERSION])))
+    seq = Sequence(
+        scene=scene,
+        T_c2w_ned=T,
+        K=intrinsics(width, height),
+        size_wh=(width, height),
+        particles=particles,
+        motion_blur=float(cfg["motion_blur"]),
+    )
+    _apply_knobs(
+        seq,
+        cfg,
+        np.random.default_rng(
+            np.random.SeedSequence([int(seed), int(index), GENERATOR_VERSION, KNOBS_VERSION])
+        ),
+    )
     return seq
 
 
@@ -246,9 +289,21 @@ def _apply_knobs(seq: Sequence, cfg: dict, rng: np.random.Generator) -> None:
         ex["same_bark"] = True
 
 
-def generate(out_root, *, sequences: int = 1, frames: int = 30, seed: int = 0, dynamic: bool = False,
-             stereo: bool = False, width: int = 640, height: int = 480, env: str = "synthforest",
-             overwrite: bool = False, progress: bool = True, preset: str | None = None) -> list[Path]:
+def generate(
+    out_root,
+    *,
+    sequences: int = 1,
+    frames: int = 30,
+    seed: int = 0,
+    dynamic: bool = False,
+    stereo: bool = False,
+    width: int = 640,
+    height: int = 480,
+    env: str = "synthforest",
+    overwrite: bool = False,
+    progress: bool = True,
+    preset: str | None = None,
+) -> list[Path]:
     """Render ``sequences`` trajectories of ``frames`` frames into OUT/ENV/{Easy|Hard}/Pxxx; return their folders.
 
     ``preset`` (None or a PRESETS name) picks a difficulty; its level ("Easy"/"Hard") names the
@@ -271,17 +326,37 @@ def generate(out_root, *, sequences: int = 1, frames: int = 30, seed: int = 0, d
     if existing and not overwrite:
         raise CacheExistsError(f"{existing[0]} exists; pass --overwrite to replace it")
     level_dir.mkdir(parents=True, exist_ok=True)
-    args = dict(frames=frames, seed=seed, dynamic=dynamic, stereo=stereo, width=width, height=height,
-                env=env, generator_version=GENERATOR_VERSION)
+    args = dict(
+        frames=frames,
+        seed=seed,
+        dynamic=dynamic,
+        stereo=stereo,
+        width=width,
+        height=height,
+        env=env,
+        generator_version=GENERATOR_VERSION,
+    )
     if preset is not None:
         # Only preset outputs record these, so the default's synth.json keeps its old bytes.
-        args.update(preset=preset, knobs_version=KNOBS_VERSION, conf=preset_conf(preset),
-                    dynamic=dynamic or PRESETS[preset]["dynamic"])
+        args.update(
+            preset=preset,
+            knobs_version=KNOBS_VERSION,
+            conf=preset_conf(preset),
+            dynamic=dynamic or PRESETS[preset]["dynamic"],
+        )
     for k, target in enumerate(targets):
-        seq = make_sequence(seed, k, frames=frames, dynamic=dynamic, width=width, height=height, preset=preset)
+        seq = make_sequence(
+            seed, k, frames=frames, dynamic=dynamic, width=width, height=height, preset=preset
+        )
         with atomic_path(target, overwrite=overwrite) as tmp:
-            _write_trajectory(seq, tmp, {**args, "sequence": k, "K": seq.K.tolist()}, stereo,
-                              progress, f"{env}/{level}/{target.name}")
+            _write_trajectory(
+                seq,
+                tmp,
+                {**args, "sequence": k, "K": seq.K.tolist()},
+                stereo,
+                progress,
+                f"{env}/{level}/{target.name}",
+            )
         logger.info("wrote %s (%d frames)", target, frames)
     return targets
 
@@ -327,7 +402,9 @@ def _rotmat(rvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(ang) * Kx + (1.0 - np.cos(ang)) * Kx @ Kx
 
 
-def _motion_blur(rgb: np.ndarray, depth: np.ndarray, T: np.ndarray, T_ends: list, K: np.ndarray) -> np.ndarray:
+def _motion_blur(
+    rgb: np.ndarray, depth: np.ndarray, T: np.ndarray, T_ends: list, K: np.ndarray
+) -> np.ndarray:
     """Average of the image over the exposure, T_ends = poses at its start and end (T at its middle).
 
     Each pixel's static point (from the depth) is projected into a sub-frame pose, giving the
@@ -372,27 +449,48 @@ def _to_srgb(rgb: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 def _palette(rng: np.random.Generator) -> R.Palette:
     """Colours and light of one sequence: season-like hue shifts, sun direction, white balance."""
-    autumn = rng.random()                     # 0: summer greens, 1: autumn yellows/browns
+    autumn = rng.random()  # 0: summer greens, 1: autumn yellows/browns
     green = np.array([0.10, 0.22, 0.05])
     yellow = np.array([0.35, 0.25, 0.04])
     leaf = green + (yellow - green) * autumn * 0.8
-    elev = rng.uniform(0.35, 1.1)             # sun elevation (rad)
+    elev = rng.uniform(0.35, 1.1)  # sun elevation (rad)
     az = rng.uniform(0.0, 2.0 * np.pi)
     sun = np.array([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), -np.sin(elev)])
     tint = np.array([1.0, 1.0, 1.0]) + rng.uniform(-0.08, 0.08, 3)
     sky_h = np.array([0.70, 0.78, 0.85]) * rng.uniform(0.9, 1.05)
     soil = np.array([[0.10, 0.07, 0.045], [0.30, 0.22, 0.14]]) * rng.uniform(0.8, 1.2)
-    litter = np.array([[0.45, 0.25, 0.08], [0.60, 0.45, 0.20], [0.22, 0.11, 0.05], [0.20, 0.30, 0.08],
-                       [0.60, 0.20, 0.06], [0.75, 0.62, 0.35], [0.08, 0.06, 0.04]]) * rng.uniform(0.85, 1.15, (7, 1))
+    litter = np.array(
+        [
+            [0.45, 0.25, 0.08],
+            [0.60, 0.45, 0.20],
+            [0.22, 0.11, 0.05],
+            [0.20, 0.30, 0.08],
+            [0.60, 0.20, 0.06],
+            [0.75, 0.62, 0.35],
+            [0.08, 0.06, 0.04],
+        ]
+    ) * rng.uniform(0.85, 1.15, (7, 1))
     return R.Palette(
-        soil=soil, moss=leaf * 1.3, litter=litter, twig=np.array([0.16, 0.12, 0.09]),
-        bark=np.array([[[0.07, 0.04, 0.03], [0.36, 0.22, 0.14]],        # pine: reddish brown
-                       [[0.04, 0.035, 0.03], [0.24, 0.22, 0.19]],     # spruce: grey brown
-                       [[0.03, 0.03, 0.03], [0.62, 0.61, 0.57]]])     # birch: white, black marks
+        soil=soil,
+        moss=leaf * 1.3,
+        litter=litter,
+        twig=np.array([0.16, 0.12, 0.09]),
+        bark=np.array(
+            [
+                [[0.07, 0.04, 0.03], [0.36, 0.22, 0.14]],  # pine: reddish brown
+                [[0.04, 0.035, 0.03], [0.24, 0.22, 0.19]],  # spruce: grey brown
+                [[0.03, 0.03, 0.03], [0.62, 0.61, 0.57]],
+            ]
+        )  # birch: white, black marks
         * rng.uniform(0.8, 1.2),
-        lichen=np.array([0.55, 0.58, 0.50]), sky=np.stack([sky_h, np.array([0.25, 0.45, 0.80])]),
-        fog=sky_h, sun=sun, ambient=float(rng.uniform(0.3, 0.42)),
-        sun_strength=float(rng.uniform(0.8, 1.1)), tint=tint, fog_dist_m=float(rng.uniform(38.0, 48.0)),
+        lichen=np.array([0.55, 0.58, 0.50]),
+        sky=np.stack([sky_h, np.array([0.25, 0.45, 0.80])]),
+        fog=sky_h,
+        sun=sun,
+        ambient=float(rng.uniform(0.3, 0.42)),
+        sun_strength=float(rng.uniform(0.8, 1.1)),
+        tint=tint,
+        fog_dist_m=float(rng.uniform(38.0, 48.0)),
     )
 
 
@@ -455,11 +553,15 @@ def _seg_point_dist(a: np.ndarray, b: np.ndarray, pts: np.ndarray, chunk: int = 
     """Distance (N,) from each segment a[i]-b[i] (N, 3) to the nearest of pts (M, 3)."""
     out = np.empty(len(a))
     for s in range(0, len(a), chunk):
-        aa, bb = a[s:s + chunk, None, :], b[s:s + chunk, None, :]
+        aa, bb = a[s : s + chunk, None, :], b[s : s + chunk, None, :]
         ab = bb - aa
-        u = np.clip(np.einsum("nmk,nmk->nm", pts[None] - aa, ab) / np.maximum(np.einsum("nmk,nmk->nm", ab, ab), 1e-12),
-                    0.0, 1.0)
-        out[s:s + chunk] = np.linalg.norm(aa + u[..., None] * ab - pts[None], axis=2).min(1)
+        u = np.clip(
+            np.einsum("nmk,nmk->nm", pts[None] - aa, ab)
+            / np.maximum(np.einsum("nmk,nmk->nm", ab, ab), 1e-12),
+            0.0,
+            1.0,
+        )
+        out[s : s + chunk] = np.linalg.norm(aa + u[..., None] * ab - pts[None], axis=2).min(1)
     return out
 
 
@@ -472,8 +574,8 @@ def _sample_xy(rng, path, n_per_m2, radius):
     pts = path[::4, :2]
     keep = np.ones(n, bool)
     for s in range(0, n, 512):
-        d = np.linalg.norm(xy[s:s + 512, None] - pts[None], axis=2).min(1)
-        keep[s:s + 512] = d <= radius
+        d = np.linalg.norm(xy[s : s + 512, None] - pts[None], axis=2).min(1)
+        keep[s : s + 512] = d <= radius
     return xy[keep]
 
 
@@ -491,7 +593,7 @@ def _grid_xy(rng, path, n_per_m2, radius):
     pts = path[::4, :2]
     keep = np.ones(len(xy), bool)
     for s in range(0, len(xy), 512):
-        keep[s:s + 512] = np.linalg.norm(xy[s:s + 512, None] - pts[None], axis=2).min(1) <= radius
+        keep[s : s + 512] = np.linalg.norm(xy[s : s + 512, None] - pts[None], axis=2).min(1) <= radius
     return xy[keep]
 
 
@@ -504,8 +606,12 @@ def _forest(rng, path, cfg, palette, noise) -> R.Scene:
     c1, r1, col1 = _canopies(rng, trunks, cam_top, leaf_base)
     c2, r2, col2 = _bushes(rng, path, pts, cfg, leaf_base)
     return R.Scene(
-        **trunks["scene"], ell_center=np.concatenate([c1, c2]), ell_radii=np.concatenate([r1, r2]),
-        ell_colour=np.concatenate([col1, col2]).astype(np.float32), palette=palette, noise=noise,
+        **trunks["scene"],
+        ell_center=np.concatenate([c1, c2]),
+        ell_radii=np.concatenate([r1, r2]),
+        ell_colour=np.concatenate([col1, col2]).astype(np.float32),
+        palette=palette,
+        noise=noise,
     )
 
 
@@ -543,9 +649,17 @@ def _trunks(rng, path, pts, cfg, cam_top) -> dict:
         tone[:] = 1.0
         species[standing] = 0
     keep = _seg_point_dist(bases, bases + axes * lens[:, None], pts) - rads >= CLEARANCE_M
-    return {"standing": standing[keep], "scene": dict(
-        trunk_base=bases[keep], trunk_axis=axes[keep], trunk_len=lens[keep], trunk_radius=rads[keep],
-        trunk_tone=tone[keep], trunk_species=species[keep])}
+    return {
+        "standing": standing[keep],
+        "scene": dict(
+            trunk_base=bases[keep],
+            trunk_axis=axes[keep],
+            trunk_len=lens[keep],
+            trunk_radius=rads[keep],
+            trunk_tone=tone[keep],
+            trunk_species=species[keep],
+        ),
+    }
 
 
 def _canopies(rng, trunks: dict, cam_top: float, leaf_base: np.ndarray):
@@ -556,15 +670,20 @@ def _canopies(rng, trunks: dict, cam_top: float, leaf_base: np.ndarray):
     for j in np.nonzero(alive)[0]:
         top = sc["trunk_base"][j] + sc["trunk_axis"][j] * sc["trunk_len"][j]
         for _ in range(rng.integers(2, 5)):
-            rr = np.array([rng.uniform(1.2, 3.2)] * 2 + [rng.uniform(0.9, 2.2)]) * (0.6 + sc["trunk_radius"][j] * 1.2)
+            rr = np.array([rng.uniform(1.2, 3.2)] * 2 + [rng.uniform(0.9, 2.2)]) * (
+                0.6 + sc["trunk_radius"][j] * 1.2
+            )
             c = top + np.array([rng.uniform(-1.2, 1.2), rng.uniform(-1.2, 1.2), rng.uniform(-0.5, 1.5)])
             # Keep the blob's underside above the camera path with margin (NED: up is -z).
             c[2] = min(c[2], -(cam_top + CLEARANCE_M + 0.5) - rr[2])
             centers.append(c)
             radii.append(rr)
             colours.append(leaf_base * rng.uniform(0.7, 1.35) * (1 + rng.uniform(-0.15, 0.15, 3)))
-    return (np.array(centers).reshape(-1, 3), np.array(radii).reshape(-1, 3),
-            np.array(colours).reshape(-1, 3))
+    return (
+        np.array(centers).reshape(-1, 3),
+        np.array(radii).reshape(-1, 3),
+        np.array(colours).reshape(-1, 3),
+    )
 
 
 def _bushes(rng, path, pts, cfg, leaf_base: np.ndarray):
@@ -582,20 +701,27 @@ def _particles(rng, path, cfg) -> Particles:
     top = 6.0
     xy = _sample_xy(rng, path, cfg["leaves_per_m3"] * top, 14.0)
     n = len(xy)
-    hues = np.array([[0.75, 0.35, 0.05], [0.85, 0.65, 0.08], [0.65, 0.12, 0.05], [0.9, 0.8, 0.3],
-                     [0.35, 0.6, 0.1]])
+    hues = np.array(
+        [[0.75, 0.35, 0.05], [0.85, 0.65, 0.08], [0.65, 0.12, 0.05], [0.9, 0.8, 0.3], [0.35, 0.6, 0.1]]
+    )
     colour = hues[rng.integers(0, len(hues), n)] * rng.uniform(0.8, 1.1, (n, 1))
     return Particles(
         p0=np.concatenate([xy, -rng.uniform(0, top, (n, 1))], axis=1),
-        drift=rng.normal(0.0, 0.03, (n, 2)), fall=rng.uniform(0.04, 0.15, n),
-        sway=rng.uniform(0.05, 0.25, (n, 2)), sway_w=rng.uniform(0.15, 0.6, n),
-        phase=rng.uniform(0, 2 * np.pi, n), radius=rng.uniform(*cfg["leaf_radius_m"], n),
-        colour=colour.astype(np.float32), spin_w=rng.uniform(0.1, 0.5, n), top_m=top,
+        drift=rng.normal(0.0, 0.03, (n, 2)),
+        fall=rng.uniform(0.04, 0.15, n),
+        sway=rng.uniform(0.05, 0.25, (n, 2)),
+        sway_w=rng.uniform(0.15, 0.6, n),
+        phase=rng.uniform(0, 2 * np.pi, n),
+        radius=rng.uniform(*cfg["leaf_radius_m"], n),
+        colour=colour.astype(np.float32),
+        spin_w=rng.uniform(0.1, 0.5, n),
+        top_m=top,
     )
 
 
-def _draw_leaves(rgb: np.ndarray, depth: np.ndarray, parts: Particles, frame: int, T_c2w_ned: np.ndarray,
-                 K: np.ndarray) -> np.ndarray:
+def _draw_leaves(
+    rgb: np.ndarray, depth: np.ndarray, parts: Particles, frame: int, T_c2w_ned: np.ndarray, K: np.ndarray
+) -> np.ndarray:
     """Draw falling leaves into rgb (H, W, 3) in place where they are in front of the static depth.
 
     The depth is left untouched on purpose. Returns the leaf mask (H, W) uint8, 255 where a leaf
@@ -610,7 +736,7 @@ def _draw_leaves(rgb: np.ndarray, depth: np.ndarray, parts: Particles, frame: in
     v = K[1, 1] * X[:, 1] / np.where(vis, z, 1.0) + K[1, 2]
     rad_px = K[0, 0] * parts.radius / np.where(vis, z, 1.0)
     vis &= (rad_px >= 0.8) & (u > -rad_px) & (u < w - 1 + rad_px) & (v > -rad_px) & (v < h - 1 + rad_px)
-    for j in np.nonzero(vis)[0][np.argsort(-z[vis])]:   # far to near: near leaves end on top
+    for j in np.nonzero(vis)[0][np.argsort(-z[vis])]:  # far to near: near leaves end on top
         rp = rad_px[j]
         x0, x1 = max(int(u[j] - rp - 1), 0), min(int(u[j] + rp + 2), w)
         y0, y1 = max(int(v[j] - rp - 1), 0), min(int(v[j] + rp + 2), h)
@@ -628,7 +754,7 @@ def _draw_leaves(rgb: np.ndarray, depth: np.ndarray, parts: Particles, frame: in
         if not inside.any():
             continue
         # Lit side and a darker midrib make each leaf a textured blob, not a flat disc.
-        shade = (0.75 + 0.35 * a2) * (1.0 - 0.4 * np.exp(-(a2 / 0.15) ** 2)) * (0.6 + 0.4 * flat)
+        shade = (0.75 + 0.35 * a2) * (1.0 - 0.4 * np.exp(-((a2 / 0.15) ** 2))) * (0.6 + 0.4 * flat)
         col = parts.colour[j][None, None, :] * shade[..., None]
         patch = rgb[y0:y1, x0:x1]
         patch[inside] = col[inside]

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from forestbench.conventions import C_NED2CV, inv_T
+from forestbench.core.conventions import C_NED2CV, inv_T
 
 default_conf = {
     "min_points": 64,  # 3D points per pair before visibility filtering
@@ -57,7 +57,9 @@ def synthetic_pair(rng: np.random.Generator, conf: dict) -> tuple[np.ndarray, np
     X1 = X0 @ T_0to1_cv[:3, :3].T + T_0to1_cv[:3, 3]
     z1 = X1[:, 2]
     ok = z1 > 0.1
-    uv1 = np.stack([fx * X1[:, 0] / np.where(ok, z1, 1) + cx, fy * X1[:, 1] / np.where(ok, z1, 1) + cy], axis=1)
+    uv1 = np.stack(
+        [fx * X1[:, 0] / np.where(ok, z1, 1) + cx, fy * X1[:, 1] / np.where(ok, z1, 1) + cy], axis=1
+    )
     ok &= (uv1[:, 0] >= 0) & (uv1[:, 0] < w) & (uv1[:, 1] >= 0) & (uv1[:, 1] < h)
     uv0, uv1 = uv0[ok], uv1[ok]
     noise = conf["pixel_noise_px"]

@@ -22,8 +22,8 @@ from typing import Iterable
 
 import numpy as np
 
-from forestbench.conventions import ned_to_cv, pose7_to_T, tartanair_K
-from forestbench.errors import CacheExistsError, InputError
+from forestbench.core.conventions import ned_to_cv, pose7_to_T, tartanair_K
+from forestbench.core.errors import CacheExistsError, InputError
 
 from .frames import Trajectory, png_size_wh, read_pose_file
 from .pairset import build_pairset
@@ -38,12 +38,13 @@ CAMERAS = ("left", "right")
 # Trajectories
 # --------------------------------------------------------------------------------------------
 def is_trajectory_dir(path: Path) -> bool:
-    return path.is_dir() and any((path / f"pose_{c}.txt").is_file() or (path / f"image_{c}").is_dir()
-                                 for c in CAMERAS)
+    return path.is_dir() and any(
+        (path / f"pose_{c}.txt").is_file() or (path / f"image_{c}").is_dir() for c in CAMERAS
+    )
 
 
 def trajectory_name(path: Path) -> str:
-    """"ENV/Level/Pxxx" for a folder inside a TartanAir tree, else the folder's own name."""
+    """ "ENV/Level/Pxxx" for a folder inside a TartanAir tree, else the folder's own name."""
     path = Path(path)
     level = path.parent.name
     if level.lower() in {lv.lower() for lv in LEVELS}:
@@ -86,8 +87,11 @@ def find_trajectories(root: str | Path, scenes: Iterable[str] | None = None) -> 
                 raise InputError(f"--scene {s!r} matches no trajectory (environments found: {names})", root)
         found = keep
     if not found:
-        raise InputError("no TartanAir trajectory found (expected ENV/Easy|Hard/Pxxx with pose_left.txt "
-                         "and image_left/, or a trajectory folder)", root)
+        raise InputError(
+            "no TartanAir trajectory found (expected ENV/Easy|Hard/Pxxx with pose_left.txt "
+            "and image_left/, or a trajectory folder)",
+            root,
+        )
     return found
 
 
@@ -141,8 +145,9 @@ def _per_pose_line(folder: Path, pattern: str, n: int, what: str, pose_path: Pat
     return paths
 
 
-def read_trajectory(traj_dir: str | Path, camera: str = "left", *, K: np.ndarray | None = None,
-                    depth: bool = True) -> Trajectory:
+def read_trajectory(
+    traj_dir: str | Path, camera: str = "left", *, K: np.ndarray | None = None, depth: bool = True
+) -> Trajectory:
     """Read one TartanAir trajectory folder for ``camera`` ("left" or "right").
 
     Every pose line i needs ``image_<camera>/{i:06d}_<camera>.png`` and, when the
@@ -157,7 +162,9 @@ def read_trajectory(traj_dir: str | Path, camera: str = "left", *, K: np.ndarray
     pose_path = root / f"pose_{camera}.txt"
     img_dir = root / f"image_{camera}"
     if not pose_path.is_file():
-        raise InputError(f"pose file missing (expected pose_{camera}.txt in the trajectory folder)", pose_path)
+        raise InputError(
+            f"pose file missing (expected pose_{camera}.txt in the trajectory folder)", pose_path
+        )
     if not img_dir.is_dir():
         raise InputError(f"image folder missing (expected image_{camera}/)", img_dir)
     pose7 = read_pose_file(pose_path)
@@ -166,9 +173,13 @@ def read_trajectory(traj_dir: str | Path, camera: str = "left", *, K: np.ndarray
     image_paths = _per_pose_line(img_dir, "{i:06d}_" + camera + ".png", n, "image", pose_path)
     extra = sorted(k for k in images if k >= n)
     if extra:
-        raise InputError(f"{len(images)} images in {img_dir.name}/ but {n} pose lines; "
-                         f"expected one pose line per image (first image without a pose: "
-                         f"{images[extra[0]].name})", pose_path, n + 1)
+        raise InputError(
+            f"{len(images)} images in {img_dir.name}/ but {n} pose lines; "
+            f"expected one pose line per image (first image without a pose: "
+            f"{images[extra[0]].name})",
+            pose_path,
+            n + 1,
+        )
     depth_dir = root / f"depth_{camera}"
     depth_paths = None
     if depth and depth_dir.is_dir():
@@ -180,18 +191,32 @@ def read_trajectory(traj_dir: str | Path, camera: str = "left", *, K: np.ndarray
     T_ned = pose7_to_T(pose7)
     size_wh = png_size_wh(image_paths[0])
     return Trajectory(
-        root=root, name=trajectory_name(root), image_paths=image_paths, depth_paths=depth_paths,
-        T_c2w_ned=T_ned, T_c2w=ned_to_cv(T_ned),
+        root=root,
+        name=trajectory_name(root),
+        image_paths=image_paths,
+        depth_paths=depth_paths,
+        T_c2w_ned=T_ned,
+        T_c2w=ned_to_cv(T_ned),
         K=trajectory_K(root, size_wh) if K is None else np.asarray(K, dtype=np.float64),
-        size_wh=size_wh, camera=camera,
-        frame_ids=[f"{i:06d}" for i in range(n)], image_right_paths=right,
+        size_wh=size_wh,
+        camera=camera,
+        frame_ids=[f"{i:06d}" for i in range(n)],
+        image_right_paths=right,
     )
 
 
-def build_tartanair_pairset(root: str | Path, out: str | Path, scenes: Iterable[str] | None = None,
-                            camera: str = "left", stride: int = 1, max_gap: int | None = None,
-                            min_overlap: float | None = None, depth_dtype: str = "float16",
-                            overwrite: bool = False, progress: bool = True) -> Path:
+def build_tartanair_pairset(
+    root: str | Path,
+    out: str | Path,
+    scenes: Iterable[str] | None = None,
+    camera: str = "left",
+    stride: int = 1,
+    max_gap: int | None = None,
+    min_overlap: float | None = None,
+    depth_dtype: str = "float16",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
     """Build a TartanAir pair set (``forestbench data build tartanair``); returns ``out``.
 
     Reads every trajectory under ``root`` (filtered by ``scenes``), then writes frames,
@@ -203,8 +228,24 @@ def build_tartanair_pairset(root: str | Path, out: str | Path, scenes: Iterable[
         raise CacheExistsError(f"{out} exists; pass --overwrite to replace it")
     dirs = find_trajectories(root, scenes)
     trajs = [read_trajectory(d, camera=camera) for d in dirs]
-    config = {"root_name": root.resolve().name, "scenes": sorted(scenes) if scenes else None, "camera": camera,
-              "stride": stride, "max_gap": max_gap, "trajectories": [t.name for t in trajs]}
-    return build_pairset(trajs, out, dataset="tartanair", source_root=root, config=config, stride=stride,
-                         max_gap=max_gap, min_overlap=min_overlap, depth_dtype=depth_dtype, overwrite=overwrite,
-                         progress=progress)
+    config = {
+        "root_name": root.resolve().name,
+        "scenes": sorted(scenes) if scenes else None,
+        "camera": camera,
+        "stride": stride,
+        "max_gap": max_gap,
+        "trajectories": [t.name for t in trajs],
+    }
+    return build_pairset(
+        trajs,
+        out,
+        dataset="tartanair",
+        source_root=root,
+        config=config,
+        stride=stride,
+        max_gap=max_gap,
+        min_overlap=min_overlap,
+        depth_dtype=depth_dtype,
+        overwrite=overwrite,
+        progress=progress,
+    )

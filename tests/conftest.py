@@ -42,7 +42,7 @@ def aliked_weights_dir(tmp_path_factory) -> Path:
     DISK, LightGlue for ALIKED and DISK; `make install` installs it), usable as a weights folder."""
     from forestbench.baselines.catalog import spec
     from forestbench.baselines.weights import locate_weight
-    from forestbench.errors import WeightsError
+    from forestbench.core.errors import WeightsError
 
     try:  # an empty folder first, so the package's copy is found (and its sha256 checked)
         path, _ = locate_weight(spec("aliked-t16.pth"), tmp_path_factory.mktemp("no-weights"))
@@ -60,5 +60,7 @@ def build_synth_pairset(root: Path, *, frames: int, dynamic: bool = True, max_ga
 
     generate(root / "data", sequences=1, frames=frames, width=320, height=240, progress=False)
     if dynamic:
-        generate(root / "data", sequences=1, frames=frames, width=320, height=240, dynamic=True, progress=False)
+        generate(
+            root / "data", sequences=1, frames=frames, width=320, height=240, dynamic=True, progress=False
+        )
     return build_tartanair_pairset(root / "data", root / "synth.h5", max_gap=max_gap, progress=False)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from forestbench.baselines import get_baseline
-from forestbench.types import View
+from forestbench.core.types import View
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,11 @@ def test_features_contract(texture, name, dtype, dim):
     b = get_baseline(name, max_keypoints=50)
     f = b.extract(View(texture))
     assert 0 < len(f) <= 50
-    assert f.keypoints.dtype == np.float32 and f.descriptors.dtype == dtype and f.descriptors.shape == (len(f), dim)
+    assert (
+        f.keypoints.dtype == np.float32
+        and f.descriptors.dtype == dtype
+        and f.descriptors.shape == (len(f), dim)
+    )
     assert f.image_size_wh == (200, 160)
     assert (np.diff(f.scores) <= 0).all()
     assert set(f.extra) == {"scales", "oris"} and all(v.shape == (len(f),) for v in f.extra.values())

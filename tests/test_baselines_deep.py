@@ -13,8 +13,8 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("kornia")
 
 from forestbench.baselines import aliked, disk, get_baseline, lightglue, loftr  # noqa: E402
-from forestbench.errors import WeightsError  # noqa: E402
-from forestbench.types import Features, Matches, View  # noqa: E402
+from forestbench.core.errors import WeightsError  # noqa: E402
+from forestbench.core.types import Features, Matches, View  # noqa: E402
 
 H, W = 96, 128
 
@@ -48,7 +48,9 @@ def images():
     return im0, np.ascontiguousarray(np.roll(im0, 4, axis=1))
 
 
-def _check_matches(m: Matches, f0: Features | None = None, f1: Features | None = None, max_m: int | None = None):
+def _check_matches(
+    m: Matches, f0: Features | None = None, f1: Features | None = None, max_m: int | None = None
+):
     assert m.kpts0.dtype == np.float32 and m.kpts1.dtype == np.float32 and m.scores.dtype == np.float32
     assert m.kpts0.shape == m.kpts1.shape == (len(m), 2) and np.isfinite(m.scores).all()
     for k in (m.kpts0, m.kpts1):
@@ -84,7 +86,9 @@ def test_aliked_variant_is_selectable(random_weights, images, monkeypatch):
 
     b = get_baseline("aliked-nn", weights_dir=random_weights, max_keypoints=32, model_name="aliked-t16")
     _check_features(b.extract(View(images[0])), 64, 32)
-    monkeypatch.setattr(weights, "weights_package", lambda: None)  # else aliked-n32.pth comes from the package
+    monkeypatch.setattr(
+        weights, "weights_package", lambda: None
+    )  # else aliked-n32.pth comes from the package
     with pytest.raises(WeightsError, match="aliked-n32.pth"):
         get_baseline("aliked-nn", weights_dir=random_weights, model_name="aliked-n32")
 
@@ -114,8 +118,9 @@ def test_loftr_lightning_checkpoint_top_k_and_rescaling(random_weights, images):
     # Native 128x96 is a multiple of 8: coarse keypoints of image 0 sit on the 8 px grid of the reference
     # frame (pixel centres at +0.5), i.e. at 8k - 0.5 in forestbench's frame.
     np.testing.assert_allclose((m.kpts0 + 0.5) % 8, 0, atol=1e-4)
-    m = get_baseline("loftr", weights_dir=random_weights, max_keypoints=50, match_threshold=0.0,
-                     resize_long_side=100).match_images(*images)
+    m = get_baseline(
+        "loftr", weights_dir=random_weights, max_keypoints=50, match_threshold=0.0, resize_long_side=100
+    ).match_images(*images)
     _check_matches(m)
     assert len(m) > 0
     # 128x96 -> 104x72 (100/8 = 12.5 -> 13 cells; 75/8 = 9.4 -> 9): the 8 px grid scales by 128/104, 96/72.
@@ -140,12 +145,21 @@ def test_loftr_wrong_format_is_refused(tmp_path):
 
 
 def test_lightglue_v01_renaming_roundtrip():
-    state = {"self_attn.0.Wqkv.weight": 1, "cross_attn.8.to_qk.bias": 2, "self_attn.10.ffn.0.weight": 3,
-             "log_assignment.3.final_proj.weight": 4, "posenc.Wr.weight": 5}
+    state = {
+        "self_attn.0.Wqkv.weight": 1,
+        "cross_attn.8.to_qk.bias": 2,
+        "self_attn.10.ffn.0.weight": 3,
+        "log_assignment.3.final_proj.weight": 4,
+        "posenc.Wr.weight": 5,
+    }
     k = lightglue.v01_to_kornia(state)
-    assert k == {"transformers.0.self_attn.Wqkv.weight": 1, "transformers.8.cross_attn.to_qk.bias": 2,
-                 "transformers.10.self_attn.ffn.0.weight": 3, "log_assignment.3.final_proj.weight": 4,
-                 "posenc.Wr.weight": 5}
+    assert k == {
+        "transformers.0.self_attn.Wqkv.weight": 1,
+        "transformers.8.cross_attn.to_qk.bias": 2,
+        "transformers.10.self_attn.ffn.0.weight": 3,
+        "log_assignment.3.final_proj.weight": 4,
+        "posenc.Wr.weight": 5,
+    }
     assert lightglue.kornia_to_v01(k) == state
 
 
@@ -159,8 +173,14 @@ def test_lightglue_file_uses_official_naming(random_weights):
 
 @pytest.mark.parametrize("name", ["disk-lightglue", "aliked-lightglue"])
 def test_lightglue_with_random_official_weights(random_weights, images, name):
-    b = get_baseline(name, weights_dir=random_weights, max_keypoints=48, filter_threshold=0.0,
-                     depth_confidence=-1, width_confidence=-1)
+    b = get_baseline(
+        name,
+        weights_dir=random_weights,
+        max_keypoints=48,
+        filter_threshold=0.0,
+        depth_confidence=-1,
+        width_confidence=-1,
+    )
     assert not b.matcher.training and not b.matcher.transformers[0].self_attn.inner_attn.allow_flash
     f0, f1 = b.extract(View(images[0])), b.extract(View(images[1]))
     _check_features(f0, 128, 48)
@@ -172,8 +192,13 @@ def test_lightglue_with_random_official_weights(random_weights, images, name):
 
 
 def test_lightglue_adaptive_settings_reach_the_model(random_weights):
-    b = get_baseline("disk-lightglue", weights_dir=random_weights, depth_confidence=0.9, width_confidence=-1,
-                     filter_threshold=0.3)
+    b = get_baseline(
+        "disk-lightglue",
+        weights_dir=random_weights,
+        depth_confidence=0.9,
+        width_confidence=-1,
+        filter_threshold=0.3,
+    )
     assert (b.matcher.conf.depth_confidence, b.matcher.conf.width_confidence) == (0.9, -1)
     assert b.matcher.conf.filter_threshold == 0.3
 
@@ -197,8 +222,15 @@ def test_superpoint_lightglue_with_random_official_weights(random_weights, image
         shutil.copy(random_weights / f, tmp_path / f)
     torch.manual_seed(0)
     torch.save(sp.SuperPoint().state_dict(), tmp_path / "superpoint_v1.pth")
-    b = get_baseline("superpoint-lightglue", weights_dir=tmp_path, max_keypoints=40, detection_threshold=0.0,
-                     filter_threshold=0.0, depth_confidence=-1, width_confidence=-1)
+    b = get_baseline(
+        "superpoint-lightglue",
+        weights_dir=tmp_path,
+        max_keypoints=40,
+        detection_threshold=0.0,
+        filter_threshold=0.0,
+        depth_confidence=-1,
+        width_confidence=-1,
+    )
     f0, f1 = b.extract(View(images[0])), b.extract(View(images[1]))
     assert 0 < len(f0) <= 40 and f0.descriptors.shape[1] == 256
     m = b.match(f0, f1)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from forestbench.baselines.nn import hamming_distance_matrix, l2_distance_matrix, match_nearest_neighbour
-from forestbench.errors import ConfigError
+from forestbench.core.errors import ConfigError
 
 
 def test_l2_distance_matrix_matches_hand_values():
@@ -67,7 +67,9 @@ def test_hamming_scores_and_single_candidate_ratio():
 def test_matches_random_descriptors_against_brute_force():
     rng = np.random.default_rng(1)
     a = rng.normal(size=(40, 16)).astype(np.float32)
-    b = np.concatenate([a[:25] + 0.01 * rng.normal(size=(25, 16)), rng.normal(size=(30, 16))]).astype(np.float32)
+    b = np.concatenate([a[:25] + 0.01 * rng.normal(size=(25, 16)), rng.normal(size=(30, 16))]).astype(
+        np.float32
+    )
     idx0, idx1, _ = match_nearest_neighbour(a, b, ratio_th=0.8)
     d = np.linalg.norm(a[:, None] - b[None], axis=2)
     expect = []

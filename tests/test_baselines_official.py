@@ -11,7 +11,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from forestbench.baselines import get_baseline, lightglue  # noqa: E402
-from forestbench.errors import WeightsError  # noqa: E402
+from forestbench.core.errors import WeightsError  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -19,8 +19,9 @@ def disk_lightglue_state(aliked_weights_dir):
     return torch.load(aliked_weights_dir / "disk_lightglue.pth", map_location="cpu", weights_only=True)
 
 
-def test_official_disk_lightglue_file_loads_with_only_its_vestigial_keys_dropped(aliked_weights_dir,
-                                                                                 disk_lightglue_state):
+def test_official_disk_lightglue_file_loads_with_only_its_vestigial_keys_dropped(
+    aliked_weights_dir, disk_lightglue_state
+):
     state = disk_lightglue_state
     assert sorted(k for k in state if k.endswith(".r")) == [f"log_assignment.{i}.r" for i in range(9)]
     model = get_baseline("disk-lightglue", weights_dir=aliked_weights_dir).matcher
@@ -51,7 +52,9 @@ def _variant(tmp_path, state, **edit):
     return path
 
 
-@pytest.mark.parametrize("value,shown", [(torch.tensor([0.5]), "0.5"), (torch.tensor([1.0, 1.0]), "1.0, 1.0")])
+@pytest.mark.parametrize(
+    "value,shown", [(torch.tensor([0.5]), "0.5"), (torch.tensor([1.0, 1.0]), "1.0, 1.0")]
+)
 def test_a_vestigial_key_with_another_value_is_refused(tmp_path, disk_lightglue_state, value, shown):
     path = _variant(tmp_path, disk_lightglue_state, **{"log_assignment.3.r": value})
     with pytest.raises(WeightsError) as exc:
@@ -80,6 +83,7 @@ def test_paper_matrix_plans_every_baseline_whose_weights_are_here(tmp_path, monk
     import shutil
 
     from conftest import REPO, build_synth_pairset
+
     from forestbench.run.matrix import load_matrix, plan_cells
 
     pairs = tmp_path / "pairsets"
@@ -131,8 +135,7 @@ def sample_auc10(tartanair_sample, tmp_path_factory):
 
     from forestbench.baselines.catalog import BASELINES, spec
     from forestbench.loaders import build_tartanair_pairset
-    from forestbench.run import set_threads
-    from forestbench.run import run_benchmark_detailed
+    from forestbench.run import run_benchmark_detailed, set_threads
 
     tmp = tmp_path_factory.mktemp("official")
     (tmp / "empty").mkdir()
@@ -142,8 +145,14 @@ def sample_auc10(tartanair_sample, tmp_path_factory):
     try:
         out = {}
         for name in MEASURED_AUC10:
-            res = run_benchmark_detailed(ps, name, {"max_keypoints": 1024, "weights_dir": str(tmp / "empty")},
-                                         out_dir=tmp / "res", max_pairs=N_PAIRS, progress=False)
+            res = run_benchmark_detailed(
+                ps,
+                name,
+                {"max_keypoints": 1024, "weights_dir": str(tmp / "empty")},
+                out_dir=tmp / "res",
+                max_pairs=N_PAIRS,
+                progress=False,
+            )
             digests = res.plan.weights_sha256  # the run's record: the package's official files
             assert set(BASELINES[name].default_weights) <= set(digests)
             assert all(sha == spec(f).sha256 for f, sha in digests.items()), digests

@@ -23,7 +23,7 @@ def _read_rgb(path):
 
 
 def _gt_T_0to1(sample, i: int, j: int) -> np.ndarray:
-    from forestbench.conventions import ned_to_cv, pose7_to_T
+    from forestbench.core.conventions import ned_to_cv, pose7_to_T
 
     poses = np.loadtxt(sample / "pose_left.txt")
     T_cv = ned_to_cv(pose7_to_T(poses))
@@ -33,8 +33,9 @@ def _gt_T_0to1(sample, i: int, j: int) -> np.ndarray:
 def _pose_errors_deg(m, T_0to1, size_wh=(640, 480), th_px=1.0):
     poselib = pytest.importorskip("poselib")
     cam = {"model": "PINHOLE", "width": size_wh[0], "height": size_wh[1], "params": list(K_TARTANAIR)}
-    pose, info = poselib.estimate_relative_pose(m.kpts0.astype(np.float64), m.kpts1.astype(np.float64), cam, cam,
-                                                {"max_epipolar_error": th_px}, {})
+    pose, info = poselib.estimate_relative_pose(
+        m.kpts0.astype(np.float64), m.kpts1.astype(np.float64), cam, cam, {"max_epipolar_error": th_px}, {}
+    )
     R_gt, t_gt = T_0to1[:3, :3], T_0to1[:3, 3]
     cos_r = (np.trace(pose.R.T @ R_gt) - 1) / 2
     err_R = np.degrees(np.arccos(np.clip(cos_r, -1, 1)))
@@ -102,9 +103,13 @@ def _homography_check(b, img0, H, tol_px: float, min_inlier_frac: float, min_mat
     return err
 
 
-H_SIM = np.array([[0.95 * np.cos(0.15), -0.95 * np.sin(0.15), 30.0],
-                  [0.95 * np.sin(0.15), 0.95 * np.cos(0.15), -10.0],
-                  [1e-5, 2e-5, 1.0]])
+H_SIM = np.array(
+    [
+        [0.95 * np.cos(0.15), -0.95 * np.sin(0.15), 30.0],
+        [0.95 * np.sin(0.15), 0.95 * np.cos(0.15), -10.0],
+        [1e-5, 2e-5, 1.0],
+    ]
+)
 
 
 @pytest.mark.parametrize("name,tol,frac", [("sift-nn", 1.5, 0.9), ("orb-nn", 2.5, 0.8)])
@@ -128,7 +133,7 @@ def synthetic_pair():
         "forestbench.loaders.synthetic",
         reason="forestbench.loaders.synthetic (the synthetic forest generator) is not importable",
     )
-    from forestbench.conventions import ned_to_cv, relative_pose_0to1
+    from forestbench.core.conventions import ned_to_cv, relative_pose_0to1
 
     # 640x480 as TartanAir: at 320x240 ORB's pyramid keypoints are too coarse for a stable translation.
     seq = synthetic.make_sequence(0, 0, frames=3, width=640, height=480)
@@ -144,8 +149,9 @@ def test_classical_pose_on_synthetic_forest(synthetic_pair, name):
     m = get_baseline(name, max_keypoints=2048).match_images(img0, img1)
     assert len(m) >= 50
     cam = {"model": "PINHOLE", "width": 640, "height": 480, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
-    pose, _ = poselib.estimate_relative_pose(m.kpts0.astype(np.float64), m.kpts1.astype(np.float64), cam, cam,
-                                             {"max_epipolar_error": 1.0}, {})
+    pose, _ = poselib.estimate_relative_pose(
+        m.kpts0.astype(np.float64), m.kpts1.astype(np.float64), cam, cam, {"max_epipolar_error": 1.0}, {}
+    )
     err_R = np.degrees(np.arccos(np.clip((np.trace(pose.R.T @ T_0to1[:3, :3]) - 1) / 2, -1, 1)))
     t_gt = T_0to1[:3, 3]
     err_t = np.degrees(np.arccos(np.clip(abs(pose.t @ t_gt) / np.linalg.norm(t_gt), -1, 1)))

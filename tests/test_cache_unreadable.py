@@ -11,20 +11,29 @@ import h5py
 import numpy as np
 import pytest
 
-from forestbench.cache import HDF5_SIGNATURE, refuse_unless_half_written
+from forestbench.core.cache import HDF5_SIGNATURE, refuse_unless_half_written
+from forestbench.core.errors import StorageError
 from forestbench.distributed import shards as sh
 from forestbench.distributed.tasks import _discard_unreadable
-from forestbench.errors import StorageError
 from forestbench.run import CACHE_KIND, CACHE_SCHEMA_VERSION, open_cache
 
 CONFIG = {"baseline": "orb-nn", "conf": {"max_keypoints": 8}, "pairset_hash": "p" * 16, "weights_sha256": {}}
 # What h5py raises (the same text as h5py 3 prints for these errno values).
-PERMISSION = PermissionError(errno.EACCES, "Unable to synchronously open file (unable to open file: name = 'c.h5', "
-                                           "errno = 13, error message = 'Permission denied', flags = 1, o_flags = 2)")
-FULL = OSError(errno.ENOSPC, "Unable to synchronously open file (file write failed: errno = 28, error message = "
-                             "'No space left on device')")
-NO_LOCKS = OSError(errno.ENOSYS, "Unable to synchronously open file (unable to lock file, errno = 38, error message = "
-                                 "'Function not implemented')")
+PERMISSION = PermissionError(
+    errno.EACCES,
+    "Unable to synchronously open file (unable to open file: name = 'c.h5', "
+    "errno = 13, error message = 'Permission denied', flags = 1, o_flags = 2)",
+)
+FULL = OSError(
+    errno.ENOSPC,
+    "Unable to synchronously open file (file write failed: errno = 28, error message = "
+    "'No space left on device')",
+)
+NO_LOCKS = OSError(
+    errno.ENOSYS,
+    "Unable to synchronously open file (unable to lock file, errno = 38, error message = "
+    "'Function not implemented')",
+)
 
 
 def _cache(tmp_path, items: int = 20):
@@ -65,9 +74,14 @@ def test_a_file_that_is_not_hdf5_is_refused_and_kept(tmp_path):
     assert path.read_bytes() == b"results of something else\n" and _aside(tmp_path) == []
 
 
-@pytest.mark.parametrize("exc, says", [(PERMISSION, "Permission denied); check the permissions"),
-                                       (FULL, "No space left on device); the disk (or your quota) is full"),
-                                       (NO_LOCKS, "HDF5_USE_FILE_LOCKING=FALSE")])
+@pytest.mark.parametrize(
+    "exc, says",
+    [
+        (PERMISSION, "Permission denied); check the permissions"),
+        (FULL, "No space left on device); the disk (or your quota) is full"),
+        (NO_LOCKS, "HDF5_USE_FILE_LOCKING=FALSE"),
+    ],
+)
 def test_system_errors_are_refused_naming_the_file(tmp_path, monkeypatch, exc, says):
     path = _cache(tmp_path)
     before = path.read_bytes()
@@ -95,7 +109,9 @@ def test_a_full_disk_while_writing_a_new_header_names_the_file(tmp_path, monkeyp
         open_cache(tmp_path / "c.h5", CONFIG)
 
 
-@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root reads and writes every file")
+@pytest.mark.skipif(
+    not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root reads and writes every file"
+)
 def test_a_read_only_cache_is_refused_for_real(tmp_path):
     path = _cache(tmp_path)
     path.chmod(0o444)

@@ -32,7 +32,10 @@ def renames(path: Path) -> list[tuple[str, int]]:
             if isinstance(child, ast.Call) and isinstance(child.func, ast.Attribute):
                 attr, owner = child.func.attr, child.func.value
                 module_call = isinstance(owner, ast.Name) and (owner.id, attr) in {
-                    ("os", "replace"), ("os", "rename"), ("shutil", "move")}
+                    ("os", "replace"),
+                    ("os", "rename"),
+                    ("shutil", "move"),
+                }
                 path_call = attr in ("replace", "rename") and len(child.args) == 1 and not child.keywords
                 if module_call or path_call:
                     found.append((func, child.lineno))
@@ -44,8 +47,10 @@ def renames(path: Path) -> list[tuple[str, int]]:
 
 def test_the_rename_finder_itself(tmp_path):
     f = tmp_path / "m.py"
-    f.write_text("import os\nfrom pathlib import Path\n\ndef save(p):\n    tmp = Path(p + '.tmp')\n"
-                 "    tmp.replace(p)\n    os.rename(tmp, p)\n    return 'a-b'.replace('-', '_')\n")
+    f.write_text(
+        "import os\nfrom pathlib import Path\n\ndef save(p):\n    tmp = Path(p + '.tmp')\n"
+        "    tmp.replace(p)\n    os.rename(tmp, p)\n    return 'a-b'.replace('-', '_')\n"
+    )
     assert renames(f) == [("save", 6), ("save", 7)]
 
 
@@ -53,9 +58,14 @@ def test_one_atomic_write_helper():
     bad = []
     for path in sorted(set(project_modules().values())):
         rel = str(path.relative_to(REPO))
-        bad += [f"{rel}:{line} ({func or 'module level'})" for func, line in renames(path)
-                if (rel, func) not in RENAMES_OK]
-    assert bad == [], "write outputs through forestbench.cache.atomic_path, not by renaming: " + ", ".join(bad)
+        bad += [
+            f"{rel}:{line} ({func or 'module level'})"
+            for func, line in renames(path)
+            if (rel, func) not in RENAMES_OK
+        ]
+    assert bad == [], "write outputs through forestbench.cache.atomic_path, not by renaming: " + ", ".join(
+        bad
+    )
 
 
 def _functions(path: Path):
@@ -66,8 +76,12 @@ def _functions(path: Path):
 
 def test_train_functions_are_short_and_the_package_small():
     files = sorted((REPO / "forestbench" / "train").rglob("*.py"))
-    long = [f"{p.relative_to(REPO)}:{line} {name} ({n} lines)" for p in files for name, line, n in _functions(p)
-            if n > FUNCTION_LINES_MAX]
+    long = [
+        f"{p.relative_to(REPO)}:{line} {name} ({n} lines)"
+        for p in files
+        for name, line, n in _functions(p)
+        if n > FUNCTION_LINES_MAX
+    ]
     assert long == [], f"functions over {FUNCTION_LINES_MAX} lines: {long}"
     lines = sum(len(p.read_text().splitlines()) for p in files)
     assert 1000 < lines <= TRAIN_LINES_MAX, f"forestbench/train/ is {lines} lines (budget {TRAIN_LINES_MAX})"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forestbench import conventions as C
+from forestbench.core import conventions as C
 
 
 def _Rz(deg):
@@ -64,8 +64,15 @@ def test_inv_T_and_pose7():
     np.testing.assert_allclose(C.pose7_to_T(back), T, atol=1e-12)
 
 
-@pytest.mark.parametrize("name,dtype", [("KPTS_DTYPE", np.float32), ("INDEX_DTYPE", np.int64),
-                                        ("POSE_DTYPE", np.float64), ("DEPTH_DTYPE", np.float32)])
+@pytest.mark.parametrize(
+    "name,dtype",
+    [
+        ("KPTS_DTYPE", np.float32),
+        ("INDEX_DTYPE", np.int64),
+        ("POSE_DTYPE", np.float64),
+        ("DEPTH_DTYPE", np.float32),
+    ],
+)
 def test_dtypes(name, dtype):
     assert getattr(C, name) == dtype
     assert C.UNMATCHED == -1 and C.IGNORED == -2

@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 
 import numpy as np
+from test_data_fixtures import make_finnforest_seq, make_tartanair_traj
 
 from forestbench.cli import main
-from test_data_fixtures import make_finnforest_seq, make_tartanair_traj
 
 
 def test_build_info_and_errors(tmp_path, capsys):
@@ -24,8 +24,25 @@ def test_build_info_and_errors(tmp_path, capsys):
     assert main(["-q", "data", "build", "tartanair", str(root), "--out", str(out)]) == 1
     err = capsys.readouterr().err
     assert "exists; pass --overwrite" in err and len(err.strip().splitlines()) == 1
-    assert main(["-q", "data", "build", "tartanair", str(root), "--out", str(out), "--overwrite",
-                 "--stride", "2", "--depth-dtype", "float32"]) == 0
+    assert (
+        main(
+            [
+                "-q",
+                "data",
+                "build",
+                "tartanair",
+                str(root),
+                "--out",
+                str(out),
+                "--overwrite",
+                "--stride",
+                "2",
+                "--depth-dtype",
+                "float32",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     assert main(["data", "info", str(out), "--json", "--verify"]) == 0
     info = json.loads(capsys.readouterr().out)
@@ -38,8 +55,12 @@ def test_build_info_and_errors(tmp_path, capsys):
 def test_build_finnforest_cli(tmp_path, capsys):
     seq = make_finnforest_seq(tmp_path / "S01_13Hz", n=3)
     out = tmp_path / "ff.h5"
-    assert main(["-q", "data", "build", "finnforest", str(tmp_path), "--out", str(out), "--sequence",
-                 "S01_13Hz"]) == 0
+    assert (
+        main(
+            ["-q", "data", "build", "finnforest", str(tmp_path), "--out", str(out), "--sequence", "S01_13Hz"]
+        )
+        == 0
+    )
     assert "n/a (no depth)" in capsys.readouterr().out
     assert seq.is_dir()
 

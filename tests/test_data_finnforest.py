@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_data_fixtures import make_finnforest_seq
 
-from forestbench.errors import ConfigError, ForestbenchError, InputError
+from forestbench.core.errors import ConfigError, ForestbenchError, InputError
 from loaders.finnforest import build_finnforest_pairset, read_gt_file, read_sequence, read_stereo_yaml
 from loaders.pairset import PairSet
-from test_data_fixtures import make_finnforest_seq
 
 K_EXPECTED = np.array([[50.0, 0, 31.5], [0, 51.0, 23.5], [0, 0, 1]])
 
@@ -48,12 +48,15 @@ def test_min_overlap_needs_depth(tmp_path):
 
     t = read_sequence(make_finnforest_seq(tmp_path / "S01_13Hz", n=2))
     with pytest.raises(ConfigError, match="needs depth"):
-        build_pairset([t], tmp_path / "o.h5", dataset="finnforest", source_root=tmp_path, config={},
-                      min_overlap=0.5)
+        build_pairset(
+            [t], tmp_path / "o.h5", dataset="finnforest", source_root=tmp_path, config={}, min_overlap=0.5
+        )
 
 
 def test_yaml_variants(tmp_path):
-    plain = "cameraMatrix1:\n  rows: 3\n  cols: 3\n  data: [50, 0, 31.5, 0, 51, 23.5, 0, 0, 1]\nbaseline: 0.2\n"
+    plain = (
+        "cameraMatrix1:\n  rows: 3\n  cols: 3\n  data: [50, 0, 31.5, 0, 51, 23.5, 0, 0, 1]\nbaseline: 0.2\n"
+    )
     (tmp_path / "a.yaml").write_text(plain)
     c = read_stereo_yaml(tmp_path / "a.yaml")
     np.testing.assert_allclose(c["K_left"], K_EXPECTED)
@@ -62,21 +65,26 @@ def test_yaml_variants(tmp_path):
     matlab = "stereo:\n  IntrinsicMatrix1: [[50, 0, 0], [0, 51, 0], [31.5, 23.5, 1]]\n"
     (tmp_path / "b.yaml").write_text(matlab)
     np.testing.assert_allclose(read_stereo_yaml(tmp_path / "b.yaml")["K_left"], K_EXPECTED)
-    proj = ("%YAML:1.0\nP1: !!opencv-matrix\n  rows: 3\n  cols: 4\n  dt: d\n"
-            "  data: [50, 0, 31.5, 0, 0, 51, 23.5, 0, 0, 0, 1, 0]\n"
-            "P2: !!opencv-matrix\n  rows: 3\n  cols: 4\n  dt: d\n  data: [50, 0, 31.5, -10, 0, 51, 23.5, 0, 0, 0, 1, 0]\n")
+    proj = (
+        "%YAML:1.0\nP1: !!opencv-matrix\n  rows: 3\n  cols: 4\n  dt: d\n"
+        "  data: [50, 0, 31.5, 0, 0, 51, 23.5, 0, 0, 0, 1, 0]\n"
+        "P2: !!opencv-matrix\n  rows: 3\n  cols: 4\n  dt: d\n  data: [50, 0, 31.5, -10, 0, 51, 23.5, 0, 0, 0, 1, 0]\n"
+    )
     (tmp_path / "c.yaml").write_text(proj)
     c = read_stereo_yaml(tmp_path / "c.yaml")
     np.testing.assert_allclose(c["K_left"], K_EXPECTED)
     assert c["baseline_m"] == pytest.approx(0.2)
 
 
-@pytest.mark.parametrize("text,match", [
-    ("K1: [1, 2\n  : nope: [\n", "unreadable YAML"),
-    ("foo: 1\nbar: [1, 2]\n", "no left-camera intrinsics"),
-    ("K1: [1, 2, 3, 4]\n", "expected a 3x3"),
-    ("K1: [[1, 0, 3], [0, 1, 2], [5, 5, 5]]\n", "not an intrinsic matrix"),
-])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("K1: [1, 2\n  : nope: [\n", "unreadable YAML"),
+        ("foo: 1\nbar: [1, 2]\n", "no left-camera intrinsics"),
+        ("K1: [1, 2, 3, 4]\n", "expected a 3x3"),
+        ("K1: [[1, 0, 3], [0, 1, 2], [5, 5, 5]]\n", "not an intrinsic matrix"),
+    ],
+)
 def test_unreadable_yaml(tmp_path, text, match):
     seq = make_finnforest_seq(tmp_path / "S01_13Hz", n=2, yaml_text=text)
     with pytest.raises(InputError, match=match) as ei:
@@ -112,7 +120,9 @@ def test_timestamps(tmp_path):
     seq = make_finnforest_seq(tmp_path / "S01_13Hz", n=3)
     ns = seq / "timestampSecNanoSec_S01.txt"
     ns.write_text("1600000000 500000000\n1600000000 576923077\n1600000000 653846154\n")
-    assert read_times(seq, 3)[0] == pytest.approx(1.6e9 + 0.5)  # the dataset's own clock wins over times_XX.txt
+    assert read_times(seq, 3)[0] == pytest.approx(
+        1.6e9 + 0.5
+    )  # the dataset's own clock wins over times_XX.txt
     ns.unlink()
     (seq / "times_S01.txt").unlink()
     assert read_sequence(seq).timestamps is None

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from forestbench.conventions import R_to_quat_xyzw
+from forestbench.core.conventions import R_to_quat_xyzw
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
@@ -16,8 +16,16 @@ def write_png(path: Path, image: np.ndarray) -> None:
     assert cv2.imwrite(str(path), np.ascontiguousarray(image[..., ::-1]))
 
 
-def make_tartanair_traj(root: Path, n: int = 4, w: int = 64, h: int = 48, seed: int = 0, depth_m: float = 5.0,
-                        right: bool = False, step_m: float = 0.1) -> Path:
+def make_tartanair_traj(
+    root: Path,
+    n: int = 4,
+    w: int = 64,
+    h: int = 48,
+    seed: int = 0,
+    depth_m: float = 5.0,
+    right: bool = False,
+    step_m: float = 0.1,
+) -> Path:
     """A trajectory folder flying forward (NED x) past a fronto-parallel textured wall."""
     rng = np.random.default_rng(seed)
     root.mkdir(parents=True, exist_ok=True)
@@ -25,7 +33,9 @@ def make_tartanair_traj(root: Path, n: int = 4, w: int = 64, h: int = 48, seed: 
     for i in range(n):
         write_png(root / "image_left" / f"{i:06d}_left.png", rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
         if right:
-            write_png(root / "image_right" / f"{i:06d}_right.png", rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
+            write_png(
+                root / "image_right" / f"{i:06d}_right.png", rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+            )
         d = np.full((h, w), depth_m - step_m * i, np.float32)
         d[:4] = 1e4  # a strip of sky
         (root / "depth_left").mkdir(exist_ok=True)
@@ -59,14 +69,25 @@ T: !!opencv-matrix
 """
 
 
-def make_finnforest_seq(root: Path, n: int = 4, w: int = 64, h: int = 48, seed: int = 1, yaml_text: str = FINN_YAML,
-                        sep: str = "\t") -> Path:
+def make_finnforest_seq(
+    root: Path,
+    n: int = 4,
+    w: int = 64,
+    h: int = 48,
+    seed: int = 1,
+    yaml_text: str = FINN_YAML,
+    sep: str = "\t",
+) -> Path:
     rng = np.random.default_rng(seed)
     root.mkdir(parents=True, exist_ok=True)
     lines = []
     for i in range(n):
-        write_png(root / "images_cam2_sr22555667" / f"{i:06d}.png", rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
-        write_png(root / "images_cam3_sr22555660" / f"{i:06d}.png", rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
+        write_png(
+            root / "images_cam2_sr22555667" / f"{i:06d}.png", rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+        )
+        write_png(
+            root / "images_cam3_sr22555660" / f"{i:06d}.png", rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+        )
         T = np.eye(4)[:3]
         T = T.copy()
         T[2, 3] = 0.5 * i  # forward along the optical axis

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forestbench import geometry as G
+from forestbench.core import geometry as G
 
 K = np.array([[100.0, 0, 32], [0, 110.0, 24], [0, 0, 1]])
 
@@ -47,7 +47,9 @@ def test_sample_depth_equals_the_bilinear_formula(dtype):
     rng = np.random.default_rng(5)
     d = rng.uniform(1, 20, (37, 53)).astype(dtype)
     d[rng.random(d.shape) < 0.05] = np.nan
-    k = np.concatenate([rng.uniform(-1, [54, 38], (500, 2)), [[0, 0], [52, 36], [52, 0], [0, 36], [51.5, 35.25]]])
+    k = np.concatenate(
+        [rng.uniform(-1, [54, 38], (500, 2)), [[0, 0], [52, 36], [52, 0], [0, 36], [51.5, 35.25]]]
+    )
     out = G.sample_depth(d, k)
     for (x, y), v in zip(k, out):
         if not (0 <= x <= 52 and 0 <= y <= 36):
@@ -55,7 +57,7 @@ def test_sample_depth_equals_the_bilinear_formula(dtype):
             continue
         x0, y0 = min(int(np.floor(x)), 51), min(int(np.floor(y)), 35)
         ax, ay = x - x0, y - y0
-        c = d[y0:y0 + 2, x0:x0 + 2].astype(np.float64)
+        c = d[y0 : y0 + 2, x0 : x0 + 2].astype(np.float64)
         ref = (c[0, 0] * (1 - ax) + c[0, 1] * ax) * (1 - ay) + (c[1, 0] * (1 - ax) + c[1, 1] * ax) * ay
         assert (np.isnan(ref) and np.isnan(v)) or ref == v
 

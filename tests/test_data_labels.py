@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from forestbench.conventions import IGNORED, UNMATCHED
+from forestbench.core.conventions import IGNORED, UNMATCHED
 from loaders.labels import label_depth, label_homography, project_with_depth, reprojection_errors
 
 K = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
@@ -15,7 +15,7 @@ W, H = 128, 96
 
 
 def _grid(step=16, margin=12):
-    ys, xs = np.mgrid[margin:H - margin:step, margin:W - margin:step]
+    ys, xs = np.mgrid[margin : H - margin : step, margin : W - margin : step]
     return np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float32)
 
 
@@ -114,7 +114,7 @@ def test_colour_change_removes_positive_on_both_sides():
 
 
 def test_colour_filter_with_per_frame_colours_equals_sampling_the_positives():
-    from forestbench.geometry import sample_image
+    from forestbench.core.geometry import sample_image
     from loaders.labels import colour_filter
 
     rng = np.random.default_rng(3)
@@ -127,7 +127,9 @@ def test_colour_filter_with_per_frame_colours_equals_sampling_the_positives():
     m1[m0[:150]] = np.arange(150)
     a0, a1, b0, b1 = m0.copy(), m1.copy(), m0.copy(), m1.copy()
     colour_filter(a0, a1, k0, k1, img0, img1, 60.0)
-    colour_filter(b0, b1, k0, k1, img0, img1, 60.0, colours0=sample_image(img0, k0), colours1=sample_image(img1, k1))
+    colour_filter(
+        b0, b1, k0, k1, img0, img1, 60.0, colours0=sample_image(img0, k0), colours1=sample_image(img1, k1)
+    )
     assert 0 < (a0 == IGNORED).sum() < 150  # the threshold splits the random colours
     np.testing.assert_array_equal(a0, b0)
     np.testing.assert_array_equal(a1, b1)
@@ -142,11 +144,11 @@ def _dense_reference(k0, k1, proj0, proj1, vis0, vis1, valid0, valid1, pos=3.0, 
     dist = np.maximum(d0, d1)
     dist = np.where(vis0[:, None] & vis1[None], dist, np.inf)
     a0, a1 = dist.argmin(1), dist.argmin(0)
-    pos0 = (a1[a0] == np.arange(len(k0))) & (dist[np.arange(len(k0)), a0] < pos ** 2)
+    pos0 = (a1[a0] == np.arange(len(k0))) & (dist[np.arange(len(k0)), a0] < pos**2)
     m0 = np.full(len(k0), IGNORED)
     m1 = np.full(len(k1), IGNORED)
-    m0[valid0 & (d0.min(1) > neg ** 2)] = UNMATCHED
-    m1[valid1 & (d1.min(0) > neg ** 2)] = UNMATCHED
+    m0[valid0 & (d0.min(1) > neg**2)] = UNMATCHED
+    m1[valid1 & (d1.min(0) > neg**2)] = UNMATCHED
     m0[pos0] = a0[pos0]
     m1[a0[pos0]] = np.flatnonzero(pos0)
     return m0, m1
@@ -154,7 +156,7 @@ def _dense_reference(k0, k1, proj0, proj1, vis0, vis1, valid0, valid1, pos=3.0, 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_matches_dense_reference_on_clustered_points(seed):
-    from forestbench.geometry import inside_image, warp_homography
+    from forestbench.core.geometry import inside_image, warp_homography
 
     rng = np.random.default_rng(seed)
     # Clustered keypoints (many within 3 px of each other) make argmin ties and conflicts likely.
@@ -165,8 +167,16 @@ def test_matches_dense_reference_on_clustered_points(seed):
     m0, m1 = label_homography(Hm, k0, k1, (W, H), (W, H))
     p0 = warp_homography(Hm, k0)
     p1 = warp_homography(np.linalg.inv(Hm), k1)
-    r0, r1 = _dense_reference(k0.astype(float), k1.astype(float), p0, p1, inside_image(p0, (W, H)),
-                              inside_image(p1, (W, H)), np.ones(300, bool), np.ones(280, bool))
+    r0, r1 = _dense_reference(
+        k0.astype(float),
+        k1.astype(float),
+        p0,
+        p1,
+        inside_image(p0, (W, H)),
+        inside_image(p1, (W, H)),
+        np.ones(300, bool),
+        np.ones(280, bool),
+    )
     np.testing.assert_array_equal(m0, r0)
     np.testing.assert_array_equal(m1, r1)
     assert (m0 >= 0).sum() > 20  # the case is not trivially empty
@@ -265,12 +275,15 @@ class _FakePairs:
 def test_colour_filter_cost_counts_removed_geometric_positives():
     from loaders.labels import colour_filter_cost
 
-    got = colour_filter_cost(_FakePairs(), colour_th=10.0, max_gap=3, keypoints=lambda img, n: np.zeros((5, 2)))
+    got = colour_filter_cost(
+        _FakePairs(), colour_th=10.0, max_gap=3, keypoints=lambda img, n: np.zeros((5, 2))
+    )
     assert got == {"pairs": 1, "positives": 4, "removed": 2, "fraction": 0.5, "colour_th": 10.0, "max_gap": 3}
 
 
 def test_colour_filter_cost_on_a_static_synthetic_pair_set(tmp_path, capsys):
     from conftest import build_synth_pairset
+
     from forestbench.cli import main as cli
     from forestbench.loaders.pairset import PairSet
     from loaders.labels import colour_filter_cost
@@ -285,5 +298,7 @@ def test_colour_filter_cost_on_a_static_synthetic_pair_set(tmp_path, capsys):
     assert 0.0 < default["fraction"] < 1.0  # keypoints on strong gradients: some exact positives fail
     capsys.readouterr()
     assert cli(["data", "info", str(path), "--colour-cost", "3"]) == 0
-    assert (f"colour filter   removes {100 * default['fraction']:.1f} % of {default['positives']} geometric "
-            f"positives (threshold 10, 3 pairs with gap <= 3") in capsys.readouterr().out
+    assert (
+        f"colour filter   removes {100 * default['fraction']:.1f} % of {default['positives']} geometric "
+        f"positives (threshold 10, 3 pairs with gap <= 3"
+    ) in capsys.readouterr().out

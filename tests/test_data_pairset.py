@@ -7,13 +7,13 @@ import shutil
 import h5py
 import numpy as np
 import pytest
+from test_data_fixtures import make_tartanair_traj
 
-from forestbench.errors import CacheExistsError, ForestbenchError, InputError, SchemaError
-from forestbench.types import View
+from forestbench.core.errors import CacheExistsError, ForestbenchError, InputError, SchemaError
+from forestbench.core.types import View
 from loaders import pairset as pairset_mod
 from loaders.pairset import PairSet
 from loaders.tartanair import build_tartanair_pairset
-from test_data_fixtures import make_tartanair_traj
 
 
 @pytest.fixture
@@ -48,8 +48,12 @@ def test_build_and_read_tiny(tiny, tmp_path):
         assert ps.groups == ["forest/Easy/P000", "forest/Hard/P003"]
         np.testing.assert_array_equal(ps.pair_frames, [[0, 1], [1, 2], [2, 3], [4, 5], [5, 6]])
         p = ps[0]
-        assert (p.name0, p.name1, p.gap, p.group) == ("forest/Easy/P000/000000", "forest/Easy/P000/000001", 1,
-                                                      "forest/Easy/P000")
+        assert (p.name0, p.name1, p.gap, p.group) == (
+            "forest/Easy/P000/000000",
+            "forest/Easy/P000/000001",
+            1,
+            "forest/Easy/P000",
+        )
         assert p.K0.dtype == np.float64 and p.T_0to1.dtype == np.float64
         np.testing.assert_allclose(p.T_0to1, np.linalg.inv(ps.T_c2w[1]) @ ps.T_c2w[0], atol=1e-12)
         np.testing.assert_allclose(p.T_0to1[:3, 3], [0, 0, -0.1], atol=1e-9)  # camera 1 is 0.1 m further
@@ -75,7 +79,9 @@ def test_build_and_read_tiny(tiny, tmp_path):
 
 
 def test_pairs_stride_gap_overlap_filter(tiny, tmp_path):
-    build_tartanair_pairset(tiny, tmp_path / "a.h5", scenes=["forest/Easy"], stride=1, max_gap=2, progress=False)
+    build_tartanair_pairset(
+        tiny, tmp_path / "a.h5", scenes=["forest/Easy"], stride=1, max_gap=2, progress=False
+    )
     with PairSet.open(tmp_path / "a.h5") as ps:
         assert ps.pair_frames.tolist() == [[0, 1], [0, 2], [1, 2], [1, 3], [2, 3]]
         assert ps.gap.tolist() == [1, 2, 1, 2, 1]
@@ -150,7 +156,9 @@ def test_truncated_png_fails_build(tiny, tmp_path):
 def test_wrong_depth_shape_fails_build(tiny, tmp_path):
     p = tiny / "forest/Easy/P000/depth_left/000002_left_depth.npy"
     np.save(p, np.ones((48, 60), np.float32))
-    with pytest.raises(InputError, match=r"000002_left_depth.npy: depth has shape \(48, 60\), expected \(48, 64\)"):
+    with pytest.raises(
+        InputError, match=r"000002_left_depth.npy: depth has shape \(48, 60\), expected \(48, 64\)"
+    ):
         build_tartanair_pairset(tiny, tmp_path / "ps.h5", progress=False)
 
 
@@ -182,8 +190,11 @@ def test_label_cache_sidecar(tiny, tmp_path, monkeypatch):
         inside = (k1[:, 0] <= 63) & (k1[:, 0] >= 0)
         np.testing.assert_array_equal(m0[inside], np.flatnonzero(inside))
         assert (tmp_path / "ps.h5.labels.h5").is_file()
-        monkeypatch.setattr(pairset_mod, "label_depth",  # where PairSet.label looks it up
-                            lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
+        monkeypatch.setattr(
+            pairset_mod,
+            "label_depth",  # where PairSet.label looks it up
+            lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")),
+        )
         c0, c1 = ps.label(0, k0, k1, colour_th=None, cache_key="extractorA")
         np.testing.assert_array_equal(c0, m0)
         np.testing.assert_array_equal(c1, m1)
@@ -242,8 +253,10 @@ def test_sample_sift_positives_reproject_within_3px(sample_pairset, tartanair_sa
     with PairSet.open(sample_pairset) as ps:
         for i in range(0, 59, 12):
             p = ps[i]
-            kp = [np.array([k.pt for k in sift.detect(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY))], np.float32)
-                  for im in (p.image0, p.image1)]
+            kp = [
+                np.array([k.pt for k in sift.detect(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY))], np.float32)
+                for im in (p.image0, p.image1)
+            ]
             m0, _ = ps.label(i, kp[0], kp[1])
             pos = np.flatnonzero(m0 >= 0)
             n_pos += len(pos)
@@ -276,7 +289,9 @@ def test_config_hash_depends_on_content_not_location(tmp_path):
 
 
 def test_right_camera_pairset(tiny, tmp_path):
-    out = build_tartanair_pairset(tiny, tmp_path / "r.h5", scenes=["forest/Easy"], camera="right", progress=False)
+    out = build_tartanair_pairset(
+        tiny, tmp_path / "r.h5", scenes=["forest/Easy"], camera="right", progress=False
+    )
     with PairSet.open(out) as ps:
         assert ps.num_frames == 4 and len(ps) == 3 and not ps.has_depth and np.isnan(ps.overlap).all()
         assert ps.frame_paths[0] == "forest/Easy/P000/image_right/000000_right.png"

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_data_fixtures import make_tartanair_traj
 
-from forestbench.conventions import ned_to_cv, pose7_to_T
-from forestbench.errors import InputError
+from forestbench.core.conventions import ned_to_cv, pose7_to_T
+from forestbench.core.errors import InputError
 from loaders.frames import read_depth, read_image, read_pose_file
 from loaders.tartanair import find_trajectories, read_trajectory
-from test_data_fixtures import make_tartanair_traj
 
 
 def test_read_trajectory_fields(tmp_path):
@@ -21,7 +21,11 @@ def test_read_trajectory_fields(tmp_path):
     np.testing.assert_allclose(t.T_c2w, ned_to_cv(t.T_c2w_ned))
     # Flying along NED x (north) is flying along OpenCV z (forward) for an unrotated camera.
     np.testing.assert_allclose(t.T_c2w[1, :3, 3], [0, 0, 0.1], atol=1e-9)
-    assert [p.name for p in t.image_right_paths] == ["000000_right.png", "000001_right.png", "000002_right.png"]
+    assert [p.name for p in t.image_right_paths] == [
+        "000000_right.png",
+        "000001_right.png",
+        "000002_right.png",
+    ]
     r = read_trajectory(root, camera="right")
     assert r.camera == "right" and r.image_paths[0].name == "000000_right.png" and r.depth_paths is None
     np.testing.assert_allclose(r.T_c2w[0, :3, 3], [0.25, 0, 0])  # NED east = OpenCV x
@@ -37,7 +41,11 @@ def test_find_trajectories_layouts(tmp_path):
     sel = find_trajectories(tmp_path / "root", ["gascola/easy", "winter/Hard/P009"])
     assert [p.name for p in sel] == ["P000", "P002", "P009"]
     env = find_trajectories(tmp_path / "root/gascola")
-    assert [read_trajectory(p).name for p in env] == ["gascola/Easy/P000", "gascola/Easy/P002", "gascola/Hard/P005"]
+    assert [read_trajectory(p).name for p in env] == [
+        "gascola/Easy/P000",
+        "gascola/Easy/P002",
+        "gascola/Hard/P005",
+    ]
     single = find_trajectories(tmp_path / "root/gascola/Hard/P005")
     assert single == [tmp_path / "root/gascola/Hard/P005"]
     with pytest.raises(InputError, match="matches no trajectory"):
@@ -61,13 +69,16 @@ def test_pose_file_ok(tmp_path):
     np.testing.assert_allclose(pose7_to_T(read_pose_file(p))[1, :3, :3], np.diag([-1, -1, 1]), atol=1e-12)
 
 
-@pytest.mark.parametrize("text,match,line", [
-    ("1 2 3 0 0 0 1\n1 2 3 0 0 1\n", "expected 7 columns.*found 6", 2),
-    ("1 2 3 0 0 0 1 9\n", "found 8", 1),
-    ("1 2 3 0 0 0 1\n1 nan 3 0 0 0 1\n", "NaN", 2),
-    ("1 2 x 0 0 0 1\n", "expected 7 numbers", 1),
-    ("1 2 3 0 0 0 2\n", "norm", 1),
-])
+@pytest.mark.parametrize(
+    "text,match,line",
+    [
+        ("1 2 3 0 0 0 1\n1 2 3 0 0 1\n", "expected 7 columns.*found 6", 2),
+        ("1 2 3 0 0 0 1 9\n", "found 8", 1),
+        ("1 2 3 0 0 0 1\n1 nan 3 0 0 0 1\n", "NaN", 2),
+        ("1 2 x 0 0 0 1\n", "expected 7 numbers", 1),
+        ("1 2 3 0 0 0 2\n", "norm", 1),
+    ],
+)
 def test_pose_file_errors_name_file_and_line(tmp_path, text, match, line):
     p = tmp_path / "pose_left.txt"
     p.write_text(text)
@@ -118,8 +129,13 @@ def test_read_image_is_rgb_of_every_stored_layout(tmp_path, monkeypatch, direct_
         pytest.skip("OpenCV < 4.10 has no IMREAD_COLOR_RGB")
     rng = np.random.default_rng(3)
     bgr = rng.integers(0, 256, (21, 34, 3), dtype=np.uint8)
-    stored = {"colour.png": bgr, "grey.png": bgr[..., 0], "rgba.png": np.dstack([bgr, bgr[..., :1]]),
-              "deep.png": bgr.astype(np.uint16) * 257, "photo.jpg": bgr}
+    stored = {
+        "colour.png": bgr,
+        "grey.png": bgr[..., 0],
+        "rgba.png": np.dstack([bgr, bgr[..., :1]]),
+        "deep.png": bgr.astype(np.uint16) * 257,
+        "photo.jpg": bgr,
+    }
     for name, data in stored.items():
         path = tmp_path / name
         assert cv2.imwrite(str(path), data)
@@ -171,7 +187,9 @@ def test_symlinked_trajectory_folders_are_built_as_laid_out(tmp_path, capsys):
     os.symlink(elsewhere / "P000", root / "hospital" / "Easy" / "P000")  # a trajectory folder
     os.symlink(elsewhere / "winter", root / "winter")  # a whole environment
     out = tmp_path / "ps.h5"
-    assert main(["-q", "data", "build", "tartanair", str(root), "--out", str(out)]) == 0, capsys.readouterr().err
+    assert main(["-q", "data", "build", "tartanair", str(root), "--out", str(out)]) == 0, (
+        capsys.readouterr().err
+    )
     with PairSet.open(out) as ps:
         assert ps.source_root == root
         assert ps.frame_paths[0] == "hospital/Easy/P000/image_left/000000_left.png"
@@ -187,10 +205,22 @@ def test_frames_outside_the_root_are_refused(tmp_path):
     t = read_trajectory(make_tartanair_traj(tmp_path / "outside" / "Easy" / "P000", n=2))
     (tmp_path / "root").mkdir()
     with pytest.raises(InputError, match="outside the dataset root"):
-        build_pairset([t], tmp_path / "o.h5", dataset="tartanair", source_root=tmp_path / "root", config={},
-                      progress=False)
+        build_pairset(
+            [t],
+            tmp_path / "o.h5",
+            dataset="tartanair",
+            source_root=tmp_path / "root",
+            config={},
+            progress=False,
+        )
     # ``..`` is collapsed before the check: a path that climbs out of the root stays refused.
     climbing = read_trajectory(tmp_path / "root" / ".." / "outside" / "Easy" / "P000")
     with pytest.raises(InputError, match="outside the dataset root"):
-        build_pairset([climbing], tmp_path / "o.h5", dataset="tartanair", source_root=tmp_path / "root",
-                      config={}, progress=False)
+        build_pairset(
+            [climbing],
+            tmp_path / "o.h5",
+            dataset="tartanair",
+            source_root=tmp_path / "root",
+            config={},
+            progress=False,
+        )

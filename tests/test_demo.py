@@ -4,7 +4,7 @@ import h5py
 
 from forestbench.cli import main
 from forestbench.cli.demo import demo_matrix
-from forestbench.results import read_results
+from forestbench.run.results import read_results
 
 
 def test_demo_matrix_is_package_data():
@@ -14,7 +14,11 @@ def test_demo_matrix_is_package_data():
     assert m["pairsets"] == ["pairsets/synthforest.h5"] and m["dataset_label"] == "synthforest"
     from forestbench.run.matrix import _budgets
 
-    for paper in ("aliked-lightglue", "disk-nn", "disk-lightglue"):  # at 1024, on aliked-nn's / one DISK extraction
+    for paper in (
+        "aliked-lightglue",
+        "disk-nn",
+        "disk-lightglue",
+    ):  # at 1024, on aliked-nn's / one DISK extraction
         assert paper in m["baselines"] and _budgets(m, paper) == [1024]
     assert 1024 in _budgets(m, "aliked-nn")
 
@@ -31,12 +35,31 @@ def _sessions(cache_dir):
 
 def test_demo_end_to_end_and_idempotent(tmp_path, capsys, caplog):
     matrix = tmp_path / "tiny.toml"
-    matrix.write_text('[matrix]\npairsets = ["pairsets/synthforest.h5"]\nbaselines = ["sift-nn", "orb-nn", '
-                      '"aliked-nn", "superpoint-lightglue"]\nmax_keypoints = [128]\n')
+    matrix.write_text(
+        '[matrix]\npairsets = ["pairsets/synthforest.h5"]\nbaselines = ["sift-nn", "orb-nn", '
+        '"aliked-nn", "superpoint-lightglue"]\nmax_keypoints = [128]\n'
+    )
     out = tmp_path / "demo"
     (tmp_path / "no-weights").mkdir()
-    args = ["demo", "--out", str(out), "--sequences", "1", "--frames", "4", "--width", "240", "--height", "180",
-            "--matrix", str(matrix), "--no-vo", "--no-progress", "--weights-dir", str(tmp_path / "no-weights")]
+    args = [
+        "demo",
+        "--out",
+        str(out),
+        "--sequences",
+        "1",
+        "--frames",
+        "4",
+        "--width",
+        "240",
+        "--height",
+        "180",
+        "--matrix",
+        str(matrix),
+        "--no-vo",
+        "--no-progress",
+        "--weights-dir",
+        str(tmp_path / "no-weights"),
+    ]
     assert main(args) == 0
     text = capsys.readouterr().out
     t = read_results(out / "results")
@@ -48,7 +71,9 @@ def test_demo_end_to_end_and_idempotent(tmp_path, capsys, caplog):
     line = [t for t in text.splitlines() if t.startswith("skipped (weight files not found): ")]
     assert len(line) == 2 and line[0] == line[1]
     assert "superpoint-lightglue needs superpoint_v1.pth, superpoint_lightglue.pth" in line[0]
-    assert not [r for r in caplog.records if "SKIPPED" in r.getMessage() or "missing weights" in r.getMessage()]
+    assert not [
+        r for r in caplog.records if "SKIPPED" in r.getMessage() or "missing weights" in r.getMessage()
+    ]
     assert "demo finished" in text
     assert text.rstrip().splitlines()[-1].startswith("leaderboard: ")  # the last thing printed
     try:
@@ -69,8 +94,18 @@ def test_demo_end_to_end_and_idempotent(tmp_path, capsys, caplog):
 def test_vo_table_of_the_end_summary():
     from forestbench.cli.demo import vo_table
 
-    rows = [{"run_id": "vo-a", "method": "geometric-sift", "sequence": s, "ate_m": ate, "rpe1_trans_m": 0.01,
-             "rpe1_rot_deg": 0.5, "fps": 4.0} for s, ate in (("synth", 0.2), ("real", 0.4))]
+    rows = [
+        {
+            "run_id": "vo-a",
+            "method": "geometric-sift",
+            "sequence": s,
+            "ate_m": ate,
+            "rpe1_trans_m": 0.01,
+            "rpe1_rot_deg": 0.5,
+            "fps": 4.0,
+        }
+        for s, ate in (("synth", 0.2), ("real", 0.4))
+    ]
     lines = vo_table(rows)
     assert lines[0].split()[:2] == ["VO", "method"] and len(lines) == 3  # no mean across datasets
     assert lines[1].split() == ["geometric-sift", "synth", "0.200", "0.010", "0.50", "4.0"]
@@ -84,12 +119,14 @@ def test_third_party_info_lines_are_silenced(tmp_path):
     import subprocess
     import sys
 
-    code = ("import logging, sys\n"
-            "from forestbench.cli import configure_logging\n"
-            "configure_logging(verbose=sys.argv[1] == 'v')\n"
-            "logging.getLogger('numexpr.utils').info('NumExpr defaulting to 2 threads.')\n"
-            "logging.getLogger('forestbench.run').info('own info')\n"
-            "logging.getLogger('numexpr.utils').warning('third-party warning')\n")
+    code = (
+        "import logging, sys\n"
+        "from forestbench.cli import configure_logging\n"
+        "configure_logging(verbose=sys.argv[1] == 'v')\n"
+        "logging.getLogger('numexpr.utils').info('NumExpr defaulting to 2 threads.')\n"
+        "logging.getLogger('forestbench.run').info('own info')\n"
+        "logging.getLogger('numexpr.utils').warning('third-party warning')\n"
+    )
     err = subprocess.run([sys.executable, "-c", code, "-"], capture_output=True, text=True, check=True).stderr
     assert "NumExpr" not in err and "I forestbench.run: own info" in err and "third-party warning" in err
     err = subprocess.run([sys.executable, "-c", code, "v"], capture_output=True, text=True, check=True).stderr
@@ -103,9 +140,10 @@ def test_demo_trains_a_missing_forestvo_checkpoint_once(tmp_path, capsys):
     from forestbench.cli.demo import train_vo_methods
 
     (tmp_path / "tiny.toml").write_text(
-        '[model]\nd_model = 16\nnum_heads = 2\nnum_layers = 1\nff_dim = 32\ndropout = 0.0\n'
-        '[data]\nmax_matches = 32\n[data.synthetic]\nn_train = 64\nn_val = 16\nmin_points = 24\nmax_points = 48\n'
-        '[train]\nsteps = 4\nbatch_size = 8\nval_every = 2\nnum_threads = 1\n')
+        "[model]\nd_model = 16\nnum_heads = 2\nnum_layers = 1\nff_dim = 32\ndropout = 0.0\n"
+        "[data]\nmax_matches = 32\n[data.synthetic]\nn_train = 64\nn_val = 16\nmin_points = 24\nmax_points = 48\n"
+        "[train]\nsteps = 4\nbatch_size = 8\nval_every = 2\nnum_threads = 1\n"
+    )
     (tmp_path / "broken.toml").write_text("[train]\nno_such_key = 1\n")
     matrix = tmp_path / "vo.toml"
     matrix.write_text(
@@ -114,7 +152,8 @@ def test_demo_trains_a_missing_forestvo_checkpoint_once(tmp_path, capsys):
         f'train_config = "{tmp_path / "tiny.toml"}"\n'
         f'[[method]]\nname = "bad"\nmethod = "forestvo"\ncheckpoint = "{tmp_path / "bad" / "best.pt"}"\n'
         f'train_config = "{tmp_path / "broken.toml"}"\noptional = true\n'
-        '[[method]]\nname = "geo"\nmethod = "geometric"\nbaseline = "sift-nn"\n')
+        '[[method]]\nname = "geo"\nmethod = "geometric"\nbaseline = "sift-nn"\n'
+    )
     assert train_vo_methods(matrix, progress=False) == [tmp_path / "fvo"]
     assert (tmp_path / "fvo" / "best.pt").is_file() and not (tmp_path / "bad").exists()
     assert "forestbench train forestvo --config" in capsys.readouterr().out

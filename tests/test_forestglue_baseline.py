@@ -3,20 +3,23 @@ every input mode through get_baseline, and the loud failures."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch
 
 from forestbench.baselines import get_baseline
 from forestbench.baselines.forestglue import (
-    build_extractor, build_forestglue_models, build_matcher, convert_official, load_forestglue_checkpoint,
+    build_extractor,
+    build_forestglue_models,
+    build_matcher,
+    convert_official,
+    load_forestglue_checkpoint,
     save_forestglue_checkpoint,
 )
 from forestbench.baselines.lightglue import save_random_weights, v01_to_kornia
 from forestbench.baselines.superglue import SuperGlue
 from forestbench.baselines.superpoint import SuperPoint
-from forestbench.errors import ConfigError, InputError, WeightsError
+from forestbench.core.errors import ConfigError, InputError, WeightsError
 
 torch.set_num_threads(1)
 
@@ -36,16 +39,21 @@ def official_dir(tmp_path_factory):
 
 
 def _views(depth=True, right=True):
-    from forestbench.types import View
+    from forestbench.core.types import View
 
     rng = np.random.default_rng(0)
     big = np.kron(rng.integers(0, 256, (15, 22, 3)), np.ones((8, 8, 1))).astype(np.uint8)
     out = []
     for shift in (0, 8):
-        img = np.ascontiguousarray(big[:, shift: shift + 160])
-        out.append(View(image=img, depth=np.full((120, 160), 5.0, np.float32) if depth else None,
-                        image_right=np.ascontiguousarray(big[:, shift + 4: shift + 164]) if right else None,
-                        name=f"seq/{shift:06d}"))
+        img = np.ascontiguousarray(big[:, shift : shift + 160])
+        out.append(
+            View(
+                image=img,
+                depth=np.full((120, 160), 5.0, np.float32) if depth else None,
+                image_right=np.ascontiguousarray(big[:, shift + 4 : shift + 164]) if right else None,
+                name=f"seq/{shift:06d}",
+            )
+        )
     return out
 
 
@@ -54,10 +62,20 @@ def _tiny_checkpoint(path, matcher="lightglue", input_mode="rgb", train=None):
     sp = build_extractor(input_mode, {"max_num_keypoints": 64})
     conf = TINY_LG if matcher == "lightglue" else TINY_SG
     m = build_matcher(matcher, conf)
-    return save_forestglue_checkpoint(
-        path, input_mode=input_mode, extractor_conf=sp.conf, extractor_state=sp.state_dict(),
-        matcher_type=matcher, matcher_conf=conf, matcher_state=m.state_dict(),
-        train=train or {"epoch": 3, "config": {"lr": 1e-4, "steps": (1, 2)}, "metrics": {"loss": 0.5}}), sp, m
+    return (
+        save_forestglue_checkpoint(
+            path,
+            input_mode=input_mode,
+            extractor_conf=sp.conf,
+            extractor_state=sp.state_dict(),
+            matcher_type=matcher,
+            matcher_conf=conf,
+            matcher_state=m.state_dict(),
+            train=train or {"epoch": 3, "config": {"lr": 1e-4, "steps": (1, 2)}, "metrics": {"loss": 0.5}},
+        ),
+        sp,
+        m,
+    )
 
 
 @pytest.mark.parametrize("matcher", ["lightglue", "superglue"])
@@ -123,10 +141,16 @@ def test_checkpoint_validation_names_the_key(tmp_path):
 def test_save_refuses_non_json_confs(tmp_path):
     sp = SuperPoint()
     with pytest.raises(ConfigError, match=r"train\.config\.path"):
-        save_forestglue_checkpoint(tmp_path / "x.pth", input_mode="gray", extractor_conf={},
-                                   extractor_state=sp.state_dict(), matcher_type="superglue", matcher_conf={},
-                                   matcher_state=SuperGlue(**TINY_SG).state_dict(),
-                                   train={"config": {"path": tmp_path}})
+        save_forestglue_checkpoint(
+            tmp_path / "x.pth",
+            input_mode="gray",
+            extractor_conf={},
+            extractor_state=sp.state_dict(),
+            matcher_type="superglue",
+            matcher_conf={},
+            matcher_state=SuperGlue(**TINY_SG).state_dict(),
+            train={"config": {"path": tmp_path}},
+        )
     assert not (tmp_path / "x.pth").exists()
 
 
@@ -142,17 +166,27 @@ def test_pickled_objects_refused(tmp_path):
 
 
 def test_rename_lightglue_keys():
-    sd = {"self_attn.0.Wqkv.weight": 1, "cross_attn.11.to_qk.bias": 2, "transformers.3.self_attn.ffn.0.weight": 3,
-          "log_assignment.0.final_proj.weight": 4}
+    sd = {
+        "self_attn.0.Wqkv.weight": 1,
+        "cross_attn.11.to_qk.bias": 2,
+        "transformers.3.self_attn.ffn.0.weight": 3,
+        "log_assignment.0.final_proj.weight": 4,
+    }
     assert v01_to_kornia(sd) == {
-        "transformers.0.self_attn.Wqkv.weight": 1, "transformers.11.cross_attn.to_qk.bias": 2,
-        "transformers.3.self_attn.ffn.0.weight": 3, "log_assignment.0.final_proj.weight": 4}
+        "transformers.0.self_attn.Wqkv.weight": 1,
+        "transformers.11.cross_attn.to_qk.bias": 2,
+        "transformers.3.self_attn.ffn.0.weight": 3,
+        "log_assignment.0.final_proj.weight": 4,
+    }
 
 
-@pytest.mark.parametrize("mode,requires", [("gray", set()), ("rgb", set()), ("rgbd", {"depth"}),
-                                           ("stereo", {"image_right"})])
+@pytest.mark.parametrize(
+    "mode,requires", [("gray", set()), ("rgb", set()), ("rgbd", {"depth"}), ("stereo", {"image_right"})]
+)
 def test_from_official_every_input_mode(official_dir, mode, requires):
-    b = get_baseline("forestglue", from_official=True, input_mode=mode, weights_dir=official_dir, max_keypoints=64)
+    b = get_baseline(
+        "forestglue", from_official=True, input_mode=mode, weights_dir=official_dir, max_keypoints=64
+    )
     assert b.requires == frozenset(requires)
     assert b.extractor.conv1a.in_channels == {"gray": 1, "rgb": 3, "rgbd": 4, "stereo": 6}[mode]
     # conv1a = official kernel repeated and divided by the channel count
@@ -209,9 +243,15 @@ def test_aliked_checkpoint_extension(tmp_path):
     ex = ALIKED(**conf)
     lg_conf = {**TINY_LG, "input_dim": 64}
     path = save_forestglue_checkpoint(
-        tmp_path / "al.pth", input_mode="rgb", extractor_conf=conf, extractor_state=ex.state_dict(),
-        matcher_type="lightglue", matcher_conf=lg_conf, matcher_state=build_matcher("lightglue", lg_conf).state_dict(),
-        extractor_name="aliked")
+        tmp_path / "al.pth",
+        input_mode="rgb",
+        extractor_conf=conf,
+        extractor_state=ex.state_dict(),
+        matcher_type="lightglue",
+        matcher_conf=lg_conf,
+        matcher_state=build_matcher("lightglue", lg_conf).state_dict(),
+        extractor_name="aliked",
+    )
     b = get_baseline("forestglue", checkpoint=str(path), max_keypoints=24)
     v0, v1 = _views(depth=False, right=False)
     f0 = b.extract(v0)
@@ -227,9 +267,9 @@ def test_aliked_checkpoint_extension(tmp_path):
 
 
 def test_runner_hashes_the_checkpoint_file(tmp_path):
-    from forestbench.cache import file_digest
-    from forestbench.run import weights_digests
     from forestbench.baselines.forestglue import ForestGlue
+    from forestbench.core.cache import file_digest
+    from forestbench.run import weights_digests
 
     path, _, _ = _tiny_checkpoint(tmp_path / "fg.pth", "superglue", "gray")
     (tmp_path / "none").mkdir()  # an empty weights folder

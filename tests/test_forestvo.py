@@ -14,14 +14,20 @@ from forestbench.baselines.forestvo import (
     pad_batch,
     rotation_6d_to_matrix,
 )
-from forestbench.conventions import C_NED2CV, inv_T
-from forestbench.errors import CacheExistsError, ConfigError
+from forestbench.core.conventions import C_NED2CV, inv_T
+from forestbench.core.errors import CacheExistsError, ConfigError
 from forestbench.loaders import synthetic_matches
 from forestbench.train.forestvo import config as vo_config
 from forestbench.train.forestvo import task as vo_task
 
-TINY_MODEL = {"d_model": 16, "num_heads": 2, "num_layers": 1, "ff_dim": 32, "coord_norm": "image",
-              "positional_encoding": False}
+TINY_MODEL = {
+    "d_model": 16,
+    "num_heads": 2,
+    "num_layers": 1,
+    "ff_dim": 32,
+    "coord_norm": "image",
+    "positional_encoding": False,
+}
 
 
 def test_paper_model_has_531721_parameters():
@@ -85,7 +91,7 @@ def test_empty_match_set_is_finite():
 def test_6d_rotation_round_trip():
     rng = np.random.default_rng(0)
     q = rng.normal(size=(50, 4))
-    from forestbench.conventions import quat_xyzw_to_R
+    from forestbench.core.conventions import quat_xyzw_to_R
 
     R = torch.as_tensor(quat_xyzw_to_R(q))
     assert torch.allclose(rotation_6d_to_matrix(matrix_to_rotation_6d(R)), R, atol=1e-12)
@@ -115,12 +121,21 @@ def test_synthetic_pair_is_geometrically_exact():
 
 
 def _tiny_conf(steps, **train):
-    return vo_config.load_config(None, {
-        "model": TINY_MODEL,
-        "data": {"max_matches": 64, "synthetic": {"n_train": 256, "n_val": 64, "max_points": 96}},
-        "train": {"steps": steps, "batch_size": 16, "val_every": 10, "progress": False,
-                  "lr": 3e-3, **train},
-    })
+    return vo_config.load_config(
+        None,
+        {
+            "model": TINY_MODEL,
+            "data": {"max_matches": 64, "synthetic": {"n_train": 256, "n_val": 64, "max_points": 96}},
+            "train": {
+                "steps": steps,
+                "batch_size": 16,
+                "val_every": 10,
+                "progress": False,
+                "lr": 3e-3,
+                **train,
+            },
+        },
+    )
 
 
 def test_tiny_training_reduces_validation_loss(tmp_path):
@@ -131,14 +146,29 @@ def test_tiny_training_reduces_validation_loss(tmp_path):
     assert len(losses) == 4 and res["metrics"]["step"].tolist() == [10, 20, 30, 40]
     assert losses[-1] < 0.7 * losses[0]
     # the bar to beat (constant motion), on the same held-out pairs in every row
-    assert res["metrics"]["constant_motion_t_err_m"].nunique() == 1 and res["metrics"]["constant_motion_R_err_deg"][0] > 0
-    for name in ("last.pt", "best.pt", "resume.pt", "metrics.csv", "metrics.parquet", "config.json", "train.log"):
+    assert (
+        res["metrics"]["constant_motion_t_err_m"].nunique() == 1
+        and res["metrics"]["constant_motion_R_err_deg"][0] > 0
+    )
+    for name in (
+        "last.pt",
+        "best.pt",
+        "resume.pt",
+        "metrics.csv",
+        "metrics.parquet",
+        "config.json",
+        "train.log",
+    ):
         assert (tmp_path / "run" / name).is_file(), name
     # The checkpoint is plain tensors and containers: weights_only loading works and rebuilds the model.
     m = load_pose_transformer(tmp_path / "run" / "last.pt")
     assert m.conf["d_model"] == 16
     ck = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
-    assert ck["format"] == "forestvo" and ck["train"]["step"] == 40 and ck["train"]["config"]["train"]["steps"] == 40
+    assert (
+        ck["format"] == "forestvo"
+        and ck["train"]["step"] == 40
+        and ck["train"]["config"]["train"]["steps"] == 40
+    )
     state = torch.load(tmp_path / "run" / "resume.pt", weights_only=True)
     assert state["format"] == "forestbench_resume" and "optimizer" in state and "sampler" in state["task"]
 
@@ -174,7 +204,13 @@ def test_config_files_load_and_reject_unknown_keys(tmp_path):
     root = Path(__file__).resolve().parents[1] / "configs" / "train"
     paper = vo_config.load_config(root / "forestvo_paper.toml")
     t = paper["train"]
-    assert (t["steps"], t["batch_size"], t["lr"], t["weight_decay"], t["beta"]) == (28000, 128, 1e-3, 1e-5, 100.0)
+    assert (t["steps"], t["batch_size"], t["lr"], t["weight_decay"], t["beta"]) == (
+        28000,
+        128,
+        1e-3,
+        1e-5,
+        100.0,
+    )
     assert count_parameters(PoseTransformer(paper["model"])) == 531_721
     assert paper["data"]["matcher"] == "superpoint-lightglue"
     vo_config.load_config(root / "forestvo_tiny.toml")
@@ -184,7 +220,7 @@ def test_config_files_load_and_reject_unknown_keys(tmp_path):
         vo_config.load_config(bad)
     # configs written before the one-loop redesign are refused with one line naming the new place
     old = tmp_path / "old.toml"
-    old.write_text('seed = 0\n[train]\nsteps = 3\n')
+    old.write_text("seed = 0\n[train]\nsteps = 3\n")
     with pytest.raises(ConfigError, match=r"key 'seed' moved to \[train\] seed"):
         vo_config.load_config(old)
     with pytest.raises(ConfigError, match="train.ckpt_every' was removed"):
@@ -193,8 +229,11 @@ def test_config_files_load_and_reject_unknown_keys(tmp_path):
 
 def test_coord_norms_keep_the_parameter_count_and_are_linear():
     c = torch.tensor([[[320.0, 240.0, 330.0, 236.0]]])
-    for norm, expected in (("none", [320.0, 240.0, 330.0, 236.0]), ("image", [0.0, 0.0, 1 / 32, -1 / 60]),
-                           ("flow", [0.0, 0.0, 10 / 32, -10 / 60])):
+    for norm, expected in (
+        ("none", [320.0, 240.0, 330.0, 236.0]),
+        ("image", [0.0, 0.0, 1 / 32, -1 / 60]),
+        ("flow", [0.0, 0.0, 10 / 32, -10 / 60]),
+    ):
         m = PoseTransformer(coord_norm=norm)
         assert count_parameters(m) == 531_721
         assert torch.allclose(m.normalize_coords(c), torch.tensor(expected), atol=1e-6), norm

@@ -5,15 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forestbench.conventions import inv_T
-from forestbench.errors import CacheExistsError
+from forestbench.core.conventions import inv_T
+from forestbench.core.errors import CacheExistsError
 from forestbench.train.forestvo import config as vo_config
 from forestbench.train.forestvo import trainset as trainer
 
 
 @pytest.fixture(scope="module")
 def synth_root(tmp_path_factory):
-    synthetic = pytest.importorskip("forestbench.loaders.synthetic", reason="synthetic forest generator missing")
+    synthetic = pytest.importorskip(
+        "forestbench.loaders.synthetic", reason="synthetic forest generator missing"
+    )
     root = tmp_path_factory.mktemp("forest")
     synthetic.generate(root, sequences=2, frames=5, width=160, height=120, seed=1, progress=False)
     return root
@@ -41,8 +43,14 @@ def test_build_trainset_targets_resume_and_refusal(synth_root, tmp_path):
     dirs = find_trajectories(synth_root)
     assert len(dirs) == 2
     net = _Counting(get_baseline("sift-nn", max_keypoints=256))
-    path = trainer.build_trainset(dirs, matcher="sift-nn", matcher_conf={"max_keypoints": 256},
-                                  cache_dir=tmp_path, matcher_obj=net, progress=False)
+    path = trainer.build_trainset(
+        dirs,
+        matcher="sift-nn",
+        matcher_conf={"max_keypoints": 256},
+        cache_dir=tmp_path,
+        matcher_obj=net,
+        progress=False,
+    )
     assert net.n_extract == 10  # 2 trajectories x 5 frames: every frame extracted once
     assert path.name.startswith("vo_trainset-")
     trajs = trainer.read_trainset(path)
@@ -55,8 +63,17 @@ def test_build_trainset_targets_resume_and_refusal(synth_root, tmp_path):
         assert sum(len(c) for c in t["coords"]) > 20
     # Resuming a finished build matches nothing again.
     net2 = _Counting(get_baseline("sift-nn", max_keypoints=256))
-    assert trainer.build_trainset(dirs, matcher="sift-nn", matcher_conf={"max_keypoints": 256},
-                                  cache_dir=tmp_path, matcher_obj=net2, progress=False) == path
+    assert (
+        trainer.build_trainset(
+            dirs,
+            matcher="sift-nn",
+            matcher_conf={"max_keypoints": 256},
+            cache_dir=tmp_path,
+            matcher_obj=net2,
+            progress=False,
+        )
+        == path
+    )
     assert net2.n_extract == 0
     # The same file name with another config is refused.
     with pytest.raises(CacheExistsError, match="another config"):
@@ -92,7 +109,9 @@ batch_size = 4
 val_every = 3
 progress = false
 """)
-    rc = main(["train", "forestvo", "--config", str(cfg), "--out", str(tmp_path / "run"), "--set", "train.seed=2"])
+    rc = main(
+        ["train", "forestvo", "--config", str(cfg), "--out", str(tmp_path / "run"), "--set", "train.seed=2"]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "constant_motion_t_err_m=" in out and "val_t_err_m=" in out
@@ -104,8 +123,16 @@ def test_read_only_datasets_are_what_rank_zero_built(synth_root, tmp_path):
     """Under torchrun rank 0 builds the trainset and the other ranks read it (build=False): the same
     samples, and reading writes nothing and refuses nothing."""
     pytest.importorskip("forestbench.baselines.sift", reason="sift-nn baseline missing")
-    conf = vo_config.load_config(overrides={"data": {"source": "trajectories", "roots": [str(synth_root)],
-                                                   "matcher": "sift-nn", "matcher_conf": {"max_keypoints": 128}}})
+    conf = vo_config.load_config(
+        overrides={
+            "data": {
+                "source": "trajectories",
+                "roots": [str(synth_root)],
+                "matcher": "sift-nn",
+                "matcher_conf": {"max_keypoints": 128},
+            }
+        }
+    )
     built = trainer.make_datasets(conf, tmp_path, progress=False)
     cache = sorted((tmp_path / "cache").glob("vo_trainset-*.h5"))
     assert len(cache) == 1

@@ -11,12 +11,14 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 #: package -> folder (pyproject.toml's package-dir)
-ROOTS = {"forestbench": REPO / "forestbench", "forestbench.loaders": REPO / "loaders",
-         "forestbench.baselines": REPO / "baselines", "forestbench.leaderboard": REPO / "leaderboard"}
+ROOTS = {
+    "forestbench": REPO / "forestbench",
+    "forestbench.loaders": REPO / "loaders",
+    "forestbench.baselines": REPO / "baselines",
+    "forestbench.leaderboard": REPO / "leaderboard",
+}
 
 
 def project_modules() -> dict[str, Path]:
@@ -36,8 +38,9 @@ def project_modules() -> dict[str, Path]:
 
 def _is_type_checking(node: ast.If) -> bool:
     t = node.test
-    return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or \
-        (isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING")
+    return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or (
+        isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING"
+    )
 
 
 def imports(name: str, path: Path, mods: dict) -> list[tuple[str, int, bool]]:
@@ -64,7 +67,7 @@ def imports(name: str, path: Path, mods: dict) -> list[tuple[str, int, bool]]:
                 base = child.module or ""
                 if child.level:
                     parts = package.split(".")
-                    parts = parts[:len(parts) - child.level + 1]
+                    parts = parts[: len(parts) - child.level + 1]
                     base = ".".join(parts + ([base] if base else []))
                 for a in child.names:
                     add(f"{base}.{a.name}" if a.name != "*" else base, child, in_function)
@@ -133,8 +136,13 @@ def cycles(g: dict) -> list[list[str]]:
 def test_the_walk_finds_a_cycle_through_a_function_import(tmp_path):
     """The checker itself: a cycle closed by an import inside a function, and one through a package
     __init__, are both found; a child importing its own package is not a cycle."""
-    mods = {"p": tmp_path / "p" / "__init__.py", "p.a": tmp_path / "p" / "a.py", "p.b": tmp_path / "p" / "b.py",
-            "q": tmp_path / "q" / "__init__.py", "q.c": tmp_path / "q" / "c.py"}
+    mods = {
+        "p": tmp_path / "p" / "__init__.py",
+        "p.a": tmp_path / "p" / "a.py",
+        "p.b": tmp_path / "p" / "b.py",
+        "q": tmp_path / "q" / "__init__.py",
+        "q.c": tmp_path / "q" / "c.py",
+    }
     for path in mods.values():
         path.parent.mkdir(exist_ok=True)
     mods["p"].write_text("from . import a\n")
@@ -157,7 +165,19 @@ def test_no_import_cycle_in_the_project():
 #: Third-party libraries slow enough to import that a project import may be deferred into a function to
 #: keep them out of a path that does not need them (`forestbench --help` and `forestbench baselines` load
 #: none of torch, kornia, cv2, h5py, matplotlib: tests/test_packaging.py, test_baselines_registry.py).
-HEAVY = {"torch", "kornia", "cv2", "h5py", "matplotlib", "ray", "poselib", "evo", "pandas", "pyarrow", "scipy"}
+HEAVY = {
+    "torch",
+    "kornia",
+    "cv2",
+    "h5py",
+    "matplotlib",
+    "ray",
+    "poselib",
+    "evo",
+    "pandas",
+    "pyarrow",
+    "scipy",
+}
 
 
 def external_imports(path: Path) -> set[str]:
@@ -167,7 +187,8 @@ def external_imports(path: Path) -> set[str]:
     def walk(node):
         for child in ast.iter_child_nodes(node):
             if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)) or (
-                    isinstance(child, ast.If) and _is_type_checking(child)):
+                isinstance(child, ast.If) and _is_type_checking(child)
+            ):
                 continue
             if isinstance(child, ast.Import):
                 found.update(a.name.split(".")[0] for a in child.names)
@@ -188,7 +209,13 @@ def loads_heavy(target: str, mods: dict) -> set[str]:
             continue
         seen.add(m)
         heavy |= external_imports(mods[m]) & HEAVY
-        todo += [t for tgt, _, inside in imports(m, mods[m], mods) if not inside for t in runs("", tgt) if t in mods]
+        todo += [
+            t
+            for tgt, _, inside in imports(m, mods[m], mods)
+            if not inside
+            for t in runs("", tgt)
+            if t in mods
+        ]
     return heavy
 
 
@@ -223,14 +250,20 @@ def undeclared_function_imports(mods: dict) -> list[str]:
 
 
 def test_the_deferral_check_itself(tmp_path):
-    mods = {"p": tmp_path / "p" / "__init__.py", "p.light": tmp_path / "p" / "light.py",
-            "p.heavy": tmp_path / "p" / "heavy.py", "p.user": tmp_path / "p" / "user.py"}
+    mods = {
+        "p": tmp_path / "p" / "__init__.py",
+        "p.light": tmp_path / "p" / "light.py",
+        "p.heavy": tmp_path / "p" / "heavy.py",
+        "p.user": tmp_path / "p" / "user.py",
+    }
     for path in mods.values():
         path.parent.mkdir(exist_ok=True)
     mods["p"].write_text("")
     mods["p.light"].write_text("import json\n")
     mods["p.heavy"].write_text("from . import light\nimport torch.nn\n")
-    mods["p.user"].write_text("def f():\n    # deferred: torch loads only when f runs\n    from . import heavy\n")
+    mods["p.user"].write_text(
+        "def f():\n    # deferred: torch loads only when f runs\n    from . import heavy\n"
+    )
     assert undeclared_function_imports(mods) == []
     mods["p.user"].write_text("def f():\n    # deferred: torch\n    import json\n    from . import heavy\n")
     assert undeclared_function_imports(mods) == []  # one comment above a block of imports
@@ -265,4 +298,6 @@ def test_train_layers():
         if m.startswith("forestbench.train.forestvo"):
             assert not {d for d in deps if d.startswith("forestbench.train.forestglue")}, m
     for low in ("forestbench.train.ddp", "forestbench.train.checkpoint", "forestbench.train.config"):
-        assert not {d for d in g[low] if d.startswith("forestbench.train.") and d != "forestbench.train.ddp"}, low
+        assert not {
+            d for d in g[low] if d.startswith("forestbench.train.") and d != "forestbench.train.ddp"
+        }, low

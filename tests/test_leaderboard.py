@@ -17,7 +17,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-
 EVIL = "<script>alert(1)</script>"
 EVIL_NAME = EVIL + " | `x`"  # also a pipe and backticks, which must not break a Markdown table
 N_PAIRS = 59
@@ -34,48 +33,137 @@ RUNS = [
 
 # run_id -> {metric: value}; r-evil lacks timings and precision on purpose (shown as "—")
 SUMMARY = {
-    "r-sift-1024": {"pose_auc@5deg": 0.1234, "pose_auc@10deg": 0.2345, "pose_auc@20deg": 0.3456,
-                    "pose_auc@1deg": 0.01, "pose_auc@2.5deg": 0.05, "pose_auc@7.5deg": 0.18, "pose_auc@15deg": 0.29,
-                    "epi_prec@1e-4": 0.011, "epi_prec@5e-4": 0.052, "epi_prec@1e-3": 0.103,
-                    "epi_prec@5e-3": 0.404, "epi_prec@1e-2": 0.555, "mean_n_kpts": 1011.4, "mean_n_matches": 321.6,
-                    "inlier_pct": 44.44, "median_time_per_pair_ms": 55.55, "median_extract_ms": 20.25,
-                    "median_match_ms": 10.5, "median_estimate_ms": 4.75, "reproj_prec@3px": 0.6789,
-                    "label_precision": 0.7777, "label_recall": 0.3333, "n_pairs": N_PAIRS, "failure_pct": 3.3898},
-    "r-aliked-512": {"pose_auc@5deg": 0.4001, "pose_auc@10deg": 0.5002, "pose_auc@20deg": 0.6003,
-                     "epi_prec@1e-4": 0.031, "epi_prec@5e-4": 0.132, "epi_prec@1e-3": 0.233,
-                     "epi_prec@5e-3": 0.634, "epi_prec@1e-2": 0.835, "mean_n_kpts": 512.0, "mean_n_matches": 250.2,
-                     "inlier_pct": 61.25, "median_time_per_pair_ms": 120.04},
-    "r-aliked-1024": {"pose_auc@5deg": 0.4501, "pose_auc@10deg": 0.5502, "pose_auc@20deg": 0.6503,
-                      "epi_prec@1e-4": 0.041, "epi_prec@5e-4": 0.142, "epi_prec@1e-3": 0.243,
-                      "epi_prec@5e-3": 0.644, "epi_prec@1e-2": 0.845, "mean_n_kpts": 1020.0,
-                      "mean_n_matches": 480.7, "inlier_pct": 66.5, "median_time_per_pair_ms": 210.0},
-    "r-evil": {"pose_auc@5deg": 0.0, "pose_auc@10deg": 0.0125, "pose_auc@20deg": 0.0375, "mean_n_matches": 12.0},
-    "r-loftr": {"pose_auc@5deg": 0.7001, "pose_auc@10deg": 0.8002, "pose_auc@20deg": 0.9003, "mean_n_kpts": 3000.0,
-                "mean_n_matches": 2900.0, "median_time_per_pair_ms": 900.0},
+    "r-sift-1024": {
+        "pose_auc@5deg": 0.1234,
+        "pose_auc@10deg": 0.2345,
+        "pose_auc@20deg": 0.3456,
+        "pose_auc@1deg": 0.01,
+        "pose_auc@2.5deg": 0.05,
+        "pose_auc@7.5deg": 0.18,
+        "pose_auc@15deg": 0.29,
+        "epi_prec@1e-4": 0.011,
+        "epi_prec@5e-4": 0.052,
+        "epi_prec@1e-3": 0.103,
+        "epi_prec@5e-3": 0.404,
+        "epi_prec@1e-2": 0.555,
+        "mean_n_kpts": 1011.4,
+        "mean_n_matches": 321.6,
+        "inlier_pct": 44.44,
+        "median_time_per_pair_ms": 55.55,
+        "median_extract_ms": 20.25,
+        "median_match_ms": 10.5,
+        "median_estimate_ms": 4.75,
+        "reproj_prec@3px": 0.6789,
+        "label_precision": 0.7777,
+        "label_recall": 0.3333,
+        "n_pairs": N_PAIRS,
+        "failure_pct": 3.3898,
+    },
+    "r-aliked-512": {
+        "pose_auc@5deg": 0.4001,
+        "pose_auc@10deg": 0.5002,
+        "pose_auc@20deg": 0.6003,
+        "epi_prec@1e-4": 0.031,
+        "epi_prec@5e-4": 0.132,
+        "epi_prec@1e-3": 0.233,
+        "epi_prec@5e-3": 0.634,
+        "epi_prec@1e-2": 0.835,
+        "mean_n_kpts": 512.0,
+        "mean_n_matches": 250.2,
+        "inlier_pct": 61.25,
+        "median_time_per_pair_ms": 120.04,
+    },
+    "r-aliked-1024": {
+        "pose_auc@5deg": 0.4501,
+        "pose_auc@10deg": 0.5502,
+        "pose_auc@20deg": 0.6503,
+        "epi_prec@1e-4": 0.041,
+        "epi_prec@5e-4": 0.142,
+        "epi_prec@1e-3": 0.243,
+        "epi_prec@5e-3": 0.644,
+        "epi_prec@1e-2": 0.845,
+        "mean_n_kpts": 1020.0,
+        "mean_n_matches": 480.7,
+        "inlier_pct": 66.5,
+        "median_time_per_pair_ms": 210.0,
+    },
+    "r-evil": {
+        "pose_auc@5deg": 0.0,
+        "pose_auc@10deg": 0.0125,
+        "pose_auc@20deg": 0.0375,
+        "mean_n_matches": 12.0,
+    },
+    "r-loftr": {
+        "pose_auc@5deg": 0.7001,
+        "pose_auc@10deg": 0.8002,
+        "pose_auc@20deg": 0.9003,
+        "mean_n_kpts": 3000.0,
+        "mean_n_matches": 2900.0,
+        "median_time_per_pair_ms": 900.0,
+    },
 }
 GROUP = "abandonedfactory/Easy/P000"
 
 PER_SEQUENCE = [
     # run_id, method, sequence, frames, ate, rpe_t, rpe_r, rpe1_t, rpe1_r, kitti_t, kitti_r, fps, scale
-    ("vo-forestvo", "forestvo", "gascola/Easy/P008", 301, 2.3456, 1.111, 12.345, 0.8765, 3.21, 3.4567, 0.3654,
-     8.13, 1.0),
-    ("vo-geometric", "geometric", "gascola/Easy/P008", 301, 1.2345, 0.555, 5.432, 0.1234, 0.987, 1.2345, 0.1111,
-     3.5, 1.0781),
+    (
+        "vo-forestvo",
+        "forestvo",
+        "gascola/Easy/P008",
+        301,
+        2.3456,
+        1.111,
+        12.345,
+        0.8765,
+        3.21,
+        3.4567,
+        0.3654,
+        8.13,
+        1.0,
+    ),
+    (
+        "vo-geometric",
+        "geometric",
+        "gascola/Easy/P008",
+        301,
+        1.2345,
+        0.555,
+        5.432,
+        0.1234,
+        0.987,
+        1.2345,
+        0.1111,
+        3.5,
+        1.0781,
+    ),
 ]
 
 
 def _runs_frame(rows) -> pd.DataFrame:
     recs = []
     for run_id, baseline, dataset, mk, est, th, dev, threads in rows:
-        recs.append({
-            "run_id": run_id, "baseline": baseline,
-            "config_json": EVIL_CONFIG if run_id == "r-evil" else json.dumps({"max_keypoints": mk}),
-            "config_hash": f"cfg{abs(hash(run_id)) % 10**8:08d}", "pairset": f"{dataset}-demo.h5",
-            "pairset_hash": "ps0123456789abcd", "dataset": dataset, "max_keypoints": mk, "estimator": est,
-            "ransac_th_px": th, "device": dev, "threads": threads, "torch_version": "2.13.0",
-            "forestbench_version": "0.1.0", "git_sha": "deadbeefcafe", "started_at": "2026-12-13T22:00:00Z",
-            "licences": json.dumps(["BSD-3-Clause"]), "weights_sha256": json.dumps({"aliked-n16.pth": "ab" * 32}),
-        })
+        recs.append(
+            {
+                "run_id": run_id,
+                "baseline": baseline,
+                "config_json": EVIL_CONFIG if run_id == "r-evil" else json.dumps({"max_keypoints": mk}),
+                "config_hash": f"cfg{abs(hash(run_id)) % 10**8:08d}",
+                "pairset": f"{dataset}-demo.h5",
+                "pairset_hash": "ps0123456789abcd",
+                "dataset": dataset,
+                "max_keypoints": mk,
+                "estimator": est,
+                "ransac_th_px": th,
+                "device": dev,
+                "threads": threads,
+                "torch_version": "2.13.0",
+                "forestbench_version": "0.1.0",
+                "git_sha": "deadbeefcafe",
+                "started_at": "2026-12-13T22:00:00Z",
+                "licences": json.dumps(["BSD-3-Clause"]),
+                "weights_sha256": json.dumps({"aliked-n16.pth": "ab" * 32}),
+            }
+        )
     return pd.DataFrame(recs)
 
 
@@ -83,17 +171,46 @@ def _summary_frame(summary: dict, dataset: str = "tartanair") -> pd.DataFrame:
     recs = []
     for run_id, met in summary.items():
         for metric, value in met.items():
-            recs.append({"run_id": run_id, "dataset": dataset, "group": "all", "metric": metric,
-                         "value": float(value), "n": N_PAIRS})
+            recs.append(
+                {
+                    "run_id": run_id,
+                    "dataset": dataset,
+                    "group": "all",
+                    "metric": metric,
+                    "value": float(value),
+                    "n": N_PAIRS,
+                }
+            )
             # a per-group row with a different value, which must not leak into the "all" tables
-            recs.append({"run_id": run_id, "dataset": dataset, "group": GROUP, "metric": metric,
-                         "value": float(value) / 2, "n": 20})
+            recs.append(
+                {
+                    "run_id": run_id,
+                    "dataset": dataset,
+                    "group": GROUP,
+                    "metric": metric,
+                    "value": float(value) / 2,
+                    "n": 20,
+                }
+            )
     return pd.DataFrame(recs, columns=["run_id", "dataset", "group", "metric", "value", "n"])
 
 
 def _per_sequence_frame(rows) -> pd.DataFrame:
-    cols = ["run_id", "method", "sequence", "frames", "ate_m", "rpe_trans_m", "rpe_rot_deg", "rpe1_trans_m",
-            "rpe1_rot_deg", "kitti_trans_pct", "kitti_rot_deg_per_m", "fps", "scale"]
+    cols = [
+        "run_id",
+        "method",
+        "sequence",
+        "frames",
+        "ate_m",
+        "rpe_trans_m",
+        "rpe_rot_deg",
+        "rpe1_trans_m",
+        "rpe1_rot_deg",
+        "kitti_trans_pct",
+        "kitti_rot_deg_per_m",
+        "fps",
+        "scale",
+    ]
     return pd.DataFrame(rows, columns=cols)
 
 
@@ -106,7 +223,9 @@ def _png(path: Path, value: int) -> None:
     assert cv2.imwrite(str(path), img)
 
 
-def write_results(root: Path, *, runs=RUNS, summary=SUMMARY, per_sequence=PER_SEQUENCE, trajectories=True) -> Path:
+def write_results(
+    root: Path, *, runs=RUNS, summary=SUMMARY, per_sequence=PER_SEQUENCE, trajectories=True
+) -> Path:
     """Write a results folder in the runner/VO-bench schema; returns the folder."""
     root.mkdir(parents=True, exist_ok=True)
     vo_runs = [(r[0], r[1], "tartanair", None, None, None, "cpu", 2) for r in per_sequence]
@@ -128,6 +247,7 @@ def write_results(root: Path, *, runs=RUNS, summary=SUMMARY, per_sequence=PER_SE
 
 # ------------------------------------------------------------------ parsing helpers
 
+
 def parse_md_tables(text: str) -> dict[str, list[dict[str, str]]]:
     """{### title: [ {column label: cell text} ]} with the italics of reported rows removed."""
     tables, title, lines = {}, None, text.splitlines()
@@ -136,7 +256,12 @@ def parse_md_tables(text: str) -> dict[str, list[dict[str, str]]]:
         line = lines[i]
         if line.startswith("### "):
             title = _md_plain(line[4:].strip())
-        elif line.startswith("| ") and title is not None and i + 1 < len(lines) and lines[i + 1].startswith("|-"):
+        elif (
+            line.startswith("| ")
+            and title is not None
+            and i + 1 < len(lines)
+            and lines[i + 1].startswith("|-")
+        ):
             header = _split_row(line)
             rows = []
             i += 2
@@ -218,11 +343,15 @@ def parse_html(text: str) -> _Cells:
 def html_rows(parsed: _Cells, table_id: str) -> list[dict[str, tuple[str, str]]]:
     """The main rows of a table (the hidden details rows left out) as {header: (data-sort, text)}."""
     head = parsed.headers[table_id]
-    return [dict(zip(head, cells)) | {"_class": row_cls, "_run": run} for row_cls, cells, run in parsed.tables[table_id]
-            if row_cls != "detail"]
+    return [
+        dict(zip(head, cells)) | {"_class": row_cls, "_run": run}
+        for row_cls, cells, run in parsed.tables[table_id]
+        if row_cls != "detail"
+    ]
 
 
 # ------------------------------------------------------------------ fixtures
+
 
 @pytest.fixture(scope="module")
 def site(tmp_path_factory):
@@ -234,10 +363,14 @@ def site(tmp_path_factory):
     b = root / "results_b"
     b.mkdir()
     _runs_frame([RUNS[0], ("r-ff", "sift-nn", "finnforest", 2048, "poselib", 1.0, "cpu", 2)]).to_parquet(
-        b / "runs.parquet", index=False)
-    pd.concat([_summary_frame({"r-sift-1024": SUMMARY["r-sift-1024"]}),
-               _summary_frame({"r-ff": {"pose_auc@10deg": 0.3131, "epi_prec@1e-3": 0.2121}}, "finnforest")]
-              ).to_parquet(b / "summary.parquet", index=False)
+        b / "runs.parquet", index=False
+    )
+    pd.concat(
+        [
+            _summary_frame({"r-sift-1024": SUMMARY["r-sift-1024"]}),
+            _summary_frame({"r-ff": {"pose_auc@10deg": 0.3131, "epi_prec@1e-3": 0.2121}}, "finnforest"),
+        ]
+    ).to_parquet(b / "summary.parquet", index=False)
     index = build_site([a, b], root / "site")
     return index.parent
 
@@ -247,10 +380,11 @@ def _md(site: Path) -> dict[str, list[dict[str, str]]]:
 
 
 def _close(text: str, value: float, decimals: int) -> bool:
-    return abs(float(text) - value) <= 0.5 * 10 ** -decimals + 1e-12
+    return abs(float(text) - value) <= 0.5 * 10**-decimals + 1e-12
 
 
 # ------------------------------------------------------------------ tests
+
 
 def test_pose_table_numbers_equal_fixture(site):
     rows = [r for r in _md(site)["TartanAir: relative pose"] if r.get("Source", "measured") == "measured"]
@@ -281,22 +415,37 @@ def test_pose_table_numbers_equal_fixture(site):
 
 
 def test_missing_metrics_show_dash(site):
-    rows = {r["Run"]: r for r in _md(site)["TartanAir: relative pose"] if r.get("Source", "measured") == "measured"}
+    rows = {
+        r["Run"]: r
+        for r in _md(site)["TartanAir: relative pose"]
+        if r.get("Source", "measured") == "measured"
+    }
     assert rows["r-evil"]["Time per pair (ms)"] == "—"
     assert rows["r-evil"]["Keypoints (mean)"] == "—"
     details = {r["Run"]: r for r in _md(site)["TartanAir: depth metrics and timings (measured)"]}
     assert details["r-aliked-512"]["Reproj P@3px"] == "—"
     assert _close(details["r-sift-1024"]["Reproj P@3px"], 0.6789, 3)
     assert _close(details["r-sift-1024"]["Label recall"], 0.3333, 3)
-    assert details["r-sift-1024"]["Pose failures %"] == "3.4" and details["r-aliked-512"]["Pose failures %"] == "—"
+    assert (
+        details["r-sift-1024"]["Pose failures %"] == "3.4"
+        and details["r-aliked-512"]["Pose failures %"] == "—"
+    )
     # r-evil has no precision metrics at all: it is left out of the precision table rather than all dashes
-    prec = {r["Run"] for r in _md(site)["TartanAir: epipolar precision"] if r.get("Source", "measured") == "measured"}
+    prec = {
+        r["Run"]
+        for r in _md(site)["TartanAir: epipolar precision"]
+        if r.get("Source", "measured") == "measured"
+    }
     assert "r-evil" not in prec and "r-sift-1024" in prec
 
 
 def test_precision_table_and_groups(site):
     tables = _md(site)
-    rows = {r["Run"]: r for r in tables["TartanAir: epipolar precision"] if r.get("Source", "measured") == "measured"}
+    rows = {
+        r["Run"]: r
+        for r in tables["TartanAir: epipolar precision"]
+        if r.get("Source", "measured") == "measured"
+    }
     for run_id in ("r-sift-1024", "r-aliked-512", "r-aliked-1024"):
         for th in ("1e-4", "5e-4", "1e-3", "5e-3", "1e-2"):
             assert _close(rows[run_id][f"P@{th}"], SUMMARY[run_id][f"epi_prec@{th}"], 3)
@@ -330,8 +479,12 @@ def test_reported_rows_present_and_labelled(site):
         method = f"{c['extractor']} + {c['matcher']}"
         expect.setdefault(method, {})[c["metric"]] = (c["value"], c["hardware"], c["matches"])
     assert {r["Method"] for r in t1} == set(expect)
-    col = {"pose_auc@5deg": "AUC@5°", "pose_auc@10deg": "AUC@10°", "pose_auc@20deg": "AUC@20°",
-           "time_per_pair": "Time per pair (ms)"}
+    col = {
+        "pose_auc@5deg": "AUC@5°",
+        "pose_auc@10deg": "AUC@10°",
+        "pose_auc@20deg": "AUC@20°",
+        "time_per_pair": "Time per pair (ms)",
+    }
     for r in t1:
         for metric, (value, hw, matches) in expect[r["Method"]].items():
             assert r[col[metric]] == value
@@ -343,9 +496,14 @@ def test_reported_rows_present_and_labelled(site):
     ff = tables["FinnForest: relative pose"]
     assert [r["Run"] for r in ff] == ["r-ff"]
     ff_paper = tables["FinnForest: relative pose (paper, sequences S01, S02, W07)"]
-    assert {r["Source"] for r in ff_paper} == {"reported in the paper (Table III)", "reported in the paper (Table IV)"}
+    assert {r["Source"] for r in ff_paper} == {
+        "reported in the paper (Table III)",
+        "reported in the paper (Table IV)",
+    }
     prec = tables["FinnForest: epipolar precision (paper, sequences S01, S02, W07)"]
-    refined_lg = next(r for r in prec if r["Method"] == "SuperPoint + LightGlue" and r["Training"] == "refined")
+    refined_lg = next(
+        r for r in prec if r["Method"] == "SuperPoint + LightGlue" and r["Training"] == "refined"
+    )
     assert (refined_lg["P@1e-4"], refined_lg["P@1e-2"], refined_lg["Inliers %"]) == ("0.053", "0.940", "67.5")
     mm_table = tables["TartanAir: multi-modal SuperPoint (reported in the paper only)"]
     mm = {r["Method"]: r["Max pose AUC"] for r in mm_table}
@@ -359,14 +517,26 @@ def test_vo_tables(site):
     for run_id, method, seq, frames, ate, rpe_t, rpe_r, rpe1_t, rpe1_r, kt, kr, fps, scale in PER_SEQUENCE:
         r = measured[run_id]
         assert r["Sequence"] == seq and r["Frames"] == str(frames) and r["Pipeline"] == f"{method} + sift-nn"
-        assert _close(r["RPE Δt (m, consecutive)"], rpe1_t, 3) and _close(r["RPE Δr (°, consecutive)"], rpe1_r, 3)
+        assert _close(r["RPE Δt (m, consecutive)"], rpe1_t, 3) and _close(
+            r["RPE Δr (°, consecutive)"], rpe1_r, 3
+        )
         assert _close(r["kitti Δt (%)"], kt, 3) and _close(r["kitti Δr (°/m)"], kr, 3)
         assert _close(r["Frames/s"], fps, 2)
-    p008 = next(r for r in rpe
-                if r["Source"] == "reported in the paper (Table V)" and r["Sequence"] == "gascola/Easy/P008")
-    assert (p008["RPE Δt (m, consecutive)"], p008["RPE Δr (°, consecutive)"], p008["kitti Δt (%)"],
-            p008["kitti Δr (°/m)"], p008["Hardware"]) == ("1.895", "32.591", "3.448", "0.365", "RTX 3080 laptop")
-    assert len([r for r in rpe if r.get("Source", "measured") != "measured"]) == 1, "only the paper's rows of measured sequences"
+    p008 = next(
+        r
+        for r in rpe
+        if r["Source"] == "reported in the paper (Table V)" and r["Sequence"] == "gascola/Easy/P008"
+    )
+    assert (
+        p008["RPE Δt (m, consecutive)"],
+        p008["RPE Δr (°, consecutive)"],
+        p008["kitti Δt (%)"],
+        p008["kitti Δr (°/m)"],
+        p008["Hardware"],
+    ) == ("1.895", "32.591", "3.448", "0.365", "RTX 3080 laptop")
+    assert len([r for r in rpe if r.get("Source", "measured") != "measured"]) == 1, (
+        "only the paper's rows of measured sequences"
+    )
     paper_rpe = tables["Visual odometry: per-sequence RPE and kitti_score (paper)"]
     assert "gascola/Easy/P008" not in {r["Sequence"] for r in paper_rpe} and len(paper_rpe) == 6
     ate = tables["Visual odometry: ATE per sequence"]
@@ -403,7 +573,11 @@ def test_html_escapes_data_strings(site):
     # Markdown: no raw HTML either
     md = (site / "leaderboard.md").read_text(encoding="utf-8")
     assert EVIL not in md
-    rows = {r["Run"]: r for r in parse_md_tables(md)["TartanAir: relative pose"] if r.get("Source", "measured") == "measured"}
+    rows = {
+        r["Run"]: r
+        for r in parse_md_tables(md)["TartanAir: relative pose"]
+        if r.get("Source", "measured") == "measured"
+    }
     assert rows["r-evil"]["Method"] == "&lt;script&gt;alert(1)&lt;/script&gt; | `x`"
     assert "&lt;script&gt;alert(1)&lt;/script&gt; \\| \\`x\\`" in md  # the pipe and backticks escaped
 
@@ -416,7 +590,11 @@ def test_html_has_no_network_resources(site):
         for key in ("src", "srcset", "data", "poster"):
             assert not re.match(r"(?i)\s*(https?:|//)", attrs.get(key) or ""), (tag, attrs)
     assert not re.search(r"(?i)url\(\s*['\"]?(https?:|//)", text) and "@import" not in text
-    csp = [a["content"] for t, a in parsed.tags if t == "meta" and a.get("http-equiv") == "Content-Security-Policy"]
+    csp = [
+        a["content"]
+        for t, a in parsed.tags
+        if t == "meta" and a.get("http-equiv") == "Content-Security-Policy"
+    ]
     assert len(csp) == 1 and "default-src 'none'" in csp[0] and "http" not in csp[0]
     imgs = [a["src"] for t, a in parsed.tags if t == "img"]
     assert imgs and all((site / src).is_file() for src in imgs)
@@ -445,9 +623,14 @@ def test_html_sort_keys_keep_full_precision(site):
 def test_plots_are_valid_pngs(site):
     import cv2
 
-    expected = ["precision_vs_threshold_tartanair.png", "auc_vs_keypoints_tartanair.png",
-                "auc_vs_threshold_tartanair.png", "runtime_vs_accuracy_tartanair.png", "vo_ate_per_sequence.png",
-                "precision_vs_threshold_finnforest.png"]
+    expected = [
+        "precision_vs_threshold_tartanair.png",
+        "auc_vs_keypoints_tartanair.png",
+        "auc_vs_threshold_tartanair.png",
+        "runtime_vs_accuracy_tartanair.png",
+        "vo_ate_per_sequence.png",
+        "precision_vs_threshold_finnforest.png",
+    ]
     for name in expected:
         data = (site / "plots" / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n", name
@@ -466,16 +649,24 @@ def test_plots_are_valid_pngs(site):
 def test_no_reported_leaves_paper_rows_out(tmp_path):
     from forestbench.leaderboard import build_site
 
-    res = write_results(tmp_path / "res", runs=RUNS[:1], summary={"r-sift-1024": SUMMARY["r-sift-1024"]},
-                        per_sequence=(), trajectories=False)
+    res = write_results(
+        tmp_path / "res",
+        runs=RUNS[:1],
+        summary={"r-sift-1024": SUMMARY["r-sift-1024"]},
+        per_sequence=(),
+        trajectories=False,
+    )
     build_site([res], tmp_path / "site", reported=False)
     md = (tmp_path / "site" / "leaderboard.md").read_text(encoding="utf-8")
     tables = parse_md_tables(md)
     assert "reported in the paper" not in md
     assert "reported in the paper" not in (tmp_path / "site" / "index.html").read_text()
-    assert set(tables) == {"TartanAir: relative pose", "TartanAir: epipolar precision",
-                           "TartanAir: depth metrics and timings (measured)",
-                           "TartanAir: per difficulty / sequence group (measured)"}
+    assert set(tables) == {
+        "TartanAir: relative pose",
+        "TartanAir: epipolar precision",
+        "TartanAir: depth metrics and timings (measured)",
+        "TartanAir: per difficulty / sequence group (measured)",
+    }
     assert not (tmp_path / "site" / "plots" / "vo_ate_per_sequence.png").exists()
 
 
@@ -486,11 +677,19 @@ def test_tolerates_missing_columns_and_tables(tmp_path):
     res = tmp_path / "res"
     res.mkdir()
     pd.DataFrame({"run_id": [7], "baseline": ["orb-nn"]}).to_parquet(res / "runs.parquet")
-    pd.DataFrame({"run_id": [7, 7], "dataset": ["synthetic"] * 2, "group": ["all"] * 2,
-                  "metric": ["pose_auc@10deg", "mean_n_matches"], "value": [0.25, 99.0]}
-                 ).to_parquet(res / "summary.parquet")
+    pd.DataFrame(
+        {
+            "run_id": [7, 7],
+            "dataset": ["synthetic"] * 2,
+            "group": ["all"] * 2,
+            "metric": ["pose_auc@10deg", "mean_n_matches"],
+            "value": [0.25, 99.0],
+        }
+    ).to_parquet(res / "summary.parquet")
     build_site([res, tmp_path], tmp_path / "site", reported=False)  # tmp_path holds no tables: a warning only
-    rows = parse_md_tables((tmp_path / "site" / "leaderboard.md").read_text())["Synthetic forest: relative pose"]
+    rows = parse_md_tables((tmp_path / "site" / "leaderboard.md").read_text())[
+        "Synthetic forest: relative pose"
+    ]
     assert len(rows) == 1
     r = rows[0]
     assert (r["Method"], r["Run"], r["AUC@10°"], r["Matches (mean)"]) == ("orb-nn", "7", "0.250", "99")
@@ -498,7 +697,7 @@ def test_tolerates_missing_columns_and_tables(tmp_path):
 
 
 def test_bad_inputs_name_the_file(tmp_path):
-    from forestbench.errors import CacheExistsError, InputError
+    from forestbench.core.errors import CacheExistsError, InputError
     from forestbench.leaderboard import build_site
 
     with pytest.raises(InputError, match="does-not-exist"):
@@ -529,9 +728,13 @@ def test_cli_build_and_rebuild(tmp_path, capsys, monkeypatch):
     from forestbench.cli import main
 
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
-    res = write_results(tmp_path / "res", runs=RUNS[:2],
-                        summary={k: SUMMARY[k] for k in ("r-sift-1024", "r-aliked-512")},
-                        per_sequence=(), trajectories=False)
+    res = write_results(
+        tmp_path / "res",
+        runs=RUNS[:2],
+        summary={k: SUMMARY[k] for k in ("r-sift-1024", "r-aliked-512")},
+        per_sequence=(),
+        trajectories=False,
+    )
     site = tmp_path / "site"
     assert main(["leaderboard", "build", str(res), "--out", str(site), "--no-reported"]) == 0
     assert str(site / "index.html") in capsys.readouterr().out
@@ -552,12 +755,13 @@ def test_packaged_csv_equals_shared_numbers(shared_dir):
     ours = load_reported()
     theirs = load_reported(shared_dir / "paper" / "reported_results.csv")
     assert len(ours) == len(theirs) == 138
-    assert [(v.table, v.method, v.sequence, v.metric, v.value, v.hardware) for v in ours] == \
-           [(v.table, v.method, v.sequence, v.metric, v.value, v.hardware) for v in theirs]
+    assert [(v.table, v.method, v.sequence, v.metric, v.value, v.hardware) for v in ours] == [
+        (v.table, v.method, v.sequence, v.metric, v.value, v.hardware) for v in theirs
+    ]
 
 
 def test_reported_csv_errors_name_line(tmp_path):
-    from forestbench.errors import InputError
+    from forestbench.core.errors import InputError
     from forestbench.leaderboard import load_reported
 
     src = Path(__file__).resolve().parents[1] / "leaderboard" / "data" / "reported_results.csv"
@@ -589,6 +793,7 @@ def test_empty_results_folder_gives_the_reported_tables_only(tmp_path):
 
 # ------------------------------------------------------------------ intervals and paired comparisons
 
+
 def _ci_results(root: Path) -> tuple[Path, pd.DataFrame, dict]:
     """A results folder made by results.summarise from per-pair errors (intervals included).
 
@@ -596,7 +801,7 @@ def _ci_results(root: Path) -> tuple[Path, pd.DataFrame, dict]:
     method run twice); weak: every pair clearly worse; other-set: a run on another pair set.
     VO: a run over 6 sequences (with an interval) and one over 3 (without).
     """
-    from forestbench.results import _summary_columns, summarise
+    from forestbench.run.results import _summary_columns, summarise
 
     rng = np.random.default_rng(4)
     n_groups, per_group = 12, 25
@@ -605,26 +810,41 @@ def _ci_results(root: Path) -> tuple[Path, pd.DataFrame, dict]:
     base["pair_idx"] = np.arange(n)
     base["group"] = [f"env{i // per_group}/Easy/P000" for i in range(n)]
     good = rng.exponential(6.0, n)
-    errs = {"strong": good, "strong-again": good.copy(), "weak": good * 2.0 + 3.0,
-            "other-set": rng.exponential(6.0, n)}
+    errs = {
+        "strong": good,
+        "strong-again": good.copy(),
+        "weak": good * 2.0 + 3.0,
+        "other-set": rng.exponential(6.0, n),
+    }
     per_pair, summary = [], []
     for run_id, e in errs.items():
         df = base.assign(run_id=run_id, pose_err_deg=e)
         per_pair.append(df)
         summary.append(summarise(df, run_id, "tartanair"))
-    runs = _runs_frame([(r, EVIL_NAME if r == "weak" else f"m-{r}", "tartanair", 1024, "poselib", 0.5, "cpu", 2)
-                        for r in errs])
+    runs = _runs_frame(
+        [
+            (r, EVIL_NAME if r == "weak" else f"m-{r}", "tartanair", 1024, "poselib", 0.5, "cpu", 2)
+            for r in errs
+        ]
+    )
     runs.loc[runs["run_id"] == "other-set", "pairset_hash"] = "psother"
     root.mkdir(parents=True, exist_ok=True)
-    runs_vo = _runs_frame([("vo-six", "forestvo", "tartanair", None, None, None, "cpu", 2),
-                           ("vo-three", "geometric", "tartanair", None, None, None, "cpu", 2)])
+    runs_vo = _runs_frame(
+        [
+            ("vo-six", "forestvo", "tartanair", None, None, None, "cpu", 2),
+            ("vo-three", "geometric", "tartanair", None, None, None, "cpu", 2),
+        ]
+    )
     pd.concat([runs, runs_vo], ignore_index=True).to_parquet(root / "runs.parquet", index=False)
     pd.concat(per_pair, ignore_index=True).to_parquet(root / "per_pair.parquet", index=False)
     summary = pd.concat(summary, ignore_index=True)
     summary.to_parquet(root / "summary.parquet", index=False)
     ate = {"vo-six": [1.0, 2.0, 1.5, 3.0, 2.5, 0.5], "vo-three": [1.0, 2.0, 4.0]}
-    vo_rows = [(run_id, run_id[3:], f"seq{k}", 100, a, 0.1 * a, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0)
-               for run_id, vals in ate.items() for k, a in enumerate(vals)]
+    vo_rows = [
+        (run_id, run_id[3:], f"seq{k}", 100, a, 0.1 * a, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0)
+        for run_id, vals in ate.items()
+        for k, a in enumerate(vals)
+    ]
     _per_sequence_frame(vo_rows).to_parquet(root / "per_sequence.parquet", index=False)
     return root, summary, ate
 
@@ -644,7 +864,9 @@ def _md_text(cell: str) -> str:
 
 
 def _expected_cell(summary: pd.DataFrame, run_id: str, metric: str) -> str:
-    r = summary[(summary["run_id"] == run_id) & (summary["group"] == "all") & (summary["metric"] == metric)].iloc[0]
+    r = summary[
+        (summary["run_id"] == run_id) & (summary["group"] == "all") & (summary["metric"] == metric)
+    ].iloc[0]
     assert np.isfinite(r["ci_low"]) and np.isfinite(r["ci_high"])
     return f"{r['value']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]"
 
@@ -672,8 +894,11 @@ def test_values_show_their_intervals(ci_site):
     # HTML shows the same text, escaped, and sorts on the value
     parsed = parse_html((site / "index.html").read_text(encoding="utf-8"))
     rows = {r["_run"]: r for r in html_rows(parsed, "pose-tartanair") if r["_class"] == "measured"}
-    auc = summary[(summary["run_id"] == "strong") & (summary["group"] == "all")
-                  & (summary["metric"] == "pose_auc@10deg")].iloc[0]
+    auc = summary[
+        (summary["run_id"] == "strong")
+        & (summary["group"] == "all")
+        & (summary["metric"] == "pose_auc@10deg")
+    ].iloc[0]
     expected = _expected_cell(summary, "strong", "pose_auc@10deg")
     assert rows["strong"]["AUC@10°"] == (repr(float(auc["value"])), expected)
     # the CSV of the table holds the full-precision value and its interval
@@ -681,7 +906,9 @@ def test_values_show_their_intervals(ci_site):
         csv_rows = {r["Run"]: r for r in csv.DictReader(f)}
     assert float(csv_rows["strong"]["AUC@10°"]) == auc["value"]
     assert (float(csv_rows["strong"]["AUC@10° low"]), float(csv_rows["strong"]["AUC@10° high"])) == (
-        auc["ci_low"], auc["ci_high"])
+        auc["ci_low"],
+        auc["ci_high"],
+    )
 
 
 def test_paired_comparison_marks_ties_with_the_best(ci_site):
@@ -695,12 +922,17 @@ def test_paired_comparison_marks_ties_with_the_best(ci_site):
     weak = re.fullmatch(r"([+-]\d\.\d{3}) \[([+-]\d\.\d{3}), ([+-]\d\.\d{3})\]", vs["weak"])
     assert weak, vs["weak"]  # no tie mark: clearly worse
     diff, lo, hi = map(float, weak.groups())
-    auc = summary[(summary["group"] == "all") & (summary["metric"] == "pose_auc@10deg")].set_index("run_id")["value"]
+    auc = summary[(summary["group"] == "all") & (summary["metric"] == "pose_auc@10deg")].set_index("run_id")[
+        "value"
+    ]
     assert diff == pytest.approx(auc["weak"] - auc["strong"], abs=6e-4) and lo <= diff <= hi < 0
     # the only run of its pair set: in a table of its own, compared with none
     assert vs["other-set"] == "not compared (only run on its pairs)"
-    other = [t for t, rs in tables.items() if t.startswith("TartanAir: relative pose (tartanair") and
-             [r["Run"] for r in rs] == ["other-set"]]
+    other = [
+        t
+        for t, rs in tables.items()
+        if t.startswith("TartanAir: relative pose (tartanair") and [r["Run"] for r in rs] == ["other-set"]
+    ]
     assert len(other) == 1 and "300 pairs" in other[0]
     # the sentence under the table says what the mark means and which runs were compared
     from forestbench.leaderboard.markdown import md_escape
@@ -717,7 +949,7 @@ def test_smoke_run_is_not_the_best_of_full_runs(tmp_path):
     compared with each other, the smoke run with none, and the page says who was compared."""
     from forestbench.leaderboard import build_site, load_results
     from forestbench.leaderboard.compare import ALONE, BEST, WORSE, compare_to_best
-    from forestbench.results import _summary_columns, summarise
+    from forestbench.run.results import _summary_columns, summarise
 
     rng = np.random.default_rng(7)
     n, per_group = 300, 25
@@ -728,24 +960,33 @@ def test_smoke_run_is_not_the_best_of_full_runs(tmp_path):
     runs = {"full-good": good, "full-bad": good * 2.0 + 3.0, "smoke": good[:50] * 0.2}
     per_pair, summary = [], []
     for run_id, e in runs.items():
-        df = base.iloc[:len(e)].assign(run_id=run_id, pose_err_deg=e)
+        df = base.iloc[: len(e)].assign(run_id=run_id, pose_err_deg=e)
         per_pair.append(df)
         summary.append(summarise(df, run_id, "tartanair"))
     runs_df = _runs_frame([(r, "sift-nn", "tartanair", 1024, "poselib", 0.5, "cpu", 2) for r in runs])
-    runs_df.loc[runs_df["run_id"] == "full-bad", "config_json"] = json.dumps({"max_keypoints": 1024, "ratio_th": 0.9,
-                                                                              "root_sift": True})
-    runs_df.loc[runs_df["run_id"] == "smoke", "config_json"] = json.dumps({"max_keypoints": 1024, "sigma": 2.0})
+    runs_df.loc[runs_df["run_id"] == "full-bad", "config_json"] = json.dumps(
+        {"max_keypoints": 1024, "ratio_th": 0.9, "root_sift": True}
+    )
+    runs_df.loc[runs_df["run_id"] == "smoke", "config_json"] = json.dumps(
+        {"max_keypoints": 1024, "sigma": 2.0}
+    )
     res = tmp_path / "res"
     res.mkdir()
     runs_df.to_parquet(res / "runs.parquet", index=False)
     pd.concat(per_pair, ignore_index=True).to_parquet(res / "per_pair.parquet", index=False)
     summary = pd.concat(summary, ignore_index=True)
     summary.to_parquet(res / "summary.parquet", index=False)
-    auc = summary[(summary["group"] == "all") & (summary["metric"] == "pose_auc@10deg")].set_index("run_id")["value"]
+    auc = summary[(summary["group"] == "all") & (summary["metric"] == "pose_auc@10deg")].set_index("run_id")[
+        "value"
+    ]
     assert auc["smoke"] > auc["full-good"] > auc["full-bad"]  # the situation of the issue
 
     comps, groups = compare_to_best(load_results([res]), auc.to_dict())
-    assert (comps["full-good"].status, comps["full-bad"].status, comps["smoke"].status) == (BEST, WORSE, ALONE)
+    assert (comps["full-good"].status, comps["full-bad"].status, comps["smoke"].status) == (
+        BEST,
+        WORSE,
+        ALONE,
+    )
     assert sorted((g.n_pairs, g.runs) for g in groups) == [(50, ["smoke"]), (300, ["full-good", "full-bad"])]
 
     site = build_site([res], tmp_path / "site").parent
@@ -759,11 +1000,16 @@ def test_smoke_run_is_not_the_best_of_full_runs(tmp_path):
     assert smoke[0]["vs best (AUC@10°)"] == "not compared (only run on its pairs)"
     assert smoke[0]["Method"] == "sift-nn (sigma=2)"
     plain = md.replace("\\", "")
-    assert "compared on the same 300 pairs: sift-nn (1024 kp) (best), sift-nn (ratio_th=0.9, root_sift) (1024 kp)" in plain
+    assert (
+        "compared on the same 300 pairs: sift-nn (1024 kp) (best), sift-nn (ratio_th=0.9, root_sift) (1024 kp)"
+        in plain
+    )
     assert "sift-nn (sigma=2) (1024 kp) alone on its 50 pairs (not compared)" in plain
     # each row's details reproduce it: the smoke run's command selects its 50 pairs
     html_text = (site / "index.html").read_text(encoding="utf-8")
-    assert "--max-pairs 50" in html_text and html_text.count("--max-pairs") == html_text.count("--max-pairs 50")
+    assert "--max-pairs 50" in html_text and html_text.count("--max-pairs") == html_text.count(
+        "--max-pairs 50"
+    )
     assert html.escape("--set ratio_th=0.9") in html_text and html.escape("--set root_sift=true") in html_text
 
 
@@ -775,9 +1021,16 @@ def test_runs_on_other_pair_indices_are_not_compared(tmp_path):
     res = tmp_path / "res"
     res.mkdir()
     _runs_frame([(r, "sift-nn", "tartanair", 1024, "poselib", 0.5, "cpu", 2) for r in ("a", "b")]).to_parquet(
-        res / "runs.parquet", index=False)
-    pp = pd.DataFrame({"run_id": ["a"] * 20 + ["b"] * 20, "pair_idx": list(range(0, 40, 2)) + list(range(20)),
-                       "group": "g/Easy/P000", "pose_err_deg": np.linspace(0.5, 20.0, 40)})
+        res / "runs.parquet", index=False
+    )
+    pp = pd.DataFrame(
+        {
+            "run_id": ["a"] * 20 + ["b"] * 20,
+            "pair_idx": list(range(0, 40, 2)) + list(range(20)),
+            "group": "g/Easy/P000",
+            "pose_err_deg": np.linspace(0.5, 20.0, 40),
+        }
+    )
     pp.to_parquet(res / "per_pair.parquet", index=False)
     results = load_results([res])
     comps, groups = compare_to_best(results, {"a": 0.5, "b": 0.4})
@@ -796,16 +1049,29 @@ def test_paper_rows_share_a_table_only_on_the_papers_scenes(tmp_path):
 
     def build(groups: list[str], name: str) -> dict:
         res = tmp_path / name
-        write_results(res, runs=RUNS[:1], summary={"r-sift-1024": SUMMARY["r-sift-1024"]}, per_sequence=(),
-                      trajectories=False)
+        write_results(
+            res,
+            runs=RUNS[:1],
+            summary={"r-sift-1024": SUMMARY["r-sift-1024"]},
+            per_sequence=(),
+            trajectories=False,
+        )
         s = pd.read_parquet(res / "summary.parquet")
         s = pd.concat([s[s["group"] == "all"]] + [s[s["group"] == GROUP].assign(group=g) for g in groups])
         s.to_parquet(res / "summary.parquet", index=False)
-        return parse_md_tables((build_site([res], tmp_path / f"site-{name}").parent / "leaderboard.md").read_text())
+        return parse_md_tables(
+            (build_site([res], tmp_path / f"site-{name}").parent / "leaderboard.md").read_text()
+        )
 
-    forest = build(["gascola/Easy/P001", "seasonsforest/Hard/P002", "seasonsforest_winter/Easy/P003"], "forest")
+    forest = build(
+        ["gascola/Easy/P001", "seasonsforest/Hard/P002", "seasonsforest_winter/Easy/P003"], "forest"
+    )
     pose = forest["TartanAir: relative pose"]
-    assert {r["Source"] for r in pose} == {"measured", "reported in the paper (Table I)", "reported in the paper (Table IV)"}
+    assert {r["Source"] for r in pose} == {
+        "measured",
+        "reported in the paper (Table I)",
+        "reported in the paper (Table IV)",
+    }
     assert pose[0]["Source"] == "measured" and pose[0]["Rank"] == "1"
     assert not any(t.startswith("TartanAir: relative pose (paper") for t in forest)
     indoor = build(["abandonedfactory/Easy/P000"], "indoor")
@@ -833,10 +1099,20 @@ def test_vo_mean_stays_within_one_dataset(tmp_path):
 
     res = tmp_path / "res"
     res.mkdir()
-    _runs_frame([("vo-x", "forestvo", "finnforest,tartanair", None, None, None, "cpu", 2),
-                 ("vo-y", "geometric", "tartanair", None, None, None, "cpu", 2)]).to_parquet(res / "runs.parquet")
-    rows = [("vo-x", "forestvo", f"ta{k}", 100, 1.0 + k, 0.1, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0) for k in range(3)]
-    rows += [("vo-x", "forestvo", f"ff{k}", 100, 10.0 + k, 0.1, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0) for k in range(2)]
+    _runs_frame(
+        [
+            ("vo-x", "forestvo", "finnforest,tartanair", None, None, None, "cpu", 2),
+            ("vo-y", "geometric", "tartanair", None, None, None, "cpu", 2),
+        ]
+    ).to_parquet(res / "runs.parquet")
+    rows = [
+        ("vo-x", "forestvo", f"ta{k}", 100, 1.0 + k, 0.1, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0)
+        for k in range(3)
+    ]
+    rows += [
+        ("vo-x", "forestvo", f"ff{k}", 100, 10.0 + k, 0.1, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0)
+        for k in range(2)
+    ]
     rows += [("vo-y", "geometric", "ta0", 100, 0.5, 0.1, 1.0, 0.01, 0.1, 1.0, 0.01, 5.0, 1.0)]
     df = _per_sequence_frame(rows)
     df["dataset"] = ["tartanair"] * 3 + ["finnforest"] * 2 + ["tartanair"]  # the sequence's own dataset
@@ -846,17 +1122,28 @@ def test_vo_mean_stays_within_one_dataset(tmp_path):
     ff = {r["Run"]: r for r in tables["Visual odometry: mean over finnforest sequences (measured)"]}
     assert ta["vo-x"]["ATE (m)"] == "2.000" and ta["vo-x"]["Sequences"] == "3"
     assert ff["vo-x"]["ATE (m)"] == "10.500" and set(ff) == {"vo-x"}
-    assert [r["Run"] for r in tables["Visual odometry: mean over tartanair sequences (measured)"]] == ["vo-y", "vo-x"]
+    assert [r["Run"] for r in tables["Visual odometry: mean over tartanair sequences (measured)"]] == [
+        "vo-y",
+        "vo-x",
+    ]
     # without the per-sequence column, a run over two datasets gets no mean
     df.drop(columns=["dataset"]).to_parquet(res / "per_sequence.parquet", index=False)
     tables = parse_md_tables((build_site([res], tmp_path / "site").parent / "leaderboard.md").read_text())
-    mixed = {r["Run"]: r for r in tables["Visual odometry: mean over finnforest,tartanair sequences (measured)"]}
-    assert mixed["vo-x"]["ATE (m)"] == "—" and mixed["vo-x"]["Interval"] == "none: sequences of several datasets"
+    mixed = {
+        r["Run"]: r for r in tables["Visual odometry: mean over finnforest,tartanair sequences (measured)"]
+    }
+    assert (
+        mixed["vo-x"]["ATE (m)"] == "—" and mixed["vo-x"]["Interval"] == "none: sequences of several datasets"
+    )
 
 
 def test_old_summary_schema_and_no_per_pair(site):
     """The module fixture is written in the schema before intervals, without per_pair.parquet."""
-    rows = {r["Run"]: r for r in _md(site)["TartanAir: relative pose"] if r.get("Source", "measured") == "measured"}
+    rows = {
+        r["Run"]: r
+        for r in _md(site)["TartanAir: relative pose"]
+        if r.get("Source", "measured") == "measured"
+    }
     assert not any("[" in r["AUC@10°"] for r in rows.values())
     assert {r["vs best (AUC@10°)"] for r in rows.values()} == {"not compared (no per-pair table)"}
 
@@ -872,8 +1159,11 @@ def test_plots_draw_the_intervals(ci_site, tmp_path):
         pd.read_parquet(site.parent / "results" / f"{name}.parquet").to_parquet(res / f"{name}.parquet")
     summary.drop(columns=["ci_low", "ci_high", "ci_method"]).to_parquet(res / "summary.parquet")
     bare = build_site([res], tmp_path / "site").parent
-    for name in ("auc_vs_keypoints_tartanair.png", "auc_vs_threshold_tartanair.png",
-                 "precision_vs_threshold_tartanair.png"):
+    for name in (
+        "auc_vs_keypoints_tartanair.png",
+        "auc_vs_threshold_tartanair.png",
+        "precision_vs_threshold_tartanair.png",
+    ):
         assert (site / "plots" / name).read_bytes() != (bare / "plots" / name).read_bytes(), name
 
 
@@ -881,13 +1171,19 @@ def test_plot_style_one_colour_per_method_one_line_style_per_budget():
     from forestbench.leaderboard.plots import Style, device_class, method_key
 
     style = Style()
-    assert method_key("SuperPoint + LightGlue") == method_key("superpoint-lightglue") == "superpoint-lightglue"
+    assert (
+        method_key("SuperPoint + LightGlue") == method_key("superpoint-lightglue") == "superpoint-lightglue"
+    )
     first = style.colour("sift-nn")
-    assert style.colour("orb-nn") != first and style.colour("SIFT-NN") == first  # one colour, whatever the plot
+    assert (
+        style.colour("orb-nn") != first and style.colour("SIFT-NN") == first
+    )  # one colour, whatever the plot
     assert style.linestyle(512) == style.linestyle(512.0) != style.linestyle(1024)
     assert style.linestyle(-1) == "-" and style.linestyle(None) == "-"  # no cap: solid
-    assert [device_class(d) for d in ("cpu", "cuda:0 (NVIDIA H100)", "GTX 1080", "RTX 3080 laptop", "", None,
-                                      "not stated")] == ["CPU", "GPU", "GPU", "GPU", "unknown", "unknown", "unknown"]
+    assert [
+        device_class(d)
+        for d in ("cpu", "cuda:0 (NVIDIA H100)", "GTX 1080", "RTX 3080 laptop", "", None, "not stated")
+    ] == ["CPU", "GPU", "GPU", "GPU", "unknown", "unknown", "unknown"]
 
 
 def test_numbers_fractions_times_and_counts():
@@ -895,9 +1191,19 @@ def test_numbers_fractions_times_and_counts():
 
     assert fmt_metric("pose_auc@10deg", 0.73314).text == "0.733"
     assert fmt_interval("pose_auc@10deg", 0.612, 0.55, 0.6666).text == "0.612 [0.550, 0.667]"
-    assert [fmt_metric("median_time_per_pair_ms", v).text for v in (5.254, 88.04, 11234.4)] == ["5.25", "88.0", "11234"]
+    assert [fmt_metric("median_time_per_pair_ms", v).text for v in (5.254, 88.04, 11234.4)] == [
+        "5.25",
+        "88.0",
+        "11234",
+    ]
     assert fmt_metric("mean_n_matches", 321.6).text == "322"
-    assert (plain(68.0), plain(0.0), plain(0.5), plain("x"), plain(float("nan"))) == ("68", "0", "0.5", "x", "—")
+    assert (plain(68.0), plain(0.0), plain(0.5), plain("x"), plain(float("nan"))) == (
+        "68",
+        "0",
+        "0.5",
+        "x",
+        "—",
+    )
 
 
 def test_run_summary_prints_the_page_formats(capsys):
@@ -906,15 +1212,31 @@ def test_run_summary_prints_the_page_formats(capsys):
 
     from forestbench.cli.run import _print_summary
 
-    values = {"pose_auc@5deg": 0.6121, "pose_auc@10deg": 0.73314, "pose_auc@20deg": 0.8, "mean_n_kpts": 1011.4,
-              "mean_n_matches": 321.6, "inlier_pct": 44.44, "median_time_per_pair_ms": 11234.4}
+    values = {
+        "pose_auc@5deg": 0.6121,
+        "pose_auc@10deg": 0.73314,
+        "pose_auc@20deg": 0.8,
+        "mean_n_kpts": 1011.4,
+        "mean_n_matches": 321.6,
+        "inlier_pct": 44.44,
+        "median_time_per_pair_ms": 11234.4,
+    }
     summary = pd.DataFrame({"group": "all", "metric": list(values), "value": list(values.values())})
-    plan = SimpleNamespace(baseline="sift-nn", pairset_path=Path("ps.h5"), pair_indices=range(68), out_dir="out")
+    plan = SimpleNamespace(
+        baseline="sift-nn", pairset_path=Path("ps.h5"), pair_indices=range(68), out_dir="out"
+    )
     export = SimpleNamespace(frames_computed=1, pairs_computed=2, frames_cached=3, pairs_cached=4)
     _print_summary(SimpleNamespace(summary=summary, run_id="r", plan=plan, export=export, reused=False))
     line = capsys.readouterr().out.splitlines()[1]
-    assert line.split() == ["pose_auc@5deg=0.612", "pose_auc@10deg=0.733", "pose_auc@20deg=0.800", "mean_n_kpts=1011",
-                            "mean_n_matches=322", "inlier_pct=44.4", "median_time_per_pair_ms=11234"]
+    assert line.split() == [
+        "pose_auc@5deg=0.612",
+        "pose_auc@10deg=0.733",
+        "pose_auc@20deg=0.800",
+        "mean_n_kpts=1011",
+        "mean_n_matches=322",
+        "inlier_pct=44.4",
+        "median_time_per_pair_ms=11234",
+    ]
 
 
 def test_pair_set_lines_notes_and_commands_are_escaped(tmp_path):
@@ -922,12 +1244,18 @@ def test_pair_set_lines_notes_and_commands_are_escaped(tmp_path):
     command: all of them stay text."""
     from forestbench.leaderboard import build_site
 
-    res = write_results(tmp_path / "res", runs=RUNS[:2], summary={k: SUMMARY[k] for k in ("r-sift-1024", "r-aliked-512")},
-                        per_sequence=(), trajectories=False)
+    res = write_results(
+        tmp_path / "res",
+        runs=RUNS[:2],
+        summary={k: SUMMARY[k] for k in ("r-sift-1024", "r-aliked-512")},
+        per_sequence=(),
+        trajectories=False,
+    )
     runs = pd.read_parquet(res / "runs.parquet")
     runs["pairset"] = f"/data/{EVIL}.h5"
-    runs.loc[runs["run_id"] == "r-sift-1024", "config_json"] = json.dumps({"max_keypoints": 1024,
-                                                                           "contrast_threshold": EVIL})
+    runs.loc[runs["run_id"] == "r-sift-1024", "config_json"] = json.dumps(
+        {"max_keypoints": 1024, "contrast_threshold": EVIL}
+    )
     runs.to_parquet(res / "runs.parquet", index=False)
     s = pd.read_parquet(res / "summary.parquet")
     s.loc[s["group"] == GROUP, "group"] = f"{EVIL}/Easy/P000"

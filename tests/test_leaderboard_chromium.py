@@ -13,12 +13,20 @@ import subprocess
 from pathlib import Path
 
 import pytest
-
 from test_leaderboard import EVIL, EVIL_NAME, RUNS, _per_sequence_frame, _runs_frame, write_results
 
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--enable-logging=stderr", "--v=0"]
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--enable-logging=stderr",
+    "--v=0",
+]
 
 
 def _chromium() -> str:
@@ -28,8 +36,10 @@ def _chromium() -> str:
             return found
     if Path("/usr/bin/chromium").exists():
         return "/usr/bin/chromium"
-    pytest.skip("headless Chromium not installed (/usr/bin/chromium or `chromium` on PATH); "
-                "on Debian: apt-get install chromium")
+    pytest.skip(
+        "headless Chromium not installed (/usr/bin/chromium or `chromium` on PATH); "
+        "on Debian: apt-get install chromium"
+    )
 
 
 def _run(tmp: Path, url: str, *extra: str) -> subprocess.CompletedProcess:
@@ -50,8 +60,7 @@ def _main_index(table, key: str) -> int:
 
 def _console_errors(stderr: str) -> list[str]:
     """Console messages of the page (Chromium logs them as CONSOLE lines) and blocked loads."""
-    return [ln for ln in stderr.splitlines()
-            if "CONSOLE" in ln or "Refused to" in ln or "Uncaught" in ln]
+    return [ln for ln in stderr.splitlines() if "CONSOLE" in ln or "Refused to" in ln or "Uncaught" in ln]
 
 
 @pytest.fixture(scope="module")
@@ -65,8 +74,8 @@ def built(tmp_path_factory):
 def test_page_runs_without_console_errors_and_shows_every_row(built):
     index, root = built
     from forestbench.leaderboard import load_reported
-    from forestbench.leaderboard.tables import build_tables
     from forestbench.leaderboard.results import load_results
+    from forestbench.leaderboard.tables import build_tables
 
     tables = build_tables(load_results([root / "results"]), load_reported())
     pose = next(t for t in tables if t.id == "pose-tartanair")
@@ -81,22 +90,24 @@ def test_page_runs_without_console_errors_and_shows_every_row(built):
     broken = re.search(r'data-broken-images="(\d+)"', body)
     assert broken is None or broken.group(1) == "0", "an image failed to load"
     # every measured baseline and every reported method is a row in the DOM after the script ran
-    section = dom[dom.index('id="pose-tartanair"'):]
-    section = section[:section.index("</table>")]
+    section = dom[dom.index('id="pose-tartanair"') :]
+    section = section[: section.index("</table>")]
     rows = re.findall(r'<tr class="(measured|reported)"[^>]*>(.*?)</tr>', section, flags=re.S)
     cells = [re.findall(r'<td[^>]*data-sort="([^"]*)"[^>]*>(.*?)</td>', r[1], flags=re.S) for r in rows]
     methods = {_strip_tags(c[1][1]) for c in cells}
     assert {r[1] for r in RUNS} <= methods and EVIL_NAME in methods
     assert len(rows) == len(pose.rows)
     # the paper's rows (not on the fixture's scenes) are in the reported part of the page
-    paper = dom[dom.index('id="paper-pose-tartanair"'):]
-    paper = paper[:paper.index("</table>")]
+    paper = dom[dom.index('id="paper-pose-tartanair"') :]
+    paper = paper[: paper.index("</table>")]
     assert {"SuperPoint + LightGlue", "SuperPoint + LoFTR", "DISK + NN"} <= {
-        _strip_tags(m) for m in re.findall(r'<tr class="reported"[^>]*><td[^>]*>.*?</td><td[^>]*>(.*?)</td>', paper)}
+        _strip_tags(m)
+        for m in re.findall(r'<tr class="reported"[^>]*><td[^>]*>.*?</td><td[^>]*>(.*?)</td>', paper)
+    }
     # the #sort= hash sorted the table by AUC@10 descending, missing values last
     keys = [c[col][0] for c in cells]
     nums = [float(k) for k in keys if k]
-    assert nums == sorted(nums, reverse=True) and keys[len(nums):] == [""] * (len(keys) - len(nums))
+    assert nums == sorted(nums, reverse=True) and keys[len(nums) :] == [""] * (len(keys) - len(nums))
     assert _strip_tags(cells[0][1][1]) == "loftr"  # 0.800, the largest
     assert EVIL not in dom, "the name became live markup"
 
@@ -141,8 +152,8 @@ def test_intervals_and_comparisons_sort_on_their_values(tmp_path):
     assert proc.returncode == 0 and _console_errors(proc.stderr) == []
     dom = proc.stdout
     assert 'data-ready="1"' in dom and html.escape(VS_BEST_NOTE) in dom
-    section = dom[dom.index('id="pose-tartanair"'):]
-    section = section[:section.index("</table>")]
+    section = dom[dom.index('id="pose-tartanair"') :]
+    section = section[: section.index("</table>")]
     rows = re.findall(r'<tr class="measured"[^>]*>(.*?)</tr>', section, flags=re.S)
     cells = [re.findall(r'<td[^>]*data-sort="([^"]*)"[^>]*>(.*?)</td>', r, flags=re.S) for r in rows]
     texts = [_strip_tags(c[col][1]) for c in cells]
@@ -154,10 +165,20 @@ def test_intervals_and_comparisons_sort_on_their_values(tmp_path):
 # ------------------------------------------------------------------ the demo site read at 1400 px
 
 DEMO_RUNS = [  # run_id, baseline, budget, device, config beyond the defaults, scale of the pose errors
-    ("d-sift-512", "sift-nn", 512, "cpu", {}, 5.0), ("d-sift-1024", "sift-nn", 1024, "cpu", {}, 4.0),
-    ("d-sift-var", "sift-nn", 1024, "cpu", {"ratio_th": 0.9, "root_sift": True, "contrast_threshold": 0.02}, 3.5),
-    ("d-orb-512", "orb-nn", 512, "cpu", {}, 9.0), ("d-orb-1024", "orb-nn", 1024, "cpu", {}, 7.0),
-    ("d-aliked-512", "aliked-nn", 512, "cpu", {}, 3.0), ("d-aliked-1024", "aliked-nn", 1024, "cpu", {}, 2.5),
+    ("d-sift-512", "sift-nn", 512, "cpu", {}, 5.0),
+    ("d-sift-1024", "sift-nn", 1024, "cpu", {}, 4.0),
+    (
+        "d-sift-var",
+        "sift-nn",
+        1024,
+        "cpu",
+        {"ratio_th": 0.9, "root_sift": True, "contrast_threshold": 0.02},
+        3.5,
+    ),
+    ("d-orb-512", "orb-nn", 512, "cpu", {}, 9.0),
+    ("d-orb-1024", "orb-nn", 1024, "cpu", {}, 7.0),
+    ("d-aliked-512", "aliked-nn", 512, "cpu", {}, 3.0),
+    ("d-aliked-1024", "aliked-nn", 1024, "cpu", {}, 2.5),
     ("d-aliked-lg", "aliked-lightglue", 1024, "cuda:0 (NVIDIA H100)", {}, 1.5),
 ]
 
@@ -170,7 +191,7 @@ def demo_like_results(root: Path) -> Path:
     import numpy as np
     import pandas as pd
 
-    from forestbench.results import _summary_columns, summarise
+    from forestbench.run.results import _summary_columns, summarise
 
     rng = np.random.default_rng(11)
     groups = [f"synthforest/{lvl}/P00{k}" for lvl in ("Easy", "Hard") for k in (0, 1)]
@@ -182,8 +203,12 @@ def demo_like_results(root: Path) -> Path:
     per_pair, summary = [], []
     for run_id, _, budget, dev, _, scale in DEMO_RUNS:
         ms = 80.0 if dev != "cpu" else 400.0 + 10.0 * budget
-        df = base.assign(run_id=run_id, pose_err_deg=rng.exponential(scale, n), extract_ms=ms * (1 + 0.1 * rng.random(n)),
-                         match_ms=ms * 0.1)
+        df = base.assign(
+            run_id=run_id,
+            pose_err_deg=rng.exponential(scale, n),
+            extract_ms=ms * (1 + 0.1 * rng.random(n)),
+            match_ms=ms * 0.1,
+        )
         per_pair.append(df)
         summary.append(summarise(df, run_id, "synthforest"))
     runs = _runs_frame([(r, b, "synthforest", k, "poselib", 0.5, dev, 2) for r, b, k, dev, _, _ in DEMO_RUNS])
@@ -191,19 +216,27 @@ def demo_like_results(root: Path) -> Path:
     runs["pairset"] = "/work/demo_out/pairsets/synthforest.h5"
     runs["pairset_name"] = "synthforest"
     runs["n_pairs"] = n
-    vo = _runs_frame([("vo-geometric-sift", "geometric-sift", "tartanair", 1024, "poselib", 0.5, "cpu", 2),
-                      ("vo-geometric-aliked", "geometric-aliked", "tartanair", 512, "poselib", 0.5, "cpu", 2)])
+    vo = _runs_frame(
+        [
+            ("vo-geometric-sift", "geometric-sift", "tartanair", 1024, "poselib", 0.5, "cpu", 2),
+            ("vo-geometric-aliked", "geometric-aliked", "tartanair", 512, "poselib", 0.5, "cpu", 2),
+        ]
+    )
     vo["method"], vo["matcher"], vo["kind"] = "geometric", ["sift-nn", "aliked-nn"], "vo"
     root.mkdir(parents=True, exist_ok=True)
     pd.concat([runs, vo], ignore_index=True).to_parquet(root / "runs.parquet", index=False)
     pd.concat(per_pair, ignore_index=True).to_parquet(root / "per_pair.parquet", index=False)
     pd.concat(summary, ignore_index=True).to_parquet(root / "summary.parquet", index=False)
-    _per_sequence_frame([
-        (rid, name, seq, 20, ate, 0.1 * ate, 1.0, 0.02, 0.3, 3.0, 0.05, 1.5, 1.0)
-        for rid, name, ates in (("vo-geometric-sift", "geometric-sift", (0.8, 1.9)),
-                                ("vo-geometric-aliked", "geometric-aliked", (0.6, 2.4)))
-        for seq, ate in zip(("synthforest-P000", "tartanair-sample-P000"), ates)]).to_parquet(
-        root / "per_sequence.parquet", index=False)
+    _per_sequence_frame(
+        [
+            (rid, name, seq, 20, ate, 0.1 * ate, 1.0, 0.02, 0.3, 3.0, 0.05, 1.5, 1.0)
+            for rid, name, ates in (
+                ("vo-geometric-sift", "geometric-sift", (0.8, 1.9)),
+                ("vo-geometric-aliked", "geometric-aliked", (0.6, 2.4)),
+            )
+            for seq, ate in zip(("synthforest-P000", "tartanair-sample-P000"), ates)
+        ]
+    ).to_parquet(root / "per_sequence.parquet", index=False)
     return root
 
 
@@ -221,7 +254,7 @@ def demo_site(tmp_path_factory):
 
 def _table_html(dom: str, table_id: str) -> str:
     start = dom.rindex('<div class="scroll"', 0, dom.index(f'id="{table_id}"'))
-    return dom[start:dom.index("</table>", start)]
+    return dom[start : dom.index("</table>", start)]
 
 
 def test_demo_site_at_1400px_shows_who_wins(demo_site):
@@ -235,8 +268,12 @@ def test_demo_site_at_1400px_shows_who_wins(demo_site):
     pose_ids = re.findall(r'<table class="lb sortable" id="(pose-[^"]+)"', dom)
     assert pose_ids == ["pose-synthforest"]
     # no leaderboard table scrolls sideways at 1400 px (the provenance table may: it lists every field)
-    overflow = dict((t, int(px)) for px, t in re.findall(
-        r'<div class="scroll" data-overflow-px="(\d+)"><table class="lb sortable" id="([^"]+)"', dom))
+    overflow = dict(
+        (t, int(px))
+        for px, t in re.findall(
+            r'<div class="scroll" data-overflow-px="(\d+)"><table class="lb sortable" id="([^"]+)"', dom
+        )
+    )
     assert len(overflow) > 10 and {t: px for t, px in overflow.items() if px and t != "provenance"} == {}
     for tid in pose_ids:
         block = _table_html(dom, tid)
@@ -256,14 +293,19 @@ def test_demo_site_at_1400px_shows_who_wins(demo_site):
         assert not any("<strong>" in c[auc][1] for c in cells[1:] if float(c[auc][0]) < values[0])
         assert re.fullmatch(r"\d\.\d{3} \[\d\.\d{3}, \d\.\d{3}\]", _strip_tags(cells[0][auc][1]))
         assert _strip_tags(cells[0][labels.index("vs best (AUC@10°)")][1]) == "best"
-        assert "sift-nn (contrast_threshold=0.02, ratio_th=0.9, root_sift)" in {_strip_tags(c[1][1]) for c in cells}
+        assert "sift-nn (contrast_threshold=0.02, ratio_th=0.9, root_sift)" in {
+            _strip_tags(c[1][1]) for c in cells
+        }
     # every measured table names its pair set, its trajectories and the number of pairs
     measured = re.findall(r'<table class="lb sortable" id="((?:pose|precision|details|groups)-[^"]+)"', dom)
     assert len(measured) == 4
     for tid in measured:
-        head = dom[dom.index(f'<h3 id="h-{tid}"'):dom.index(f'id="{tid}"')]
-        assert re.search(r'<p class="pairs">.*Pair set synthforest\.h5 \(dataset synthforest; 4 trajectories.*'
-                         r'synthforest/Easy/P000.*; 68 pairs', head), head
+        head = dom[dom.index(f'<h3 id="h-{tid}"') : dom.index(f'id="{tid}"')]
+        assert re.search(
+            r'<p class="pairs">.*Pair set synthforest\.h5 \(dataset synthforest; 4 trajectories.*'
+            r"synthforest/Easy/P000.*; 68 pairs",
+            head,
+        ), head
     # the VO means stay within one dataset; the paper's numbers are one part at the end
     assert re.findall(r'<table class="lb sortable" id="(vo-mean-[^"]+)"', dom) == ["vo-mean-tartanair"]
     sections = [_strip_tags(h) for h in re.findall(r"<h2>(.*?)</h2>", dom)]
@@ -273,12 +315,16 @@ def test_demo_site_at_1400px_shows_who_wins(demo_site):
 def test_demo_site_row_details_and_take_away(demo_site):
     site, dom = demo_site
     block = _table_html(dom, "pose-synthforest")
-    details = re.findall(r'<tr class="detail" id="([^"]+)" hidden=""><td colspan="\d+">(.*?)</td></tr>', block, re.S)
+    details = re.findall(
+        r'<tr class="detail" id="([^"]+)" hidden=""><td colspan="\d+">(.*?)</td></tr>', block, re.S
+    )
     assert len(details) == len(DEMO_RUNS)
     text = _strip_tags(details[0][1])
     assert "Hardware" in text and "Run" in text and "Pairs evaluated on" in text
     assert "forestbench run" in text and "--pairset /work/demo_out/pairsets/synthforest.h5" in text
-    links = re.findall(r'href="(data/[^"]+)"', dom[dom.index('id="pose-synthforest"'):][:200000].split("<h3")[0])
+    links = re.findall(
+        r'href="(data/[^"]+)"', dom[dom.index('id="pose-synthforest"') :][:200000].split("<h3")[0]
+    )
     assert "data/pose-synthforest.csv" in links and "data/results-0/per_pair.parquet" in links
     for link in links:
         assert (site / link).is_file(), link
@@ -296,9 +342,13 @@ def _svg_colours(svg: str) -> dict[str, set[str]]:
 def test_demo_site_one_colour_per_method_in_every_svg(demo_site):
     site, dom = demo_site
     svgs = sorted((site / "plots").glob("*.svg"))
-    assert {p.stem for p in svgs} == {"precision_vs_threshold_synthforest", "auc_vs_keypoints_synthforest",
-                                       "auc_vs_threshold_synthforest", "runtime_vs_accuracy_synthforest",
-                                       "vo_ate_per_sequence"}
+    assert {p.stem for p in svgs} == {
+        "precision_vs_threshold_synthforest",
+        "auc_vs_keypoints_synthforest",
+        "auc_vs_threshold_synthforest",
+        "runtime_vs_accuracy_synthforest",
+        "vo_ate_per_sequence",
+    }
     for p in svgs:  # an SVG beside every PNG, linked from the page
         assert p.with_suffix(".png").is_file() and f'href="plots/{p.name}"' in dom
     per_plot = {p.stem: _svg_colours(p.read_text(encoding="utf-8")) for p in svgs}

@@ -14,8 +14,8 @@ from forestbench.baselines import get_baseline
 from forestbench.baselines import lightglue as home
 from forestbench.baselines.superglue import SuperGlue
 from forestbench.baselines.superpoint import SuperPoint
-from forestbench.errors import ConfigError, WeightsError
-from forestbench.types import Features
+from forestbench.core.errors import ConfigError, WeightsError
+from forestbench.core.types import Features
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "train" / "forestglue_tiny.toml"
@@ -39,10 +39,19 @@ def official_dir(tmp_path_factory):
 def _train_conf(weights_dir, matcher="lightglue", **lightglue):
     from forestbench.train.forestglue.config import load_config
 
-    return load_config(TINY, {"train": {"init": "official", "matcher": matcher, "matcher_init": "kornia",
-                                        "weights_dir": str(weights_dir)},
-                              "extractor": {"name": "superpoint", "weights": "random"},
-                              "lightglue": {**OFFICIAL_LG, **lightglue}})
+    return load_config(
+        TINY,
+        {
+            "train": {
+                "init": "official",
+                "matcher": matcher,
+                "matcher_init": "kornia",
+                "weights_dir": str(weights_dir),
+            },
+            "extractor": {"name": "superpoint", "weights": "random"},
+            "lightglue": {**OFFICIAL_LG, **lightglue},
+        },
+    )
 
 
 def _training_matcher(weights_dir, matcher="lightglue"):
@@ -58,8 +67,12 @@ def _training_matcher(weights_dir, matcher="lightglue"):
 def _features(seed: int, n: int = 40) -> Features:
     rng = np.random.default_rng(seed)
     desc = rng.normal(size=(n, 256)).astype(np.float32)
-    return Features(rng.uniform(0, [150, 110], (n, 2)).astype(np.float32), rng.uniform(size=n).astype(np.float32),
-                    desc / np.linalg.norm(desc, axis=1, keepdims=True), (160, 120))
+    return Features(
+        rng.uniform(0, [150, 110], (n, 2)).astype(np.float32),
+        rng.uniform(size=n).astype(np.float32),
+        desc / np.linalg.norm(desc, axis=1, keepdims=True),
+        (160, 120),
+    )
 
 
 def test_defaults_are_one_config():
@@ -70,8 +83,9 @@ def test_defaults_are_one_config():
     assert LIGHTGLUE_SUPERPOINT_CONF == home.official_conf("superpoint") == home.default_conf
     assert home.official_conf("disk")["input_dim"] == 128
     lg = home.SuperPointLightGlue.default_conf
-    assert {k: lg[k] for k in ("depth_confidence", "width_confidence", "filter_threshold", "flash")} == \
-        {k: home.default_conf[k] for k in ("depth_confidence", "width_confidence", "filter_threshold", "flash")}
+    assert {k: lg[k] for k in ("depth_confidence", "width_confidence", "filter_threshold", "flash")} == {
+        k: home.default_conf[k] for k in ("depth_confidence", "width_confidence", "filter_threshold", "flash")
+    }
 
 
 def test_three_users_load_the_same_model_from_one_official_file(official_dir):
@@ -111,11 +125,16 @@ def test_official_init_errors_name_the_file_and_the_keys(official_dir, tmp_path)
 
     conf = _train_conf(tmp_path)  # an empty weights folder
     model, _ = build_matcher(conf, 256)
-    with pytest.raises(WeightsError, match=r"superpoint_lightglue\.pth.*not found under .*"
-                                           r"github\.com/cvg/LightGlue.*put it in.*train\.weights_dir.*"
-                                           r"weights fetch superpoint_lightglue\.pth"):
+    with pytest.raises(
+        WeightsError,
+        match=r"superpoint_lightglue\.pth.*not found under .*"
+        r"github\.com/cvg/LightGlue.*put it in.*train\.weights_dir.*"
+        r"weights fetch superpoint_lightglue\.pth",
+    ):
         init_matcher(model, conf, str(tmp_path))
-    with pytest.raises(ConfigError, match=r"superpoint_lightglue\.pth.*lightglue\.n_layers=9.*lightglue\.n_layers=3"):
+    with pytest.raises(
+        ConfigError, match=r"superpoint_lightglue\.pth.*lightglue\.n_layers=9.*lightglue\.n_layers=3"
+    ):
         build_matcher(_train_conf(official_dir, n_layers=3), 256)
     aliked = _train_conf(official_dir, input_dim=64)
     aliked["extractor"]["name"] = "aliked"
@@ -130,12 +149,31 @@ def test_cli_init_official_refines_the_official_file(official_dir, tmp_path):
 
     generate(tmp_path / "synth", sequences=2, frames=3, width=320, height=240, progress=False)
     frames = sorted((tmp_path / "synth").rglob("image_left"))[0]  # P000 trains, P001 validates
-    args = ["train", "forestglue", "--config", str(TINY), "--out", str(tmp_path / "run"), "--init", "official"]
-    for s in (f"data.images={frames}", "data.n_train=4", "data.n_val=2",
-              f"data.val_images={frames.parent.with_name('P001') / 'image_left'}",
-              "data.homography.patch_wh=[160,120]", "train.epochs=1", "train.batch_size=4", "train.progress=false",
-              f"train.weights_dir={official_dir}", "extractor.name=superpoint", "extractor.weights=random",
-              "extractor.max_keypoints=32", *(f"lightglue.{k}={v}" for k, v in OFFICIAL_LG.items())):
+    args = [
+        "train",
+        "forestglue",
+        "--config",
+        str(TINY),
+        "--out",
+        str(tmp_path / "run"),
+        "--init",
+        "official",
+    ]
+    for s in (
+        f"data.images={frames}",
+        "data.n_train=4",
+        "data.n_val=2",
+        f"data.val_images={frames.parent.with_name('P001') / 'image_left'}",
+        "data.homography.patch_wh=[160,120]",
+        "train.epochs=1",
+        "train.batch_size=4",
+        "train.progress=false",
+        f"train.weights_dir={official_dir}",
+        "extractor.name=superpoint",
+        "extractor.weights=random",
+        "extractor.max_keypoints=32",
+        *(f"lightglue.{k}={v}" for k, v in OFFICIAL_LG.items()),
+    ):
         args += ["--set", s]
     assert cli(args) == 0
     ck = safe_torch_load(tmp_path / "run" / "last.pt")

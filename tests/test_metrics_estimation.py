@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from forestbench.errors import ConfigError
-from forestbench.estimation import default_ransac_th, estimate_relative_pose
+from forestbench.core.errors import ConfigError
 from forestbench.metrics import pose_error
+from forestbench.metrics.estimation import default_ransac_th, estimate_relative_pose
 
 K0 = np.array([[320.0, 0, 320], [0, 320, 240], [0, 0, 1]])
 K1 = np.array([[300.0, 0, 310], [0, 305, 235], [0, 0, 1]])
@@ -15,7 +15,8 @@ def scene(n=150, outliers=40, seed=0, noise_px=0.0):
     rng = np.random.default_rng(seed)
     a, b = np.radians(4), np.radians(-6)
     R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]) @ np.array(
-        [[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+        [[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]]
+    )
     t = np.array([0.2, -0.05, 0.6])
     X0 = rng.uniform([-5, -4, 4], [5, 4, 20], (n, 3))
     X1 = X0 @ R.T + t

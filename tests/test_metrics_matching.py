@@ -29,7 +29,13 @@ def Rz(deg):
 
 
 def test_threshold_names():
-    assert [format_threshold(t) for t in (1e-4, 5e-4, 1e-3, 5e-3, 1e-2)] == ["1e-4", "5e-4", "1e-3", "5e-3", "1e-2"]
+    assert [format_threshold(t) for t in (1e-4, 5e-4, 1e-3, 5e-3, 1e-2)] == [
+        "1e-4",
+        "5e-4",
+        "1e-3",
+        "5e-3",
+        "1e-2",
+    ]
 
 
 def test_essential_is_cross_times_R():
@@ -55,7 +61,10 @@ def test_stereo_pair_error_is_vertical_disparity():
 def test_true_correspondences_have_zero_error_and_offset_is_measured():
     rng = np.random.default_rng(3)
     X0 = rng.uniform([-4, -3, 4], [4, 3, 12], (50, 3))
-    R, t = Rz(7) @ np.array([[1, 0, 0], [0, np.cos(0.1), -np.sin(0.1)], [0, np.sin(0.1), np.cos(0.1)]]), [0.4, 0.1, 1.0]
+    R, t = (
+        Rz(7) @ np.array([[1, 0, 0], [0, np.cos(0.1), -np.sin(0.1)], [0, np.sin(0.1), np.cos(0.1)]]),
+        [0.4, 0.1, 1.0],
+    )
     X1 = X0 @ R.T + np.asarray(t)
     k0 = X0[:, :2] / X0[:, 2:] * 320 + [320, 240]
     k1 = X1[:, :2] / X1[:, 2:] * 320 + [320, 240]
@@ -77,8 +86,13 @@ def test_true_correspondences_have_zero_error_and_offset_is_measured():
 def test_precision_at_hand_values():
     errors = np.array([1e-5, 2e-4, 7e-4, 2e-3, 0.02])
     p = precision_at(errors)
-    assert p == {"epi_prec@1e-4": 0.2, "epi_prec@5e-4": 0.4, "epi_prec@1e-3": 0.6, "epi_prec@5e-3": 0.8,
-                 "epi_prec@1e-2": 0.8}
+    assert p == {
+        "epi_prec@1e-4": 0.2,
+        "epi_prec@5e-4": 0.4,
+        "epi_prec@1e-3": 0.6,
+        "epi_prec@5e-3": 0.8,
+        "epi_prec@1e-2": 0.8,
+    }
     # NaN errors (undefined geometry) count as wrong; no match at all is undefined.
     assert precision_at([np.nan, 0.0], [1e-4])["epi_prec@1e-4"] == 0.5
     assert np.isnan(precision_at([], [1e-4])["epi_prec@1e-4"])

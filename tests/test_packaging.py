@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import tomllib
 
+import tomllib
 from conftest import REPO
 
-MAPPING = {"forestbench": "forestbench", "forestbench.loaders": "loaders",
-           "forestbench.baselines": "baselines", "forestbench.leaderboard": "leaderboard"}
+MAPPING = {
+    "forestbench": "forestbench",
+    "forestbench.loaders": "loaders",
+    "forestbench.baselines": "baselines",
+    "forestbench.leaderboard": "leaderboard",
+}
 
 
 def _declared() -> set[str]:
@@ -38,16 +42,21 @@ def test_namespace_maps_to_top_level_folders():
 
 
 def test_help_is_fast_and_imports_no_model():
-    code = ("import sys, forestbench.cli as c; c.build_parser(); "
-            "bad=[m for m in ('torch','kornia','cv2','h5py','matplotlib') if m in sys.modules]; "
-            "print(','.join(bad))")
+    code = (
+        "import sys, forestbench.cli as c; c.build_parser(); "
+        "bad=[m for m in ('torch','kornia','cv2','h5py','matplotlib') if m in sys.modules]; "
+        "print(','.join(bad))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", f"`forestbench --help` imports heavy modules: {out.stdout.strip()}"
 
 
 def test_user_error_is_one_line_and_exit_1(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "forestbench", "data", "info", str(tmp_path / "missing.h5")],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "forestbench", "data", "info", str(tmp_path / "missing.h5")],
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 1
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("forestbench: error:"), out.stderr
@@ -59,10 +68,15 @@ def test_package_data_ships_the_demo_matrix_and_no_weights():
     with open(REPO / "pyproject.toml", "rb") as f:
         package_data = tomllib.load(f)["tool"]["setuptools"]["package-data"]
     folder = {**MAPPING, "forestbench.cli": "forestbench/cli"}
-    shipped = {(REPO / folder[pkg] / hit).relative_to(REPO).as_posix()
-               for pkg, globs in package_data.items() for g in globs for hit in
-               (p.relative_to(REPO / folder[pkg]) for p in (REPO / folder[pkg]).glob(g) if p.is_file())}
+    shipped = {
+        (REPO / folder[pkg] / hit).relative_to(REPO).as_posix()
+        for pkg, globs in package_data.items()
+        for g in globs
+        for hit in (p.relative_to(REPO / folder[pkg]) for p in (REPO / folder[pkg]).glob(g) if p.is_file())
+    }
     assert "forestbench/cli/demo.toml" in shipped
     assert not [p for p in shipped if p.endswith((".pth", ".pt", ".ckpt"))]
-    assert not [p for d in set(folder.values()) for p in (REPO / d).rglob("*") if p.suffix in (".pth", ".pt", ".ckpt")]
+    assert not [
+        p for d in set(folder.values()) for p in (REPO / d).rglob("*") if p.suffix in (".pth", ".pt", ".ckpt")
+    ]
     assert not (REPO / "configs" / "demo.toml").exists()  # the demo matrix exists once

@@ -11,7 +11,7 @@ from conftest import build_synth_pairset
 from test_data_fixtures import make_finnforest_seq
 
 from forestbench.cli import main
-from forestbench.errors import SchemaError
+from forestbench.core.errors import SchemaError
 from forestbench.loaders import PairSet, build_finnforest_pairset
 
 
@@ -46,8 +46,9 @@ def test_finnforest_rebuild_command_keeps_the_selection_and_camera(tmp_path):
     root = tmp_path / "finn"
     make_finnforest_seq(root / "S01_13Hz", n=4)
     make_finnforest_seq(root / "W07_10Hz", n=3, sep=" ")
-    path = build_finnforest_pairset(root, tmp_path / "ff space.h5", sequences=["W07_10Hz"], camera="right",
-                                    stride=2, progress=False)
+    path = build_finnforest_pairset(
+        root, tmp_path / "ff space.h5", sequences=["W07_10Hz"], camera="right", stride=2, progress=False
+    )
     original = _age(path)
     with pytest.raises(SchemaError, match=r"--sequence W07_10Hz --camera right --stride 2$"):
         PairSet.open(path)

@@ -29,8 +29,14 @@ def _env(**extra) -> dict:
 
 
 def _cli(*args, env=None, timeout=120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "forestbench", *args], cwd=REPO, env=env or _env(),
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "forestbench", *args],
+        cwd=REPO,
+        env=env or _env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def _error_lines(stderr: str) -> list[str]:
@@ -47,16 +53,28 @@ def matrix(tmp_path_factory) -> Path:
     return path
 
 
-@pytest.mark.parametrize("address, says", [
-    ("foo:bar", "expected local, auto or HOST:PORT"),
-    ("10.0.0.1", "expected local, auto or HOST:PORT"),
-    ("10.0.0.1:70000", "expected local, auto or HOST:PORT"),
-    ("ray://10.0.0.1:10001", "Ray Client (ray://) is not supported"),
-])
+@pytest.mark.parametrize(
+    "address, says",
+    [
+        ("foo:bar", "expected local, auto or HOST:PORT"),
+        ("10.0.0.1", "expected local, auto or HOST:PORT"),
+        ("10.0.0.1:70000", "expected local, auto or HOST:PORT"),
+        ("ray://10.0.0.1:10001", "Ray Client (ray://) is not supported"),
+    ],
+)
 def test_a_malformed_address_is_one_line_before_anything_runs(address, says, tmp_path):
     """Checked before the matrix is even read (it does not exist here)."""
-    out = _cli("run", "--matrix", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "r"), "--engine", "ray",
-               "--address", address)
+    out = _cli(
+        "run",
+        "--matrix",
+        str(tmp_path / "missing.toml"),
+        "--out",
+        str(tmp_path / "r"),
+        "--engine",
+        "ray",
+        "--address",
+        address,
+    )
     assert out.returncode == 1
     assert out.stderr.splitlines() == [out.stderr.strip()] and says in out.stderr and address in out.stderr
 
@@ -74,12 +92,25 @@ def test_check_address_forms():
 
 def test_nothing_listening_ends_at_the_connect_timeout_in_one_line(matrix, tmp_path):
     t0 = time.monotonic()
-    out = _cli("run", "--matrix", str(matrix), "--out", str(tmp_path / "r"), "--engine", "ray", "--address",
-               "127.0.0.1:1", "--connect-timeout", "3")
+    out = _cli(
+        "run",
+        "--matrix",
+        str(matrix),
+        "--out",
+        str(tmp_path / "r"),
+        "--engine",
+        "ray",
+        "--address",
+        "127.0.0.1:1",
+        "--connect-timeout",
+        "3",
+    )
     took = time.monotonic() - t0
     assert out.returncode == 1, out.stderr
     assert _error_lines(out.stderr) == [out.stderr.strip()]
-    assert "no Ray head answers at 127.0.0.1:1 (Connection refused) within 3 s (--connect-timeout)" in out.stderr
+    assert (
+        "no Ray head answers at 127.0.0.1:1 (Connection refused) within 3 s (--connect-timeout)" in out.stderr
+    )
     assert 3 <= took < 30, took
     assert not (tmp_path / "r" / "runs.parquet").exists()
 
@@ -87,15 +118,38 @@ def test_nothing_listening_ends_at_the_connect_timeout_in_one_line(matrix, tmp_p
 def test_the_default_connect_timeout_is_60_s():
     from forestbench.cli import build_parser
 
-    for argv in (["run", "--matrix", "m.toml", "--out", "r"], ["vo", "bench", "--matrix", "m.toml", "--out", "r"]):
+    for argv in (
+        ["run", "--matrix", "m.toml", "--out", "r"],
+        ["vo", "bench", "--matrix", "m.toml", "--out", "r"],
+    ):
         args = build_parser().parse_args(argv)
         assert (args.connect_timeout, args.wait_nodes) == (60.0, 0)
 
 
 def test_sigterm_while_waiting_for_the_head_stops_at_once(matrix, tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "forestbench", "-v", "run", "--matrix", str(matrix), "--out",
-                             str(tmp_path / "r"), "--engine", "ray", "--address", "127.0.0.1:1",
-                             "--connect-timeout", "60"], cwd=REPO, env=_env(), stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "forestbench",
+            "-v",
+            "run",
+            "--matrix",
+            str(matrix),
+            "--out",
+            str(tmp_path / "r"),
+            "--engine",
+            "ray",
+            "--address",
+            "127.0.0.1:1",
+            "--connect-timeout",
+            "60",
+        ],
+        cwd=REPO,
+        env=_env(),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     lines = []
     for line in proc.stderr:
         lines.append(line.rstrip("\n"))
@@ -111,8 +165,18 @@ def test_sigterm_while_waiting_for_the_head_stops_at_once(matrix, tmp_path):
 def test_auto_without_a_cluster_names_where_it_looked(matrix, tmp_path):
     ray_tmp = tempfile.mkdtemp(prefix="fbauto", dir="/tmp")
     try:
-        out = _cli("run", "--matrix", str(matrix), "--out", str(tmp_path / "r"), "--engine", "ray", "--address", "auto",
-                   env=_env(RAY_TMPDIR=ray_tmp))
+        out = _cli(
+            "run",
+            "--matrix",
+            str(matrix),
+            "--out",
+            str(tmp_path / "r"),
+            "--engine",
+            "ray",
+            "--address",
+            "auto",
+            env=_env(RAY_TMPDIR=ray_tmp),
+        )
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     if "no Ray cluster found" not in out.stderr:
@@ -135,11 +199,29 @@ def token_head():
     temp = tempfile.mkdtemp(prefix="fbtok", dir="/tmp")  # Unix socket paths must stay short
     port = _free_port()
     head = subprocess.Popen(
-        [str(Path(sys.executable).parent / "ray"), "start", "--head", "--block", "--port", str(port),
-         "--node-ip-address", "127.0.0.1", "--temp-dir", os.path.join(temp, "ray"), "--num-cpus", "1",
-         "--include-dashboard", "false", "--object-store-memory", str(80 * 1024 * 1024)],
-        env=_env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=TOKEN), stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL, start_new_session=True)
+        [
+            str(Path(sys.executable).parent / "ray"),
+            "start",
+            "--head",
+            "--block",
+            "--port",
+            str(port),
+            "--node-ip-address",
+            "127.0.0.1",
+            "--temp-dir",
+            os.path.join(temp, "ray"),
+            "--num-cpus",
+            "1",
+            "--include-dashboard",
+            "false",
+            "--object-store-memory",
+            str(80 * 1024 * 1024),
+        ],
+        env=_env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=TOKEN),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + 60
         while not (Path(temp) / "ray" / "ray_current_cluster").exists() and head.poll() is None:
@@ -163,8 +245,17 @@ def token_head():
 @pytest.mark.slow
 def test_a_driver_without_the_token_is_told_the_cause(token_head, matrix, tmp_path):
     t0 = time.monotonic()
-    out = _cli("run", "--matrix", str(matrix), "--out", str(tmp_path / "r"), "--engine", "ray", "--address",
-               token_head)
+    out = _cli(
+        "run",
+        "--matrix",
+        str(matrix),
+        "--out",
+        str(tmp_path / "r"),
+        "--engine",
+        "ray",
+        "--address",
+        token_head,
+    )
     assert out.returncode == 1 and time.monotonic() - t0 < 30
     lines = _error_lines(out.stderr)
     assert len(lines) == 1 and "InvalidAuthToken" in lines[0], out.stderr
@@ -175,18 +266,35 @@ def test_a_driver_without_the_token_is_told_the_cause(token_head, matrix, tmp_pa
 @pytest.mark.slow
 def test_with_the_token_it_joins_and_waits_for_the_nodes_asked(token_head, matrix, tmp_path):
     """--wait-nodes 2 on a one-node cluster: it joined (the token is right), then waits out the timeout."""
-    out = _cli("run", "--matrix", str(matrix), "--out", str(tmp_path / "r"), "--engine", "ray", "--address",
-               token_head, "--wait-nodes", "2", "--connect-timeout", "3",
-               env=_env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=TOKEN))
+    out = _cli(
+        "run",
+        "--matrix",
+        str(matrix),
+        "--out",
+        str(tmp_path / "r"),
+        "--engine",
+        "ray",
+        "--address",
+        token_head,
+        "--wait-nodes",
+        "2",
+        "--connect-timeout",
+        "3",
+        env=_env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=TOKEN),
+    )
     assert out.returncode == 1, out.stderr
     lines = _error_lines(out.stderr)
-    assert lines[-1].startswith("forestbench: error: 1 of the 2 nodes of --wait-nodes joined the Ray cluster at "
-                                f"{token_head} within 3 s"), out.stderr
+    assert lines[-1].startswith(
+        "forestbench: error: 1 of the 2 nodes of --wait-nodes joined the Ray cluster at "
+        f"{token_head} within 3 s"
+    ), out.stderr
     assert not (tmp_path / "r" / "runs.parquet").exists()
 
 
 @pytest.mark.slow
-def test_runs_record_node_ids_and_a_rerun_that_computes_nothing_keeps_the_provenance(token_head, matrix, tmp_path):
+def test_runs_record_node_ids_and_a_rerun_that_computes_nothing_keeps_the_provenance(
+    token_head, matrix, tmp_path
+):
     """On the token cluster: export_hosts names the Ray node id; a Ray rerun of a run a serial run
     computed, and of one the Ray run computed, computes nothing and leaves all three tables as they were."""
     import json
@@ -199,8 +307,11 @@ def test_runs_record_node_ids_and_a_rerun_that_computes_nothing_keeps_the_proven
     tables = ("runs", "per_pair", "summary")
     for first_engine in ("serial", "ray"):
         out = tmp_path / first_engine
-        first = _cli("run", "--matrix", str(matrix), "--out", str(out), "--no-progress", env=env) \
-            if first_engine == "serial" else _cli(*ray_run, "--out", str(out), env=env)
+        first = (
+            _cli("run", "--matrix", str(matrix), "--out", str(out), "--no-progress", env=env)
+            if first_engine == "serial"
+            else _cli(*ray_run, "--out", str(out), env=env)
+        )
         assert first.returncode == 0, first.stderr
         before = {t: pd.read_parquet(out / f"{t}.parquet") for t in tables}
         assert list(before["runs"]["engine"]) == [first_engine]

@@ -32,8 +32,11 @@ from forestbench.distributed.engine import EngineOptions, run_matrix_ray  # noqa
 
 pytestmark = pytest.mark.slow
 BUDGETS = [128, 256]
-TIMING_COLUMNS = {"runs": ["started_at", "threads", "engine", "export_hosts"],
-                  "per_pair": ["extract_ms", "match_ms", "estimate_ms"], "summary": []}
+TIMING_COLUMNS = {
+    "runs": ["started_at", "threads", "engine", "export_hosts"],
+    "per_pair": ["extract_ms", "match_ms", "estimate_ms"],
+    "summary": [],
+}
 STORE_MB = 80 * 1024 * 1024
 
 
@@ -45,8 +48,12 @@ def cluster():
     old_tmp = os.environ.get("RAY_TMPDIR")
     os.environ["RAY_TMPDIR"] = tmp  # Ray's address file too, instead of the shared /tmp/ray
     os.mkdir(os.path.join(tmp, "ray"))
-    node = {"node_ip_address": "127.0.0.1", "temp_dir": os.path.join(tmp, "ray"), "object_store_memory": STORE_MB,
-            "include_dashboard": False}
+    node = {
+        "node_ip_address": "127.0.0.1",
+        "temp_dir": os.path.join(tmp, "ray"),
+        "object_store_memory": STORE_MB,
+        "include_dashboard": False,
+    }
     c = Cluster(initialize_head=True, head_node_args={**node, "num_cpus": 2, "num_gpus": 2})
     try:
         c.add_node(**{k: v for k, v in node.items() if k != "include_dashboard"}, num_cpus=2)
@@ -70,8 +77,10 @@ def pairset(tmp_path_factory) -> Path:
 
 def write_matrix(folder: Path, pairset: Path, baselines, budgets) -> Path:
     path = folder / "matrix.toml"
-    path.write_text(f'[matrix]\npairsets = ["{pairset}"]\nbaselines = {list(baselines)!r}\n'
-                    f'max_keypoints = {list(budgets)!r}\ndataset_label = "synthforest"\n'.replace("'", '"'))
+    path.write_text(
+        f'[matrix]\npairsets = ["{pairset}"]\nbaselines = {list(baselines)!r}\n'
+        f'max_keypoints = {list(budgets)!r}\ndataset_label = "synthforest"\n'.replace("'", '"')
+    )
     return path
 
 
@@ -92,8 +101,12 @@ def sharded(cluster, pairset, tmp_path_factory):
 
     set_threads(2)
     out = tmp_path_factory.mktemp("ray_sharded")
-    report = run_matrix_ray(write_matrix(out, pairset, ["sift-nn", "orb-nn"], BUDGETS), out / "results",
-                            progress=False, options=EngineOptions(address=cluster.address, shard_pairs=8))
+    report = run_matrix_ray(
+        write_matrix(out, pairset, ["sift-nn", "orb-nn"], BUDGETS),
+        out / "results",
+        progress=False,
+        options=EngineOptions(address=cluster.address, shard_pairs=8),
+    )
     return out / "results", report
 
 
@@ -168,14 +181,31 @@ def test_rerun_computes_nothing_and_a_serial_run_reuses_the_cache(sharded, pairs
     from forestbench.run import run_benchmark_detailed
 
     results, report = sharded
-    again = run_matrix_ray(results.parent / "matrix.toml", results, progress=False,
-                           options=EngineOptions(address=cluster.address, shard_pairs=8))
+    again = run_matrix_ray(
+        results.parent / "matrix.toml",
+        results,
+        progress=False,
+        options=EngineOptions(address=cluster.address, shard_pairs=8),
+    )
     assert again.exports == [] and again.run_ids == report.run_ids
-    same = run_benchmark_detailed(pairset, "sift-nn", {"max_keypoints": BUDGETS[0]}, out_dir=results,
-                                  progress=False, dataset_label="synthforest")
+    same = run_benchmark_detailed(
+        pairset,
+        "sift-nn",
+        {"max_keypoints": BUDGETS[0]},
+        out_dir=results,
+        progress=False,
+        dataset_label="synthforest",
+    )
     assert same.run_id in report.run_ids and same.reused  # the tables the Ray run stored
-    res = run_benchmark_detailed(pairset, "sift-nn", {"max_keypoints": BUDGETS[0]}, "opencv", out_dir=results,
-                                 progress=False, dataset_label="synthforest")  # another run on the same caches
+    res = run_benchmark_detailed(
+        pairset,
+        "sift-nn",
+        {"max_keypoints": BUDGETS[0]},
+        "opencv",
+        out_dir=results,
+        progress=False,
+        dataset_label="synthforest",
+    )  # another run on the same caches
     assert res.run_id not in report.run_ids
     assert (res.export.frames_computed, res.export.pairs_computed) == (0, 0)
     assert res.export.frames_cached == distinct_frames(pairset) and res.export.pairs_cached == 22
@@ -184,9 +214,12 @@ def test_rerun_computes_nothing_and_a_serial_run_reuses_the_cache(sharded, pairs
 def test_gpu_tasks_never_outnumber_the_logical_gpus(cluster, pairset, serial, tmp_path):
     """The head declares 2 logical GPUs: export tasks asking for 1 each run at most 2 at a time, all
     on the head, each with its own CUDA_VISIBLE_DEVICES."""
-    report = run_matrix_ray(write_matrix(tmp_path, pairset, ["orb-nn"], BUDGETS[:1]), tmp_path / "results",
-                            progress=False, options=EngineOptions(address=cluster.address, shard_pairs=4,
-                                                                  gpus_per_task=1))
+    report = run_matrix_ray(
+        write_matrix(tmp_path, pairset, ["orb-nn"], BUDGETS[:1]),
+        tmp_path / "results",
+        progress=False,
+        options=EngineOptions(address=cluster.address, shard_pairs=4, gpus_per_task=1),
+    )
     assert_same_tables(tmp_path / "results", serial, report.run_ids)
     exports = report.exports
     assert len(exports) >= 4 and all(e["cuda_visible_devices"] in ("0", "1") for e in exports)
@@ -201,29 +234,36 @@ def test_a_task_refuses_a_path_its_node_cannot_see(cluster, pairset, tmp_path):
     """Errors a task raises are ForestbenchErrors on the driver (not retried), naming node and path."""
     from dataclasses import replace
 
+    from forestbench.core.errors import ConfigError, InputError
     from forestbench.distributed.engine import plan_specs
     from forestbench.distributed.tasks import replan
-    from forestbench.errors import ConfigError, InputError
     from forestbench.run import load_matrix
 
-    (plan, spec), = plan_specs(load_matrix(write_matrix(tmp_path, pairset, ["orb-nn"], [128])), tmp_path, None,
-                               None, [])
+    ((plan, spec),) = plan_specs(
+        load_matrix(write_matrix(tmp_path, pairset, ["orb-nn"], [128])), tmp_path, None, None, []
+    )
     from forestbench.distributed.engine import _cause
 
     missing = replace(spec, pairset_path=str(tmp_path / "elsewhere" / "synth.h5"))
-    with pytest.raises(InputError) as info:  # Ray's wrapper is also an InputError; the engine raises its cause
+    with pytest.raises(
+        InputError
+    ) as info:  # Ray's wrapper is also an InputError; the engine raises its cause
         ray.get(ray.remote(replan).options(max_retries=2).remote(missing))
     cause = _cause(info.value)
     assert type(cause) is InputError
-    assert re.fullmatch(r".*elsewhere/synth\.h5: pair set is not visible on \S+ \(node [0-9a-f]{8}\): every node "
-                        r"must see .*", str(cause))
+    assert re.fullmatch(
+        r".*elsewhere/synth\.h5: pair set is not visible on \S+ \(node [0-9a-f]{8}\): every node "
+        r"must see .*",
+        str(cause),
+    )
     with pytest.raises(ConfigError, match="another run hash"):
         replan(replace(spec, run_hash="0" * 16))
     assert replan(spec).run_id == plan.run_id
 
 
-def test_weights_missing_only_on_the_workers_skip_the_baseline_as_a_serial_run(cluster, pairset, serial, tmp_path,
-                                                                               monkeypatch, caplog):
+def test_weights_missing_only_on_the_workers_skip_the_baseline_as_a_serial_run(
+    cluster, pairset, serial, tmp_path, monkeypatch, caplog
+):
     """The driver sees superpoint-lightglue's weight files (through $FORESTBENCH_WEIGHTS, set after the
     cluster's workers started), the workers do not: its export tasks fail with a WeightsError, each
     reaches the driver once and is not submitted again, and superpoint-lightglue is skipped with the
@@ -235,7 +275,7 @@ def test_weights_missing_only_on_the_workers_skip_the_baseline_as_a_serial_run(c
 
     from forestbench.baselines import REGISTRY
     from forestbench.baselines.weights import locate_weight
-    from forestbench.errors import WeightsError
+    from forestbench.core.errors import WeightsError
 
     specs = REGISTRY.get("superpoint-lightglue").weights
     spec = specs[0]  # superpoint_v1.pth, the first file a worker looks up (it plans the run again)
@@ -249,17 +289,25 @@ def test_weights_missing_only_on_the_workers_skip_the_baseline_as_a_serial_run(c
         ray.get(ray.remote(locate_weight).options(max_retries=0).remote(spec))
     skipped: list = []
     with caplog.at_level(logging.WARNING, logger="forestbench.run.matrix"):
-        report = run_matrix_ray(write_matrix(tmp_path, pairset, ["orb-nn", "superpoint-lightglue"], BUDGETS[:1]),
-                                tmp_path / "results", progress=False, skipped=skipped,
-                                options=EngineOptions(address=cluster.address, shard_pairs=100, max_retries=3))
+        report = run_matrix_ray(
+            write_matrix(tmp_path, pairset, ["orb-nn", "superpoint-lightglue"], BUDGETS[:1]),
+            tmp_path / "results",
+            progress=False,
+            skipped=skipped,
+            options=EngineOptions(address=cluster.address, shard_pairs=100, max_retries=3),
+        )
     assert skipped == ["superpoint-lightglue"]
-    warnings = [r.getMessage() for r in caplog.records if r.getMessage().startswith("SKIPPED superpoint-lightglue")]
+    warnings = [
+        r.getMessage() for r in caplog.records if r.getMessage().startswith("SKIPPED superpoint-lightglue")
+    ]
     assert len(warnings) == 1 and f"weight file {spec.filename}" in warnings[0]
     # One features task (24 frames, 100 a shard), failing once; no export of superpoint-lightglue finished, none of
     # its matches submitted.
     assert [e["what"] for e in report.weights_errors] == ["export"]
-    assert all(spec.filename in e["error"] and "/features/" in e["cache"] and "-superpoint-" in e["cache"]
-               for e in report.weights_errors)
+    assert all(
+        spec.filename in e["error"] and "/features/" in e["cache"] and "-superpoint-" in e["cache"]
+        for e in report.weights_errors
+    )
     assert not [e for e in report.exports if "-superpoint" in e["shard"]]
     runs = pd.read_parquet(tmp_path / "results" / "runs.parquet")
     assert list(runs["baseline"]) == ["orb-nn"] and report.run_ids == list(runs["run_id"])
@@ -330,8 +378,9 @@ def test_a_killed_worker_is_retried_without_recomputing_what_it_stored(cluster, 
     matrix = write_matrix(tmp_path, pairset, ["sift-nn"], BUDGETS[1:])  # the slower budget: a wider window
     box: dict = {}
     opts = EngineOptions(address=cluster.address, shard_pairs=100, max_retries=2)
-    thread = threading.Thread(target=lambda: box.update(report=run_matrix_ray(matrix, out, progress=False,
-                                                                              options=opts)))
+    thread = threading.Thread(
+        target=lambda: box.update(report=run_matrix_ray(matrix, out, progress=False, options=opts))
+    )
     thread.start()
     killed = None
     while thread.is_alive() and killed is None:
@@ -351,7 +400,9 @@ def test_a_killed_worker_is_retried_without_recomputing_what_it_stored(cluster, 
     assert len(retry) == 1 and retry[0]["pid"] != killed[2]
     assert retry[0]["frames_cached"] >= killed[1]  # what the killed worker stored was kept ...
     # ... and never extracted again: every frame once, by the tasks that returned or the killed one.
-    assert sum(e["extract_calls"] for e in report.exports) + retry[0]["frames_cached"] == distinct_frames(pairset)
+    assert sum(e["extract_calls"] for e in report.exports) + retry[0]["frames_cached"] == distinct_frames(
+        pairset
+    )
     assert not [n for n in cache_files(out) if ".shard-" in n or ".broken-" in n]
 
 
@@ -365,7 +416,8 @@ def _ray_processes(temp_dir: str, *, open_files: bool = False) -> set[int]:
             continue
         try:
             if temp_dir.encode() in (d / "cmdline").read_bytes() or (
-                    open_files and any(os.readlink(fd).startswith(temp_dir) for fd in (d / "fd").iterdir())):
+                open_files and any(os.readlink(fd).startswith(temp_dir) for fd in (d / "fd").iterdir())
+            ):
                 found.add(int(d.name))
         except OSError:
             pass
@@ -373,9 +425,25 @@ def _ray_processes(temp_dir: str, *, open_files: bool = False) -> set[int]:
 
 
 def _cli(matrix: Path, out: Path, env: dict, *extra) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "forestbench", "run", "--matrix", str(matrix), "--out", str(out), "--engine",
-           "ray", "--shard-pairs", "4", "--no-progress", *extra]
-    return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "forestbench",
+        "run",
+        "--matrix",
+        str(matrix),
+        "--out",
+        str(out),
+        "--engine",
+        "ray",
+        "--shard-pairs",
+        "4",
+        "--no-progress",
+        *extra,
+    ]
+    return subprocess.Popen(
+        cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
 
 
 def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, serial, tmp_path):
@@ -392,11 +460,15 @@ def test_a_killed_driver_resumes_with_no_shard_or_broken_file_left(pairset, seri
     try:
         driver = _cli(matrix, out, env)
         while driver.poll() is None:  # kill once a cache holds merged items and shards are in flight
-            caches = [p for p in (out / "cache").rglob("*.h5") if ".shard-" not in p.name] if out.exists() else []
+            caches = (
+                [p for p in (out / "cache").rglob("*.h5") if ".shard-" not in p.name] if out.exists() else []
+            )
             if any(_done_in_copy(c, tmp_path) for c in caches) and list((out / "cache").rglob("*.shard-*")):
                 break
             time.sleep(0.02)
-        assert driver.poll() is None, "the driver finished before it could be killed:\n" + driver.stdout.read()
+        assert driver.poll() is None, (
+            "the driver finished before it could be killed:\n" + driver.stdout.read()
+        )
         driver.kill()
         driver.wait()
         caches = [p for p in (out / "cache").rglob("*.h5") if ".shard-" not in p.name]
@@ -461,7 +533,6 @@ def test_vo_bench_one_task_per_trajectory_same_rows_as_serial(cluster, tmp_path)
 
     from forestbench import vo
     from forestbench.distributed.vo_bench import run_bench_ray
-
     from forestbench.run import set_threads
 
     matrix = tmp_path / "vo.toml"
@@ -478,7 +549,9 @@ def test_vo_bench_one_task_per_trajectory_same_rows_as_serial(cluster, tmp_path)
     ray_rows = pd.read_parquet(tmp_path / "ray" / "per_sequence.parquet")
     pd.testing.assert_frame_equal(ray_rows.drop(columns="fps"), fresh.drop(columns="fps"), check_exact=True)
     assert set(pd.read_parquet(tmp_path / "ray" / "runs.parquet")["threads"]) == {1}
-    assert run_bench_ray(matrix, tmp_path / "ray", options=EngineOptions(address=cluster.address))["tasks"] == []
+    assert (
+        run_bench_ray(matrix, tmp_path / "ray", options=EngineOptions(address=cluster.address))["tasks"] == []
+    )
 
 
 def test_matchers_of_one_extractor_share_its_features_on_ray(cluster, pairset, tmp_path):
@@ -489,9 +562,13 @@ def test_matchers_of_one_extractor_share_its_features_on_ray(cluster, pairset, t
     weights = tmp_path / "weights"
     aliked.save_random_weights(weights / "aliked-n16.pth", "aliked-n16")
     lightglue.save_random_weights(weights / "aliked_lightglue.pth", "aliked")
-    report = run_matrix_ray(write_matrix(tmp_path, pairset, ["aliked-nn", "aliked-lightglue"], [64]),
-                            tmp_path / "results", progress=False, weights_dir=str(weights),
-                            options=EngineOptions(address=cluster.address, shard_pairs=12))
+    report = run_matrix_ray(
+        write_matrix(tmp_path, pairset, ["aliked-nn", "aliked-lightglue"], [64]),
+        tmp_path / "results",
+        progress=False,
+        weights_dir=str(weights),
+        options=EngineOptions(address=cluster.address, shard_pairs=12),
+    )
     assert len(report.run_ids) == 2
     features = [e for e in report.exports if Path(e["shard"]).parent.name == "features"]
     assert len({Path(e["shard"]).name.split(".shard-")[0] for e in features}) == 1

@@ -19,8 +19,13 @@ print("ray imported:", "ray" in sys.modules)
 
 def test_serial_engine_does_not_import_ray(tmp_path):
     ps = build_synth_pairset(tmp_path, frames=4, dynamic=False)
-    out = subprocess.run([sys.executable, "-c", SCRIPT, str(ps), str(tmp_path / "results")], cwd=REPO,
-                         capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(ps), str(tmp_path / "results")],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     assert "ray imported: False" in out.stdout
     assert (tmp_path / "results" / "per_pair.parquet").is_file()
@@ -30,10 +35,13 @@ def test_ray_engine_rejects_bad_options_before_starting_ray(tmp_path, capsys):
     import pytest
 
     from forestbench.cli import main
+    from forestbench.core.errors import ConfigError
     from forestbench.distributed.engine import EngineOptions, run_matrix_ray
-    from forestbench.errors import ConfigError
 
     with pytest.raises(ConfigError, match="--shard-pairs must be >= 1, got 0"):
         run_matrix_ray(tmp_path / "m.toml", tmp_path, options=EngineOptions(shard_pairs=0))
-    assert main(["run", "--pairset", "x.h5", "--baseline", "orb-nn", "--out", str(tmp_path), "--engine", "ray"]) == 1
+    assert (
+        main(["run", "--pairset", "x.h5", "--baseline", "orb-nn", "--out", str(tmp_path), "--engine", "ray"])
+        == 1
+    )
     assert "--engine ray runs a --matrix" in capsys.readouterr().err

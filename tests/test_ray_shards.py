@@ -6,16 +6,26 @@ import h5py
 import numpy as np
 import pytest
 
+from forestbench.core.errors import CacheExistsError, SchemaError
+from forestbench.core.types import Features, Matches
 from forestbench.distributed import shards as sh
-from forestbench.errors import CacheExistsError, SchemaError
-from forestbench.run import CACHE_KIND, CACHE_SCHEMA_VERSION, FEATURES_KIND, done_items, open_cache, read_features
-from forestbench.run import read_matches
+from forestbench.run import (
+    CACHE_KIND,
+    CACHE_SCHEMA_VERSION,
+    FEATURES_KIND,
+    done_items,
+    open_cache,
+    read_features,
+    read_matches,
+)
 from forestbench.run.predictions import write_features, write_matches
-from forestbench.types import Features, Matches
 
 CONFIG = {"pairset_hash": "p" * 16, "baseline": "orb-nn", "conf": {"max_keypoints": 8}, "weights_sha256": {}}
-FEATURES_CONFIG = {"pairset_hash": "p" * 16, "extractor": {"extractor": "orb", "max_keypoints": 8},
-                   "weights_sha256": {}}
+FEATURES_CONFIG = {
+    "pairset_hash": "p" * 16,
+    "extractor": {"extractor": "orb", "max_keypoints": 8},
+    "weights_sha256": {},
+}
 
 
 def _features_shard(tmp_path, n_frames=3):
@@ -23,8 +33,13 @@ def _features_shard(tmp_path, n_frames=3):
     shard = tmp_path / "f.shard-aa.h5"
     with open_cache(shard, FEATURES_CONFIG, kind=FEATURES_KIND) as h5:
         for f in range(n_frames):
-            feats = Features(rng.random((5, 2), np.float32), rng.random(5, np.float32),
-                             rng.integers(0, 255, (5, 32)).astype(np.uint8), (64, 48), {})
+            feats = Features(
+                rng.random((5, 2), np.float32),
+                rng.random(5, np.float32),
+                rng.integers(0, 255, (5, 32)).astype(np.uint8),
+                (64, 48),
+                {},
+            )
             write_features(h5, f, feats, 1.5, warmup=f == 0, session="s1")
         h5["features"].create_group("9")  # a half-written item: not done, never merged
     return shard
@@ -35,8 +50,13 @@ def _item_files(tmp_path, pairs=(0, 1)):
     shard = tmp_path / "c.shard-aa.h5"
     with open_cache(shard, CONFIG) as h5:
         for p in pairs:
-            m = Matches(rng.random((2, 2), np.float32), rng.random((2, 2), np.float32), rng.random(2, np.float32),
-                        np.array([0, 1]), np.array([1, 2]))
+            m = Matches(
+                rng.random((2, 2), np.float32),
+                rng.random((2, 2), np.float32),
+                rng.random(2, np.float32),
+                np.array([0, 1]),
+                np.array([1, 2]),
+            )
             write_matches(h5, p, m, 0.5, warmup=False, session="s1")
         h5["matches"].create_group("9")  # a half-written item: not done, never merged
     return shard
@@ -63,11 +83,13 @@ def test_merge_copies_done_items_with_their_attributes_then_deletes_the_shard(tm
         assert done_items(h5["matches"]) == {0, 1} and "9" not in h5["matches"]
         for f, feats in want.items():
             got = read_features(fh5["features"][str(f)])
-            assert np.array_equal(got.keypoints, feats.keypoints) and np.array_equal(got.descriptors,
-                                                                                     feats.descriptors)
+            assert np.array_equal(got.keypoints, feats.keypoints) and np.array_equal(
+                got.descriptors, feats.descriptors
+            )
         assert np.array_equal(read_matches(h5["matches"]["1"]).idx1, want_m.idx1)
-        assert {k: np.asarray(v).tolist() for k, v in fh5["features"]["0"].attrs.items()} == \
-            {k: np.asarray(v).tolist() for k, v in attrs.items()}
+        assert {k: np.asarray(v).tolist() for k, v in fh5["features"]["0"].attrs.items()} == {
+            k: np.asarray(v).tolist() for k, v in attrs.items()
+        }
 
 
 def test_merge_skips_items_the_cache_has_and_records_hosts_once(tmp_path):

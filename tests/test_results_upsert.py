@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from forestbench.results import upsert_rows
+from forestbench.run.results import upsert_rows
 
 
 def test_upsert_rows_replaces_only_the_given_runs(tmp_path):

@@ -6,16 +6,17 @@ import h5py
 import numpy as np
 import pytest
 
-from forestbench.results import read_results
 from forestbench.run import run_benchmark_detailed
+from forestbench.run.results import read_results
 
 
 @pytest.fixture(scope="module")
 def sample_pairset(tartanair_sample, tmp_path_factory):
     from forestbench.loaders import build_tartanair_pairset
 
-    return build_tartanair_pairset(tartanair_sample, tmp_path_factory.mktemp("ta") / "p000.h5", stride=2,
-                                   progress=False)
+    return build_tartanair_pairset(
+        tartanair_sample, tmp_path_factory.mktemp("ta") / "p000.h5", stride=2, progress=False
+    )
 
 
 def _independent_pose_errors(cache_path, pairset_path, pair_indices, th_px):
@@ -33,12 +34,29 @@ def _independent_pose_errors(cache_path, pairset_path, pair_indices, th_px):
             if len(k0) < 5:
                 errs[p] = np.inf
                 continue
-            cams = [{"model": "PINHOLE", "width": 640, "height": 480,
-                     "params": [K[i][0, 0], K[i][1, 1], K[i][0, 2], K[i][1, 2]]} for i in idx[p]]
+            cams = [
+                {
+                    "model": "PINHOLE",
+                    "width": 640,
+                    "height": 480,
+                    "params": [K[i][0, 0], K[i][1, 1], K[i][0, 2], K[i][1, 2]],
+                }
+                for i in idx[p]
+            ]
             pose, info = poselib.estimate_relative_pose(
-                k0, k1, cams[0], cams[1],
-                {"max_epipolar_error": th_px, "seed": 0, "max_iterations": 100000, "min_iterations": 1000,
-                 "success_prob": 0.9999}, {})
+                k0,
+                k1,
+                cams[0],
+                cams[1],
+                {
+                    "max_epipolar_error": th_px,
+                    "seed": 0,
+                    "max_iterations": 100000,
+                    "min_iterations": 1000,
+                    "success_prob": 0.9999,
+                },
+                {},
+            )
             R_gt, t_gt = T[p][:3, :3], T[p][:3, 3]
             r = np.degrees(np.arccos(np.clip((np.trace(pose.R.T @ R_gt) - 1) / 2, -1, 1)))
             c_t = np.dot(pose.t, t_gt) / (np.linalg.norm(pose.t) * np.linalg.norm(t_gt))
@@ -47,10 +65,13 @@ def _independent_pose_errors(cache_path, pairset_path, pair_indices, th_px):
     return errs
 
 
-@pytest.mark.parametrize("baseline,conf,kw", [
-    ("sift-nn", {"max_keypoints": 512}, {"max_pairs": 6}),
-    ("aliked-nn", {"model_name": "aliked-t16", "max_keypoints": 256}, {"max_pairs": 2, "pair_stride": 2}),
-])
+@pytest.mark.parametrize(
+    "baseline,conf,kw",
+    [
+        ("sift-nn", {"max_keypoints": 512}, {"max_pairs": 6}),
+        ("aliked-nn", {"model_name": "aliked-t16", "max_keypoints": 256}, {"max_pairs": 2, "pair_stride": 2}),
+    ],
+)
 def test_table_matches_independent_poselib(baseline, conf, kw, sample_pairset, aliked_weights_dir, tmp_path):
     import torch
 

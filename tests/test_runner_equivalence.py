@@ -19,8 +19,8 @@ from forestbench.metrics.matching import (
     sym_epipolar_error,
 )
 from forestbench.metrics.pose import AUC_THRESHOLDS_PLOT_DEG, pose_auc, pose_error
-from forestbench.metrics.pairs import PER_PAIR_COLUMNS
 from forestbench.run import run_benchmark_detailed
+from forestbench.run.pairs import PER_PAIR_COLUMNS
 
 SIFT = {"max_keypoints": 512}
 
@@ -33,7 +33,7 @@ def synth_pairset(tmp_path_factory):
 
 def _reference_per_pair(res) -> pd.DataFrame:
     """Stage 2 without any reuse: every input read again and every metric recomputed per pair."""
-    from forestbench.estimation import estimate_relative_pose
+    from forestbench.metrics.estimation import estimate_relative_pose
 
     plan, ps = res.plan, res.plan.pairset
     rows = []
@@ -43,28 +43,62 @@ def _reference_per_pair(res) -> pd.DataFrame:
             k0m, k1m, idx0, idx1 = (g[k][()] for k in ("kpts0", "kpts1", "idx0", "idx1"))
             k0, k1 = (fh5[f"features/{i}/keypoints"][()] for i in (pair.idx0, pair.idx1))
             w1, h1 = (int(x) for x in ps.size_wh[pair.idx1])
-            gt0, _ = label_depth(k0, k1, ps.depth(pair.idx0), ps.depth(pair.idx1), pair.K0, pair.K1, pair.T_0to1,
-                                 image0=ps.image(pair.idx0), image1=ps.image(pair.idx1), **pairset.default_conf)
-            row = {"run_id": plan.run_id, "pair_idx": p, "name0": pair.name0, "name1": pair.name1,
-                   "group": pair.group, "n_kpts0": len(k0), "n_kpts1": len(k1), "n_matches": len(k0m)}
-            row.update(precision_at(sym_epipolar_error(k0m, k1m, pair.K0, pair.K1, pair.T_0to1), EPI_THRESHOLDS,
-                                    epi_metric_name))
-            proj = project_with_depth(k0m, ps.depth(pair.idx0), pair.K0, pair.K1, pair.T_0to1, size1_wh=(w1, h1),
-                                      occlusion=False)
+            gt0, _ = label_depth(
+                k0,
+                k1,
+                ps.depth(pair.idx0),
+                ps.depth(pair.idx1),
+                pair.K0,
+                pair.K1,
+                pair.T_0to1,
+                image0=ps.image(pair.idx0),
+                image1=ps.image(pair.idx1),
+                **pairset.default_conf,
+            )
+            row = {
+                "run_id": plan.run_id,
+                "pair_idx": p,
+                "name0": pair.name0,
+                "name1": pair.name1,
+                "group": pair.group,
+                "n_kpts0": len(k0),
+                "n_kpts1": len(k1),
+                "n_matches": len(k0m),
+            }
+            row.update(
+                precision_at(
+                    sym_epipolar_error(k0m, k1m, pair.K0, pair.K1, pair.T_0to1),
+                    EPI_THRESHOLDS,
+                    epi_metric_name,
+                )
+            )
+            proj = project_with_depth(
+                k0m, ps.depth(pair.idx0), pair.K0, pair.K1, pair.T_0to1, size1_wh=(w1, h1), occlusion=False
+            )
             row.update(reprojection_precision(k1m, proj, REPROJ_THRESHOLDS_PX))
             row["label_precision"], row["label_recall"] = label_precision_recall(idx0, idx1, gt0)
-            est = estimate_relative_pose(k0m, k1m, pair.K0, pair.K1, method=plan.estimator, th_px=plan.ransac_th_px,
-                                         seed=plan.seed, image_size0_wh=tuple(int(x) for x in ps.size_wh[pair.idx0]),
-                                         image_size1_wh=(w1, h1))
-            row["R_err_deg"], row["t_err_deg"], row["pose_err_deg"] = pose_error(est.R, est.t, pair.T_0to1,
-                                                                                 est.success)
+            est = estimate_relative_pose(
+                k0m,
+                k1m,
+                pair.K0,
+                pair.K1,
+                method=plan.estimator,
+                th_px=plan.ransac_th_px,
+                seed=plan.seed,
+                image_size0_wh=tuple(int(x) for x in ps.size_wh[pair.idx0]),
+                image_size1_wh=(w1, h1),
+            )
+            row["R_err_deg"], row["t_err_deg"], row["pose_err_deg"] = pose_error(
+                est.R, est.t, pair.T_0to1, est.success
+            )
             row["n_inliers"], row["inlier_ratio"] = est.n_inliers, est.inlier_ratio
 
             def ms(grp, key):
                 return float("nan") if grp.attrs["warmup"] else float(grp.attrs[key])
 
-            row["extract_ms"] = ms(fh5[f"features/{pair.idx0}"], "extract_ms") + ms(fh5[f"features/{pair.idx1}"],
-                                                                                     "extract_ms")
+            row["extract_ms"] = ms(fh5[f"features/{pair.idx0}"], "extract_ms") + ms(
+                fh5[f"features/{pair.idx1}"], "extract_ms"
+            )
             row["match_ms"] = ms(g, "match_ms")
             row["estimate_ms"] = np.nan
             rows.append(row)
@@ -107,12 +141,16 @@ def test_per_pair_table_equals_plain_recomputation(synth_pairset, tmp_path, monk
     assert (got["label_precision"].notna()).all() and (got["n_matches"] > 20).all()  # a real, textured run
     assert got["reproj_prec@3px"].between(0, 1).all() and (got["reproj_prec@3px"] > 0).any()
     # Estimation time is measured anew in each run; every other column must be bit-identical.
-    pd.testing.assert_frame_equal(got.drop(columns="estimate_ms"), ref.drop(columns="estimate_ms"),
-                                  check_exact=True)
+    pd.testing.assert_frame_equal(
+        got.drop(columns="estimate_ms"), ref.drop(columns="estimate_ms"), check_exact=True
+    )
 
     # The summary from the stored table equals the definitions computed directly with pandas.
     s = res.summary
-    for group, sel in (("all", np.ones(len(got), bool)), ("Hard", got["group"].str.contains("/Hard/").to_numpy())):
+    for group, sel in (
+        ("all", np.ones(len(got), bool)),
+        ("Hard", got["group"].str.contains("/Hard/").to_numpy()),
+    ):
         v = s[s["group"] == group].set_index("metric")
         sub = got[sel]
         for k, auc in pose_auc(sub["pose_err_deg"].to_numpy(), AUC_THRESHOLDS_PLOT_DEG).items():
@@ -124,8 +162,13 @@ def test_per_pair_table_equals_plain_recomputation(synth_pairset, tmp_path, monk
 
 
 def test_frame_reuse_helpers_equal_the_one_pair_functions():
-    from forestbench.loaders.labels import (DepthFrame, clean_depth, label_depth_frames, project_frame,
-                                            reproject_frame)
+    from forestbench.loaders.labels import (
+        DepthFrame,
+        clean_depth,
+        label_depth_frames,
+        project_frame,
+        reproject_frame,
+    )
 
     rng = np.random.default_rng(3)
     K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
@@ -142,8 +185,9 @@ def test_frame_reuse_helpers_equal_the_one_pair_functions():
     k0 = rng.uniform(0, [159, 119], (300, 2)).astype(np.float32)
     proj = project_with_depth(k0[:200], depth0, K, K, T, occlusion=False)
     ok = np.isfinite(proj).all(1)
-    k1 = np.concatenate([proj[ok] + rng.normal(0, 0.3, (ok.sum(), 2)),
-                         rng.uniform(0, [159, 119], (100, 2))]).astype(np.float32)
+    k1 = np.concatenate(
+        [proj[ok] + rng.normal(0, 0.3, (ok.sum(), 2)), rng.uniform(0, [159, 119], (100, 2))]
+    ).astype(np.float32)
     img0 = np.stack([xx * 0.5, yy * 0.5, np.full_like(xx, 100)], -1).astype(np.uint8)
     img1 = img0.copy()
     img1[60:] = 255 - img1[60:]  # the colour filter must fire on the lower half
@@ -166,16 +210,24 @@ def test_frame_reuse_helpers_equal_the_one_pair_functions():
     r0 = reproject_frame(f0, K, T, (160, 120))
     c0, _ = label_depth_frames(f0, f1, T, image0=img0, image1=img1, matches1=False, reprojection0=r0)
     np.testing.assert_array_equal(c0, m0)
-    np.testing.assert_array_equal(project_frame(f0, K, T, index=idx, size1_wh=(160, 120), reprojection=r0), ref)
+    np.testing.assert_array_equal(
+        project_frame(f0, K, T, index=idx, size1_wh=(160, 120), reprojection=r0), ref
+    )
     # A reprojection made for another pose, camera or size is not reused.
     T2 = T.copy()
     T2[0, 3] = -0.5
     ref2 = project_with_depth(k0[idx], depth0, K, K, T2, size1_wh=(160, 120), occlusion=False)
-    np.testing.assert_array_equal(project_frame(f0, K, T2, index=idx, size1_wh=(160, 120), reprojection=r0), ref2)
+    np.testing.assert_array_equal(
+        project_frame(f0, K, T2, index=idx, size1_wh=(160, 120), reprojection=r0), ref2
+    )
     assert not np.array_equal(ref2, ref, equal_nan=True)
     assert r0.is_for(f0, K, T, (160, 120)) and not r0.is_for(f1, K, T, (160, 120))
     assert not r0.is_for(f0, K * 2, T, (160, 120)) and not r0.is_for(f0, K, T, (160, 121))
-    np.testing.assert_array_equal(project_frame(f1, K, T, size1_wh=(160, 120), reprojection=r0),
-                                  project_frame(f1, K, T, size1_wh=(160, 120)))  # another frame's: not used
+    np.testing.assert_array_equal(
+        project_frame(f1, K, T, size1_wh=(160, 120), reprojection=r0),
+        project_frame(f1, K, T, size1_wh=(160, 120)),
+    )  # another frame's: not used
     d0, _ = label_depth_frames(f0, f1, T2, image0=img0, image1=img1, matches1=False, reprojection0=r0)
-    np.testing.assert_array_equal(d0, label_depth_frames(f0, f1, T2, image0=img0, image1=img1, matches1=False)[0])
+    np.testing.assert_array_equal(
+        d0, label_depth_frames(f0, f1, T2, image0=img0, image1=img1, matches1=False)[0]
+    )

@@ -8,18 +8,22 @@ import h5py
 import numpy as np
 import pytest
 
-from forestbench.errors import CacheExistsError, SchemaError
+from forestbench.core.errors import CacheExistsError, SchemaError
+from forestbench.core.types import Features, Matches
 from forestbench.run import predictions as pr
-from forestbench.types import Features, Matches
 
 CONFIG = {"pairset_hash": "p" * 16, "baseline": "sift-nn", "conf": {"max_keypoints": 8}, "weights_sha256": {}}
 
 
 def _feats(n=5, extra=False):
     rng = np.random.default_rng(n)
-    return Features(rng.uniform(0, 300, (n, 2)).astype(np.float32), rng.uniform(0, 1, n).astype(np.float32),
-                    rng.integers(0, 255, (n, 32), dtype=np.uint8), (320, 240),
-                    {"sizes": np.arange(n, dtype=np.float32)} if extra else {})
+    return Features(
+        rng.uniform(0, 300, (n, 2)).astype(np.float32),
+        rng.uniform(0, 1, n).astype(np.float32),
+        rng.integers(0, 255, (n, 32), dtype=np.uint8),
+        (320, 240),
+        {"sizes": np.arange(n, dtype=np.float32)} if extra else {},
+    )
 
 
 def _matches(n=4, sparse=True):
@@ -28,8 +32,11 @@ def _matches(n=4, sparse=True):
     return Matches(k, k + 1, np.ones(n, np.float32), idx if sparse else None, idx + 1 if sparse else None)
 
 
-FEATURES_CONFIG = {"pairset_hash": "p" * 16, "extractor": {"extractor": "sift", "max_keypoints": 8},
-                   "weights_sha256": {}}
+FEATURES_CONFIG = {
+    "pairset_hash": "p" * 16,
+    "extractor": {"extractor": "sift", "max_keypoints": 8},
+    "weights_sha256": {},
+}
 
 
 def test_written_items_round_trip_with_the_schema_types(tmp_path):
@@ -51,7 +58,9 @@ def test_written_items_round_trip_with_the_schema_types(tmp_path):
         assert g.attrs["extract_ms"].dtype == np.float64 and g.attrs["image_size_wh"].dtype == np.int64
         assert isinstance(g.attrs["session"], str) and g.attrs["done"].dtype == np.bool_
         assert m7.dtype == pr.MATCH_DTYPE_SPARSE and h5["matches/8"].dtype == pr.MATCH_DTYPE_DENSE
-        assert h5py.h5o.get_info(g["keypoints"].id).ctime == h5py.h5o.get_info(m7.id).ctime == 0  # no timestamps
+        assert (
+            h5py.h5o.get_info(g["keypoints"].id).ctime == h5py.h5o.get_info(m7.id).ctime == 0
+        )  # no timestamps
         feats = pr.read_features(g)
         np.testing.assert_array_equal(feats.keypoints, _feats().keypoints)
         np.testing.assert_array_equal(feats.extra["sizes"], np.arange(5, dtype=np.float32))
@@ -68,8 +77,10 @@ def test_items_of_another_writer_are_read_by_field_name(tmp_path):
     """A match table with another field order and wider types reads the same; one without kpts1
     raises a SchemaError naming the file and the item; an item without its done flag is not done."""
     table = pr.match_table(_matches(10))
-    other = np.empty(10, [("idx1", "<i4"), ("scores", "<f8"), ("kpts1", "<f8", (2,)), ("kpts0", "<f8", (2,)),
-                          ("idx0", "<i4")])
+    other = np.empty(
+        10,
+        [("idx1", "<i4"), ("scores", "<f8"), ("kpts1", "<f8", (2,)), ("kpts0", "<f8", (2,)), ("idx0", "<i4")],
+    )
     for name in table.dtype.names:
         other[name] = table[name]
     with h5py.File(tmp_path / "c.h5", "w") as h5:
@@ -79,8 +90,12 @@ def test_items_of_another_writer_are_read_by_field_name(tmp_path):
         m8, ref = pr.read_matches(h5["matches/8"]), _matches(10)
         for name in ("kpts0", "kpts1", "scores", "idx0", "idx1"):
             np.testing.assert_array_equal(getattr(m8, name), getattr(ref, name))
-            assert getattr(m8, name).dtype == getattr(ref, name).dtype and getattr(m8, name).flags.c_contiguous
-        with pytest.raises(SchemaError, match=r"c\.h5: matches table /matches/9 has no field\(s\) \['kpts1'\]"):
+            assert (
+                getattr(m8, name).dtype == getattr(ref, name).dtype and getattr(m8, name).flags.c_contiguous
+            )
+        with pytest.raises(
+            SchemaError, match=r"c\.h5: matches table /matches/9 has no field\(s\) \['kpts1'\]"
+        ):
             pr.read_matches(h5["matches/9"])
         assert not pr.is_done(h5["matches"], 8) and pr.done_items(h5["matches"]) == set()
 
@@ -103,11 +118,15 @@ def test_cache_header_checks(tmp_path):
         assert h5.attrs["baseline"] == "sift-nn"
     with h5py.File(path, "a") as h5:
         h5.attrs["schema_version"] = 2  # a cache of before the features/matches split
-    with pytest.raises(SchemaError, match=r"c\.h5: predictions schema_version 2 .* reads version 3.*--overwrite"):
+    with pytest.raises(
+        SchemaError, match=r"c\.h5: predictions schema_version 2 .* reads version 3.*--overwrite"
+    ):
         pr.open_cache(path, CONFIG)
     with pytest.raises(SchemaError, match="schema_version 2"):
         pr.read_cache(path)
-    path.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 64)  # killed during a metadata write: kept aside, started again
+    path.write_bytes(
+        b"\x89HDF\r\n\x1a\n" + b"\0" * 64
+    )  # killed during a metadata write: kept aside, started again
     pr.open_cache(path, CONFIG).close()
     assert len(list(tmp_path.glob("c.h5.broken-*"))) == 1
 

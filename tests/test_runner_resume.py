@@ -11,8 +11,8 @@ import time
 import h5py
 import pandas as pd
 
-from forestbench.results import read_results
 from forestbench.run import run_benchmark_detailed
+from forestbench.run.results import read_results
 
 
 def _done_sessions(cache_path, group):
@@ -50,15 +50,34 @@ def test_kill_and_resume(tartanair_sample, tmp_path):
 
     ps_path = build_tartanair_pairset(tartanair_sample, tmp_path / "p000.h5", stride=2, progress=False)
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-u", "-m", "forestbench", "-v", "run", "--pairset", str(ps_path), "--baseline",
-           "sift-nn", "--max-keypoints", "512", "--max-pairs", "16", "--threads", "1", "--out", str(out),
-           "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-u",
+        "-m",
+        "forestbench",
+        "-v",
+        "run",
+        "--pairset",
+        str(ps_path),
+        "--baseline",
+        "sift-nn",
+        "--max-keypoints",
+        "512",
+        "--max-pairs",
+        "16",
+        "--threads",
+        "1",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     extracted, stored = _kill_after_stored(cmd, 5)
     assert len(stored) >= 5, "the run never got going"
     assert not (out / "per_pair.parquet").exists()  # killed before the tables were written
 
-    res = run_benchmark_detailed(ps_path, "sift-nn", {"max_keypoints": 512}, out_dir=out, max_pairs=16,
-                                 progress=False)
+    res = run_benchmark_detailed(
+        ps_path, "sift-nn", {"max_keypoints": 512}, out_dir=out, max_pairs=16, progress=False
+    )
     sessions = _done_sessions(res.plan.features_path, "features")
     kept = {int(k) for k, s in sessions.items() if s != res.export.session}  # done by the killed process
     assert stored <= kept <= extracted  # a logged store is on disk; only a finished call can be
@@ -67,8 +86,9 @@ def test_kill_and_resume(tartanair_sample, tmp_path):
     assert res.export.frames_computed == res.export.extract_calls == 18 - len(kept)
     assert len(sessions) == 18 and len(set(sessions.values())) == 2
 
-    fresh = run_benchmark_detailed(ps_path, "sift-nn", {"max_keypoints": 512}, out_dir=tmp_path / "fresh",
-                                   max_pairs=16, progress=False)
+    fresh = run_benchmark_detailed(
+        ps_path, "sift-nn", {"max_keypoints": 512}, out_dir=tmp_path / "fresh", max_pairs=16, progress=False
+    )
     assert fresh.run_id == res.run_id
     timing = ["extract_ms", "match_ms", "estimate_ms"]
     a = read_results(out)["per_pair"].drop(columns=timing)
@@ -77,5 +97,6 @@ def test_kill_and_resume(tartanair_sample, tmp_path):
     sa = read_results(out)["summary"]
     sb = read_results(tmp_path / "fresh")["summary"]
     keep = ~sa["metric"].str.contains("_ms")
-    pd.testing.assert_frame_equal(sa[keep].reset_index(drop=True), sb[~sb["metric"].str.contains("_ms")]
-                                  .reset_index(drop=True))
+    pd.testing.assert_frame_equal(
+        sa[keep].reset_index(drop=True), sb[~sb["metric"].str.contains("_ms")].reset_index(drop=True)
+    )

@@ -8,9 +8,9 @@ import pandas as pd
 import pytest
 from conftest import build_synth_pairset
 
-from forestbench.errors import WeightsError
-from forestbench.results import read_results
+from forestbench.core.errors import WeightsError
 from forestbench.run import plan_cells, plan_run, run_benchmark_detailed, run_matrix
+from forestbench.run.results import read_results
 
 TIMING = ["extract_ms", "match_ms", "estimate_ms"]
 
@@ -35,8 +35,11 @@ def random_weights(tmp_path_factory):
 
 def _matrix(tmp_path, pairset, baselines, budget=128):
     path = tmp_path / "m.toml"
-    path.write_text(f'[matrix]\npairsets = ["{pairset}"]\nbaselines = {baselines!r}\nmax_keypoints = [{budget}]\n'
-                    .replace("'", '"'))
+    path.write_text(
+        f'[matrix]\npairsets = ["{pairset}"]\nbaselines = {baselines!r}\nmax_keypoints = [{budget}]\n'.replace(
+            "'", '"'
+        )
+    )
     return path
 
 
@@ -48,8 +51,11 @@ def test_equal_extractor_configs_give_equal_features(random_weights, synth_pairs
     from forestbench.run.plan import _baseline_config
 
     view = make_view(PairSet.open(synth_pairset), 0)
-    for a, b, conf_b in (("aliked-nn", "aliked-lightglue", {}), ("disk-nn", "disk-lightglue", {}),
-                         ("sift-nn", "sift-nn", {"ratio_th": 0.6})):
+    for a, b, conf_b in (
+        ("aliked-nn", "aliked-lightglue", {}),
+        ("disk-nn", "disk-lightglue", {}),
+        ("sift-nn", "sift-nn", {"ratio_th": 0.6}),
+    ):
         conf = {"max_keypoints": 128, "weights_dir": str(random_weights)}
         (ca, ma), (cb, mb) = _baseline_config(a, conf), _baseline_config(b, {**conf, **conf_b})
         assert ca.extractor_config(ma) == cb.extractor_config(mb), (a, b)
@@ -63,48 +69,69 @@ def test_equal_extractor_configs_give_equal_features(random_weights, synth_pairs
     assert REGISTRY.get("loftr").extractor_config({}) is None  # dense: no features of its own
 
 
-def test_matchers_of_one_extractor_extract_each_frame_once(random_weights, synth_pairset, tmp_path, monkeypatch,
-                                                           caplog):
+def test_matchers_of_one_extractor_extract_each_frame_once(
+    random_weights, synth_pairset, tmp_path, monkeypatch, caplog
+):
     """aliked-nn + aliked-lightglue at one budget: every frame extracted once; the second run takes
     them all from the shared features cache (said in the log); tables equal to lone runs'."""
     from forestbench.baselines import aliked
 
     calls = []
     extract = aliked.aliked_features
-    monkeypatch.setattr(aliked, "aliked_features", lambda *a, **k: calls.append(a[1].name) or extract(*a, **k))
+    monkeypatch.setattr(
+        aliked, "aliked_features", lambda *a, **k: calls.append(a[1].name) or extract(*a, **k)
+    )
     out = tmp_path / "shared"
     with caplog.at_level(logging.INFO, logger="forestbench.run.export"):
-        run_ids = run_matrix(_matrix(tmp_path, synth_pairset, ["aliked-nn", "aliked-lightglue"]), out,
-                             weights_dir=str(random_weights), progress=False)
-    plans = plan_cells(_matrix(tmp_path, synth_pairset, ["aliked-nn", "aliked-lightglue"]), out,
-                       weights_dir=str(random_weights))
+        run_ids = run_matrix(
+            _matrix(tmp_path, synth_pairset, ["aliked-nn", "aliked-lightglue"]),
+            out,
+            weights_dir=str(random_weights),
+            progress=False,
+        )
+    plans = plan_cells(
+        _matrix(tmp_path, synth_pairset, ["aliked-nn", "aliked-lightglue"]),
+        out,
+        weights_dir=str(random_weights),
+    )
     n_frames = len(plans[0].frame_indices)
     assert len(run_ids) == 2 and sorted(calls) == sorted(set(calls)) and len(calls) == n_frames
     assert plans[0].features_path == plans[1].features_path and plans[0].cache_path != plans[1].cache_path
     assert [p.name for p in (out / "cache" / "features").iterdir()] == [plans[0].features_path.name]
     logged = [r.getMessage() for r in caplog.records if "features of" in r.getMessage()]
     assert f"features of {n_frames} frames: 0 from the shared features cache" in logged[0]
-    assert f"aliked-lightglue on synth.h5: features of {n_frames} frames: {n_frames} from the shared features " \
-           f"cache {plans[0].features_path.name}, computing 0" in logged[1]
+    assert (
+        f"aliked-lightglue on synth.h5: features of {n_frames} frames: {n_frames} from the shared features "
+        f"cache {plans[0].features_path.name}, computing 0" in logged[1]
+    )
     # aliked-lightglue on aliked-nn's features: the table of aliked-lightglue alone (its own extraction).
     shared = read_results(out)["per_pair"].set_index("run_id").loc[plans[1].run_id].reset_index(drop=True)
-    alone = run_benchmark_detailed(synth_pairset, "aliked-lightglue", plans[1].conf, out_dir=tmp_path / "alone",
-                                   progress=False)
+    alone = run_benchmark_detailed(
+        synth_pairset, "aliked-lightglue", plans[1].conf, out_dir=tmp_path / "alone", progress=False
+    )
     assert alone.export.extract_calls == n_frames and alone.run_id == plans[1].run_id
-    pd.testing.assert_frame_equal(shared.drop(columns=TIMING), alone.per_pair.drop(columns=["run_id", *TIMING]),
-                                  check_exact=True)
+    pd.testing.assert_frame_equal(
+        shared.drop(columns=TIMING), alone.per_pair.drop(columns=["run_id", *TIMING]), check_exact=True
+    )
 
 
 def test_another_matcher_setting_reuses_the_features(synth_pairset, tmp_path):
-    a = run_benchmark_detailed(synth_pairset, "sift-nn", {"max_keypoints": 256}, out_dir=tmp_path, progress=False)
-    b = run_benchmark_detailed(synth_pairset, "sift-nn", {"max_keypoints": 256, "ratio_th": 0.6}, out_dir=tmp_path,
-                               progress=False)
+    a = run_benchmark_detailed(
+        synth_pairset, "sift-nn", {"max_keypoints": 256}, out_dir=tmp_path, progress=False
+    )
+    b = run_benchmark_detailed(
+        synth_pairset, "sift-nn", {"max_keypoints": 256, "ratio_th": 0.6}, out_dir=tmp_path, progress=False
+    )
     assert b.plan.features_path == a.plan.features_path and b.plan.cache_path != a.plan.cache_path
     assert b.export.extract_calls == 0 and b.export.frames_cached == len(a.plan.frame_indices)
     assert b.export.match_calls == len(b.plan.pair_indices)
     assert (b.per_pair["n_matches"] < a.per_pair["n_matches"]).all()  # a stricter ratio test
-    c = run_benchmark_detailed(synth_pairset, "sift-nn", {"max_keypoints": 128}, out_dir=tmp_path, progress=False)
-    assert c.plan.features_path != a.plan.features_path and c.export.extract_calls == len(c.plan.frame_indices)
+    c = run_benchmark_detailed(
+        synth_pairset, "sift-nn", {"max_keypoints": 128}, out_dir=tmp_path, progress=False
+    )
+    assert c.plan.features_path != a.plan.features_path and c.export.extract_calls == len(
+        c.plan.frame_indices
+    )
 
 
 def test_missing_weights_stop_before_any_work(random_weights, synth_pairset, tmp_path, monkeypatch, caplog):
@@ -123,12 +150,19 @@ def test_missing_weights_stop_before_any_work(random_weights, synth_pairset, tmp
     monkeypatch.setattr(baselines, "get_baseline", lambda name, **c: built.append(name) or get(name, **c))
     conf = {"max_keypoints": 128, "weights_dir": str(partial)}
     with pytest.raises(WeightsError, match="superpoint_v1.pth"):
-        run_benchmark_detailed(synth_pairset, "superpoint-lightglue", conf, out_dir=tmp_path / "single", progress=False)
+        run_benchmark_detailed(
+            synth_pairset, "superpoint-lightglue", conf, out_dir=tmp_path / "single", progress=False
+        )
     assert not (tmp_path / "single").exists() and built == []
     skipped = []
     with caplog.at_level(logging.WARNING):
-        ids = run_matrix(_matrix(tmp_path, synth_pairset, ["superpoint-lightglue", "aliked-nn"]), tmp_path / "m",
-                         weights_dir=str(partial), progress=False, skipped=skipped)
+        ids = run_matrix(
+            _matrix(tmp_path, synth_pairset, ["superpoint-lightglue", "aliked-nn"]),
+            tmp_path / "m",
+            weights_dir=str(partial),
+            progress=False,
+            skipped=skipped,
+        )
     assert len(ids) == 1 and skipped == ["superpoint-lightglue"] and built == ["aliked-nn"]
     assert "SKIPPED superpoint-lightglue (max_keypoints=128): weight file superpoint_v1.pth" in caplog.text
     caches = sorted(p.name for p in (tmp_path / "m" / "cache").rglob("*.h5"))
@@ -138,8 +172,8 @@ def test_missing_weights_stop_before_any_work(random_weights, synth_pairset, tmp
 def test_a_rerun_reuses_the_stored_tables(synth_pairset, tmp_path, monkeypatch):
     """Same run id and forestbench version: nothing is exported or evaluated again and the tables
     stay as they are; --overwrite, another version or a lost row recompute the run."""
-    from forestbench.results import write_run
     from forestbench.run import benchmark
+    from forestbench.run.results import write_run
 
     conf = {"max_keypoints": 128}
     first = run_benchmark_detailed(synth_pairset, "orb-nn", conf, out_dir=tmp_path, progress=False)
@@ -167,12 +201,14 @@ def test_a_rerun_reuses_the_stored_tables(synth_pairset, tmp_path, monkeypatch):
 
 
 def test_a_baseline_can_have_its_own_budgets(tmp_path):
-    from forestbench.errors import InputError
+    from forestbench.core.errors import InputError
     from forestbench.run import validate_matrix
     from forestbench.run.matrix import _budgets
 
-    data = {"matrix": {"pairsets": ["p.h5"], "baselines": ["sift-nn", "orb-nn"], "max_keypoints": [512, 1024]},
-            "conf": {"orb-nn": {"max_keypoints": 1024, "fast_threshold": 10}}}
+    data = {
+        "matrix": {"pairsets": ["p.h5"], "baselines": ["sift-nn", "orb-nn"], "max_keypoints": [512, 1024]},
+        "conf": {"orb-nn": {"max_keypoints": 1024, "fast_threshold": 10}},
+    }
     m = validate_matrix(data, tmp_path / "m.toml")
     assert _budgets(m, "sift-nn") == [512, 1024] and _budgets(m, "orb-nn") == [1024]
     for bad in ([], 0, [512, "many"]):

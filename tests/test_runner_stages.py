@@ -30,8 +30,9 @@ def test_export_a_subset_into_another_file_then_the_rest(synth_pairset, tmp_path
     frames = [int(f) for f in plan.frame_indices[:3]]
     pf = np.asarray(plan.pairset.pair_frames)
     pairs = [int(p) for p in plan.pair_indices if set(pf[p]) <= set(frames)]
-    part = export_predictions(plan, frames=frames, pairs=pairs, cache_path=other, features_path=other_features,
-                              progress=False)
+    part = export_predictions(
+        plan, frames=frames, pairs=pairs, cache_path=other, features_path=other_features, progress=False
+    )
     assert part.extract_calls == 3 and part.match_calls == len(pairs) > 0
     assert not plan.cache_path.exists() and not plan.features_path.exists()
     with read_cache(other) as h5, read_cache(other_features, FEATURES_KIND) as fh5:
@@ -45,7 +46,7 @@ def test_export_a_subset_into_another_file_then_the_rest(synth_pairset, tmp_path
 
 
 def test_a_pair_before_its_frames_is_refused(synth_pairset, tmp_path):
-    from forestbench.errors import CacheExistsError
+    from forestbench.core.errors import CacheExistsError
 
     plan = plan_run(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path)
     export_predictions(plan, frames=[1], pairs=[], progress=False)  # the features cache, without frame 0
@@ -59,12 +60,15 @@ def test_a_pair_before_its_frames_is_refused(synth_pairset, tmp_path):
 def test_workers_give_the_same_table(synth_pairset, tmp_path):
     res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
     two = evaluate(res.plan, progress=False, workers=2)
-    pd.testing.assert_frame_equal(two.drop(columns=["estimate_ms"]), res.per_pair.drop(columns=["estimate_ms"]),
-                                  check_exact=True)
+    pd.testing.assert_frame_equal(
+        two.drop(columns=["estimate_ms"]), res.per_pair.drop(columns=["estimate_ms"]), check_exact=True
+    )
 
 
 def test_half_written_items_are_replaced(synth_pairset, tmp_path):
-    first = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False)
+    first = run_benchmark_detailed(
+        synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False
+    )
     with h5py.File(first.plan.features_path, "a") as h5:
         del h5["features/1"].attrs["done"]  # as a kill between the datasets and the flag leaves it
         del h5["features/2/descriptors"]  # ... or between two of its datasets
@@ -74,11 +78,15 @@ def test_half_written_items_are_replaced(synth_pairset, tmp_path):
         del h5["matches/3"].attrs["session"]  # ... or between the table and its attributes
         del h5["matches/3"].attrs["done"]
     (tmp_path / "runs.parquet").unlink()  # else the rerun reuses the stored tables
-    again = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False)
+    again = run_benchmark_detailed(
+        synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=5, progress=False
+    )
     assert again.export.frames_computed == 2 and again.export.pairs_computed == 2
     with h5py.File(first.plan.cache_path, "r") as h5, h5py.File(first.plan.features_path, "r") as fh5:
         assert h5["matches/3"].attrs["session"] == again.export.session and h5["matches/3"].attrs["done"]
-        assert "descriptors" in fh5["features/2"] and fh5["features/2"].attrs["session"] == again.export.session
+        assert (
+            "descriptors" in fh5["features/2"] and fh5["features/2"].attrs["session"] == again.export.session
+        )
         assert h5["matches/4"].attrs["session"] == first.export.session
     assert again.per_pair.drop(columns=TIMING).equals(first.per_pair.drop(columns=TIMING))
 
@@ -99,14 +107,16 @@ def test_interrupted_export_keeps_every_finished_item(synth_pairset, tmp_path):
 
     model.extract = interrupted
     with pytest.raises(KeyboardInterrupt):
-        run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False, baseline_obj=model)
+        run_benchmark_detailed(
+            synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False, baseline_obj=model
+        )
     res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
     assert res.export.frames_cached == 3 and res.export.frames_computed == len(res.plan.frame_indices) - 3
 
 
 def test_a_pair_without_matches_is_stored_and_scored_as_a_failure(synth_pairset, tmp_path):
     from forestbench.baselines import get_baseline
-    from forestbench.types import Matches
+    from forestbench.core.types import Matches
 
     model = get_baseline("sift-nn", **SIFT)
     match, calls = model.match, []
@@ -119,8 +129,9 @@ def test_a_pair_without_matches_is_stored_and_scored_as_a_failure(synth_pairset,
         return Matches(e2, e2.copy(), np.zeros(0, np.float32), e, e.copy())
 
     model.match = none_for_the_second
-    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=3, progress=False,
-                                 baseline_obj=model)
+    res = run_benchmark_detailed(
+        synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=3, progress=False, baseline_obj=model
+    )
     row = res.per_pair.set_index("pair_idx").loc[1]
     assert row["n_matches"] == 0 and row["n_inliers"] == 0 and np.isinf(row["pose_err_deg"])
     assert (res.per_pair.set_index("pair_idx").loc[[0, 2], "pose_err_deg"] < 10).all()
@@ -129,7 +140,7 @@ def test_a_pair_without_matches_is_stored_and_scored_as_a_failure(synth_pairset,
 
 
 def test_missing_image_names_the_file_and_keeps_finished_frames(tmp_path):
-    from forestbench.errors import InputError
+    from forestbench.core.errors import InputError
     from forestbench.loaders import PairSet
 
     pairset = build_synth_pairset(tmp_path, frames=6, dynamic=False, max_gap=1)
@@ -148,15 +159,29 @@ def test_the_cli_runs_at_a_fixed_default_thread_count_and_records_it(synth_pairs
     import torch
 
     from forestbench.cli import main
-    from forestbench.results import read_results
     from forestbench.run.provenance import DEFAULT_THREADS
+    from forestbench.run.results import read_results
 
-    cmd = ["run", "--pairset", str(synth_pairset), "--baseline", "orb-nn", "--max-keypoints", "64", "--max-pairs",
-           "2", "--no-progress", "--out", str(tmp_path)]
+    cmd = [
+        "run",
+        "--pairset",
+        str(synth_pairset),
+        "--baseline",
+        "orb-nn",
+        "--max-keypoints",
+        "64",
+        "--max-pairs",
+        "2",
+        "--no-progress",
+        "--out",
+        str(tmp_path),
+    ]
     torch.set_num_threads(2)
     assert main(cmd) == 0 and torch.get_num_threads() == DEFAULT_THREADS == 1
     assert read_results(tmp_path)["runs"]["threads"].tolist() == [1]
-    assert main(cmd + ["--threads", "2"]) == 0  # the threads are not in the run id: its stored tables are kept
+    assert (
+        main(cmd + ["--threads", "2"]) == 0
+    )  # the threads are not in the run id: its stored tables are kept
     assert read_results(tmp_path)["runs"]["threads"].tolist() == [1]
     assert main(cmd + ["--threads", "2", "--overwrite"]) == 0
     assert read_results(tmp_path)["runs"]["threads"].tolist() == [2]  # the same run, replaced
@@ -171,8 +196,9 @@ def test_provenance_equals_the_tools():
 
     git = shutil.which("git")
     if git is not None:
-        out = subprocess.run([git, "rev-parse", "HEAD"], cwd=Path(provenance.__file__).parent, capture_output=True,
-                             text=True)
+        out = subprocess.run(
+            [git, "rev-parse", "HEAD"], cwd=Path(provenance.__file__).parent, capture_output=True, text=True
+        )
         if out.returncode == 0:
             assert provenance.git_sha() == out.stdout.strip()
     assert provenance.package_version("numpy") == version("numpy")

@@ -50,7 +50,9 @@ def coverage(errors: np.ndarray, groups: np.ndarray, config: bs.BootstrapConfig)
     """
     truth = true_auc()
     lens = bs.block_lengths(groups, None, config)
-    weights, draws = bs.two_stage_weights(groups, lens, config.n_resamples, bs.rng_for("coverage", config.seed))
+    weights, draws = bs.two_stage_weights(
+        groups, lens, config.n_resamples, bs.rng_for("coverage", config.seed)
+    )
     units = bs.n_units(groups, lens)
     ones = np.ones((1, len(groups)))
     samples = np.column_stack([bs.weighted_pose_auc(e, weights, T_DEG) for e in errors])  # one column each
@@ -72,6 +74,7 @@ def test_coverage_helper_is_intervals():
 
 
 # ------------------------------------------------------------------ statistics
+
 
 def test_true_auc_formula_matches_monte_carlo():
     e = np.exp(MU + SIGMA * np.random.default_rng(0).standard_normal(400_000))
@@ -170,7 +173,9 @@ def test_t_quantiles_and_widening():
     from scipy import stats
 
     for df in (1.2, 1.5, 1.8, 3.7):
-        assert bs.t_quantile(0.975, df) == pytest.approx(_tdist_quantile_by_integration(0.975, df), rel=1e-6), df
+        assert bs.t_quantile(0.975, df) == pytest.approx(
+            _tdist_quantile_by_integration(0.975, df), rel=1e-6
+        ), df
         assert bs.t_quantile(0.9, df) == stats.t.ppf(0.9, df)
     assert bs.t_quantile(0.975, np.inf) == pytest.approx(1.959964, abs=1e-6)
     assert abs(bs.normal_quantile(0.975) - 1.959964) < 1e-6
@@ -216,6 +221,7 @@ def test_variance_parts_split_within_and_between():
 
 # ------------------------------------------------------------------ coverage (known answer)
 
+
 def test_block_bootstrap_covers_the_true_auc_on_one_correlated_trajectory():
     """1,000 simulated benchmarks of one 600-pair trajectory (AR(1), rho 0.3): default blocks."""
     rng = np.random.default_rng(11)
@@ -243,6 +249,7 @@ def test_group_bootstrap_covers_the_true_auc_on_strongly_correlated_trajectories
 
 
 # ------------------------------------------------------------------ paired comparisons
+
 
 def _auc10(v, w):
     return bs.weighted_pose_auc(v, w, 10.0)
@@ -325,8 +332,9 @@ def test_config_is_checked():
 
 # ------------------------------------------------------------------ summary.parquet
 
+
 def _per_pair(n_groups: int = 12, per_group: int = 40, seed: int = 0) -> pd.DataFrame:
-    from forestbench.results import _summary_columns
+    from forestbench.run.results import _summary_columns
 
     rng = np.random.default_rng(seed)
     n = n_groups * per_group
@@ -342,42 +350,60 @@ def _per_pair(n_groups: int = 12, per_group: int = 40, seed: int = 0) -> pd.Data
 
 
 def test_summary_has_intervals_for_pair_averages_only():
-    from forestbench.results import SUMMARY_COLUMNS, summarise
+    from forestbench.run.results import SUMMARY_COLUMNS, summarise
 
     df = _per_pair()
     s = summarise(df, "run", "tartanair")
     assert list(s.columns) == list(SUMMARY_COLUMNS)
     assert {"ci_low", "ci_high", "ci_method"} <= set(s.columns)
     all_ = s[s["group"] == "all"].set_index("metric")
-    with_ci = ["pose_auc@5deg", "pose_auc@10deg", "pose_auc@20deg", "epi_prec@1e-3", "reproj_prec@3px",
-               "label_precision", "label_recall", "inlier_pct", "failure_pct"]
+    with_ci = [
+        "pose_auc@5deg",
+        "pose_auc@10deg",
+        "pose_auc@20deg",
+        "epi_prec@1e-3",
+        "reproj_prec@3px",
+        "label_precision",
+        "label_recall",
+        "inlier_pct",
+        "failure_pct",
+    ]
     for m in with_ci:
         assert all_.loc[m, "ci_low"] < all_.loc[m, "value"] < all_.loc[m, "ci_high"], m
         assert all_.loc[m, "ci_method"].startswith("two-stage:"), m  # 12 groups
     for m in ["n_pairs", "mean_n_kpts", "mean_n_matches", "median_extract_ms", "median_time_per_pair_ms"]:
-        assert np.isnan(all_.loc[m, "ci_low"]) and np.isnan(all_.loc[m, "ci_high"]) and all_.loc[m, "ci_method"] == ""
+        assert (
+            np.isnan(all_.loc[m, "ci_low"])
+            and np.isnan(all_.loc[m, "ci_high"])
+            and all_.loc[m, "ci_method"] == ""
+        )
     easy = s[(s["group"] == "Easy") & (s["metric"] == "pose_auc@10deg")].iloc[0]
     assert easy["ci_method"].startswith("two-stage:")  # 6 groups: groups, then blocks inside each
     one = s[(s["group"] == "env0/Hard/P000") & (s["metric"] == "pose_auc@10deg")].iloc[0]
     assert one["ci_method"].startswith("blocks:") and one["ci_low"] < one["value"] < one["ci_high"]
     # the point values are those of pose_auc on the same pairs
-    assert all_.loc["pose_auc@10deg", "value"] == pytest.approx(pose_auc(df["pose_err_deg"], [10.0])["pose_auc@10deg"])
+    assert all_.loc["pose_auc@10deg", "value"] == pytest.approx(
+        pose_auc(df["pose_err_deg"], [10.0])["pose_auc@10deg"]
+    )
 
 
 @pytest.mark.parametrize("n", [0, 1])
 def test_summary_of_no_or_one_pair_has_no_interval(n):
-    from forestbench.results import summarise
+    from forestbench.run.results import summarise
 
     df = _per_pair(n_groups=1, per_group=n)
     s = summarise(df, "run", "tartanair")
     auc = s[(s["group"] == "all") & (s["metric"] == "pose_auc@10deg")].iloc[0]
     assert np.isnan(auc["ci_low"]) and np.isnan(auc["ci_high"]) and auc["ci_method"] == ""
-    assert (np.isnan(auc["value"]) if n == 0 else auc["value"] == pytest.approx(
-        pose_auc(df["pose_err_deg"], [10.0])["pose_auc@10deg"]))
+    assert (
+        np.isnan(auc["value"])
+        if n == 0
+        else auc["value"] == pytest.approx(pose_auc(df["pose_err_deg"], [10.0])["pose_auc@10deg"])
+    )
 
 
 def test_summary_is_identical_across_reruns_and_row_order():
-    from forestbench.results import summarise
+    from forestbench.run.results import summarise
 
     df = _per_pair(seed=3)
     a = summarise(df, "run", "tartanair")
@@ -386,13 +412,28 @@ def test_summary_is_identical_across_reruns_and_row_order():
 
 
 def test_old_summary_without_interval_columns_still_loads(tmp_path):
-    from forestbench.results import read_results, summarise, write_run
+    from forestbench.run.results import read_results, summarise, write_run
 
-    old = pd.DataFrame([{"run_id": "old", "dataset": "tartanair", "group": "all", "metric": "pose_auc@10deg",
-                         "value": 0.5, "n": 10}])
+    old = pd.DataFrame(
+        [
+            {
+                "run_id": "old",
+                "dataset": "tartanair",
+                "group": "all",
+                "metric": "pose_auc@10deg",
+                "value": 0.5,
+                "n": 10,
+            }
+        ]
+    )
     old.to_parquet(tmp_path / "summary.parquet", index=False)
     df = _per_pair(n_groups=2, per_group=30)
-    write_run(tmp_path, {"run_id": "new", "baseline": "x"}, df.assign(run_id="new"), summarise(df, "new", "tartanair"))
+    write_run(
+        tmp_path,
+        {"run_id": "new", "baseline": "x"},
+        df.assign(run_id="new"),
+        summarise(df, "new", "tartanair"),
+    )
     s = read_results(tmp_path)["summary"]
     kept = s[s["run_id"] == "old"].iloc[0]
     assert kept["value"] == 0.5 and np.isnan(kept["ci_low"]) and np.isnan(kept["ci_high"])

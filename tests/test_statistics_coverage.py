@@ -22,7 +22,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from forestbench.errors import ForestbenchError, InputError
+from forestbench.core.errors import ForestbenchError, InputError
 from forestbench.metrics import bootstrap as bs
 from forestbench.metrics import coverage as cov
 
@@ -47,8 +47,14 @@ def _lognormal_auc(mu: float, s: float, t: float = T_DEG) -> float:
 
 
 def _auc_interval(e: np.ndarray, g: np.ndarray, key: str, config=CFG) -> bs.Interval:
-    (iv,) = bs.intervals(lambda w: bs.weighted_pose_auc(e, w, T_DEG), g, key, config, (0.0, 1.0),
-                         series=bs.auc_scores(e, T_DEG))
+    (iv,) = bs.intervals(
+        lambda w: bs.weighted_pose_auc(e, w, T_DEG),
+        g,
+        key,
+        config,
+        (0.0, 1.0),
+        series=bs.auc_scores(e, T_DEG),
+    )
     return iv
 
 
@@ -57,8 +63,12 @@ def _conditional_interval(e: np.ndarray, g: np.ndarray, key: str) -> tuple[float
     rng = bs.rng_for(key)
     labels = np.unique(g)
     lens = bs.block_lengths(g, bs.auc_scores(e, T_DEG), CFG)
-    w = np.hstack([bs.circular_block_counts(int((g == lab).sum()), int(L), CFG.n_resamples, rng)
-                   for lab, L in zip(labels, lens)])
+    w = np.hstack(
+        [
+            bs.circular_block_counts(int((g == lab).sum()), int(L), CFG.n_resamples, rng)
+            for lab, L in zip(labels, lens)
+        ]
+    )
     s = bs.weighted_pose_auc(e, w, T_DEG)
     est = bs.weighted_pose_auc(e, np.ones((1, len(e))), T_DEG)
     lo, hi = bs.widened_interval(s, est, bs.widening(bs.n_units(g, lens), CFG.level), CFG.level)
@@ -66,6 +76,7 @@ def _conditional_interval(e: np.ndarray, g: np.ndarray, key: str) -> tuple[float
 
 
 # ------------------------------------------------------------------ the simulator
+
 
 def test_population_auc_matches_the_closed_form():
     """Normal innovations, no failures: the log error is normal with variance sigma^2 (1 + traj_sd^2)."""
@@ -150,6 +161,7 @@ def test_one_short_trajectory_gets_a_wide_conditional_interval():
 
 # ------------------------------------------------------------------ comparisons with the best
 
+
 def _auc(v, w):
     return bs.weighted_pose_auc(v, w, T_DEG)
 
@@ -167,9 +179,13 @@ def test_ten_equally_good_runs_are_rarely_marked_worse_than_the_best():
         res = bs.compare_with_best(list(errors), g, _auc, f"r{r}", CFG, (-1.0, 1.0), series=series)
         assert res.critical > bs.normal_quantile(0.975)  # wider than one comparison's
         any_max += any(d.high < 0 for d in res.differences)
-        single = [bs.paired_difference(e, errors[res.best], g, _auc, f"r{r}", CFG, (-1.0, 1.0),
-                                       series=series[:, [k, res.best]])
-                  for k, e in enumerate(errors) if k != res.best]
+        single = [
+            bs.paired_difference(
+                e, errors[res.best], g, _auc, f"r{r}", CFG, (-1.0, 1.0), series=series[:, [k, res.best]]
+            )
+            for k, e in enumerate(errors)
+            if k != res.best
+        ]
         any_single += any(d.high < 0 for d in single)
     assert any_max / reps <= 0.05 + 3 * math.sqrt(0.05 * 0.95 / reps)
     assert any_single / reps > 0.25
@@ -185,7 +201,9 @@ def test_compare_with_best_marks_a_worse_run_and_ties_an_identical_one():
     assert d_best == bs.PairedDifference(0.0, 0.0, 0.0, d_best.scheme)
     assert (d_same.diff, d_same.low, d_same.high) == (0.0, 0.0, 0.0) and not d_same.significant
     assert d_worse.diff < -0.05 and d_worse.high < 0 and d_worse.significant
-    assert d_worse.diff == pytest.approx(float(_auc(worse, np.ones((1, len(e))))[0] - _auc(e, np.ones((1, len(e))))[0]))
+    assert d_worse.diff == pytest.approx(
+        float(_auc(worse, np.ones((1, len(e))))[0] - _auc(e, np.ones((1, len(e))))[0])
+    )
 
 
 def test_a_nan_pose_error_is_an_input_error_naming_the_run():
@@ -201,9 +219,16 @@ def test_a_nan_pose_error_is_an_input_error_naming_the_run():
 
 # ------------------------------------------------------------------ arch cross-checks
 
+
 def test_politis_white_block_length_equals_arch():
     rng = np.random.default_rng(25)
-    for rho, n, df in [(0.0, 200, np.inf), (0.3, 500, np.inf), (0.8, 300, 3.0), (0.95, 400, np.inf), (0.5, 40, 5.0)]:
+    for rho, n, df in [
+        (0.0, 200, np.inf),
+        (0.3, 500, np.inf),
+        (0.8, 300, 3.0),
+        (0.95, 400, np.inf),
+        (0.5, 40, 5.0),
+    ]:
         series = cov._series(rng, 6, n, cov.Process(rho=rho, tail_df=df))
         for x in series:
             ref = float(arch_bootstrap.optimal_block_length(x)["circular"].iloc[0])
@@ -230,7 +255,9 @@ def test_circular_block_bootstrap_variance_equals_arch():
     3,000 resamples estimate a variance to ~2.6 % (sd); 12 % is over three sd of the difference.
     """
     x = cov._series(np.random.default_rng(27), 1, 400, cov.Process(rho=0.8))[0]
-    ours = np.var(bs.weighted_mean(x, bs.circular_block_counts(400, 8, 3000, np.random.default_rng(1))), ddof=1)
+    ours = np.var(
+        bs.weighted_mean(x, bs.circular_block_counts(400, 8, 3000, np.random.default_rng(1))), ddof=1
+    )
     cbb = arch_bootstrap.CircularBlockBootstrap(8, x, seed=np.random.default_rng(2))
     ref = float(np.asarray(cbb.var(np.mean, reps=3000)).reshape(-1)[0])
     assert ours == pytest.approx(ref, rel=0.12)
@@ -241,13 +268,18 @@ def test_two_stage_resampling_equals_one_built_from_arch():
     the same variance of the pooled mean as two_stage_weights (unequal groups, a group effect)."""
     rng = np.random.default_rng(28)
     sizes = [30, 50, 80, 45]
-    xs = [cov._series(rng, 1, m, cov.Process(rho=0.6))[0] + shift for m, shift in zip(sizes, [0.0, 1.0, -0.5, 0.3])]
+    xs = [
+        cov._series(rng, 1, m, cov.Process(rho=0.6))[0] + shift
+        for m, shift in zip(sizes, [0.0, 1.0, -0.5, 0.3])
+    ]
     block = 6
     reps = 1500
     ref = []
     groups_bs = arch_bootstrap.IIDBootstrap(np.arange(len(sizes)), seed=np.random.default_rng(3))
-    within = [arch_bootstrap.CircularBlockBootstrap(block, x, seed=np.random.default_rng(10 + k))
-              for k, x in enumerate(xs)]
+    within = [
+        arch_bootstrap.CircularBlockBootstrap(block, x, seed=np.random.default_rng(10 + k))
+        for k, x in enumerate(xs)
+    ]
     streams = [w.bootstrap(10 * reps) for w in within]
     for (pos, _), _r in zip(groups_bs.bootstrap(reps), range(reps)):
         drawn = [next(streams[int(k)])[0][0] for k in pos[0]]
@@ -270,9 +302,20 @@ def test_leaderboard_comparison_names_the_run_with_a_nan_pose_error():
     e = np.random.default_rng(5).exponential(6.0, n)
     broken = e * 1.5
     broken[3] = np.nan
-    per_pair = pd.concat([pd.DataFrame({"run_id": r, "pair_idx": np.arange(n), "pose_err_deg": v,
-                                        "group": np.repeat(["a/Easy/P000", "b/Easy/P001"], n // 2)})
-                          for r, v in (("good", e), ("broken", broken))], ignore_index=True)
+    per_pair = pd.concat(
+        [
+            pd.DataFrame(
+                {
+                    "run_id": r,
+                    "pair_idx": np.arange(n),
+                    "pose_err_deg": v,
+                    "group": np.repeat(["a/Easy/P000", "b/Easy/P001"], n // 2),
+                }
+            )
+            for r, v in (("good", e), ("broken", broken))
+        ],
+        ignore_index=True,
+    )
     runs = pd.DataFrame({"run_id": ["good", "broken"], "pairset_hash": ["ps", "ps"]})
     results = Results(runs=runs, summary=pd.DataFrame(), per_sequence=pd.DataFrame(), per_pair=per_pair)
     with pytest.raises(InputError, match="run broken: 1 NaN pose errors"):

@@ -15,7 +15,7 @@ import h5py
 import pytest
 from conftest import REPO, build_synth_pairset
 
-from forestbench import stopping
+from forestbench.core import stopping
 from forestbench.run import done_items, run_benchmark_detailed
 
 SIFT = {"max_keypoints": 256}
@@ -62,8 +62,9 @@ def _done_frames(plan) -> int:
 
 def test_sigterm_during_an_extract_stops_after_that_frame_is_stored(pairset, tmp_path, handlers):
     with pytest.raises(stopping.Stopped) as info:
-        run_benchmark_detailed(pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False,
-                               baseline_obj=_model_signalling_at(3))
+        run_benchmark_detailed(
+            pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False, baseline_obj=_model_signalling_at(3)
+        )
     assert info.value.signum == signal.SIGTERM and info.value.exit_code == 143
     assert re.fullmatch(r"frame \d+ in .*\.h5", info.value.where)
     assert not (tmp_path / "runs.parquet").exists()  # stage 2 never ran
@@ -74,8 +75,14 @@ def test_sigterm_during_an_extract_stops_after_that_frame_is_stored(pairset, tmp
 
 def test_a_second_signal_stops_at_once(pairset, tmp_path, handlers):
     with pytest.raises(stopping.Stopped) as info:
-        run_benchmark_detailed(pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False,
-                               baseline_obj=_model_signalling_at(3, times=2))
+        run_benchmark_detailed(
+            pairset,
+            "sift-nn",
+            SIFT,
+            out_dir=tmp_path,
+            progress=False,
+            baseline_obj=_model_signalling_at(3, times=2),
+        )
     assert info.value.where == ""  # raised inside the call: the frame in flight is lost
     res = run_benchmark_detailed(pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
     assert res.export.frames_cached == 2
@@ -103,12 +110,29 @@ def test_cli_sigterm_rc_143_one_line_and_the_rerun_resumes(pairset, tmp_path, al
     """aliked-nn (the package's official weights, about a second per frame on one thread): SIGTERM once a frame is
     stored; the frame in flight is finished, so the rerun finds at least two frames cached."""
     out = tmp_path / "results"
-    cmd = [sys.executable, "-m", "forestbench", "run", "--pairset", str(pairset), "--baseline", "aliked-nn",
-           "--weights-dir", str(aliked_weights_dir.parent), "--threads", "1", "--out", str(out), "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "forestbench",
+        "run",
+        "--pairset",
+        str(pairset),
+        "--baseline",
+        "aliked-nn",
+        "--weights-dir",
+        str(aliked_weights_dir.parent),
+        "--threads",
+        "1",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     proc = subprocess.Popen(cmd + ["-q"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
     while proc.poll() is None and time.monotonic() < deadline:
-        caches = list((out / "cache" / "features").glob("*.h5")) if (out / "cache" / "features").is_dir() else []
+        caches = (
+            list((out / "cache" / "features").glob("*.h5")) if (out / "cache" / "features").is_dir() else []
+        )
         if caches and _done_in_copy(caches[0], tmp_path):
             break
         time.sleep(0.02)
@@ -117,8 +141,11 @@ def test_cli_sigterm_rc_143_one_line_and_the_rerun_resumes(pairset, tmp_path, al
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 143, stderr
     assert stderr.splitlines() == [stderr.strip()], stderr
-    assert re.fullmatch(r"forestbench: stopped by SIGTERM after storing (frame|pair) \d+ in \S+\.h5; every stored "
-                        r"cache item and written table is kept; run the same command again to resume", stderr.strip())
+    assert re.fullmatch(
+        r"forestbench: stopped by SIGTERM after storing (frame|pair) \d+ in \S+\.h5; every stored "
+        r"cache item and written table is kept; run the same command again to resume",
+        stderr.strip(),
+    )
     rerun = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     cached = re.search(r"computed, (\d+) frames and (\d+) pairs from the caches\)", rerun.stdout)

@@ -9,11 +9,15 @@ import torch
 
 from forestbench.baselines import get_baseline
 from forestbench.baselines.superglue import (
-    MultiHeadedAttention, SuperGlue, assignment_to_matches, log_optimal_transport, normalize_keypoints,
+    MultiHeadedAttention,
+    SuperGlue,
+    assignment_to_matches,
+    log_optimal_transport,
+    normalize_keypoints,
 )
 from forestbench.baselines.superpoint import SuperPoint
-from forestbench.errors import ConfigError, WeightsError
-from forestbench.types import View
+from forestbench.core.errors import ConfigError, WeightsError
+from forestbench.core.types import View
 
 torch.set_num_threads(1)
 
@@ -38,10 +42,18 @@ def test_outdoor_size_matches_published_architecture():
     assert sum(x.numel() for x in sg.parameters()) == p == 12_023_297
     assert sum(v.numel() for v in sd.values()) == 12_042_711
     assert len(sd) == entries == 339
-    for k in ("kenc.encoder.0.weight", "kenc.encoder.10.running_var", "kenc.encoder.12.bias",
-              "gnn.layers.0.attn.merge.weight", "gnn.layers.17.attn.proj.2.bias", "gnn.layers.5.mlp.0.weight",
-              "gnn.layers.5.mlp.1.num_batches_tracked", "gnn.layers.17.mlp.3.weight", "final_proj.weight",
-              "bin_score"):
+    for k in (
+        "kenc.encoder.0.weight",
+        "kenc.encoder.10.running_var",
+        "kenc.encoder.12.bias",
+        "gnn.layers.0.attn.merge.weight",
+        "gnn.layers.17.attn.proj.2.bias",
+        "gnn.layers.5.mlp.0.weight",
+        "gnn.layers.5.mlp.1.num_batches_tracked",
+        "gnn.layers.17.mlp.3.weight",
+        "final_proj.weight",
+        "bin_score",
+    ):
         assert k in sd, k
     assert sd["kenc.encoder.0.weight"].shape == (32, 3, 1)
     assert sd["gnn.layers.0.mlp.3.weight"].shape == (256, 512, 1)
@@ -100,10 +112,14 @@ def test_masked_sinkhorn_equals_unpadded():
 
 
 def test_assignment_to_matches_hand_built():
-    P = torch.tensor([[0.70, 0.10, 0.05, 0.15],   # row 0 -> col 0, mutual, 0.7 > 0.2
-                      [0.05, 0.15, 0.10, 0.70],   # row 1 -> col 1 (0.15) is mutual but below threshold
-                      [0.30, 0.05, 0.25, 0.40],   # row 2 -> col 0, not mutual (col 0 prefers row 0)
-                      [0.10, 0.10, 0.90, 0.00]])  # dustbin row
+    P = torch.tensor(
+        [
+            [0.70, 0.10, 0.05, 0.15],  # row 0 -> col 0, mutual, 0.7 > 0.2
+            [0.05, 0.15, 0.10, 0.70],  # row 1 -> col 1 (0.15) is mutual but below threshold
+            [0.30, 0.05, 0.25, 0.40],  # row 2 -> col 0, not mutual (col 0 prefers row 0)
+            [0.10, 0.10, 0.90, 0.00],
+        ]
+    )  # dustbin row
     la = P[None].log()
     m0, m1, s0, s1 = assignment_to_matches(la, 0.2)
     assert m0.dtype == torch.int64 and m1.dtype == torch.int64
@@ -133,16 +149,22 @@ def test_attention_head_layout_matches_released_convention():
 def test_normalize_keypoints():
     k = torch.tensor([[[0.0, 0.0], [640.0, 480.0], [320.0, 240.0]]])
     out = normalize_keypoints(k, torch.tensor([[640.0, 480.0]]))
-    torch.testing.assert_close(out, torch.tensor([[[-320 / 448, -240 / 448], [320 / 448, 240 / 448], [0.0, 0.0]]]))
+    torch.testing.assert_close(
+        out, torch.tensor([[[-320 / 448, -240 / 448], [320 / 448, 240 / 448], [0.0, 0.0]]])
+    )
 
 
 def _inputs(n0=40, n1=50, seed=0, b=1):
     g = torch.Generator().manual_seed(seed)
+
     def side(n):
-        return {"keypoints": torch.rand(b, n, 2, generator=g) * torch.tensor([160.0, 120.0]),
-                "keypoint_scores": torch.rand(b, n, generator=g),
-                "descriptors": torch.nn.functional.normalize(torch.randn(b, n, 256, generator=g), dim=-1),
-                "image_size": torch.tensor([160.0, 120.0])}
+        return {
+            "keypoints": torch.rand(b, n, 2, generator=g) * torch.tensor([160.0, 120.0]),
+            "keypoint_scores": torch.rand(b, n, generator=g),
+            "descriptors": torch.nn.functional.normalize(torch.randn(b, n, 256, generator=g), dim=-1),
+            "image_size": torch.tensor([160.0, 120.0]),
+        }
+
     return {"image0": side(n0), "image1": side(n1)}
 
 
@@ -186,19 +208,24 @@ def test_masked_batch_equals_single_pairs():
         d0, d1 = a[f"image{i}"], b[f"image{i}"]
         pad = n - d0["keypoints"].shape[1]
         batch[f"image{i}"] = {
-            "keypoints": torch.cat([torch.cat([d0["keypoints"], torch.zeros(1, pad, 2)], 1), d1["keypoints"]]),
-            "keypoint_scores": torch.cat([torch.cat([d0["keypoint_scores"], torch.zeros(1, pad)], 1),
-                                          d1["keypoint_scores"]]),
-            "descriptors": torch.cat([torch.cat([d0["descriptors"], torch.zeros(1, pad, 256)], 1),
-                                      d1["descriptors"]]),
+            "keypoints": torch.cat(
+                [torch.cat([d0["keypoints"], torch.zeros(1, pad, 2)], 1), d1["keypoints"]]
+            ),
+            "keypoint_scores": torch.cat(
+                [torch.cat([d0["keypoint_scores"], torch.zeros(1, pad)], 1), d1["keypoint_scores"]]
+            ),
+            "descriptors": torch.cat(
+                [torch.cat([d0["descriptors"], torch.zeros(1, pad, 256)], 1), d1["descriptors"]]
+            ),
             "image_size": torch.tensor([160.0, 120.0]),
             "keypoint_mask": torch.arange(n)[None] < torch.tensor([[n - pad], [n]]),
         }
     with torch.no_grad():
         out = sg(batch)
         ref_a, ref_b = sg(a), sg(b)
-    torch.testing.assert_close(out["log_assignment"][0, :30, :20], ref_a["log_assignment"][0, :30, :20],
-                               atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(
+        out["log_assignment"][0, :30, :20], ref_a["log_assignment"][0, :30, :20], atol=1e-4, rtol=1e-4
+    )
     torch.testing.assert_close(out["log_assignment"][1], ref_b["log_assignment"][0], atol=1e-4, rtol=1e-4)
     assert out["matches0"][0, :30].tolist() == ref_a["matches0"][0].tolist()
     assert (out["matches0"][0, 30:] == -1).all()
@@ -226,7 +253,7 @@ def weights_dir(tmp_path_factory):
 def _image(seed, shift=0):
     rng = np.random.default_rng(seed)
     img = np.kron(rng.integers(0, 256, (15, 22, 3)), np.ones((8, 8, 1))).astype(np.uint8)
-    return np.ascontiguousarray(img[:, shift: shift + 160])
+    return np.ascontiguousarray(img[:, shift : shift + 160])
 
 
 def test_baseline_loads_strictly_and_matches(weights_dir):
@@ -281,7 +308,7 @@ def test_identity_superglue_recovers_a_permutation():
     """With the GNN updates and keypoint encoding zeroed and final_proj = c*I, scores are
     c^2 <d_i, d_j> / sqrt(D): a permuted copy of a feature set must be matched back exactly."""
     from forestbench.baselines.superglue import superglue_match
-    from forestbench.types import Features
+    from forestbench.core.types import Features
 
     sg = SuperGlue(GNN_layers=["self", "cross"], sinkhorn_iterations=50).eval()
     with torch.no_grad():

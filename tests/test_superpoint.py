@@ -7,16 +7,40 @@ import pytest
 import torch
 
 from forestbench.baselines.superpoint import (
-    SCORE_RESOLUTION, SuperPoint, load_superpoint, multimodal_from_pretrained, nms, normalise_depth,
-    sample_descriptors, strongest_first, superpoint_features, view_to_input,
+    SCORE_RESOLUTION,
+    SuperPoint,
+    load_superpoint,
+    multimodal_from_pretrained,
+    nms,
+    normalise_depth,
+    sample_descriptors,
+    strongest_first,
+    superpoint_features,
+    view_to_input,
 )
-from forestbench.errors import ConfigError, InputError, WeightsError
-from forestbench.types import View
+from forestbench.core.errors import ConfigError, InputError, WeightsError
+from forestbench.core.types import View
 
 torch.set_num_threads(1)
 
-OFFICIAL_KEYS = [f"{n}.{p}" for n in ("conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a",
-                                      "conv4b", "convPa", "convPb", "convDa", "convDb") for p in ("weight", "bias")]
+OFFICIAL_KEYS = [
+    f"{n}.{p}"
+    for n in (
+        "conv1a",
+        "conv1b",
+        "conv2a",
+        "conv2b",
+        "conv3a",
+        "conv3b",
+        "conv4a",
+        "conv4b",
+        "convPa",
+        "convPb",
+        "convDa",
+        "convDb",
+    )
+    for p in ("weight", "bias")
+]
 
 
 def _textured(h=120, w=160, seed=0):
@@ -101,7 +125,9 @@ def test_forward_outputs_are_well_formed():
 
 def test_batch_is_padded_with_mask():
     sp = _model()
-    imgs = torch.stack([torch.from_numpy(view_to_input(View(image=_textured(seed=i)), "gray")) for i in (1, 2)])
+    imgs = torch.stack(
+        [torch.from_numpy(view_to_input(View(image=_textured(seed=i)), "gray")) for i in (1, 2)]
+    )
     imgs[1, :, :, 80:] = 0  # fewer keypoints in the second image
     with torch.no_grad():
         out = sp({"image": imgs})
@@ -129,8 +155,11 @@ def test_keypoint_order_ignores_last_bit_score_noise():
     heat = nms(sp.heatmap(sp.encode(img[None])), 4)[0].detach()
     # every other pixel one float32 step up or down, as a differently blocked convolution rounds
     step = torch.randint(-1, 2, heat.shape, generator=torch.Generator().manual_seed(1))
-    noisy = torch.where(step > 0, torch.nextafter(heat, torch.ones_like(heat)),
-                        torch.where(step < 0, torch.nextafter(heat, torch.zeros_like(heat)), heat))
+    noisy = torch.where(
+        step > 0,
+        torch.nextafter(heat, torch.ones_like(heat)),
+        torch.where(step < 0, torch.nextafter(heat, torch.zeros_like(heat)), heat),
+    )
     k0, s0 = sp._select(heat)
     k1, _ = sp._select(noisy)
     cells = torch.round(s0.double() / SCORE_RESOLUTION)
@@ -149,8 +178,9 @@ def test_multimodal_init_reproduces_gray_response(mode, channels):
     spc.load_state_dict(state, strict=True)
     gray = torch.rand(1, 1, 48, 64)
     with torch.no_grad():
-        np.testing.assert_allclose(spc.conv1a(gray.repeat(1, channels, 1, 1)).numpy(), sp1.conv1a(gray).numpy(),
-                                   atol=1e-6)
+        np.testing.assert_allclose(
+            spc.conv1a(gray.repeat(1, channels, 1, 1)).numpy(), sp1.conv1a(gray).numpy(), atol=1e-6
+        )
         h1 = sp1.heatmap(sp1.encode(gray))
         hc = spc.heatmap(spc.encode(gray.repeat(1, channels, 1, 1)))
     np.testing.assert_allclose(hc.numpy(), h1.numpy(), atol=1e-6)
@@ -204,8 +234,11 @@ def test_superpoint_features_every_mode(mode):
 
     sp = _model(input_channels=input_channels(mode), max_num_keypoints=100)
     img = _textured()
-    v = View(image=img, depth=np.linspace(1, 30, 120 * 160, dtype=np.float32).reshape(120, 160),
-             image_right=np.roll(img, -4, axis=1))
+    v = View(
+        image=img,
+        depth=np.linspace(1, 30, 120 * 160, dtype=np.float32).reshape(120, 160),
+        image_right=np.roll(img, -4, axis=1),
+    )
     f = superpoint_features(sp, v, mode)
     assert f.keypoints.dtype == np.float32 and f.descriptors.dtype == np.float32
     assert f.descriptors.shape == (len(f), 256) and 0 < len(f) <= 100

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from forestbench.conventions import inv_T, ned_to_cv, pose7_to_T, relative_pose_0to1
-from forestbench.errors import CacheExistsError, ConfigError
-from forestbench.loaders import synthetic as S
+from forestbench.core.conventions import inv_T, ned_to_cv, pose7_to_T, relative_pose_0to1
+from forestbench.core.errors import CacheExistsError, ConfigError
 from forestbench.loaders import _synth_render as R
+from forestbench.loaders import synthetic as S
 
 W, H = 160, 120
 
@@ -110,12 +110,18 @@ def _hand_scene(trunks=(), ellipsoids=()):
     z3 = np.zeros((0, 3))
     tb = np.array([t[0] for t in trunks]).reshape(-1, 3) if trunks else z3
     return R.Scene(
-        trunk_base=tb, trunk_axis=np.array([t[1] for t in trunks]).reshape(-1, 3) if trunks else z3,
-        trunk_len=np.array([t[2] for t in trunks], float), trunk_radius=np.array([t[3] for t in trunks], float),
-        trunk_tone=np.ones(len(trunks)), trunk_species=np.zeros(len(trunks), int),
+        trunk_base=tb,
+        trunk_axis=np.array([t[1] for t in trunks]).reshape(-1, 3) if trunks else z3,
+        trunk_len=np.array([t[2] for t in trunks], float),
+        trunk_radius=np.array([t[3] for t in trunks], float),
+        trunk_tone=np.ones(len(trunks)),
+        trunk_species=np.zeros(len(trunks), int),
         ell_center=np.array([e[0] for e in ellipsoids]).reshape(-1, 3) if ellipsoids else z3,
         ell_radii=np.array([e[1] for e in ellipsoids]).reshape(-1, 3) if ellipsoids else z3,
-        ell_colour=np.full((len(ellipsoids), 3), 0.3, np.float32), palette=S._palette(rng), noise=R.Noise(rng))
+        ell_colour=np.full((len(ellipsoids), 3), 0.3, np.float32),
+        palette=S._palette(rng),
+        noise=R.Noise(rng),
+    )
 
 
 def test_ray_casting_on_hand_computed_scenes():
@@ -127,7 +133,7 @@ def test_ray_casting_on_hand_computed_scenes():
     # Ground row v (below the horizon row cy): planar depth = height * fy / (v - cy).
     for v in (61, 70, 119):
         np.testing.assert_allclose(depth[v], 2.0 * K[1, 1] / (v - K[1, 2]), rtol=1e-6)
-    assert (depth[: int(K[1, 2]) + 1] == R.SKY_RENDER_DEPTH_M).all()     # at and above the horizon: sky
+    assert (depth[: int(K[1, 2]) + 1] == R.SKY_RENDER_DEPTH_M).all()  # at and above the horizon: sky
     # A vertical trunk of radius 0.3 m, 10 m ahead: the centre column sees it at 9.7 m.
     trunk = ((np.array([10.0, 0.0, 0.4]), np.array([0.0, 0.0, -1.0]), 12.0, 0.3),)
     _, depth = R.render_static(_hand_scene(trunks=trunk), T, K, (W, H))
@@ -136,7 +142,7 @@ def test_ray_casting_on_hand_computed_scenes():
     # Its image half-width is fx * 0.3 / sqrt(10^2 - 0.3^2) px; columns beyond see ground/sky.
     half = K[0, 0] * 0.3 / np.sqrt(100 - 0.09)
     row = depth[30]
-    assert (row[u - int(half) + 1: u + int(half)] < 10.0).all()
+    assert (row[u - int(half) + 1 : u + int(half)] < 10.0).all()
     assert (row[: u - int(np.ceil(half)) - 1] == R.SKY_RENDER_DEPTH_M).all()
     # A 4.4 m trunk from 0.4 m below ground ends 2 m above the camera: its top edge is at row
     # cy - fy * 2 / 9.7 in the centre column (sky above it, trunk below).
@@ -172,7 +178,13 @@ def test_depth_pose_consistency_exact():
         T_0toj = relative_pose_0to1(T_cv[0], T_cv[j])
         Xj = X0 @ T_0toj[:3, :3].T + T_0toj[:3, 3]
         uvj = _project(Xj, K)
-        inside = (Xj[:, 2] > 0.1) & (uvj[:, 0] >= 0) & (uvj[:, 0] <= W - 1) & (uvj[:, 1] >= 0) & (uvj[:, 1] <= H - 1)
+        inside = (
+            (Xj[:, 2] > 0.1)
+            & (uvj[:, 0] >= 0)
+            & (uvj[:, 0] <= W - 1)
+            & (uvj[:, 1] >= 0)
+            & (uvj[:, 1] <= H - 1)
+        )
         zj = seq.depth_at(j, uvj[inside])
         visible = np.abs(zj - Xj[inside, 2]) < 1e-4 * Xj[inside, 2]
         # Most points are not occluded in frame j (the rest are hidden behind nearer trunks).
@@ -196,21 +208,31 @@ def test_depth_pose_consistency_from_files(stereo_run):
     d0 = np.load(d / "depth_left" / "000000_left_depth.npy").astype(np.float64)
     d1 = np.load(d / "depth_left" / "000002_left_depth.npy").astype(np.float64)
     T_0to1 = inv_T(T_cv[2]) @ T_cv[0]
-    v, u = np.mgrid[2:H - 2:2, 2:W - 2:2]
+    v, u = np.mgrid[2 : H - 2 : 2, 2 : W - 2 : 2]
     uv0 = np.c_[u.ravel(), v.ravel()].astype(np.float64)
     z0 = d0[v, u].ravel()
     X1 = _unproject(uv0, z0, K) @ T_0to1[:3, :3].T + T_0to1[:3, 3]
     uv1 = _project(X1, K)
-    ok = ((z0 < 1000) & (X1[:, 2] > 0.1) & (uv1[:, 0] >= 1) & (uv1[:, 0] < W - 2)
-          & (uv1[:, 1] >= 1) & (uv1[:, 1] < H - 2))
+    ok = (
+        (z0 < 1000)
+        & (X1[:, 2] > 0.1)
+        & (uv1[:, 0] >= 1)
+        & (uv1[:, 0] < W - 2)
+        & (uv1[:, 1] >= 1)
+        & (uv1[:, 1] < H - 2)
+    )
     x, y = uv1[ok, 0], uv1[ok, 1]
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     quad = np.stack([d1[y0, x0], d1[y0, x0 + 1], d1[y0 + 1, x0], d1[y0 + 1, x0 + 1]], axis=1)
     # Only smooth 2x2 neighbourhoods, where bilinear interpolation of depth is meaningful.
     smooth = (quad.max(1) - quad.min(1)) < 0.02 * quad.min(1)
     fx, fy = x - x0, y - y0
-    zb = (quad[:, 0] * (1 - fx) * (1 - fy) + quad[:, 1] * fx * (1 - fy) + quad[:, 2] * (1 - fx) * fy
-          + quad[:, 3] * fx * fy)
+    zb = (
+        quad[:, 0] * (1 - fx) * (1 - fy)
+        + quad[:, 1] * fx * (1 - fy)
+        + quad[:, 2] * (1 - fx) * fy
+        + quad[:, 3] * fx * fy
+    )
     rel = np.abs(zb - X1[ok, 2]) / X1[ok, 2]
     agree = smooth & (rel < 0.01)
     # Where it is smooth, the other frame's depth agrees unless the point is occluded there.
@@ -346,7 +368,7 @@ def test_lighting_and_tint_vary_per_sequence():
     suns = np.stack([p.sun for p in pals])
     assert np.linalg.norm(suns[0] - suns[1]) > 1e-3 and np.linalg.norm(suns[1] - suns[2]) > 1e-3
     np.testing.assert_allclose(np.linalg.norm(suns, axis=1), 1.0)
-    assert (suns[:, 2] < 0).all()     # the sun is above the horizon (NED: up is -z)
+    assert (suns[:, 2] < 0).all()  # the sun is above the horizon (NED: up is -z)
     assert not np.allclose(pals[0].tint, pals[1].tint)
 
 
@@ -363,7 +385,7 @@ def test_noise_is_smooth_seeded_and_bounded():
     lat = np.array([[3.0, 4.0, 5.0]])
     assert n1.value3(lat)[0] in set(n1._vals.tolist())
     f = n1.fbm(p[:, :2], (1.0, 2.0, 4.0), footprint=np.full(len(p), 10.0))
-    np.testing.assert_allclose(f, 0.5)   # every octave is finer than a pixel: the mean remains
+    np.testing.assert_allclose(f, 0.5)  # every octave is finer than a pixel: the mean remains
 
 
 # ------------------------------------------------------------------------------------------ dynamic
@@ -421,7 +443,9 @@ def test_colour_filter_can_remove_leaf_pixels(hard_run):
 def test_stereo_dynamic_writes_both_masks(tmp_path):
     import cv2
 
-    d = S.generate(tmp_path, frames=2, seed=3, dynamic=True, stereo=True, width=64, height=48, progress=False)[0]
+    d = S.generate(
+        tmp_path, frames=2, seed=3, dynamic=True, stereo=True, width=64, height=48, progress=False
+    )[0]
     for i in range(2):
         for cam in ("left", "right"):
             m = cv2.imread(str(d / "dynamic_mask" / f"{i:06d}_{cam}_mask.png"), cv2.IMREAD_UNCHANGED)
@@ -521,18 +545,48 @@ def test_easy_preset_and_neutral_knobs_are_the_default(tmp_path):
     meta_a, meta_b = (json.loads((d / "synth.json").read_text()) for d in (a, b))
     assert "preset" not in meta_a and "knobs_version" not in meta_a
     assert meta_b["preset"] == "easy" and meta_b["knobs_version"] == S.KNOBS_VERSION
-    neutral = {k: S.default_conf[k] for k in ("turn_scale", "exposure_jitter", "cloud_shadow", "motion_blur",
-                                              "haze_dist_m", "wind_m", "ground_texture", "repetitive_trunks")}
+    neutral = {
+        k: S.default_conf[k]
+        for k in (
+            "turn_scale",
+            "exposure_jitter",
+            "cloud_shadow",
+            "motion_blur",
+            "haze_dist_m",
+            "wind_m",
+            "ground_texture",
+            "repetitive_trunks",
+        )
+    }
     seq = S.make_sequence(4, 0, frames=2, width=64, height=48, conf=neutral)
     assert seq.scene.extra == {} and seq.exposure is None and seq.motion_blur == 0.0
-    np.testing.assert_array_equal(seq.render(1)[0], S.make_sequence(4, 0, frames=2, width=64, height=48).render(1)[0])
+    np.testing.assert_array_equal(
+        seq.render(1)[0], S.make_sequence(4, 0, frames=2, width=64, height=48).render(1)[0]
+    )
 
 
 def test_hard_preset_layout_metadata_and_cli(tmp_path):
     from forestbench.cli import main
 
-    assert main(["-q", "data", "synth", str(tmp_path), "--preset", "hard", "--frames", "2", "--width", "64",
-                 "--height", "48"]) == 0
+    assert (
+        main(
+            [
+                "-q",
+                "data",
+                "synth",
+                str(tmp_path),
+                "--preset",
+                "hard",
+                "--frames",
+                "2",
+                "--width",
+                "64",
+                "--height",
+                "48",
+            ]
+        )
+        == 0
+    )
     d = tmp_path / "synthforest" / "Hard" / "P000"
     meta = json.loads((d / "synth.json").read_text())
     assert meta["preset"] == "hard" and meta["dynamic"] is True and meta["knobs_version"] == S.KNOBS_VERSION
@@ -561,7 +615,9 @@ def test_hard_preset_keeps_depth_and_poses_exact():
     T_01 = relative_pose_0to1(T_cv[0], T_cv[1])
     X1 = _unproject(uv0[keep], z0[keep], K) @ T_01[:3, :3].T + T_01[:3, 3]
     uv1 = _project(X1, K)
-    inside = (X1[:, 2] > 0.1) & (uv1[:, 0] >= 0) & (uv1[:, 0] <= W - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= H - 1)
+    inside = (
+        (X1[:, 2] > 0.1) & (uv1[:, 0] >= 0) & (uv1[:, 0] <= W - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= H - 1)
+    )
     z1 = seq.depth_at(1, uv1[inside])
     visible = np.abs(z1 - X1[inside, 2]) < 1e-4 * X1[inside, 2]
     assert visible.sum() > 300 and visible.mean() > 0.5
@@ -592,7 +648,7 @@ def test_haze_brightens_far_pixels_towards_the_haze_colour():
     seq, rgb0, depth = _render_pose({})
     _, rgb1, depth1 = _render_pose({"haze_dist_m": 20.0})
     np.testing.assert_array_equal(depth, depth1)
-    fog = seq.scene.palette.fog * seq.scene.palette.tint     # the white balance applies to the haze too
+    fog = seq.scene.palette.fog * seq.scene.palette.tint  # the white balance applies to the haze too
     far = (depth > 25.0) & (depth < 1000.0)
     assert far.sum() > 50
     assert rgb1[far].mean() > rgb0[far].mean()
@@ -621,7 +677,9 @@ def test_motion_blur_smears_along_the_motion_and_stays_centred():
     np.testing.assert_allclose(blur.subframe_pose(1, -1.0), blur.camera_pose(0), atol=1e-9)
     # The flow-warp blur approximates the true average of renders over the exposure.
     taus = np.linspace(-0.4, 0.4, 9)
-    truth = np.mean([R.render_static(blur.scene, blur.subframe_pose(1, t), blur.K, blur.size_wh)[0] for t in taus], 0)
+    truth = np.mean(
+        [R.render_static(blur.scene, blur.subframe_pose(1, t), blur.K, blur.size_wh)[0] for t in taus], 0
+    )
     truth = np.round(S._to_srgb(truth) * 255.0)
     err_blur = np.abs(smeared.astype(float) - truth).mean()
     err_sharp = np.abs(sharp.astype(float) - truth).mean()
@@ -645,7 +703,7 @@ def test_cloud_shadows_drift_and_follow_the_sun():
     P = np.random.default_rng(0).uniform([-40, -40, -8], [40, 40, 0], (4000, 3))
     l0 = R.cloud_light(seq.scene, P, 0)
     assert l0.min() >= 0.5 - 1e-6 and l0.max() <= 1.0 and l0.std() > 0.05
-    assert np.mean(np.abs(R.cloud_light(seq.scene, P, 3) - l0) > 0.05) > 0.1     # it moves
+    assert np.mean(np.abs(R.cloud_light(seq.scene, P, 3) - l0) > 0.05) > 0.1  # it moves
     # Points on one ray towards the sun share a cloud shadow.
     sun = seq.scene.palette.sun
     np.testing.assert_allclose(R.cloud_light(seq.scene, P + 3.0 * sun, 0), l0, atol=1e-5)
@@ -675,8 +733,9 @@ def test_wind_moves_foliage_texture_only():
     assert np.mean(diff[leaf] > 1e-3) > 0.5
     assert diff[~leaf].max() == 0.0
     scene.extra.pop("wind_m")
-    np.testing.assert_array_equal(R.render_static(scene, T, K, (W, H), frame=0)[0],
-                                  R.render_static(scene, T, K, (W, H), frame=1)[0])
+    np.testing.assert_array_equal(
+        R.render_static(scene, T, K, (W, H), frame=0)[0], R.render_static(scene, T, K, (W, H), frame=1)[0]
+    )
 
 
 def test_low_texture_ground_has_less_contrast():
@@ -684,12 +743,12 @@ def test_low_texture_ground_has_less_contrast():
     _, flat, _ = _render_pose({"ground_texture": 0.3})
     uv = R.pixel_grid(seq.size_wh)
     kind = R.cast(seq.scene, seq.camera_pose(0), seq.K, seq.size_wh, uv, grid=True)[2].reshape(H, W)
-    ground = (kind == R.KIND_GROUND)
+    ground = kind == R.KIND_GROUND
     rows = ground[1:] & ground[:-1]
     g_full = np.diff(full.mean(-1), axis=0)[rows]
     g_flat = np.diff(flat.mean(-1), axis=0)[rows]
-    assert rows.sum() > 1000 and np.mean(g_flat ** 2) < 0.4 * np.mean(g_full ** 2)
-    np.testing.assert_array_equal(full[~ground], flat[~ground])     # trunks, foliage, sky untouched
+    assert rows.sum() > 1000 and np.mean(g_flat**2) < 0.4 * np.mean(g_full**2)
+    np.testing.assert_array_equal(full[~ground], flat[~ground])  # trunks, foliage, sky untouched
 
 
 def test_repetitive_trunks_are_a_plantation_of_identical_trees():
@@ -715,7 +774,9 @@ def test_repetitive_trunks_are_a_plantation_of_identical_trees():
     ring = 0.2 * (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2) + np.array([0.0, 0.0, -1.5])
     fp = np.full(len(ang), 0.01, np.float32)
     dn = np.tile([1.0, 0.0, 0.0], (len(ang), 1))
-    cols = [R._shade_trunk(sc, sc.trunk_base[t] * [1, 1, 0] + ring, dn, fp, np.full(len(ang), t)) for t in (j, k)]
+    cols = [
+        R._shade_trunk(sc, sc.trunk_base[t] * [1, 1, 0] + ring, dn, fp, np.full(len(ang), t)) for t in (j, k)
+    ]
     np.testing.assert_allclose(cols[0], cols[1], atol=1e-5)
 
 
@@ -735,12 +796,12 @@ def test_demo_renders_presets_and_replaces_stale_levels(tmp_path):
     assert (dirs[1] / "image_left" / "000001_left.png").read_bytes() != stamp
     mtimes = [(d / "synth.json").stat().st_mtime_ns for d in dirs]
     assert generate_forest(data, 1, 2, 48, 36, False) == dirs
-    assert [(d / "synth.json").stat().st_mtime_ns for d in dirs] == mtimes       # reused
+    assert [(d / "synth.json").stat().st_mtime_ns for d in dirs] == mtimes  # reused
     from forestbench.loaders import PairSet
 
-    ps = build_demo_pairset(data, tmp_path / "ps.h5", False)          # stale (old Hard images): rebuilt
+    ps = build_demo_pairset(data, tmp_path / "ps.h5", False)  # stale (old Hard images): rebuilt
     with PairSet.open(ps) as p:
         p.verify()
         assert sorted(set(p.pair_groups)) == ["synthforest/Easy/P000", "synthforest/Hard/P000"]
-    generate_forest(data, 1, 2, 64, 48, False)                          # another size: re-rendered
+    generate_forest(data, 1, 2, 64, 48, False)  # another size: re-rendered
     assert json.loads((dirs[0] / "synth.json").read_text())["width"] == 64

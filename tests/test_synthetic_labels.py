@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forestbench.conventions import inv_T, ned_to_cv, pose7_to_T
+from forestbench.core.conventions import inv_T, ned_to_cv, pose7_to_T
 from forestbench.loaders import synthetic as S
 
 # TartanAir readers assume 640x480 intrinsics, so this end-to-end test uses the full size.
@@ -73,7 +73,7 @@ def test_colour_filter_removes_leaves_keeps_static(hard_pairset):
         m_geo, _ = ps.label(0, kp0, kp1, colour_th=None)
         m_col, _ = ps.label(0, kp0, kp1)
         positive_geo = m_geo >= 0
-        assert positive_geo.mean() > 0.8           # geometry alone accepts them (static depth)
+        assert positive_geo.mean() > 0.8  # geometry alone accepts them (static depth)
         kept = (m_col[positive_geo] >= 0).mean()
         if expect_kept:
             assert kept > 0.8

@@ -24,12 +24,18 @@ def _table(values: dict) -> pd.DataFrame:
 
 
 VALUES = {
-    ("hard_a", "forestglue"): (0.70, 0.80, 0.10), ("hard_a", "step0"): (0.60, 0.74, 0.10),
-    ("hard_a", "mnn_similarity"): (0.55, 0.72, 0.20), ("hard_a", "mnn_ratio"): (0.62, 0.72, 0.20),
-    ("hard_b", "forestglue"): (0.66, 0.78, 0.05), ("hard_b", "step0"): (0.61, 0.70, 0.05),
-    ("hard_b", "mnn_similarity"): (0.58, 0.71, 0.05), ("hard_b", "mnn_ratio"): (0.60, 0.71, 0.05),
-    ("easy", "forestglue"): (0.90, 0.97, 0.0), ("easy", "step0"): (0.93, 0.97, 0.0),
-    ("easy", "mnn_similarity"): (0.92, 0.98, 0.0), ("easy", "mnn_ratio"): (0.91, 0.98, 0.0),
+    ("hard_a", "forestglue"): (0.70, 0.80, 0.10),
+    ("hard_a", "step0"): (0.60, 0.74, 0.10),
+    ("hard_a", "mnn_similarity"): (0.55, 0.72, 0.20),
+    ("hard_a", "mnn_ratio"): (0.62, 0.72, 0.20),
+    ("hard_b", "forestglue"): (0.66, 0.78, 0.05),
+    ("hard_b", "step0"): (0.61, 0.70, 0.05),
+    ("hard_b", "mnn_similarity"): (0.58, 0.71, 0.05),
+    ("hard_b", "mnn_ratio"): (0.60, 0.71, 0.05),
+    ("easy", "forestglue"): (0.90, 0.97, 0.0),
+    ("easy", "step0"): (0.93, 0.97, 0.0),
+    ("easy", "mnn_similarity"): (0.92, 0.98, 0.0),
+    ("easy", "mnn_ratio"): (0.91, 0.98, 0.0),
 }
 
 

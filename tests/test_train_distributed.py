@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from forestbench.errors import ConfigError
+from forestbench.core.errors import ConfigError
 from forestbench.train.ddp import Dist, DistributedBatchSampler
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,13 +29,34 @@ def _free_port() -> int:
 def _torchrun(args: list[str], nproc: int = 2, timeout: float = 180) -> str:
     """``torchrun --nproc-per-node nproc -m forestbench ARGS`` on 127.0.0.1; its output. The process group
     it started is killed if it overruns."""
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(nproc), "--nnodes", "1",
-           "--master-addr", "127.0.0.1", "--master-port", str(_free_port()), "-m", "forestbench", *args]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        str(nproc),
+        "--nnodes",
+        "1",
+        "--master-addr",
+        "127.0.0.1",
+        "--master-port",
+        str(_free_port()),
+        "-m",
+        "forestbench",
+        *args,
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     if Path("/sys/class/net/lo").exists():
         env["GLOO_SOCKET_IFNAME"] = "lo"  # gloo's connections between the processes stay on loopback
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=REPO,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        cwd=REPO,
+        start_new_session=True,
+    )
     try:
         out, _ = proc.communicate(timeout=timeout)
     finally:
@@ -76,14 +97,29 @@ def test_device_per_process():
 
 
 # -- ForestVO -------------------------------------------------------------------------------------
-VO_SETS = ["train.batch_size=8", "train.val_every=1", "train.progress=false",
-           "train.num_threads=1", "data.synthetic.n_train=64", "data.synthetic.n_val=16",
-           "data.synthetic.min_points=24", "data.synthetic.max_points=48", "model.d_model=32", "model.ff_dim=64"]
+VO_SETS = [
+    "train.batch_size=8",
+    "train.val_every=1",
+    "train.progress=false",
+    "train.num_threads=1",
+    "data.synthetic.n_train=64",
+    "data.synthetic.n_val=16",
+    "data.synthetic.min_points=24",
+    "data.synthetic.max_points=48",
+    "model.d_model=32",
+    "model.ff_dim=64",
+]
 
 
 def _vo_args(out: Path, steps: int, *extra: str) -> list[str]:
-    args = ["train", "forestvo", "--config", str(REPO / "configs" / "train" / "forestvo_tiny.toml"),
-            "--out", str(out)]
+    args = [
+        "train",
+        "forestvo",
+        "--config",
+        str(REPO / "configs" / "train" / "forestvo_tiny.toml"),
+        "--out",
+        str(out),
+    ]
     for s in [*VO_SETS, f"train.steps={steps}"]:
         args += ["--set", s]
     return args + list(extra)
@@ -96,8 +132,8 @@ def _history(out: Path) -> list[dict]:
 
 
 def test_forestvo_two_processes_follow_single_process_and_resume(tmp_path):
-    from forestbench.cli import main as cli
     from forestbench.baselines.weights import safe_torch_load
+    from forestbench.cli import main as cli
 
     torch.set_num_threads(1)
     assert cli(_vo_args(tmp_path / "single", 4)) == 0
@@ -124,15 +160,34 @@ def frames(tmp_path_factory):
 
 
 def _fg_args(out: Path, frames: Path, epochs: int, *extra: str) -> list[str]:
-    sets = [f"data.images={frames}", "data.n_train=8", "data.n_val=4",
-            f"data.val_images={frames.parent.with_name('P001') / 'image_left'}",
-            "data.homography.patch_wh=[160,120]", f"train.epochs={epochs}", "train.batch_size=4",
-            "train.max_steps_per_epoch=2", "train.progress=false", "train.num_threads=1",
-            "extractor.name=superpoint", "extractor.weights=random", "extractor.max_keypoints=32",
-            "extractor.nms_radius=3", "lightglue.input_dim=256", "lightglue.descriptor_dim=32",
-            "lightglue.n_layers=2", "lightglue.num_heads=2"]
-    args = ["train", "forestglue", "--config", str(REPO / "configs" / "train" / "forestglue_tiny.toml"),
-            "--out", str(out)]
+    sets = [
+        f"data.images={frames}",
+        "data.n_train=8",
+        "data.n_val=4",
+        f"data.val_images={frames.parent.with_name('P001') / 'image_left'}",
+        "data.homography.patch_wh=[160,120]",
+        f"train.epochs={epochs}",
+        "train.batch_size=4",
+        "train.max_steps_per_epoch=2",
+        "train.progress=false",
+        "train.num_threads=1",
+        "extractor.name=superpoint",
+        "extractor.weights=random",
+        "extractor.max_keypoints=32",
+        "extractor.nms_radius=3",
+        "lightglue.input_dim=256",
+        "lightglue.descriptor_dim=32",
+        "lightglue.n_layers=2",
+        "lightglue.num_heads=2",
+    ]
+    args = [
+        "train",
+        "forestglue",
+        "--config",
+        str(REPO / "configs" / "train" / "forestglue_tiny.toml"),
+        "--out",
+        str(out),
+    ]
     for s in sets:
         args += ["--set", s]
     return args + list(extra)

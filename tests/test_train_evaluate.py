@@ -112,7 +112,7 @@ def test_magsac_recovers_homography_with_outliers():
     rng = np.random.default_rng(0)
     H = np.array([[0.9, -0.2, 30.0], [0.25, 1.1, -12.0], [1e-4, -2e-4, 1.0]])
     p0 = rng.uniform(0, 300, size=(120, 2))
-    from forestbench.geometry import warp_homography as warp_points
+    from forestbench.core.geometry import warp_homography as warp_points
 
     p1 = warp_points(H, p0)
     p1[:40] = rng.uniform(0, 300, size=(40, 2))  # a third are outliers
@@ -125,8 +125,13 @@ def test_magsac_recovers_homography_with_outliers():
 # -- evaluation table + bootstrap over source frames ------------------------------------------------------
 def _item(gt0, n1, rng):
     n0 = len(gt0)
-    return {"kpts0": rng.uniform(0, 100, (n0, 2)), "kpts1": rng.uniform(0, 100, (n1, 2)),
-            "gt_matches0": np.asarray(gt0), "H_0to1": np.eye(3), "size0": np.array([100.0, 100.0])}
+    return {
+        "kpts0": rng.uniform(0, 100, (n0, 2)),
+        "kpts1": rng.uniform(0, 100, (n1, 2)),
+        "gt_matches0": np.asarray(gt0),
+        "H_0to1": np.eye(3),
+        "size0": np.array([100.0, 100.0]),
+    }
 
 
 def _method(items, rng, p_correct):
@@ -158,7 +163,9 @@ def test_evaluation_table_gains_and_frame_bootstrap():
     assert gain == pytest.approx(ev.metric(t6, "forestglue", "ap") - ev.metric(t6, "mnn_similarity", "ap"))
     # the point value is the pooled ranking of all matches
     scores, correct, judged, _ = ev._ranking_inputs(methods["forestglue"], items)
-    assert ev.metric(t6, "forestglue", "ap") == pytest.approx(ev.ranking_metrics(scores, correct, judged, 48)["ap"])
+    assert ev.metric(t6, "forestglue", "ap") == pytest.approx(
+        ev.ranking_metrics(scores, correct, judged, 48)["ap"]
+    )
     # random keypoints do not follow the identity GT homography: every estimate is far off
     assert ev.metric(t6, "forestglue", "failure_rate") == 1.0
     with pytest.raises(KeyError, match="nothing"):
@@ -201,18 +208,66 @@ def test_cli_eval_writes_table_and_step0_equals_untrained_run(tmp_path, two_fore
 
     torch.set_num_threads(1)
     out = tmp_path / "run"
-    common = ["--set", "data.homography.patch_wh=[160,120]", "--set", "evaluation.homography.patch_wh=[160,120]",
-              "--set", "extractor.name=superpoint", "--set", "extractor.weights=random",
-              "--set", "extractor.random_init=kaiming", "--set", "extractor.max_keypoints=64",
-              "--set", "extractor.nms_radius=3", "--set", "lightglue.input_dim=256", "--set", "lightglue.n_layers=2",
-              "--set", "lightglue.descriptor_dim=32", "--set", "lightglue.num_heads=2",
-              "--set", "train.matcher_init=kornia"]
-    rc = cli(["train", "forestglue", "--config", str(REPO / "configs/train/forestglue_accept.toml"), "--out", str(out),
-              "--set", f"data.images={two_forests / 'train'}", "--set", 'data.val_sequences=["P001"]',
-              "--set", "data.n_train=4", "--set", "data.n_val=2", "--set", "train.epochs=1", "--set", "train.lr=0",
-              "--set", "train.progress=false", "--set", "train.num_threads=1",
-              "--set", f"evaluation.images={two_forests / 'test'}", "--set", "evaluation.n_pairs=4",
-              "--set", "evaluation.bootstrap=20", "--eval", *common])
+    common = [
+        "--set",
+        "data.homography.patch_wh=[160,120]",
+        "--set",
+        "evaluation.homography.patch_wh=[160,120]",
+        "--set",
+        "extractor.name=superpoint",
+        "--set",
+        "extractor.weights=random",
+        "--set",
+        "extractor.random_init=kaiming",
+        "--set",
+        "extractor.max_keypoints=64",
+        "--set",
+        "extractor.nms_radius=3",
+        "--set",
+        "lightglue.input_dim=256",
+        "--set",
+        "lightglue.n_layers=2",
+        "--set",
+        "lightglue.descriptor_dim=32",
+        "--set",
+        "lightglue.num_heads=2",
+        "--set",
+        "train.matcher_init=kornia",
+    ]
+    rc = cli(
+        [
+            "train",
+            "forestglue",
+            "--config",
+            str(REPO / "configs/train/forestglue_accept.toml"),
+            "--out",
+            str(out),
+            "--set",
+            f"data.images={two_forests / 'train'}",
+            "--set",
+            'data.val_sequences=["P001"]',
+            "--set",
+            "data.n_train=4",
+            "--set",
+            "data.n_val=2",
+            "--set",
+            "train.epochs=1",
+            "--set",
+            "train.lr=0",
+            "--set",
+            "train.progress=false",
+            "--set",
+            "train.num_threads=1",
+            "--set",
+            f"evaluation.images={two_forests / 'test'}",
+            "--set",
+            "evaluation.n_pairs=4",
+            "--set",
+            "evaluation.bootstrap=20",
+            "--eval",
+            *common,
+        ]
+    )
     assert rc == 0
     table = pd.read_parquet(out / "best.eval.parquet")
     assert set(table.method) == set(ev.METHODS)
@@ -230,7 +285,7 @@ def test_cli_eval_writes_table_and_step0_equals_untrained_run(tmp_path, two_fore
 
 
 def test_eval_without_heldout_images_is_a_config_error(two_forests):
-    from forestbench.errors import ConfigError
+    from forestbench.core.errors import ConfigError
     from forestbench.train.forestglue.config import load_config
 
     conf = load_config(REPO / "configs/train/forestglue_accept.toml")

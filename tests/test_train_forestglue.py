@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from forestbench.baselines.weights import safe_torch_load
-from forestbench.errors import CacheExistsError, ConfigError
+from forestbench.core.errors import CacheExistsError, ConfigError
 from forestbench.train.forestglue.config import load_config, lr_at
 from forestbench.train.forestglue.task import train
 
@@ -40,11 +40,23 @@ def _val_frames(images) -> str:
 
 
 def _tiny(weights_dir, images, **sets) -> dict:
-    over = {"train": {"epochs": 3, "batch_size": 8, "weights_dir": str(weights_dir), "progress": False,
-                      "lr_decay_start": 100},
-            "data": {"images": str(images), "n_train": 16, "n_val": 8, "val_images": _val_frames(images),
-                     "homography": {"patch_wh": [160, 120]}},
-            "extractor": {"max_keypoints": 128}}
+    over = {
+        "train": {
+            "epochs": 3,
+            "batch_size": 8,
+            "weights_dir": str(weights_dir),
+            "progress": False,
+            "lr_decay_start": 100,
+        },
+        "data": {
+            "images": str(images),
+            "n_train": 16,
+            "n_val": 8,
+            "val_images": _val_frames(images),
+            "homography": {"patch_wh": [160, 120]},
+        },
+        "extractor": {"max_keypoints": 128},
+    }
     for k, v in sets.items():
         over.setdefault(k, {}).update(v)
     return load_config(TINY, over)
@@ -71,7 +83,15 @@ def test_homography_training_loss_falls_and_resumes(tmp_path, forest_frames, ali
     out = tmp_path / "run"
     conf = _tiny(aliked_weights_dir, forest_frames, train={"epochs": 2})
     first = train(conf, out)
-    for name in ("best.pt", "last.pt", "resume.pt", "metrics.csv", "metrics.parquet", "train.log", "config.json"):
+    for name in (
+        "best.pt",
+        "last.pt",
+        "resume.pt",
+        "metrics.csv",
+        "metrics.parquet",
+        "train.log",
+        "config.json",
+    ):
         assert (out / name).is_file(), name
     with pytest.raises(CacheExistsError):
         train(conf, out)  # an existing run is never silently overwritten
@@ -96,8 +116,9 @@ def test_homography_training_loss_falls_and_resumes(tmp_path, forest_frames, ali
     assert ck["train"]["init"] == "random:residual_identity"  # the tiny recipe's start
 
 
-def test_aliked_checkpoint_is_benchmarked_by_forestbench_run(tmp_path, forest_root, forest_frames,
-                                                              aliked_weights_dir):
+def test_aliked_checkpoint_is_benchmarked_by_forestbench_run(
+    tmp_path, forest_root, forest_frames, aliked_weights_dir
+):
     """A checkpoint of the tiny ALIKED recipe loads in the forestglue baseline and runs through
     `forestbench run` on a small pair set, like any other baseline."""
     import pandas as pd
@@ -121,9 +142,26 @@ def test_aliked_checkpoint_is_benchmarked_by_forestbench_run(tmp_path, forest_ro
 
     ps = build_tartanair_pairset(forest_root, tmp_path / "pairs.h5", progress=False)
     results = tmp_path / "results"
-    rc = cli(["run", "--pairset", str(ps), "--baseline", "forestglue", "--set", f"checkpoint={ck}",
-              "--max-keypoints", "128", "--max-pairs", "2", "--weights-dir", str(aliked_weights_dir),
-              "--out", str(results), "--no-progress"])
+    rc = cli(
+        [
+            "run",
+            "--pairset",
+            str(ps),
+            "--baseline",
+            "forestglue",
+            "--set",
+            f"checkpoint={ck}",
+            "--max-keypoints",
+            "128",
+            "--max-pairs",
+            "2",
+            "--weights-dir",
+            str(aliked_weights_dir),
+            "--out",
+            str(results),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     per_pair = pd.read_parquet(results / "per_pair.parquet")
     assert len(per_pair) == 2
@@ -138,22 +176,85 @@ def test_superpoint_run_via_cli_loads_in_forestglue_baseline(tmp_path, forest_fr
 
     torch.set_num_threads(1)
     out = tmp_path / "sp"
-    rc = cli(["train", "forestglue", "--config", str(TINY), "--out", str(out),
-              "--set", f"data.images={forest_frames}", "--set", "data.n_train=8", "--set", "data.n_val=4",
-              "--set", f"data.val_images={_val_frames(forest_frames)}", "--set", "data.homography.patch_wh=[160,120]",
-              "--set", "train.epochs=1", "--set", "train.progress=false",
-              "--set", "extractor.name=superpoint", "--set", "extractor.weights=random",
-              "--set", "extractor.max_keypoints=64", "--set", "extractor.nms_radius=3",
-              "--set", "lightglue.input_dim=256", "--set", "lightglue.descriptor_dim=32",
-              "--set", "lightglue.n_layers=2", "--set", "lightglue.num_heads=2"])
+    rc = cli(
+        [
+            "train",
+            "forestglue",
+            "--config",
+            str(TINY),
+            "--out",
+            str(out),
+            "--set",
+            f"data.images={forest_frames}",
+            "--set",
+            "data.n_train=8",
+            "--set",
+            "data.n_val=4",
+            "--set",
+            f"data.val_images={_val_frames(forest_frames)}",
+            "--set",
+            "data.homography.patch_wh=[160,120]",
+            "--set",
+            "train.epochs=1",
+            "--set",
+            "train.progress=false",
+            "--set",
+            "extractor.name=superpoint",
+            "--set",
+            "extractor.weights=random",
+            "--set",
+            "extractor.max_keypoints=64",
+            "--set",
+            "extractor.nms_radius=3",
+            "--set",
+            "lightglue.input_dim=256",
+            "--set",
+            "lightglue.descriptor_dim=32",
+            "--set",
+            "lightglue.n_layers=2",
+            "--set",
+            "lightglue.num_heads=2",
+        ]
+    )
     assert rc == 0
-    again = ["train", "forestglue", "--config", str(TINY), "--out", str(out), "--set", f"data.images={forest_frames}",
-             "--set", "data.n_train=4", "--set", "data.n_val=2", "--set", f"data.val_images={_val_frames(forest_frames)}",
-             "--set", "data.homography.patch_wh=[160,120]", "--set", "train.epochs=1", "--set", "train.progress=false",
-             "--set", "extractor.name=superpoint", "--set", "extractor.weights=random",
-             "--set", "extractor.max_keypoints=64", "--set", "extractor.nms_radius=3",
-             "--set", "lightglue.input_dim=256", "--set", "lightglue.descriptor_dim=32",
-             "--set", "lightglue.n_layers=2", "--set", "lightglue.num_heads=2"]
+    again = [
+        "train",
+        "forestglue",
+        "--config",
+        str(TINY),
+        "--out",
+        str(out),
+        "--set",
+        f"data.images={forest_frames}",
+        "--set",
+        "data.n_train=4",
+        "--set",
+        "data.n_val=2",
+        "--set",
+        f"data.val_images={_val_frames(forest_frames)}",
+        "--set",
+        "data.homography.patch_wh=[160,120]",
+        "--set",
+        "train.epochs=1",
+        "--set",
+        "train.progress=false",
+        "--set",
+        "extractor.name=superpoint",
+        "--set",
+        "extractor.weights=random",
+        "--set",
+        "extractor.max_keypoints=64",
+        "--set",
+        "extractor.nms_radius=3",
+        "--set",
+        "lightglue.input_dim=256",
+        "--set",
+        "lightglue.descriptor_dim=32",
+        "--set",
+        "lightglue.n_layers=2",
+        "--set",
+        "lightglue.num_heads=2",
+    ]
     assert cli(again) == 1  # the run in --out is refused ...
     assert cli(again + ["--overwrite"]) == 0  # ... unless --overwrite replaces it
     with pytest.raises(SystemExit):  # contradictory: argparse refuses the pair
@@ -170,10 +271,18 @@ def test_superglue_training_runs(tmp_path, forest_frames, aliked_weights_dir):
     from forestbench.baselines.forestglue import build_matcher
 
     torch.set_num_threads(1)
-    conf = _tiny(aliked_weights_dir, forest_frames, train={"epochs": 1, "matcher": "superglue", "matcher_init": "kornia"},
-                 superglue={"descriptor_dim": 64, "n_layers": 1, "keypoint_encoder": [16, 32],
-                            "sinkhorn_iterations": 10},
-                 data={"n_train": 8, "n_val": 4})
+    conf = _tiny(
+        aliked_weights_dir,
+        forest_frames,
+        train={"epochs": 1, "matcher": "superglue", "matcher_init": "kornia"},
+        superglue={
+            "descriptor_dim": 64,
+            "n_layers": 1,
+            "keypoint_encoder": [16, 32],
+            "sinkhorn_iterations": 10,
+        },
+        data={"n_train": 8, "n_val": 4},
+    )
     res = train(conf, tmp_path / "sg")
     assert math.isfinite(res["metrics"]["train_total"].iloc[0])
     ck = safe_torch_load(tmp_path / "sg" / "best.pt")
@@ -186,13 +295,24 @@ def test_depth_finetuning_on_tartanair_sample(tmp_path, tartanair_sample, aliked
 
     torch.set_num_threads(1)
     ps = build_tartanair_pairset(tartanair_sample, tmp_path / "p000.h5", stride=5, progress=False)
-    conf = _tiny(aliked_weights_dir, "", train={"epochs": 1, "batch_size": 2, "epipolar_loss": True,
-                                                "best_metric": "pose_auc@10deg", "best_mode": "max"},
-                 data={"kind": "depth", "pairset": str(ps), "max_pairs": 4, "max_val_pairs": 2},
-                 extractor={"max_keypoints": 128})
+    conf = _tiny(
+        aliked_weights_dir,
+        "",
+        train={
+            "epochs": 1,
+            "batch_size": 2,
+            "epipolar_loss": True,
+            "best_metric": "pose_auc@10deg",
+            "best_mode": "max",
+        },
+        data={"kind": "depth", "pairset": str(ps), "max_pairs": 4, "max_val_pairs": 2},
+        extractor={"max_keypoints": 128},
+    )
     res = train(conf, tmp_path / "depth")
     row = res["metrics"].iloc[-1]
-    assert {"pose_auc@5deg", "pose_auc@10deg", "pose_auc@20deg", "val_precision", "val_recall"} <= set(row.index)
+    assert {"pose_auc@5deg", "pose_auc@10deg", "pose_auc@20deg", "val_precision", "val_recall"} <= set(
+        row.index
+    )
     assert math.isfinite(row["train_total"]) and row["train_epipolar"] >= 0.0
     assert (tmp_path / "depth" / "best.pt").is_file()
 
@@ -204,19 +324,33 @@ def test_depth_finetuning_scratch_on_dynamic_synthetic(tmp_path, aliked_weights_
     from forestbench.loaders.synthetic import generate
 
     torch.set_num_threads(1)
-    traj, val_traj = generate(tmp_path / "dyn", sequences=2, frames=4, width=160, height=120, dynamic=True,
-                              progress=False)
+    traj, val_traj = generate(
+        tmp_path / "dyn", sequences=2, frames=4, width=160, height=120, dynamic=True, progress=False
+    )
     ps = build_tartanair_pairset(tmp_path / "dyn", tmp_path / "dyn.h5", progress=False)
     pre = tmp_path / "pre.toml"
-    pre.write_text(TINY.read_text().replace('val_images = ""', f'val_images = "{val_traj / "image_left"}"')
-                   .replace('\nimages = ""', f'\nimages = "{traj / "image_left"}"')
-                   .replace("n_train = 768", "n_train = 4").replace("n_val = 32", "n_val = 2")
-                   .replace("epochs = 30", "epochs = 1").replace("patch_wh = [320, 240]", "patch_wh = [128, 96]"))
-    conf = _tiny(aliked_weights_dir, "", train={"epochs": 1, "batch_size": 2, "init": "scratch",
-                                                "scratch_config": str(pre), "epipolar_loss": True},
-                 data={"kind": "depth", "pairset": str(ps), "max_val_pairs": 1,
-                       "labels": {"colour_filter": True}},
-                 extractor={"max_keypoints": 64})
+    pre.write_text(
+        TINY.read_text()
+        .replace('val_images = ""', f'val_images = "{val_traj / "image_left"}"')
+        .replace('\nimages = ""', f'\nimages = "{traj / "image_left"}"')
+        .replace("n_train = 768", "n_train = 4")
+        .replace("n_val = 32", "n_val = 2")
+        .replace("epochs = 30", "epochs = 1")
+        .replace("patch_wh = [320, 240]", "patch_wh = [128, 96]")
+    )
+    conf = _tiny(
+        aliked_weights_dir,
+        "",
+        train={
+            "epochs": 1,
+            "batch_size": 2,
+            "init": "scratch",
+            "scratch_config": str(pre),
+            "epipolar_loss": True,
+        },
+        data={"kind": "depth", "pairset": str(ps), "max_val_pairs": 1, "labels": {"colour_filter": True}},
+        extractor={"max_keypoints": 64},
+    )
     res = train(conf, tmp_path / "scratch")
     assert (tmp_path / "scratch" / "pretrain" / "best.pt").is_file()
     ck = safe_torch_load(tmp_path / "scratch" / "best.pt")
@@ -234,16 +368,20 @@ def test_cache_dir_does_not_change_the_run_hash():
         return checkpoint.run_identity(conf, loop.RESUMABLE + RESUMABLE)
 
     base = load_config(TINY)
-    moved = load_config(TINY, {"data": {"cache_dir": "/elsewhere"}, "train": {"epochs": 99, "device": "cuda"}})
+    moved = load_config(
+        TINY, {"data": {"cache_dir": "/elsewhere"}, "train": {"epochs": 99, "device": "cuda"}}
+    )
     other = load_config(TINY, {"train": {"init_temperature": 0.05}})
     assert identity(base)["hash"] == identity(moved)["hash"]
     assert identity(base)["hash"] != identity(other)["hash"]
-    assert checkpoint.differing_keys(identity(base)["config"], identity(other)["config"]) == ["train.init_temperature"]
+    assert checkpoint.differing_keys(identity(base)["config"], identity(other)["config"]) == [
+        "train.init_temperature"
+    ]
 
 
 def test_freeze_parameters_by_prefix():
-    from forestbench.train.forestglue.matcher import freeze_parameters
     from forestbench.baselines.lightglue import build_lightglue
+    from forestbench.train.forestglue.matcher import freeze_parameters
 
     model = build_lightglue({"input_dim": 32, "descriptor_dim": 32, "n_layers": 2, "flash": False})
     n_transformer = sum(1 for n, _ in model.named_parameters() if n.startswith("transformers."))
@@ -255,11 +393,16 @@ def test_freeze_parameters_by_prefix():
         freeze_parameters(model, ["transformer"])
 
 
-def test_frozen_transformers_keep_their_residual_identity_weights(tmp_path, forest_frames, aliked_weights_dir):
+def test_frozen_transformers_keep_their_residual_identity_weights(
+    tmp_path, forest_frames, aliked_weights_dir
+):
     torch.set_num_threads(1)
-    conf = _tiny(aliked_weights_dir, forest_frames,
-                 train={"epochs": 1, "lr": 1e-2, "frozen_prefixes": ["transformers", "posenc"]},
-                 data={"n_train": 8, "n_val": 4})
+    conf = _tiny(
+        aliked_weights_dir,
+        forest_frames,
+        train={"epochs": 1, "lr": 1e-2, "frozen_prefixes": ["transformers", "posenc"]},
+        data={"n_train": 8, "n_val": 4},
+    )
     train(conf, tmp_path / "frozen")
     state = safe_torch_load(tmp_path / "frozen" / "last.pt")["matcher"]["state_dict"]
     # residual_identity zeroes each FFN's output layer; frozen, they are still exactly zero
@@ -269,5 +412,5 @@ def test_frozen_transformers_keep_their_residual_identity_weights(tmp_path, fore
         assert torch.count_nonzero(state[k]) == 0, k
     # ... while the heads trained away from final_proj = s I (s**2 / sqrt(64) = 1 / 0.1)
     w = state["log_assignment.2.final_proj.weight"]
-    s = (64 ** 0.5 / 0.1) ** 0.5
+    s = (64**0.5 / 0.1) ** 0.5
     assert not torch.allclose(w, torch.eye(64) * s)

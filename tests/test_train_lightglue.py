@@ -7,16 +7,28 @@ import torch
 from forestbench.baselines.lightglue import build_lightglue
 from forestbench.train.forestglue.matcher import extract_matches, train_forward
 
-CONF = {"input_dim": 32, "descriptor_dim": 32, "n_layers": 3, "num_heads": 2, "flash": False,
-        "depth_confidence": -1, "width_confidence": -1}
+CONF = {
+    "input_dim": 32,
+    "descriptor_dim": 32,
+    "n_layers": 3,
+    "num_heads": 2,
+    "flash": False,
+    "depth_confidence": -1,
+    "width_confidence": -1,
+}
 
 
 def _inputs(B=2, M=12, N=9, D=32, seed=0):
     g = torch.Generator().manual_seed(seed)
     size = torch.tensor([[120.0, 90.0]] * B)
-    return {"kpts0": torch.rand(B, M, 2, generator=g) * size[:, None], "kpts1": torch.rand(B, N, 2, generator=g) * size[:, None],
-            "desc0": torch.randn(B, M, D, generator=g), "desc1": torch.randn(B, N, D, generator=g),
-            "size0": size, "size1": size}
+    return {
+        "kpts0": torch.rand(B, M, 2, generator=g) * size[:, None],
+        "kpts1": torch.rand(B, N, 2, generator=g) * size[:, None],
+        "desc0": torch.randn(B, M, D, generator=g),
+        "desc1": torch.randn(B, N, D, generator=g),
+        "size0": size,
+        "size1": size,
+    }
 
 
 def _model():
@@ -28,8 +40,12 @@ def test_last_layer_equals_kornia_forward():
     torch.set_num_threads(1)
     model, d = _model(), _inputs()
     with torch.no_grad():
-        ref = model({"image0": {"keypoints": d["kpts0"], "descriptors": d["desc0"], "image_size": d["size0"]},
-                     "image1": {"keypoints": d["kpts1"], "descriptors": d["desc1"], "image_size": d["size1"]}})
+        ref = model(
+            {
+                "image0": {"keypoints": d["kpts0"], "descriptors": d["desc0"], "image_size": d["size0"]},
+                "image1": {"keypoints": d["kpts1"], "descriptors": d["desc1"], "image_size": d["size1"]},
+            }
+        )
         out = train_forward(model, d)
     assert len(out["log_assignment"]) == 3 and len(out["tokens"]) == 2
     assert out["log_assignment"][0].shape == (2, 13, 10)
@@ -46,9 +62,16 @@ def test_padding_does_not_change_real_entries():
     def pad(x, n):
         return torch.cat([x, torch.full((x.shape[0], n, x.shape[2]), 7.0)], 1)
 
-    dp = {"kpts0": pad(d["kpts0"], 4), "kpts1": pad(d["kpts1"], 2), "desc0": pad(d["desc0"], 4),
-          "desc1": pad(d["desc1"], 2), "size0": d["size0"], "size1": d["size1"],
-          "mask0": torch.arange(M + 4)[None].expand(2, -1) < M, "mask1": torch.arange(N + 2)[None].expand(2, -1) < N}
+    dp = {
+        "kpts0": pad(d["kpts0"], 4),
+        "kpts1": pad(d["kpts1"], 2),
+        "desc0": pad(d["desc0"], 4),
+        "desc1": pad(d["desc1"], 2),
+        "size0": d["size0"],
+        "size1": d["size1"],
+        "mask0": torch.arange(M + 4)[None].expand(2, -1) < M,
+        "mask1": torch.arange(N + 2)[None].expand(2, -1) < N,
+    }
     with torch.no_grad():
         ref = train_forward(model, d)["log_assignment"]
         got = train_forward(model, dp)["log_assignment"]
@@ -109,11 +132,16 @@ def test_residual_identity_init_reproduces_dual_softmax_mnn():
     residual_identity_init(model, temperature=0.1, matchability_bias=4.0)
     with torch.no_grad():
         out = train_forward(model, d)
-        ref = model({"image0": {"keypoints": d["kpts0"], "descriptors": d["desc0"], "image_size": d["size0"]},
-                     "image1": {"keypoints": d["kpts1"], "descriptors": d["desc1"], "image_size": d["size1"]}})
+        ref = model(
+            {
+                "image0": {"keypoints": d["kpts0"], "descriptors": d["desc0"], "image_size": d["size0"]},
+                "image1": {"keypoints": d["kpts1"], "descriptors": d["desc1"], "image_size": d["size1"]},
+            }
+        )
     for b in range(2):
-        m0_ref, p_ref = _dual_softmax_mnn(d["desc0"][b].double().numpy(), d["desc1"][b].double().numpy(),
-                                          0.1, 4.0, 0.1)
+        m0_ref, p_ref = _dual_softmax_mnn(
+            d["desc0"][b].double().numpy(), d["desc1"][b].double().numpy(), 0.1, 4.0, 0.1
+        )
         assert (m0_ref >= 0).sum() >= 20  # not a vacuous comparison
         for la in out["log_assignment"]:  # every layer, not only the last
             np.testing.assert_allclose(la[b, :-1, :-1].exp().numpy(), p_ref, atol=1e-5)

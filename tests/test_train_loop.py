@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from forestbench.baselines.weights import safe_torch_load
-from forestbench.errors import CacheExistsError, ConfigError
+from forestbench.core.errors import CacheExistsError, ConfigError
 from forestbench.train import checkpoint, config, loop
 
 
@@ -52,19 +52,32 @@ class Line(loop.Task):
 
 
 def _conf(**train):
-    return config.load({"train": {**loop.default_conf, "epochs": 3}}, None,
-                       {"train": {"progress": False, "lr": 0.1, **train}})
+    return config.load(
+        {"train": {**loop.default_conf, "epochs": 3}},
+        None,
+        {"train": {"progress": False, "lr": 0.1, **train}},
+    )
 
 
 def test_fit_writes_the_files_and_keeps_the_best(tmp_path):
     res = loop.fit(Line(_conf(), val=[2.0, 1.0, 1.5]), _conf(), tmp_path / "run")
-    for name in ("config.json", "train.log", "metrics.csv", "metrics.parquet", "last.pt", "best.pt", "resume.pt"):
+    for name in (
+        "config.json",
+        "train.log",
+        "metrics.csv",
+        "metrics.parquet",
+        "last.pt",
+        "best.pt",
+        "resume.pt",
+    ):
         assert (tmp_path / "run" / name).is_file(), name
     m = res["metrics"]
     assert m["epoch"].tolist() == [0, 1, 2] and m["step"].tolist() == [4, 8, 12]
     assert m["train_total"].iloc[-1] < m["train_total"].iloc[0]
     assert res["best_value"] == 1.0
-    assert safe_torch_load(tmp_path / "run" / "best.pt")["train"]["epoch"] == 1  # the best epoch, not the last
+    assert (
+        safe_torch_load(tmp_path / "run" / "best.pt")["train"]["epoch"] == 1
+    )  # the best epoch, not the last
     assert safe_torch_load(tmp_path / "run" / "last.pt")["train"]["epoch"] == 2
     assert not [p for p in (tmp_path / "run").iterdir() if ".tmp" in p.name]
 
@@ -101,7 +114,7 @@ def test_time_limit_counts_training_only(tmp_path):
 def test_atomic_path_writes_files_and_folders_whole(tmp_path):
     """The one atomic-write helper (checkpoints, tables, feature caches, rendered trajectories): nothing
     appears before the block succeeds, a failed block leaves the old target, a folder replaces a folder."""
-    from forestbench.cache import atomic_path
+    from forestbench.core.cache import atomic_path
 
     target = tmp_path / "f.txt"
     with atomic_path(target) as tmp:

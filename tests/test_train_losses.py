@@ -8,8 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from forestbench.train.forestglue.losses import (confidence_bce, epipolar_hinge, lightglue_loss, lightglue_nll,
-                                      predicted_matches, superglue_nll, symmetric_epipolar_error)
+from forestbench.train.forestglue.losses import (
+    confidence_bce,
+    epipolar_hinge,
+    lightglue_loss,
+    lightglue_nll,
+    predicted_matches,
+    superglue_nll,
+    symmetric_epipolar_error,
+)
 
 
 def _la(rows):
@@ -17,9 +24,7 @@ def _la(rows):
 
 
 # M = N = 2; last row/column are dustbins.
-LA = [[-0.1, -2.0, -3.0],
-      [-4.0, -5.0, -0.7],
-      [-0.3, -6.0, 0.0]]
+LA = [[-0.1, -2.0, -3.0], [-4.0, -5.0, -0.7], [-0.3, -6.0, 0.0]]
 GT0 = torch.tensor([[1, -1]])  # keypoint 0 <-> 1; keypoint 1 unmatched
 GT1 = torch.tensor([[-1, 0]])  # keypoint 0 of image 1 unmatched
 
@@ -56,10 +61,16 @@ def test_nll_without_positives_is_finite():
 
 
 def test_confidence_bce_by_hand():
-    final = _la(LA)  # row argmax: row0 -> 0, row1 -> dustbin(2); col argmax: col0 -> row 2? no: -0.1 > -4 -> 0
-    layer = _la([[-3.0, -0.1, -3.0],  # row0 -> 1 (differs from final's 0)
-                 [-4.0, -5.0, -0.7],  # row1 -> dustbin (same)
-                 [-0.3, -6.0, 0.0]])
+    final = _la(
+        LA
+    )  # row argmax: row0 -> 0, row1 -> dustbin(2); col argmax: col0 -> row 2? no: -0.1 > -4 -> 0
+    layer = _la(
+        [
+            [-3.0, -0.1, -3.0],  # row0 -> 1 (differs from final's 0)
+            [-4.0, -5.0, -0.7],  # row1 -> dustbin (same)
+            [-0.3, -6.0, 0.0],
+        ]
+    )
     # columns (dustbin row included): final col0 -> row 0, col1 -> row 0 (-2.0 vs -5, -6);
     # layer col0 -> row 2 (-0.3), col1 -> row 0 (-0.1)
     t0 = torch.tensor([[0.8, 0.3]], dtype=torch.float64)
@@ -93,8 +104,13 @@ def test_epipolar_error_matches_metrics_module():
     T[:3, 3] = [0.3, -0.1, 0.05]
     k0, k1 = rng.uniform(0, 300, (7, 2)), rng.uniform(0, 300, (7, 2))
     want = sym_epipolar_error(k0, k1, K, K, T)
-    got = symmetric_epipolar_error(torch.tensor(k0)[None], torch.tensor(k1)[None], torch.tensor(K)[None],
-                                   torch.tensor(K)[None], torch.tensor(T)[None])[0].numpy()
+    got = symmetric_epipolar_error(
+        torch.tensor(k0)[None],
+        torch.tensor(k1)[None],
+        torch.tensor(K)[None],
+        torch.tensor(K)[None],
+        torch.tensor(T)[None],
+    )[0].numpy()
     np.testing.assert_allclose(got, want, rtol=1e-9)
 
 
@@ -106,10 +122,18 @@ def _hinge_case():
     kpts0 = torch.tensor([[[0.0, 0.0], [0.5, 0.2], [0.1, 0.1]]], dtype=torch.float64)
     kpts1 = torch.tensor([[[9.0, 0.7], [3.0, 0.1], [0.0, 0.3]]], dtype=torch.float64)
     # row 0 -> predicted partner 1 (not index 0), row 1 -> partner 0, row 2 -> dustbin (not a match)
-    la = torch.tensor([[[-3.0, -0.2, -4.0, -3.0],
-                        [-1.0, -5.0, -6.0, -3.0],
-                        [-4.0, -4.0, -3.0, -0.1],
-                        [-1.0, -1.0, -1.0, 0.0]]], dtype=torch.float64, requires_grad=True)
+    la = torch.tensor(
+        [
+            [
+                [-3.0, -0.2, -4.0, -3.0],
+                [-1.0, -5.0, -6.0, -3.0],
+                [-4.0, -4.0, -3.0, -0.1],
+                [-1.0, -1.0, -1.0, 0.0],
+            ]
+        ],
+        dtype=torch.float64,
+        requires_grad=True,
+    )
     return la, kpts0, kpts1, K, T
 
 

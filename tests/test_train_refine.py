@@ -13,9 +13,11 @@ import pandas as pd
 import pytest
 import torch
 
-from forestbench.errors import CacheExistsError, ConfigError
+from forestbench.core.errors import CacheExistsError, ConfigError
 
-CONFIG = __import__("pathlib").Path(__file__).resolve().parents[1] / "configs" / "train" / "forestglue_refine.toml"
+CONFIG = (
+    __import__("pathlib").Path(__file__).resolve().parents[1] / "configs" / "train" / "forestglue_refine.toml"
+)
 KPTS = 64
 #: Inference options of both methods of the lr-0 test: full depth/width and every mutual match, so
 #: that random weights still give matches to compare.
@@ -38,21 +40,39 @@ def pairset(tmp_path_factory):
     from forestbench.loaders.tartanair import build_tartanair_pairset
 
     root = tmp_path_factory.mktemp("refine_data")
-    generate(root / "frames", sequences=1, frames=4, width=160, height=120, seed=5, env="synth_s5",
-             progress=False)
+    generate(
+        root / "frames", sequences=1, frames=4, width=160, height=120, seed=5, env="synth_s5", progress=False
+    )
     return build_tartanair_pairset(root / "frames", root / "train.h5", max_gap=2, progress=False)
 
 
 def _conf(weights, pairset, **refine):
     from forestbench.train.forestglue import refine as rf
 
-    over = {"train": {"weights_dir": str(weights), "progress": False, "batch_size": 2, "lr": 1e-4,
-                      "num_threads": 1},
-            "data": {"pairset": str(pairset), "val_pairset": str(pairset), "max_val_pairs": 2,
-                     "homography": {"patch_wh": [128, 96]}},
-            "extractor": {"max_keypoints": KPTS},
-            "refine": {"steps": 4, "val_every": 2, "warmup_steps": 2, "train_layers": 2, "n_homography": 2,
-                       **refine}}
+    over = {
+        "train": {
+            "weights_dir": str(weights),
+            "progress": False,
+            "batch_size": 2,
+            "lr": 1e-4,
+            "num_threads": 1,
+        },
+        "data": {
+            "pairset": str(pairset),
+            "val_pairset": str(pairset),
+            "max_val_pairs": 2,
+            "homography": {"patch_wh": [128, 96]},
+        },
+        "extractor": {"max_keypoints": KPTS},
+        "refine": {
+            "steps": 4,
+            "val_every": 2,
+            "warmup_steps": 2,
+            "train_layers": 2,
+            "n_homography": 2,
+            **refine,
+        },
+    }
     return rf.load_config(CONFIG, over)
 
 
@@ -87,7 +107,9 @@ def test_resume_is_bit_identical(weights, pairset, tmp_path):
     b = safe_torch_load(tmp_path / "split" / "last.pt")["matcher"]["state_dict"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     init = v01_to_kornia(safe_torch_load(weights / "aliked_lightglue.pth"))
-    assert [k for k in init if not torch.equal(init[k], a[k])], "training must change weights (else this cannot fail)"
+    assert [k for k in init if not torch.equal(init[k], a[k])], (
+        "training must change weights (else this cannot fail)"
+    )
     ck = safe_torch_load(tmp_path / "whole" / "last.pt")
     assert ck["train"]["data"]["depth"]["trajectories"] == ["synth_s5/Easy/P000"]
     assert ck["train"]["data"]["homography"]["n_pairs"] == 2 and ck["train"]["recipe"]["l2_init"] == 1e-2
@@ -112,8 +134,21 @@ def test_frozen_layers_keep_the_official_weights(weights, pairset, tmp_path):
     off = v01_to_kornia(safe_torch_load(weights / "aliked_lightglue.pth"))
     same = [k for k in off if torch.equal(off[k], st[k])]
     changed = [k for k in off if not torch.equal(off[k], st[k])]
-    assert all(k.startswith(("transformers.7", "transformers.8", "log_assignment.7", "log_assignment.8",
-                             "token_confidence.7")) for k in changed) and changed
+    assert (
+        all(
+            k.startswith(
+                (
+                    "transformers.7",
+                    "transformers.8",
+                    "log_assignment.7",
+                    "log_assignment.8",
+                    "token_confidence.7",
+                )
+            )
+            for k in changed
+        )
+        and changed
+    )
     assert any(k.startswith("transformers.0.") for k in same) and _steps(res) == 2
 
 
@@ -174,10 +209,14 @@ def test_lr0_refinement_reproduces_the_official_per_pair_table(weights, pairset,
     conf = _conf(weights, pairset, steps=2)
     conf["train"]["lr"] = 0.0
     res = rf.train(conf, tmp_path / "run")
-    runs = {k: (b, {**c, **OPTIONS}) for k, (b, c) in ev.methods(res["best"], refined_kpts=KPTS,
-                                                                  official_kpts=(KPTS,)).items()}
+    runs = {
+        k: (b, {**c, **OPTIONS})
+        for k, (b, c) in ev.methods(res["best"], refined_kpts=KPTS, official_kpts=(KPTS,)).items()
+    }
     pp = ev.run_methods(pairset, runs, tmp_path / "results")
-    a, b = (pp[k].sort_values("pair_idx").reset_index(drop=True) for k in (f"refined@{KPTS}", f"official@{KPTS}"))
+    a, b = (
+        pp[k].sort_values("pair_idx").reset_index(drop=True) for k in (f"refined@{KPTS}", f"official@{KPTS}")
+    )
     timing = ["run_id", "extract_ms", "match_ms", "estimate_ms"]
     assert (a["n_matches"] > 0).any(), "no matches: the comparison would be empty"
     pd.testing.assert_frame_equal(a.drop(columns=timing), b.drop(columns=timing))
@@ -211,7 +250,9 @@ def test_lr_warmup():
     from forestbench.train.forestglue import refine as rf
 
     conf = {"train": {"lr": 1e-4}, "refine": {"warmup_steps": 4}}
-    assert [rf.lr_at_step(conf, s) for s in range(6)] == pytest.approx([2.5e-5, 5e-5, 7.5e-5, 1e-4, 1e-4, 1e-4])
+    assert [rf.lr_at_step(conf, s) for s in range(6)] == pytest.approx(
+        [2.5e-5, 5e-5, 7.5e-5, 1e-4, 1e-4, 1e-4]
+    )
     conf["refine"]["warmup_steps"] = 0
     assert rf.lr_at_step(conf, 0) == 1e-4
 
@@ -233,7 +274,9 @@ def test_paired_table_against_hand_values():
     err_b = np.r_[np.full(10, 2.0), np.full(10, np.inf)]
     prec_a = np.r_[np.full(10, 0.5), np.full(10, np.nan)]  # NaN: pairs without matches are left out
     a = _per_pair({"pose_err_deg": err_a, "epi_prec@1e-4": prec_a, "inlier_ratio": np.full(20, 0.6)}, g)
-    b = _per_pair({"pose_err_deg": err_b, "epi_prec@1e-4": np.full(20, 0.25), "inlier_ratio": np.full(20, 0.5)}, g)
+    b = _per_pair(
+        {"pose_err_deg": err_b, "epi_prec@1e-4": np.full(20, 0.25), "inlier_ratio": np.full(20, 0.5)}, g
+    )
     t = ev.paired_table({"A": a, "B": b}, "A", "B", "all")
     r = t.set_index("metric")
     assert r.loc["epi_prec@1e-4", "diff"] == pytest.approx(0.25)
@@ -255,32 +298,64 @@ def test_verdict_rule():
 
     def table(prec, prec_low, inl, auc2048_high):
         rows = []
-        for a, b, m, d, lo, hi in ((ev.REFINED, ev.OFFICIAL_512, "epi_prec@1e-4", prec, prec_low, 1.0),
-                                   (ev.REFINED, ev.OFFICIAL_512, "inlier_pct", inl, 0.0, 20.0),
-                                   (ev.REFINED, ev.OFFICIAL_2048, "pose_auc@10deg", -0.05, -0.1, auc2048_high),
-                                   (ev.REFINED, ev.OFFICIAL_512, "pose_auc@10deg", 0.01, -0.1, 0.1)):
+        for a, b, m, d, lo, hi in (
+            (ev.REFINED, ev.OFFICIAL_512, "epi_prec@1e-4", prec, prec_low, 1.0),
+            (ev.REFINED, ev.OFFICIAL_512, "inlier_pct", inl, 0.0, 20.0),
+            (ev.REFINED, ev.OFFICIAL_2048, "pose_auc@10deg", -0.05, -0.1, auc2048_high),
+            (ev.REFINED, ev.OFFICIAL_512, "pose_auc@10deg", 0.01, -0.1, 0.1),
+        ):
             rows.append({"split": "all", "a": a, "b": b, "metric": m, "diff": d, "ci_low": lo, "ci_high": hi})
         return pd.DataFrame(rows)
 
-    real = pd.DataFrame([{"split": "real:all", "a": ev.REFINED, "b": ev.OFFICIAL_512, "metric": "pose_auc@10deg",
-                          "diff": -0.01, "ci_low": -0.05, "ci_high": 0.03}])
+    real = pd.DataFrame(
+        [
+            {
+                "split": "real:all",
+                "a": ev.REFINED,
+                "b": ev.OFFICIAL_512,
+                "metric": "pose_auc@10deg",
+                "diff": -0.01,
+                "ci_low": -0.05,
+                "ci_high": 0.03,
+            }
+        ]
+    )
     assert ev.verdict(table(0.02, 0.001, 10.0, 0.01), real)["passed"]
     assert not ev.verdict(table(0.02, -0.001, 10.0, 0.01), real)["passed"]  # interval touches 0
     assert not ev.verdict(table(0.02, 0.001, 9.9, 0.01), real)["passed"]
     assert not ev.verdict(table(0.02, 0.001, 10.0, -0.001), real)["passed"]
     real.loc[0, "diff"] = -0.03
     v = ev.verdict(table(0.02, 0.001, 10.0, 0.01), real)
-    assert not v["passed"] and v["checks"] == {"precision": True, "inliers": True, "auc_vs_2048": True, "real": False}
+    assert not v["passed"] and v["checks"] == {
+        "precision": True,
+        "inliers": True,
+        "auc_vs_2048": True,
+        "real": False,
+    }
     line = ev.verdict_line(v)
-    assert line.startswith("precision_gain_1e-4=+0.0200 inlier_gain_pct=+10.00 ") and line.endswith("verdict=FAIL")
+    assert line.startswith("precision_gain_1e-4=+0.0200 inlier_gain_pct=+10.00 ") and line.endswith(
+        "verdict=FAIL"
+    )
 
 
 def test_cli_routes_to_the_refinement(tmp_path, capsys):
     """`forestbench train forestglue-refine` loads the refinement config (its [refine] checks run) and trains."""
     from forestbench.cli import main as cli
 
-    rc = cli(["train", "forestglue-refine", "--config", str(CONFIG), "--out", str(tmp_path / "run"),
-              "--set", "refine.mix_homography=2", "--set", "data.val_pairset=x.h5"])
+    rc = cli(
+        [
+            "train",
+            "forestglue-refine",
+            "--config",
+            str(CONFIG),
+            "--out",
+            str(tmp_path / "run"),
+            "--set",
+            "refine.mix_homography=2",
+            "--set",
+            "data.val_pairset=x.h5",
+        ]
+    )
     assert rc == 1 and "refine.mix_homography must be in [0, 1]" in capsys.readouterr().err
     assert cli(["train", "forestglue-refine", "--config", str(CONFIG), "--set", "data.pairset=x.h5"]) == 1
     assert "needs data.val_pairset" in capsys.readouterr().err
@@ -289,11 +364,17 @@ def test_cli_routes_to_the_refinement(tmp_path, capsys):
 def test_pose_pairs_build_all_splits_forests(tmp_path):
     """Three splits from three forests, Easy and Hard each; a rerun keeps what is there; shared trajectories
     are refused."""
-    from forestbench.loaders import PairSet
-    from forestbench.loaders import pose_pairs
+    from forestbench.loaders import PairSet, pose_pairs
 
-    conf = {"train_seeds": [1], "val_seed": 2, "heldout_seed": 3, "frames": 3, "width": 96, "height": 72,
-            "max_gap": 1}
+    conf = {
+        "train_seeds": [1],
+        "val_seed": 2,
+        "heldout_seed": 3,
+        "frames": 3,
+        "width": 96,
+        "height": 72,
+        "max_gap": 1,
+    }
     paths = pose_pairs.build_all(tmp_path, conf)
     with PairSet.open(paths["heldout"]) as ps:
         assert ps.groups == ["synth_s3/Easy/P000", "synth_s3/Hard/P000"] and len(ps) == 4

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from forestbench.conventions import R_to_quat_xyzw, T_to_pose7, pose7_to_T
-from forestbench.errors import ConfigError, InputError
+from forestbench.core.conventions import R_to_quat_xyzw, T_to_pose7, pose7_to_T
+from forestbench.core.errors import ConfigError, InputError
 from forestbench.metrics.trajectory import (
     evaluate_files,
     evaluate_trajectory,
@@ -88,8 +88,15 @@ def test_rpe_all_pairs_below_100_frames():
 def test_identity_gives_zero():
     T = _curvy()
     m = evaluate_trajectory(T_to_pose7(T), T_to_pose7(T), scale=False)
-    for k in ("ate_m", "rpe_trans_m", "rpe_rot_deg", "rpe1_trans_m", "rpe1_rot_deg", "kitti_trans_pct",
-              "kitti_rot_deg_per_m"):
+    for k in (
+        "ate_m",
+        "rpe_trans_m",
+        "rpe_rot_deg",
+        "rpe1_trans_m",
+        "rpe1_rot_deg",
+        "kitti_trans_pct",
+        "kitti_rot_deg_per_m",
+    ):
         assert getattr(m, k) == pytest.approx(0.0, abs=1e-6), k
 
 
@@ -257,9 +264,12 @@ def test_rpe1_equals_evo_rpe_delta1():
         rpe.process_data((_evo_traj(a), _evo_traj(b)))
         return rpe.get_statistic(metrics.StatisticsType.mean)
 
-    assert ours.rpe1_rot_deg == pytest.approx(evo_mean(metrics.PoseRelation.rotation_angle_deg, gt, est), rel=1e-6)
+    assert ours.rpe1_rot_deg == pytest.approx(
+        evo_mean(metrics.PoseRelation.rotation_angle_deg, gt, est), rel=1e-6
+    )
     assert ours.rpe1_trans_m == pytest.approx(
-        evo_mean(metrics.PoseRelation.translation_part, gt[::-1], est[::-1]), rel=1e-9)
+        evo_mean(metrics.PoseRelation.translation_part, gt[::-1], est[::-1]), rel=1e-9
+    )
 
 
 # -- input errors ----------------------------------------------------------------------------------
@@ -294,12 +304,28 @@ def test_errors_name_file_and_line(tmp_path):
 def test_cli_eval_json(eval_sample, capsys):
     from forestbench.cli import main
 
-    rc = main(["vo", "eval", str(eval_sample / "pose_gt.txt"), str(eval_sample / "pose_est.txt"),
-               "--scale", "--json"])
+    rc = main(
+        [
+            "vo",
+            "eval",
+            str(eval_sample / "pose_gt.txt"),
+            str(eval_sample / "pose_est.txt"),
+            "--scale",
+            "--json",
+        ]
+    )
     assert rc == 0
     d = json.loads(capsys.readouterr().out)
-    for k in ("ate_m", "rpe_trans_m", "rpe_rot_deg", "rpe1_trans_m", "rpe1_rot_deg", "kitti_trans_pct",
-              "kitti_rot_deg_per_m", "scale"):
+    for k in (
+        "ate_m",
+        "rpe_trans_m",
+        "rpe_rot_deg",
+        "rpe1_trans_m",
+        "rpe1_rot_deg",
+        "kitti_trans_pct",
+        "kitti_rot_deg_per_m",
+        "scale",
+    ):
         assert k in d
     assert d["ate_m"] == pytest.approx(0.834498, abs=1e-6)
     assert d["kitti_trans_pct"] == pytest.approx(5.71032, abs=1e-5)

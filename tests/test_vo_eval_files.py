@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from forestbench.cli import main
-from forestbench.conventions import R_to_quat_xyzw
+from forestbench.core.conventions import R_to_quat_xyzw
 from forestbench.metrics.trajectory import drop_repeated_times, evaluate_files, read_timed_pose_file
 
 T0 = 1311868216.0  # fr2_desk's clock: 10 digits before the point, 4 after in the files
@@ -64,7 +64,10 @@ def _evo_ape_rmse(gt, est) -> float:
     from evo.core import metrics, sync
     from evo.tools import file_interface
 
-    ref, e = file_interface.read_tum_trajectory_file(str(gt)), file_interface.read_tum_trajectory_file(str(est))
+    ref, e = (
+        file_interface.read_tum_trajectory_file(str(gt)),
+        file_interface.read_tum_trajectory_file(str(est)),
+    )
     ref, e = sync.associate_trajectories(ref, e, max_diff=0.01)
     e.align(ref, correct_scale=False)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
@@ -112,8 +115,12 @@ def test_cli_warns_once_on_stderr(files, tmp_path):
     from conftest import REPO
 
     gt, est, _ = files
-    out = subprocess.run([sys.executable, "-m", "forestbench", "vo", "eval", str(gt), str(est), "--json"], cwd=REPO,
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "forestbench", "vo", "eval", str(gt), str(est), "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0, out.stderr
     assert [line for line in out.stderr.splitlines() if "repeat" in line] == [out.stderr.strip()]
     json.loads(out.stdout)

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from forestbench.conventions import T_to_pose7, pose7_to_T
+from forestbench.core.conventions import T_to_pose7, pose7_to_T
 from forestbench.metrics.trajectory import evaluate_trajectory
 from forestbench.vo import plots
 
@@ -43,7 +43,7 @@ def test_aligned_estimate_lies_on_the_ground_truth_and_its_rmse_is_the_ate(scale
     est = _moved(gt, scale=0.5 if scale else 1.0)
     pair = plots.align_onto_ground_truth(gt, est, scale)
     m = evaluate_trajectory(gt, est, scale=scale)
-    assert float(np.sqrt(np.mean(pair.ape_m ** 2))) == pytest.approx(m.ate_m, rel=1e-9)
+    assert float(np.sqrt(np.mean(pair.ape_m**2))) == pytest.approx(m.ate_m, rel=1e-9)
     np.testing.assert_allclose(np.linalg.norm(pair.est_xyz - pair.gt_xyz, axis=1), pair.ape_m, atol=1e-9)
     assert pair.ape_m.max() < 0.5  # noise of 0.05 m per axis; unaligned it is metres off
     assert np.linalg.norm(est[:, :3] - gt[:, :3], axis=1).mean() > 5.0
@@ -77,8 +77,22 @@ def test_vo_eval_plot_and_export_tum_are_read_by_evo_with_the_same_ape(tmp_path,
     est_file = _tum(tmp_path / "est.txt", np.r_[t + 0.004, t[-1] + 0.1], np.vstack([est, est[-1:]]))
     fig = tmp_path / "figs" / "traj.png"
     out = tmp_path / "tum"
-    assert main(["vo", "eval", str(gt_file), str(est_file), "--json", "--plot", str(fig),
-                 "--export-tum", str(out)]) == 0
+    assert (
+        main(
+            [
+                "vo",
+                "eval",
+                str(gt_file),
+                str(est_file),
+                "--json",
+                "--plot",
+                str(fig),
+                "--export-tum",
+                str(out),
+            ]
+        )
+        == 0
+    )
     captured = capsys.readouterr()
     ours = json.loads(captured.out)  # --json keeps stdout one object; the file messages go to stderr
     assert "groundtruth.txt" in captured.err and str(fig) in captured.err
@@ -103,8 +117,21 @@ def test_vo_eval_export_of_untimed_files_uses_ten_hertz(tmp_path):
     np.savetxt(tmp_path / "gt.txt", gt)
     np.savetxt(tmp_path / "est.txt", _moved(gt))
     svg = tmp_path / "traj.svg"
-    assert main(["vo", "eval", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"), "--export-tum",
-                 str(tmp_path / "x"), "--plot", str(svg)]) == 0
+    assert (
+        main(
+            [
+                "vo",
+                "eval",
+                str(tmp_path / "gt.txt"),
+                str(tmp_path / "est.txt"),
+                "--export-tum",
+                str(tmp_path / "x"),
+                "--plot",
+                str(svg),
+            ]
+        )
+        == 0
+    )
     est = file_interface.read_tum_trajectory_file(str(tmp_path / "x" / "estimate.txt"))
     np.testing.assert_allclose(est.timestamps, np.arange(40) / 10.0)
-    assert svg.read_text().count("<g id=\"axes_") >= 3  # two panels and the colour bar
+    assert svg.read_text().count('<g id="axes_') >= 3  # two panels and the colour bar

@@ -18,9 +18,11 @@ import logging
 import signal
 import sys
 
-from .. import __version__, stopping
+from forestbench.core.errors import ForestbenchError
+
+from .. import __version__
 from ..baselines.weights import resolve_weights_dir
-from ..errors import ForestbenchError
+from ..core import stopping
 
 # Command groups in the order --help lists them.
 GROUPS = ("data", "baselines", "weights", "run", "leaderboard", "vo", "train", "demo")
@@ -74,8 +76,11 @@ class OwnInfoOnly(logging.Filter):
     count, evo's "Trajectory saved") are not the user's business; --verbose shows everything."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return record.levelno >= logging.WARNING or record.name == "forestbench" or record.name.startswith(
-            "forestbench.")
+        return (
+            record.levelno >= logging.WARNING
+            or record.name == "forestbench"
+            or record.name.startswith("forestbench.")
+        )
 
 
 def configure_logging(verbose: bool = False, quiet: bool = False) -> None:
@@ -107,8 +112,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as exc:
         stopped = exc if isinstance(exc, stopping.Stopped) else stopping.Stopped(signal.SIGINT)
         after = f" after storing {stopped.where}" if stopped.where else ""
-        print(f"forestbench: stopped by {signal.Signals(stopped.signum).name}{after}; every stored cache item and "
-              f"written table is kept; run the same command again to resume", file=sys.stderr)
+        print(
+            f"forestbench: stopped by {signal.Signals(stopped.signum).name}{after}; every stored cache item and "
+            f"written table is kept; run the same command again to resume",
+            file=sys.stderr,
+        )
         return stopped.exit_code
     return int(rc or 0)
 

@@ -10,7 +10,7 @@ import argparse
 from forestbench.baselines import REGISTRY
 from forestbench.baselines.catalog import BASELINES, spec
 from forestbench.baselines.weights import find_weight, resolve_weights_dir
-from forestbench.errors import WeightsError
+from forestbench.core.errors import WeightsError
 
 _EPILOG = """\
 A baseline is "ready" when every weight file its default config loads is found in the weights
@@ -25,14 +25,20 @@ hand from the page `forestbench weights list` prints. Examples:
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "baselines", help="list baselines: kind, weights, presence, licence, GPU need",
+        "baselines",
+        help="list baselines: kind, weights, presence, licence, GPU need",
         description="List every baseline with its kind, the weight files it needs, whether they are "
-                    "present, its licence and whether it needs a GPU.",
-        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+        "present, its licence and whether it needs a GPU.",
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
-    p.add_argument("--weights-dir", default=None, metavar="DIR",
-                   help="folder holding weight files (searched recursively); must exist")
+    p.add_argument(
+        "--weights-dir",
+        default=None,
+        metavar="DIR",
+        help="folder holding weight files (searched recursively); must exist",
+    )
     p.set_defaults(func=run)
 
 
@@ -48,18 +54,26 @@ def describe_all(weights_dir=None) -> list[dict]:
                 path = str(find_weight(spec(name), weights_dir))
             except WeightsError:
                 path = None
-            files.append({"file": name, "present": path is not None, "path": path,
-                          "default": name in info.default_weights})
+            files.append(
+                {
+                    "file": name,
+                    "present": path is not None,
+                    "path": path,
+                    "default": name in info.default_weights,
+                }
+            )
         present = {f["file"] for f in files if f["present"]}
-        rows.append({
-            "name": entry.name,
-            "summary": entry.summary,
-            "kind": info.kind if info else None,
-            "licence": info.licence if info else None,
-            "needs_gpu": info.needs_gpu if info else None,
-            "weights": files,
-            "ready": None if info is None else all(f in present for f in info.default_weights),
-        })
+        rows.append(
+            {
+                "name": entry.name,
+                "summary": entry.summary,
+                "kind": info.kind if info else None,
+                "licence": info.licence if info else None,
+                "needs_gpu": info.needs_gpu if info else None,
+                "weights": files,
+                "ready": None if info is None else all(f in present for f in info.default_weights),
+            }
+        )
     return rows
 
 

@@ -22,74 +22,134 @@ records its absolute source root. See docs/datasets.md.
 
 
 def register(sub) -> None:
-    p = sub.add_parser("data", help="build, inspect and synthesise pair sets",
-                       description="Build pair sets from TartanAir / FinnForest, inspect them, or render a "
-                                   "synthetic forest in TartanAir layout.")
+    p = sub.add_parser(
+        "data",
+        help="build, inspect and synthesise pair sets",
+        description="Build pair sets from TartanAir / FinnForest, inspect them, or render a "
+        "synthetic forest in TartanAir layout.",
+    )
     dsub = p.add_subparsers(dest="data_command", metavar="DATA_COMMAND")
     dsub.required = True
 
-    b = dsub.add_parser("build", help="build a pair set from a dataset folder", epilog=_BUILD_EPILOG,
-                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    b = dsub.add_parser(
+        "build",
+        help="build a pair set from a dataset folder",
+        epilog=_BUILD_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     bsub = b.add_subparsers(dest="dataset", metavar="DATASET")
     bsub.required = True
 
-    t = bsub.add_parser("tartanair", help="TartanAir v1 (or a synthetic forest in its layout)",
-                        epilog=_BUILD_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
-                        description="ROOT is a TartanAir tree (ROOT/ENV/Easy|Hard/Pxxx or ROOT/ENV/ENV/...) "
-                                    "or a single trajectory folder.")
+    t = bsub.add_parser(
+        "tartanair",
+        help="TartanAir v1 (or a synthetic forest in its layout)",
+        epilog=_BUILD_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="ROOT is a TartanAir tree (ROOT/ENV/Easy|Hard/Pxxx or ROOT/ENV/ENV/...) "
+        "or a single trajectory folder.",
+    )
     t.add_argument("root", metavar="ROOT", help="dataset root or one trajectory folder")
     t.add_argument("--out", required=True, metavar="FILE.h5", help="pair-set file to write")
-    t.add_argument("--scene", action="append", metavar="ENV[/Easy|Hard[/Pxxx]]",
-                   help="keep only these environments / levels / trajectories (repeatable)")
-    t.add_argument("--camera", choices=("left", "right"), default="left",
-                   help="which camera's images, depth and poses (default left; left sets record the right "
-                        "image for stereo inputs)")
+    t.add_argument(
+        "--scene",
+        action="append",
+        metavar="ENV[/Easy|Hard[/Pxxx]]",
+        help="keep only these environments / levels / trajectories (repeatable)",
+    )
+    t.add_argument(
+        "--camera",
+        choices=("left", "right"),
+        default="left",
+        help="which camera's images, depth and poses (default left; left sets record the right "
+        "image for stereo inputs)",
+    )
     _pair_args(t)
-    t.add_argument("--min-overlap", type=float, default=None, metavar="X",
-                   help="drop pairs whose covisible fraction of frame-0 pixels is below X (0..1)")
-    t.add_argument("--depth-dtype", choices=("float16", "float32"), default="float16",
-                   help="stored depth precision (float16: ~0.05%% relative error, half the size)")
+    t.add_argument(
+        "--min-overlap",
+        type=float,
+        default=None,
+        metavar="X",
+        help="drop pairs whose covisible fraction of frame-0 pixels is below X (0..1)",
+    )
+    t.add_argument(
+        "--depth-dtype",
+        choices=("float16", "float32"),
+        default="float16",
+        help="stored depth precision (float16: ~0.05%% relative error, half the size)",
+    )
     t.add_argument("--overwrite", action="store_true", help="replace FILE.h5 if it exists")
     t.set_defaults(func=_build_tartanair)
 
-    f = bsub.add_parser("finnforest", help="FinnForest rectified stereo sequences (no depth)",
-                        epilog=_BUILD_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
-                        description="ROOT holds sequence folders (S01_13Hz, ...) or is one of them.")
+    f = bsub.add_parser(
+        "finnforest",
+        help="FinnForest rectified stereo sequences (no depth)",
+        epilog=_BUILD_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="ROOT holds sequence folders (S01_13Hz, ...) or is one of them.",
+    )
     f.add_argument("root", metavar="ROOT", help="FinnForest root or one sequence folder")
     f.add_argument("--out", required=True, metavar="FILE.h5", help="pair-set file to write")
-    f.add_argument("--sequence", action="append", metavar="S01_13Hz",
-                   help="keep only these sequences (repeatable)")
+    f.add_argument(
+        "--sequence", action="append", metavar="S01_13Hz", help="keep only these sequences (repeatable)"
+    )
     f.add_argument("--camera", choices=("left", "right"), default="left", help="cam2 (left) or cam3 (right)")
     _pair_args(f)
     f.add_argument("--overwrite", action="store_true", help="replace FILE.h5 if it exists")
     f.set_defaults(func=_build_finnforest)
 
-    i = dsub.add_parser("info", help="summarise a pair-set file",
-                        description="Print dataset, frames, pairs, schema version, config hash and source root.")
+    i = dsub.add_parser(
+        "info",
+        help="summarise a pair-set file",
+        description="Print dataset, frames, pairs, schema version, config hash and source root.",
+    )
     i.add_argument("file", metavar="FILE.h5")
     i.add_argument("--json", action="store_true", help="print the full summary (and build config) as JSON")
     i.add_argument("--verify", action="store_true", help="also check every image's sha1 (reads all images)")
-    i.add_argument("--colour-cost", type=int, nargs="?", const=20, default=0, metavar="N",
-                   help="measure the share of geometrically exact positives the colour filter removes, on N "
-                        "pairs with gap <= 3 (default 20; Shi-Tomasi corners; needs depth)")
-    i.add_argument("--colour-th", type=float, default=10.0, metavar="T",
-                   help="colour threshold of --colour-cost (RGB 0-255 Euclidean; default 10, the paper's)")
+    i.add_argument(
+        "--colour-cost",
+        type=int,
+        nargs="?",
+        const=20,
+        default=0,
+        metavar="N",
+        help="measure the share of geometrically exact positives the colour filter removes, on N "
+        "pairs with gap <= 3 (default 20; Shi-Tomasi corners; needs depth)",
+    )
+    i.add_argument(
+        "--colour-th",
+        type=float,
+        default=10.0,
+        metavar="T",
+        help="colour threshold of --colour-cost (RGB 0-255 Euclidean; default 10, the paper's)",
+    )
     i.set_defaults(func=_info)
 
-    s = dsub.add_parser("synth", help="render a synthetic forest in TartanAir v1 layout",
-                        description="Writes OUT/ENV/Easy|Hard/Pxxx/{image_left,depth_left,pose_left.txt}; "
-                                    "deterministic for a seed. Build its pair set with `data build tartanair OUT`.")
+    s = dsub.add_parser(
+        "synth",
+        help="render a synthetic forest in TartanAir v1 layout",
+        description="Writes OUT/ENV/Easy|Hard/Pxxx/{image_left,depth_left,pose_left.txt}; "
+        "deterministic for a seed. Build its pair set with `data build tartanair OUT`.",
+    )
     s.add_argument("out", metavar="OUT", help="output dataset root")
     s.add_argument("--sequences", type=int, default=1, metavar="N", help="number of trajectories (default 1)")
     s.add_argument("--frames", type=int, default=30, metavar="F", help="frames per trajectory (default 30)")
     s.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
-    s.add_argument("--dynamic", action="store_true",
-                   help="'Hard' level: add falling leaves that do not follow the static depth")
-    s.add_argument("--preset", choices=("easy", "hard"), default=None,
-                   help="difficulty preset (docs/synthetic.md): easy = the plain generator in Easy/; hard = "
-                        "fast motion, blur, light changes, haze, wind, low-texture ground, repetitive trunks "
-                        "and falling leaves in Hard/ (default: no preset, --dynamic picks the level)")
-    s.add_argument("--stereo", action="store_true", help="also render the right camera (image_right, pose_right)")
+    s.add_argument(
+        "--dynamic",
+        action="store_true",
+        help="'Hard' level: add falling leaves that do not follow the static depth",
+    )
+    s.add_argument(
+        "--preset",
+        choices=("easy", "hard"),
+        default=None,
+        help="difficulty preset (docs/synthetic.md): easy = the plain generator in Easy/; hard = "
+        "fast motion, blur, light changes, haze, wind, low-texture ground, repetitive trunks "
+        "and falling leaves in Hard/ (default: no preset, --dynamic picks the level)",
+    )
+    s.add_argument(
+        "--stereo", action="store_true", help="also render the right camera (image_right, pose_right)"
+    )
     s.add_argument("--width", type=int, default=640, metavar="W", help="image width (default 640)")
     s.add_argument("--height", type=int, default=480, metavar="H", help="image height (default 480)")
     s.add_argument("--overwrite", action="store_true", help="replace existing trajectories in OUT")
@@ -98,27 +158,44 @@ def register(sub) -> None:
 
 def _pair_args(p) -> None:
     p.add_argument("--stride", type=int, default=1, metavar="K", help="pair frames (i, i+K) (default 1)")
-    p.add_argument("--max-gap", type=int, default=None, metavar="G",
-                   help="also pair every gap K, 2K, ... up to G frames")
+    p.add_argument(
+        "--max-gap", type=int, default=None, metavar="G", help="also pair every gap K, 2K, ... up to G frames"
+    )
 
 
 def _build_tartanair(args) -> int:
-    out = build_tartanair_pairset(args.root, args.out, scenes=args.scene, camera=args.camera, stride=args.stride,
-                                  max_gap=args.max_gap, min_overlap=args.min_overlap,
-                                  depth_dtype=args.depth_dtype, overwrite=args.overwrite,
-                                  progress=not getattr(args, "quiet", False))
+    out = build_tartanair_pairset(
+        args.root,
+        args.out,
+        scenes=args.scene,
+        camera=args.camera,
+        stride=args.stride,
+        max_gap=args.max_gap,
+        min_overlap=args.min_overlap,
+        depth_dtype=args.depth_dtype,
+        overwrite=args.overwrite,
+        progress=not getattr(args, "quiet", False),
+    )
     return _print_summary(out)
 
 
 def _build_finnforest(args) -> int:
-    out = build_finnforest_pairset(args.root, args.out, sequences=args.sequence, camera=args.camera,
-                                   stride=args.stride, max_gap=args.max_gap, overwrite=args.overwrite,
-                                   progress=not getattr(args, "quiet", False))
+    out = build_finnforest_pairset(
+        args.root,
+        args.out,
+        sequences=args.sequence,
+        camera=args.camera,
+        stride=args.stride,
+        max_gap=args.max_gap,
+        overwrite=args.overwrite,
+        progress=not getattr(args, "quiet", False),
+    )
     return _print_summary(out)
 
 
-def _print_summary(path, as_json: bool = False, verify: bool = False, colour_cost: int = 0,
-                   colour_th: float = 10.0) -> int:
+def _print_summary(
+    path, as_json: bool = False, verify: bool = False, colour_cost: int = 0, colour_th: float = 10.0
+) -> int:
     with PairSet.open(path) as ps:
         if verify:
             ps.verify(progress=True)
@@ -133,7 +210,10 @@ def _print_summary(path, as_json: bool = False, verify: bool = False, colour_cos
     print(f"dataset         {info['dataset']}")
     print(f"frames          {info['frames']}")
     print(f"pairs           {info['pairs']} (gaps {info['gaps']}, mean overlap {ov})")
-    print(f"groups          {len(info['groups'])}: " + ", ".join(f"{g} ({n})" for g, n in info["groups"].items()))
+    print(
+        f"groups          {len(info['groups'])}: "
+        + ", ".join(f"{g} ({n})" for g, n in info["groups"].items())
+    )
     print(f"depth           {info['depth_dtype'] or 'none'}   stereo: {'yes' if info['stereo'] else 'no'}")
     print(f"schema_version  {info['schema_version']}")
     print(f"config_hash     {info['config_hash']}")
@@ -142,22 +222,39 @@ def _print_summary(path, as_json: bool = False, verify: bool = False, colour_cos
         print("sha1            all images verified")
     cc = info.get("colour_filter_cost")
     if cc:
-        print(f"colour filter   removes {100 * cc['fraction']:.1f} % of {cc['positives']} geometric positives "
-              f"(threshold {cc['colour_th']:g}, {cc['pairs']} pairs with gap <= {cc['max_gap']}, Shi-Tomasi corners)")
+        print(
+            f"colour filter   removes {100 * cc['fraction']:.1f} % of {cc['positives']} geometric positives "
+            f"(threshold {cc['colour_th']:g}, {cc['pairs']} pairs with gap <= {cc['max_gap']}, Shi-Tomasi corners)"
+        )
     elif colour_cost:
         print("colour filter   n/a (no depth)")
     return 0
 
 
 def _info(args) -> int:
-    return _print_summary(args.file, as_json=args.json, verify=args.verify,
-                          colour_cost=getattr(args, "colour_cost", 0), colour_th=getattr(args, "colour_th", 10.0))
+    return _print_summary(
+        args.file,
+        as_json=args.json,
+        verify=args.verify,
+        colour_cost=getattr(args, "colour_cost", 0),
+        colour_th=getattr(args, "colour_th", 10.0),
+    )
 
 
 def _synth(args) -> int:
-    paths = generate(args.out, sequences=args.sequences, frames=args.frames, seed=args.seed, dynamic=args.dynamic,
-                     stereo=args.stereo, width=args.width, height=args.height, overwrite=args.overwrite,
-                     progress=not getattr(args, "quiet", False), preset=args.preset)
+    paths = generate(
+        args.out,
+        sequences=args.sequences,
+        frames=args.frames,
+        seed=args.seed,
+        dynamic=args.dynamic,
+        stereo=args.stereo,
+        width=args.width,
+        height=args.height,
+        overwrite=args.overwrite,
+        progress=not getattr(args, "quiet", False),
+        preset=args.preset,
+    )
     for p in paths:
         print(p)
     return 0

@@ -26,18 +26,37 @@ is read unchanged from the Parquet tables.
 
 
 def register(sub) -> None:
-    p = sub.add_parser("leaderboard", help="build the leaderboard site (Markdown, HTML, plots) from results",
-                       description="Publish benchmark results as a leaderboard.")
+    p = sub.add_parser(
+        "leaderboard",
+        help="build the leaderboard site (Markdown, HTML, plots) from results",
+        description="Publish benchmark results as a leaderboard.",
+    )
     lsub = p.add_subparsers(dest="action", metavar="ACTION")
     lsub.required = True
-    b = lsub.add_parser("build", help="build leaderboard.md, index.html and plots from RESULTS_DIR...",
-                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
-    b.add_argument("results_dirs", nargs="+", metavar="RESULTS_DIR",
-                   help="results folder(s) with *.parquet tables (and plots/*.png)")
-    b.add_argument("--out", required=True, metavar="SITE_DIR",
-                   help="site folder to write (new, empty, or made by an earlier build; rebuilt in full)")
-    b.add_argument("--no-reported", dest="reported", action="store_false",
-                   help="leave out the rows reported in the paper")
+    b = lsub.add_parser(
+        "build",
+        help="build leaderboard.md, index.html and plots from RESULTS_DIR...",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    b.add_argument(
+        "results_dirs",
+        nargs="+",
+        metavar="RESULTS_DIR",
+        help="results folder(s) with *.parquet tables (and plots/*.png)",
+    )
+    b.add_argument(
+        "--out",
+        required=True,
+        metavar="SITE_DIR",
+        help="site folder to write (new, empty, or made by an earlier build; rebuilt in full)",
+    )
+    b.add_argument(
+        "--no-reported",
+        dest="reported",
+        action="store_false",
+        help="leave out the rows reported in the paper",
+    )
     b.set_defaults(func=_build)
 
 

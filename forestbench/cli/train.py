@@ -8,46 +8,74 @@ from __future__ import annotations
 
 import importlib
 
-from forestbench.registry import parse_set_args
+from forestbench.core.registry import parse_set_args
 
 #: model -> (module with load_config, module with train) under forestbench.train
-TRAINERS = {"forestvo": ("forestvo.config", "forestvo.task"), "forestglue": ("forestglue.config", "forestglue.task"),
-            "forestglue-refine": ("forestglue.refine", "forestglue.refine")}
+TRAINERS = {
+    "forestvo": ("forestvo.config", "forestvo.task"),
+    "forestglue": ("forestglue.config", "forestglue.task"),
+    "forestglue-refine": ("forestglue.refine", "forestglue.refine"),
+}
 INITS = ("random", "official", "checkpoint", "scratch")
 
 
 def register(sub) -> None:
-    p = sub.add_parser("train", help="train ForestVO's pose transformer or a ForestGlue matcher",
-                       description="Train a model from a TOML config; --set key=value overrides config keys. "
-                                   "Every run writes config.json, train.log, metrics.csv/.parquet, last.pt, "
-                                   "best.pt and resume.pt into --out. Under `torchrun --nproc-per-node N` the N "
-                                   "processes train together (DistributedDataParallel; docs/training.md).")
+    p = sub.add_parser(
+        "train",
+        help="train ForestVO's pose transformer or a ForestGlue matcher",
+        description="Train a model from a TOML config; --set key=value overrides config keys. "
+        "Every run writes config.json, train.log, metrics.csv/.parquet, last.pt, "
+        "best.pt and resume.pt into --out. Under `torchrun --nproc-per-node N` the N "
+        "processes train together (DistributedDataParallel; docs/training.md).",
+    )
     tsub = p.add_subparsers(dest="model", metavar="MODEL")
     tsub.required = True
     for model in TRAINERS:
-        tp = tsub.add_parser(model, help="refine a pretrained matcher on depth-supervised pose pairs "
-                                          "(configs/train/forestglue_refine.toml)" if model == "forestglue-refine"
-                             else f"train {model}")
+        tp = tsub.add_parser(
+            model,
+            help="refine a pretrained matcher on depth-supervised pose pairs "
+            "(configs/train/forestglue_refine.toml)"
+            if model == "forestglue-refine"
+            else f"train {model}",
+        )
         tp.add_argument("--config", required=True, help="TOML config file (see configs/train/)")
-        tp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config key (dotted keys for nested tables); repeatable")
+        tp.add_argument(
+            "--set",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help="override a config key (dotted keys for nested tables); repeatable",
+        )
         tp.add_argument("--out", help="output folder (default: train.out of the config)")
         mode = tp.add_mutually_exclusive_group()
-        mode.add_argument("--resume", action="store_true",
-                          help="continue the run in --out from its resume.pt (a new run when there is none)")
-        mode.add_argument("--overwrite", action="store_true",
-                          help="start afresh in an --out that already holds a run (its checkpoints and metrics "
-                               "are replaced; cached features and training sets of the same config are reused)")
+        mode.add_argument(
+            "--resume",
+            action="store_true",
+            help="continue the run in --out from its resume.pt (a new run when there is none)",
+        )
+        mode.add_argument(
+            "--overwrite",
+            action="store_true",
+            help="start afresh in an --out that already holds a run (its checkpoints and metrics "
+            "are replaced; cached features and training sets of the same config are reused)",
+        )
         tp.add_argument("--device", default=None, help="cpu or cuda (default: train.device of the config)")
         if model.startswith("forestglue"):
-            tp.add_argument("--init", choices=INITS, default=None,
-                            help="train.init: 'official' refines the official LightGlue file of the extractor "
-                                 "(superpoint_lightglue.pth / aliked_lightglue.pth, or superglue_outdoor.pth) "
-                                 "found in the weights folder (default: from config)")
+            tp.add_argument(
+                "--init",
+                choices=INITS,
+                default=None,
+                help="train.init: 'official' refines the official LightGlue file of the extractor "
+                "(superpoint_lightglue.pth / aliked_lightglue.pth, or superglue_outdoor.pth) "
+                "found in the weights folder (default: from config)",
+            )
         if model == "forestglue":
-            tp.add_argument("--eval", action="store_true",
-                            help="after training, evaluate best.pt on the held-out pairs of the config's "
-                                 "[evaluation] table against its controls; writes best.eval.parquet beside it")
+            tp.add_argument(
+                "--eval",
+                action="store_true",
+                help="after training, evaluate best.pt on the held-out pairs of the config's "
+                "[evaluation] table against its controls; writes best.eval.parquet beside it",
+            )
         tp.set_defaults(func=_run)
 
 
@@ -66,7 +94,8 @@ def _run(args) -> int:
     dist = ddp.init_from_env(conf["train"]["device"])
     try:
         res = importlib.import_module(f"forestbench.train.{task_module}").train(
-            conf, out, resume=args.resume, overwrite=args.overwrite)
+            conf, out, resume=args.resume, overwrite=args.overwrite
+        )
     finally:
         ddp.shutdown()
     if not dist.is_main:  # under torchrun only rank 0 reports and evaluates
@@ -83,10 +112,15 @@ def _report(res: dict, conf: dict) -> None:
         return
     last = res["metrics"].iloc[-1].to_dict() if len(res["metrics"]) else {}
     print(f"best checkpoint: {res['best']} ({conf['train']['best_metric']}={res['best_value']})")
-    print(f"last checkpoint: {res['last']} (epoch {int(last.get('epoch', -1))}, step {int(last.get('step', 0))}"
-          f", {last.get('time_s', float('nan')):.1f} s of training)")
-    vals = [f"{k}={v:.4g}" for k, v in last.items() if k.startswith(("val_", "constant_motion_"))
-            and isinstance(v, float)]
+    print(
+        f"last checkpoint: {res['last']} (epoch {int(last.get('epoch', -1))}, step {int(last.get('step', 0))}"
+        f", {last.get('time_s', float('nan')):.1f} s of training)"
+    )
+    vals = [
+        f"{k}={v:.4g}"
+        for k, v in last.items()
+        if k.startswith(("val_", "constant_motion_")) and isinstance(v, float)
+    ]
     if vals:
         print("last validation: " + ", ".join(vals))
 

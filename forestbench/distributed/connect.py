@@ -14,16 +14,20 @@ import socket
 import threading
 import time
 
-from ..errors import ConfigError
+from forestbench.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
 #: HOST:PORT with a host name or IPv4 address (IPv6 addresses are not accepted).
 _HOST_PORT = re.compile(r"(?P<host>[A-Za-z0-9](?:[A-Za-z0-9_.-]*[A-Za-z0-9])?):(?P<port>[0-9]{1,5})")
-_CHECKS = ("check the address, that `ray start --head --port {port}` runs on {host} and that this node reaches it "
-           "(the ports of docs/distributed.md open between the nodes)")
-_TOKEN_HINT = ("the cluster uses token authentication: set RAY_AUTH_MODE=token (and the same token: "
-               "~/.ray/auth_token, RAY_AUTH_TOKEN_PATH or RAY_AUTH_TOKEN) for the driver and on every node")
+_CHECKS = (
+    "check the address, that `ray start --head --port {port}` runs on {host} and that this node reaches it "
+    "(the ports of docs/distributed.md open between the nodes)"
+)
+_TOKEN_HINT = (
+    "the cluster uses token authentication: set RAY_AUTH_MODE=token (and the same token: "
+    "~/.ray/auth_token, RAY_AUTH_TOKEN_PATH or RAY_AUTH_TOKEN) for the driver and on every node"
+)
 
 
 class ClusterError(ConfigError):
@@ -39,13 +43,17 @@ def check_address(address: str, what: str = "--address") -> tuple[str, int] | No
     if address in ("local", "auto"):
         return None
     if address.startswith("ray://"):
-        raise ClusterError(f"{what} {address}: Ray Client (ray://) is not supported; run forestbench on a node "
-                           f"of the cluster with --address HEAD_HOST:PORT (the head's GCS port, 6379 by default) "
-                           f"or auto")
+        raise ClusterError(
+            f"{what} {address}: Ray Client (ray://) is not supported; run forestbench on a node "
+            f"of the cluster with --address HEAD_HOST:PORT (the head's GCS port, 6379 by default) "
+            f"or auto"
+        )
     m = _HOST_PORT.fullmatch(address)
     if m is None or not 1 <= int(m["port"]) <= 65535:
-        raise ClusterError(f"{what} {address!r}: expected local, auto or HOST:PORT (a host name or IPv4 address "
-                           f"and the port of `ray start --head --port`, e.g. 10.0.0.1:6379)")
+        raise ClusterError(
+            f"{what} {address!r}: expected local, auto or HOST:PORT (a host name or IPv4 address "
+            f"and the port of `ray start --head --port`, e.g. 10.0.0.1:6379)"
+        )
     return m["host"], int(m["port"])
 
 
@@ -63,9 +71,11 @@ def resolve_auto() -> str:
     try:
         return get_ray_address_from_environment("auto", None)
     except ConnectionError:
-        raise ClusterError("--address auto: no Ray cluster found: $RAY_ADDRESS is unset and no `ray start` on "
-                           "this node recorded one in Ray's default temp dir ($RAY_TMPDIR/ray, else /tmp/ray; "
-                           "`ray start --temp-dir` elsewhere is not found); pass --address HEAD_HOST:PORT") from None
+        raise ClusterError(
+            "--address auto: no Ray cluster found: $RAY_ADDRESS is unset and no `ray start` on "
+            "this node recorded one in Ray's default temp dir ($RAY_TMPDIR/ray, else /tmp/ray; "
+            "`ray start --temp-dir` elsewhere is not found); pass --address HEAD_HOST:PORT"
+        ) from None
 
 
 def _checks(address: str) -> str:
@@ -78,13 +88,17 @@ def wait_for_port(address: str, host: str, port: int, deadline: float, timeout_s
     logged = False
     while True:
         try:
-            socket.create_connection((host, port), timeout=max(0.1, min(5.0, deadline - time.monotonic()))).close()
+            socket.create_connection(
+                (host, port), timeout=max(0.1, min(5.0, deadline - time.monotonic()))
+            ).close()
             return
         except OSError as exc:
             reason = exc.strerror or type(exc).__name__
         if time.monotonic() >= deadline:
-            raise ClusterError(f"no Ray head answers at {address} ({reason}) within {timeout_s:g} s "
-                               f"(--connect-timeout); {_checks(address)}")
+            raise ClusterError(
+                f"no Ray head answers at {address} ({reason}) within {timeout_s:g} s "
+                f"(--connect-timeout); {_checks(address)}"
+            )
         if not logged:  # debug: the failure is one line
             log.debug("waiting for the Ray head at %s (%s; up to --connect-timeout)", address, reason)
             logged = True
@@ -108,14 +122,20 @@ def ask_head(address: str, deadline: float, timeout_s: float) -> None:
     thread.start()
     thread.join(max(0.0, deadline - time.monotonic()))
     if thread.is_alive():
-        raise ClusterError(f"{address} accepts connections but no Ray head answered within {timeout_s:g} s "
-                           f"(--connect-timeout); {_checks(address)}")
+        raise ClusterError(
+            f"{address} accepts connections but no Ray head answered within {timeout_s:g} s "
+            f"(--connect-timeout); {_checks(address)}"
+        )
     error = box.get("error")
     if isinstance(error, AuthenticationError) or "InvalidAuthToken" in str(error or ""):
-        raise ClusterError(f"the Ray head at {address} refused this driver's token (InvalidAuthToken): {_TOKEN_HINT}")
+        raise ClusterError(
+            f"the Ray head at {address} refused this driver's token (InvalidAuthToken): {_TOKEN_HINT}"
+        )
     if error is not None:
-        raise ClusterError(f"cannot join the Ray cluster at {address} ({type(error).__name__}: "
-                           f"{str(error).splitlines()[0] if str(error) else ''}); {_checks(address)}")
+        raise ClusterError(
+            f"cannot join the Ray cluster at {address} ({type(error).__name__}: "
+            f"{str(error).splitlines()[0] if str(error) else ''}); {_checks(address)}"
+        )
 
 
 def wait_for_nodes(ray, address: str, nodes: int, deadline: float, timeout_s: float) -> int:
@@ -125,10 +145,12 @@ def wait_for_nodes(ray, address: str, nodes: int, deadline: float, timeout_s: fl
         if alive >= nodes:
             return alive
         if time.monotonic() >= deadline:
-            raise ClusterError(f"{alive} of the {nodes} nodes of --wait-nodes joined the Ray cluster at {address} "
-                               f"within {timeout_s:g} s (--connect-timeout); check `ray start --address {address}` "
-                               f"on the others "
-                               f"(its log, RAY_AUTH_MODE, the ports of docs/distributed.md)")
+            raise ClusterError(
+                f"{alive} of the {nodes} nodes of --wait-nodes joined the Ray cluster at {address} "
+                f"within {timeout_s:g} s (--connect-timeout); check `ray start --address {address}` "
+                f"on the others "
+                f"(its log, RAY_AUTH_MODE, the ports of docs/distributed.md)"
+            )
         time.sleep(0.5)
 
 
@@ -144,7 +166,11 @@ def join(ray, address: str, timeout_s: float, wait_nodes: int = 0) -> None:
     try:  # "auto" as given: then Ray itself switches token mode on where it finds a token
         ray.init(address="auto" if address == "auto" else target, configure_logging=False)
     except ConnectionError as exc:
-        raise ClusterError(f"cannot join the Ray cluster at {target} ({str(exc).splitlines()[0]}); "
-                           f"{_checks(target)}; if its log shows InvalidAuthToken, {_TOKEN_HINT}") from None
+        raise ClusterError(
+            f"cannot join the Ray cluster at {target} ({str(exc).splitlines()[0]}); "
+            f"{_checks(target)}; if its log shows InvalidAuthToken, {_TOKEN_HINT}"
+        ) from None
     if wait_nodes:
-        log.info("%d Ray nodes alive at %s", wait_for_nodes(ray, target, wait_nodes, deadline, timeout_s), target)
+        log.info(
+            "%d Ray nodes alive at %s", wait_for_nodes(ray, target, wait_nodes, deadline, timeout_s), target
+        )

@@ -21,10 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from forestbench.core.cache import canonical_json
+from forestbench.core.errors import ConfigError, WeightsError
+from forestbench.run.results import stored_run, summarise, write_run
+
 from .. import __version__
-from ..cache import canonical_json
-from ..errors import ConfigError, WeightsError
-from ..results import stored_run, summarise, write_run
 from ..run import load_matrix, run_row
 from ..run.matrix import plan_cells, plan_options, skip_for_weights
 from ..run.predictions import CACHE_KIND, CACHE_SCHEMA_VERSION, FEATURES_KIND, done_items, open_cache
@@ -56,16 +57,22 @@ class EngineReport:
     merged: list = field(default_factory=list)  # shards.Merged per shard of this run's tasks
     leftovers: list = field(default_factory=list)  # shards.Merged per shard an earlier run left
     kept: list = field(default_factory=list)  # run ids whose stored tables were complete and kept as they are
-    weights_errors: list = field(default_factory=list)  # {"what", "cache", "error"}: tasks a missing weight failed
+    weights_errors: list = field(
+        default_factory=list
+    )  # {"what", "cache", "error"}: tasks a missing weight failed
     startup_s: float = 0.0
     merge_s: float = 0.0
     wall_s: float = 0.0
 
 
 def _validate(opts: EngineOptions) -> None:
-    for name, value, low in (("--shard-pairs", opts.shard_pairs, 1), ("--cpus-per-task", opts.cpus_per_task, 1),
-                             ("--gpus-per-task", opts.gpus_per_task, 0), ("--max-retries", opts.max_retries, 0),
-                             ("--wait-nodes", opts.wait_nodes, 0)):
+    for name, value, low in (
+        ("--shard-pairs", opts.shard_pairs, 1),
+        ("--cpus-per-task", opts.cpus_per_task, 1),
+        ("--gpus-per-task", opts.gpus_per_task, 0),
+        ("--max-retries", opts.max_retries, 0),
+        ("--wait-nodes", opts.wait_nodes, 0),
+    ):
         if value < low:
             raise ConfigError(f"{name} must be >= {low}, got {value}")
     if not opts.connect_timeout_s > 0:
@@ -86,7 +93,9 @@ def connected(opts: EngineOptions):
     handler = signal.getsignal(signal.SIGTERM)  # ray.init installs its own (sys.exit): keep the CLI's
     try:
         if opts.address == "local":
-            ray.init(address="local", configure_logging=False, num_cpus=opts.num_cpus, include_dashboard=False)
+            ray.init(
+                address="local", configure_logging=False, num_cpus=opts.num_cpus, include_dashboard=False
+            )
         else:
             join(ray, opts.address, opts.connect_timeout_s, opts.wait_nodes)
     finally:
@@ -108,9 +117,22 @@ def plan_specs(m: dict, out_dir, weights_dir, pairset_root, skipped: list) -> li
 
 
 def run_spec(plan, *, max_pairs, pair_stride, seed, dataset_label) -> sh.RunSpec:
-    return sh.RunSpec(str(plan.pairset_path), plan.baseline, dict(plan.conf), plan.estimator, plan.ransac_th_px,
-                      str(plan.out_dir), max_pairs, pair_stride, seed, dataset_label, plan.run_hash, plan.run_id,
-                      dict(plan.weights_sha256), __version__)
+    return sh.RunSpec(
+        str(plan.pairset_path),
+        plan.baseline,
+        dict(plan.conf),
+        plan.estimator,
+        plan.ransac_th_px,
+        str(plan.out_dir),
+        max_pairs,
+        pair_stride,
+        seed,
+        dataset_label,
+        plan.run_hash,
+        plan.run_id,
+        dict(plan.weights_sha256),
+        __version__,
+    )
 
 
 @dataclass
@@ -150,10 +172,16 @@ def cache_jobs(cells: list) -> tuple[dict, dict]:
     def union(group, what):
         return np.unique(np.concatenate([what(p) for p, _ in group])).astype(np.int64)
 
-    return ({path: CacheJob(path, g, FEATURES_KIND, union(g, lambda p: p.frame_indices))
-             for path, g in features.items()},
-            {path: CacheJob(path, g, CACHE_KIND, union(g, lambda p: p.pair_indices), g[0][0].features_path)
-             for path, g in matches.items()})
+    return (
+        {
+            path: CacheJob(path, g, FEATURES_KIND, union(g, lambda p: p.frame_indices))
+            for path, g in features.items()
+        },
+        {
+            path: CacheJob(path, g, CACHE_KIND, union(g, lambda p: p.pair_indices), g[0][0].features_path)
+            for path, g in matches.items()
+        },
+    )
 
 
 def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> set:
@@ -185,8 +213,16 @@ def _cause(exc: BaseException) -> BaseException:
 class _Driver:
     """The loop of one engine run; the only writer of the caches and the tables."""
 
-    def __init__(self, ray, opts: EngineOptions, features: dict, matches: dict, report: EngineReport, skipped: list,
-                 started: str):
+    def __init__(
+        self,
+        ray,
+        opts: EngineOptions,
+        features: dict,
+        matches: dict,
+        report: EngineReport,
+        skipped: list,
+        started: str,
+    ):
         self.ray, self.opts, self.report, self.skipped = ray, opts, report, skipped
         self.features, self.matches = features, matches
         self.started = started  # runs.parquet's started_at of every run
@@ -202,8 +238,12 @@ class _Driver:
             frames, pairs = (block, ()) if job.kind == FEATURES_KIND else ((), block)
             shard = sh.shard_path(job.path, frames, pairs)
             spec = sh.ShardSpec(job.spec, str(shard), tuple(frames), tuple(pairs), self.opts.cpus_per_task)
-            ref = self.export_task.options(num_cpus=self.opts.cpus_per_task, num_gpus=self.opts.gpus_per_task,
-                                           max_retries=self.opts.max_retries, retry_exceptions=False).remote(spec)
+            ref = self.export_task.options(
+                num_cpus=self.opts.cpus_per_task,
+                num_gpus=self.opts.gpus_per_task,
+                max_retries=self.opts.max_retries,
+                retry_exceptions=False,
+            ).remote(spec)
             self.inflight[ref] = ("export", job, spec)
             job.pending += 1
         self.advance(job)
@@ -219,8 +259,9 @@ class _Driver:
                     self.start(m)
             return
         for plan, spec in job.cells:
-            ref = self.evaluate_task.options(num_cpus=self.opts.cpus_per_task, max_retries=self.opts.max_retries,
-                                             retry_exceptions=False).remote(spec, self.opts.cpus_per_task)
+            ref = self.evaluate_task.options(
+                num_cpus=self.opts.cpus_per_task, max_retries=self.opts.max_retries, retry_exceptions=False
+            ).remote(spec, self.opts.cpus_per_task)
             self.inflight[ref] = ("evaluate", job, (plan, spec))
 
     def drain(self) -> None:
@@ -255,7 +296,9 @@ class _Driver:
 
     def skip(self, job: CacheJob, cause: WeightsError) -> None:
         """As the serial runner does: skip the baseline of every run that reads this cache, run the rest."""
-        readers = [m for m in self.matches.values() if m.features == job.path] if job.kind == FEATURES_KIND else []
+        readers = (
+            [m for m in self.matches.values() if m.features == job.path] if job.kind == FEATURES_KIND else []
+        )
         for m in [job, *readers]:
             if m.kind == CACHE_KIND and not m.skipped:
                 for plan, _ in m.cells:  # one entry per cell, as a serial run records them
@@ -266,8 +309,9 @@ class _Driver:
         self.report.exports.append(result)
         job.pending -= 1
         t0 = time.perf_counter()
-        self.report.merged.append(sh.merge_shard(job.path, Path(result["shard"]), job.config, job.kind,
-                                                 CACHE_SCHEMA_VERSION))
+        self.report.merged.append(
+            sh.merge_shard(job.path, Path(result["shard"]), job.config, job.kind, CACHE_SCHEMA_VERSION)
+        )
         self.report.merge_s += time.perf_counter() - t0
 
     def write_tables(self, plan, spec, per_pair) -> None:
@@ -280,7 +324,9 @@ class _Driver:
                     hosts += [h for h in sh.read_hosts(h5) if h not in hosts]
         threads = sh.export_threads(hosts, self.opts.cpus_per_task, plan.cache_path)
         row = run_row(plan, self.started)
-        row.update(engine="ray", export_hosts=canonical_json(hosts), threads=threads)  # the tasks', not the driver's
+        row.update(
+            engine="ray", export_hosts=canonical_json(hosts), threads=threads
+        )  # the tasks', not the driver's
         write_run(plan.out_dir, row, per_pair, summarise(per_pair, plan.run_id, plan.dataset))
         self.report.run_ids.append(plan.run_id)
         log.info("run %s written to %s", plan.run_id, plan.out_dir)
@@ -293,16 +339,28 @@ def stored_cells(cells: list, report: EngineReport) -> list:
         if stored_run(plan.out_dir, plan.run_id, plan.pair_indices, __version__) is None:
             todo.append((plan, spec))
         else:
-            log.info("run %s: %s: its tables are stored in %s; kept as they are (--overwrite recomputes)",
-                     plan.run_id, plan.baseline, plan.out_dir)
+            log.info(
+                "run %s: %s: its tables are stored in %s; kept as they are (--overwrite recomputes)",
+                plan.run_id,
+                plan.baseline,
+                plan.out_dir,
+            )
             report.run_ids.append(plan.run_id)
             report.kept.append(plan.run_id)
     return todo
 
 
-def run_matrix_ray(matrix, out_dir, *, overwrite: bool = False, pairset_root=None, weights_dir=None,
-                   progress: bool = True, skipped: list | None = None,
-                   options: EngineOptions | None = None) -> EngineReport:
+def run_matrix_ray(
+    matrix,
+    out_dir,
+    *,
+    overwrite: bool = False,
+    pairset_root=None,
+    weights_dir=None,
+    progress: bool = True,
+    skipped: list | None = None,
+    options: EngineOptions | None = None,
+) -> EngineReport:
     """:func:`forestbench.run.run_matrix` on a Ray cluster: the same tables, the same caches."""
     from datetime import datetime, timezone
 

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import canonical_json, check_header, config_hash, refuse_unless_half_written
-from ..errors import CacheExistsError
+from forestbench.core.cache import canonical_json, check_header, config_hash, refuse_unless_half_written
+from forestbench.core.errors import CacheExistsError
+
 from ..run.predictions import done_items, is_done, open_cache
 
 log = logging.getLogger(__name__)
@@ -78,7 +79,7 @@ def leftover_shards(cache_path: Path) -> list[Path]:
 
 def chunks(items: list, size: int) -> list[list]:
     size = max(1, int(size))
-    return [items[i:i + size] for i in range(0, len(items), size)]
+    return [items[i : i + size] for i in range(0, len(items), size)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -94,7 +95,9 @@ def copy_item(src_item, dst_parent, key: str) -> None:
     dst = dst_parent[key]
     dst.attrs["done"] = False
     if not same_data(src_item, dst):
-        raise CacheExistsError(f"{dst.file.filename}: {dst.name} differs from {src_item.file.filename} after the copy")
+        raise CacheExistsError(
+            f"{dst.file.filename}: {dst.name} differs from {src_item.file.filename} after the copy"
+        )
     dst.attrs["done"] = True
     dst.file.flush()
 
@@ -150,8 +153,10 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
     try:
         src = h5py.File(shard, "r")
     except BlockingIOError:
-        raise CacheExistsError(f"shard {shard} is open in another process (a task of another run still "
-                               f"writes it); wait for it to finish") from None
+        raise CacheExistsError(
+            f"shard {shard} is open in another process (a task of another run still "
+            f"writes it); wait for it to finish"
+        ) from None
     except OSError as exc:
         refuse_unless_half_written(shard, exc)  # e.g. a permission error is refused, naming the shard
         log.warning("shard %s is half-written (%s; its task was killed); deleting it", shard, exc)
@@ -167,8 +172,13 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
         add_hosts(dst, read_hosts(src))
         dst.flush()
     os.unlink(shard)
-    log.info("merged %s: %d frames, %d pairs (%d already cached)", shard.name, merged.frames, merged.pairs,
-             merged.skipped)
+    log.info(
+        "merged %s: %d frames, %d pairs (%d already cached)",
+        shard.name,
+        merged.frames,
+        merged.pairs,
+        merged.skipped,
+    )
     return merged
 
 

@@ -13,9 +13,10 @@ import socket
 import time
 from pathlib import Path
 
+from forestbench.core.cache import refuse_unless_half_written
+from forestbench.core.errors import ConfigError, InputError
+
 from .. import __version__
-from ..cache import refuse_unless_half_written
-from ..errors import ConfigError, InputError
 from ..run import evaluate, export_predictions, plan_run, set_threads
 from ..run.provenance import threads_used
 from .shards import RunSpec, ShardSpec, add_hosts
@@ -41,24 +42,48 @@ def check_visible(paths: dict) -> None:
     """Raise InputError naming this node and the first path (of {what: path}) it cannot see."""
     for what, path in paths.items():
         if path and not Path(path).exists():
-            raise InputError(f"{what} is not visible on {node_label()}: every node must see the results, pair "
-                             f"sets and weights at the same path (docs/distributed.md)", path)
+            raise InputError(
+                f"{what} is not visible on {node_label()}: every node must see the results, pair "
+                f"sets and weights at the same path (docs/distributed.md)",
+                path,
+            )
 
 
 def replan(spec: RunSpec):
     """The worker's own plan of ``spec``; ConfigError when it differs from the driver's."""
-    check_visible({"pair set": spec.pairset_path, "results folder": spec.out_dir,
-                   "weights folder": spec.conf.get("weights_dir")})
+    check_visible(
+        {
+            "pair set": spec.pairset_path,
+            "results folder": spec.out_dir,
+            "weights folder": spec.conf.get("weights_dir"),
+        }
+    )
     if spec.forestbench_version != __version__:
-        raise ConfigError(f"{node_label()} runs forestbench {__version__}, the driver {spec.forestbench_version}")
-    plan = plan_run(spec.pairset_path, spec.baseline, spec.conf, spec.estimator, spec.ransac_th_px, spec.out_dir,
-                    max_pairs=spec.max_pairs, pair_stride=spec.pair_stride, seed=spec.seed,
-                    dataset_label=spec.dataset_label)
-    for what, mine, theirs in (("run hash", plan.run_hash, spec.run_hash), ("run id", plan.run_id, spec.run_id),
-                               ("weights", plan.weights_sha256, spec.weights_sha256)):
+        raise ConfigError(
+            f"{node_label()} runs forestbench {__version__}, the driver {spec.forestbench_version}"
+        )
+    plan = plan_run(
+        spec.pairset_path,
+        spec.baseline,
+        spec.conf,
+        spec.estimator,
+        spec.ransac_th_px,
+        spec.out_dir,
+        max_pairs=spec.max_pairs,
+        pair_stride=spec.pair_stride,
+        seed=spec.seed,
+        dataset_label=spec.dataset_label,
+    )
+    for what, mine, theirs in (
+        ("run hash", plan.run_hash, spec.run_hash),
+        ("run id", plan.run_id, spec.run_id),
+        ("weights", plan.weights_sha256, spec.weights_sha256),
+    ):
         if mine != theirs:
-            raise ConfigError(f"{node_label()} plans {spec.baseline} with another {what} than the driver "
-                              f"({mine} != {theirs}): different weights or code on this node")
+            raise ConfigError(
+                f"{node_label()} plans {spec.baseline} with another {what} than the driver "
+                f"({mine} != {theirs}): different weights or code on this node"
+            )
     return plan
 
 
@@ -80,17 +105,37 @@ def export_shard(spec: ShardSpec) -> dict:
     shard = Path(spec.shard_path)
     _discard_unreadable(shard)
     # A features shard (frames) or a matches shard (pairs, their features read from the features cache).
-    stats = export_predictions(plan, frames=spec.frames, pairs=spec.pairs, progress=False,
-                               features_path=shard if spec.frames else None, cache_path=shard if spec.pairs else None)
-    host = {"host": socket.gethostname(), "node_id": node_id(), "gpus": _gpu_names(plan.conf.get("device", "cpu")),
-            "threads": threads_used()}  # as set for this task: runs.parquet's threads of a Ray run
+    stats = export_predictions(
+        plan,
+        frames=spec.frames,
+        pairs=spec.pairs,
+        progress=False,
+        features_path=shard if spec.frames else None,
+        cache_path=shard if spec.pairs else None,
+    )
+    host = {
+        "host": socket.gethostname(),
+        "node_id": node_id(),
+        "gpus": _gpu_names(plan.conf.get("device", "cpu")),
+        "threads": threads_used(),
+    }  # as set for this task: runs.parquet's threads of a Ray run
     with h5py.File(shard, "a") as h5:
         add_hosts(h5, [host])
-    return {"shard": str(shard), "node": node_label(), "pid": os.getpid(), **host,
-            "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"), "t_start": t0, "t_end": time.time(),
-            "frames_computed": stats.frames_computed, "frames_cached": stats.frames_cached,
-            "pairs_computed": stats.pairs_computed, "pairs_cached": stats.pairs_cached,
-            "extract_calls": stats.extract_calls, "match_calls": stats.match_calls}
+    return {
+        "shard": str(shard),
+        "node": node_label(),
+        "pid": os.getpid(),
+        **host,
+        "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
+        "t_start": t0,
+        "t_end": time.time(),
+        "frames_computed": stats.frames_computed,
+        "frames_cached": stats.frames_cached,
+        "pairs_computed": stats.pairs_computed,
+        "pairs_cached": stats.pairs_cached,
+        "extract_calls": stats.extract_calls,
+        "match_calls": stats.match_calls,
+    }
 
 
 def _discard_unreadable(shard: Path) -> None:

@@ -16,8 +16,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from forestbench.core.errors import ForestbenchError
+
 from .. import vo
-from ..errors import ForestbenchError
 from ..run import set_threads
 from ..vo import read_sequence, run_sequence, write_run
 from .engine import EngineOptions, _cause, _validate, connected
@@ -48,14 +49,23 @@ def vo_trajectory(spec: TrajectorySpec) -> dict:
     check_visible({"sequence": spec.seq_dir, "results folder": str(Path(spec.est_path).parents[2])})
     set_threads(spec.threads)
     seq = read_sequence(spec.seq_dir, spec.camera, max_frames=spec.max_frames)
-    T, timings = run_sequence(seq, spec.method, spec.matcher, spec.matcher_conf, spec.checkpoint,
-                              spec.ransac_th_px, spec.device, progress=False)
+    T, timings = run_sequence(
+        seq,
+        spec.method,
+        spec.matcher,
+        spec.matcher_conf,
+        spec.checkpoint,
+        spec.ransac_th_px,
+        spec.device,
+        progress=False,
+    )
     write_run(spec.est_path, T, timings, seq)
     return {"est_path": spec.est_path, "node": node_label(), "frames": len(seq)}
 
 
-def trajectory_specs(matrix_path, out_dir: Path, overwrite: bool, device: str | None, threads: int,
-                     weights_dir=None) -> list:
+def trajectory_specs(
+    matrix_path, out_dir: Path, overwrite: bool, device: str | None, threads: int, weights_dir=None
+) -> list:
     """The specs of every (method, sequence) trajectory missing under ``out_dir`` (all with overwrite)."""
     mx = vo.load_matrix(matrix_path)
     bench, base = mx["bench"], mx["path"].parent
@@ -72,14 +82,34 @@ def trajectory_specs(matrix_path, out_dir: Path, overwrite: bool, device: str | 
             est = mp.est_path(seq_entry["name"])
             if not overwrite and est.exists() and vo.timing_path_for(est).exists():
                 continue
-            specs.append(TrajectorySpec(str(seq_dir), bench["max_frames"] or None, entry["method"], mp.matcher,
-                                        mp.matcher_conf, ckpt, mp.ransac_th_px, device, str(est), threads,
-                                        seq_entry.get("camera", "left")))
+            specs.append(
+                TrajectorySpec(
+                    str(seq_dir),
+                    bench["max_frames"] or None,
+                    entry["method"],
+                    mp.matcher,
+                    mp.matcher_conf,
+                    ckpt,
+                    mp.ransac_th_px,
+                    device,
+                    str(est),
+                    threads,
+                    seq_entry.get("camera", "left"),
+                )
+            )
     return specs
 
 
-def run_bench_ray(matrix_path, out_dir, *, overwrite: bool = False, device: str | None = None,
-                  weights_dir=None, progress: bool = False, options: EngineOptions | None = None) -> dict:
+def run_bench_ray(
+    matrix_path,
+    out_dir,
+    *,
+    overwrite: bool = False,
+    device: str | None = None,
+    weights_dir=None,
+    progress: bool = False,
+    options: EngineOptions | None = None,
+) -> dict:
     """:func:`forestbench.vo.run_bench` with its trajectories computed as Ray tasks; returns its result
     with ``"tasks"`` (one dict per finished task) and ``"startup_s"`` added."""
     opts = options or EngineOptions()
@@ -91,8 +121,12 @@ def run_bench_ray(matrix_path, out_dir, *, overwrite: bool = False, device: str 
     t0 = time.perf_counter()
     with connected(opts) as ray:
         startup_s = time.perf_counter() - t0
-        task = ray.remote(vo_trajectory).options(num_cpus=opts.cpus_per_task, num_gpus=opts.gpus_per_task,
-                                                 max_retries=opts.max_retries, retry_exceptions=False)
+        task = ray.remote(vo_trajectory).options(
+            num_cpus=opts.cpus_per_task,
+            num_gpus=opts.gpus_per_task,
+            max_retries=opts.max_retries,
+            retry_exceptions=False,
+        )
         refs = {task.remote(s): s for s in specs}
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1)
@@ -100,8 +134,12 @@ def run_bench_ray(matrix_path, out_dir, *, overwrite: bool = False, device: str 
             try:
                 finished.append(ray.get(ready[0]))
             except Exception as exc:  # noqa: BLE001 - the serial pass below reports it
-                log.warning("trajectory %s failed on the cluster (%s); the serial pass handles it",
-                            spec.est_path, _cause(exc))
-    res = vo.run_bench(matrix_path, out_dir, overwrite=False, device=device, weights_dir=weights_dir,
-                       progress=progress)
+                log.warning(
+                    "trajectory %s failed on the cluster (%s); the serial pass handles it",
+                    spec.est_path,
+                    _cause(exc),
+                )
+    res = vo.run_bench(
+        matrix_path, out_dir, overwrite=False, device=device, weights_dir=weights_dir, progress=progress
+    )
     return {**res, "tasks": finished, "startup_s": startup_s}

@@ -27,9 +27,22 @@ from .pose import (
 )
 
 __all__ = [
-    "EPI_THRESHOLDS", "REPROJ_THRESHOLDS_PX", "AUC_THRESHOLDS_DEG", "AUC_THRESHOLDS_PLOT_DEG",
-    "epi_metric_name", "reproj_metric_name", "auc_metric_name",
-    "essential_from_T", "sym_epipolar_error", "precision_at", "epipolar_precision",
-    "reprojection_error", "reprojection_precision", "label_precision_recall",
-    "angle_error_R", "angle_error_t", "pose_error", "pose_auc",
+    "EPI_THRESHOLDS",
+    "REPROJ_THRESHOLDS_PX",
+    "AUC_THRESHOLDS_DEG",
+    "AUC_THRESHOLDS_PLOT_DEG",
+    "epi_metric_name",
+    "reproj_metric_name",
+    "auc_metric_name",
+    "essential_from_T",
+    "sym_epipolar_error",
+    "precision_at",
+    "epipolar_precision",
+    "reprojection_error",
+    "reprojection_precision",
+    "label_precision_recall",
+    "angle_error_R",
+    "angle_error_t",
+    "pose_error",
+    "pose_auc",
 ]

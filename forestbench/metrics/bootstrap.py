@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 from scipy import special
 
-from ..errors import InputError
+from forestbench.core.errors import InputError
 
 #: Fewest sequences for which the VO tables give a bootstrap interval of a mean over sequences.
 VO_MIN_SEQUENCES = 5
@@ -65,7 +65,6 @@ class BootstrapConfig:
     def describe(self) -> dict:
         """The configuration as a JSON-ready dict (for runs.parquet or a report)."""
         return {"method": "two-stage percentile bootstrap, t-widened (docs/statistics.md)", **asdict(self)}
-
 
 
 @dataclass(frozen=True)
@@ -106,14 +105,18 @@ def check_finite_errors(errors: np.ndarray, name: str) -> np.ndarray:
     e = np.asarray(errors, dtype=np.float64)
     bad = np.flatnonzero(np.isnan(e))
     if len(bad):
-        raise InputError(f"{len(bad)} NaN pose errors (first at row {int(bad[0])}); a failed estimate is inf, "
-                         f"so the per-pair table is broken: re-evaluate the run", name)
+        raise InputError(
+            f"{len(bad)} NaN pose errors (first at row {int(bad[0])}); a failed estimate is inf, "
+            f"so the per-pair table is broken: re-evaluate the run",
+            name,
+        )
     return e
 
 
 # ---------------------------------------------------------------------------------------------
 # Block length (Politis & White 2004, corrected by Patton, Politis & White 2009)
 # ---------------------------------------------------------------------------------------------
+
 
 def _flat_top(t: np.ndarray) -> np.ndarray:
     """The trapezoidal flat-top lag window: 1 up to |t| = 1/2, falling linearly to 0 at |t| = 1."""
@@ -147,7 +150,7 @@ def _pw_ratio(pieces: list[np.ndarray]) -> float:
     small = np.abs(acov[1:] / acov[0]) < 2.0 * math.sqrt(math.log10(n) / n)  # small[j]: lag j + 1
     m = max_lag
     for lag in range(1, max_lag + 1):  # the first lag m >= 1 that starts k_n insignificant ones in a row
-        if small[lag - 1: lag - 1 + k_n].all():
+        if small[lag - 1 : lag - 1 + k_n].all():
             m = lag
             break
     big_m = min(2 * m, max_lag)
@@ -182,8 +185,9 @@ def politis_white_block_length(x: np.ndarray) -> float:
     return _pw_length(_pw_ratio([v]), len(v)) if len(v) >= 4 else 1.0
 
 
-def block_lengths(groups: np.ndarray, series: np.ndarray | None, config: BootstrapConfig = BootstrapConfig()
-                  ) -> np.ndarray:
+def block_lengths(
+    groups: np.ndarray, series: np.ndarray | None, config: BootstrapConfig = BootstrapConfig()
+) -> np.ndarray:
     """(G,) block length of every group (groups in ``np.unique`` order).
 
     Fixed ``config.block_len``: that length, or m // 4 for a group of m < 4 block lengths.
@@ -210,6 +214,7 @@ def block_lengths(groups: np.ndarray, series: np.ndarray | None, config: Bootstr
 # Resampling: (B, n) multiplicities
 # ---------------------------------------------------------------------------------------------
 
+
 def circular_block_counts(m: int, block_len: int, n_resamples: int, rng: np.random.Generator) -> np.ndarray:
     """(n_resamples, m) multiplicities of a circular block bootstrap of m ordered items.
 
@@ -224,10 +229,17 @@ def circular_block_counts(m: int, block_len: int, n_resamples: int, rng: np.rand
     ends = starts + lens  # exclusive; beyond m the block wraps to the front
     row = (np.arange(n_resamples) * (m + 1))[:, None]
     wraps = ends > m
-    marks = np.concatenate([(starts + row).ravel(), (np.minimum(ends, m) + row).ravel(),
-                            (row + 0 * starts)[wraps], (ends - m + row)[wraps]])
-    signs = np.concatenate([np.ones(starts.size), -np.ones(starts.size),
-                            np.ones(int(wraps.sum())), -np.ones(int(wraps.sum()))])
+    marks = np.concatenate(
+        [
+            (starts + row).ravel(),
+            (np.minimum(ends, m) + row).ravel(),
+            (row + 0 * starts)[wraps],
+            (ends - m + row)[wraps],
+        ]
+    )
+    signs = np.concatenate(
+        [np.ones(starts.size), -np.ones(starts.size), np.ones(int(wraps.sum())), -np.ones(int(wraps.sum()))]
+    )
     diff = np.bincount(marks, weights=signs, minlength=n_resamples * (m + 1)).reshape(n_resamples, m + 1)
     return np.cumsum(diff[:, :m], axis=1)
 
@@ -243,15 +255,18 @@ def _scheme_name(n_groups: int, lens: np.ndarray) -> str:
     return f"{kind}:{lo}" if lo == hi else f"{kind}:{lo}-{hi}"
 
 
-def scheme(groups: np.ndarray, config: BootstrapConfig = BootstrapConfig(), series: np.ndarray | None = None) -> str:
+def scheme(
+    groups: np.ndarray, config: BootstrapConfig = BootstrapConfig(), series: np.ndarray | None = None
+) -> str:
     """``"blocks:<len>"`` (one group) or ``"two-stage:<len>"`` (``<min>-<max>`` when the groups' lengths differ)."""
     groups = np.asarray(groups)
     lens = block_lengths(groups, series, config)
     return _scheme_name(len(lens), lens)
 
 
-def two_stage_weights(groups: np.ndarray, lens: np.ndarray, n_resamples: int, rng: np.random.Generator
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def two_stage_weights(
+    groups: np.ndarray, lens: np.ndarray, n_resamples: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """((n_resamples, n) multiplicity of every pair, (n_resamples, G) times each group was drawn).
 
     Stage 1 draws G groups with replacement; stage 2 resamples every drawn copy of a group by
@@ -264,7 +279,10 @@ def two_stage_weights(groups: np.ndarray, lens: np.ndarray, n_resamples: int, rn
     if n_groups == 1:
         draws = np.ones((n_resamples, 1), dtype=np.int64)
     else:
-        picks = rng.integers(0, n_groups, size=(n_resamples, n_groups)) + (np.arange(n_resamples) * n_groups)[:, None]
+        picks = (
+            rng.integers(0, n_groups, size=(n_resamples, n_groups))
+            + (np.arange(n_resamples) * n_groups)[:, None]
+        )
         draws = np.bincount(picks.ravel(), minlength=n_resamples * n_groups).reshape(n_resamples, n_groups)
     w = np.zeros((n_resamples, len(inv)), dtype=np.float64)
     for g in range(n_groups):
@@ -275,12 +293,19 @@ def two_stage_weights(groups: np.ndarray, lens: np.ndarray, n_resamples: int, rn
             continue
         copies = circular_block_counts(len(pos), int(lens[g]), total, rng)  # one row per drawn copy
         drawn = np.flatnonzero(c)
-        w[np.ix_(drawn, pos)] = np.add.reduceat(copies, np.concatenate([[0], np.cumsum(c[drawn])[:-1]]), axis=0)
+        w[np.ix_(drawn, pos)] = np.add.reduceat(
+            copies, np.concatenate([[0], np.cumsum(c[drawn])[:-1]]), axis=0
+        )
     return w, draws
 
 
-def resample_weights(groups: np.ndarray, n_resamples: int, rng: np.random.Generator,
-                     config: BootstrapConfig = BootstrapConfig(), series: np.ndarray | None = None) -> np.ndarray:
+def resample_weights(
+    groups: np.ndarray,
+    n_resamples: int,
+    rng: np.random.Generator,
+    config: BootstrapConfig = BootstrapConfig(),
+    series: np.ndarray | None = None,
+) -> np.ndarray:
     """(n_resamples, n) multiplicity of every pair in each resample (:func:`two_stage_weights`).
 
     series: per-pair values that set the automatic block lengths (ignored with a fixed block_len).
@@ -291,6 +316,7 @@ def resample_weights(groups: np.ndarray, n_resamples: int, rng: np.random.Genera
 # ---------------------------------------------------------------------------------------------
 # Weighted statistics: weights (B, n) -> (B,)
 # ---------------------------------------------------------------------------------------------
+
 
 def _weighted_sums(weights: np.ndarray, values: np.ndarray) -> np.ndarray:
     """(b, n) x (n, k) -> (b, k) in one thread with a fixed summation order.
@@ -310,7 +336,9 @@ def weighted_mean(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     cols = v[:, None] if v.ndim == 1 else v
     ok = np.isfinite(cols)
     k = cols.shape[1]
-    both = _weighted_sums(weights, np.hstack([np.where(ok, cols, 0.0), ok.astype(np.float64)]))  # sums, counts
+    both = _weighted_sums(
+        weights, np.hstack([np.where(ok, cols, 0.0), ok.astype(np.float64)])
+    )  # sums, counts
     num, den = both[:, :k], both[:, k:]
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
@@ -386,9 +414,14 @@ def influence(statistic: Statistic, n: int) -> np.ndarray:
     return np.where(np.isfinite(infl), infl, 0.0)
 
 
-def bootstrap_samples(statistic: Statistic, groups: np.ndarray, key: str, config: BootstrapConfig = BootstrapConfig(),
-                      series: np.ndarray | None = None, lens: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def bootstrap_samples(
+    statistic: Statistic,
+    groups: np.ndarray,
+    key: str,
+    config: BootstrapConfig = BootstrapConfig(),
+    series: np.ndarray | None = None,
+    lens: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """((n_resamples, k) statistic of every resample, (n_resamples, G) group draws)."""
     groups = np.asarray(groups)
     lens = block_lengths(groups, series, config) if lens is None else lens
@@ -542,8 +575,9 @@ def variance_factor(samples: np.ndarray, draws: np.ndarray, units: float, level:
     return VarianceParts(total, within, between, df, factor)
 
 
-def widened_interval(samples: np.ndarray, estimate: np.ndarray, factor,
-                     level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+def widened_interval(
+    samples: np.ndarray, estimate: np.ndarray, factor, level: float = 0.95
+) -> tuple[np.ndarray, np.ndarray]:
     """Percentile interval of (B, k) resamples spread by ``factor`` (scalar or (k,)) around the (k,) estimate."""
     estimate = np.asarray(estimate, dtype=np.float64).reshape(1, -1)
     samples = np.asarray(samples, dtype=np.float64).reshape(len(samples), -1)
@@ -552,8 +586,14 @@ def widened_interval(samples: np.ndarray, estimate: np.ndarray, factor,
         return percentile_interval(estimate + f * (samples - estimate), level)
 
 
-def intervals(statistic: Statistic, groups: np.ndarray, key: str, config: BootstrapConfig = BootstrapConfig(),
-              limits=None, series: np.ndarray | None = None) -> list[Interval]:
+def intervals(
+    statistic: Statistic,
+    groups: np.ndarray,
+    key: str,
+    config: BootstrapConfig = BootstrapConfig(),
+    limits=None,
+    series: np.ndarray | None = None,
+) -> list[Interval]:
     """One Interval per column of ``statistic``: the widened percentile interval (docs/statistics.md).
 
     limits: (low, high), scalars or one per column: the range of the statistic (e.g. 0 and 1
@@ -575,12 +615,19 @@ def intervals(statistic: Statistic, groups: np.ndarray, key: str, config: Bootst
     if limits is not None:
         lo, hi = np.clip(lo, limits[0], limits[1]), np.clip(hi, limits[0], limits[1])
     name = _scheme_name(len(lens), lens)
-    return [Interval(float(a), float(b), name) if np.isfinite(a) and np.isfinite(b) else NO_INTERVAL
-            for a, b in zip(lo, hi)]
+    return [
+        Interval(float(a), float(b), name) if np.isfinite(a) and np.isfinite(b) else NO_INTERVAL
+        for a, b in zip(lo, hi)
+    ]
 
 
-def mean_interval(values: Sequence[float], key: str, config: BootstrapConfig = BootstrapConfig(),
-                  min_items: int = VO_MIN_SEQUENCES, limits=(0.0, np.inf)) -> tuple[float, Interval]:
+def mean_interval(
+    values: Sequence[float],
+    key: str,
+    config: BootstrapConfig = BootstrapConfig(),
+    min_items: int = VO_MIN_SEQUENCES,
+    limits=(0.0, np.inf),
+) -> tuple[float, Interval]:
     """Mean of independent items (e.g. VO sequences) and its iid bootstrap interval.
 
     No interval (NaN) with fewer than ``min_items`` finite values. limits: the range of the
@@ -598,10 +645,16 @@ def mean_interval(values: Sequence[float], key: str, config: BootstrapConfig = B
     return mean, Interval(iv.low, iv.high, "items" if iv.scheme else "")
 
 
-def paired_difference(values_a: np.ndarray, values_b: np.ndarray, groups: np.ndarray,
-                      statistic: Callable[[np.ndarray, np.ndarray], np.ndarray], key: str,
-                      config: BootstrapConfig = BootstrapConfig(), limits=None,
-                      series: np.ndarray | None = None) -> PairedDifference:
+def paired_difference(
+    values_a: np.ndarray,
+    values_b: np.ndarray,
+    groups: np.ndarray,
+    statistic: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    key: str,
+    config: BootstrapConfig = BootstrapConfig(),
+    limits=None,
+    series: np.ndarray | None = None,
+) -> PairedDifference:
     """``statistic(A) - statistic(B)`` over the same pairs, resampled together (one comparison).
 
     values_a, values_b: (n,) per-pair values of two methods on the same pairs, in the same
@@ -630,11 +683,17 @@ class BestComparison:
     critical: float  # the simultaneous (max-type) quantile used instead of the normal one
 
 
-def compare_with_best(values: Sequence[np.ndarray], groups: np.ndarray,
-                      statistic: Callable[[np.ndarray, np.ndarray], np.ndarray], key: str,
-                      config: BootstrapConfig = BootstrapConfig(), limits=None,
-                      names: Sequence[str] | None = None, series: np.ndarray | None = None,
-                      best: int | None = None) -> BestComparison:
+def compare_with_best(
+    values: Sequence[np.ndarray],
+    groups: np.ndarray,
+    statistic: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    key: str,
+    config: BootstrapConfig = BootstrapConfig(),
+    limits=None,
+    names: Sequence[str] | None = None,
+    series: np.ndarray | None = None,
+    best: int | None = None,
+) -> BestComparison:
     """Compare R runs on the same pairs with the best of them, accounting for picking the best.
 
     values: R arrays (n,) of per-pair values (e.g. pose errors) in the order of ``groups``;
@@ -655,15 +714,21 @@ def compare_with_best(values: Sequence[np.ndarray], groups: np.ndarray,
     vals = [check_finite_errors(v, str(name)) for v, name in zip(values, names)]
     for v, name in zip(vals, names):
         if v.shape != groups.shape:
-            raise InputError(f"{v.shape[0] if v.ndim else 0} per-pair values for {groups.shape[0]} pairs", str(name))
+            raise InputError(
+                f"{v.shape[0] if v.ndim else 0} per-pair values for {groups.shape[0]} pairs", str(name)
+            )
     r = len(vals)
     ones = np.ones((1, len(groups)))
     est = np.array([float(np.asarray(statistic(v, ones)).reshape(-1)[0]) for v in vals])
     if best is None:
         best = int(np.argmax(np.where(np.isfinite(est), est, -np.inf))) if r else 0
     if r < 2 or len(groups) < 2:
-        none = [PairedDifference(0.0, 0.0, 0.0, "") if k == best else
-                PairedDifference(float(est[k] - est[best]), np.nan, np.nan, "") for k in range(r)]
+        none = [
+            PairedDifference(0.0, 0.0, 0.0, "")
+            if k == best
+            else PairedDifference(float(est[k] - est[best]), np.nan, np.nan, "")
+            for k in range(r)
+        ]
         return BestComparison(best, none, float("nan"))
 
     def stat_all(w):

@@ -87,8 +87,9 @@ def simulate(p: Process, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     return np.concatenate(errors), np.concatenate(groups)
 
 
-def simulate_runs(p: Process, n_runs: int, run_noise: float, rng: np.random.Generator
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def simulate_runs(
+    p: Process, n_runs: int, run_noise: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Equally good runs on one benchmark: ((n_runs, n) errors, (n,) groups).
 
     The runs share the benchmark's pairs (its log-error series and failures) and each adds its

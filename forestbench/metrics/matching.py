@@ -18,7 +18,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from ..conventions import IGNORED
+from forestbench.core.conventions import IGNORED
 
 #: The paper's epipolar thresholds (normalised image coordinates).
 EPI_THRESHOLDS: tuple[float, ...] = (1e-4, 5e-4, 1e-3, 5e-3, 1e-2)
@@ -70,8 +70,9 @@ def to_normalised(kpts: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.concatenate([xn, np.ones((len(kpts), 1))], axis=1)
 
 
-def sym_epipolar_error(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                       T_0to1: np.ndarray) -> np.ndarray:
+def sym_epipolar_error(
+    kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, T_0to1: np.ndarray
+) -> np.ndarray:
     """Symmetric point-to-epipolar-line distance (M,) of matches, in normalised coordinates.
 
     ``|x1^T E x0| * (1/|(E x0)_{1,2}| + 1/|(E^T x1)_{1,2}|) / 2`` with x0, x1 the
@@ -89,8 +90,9 @@ def sym_epipolar_error(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1:
     return d
 
 
-def precision_at(errors: np.ndarray, thresholds: Iterable[float] = EPI_THRESHOLDS,
-                 name=epi_metric_name) -> dict[str, float]:
+def precision_at(
+    errors: np.ndarray, thresholds: Iterable[float] = EPI_THRESHOLDS, name=epi_metric_name
+) -> dict[str, float]:
     """Fraction of errors strictly below each threshold; NaN when there are no errors at all.
 
     NaN errors (undefined geometry) count as wrong: they stay in the denominator.
@@ -106,8 +108,9 @@ def precision_at(errors: np.ndarray, thresholds: Iterable[float] = EPI_THRESHOLD
     return out
 
 
-def epipolar_precision(kpts0, kpts1, K0, K1, T_0to1,
-                       thresholds: Iterable[float] = EPI_THRESHOLDS) -> dict[str, float]:
+def epipolar_precision(
+    kpts0, kpts1, K0, K1, T_0to1, thresholds: Iterable[float] = EPI_THRESHOLDS
+) -> dict[str, float]:
     """``epi_prec@<th>`` for each threshold: precision of the matches under the epipolar error."""
     return precision_at(sym_epipolar_error(kpts0, kpts1, K0, K1, T_0to1), thresholds, epi_metric_name)
 
@@ -125,8 +128,9 @@ def reprojection_error(kpts1: np.ndarray, proj0_in_1: np.ndarray) -> np.ndarray:
     return np.linalg.norm(kpts1 - proj, axis=1)
 
 
-def reprojection_precision(kpts1: np.ndarray, proj0_in_1: np.ndarray,
-                           thresholds_px: Iterable[float] = REPROJ_THRESHOLDS_PX) -> dict[str, float]:
+def reprojection_precision(
+    kpts1: np.ndarray, proj0_in_1: np.ndarray, thresholds_px: Iterable[float] = REPROJ_THRESHOLDS_PX
+) -> dict[str, float]:
     """``reproj_prec@<th>px``: among matches whose keypoint 0 projects validly, the fraction within th px.
 
     Matches without a valid projection (no depth, sky, behind or outside camera 1)
@@ -137,7 +141,9 @@ def reprojection_precision(kpts1: np.ndarray, proj0_in_1: np.ndarray,
     return precision_at(err[np.isfinite(err)], thresholds_px, reproj_metric_name)
 
 
-def label_precision_recall(idx0: np.ndarray, idx1: np.ndarray, gt_matches0: np.ndarray) -> tuple[float, float]:
+def label_precision_recall(
+    idx0: np.ndarray, idx1: np.ndarray, gt_matches0: np.ndarray
+) -> tuple[float, float]:
     """Precision and recall of sparse matches (idx0[k], idx1[k]) against GT labels.
 
     gt_matches0: (N0,) int64, for every keypoint of image 0 its GT partner in image 1,

@@ -50,8 +50,13 @@ def angle_error_t(t_est: np.ndarray, t_gt: np.ndarray, min_gt_norm: float = 0.0)
     return min(a, 180.0 - a)
 
 
-def pose_error(R_est: np.ndarray | None, t_est: np.ndarray | None, T_0to1: np.ndarray,
-               success: bool = True, min_gt_norm: float = 0.0) -> tuple[float, float, float]:
+def pose_error(
+    R_est: np.ndarray | None,
+    t_est: np.ndarray | None,
+    T_0to1: np.ndarray,
+    success: bool = True,
+    min_gt_norm: float = 0.0,
+) -> tuple[float, float, float]:
     """``(R_err_deg, t_err_deg, pose_err_deg)`` of an estimate against the GT T_0to1 (4, 4).
 
     pose_err_deg = max of the two; all three are inf when the estimate failed.

@@ -26,8 +26,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from forestbench.conventions import IGNORED
-from forestbench.geometry import warp_homography
+from forestbench.core.conventions import IGNORED
+from forestbench.core.geometry import warp_homography
 from forestbench.metrics.pose import pose_auc
 
 
@@ -55,7 +55,7 @@ def mnn_ratio(desc0, desc1):
     idx0, idx1, _ = mnn_similarity(d0, d1)
     if len(idx0) == 0:
         return idx0, idx1, np.zeros(0)
-    sq = (d0 ** 2).sum(1)[:, None] + (d1 ** 2).sum(1)[None] - 2.0 * d0 @ d1.T
+    sq = (d0**2).sum(1)[:, None] + (d1**2).sum(1)[None] - 2.0 * d0 @ d1.T
     dist = np.sqrt(np.clip(sq, 0.0, None))
 
     def ratio(D, rows):  # nearest / second nearest of each row (1 where there is no second)
@@ -77,7 +77,9 @@ def judge(gt_matches0, idx0, idx1):
 
 
 # -- ranking metrics ------------------------------------------------------------------------------
-def ranking_metrics(scores, correct, judged, n_pos, recalls=(0.6, 0.7, 0.75), weights=None, weight_pos=None) -> dict:
+def ranking_metrics(
+    scores, correct, judged, n_pos, recalls=(0.6, 0.7, 0.75), weights=None, weight_pos=None
+) -> dict:
     """AP, precision@recall<r> and max_recall of matches pooled and ranked by ``scores``.
 
     weights (B, M) / weight_pos (B,): bootstrap multiplicities of each match and the resampled
@@ -99,7 +101,11 @@ def ranking_metrics(scores, correct, judged, n_pos, recalls=(0.6, 0.7, 0.75), we
     out = {}
     if len(ends) == 0:
         zero = np.where(npos > 0, 0.0, np.nan)
-        out = {"ap": zero, "max_recall": zero, **{f"precision@recall{r:g}": np.full(len(npos), np.nan) for r in recalls}}
+        out = {
+            "ap": zero,
+            "max_recall": zero,
+            **{f"precision@recall{r:g}": np.full(len(npos), np.nan) for r in recalls},
+        }
     else:
         d_rec = np.diff(np.concatenate([np.zeros((len(rec), 1)), rec], 1), axis=1)
         out["ap"] = np.sum(d_rec * prec, 1)
@@ -129,9 +135,14 @@ def estimate_homography(kpts0, kpts1, conf: dict):
     """MAGSAC homography (3, 3) from matched points (N, 2), or None (fewer than 4 or no estimate)."""
     if len(kpts0) < 4:
         return None
-    H, _ = cv2.findHomography(np.asarray(kpts0, np.float64), np.asarray(kpts1, np.float64), cv2.USAC_MAGSAC,
-                              float(conf["ransac_th_px"]), maxIters=int(conf["ransac_max_iters"]),
-                              confidence=float(conf["ransac_confidence"]))
+    H, _ = cv2.findHomography(
+        np.asarray(kpts0, np.float64),
+        np.asarray(kpts1, np.float64),
+        cv2.USAC_MAGSAC,
+        float(conf["ransac_th_px"]),
+        maxIters=int(conf["ransac_max_iters"]),
+        confidence=float(conf["ransac_confidence"]),
+    )
     return None if H is None or not np.all(np.isfinite(H)) else H
 
 
@@ -139,10 +150,15 @@ def homography_metrics(errors, failure_px: float = 10.0, auc_thresholds_px=(3.0,
     """failure_rate, corner_error_mean_px (pairs that did not fail) and homography_auc@<t>px."""
     e = np.asarray(errors, np.float64).reshape(-1)
     if len(e) == 0:
-        return {"failure_rate": float("nan"), "corner_error_mean_px": float("nan"),
-                **{f"homography_auc@{t:g}px": float("nan") for t in auc_thresholds_px}}
+        return {
+            "failure_rate": float("nan"),
+            "corner_error_mean_px": float("nan"),
+            **{f"homography_auc@{t:g}px": float("nan") for t in auc_thresholds_px},
+        }
     ok = e <= float(failure_px)
     auc = pose_auc(e, auc_thresholds_px)
-    return {"failure_rate": float(1.0 - ok.mean()),
-            "corner_error_mean_px": float(e[ok].mean()) if ok.any() else float("nan"),
-            **{f"homography_auc@{t:g}px": auc[k] for t, k in zip(auc_thresholds_px, auc)}}
+    return {
+        "failure_rate": float(1.0 - ok.mean()),
+        "corner_error_mean_px": float(e[ok].mean()) if ok.any() else float("nan"),
+        **{f"homography_auc@{t:g}px": auc[k] for t, k in zip(auc_thresholds_px, auc)},
+    }

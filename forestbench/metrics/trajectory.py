@@ -37,10 +37,14 @@ from typing import Sequence
 
 import numpy as np
 
-from ..conventions import inv_T, pose7_to_T
-from ..errors import ConfigError, InputError
-from ..textio import QUAT_NORM_TOL  # the loaders' tolerance too: one rule for every pose file
-from ..textio import check_quaternions, read_number_rows, read_pose7_file
+from forestbench.core.conventions import inv_T, pose7_to_T
+from forestbench.core.errors import ConfigError, InputError
+from forestbench.core.textio import (
+    QUAT_NORM_TOL,  # the loaders' tolerance too: one rule for every pose file
+    check_quaternions,
+    read_number_rows,
+    read_pose7_file,
+)
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +93,9 @@ def read_pose_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> np.ndar
     return read_pose7_file(path, quat_tol)
 
 
-def read_timed_pose_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> tuple[np.ndarray, np.ndarray | None]:
+def read_timed_pose_file(
+    path: str | Path, quat_tol: float = QUAT_NORM_TOL
+) -> tuple[np.ndarray, np.ndarray | None]:
     """A pose file as ((N, 7) rows ``tx ty tz qx qy qz qw``, (N,) seconds or None).
 
     7 columns: TartanAir rows, no timestamps. 8 columns: TUM rows ``t tx ty tz qx qy qz qw`` whose
@@ -104,14 +110,23 @@ def read_timed_pose_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> t
     back = np.flatnonzero(np.diff(t) < 0)
     if len(back):
         k = int(back[0]) + 1
-        raise InputError(f"timestamp {t[k]:.9f} is before the previous row's {t[k - 1]:.9f}; expected "
-                         f"non-decreasing times", path, lines[k])
+        raise InputError(
+            f"timestamp {t[k]:.9f} is before the previous row's {t[k - 1]:.9f}; expected "
+            f"non-decreasing times",
+            path,
+            lines[k],
+        )
     check_quaternions(pose7, lines, path, quat_tol)
     keep = drop_repeated_times(t)
     if len(keep) < len(t):
         first = lines[int(np.flatnonzero(np.diff(t) == 0)[0])]
-        log.warning("%s: %d rows repeat the timestamp of the next row (first at line %d) and were dropped; the last "
-                    "row of each time is kept, the one evo's association pairs", path, len(t) - len(keep), first)
+        log.warning(
+            "%s: %d rows repeat the timestamp of the next row (first at line %d) and were dropped; the last "
+            "row of each time is kept, the one evo's association pairs",
+            path,
+            len(t) - len(keep),
+            first,
+        )
     return pose7[keep], t[keep]
 
 
@@ -126,8 +141,9 @@ def drop_repeated_times(times: np.ndarray) -> np.ndarray:
     return np.flatnonzero(np.append(np.diff(t) != 0, True))
 
 
-def associate_by_time(gt_times: np.ndarray, est_times: np.ndarray,
-                      max_diff_s: float = ASSOCIATION_MAX_DIFF_S) -> tuple[np.ndarray, np.ndarray]:
+def associate_by_time(
+    gt_times: np.ndarray, est_times: np.ndarray, max_diff_s: float = ASSOCIATION_MAX_DIFF_S
+) -> tuple[np.ndarray, np.ndarray]:
     """(gt indices, est indices) of the pose pairs whose times differ by at most ``max_diff_s``.
 
     evo's nearest-time association (``evo.core.sync.matching_time_indices``), called as
@@ -144,8 +160,9 @@ def associate_by_time(gt_times: np.ndarray, est_times: np.ndarray,
     return np.asarray(i_gt, dtype=np.int64), np.asarray(i_est, dtype=np.int64)
 
 
-def check_pair(gt_pose7: np.ndarray, est_pose7: np.ndarray, gt_name: str = "ground truth",
-               est_name: str = "estimate") -> tuple[np.ndarray, np.ndarray]:
+def check_pair(
+    gt_pose7: np.ndarray, est_pose7: np.ndarray, gt_name: str = "ground truth", est_name: str = "estimate"
+) -> tuple[np.ndarray, np.ndarray]:
     """Validate two pose arrays for evaluation; returns them as float64 (N, 7)."""
     gt = np.asarray(gt_pose7, dtype=np.float64)
     est = np.asarray(est_pose7, dtype=np.float64)
@@ -155,8 +172,11 @@ def check_pair(gt_pose7: np.ndarray, est_pose7: np.ndarray, gt_name: str = "grou
         if not np.isfinite(a).all():
             raise InputError(f"NaN or inf in pose row {int(np.argmax(~np.isfinite(a).all(1)))}", name)
     if len(gt) != len(est):
-        raise InputError(f"{len(est)} poses but the ground truth {gt_name} has {len(gt)}; "
-                         f"files must have one row per frame", est_name)
+        raise InputError(
+            f"{len(est)} poses but the ground truth {gt_name} has {len(gt)}; "
+            f"files must have one row per frame",
+            est_name,
+        )
     if len(gt) < 2:
         raise InputError(f"need at least 2 poses, got {len(gt)}", gt_name)
     return gt, est
@@ -211,8 +231,10 @@ def monocular_rescale(gt_T: np.ndarray, est_T: np.ndarray) -> float:
     step_est = np.linalg.norm(np.diff(est_T[:, :3, 3], axis=0), axis=1)
     keep = step_gt > RESCALE_MIN_STEP_M
     if not keep.any():
-        raise InputError("ground truth never moves more than 1e-4 m between frames; "
-                         "scale=True cannot be computed", "ground truth")
+        raise InputError(
+            "ground truth never moves more than 1e-4 m between frames; scale=True cannot be computed",
+            "ground truth",
+        )
     ratio = float(np.mean(step_est[keep] / step_gt[keep]))
     if not ratio > 0 or not math.isfinite(ratio):
         raise InputError("the estimate does not move; scale=True cannot be computed", "estimate")
@@ -243,8 +265,9 @@ def rpe_pairs(n: int, seed: int = 0, max_pairs: int = RPE_MAX_PAIRS) -> tuple[np
     return ij[:, 0], ij[:, 1]
 
 
-def kitti_score(gt_T: np.ndarray, est_T: np.ndarray,
-                lengths_m: Sequence[float] = TARTANAIR_KITTI_LENGTHS_M) -> tuple[float, float]:
+def kitti_score(
+    gt_T: np.ndarray, est_T: np.ndarray, lengths_m: Sequence[float] = TARTANAIR_KITTI_LENGTHS_M
+) -> tuple[float, float]:
     """(rotation deg/m, translation fraction) averaged per segment length, then over lengths.
 
     A segment starts at every frame and ends at the first frame whose ground-truth path
@@ -292,15 +315,22 @@ def parse_lengths(text: str | Sequence[float] | None) -> tuple[float, ...]:
             raise ValueError
         return out
     except ValueError:
-        raise ConfigError(f"kitti lengths: expected 'A..B', 'A..B:STEP' or 'a,b,c' (metres > 0), got {text!r}") from None
+        raise ConfigError(
+            f"kitti lengths: expected 'A..B', 'A..B:STEP' or 'a,b,c' (metres > 0), got {text!r}"
+        ) from None
 
 
 # --------------------------------------------------------------------------------------------
 # all together
 # --------------------------------------------------------------------------------------------
-def evaluate_trajectory(gt_pose7: np.ndarray, est_pose7: np.ndarray, scale: bool = False, seed: int = 0,
-                        kitti_lengths: Sequence[float] | str | None = None,
-                        max_pairs: int = RPE_MAX_PAIRS) -> TrajectoryMetrics:
+def evaluate_trajectory(
+    gt_pose7: np.ndarray,
+    est_pose7: np.ndarray,
+    scale: bool = False,
+    seed: int = 0,
+    kitti_lengths: Sequence[float] | str | None = None,
+    max_pairs: int = RPE_MAX_PAIRS,
+) -> TrajectoryMetrics:
     """Evaluate an estimated trajectory against ground truth, both (N, 7) TartanAir rows.
 
     ``scale=True`` is the monocular protocol (ATE scale and RPE/kitti rescale);
@@ -340,19 +370,42 @@ def evaluate_trajectory(gt_pose7: np.ndarray, est_pose7: np.ndarray, scale: bool
     )
 
 
-def evaluate_files(gt_path: str | Path, est_path: str | Path, scale: bool = False, seed: int = 0,
-                   kitti_lengths: Sequence[float] | str | None = None,
-                   max_diff_s: float = ASSOCIATION_MAX_DIFF_S) -> TrajectoryMetrics:
+def evaluate_files(
+    gt_path: str | Path,
+    est_path: str | Path,
+    scale: bool = False,
+    seed: int = 0,
+    kitti_lengths: Sequence[float] | str | None = None,
+    max_diff_s: float = ASSOCIATION_MAX_DIFF_S,
+) -> TrajectoryMetrics:
     """:func:`evaluate_trajectory` on two pose files (:func:`read_timed_pose_file`); errors name the file."""
     gt, gt_t = read_timed_pose_file(gt_path)
     est, est_t = read_timed_pose_file(est_path)
-    return evaluate_timed(gt, gt_t, est, est_t, gt_name=str(gt_path), est_name=str(est_path), scale=scale,
-                          seed=seed, kitti_lengths=kitti_lengths, max_diff_s=max_diff_s)
+    return evaluate_timed(
+        gt,
+        gt_t,
+        est,
+        est_t,
+        gt_name=str(gt_path),
+        est_name=str(est_path),
+        scale=scale,
+        seed=seed,
+        kitti_lengths=kitti_lengths,
+        max_diff_s=max_diff_s,
+    )
 
 
-def evaluate_timed(gt_pose7: np.ndarray, gt_times: np.ndarray | None, est_pose7: np.ndarray,
-                   est_times: np.ndarray | None, *, gt_name: str = "ground truth", est_name: str = "estimate",
-                   max_diff_s: float = ASSOCIATION_MAX_DIFF_S, **kwargs) -> TrajectoryMetrics:
+def evaluate_timed(
+    gt_pose7: np.ndarray,
+    gt_times: np.ndarray | None,
+    est_pose7: np.ndarray,
+    est_times: np.ndarray | None,
+    *,
+    gt_name: str = "ground truth",
+    est_name: str = "estimate",
+    max_diff_s: float = ASSOCIATION_MAX_DIFF_S,
+    **kwargs,
+) -> TrajectoryMetrics:
     """Evaluate poses that may carry times: when both do, the pairs are associated by time
     (:func:`associate_by_time`) and ``n_poses`` counts the associated pairs; otherwise the
     rows pair up one to one and must be as many. ``kwargs`` go to :func:`evaluate_trajectory`.
@@ -360,10 +413,16 @@ def evaluate_timed(gt_pose7: np.ndarray, gt_times: np.ndarray | None, est_pose7:
     if gt_times is not None and est_times is not None:
         i_gt, i_est = associate_by_time(gt_times, est_times, max_diff_s)
         if len(i_gt) < 2:
-            raise InputError(f"{len(i_gt)} of its {len(est_pose7)} poses match a ground-truth time within "
-                             f"{max_diff_s:g} s; need at least 2 (do the files use the same clock?)", est_name)
+            raise InputError(
+                f"{len(i_gt)} of its {len(est_pose7)} poses match a ground-truth time within "
+                f"{max_diff_s:g} s; need at least 2 (do the files use the same clock?)",
+                est_name,
+            )
         gt_pose7, est_pose7 = np.asarray(gt_pose7)[i_gt], np.asarray(est_pose7)[i_est]
     elif len(gt_pose7) != len(est_pose7):
-        raise InputError(f"{len(est_pose7)} poses but the ground truth {gt_name} has {len(gt_pose7)}; "
-                         f"files must have one row per frame (or both carry timestamps)", est_name)
+        raise InputError(
+            f"{len(est_pose7)} poses but the ground truth {gt_name} has {len(gt_pose7)}; "
+            f"files must have one row per frame (or both carry timestamps)",
+            est_name,
+        )
     return evaluate_trajectory(gt_pose7, est_pose7, **kwargs)

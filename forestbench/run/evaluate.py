@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from forestbench.core.errors import CacheExistsError, ConfigError
 from forestbench.loaders import pairset as pairset_module
 from forestbench.loaders.labels import DepthFrame, clean_depth
+from forestbench.run.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
 
-from ..errors import CacheExistsError, ConfigError
-from ..metrics.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
 from .export import usable_cores
 from .plan import open_pairset
 from .predictions import FEATURES_KIND, item_ms, read_cache, read_matches
@@ -35,8 +35,14 @@ FRAMES_IN_MEMORY = 32
 READ_PAIRS = 8
 
 
-def evaluate(plan, *, progress: bool = True, workers: int = 1, cache_path: str | Path | None = None,
-             features_path: str | Path | None = None):
+def evaluate(
+    plan,
+    *,
+    progress: bool = True,
+    workers: int = 1,
+    cache_path: str | Path | None = None,
+    features_path: str | Path | None = None,
+):
     """Stage 2: the per-pair DataFrame (PER_PAIR_COLUMNS) of ``plan`` from its caches (or from
     ``cache_path`` and ``features_path``).
 
@@ -50,8 +56,13 @@ def evaluate(plan, *, progress: bool = True, workers: int = 1, cache_path: str |
     with read_cache(path) as h5:
         poses = _estimate_poses(plan, h5, pairs, progress)
     fpath = features_path if features_path is not None else plan.features_path
-    job = ScoreJob(str(plan.pairset_path), str(plan.pairset.source_root), str(path),
-                   str(fpath) if plan.kind == "sparse" else "", pairs)
+    job = ScoreJob(
+        str(plan.pairset_path),
+        str(plan.pairset.source_root),
+        str(path),
+        str(fpath) if plan.kind == "sparse" else "",
+        pairs,
+    )
     rows = score_pairs(job, plan.pairset) if workers == 1 else _score_in_processes(job, int(workers))
     return per_pair_frame([{"run_id": plan.run_id, **row, **pose} for row, pose in zip(rows, poses)])
 
@@ -69,8 +80,15 @@ def _estimate_poses(plan, h5, pairs: list[int], progress: bool) -> list[dict]:
     rows = []
     for p in tqdm(pairs, desc=f"estimate {plan.baseline}", unit="pair", disable=not progress):
         m, _ = _matches(h5, p)
-        rows.append(pose_metrics(m, pair_gt(plan.pairset, p), estimator=plan.estimator,
-                                 ransac_th_px=plan.ransac_th_px, seed=plan.seed))
+        rows.append(
+            pose_metrics(
+                m,
+                pair_gt(plan.pairset, p),
+                estimator=plan.estimator,
+                ransac_th_px=plan.ransac_th_px,
+                seed=plan.seed,
+            )
+        )
     return rows
 
 
@@ -109,11 +127,14 @@ def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
     ps = pairset if pairset is not None else open_pairset(job.pairset_path, job.source_root)
     images = job.sparse and ps.has_depth and pairset_module.default_conf["colour_th"] is not None
     pf, rows = np.asarray(ps.pair_frames), []
-    with read_cache(job.cache_path) as h5, ThreadPoolExecutor(usable_cores()) as pool, \
-            (read_cache(job.features_path, FEATURES_KIND) if job.sparse else nullcontext()) as features:
+    with (
+        read_cache(job.cache_path) as h5,
+        ThreadPoolExecutor(usable_cores()) as pool,
+        read_cache(job.features_path, FEATURES_KIND) if job.sparse else nullcontext() as features,
+    ):
         frames = FrameInputs(ps, features["features"] if job.sparse else None)
         for b in range(0, len(job.pairs), READ_PAIRS):
-            part = job.pairs[b:b + READ_PAIRS]
+            part = job.pairs[b : b + READ_PAIRS]
             frames.read_ahead(pf[part].reshape(-1), pool, images)
             rows += [_pair_row(job, ps, h5, frames, p) for p in part]
     return rows
@@ -142,6 +163,7 @@ class FrameInputs:
     def read_ahead(self, frames, pool, images: bool) -> None:
         """Read the depth maps (cleaned too) and, with ``images``, the images of these frames in the
         pool's threads (HDF5's zlib and image decoding release the GIL)."""
+
         def depth_job(f):
             depth = self.ps.depth_stored(f)
             return {"depth": depth, "clean_depth": clean_depth(depth)}
@@ -176,8 +198,11 @@ class FrameInputs:
 
     def depth_frame(self, f: int):
         """The ``DepthFrame`` of frame f's cached keypoints (depth at them, camera points, KD-tree)."""
-        return self._get(f, "depth_frame", lambda k: DepthFrame(self.keypoints(k), self.clean_depth(k),
-                                                                  self.ps.K[k], clean=False))
+        return self._get(
+            f,
+            "depth_frame",
+            lambda k: DepthFrame(self.keypoints(k), self.clean_depth(k), self.ps.K[k], clean=False),
+        )
 
 
 def _pair_row(job: ScoreJob, ps, h5, frames: FrameInputs, p: int) -> dict:

@@ -26,12 +26,20 @@ import numpy as np
 from tqdm import tqdm
 
 from forestbench import baselines
+from forestbench.core.errors import CacheExistsError
+from forestbench.core.stopping import finishing_items, stop_if_requested
+from forestbench.core.types import View
 
-from ..errors import CacheExistsError
-from ..stopping import finishing_items, stop_if_requested
-from ..types import View
-from .predictions import FEATURES_KIND, done_items, is_done, open_cache, read_cache, read_features, write_features
-from .predictions import write_matches
+from .predictions import (
+    FEATURES_KIND,
+    done_items,
+    is_done,
+    open_cache,
+    read_cache,
+    read_features,
+    write_features,
+    write_matches,
+)
 
 log = logging.getLogger(__name__)
 
@@ -59,10 +67,18 @@ class ExportStats:
     warmup: dict = field(default_factory=dict)  # {"extract_ms": ..., "match_ms": ...} of the warm-up calls
 
 
-def export_predictions(plan, *, frames=None, pairs=None, cache_path: str | Path | None = None,
-                       features_path: str | Path | None = None, overwrite: bool = False,
-                       overwrite_features: bool | None = None, progress: bool = True,
-                       baseline_obj=None) -> ExportStats:
+def export_predictions(
+    plan,
+    *,
+    frames=None,
+    pairs=None,
+    cache_path: str | Path | None = None,
+    features_path: str | Path | None = None,
+    overwrite: bool = False,
+    overwrite_features: bool | None = None,
+    progress: bool = True,
+    baseline_obj=None,
+) -> ExportStats:
     """Stage 1: compute and store every planned item not yet done in the caches; returns what it did.
 
     A sparse run extracts into its features cache (``plan.features_path``, shared by every config
@@ -105,15 +121,23 @@ class _Model:
             self.get()
 
 
-def _export_features(plan, model: _Model, frames: list[int], path: Path, overwrite: bool, stats: ExportStats,
-                     progress: bool) -> OrderedDict:
+def _export_features(
+    plan, model: _Model, frames: list[int], path: Path, overwrite: bool, stats: ExportStats, progress: bool
+) -> OrderedDict:
     model.before_creating(path, overwrite)
     with open_cache(path, plan.features_config, overwrite=overwrite, kind=FEATURES_KIND) as h5:
         done = done_items(h5["features"])
         todo = [f for f in frames if f not in done]
         stats.frames_cached = len(frames) - len(todo)
-        log.info("%s on %s: features of %d frames: %d from the shared features cache %s, computing %d",
-                 plan.baseline, plan.pairset_path.name, len(frames), stats.frames_cached, path.name, len(todo))
+        log.info(
+            "%s on %s: features of %d frames: %d from the shared features cache %s, computing %d",
+            plan.baseline,
+            plan.pairset_path.name,
+            len(frames),
+            stats.frames_cached,
+            path.name,
+            len(todo),
+        )
         if not todo:
             return OrderedDict()
         built = model.get()
@@ -121,15 +145,31 @@ def _export_features(plan, model: _Model, frames: list[int], path: Path, overwri
             return _extract_frames(plan, built, h5, todo, stats, progress)
 
 
-def _export_matches(plan, model: _Model, pairs: list[int], path: Path, features_path: Path | None,
-                    kept: OrderedDict, overwrite: bool, stats: ExportStats, progress: bool) -> None:
+def _export_matches(
+    plan,
+    model: _Model,
+    pairs: list[int],
+    path: Path,
+    features_path: Path | None,
+    kept: OrderedDict,
+    overwrite: bool,
+    stats: ExportStats,
+    progress: bool,
+) -> None:
     model.before_creating(path, overwrite)
     with open_cache(path, plan.cache_config, overwrite=overwrite) as h5:
         done = done_items(h5["matches"])
         todo = [p for p in pairs if p not in done]
         stats.pairs_cached = len(pairs) - len(todo)
-        log.info("%s on %s: %d/%d pairs cached in %s; computing %d pairs", plan.baseline, plan.pairset_path.name,
-                 stats.pairs_cached, len(pairs), path.name, len(todo))
+        log.info(
+            "%s on %s: %d/%d pairs cached in %s; computing %d pairs",
+            plan.baseline,
+            plan.pairset_path.name,
+            stats.pairs_cached,
+            len(pairs),
+            path.name,
+            len(todo),
+        )
         if not todo:
             return
         built = model.get()
@@ -169,9 +209,13 @@ def _account(stats: ExportStats, what: str, ms: float, first: bool) -> None:
 def make_view(ps, frame_idx: int, requires=frozenset()) -> View:
     """The View of a frame with only the inputs the baseline needs (depth, right image)."""
     f = int(frame_idx)
-    return View(image=ps.image(f), K=np.asarray(ps.K[f], dtype=np.float64).copy(),
-                depth=ps.depth(f) if "depth" in requires else None,
-                image_right=ps.image_right(f) if "image_right" in requires else None, name=ps.frame_names[f])
+    return View(
+        image=ps.image(f),
+        K=np.asarray(ps.K[f], dtype=np.float64).copy(),
+        depth=ps.depth(f) if "depth" in requires else None,
+        image_right=ps.image_right(f) if "image_right" in requires else None,
+        name=ps.frame_names[f],
+    )
 
 
 def _views(plan, frames: list[int]):
@@ -180,7 +224,7 @@ def _views(plan, frames: list[int]):
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
     with ThreadPoolExecutor(max_workers=usable_cores(), thread_name_prefix="forestbench-read") as pool:
         for b in range(0, len(frames), READ_BLOCK):
-            part = frames[b:b + READ_BLOCK]
+            part = frames[b : b + READ_BLOCK]
             futures = [pool.submit(make_view, ps, f, requires) for f in part]
             wait(futures)
             for f, fut in zip(part, futures):
@@ -207,8 +251,13 @@ def _keep(kept: OrderedDict, f: int, feats) -> None:
 def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, progress: bool) -> OrderedDict:
     """Extract and store every frame; returns the features of the last FEATURES_IN_MEMORY of them."""
     kept: OrderedDict = OrderedDict()
-    views = tqdm(_views(plan, frames), total=len(frames), desc=f"extract {plan.baseline}", unit="frame",
-                 disable=not progress)
+    views = tqdm(
+        _views(plan, frames),
+        total=len(frames),
+        desc=f"extract {plan.baseline}",
+        unit="frame",
+        disable=not progress,
+    )
     for n, (f, view) in enumerate(views):
         feats, ms = _timed(model, model.extract, view)
         _account(stats, "extract", ms, n == 0)
@@ -224,8 +273,9 @@ def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, prog
 def _features(features_h5, kept: OrderedDict, f: int):
     if f not in kept:
         if not is_done(features_h5["features"], f):
-            raise CacheExistsError(f"{features_h5.filename}: frame {f} is not exported; export its frames before "
-                                   f"its pairs")
+            raise CacheExistsError(
+                f"{features_h5.filename}: frame {f} is not exported; export its frames before its pairs"
+            )
         _keep(kept, f, read_features(features_h5[f"features/{f}"]))
     return kept[f]
 
@@ -239,8 +289,9 @@ def _store_match(h5, p: int, m, ms: float, n: int, stats: ExportStats) -> None:
     stop_if_requested(f"pair {p} in {h5.filename}")
 
 
-def _match_sparse(plan, model, h5, features_h5, pairs: list[int], kept: OrderedDict, stats: ExportStats,
-                  progress: bool) -> None:
+def _match_sparse(
+    plan, model, h5, features_h5, pairs: list[int], kept: OrderedDict, stats: ExportStats, progress: bool
+) -> None:
     pf = np.asarray(plan.pairset.pair_frames)
     for n, p in enumerate(tqdm(pairs, desc=f"match {plan.baseline}", unit="pair", disable=not progress)):
         f0, f1 = (_features(features_h5, kept, int(i)) for i in pf[p])
@@ -253,8 +304,9 @@ def _match_dense(plan, model, h5, pairs: list[int], stats: ExportStats, progress
     frames = np.asarray(plan.pairset.pair_frames)[pairs].tolist()  # [[i0, i1], ...] of the pairs
     last_use = {f: n for n, fs in enumerate(frames) for f in fs}  # keys in first-use order: the read order
     loaded, views = _views(plan, list(last_use)), {}
-    for n, (p, fs) in enumerate(tqdm(list(zip(pairs, frames)), desc=f"match {plan.baseline}", unit="pair",
-                                     disable=not progress)):
+    for n, (p, fs) in enumerate(
+        tqdm(list(zip(pairs, frames)), desc=f"match {plan.baseline}", unit="pair", disable=not progress)
+    ):
         while not all(f in views for f in fs):
             k, v = next(loaded)
             views[k] = v

@@ -6,9 +6,10 @@ import logging
 import os
 from pathlib import Path
 
-from ..config import read_toml
-from ..errors import InputError, WeightsError, did_you_mean
-from ..estimation import ESTIMATORS
+from forestbench.core.config import read_toml
+from forestbench.core.errors import InputError, WeightsError, did_you_mean
+from forestbench.metrics.estimation import ESTIMATORS
+
 from .benchmark import execute_plan
 from .plan import RunPlan, open_pairset, plan_run
 
@@ -49,16 +50,22 @@ def validate_matrix(data: dict, path: str | Path) -> dict:
     m = dict(data["matrix"])
     unknown = sorted(set(m) - set(MATRIX_KEYS))
     if unknown:
-        raise InputError(f"unknown keys {unknown}{did_you_mean(unknown, MATRIX_KEYS)}; valid: {', '.join(MATRIX_KEYS)}",
-                         path, key="matrix")
+        raise InputError(
+            f"unknown keys {unknown}{did_you_mean(unknown, MATRIX_KEYS)}; valid: {', '.join(MATRIX_KEYS)}",
+            path,
+            key="matrix",
+        )
     m.setdefault("max_keypoints", [None])
     m.setdefault("estimators", ["poselib"])
     for key in ("pairsets", "baselines", "max_keypoints", "estimators"):
         _nonempty_list(m, key, path)
     bad = [e for e in m["estimators"] if e not in ESTIMATORS]
     if bad:
-        raise InputError(f"unknown estimators {bad}{did_you_mean(bad, ESTIMATORS)}; valid: {', '.join(ESTIMATORS)}",
-                         path, key="matrix.estimators")
+        raise InputError(
+            f"unknown estimators {bad}{did_you_mean(bad, ESTIMATORS)}; valid: {', '.join(ESTIMATORS)}",
+            path,
+            key="matrix.estimators",
+        )
     conf = dict(data.get("conf", {}))
     stray = sorted(set(conf) - set(m["baselines"]))
     if stray:
@@ -67,8 +74,12 @@ def validate_matrix(data: dict, path: str | Path) -> dict:
         budgets = table.get("max_keypoints", [1])
         budgets = budgets if isinstance(budgets, list) else [budgets]
         if not budgets or not all(isinstance(b, int) and b > 0 for b in budgets):
-            raise InputError(f"expected a keypoint budget or a non-empty list of them (positive integers), got "
-                             f"{table['max_keypoints']!r}", path, key=f"conf.{baseline}.max_keypoints")
+            raise InputError(
+                f"expected a keypoint budget or a non-empty list of them (positive integers), got "
+                f"{table['max_keypoints']!r}",
+                path,
+                key=f"conf.{baseline}.max_keypoints",
+            )
     m["conf"] = conf
     m["_path"] = path
     return m
@@ -104,8 +115,12 @@ def _run_conf(m: dict, baseline: str, budget, weights_dir) -> dict:
 
 def plan_options(m: dict) -> dict:
     """The keyword arguments of :func:`plan_run` that a matrix sets for every cell."""
-    return {"max_pairs": m.get("max_pairs"), "pair_stride": int(m.get("pair_stride", 1)),
-            "seed": int(m.get("seed", 0)), "dataset_label": m.get("dataset_label")}
+    return {
+        "max_pairs": m.get("max_pairs"),
+        "pair_stride": int(m.get("pair_stride", 1)),
+        "seed": int(m.get("seed", 0)),
+        "dataset_label": m.get("dataset_label"),
+    }
 
 
 def skip_for_weights(skipped: list, baseline: str, exc: Exception, budget=None) -> None:
@@ -114,8 +129,14 @@ def skip_for_weights(skipped: list, baseline: str, exc: Exception, budget=None) 
     skipped.append(baseline)
 
 
-def plan_cells(matrix, out_dir, *, pairset_root: str | Path | None = None, weights_dir: str | None = None,
-               skipped: list | None = None) -> list[RunPlan]:
+def plan_cells(
+    matrix,
+    out_dir,
+    *,
+    pairset_root: str | Path | None = None,
+    weights_dir: str | None = None,
+    skipped: list | None = None,
+) -> list[RunPlan]:
     """The plan of every (pair set x baseline x keypoint budget x estimator) cell, in run order.
 
     Both engines (``run_matrix`` and ``forestbench.distributed``) run exactly these cells. A cell
@@ -134,16 +155,34 @@ def plan_cells(matrix, out_dir, *, pairset_root: str | Path | None = None, weigh
                 conf = _run_conf(m, baseline, budget, weights_dir)
                 for estimator in m["estimators"]:
                     try:
-                        plans.append(plan_run(ps_path, baseline, conf, estimator, m.get("ransac_th_px"), out_dir,
-                                              pairset=ps, **plan_options(m)))
+                        plans.append(
+                            plan_run(
+                                ps_path,
+                                baseline,
+                                conf,
+                                estimator,
+                                m.get("ransac_th_px"),
+                                out_dir,
+                                pairset=ps,
+                                **plan_options(m),
+                            )
+                        )
                     except WeightsError as exc:
                         skip_for_weights(skipped, baseline, exc, budget)
     return plans
 
 
-def run_matrix(matrix, out_dir, *, overwrite: bool = False, pairset_root: str | Path | None = None,
-               weights_dir: str | None = None, progress: bool = True, skipped: list | None = None,
-               workers: int = 1) -> list[str]:
+def run_matrix(
+    matrix,
+    out_dir,
+    *,
+    overwrite: bool = False,
+    pairset_root: str | Path | None = None,
+    weights_dir: str | None = None,
+    progress: bool = True,
+    skipped: list | None = None,
+    workers: int = 1,
+) -> list[str]:
     """Run every (pair set x baseline x keypoint budget x estimator) of a matrix; returns the run ids.
 
     matrix: a TOML path or a :func:`validate_matrix` dict. A baseline whose weight files are
@@ -152,13 +191,25 @@ def run_matrix(matrix, out_dir, *, overwrite: bool = False, pairset_root: str | 
     """
     run_ids, overwritten = [], set()
     skipped = skipped if skipped is not None else []
-    for plan in plan_cells(matrix, out_dir, pairset_root=pairset_root, weights_dir=weights_dir, skipped=skipped):
+    for plan in plan_cells(
+        matrix, out_dir, pairset_root=pairset_root, weights_dir=weights_dir, skipped=skipped
+    ):
         # Runs that share a cache (two estimators, two matchers of one extractor) recompute it once.
-        fresh, fresh_features = (overwrite and p not in overwritten for p in (plan.cache_path, plan.features_path))
+        fresh, fresh_features = (
+            overwrite and p not in overwritten for p in (plan.cache_path, plan.features_path)
+        )
         overwritten |= {plan.cache_path, plan.features_path}
         try:
-            run_ids.append(execute_plan(plan, overwrite=fresh, overwrite_features=fresh_features, recompute=overwrite,
-                                        progress=progress, workers=workers).run_id)
+            run_ids.append(
+                execute_plan(
+                    plan,
+                    overwrite=fresh,
+                    overwrite_features=fresh_features,
+                    recompute=overwrite,
+                    progress=progress,
+                    workers=workers,
+                ).run_id
+            )
         except WeightsError as exc:  # when the model is built
             skip_for_weights(skipped, plan.baseline, exc, plan.conf.get("max_keypoints"))
     if skipped:

@@ -10,12 +10,11 @@ import numpy as np
 from forestbench.baselines import REGISTRY
 from forestbench.baselines.base import COMMON_CONF
 from forestbench.baselines.weights import find_weight
+from forestbench.core.cache import config_hash, file_digest
+from forestbench.core.errors import ConfigError
+from forestbench.core.registry import merge_config
 from forestbench.loaders import PairSet
-
-from ..cache import config_hash, file_digest
-from ..errors import ConfigError
-from ..estimation import ESTIMATORS, default_ransac_th
-from ..registry import merge_config
+from forestbench.metrics.estimation import ESTIMATORS, default_ransac_th
 
 #: Config keys that locate things on this machine and never change a prediction.
 UNHASHED_CONF_KEYS = ("weights_dir",)
@@ -46,7 +45,7 @@ class RunPlan:
 
     @property
     def kind(self) -> str:
-        """"sparse" (extract per frame, match per pair) or "dense" (match_pair on two views)."""
+        """ "sparse" (extract per frame, match per pair) or "dense" (match_pair on two views)."""
         return getattr(self.baseline_cls, "kind", "sparse")
 
     @property
@@ -81,10 +80,16 @@ def features_cache_config(cls, baseline: str, hashed: dict, pairset_hash: str, w
         return None
     extractor = getattr(cls, "extractor_config", lambda conf: None)(hashed)
     if extractor is None:
-        return {"pairset_hash": pairset_hash, "extractor": {"baseline": baseline, "conf": hashed},
-                "weights_sha256": weights}
-    return {"pairset_hash": pairset_hash, "extractor": extractor,
-            "weights_sha256": {s.filename: weights[s.filename] for s in cls.extractor_weights(hashed)}}
+        return {
+            "pairset_hash": pairset_hash,
+            "extractor": {"baseline": baseline, "conf": hashed},
+            "weights_sha256": weights,
+        }
+    return {
+        "pairset_hash": pairset_hash,
+        "extractor": extractor,
+        "weights_sha256": {s.filename: weights[s.filename] for s in cls.extractor_weights(hashed)},
+    }
 
 
 def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) -> np.ndarray:
@@ -102,15 +107,28 @@ def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) ->
 def _baseline_config(baseline: str, conf: dict | None) -> tuple[type, dict]:
     cls = REGISTRY.get(baseline)
     if getattr(cls, "kind", "sparse") not in ("sparse", "dense"):
-        raise ConfigError(f"baseline {baseline!r} is a {cls.kind} method; `forestbench run` benchmarks "
-                          f"matchers (use `forestbench vo` for visual odometry)")
+        raise ConfigError(
+            f"baseline {baseline!r} is a {cls.kind} method; `forestbench run` benchmarks "
+            f"matchers (use `forestbench vo` for visual odometry)"
+        )
     return cls, merge_config({**COMMON_CONF, **cls.default_conf}, conf or {}, f"baseline {baseline!r}")
 
 
-def plan_run(pairset_path: str | Path, baseline: str, conf: dict | None = None, estimator: str = "poselib",
-             ransac_th: float | None = None, out_dir: str | Path = "results", *, max_pairs: int | None = None,
-             pair_stride: int = 1, seed: int = 0, pairset=None, source_root: str | Path | None = None,
-             dataset_label: str | None = None) -> RunPlan:
+def plan_run(
+    pairset_path: str | Path,
+    baseline: str,
+    conf: dict | None = None,
+    estimator: str = "poselib",
+    ransac_th: float | None = None,
+    out_dir: str | Path = "results",
+    *,
+    max_pairs: int | None = None,
+    pair_stride: int = 1,
+    seed: int = 0,
+    pairset=None,
+    source_root: str | Path | None = None,
+    dataset_label: str | None = None,
+) -> RunPlan:
     """Resolve a run: merged config, weight digests, cache path and run id (builds no model).
 
     The matches cache is ``out_dir/cache/<pairset hash>-<baseline>-<run hash>.h5``, the run hash
@@ -135,14 +153,43 @@ def plan_run(pairset_path: str | Path, baseline: str, conf: dict | None = None, 
         features_hash = config_hash(features_config)
         name = features_config["extractor"].get("extractor", baseline)
         features_path = out_dir / "cache" / "features" / f"{ps.config_hash}-{name}-{features_hash}.h5"
-    cache_config = {"pairset_hash": str(ps.config_hash), "baseline": baseline, "conf": hashed,
-                    "weights_sha256": weights, "features_hash": features_hash}
+    cache_config = {
+        "pairset_hash": str(ps.config_hash),
+        "baseline": baseline,
+        "conf": hashed,
+        "weights_sha256": weights,
+        "features_hash": features_hash,
+    }
     run_hash = config_hash(cache_config)
     cache_path = out_dir / "cache" / f"{ps.config_hash}-{baseline}-{run_hash}.h5"
     th = float(ransac_th) if ransac_th is not None else default_ransac_th(ps.dataset)
     pairs = select_pairs(len(ps), max_pairs, pair_stride)
-    run_id = config_hash({"run_hash": run_hash, "estimator": estimator, "ransac_th_px": th, "seed": int(seed),
-                          "pairs": config_hash(pairs.tolist())})
-    return RunPlan(pairset_path, ps, baseline, cls, merged, weights, estimator, th, int(seed), pairs,
-                   cache_config, run_hash, cache_path, run_id, out_dir, str(dataset_label or ps.dataset),
-                   features_config, features_path)
+    run_id = config_hash(
+        {
+            "run_hash": run_hash,
+            "estimator": estimator,
+            "ransac_th_px": th,
+            "seed": int(seed),
+            "pairs": config_hash(pairs.tolist()),
+        }
+    )
+    return RunPlan(
+        pairset_path,
+        ps,
+        baseline,
+        cls,
+        merged,
+        weights,
+        estimator,
+        th,
+        int(seed),
+        pairs,
+        cache_config,
+        run_hash,
+        cache_path,
+        run_id,
+        out_dir,
+        str(dataset_label or ps.dataset),
+        features_config,
+        features_path,
+    )

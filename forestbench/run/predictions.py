@@ -26,9 +26,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import canonical_json, check_header, refuse_unless_half_written, storage_error, write_header
-from ..errors import CacheExistsError, SchemaError
-from ..types import Features, Matches
+from forestbench.core.cache import (
+    canonical_json,
+    check_header,
+    refuse_unless_half_written,
+    storage_error,
+    write_header,
+)
+from forestbench.core.errors import CacheExistsError, SchemaError
+from forestbench.core.types import Features, Matches
 
 log = logging.getLogger(__name__)
 
@@ -63,8 +69,10 @@ def open_cache(path: str | Path, cache_config: dict, *, overwrite: bool = False,
     try:
         h5 = h5py.File(path, "a")
     except BlockingIOError:
-        raise CacheExistsError(f"{path} is open in another process (HDF5 file lock); wait for that run to "
-                               f"finish, or stop it (a rerun resumes its work)") from None
+        raise CacheExistsError(
+            f"{path} is open in another process (HDF5 file lock); wait for that run to "
+            f"finish, or stop it (a rerun resumes its work)"
+        ) from None
     except OSError as exc:
         refuse_unless_half_written(path, exc)
         broken = path.with_name(path.name + f".broken-{int(time.time())}")
@@ -75,14 +83,21 @@ def open_cache(path: str | Path, cache_config: dict, *, overwrite: bool = False,
         _init_or_check(h5, path, cache_config, fresh, kind)
     except BaseException as exc:
         h5.close()
-        raise storage_error(path, exc) if isinstance(exc, OSError) and exc.errno else exc  # e.g. a full disk
+        if isinstance(exc, OSError) and exc.errno:  # e.g. a full disk
+            raise storage_error(path, exc) from exc
+        raise
     return h5
 
 
 def _init_or_check(h5, path: Path, cache_config: dict, fresh: bool, kind: str) -> None:
     if fresh:
-        write_header(h5, kind, CACHE_SCHEMA_VERSION, cache_config,
-                     **{k: cache_config[k] for k in _HEADER_KEYS if k in cache_config})
+        write_header(
+            h5,
+            kind,
+            CACHE_SCHEMA_VERSION,
+            cache_config,
+            **{k: cache_config[k] for k in _HEADER_KEYS if k in cache_config},
+        )
         h5.require_group("features" if kind == FEATURES_KIND else "matches")
         h5.flush()
         return
@@ -157,7 +172,9 @@ def match_table(m: Matches) -> np.ndarray:
 
 def write_matches(h5, pair: int, m: Matches, ms: float, *, warmup: bool, session: str) -> None:
     """Store pair ``pair``'s match table with its match time and flag it done (replaces a stale item)."""
-    dset = h5["matches"].create_dataset(_fresh_key(h5["matches"], pair), data=match_table(m), track_times=False)
+    dset = h5["matches"].create_dataset(
+        _fresh_key(h5["matches"], pair), data=match_table(m), track_times=False
+    )
     _finish(dset, "match_ms", ms, warmup, session)
 
 
@@ -165,8 +182,13 @@ def read_features(group) -> Features:
     """Features of one cached frame (its h5py group, e.g. ``h5["features/12"]``)."""
     extra = {k: np.asarray(v[()]) for k, v in group["extra"].items()} if "extra" in group else {}
     wh = tuple(int(x) for x in group.attrs.get("image_size_wh", (0, 0)))
-    return Features(np.asarray(group["keypoints"][()], np.float32), np.asarray(group["scores"][()], np.float32),
-                    group["descriptors"][()], wh, extra)
+    return Features(
+        np.asarray(group["keypoints"][()], np.float32),
+        np.asarray(group["scores"][()], np.float32),
+        group["descriptors"][()],
+        wh,
+        extra,
+    )
 
 
 def read_matches(dset) -> Matches:
@@ -174,8 +196,10 @@ def read_matches(dset) -> Matches:
     table = dset[()]
     missing = {"kpts0", "kpts1", "scores"} - set(table.dtype.names or ())
     if missing:
-        raise SchemaError(f"{dset.file.filename}: matches table {dset.name} has no field(s) {sorted(missing)}; "
-                          f"expected {', '.join(MATCH_DTYPE_SPARSE.names)}")
+        raise SchemaError(
+            f"{dset.file.filename}: matches table {dset.name} has no field(s) {sorted(missing)}; "
+            f"expected {', '.join(MATCH_DTYPE_SPARSE.names)}"
+        )
     kpts0, kpts1, scores = (np.ascontiguousarray(table[k], np.float32) for k in ("kpts0", "kpts1", "scores"))
     sparse = "idx0" in table.dtype.names
     idx0, idx1 = (np.ascontiguousarray(table[k], np.int64) if sparse else None for k in ("idx0", "idx1"))

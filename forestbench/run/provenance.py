@@ -9,10 +9,10 @@ import sys
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-from .. import __version__
-from ..cache import canonical_json
-from ..errors import ConfigError
+from forestbench.core.cache import canonical_json
+from forestbench.core.errors import ConfigError
 
+from .. import __version__
 
 #: torch's and OpenCV's threads when a command names none (``--threads``). Fixed, not every core:
 #: a model's sums are split across threads, so its numbers depend on the count (docs/running.md,
@@ -38,8 +38,13 @@ def set_threads(n: int | None = None) -> int:
 def git_sha() -> str:
     """``git rev-parse HEAD`` of the checkout holding forestbench, asked once per process ("" outside one)."""
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
-                             text=True, timeout=10)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         return out.stdout.strip() if out.returncode == 0 else ""
     except (OSError, subprocess.SubprocessError):
         return ""
@@ -65,21 +70,36 @@ def threads_used() -> int:
 
 def run_row(plan, started_at: str) -> dict:
     """The runs.parquet row of a run."""
-    cache = (plan.cache_path.relative_to(plan.out_dir) if plan.cache_path.is_relative_to(plan.out_dir)
-             else plan.cache_path)
+    cache = (
+        plan.cache_path.relative_to(plan.out_dir)
+        if plan.cache_path.is_relative_to(plan.out_dir)
+        else plan.cache_path
+    )
     return {
-        "run_id": plan.run_id, "baseline": plan.baseline, "kind": plan.kind,
+        "run_id": plan.run_id,
+        "baseline": plan.baseline,
+        "kind": plan.kind,
         "config_json": canonical_json(plan.cache_config["conf"]),  # the hashed config (no weights_dir)
-        "config_hash": plan.run_hash, "pairset": str(plan.pairset_path), "pairset_name": plan.pairset_path.stem,
-        "pairset_hash": str(plan.pairset.config_hash), "dataset": plan.dataset,
-        "pairset_dataset": str(plan.pairset.dataset), "n_pairs": int(len(plan.pair_indices)),
+        "config_hash": plan.run_hash,
+        "pairset": str(plan.pairset_path),
+        "pairset_name": plan.pairset_path.stem,
+        "pairset_hash": str(plan.pairset.config_hash),
+        "dataset": plan.dataset,
+        "pairset_dataset": str(plan.pairset.dataset),
+        "n_pairs": int(len(plan.pair_indices)),
         "weights_sha256": json.dumps(plan.weights_sha256, sort_keys=True),
-        "licences": str(getattr(plan.baseline_cls, "licence", "")), "estimator": plan.estimator,
-        "ransac_th_px": float(plan.ransac_th_px), "seed": int(plan.seed),
-        "max_keypoints": int(plan.conf.get("max_keypoints", -1) or -1), "cache": str(cache),
-        "forestbench_version": __version__, "git_sha": git_sha(),
-        "device": str(plan.conf.get("device", "cpu")), "threads": threads_used(),
+        "licences": str(getattr(plan.baseline_cls, "licence", "")),
+        "estimator": plan.estimator,
+        "ransac_th_px": float(plan.ransac_th_px),
+        "seed": int(plan.seed),
+        "max_keypoints": int(plan.conf.get("max_keypoints", -1) or -1),
+        "cache": str(cache),
+        "forestbench_version": __version__,
+        "git_sha": git_sha(),
+        "device": str(plan.conf.get("device", "cpu")),
+        "threads": threads_used(),
         "engine": "serial",  # the Ray engine writes "ray" and the export hosts (forestbench/distributed)
         "harness_overlap": False,  # nothing of the harness runs beside a timed call (kept for old readers)
-        "torch_version": package_version("torch"), "started_at": started_at,
+        "torch_version": package_version("torch"),
+        "started_at": started_at,
     }

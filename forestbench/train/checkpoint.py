@@ -24,8 +24,8 @@ from pathlib import Path
 import torch
 
 from forestbench.baselines.weights import safe_torch_load
-from forestbench.cache import atomic_path, canonical_json, config_hash
-from forestbench.errors import ConfigError, InputError
+from forestbench.core.cache import atomic_path, canonical_json, config_hash
+from forestbench.core.errors import ConfigError, InputError
 
 RESUME_FORMAT = "forestbench_resume"
 
@@ -84,9 +84,19 @@ def save_resume(path: Path, identity: dict, model, opt, scaler, task, progress: 
     rng = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available():
         rng["cuda"] = torch.cuda.get_rng_state_all()
-    save(path, {"format": RESUME_FORMAT, "identity": identity, "progress": copy.deepcopy(progress),
-                "model": model.state_dict(), "optimizer": opt.state_dict(), "scaler": scaler.state_dict(),
-                "task": task.state_dict(), "rng": rng})
+    save(
+        path,
+        {
+            "format": RESUME_FORMAT,
+            "identity": identity,
+            "progress": copy.deepcopy(progress),
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "scaler": scaler.state_dict(),
+            "task": task.state_dict(),
+            "rng": rng,
+        },
+    )
 
 
 def read_resume(path: Path, identity: dict, device: str) -> dict:
@@ -94,8 +104,10 @@ def read_resume(path: Path, identity: dict, device: str) -> dict:
     st = load(path, RESUME_FORMAT, device)
     if st["identity"]["hash"] != identity["hash"]:
         keys = differing_keys(st["identity"]["config"], identity["config"])
-        raise ConfigError(f"{path}: made by another config (changed: {', '.join(keys[:8])}); resume with the "
-                          f"same config, pass --overwrite to replace the run, or choose another --out")
+        raise ConfigError(
+            f"{path}: made by another config (changed: {', '.join(keys[:8])}); resume with the "
+            f"same config, pass --overwrite to replace the run, or choose another --out"
+        )
     return st
 
 

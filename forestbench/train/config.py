@@ -11,9 +11,9 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
-from forestbench.config import read_toml
-from forestbench.errors import ConfigError
-from forestbench.registry import merge_config
+from forestbench.core.config import read_toml
+from forestbench.core.errors import ConfigError
+from forestbench.core.registry import merge_config
 
 
 def _get(conf: dict, dotted: str):
@@ -57,8 +57,14 @@ def merge(base: dict, over: dict, what: str, free: tuple = ()) -> dict:
     return out
 
 
-def load(default_conf: dict, path: str | Path | None = None, overrides: dict | None = None, *,
-         moved: dict | None = None, free: tuple = ()) -> dict:
+def load(
+    default_conf: dict,
+    path: str | Path | None = None,
+    overrides: dict | None = None,
+    *,
+    moved: dict | None = None,
+    free: tuple = (),
+) -> dict:
     """``default_conf`` <- the TOML file at ``path`` <- ``overrides`` (the parsed ``--set`` values)."""
     conf = copy.deepcopy(default_conf)
     for src, what in ((read_toml(path) if path else {}, f"config {path}"), (overrides or {}, "--set")):

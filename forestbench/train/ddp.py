@@ -24,7 +24,7 @@ import torch
 import torch.distributed as tdist
 from torch.nn.parallel import DistributedDataParallel
 
-from forestbench.errors import ConfigError
+from forestbench.core.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
@@ -52,8 +52,10 @@ class Dist:
     def device(self, device: str) -> str:
         """``cuda`` -> ``cuda:LOCAL_RANK`` in a multi-process run; anything else unchanged."""
         if self.active and str(device).startswith("cuda:"):
-            raise ConfigError(f"device {device!r}: in a multi-process run give 'cuda' (process r of a node then "
-                              f"uses cuda:LOCAL_RANK; choose GPUs with CUDA_VISIBLE_DEVICES) or 'cpu'")
+            raise ConfigError(
+                f"device {device!r}: in a multi-process run give 'cuda' (process r of a node then "
+                f"uses cuda:LOCAL_RANK; choose GPUs with CUDA_VISIBLE_DEVICES) or 'cpu'"
+            )
         if self.active and str(device) == "cuda":
             return f"cuda:{self.local_rank}"
         return str(device)
@@ -71,8 +73,13 @@ def init_from_env(device: str) -> Dist:
         torch.cuda.set_device(local_rank)
     tdist.init_process_group("nccl" if cuda else "gloo", timeout=TIMEOUT)
     d = current()
-    logger.info("process group: rank %d of %d (local rank %d, backend %s)", d.rank, d.world_size, d.local_rank,
-                tdist.get_backend())
+    logger.info(
+        "process group: rank %d of %d (local rank %d, backend %s)",
+        d.rank,
+        d.world_size,
+        d.local_rank,
+        tdist.get_backend(),
+    )
     return d
 
 
@@ -138,8 +145,10 @@ class ForwardModule(torch.nn.Module):
 
 def check_batch_size(batch_size: int, dist: Dist) -> None:
     if int(batch_size) % dist.world_size:
-        raise ConfigError(f"train.batch_size = {batch_size} is the global batch; it must be divisible by the number "
-                          f"of processes ({dist.world_size}) so that every process gets the same share")
+        raise ConfigError(
+            f"train.batch_size = {batch_size} is the global batch; it must be divisible by the number "
+            f"of processes ({dist.world_size}) so that every process gets the same share"
+        )
 
 
 class DistributedBatchSampler:
@@ -170,8 +179,8 @@ class DistributedBatchSampler:
         order = np.random.default_rng([self.seed, int(epoch)]).permutation(self.n)
         out = []
         for s in range(self.steps):
-            batch = order[s * self.bs:(s + 1) * self.bs]
+            batch = order[s * self.bs : (s + 1) * self.bs]
             if len(batch) < self.bs:
-                batch = batch[:self._last]
-            out.append((batch[self.dist.rank::self.dist.world_size], len(batch)))
+                batch = batch[: self._last]
+            out.append((batch[self.dist.rank :: self.dist.world_size], len(batch)))
         return out

@@ -36,8 +36,8 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from forestbench.cache import atomic_path
-from forestbench.errors import CacheExistsError, ConfigError
+from forestbench.core.cache import atomic_path
+from forestbench.core.errors import CacheExistsError, ConfigError
 
 from . import checkpoint, ddp
 
@@ -135,8 +135,10 @@ def fit(task: Task, conf: dict, out: str | Path, *, resume: bool = False, overwr
     if resume and overwrite:
         raise ConfigError("--resume continues the run in --out and --overwrite replaces it: give one of them")
     if (out / "resume.pt").exists() and not (resume or overwrite):
-        raise CacheExistsError(f"{out} already holds a training run (resume.pt); pass --resume to continue it, "
-                               f"--overwrite to replace it, or choose another --out")
+        raise CacheExistsError(
+            f"{out} already holds a training run (resume.pt); pass --resume to continue it, "
+            f"--overwrite to replace it, or choose another --out"
+        )
     out.mkdir(parents=True, exist_ok=True)
     handler = _log_to(out / "train.log") if dist.is_main else None
     try:
@@ -155,8 +157,11 @@ def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool) -> dic
     model = task.build(dist)
     device = str(next(model.parameters()).device)
     use_amp = bool(t["mixed_precision"]) and device.startswith("cuda") and task.use_amp
-    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=task.lr(0),
-                           weight_decay=float(t["weight_decay"]))
+    opt = torch.optim.Adam(
+        [p for p in model.parameters() if p.requires_grad],
+        lr=task.lr(0),
+        weight_decay=float(t["weight_decay"]),
+    )
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
     identity = checkpoint.run_identity(conf, RESUMABLE + tuple(task.resumable))
     saved = None  # read (and its config checked) before the data preparation, restored after it
@@ -183,8 +188,13 @@ def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool) -> dic
             state.rows.append(row)
         if stop:
             break
-    return {"out": out, "last": out / "last.pt", "best": out / "best.pt", "best_value": state.best,
-            "metrics": pd.DataFrame(state.rows)}
+    return {
+        "out": out,
+        "last": out / "last.pt",
+        "best": out / "best.pt",
+        "best_value": state.best,
+        "metrics": pd.DataFrame(state.rows),
+    }
 
 
 @dataclass
@@ -210,8 +220,12 @@ def _train_epoch(run: _Run, state: _State, epoch: int) -> dict:
         g["lr"] = lr
     run.wrapped.train()
     sums, n = {}, 0
-    bar = tqdm(run.task.batches(epoch), desc=f"epoch {epoch}", disable=not (t["progress"] and dist.is_main),
-               leave=False)
+    bar = tqdm(
+        run.task.batches(epoch),
+        desc=f"epoch {epoch}",
+        disable=not (t["progress"] and dist.is_main),
+        leave=False,
+    )
     for batch in bar:
         for g in run.opt.param_groups:  # a task may change the lr within an epoch (a warm-up)
             g["lr"] = run.task.lr_at_step(epoch, state.step)
@@ -224,7 +238,12 @@ def _train_epoch(run: _Run, state: _State, epoch: int) -> dict:
     keys = sorted(sums)
     # the mean over steps of each process's loss, averaged over the processes
     means = ddp.sum_over_ranks([sums[k] / max(n, 1) for k in keys], dist, run.device) / dist.world_size
-    return {"epoch": epoch, "step": state.step, "lr": lr, **{f"train_{k}": float(v) for k, v in zip(keys, means)}}
+    return {
+        "epoch": epoch,
+        "step": state.step,
+        "lr": lr,
+        **{f"train_{k}": float(v) for k, v in zip(keys, means)},
+    }
 
 
 def _step(run: _Run, batch, grad_clip: float) -> dict:
@@ -252,23 +271,34 @@ def _finish_epoch(run: _Run, state: _State, row: dict, t0: float) -> None:
     row["time_s"] = state.train_s
     state.rows.append(row)
     state.epoch = row["epoch"] + 1
-    logger.info("epoch %d: %s", row["epoch"], ", ".join(f"{k}={v:.4g}" for k, v in row.items()
-                                                        if isinstance(v, float)))
-    info = {"name": t["name"], "config": checkpoint.json_safe(run.conf), "run_identity": run.identity["hash"],
-            "epoch": row["epoch"], "step": state.step, "metrics": checkpoint.json_safe(row),
-            "processes": run.dist.world_size}
+    logger.info(
+        "epoch %d: %s",
+        row["epoch"],
+        ", ".join(f"{k}={v:.4g}" for k, v in row.items() if isinstance(v, float)),
+    )
+    info = {
+        "name": t["name"],
+        "config": checkpoint.json_safe(run.conf),
+        "run_identity": run.identity["hash"],
+        "epoch": row["epoch"],
+        "step": state.step,
+        "metrics": checkpoint.json_safe(row),
+        "processes": run.dist.world_size,
+    }
     run.task.export(run.model, run.out / "last.pt", info)
     if t["best_metric"] not in row:
-        raise ConfigError(f"train.best_metric {t['best_metric']!r} is not a metrics column; available: "
-                          f"{', '.join(row)}")
+        raise ConfigError(
+            f"train.best_metric {t['best_metric']!r} is not a metrics column; available: {', '.join(row)}"
+        )
     value, best = float(row[t["best_metric"]]), state.best
     sign = 1.0 if t["best_mode"] == "min" else -1.0
     if best is None or (np.isfinite(value) and (not np.isfinite(best) or sign * value < sign * best)):
         state.best = value
         run.task.export(run.model, run.out / "best.pt", info)
     _write_metrics(state.rows, run.out)
-    checkpoint.save_resume(run.out / "resume.pt", run.identity, run.model, run.opt, run.scaler, run.task,
-                           vars(state))
+    checkpoint.save_resume(
+        run.out / "resume.pt", run.identity, run.model, run.opt, run.scaler, run.task, vars(state)
+    )
 
 
 def _write_metrics(rows: list, out: Path) -> None:
@@ -282,7 +312,9 @@ def _write_metrics(rows: list, out: Path) -> None:
 def _time_is_up(t: dict, state: _State, epoch: int) -> bool:
     limit = float(t["time_limit_s"])
     if limit > 0 and state.train_s > limit:
-        logger.info("time limit %.0f s reached after epoch %d (%.0f s of training)", limit, epoch, state.train_s)
+        logger.info(
+            "time limit %.0f s reached after epoch %d (%.0f s of training)", limit, epoch, state.train_s
+        )
         return True
     return False
 

@@ -15,16 +15,55 @@ when the baseline registry builds it.
 """
 
 from .bench import METHOD_KEYS, PER_SEQUENCE_COLUMNS, SEQUENCE_KEYS, load_matrix, run_bench
-from .files import (DEFAULT_RATE_HZ, evaluate_paths, read_estimate, read_ground_truth, timing_path_for, tum_path_for,
-                    write_run, write_tartanair, write_tum)
+from .files import (
+    DEFAULT_RATE_HZ,
+    evaluate_paths,
+    read_estimate,
+    read_ground_truth,
+    timing_path_for,
+    tum_path_for,
+    write_run,
+    write_tartanair,
+    write_tum,
+)
 from .plots import export_tum, paired_poses, plot_trajectory
 from .sequences import LazyViews, read_sequence, views_and_start
-from .tracking import Estimator, VOTimings, geometric_estimator, run_sequence, track
+from .tracking import (
+    Estimator,
+    VOTimings,
+    forestvo_estimator,
+    geometric_estimator,
+    run_sequence,
+    track,
+    track_forestvo,
+)
 
 __all__ = [
-    "read_sequence", "LazyViews", "views_and_start",
-    "VOTimings", "Estimator", "track", "geometric_estimator", "run_sequence",
-    "DEFAULT_RATE_HZ", "write_tartanair", "write_tum", "tum_path_for", "timing_path_for", "write_run",
-    "read_estimate", "read_ground_truth", "evaluate_paths", "paired_poses", "plot_trajectory", "export_tum",
-    "PER_SEQUENCE_COLUMNS", "METHOD_KEYS", "SEQUENCE_KEYS", "load_matrix", "run_bench",
+    "read_sequence",
+    "LazyViews",
+    "views_and_start",
+    "VOTimings",
+    "Estimator",
+    "track",
+    "geometric_estimator",
+    "forestvo_estimator",
+    "track_forestvo",
+    "run_sequence",
+    "DEFAULT_RATE_HZ",
+    "write_tartanair",
+    "write_tum",
+    "tum_path_for",
+    "timing_path_for",
+    "write_run",
+    "read_estimate",
+    "read_ground_truth",
+    "evaluate_paths",
+    "paired_poses",
+    "plot_trajectory",
+    "export_tum",
+    "PER_SEQUENCE_COLUMNS",
+    "METHOD_KEYS",
+    "SEQUENCE_KEYS",
+    "load_matrix",
+    "run_bench",
 ]

@@ -16,16 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
+from forestbench.core.cache import canonical_json, config_hash
+from forestbench.core.config import read_toml
+from forestbench.core.conventions import T_to_pose7
+from forestbench.core.errors import ConfigError, ForestbenchError, InputError, did_you_mean
+from forestbench.core.registry import merge_config
 from forestbench.loaders.synthetic import PRESETS, generate
+from forestbench.run.results import upsert_rows
 
 from .. import __version__
-from ..cache import canonical_json, config_hash
-from ..config import read_toml
-from ..conventions import T_to_pose7
-from ..errors import ConfigError, ForestbenchError, InputError, did_you_mean
 from ..metrics.trajectory import evaluate_trajectory, parse_lengths
-from ..registry import merge_config
-from ..results import upsert_rows
 from ..run.provenance import git_sha, package_version, threads_used
 from .files import read_estimate, timing_path_for, write_run
 from .plots import plot_trajectory
@@ -36,8 +36,21 @@ logger = logging.getLogger(__name__)
 
 NED_AXIS_NAMES = ("north x", "east y", "down z")
 
-PER_SEQUENCE_COLUMNS = ("run_id", "method", "sequence", "frames", "ate_m", "rpe_trans_m", "rpe_rot_deg",
-                        "rpe1_trans_m", "rpe1_rot_deg", "kitti_trans_pct", "kitti_rot_deg_per_m", "fps", "scale")
+PER_SEQUENCE_COLUMNS = (
+    "run_id",
+    "method",
+    "sequence",
+    "frames",
+    "ate_m",
+    "rpe_trans_m",
+    "rpe_rot_deg",
+    "rpe1_trans_m",
+    "rpe1_rot_deg",
+    "kitti_trans_pct",
+    "kitti_rot_deg_per_m",
+    "fps",
+    "scale",
+)
 
 #: The [bench] table of a VO bench matrix.
 default_conf = {
@@ -58,8 +71,11 @@ def load_matrix(path: str | Path) -> dict:
     unknown = set(m) - {"bench", "method", "sequence"}
     if unknown:
         tables = ("bench", "method", "sequence")
-        raise InputError(f"unknown tables {sorted(unknown)}{did_you_mean(sorted(unknown), tables)}; "
-                         f"expected bench, method, sequence", path)
+        raise InputError(
+            f"unknown tables {sorted(unknown)}{did_you_mean(sorted(unknown), tables)}; "
+            f"expected bench, method, sequence",
+            path,
+        )
 
     bench = merge_config(default_conf, m.get("bench", {}), f"{path} [bench]")
     methods, seqs = m.get("method", []), m.get("sequence", [])
@@ -68,15 +84,21 @@ def load_matrix(path: str | Path) -> dict:
     for k, e in enumerate(methods):
         bad = set(e) - METHOD_KEYS
         if bad or "name" not in e or e.get("method") not in ("geometric", "forestvo"):
-            raise InputError(f"[[method]] #{k + 1}: needs name and method = geometric|forestvo; "
-                             f"unknown keys {sorted(bad)}{did_you_mean(sorted(bad), METHOD_KEYS)} (valid: "
-                             f"{sorted(METHOD_KEYS)})", path)
+            raise InputError(
+                f"[[method]] #{k + 1}: needs name and method = geometric|forestvo; "
+                f"unknown keys {sorted(bad)}{did_you_mean(sorted(bad), METHOD_KEYS)} (valid: "
+                f"{sorted(METHOD_KEYS)})",
+                path,
+            )
     for k, e in enumerate(seqs):
         bad = set(e) - SEQUENCE_KEYS
         if bad or "name" not in e or ("path" in e) == ("synthetic" in e):
-            raise InputError(f"[[sequence]] #{k + 1}: needs name and exactly one of path, synthetic; "
-                             f"unknown keys {sorted(bad)}{did_you_mean(sorted(bad), SEQUENCE_KEYS)} (valid: "
-                             f"{sorted(SEQUENCE_KEYS)})", path)
+            raise InputError(
+                f"[[sequence]] #{k + 1}: needs name and exactly one of path, synthetic; "
+                f"unknown keys {sorted(bad)}{did_you_mean(sorted(bad), SEQUENCE_KEYS)} (valid: "
+                f"{sorted(SEQUENCE_KEYS)})",
+                path,
+            )
     return {"bench": bench, "method": methods, "sequence": seqs, "path": path}
 
 
@@ -113,28 +135,54 @@ def _prepare_sequence(entry: dict, base: Path, out_dir: Path) -> Path | None:
 
 def _method_row(entry: dict, bench: dict) -> dict:
     # train_config / train_set stay in the row so that run ids of earlier results are unchanged
-    keep = {k: entry.get(k) for k in ("method", "baseline", "set", "checkpoint", "train_config", "train_set",
-                                      "ransac_th_px")}
-    return {"name": entry["name"], **keep, "bench": {k: bench[k] for k in ("scale", "max_frames", "kitti_lengths")}}
+    keep = {
+        k: entry.get(k)
+        for k in ("method", "baseline", "set", "checkpoint", "train_config", "train_set", "ransac_th_px")
+    }
+    return {
+        "name": entry["name"],
+        **keep,
+        "bench": {k: bench[k] for k in ("scale", "max_frames", "kitti_lengths")},
+    }
 
 
-def _run_row(run_id: str, entry: dict, conf_row: dict, device: str, started_at: str, dataset: str,
-             threads: set) -> dict:
+def _run_row(
+    run_id: str, entry: dict, conf_row: dict, device: str, started_at: str, dataset: str, threads: set
+) -> dict:
     """The runs.parquet row; ``threads``: the counts the timing files record (this process's for
     files written before they did; the largest, with a warning, when they differ)."""
     mconf = entry.get("set") or {}
     counts = sorted({threads_used() if t is None else int(t) for t in threads})
     if len(counts) > 1:
-        logger.warning("run %s: trajectories computed with %s threads; runs.parquet records %d", run_id, counts,
-                       counts[-1])
-    return {"run_id": run_id, "baseline": entry["name"], "config_json": canonical_json(conf_row),
-            "config_hash": config_hash(conf_row), "pairset": None, "pairset_hash": None, "dataset": dataset,
-            "weights_sha256": "{}", "licences": None,
-            "estimator": "poselib" if entry["method"] == "geometric" else "pose-transformer",
-            "ransac_th_px": float(entry.get("ransac_th_px", 0.5)) if entry["method"] == "geometric" else None,
-            "max_keypoints": mconf.get("max_keypoints"), "forestbench_version": __version__, "git_sha": git_sha(),
-            "device": device, "threads": counts[-1] if counts else threads_used(),
-            "torch_version": package_version("torch"), "started_at": started_at, "kind": "vo", "method": entry["method"], "matcher": entry.get("baseline")}
+        logger.warning(
+            "run %s: trajectories computed with %s threads; runs.parquet records %d",
+            run_id,
+            counts,
+            counts[-1],
+        )
+    return {
+        "run_id": run_id,
+        "baseline": entry["name"],
+        "config_json": canonical_json(conf_row),
+        "config_hash": config_hash(conf_row),
+        "pairset": None,
+        "pairset_hash": None,
+        "dataset": dataset,
+        "weights_sha256": "{}",
+        "licences": None,
+        "estimator": "poselib" if entry["method"] == "geometric" else "pose-transformer",
+        "ransac_th_px": float(entry.get("ransac_th_px", 0.5)) if entry["method"] == "geometric" else None,
+        "max_keypoints": mconf.get("max_keypoints"),
+        "forestbench_version": __version__,
+        "git_sha": git_sha(),
+        "device": device,
+        "threads": counts[-1] if counts else threads_used(),
+        "torch_version": package_version("torch"),
+        "started_at": started_at,
+        "kind": "vo",
+        "method": entry["method"],
+        "matcher": entry.get("baseline"),
+    }
 
 
 def _slug(name: str) -> str:
@@ -171,8 +219,14 @@ def plan_method(entry: dict, bench: dict, out_dir: Path, weights_dir=None) -> Me
     matcher_conf = dict(entry.get("set") or {})
     if weights_dir is not None:
         matcher_conf.setdefault("weights_dir", str(weights_dir))
-    return MethodPlan(run_id, conf_row, entry.get("baseline") or "superpoint-lightglue", matcher_conf,
-                      float(entry.get("ransac_th_px", 0.5)), Path(out_dir) / "vo" / run_id)
+    return MethodPlan(
+        run_id,
+        conf_row,
+        entry.get("baseline") or "superpoint-lightglue",
+        matcher_conf,
+        float(entry.get("ransac_th_px", 0.5)),
+        Path(out_dir) / "vo" / run_id,
+    )
 
 
 def method_checkpoint(entry: dict, base: Path) -> str | None:
@@ -186,13 +240,21 @@ def method_checkpoint(entry: dict, base: Path) -> str | None:
         return str(ck_path)
     config = entry.get("train_config") or "configs/train/forestvo_tiny.toml"
     out = ck_path.parent if ck_path is not None else Path("runs/forestvo")
-    raise ConfigError(f"method {entry['name']!r}: checkpoint {ck!r} not found; vo bench does not train: run "
-                      f"`forestbench train forestvo --config {config} --out {out}` and set checkpoint = "
-                      f"\"{out / 'best.pt'}\"")
+    raise ConfigError(
+        f"method {entry['name']!r}: checkpoint {ck!r} not found; vo bench does not train: run "
+        f"`forestbench train forestvo --config {config} --out {out}` and set checkpoint = "
+        f'"{out / "best.pt"}"'
+    )
 
 
-def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = False, device: str | None = None,
-              weights_dir: str | Path | None = None, progress: bool = False) -> dict:
+def run_bench(
+    matrix_path: str | Path,
+    out_dir: str | Path,
+    overwrite: bool = False,
+    device: str | None = None,
+    weights_dir: str | Path | None = None,
+    progress: bool = False,
+) -> dict:
     """Run every method on every sequence; write per_sequence/runs Parquet and plots.
 
     Finished (run, sequence) trajectories under OUT/vo/<run_id>/ are reused unless
@@ -209,8 +271,9 @@ def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = Fa
     rows, run_rows, skipped = [], [], []
     for entry in mx["method"]:
         try:
-            method_rows, run_row = _bench_method(entry, seqs, mx, out_dir, device, overwrite, weights_dir,
-                                                 progress)
+            method_rows, run_row = _bench_method(
+                entry, seqs, mx, out_dir, device, overwrite, weights_dir, progress
+            )
         except (ForestbenchError, ImportError) as exc:
             if not entry.get("optional"):
                 raise
@@ -227,8 +290,16 @@ def run_bench(matrix_path: str | Path, out_dir: str | Path, overwrite: bool = Fa
     return {"rows": rows, "skipped": skipped}
 
 
-def _bench_method(entry: dict, seqs: list, mx: dict, out_dir: Path, device: str, overwrite: bool,
-                  weights_dir, progress: bool) -> tuple[list, dict]:
+def _bench_method(
+    entry: dict,
+    seqs: list,
+    mx: dict,
+    out_dir: Path,
+    device: str,
+    overwrite: bool,
+    weights_dir,
+    progress: bool,
+) -> tuple[list, dict]:
     """(per_sequence rows, runs row) of one [[method]] on every sequence."""
     import datetime
 
@@ -243,15 +314,26 @@ def _bench_method(entry: dict, seqs: list, mx: dict, out_dir: Path, device: str,
         est_path = mp.est_path(seq_entry["name"])
         if not (est_path.exists() and timing_path_for(est_path).exists()) or overwrite:
             print(f"{entry['name']} on {seq_entry['name']} ({len(seq)} frames) ...", flush=True)
-            T, timings = run_sequence(seq, entry["method"], mp.matcher, mp.matcher_conf, ckpt, mp.ransac_th_px,
-                                      device, progress=progress)
+            T, timings = run_sequence(
+                seq,
+                entry["method"],
+                mp.matcher,
+                mp.matcher_conf,
+                ckpt,
+                mp.ransac_th_px,
+                device,
+                progress=progress,
+            )
             write_run(est_path, T, timings, seq)
         # Scored from the file in every path (fresh, resumed, Ray): the text rounds the poses (%.9e),
         # so scoring the array in memory would make a fresh table differ from a resumed one.
         T = read_estimate(est_path, seq)
         if len(T) != len(seq):  # the sequence changed (frames, max_frames) since it was written
-            raise InputError(f"{len(T)} poses for the sequence's {len(seq)} frames: a stale estimate; "
-                             f"rerun with --overwrite", est_path)
+            raise InputError(
+                f"{len(T)} poses for the sequence's {len(seq)} frames: a stale estimate; "
+                f"rerun with --overwrite",
+                est_path,
+            )
         timing = json.loads(timing_path_for(est_path).read_text())
         fps = float(timing["fps"])
         threads.add(timing.get("threads"))
@@ -259,21 +341,45 @@ def _bench_method(entry: dict, seqs: list, mx: dict, out_dir: Path, device: str,
     return rows, _run_row(mp.run_id, entry, mp.conf_row, device, started, ",".join(sorted(datasets)), threads)
 
 
-def _sequence_row(run_id: str, method: str, seq_name: str, seq, T: np.ndarray, fps: float, bench: dict,
-                  out_dir: Path) -> dict:
+def _sequence_row(
+    run_id: str, method: str, seq_name: str, seq, T: np.ndarray, fps: float, bench: dict, out_dir: Path
+) -> dict:
     """Score one estimate (NED; the metrics do not depend on the axes), plot it, print a line."""
-    met = evaluate_trajectory(T_to_pose7(seq.T_c2w_ned), T_to_pose7(T), scale=bench["scale"],
-                              seed=bench["seed"], kitti_lengths=bench["kitti_lengths"])
-    plot_trajectory(out_dir / "plots" / f"traj_{run_id}_{_slug(seq_name)}.png", T_to_pose7(seq.T_c2w_ned),
-                    T_to_pose7(T), scale=bench["scale"], title=f"{method} on {seq_name}: ATE {met.ate_m:.3f} m",
-                    axis_names=NED_AXIS_NAMES, axes=(1, 0))
+    met = evaluate_trajectory(
+        T_to_pose7(seq.T_c2w_ned),
+        T_to_pose7(T),
+        scale=bench["scale"],
+        seed=bench["seed"],
+        kitti_lengths=bench["kitti_lengths"],
+    )
+    plot_trajectory(
+        out_dir / "plots" / f"traj_{run_id}_{_slug(seq_name)}.png",
+        T_to_pose7(seq.T_c2w_ned),
+        T_to_pose7(T),
+        scale=bench["scale"],
+        title=f"{method} on {seq_name}: ATE {met.ate_m:.3f} m",
+        axis_names=NED_AXIS_NAMES,
+        axes=(1, 0),
+    )
     d = met.to_dict()
-    kitti = (f"kitti {met.kitti_trans_pct:.2f} % / {met.kitti_rot_deg_per_m:.3f} deg/m"
-             if np.isfinite(met.kitti_trans_pct) else
-             f"kitti n/a (GT path shorter than the shortest segment, "
-             f"{min(parse_lengths(bench['kitti_lengths'])):g} m)")
-    print(f"  {seq_name}: ATE {met.ate_m:.3f} m, RPE1 {met.rpe1_trans_m:.3f} m / "
-          f"{met.rpe1_rot_deg:.2f} deg, {kitti}, {fps:.1f} frames/s", flush=True)
-    return {"run_id": run_id, "method": method, "sequence": seq_name, "frames": len(seq),
-            **{k: d[k] for k in PER_SEQUENCE_COLUMNS if k in d}, "fps": fps, "rpe_scale": d["rpe_scale"],
-            "dataset": seq.dataset}  # the sequence's own (a run's sequences may span datasets)
+    kitti = (
+        f"kitti {met.kitti_trans_pct:.2f} % / {met.kitti_rot_deg_per_m:.3f} deg/m"
+        if np.isfinite(met.kitti_trans_pct)
+        else f"kitti n/a (GT path shorter than the shortest segment, "
+        f"{min(parse_lengths(bench['kitti_lengths'])):g} m)"
+    )
+    print(
+        f"  {seq_name}: ATE {met.ate_m:.3f} m, RPE1 {met.rpe1_trans_m:.3f} m / "
+        f"{met.rpe1_rot_deg:.2f} deg, {kitti}, {fps:.1f} frames/s",
+        flush=True,
+    )
+    return {
+        "run_id": run_id,
+        "method": method,
+        "sequence": seq_name,
+        "frames": len(seq),
+        **{k: d[k] for k in PER_SEQUENCE_COLUMNS if k in d},
+        "fps": fps,
+        "rpe_scale": d["rpe_scale"],
+        "dataset": seq.dataset,
+    }  # the sequence's own (a run's sequences may span datasets)

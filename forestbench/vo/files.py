@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..conventions import T_to_pose7, cv_to_ned, ned_to_cv, pose7_to_T
+from forestbench.core.conventions import T_to_pose7, cv_to_ned, ned_to_cv, pose7_to_T
+
 from ..metrics.trajectory import evaluate_timed, read_timed_pose_file
 from ..run.provenance import threads_used
 from .sequences import read_sequence
@@ -38,8 +39,12 @@ def write_tartanair(path: str | Path, T_c2w: np.ndarray) -> Path:
     return path
 
 
-def write_tum(path: str | Path, T_c2w: np.ndarray, rate_hz: float = DEFAULT_RATE_HZ,
-              timestamps: np.ndarray | None = None) -> Path:
+def write_tum(
+    path: str | Path,
+    T_c2w: np.ndarray,
+    rate_hz: float = DEFAULT_RATE_HZ,
+    timestamps: np.ndarray | None = None,
+) -> Path:
     """Write a TUM file (``t tx ty tz qx qy qz qw``) with evo; times ``timestamps`` or ``i / rate_hz``."""
     from evo.core.trajectory import PoseTrajectory3D
     from evo.tools import file_interface

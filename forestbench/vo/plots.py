@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..conventions import pose7_to_T
+from forestbench.core.conventions import pose7_to_T
+
 from ..metrics.trajectory import associate_by_time, check_pair, horn_align
 from .files import DEFAULT_RATE_HZ, write_tum
 
@@ -37,9 +38,15 @@ class AlignedPair:
     scale: float  # scale applied to the estimate (1.0 without scale=True)
 
 
-def paired_poses(gt7: np.ndarray, gt_t: np.ndarray | None, est7: np.ndarray, est_t: np.ndarray | None,
-                 max_diff_s: float, gt_name: str = "ground truth", est_name: str = "estimate"
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def paired_poses(
+    gt7: np.ndarray,
+    gt_t: np.ndarray | None,
+    est7: np.ndarray,
+    est_t: np.ndarray | None,
+    max_diff_s: float,
+    gt_name: str = "ground truth",
+    est_name: str = "estimate",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(gt (N, 7), est (N, 7), times (N,)) of the pose pairs an evaluation scores.
 
     Both timed: evo's time association (the ground truth's times are kept); otherwise row by
@@ -75,8 +82,15 @@ def top_view_axes(gt_xyz: np.ndarray) -> tuple[int, int]:
     return a, b
 
 
-def plot_trajectory(path: str | Path, gt7: np.ndarray, est7: np.ndarray, scale: bool = False, title: str = "",
-                    axis_names: tuple[str, str, str] = AXIS_NAMES, axes: tuple[int, int] | None = None) -> Path:
+def plot_trajectory(
+    path: str | Path,
+    gt7: np.ndarray,
+    est7: np.ndarray,
+    scale: bool = False,
+    title: str = "",
+    axis_names: tuple[str, str, str] = AXIS_NAMES,
+    axes: tuple[int, int] | None = None,
+) -> Path:
     """Write the two-panel figure of the module docstring (PNG, or SVG/PDF by the file's suffix).
 
     gt7, est7: (N, 7) associated pose rows (:func:`paired_poses`); axes: (horizontal,
@@ -100,8 +114,13 @@ def plot_trajectory(path: str | Path, gt7: np.ndarray, est7: np.ndarray, scale: 
     lines = LineCollection(np.stack([pts[:-1], pts[1:]], axis=1), cmap="viridis", linewidths=2.0)
     lines.set_array(seg_err)
     top.add_collection(lines)
-    top.plot([], [], color=plt.get_cmap("viridis")(0.7), lw=2.0,
-             label="estimate, aligned" + (f" (scale {pair.scale:.3g})" if scale else ""))
+    top.plot(
+        [],
+        [],
+        color=plt.get_cmap("viridis")(0.7),
+        lw=2.0,
+        label="estimate, aligned" + (f" (scale {pair.scale:.3g})" if scale else ""),
+    )
     fig.colorbar(lines, ax=top, label="APE [m]", fraction=0.046, pad=0.04)
     top.set_xlabel(f"{axis_names[a]} [m]")
     top.set_ylabel(f"{axis_names[b]} [m]")
@@ -113,10 +132,18 @@ def plot_trajectory(path: str | Path, gt7: np.ndarray, est7: np.ndarray, scale: 
 
     rmse = float(np.sqrt(np.mean(pair.ape_m**2)))
     err.plot(pair.dist_m, pair.ape_m, color="0.2", lw=1.0, label="APE")
-    for value, name, style in ((rmse, "rmse (ATE)", "-"), (float(np.mean(pair.ape_m)), "mean", "--"),
-                               (float(np.median(pair.ape_m)), "median", ":")):
-        err.axhline(value, ls=style, color="tab:red" if name.startswith("rmse") else "tab:blue", lw=1.0,
-                    label=f"{name} {value:.3f} m")
+    for value, name, style in (
+        (rmse, "rmse (ATE)", "-"),
+        (float(np.mean(pair.ape_m)), "mean", "--"),
+        (float(np.median(pair.ape_m)), "median", ":"),
+    ):
+        err.axhline(
+            value,
+            ls=style,
+            color="tab:red" if name.startswith("rmse") else "tab:blue",
+            lw=1.0,
+            label=f"{name} {value:.3f} m",
+        )
     err.set_xlabel("distance along the ground truth [m]")
     err.set_ylabel("APE, translation [m]")
     err.set_ylim(bottom=0.0)
@@ -131,7 +158,9 @@ def plot_trajectory(path: str | Path, gt7: np.ndarray, est7: np.ndarray, scale: 
     return path
 
 
-def export_tum(out_dir: str | Path, gt7: np.ndarray, est7: np.ndarray, times: np.ndarray) -> tuple[Path, Path]:
+def export_tum(
+    out_dir: str | Path, gt7: np.ndarray, est7: np.ndarray, times: np.ndarray
+) -> tuple[Path, Path]:
     """Write DIR/groundtruth.txt and DIR/estimate.txt: the pose pairs as TUM rows on one clock.
 
     Poses stay in the axes they were read in (the estimate is not aligned: evo aligns it).

@@ -6,10 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from forestbench.core.types import View
 from forestbench.loaders.frames import read_image
 from forestbench.loaders.sequence import read_any_sequence
-
-from ..types import View
 
 
 def read_sequence(seq_dir: str | Path, camera: str = "left", max_frames: int | None = None):

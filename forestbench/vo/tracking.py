@@ -23,11 +23,11 @@ from typing import Callable, Sequence
 import numpy as np
 
 from forestbench.baselines import get_baseline
+from forestbench.core.conventions import cv_to_ned, inv_T
+from forestbench.core.errors import ConfigError, InputError
+from forestbench.core.types import Matches, View
 
-from ..conventions import cv_to_ned, inv_T
-from ..errors import ConfigError, InputError
-from ..types import Matches, View
-from .sequences import LazyViews
+from .sequences import LazyViews, views_and_start
 
 logger = logging.getLogger(__name__)
 
@@ -58,25 +58,38 @@ class VOTimings:
         return self.frames / self.compute_s if self.compute_s > 0 else float("inf")
 
     def stage_shares(self) -> dict:
-        tot = {"load": self.load_ms.sum(), "extract": self.extract_ms.sum(), "match": self.match_ms.sum(),
-               "pose": self.pose_ms.sum()}
+        tot = {
+            "load": self.load_ms.sum(),
+            "extract": self.extract_ms.sum(),
+            "match": self.match_ms.sum(),
+            "pose": self.pose_ms.sum(),
+        }
         s = sum(tot.values()) or 1.0
         return {k: float(v / s) for k, v in tot.items()}
 
     def to_dict(self) -> dict:
-        return {"frames": self.frames, "fps": self.fps, "compute_s": self.compute_s,
-                "n_fallback": self.n_fallback, "stage_shares": self.stage_shares(), **self.meta,
-                "load_ms": self.load_ms.tolist(), "extract_ms": self.extract_ms.tolist(),
-                "match_ms": self.match_ms.tolist(), "pose_ms": self.pose_ms.tolist(),
-                "n_matches": self.n_matches.tolist()}
+        return {
+            "frames": self.frames,
+            "fps": self.fps,
+            "compute_s": self.compute_s,
+            "n_fallback": self.n_fallback,
+            "stage_shares": self.stage_shares(),
+            **self.meta,
+            "load_ms": self.load_ms.tolist(),
+            "extract_ms": self.extract_ms.tolist(),
+            "match_ms": self.match_ms.tolist(),
+            "pose_ms": self.pose_ms.tolist(),
+            "n_matches": self.n_matches.tolist(),
+        }
 
 
 #: estimate(matches, pair_index) -> (T_rel_ned (4,4) or None when it failed, pose_ms)
 Estimator = Callable[[Matches, int], tuple]
 
 
-def track(views: Sequence[View], matcher, estimate: Estimator, T0_c2w_ned: np.ndarray,
-          progress: bool = True) -> tuple[np.ndarray, VOTimings]:
+def track(
+    views: Sequence[View], matcher, estimate: Estimator, T0_c2w_ned: np.ndarray, progress: bool = True
+) -> tuple[np.ndarray, VOTimings]:
     """Chain relative poses over consecutive frames; features are extracted once per frame.
 
     A failed estimate (None) reuses the previous relative pose (identity for the first pair).
@@ -119,12 +132,19 @@ def track(views: Sequence[View], matcher, estimate: Estimator, T0_c2w_ned: np.nd
             T_rel_prev = T_rel
         prev_view, prev_feat = view, feat
     if n_fallback:
-        logger.warning("%d of %d pairs failed to give a pose; the previous motion was reused", n_fallback, n - 1)
+        logger.warning(
+            "%d of %d pairs failed to give a pose; the previous motion was reused", n_fallback, n - 1
+        )
     return T, VOTimings(load_ms, extract_ms, match_ms, pose_ms, n_matches, n_fallback)
 
 
-def geometric_estimator(K: np.ndarray, image_size_wh: tuple[int, int], gt_T_c2w_ned: np.ndarray | None,
-                        ransac_th_px: float = 0.5, min_matches: int = 8) -> Estimator:
+def geometric_estimator(
+    K: np.ndarray,
+    image_size_wh: tuple[int, int],
+    gt_T_c2w_ned: np.ndarray | None,
+    ransac_th_px: float = 0.5,
+    min_matches: int = 8,
+) -> Estimator:
     """PoseLib essential-matrix estimator whose translation is scaled to the GT step norm.
 
     Without ground truth each step gets unit length (a warning says so).
@@ -132,8 +152,12 @@ def geometric_estimator(K: np.ndarray, image_size_wh: tuple[int, int], gt_T_c2w_
     import poselib
 
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    cam = {"model": "PINHOLE", "width": int(image_size_wh[0]), "height": int(image_size_wh[1]),
-           "params": [fx, fy, cx, cy]}
+    cam = {
+        "model": "PINHOLE",
+        "width": int(image_size_wh[0]),
+        "height": int(image_size_wh[1]),
+        "params": [fx, fy, cx, cy],
+    }
     if gt_T_c2w_ned is None:
         logger.warning("geometric VO without ground truth: every step has unit length")
 
@@ -141,8 +165,14 @@ def geometric_estimator(K: np.ndarray, image_size_wh: tuple[int, int], gt_T_c2w_
         t0 = time.perf_counter()
         if len(m) < min_matches:
             return None, (time.perf_counter() - t0) * 1e3
-        pose, info = poselib.estimate_relative_pose(m.kpts0.astype(np.float64), m.kpts1.astype(np.float64),
-                                                    cam, cam, {"max_epipolar_error": float(ransac_th_px)}, {})
+        pose, info = poselib.estimate_relative_pose(
+            m.kpts0.astype(np.float64),
+            m.kpts1.astype(np.float64),
+            cam,
+            cam,
+            {"max_epipolar_error": float(ransac_th_px)},
+            {},
+        )
         T_0to1_cv = np.eye(4)
         T_0to1_cv[:3, :3] = pose.R
         T_0to1_cv[:3, 3] = pose.t
@@ -159,12 +189,41 @@ def geometric_estimator(K: np.ndarray, image_size_wh: tuple[int, int], gt_T_c2w_
     return estimate
 
 
+def forestvo_estimator(model, image_size_wh: tuple[int, int]) -> Estimator:
+    """The ForestVO baseline's pose transformer as an Estimator (T_rel in NED, time in ms)."""
+
+    def estimate(m: Matches, i: int):
+        t0 = time.perf_counter()
+        T_rel = model.relative_pose(m.kpts0, m.kpts1, m.scores, image_size_wh)
+        return T_rel, (time.perf_counter() - t0) * 1e3
+
+    return estimate
+
+
+def track_forestvo(model, sequence, T0_c2w_ned: np.ndarray | None = None, progress: bool = True):
+    """ForestVO (a ``forestvo`` baseline) over a sequence folder (TartanAir layout) or a list of Views.
+
+    Returns (T_c2w_ned (N, 4, 4), VOTimings), chained from ``T0_c2w_ned``; default: the folder's
+    first GT pose, else identity.
+    """
+    views, T0 = views_and_start(sequence, T0_c2w_ned)
+    h, w = views[0].image.shape[:2]
+    return track(views, model.matcher, forestvo_estimator(model, (w, h)), T0, progress)
+
+
 # --------------------------------------------------------------------------------------------
 # one run
 # --------------------------------------------------------------------------------------------
-def run_sequence(seq, method: str, matcher_name: str, matcher_conf: dict | None = None,
-                 checkpoint: str | None = None, ransac_th_px: float = 0.5, device: str = "cpu",
-                 progress: bool = True) -> tuple[np.ndarray, VOTimings]:
+def run_sequence(
+    seq,
+    method: str,
+    matcher_name: str,
+    matcher_conf: dict | None = None,
+    checkpoint: str | None = None,
+    ransac_th_px: float = 0.5,
+    device: str = "cpu",
+    progress: bool = True,
+) -> tuple[np.ndarray, VOTimings]:
     """Run ``method`` ("geometric" or "forestvo") over a loaders Trajectory; returns (T_c2w_ned, timings).
 
     ``matcher_conf`` is the matcher's config (``weights_dir`` included); the trajectory is
@@ -179,14 +238,20 @@ def run_sequence(seq, method: str, matcher_name: str, matcher_conf: dict | None 
         T, tim = track(views, matcher, est, T0, progress)
         tim.meta["scale_note"] = "translation of each step scaled to the ground-truth step norm"
     elif method == "forestvo":
-        vo_conf = {"matcher": matcher_name, "matcher_conf": matcher_conf, "checkpoint": checkpoint,
-                   "device": device}
+        vo_conf = {
+            "matcher": matcher_name,
+            "matcher_conf": matcher_conf,
+            "checkpoint": checkpoint,
+            "device": device,
+        }
         if "max_keypoints" in matcher_conf:
             vo_conf["max_keypoints"] = matcher_conf["max_keypoints"]
         if not checkpoint:
-            raise ConfigError("method forestvo needs --checkpoint (train one with `forestbench train forestvo`)")
+            raise ConfigError(
+                "method forestvo needs --checkpoint (train one with `forestbench train forestvo`)"
+            )
         model = get_baseline("forestvo", **vo_conf)
-        T, tim = model.track(views, T0, progress)
+        T, tim = track_forestvo(model, views, T0, progress)
     else:
         raise ConfigError(f"unknown VO method {method!r}; valid: geometric, forestvo")
     tim.meta.update({"method": method, "matcher": matcher_name, "sequence": seq.name})

@@ -5,7 +5,7 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
-from forestbench.errors import ConfigError
+from forestbench.core.errors import ConfigError
 from forestbench.loaders import homography
 
 from .. import config as train_config
@@ -68,13 +68,19 @@ RESUMABLE = ("train.epochs", "data.cache_dir", "evaluation")
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:
     """``default_conf`` <- TOML file <- overrides (``--set``); unknown or invalid values raise ConfigError."""
     conf = train_config.load(default_conf, path, overrides)
-    for key, valid in (("train.matcher", ("lightglue", "superglue")), ("train.best_mode", ("min", "max")),
-                       ("train.init", ("random", "official", "checkpoint", "scratch")),
-                       ("train.matcher_init", matcher.MATCHER_INITS), ("data.kind", ("homography", "depth"))):
+    for key, valid in (
+        ("train.matcher", ("lightglue", "superglue")),
+        ("train.best_mode", ("min", "max")),
+        ("train.init", ("random", "official", "checkpoint", "scratch")),
+        ("train.matcher_init", matcher.MATCHER_INITS),
+        ("data.kind", ("homography", "depth")),
+    ):
         train_config.one_of(conf, key, valid)
     if conf["train"]["matcher_init"] == "residual_identity" and conf["train"]["matcher"] != "lightglue":
-        raise ConfigError("train.matcher_init = 'residual_identity' is implemented for LightGlue only; "
-                          "use matcher_init = 'kornia' with train.matcher = 'superglue'")
+        raise ConfigError(
+            "train.matcher_init = 'residual_identity' is implemented for LightGlue only; "
+            "use matcher_init = 'kornia' with train.matcher = 'superglue'"
+        )
     return conf
 
 

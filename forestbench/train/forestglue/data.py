@@ -24,14 +24,14 @@ import h5py
 import numpy as np
 import torch
 
-from forestbench.cache import atomic_path, check_header, config_hash, file_digest, write_header
-from forestbench.conventions import IGNORED, INDEX_DTYPE, KPTS_DTYPE
-from forestbench.errors import ConfigError, InputError
+from forestbench.core.cache import atomic_path, check_header, config_hash, file_digest, write_header
+from forestbench.core.conventions import IGNORED, INDEX_DTYPE, KPTS_DTYPE
+from forestbench.core.errors import ConfigError, InputError
+from forestbench.core.registry import merge_config
+from forestbench.core.types import Features, View
 from forestbench.loaders import PairSet, augment, homography
 from forestbench.loaders.homography import HomographyPairs, list_images, split_sequences
 from forestbench.loaders.labels import label_depth, label_homography
-from forestbench.registry import merge_config
-from forestbench.types import Features, View
 
 logger = logging.getLogger(__name__)
 
@@ -84,7 +84,9 @@ class FeatureCache:
         try:
             self._h5 = h5py.File(self.path, "r" if read_only else "a")
         except OSError as exc:
-            raise InputError(f"unreadable feature cache ({exc}); delete it to rebuild", path=self.path) from None
+            raise InputError(
+                f"unreadable feature cache ({exc}); delete it to rebuild", path=self.path
+            ) from None
         if read_only:  # a cache this run's rank 0 has just filled: every process reads it at once
             return
         if "kind" in self._h5.attrs:
@@ -125,11 +127,16 @@ class FeatureCache:
 
 def _features_item(f0: Features, f1: Features, m0, m1, K0=None, K1=None, T_0to1=None) -> dict:
     return {
-        "kpts0": f0.keypoints.astype(KPTS_DTYPE), "kpts1": f1.keypoints.astype(KPTS_DTYPE),
-        "scores0": f0.scores.astype(np.float32), "scores1": f1.scores.astype(np.float32),
-        "desc0": np.asarray(f0.descriptors, np.float32), "desc1": np.asarray(f1.descriptors, np.float32),
-        "size0": np.asarray(f0.image_size_wh, np.float32), "size1": np.asarray(f1.image_size_wh, np.float32),
-        "gt_matches0": np.asarray(m0, INDEX_DTYPE), "gt_matches1": np.asarray(m1, INDEX_DTYPE),
+        "kpts0": f0.keypoints.astype(KPTS_DTYPE),
+        "kpts1": f1.keypoints.astype(KPTS_DTYPE),
+        "scores0": f0.scores.astype(np.float32),
+        "scores1": f1.scores.astype(np.float32),
+        "desc0": np.asarray(f0.descriptors, np.float32),
+        "desc1": np.asarray(f1.descriptors, np.float32),
+        "size0": np.asarray(f0.image_size_wh, np.float32),
+        "size1": np.asarray(f1.image_size_wh, np.float32),
+        "gt_matches0": np.asarray(m0, INDEX_DTYPE),
+        "gt_matches1": np.asarray(m1, INDEX_DTYPE),
         "K0": np.eye(3) if K0 is None else np.asarray(K0, np.float64),
         "K1": np.eye(3) if K1 is None else np.asarray(K1, np.float64),
         "T_0to1": np.eye(4) if T_0to1 is None else np.asarray(T_0to1, np.float64),
@@ -164,14 +171,32 @@ class HomographyFeatureData(_FeatureData):
     draws new homographies and augmentations, extracted on the fly (the paper's setting).
     """
 
-    def __init__(self, pairs, extractor, *, fixed: bool = True, cache_dir=None, pos_th_px: float = 3.0,
-                 neg_th_px: float = 5.0):
+    def __init__(
+        self,
+        pairs,
+        extractor,
+        *,
+        fixed: bool = True,
+        cache_dir=None,
+        pos_th_px: float = 3.0,
+        neg_th_px: float = 5.0,
+    ):
         self.pairs, self.extractor, self.fixed = pairs, extractor, bool(fixed)
         self.pos_th_px, self.neg_th_px = float(pos_th_px), float(neg_th_px)
         if cache_dir is not None and self.fixed:
-            self._open_cache(cache_dir, {"kind": "homography", "images": [str(p) for p in pairs.images],
-                                         "length": len(pairs), "homography": pairs.conf, "augment": pairs.augment_conf,
-                                         "seed": pairs.seed, "pos_th_px": self.pos_th_px, "neg_th_px": self.neg_th_px})
+            self._open_cache(
+                cache_dir,
+                {
+                    "kind": "homography",
+                    "images": [str(p) for p in pairs.images],
+                    "length": len(pairs),
+                    "homography": pairs.conf,
+                    "augment": pairs.augment_conf,
+                    "seed": pairs.seed,
+                    "pos_th_px": self.pos_th_px,
+                    "neg_th_px": self.neg_th_px,
+                },
+            )
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -184,16 +209,30 @@ class HomographyFeatureData(_FeatureData):
         pair = self.pairs.get(i, e)
         f0 = self.extractor(View(image=pair.image0, name=f"{pair.source}#{e}/{i}/0"))
         f1 = self.extractor(View(image=pair.image1, name=f"{pair.source}#{e}/{i}/1"))
-        m0, m1 = label_homography(pair.H_0to1, f0.keypoints, f1.keypoints, f0.image_size_wh, f1.image_size_wh,
-                                  pos_th_px=self.pos_th_px, neg_th_px=self.neg_th_px)
+        m0, m1 = label_homography(
+            pair.H_0to1,
+            f0.keypoints,
+            f1.keypoints,
+            f0.image_size_wh,
+            f1.image_size_wh,
+            pos_th_px=self.pos_th_px,
+            neg_th_px=self.neg_th_px,
+        )
         return {**_features_item(f0, f1, m0, m1), "H_0to1": pair.H_0to1}
 
 
 class DepthFeatureData(_FeatureData):
     """Labelled feature pairs from a pair set: depth + pose labels with occlusion check and colour filter."""
 
-    def __init__(self, pairset_path: str | Path, extractor, *, cache_dir=None, label_conf: dict | None = None,
-                 max_pairs: int = 0):
+    def __init__(
+        self,
+        pairset_path: str | Path,
+        extractor,
+        *,
+        cache_dir=None,
+        label_conf: dict | None = None,
+        max_pairs: int = 0,
+    ):
         self.path, self.extractor = Path(pairset_path), extractor
         self.ps = PairSet.open(self.path)
         self.label_conf = merge_config(default_conf["labels"], label_conf, "labels")
@@ -202,8 +241,16 @@ class DepthFeatureData(_FeatureData):
         if cache_dir is not None:
             # the pair set's own config hash names its content; hashing a multi-GB file would be slow
             ident = getattr(self.ps, "config_hash", None) or file_digest(self.path)
-            self._open_cache(cache_dir, {"kind": "depth", "pairset": str(self.path.resolve()), "pairset_id": ident,
-                                         "labels": self.label_conf, "n": len(self.indices)})
+            self._open_cache(
+                cache_dir,
+                {
+                    "kind": "depth",
+                    "pairset": str(self.path.resolve()),
+                    "pairset_id": ident,
+                    "labels": self.label_conf,
+                    "n": len(self.indices),
+                },
+            )
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -218,11 +265,22 @@ class DepthFeatureData(_FeatureData):
             raise InputError("depth fine-tuning needs a pair set with depth", path=self.path)
         f0, f1 = self.extractor(v0), self.extractor(v1)
         lc = self.label_conf
-        m0, m1 = label_depth(f0.keypoints, f1.keypoints, v0.depth, v1.depth, p.K0, p.K1, p.T_0to1,
-                             image0=v0.image if lc["colour_filter"] else None,
-                             image1=v1.image if lc["colour_filter"] else None,
-                             pos_th_px=lc["pos_th_px"], neg_th_px=lc["neg_th_px"], occlusion=lc["occlusion"],
-                             occlusion_rel_tol=lc["occlusion_rel_tol"], colour_th=lc["colour_th"])
+        m0, m1 = label_depth(
+            f0.keypoints,
+            f1.keypoints,
+            v0.depth,
+            v1.depth,
+            p.K0,
+            p.K1,
+            p.T_0to1,
+            image0=v0.image if lc["colour_filter"] else None,
+            image1=v1.image if lc["colour_filter"] else None,
+            pos_th_px=lc["pos_th_px"],
+            neg_th_px=lc["neg_th_px"],
+            occlusion=lc["occlusion"],
+            occlusion_rel_tol=lc["occlusion_rel_tol"],
+            colour_th=lc["colour_th"],
+        )
         return _features_item(f0, f1, m0, m1, p.K0, p.K1, p.T_0to1)
 
 
@@ -241,9 +299,13 @@ def collate(items: Sequence[dict], device="cpu") -> dict:
     for s in ("0", "1"):
         n = max(len(it["kpts" + s]) for it in items)
         D = items[0]["desc" + s].shape[1] if items[0]["desc" + s].ndim == 2 else 0
-        padded = {"kpts": np.zeros((B, n, 2), np.float32), "desc": np.zeros((B, n, D), np.float32),
-                  "scores": np.zeros((B, n), np.float32), "gt_matches": np.full((B, n), IGNORED, np.int64),
-                  "mask": np.zeros((B, n), bool)}
+        padded = {
+            "kpts": np.zeros((B, n, 2), np.float32),
+            "desc": np.zeros((B, n, D), np.float32),
+            "scores": np.zeros((B, n), np.float32),
+            "gt_matches": np.full((B, n), IGNORED, np.int64),
+            "mask": np.zeros((B, n), bool),
+        }
         for b, it in enumerate(items):
             k = len(it["kpts" + s])
             padded["kpts"][b] = np.asarray(it["size" + s], np.float32) / 2.0
@@ -265,7 +327,9 @@ def build_datasets(conf: dict, extractor, out: Path):
     cache_dir = (Path(d["cache_dir"]) if d["cache_dir"] else out / "cache") if d["cache"] else None
 
     def depth(path, max_pairs):
-        return DepthFeatureData(path, extractor, cache_dir=cache_dir, label_conf=d["labels"], max_pairs=int(max_pairs))
+        return DepthFeatureData(
+            path, extractor, cache_dir=cache_dir, label_conf=d["labels"], max_pairs=int(max_pairs)
+        )
 
     pose_val = depth(d["val_pairset"], d["max_val_pairs"]) if d["val_pairset"] else None
     if d["kind"] == "depth":
@@ -273,15 +337,21 @@ def build_datasets(conf: dict, extractor, out: Path):
             raise ConfigError("data.kind = 'depth' needs data.pairset (a pair set .h5 with depth)")
         train = depth(d["pairset"], d["max_pairs"])
         if pose_val is None:
-            logger.warning("no data.val_pairset: validating on the first %d training pairs (not held out)",
-                           int(d["max_val_pairs"]))
+            logger.warning(
+                "no data.val_pairset: validating on the first %d training pairs (not held out)",
+                int(d["max_val_pairs"]),
+            )
             same = int(d["max_val_pairs"]) == int(d["max_pairs"])
             pose_val = train if same else depth(d["pairset"], d["max_val_pairs"])
         return train, pose_val, pose_val
     images, val_images = _homography_images(d)
     aug, hconf = d["augment"], d["homography"]
-    train_pairs = HomographyPairs(images, hconf, seed=seed, augment_conf=aug, length=int(d["n_train"]) or None)
-    val_pairs = HomographyPairs(val_images, hconf, seed=seed + 1_000_003, augment_conf=aug, length=int(d["n_val"]))
+    train_pairs = HomographyPairs(
+        images, hconf, seed=seed, augment_conf=aug, length=int(d["n_train"]) or None
+    )
+    val_pairs = HomographyPairs(
+        val_images, hconf, seed=seed + 1_000_003, augment_conf=aug, length=int(d["n_val"])
+    )
     kw = dict(cache_dir=cache_dir, pos_th_px=float(d["pos_th_px"]), neg_th_px=float(d["neg_th_px"]))
     train = HomographyFeatureData(train_pairs, extractor, fixed=bool(d["fixed"]), **kw)
     val = HomographyFeatureData(val_pairs, extractor, fixed=True, **kw)
@@ -296,11 +366,15 @@ def _homography_images(d: dict) -> tuple[list, list]:
     if d["val_images"]:
         val_images = val_images + list_images(d["val_images"])
     if not val_images:
-        raise ConfigError("homography training needs validation frames from other sequences than the training "
-                          "frames: set data.val_sequences (trajectory names under data.images) or data.val_images "
-                          "(another folder); neighbouring frames of one trajectory would leak into validation")
+        raise ConfigError(
+            "homography training needs validation frames from other sequences than the training "
+            "frames: set data.val_sequences (trajectory names under data.images) or data.val_images "
+            "(another folder); neighbouring frames of one trajectory would leak into validation"
+        )
     shared = set(map(str, images)) & set(map(str, val_images))
     if shared:
-        raise ConfigError(f"data.val_images shares {len(shared)} frames with the training frames (e.g. "
-                          f"{sorted(shared)[0]}): validation must come from other sequences")
+        raise ConfigError(
+            f"data.val_images shares {len(shared)} frames with the training frames (e.g. "
+            f"{sorted(shared)[0]}): validation must come from other sequences"
+        )
     return images, val_images

@@ -16,10 +16,10 @@ from forestbench.baselines.aliked import aliked_features
 from forestbench.baselines.forestglue import build_extractor
 from forestbench.baselines.superpoint import input_channels, multimodal_from_pretrained, superpoint_features
 from forestbench.baselines.weights import find_weight, safe_torch_load
-from forestbench.cache import config_hash, file_digest
-from forestbench.errors import ConfigError, InputError
-from forestbench.registry import merge_config
-from forestbench.types import Features, View
+from forestbench.core.cache import config_hash, file_digest
+from forestbench.core.errors import ConfigError, InputError
+from forestbench.core.registry import merge_config
+from forestbench.core.types import Features, View
 
 default_conf = {
     "name": "aliked",  # "aliked" (kornia, real weights) or "superpoint" (forestbench's multi-modal SuperPoint)
@@ -46,11 +46,14 @@ class FrozenExtractor:
         self.conf = c = merge_config(default_conf, conf, "extractor")
         self.device, name = device, c["name"]
         if c["random_init"] not in RANDOM_INITS:
-            raise ConfigError(f"extractor.random_init must be one of {', '.join(RANDOM_INITS)}, "
-                              f"got {c['random_init']!r}")
+            raise ConfigError(
+                f"extractor.random_init must be one of {', '.join(RANDOM_INITS)}, got {c['random_init']!r}"
+            )
         if c["random_init"] != "torch" and (name != "superpoint" or c["weights"] != "random"):
-            raise ConfigError("extractor.random_init applies to SuperPoint with weights = 'random' only "
-                              f"(got name {name!r}, weights {c['weights']!r})")
+            raise ConfigError(
+                "extractor.random_init applies to SuperPoint with weights = 'random' only "
+                f"(got name {name!r}, weights {c['weights']!r})"
+            )
         if name not in ("aliked", "superpoint"):
             raise ConfigError(f"extractor.name must be 'aliked' or 'superpoint', got {name!r}")
         self.input_mode = "rgb" if name == "aliked" else c["input_mode"]
@@ -73,11 +76,19 @@ class FrozenExtractor:
         """Constructor keywords: kornia ALIKED's, or forestbench SuperPoint's."""
         c = self.conf
         if c["name"] == "aliked":
-            return {"model_name": c["model_name"], "max_num_keypoints": int(c["max_keypoints"]),
-                    "detection_threshold": float(c["detection_threshold"]), "nms_radius": int(c["nms_radius"])}
+            return {
+                "model_name": c["model_name"],
+                "max_num_keypoints": int(c["max_keypoints"]),
+                "detection_threshold": float(c["detection_threshold"]),
+                "nms_radius": int(c["nms_radius"]),
+            }
         th = float(c["detection_threshold"]) if float(c["detection_threshold"]) > 0 else 0.005
-        return {"input_channels": input_channels(c["input_mode"]), "max_num_keypoints": int(c["max_keypoints"]),
-                "detection_threshold": th, "nms_radius": int(c["nms_radius"])}
+        return {
+            "input_channels": input_channels(c["input_mode"]),
+            "max_num_keypoints": int(c["max_keypoints"]),
+            "detection_threshold": th,
+            "nms_radius": int(c["nms_radius"]),
+        }
 
     def _initial_state(self, weights_dir) -> tuple[dict | None, str]:
         """(state dict or None for random weights, weight identity)."""
@@ -93,7 +104,9 @@ class FrozenExtractor:
             filename = f"{c['model_name']}.pth" if c["name"] == "aliked" else "superpoint_v1.pth"
             path = find_weight(catalog.spec(filename), weights_dir)
         state = safe_torch_load(path)
-        if isinstance(state, dict) and state.get("format") == "forestglue":  # a ForestGlue checkpoint's extractor
+        if (
+            isinstance(state, dict) and state.get("format") == "forestglue"
+        ):  # a ForestGlue checkpoint's extractor
             state = state["extractor"]["state_dict"]
         if c["name"] == "superpoint" and state["conv1a.weight"].shape[1] == 1 and self.input_mode != "gray":
             state = multimodal_from_pretrained(state, self.input_mode)
@@ -118,5 +131,9 @@ class FrozenExtractor:
     def checkpoint_entry(self) -> dict:
         """The "extractor" entry of a ForestGlue checkpoint."""
         model_conf = self._model_conf() if self.conf["name"] == "aliked" else dict(self.model.conf)
-        return {"name": self.conf["name"], "input_mode": self.input_mode, "conf": model_conf,
-                "state_dict": {k: v.detach().cpu() for k, v in self.model.state_dict().items()}}
+        return {
+            "name": self.conf["name"],
+            "input_mode": self.input_mode,
+            "conf": model_conf,
+            "state_dict": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+        }

@@ -28,13 +28,21 @@ import pandas as pd
 import torch
 
 from forestbench.baselines.forestglue import build_matcher as build_trained_matcher
-from forestbench.cache import atomic_path
-from forestbench.errors import ConfigError
+from forestbench.core.cache import atomic_path
+from forestbench.core.errors import ConfigError
+from forestbench.core.registry import merge_config
 from forestbench.loaders.homography import HomographyPairs, split_sequences
 from forestbench.metrics import bootstrap
-from forestbench.metrics.ranking import (corner_error, estimate_homography, homography_metrics, judge, mnn_ratio,
-                                         mnn_similarity, mutual_best, ranking_metrics)
-from forestbench.registry import merge_config
+from forestbench.metrics.ranking import (
+    corner_error,
+    estimate_homography,
+    homography_metrics,
+    judge,
+    mnn_ratio,
+    mnn_similarity,
+    mutual_best,
+    ranking_metrics,
+)
 
 from .. import checkpoint
 from .data import HomographyFeatureData, collate
@@ -119,12 +127,15 @@ def _method_samples(mm, items, n_pos_pair, w_pair, conf):
     recalls = [float(r) for r in conf["recalls"]]
     point = ranking_metrics(scores, correct, judged, n_pos_pair.sum(), recalls)
     errs = _corner_errors(mm, items, conf)
-    hom_kw = dict(failure_px=float(conf["failure_px"]), auc_thresholds_px=[float(t) for t in conf["auc_thresholds_px"]])
+    hom_kw = dict(
+        failure_px=float(conf["failure_px"]), auc_thresholds_px=[float(t) for t in conf["auc_thresholds_px"]]
+    )
     point.update(homography_metrics(errs, **hom_kw))
     samples = {}
     if w_pair is not None and len(w_pair):  # (B, n_pairs)
-        samples = ranking_metrics(scores, correct, judged, None, recalls, weights=w_pair[:, pair],
-                                  weight_pos=w_pair @ n_pos_pair)
+        samples = ranking_metrics(
+            scores, correct, judged, None, recalls, weights=w_pair[:, pair], weight_pos=w_pair @ n_pos_pair
+        )
         hs = [homography_metrics(np.repeat(errs, w.astype(np.int64)), **hom_kw) for w in w_pair]
         for k in hs[0]:
             samples[k] = np.array([h[k] for h in hs])
@@ -159,8 +170,16 @@ def evaluate_matches(matches: dict, items: list, frames: list, conf: dict | None
         p1, s1 = res[other]
         for k in p0:
             lo, hi = _interval(s0[k] - s1[k], conf["ci"]) if s0 else (float("nan"), float("nan"))
-            rows.append({**base, "method": first, "metric": f"gain_vs_{other}:{k}", "value": p0[k] - p1[k],
-                         "ci_low": lo, "ci_high": hi})
+            rows.append(
+                {
+                    **base,
+                    "method": first,
+                    "metric": f"gain_vs_{other}:{k}",
+                    "value": p0[k] - p1[k],
+                    "ci_low": lo,
+                    "ci_high": hi,
+                }
+            )
     return pd.DataFrame(rows)
 
 
@@ -175,16 +194,19 @@ def metric(table, method: str, name: str, split: str | None = None) -> float:
 
 
 # -- running the methods ----------------------------------------------------------------------------
-def lightglue_mutual_matches(model, items, train_conf: dict, threshold: float, batch_size: int = 16,
-                             device: str = "cpu") -> MethodMatches:
+def lightglue_mutual_matches(
+    model, items, train_conf: dict, threshold: float, batch_size: int = 16, device: str = "cpu"
+) -> MethodMatches:
     """All mutual best matches of the final log-assignment (dustbins left out), scored by exp(la);
     ``keep``: score >= threshold (the matcher's own operating point)."""
     mm = MethodMatches()
     model.eval()
     with torch.no_grad():
         for start in range(0, len(items), batch_size):
-            chunk = items[start:start + batch_size]
-            la = forward(model, collate(chunk, device), train_conf)["log_assignment"][-1].float().cpu().numpy()
+            chunk = items[start : start + batch_size]
+            la = (
+                forward(model, collate(chunk, device), train_conf)["log_assignment"][-1].float().cpu().numpy()
+            )
             for b, it in enumerate(chunk):
                 n0, n1 = len(it["kpts0"]), len(it["kpts1"])
                 i0, i1, s = mutual_best(la[b, :n0, :n1])
@@ -219,12 +241,16 @@ def load_trained(path) -> tuple:
 def step0_model(train_conf: dict):
     """The matcher as ``train()`` builds it before its first step (:func:`matcher.initial_models`)."""
     if train_conf["train"]["init"] == "scratch":
-        raise ConfigError("the step-0 control of init = 'scratch' is the pre-training's checkpoint; evaluate "
-                          "with init = 'checkpoint' and its best.pt instead")
+        raise ConfigError(
+            "the step-0 control of init = 'scratch' is the pre-training's checkpoint; evaluate "
+            "with init = 'checkpoint' and its best.pt instead"
+        )
     return initial_models(train_conf)[1].eval()
 
 
-def run_methods(trained, untrained, items, train_conf: dict, conf: dict | None = None, device: str = "cpu") -> dict:
+def run_methods(
+    trained, untrained, items, train_conf: dict, conf: dict | None = None, device: str = "cpu"
+) -> dict:
     """{method: MethodMatches} of the trained matcher and the three controls on the same items."""
     conf = merge_config(default_conf, conf, "evaluation")
     th = float(train_conf["validation"]["match_threshold"])
@@ -237,13 +263,25 @@ def run_methods(trained, untrained, items, train_conf: dict, conf: dict | None =
     return out
 
 
-def heldout_data(images, homography_conf: dict, *, extractor, n_pairs: int, seed: int, augment_conf=None,
-                 cache_dir=None, pos_th_px: float = 3.0, neg_th_px: float = 5.0):
+def heldout_data(
+    images,
+    homography_conf: dict,
+    *,
+    extractor,
+    n_pairs: int,
+    seed: int,
+    augment_conf=None,
+    cache_dir=None,
+    pos_th_px: float = 3.0,
+    neg_th_px: float = 5.0,
+):
     """Fixed held-out homography pairs (features cached under cache_dir) and each pair's source frame."""
-    pairs = HomographyPairs(list(images), homography_conf, seed=int(seed), augment_conf=augment_conf,
-                            length=int(n_pairs))
-    data = HomographyFeatureData(pairs, extractor, fixed=True, cache_dir=cache_dir, pos_th_px=pos_th_px,
-                                 neg_th_px=neg_th_px)
+    pairs = HomographyPairs(
+        list(images), homography_conf, seed=int(seed), augment_conf=augment_conf, length=int(n_pairs)
+    )
+    data = HomographyFeatureData(
+        pairs, extractor, fixed=True, cache_dir=cache_dir, pos_th_px=pos_th_px, neg_th_px=neg_th_px
+    )
     frames = [str(pairs.images[i % len(pairs.images)]) for i in range(len(pairs))]
     return data, frames
 
@@ -270,19 +308,32 @@ def evaluate_from_config(conf: dict, path, *, device: str = "cpu"):
     """``--eval``: the table of checkpoint ``path`` on the pairs of ``conf["evaluation"]``, written beside it."""
     e, d = conf["evaluation"], conf["data"]
     if not e["images"]:
-        raise ConfigError("--eval needs evaluation.images: a folder of held-out frames (another forest seed or "
-                          "trajectory than data.images)")
+        raise ConfigError(
+            "--eval needs evaluation.images: a folder of held-out frames (another forest seed or "
+            "trajectory than data.images)"
+        )
     rest, chosen = split_sequences(e["images"], e["sequences"], key="evaluation.sequences", need_rest=False)
     images = chosen if e["sequences"] else rest
-    extractor = FrozenExtractor(conf["extractor"], weights_dir=conf["train"]["weights_dir"] or None, device=device)
+    extractor = FrozenExtractor(
+        conf["extractor"], weights_dir=conf["train"]["weights_dir"] or None, device=device
+    )
     cache = (Path(d["cache_dir"]) if d["cache_dir"] else Path(path).parent / "cache") if d["cache"] else None
-    data, frames = heldout_data(images, e["homography"], extractor=extractor, n_pairs=int(e["n_pairs"]),
-                                seed=int(e["seed"]), augment_conf=d["augment"] if e["augment"] else None,
-                                cache_dir=cache, pos_th_px=float(d["pos_th_px"]), neg_th_px=float(d["neg_th_px"]))
+    data, frames = heldout_data(
+        images,
+        e["homography"],
+        extractor=extractor,
+        n_pairs=int(e["n_pairs"]),
+        seed=int(e["seed"]),
+        augment_conf=d["augment"] if e["augment"] else None,
+        cache_dir=cache,
+        pos_th_px=float(d["pos_th_px"]),
+        neg_th_px=float(d["neg_th_px"]),
+    )
     trained, train_conf = load_trained(path)
     items = [data.get(i) for i in range(len(data))]
-    matches = run_methods(trained.to(device), step0_model(train_conf).to(device), items, train_conf, metric_conf(e),
-                          device)
+    matches = run_methods(
+        trained.to(device), step0_model(train_conf).to(device), items, train_conf, metric_conf(e), device
+    )
     table = evaluate_matches(matches, items, frames, metric_conf(e), split="heldout")
     if data.cache is not None:
         data.cache.close()

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from forestbench.conventions import UNMATCHED
+from forestbench.core.conventions import UNMATCHED
 
 
 def _masks(la: torch.Tensor, mask0, mask1):
@@ -23,8 +23,13 @@ def _masks(la: torch.Tensor, mask0, mask1):
     return mask0.bool(), mask1.bool()
 
 
-def assignment_terms(la: torch.Tensor, gt_matches0: torch.Tensor, gt_matches1: torch.Tensor,
-                     mask0: torch.Tensor | None = None, mask1: torch.Tensor | None = None) -> dict:
+def assignment_terms(
+    la: torch.Tensor,
+    gt_matches0: torch.Tensor,
+    gt_matches1: torch.Tensor,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+) -> dict:
     """Sums and counts of the negative log-likelihood terms of one log-assignment.
 
     pos: -la[i, gt(i)] over positives of image 0; neg0: -la[i, N] over unmatched keypoints
@@ -39,15 +44,23 @@ def assignment_terms(la: torch.Tensor, gt_matches0: torch.Tensor, gt_matches1: t
     ll_pos = la[:, :M, :N].gather(2, partner[..., None]).squeeze(-1) if N > 0 else la[:, :M, 0] * 0
     zero = la.new_zeros(())
     return {
-        "pos": -torch.where(pos, ll_pos, zero).sum(-1), "n_pos": pos.sum(-1),
-        "neg0": -torch.where(neg0, la[:, :M, N], zero).sum(-1), "n_neg0": neg0.sum(-1),
-        "neg1": -torch.where(neg1, la[:, M, :N], zero).sum(-1), "n_neg1": neg1.sum(-1),
+        "pos": -torch.where(pos, ll_pos, zero).sum(-1),
+        "n_pos": pos.sum(-1),
+        "neg0": -torch.where(neg0, la[:, :M, N], zero).sum(-1),
+        "n_neg0": neg0.sum(-1),
+        "neg1": -torch.where(neg1, la[:, M, :N], zero).sum(-1),
+        "n_neg1": neg1.sum(-1),
     }
 
 
-def lightglue_nll(la: torch.Tensor, gt_matches0: torch.Tensor, gt_matches1: torch.Tensor,
-                  mask0: torch.Tensor | None = None, mask1: torch.Tensor | None = None,
-                  balance: float = 0.5) -> torch.Tensor:
+def lightglue_nll(
+    la: torch.Tensor,
+    gt_matches0: torch.Tensor,
+    gt_matches1: torch.Tensor,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+    balance: float = 0.5,
+) -> torch.Tensor:
     """LightGlue's NLL (B,): ``balance * mean_pos + (1 - balance) * mean_unmatched``.
 
     The unmatched mean pools both images' unmatched keypoints; ignored (-2) and padded
@@ -59,8 +72,13 @@ def lightglue_nll(la: torch.Tensor, gt_matches0: torch.Tensor, gt_matches1: torc
     return balance * nll_pos + (1.0 - balance) * nll_neg
 
 
-def superglue_nll(la: torch.Tensor, gt_matches0: torch.Tensor, gt_matches1: torch.Tensor,
-                  mask0: torch.Tensor | None = None, mask1: torch.Tensor | None = None) -> torch.Tensor:
+def superglue_nll(
+    la: torch.Tensor,
+    gt_matches0: torch.Tensor,
+    gt_matches1: torch.Tensor,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+) -> torch.Tensor:
     """SuperGlue's NLL (B,) of the Sinkhorn log-assignment: mean over every supervised entry.
 
     Positives and unmatched keypoints of both images (dustbin row/column) are pooled into
@@ -77,8 +95,14 @@ def _bce(p: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return -(t * torch.log(p) + (1.0 - t) * torch.log1p(-p))
 
 
-def confidence_bce(token0: torch.Tensor, token1: torch.Tensor, la_layer: torch.Tensor, la_final: torch.Tensor,
-                   mask0: torch.Tensor | None = None, mask1: torch.Tensor | None = None) -> torch.Tensor:
+def confidence_bce(
+    token0: torch.Tensor,
+    token1: torch.Tensor,
+    la_layer: torch.Tensor,
+    la_final: torch.Tensor,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Per-layer confidence loss (B,): BCE of the token confidences (in (0, 1)) against
     "this layer's argmax (dustbin included) equals the final layer's"; targets carry no gradient.
     """
@@ -93,21 +117,32 @@ def confidence_bce(token0: torch.Tensor, token1: torch.Tensor, la_layer: torch.T
     return num / (mask0.sum(-1) + mask1.sum(-1)).clamp(min=1)
 
 
-def lightglue_loss(log_assignments: list[torch.Tensor], tokens: list[tuple[torch.Tensor, torch.Tensor]],
-                   gt_matches0: torch.Tensor, gt_matches1: torch.Tensor,
-                   mask0: torch.Tensor | None = None, mask1: torch.Tensor | None = None,
-                   conf_weight: float = 1.0, balance: float = 0.5) -> dict:
+def lightglue_loss(
+    log_assignments: list[torch.Tensor],
+    tokens: list[tuple[torch.Tensor, torch.Tensor]],
+    gt_matches0: torch.Tensor,
+    gt_matches1: torch.Tensor,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+    conf_weight: float = 1.0,
+    balance: float = 0.5,
+) -> dict:
     """Deep supervision (B,): mean over layers of the NLL + ``conf_weight`` * mean over layers of the BCE.
 
     log_assignments: one (B, M+1, N+1) per layer, the last being the output;
     tokens: (token0 (B, M), token1 (B, N)) for every layer but the last.
     """
-    nlls = torch.stack([lightglue_nll(la, gt_matches0, gt_matches1, mask0, mask1, balance)
-                        for la in log_assignments])  # (L, B)
+    nlls = torch.stack(
+        [lightglue_nll(la, gt_matches0, gt_matches1, mask0, mask1, balance) for la in log_assignments]
+    )  # (L, B)
     out = {"nll": nlls.mean(0)}
     if tokens:
-        confs = torch.stack([confidence_bce(t0, t1, la, log_assignments[-1], mask0, mask1)
-                             for (t0, t1), la in zip(tokens, log_assignments[:-1])])
+        confs = torch.stack(
+            [
+                confidence_bce(t0, t1, la, log_assignments[-1], mask0, mask1)
+                for (t0, t1), la in zip(tokens, log_assignments[:-1])
+            ]
+        )
         out["conf"] = confs.mean(0)
     else:
         out["conf"] = torch.zeros_like(out["nll"])
@@ -118,13 +153,19 @@ def lightglue_loss(log_assignments: list[torch.Tensor], tokens: list[tuple[torch
 def skew(t: torch.Tensor) -> torch.Tensor:
     """(..., 3) vectors to (..., 3, 3) cross-product matrices."""
     z = torch.zeros_like(t[..., 0])
-    return torch.stack([torch.stack([z, -t[..., 2], t[..., 1]], -1),
-                        torch.stack([t[..., 2], z, -t[..., 0]], -1),
-                        torch.stack([-t[..., 1], t[..., 0], z], -1)], -2)
+    return torch.stack(
+        [
+            torch.stack([z, -t[..., 2], t[..., 1]], -1),
+            torch.stack([t[..., 2], z, -t[..., 0]], -1),
+            torch.stack([-t[..., 1], t[..., 0], z], -1),
+        ],
+        -2,
+    )
 
 
-def symmetric_epipolar_error(kpts0: torch.Tensor, kpts1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor,
-                             T_0to1: torch.Tensor) -> torch.Tensor:
+def symmetric_epipolar_error(
+    kpts0: torch.Tensor, kpts1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor, T_0to1: torch.Tensor
+) -> torch.Tensor:
     """Symmetric point-to-epipolar-line distance (B, M) in normalised camera coordinates.
 
     kpts0/kpts1: (B, M, 2) pixels of the matched points; K0/K1: (B, 3, 3); T_0to1: (B, 4, 4).
@@ -140,7 +181,9 @@ def symmetric_epipolar_error(kpts0: torch.Tensor, kpts1: torch.Tensor, K0: torch
     Etx1 = x1 @ E  # rows E^T @ x1
     num = (x1 * Ex0).sum(-1).abs()
     eps = 1e-15
-    d = 0.5 * (1.0 / Ex0[..., :2].norm(dim=-1).clamp(min=eps) + 1.0 / Etx1[..., :2].norm(dim=-1).clamp(min=eps))
+    d = 0.5 * (
+        1.0 / Ex0[..., :2].norm(dim=-1).clamp(min=eps) + 1.0 / Etx1[..., :2].norm(dim=-1).clamp(min=eps)
+    )
     return num * d
 
 
@@ -159,10 +202,20 @@ def predicted_matches(la: torch.Tensor, mask0: torch.Tensor | None = None, mask1
     return partner, log_conf, valid
 
 
-def epipolar_hinge(la: torch.Tensor, kpts0: torch.Tensor, kpts1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor,
-                   T_0to1: torch.Tensor, main_loss: torch.Tensor, *, mask0: torch.Tensor | None = None,
-                   mask1: torch.Tensor | None = None, pair_valid: torch.Tensor | None = None,
-                   alpha: float = 0.2) -> torch.Tensor:
+def epipolar_hinge(
+    la: torch.Tensor,
+    kpts0: torch.Tensor,
+    kpts1: torch.Tensor,
+    K0: torch.Tensor,
+    K1: torch.Tensor,
+    T_0to1: torch.Tensor,
+    main_loss: torch.Tensor,
+    *,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+    pair_valid: torch.Tensor | None = None,
+    alpha: float = 0.2,
+) -> torch.Tensor:
     """The paper's epipolar hinge term, one value per pair (B,) (sum them for the paper's loss).
 
     ``min( mean_j E_j * log(1+C_j) / max_j log(1+C_j), alpha * main_loss )`` over the predicted

@@ -25,7 +25,7 @@ from torch.utils.checkpoint import checkpoint as recompute
 from forestbench.baselines import lightglue as lightglue_home
 from forestbench.baselines.superglue import SUPERGLUE_WEIGHTS, build_superglue
 from forestbench.baselines.weights import find_weight, load_state_dict_strict, safe_torch_load
-from forestbench.errors import ConfigError, WeightsError
+from forestbench.core.errors import ConfigError, WeightsError
 
 from .. import checkpoint
 from .extractor import FrozenExtractor
@@ -87,15 +87,20 @@ def residual_identity_init(model, *, temperature: float = 0.1, matchability_bias
             out.bias.zero_()
     for head in model.log_assignment:
         d = head.final_proj.weight.shape[0]
-        scale = (d ** 0.5 / float(temperature)) ** 0.5
+        scale = (d**0.5 / float(temperature)) ** 0.5
         head.final_proj.weight.copy_(torch.eye(d, dtype=head.final_proj.weight.dtype) * scale)
         head.final_proj.bias.zero_()
         head.matchability.weight.zero_()
         head.matchability.bias.fill_(float(matchability_bias))
 
 
-def masked_log_assignment(head, desc0: torch.Tensor, desc1: torch.Tensor, mask0: torch.Tensor | None = None,
-                          mask1: torch.Tensor | None = None) -> torch.Tensor:
+def masked_log_assignment(
+    head,
+    desc0: torch.Tensor,
+    desc1: torch.Tensor,
+    mask0: torch.Tensor | None = None,
+    mask1: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Log-assignment (B, M+1, N+1) of a kornia ``MatchAssignment`` head, padding excluded.
 
     Same maths as kornia's ``sigmoid_log_double_softmax``; padded rows/columns are filled
@@ -103,16 +108,20 @@ def masked_log_assignment(head, desc0: torch.Tensor, desc1: torch.Tensor, mask0:
     desc0: (B, M, D), desc1: (B, N, D), masks (B, M) / (B, N) bool.
     """
     d = desc0.shape[-1]
-    md0 = head.final_proj(desc0) / d ** 0.25
-    md1 = head.final_proj(desc1) / d ** 0.25
+    md0 = head.final_proj(desc0) / d**0.25
+    md1 = head.final_proj(desc1) / d**0.25
     sim = torch.einsum("bmd,bnd->bmn", md0, md1)
     if mask0 is not None and mask1 is not None:
         sim = sim.masked_fill(~(mask0[:, :, None] & mask1[:, None, :]), _MASK_FILL)
     z0, z1 = head.matchability(desc0), head.matchability(desc1)  # (B, M, 1), (B, N, 1)
     b, m, n = sim.shape
     la = sim.new_zeros((b, m + 1, n + 1), dtype=torch.float32)
-    la[:, :m, :n] = (F.log_softmax(sim.float(), 2) + F.log_softmax(sim.float(), 1)
-                     + F.logsigmoid(z0.float()) + F.logsigmoid(z1.float()).transpose(1, 2))
+    la[:, :m, :n] = (
+        F.log_softmax(sim.float(), 2)
+        + F.log_softmax(sim.float(), 1)
+        + F.logsigmoid(z0.float())
+        + F.logsigmoid(z1.float()).transpose(1, 2)
+    )
     la[:, :m, n] = F.logsigmoid(-z0.float().squeeze(-1))
     la[:, m, :n] = F.logsigmoid(-z1.float().squeeze(-1))
     return la
@@ -128,18 +137,22 @@ def train_forward(model, data: dict, *, checkpointing: bool = False) -> dict:
     enc0, enc1 = positional_encodings(model, data)
     desc0 = model.input_proj(data["desc0"].contiguous())
     desc1 = model.input_proj(data["desc1"].contiguous())
-    return layers_forward(model, desc0, desc1, enc0, enc1, data.get("mask0"), data.get("mask1"),
-                          checkpointing=checkpointing)
+    return layers_forward(
+        model, desc0, desc1, enc0, enc1, data.get("mask0"), data.get("mask1"), checkpointing=checkpointing
+    )
 
 
 def positional_encodings(model, data: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """LightGlue's rotary encodings of both images' keypoints (normalised by their image sizes)."""
     dtype = model.posenc.Wr.weight.dtype
-    return tuple(model.posenc(normalize_keypoints(data[f"kpts{s}"], data[f"size{s}"]).to(dtype)) for s in "01")
+    return tuple(
+        model.posenc(normalize_keypoints(data[f"kpts{s}"], data[f"size{s}"]).to(dtype)) for s in "01"
+    )
 
 
-def layers_forward(model, desc0, desc1, enc0, enc1, mask0=None, mask1=None, *, start: int = 0,
-                   checkpointing: bool = False) -> dict:
+def layers_forward(
+    model, desc0, desc1, enc0, enc1, mask0=None, mask1=None, *, start: int = 0, checkpointing: bool = False
+) -> dict:
     """Transformer layers ``start, start + 1, ...`` of a kornia LightGlue on hidden states (B, M, D), (B, N, D).
 
     Returns {"log_assignment": [one per layer run], "tokens": [one per layer run but the last layer]}.
@@ -180,32 +193,50 @@ def build_matcher(conf: dict, input_dim: int, device: str = "cpu"):
     if conf["train"]["matcher"] == "lightglue":
         mc = dict(conf["lightglue"])
         if int(mc["input_dim"]) != int(input_dim):
-            raise ConfigError(f"lightglue.input_dim {mc['input_dim']} != extractor descriptor size {input_dim} "
-                              f"({conf['extractor']['name']})")
+            raise ConfigError(
+                f"lightglue.input_dim {mc['input_dim']} != extractor descriptor size {input_dim} "
+                f"({conf['extractor']['name']})"
+            )
         if conf["train"]["init"] == "official":
             _check_official_architecture(mc, conf)
         return lightglue_home.build_lightglue(mc, where="lightglue", device=device), mc
     s = conf["superglue"]
-    mc = {"descriptor_dim": int(s["descriptor_dim"]), "keypoint_encoder": list(s["keypoint_encoder"]),
-          "GNN_layers": ["self", "cross"] * int(s["n_layers"]), "num_heads": int(s["num_heads"]),
-          "sinkhorn_iterations": int(s["sinkhorn_iterations"]), "match_threshold": float(s["match_threshold"])}
+    mc = {
+        "descriptor_dim": int(s["descriptor_dim"]),
+        "keypoint_encoder": list(s["keypoint_encoder"]),
+        "GNN_layers": ["self", "cross"] * int(s["n_layers"]),
+        "num_heads": int(s["num_heads"]),
+        "sinkhorn_iterations": int(s["sinkhorn_iterations"]),
+        "match_threshold": float(s["match_threshold"]),
+    }
     if mc["descriptor_dim"] != int(input_dim):
-        raise ConfigError(f"superglue.descriptor_dim {mc['descriptor_dim']} != extractor descriptor size {input_dim}")
+        raise ConfigError(
+            f"superglue.descriptor_dim {mc['descriptor_dim']} != extractor descriptor size {input_dim}"
+        )
     return build_superglue(mc, where="superglue", unknown="error").to(device), mc
 
 
 def _check_official_architecture(mc: dict, conf: dict) -> None:
     features = conf["extractor"]["name"]  # the official LightGlue file of that feature
     official = lightglue_home.official_conf(features)
-    wrong = {k: mc[k] for k in ("input_dim", "descriptor_dim", "n_layers", "num_heads") if mc[k] != official[k]}
+    wrong = {
+        k: mc[k] for k in ("input_dim", "descriptor_dim", "n_layers", "num_heads") if mc[k] != official[k]
+    }
     if wrong:
         fname = lightglue_home.lightglue_weight_spec(features).filename
-        note = " (aliked_lightglue.pth was trained on aliked-n16's 128-D descriptors)" if features == "aliked" else ""
+        note = (
+            " (aliked_lightglue.pth was trained on aliked-n16's 128-D descriptors)"
+            if features == "aliked"
+            else ""
+        )
         raise ConfigError(
             f"train.init = 'official' starts from {fname}, whose architecture is "
-            + ", ".join(f"lightglue.{k}={official[k]}" for k in wrong) + "; the config has "
-            + ", ".join(f"lightglue.{k}={v}" for k, v in wrong.items()) + note
-            + ". Set these keys to the official values (--set lightglue.KEY=VALUE)")
+            + ", ".join(f"lightglue.{k}={official[k]}" for k in wrong)
+            + "; the config has "
+            + ", ".join(f"lightglue.{k}={v}" for k, v in wrong.items())
+            + note
+            + ". Set these keys to the official values (--set lightglue.KEY=VALUE)"
+        )
 
 
 def official_matcher_state(conf: dict, weights_dir) -> tuple[Path, dict]:
@@ -215,13 +246,19 @@ def official_matcher_state(conf: dict, weights_dir) -> tuple[Path, dict]:
     file is a WeightsError naming it, where it is published and where to put it.
     """
     lightglue = conf["train"]["matcher"] == "lightglue"
-    spec = lightglue_home.lightglue_weight_spec(conf["extractor"]["name"]) if lightglue else SUPERGLUE_WEIGHTS["outdoor"]
+    spec = (
+        lightglue_home.lightglue_weight_spec(conf["extractor"]["name"])
+        if lightglue
+        else SUPERGLUE_WEIGHTS["outdoor"]
+    )
     try:
         path = find_weight(spec, weights_dir)
     except WeightsError as exc:
-        raise WeightsError(f"train.init = 'official': {exc}; in a training config the folder is train.weights_dir "
-                           f"(--set train.weights_dir=DIR), and `forestbench weights fetch {spec.filename}` "
-                           f"downloads the file on a machine with network") from None
+        raise WeightsError(
+            f"train.init = 'official': {exc}; in a training config the folder is train.weights_dir "
+            f"(--set train.weights_dir=DIR), and `forestbench weights fetch {spec.filename}` "
+            f"downloads the file on a machine with network"
+        ) from None
     state = safe_torch_load(path)
     return path, lightglue_home.v01_to_kornia(state) if lightglue else state
 
@@ -232,8 +269,11 @@ def init_matcher(model, conf: dict, weights_dir) -> str:
     init = t["init"]
     if init == "random":
         if t["matcher_init"] == "residual_identity":
-            residual_identity_init(model, temperature=float(t["init_temperature"]),
-                                   matchability_bias=float(t["init_matchability_bias"]))
+            residual_identity_init(
+                model,
+                temperature=float(t["init_temperature"]),
+                matchability_bias=float(t["init_matchability_bias"]),
+            )
             return "random:residual_identity"
         return "random"
     if init == "official":
@@ -244,8 +284,9 @@ def init_matcher(model, conf: dict, weights_dir) -> str:
     path = Path(t["init_checkpoint"])
     ck = checkpoint.load(path, "forestglue")
     if ck["matcher"]["type"] != t["matcher"]:
-        raise ConfigError(f"{path}: checkpoint matcher is {ck['matcher']['type']!r} but train.matcher is "
-                          f"{t['matcher']!r}")
+        raise ConfigError(
+            f"{path}: checkpoint matcher is {ck['matcher']['type']!r} but train.matcher is {t['matcher']!r}"
+        )
     load_state_dict_strict(model, ck["matcher"]["state_dict"], path, allow_missing=_DERIVED_BUFFERS)
     return f"checkpoint:{path}"
 
@@ -278,7 +319,9 @@ def freeze_parameters(model, prefixes) -> int:
     unknown = [p for p, k in hit.items() if k == 0]
     if unknown:
         tops = sorted({name.split(".")[0] for name, _ in model.named_parameters()})
-        raise ConfigError(f"train.frozen_prefixes: {unknown} name no matcher parameter; top-level modules: {tops}")
+        raise ConfigError(
+            f"train.frozen_prefixes: {unknown} name no matcher parameter; top-level modules: {tops}"
+        )
     if n:
         logger.info("froze %d parameter tensors (%s)", n, ", ".join(prefixes))
     return n
@@ -287,11 +330,21 @@ def freeze_parameters(model, prefixes) -> int:
 def forward(model, batch: dict, conf: dict) -> dict:
     """{"log_assignment": [per layer (B, M+1, N+1)], "tokens": [...]} for either matcher."""
     if conf["train"]["matcher"] == "lightglue":
-        return train_forward(model, batch, checkpointing=bool(conf["train"]["grad_checkpointing"])
-                             and batch["kpts0"].device.type == "cuda")
-    data = {f"image{s}": {"keypoints": batch[f"kpts{s}"], "keypoint_scores": batch[f"scores{s}"],
-                          "descriptors": batch[f"desc{s}"], "image_size": batch[f"size{s}"],
-                          "keypoint_mask": batch[f"mask{s}"]} for s in "01"}
+        return train_forward(
+            model,
+            batch,
+            checkpointing=bool(conf["train"]["grad_checkpointing"]) and batch["kpts0"].device.type == "cuda",
+        )
+    data = {
+        f"image{s}": {
+            "keypoints": batch[f"kpts{s}"],
+            "keypoint_scores": batch[f"scores{s}"],
+            "descriptors": batch[f"desc{s}"],
+            "image_size": batch[f"size{s}"],
+            "keypoint_mask": batch[f"mask{s}"],
+        }
+        for s in "01"
+    }
     return {"log_assignment": [model(data)["log_assignment"].float()], "tokens": []}
 
 

@@ -37,8 +37,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from forestbench.cache import atomic_path, file_digest
-from forestbench.errors import ConfigError
+from forestbench.core.cache import atomic_path, file_digest
+from forestbench.core.errors import ConfigError
 from forestbench.loaders import PairSet
 from forestbench.loaders.homography import HomographyPairs, list_images
 
@@ -75,8 +75,10 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     fg_config.load_config(None, base)  # ForestGlue's own checks of the other tables
     r = conf["refine"]
     if conf["data"]["kind"] != "depth" and float(r["mix_homography"]) < 1.0:
-        raise ConfigError("refinement trains on depth pairs: data.kind must be 'depth' (data.pairset), or "
-                          "refine.mix_homography = 1 for a homography-only stage 1")
+        raise ConfigError(
+            "refinement trains on depth pairs: data.kind must be 'depth' (data.pairset), or "
+            "refine.mix_homography = 1 for a homography-only stage 1"
+        )
     if not 0.0 <= float(r["mix_homography"]) <= 1.0:
         raise ConfigError(f"refine.mix_homography must be in [0, 1], got {r['mix_homography']}")
     for key in ("steps", "warmup_steps", "n_homography", "train_layers"):
@@ -157,7 +159,7 @@ def suffix_forward(model, batch: dict, hidden: list, n_frozen: int) -> dict:
     d0 = torch.zeros((B, M, D), dtype=dt, device=mask0.device)
     d1 = torch.zeros((B, N, D), dtype=dt, device=mask0.device)
     for b, (h0, h1) in enumerate(hidden):
-        d0[b, :len(h0)], d1[b, :len(h1)] = h0, h1
+        d0[b, : len(h0)], d1[b, : len(h1)] = h0, h1
     with torch.no_grad():
         enc0, enc1 = positional_encodings(model, batch)
     return layers_forward(model, d0, d1, enc0, enc1, mask0, mask1, start=n_frozen)
@@ -167,7 +169,7 @@ def weight_drift(model, theta0: dict) -> float:
     """||theta - theta_0|| / ||theta_0|| over the trained parameters (how far the refinement moved)."""
     with torch.no_grad():
         num = sum(float(((p - theta0[n]) ** 2).sum()) for n, p in model.named_parameters() if n in theta0)
-        den = sum(float((v ** 2).sum()) for v in theta0.values())
+        den = sum(float((v**2).sum()) for v in theta0.values())
     return (num / den) ** 0.5 if den > 0 else 0.0
 
 
@@ -206,8 +208,10 @@ class RefineTask(ForestGlueTask):
 
     def build(self, dist: ddp.Dist) -> torch.nn.Module:
         if dist.active:
-            raise ConfigError("refinement runs in one process (the frozen layers' outputs live in its memory); "
-                              "start it without torchrun")
+            raise ConfigError(
+                "refinement runs in one process (the frozen layers' outputs live in its memory); "
+                "start it without torchrun"
+            )
         module = super().build(dist)
         self.extractor = FrameMemo(self.extractor)
         self.n_frozen = frozen_layers(self.matcher, self.conf)
@@ -223,40 +227,81 @@ class RefineTask(ForestGlueTask):
         self.data = {"depth": None, "homography": None}
         if float(r["mix_homography"]) < 1.0:
             if not d["pairset"]:
-                raise ConfigError("refinement needs data.pairset (a pair set with depth, e.g. "
-                                  "forestbench.loaders.pose_pairs.build_all)")
-            self.data["depth"] = DepthFeatureData(d["pairset"], self.extractor, cache_dir=cache_dir,
-                                                  label_conf=d["labels"], max_pairs=int(d["max_pairs"]))
+                raise ConfigError(
+                    "refinement needs data.pairset (a pair set with depth, e.g. "
+                    "forestbench.loaders.pose_pairs.build_all)"
+                )
+            self.data["depth"] = DepthFeatureData(
+                d["pairset"],
+                self.extractor,
+                cache_dir=cache_dir,
+                label_conf=d["labels"],
+                max_pairs=int(d["max_pairs"]),
+            )
         if float(r["mix_homography"]) > 0.0:
             images = list_images(d["images"]) if d["images"] else _pairset_images(d["pairset"])
-            pairs = HomographyPairs(images, d["homography"], seed=int(t["seed"]), augment_conf=d["augment"],
-                                    length=int(r["n_homography"]))
-            self.data["homography"] = HomographyFeatureData(pairs, self.extractor, fixed=True, cache_dir=cache_dir,
-                                                            pos_th_px=float(d["pos_th_px"]),
-                                                            neg_th_px=float(d["neg_th_px"]))
-        self.val = DepthFeatureData(d["val_pairset"], self.extractor, cache_dir=cache_dir, label_conf=d["labels"],
-                                    max_pairs=int(d["max_val_pairs"]))
+            pairs = HomographyPairs(
+                images,
+                d["homography"],
+                seed=int(t["seed"]),
+                augment_conf=d["augment"],
+                length=int(r["n_homography"]),
+            )
+            self.data["homography"] = HomographyFeatureData(
+                pairs,
+                self.extractor,
+                fixed=True,
+                cache_dir=cache_dir,
+                pos_th_px=float(d["pos_th_px"]),
+                neg_th_px=float(d["neg_th_px"]),
+            )
+        self.val = DepthFeatureData(
+            d["val_pairset"],
+            self.extractor,
+            cache_dir=cache_dir,
+            label_conf=d["labels"],
+            max_pairs=int(d["max_val_pairs"]),
+        )
         self.datasets = [x for x in (*self.data.values(), self.val) if x is not None]  # closed by close()
         for what, data in (*self.data.items(), ("validation", self.val)):
             if data is not None:
-                for i in tqdm(range(len(data)), desc=f"features ({what})", disable=not t["progress"], leave=False):
+                for i in tqdm(
+                    range(len(data)), desc=f"features ({what})", disable=not t["progress"], leave=False
+                ):
                     data.get(i)
         self.hidden = {}
         if self.n_frozen:
             keys = [(s, i) for s, data in self.data.items() if data is not None for i in range(len(data))]
-            for s, i in tqdm(keys, desc=f"frozen layers 0-{self.n_frozen - 1}", disable=not t["progress"],
-                             leave=False):
-                self.hidden[(s, i)] = prefix_forward(self.matcher, self.data[s].get(i), self.n_frozen, self.device)
-        self.record = {"init": self.provenance, "init_record": self.init_record, "data": self._data_record(),
-                       "recipe": checkpoint.json_safe(r)}
-        logger.info("refine %s from %s: %s depth pairs, %s homography pairs, mix %.2f, lr %g (warm-up %d steps), "
-                    "l2_init %g, last %d of %d layers train", t["name"], self.provenance,
-                    len(self.data["depth"]) if self.data["depth"] else 0,
-                    len(self.data["homography"]) if self.data["homography"] else 0, float(r["mix_homography"]),
-                    float(t["lr"]), int(r["warmup_steps"]), float(r["l2_init"]),
-                    len(self.matcher.transformers) - self.n_frozen, len(self.matcher.transformers))
+            for s, i in tqdm(
+                keys, desc=f"frozen layers 0-{self.n_frozen - 1}", disable=not t["progress"], leave=False
+            ):
+                self.hidden[(s, i)] = prefix_forward(
+                    self.matcher, self.data[s].get(i), self.n_frozen, self.device
+                )
+        self.record = {
+            "init": self.provenance,
+            "init_record": self.init_record,
+            "data": self._data_record(),
+            "recipe": checkpoint.json_safe(r),
+        }
+        logger.info(
+            "refine %s from %s: %s depth pairs, %s homography pairs, mix %.2f, lr %g (warm-up %d steps), "
+            "l2_init %g, last %d of %d layers train",
+            t["name"],
+            self.provenance,
+            len(self.data["depth"]) if self.data["depth"] else 0,
+            len(self.data["homography"]) if self.data["homography"] else 0,
+            float(r["mix_homography"]),
+            float(t["lr"]),
+            int(r["warmup_steps"]),
+            float(r["l2_init"]),
+            len(self.matcher.transformers) - self.n_frozen,
+            len(self.matcher.transformers),
+        )
         initial = out / "initial_validation.json"
-        if not initial.exists():  # the official model on the validation forest: what every epoch is compared with
+        if (
+            not initial.exists()
+        ):  # the official model on the validation forest: what every epoch is compared with
             row = validate(self.matcher, self.val, conf, self.device, pose=True)
             logger.info("initial model: %s", ", ".join(f"{k}={v:.4g}" for k, v in row.items()))
             with atomic_path(initial, overwrite=True) as tmp:
@@ -266,8 +311,12 @@ class RefineTask(ForestGlueTask):
         rec = {"mix_homography": float(self.conf["refine"]["mix_homography"])}
         for key, d in (("depth", self.data["depth"]), ("val", self.val)):
             if d is not None:
-                rec[key] = {"pairset": str(Path(d.path).resolve()), "config_hash": getattr(d.ps, "config_hash", None),
-                            "n_pairs": len(d), "trajectories": list(d.ps.groups)}
+                rec[key] = {
+                    "pairset": str(Path(d.path).resolve()),
+                    "config_hash": getattr(d.ps, "config_hash", None),
+                    "n_pairs": len(d),
+                    "trajectories": list(d.ps.groups),
+                }
         h = self.data["homography"]
         if h is not None:
             rec["homography"] = {"n_pairs": len(h), "n_images": len(h.pairs.images), "conf": h.pairs.conf}
@@ -291,12 +340,18 @@ class RefineTask(ForestGlueTask):
         losses = compute_loss(out, batch, self.conf)
         lam, l2 = float(self.conf["refine"]["l2_init"]), torch.zeros((), device=losses["total"].device)
         if lam > 0:
-            l2 = sum(((p - self.theta0[n]) ** 2).sum() for n, p in self.matcher.named_parameters() if n in self.theta0)
+            l2 = sum(
+                ((p - self.theta0[n]) ** 2).sum()
+                for n, p in self.matcher.named_parameters()
+                if n in self.theta0
+            )
         return {"total": losses["total"] + lam * l2, "main": losses["main"], "l2": l2}
 
     def validate(self, model) -> dict:
-        return {**validate(self.matcher, self.val, self.conf, self.device, pose=True),
-                "drift": weight_drift(self.matcher, self.theta0)}
+        return {
+            **validate(self.matcher, self.val, self.conf, self.device, pose=True),
+            "drift": weight_drift(self.matcher, self.theta0),
+        }
 
 
 def _init_record(provenance: str, conf: dict) -> dict:
@@ -321,6 +376,10 @@ def _pairset_images(pairset) -> list[Path]:
         ps.close()
 
 
-def train(conf: dict, out: str | Path | None = None, *, resume: bool = False, overwrite: bool = False) -> dict:
+def train(
+    conf: dict, out: str | Path | None = None, *, resume: bool = False, overwrite: bool = False
+) -> dict:
     """Refine into ``out`` (default ``train.out``); the result of :func:`forestbench.train.loop.fit`."""
-    return loop.fit(RefineTask(conf), conf, Path(out or conf["train"]["out"]), resume=resume, overwrite=overwrite)
+    return loop.fit(
+        RefineTask(conf), conf, Path(out or conf["train"]["out"]), resume=resume, overwrite=overwrite
+    )

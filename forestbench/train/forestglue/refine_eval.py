@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from forestbench.errors import InputError
+from forestbench.core.errors import InputError
 from forestbench.metrics import bootstrap
-from forestbench.results import group_level
 from forestbench.run.benchmark import run_benchmark_detailed
+from forestbench.run.results import group_level
 
 logger = logging.getLogger(__name__)
 
@@ -46,21 +46,41 @@ REFINED, OFFICIAL_512, OFFICIAL_2048 = "refined@512", "official@512", "official@
 
 def methods(checkpoint, *, refined_kpts: int = 512, official_kpts=(512, 2048)) -> dict[str, tuple[str, dict]]:
     """{label: (baseline, conf)}: the refined checkpoint and the official ALIKED LightGlue."""
-    out = {f"refined@{refined_kpts}": ("forestglue", {"checkpoint": str(Path(checkpoint).resolve()),
-                                                      "max_keypoints": int(refined_kpts)})}
+    out = {
+        f"refined@{refined_kpts}": (
+            "forestglue",
+            {"checkpoint": str(Path(checkpoint).resolve()), "max_keypoints": int(refined_kpts)},
+        )
+    }
     for k in official_kpts:
         out[f"official@{k}"] = ("aliked-lightglue", {"max_keypoints": int(k)})
     return out
 
 
-def run_methods(pairset, runs: dict[str, tuple[str, dict]], results_dir, *, max_pairs: int | None = None,
-                dataset_label: str | None = None, progress: bool = False) -> dict:
+def run_methods(
+    pairset,
+    runs: dict[str, tuple[str, dict]],
+    results_dir,
+    *,
+    max_pairs: int | None = None,
+    dataset_label: str | None = None,
+    progress: bool = False,
+) -> dict:
     """{label: per-pair DataFrame} of benchmark runs stored in ``results_dir`` (a finished run resumes)."""
     out = {}
     for label, (baseline, conf) in runs.items():
         logger.info("benchmark %s (%s %s) on %s", label, baseline, conf, pairset)
-        res = run_benchmark_detailed(pairset, baseline, conf, "poselib", None, out_dir=results_dir,
-                                     max_pairs=max_pairs, progress=progress, dataset_label=dataset_label)
+        res = run_benchmark_detailed(
+            pairset,
+            baseline,
+            conf,
+            "poselib",
+            None,
+            out_dir=results_dir,
+            max_pairs=max_pairs,
+            progress=progress,
+            dataset_label=dataset_label,
+        )
         out[label] = res.per_pair
     return out
 
@@ -92,9 +112,21 @@ def paired_table(per_pair: dict, a: str, b: str, split: str, config=None):
         stat = _statistic(kind)
         ones = np.ones((1, len(va)))
         d = bootstrap.paired_difference(va, vb, groups, stat, f"{split}:{name}", config)
-        rows.append({"split": split, "metric": name, "a": a, "b": b, "value_a": float(stat(va, ones)[0]),
-                     "value_b": float(stat(vb, ones)[0]), "diff": d.diff, "ci_low": d.low, "ci_high": d.high,
-                     "scheme": d.scheme, "n_pairs": len(va)})
+        rows.append(
+            {
+                "split": split,
+                "metric": name,
+                "a": a,
+                "b": b,
+                "value_a": float(stat(va, ones)[0]),
+                "value_b": float(stat(vb, ones)[0]),
+                "diff": d.diff,
+                "ci_low": d.low,
+                "ci_high": d.high,
+                "scheme": d.scheme,
+                "n_pairs": len(va),
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -119,7 +151,9 @@ def comparison_tables(per_pair: dict, pairs_of: list[tuple[str, str]], prefix: s
 
 def row(table, split: str, a: str, b: str, metric: str) -> dict:
     """The one row of (split, a, b, metric); InputError if absent."""
-    sel = table[(table["split"] == split) & (table["a"] == a) & (table["b"] == b) & (table["metric"] == metric)]
+    sel = table[
+        (table["split"] == split) & (table["a"] == a) & (table["b"] == b) & (table["metric"] == metric)
+    ]
     if len(sel) != 1:
         raise InputError(f"comparison table has no row {split} {a} - {b} {metric}")
     return sel.iloc[0].to_dict()
@@ -140,29 +174,45 @@ def verdict(table, real_table=None) -> dict:
     real = None
     if real_table is not None:
         real = row(real_table, "real:all", REFINED, OFFICIAL_512, "pose_auc@10deg")["diff"]
-    checks = {"precision": p["diff"] > 0 and p["ci_low"] > 0, "inliers": inl["diff"] >= 10.0,
-              "auc_vs_2048": a2048["ci_high"] >= 0, "real": real is None or real >= -0.02}
-    return {"precision_gain_1e-4": p["diff"], "inlier_gain_pct": inl["diff"],
-            "auc10_512_vs_official_2048": a2048["diff"], "auc10_gain_512": a512["diff"],
-            "real_auc10_change": real, "checks": checks, "passed": all(checks.values())}
+    checks = {
+        "precision": p["diff"] > 0 and p["ci_low"] > 0,
+        "inliers": inl["diff"] >= 10.0,
+        "auc_vs_2048": a2048["ci_high"] >= 0,
+        "real": real is None or real >= -0.02,
+    }
+    return {
+        "precision_gain_1e-4": p["diff"],
+        "inlier_gain_pct": inl["diff"],
+        "auc10_512_vs_official_2048": a2048["diff"],
+        "auc10_gain_512": a512["diff"],
+        "real_auc10_change": real,
+        "checks": checks,
+        "passed": all(checks.values()),
+    }
 
 
 def verdict_line(v: dict) -> str:
     """The bench's last line."""
     real = "nan" if v["real_auc10_change"] is None else f"{v['real_auc10_change']:+.4f}"
-    return (f"precision_gain_1e-4={v['precision_gain_1e-4']:+.4f} inlier_gain_pct={v['inlier_gain_pct']:+.2f} "
-            f"auc10_512_vs_official_2048={v['auc10_512_vs_official_2048']:+.4f} "
-            f"auc10_gain_512={v['auc10_gain_512']:+.4f} real_auc10_change={real} "
-            f"verdict={'PASS' if v['passed'] else 'FAIL'}")
+    return (
+        f"precision_gain_1e-4={v['precision_gain_1e-4']:+.4f} inlier_gain_pct={v['inlier_gain_pct']:+.2f} "
+        f"auc10_512_vs_official_2048={v['auc10_512_vs_official_2048']:+.4f} "
+        f"auc10_gain_512={v['auc10_gain_512']:+.4f} real_auc10_change={real} "
+        f"verdict={'PASS' if v['passed'] else 'FAIL'}"
+    )
 
 
 def format_table(table) -> str:
     """Markdown table of a comparison table (value of a, of b, difference [95 % interval])."""
-    lines = ["| split | metric | a | b | a value | b value | a - b [95 % CI] | pairs |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| split | metric | a | b | a value | b value | a - b [95 % CI] | pairs |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for _, r in table.iterrows():
         digits = 2 if r["metric"] in ("inlier_pct", "n_matches") else 4
-        lines.append(f"| {r['split']} | {r['metric']} | {r['a']} | {r['b']} | {r['value_a']:.{digits}f} | "
-                     f"{r['value_b']:.{digits}f} | {r['diff']:+.{digits}f} [{r['ci_low']:+.{digits}f}, "
-                     f"{r['ci_high']:+.{digits}f}] | {int(r['n_pairs'])} |")
+        lines.append(
+            f"| {r['split']} | {r['metric']} | {r['a']} | {r['b']} | {r['value_a']:.{digits}f} | "
+            f"{r['value_b']:.{digits}f} | {r['diff']:+.{digits}f} [{r['ci_low']:+.{digits}f}, "
+            f"{r['ci_high']:+.{digits}f}] | {int(r['n_pairs'])} |"
+        )
     return "\n".join(lines)

@@ -21,9 +21,9 @@ import torch
 from tqdm import tqdm
 
 from forestbench.baselines.forestglue import save_forestglue_checkpoint
-from forestbench.conventions import IGNORED
-from forestbench.errors import CacheExistsError, ConfigError
-from forestbench.estimation import estimate_relative_pose
+from forestbench.core.conventions import IGNORED
+from forestbench.core.errors import CacheExistsError, ConfigError
+from forestbench.metrics.estimation import estimate_relative_pose
 from forestbench.metrics.pose import pose_auc, pose_error
 
 from .. import ddp, loop
@@ -35,7 +35,9 @@ from .matcher import forward, freeze_parameters, initial_models, predict_matches
 logger = logging.getLogger(__name__)
 
 
-def compute_loss(out: dict, batch: dict, conf: dict, *, norm: float | None = None, world_size: int = 1) -> dict:
+def compute_loss(
+    out: dict, batch: dict, conf: dict, *, norm: float | None = None, world_size: int = 1
+) -> dict:
     """Scalar losses: "total" (to backpropagate), "main", "nll", "conf", "epipolar".
 
     Per-pair terms are averaged over the batch; with ``norm`` they are summed and multiplied by it
@@ -43,6 +45,7 @@ def compute_loss(out: dict, batch: dict, conf: dict, *, norm: float | None = Non
     average is the gradient of the global batch mean) and the batch-summed epipolar term is
     multiplied by ``world_size`` for the same reason.
     """
+
     def reduce(per_pair):
         return per_pair.mean() if norm is None else per_pair.sum() * norm
 
@@ -50,8 +53,16 @@ def compute_loss(out: dict, batch: dict, conf: dict, *, norm: float | None = Non
     las = out["log_assignment"]
     g0, g1, m0, m1 = batch["gt_matches0"], batch["gt_matches1"], batch["mask0"], batch["mask1"]
     if t["matcher"] == "lightglue":
-        lg = lightglue_loss(las, out["tokens"], g0, g1, m0, m1, conf_weight=float(t["conf_weight"]),
-                            balance=float(t["nll_balance"]))
+        lg = lightglue_loss(
+            las,
+            out["tokens"],
+            g0,
+            g1,
+            m0,
+            m1,
+            conf_weight=float(t["conf_weight"]),
+            balance=float(t["nll_balance"]),
+        )
         per_pair, nll, cl = lg["total"], reduce(lg["nll"]), reduce(lg["conf"])
     else:
         per_pair = superglue_nll(las[-1], g0, g1, m0, m1)
@@ -61,9 +72,19 @@ def compute_loss(out: dict, batch: dict, conf: dict, *, norm: float | None = Non
     epi = torch.zeros_like(main)
     if t["epipolar_loss"] and bool(batch["has_pose"].any()):
         # the hinge is clipped at alpha x the main loss of this process's batch
-        epi = epipolar_hinge(las[-1], batch["kpts0"], batch["kpts1"], batch["K0"], batch["K1"], batch["T_0to1"],
-                             per_pair.mean(), mask0=m0, mask1=m1, pair_valid=batch["has_pose"],
-                             alpha=float(t["epipolar_alpha"])).sum()  # the paper sums over the batch
+        epi = epipolar_hinge(
+            las[-1],
+            batch["kpts0"],
+            batch["kpts1"],
+            batch["K0"],
+            batch["K1"],
+            batch["T_0to1"],
+            per_pair.mean(),
+            mask0=m0,
+            mask1=m1,
+            pair_valid=batch["has_pose"],
+            alpha=float(t["epipolar_alpha"]),
+        ).sum()  # the paper sums over the batch
         epi = epi * world_size
     return {"total": main + epi, "main": main, "nll": nll, "conf": cl, "epipolar": epi}
 
@@ -74,7 +95,12 @@ def validate(model, data, conf: dict, device: str, *, pose: bool = False) -> dic
         return {}
     model.eval()
     bs = max(1, int(conf["train"]["batch_size"]))
-    losses, counts, errors, n_matches = [], np.zeros(4, np.int64), [], []  # correct, judged, positives, recalled
+    losses, counts, errors, n_matches = (
+        [],
+        np.zeros(4, np.int64),
+        [],
+        [],
+    )  # correct, judged, positives, recalled
     with torch.no_grad():
         for start in range(0, len(data), bs):
             items = [data.get(i) for i in range(start, min(len(data), start + bs))]
@@ -83,27 +109,39 @@ def validate(model, data, conf: dict, device: str, *, pose: bool = False) -> dic
             losses.append(float(compute_loss(out, batch, conf)["main"]) * len(items))
             m0 = predict_matches(out["log_assignment"][-1], conf)
             for b, it in enumerate(items):
-                pred = m0[b, :len(it["kpts0"])].cpu().numpy()
+                pred = m0[b, : len(it["kpts0"])].cpu().numpy()
                 gt, idx0 = it["gt_matches0"], np.flatnonzero(pred >= 0)
-                counts += [(gt[idx0] == pred[idx0]).sum(), (gt[idx0] != IGNORED).sum(), (gt >= 0).sum(),
-                           ((gt >= 0) & (pred == gt)).sum()]
+                counts += [
+                    (gt[idx0] == pred[idx0]).sum(),
+                    (gt[idx0] != IGNORED).sum(),
+                    (gt >= 0).sum(),
+                    ((gt >= 0) & (pred == gt)).sum(),
+                ]
                 n_matches.append(len(idx0))
                 if pose and it["has_pose"]:
                     errors.append(_pose_error(it, idx0, pred[idx0], conf))
-    res = {"val_loss": float(np.sum(losses) / len(data)),
-           "val_precision": counts[0] / counts[1] if counts[1] else float("nan"),
-           "val_recall": counts[3] / counts[2] if counts[2] else float("nan"),
-           "val_matches": float(np.mean(n_matches)) if n_matches else 0.0}
+    res = {
+        "val_loss": float(np.sum(losses) / len(data)),
+        "val_precision": counts[0] / counts[1] if counts[1] else float("nan"),
+        "val_recall": counts[3] / counts[2] if counts[2] else float("nan"),
+        "val_matches": float(np.mean(n_matches)) if n_matches else 0.0,
+    }
     if errors:
         res.update(pose_auc(errors, conf["validation"]["auc_thresholds_deg"]))
     return {k: float(v) for k, v in res.items()}
 
 
 def _pose_error(item: dict, idx0, idx1, conf: dict) -> float:
-    est = estimate_relative_pose(item["kpts0"][idx0], item["kpts1"][idx1], item["K0"], item["K1"],
-                                 method="poselib", th_px=float(conf["validation"]["ransac_th_px"]),
-                                 image_size0_wh=tuple(int(v) for v in item["size0"]),
-                                 image_size1_wh=tuple(int(v) for v in item["size1"]))
+    est = estimate_relative_pose(
+        item["kpts0"][idx0],
+        item["kpts1"][idx1],
+        item["K0"],
+        item["K1"],
+        method="poselib",
+        th_px=float(conf["validation"]["ransac_th_px"]),
+        image_size0_wh=tuple(int(v) for v in item["size0"]),
+        image_size1_wh=tuple(int(v) for v in item["size1"]),
+    )
     if not est.success:
         return float("inf")
     return float(pose_error(est.R, est.t, item["T_0to1"])[2])
@@ -134,7 +172,9 @@ class ForestGlueTask(loop.Task):
         self.device = dist.device(str(t["device"]))
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError("train.device is cuda but no CUDA device is available")
-        self.extractor, self.matcher, self.matcher_conf, self.provenance = initial_models(self.conf, self.device)
+        self.extractor, self.matcher, self.matcher_conf, self.provenance = initial_models(
+            self.conf, self.device
+        )
         freeze_parameters(self.matcher, t["frozen_prefixes"])
         self.record = {"init": self.provenance}  # what exports add to the loop's train info
         return ddp.ForwardModule(self.matcher, lambda model, batch: forward(model, batch, self.conf)).train()
@@ -152,11 +192,22 @@ class ForestGlueTask(loop.Task):
         if dist.is_main:
             for d, what in zip(self.datasets, ("training", "validation", "pose validation")):
                 if d is not None and d.cache is not None:
-                    for i in tqdm(range(len(d)), desc=f"features ({what})", disable=not t["progress"], leave=False):
+                    for i in tqdm(
+                        range(len(d)), desc=f"features ({what})", disable=not t["progress"], leave=False
+                    ):
                         d.get(i)
-            logger.info("run %s: %d training pairs, %d validation pairs, matcher %s (%s), extractor %s, device %s, "
-                        "%d process(es)", t["name"], len(train), len(val) if val is not None else 0, t["matcher"],
-                        self.provenance, self.extractor.conf["name"], self.device, dist.world_size)
+            logger.info(
+                "run %s: %d training pairs, %d validation pairs, matcher %s (%s), extractor %s, device %s, "
+                "%d process(es)",
+                t["name"],
+                len(train),
+                len(val) if val is not None else 0,
+                t["matcher"],
+                self.provenance,
+                self.extractor.conf["name"],
+                self.device,
+                dist.world_size,
+            )
         if dist.active:  # rank 0 closes its writable handle before any process opens the file to read
             path = str(train.cache.path) if train.cache is not None else None
             if train.cache is not None:
@@ -164,8 +215,9 @@ class ForestGlueTask(loop.Task):
             path = ddp.from_main(path, dist)
             if path is not None:
                 train.cache = FeatureCache(path, None, read_only=True)
-        self.sampler = ddp.DistributedBatchSampler(len(train), int(t["batch_size"]), int(t["seed"]), dist,
-                                                   int(t["max_steps_per_epoch"]))
+        self.sampler = ddp.DistributedBatchSampler(
+            len(train), int(t["batch_size"]), int(t["seed"]), dist, int(t["max_steps_per_epoch"])
+        )
 
     def batches(self, epoch: int):
         data = self.datasets[0]
@@ -190,10 +242,16 @@ class ForestGlueTask(loop.Task):
         """A ForestGlue checkpoint (the layout ``baselines/forestglue.py`` documents; it detaches the states)."""
         ex = self.extractor.checkpoint_entry()
         save_forestglue_checkpoint(
-            path, input_mode=ex["input_mode"], extractor_conf=ex["conf"], extractor_state=ex["state_dict"],
-            matcher_type=self.conf["train"]["matcher"], matcher_conf=self.matcher_conf,
-            matcher_state=self.matcher.state_dict(), extractor_name=ex["name"],
-            train={**info, **self.record, "extractor_hash": self.extractor.hash})
+            path,
+            input_mode=ex["input_mode"],
+            extractor_conf=ex["conf"],
+            extractor_state=ex["state_dict"],
+            matcher_type=self.conf["train"]["matcher"],
+            matcher_conf=self.matcher_conf,
+            matcher_state=self.matcher.state_dict(),
+            extractor_name=ex["name"],
+            train={**info, **self.record, "extractor_hash": self.extractor.hash},
+        )
 
     def close(self) -> None:
         for d in getattr(self, "datasets", ()):
@@ -201,7 +259,9 @@ class ForestGlueTask(loop.Task):
                 d.cache.close()
 
 
-def train(conf: dict, out: str | Path | None = None, *, resume: bool = False, overwrite: bool = False) -> dict:
+def train(
+    conf: dict, out: str | Path | None = None, *, resume: bool = False, overwrite: bool = False
+) -> dict:
     """Train a ForestGlue matcher into ``out`` (default ``train.out``); the result of :func:`loop.fit`."""
     out = Path(out or conf["train"]["out"])
     if conf["train"]["init"] == "scratch":
@@ -213,14 +273,21 @@ def _run_scratch_pretraining(conf: dict, out: Path, resume: bool) -> dict:
     """First stage of init = "scratch": homography pre-training from random weights."""
     t = conf["train"]
     if not t["scratch_config"]:
-        raise ConfigError("train.init = 'scratch' needs train.scratch_config (a homography pre-training config)")
+        raise ConfigError(
+            "train.init = 'scratch' needs train.scratch_config (a homography pre-training config)"
+        )
     pre = load_config(t["scratch_config"])
     if pre["train"]["init"] not in ("random",) or pre["data"]["kind"] != "homography":
-        raise ConfigError(f"{t['scratch_config']}: the scratch pre-training must be homography data from "
-                          f"init = 'random'")
+        raise ConfigError(
+            f"{t['scratch_config']}: the scratch pre-training must be homography data from init = 'random'"
+        )
     for key in ("device", "matcher", "seed", "weights_dir", "progress", "num_threads"):
         pre["train"][key] = t[key]
-    pre["extractor"], pre["lightglue"], pre["superglue"] = conf["extractor"], conf["lightglue"], conf["superglue"]
+    pre["extractor"], pre["lightglue"], pre["superglue"] = (
+        conf["extractor"],
+        conf["lightglue"],
+        conf["superglue"],
+    )
     stage = out / "pretrain"
     if not (stage / "best.pt").exists() or resume:
         if (stage / "resume.pt").exists() and not resume:

@@ -54,7 +54,7 @@ MOVED = {
     "device": "moved to [train] device",
     "out": "moved to [train] out",
     "train.ckpt_every": "was removed: last.pt, best.pt and resume.pt are written after every validation "
-                        "(train.val_every)",
+    "(train.val_every)",
 }
 
 

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from forestbench.baselines.forestvo import PoseTransformer, count_parameters, pad_batch, rotation_6d_to_matrix
-from forestbench.errors import InputError
+from forestbench.core.errors import InputError
 from forestbench.metrics.pose import angle_error_R
 
 from .. import checkpoint, ddp, loop
@@ -49,14 +49,15 @@ def _batch(samples, idx, max_matches, gen):
     return coords, mask, torch.as_tensor(np.stack(ts)), torch.as_tensor(np.stack(rs))
 
 
-def evaluate_model(model, samples, beta: float, batch_size: int = 256, max_matches: int | None = None,
-                   device: str = "cpu") -> dict:
+def evaluate_model(
+    model, samples, beta: float, batch_size: int = 256, max_matches: int | None = None, device: str = "cpu"
+) -> dict:
     """Mean loss, translation error (m) and rotation error (deg) of ``model`` on ``samples``."""
     model.eval()
     tot, t_err, r_err = 0.0, [], []
     with torch.no_grad():
         for s in range(0, len(samples), batch_size):
-            chunk = samples[s:s + batch_size]
+            chunk = samples[s : s + batch_size]
             coords, mask = pad_batch([c if max_matches is None else c[:max_matches] for c, _ in chunk])
             tg = [targets(T) for _, T in chunk]
             t = torch.as_tensor(np.stack([a for a, _ in tg])).to(device)
@@ -66,9 +67,14 @@ def evaluate_model(model, samples, beta: float, batch_size: int = 256, max_match
             tot += float(loss) * len(chunk)
             T_gt = np.stack([T for _, T in chunk])
             t_err.append(np.linalg.norm(out["t"].cpu().double().numpy() - T_gt[:, :3, 3], axis=1))
-            r_err += [angle_error_R(R, R_gt) for R, R_gt in zip(out["R"].cpu().double().numpy(), T_gt[:, :3, :3])]
-    return {"loss": tot / max(len(samples), 1), "t_err_m": float(np.mean(np.concatenate(t_err))),
-            "R_err_deg": float(np.mean(r_err))}
+            r_err += [
+                angle_error_R(R, R_gt) for R, R_gt in zip(out["R"].cpu().double().numpy(), T_gt[:, :3, :3])
+            ]
+    return {
+        "loss": tot / max(len(samples), 1),
+        "t_err_m": float(np.mean(np.concatenate(t_err))),
+        "R_err_deg": float(np.mean(r_err)),
+    }
 
 
 def constant_motion_errors(train, val) -> dict:
@@ -77,8 +83,10 @@ def constant_motion_errors(train, val) -> dict:
     t_mean = np.mean(ts, axis=0).astype(np.float64)
     R_mean = rotation_6d_to_matrix(torch.as_tensor(np.mean(rs, axis=0))).double().numpy()
     T_gt = np.stack([T for _, T in val])
-    return {"t_err_m": float(np.mean(np.linalg.norm(T_gt[:, :3, 3] - t_mean, axis=1))),
-            "R_err_deg": float(np.mean([angle_error_R(R_mean, R_gt) for R_gt in T_gt[:, :3, :3]]))}
+    return {
+        "t_err_m": float(np.mean(np.linalg.norm(T_gt[:, :3, 3] - t_mean, axis=1))),
+        "R_err_deg": float(np.mean([angle_error_R(R_mean, R_gt) for R_gt in T_gt[:, :3, :3]])),
+    }
 
 
 class ForestVOTask(loop.Task):
@@ -115,7 +123,9 @@ class ForestVOTask(loop.Task):
         if not train or not val:
             raise InputError(f"empty training ({len(train)}) or validation ({len(val)}) set")
         self.constant_motion = constant_motion_errors(train, val)
-        logger.info("%d training / %d validation pairs, %d process(es)", len(train), len(val), self.dist.world_size)
+        logger.info(
+            "%d training / %d validation pairs, %d process(es)", len(train), len(val), self.dist.world_size
+        )
 
     def batches(self, epoch: int):
         tc, dist, train = self.conf["train"], self.dist, self.data[0]
@@ -123,27 +133,52 @@ class ForestVOTask(loop.Task):
         while self.step < end:
             # every rank draws the same global batch (same generator), then keeps its share of it
             idx = torch.randint(0, len(train), (tc["batch_size"],), generator=self.gen)
-            coords, mask, t, r = (x[dist.rank::dist.world_size]
-                                  for x in _batch(train, idx, self.conf["data"]["max_matches"], self.gen))
+            coords, mask, t, r = (
+                x[dist.rank :: dist.world_size]
+                for x in _batch(train, idx, self.conf["data"]["max_matches"], self.gen)
+            )
             self.step += 1
-            yield {"coords": coords.to(self.device), "mask": mask.to(self.device), "t": t.to(self.device),
-                   "r6d": r.to(self.device)}
+            yield {
+                "coords": coords.to(self.device),
+                "mask": mask.to(self.device),
+                "t": t.to(self.device),
+                "r6d": r.to(self.device),
+            }
 
     def loss(self, model, batch) -> dict:
-        total, lt, lr = pose_loss(model(batch["coords"], batch["mask"]), batch["t"], batch["r6d"],
-                                  float(self.conf["train"]["beta"]))
+        total, lt, lr = pose_loss(
+            model(batch["coords"], batch["mask"]), batch["t"], batch["r6d"], float(self.conf["train"]["beta"])
+        )
         return {"total": total, "t": lt, "r6d": lr}
 
     def validate(self, model) -> dict:
         tc = self.conf["train"]
-        ev = evaluate_model(model, self.data[1], tc["beta"], tc["val_batch_size"], self.conf["data"]["max_matches"],
-                            self.device)
-        return {"val_loss": ev["loss"], "val_t_err_m": ev["t_err_m"], "val_R_err_deg": ev["R_err_deg"],
-                **{f"constant_motion_{k}": v for k, v in self.constant_motion.items()}}
+        ev = evaluate_model(
+            model,
+            self.data[1],
+            tc["beta"],
+            tc["val_batch_size"],
+            self.conf["data"]["max_matches"],
+            self.device,
+        )
+        return {
+            "val_loss": ev["loss"],
+            "val_t_err_m": ev["t_err_m"],
+            "val_R_err_deg": ev["R_err_deg"],
+            **{f"constant_motion_{k}": v for k, v in self.constant_motion.items()},
+        }
 
     def export(self, model, path: Path, info: dict) -> None:
-        checkpoint.save(path, {"format": self.name, "model": model.state_dict(), "model_conf": model.conf,
-                               "n_parameters": count_parameters(model), "train": info})
+        checkpoint.save(
+            path,
+            {
+                "format": self.name,
+                "model": model.state_dict(),
+                "model_conf": model.conf,
+                "n_parameters": count_parameters(model),
+                "train": info,
+            },
+        )
 
     def state_dict(self) -> dict:
         return {"sampler": self.gen.get_state(), "step": self.step}
@@ -153,10 +188,17 @@ class ForestVOTask(loop.Task):
         self.step = int(state["step"])
 
 
-def train(conf: dict, out: str | Path | None = None, *, resume: bool = False, overwrite: bool = False,
-          data: tuple[list, list] | None = None) -> dict:
+def train(
+    conf: dict,
+    out: str | Path | None = None,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    data: tuple[list, list] | None = None,
+) -> dict:
     """Train a PoseTransformer into ``out`` (default ``train.out``); the result of :func:`loop.fit`.
 
     ``data`` passes (train, val) sample lists directly (tests, benchmarks)."""
-    return loop.fit(ForestVOTask(conf, data), conf, Path(out or conf["train"]["out"]), resume=resume,
-                    overwrite=overwrite)
+    return loop.fit(
+        ForestVOTask(conf, data), conf, Path(out or conf["train"]["out"]), resume=resume, overwrite=overwrite
+    )

@@ -25,14 +25,14 @@ import numpy as np
 from tqdm import tqdm
 
 from forestbench.baselines import get_baseline
-from forestbench.cache import atomic_path, canonical_json, check_header, config_hash, write_header
-from forestbench.conventions import inv_T
-from forestbench.errors import CacheExistsError, ConfigError, InputError
+from forestbench.core.cache import atomic_path, canonical_json, check_header, config_hash, write_header
+from forestbench.core.conventions import inv_T
+from forestbench.core.errors import CacheExistsError, ConfigError, InputError
+from forestbench.core.types import View
 from forestbench.loaders.frames import read_image
 from forestbench.loaders.sequence import synthetic_K
 from forestbench.loaders.synthetic_matches import synthetic_samples
 from forestbench.loaders.tartanair import find_trajectories, read_trajectory
-from forestbench.types import View
 
 TRAINSET_KIND = "vo_trainset"
 TRAINSET_SCHEMA = 1
@@ -46,18 +46,29 @@ def targets(T_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 # -- training-set builder (HDF5, resumable) ---------------------------------------------------
 def trainset_config(traj_dirs: Sequence[str | Path], matcher: str, matcher_conf: dict, camera: str) -> dict:
-    return {"trajectories": [str(Path(p).resolve()) for p in traj_dirs], "matcher": matcher,
-            "matcher_conf": matcher_conf, "camera": camera}
+    return {
+        "trajectories": [str(Path(p).resolve()) for p in traj_dirs],
+        "matcher": matcher,
+        "matcher_conf": matcher_conf,
+        "camera": camera,
+    }
 
 
 def trainset_path(cache_dir: str | Path, conf: dict) -> Path:
     return Path(cache_dir) / f"vo_trainset-{config_hash(conf)}.h5"
 
 
-def build_trainset(traj_dirs: Sequence[str | Path], out_path: str | Path | None = None, *,
-                   matcher: str = "superpoint-lightglue", matcher_conf: dict | None = None,
-                   camera: str = "left", cache_dir: str | Path | None = None, matcher_obj=None,
-                   progress: bool = True) -> Path:
+def build_trainset(
+    traj_dirs: Sequence[str | Path],
+    out_path: str | Path | None = None,
+    *,
+    matcher: str = "superpoint-lightglue",
+    matcher_conf: dict | None = None,
+    camera: str = "left",
+    cache_dir: str | Path | None = None,
+    matcher_obj=None,
+    progress: bool = True,
+) -> Path:
     """Match consecutive frames of each trajectory and store coords + GT relative poses.
 
     ``out_path`` defaults to ``<cache_dir>/vo_trainset-<config_hash>.h5``. An existing file
@@ -77,8 +88,9 @@ def build_trainset(traj_dirs: Sequence[str | Path], out_path: str | Path | None 
         with h5py.File(out_path, "r") as h5:
             old = check_header(h5, out_path, TRAINSET_KIND, TRAINSET_SCHEMA)
             if canonical_json(old) != canonical_json(conf):
-                raise CacheExistsError(f"{out_path} was built with another config; delete it or choose "
-                                       f"another path")
+                raise CacheExistsError(
+                    f"{out_path} was built with another config; delete it or choose another path"
+                )
     else:
         with atomic_path(out_path) as tmp, h5py.File(tmp, "w") as h5:
             write_header(h5, TRAINSET_KIND, TRAINSET_SCHEMA, conf)
@@ -86,7 +98,9 @@ def build_trainset(traj_dirs: Sequence[str | Path], out_path: str | Path | None 
     net = matcher_obj
     with h5py.File(out_path, "a") as h5:
         grp = h5["trajectories"]
-        for k, d in enumerate(tqdm(conf["trajectories"], desc="vo trainset", unit="traj", disable=not progress)):
+        for k, d in enumerate(
+            tqdm(conf["trajectories"], desc="vo trainset", unit="traj", disable=not progress)
+        ):
             key = f"{k:05d}"
             if key in grp and grp[key].attrs.get("done", False):
                 continue
@@ -102,7 +116,9 @@ def build_trainset(traj_dirs: Sequence[str | Path], out_path: str | Path | None 
             g.create_dataset("coords", data=flat.astype(np.float32), compression="gzip")
             g.create_dataset("offsets", data=offsets)
             g.create_dataset("T_rel_ned", data=np.asarray(T_rel, dtype=np.float64).reshape(-1, 4, 4))
-            g.attrs.update({"path": str(d), "name": Path(d).name, "done": True})  # done: the trajectory is whole
+            g.attrs.update(
+                {"path": str(d), "name": Path(d).name, "done": True}
+            )  # done: the trajectory is whole
             h5.flush()
     return out_path
 
@@ -131,9 +147,14 @@ def read_trainset(path: str | Path) -> list[dict]:
             if not g.attrs.get("done", False):
                 continue
             flat, off = g["coords"][()], g["offsets"][()]
-            out.append({"name": str(g.attrs["name"]), "path": str(g.attrs["path"]),
-                        "coords": [flat[off[k]:off[k + 1]] for k in range(len(off) - 1)],
-                        "T_rel": g["T_rel_ned"][()]})
+            out.append(
+                {
+                    "name": str(g.attrs["name"]),
+                    "path": str(g.attrs["path"]),
+                    "coords": [flat[off[k] : off[k + 1]] for k in range(len(off) - 1)],
+                    "T_rel": g["T_rel_ned"][()],
+                }
+            )
     return out
 
 
@@ -158,7 +179,9 @@ def _split_trajectories(trajs: list[dict], val_names: Sequence[str], val_fractio
     return pairs[:-n_val], pairs[-n_val:]
 
 
-def make_datasets(conf: dict, out_dir: Path, progress: bool = True, *, build: bool = True) -> tuple[list, list]:
+def make_datasets(
+    conf: dict, out_dir: Path, progress: bool = True, *, build: bool = True
+) -> tuple[list, list]:
     """(train, val) lists of (coords (N, 4) f32, T_rel (4, 4)) for the configured source.
 
     ``build=False`` only reads a trainset that an earlier call built (the other processes of a
@@ -175,14 +198,23 @@ def make_datasets(conf: dict, out_dir: Path, progress: bool = True, *, build: bo
         dirs = [p for r in d["roots"] for p in find_trajectories(r, d["scenes"] or None)]
         dirs = [p for p in dirs if not any(x in str(p) for x in d["exclude_scenes"])]
         if not dirs:
-            raise InputError(f"no training trajectory left after data.exclude_scenes {d['exclude_scenes']}",
-                             d["roots"][0])
+            raise InputError(
+                f"no training trajectory left after data.exclude_scenes {d['exclude_scenes']}", d["roots"][0]
+            )
         cache_dir = d["cache_dir"] or out_dir / "cache"
         if build:
-            path = build_trainset(dirs, matcher=d["matcher"], matcher_conf=d["matcher_conf"], camera=d["camera"],
-                                  cache_dir=cache_dir, progress=progress)
+            path = build_trainset(
+                dirs,
+                matcher=d["matcher"],
+                matcher_conf=d["matcher_conf"],
+                camera=d["camera"],
+                cache_dir=cache_dir,
+                progress=progress,
+            )
         else:
-            path = trainset_path(cache_dir, trainset_config(dirs, d["matcher"], dict(d["matcher_conf"]), d["camera"]))
+            path = trainset_path(
+                cache_dir, trainset_config(dirs, d["matcher"], dict(d["matcher_conf"]), d["camera"])
+            )
     elif src == "trainset":
         if not d["trainset"]:
             raise ConfigError("data.source = 'trainset' needs data.trainset (a vo_trainset .h5)")

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .conventions import INDEX_DTYPE, KPTS_DTYPE
+from forestbench.core.conventions import INDEX_DTYPE, KPTS_DTYPE
 
 
 @dataclass
@@ -76,8 +76,10 @@ class Matches:
         self.scores = np.ascontiguousarray(self.scores, dtype=np.float32).reshape(-1)
         m = len(self.kpts0)
         if len(self.kpts1) != m or len(self.scores) != m:
-            raise ValueError(f"Matches: kpts0 {len(self.kpts0)}, kpts1 {len(self.kpts1)}, "
-                             f"scores {len(self.scores)} must have equal length")
+            raise ValueError(
+                f"Matches: kpts0 {len(self.kpts0)}, kpts1 {len(self.kpts1)}, "
+                f"scores {len(self.scores)} must have equal length"
+            )
         if (self.idx0 is None) != (self.idx1 is None):
             raise ValueError("Matches: give both idx0 and idx1 or neither")
         if self.idx0 is not None:

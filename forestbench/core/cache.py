@@ -24,8 +24,8 @@ import shutil
 from pathlib import Path
 from typing import Any, Iterator
 
-from . import __version__
-from .errors import CacheExistsError, SchemaError, StorageError
+from forestbench import __version__
+from forestbench.core.errors import CacheExistsError, SchemaError, StorageError
 
 HASH_LEN = 16
 #: The first bytes of every HDF5 file forestbench writes (the superblock's signature, written at creation).
@@ -140,10 +140,14 @@ def _attr_str(v: Any) -> str | None:
 
 def storage_error(path: str | Path, exc: OSError) -> StorageError:
     """A StorageError naming ``path``, the system's reason and what to check; the file is not touched."""
-    reason = os.strerror(exc.errno) if exc.errno else str(exc).splitlines()[0]  # h5py's strerror is its whole text
+    reason = (
+        os.strerror(exc.errno) if exc.errno else str(exc).splitlines()[0]
+    )  # h5py's strerror is its whole text
     if exc.errno in (errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP) or "lock" in str(exc).lower():
-        hint = ("its filesystem does not support HDF5's file locking: set HDF5_USE_FILE_LOCKING=FALSE "
-                "(docs/distributed.md, shared filesystem)")
+        hint = (
+            "its filesystem does not support HDF5's file locking: set HDF5_USE_FILE_LOCKING=FALSE "
+            "(docs/distributed.md, shared filesystem)"
+        )
     elif exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         hint = "check the permissions of the file and its folder (and that the filesystem is writable)"
     elif exc.errno in (errno.ENOSPC, errno.EDQUOT):
@@ -168,5 +172,7 @@ def refuse_unless_half_written(path: str | Path, exc: OSError) -> None:
     except OSError as err:
         raise storage_error(path, err) from None
     if head and head != HDF5_SIGNATURE:
-        raise StorageError(f"{path}: not an HDF5 file (no HDF5 signature at its start), so not a file forestbench "
-                           f"wrote; move it away or pass --overwrite (the file was left as it is)")
+        raise StorageError(
+            f"{path}: not an HDF5 file (no HDF5 signature at its start), so not a file forestbench "
+            f"wrote; move it away or pass --overwrite (the file was left as it is)"
+        )

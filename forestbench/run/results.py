@@ -19,9 +19,14 @@ from typing import Iterator
 
 import numpy as np
 
-from .cache import atomic_path
-from .metrics.matching import EPI_THRESHOLDS, REPROJ_THRESHOLDS_PX, epi_metric_name, reproj_metric_name
-from .metrics.pose import AUC_THRESHOLDS_PLOT_DEG, auc_metric_name, pose_auc
+from forestbench.core.cache import atomic_path
+from forestbench.metrics.matching import (
+    EPI_THRESHOLDS,
+    REPROJ_THRESHOLDS_PX,
+    epi_metric_name,
+    reproj_metric_name,
+)
+from forestbench.metrics.pose import AUC_THRESHOLDS_PLOT_DEG, auc_metric_name, pose_auc
 
 log = logging.getLogger(__name__)
 
@@ -159,9 +164,13 @@ def group_level(group: str) -> str | None:
 
 
 def _summary_columns() -> list[str]:
-    return (["pose_err_deg"] + [epi_metric_name(t) for t in EPI_THRESHOLDS]
-            + [reproj_metric_name(t) for t in REPROJ_THRESHOLDS_PX] + list(MEAN_COLUMNS)
-            + ["n_kpts0", "n_kpts1", "n_matches", "inlier_ratio", "extract_ms", "match_ms", "estimate_ms"])
+    return (
+        ["pose_err_deg"]
+        + [epi_metric_name(t) for t in EPI_THRESHOLDS]
+        + [reproj_metric_name(t) for t in REPROJ_THRESHOLDS_PX]
+        + list(MEAN_COLUMNS)
+        + ["n_kpts0", "n_kpts1", "n_matches", "inlier_ratio", "extract_ms", "match_ms", "estimate_ms"]
+    )
 
 
 def _interval_metrics(cols: dict) -> tuple[list[str], list[float], list[str], np.ndarray]:
@@ -173,8 +182,12 @@ def _interval_metrics(cols: dict) -> tuple[list[str], list[float], list[str], np
     means["failure_pct"] = 100.0 * (~np.isfinite(cols["pose_err_deg"])).astype(np.float64)
     n = len(cols["pose_err_deg"])
     values = np.column_stack(list(means.values())) if n else np.zeros((0, len(means)))
-    return ([auc_metric_name(t) for t in AUC_THRESHOLDS_PLOT_DEG], list(AUC_THRESHOLDS_PLOT_DEG),
-            list(means), values)
+    return (
+        [auc_metric_name(t) for t in AUC_THRESHOLDS_PLOT_DEG],
+        list(AUC_THRESHOLDS_PLOT_DEG),
+        list(means),
+        values,
+    )
 
 
 def summary_intervals(cols: dict, groups: np.ndarray, key: str, config=None) -> dict:
@@ -184,15 +197,19 @@ def summary_intervals(cols: dict, groups: np.ndarray, key: str, config=None) -> 
     each pair, pairs in pair order; key seeds the resampling (the summary group's name).
     """
     # deferred: bootstrap loads scipy, which only a summary needs (importing results stays free of it)
-    from .metrics import bootstrap
+    from forestbench.metrics import bootstrap
 
     config = bootstrap.BootstrapConfig() if config is None else config
     auc_names, auc_th, mean_names, values = _interval_metrics(cols)
     errors = cols["pose_err_deg"]
 
     def statistic(w):
-        return np.column_stack([bootstrap.weighted_pose_auc(errors, w, auc_th),
-                                bootstrap.weighted_mean(values, w).reshape(len(w), -1)])
+        return np.column_stack(
+            [
+                bootstrap.weighted_pose_auc(errors, w, auc_th),
+                bootstrap.weighted_mean(values, w).reshape(len(w), -1),
+            ]
+        )
 
     # fractions lie in [0, 1], the *_pct metrics in [0, 100]
     high = np.array([1.0] * len(auc_names) + [100.0 if m.endswith("_pct") else 1.0 for m in mean_names])
@@ -202,22 +219,33 @@ def summary_intervals(cols: dict, groups: np.ndarray, key: str, config=None) -> 
     return dict(zip(auc_names + mean_names, ivs))
 
 
-def _summary_rows(cols: dict, run_id: str, dataset: str, group: str, groups: np.ndarray,
-                  config=None) -> list[dict]:
+def _summary_rows(
+    cols: dict, run_id: str, dataset: str, group: str, groups: np.ndarray, config=None
+) -> list[dict]:
     """Summary rows of one group; cols: {per-pair column: float64 array of the group's pairs}.
 
     groups: the pair group of each of those pairs (for the resampling of the intervals).
     """
-    from .metrics.bootstrap import NO_INTERVAL  # deferred: scipy, as in summary_intervals
+    from forestbench.metrics.bootstrap import NO_INTERVAL  # deferred: scipy, as in summary_intervals
 
     rows = []
     cis = summary_intervals(cols, groups, group, config)
 
     def add(metric: str, value, n: int) -> None:
         ci = cis.get(metric, NO_INTERVAL)
-        rows.append({"run_id": run_id, "dataset": dataset, "group": group, "metric": metric,
-                     "value": as_float(value), "ci_low": ci.low, "ci_high": ci.high, "n": int(n),
-                     "ci_method": ci.scheme})
+        rows.append(
+            {
+                "run_id": run_id,
+                "dataset": dataset,
+                "group": group,
+                "metric": metric,
+                "value": as_float(value),
+                "ci_low": ci.low,
+                "ci_high": ci.high,
+                "n": int(n),
+                "ci_method": ci.scheme,
+            }
+        )
 
     def add_mean(metric: str, values) -> None:
         v = np.asarray(values, dtype=np.float64)
@@ -233,7 +261,9 @@ def _summary_rows(cols: dict, run_id: str, dataset: str, group: str, groups: np.
     add("n_pairs", n, n)
     for metric, value in pose_auc(cols["pose_err_deg"], AUC_THRESHOLDS_PLOT_DEG).items():
         add(metric, value, n)
-    for name in [epi_metric_name(t) for t in EPI_THRESHOLDS] + [reproj_metric_name(t) for t in REPROJ_THRESHOLDS_PX]:
+    for name in [epi_metric_name(t) for t in EPI_THRESHOLDS] + [
+        reproj_metric_name(t) for t in REPROJ_THRESHOLDS_PX
+    ]:
         add_mean(name, cols[name])
     for name in MEAN_COLUMNS:
         add_mean(name, cols[name])
@@ -260,8 +290,11 @@ def summarise(per_pair, run_id: str, dataset: str, bootstrap=None):
     import pandas as pd
 
     # Pair order (pair_idx) is temporal within a group: the block bootstrap relies on it.
-    order = (np.argsort(per_pair["pair_idx"].to_numpy(), kind="stable") if "pair_idx" in per_pair.columns
-             else np.arange(len(per_pair)))
+    order = (
+        np.argsort(per_pair["pair_idx"].to_numpy(), kind="stable")
+        if "pair_idx" in per_pair.columns
+        else np.arange(len(per_pair))
+    )
     # Columns as float64 arrays once; each group then selects its rows from them.
     cols = {c: per_pair[c].to_numpy(np.float64)[order] for c in _summary_columns()}
     groups = np.asarray(per_pair["group"].astype(str).to_numpy(), dtype=object)[order]
@@ -270,9 +303,12 @@ def summarise(per_pair, run_id: str, dataset: str, bootstrap=None):
     for level in LEVELS:
         sel = levels == level
         if sel.any():
-            rows += _summary_rows({c: v[sel] for c, v in cols.items()}, run_id, dataset, level, groups[sel],
-                                  bootstrap)
+            rows += _summary_rows(
+                {c: v[sel] for c, v in cols.items()}, run_id, dataset, level, groups[sel], bootstrap
+            )
     for g in sorted(set(groups.tolist())):
         sel = groups == g
-        rows += _summary_rows({c: v[sel] for c, v in cols.items()}, run_id, dataset, g, groups[sel], bootstrap)
+        rows += _summary_rows(
+            {c: v[sel] for c, v in cols.items()}, run_id, dataset, g, groups[sel], bootstrap
+        )
     return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))

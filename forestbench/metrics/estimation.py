@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ConfigError, EstimationError, did_you_mean
+from forestbench.core.errors import ConfigError, EstimationError, did_you_mean
 
 ESTIMATORS = ("poselib", "opencv")
 
@@ -58,12 +58,21 @@ def _failed(m: int, method: str) -> PoseEstimate:
     return PoseEstimate(None, None, np.zeros(m, dtype=bool), False, method)
 
 
-def estimate_relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, *,
-                           method: str = "poselib", th_px: float = 1.0, seed: int = 0,
-                           image_size0_wh: tuple[int, int] | None = None,
-                           image_size1_wh: tuple[int, int] | None = None,
-                           max_iterations: int = 100000, min_iterations: int = 1000,
-                           confidence: float = 0.9999) -> PoseEstimate:
+def estimate_relative_pose(
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    *,
+    method: str = "poselib",
+    th_px: float = 1.0,
+    seed: int = 0,
+    image_size0_wh: tuple[int, int] | None = None,
+    image_size1_wh: tuple[int, int] | None = None,
+    max_iterations: int = 100000,
+    min_iterations: int = 1000,
+    confidence: float = 0.9999,
+) -> PoseEstimate:
     """Relative pose 0->1 from matched pixels kpts0, kpts1 (M, 2) with intrinsics K0, K1 (3, 3).
 
     method: "poselib" (LO-RANSAC with non-linear refinement, Sampson-error threshold
@@ -72,8 +81,9 @@ def estimate_relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray,
     estimator that finds no model, gives ``success=False``.
     """
     if method not in ESTIMATORS:
-        raise ConfigError(f"unknown estimator {method!r}{did_you_mean(method, ESTIMATORS)}; valid: "
-                          f"{', '.join(ESTIMATORS)}")
+        raise ConfigError(
+            f"unknown estimator {method!r}{did_you_mean(method, ESTIMATORS)}; valid: {', '.join(ESTIMATORS)}"
+        )
     if not th_px > 0:
         raise ConfigError(f"RANSAC threshold must be > 0 px, got {th_px}")
     kpts0 = np.asarray(kpts0, dtype=np.float64).reshape(-1, 2)
@@ -84,8 +94,19 @@ def estimate_relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray,
     if m < MIN_MATCHES:
         return _failed(m, method)
     if method == "poselib":
-        return _poselib(kpts0, kpts1, K0, K1, th_px, seed, image_size0_wh, image_size1_wh,
-                        max_iterations, min_iterations, confidence)
+        return _poselib(
+            kpts0,
+            kpts1,
+            K0,
+            K1,
+            th_px,
+            seed,
+            image_size0_wh,
+            image_size1_wh,
+            max_iterations,
+            min_iterations,
+            confidence,
+        )
     return _opencv(kpts0, kpts1, K0, K1, th_px, seed, confidence, max_iterations)
 
 
@@ -95,17 +116,27 @@ def _pinhole(K: np.ndarray, size_wh: tuple[int, int] | None) -> dict:
         raise EstimationError("PoseLib PINHOLE cameras have no skew; K[0,1] must be 0")
     # PoseLib does not use the image size for relative pose; a size only documents the camera.
     w, h = size_wh if size_wh else (int(round(2 * K[0, 2])), int(round(2 * K[1, 2])))
-    return {"model": "PINHOLE", "width": int(w), "height": int(h),
-            "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
+    return {
+        "model": "PINHOLE",
+        "width": int(w),
+        "height": int(h),
+        "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])],
+    }
 
 
 def _poselib(kpts0, kpts1, K0, K1, th_px, seed, size0, size1, max_it, min_it, conf) -> PoseEstimate:
     import poselib
 
-    ransac_opt = {"max_epipolar_error": float(th_px), "seed": int(seed), "max_iterations": int(max_it),
-                  "min_iterations": int(min_it), "success_prob": float(conf)}
-    pose, info = poselib.estimate_relative_pose(kpts0, kpts1, _pinhole(K0, size0), _pinhole(K1, size1),
-                                                ransac_opt, {})
+    ransac_opt = {
+        "max_epipolar_error": float(th_px),
+        "seed": int(seed),
+        "max_iterations": int(max_it),
+        "min_iterations": int(min_it),
+        "success_prob": float(conf),
+    }
+    pose, info = poselib.estimate_relative_pose(
+        kpts0, kpts1, _pinhole(K0, size0), _pinhole(K1, size1), ransac_opt, {}
+    )
     inliers = np.asarray(info.get("inliers", []), dtype=bool).reshape(-1)
     if len(inliers) != len(kpts0) or info.get("num_inliers", 0) < MIN_MATCHES:
         return _failed(len(kpts0), "poselib")
@@ -126,15 +157,18 @@ def _opencv(kpts0, kpts1, K0, K1, th_px, seed, conf, max_it) -> PoseEstimate:
     # The threshold applies in normalised units, so convert pixels with the mean focal of both cameras.
     th_norm = th_px / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
     cv2.setRNGSeed(int(seed))
-    E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.RANSAC, prob=conf, threshold=th_norm,
-                                   maxIters=int(max_it))
+    E, mask = cv2.findEssentialMat(
+        n0, n1, np.eye(3), method=cv2.RANSAC, prob=conf, threshold=th_norm, maxIters=int(max_it)
+    )
     if E is None or mask is None:
         return _failed(len(kpts0), "opencv")
     mask = mask.reshape(-1).astype(bool)
     best = None
     # findEssentialMat may stack several 3x3 solutions; keep the one with the most cheirality inliers.
     for k in range(len(E) // 3):
-        n, R, t, m = cv2.recoverPose(E[3 * k:3 * k + 3], n0, n1, np.eye(3), mask=mask.astype(np.uint8).copy())
+        n, R, t, m = cv2.recoverPose(
+            E[3 * k : 3 * k + 3], n0, n1, np.eye(3), mask=mask.astype(np.uint8).copy()
+        )
         if best is None or n > best[0]:
             best = (n, R, t.reshape(3), m.reshape(-1).astype(bool) if m is not None else mask)
     if best is None or best[0] < MIN_MATCHES:

@@ -13,12 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from forestbench.core.types import Matches
 from forestbench.loaders import labels, pairset
 from forestbench.loaders.labels import label_depth_frames, project_frame, project_with_depth
-
-from ..estimation import estimate_relative_pose
-from ..types import Matches
-from .matching import (
+from forestbench.metrics.estimation import estimate_relative_pose
+from forestbench.metrics.matching import (
     EPI_THRESHOLDS,
     REPROJ_THRESHOLDS_PX,
     epi_metric_name,
@@ -28,14 +27,24 @@ from .matching import (
     reprojection_precision,
     sym_epipolar_error,
 )
-from .pose import pose_error
+from forestbench.metrics.pose import pose_error
 
 PER_PAIR_COLUMNS = (
     ["run_id", "pair_idx", "name0", "name1", "group", "n_kpts0", "n_kpts1", "n_matches"]
     + [epi_metric_name(t) for t in EPI_THRESHOLDS]
     + [reproj_metric_name(t) for t in REPROJ_THRESHOLDS_PX]
-    + ["label_precision", "label_recall", "R_err_deg", "t_err_deg", "pose_err_deg", "n_inliers",
-       "inlier_ratio", "extract_ms", "match_ms", "estimate_ms"]
+    + [
+        "label_precision",
+        "label_recall",
+        "R_err_deg",
+        "t_err_deg",
+        "pose_err_deg",
+        "n_inliers",
+        "inlier_ratio",
+        "extract_ms",
+        "match_ms",
+        "estimate_ms",
+    ]
 )
 #: Per-pair columns stored as int64 (counts and the pair index); the others are float64 or str.
 PER_PAIR_INT_COLUMNS = ("pair_idx", "n_kpts0", "n_kpts1", "n_matches", "n_inliers")
@@ -70,9 +79,17 @@ def pair_gt(ps, p: int, depth0: np.ndarray | None = None) -> PairGT:
     """The PairGT of pair p of a PairSet (depth0: image 0's depth map, when the metrics use it)."""
     pair = ps[p]
     size_wh = np.asarray(ps.size_wh)
-    return PairGT(str(pair.name0), str(pair.name1), str(pair.group), np.asarray(pair.K0, np.float64),
-                  np.asarray(pair.K1, np.float64), np.asarray(pair.T_0to1, np.float64),
-                  tuple(int(x) for x in size_wh[pair.idx0]), tuple(int(x) for x in size_wh[pair.idx1]), depth0)
+    return PairGT(
+        str(pair.name0),
+        str(pair.name1),
+        str(pair.group),
+        np.asarray(pair.K0, np.float64),
+        np.asarray(pair.K1, np.float64),
+        np.asarray(pair.T_0to1, np.float64),
+        tuple(int(x) for x in size_wh[pair.idx0]),
+        tuple(int(x) for x in size_wh[pair.idx1]),
+        depth0,
+    )
 
 
 def depth_labels(frame0, frame1, T_0to1, *, image0=None, image1=None, reprojection0=None) -> np.ndarray:
@@ -82,25 +99,49 @@ def depth_labels(frame0, frame1, T_0to1, *, image0=None, image1=None, reprojecti
     reprojection0: ``loaders.labels.reproject_frame`` of frame0 into image 1, shared with the metrics.
     """
     c = pairset.default_conf
-    m0, _ = label_depth_frames(frame0, frame1, T_0to1, image0=image0, image1=image1, pos_th_px=c["pos_th_px"],
-                               neg_th_px=c["neg_th_px"], occlusion=c["occlusion"],
-                               occlusion_rel_tol=c["occlusion_rel_tol"], colour_th=c["colour_th"], matches1=False,
-                               reprojection0=reprojection0)
+    m0, _ = label_depth_frames(
+        frame0,
+        frame1,
+        T_0to1,
+        image0=image0,
+        image1=image1,
+        pos_th_px=c["pos_th_px"],
+        neg_th_px=c["neg_th_px"],
+        occlusion=c["occlusion"],
+        occlusion_rel_tol=c["occlusion_rel_tol"],
+        colour_th=c["colour_th"],
+        matches1=False,
+        reprojection0=reprojection0,
+    )
     return m0
 
 
 def _reprojected_kpts0(m: Matches, gt: PairGT, frame0=None, kpts0_all=None, reprojection0=None) -> np.ndarray:
     """GT projection of the matches' kpts0 into image 1 (no occlusion test), NaN where undefined;
     reuses frame0's unprojection where the matches index the keypoints it was built from."""
-    if (frame0 is not None and m.idx0 is not None and kpts0_all is not None
-            and np.array_equal(m.kpts0, kpts0_all[m.idx0])):
-        return project_frame(frame0, gt.K1, gt.T_0to1, index=m.idx0, size1_wh=gt.size1_wh,
-                             reprojection=reprojection0)
-    return project_with_depth(m.kpts0, gt.depth0, gt.K0, gt.K1, gt.T_0to1, size1_wh=gt.size1_wh, occlusion=False)
+    if (
+        frame0 is not None
+        and m.idx0 is not None
+        and kpts0_all is not None
+        and np.array_equal(m.kpts0, kpts0_all[m.idx0])
+    ):
+        return project_frame(
+            frame0, gt.K1, gt.T_0to1, index=m.idx0, size1_wh=gt.size1_wh, reprojection=reprojection0
+        )
+    return project_with_depth(
+        m.kpts0, gt.depth0, gt.K0, gt.K1, gt.T_0to1, size1_wh=gt.size1_wh, occlusion=False
+    )
 
 
-def match_metrics(m: Matches, gt: PairGT, *, gt_matches0: np.ndarray | None = None, frame0=None,
-                  kpts0_all: np.ndarray | None = None, reprojection0=None) -> dict:
+def match_metrics(
+    m: Matches,
+    gt: PairGT,
+    *,
+    gt_matches0: np.ndarray | None = None,
+    frame0=None,
+    kpts0_all: np.ndarray | None = None,
+    reprojection0=None,
+) -> dict:
     """Match counts and precisions of one pair against the GT geometry (no estimation).
 
     gt_matches0: depth labels of the keypoints (label precision/recall; NaN without). frame0,
@@ -108,12 +149,18 @@ def match_metrics(m: Matches, gt: PairGT, *, gt_matches0: np.ndarray | None = No
     and its reprojection into image 1, reused by the reprojection metric; the numbers are the same.
     """
     row: dict = {"n_matches": len(m)}
-    row.update(precision_at(sym_epipolar_error(m.kpts0, m.kpts1, gt.K0, gt.K1, gt.T_0to1), EPI_THRESHOLDS,
-                            epi_metric_name))
+    row.update(
+        precision_at(
+            sym_epipolar_error(m.kpts0, m.kpts1, gt.K0, gt.K1, gt.T_0to1), EPI_THRESHOLDS, epi_metric_name
+        )
+    )
     if gt.depth0 is not None:
         # One-way projection without the occlusion test: reprojection precision judges geometry only.
-        row.update(reprojection_precision(m.kpts1, _reprojected_kpts0(m, gt, frame0, kpts0_all, reprojection0),
-                                          REPROJ_THRESHOLDS_PX))
+        row.update(
+            reprojection_precision(
+                m.kpts1, _reprojected_kpts0(m, gt, frame0, kpts0_all, reprojection0), REPROJ_THRESHOLDS_PX
+            )
+        )
     else:
         row.update({reproj_metric_name(t): float("nan") for t in REPROJ_THRESHOLDS_PX})
     if gt_matches0 is not None and m.idx0 is not None:
@@ -128,8 +175,14 @@ def _sparse_labels(ps, frames, p: int, i0: int, i1: int):
     frame0, frame1 = frames.depth_frame(i0), frames.depth_frame(i1)
     reproj0 = labels.reproject_frame(frame0, frame1.K, ps.T_0to1[p], frame1.size_wh)
     rgb = pairset.default_conf["colour_th"] is not None
-    gt_matches0 = depth_labels(frame0, frame1, ps.T_0to1[p], image0=frames.image(i0) if rgb else None,
-                               image1=frames.image(i1) if rgb else None, reprojection0=reproj0)
+    gt_matches0 = depth_labels(
+        frame0,
+        frame1,
+        ps.T_0to1[p],
+        image0=frames.image(i0) if rgb else None,
+        image1=frames.image(i1) if rgb else None,
+        reprojection0=reproj0,
+    )
     return frame0, gt_matches0, reproj0
 
 
@@ -150,19 +203,36 @@ def pair_metric_row(ps, frames, p: int, m: Matches, *, sparse: bool) -> dict:
         n0, n1 = len(k0), len(k1)
         if ps.has_depth:
             frame0, gt_matches0, reproj0 = _sparse_labels(ps, frames, p, i0, i1)
-    row = {"pair_idx": p, "name0": gt.name0, "name1": gt.name1, "group": gt.group, "n_kpts0": n0, "n_kpts1": n1}
-    row.update(match_metrics(m, gt, gt_matches0=gt_matches0, frame0=frame0, kpts0_all=k0, reprojection0=reproj0))
+    row = {
+        "pair_idx": p,
+        "name0": gt.name0,
+        "name1": gt.name1,
+        "group": gt.group,
+        "n_kpts0": n0,
+        "n_kpts1": n1,
+    }
+    row.update(
+        match_metrics(m, gt, gt_matches0=gt_matches0, frame0=frame0, kpts0_all=k0, reprojection0=reproj0)
+    )
     return row
 
 
 def pose_metrics(m: Matches, gt: PairGT, *, estimator: str, ransac_th_px: float, seed: int) -> dict:
     """Robust relative pose of one pair (timed: estimate_ms) and its errors against the GT."""
     t0 = time.perf_counter()
-    est = estimate_relative_pose(m.kpts0, m.kpts1, gt.K0, gt.K1, method=estimator, th_px=ransac_th_px, seed=seed,
-                                 image_size0_wh=gt.size0_wh, image_size1_wh=gt.size1_wh)
+    est = estimate_relative_pose(
+        m.kpts0,
+        m.kpts1,
+        gt.K0,
+        gt.K1,
+        method=estimator,
+        th_px=ransac_th_px,
+        seed=seed,
+        image_size0_wh=gt.size0_wh,
+        image_size1_wh=gt.size1_wh,
+    )
     row = {"estimate_ms": (time.perf_counter() - t0) * 1e3}
     row["R_err_deg"], row["t_err_deg"], row["pose_err_deg"] = pose_error(est.R, est.t, gt.T_0to1, est.success)
     row["n_inliers"] = est.n_inliers
     row["inlier_ratio"] = est.inlier_ratio
     return row
-

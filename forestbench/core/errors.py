@@ -21,8 +21,9 @@ class InputError(ForestbenchError):
     what was expected.
     """
 
-    def __init__(self, message: str, path: str | Path | None = None, line: int | None = None,
-                 key: str | None = None):
+    def __init__(
+        self, message: str, path: str | Path | None = None, line: int | None = None, key: str | None = None
+    ):
         where = ""
         if path is not None:
             where = str(path)

@@ -10,14 +10,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from forestbench.core.errors import InputError
 
 #: Largest accepted deviation of a pose quaternion's norm from 1.
 QUAT_NORM_TOL = 1e-2
 
 
-def read_number_rows(path: str | Path, columns: tuple[int, ...], layout: str,
-                     what: str = "pose file") -> tuple[np.ndarray, list[int]]:
+def read_number_rows(
+    path: str | Path, columns: tuple[int, ...], layout: str, what: str = "pose file"
+) -> tuple[np.ndarray, list[int]]:
     """Rows of numbers of a text file as float64, with their 1-based line numbers.
 
     Blank lines and ``#`` comments are skipped; commas count as separators. Every row
@@ -41,12 +42,15 @@ def read_number_rows(path: str | Path, columns: tuple[int, ...], layout: str,
         if len(parts) not in columns:
             raise InputError(f"expected {columns[0]} columns ({layout}), found {len(parts)}", path, lineno)
         if rows and len(parts) != len(rows[0]):
-            raise InputError(f"expected {len(rows[0])} columns like the first row, found {len(parts)}",
-                             path, lineno)
+            raise InputError(
+                f"expected {len(rows[0])} columns like the first row, found {len(parts)}", path, lineno
+            )
         try:
             rows.append([float(p) for p in parts])
         except ValueError:
-            raise InputError(f"expected {columns[0]} numbers ({layout}), found {s[:80]!r}", path, lineno) from None
+            raise InputError(
+                f"expected {columns[0]} numbers ({layout}), found {s[:80]!r}", path, lineno
+            ) from None
         lines.append(lineno)
     if not rows:
         raise InputError(f"{what} has no pose lines", path)
@@ -67,14 +71,18 @@ def read_pose7_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> np.nda
     return check_quaternions(arr, lines, path, quat_tol)
 
 
-def check_quaternions(pose7: np.ndarray, lines: list[int], path: str | Path,
-                      quat_tol: float = QUAT_NORM_TOL) -> np.ndarray:
+def check_quaternions(
+    pose7: np.ndarray, lines: list[int], path: str | Path, quat_tol: float = QUAT_NORM_TOL
+) -> np.ndarray:
     """``pose7`` (rows ``tx ty tz qx qy qz qw``) unchanged; InputError naming the file and line of the
     first quaternion whose norm differs from 1 by more than ``quat_tol``."""
     qn = np.linalg.norm(pose7[:, 3:7], axis=1)
     bad = np.abs(qn - 1.0) > quat_tol
     if bad.any():
         i = int(np.argmax(bad))
-        raise InputError(f"quaternion (qx qy qz qw) has norm {qn[i]:.6g}, expected 1 (tolerance {quat_tol:g})",
-                         path, lines[i])
+        raise InputError(
+            f"quaternion (qx qy qz qw) has norm {qn[i]:.6g}, expected 1 (tolerance {quat_tol:g})",
+            path,
+            lines[i],
+        )
     return pose7

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .errors import InputError
+from forestbench.core.errors import InputError
 
 
 def read_toml(path: str | Path, what: str = "config file") -> dict:

@@ -13,7 +13,7 @@ import importlib
 from dataclasses import dataclass
 from typing import Any
 
-from .errors import ConfigError, did_you_mean
+from forestbench.core.errors import ConfigError, did_you_mean
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,9 @@ class Registry:
             try:
                 mod = importlib.import_module(module)
             except ImportError as exc:
-                raise ImportError(f"{self.kind} {name!r} needs {module}, which failed to import: {exc}") from exc
+                raise ImportError(
+                    f"{self.kind} {name!r} needs {module}, which failed to import: {exc}"
+                ) from exc
             self._loaded[name] = getattr(mod, attr)
         return self._loaded[name]
 
@@ -77,8 +79,10 @@ def merge_config(default_conf: dict, overrides: dict | None, what: str) -> dict:
     conf = copy.deepcopy(default_conf)
     for key, value in (overrides or {}).items():
         if key not in conf:
-            raise ConfigError(f"{what}: unknown config key {key!r}{did_you_mean(key, conf)}; valid: "
-                              f"{', '.join(sorted(conf))}")
+            raise ConfigError(
+                f"{what}: unknown config key {key!r}{did_you_mean(key, conf)}; valid: "
+                f"{', '.join(sorted(conf))}"
+            )
         if isinstance(conf[key], dict) and isinstance(value, dict):
             conf[key] = merge_config(conf[key], value, f"{what}.{key}")
         else:

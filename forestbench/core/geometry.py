@@ -114,7 +114,9 @@ def sample_depth(depth: np.ndarray, kpts: np.ndarray) -> np.ndarray:
     ax, ay = x - x0, y - y0
     # The four neighbours in one gather from the flat map (cheaper than four 2-D fancy indexings).
     base = y0 * w + x0
-    d00, d01, d10, d11 = depth.reshape(-1)[np.stack((base, base + 1, base + w, base + (w + 1)))].astype(np.float64)
+    d00, d01, d10, d11 = depth.reshape(-1)[np.stack((base, base + 1, base + w, base + (w + 1)))].astype(
+        np.float64
+    )
     bx = 1 - ax
     val = (d00 * bx + d01 * ax) * (1 - ay) + (d10 * bx + d11 * ax) * ay
     # NaN in any neighbour already poisons val (NaN * 0 is NaN), which is the rule we want.
