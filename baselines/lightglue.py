@@ -9,7 +9,7 @@ beyond the model's are the vestigial ones of :data:`VESTIGIAL`, each checked aga
 
 Features come from the extractors of ``disk-nn`` / ``aliked-nn`` and from our SuperPoint
 (``baselines/superpoint.py``); all a match needs (keypoints, descriptors, image size) is in
-:class:`~forestbench.types.Features`, so cached features can be matched again.
+:class:`~forestbench.core.types.Features`, so cached features can be matched again.
 """
 
 from __future__ import annotations

@@ -81,7 +81,7 @@ def read_pose_file(path: str | Path) -> np.ndarray:
     """Read a TartanAir pose file: (N, 7) float64 rows ``tx ty tz qx qy qz qw`` (camera-to-world, NED).
 
     Raises InputError naming the line on a wrong column count, a non-number, NaN/inf, or a
-    non-unit quaternion (forestbench.textio.read_pose7_file).
+    non-unit quaternion (forestbench.core.textio.read_pose7_file).
     """
     return read_pose7_file(path, QUAT_NORM_TOL)
 

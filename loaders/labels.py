@@ -1,6 +1,6 @@
 """Ground-truth match labels from depth + pose or from a homography (pure numpy + scipy KD-trees).
 
-Label values (forestbench.conventions): ``matches0[i] = j`` when keypoint i of image 0
+Label values (forestbench.core.conventions): ``matches0[i] = j`` when keypoint i of image 0
 corresponds to keypoint j of image 1, ``-1`` (UNMATCHED) when it certainly has no
 partner, ``-2`` (IGNORED) when the geometry cannot tell. The rules (REFERENCE.md s5):
 

@@ -8,7 +8,7 @@ On disk (see docs/datasets.md)::
         pose_left.txt                     pose_right.txt
 
 Pose lines are ``tx ty tz qx qy qz qw``, camera-to-world in NED axes; they are
-converted to OpenCV camera axes with forestbench.conventions.ned_to_cv. Depth is
+converted to OpenCV camera axes with forestbench.core.conventions.ned_to_cv. Depth is
 planar z in metres, float32 (480, 640); sky is ~1e4 m and treated as invalid.
 Trajectory ids are not contiguous (P000-P002, P004, ...) and that is normal.
 """

@@ -1,7 +1,10 @@
 """Shape rules of the code that a review would otherwise have to re-check by hand (issue #22):
 
-* one atomic-write helper: outputs are renamed into place only by ``forestbench.cache.atomic_path``;
-* forestbench/train/ stays small: no function over 60 lines, the package under its line budget.
+* one atomic-write helper: outputs are renamed into place only by ``forestbench.core.cache.atomic_path``;
+* forestbench/train/ stays small: no function over 40 statements, the package under its budget.
+
+Sizes count the lines on which a statement starts, so that they do not change with the formatter's
+line breaks (ruff format).
 """
 
 from __future__ import annotations
@@ -13,12 +16,17 @@ from test_imports import REPO, project_modules
 
 #: (file, function) allowed to rename files: the helper itself, and moving an unreadable cache aside
 #: (not an output write: the broken file is kept for inspection under a new name).
-RENAMES_OK = {("forestbench/cache.py", "atomic_path"), ("forestbench/run/predictions.py", "open_cache")}
+RENAMES_OK = {("forestbench/core/cache.py", "atomic_path"), ("forestbench/run/predictions.py", "open_cache")}
 
-#: forestbench/train/ in lines (`wc -l`): 3,160 when this was written (2,666 without the refinement's
-#: refine.py and refine_eval.py); the budget leaves room for small fixes, not for a second loop.
-TRAIN_LINES_MAX = 3250
-FUNCTION_LINES_MAX = 60
+#: forestbench/train/ in statement lines: 1,933 when this was written (3,160 physical lines before
+#: ruff format); the budget leaves room for small fixes, not for a second loop.
+TRAIN_STATEMENTS_MAX = 1990
+FUNCTION_STATEMENTS_MAX = 40
+
+
+def statement_lines(node: ast.AST) -> int:
+    """The number of lines on which a statement of ``node`` starts (formatter-independent size)."""
+    return len({n.lineno for n in ast.walk(node) if isinstance(n, ast.stmt)})
 
 
 def renames(path: Path) -> list[tuple[str, int]]:
@@ -63,25 +71,27 @@ def test_one_atomic_write_helper():
             for func, line in renames(path)
             if (rel, func) not in RENAMES_OK
         ]
-    assert bad == [], "write outputs through forestbench.cache.atomic_path, not by renaming: " + ", ".join(
-        bad
+    assert bad == [], (
+        "write outputs through forestbench.core.cache.atomic_path, not by renaming: " + ", ".join(bad)
     )
 
 
 def _functions(path: Path):
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            yield node.name, node.lineno, node.end_lineno - node.lineno + 1
+            yield node.name, node.lineno, statement_lines(node)
 
 
 def test_train_functions_are_short_and_the_package_small():
     files = sorted((REPO / "forestbench" / "train").rglob("*.py"))
     long = [
-        f"{p.relative_to(REPO)}:{line} {name} ({n} lines)"
+        f"{p.relative_to(REPO)}:{line} {name} ({n} statements)"
         for p in files
         for name, line, n in _functions(p)
-        if n > FUNCTION_LINES_MAX
+        if n > FUNCTION_STATEMENTS_MAX
     ]
-    assert long == [], f"functions over {FUNCTION_LINES_MAX} lines: {long}"
-    lines = sum(len(p.read_text().splitlines()) for p in files)
-    assert 1000 < lines <= TRAIN_LINES_MAX, f"forestbench/train/ is {lines} lines (budget {TRAIN_LINES_MAX})"
+    assert long == [], f"functions over {FUNCTION_STATEMENTS_MAX} statements: {long}"
+    n = sum(statement_lines(ast.parse(p.read_text())) for p in files)
+    assert 600 < n <= TRAIN_STATEMENTS_MAX, (
+        f"forestbench/train/ is {n} statements (budget {TRAIN_STATEMENTS_MAX})"
+    )

@@ -1,4 +1,4 @@
-"""forestbench.conventions on hand-computed cases."""
+"""forestbench.core.conventions on hand-computed cases."""
 
 from __future__ import annotations
 

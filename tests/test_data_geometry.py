@@ -1,4 +1,4 @@
-"""forestbench.geometry: projection, depth sampling, homography warps."""
+"""forestbench.core.geometry: projection, depth sampling, homography warps."""
 
 from __future__ import annotations
 

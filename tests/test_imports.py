@@ -301,3 +301,109 @@ def test_train_layers():
         assert not {
             d for d in g[low] if d.startswith("forestbench.train.") and d != "forestbench.train.ddp"
         }, low
+
+
+# --------------------------------------------------------------------------------------------------
+# Layers: which package may import which
+# --------------------------------------------------------------------------------------------------
+#: The packages of the project and what each may import (the three top-level folders count as the
+#: packages they install as). ``core`` is the ground; a package imports only packages listed for it, so
+#: the package graph has no loop. ``forestbench`` itself (``__version__``) may be imported by all.
+LAYERS: dict[str, set[str]] = {
+    "core": set(),
+    "metrics": {"core"},
+    "protocols": {"core"},
+    "loaders": {"core", "metrics", "protocols"},
+    "baselines": {"core", "metrics"},
+    "leaderboard": {"core", "metrics", "protocols"},
+    "train": {"core", "metrics", "loaders", "baselines"},
+    "run": {"core", "metrics", "protocols", "loaders", "baselines", "train"},
+    "vo": {"core", "metrics", "protocols", "loaders", "baselines", "run"},
+    "distributed": {"core", "metrics", "protocols", "loaders", "baselines", "run", "vo"},
+    "show": {"core", "metrics", "protocols", "loaders", "baselines", "run", "leaderboard"},
+    "reproduce": {
+        "core",
+        "metrics",
+        "protocols",
+        "loaders",
+        "baselines",
+        "run",
+        "vo",
+        "distributed",
+        "leaderboard",
+        "show",
+    },
+    "cli": {
+        "core",
+        "metrics",
+        "protocols",
+        "loaders",
+        "baselines",
+        "leaderboard",
+        "train",
+        "run",
+        "vo",
+        "distributed",
+        "show",
+        "reproduce",
+    },
+}
+#: Edges of today's code that the layering forbids and that are being removed (#34). Must end empty.
+BEING_REMOVED: set[tuple[str, str]] = {("leaderboard", "baselines"), ("train", "run")}
+
+
+def package_of(module: str) -> str:
+    """The LAYERS key of a project module (``forestbench.__main__`` is the CLI's entry)."""
+    parts = module.split(".")
+    if module in ("forestbench", "forestbench.__main__"):
+        return "forestbench" if module == "forestbench" else "cli"
+    return parts[1]
+
+
+def package_edges(mods: dict) -> dict[tuple[str, str], list[str]]:
+    """{(importer package, imported package): ['file:line imports module', ...]} over every import,
+    inside functions too (``if TYPE_CHECKING:`` blocks excluded)."""
+    edges: dict[tuple[str, str], list[str]] = {}
+    for m, path in mods.items():
+        a = package_of(m)
+        for target, line, _ in imports(m, path, mods):
+            b = package_of(target)
+            if a != b and b != "forestbench":
+                where = path.relative_to(REPO) if path.is_relative_to(REPO) else path
+                edges.setdefault((a, b), []).append(f"{where}:{line} imports {target}")
+    return edges
+
+
+def test_layers_have_no_loop():
+    """The allowed directions themselves form no loop (a topological order exists)."""
+    order, todo = [], dict(LAYERS)
+    while todo:
+        ready = [p for p, deps in todo.items() if deps <= set(order)]
+        assert ready, f"a loop among {sorted(todo)}"
+        order += sorted(ready)
+        for p in ready:
+            del todo[p]
+
+
+def test_every_import_follows_the_layers():
+    mods = project_modules()
+    packages = {package_of(m) for m in mods} - {"forestbench"}
+    assert packages <= set(LAYERS), f"packages without a layer: {sorted(packages - set(LAYERS))}"
+    bad = [
+        f"{a} -> {b}: " + "; ".join(where[:3])
+        for (a, b), where in sorted(package_edges(mods).items())
+        if b not in LAYERS[a] and (a, b) not in BEING_REMOVED
+    ]
+    assert bad == [], "imports against the layers (tests/test_imports.py LAYERS):\n" + "\n".join(bad)
+
+
+def test_the_layer_check_finds_a_reintroduced_loop(tmp_path):
+    """baselines importing vo (the loop #34 removed) is caught, inside a function too."""
+    mods = project_modules()
+    fake = tmp_path / "fake_forestvo.py"
+    fake.write_text("def track():\n    from forestbench import vo\n")
+    mods["forestbench.baselines.fake_forestvo"] = fake
+    edges = package_edges(
+        {"forestbench.baselines.fake_forestvo": fake, "forestbench.vo": mods["forestbench.vo"]}
+    )
+    assert ("baselines", "vo") in edges and "vo" not in LAYERS["baselines"]

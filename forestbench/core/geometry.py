@@ -1,6 +1,6 @@
 """Pinhole projection, unprojection, depth sampling and homography warps (pure numpy).
 
-Conventions (forestbench.conventions): pixel coordinates (x, y) with the origin at
+Conventions (forestbench.core.conventions): pixel coordinates (x, y) with the origin at
 the centre of the top-left pixel, so pixel (u, v) of an (H, W) image covers
 [u - 0.5, u + 0.5) x [v - 0.5, v + 0.5) and ``depth[v, u]`` is the depth at (u, v).
 Camera axes are OpenCV's (x right, y down, z forward). All maths is float64; the

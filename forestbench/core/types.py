@@ -1,6 +1,6 @@
 """Data passed between loaders, baselines and the runner.
 
-Arrays follow forestbench.conventions: keypoints float32 pixels (x, y) with the
+Arrays follow forestbench.core.conventions: keypoints float32 pixels (x, y) with the
 origin at the centre of the top-left pixel, indices int64, K float64.
 """
 

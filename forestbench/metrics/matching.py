@@ -9,7 +9,7 @@ LightGlue authors' evaluation, which the paper follows):
 * precisions are fractions of matches below a threshold, NaN for a pair with
   no match (a mean over nothing is undefined, not 0 or 1);
 * label precision/recall compare sparse matches with the depth-projected labels
-  of the pair set (``forestbench.conventions.UNMATCHED`` / ``IGNORED``).
+  of the pair set (``forestbench.core.conventions.UNMATCHED`` / ``IGNORED``).
 """
 
 from __future__ import annotations

@@ -89,7 +89,7 @@ class TrajectoryMetrics:
 # reading pose files
 # --------------------------------------------------------------------------------------------
 def read_pose_file(path: str | Path, quat_tol: float = QUAT_NORM_TOL) -> np.ndarray:
-    """Read a TartanAir 7-column pose file as (N, 7) float64 (see forestbench.textio.read_pose7_file)."""
+    """Read a TartanAir 7-column pose file as (N, 7) float64 (see forestbench.core.textio.read_pose7_file)."""
     return read_pose7_file(path, quat_tol)
 
 

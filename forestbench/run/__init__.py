@@ -3,7 +3,7 @@
 Modules, one job each: ``plan`` (what a run computes and where), ``predictions`` (the cache
 schema), ``export`` (stage 1), ``evaluate`` (stage 2), ``provenance`` (the runs.parquet row),
 ``benchmark`` (one run end to end), ``matrix`` (matrix TOML). The per-pair metrics themselves
-are in ``forestbench.metrics.pairs``. docs/architecture.md follows one pair through them.
+are in ``forestbench.run.pairs``. docs/architecture.md follows one pair through them.
 """
 
 from .benchmark import RunResult, execute_plan, run_benchmark, run_benchmark_detailed

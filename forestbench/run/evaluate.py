@@ -1,6 +1,6 @@
 """Stage 2: the per-pair table of a run, from the prediction cache and the pair set's GT only.
 
-Pass 1 estimates every pair's relative pose (``metrics.pairs.pose_metrics``, timed as
+Pass 1 estimates every pair's relative pose (``run.pairs.pose_metrics``, timed as
 ``estimate_ms``) with nothing else running in the process. Pass 2 computes the untimed columns:
 depth labels, match precisions, keypoint counts and the cached model times, preparing each frame
 once for all its pairs (depth map, cleaned depth, image, keypoints and their unprojection with

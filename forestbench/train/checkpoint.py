@@ -1,6 +1,6 @@
 """Checkpoints of a training run: the exports, resume.pt, the run identity and the RNG state.
 
-Every file is written through :func:`forestbench.cache.atomic_path` and holds plain containers and
+Every file is written through :func:`forestbench.core.cache.atomic_path` and holds plain containers and
 tensors only (``weights_only=True``-loadable), with a ``format`` tag:
 
 * exports (``last.pt`` / ``best.pt``): ``format`` = the trainer (``"forestglue"``, ``"forestvo"``),

@@ -1,6 +1,6 @@
 """The one config loader of the trainers: defaults <- TOML file <- ``--set`` overrides.
 
-Unknown keys are ConfigErrors naming the key (:func:`forestbench.registry.merge_config`); keys
+Unknown keys are ConfigErrors naming the key (:func:`forestbench.core.registry.merge_config`); keys
 that moved or were removed in a redesign are refused with one line naming the new place, so an
 old config file never trains something else silently. ``free`` names tables whose keys another
 component checks (a model's own conf).

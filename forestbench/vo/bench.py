@@ -1,7 +1,7 @@
 """`forestbench vo bench`: every [[method]] of a matrix TOML on every [[sequence]].
 
 Writes RESULTS_DIR/per_sequence.parquet and runs.parquet (rows of other runs are kept,
-forestbench.results.upsert_rows), plots/traj_<run_id>_<sequence>.png (top view of GT and the
+forestbench.run.results.upsert_rows), plots/traj_<run_id>_<sequence>.png (top view of GT and the
 aligned estimate, and the error along the path: forestbench.vo.plots) and the estimates under
 vo/<run_id>/ (reused by a rerun). A [[sequence]] is any folder the loaders read or a
 synthetic forest rendered on the spot.
