@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import html
 
+from .cells import INTERVALS_NOTE, MISSING, REPORTED, REPORTED_SECTION, Cell, Row, Table, plain
+from .provenance import pretty_json
 from .reported import PAPER, REPORTED_LABEL
 from .results import RUNS_COLUMNS, Results
-from .tables import INTERVALS_NOTE, MISSING, REPORTED, REPORTED_SECTION, Cell, Row, Table, plain, pretty_json
 
 CSP = (
     "default-src 'none'; img-src 'self' file: data:; style-src 'unsafe-inline'; "

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import html
 
+from .cells import INTERVALS_NOTE, REPORTED, Table
 from .reported import PAPER, REPORTED_LABEL
-from .tables import INTERVALS_NOTE, REPORTED, Table
 
 
 def md_escape(text: str) -> str:

@@ -25,19 +25,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .cells import dataset_key, isna, slug
+from .matching_tables import AUC_THRESHOLDS_MAIN, EPI_THRESHOLDS, datasets, pair_groups, paper_matched
 from .reported import ReportedValue
 from .results import Results
 from .runinfo import variant_label
-from .tables import (
-    AUC_THRESHOLDS_MAIN,
-    EPI_THRESHOLDS,
-    _dataset_key,
-    _isna,
-    _slug,
-    datasets,
-    pair_groups,
-    paper_matched,
-)
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +72,7 @@ def method_key(name: str) -> str:
 
 def device_class(device) -> str:
     """ "CPU", "GPU" or "unknown" from a device string ("cpu", "cuda:0 (NVIDIA H100)", "GTX 1080")."""
-    if _isna(device) or not str(device).strip() or str(device).strip().casefold() == "not stated":
+    if isna(device) or not str(device).strip() or str(device).strip().casefold() == "not stated":
         return "unknown"
     d = str(device).casefold()
     return "GPU" if any(w in d for w in _GPU_WORDS) else "CPU" if "cpu" in d else "unknown"
@@ -101,7 +93,7 @@ class Style:
         return self.colours.setdefault(method_key(method), PALETTE[len(self.colours) % len(PALETTE)])
 
     def linestyle(self, budget) -> object:
-        if _isna(budget) or float(budget) < 0:
+        if isna(budget) or float(budget) < 0:
             return "-"
         b = float(budget)
         return self.linestyles.setdefault(b, LINESTYLES[len(self.linestyles) % len(LINESTYLES)])
@@ -114,9 +106,9 @@ class Style:
 def make_style(results: Results, reported: list[ReportedValue]) -> Style:
     """Assign colours in sorted method order and styles in budget order, before any plot is drawn."""
     style = Style()
-    measured = {method_key(b) for b in results.runs.get("baseline", pd.Series(dtype=object)) if not _isna(b)}
+    measured = {method_key(b) for b in results.runs.get("baseline", pd.Series(dtype=object)) if not isna(b)}
     measured |= {
-        method_key(m) for m in results.per_sequence.get("method", pd.Series(dtype=object)) if not _isna(m)
+        method_key(m) for m in results.per_sequence.get("method", pd.Series(dtype=object)) if not isna(m)
     }
     for n in sorted(measured) + sorted({method_key(v.method) for v in reported} - measured):
         style.colour(n)  # measured methods take the first (most distinct) colours
@@ -154,23 +146,23 @@ def _save(fig, site: Path, rel: str) -> tuple[str, str]:
 
 def _run_method(results: Results, run_id: str) -> str:
     name = results.run_info(run_id).get("baseline")
-    return run_id if _isna(name) else str(name)
+    return run_id if isna(name) else str(name)
 
 
 def _run_label(results: Results, run_id: str) -> str:
     info = results.run_info(run_id)
     name = variant_label(info, run_id)
     budget = info.get("max_keypoints")
-    return name if _isna(budget) or float(budget) < 0 else f"{name} ({int(float(budget))} kp)"
+    return name if isna(budget) or float(budget) < 0 else f"{name} ({int(float(budget))} kp)"
 
 
 def _by_run(results: Results, dkey: str, column: str) -> dict[str, dict[str, float]]:
     """run_id -> {metric: the summary column (value, ci_low or ci_high) of group "all"}, NaN where missing."""
     df = results.summary
-    df = df[(df["dataset"].map(_dataset_key) == dkey) & (df["group"] == "all")]
+    df = df[(df["dataset"].map(dataset_key) == dkey) & (df["group"] == "all")]
     out: dict[str, dict[str, float]] = {}
     for run_id, metric, v in zip(df["run_id"], df["metric"], df[column]):
-        out.setdefault(run_id, {})[metric] = float(v) if not _isna(v) else float("nan")
+        out.setdefault(run_id, {})[metric] = float(v) if not isna(v) else float("nan")
     return out
 
 
@@ -249,7 +241,7 @@ def precision_vs_threshold(
         if dkey in with_paper:
             rep: dict[str, dict[str, float]] = {}
             for v in reported:
-                if v.table == "refined_precision" and _dataset_key(v.dataset) == dkey and v.metric in names:
+                if v.table == "refined_precision" and dataset_key(v.dataset) == dkey and v.metric in names:
                     rep.setdefault((v.method, v.training), {})[v.metric] = v.value
             for (method, training), met in rep.items():
                 ax.plot(
@@ -274,9 +266,9 @@ def precision_vs_threshold(
             _legend(ax, 7)
             refs.append(
                 (
-                    f"precision-{_slug(dkey)}",
+                    f"precision-{slug(dkey)}",
                     f"{dname}: precision vs epipolar threshold",
-                    *_save(fig, site, f"plots/precision_vs_threshold_{_slug(dkey)}.png"),
+                    *_save(fig, site, f"plots/precision_vs_threshold_{slug(dkey)}.png"),
                 )
             )
     return refs
@@ -288,7 +280,7 @@ def _reported_points(reported: list[ReportedValue], dkey: str, metric: str):
         (float(v.keypoints), v.value, v.method, v.training, v.hardware)
         for v in reported
         if v.table in ("pretrained_pose", "refined_pose")
-        and _dataset_key(v.dataset) == dkey
+        and dataset_key(v.dataset) == dkey
         and v.metric == metric
         and v.keypoints
     ]
@@ -312,7 +304,7 @@ def auc_vs_budget(
         series: dict[str, list[str]] = {}
         for run_id in sorted(runs.values):
             b = runs.budget(run_id)
-            if not _isna(b) and float(b) >= 0:
+            if not isna(b) and float(b) >= 0:
                 series.setdefault(variant_label(results.run_info(run_id), run_id), []).append(run_id)
         fig, axes = _figure(ncols=3, width=4.4, height=4.6)
         budgets: list[float] = []
@@ -322,7 +314,7 @@ def auc_vs_budget(
                 pts = sorted(
                     (float(runs.budget(r)), runs.values[r].get(metric, float("nan")), r) for r in ids
                 )
-                pts = [p for p in pts if not _isna(p[1])]
+                pts = [p for p in pts if not isna(p[1])]
                 if not pts:
                     continue
                 ys = [p[1] for p in pts]
@@ -364,9 +356,9 @@ def auc_vs_budget(
             )
             refs.append(
                 (
-                    f"pose-{_slug(dkey)}",
+                    f"pose-{slug(dkey)}",
                     f"{dname}: pose AUC vs keypoint budget",
-                    *_save(fig, site, f"plots/auc_vs_keypoints_{_slug(dkey)}.png"),
+                    *_save(fig, site, f"plots/auc_vs_keypoints_{slug(dkey)}.png"),
                 )
             )
     return refs
@@ -394,8 +386,8 @@ def runtime_vs_accuracy(
         pts = [
             (r, met["median_time_per_pair_ms"], met[metric])
             for r, met in sorted(runs.values.items())
-            if not _isna(met.get("median_time_per_pair_ms"))
-            and not _isna(met.get(metric))
+            if not isna(met.get("median_time_per_pair_ms"))
+            and not isna(met.get(metric))
             and met["median_time_per_pair_ms"] > 0
         ]
         if not pts:
@@ -424,7 +416,7 @@ def runtime_vs_accuracy(
                 (v.method, v.training, v.keypoints): v
                 for v in reported
                 if v.table in ("pretrained_pose", "refined_pose")
-                and _dataset_key(v.dataset) == dkey
+                and dataset_key(v.dataset) == dkey
                 and v.metric == "time_per_pair"
             }
             for x, y, method, training, hw in _reported_points(reported, dkey, metric):
@@ -460,9 +452,9 @@ def runtime_vs_accuracy(
         ax.legend(handles, labels, fontsize=6, framealpha=0.85, loc="best")
         refs.append(
             (
-                f"pose-{_slug(dkey)}",
+                f"pose-{slug(dkey)}",
                 f"{dname}: pose AUC@10° vs time per pair (log time; ○ CPU, △ GPU)",
-                *_save(fig, site, f"plots/runtime_vs_accuracy_{_slug(dkey)}.png"),
+                *_save(fig, site, f"plots/runtime_vs_accuracy_{slug(dkey)}.png"),
             )
         )
     return refs
@@ -490,12 +482,12 @@ def auc_vs_threshold(
         drawn = 0
         for run_id, met in sorted(runs.values.items()):
             lo, hi = runs.bounds(run_id, names)
-            pts = [(x, met[m], a, b) for x, m, a, b in zip(xs, names, lo, hi) if not _isna(met.get(m))]
+            pts = [(x, met[m], a, b) for x, m, a, b in zip(xs, names, lo, hi) if not isna(met.get(m))]
             if len(pts) < 2:
                 continue
             kw = runs.line_kw(run_id)
             ax.plot([p[0] for p in pts], [p[1] for p in pts], **kw)
-            band = [p for p in pts if not (_isna(p[2]) or _isna(p[3]))]
+            band = [p for p in pts if not (isna(p[2]) or isna(p[3]))]
             if len(band) >= 2:  # the 95 % interval as a band in the line's colour
                 ax.fill_between(
                     [p[0] for p in band],
@@ -518,9 +510,9 @@ def auc_vs_threshold(
             _legend(ax, 7)
             refs.append(
                 (
-                    f"pose-{_slug(dkey)}",
+                    f"pose-{slug(dkey)}",
                     f"{dname}: pose AUC vs threshold",
-                    *_save(fig, site, f"plots/auc_vs_threshold_{_slug(dkey)}.png"),
+                    *_save(fig, site, f"plots/auc_vs_threshold_{slug(dkey)}.png"),
                 )
             )
     return refs
@@ -532,8 +524,8 @@ def vo_ate_bars(results: Results, site: Path, style: Style) -> list[PlotRef]:
         return []
     df = df.assign(
         ate=pd.to_numeric(df["ate_m"], errors="coerce"),
-        name=df["method"].map(lambda m: "—" if _isna(m) else str(m)),
-        label=df["method"].map(lambda m: "—" if _isna(m) else str(m)) + " " + df["run_id"].astype(str),
+        name=df["method"].map(lambda m: "—" if isna(m) else str(m)),
+        label=df["method"].map(lambda m: "—" if isna(m) else str(m)) + " " + df["run_id"].astype(str),
     )
     seqs = sorted(df["sequence"].astype(str).unique())
     labels = list(dict.fromkeys(df["label"]))

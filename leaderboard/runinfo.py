@@ -19,25 +19,16 @@ import shlex
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from forestbench.baselines import REGISTRY
 from forestbench.baselines.base import COMMON_CONF
 
+from .cells import isna
 from .results import Results
 
 # Keys of a baseline config that a label never shows: the budget has its own column, the
 # device is the hardware, and weights_dir is where files were found (not what was run).
 _UNLABELLED = ("max_keypoints", "device", "weights_dir")
-
-
-def isna(v) -> bool:
-    if v is None:
-        return True
-    try:
-        return bool(pd.isna(v))
-    except (TypeError, ValueError):
-        return False
 
 
 @functools.lru_cache(maxsize=None)

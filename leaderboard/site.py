@@ -19,9 +19,10 @@ from forestbench.core.errors import CacheExistsError
 from .html import render_html
 from .markdown import render_markdown
 from .plots import make_plots
+from .provenance import provenance_table
 from .reported import load_reported
 from .results import load_results
-from .tables import build_tables, provenance_table
+from .tables import build_tables
 
 log = logging.getLogger(__name__)
 

@@ -326,8 +326,8 @@ def _print_summary(res) -> None:
         f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, {len(res.plan.pair_indices)} pairs "
         f"({done})"
     )
-    # deferred: leaderboard.tables loads pandas, kept out of `forestbench --help`
-    from ..leaderboard.tables import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
+    # deferred: leaderboard.cells loads pandas, kept out of `forestbench --help`
+    from ..leaderboard.cells import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
 
     print("  " + "  ".join(f"{k}={fmt_metric(k, alls.get(k)).text}" for k in keys))
     print(f"  tables in {res.plan.out_dir}")
