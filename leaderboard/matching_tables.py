@@ -130,8 +130,8 @@ MATCHING_PARQUET = ("runs.parquet", "summary.parquet", "per_pair.parquet")
 _POSE_PAPER_TABLES = ("pretrained_pose", "refined_pose", "epipolar_loss")
 
 
-def _method(info: dict, run_id: str) -> Cell:
-    return fmt_text(runinfo.variant_label(info, run_id))
+def _method(results: Results, run_id: str) -> Cell:
+    return fmt_text(runinfo.variant_label(results, run_id))
 
 
 def _metric_lookup(summary: pd.DataFrame) -> dict[tuple[str, str, str], dict[str, tuple]]:
@@ -260,7 +260,7 @@ def _pose_table(results: Results, g: PairGroup, reported: list[ReportedValue]) -
     for run_id, info, met in runs:
         cells = {
             "source": source_cell(MEASURED),
-            "method": _method(info, run_id),
+            "method": _method(results, run_id),
             "training": Cell(MISSING),
             "estimator": estimator_cell(info),
             "budget": budget_cell(info),
@@ -323,7 +323,7 @@ def _vs_best(results: Results, runs: list) -> tuple[dict[str, tuple[Cell, str]],
     values = {r: v for r, v in values.items() if not math.isnan(v)}
     comps, groups = compare_to_best(results, values)
     labels = {
-        r: f"{runinfo.variant_label(i, r)}"
+        r: runinfo.variant_label(results, r)
         + (f" ({budget_cell(i).text} kp)" if budget_cell(i).text not in (MISSING, "no cap") else "")
         for r, i, _ in runs
     }
@@ -390,7 +390,7 @@ def _precision_table(results: Results, g: PairGroup, reported: list[ReportedValu
     for run_id, info, met in _by_metric(runs, lambda r: _value(r[2], "epi_prec@1e-3")):
         cells = {
             "source": source_cell(MEASURED),
-            "method": _method(info, run_id),
+            "method": _method(results, run_id),
             "training": Cell(MISSING),
             "budget": budget_cell(info),
             "inliers": _m(met, "inlier_pct"),
@@ -446,7 +446,7 @@ def _detail_table(results: Results, g: PairGroup) -> Table:
         parquet=MATCHING_PARQUET,
     )
     for run_id, info, met in _by_metric(g.runs, lambda r: _value(r[2], "pose_auc@10deg")):
-        cells = {"method": _method(info, run_id), "budget": budget_cell(info), "run": fmt_text(run_id)}
+        cells = {"method": _method(results, run_id), "budget": budget_cell(info), "run": fmt_text(run_id)}
         cells.update({m: _m(met, m) for m, _, _, _ in DETAIL_METRICS})
         cells["_rank_key"] = _m(met, "pose_auc@10deg")
         t.rows.append(Row(MEASURED, cells, run_id, command=runinfo.run_command(results, run_id)))
@@ -482,7 +482,7 @@ def _group_table(results: Results, g: PairGroup) -> Table:
             Row(
                 MEASURED,
                 {
-                    "method": _method(info, run_id),
+                    "method": _method(results, run_id),
                     "group": fmt_text(group),
                     "budget": budget_cell(info),
                     "matches": _m(met, "mean_n_matches"),

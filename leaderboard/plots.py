@@ -151,7 +151,7 @@ def _run_method(results: Results, run_id: str) -> str:
 
 def _run_label(results: Results, run_id: str) -> str:
     info = results.run_info(run_id)
-    name = variant_label(info, run_id)
+    name = variant_label(results, run_id)
     budget = info.get("max_keypoints")
     return name if isna(budget) or float(budget) < 0 else f"{name} ({int(float(budget))} kp)"
 
@@ -305,7 +305,7 @@ def auc_vs_budget(
         for run_id in sorted(runs.values):
             b = runs.budget(run_id)
             if not isna(b) and float(b) >= 0:
-                series.setdefault(variant_label(results.run_info(run_id), run_id), []).append(run_id)
+                series.setdefault(variant_label(results, run_id), []).append(run_id)
         fig, axes = _figure(ncols=3, width=4.4, height=4.6)
         budgets: list[float] = []
         for ax, th in zip(axes, AUC_THRESHOLDS_MAIN):

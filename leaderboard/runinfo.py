@@ -1,7 +1,8 @@
 """What a reader needs to tell runs apart and redo them: variant labels, pair sets, commands.
 
-* :func:`variant_label` names a run by its difference from the baseline's defaults
-  (``sift-nn (ratio_th=0.9, root_sift)``), so two runs of one baseline never differ only by a hash.
+* :func:`variant_label` names a run by how its stored config differs from the other runs of its
+  baseline (``sift-nn (ratio_th=0.9, root_sift)``), so two runs of one baseline never differ only
+  by a hash, and a label does not change when a baseline's defaults change.
 * :func:`pair_key` / :func:`describe_pairs` say which pairs a run was evaluated on (pair set,
   trajectories, number of pairs).
 * :func:`run_command` / :func:`vo_command` give the command line that reproduces a row.
@@ -12,16 +13,13 @@ missing there is left out, never guessed.
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import shlex
 from pathlib import Path
 
 import numpy as np
-
-from forestbench.baselines import REGISTRY
-from forestbench.baselines.base import COMMON_CONF
+import pandas as pd
 
 from .cells import isna
 from .results import Results
@@ -29,17 +27,6 @@ from .results import Results
 # Keys of a baseline config that a label never shows: the budget has its own column, the
 # device is the hardware, and weights_dir is where files were found (not what was run).
 _UNLABELLED = ("max_keypoints", "device", "weights_dir")
-
-
-@functools.lru_cache(maxsize=None)
-def baseline_defaults(name: str) -> dict | None:
-    """The merged default config of a registered baseline (None: unknown, or its module does not import)."""
-    try:
-        if name not in REGISTRY:
-            return None
-        return {**COMMON_CONF, **REGISTRY.get(name).default_conf}
-    except Exception:  # a baseline whose optional dependency is missing: shown without a variant
-        return None
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -67,23 +54,15 @@ def run_config(info: dict) -> dict:
     return conf if isinstance(conf, dict) else {}
 
 
+def labelled_config(info: dict) -> dict:
+    """{dotted key: value} of the run's stored config that a label or a command may show."""
+    return {k: v for k, v in sorted(_flatten(run_config(info)).items()) if k.split(".")[0] not in _UNLABELLED}
+
+
 def _same(a, b) -> bool:
     if isinstance(a, float) and isinstance(b, (int, float)) and not isinstance(b, bool):
         return math.isclose(a, b, rel_tol=1e-12, abs_tol=0.0) or (math.isnan(a) and math.isnan(float(b)))
     return a == b
-
-
-def config_diff(baseline: str, conf: dict) -> dict:
-    """{dotted key: value} of ``conf`` that differ from the baseline's defaults (labelled keys only)."""
-    defaults = baseline_defaults(baseline)
-    if defaults is None:
-        return {}
-    flat, dflat = _flatten(conf), _flatten(defaults)
-    return {
-        k: v
-        for k, v in sorted(flat.items())
-        if k.split(".")[0] not in _UNLABELLED and (k not in dflat or not _same(v, dflat[k]))
-    }
 
 
 def _value_text(v) -> str:
@@ -99,12 +78,38 @@ def diff_text(diff: dict) -> str:
     return ", ".join(k if v is True else f"{k}={_value_text(v)}" for k, v in diff.items())
 
 
-def variant_label(info: dict, run_id: str) -> str:
-    """``sift-nn`` for the defaults, ``sift-nn (ratio_th=0.9, root_sift)`` for a variant."""
-    b = info.get("baseline")
-    name = str(run_id) if isna(b) else str(b)
-    diff = config_diff(name, run_config(info)) if not isna(b) else {}
-    return f"{name} ({diff_text(diff)})" if diff else name
+def _varying_keys(confs: list[dict]) -> set[str]:
+    """Keys whose value is not the same in every config (absent from some counts as differing)."""
+    keys = {k for c in confs for k in c}
+    first = confs[0]
+    return {k for k in keys if not all(k in c and k in first and _same(c[k], first[k]) for c in confs)}
+
+
+def variant_labels(runs: pd.DataFrame) -> dict[str, str]:
+    """run_id -> ``sift-nn`` where the runs of its baseline share one config, else the baseline
+    and the keys of its stored config whose values differ between those runs
+    (``sift-nn (ratio_th=0.9, root_sift)``). Only runs.parquet is read: neither the baseline's
+    code nor its current defaults."""
+    named: dict[str, tuple[str, dict]] = {}
+    for rec in runs.to_dict("records"):
+        run_id, b = str(rec.get("run_id")), rec.get("baseline")
+        named[run_id] = (run_id, {}) if isna(b) else (str(b), labelled_config(rec))
+    by_baseline: dict[str, list[dict]] = {}
+    for name, conf in named.values():
+        by_baseline.setdefault(name, []).append(conf)
+    varying = {name: _varying_keys(confs) for name, confs in by_baseline.items()}
+    out = {}
+    for run_id, (name, conf) in named.items():
+        diff = {k: v for k, v in conf.items() if k in varying[name]}
+        out[run_id] = f"{name} ({diff_text(diff)})" if diff else name
+    return out
+
+
+def variant_label(results: Results, run_id: str) -> str:
+    """The label of one run among the runs of the build (:func:`variant_labels`, computed once)."""
+    if "variant_labels" not in results.cache:
+        results.cache["variant_labels"] = variant_labels(results.runs)
+    return results.cache["variant_labels"].get(str(run_id), str(run_id))
 
 
 # ---------------------------------------------------------------- pairs
@@ -234,7 +239,7 @@ def run_command(results: Results, run_id: str) -> str:
     if not info or isna(info.get("baseline")) or isna(info.get("pairset")):
         return ""
     parts = ["forestbench run", f"--pairset {_q(info['pairset'])}", f"--baseline {_q(info['baseline'])}"]
-    for k, v in config_diff(str(info["baseline"]), run_config(info)).items():
+    for k, v in labelled_config(info).items():  # every stored key: today's defaults may differ
         parts.append(f"--set {_q(f'{k}={_set_value(v)}')}")
     mk = info.get("max_keypoints")
     if not isna(mk) and float(mk) >= 0:

@@ -1013,6 +1013,78 @@ def test_smoke_run_is_not_the_best_of_full_runs(tmp_path):
     assert html.escape("--set ratio_th=0.9") in html_text and html.escape("--set root_sift=true") in html_text
 
 
+def _stored_sift_runs() -> pd.DataFrame:
+    """Two sift-nn runs as the runner stores them: the whole merged config in config_json (the
+    defaults of today's code), one with ratio_th 0.9 and root_sift on, and an ORB run alone."""
+    from forestbench.baselines import REGISTRY
+    from forestbench.baselines.base import COMMON_CONF
+
+    rows = [
+        ("s-def", "sift-nn", {}),
+        ("s-var", "sift-nn", {"ratio_th": 0.9, "root_sift": True}),
+        ("o", "orb-nn", {}),
+    ]
+    runs = _runs_frame([(r, b, "tartanair", 1024, "poselib", 0.5, "cpu", 1) for r, b, _ in rows])
+    runs["config_json"] = [
+        json.dumps({**COMMON_CONF, **REGISTRY.get(b).default_conf, "max_keypoints": 1024, **over})
+        for _, b, over in rows
+    ]
+    return runs
+
+
+def test_variant_labels_come_from_the_stored_configs_only(monkeypatch):
+    """A label names the keys whose stored values differ between the runs of one baseline; a
+    changed default of the baseline's code changes no stored run's label, nor its command."""
+    from forestbench.baselines import REGISTRY
+    from forestbench.leaderboard.results import Results
+    from forestbench.leaderboard.runinfo import run_command, variant_labels
+
+    runs = _stored_sift_runs()
+    expected = {
+        "s-def": "sift-nn (ratio_th=0.8, root_sift=false)",
+        "s-var": "sift-nn (ratio_th=0.9, root_sift)",
+    }
+    assert variant_labels(runs) == {**expected, "o": "orb-nn"}
+    empty = pd.DataFrame()
+    command = run_command(Results(runs, empty, empty), "s-def")
+    # every stored key (today's defaults may differ), the budget and device by their own flags
+    assert "--set ratio_th=0.8" in command and "--set root_sift=false" in command
+    assert "--set sigma=1.6" in command and "max_keypoints=" not in command and "device=" not in command
+    sift = REGISTRY.get("sift-nn")
+    monkeypatch.setattr(sift, "default_conf", {**sift.default_conf, "ratio_th": 0.9, "root_sift": True})
+    assert variant_labels(runs) == {**expected, "o": "orb-nn"}
+    assert run_command(Results(runs, empty, empty), "s-def") == command
+
+
+def test_variant_labels_of_lone_equal_and_partial_configs():
+    """A run alone on its baseline, or runs with equal configs, carry the baseline's name; a key
+    stored for some runs only is named where it is stored; a run without a baseline is its id."""
+    from forestbench.leaderboard.runinfo import variant_labels
+
+    runs = pd.DataFrame(
+        {
+            "run_id": ["a1", "a2", "b1", "b2", "c", "x"],
+            "baseline": ["a", "a", "b", "b", "c", None],
+            "config_json": [
+                json.dumps({"k": 1, "max_keypoints": 512, "device": "cpu"}),
+                json.dumps({"k": 1.0, "max_keypoints": 1024, "device": "cuda"}),  # budget, device: not labels
+                json.dumps({"k": 1, "nested": {"m": "x"}}),
+                json.dumps({"k": 1}),
+                json.dumps({"k": 3}),
+                "not json",
+            ],
+        }
+    )
+    assert variant_labels(runs) == {
+        "a1": "a",
+        "a2": "a",
+        "b1": "b (nested.m=x)",
+        "b2": "b",
+        "c": "c",
+        "x": "x",
+    }
+
+
 def test_runs_on_other_pair_indices_are_not_compared(tmp_path):
     """Equal pair counts but other pairs (--pair-stride 2 vs --max-pairs): never compared."""
     from forestbench.leaderboard import load_results
@@ -1256,6 +1328,8 @@ def test_pair_set_lines_notes_and_commands_are_escaped(tmp_path):
     runs.loc[runs["run_id"] == "r-sift-1024", "config_json"] = json.dumps(
         {"max_keypoints": 1024, "contrast_threshold": EVIL}
     )
+    # a second sift-nn run without that value: a label names what differs between runs of a baseline
+    runs.loc[runs["run_id"] == "r-aliked-512", "baseline"] = "sift-nn"
     runs.to_parquet(res / "runs.parquet", index=False)
     s = pd.read_parquet(res / "summary.parquet")
     s.loc[s["group"] == GROUP, "group"] = f"{EVIL}/Easy/P000"
