@@ -9,7 +9,8 @@
 from .finnforest import build_finnforest_pairset, read_sequence
 from .frames import Trajectory, read_depth, read_image, read_pose_file
 from .labels import label_depth, label_homography, project_with_depth, reprojection_errors
-from .pairset import Pair, PairSet, build_pairset
+from .pairset import Pair, PairSet
+from .pairset_build import build_pairset
 from .sequence import read_any_sequence
 from .tartanair import build_tartanair_pairset, find_trajectories, read_trajectory
 

@@ -31,7 +31,7 @@ from forestbench.core.errors import CacheExistsError, InputError
 from forestbench.core.textio import read_number_rows
 
 from .frames import Trajectory, png_size_wh
-from .pairset import build_pairset
+from .pairset_build import build_pairset
 
 logger = logging.getLogger(__name__)
 

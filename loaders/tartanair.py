@@ -26,7 +26,7 @@ from forestbench.core.conventions import ned_to_cv, pose7_to_T, tartanair_K
 from forestbench.core.errors import CacheExistsError, InputError
 
 from .frames import Trajectory, png_size_wh, read_pose_file
-from .pairset import build_pairset
+from .pairset_build import build_pairset
 
 logger = logging.getLogger(__name__)
 
@@ -220,7 +220,7 @@ def build_tartanair_pairset(
     """Build a TartanAir pair set (``forestbench data build tartanair``); returns ``out``.
 
     Reads every trajectory under ``root`` (filtered by ``scenes``), then writes frames,
-    depth and pairs (i, i+g) with overlap; see loaders.pairset.build_pairset.
+    depth and pairs (i, i+g) with overlap; see loaders.pairset_build.build_pairset.
     """
     root = Path(root)
     # Refuse an existing output before reading a whole dataset.

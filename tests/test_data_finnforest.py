@@ -44,7 +44,7 @@ def test_build_finnforest_pairset(tmp_path):
 
 
 def test_min_overlap_needs_depth(tmp_path):
-    from loaders.pairset import build_pairset
+    from forestbench.loaders import build_pairset
 
     t = read_sequence(make_finnforest_seq(tmp_path / "S01_13Hz", n=2))
     with pytest.raises(ConfigError, match="needs depth"):

@@ -11,9 +11,8 @@ from test_data_fixtures import make_tartanair_traj
 
 from forestbench.core.errors import CacheExistsError, ForestbenchError, InputError, SchemaError
 from forestbench.core.types import View
-from loaders import pairset as pairset_mod
-from loaders.pairset import PairSet
-from loaders.tartanair import build_tartanair_pairset
+from forestbench.loaders import PairSet, build_tartanair_pairset, pairset_build
+from forestbench.loaders import pairset as pairset_mod
 
 
 @pytest.fixture
@@ -130,7 +129,7 @@ def test_other_schema_version_or_kind_refused(tiny, tmp_path):
 
 def test_interrupted_build_leaves_nothing(tiny, tmp_path, monkeypatch):
     calls = []
-    real = pairset_mod.read_depth
+    real = pairset_build.read_depth
 
     def flaky(path, **kw):
         calls.append(path)
@@ -138,7 +137,7 @@ def test_interrupted_build_leaves_nothing(tiny, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(path, **kw)
 
-    monkeypatch.setattr(pairset_mod, "read_depth", flaky)
+    monkeypatch.setattr(pairset_build, "read_depth", flaky)
     with pytest.raises(KeyboardInterrupt):
         build_tartanair_pairset(tiny, tmp_path / "ps.h5", progress=False)
     assert list(tmp_path.iterdir()) == [tiny]

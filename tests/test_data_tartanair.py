@@ -200,7 +200,7 @@ def test_symlinked_trajectory_folders_are_built_as_laid_out(tmp_path, capsys):
 
 
 def test_frames_outside_the_root_are_refused(tmp_path):
-    from loaders.pairset import build_pairset
+    from forestbench.loaders import build_pairset
 
     t = read_trajectory(make_tartanair_traj(tmp_path / "outside" / "Easy" / "P000", n=2))
     (tmp_path / "root").mkdir()
