@@ -18,7 +18,6 @@ deterministic for its arguments).
 
 from __future__ import annotations
 
-import copy
 import logging
 from pathlib import Path
 
@@ -161,8 +160,3 @@ def check_disjoint(paths: dict[str, Path]) -> None:
                     f"pair sets {paths[a]} ({a}) and {paths[b]} ({b}) share trajectories "
                     f"{sorted(shared)[:3]}: held-out frames must never be seen in training"
                 )
-
-
-def with_defaults(conf: dict | None) -> dict:
-    """A deep copy of the merged config (for recording in checkpoints)."""
-    return copy.deepcopy(load_conf(conf))

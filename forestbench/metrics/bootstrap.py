@@ -244,11 +244,6 @@ def circular_block_counts(m: int, block_len: int, n_resamples: int, rng: np.rand
     return np.cumsum(diff[:, :m], axis=1)
 
 
-def group_block_len(m: int, block_len: int) -> int:
-    """The block length used for a group of m pairs with a fixed block_len: block_len, or m // 4 when short."""
-    return max(1, min(block_len, m // MIN_BLOCKS_PER_GROUP))
-
-
 def _scheme_name(n_groups: int, lens: np.ndarray) -> str:
     lo, hi = int(np.min(lens)), int(np.max(lens))
     kind = "blocks" if n_groups == 1 else "two-stage"
@@ -297,20 +292,6 @@ def two_stage_weights(
             copies, np.concatenate([[0], np.cumsum(c[drawn])[:-1]]), axis=0
         )
     return w, draws
-
-
-def resample_weights(
-    groups: np.ndarray,
-    n_resamples: int,
-    rng: np.random.Generator,
-    config: BootstrapConfig = BootstrapConfig(),
-    series: np.ndarray | None = None,
-) -> np.ndarray:
-    """(n_resamples, n) multiplicity of every pair in each resample (:func:`two_stage_weights`).
-
-    series: per-pair values that set the automatic block lengths (ignored with a fixed block_len).
-    """
-    return two_stage_weights(groups, block_lengths(groups, series, config), n_resamples, rng)[0]
 
 
 # ---------------------------------------------------------------------------------------------
