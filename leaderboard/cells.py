@@ -171,6 +171,7 @@ def plain(v) -> str:
 
 
 def hardware_cell(info: dict) -> Cell:
+    """``cpu, 2 threads`` from a runs.parquet row (its device and threads)."""
     device = info.get("device")
     if isna(device):
         return Cell(MISSING, None)
@@ -187,6 +188,7 @@ def _int_text(v) -> str:
 
 
 def estimator_cell(info: dict) -> Cell:
+    """``poselib, 0.5 px`` from a runs.parquet row (its estimator and RANSAC threshold)."""
     est, th = info.get("estimator"), info.get("ransac_th_px")
     if isna(est):
         return Cell(MISSING, None)
@@ -195,6 +197,7 @@ def estimator_cell(info: dict) -> Cell:
 
 
 def dataset_key(name: str) -> str:
+    """The key that makes "TartanAir" and "tartanair" one dataset."""
     return str(name).casefold()
 
 
@@ -207,6 +210,7 @@ def budget_cell(info: dict) -> Cell:
 
 
 def source_cell(source: str, paper_table: str = "") -> Cell:
+    """A row's Source: measured (sorts first), or reported with the paper's table."""
     if source == MEASURED:
         return Cell(MEASURED, 0)
     text = f"{REPORTED_LABEL} ({paper_table})" if paper_table else REPORTED_LABEL
@@ -214,6 +218,7 @@ def source_cell(source: str, paper_table: str = "") -> Cell:
 
 
 def slug(s: str) -> str:
+    """An HTML-id- and file-name-safe form of a name ("TartanAir v1" -> "tartanair-v1")."""
     out = "".join(c if c.isascii() and c.isalnum() else "-" for c in s.casefold()).strip("-")
     return out or "x"
 
