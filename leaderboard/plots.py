@@ -27,6 +27,7 @@ import pandas as pd
 
 from .cells import dataset_key, isna, slug
 from .matching_tables import AUC_THRESHOLDS_MAIN, EPI_THRESHOLDS, datasets, pair_groups, paper_matched
+from .palette import method_colour, method_key
 from .reported import ReportedValue
 from .results import Results
 from .runinfo import variant_label
@@ -35,39 +36,19 @@ log = logging.getLogger(__name__)
 
 PlotRef = tuple[str, str, str, str]
 AUC_THRESHOLDS_ALL = ("1", "2.5", "5", "7.5", "10", "15", "20")
-# Qualitative colours, distinguishable in print (tab10, then the darker tab20 halves).
-PALETTE = (
-    "#1f77b4",
-    "#ff7f0e",
-    "#2ca02c",
-    "#d62728",
-    "#9467bd",
-    "#8c564b",
-    "#e377c2",
-    "#7f7f7f",
-    "#bcbd22",
-    "#17becf",
-    "#393b79",
-    "#637939",
-    "#8c6d31",
-    "#843c39",
-    "#7b4173",
-    "#3182bd",
-    "#e6550d",
-    "#31a354",
-    "#756bb1",
-    "#636363",
-)
-LINESTYLES = ("-", "--", ":", "-.", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 3)))
+#: Line style of a keypoint budget, fixed like the colours (the same budget looks the same on every page).
+BUDGET_LINESTYLES: dict[float, object] = {
+    256.0: ":",
+    512.0: "--",
+    1024.0: "-",
+    2048.0: "-.",
+    4096.0: (0, (5, 1)),
+}
+#: Other budgets: by the nearest power of two.
+OTHER_LINESTYLES = ((0, (3, 1, 1, 1)), (0, (1, 2)), (0, (6, 2)), (0, (2, 1, 2, 3)))
 VARIANT_MARKERS = ("o", "s", "D", "v", "P", "X", "*", "h")
 DEVICE_MARKERS = {"CPU": "o", "GPU": "^", "unknown": "s"}
 _GPU_WORDS = ("cuda", "gpu", "nvidia", "gtx", "rtx", "tesla", "h100", "a100", "mps")
-
-
-def method_key(name: str) -> str:
-    """One name per method for measured and reported rows: "SuperPoint + LightGlue" -> "superpoint-lightglue"."""
-    s = str(name).strip().casefold().replace(" + ", "-").replace("+", "-")
-    return re.sub(r"[^a-z0-9._-]+", "-", s).strip("-") or "x"
 
 
 def device_class(device) -> str:
@@ -78,43 +59,45 @@ def device_class(device) -> str:
     return "GPU" if any(w in d for w in _GPU_WORDS) else "CPU" if "cpu" in d else "unknown"
 
 
+def budget_linestyle(budget) -> object:
+    """The line style of a keypoint budget, from its value alone; solid without a cap."""
+    if isna(budget) or float(budget) <= 0:
+        return "-"
+    b = float(budget)
+    if b in BUDGET_LINESTYLES:
+        return BUDGET_LINESTYLES[b]
+    return OTHER_LINESTYLES[int(round(np.log2(b))) % len(OTHER_LINESTYLES)]
+
+
 @dataclass
 class Style:
-    """Colours by method and line styles by keypoint budget, shared by every plot of a site."""
+    """What every plot of a site shares: the runs each dataset's plots show, and the SVG ids.
 
-    colours: dict[str, str] = field(default_factory=dict)
-    linestyles: dict[float, object] = field(default_factory=dict)
+    A method's colour (:func:`method_colour`) and a budget's line style (:func:`budget_linestyle`)
+    come from the name and the value alone, never from what else a page shows.
+    """
+
     # dataset -> the runs its plots show: those of its first table (the most pairs), so a smoke run
     # on fewer pairs is never drawn as a point of the same curve
     plotted: dict[str, set[str]] = field(default_factory=dict)
     _gid: int = 0
 
-    def colour(self, method: str) -> str:
-        return self.colours.setdefault(method_key(method), PALETTE[len(self.colours) % len(PALETTE)])
+    @staticmethod
+    def colour(method: str) -> str:
+        return method_colour(method)
 
-    def linestyle(self, budget) -> object:
-        if isna(budget) or float(budget) < 0:
-            return "-"
-        b = float(budget)
-        return self.linestyles.setdefault(b, LINESTYLES[len(self.linestyles) % len(LINESTYLES)])
+    @staticmethod
+    def linestyle(budget) -> object:
+        return budget_linestyle(budget)
 
     def gid(self, method: str) -> str:
         self._gid += 1
         return f"fb-{method_key(method)}-{self._gid}"
 
 
-def make_style(results: Results, reported: list[ReportedValue]) -> Style:
-    """Assign colours in sorted method order and styles in budget order, before any plot is drawn."""
+def make_style(results: Results) -> Style:
+    """The runs each measured dataset's plots show, before any plot is drawn."""
     style = Style()
-    measured = {method_key(b) for b in results.runs.get("baseline", pd.Series(dtype=object)) if not isna(b)}
-    measured |= {
-        method_key(m) for m in results.per_sequence.get("method", pd.Series(dtype=object)) if not isna(m)
-    }
-    for n in sorted(measured) + sorted({method_key(v.method) for v in reported} - measured):
-        style.colour(n)  # measured methods take the first (most distinct) colours
-    budgets = pd.to_numeric(results.runs.get("max_keypoints", pd.Series(dtype=float)), errors="coerce")
-    for b in sorted({float(b) for b in budgets.dropna() if b >= 0}):
-        style.linestyle(b)
     for dkey, dname in datasets(results):
         groups = pair_groups(results, dkey, dname, False)
         if groups:
@@ -131,7 +114,8 @@ def _figure(ncols: int = 1, width: float = 6.4, height: float = 4.2):
 
 
 def _save(fig, site: Path, rel: str) -> tuple[str, str]:
-    """Write ``rel`` (PNG) and the same figure as SVG beside it; metadata off so a rebuild is byte-identical."""
+    """Write ``rel`` (PNG) and the same figure as SVG beside it; metadata off so a rebuild is
+    byte-identical."""
     import matplotlib
 
     path = site / rel
@@ -583,7 +567,7 @@ def copy_trajectories(results: Results, site: Path) -> list[PlotRef]:
 
 
 def make_plots(results: Results, reported: list[ReportedValue], site: Path) -> list[PlotRef]:
-    style = make_style(results, reported)
+    style = make_style(results)
     with_paper = paper_matched(results, reported)
     refs = []
     refs += precision_vs_threshold(results, reported, site, style, with_paper)
