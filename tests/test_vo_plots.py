@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from forestbench.core.conventions import T_to_pose7, pose7_to_T
+from forestbench.core.palette import method_colour
 from forestbench.metrics.trajectory import evaluate_trajectory
 from forestbench.vo import plots
 
@@ -25,7 +26,8 @@ def _curve(n=90, seed=0):
 
 
 def _moved(pose7, scale=1.0, seed=1):
-    """The path seen in another frame (rotated, shifted, scaled), with noise: what a VO estimate looks like."""
+    """The path seen in another frame (rotated, shifted, scaled), with noise: what a VO estimate
+    looks like."""
     rng = np.random.default_rng(seed)
     T = pose7_to_T(pose7)
     G = np.eye(4)
@@ -51,10 +53,93 @@ def test_aligned_estimate_lies_on_the_ground_truth_and_its_rmse_is_the_ate(scale
     assert pair.scale == pytest.approx(m.scale)
 
 
-def test_top_view_is_the_plane_of_largest_motion():
+def test_top_view_of_unknown_axes_is_the_plane_of_largest_motion():
     gt = _curve()
-    assert plots.top_view_axes(gt[:, :3]) == (0, 1)  # north, east; not down
-    assert plots.top_view_axes(gt[:, [0, 2, 1]]) == (0, 2)  # camera axes: x and z
+    assert plots.top_view_axes(gt[:, :3], None) == ((0, 1), ("x", "y"))  # not the small third axis
+    assert plots.top_view_axes(gt[:, [0, 2, 1]], None) == ((0, 2), ("x", "z"))
+
+
+def test_ned_and_camera_axes_give_the_same_top_view():
+    """Seen from above: NED east right, north up; OpenCV camera axes x right, z up: the same picture."""
+    from forestbench.core.conventions import ned_to_cv
+
+    gt = _curve()
+    T = pose7_to_T(gt)
+    (a, b), names = plots.top_view_axes(gt[:, :3], "ned")
+    assert names == ("east y", "north x")
+    np.testing.assert_array_equal(gt[:, a], gt[:, 1])  # east to the right
+    cv = ned_to_cv(T)[:, :3, 3]
+    (c, d), _ = plots.top_view_axes(cv, "opencv")
+    np.testing.assert_allclose(np.c_[cv[:, c], cv[:, d]], np.c_[gt[:, a], gt[:, b]], atol=1e-12)
+    with pytest.raises(ValueError, match="axes must be one of"):
+        plots.top_view_axes(gt[:, :3], "enu")
+
+
+def _capture_top_views(monkeypatch) -> tuple[list, list]:
+    """(x label, y label, x data, y data) of the ground-truth line of every figure saved from now on,
+    and the colour of its estimate."""
+    from matplotlib.colors import to_hex
+    from matplotlib.figure import Figure
+
+    seen, colours, save = [], [], Figure.savefig
+
+    def spy(fig, *args, **kwargs):
+        top = fig.axes[0]
+        gt = top.lines[0]
+        seen.append(
+            (top.get_xlabel(), top.get_ylabel(), np.asarray(gt.get_xdata()), np.asarray(gt.get_ydata()))
+        )
+        colours.append(to_hex(top.lines[1].get_color()))
+        return save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", spy)
+    return seen, colours
+
+
+class _Seq:
+    """What the VO bench's scoring reads of a sequence."""
+
+    def __init__(self, T_c2w_ned, dataset="tartanair"):
+        self.T_c2w_ned, self.dataset = T_c2w_ned, dataset
+
+    def __len__(self):
+        return len(self.T_c2w_ned)
+
+
+def test_vo_eval_plot_and_vo_bench_draw_a_trajectory_the_same_way(tmp_path, monkeypatch):
+    """One TartanAir trajectory (NED) drawn by `vo eval --plot` and by the VO bench: the same top
+    view, east to the right and north up."""
+    from forestbench.cli import main
+    from forestbench.vo import bench
+
+    gt, est = _curve(40), _moved(_curve(40))
+    np.savetxt(tmp_path / "pose_left.txt", gt)
+    np.savetxt(tmp_path / "est.txt", est)
+    seen, colours = _capture_top_views(monkeypatch)
+    assert (
+        main(
+            [
+                "vo",
+                "eval",
+                str(tmp_path / "pose_left.txt"),
+                str(tmp_path / "est.txt"),
+                "--plot",
+                str(tmp_path / "eval.png"),
+            ]
+        )
+        == 0
+    )
+    conf = {"scale": False, "seed": 0, "kitti_lengths": "5..40"}
+    bench._sequence_row(
+        "r0", "geometric-sift", "s", _Seq(pose7_to_T(gt)), pose7_to_T(est), 5.0, conf, tmp_path
+    )
+    assert len(seen) == 2
+    for xlabel, ylabel, xs, ys in seen:
+        assert (xlabel, ylabel) == ("east y [m]", "north x [m]")
+        np.testing.assert_allclose(xs, gt[:, 1], atol=1e-9)
+        np.testing.assert_allclose(ys, gt[:, 0], atol=1e-9)
+    # the bench's estimate in its method's colour, as on the leaderboard; vo eval names no method
+    assert colours == [plots.ESTIMATE_COLOUR, method_colour("geometric-sift")]
 
 
 def _tum(path, times, pose7):
@@ -134,4 +219,4 @@ def test_vo_eval_export_of_untimed_files_uses_ten_hertz(tmp_path):
     )
     est = file_interface.read_tum_trajectory_file(str(tmp_path / "x" / "estimate.txt"))
     np.testing.assert_allclose(est.timestamps, np.arange(40) / 10.0)
-    assert svg.read_text().count('<g id="axes_') >= 3  # two panels and the colour bar
+    assert svg.read_text().count('<g id="axes_') == 2  # the top view and the error along the path

@@ -219,7 +219,8 @@ def _print_metrics(d: dict, as_json: bool) -> None:
     print(f"RPE (delta 1) {d['rpe1_trans_m']:.6f} m   {d['rpe1_rot_deg']:.6f} deg")
     print(
         f"kitti_score   {d['kitti_trans_pct']:.6f} %   {d['kitti_rot_deg_per_m']:.6f} deg/m "
-        f"(lengths {d['kitti_lengths_m'][0]:g}..{d['kitti_lengths_m'][-1]:g} m, rpe_scale {d['rpe_scale']:.6g})"
+        f"(lengths {d['kitti_lengths_m'][0]:g}..{d['kitti_lengths_m'][-1]:g} m, "
+        f"rpe_scale {d['rpe_scale']:.6g})"
     )
 
 
@@ -250,8 +251,9 @@ def _eval_files(args) -> None:
         from pathlib import Path
 
         title = f"{Path(args.est).name} vs {Path(args.gt).name}"
+        axes = vo.ground_truth_axes(args.gt, gt_t)
         print(
-            f"wrote {vo.plot_trajectory(args.plot, gt7, est7, scale=args.scale, title=title)}",
+            f"wrote {vo.plot_trajectory(args.plot, gt7, est7, args.scale, title, axes)}",
             file=sys.stderr,
         )
     if args.export_tum:
@@ -284,12 +286,14 @@ def _run(args) -> int:
     sh = tim.stage_shares()
     print(
         f"{args.method} ({args.baseline}) on {seq.name} ({seq.dataset}): {tim.frames} frames, "
-        f"{tim.fps:.2f} frames/s (extract {sh['extract']:.0%}, match {sh['match']:.0%}, pose {sh['pose']:.0%}, "
+        f"{tim.fps:.2f} frames/s (extract {sh['extract']:.0%}, match {sh['match']:.0%}, "
+        f"pose {sh['pose']:.0%}, "
         f"read {sh['load']:.0%})"
     )
     if args.method == "geometric":
         print(
-            "note: geometric VO scales each step's translation to the ground-truth step norm (monocular protocol)"
+            "note: geometric VO scales each step's translation to the ground-truth step norm "
+            "(monocular protocol)"
         )
     if tim.n_fallback:
         print(f"note: {tim.n_fallback} pairs gave no pose; the previous motion was reused")

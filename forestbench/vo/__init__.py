@@ -18,6 +18,7 @@ from .bench import METHOD_KEYS, PER_SEQUENCE_COLUMNS, SEQUENCE_KEYS, load_matrix
 from .files import (
     DEFAULT_RATE_HZ,
     evaluate_paths,
+    ground_truth_axes,
     read_estimate,
     read_ground_truth,
     timing_path_for,
@@ -57,6 +58,7 @@ __all__ = [
     "write_run",
     "read_estimate",
     "read_ground_truth",
+    "ground_truth_axes",
     "evaluate_paths",
     "paired_poses",
     "plot_trajectory",

@@ -34,7 +34,6 @@ from .tracking import run_sequence
 
 logger = logging.getLogger(__name__)
 
-NED_AXIS_NAMES = ("north x", "east y", "down z")
 
 PER_SEQUENCE_COLUMNS = (
     "run_id",
@@ -358,8 +357,8 @@ def _sequence_row(
         T_to_pose7(T),
         scale=bench["scale"],
         title=f"{method} on {seq_name}: ATE {met.ate_m:.3f} m",
-        axis_names=NED_AXIS_NAMES,
-        axes=(1, 0),
+        axes="ned",
+        method=method,
     )
     d = met.to_dict()
     kitti = (

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from forestbench.core.conventions import T_to_pose7, cv_to_ned, ned_to_cv, pose7_to_T
+from forestbench.loaders.sequence import sequence_format
 
 from ..metrics.trajectory import evaluate_timed, read_timed_pose_file
 from ..run.provenance import threads_used
@@ -78,7 +79,8 @@ def to_native(seq, T_c2w_ned: np.ndarray) -> np.ndarray:
 
 
 def sequence_times(seq) -> np.ndarray:
-    """The sequence's timestamps (s), or ``i / DEFAULT_RATE_HZ`` when it has none (a warning for FinnForest)."""
+    """The sequence's timestamps (s), or ``i / DEFAULT_RATE_HZ`` when it has none (a warning for
+    FinnForest)."""
     if seq.timestamps is not None:
         return np.asarray(seq.timestamps, dtype=np.float64)
     if has_own_times(seq):
@@ -121,6 +123,15 @@ def read_ground_truth(gt: str | Path, camera: str = "left") -> tuple[np.ndarray,
         seq = read_sequence(gt, camera)
         return T_to_pose7(to_native(seq, seq.T_c2w_ned)), seq.timestamps if has_own_times(seq) else None
     return read_timed_pose_file(gt)
+
+
+def ground_truth_axes(gt: str | Path, times: np.ndarray | None) -> str | None:
+    """The axes :func:`read_ground_truth` returned the poses of ``gt`` in (``times``: the times it
+    returned): "ned" (a TartanAir-layout folder or 7-column file), "opencv" (a FinnForest folder)
+    or None (a TUM file: axes unknown)."""
+    if Path(gt).is_dir():
+        return "opencv" if sequence_format(gt) == "finnforest" else "ned"
+    return "ned" if times is None else None
 
 
 def evaluate_paths(gt: str | Path, est: str | Path, camera: str = "left", **kwargs):

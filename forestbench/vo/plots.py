@@ -1,15 +1,18 @@
 """VO figures as evo_traj / evo_ape users expect them, and TUM exports that evo reads directly.
 
 * :func:`plot_trajectory`: left, the top view of the ground truth and of the estimate aligned
-  onto it (the ATE's alignment, scale included with ``scale=True``), the estimate coloured by
-  its position error; right, that error (APE, m) along the ground-truth path with its RMSE
-  (= ATE), mean and median, as ``evo_ape --plot`` draws it.
+  onto it (the ATE's alignment, scale included with ``scale=True``), the estimate in its
+  method's colour (``forestbench.core.palette``, as on the leaderboard); right, its position
+  error (APE, m) along the ground-truth path with its RMSE (= ATE), mean and median, as
+  ``evo_ape --plot`` draws it.
 * :func:`export_tum`: the associated pose pairs of an evaluation as two TUM files with the
   same timestamps, so ``evo_ape tum GT EST -a`` pairs them one to one.
 
-The top view of a file's poses is the plane of the two axes along which the ground truth
-moves most (north and east for TartanAir's NED; x and z for FinnForest's camera axes);
-``vo bench`` draws its NED poses with east to the right and north up.
+One top view for every figure (:data:`TOP_VIEWS`), seen from above: NED poses (TartanAir, the
+synthetic forest, every ``vo bench`` figure) with east to the right and north up; OpenCV camera
+axes (FinnForest's ground truth in ``vo eval``) with x to the right and z (forward) up, which is
+the same picture (camera x is east, camera z north). Poses whose axes are unknown (a TUM file of
+unknown origin) are drawn in the plane of the two axes along which the ground truth moves most.
 """
 
 from __future__ import annotations
@@ -20,11 +23,19 @@ from pathlib import Path
 import numpy as np
 
 from forestbench.core.conventions import pose7_to_T
+from forestbench.core.palette import method_colour
 
 from ..metrics.trajectory import associate_by_time, check_pair, horn_align
 from .files import DEFAULT_RATE_HZ, write_tum
 
 AXIS_NAMES = ("x", "y", "z")
+#: axes of the poses -> ((horizontal, vertical) axis indices, their labels) of the top view
+TOP_VIEWS = {
+    "ned": ((1, 0), ("east y", "north x")),
+    "opencv": ((0, 2), ("x (right)", "z (forward)")),
+}
+#: The estimate's colour where no method is named (``vo eval``).
+ESTIMATE_COLOUR = "#1b4f72"
 
 
 @dataclass
@@ -63,7 +74,8 @@ def paired_poses(
 
 
 def align_onto_ground_truth(gt7: np.ndarray, est7: np.ndarray, scale: bool = False) -> AlignedPair:
-    """The ATE's alignment (metrics.trajectory.horn_align), applied to the estimate instead of the ground truth.
+    """The ATE's alignment (metrics.trajectory.horn_align), applied to the estimate instead of the
+    ground truth.
 
     horn_align gives R, t, s with residual |R gt + t - s est|; the estimate in the ground
     truth's frame is R^T (s est - t), with the same residuals.
@@ -75,11 +87,19 @@ def align_onto_ground_truth(gt7: np.ndarray, est7: np.ndarray, scale: bool = Fal
     return AlignedPair(gt_xyz, est_xyz, residuals, dist, float(s))
 
 
-def top_view_axes(gt_xyz: np.ndarray) -> tuple[int, int]:
-    """The two axes along which the ground truth spreads most, in axis order."""
+def top_view_axes(gt_xyz: np.ndarray, axes: str | None = None) -> tuple[tuple[int, int], tuple[str, str]]:
+    """((horizontal, vertical) axis indices, their labels) of the top view of ``gt_xyz`` (N, 3).
+
+    axes: "ned" or "opencv" (:data:`TOP_VIEWS`); None (unknown axes): the two axes along which
+    the ground truth spreads most, in axis order.
+    """
+    if axes is not None:
+        if axes not in TOP_VIEWS:
+            raise ValueError(f"axes must be one of {sorted(TOP_VIEWS)} or None, got {axes!r}")
+        return TOP_VIEWS[axes]
     spread = np.ptp(np.asarray(gt_xyz), axis=0)
     a, b = sorted(np.argsort(spread)[-2:].tolist())
-    return a, b
+    return (a, b), (AXIS_NAMES[a], AXIS_NAMES[b])
 
 
 def plot_trajectory(
@@ -88,50 +108,47 @@ def plot_trajectory(
     est7: np.ndarray,
     scale: bool = False,
     title: str = "",
-    axis_names: tuple[str, str, str] = AXIS_NAMES,
-    axes: tuple[int, int] | None = None,
+    axes: str | None = "ned",
+    method: str | None = None,
 ) -> Path:
     """Write the two-panel figure of the module docstring (PNG, or SVG/PDF by the file's suffix).
 
-    gt7, est7: (N, 7) associated pose rows (:func:`paired_poses`); axes: (horizontal,
-    vertical) axis indices of the top view (None: :func:`top_view_axes`).
+    gt7, est7: (N, 7) associated pose rows (:func:`paired_poses`); axes: the axes they are in
+    ("ned", "opencv" or None when unknown: :func:`top_view_axes`); method: the estimate's method
+    (its colour; None: :data:`ESTIMATE_COLOUR`).
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.collections import LineCollection
 
     pair = align_onto_ground_truth(gt7, est7, scale)
-    a, b = top_view_axes(pair.gt_xyz) if axes is None else axes
+    (a, b), names = top_view_axes(pair.gt_xyz, axes)
+    colour = ESTIMATE_COLOUR if method is None else method_colour(method)
+    label = method or "estimate"
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, (top, err) = plt.subplots(1, 2, figsize=(11, 4.8), gridspec_kw={"width_ratios": [1, 1.25]})
-    top.plot(pair.gt_xyz[:, a], pair.gt_xyz[:, b], "--", color="0.35", lw=1.2, label="ground truth")
-    top.plot(pair.gt_xyz[0, a], pair.gt_xyz[0, b], "o", color="0.35", ms=4)
-    pts = pair.est_xyz[:, [a, b]]
-    seg_err = (pair.ape_m[:-1] + pair.ape_m[1:]) / 2.0
-    lines = LineCollection(np.stack([pts[:-1], pts[1:]], axis=1), cmap="viridis", linewidths=2.0)
-    lines.set_array(seg_err)
-    top.add_collection(lines)
+    top.plot(pair.gt_xyz[:, a], pair.gt_xyz[:, b], "--", color="0.35", lw=1.4, label="ground truth")
     top.plot(
-        [],
-        [],
-        color=plt.get_cmap("viridis")(0.7),
+        pair.est_xyz[:, a],
+        pair.est_xyz[:, b],
+        "-",
+        color=colour,
         lw=2.0,
-        label="estimate, aligned" + (f" (scale {pair.scale:.3g})" if scale else ""),
+        label=f"{label}, aligned" + (f" (scale {pair.scale:.3g})" if scale else ""),
     )
-    fig.colorbar(lines, ax=top, label="APE [m]", fraction=0.046, pad=0.04)
-    top.set_xlabel(f"{axis_names[a]} [m]")
-    top.set_ylabel(f"{axis_names[b]} [m]")
+    top.plot(pair.gt_xyz[0, a], pair.gt_xyz[0, b], "o", color="0.2", ms=6, label="start")
+    top.set_xlabel(f"{names[0]} [m]")
+    top.set_ylabel(f"{names[1]} [m]")
     top.set_aspect("equal", adjustable="datalim")
     top.autoscale_view()
     top.grid(alpha=0.3)
-    top.legend(loc="best", fontsize=8)
-    top.set_title("top view", fontsize=9)
+    top.legend(loc="best", fontsize=9)
+    top.set_title("top view, seen from above", fontsize=10)
 
     rmse = float(np.sqrt(np.mean(pair.ape_m**2)))
-    err.plot(pair.dist_m, pair.ape_m, color="0.2", lw=1.0, label="APE")
+    err.plot(pair.dist_m, pair.ape_m, color=colour, lw=1.4, label=f"APE of {label}")
     for value, name, style in (
         (rmse, "rmse (ATE)", "-"),
         (float(np.mean(pair.ape_m)), "mean", "--"),
@@ -140,7 +157,7 @@ def plot_trajectory(
         err.axhline(
             value,
             ls=style,
-            color="tab:red" if name.startswith("rmse") else "tab:blue",
+            color="0.15" if name.startswith("rmse") else "0.45",
             lw=1.0,
             label=f"{name} {value:.3f} m",
         )
@@ -148,10 +165,10 @@ def plot_trajectory(
     err.set_ylabel("APE, translation [m]")
     err.set_ylim(bottom=0.0)
     err.grid(alpha=0.3)
-    err.legend(loc="upper left", fontsize=8)
-    err.set_title("error along the path", fontsize=9)
+    err.legend(loc="upper left", fontsize=9)
+    err.set_title("error along the path", fontsize=10)
     if title:
-        fig.suptitle(title, fontsize=10)
+        fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
