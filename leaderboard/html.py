@@ -81,8 +81,8 @@ footer { color: var(--muted); padding: 24px; font-size: 12px; }
 # row moves with it. A URL hash "#sort=<table id>:<column index>:<asc|desc>" sorts on load, so a
 # sorted view can be linked. A link to "#run-<k>" opens that run's provenance details.
 # After load, each table wrapper records how far its table overflows (data-overflow-px) and each
-# header its right edge (data-right), and errors go into body[data-js-error], so a headless
-# check can read the layout from the DOM.
+# header its right edge (data-right), each image the width it is shown at (data-shown-px), and
+# errors go into body[data-js-error], so a headless check can read the layout from the DOM.
 JS = """
 (function () {
   "use strict";
@@ -163,6 +163,7 @@ JS = """
     var broken = 0;
     Array.prototype.forEach.call(document.images, function (im) {
       if (!im.complete || im.naturalWidth === 0) broken += 1;
+      im.setAttribute("data-shown-px", String(im.clientWidth));
     });
     document.body.setAttribute("data-broken-images", String(broken));
   });

@@ -105,11 +105,19 @@ def make_style(results: Results) -> Style:
     return style
 
 
+#: Text sizes (pt at 100 dpi; the page shows the PNGs at their own size up to 1350 px wide, so 9 pt is
+#: 12.5 px on screen): tests/test_leaderboard_chromium.py reads them back at 1400 px.
+FONT_PT = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 9}
+FONT_PT |= {"xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 11}
+
+
 def _figure(ncols: int = 1, width: float = 6.4, height: float = 4.2):
+    import matplotlib
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width * ncols, height), dpi=100, layout="constrained")
-    axes = [fig.add_subplot(1, ncols, i + 1) for i in range(ncols)]
+    with matplotlib.rc_context(FONT_PT):
+        fig = Figure(figsize=(width * ncols, height), dpi=100, layout="constrained")
+        axes = [fig.add_subplot(1, ncols, i + 1) for i in range(ncols)]
     return fig, axes
 
 
@@ -197,13 +205,28 @@ class _Runs:
 
 def _dodge(xs, k: int, n: int, log: bool = True) -> list[float]:
     """Shift the k-th of n series a little along x, so equal points and bars do not hide each other."""
-    f = (k - (n - 1) / 2) * (0.025 if n > 1 else 0.0)
+    # log axis: 2.5 % of x per series; linear (thresholds 1-20 deg, the closest 1.5 apart): 0.2 per series
+    f = (k - (n - 1) / 2) * ((0.025 if log else 0.2) if n > 1 else 0.0)
     return [x * (1 + f) if log else x + f for x in xs]
 
 
-def _legend(ax, fontsize: int = 6) -> None:
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=fontsize, framealpha=0.85)
+def _legend(ax, handles=None, labels=None) -> None:
+    """The legend right of the axes (never over the data), one entry per label, at FONT_PT's size."""
+    if handles is None:
+        handles, labels = ax.get_legend_handles_labels()
+    seen: dict[str, object] = {}
+    for h, lab in zip(handles, labels):
+        seen.setdefault(lab, h)
+    if seen:
+        ax.legend(
+            list(seen.values()),
+            list(seen),
+            fontsize=FONT_PT["legend.fontsize"],
+            loc="upper left",
+            bbox_to_anchor=(1.02, 1.0),
+            borderaxespad=0.0,
+            frameon=False,
+        )
 
 
 def precision_vs_threshold(
@@ -214,7 +237,7 @@ def precision_vs_threshold(
     names = [f"epi_prec@{t}" for t in EPI_THRESHOLDS]
     for dkey, dname in datasets(results):
         runs = _Runs(results, dkey, style)
-        fig, (ax,) = _figure()
+        fig, (ax,) = _figure(width=9.6, height=4.8)
         drawn = [r for r, met in sorted(runs.values.items()) if not all(pd.isna([met.get(m) for m in names]))]
         for k, run_id in enumerate(drawn):
             ys = [runs.values[run_id].get(m, float("nan")) for m in names]
@@ -246,8 +269,9 @@ def precision_vs_threshold(
                 title=f"{dname}: precision vs epipolar threshold",
                 ylim=(0, 1.02),
             )
+            _budget_ticks(ax, xs)  # plain numbers at the thresholds, not 10^-4 with tiny exponents
             ax.grid(True, alpha=0.3)
-            _legend(ax, 7)
+            _legend(ax)
             refs.append(
                 (
                     f"precision-{slug(dkey)}",
@@ -271,17 +295,22 @@ def _reported_points(reported: list[ReportedValue], dkey: str, metric: str):
 
 
 def _budget_ticks(ax, budgets: list[float]) -> None:
-    """Label the log axis at the budgets that occur (512, 1024, 2048) instead of powers of ten."""
+    """Label the log axis at the values that occur (budgets 512, 1024, 2048; thresholds) as plain
+    numbers, instead of powers of ten."""
     ticks = sorted(set(budgets))
     if ticks:
-        ax.set_xticks(ticks, [f"{t:g}" for t in ticks], fontsize=7)
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
         ax.minorticks_off()
 
 
 def auc_vs_budget(
     results: Results, reported: list[ReportedValue], site: Path, style: Style, with_paper: set[str]
 ) -> list[PlotRef]:
-    """One line per method variant across its budgets (x: budget, so the line style is the method's solid)."""
+    """Pose AUC@5/10/20° against the keypoint budget, one line per method variant across its budgets.
+
+    With a single budget on the whole plot (measured and paper points alike) the x axis lists the
+    methods instead: points spread around one budget would read as budgets of their own.
+    """
     refs = []
     for dkey, dname in datasets(results):
         runs = _Runs(results, dkey, style)
@@ -290,8 +319,16 @@ def auc_vs_budget(
             b = runs.budget(run_id)
             if not isna(b) and float(b) >= 0:
                 series.setdefault(variant_label(results, run_id), []).append(run_id)
-        fig, axes = _figure(ncols=3, width=4.4, height=4.6)
-        budgets: list[float] = []
+        if not series:
+            continue
+        rep = {th: _reported_points(reported, dkey, f"pose_auc@{th}deg") for th in AUC_THRESHOLDS_MAIN}
+        if dkey not in with_paper:
+            rep = {th: [] for th in rep}
+        budgets = {float(runs.budget(r)) for ids in series.values() for r in ids}
+        budgets |= {p[0] for pts in rep.values() for p in pts}
+        one_budget = len(budgets) == 1
+        fig, axes = _figure(ncols=3, width=4.4, height=4.8)
+        hollow = False
         for ax, th in zip(axes, AUC_THRESHOLDS_MAIN):
             metric = f"pose_auc@{th}deg"
             for k, (label, ids) in enumerate(sorted(series.items())):
@@ -305,56 +342,51 @@ def auc_vs_budget(
                 lo, hi = zip(*(runs.bounds(p[2], [metric]) for p in pts))
                 method = _run_method(results, ids[0])
                 ax.errorbar(
-                    _dodge([p[0] for p in pts], k, len(series)),
+                    [k] * len(pts) if one_budget else _dodge([p[0] for p in pts], k, len(series)),
                     ys,
                     yerr=_yerr(ys, [v[0] for v in lo], [v[0] for v in hi]),
-                    capsize=2,
+                    capsize=3,
                     color=style.colour(method),
                     marker=runs.marker[ids[0]],
-                    alpha=0.85,
+                    markersize=6,
+                    alpha=0.9,
                     label=label,
                     gid=style.gid(method),
                 )
-                budgets += [p[0] for p in pts]
-            if dkey in with_paper:
-                rep = _reported_points(reported, dkey, metric)
-                for x, y, method, training, _ in rep:
-                    ax.scatter(
-                        [x],
-                        [y],
-                        marker="D",
-                        facecolors="none",
-                        edgecolors=style.colour(method),
-                        label=f"{method} ({training}) [paper]",
-                        gid=style.gid(method),
-                    )
-                budgets += [p[0] for p in rep]
-            ax.set(xscale="log", xlabel="keypoint budget", ylabel=f"pose AUC@{th}°", ylim=(0, 1))
-            ax.grid(True, alpha=0.3)
-        for ax in axes:
-            _budget_ticks(ax, budgets)
-        if series:
-            _dedupe_legend(axes[0])
-            fig.suptitle(
-                f"{dname}: pose AUC vs keypoint budget (bars: 95 % interval; hollow: reported in the paper)"
-            )
-            refs.append(
-                (
-                    f"pose-{slug(dkey)}",
-                    f"{dname}: pose AUC vs keypoint budget",
-                    *_save(fig, site, f"plots/auc_vs_keypoints_{slug(dkey)}.png"),
+            for j, (x, y, method, training, _) in enumerate(rep[th]):
+                hollow = True
+                ax.scatter(
+                    [len(series) + j] if one_budget else [x],
+                    [y],
+                    marker="D",
+                    s=36,
+                    facecolors="none",
+                    edgecolors=style.colour(method),
+                    label=f"{method} ({training}) [paper]",
+                    gid=style.gid(method),
                 )
+            ax.set(ylabel=f"pose AUC@{th}°", ylim=(0, 1))
+            ax.grid(True, alpha=0.3)
+            if one_budget:
+                n = len(series) + len(rep[th])
+                ax.set_xticks(range(n), [""] * n)  # the legend names the points
+                ax.set_xlim(-0.6, n - 0.4)
+                ax.set_xlabel(f"method (all at {next(iter(budgets)):g} keypoints)")
+            else:
+                ax.set(xscale="log", xlabel="keypoint budget")
+                _budget_ticks(ax, sorted(budgets))
+        handles, labels = axes[0].get_legend_handles_labels()
+        _legend(axes[-1], handles, labels)
+        what = "bars: 95 % interval" + ("; hollow: reported in the paper" if hollow else "")
+        fig.suptitle(f"{dname}: pose AUC vs keypoint budget ({what})")
+        refs.append(
+            (
+                f"pose-{slug(dkey)}",
+                f"{dname}: pose AUC vs keypoint budget",
+                *_save(fig, site, f"plots/auc_vs_keypoints_{slug(dkey)}.png"),
             )
+        )
     return refs
-
-
-def _dedupe_legend(ax, fontsize: int = 6) -> None:
-    handles, labels = ax.get_legend_handles_labels()
-    seen: dict[str, object] = {}
-    for h, lab in zip(handles, labels):
-        seen.setdefault(lab, h)
-    if seen:
-        ax.legend(list(seen.values()), list(seen), fontsize=fontsize, framealpha=0.85)
 
 
 def runtime_vs_accuracy(
@@ -376,7 +408,7 @@ def runtime_vs_accuracy(
         ]
         if not pts:
             continue
-        fig, (ax,) = _figure()
+        fig, (ax,) = _figure(width=9.6, height=4.8)
         kinds = set()
         for run_id, ms, auc in pts:
             kind = device_class(results.run_info(run_id).get("device"))
@@ -433,7 +465,7 @@ def runtime_vs_accuracy(
             for k in sorted(kinds)
         ]
         labels += [f"marker: {k}" for k in sorted(kinds)]
-        ax.legend(handles, labels, fontsize=6, framealpha=0.85, loc="best")
+        _legend(ax, handles, labels)
         refs.append(
             (
                 f"pose-{slug(dkey)}",
@@ -457,41 +489,40 @@ def _plain_log_ticks(ax) -> None:
 def auc_vs_threshold(
     results: Results, reported: list[ReportedValue], site: Path, style: Style, with_paper: set[str]
 ) -> list[PlotRef]:
+    """Pose AUC against the error threshold, one line per run; its 95 % interval as error bars,
+    each run's shifted a little sideways (overlapping shaded bands read as one blur)."""
     refs = []
     xs = [float(t) for t in AUC_THRESHOLDS_ALL]
     names = [f"pose_auc@{t}deg" for t in AUC_THRESHOLDS_ALL]
     for dkey, dname in datasets(results):
-        fig, (ax,) = _figure()  # measured only: the paper reports AUC at 5/10/20 deg alone
+        fig, (ax,) = _figure(
+            width=9.6, height=4.8
+        )  # measured only: the paper reports AUC at 5/10/20 deg alone
         runs = _Runs(results, dkey, style)
-        drawn = 0
-        for run_id, met in sorted(runs.values.items()):
+        drawn = [r for r, met in sorted(runs.values.items()) if sum(not isna(met.get(m)) for m in names) >= 2]
+        for k, run_id in enumerate(drawn):
+            met = runs.values[run_id]
             lo, hi = runs.bounds(run_id, names)
             pts = [(x, met[m], a, b) for x, m, a, b in zip(xs, names, lo, hi) if not isna(met.get(m))]
-            if len(pts) < 2:
-                continue
-            kw = runs.line_kw(run_id)
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], **kw)
-            band = [p for p in pts if not (isna(p[2]) or isna(p[3]))]
-            if len(band) >= 2:  # the 95 % interval as a band in the line's colour
-                ax.fill_between(
-                    [p[0] for p in band],
-                    [p[2] for p in band],
-                    [p[3] for p in band],
-                    color=kw["color"],
-                    alpha=0.12,
-                    linewidth=0,
-                    gid=style.gid(_run_method(results, run_id)),
-                )
-            drawn += 1
+            ys = [p[1] for p in pts]
+            ax.errorbar(
+                _dodge([p[0] for p in pts], k, len(drawn), log=False),
+                ys,
+                yerr=_yerr(ys, [p[2] for p in pts], [p[3] for p in pts]),
+                capsize=2,
+                elinewidth=1.0,
+                **runs.line_kw(run_id),
+            )
         if drawn:
             ax.set(
                 xlabel="pose error threshold (°)",
                 ylabel="pose AUC",
                 ylim=(0, 1),
-                title=f"{dname}: pose AUC vs threshold (bands: 95 % interval)",
+                title=f"{dname}: pose AUC vs threshold (bars: 95 % interval)",
             )
+            ax.set_xticks(xs, [f"{x:g}" for x in xs])
             ax.grid(True, alpha=0.3)
-            _legend(ax, 7)
+            _legend(ax)
             refs.append(
                 (
                     f"pose-{slug(dkey)}",
@@ -513,7 +544,7 @@ def vo_ate_bars(results: Results, site: Path, style: Style) -> list[PlotRef]:
     )
     seqs = sorted(df["sequence"].astype(str).unique())
     labels = list(dict.fromkeys(df["label"]))
-    fig, (ax,) = _figure(width=max(6.4, 0.9 * len(seqs) * max(1, len(labels)) ** 0.5 + 3))
+    fig, (ax,) = _figure(width=max(8.0, 0.9 * len(seqs) * max(1, len(labels)) ** 0.5 + 5), height=4.8)
     width = 0.8 / max(1, len(labels))
     for j, lab in enumerate(labels):
         rows = df[df["label"] == lab]
@@ -529,10 +560,10 @@ def vo_ate_bars(results: Results, site: Path, style: Style) -> list[PlotRef]:
             linewidth=0,
             gid=style.gid(name),
         )
-    ax.set_xticks(range(len(seqs)), seqs, rotation=30, ha="right", fontsize=7)
+    ax.set_xticks(range(len(seqs)), seqs, rotation=30, ha="right")
     ax.set(ylabel="ATE (m)", title="Visual odometry: ATE per sequence")
     ax.grid(True, axis="y", alpha=0.3)
-    _legend(ax, 7)
+    _legend(ax)
     return [
         ("vo-ate", "Visual odometry: ATE per sequence", *_save(fig, site, "plots/vo_ate_per_sequence.png"))
     ]

@@ -12,6 +12,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_leaderboard import EVIL, EVIL_NAME, RUNS, _per_sequence_frame, _runs_frame, write_results
 
@@ -363,3 +364,133 @@ def test_demo_site_one_colour_per_method_in_every_svg(demo_site):
     # runtime vs accuracy: log time axis, the GPU run marked apart from the CPU runs
     rt = (site / "plots" / "runtime_vs_accuracy_synthforest.svg").read_text(encoding="utf-8")
     assert "log scale" in rt and "marker: GPU" in rt and "marker: CPU" in rt
+
+
+def _min_font_pt(svg: str) -> float:
+    """The smallest text of an SVG figure, in its own units (pt: matplotlib writes 72 units/inch)."""
+    return min(float(v) for v in re.findall(r"font-size: ?([0-9.]+)px", svg))
+
+
+def test_demo_site_plot_text_is_readable_at_1400px(demo_site, tmp_path):
+    """Every figure as Chromium shows it at 1400 px: its smallest text (legends, ticks) at least
+    11 px high on screen, and a screenshot of the page is not blank."""
+    site, dom = demo_site
+    shown = dict(re.findall(r'<img src="(plots/[^"]+\.png)"[^>]*data-shown-px="(\d+)"', dom))
+    assert {Path(p).stem for p in shown} >= {
+        "auc_vs_keypoints_synthforest",
+        "auc_vs_threshold_synthforest",
+        "precision_vs_threshold_synthforest",
+        "runtime_vs_accuracy_synthforest",
+        "vo_ate_per_sequence",
+    }, shown
+    for png, px in shown.items():
+        svg = (site / png).with_suffix(".svg").read_text(encoding="utf-8")
+        view_w = float(re.search(r'viewBox="0 0 ([0-9.]+) ', svg).group(1))
+        on_screen = _min_font_pt(svg) * int(px) / view_w
+        assert on_screen >= 11.0, (png, on_screen, px)
+    shot = tmp_path / "shot.png"
+    proc = _run(tmp_path, (site / "index.html").as_uri(), f"--screenshot={shot}", "--window-size=1400,3000")
+    assert proc.returncode == 0 and _console_errors(proc.stderr) == []
+    import cv2
+
+    img = cv2.imread(str(shot))
+    assert img.shape[:2] == (3000, 1400) and img.std() > 10
+
+
+def _figures_saved(monkeypatch) -> list:
+    """Every matplotlib Figure saved from now on (the leaderboard saves each as PNG, then SVG)."""
+    from matplotlib.figure import Figure
+
+    figs, save = [], Figure.savefig
+
+    def spy(fig, *args, **kwargs):
+        if fig not in figs:
+            figs.append(fig)
+        return save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", spy)
+    return figs
+
+
+def _title(fig) -> str:
+    return fig._suptitle.get_text() if fig._suptitle else fig.axes[0].get_title()
+
+
+def test_auc_vs_threshold_intervals_are_bars_apart_not_bands(tmp_path, monkeypatch):
+    """No shaded band (eight overlapping ones read as one blur): each run's interval is an error bar,
+    at least 3 px beside the other runs' at the same threshold."""
+    from matplotlib.collections import PolyCollection
+
+    from forestbench.leaderboard import build_site
+
+    figs = _figures_saved(monkeypatch)
+    build_site([demo_like_results(tmp_path / "r")], tmp_path / "s")
+    (fig,) = [f for f in figs if "pose AUC vs threshold" in _title(f)]
+    ax = fig.axes[0]
+    assert not [c for c in ax.collections if isinstance(c, PolyCollection)]
+    lines = [c.lines[0] for c in ax.containers]  # each error bar's data line (not its caps)
+    xs = np.array([ax.transData.transform(np.c_[ln.get_xdata(), ln.get_ydata()])[:, 0] for ln in lines])
+    assert xs.shape == (len(DEMO_RUNS), 7)  # one marker line per run, 7 thresholds
+    gaps = np.diff(np.sort(xs, axis=0), axis=0)
+    assert gaps.min() >= 3.0, gaps.min()
+
+
+def _budgets_set_to(results: Path, budget: int) -> Path:
+    import pandas as pd
+
+    runs = pd.read_parquet(results / "runs.parquet")
+    runs.loc[runs["kind"] != "vo", "max_keypoints"] = budget
+    runs.to_parquet(results / "runs.parquet", index=False)
+    return results
+
+
+def _paper_point(method: str, auc: dict[str, float], keypoints: str):
+    from forestbench.leaderboard.reported import ReportedValue
+
+    extractor, matcher = method.split(" + ")
+    return [
+        ReportedValue(
+            "pretrained_pose", "synthforest", "", extractor, matcher, "pretrained", keypoints, "",
+            f"pose_auc@{th}deg", f"{v:.3f}", v, "", "RTX",
+        )
+        for th, v in auc.items()
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("with_paper", [False, True])
+def test_auc_vs_budget_with_one_budget_lists_methods_and_says_hollow_only_with_paper_points(
+    tmp_path, monkeypatch, with_paper
+):
+    """One budget on the plot: the x axis lists the methods (one position each, not points spread
+    around "1024"); "hollow: reported in the paper" in the title exactly when a paper point is drawn."""
+    from forestbench.leaderboard import plots
+    from forestbench.leaderboard.results import load_results
+
+    results = load_results([_budgets_set_to(demo_like_results(tmp_path / "r"), 1024)])
+    reported = _paper_point("SuperPoint + LightGlue", {"5": 0.4, "10": 0.55, "20": 0.7}, "1024")
+    figs = _figures_saved(monkeypatch)
+    style = plots.make_style(results)
+    plots.auc_vs_budget(results, reported, tmp_path / "site", style, {"synthforest"} if with_paper else set())
+    (fig,) = figs
+    assert ("hollow: reported in the paper" in _title(fig)) == with_paper
+    for ax in fig.axes:
+        assert ax.get_xscale() == "linear" and ax.get_xlabel() == "method (all at 1024 keypoints)"
+        xs = [float(x) for c in ax.containers for x in c.lines[0].get_xdata()]
+        assert sorted(set(xs)) == list(range(len(ax.containers))), xs  # one x position per method variant
+        from matplotlib.collections import PathCollection
+
+        hollow = [c for c in ax.collections if isinstance(c, PathCollection) and not c.get_facecolors().any()]
+        assert len(hollow) == (1 if with_paper else 0)
+
+
+def test_auc_vs_budget_with_several_budgets_keeps_the_budget_axis(tmp_path, monkeypatch):
+    from forestbench.leaderboard import plots
+    from forestbench.leaderboard.results import load_results
+
+    results = load_results([demo_like_results(tmp_path / "r")])
+    figs = _figures_saved(monkeypatch)
+    plots.auc_vs_budget(results, [], tmp_path / "site", plots.make_style(results), set())
+    (fig,) = figs
+    assert "hollow" not in _title(fig)
+    ax = fig.axes[0]
+    assert ax.get_xscale() == "log" and [t.get_text() for t in ax.get_xticklabels()] == ["512", "1024"]
