@@ -64,6 +64,17 @@ class Cell:
     low: float | None = None
     high: float | None = None
     bold: bool = False
+    badge: str = ""  # a short mark shown after the value (GT_SCALE), explained in the table's note
+
+
+#: The badge of a VO row whose scale comes from the ground truth, and the note under its table.
+GT_SCALE = "GT scale"
+GT_SCALE_NOTE = (
+    f"{GT_SCALE}: geometric VO (the essential matrix gives the direction of each step, not its length) "
+    "scales each step's translation to the ground-truth step length, the usual monocular protocol. "
+    "Its ATE and RPE therefore use ground truth that a method predicting its steps whole (ForestVO) "
+    "does not get: compare such rows with each other, not with the rest."
+)
 
 
 @dataclass

@@ -27,7 +27,8 @@ def _cell(cell) -> str:
     out = md_escape(value)
     if cell.bold:
         out = f"**{out}**"
-    return out + (" " + md_escape("[" + rest) if sep else "")
+    out += " " + md_escape("[" + rest) if sep else ""
+    return out + (f" ({md_escape(cell.badge)})" if cell.badge else "")
 
 
 def render_table(t: Table) -> str:

@@ -19,22 +19,24 @@ from .cells import (
 )
 from .results import Results
 
+# What identifies a run stays in the table (the git sha whole: 40 hex digits); the rest is in each
+# row's details, so the table fits 1400 px (tests/test_leaderboard_chromium.py) without scrolling.
 PROVENANCE_COLUMNS = [
     Column("run", "Run"),
     Column("method", "Baseline"),
     Column("dataset", "Dataset"),
-    Column("pairset", "Pair set"),
     Column("budget", "Keypoint budget", True),
-    Column("estimator", "Estimator"),
     Column("device", "Device"),
     Column("threads", "Threads", True),
-    Column("torch", "torch"),
-    Column("forestbench", "forestbench"),
     Column("git", "git sha"),
-    Column("config_hash", "Config hash"),
-    Column("pairset_hash", "Pair-set hash"),
     Column("started", "Started"),
-    Column("licences", "Licences"),
+    Column("pairset", "Pair set", detail=True),
+    Column("estimator", "Estimator", detail=True),
+    Column("torch", "torch", detail=True),
+    Column("forestbench", "forestbench", detail=True),
+    Column("config_hash", "Config hash", detail=True),
+    Column("pairset_hash", "Pair-set hash", detail=True),
+    Column("licences", "Licences", detail=True),
 ]
 
 
@@ -43,7 +45,8 @@ def provenance_table(results: Results) -> Table:
         "provenance",
         "Provenance",
         "Provenance of every measured run",
-        "Where and how each run was made; the full config and weight checksums are listed below.",
+        "Where and how each run was made (pair set, estimator, versions, hashes and licences in the "
+        "row's details); the full config and weight checksums are listed below.",
         PROVENANCE_COLUMNS,
         parquet=("runs.parquet",),
     )

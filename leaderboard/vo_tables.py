@@ -15,6 +15,8 @@ from forestbench.metrics.bootstrap import VO_MIN_SEQUENCES, mean_interval
 
 from . import runinfo
 from .cells import (
+    GT_SCALE,
+    GT_SCALE_NOTE,
     MEASURED,
     MISSING,
     RANK,
@@ -109,12 +111,25 @@ def _num(v) -> float:
     return math.inf if math.isnan(x) else x
 
 
+def _gt_scaled(info: dict) -> bool:
+    """Whether the run's steps are scaled to the ground truth (geometric VO, docs/vo.md)."""
+    return str(info.get("method", "")).casefold() == "geometric"
+
+
 def _vo_method(rec: dict, info: dict) -> Cell:
     m = rec.get("method")
     b = info.get("baseline")
-    if isna(m):
-        return fmt_text(b)
-    return fmt_text(m if isna(b) or str(b) == str(m) else f"{m} ({b})")
+    cell = fmt_text(b if isna(m) else m if isna(b) or str(b) == str(m) else f"{m} ({b})")
+    if _gt_scaled(info):
+        cell.badge = GT_SCALE
+    return cell
+
+
+def _note_gt_scale(t: Table) -> Table:
+    """Explain the GT-scale badge under a table that shows one."""
+    if any(r.cells.get("method") is not None and r.cells["method"].badge == GT_SCALE for r in t.rows):
+        t.note = f"{t.note} {GT_SCALE_NOTE}".strip()
+    return t
 
 
 def _vo_pipeline(info: dict) -> Cell:
@@ -211,7 +226,7 @@ def _vo_mean_tables(results: Results) -> list[Table]:
             )
         t.rows = sorted(rows, key=lambda r: (_num(r.cells["ate_m"].sort), r.run_id))
         rank_and_bold(t)
-        tables.append(t)
+        tables.append(_note_gt_scale(t))
     return tables
 
 
@@ -329,4 +344,4 @@ def vo_tables(results: Results, reported: list[ReportedValue]) -> tuple[list[Tab
         for f, m in ate_paper
         if f.sequence not in measured_seqs
     ]
-    return [*_vo_mean_tables(results), rpe, ate], [p_rpe, p_ate]
+    return [*_vo_mean_tables(results), _note_gt_scale(rpe), _note_gt_scale(ate)], [p_rpe, p_ate]

@@ -217,6 +217,7 @@ def demo_like_results(root: Path) -> Path:
     runs["pairset"] = "/work/demo_out/pairsets/synthforest.h5"
     runs["pairset_name"] = "synthforest"
     runs["n_pairs"] = n
+    runs["git_sha"] = "3f9c2a7d41be08e6c5a9f0d2b7e4c1a8d6f3b290"  # whole, as `git rev-parse HEAD`
     vo = _runs_frame(
         [
             ("vo-geometric-sift", "geometric-sift", "tartanair", 1024, "poselib", 0.5, "cpu", 2),
@@ -268,14 +269,22 @@ def test_demo_site_at_1400px_shows_who_wins(demo_site):
     assert 1300 <= viewport <= 1400, viewport
     pose_ids = re.findall(r'<table class="lb sortable" id="(pose-[^"]+)"', dom)
     assert pose_ids == ["pose-synthforest"]
-    # no leaderboard table scrolls sideways at 1400 px (the provenance table may: it lists every field)
+    # no table scrolls sideways at 1400 px, the provenance table included
     overflow = dict(
         (t, int(px))
         for px, t in re.findall(
             r'<div class="scroll" data-overflow-px="(\d+)"><table class="lb sortable" id="([^"]+)"', dom
         )
     )
-    assert len(overflow) > 10 and {t: px for t, px in overflow.items() if px and t != "provenance"} == {}
+    assert len(overflow) > 10 and "provenance" in overflow
+    assert {t: px for t, px in overflow.items() if px} == {}
+    # the provenance table shows each run's git sha whole, inside the viewport
+    start = dom.index('<table class="lb sortable" id="provenance"')
+    prov = dom[start : dom.index("</table>", start)]
+    heads = re.findall(r'<th scope="col"[^>]*data-right="(\d+)"[^>]*>(.*?)</th>', prov, flags=re.S)
+    right = {_strip_tags(label): int(r) for r, label in heads}
+    assert right["git sha"] <= viewport and right["Details"] <= viewport, right
+    assert prov.count(">3f9c2a7d41be08e6c5a9f0d2b7e4c1a8d6f3b290<") == len(DEMO_RUNS)
     for tid in pose_ids:
         block = _table_html(dom, tid)
         heads = re.findall(r'<th scope="col"[^>]*data-right="(\d+)"[^>]*>(.*?)</th>', block, flags=re.S)
@@ -494,3 +503,25 @@ def test_auc_vs_budget_with_several_budgets_keeps_the_budget_axis(tmp_path, monk
     assert "hollow" not in _title(fig)
     ax = fig.axes[0]
     assert ax.get_xscale() == "log" and [t.get_text() for t in ax.get_xticklabels()] == ["512", "1024"]
+
+
+def test_demo_site_marks_gt_scaled_vo_rows_and_explains_the_badge(demo_site):
+    """Geometric VO (steps scaled to the ground truth) carries a "GT scale" badge in every VO table,
+    and the note under each such table says what it means."""
+    from forestbench.leaderboard.cells import GT_SCALE_NOTE
+
+    site, dom = demo_site
+    vo_ids = re.findall(r'<table class="lb sortable" id="(vo-[^"]+)"', dom)
+    assert set(vo_ids) == {"vo-mean-tartanair", "vo-rpe", "vo-ate"}
+    for tid in vo_ids:
+        block = _table_html(dom, tid)
+        rows = re.findall(r'<tr class="measured"[^>]*>(.*?)</tr>', block, flags=re.S)
+        assert rows and all(
+            re.search(r'geometric-(sift|aliked)[^<]*<span class="badge flag"[^>]*>GT scale</span>', r)
+            for r in rows
+        ), tid
+        after = dom[dom.index(f'id="{tid}"') :]
+        after = after[: after.index("<h3") if "<h3" in after else len(after)]
+        assert html.escape(GT_SCALE_NOTE, quote=True) in after or GT_SCALE_NOTE in _strip_tags(after)
+    md = (site / "leaderboard.md").read_text(encoding="utf-8")
+    assert "geometric-sift (GT scale)" in md.replace("\\", "") and "GT scale: geometric VO" in md
