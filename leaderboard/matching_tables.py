@@ -191,6 +191,7 @@ class PairGroup:
     id_suffix: str = ""
     title_suffix: str = ""
     paper: bool = False  # the runs are on the paper's scenes: its rows share the tables
+    few_note: str = ""  # runinfo.few_trajectories_note: why the intervals are wide, if they are
 
 
 def pair_groups(results: Results, dkey: str, dname: str, paper_rows: bool) -> list[PairGroup]:
@@ -221,6 +222,7 @@ def pair_groups(results: Results, dkey: str, dname: str, paper_rows: bool) -> li
             runinfo.describe_pairs(results, ids, dname, n),
             id_suffix="" if i == 0 else f"-{i + 1}",
             title_suffix="" if len(keys) == 1 else f" ({name}, {n if n is not None else '?'} pairs)",
+            few_note=runinfo.few_trajectories_note(results, ids),
         )
         want = PAPER_SCENES.get(dkey)
         g.paper = bool(
@@ -251,7 +253,7 @@ def _pose_table(results: Results, g: PairGroup, reported: list[ReportedValue]) -
         "the row's details hold the estimator, mean keypoints and matches, pairs, hardware, run and "
         f"the command that reproduces it. {POSE_ORDER}",
         cols,
-        pairsets=[g.describe],
+        pairsets=[g.describe + g.few_note],
         parquet=MATCHING_PARQUET,
         plot_key=f"pose-{slug(g.dkey)}" if not g.id_suffix else "",
     )
@@ -380,7 +382,7 @@ def _precision_table(results: Results, g: PairGroup, reported: list[ReportedValu
         "Fraction of matches whose symmetric epipolar error (normalised coordinates) is below each "
         f"threshold, and RANSAC inliers as % of matches. {PRECISION_ORDER}",
         cols,
-        pairsets=[g.describe],
+        pairsets=[g.describe + g.few_note],
         parquet=MATCHING_PARQUET,
         plot_key=f"precision-{slug(g.dkey)}" if not g.id_suffix else "",
     )
@@ -442,7 +444,7 @@ def _detail_table(results: Results, g: PairGroup) -> Table:
         "Reprojection precision and label precision/recall need depth (absent: —); median stage times. "
         "Ranked as the pose table (by AUC@10°); the best value of each column is bold.",
         cols,
-        pairsets=[g.describe],
+        pairsets=[g.describe + g.few_note],
         parquet=MATCHING_PARQUET,
     )
     for run_id, info, met in _by_metric(g.runs, lambda r: _value(r[2], "pose_auc@10deg")):
@@ -461,7 +463,7 @@ def _group_table(results: Results, g: PairGroup) -> Table:
         f"{g.dname}: per difficulty / sequence group (measured){g.title_suffix}",
         "The same metrics restricted to each group of pairs; ordered by group, then AUC@10°.",
         GROUP_COLUMNS,
-        pairsets=[g.describe],
+        pairsets=[g.describe + g.few_note],
         parquet=MATCHING_PARQUET,
     )
     lookup = _metric_lookup(results.summary)

@@ -167,6 +167,21 @@ def _list_text(items: list[str], limit: int = 8) -> str:
     return ", ".join(items[:limit]) + f", … ({len(items) - limit} more)"
 
 
+#: Below this many trajectories a table's line says that its intervals are wide for that reason.
+FEW_TRAJECTORIES = 8
+
+
+def few_trajectories_note(results: Results, run_ids: list[str]) -> str:
+    """With 2 to FEW_TRAJECTORIES - 1 trajectories: why the runs' intervals are wide ("" otherwise)."""
+    k = len(trajectories(results, run_ids))
+    if not 2 <= k < FEW_TRAJECTORIES:
+        return ""
+    return (
+        f" Its 95 % intervals are wide because they resample whole trajectories and there are only {k} "
+        "(docs/statistics.md): a difference they do not separate may still be real."
+    )
+
+
 def describe_pairs(results: Results, run_ids: list[str], dataset: str, n: int | None) -> str:
     """One line: pair set file(s), dataset, trajectories, number of pairs."""
     infos = [results.run_info(r) for r in run_ids]

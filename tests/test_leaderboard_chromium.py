@@ -525,3 +525,25 @@ def test_demo_site_marks_gt_scaled_vo_rows_and_explains_the_badge(demo_site):
         assert html.escape(GT_SCALE_NOTE, quote=True) in after or GT_SCALE_NOTE in _strip_tags(after)
     md = (site / "leaderboard.md").read_text(encoding="utf-8")
     assert "geometric-sift (GT scale)" in md.replace("\\", "") and "GT scale: geometric VO" in md
+
+
+@pytest.mark.parametrize("n_groups", [4, 8])
+def test_tables_on_few_trajectories_say_why_their_intervals_are_wide(tmp_path, n_groups):
+    """Fewer than 8 trajectories: every measured matching table's pairs line says its intervals are
+    wide because they resample so few; from 8 on it does not."""
+    import pandas as pd
+
+    from forestbench.leaderboard import build_site
+
+    res = demo_like_results(tmp_path / "r")
+    pp = pd.read_parquet(res / "per_pair.parquet")
+    groups = [f"synthforest/{lvl}/P{k:03d}" for lvl in ("Easy", "Hard") for k in range(n_groups // 2)]
+    pp["group"] = [groups[i * len(groups) // 68] for i in pp["pair_idx"]]
+    pp.to_parquet(res / "per_pair.parquet", index=False)
+    dom = (build_site([res], tmp_path / "s")).read_text(encoding="utf-8")
+    lines = [_strip_tags(p) for p in re.findall(r'<p class="pairs">(.*?)</p>', dom, flags=re.S)]
+    assert len(lines) >= 4 and all(f"{n_groups} trajectories" in ln for ln in lines), lines
+    wide = [ln for ln in lines if "intervals are wide because they resample whole trajectories" in ln]
+    assert len(wide) == (len(lines) if n_groups < 8 else 0)
+    if wide:
+        assert f"there are only {n_groups}" in wide[0]
