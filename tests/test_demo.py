@@ -11,7 +11,7 @@ def test_demo_matrix_is_package_data():
     m = demo_matrix()
     assert str(m["_path"]).endswith("forestbench/cli/demo.toml")
     assert {"sift-nn", "orb-nn", "aliked-nn"} <= set(m["baselines"])
-    assert m["pairsets"] == ["pairsets/synthforest.h5"] and m["dataset_label"] == "synthforest"
+    assert m["pairsets"] == ["pairsets/synthforest.h5"] and m["dataset_label"] == "synthetic"
     from forestbench.run.matrix import _budgets
 
     for paper in (
@@ -141,7 +141,8 @@ def test_demo_trains_a_missing_forestvo_checkpoint_once(tmp_path, capsys):
 
     (tmp_path / "tiny.toml").write_text(
         "[model]\nd_model = 16\nnum_heads = 2\nnum_layers = 1\nff_dim = 32\ndropout = 0.0\n"
-        "[data]\nmax_matches = 32\n[data.synthetic]\nn_train = 64\nn_val = 16\nmin_points = 24\nmax_points = 48\n"
+        "[data]\nmax_matches = 32\n[data.synthetic]\nn_train = 64\nn_val = 16\n"
+        "min_points = 24\nmax_points = 48\n"
         "[train]\nsteps = 4\nbatch_size = 8\nval_every = 2\nnum_threads = 1\n"
     )
     (tmp_path / "broken.toml").write_text("[train]\nno_such_key = 1\n")
@@ -158,3 +159,20 @@ def test_demo_trains_a_missing_forestvo_checkpoint_once(tmp_path, capsys):
     assert (tmp_path / "fvo" / "best.pt").is_file() and not (tmp_path / "bad").exists()
     assert "forestbench train forestvo --config" in capsys.readouterr().out
     assert train_vo_methods(matrix, progress=False) == []  # trained once
+
+
+def test_demo_gives_the_synthetic_forest_one_name_in_matching_and_vo(tmp_path):
+    """The matching tables' dataset label is the dataset VO reads a rendered synthetic sequence as,
+    and the VO demo's synthetic sequence is named after it."""
+    import tomllib
+
+    from forestbench import vo
+    from forestbench.cli.demo import demo_matrix, repo_config
+    from forestbench.loaders.synthetic import generate
+
+    (seq_dir,) = generate(tmp_path, sequences=1, frames=3, width=64, height=48, progress=False)
+    name = demo_matrix()["dataset_label"]
+    assert vo.read_sequence(seq_dir).dataset == name
+    vo_demo = tomllib.loads(repo_config("vo_demo.toml").read_text(encoding="utf-8"))
+    synthetic = [s["name"] for s in vo_demo["sequence"] if "synthetic" in s]
+    assert synthetic and all(n.startswith(f"{name}-") for n in synthetic)

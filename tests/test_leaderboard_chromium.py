@@ -185,7 +185,7 @@ DEMO_RUNS = [  # run_id, baseline, budget, device, config beyond the defaults, s
 
 
 def demo_like_results(root: Path) -> Path:
-    """A results folder shaped like `make demo`'s: dataset synthforest, 4 trajectories, 68 pairs,
+    """A results folder shaped like `make demo`'s: dataset synthetic, 4 trajectories, 68 pairs,
     eight runs (one a variant, one on a GPU) summarised with intervals, and two VO runs."""
     import json
 
@@ -211,8 +211,8 @@ def demo_like_results(root: Path) -> Path:
             match_ms=ms * 0.1,
         )
         per_pair.append(df)
-        summary.append(summarise(df, run_id, "synthforest"))
-    runs = _runs_frame([(r, b, "synthforest", k, "poselib", 0.5, dev, 2) for r, b, k, dev, _, _ in DEMO_RUNS])
+        summary.append(summarise(df, run_id, "synthetic"))
+    runs = _runs_frame([(r, b, "synthetic", k, "poselib", 0.5, dev, 2) for r, b, k, dev, _, _ in DEMO_RUNS])
     runs["config_json"] = [json.dumps({"max_keypoints": k, **conf}) for _, _, k, _, conf, _ in DEMO_RUNS]
     runs["pairset"] = "/work/demo_out/pairsets/synthforest.h5"
     runs["pairset_name"] = "synthforest"
@@ -236,7 +236,7 @@ def demo_like_results(root: Path) -> Path:
                 ("vo-geometric-sift", "geometric-sift", (0.8, 1.9)),
                 ("vo-geometric-aliked", "geometric-aliked", (0.6, 2.4)),
             )
-            for seq, ate in zip(("synthforest-P000", "tartanair-sample-P000"), ates)
+            for seq, ate in zip(("synthetic-P000", "tartanair-sample-P000"), ates)
         ]
     ).to_parquet(root / "per_sequence.parquet", index=False)
     return root
@@ -268,7 +268,7 @@ def test_demo_site_at_1400px_shows_who_wins(demo_site):
     viewport = int(re.search(r'data-viewport="(\d+)"', body).group(1))
     assert 1300 <= viewport <= 1400, viewport
     pose_ids = re.findall(r'<table class="lb sortable" id="(pose-[^"]+)"', dom)
-    assert pose_ids == ["pose-synthforest"]
+    assert pose_ids == ["pose-synthetic"]
     # no table scrolls sideways at 1400 px, the provenance table included
     overflow = dict(
         (t, int(px))
@@ -312,19 +312,19 @@ def test_demo_site_at_1400px_shows_who_wins(demo_site):
     for tid in measured:
         head = dom[dom.index(f'<h3 id="h-{tid}"') : dom.index(f'id="{tid}"')]
         assert re.search(
-            r'<p class="pairs">.*Pair set synthforest\.h5 \(dataset synthforest; 4 trajectories.*'
+            r'<p class="pairs">.*Pair set synthforest\.h5 \(dataset Synthetic forest; 4 trajectories.*'
             r"synthforest/Easy/P000.*; 68 pairs",
             head,
         ), head
     # the VO means stay within one dataset; the paper's numbers are one part at the end
     assert re.findall(r'<table class="lb sortable" id="(vo-mean-[^"]+)"', dom) == ["vo-mean-tartanair"]
     sections = [_strip_tags(h) for h in re.findall(r"<h2>(.*?)</h2>", dom)]
-    assert sections == ["synthforest", "Visual odometry", "Reported in the paper", "Provenance"]
+    assert sections == ["Synthetic forest", "Visual odometry", "Reported in the paper", "Provenance"]
 
 
 def test_demo_site_row_details_and_take_away(demo_site):
     site, dom = demo_site
-    block = _table_html(dom, "pose-synthforest")
+    block = _table_html(dom, "pose-synthetic")
     details = re.findall(
         r'<tr class="detail" id="([^"]+)" hidden=""><td colspan="\d+">(.*?)</td></tr>', block, re.S
     )
@@ -333,9 +333,9 @@ def test_demo_site_row_details_and_take_away(demo_site):
     assert "Hardware" in text and "Run" in text and "Pairs evaluated on" in text
     assert "forestbench run" in text and "--pairset /work/demo_out/pairsets/synthforest.h5" in text
     links = re.findall(
-        r'href="(data/[^"]+)"', dom[dom.index('id="pose-synthforest"') :][:200000].split("<h3")[0]
+        r'href="(data/[^"]+)"', dom[dom.index('id="pose-synthetic"') :][:200000].split("<h3")[0]
     )
-    assert "data/pose-synthforest.csv" in links and "data/results-0/per_pair.parquet" in links
+    assert "data/pose-synthetic.csv" in links and "data/results-0/per_pair.parquet" in links
     for link in links:
         assert (site / link).is_file(), link
 
@@ -353,10 +353,10 @@ def test_demo_site_one_colour_per_method_in_every_svg(demo_site):
     site, dom = demo_site
     svgs = sorted((site / "plots").glob("*.svg"))
     assert {p.stem for p in svgs} == {
-        "precision_vs_threshold_synthforest",
-        "auc_vs_keypoints_synthforest",
-        "auc_vs_threshold_synthforest",
-        "runtime_vs_accuracy_synthforest",
+        "precision_vs_threshold_synthetic",
+        "auc_vs_keypoints_synthetic",
+        "auc_vs_threshold_synthetic",
+        "runtime_vs_accuracy_synthetic",
         "vo_ate_per_sequence",
     }
     for p in svgs:  # an SVG beside every PNG, linked from the page
@@ -371,7 +371,7 @@ def test_demo_site_one_colour_per_method_in_every_svg(demo_site):
     assert all(len(cs) == 1 for cs in seen.values()), seen  # the same colour in every plot
     assert len({next(iter(cs)) for cs in seen.values()}) == len(seen), "two methods share a colour"
     # runtime vs accuracy: log time axis, the GPU run marked apart from the CPU runs
-    rt = (site / "plots" / "runtime_vs_accuracy_synthforest.svg").read_text(encoding="utf-8")
+    rt = (site / "plots" / "runtime_vs_accuracy_synthetic.svg").read_text(encoding="utf-8")
     assert "log scale" in rt and "marker: GPU" in rt and "marker: CPU" in rt
 
 
@@ -386,10 +386,10 @@ def test_demo_site_plot_text_is_readable_at_1400px(demo_site, tmp_path):
     site, dom = demo_site
     shown = dict(re.findall(r'<img src="(plots/[^"]+\.png)"[^>]*data-shown-px="(\d+)"', dom))
     assert {Path(p).stem for p in shown} >= {
-        "auc_vs_keypoints_synthforest",
-        "auc_vs_threshold_synthforest",
-        "precision_vs_threshold_synthforest",
-        "runtime_vs_accuracy_synthforest",
+        "auc_vs_keypoints_synthetic",
+        "auc_vs_threshold_synthetic",
+        "precision_vs_threshold_synthetic",
+        "runtime_vs_accuracy_synthetic",
         "vo_ate_per_sequence",
     }, shown
     for png, px in shown.items():
@@ -459,7 +459,7 @@ def _paper_point(method: str, auc: dict[str, float], keypoints: str):
     extractor, matcher = method.split(" + ")
     return [
         ReportedValue(
-            "pretrained_pose", "synthforest", "", extractor, matcher, "pretrained", keypoints, "",
+            "pretrained_pose", "synthetic", "", extractor, matcher, "pretrained", keypoints, "",
             f"pose_auc@{th}deg", f"{v:.3f}", v, "", "RTX",
         )
         for th, v in auc.items()
@@ -479,7 +479,7 @@ def test_auc_vs_budget_with_one_budget_lists_methods_and_says_hollow_only_with_p
     reported = _paper_point("SuperPoint + LightGlue", {"5": 0.4, "10": 0.55, "20": 0.7}, "1024")
     figs = _figures_saved(monkeypatch)
     style = plots.make_style(results)
-    plots.auc_vs_budget(results, reported, tmp_path / "site", style, {"synthforest"} if with_paper else set())
+    plots.auc_vs_budget(results, reported, tmp_path / "site", style, {"synthetic"} if with_paper else set())
     (fig,) = figs
     assert ("hollow: reported in the paper" in _title(fig)) == with_paper
     for ax in fig.axes:
