@@ -1,22 +1,8 @@
 """ForestGlue: multi-modal SuperPoint + a retrained LightGlue or SuperGlue (the paper's method).
 
-A ForestGlue model is stored as one checkpoint file, a plain dict of tensors and JSON-able values,
-so the weights-only loader reads it (this is the contract with the training code, which writes it)::
-
-    {"format": "forestglue", "version": 1,
-     "extractor": {"name": "superpoint"|"aliked", "input_mode": "gray"|"rgb"|"rgbd"|"stereo",
-                   "conf": dict, "state_dict": dict},
-     "matcher": {"type": "lightglue"|"superglue", "conf": dict, "state_dict": dict},
-     "train": dict}   # json-able: config, epoch, metrics
-
-``conf`` values are str/int/float/bool/None, lists or nested dicts of those. The extractor conf
-holds SuperPoint keys (``SuperPoint.default_conf``), or for ``"aliked"`` (an extension the training
-code uses for its small CPU recipes; input_mode "rgb") kornia ALIKED keywords ``model_name,
-max_num_keypoints, detection_threshold, nms_radius``; the matcher conf holds kornia ``LightGlue``
-keys (``input_dim``, ``descriptor_dim``, ``n_layers``, ``num_heads``, ``depth_confidence`` ...) or
-``SuperGlue.default_conf`` keys. Keys a model does not know are logged and ignored (the strict
-state-dict load still catches any architecture mismatch). LightGlue state dicts may use kornia's
-names (``transformers.{i}.self_attn``) or the v0.1 release names (``self_attn.{i}``).
+A ForestGlue model is one checkpoint file (its format: ``baselines/forestglue_checkpoint.py``, the
+contract with the training code, which writes it). Keys of a stored conf that a model does not know
+are logged and ignored (the strict state-dict load still catches any architecture mismatch).
 
 Without a trained checkpoint, ``from_official`` (or :func:`convert_official`) builds the paper's
 starting point: ``superpoint_v1.pth`` widened to the input mode (pretrained kernel repeated over
@@ -26,13 +12,11 @@ the channels and divided by their count) + ``superpoint_lightglue.pth`` or ``sup
 from __future__ import annotations
 
 import logging
-import math
 import os
 from pathlib import Path
 
 import torch
 
-from forestbench.core.cache import atomic_path
 from forestbench.core.errors import ConfigError, WeightsError
 from forestbench.core.types import Features, Matches, View
 
@@ -41,6 +25,14 @@ from .aliked import aliked_features
 from .base import Baseline
 from .catalog import BASELINES
 from .catalog import spec as catalog_spec
+from .forestglue_checkpoint import (
+    EXTRACTORS,
+    MATCHERS,
+    load_forestglue_checkpoint,
+    make_forestglue_checkpoint,
+    validate_forestglue_checkpoint,
+    write_forestglue_checkpoint,
+)
 from .lightglue import lightglue_match
 from .superglue import SUPERGLUE_WEIGHTS, build_superglue, superglue_match
 from .superpoint import (
@@ -56,10 +48,6 @@ from .weights import WeightSpec, find_weight, safe_torch_load
 
 logger = logging.getLogger(__name__)
 
-FORMAT = "forestglue"
-VERSION = 1
-MATCHERS = ("lightglue", "superglue")
-EXTRACTORS = ("superpoint", "aliked")
 #: kornia ALIKED constructor keywords a checkpoint may store.
 ALIKED_CONF_KEYS = ("model_name", "max_num_keypoints", "detection_threshold", "nms_radius")
 SUPERPOINT_LIGHTGLUE_WEIGHTS: WeightSpec = catalog_spec("superpoint_lightglue.pth")
@@ -130,183 +118,7 @@ def build_matcher(
     return lightglue.build_lightglue(conf, state_dict, where=where, device=device)
 
 
-# -- checkpoint format ----------------------------------------------------------------------
-def _jsonable(value, key: str):
-    """Copy of ``value`` with tuples as lists; ConfigError naming ``key`` for anything not json-able."""
-    if value is None or isinstance(value, (str, bool, int)):
-        return value
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ConfigError(f"checkpoint {key}: {value} is not finite (JSON has no NaN/inf)")
-        return value
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v, f"{key}[{i}]") for i, v in enumerate(value)]
-    if isinstance(value, dict):
-        out = {}
-        for k, v in value.items():
-            if not isinstance(k, str):
-                raise ConfigError(f"checkpoint {key}: keys must be str, got {k!r}")
-            out[k] = _jsonable(v, f"{key}.{k}")
-        return out
-    raise ConfigError(
-        f"checkpoint {key}: {type(value).__name__} is not allowed (only str/int/float/bool/None, "
-        f"lists and dicts, so the file loads with weights_only=True and the config is JSON)"
-    )
-
-
-def _plain_state(state: dict, key: str) -> dict:
-    if not isinstance(state, dict) or not state:
-        raise ConfigError(f"checkpoint {key}: expected a non-empty state dict")
-    out = {}
-    for k, v in state.items():
-        if not isinstance(v, torch.Tensor):
-            raise ConfigError(f"checkpoint {key}[{k!r}]: expected a tensor, got {type(v).__name__}")
-        out[str(k)] = v.detach().cpu().contiguous()
-    return out
-
-
-def make_forestglue_checkpoint(
-    *,
-    input_mode: str,
-    extractor_conf: dict,
-    extractor_state: dict,
-    matcher_type: str,
-    matcher_conf: dict,
-    matcher_state: dict,
-    train: dict | None = None,
-    extractor_name: str = "superpoint",
-) -> dict:
-    """The checkpoint dict (see the module docstring), validated; nothing is written."""
-    input_channels(input_mode)
-    if extractor_name not in EXTRACTORS:
-        raise ConfigError(f"extractor_name must be one of {', '.join(EXTRACTORS)}, got {extractor_name!r}")
-    if matcher_type not in MATCHERS:
-        raise ConfigError(f"matcher_type must be one of {', '.join(MATCHERS)}, got {matcher_type!r}")
-    return {
-        "format": FORMAT,
-        "version": VERSION,
-        "extractor": {
-            "name": extractor_name,
-            "input_mode": input_mode,
-            "conf": _jsonable(dict(extractor_conf), "extractor.conf"),
-            "state_dict": _plain_state(extractor_state, "extractor.state_dict"),
-        },
-        "matcher": {
-            "type": matcher_type,
-            "conf": _jsonable(dict(matcher_conf), "matcher.conf"),
-            "state_dict": _plain_state(matcher_state, "matcher.state_dict"),
-        },
-        "train": _jsonable(dict(train or {}), "train"),
-    }
-
-
-def save_forestglue_checkpoint(
-    path,
-    *,
-    input_mode: str,
-    extractor_conf: dict,
-    extractor_state: dict,
-    matcher_type: str,
-    matcher_conf: dict,
-    matcher_state: dict,
-    train: dict | None = None,
-    extractor_name: str = "superpoint",
-) -> Path:
-    """Write a ForestGlue checkpoint atomically (temporary file, then rename); returns the path."""
-    ckpt = make_forestglue_checkpoint(
-        input_mode=input_mode,
-        extractor_conf=extractor_conf,
-        extractor_state=extractor_state,
-        matcher_type=matcher_type,
-        matcher_conf=matcher_conf,
-        matcher_state=matcher_state,
-        train=train,
-        extractor_name=extractor_name,
-    )
-    return _write(ckpt, path)
-
-
-def _write(ckpt: dict, path) -> Path:
-    with atomic_path(path, overwrite=True) as tmp:
-        torch.save(ckpt, tmp)
-    return Path(path)
-
-
-def validate_forestglue_checkpoint(ckpt, where: str = "<checkpoint>") -> dict:
-    """Check format, version and every required key; WeightsError naming the first problem."""
-
-    def need(d, key, typ, prefix):
-        if not isinstance(d, dict) or key not in d:
-            raise WeightsError(
-                f"{where}: missing key {prefix + key!r} (not a ForestGlue checkpoint version {VERSION}?)"
-            )
-        if not isinstance(d[key], typ):
-            raise WeightsError(
-                f"{where}: key {prefix + key!r} must be {typ.__name__ if isinstance(typ, type) else typ}"
-                f", got {type(d[key]).__name__}"
-            )
-        return d[key]
-
-    if not isinstance(ckpt, dict):
-        raise WeightsError(f"{where}: a ForestGlue checkpoint is a dict, got {type(ckpt).__name__}")
-    if ckpt.get("format") != FORMAT:
-        raise WeightsError(
-            f"{where}: key 'format' is {ckpt.get('format')!r}, expected {FORMAT!r} "
-            f"(write checkpoints with save_forestglue_checkpoint)"
-        )
-    if ckpt.get("version") != VERSION:
-        raise WeightsError(
-            f"{where}: ForestGlue checkpoint version {ckpt.get('version')!r}; this forestbench "
-            f"reads version {VERSION}"
-        )
-    ex = need(ckpt, "extractor", dict, "")
-    if need(ex, "name", str, "extractor.") not in EXTRACTORS:
-        raise WeightsError(
-            f"{where}: key 'extractor.name' is {ex['name']!r}, expected one of {', '.join(EXTRACTORS)}"
-        )
-    if need(ex, "input_mode", str, "extractor.") not in INPUT_CHANNELS:
-        raise WeightsError(
-            f"{where}: key 'extractor.input_mode' is {ex['input_mode']!r}, expected one of "
-            f"{', '.join(INPUT_CHANNELS)}"
-        )
-    need(ex, "conf", dict, "extractor.")
-    need(ex, "state_dict", dict, "extractor.")
-    ma = need(ckpt, "matcher", dict, "")
-    if need(ma, "type", str, "matcher.") not in MATCHERS:
-        raise WeightsError(
-            f"{where}: key 'matcher.type' is {ma['type']!r}, expected one of {', '.join(MATCHERS)}"
-        )
-    need(ma, "conf", dict, "matcher.")
-    need(ma, "state_dict", dict, "matcher.")
-    need(ckpt, "train", dict, "")
-    if ex["name"] == "aliked":
-        if ex["input_mode"] != "rgb":
-            raise WeightsError(
-                f"{where}: key 'extractor.input_mode' must be 'rgb' for ALIKED, got {ex['input_mode']!r}"
-            )
-        return ckpt
-    w = ex["state_dict"].get("conv1a.weight")
-    c = INPUT_CHANNELS[ex["input_mode"]]
-    if not isinstance(w, torch.Tensor) or w.ndim != 4 or w.shape[1] != c:
-        got = tuple(w.shape) if isinstance(w, torch.Tensor) else type(w).__name__
-        raise WeightsError(
-            f"{where}: extractor.state_dict['conv1a.weight'] is {got}; input_mode "
-            f"{ex['input_mode']!r} needs (64, {c}, 3, 3)"
-        )
-    return ckpt
-
-
-def load_forestglue_checkpoint(path) -> dict:
-    """Read (weights_only=True) and validate a ForestGlue checkpoint."""
-    path = Path(path).expanduser()
-    if not path.is_file():
-        raise WeightsError(
-            f"ForestGlue checkpoint {path} does not exist (write one with `forestbench train "
-            f"forestglue` or convert_official)"
-        )
-    return validate_forestglue_checkpoint(safe_torch_load(path), str(path))
-
-
+# -- the official starting point ----------------------------------------------------------
 def official_checkpoint(weights_dir, input_mode: str = "gray", matcher: str = "lightglue") -> dict:
     """The paper's starting point as an in-memory checkpoint, from the official files in ``weights_dir``.
 
@@ -343,7 +155,7 @@ def official_checkpoint(weights_dir, input_mode: str = "gray", matcher: str = "l
 
 def convert_official(weights_dir, out, input_mode: str = "gray", matcher: str = "lightglue") -> Path:
     """Write :func:`official_checkpoint` to ``out`` (a ForestGlue checkpoint file); returns ``out``."""
-    return _write(official_checkpoint(weights_dir, input_mode, matcher), out)
+    return write_forestglue_checkpoint(official_checkpoint(weights_dir, input_mode, matcher), out)
 
 
 def build_forestglue_models(
@@ -410,7 +222,7 @@ class ForestGlue(Baseline):
     weights = tuple(catalog_spec(f) for f in BASELINES["forestglue"].weights)
     default_conf = {
         "checkpoint": None,  # ForestGlue checkpoint (.pth); required unless from_official
-        "from_official": False,  # build from superpoint_v1.pth + superpoint_lightglue.pth|superglue_outdoor.pth
+        "from_official": False,  # superpoint_v1.pth + superpoint_lightglue.pth or superglue_outdoor.pth
         "input_mode": None,  # gray|rgb|rgbd|stereo; None: the checkpoint's (gray with from_official)
         "matcher": None,  # lightglue|superglue; None: the checkpoint's (lightglue with from_official)
         "max_keypoints": 512,  # the paper evaluates ForestGlue with the top 512 SuperPoint keypoints

@@ -13,9 +13,8 @@ from forestbench.baselines.forestglue import (
     build_forestglue_models,
     build_matcher,
     convert_official,
-    load_forestglue_checkpoint,
-    save_forestglue_checkpoint,
 )
+from forestbench.baselines.forestglue_checkpoint import load_forestglue_checkpoint, save_forestglue_checkpoint
 from forestbench.baselines.lightglue import save_random_weights, v01_to_kornia
 from forestbench.baselines.superglue import SuperGlue
 from forestbench.baselines.superpoint import SuperPoint

@@ -23,11 +23,11 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint as recompute
 
 from forestbench.baselines import lightglue as lightglue_home
+from forestbench.baselines.forestglue_checkpoint import load_forestglue_checkpoint
 from forestbench.baselines.superglue import SUPERGLUE_WEIGHTS, build_superglue
 from forestbench.baselines.weights import find_weight, load_state_dict_strict, safe_torch_load
 from forestbench.core.errors import ConfigError, WeightsError
 
-from .. import checkpoint
 from .extractor import FrozenExtractor
 
 logger = logging.getLogger(__name__)
@@ -282,7 +282,7 @@ def init_matcher(model, conf: dict, weights_dir) -> str:
         return f"official:{path.name}"
     # checkpoint (also the second stage of scratch)
     path = Path(t["init_checkpoint"])
-    ck = checkpoint.load(path, "forestglue")
+    ck = load_forestglue_checkpoint(path)
     if ck["matcher"]["type"] != t["matcher"]:
         raise ConfigError(
             f"{path}: checkpoint matcher is {ck['matcher']['type']!r} but train.matcher is {t['matcher']!r}"

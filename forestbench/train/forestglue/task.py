@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from forestbench.baselines.forestglue import save_forestglue_checkpoint
+from forestbench.baselines.forestglue_checkpoint import save_forestglue_checkpoint
 from forestbench.core.conventions import IGNORED
 from forestbench.core.errors import CacheExistsError, ConfigError
 from forestbench.metrics.estimation import estimate_relative_pose
