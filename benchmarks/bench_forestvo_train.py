@@ -32,7 +32,7 @@ def main(argv=None) -> int:
 
     over = {"train": {"progress": False}}
     if args.steps:
-        over["train"].update(steps=args.steps, val_every=args.steps)
+        over["train"].update(steps=args.steps, eval_every=args.steps)
     conf = load_config(args.config, over)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.out) if args.out else Path(tmp) / "run"

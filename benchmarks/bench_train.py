@@ -5,7 +5,7 @@
 2. trains configs/train/forestglue_accept.toml (3-layer 64-dim LightGlue, residual-identity
    start, frozen real ALIKED-t16 features) on a few hundred hard homography pairs (difficulty
    1.0, rotations up to 45 deg) for ``--minutes`` after feature extraction;
-3. evaluates best.pt with forestbench.train.forestglue.heldout on three held-out splits of the other
+3. evaluates best.pt with forestbench.run.heldout on three held-out splits of the other
    forest: two independent hard draws (draw A from P000, draw B from P001, different homography
    seeds) and the saturated easy split (difficulty 0.5, 10 deg, both trajectories), against
    MNN by similarity, MNN by Lowe's ratio and the untrained matcher (step 0), on the same keypoints.
@@ -60,15 +60,16 @@ def evaluate_splits(checkpoint, conf: dict, work: Path, n_pairs: int):
     import pandas as pd
 
     from forestbench.loaders.homography import split_sequences
-    from forestbench.train.forestglue import heldout as ev
+    from forestbench.run import heldout as ev
     from forestbench.train.forestglue.extractor import FrozenExtractor
 
     extractor = FrozenExtractor(conf["extractor"], weights_dir=conf["train"]["weights_dir"] or None)
     trained, train_conf = ev.load_trained(checkpoint)
     untrained = ev.step0_model(train_conf)
+    e = ev.evaluation_conf(conf)
     tables = []
     for name, seqs, seed, difficulty, angle in SPLITS:
-        hconf = copy.deepcopy(conf["evaluation"]["homography"])
+        hconf = copy.deepcopy(e["homography"])
         hconf.update(difficulty=difficulty, max_angle_deg=angle)
         images = split_sequences(work / "test_frames", seqs, key="split", need_rest=False)[1]
         data, frames = ev.heldout_data(
@@ -82,16 +83,14 @@ def evaluate_splits(checkpoint, conf: dict, work: Path, n_pairs: int):
         )
         items = [data.get(i) for i in range(len(data))]
         data.cache.close()
-        matches = ev.run_methods(trained, untrained, items, train_conf, ev.metric_conf(conf["evaluation"]))
-        tables.append(
-            ev.evaluate_matches(matches, items, frames, ev.metric_conf(conf["evaluation"]), split=name)
-        )
+        matches = ev.run_methods(trained, untrained, items, train_conf, e)
+        tables.append(ev.evaluate_matches(matches, items, frames, e, split=name))
     return pd.concat(tables, ignore_index=True)
 
 
 def gains(table) -> dict:
     """The final line's numbers and the pass checks from an evaluation table over SPLITS."""
-    from forestbench.train.forestglue.heldout import CONTROLS, metric
+    from forestbench.run.heldout import CONTROLS, metric
 
     def best_control(split):
         return max(metric(table, c, "ap", split) for c in CONTROLS)
@@ -118,7 +117,7 @@ def gains(table) -> dict:
 
 
 def print_summary(table) -> None:
-    from forestbench.train.forestglue.heldout import summary_lines
+    from forestbench.run.heldout import summary_lines
 
     for line in summary_lines(table):
         print(line, file=sys.stderr)
@@ -190,9 +189,9 @@ def main(argv=None) -> int:
     import torch
 
     from forestbench.core.registry import merge_config, parse_set_args
+    from forestbench.run.heldout import table_path, write_table
     from forestbench.train import checkpoint, loop
     from forestbench.train.forestglue.config import RESUMABLE, load_config
-    from forestbench.train.forestglue.heldout import table_path, write_table
     from forestbench.train.forestglue.task import train
 
     torch.set_num_threads(args.threads)

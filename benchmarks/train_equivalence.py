@@ -4,7 +4,8 @@
     python benchmarks/train_equivalence.py check --work runs/equivalence    # reruns, compares, prints PASS/FAIL
 
 Both trainers run 20 optimiser steps on tiny configs (ForestGlue: random SuperPoint features on
-synthetic frames, 4 steps per epoch; ForestVO: synthetic correspondences), three ways each:
+synthetic frames, 4 steps per epoch; ForestVO: synthetic correspondences, validated every 5 steps),
+three ways each:
 
 * ``single``: one process, 20 steps straight;
 * ``resumed``: one process, 8 (ForestGlue) / 10 (ForestVO) steps, then ``--resume`` to 20;
@@ -66,7 +67,7 @@ def _fg_sets(frames: Path, epochs: int) -> list[str]:
 def _vo_sets(steps: int) -> list[str]:
     return [
         "train.batch_size=8",
-        "train.val_every=5",
+        "train.eval_every=5",
         "train.progress=false",
         "train.num_threads=1",
         "data.synthetic.n_train=64",
@@ -195,8 +196,8 @@ def losses(work: Path, frames: Path) -> dict:
 def heldout_table(work: Path, frames: Path, checkpoint: Path):
     """The held-out evaluation table of ``checkpoint`` on the config of the single ForestGlue run."""
     from forestbench.core.registry import parse_set_args
+    from forestbench.run.heldout import evaluate_from_config
     from forestbench.train.forestglue.config import load_config
-    from forestbench.train.forestglue.heldout import evaluate_from_config
 
     conf = load_config(
         REPO / "configs" / "train" / "forestglue_tiny.toml", parse_set_args(_fg_sets(frames, 1))

@@ -18,9 +18,9 @@ from test_imports import REPO, project_modules
 #: (not an output write: the broken file is kept for inspection under a new name).
 RENAMES_OK = {("forestbench/core/cache.py", "atomic_path"), ("forestbench/run/predictions.py", "open_cache")}
 
-#: forestbench/train/ in statement lines: 1,933 when this was written (3,160 physical lines before
-#: ruff format); the budget leaves room for small fixes, not for a second loop.
-TRAIN_STATEMENTS_MAX = 1990
+#: forestbench/train/ in statement lines: 1,721 when this was written (the held-out and refinement
+#: evaluations had moved to forestbench/run/); the budget leaves room for small fixes, not for a second loop.
+TRAIN_STATEMENTS_MAX = 1800
 FUNCTION_STATEMENTS_MAX = 40
 
 

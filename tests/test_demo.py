@@ -142,7 +142,7 @@ def test_demo_trains_a_missing_forestvo_checkpoint_once(tmp_path, capsys):
     (tmp_path / "tiny.toml").write_text(
         "[model]\nd_model = 16\nnum_heads = 2\nnum_layers = 1\nff_dim = 32\ndropout = 0.0\n"
         "[data]\nmax_matches = 32\n[data.synthetic]\nn_train = 64\nn_val = 16\nmin_points = 24\nmax_points = 48\n"
-        "[train]\nsteps = 4\nbatch_size = 8\nval_every = 2\nnum_threads = 1\n"
+        "[train]\nsteps = 4\nbatch_size = 8\neval_every = 2\nnum_threads = 1\n"
     )
     (tmp_path / "broken.toml").write_text("[train]\nno_such_key = 1\n")
     matrix = tmp_path / "vo.toml"

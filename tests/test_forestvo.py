@@ -129,7 +129,7 @@ def _tiny_conf(steps, **train):
             "train": {
                 "steps": steps,
                 "batch_size": 16,
-                "val_every": 10,
+                "eval_every": 10,
                 "progress": False,
                 "lr": 3e-3,
                 **train,
@@ -170,7 +170,8 @@ def test_tiny_training_reduces_validation_loss(tmp_path):
         and ck["train"]["config"]["train"]["steps"] == 40
     )
     state = torch.load(tmp_path / "run" / "resume.pt", weights_only=True)
-    assert state["format"] == "forestbench_resume" and "optimizer" in state and "sampler" in state["task"]
+    assert state["format"] == "forestbench_resume" and "optimizer" in state and "lr_schedule" in state
+    assert state["rng"]["task"] is not None  # the batch generator's state
 
 
 def test_resume_gives_identical_continuation(tmp_path):
@@ -188,12 +189,12 @@ def test_resume_gives_identical_continuation(tmp_path):
 
 def test_existing_run_needs_resume_and_same_config(tmp_path):
     torch.set_num_threads(1)
-    vo_task.train(_tiny_conf(2, val_every=2), tmp_path / "r")
+    vo_task.train(_tiny_conf(2, eval_every=2), tmp_path / "r")
     with pytest.raises(CacheExistsError, match="--resume"):
-        vo_task.train(_tiny_conf(2, val_every=2), tmp_path / "r")
+        vo_task.train(_tiny_conf(2, eval_every=2), tmp_path / "r")
     with pytest.raises(ConfigError, match=r"another config \(changed: train.lr\)"):
-        vo_task.train(_tiny_conf(4, val_every=2, lr=1e-2), tmp_path / "r", resume=True)
-    again = vo_task.train(_tiny_conf(2, val_every=2, lr=1e-2), tmp_path / "r", overwrite=True)  # replaced
+        vo_task.train(_tiny_conf(4, eval_every=2, lr=1e-2), tmp_path / "r", resume=True)
+    again = vo_task.train(_tiny_conf(2, eval_every=2, lr=1e-2), tmp_path / "r", overwrite=True)  # replaced
     assert again["metrics"]["step"].tolist() == [2]
     assert torch.load(tmp_path / "r" / "last.pt", weights_only=True)["train"]["config"]["train"]["lr"] == 1e-2
 
@@ -225,6 +226,8 @@ def test_config_files_load_and_reject_unknown_keys(tmp_path):
         vo_config.load_config(old)
     with pytest.raises(ConfigError, match="train.ckpt_every' was removed"):
         vo_config.load_config(None, {"train": {"ckpt_every": 5}})
+    with pytest.raises(ConfigError, match="train.val_every' was renamed train.eval_every"):
+        vo_config.load_config(None, {"train": {"val_every": 5}})
 
 
 def test_coord_norms_keep_the_parameter_count_and_are_linear():

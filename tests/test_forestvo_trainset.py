@@ -106,7 +106,7 @@ max_keypoints = 128
 [train]
 steps = 3
 batch_size = 4
-val_every = 3
+eval_every = 3
 progress = false
 """)
     rc = main(

@@ -349,7 +349,7 @@ LAYERS: dict[str, set[str]] = {
     },
 }
 #: Edges of today's code that the layering forbids and that are being removed (#34). Must end empty.
-BEING_REMOVED: set[tuple[str, str]] = {("leaderboard", "baselines"), ("train", "run")}
+BEING_REMOVED: set[tuple[str, str]] = {("leaderboard", "baselines")}
 
 
 def package_of(module: str) -> str:

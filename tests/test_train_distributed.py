@@ -99,7 +99,7 @@ def test_device_per_process():
 # -- ForestVO -------------------------------------------------------------------------------------
 VO_SETS = [
     "train.batch_size=8",
-    "train.val_every=1",
+    "train.eval_every=1",
     "train.progress=false",
     "train.num_threads=1",
     "data.synthetic.n_train=64",

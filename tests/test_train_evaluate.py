@@ -1,4 +1,4 @@
-"""forestbench.train.forestglue.heldout: every metric against hand-computed values, the controls, the bootstrap
+"""forestbench.run.heldout: every metric against hand-computed values, the controls, the bootstrap
 over source frames, and `forestbench train forestglue --eval` end to end."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forestbench.train.forestglue import heldout as ev
+from forestbench.run import heldout as ev
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -11,7 +11,7 @@ import torch
 
 from forestbench.baselines.weights import safe_torch_load
 from forestbench.core.errors import CacheExistsError, ConfigError
-from forestbench.train.forestglue.config import load_config, lr_at
+from forestbench.train.forestglue.config import epoch_schedule, load_config
 from forestbench.train.forestglue.task import train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -62,9 +62,23 @@ def _tiny(weights_dir, images, **sets) -> dict:
     return load_config(TINY, over)
 
 
-def test_lr_schedule():
-    conf = load_config(TINY, {"train": {"lr": 1.0, "lr_decay_start": 2, "lr_decay_factor": 0.5}})
-    assert [lr_at(conf, e) for e in range(5)] == [1.0, 1.0, 0.5, 0.25, 0.125]
+def test_epoch_recipe_in_steps():
+    """3 steps per epoch: x0.5 per epoch from epoch 2 (steps 6-8: 0.5, 9-11: 0.25), after a 2-step warm-up;
+    the run is epochs x steps per epoch, validated after every epoch."""
+    t = load_config(TINY, {"train": {"lr_decay_start": 2, "lr_decay_factor": 0.5, "warmup_steps": 2}})[
+        "train"
+    ]
+    plan = epoch_schedule({**t, "epochs": 4}, steps_per_epoch=3)
+    assert (plan.steps, plan.eval_every) == (12, 3)
+    want = [0.5, 1, 1, 1, 1, 1, 0.5, 0.5, 0.5, 0.25, 0.25, 0.25]
+    assert [plan.lr_factor(s) for s in range(12)] == want
+    with pytest.raises(ConfigError, match="no step"):
+        epoch_schedule(t, steps_per_epoch=0)
+    assert (
+        epoch_schedule({**t, "epochs": 0}, steps_per_epoch=0).steps == 0
+    )  # fills the caches, trains nothing
+    with pytest.raises(ConfigError, match="counted in epochs"):
+        load_config(TINY, {"train": {"steps": 100}})
 
 
 def test_unknown_config_key_is_refused():

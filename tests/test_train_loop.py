@@ -1,4 +1,5 @@
-"""forestbench.train.loop.fit on a toy task (a linear regression): files, best/last, resume, the time limit."""
+"""forestbench.train.loop.fit on a toy task (a linear regression): files, best/last, resume, the time limit,
+the learning-rate schedule."""
 
 from __future__ import annotations
 
@@ -13,17 +14,13 @@ from forestbench.train import checkpoint, config, loop
 
 
 class Line(loop.Task):
-    """y = 3 x + 1 from 4 fixed batches per epoch; ``prepare_s`` / ``step_s`` sleep to test the clock."""
+    """y = 3 x + 1 from 4 fixed batches, drawn in turn; ``prepare_s`` / ``step_s`` sleep to test the clock."""
 
     name = "line"
-    resumable = ("train.epochs",)
 
     def __init__(self, conf, *, prepare_s=0.0, step_s=0.0, val=None):
         super().__init__(conf)
         self.prepare_s, self.step_s, self.val = prepare_s, step_s, val
-
-    def n_epochs(self):
-        return int(self.conf["train"]["epochs"])
 
     def build(self, dist):
         torch.manual_seed(int(self.conf["train"]["seed"]))
@@ -34,10 +31,11 @@ class Line(loop.Task):
         g = torch.Generator().manual_seed(0)
         self.x = torch.rand(4, 8, 1, generator=g)
 
-    def batches(self, epoch):
-        for x in self.x:
+    def batches(self, step):
+        while True:
             time.sleep(self.step_s)
-            yield x
+            yield self.x[step % 4]
+            step += 1
 
     def loss(self, model, x):
         return {"total": ((model(x) - (3 * x + 1)) ** 2).mean()}
@@ -53,9 +51,9 @@ class Line(loop.Task):
 
 def _conf(**train):
     return config.load(
-        {"train": {**loop.default_conf, "epochs": 3}},
+        {"train": {**loop.default_conf, **loop.steps_conf}},
         None,
-        {"train": {"progress": False, "lr": 0.1, **train}},
+        {"train": {"progress": False, "lr": 0.1, "steps": 12, "eval_every": 4, **train}},
     )
 
 
@@ -72,43 +70,85 @@ def test_fit_writes_the_files_and_keeps_the_best(tmp_path):
     ):
         assert (tmp_path / "run" / name).is_file(), name
     m = res["metrics"]
-    assert m["epoch"].tolist() == [0, 1, 2] and m["step"].tolist() == [4, 8, 12]
+    assert m["step"].tolist() == [4, 8, 12]
     assert m["train_total"].iloc[-1] < m["train_total"].iloc[0]
     assert res["best_value"] == 1.0
-    assert (
-        safe_torch_load(tmp_path / "run" / "best.pt")["train"]["epoch"] == 1
-    )  # the best epoch, not the last
-    assert safe_torch_load(tmp_path / "run" / "last.pt")["train"]["epoch"] == 2
+    assert safe_torch_load(tmp_path / "run" / "best.pt")["train"]["step"] == 8  # the best, not the last
+    assert safe_torch_load(tmp_path / "run" / "last.pt")["train"]["step"] == 12
     assert not [p for p in (tmp_path / "run").iterdir() if ".tmp" in p.name]
 
 
 def test_resume_continues_exactly_and_refuses_another_config(tmp_path):
-    full = loop.fit(Line(_conf(epochs=3)), _conf(epochs=3), tmp_path / "full")
-    loop.fit(Line(_conf(epochs=1)), _conf(epochs=1), tmp_path / "split")
+    """6 steps, stop, resume to 11 == 11 steps in one go (a warm-up and a validation after the odd last
+    step included): the schedule's state is in resume.pt, and an interval ends at a multiple of eval_every."""
+    kw = dict(steps=11, warmup_steps=5)
+    full = loop.fit(Line(_conf(**kw)), _conf(**kw), tmp_path / "full")
+    assert full["metrics"]["step"].tolist() == [4, 8, 11]
+    loop.fit(Line(_conf(**{**kw, "steps": 6})), _conf(**{**kw, "steps": 6}), tmp_path / "split")
     with pytest.raises(CacheExistsError, match="--resume"):
-        loop.fit(Line(_conf(epochs=3)), _conf(epochs=3), tmp_path / "split")
+        loop.fit(Line(_conf(**kw)), _conf(**kw), tmp_path / "split")
     with pytest.raises(ConfigError, match=r"changed: train.lr"):
-        loop.fit(Line(_conf(epochs=3, lr=0.2)), _conf(epochs=3, lr=0.2), tmp_path / "split", resume=True)
+        loop.fit(Line(_conf(**kw, lr=0.2)), _conf(**kw, lr=0.2), tmp_path / "split", resume=True)
     with pytest.raises(ConfigError, match="give one of them"):
         loop.fit(Line(_conf()), _conf(), tmp_path / "split", resume=True, overwrite=True)
-    resumed = loop.fit(Line(_conf(epochs=3)), _conf(epochs=3), tmp_path / "split", resume=True)
-    cols = ["epoch", "step", "train_total", "val_loss"]
-    assert resumed["metrics"][cols].equals(full["metrics"][cols])
+    resumed = loop.fit(Line(_conf(**kw)), _conf(**kw), tmp_path / "split", resume=True)
+    assert resumed["metrics"]["step"].tolist() == [4, 6, 8, 11]
+    # the same validations (train means differ only over the interval the stop cut: 4-6 and 6-8)
+    cols = ["step", "lr", "val_loss"]
+    same = resumed["metrics"].iloc[[0, 2, 3]].reset_index(drop=True)
+    assert same[cols].equals(full["metrics"][cols])
+    assert same["train_total"].iloc[-1] == full["metrics"]["train_total"].iloc[-1]
     a, b = (safe_torch_load(tmp_path / d / "last.pt")["model"] for d in ("full", "split"))
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_time_limit_counts_training_only(tmp_path):
     """A slow data preparation (feature extraction) does not count: with 2 s of preparation and a
-    1.5 s limit every epoch still trains; a slow epoch stops the run after the epoch that crosses it."""
-    conf = _conf(epochs=3, time_limit_s=1.5)
+    1.5 s limit every step still trains; slow steps stop the run after the validation that crosses it."""
+    conf = _conf(time_limit_s=1.5)
     res = loop.fit(Line(conf, prepare_s=2.0), conf, tmp_path / "slow_prepare")
-    assert res["metrics"]["epoch"].tolist() == [0, 1, 2]
+    assert res["metrics"]["step"].tolist() == [4, 8, 12]
     assert res["metrics"]["time_s"].iloc[-1] < 2.0  # the training clock, without the preparation
-    conf = _conf(epochs=3, time_limit_s=0.3)
-    res = loop.fit(Line(conf, step_s=0.1), conf, tmp_path / "slow_steps")  # 0.4 s per epoch
-    assert res["metrics"]["epoch"].tolist() == [0]
+    conf = _conf(time_limit_s=0.3)
+    res = loop.fit(Line(conf, step_s=0.1), conf, tmp_path / "slow_steps")  # 0.4 s per interval
+    assert res["metrics"]["step"].tolist() == [4]
     assert res["metrics"]["time_s"].iloc[0] >= 0.4
+
+
+def test_every_step_trains_at_its_scheduled_lr(tmp_path, monkeypatch):
+    """The optimiser's lr at each step is train.lr x the schedule's factor of that step (torch's LambdaLR),
+    seen by the task as each batch is drawn."""
+    seen = []
+
+    class Recording(Line):
+        def batches(self, step):
+            for x in super().batches(step):  # drawn just before its step
+                seen.append(self.opt.param_groups[0]["lr"])
+                yield x
+
+    task = Recording(_conf(steps=7, warmup_steps=4, lr=0.1))
+    real_adam = torch.optim.Adam
+
+    def adam(params, **kw):
+        task.opt = real_adam(params, **kw)
+        return task.opt
+
+    monkeypatch.setattr(torch.optim, "Adam", adam)  # the loop's optimiser, seen by the task
+    res = loop.fit(task, task.conf, tmp_path / "run")
+    assert seen == pytest.approx([0.025, 0.05, 0.075, 0.1, 0.1, 0.1, 0.1])
+    assert res["metrics"]["lr"].tolist() == pytest.approx([0.1, 0.1])  # the lr of each interval's last step
+    assert [loop.warmup(0)(s) for s in range(3)] == [1.0, 1.0, 1.0]
+    with pytest.raises(ConfigError, match="eval_every >= 1"):
+        loop.step_schedule(_conf(eval_every=0)["train"])
+
+
+def test_an_old_resume_file_is_refused_with_the_way_out(tmp_path):
+    loop.fit(Line(_conf(steps=4)), _conf(steps=4), tmp_path / "run")
+    st = safe_torch_load(tmp_path / "run" / "resume.pt")
+    del st["version"]
+    checkpoint.save(tmp_path / "run" / "resume.pt", st)
+    with pytest.raises(ConfigError, match="--overwrite"):
+        loop.fit(Line(_conf(steps=8)), _conf(steps=8), tmp_path / "run", resume=True)
 
 
 def test_atomic_path_writes_files_and_folders_whole(tmp_path):

@@ -1,7 +1,7 @@
 """Refining the official ALIKED LightGlue on forest pose pairs (forestbench/train/forestglue/refine.py,
-pose_pairs.py, refine_eval.py). Tiny data: one synthetic trajectory of 4 frames at 160x120, 64 keypoints; the matcher file
-is random weights in the official layout (aliked_lightglue.pth is not obtainable in CI), ALIKED-n16 the
-bundled real one."""
+pose_pairs.py, forestbench/run/refine_eval.py). Tiny data: one synthetic trajectory of 4 frames at
+160x120, 64 keypoints; the matcher file is random weights in the official layout (aliked_lightglue.pth
+is not obtainable in CI), ALIKED-n16 the bundled real one."""
 
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def pairset(tmp_path_factory):
     return build_tartanair_pairset(root / "frames", root / "train.h5", max_gap=2, progress=False)
 
 
-def _conf(weights, pairset, **refine):
+def _conf(weights, pairset, steps=4, eval_every=2, warmup_steps=2, **refine):
     from forestbench.train.forestglue import refine as rf
 
     over = {
@@ -56,6 +56,9 @@ def _conf(weights, pairset, **refine):
             "batch_size": 2,
             "lr": 1e-4,
             "num_threads": 1,
+            "steps": steps,
+            "eval_every": eval_every,
+            "warmup_steps": warmup_steps,
         },
         "data": {
             "pairset": str(pairset),
@@ -65,9 +68,6 @@ def _conf(weights, pairset, **refine):
         },
         "extractor": {"max_keypoints": KPTS},
         "refine": {
-            "steps": 4,
-            "val_every": 2,
-            "warmup_steps": 2,
             "train_layers": 2,
             "n_homography": 2,
             **refine,
@@ -98,7 +98,7 @@ def test_resume_is_bit_identical(weights, pairset, tmp_path):
     assert _steps(first) == 2
     # the warm-up is applied per step: step 1 of a 2-step warm-up runs at the full lr (epoch-level: lr / 2)
     opt = safe_torch_load(tmp_path / "split" / "resume.pt")["optimizer"]
-    assert opt["param_groups"][0]["lr"] == pytest.approx(rf.lr_at_step(conf, 1)) == 1e-4
+    assert opt["param_groups"][0]["lr"] == pytest.approx(1e-4)
     with pytest.raises(CacheExistsError, match="--resume"):
         rf.train(conf, tmp_path / "split")
     resumed = rf.train(conf, tmp_path / "split", resume=True)
@@ -124,7 +124,8 @@ def test_resume_is_bit_identical(weights, pairset, tmp_path):
 
 
 def test_frozen_layers_keep_the_official_weights(weights, pairset, tmp_path):
-    """train_layers = 2 of 9: the first 7 layers (and input projection, encoding) are bit-identical after training."""
+    """train_layers = 2 of 9: the first 7 layers (and input projection, encoding) are bit-identical after
+    training."""
     from forestbench.baselines.lightglue import v01_to_kornia
     from forestbench.baselines.weights import safe_torch_load
     from forestbench.train.forestglue import refine as rf
@@ -165,7 +166,7 @@ def test_time_limit_counts_training_only(weights, pairset, tmp_path, monkeypatch
         return real_call(self, view)
 
     monkeypatch.setattr(extractor.FrozenExtractor, "__call__", slow_call)
-    conf = _conf(weights, pairset, steps=2, val_every=1, train_layers=1)
+    conf = _conf(weights, pairset, steps=2, eval_every=1, train_layers=1)
     t0 = time.perf_counter()
     res = rf.train(conf, tmp_path / "run")
     wall = time.perf_counter() - t0
@@ -177,7 +178,7 @@ def test_time_limit_counts_training_only(weights, pairset, tmp_path, monkeypatch
 def test_time_limit_stops_training(weights, pairset, tmp_path):
     from forestbench.train.forestglue import refine as rf
 
-    conf = _conf(weights, pairset, steps=50, val_every=1, train_layers=1)
+    conf = _conf(weights, pairset, steps=50, eval_every=1, train_layers=1)
     conf["train"]["time_limit_s"] = 1e-6
     res = rf.train(conf, tmp_path / "run")
     assert _steps(res) == 1 and (tmp_path / "run" / "last.pt").exists()
@@ -202,8 +203,8 @@ def test_config_errors(weights, pairset, tmp_path):
 def test_lr0_refinement_reproduces_the_official_per_pair_table(weights, pairset, tmp_path, monkeypatch):
     """A refinement with lr 0, benchmarked as the forestglue baseline, gives exactly aliked-lightglue's
     per-pair table (same machine, same process): the pipeline adds nothing of its own."""
+    from forestbench.run import refine_eval as ev
     from forestbench.train.forestglue import refine as rf
-    from forestbench.train.forestglue import refine_eval as ev
 
     monkeypatch.setenv("FORESTBENCH_WEIGHTS", str(weights))
     conf = _conf(weights, pairset, steps=2)
@@ -246,28 +247,32 @@ def test_pose_pairs_refuse_shared_forests():
         pose_pairs.render("/nonexistent", pose_pairs.load_conf({"presets": ["medium"]}), "train")
 
 
-def test_lr_warmup():
+def test_lr_warmup_and_moved_keys(weights, pairset):
+    from forestbench.train import loop
     from forestbench.train.forestglue import refine as rf
 
-    conf = {"train": {"lr": 1e-4}, "refine": {"warmup_steps": 4}}
-    assert [rf.lr_at_step(conf, s) for s in range(6)] == pytest.approx(
+    plan = loop.step_schedule(_conf(weights, pairset, warmup_steps=4)["train"])
+    assert [1e-4 * plan.lr_factor(s) for s in range(6)] == pytest.approx(
         [2.5e-5, 5e-5, 7.5e-5, 1e-4, 1e-4, 1e-4]
     )
-    conf["refine"]["warmup_steps"] = 0
-    assert rf.lr_at_step(conf, 0) == 1e-4
+    assert loop.step_schedule(_conf(weights, pairset, warmup_steps=0)["train"]).lr_factor(0) == 1.0
+    with pytest.raises(ConfigError, match=r"key 'refine.steps' moved to \[train\] steps"):
+        rf.load_config(CONFIG, {"refine": {"steps": 4}})
+    with pytest.raises(ConfigError, match="'train.epochs' is not a refinement key"):
+        rf.load_config(CONFIG, {"train": {"epochs": 3}})
 
 
 def _per_pair(values: dict, groups, errors=None):
     n = len(groups)
     df = pd.DataFrame({"pair_idx": np.arange(n), "group": groups})
-    for name, col, _ in __import__("forestbench.train.forestglue.refine_eval", fromlist=["METRICS"]).METRICS:
+    for name, col, _ in __import__("forestbench.run.refine_eval", fromlist=["METRICS"]).METRICS:
         df[col] = values.get(col, np.zeros(n))
     return df
 
 
 def test_paired_table_against_hand_values():
     """Differences of means / AUCs computed by hand; identical runs tie with interval [0, 0]."""
-    from forestbench.train.forestglue import refine_eval as ev
+    from forestbench.run import refine_eval as ev
 
     g = np.array(["synth_s1/Easy/P000"] * 10 + ["synth_s1/Hard/P000"] * 10)
     err_a = np.r_[np.full(10, 1.0), np.full(10, 4.0)]
@@ -294,7 +299,7 @@ def test_paired_table_against_hand_values():
 
 
 def test_verdict_rule():
-    from forestbench.train.forestglue import refine_eval as ev
+    from forestbench.run import refine_eval as ev
 
     def table(prec, prec_low, inl, auc2048_high):
         rows = []
@@ -339,7 +344,7 @@ def test_verdict_rule():
 
 
 def test_cli_routes_to_the_refinement(tmp_path, capsys):
-    """`forestbench train forestglue-refine` loads the refinement config (its [refine] checks run) and trains."""
+    """`forestbench train forestglue-refine` loads the refinement config (its [refine] checks run), trains."""
     from forestbench.cli import main as cli
 
     rc = cli(

@@ -224,7 +224,7 @@ def tiny_checkpoint(tmp_path_factory):
                 "positional_encoding": False,
             },
             "data": {"max_matches": 64, "synthetic": {"n_train": 128, "n_val": 32, "max_points": 96}},
-            "train": {"steps": 10, "batch_size": 16, "val_every": 10, "progress": False},
+            "train": {"steps": 10, "batch_size": 16, "eval_every": 10, "progress": False},
         },
     )
     out = tmp_path_factory.mktemp("ck")

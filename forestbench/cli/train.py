@@ -1,4 +1,4 @@
-"""`forestbench train forestvo|forestglue|forestglue-refine`: load the config, join torchrun's group, train, report.
+"""`forestbench train forestvo|forestglue|forestglue-refine`: load the config, join torchrun, train, report.
 
 The trainers (``forestbench.train.<model>.task.train``) take a config dict and keyword arguments;
 this module maps the command line onto them and imports them only when a command runs.
@@ -80,12 +80,15 @@ def register(sub) -> None:
 
 
 def _run(args) -> int:
-    # deferred: torch and the trainers load only when `forestbench train` runs (`forestbench --help` stays fast)
+    # deferred: torch and the trainers load only when `forestbench train` runs (`--help` stays fast)
+    from forestbench.run import heldout
     from forestbench.train import ddp
 
     config_module, task_module = TRAINERS[args.model]
     config = importlib.import_module(f"forestbench.train.{config_module}")
     conf = config.load_config(args.config, parse_set_args(args.set))
+    if args.model == "forestglue":  # the [evaluation] table is checked (and completed) before training
+        conf["evaluation"] = heldout.evaluation_conf(conf)
     if args.device:
         conf["train"]["device"] = args.device
     if getattr(args, "init", None):  # argparse offers only valid values of train.init
@@ -107,14 +110,14 @@ def _run(args) -> int:
 
 
 def _report(res: dict, conf: dict) -> None:
-    if not res["last"].exists():  # no epoch trained (e.g. train.epochs = 0): data caches are filled
-        print(f"no epoch trained, no checkpoint written (out: {res['out']}); data caches are filled")
+    if not res["last"].exists():  # no step trained (e.g. train.epochs = 0): data caches are filled
+        print(f"no step trained, no checkpoint written (out: {res['out']}); data caches are filled")
         return
     last = res["metrics"].iloc[-1].to_dict() if len(res["metrics"]) else {}
     print(f"best checkpoint: {res['best']} ({conf['train']['best_metric']}={res['best_value']})")
     print(
-        f"last checkpoint: {res['last']} (epoch {int(last.get('epoch', -1))}, step {int(last.get('step', 0))}"
-        f", {last.get('time_s', float('nan')):.1f} s of training)"
+        f"last checkpoint: {res['last']} (step {int(last.get('step', 0))}, "
+        f"{last.get('time_s', float('nan')):.1f} s of training)"
     )
     vals = [
         f"{k}={v:.4g}"
@@ -127,10 +130,10 @@ def _report(res: dict, conf: dict) -> None:
 
 def _evaluate(conf: dict, checkpoint) -> int:
     # deferred: the held-out evaluation loads torch, kornia and cv2; only `train forestglue --eval` needs them
-    from forestbench.train.forestglue.heldout import evaluate_from_config, summary_lines
+    from forestbench.run import heldout
 
-    table, path = evaluate_from_config(conf, checkpoint, device=str(conf["train"]["device"]))
-    for line in summary_lines(table):
+    table, path = heldout.evaluate_from_config(conf, checkpoint, device=str(conf["train"]["device"]))
+    for line in heldout.summary_lines(table):
         print(line)
     print(f"evaluation table: {path}")
     return 0

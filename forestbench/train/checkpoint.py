@@ -4,10 +4,11 @@ Every file is written through :func:`forestbench.core.cache.atomic_path` and hol
 tensors only (``weights_only=True``-loadable), with a ``format`` tag:
 
 * exports (``last.pt`` / ``best.pt``): ``format`` = the trainer (``"forestglue"``, ``"forestvo"``),
-  the model's weights and conf and a ``train`` dict (run name, config, run identity, epoch, step,
+  the model's weights and conf and a ``train`` dict (run name, config, run identity, step,
   metrics, processes), as the task writes them (:meth:`forestbench.train.loop.Task.export`);
-* ``resume.pt``: ``format`` = ``"forestbench_resume"``, the run identity, the loop's progress,
-  the model, optimiser and grad-scaler state, the task's sampler state and torch's RNG state.
+* ``resume.pt``: ``format`` = ``"forestbench_resume"``, ``version``, the run identity, the loop's
+  progress, the model, optimiser, learning-rate schedule and grad-scaler state, and the RNG state
+  (torch's, and the task's own batch generator if it has one).
 
 The run identity is the hash of the config without the keys that may change on ``--resume``
 (:data:`forestbench.train.loop.RESUMABLE` and the task's own); a resume with another config is
@@ -28,6 +29,8 @@ from forestbench.core.cache import atomic_path, canonical_json, config_hash
 from forestbench.core.errors import ConfigError, InputError
 
 RESUME_FORMAT = "forestbench_resume"
+#: Version 2: runs counted in optimiser steps, with the learning-rate schedule's state.
+RESUME_VERSION = 2
 
 
 def save(path: str | Path, payload: dict) -> None:
@@ -79,22 +82,25 @@ def differing_keys(a: dict, b: dict) -> list[str]:
     return sorted(k for k in set(fa) | set(fb) if canonical_json(fa.get(k)) != canonical_json(fb.get(k)))
 
 
-def save_resume(path: Path, identity: dict, model, opt, scaler, task, progress: dict) -> None:
-    """resume.pt: everything --resume needs to continue exactly where the run stopped."""
-    rng = {"torch": torch.get_rng_state()}
+def save_resume(path: Path, identity: dict, progress: dict, *, model, opt, lr_schedule, scaler, rng) -> None:
+    """resume.pt: everything --resume needs to continue exactly where the run stopped.
+
+    ``rng``: the task's own batch generator (a ``torch.Generator``) or None."""
+    rngs = {"torch": torch.get_rng_state(), "task": None if rng is None else rng.get_state()}
     if torch.cuda.is_available():
-        rng["cuda"] = torch.cuda.get_rng_state_all()
+        rngs["cuda"] = torch.cuda.get_rng_state_all()
     save(
         path,
         {
             "format": RESUME_FORMAT,
+            "version": RESUME_VERSION,
             "identity": identity,
             "progress": copy.deepcopy(progress),
             "model": model.state_dict(),
             "optimizer": opt.state_dict(),
+            "lr_schedule": lr_schedule.state_dict(),
             "scaler": scaler.state_dict(),
-            "task": task.state_dict(),
-            "rng": rng,
+            "rng": rngs,
         },
     )
 
@@ -102,6 +108,11 @@ def save_resume(path: Path, identity: dict, model, opt, scaler, task, progress: 
 def read_resume(path: Path, identity: dict, device: str) -> dict:
     """resume.pt, checked against this run's identity (ConfigError naming the changed keys)."""
     st = load(path, RESUME_FORMAT, device)
+    if st.get("version") != RESUME_VERSION:
+        raise ConfigError(
+            f"{path}: resume.pt version {st.get('version')!r}, this forestbench reads version "
+            f"{RESUME_VERSION} (runs counted in steps); pass --overwrite to start the run afresh"
+        )
     if st["identity"]["hash"] != identity["hash"]:
         keys = differing_keys(st["identity"]["config"], identity["config"])
         raise ConfigError(
@@ -111,12 +122,14 @@ def read_resume(path: Path, identity: dict, device: str) -> dict:
     return st
 
 
-def restore(st: dict, model, opt, scaler, task) -> dict:
+def restore(st: dict, *, model, opt, lr_schedule, scaler, rng) -> dict:
     """Load a :func:`read_resume` dict into the run's objects; returns the loop's progress."""
     model.load_state_dict(st["model"])
     opt.load_state_dict(st["optimizer"])
+    lr_schedule.load_state_dict(st["lr_schedule"])
     scaler.load_state_dict(st["scaler"])
-    task.load_state_dict(st["task"])
+    if rng is not None:
+        rng.set_state(st["rng"]["task"])
     torch.set_rng_state(st["rng"]["torch"])
     if "cuda" in st["rng"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(st["rng"]["cuda"])

@@ -1,26 +1,34 @@
 """The one training loop of forestbench: :func:`fit` runs a :class:`Task` into an output folder.
 
 The loop owns what every trainer does the same way: the output-folder guard (``--resume`` /
-``--overwrite``), the log, epochs of optimiser steps (Adam, float16 autocast with grad scaling on
-CUDA, gradient clipping), DistributedDataParallel under ``torchrun``, rank-0 validation after each
-epoch, the metrics table, ``last.pt`` / ``best.pt`` (the task's export) and ``resume.pt`` (the
+``--overwrite``), the log, optimiser steps (Adam, float16 autocast with grad scaling on CUDA,
+gradient clipping) under one learning-rate schedule (torch's ``LambdaLR`` over steps),
+DistributedDataParallel under ``torchrun``, rank-0 validation every ``eval_every`` steps and after
+the last, the metrics table, ``last.pt`` / ``best.pt`` (the task's export) and ``resume.pt`` (the
 training state, :mod:`forestbench.train.checkpoint`), the time limit and the stop broadcast.
 
-A task supplies the model and owns its loss (as in glue-factory's trainer):
+A run is counted in optimiser steps: its :class:`Schedule` (length, validation interval, learning
+rate of every step). A run counted in steps takes it from ``train.steps``, ``train.eval_every`` and
+``train.warmup_steps`` (:func:`step_schedule`); a recipe counted in epochs (ForestGlue's) turns its
+epochs into steps from the size of its data.
+
+A task supplies the model and its data and owns its loss (as in glue-factory's trainer):
 
 * ``build(dist)`` -> the module to train, seeded, on its device;
 * ``prepare(out)``: data preparation (feature extraction, a training set), excluded from
   ``train.time_limit_s``;
-* ``batches(epoch)`` -> this process's batches of the epoch (its share of every global batch);
-* ``lr(epoch)``, ``lr_at_step(epoch, step)`` -> the learning rate (per epoch by default; a warm-up
-  varies it per step);
+* ``schedule()`` -> the :class:`Schedule` (after ``prepare``: a recipe in epochs needs the data size);
+* ``batches(step)`` -> this process's batches, one per optimiser step from 0-based step ``step`` on
+  (its share of every global batch); the loop draws as many as it trains;
 * ``loss(model, batch)`` -> {name: scalar tensor}; ``"total"`` is backpropagated;
 * ``validate(model)`` -> {metric: float} (rank 0);
 * ``export(model, path, info)``: the loadable checkpoint (``last.pt`` / ``best.pt``);
 * ``close()``: release what ``prepare`` opened (feature caches); :func:`fit` calls it however it ends.
 
+A task whose batches come from a stateful generator names it ``rng``: ``resume.pt`` keeps its state.
+
 Files in ``out`` (rank 0 writes them): ``config.json``, ``train.log``, ``metrics.csv`` /
-``metrics.parquet`` (one row per epoch), ``last.pt``, ``best.pt``, ``resume.pt``.
+``metrics.parquet`` (one row per validation), ``last.pt``, ``best.pt``, ``resume.pt``.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,19 +58,59 @@ default_conf = {
     "out": "runs/train",  # output folder; --out overrides
     "device": "cpu",  # "cpu" or "cuda[:N]"; --device overrides
     "seed": 0,  # seeds weights, data order and sampling
-    "lr": 1e-3,  # Adam learning rate
+    "lr": 1e-3,  # Adam learning rate: the schedule's base (step s trains at lr x its factor)
+    "warmup_steps": 0,  # linear warm-up: step s (0-based) at lr * min(1, (s + 1) / warmup_steps); 0 = none
     "weight_decay": 0.0,  # Adam weight decay
     "grad_clip": 0.0,  # max gradient norm; 0 disables clipping
     "mixed_precision": False,  # float16 autocast + grad scaling (CUDA only; ignored on CPU)
-    "time_limit_s": 0.0,  # 0: none; else stop after the epoch that crosses this training time
+    "time_limit_s": 0.0,  # 0: none; else stop after the validation at which training time crosses this
     "best_metric": "val_loss",  # metrics column selecting best.pt
     "best_mode": "min",  # "min" or "max" for best_metric
     "num_threads": 0,  # torch CPU threads; 0 leaves torch's default
     "progress": True,  # tqdm progress bars
 }
 
+#: The [train] keys of a run counted in steps (ForestVO, the refinement; ForestGlue counts epochs).
+steps_conf = {
+    "steps": 1000,  # optimiser steps of the run
+    "eval_every": 100,  # validation, metrics row and checkpoints every this many steps, and after the last
+}
+
 #: [train] keys that may change between a run and its --resume (every trainer adds its own).
-RESUMABLE = ("train.out", "train.device", "train.progress", "train.num_threads", "train.time_limit_s")
+RESUMABLE = (
+    "train.out",
+    "train.device",
+    "train.progress",
+    "train.num_threads",
+    "train.time_limit_s",
+    "train.steps",
+)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """How long a run is and how its learning rate moves, in optimiser steps."""
+
+    steps: int  # optimiser steps of the run
+    eval_every: int  # steps between validations; the last step is validated too
+    lr_factor: Callable[[int], float]  # 0-based step s trains at train.lr x lr_factor(s) (LambdaLR)
+
+
+def warmup(warmup_steps: int) -> Callable[[int], float]:
+    """The linear warm-up factor of step s: min(1, (s + 1) / warmup_steps); 1 with no warm-up."""
+    w = int(warmup_steps)
+    if w < 0:
+        raise ConfigError(f"train.warmup_steps must be >= 0, got {w}")
+    return lambda s: min(1.0, (s + 1) / w) if w > 0 else 1.0
+
+
+def step_schedule(t: dict) -> Schedule:
+    """The schedule of a run counted in steps: ``train.steps``, ``train.eval_every``, the warm-up."""
+    if int(t["steps"]) < 0 or int(t["eval_every"]) < 1:
+        raise ConfigError(
+            f"train.steps must be >= 0 and train.eval_every >= 1, got {t['steps']} and {t['eval_every']}"
+        )
+    return Schedule(int(t["steps"]), int(t["eval_every"]), warmup(t["warmup_steps"]))
 
 
 class Task:
@@ -71,19 +120,10 @@ class Task:
     resumable: tuple = ()  # dotted config keys that may change on --resume, beyond RESUMABLE
     find_unused_parameters = False  # DDP: some parameters get no gradient in a step
     use_amp = True  # float16 autocast may be used (train.mixed_precision on CUDA)
+    rng: torch.Generator | None = None  # the generator batches() draws from, if any (kept in resume.pt)
 
     def __init__(self, conf: dict):
         self.conf = conf
-
-    def n_epochs(self) -> int:
-        raise NotImplementedError
-
-    def lr(self, epoch: int) -> float:
-        return float(self.conf["train"]["lr"])
-
-    def lr_at_step(self, epoch: int, step: int) -> float:
-        """Learning rate of optimiser step ``step`` (0-based, counted over the run) in ``epoch``."""
-        return self.lr(epoch)
 
     def build(self, dist: ddp.Dist) -> torch.nn.Module:
         raise NotImplementedError
@@ -91,7 +131,10 @@ class Task:
     def prepare(self, out: Path) -> None:
         pass
 
-    def batches(self, epoch: int):
+    def schedule(self) -> Schedule:
+        return step_schedule(self.conf["train"])
+
+    def batches(self, step: int) -> Iterator:
         raise NotImplementedError
 
     def loss(self, model, batch) -> dict:
@@ -103,13 +146,6 @@ class Task:
     def export(self, model, path: Path, info: dict) -> None:
         raise NotImplementedError
 
-    def state_dict(self) -> dict:
-        """Sampler state that --resume restores (beyond torch's RNG, which the loop keeps)."""
-        return {}
-
-    def load_state_dict(self, state: dict) -> None:
-        pass
-
     def close(self) -> None:
         pass
 
@@ -118,11 +154,10 @@ class Task:
 class _State:
     """Progress of a run: what resume.pt restores."""
 
-    epoch: int = 0  # next epoch to train
     step: int = 0  # optimiser steps done
     rows: list = field(default_factory=list)
     best: float | None = None
-    train_s: float = 0.0  # training time of the finished epochs (time_limit_s counts this)
+    train_s: float = 0.0  # training time of the finished intervals (time_limit_s counts this)
 
 
 def fit(task: Task, conf: dict, out: str | Path, *, resume: bool = False, overwrite: bool = False) -> dict:
@@ -150,6 +185,32 @@ def fit(task: Task, conf: dict, out: str | Path, *, resume: bool = False, overwr
             handler.close()
 
 
+@dataclass
+class _Run:
+    task: Task
+    conf: dict
+    dist: ddp.Dist
+    device: str
+    model: torch.nn.Module  # what checkpoints store
+    wrapped: torch.nn.Module  # the model in DistributedDataParallel when multi-process
+    opt: torch.optim.Optimizer
+    lr_schedule: torch.optim.lr_scheduler.LambdaLR
+    scaler: torch.amp.GradScaler
+    use_amp: bool
+    identity: dict
+    out: Path
+
+    def stateful(self) -> dict:
+        """What resume.pt keeps beside the loop's progress (checkpoint.save_resume's keywords)."""
+        return dict(
+            model=self.model,
+            opt=self.opt,
+            lr_schedule=self.lr_schedule,
+            scaler=self.scaler,
+            rng=self.task.rng,
+        )
+
+
 def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool) -> dict:
     t = conf["train"]
     if int(t["num_threads"]) > 0:
@@ -159,7 +220,7 @@ def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool) -> dic
     use_amp = bool(t["mixed_precision"]) and device.startswith("cuda") and task.use_amp
     opt = torch.optim.Adam(
         [p for p in model.parameters() if p.requires_grad],
-        lr=task.lr(0),
+        lr=float(t["lr"]),
         weight_decay=float(t["weight_decay"]),
     )
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
@@ -170,24 +231,16 @@ def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool) -> dic
     elif resume:
         logger.info("nothing to resume in %s: starting a new run", out)
     task.prepare(out)  # before the clock starts: extraction is not training time
-    state = _State(**checkpoint.restore(saved, model, opt, scaler, task)) if saved else _State()
+    plan = task.schedule()
+    lr_schedule = torch.optim.lr_scheduler.LambdaLR(opt, plan.lr_factor)
+    objects = dict(model=model, opt=opt, lr_schedule=lr_schedule, scaler=scaler, rng=task.rng)
+    state = _State(**checkpoint.restore(saved, **objects)) if saved else _State()
     if dist.is_main:
         with atomic_path(out / "config.json", overwrite=True) as tmp:
             tmp.write_text(json.dumps(checkpoint.json_safe(conf), indent=2))
     wrapped = ddp.wrap(model, dist, device, find_unused_parameters=task.find_unused_parameters)
-    run = _Run(task, conf, dist, device, model, wrapped, opt, scaler, use_amp, identity, out)
-    for epoch in range(state.epoch, task.n_epochs()):
-        t0 = time.time()
-        row = _train_epoch(run, state, epoch)
-        stop = False
-        if dist.is_main:
-            _finish_epoch(run, state, row, t0)
-            stop = _time_is_up(t, state, epoch)
-        row, state.best, stop = ddp.from_main((row, state.best, stop), dist)
-        if not dist.is_main:
-            state.rows.append(row)
-        if stop:
-            break
+    run = _Run(task, conf, dist, device, model, wrapped, opt, lr_schedule, scaler, use_amp, identity, out)
+    _train(run, state, plan)
     return {
         "out": out,
         "last": out / "last.pt",
@@ -197,53 +250,51 @@ def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool) -> dic
     }
 
 
-@dataclass
-class _Run:
-    task: Task
-    conf: dict
-    dist: ddp.Dist
-    device: str
-    model: torch.nn.Module  # what checkpoints store
-    wrapped: torch.nn.Module  # the model in DistributedDataParallel when multi-process
-    opt: torch.optim.Optimizer
-    scaler: torch.amp.GradScaler
-    use_amp: bool
-    identity: dict
-    out: Path
+def _train(run: _Run, state: _State, plan: Schedule) -> None:
+    """Steps up to ``plan.steps`` in intervals of ``eval_every``, each closed by rank 0's validation."""
+    batches = iter(run.task.batches(state.step))
+    show = bool(run.conf["train"]["progress"]) and run.dist.is_main
+    bar = tqdm(total=plan.steps, initial=state.step, desc=run.task.name, disable=not show, leave=False)
+    try:
+        while state.step < plan.steps:
+            t0 = time.time()
+            end = min(plan.steps, (state.step // plan.eval_every + 1) * plan.eval_every)
+            row = _train_steps(run, state, batches, end, bar)
+            stop = False
+            if run.dist.is_main:
+                _evaluate(run, state, row, t0)
+                stop = _time_is_up(run.conf["train"], state)
+            row, state.best, stop = ddp.from_main((row, state.best, stop), run.dist)
+            if not run.dist.is_main:
+                state.rows.append(row)
+            if stop:
+                break
+    finally:
+        bar.close()
 
 
-def _train_epoch(run: _Run, state: _State, epoch: int) -> dict:
-    """One epoch of optimiser steps; the metrics row (loss means over steps and processes)."""
-    t, dist = run.conf["train"], run.dist
-    lr = run.task.lr(epoch)
-    for g in run.opt.param_groups:
-        g["lr"] = lr
+def _train_steps(run: _Run, state: _State, batches: Iterator, end: int, bar) -> dict:
+    """Optimiser steps until step ``end``; the metrics row (loss means over steps and processes)."""
+    dist, grad_clip = run.dist, float(run.conf["train"]["grad_clip"])
     run.wrapped.train()
-    sums, n = {}, 0
-    bar = tqdm(
-        run.task.batches(epoch),
-        desc=f"epoch {epoch}",
-        disable=not (t["progress"] and dist.is_main),
-        leave=False,
-    )
-    for batch in bar:
-        for g in run.opt.param_groups:  # a task may change the lr within an epoch (a warm-up)
-            g["lr"] = run.task.lr_at_step(epoch, state.step)
-        losses = _step(run, batch, float(t["grad_clip"]))
+    sums, n, lr = {}, 0, run.opt.param_groups[0]["lr"]
+    while state.step < end:
+        batch = next(batches, None)
+        if batch is None:
+            raise RuntimeError(f"{run.task.name}: batches() ended at step {state.step} of {end}")
+        lr = run.opt.param_groups[0]["lr"]
+        losses = _step(run, batch, grad_clip)
+        run.lr_schedule.step()
         for k, v in losses.items():
             sums[k] = sums.get(k, 0.0) + float(v.detach())
         n += 1
         state.step += 1
+        bar.update(1)
         bar.set_postfix(loss=f"{float(losses['total'].detach()):.3f}")
     keys = sorted(sums)
     # the mean over steps of each process's loss, averaged over the processes
     means = ddp.sum_over_ranks([sums[k] / max(n, 1) for k in keys], dist, run.device) / dist.world_size
-    return {
-        "epoch": epoch,
-        "step": state.step,
-        "lr": lr,
-        **{f"train_{k}": float(v) for k, v in zip(keys, means)},
-    }
+    return {"step": state.step, "lr": lr, **{f"train_{k}": float(v) for k, v in zip(keys, means)}}
 
 
 def _step(run: _Run, batch, grad_clip: float) -> dict:
@@ -260,27 +311,23 @@ def _step(run: _Run, batch, grad_clip: float) -> dict:
     return losses
 
 
-def _finish_epoch(run: _Run, state: _State, row: dict, t0: float) -> None:
+def _evaluate(run: _Run, state: _State, row: dict, t0: float) -> None:
     """Rank 0: validate, log, export last.pt (and best.pt), write the metrics table and resume.pt.
 
-    ``t0``: when the epoch started; ``time_s`` is the training time so far (steps and validation)."""
+    ``t0``: when the interval started; ``time_s`` is the training time so far (steps and validation)."""
     t = run.conf["train"]
     row.update(run.task.validate(run.model))
     run.model.train()
     state.train_s += time.time() - t0
     row["time_s"] = state.train_s
     state.rows.append(row)
-    state.epoch = row["epoch"] + 1
     logger.info(
-        "epoch %d: %s",
-        row["epoch"],
-        ", ".join(f"{k}={v:.4g}" for k, v in row.items() if isinstance(v, float)),
+        "step %d: %s", row["step"], ", ".join(f"{k}={v:.4g}" for k, v in row.items() if isinstance(v, float))
     )
     info = {
         "name": t["name"],
         "config": checkpoint.json_safe(run.conf),
         "run_identity": run.identity["hash"],
-        "epoch": row["epoch"],
         "step": state.step,
         "metrics": checkpoint.json_safe(row),
         "processes": run.dist.world_size,
@@ -296,9 +343,7 @@ def _finish_epoch(run: _Run, state: _State, row: dict, t0: float) -> None:
         state.best = value
         run.task.export(run.model, run.out / "best.pt", info)
     _write_metrics(state.rows, run.out)
-    checkpoint.save_resume(
-        run.out / "resume.pt", run.identity, run.model, run.opt, run.scaler, run.task, vars(state)
-    )
+    checkpoint.save_resume(run.out / "resume.pt", run.identity, vars(state), **run.stateful())
 
 
 def _write_metrics(rows: list, out: Path) -> None:
@@ -309,11 +354,11 @@ def _write_metrics(rows: list, out: Path) -> None:
         df.to_parquet(tmp, index=False)
 
 
-def _time_is_up(t: dict, state: _State, epoch: int) -> bool:
+def _time_is_up(t: dict, state: _State) -> bool:
     limit = float(t["time_limit_s"])
     if limit > 0 and state.train_s > limit:
         logger.info(
-            "time limit %.0f s reached after epoch %d (%.0f s of training)", limit, epoch, state.train_s
+            "time limit %.0f s reached after step %d (%.0f s of training)", limit, state.step, state.train_s
         )
         return True
     return False

@@ -153,7 +153,7 @@ def positional_encodings(model, data: dict) -> tuple[torch.Tensor, torch.Tensor]
 def layers_forward(
     model, desc0, desc1, enc0, enc1, mask0=None, mask1=None, *, start: int = 0, checkpointing: bool = False
 ) -> dict:
-    """Transformer layers ``start, start + 1, ...`` of a kornia LightGlue on hidden states (B, M, D), (B, N, D).
+    """Layers ``start, start + 1, ...`` of a kornia LightGlue on hidden states (B, M, D), (B, N, D).
 
     Returns {"log_assignment": [one per layer run], "tokens": [one per layer run but the last layer]}.
     """
@@ -292,8 +292,9 @@ def init_matcher(model, conf: dict, weights_dir) -> str:
 
 
 def initial_models(conf: dict, device: str = "cpu") -> tuple:
-    """(frozen extractor, matcher, matcher conf, provenance) as training builds them before its first step:
-    seeded, then the extractor (whose construction draws random numbers too), then the matcher and its init."""
+    """(frozen extractor, matcher, matcher conf, provenance) as training builds them before its first
+    step: seeded, then the extractor (whose construction draws random numbers too), then the matcher
+    and its init."""
     t = conf["train"]
     torch.manual_seed(int(t["seed"]))
     weights_dir = t["weights_dir"] or None

@@ -1,36 +1,36 @@
 """Refining a pretrained matcher (the official ALIKED LightGlue) on depth-supervised forest pairs.
 
-The paper's stage 2 as a :class:`forestbench.train.loop.Task` (:class:`RefineTask`, a
-:class:`~forestbench.train.forestglue.task.ForestGlueTask` with its model, forward, loss,
-validation and checkpoints): fine-tune the official weights on pose pairs with the benchmark's
-labels (``pose_pairs``, ``data.DepthFeatureData``), guarding against forgetting the way fine-tuning
-work does. What it adds are the anti-forgetting choices of ``[refine]``:
+The paper's stage 2 as a :class:`forestbench.train.loop.Task` (:class:`RefineTask`), built from
+ForestGlue's parts (``task.py``: the models and their checkpoint, the loss, the validation) and its
+own: fine-tune the official weights on pose pairs with the benchmark's labels (``pose_pairs``,
+``data.DepthFeatureData``; :class:`RefinePairs`), guarding against forgetting the way fine-tuning
+work does. The anti-forgetting choices:
 
-* a linear learning-rate warm-up (``warmup_steps``, per optimiser step) into the low ``train.lr``;
-* ``train_layers``: only the last transformer layers (and their assignment / confidence heads)
-  train; the frozen early layers keep the official weights, and since their outputs do not change
-  they are computed once per pair (in memory, in ``prepare``), so a step costs only the trained
-  layers; ``train.frozen_prefixes`` freezes further parameters by name;
-* ``l2_init``: the L2-SP penalty ``l2_init * sum ||theta - theta_0||^2`` over the trained
-  parameters pulls them towards the official weights;
-* ``mix_homography``: this share of every batch is homography pairs of the training frames (the
-  official model's own kind of supervision), the rest depth pairs. ``mix_homography = 1`` is the
-  optional stage 1 (homography refinement), whose best.pt a stage-2 run starts from with
+* a low ``train.lr`` reached by a linear warm-up (``train.warmup_steps``, per optimiser step);
+* ``refine.train_layers``: only the last transformer layers (and their assignment / confidence
+  heads) train; the frozen early layers keep the official weights, and since their outputs do not
+  change they are computed once per pair (in memory, in ``prepare``: :class:`FrozenLayers`), so a
+  step costs only the trained layers; ``train.frozen_prefixes`` freezes further parameters by name;
+* ``refine.l2_init``: the L2-SP penalty ``l2_init * sum ||theta - theta_0||^2`` over the trained
+  parameters pulls them towards the official weights (:class:`Anchor`);
+* ``refine.mix_homography``: this share of every batch is homography pairs of the training frames
+  (the official model's own kind of supervision), the rest depth pairs. ``mix_homography = 1`` is
+  the optional stage 1 (homography refinement), whose best.pt a stage-2 run starts from with
   ``train.init = "checkpoint"``.
 
-A run is ``refine.steps`` optimiser steps in epochs of ``refine.val_every`` (the loop
-validates and writes checkpoints after each); batch ``s`` depends only on ``(train.seed, s)``, so a
-stopped run resumed is bit-identical to one that never stopped. ``train.time_limit_s`` is the
-loop's: feature extraction and the frozen layers' outputs (``prepare``) are outside it. Exports are
-ForestGlue checkpoints whose ``train`` entry records the initial weights with their sha256, the pair
-sets with their config hashes and trajectories, and the recipe.
+A run is counted in steps: ``train.steps`` optimiser steps, validated (and checkpointed) every
+``train.eval_every``; batch ``s`` depends only on ``(train.seed, s)``, so a stopped run resumed is
+bit-identical to one that never stopped. ``train.time_limit_s`` is the loop's: feature extraction
+and the frozen layers' outputs (``prepare``) are outside it. Exports are ForestGlue checkpoints
+whose ``train`` entry records the initial weights with their sha256, the pair sets with their
+config hashes and trajectories, and the recipe.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
-import math
 from pathlib import Path
 
 import numpy as np
@@ -47,14 +47,11 @@ from .. import config as train_config
 from . import config as fg_config
 from .data import DepthFeatureData, HomographyFeatureData, collate
 from .matcher import freeze_parameters, layers_forward, official_matcher_state, positional_encodings
-from .task import ForestGlueTask, compute_loss, validate
+from .task import MatcherModels, compute_loss, validate
 
 logger = logging.getLogger(__name__)
 
 default_conf = {
-    "steps": 300,  # optimiser steps (train.time_limit_s may stop the run earlier, after an epoch)
-    "val_every": 40,  # steps per epoch: validation, metrics row and checkpoints after each (as ForestVO's)
-    "warmup_steps": 20,  # linear lr warm-up: step s uses lr * min(1, (s + 1) / warmup_steps); 0 = none
     "train_layers": 3,  # LightGlue: train only the last this many transformer layers (and their heads); the
     # frozen layers' outputs are computed once per pair and kept in memory, so a step runs only the
     # trained layers (the CPU budget); 0 = train every layer (train.frozen_prefixes still applies)
@@ -63,16 +60,42 @@ default_conf = {
     "n_homography": 256,  # fixed homography pairs (cached once) that mixing draws from
 }
 
-#: Keys that may change on --resume (the loop's and ForestGlue's, and the length of the run).
-RESUMABLE = fg_config.RESUMABLE + ("refine.steps",)
+#: Keys that may change on --resume (with forestbench.train.loop.RESUMABLE, which has train.steps).
+RESUMABLE = fg_config.RESUMABLE
+
+#: Keys of the refinement before its loop counted steps, and ForestGlue's epoch keys.
+MOVED = {
+    "refine.steps": "moved to [train] steps",
+    "refine.val_every": "moved to [train] eval_every",
+    "refine.warmup_steps": "moved to [train] warmup_steps",
+    **{
+        f"train.{k}": "is not a refinement key: a refinement is counted in steps (train.steps, "
+        "train.eval_every, train.warmup_steps)"
+        for k in fg_config.EPOCH_KEYS
+    },
+}
 
 
 # -- config -------------------------------------------------------------------------------------
+def config_defaults() -> dict:
+    """The refinement's full config: ForestGlue's tables (but [evaluation]), its [train] counted in
+    steps (``loop.steps_conf``) instead of epochs, and ``[refine]`` (:data:`default_conf`)."""
+    fg = copy.deepcopy(fg_config.default_conf)
+    train = {k: v for k, v in fg.pop("train").items() if k not in fg_config.EPOCH_KEYS}
+    del fg["evaluation"]
+    steps = {
+        "steps": 300,  # optimiser steps (train.time_limit_s may stop the run earlier, after a validation)
+        "eval_every": 40,  # validation, metrics row and checkpoints every this many steps, and at the end
+        "warmup_steps": 20,  # linear lr warm-up into the low train.lr
+    }
+    return {"train": {**train, **loop.steps_conf, **steps}, **fg, "refine": copy.deepcopy(default_conf)}
+
+
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:
-    """ForestGlue's training config (``forestglue.config``) plus the ``[refine]`` table."""
-    conf = train_config.load({**fg_config.default_conf, "refine": default_conf}, path, overrides)
-    base = {k: v for k, v in conf.items() if k != "refine"}
-    fg_config.load_config(None, base)  # ForestGlue's own checks of the other tables
+    """:func:`config_defaults` <- TOML file <- overrides (``--set``), checked as ForestGlue's and more."""
+    conf = train_config.load(config_defaults(), path, overrides, moved=MOVED)
+    fg_config.check(conf)
+    loop.step_schedule(conf["train"])  # train.steps, eval_every and warmup_steps are valid
     r = conf["refine"]
     if conf["data"]["kind"] != "depth" and float(r["mix_homography"]) < 1.0:
         raise ConfigError(
@@ -81,23 +104,14 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
         )
     if not 0.0 <= float(r["mix_homography"]) <= 1.0:
         raise ConfigError(f"refine.mix_homography must be in [0, 1], got {r['mix_homography']}")
-    for key in ("steps", "warmup_steps", "n_homography", "train_layers"):
+    for key in ("n_homography", "train_layers"):
         if int(r[key]) < 0:
             raise ConfigError(f"refine.{key} must be >= 0, got {r[key]}")
-    if int(r["val_every"]) < 1:
-        raise ConfigError(f"refine.val_every must be >= 1, got {r['val_every']}")
     if float(r["l2_init"]) < 0:
         raise ConfigError(f"refine.l2_init must be >= 0, got {r['l2_init']}")
     if not conf["data"]["val_pairset"]:
         raise ConfigError("refinement needs data.val_pairset (a validation forest: best.pt is chosen on it)")
     return conf
-
-
-def lr_at_step(conf: dict, step: int) -> float:
-    """Learning rate of 0-based optimiser step ``step``: linear warm-up, then train.lr."""
-    w = int(conf["refine"]["warmup_steps"])
-    scale = min(1.0, (int(step) + 1) / w) if w > 0 else 1.0
-    return float(conf["train"]["lr"]) * scale
 
 
 def batch_indices(conf: dict, step: int, sizes: dict) -> list[tuple[str, int]]:
@@ -165,12 +179,49 @@ def suffix_forward(model, batch: dict, hidden: list, n_frozen: int) -> dict:
     return layers_forward(model, d0, d1, enc0, enc1, mask0, mask1, start=n_frozen)
 
 
-def weight_drift(model, theta0: dict) -> float:
-    """||theta - theta_0|| / ||theta_0|| over the trained parameters (how far the refinement moved)."""
-    with torch.no_grad():
-        num = sum(float(((p - theta0[n]) ** 2).sum()) for n, p in model.named_parameters() if n in theta0)
-        den = sum(float((v**2).sum()) for v in theta0.values())
-    return (num / den) ** 0.5 if den > 0 else 0.0
+class FrozenLayers:
+    """``refine.train_layers``: the matcher's first layers frozen (at construction, before the optimiser
+    is made) and their outputs on every training pair computed once (:meth:`cache`)."""
+
+    def __init__(self, matcher, conf: dict):
+        self.n = frozen_layers(matcher, conf)
+        freeze_parameters(matcher, prefix_parameter_names(matcher, self.n))
+        self.hidden = {}  # (source, item index) -> (hidden0, hidden1)
+
+    def cache(self, matcher, pairs: RefinePairs, device: str, progress: bool) -> None:
+        if not self.n:
+            return
+        keys = [(s, i) for s, data in pairs.train.items() if data is not None for i in range(len(data))]
+        for key in tqdm(keys, desc=f"frozen layers 0-{self.n - 1}", disable=not progress, leave=False):
+            self.hidden[key] = prefix_forward(matcher, pairs.item(key), self.n, device)
+
+    def forward(self, matcher, batch: dict) -> dict:
+        """The matcher's training outputs of a batch of cached pairs (``batch["keys"]``)."""
+        return suffix_forward(matcher, batch, [self.hidden[k] for k in batch["keys"]], self.n)
+
+
+class Anchor:
+    """The matcher's trained parameters at the start (theta_0): the L2-SP penalty and the drift from it."""
+
+    def __init__(self, matcher):
+        self.theta0 = {n: p.detach().clone() for n, p in matcher.named_parameters() if p.requires_grad}
+
+    def penalty(self, matcher) -> torch.Tensor:
+        """sum ||theta - theta_0||^2 over the trained parameters."""
+        return sum(
+            ((p - self.theta0[n]) ** 2).sum() for n, p in matcher.named_parameters() if n in self.theta0
+        )
+
+    def drift(self, matcher) -> float:
+        """||theta - theta_0|| / ||theta_0|| over the trained parameters (how far the refinement moved)."""
+        with torch.no_grad():
+            num = sum(
+                float(((p - self.theta0[n]) ** 2).sum())
+                for n, p in matcher.named_parameters()
+                if n in self.theta0
+            )
+            den = sum(float((v**2).sum()) for v in self.theta0.values())
+        return (num / den) ** 0.5 if den > 0 else 0.0
 
 
 class FrameMemo:
@@ -190,126 +241,69 @@ class FrameMemo:
         return self._memo[view.name]
 
 
-# -- the task -----------------------------------------------------------------------------------
-class RefineTask(ForestGlueTask):
-    """ForestGlue training of a pretrained matcher in steps, with the anti-forgetting choices of [refine]."""
+# -- the data source ------------------------------------------------------------------------------
+class RefinePairs:
+    """The refinement's labelled feature pairs (features cached): depth pairs of ``data.pairset`` and,
+    with ``refine.mix_homography``, homography pairs of the training frames; validation on the depth
+    pairs of ``data.val_pairset`` (another forest)."""
 
-    resumable = RESUMABLE
-
-    def n_epochs(self) -> int:
-        r = self.conf["refine"]
-        return math.ceil(int(r["steps"]) / int(r["val_every"]))
-
-    def lr(self, epoch: int) -> float:
-        return lr_at_step(self.conf, int(epoch) * int(self.conf["refine"]["val_every"]))
-
-    def lr_at_step(self, epoch: int, step: int) -> float:
-        return lr_at_step(self.conf, step)
-
-    def build(self, dist: ddp.Dist) -> torch.nn.Module:
-        if dist.active:
-            raise ConfigError(
-                "refinement runs in one process (the frozen layers' outputs live in its memory); "
-                "start it without torchrun"
-            )
-        module = super().build(dist)
-        self.extractor = FrameMemo(self.extractor)
-        self.n_frozen = frozen_layers(self.matcher, self.conf)
-        freeze_parameters(self.matcher, prefix_parameter_names(self.matcher, self.n_frozen))
-        self.theta0 = {n: p.detach().clone() for n, p in self.matcher.named_parameters() if p.requires_grad}
-        self.init_record = _init_record(self.provenance, self.conf)
-        return module
-
-    def prepare(self, out: Path) -> None:
-        """Features (cached), the frozen layers' outputs and the initial model's validation, before training."""
-        conf, t, d, r = self.conf, self.conf["train"], self.conf["data"], self.conf["refine"]
+    def __init__(self, conf: dict, extractor, out: Path):
+        t, d, r = conf["train"], conf["data"], conf["refine"]
         cache_dir = Path(d["cache_dir"]) if d["cache_dir"] else out / "cache"
-        self.data = {"depth": None, "homography": None}
-        if float(r["mix_homography"]) < 1.0:
-            if not d["pairset"]:
-                raise ConfigError(
-                    "refinement needs data.pairset (a pair set with depth, e.g. "
-                    "forestbench.loaders.pose_pairs.build_all)"
+        self.train = {"depth": None, "homography": None}
+        self.val = None
+        try:
+            if float(r["mix_homography"]) < 1.0:
+                self.train["depth"] = self._depth(d, "pairset", d["max_pairs"], extractor, cache_dir)
+            if float(r["mix_homography"]) > 0.0:
+                images = list_images(d["images"]) if d["images"] else _pairset_images(d["pairset"])
+                pairs = HomographyPairs(
+                    images,
+                    d["homography"],
+                    seed=int(t["seed"]),
+                    augment_conf=d["augment"],
+                    length=int(r["n_homography"]),
                 )
-            self.data["depth"] = DepthFeatureData(
-                d["pairset"],
-                self.extractor,
-                cache_dir=cache_dir,
-                label_conf=d["labels"],
-                max_pairs=int(d["max_pairs"]),
-            )
-        if float(r["mix_homography"]) > 0.0:
-            images = list_images(d["images"]) if d["images"] else _pairset_images(d["pairset"])
-            pairs = HomographyPairs(
-                images,
-                d["homography"],
-                seed=int(t["seed"]),
-                augment_conf=d["augment"],
-                length=int(r["n_homography"]),
-            )
-            self.data["homography"] = HomographyFeatureData(
-                pairs,
-                self.extractor,
-                fixed=True,
-                cache_dir=cache_dir,
-                pos_th_px=float(d["pos_th_px"]),
-                neg_th_px=float(d["neg_th_px"]),
-            )
-        self.val = DepthFeatureData(
-            d["val_pairset"],
-            self.extractor,
-            cache_dir=cache_dir,
-            label_conf=d["labels"],
-            max_pairs=int(d["max_val_pairs"]),
-        )
-        self.datasets = [x for x in (*self.data.values(), self.val) if x is not None]  # closed by close()
-        for what, data in (*self.data.items(), ("validation", self.val)):
-            if data is not None:
-                for i in tqdm(
-                    range(len(data)), desc=f"features ({what})", disable=not t["progress"], leave=False
-                ):
-                    data.get(i)
-        self.hidden = {}
-        if self.n_frozen:
-            keys = [(s, i) for s, data in self.data.items() if data is not None for i in range(len(data))]
-            for s, i in tqdm(
-                keys, desc=f"frozen layers 0-{self.n_frozen - 1}", disable=not t["progress"], leave=False
-            ):
-                self.hidden[(s, i)] = prefix_forward(
-                    self.matcher, self.data[s].get(i), self.n_frozen, self.device
+                self.train["homography"] = HomographyFeatureData(
+                    pairs,
+                    extractor,
+                    fixed=True,
+                    cache_dir=cache_dir,
+                    pos_th_px=float(d["pos_th_px"]),
+                    neg_th_px=float(d["neg_th_px"]),
                 )
-        self.record = {
-            "init": self.provenance,
-            "init_record": self.init_record,
-            "data": self._data_record(),
-            "recipe": checkpoint.json_safe(r),
-        }
-        logger.info(
-            "refine %s from %s: %s depth pairs, %s homography pairs, mix %.2f, lr %g (warm-up %d steps), "
-            "l2_init %g, last %d of %d layers train",
-            t["name"],
-            self.provenance,
-            len(self.data["depth"]) if self.data["depth"] else 0,
-            len(self.data["homography"]) if self.data["homography"] else 0,
-            float(r["mix_homography"]),
-            float(t["lr"]),
-            int(r["warmup_steps"]),
-            float(r["l2_init"]),
-            len(self.matcher.transformers) - self.n_frozen,
-            len(self.matcher.transformers),
-        )
-        initial = out / "initial_validation.json"
-        if (
-            not initial.exists()
-        ):  # the official model on the validation forest: what every epoch is compared with
-            row = validate(self.matcher, self.val, conf, self.device, pose=True)
-            logger.info("initial model: %s", ", ".join(f"{k}={v:.4g}" for k, v in row.items()))
-            with atomic_path(initial, overwrite=True) as tmp:
-                tmp.write_text(json.dumps(checkpoint.json_safe(row), indent=2))
+            self.val = self._depth(d, "val_pairset", d["max_val_pairs"], extractor, cache_dir)
+        except BaseException:
+            self.close()
+            raise
+        self.sizes = {s: len(data) for s, data in self.train.items() if data is not None}
 
-    def _data_record(self) -> dict:
-        rec = {"mix_homography": float(self.conf["refine"]["mix_homography"])}
-        for key, d in (("depth", self.data["depth"]), ("val", self.val)):
+    @staticmethod
+    def _depth(d: dict, key: str, max_pairs, extractor, cache_dir) -> DepthFeatureData:
+        if not d[key]:
+            raise ConfigError(
+                f"refinement needs data.{key} (a pair set with depth, e.g. from "
+                f"forestbench.loaders.pose_pairs.build_all)"
+            )
+        return DepthFeatureData(
+            d[key], extractor, cache_dir=cache_dir, label_conf=d["labels"], max_pairs=int(max_pairs)
+        )
+
+    def extract(self, progress: bool) -> None:
+        """Fill the feature caches (before training: extraction is not training time)."""
+        for what, data in (*self.train.items(), ("validation", self.val)):
+            if data is not None:
+                for i in tqdm(range(len(data)), desc=f"features ({what})", disable=not progress, leave=False):
+                    data.get(i)
+
+    def item(self, key: tuple[str, int]) -> dict:
+        source, i = key
+        return self.train[source].get(i)
+
+    def record(self, conf: dict) -> dict:
+        """What the checkpoints record of the data: pair sets, config hashes, trajectories, sizes."""
+        rec = {"mix_homography": float(conf["refine"]["mix_homography"])}
+        for key, d in (("depth", self.train["depth"]), ("val", self.val)):
             if d is not None:
                 rec[key] = {
                     "pairset": str(Path(d.path).resolve()),
@@ -317,41 +311,106 @@ class RefineTask(ForestGlueTask):
                     "n_pairs": len(d),
                     "trajectories": list(d.ps.groups),
                 }
-        h = self.data["homography"]
+        h = self.train["homography"]
         if h is not None:
             rec["homography"] = {"n_pairs": len(h), "n_images": len(h.pairs.images), "conf": h.pairs.conf}
         return rec
 
-    def batches(self, epoch: int):
-        r = self.conf["refine"]
-        spe = int(r["val_every"])
-        sizes = {s: len(d) for s, d in self.data.items() if d is not None}
-        for step in range(epoch * spe, min(int(r["steps"]), (epoch + 1) * spe)):
-            keys = batch_indices(self.conf, step, sizes)
-            batch = collate([self.data[s].get(i) for s, i in keys], self.device)
-            batch["hidden"] = [self.hidden[k] for k in keys] if self.n_frozen else None
+    def close(self) -> None:
+        for data in (*self.train.values(), self.val):
+            if data is not None and data.cache is not None:
+                data.cache.close()
+
+
+# -- the task -----------------------------------------------------------------------------------
+class RefineTask(loop.Task):
+    """ForestGlue's models, loss and validation on :class:`RefinePairs`, in steps, with the frozen
+    layers and the L2-SP anchor; single-process (the frozen layers' outputs live in its memory)."""
+
+    name = "forestglue"  # its exports are ForestGlue checkpoints
+    resumable = RESUMABLE
+
+    def __init__(self, conf: dict):
+        super().__init__(conf)
+        self.use_amp = conf["train"]["matcher"] == "lightglue"  # as ForestGlue's: not SuperGlue's Sinkhorn
+
+    def build(self, dist: ddp.Dist) -> torch.nn.Module:
+        if dist.active:
+            raise ConfigError(
+                "refinement runs in one process (the frozen layers' outputs live in its memory); "
+                "start it without torchrun"
+            )
+        self.models = MatcherModels(self.conf, dist)
+        self.models.extractor = FrameMemo(self.models.extractor)
+        self.device, matcher = self.models.device, self.models.matcher
+        self.frozen = FrozenLayers(matcher, self.conf)
+        self.anchor = Anchor(matcher)
+        self.init_record = _init_record(self.models.provenance, self.conf)
+        return self.models.module()
+
+    def prepare(self, out: Path) -> None:
+        """Features (cached), the frozen layers' outputs, the initial model's validation: no training time."""
+        t, r, progress = self.conf["train"], self.conf["refine"], bool(self.conf["train"]["progress"])
+        self.pairs = RefinePairs(self.conf, self.models.extractor, out)
+        self.pairs.extract(progress)
+        self.frozen.cache(self.models.matcher, self.pairs, self.device, progress)
+        n_layers = len(self.models.matcher.transformers)
+        logger.info(
+            "refine %s from %s: %s depth pairs, %s homography pairs, mix %.2f, lr %g (warm-up %d steps), "
+            "l2_init %g, last %d of %d layers train",
+            t["name"],
+            self.models.provenance,
+            self.pairs.sizes.get("depth", 0),
+            self.pairs.sizes.get("homography", 0),
+            float(r["mix_homography"]),
+            float(t["lr"]),
+            int(t["warmup_steps"]),
+            float(r["l2_init"]),
+            n_layers - self.frozen.n,
+            n_layers,
+        )
+        initial = out / "initial_validation.json"
+        if (
+            not initial.exists()
+        ):  # the official model on the validation forest: what every row is compared with
+            row = validate(self.models.matcher, self.pairs.val, self.conf, self.device, pose=True)
+            logger.info("initial model: %s", ", ".join(f"{k}={v:.4g}" for k, v in row.items()))
+            with atomic_path(initial, overwrite=True) as tmp:
+                tmp.write_text(json.dumps(checkpoint.json_safe(row), indent=2))
+
+    def batches(self, step: int):
+        """Batch s: :func:`batch_indices` of step s, with the frozen layers' outputs of its pairs."""
+        while True:
+            keys = batch_indices(self.conf, step, self.pairs.sizes)
+            batch = collate([self.pairs.item(k) for k in keys], self.device)
+            batch["keys"] = keys
             yield batch
+            step += 1
 
     def loss(self, model, batch) -> dict:
-        if self.n_frozen:
-            out = suffix_forward(self.matcher, batch, batch["hidden"], self.n_frozen)
-        else:
-            out = model(batch)
+        out = self.frozen.forward(self.models.matcher, batch) if self.frozen.n else model(batch)
         losses = compute_loss(out, batch, self.conf)
         lam, l2 = float(self.conf["refine"]["l2_init"]), torch.zeros((), device=losses["total"].device)
         if lam > 0:
-            l2 = sum(
-                ((p - self.theta0[n]) ** 2).sum()
-                for n, p in self.matcher.named_parameters()
-                if n in self.theta0
-            )
+            l2 = self.anchor.penalty(self.models.matcher)
         return {"total": losses["total"] + lam * l2, "main": losses["main"], "l2": l2}
 
     def validate(self, model) -> dict:
-        return {
-            **validate(self.matcher, self.val, self.conf, self.device, pose=True),
-            "drift": weight_drift(self.matcher, self.theta0),
+        matcher = self.models.matcher
+        row = validate(matcher, self.pairs.val, self.conf, self.device, pose=True)
+        return {**row, "drift": self.anchor.drift(matcher)}
+
+    def export(self, model, path: Path, info: dict) -> None:
+        record = {
+            "init_record": self.init_record,
+            "data": self.pairs.record(self.conf),
+            "recipe": checkpoint.json_safe(self.conf["refine"]),
         }
+        self.models.export(path, {**info, **record})
+
+    def close(self) -> None:
+        if getattr(self, "pairs", None) is not None:
+            self.pairs.close()
 
 
 def _init_record(provenance: str, conf: dict) -> dict:

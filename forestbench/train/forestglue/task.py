@@ -1,5 +1,10 @@
 """ForestGlue training as a :class:`forestbench.train.loop.Task`, and :func:`train`.
 
+The parts every ForestGlue task shares: :class:`MatcherModels` (the frozen extractor and the
+matcher, built per ``train.init``, and their checkpoint), :func:`compute_loss` and
+:func:`validate`; :class:`ForestGlueTask` adds the data of ``build_datasets`` in epochs, the
+refinement (``refine.py``) its own data source, frozen layers and penalty.
+
 One run, all in its output folder: ``cache/features-<hash>.h5`` (frozen-extractor features and
 labels of fixed data, filled before training, resumable) and the loop's files (``last.pt`` /
 ``best.pt`` are ForestGlue checkpoints, ``format: forestglue``, loadable by the ``forestglue``
@@ -27,7 +32,7 @@ from forestbench.metrics.estimation import estimate_relative_pose
 from forestbench.metrics.pose import pose_auc, pose_error
 
 from .. import ddp, loop
-from .config import RESUMABLE, load_config, lr_at
+from .config import RESUMABLE, epoch_schedule, load_config
 from .data import FeatureCache, build_datasets, collate
 from .losses import epipolar_hinge, lightglue_loss, superglue_nll
 from .matcher import forward, freeze_parameters, initial_models, predict_matches
@@ -147,8 +152,41 @@ def _pose_error(item: dict, idx0, idx1, conf: dict) -> float:
     return float(pose_error(est.R, est.t, item["T_0to1"])[2])
 
 
+class MatcherModels:
+    """The frozen extractor and the matcher every ForestGlue task trains and exports (the shared part).
+
+    Built as before the first step (:func:`~.matcher.initial_models`: seeded, ``train.init``), with
+    ``train.frozen_prefixes`` frozen, on this process's device."""
+
+    def __init__(self, conf: dict, dist: ddp.Dist):
+        self.conf, self.device = conf, dist.device(str(conf["train"]["device"]))
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError("train.device is cuda but no CUDA device is available")
+        self.extractor, self.matcher, self.matcher_conf, self.provenance = initial_models(conf, self.device)
+        freeze_parameters(self.matcher, conf["train"]["frozen_prefixes"])
+
+    def module(self) -> torch.nn.Module:
+        """The training forward as a module (what DistributedDataParallel wraps)."""
+        return ddp.ForwardModule(self.matcher, lambda model, batch: forward(model, batch, self.conf)).train()
+
+    def export(self, path: Path, train: dict) -> None:
+        """A ForestGlue checkpoint (``baselines/forestglue_checkpoint.py``); ``train``: its train entry."""
+        ex = self.extractor.checkpoint_entry()
+        save_forestglue_checkpoint(
+            path,
+            input_mode=ex["input_mode"],
+            extractor_conf=ex["conf"],
+            extractor_state=ex["state_dict"],
+            matcher_type=self.conf["train"]["matcher"],
+            matcher_conf=self.matcher_conf,
+            matcher_state=self.matcher.state_dict(),
+            extractor_name=ex["name"],
+            train={**train, "init": self.provenance, "extractor_hash": self.extractor.hash},
+        )
+
+
 class ForestGlueTask(loop.Task):
-    """A matcher on frozen-extractor features; the batches are ``collate``d labelled pairs."""
+    """A matcher on frozen-extractor features, trained in epochs over the pairs of ``build_datasets``."""
 
     name = "forestglue"
     resumable = RESUMABLE
@@ -159,35 +197,23 @@ class ForestGlueTask(loop.Task):
         self.use_amp = lightglue  # SuperGlue's log-space Sinkhorn loses too much in float16
         # LightGlue's last token-confidence head never enters the loss (no early stop after the last layer)
         self.find_unused_parameters = lightglue
-
-    def n_epochs(self) -> int:
-        return int(self.conf["train"]["epochs"])
-
-    def lr(self, epoch: int) -> float:
-        return lr_at(self.conf, epoch)
+        self.epoch = 0  # the epoch of the last batch drawn (metrics rows and checkpoints record it)
 
     def build(self, dist: ddp.Dist) -> torch.nn.Module:
         """Extractor, then the matcher (initialised per train.init); the training forward as a module."""
-        t, self.dist = self.conf["train"], dist
-        self.device = dist.device(str(t["device"]))
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ConfigError("train.device is cuda but no CUDA device is available")
-        self.extractor, self.matcher, self.matcher_conf, self.provenance = initial_models(
-            self.conf, self.device
-        )
-        freeze_parameters(self.matcher, t["frozen_prefixes"])
-        self.record = {"init": self.provenance}  # what exports add to the loop's train info
-        return ddp.ForwardModule(self.matcher, lambda model, batch: forward(model, batch, self.conf)).train()
+        self.dist, self.models = dist, MatcherModels(self.conf, dist)
+        self.device = self.models.device
+        return self.models.module()
 
     def prepare(self, out: Path) -> None:
         """(train, val, pose val) data. Rank 0 fills the feature caches; in a multi-process run every
         process then reads the training cache read-only (the others build their data uncached) and
         takes its share of every global batch (:class:`forestbench.train.ddp.DistributedBatchSampler`)."""
-        conf, dist, t = self.conf, self.dist, self.conf["train"]
+        conf, dist, t, extractor = self.conf, self.dist, self.conf["train"], self.models.extractor
         if not dist.is_main:
             conf = copy.deepcopy(conf)
             conf["data"]["cache"] = False
-        self.datasets = build_datasets(conf, self.extractor, out)
+        self.datasets = build_datasets(conf, extractor, out)
         train, val, _ = self.datasets
         if dist.is_main:
             for d, what in zip(self.datasets, ("training", "validation", "pose validation")):
@@ -203,8 +229,8 @@ class ForestGlueTask(loop.Task):
                 len(train),
                 len(val) if val is not None else 0,
                 t["matcher"],
-                self.provenance,
-                self.extractor.conf["name"],
+                self.models.provenance,
+                extractor.conf["name"],
                 self.device,
                 dist.world_size,
             )
@@ -219,39 +245,38 @@ class ForestGlueTask(loop.Task):
             len(train), int(t["batch_size"]), int(t["seed"]), dist, int(t["max_steps_per_epoch"])
         )
 
-    def batches(self, epoch: int):
-        data = self.datasets[0]
-        for idx, n_global in self.sampler.epoch(epoch):
-            batch = collate([data.get(int(i), epoch) for i in idx], self.device)
-            batch["n_global"] = n_global
-            yield batch
+    def schedule(self) -> loop.Schedule:
+        return epoch_schedule(self.conf["train"], len(self.sampler))
+
+    def batches(self, step: int):
+        """Step s is batch s % steps-per-epoch of epoch s // steps-per-epoch (the sampler's order)."""
+        data, spe = self.datasets[0], len(self.sampler)
+        epoch, skip = divmod(step, max(spe, 1))
+        while spe:
+            for idx, n_global in self.sampler.epoch(epoch)[skip:]:
+                batch = collate([data.get(int(i), epoch) for i in idx], self.device)
+                batch["n_global"] = n_global
+                self.epoch = epoch
+                yield batch
+            epoch, skip = epoch + 1, 0
 
     def loss(self, model, batch) -> dict:
         norm = self.dist.world_size / batch["n_global"] if self.dist.active else None
         return compute_loss(model(batch), batch, self.conf, norm=norm, world_size=self.dist.world_size)
 
     def validate(self, model) -> dict:
-        _, val_data, pose_val = self.datasets
-        row = validate(self.matcher, val_data, self.conf, self.device, pose=val_data is pose_val)
+        (_, val_data, pose_val), matcher = self.datasets, self.models.matcher
+        row = {
+            "epoch": self.epoch,
+            **validate(matcher, val_data, self.conf, self.device, pose=val_data is pose_val),
+        }
         if pose_val is not None and pose_val is not val_data:
-            pv = validate(self.matcher, pose_val, self.conf, self.device, pose=True)
+            pv = validate(matcher, pose_val, self.conf, self.device, pose=True)
             row.update({k if k.startswith("pose_auc") else f"pose_{k}": v for k, v in pv.items()})
         return row
 
     def export(self, model, path: Path, info: dict) -> None:
-        """A ForestGlue checkpoint (the layout ``baselines/forestglue.py`` documents; it detaches the states)."""
-        ex = self.extractor.checkpoint_entry()
-        save_forestglue_checkpoint(
-            path,
-            input_mode=ex["input_mode"],
-            extractor_conf=ex["conf"],
-            extractor_state=ex["state_dict"],
-            matcher_type=self.conf["train"]["matcher"],
-            matcher_conf=self.matcher_conf,
-            matcher_state=self.matcher.state_dict(),
-            extractor_name=ex["name"],
-            train={**info, **self.record, "extractor_hash": self.extractor.hash},
-        )
+        self.models.export(path, {**info, "epoch": self.epoch})
 
     def close(self) -> None:
         for d in getattr(self, "datasets", ()):

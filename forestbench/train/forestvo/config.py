@@ -12,18 +12,19 @@ from .. import loop
 
 default_conf: dict = {
     "train": {
-        **loop.default_conf,  # the keys of every trainer (forestbench/train/loop.py); ForestVO's values:
+        **loop.default_conf,  # the keys of every trainer (forestbench/train/loop.py)
+        **loop.steps_conf,  # ... and of a run counted in steps; ForestVO's values:
         "name": "forestvo",  # run name (log, checkpoint metadata)
         "out": "runs/forestvo",  # output folder; --out overrides
         "lr": 1e-3,  # Adam learning rate (paper)
         "weight_decay": 1e-5,  # Adam weight decay (paper)
         "steps": 28000,  # optimiser steps (paper: 28K)
+        "eval_every": 1000,  # validation, metrics row and checkpoints every this many steps, and at the end
         "batch_size": 128,  # pairs per step, the global batch under torchrun (paper: 128)
         "beta": 100.0,  # weight of the rotation MSE (paper: 100)
-        "val_every": 1000,  # steps per epoch: validation, metrics row and checkpoints after each
         "val_batch_size": 256,  # pairs per validation forward
     },
-    "model": {},  # PoseTransformer conf overrides (empty: the paper's model; baselines/forestvo.py checks them)
+    "model": {},  # PoseTransformer conf overrides, checked by baselines/forestvo.py (empty: the paper's)
     "data": {
         "source": "synthetic",  # "synthetic" | "trajectories" | "trainset"
         "trainset": "",  # path of a vo_trainset .h5 (source "trainset")
@@ -46,7 +47,7 @@ default_conf: dict = {
 }
 
 #: Keys that may change between a run and its --resume (with forestbench.train.loop.RESUMABLE).
-RESUMABLE = ("train.steps",)
+RESUMABLE = ()
 
 #: Keys of configs before the one-loop redesign, and where they went.
 MOVED = {
@@ -54,7 +55,8 @@ MOVED = {
     "device": "moved to [train] device",
     "out": "moved to [train] out",
     "train.ckpt_every": "was removed: last.pt, best.pt and resume.pt are written after every validation "
-    "(train.val_every)",
+    "(train.eval_every)",
+    "train.val_every": "was renamed train.eval_every (validation and checkpoints every this many steps)",
 }
 
 

@@ -1,9 +1,10 @@
 """ForestVO training as a :class:`forestbench.train.loop.Task`, and :func:`train`.
 
 Loss (paper): ``MSE(t) + beta * MSE(r6d)``, beta = 100; Adam lr 1e-3, weight decay 1e-5, batch
-128 padded and masked, 28K steps. An epoch is ``train.val_every`` steps; every step draws its
-global batch (and the match subsets of long pairs) from one seeded generator, the same on every
-rank, and each rank keeps its share; the generator's state is part of ``resume.pt``.
+128 padded and masked, 28K steps (``train.steps``), validated every ``train.eval_every`` steps.
+Every step draws its global batch (and the match subsets of long pairs) from one seeded generator
+(the task's ``rng``), the same on every rank, and each rank keeps its share; the generator's state
+is part of ``resume.pt``.
 Each metrics row holds the held-out errors and those of the constant-motion predictor (the
 bar to beat).
 """
@@ -11,7 +12,6 @@ bar to beat).
 from __future__ import annotations
 
 import logging
-import math
 from pathlib import Path
 
 import numpy as np
@@ -98,17 +98,14 @@ class ForestVOTask(loop.Task):
 
     def __init__(self, conf: dict, data: tuple[list, list] | None = None):
         super().__init__(conf)
-        self.data, self.step = data, 0
-
-    def n_epochs(self) -> int:
-        return math.ceil(int(self.conf["train"]["steps"]) / int(self.conf["train"]["val_every"]))
+        self.data = data
 
     def build(self, dist: ddp.Dist) -> torch.nn.Module:
         tc, self.dist = self.conf["train"], dist
         ddp.check_batch_size(tc["batch_size"], dist)
         self.device = dist.device(str(tc["device"]))
         torch.manual_seed(int(tc["seed"]))
-        self.gen = torch.Generator().manual_seed(int(tc["seed"]))
+        self.rng = torch.Generator().manual_seed(int(tc["seed"]))
         return PoseTransformer(self.conf["model"]).to(self.device)
 
     def prepare(self, out: Path) -> None:
@@ -127,17 +124,16 @@ class ForestVOTask(loop.Task):
             "%d training / %d validation pairs, %d process(es)", len(train), len(val), self.dist.world_size
         )
 
-    def batches(self, epoch: int):
+    def batches(self, step: int):
+        """Batches drawn from ``rng`` (at ``step`` on a resume it holds the state of that step)."""
         tc, dist, train = self.conf["train"], self.dist, self.data[0]
-        end = min((epoch + 1) * int(tc["val_every"]), int(tc["steps"]))
-        while self.step < end:
+        while True:
             # every rank draws the same global batch (same generator), then keeps its share of it
-            idx = torch.randint(0, len(train), (tc["batch_size"],), generator=self.gen)
+            idx = torch.randint(0, len(train), (tc["batch_size"],), generator=self.rng)
             coords, mask, t, r = (
                 x[dist.rank :: dist.world_size]
-                for x in _batch(train, idx, self.conf["data"]["max_matches"], self.gen)
+                for x in _batch(train, idx, self.conf["data"]["max_matches"], self.rng)
             )
-            self.step += 1
             yield {
                 "coords": coords.to(self.device),
                 "mask": mask.to(self.device),
@@ -179,13 +175,6 @@ class ForestVOTask(loop.Task):
                 "train": info,
             },
         )
-
-    def state_dict(self) -> dict:
-        return {"sampler": self.gen.get_state(), "step": self.step}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.gen.set_state(state["sampler"])
-        self.step = int(state["step"])
 
 
 def train(

@@ -1,4 +1,7 @@
-"""Held-out evaluation of a ForestGlue checkpoint on homography pairs, against three controls.
+"""Held-out evaluation of a trained ForestGlue checkpoint on homography pairs, against three controls.
+
+``forestbench train forestglue --eval`` runs it on ``best.pt`` with the ``[evaluation]`` table of the
+training config (its keys: :data:`default_conf`); ``benchmarks/bench_train.py`` on several splits.
 
 Every method matches the *same* keypoints and descriptors of each held-out pair:
 
@@ -19,6 +22,7 @@ same resamples for every method, so gains between methods get paired intervals.
 
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,9 +32,11 @@ import pandas as pd
 import torch
 
 from forestbench.baselines.forestglue import build_matcher as build_trained_matcher
+from forestbench.baselines.forestglue_checkpoint import load_forestglue_checkpoint
 from forestbench.core.cache import atomic_path
 from forestbench.core.errors import ConfigError
 from forestbench.core.registry import merge_config
+from forestbench.loaders import homography
 from forestbench.loaders.homography import HomographyPairs, split_sequences
 from forestbench.metrics import bootstrap
 from forestbench.metrics.ranking import (
@@ -43,18 +49,23 @@ from forestbench.metrics.ranking import (
     mutual_best,
     ranking_metrics,
 )
-
-from .. import checkpoint
-from .data import HomographyFeatureData, collate
-from .extractor import FrozenExtractor
-from .matcher import forward, initial_models
+from forestbench.train.forestglue.data import HomographyFeatureData, collate
+from forestbench.train.forestglue.extractor import FrozenExtractor
+from forestbench.train.forestglue.matcher import forward, initial_models
 
 logger = logging.getLogger(__name__)
 
 METHODS = ("forestglue", "step0", "mnn_similarity", "mnn_ratio")
 CONTROLS = ("step0", "mnn_similarity", "mnn_ratio")
 
+#: The [evaluation] table of a ForestGlue training config.
 default_conf = {
+    "images": "",  # folder of held-out frames (another forest seed / trajectory than data.images)
+    "sequences": [],  # only these trajectories under images (names as data.val_sequences); [] = all
+    "n_pairs": 64,  # held-out homography pairs
+    "seed": 12345,  # seed of the held-out homographies and augmentation
+    "augment": True,  # apply the training config's data.augment to the held-out pairs
+    "homography": copy.deepcopy(homography.default_conf),  # held-out homographies (loaders/homography.py)
     "recalls": [0.6, 0.7, 0.75],  # recalls of the precision@recall metrics
     "ransac_th_px": 2.0,  # MAGSAC inlier threshold of cv2.findHomography
     "ransac_max_iters": 10000,  # MAGSAC iterations
@@ -231,7 +242,7 @@ def descriptor_matches(items, kind: str, ratio_th: float = 0.8) -> MethodMatches
 
 def load_trained(path) -> tuple:
     """(LightGlue model, training config) of a ForestGlue checkpoint."""
-    ck = checkpoint.load(path, "forestglue")
+    ck = load_forestglue_checkpoint(path)
     if ck["matcher"]["type"] != "lightglue":
         raise ConfigError(f"{path}: evaluation supports LightGlue checkpoints, got {ck['matcher']['type']!r}")
     conf = ck["train"]["config"]
@@ -299,14 +310,14 @@ def write_table(table, path) -> Path:
     return Path(path)
 
 
-def metric_conf(section: dict) -> dict:
-    """The metric keys (default_conf of this module) of a config's ``evaluation`` table."""
-    return {k: section[k] for k in default_conf if k in section}
+def evaluation_conf(conf: dict) -> dict:
+    """:data:`default_conf` <- the ``[evaluation]`` table of a training config (unknown keys: ConfigError)."""
+    return merge_config(default_conf, conf.get("evaluation"), "evaluation")
 
 
 def evaluate_from_config(conf: dict, path, *, device: str = "cpu"):
-    """``--eval``: the table of checkpoint ``path`` on the pairs of ``conf["evaluation"]``, written beside it."""
-    e, d = conf["evaluation"], conf["data"]
+    """``--eval``: the table of checkpoint ``path`` on the pairs of ``[evaluation]``, written beside it."""
+    e, d = evaluation_conf(conf), conf["data"]
     if not e["images"]:
         raise ConfigError(
             "--eval needs evaluation.images: a folder of held-out frames (another forest seed or "
@@ -332,9 +343,9 @@ def evaluate_from_config(conf: dict, path, *, device: str = "cpu"):
     trained, train_conf = load_trained(path)
     items = [data.get(i) for i in range(len(data))]
     matches = run_methods(
-        trained.to(device), step0_model(train_conf).to(device), items, train_conf, metric_conf(e), device
+        trained.to(device), step0_model(train_conf).to(device), items, train_conf, e, device
     )
-    table = evaluate_matches(matches, items, frames, metric_conf(e), split="heldout")
+    table = evaluate_matches(matches, items, frames, e, split="heldout")
     if data.cache is not None:
         data.cache.close()
     return table, write_table(table, table_path(path))

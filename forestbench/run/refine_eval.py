@@ -1,4 +1,5 @@
-"""The paper's evaluation of a refined ForestGlue, through the benchmark runner.
+"""The paper's evaluation of a refined ForestGlue (``forestbench train forestglue-refine``), through the
+benchmark runner (``benchmarks/bench_forestglue_refine.py`` runs it).
 
 Every number comes from a benchmark run (``forestbench.run``): the same pair sets, depth labels,
 PoseLib LO-RANSAC, per-pair and summary tables as the leaderboard, written to one results folder
