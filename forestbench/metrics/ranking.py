@@ -1,6 +1,6 @@
 """Match ranking and homography metrics of labelled pairs (pure numpy + OpenCV).
 
-The numerical core of ForestGlue's held-out evaluation (``forestbench/train/forestglue/heldout.py``):
+The numerical core of ForestGlue's held-out evaluation (``forestbench/run/heldout.py``):
 the mutual-nearest-neighbour controls, match judging against labels, and the metrics.
 
 Ranking metrics pool all matches of all pairs and rank them by score (one global threshold

@@ -199,16 +199,7 @@ class _Run:
     use_amp: bool
     identity: dict
     out: Path
-
-    def stateful(self) -> dict:
-        """What resume.pt keeps beside the loop's progress (checkpoint.save_resume's keywords)."""
-        return dict(
-            model=self.model,
-            opt=self.opt,
-            lr_schedule=self.lr_schedule,
-            scaler=self.scaler,
-            rng=self.task.rng,
-        )
+    stateful: dict  # what resume.pt keeps beside the progress (checkpoint.save_resume's keywords)
 
 
 def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool) -> dict:
@@ -233,13 +224,15 @@ def _fit(task: Task, conf: dict, out: Path, dist: ddp.Dist, resume: bool) -> dic
     task.prepare(out)  # before the clock starts: extraction is not training time
     plan = task.schedule()
     lr_schedule = torch.optim.lr_scheduler.LambdaLR(opt, plan.lr_factor)
-    objects = dict(model=model, opt=opt, lr_schedule=lr_schedule, scaler=scaler, rng=task.rng)
-    state = _State(**checkpoint.restore(saved, **objects)) if saved else _State()
+    stateful = dict(model=model, opt=opt, lr_schedule=lr_schedule, scaler=scaler, rng=task.rng)
+    state = _State(**checkpoint.restore(saved, **stateful)) if saved else _State()
     if dist.is_main:
         with atomic_path(out / "config.json", overwrite=True) as tmp:
             tmp.write_text(json.dumps(checkpoint.json_safe(conf), indent=2))
     wrapped = ddp.wrap(model, dist, device, find_unused_parameters=task.find_unused_parameters)
-    run = _Run(task, conf, dist, device, model, wrapped, opt, lr_schedule, scaler, use_amp, identity, out)
+    run = _Run(
+        task, conf, dist, device, model, wrapped, opt, lr_schedule, scaler, use_amp, identity, out, stateful
+    )
     _train(run, state, plan)
     return {
         "out": out,
@@ -343,7 +336,7 @@ def _evaluate(run: _Run, state: _State, row: dict, t0: float) -> None:
         state.best = value
         run.task.export(run.model, run.out / "best.pt", info)
     _write_metrics(state.rows, run.out)
-    checkpoint.save_resume(run.out / "resume.pt", run.identity, vars(state), **run.stateful())
+    checkpoint.save_resume(run.out / "resume.pt", run.identity, vars(state), **run.stateful)
 
 
 def _write_metrics(rows: list, out: Path) -> None:
