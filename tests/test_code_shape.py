@@ -1,7 +1,8 @@
 """Shape rules of the code that a review would otherwise have to re-check by hand (issue #22):
 
 * one atomic-write helper: outputs are renamed into place only by ``forestbench.core.cache.atomic_path``;
-* forestbench/train/ stays small: no function over 40 statements, the package under its budget.
+* forestbench/train/ stays small: no function over 40 statements, the package under its budget, and
+  the task interface of its loop at most 8 hooks (a trainer is built from parts, not by overriding).
 
 Sizes count the lines on which a statement starts, so that they do not change with the formatter's
 line breaks (ruff format).
@@ -95,3 +96,14 @@ def test_train_functions_are_short_and_the_package_small():
     assert 600 < n <= TRAIN_STATEMENTS_MAX, (
         f"forestbench/train/ is {n} statements (budget {TRAIN_STATEMENTS_MAX})"
     )
+
+
+#: Hooks of forestbench.train.loop.Task (build, prepare, schedule, batches, loss, validate, export, close).
+TASK_HOOKS_MAX = 8
+
+
+def test_the_task_interface_stays_small():
+    tree = ast.parse((REPO / "forestbench" / "train" / "loop.py").read_text())
+    task = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Task")
+    hooks = [n.name for n in task.body if isinstance(n, ast.FunctionDef) and not n.name.startswith("_")]
+    assert 0 < len(hooks) <= TASK_HOOKS_MAX, f"loop.Task has {len(hooks)} hooks: {hooks}"
