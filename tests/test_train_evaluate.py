@@ -291,3 +291,14 @@ def test_eval_without_heldout_images_is_a_config_error(two_forests):
     conf = load_config(REPO / "configs/train/forestglue_accept.toml")
     with pytest.raises(ConfigError, match="evaluation.images"):
         ev.evaluate_from_config(conf, two_forests / "missing.pt")
+
+
+def test_the_cli_checks_the_evaluation_table_before_training(tmp_path, capsys):
+    """A typo in [evaluation] (which training does not read) is one line before any data is prepared."""
+    from forestbench.cli import main as cli
+
+    args = ["train", "forestglue", "--config", str(REPO / "configs/train/forestglue_accept.toml")]
+    rc = cli([*args, "--out", str(tmp_path / "run"), "--set", "evaluation.n_pair=8"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "evaluation: unknown config key 'n_pair'" in err and "n_pairs" in err
+    assert not (tmp_path / "run").exists()
