@@ -197,7 +197,8 @@ def _to_K(arr: np.ndarray, path: Path, key: str) -> np.ndarray:
 
 
 def read_stereo_yaml(path: str | Path) -> dict:
-    """Read ``stereoParam_cam23.YAML``: {"K_left": (3,3), "K_right": (3,3) or None, "baseline_m": float or None}.
+    """Read ``stereoParam_cam23.YAML``: {"K_left": (3,3), "K_right": (3,3) or None, "baseline_m": float
+    or None}.
 
     InputError when the file cannot be parsed or holds no recognisable left intrinsics.
     """
@@ -325,12 +326,14 @@ def read_times(seq: Path, n: int) -> np.ndarray | None:
     return t
 
 
-def read_sequence(seq_dir: str | Path, camera: str = "left") -> Trajectory:
+def read_sequence(seq_dir: str | Path, camera: str = "left", *, frames: range | None = None) -> Trajectory:
     """Read one FinnForest sequence for ``camera`` ("left" = cam2, "right" = cam3).
 
     T_c2w is the GT pose (left camera); for the right camera it is shifted by the stereo
     baseline along the left camera's x axis (rectified rig), which needs the baseline
-    in the YAML. depth_paths is None (FinnForest has no depth).
+    in the YAML. depth_paths is None (FinnForest has no depth). ``frames`` (a range of
+    ground-truth lines, 0-based) reads only those frames: each needs its image ``NNNNNN.<ext>``,
+    and images outside the range are ignored.
     """
     if camera not in CAMERA_FOLDERS:
         raise InputError(f"camera must be 'left' or 'right', got {camera!r}")
@@ -340,9 +343,17 @@ def read_sequence(seq_dir: str | Path, camera: str = "left") -> Trajectory:
     gt_path = _one(seq, "GT_*.txt", "ground-truth file")
     calib = read_stereo_yaml(_one(seq, "stereoParam_cam23*.[yY][aA][mM][lL]", "stereo calibration YAML"))
     img_dir = _one(seq, CAMERA_FOLDERS[camera] + "*", f"{camera} image folder")
-    images = _images(img_dir)
     T_c2w = read_gt_file(gt_path)
-    _check_one_image_per_line(images, len(T_c2w), img_dir, gt_path)
+    n_lines = len(T_c2w)
+    if frames is None:
+        images = _images(img_dir)
+        _check_one_image_per_line(images, n_lines, img_dir, gt_path)
+        frames = range(n_lines)
+    else:
+        if not len(frames) or frames.start < 0 or frames.stop > n_lines or frames.step != 1:
+            raise InputError(f"frames {frames} are not within the {n_lines} ground-truth lines", gt_path)
+        images = _frame_images(img_dir, frames, gt_path)
+    T_c2w = T_c2w[frames.start : frames.stop]
     K = calib["K_left"]
     if camera == "right":
         if calib["baseline_m"] is None:
@@ -353,20 +364,7 @@ def read_sequence(seq_dir: str | Path, camera: str = "left") -> Trajectory:
         T_l2r[0, 3] = calib["baseline_m"]  # right camera centre at +baseline along the left x axis
         T_c2w = T_c2w @ T_l2r
         K = calib["K_right"] if calib["K_right"] is not None else K
-    right = None
-    if camera == "left":
-        rdirs = sorted(seq.glob(CAMERA_FOLDERS["right"] + "*"))
-        if rdirs:
-            r_images = _images(rdirs[0])
-            if len(r_images) == len(images):
-                right = r_images
-            else:
-                logger.warning(
-                    "%s: %d right images for %d left images; stereo disabled",
-                    rdirs[0],
-                    len(r_images),
-                    len(images),
-                )
+    times = read_times(seq, n_lines)
     return Trajectory(
         root=seq,
         name=seq.name,
@@ -378,21 +376,58 @@ def read_sequence(seq_dir: str | Path, camera: str = "left") -> Trajectory:
         size_wh=png_size_wh(images[0]),
         camera=camera,
         frame_ids=[p.stem for p in images],
-        image_right_paths=right,
-        timestamps=read_times(seq, len(images)),
+        image_right_paths=_right_images(seq, images) if camera == "left" else None,
+        timestamps=None if times is None else times[frames.start : frames.stop],
         dataset="finnforest",
     )
+
+
+def _frame_images(img_dir: Path, frames: range, gt_path: Path) -> list[Path]:
+    """The images ``NNNNNN.<ext>`` of the frames; a missing one is an error naming its ground-truth line."""
+    by_index = {int(p.stem): p for p in _images(img_dir) if p.stem.isdigit()}
+    missing = next((i for i in frames if i not in by_index), None)
+    if missing is not None:
+        raise InputError(
+            f"image {missing:06d} missing in {img_dir.name}/ for ground-truth line {missing + 1}",
+            gt_path,
+            missing + 1,
+        )
+    return [by_index[i] for i in frames]
+
+
+def _right_images(seq: Path, left: list[Path]) -> list[Path] | None:
+    """The right image of each left image (same file name), or None (with a warning) when some lack one."""
+    rdirs = sorted(seq.glob(CAMERA_FOLDERS["right"] + "*"))
+    if not rdirs:
+        return None
+    by_name = {p.name: p for p in _images(rdirs[0])}
+    right = [by_name.get(p.name) for p in left]
+    if None in right:
+        logger.warning(
+            "%s: %d right images for %d left images; stereo disabled",
+            rdirs[0],
+            sum(r is not None for r in right),
+            len(left),
+        )
+        return None
+    return right
+
+
+def sequence_dirs(root: str | Path) -> dict[str, Path]:
+    """{name: folder} of the sequence folders under ``root`` (or ``root`` itself when it holds a
+    GT_*.txt), sorted by name; empty when there is none."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError("dataset root is not a folder", root)
+    if list(root.glob("GT_*.txt")):
+        return {root.name: root}
+    return {p.name: p for p in sorted(root.iterdir()) if p.is_dir() and list(p.glob("GT_*.txt"))}
 
 
 def find_sequences(root: str | Path, sequences: Iterable[str] | None = None) -> list[Path]:
     """Sequence folders under root (or root itself when it holds a GT_*.txt), filtered by name."""
     root = Path(root)
-    if not root.is_dir():
-        raise InputError("dataset root is not a folder", root)
-    if list(root.glob("GT_*.txt")):
-        found = [root]
-    else:
-        found = sorted(p for p in root.iterdir() if p.is_dir() and list(p.glob("GT_*.txt")))
+    found = list(sequence_dirs(root).values())
     if sequences:
         names = {p.name: p for p in found}
         missing = [s for s in sequences if s not in names]

@@ -31,6 +31,7 @@ from forestbench.core.cache import atomic_path, canonical_json, check_header, wr
 from forestbench.core.conventions import DEPTH_DTYPE, inv_T, relative_pose_0to1
 from forestbench.core.errors import ConfigError, ForestbenchError, InputError, SchemaError
 from forestbench.core.types import View
+from forestbench.protocols import PAIRSET_ATTRS, no_protocol
 
 from .frames import Trajectory, read_depth, read_image
 from .labels import _reproject_depth, clean_depth, label_depth
@@ -211,6 +212,14 @@ def rebuild_command(h5, path: str | Path) -> str | None:
     if dataset not in ("tartanair", "finnforest"):
         return None
     args = ["forestbench", "data", "build", dataset, root, "--out", str(path), "--overwrite"]
+    protocol = conf.get("protocol")
+    if isinstance(protocol, dict):  # built with --protocol NAME: the protocol chose the frames
+        args += ["--protocol", str(protocol.get("protocol"))] + (
+            ["--allow-partial"] * bool(conf.get("allow_partial"))
+        )
+        if conf.get("depth_dtype") not in (None, "float16"):
+            args += ["--depth-dtype", str(conf["depth_dtype"])]
+        return shlex.join(args)
     select = (
         ("--scene", conf.get("scenes")) if dataset == "tartanair" else ("--sequence", conf.get("sequences"))
     )
@@ -237,6 +246,7 @@ def build_pairset(
     depth_dtype: str = "float16",
     overwrite: bool = False,
     progress: bool = True,
+    attrs: dict | None = None,
 ) -> Path:
     """Write a pair set from trajectories (all frames of each; pairs within a trajectory only).
 
@@ -244,7 +254,8 @@ def build_pairset(
     pairs whose overlap is below ``min_overlap`` are dropped. ``config`` (the caller's
     build arguments) is stored with the file and hashed. The file appears only when
     complete; an existing ``out`` is refused unless ``overwrite``. Frame paths are stored
-    relative to ``source_root`` as given (symlinks inside it are kept, see :func:`_rel`).
+    relative to ``source_root`` as given (symlinks inside it are kept, see :func:`_rel`). ``attrs``:
+    more root attrs (a protocol's, forestbench.protocols.PAIRSET_ATTRS).
     """
     import h5py
 
@@ -276,6 +287,8 @@ def build_pairset(
         write_header(h5, KIND, SCHEMA_VERSION, full_config, dataset=dataset, source_root=str(source_root))
         h5.attrs["num_frames"] = len(frames["name"])
         h5.attrs["num_pairs"] = len(pairs["idx"])
+        for key, value in (attrs or {}).items():
+            h5.attrs[key] = value
         h5.attrs["complete"] = True
     logger.info("wrote %s: %d frames, %d pairs", out, len(frames["name"]), len(pairs["idx"]))
     return Path(out)
@@ -462,6 +475,18 @@ class Pair:
         return inv_T(self.T_0to1)
 
 
+def _protocol_attrs(attrs) -> dict:
+    """The pair set's PAIRSET_ATTRS (forestbench.protocols), those of no protocol where it has none."""
+    out = no_protocol()
+    if "protocol" in attrs:
+        out.update({k: attrs[k] for k in PAIRSET_ATTRS if k in attrs})
+        for key in ("protocol", "protocol_version", "protocol_hash"):
+            out[key] = str(out[key])
+        out["protocol_coverage"] = float(out["protocol_coverage"])
+        out["protocol_pairs_total"] = int(out["protocol_pairs_total"])
+    return out
+
+
 def _read_str(ds) -> list[str]:
     return [s for s in ds.asstr()[()]]
 
@@ -516,6 +541,7 @@ class PairSet:
                 )
         self.config_hash = str(h5.attrs["config_hash"])
         self.dataset = str(h5.attrs.get("dataset", ""))
+        self.protocol = _protocol_attrs(h5.attrs)
         stored_root = Path(str(h5.attrs.get("source_root", "")))
         self.source_root = Path(source_root).resolve() if source_root is not None else stored_root
         fr, pr = h5["frames"], h5["pairs"]
@@ -692,6 +718,7 @@ class PairSet:
             "gaps": sorted({int(g) for g in self.gap}),
             "overlap_mean": float(ov.mean()) if len(ov) else None,
             "stereo": any(self.frame_paths_right),
+            **self.protocol,
             "config": self.config,
         }
 

@@ -53,31 +53,51 @@ def trajectory_name(path: Path) -> str:
     return path.name
 
 
+def _candidate_dirs(root: Path) -> list[Path]:
+    """Trajectory folders of a tree: ROOT/ENV/Level/Pxxx, ROOT/ENV/ENV/Level/Pxxx, ROOT = ENV or Pxxx."""
+    if is_trajectory_dir(root):
+        return [root]
+    found = []
+    envs = sorted(p for p in root.iterdir() if p.is_dir())
+    if any(p.name.lower() in {lv.lower() for lv in LEVELS} for p in envs):
+        envs = [root]  # ROOT is itself an environment folder (ROOT/Easy/Pxxx)
+    for env in envs:
+        # The doubly nested mirror layout: ROOT/ENV/ENV/Level.
+        bases = [env] + ([env / env.name] if (env / env.name).is_dir() else [])
+        for base in bases:
+            for level in sorted(p for p in base.iterdir() if p.is_dir()):
+                if level.name.lower() not in {lv.lower() for lv in LEVELS}:
+                    continue
+                found += sorted(p for p in level.iterdir() if is_trajectory_dir(p))
+    return found
+
+
+def trajectory_dirs(root: str | Path) -> dict[str, Path]:
+    """{"ENV/Level/Pxxx": folder} of every trajectory of a tree, the level spelt as in LEVELS ("easy/"
+    is "Easy"), whatever the layout; empty when there is none (the first of two equal names is kept)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError("dataset root is not a folder", root)
+    out: dict[str, Path] = {}
+    for d in _candidate_dirs(root):
+        parts = trajectory_name(d).split("/")
+        if len(parts) == 3:
+            parts[1] = next(lv for lv in LEVELS if lv.lower() == parts[1].lower())
+        out.setdefault("/".join(parts), d)
+    return out
+
+
 def find_trajectories(root: str | Path, scenes: Iterable[str] | None = None) -> list[Path]:
     """Trajectory folders under ``root``, sorted by name.
 
     Accepts ROOT/ENV/Level/Pxxx, ROOT/ENV/ENV/Level/Pxxx, ``root`` being an environment
-    (ROOT/Level/Pxxx) and ``root`` being a trajectory itself. ``scenes`` filters by "ENV", "ENV/Level" or "ENV/Level/Pxxx" (case-sensitive
-    env, case-insensitive level); a filter that matches nothing is an error.
+    (ROOT/Level/Pxxx) and ``root`` being a trajectory itself. ``scenes`` filters by "ENV", "ENV/Level" or
+    "ENV/Level/Pxxx" (case-sensitive env, case-insensitive level); a filter that matches nothing is an error.
     """
     root = Path(root)
     if not root.is_dir():
         raise InputError("dataset root is not a folder", root)
-    if is_trajectory_dir(root):
-        found = [root]
-    else:
-        found = []
-        envs = sorted(p for p in root.iterdir() if p.is_dir())
-        if any(p.name.lower() in {lv.lower() for lv in LEVELS} for p in envs):
-            envs = [root]  # ROOT is itself an environment folder (ROOT/Easy/Pxxx)
-        for env in envs:
-            # The doubly nested mirror layout: ROOT/ENV/ENV/Level.
-            bases = [env] + ([env / env.name] if (env / env.name).is_dir() else [])
-            for base in bases:
-                for level in sorted(p for p in base.iterdir() if p.is_dir()):
-                    if level.name.lower() not in {lv.lower() for lv in LEVELS}:
-                        continue
-                    found += sorted(p for p in level.iterdir() if is_trajectory_dir(p))
+    found = _candidate_dirs(root)
     if scenes:
         scenes = [s.strip("/") for s in scenes]
         keep = [p for p in found if any(_scene_matches(trajectory_name(p), s) for s in scenes)]
@@ -134,10 +154,10 @@ def _indexed_files(folder: Path, pattern: re.Pattern) -> dict[int, Path]:
     return out
 
 
-def _per_pose_line(folder: Path, pattern: str, n: int, what: str, pose_path: Path) -> list[Path]:
-    """The files ``pattern.format(i=i)`` for i < n; a missing one is an error naming its pose line."""
+def _per_pose_line(folder: Path, pattern: str, frames, what: str, pose_path: Path) -> list[Path]:
+    """The files ``pattern.format(i=i)`` of the frames i; a missing one is an error naming its pose line."""
     paths = []
-    for i in range(n):
+    for i in frames:
         p = folder / pattern.format(i=i)
         if not p.is_file():
             raise InputError(f"{what} {p.name} missing for pose line {i + 1}", pose_path, i + 1)
@@ -146,7 +166,12 @@ def _per_pose_line(folder: Path, pattern: str, n: int, what: str, pose_path: Pat
 
 
 def read_trajectory(
-    traj_dir: str | Path, camera: str = "left", *, K: np.ndarray | None = None, depth: bool = True
+    traj_dir: str | Path,
+    camera: str = "left",
+    *,
+    K: np.ndarray | None = None,
+    depth: bool = True,
+    frames: range | None = None,
 ) -> Trajectory:
     """Read one TartanAir trajectory folder for ``camera`` ("left" or "right").
 
@@ -154,7 +179,8 @@ def read_trajectory(
     ``depth_<camera>`` folder exists, ``{i:06d}_<camera>_depth.npy``; pose lines and images
     must match one to one. Image size comes from the first PNG header (no decoding).
     K defaults to :func:`trajectory_K`. ``depth=False`` leaves depth out (depth_paths None)
-    for readers that need none, e.g. monocular VO.
+    for readers that need none, e.g. monocular VO. ``frames`` (a range of pose lines, 0-based) reads
+    only those frames: each needs its files, and images outside the range are ignored.
     """
     if camera not in CAMERAS:
         raise InputError(f"camera must be one of {CAMERAS}, got {camera!r}")
@@ -169,26 +195,22 @@ def read_trajectory(
         raise InputError(f"image folder missing (expected image_{camera}/)", img_dir)
     pose7 = read_pose_file(pose_path)
     n = len(pose7)
-    images = _indexed_files(img_dir, _IMG_RE)
-    image_paths = _per_pose_line(img_dir, "{i:06d}_" + camera + ".png", n, "image", pose_path)
-    extra = sorted(k for k in images if k >= n)
-    if extra:
-        raise InputError(
-            f"{len(images)} images in {img_dir.name}/ but {n} pose lines; "
-            f"expected one pose line per image (first image without a pose: "
-            f"{images[extra[0]].name})",
-            pose_path,
-            n + 1,
-        )
+    if frames is None:
+        frames = range(n)
+        _check_no_image_without_pose(img_dir, n, pose_path)
+    elif not len(frames) or frames.start < 0 or frames.stop > n or frames.step != 1:
+        raise InputError(f"frames {frames} are not within the {n} pose lines", pose_path)
+    image_paths = _per_pose_line(img_dir, "{i:06d}_" + camera + ".png", frames, "image", pose_path)
     depth_dir = root / f"depth_{camera}"
     depth_paths = None
     if depth and depth_dir.is_dir():
-        depth_paths = _per_pose_line(depth_dir, "{i:06d}_" + camera + "_depth.npy", n, "depth", pose_path)
+        pattern = "{i:06d}_" + camera + "_depth.npy"
+        depth_paths = _per_pose_line(depth_dir, pattern, frames, "depth", pose_path)
     right = None
     if camera == "left" and (root / "image_right").is_dir():
-        right = [root / "image_right" / f"{i:06d}_right.png" for i in range(n)]
+        right = [root / "image_right" / f"{i:06d}_right.png" for i in frames]
         right = [p if p.is_file() else Path("") for p in right]
-    T_ned = pose7_to_T(pose7)
+    T_ned = pose7_to_T(pose7[frames.start : frames.stop])
     size_wh = png_size_wh(image_paths[0])
     return Trajectory(
         root=root,
@@ -200,9 +222,22 @@ def read_trajectory(
         K=trajectory_K(root, size_wh) if K is None else np.asarray(K, dtype=np.float64),
         size_wh=size_wh,
         camera=camera,
-        frame_ids=[f"{i:06d}" for i in range(n)],
+        frame_ids=[f"{i:06d}" for i in frames],
         image_right_paths=right,
     )
+
+
+def _check_no_image_without_pose(img_dir: Path, n: int, pose_path: Path) -> None:
+    images = _indexed_files(img_dir, _IMG_RE)
+    extra = sorted(k for k in images if k >= n)
+    if extra:
+        raise InputError(
+            f"{len(images)} images in {img_dir.name}/ but {n} pose lines; "
+            f"expected one pose line per image (first image without a pose: "
+            f"{images[extra[0]].name})",
+            pose_path,
+            n + 1,
+        )
 
 
 def build_tartanair_pairset(

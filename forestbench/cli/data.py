@@ -6,11 +6,14 @@ import argparse
 import json
 import logging
 
+from forestbench.core.errors import ConfigError
 from forestbench.loaders.finnforest import build_finnforest_pairset
 from forestbench.loaders.labels import colour_filter_cost
 from forestbench.loaders.pairset import PairSet
+from forestbench.loaders.protocol_pairsets import build_protocol_pairset
 from forestbench.loaders.synthetic import generate
 from forestbench.loaders.tartanair import build_tartanair_pairset
+from forestbench.protocols import get_protocol
 
 logger = logging.getLogger(__name__)
 
@@ -18,6 +21,13 @@ _BUILD_EPILOG = """\
 A pair set is one HDF5 file with frames (image path + sha1, K, pose, depth) and pairs
 (frame indices, T_0to1, overlap, gap). Images stay in the dataset folder; the file
 records its absolute source root. See docs/datasets.md.
+
+--protocol NAME builds exactly a named protocol (`forestbench protocols` lists them;
+docs/protocols.md): its trajectories, cameras (each camera its own group, named in the
+frame names), frames and consecutive pairs; --scene, --sequence, --camera, --stride,
+--max-gap and --min-overlap choose pairs and are refused with it. A download missing a
+trajectory, camera or frame range is refused in one line naming them all, unless
+--allow-partial, which builds what is there and records the coverage.
 """
 
 
@@ -50,6 +60,7 @@ def register(sub) -> None:
     )
     t.add_argument("root", metavar="ROOT", help="dataset root or one trajectory folder")
     t.add_argument("--out", required=True, metavar="FILE.h5", help="pair-set file to write")
+    _protocol_args(t, "tartanair-forest-test")
     t.add_argument(
         "--scene",
         action="append",
@@ -59,7 +70,7 @@ def register(sub) -> None:
     t.add_argument(
         "--camera",
         choices=("left", "right"),
-        default="left",
+        default=None,
         help="which camera's images, depth and poses (default left; left sets record the right "
         "image for stereo inputs)",
     )
@@ -78,6 +89,7 @@ def register(sub) -> None:
         help="stored depth precision (float16: ~0.05%% relative error, half the size)",
     )
     t.add_argument("--overwrite", action="store_true", help="replace FILE.h5 if it exists")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_build_tartanair)
 
     f = bsub.add_parser(
@@ -89,12 +101,16 @@ def register(sub) -> None:
     )
     f.add_argument("root", metavar="ROOT", help="FinnForest root or one sequence folder")
     f.add_argument("--out", required=True, metavar="FILE.h5", help="pair-set file to write")
+    _protocol_args(f, "finnforest-paper")
     f.add_argument(
         "--sequence", action="append", metavar="S01_13Hz", help="keep only these sequences (repeatable)"
     )
-    f.add_argument("--camera", choices=("left", "right"), default="left", help="cam2 (left) or cam3 (right)")
+    f.add_argument(
+        "--camera", choices=("left", "right"), default=None, help="cam2 (left, the default) or cam3 (right)"
+    )
     _pair_args(f)
     f.add_argument("--overwrite", action="store_true", help="replace FILE.h5 if it exists")
+    f.add_argument("--no-progress", action="store_true", help="no progress bar")
     f.set_defaults(func=_build_finnforest)
 
     i = dsub.add_parser(
@@ -156,39 +172,90 @@ def register(sub) -> None:
     s.set_defaults(func=_synth)
 
 
+def _protocol_args(p, example: str) -> None:
+    p.add_argument(
+        "--protocol",
+        metavar="NAME",
+        default=None,
+        help=f"build exactly this named protocol (e.g. {example}; `forestbench protocols` lists them)",
+    )
+    p.add_argument(
+        "--allow-partial",
+        action="store_true",
+        help="with --protocol: build from an incomplete download what is there and record its coverage",
+    )
+
+
 def _pair_args(p) -> None:
-    p.add_argument("--stride", type=int, default=1, metavar="K", help="pair frames (i, i+K) (default 1)")
+    p.add_argument("--stride", type=int, default=None, metavar="K", help="pair frames (i, i+K) (default 1)")
     p.add_argument(
         "--max-gap", type=int, default=None, metavar="G", help="also pair every gap K, 2K, ... up to G frames"
     )
 
 
+def _progress(args) -> bool:
+    return not (getattr(args, "quiet", False) or getattr(args, "no_progress", False))
+
+
+def _build_protocol(args, dataset: str, choosers: dict) -> int:
+    """``data build DATASET ROOT --protocol NAME``: options that choose pairs are refused with it."""
+    given = [flag for flag, value in choosers.items() if value is not None]
+    if given:
+        raise ConfigError(f"--protocol {args.protocol} fixes the pairs; leave out {', '.join(given)}")
+    p = get_protocol(args.protocol)
+    if p.dataset != dataset:
+        raise ConfigError(
+            f"protocol {p.name} is a {p.dataset} protocol; build it with `forestbench data build {p.dataset}`"
+        )
+    out = build_protocol_pairset(
+        args.root,
+        args.out,
+        p,
+        allow_partial=args.allow_partial,
+        depth_dtype=getattr(args, "depth_dtype", "float16"),
+        overwrite=args.overwrite,
+        progress=_progress(args),
+    )
+    return _print_summary(out)
+
+
 def _build_tartanair(args) -> int:
+    if args.protocol:
+        choosers = {"--scene": args.scene, "--camera": args.camera, "--stride": args.stride}
+        choosers.update({"--max-gap": args.max_gap, "--min-overlap": args.min_overlap})
+        return _build_protocol(args, "tartanair", choosers)
+    if args.allow_partial:
+        raise ConfigError("--allow-partial applies to a --protocol build")
     out = build_tartanair_pairset(
         args.root,
         args.out,
         scenes=args.scene,
-        camera=args.camera,
-        stride=args.stride,
+        camera=args.camera or "left",
+        stride=args.stride or 1,
         max_gap=args.max_gap,
         min_overlap=args.min_overlap,
         depth_dtype=args.depth_dtype,
         overwrite=args.overwrite,
-        progress=not getattr(args, "quiet", False),
+        progress=_progress(args),
     )
     return _print_summary(out)
 
 
 def _build_finnforest(args) -> int:
+    if args.protocol:
+        choosers = {"--sequence": args.sequence, "--camera": args.camera, "--stride": args.stride}
+        return _build_protocol(args, "finnforest", {**choosers, "--max-gap": args.max_gap})
+    if args.allow_partial:
+        raise ConfigError("--allow-partial applies to a --protocol build")
     out = build_finnforest_pairset(
         args.root,
         args.out,
         sequences=args.sequence,
-        camera=args.camera,
-        stride=args.stride,
+        camera=args.camera or "left",
+        stride=args.stride or 1,
         max_gap=args.max_gap,
         overwrite=args.overwrite,
-        progress=not getattr(args, "quiet", False),
+        progress=_progress(args),
     )
     return _print_summary(out)
 
@@ -215,6 +282,12 @@ def _print_summary(
         + ", ".join(f"{g} ({n})" for g, n in info["groups"].items())
     )
     print(f"depth           {info['depth_dtype'] or 'none'}   stereo: {'yes' if info['stereo'] else 'no'}")
+    if info["protocol"]:
+        print(
+            f"protocol        {info['protocol']} v{info['protocol_version']}, coverage "
+            f"{info['protocol_coverage']:.4f} ({info['pairs']:,} of {info['protocol_pairs_total']:,} pairs)"
+        )
+        print(f"protocol_hash   {info['protocol_hash']}")
     print(f"schema_version  {info['schema_version']}")
     print(f"config_hash     {info['config_hash']}")
     print(f"source_root     {info['source_root']}")
@@ -224,7 +297,8 @@ def _print_summary(
     if cc:
         print(
             f"colour filter   removes {100 * cc['fraction']:.1f} % of {cc['positives']} geometric positives "
-            f"(threshold {cc['colour_th']:g}, {cc['pairs']} pairs with gap <= {cc['max_gap']}, Shi-Tomasi corners)"
+            f"(threshold {cc['colour_th']:g}, {cc['pairs']} pairs with gap <= {cc['max_gap']}, "
+            f"Shi-Tomasi corners)"
         )
     elif colour_cost:
         print("colour filter   n/a (no depth)")

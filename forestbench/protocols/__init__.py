@@ -42,6 +42,13 @@ CAMERAS = ("left", "right")  # the canonical camera order within a trajectory
 #: A trajectory's frame count when no public list gives it: every line of the download's pose file.
 ALL_FRAMES = "all"
 
+#: Root attrs of a pair set built with a protocol (docs/datasets.md): name, version (str), protocol hash
+#: (sha256 hex of the canonical pair list), coverage (pairs present / pairs of the protocol, 1.0 = full)
+#: and the protocol's number of pairs.
+PAIRSET_ATTRS = ("protocol", "protocol_version", "protocol_hash", "protocol_coverage", "protocol_pairs_total")
+#: The runs.parquet columns every run copies from its pair set ("" / NaN when the pair set has none).
+RUN_COLUMNS = ("protocol", "protocol_version", "protocol_hash", "protocol_coverage")
+
 _KEYS = {
     "name",
     "version",
@@ -125,6 +132,16 @@ class Protocol:
         """sha256 hex of the canonical pair list (:func:`pairs_hash`)."""
         return pairs_hash(self.pair_names(frame_counts))
 
+    def pairset_attrs(self, coverage: float, frame_counts: Mapping[str, int] | None = None) -> dict:
+        """The PAIRSET_ATTRS of a pair set of this protocol with ``coverage`` of its pairs."""
+        return {
+            "protocol": self.name,
+            "protocol_version": self.version,
+            "protocol_hash": self.protocol_hash(frame_counts),
+            "protocol_coverage": float(coverage),
+            "protocol_pairs_total": self.pairs_total(frame_counts),
+        }
+
     @property
     def has_all_frames(self) -> bool:
         """Whether some trajectory's length comes from the download (ALL_FRAMES)."""
@@ -157,6 +174,17 @@ class Protocol:
             "intrinsics": self.intrinsics,
             "test_frames": self.test_frames,
         }
+
+
+def no_protocol() -> dict:
+    """PAIRSET_ATTRS of a pair set built without a protocol: empty strings, NaN coverage, 0 pairs."""
+    return {
+        "protocol": "",
+        "protocol_version": "",
+        "protocol_hash": "",
+        "protocol_coverage": float("nan"),
+        "protocol_pairs_total": 0,
+    }
 
 
 def frame_name(camera_trajectory: str, index: int) -> str:
@@ -312,11 +340,14 @@ def get_protocol(name: str) -> Protocol:
 __all__ = [
     "ALL_FRAMES",
     "CAMERAS",
+    "PAIRSET_ATTRS",
     "Protocol",
+    "RUN_COLUMNS",
     "TEST_FRAMES_ENV",
     "frame_name",
     "get_protocol",
     "list_protocols",
     "load_protocol",
+    "no_protocol",
     "pairs_hash",
 ]
