@@ -19,7 +19,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from forestbench.core.conventions import R_to_quat_xyzw
-from forestbench.protocols import TEST_FRAMES_ENV, get_protocol
+from forestbench.protocols import TEST_FRAMES_ENV, Protocol, get_protocol
 
 #: frames of a trajectory whose protocol count is "all" (full length), unless ``frames`` says otherwise
 ALL_FRAMES_DEFAULT = 5
@@ -54,7 +54,7 @@ def _frames_of(protocol, traj: str, frames) -> int:
 
 def write_tartanair_tree(
     root: Path,
-    protocol: str = "tartanair-forest-val",
+    protocol: str | Protocol = "tartanair-forest-val",
     *,
     frames: int | Mapping[str, int] | None = None,
     size_wh: tuple[int, int] = (8, 6),
@@ -64,14 +64,15 @@ def write_tartanair_tree(
     images: str = "noise",
     seed: int = 0,
 ) -> Path:
-    """Write every trajectory of ``protocol`` under ``root`` in TartanAir v1 layout; returns ``root``.
+    """Write every trajectory of ``protocol`` (a name or a Protocol) under ``root`` in TartanAir v1 layout;
+    returns ``root``.
 
     frames: per camera-trajectory (an int, or {trajectory: int}; default the protocol's count). omit:
     "ENV/Level/Pxxx" leaves a trajectory out, "ENV/Level/Pxxx/right" one camera. nested: the mirror
     layout ROOT/ENV/ENV/Level/Pxxx. images: "noise" (random pixels, a wall at ~5 m, forward motion) or
     "forest" (the synthetic forest renderer, both cameras, its own poses and K in synth.json).
     """
-    p = get_protocol(protocol)
+    p = get_protocol(protocol) if isinstance(protocol, str) else protocol
     omit = set(omit)
     rng = np.random.default_rng(seed)
     w, h = size_wh

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,6 +16,8 @@ from forestbench.core.errors import ConfigError
 from forestbench.core.registry import merge_config
 from forestbench.loaders import PairSet
 from forestbench.metrics.estimation import ESTIMATORS, default_ransac_th
+
+log = logging.getLogger(__name__)
 
 #: Config keys that locate things on this machine and never change a prediction.
 UNHASHED_CONF_KEYS = ("weights_dir",)
@@ -104,6 +107,29 @@ def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) ->
     return idx
 
 
+def protocol_defaults(
+    ps, baseline: str, conf: dict | None, ransac_th: float | None
+) -> tuple[dict, float | None]:
+    """(conf, ransac_th) of a run on ``ps``: on a pair set built with a protocol, its keypoint budget for
+    ``baseline`` and its RANSAC threshold where the caller gave none; an explicit value wins (and the
+    run records it, with a warning that the run is not the protocol's)."""
+    conf = dict(conf or {})
+    proto = ps.config.get("protocol") if isinstance(getattr(ps, "config", None), dict) else None
+    if not isinstance(proto, dict):
+        return conf, ransac_th
+    name = proto.get("protocol")
+    budget = int(proto.get("max_keypoints_by_baseline", {}).get(baseline, proto["max_keypoints"]))
+    th = float(proto["ransac_th_px"])
+    for what, given, default in (
+        ("keypoint budget", conf.get("max_keypoints"), budget),
+        ("RANSAC threshold", ransac_th, th),
+    ):
+        if given is not None and float(given) != float(default):
+            log.warning("%s: %s %s instead of protocol %s's %s", baseline, what, given, name, default)
+    conf.setdefault("max_keypoints", budget)
+    return conf, th if ransac_th is None else ransac_th
+
+
 def _baseline_config(baseline: str, conf: dict | None) -> tuple[type, dict]:
     cls = REGISTRY.get(baseline)
     if getattr(cls, "kind", "sparse") not in ("sparse", "dense"):
@@ -143,6 +169,7 @@ def plan_run(
         raise ConfigError(f"unknown estimator {estimator!r}; valid: {', '.join(ESTIMATORS)}")
     pairset_path = Path(pairset_path).resolve()
     ps = pairset if pairset is not None else open_pairset(pairset_path, source_root)
+    conf, ransac_th = protocol_defaults(ps, baseline, conf, ransac_th)
     cls, merged = _baseline_config(baseline, conf)
     weights = weights_digests(cls, merged)
     hashed = {k: v for k, v in merged.items() if k not in UNHASHED_CONF_KEYS}

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from forestbench.core.cache import canonical_json
 from forestbench.core.errors import ConfigError
+from forestbench.protocols import RUN_COLUMNS
 
 from .. import __version__
 
@@ -102,4 +103,5 @@ def run_row(plan, started_at: str) -> dict:
         "harness_overlap": False,  # nothing of the harness runs beside a timed call (kept for old readers)
         "torch_version": package_version("torch"),
         "started_at": started_at,
+        **{k: plan.pairset.protocol[k] for k in RUN_COLUMNS},
     }
