@@ -350,4 +350,34 @@ def build_protocol_pairset(
     return built
 
 
-__all__ = ["CameraTrajectory", "Download", "build_protocol_pairset", "scan_download"]
+def check_pairset_protocol(ps, name: str, key: str) -> None:
+    """That the open PairSet ``ps`` was built with protocol ``name`` (its current version): ConfigError
+    naming ``key``, the file and the command that builds it otherwise; a partial one is warned about."""
+    p = get_protocol(name)
+    got = ps.protocol
+    build = f"`forestbench data build {p.dataset} ROOT --protocol {p.name} --out {ps.path}`"
+    if got["protocol"] != p.name:
+        built = f"protocol {got['protocol']}" if got["protocol"] else "no protocol"
+        raise ConfigError(f"{key}: {ps.path} was built with {built}, not {p.name}; build one with {build}")
+    if not p.has_all_frames and got["protocol_hash"] != p.protocol_hash():
+        raise ConfigError(
+            f"{key}: {ps.path} holds version {got['protocol_version']} of protocol {p.name}, whose pair list "
+            f"differs from this forestbench's version {p.version}; rebuild it with {build} --overwrite"
+        )
+    if got["protocol_coverage"] < 1.0:
+        logger.warning(
+            "%s: %s holds %.1f %% of protocol %s's pairs (built with --allow-partial)",
+            key,
+            ps.path,
+            100.0 * got["protocol_coverage"],
+            p.name,
+        )
+
+
+__all__ = [
+    "CameraTrajectory",
+    "Download",
+    "build_protocol_pairset",
+    "check_pairset_protocol",
+    "scan_download",
+]

@@ -256,3 +256,35 @@ def test_pairset_attrs_and_none_for_other_pair_sets(tmp_path, monkeypatch, capsy
     with PairSet.open(plain) as ps:
         assert ps.protocol["protocol"] == "" and np.isnan(ps.protocol["protocol_coverage"])
         assert ps.frame_names[0] == "S01_13Hz/000000"  # a free-form build keeps its names
+
+
+def test_forestglue_training_accepts_the_train_and_val_protocols(tmp_path, monkeypatch, caplog):
+    """`--set data.protocol=tartanair-forest-train data.val_protocol=tartanair-forest-val`: the depth
+    pair sets must be those protocols' (the paper's splits); another pair set is refused naming it."""
+    from forestbench.train.forestglue.config import load_config
+    from forestbench.train.forestglue.data import build_datasets
+
+    cut_protocols(monkeypatch, 3)
+    root = tmp_path / "tartanair"
+    write_tartanair_tree(root, "tartanair-forest-train", omit=["seasonsforest/Easy/P003"])
+    write_tartanair_tree(root, "tartanair-forest-val")
+    for name, extra in (("train", ["--allow-partial"]), ("val", [])):
+        assert build(root, tmp_path / f"{name}.h5", f"tartanair-forest-{name}", *extra) == 0
+    data = {"kind": "depth", "pairset": str(tmp_path / "train.h5"), "val_pairset": str(tmp_path / "val.h5")}
+    data.update(protocol="tartanair-forest-train", val_protocol="tartanair-forest-val", cache=False)
+    with caplog.at_level(logging.WARNING, logger="forestbench.loaders.protocol_pairsets"):
+        train, _, pose_val = build_datasets(load_config(None, {"data": data}), extractor=None, out=tmp_path)
+    assert len(train) == 20 * 2 * 2 and len(pose_val) == 12 * 2
+    assert "holds 95.2 % of protocol tartanair-forest-train's pairs" in caplog.text
+    swapped = {**data, "pairset": data["val_pairset"]}
+    with pytest.raises(
+        ConfigError, match=r"data.pairset: .*val.h5 was built with protocol tartanair-forest-val, not"
+    ):
+        build_datasets(load_config(None, {"data": swapped}), extractor=None, out=tmp_path)
+    with pytest.raises(ConfigError, match="did you mean 'tartanair-forest-val'"):
+        build_datasets(
+            load_config(None, {"data": {**data, "val_protocol": "tartanair-forest-vl"}}), None, tmp_path
+        )
+    monkeypatch.setenv(TEST_FRAMES_ENV, "4")  # another pair list than the one the files were built with
+    with pytest.raises(ConfigError, match="differs from this forestbench's version 1\\+test-frames-4"):
+        build_datasets(load_config(None, {"data": data}), extractor=None, out=tmp_path)

@@ -32,6 +32,7 @@ from forestbench.core.types import Features, View
 from forestbench.loaders import PairSet, augment, homography
 from forestbench.loaders.homography import HomographyPairs, list_images, split_sequences
 from forestbench.loaders.labels import label_depth, label_homography
+from forestbench.loaders.protocol_pairsets import check_pairset_protocol
 
 logger = logging.getLogger(__name__)
 
@@ -50,7 +51,10 @@ default_conf = {
     "cache": True,  # cache features + labels of fixed data in cache_dir
     "cache_dir": "",  # feature cache folder; "" = <out>/cache (files are named by config hash, so runs can share one)
     "pairset": "",  # depth: training pair set (.h5)
+    "protocol": "",  # depth: the protocol data.pairset must be built with, e.g. "tartanair-forest-train"
+    # (`forestbench data build tartanair ROOT --protocol ...`); "" = any pair set
     "val_pairset": "",  # pair set for validation (pose AUC); "" -> no pose validation for homographies
+    "val_protocol": "",  # the protocol data.val_pairset must be built with, e.g. "tartanair-forest-val"
     "max_pairs": 0,  # depth: use at most this many training pairs (0 = all)
     "max_val_pairs": 64,  # validation pairs from val_pairset
     "homography": copy.deepcopy(homography.default_conf),  # homography sampling (loaders/homography.py)
@@ -326,23 +330,31 @@ def build_datasets(conf: dict, extractor, out: Path):
     d, seed = conf["data"], int(conf["train"]["seed"])
     cache_dir = (Path(d["cache_dir"]) if d["cache_dir"] else out / "cache") if d["cache"] else None
 
-    def depth(path, max_pairs):
-        return DepthFeatureData(
+    def depth(path, max_pairs, key: str):
+        data = DepthFeatureData(
             path, extractor, cache_dir=cache_dir, label_conf=d["labels"], max_pairs=int(max_pairs)
         )
+        protocol = d["val_protocol"] if key == "data.val_pairset" else d["protocol"]
+        if protocol:  # the pair set must be that protocol's (the paper's splits)
+            check_pairset_protocol(data.ps, protocol, key)
+        return data
 
-    pose_val = depth(d["val_pairset"], d["max_val_pairs"]) if d["val_pairset"] else None
+    if d["protocol"] and d["kind"] != "depth":
+        raise ConfigError("data.protocol names the protocol of data.pairset: it needs data.kind = 'depth'")
+    if d["val_protocol"] and not d["val_pairset"]:
+        raise ConfigError("data.val_protocol names the protocol of data.val_pairset, which is not set")
+    pose_val = depth(d["val_pairset"], d["max_val_pairs"], "data.val_pairset") if d["val_pairset"] else None
     if d["kind"] == "depth":
         if not d["pairset"]:
             raise ConfigError("data.kind = 'depth' needs data.pairset (a pair set .h5 with depth)")
-        train = depth(d["pairset"], d["max_pairs"])
+        train = depth(d["pairset"], d["max_pairs"], "data.pairset")
         if pose_val is None:
             logger.warning(
                 "no data.val_pairset: validating on the first %d training pairs (not held out)",
                 int(d["max_val_pairs"]),
             )
             same = int(d["max_val_pairs"]) == int(d["max_pairs"])
-            pose_val = train if same else depth(d["pairset"], d["max_val_pairs"])
+            pose_val = train if same else depth(d["pairset"], d["max_val_pairs"], "data.pairset")
         return train, pose_val, pose_val
     images, val_images = _homography_images(d)
     aug, hconf = d["augment"], d["homography"]
