@@ -89,7 +89,7 @@ def test_paper_matrix_plans_every_baseline_whose_weights_are_here(tmp_path, monk
     pairs = tmp_path / "pairsets"
     pairs.mkdir()
     ps = build_synth_pairset(tmp_path / "synth", frames=2, dynamic=False)
-    for name in ("tartanair-forest.h5", "finnforest.h5"):
+    for name in ("tartanair-forest-test.h5", "finnforest-paper.h5"):
         shutil.copy(ps, pairs / name)
     monkeypatch.setenv("FORESTBENCH_PAIRSETS", str(pairs))
     m = load_matrix(REPO / "configs" / "paper.toml")
