@@ -214,9 +214,9 @@ def rebuild_command(h5, path: str | Path) -> str | None:
     args = ["forestbench", "data", "build", dataset, root, "--out", str(path), "--overwrite"]
     protocol = conf.get("protocol")
     if isinstance(protocol, dict):  # built with --protocol NAME: the protocol chose the frames
-        args += ["--protocol", str(protocol.get("protocol"))] + (
-            ["--allow-partial"] * bool(conf.get("allow_partial"))
-        )
+        args += ["--protocol", str(protocol.get("protocol"))]
+        if conf.get("allow_partial"):
+            args.append("--allow-partial")
         if conf.get("depth_dtype") not in (None, "float16"):
             args += ["--depth-dtype", str(conf["depth_dtype"])]
         return shlex.join(args)
