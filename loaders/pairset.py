@@ -30,6 +30,7 @@ from forestbench.core.cache import canonical_json, check_header
 from forestbench.core.conventions import DEPTH_DTYPE, inv_T
 from forestbench.core.errors import ConfigError, ForestbenchError, InputError, SchemaError
 from forestbench.core.types import View
+from forestbench.protocols import PAIRSET_ATTRS, no_protocol
 
 from .frames import read_image
 from .label_cache import LabelCache
@@ -73,6 +74,14 @@ def rebuild_command(h5, path: str | Path) -> str | None:
     if dataset not in ("tartanair", "finnforest"):
         return None
     args = ["forestbench", "data", "build", dataset, root, "--out", str(path), "--overwrite"]
+    protocol = conf.get("protocol")
+    if isinstance(protocol, dict):  # built with --protocol NAME: the protocol chose the frames
+        args += ["--protocol", str(protocol.get("protocol"))]
+        if conf.get("allow_partial"):
+            args.append("--allow-partial")
+        if conf.get("depth_dtype") not in (None, "float16"):
+            args += ["--depth-dtype", str(conf["depth_dtype"])]
+        return shlex.join(args)
     select = (
         ("--scene", conf.get("scenes")) if dataset == "tartanair" else ("--sequence", conf.get("sequences"))
     )
@@ -126,6 +135,18 @@ class Pair:
     @property
     def T_1to0(self) -> np.ndarray:
         return inv_T(self.T_0to1)
+
+
+def _protocol_attrs(attrs) -> dict:
+    """The pair set's PAIRSET_ATTRS (forestbench.protocols), those of no protocol where it has none."""
+    out = no_protocol()
+    if "protocol" in attrs:
+        out.update({k: attrs[k] for k in PAIRSET_ATTRS if k in attrs})
+        for key in ("protocol", "protocol_version", "protocol_hash"):
+            out[key] = str(out[key])
+        out["protocol_coverage"] = float(out["protocol_coverage"])
+        out["protocol_pairs_total"] = int(out["protocol_pairs_total"])
+    return out
 
 
 def _read_str(ds) -> list[str]:
@@ -182,6 +203,7 @@ class PairSet:
                 )
         self.config_hash = str(h5.attrs["config_hash"])
         self.dataset = str(h5.attrs.get("dataset", ""))
+        self.protocol = _protocol_attrs(h5.attrs)
         stored_root = Path(str(h5.attrs.get("source_root", "")))
         self.source_root = Path(source_root).resolve() if source_root is not None else stored_root
         fr, pr = h5["frames"], h5["pairs"]
@@ -358,6 +380,7 @@ class PairSet:
             "gaps": sorted({int(g) for g in self.gap}),
             "overlap_mean": float(ov.mean()) if len(ov) else None,
             "stereo": any(self.frame_paths_right),
+            **self.protocol,
             "config": self.config,
         }
 
