@@ -258,12 +258,9 @@ def test_pairset_attrs_and_none_for_other_pair_sets(tmp_path, monkeypatch, capsy
         assert ps.frame_names[0] == "S01_13Hz/000000"  # a free-form build keeps its names
 
 
-def test_forestglue_training_accepts_the_train_and_val_protocols(tmp_path, monkeypatch, caplog):
-    """`--set data.protocol=tartanair-forest-train data.val_protocol=tartanair-forest-val`: the depth
-    pair sets must be those protocols' (the paper's splits); another pair set is refused naming it."""
-    from forestbench.train.forestglue.config import load_config
-    from forestbench.train.forestglue.data import build_datasets
-
+def _train_and_val_pairsets(tmp_path, monkeypatch) -> dict:
+    """The [data] table of the paper's splits: tartanair-forest-train (one of its 21 trajectories
+    missing, built --allow-partial) and tartanair-forest-val, 3 frames per camera-trajectory."""
     cut_protocols(monkeypatch, 3)
     root = tmp_path / "tartanair"
     write_tartanair_tree(root, "tartanair-forest-train", omit=["seasonsforest/Easy/P003"])
@@ -272,6 +269,16 @@ def test_forestglue_training_accepts_the_train_and_val_protocols(tmp_path, monke
         assert build(root, tmp_path / f"{name}.h5", f"tartanair-forest-{name}", *extra) == 0
     data = {"kind": "depth", "pairset": str(tmp_path / "train.h5"), "val_pairset": str(tmp_path / "val.h5")}
     data.update(protocol="tartanair-forest-train", val_protocol="tartanair-forest-val", cache=False)
+    return data
+
+
+def test_forestglue_training_accepts_the_train_and_val_protocols(tmp_path, monkeypatch, caplog):
+    """`--set data.protocol=tartanair-forest-train data.val_protocol=tartanair-forest-val`: the depth
+    pair sets must be those protocols' (the paper's splits); another pair set is refused naming it."""
+    from forestbench.train.forestglue.config import load_config
+    from forestbench.train.forestglue.data import build_datasets
+
+    data = _train_and_val_pairsets(tmp_path, monkeypatch)
     with caplog.at_level(logging.WARNING, logger="forestbench.loaders.protocol_pairsets"):
         train, _, pose_val = build_datasets(load_config(None, {"data": data}), extractor=None, out=tmp_path)
     assert len(train) == 20 * 2 * 2 and len(pose_val) == 12 * 2
@@ -288,3 +295,27 @@ def test_forestglue_training_accepts_the_train_and_val_protocols(tmp_path, monke
     monkeypatch.setenv(TEST_FRAMES_ENV, "4")  # another pair list than the one the files were built with
     with pytest.raises(ConfigError, match="differs from this forestbench's version 1\\+test-frames-4"):
         build_datasets(load_config(None, {"data": data}), extractor=None, out=tmp_path)
+
+
+def test_forestglue_refinement_checks_the_protocols_too(tmp_path, monkeypatch, caplog):
+    """`forestbench train forestglue-refine` (the paper's refined tables) reads the same data.protocol /
+    data.val_protocol: the splits are accepted, a swapped pair set is refused naming its key, and a
+    protocol without its pair set is refused when the config is read."""
+    from types import SimpleNamespace
+
+    from forestbench.train.forestglue import refine as rf
+
+    data = _train_and_val_pairsets(tmp_path, monkeypatch)
+    refine, extractor = {"mix_homography": 0.0}, SimpleNamespace(hash="no-extraction")  # nothing is extracted
+    with caplog.at_level(logging.WARNING, logger="forestbench.loaders.protocol_pairsets"):
+        pairs = rf.RefinePairs(rf.load_config(None, {"data": data, "refine": refine}), extractor, tmp_path)
+    try:
+        assert pairs.sizes == {"depth": 20 * 2 * 2} and len(pairs.val) == 12 * 2
+    finally:
+        pairs.close()
+    assert "data.pairset: " in caplog.text and "tartanair-forest-train's pairs" in caplog.text
+    swapped = {**data, "val_pairset": data["pairset"]}
+    with pytest.raises(ConfigError, match=r"data.val_pairset: .*train.h5 was built with protocol"):
+        rf.RefinePairs(rf.load_config(None, {"data": swapped, "refine": refine}), extractor, tmp_path)
+    with pytest.raises(ConfigError, match="data.val_protocol names the protocol of data.val_pairset"):
+        rf.load_config(None, {"data": {**data, "val_pairset": "", "pairset": ""}, "refine": refine})

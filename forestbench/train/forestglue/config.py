@@ -87,6 +87,11 @@ def check(conf: dict) -> None:
         ("data.kind", ("homography", "depth")),
     ):
         train_config.one_of(conf, key, valid)
+    d = conf["data"]
+    if d["protocol"] and d["kind"] != "depth":
+        raise ConfigError("data.protocol names the protocol of data.pairset: it needs data.kind = 'depth'")
+    if d["val_protocol"] and not d["val_pairset"]:
+        raise ConfigError("data.val_protocol names the protocol of data.val_pairset, which is not set")
     if conf["train"]["matcher_init"] == "residual_identity" and conf["train"]["matcher"] != "lightglue":
         raise ConfigError(
             "train.matcher_init = 'residual_identity' is implemented for LightGlue only; "

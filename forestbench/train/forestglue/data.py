@@ -49,7 +49,7 @@ default_conf = {
     "n_val": 64,  # homography validation pairs
     "fixed": True,  # homography: same pairs every epoch (features cached once) vs. new ones each epoch
     "cache": True,  # cache features + labels of fixed data in cache_dir
-    "cache_dir": "",  # feature cache folder; "" = <out>/cache (files are named by config hash, so runs can share one)
+    "cache_dir": "",  # feature cache folder; "" = <out>/cache (files named by config hash: runs share one)
     "pairset": "",  # depth: training pair set (.h5)
     "protocol": "",  # depth: the protocol data.pairset must be built with, e.g. "tartanair-forest-train"
     # (`forestbench data build tartanair ROOT --protocol ...`); "" = any pair set
@@ -325,36 +325,45 @@ def collate(items: Sequence[dict], device="cpu") -> dict:
 
 
 # -- the datasets of a training config ---------------------------------------------------------
+def depth_data(d: dict, key: str, max_pairs, extractor, cache_dir) -> DepthFeatureData:
+    """The labelled pairs of the pair set ``d[key]`` (key "pairset" or "val_pairset" of the [data] table
+    ``d``), refused (ConfigError naming it) when it is not of the protocol data.protocol /
+    data.val_protocol names (the paper's splits); a partial one is warned about."""
+    data = DepthFeatureData(
+        d[key], extractor, cache_dir=cache_dir, label_conf=d["labels"], max_pairs=int(max_pairs)
+    )
+    protocol = d["val_protocol"] if key == "val_pairset" else d["protocol"]
+    if protocol:
+        try:
+            check_pairset_protocol(data.ps, protocol, f"data.{key}")
+        except BaseException:
+            if data.cache is not None:
+                data.cache.close()
+            data.ps.close()
+            raise
+    return data
+
+
 def build_datasets(conf: dict, extractor, out: Path):
     """(train data, validation data or None, pose validation data or None)."""
     d, seed = conf["data"], int(conf["train"]["seed"])
     cache_dir = (Path(d["cache_dir"]) if d["cache_dir"] else out / "cache") if d["cache"] else None
 
-    def depth(path, max_pairs, key: str):
-        data = DepthFeatureData(
-            path, extractor, cache_dir=cache_dir, label_conf=d["labels"], max_pairs=int(max_pairs)
-        )
-        protocol = d["val_protocol"] if key == "data.val_pairset" else d["protocol"]
-        if protocol:  # the pair set must be that protocol's (the paper's splits)
-            check_pairset_protocol(data.ps, protocol, key)
-        return data
+    def depth(max_pairs, key: str):
+        return depth_data(d, key, max_pairs, extractor, cache_dir)
 
-    if d["protocol"] and d["kind"] != "depth":
-        raise ConfigError("data.protocol names the protocol of data.pairset: it needs data.kind = 'depth'")
-    if d["val_protocol"] and not d["val_pairset"]:
-        raise ConfigError("data.val_protocol names the protocol of data.val_pairset, which is not set")
-    pose_val = depth(d["val_pairset"], d["max_val_pairs"], "data.val_pairset") if d["val_pairset"] else None
+    pose_val = depth(d["max_val_pairs"], "val_pairset") if d["val_pairset"] else None
     if d["kind"] == "depth":
         if not d["pairset"]:
             raise ConfigError("data.kind = 'depth' needs data.pairset (a pair set .h5 with depth)")
-        train = depth(d["pairset"], d["max_pairs"], "data.pairset")
+        train = depth(d["max_pairs"], "pairset")
         if pose_val is None:
             logger.warning(
                 "no data.val_pairset: validating on the first %d training pairs (not held out)",
                 int(d["max_val_pairs"]),
             )
             same = int(d["max_val_pairs"]) == int(d["max_pairs"])
-            pose_val = train if same else depth(d["pairset"], d["max_val_pairs"], "data.pairset")
+            pose_val = train if same else depth(d["max_val_pairs"], "pairset")
         return train, pose_val, pose_val
     images, val_images = _homography_images(d)
     aug, hconf = d["augment"], d["homography"]

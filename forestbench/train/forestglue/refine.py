@@ -45,7 +45,7 @@ from forestbench.loaders.homography import HomographyPairs, list_images
 from .. import checkpoint, ddp, loop
 from .. import config as train_config
 from . import config as fg_config
-from .data import DepthFeatureData, HomographyFeatureData, collate
+from .data import DepthFeatureData, HomographyFeatureData, collate, depth_data
 from .matcher import freeze_parameters, layers_forward, official_matcher_state, positional_encodings
 from .task import MatcherModels, compute_loss, validate
 
@@ -281,13 +281,12 @@ class RefinePairs:
     @staticmethod
     def _depth(d: dict, key: str, max_pairs, extractor, cache_dir) -> DepthFeatureData:
         if not d[key]:
+            split = "tartanair-forest-val" if key == "val_pairset" else "tartanair-forest-train"
             raise ConfigError(
-                f"refinement needs data.{key} (a pair set with depth, e.g. from "
-                f"forestbench.loaders.pose_pairs.build_all)"
+                f"refinement needs data.{key} (a pair set with depth, e.g. the paper's split: "
+                f"`forestbench data build tartanair ROOT --protocol {split} --out X.h5`)"
             )
-        return DepthFeatureData(
-            d[key], extractor, cache_dir=cache_dir, label_conf=d["labels"], max_pairs=int(max_pairs)
-        )
+        return depth_data(d, key, max_pairs, extractor, cache_dir)
 
     def extract(self, progress: bool) -> None:
         """Fill the feature caches (before training: extraction is not training time)."""
