@@ -103,6 +103,12 @@ def test_protocol_hash_is_the_same_for_two_roots_and_layouts(tmp_path, monkeypat
     assert "/mirror/seasonsforest/seasonsforest/" in str(
         scan_download("tartanair-forest-test", b).items[0].folder
     )
+    for level in sorted(a.glob("*/Easy")):  # a lower-case level ("easy/") is the same trajectory
+        level.rename(level.with_name("easy"))
+    assert build(a, tmp_path / "lower.h5", "tartanair-forest-test") == 0
+    with PairSet.open(tmp_path / "a.h5") as pa, PairSet.open(tmp_path / "lower.h5") as pl:
+        assert pl.protocol == pa.protocol and pl.frame_names == pa.frame_names
+        assert "/easy/" in pl.frame_paths[0]
 
 
 def test_missing_trajectory_camera_and_frames_are_one_line(tmp_path, monkeypatch, capsys):
@@ -140,6 +146,7 @@ def test_missing_trajectory_camera_and_frames_are_one_line(tmp_path, monkeypatch
     assert main(["data", "info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "protocol        tartanair-forest-val v1+test-frames-5, coverage 0.6875 (33 of 48 pairs)" in text
+    assert f"protocol_hash   {get_protocol('tartanair-forest-val').protocol_hash()}" in text
 
 
 def test_nothing_of_the_protocol_is_refused_even_partial(tmp_path, monkeypatch):

@@ -63,6 +63,27 @@ def test_the_protocol_gives_the_defaults_and_explicit_values_win(mini_pairset, t
     assert "RANSAC threshold 2.0 instead of protocol mini's 0.75" in text
 
 
+def test_a_matrix_takes_the_protocol_defaults_where_it_sets_none(mini_pairset, tmp_path):
+    """A matrix without max_keypoints / ransac_th_px runs each baseline at its protocol budget and
+    threshold; a [conf.<baseline>] budget or a matrix threshold wins (configs/paper.toml sets budgets)."""
+    from forestbench.run.matrix import plan_cells, validate_matrix
+
+    path, _ = mini_pairset
+    table = {"pairsets": [str(path)], "baselines": ["sift-nn", "orb-nn"], "estimators": ["poselib"]}
+    plans = plan_cells(validate_matrix({"matrix": table}, tmp_path / "m.toml"), tmp_path / "out")
+    assert [(p.baseline, p.conf["max_keypoints"], p.ransac_th_px) for p in plans] == [
+        ("sift-nn", 300, 0.75),
+        ("orb-nn", 150, 0.75),
+    ]
+    given = {"matrix": {**table, "ransac_th_px": 1.25}, "conf": {"orb-nn": {"max_keypoints": [64, 150]}}}
+    plans = plan_cells(validate_matrix(given, tmp_path / "m.toml"), tmp_path / "out")
+    assert [(p.baseline, p.conf["max_keypoints"], p.ransac_th_px) for p in plans] == [
+        ("sift-nn", 300, 1.25),
+        ("orb-nn", 64, 1.25),
+        ("orb-nn", 150, 1.25),
+    ]
+
+
 def test_runs_record_the_protocol_columns(mini_pairset, tmp_path, capsys):
     path, protocol = mini_pairset
     out = tmp_path / "res"

@@ -70,14 +70,16 @@ def register(sub) -> None:
         type=float,
         metavar="PX",
         default=None,
-        help="RANSAC threshold in pixels (default: 0.5 TartanAir, 1.0 FinnForest, as in the paper)",
+        help="RANSAC threshold in pixels (default: that of the pair set's protocol when it was built with "
+        "--protocol, else 0.5 TartanAir, 1.0 FinnForest, as in the paper)",
     )
     p.add_argument(
         "--max-keypoints",
         type=int,
         metavar="N",
         default=None,
-        help="keypoint budget (dense matchers keep the N most confident matches)",
+        help="keypoint budget (default: that of the pair set's protocol for this baseline when it was built "
+        "with --protocol, else 2048; dense matchers keep the N most confident matches)",
     )
     p.add_argument(
         "--max-pairs",
@@ -319,12 +321,13 @@ def _print_summary(res) -> None:
     done = (
         "its stored tables reused; --overwrite recomputes them"
         if res.reused
-        else f"{e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames and "
-        f"{e.pairs_cached} pairs from the caches"
+        else f"{e.frames_computed} frames and {e.pairs_computed} pairs computed, "
+        f"{e.frames_cached} frames and {e.pairs_cached} pairs from the caches"
     )
+    plan = res.plan
     print(
-        f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, {len(res.plan.pair_indices)} pairs "
-        f"({done})"
+        f"run {res.run_id}: {plan.baseline} on {plan.pairset_path.name}, "
+        f"{len(plan.pair_indices)} pairs ({done})"
     )
     # deferred: leaderboard.cells loads pandas, kept out of `forestbench --help`
     from ..leaderboard.cells import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
