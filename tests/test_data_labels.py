@@ -186,6 +186,21 @@ def test_empty_keypoints():
     depth = np.full((H, W), 5.0, np.float32)
     m0, m1 = label_depth(np.zeros((0, 2)), _grid(), depth, depth, K, K, np.eye(4))
     assert m0.shape == (0,) and (m1 == UNMATCHED).all()
+    # With the colour filter too (a frame where the detector finds nothing, e.g. ORB on a flat image).
+    img = np.zeros((H, W, 3), np.uint8)
+    m0, m1 = label_depth(np.zeros((0, 2)), _grid(), depth, depth, K, K, np.eye(4), image0=img, image1=img)
+    assert m0.shape == (0,) and (m1 == UNMATCHED).all()
+
+
+def test_sample_image_nearest_pixel_and_no_keypoint():
+    from forestbench.core.geometry import sample_image
+
+    img = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
+    got = sample_image(img, np.array([[0.4, 0.4], [3.6, 1.2], [9.0, -2.0]]))  # the last is clipped
+    np.testing.assert_array_equal(got, [img[0, 0], img[1, 4], img[0, 4]])
+    assert sample_image(img, np.zeros((0, 2))).shape == (0, 3)
+    assert sample_image(img[..., 0], np.zeros((0, 2))).shape == (0, 1)
+    np.testing.assert_array_equal(sample_image(img[..., 0], np.array([[1.0, 2.0]])), [[img[2, 1, 0]]])
 
 
 def test_speed_2048_keypoints():

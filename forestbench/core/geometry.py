@@ -137,4 +137,4 @@ def sample_image(image: np.ndarray, kpts: np.ndarray) -> np.ndarray:
     u = np.clip(np.rint(np.nan_to_num(kpts[:, 0])).astype(np.int64), 0, w - 1)
     v = np.clip(np.rint(np.nan_to_num(kpts[:, 1])).astype(np.int64), 0, h - 1)
     px = image[v, u].astype(np.float64)
-    return px.reshape(len(kpts), -1)
+    return px.reshape(len(kpts), image.shape[2] if image.ndim == 3 else 1)  # (0, C) for no keypoint
