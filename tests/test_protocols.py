@@ -101,6 +101,36 @@ def test_canonical_pair_list_and_hash():
     assert pairs_hash([]) == hashlib.sha256(b"").hexdigest()
 
 
+#: Version 1 of each shipped protocol: its hash and (RANSAC threshold, keypoint budget, ForestGlue's).
+#: A number reported against "v1" keeps its meaning only if v1 never changes: a test failing here means
+#: a protocol file was edited; give it a new version instead (docs/protocols.md, "Citing a protocol").
+#: The vo hash is that of gascola Easy P008 / Hard P009 at 500 / 400 frames (their length is the data's).
+HASH_V1 = {
+    "finnforest-paper": "eb93738e97521b5def1f510f9ce00ecc6ce4d06095c505ed3ed7109bb6818f6e",
+    "tartanair-forest-test": "412b2b7b019b75bed37e966bb15d709caede0dcb3bd7dc71f2849118953cf530",
+    "tartanair-forest-train": "cc1ae8afd51fc180ad3c20d1cedd360ba195a5a7c1e7cd926884ecc97d1d1135",
+    "tartanair-forest-val": "d1fc95c1ab840dc4238fb19088d4280c3437e3d388dbabc167fffc27baa161fa",
+    "tartanair-forest-vo": "b5c447b051ce542d46d3dc2034121ead69ec2fe77aac19f481ff73545883b96c",
+    "tartanair-forest-vo200": "0957330fd3c14888f60e7897ad4b565d3567821ed5147d2fca48959b43e90c8a",
+}
+SETTINGS_V1 = {
+    "finnforest-paper": (1.0, 2048, 512),
+    "tartanair-forest-test": (0.5, 2048, 512),
+    "tartanair-forest-train": (0.5, 2048, 512),
+    "tartanair-forest-val": (0.5, 2048, 512),
+    "tartanair-forest-vo": (0.5, 2048, 2048),  # no ForestGlue rows: one budget
+    "tartanair-forest-vo200": (0.5, 2048, 2048),
+}
+
+
+def test_version_1_of_each_protocol_is_what_it_was():
+    gascola = {"gascola/Easy/P008": 500, "gascola/Hard/P009": 400}
+    for p in list_protocols():
+        assert p.version == "1"
+        got = (p.protocol_hash(gascola), (p.ransac_th_px, p.max_keypoints, p.keypoint_budget("forestglue")))
+        assert got == (HASH_V1[p.name], SETTINGS_V1[p.name]), f"{p.name} v1 changed: give it a new version"
+
+
 def test_a_full_length_trajectory_takes_the_download_count():
     vo = get_protocol("tartanair-forest-vo")
     with pytest.raises(ConfigError, match=r"gascola/Easy/P008 has frame count 'all'"):
