@@ -355,14 +355,18 @@ def check_pairset_protocol(ps, name: str, key: str) -> None:
     naming ``key``, the file and the command that builds it otherwise; a partial one is warned about."""
     p = get_protocol(name)
     got = ps.protocol
-    build = f"`forestbench data build {p.dataset} ROOT --protocol {p.name} --out {ps.path}`"
+    build = f"`forestbench data build {p.dataset} ROOT --protocol {p.name} --out"
     if got["protocol"] != p.name:
         built = f"protocol {got['protocol']}" if got["protocol"] else "no protocol"
-        raise ConfigError(f"{key}: {ps.path} was built with {built}, not {p.name}; build one with {build}")
+        raise ConfigError(
+            f"{key}: {ps.path} was built with {built}, not {p.name}; build one with {build} NEW.h5` "
+            f"and set {key} to it"
+        )
     if not p.has_all_frames and got["protocol_hash"] != p.protocol_hash():
         raise ConfigError(
-            f"{key}: {ps.path} holds version {got['protocol_version']} of protocol {p.name}, whose pair list "
-            f"differs from this forestbench's version {p.version}; rebuild it with {build} --overwrite"
+            f"{key}: {ps.path} holds version {got['protocol_version']} of protocol {p.name}, whose pair "
+            f"list differs from this forestbench's version {p.version}; rebuild it with "
+            f"{build} {ps.path} --overwrite`"
         )
     if got["protocol_coverage"] < 1.0:
         logger.warning(

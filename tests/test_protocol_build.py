@@ -313,13 +313,18 @@ def test_forestglue_training_accepts_the_train_and_val_protocols(tmp_path, monke
         ConfigError, match=r"data.pairset: .*val.h5 was built with protocol tartanair-forest-val, not"
     ):
         build_datasets(load_config(None, {"data": swapped}), extractor=None, out=tmp_path)
+    with pytest.raises(
+        ConfigError, match="--protocol tartanair-forest-train --out NEW.h5` and set data.pairset"
+    ):
+        build_datasets(load_config(None, {"data": swapped}), extractor=None, out=tmp_path)
     with pytest.raises(ConfigError, match="did you mean 'tartanair-forest-val'"):
         build_datasets(
             load_config(None, {"data": {**data, "val_protocol": "tartanair-forest-vl"}}), None, tmp_path
         )
     monkeypatch.setenv(TEST_FRAMES_ENV, "4")  # another pair list than the one the files were built with
-    with pytest.raises(ConfigError, match="differs from this forestbench's version 1\\+test-frames-4"):
+    with pytest.raises(ConfigError, match="differs from this forestbench's version 1\\+test-frames-4") as ei:
         build_datasets(load_config(None, {"data": data}), extractor=None, out=tmp_path)
+    assert f"--protocol tartanair-forest-val --out {tmp_path / 'val.h5'} --overwrite`" in str(ei.value)
 
 
 def test_forestglue_refinement_checks_the_protocols_too(tmp_path, monkeypatch, caplog):
