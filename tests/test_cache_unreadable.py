@@ -38,9 +38,9 @@ NO_LOCKS = OSError(
 
 def _cache(tmp_path, items: int = 20):
     path = tmp_path / "c.h5"
-    with open_cache(path, CONFIG) as h5:
+    with open_cache(path, CONFIG) as store:
         for i in range(items):
-            h5["matches"].create_dataset(str(i), data=np.arange(2000, dtype=np.float32))
+            store.new_dataset(i, np.arange(2000, dtype=np.float32))
     return path
 
 
@@ -52,8 +52,8 @@ def test_a_truncated_cache_is_moved_aside_and_started_again(tmp_path, caplog):
     path = _cache(tmp_path)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])  # a kill mid-write leaves a truncated file
-    with open_cache(path, CONFIG) as h5:
-        assert len(h5["matches"]) == 0
+    with open_cache(path, CONFIG) as store:
+        assert len(store.items) == 0
     assert len(_aside(tmp_path)) == 1
     assert any("half-written" in r.getMessage() for r in caplog.records)
 
@@ -61,8 +61,9 @@ def test_a_truncated_cache_is_moved_aside_and_started_again(tmp_path, caplog):
 def test_an_empty_file_becomes_a_fresh_cache(tmp_path):
     path = tmp_path / "c.h5"
     path.write_bytes(b"")
-    with open_cache(path, CONFIG) as h5:
-        assert h5.attrs["kind"] == CACHE_KIND and int(h5.attrs["schema_version"]) == CACHE_SCHEMA_VERSION
+    with open_cache(path, CONFIG) as store:
+        attrs = store.h5.attrs
+        assert attrs["kind"] == CACHE_KIND and int(attrs["schema_version"]) == CACHE_SCHEMA_VERSION
     assert _aside(tmp_path) == []
 
 
@@ -99,14 +100,15 @@ def test_system_errors_are_refused_naming_the_file(tmp_path, monkeypatch, exc, s
 
 
 def test_a_full_disk_while_writing_a_new_header_names_the_file(tmp_path, monkeypatch):
-    from forestbench.run import predictions
+    from forestbench.core import cache
 
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "Unable to flush file's cached information (No space left on device)")
 
-    monkeypatch.setattr(predictions, "write_header", full)
+    monkeypatch.setattr(cache, "write_header", full)
     with pytest.raises(StorageError, match=r"c\.h5: cannot be opened or written .* is full"):
         open_cache(tmp_path / "c.h5", CONFIG)
+    assert list(tmp_path.iterdir()) == []  # the new file is written whole or not at all
 
 
 @pytest.mark.skipif(

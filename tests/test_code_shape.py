@@ -16,7 +16,7 @@ from test_imports import REPO, project_modules
 
 #: (file, function) allowed to rename files: the helper itself, and moving an unreadable cache aside
 #: (not an output write: the broken file is kept for inspection under a new name).
-RENAMES_OK = {("forestbench/core/cache.py", "atomic_path"), ("forestbench/run/predictions.py", "open_cache")}
+RENAMES_OK = {("forestbench/core/cache.py", "atomic_path"), ("forestbench/core/cache.py", "_move_aside")}
 
 #: forestbench/train/ in statement lines: 1,933 when this was written (3,160 physical lines before
 #: ruff format); the budget leaves room for small fixes, not for a second loop.

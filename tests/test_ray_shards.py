@@ -15,6 +15,7 @@ from forestbench.run import (
     FEATURES_KIND,
     done_items,
     open_cache,
+    read_cache,
     read_features,
     read_matches,
 )
@@ -31,7 +32,7 @@ FEATURES_CONFIG = {
 def _features_shard(tmp_path, n_frames=3):
     rng = np.random.default_rng(0)
     shard = tmp_path / "f.shard-aa.h5"
-    with open_cache(shard, FEATURES_CONFIG, kind=FEATURES_KIND) as h5:
+    with open_cache(shard, FEATURES_CONFIG, kind=FEATURES_KIND) as store:
         for f in range(n_frames):
             feats = Features(
                 rng.random((5, 2), np.float32),
@@ -40,15 +41,15 @@ def _features_shard(tmp_path, n_frames=3):
                 (64, 48),
                 {},
             )
-            write_features(h5, f, feats, 1.5, warmup=f == 0, session="s1")
-        h5["features"].create_group("9")  # a half-written item: not done, never merged
+            write_features(store, f, feats, 1.5, warmup=f == 0, session="s1")
+        store.new_group(9)  # a half-written item: not done, never merged
     return shard
 
 
 def _item_files(tmp_path, pairs=(0, 1)):
     rng = np.random.default_rng(0)
     shard = tmp_path / "c.shard-aa.h5"
-    with open_cache(shard, CONFIG) as h5:
+    with open_cache(shard, CONFIG) as store:
         for p in pairs:
             m = Matches(
                 rng.random((2, 2), np.float32),
@@ -57,8 +58,8 @@ def _item_files(tmp_path, pairs=(0, 1)):
                 np.array([0, 1]),
                 np.array([1, 2]),
             )
-            write_matches(h5, p, m, 0.5, warmup=False, session="s1")
-        h5["matches"].create_group("9")  # a half-written item: not done, never merged
+            write_matches(store, p, m, 0.5, warmup=False, session="s1")
+        store.new_group(9)  # a half-written item: not done, never merged
     return shard
 
 
@@ -77,10 +78,11 @@ def test_merge_copies_done_items_with_their_attributes_then_deletes_the_shard(tm
     merged = sh.merge_shard(cache, shard, CONFIG, CACHE_KIND, CACHE_SCHEMA_VERSION)
     assert (merged.frames, merged.pairs, merged.skipped) == (0, 2, 0)
     assert not shard.exists() and not fshard.exists()
-    with h5py.File(cache, "r") as h5, h5py.File(fcache, "r") as fh5:
+    with read_cache(cache) as store, read_cache(fcache, FEATURES_KIND) as features:
+        h5, fh5 = store.h5, features.h5
         assert set(h5) == {"matches"} and set(fh5) == {"features"}
-        assert done_items(fh5["features"]) == {0, 1, 2} and "9" not in fh5["features"]
-        assert done_items(h5["matches"]) == {0, 1} and "9" not in h5["matches"]
+        assert done_items(features.items) == {0, 1, 2} and "9" not in fh5["features"]
+        assert done_items(store.items) == {0, 1} and "9" not in h5["matches"]
         for f, feats in want.items():
             got = read_features(fh5["features"][str(f)])
             assert np.array_equal(got.keypoints, feats.keypoints) and np.array_equal(

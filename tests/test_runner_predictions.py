@@ -41,17 +41,18 @@ FEATURES_CONFIG = {
 
 def test_written_items_round_trip_with_the_schema_types(tmp_path):
     path, fpath = tmp_path / "c.h5", tmp_path / "f.h5"
-    with pr.open_cache(fpath, FEATURES_CONFIG, kind=pr.FEATURES_KIND) as h5:
-        assert set(h5) == {"features"} and "baseline" not in h5.attrs
-        pr.write_features(h5, 3, _feats(extra=True), 12.5, warmup=False, session="s1")
-    with pr.open_cache(path, CONFIG) as h5:
-        assert set(h5) == {"matches"} and h5.attrs["baseline"] == "sift-nn"
-        pr.write_matches(h5, 7, _matches(), 3.0, warmup=True, session="s1")
-        pr.write_matches(h5, 8, _matches(3, sparse=False), 2.0, warmup=False, session="s1")
-        pr.write_matches(h5, 9, _matches(0), 1.0, warmup=False, session="s1")  # no matches: 0 rows
+    with pr.open_cache(fpath, FEATURES_CONFIG, kind=pr.FEATURES_KIND) as store:
+        assert set(store.h5) == {"features"} and "baseline" not in store.h5.attrs
+        pr.write_features(store, 3, _feats(extra=True), 12.5, warmup=False, session="s1")
+    with pr.open_cache(path, CONFIG) as store:
+        assert set(store.h5) == {"matches"} and store.h5.attrs["baseline"] == "sift-nn"
+        pr.write_matches(store, 7, _matches(), 3.0, warmup=True, session="s1")
+        pr.write_matches(store, 8, _matches(3, sparse=False), 2.0, warmup=False, session="s1")
+        pr.write_matches(store, 9, _matches(0), 1.0, warmup=False, session="s1")  # no matches: 0 rows
     with pytest.raises(SchemaError, match=r"f\.h5: is a features file, expected a predictions file"):
         pr.read_cache(fpath)
-    with pr.read_cache(path) as h5, pr.read_cache(fpath, pr.FEATURES_KIND) as fh5:
+    with pr.read_cache(path) as store, pr.read_cache(fpath, pr.FEATURES_KIND) as features:
+        h5, fh5 = store.h5, features.h5
         g, m7 = fh5["features/3"], h5["matches/7"]
         assert h5.attrs["kind"] == "predictions" and int(h5.attrs["schema_version"]) == 3
         assert fh5.attrs["kind"] == "features" and int(fh5.attrs["schema_version"]) == 3
@@ -69,8 +70,8 @@ def test_written_items_round_trip_with_the_schema_types(tmp_path):
         np.testing.assert_array_equal(m.idx1, _matches().idx1)
         assert pr.read_matches(h5["matches/8"]).idx0 is None and len(pr.read_matches(h5["matches/9"])) == 0
         assert pr.item_ms(g, "extract_ms") == 12.5 and np.isnan(pr.item_ms(m7, "match_ms"))  # warm-up
-        assert pr.done_items(h5["matches"]) == {7, 8, 9} and pr.is_done(fh5["features"], 3)
-        assert not pr.is_done(fh5["features"], 4)
+        assert pr.done_items(store.items) == {7, 8, 9} and pr.is_done(features.items, 3)
+        assert not pr.is_done(features.items, 4) and features.get(3) == g and features.get(4) is None
 
 
 def test_items_of_another_writer_are_read_by_field_name(tmp_path):
@@ -101,12 +102,13 @@ def test_items_of_another_writer_are_read_by_field_name(tmp_path):
 
 
 def test_rewriting_an_item_replaces_it(tmp_path):
-    with pr.open_cache(tmp_path / "c.h5", FEATURES_CONFIG, kind=pr.FEATURES_KIND) as h5:
-        pr.write_features(h5, 1, _feats(5), 1.0, warmup=False, session="a")
-        del h5["features/1"].attrs["done"]  # as a kill before the flag leaves it
-        pr.write_features(h5, 1, _feats(7), 2.0, warmup=False, session="b")
-        assert len(h5["features/1/keypoints"]) == 7 and h5["features/1"].attrs["session"] == "b"
-        assert pr.done_items(h5["features"]) == {1}
+    with pr.open_cache(tmp_path / "c.h5", FEATURES_CONFIG, kind=pr.FEATURES_KIND) as store:
+        pr.write_features(store, 1, _feats(5), 1.0, warmup=False, session="a")
+        del store.h5["features/1"].attrs["done"]  # as a kill before the flag leaves it
+        assert pr.done_items(store.items) == set()
+        pr.write_features(store, 1, _feats(7), 2.0, warmup=False, session="b")
+        assert len(store.h5["features/1/keypoints"]) == 7 and store.h5["features/1"].attrs["session"] == "b"
+        assert pr.done_items(store.items) == {1}
 
 
 def test_cache_header_checks(tmp_path):
@@ -114,8 +116,8 @@ def test_cache_header_checks(tmp_path):
     pr.open_cache(path, CONFIG).close()
     with pytest.raises(CacheExistsError, match="another config; pass --overwrite"):
         pr.open_cache(path, {**CONFIG, "conf": {"max_keypoints": 9}})
-    with pr.open_cache(path, {**CONFIG, "conf": {"max_keypoints": 9}}, overwrite=True) as h5:
-        assert h5.attrs["baseline"] == "sift-nn"
+    with pr.open_cache(path, {**CONFIG, "conf": {"max_keypoints": 9}}, overwrite=True) as store:
+        assert store.h5.attrs["baseline"] == "sift-nn"
     with h5py.File(path, "a") as h5:
         h5.attrs["schema_version"] = 2  # a cache of before the features/matches split
     with pytest.raises(

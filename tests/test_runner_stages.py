@@ -35,8 +35,8 @@ def test_export_a_subset_into_another_file_then_the_rest(synth_pairset, tmp_path
     )
     assert part.extract_calls == 3 and part.match_calls == len(pairs) > 0
     assert not plan.cache_path.exists() and not plan.features_path.exists()
-    with read_cache(other) as h5, read_cache(other_features, FEATURES_KIND) as fh5:
-        assert done_items(fh5["features"]) == set(frames) and done_items(h5["matches"]) == set(pairs)
+    with read_cache(other) as store, read_cache(other_features, FEATURES_KIND) as features:
+        assert done_items(features.items) == set(frames) and done_items(store.items) == set(pairs)
     rest = export_predictions(plan, cache_path=other, features_path=other_features, progress=False)
     assert rest.frames_cached == 3 and rest.pairs_cached == len(pairs)
     assert rest.extract_calls == len(plan.frame_indices) - 3

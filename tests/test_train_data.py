@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import h5py
 import numpy as np
 import pytest
 
 from forestbench.core.conventions import IGNORED
-from forestbench.core.errors import ConfigError
+from forestbench.core.errors import CacheExistsError, ConfigError, SchemaError
 from forestbench.core.geometry import warp_homography
 from forestbench.core.types import Features
 from forestbench.loaders import augment, homography
@@ -102,6 +103,9 @@ class GridExtractor:
     def __init__(self, step=6):
         self.step = step
 
+    def features_key(self) -> dict:
+        return {"extractor": {"extractor": "grid", "step": self.step}, "weights_sha256": {}}
+
     def __call__(self, view):
         h, w = view.image.shape[:2]
         ys, xs = np.mgrid[3 : h - 3 : self.step, 3 : w - 3 : self.step]
@@ -157,7 +161,7 @@ def test_feature_cache_refuses_other_config(tmp_path):
     assert c.get("x")["has_pose"] is True
     assert c.get("y") is None
     c.close()
-    with pytest.raises(ConfigError):
+    with pytest.raises(CacheExistsError, match=r"f\.h5 was made by another config; delete it to rebuild"):
         FeatureCache(tmp_path / "f.h5", {"a": 2})
 
 
@@ -298,16 +302,21 @@ def test_homography_training_refuses_validation_from_its_own_frames(tmp_path):
         build_datasets(conf, extractor=None, out=tmp_path)
 
 
-def test_feature_cache_is_created_whole_and_a_broken_one_is_named(tmp_path):
-    from forestbench.core.errors import InputError
-
+def test_feature_cache_is_created_whole_and_a_broken_one_is_moved_aside(tmp_path):
     cache = FeatureCache(tmp_path / "c.h5", {"a": 1})
     cache.close()
     assert [p.name for p in tmp_path.iterdir()] == ["c.h5"]  # no temporary file left beside it
     FeatureCache(tmp_path / "c.h5", {"a": 1}).close()  # reopens its own header
     (tmp_path / "broken.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(88))  # a stub a killed writer leaves
-    with pytest.raises(InputError, match="broken.h5.*delete it to rebuild"):
-        FeatureCache(tmp_path / "broken.h5", {"a": 1})
+    again = FeatureCache(tmp_path / "broken.h5", {"a": 1})  # kept aside for inspection, started again
+    again.put("x", {"v": np.arange(2), "has_pose": False})
+    assert again.get("x")["v"].tolist() == [0, 1]
+    again.close()
+    assert len(list(tmp_path.glob("broken.h5.broken-*"))) == 1
+    with h5py.File(tmp_path / "c.h5", "a") as h5:
+        h5.attrs["schema_version"] = 1  # an item cache of before the ItemStore layout
+    with pytest.raises(SchemaError, match=r"schema_version 1 .* reads version 2.*delete it to rebuild"):
+        FeatureCache(tmp_path / "c.h5", {"a": 1})
 
 
 def test_frozen_extractor_finds_the_official_aliked_file_in_the_package(tmp_path):
@@ -328,3 +337,66 @@ def test_frozen_extractor_finds_the_official_aliked_file_in_the_package(tmp_path
         {"name": "aliked", "model_name": "aliked-n16", "max_keypoints": 32}, weights_dir=tmp_path
     )
     assert ex.weights_id == file_digest(path)  # the package's file, not another copy
+
+
+class _Counting:
+    """A frozen extractor that counts its calls."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def __call__(self, view):
+        self.calls += 1
+        return self.inner(view)
+
+
+def test_training_and_the_runner_share_a_pair_sets_frame_features(tmp_path):
+    """A benchmark run then a depth training data preparation on the same pair set and extractor config
+    extract each frame once (the training reads the runner's features cache), and the reverse; the
+    features are those a fresh extraction gives, so sharing them changes no item."""
+    pytest.importorskip("kornia")
+    from forestbench.baselines.aliked import save_random_weights
+    from forestbench.loaders import build_tartanair_pairset
+    from forestbench.loaders.synthetic import generate
+    from forestbench.run import run_benchmark_detailed
+    from forestbench.train.forestglue.data import DepthFeatureData
+    from forestbench.train.forestglue.extractor import FrozenExtractor
+
+    weights = tmp_path / "weights"
+    save_random_weights(weights / "aliked-t16.pth", "aliked-t16")
+    generate(tmp_path / "syn", sequences=1, frames=4, width=160, height=120, progress=False)
+    ps_path = build_tartanair_pairset(tmp_path / "syn", tmp_path / "ps.h5", progress=False)
+    conf = {"model_name": "aliked-t16", "max_keypoints": 64, "weights_dir": str(weights)}
+
+    def extractor():
+        return _Counting(
+            FrozenExtractor(
+                {"name": "aliked", "model_name": "aliked-t16", "max_keypoints": 64}, weights_dir=weights
+            )
+        )
+
+    run = run_benchmark_detailed(ps_path, "aliked-nn", conf, out_dir=tmp_path / "a", progress=False)
+    n_frames = len(run.plan.frame_indices)
+    assert run.export.extract_calls == n_frames > 2
+    ex = extractor()
+    data = DepthFeatureData(ps_path, ex, cache_dir=tmp_path / "a" / "cache")
+    assert data.features_path == run.plan.features_path
+    items = [data.get(i) for i in range(len(data))]
+    assert ex.calls == 0 and len(items) > 2  # every frame came from the runner's features cache
+    fresh = DepthFeatureData(ps_path, ex)  # no cache: extracted here
+    for i, item in enumerate(items):
+        for key, value in fresh.get(i).items():
+            np.testing.assert_array_equal(item[key], value)
+
+    ex = extractor()
+    first = DepthFeatureData(ps_path, ex, cache_dir=tmp_path / "b" / "cache")
+    for i in range(len(first)):
+        first.get(i)
+    assert ex.calls == n_frames  # each frame once, though most are in two pairs
+    again = run_benchmark_detailed(ps_path, "aliked-nn", conf, out_dir=tmp_path / "b", progress=False)
+    assert again.export.extract_calls == 0 and again.export.frames_cached == n_frames
+    timing = ["extract_ms", "match_ms", "estimate_ms"]
+    assert again.per_pair.drop(columns=timing).equals(run.per_pair.drop(columns=timing))

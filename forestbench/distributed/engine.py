@@ -28,7 +28,14 @@ from forestbench.run.results import stored_run, summarise, write_run
 from .. import __version__
 from ..run import load_matrix, run_row
 from ..run.matrix import plan_cells, plan_options, skip_for_weights
-from ..run.predictions import CACHE_KIND, CACHE_SCHEMA_VERSION, FEATURES_KIND, done_items, open_cache
+from ..run.predictions import (
+    CACHE_KIND,
+    CACHE_SCHEMA_VERSION,
+    FEATURES_KIND,
+    done_items,
+    open_cache,
+    read_cache,
+)
 from . import shards as sh
 from .connect import check_address, join
 from .tasks import evaluate_run, export_shard
@@ -187,8 +194,6 @@ def cache_jobs(cells: list) -> tuple[dict, dict]:
 def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> set:
     """Create or check the cache, merge leftover shards (or delete them with ``overwrite``);
     returns the indices of the items done in it."""
-    import h5py
-
     leftovers = sh.leftover_shards(job.path)
     if overwrite:
         for shard in leftovers:
@@ -198,8 +203,8 @@ def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> set:
     for shard in [] if overwrite else leftovers:
         report.leftovers.append(sh.merge_shard(job.path, shard, job.config, job.kind, CACHE_SCHEMA_VERSION))
     report.merge_s += time.perf_counter() - t0
-    with h5py.File(job.path, "r") as h5:
-        return done_items(h5["features" if job.kind == FEATURES_KIND else "matches"])
+    with read_cache(job.path, job.kind) as store:
+        return done_items(store.items)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -16,12 +16,10 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from forestbench.core.cache import canonical_json, check_header, config_hash, refuse_unless_half_written
+from forestbench.core.cache import ItemStore, canonical_json, config_hash, refuse_unless_half_written
 from forestbench.core.errors import CacheExistsError
 
-from ..run.predictions import done_items, is_done, open_cache
+from ..run.predictions import FEATURES_KIND, ITEM_GROUPS, done_items, is_done, open_cache
 
 log = logging.getLogger(__name__)
 
@@ -83,34 +81,8 @@ def chunks(items: list, size: int) -> list[list]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Cache items: copy one (done flagged last), compare two, merge a shard
+# Hosts of a cache, and the merge of a shard
 # ---------------------------------------------------------------------------------------------
-def copy_item(src_item, dst_parent, key: str) -> None:
-    """Copy one cache item (a frame's group or a pair's table, with its attributes) into
-    ``dst_parent[key]``, compare the copy's data with the source, then flag it done and flush: a
-    reader that sees the flag sees the whole, verified item."""
-    if key in dst_parent:
-        del dst_parent[key]  # a half-copied item of a merge that was interrupted
-    dst_parent.copy(src_item, key)
-    dst = dst_parent[key]
-    dst.attrs["done"] = False
-    if not same_data(src_item, dst):
-        raise CacheExistsError(
-            f"{dst.file.filename}: {dst.name} differs from {src_item.file.filename} after the copy"
-        )
-    dst.attrs["done"] = True
-    dst.file.flush()
-
-
-def same_data(a, b) -> bool:
-    """Whether two cache items hold the same datasets (names, dtypes, shapes, values)."""
-    if hasattr(a, "keys") != hasattr(b, "keys"):
-        return False
-    if hasattr(a, "keys"):
-        return set(a) == set(b) and all(same_data(a[k], b[k]) for k in a)
-    return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a[()], b[()])
-
-
 def read_hosts(h5) -> list:
     raw = h5.attrs.get(HOSTS_ATTR)
     return json.loads(raw) if raw is not None else []
@@ -147,11 +119,9 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
 
     An unreadable shard (its writer was killed) is deleted: it holds only that task's work, which
     is planned again. A shard made by another config raises."""
-    import h5py
-
     merged = Merged()
     try:
-        src = h5py.File(shard, "r")
+        src = ItemStore.read(shard, kind, schema_version, group=ITEM_GROUPS[kind])
     except BlockingIOError:
         raise CacheExistsError(
             f"shard {shard} is open in another process (a task of another run still "
@@ -163,14 +133,11 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
         os.unlink(shard)
         return merged
     with src, open_cache(cache_path, cache_config, kind=kind) as dst:
-        stored = check_header(src, shard, kind, schema_version)
-        if canonical_json(stored) != canonical_json(cache_config):
+        if canonical_json(src.config) != canonical_json(cache_config):
             raise CacheExistsError(f"shard {shard} was made by another config than its cache {cache_path}")
-        for group in ("features", "matches"):
-            if group in src:
-                _merge_group(src[group], dst.require_group(group), group, merged)
-        add_hosts(dst, read_hosts(src))
-        dst.flush()
+        _merge_items(src, dst, kind, merged)
+        add_hosts(dst.h5, read_hosts(src.h5))
+        dst.h5.flush()
     os.unlink(shard)
     log.info(
         "merged %s: %d frames, %d pairs (%d already cached)",
@@ -182,13 +149,13 @@ def merge_shard(cache_path: Path, shard: Path, cache_config: dict, kind: str, sc
     return merged
 
 
-def _merge_group(src_g, dst_g, group: str, merged: Merged) -> None:
-    for key in sorted(done_items(src_g)):
-        if is_done(dst_g, key):  # only the shard's keys are looked up: a merge costs its own items
+def _merge_items(src: ItemStore, dst: ItemStore, kind: str, merged: Merged) -> None:
+    for key in sorted(done_items(src.items)):
+        if is_done(dst.items, key):  # only the shard's keys are looked up: a merge costs its own items
             merged.skipped += 1
             continue
-        copy_item(src_g[str(key)], dst_g, str(key))
-        if group == "features":
+        dst.copy_item(src.items[str(key)], str(key))
+        if kind == FEATURES_KIND:
             merged.frames += 1
         else:
             merged.pairs += 1

@@ -53,8 +53,8 @@ def evaluate(
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     path = Path(cache_path) if cache_path is not None else plan.cache_path
     pairs = [int(p) for p in plan.pair_indices]
-    with read_cache(path) as h5:
-        poses = _estimate_poses(plan, h5, pairs, progress)
+    with read_cache(path) as store:
+        poses = _estimate_poses(plan, store, pairs, progress)
     fpath = features_path if features_path is not None else plan.features_path
     job = ScoreJob(
         str(plan.pairset_path),
@@ -67,19 +67,19 @@ def evaluate(
     return per_pair_frame([{"run_id": plan.run_id, **row, **pose} for row, pose in zip(rows, poses)])
 
 
-def _matches(h5, p: int):
+def _matches(store, p: int):
     """Pair p's matches and their cache item; CacheExistsError when the pair is not exported."""
-    item = h5["matches"].get(str(p))  # opened once: each HDF5 open costs ~0.3 ms, twice per pair and pass
-    if item is None or not item.attrs.get("done", False):
-        raise CacheExistsError(f"{h5.filename}: pair {p} is not exported; rerun the export stage")
+    item = store.get(p)  # opened once: each HDF5 open costs ~0.3 ms, twice per pair and pass
+    if item is None:
+        raise CacheExistsError(f"{store.path}: pair {p} is not exported; rerun the export stage")
     return read_matches(item), item
 
 
-def _estimate_poses(plan, h5, pairs: list[int], progress: bool) -> list[dict]:
+def _estimate_poses(plan, store, pairs: list[int], progress: bool) -> list[dict]:
     """Pass 1: the pose columns of every pair, each estimate timed alone."""
     rows = []
     for p in tqdm(pairs, desc=f"estimate {plan.baseline}", unit="pair", disable=not progress):
-        m, _ = _matches(h5, p)
+        m, _ = _matches(store, p)
         rows.append(
             pose_metrics(
                 m,
@@ -128,15 +128,15 @@ def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
     images = job.sparse and ps.has_depth and pairset_module.default_conf["colour_th"] is not None
     pf, rows = np.asarray(ps.pair_frames), []
     with (
-        read_cache(job.cache_path) as h5,
+        read_cache(job.cache_path) as store,
         ThreadPoolExecutor(usable_cores()) as pool,
         read_cache(job.features_path, FEATURES_KIND) if job.sparse else nullcontext() as features,
     ):
-        frames = FrameInputs(ps, features["features"] if job.sparse else None)
+        frames = FrameInputs(ps, features.items if job.sparse else None)
         for b in range(0, len(job.pairs), READ_PAIRS):
             part = job.pairs[b : b + READ_PAIRS]
             frames.read_ahead(pf[part].reshape(-1), pool, images)
-            rows += [_pair_row(job, ps, h5, frames, p) for p in part]
+            rows += [_pair_row(job, ps, store, frames, p) for p in part]
     return rows
 
 
@@ -205,9 +205,9 @@ class FrameInputs:
         )
 
 
-def _pair_row(job: ScoreJob, ps, h5, frames: FrameInputs, p: int) -> dict:
+def _pair_row(job: ScoreJob, ps, store, frames: FrameInputs, p: int) -> dict:
     """Pair p's row without run_id and the pose columns: counts, labels, precisions and cached model times."""
-    m, item = _matches(h5, p)
+    m, item = _matches(store, p)
     i0, i1 = (int(x) for x in ps.pair_frames[p])
     row = pair_metric_row(ps, frames, p, m, sparse=job.sparse)
     row["extract_ms"] = frames.extract_ms(i0) + frames.extract_ms(i1) if job.sparse else 0.0

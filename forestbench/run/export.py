@@ -33,7 +33,6 @@ from forestbench.core.types import View
 from .predictions import (
     FEATURES_KIND,
     done_items,
-    is_done,
     open_cache,
     read_cache,
     read_features,
@@ -125,8 +124,8 @@ def _export_features(
     plan, model: _Model, frames: list[int], path: Path, overwrite: bool, stats: ExportStats, progress: bool
 ) -> OrderedDict:
     model.before_creating(path, overwrite)
-    with open_cache(path, plan.features_config, overwrite=overwrite, kind=FEATURES_KIND) as h5:
-        done = done_items(h5["features"])
+    with open_cache(path, plan.features_config, overwrite=overwrite, kind=FEATURES_KIND) as store:
+        done = done_items(store.items)
         todo = [f for f in frames if f not in done]
         stats.frames_cached = len(frames) - len(todo)
         log.info(
@@ -142,7 +141,7 @@ def _export_features(
             return OrderedDict()
         built = model.get()
         with finishing_items():  # SIGTERM, Ctrl-C: stop once the item in flight is stored
-            return _extract_frames(plan, built, h5, todo, stats, progress)
+            return _extract_frames(plan, built, store, todo, stats, progress)
 
 
 def _export_matches(
@@ -157,8 +156,8 @@ def _export_matches(
     progress: bool,
 ) -> None:
     model.before_creating(path, overwrite)
-    with open_cache(path, plan.cache_config, overwrite=overwrite) as h5:
-        done = done_items(h5["matches"])
+    with open_cache(path, plan.cache_config, overwrite=overwrite) as store:
+        done = done_items(store.items)
         todo = [p for p in pairs if p not in done]
         stats.pairs_cached = len(pairs) - len(todo)
         log.info(
@@ -175,10 +174,10 @@ def _export_matches(
         built = model.get()
         with finishing_items():  # SIGTERM, Ctrl-C: stop once the item in flight is stored
             if plan.kind != "sparse":
-                _match_dense(plan, built, h5, todo, stats, progress)
+                _match_dense(plan, built, store, todo, stats, progress)
                 return
             with read_cache(features_path, FEATURES_KIND) as features:
-                _match_sparse(plan, built, h5, features, todo, kept, stats, progress)
+                _match_sparse(plan, built, store, features, todo, kept, stats, progress)
 
 
 def _build_baseline(plan, stats: ExportStats):
@@ -248,7 +247,7 @@ def _keep(kept: OrderedDict, f: int, feats) -> None:
         kept.popitem(last=False)
 
 
-def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, progress: bool) -> OrderedDict:
+def _extract_frames(plan, model, store, frames: list[int], stats: ExportStats, progress: bool) -> OrderedDict:
     """Extract and store every frame; returns the features of the last FEATURES_IN_MEMORY of them."""
     kept: OrderedDict = OrderedDict()
     views = tqdm(
@@ -262,44 +261,45 @@ def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, prog
         feats, ms = _timed(model, model.extract, view)
         _account(stats, "extract", ms, n == 0)
         log.debug("extracted frame %d: %d keypoints in %.1f ms", f, len(feats), ms)
-        write_features(h5, f, feats, ms, warmup=n == 0, session=stats.session)
+        write_features(store, f, feats, ms, warmup=n == 0, session=stats.session)
         stats.frames_computed += 1
         log.debug("stored frame %d", f)  # the resume test reads these two lines: call returned / item on disk
-        stop_if_requested(f"frame {f} in {h5.filename}")
+        stop_if_requested(f"frame {f} in {store.path}")
         _keep(kept, f, feats)
     return kept
 
 
-def _features(features_h5, kept: OrderedDict, f: int):
+def _features(features, kept: OrderedDict, f: int):
     if f not in kept:
-        if not is_done(features_h5["features"], f):
+        item = features.get(f)
+        if item is None:
             raise CacheExistsError(
-                f"{features_h5.filename}: frame {f} is not exported; export its frames before its pairs"
+                f"{features.path}: frame {f} is not exported; export its frames before its pairs"
             )
-        _keep(kept, f, read_features(features_h5[f"features/{f}"]))
+        _keep(kept, f, read_features(item))
     return kept[f]
 
 
-def _store_match(h5, p: int, m, ms: float, n: int, stats: ExportStats) -> None:
+def _store_match(store, p: int, m, ms: float, n: int, stats: ExportStats) -> None:
     _account(stats, "match", ms, n == 0)
     log.debug("matched pair %d: %d matches in %.1f ms", p, len(m), ms)
-    write_matches(h5, p, m, ms, warmup=n == 0, session=stats.session)
+    write_matches(store, p, m, ms, warmup=n == 0, session=stats.session)
     stats.pairs_computed += 1
     log.debug("stored pair %d", p)
-    stop_if_requested(f"pair {p} in {h5.filename}")
+    stop_if_requested(f"pair {p} in {store.path}")
 
 
 def _match_sparse(
-    plan, model, h5, features_h5, pairs: list[int], kept: OrderedDict, stats: ExportStats, progress: bool
+    plan, model, store, features, pairs: list[int], kept: OrderedDict, stats: ExportStats, progress: bool
 ) -> None:
     pf = np.asarray(plan.pairset.pair_frames)
     for n, p in enumerate(tqdm(pairs, desc=f"match {plan.baseline}", unit="pair", disable=not progress)):
-        f0, f1 = (_features(features_h5, kept, int(i)) for i in pf[p])
+        f0, f1 = (_features(features, kept, int(i)) for i in pf[p])
         m, ms = _timed(model, model.match, f0, f1)
-        _store_match(h5, p, m, ms, n, stats)
+        _store_match(store, p, m, ms, n, stats)
 
 
-def _match_dense(plan, model, h5, pairs: list[int], stats: ExportStats, progress: bool) -> None:
+def _match_dense(plan, model, store, pairs: list[int], stats: ExportStats, progress: bool) -> None:
     """match_pair on each pair's two views; each distinct frame is read once, dropped after its last pair."""
     frames = np.asarray(plan.pairset.pair_frames)[pairs].tolist()  # [[i0, i1], ...] of the pairs
     last_use = {f: n for n, fs in enumerate(frames) for f in fs}  # keys in first-use order: the read order
@@ -311,7 +311,7 @@ def _match_dense(plan, model, h5, pairs: list[int], stats: ExportStats, progress
             k, v = next(loaded)
             views[k] = v
         m, ms = _timed(model, model.match_pair, views[fs[0]], views[fs[1]])
-        _store_match(h5, p, m, ms, n, stats)
+        _store_match(store, p, m, ms, n, stats)
         for f in fs:
             if last_use[f] == n:
                 views.pop(f, None)

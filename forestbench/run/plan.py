@@ -12,6 +12,7 @@ from forestbench.baselines.base import COMMON_CONF
 from forestbench.baselines.weights import find_weight
 from forestbench.core.cache import config_hash, file_digest
 from forestbench.core.errors import ConfigError
+from forestbench.core.features_cache import features_cache_config, features_cache_path
 from forestbench.core.registry import merge_config
 from forestbench.loaders import PairSet
 from forestbench.metrics.estimation import ESTIMATORS, default_ransac_th
@@ -72,26 +73,6 @@ def weights_digests(baseline_cls, conf: dict) -> dict:
     return {s.filename: file_digest(find_weight(s, conf.get("weights_dir"))) for s in specs}
 
 
-def features_cache_config(cls, baseline: str, hashed: dict, pairset_hash: str, weights: dict) -> dict | None:
-    """The features cache's config of a sparse run (None for a dense one): the pair set, the
-    extractor config and the extractor's weight digests; a baseline that names no extractor keys
-    its features by its whole config."""
-    if getattr(cls, "kind", "sparse") != "sparse":
-        return None
-    extractor = getattr(cls, "extractor_config", lambda conf: None)(hashed)
-    if extractor is None:
-        return {
-            "pairset_hash": pairset_hash,
-            "extractor": {"baseline": baseline, "conf": hashed},
-            "weights_sha256": weights,
-        }
-    return {
-        "pairset_hash": pairset_hash,
-        "extractor": extractor,
-        "weights_sha256": {s.filename: weights[s.filename] for s in cls.extractor_weights(hashed)},
-    }
-
-
 def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) -> np.ndarray:
     """Indices of the evaluated pairs: every ``stride``-th, then the first ``max_pairs`` of those."""
     if stride < 1:
@@ -134,7 +115,7 @@ def plan_run(
     The matches cache is ``out_dir/cache/<pairset hash>-<baseline>-<run hash>.h5``, the run hash
     covering the pair set, the baseline, its merged config, its weight digests and the features
     cache's hash; a sparse run's features cache is ``out_dir/cache/features/<pairset hash>-
-    <extractor>-<features hash>.h5`` (:func:`features_cache_config`).
+    <extractor>-<features hash>.h5`` (``forestbench.core.features_cache``).
     pairset: an open PairSet of ``pairset_path`` (else it is opened). source_root: where the pair
     set's images are now, when they moved since it was built. dataset_label: name of the dataset
     in the tables (e.g. "synthforest"); the RANSAC default still follows the pair set's dataset.
@@ -151,8 +132,7 @@ def plan_run(
     features_hash, features_path = None, None
     if features_config is not None:
         features_hash = config_hash(features_config)
-        name = features_config["extractor"].get("extractor", baseline)
-        features_path = out_dir / "cache" / "features" / f"{ps.config_hash}-{name}-{features_hash}.h5"
+        features_path = features_cache_path(out_dir / "cache", features_config)
     cache_config = {
         "pairset_hash": str(ps.config_hash),
         "baseline": baseline,

@@ -1,4 +1,4 @@
-"""Training data for ForestGlue: labelled pair datasets on frozen-extractor features, feature cache, batching.
+"""Training data for ForestGlue: labelled pair datasets on frozen-extractor features, caches, batching.
 
 An *item* is one labelled pair of feature sets (numpy):
 
@@ -8,8 +8,18 @@ An *item* is one labelled pair of feature sets (numpy):
 
 Pairs come from the data layer (``loaders/homography.py`` for homographies of any image folder, a
 pair set for depth) and so do the labels (``forestbench.loaders.labels``): training and evaluation
-share one code path. Features come from a frozen extractor (``extractor.py``), either on the fly or
-from a feature cache (HDF5) keyed by the extractor hash and the data config hash.
+share one code path. Features come from a frozen extractor (``extractor.py``). With a cache folder
+(``data.cache_dir``), items of fixed data are computed once into an item cache (:class:`FeatureCache`,
+named by the extractor hash and the data config hash) and read back after, and:
+
+* a pair set's frames are extracted through the runner's features cache of that pair set and
+  extractor config (``forestbench.core.features_cache``: ``<cache_dir>/features/<pair set hash>-
+  <extractor>-<hash>.h5``), so a frame that ``forestbench run --out R`` extracted with the same
+  network is read, not extracted again, when ``data.cache_dir`` is ``R/cache`` (and the reverse);
+* homography pairs are random warps of image-folder patches, not frames of a pair set: their
+  features exist only in the item cache, keyed by the extractor hash and the data config hash
+  (images, homography and augmentation config, seed, label thresholds).
+
 :func:`collate` pads items to a batch with masks. ``default_conf`` is the ``[data]`` table.
 """
 
@@ -17,16 +27,18 @@ from __future__ import annotations
 
 import copy
 import logging
+import time
+import uuid
 from pathlib import Path
 from typing import Sequence
 
-import h5py
 import numpy as np
 import torch
 
-from forestbench.core.cache import atomic_path, check_header, config_hash, file_digest, write_header
+from forestbench.core.cache import ItemStore, config_hash, file_digest, storage_error
 from forestbench.core.conventions import IGNORED, INDEX_DTYPE, KPTS_DTYPE
 from forestbench.core.errors import ConfigError, InputError
+from forestbench.core.features_cache import features_cache_path, open_features, read_features, write_features
 from forestbench.core.registry import merge_config
 from forestbench.core.types import Features, View
 from forestbench.loaders import PairSet, augment, homography
@@ -36,7 +48,10 @@ from forestbench.loaders.labels import label_depth, label_homography
 logger = logging.getLogger(__name__)
 
 FEATURE_CACHE_KIND = "forestglue_features"
-FEATURE_CACHE_VERSION = 1
+#: 2: the items under /items of an ItemStore (1: at the root).
+FEATURE_CACHE_VERSION = 2
+#: What the refusal of an item cache of another config or schema tells the user.
+REBUILD = "delete it to rebuild (or set another data.cache_dir)"
 
 default_conf = {
     "kind": "homography",  # "homography" (any image folder) or "depth" (a pair set)
@@ -48,7 +63,9 @@ default_conf = {
     "n_val": 64,  # homography validation pairs
     "fixed": True,  # homography: same pairs every epoch (features cached once) vs. new ones each epoch
     "cache": True,  # cache features + labels of fixed data in cache_dir
-    "cache_dir": "",  # feature cache folder; "" = <out>/cache (files are named by config hash, so runs can share one)
+    # cache folder; "" = <out>/cache. Files are named by config hash, so runs share one; a `forestbench run
+    # --out R` folder's R/cache shares the pair sets' frame features with the runner (module docstring)
+    "cache_dir": "",
     "pairset": "",  # depth: training pair set (.h5)
     "val_pairset": "",  # pair set for validation (pose AUC); "" -> no pose validation for homographies
     "max_pairs": 0,  # depth: use at most this many training pairs (0 = all)
@@ -68,38 +85,29 @@ default_conf = {
 }
 
 
-# -- feature cache ---------------------------------------------------------------------------------
+# -- caches ------------------------------------------------------------------------------------------
 class FeatureCache:
-    """HDF5 store of items, one group per key, each flagged ``done`` once complete (resumable).
-
-    The file is named by the hash of (extractor hash, data config); its header stores both,
-    and a file whose header differs is refused (delete it or change ``cache_dir``).
-    """
+    """The item cache: labelled feature pairs of one extractor and data config, one group per key
+    under ``/items`` of an :class:`~forestbench.core.cache.ItemStore` (resumable, each item flagged
+    done once whole). A file made by another config or schema version is refused (delete it or change
+    ``data.cache_dir``). ``read_only``: a cache this run's rank 0 has just filled, which every process
+    then reads at once (its config is not checked)."""
 
     def __init__(self, path: str | Path, config: dict | None, *, read_only: bool = False):
-        self.path, self.config, self.read_only = Path(path), config, read_only
-        if not self.path.exists() and not read_only:  # created whole (header written, file closed): a run
-            with atomic_path(self.path) as tmp, h5py.File(tmp, "w") as h5:  # killed here leaves no stub
-                write_header(h5, FEATURE_CACHE_KIND, FEATURE_CACHE_VERSION, config)
-        try:
-            self._h5 = h5py.File(self.path, "r" if read_only else "a")
-        except OSError as exc:
-            raise InputError(
-                f"unreadable feature cache ({exc}); delete it to rebuild", path=self.path
-            ) from None
-        if read_only:  # a cache this run's rank 0 has just filled: every process reads it at once
+        self.path, self.read_only = Path(path), read_only
+        if not read_only:
+            self.store = ItemStore.open(
+                self.path, FEATURE_CACHE_KIND, FEATURE_CACHE_VERSION, config, group="items", remedy=REBUILD
+            )
             return
-        if "kind" in self._h5.attrs:
-            got = check_header(self._h5, self.path, FEATURE_CACHE_KIND, FEATURE_CACHE_VERSION)
-            if config_hash(got) != config_hash(config):
-                self._h5.close()
-                raise ConfigError(f"{self.path}: feature cache made by another config; delete it to rebuild")
-        else:
-            write_header(self._h5, FEATURE_CACHE_KIND, FEATURE_CACHE_VERSION, config)
+        try:
+            self.store = ItemStore.read(self.path, FEATURE_CACHE_KIND, FEATURE_CACHE_VERSION, group="items")
+        except OSError as exc:
+            raise storage_error(self.path, exc) from None
 
     def get(self, key: str) -> dict | None:
-        g = self._h5.get(key)
-        if g is None or not g.attrs.get("done", False):
+        g = self.store.get(key)
+        if g is None:
             return None
         out = {k: g[k][()] for k in g.keys()}
         out["has_pose"] = bool(g.attrs.get("has_pose", False))
@@ -108,21 +116,28 @@ class FeatureCache:
     def put(self, key: str, item: dict) -> None:
         if self.read_only:
             raise InputError(f"item {key!r} is missing from the prepared feature cache", path=self.path)
-        if key in self._h5:
-            del self._h5[key]
-        g = self._h5.create_group(key)
+        g = self.store.new_group(key)
         for k, v in item.items():
-            if k == "has_pose":
-                g.attrs["has_pose"] = bool(v)
-            else:
+            if k != "has_pose":
                 g.create_dataset(k, data=np.asarray(v))
-        g.attrs["done"] = True
-        self._h5.flush()
+        self.store.finish(g, has_pose=bool(item.get("has_pose", False)))
 
     def close(self) -> None:
-        if self._h5:
-            self._h5.close()
-            self._h5 = None
+        if self.store is not None:
+            self.store.close()
+            self.store = None
+
+
+def _timed_extract(extractor, view: View) -> tuple[Features, float]:
+    """``extractor(view)`` and its time in ms, a CUDA device synchronised on both sides."""
+    cuda = str(getattr(extractor, "device", "cpu")).startswith("cuda")
+    if cuda:
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    feats = extractor(view)
+    if cuda:
+        torch.cuda.synchronize()
+    return feats, (time.perf_counter() - t0) * 1e3
 
 
 def _features_item(f0: Features, f1: Features, m0, m1, K0=None, K1=None, T_0to1=None) -> dict:
@@ -222,7 +237,13 @@ class HomographyFeatureData(_FeatureData):
 
 
 class DepthFeatureData(_FeatureData):
-    """Labelled feature pairs from a pair set: depth + pose labels with occlusion check and colour filter."""
+    """Labelled feature pairs from a pair set: depth + pose labels with occlusion check and colour filter.
+
+    With ``cache_dir``, the frames' features go through the runner's features cache of this pair set
+    and extractor config (``features_path``; the extractor's ``features_key()`` names it): a frame
+    found there is read, a missing one is extracted, timed and stored there (the first extraction of
+    each dataset is flagged warm-up, as the runner flags its first call), each frame once.
+    """
 
     def __init__(
         self,
@@ -238,7 +259,11 @@ class DepthFeatureData(_FeatureData):
         self.label_conf = merge_config(default_conf["labels"], label_conf, "labels")
         n = len(self.ps)
         self.indices = list(range(n if not max_pairs else min(n, int(max_pairs))))
+        self.features_path, self.features_config = None, None
+        self.session, self.extracted = uuid.uuid4().hex[:12], 0  # stored on the frames it extracts
         if cache_dir is not None:
+            self.features_config = {"pairset_hash": str(self.ps.config_hash), **extractor.features_key()}
+            self.features_path = features_cache_path(cache_dir, self.features_config)
             # the pair set's own config hash names its content; hashing a multi-GB file would be slow
             ident = getattr(self.ps, "config_hash", None) or file_digest(self.path)
             self._open_cache(
@@ -263,7 +288,7 @@ class DepthFeatureData(_FeatureData):
         v0, v1 = self.ps.view(int(p.idx0)), self.ps.view(int(p.idx1))
         if v0.depth is None or v1.depth is None:
             raise InputError("depth fine-tuning needs a pair set with depth", path=self.path)
-        f0, f1 = self.extractor(v0), self.extractor(v1)
+        f0, f1 = self._frame_features([int(p.idx0), int(p.idx1)], [v0, v1])
         lc = self.label_conf
         m0, m1 = label_depth(
             f0.keypoints,
@@ -282,6 +307,23 @@ class DepthFeatureData(_FeatureData):
             colour_th=lc["colour_th"],
         )
         return _features_item(f0, f1, m0, m1, p.K0, p.K1, p.T_0to1)
+
+    def _frame_features(self, frames: list[int], views: list[View]) -> list[Features]:
+        """Features of pair set frames: read from the features cache, else extracted (and stored)."""
+        if self.features_path is None:
+            return [self.extractor(v) for v in views]
+        out = []
+        with open_features(self.features_path, self.features_config) as store:
+            for f, view in zip(frames, views):
+                item = store.get(f)
+                if item is not None:
+                    out.append(read_features(item))
+                    continue
+                feats, ms = _timed_extract(self.extractor, view)
+                write_features(store, f, feats, ms, warmup=self.extracted == 0, session=self.session)
+                self.extracted += 1
+                out.append(feats)
+        return out
 
 
 # -- batching ---------------------------------------------------------------------------------------

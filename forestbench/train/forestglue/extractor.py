@@ -12,9 +12,15 @@ from pathlib import Path
 import torch
 
 from forestbench.baselines import catalog
-from forestbench.baselines.aliked import aliked_features
+from forestbench.baselines.aliked import AlikedNN, aliked_features
 from forestbench.baselines.forestglue import build_extractor
-from forestbench.baselines.superpoint import input_channels, multimodal_from_pretrained, superpoint_features
+from forestbench.baselines.lightglue import SuperPointLightGlue
+from forestbench.baselines.superpoint import (
+    SUPERPOINT_WEIGHTS,
+    input_channels,
+    multimodal_from_pretrained,
+    superpoint_features,
+)
 from forestbench.baselines.weights import find_weight, safe_torch_load
 from forestbench.core.cache import config_hash, file_digest
 from forestbench.core.errors import ConfigError, InputError
@@ -121,6 +127,36 @@ class FrozenExtractor:
         if k > 0 and len(f) > k:  # both extractors sort best first
             f = Features(f.keypoints[:k], f.scores[:k], f.descriptors[:k], f.image_size_wh, f.extra)
         return f
+
+    def features_key(self) -> dict:
+        """What names this extractor's features in a features cache (``forestbench.core.features_cache``),
+        in the runner's terms: {"extractor": <config>, "weights_sha256": {<file name>: <digest>}}.
+
+        ALIKED, and SuperPoint on gray images, are the extractors of the ``aliked-nn`` and
+        ``superpoint-lightglue`` baselines (one network, one feature function): the key is those
+        baselines' ``extractor_config`` of the same settings, so a run of either on a pair set and
+        training on it share the frames' features. The other SuperPoint inputs (rgb, rgbd, stereo) are
+        no baseline's: their key has that ``input``, and random weights their seed as the digest."""
+        c = self.conf
+        if c["name"] == "aliked":
+            extractor = AlikedNN.extractor_config(
+                {"model_name": c["model_name"], **self._shared_keys(), "nms_radius": int(c["nms_radius"])}
+            )
+            filename = f"{c['model_name']}.pth"
+        else:
+            th = float(c["detection_threshold"]) if float(c["detection_threshold"]) > 0 else 0.005
+            conf = {**self._shared_keys(), "detection_threshold": th, "nms_radius": int(c["nms_radius"])}
+            conf["remove_borders"] = int(self.model.conf["remove_borders"])
+            extractor = {**SuperPointLightGlue.extractor_config(conf), "input": self.input_mode}
+            filename = SUPERPOINT_WEIGHTS.filename
+        return {"extractor": extractor, "weights_sha256": {filename: self.weights_id}}
+
+    def _shared_keys(self) -> dict:
+        return {
+            "max_keypoints": int(self.conf["max_keypoints"]),
+            "device": str(self.device),
+            "detection_threshold": float(self.conf["detection_threshold"]),
+        }
 
     @property
     def descriptor_dim(self) -> int:

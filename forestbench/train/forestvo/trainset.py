@@ -8,8 +8,9 @@ Data sources (``data.source``):
   ``data.roots``; a registry matcher (default: the paper's ``superpoint-lightglue``) is run on
   consecutive frames, each frame's features extracted once, and the matched coordinates
   ``(N, 4) = (x0, y0, x1, y1)`` plus the GT relative pose ``inv(T_i) @ T_{i+1}`` (NED) are
-  stored in an HDF5 cache (kind ``vo_trainset``) named by the hash of its build config.
-  The build is resumable: each trajectory is written completely, then flagged done.
+  stored in an HDF5 cache (an ``ItemStore`` of kind ``vo_trainset``, one item per trajectory
+  under ``/trajectories``) named by the hash of its build config. The build is resumable: each
+  trajectory is written completely, then flagged done.
 * ``"trainset"``: an existing ``vo_trainset`` file (``data.trainset``).
 
 A sample is ``(coords (N, 4) float32 pixels, T_rel (4, 4) NED)``.
@@ -20,14 +21,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
 from forestbench.baselines import get_baseline
-from forestbench.core.cache import atomic_path, canonical_json, check_header, config_hash, write_header
+from forestbench.core.cache import ItemStore, config_hash
 from forestbench.core.conventions import inv_T
-from forestbench.core.errors import CacheExistsError, ConfigError, InputError
+from forestbench.core.errors import ConfigError, InputError
 from forestbench.core.types import View
 from forestbench.loaders.frames import read_image
 from forestbench.loaders.sequence import synthetic_K
@@ -36,6 +36,8 @@ from forestbench.loaders.tartanair import find_trajectories, read_trajectory
 
 TRAINSET_KIND = "vo_trainset"
 TRAINSET_SCHEMA = 1
+#: What the refusal of a training set of another config or schema tells the user.
+REFUSED = "delete it or choose another path"
 
 
 def targets(T_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,44 +84,28 @@ def build_trainset(
         if cache_dir is None:
             raise ConfigError("build_trainset: give out_path or cache_dir")
         out_path = trainset_path(cache_dir, conf)
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    if out_path.exists():
-        with h5py.File(out_path, "r") as h5:
-            old = check_header(h5, out_path, TRAINSET_KIND, TRAINSET_SCHEMA)
-            if canonical_json(old) != canonical_json(conf):
-                raise CacheExistsError(
-                    f"{out_path} was built with another config; delete it or choose another path"
-                )
-    else:
-        with atomic_path(out_path) as tmp, h5py.File(tmp, "w") as h5:
-            write_header(h5, TRAINSET_KIND, TRAINSET_SCHEMA, conf)
-            h5.create_group("trajectories")
-    net = matcher_obj
-    with h5py.File(out_path, "a") as h5:
-        grp = h5["trajectories"]
+    out_path, net = Path(out_path), matcher_obj
+    store = ItemStore.open(
+        out_path, TRAINSET_KIND, TRAINSET_SCHEMA, conf, group="trajectories", remedy=REFUSED
+    )
+    with store:
         for k, d in enumerate(
             tqdm(conf["trajectories"], desc="vo trainset", unit="traj", disable=not progress)
         ):
             key = f"{k:05d}"
-            if key in grp and grp[key].attrs.get("done", False):
+            if store.is_done(key):
                 continue
             if net is None:
                 net = get_baseline(matcher, **matcher_conf)
             traj = read_trajectory(d, camera=camera, K=synthetic_K(d))
             coords, T_rel = _match_trajectory(traj, net, progress)
-            if key in grp:
-                del grp[key]  # an unfinished write from an interrupted build
-            g = grp.create_group(key)
+            g = store.new_group(key)  # replaces an unfinished write of an interrupted build
             offsets = np.concatenate([[0], np.cumsum([len(c) for c in coords])]).astype(np.int64)
             flat = np.concatenate(coords, axis=0) if coords else np.zeros((0, 4), np.float32)
             g.create_dataset("coords", data=flat.astype(np.float32), compression="gzip")
             g.create_dataset("offsets", data=offsets)
             g.create_dataset("T_rel_ned", data=np.asarray(T_rel, dtype=np.float64).reshape(-1, 4, 4))
-            g.attrs.update(
-                {"path": str(d), "name": Path(d).name, "done": True}
-            )  # done: the trajectory is whole
-            h5.flush()
+            store.finish(g, path=str(d), name=Path(d).name)  # done: the trajectory is whole
     return out_path
 
 
@@ -140,12 +126,9 @@ def _match_trajectory(traj, net, progress: bool):
 def read_trainset(path: str | Path) -> list[dict]:
     """Per trajectory: {"name", "path", "coords": list of (N_i, 4) f32, "T_rel": (P, 4, 4)}."""
     out = []
-    with h5py.File(path, "r") as h5:
-        check_header(h5, path, TRAINSET_KIND, TRAINSET_SCHEMA)
-        for key in sorted(h5["trajectories"]):
-            g = h5["trajectories"][key]
-            if not g.attrs.get("done", False):
-                continue
+    with ItemStore.read(path, TRAINSET_KIND, TRAINSET_SCHEMA, group="trajectories") as store:
+        for key in sorted(store.done_keys()):
+            g = store.items[key]
             flat, off = g["coords"][()], g["offsets"][()]
             out.append(
                 {

@@ -1,0 +1,109 @@
+"""The features cache: every frame's features of one pair set under one extractor config, extracted once.
+
+One file per (pair set, extractor config, extractor weights), an :class:`~forestbench.core.cache.ItemStore`
+of kind "features"::
+
+    / attrs: kind="features", schema_version=3, config (JSON), config_hash, pairset_hash,
+             weights_sha256, forestbench_version
+    /features/<frame>  group: keypoints (N, 2) f4, scores (N,) f4, descriptors (N, D),
+                       [extra/<name>]; attrs image_size_wh (2,) i8, extract_ms f8, warmup, session, done
+
+``<frame>`` is the frame's index in the pair set. The runner's stage 1 fills it (every baseline of
+one extractor config reads the same file) and so does ForestGlue training's data preparation on a
+pair set, so a frame is extracted once across benchmarking and training. ``extract_ms`` is the time
+of the call that extracted the frame, ``warmup`` whether it was the first call of its process.
+The matches caches beside it are ``forestbench.run.predictions``'s.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from forestbench.core.cache import ItemStore, config_hash
+from forestbench.core.types import Features
+
+FEATURES_KIND = "features"
+#: Of the features and the matches caches (3: features apart from matches; 2: both in one file).
+FEATURES_SCHEMA_VERSION = 3
+#: The header attributes copied from a features cache's config (besides config and config_hash).
+HEADER_KEYS = ("pairset_hash", "weights_sha256")
+
+
+def features_cache_config(cls, baseline: str, hashed: dict, pairset_hash: str, weights: dict) -> dict | None:
+    """The features cache's config of a sparse baseline (None for a dense one): the pair set, the
+    extractor config (``cls.extractor_config`` of the merged config ``hashed``) and the extractor's
+    weight digests; a baseline that names no extractor keys its features by its whole config."""
+    if getattr(cls, "kind", "sparse") != "sparse":
+        return None
+    extractor = getattr(cls, "extractor_config", lambda conf: None)(hashed)
+    if extractor is None:
+        return {
+            "pairset_hash": pairset_hash,
+            "extractor": {"baseline": baseline, "conf": hashed},
+            "weights_sha256": weights,
+        }
+    return {
+        "pairset_hash": pairset_hash,
+        "extractor": extractor,
+        "weights_sha256": {s.filename: weights[s.filename] for s in cls.extractor_weights(hashed)},
+    }
+
+
+def features_cache_path(cache_dir: str | Path, config: dict) -> Path:
+    """Where the features cache of ``config`` lives under a cache folder (the runner's ``<out>/cache``):
+    ``features/<pair set hash>-<extractor name>-<config hash>.h5``."""
+    name = config["extractor"].get("extractor") or config["extractor"].get("baseline", "features")
+    return Path(cache_dir) / "features" / f"{config['pairset_hash']}-{name}-{config_hash(config)}.h5"
+
+
+def open_features(path: str | Path, config: dict, *, overwrite: bool = False) -> ItemStore:
+    """The features cache at ``path`` opened for appending (created when absent); another config or
+    schema raises unless ``overwrite`` (:meth:`ItemStore.open`)."""
+    return ItemStore.open(
+        path,
+        FEATURES_KIND,
+        FEATURES_SCHEMA_VERSION,
+        config,
+        group="features",
+        overwrite=overwrite,
+        header={k: config[k] for k in HEADER_KEYS if k in config},
+    )
+
+
+def read_features_cache(path: str | Path) -> ItemStore:
+    """The features cache at ``path`` opened read-only, its header checked."""
+    return ItemStore.read(path, FEATURES_KIND, FEATURES_SCHEMA_VERSION, group="features")
+
+
+def write_features(
+    store: ItemStore, frame: int, feats: Features, ms: float, *, warmup: bool, session: str
+) -> None:
+    """Store frame ``frame``'s features with its extract time and flag it done (replaces a stale item)."""
+    g = store.new_group(int(frame))
+    g.create_dataset("keypoints", data=np.asarray(feats.keypoints, np.float32), track_times=False)
+    g.create_dataset("scores", data=np.asarray(feats.scores, np.float32), track_times=False)
+    g.create_dataset("descriptors", data=np.asarray(feats.descriptors), track_times=False)
+    for k, v in (feats.extra or {}).items():
+        g.create_dataset(f"extra/{k}", data=np.asarray(v), track_times=False)
+    store.finish(
+        g,
+        image_size_wh=np.asarray(feats.image_size_wh, dtype=np.int64),
+        extract_ms=float(ms),
+        warmup=bool(warmup),
+        session=str(session),
+    )
+
+
+def read_features(group) -> Features:
+    """Features of one cached frame (its h5py group, e.g. ``store.get(12)``)."""
+    extra = {k: np.asarray(v[()]) for k, v in group["extra"].items()} if "extra" in group else {}
+    wh = tuple(int(x) for x in group.attrs.get("image_size_wh", (0, 0)))
+    return Features(
+        np.asarray(group["keypoints"][()], np.float32),
+        np.asarray(group["scores"][()], np.float32),
+        group["descriptors"][()],
+        wh,
+        extra,
+    )
