@@ -33,8 +33,8 @@ SAMPLE = SHARED / "data" / "tartanair-v1-sample" / "P000"
 
 def timed_pass2(plan, pairs: list[int]) -> tuple[float, float, list]:
     """(pass 2 ms, depth_labels ms, the labels) of one pass 2 over ``pairs``."""
-    from forestbench.run import evaluate
     from forestbench.run import pairs as pairs_module
+    from forestbench.run.evaluate import ScoreJob, score_pairs
 
     spent, labels, original = [0.0], [], pairs_module.depth_labels
 
@@ -45,7 +45,7 @@ def timed_pass2(plan, pairs: list[int]) -> tuple[float, float, list]:
         labels.append(out)
         return out
 
-    job = evaluate.ScoreJob(
+    job = ScoreJob(
         str(plan.pairset_path),
         str(plan.pairset.source_root),
         str(plan.cache_path),
@@ -55,7 +55,7 @@ def timed_pass2(plan, pairs: list[int]) -> tuple[float, float, list]:
     pairs_module.depth_labels = timed
     try:
         t0 = time.perf_counter()
-        evaluate.score_pairs(job, plan.pairset)
+        score_pairs(job, plan.pairset)
         total = (time.perf_counter() - t0) * 1e3
     finally:
         pairs_module.depth_labels = original

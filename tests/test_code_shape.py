@@ -1,6 +1,7 @@
 """Shape rules of the code that a review would otherwise have to re-check by hand (issue #22):
 
 * one atomic-write helper: outputs are renamed into place only by ``forestbench.core.cache.atomic_path``;
+* one item store: only ``forestbench.core.cache.ItemStore`` writes an HDF5 item's ``done`` flag;
 * forestbench/train/ stays small: no function over 40 statements, the package under its budget.
 
 Sizes count the lines on which a statement starts, so that they do not change with the formatter's
@@ -74,6 +75,84 @@ def test_one_atomic_write_helper():
     assert bad == [], (
         "write outputs through forestbench.core.cache.atomic_path, not by renaming: " + ", ".join(bad)
     )
+
+
+#: The one module that may write an item's done flag (``ItemStore.finish`` and ``copy_item``).
+DONE_WRITERS_OK = {"forestbench/core/cache.py"}
+#: How the flag's name is spelled: the literal, or the store's constant.
+_DONE_NAMES = {"done", "DONE_ATTR"}
+
+
+def _is_done_key(node) -> bool:
+    return (isinstance(node, ast.Constant) and node.value == "done") or (
+        isinstance(node, ast.Name) and node.id in _DONE_NAMES
+    )
+
+
+def _is_attrs(node) -> bool:
+    return isinstance(node, ast.Attribute) and node.attr == "attrs"
+
+
+def done_flag_writes(source: str) -> list[int]:
+    """Lines that write an h5py attribute named done: ``x.attrs["done"] = ...`` (any assignment form),
+    ``x.attrs.update({"done": ...})`` / ``update(done=...)``, ``x.attrs.create("done", ...)`` and
+    ``x.attrs.modify("done", ...)``. Deleting the flag (``del``) writes nothing."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        targets = []
+        if isinstance(node, ast.Assign):
+            targets = node.targets
+        elif isinstance(node, (ast.AugAssign, ast.AnnAssign)):
+            targets = [node.target]
+        for t in targets:
+            for sub in ast.walk(t):
+                if isinstance(sub, ast.Subscript) and _is_attrs(sub.value) and _is_done_key(sub.slice):
+                    found.append(node.lineno)
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and _is_attrs(node.func.value):
+            method, args = node.func.attr, node.args
+            named = method in ("create", "modify", "__setitem__") and args and _is_done_key(args[0])
+            in_dict = method == "update" and any(
+                isinstance(a, ast.Dict) and any(k is not None and _is_done_key(k) for k in a.keys)
+                for a in args
+            )
+            keyword = method == "update" and any(k.arg == "done" for k in node.keywords)
+            if named or in_dict or keyword:
+                found.append(node.lineno)
+    return sorted(set(found))
+
+
+def test_the_done_flag_finder_itself():
+    src = (
+        "def f(g, h, DONE_ATTR='done'):\n"
+        "    g.attrs['done'] = True\n"  # 2
+        "    g.attrs.update({'path': 'p', 'done': True})\n"  # 3
+        "    h.attrs.update(done=True)\n"  # 4
+        "    g.attrs.create('done', True)\n"  # 5
+        "    g.attrs[DONE_ATTR] = True\n"  # 6
+        "    del g.attrs['done']\n"  # a deletion writes nothing
+        "    g.attrs['session'] = 'done'\n"  # another attribute
+        "    return g.attrs.get('done', False)\n"  # a read
+    )
+    assert done_flag_writes(src) == [2, 3, 4, 5, 6]
+
+
+def test_only_the_item_store_writes_done_flags():
+    bad = []
+    for path in sorted(set(project_modules().values())):
+        rel = str(path.relative_to(REPO))
+        if rel not in DONE_WRITERS_OK:
+            bad += [f"{rel}:{line}" for line in done_flag_writes(path.read_text())]
+    assert bad == [], "write cache items through forestbench.core.cache.ItemStore (finish): " + ", ".join(bad)
+
+
+def test_a_reintroduced_done_flag_writer_is_found():
+    """ForestVO's training-set builder writing its own flag again (as it did before the store) is caught."""
+    path = REPO / "forestbench" / "train" / "forestvo" / "trainset.py"
+    source = path.read_text()
+    assert done_flag_writes(source) == []
+    again = source + '\n\ndef _mark(g):\n    g.attrs.update({"path": "p", "name": "n", "done": True})\n'
+    assert len(done_flag_writes(again)) == 1
+    assert done_flag_writes(REPO.joinpath("forestbench/core/cache.py").read_text())  # the store's own
 
 
 def _functions(path: Path):

@@ -206,8 +206,12 @@ def test_label_cache_sidecar(tiny, tmp_path, monkeypatch):
     out2 = build_tartanair_pairset(tiny, tmp_path / "ps2.h5", stride=2, progress=False)
     with PairSet.open(out2) as ps2:
         monkeypatch.undo()
-        with pytest.raises(SchemaError, match="belongs to pair set"):
+        with pytest.raises(CacheExistsError, match=r"belongs to pair set .*delete it"):
             ps2.label(0, k0, k1, cache_key="extractorA", cache_path=tmp_path / "ps.h5.labels.h5")
+    with h5py.File(tmp_path / "ps.h5.labels.h5", "a") as h5:
+        h5.attrs["schema_version"] = 1  # a sidecar of before the ItemStore layout
+    with PairSet.open(out) as ps, pytest.raises(SchemaError, match=r"schema_version 1 .* reads version 2"):
+        ps.label(0, k0, k1, colour_th=None, cache_key="extractorA")
 
 
 # ---------------------------------------------------------------------------------------------
