@@ -15,11 +15,10 @@ from forestbench.run import (
     FEATURES_KIND,
     done_items,
     open_cache,
-    read_cache,
     read_features,
     read_matches,
 )
-from forestbench.run.predictions import write_features, write_matches
+from forestbench.run.predictions import read_cache, write_features, write_matches
 
 CONFIG = {"pairset_hash": "p" * 16, "baseline": "orb-nn", "conf": {"max_keypoints": 8}, "weights_sha256": {}}
 FEATURES_CONFIG = {

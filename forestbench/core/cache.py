@@ -9,10 +9,10 @@ Every cache file carries three root attributes:
 Files are written to ``.<name>.tmp-<pid>`` beside the target and renamed on
 success (:func:`atomic_path`, the project's one atomic-write helper), so an
 interrupted write never leaves a file that looks complete.
-Stages that append item by item (the prediction caches, training's feature and
-label caches, ForestVO's training set) use :class:`ItemStore`: the file is created
-whole, then opened in place, and each finished item is flagged ``done``; a crash
-then loses at most the item in flight.
+Stages that append item by item (the prediction caches, ForestGlue training's
+item cache, ForestVO's training set, a pair set's label sidecar) use
+:class:`ItemStore`: the file is created whole, then opened in place, and each
+finished item is flagged ``done``; a crash then loses at most the item in flight.
 """
 
 from __future__ import annotations
@@ -206,8 +206,8 @@ def same_data(a, b) -> bool:
 class ItemStore:
     """An HDF5 file of items, each an h5py group or dataset under one group, flagged done once whole.
 
-    The one store of every file forestbench fills item by item (prediction caches, training's feature
-    and label caches, ForestVO's training set)::
+    The one store of every file forestbench fills item by item (the prediction caches, ForestGlue
+    training's item cache, ForestVO's training set, a pair set's label sidecar)::
 
         / attrs  kind, schema_version, config (JSON), config_hash, forestbench_version[, header extras]
         /<group>/<key>   one item: its datasets (or its data) and attributes, then done=True

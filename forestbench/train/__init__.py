@@ -9,7 +9,7 @@ Package map (each module imports only those above it):
   trainer supplies (build, prepare, batches, loss, validate, export); the ``[train]`` keys of
   every trainer (``loop.default_conf``);
 * ``forestglue/``: ``extractor`` (the frozen ALIKED / SuperPoint of the baselines), ``data``
-  (labelled feature datasets, feature cache, ``collate``), ``losses``, ``matcher`` (builders,
+  (labelled feature datasets, their caches, ``collate``), ``losses``, ``matcher`` (builders,
   initialisations, the training forward layer by layer), ``heldout`` (evaluation of a checkpoint
   against its controls), ``config``, ``task`` (``ForestGlueTask``, ``train``), ``refine``
   (``RefineTask``: refining a pretrained matcher on synthetic forest pose pairs), ``refine_eval``
