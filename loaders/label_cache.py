@@ -1,4 +1,4 @@
-"""The label cache of a pair set: a sidecar HDF5 file (``<pairset>.labels.h5``) of the labels
+"""The label cache of a pair set: a sidecar HDF5 file (``<pairset>.h5.labels.h5``) of the labels
 :meth:`PairSet.label <loaders.pairset.PairSet.label>` computed for an extractor's keypoints.
 
 An :class:`~forestbench.core.cache.ItemStore` of kind "pairset_labels" bound to one pair set::

@@ -9,7 +9,7 @@ Schema (kind "pairset", schema_version 1; docs/architecture.md, docs/datasets.md
     /pairs/idx (P,2) i4;  T_0to1 (P,4,4) f8;  overlap (P,) f4;  gap (P,) i4;  group (P,) str
 
 The pair set itself is written once (atomically) and never modified afterwards. Labels
-for an extractor's keypoints are cached in a *sidecar* file ``<pairset>.labels.h5``
+for an extractor's keypoints are cached in a *sidecar* file ``<pairset>.h5.labels.h5``
 (or a path given; label_cache.py), keyed by a hash of the extractor config, so a crashed
 label write can never corrupt the pair set. Images stay in the dataset folder and are read
 lazily relative to ``source_root`` (overridable on open, since datasets move).
@@ -400,7 +400,7 @@ class PairSet:
         kpts0 (N0, 2), kpts1 (N1, 2) pixels. Returns (matches0 (N0,), matches1 (N1,)) int64 with
         -1 unmatched and -2 ignored. ``label_conf`` overrides default_conf. With
         ``cache_key`` (the extractor config hash) the result is cached in the sidecar
-        ``<pairset>.labels.h5`` (or ``cache_path``); an entry is reused only when the
+        ``<pairset>.h5.labels.h5`` (or ``cache_path``); an entry is reused only when the
         keypoints and label parameters are byte-identical.
         """
         unknown = set(label_conf) - set(default_conf)
