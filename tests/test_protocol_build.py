@@ -336,7 +336,8 @@ def test_forestglue_refinement_checks_the_protocols_too(tmp_path, monkeypatch, c
     from forestbench.train.forestglue import refine as rf
 
     data = _train_and_val_pairsets(tmp_path, monkeypatch)
-    refine, extractor = {"mix_homography": 0.0}, SimpleNamespace(hash="no-extraction")  # nothing is extracted
+    key = {"extractor": {"extractor": "none"}, "weights_sha256": {}}  # nothing is extracted
+    refine, extractor = {"mix_homography": 0.0}, SimpleNamespace(hash="none", features_key=lambda: key)
     with caplog.at_level(logging.WARNING, logger="forestbench.loaders.protocol_pairsets"):
         pairs = rf.RefinePairs(rf.load_config(None, {"data": data, "refine": refine}), extractor, tmp_path)
     try:
