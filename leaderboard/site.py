@@ -16,6 +16,7 @@ from pathlib import Path
 from forestbench.core.cache import atomic_path
 from forestbench.core.errors import CacheExistsError
 
+from .bundle import open_inputs
 from .html import render_html
 from .markdown import render_markdown
 from .plots import make_plots
@@ -133,17 +134,19 @@ def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True
     copies of the results' Parquet files) in ``out_dir``; return the index.html path.
 
     results_dirs: folders holding runs/summary/per_sequence Parquet tables (any may be absent) and
-    trajectory PNGs under ``plots/``. reported: add the paper's published numbers as labelled rows.
+    trajectory PNGs under ``plots/``, or bundles (``forestbench bundle``; verified and merged, see
+    bundle.py). reported: add the paper's published numbers as labelled rows.
     """
     results_dirs = [Path(d) for d in results_dirs]
     out_dir = Path(out_dir)
-    results = load_results(results_dirs)
-    paper = load_reported() if reported else []
-    _prepare_out(out_dir, results_dirs)
-    tables = build_tables(results, paper)
-    provenance = provenance_table(results)
-    _take_away(tables, provenance, results, out_dir)
-    plots = make_plots(results, paper, out_dir)
+    with open_inputs(results_dirs) as folders:
+        results = load_results(folders)
+        paper = load_reported() if reported else []
+        _prepare_out(out_dir, results_dirs)
+        tables = build_tables(results, paper)
+        provenance = provenance_table(results)
+        _take_away(tables, provenance, results, out_dir)
+        plots = make_plots(results, paper, out_dir)
     stamp = _generated_at()
     sources = [str(d) for d in results_dirs]
     _write_text(

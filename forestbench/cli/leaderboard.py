@@ -6,9 +6,12 @@ import argparse
 
 DESCRIPTION = """\
 Build a leaderboard site from one or more results folders (written by `forestbench run` and
-`forestbench vo bench`). Reads runs.parquet, summary.parquet and per_sequence.parquet from each
-folder (any may be missing; a run found in two folders is shown once) and the trajectory PNGs
-under RESULTS_DIR/plots/. Writes into SITE_DIR:
+`forestbench vo bench`) and bundles (`forestbench bundle`). Reads runs.parquet, summary.parquet
+and per_sequence.parquet from each folder (any may be missing; a run found in two inputs is shown
+once) and the trajectory PNGs under RESULTS_DIR/plots/. A bundle is verified before it is read:
+its manifest, schema version and the sha256 of every file must match, else the build stops with
+one line naming it; so does any input whose runs on a full pair set of a protocol version carry
+another protocol hash than the other inputs' runs of that version. Writes into SITE_DIR:
 
   leaderboard.md   tables in the paper's shape (pose AUC, precision, VO RPE/kitti/ATE), each
                    ranked by its primary metric (AUC@10, P@1e-3) and naming its pair set
@@ -35,15 +38,15 @@ def register(sub) -> None:
     lsub.required = True
     b = lsub.add_parser(
         "build",
-        help="build leaderboard.md, index.html and plots from RESULTS_DIR...",
+        help="build leaderboard.md, index.html and plots from RESULTS (folders or bundles)...",
         description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     b.add_argument(
         "results_dirs",
         nargs="+",
-        metavar="RESULTS_DIR",
-        help="results folder(s) with *.parquet tables (and plots/*.png)",
+        metavar="RESULTS",
+        help="results folder(s) with *.parquet tables (and plots/*.png), or bundles (.zip)",
     )
     b.add_argument(
         "--out",
