@@ -34,6 +34,7 @@ import pandas as pd
 from forestbench import __version__
 from forestbench.core.cache import atomic_path
 from forestbench.core.errors import InputError
+from forestbench.protocols import list_protocols
 
 log = logging.getLogger(__name__)
 
@@ -380,12 +381,19 @@ def check_protocol_hashes(inputs: list[tuple[Path, Path]], expected: dict | None
                 )
 
 
+def installed_protocol_hashes() -> dict[tuple[str, str], str]:
+    """(name, version) -> protocol hash of every installed protocol whose pair list is fixed (frame
+    counts in its file; a protocol whose lengths come from the download has no such hash)."""
+    return {(p.name, p.version): p.protocol_hash() for p in list_protocols() if not p.has_all_frames}
+
+
 @contextlib.contextmanager
 def open_inputs(paths: list[Path], expected: dict | None = None) -> Iterator[list[Path]]:
     """The results folders to read for ``paths``: folders as given, bundles verified and extracted
     into a temporary folder that lives as long as the block; protocol hashes checked across all
-    (:func:`check_protocol_hashes`)."""
+    (:func:`check_protocol_hashes`; ``expected`` defaults to :func:`installed_protocol_hashes`)."""
     paths = [Path(p) for p in paths]
+    expected = installed_protocol_hashes() if expected is None else expected
     with tempfile.TemporaryDirectory(prefix="forestbench-bundles-") as tmp:
         folders = [extract_bundle(p, Path(tmp)) if is_bundle(p) else p for p in paths]
         check_protocol_hashes(list(zip(paths, folders)), expected)

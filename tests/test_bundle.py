@@ -21,8 +21,9 @@ from forestbench.leaderboard.bundle import (
     read_manifest,
     write_bundle,
 )
+from forestbench.protocols import get_protocol
 
-HASH_A = "a" * 64
+HASH_A = get_protocol("tartanair-forest-test").protocol_hash()  # the installed protocol's pair list
 HASH_B = "b" * 64
 
 
@@ -255,6 +256,20 @@ def test_another_protocol_hash_is_refused_naming_the_bundle(folder, tmp_path):
     )
     part = write_bundle([partial], tmp_path / "partial.zip").path
     assert "p1" in set(_frames([folder, part])["runs"]["run_id"])
+
+
+def test_a_protocol_whose_pairs_come_from_the_download_takes_the_first_inputs_hash(tmp_path):
+    # tartanair-forest-vo: gascola's lengths are the download's, so no installed hash exists
+    a = write_folder(
+        tmp_path / "a", [_run("v1", "forestvo", "tartanair-forest-vo", HASH_B, 1.0)], {"v1": 0.5}
+    )
+    b = write_folder(
+        tmp_path / "b", [_run("v2", "forestvo", "tartanair-forest-vo", "c" * 64, 1.0)], {"v2": 0.5}
+    )
+    assert len(_frames([a])["runs"]) == 1
+    bundle = write_bundle([b], tmp_path / "b.zip").path
+    with pytest.raises(InputError, match=rf"{bundle}: run v2: .* but {a} has bbbbbbbbbbbb"):
+        _frames([a, bundle])
 
 
 def test_cli_bundle_then_leaderboard_build(folder, tmp_path, capsys):
