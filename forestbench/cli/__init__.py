@@ -33,6 +33,7 @@ GROUPS = (
     "run",
     "leaderboard",
     "bundle",
+    "reproduce",
     "vo",
     "train",
     "demo",

@@ -22,6 +22,7 @@ from forestbench.core.conventions import T_to_pose7
 from forestbench.core.errors import ConfigError, ForestbenchError, InputError, did_you_mean
 from forestbench.core.registry import merge_config
 from forestbench.loaders.synthetic import PRESETS, generate
+from forestbench.protocols import get_protocol
 from forestbench.run.results import upsert_rows
 
 from .. import __version__
@@ -59,6 +60,7 @@ default_conf = {
     "max_frames": 0,  # keep the first frames of each sequence only (0: all)
     "device": "cpu",  # device of every method
     "kitti_lengths": "5..40",  # kitti_score segment lengths (m)
+    "protocol": "",  # the VO protocol the sequences are (`forestbench protocols`), recorded per run; "": none
 }
 METHOD_KEYS = {"name", "method", "baseline", "set", "checkpoint", "train_config", "ransac_th_px", "optional"}
 SEQUENCE_KEYS = {"name", "path", "synthetic", "camera", "optional"}
@@ -143,6 +145,47 @@ def _method_row(entry: dict, bench: dict) -> dict:
         "name": entry["name"],
         **keep,
         "bench": {k: bench[k] for k in ("scale", "max_frames", "kitti_lengths")},
+    }
+
+
+def check_protocol(name: str, seqs: list[tuple[dict, Path]]):
+    """The VO protocol ``name`` when the matrix's sequences are exactly its trajectories (named as them)
+    on its camera; InputError otherwise (a VO protocol is measured whole: coverage 1)."""
+    p = get_protocol(name)
+    if p.task != "vo":
+        raise ConfigError(f"[bench] protocol {name!r} is a {p.task} protocol; a VO bench takes a vo one")
+    names = {e["name"] for e, _ in seqs}
+    missing, extra = sorted(set(p.trajectories) - names), sorted(names - set(p.trajectories))
+    if missing or extra:
+        raise InputError(
+            f"protocol {name}: the [[sequence]] names must be its trajectories; missing {missing}, "
+            f"not in it {extra}"
+        )
+    for e, _ in seqs:
+        if e.get("camera", "left") not in p.cameras:
+            raise InputError(
+                f"protocol {name}: sequence {e['name']!r} on camera {e['camera']!r}, not {p.cameras}"
+            )
+    return p
+
+
+def _check_length(p, seq_name: str, frames: int) -> None:
+    want = p.trajectories[seq_name]
+    if want is not None and frames != want:
+        raise InputError(
+            f"protocol {p.name}: sequence {seq_name!r} has {frames} frames, the protocol {want} "
+            f"(set [bench] max_frames = {want})"
+        )
+
+
+def protocol_columns(p, frames: dict[str, int]) -> dict:
+    """The runs.parquet protocol columns of a run on every sequence of VO protocol ``p``
+    (frames: sequence name -> frames read, for the canonical pair list's hash)."""
+    return {
+        "protocol": p.name,
+        "protocol_version": p.version,
+        "protocol_hash": p.protocol_hash(frames),
+        "protocol_coverage": 1.0,
     }
 
 
@@ -268,11 +311,12 @@ def run_bench(
     bench, out_dir = mx["bench"], Path(out_dir)
     device = device or bench["device"]
     seqs = prepare_sequences(mx, out_dir)
+    protocol = check_protocol(bench["protocol"], seqs) if bench["protocol"] else None
     rows, run_rows, skipped = [], [], []
     for entry in mx["method"]:
         try:
             method_rows, run_row = _bench_method(
-                entry, seqs, mx, out_dir, device, overwrite, weights_dir, progress
+                entry, seqs, mx, out_dir, device, overwrite, weights_dir, progress, protocol
             )
         except (ForestbenchError, ImportError) as exc:
             if not entry.get("optional"):
@@ -299,18 +343,22 @@ def _bench_method(
     overwrite: bool,
     weights_dir,
     progress: bool,
+    protocol=None,
 ) -> tuple[list, dict]:
-    """(per_sequence rows, runs row) of one [[method]] on every sequence."""
+    """(per_sequence rows, runs row) of one [[method]] on every sequence (of ``protocol`` when given)."""
     import datetime
 
     bench, base = mx["bench"], mx["path"].parent
     mp = plan_method(entry, bench, out_dir, weights_dir)
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     ckpt = method_checkpoint(entry, base)
-    rows, datasets, threads = [], set(), set()
+    rows, datasets, threads, frames = [], set(), set(), {}
     for seq_entry, seq_dir in seqs:
         seq = read_sequence(seq_dir, seq_entry.get("camera", "left"), max_frames=bench["max_frames"] or None)
         datasets.add(seq.dataset)
+        frames[seq_entry["name"]] = len(seq)
+        if protocol is not None:
+            _check_length(protocol, seq_entry["name"], len(seq))
         est_path = mp.est_path(seq_entry["name"])
         if not (est_path.exists() and timing_path_for(est_path).exists()) or overwrite:
             print(f"{entry['name']} on {seq_entry['name']} ({len(seq)} frames) ...", flush=True)
@@ -338,7 +386,10 @@ def _bench_method(
         fps = float(timing["fps"])
         threads.add(timing.get("threads"))
         rows.append(_sequence_row(mp.run_id, entry["name"], seq_entry["name"], seq, T, fps, bench, out_dir))
-    return rows, _run_row(mp.run_id, entry, mp.conf_row, device, started, ",".join(sorted(datasets)), threads)
+    run_row = _run_row(mp.run_id, entry, mp.conf_row, device, started, ",".join(sorted(datasets)), threads)
+    if protocol is not None:
+        run_row.update(protocol_columns(protocol, frames))
+    return rows, run_row
 
 
 def _sequence_row(
