@@ -37,8 +37,8 @@ from forestbench.leaderboard.paper_tables import (
     paper_csv,
     paper_markdown,
 )
-from forestbench.loaders import PairSet, build_finnforest_pairset, build_tartanair_pairset
-from forestbench.loaders.tartanair import trajectory_dirs
+from forestbench.loaders import PairSet
+from forestbench.loaders.protocol_pairsets import build_protocol_pairset, scan_download
 from forestbench.protocols import Protocol, get_protocol
 from forestbench.run import plan_run, run_matrix, validate_matrix
 from forestbench.run.results import read_table, upsert_rows
@@ -151,9 +151,13 @@ def _stored_pairset(path: Path, p: Protocol, root: Path) -> bool:
     if not path.exists():
         return False
     ps = PairSet(path)
-    attrs = {k: ps.attrs.get(k) for k in ("protocol", "protocol_version", "source_root")}
+    attrs = {
+        "protocol": ps.protocol["protocol"],
+        "protocol_version": ps.protocol["protocol_version"],
+        "source_root": str(Path(ps.source_root).resolve()),
+    }
     want = {"protocol": p.name, "protocol_version": p.version, "source_root": str(root.resolve())}
-    if {k: str(v) for k, v in attrs.items()} != want:
+    if attrs != want:
         raise InputError(
             f"holds {attrs}, not a pair set of {want}; remove it (or choose another --out) to build it again",
             path,
@@ -164,15 +168,12 @@ def _stored_pairset(path: Path, p: Protocol, root: Path) -> bool:
 def build_pairsets(opts: PaperOptions) -> dict[str, Path]:
     """protocol -> pair set of every matching protocol a dataset root was given for (built when missing)."""
     out = {}
-    builders = {"tartanair": build_tartanair_pairset, "finnforest": build_finnforest_pairset}
     for dataset, root in _roots(opts).items():
         p = get_protocol(MATCHING_PROTOCOLS[dataset])
         path = pairset_path(opts, p.name)
         if not _stored_pairset(path, p, root):
             log.info("building %s from %s into %s", p.name, root, path)
-            builders[dataset](
-                root, path, protocol=p.name, allow_partial=opts.allow_partial, progress=opts.progress
-            )
+            build_protocol_pairset(root, path, p, allow_partial=opts.allow_partial, progress=opts.progress)
         out[p.name] = path
     return out
 
@@ -335,17 +336,17 @@ def run_vo(opts: PaperOptions, not_run: list[str]) -> list[str]:
     if opts.tartanair is None:
         not_run.append("Tables V-VII (VO): not run, they need --tartanair ROOT")
         return []
-    found = trajectory_dirs(opts.tartanair)
     ids = []
     for name in VO_PROTOCOLS:
         p = get_protocol(name)
-        missing = [t for t in p.trajectories if t not in found]
-        if missing:
-            not_run.append(f"{name}: not run, sequences missing under {opts.tartanair}: {', '.join(missing)}")
+        dl = scan_download(p, opts.tartanair)
+        if not dl.complete:
+            not_run.append(f"{name}: not run, {opts.tartanair} lacks {'; '.join(dl.gaps())}")
             continue
         path = opts.out / f"vo-{name}.toml"
+        folders = {it.trajectory: it.folder for it in dl.items}
         with atomic_path(path, overwrite=True) as tmp:
-            tmp.write_text(vo_matrix_text(p, {t: found[t] for t in p.trajectories}, opts), encoding="utf-8")
+            tmp.write_text(vo_matrix_text(p, folders, opts), encoding="utf-8")
         if opts.engine == "ray":
             res = run_bench_ray(
                 path,

@@ -10,14 +10,12 @@ not in those medians: the wall time is longer. VO runs: frames / the stored run'
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
-from forestbench.loaders.finnforest import find_sequences
-from forestbench.loaders.tartanair import find_trajectories, trajectory_name
-from forestbench.protocols import Protocol, get_protocol
+from forestbench.loaders.protocol_pairsets import scan_download
+from forestbench.protocols import get_protocol
 
 from .paper import (
     FORESTGLUE_PROTOCOLS,
@@ -34,59 +32,6 @@ HOW = (
     "of the same baseline and keypoint budget on this machine (same protocol first); image reading, depth "
     "labels and metrics come on top. VO: frames / the stored run's frames per second."
 )
-
-
-def _lines(path: Path) -> int:
-    with open(path, "rb") as fh:
-        return sum(1 for line in fh if line.strip())
-
-
-def download_counts(dataset: str, root: Path, p: Protocol) -> dict[str, int]:
-    """camera-trajectory -> frames the download holds for it (absent: not downloaded)."""
-    out = {}
-    if dataset == "tartanair":
-        dirs = {trajectory_name(d): d for d in find_trajectories(root)}
-        for traj in p.trajectories:
-            for cam in p.cameras:
-                pose = dirs[traj] / f"pose_{cam}.txt" if traj in dirs else None
-                if pose is not None and pose.is_file() and (dirs[traj] / f"image_{cam}").is_dir():
-                    out[f"{traj}/{cam}"] = _lines(pose)
-    else:
-        seqs = {d.name: d for d in find_sequences(root)}
-        for traj in p.trajectories:
-            gts = sorted(seqs[traj].glob("GT_*.txt")) if traj in seqs else []
-            if gts:
-                out[f"{traj}/left"] = _lines(gts[0])
-    return out
-
-
-@dataclass
-class ProtocolCount:
-    name: str
-    frames: int  # frames of the protocol present in the download
-    pairs: int  # pairs of the protocol present
-    pairs_total: int | None  # pairs of the whole protocol (None: its lengths come from a missing download)
-    missing: list[str]  # camera-trajectories not downloaded, or shorter than the protocol
-
-
-def count_protocol(dataset: str, root: Path, p: Protocol) -> ProtocolCount:
-    have = download_counts(dataset, root, p)
-    frames = pairs = 0
-    missing, total = [], 0
-    for traj, n in p.trajectories.items():
-        for cam in p.cameras:
-            ct = f"{traj}/{cam}"
-            want = n if n is not None else have.get(ct)
-            got = min(have.get(ct, 0), want) if want is not None else 0
-            if want is None:
-                total = None
-            elif total is not None:
-                total += max(want - 1, 0)
-            if got < (want or 1):
-                missing.append(ct if got == 0 else f"{ct} ({got} of {want} frames)")
-            frames += got
-            pairs += max(got - 1, 0)
-    return ProtocolCount(p.name, frames, pairs, total, missing)
 
 
 def stored_costs(folders: list[Path]) -> pd.DataFrame:
@@ -152,18 +97,17 @@ def plan_paper(opts: PaperOptions, timings: list[Path] | None = None) -> str:
     counts = {}
     for ds, root in roots.items():
         p = get_protocol(MATCHING_PROTOCOLS[ds])
-        c = count_protocol(ds, Path(root), p)
-        counts[p.name] = c
+        dl = scan_download(p, root)
+        counts[p.name] = dl
         built = " (pair set built)" if pairset_path(opts, p.name).exists() else ""
-        total = "?" if c.pairs_total is None else f"{c.pairs_total:,}"
-        lines.append(f"{p.name} v{p.version}: {c.frames:,} frames, {c.pairs:,} of {total} pairs{built}")
-        if c.missing:
-            how = (
-                "built with its coverage (--allow-partial)"
-                if opts.allow_partial
-                else "refused without --allow-partial"
-            )
-            lines.append(f"  missing from {root}: {', '.join(c.missing)}; {how}")
+        frames = sum(int(it.present.sum()) for it in dl.items)
+        lines.append(
+            f"{p.name} v{p.version}: {len(dl.items)} camera-trajectories, {frames:,} frames, "
+            f"{dl.pairs_present:,} of {dl.pairs_total:,} pairs ({dl.coverage:.1%}){built}"
+        )
+        if not dl.complete:
+            how = "built with its coverage" if opts.allow_partial else "refused without --allow-partial"
+            lines.append(f"  {root} lacks {'; '.join(dl.gaps())}: {how}")
     costs = stored_costs([opts.results_dir, *map(Path, timings or [])])
     runs = [(name, b, get_protocol(name).keypoint_budget(b)) for name in counts for b in opts.baselines]
     runs += [
@@ -175,7 +119,7 @@ def plan_paper(opts: PaperOptions, timings: list[Path] | None = None) -> str:
     lines += ["", f"matching runs ({len(runs)}):"]
     total_ms, unknown = 0.0, 0
     for name, b, budget in runs:
-        pairs = counts[name].pairs
+        pairs = counts[name].pairs_present
         ms, why = estimate(costs, b.split(" ")[0], budget, name)
         if ms is None:
             unknown += 1
@@ -219,18 +163,19 @@ def _vo_plan(opts: PaperOptions, timings: list[Path]) -> tuple[list[str], float]
     out, total = ["", "VO runs (ForestVO and geometric VO, left camera):"], 0.0
     for name in VO_PROTOCOLS:
         p = get_protocol(name)
-        c = count_protocol("tartanair", Path(opts.tartanair), p)
-        if c.missing:
-            out.append(f"  {name} v{p.version}: not run, missing {', '.join(c.missing)}")
+        dl = scan_download(p, opts.tartanair)
+        if not dl.complete:
+            out.append(f"  {name} v{p.version}: not run, {opts.tartanair} lacks {'; '.join(dl.gaps())}")
             continue
+        frames = sum(it.frames for it in dl.items)
         for method in ("forestvo", f"geometric-{opts.vo_matcher}"):
             if method in fps:
-                ms = 1000.0 * c.frames / fps[method][0]
+                ms = 1000.0 * frames / fps[method][0]
                 total += ms
                 est = f"~{_duration(ms)} CPU ({fps[method][0]:.1f} frames/s, from {fps[method][1]})"
             else:
                 est = f"time unknown: no stored run of {method}"
             out.append(
-                f"  {name:24s} {method:28s} {len(p.trajectories)} sequences, {c.frames:,} frames  {est}"
+                f"  {name:24s} {method:28s} {len(p.trajectories)} sequences, {frames:,} frames  {est}"
             )
     return out, total
