@@ -6,7 +6,7 @@ columns, ``summary``, ``per_pair``, ``per_sequence``), their trajectory plots, a
 coverage, and the sha256 and size of every other file. ``leaderboard build`` reads bundles beside
 results folders: a bundle is verified whole (manifest, schema, every checksum, runs that agree
 with the manifest) and extracted into a temporary folder before it is read like a results folder.
-Across all inputs, runs of one protocol version on a full pair set must carry one protocol hash.
+Across all inputs, the runs of one protocol version must carry one protocol hash.
 
     write_bundle([Path("results")], Path("mine.zip"), run_ids=["a1b2c3"])
     with open_inputs([Path("results"), Path("theirs.zip")]) as folders:
@@ -349,12 +349,13 @@ def extract_bundle(path: Path, into: Path) -> Path:
 
 
 def check_protocol_hashes(inputs: list[tuple[Path, Path]], expected: dict | None = None) -> None:
-    """Refuse an input whose runs on a full pair set of a protocol version carry another hash.
+    """Refuse an input whose runs of a protocol version carry another protocol hash.
 
-    inputs: (as given: a results folder or a bundle, the folder read). The reference hash of a
-    (protocol, version) is ``expected[(name, version)]`` where given, else the first full-coverage
-    run's among the inputs in their order. Partial pair sets (coverage < 1) hash other pairs and
-    are not compared; runs without a protocol are not either. InputError names the input.
+    inputs: (as given: a results folder or a bundle, the folder read). The protocol hash is that of
+    the protocol's canonical pair list, also on a partial pair set (its coverage says how much of it
+    is there), so every run of one (protocol, version) carries the same hash. The reference is
+    ``expected[(name, version)]`` where given, else the first run's among the inputs in their order;
+    runs without a protocol are not compared. InputError names the input.
     """
     reference: dict[tuple[str, str], tuple[str, str]] = {
         k: (v, "the installed protocol") for k, v in (expected or {}).items()
@@ -368,7 +369,7 @@ def check_protocol_hashes(inputs: list[tuple[Path, Path]], expected: dict | None
             continue
         for row in runs.to_dict("records"):
             p = run_protocol(row)
-            if not p["protocol"] or p["protocol_coverage"] != 1.0:
+            if not p["protocol"]:
                 continue
             key = (p["protocol"], p["protocol_version"])
             ref = reference.setdefault(key, (p["protocol_hash"], str(given)))

@@ -250,12 +250,17 @@ def test_another_protocol_hash_is_refused_naming_the_bundle(folder, tmp_path):
         InputError, match=r"theirs.zip: run o1: protocol tartanair-forest-test version 1 with hash bbbb"
     ):
         _frames([folder, theirs])
-    # a partial pair set hashes other pairs: compared with nothing, accepted
+    # a partial pair set carries the canonical hash too (its coverage says how much is there)
     partial = write_folder(
-        tmp_path / "partial", [_run("p1", "disk-nn", "tartanair-forest-test", HASH_B, 0.5)], {"p1": 0.5}
+        tmp_path / "partial", [_run("p1", "disk-nn", "tartanair-forest-test", HASH_A, 0.5)], {"p1": 0.5}
     )
     part = write_bundle([partial], tmp_path / "partial.zip").path
     assert "p1" in set(_frames([folder, part])["runs"]["run_id"])
+    other = write_folder(
+        tmp_path / "other-partial", [_run("p2", "disk-nn", "tartanair-forest-test", HASH_B, 0.5)], {"p2": 0.5}
+    )
+    with pytest.raises(InputError, match="run p2: protocol tartanair-forest-test"):
+        _frames([folder, write_bundle([other], tmp_path / "p2.zip").path])
 
 
 def test_a_protocol_whose_pairs_come_from_the_download_takes_the_first_inputs_hash(tmp_path):

@@ -14,9 +14,10 @@ and manifest.json (bundle schema version, the runs with their protocol, the sha2
 
 `forestbench leaderboard build` takes bundles beside results folders and merges them; it refuses,
 in one line naming the bundle, a bundle whose manifest, schema version or checksums do not match,
-and runs whose protocol hash differs from that of other runs of the same protocol version on a
-full pair set (the same protocol name over other pairs). A community leaderboard is a folder of
-bundles: `forestbench leaderboard build bundles/*.zip --out site`.
+and runs whose protocol hash differs from the installed protocol's (or, for a protocol whose
+lengths come from the download, from the first input's runs of that protocol version): the same
+protocol name over other pairs. A community leaderboard is a folder of bundles:
+`forestbench leaderboard build bundles/*.zip --out site`.
 
 Without a filter every run is packed; filters of different kinds must all match, one kind
 repeated matches any of its values.

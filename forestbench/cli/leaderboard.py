@@ -10,8 +10,9 @@ Build a leaderboard site from one or more results folders (written by `forestben
 and per_sequence.parquet from each folder (any may be missing; a run found in two inputs is shown
 once) and the trajectory PNGs under RESULTS_DIR/plots/. A bundle is verified before it is read:
 its manifest, schema version and the sha256 of every file must match, else the build stops with
-one line naming it; so does any input whose runs on a full pair set of a protocol version carry
-another protocol hash than the other inputs' runs of that version. Writes into SITE_DIR:
+one line naming it; so does any input whose runs of a protocol version carry another protocol
+hash than the installed protocol's (or the first input's, for a protocol whose lengths come from
+the download). Writes into SITE_DIR:
 
   leaderboard.md   tables in the paper's shape (pose AUC, precision, VO RPE/kitti/ATE), each
                    ranked by its primary metric (AUC@10, P@1e-3) and naming its pair set
