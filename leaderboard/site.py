@@ -19,6 +19,8 @@ from forestbench.core.errors import CacheExistsError
 from .bundle import open_inputs
 from .html import render_html
 from .markdown import render_markdown
+from .paper_page import render_paper_page
+from .paper_tables import build_paper_tables, paper_csv
 from .plots import make_plots
 from .reported import load_reported
 from .results import load_results
@@ -130,8 +132,9 @@ def _take_away(tables, provenance, results, out_dir: Path) -> None:
 
 
 def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True) -> Path:
-    """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG) and ``data/`` (each table as CSV,
-    copies of the results' Parquet files) in ``out_dir``; return the index.html path.
+    """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG), ``data/`` (each table as CSV,
+    copies of the results' Parquet files) and, with the paper's numbers, ``paper.html`` (its tables with
+    measured cells, paper_tables.py) in ``out_dir``; return the index.html path.
 
     results_dirs: folders holding runs/summary/per_sequence Parquet tables (any may be absent) and
     trajectory PNGs under ``plots/``, or bundles (``forestbench bundle``; verified and merged, see
@@ -160,5 +163,15 @@ def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True
             tables, provenance, results, plots, sources=sources, reported=reported, generated_at=stamp
         ),
     )
+    if reported:
+        _paper_page(results, paper, out_dir, sources, stamp)
     log.info("leaderboard: %d tables, %d plots -> %s", len(tables), len(plots), index)
     return index
+
+
+def _paper_page(results, paper, out_dir: Path, sources: list[str], stamp: str) -> None:
+    """``paper.html``, the paper's tables with measured cells, and each as ``data/<table>.csv``."""
+    tables = build_paper_tables(results, paper)
+    for t in tables:
+        _write_text(out_dir / "data" / f"{t.stem}.csv", paper_csv(t))
+    _write_text(out_dir / "paper.html", render_paper_page(tables, sources=sources, generated_at=stamp))

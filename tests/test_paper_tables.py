@@ -224,3 +224,22 @@ def test_markdown_and_csv_keep_the_shape(tables):
     assert float(aliked["AUC@10° difference"]) == pytest.approx(0.6126 - 0.865)
     assert aliked["AUC@10° reported"] == "0.865" and aliked["runs"] == "aliked"
     assert float(aliked["AUC@10° low"]) == 0.6
+
+
+def test_the_site_has_the_reproduction_page(tmp_path):
+    from forestbench.leaderboard import build_site
+
+    index = build_site([write(tmp_path / "results")], tmp_path / "site")
+    page = (index.parent / "paper.html").read_text()
+    assert "Table VII" in page and "<script" not in page
+    assert '<span class="meas" title="measured">0.613 [0.600, 0.630]</span>' in page
+    assert '<span class="rep" title="reported in the paper">0.865</span>' in page
+    rows = list(csv.DictReader(io.StringIO((index.parent / "data" / "table-I.csv").read_text())))
+    assert [r["Extractor"] for r in rows] == [
+        "SuperPoint",
+        "SuperPoint",
+        "SuperPoint",
+        "ALIKED",
+        "SIFT",
+        "DISK",
+    ]
