@@ -22,7 +22,7 @@ from forestbench.core.conventions import T_to_pose7
 from forestbench.core.errors import ConfigError, ForestbenchError, InputError, did_you_mean
 from forestbench.core.registry import merge_config
 from forestbench.loaders.synthetic import PRESETS, generate
-from forestbench.protocols import get_protocol
+from forestbench.protocols import Protocol, get_protocol
 from forestbench.run.results import upsert_rows
 
 from .. import __version__
@@ -141,14 +141,17 @@ def _method_row(entry: dict, bench: dict) -> dict:
         k: entry.get(k)
         for k in ("method", "baseline", "set", "checkpoint", "train_config", "train_set", "ransac_th_px")
     }
-    return {
+    row = {
         "name": entry["name"],
         **keep,
         "bench": {k: bench[k] for k in ("scale", "max_frames", "kitti_lengths")},
     }
+    if bench.get("protocol"):  # only then, so that the run ids of runs without a protocol stay as they were
+        row["bench"]["protocol"] = bench["protocol"]
+    return row
 
 
-def check_protocol(name: str, seqs: list[tuple[dict, Path]]):
+def check_protocol(name: str, seqs: list[tuple[dict, Path]]) -> Protocol:
     """The VO protocol ``name`` when the matrix's sequences are exactly its trajectories (named as them)
     on its camera; InputError otherwise (a VO protocol is measured whole: coverage 1)."""
     p = get_protocol(name)
@@ -169,7 +172,7 @@ def check_protocol(name: str, seqs: list[tuple[dict, Path]]):
     return p
 
 
-def _check_length(p, seq_name: str, frames: int) -> None:
+def _check_length(p: Protocol, seq_name: str, frames: int) -> None:
     want = p.trajectories[seq_name]
     if want is not None and frames != want:
         raise InputError(
@@ -178,7 +181,7 @@ def _check_length(p, seq_name: str, frames: int) -> None:
         )
 
 
-def protocol_columns(p, frames: dict[str, int]) -> dict:
+def protocol_columns(p: Protocol, frames: dict[str, int]) -> dict:
     """The runs.parquet protocol columns of a run on every sequence of VO protocol ``p``
     (frames: sequence name -> frames read, for the canonical pair list's hash)."""
     return {
@@ -343,7 +346,7 @@ def _bench_method(
     overwrite: bool,
     weights_dir,
     progress: bool,
-    protocol=None,
+    protocol: Protocol | None = None,
 ) -> tuple[list, dict]:
     """(per_sequence rows, runs row) of one [[method]] on every sequence (of ``protocol`` when given)."""
     import datetime
