@@ -106,15 +106,13 @@ def _parquet_bytes(df: pd.DataFrame) -> bytes:
     return buf.getvalue()
 
 
-def _created_at() -> str:
-    # SOURCE_DATE_EPOCH (reproducible-builds convention) pins the stamp for byte-identical bundles
+def build_time() -> _dt.datetime:
+    """Now (UTC), or ``$SOURCE_DATE_EPOCH`` (the reproducible-builds convention) when set, so that a
+    rebuilt bundle or site is byte-identical; the site's "generated" stamp uses it too."""
     epoch = os.environ.get("SOURCE_DATE_EPOCH")
-    now = (
-        _dt.datetime.fromtimestamp(int(epoch), _dt.timezone.utc)
-        if epoch and epoch.isdigit()
-        else _dt.datetime.now(_dt.timezone.utc)
-    )
-    return now.strftime("%Y-%m-%dT%H:%M:%SZ")
+    if epoch and epoch.isdigit():
+        return _dt.datetime.fromtimestamp(int(epoch), _dt.timezone.utc)
+    return _dt.datetime.now(_dt.timezone.utc)
 
 
 def _coverage(v) -> float | None:
@@ -204,7 +202,7 @@ def write_bundle(
         "kind": BUNDLE_KIND,
         "schema_version": BUNDLE_SCHEMA_VERSION,
         "forestbench_version": __version__,
-        "created_at": _created_at(),
+        "created_at": build_time().strftime("%Y-%m-%dT%H:%M:%SZ"),
         "runs": [{"run_id": str(r["run_id"]), **run_protocol(r)} for r in chosen.to_dict("records")],
         "files": [{"path": k, "sha256": _sha256(v), "bytes": len(v)} for k, v in sorted(files.items())],
     }

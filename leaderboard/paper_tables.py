@@ -178,6 +178,14 @@ def _epipolar(dataset: str, protocol: str, training: str) -> MatchingRow:
     return MatchingRow(keys, sel, protocol, paper_row="lightglue-epipolar")
 
 
+# Tables II and III: the same rows, in the paper's order
+FINN_ROWS = (
+    _finn("LightGlue", "scratch", "Scratch"),
+    _finn("LightGlue", "refined", "Refined"),
+    _finn("LightGlue", "pretrained", "Baseline"),
+    _finn("SuperGlue", "refined", "Refined"),
+    _finn("SuperGlue", "pretrained", "Baseline"),
+)
 MATCHING_SPECS = (
     MatchingSpec(
         "Table I",
@@ -206,13 +214,7 @@ MATCHING_SPECS = (
         "FinnForest refined models' precision and RANSAC inliers",
         ("Matcher", "Training"),
         (*PRECISION, ValueColumn("Inliers %", "inlier_pct", "ransac_inliers")),
-        (
-            _finn("LightGlue", "scratch", "Scratch"),
-            _finn("LightGlue", "refined", "Refined"),
-            _finn("LightGlue", "pretrained", "Baseline"),
-            _finn("SuperGlue", "refined", "Refined"),
-            _finn("SuperGlue", "pretrained", "Baseline"),
-        ),
+        FINN_ROWS,
     ),
     MatchingSpec(
         "Table III",
@@ -220,13 +222,7 @@ MATCHING_SPECS = (
         "FinnForest refined models' pose estimation errors",
         ("Matcher", "Training"),
         (KEYPOINTS, MATCHES, *_auc_columns()),
-        (
-            _finn("LightGlue", "scratch", "Scratch"),
-            _finn("LightGlue", "refined", "Refined"),
-            _finn("LightGlue", "pretrained", "Baseline"),
-            _finn("SuperGlue", "refined", "Refined"),
-            _finn("SuperGlue", "pretrained", "Baseline"),
-        ),
+        FINN_ROWS,
     ),
     MatchingSpec(
         "Table IV",

@@ -7,16 +7,14 @@ results folder cannot clobber the trajectory plots there.
 
 from __future__ import annotations
 
-import datetime as _dt
 import logging
-import os
 import shutil
 from pathlib import Path
 
 from forestbench.core.cache import atomic_path
 from forestbench.core.errors import CacheExistsError
 
-from .bundle import open_inputs
+from .bundle import build_time, open_inputs
 from .html import render_html
 from .markdown import render_markdown
 from .paper_page import render_paper_page
@@ -32,14 +30,7 @@ MARKER = ".forestbench-site"
 
 
 def _generated_at() -> str:
-    # SOURCE_DATE_EPOCH (reproducible-builds convention) pins the stamp for byte-identical rebuilds
-    epoch = os.environ.get("SOURCE_DATE_EPOCH")
-    now = (
-        _dt.datetime.fromtimestamp(int(epoch), _dt.timezone.utc)
-        if epoch and epoch.isdigit()
-        else _dt.datetime.now(_dt.timezone.utc)
-    )
-    return now.strftime("%Y-%m-%d %H:%M:%S UTC")
+    return build_time().strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
 def _prepare_out(out_dir: Path, results_dirs: list[Path]) -> None:

@@ -8,9 +8,8 @@ from pathlib import Path
 from forestbench.core.errors import ConfigError
 from forestbench.core.registry import parse_set_args
 
-from ..distributed.engine import EngineOptions
 from ..run import set_threads
-from .run import engine_args
+from .run import engine_args, engine_options
 
 DESCRIPTION = """\
 Measure the paper's Tables I-VII on its evaluation protocols (`forestbench protocols`) and set
@@ -146,15 +145,7 @@ def options(args):
     # deferred: the reproduction loads the leaderboard (pandas, matplotlib), kept out of `forestbench --help`
     from ..reproduce import PaperOptions
 
-    engine = EngineOptions(
-        args.address,
-        args.shard_pairs,
-        args.gpus_per_task,
-        args.cpus_per_task,
-        args.max_retries,
-        connect_timeout_s=args.connect_timeout,
-        wait_nodes=args.wait_nodes,
-    )
+    engine = engine_options(args)
     if args.engine == "ray" and (args.workers != 1 or args.threads is not None):
         raise ConfigError(
             "--workers and --threads apply to --engine serial; with --engine ray each task uses "

@@ -201,8 +201,9 @@ def engine_args(p, shards: bool = True) -> None:
     )
 
 
-def _run_ray(args) -> int:
-    opts = EngineOptions(
+def engine_options(args) -> EngineOptions:
+    """The EngineOptions of the flags :func:`engine_args` added."""
+    return EngineOptions(
         args.address,
         args.shard_pairs,
         args.gpus_per_task,
@@ -211,6 +212,10 @@ def _run_ray(args) -> int:
         connect_timeout_s=args.connect_timeout,
         wait_nodes=args.wait_nodes,
     )
+
+
+def _run_ray(args) -> int:
+    opts = engine_options(args)
     report = run_matrix_ray(
         args.matrix,
         args.out,

@@ -41,7 +41,7 @@ from forestbench.leaderboard.paper_tables import (
     paper_markdown,
 )
 from forestbench.loaders import PairSet
-from forestbench.loaders.protocol_pairsets import build_protocol_pairset, scan_download
+from forestbench.loaders.protocol_pairsets import Download, build_protocol_pairset, scan_download
 from forestbench.protocols import Protocol, get_protocol
 from forestbench.run import plan_run, run_matrix, validate_matrix
 from forestbench.run.results import read_table, upsert_rows
@@ -136,7 +136,8 @@ def check_options(opts: PaperOptions) -> None:
 # ---------------------------------------------------------------- step 1: pair sets
 
 
-def _roots(opts: PaperOptions) -> dict[str, Path]:
+def dataset_roots(opts: PaperOptions) -> dict[str, Path]:
+    """{"tartanair" | "finnforest": root} of the roots given."""
     return {
         ds: Path(root)
         for ds, root in (("tartanair", opts.tartanair), ("finnforest", opts.finnforest))
@@ -171,7 +172,7 @@ def _stored_pairset(path: Path, p: Protocol, root: Path) -> bool:
 def build_pairsets(opts: PaperOptions) -> dict[str, Path]:
     """protocol -> pair set of every matching protocol a dataset root was given for (built when missing)."""
     out = {}
-    for dataset, root in _roots(opts).items():
+    for dataset, root in dataset_roots(opts).items():
         p = get_protocol(MATCHING_PROTOCOLS[dataset])
         path = pairset_path(opts, p.name)
         if not _stored_pairset(path, p, root):
@@ -351,6 +352,11 @@ def vo_matrix_text(p: Protocol, sequences: dict[str, Path], opts: PaperOptions) 
     return "\n".join(lines) + "\n"
 
 
+def vo_downloads(tartanair: Path) -> list[tuple[Protocol, Download]]:
+    """(protocol, what ``tartanair`` holds of it) of every VO protocol; a VO protocol runs whole."""
+    return [(p, scan_download(p, tartanair)) for p in map(get_protocol, VO_PROTOCOLS)]
+
+
 def run_vo(opts: PaperOptions, not_run: list[str]) -> list[str]:
     """ForestVO and geometric VO on every VO protocol whose sequences the TartanAir root holds."""
     if opts.forestvo is None:
@@ -360,9 +366,8 @@ def run_vo(opts: PaperOptions, not_run: list[str]) -> list[str]:
         not_run.append("Tables V-VII (VO): not run, they need --tartanair ROOT")
         return []
     ids = []
-    for name in VO_PROTOCOLS:
-        p = get_protocol(name)
-        dl = scan_download(p, opts.tartanair)
+    for p, dl in vo_downloads(opts.tartanair):
+        name = p.name
         if not dl.complete:
             not_run.append(f"{name}: not run, {opts.tartanair} lacks {'; '.join(dl.gaps())}")
             continue

@@ -21,10 +21,11 @@ from .paper import (
     FORESTGLUE_PROTOCOLS,
     FORESTGLUE_ROWS,
     MATCHING_PROTOCOLS,
-    VO_PROTOCOLS,
     PaperOptions,
     check_options,
+    dataset_roots,
     pairset_path,
+    vo_downloads,
 )
 
 HOW = (
@@ -93,9 +94,8 @@ def plan_paper(opts: PaperOptions, timings: list[Path] | None = None) -> str:
     """The text of ``--plan``: protocols (frames, pairs, coverage), runs with their estimated CPU time."""
     check_options(opts)
     lines = ["reproduce paper --plan: what would run (nothing is computed)", ""]
-    roots = {ds: r for ds, r in (("tartanair", opts.tartanair), ("finnforest", opts.finnforest)) if r}
     counts = {}
-    for ds, root in roots.items():
+    for ds, root in dataset_roots(opts).items():
         p = get_protocol(MATCHING_PROTOCOLS[ds])
         dl = scan_download(p, root)
         counts[p.name] = dl
@@ -161,9 +161,8 @@ def _vo_plan(opts: PaperOptions, timings: list[Path]) -> tuple[list[str], float]
         return ["", "VO runs: none (they need --forestvo CKPT and --tartanair ROOT)"], 0.0
     fps = stored_fps([opts.results_dir, *timings])
     out, total = ["", "VO runs (ForestVO and geometric VO, left camera):"], 0.0
-    for name in VO_PROTOCOLS:
-        p = get_protocol(name)
-        dl = scan_download(p, opts.tartanair)
+    for p, dl in vo_downloads(opts.tartanair):
+        name = p.name
         if not dl.complete:
             out.append(f"  {name} v{p.version}: not run, {opts.tartanair} lacks {'; '.join(dl.gaps())}")
             continue
@@ -175,7 +174,5 @@ def _vo_plan(opts: PaperOptions, timings: list[Path]) -> tuple[list[str], float]
                 est = f"~{_duration(ms)} CPU ({fps[method][0]:.1f} frames/s, from {fps[method][1]})"
             else:
                 est = f"time unknown: no stored run of {method}"
-            out.append(
-                f"  {name:24s} {method:28s} {len(p.trajectories)} sequences, {frames:,} frames  {est}"
-            )
+            out.append(f"  {name:24s} {method:28s} {len(p.trajectories)} sequences, {frames:,} frames  {est}")
     return out, total
