@@ -282,3 +282,17 @@ def test_engine_ray_passes_through(monkeypatch, tmp_path):
     assert paper_mod.run_cell(opts, cell) == ["r1"]
     assert seen["options"].address == "auto" and seen["options"].cpus_per_task == 2
     assert seen["out_dir"] == tmp_path / "o" / "results"
+
+
+def test_a_bundle_of_the_reproduction_rebuilds_its_page(run, tmp_path):
+    out, _ = run
+    bundle = tmp_path / "paper.zip"
+    assert (
+        main(["bundle", str(out / "results"), "--protocol", "tartanair-forest-test", "--out", str(bundle)])
+        == 0
+    )
+    assert main(["leaderboard", "build", str(bundle), "--out", str(tmp_path / "site")]) == 0
+    mine = (out / "site" / "data" / "table-I.csv").read_text()
+    assert (tmp_path / "site" / "data" / "table-I.csv").read_text() == mine
+    aliked = next(r for r in _csv(out, "table-I") if r["Extractor"] == "ALIKED")
+    assert aliked["AUC@10° measured"]
