@@ -21,6 +21,7 @@ from forestbench.reproduce import PaperOptions, reproduce_paper
 from forestbench.reproduce import paper as paper_mod
 
 FRAMES = 3  # per camera-trajectory: 2 pairs each
+pytestmark = pytest.mark.slow  # about 20 s of CPU on the whole
 
 
 @pytest.fixture(scope="module")
@@ -296,3 +297,26 @@ def test_a_bundle_of_the_reproduction_rebuilds_its_page(run, tmp_path):
     assert (tmp_path / "site" / "data" / "table-I.csv").read_text() == mine
     aliked = next(r for r in _csv(out, "table-I") if r["Extractor"] == "ALIKED")
     assert aliked["AUC@10° measured"]
+
+
+def test_a_partial_download_is_refused_or_labelled_and_rebuilt_once_complete(
+    cut, aliked_weights_dir, tmp_path
+):
+    missing = "seasonsforest/Hard/P004"
+    ta = write_tartanair_tree(tmp_path / "ta", "tartanair-forest-test", size_wh=(32, 24), omit=[missing])
+    opts = PaperOptions(out=tmp_path / "out", tartanair=ta, baselines=("aliked-nn",), progress=False)
+    with pytest.raises(InputError, match=rf"lacks part of protocol tartanair-forest-test .*{missing}"):
+        reproduce_paper(opts)
+    opts.allow_partial = True
+    reproduce_paper(opts)
+    aliked = next(r for r in _csv(opts.out, "table-I") if r["Extractor"] == "ALIKED")
+    assert aliked["AUC@10° measured"] and aliked["AUC@10° reported"] == "0.865"
+    assert aliked["AUC@10° difference"] == ""  # 24 of the protocol's 28 pairs: not the paper's pairs
+    md = (opts.out / "tables" / "table-I.md").read_text()
+    assert "coverage partial, 85.7 % of its pairs" in md and "— (partial pair set)" in md
+    # the download completed: the pair set is built again, and the full run fills the table
+    write_tartanair_tree(tmp_path / "rest", "tartanair-forest-test", size_wh=(32, 24))
+    (tmp_path / "rest" / missing).rename(ta / missing)
+    reproduce_paper(opts)
+    aliked = next(r for r in _csv(opts.out, "table-I") if r["Extractor"] == "ALIKED")
+    assert float(aliked["AUC@10° difference"]) == pytest.approx(float(aliked["AUC@10° measured"]) - 0.865)

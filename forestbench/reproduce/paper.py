@@ -149,23 +149,29 @@ def pairset_path(opts: PaperOptions, protocol: str) -> Path:
     return opts.pairset_dir / f"{protocol}.h5"
 
 
-def _stored_pairset(path: Path, p: Protocol, root: Path) -> bool:
-    """Whether ``path`` is a pair set of protocol ``p`` (its version) built from ``root``; InputError
-    naming the file when it is another one (never replaced behind the user's back)."""
+def _stored_pairset(path: Path, p: Protocol, root: Path, allow_partial: bool) -> bool:
+    """Whether ``path`` is a pair set of protocol ``p`` (its version) built from ``root`` that holds what
+    the download does: a partial one is built again when the download has grown, or without
+    ``allow_partial`` (which then names what is still missing). InputError naming the file when it is
+    another pair set (never replaced behind the user's back)."""
     if not path.exists():
         return False
-    ps = PairSet(path)
-    attrs = {
-        "protocol": ps.protocol["protocol"],
-        "protocol_version": ps.protocol["protocol_version"],
-        "source_root": str(Path(ps.source_root).resolve()),
-    }
+    with PairSet(path) as ps:
+        attrs = {
+            "protocol": ps.protocol["protocol"],
+            "protocol_version": ps.protocol["protocol_version"],
+            "source_root": str(Path(ps.source_root).resolve()),
+        }
+        coverage = ps.protocol["protocol_coverage"]
     want = {"protocol": p.name, "protocol_version": p.version, "source_root": str(root.resolve())}
     if attrs != want:
         raise InputError(
             f"holds {attrs}, not a pair set of {want}; remove it (or choose another --out) to build it again",
             path,
         )
+    if coverage < 1.0 and (not allow_partial or scan_download(p, root).coverage > coverage):
+        log.info("%s covers %.1f %% of %s; building it again from %s", path, 100 * coverage, p.name, root)
+        return False
     return True
 
 
@@ -175,9 +181,11 @@ def build_pairsets(opts: PaperOptions) -> dict[str, Path]:
     for dataset, root in dataset_roots(opts).items():
         p = get_protocol(MATCHING_PROTOCOLS[dataset])
         path = pairset_path(opts, p.name)
-        if not _stored_pairset(path, p, root):
+        if not _stored_pairset(path, p, root, opts.allow_partial):
             log.info("building %s from %s into %s", p.name, root, path)
-            build_protocol_pairset(root, path, p, allow_partial=opts.allow_partial, progress=opts.progress)
+            build_protocol_pairset(
+                root, path, p, allow_partial=opts.allow_partial, overwrite=True, progress=opts.progress
+            )
         out[p.name] = path
     return out
 
