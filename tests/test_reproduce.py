@@ -21,7 +21,7 @@ from forestbench.reproduce import PaperOptions, reproduce_paper
 from forestbench.reproduce import paper as paper_mod
 
 FRAMES = 3  # per camera-trajectory: 2 pairs each
-pytestmark = pytest.mark.slow  # about 20 s of CPU on the whole
+pytestmark = pytest.mark.slow  # renders trees, trains a tiny ForestVO, runs the whole command
 
 
 @pytest.fixture(scope="module")
