@@ -20,9 +20,10 @@ from .markdown import render_markdown
 from .paper_page import render_paper_page
 from .paper_tables import build_paper_tables, paper_csv
 from .plots import make_plots
+from .provenance import provenance_table
 from .reported import load_reported
 from .results import load_results
-from .tables import build_tables, provenance_table
+from .tables import build_tables
 
 log = logging.getLogger(__name__)
 

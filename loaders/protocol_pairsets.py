@@ -30,7 +30,7 @@ from forestbench.protocols import Protocol, get_protocol
 
 from .finnforest import CAMERA_FOLDERS, read_gt_file, read_sequence, sequence_dirs
 from .frames import Trajectory, read_pose_file
-from .pairset import build_pairset
+from .pairset_build import build_pairset
 from .tartanair import read_trajectory, trajectory_dirs
 
 logger = logging.getLogger(__name__)
