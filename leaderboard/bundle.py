@@ -21,7 +21,6 @@ import hashlib
 import io
 import json
 import logging
-import math
 import os
 import tempfile
 import zipfile
@@ -36,6 +35,8 @@ from forestbench.core.cache import atomic_path
 from forestbench.core.errors import InputError
 from forestbench.protocols import list_protocols
 
+from .results import run_protocol
+
 log = logging.getLogger(__name__)
 
 BUNDLE_KIND = "forestbench-results-bundle"
@@ -44,8 +45,6 @@ MANIFEST = "manifest.json"
 # The Parquet tables a bundle may hold (file name -> what a run's rows are keyed by)
 TABLES = ("runs.parquet", "summary.parquet", "per_pair.parquet", "per_sequence.parquet")
 PLOTS_DIR = "plots"
-# runs.parquet columns naming the evaluation protocol of a run (docs/results.md)
-PROTOCOL_COLUMNS = ("protocol", "protocol_version", "protocol_hash", "protocol_coverage")
 # Every zip entry gets this time, so the same runs give the same bytes.
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 
@@ -113,25 +112,6 @@ def build_time() -> _dt.datetime:
     if epoch and epoch.isdigit():
         return _dt.datetime.fromtimestamp(int(epoch), _dt.timezone.utc)
     return _dt.datetime.now(_dt.timezone.utc)
-
-
-def _coverage(v) -> float | None:
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        return None
-    return None if math.isnan(x) else x
-
-
-def run_protocol(row: dict) -> dict:
-    """The protocol fields of a runs.parquet row as the manifest records them ("" / None where absent)."""
-    version = row.get("protocol_version")
-    return {
-        "protocol": _text(row.get("protocol")),
-        "protocol_version": _text(version),
-        "protocol_hash": _text(row.get("protocol_hash")),
-        "protocol_coverage": _coverage(row.get("protocol_coverage")),
-    }
 
 
 def _read_runs_tables(results_dirs: list[Path]) -> dict[str, pd.DataFrame]:

@@ -4,7 +4,7 @@
 render them. A cell's ``text`` is the value as printed (fixed decimals per metric, its bootstrap
 interval where it has one, "—" when missing) and its ``sort`` the value it sorts by. Also here: what a
 missing value is (:func:`isna`), the cells every table shares (hardware, estimator, keypoint budget,
-source), HTML-safe ids (:func:`slug`), the dataset key, and ranking with the best value in bold.
+source, protocol), HTML-safe ids (:func:`slug`), the dataset key, and ranking with the best value in bold.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import pandas as pd
 
 from .reported import REPORTED_LABEL, ReportedValue
+from .results import run_protocol
 
 MISSING = "—"
 MEASURED = "measured"
@@ -194,6 +195,17 @@ def estimator_cell(info: dict) -> Cell:
         return Cell(MISSING, None)
     text = str(est) if isna(th) else f"{est}, {float(th):g} px"
     return Cell(text, text.casefold())
+
+
+def protocol_text(info: dict) -> str:
+    """What a run's pairs are, from its runs.parquet row: ``protocol tartanair-forest-test v1``, with
+    ``, partial: 85.7 % of its pairs`` on a partial pair set; ``no protocol`` without one."""
+    p = run_protocol(info)
+    if not p["protocol"]:
+        return "no protocol"
+    text = f"protocol {p['protocol']} v{p['protocol_version']}"
+    cov = p["protocol_coverage"]
+    return text if cov is None or cov >= 1.0 else f"{text}, partial: {100 * cov:.1f} % of its pairs"
 
 
 def dataset_key(name: str) -> str:

@@ -366,8 +366,10 @@ def render_html(
             "numbers of "
             f"{esc(PAPER['authors'])}, <em>{esc(PAPER['title'])}</em>, "
             f'<a href="{esc(PAPER["url"])}">arXiv:{esc(PAPER["arxiv"])}</a>; their hardware is the paper\'s. They '
-            "share a table with measured rows only where those were measured on the paper's scenes; the rest "
-            f'are in the part "{esc(REPORTED_SECTION)}".</p>'
+            "share a table with measured rows only where those were all measured on a full pair set of the "
+            "paper's protocol (docs/protocols.md); the rest "
+            f'are in the part "{esc(REPORTED_SECTION)}". The paper\'s tables in its own shape, with the '
+            'measured numbers beside them: <a href="paper.html">paper.html</a>.</p>'
         )
     links = "".join(f'<li><a href="#{a}">{esc(n)}</a></li>' for a, n in nav)
     parts.append(f"<nav><ul>{links}</ul></nav></header><main>")

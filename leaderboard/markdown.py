@@ -59,7 +59,10 @@ def render_markdown(
         out += [
             f'Rows in *italics* whose Source is "{REPORTED_LABEL}" are the published numbers of '
             f"{PAPER['authors']}, *{PAPER['title']}*, arXiv:{PAPER['arxiv']} ({PAPER['url']}); "
-            "forestbench did not measure them. Their hardware is the paper's, not this machine's.",
+            "forestbench did not measure them. Their hardware is the paper's, not this machine's. They "
+            "share a table with measured rows only where those were all measured on a full pair set of the "
+            "paper's protocol (docs/protocols.md); `paper.html` shows the paper's tables in its own shape "
+            "with the measured numbers beside them.",
             "",
         ]
     out += [

@@ -2,9 +2,11 @@
 metrics and timings, per-group values; and the paper's matching tables.
 
 A measured dataset's runs are grouped by the pairs they were evaluated on (:func:`pair_groups`: pair-set
-hash and number of pairs), one table set per group, each ordered by its primary metric. The paper's
-numbers join a measured table only when its pairs come from the paper's scenes (:data:`PAPER_SCENES`);
-else they sit in the "reported in the paper" part (:func:`reported_pose_table`,
+hash and number of pairs), one table set per group, each ordered by its primary metric, its pair-set
+line naming the runs' protocol and version (and the coverage of a partial pair set). The paper's
+numbers join a measured table only when every run in it is on a full pair set of the paper's protocol
+for that dataset (:data:`forestbench.leaderboard.paper_tables.PAPER_PROTOCOLS`, at its installed
+version); else they sit in the "reported in the paper" part (:func:`reported_pose_table`,
 :func:`reported_precision_table`, :func:`multimodal_table`). "vs best" is the paired comparison of
 compare.py.
 """
@@ -42,23 +44,12 @@ from .cells import (
     source_cell,
 )
 from .compare import BEST, COMPARE_METRIC, NO_PER_PAIR, TIED, compare_to_best
+from .paper_tables import PAPER_PROTOCOLS, installed_protocol, on_protocol
 from .reported import REPORTED_LABEL, ReportedValue, pivot
 from .results import Results
 
 EPI_THRESHOLDS = ("1e-4", "5e-4", "1e-3", "5e-3", "1e-2")
 AUC_THRESHOLDS_MAIN = ("5", "10", "20")
-
-# The scenes of the paper's matching evaluations (ForestVO, Pritchard et al.: TartanAir's forest
-# environments, FinnForest S01/S02/W07): a measured table shows the paper's rows only when its
-# pairs come from exactly these scenes.
-PAPER_SCENES = {
-    "tartanair": (
-        frozenset({"gascola", "seasonsforest", "seasonsforest_winter"}),
-        "paper, all forest scenes",
-    ),
-    "finnforest": (frozenset({"S01_13Hz", "S02_13Hz", "W07_10Hz"}), "paper, sequences S01, S02, W07"),
-}
-
 
 POSE_MAIN = [
     RANK,
@@ -190,7 +181,7 @@ class PairGroup:
     describe: str
     id_suffix: str = ""
     title_suffix: str = ""
-    paper: bool = False  # the runs are on the paper's scenes: its rows share the tables
+    paper: bool = False  # every run is on a full pair set of the paper's protocol: its rows share the tables
 
 
 def pair_groups(results: Results, dkey: str, dname: str, paper_rows: bool) -> list[PairGroup]:
@@ -222,10 +213,8 @@ def pair_groups(results: Results, dkey: str, dname: str, paper_rows: bool) -> li
             id_suffix="" if i == 0 else f"-{i + 1}",
             title_suffix="" if len(keys) == 1 else f" ({name}, {n if n is not None else '?'} pairs)",
         )
-        want = PAPER_SCENES.get(dkey)
-        g.paper = bool(
-            paper_rows and want and runinfo.scenes(runinfo.trajectories(results, ids)) == set(want[0])
-        )
+        want = PAPER_PROTOCOLS.get(dkey)
+        g.paper = bool(paper_rows and want and all(on_protocol(info, want) for _, info, _ in runs))
         out.append(g)
     return out
 
@@ -288,7 +277,8 @@ def _pose_table(results: Results, g: PairGroup, reported: list[ReportedValue]) -
         t.rows.append(_reported_pose_row(first, met))
     if vals:
         t.caption += (
-            f" Rows {REPORTED_LABEL} were measured by the paper on the same scenes, not on these pairs."
+            f" Rows {REPORTED_LABEL} are the paper's, measured by it on the protocol of these pairs "
+            f"({PAPER_PROTOCOLS[g.dkey]})."
         )
     rank_and_bold(t)
     return t
@@ -502,8 +492,15 @@ def _group_table(results: Results, g: PairGroup) -> Table:
 # ---------------------------------------------------------------- the paper's matching tables
 
 
+def _paper_label(dkey: str) -> str:
+    """How a reported-only table names the pairs the paper measured on: its protocol and version."""
+    name = PAPER_PROTOCOLS.get(dkey)
+    p = installed_protocol(name) if name else None
+    return "paper" if p is None else f"paper, protocol {p.name} v{p.version}"
+
+
 def reported_pose_table(dkey: str, dname: str, reported: list[ReportedValue]) -> Table:
-    label = PAPER_SCENES.get(dkey, (None, "paper"))[1]
+    label = _paper_label(dkey)
     cols = [
         SOURCE,
         Column("method", "Method"),
@@ -535,7 +532,7 @@ def reported_pose_table(dkey: str, dname: str, reported: list[ReportedValue]) ->
 
 
 def reported_precision_table(dkey: str, dname: str, reported: list[ReportedValue]) -> Table:
-    label = PAPER_SCENES.get(dkey, (None, "paper"))[1]
+    label = _paper_label(dkey)
     cols = [
         SOURCE,
         Column("method", "Method"),
@@ -615,7 +612,7 @@ def paper_datasets(reported: list[ReportedValue]) -> list[tuple[str, str]]:
 
 
 def paper_matched(results: Results, reported: list[ReportedValue]) -> set[str]:
-    """Datasets whose first measured pose table shares its rows with the paper's (the same scenes)."""
+    """Datasets whose first measured pose table shares its rows with the paper's (the paper's protocol)."""
     return {
         dkey
         for dkey, dname in datasets(results)

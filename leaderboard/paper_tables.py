@@ -22,14 +22,12 @@ import io
 import math
 from dataclasses import dataclass, field
 
-import pandas as pd
-
 from forestbench.core.errors import ConfigError
 from forestbench.metrics.bootstrap import mean_interval
 from forestbench.protocols import Protocol, get_protocol
 
 from .reported import PAPER, ReportedValue
-from .results import Results
+from .results import Results, run_protocol
 
 MISSING = "—"
 
@@ -38,6 +36,10 @@ TARTANAIR_TEST = "tartanair-forest-test"
 FINNFOREST = "finnforest-paper"
 VO_FULL = "tartanair-forest-vo"
 VO_200 = "tartanair-forest-vo200"
+#: The protocol of the paper's matching tables on each dataset (the leaderboard's dataset key), and of
+#: its per-sequence VO table
+PAPER_PROTOCOLS = {"tartanair": TARTANAIR_TEST, "finnforest": FINNFOREST}
+PAPER_VO_PROTOCOL = VO_FULL
 
 
 @dataclass(frozen=True)
@@ -280,16 +282,8 @@ VO_SEQUENCE_NAMES = {
 # ---------------------------------------------------------------- runs
 
 
-def _isna(v) -> bool:
-    if v is None:
-        return True
-    try:
-        return bool(pd.isna(v))
-    except (TypeError, ValueError):
-        return False
-
-
-def _protocol(name: str) -> Protocol | None:
+def installed_protocol(name: str) -> Protocol | None:
+    """The installed protocol ``name``; None when this forestbench has none of that name."""
     try:
         return get_protocol(name)
     except ConfigError:
@@ -304,23 +298,27 @@ def _float(v) -> float | None:
     return None if math.isnan(x) else x
 
 
+def on_protocol(info: dict, name: str, full: bool = True) -> bool:
+    """Whether a runs.parquet row is a run of protocol ``name`` at its installed version (and, with
+    ``full``, on all of its pairs): the runs the paper's numbers may be set beside."""
+    p, run = installed_protocol(name), run_protocol(info)
+    if p is None or run["protocol"] != name or run["protocol_version"] != p.version:
+        return False
+    return not full or run["protocol_coverage"] == 1.0
+
+
 def protocol_runs(results: Results, name: str) -> list[dict]:
     """runs.parquet rows on protocol ``name`` at its installed version, latest first."""
-    p = _protocol(name)
-    if p is None or results.runs.empty or "protocol" not in results.runs.columns:
+    if results.runs.empty:
         return []
-    rows = [
-        r
-        for r in results.runs.to_dict("records")
-        if str(r.get("protocol") or "") == name and str(r.get("protocol_version") or "") == p.version
-    ]
+    rows = [r for r in results.runs.to_dict("records") if on_protocol(r, name, full=False)]
     return sorted(rows, key=lambda r: str(r.get("started_at") or ""), reverse=True)
 
 
 def matching_run(results: Results, row: MatchingRow) -> dict | None:
     """The latest run that measures ``row``: its baseline or paper_row, the protocol's budget, PoseLib at the
     protocol's threshold."""
-    p = _protocol(row.protocol)
+    p = installed_protocol(row.protocol)
     if p is None:
         return None
     for r in protocol_runs(results, row.protocol):
@@ -352,18 +350,18 @@ def vo_run(results: Results, protocol: str, method: str = "forestvo") -> dict | 
 
 
 def _full(run: dict) -> bool:
-    return _float(run.get("protocol_coverage")) == 1.0
+    return run_protocol(run)["protocol_coverage"] == 1.0
 
 
 def protocol_line(results: Results, name: str, runs: list[dict]) -> str:
     """What the measured rows of a table were run on: protocol, version, hash, coverage."""
-    p = _protocol(name)
+    p = installed_protocol(name)
     if p is None:
         return f"protocol {name}: not installed"
     if not runs:
         return f"protocol {name} v{p.version}: no measured run"
-    hashes = sorted({str(r.get("protocol_hash") or "")[:12] for r in runs})
-    cover = sorted({_float(r.get("protocol_coverage")) for r in runs}, key=lambda c: -1 if c is None else c)
+    hashes = sorted({run_protocol(r)["protocol_hash"][:12] for r in runs})
+    cover = sorted({run_protocol(r)["protocol_coverage"] for r in runs}, key=lambda c: -1 if c is None else c)
     cov = ", ".join(
         "unknown" if c is None else "full" if c == 1.0 else f"partial, {100 * c:.1f} %" for c in cover
     )
@@ -500,7 +498,7 @@ def _vo_rpe_table(results: Results, reported: list[ReportedValue]) -> PaperTable
 def _vo_direct_table(results: Results, reported: list[ReportedValue]) -> PaperTable:
     run = vo_run(results, VO_200)
     seqs = _sequences(results, run)
-    p = _protocol(VO_200)
+    p = installed_protocol(VO_200)
     trajectories = list(p.trajectories) if p else []
     ok = bool(run) and _full(run)
     rows = []

@@ -10,7 +10,7 @@ every drawn artist carries the id ``fb-<method>-<k>`` in the SVG, so a reader (o
 tell which marks belong to which method. Only measured datasets get plots, drawn from the runs of
 the dataset's first table (the set with the most pairs; a smoke run on fewer pairs is not a point
 of the same curve); the paper's points join a plot only where its rows share the dataset's table
-(the same scenes).
+(runs on the paper's protocol).
 Each function returns ``(anchor table id, title, PNG path, SVG path)`` relative to the site.
 """
 

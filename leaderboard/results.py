@@ -12,6 +12,7 @@ that names the file.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,6 +42,8 @@ RUNS_COLUMNS = (
     "licences",
     "weights_sha256",
 )
+# The runs.parquet columns naming a run's evaluation protocol (docs/results.md); absent in older tables.
+PROTOCOL_COLUMNS = ("protocol", "protocol_version", "protocol_hash", "protocol_coverage")
 SUMMARY_COLUMNS = ("run_id", "dataset", "group", "metric", "value", "n")
 # Interval columns (docs/results.md); absent in tables written before them: NaN, without a warning.
 SUMMARY_CI_COLUMNS = ("ci_low", "ci_high")
@@ -107,6 +110,18 @@ class Results:
     def run_info(self, run_id: str) -> dict:
         """The runs.parquet row of ``run_id`` as a dict ({} when the run is not listed)."""
         return dict(self._by_run.get(str(run_id), {}))
+
+
+def run_protocol(info: dict) -> dict:
+    """A runs.parquet row's PROTOCOL_COLUMNS as text ("" where absent) and coverage as a float (None
+    where absent or NaN): a run without a protocol has ``protocol == ""``."""
+    out = {k: "" if _isna(info.get(k)) else str(info.get(k)) for k in PROTOCOL_COLUMNS[:3]}
+    try:
+        cov = float(info.get("protocol_coverage"))
+    except (TypeError, ValueError):
+        cov = float("nan")
+    out["protocol_coverage"] = None if math.isnan(cov) else cov
+    return out
 
 
 def _read_table(path: Path, columns: tuple[str, ...]) -> pd.DataFrame | None:

@@ -4,7 +4,7 @@
   baseline (``sift-nn (ratio_th=0.9, root_sift)``), so two runs of one baseline never differ only
   by a hash, and a label does not change when a baseline's defaults change.
 * :func:`pair_key` / :func:`describe_pairs` say which pairs a run was evaluated on (pair set,
-  trajectories, number of pairs).
+  trajectories, number of pairs, protocol).
 * :func:`run_command` / :func:`vo_command` give the command line that reproduces a row.
 
 Everything is read from runs.parquet / per_pair.parquet / summary.parquet; a value that is
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .cells import isna
+from .cells import isna, protocol_text
 from .results import Results
 
 # Keys of a baseline config that a label never shows: the budget has its own column, the
@@ -168,7 +168,8 @@ def _list_text(items: list[str], limit: int = 8) -> str:
 
 
 def describe_pairs(results: Results, run_ids: list[str], dataset: str, n: int | None) -> str:
-    """One line: pair set file(s), dataset, trajectories, number of pairs."""
+    """One line: pair set file(s), dataset, trajectories, number of pairs, protocol (with the coverage of
+    a partial pair set), pair-set hash."""
     infos = [results.run_info(r) for r in run_ids]
     names = sorted({pairset_name(i) for i in infos})
     hashes = sorted({str(i.get("pairset_hash"))[:12] for i in infos if not isna(i.get("pairset_hash"))})
@@ -180,6 +181,7 @@ def describe_pairs(results: Results, run_ids: list[str], dataset: str, n: int | 
             f"{'s' if len(groups) != 1 else ''}: {_list_text(groups)}"
         )
     parts.append(f"{n} pairs" if n is not None and n >= 0 else "number of pairs not recorded")
+    parts.append(", ".join(sorted({protocol_text(i) for i in infos})) or "no protocol")
     if hashes:
         parts.append(f"pair-set hash {', '.join(hashes)}")
     return f"Pair set {', '.join(names)} ({'; '.join(parts)})"

@@ -1,8 +1,10 @@
 """The visual-odometry tables: per dataset the mean of each run over its sequences (with a
 bootstrap interval over sequences), per-sequence RPE / kitti_score and ATE; and the paper's VO tables.
 
-The paper's per-sequence rows join a measured table only for the sequences measured there; the others
-are in the "reported in the paper" part.
+The paper's per-sequence rows (its Table V) join a measured table only for the sequences measured there
+by a run on the paper's VO protocol (:data:`forestbench.leaderboard.paper_tables.PAPER_VO_PROTOCOL`, at
+its installed version; the VO bench records it with ``[bench] protocol``); the others are in the
+"reported in the paper" part. Each measured row names its run's protocol (a detail column).
 """
 
 from __future__ import annotations
@@ -31,10 +33,12 @@ from .cells import (
     fmt_text,
     hardware_cell,
     isna,
+    protocol_text,
     rank_and_bold,
     slug,
     source_cell,
 )
+from .paper_tables import PAPER_VO_PROTOCOL, on_protocol
 from .reported import ReportedValue, pivot
 from .results import Results
 
@@ -52,6 +56,7 @@ VO_RPE_COLUMNS = [
     Column("kitti_r", "kitti Δr (°/m)", True),
     Column("fps", "Frames/s", True),
     Column("hardware", "Hardware", detail=True),
+    Column("protocol", "Protocol", detail=True),
     Column("run", "Run", detail=True),
 ]
 VO_ATE_COLUMNS = [
@@ -65,6 +70,7 @@ VO_ATE_COLUMNS = [
     Column("rpe_r", "RPE r (°)", True),
     Column("scale", "Scale", True),
     Column("hardware", "Hardware", detail=True),
+    Column("protocol", "Protocol", detail=True),
     Column("run", "Run", detail=True),
 ]
 
@@ -74,7 +80,7 @@ def _paper_columns(columns: list[Column]) -> list[Column]:
     return [
         Column(c.key, c.label, c.numeric)
         for c in columns
-        if c.key not in ("pipeline", "frames", "fps", "run", "scale")
+        if c.key not in ("pipeline", "frames", "fps", "run", "scale", "protocol")
     ]
 
 
@@ -138,6 +144,7 @@ VO_MEAN_COLUMNS = [
     *[Column(k, label, True, better="low") for k, label in VO_MEAN_METRICS],
     Column("interval", "Interval"),
     Column("hardware", "Hardware", detail=True),
+    Column("protocol", "Protocol", detail=True),
     Column("run", "Run", detail=True),
 ]
 
@@ -182,6 +189,7 @@ def _vo_mean_tables(results: Results) -> list[Table]:
                 "sequences": fmt_number(len(seqs), 0),
                 "run": fmt_text(run_id),
                 "hardware": hardware_cell(info),
+                "protocol": fmt_text(protocol_text(info)),
             }
             for key, _ in VO_MEAN_METRICS:
                 if mixed:
@@ -236,6 +244,7 @@ def _vo_row(rec: dict, info: dict, run_id, results: Results, fields: dict[str, s
         "sequence": fmt_text(rec.get("sequence")),
         "frames": fmt_metric("frames", rec.get("frames")),
         "hardware": hardware_cell(info),
+        "protocol": fmt_text(protocol_text(info)),
         "run": fmt_text(run_id),
     }
     cells.update({key: fmt_metric(col, rec.get(col)) for key, col in fields.items()})
@@ -268,10 +277,12 @@ _VO_ATE_CAPTION = (
 
 def vo_tables(results: Results, reported: list[ReportedValue]) -> tuple[list[Table], list[Table]]:
     """(measured VO tables, the paper's VO tables); the paper's per-sequence rows join a measured
-    table only for the sequences measured there."""
-    measured_seqs = (
-        set(results.per_sequence["sequence"].astype(str)) if not results.per_sequence.empty else set()
-    )
+    table only for the sequences measured there on the paper's VO protocol."""
+    measured_seqs = {
+        str(rec.get("sequence"))
+        for rec, info, _ in _vo_measured(results)
+        if on_protocol(info, PAPER_VO_PROTOCOL)
+    }
     rpe_paper = pivot([v for v in reported if v.table == "vo_rpe"], ("extractor", "sequence"))
     ate_paper = pivot(
         [v for v in reported if v.table in ("vo_direct", "vo_ate")], ("table", "extractor", "sequence")

@@ -465,10 +465,10 @@ def _csv_rows(table: str) -> list[dict[str, str]]:
 
 def test_reported_rows_present_and_labelled(site):
     tables = _md(site)
-    # the fixture's runs are on abandonedfactory, not the paper's forest scenes: no paper row beside them
+    # the fixture's runs are on no protocol (tables older than the protocol columns): no paper row beside them
     assert all(r.get("Source", "measured") == "measured" for r in tables["TartanAir: relative pose"])
     assert all(r.get("Source", "measured") == "measured" for r in tables["FinnForest: relative pose"])
-    pose = tables["TartanAir: relative pose (paper, all forest scenes)"]
+    pose = tables["TartanAir: relative pose (paper, protocol tartanair-forest-test v1)"]
     rep = [r for r in pose if r.get("Source", "measured") != "measured"]
     assert rep and all(r["Source"].startswith("reported in the paper (") for r in rep)
     assert len(rep) == len(pose)
@@ -495,12 +495,12 @@ def test_reported_rows_present_and_labelled(site):
     # FinnForest: a measured run from the second folder; the paper's Tables II-IV in the paper part
     ff = tables["FinnForest: relative pose"]
     assert [r["Run"] for r in ff] == ["r-ff"]
-    ff_paper = tables["FinnForest: relative pose (paper, sequences S01, S02, W07)"]
+    ff_paper = tables["FinnForest: relative pose (paper, protocol finnforest-paper v1)"]
     assert {r["Source"] for r in ff_paper} == {
         "reported in the paper (Table III)",
         "reported in the paper (Table IV)",
     }
-    prec = tables["FinnForest: epipolar precision (paper, sequences S01, S02, W07)"]
+    prec = tables["FinnForest: epipolar precision (paper, protocol finnforest-paper v1)"]
     refined_lg = next(
         r for r in prec if r["Method"] == "SuperPoint + LightGlue" and r["Training"] == "refined"
     )
@@ -522,23 +522,10 @@ def test_vo_tables(site):
         )
         assert _close(r["kitti Δt (%)"], kt, 3) and _close(r["kitti Δr (°/m)"], kr, 3)
         assert _close(r["Frames/s"], fps, 2)
-    p008 = next(
-        r
-        for r in rpe
-        if r["Source"] == "reported in the paper (Table V)" and r["Sequence"] == "gascola/Easy/P008"
-    )
-    assert (
-        p008["RPE Δt (m, consecutive)"],
-        p008["RPE Δr (°, consecutive)"],
-        p008["kitti Δt (%)"],
-        p008["kitti Δr (°/m)"],
-        p008["Hardware"],
-    ) == ("1.895", "32.591", "3.448", "0.365", "RTX 3080 laptop")
-    assert len([r for r in rpe if r.get("Source", "measured") != "measured"]) == 1, (
-        "only the paper's rows of measured sequences"
-    )
+    # the fixture's VO runs name no protocol: the paper's Table V rows stay in the reported part
+    assert all(r.get("Source", "measured") == "measured" for r in rpe)
     paper_rpe = tables["Visual odometry: per-sequence RPE and kitti_score (paper)"]
-    assert "gascola/Easy/P008" not in {r["Sequence"] for r in paper_rpe} and len(paper_rpe) == 6
+    assert "gascola/Easy/P008" in {r["Sequence"] for r in paper_rpe} and len(paper_rpe) == 7
     ate = tables["Visual odometry: ATE per sequence"]
     am = {r["Run"]: r for r in ate if r.get("Source", "measured") == "measured"}
     assert _close(am["vo-geometric"]["ATE (m)"], 1.2345, 3) and _close(am["vo-geometric"]["Scale"], 1.0781, 4)
@@ -547,6 +534,47 @@ def test_vo_tables(site):
     assert reported[("DSO", "winter+dynamic")]["ATE (m)"] == "3.707"
     assert reported[("TartanVO", "all (forest only for ForestVO)")]["ATE (m)"] == "1.92"
     assert reported[("TartanVO", "all (forest only for ForestVO)")]["RPE t (m)"] == "—"
+
+
+def test_vo_paper_rows_join_only_runs_on_the_vo_protocol(tmp_path):
+    """Table V's row of a sequence joins the measured VO table when a run measured it on a full
+    tartanair-forest-vo (installed version); a run on the 200-frame cut does not bring it."""
+    from forestbench.leaderboard import build_site
+    from forestbench.protocols import get_protocol
+
+    def build(name: str, protocol: str) -> dict:
+        res = write_results(tmp_path / name, runs=(), summary={}, trajectories=False)
+        runs = pd.read_parquet(res / "runs.parquet")
+        p = get_protocol(protocol)
+        h = "f" * 64 if p.has_all_frames else p.protocol_hash()  # vo's lengths come from the download
+        runs = runs.assign(
+            protocol=p.name, protocol_version=p.version, protocol_hash=h, protocol_coverage=1.0
+        )
+        runs.to_parquet(res / "runs.parquet", index=False)
+        return _md(build_site([res], tmp_path / f"site-{name}").parent)
+
+    full = build("full", "tartanair-forest-vo")
+    rpe = full["Visual odometry: per-sequence RPE and kitti_score"]
+    p008 = next(r for r in rpe if r["Source"] == "reported in the paper (Table V)")
+    assert (
+        p008["Sequence"],
+        p008["RPE Δt (m, consecutive)"],
+        p008["RPE Δr (°, consecutive)"],
+        p008["kitti Δt (%)"],
+        p008["kitti Δr (°/m)"],
+        p008["Hardware"],
+    ) == ("gascola/Easy/P008", "1.895", "32.591", "3.448", "0.365", "RTX 3080 laptop")
+    assert len([r for r in rpe if r["Source"] != "measured"]) == 1, (
+        "only the paper's rows of measured sequences"
+    )
+    measured = [r for r in rpe if r["Source"] == "measured"]
+    assert {r["Protocol"] for r in measured} == {
+        f"protocol tartanair-forest-vo v{get_protocol('tartanair-forest-vo').version}"
+    }
+    paper_rpe = full["Visual odometry: per-sequence RPE and kitti_score (paper)"]
+    assert "gascola/Easy/P008" not in {r["Sequence"] for r in paper_rpe} and len(paper_rpe) == 6
+    cut = build("cut", "tartanair-forest-vo200")
+    assert all(r["Source"] == "measured" for r in cut["Visual odometry: per-sequence RPE and kitti_score"])
 
 
 def test_duplicate_run_across_folders_is_one_run(site):
@@ -780,7 +808,7 @@ def test_empty_results_folder_gives_the_reported_tables_only(tmp_path):
     build_site([tmp_path / "res"], tmp_path / "site")
     md = (tmp_path / "site" / "leaderboard.md").read_text(encoding="utf-8")
     tables = parse_md_tables(md)
-    assert tables["TartanAir: relative pose (paper, all forest scenes)"]
+    assert tables["TartanAir: relative pose (paper, protocol tartanair-forest-test v1)"]
     assert tables["Visual odometry: ATE per sequence (paper)"]
     for rows in tables.values():
         assert all(r["Source"].startswith("reported in the paper") for r in rows)
@@ -889,7 +917,7 @@ def test_values_show_their_intervals(ci_site):
     prec = _titled(tables, "TartanAir: epipolar precision")
     assert prec["strong"]["P@1e-3"] == _expected_cell(summary, "strong", "epi_prec@1e-3")
     # the paper's rows carry no interval
-    reported = tables["TartanAir: relative pose (paper, all forest scenes)"]
+    reported = tables["TartanAir: relative pose (paper, protocol tartanair-forest-test v1)"]
     assert reported and not any("[" in r["AUC@10°"] for r in reported)
     # HTML shows the same text, escaped, and sorts on the value
     parsed = parse_html((site / "index.html").read_text(encoding="utf-8"))
@@ -1114,12 +1142,17 @@ def test_runs_on_other_pair_indices_are_not_compared(tmp_path):
     assert "--pair-stride" not in run_command(results, "b") and "--max-pairs 20" in run_command(results, "b")
 
 
-def test_paper_rows_share_a_table_only_on_the_papers_scenes(tmp_path):
-    """A run on the three TartanAir forest scenes sits beside the paper's Table I rows; the same run
-    on an indoor trajectory does not, and the paper's rows are labelled "paper, all forest scenes"."""
+def test_paper_rows_share_a_table_only_on_the_papers_protocol(tmp_path):
+    """A run on a full pair set of tartanair-forest-test at its installed version sits beside the paper's
+    Table I rows; the same run on the paper's forest scenes without a protocol, on a partial pair set or
+    on another version of the protocol does not, and its pair-set line names what it is on."""
     from forestbench.leaderboard import build_site
+    from forestbench.protocols import get_protocol
 
-    def build(groups: list[str], name: str) -> dict:
+    p = get_protocol("tartanair-forest-test")
+    groups = ["seasonsforest/Easy/P007/left", "seasonsforest_winter/Hard/P014/right"]
+
+    def build(name: str, **protocol) -> tuple[dict, str]:
         res = tmp_path / name
         write_results(
             res,
@@ -1131,25 +1164,33 @@ def test_paper_rows_share_a_table_only_on_the_papers_scenes(tmp_path):
         s = pd.read_parquet(res / "summary.parquet")
         s = pd.concat([s[s["group"] == "all"]] + [s[s["group"] == GROUP].assign(group=g) for g in groups])
         s.to_parquet(res / "summary.parquet", index=False)
-        return parse_md_tables(
-            (build_site([res], tmp_path / f"site-{name}").parent / "leaderboard.md").read_text()
-        )
+        if protocol:
+            runs = pd.read_parquet(res / "runs.parquet")
+            runs.assign(**protocol).to_parquet(res / "runs.parquet", index=False)
+        text = (build_site([res], tmp_path / f"site-{name}").parent / "leaderboard.md").read_text()
+        return parse_md_tables(text), text
 
-    forest = build(
-        ["gascola/Easy/P001", "seasonsforest/Hard/P002", "seasonsforest_winter/Easy/P003"], "forest"
-    )
-    pose = forest["TartanAir: relative pose"]
+    full = dict(protocol=p.name, protocol_version=p.version, protocol_hash=p.protocol_hash())
+    on, text = build("full", **full, protocol_coverage=1.0)
+    pose = on["TartanAir: relative pose"]
     assert {r["Source"] for r in pose} == {
         "measured",
         "reported in the paper (Table I)",
         "reported in the paper (Table IV)",
     }
     assert pose[0]["Source"] == "measured" and pose[0]["Rank"] == "1"
-    assert not any(t.startswith("TartanAir: relative pose (paper") for t in forest)
-    indoor = build(["abandonedfactory/Easy/P000"], "indoor")
-    assert [r["Run"] for r in indoor["TartanAir: relative pose"]] == ["r-sift-1024"]
-    assert "Source" not in indoor["TartanAir: relative pose"][0]
-    assert indoor["TartanAir: relative pose (paper, all forest scenes)"]
+    assert not any(t.startswith("TartanAir: relative pose (paper") for t in on)
+    assert f"protocol tartanair-forest-test v{p.version}; pair-set hash" in text
+    for name, protocol, label in (
+        ("none", {}, "no protocol"),
+        ("partial", {**full, "protocol_coverage": 0.5}, "partial: 50.0 % of its pairs"),
+        ("old", {**full, "protocol_version": "0", "protocol_coverage": 1.0}, "tartanair-forest-test v0"),
+    ):
+        off, text = build(name, **protocol)
+        assert [r["Run"] for r in off["TartanAir: relative pose"]] == ["r-sift-1024"], name
+        assert "Source" not in off["TartanAir: relative pose"][0], name
+        assert off[f"TartanAir: relative pose (paper, protocol tartanair-forest-test v{p.version})"], name
+        assert label in text, name
 
 
 def test_vo_mean_over_sequences(ci_site):
