@@ -23,11 +23,11 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint as recompute
 
 from forestbench.baselines import lightglue as lightglue_home
+from forestbench.baselines.forestglue_checkpoint import load_forestglue_checkpoint
 from forestbench.baselines.superglue import SUPERGLUE_WEIGHTS, build_superglue
 from forestbench.baselines.weights import find_weight, load_state_dict_strict, safe_torch_load
 from forestbench.core.errors import ConfigError, WeightsError
 
-from .. import checkpoint
 from .extractor import FrozenExtractor
 
 logger = logging.getLogger(__name__)
@@ -153,7 +153,7 @@ def positional_encodings(model, data: dict) -> tuple[torch.Tensor, torch.Tensor]
 def layers_forward(
     model, desc0, desc1, enc0, enc1, mask0=None, mask1=None, *, start: int = 0, checkpointing: bool = False
 ) -> dict:
-    """Transformer layers ``start, start + 1, ...`` of a kornia LightGlue on hidden states (B, M, D), (B, N, D).
+    """Layers ``start, start + 1, ...`` of a kornia LightGlue on hidden states (B, M, D), (B, N, D).
 
     Returns {"log_assignment": [one per layer run], "tokens": [one per layer run but the last layer]}.
     """
@@ -282,7 +282,7 @@ def init_matcher(model, conf: dict, weights_dir) -> str:
         return f"official:{path.name}"
     # checkpoint (also the second stage of scratch)
     path = Path(t["init_checkpoint"])
-    ck = checkpoint.load(path, "forestglue")
+    ck = load_forestglue_checkpoint(path)
     if ck["matcher"]["type"] != t["matcher"]:
         raise ConfigError(
             f"{path}: checkpoint matcher is {ck['matcher']['type']!r} but train.matcher is {t['matcher']!r}"
@@ -292,8 +292,9 @@ def init_matcher(model, conf: dict, weights_dir) -> str:
 
 
 def initial_models(conf: dict, device: str = "cpu") -> tuple:
-    """(frozen extractor, matcher, matcher conf, provenance) as training builds them before its first step:
-    seeded, then the extractor (whose construction draws random numbers too), then the matcher and its init."""
+    """(frozen extractor, matcher, matcher conf, provenance) as training builds them before its first
+    step: seeded, then the extractor (whose construction draws random numbers too), then the matcher
+    and its init."""
     t = conf["train"]
     torch.manual_seed(int(t["seed"]))
     weights_dir = t["weights_dir"] or None
