@@ -44,7 +44,7 @@ def _forestvo_checkpoint(out: Path) -> Path:
         {
             "model": {"d_model": 16, "num_heads": 2, "num_layers": 1, "ff_dim": 32, "coord_norm": "image"},
             "data": {"max_matches": 64, "synthetic": {"n_train": 64, "n_val": 16, "max_points": 96}},
-            "train": {"steps": 4, "batch_size": 16, "val_every": 4, "progress": False},
+            "train": {"steps": 4, "batch_size": 16, "eval_every": 4, "progress": False},
         },
     )
     vo_task.train(conf, out)
@@ -320,3 +320,16 @@ def test_a_partial_download_is_refused_or_labelled_and_rebuilt_once_complete(
     reproduce_paper(opts)
     aliked = next(r for r in _csv(opts.out, "table-I") if r["Extractor"] == "ALIKED")
     assert float(aliked["AUC@10° difference"]) == pytest.approx(float(aliked["AUC@10° measured"]) - 0.865)
+
+
+def test_the_site_sets_the_papers_rows_beside_the_protocol_runs(run):
+    from test_leaderboard import parse_md_tables
+
+    out, _ = run
+    tables = parse_md_tables((out / "site" / "leaderboard.md").read_text())
+    for title, paper in (("TartanAir: relative pose", "Table I"), ("FinnForest: relative pose", "Table III")):
+        sources = {r["Source"] for r in tables[title]}
+        assert "measured" in sources and f"reported in the paper ({paper})" in sources, title
+    assert not any("(paper, protocol" in t for t in tables)  # no reported-only matching table left
+    rpe = tables["Visual odometry: per-sequence RPE and kitti_score"]
+    assert "reported in the paper (Table V)" in {r["Source"] for r in rpe}
