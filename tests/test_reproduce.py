@@ -158,6 +158,13 @@ def test_vo_tables_from_the_vo_protocols(run):
         if runs.loc[r, "method"] == "forestvo" and runs.loc[r, "protocol"] == "tartanair-forest-vo"
     ]
     assert len(fvo) == 1
+    for protocol in ("tartanair-forest-vo", "tartanair-forest-vo200"):  # geometric VO beside ForestVO
+        (geo,) = [
+            r
+            for r in runs.index
+            if (runs.loc[r, "method"], runs.loc[r, "protocol"]) == ("geometric", protocol)
+        ]
+        assert len(per_seq[per_seq["run_id"] == geo]) == 6, protocol
     ate = per_seq[per_seq["run_id"] == fvo[0]]["ate_m"]
     assert len(ate) == 6
     (row,) = _csv(out, "table-VII")
