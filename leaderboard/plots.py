@@ -65,7 +65,8 @@ _GPU_WORDS = ("cuda", "gpu", "nvidia", "gtx", "rtx", "tesla", "h100", "a100", "m
 
 
 def method_key(name: str) -> str:
-    """One name per method for measured and reported rows: "SuperPoint + LightGlue" -> "superpoint-lightglue"."""
+    """One name per method for measured and reported rows: "SuperPoint + LightGlue" ->
+    "superpoint-lightglue"."""
     s = str(name).strip().casefold().replace(" + ", "-").replace("+", "-")
     return re.sub(r"[^a-z0-9._-]+", "-", s).strip("-") or "x"
 
@@ -131,7 +132,8 @@ def _figure(ncols: int = 1, width: float = 6.4, height: float = 4.2):
 
 
 def _save(fig, site: Path, rel: str) -> tuple[str, str]:
-    """Write ``rel`` (PNG) and the same figure as SVG beside it; metadata off so a rebuild is byte-identical."""
+    """Write ``rel`` (PNG) and the same figure as SVG beside it; metadata off so a rebuild is
+    byte-identical."""
     import matplotlib
 
     path = site / rel

@@ -1029,8 +1029,8 @@ def test_smoke_run_is_not_the_best_of_full_runs(tmp_path):
     assert smoke[0]["Method"] == "sift-nn (sigma=2)"
     plain = md.replace("\\", "")
     assert (
-        "compared on the same 300 pairs: sift-nn (1024 kp) (best), sift-nn (ratio_th=0.9, root_sift) (1024 kp)"
-        in plain
+        "compared on the same 300 pairs: sift-nn (1024 kp) (best), "
+        "sift-nn (ratio_th=0.9, root_sift) (1024 kp)" in plain
     )
     assert "sift-nn (sigma=2) (1024 kp) alone on its 50 pairs (not compared)" in plain
     # each row's details reproduce it: the smoke run's command selects its 50 pairs

@@ -96,7 +96,8 @@ class OwnInfoOnly(logging.Filter):
 
 
 def configure_logging(verbose: bool = False, quiet: bool = False) -> None:
-    """The CLI's logging: one letter, the logger, the message, on stderr (a no-op when logging is set up already)."""
+    """The CLI's logging: one letter, the logger, the message, on stderr (a no-op when logging is set up
+    already)."""
     level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
     handler = logging.StreamHandler(sys.stderr)
     if not verbose:
@@ -125,8 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         stopped = exc if isinstance(exc, stopping.Stopped) else stopping.Stopped(signal.SIGINT)
         after = f" after storing {stopped.where}" if stopped.where else ""
         print(
-            f"forestbench: stopped by {signal.Signals(stopped.signum).name}{after}; every stored cache item and "
-            f"written table is kept; run the same command again to resume",
+            f"forestbench: stopped by {signal.Signals(stopped.signum).name}{after}; every stored cache item "
+            "and written table is kept; run the same command again to resume",
             file=sys.stderr,
         )
         return stopped.exit_code

@@ -324,12 +324,12 @@ def _print_summary(res) -> None:
     done = (
         "its stored tables reused; --overwrite recomputes them"
         if res.reused
-        else f"{e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames and "
-        f"{e.pairs_cached} pairs from the caches"
+        else f"{e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames "
+        f"and {e.pairs_cached} pairs from the caches"
     )
     print(
-        f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, {len(res.plan.pair_indices)} pairs "
-        f"({done})"
+        f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, "
+        f"{len(res.plan.pair_indices)} pairs ({done})"
     )
     # deferred: leaderboard.cells loads pandas, kept out of `forestbench --help`
     from ..leaderboard.cells import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
