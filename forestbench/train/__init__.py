@@ -10,7 +10,7 @@ Package map (each module imports only those above it):
   :class:`~forestbench.train.loop.Schedule` (a run counted in optimiser steps; one learning-rate
   schedule); the ``[train]`` keys of every trainer (``loop.default_conf``, ``loop.steps_conf``);
 * ``forestglue/``: ``extractor`` (the frozen ALIKED / SuperPoint of the baselines), ``data``
-  (labelled feature datasets, feature cache, ``collate``), ``losses``, ``matcher`` (builders,
+  (labelled feature datasets, their caches, ``collate``), ``losses``, ``matcher`` (builders,
   initialisations, the training forward layer by layer), ``config`` (and ``epoch_schedule``: a
   recipe in epochs as the loop's steps), ``task`` (the parts every ForestGlue task shares:
   ``MatcherModels``, ``compute_loss``, ``validate``; ``ForestGlueTask``, ``train``), ``refine``
