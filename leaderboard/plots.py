@@ -10,7 +10,7 @@ every drawn artist carries the id ``fb-<method>-<k>`` in the SVG, so a reader (o
 tell which marks belong to which method. Only measured datasets get plots, drawn from the runs of
 the dataset's first table (the set with the most pairs; a smoke run on fewer pairs is not a point
 of the same curve); the paper's points join a plot only where its rows share the dataset's table
-(the same scenes).
+(runs on the paper's protocol).
 Each function returns ``(anchor table id, title, PNG path, SVG path)`` relative to the site.
 """
 
@@ -65,7 +65,8 @@ _GPU_WORDS = ("cuda", "gpu", "nvidia", "gtx", "rtx", "tesla", "h100", "a100", "m
 
 
 def method_key(name: str) -> str:
-    """One name per method for measured and reported rows: "SuperPoint + LightGlue" -> "superpoint-lightglue"."""
+    """One name per method for measured and reported rows: "SuperPoint + LightGlue" ->
+    "superpoint-lightglue"."""
     s = str(name).strip().casefold().replace(" + ", "-").replace("+", "-")
     return re.sub(r"[^a-z0-9._-]+", "-", s).strip("-") or "x"
 
@@ -131,7 +132,8 @@ def _figure(ncols: int = 1, width: float = 6.4, height: float = 4.2):
 
 
 def _save(fig, site: Path, rel: str) -> tuple[str, str]:
-    """Write ``rel`` (PNG) and the same figure as SVG beside it; metadata off so a rebuild is byte-identical."""
+    """Write ``rel`` (PNG) and the same figure as SVG beside it; metadata off so a rebuild is
+    byte-identical."""
     import matplotlib
 
     path = site / rel
