@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,9 +13,12 @@ from forestbench.baselines.base import COMMON_CONF
 from forestbench.baselines.weights import find_weight
 from forestbench.core.cache import config_hash, file_digest
 from forestbench.core.errors import ConfigError
+from forestbench.core.features_cache import features_cache_config, features_cache_path
 from forestbench.core.registry import merge_config
 from forestbench.loaders import PairSet
 from forestbench.metrics.estimation import ESTIMATORS, default_ransac_th
+
+log = logging.getLogger(__name__)
 
 #: Config keys that locate things on this machine and never change a prediction.
 UNHASHED_CONF_KEYS = ("weights_dir",)
@@ -72,26 +76,6 @@ def weights_digests(baseline_cls, conf: dict) -> dict:
     return {s.filename: file_digest(find_weight(s, conf.get("weights_dir"))) for s in specs}
 
 
-def features_cache_config(cls, baseline: str, hashed: dict, pairset_hash: str, weights: dict) -> dict | None:
-    """The features cache's config of a sparse run (None for a dense one): the pair set, the
-    extractor config and the extractor's weight digests; a baseline that names no extractor keys
-    its features by its whole config."""
-    if getattr(cls, "kind", "sparse") != "sparse":
-        return None
-    extractor = getattr(cls, "extractor_config", lambda conf: None)(hashed)
-    if extractor is None:
-        return {
-            "pairset_hash": pairset_hash,
-            "extractor": {"baseline": baseline, "conf": hashed},
-            "weights_sha256": weights,
-        }
-    return {
-        "pairset_hash": pairset_hash,
-        "extractor": extractor,
-        "weights_sha256": {s.filename: weights[s.filename] for s in cls.extractor_weights(hashed)},
-    }
-
-
 def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) -> np.ndarray:
     """Indices of the evaluated pairs: every ``stride``-th, then the first ``max_pairs`` of those."""
     if stride < 1:
@@ -102,6 +86,29 @@ def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) ->
             raise ConfigError(f"--max-pairs must be >= 1, got {max_pairs}")
         idx = idx[:max_pairs]
     return idx
+
+
+def protocol_defaults(
+    ps, baseline: str, conf: dict | None, ransac_th: float | None
+) -> tuple[dict, float | None]:
+    """(conf, ransac_th) of a run on ``ps``: on a pair set built with a protocol, its keypoint budget for
+    ``baseline`` and its RANSAC threshold where the caller gave none; an explicit value wins (and the
+    run records it, with a warning that the run is not the protocol's)."""
+    conf = dict(conf or {})
+    proto = ps.config.get("protocol") if isinstance(getattr(ps, "config", None), dict) else None
+    if not isinstance(proto, dict):
+        return conf, ransac_th
+    name = proto.get("protocol")
+    budget = int(proto.get("max_keypoints_by_baseline", {}).get(baseline, proto["max_keypoints"]))
+    th = float(proto["ransac_th_px"])
+    for what, given, default in (
+        ("keypoint budget", conf.get("max_keypoints"), budget),
+        ("RANSAC threshold", ransac_th, th),
+    ):
+        if given is not None and float(given) != float(default):
+            log.warning("%s: %s %s instead of protocol %s's %s", baseline, what, given, name, default)
+    conf.setdefault("max_keypoints", budget)
+    return conf, th if ransac_th is None else ransac_th
 
 
 def _baseline_config(baseline: str, conf: dict | None) -> tuple[type, dict]:
@@ -134,7 +141,7 @@ def plan_run(
     The matches cache is ``out_dir/cache/<pairset hash>-<baseline>-<run hash>.h5``, the run hash
     covering the pair set, the baseline, its merged config, its weight digests and the features
     cache's hash; a sparse run's features cache is ``out_dir/cache/features/<pairset hash>-
-    <extractor>-<features hash>.h5`` (:func:`features_cache_config`).
+    <extractor>-<features hash>.h5`` (``forestbench.core.features_cache``).
     pairset: an open PairSet of ``pairset_path`` (else it is opened). source_root: where the pair
     set's images are now, when they moved since it was built. dataset_label: name of the dataset
     in the tables (e.g. "synthforest"); the RANSAC default still follows the pair set's dataset.
@@ -143,6 +150,7 @@ def plan_run(
         raise ConfigError(f"unknown estimator {estimator!r}; valid: {', '.join(ESTIMATORS)}")
     pairset_path = Path(pairset_path).resolve()
     ps = pairset if pairset is not None else open_pairset(pairset_path, source_root)
+    conf, ransac_th = protocol_defaults(ps, baseline, conf, ransac_th)
     cls, merged = _baseline_config(baseline, conf)
     weights = weights_digests(cls, merged)
     hashed = {k: v for k, v in merged.items() if k not in UNHASHED_CONF_KEYS}
@@ -151,8 +159,7 @@ def plan_run(
     features_hash, features_path = None, None
     if features_config is not None:
         features_hash = config_hash(features_config)
-        name = features_config["extractor"].get("extractor", baseline)
-        features_path = out_dir / "cache" / "features" / f"{ps.config_hash}-{name}-{features_hash}.h5"
+        features_path = features_cache_path(out_dir / "cache", features_config)
     cache_config = {
         "pairset_hash": str(ps.config_hash),
         "baseline": baseline,
