@@ -109,9 +109,12 @@ def run_design(root: Path, sequences: int, frames: int, args) -> None:
     pairset = _timed(
         "pair set", lambda: build_demo_pairset(out / "data", out / "pairsets" / PAIRSET_NAME, False), times
     )
+    matrix = demo_matrix()
+    if args.baselines:
+        matrix["baselines"] = [b for b in matrix["baselines"] if b in args.baselines]
     _timed(
         "matching benchmark",
-        lambda: run_matrix(demo_matrix(), out / "results", pairset_root=out, progress=False, skipped=[]),
+        lambda: run_matrix(matrix, out / "results", pairset_root=out, progress=False, skipped=[]),
         times,
     )
     print(f"\n== design {sequences}x{frames}: {sequences} trajectories per level of {frames} frames ({out})")
@@ -139,6 +142,13 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=640, help="image width (default 640, the demo's)")
     ap.add_argument("--height", type=int, default=480, help="image height (default 480, the demo's)")
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default 1, the demo's)")
+    ap.add_argument(
+        "--baselines",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="run only these baselines of the demo matrix (default all; the stage time is then theirs only)",
+    )
     a = ap.parse_args()
     set_threads(a.threads)
     root = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="bench_demo_"))

@@ -176,3 +176,14 @@ def test_demo_gives_the_synthetic_forest_one_name_in_matching_and_vo(tmp_path):
     vo_demo = tomllib.loads(repo_config("vo_demo.toml").read_text(encoding="utf-8"))
     synthetic = [s["name"] for s in vo_demo["sequence"] if "synthetic" in s]
     assert synthetic and all(n.startswith(f"{name}-") for n in synthetic)
+
+
+def test_demo_default_design_has_enough_trajectories_for_its_intervals():
+    """The demo renders at least runinfo.FEW_TRAJECTORIES trajectories (both levels together), so
+    its page's intervals resample enough of them to separate methods that differ
+    (benchmarks/bench_demo.py measures it), and the page prints no "intervals are wide" line."""
+    from forestbench.cli.demo import DEFAULT_FRAMES, DEFAULT_SEQUENCES
+    from forestbench.leaderboard.runinfo import FEW_TRAJECTORIES
+
+    assert 2 * DEFAULT_SEQUENCES >= FEW_TRAJECTORIES
+    assert DEFAULT_FRAMES >= 3  # pairs at gaps 1 and 2 in every trajectory
