@@ -2,7 +2,8 @@
 
 Usage: python benchmarks/bench_build.py [TRAJECTORY_OR_ROOT]
 Defaults to ../shared/data/tartanair-v1-sample/P000, else renders a small synthetic forest.
-Target (issue 2): build within 2x of read+decode. Single-threaded numbers.
+Targets: build within 2x of read+decode; depth labels of 2048 x 2048 keypoints below 100 ms.
+Single-threaded numbers.
 """
 
 from __future__ import annotations
@@ -91,7 +92,8 @@ def main() -> None:
                 for _ in range(reps):
                     label_depth(k0, k1, d0, d1, p.K0, p.K1, p.T_0to1, image0=im0, image1=im1)
                 dt = (time.perf_counter() - t) / reps
-                print(f"labels {nk:>4} x {nk:<4}      {1e3 * dt:.1f} ms/pair  ({1 / dt:.0f} pairs/s)")
+                target = "  (target < 100 ms)" if nk == 2048 else ""
+                print(f"labels {nk:>4} x {nk:<4}      {1e3 * dt:.1f} ms/pair  ({1 / dt:.0f} pairs/s){target}")
 
 
 if __name__ == "__main__":

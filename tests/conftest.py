@@ -64,3 +64,32 @@ def build_synth_pairset(root: Path, *, frames: int, dynamic: bool = True, max_ga
             root / "data", sequences=1, frames=frames, width=320, height=240, dynamic=True, progress=False
         )
     return build_tartanair_pairset(root / "data", root / "synth.h5", max_gap=max_gap, progress=False)
+
+
+class TrainingClock:
+    """The training loop's clock (``forestbench.train.loop.time.time``) as real time plus seconds that a
+    test adds with :meth:`advance`: a slow step or extraction without sleeping, so that an assert on
+    ``time_s`` compares seconds the test chose, far above what the machine's load can add."""
+
+    def __init__(self):
+        import time
+
+        self.offset = 0.0
+        self._real = time.time
+
+    def time(self) -> float:
+        return self._real() + self.offset
+
+    def advance(self, seconds: float) -> None:
+        self.offset += seconds
+
+
+@pytest.fixture
+def training_clock(monkeypatch) -> TrainingClock:
+    import types
+
+    from forestbench.train import loop
+
+    clock = TrainingClock()
+    monkeypatch.setattr(loop, "time", types.SimpleNamespace(time=clock.time))
+    return clock

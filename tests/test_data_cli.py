@@ -71,7 +71,7 @@ def test_synth_then_build(tmp_path, capsys):
     capsys.readouterr()
     out = tmp_path / "s.h5"
     assert main(["-q", "data", "build", "tartanair", str(synth), "--out", str(out)]) == 0
-    from loaders.pairset import PairSet
+    from forestbench.loaders.pairset import PairSet
 
     with PairSet.open(out) as ps:
         assert len(ps) == 2 and ps.frame_names[0].endswith("/Easy/P000/000000")

@@ -7,8 +7,13 @@ import pytest
 from test_data_fixtures import make_finnforest_seq
 
 from forestbench.core.errors import ConfigError, ForestbenchError, InputError
-from loaders.finnforest import build_finnforest_pairset, read_gt_file, read_sequence, read_stereo_yaml
-from loaders.pairset import PairSet
+from forestbench.loaders.finnforest import (
+    build_finnforest_pairset,
+    read_gt_file,
+    read_sequence,
+    read_stereo_yaml,
+)
+from forestbench.loaders.pairset import PairSet
 
 K_EXPECTED = np.array([[50.0, 0, 31.5], [0, 51.0, 23.5], [0, 0, 1]])
 
@@ -44,7 +49,7 @@ def test_build_finnforest_pairset(tmp_path):
 
 
 def test_min_overlap_needs_depth(tmp_path):
-    from loaders.pairset import build_pairset
+    from forestbench.loaders.pairset import build_pairset
 
     t = read_sequence(make_finnforest_seq(tmp_path / "S01_13Hz", n=2))
     with pytest.raises(ConfigError, match="needs depth"):
@@ -115,7 +120,7 @@ def test_gt_errors(tmp_path):
 
 def test_timestamps(tmp_path):
     """timestampSecNanoSec_XX.txt (sec nsec) first; times_XX.txt when it is absent; bad lines are errors."""
-    from loaders.finnforest import read_times
+    from forestbench.loaders.finnforest import read_times
 
     seq = make_finnforest_seq(tmp_path / "S01_13Hz", n=3)
     ns = seq / "timestampSecNanoSec_S01.txt"

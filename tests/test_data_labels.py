@@ -1,14 +1,14 @@
-"""Label semantics on analytic cases, equivalence with a dense reference, and speed."""
+"""Label semantics on analytic cases, equivalence with a dense reference, and memory that grows with N."""
 
 from __future__ import annotations
 
-import time
+import tracemalloc
 
 import numpy as np
 import pytest
 
 from forestbench.core.conventions import IGNORED, UNMATCHED
-from loaders.labels import label_depth, label_homography, project_with_depth, reprojection_errors
+from forestbench.loaders.labels import label_depth, label_homography, project_with_depth, reprojection_errors
 
 K = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
 W, H = 128, 96
@@ -115,7 +115,7 @@ def test_colour_change_removes_positive_on_both_sides():
 
 def test_colour_filter_with_per_frame_colours_equals_sampling_the_positives():
     from forestbench.core.geometry import sample_image
-    from loaders.labels import colour_filter
+    from forestbench.loaders.labels import colour_filter
 
     rng = np.random.default_rng(3)
     img0, img1 = (rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for _ in range(2))
@@ -188,22 +188,39 @@ def test_empty_keypoints():
     assert m0.shape == (0,) and (m1 == UNMATCHED).all()
 
 
-def test_speed_2048_keypoints():
+def _peak_traced_mb(fn) -> float:
+    """The peak of the memory numpy and Python allocate while ``fn()`` runs, in MB (tracemalloc)."""
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1] / 1e6
+    finally:
+        tracemalloc.stop()
+
+
+def test_labels_of_2048_keypoints_never_build_the_dense_matrix():
+    """What keeps 2048 x 2048 labels fast (benchmarks/bench_labels.py times them): the mutual nearest
+    neighbours come from KD-trees, so memory grows with N, not N0 x N1. One dense 2048 x 2048 float64
+    matrix is 33.6 MB; the KD-tree path peaks at 0.8 MB here (numpy 2, this CPU or any)."""
     rng = np.random.default_rng(0)
     h, w = 480, 640
     Kb = np.array([[320.0, 0, 320], [0, 320, 240], [0, 0, 1]])
     depth0 = rng.uniform(3, 20, (h, w)).astype(np.float32)
-    depth1 = depth0.copy()
-    k0 = rng.uniform(0, [w - 1, h - 1], (2048, 2)).astype(np.float32)
-    k1 = rng.uniform(0, [w - 1, h - 1], (2048, 2)).astype(np.float32)
     img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
-    label_depth(k0, k1, depth0, depth1, Kb, Kb, np.eye(4), image0=img, image1=img)  # warm-up (imports)
-    best = np.inf
-    for _ in range(3):
-        t = time.perf_counter()
-        label_depth(k0, k1, depth0, depth1, Kb, Kb, np.eye(4), image0=img, image1=img)
-        best = min(best, time.perf_counter() - t)
-    assert best < 0.1, f"2048 x 2048 labels took {best * 1e3:.1f} ms"
+
+    def peak(n):
+        k0 = rng.uniform(0, [w - 1, h - 1], (n, 2)).astype(np.float32)
+        k1 = rng.uniform(0, [w - 1, h - 1], (n, 2)).astype(np.float32)
+
+        def run():
+            label_depth(k0, k1, depth0, depth0, Kb, Kb, np.eye(4), image0=img, image1=img)
+
+        run()  # warm-up: imports and caches are not the labels' memory
+        return _peak_traced_mb(run)
+
+    p2048, p8192 = peak(2048), peak(8192)
+    assert p2048 < 2048 * 2048 * 8 / 1e6 / 8, p2048  # an eighth of one dense matrix
+    assert p8192 / p2048 < 8, (p2048, p8192)  # linear (4x the keypoints), not quadratic (16x)
 
 
 def test_raw_depth_with_sky_and_zeros_is_cleaned():
@@ -221,7 +238,7 @@ def test_knn_candidates_equal_the_radius_search(seed):
     like the radius search of every row (knn=0), on dense, clustered and duplicated keypoints."""
     from scipy.spatial import cKDTree
 
-    from loaders.labels import LABEL_KNN, _assign_labels
+    from forestbench.loaders.labels import LABEL_KNN, _assign_labels
 
     rng = np.random.default_rng(seed)
     w, h, n0, n1 = 640, 480, 2048, 1900
@@ -273,7 +290,7 @@ class _FakePairs:
 
 
 def test_colour_filter_cost_counts_removed_geometric_positives():
-    from loaders.labels import colour_filter_cost
+    from forestbench.loaders.labels import colour_filter_cost
 
     got = colour_filter_cost(
         _FakePairs(), colour_th=10.0, max_gap=3, keypoints=lambda img, n: np.zeros((5, 2))
@@ -285,8 +302,8 @@ def test_colour_filter_cost_on_a_static_synthetic_pair_set(tmp_path, capsys):
     from conftest import build_synth_pairset
 
     from forestbench.cli import main as cli
+    from forestbench.loaders.labels import colour_filter_cost
     from forestbench.loaders.pairset import PairSet
-    from loaders.labels import colour_filter_cost
 
     path = build_synth_pairset(tmp_path, frames=4, dynamic=False, max_gap=2)
     with PairSet.open(path) as ps:

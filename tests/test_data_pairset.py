@@ -11,9 +11,9 @@ from test_data_fixtures import make_tartanair_traj
 
 from forestbench.core.errors import CacheExistsError, ForestbenchError, InputError, SchemaError
 from forestbench.core.types import View
-from loaders import pairset as pairset_mod
-from loaders.pairset import PairSet
-from loaders.tartanair import build_tartanair_pairset
+from forestbench.loaders import pairset as pairset_mod
+from forestbench.loaders.pairset import PairSet
+from forestbench.loaders.tartanair import build_tartanair_pairset
 
 
 @pytest.fixture

@@ -8,8 +8,8 @@ from test_data_fixtures import make_tartanair_traj
 
 from forestbench.core.conventions import ned_to_cv, pose7_to_T
 from forestbench.core.errors import InputError
-from loaders.frames import read_depth, read_image, read_pose_file
-from loaders.tartanair import find_trajectories, read_trajectory
+from forestbench.loaders.frames import read_depth, read_image, read_pose_file
+from forestbench.loaders.tartanair import find_trajectories, read_trajectory
 
 
 def test_read_trajectory_fields(tmp_path):
@@ -177,7 +177,7 @@ def test_symlinked_trajectory_folders_are_built_as_laid_out(tmp_path, capsys):
     import os
 
     from forestbench.cli import main
-    from loaders.pairset import PairSet
+    from forestbench.loaders.pairset import PairSet
 
     elsewhere = tmp_path / "other_disk"
     make_tartanair_traj(elsewhere / "P000", n=3)
@@ -200,7 +200,7 @@ def test_symlinked_trajectory_folders_are_built_as_laid_out(tmp_path, capsys):
 
 
 def test_frames_outside_the_root_are_refused(tmp_path):
-    from loaders.pairset import build_pairset
+    from forestbench.loaders.pairset import build_pairset
 
     t = read_trajectory(make_tartanair_traj(tmp_path / "outside" / "Easy" / "P000", n=2))
     (tmp_path / "root").mkdir()

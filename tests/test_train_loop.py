@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import pytest
 import torch
 
@@ -13,14 +11,15 @@ from forestbench.train import checkpoint, config, loop
 
 
 class Line(loop.Task):
-    """y = 3 x + 1 from 4 fixed batches per epoch; ``prepare_s`` / ``step_s`` sleep to test the clock."""
+    """y = 3 x + 1 from 4 fixed batches per epoch; ``prepare_s`` / ``step_s`` advance ``clock`` (the
+    loop's, conftest.TrainingClock) to test what the training time counts."""
 
     name = "line"
     resumable = ("train.epochs",)
 
-    def __init__(self, conf, *, prepare_s=0.0, step_s=0.0, val=None):
+    def __init__(self, conf, *, prepare_s=0.0, step_s=0.0, clock=None, val=None):
         super().__init__(conf)
-        self.prepare_s, self.step_s, self.val = prepare_s, step_s, val
+        self.prepare_s, self.step_s, self.clock, self.val = prepare_s, step_s, clock, val
 
     def n_epochs(self):
         return int(self.conf["train"]["epochs"])
@@ -30,13 +29,15 @@ class Line(loop.Task):
         return torch.nn.Linear(1, 1)
 
     def prepare(self, out):
-        time.sleep(self.prepare_s)
+        if self.prepare_s:
+            self.clock.advance(self.prepare_s)
         g = torch.Generator().manual_seed(0)
         self.x = torch.rand(4, 8, 1, generator=g)
 
     def batches(self, epoch):
         for x in self.x:
-            time.sleep(self.step_s)
+            if self.step_s:
+                self.clock.advance(self.step_s)
             yield x
 
     def loss(self, model, x):
@@ -98,17 +99,18 @@ def test_resume_continues_exactly_and_refuses_another_config(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_time_limit_counts_training_only(tmp_path):
-    """A slow data preparation (feature extraction) does not count: with 2 s of preparation and a
-    1.5 s limit every epoch still trains; a slow epoch stops the run after the epoch that crosses it."""
-    conf = _conf(epochs=3, time_limit_s=1.5)
-    res = loop.fit(Line(conf, prepare_s=2.0), conf, tmp_path / "slow_prepare")
+def test_time_limit_counts_training_only(tmp_path, training_clock):
+    """A slow data preparation (feature extraction) does not count: with 2000 s of preparation and a
+    1500 s limit every epoch still trains; a slow epoch stops the run after the epoch that crosses it.
+    The seconds are the clock's (added by the task, not slept), the real ones add a few at most."""
+    conf = _conf(epochs=3, time_limit_s=1500)
+    res = loop.fit(Line(conf, prepare_s=2000, clock=training_clock), conf, tmp_path / "slow_prepare")
     assert res["metrics"]["epoch"].tolist() == [0, 1, 2]
-    assert res["metrics"]["time_s"].iloc[-1] < 2.0  # the training clock, without the preparation
-    conf = _conf(epochs=3, time_limit_s=0.3)
-    res = loop.fit(Line(conf, step_s=0.1), conf, tmp_path / "slow_steps")  # 0.4 s per epoch
-    assert res["metrics"]["epoch"].tolist() == [0]
-    assert res["metrics"]["time_s"].iloc[0] >= 0.4
+    assert res["metrics"]["time_s"].iloc[-1] < 1000  # the training clock, without the preparation
+    conf = _conf(epochs=3, time_limit_s=300)
+    res = loop.fit(Line(conf, step_s=100, clock=training_clock), conf, tmp_path / "slow_steps")
+    assert res["metrics"]["epoch"].tolist() == [0]  # 400 s per epoch
+    assert res["metrics"]["time_s"].iloc[0] >= 400
 
 
 def test_atomic_path_writes_files_and_folders_whole(tmp_path):

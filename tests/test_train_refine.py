@@ -6,7 +6,6 @@ bundled real one."""
 from __future__ import annotations
 
 import shutil
-import time
 
 import numpy as np
 import pandas as pd
@@ -152,26 +151,26 @@ def test_frozen_layers_keep_the_official_weights(weights, pairset, tmp_path):
     assert any(k.startswith("transformers.0.") for k in same) and _steps(res) == 2
 
 
-def test_time_limit_counts_training_only(weights, pairset, tmp_path, monkeypatch):
-    """The loop's training clock (what time_limit_s compares with) leaves out the extraction in prepare."""
+def test_time_limit_counts_training_only(weights, pairset, tmp_path, monkeypatch, training_clock):
+    """The loop's training clock (what time_limit_s compares with) leaves out the extraction in prepare:
+    each extraction advances the clock by 1000 s (conftest.TrainingClock) instead of taking time."""
     from forestbench.train.forestglue import extractor
     from forestbench.train.forestglue import refine as rf
 
-    slow = 0.5
     real_call = extractor.FrozenExtractor.__call__
+    calls = []
 
     def slow_call(self, view):
-        time.sleep(slow)
+        calls.append(view.name)
+        training_clock.advance(1000)
         return real_call(self, view)
 
     monkeypatch.setattr(extractor.FrozenExtractor, "__call__", slow_call)
     conf = _conf(weights, pairset, steps=2, val_every=1, train_layers=1)
-    t0 = time.perf_counter()
     res = rf.train(conf, tmp_path / "run")
-    wall = time.perf_counter() - t0
-    assert _steps(res) == 2
-    # 4 frames x 0.5 s of extraction (each frame once); counted, time_s would exceed wall - 2 s
-    assert res["metrics"]["time_s"].iloc[-1] < wall - 4 * slow
+    assert _steps(res) == 2 and len(calls) == 4  # 4 frames, each extracted once
+    # counted, time_s would be >= 4000 s; training itself takes seconds
+    assert res["metrics"]["time_s"].iloc[-1] < 1000
 
 
 def test_time_limit_stops_training(weights, pairset, tmp_path):

@@ -1,0 +1,104 @@
+"""The test suite tests the installed package and passes on any machine of the supported kinds.
+
+- A test imports ``loaders``, ``baselines`` and ``leaderboard`` as ``forestbench.loaders`` (and so on),
+  the names they install under: a bare ``loaders.pairset`` is a second module object under
+  ``python -m pytest`` (a monkeypatch on it patches a copy the package never calls) and fails to
+  import under a plain ``pytest``.
+- No test asserts on wall time or sleeps to order events: on a loaded 2-core machine both are flaky.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import sys
+from pathlib import Path
+
+import pytest
+
+TESTS = Path(__file__).resolve().parent
+#: the folders that install under another name (pyproject.toml's package-dir)
+INSTALLED_AS = {name: f"forestbench.{name}" for name in ("loaders", "baselines", "leaderboard")}
+
+
+def bare_imports(source: str) -> list[tuple[int, str]]:
+    """(line, module) of every import of a top-level folder by its folder name, anywhere in the module."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and not node.level:
+            names = [node.module or ""]
+        else:
+            continue
+        found += [(node.lineno, n) for n in names if n.split(".")[0] in INSTALLED_AS]
+    return found
+
+
+def test_the_check_finds_a_bare_import():
+    src = "import os\nfrom loaders.pairset import PairSet\ndef f():\n    import baselines.sift\n"
+    assert bare_imports(src) == [(2, "loaders.pairset"), (4, "baselines.sift")]
+    assert bare_imports("from forestbench.loaders import pairset\nfrom . import loaders\n") == []
+
+
+def test_no_test_imports_a_folder_by_its_folder_name():
+    bad = [
+        f"{path.name}:{line} imports {mod} (use {INSTALLED_AS[mod.split('.')[0]]})"
+        for path in sorted(TESTS.rglob("*.py"))
+        for line, mod in bare_imports(path.read_text(encoding="utf-8"))
+    ]
+    assert not bad, bad
+
+
+def test_the_folder_names_are_not_importable_beside_the_package():
+    """After the suite's modules are imported, no module object lives under a folder name: the test
+    modules and the package share one copy of each module (so a monkeypatch patches the one in use)."""
+    for mod in ("test_data_pairset", "test_data_labels", "test_data_tartanair", "test_data_finnforest"):
+        importlib.import_module(mod)
+    assert not [m for m in sys.modules if m.split(".")[0] in INSTALLED_AS]
+
+
+def test_the_pairset_monkeypatches_patch_the_module_the_package_uses():
+    import test_data_pairset
+
+    from forestbench.loaders import tartanair
+
+    used = sys.modules[tartanair.build_pairset.__module__]  # the builder `data build tartanair` calls
+    assert test_data_pairset.pairset_mod is used
+
+
+def clock_calls(source: str) -> list[tuple[int, str]]:
+    """(line, call) of every ``time.sleep`` / ``time.perf_counter`` / ``time.time`` / ``time.monotonic``
+    call of a module (the wall clock: a test that measures or waits with it depends on the machine's load)."""
+    clocks = {"sleep", "perf_counter", "time", "monotonic"}
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        f = node.func if isinstance(node, ast.Call) else None
+        if isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name) and f.value.id == "time":
+            if f.attr in clocks:
+                found.append((node.lineno, f"time.{f.attr}"))
+    return sorted(found)
+
+
+def test_the_clock_check_finds_sleeps_and_clock_reads():
+    src = "import time\ndef test():\n    time.sleep(0.1)\n    t = 1\n"
+    src += "    assert time.perf_counter() - t < 0.1\n"
+    assert clock_calls(src) == [(3, "time.sleep"), (5, "time.perf_counter")]
+    assert clock_calls("import time\nx = time.strftime('%Y')\n") == []
+
+
+#: the test modules that may read the wall clock, and why (each waits for another process or a signal
+#: with a deadline far above the wait it needs; none asserts that something was fast)
+CLOCK_ALLOWED = {
+    "test_ray_connect.py": "waits for Ray heads and drivers (deadlines of 10 to 60 s)",
+    "test_ray_engine.py": "polls a shard file and a driver until it can kill them mid-write",
+    "test_runner_resume.py": "polls a child run until it has stored items (120 s deadline)",
+    "test_stopping.py": "signals its own process and waits in a model call for the handler",
+    "test_suite_hygiene.py": "this check's own examples",
+}
+
+
+@pytest.mark.parametrize("path", sorted(TESTS.glob("test_*.py")), ids=lambda p: p.name)
+def test_no_test_measures_or_waits_on_the_wall_clock(path):
+    if path.name not in CLOCK_ALLOWED:
+        assert not clock_calls(path.read_text(encoding="utf-8")), path.name
