@@ -8,10 +8,12 @@ recomputed. ``match_images`` is the convenience entry point for users.
 
 from __future__ import annotations
 
+import re
 from typing import ClassVar
 
 import numpy as np
 
+from forestbench.core.errors import ConfigError
 from forestbench.core.registry import merge_config
 from forestbench.core.types import Features, Matches, View
 
@@ -23,6 +25,39 @@ COMMON_CONF = {
     "device": "cpu",  # "cpu" or "cuda[:N]"
     "weights_dir": None,  # weights folder (must exist); None -> $FORESTBENCH_WEIGHTS or the user cache; then the package
 }
+
+
+def check_common_conf(conf: dict, what: str) -> None:
+    """ConfigError unless a merged config's COMMON_CONF values can run here: ``max_keypoints`` an
+    integer >= 1, ``device`` "cpu" or "cuda[:N]" with a CUDA build of torch that sees GPU N. The
+    runner calls it while planning (before any cache file exists) and every baseline when built."""
+    n = conf.get("max_keypoints")
+    if n is not None and (isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1):
+        raise ConfigError(f"{what}: max_keypoints must be an integer >= 1, got {n!r}")
+    check_device(str(conf.get("device", "cpu")), what)
+
+
+def check_device(device: str, what: str) -> None:
+    """ConfigError unless ``device`` is "cpu", or "cuda[:N]" and this torch has CUDA and GPU N."""
+    if device == "cpu":
+        return
+    found = re.fullmatch(r"cuda(?::(\d+))?", device)
+    if found is None:
+        raise ConfigError(f"{what}: device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    import torch  # deferred: only a CUDA device needs torch to be checked; planning a CPU run loads none
+
+    if not torch.cuda.is_available():
+        build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+        raise ConfigError(
+            f"{what}: device {device!r} asked, but torch {torch.__version__} ({build}) sees no CUDA GPU; "
+            f'use --device cpu (or device = "cpu"), or install a CUDA build of torch on a GPU machine'
+        )
+    index = int(found.group(1) or 0)
+    if index >= torch.cuda.device_count():
+        raise ConfigError(
+            f"{what}: device {device!r} asked, but torch sees {torch.cuda.device_count()} GPU(s) "
+            f"(cuda:0..cuda:{torch.cuda.device_count() - 1})"
+        )
 
 
 class Baseline:
@@ -44,6 +79,7 @@ class Baseline:
 
     def __init__(self, **conf):
         self.conf = merge_config({**COMMON_CONF, **self.default_conf}, conf, f"baseline {self.name!r}")
+        check_common_conf(self.conf, f"baseline {self.name!r}")
         self.device = str(self.conf["device"])
         self._setup()
 

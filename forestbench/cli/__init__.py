@@ -28,13 +28,36 @@ from ..core import stopping
 GROUPS = ("data", "baselines", "weights", "run", "leaderboard", "vo", "train", "demo")
 
 
+#: The namespace attribute naming the innermost (sub)command parser that read the arguments.
+_PARSER_ATTR = "_forestbench_parser"
+
+
 class Parser(argparse.ArgumentParser):
     """An ArgumentParser without prefix abbreviations (``--max-keypoint`` is an error, not
-    ``--max-keypoints``); ``add_subparsers`` makes every subcommand's parser one too."""
+    ``--max-keypoints``); ``add_subparsers`` makes every subcommand's parser one too. An argument no
+    parser knows is reported with the usage of the subcommand it was given to, not the top level's."""
 
     def __init__(self, *args, **kwargs):
         kwargs["allow_abbrev"] = False
         super().__init__(*args, **kwargs)
+
+    def parse_known_args(self, args=None, namespace=None):
+        namespace = argparse.Namespace() if namespace is None else namespace
+        setattr(namespace, _PARSER_ATTR, self)  # a subcommand's parser, running inside, replaces it
+        return super().parse_known_args(args, namespace)
+
+    def parse_args(self, args=None, namespace=None):
+        namespace, extras = self.parse_known_args(args, namespace)
+        innermost = getattr(namespace, _PARSER_ATTR, self)
+        delattr(namespace, _PARSER_ATTR)
+        if extras:
+            innermost.error(f"unrecognized arguments: {' '.join(extras)}")
+        for action in innermost._actions:  # no value on the command line is an empty string
+            value = getattr(namespace, action.dest, None)
+            if value == "" or (isinstance(value, list) and "" in value):
+                name = action.option_strings[0] if action.option_strings else action.metavar or action.dest
+                innermost.error(f"argument {name}: expected a value, got an empty string")
+        return namespace
 
 
 def _subparsers(parser: argparse.ArgumentParser):
@@ -102,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_logging(args.verbose, args.quiet)
+    if args.quiet and hasattr(args, "no_progress"):  # -q: warnings and errors only, so no progress bars
+        args.no_progress = True
     stopping.install()  # SIGTERM as Ctrl-C: an export stops once the item in flight is stored
     try:
         _check_weights_dir(args)
@@ -112,9 +137,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as exc:
         stopped = exc if isinstance(exc, stopping.Stopped) else stopping.Stopped(signal.SIGINT)
         after = f" after storing {stopped.where}" if stopped.where else ""
+        note = getattr(args, "stop_note", "")
         print(
-            f"forestbench: stopped by {signal.Signals(stopped.signum).name}{after}; every stored cache item and "
-            f"written table is kept; run the same command again to resume",
+            f"forestbench: stopped by {signal.Signals(stopped.signum).name}{after}"
+            + (f"; {note}" if note else ""),
             file=sys.stderr,
         )
         return stopped.exit_code

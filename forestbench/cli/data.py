@@ -12,8 +12,19 @@ from forestbench.loaders.pairset import PairSet
 from forestbench.loaders.synthetic import generate
 from forestbench.loaders.tartanair import build_tartanair_pairset
 
+from .args import (
+    IMAGE_SIDE,
+    NON_NEGATIVE,
+    POSITIVE,
+    FloatRange,
+    add_long_command_flags,
+    output_dir,
+    output_file,
+)
+
 logger = logging.getLogger(__name__)
 
+BUILD_STOP_NOTE = "a pair set appears only complete, so none was written; the same command builds it anew"
 _BUILD_EPILOG = """\
 A pair set is one HDF5 file with frames (image path + sha1, K, pose, depth) and pairs
 (frame indices, T_0to1, overlap, gap). Images stay in the dataset folder; the file
@@ -49,7 +60,7 @@ def register(sub) -> None:
         "or a single trajectory folder.",
     )
     t.add_argument("root", metavar="ROOT", help="dataset root or one trajectory folder")
-    t.add_argument("--out", required=True, metavar="FILE.h5", help="pair-set file to write")
+    t.add_argument("--out", required=True, type=output_file, metavar="FILE.h5", help="pair-set file to write")
     t.add_argument(
         "--scene",
         action="append",
@@ -66,7 +77,7 @@ def register(sub) -> None:
     _pair_args(t)
     t.add_argument(
         "--min-overlap",
-        type=float,
+        type=FloatRange(0.0, 1.0),
         default=None,
         metavar="X",
         help="drop pairs whose covisible fraction of frame-0 pixels is below X (0..1)",
@@ -78,7 +89,8 @@ def register(sub) -> None:
         help="stored depth precision (float16: ~0.05%% relative error, half the size)",
     )
     t.add_argument("--overwrite", action="store_true", help="replace FILE.h5 if it exists")
-    t.set_defaults(func=_build_tartanair)
+    add_long_command_flags(t, BUILD_THREADS_HELP)
+    t.set_defaults(func=_build_tartanair, stop_note=BUILD_STOP_NOTE)
 
     f = bsub.add_parser(
         "finnforest",
@@ -88,14 +100,15 @@ def register(sub) -> None:
         description="ROOT holds sequence folders (S01_13Hz, ...) or is one of them.",
     )
     f.add_argument("root", metavar="ROOT", help="FinnForest root or one sequence folder")
-    f.add_argument("--out", required=True, metavar="FILE.h5", help="pair-set file to write")
+    f.add_argument("--out", required=True, type=output_file, metavar="FILE.h5", help="pair-set file to write")
     f.add_argument(
         "--sequence", action="append", metavar="S01_13Hz", help="keep only these sequences (repeatable)"
     )
     f.add_argument("--camera", choices=("left", "right"), default="left", help="cam2 (left) or cam3 (right)")
     _pair_args(f)
     f.add_argument("--overwrite", action="store_true", help="replace FILE.h5 if it exists")
-    f.set_defaults(func=_build_finnforest)
+    add_long_command_flags(f, BUILD_THREADS_HELP)
+    f.set_defaults(func=_build_finnforest, stop_note=BUILD_STOP_NOTE)
 
     i = dsub.add_parser(
         "info",
@@ -107,7 +120,7 @@ def register(sub) -> None:
     i.add_argument("--verify", action="store_true", help="also check every image's sha1 (reads all images)")
     i.add_argument(
         "--colour-cost",
-        type=int,
+        type=NON_NEGATIVE,
         nargs="?",
         const=20,
         default=0,
@@ -117,11 +130,12 @@ def register(sub) -> None:
     )
     i.add_argument(
         "--colour-th",
-        type=float,
+        type=FloatRange(0.0, 442.0),
         default=10.0,
         metavar="T",
         help="colour threshold of --colour-cost (RGB 0-255 Euclidean; default 10, the paper's)",
     )
+    add_long_command_flags(i, OPENCV_THREADS_HELP + "; with --colour-cost")
     i.set_defaults(func=_info)
 
     s = dsub.add_parser(
@@ -130,10 +144,14 @@ def register(sub) -> None:
         description="Writes OUT/ENV/Easy|Hard/Pxxx/{image_left,depth_left,pose_left.txt}; "
         "deterministic for a seed. Build its pair set with `data build tartanair OUT`.",
     )
-    s.add_argument("out", metavar="OUT", help="output dataset root")
-    s.add_argument("--sequences", type=int, default=1, metavar="N", help="number of trajectories (default 1)")
-    s.add_argument("--frames", type=int, default=30, metavar="F", help="frames per trajectory (default 30)")
-    s.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    s.add_argument("out", type=output_dir, metavar="OUT", help="output dataset root")
+    s.add_argument(
+        "--sequences", type=POSITIVE, default=1, metavar="N", help="number of trajectories (default 1)"
+    )
+    s.add_argument(
+        "--frames", type=POSITIVE, default=30, metavar="F", help="frames per trajectory (default 30)"
+    )
+    s.add_argument("--seed", type=NON_NEGATIVE, default=0, metavar="S", help="random seed (default 0)")
     s.add_argument(
         "--dynamic",
         action="store_true",
@@ -150,20 +168,43 @@ def register(sub) -> None:
     s.add_argument(
         "--stereo", action="store_true", help="also render the right camera (image_right, pose_right)"
     )
-    s.add_argument("--width", type=int, default=640, metavar="W", help="image width (default 640)")
-    s.add_argument("--height", type=int, default=480, metavar="H", help="image height (default 480)")
+    s.add_argument("--width", type=IMAGE_SIDE, default=640, metavar="W", help="image width (default 640)")
+    s.add_argument("--height", type=IMAGE_SIDE, default=480, metavar="H", help="image height (default 480)")
     s.add_argument("--overwrite", action="store_true", help="replace existing trajectories in OUT")
+    add_long_command_flags(s, OPENCV_THREADS_HELP)
     s.set_defaults(func=_synth)
 
 
+BUILD_THREADS_HELP = "CPU threads for OpenCV while reading images and depth (default: OpenCV's, every core)"
+OPENCV_THREADS_HELP = "CPU threads for OpenCV (default: OpenCV's, every core)"
+
+
+def _opencv_threads(args) -> None:
+    """--threads: OpenCV's thread count (these commands run no torch model)."""
+    if args.threads is not None:
+        import cv2  # deferred: OpenCV loads only when a data command runs, not for `forestbench --help`
+
+        cv2.setNumThreads(args.threads)
+
+
+def _progress(args) -> bool:
+    """Progress bars unless --no-progress or -q."""
+    return not (args.no_progress or getattr(args, "quiet", False))
+
+
 def _pair_args(p) -> None:
-    p.add_argument("--stride", type=int, default=1, metavar="K", help="pair frames (i, i+K) (default 1)")
+    p.add_argument("--stride", type=POSITIVE, default=1, metavar="K", help="pair frames (i, i+K) (default 1)")
     p.add_argument(
-        "--max-gap", type=int, default=None, metavar="G", help="also pair every gap K, 2K, ... up to G frames"
+        "--max-gap",
+        type=POSITIVE,
+        default=None,
+        metavar="G",
+        help="also pair every gap K, 2K, ... up to G frames",
     )
 
 
 def _build_tartanair(args) -> int:
+    _opencv_threads(args)
     out = build_tartanair_pairset(
         args.root,
         args.out,
@@ -174,12 +215,13 @@ def _build_tartanair(args) -> int:
         min_overlap=args.min_overlap,
         depth_dtype=args.depth_dtype,
         overwrite=args.overwrite,
-        progress=not getattr(args, "quiet", False),
+        progress=_progress(args),
     )
     return _print_summary(out)
 
 
 def _build_finnforest(args) -> int:
+    _opencv_threads(args)
     out = build_finnforest_pairset(
         args.root,
         args.out,
@@ -188,17 +230,22 @@ def _build_finnforest(args) -> int:
         stride=args.stride,
         max_gap=args.max_gap,
         overwrite=args.overwrite,
-        progress=not getattr(args, "quiet", False),
+        progress=_progress(args),
     )
     return _print_summary(out)
 
 
 def _print_summary(
-    path, as_json: bool = False, verify: bool = False, colour_cost: int = 0, colour_th: float = 10.0
+    path,
+    as_json: bool = False,
+    verify: bool = False,
+    colour_cost: int = 0,
+    colour_th: float = 10.0,
+    progress: bool = True,
 ) -> int:
     with PairSet.open(path) as ps:
         if verify:
-            ps.verify(progress=True)
+            ps.verify(progress=progress)
         info = ps.info()
         if colour_cost and ps.has_depth:
             info["colour_filter_cost"] = colour_filter_cost(ps, colour_th=colour_th, max_pairs=colour_cost)
@@ -232,16 +279,19 @@ def _print_summary(
 
 
 def _info(args) -> int:
+    _opencv_threads(args)
     return _print_summary(
         args.file,
         as_json=args.json,
         verify=args.verify,
         colour_cost=getattr(args, "colour_cost", 0),
         colour_th=getattr(args, "colour_th", 10.0),
+        progress=_progress(args),
     )
 
 
 def _synth(args) -> int:
+    _opencv_threads(args)
     paths = generate(
         args.out,
         sequences=args.sequences,
@@ -252,7 +302,7 @@ def _synth(args) -> int:
         width=args.width,
         height=args.height,
         overwrite=args.overwrite,
-        progress=not getattr(args, "quiet", False),
+        progress=_progress(args),
         preset=args.preset,
     )
     for p in paths:

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from forestbench.core.config import resolve_matrix_path
 from forestbench.core.errors import ForestbenchError, WeightsError
 from forestbench.run.results import read_results
 
@@ -17,7 +18,7 @@ from ..baselines.weights import locate_weight, resolve_weights_dir
 from ..loaders import PairSet, build_tartanair_pairset
 from ..loaders.synthetic import GENERATOR_VERSION, KNOBS_VERSION, PRESETS, generate
 from ..run import load_matrix, run_matrix, set_threads
-from ..vo.bench import resolve_path
+from .args import IMAGE_SIDE, POSITIVE, THREADS, IntRange, output_dir
 
 log = logging.getLogger(__name__)
 
@@ -49,11 +50,17 @@ def register(sub) -> None:
         description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--out", default="demo_out", metavar="DIR", help="demo folder (default demo_out)")
-    p.add_argument("--sequences", type=int, default=2, metavar="N", help="sequences per level (default 2)")
-    p.add_argument("--frames", type=int, default=10, metavar="F", help="frames per sequence (default 10)")
-    p.add_argument("--width", type=int, default=640, metavar="W", help="image width (default 640)")
-    p.add_argument("--height", type=int, default=480, metavar="H", help="image height (default 480)")
+    p.add_argument(
+        "--out", default="demo_out", type=output_dir, metavar="DIR", help="demo folder (default demo_out)"
+    )
+    p.add_argument(
+        "--sequences", type=POSITIVE, default=2, metavar="N", help="sequences per level (default 2)"
+    )
+    p.add_argument(
+        "--frames", type=IntRange(2), default=10, metavar="F", help="frames per sequence (default 10)"
+    )
+    p.add_argument("--width", type=IMAGE_SIDE, default=640, metavar="W", help="image width (default 640)")
+    p.add_argument("--height", type=IMAGE_SIDE, default=480, metavar="H", help="image height (default 480)")
     p.add_argument(
         "--matrix",
         default=None,
@@ -69,7 +76,7 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--threads",
-        type=int,
+        type=THREADS,
         default=None,
         metavar="N",
         help="CPU threads for torch and OpenCV (default 1, as forestbench run)",
@@ -77,7 +84,9 @@ def register(sub) -> None:
     p.add_argument("--no-vo", action="store_true", help="skip the VO part")
     p.add_argument("--overwrite", action="store_true", help="recompute the prediction caches")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.set_defaults(func=_demo)
+    p.set_defaults(
+        func=_demo, stop_note="every finished step is kept; run the same command again to go on from there"
+    )
 
 
 def repo_config(name: str) -> Path:
@@ -206,10 +215,10 @@ def train_vo_methods(vo_toml: Path, progress: bool) -> list[Path]:
     for entry in vo.load_matrix(vo_toml)["method"]:
         if entry["method"] != "forestvo" or not (entry.get("checkpoint") and entry.get("train_config")):
             continue
-        checkpoint = resolve_path(entry["checkpoint"], vo_toml.parent)
+        checkpoint = resolve_matrix_path(entry["checkpoint"], vo_toml.parent)
         if checkpoint.is_file():
             continue
-        config = resolve_path(entry["train_config"], vo_toml.parent)
+        config = resolve_matrix_path(entry["train_config"], vo_toml.parent)
         folder = checkpoint.parent
         print(
             f"training {entry['name']} for the VO demo: forestbench train forestvo --config {config} --out {folder}",

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .args import output_dir
+
 DESCRIPTION = """\
 Build a leaderboard site from one or more results folders (written by `forestbench run` and
 `forestbench vo bench`). Reads runs.parquet, summary.parquet and per_sequence.parquet from each
@@ -48,6 +50,7 @@ def register(sub) -> None:
     b.add_argument(
         "--out",
         required=True,
+        type=output_dir,
         metavar="SITE_DIR",
         help="site folder to write (new, empty, or made by an earlier build; rebuilt in full)",
     )

@@ -4,12 +4,23 @@ from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
 
 from forestbench.core.errors import ConfigError
 from forestbench.core.registry import parse_set_args
 
 from ..distributed.engine import EngineOptions, run_matrix_ray
 from ..run import run_benchmark_detailed, run_matrix, set_threads
+from .args import (
+    MAX_THREADS,
+    NON_NEGATIVE,
+    POSITIVE,
+    THREADS_HELP,
+    FloatRange,
+    IntRange,
+    add_long_command_flags,
+    output_dir,
+)
 
 log = logging.getLogger(__name__)
 
@@ -67,27 +78,27 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--ransac-th",
-        type=float,
+        type=FloatRange(0.0, 1e4, lo_open=True),
         metavar="PX",
         default=None,
         help="RANSAC threshold in pixels (default: 0.5 TartanAir, 1.0 FinnForest, as in the paper)",
     )
     p.add_argument(
         "--max-keypoints",
-        type=int,
+        type=POSITIVE,
         metavar="N",
         default=None,
         help="keypoint budget (dense matchers keep the N most confident matches)",
     )
     p.add_argument(
         "--max-pairs",
-        type=int,
+        type=POSITIVE,
         metavar="N",
         default=None,
         help="evaluate only the first N pairs (after --pair-stride)",
     )
-    p.add_argument("--pair-stride", type=int, metavar="K", default=1, help="evaluate every K-th pair")
-    p.add_argument("--seed", type=int, default=0, help="RANSAC seed (default 0)")
+    p.add_argument("--pair-stride", type=POSITIVE, metavar="K", default=1, help="evaluate every K-th pair")
+    p.add_argument("--seed", type=NON_NEGATIVE, default=0, help="RANSAC seed (default 0)")
     p.add_argument(
         "--weights-dir",
         metavar="DIR",
@@ -97,16 +108,8 @@ def register(sub) -> None:
     )
     p.add_argument("--device", default=None, help="cpu or cuda[:N] (default: the baseline's, cpu)")
     p.add_argument(
-        "--threads",
-        type=int,
-        metavar="N",
-        default=None,
-        help="CPU threads for torch and OpenCV (default 1, not every core: the numbers depend on the "
-        "count; recorded in runs.parquet; docs/running.md, Reproducibility)",
-    )
-    p.add_argument(
         "--workers",
-        type=int,
+        type=IntRange(1, MAX_THREADS),
         metavar="N",
         default=1,
         help="processes for stage 2's untimed labels and metrics (default 1; the same table for "
@@ -131,11 +134,20 @@ def register(sub) -> None:
         default=None,
         help="with --matrix: resolve relative pair-set paths against DIR (default: the TOML's folder)",
     )
-    p.add_argument("--out", required=True, metavar="RESULTS_DIR", help="results directory (tables + cache/)")
+    p.add_argument(
+        "--out",
+        required=True,
+        type=output_dir,
+        metavar="RESULTS_DIR",
+        help="results directory (tables + cache/)",
+    )
     p.add_argument("--overwrite", action="store_true", help="recompute the prediction cache(s) from scratch")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_long_command_flags(p, THREADS_HELP + "; recorded in runs.parquet")
     engine_args(p)
-    p.set_defaults(func=_run)
+    p.set_defaults(
+        func=_run,
+        stop_note="every stored cache item and written table is kept; run the same command again to resume",
+    )
 
 
 def engine_args(p, shards: bool = True) -> None:
@@ -157,14 +169,14 @@ def engine_args(p, shards: bool = True) -> None:
     )
     g.add_argument(
         "--connect-timeout",
-        type=float,
+        type=FloatRange(0.0, 1e6, lo_open=True),
         default=60.0,
         metavar="S",
         help="with auto or HOST:PORT: longest wait for the head (and --wait-nodes) in seconds (default 60)",
     )
     g.add_argument(
         "--wait-nodes",
-        type=int,
+        type=NON_NEGATIVE,
         default=0,
         metavar="N",
         help="with auto or HOST:PORT: start once N Ray nodes (head included) have joined "
@@ -173,28 +185,28 @@ def engine_args(p, shards: bool = True) -> None:
     if shards:
         g.add_argument(
             "--shard-pairs",
-            type=int,
+            type=POSITIVE,
             default=256,
             metavar="N",
             help="with --engine ray: a trajectory with more pairs is cut into frame blocks of ~N pairs",
         )
     g.add_argument(
         "--gpus-per-task",
-        type=float,
+        type=FloatRange(0.0, 1024.0),
         default=0.0,
         metavar="G",
         help='with --engine ray: GPUs per model task (use device = "cuda" in the matrix)',
     )
     g.add_argument(
         "--cpus-per-task",
-        type=int,
+        type=IntRange(1, MAX_THREADS),
         default=1,
         metavar="C",
         help="with --engine ray: CPUs per task (its torch/OpenCV threads)",
     )
     g.add_argument(
         "--max-retries",
-        type=int,
+        type=NON_NEGATIVE,
         default=3,
         metavar="K",
         help="with --engine ray: retries of a task whose worker died (errors are not retried)",
@@ -229,12 +241,11 @@ def _run_ray(args) -> int:
         f"{sum(m.pairs for m in report.leftovers)} pairs merged from the shards of an earlier run; "
         f"engine start {report.startup_s:.1f} s, merges {report.merge_s:.1f} s"
     )
+    _print_matrix_summary(args.out, report.run_ids)
     return 0
 
 
 def _run(args) -> int:
-    if args.workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     set_threads(args.threads)  # None: DEFAULT_THREADS
     if args.matrix:
         bad = [
@@ -270,6 +281,7 @@ def _run(args) -> int:
             workers=args.workers,
         )
         print(f"{len(run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet)")
+        _print_matrix_summary(args.out, run_ids)
         return 0
     if args.engine != "serial":
         raise ConfigError("--engine ray runs a --matrix (a one-cell matrix runs one baseline)")
@@ -303,31 +315,82 @@ def _run(args) -> int:
     return 0
 
 
+#: the columns of the summary table a run (or each run of a matrix) prints: the "all" group's values
+SUMMARY_METRICS = (
+    "pose_auc@5deg",
+    "pose_auc@10deg",
+    "pose_auc@20deg",
+    "mean_n_kpts",
+    "mean_n_matches",
+    "inlier_pct",
+    "median_time_per_pair_ms",
+)
+
+
+def summary_lines(runs, summary) -> list[str]:
+    """The summary table of some runs: one row per run (runs.parquet's columns run_id, baseline,
+    pairset, max_keypoints, estimator), its pair count and the "all" group's SUMMARY_METRICS in the
+    leaderboard's formats."""
+    # deferred: leaderboard.tables loads pandas, kept out of `forestbench --help`
+    from ..leaderboard.tables import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
+
+    alls = summary[summary["group"] == "all"]
+    header = ("run", "baseline", "pair set", "budget", "estimator", "pairs", *SUMMARY_METRICS)
+    table = [header]
+    for run in runs.itertuples(index=False):
+        values = alls[alls["run_id"] == run.run_id].set_index("metric")
+        n = values["n"].get("pose_auc@10deg")
+        table.append(
+            (
+                str(run.run_id),
+                str(run.baseline),
+                Path(str(run.pairset)).name,
+                str(run.max_keypoints),
+                str(run.estimator),
+                "-" if n is None else str(int(n)),
+                *(fmt_metric(k, values["value"].get(k)).text for k in SUMMARY_METRICS),
+            )
+        )
+    widths = [max(len(row[i]) for row in table) for i in range(len(header))]
+    return ["  " + "  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table]
+
+
+def _print_matrix_summary(out_dir, run_ids) -> None:
+    """The summary table of a matrix's runs (read back from the tables it wrote), in run order."""
+    if not run_ids:
+        return
+    # deferred: the results tables load pandas, kept out of `forestbench --help`
+    from ..run.results import read_results
+
+    tables = read_results(out_dir)
+    runs = tables["runs"].drop_duplicates("run_id").set_index("run_id").loc[list(dict.fromkeys(run_ids))]
+    for line in summary_lines(runs.reset_index(), tables["summary"]):
+        print(line)
+
+
 def _print_summary(res) -> None:
-    s = res.summary
-    alls = s[s["group"] == "all"].set_index("metric")["value"]
-    keys = [
-        "pose_auc@5deg",
-        "pose_auc@10deg",
-        "pose_auc@20deg",
-        "mean_n_kpts",
-        "mean_n_matches",
-        "inlier_pct",
-        "median_time_per_pair_ms",
-    ]
     e = res.export
     done = (
         "its stored tables reused; --overwrite recomputes them"
         if res.reused
-        else f"{e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames and "
-        f"{e.pairs_cached} pairs from the caches"
+        else f"{e.frames_computed} frames and {e.pairs_computed} pairs computed, "
+        f"{e.frames_cached} frames and {e.pairs_cached} pairs from the caches"
     )
+    plan = res.plan
     print(
-        f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, {len(res.plan.pair_indices)} pairs "
-        f"({done})"
+        f"run {res.run_id}: {plan.baseline} on {plan.pairset_path.name}, "
+        f"{len(plan.pair_indices)} pairs ({done})"
     )
-    # deferred: leaderboard.tables loads pandas, kept out of `forestbench --help`
-    from ..leaderboard.tables import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
+    # deferred: pandas, kept out of `forestbench --help`
+    import pandas as pd
 
-    print("  " + "  ".join(f"{k}={fmt_metric(k, alls.get(k)).text}" for k in keys))
-    print(f"  tables in {res.plan.out_dir}")
+    run = {
+        "run_id": res.run_id,
+        "baseline": plan.baseline,
+        "pairset": str(plan.pairset_path),
+        "max_keypoints": plan.conf.get("max_keypoints"),
+        "estimator": plan.estimator,
+    }
+    for line in summary_lines(pd.DataFrame([run]), res.summary):
+        print(line)
+    print(f"  tables in {plan.out_dir}")

@@ -10,6 +10,9 @@ import importlib
 
 from forestbench.core.registry import parse_set_args
 
+from ..run import set_threads
+from .args import add_long_command_flags, output_dir
+
 #: model -> (module with load_config, module with train) under forestbench.train
 TRAINERS = {
     "forestvo": ("forestvo.config", "forestvo.task"),
@@ -46,7 +49,7 @@ def register(sub) -> None:
             metavar="KEY=VALUE",
             help="override a config key (dotted keys for nested tables); repeatable",
         )
-        tp.add_argument("--out", help="output folder (default: train.out of the config)")
+        tp.add_argument("--out", type=output_dir, help="output folder (default: train.out of the config)")
         mode = tp.add_mutually_exclusive_group()
         mode.add_argument(
             "--resume",
@@ -60,6 +63,10 @@ def register(sub) -> None:
             "are replaced; cached features and training sets of the same config are reused)",
         )
         tp.add_argument("--device", default=None, help="cpu or cuda (default: train.device of the config)")
+        add_long_command_flags(
+            tp,
+            "CPU threads for torch and OpenCV (train.num_threads; default: the config's, 0 = torch's own)",
+        )
         if model.startswith("forestglue"):
             tp.add_argument(
                 "--init",
@@ -76,7 +83,11 @@ def register(sub) -> None:
                 help="after training, evaluate best.pt on the held-out pairs of the config's "
                 "[evaluation] table against its controls; writes best.eval.parquet beside it",
             )
-        tp.set_defaults(func=_run)
+        tp.set_defaults(
+            func=_run,
+            stop_note="the checkpoints of finished epochs are kept; add --resume to the same command to "
+            "continue from the last one",
+        )
 
 
 def _run(args) -> int:
@@ -88,6 +99,11 @@ def _run(args) -> int:
     conf = config.load_config(args.config, parse_set_args(args.set))
     if args.device:
         conf["train"]["device"] = args.device
+    if args.threads is not None:
+        set_threads(args.threads)  # OpenCV's too (the trainer sets torch's from train.num_threads)
+        conf["train"]["num_threads"] = args.threads
+    if args.no_progress:
+        conf["train"]["progress"] = False
     if getattr(args, "init", None):  # argparse offers only valid values of train.init
         conf["train"]["init"] = args.init
     out = args.out or conf["train"]["out"]

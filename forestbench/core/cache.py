@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from forestbench import __version__
-from forestbench.core.errors import CacheExistsError, SchemaError, StorageError
+from forestbench.core.errors import CacheExistsError, InputError, SchemaError, StorageError
 
 HASH_LEN = 16
 #: The first bytes of every HDF5 file forestbench writes (the superblock's signature, written at creation).
@@ -78,6 +78,8 @@ def atomic_path(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
     replaces an existing one by moving the old one aside first, then deleting it.
     """
     target = Path(target)
+    if not target.name or target.name == "..":
+        raise InputError("names a folder, not an output to write", target)
     if target.exists() and not overwrite:
         raise CacheExistsError(f"{target} exists; pass --overwrite to replace it")
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -91,6 +93,8 @@ def atomic_path(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
             os.replace(tmp, target)
             _remove(old)
         else:
+            if target.is_dir():  # a file never replaces a folder (it may hold anything)
+                raise InputError("is a folder; expected a file to write", target)
             os.replace(tmp, target)
     except BaseException:
         _remove(tmp)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from forestbench.core.errors import InputError
@@ -19,3 +20,13 @@ def read_toml(path: str | Path, what: str = "config file") -> dict:
             return tomllib.load(f)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"not valid TOML: {exc}", path) from None
+
+
+def resolve_matrix_path(entry: str, base: str | Path) -> Path:
+    """A path written in a matrix TOML (``run --matrix`` pair sets, ``vo bench`` sequences and
+    checkpoints): ``~`` and ``$VARIABLES`` expanded, then an absolute path as it is and a relative
+    one relative to ``base``, the folder of the TOML file (or the folder an option such as
+    ``--pairset-root`` names). The working directory never enters: a matrix means the same files
+    from wherever it is run."""
+    p = Path(os.path.expandvars(os.path.expanduser(str(entry))))
+    return p if p.is_absolute() else Path(base) / p

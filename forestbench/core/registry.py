@@ -71,8 +71,8 @@ class Registry:
 def merge_config(default_conf: dict, overrides: dict | None, what: str) -> dict:
     """Recursively apply ``overrides`` onto a copy of ``default_conf``.
 
-    Unknown keys raise ConfigError naming the key and listing the valid ones;
-    this is how every baseline and trainer validates ``--set key=value``.
+    Unknown keys and values of another type than the default's (:func:`check_value_type`) raise
+    ConfigError naming the key; this is how every baseline and trainer validates ``--set key=value``.
     """
     import copy
 
@@ -83,11 +83,50 @@ def merge_config(default_conf: dict, overrides: dict | None, what: str) -> dict:
                 f"{what}: unknown config key {key!r}{did_you_mean(key, conf)}; valid: "
                 f"{', '.join(sorted(conf))}"
             )
-        if isinstance(conf[key], dict) and isinstance(value, dict):
+        check_value_type(conf[key], value, f"{what}: config key {key!r}")
+        if isinstance(conf[key], dict):
             conf[key] = merge_config(conf[key], value, f"{what}.{key}")
         else:
             conf[key] = value
     return conf
+
+
+def _type_name(value) -> str | None:
+    """The kind of a config value ("boolean", "integer", "number", "string", "list", "table"), None for
+    None (a key whose default is None takes any value)."""
+    import numbers
+    import os
+
+    if value is None:
+        return None
+    if isinstance(value, bool) or type(value).__name__ == "bool_":  # numpy's bool is no Python bool
+        return "boolean"
+    if isinstance(value, numbers.Integral):
+        return "integer"
+    if isinstance(value, numbers.Real):
+        return "number"
+    if isinstance(value, (str, os.PathLike)):
+        return "string"
+    if isinstance(value, (list, tuple)):
+        return "list"
+    if isinstance(value, dict):
+        return "table"
+    return type(value).__name__
+
+
+def check_value_type(default, value, where: str) -> None:
+    """ConfigError unless ``value`` has the kind of ``default``: an integer where the default is an
+    integer, an integer or a float where it is a float, true/false for a boolean, a string (or path)
+    for a string, a list for a list, a table for a table; any value where the default is None."""
+    want, got = _type_name(default), _type_name(value)
+    if want is None or want == got or (want == "number" and got == "integer"):
+        return
+    article = "an" if want[0] in "aeiou" else "a"
+    shown = "" if want == "table" else f" (its default is {default!r})"
+    raise ConfigError(
+        f"{where} expects {article} {want}{shown}, got {value!r} ({got or 'null'}); "
+        f"--set parses a value as JSON when it parses (1, 0.5, true, [1, 2], null), else keeps the string"
+    )
 
 
 def parse_set_args(items: list[str] | None) -> dict:

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
-from forestbench.core.config import read_toml
+from forestbench.core.config import read_toml, resolve_matrix_path
 from forestbench.core.errors import InputError, WeightsError, did_you_mean
 from forestbench.metrics.estimation import ESTIMATORS
 
@@ -86,12 +85,9 @@ def validate_matrix(data: dict, path: str | Path) -> dict:
 
 
 def _resolve_pairset(entry: str, root: Path, matrix_path: Path) -> Path:
-    expanded = os.path.expandvars(os.path.expanduser(entry))
-    p = Path(expanded)
-    if not p.is_absolute():
-        p = root / p
+    p = resolve_matrix_path(entry, root)
     if not p.exists():
-        hint = " (an unset $VARIABLE: see docs/running.md)" if "$" in expanded else ""
+        hint = " (an unset $VARIABLE: see docs/running.md)" if "$" in str(p) else ""
         raise InputError(f"pair set {entry!r} -> {p} not found{hint}", matrix_path, key="matrix.pairsets")
     return p
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from forestbench.baselines import REGISTRY
-from forestbench.baselines.base import COMMON_CONF
+from forestbench.baselines.base import COMMON_CONF, check_common_conf
 from forestbench.baselines.weights import find_weight
 from forestbench.core.cache import config_hash, file_digest
 from forestbench.core.errors import ConfigError
@@ -111,7 +111,9 @@ def _baseline_config(baseline: str, conf: dict | None) -> tuple[type, dict]:
             f"baseline {baseline!r} is a {cls.kind} method; `forestbench run` benchmarks "
             f"matchers (use `forestbench vo` for visual odometry)"
         )
-    return cls, merge_config({**COMMON_CONF, **cls.default_conf}, conf or {}, f"baseline {baseline!r}")
+    merged = merge_config({**COMMON_CONF, **cls.default_conf}, conf or {}, f"baseline {baseline!r}")
+    check_common_conf(merged, f"baseline {baseline!r}")  # before any cache file is made
+    return cls, merged
 
 
 def plan_run(

@@ -14,7 +14,7 @@ Heavy libraries (poselib, evo, matplotlib) are imported inside functions; a matc
 when the baseline registry builds it.
 """
 
-from .bench import METHOD_KEYS, PER_SEQUENCE_COLUMNS, SEQUENCE_KEYS, load_matrix, run_bench
+from .bench import METHOD_KEYS, PER_SEQUENCE_COLUMNS, SEQUENCE_KEYS, kitti_text, load_matrix, run_bench
 from .files import (
     DEFAULT_RATE_HZ,
     evaluate_paths,
@@ -29,7 +29,9 @@ from .files import (
 from .plots import export_tum, paired_poses, plot_trajectory
 from .sequences import LazyViews, read_sequence, views_and_start
 from .tracking import (
+    DEFAULT_MATCHER,
     Estimator,
+    check_matcher_weights,
     VOTimings,
     forestvo_estimator,
     geometric_estimator,

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from forestbench.core.cache import canonical_json, config_hash
-from forestbench.core.config import read_toml
+from forestbench.core.config import read_toml, resolve_matrix_path
 from forestbench.core.conventions import T_to_pose7
 from forestbench.core.errors import ConfigError, ForestbenchError, InputError, did_you_mean
 from forestbench.core.registry import merge_config
@@ -30,7 +30,7 @@ from ..run.provenance import git_sha, package_version, threads_used
 from .files import read_estimate, timing_path_for, write_run
 from .plots import plot_trajectory
 from .sequences import read_sequence
-from .tracking import run_sequence
+from .tracking import DEFAULT_MATCHER, run_sequence
 
 logger = logging.getLogger(__name__)
 
@@ -102,18 +102,9 @@ def load_matrix(path: str | Path) -> dict:
     return {"bench": bench, "method": methods, "sequence": seqs, "path": path}
 
 
-def resolve_path(p: str, base: Path) -> Path:
-    """A matrix path: as given when absolute or existing, else relative to the matrix file when it
-    exists there, else as given (relative to the working directory)."""
-    q = Path(p).expanduser()
-    if q.is_absolute() or q.exists():
-        return q
-    return (base / q) if (base / q).exists() else q
-
-
 def _prepare_sequence(entry: dict, base: Path, out_dir: Path) -> Path | None:
     if "path" in entry:
-        p = resolve_path(entry["path"], base)
+        p = resolve_matrix_path(entry["path"], base)
         if not p.is_dir():
             if entry.get("optional"):
                 logger.warning("sequence %s: %s not found; skipped (optional)", entry["name"], p)
@@ -139,6 +130,7 @@ def _method_row(entry: dict, bench: dict) -> dict:
         k: entry.get(k)
         for k in ("method", "baseline", "set", "checkpoint", "train_config", "train_set", "ransac_th_px")
     }
+    keep["baseline"] = keep["baseline"] or DEFAULT_MATCHER  # a run of another default is another run
     return {
         "name": entry["name"],
         **keep,
@@ -222,7 +214,7 @@ def plan_method(entry: dict, bench: dict, out_dir: Path, weights_dir=None) -> Me
     return MethodPlan(
         run_id,
         conf_row,
-        entry.get("baseline") or "superpoint-lightglue",
+        entry.get("baseline") or DEFAULT_MATCHER,
         matcher_conf,
         float(entry.get("ransac_th_px", 0.5)),
         Path(out_dir) / "vo" / run_id,
@@ -235,15 +227,16 @@ def method_checkpoint(entry: dict, base: Path) -> str | None:
     if entry["method"] != "forestvo":
         return None
     ck = entry.get("checkpoint")
-    ck_path = resolve_path(ck, base) if ck else None
+    ck_path = resolve_matrix_path(ck, base) if ck else None
     if ck_path is not None and ck_path.is_file():
         return str(ck_path)
-    config = entry.get("train_config") or "configs/train/forestvo_tiny.toml"
+    given = entry.get("train_config")
+    config = resolve_matrix_path(given, base) if given else "configs/train/forestvo_tiny.toml"
     out = ck_path.parent if ck_path is not None else Path("runs/forestvo")
     raise ConfigError(
-        f"method {entry['name']!r}: checkpoint {ck!r} not found; vo bench does not train: run "
+        f"method {entry['name']!r}: checkpoint {ck!r} ({ck_path}) not found; vo bench does not train: run "
         f"`forestbench train forestvo --config {config} --out {out}` and set checkpoint = "
-        f'"{out / "best.pt"}"'
+        f'"{out / "best.pt"}" (relative paths: to the matrix file\'s folder)'
     )
 
 
@@ -341,6 +334,14 @@ def _bench_method(
     return rows, _run_row(mp.run_id, entry, mp.conf_row, device, started, ",".join(sorted(datasets)), threads)
 
 
+def kitti_text(trans_pct: float, rot_deg_per_m: float, lengths_m, decimals: tuple = (2, 3)) -> str:
+    """``kitti 1.23 % / 0.456 deg/m``, or why there is none: ``kitti n/a (GT path shorter than the
+    shortest segment, 5 m)`` (kitti_score averages segments of the given lengths along the GT path)."""
+    if not np.isfinite(trans_pct):
+        return f"kitti n/a (GT path shorter than the shortest segment, {min(lengths_m):g} m)"
+    return f"kitti {trans_pct:.{decimals[0]}f} % / {rot_deg_per_m:.{decimals[1]}f} deg/m"
+
+
 def _sequence_row(
     run_id: str, method: str, seq_name: str, seq, T: np.ndarray, fps: float, bench: dict, out_dir: Path
 ) -> dict:
@@ -362,12 +363,7 @@ def _sequence_row(
         axes=(1, 0),
     )
     d = met.to_dict()
-    kitti = (
-        f"kitti {met.kitti_trans_pct:.2f} % / {met.kitti_rot_deg_per_m:.3f} deg/m"
-        if np.isfinite(met.kitti_trans_pct)
-        else f"kitti n/a (GT path shorter than the shortest segment, "
-        f"{min(parse_lengths(bench['kitti_lengths'])):g} m)"
-    )
+    kitti = kitti_text(met.kitti_trans_pct, met.kitti_rot_deg_per_m, parse_lengths(bench["kitti_lengths"]))
     print(
         f"  {seq_name}: ATE {met.ate_m:.3f} m, RPE1 {met.rpe1_trans_m:.3f} m / "
         f"{met.rpe1_rot_deg:.2f} deg, {kitti}, {fps:.1f} frames/s",
