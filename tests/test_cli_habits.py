@@ -115,3 +115,120 @@ def test_vo_matrix_keys_suggest_too(tmp_path):
 def test_parser_class_is_what_subparsers_use():
     for p in _every_parser():
         assert isinstance(p, argparse.ArgumentParser) and type(p).__name__ == "Parser"
+
+
+@pytest.mark.parametrize(
+    "argv, usage",
+    [
+        (RUN + ["--max-keypoint", "512"], "usage: forestbench run "),
+        (["vo", "eval", "gt.txt", "est.txt", "--sca"], "usage: forestbench vo eval "),
+        (
+            ["data", "build", "tartanair", "root", "--out", "p.h5", "--strid", "2"],
+            "usage: forestbench data build ",
+        ),
+    ],
+)
+def test_a_typo_in_a_subcommand_flag_prints_that_subcommands_usage(argv, usage, capsys):
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(argv)
+    err = capsys.readouterr().err
+    assert err.startswith(usage) and "unrecognized arguments:" in err, err
+
+
+#: every command that runs long (a model over frames, a build over a dataset, a site with plots)
+LONG_COMMANDS = (
+    "run",
+    "data build tartanair",
+    "data build finnforest",
+    "data synth",
+    "data info",
+    "vo run",
+    "vo bench",
+    "train forestvo",
+    "train forestglue",
+    "train forestglue-refine",
+    "leaderboard build",
+    "demo",
+)
+
+
+@pytest.mark.parametrize("command", LONG_COMMANDS)
+def test_every_long_command_takes_threads_and_no_progress(command):
+    argv = command.split()
+    parser = build_parser()
+    for word in argv:  # down the tree to the command's parser
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[word]
+    flags = {s for a in parser._actions for s in a.option_strings}
+    assert {"--threads", "--no-progress"} <= flags, command
+
+
+def test_threads_help_says_where_the_count_is_recorded():
+    """vo run writes no runs.parquet; its --threads help must not say so (vo bench and run do write one)."""
+    helps = {}
+    for p in _every_parser():
+        for a in p._actions:
+            if "--threads" in a.option_strings:
+                helps[p.prog] = a.help
+    assert (
+        "runs.parquet" not in helps["forestbench vo run"] and "EST_timing.json" in helps["forestbench vo run"]
+    )
+    assert "recorded in runs.parquet" in helps["forestbench vo bench"]
+    assert "recorded in runs.parquet" in helps["forestbench run"]
+
+
+@pytest.fixture(scope="module")
+def tiny_pairset(tmp_path_factory):
+    from conftest import build_synth_pairset
+
+    return build_synth_pairset(tmp_path_factory.mktemp("habits"), frames=3, dynamic=False)
+
+
+SUMMARY_HEADER = (
+    "run",
+    "baseline",
+    "pair set",
+    "budget",
+    "estimator",
+    "pairs",
+    "pose_auc@5deg",
+    "pose_auc@10deg",
+    "pose_auc@20deg",
+    "mean_n_kpts",
+    "mean_n_matches",
+    "inlier_pct",
+    "median_time_per_pair_ms",
+)
+
+
+def test_a_matrix_prints_the_summary_table_a_single_run_prints(tiny_pairset, tmp_path, capsys):
+    """One header, then a row per run with the run id, what ran and the "all" group's values."""
+    from forestbench.cli import main
+
+    (tmp_path / "m.toml").write_text(
+        f'[matrix]\npairsets = ["{tiny_pairset}"]\nbaselines = ["orb-nn", "sift-nn"]\n'
+        'max_keypoints = [64]\nestimators = ["poselib"]\n'
+    )
+    assert main(["-q", "run", "--matrix", str(tmp_path / "m.toml"), "--out", str(tmp_path / "r")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.split() and line.split()[0] == "run")
+    assert tuple(lines[header].replace("pair set", "pair_set").split()) == tuple(
+        h.replace("pair set", "pair_set") for h in SUMMARY_HEADER
+    )
+    rows = [line.split() for line in lines[header + 1 :]]
+    assert [r[1] for r in rows] == ["orb-nn", "sift-nn"] and all(r[2] == tiny_pairset.name for r in rows)
+    assert all(r[3:6] == ["64", "poselib", "2"] for r in rows) and all(
+        len(r) == len(SUMMARY_HEADER) for r in rows
+    )
+    single = ["-q", "run", "--pairset", str(tiny_pairset), "--baseline", "orb-nn", "--max-keypoints", "64"]
+    assert main([*single, "--out", str(tmp_path / "r")]) == 0  # the matrix's run, reused
+    out = capsys.readouterr().out.splitlines()
+    assert out[1] == lines[header] and out[2] == lines[header + 1], (out, lines)
+
+
+def test_minus_q_turns_the_progress_bars_off(tiny_pairset, tmp_path, capsys):
+    from forestbench.cli import main
+
+    argv = ["-q", "run", "--pairset", str(tiny_pairset), "--baseline", "orb-nn", "--max-keypoints", "32"]
+    assert main([*argv, "--out", str(tmp_path / "r")]) == 0
+    assert capsys.readouterr().err == ""
