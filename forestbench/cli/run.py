@@ -11,6 +11,7 @@ from forestbench.core.registry import parse_set_args
 
 from ..distributed.engine import EngineOptions, run_matrix_ray
 from ..run import run_benchmark_detailed, run_matrix, set_threads
+from ..run.results import read_results
 from .args import (
     MAX_THREADS,
     NON_NEGATIVE,
@@ -359,9 +360,6 @@ def _print_matrix_summary(out_dir, run_ids) -> None:
     """The summary table of a matrix's runs (read back from the tables it wrote), in run order."""
     if not run_ids:
         return
-    # deferred: the results tables load pandas, kept out of `forestbench --help`
-    from ..run.results import read_results
-
     tables = read_results(out_dir)
     runs = tables["runs"].drop_duplicates("run_id").set_index("run_id").loc[list(dict.fromkeys(run_ids))]
     for line in summary_lines(runs.reset_index(), tables["summary"]):
