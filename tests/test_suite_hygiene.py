@@ -58,13 +58,14 @@ def test_the_folder_names_are_not_importable_beside_the_package():
     assert not [m for m in sys.modules if m.split(".")[0] in INSTALLED_AS]
 
 
-def test_the_pairset_monkeypatches_patch_the_module_the_package_uses():
+def test_the_pairset_monkeypatches_patch_the_modules_the_package_uses():
     import test_data_pairset
 
-    from forestbench.loaders import tartanair
+    from forestbench.loaders import PairSet, tartanair
 
-    used = sys.modules[tartanair.build_pairset.__module__]  # the builder `data build tartanair` calls
-    assert test_data_pairset.pairset_mod is used
+    # the builder `data build tartanair` calls, and the module whose label_depth PairSet.label calls
+    assert test_data_pairset.pairset_build is sys.modules[tartanair.build_pairset.__module__]
+    assert test_data_pairset.pairset_mod is sys.modules[PairSet.__module__]
 
 
 def clock_calls(source: str) -> list[tuple[int, str]]:

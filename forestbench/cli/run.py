@@ -332,8 +332,8 @@ def summary_lines(runs, summary) -> list[str]:
     """The summary table of some runs: one row per run (runs.parquet's columns run_id, baseline,
     pairset, max_keypoints, estimator), its pair count and the "all" group's SUMMARY_METRICS in the
     leaderboard's formats."""
-    # deferred: leaderboard.tables loads pandas, kept out of `forestbench --help`
-    from ..leaderboard.tables import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
+    # deferred: leaderboard.cells loads pandas, kept out of `forestbench --help`
+    from ..leaderboard.cells import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
 
     alls = summary[summary["group"] == "all"]
     header = ("run", "baseline", "pair set", "budget", "estimator", "pairs", *SUMMARY_METRICS)
