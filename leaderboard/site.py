@@ -13,6 +13,8 @@ import os
 import shutil
 from pathlib import Path
 
+from tqdm import tqdm
+
 from forestbench.core.cache import atomic_path
 from forestbench.core.errors import CacheExistsError
 
@@ -129,22 +131,29 @@ def _take_away(tables, provenance, results, out_dir: Path) -> None:
         ]
 
 
-def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True) -> Path:
+def build_site(
+    results_dirs: list[Path], out_dir: Path, *, reported: bool = True, progress: bool = False
+) -> Path:
     """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG) and ``data/`` (each table as CSV,
     copies of the results' Parquet files) in ``out_dir``; return the index.html path.
 
     results_dirs: folders holding runs/summary/per_sequence Parquet tables (any may be absent) and
     trajectory PNGs under ``plots/``. reported: add the paper's published numbers as labelled rows.
+    progress: a bar over the build's four steps (read, tables, plots, pages).
     """
     results_dirs = [Path(d) for d in results_dirs]
     out_dir = Path(out_dir)
+    steps = tqdm(total=4, desc="leaderboard", unit="step", disable=not progress, leave=False)
     results = load_results(results_dirs)
     paper = load_reported() if reported else []
+    steps.update()
     _prepare_out(out_dir, results_dirs)
     tables = build_tables(results, paper)
     provenance = provenance_table(results)
     _take_away(tables, provenance, results, out_dir)
+    steps.update()
     plots = make_plots(results, paper, out_dir)
+    steps.update()
     stamp = _generated_at()
     sources = [str(d) for d in results_dirs]
     _write_text(
@@ -158,5 +167,7 @@ def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True
             tables, provenance, results, plots, sources=sources, reported=reported, generated_at=stamp
         ),
     )
+    steps.update()
+    steps.close()
     log.info("leaderboard: %d tables, %d plots -> %s", len(tables), len(plots), index)
     return index

@@ -413,8 +413,10 @@ def build_finnforest_pairset(
     max_gap: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    threads: int | None = None,
 ) -> Path:
-    """Build a FinnForest pair set (no depth, overlap NaN); returns ``out``."""
+    """Build a FinnForest pair set (no depth, overlap NaN); returns ``out``; threads as in
+    loaders.pairset_build.build_pairset."""
     if Path(out).exists() and not overwrite:
         raise CacheExistsError(f"{out} exists; pass --overwrite to replace it")
     root = Path(root)
@@ -436,4 +438,5 @@ def build_finnforest_pairset(
         max_gap=max_gap,
         overwrite=overwrite,
         progress=progress,
+        threads=threads,
     )

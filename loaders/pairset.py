@@ -152,6 +152,9 @@ class PairSet:
             raise InputError(f"not a readable HDF5 file ({exc})", self.path) from None
         try:
             self._load(source_root)
+        except OSError as exc:  # HDF5 could not read a dataset (a damaged chunk, a truncated file)
+            self._h5.close()
+            raise InputError(f"unreadable ({exc}); {self._rebuild_hint()}", self.path) from None
         except BaseException:
             self._h5.close()
             raise
@@ -301,7 +304,7 @@ class PairSet:
         """(H, W) float32 metres with NaN invalid, or None when the pair set has no depth."""
         if self._depth_info is None:
             return None
-        return self._file()["frames/depth"][int(frame_idx)].astype(DEPTH_DTYPE)
+        return self.depth_stored(frame_idx).astype(DEPTH_DTYPE)
 
     def depth_stored(self, frame_idx: int) -> np.ndarray | None:
         """A frame's depth in its stored dtype (float16 or float32): :meth:`depth` before the cast.
@@ -311,7 +314,29 @@ class PairSet:
         """
         if self._depth_info is None:
             return None
-        return self._file()["frames/depth"][int(frame_idx)]
+        return self._read("frames/depth", int(frame_idx))
+
+    def _read(self, key: str, frame_idx: int):
+        """Frame ``frame_idx`` of dataset ``key``; a read HDF5 fails on (a damaged chunk: flipped
+        bytes that the gzip filter refuses) is an InputError naming the file, dataset and frame."""
+        try:
+            return self._file()[key][frame_idx]
+        except OSError as exc:
+            raise InputError(
+                f"dataset /{key}, frame {frame_idx} ({self.frame_names[frame_idx]!r}) unreadable ({exc}); "
+                f"{self._rebuild_hint()}",
+                self.path,
+            ) from None
+
+    def _rebuild_hint(self, verifying: bool = False) -> str:
+        """What to do with a damaged pair set: the command that builds it again, where it can be told."""
+        try:
+            command = rebuild_command(self._file(), self.path)
+        except OSError:
+            command = None
+        how = f"rebuild it with: {command}" if command else "rebuild it with `forestbench data build`"
+        check = "" if verifying else " (`forestbench data info --verify` reads every dataset)"
+        return f"the file is damaged{check}; {how}"
 
     def view(self, frame_idx: int, *, with_right: bool = True) -> View:
         """What a baseline consumes for one frame (image, K, depth, image_right, name)."""
@@ -324,11 +349,14 @@ class PairSet:
             name=self.frame_names[frame_idx],
         )
 
-    def verify(self, progress: bool = False) -> None:
-        """Check every image's sha1 against the stored one; InputError on the first mismatch."""
+    def verify(self, progress: bool = False) -> int:
+        """Read every dataset of the file in full (each chunk decompressed) and check every image's
+        sha1 against the stored one; InputError naming the file and the dataset (or image) on the
+        first failure. Returns the number of datasets read."""
         from tqdm import tqdm
 
-        for k in tqdm(range(self.num_frames), desc="verify", disable=not progress):
+        n_datasets = self._read_every_dataset(progress)
+        for k in tqdm(range(self.num_frames), desc="verify images", disable=not progress):
             p = self.image_path(k)
             try:
                 digest = hashlib.sha1(p.read_bytes()).hexdigest()
@@ -340,6 +368,30 @@ class PairSet:
                     f"(the file changed since the build)",
                     p,
                 )
+        return n_datasets
+
+    def _read_every_dataset(self, progress: bool) -> int:
+        """Read each dataset chunk by chunk (a frame of depth at a time), so that every stored byte
+        passes HDF5's filters once; returns how many datasets were read."""
+        import h5py
+        from tqdm import tqdm
+
+        h5 = self._file()
+        names: list[str] = []
+        h5.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+        for name in tqdm(names, desc="verify datasets", disable=not progress):
+            ds = h5[name]
+            blocks = ds.iter_chunks() if ds.chunks is not None and ds.size else [()]
+            for block in blocks:
+                try:
+                    ds[block]
+                except OSError as exc:
+                    where = f", frame {block[0].start}" if name == "frames/depth" else f" at {block}"
+                    raise InputError(
+                        f"dataset /{name}{where} unreadable ({exc}); {self._rebuild_hint(verifying=True)}",
+                        self.path,
+                    ) from None
+        return len(names)
 
     def info(self) -> dict[str, Any]:
         """Summary for `forestbench data info`."""

@@ -172,6 +172,7 @@ def build_pairset(
     depth_dtype: str = "float16",
     overwrite: bool = False,
     progress: bool = True,
+    threads: int | None = None,
 ) -> Path:
     """Write a pair set from trajectories (all frames of each; pairs within a trajectory only).
 
@@ -180,6 +181,8 @@ def build_pairset(
     build arguments) is stored with the file and hashed. The file appears only when
     complete; an existing ``out`` is refused unless ``overwrite``. Frame paths are stored
     relative to ``source_root`` as given (symlinks inside it are kept, see :func:`_rel`).
+    threads: the threads reading, hashing and compressing frames (None: BUILD_THREADS, at most the
+    cores); they change no byte of the file.
     """
     import h5py
 
@@ -201,7 +204,14 @@ def build_pairset(
         fr = h5.create_group("frames")
         depth_ds = _create_depth_dataset(fr, n_frames, size_wh, depth_dtype) if has_depth else None
         frames, pairs = _read_frames_and_pairs(
-            trajectories, gaps, source_root, depth_ds, min_overlap, f"pair set {Path(out).name}", progress
+            trajectories,
+            gaps,
+            source_root,
+            depth_ds,
+            min_overlap,
+            f"pair set {Path(out).name}",
+            progress,
+            threads,
         )
         _write_frames(fr, frames)
         if not pairs["idx"]:
@@ -256,7 +266,7 @@ _PAIR_COLUMNS = ("idx", "T_0to1", "overlap", "gap", "group")
 
 
 def _read_frames_and_pairs(
-    trajectories, gaps, source_root: Path, depth_ds, min_overlap, desc: str, progress: bool
+    trajectories, gaps, source_root: Path, depth_ds, min_overlap, desc: str, progress: bool, threads=None
 ) -> tuple[dict, dict]:
     """Every frame's row (and depth chunk into ``depth_ds``, None without depth) and every pair's row,
     as column lists."""
@@ -268,7 +278,7 @@ def _read_frames_and_pairs(
     offset = 0
     with tqdm(total=len(jobs), desc=desc, unit="frame", disable=not progress) as bar:
         for frame_k, (traj, i, data_sha1, size, d, chunk) in enumerate(
-            _prefetch(jobs, str(depth_ds.dtype) if depth_ds is not None else None)
+            _prefetch(jobs, str(depth_ds.dtype) if depth_ds is not None else None, workers=threads)
         ):
             if i == 0:
                 recent: dict[int, np.ndarray] = {}  # local frame index -> depth, for the next pairs' overlap

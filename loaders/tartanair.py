@@ -216,11 +216,12 @@ def build_tartanair_pairset(
     depth_dtype: str = "float16",
     overwrite: bool = False,
     progress: bool = True,
+    threads: int | None = None,
 ) -> Path:
     """Build a TartanAir pair set (``forestbench data build tartanair``); returns ``out``.
 
     Reads every trajectory under ``root`` (filtered by ``scenes``), then writes frames,
-    depth and pairs (i, i+g) with overlap; see loaders.pairset_build.build_pairset.
+    depth and pairs (i, i+g) with overlap; see loaders.pairset_build.build_pairset (threads too).
     """
     root = Path(root)
     # Refuse an existing output before reading a whole dataset.
@@ -248,4 +249,5 @@ def build_tartanair_pairset(
         depth_dtype=depth_dtype,
         overwrite=overwrite,
         progress=progress,
+        threads=threads,
     )

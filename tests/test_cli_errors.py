@@ -229,3 +229,67 @@ def test_vo_eval_says_why_there_is_no_kitti_score(tiny, capsys, restore_process)
     assert main(["vo", "eval", gt, gt]) == 0
     out = capsys.readouterr().out
     assert "kitti_score   n/a (GT path shorter than the shortest segment, 5 m)" in out and "nan" not in out
+
+
+# -- a pair set damaged inside a chunk -----------------------------------------------------------------------
+def _flip_bytes_in_depth_chunk(src, dst, frame: int = 1) -> None:
+    """Copy ``src`` to ``dst`` with 64 bytes inverted in the middle of frame ``frame``'s compressed
+    depth chunk: the same size, a valid HDF5 file, a chunk the gzip filter refuses."""
+    import shutil
+
+    import h5py
+
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r") as h5:
+        info = h5["frames/depth"].id.get_chunk_info(frame)
+    with open(dst, "r+b") as f:
+        f.seek(info.byte_offset + info.size // 2)
+        data = f.read(64)
+        f.seek(info.byte_offset + info.size // 2)
+        f.write(bytes(b ^ 0xFF for b in data))
+
+
+def test_verify_reads_every_dataset_and_run_names_the_file(tiny, tmp_path, capsys, restore_process):
+    """Was "sha1 all images verified", then a 46-line OSError naming no file after stage 1."""
+    bad = tmp_path / "bad.h5"
+    _flip_bytes_in_depth_chunk(tiny["ps"], bad)
+    assert main(["data", "info", str(bad)]) == 0  # the summary reads no depth
+    capsys.readouterr()
+    assert main(["data", "info", str(bad), "--verify", "--no-progress"]) == 1
+    line = _one_error_line(capsys)
+    assert f"{bad}: dataset /frames/depth, frame 1 unreadable" in line and "rebuild it with: " in line
+    argv = ["run", "--pairset", str(bad), "--baseline", "orb-nn", "--max-keypoints", "64", "--no-progress"]
+    assert main([*argv, "--out", str(tmp_path / "r")]) == 1
+    line = _one_error_line(capsys)
+    assert f"{bad}: dataset /frames/depth, frame 1 ('synthforest/Easy/P000/000001') unreadable" in line
+    assert main(["data", "info", str(tiny["ps"]), "--verify", "--no-progress"]) == 0
+    assert "datasets        all 14 read in full" in capsys.readouterr().out
+
+
+def test_data_build_threads_change_nothing_in_the_pair_set(tiny, tmp_path):
+    import numpy as np
+
+    from forestbench.loaders import PairSet
+
+    seq = str(tiny["seq"])
+    for n in (1, 3):
+        assert (
+            main(
+                [
+                    "-q",
+                    "data",
+                    "build",
+                    "tartanair",
+                    seq,
+                    "--out",
+                    str(tmp_path / f"{n}.h5"),
+                    "--threads",
+                    str(n),
+                ]
+            )
+            == 0
+        )
+    with PairSet.open(tmp_path / "1.h5") as a, PairSet.open(tmp_path / "3.h5") as b:
+        assert a.config_hash == b.config_hash and a.config == b.config
+        for k in range(a.num_frames):
+            np.testing.assert_array_equal(a.depth_stored(k), b.depth_stored(k))  # NaN where NaN

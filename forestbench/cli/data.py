@@ -175,7 +175,9 @@ def register(sub) -> None:
     s.set_defaults(func=_synth)
 
 
-BUILD_THREADS_HELP = "CPU threads for OpenCV while reading images and depth (default: OpenCV's, every core)"
+BUILD_THREADS_HELP = (
+    "threads reading, hashing and compressing frames (default 2, at most the cores; the file is the same)"
+)
 OPENCV_THREADS_HELP = "CPU threads for OpenCV (default: OpenCV's, every core)"
 
 
@@ -204,7 +206,6 @@ def _pair_args(p) -> None:
 
 
 def _build_tartanair(args) -> int:
-    _opencv_threads(args)
     out = build_tartanair_pairset(
         args.root,
         args.out,
@@ -216,12 +217,12 @@ def _build_tartanair(args) -> int:
         depth_dtype=args.depth_dtype,
         overwrite=args.overwrite,
         progress=_progress(args),
+        threads=args.threads,
     )
     return _print_summary(out)
 
 
 def _build_finnforest(args) -> int:
-    _opencv_threads(args)
     out = build_finnforest_pairset(
         args.root,
         args.out,
@@ -231,6 +232,7 @@ def _build_finnforest(args) -> int:
         max_gap=args.max_gap,
         overwrite=args.overwrite,
         progress=_progress(args),
+        threads=args.threads,
     )
     return _print_summary(out)
 
@@ -245,7 +247,7 @@ def _print_summary(
 ) -> int:
     with PairSet.open(path) as ps:
         if verify:
-            ps.verify(progress=progress)
+            n_datasets = ps.verify(progress=progress)
         info = ps.info()
         if colour_cost and ps.has_depth:
             info["colour_filter_cost"] = colour_filter_cost(ps, colour_th=colour_th, max_pairs=colour_cost)
@@ -266,6 +268,7 @@ def _print_summary(
     print(f"config_hash     {info['config_hash']}")
     print(f"source_root     {info['source_root']}")
     if verify:
+        print(f"datasets        all {n_datasets} read in full")
         print("sha1            all images verified")
     cc = info.get("colour_filter_cost")
     if cc:

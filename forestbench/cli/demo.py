@@ -293,19 +293,13 @@ class _WeightSkipWarnings(logging.Filter):
 def _build_leaderboard(
     results_dirs: list[Path], site: Path, missing: list[str], progress: bool
 ) -> Path | None:
-    from tqdm import tqdm
-
     try:
         # deferred: the leaderboard loads pandas and pyarrow, kept out of `forestbench --help`
         from forestbench.leaderboard import build_site
     except ImportError as exc:
         missing.append(f"leaderboard (forestbench.leaderboard.build_site does not import: {exc})")
         return None
-    # One step (build_site reports no progress of its own), so this stage has a bar like the others.
-    with tqdm(total=1, desc="leaderboard", unit="site", disable=not progress) as bar:
-        index = Path(build_site(results_dirs, site))
-        bar.update(1)
-    return index
+    return Path(build_site(results_dirs, site, progress=progress))  # a bar over its steps
 
 
 def _print_table(results: Path) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .args import output_dir
+from .args import add_long_command_flags, output_dir
 
 DESCRIPTION = """\
 Build a leaderboard site from one or more results folders (written by `forestbench run` and
@@ -60,6 +60,9 @@ def register(sub) -> None:
         action="store_false",
         help="leave out the rows reported in the paper",
     )
+    add_long_command_flags(
+        b, "threads pyarrow reads the Parquet tables with (default: pyarrow's, every core)"
+    )
     b.set_defaults(func=_build)
 
 
@@ -69,6 +72,11 @@ def _build(args) -> int:
     # deferred: the leaderboard loads pandas and pyarrow, kept out of `forestbench --help`
     from ..leaderboard import build_site
 
-    index = build_site([Path(d) for d in args.results_dirs], Path(args.out), reported=args.reported)
+    if args.threads is not None:
+        import pyarrow  # deferred: pyarrow loads only when a leaderboard is built
+
+        pyarrow.set_cpu_count(args.threads)
+    dirs = [Path(d) for d in args.results_dirs]
+    index = build_site(dirs, Path(args.out), reported=args.reported, progress=not args.no_progress)
     print(f"leaderboard: {index}  (and {index.parent / 'leaderboard.md'})")
     return 0
