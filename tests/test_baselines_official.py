@@ -117,7 +117,7 @@ RUNS = {
 }
 #: Measured on this project's x86-64 machine (threads 2): reproj_prec@3px 0.523 / 0.705 (ALIKED NN /
 #: LightGlue, LightGlue above NN on each of the 10 pairs, by 0.18 on average, per-pair standard deviation
-#: 0.09, so a standard error of 0.03), 0.74 / 0.76 (DISK); pose_auc@10deg 0.550 / 0.835 (ALIKED). A match
+#: 0.09, so a standard error of 0.03), 0.769 / 0.828 (DISK); pose_auc@10deg 0.550 / 0.835 (ALIKED). A match
 #: precision does not depend on RANSAC, and a change of features that moves it by 0.1 is a real change.
 #: Random weights match at a precision near 0.
 MIN_PRECISION = 0.5
