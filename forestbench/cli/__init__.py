@@ -52,9 +52,9 @@ class Parser(argparse.ArgumentParser):
         delattr(namespace, _PARSER_ATTR)
         if extras:
             innermost.error(f"unrecognized arguments: {' '.join(extras)}")
-        for action in innermost._actions:  # no value on the command line is an empty string
+        for action in innermost._actions:  # no value given on the command line is an empty string
             value = getattr(namespace, action.dest, None)
-            if value == "" or (isinstance(value, list) and "" in value):
+            if value != action.default and (value == "" or (isinstance(value, list) and "" in value)):
                 name = action.option_strings[0] if action.option_strings else action.metavar or action.dest
                 innermost.error(f"argument {name}: expected a value, got an empty string")
         return namespace

@@ -10,8 +10,12 @@ fallback to another entry).
 from __future__ import annotations
 
 import importlib
+import numbers
+import os
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from forestbench.core.errors import ConfigError, did_you_mean
 
@@ -94,12 +98,9 @@ def merge_config(default_conf: dict, overrides: dict | None, what: str) -> dict:
 def _type_name(value) -> str | None:
     """The kind of a config value ("boolean", "integer", "number", "string", "list", "table"), None for
     None (a key whose default is None takes any value)."""
-    import numbers
-    import os
-
     if value is None:
         return None
-    if isinstance(value, bool) or type(value).__name__ == "bool_":  # numpy's bool is no Python bool
+    if isinstance(value, (bool, np.bool_)):  # numpy's bool is no Python bool
         return "boolean"
     if isinstance(value, numbers.Integral):
         return "integer"
