@@ -173,6 +173,7 @@ def build_pairset(
     overwrite: bool = False,
     progress: bool = True,
     threads: int | None = None,
+    attrs: dict | None = None,
 ) -> Path:
     """Write a pair set from trajectories (all frames of each; pairs within a trajectory only).
 
@@ -182,7 +183,8 @@ def build_pairset(
     complete; an existing ``out`` is refused unless ``overwrite``. Frame paths are stored
     relative to ``source_root`` as given (symlinks inside it are kept, see :func:`_rel`).
     threads: the threads reading, hashing and compressing frames (None: BUILD_THREADS, at most the
-    cores); they change no byte of the file.
+    cores); they change no byte of the file. ``attrs``: more root attrs (a protocol's,
+    forestbench.protocols.PAIRSET_ATTRS).
     """
     import h5py
 
@@ -221,6 +223,8 @@ def build_pairset(
         write_header(h5, KIND, SCHEMA_VERSION, full_config, dataset=dataset, source_root=str(source_root))
         h5.attrs["num_frames"] = len(frames["name"])
         h5.attrs["num_pairs"] = len(pairs["idx"])
+        for key, value in (attrs or {}).items():
+            h5.attrs[key] = value
         h5.attrs["complete"] = True
     logger.info("wrote %s: %d frames, %d pairs", out, len(frames["name"]), len(pairs["idx"]))
     return Path(out)
