@@ -85,8 +85,8 @@ def register(sub) -> None:
             )
         tp.set_defaults(
             func=_run,
-            stop_note="the checkpoints of finished epochs are kept; add --resume to the same command to "
-            "continue from the last one",
+            stop_note="the run up to its last validation is kept (last.pt, resume.pt); add --resume to the "
+            "same command to continue from there",
         )
 
 
