@@ -93,3 +93,19 @@ def training_clock(monkeypatch) -> TrainingClock:
     clock = TrainingClock()
     monkeypatch.setattr(loop, "time", types.SimpleNamespace(time=clock.time))
     return clock
+
+
+@pytest.fixture
+def restore_process():
+    """Thread counts and signal handlers as they were (``forestbench.cli.main`` sets both)."""
+    import signal
+
+    import cv2
+    import torch
+
+    before = cv2.getNumThreads(), torch.get_num_threads(), {s: signal.getsignal(s) for s in (2, 15)}
+    yield
+    cv2.setNumThreads(before[0])
+    torch.set_num_threads(before[1])
+    for s, h in before[2].items():
+        signal.signal(s, h)

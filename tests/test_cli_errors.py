@@ -7,8 +7,6 @@ a matrix whose relative paths meant another folder, `kitti nan %` on a short pat
 
 from __future__ import annotations
 
-import signal
-
 import pytest
 
 from forestbench.cli import main
@@ -28,20 +26,6 @@ def tiny(tmp_path_factory):
         "ps": build_synth_pairset(root / "ps", frames=3, dynamic=False),
         "seq": generate(root / "seq", sequences=1, frames=3, width=96, height=72, progress=False)[0],
     }
-
-
-@pytest.fixture
-def restore_process():
-    """Thread counts and signal handlers as they were (main() sets both)."""
-    import cv2
-    import torch
-
-    before = cv2.getNumThreads(), torch.get_num_threads(), {s: signal.getsignal(s) for s in (2, 15)}
-    yield
-    cv2.setNumThreads(before[0])
-    torch.set_num_threads(before[1])
-    for s, h in before[2].items():
-        signal.signal(s, h)
 
 
 def _one_error_line(capsys) -> str:

@@ -13,7 +13,6 @@ fuzzed too. Two levels:
 from __future__ import annotations
 
 import argparse
-import signal
 
 import numpy as np
 import pytest
@@ -174,7 +173,8 @@ def inputs(tmp_path_factory):
     seq = generate(root / "seq", sequences=1, frames=3, width=96, height=72, progress=False)[0]
     gt = seq / "pose_left.txt"
     (root / "matrix.toml").write_text(
-        f'[matrix]\npairsets = ["{ps}"]\nbaselines = ["orb-nn"]\nmax_keypoints = [64]\nestimators = ["poselib"]\n'
+        f'[matrix]\npairsets = ["{ps}"]\nbaselines = ["orb-nn"]\n'
+        'max_keypoints = [64]\nestimators = ["poselib"]\n'
     )
     (root / "vo.toml").write_text(
         '[bench]\nmax_frames = 3\n[[method]]\nname = "orb"\nmethod = "geometric"\nbaseline = "orb-nn"\n'
@@ -221,20 +221,6 @@ NOT_RUN = {
     "--height": "as --width",
     "--colour-cost": "its top reads every pair of the set (the set has 2)",
 }
-
-
-@pytest.fixture
-def restore_process():
-    """Thread counts and signal handlers as they were (main() changes both)."""
-    import cv2
-    import torch
-
-    before = cv2.getNumThreads(), torch.get_num_threads(), {s: signal.getsignal(s) for s in (2, 15)}
-    yield
-    cv2.setNumThreads(before[0])
-    torch.set_num_threads(before[1])
-    for s, h in before[2].items():
-        signal.signal(s, h)
 
 
 RUN_COMMANDS = [

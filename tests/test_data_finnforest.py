@@ -73,7 +73,8 @@ def test_yaml_variants(tmp_path):
     proj = (
         "%YAML:1.0\nP1: !!opencv-matrix\n  rows: 3\n  cols: 4\n  dt: d\n"
         "  data: [50, 0, 31.5, 0, 0, 51, 23.5, 0, 0, 0, 1, 0]\n"
-        "P2: !!opencv-matrix\n  rows: 3\n  cols: 4\n  dt: d\n  data: [50, 0, 31.5, -10, 0, 51, 23.5, 0, 0, 0, 1, 0]\n"
+        "P2: !!opencv-matrix\n  rows: 3\n  cols: 4\n  dt: d\n"
+        "  data: [50, 0, 31.5, -10, 0, 51, 23.5, 0, 0, 0, 1, 0]\n"
     )
     (tmp_path / "c.yaml").write_text(proj)
     c = read_stereo_yaml(tmp_path / "c.yaml")

@@ -80,7 +80,7 @@ def test_build_trainset_targets_resume_and_refusal(synth_root, tmp_path):
         trainer.build_trainset(dirs[:1], path, matcher="sift-nn", progress=False)
 
 
-def test_train_cli_from_trajectories(synth_root, tmp_path, capsys):
+def test_train_cli_from_trajectories(synth_root, tmp_path, capsys, restore_process):
     pytest.importorskip("forestbench.baselines.sift", reason="sift-nn baseline missing")
     import torch
 
@@ -109,9 +109,17 @@ batch_size = 4
 eval_every = 3
 progress = false
 """)
-    rc = main(
-        ["train", "forestvo", "--config", str(cfg), "--out", str(tmp_path / "run"), "--set", "train.seed=2"]
-    )
+    argv = [
+        "train",
+        "forestvo",
+        "--config",
+        str(cfg),
+        "--out",
+        str(tmp_path / "run"),
+        "--set",
+        "train.seed=2",
+    ]
+    rc = main([*argv, "--threads", "1", "--no-progress"])  # a long command's flags
     assert rc == 0
     out = capsys.readouterr().out
     assert "constant_motion_t_err_m=" in out and "val_t_err_m=" in out

@@ -107,7 +107,8 @@ class OwnInfoOnly(logging.Filter):
 
 
 def configure_logging(verbose: bool = False, quiet: bool = False) -> None:
-    """The CLI's logging: one letter, the logger, the message, on stderr (a no-op when logging is set up already)."""
+    """The CLI's logging: one letter, the logger, the message, on stderr (a no-op when logging is set up
+    already)."""
     level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
     handler = logging.StreamHandler(sys.stderr)
     if not verbose:

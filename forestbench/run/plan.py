@@ -1,4 +1,5 @@
-"""Planning a run: everything that names it (config, weights, cache path, run id), before any model is built."""
+"""Planning a run: everything that names it (config, weights, cache path, run id), before any model is
+built."""
 
 from __future__ import annotations
 

@@ -31,8 +31,8 @@ from .sequences import LazyViews, read_sequence, views_and_start
 from .tracking import (
     DEFAULT_MATCHER,
     Estimator,
-    check_matcher_weights,
     VOTimings,
+    check_matcher_weights,
     forestvo_estimator,
     geometric_estimator,
     run_sequence,
@@ -51,6 +51,8 @@ __all__ = [
     "forestvo_estimator",
     "track_forestvo",
     "run_sequence",
+    "DEFAULT_MATCHER",
+    "check_matcher_weights",
     "DEFAULT_RATE_HZ",
     "write_tartanair",
     "write_tum",
@@ -68,4 +70,5 @@ __all__ = [
     "SEQUENCE_KEYS",
     "load_matrix",
     "run_bench",
+    "kitti_text",
 ]
