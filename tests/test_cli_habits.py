@@ -149,6 +149,7 @@ LONG_COMMANDS = (
     "train forestglue-refine",
     "leaderboard build",
     "demo",
+    "reproduce paper",
 )
 
 
