@@ -281,10 +281,12 @@ def test_cli_bundle_then_leaderboard_build(folder, tmp_path, capsys):
     out = tmp_path / "cli.zip"
     assert main(["bundle", str(folder), "--run", "r2", "--out", str(out)]) == 0
     assert "1 runs" in capsys.readouterr().out
-    assert main(["leaderboard", "build", str(out), "--out", str(tmp_path / "site")]) == 0
+    # --no-progress: the error alone on stderr, no bar before it
+    assert main(["leaderboard", "build", str(out), "--out", str(tmp_path / "site"), "--no-progress"]) == 0
     md = (tmp_path / "site" / "leaderboard.md").read_text()
     assert "aliked-nn" in md and "sift-nn" not in md
     bad = _rewrite(out, tmp_path / "cli-bad.zip", _other_summary)
-    assert main(["leaderboard", "build", str(bad), "--out", str(tmp_path / "site2")]) == 1
+    argv = ["leaderboard", "build", str(bad), "--out", str(tmp_path / "site2")]
+    assert main([*argv, "--no-progress"]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"forestbench: error: {bad}: ") and "\n" not in err
