@@ -207,10 +207,13 @@ def _details_html(t: Table, r: Row, anchors: dict[str, str]) -> str:
     return f"<dl>{''.join(items)}</dl>" if items else ""
 
 
-def render_table(t: Table, anchors: dict[str, str] | None = None) -> str:
+def render_table(
+    t: Table, anchors: dict[str, str] | None = None, pair_pages: dict[str, str] | None = None
+) -> str:
     """One sortable table of the main columns; each row's details (the detail columns, the pairs,
-    the command that reproduces it) sit in a hidden row under it, opened by its "details" button."""
-    anchors = anchors or {}
+    the command that reproduces it) sit in a hidden row under it, opened by its "details" button.
+    pair_pages: run_id -> its gallery page (forestbench.show.site), linked from the method cell."""
+    anchors, pair_pages = anchors or {}, pair_pages or {}
     main = [c for c in t.columns if not c.detail]
     has_details = any(c.detail for c in t.columns) or any(r.extra or r.command for r in t.rows)
     num_attr, text_attr = ' class="num" data-type="num"', ' data-type="text"'
@@ -243,6 +246,10 @@ def render_table(t: Table, anchors: dict[str, str] | None = None) -> str:
             content = _cell_html(cell)
             if c.key == "run" and r.run_id in anchors:
                 content = f'<a href="#{anchors[r.run_id]}">{content}</a>'
+            if c.key == "method" and r.run_id in pair_pages:
+                content += (
+                    f' <a class="pairs-link" href="{esc(pair_pages[r.run_id])}" title="drawn pairs">pairs</a>'
+                )
             tds.append(f'<td{cls_attr} data-sort="{sort_attr}">{content}</td>')
         detail = ""
         if has_details:
@@ -308,11 +315,11 @@ def _provenance_details(results: Results, anchors: dict[str, str]) -> str:
     return "".join(out)
 
 
-def _table_block(t: Table, plots: list, anchors: dict[str, str]) -> list[str]:
+def _table_block(t: Table, plots: list, anchors: dict[str, str], pair_pages: dict[str, str]) -> list[str]:
     parts = [f'<h3 id="h-{esc(t.id)}">{esc(t.title)}</h3>']
     parts += [f'<p class="pairs"><strong>Pairs:</strong> {esc(line)}</p>' for line in t.pairsets]
     parts.append(f'<p class="caption">{esc(t.caption)}</p>')
-    parts.append(render_table(t, anchors))
+    parts.append(render_table(t, anchors, pair_pages))
     if t.note:
         parts.append(f'<p class="note">{esc(t.note)}</p>')
     parts.append(_links(t))
@@ -329,8 +336,10 @@ def render_html(
     sources: list[str],
     reported: bool,
     generated_at: str,
+    pair_pages: dict[str, str] | None = None,
 ) -> str:
-    """plots: (anchor, title, PNG path, SVG path or "") relative to the site."""
+    """plots: (anchor, title, PNG path, SVG path or "") relative to the site; pair_pages: run_id ->
+    its gallery page, linked from its rows."""
     sections: list[tuple[str, list[Table]]] = []
     for t in tables:
         if not sections or sections[-1][0] != t.section:
@@ -374,7 +383,7 @@ def render_html(
     for i, (name, ts) in enumerate(sections):
         parts.append(f'<section id="sec-{i}"><h2>{esc(name)}</h2>')
         for t in ts:
-            parts += _table_block(t, plots, anchors)
+            parts += _table_block(t, plots, anchors, pair_pages or {})
         parts.append("</section>")
     keys = {t.plot_key for t in tables if t.plot_key}
     orphans = [p for p in plots if p[0] not in keys and p[0] != "trajectories"]

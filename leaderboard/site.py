@@ -129,12 +129,20 @@ def _take_away(tables, provenance, results, out_dir: Path) -> None:
         ]
 
 
-def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True) -> Path:
+def build_site(
+    results_dirs: list[Path],
+    out_dir: Path,
+    *,
+    reported: bool = True,
+    pair_pages: dict[str, str] | None = None,
+) -> Path:
     """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG) and ``data/`` (each table as CSV,
     copies of the results' Parquet files) in ``out_dir``; return the index.html path.
 
     results_dirs: folders holding runs/summary/per_sequence Parquet tables (any may be absent) and
     trajectory PNGs under ``plots/``. reported: add the paper's published numbers as labelled rows.
+    pair_pages: run_id -> its gallery page relative to ``out_dir`` (``forestbench.show.site``, which
+    writes them after this build), linked from the run's table rows.
     """
     results_dirs = [Path(d) for d in results_dirs]
     out_dir = Path(out_dir)
@@ -155,7 +163,14 @@ def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True
     _write_text(
         index,
         render_html(
-            tables, provenance, results, plots, sources=sources, reported=reported, generated_at=stamp
+            tables,
+            provenance,
+            results,
+            plots,
+            sources=sources,
+            reported=reported,
+            generated_at=stamp,
+            pair_pages=pair_pages,
         ),
     )
     log.info("leaderboard: %d tables, %d plots -> %s", len(tables), len(plots), index)

@@ -25,7 +25,7 @@ from ..baselines.weights import resolve_weights_dir
 from ..core import stopping
 
 # Command groups in the order --help lists them.
-GROUPS = ("data", "protocols", "baselines", "weights", "run", "leaderboard", "vo", "train", "demo")
+GROUPS = ("data", "protocols", "baselines", "weights", "run", "show", "leaderboard", "vo", "train", "demo")
 
 
 class Parser(argparse.ArgumentParser):

@@ -292,10 +292,14 @@ def _build_leaderboard(
     except ImportError as exc:
         missing.append(f"leaderboard (forestbench.leaderboard.build_site does not import: {exc})")
         return None
+    # deferred: the pair pages load matplotlib and h5py
+    from forestbench.show.site import build_pair_pages, gallery_links
+
     # One step (build_site reports no progress of its own), so this stage has a bar like the others.
     with tqdm(total=1, desc="leaderboard", unit="site", disable=not progress) as bar:
-        index = Path(build_site(results_dirs, site))
+        index = Path(build_site(results_dirs, site, pair_pages=gallery_links(results_dirs)))
         bar.update(1)
+    build_pair_pages(results_dirs, site, progress=progress)
     return index
 
 

@@ -17,6 +17,11 @@ under RESULTS_DIR/plots/. Writes into SITE_DIR:
   plots/           PNG + SVG: precision vs threshold, AUC vs keypoint budget, AUC vs threshold,
                    accuracy vs runtime (log time), VO ATE, and the copied trajectory plots
   data/            every table as CSV and copies of the Parquet files
+  pairs/           per run a gallery of its worst, median and best pairs (matches drawn from
+                   the run's caches, linked as "pairs" from its table rows) and per pair set a
+                   comparison of the best run with each other run on the pairs where their pose
+                   errors differ most; drawings are reused while a run is unchanged (--no-pairs
+                   skips them; runs whose cache or pair set is not on disk get none)
 
 The paper's published numbers appear as rows labelled "reported in the paper" (their hardware
 is the paper's), beside measured rows only when those are on the paper's scenes, else in one
@@ -57,6 +62,12 @@ def register(sub) -> None:
         action="store_false",
         help="leave out the rows reported in the paper",
     )
+    b.add_argument(
+        "--no-pairs",
+        dest="pairs",
+        action="store_false",
+        help="skip the pair galleries and comparison pages (pairs/)",
+    )
     b.set_defaults(func=_build)
 
 
@@ -65,7 +76,13 @@ def _build(args) -> int:
 
     # deferred: the leaderboard loads pandas and pyarrow, kept out of `forestbench --help`
     from ..leaderboard import build_site
+    from ..show.site import build_pair_pages, gallery_links
 
-    index = build_site([Path(d) for d in args.results_dirs], Path(args.out), reported=args.reported)
+    dirs = [Path(d) for d in args.results_dirs]
+    links = gallery_links(dirs) if args.pairs else None
+    index = build_site(dirs, Path(args.out), reported=args.reported, pair_pages=links)
+    if args.pairs:
+        stats = build_pair_pages(dirs, Path(args.out), progress=not args.quiet)
+        print(f"pairs: {stats['pages']} pages, {stats['drawn']} drawn, {stats['reused']} reused")
     print(f"leaderboard: {index}  (and {index.parent / 'leaderboard.md'})")
     return 0

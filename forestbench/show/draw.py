@@ -1,0 +1,173 @@
+"""Draw one or more runs' matches on a pair with matplotlib: a Figure, no file, no cache.
+
+Each run is one panel: the two images side by side (stacked when they are wide), matches as lines
+coloured by their label, RANSAC inliers marked with a dot at both ends, a frame and title in the
+method's colour (``leaderboard.palette``, the plots' colours). Runs on one pair sit side by side,
+one row per pair, so two runs on a pair read as one comparison.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from forestbench.core.cache import atomic_path
+from forestbench.core.errors import ConfigError
+from forestbench.leaderboard.palette import method_colour
+
+from .matches import CORRECT, UNLABELLED, WRONG, PairDrawing, format_pose_err
+
+#: Line colours of the match labels (chosen apart from every method colour of the palette).
+LABEL_COLOURS = {CORRECT: "#00e000", WRONG: "#ff0000", UNLABELLED: "#ffd000"}
+LABEL_NAMES = {CORRECT: "correct", WRONG: "wrong", UNLABELLED: "unlabelled"}
+#: Images wider than this (width / height) are stacked instead of placed side by side.
+STACK_ASPECT = 1.6
+#: Pixels between the two images of a panel.
+GAP_PX = 8
+#: Title height of a panel, in pixels of the drawing.
+TITLE_PX = 44
+
+
+def stacked(image0: np.ndarray, image1: np.ndarray) -> bool:
+    """Whether a pair's images are drawn one above the other (wide images) rather than side by side."""
+    (h0, w0), (h1, w1) = image0.shape[:2], image1.shape[:2]
+    return max(w0, w1) / max(h0, h1) > STACK_ASPECT
+
+
+def canvas(image0: np.ndarray, image1: np.ndarray, stack: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) uint8 with both images on white, and the (2,) pixel offset of image 1 in it."""
+    (h0, w0), (h1, w1) = image0.shape[:2], image1.shape[:2]
+    if stack:
+        out = np.full((h0 + GAP_PX + h1, max(w0, w1), 3), 255, np.uint8)
+        offset = np.array([0.0, h0 + GAP_PX])
+    else:
+        out = np.full((max(h0, h1), w0 + GAP_PX + w1, 3), 255, np.uint8)
+        offset = np.array([w0 + GAP_PX, 0.0])
+    out[:h0, :w0] = image0[..., :3]
+    ox, oy = int(offset[0]), int(offset[1])
+    out[oy : oy + h1, ox : ox + w1] = image1[..., :3]
+    return out, offset
+
+
+def panel_title(d: PairDrawing) -> str:
+    """Two lines: the pair (names, gap, overlap), then the run (method, pose error, counts)."""
+    n = len(d.labels)
+    counts = ", ".join(
+        f"{int((d.labels == k).sum())} {LABEL_NAMES[k]}"
+        for k in (CORRECT, WRONG, UNLABELLED)
+        if (d.labels == k).any()
+    )
+    return (
+        f"pair {d.pair_idx}: {d.name0} — {d.name1} · gap {d.gap} · overlap {d.overlap:.2f}\n"
+        f"{d.run.label} · pose error {format_pose_err(d.pose_err_deg)} · {n} matches "
+        f"({counts or 'none'}; {d.labelled_by}) · {int(d.inliers.sum())} inliers"
+    )
+
+
+def draw_panel(ax, d: PairDrawing, *, linewidth: float = 1.0, antialiased: bool = True) -> None:
+    """Draw one run's matches on one pair into the matplotlib Axes ``ax`` (pixel coordinates)."""
+    from matplotlib.collections import LineCollection
+
+    stack = stacked(d.image0, d.image1)
+    img, offset = canvas(d.image0, d.image1, stack)
+    h, w = img.shape[:2]
+    ax.imshow(img, interpolation="bilinear", extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+    k0 = np.asarray(d.kpts0, np.float64).reshape(-1, 2)
+    k1 = np.asarray(d.kpts1, np.float64).reshape(-1, 2) + offset
+    # unlabelled first, correct last: correct matches are the many, wrong ones show through at their ends
+    for label in (UNLABELLED, WRONG, CORRECT):
+        sel = d.labels == label
+        if not sel.any():
+            continue
+        colour = LABEL_COLOURS[label]
+        inl, out = sel & d.inliers, sel & ~d.inliers
+        for mask, alpha, lw in ((out, 0.55, 0.6 * linewidth), (inl, 1.0, linewidth)):
+            if not mask.any():
+                continue
+            segs = np.stack([k0[mask], k1[mask]], axis=1)
+            ax.add_collection(
+                LineCollection(segs, colors=colour, linewidths=lw, alpha=alpha, antialiaseds=antialiased)
+            )
+        if inl.any():
+            pts = np.concatenate([k0[inl], k1[inl]])
+            ax.plot(pts[:, 0], pts[:, 1], ".", ms=2.5 * linewidth, color=colour, mew=0, zorder=3)
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    colour = method_colour(d.run.baseline)
+    for spine in ax.spines.values():
+        spine.set_edgecolor(colour)
+        spine.set_linewidth(3)
+    ax.set_title(panel_title(d), fontsize=8, color=colour, loc="left")
+
+
+def draw_pairs(
+    drawings,
+    *,
+    width_px: int | None = None,
+    linewidth: float = 1.0,
+    antialiased: bool = True,
+):
+    """A matplotlib Figure of PairDrawings: a list draws one row of panels (one per run, side by
+    side), a list of lists one row per pair. Images are at full resolution unless ``width_px`` sets
+    the figure's width in pixels (the drawing is then scaled to it)."""
+    from matplotlib.figure import Figure
+
+    grid = [list(row) for row in drawings] if drawings and isinstance(drawings[0], list) else [list(drawings)]
+    if not grid or not any(grid):
+        raise ValueError("draw_pairs: nothing to draw")
+    shapes = [
+        [canvas(d.image0, d.image1, stacked(d.image0, d.image1))[0].shape[:2] for d in row] for row in grid
+    ]
+    ph = max(s[0] for row in shapes for s in row) + TITLE_PX
+    pw = max(s[1] for row in shapes for s in row)
+    rows, cols = len(grid), max(len(row) for row in grid)
+    fig_w, fig_h = cols * pw, rows * ph
+    dpi = 100.0 if width_px is None else 100.0 * width_px / fig_w
+    fig = Figure(figsize=(fig_w / 100.0, fig_h / 100.0), dpi=dpi)
+    for r, row in enumerate(grid):
+        for c, d in enumerate(row):
+            h, w = shapes[r][c]
+            # axes in figure fractions: the image area at one drawing pixel per image pixel
+            left, top = c * pw / fig_w, 1.0 - (r * ph + TITLE_PX) / fig_h
+            ax = fig.add_axes((left, top - h / fig_h, w / fig_w, h / fig_h))
+            draw_panel(ax, d, linewidth=linewidth, antialiased=antialiased)
+    return fig
+
+
+def save_figure(fig, path, *, overwrite: bool = True) -> None:
+    """Write ``fig`` to ``path`` (.png or .svg, by its suffix) at the figure's dpi, atomically."""
+    path = Path(path)
+    fmt = path.suffix.lower().lstrip(".")
+    if fmt not in ("png", "svg"):
+        raise ConfigError(
+            f"{path}: the drawing is written as .png or .svg, not {path.suffix or 'no suffix'!r}"
+        )
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        if fmt == "svg":
+            fig.savefig(tmp, format=fmt, dpi=fig.dpi, facecolor="white")
+        else:
+            write_png(render_rgb(fig), tmp)
+
+
+def render_rgb(fig) -> np.ndarray:
+    """(H, W, 3) uint8 of the figure rendered by Agg at its dpi (what a PNG of it shows)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig.set_facecolor("white")
+    canvas_ = FigureCanvasAgg(fig)
+    canvas_.draw()
+    return np.asarray(canvas_.buffer_rgba())[..., :3].copy()
+
+
+def write_png(rgb: np.ndarray, path) -> None:
+    """Write an RGB image as PNG with fast compression (matplotlib's own PNG writer is several times
+    slower, and the site writes dozens of drawings)."""
+    import cv2
+
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise OSError(f"could not encode the drawing for {path}")
+    Path(path).write_bytes(data.tobytes())
