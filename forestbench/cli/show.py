@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from forestbench.core.errors import ConfigError
+
+from ..show.matches import EPI_TH, REPROJ_TH_PX
 
 DESCRIPTION = """\
 Draw one or more runs' matches on pairs of a pair set, read from the runs' caches in RESULTS_DIR
@@ -81,14 +86,9 @@ def register(sub) -> None:
 
 
 def _show(args) -> int:
-    from pathlib import Path
-
-    from forestbench.core.errors import ConfigError
-
     # deferred: drawing loads matplotlib, h5py and pandas, kept out of `forestbench --help`
     from ..show.draw import save_figure
     from ..show.figure import show_figure
-    from ..show.matches import EPI_TH, REPROJ_TH_PX
 
     out = Path(args.out)
     if out.suffix.lower() not in (".png", ".svg"):
