@@ -5,8 +5,8 @@ pose error then match precision); ``SITE_DIR/pairs/compare-<pair set>.html`` put
 best run (highest pose_auc@10deg) beside each other run on the COMPARE_PAIRS pairs where their pose
 errors differ most. Each drawing is one run on one pair, ``pairs/img/<run>-p<pair>-v<version>.png``,
 WIDTH_PX wide: the run id names the run's config, weights and pairs, so a rebuild with unchanged
-runs reuses every drawing, and DRAW_VERSION changes when the drawing does. Drawings no page uses
-any more are removed. The pages use the index's CSP: no network resources, every name escaped.
+runs reuses every drawing, and DRAW_VERSION changes when the drawing does. Drawings and pages of
+runs no longer in the results are removed. The pages use the index's CSP: no network resources, every name escaped.
 """
 
 from __future__ import annotations
@@ -236,6 +236,10 @@ def build_pair_pages(results_dirs: list[Path], out_dir: Path, *, progress: bool 
             f.unlink()  # a drawing of a run or pair no page shows any more
     for path, text in pages:
         _write_text(path, text)
+    written = {path.name for path, _ in pages}
+    for f in (out_dir / PAIRS_DIR).glob("*.html"):
+        if f.name not in written:
+            f.unlink()  # the page of a run or pair set no longer in the results
     log.info(
         "pair pages: %d pages, %d drawings drawn, %d reused", len(pages), stats["drawn"], stats["reused"]
     )
