@@ -6,7 +6,8 @@ best run (highest pose_auc@10deg) beside each other run on the COMPARE_PAIRS pai
 errors differ most. Each drawing is one run on one pair, ``pairs/img/<run>-p<pair>-v<version>.png``,
 WIDTH_PX wide: the run id names the run's config, weights and pairs, so a rebuild with unchanged
 runs reuses every drawing, and DRAW_VERSION changes when the drawing does. Drawings and pages of
-runs no longer in the results are removed. The pages use the index's CSP: no network resources, every name escaped.
+runs no longer in the results are removed. The pages use the index's CSP (no network resources)
+and escape every name.
 """
 
 from __future__ import annotations
