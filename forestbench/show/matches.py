@@ -174,9 +174,9 @@ def read_run_matches(run: RunRef, pair_idx: int) -> Matches:
     """The cached matches of one pair of a run; InputError when the cache or the pair is missing."""
     if not run.cache_path.is_file():
         raise InputError(f"matches cache of run {run.run_id[:12]} ({run.baseline}) not found", run.cache_path)
-    with read_cache(run.cache_path) as h5:
-        item = h5["matches"].get(str(int(pair_idx)))
-        if item is None or not item.attrs.get("done", False):
+    with read_cache(run.cache_path) as store:
+        item = store.get(int(pair_idx))  # None unless the item is complete
+        if item is None:
             raise InputError(
                 f"pair {pair_idx} is not in the cache", run.cache_path, key=f"matches/{pair_idx}"
             )
