@@ -171,7 +171,7 @@ def test_show_figure_reads_the_runs_caches(runs_dir):
     p = int(re.match(r"pair (\d+)", titles[0]).group(1))
     runs = read_table(root / "res", "runs").set_index("baseline")
     stored = pp[(pp["run_id"] == runs.loc["sift-nn", "run_id"]) & (pp["pair_idx"] == p)].iloc[0]
-    assert f"· {int(stored['n_matches'])} matches" in titles[0]
+    assert f"\n{int(stored['n_matches'])} matches (" in titles[0]
     assert f"· {int(stored['n_inliers'])} inliers" in titles[0]
     # --worst 2 draws two rows of one panel
     assert len(show_figure(root / "res", ps, ["orb-nn"], worst=2).axes) == 2

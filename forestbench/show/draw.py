@@ -26,7 +26,7 @@ STACK_ASPECT = 1.6
 #: Pixels between the two images of a panel.
 GAP_PX = 8
 #: Title height of a panel, in pixels of the drawing.
-TITLE_PX = 44
+TITLE_PX = 58
 
 
 def stacked(image0: np.ndarray, image1: np.ndarray) -> bool:
@@ -51,8 +51,7 @@ def canvas(image0: np.ndarray, image1: np.ndarray, stack: bool) -> tuple[np.ndar
 
 
 def panel_title(d: PairDrawing) -> str:
-    """Two lines: the pair (names, gap, overlap), then the run (method, pose error, counts)."""
-    n = len(d.labels)
+    """Three lines: the pair (names, gap, overlap), the run and its pose error, the match counts."""
     counts = ", ".join(
         f"{int((d.labels == k).sum())} {LABEL_NAMES[k]}"
         for k in (CORRECT, WRONG, UNLABELLED)
@@ -60,8 +59,8 @@ def panel_title(d: PairDrawing) -> str:
     )
     return (
         f"pair {d.pair_idx}: {d.name0} — {d.name1} · gap {d.gap} · overlap {d.overlap:.2f}\n"
-        f"{d.run.label} · pose error {format_pose_err(d.pose_err_deg)} · {n} matches "
-        f"({counts or 'none'}; {d.labelled_by}) · {int(d.inliers.sum())} inliers"
+        f"{d.run.label} · pose error {format_pose_err(d.pose_err_deg)}\n"
+        f"{len(d.labels)} matches ({counts or 'none'}; {d.labelled_by}) · {int(d.inliers.sum())} inliers"
     )
 
 

@@ -33,7 +33,7 @@ from .select import gallery_pairs, most_different
 log = logging.getLogger(__name__)
 
 #: Bump when a drawing changes, so a rebuild draws every pair again.
-DRAW_VERSION = 1
+DRAW_VERSION = 2
 #: Pairs per kind (worst, median, best) of a gallery.
 GALLERY_PAIRS = 2
 #: Pairs per run pair of a comparison page.
