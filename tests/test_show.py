@@ -93,6 +93,17 @@ def test_a_correct_match_is_drawn_green_and_a_wrong_one_red():
     assert np.abs(_pixel(rgb, (x0 + x1) / 2, y0) - to_rgb(LABEL_COLOURS[UNLABELLED])).max() < 0.05
 
 
+def test_wide_images_are_stacked_and_others_side_by_side():
+    from forestbench.show.draw import GAP_PX, stacked
+
+    wide, normal = np.zeros((100, 400, 3), np.uint8), np.zeros((H, W, 3), np.uint8)
+    assert stacked(wide, wide) and not stacked(normal, normal)
+    img, offset = canvas(wide, wide, True)
+    assert img.shape[:2] == (200 + GAP_PX, 400) and offset.tolist() == [0.0, 100.0 + GAP_PX]
+    img, offset = canvas(normal, normal, False)
+    assert img.shape[:2] == (H, 2 * W + GAP_PX) and offset.tolist() == [W + GAP_PX, 0.0]
+
+
 def test_panels_take_the_methods_palette_colour():
     fig = draw_pairs([_drawing([CORRECT, WRONG], "disk-lightglue"), _drawing([CORRECT, WRONG], "sift-nn")])
     for ax, name in zip(fig.axes, ("disk-lightglue", "sift-nn")):
