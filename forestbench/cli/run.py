@@ -70,14 +70,16 @@ def register(sub) -> None:
         type=float,
         metavar="PX",
         default=None,
-        help="RANSAC threshold in pixels (default: 0.5 TartanAir, 1.0 FinnForest, as in the paper)",
+        help="RANSAC threshold in pixels (default: that of the pair set's protocol when it was built with "
+        "--protocol, else 0.5 TartanAir, 1.0 FinnForest, as in the paper)",
     )
     p.add_argument(
         "--max-keypoints",
         type=int,
         metavar="N",
         default=None,
-        help="keypoint budget (dense matchers keep the N most confident matches)",
+        help="keypoint budget (default: that of the pair set's protocol for this baseline when it was built "
+        "with --protocol, else 2048; dense matchers keep the N most confident matches)",
     )
     p.add_argument(
         "--max-pairs",
