@@ -126,7 +126,12 @@ def _take_away(tables, provenance, results, out_dir: Path) -> None:
 
 
 def build_site(
-    results_dirs: list[Path], out_dir: Path, *, reported: bool = True, progress: bool = False
+    results_dirs: list[Path],
+    out_dir: Path,
+    *,
+    reported: bool = True,
+    pair_pages: dict[str, str] | None = None,
+    progress: bool = False,
 ) -> Path:
     """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG), ``data/`` (each table as CSV,
     copies of the results' Parquet files) and, with the paper's numbers, ``paper.html`` (its tables with
@@ -135,6 +140,8 @@ def build_site(
     results_dirs: folders holding runs/summary/per_sequence Parquet tables (any may be absent) and
     trajectory PNGs under ``plots/``, or bundles (``forestbench bundle``; verified and merged, see
     bundle.py). reported: add the paper's published numbers as labelled rows.
+    pair_pages: run_id -> its gallery page relative to ``out_dir`` (``forestbench.show.site``, which
+    writes them after this build), linked from the run's table rows.
     progress: a bar over the build's four steps (read, tables, plots, pages).
     """
     results_dirs = [Path(d) for d in results_dirs]
@@ -161,7 +168,14 @@ def build_site(
     _write_text(
         index,
         render_html(
-            tables, provenance, results, plots, sources=sources, reported=reported, generated_at=stamp
+            tables,
+            provenance,
+            results,
+            plots,
+            sources=sources,
+            reported=reported,
+            generated_at=stamp,
+            pair_pages=pair_pages,
         ),
     )
     if reported:

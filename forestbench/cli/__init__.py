@@ -31,6 +31,7 @@ GROUPS = (
     "baselines",
     "weights",
     "run",
+    "show",
     "leaderboard",
     "bundle",
     "reproduce",
