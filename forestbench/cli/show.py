@@ -8,6 +8,10 @@ from pathlib import Path
 from forestbench.core.errors import ConfigError
 
 from ..show.matches import EPI_TH, REPROJ_TH_PX
+from .args import POSITIVE, FloatRange, IntRange, output_file
+
+#: the drawing's width in pixels (a panel needs some; past 16k px a PNG is unreadable in a browser)
+DRAWING_WIDTH = IntRange(64, 16384)
 
 DESCRIPTION = """\
 Draw one or more runs' matches on pairs of a pair set, read from the runs' caches in RESULTS_DIR
@@ -53,34 +57,51 @@ def register(sub) -> None:
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--pair", metavar="IDX|NAME", help="pair index, or frame names NAME0 or NAME0:NAME1")
     which.add_argument(
-        "--worst", type=int, metavar="N", help="the first baseline's N pairs of largest pose error"
+        "--worst", type=POSITIVE, metavar="N", help="the first baseline's N pairs of largest pose error"
     )
     which.add_argument(
-        "--best", type=int, metavar="N", help="the first baseline's N pairs of smallest pose error"
+        "--best", type=POSITIVE, metavar="N", help="the first baseline's N pairs of smallest pose error"
     )
     which.add_argument(
         "--different",
-        type=int,
+        type=POSITIVE,
         metavar="N",
         help="the N pairs where the first two baselines' pose errors differ most",
     )
     run = p.add_mutually_exclusive_group()
     run.add_argument(
-        "--max-keypoints", type=int, metavar="K", help="pick the run of this keypoint budget (several runs)"
+        "--max-keypoints",
+        type=POSITIVE,
+        metavar="K",
+        help="pick the run of this keypoint budget (several runs)",
     )
     run.add_argument(
         "--run", dest="run_id", metavar="RUN_ID", help="pick the run by its run_id (or a prefix)"
     )
     p.add_argument(
-        "--out", required=True, metavar="FILE.png|.svg", help="drawing to write (replaced if there)"
+        "--out",
+        required=True,
+        type=output_file,
+        metavar="FILE.png|.svg",
+        help="drawing to write (replaced if there)",
     )
-    p.add_argument("--width", type=int, metavar="PX", help="scale the drawing to this width in pixels")
+    p.add_argument(
+        "--width", type=DRAWING_WIDTH, metavar="PX", help="scale the drawing to this width in pixels"
+    )
     p.add_argument("--source-root", metavar="DIR", help="image folder when the dataset moved since the build")
     p.add_argument(
-        "--reproj-th", type=float, default=None, metavar="PX", help="correct within PX (default 3)"
+        "--reproj-th",
+        type=FloatRange(0.0, lo_open=True),
+        default=None,
+        metavar="PX",
+        help="correct within PX (default 3)",
     )
     p.add_argument(
-        "--epi-th", type=float, default=None, metavar="TH", help="epipolar threshold (default 1e-3)"
+        "--epi-th",
+        type=FloatRange(0.0, lo_open=True),
+        default=None,
+        metavar="TH",
+        help="epipolar threshold (default 1e-3)",
     )
     p.set_defaults(func=_show)
 
