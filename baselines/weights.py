@@ -121,8 +121,9 @@ def _not_found(spec: WeightSpec, root: Path, dist) -> WeightsError:
     elif spec.package_path is not None:
         msg += f" nor in {package_source(dist)} (its file list has no {spec.package_path})"
     return WeightsError(
-        f"{msg}. {'Or d' if spec.package_path else 'D'}ownload it from {spec.url} ({spec.licence}) and put it "
-        f"in {root}/ (or any subfolder), or point --weights-dir / $FORESTBENCH_WEIGHTS at the folder that holds it"
+        f"{msg}. {'Or d' if spec.package_path else 'D'}ownload it from {spec.url} ({spec.licence}) "
+        f"and put it in {root}/ (or any subfolder), or point --weights-dir / $FORESTBENCH_WEIGHTS "
+        f"at the folder that holds it"
     )
 
 
@@ -253,8 +254,8 @@ def fetch_weight(
 
     if not spec.download_url:
         raise WeightsError(
-            f"{spec.filename} has no direct download link; get it from {spec.url} ({spec.licence}) and put it "
-            f"in {resolve_weights_dir(weights_dir)}/"
+            f"{spec.filename} has no direct download link; get it from {spec.url} ({spec.licence}) "
+            f"and put it in {resolve_weights_dir(weights_dir)}/"
         )
     root = resolve_weights_dir(weights_dir)
     target = root / spec.filename
@@ -287,8 +288,8 @@ def fetch_weight(
                     bar.update(len(block))
             if spec.sha256 is not None and h.hexdigest() != spec.sha256:  # atomic_path then removes the file
                 raise WeightsError(
-                    f"{spec.download_url}: downloaded file has sha256 {h.hexdigest()}, expected {spec.sha256}; "
-                    f"nothing was written to {target}"
+                    f"{spec.download_url}: downloaded file has sha256 {h.hexdigest()}, "
+                    f"expected {spec.sha256}; nothing was written to {target}"
                 )
     except OSError as exc:
         raise WeightsError(f"{spec.download_url}: download failed: {exc}") from None

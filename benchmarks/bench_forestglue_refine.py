@@ -16,9 +16,10 @@
    (``--eval-set``; default: adaptive depth and width off, so each model runs all its layers).
 
 The table of paired differences (bootstrap intervals over held-out pairs, the leaderboard's method)
-goes to stderr and ``<out>/refine_eval.csv``; the last line is
+goes to stderr and ``<out>/refine_eval.csv``; the last line is (one line, wrapped here)
 
-    precision_gain_1e-4= inlier_gain_pct= auc10_512_vs_official_2048= auc10_gain_512= real_auc10_change= verdict=PASS|FAIL
+    precision_gain_1e-4= inlier_gain_pct= auc10_512_vs_official_2048= auc10_gain_512=
+        real_auc10_change= verdict=PASS|FAIL
 
 PASS: P@1e-4 gain > 0 with its interval above 0; inlier gain >= 10 percentage points; AUC@10 at 512
 not below official@2048 beyond its interval; real-sample AUC@10 change >= -0.02.

@@ -10,7 +10,7 @@ fresh results folder --repeat times and prints, per run and as the median:
 * wall: run_benchmark's wall time (export + evaluate + tables),
 * model: extract + match (warm-up calls included) + robust estimation + building the model,
 * harness = wall - model (image reading, HDF5 cache, labels, metrics, Parquet), split into the
-  export stage, the evaluation and the rest, with the issue's targets (#13): <= 15 % for sift-nn
+  export stage, the evaluation and the rest, against the targets: <= 15 % for sift-nn
   and <= 3 % for aliked-nn on 2 CPU cores.
 
 Exits 1 if a run's extract calls differ from its number of distinct frames. Weights of aliked-nn
@@ -116,8 +116,8 @@ def bench_baseline(ps_path: Path, baseline: str, args, tmp: Path) -> bool:
     verdict = "" if target is None else f" (target <= {target:.0f} %: {'OK' if med <= target else 'ABOVE'})"
     r = runs[0]
     print(
-        f"{baseline}: {r['n_pairs']} pairs, {r['n_frames']} frames: harness overhead {med:.1f} % of wall time, "
-        f"median of {len(runs)}{verdict}"
+        f"{baseline}: {r['n_pairs']} pairs, {r['n_frames']} frames: "
+        f"harness overhead {med:.1f} % of wall time, median of {len(runs)}{verdict}"
     )
     ok = all(x["extract_calls"] == x["n_frames"] for x in runs)
     print(

@@ -81,8 +81,8 @@ def main() -> int:
     verdict = "OK" if np.median(cpu) < 1.0 else "SLOWER than the 1 s target"
     print(
         f"{a.width}x{a.height}: median {1e3 * np.median(tot):.1f} ms/frame, max {1e3 * tot.max():.1f} ms "
-        f"wall; median {1e3 * np.median(cpu):.1f} ms/frame CPU time ({verdict}; on a busy machine the wall time "
-        f"is longer than the CPU time)"
+        f"wall; median {1e3 * np.median(cpu):.1f} ms/frame CPU time ({verdict}; "
+        f"on a busy machine the wall time is longer than the CPU time)"
     )
     return 0
 

@@ -135,8 +135,8 @@ def main() -> None:
         f"{max(reps // 2, 30)} simulated benchmarks per row\n"
     )
     print(
-        "| case | trajectories x pairs | per comparison: benchmarks with a false mark | false marks per benchmark | "
-        "max-type: benchmarks with a false mark | false marks per benchmark |"
+        "| case | trajectories x pairs | per comparison: benchmarks with a false mark "
+        "| false marks per benchmark | max-type: benchmarks with a false mark | false marks per benchmark |"
     )
     print("|---|---|---|---|---|---|")
     for k, (n_groups, m) in enumerate([(12, 25), (3, 100)]):

@@ -1,7 +1,7 @@
 """Same behaviour before and after a change of forestbench/train/: per-step losses and a held-out table.
 
     python benchmarks/train_equivalence.py record --work runs/equivalence   # writes reference.json there
-    python benchmarks/train_equivalence.py check --work runs/equivalence    # reruns, compares, prints PASS/FAIL
+    python benchmarks/train_equivalence.py check --work runs/equivalence    # reruns, compares: PASS/FAIL
 
 Both trainers run 20 optimiser steps on tiny configs (ForestGlue: random SuperPoint features on
 synthetic frames, 4 steps per epoch; ForestVO: synthetic correspondences, validated every 5 steps),
@@ -111,7 +111,7 @@ def install_hook(record: Path) -> None:
 
 
 def worker(argv: list[str]) -> int:
-    """``worker RECORD CLI-ARGS...``: one trainer run (this process, or one torchrun process) with the hook."""
+    """``worker RECORD CLI-ARGS...``: one trainer run (here or in one torchrun process) with the hook."""
     from forestbench.cli import main as cli
 
     install_hook(Path(argv[0]))

@@ -374,10 +374,11 @@ class _Pixels:
 
 
 def cast(scene: Scene, T_c2w_ned: np.ndarray, K: np.ndarray, wh: tuple[int, int], uv: np.ndarray, grid: bool):
-    """Cast rays through pixels uv (N, 2) of a camera; returns (dirs (N,3), t (N,), kind (N,) int8, idx (N,) int32).
+    """Cast rays through pixels uv (N, 2) of a camera.
 
-    t is the planar depth of the nearest static hit (inf for sky). With ``grid`` the rays are
-    the full W x H pixel grid in row-major order, which lets the per-object boxes be slices.
+    Returns (dirs (N,3), t (N,), kind (N,) int8, idx (N,) int32). t is the planar depth of the
+    nearest static hit (inf for sky). With ``grid`` the rays are the full W x H pixel grid in
+    row-major order, which lets the per-object boxes be slices.
     """
     o = T_c2w_ned[:3, 3].astype(np.float64)
     d = pixel_rays(T_c2w_ned, K, uv)

@@ -2,7 +2,9 @@
 
 Label values (forestbench.core.conventions): ``matches0[i] = j`` when keypoint i of image 0
 corresponds to keypoint j of image 1, ``-1`` (UNMATCHED) when it certainly has no
-partner, ``-2`` (IGNORED) when the geometry cannot tell. The rules (REFERENCE.md s5):
+partner, ``-2`` (IGNORED) when the geometry cannot tell. The rules (the LightGlue authors'
+depth labels, github.com/cvg/glue-factory ``gluefactory/geometry/gt_generation.py``, with the
+occlusion test on, plus the ForestVO/ForestGlue paper's colour filter):
 
 * Each keypoint is reprojected into the other image: with depth, unproject with its
   bilinear depth, apply the relative pose, project; with a homography, warp. A

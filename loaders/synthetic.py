@@ -151,10 +151,10 @@ class Sequence:
         return T
 
     def render(self, i: int, camera: str = "left"):
-        """Frame i: RGB (H, W, 3) uint8, depth (H, W) float32 (metres, sky 1e4), leaf mask (H, W) uint8 or None.
+        """Frame i: RGB (H, W, 3) uint8, depth (H, W) float32, leaf mask (H, W) uint8 or None.
 
-        Depth is always the sharp static scene at frame i's pose: motion blur is centred on that
-        pose, and exposure, cloud shadows, haze and wind change colours only.
+        Depth is in metres (sky 1e4) and always the sharp static scene at frame i's pose: motion
+        blur is centred on that pose, and exposure, cloud shadows, haze and wind change colours only.
         """
         T = self.camera_pose(i, camera)
         rgb, depth = R.render_static(self.scene, T, self.K, self.size_wh, frame=i)
@@ -178,7 +178,9 @@ class Sequence:
         return img, depth, mask
 
     def subframe_pose(self, i: int, tau: float, camera: str = "left") -> np.ndarray:
-        """Pose (4, 4) at time i + tau (|tau| <= 1), on the constant-velocity screw towards the neighbour frame."""
+        """Pose (4, 4) at time i + tau (|tau| <= 1).
+
+        It lies on the constant-velocity screw towards the neighbour frame."""
         n = len(self.T_c2w_ned)
         j = i + 1 if (tau >= 0.0 and i + 1 < n) or i == 0 else i - 1
         s = tau if j == i + 1 else -tau
@@ -191,7 +193,9 @@ class Sequence:
         return T_i @ step
 
     def depth_at(self, i: int, uv: np.ndarray, camera: str = "left") -> np.ndarray:
-        """Exact static planar depth (N,) along rays through sub-pixel points uv (N, 2) of frame i (inf: sky)."""
+        """Exact static planar depth (N,) along rays through sub-pixel points uv (N, 2) of frame i.
+
+        inf where the ray sees the sky."""
         return R.depth_at(self.scene, self.camera_pose(i, camera), self.K, self.size_wh, uv)
 
 
@@ -304,10 +308,11 @@ def generate(
     progress: bool = True,
     preset: str | None = None,
 ) -> list[Path]:
-    """Render ``sequences`` trajectories of ``frames`` frames into OUT/ENV/{Easy|Hard}/Pxxx; return their folders.
+    """Render ``sequences`` trajectories of ``frames`` frames; return their folders.
 
-    ``preset`` (None or a PRESETS name) picks a difficulty; its level ("Easy"/"Hard") names the
-    folder. Without one, ``dynamic`` picks Hard (falling leaves) or Easy, as before presets.
+    The folders are OUT/ENV/{Easy|Hard}/Pxxx. ``preset`` (None or a PRESETS name) picks a
+    difficulty; its level ("Easy"/"Hard") names the folder. Without one, ``dynamic`` picks Hard
+    (falling leaves) or Easy.
 
     Raises CacheExistsError (before rendering anything) if a target trajectory folder exists
     and ``overwrite`` is false. Each trajectory is written to a temporary folder beside the
@@ -337,7 +342,7 @@ def generate(
         generator_version=GENERATOR_VERSION,
     )
     if preset is not None:
-        # Only preset outputs record these, so the default's synth.json keeps its old bytes.
+        # Only preset outputs record these: a run without a preset writes no knob fields to synth.json.
         args.update(
             preset=preset,
             knobs_version=KNOBS_VERSION,

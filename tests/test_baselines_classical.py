@@ -33,7 +33,8 @@ def test_features_contract(texture, name, dtype, dim):
     assert (np.diff(f.scores) <= 0).all()
     assert set(f.extra) == {"scales", "oris"} and all(v.shape == (len(f),) for v in f.extra.values())
     assert (np.abs(f.extra["oris"]) <= 2 * np.pi + 1e-5).all()
-    # Matching an image with itself pairs every keypoint with itself (or its duplicate at another orientation).
+    # Matching an image with itself pairs every keypoint with itself
+    # (or with its duplicate at another orientation).
     m = b.match(f, f)
     assert len(m) > 0.8 * len(f)
     np.testing.assert_allclose(m.kpts0, m.kpts1, atol=1e-6)

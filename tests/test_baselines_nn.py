@@ -38,7 +38,8 @@ def test_mutual_check_drops_one_sided_matches():
 
 def test_ratio_test_keeps_only_distinctive_matches():
     a = np.array([[0.0], [10.0]], np.float32)
-    # a0: nearest 1 (b0), second 9 (b1) -> ratio 0.11 kept; a1: nearest 1 (b1), second 1.5 (b2) -> 0.67 dropped at 0.6.
+    # a0: nearest 1 (b0), second 9 (b1) -> ratio 0.11 kept;
+    # a1: nearest 1 (b1), second 1.5 (b2) -> 0.67 dropped at 0.6.
     b = np.array([[1.0], [9.0], [11.5]], np.float32)
     idx0, idx1, _ = match_nearest_neighbour(a, b, mutual=False, ratio_th=0.6)
     assert idx0.tolist() == [0] and idx1.tolist() == [0]

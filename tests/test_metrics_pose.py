@@ -67,7 +67,8 @@ def test_auc_against_dense_integration():
     for T in (5.0, 10.0, 20.0):
         x = np.linspace(0, T, 400001)
         s = np.sort(errs)
-        # piecewise-linear recall curve through (s_i, (i+1)/n), starting at (0, 0), flat after the last point < T
+        # piecewise-linear recall curve through (s_i, (i+1)/n), starting at (0, 0),
+        # flat after the last point < T
         xp = np.r_[0.0, s[s < T]]
         fp = np.r_[0.0, (np.arange(len(xp) - 1) + 1) / len(errs)]
         y = np.interp(x, xp, fp)

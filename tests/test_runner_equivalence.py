@@ -1,6 +1,6 @@
 """The optimised evaluation (per-frame caches, low-level HDF5, vectorised summary) gives exactly the
 numbers of the plain per-pair computation: every public metric function called on freshly read
-inputs, one pair at a time, as the runner did before it cached anything."""
+inputs, one pair at a time, with no cache shared between pairs."""
 
 import h5py
 import numpy as np
@@ -131,7 +131,8 @@ def test_per_pair_table_equals_plain_recomputation(synth_pairset, tmp_path, monk
     n_frames = len(res.plan.frame_indices)
     # Each frame's keypoints are unprojected once for all its pairs, not twice per pair.
     assert len(made) == n_frames < 2 * len(res.plan.pair_indices)
-    # Per pair: frame 0 into image 1 once (labels and reprojection metric share it), frame 1 into image 0 once.
+    # Per pair: frame 0 into image 1 once (labels and reprojection metric share it),
+    # frame 1 into image 0 once.
     assert len(reprojected) == 2 * len(res.plan.pair_indices)
     monkeypatch.setattr(labels.DepthFrame, "__init__", orig_init)
     monkeypatch.setattr(labels, "reproject_frame", orig_reproject)

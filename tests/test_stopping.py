@@ -107,8 +107,9 @@ def _done_in_copy(path, scratch) -> int:
 
 
 def test_cli_sigterm_rc_143_one_line_and_the_rerun_resumes(pairset, tmp_path, aliked_weights_dir):
-    """aliked-nn (the package's official weights, about a second per frame on one thread): SIGTERM once a frame is
-    stored; the frame in flight is finished, so the rerun finds at least two frames cached."""
+    """aliked-nn (the package's official weights, about a second per frame on one thread): SIGTERM
+    once a frame is stored; the frame in flight is finished, so the rerun finds at least two frames
+    cached."""
     out = tmp_path / "results"
     cmd = [
         sys.executable,

@@ -520,7 +520,9 @@ def test_bad_arguments():
 
 # ------------------------------------------------------------------------------------------ difficulty knobs
 def _render_pose(conf, frame=0, seed=2, pose_frame=None, frames=4):
-    """Linear RGB and depth of one frame of a conf; ``pose_frame`` renders frame's time at another frame's pose."""
+    """Linear RGB and depth of one frame of a conf.
+
+    ``pose_frame`` renders frame's time at another frame's pose."""
     seq = S.make_sequence(seed, 0, frames=frames, width=W, height=H, conf=conf)
     T = seq.camera_pose(frame if pose_frame is None else pose_frame)
     rgb, depth = R.render_static(seq.scene, T, seq.K, seq.size_wh, frame=frame)
@@ -716,7 +718,8 @@ def test_cloud_shadows_drift_and_follow_the_sun():
 
 
 def test_wind_moves_foliage_texture_only():
-    """A bush 4 m ahead: with wind its leaves change between frames, its outline (depth) and the ground do not."""
+    """A bush 4 m ahead: with wind its leaves change between frames,
+    its outline (depth) and the ground do not."""
     ball = ((np.array([5.0, 0.0, -1.5]), np.array([1.0, 1.0, 1.0])),)
     scene = _hand_scene(ellipsoids=ball)
     scene.extra["wind_m"] = 0.05

@@ -368,7 +368,8 @@ def test_vo_bench_matrix_end_to_end_and_resumes(tmp_path, capsys):
         '[bench]\nscale = true\nmax_frames = 8\nkitti_lengths = "5..40"\n'
         '[[sequence]]\nname = "synth"\nsynthetic = { frames = 8, width = 240, height = 180, seed = 1 }\n'
         '[[sequence]]\nname = "absent"\npath = "no/such/folder"\noptional = true\n'
-        '[[method]]\nname = "geo"\nmethod = "geometric"\nbaseline = "sift-nn"\nset = { max_keypoints = 256 }\n'
+        '[[method]]\nname = "geo"\nmethod = "geometric"\nbaseline = "sift-nn"\n'
+        "set = { max_keypoints = 256 }\n"
         '[[method]]\nname = "fvo"\nmethod = "forestvo"\nbaseline = "sift-nn"\noptional = true\n'
     )
     out = tmp_path / "vo_out"
@@ -406,7 +407,7 @@ def test_vo_bench_matrix_end_to_end_and_resumes(tmp_path, capsys):
 
 def test_runs_row_threads_come_from_the_trajectory_files(caplog):
     """A VO run records the threads its trajectories were computed with (their timing files);
-    files from before that record count as this process's; mixed counts give the largest, warned."""
+    files that lack the count are taken as this process's; mixed counts give the largest, warned."""
     from forestbench.run import set_threads
     from forestbench.vo.bench import _run_row
 

@@ -381,7 +381,8 @@ def test_vo_bench_renders_a_synthetic_preset_into_its_level(tmp_path):
 
 
 def test_vo_bench_refuses_a_stale_estimate(synth_seq, tmp_path):
-    """A reused estimate whose length no longer fits the sequence (its folder changed) is named, with the way out."""
+    """A reused estimate whose length does not fit the sequence (its folder changed) is named,
+    with the way out."""
     _need_sift()
     seq = tmp_path / "P000"
     shutil.copytree(synth_seq, seq)

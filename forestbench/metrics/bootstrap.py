@@ -41,7 +41,8 @@ from forestbench.core.errors import InputError
 
 #: Fewest sequences for which the VO tables give a bootstrap interval of a mean over sequences.
 VO_MIN_SEQUENCES = 5
-#: With a fixed block_len, every group is cut into at least this many blocks (shorter blocks for short groups).
+#: With a fixed block_len, every group is cut into at least this many blocks
+#: (shorter blocks for short groups).
 MIN_BLOCKS_PER_GROUP = 4
 # Upper bound on the elements of one weight chunk (keeps memory flat for large pair sets).
 _CHUNK_ELEMENTS = 1 << 22
@@ -125,7 +126,9 @@ def _flat_top(t: np.ndarray) -> np.ndarray:
 
 
 def _autocovariances(pieces: list[np.ndarray], max_lag: int) -> tuple[np.ndarray, int]:
-    """Autocovariances at lags 0..max_lag pooled over series (each demeaned by its own mean) and their length."""
+    """Autocovariances at lags 0..max_lag pooled over series, and the series' total length.
+
+    Each series is demeaned by its own mean."""
     n = sum(len(p) for p in pieces)
     acov = np.zeros(max_lag + 1)
     for p in pieces:
@@ -253,7 +256,9 @@ def _scheme_name(n_groups: int, lens: np.ndarray) -> str:
 def scheme(
     groups: np.ndarray, config: BootstrapConfig = BootstrapConfig(), series: np.ndarray | None = None
 ) -> str:
-    """``"blocks:<len>"`` (one group) or ``"two-stage:<len>"`` (``<min>-<max>`` when the groups' lengths differ)."""
+    """``"blocks:<len>"`` (one group) or ``"two-stage:<len>"``.
+
+    ``<len>`` is ``<min>-<max>`` when the groups' block lengths differ."""
     groups = np.asarray(groups)
     lens = block_lengths(groups, series, config)
     return _scheme_name(len(lens), lens)
@@ -559,7 +564,9 @@ def variance_factor(samples: np.ndarray, draws: np.ndarray, units: float, level:
 def widened_interval(
     samples: np.ndarray, estimate: np.ndarray, factor, level: float = 0.95
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Percentile interval of (B, k) resamples spread by ``factor`` (scalar or (k,)) around the (k,) estimate."""
+    """Percentile interval of (B, k) resamples spread around the (k,) estimate.
+
+    ``factor`` (scalar or (k,)) scales each resample's distance from the estimate."""
     estimate = np.asarray(estimate, dtype=np.float64).reshape(1, -1)
     samples = np.asarray(samples, dtype=np.float64).reshape(len(samples), -1)
     f = np.asarray(factor, dtype=np.float64).reshape(1, -1)

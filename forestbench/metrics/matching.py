@@ -1,7 +1,8 @@
 """Match-quality metrics against ground-truth geometry (pure numpy).
 
-Definitions follow docs/results.md and ../shared/REFERENCE.md section 4 (the
-LightGlue authors' evaluation, which the paper follows):
+Definitions follow docs/results.md and the LightGlue authors' evaluation, which
+the ForestVO/ForestGlue paper follows (github.com/cvg/glue-factory,
+``gluefactory/geometry/epipolar.py`` and ``gluefactory/eval``):
 
 * the symmetric epipolar error of a match lives in *normalised* camera
   coordinates and uses ``E = [t]x R`` with the translation NOT normalised, so

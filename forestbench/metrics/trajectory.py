@@ -4,7 +4,8 @@ Pure numpy: this module never imports the CLI, a plotting library or a model.
 
 Inputs are TartanAir pose rows ``tx ty tz qx qy qz qw`` (camera-to-world, NED
 axes for TartanAir), one row per frame, ground truth and estimate of equal
-length. What each number means (see REFERENCE.md section 3 and docs/vo.md):
+length. What each number means (see docs/vo.md; the evaluator is
+github.com/castacks/tartanair_tools, ``evaluation/tartanair_evaluator.py``):
 
 * ATE (``ate_m``): positions only. Ground truth is aligned onto the estimate
   with Horn's closed form (SVD, reflection-corrected). With ``scale=True`` the

@@ -108,7 +108,9 @@ class ScoreJob:
 
 
 def _score_in_processes(job: ScoreJob, workers: int) -> list[dict]:
-    """Pass 2 split into ``workers`` contiguous runs of pairs, scored in spawned processes, joined in order."""
+    """Pass 2 split into ``workers`` contiguous runs of pairs, scored in spawned processes.
+
+    The parts' rows are joined in pair order."""
     parts = np.array_split(np.asarray(job.pairs, np.int64), workers)
     jobs = [replace(job, pairs=part.tolist()) for part in parts if len(part)]
     if not jobs:

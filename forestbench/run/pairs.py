@@ -93,8 +93,9 @@ def pair_gt(ps, p: int, depth0: np.ndarray | None = None) -> PairGT:
 
 
 def depth_labels(frame0, frame1, T_0to1, *, image0=None, image1=None, reprojection0=None) -> np.ndarray:
-    """GT matches0 of a pair from its two ``DepthFrame``: ``PairSet.label`` with its defaults (``loaders.pairset.default_conf``).
+    """GT matches0 of a pair from its two ``DepthFrame``: ``PairSet.label`` with its defaults.
 
+    The label settings are ``loaders.pairset.default_conf``.
     image0/image1: (H, W, 3) uint8, needed when the label config's colour filter is on;
     reprojection0: ``loaders.labels.reproject_frame`` of frame0 into image 1, shared with the metrics.
     """

@@ -28,16 +28,16 @@ from forestbench.core.registry import merge_config
 from forestbench.core.types import Features, View
 
 default_conf = {
-    "name": "aliked",  # "aliked" (kornia, real weights) or "superpoint" (forestbench's multi-modal SuperPoint)
+    "name": "aliked",  # "aliked" (kornia, real weights) | "superpoint" (forestbench's multi-modal SuperPoint)
     "model_name": "aliked-t16",  # ALIKED variant (aliked-t16: 64-D descriptors, aliked-n16: 128-D)
     "input_mode": "gray",  # SuperPoint input: gray | rgb | rgbd | stereo (ALIKED is always rgb)
-    "weights": None,  # weight file path; None: the official file from the weights dir; "random": seeded random
+    "weights": None,  # file path; None: the official file from the weights dir; "random": seeded random
     "random_seed": 0,  # seed of "random" weights
     # SuperPoint's "random" weights: "torch" (PyTorch's default layer init) | "kaiming" (He-normal
     # convolutions, zero biases; PyTorch's small default gains make the descriptors nearly identical)
     "random_init": "torch",
     "max_keypoints": 512,  # top-K keypoints per image (paper: 512 for depth fine-tuning)
-    "detection_threshold": -1.0,  # ALIKED: <= 0 selects top-K mode; SuperPoint: heatmap threshold (0.005 if <= 0)
+    "detection_threshold": -1.0,  # ALIKED: <= 0 is top-K mode; SuperPoint: heatmap threshold (0.005 if <= 0)
     "nms_radius": 2,  # non-maximum suppression radius in pixels (SuperPoint's default is 4)
 }
 

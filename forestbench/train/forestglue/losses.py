@@ -170,7 +170,8 @@ def symmetric_epipolar_error(
 
     kpts0/kpts1: (B, M, 2) pixels of the matched points; K0/K1: (B, 3, 3); T_0to1: (B, 4, 4).
     ``|x1' E x0| * (1/|(E x0)_12| + 1/|(E' x1)_12|) / 2`` with ``E = [t]x R``, t not normalised
-    (REFERENCE.md section 4). Computed in float64.
+    (as glue-factory's ``sym_epipolar_distance``, gluefactory/geometry/epipolar.py, the LightGlue
+    authors' evaluation). Computed in float64.
     """
     K0, K1, T = K0.double(), K1.double(), T_0to1.double()
     ones = torch.ones_like(kpts0[..., :1]).double()
