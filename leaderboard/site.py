@@ -11,6 +11,8 @@ import logging
 import shutil
 from pathlib import Path
 
+from tqdm import tqdm
+
 from forestbench.core.cache import atomic_path
 from forestbench.core.errors import CacheExistsError
 
@@ -123,7 +125,14 @@ def _take_away(tables, provenance, results, out_dir: Path) -> None:
         ]
 
 
-def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True) -> Path:
+def build_site(
+    results_dirs: list[Path],
+    out_dir: Path,
+    *,
+    reported: bool = True,
+    pair_pages: dict[str, str] | None = None,
+    progress: bool = False,
+) -> Path:
     """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG), ``data/`` (each table as CSV,
     copies of the results' Parquet files) and, with the paper's numbers, ``paper.html`` (its tables with
     measured cells, paper_tables.py) in ``out_dir``; return the index.html path.
@@ -131,17 +140,24 @@ def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True
     results_dirs: folders holding runs/summary/per_sequence Parquet tables (any may be absent) and
     trajectory PNGs under ``plots/``, or bundles (``forestbench bundle``; verified and merged, see
     bundle.py). reported: add the paper's published numbers as labelled rows.
+    pair_pages: run_id -> its gallery page relative to ``out_dir`` (``forestbench.show.site``, which
+    writes them after this build), linked from the run's table rows.
+    progress: a bar over the build's four steps (read, tables, plots, pages).
     """
     results_dirs = [Path(d) for d in results_dirs]
     out_dir = Path(out_dir)
+    steps = tqdm(total=4, desc="leaderboard", unit="step", disable=not progress, leave=False)
     with open_inputs(results_dirs) as folders:
         results = load_results(folders)
         paper = load_reported() if reported else []
+        steps.update()
         _prepare_out(out_dir, results_dirs)
         tables = build_tables(results, paper)
         provenance = provenance_table(results)
         _take_away(tables, provenance, results, out_dir)
+        steps.update()
         plots = make_plots(results, paper, out_dir)
+        steps.update()
     stamp = _generated_at()
     sources = [str(d) for d in results_dirs]
     _write_text(
@@ -152,11 +168,20 @@ def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True
     _write_text(
         index,
         render_html(
-            tables, provenance, results, plots, sources=sources, reported=reported, generated_at=stamp
+            tables,
+            provenance,
+            results,
+            plots,
+            sources=sources,
+            reported=reported,
+            generated_at=stamp,
+            pair_pages=pair_pages,
         ),
     )
     if reported:
         _paper_page(results, paper, out_dir, sources, stamp)
+    steps.update()
+    steps.close()
     log.info("leaderboard: %d tables, %d plots -> %s", len(tables), len(plots), index)
     return index
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .args import add_long_command_flags, output_dir
+
 DESCRIPTION = """\
 Build a leaderboard site from one or more results folders (written by `forestbench run` and
 `forestbench vo bench`) and bundles (`forestbench bundle`). Reads runs.parquet, summary.parquet
@@ -21,6 +23,11 @@ the download). Writes into SITE_DIR:
   plots/           PNG + SVG: precision vs threshold, AUC vs keypoint budget, AUC vs threshold,
                    accuracy vs runtime (log time), VO ATE, and the copied trajectory plots
   data/            every table as CSV and copies of the Parquet files
+  pairs/           per run a gallery of its worst, median and best pairs (matches drawn from
+                   the run's caches, linked as "pairs" from its table rows) and per pair set a
+                   comparison of the best run with each other run on the pairs where their pose
+                   errors differ most; drawings are reused while a run is unchanged (--no-pairs
+                   skips them; runs whose cache or pair set is not on disk get none)
 
 The paper's published numbers appear as rows labelled "reported in the paper" (their hardware
 is the paper's), beside measured rows only when those are on the paper's scenes, else in one
@@ -52,6 +59,7 @@ def register(sub) -> None:
     b.add_argument(
         "--out",
         required=True,
+        type=output_dir,
         metavar="SITE_DIR",
         help="site folder to write (new, empty, or made by an earlier build; rebuilt in full)",
     )
@@ -61,6 +69,15 @@ def register(sub) -> None:
         action="store_false",
         help="leave out the rows reported in the paper",
     )
+    b.add_argument(
+        "--no-pairs",
+        dest="pairs",
+        action="store_false",
+        help="skip the pair galleries and comparison pages (pairs/)",
+    )
+    add_long_command_flags(
+        b, "threads pyarrow reads the Parquet tables with (default: pyarrow's, every core)"
+    )
     b.set_defaults(func=_build)
 
 
@@ -69,7 +86,18 @@ def _build(args) -> int:
 
     # deferred: the leaderboard loads pandas and pyarrow, kept out of `forestbench --help`
     from ..leaderboard import build_site
+    from ..show.site import build_pair_pages, gallery_links
 
-    index = build_site([Path(d) for d in args.results_dirs], Path(args.out), reported=args.reported)
+    if args.threads is not None:
+        import pyarrow  # deferred: pyarrow loads only when a leaderboard is built
+
+        pyarrow.set_cpu_count(args.threads)
+    progress = not (args.no_progress or getattr(args, "quiet", False))
+    dirs = [Path(d) for d in args.results_dirs]
+    links = gallery_links(dirs) if args.pairs else None
+    index = build_site(dirs, Path(args.out), reported=args.reported, pair_pages=links, progress=progress)
+    if args.pairs:
+        stats = build_pair_pages(dirs, Path(args.out), progress=progress)
+        print(f"pairs: {stats['pages']} pages, {stats['drawn']} drawn, {stats['reused']} reused")
     print(f"leaderboard: {index}  (and {index.parent / 'leaderboard.md'})")
     return 0

@@ -31,7 +31,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from forestbench import __version__
-from forestbench.core.errors import CacheExistsError, SchemaError, StorageError
+from forestbench.core.errors import CacheExistsError, InputError, SchemaError, StorageError
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +84,8 @@ def atomic_path(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
     replaces an existing one by moving the old one aside first, then deleting it.
     """
     target = Path(target)
+    if not target.name or target.name == "..":
+        raise InputError("names a folder, not an output to write", target)
     if target.exists() and not overwrite:
         raise CacheExistsError(f"{target} exists; pass --overwrite to replace it")
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -97,6 +99,8 @@ def atomic_path(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
             os.replace(tmp, target)
             _remove(old)
         else:
+            if target.is_dir():  # a file never replaces a folder (it may hold anything)
+                raise InputError("is a folder; expected a file to write", target)
             os.replace(tmp, target)
     except BaseException:
         _remove(tmp)
