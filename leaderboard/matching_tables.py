@@ -221,6 +221,14 @@ def pair_groups(results: Results, dkey: str, dname: str, paper_rows: bool) -> li
     return out
 
 
+#: The details of a DISK row: where a reader meets its AUC (docs/baselines.md, measured there).
+WHOLE_PIXEL_NOTE = (
+    "whole pixels (DISK's NMS maxima, as in the official code; no sub-pixel step). Not the cause of a "
+    "low pose AUC: rounding ALIKED's keypoints to whole pixels moves aliked-lightglue's AUC@10 on the "
+    "TartanAir sample from 0.894 to 0.890 (docs/baselines.md)"
+)
+
+
 def _pose_table(results: Results, g: PairGroup, reported: list[ReportedValue]) -> Table:
     vals = (
         [v for v in reported if v.table in _POSE_PAPER_TABLES and dataset_key(v.dataset) == g.dkey]
@@ -270,6 +278,8 @@ def _pose_table(results: Results, g: PairGroup, reported: list[ReportedValue]) -
         extra = [("Pairs evaluated on", g.describe)]
         if vs_best.get(run_id, (None, ""))[1]:
             extra.append(("Compared with", vs_best[run_id][1]))
+        if str(info.get("baseline", "")).startswith("disk-"):
+            extra.append(("Keypoints", WHOLE_PIXEL_NOTE))
         t.rows.append(Row(MEASURED, cells, run_id, extra, runinfo.run_command(results, run_id)))
     t.note = note
     for first, met in _by_metric(

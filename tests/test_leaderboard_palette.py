@@ -56,3 +56,18 @@ def test_a_method_keeps_its_colour_when_another_method_joins_the_page(tmp_path):
     assert after["aaa-first-nn"] == {method_colour("aaa-first-nn")}
     for method, cs in before.items():
         assert cs == after[method] == {method_colour(method)}, method
+
+
+def test_a_disk_row_says_its_keypoints_are_whole_pixels_in_its_details(tmp_path):
+    from test_leaderboard_chromium import demo_like_results
+
+    from forestbench.leaderboard import load_reported
+    from forestbench.leaderboard.matching_tables import WHOLE_PIXEL_NOTE
+    from forestbench.leaderboard.results import load_results
+    from forestbench.leaderboard.tables import build_tables
+
+    res = _with_extra_method(demo_like_results(tmp_path / "r"), "disk-lightglue")
+    (pose,) = [t for t in build_tables(load_results([res]), load_reported()) if t.id == "pose-synthetic"]
+    notes = {r.cells["method"].text: dict(r.extra).get("Keypoints") for r in pose.rows}
+    assert notes.pop("disk-lightglue") == WHOLE_PIXEL_NOTE
+    assert set(notes.values()) == {None}
