@@ -12,6 +12,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from forestbench.core.memory import tune_allocator
 from forestbench.core.registry import merge_config
 from forestbench.core.types import Features, Matches, View
 
@@ -45,6 +46,7 @@ class Baseline:
     def __init__(self, **conf):
         self.conf = merge_config({**COMMON_CONF, **self.default_conf}, conf, f"baseline {self.name!r}")
         self.device = str(self.conf["device"])
+        tune_allocator()  # every model, in any process (library calls, Ray workers): core/memory.py
         self._setup()
 
     @classmethod

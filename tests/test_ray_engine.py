@@ -33,7 +33,7 @@ from forestbench.distributed.engine import EngineOptions, run_matrix_ray  # noqa
 pytestmark = pytest.mark.slow
 BUDGETS = [128, 256]
 TIMING_COLUMNS = {
-    "runs": ["started_at", "threads", "engine", "export_hosts"],
+    "runs": ["started_at", "threads", "engine", "export_hosts", "peak_rss_mb"],
     "per_pair": ["extract_ms", "match_ms", "estimate_ms"],
     "summary": [],
 }
@@ -228,6 +228,53 @@ def test_gpu_tasks_never_outnumber_the_logical_gpus(cluster, pairset, serial, tm
         running = [o for o in exports if o["t_start"] <= e["t_start"] < o["t_end"]]
         assert len(running) <= 2
         assert len({o["cuda_visible_devices"] for o in running}) == len(running)
+
+
+def test_memory_requests_follow_the_measured_peak(sharded):
+    """Each cache's first task runs alone and measures its peak RSS; the others reserve 1.2 x it; the
+    runs record the peak and the tasks' allocator setting."""
+    import math
+
+    import h5py
+    import pandas as pd
+
+    from forestbench.core.memory import tune_allocator
+    from forestbench.distributed.engine import MEMORY_HEADROOM
+
+    results, report = sharded
+    by_cache: dict = {}
+    for e in report.exports:
+        by_cache.setdefault(Path(e["shard"]).name.split(".shard-")[0] + ".h5", []).append(e)
+    assert len(by_cache) == 8 and all(len(tasks) > 1 for tasks in by_cache.values())  # 4 features, 4 matches
+    for name, tasks in by_cache.items():
+        first, *rest = sorted(tasks, key=lambda e: e["t_start"])
+        assert all(first["t_end"] <= e["t_start"] for e in rest)
+        assert first["peak_rss_mb"] > 50
+        assert report.memory_mb[name] == math.ceil(MEMORY_HEADROOM * first["peak_rss_mb"])
+        (path,) = results.glob(f"cache/**/{name}")
+        with h5py.File(path, "r") as h5:
+            assert h5.attrs["export_peak_rss_mb"] == max(e["peak_rss_mb"] for e in tasks)
+    runs = pd.read_parquet(results / "runs.parquet")
+    assert (runs["peak_rss_mb"] > 50).all() and set(runs["allocator"]) == {tune_allocator()}
+
+
+def test_a_node_runs_no_more_tasks_than_their_memory_fits(cluster, pairset, serial, tmp_path):
+    """Tasks reserving 60 % of a node's memory run one at a time on each node."""
+    node_mb = max(n["Resources"].get("memory", 0) for n in ray.nodes() if n["Alive"]) / 2**20
+    assert node_mb > 0
+    report = run_matrix_ray(
+        write_matrix(tmp_path, pairset, ["orb-nn"], BUDGETS[:1]),
+        tmp_path / "results",
+        progress=False,
+        options=EngineOptions(address=cluster.address, shard_pairs=4, memory_per_task_mb=0.6 * node_mb),
+    )
+    assert_same_tables(tmp_path / "results", serial, report.run_ids)
+    assert set(report.memory_mb.values()) == {0.6 * node_mb}
+    exports = report.exports
+    assert len(exports) >= 4
+    for e in exports:  # the tasks running on its node when each one started
+        running = [o for o in exports if o["node"] == e["node"] and o["t_start"] <= e["t_start"] < o["t_end"]]
+        assert len(running) == 1
 
 
 def test_a_task_refuses_a_path_its_node_cannot_see(cluster, pairset, tmp_path):

@@ -23,6 +23,7 @@ from forestbench.core.errors import ForestbenchError
 from .. import __version__
 from ..baselines.weights import resolve_weights_dir
 from ..core import stopping
+from ..core.memory import tune_allocator
 
 # Command groups in the order --help lists them.
 GROUPS = ("data", "baselines", "weights", "run", "leaderboard", "vo", "train", "demo")
@@ -104,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging(args.verbose, args.quiet)
     stopping.install()  # SIGTERM as Ctrl-C: an export stops once the item in flight is stored
     try:
+        tune_allocator()  # before any model runs: glibc keeps freed buffers (forestbench/core/memory.py)
         _check_weights_dir(args)
         rc = args.func(args)
     except ForestbenchError as exc:

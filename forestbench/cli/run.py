@@ -89,6 +89,15 @@ def register(sub) -> None:
     p.add_argument("--pair-stride", type=int, metavar="K", default=1, help="evaluate every K-th pair")
     p.add_argument("--seed", type=int, default=0, help="RANSAC seed (default 0)")
     p.add_argument(
+        "--resize-long-side",
+        type=int,
+        metavar="PX",
+        default=None,
+        help="the model sees each image whose long side is longer resized to PX (less memory and time); "
+        "keypoints are mapped back, so every metric stays in the original pixels; recorded in "
+        "runs.parquet and part of the cache hashes (default: native resolution, the paper's protocol)",
+    )
+    p.add_argument(
         "--weights-dir",
         metavar="DIR",
         default=None,
@@ -178,6 +187,15 @@ def engine_args(p, shards: bool = True) -> None:
             metavar="N",
             help="with --engine ray: a trajectory with more pairs is cut into frame blocks of ~N pairs",
         )
+        g.add_argument(
+            "--memory-per-task",
+            type=float,
+            default=None,
+            metavar="MB",
+            help="with --engine ray: memory (MiB) Ray reserves for each export task, so a node runs no "
+            "more tasks than fit (default: 1.2 x the peak RSS measured for the cache: by its earlier "
+            "tasks, else by its first task, run alone first; 0: reserve none)",
+        )
     g.add_argument(
         "--gpus-per-task",
         type=float,
@@ -210,6 +228,7 @@ def _run_ray(args) -> int:
         args.max_retries,
         connect_timeout_s=args.connect_timeout,
         wait_nodes=args.wait_nodes,
+        memory_per_task_mb=args.memory_per_task,
     )
     report = run_matrix_ray(
         args.matrix,
@@ -248,6 +267,7 @@ def _run(args) -> int:
                 ("--device", args.device),
                 ("--source-root", args.source_root),
                 ("--dataset-label", args.dataset_label),
+                ("--resize-long-side", args.resize_long_side),
             )
             if v
         ]
@@ -298,6 +318,7 @@ def _run(args) -> int:
         source_root=args.source_root,
         dataset_label=args.dataset_label,
         workers=args.workers,
+        resize_long_side=args.resize_long_side,
     )
     _print_summary(res)
     return 0

@@ -138,3 +138,30 @@ def sample_image(image: np.ndarray, kpts: np.ndarray) -> np.ndarray:
     v = np.clip(np.rint(np.nan_to_num(kpts[:, 1])).astype(np.int64), 0, h - 1)
     px = image[v, u].astype(np.float64)
     return px.reshape(len(kpts), -1)
+
+
+def resized_size_wh(size_wh: tuple[int, int], long_side: int | None) -> tuple[int, int]:
+    """(w, h) of an image of ``size_wh`` whose long side is brought down to ``long_side`` pixels, the
+    aspect ratio kept (the short side rounded to whole pixels, at least 1); ``size_wh`` itself when
+    ``long_side`` is None or not smaller than the image's long side (never enlarged)."""
+    w, h = int(size_wh[0]), int(size_wh[1])
+    if long_side is None or int(long_side) >= max(w, h):
+        return w, h
+    s = int(long_side) / max(w, h)
+    return (int(long_side), max(1, round(h * s))) if w >= h else (max(1, round(w * s)), int(long_side))
+
+
+def resize_matrix(size_wh: tuple[int, int], resized_wh: tuple[int, int]) -> np.ndarray:
+    """(3, 3) affine map of pixel coordinates of an image of ``size_wh`` to those of its resize to
+    ``resized_wh`` (as ``cv2.resize`` samples it: pixel edges onto pixel edges, so with centre-origin
+    pixels ``x' = (x + 0.5) * w' / w - 0.5``). ``A @ K`` is the resized image's intrinsics;
+    ``inv(A)`` maps keypoints found in the resized image back to the original's pixels."""
+    sx, sy = resized_wh[0] / size_wh[0], resized_wh[1] / size_wh[1]
+    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+
+
+def apply_affine(A: np.ndarray, kpts: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels mapped by the (3, 3) affine matrix A (last row 0, 0, 1)."""
+    kpts = _pts(kpts, 2, "apply_affine kpts")
+    A = np.asarray(A, dtype=np.float64)
+    return kpts @ A[:2, :2].T + A[:2, 2]

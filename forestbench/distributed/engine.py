@@ -12,6 +12,7 @@ runs share caches and resume each other's work; engine options never enter a has
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import threading
 import time
@@ -46,6 +47,13 @@ class EngineOptions:
     num_cpus: int | None = None  # with address "local": CPUs of the local instance (default: every core)
     connect_timeout_s: float = 60.0  # HOST:PORT / auto: longest wait for the head (and --wait-nodes nodes)
     wait_nodes: int = 0  # HOST:PORT / auto: start once this many Ray nodes are alive (0: at once)
+    # memory Ray reserves per export task, MiB: None from the measured peak (MEMORY_HEADROOM x the
+    # peak RSS of the cache's earlier tasks, else of its first task, run alone first); 0 reserves none
+    memory_per_task_mb: float | None = None
+
+
+#: A task's memory request is this times the measured peak RSS (frames and pairs differ a little).
+MEMORY_HEADROOM = 1.2
 
 
 @dataclass
@@ -60,6 +68,7 @@ class EngineReport:
     weights_errors: list = field(
         default_factory=list
     )  # {"what", "cache", "error"}: tasks a missing weight failed
+    memory_mb: dict = field(default_factory=dict)  # cache file name -> MiB reserved per export task
     startup_s: float = 0.0
     merge_s: float = 0.0
     wall_s: float = 0.0
@@ -72,6 +81,7 @@ def _validate(opts: EngineOptions) -> None:
         ("--gpus-per-task", opts.gpus_per_task, 0),
         ("--max-retries", opts.max_retries, 0),
         ("--wait-nodes", opts.wait_nodes, 0),
+        ("--memory-per-task", opts.memory_per_task_mb or 0, 0),
     ):
         if value < low:
             raise ConfigError(f"{name} must be >= {low}, got {value}")
@@ -116,7 +126,7 @@ def plan_specs(m: dict, out_dir, weights_dir, pairset_root, skipped: list) -> li
     return [(plan, run_spec(plan, **plan_options(m))) for plan in plans]
 
 
-def run_spec(plan, *, max_pairs, pair_stride, seed, dataset_label) -> sh.RunSpec:
+def run_spec(plan, *, max_pairs, pair_stride, seed, dataset_label, resize_long_side=None) -> sh.RunSpec:
     return sh.RunSpec(
         str(plan.pairset_path),
         plan.baseline,
@@ -132,6 +142,7 @@ def run_spec(plan, *, max_pairs, pair_stride, seed, dataset_label) -> sh.RunSpec
         plan.run_id,
         dict(plan.weights_sha256),
         __version__,
+        resize_long_side,
     )
 
 
@@ -147,6 +158,8 @@ class CacheJob:
     features: Path | None = None  # a matches cache's features cache (None: dense)
     pending: int = 0  # export tasks in flight
     skipped: bool = False
+    peak_mb: float | None = None  # the largest peak RSS of the export tasks that filled it (MiB)
+    waiting: list = field(default_factory=list)  # blocks submitted once the first task's peak is known
 
     @property
     def plan(self):
@@ -199,6 +212,7 @@ def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> set:
         report.leftovers.append(sh.merge_shard(job.path, shard, job.config, job.kind, CACHE_SCHEMA_VERSION))
     report.merge_s += time.perf_counter() - t0
     with h5py.File(job.path, "r") as h5:
+        job.peak_mb = sh.read_peak_mb(h5)
         return done_items(h5["features" if job.kind == FEATURES_KIND else "matches"])
 
 
@@ -230,23 +244,56 @@ class _Driver:
         self.evaluate_task = ray.remote(evaluate_run)
         self.inflight: dict = {}  # ObjectRef -> (what, CacheJob, payload)
         self.done: dict = {}  # cache path -> indices done in it
+        self.node_memory_mb = max(
+            (n["Resources"].get("memory", 0) / 2**20 for n in ray.nodes() if n.get("Alive")), default=0.0
+        )
 
     def start(self, job: CacheJob) -> None:
-        """Submit the export tasks of a cache: blocks of frames, or (once its features are in) of pairs."""
+        """Submit the export tasks of a cache: blocks of frames, or (once its features are in) of pairs.
+        Without a memory request to make yet (no measured peak), the first block runs alone first."""
         todo = [int(i) for i in job.items if int(i) not in self.done[job.path]]
-        for block in sh.chunks(todo, self.opts.shard_pairs) if todo else []:
+        blocks = sh.chunks(todo, self.opts.shard_pairs) if todo else []
+        if self.opts.memory_per_task_mb is None and job.peak_mb is None and len(blocks) > 1:
+            blocks, job.waiting = blocks[:1], blocks[1:]
+        self.submit(job, blocks)
+        self.advance(job)
+
+    def memory_request_mb(self, job: CacheJob) -> float:
+        """MiB to reserve for each export task of ``job`` (0: none), at most the largest node's memory
+        (none where no node declares memory: such a request could never be scheduled)."""
+        if not self.node_memory_mb:
+            return 0.0
+        want = self.opts.memory_per_task_mb
+        if want is None:
+            want = math.ceil(MEMORY_HEADROOM * job.peak_mb) if job.peak_mb else 0.0
+        if self.node_memory_mb and want > self.node_memory_mb:
+            log.warning(
+                "%s: tasks need %.0f MiB, the largest node has %.0f MiB for tasks; requesting that",
+                job.path.name,
+                want,
+                self.node_memory_mb,
+            )
+            want = self.node_memory_mb
+        return float(want)
+
+    def submit(self, job: CacheJob, blocks: list) -> None:
+        memory_mb = self.memory_request_mb(job) if blocks else 0.0
+        if memory_mb:
+            log.info("%s: %d tasks of %.0f MiB each", job.path.name, len(blocks), memory_mb)
+            self.report.memory_mb[job.path.name] = memory_mb
+        for block in blocks:
             frames, pairs = (block, ()) if job.kind == FEATURES_KIND else ((), block)
             shard = sh.shard_path(job.path, frames, pairs)
             spec = sh.ShardSpec(job.spec, str(shard), tuple(frames), tuple(pairs), self.opts.cpus_per_task)
             ref = self.export_task.options(
                 num_cpus=self.opts.cpus_per_task,
                 num_gpus=self.opts.gpus_per_task,
+                memory=int(memory_mb * 2**20),
                 max_retries=self.opts.max_retries,
                 retry_exceptions=False,
             ).remote(spec)
             self.inflight[ref] = ("export", job, spec)
             job.pending += 1
-        self.advance(job)
 
     def advance(self, job: CacheJob) -> None:
         """After a cache's export tasks: start the matches caches that wait for these features, or
@@ -306,26 +353,40 @@ class _Driver:
             m.skipped = True
 
     def merged(self, job: CacheJob, result: dict) -> None:
+        """Merge a finished task's shard, record its peak RSS in the cache, submit the waiting blocks."""
+        import h5py
+
         self.report.exports.append(result)
         job.pending -= 1
         t0 = time.perf_counter()
         self.report.merged.append(
             sh.merge_shard(job.path, Path(result["shard"]), job.config, job.kind, CACHE_SCHEMA_VERSION)
         )
+        with h5py.File(job.path, "a") as h5:
+            job.peak_mb = sh.record_peak_mb(h5, float(result.get("peak_rss_mb", math.nan)))
         self.report.merge_s += time.perf_counter() - t0
+        waiting, job.waiting = job.waiting, []
+        self.submit(job, waiting)
 
-    def write_tables(self, plan, spec, per_pair) -> None:
+    def write_tables(self, plan, spec, result) -> None:
+        """runs.parquet's row from the caches' records of their tasks (hosts, threads, allocator, peak RSS)."""
         import h5py
 
-        hosts = []
+        per_pair, peaks, hosts = result[0], [result[1]], []
         for path in (plan.cache_path, plan.features_path):
             if path is not None:
                 with h5py.File(path, "r") as h5:
                     hosts += [h for h in sh.read_hosts(h5) if h not in hosts]
+                    peaks.append(sh.read_peak_mb(h5))
         threads = sh.export_threads(hosts, self.opts.cpus_per_task, plan.cache_path)
-        row = run_row(plan, self.started)
+        measured = [p for p in peaks if p is not None and np.isfinite(p)]
+        row = run_row(plan, self.started, max(measured, default=math.nan))
+        allocators = sorted({h["allocator"] for h in hosts if "allocator" in h})
         row.update(
-            engine="ray", export_hosts=canonical_json(hosts), threads=threads
+            engine="ray",
+            export_hosts=canonical_json(hosts),
+            threads=threads,
+            allocator=" | ".join(allocators) or row["allocator"],
         )  # the tasks', not the driver's
         write_run(plan.out_dir, row, per_pair, summarise(per_pair, plan.run_id, plan.dataset))
         self.report.run_ids.append(plan.run_id)

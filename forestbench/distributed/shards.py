@@ -27,6 +27,8 @@ log = logging.getLogger(__name__)
 
 #: Root attribute of a cache or shard: json list of the hosts that exported its items.
 HOSTS_ATTR = "export_hosts"
+#: Root attribute of a cache: the largest peak RSS (MiB) of the export tasks that filled it.
+PEAK_ATTR = "export_peak_rss_mb"
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,7 @@ class RunSpec:
     run_id: str
     weights_sha256: dict
     forestbench_version: str
+    resize_long_side: int | None = None
 
 
 @dataclass(frozen=True)
@@ -123,6 +126,21 @@ def add_hosts(h5, hosts: list) -> None:
         if host not in known:
             known.append(host)
     h5.attrs[HOSTS_ATTR] = canonical_json(known)
+
+
+def read_peak_mb(h5) -> float | None:
+    """The largest peak RSS (MiB) of the export tasks that filled a cache; None when none recorded."""
+    peak = h5.attrs.get(PEAK_ATTR)
+    return float(peak) if peak is not None and np.isfinite(peak) else None
+
+
+def record_peak_mb(h5, mb: float) -> float | None:
+    """Keep the larger of the recorded peak and ``mb`` (a task's; NaN where it was not measured)."""
+    known = read_peak_mb(h5)
+    if np.isfinite(mb) and (known is None or mb > known):
+        h5.attrs[PEAK_ATTR] = float(mb)
+        return float(mb)
+    return known
 
 
 def export_threads(hosts: list, default: int, cache) -> int:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from forestbench.core.cache import refuse_unless_half_written
 from forestbench.core.errors import ConfigError, InputError
+from forestbench.core.memory import PeakRss, tune_allocator
 
 from .. import __version__
 from ..run import evaluate, export_predictions, plan_run, set_threads
@@ -73,6 +74,7 @@ def replan(spec: RunSpec):
         pair_stride=spec.pair_stride,
         seed=spec.seed,
         dataset_label=spec.dataset_label,
+        resize_long_side=spec.resize_long_side,
     )
     for what, mine, theirs in (
         ("run hash", plan.run_hash, spec.run_hash),
@@ -104,21 +106,23 @@ def export_shard(spec: ShardSpec) -> dict:
     plan = replan(spec.run)
     shard = Path(spec.shard_path)
     _discard_unreadable(shard)
-    # A features shard (frames) or a matches shard (pairs, their features read from the features cache).
-    stats = export_predictions(
-        plan,
-        frames=spec.frames,
-        pairs=spec.pairs,
-        progress=False,
-        features_path=shard if spec.frames else None,
-        cache_path=shard if spec.pairs else None,
-    )
+    with PeakRss() as peak:  # of this task: the worker process may have run others before
+        # A features shard (frames) or a matches shard (pairs, their features read from the features cache).
+        stats = export_predictions(
+            plan,
+            frames=spec.frames,
+            pairs=spec.pairs,
+            progress=False,
+            features_path=shard if spec.frames else None,
+            cache_path=shard if spec.pairs else None,
+        )
     host = {
         "host": socket.gethostname(),
         "node_id": node_id(),
         "gpus": _gpu_names(plan.conf.get("device", "cpu")),
         "threads": threads_used(),
-    }  # as set for this task: runs.parquet's threads of a Ray run
+        "allocator": tune_allocator(),
+    }  # as set for this task: runs.parquet's threads and allocator of a Ray run
     with h5py.File(shard, "a") as h5:
         add_hosts(h5, [host])
     return {
@@ -135,6 +139,7 @@ def export_shard(spec: ShardSpec) -> dict:
         "pairs_cached": stats.pairs_cached,
         "extract_calls": stats.extract_calls,
         "match_calls": stats.match_calls,
+        "peak_rss_mb": peak.mb,
     }
 
 
@@ -156,8 +161,11 @@ def _discard_unreadable(shard: Path) -> None:
 
 
 def evaluate_run(spec: RunSpec, threads: int = 1):
-    """Stage 2 of one run from its merged cache: the per-pair table (the driver writes it)."""
+    """Stage 2 of one run from its merged cache: (the per-pair table, which the driver writes, and
+    the task's peak RSS in MiB)."""
     set_threads(threads)
     plan = replan(spec)
     check_visible({"prediction cache": plan.cache_path})
-    return evaluate(plan, progress=False)
+    with PeakRss() as peak:
+        per_pair = evaluate(plan, progress=False)
+    return per_pair, peak.mb

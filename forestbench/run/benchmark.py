@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
+from forestbench.core.memory import PeakRss
 from forestbench.run.results import stored_run, summarise, write_run
 
 from .. import __version__
@@ -69,18 +70,20 @@ def execute_plan(
         plan.ransac_th_px,
         plan.cache_path,
     )
-    stats = export_predictions(
-        plan,
-        overwrite=overwrite,
-        overwrite_features=overwrite_features,
-        progress=progress,
-        baseline_obj=baseline_obj,
-    )
-    t0 = time.perf_counter()
-    per_pair = evaluate(plan, progress=progress, workers=workers)
-    summary = summarise(per_pair, plan.run_id, plan.dataset)
-    evaluate_s = time.perf_counter() - t0
-    write_run(plan.out_dir, run_row(plan, started), per_pair, summary)
+    with PeakRss() as peak:  # this process's, both stages (worker processes of stage 2 not counted)
+        stats = export_predictions(
+            plan,
+            overwrite=overwrite,
+            overwrite_features=overwrite_features,
+            progress=progress,
+            baseline_obj=baseline_obj,
+        )
+        t0 = time.perf_counter()
+        per_pair = evaluate(plan, progress=progress, workers=workers)
+        summary = summarise(per_pair, plan.run_id, plan.dataset)
+        evaluate_s = time.perf_counter() - t0
+    log.info("run %s: peak RSS %.0f MiB", plan.run_id, peak.mb)
+    write_run(plan.out_dir, run_row(plan, started, peak.mb), per_pair, summary)
     log.info("run %s written to %s", plan.run_id, plan.out_dir)
     return RunResult(plan.run_id, plan, stats, evaluate_s, per_pair, summary)
 
@@ -102,6 +105,7 @@ def run_benchmark_detailed(
     source_root: str | Path | None = None,
     dataset_label: str | None = None,
     workers: int = 1,
+    resize_long_side: int | None = None,
 ) -> RunResult:
     """:func:`run_benchmark` returning the plan, stage statistics and tables as well."""
     plan = plan_run(
@@ -116,6 +120,7 @@ def run_benchmark_detailed(
         seed=seed,
         source_root=source_root,
         dataset_label=dataset_label,
+        resize_long_side=resize_long_side,
     )
     return execute_plan(
         plan, overwrite=overwrite, progress=progress, baseline_obj=baseline_obj, workers=workers
@@ -136,7 +141,8 @@ def run_benchmark(
 
     conf overrides the baseline's default_conf (unknown keys raise ConfigError); ransac_th None
     uses the paper's threshold of the pair set's dataset. Keyword options: max_pairs,
-    pair_stride, seed, progress, baseline_obj, source_root, dataset_label, workers.
+    pair_stride, seed, progress, baseline_obj, source_root, dataset_label, workers, resize_long_side
+    (the model sees images whose long side is longer resized to it; keypoints stay in native pixels).
     """
     return run_benchmark_detailed(
         pairset_path, baseline, conf, estimator, ransac_th, out_dir, overwrite, **kw

@@ -27,8 +27,9 @@ from tqdm import tqdm
 
 from forestbench import baselines
 from forestbench.core.errors import CacheExistsError
+from forestbench.core.geometry import apply_affine, resize_matrix, resized_size_wh
 from forestbench.core.stopping import finishing_items, stop_if_requested
-from forestbench.core.types import View
+from forestbench.core.types import Features, Matches, View
 
 from .predictions import (
     FEATURES_KIND,
@@ -206,16 +207,65 @@ def _account(stats: ExportStats, what: str, ms: float, first: bool) -> None:
         setattr(stats, f"{what}_ms", getattr(stats, f"{what}_ms") + ms)
 
 
-def make_view(ps, frame_idx: int, requires=frozenset()) -> View:
-    """The View of a frame with only the inputs the baseline needs (depth, right image)."""
+def make_view(ps, frame_idx: int, requires=frozenset(), resize_long_side: int | None = None) -> View:
+    """The View of a frame with only the inputs the baseline needs (depth, right image), resized
+    when its long side exceeds ``resize_long_side`` (:func:`resize_view`)."""
     f = int(frame_idx)
-    return View(
+    view = View(
         image=ps.image(f),
         K=np.asarray(ps.K[f], dtype=np.float64).copy(),
         depth=ps.depth(f) if "depth" in requires else None,
         image_right=ps.image_right(f) if "image_right" in requires else None,
         name=ps.frame_names[f],
     )
+    return resize_view(view, resize_long_side)
+
+
+def resize_view(view: View, long_side: int | None) -> View:
+    """The view with its images brought down to ``long_side`` pixels on the long side (area
+    averaging; depth: nearest value) and K to match; the view itself when it is not larger."""
+    import cv2  # deferred: OpenCV only where a frame is read
+
+    h, w = view.image.shape[:2]
+    wh = resized_size_wh((w, h), long_side)
+    if wh == (w, h):
+        return view
+    A = resize_matrix((w, h), wh)
+
+    def area(img):
+        return None if img is None else cv2.resize(img, wh, interpolation=cv2.INTER_AREA)
+
+    depth = None if view.depth is None else cv2.resize(view.depth, wh, interpolation=cv2.INTER_NEAREST)
+    K = None if view.K is None else A @ view.K
+    return View(area(view.image), K, depth, area(view.image_right), view.name)
+
+
+def _resize_of(view: View, size_wh) -> np.ndarray | None:
+    """The resize matrix from the frame's original image (``size_wh``) to the view's; None when equal."""
+    seen, size = (view.image.shape[1], view.image.shape[0]), (int(size_wh[0]), int(size_wh[1]))
+    return None if seen == size else resize_matrix(size, seen)
+
+
+def _to_native(A: np.ndarray | None, kpts: np.ndarray) -> np.ndarray:
+    return kpts if A is None else apply_affine(np.linalg.inv(A), kpts)
+
+
+def native_features(feats: Features, view: View, size_wh) -> Features:
+    """Features found in ``view`` with their keypoints in the pixels of the frame's original image
+    of ``size_wh`` (the features themselves when the view was not resized)."""
+    A = _resize_of(view, size_wh)
+    if A is None:
+        return feats
+    size = (int(size_wh[0]), int(size_wh[1]))
+    return Features(_to_native(A, feats.keypoints), feats.scores, feats.descriptors, size, feats.extra)
+
+
+def native_matches(m: Matches, views, sizes_wh) -> Matches:
+    """Matches found in two views with their points in the pixels of the frames' original images."""
+    A0, A1 = (_resize_of(v, wh) for v, wh in zip(views, sizes_wh))
+    if A0 is None and A1 is None:
+        return m
+    return Matches(_to_native(A0, m.kpts0), _to_native(A1, m.kpts1), m.scores, m.idx0, m.idx1)
 
 
 def _views(plan, frames: list[int]):
@@ -225,7 +275,7 @@ def _views(plan, frames: list[int]):
     with ThreadPoolExecutor(max_workers=usable_cores(), thread_name_prefix="forestbench-read") as pool:
         for b in range(0, len(frames), READ_BLOCK):
             part = frames[b : b + READ_BLOCK]
-            futures = [pool.submit(make_view, ps, f, requires) for f in part]
+            futures = [pool.submit(make_view, ps, f, requires, plan.resize_long_side) for f in part]
             wait(futures)
             for f, fut in zip(part, futures):
                 yield f, fut.result()
@@ -258,8 +308,10 @@ def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, prog
         unit="frame",
         disable=not progress,
     )
+    sizes = plan.pairset.size_wh
     for n, (f, view) in enumerate(views):
         feats, ms = _timed(model, model.extract, view)
+        feats = native_features(feats, view, sizes[f])
         _account(stats, "extract", ms, n == 0)
         log.debug("extracted frame %d: %d keypoints in %.1f ms", f, len(feats), ms)
         write_features(h5, f, feats, ms, warmup=n == 0, session=stats.session)
@@ -310,7 +362,9 @@ def _match_dense(plan, model, h5, pairs: list[int], stats: ExportStats, progress
         while not all(f in views for f in fs):
             k, v = next(loaded)
             views[k] = v
-        m, ms = _timed(model, model.match_pair, views[fs[0]], views[fs[1]])
+        pair_views = (views[fs[0]], views[fs[1]])
+        m, ms = _timed(model, model.match_pair, *pair_views)
+        m = native_matches(m, pair_views, [plan.pairset.size_wh[f] for f in fs])
         _store_match(h5, p, m, ms, n, stats)
         for f in fs:
             if last_use[f] == n:

@@ -7,11 +7,11 @@ import os
 from pathlib import Path
 
 from forestbench.core.config import read_toml
-from forestbench.core.errors import InputError, WeightsError, did_you_mean
+from forestbench.core.errors import ConfigError, InputError, WeightsError, did_you_mean
 from forestbench.metrics.estimation import ESTIMATORS
 
 from .benchmark import execute_plan
-from .plan import RunPlan, open_pairset, plan_run
+from .plan import RunPlan, check_resize_long_side, open_pairset, plan_run
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +26,7 @@ MATRIX_KEYS = {
     "seed": "RANSAC seed",
     "device": "cpu or cuda[:N]",
     "dataset_label": "dataset name in the tables for every pair set of the matrix (default: each pair set's own)",
+    "resize_long_side": "resize images whose long side is longer to this many pixels (default: native)",
 }
 
 
@@ -80,6 +81,10 @@ def validate_matrix(data: dict, path: str | Path) -> dict:
                 path,
                 key=f"conf.{baseline}.max_keypoints",
             )
+    try:
+        check_resize_long_side(m.get("resize_long_side"))
+    except ConfigError as exc:
+        raise InputError(str(exc), path, key="matrix.resize_long_side") from None
     m["conf"] = conf
     m["_path"] = path
     return m
@@ -120,6 +125,7 @@ def plan_options(m: dict) -> dict:
         "pair_stride": int(m.get("pair_stride", 1)),
         "seed": int(m.get("seed", 0)),
         "dataset_label": m.get("dataset_label"),
+        "resize_long_side": m.get("resize_long_side"),
     }
 
 

@@ -42,6 +42,7 @@ class RunPlan:
     dataset: str = ""  # label of the tables' dataset column: dataset_label, else the pair set's dataset
     features_config: dict | None = None  # the features cache's header config (sparse baselines)
     features_path: Path | None = None  # the features cache, shared by configs with one extractor config
+    resize_long_side: int | None = None  # images with a longer side are resized to it; None: native
 
     @property
     def kind(self) -> str:
@@ -92,6 +93,15 @@ def features_cache_config(cls, baseline: str, hashed: dict, pairset_hash: str, w
     }
 
 
+def check_resize_long_side(value) -> int | None:
+    """``resize_long_side`` as an int (None: off); ConfigError unless None or an integer >= 16."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) < 16:
+        raise ConfigError(f"resize_long_side must be an integer >= 16 (pixels) or absent, got {value!r}")
+    return int(value)
+
+
 def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) -> np.ndarray:
     """Indices of the evaluated pairs: every ``stride``-th, then the first ``max_pairs`` of those."""
     if stride < 1:
@@ -128,6 +138,7 @@ def plan_run(
     pairset=None,
     source_root: str | Path | None = None,
     dataset_label: str | None = None,
+    resize_long_side: int | None = None,
 ) -> RunPlan:
     """Resolve a run: merged config, weight digests, cache path and run id (builds no model).
 
@@ -138,6 +149,9 @@ def plan_run(
     pairset: an open PairSet of ``pairset_path`` (else it is opened). source_root: where the pair
     set's images are now, when they moved since it was built. dataset_label: name of the dataset
     in the tables (e.g. "synthforest"); the RANSAC default still follows the pair set's dataset.
+    resize_long_side: the model sees every image whose long side is longer resized to this many
+    pixels (keypoints and matches are mapped back to the original pixels); it enters both cache
+    hashes when set (None: native resolution, the paper's protocol).
     """
     if estimator not in ESTIMATORS:
         raise ConfigError(f"unknown estimator {estimator!r}; valid: {', '.join(ESTIMATORS)}")
@@ -148,6 +162,9 @@ def plan_run(
     hashed = {k: v for k, v in merged.items() if k not in UNHASHED_CONF_KEYS}
     out_dir = Path(out_dir)
     features_config = features_cache_config(cls, baseline, hashed, str(ps.config_hash), weights)
+    resize = check_resize_long_side(resize_long_side)
+    if features_config is not None and resize is not None:
+        features_config["resize_long_side"] = resize
     features_hash, features_path = None, None
     if features_config is not None:
         features_hash = config_hash(features_config)
@@ -160,6 +177,8 @@ def plan_run(
         "weights_sha256": weights,
         "features_hash": features_hash,
     }
+    if resize is not None:  # only when set: the caches and run ids of native runs stay as they were
+        cache_config["resize_long_side"] = resize
     run_hash = config_hash(cache_config)
     cache_path = out_dir / "cache" / f"{ps.config_hash}-{baseline}-{run_hash}.h5"
     th = float(ransac_th) if ransac_th is not None else default_ransac_th(ps.dataset)
@@ -192,4 +211,5 @@ def plan_run(
         str(dataset_label or ps.dataset),
         features_config,
         features_path,
+        resize,
     )

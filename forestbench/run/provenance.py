@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import subprocess
 import sys
 from importlib.metadata import PackageNotFoundError, version
@@ -11,6 +12,7 @@ from pathlib import Path
 
 from forestbench.core.cache import canonical_json
 from forestbench.core.errors import ConfigError
+from forestbench.core.memory import tune_allocator
 
 from .. import __version__
 
@@ -68,8 +70,9 @@ def threads_used() -> int:
     return int(cv2.getNumThreads())
 
 
-def run_row(plan, started_at: str) -> dict:
-    """The runs.parquet row of a run."""
+def run_row(plan, started_at: str, peak_rss_mb: float = math.nan) -> dict:
+    """The runs.parquet row of a run; peak_rss_mb: the peak RSS of the process(es) that computed it
+    (``forestbench.core.memory.PeakRss``), NaN when not measured."""
     cache = (
         plan.cache_path.relative_to(plan.out_dir)
         if plan.cache_path.is_relative_to(plan.out_dir)
@@ -102,4 +105,7 @@ def run_row(plan, started_at: str) -> dict:
         "harness_overlap": False,  # nothing of the harness runs beside a timed call (kept for old readers)
         "torch_version": package_version("torch"),
         "started_at": started_at,
+        "allocator": tune_allocator(),  # this process's (the Ray engine writes its tasks')
+        "peak_rss_mb": float(peak_rss_mb),
+        "resize_long_side": int(plan.resize_long_side or 0),  # 0: native resolution
     }
