@@ -177,7 +177,7 @@ def child(job: dict) -> dict:
         "extract": measure(ext) if ext else None,
         "match": measure(mat) if mat else None,
         "n_kpts": float(np.mean([len(f) for f in feats])),
-        "allocator": tune_allocator(),
+        "allocator_setting": tune_allocator(),
         "torch_threads": torch.get_num_threads(),
     }
     out["peak_rss_mb"] = peak_rss_mb()
@@ -191,7 +191,8 @@ def run_child(job: dict, allocator: str) -> dict:
     if proc.returncode != 0:
         last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
         return {"error": last[:300]}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    return {"error": out["error"][:300]} if "error" in out else out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -205,6 +206,10 @@ def fmt(m: dict | None) -> str:
 
 def per_frame_ms(r: dict) -> float:
     return sum(r[s]["wall_ms"] for s in ("extract", "match") if r.get(s))
+
+
+def cpu_ms(r: dict) -> float:
+    return sum(r[s]["user_ms"] + r[s]["sys_ms"] for s in ("extract", "match") if r.get(s))
 
 
 def bench_calls(args, names, budgets, size: str) -> tuple[list[dict], list[str]]:
@@ -254,7 +259,8 @@ def verdicts(rows: list[dict]) -> list[str]:
         if not all(fb.values()):
             continue
         speedup = per_frame_ms(fb["default"]) / per_frame_ms(fb["tuned"])
-        parts = [f"tuned/default frames per second {speedup:.2f}x"]
+        cpu = cpu_ms(fb["default"]) / cpu_ms(fb["tuned"])
+        parts = [f"tuned/default frames per second {speedup:.2f}x (CPU time per frame {cpu:.2f}x)"]
         for a in ALLOCATORS:
             bare = by.get((name, k, a, "bare"))
             for stage in ("extract", "match"):
@@ -378,7 +384,12 @@ def main(argv=None) -> int:
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        print(json.dumps(child(json.loads(args.child))))
+        from forestbench.core.errors import ForestbenchError
+
+        try:
+            print(json.dumps(child(json.loads(args.child))))
+        except (ForestbenchError, ImportError) as exc:  # missing weights or an optional library
+            print(json.dumps({"error": " ".join(str(exc).split())}))
         return 0
     names = args.names or list(QUICK_NAMES if args.quick else DEFAULT_NAMES)
     if args.quick:

@@ -224,7 +224,9 @@ def make_view(ps, frame_idx: int, requires=frozenset(), resize_long_side: int | 
 def resize_view(view: View, long_side: int | None) -> View:
     """The view with its images brought down to ``long_side`` pixels on the long side (area
     averaging; depth: nearest value) and K to match; the view itself when it is not larger."""
-    import cv2  # deferred: OpenCV only where a frame is read
+    if long_side is None:
+        return view
+    import cv2  # deferred: OpenCV only where a frame is resized
 
     h, w = view.image.shape[:2]
     wh = resized_size_wh((w, h), long_side)
@@ -252,7 +254,8 @@ def _to_native(A: np.ndarray | None, kpts: np.ndarray) -> np.ndarray:
 
 def native_features(feats: Features, view: View, size_wh) -> Features:
     """Features found in ``view`` with their keypoints in the pixels of the frame's original image
-    of ``size_wh`` (the features themselves when the view was not resized)."""
+    of ``size_wh`` (the features themselves when the view was not resized). Descriptors, scores and
+    ``extra`` stay as the model gave them (no matcher here reads a length from ``extra``)."""
     A = _resize_of(view, size_wh)
     if A is None:
         return feats
