@@ -179,6 +179,16 @@ def hardware_cell(info: dict) -> Cell:
     return Cell(text, text.casefold())
 
 
+def memory_cell(info: dict) -> Cell:
+    """A run's peak memory (runs.parquet ``peak_rss_mb``, MiB) and, when its images were resized
+    (``resize_long_side`` > 0), to what; MISSING for runs that did not record it (older tables)."""
+    peak, resize = info.get("peak_rss_mb"), info.get("resize_long_side")
+    text = MISSING if isna(peak) else f"{float(peak):,.0f} MiB"
+    if not isna(resize) and int(resize) > 0:
+        text += f" (images resized to {int(resize)} px long side)"
+    return Cell(text, None if isna(peak) else float(peak))
+
+
 def _int_text(v) -> str:
     try:
         return str(int(float(v)))

@@ -37,6 +37,7 @@ from .cells import (
     fmt_text,
     hardware_cell,
     isna,
+    memory_cell,
     rank_and_bold,
     slug,
     source_cell,
@@ -76,6 +77,7 @@ POSE_DETAIL = [
     Column("matches", "Matches (mean)", True, detail=True),
     Column("pairs", "Pairs", True, detail=True),
     Column("hardware", "Hardware", detail=True),
+    Column("memory", "Peak memory", True, detail=True),
     Column("run", "Run", detail=True),
 ]
 SOURCE = Column("source", "Source")
@@ -101,7 +103,11 @@ PRECISION_MAIN = [
     *[Column(f"p{t}", f"P@{t}", True, better="high") for t in EPI_THRESHOLDS],
     Column("inliers", "Inliers %", True, better="high"),
 ]
-PRECISION_DETAIL = [Column("hardware", "Hardware", detail=True), Column("run", "Run", detail=True)]
+PRECISION_DETAIL = [
+    Column("hardware", "Hardware", detail=True),
+    Column("memory", "Peak memory", True, detail=True),
+    Column("run", "Run", detail=True),
+]
 # metric, label, which value is best, shown in the row's details only (the page fits 1400 px)
 DETAIL_METRICS = [
     ("reproj_prec@3px", "Reproj P@3px", "high", False),
@@ -248,8 +254,8 @@ def _pose_table(results: Results, g: PairGroup, reported: list[ReportedValue]) -
         g.dname,
         f"{g.dname}: relative pose{g.title_suffix}",
         "LO-RANSAC pose AUC at 5/10/20 degrees (fraction), median time per pair (extract + match); "
-        "the row's details hold the estimator, mean keypoints and matches, pairs, hardware, run and "
-        f"the command that reproduces it. {POSE_ORDER}",
+        "the row's details hold the estimator, mean keypoints and matches, pairs, hardware, peak memory, "
+        f"run and the command that reproduces it. {POSE_ORDER}",
         cols,
         pairsets=[g.describe],
         parquet=MATCHING_PARQUET,
@@ -273,6 +279,7 @@ def _pose_table(results: Results, g: PairGroup, reported: list[ReportedValue]) -
             "time": _m(met, "median_time_per_pair_ms"),
             "pairs": _pairs(met),
             "hardware": hardware_cell(info),
+            "memory": memory_cell(info),
             "run": fmt_text(run_id),
         }
         cells["_rank_key"] = Cell(cells["auc10"].text.split(" ")[0])
@@ -312,6 +319,7 @@ def _reported_pose_row(first: ReportedValue, met: dict) -> Row:
             "time": fmt_reported(met.get("time_per_pair")),
             "pairs": Cell(MISSING),
             "hardware": fmt_text(first.hardware or "not stated"),
+            "memory": Cell(MISSING),
             "run": Cell(MISSING),
         },
     )
@@ -395,6 +403,7 @@ def _precision_table(results: Results, g: PairGroup, reported: list[ReportedValu
             "budget": budget_cell(info),
             "inliers": _m(met, "inlier_pct"),
             "hardware": hardware_cell(info),
+            "memory": memory_cell(info),
             "run": fmt_text(run_id),
         }
         cells.update({f"p{th}": _m(met, f"epi_prec@{th}") for th in EPI_THRESHOLDS})
@@ -425,6 +434,7 @@ def _reported_precision_row(first: ReportedValue, met: dict) -> Row:
         "inliers": fmt_reported(met.get("ransac_inliers")),
         "budget": Cell(MISSING),
         "hardware": fmt_text(first.hardware or "not stated"),
+        "memory": Cell(MISSING),
         "run": Cell(MISSING),
     }
     cells.update({f"p{th}": fmt_reported(met.get(f"epi_prec@{th}")) for th in EPI_THRESHOLDS})

@@ -693,7 +693,29 @@ def test_tolerates_missing_columns_and_tables(tmp_path):
     assert len(rows) == 1
     r = rows[0]
     assert (r["Method"], r["Run"], r["AUC@10°"], r["Matches (mean)"]) == ("orb-nn", "7", "0.250", "99")
-    assert r["AUC@5°"] == r["Hardware"] == r["Pairs"] == r["Keypoint budget"] == "—"
+    assert r["AUC@5°"] == r["Hardware"] == r["Pairs"] == r["Keypoint budget"] == r["Peak memory"] == "—"
+
+
+def test_row_details_show_the_peak_memory_and_a_resize(tmp_path):
+    """runs.parquet's peak_rss_mb and resize_long_side in the row's details; runs of a table written
+    before those columns (the second folder) show '—'."""
+    from forestbench.leaderboard import build_site
+
+    new = write_results(tmp_path / "new", runs=RUNS[:2], per_sequence=[], trajectories=False)
+    runs = pd.read_parquet(new / "runs.parquet")
+    runs["peak_rss_mb"] = [314.2, 6977.0]
+    runs["resize_long_side"] = [0, 1024]
+    runs.to_parquet(new / "runs.parquet", index=False)
+    old = write_results(tmp_path / "old", runs=RUNS[2:3], per_sequence=[], trajectories=False)
+    build_site([new, old], tmp_path / "site", reported=False)
+    md = parse_md_tables((tmp_path / "site" / "leaderboard.md").read_text(encoding="utf-8"))
+    for kind in ("TartanAir: relative pose", "TartanAir: epipolar precision"):
+        memory = {r["Run"]: r["Peak memory"] for t, rows in md.items() if t.startswith(kind) for r in rows}
+        assert memory.pop("r-sift-1024") == "314 MiB"
+        assert memory.pop("r-aliked-512") == "6,977 MiB (images resized to 1024 px long side)"
+        assert set(memory.values()) == {"—"} and "r-aliked-1024" in memory  # summaries without runs rows too
+    html = (tmp_path / "site" / "index.html").read_text(encoding="utf-8")
+    assert "6,977 MiB (images resized to 1024 px long side)" in html
 
 
 def test_bad_inputs_name_the_file(tmp_path):
