@@ -26,7 +26,7 @@ from ..core import stopping
 from ..core.memory import tune_allocator
 
 # Command groups in the order --help lists them.
-GROUPS = ("data", "baselines", "weights", "run", "leaderboard", "vo", "train", "demo")
+GROUPS = ("data", "protocols", "baselines", "weights", "run", "leaderboard", "vo", "train", "demo")
 
 
 class Parser(argparse.ArgumentParser):

@@ -13,6 +13,7 @@ from pathlib import Path
 from forestbench.core.cache import canonical_json
 from forestbench.core.errors import ConfigError
 from forestbench.core.memory import tune_allocator
+from forestbench.protocols import RUN_COLUMNS
 
 from .. import __version__
 
@@ -108,4 +109,5 @@ def run_row(plan, started_at: str, peak_rss_mb: float = math.nan) -> dict:
         "allocator": tune_allocator(),  # this process's (the Ray engine writes its tasks')
         "peak_rss_mb": float(peak_rss_mb),
         "resize_long_side": int(plan.resize_long_side or 0),  # 0: native resolution
+        **{k: plan.pairset.protocol[k] for k in RUN_COLUMNS},
     }
