@@ -21,7 +21,8 @@ libraries, model and calls).
 Images: frames 0.. of ../shared's TartanAir sample (640x480, resized to --size), else a synthetic
 texture. Judge the allocator by system time and faults (load on the machine inflates wall time but
 hardly those); the wall-clock ratios need an idle machine. Exits 1 with --check when a target
-(system time < 5 % of wall for learned baselines, >= 1.7x frames per second tuned vs default for the
+(system time < 5 % of wall, or of user + system time where that is smaller, as on a loaded
+machine, for learned baselines, >= 1.7x frames per second tuned vs default for the
 learned ones, harness overhead <= 15 % sift-nn / <= 3 % learned) is missed.
 """
 
@@ -268,10 +269,13 @@ def verdicts(rows: list[dict]) -> list[str]:
                     ratio = fb[a][stage]["wall_ms"] / bare[stage]["wall_ms"]
                     parts.append(f"{stage} forestbench/bare ({a}) {ratio:.3f}")
         tuned = fb["tuned"]
+        # Of the smaller of wall and CPU time: a loaded machine inflates wall time (which would hide
+        # system time), and several threads can make CPU time exceed wall.
         sys_pct = max(
-            100 * tuned[s]["sys_ms"] / tuned[s]["wall_ms"] for s in ("extract", "match") if tuned.get(s)
+            100 * t["sys_ms"] / min(t["wall_ms"], t["user_ms"] + t["sys_ms"])
+            for t in (tuned[s] for s in ("extract", "match") if tuned.get(s))
         )
-        parts.append(f"system time {sys_pct:.1f} % of wall (tuned)")
+        parts.append(f"system time {sys_pct:.1f} % of wall or CPU time (tuned)")
         if name in LEARNED:
             ok_sys, ok_speed = sys_pct < SYS_TARGET_PCT, speedup >= SPEEDUP_TARGET
             parts.append(
