@@ -7,17 +7,18 @@ results folder cannot clobber the trajectory plots there.
 
 from __future__ import annotations
 
-import datetime as _dt
 import logging
-import os
 import shutil
 from pathlib import Path
 
 from forestbench.core.cache import atomic_path
 from forestbench.core.errors import CacheExistsError
 
+from .bundle import build_time, open_inputs
 from .html import render_html
 from .markdown import render_markdown
+from .paper_page import render_paper_page
+from .paper_tables import build_paper_tables, paper_csv
 from .plots import make_plots
 from .provenance import provenance_table
 from .reported import load_reported
@@ -30,14 +31,7 @@ MARKER = ".forestbench-site"
 
 
 def _generated_at() -> str:
-    # SOURCE_DATE_EPOCH (reproducible-builds convention) pins the stamp for byte-identical rebuilds
-    epoch = os.environ.get("SOURCE_DATE_EPOCH")
-    now = (
-        _dt.datetime.fromtimestamp(int(epoch), _dt.timezone.utc)
-        if epoch and epoch.isdigit()
-        else _dt.datetime.now(_dt.timezone.utc)
-    )
-    return now.strftime("%Y-%m-%d %H:%M:%S UTC")
+    return build_time().strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
 def _prepare_out(out_dir: Path, results_dirs: list[Path]) -> None:
@@ -129,22 +123,33 @@ def _take_away(tables, provenance, results, out_dir: Path) -> None:
         ]
 
 
-def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True) -> Path:
-    """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG) and ``data/`` (each table as CSV,
-    copies of the results' Parquet files) in ``out_dir``; return the index.html path.
+def build_site(
+    results_dirs: list[Path],
+    out_dir: Path,
+    *,
+    reported: bool = True,
+    pair_pages: dict[str, str] | None = None,
+) -> Path:
+    """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG), ``data/`` (each table as CSV,
+    copies of the results' Parquet files) and, with the paper's numbers, ``paper.html`` (its tables with
+    measured cells, paper_tables.py) in ``out_dir``; return the index.html path.
 
     results_dirs: folders holding runs/summary/per_sequence Parquet tables (any may be absent) and
-    trajectory PNGs under ``plots/``. reported: add the paper's published numbers as labelled rows.
+    trajectory PNGs under ``plots/``, or bundles (``forestbench bundle``; verified and merged, see
+    bundle.py). reported: add the paper's published numbers as labelled rows.
+    pair_pages: run_id -> its gallery page relative to ``out_dir`` (``forestbench.show.site``, which
+    writes them after this build), linked from the run's table rows.
     """
     results_dirs = [Path(d) for d in results_dirs]
     out_dir = Path(out_dir)
-    results = load_results(results_dirs)
-    paper = load_reported() if reported else []
-    _prepare_out(out_dir, results_dirs)
-    tables = build_tables(results, paper)
-    provenance = provenance_table(results)
-    _take_away(tables, provenance, results, out_dir)
-    plots = make_plots(results, paper, out_dir)
+    with open_inputs(results_dirs) as folders:
+        results = load_results(folders)
+        paper = load_reported() if reported else []
+        _prepare_out(out_dir, results_dirs)
+        tables = build_tables(results, paper)
+        provenance = provenance_table(results)
+        _take_away(tables, provenance, results, out_dir)
+        plots = make_plots(results, paper, out_dir)
     stamp = _generated_at()
     sources = [str(d) for d in results_dirs]
     _write_text(
@@ -155,8 +160,25 @@ def build_site(results_dirs: list[Path], out_dir: Path, *, reported: bool = True
     _write_text(
         index,
         render_html(
-            tables, provenance, results, plots, sources=sources, reported=reported, generated_at=stamp
+            tables,
+            provenance,
+            results,
+            plots,
+            sources=sources,
+            reported=reported,
+            generated_at=stamp,
+            pair_pages=pair_pages,
         ),
     )
+    if reported:
+        _paper_page(results, paper, out_dir, sources, stamp)
     log.info("leaderboard: %d tables, %d plots -> %s", len(tables), len(plots), index)
     return index
+
+
+def _paper_page(results, paper, out_dir: Path, sources: list[str], stamp: str) -> None:
+    """``paper.html``, the paper's tables with measured cells, and each as ``data/<table>.csv``."""
+    tables = build_paper_tables(results, paper)
+    for t in tables:
+        _write_text(out_dir / "data" / f"{t.stem}.csv", paper_csv(t))
+    _write_text(out_dir / "paper.html", render_paper_page(tables, sources=sources, generated_at=stamp))

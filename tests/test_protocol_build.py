@@ -103,6 +103,12 @@ def test_protocol_hash_is_the_same_for_two_roots_and_layouts(tmp_path, monkeypat
     assert "/mirror/seasonsforest/seasonsforest/" in str(
         scan_download("tartanair-forest-test", b).items[0].folder
     )
+    for level in sorted(a.glob("*/Easy")):  # a lower-case level ("easy/") is the same trajectory
+        level.rename(level.with_name("easy"))
+    assert build(a, tmp_path / "lower.h5", "tartanair-forest-test") == 0
+    with PairSet.open(tmp_path / "a.h5") as pa, PairSet.open(tmp_path / "lower.h5") as pl:
+        assert pl.protocol == pa.protocol and pl.frame_names == pa.frame_names
+        assert "/easy/" in pl.frame_paths[0]
 
 
 def test_missing_trajectory_camera_and_frames_are_one_line(tmp_path, monkeypatch, capsys):
@@ -140,6 +146,25 @@ def test_missing_trajectory_camera_and_frames_are_one_line(tmp_path, monkeypatch
     assert main(["data", "info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "protocol        tartanair-forest-val v1+test-frames-5, coverage 0.6875 (33 of 48 pairs)" in text
+    assert f"protocol_hash   {get_protocol('tartanair-forest-val').protocol_hash()}" in text
+
+
+def test_many_holes_name_the_first_ranges_and_count_the_others(tmp_path):
+    """A camera-trajectory with six runs of missing frames: the line names the first four (a lone frame
+    as one number) and counts the other two, so it stays one readable line."""
+    from forestbench.loaders.protocol_pairsets import MAX_RANGES_NAMED, CameraTrajectory, Download
+
+    present = np.ones(40, bool)
+    for a, b in ((2, 2), (5, 7), (10, 10), (20, 24), (30, 30), (39, 39)):
+        present[a : b + 1] = False
+    item = CameraTrajectory("seasonsforest/Easy/P001", "left", tmp_path, present)
+    dl = Download(get_protocol("tartanair-forest-val"), tmp_path, [item], with_depth=False)
+    assert MAX_RANGES_NAMED == 4 and item.missing_ranges()[-1] == (39, 39)
+    assert dl.gaps() == [
+        "seasonsforest/Easy/P001/left frames 000002, 000005-000007, 000010, 000020-000024 and 2 more ranges"
+    ]
+    # Pairs lost: (1,2) (2,3), (4,5)..(7,8), (9,10) (10,11), (19,20)..(24,25), (29,30) (30,31), (38,39).
+    assert dl.pairs_present == 39 - (2 + 4 + 2 + 6 + 2 + 1)
 
 
 def test_nothing_of_the_protocol_is_refused_even_partial(tmp_path, monkeypatch):
@@ -258,12 +283,9 @@ def test_pairset_attrs_and_none_for_other_pair_sets(tmp_path, monkeypatch, capsy
         assert ps.frame_names[0] == "S01_13Hz/000000"  # a free-form build keeps its names
 
 
-def test_forestglue_training_accepts_the_train_and_val_protocols(tmp_path, monkeypatch, caplog):
-    """`--set data.protocol=tartanair-forest-train data.val_protocol=tartanair-forest-val`: the depth
-    pair sets must be those protocols' (the paper's splits); another pair set is refused naming it."""
-    from forestbench.train.forestglue.config import load_config
-    from forestbench.train.forestglue.data import build_datasets
-
+def _train_and_val_pairsets(tmp_path, monkeypatch) -> dict:
+    """The [data] table of the paper's splits: tartanair-forest-train (one of its 21 trajectories
+    missing, built --allow-partial) and tartanair-forest-val, 3 frames per camera-trajectory."""
     cut_protocols(monkeypatch, 3)
     root = tmp_path / "tartanair"
     write_tartanair_tree(root, "tartanair-forest-train", omit=["seasonsforest/Easy/P003"])
@@ -272,6 +294,16 @@ def test_forestglue_training_accepts_the_train_and_val_protocols(tmp_path, monke
         assert build(root, tmp_path / f"{name}.h5", f"tartanair-forest-{name}", *extra) == 0
     data = {"kind": "depth", "pairset": str(tmp_path / "train.h5"), "val_pairset": str(tmp_path / "val.h5")}
     data.update(protocol="tartanair-forest-train", val_protocol="tartanair-forest-val", cache=False)
+    return data
+
+
+def test_forestglue_training_accepts_the_train_and_val_protocols(tmp_path, monkeypatch, caplog):
+    """`--set data.protocol=tartanair-forest-train data.val_protocol=tartanair-forest-val`: the depth
+    pair sets must be those protocols' (the paper's splits); another pair set is refused naming it."""
+    from forestbench.train.forestglue.config import load_config
+    from forestbench.train.forestglue.data import build_datasets
+
+    data = _train_and_val_pairsets(tmp_path, monkeypatch)
     with caplog.at_level(logging.WARNING, logger="forestbench.loaders.protocol_pairsets"):
         train, _, pose_val = build_datasets(load_config(None, {"data": data}), extractor=None, out=tmp_path)
     assert len(train) == 20 * 2 * 2 and len(pose_val) == 12 * 2
@@ -281,10 +313,40 @@ def test_forestglue_training_accepts_the_train_and_val_protocols(tmp_path, monke
         ConfigError, match=r"data.pairset: .*val.h5 was built with protocol tartanair-forest-val, not"
     ):
         build_datasets(load_config(None, {"data": swapped}), extractor=None, out=tmp_path)
+    with pytest.raises(
+        ConfigError, match="--protocol tartanair-forest-train --out NEW.h5` and set data.pairset"
+    ):
+        build_datasets(load_config(None, {"data": swapped}), extractor=None, out=tmp_path)
     with pytest.raises(ConfigError, match="did you mean 'tartanair-forest-val'"):
         build_datasets(
             load_config(None, {"data": {**data, "val_protocol": "tartanair-forest-vl"}}), None, tmp_path
         )
     monkeypatch.setenv(TEST_FRAMES_ENV, "4")  # another pair list than the one the files were built with
-    with pytest.raises(ConfigError, match="differs from this forestbench's version 1\\+test-frames-4"):
+    with pytest.raises(ConfigError, match="differs from this forestbench's version 1\\+test-frames-4") as ei:
         build_datasets(load_config(None, {"data": data}), extractor=None, out=tmp_path)
+    assert f"--protocol tartanair-forest-val --out {tmp_path / 'val.h5'} --overwrite`" in str(ei.value)
+
+
+def test_forestglue_refinement_checks_the_protocols_too(tmp_path, monkeypatch, caplog):
+    """`forestbench train forestglue-refine` (the paper's refined tables) reads the same data.protocol /
+    data.val_protocol: the splits are accepted, a swapped pair set is refused naming its key, and a
+    protocol without its pair set is refused when the config is read."""
+    from types import SimpleNamespace
+
+    from forestbench.train.forestglue import refine as rf
+
+    data = _train_and_val_pairsets(tmp_path, monkeypatch)
+    key = {"extractor": {"extractor": "none"}, "weights_sha256": {}}  # nothing is extracted
+    refine, extractor = {"mix_homography": 0.0}, SimpleNamespace(hash="none", features_key=lambda: key)
+    with caplog.at_level(logging.WARNING, logger="forestbench.loaders.protocol_pairsets"):
+        pairs = rf.RefinePairs(rf.load_config(None, {"data": data, "refine": refine}), extractor, tmp_path)
+    try:
+        assert pairs.sizes == {"depth": 20 * 2 * 2} and len(pairs.val) == 12 * 2
+    finally:
+        pairs.close()
+    assert "data.pairset: " in caplog.text and "tartanair-forest-train's pairs" in caplog.text
+    swapped = {**data, "val_pairset": data["pairset"]}
+    with pytest.raises(ConfigError, match=r"data.val_pairset: .*train.h5 was built with protocol"):
+        rf.RefinePairs(rf.load_config(None, {"data": swapped, "refine": refine}), extractor, tmp_path)
+    with pytest.raises(ConfigError, match="data.val_protocol names the protocol of data.val_pairset"):
+        rf.load_config(None, {"data": {**data, "val_pairset": "", "pairset": ""}, "refine": refine})

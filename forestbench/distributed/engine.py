@@ -29,7 +29,14 @@ from forestbench.run.results import stored_run, summarise, write_run
 from .. import __version__
 from ..run import load_matrix, run_row
 from ..run.matrix import plan_cells, plan_options, skip_for_weights
-from ..run.predictions import CACHE_KIND, CACHE_SCHEMA_VERSION, FEATURES_KIND, done_items, open_cache
+from ..run.predictions import (
+    CACHE_KIND,
+    CACHE_SCHEMA_VERSION,
+    FEATURES_KIND,
+    done_items,
+    open_cache,
+    read_cache,
+)
 from . import shards as sh
 from .connect import check_address, join
 from .tasks import evaluate_run, export_shard
@@ -200,8 +207,6 @@ def cache_jobs(cells: list) -> tuple[dict, dict]:
 def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> set:
     """Create or check the cache, merge leftover shards (or delete them with ``overwrite``);
     returns the indices of the items done in it."""
-    import h5py
-
     leftovers = sh.leftover_shards(job.path)
     if overwrite:
         for shard in leftovers:
@@ -211,9 +216,9 @@ def prepare_cache(job: CacheJob, overwrite: bool, report: EngineReport) -> set:
     for shard in [] if overwrite else leftovers:
         report.leftovers.append(sh.merge_shard(job.path, shard, job.config, job.kind, CACHE_SCHEMA_VERSION))
     report.merge_s += time.perf_counter() - t0
-    with h5py.File(job.path, "r") as h5:
-        job.peak_mb = sh.read_peak_mb(h5)
-        return done_items(h5["features" if job.kind == FEATURES_KIND else "matches"])
+    with read_cache(job.path, job.kind) as store:
+        job.peak_mb = sh.read_peak_mb(store.h5)
+        return done_items(store.items)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -331,7 +336,8 @@ class _Driver:
             if cause is exc:  # Ray's own error (e.g. a worker that died more than --max-retries times)
                 raise
             if not isinstance(cause, WeightsError):
-                raise cause from None  # the task's error, without Ray's wrapper (the CLI prints it in one line)
+                # the task's error, without Ray's wrapper (the CLI prints it in one line)
+                raise cause from None
             self.report.weights_errors.append({"what": what, "cache": str(job.path), "error": str(cause)})
             self.skip(job, cause)
             return
@@ -369,7 +375,8 @@ class _Driver:
         self.submit(job, waiting)
 
     def write_tables(self, plan, spec, result) -> None:
-        """runs.parquet's row from the caches' records of their tasks (hosts, threads, allocator, peak RSS)."""
+        """runs.parquet's row from the caches' records of their tasks (hosts, threads, allocator, peak
+        RSS)."""
         import h5py
 
         per_pair, peaks, hosts = result[0], [result[1]], []
