@@ -16,6 +16,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from forestbench.core.cache import ItemStore, canonical_json, config_hash, refuse_unless_half_written
 from forestbench.core.errors import CacheExistsError
 
