@@ -22,7 +22,8 @@ from .weights import WeightSpec, find_weight
 COMMON_CONF = {
     "max_keypoints": 2048,  # keypoint budget; dense matchers keep the top-K matches by confidence
     "device": "cpu",  # "cpu" or "cuda[:N]"
-    "weights_dir": None,  # weights folder (must exist); None -> $FORESTBENCH_WEIGHTS or the user cache; then the package
+    # weights folder (must exist); None -> $FORESTBENCH_WEIGHTS or the user cache; then the package
+    "weights_dir": None,
 }
 
 

@@ -348,8 +348,8 @@ def test_weights_missing_only_on_the_workers_skip_the_baseline_as_a_serial_run(
         r.getMessage() for r in caplog.records if r.getMessage().startswith("SKIPPED superpoint-lightglue")
     ]
     assert len(warnings) == 1 and f"weight file {spec.filename}" in warnings[0]
-    # One features task (24 frames, 100 a shard), failing once; no export of superpoint-lightglue finished, none of
-    # its matches submitted.
+    # One features task (24 frames, 100 a shard), failing once; no export of superpoint-lightglue
+    # finished, none of its matches submitted.
     assert [e["what"] for e in report.weights_errors] == ["export"]
     assert all(
         spec.filename in e["error"] and "/features/" in e["cache"] and "-superpoint-" in e["cache"]

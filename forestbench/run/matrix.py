@@ -25,7 +25,9 @@ MATRIX_KEYS = {
     "pair_stride": "evaluate every n-th pair",
     "seed": "RANSAC seed",
     "device": "cpu or cuda[:N]",
-    "dataset_label": "dataset name in the tables for every pair set of the matrix (default: each pair set's own)",
+    "dataset_label": (
+        "dataset name in the tables for every pair set of the matrix (default: each pair set's own)"
+    ),
     "resize_long_side": "resize images whose long side is longer to this many pixels (default: native)",
 }
 
