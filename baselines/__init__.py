@@ -1,38 +1,43 @@
-"""The baseline registry: every matcher and VO method behind one interface.
+"""Baselines: every matcher and VO method behind one interface (:class:`Baseline`).
 
-Entries are lazy (``module:Class``): listing baselines or running SIFT imports
-no deep model. ``get_baseline(name, **conf)`` builds one; unknown names and
-unknown config keys raise ConfigError listing the valid ones.
+A baseline is named everywhere the same way (``baselines/resolve.py``): a registered name
+(``REGISTRY``, the built-ins: one line each), ``package.module:Class``, an entry point of the
+group ``forestbench.baselines``, or ``files:DIR``. ``get_baseline(name, **conf)`` builds one;
+unknown names and unknown config keys raise ConfigError listing the valid ones. Building the
+registry imports no model; listing baselines imports their (light) class modules only.
 """
 
 from __future__ import annotations
 
-from forestbench.core.registry import Registry
-
-REGISTRY = Registry("baseline")
-_B = "forestbench.baselines"
-REGISTRY.register("sift-nn", f"{_B}.sift:SiftNN", "OpenCV SIFT + ratio-test mutual nearest neighbour")
-REGISTRY.register("orb-nn", f"{_B}.orb:OrbNN", "OpenCV ORB + Hamming mutual nearest neighbour")
-REGISTRY.register("disk-nn", f"{_B}.disk:DiskNN", "kornia DISK + mutual nearest neighbour")
-REGISTRY.register("aliked-nn", f"{_B}.aliked:AlikedNN", "kornia ALIKED + mutual nearest neighbour")
-REGISTRY.register("loftr", f"{_B}.loftr:LoFTRBaseline", "kornia LoFTR (outdoor), dense")
-REGISTRY.register(
-    "superpoint-superglue", f"{_B}.superglue:SuperPointSuperGlue", "SuperPoint + SuperGlue (outdoor)"
+from .base import Baseline
+from .resolve import (
+    ENTRY_POINT_GROUP,
+    REGISTRY,
+    BaselineSource,
+    baseline_source,
+    check_baseline_class,
+    list_baselines,
+    resolve,
+    resolve_baseline,
 )
-REGISTRY.register("superpoint-lightglue", f"{_B}.lightglue:SuperPointLightGlue", "SuperPoint + LightGlue")
-REGISTRY.register("disk-lightglue", f"{_B}.lightglue:DiskLightGlue", "DISK + LightGlue")
-REGISTRY.register("aliked-lightglue", f"{_B}.lightglue:AlikedLightGlue", "ALIKED + LightGlue")
-REGISTRY.register(
-    "forestglue", f"{_B}.forestglue:ForestGlue", "multi-modal SuperPoint + retrained LightGlue/SuperGlue"
-)
-REGISTRY.register("forestvo", f"{_B}.forestvo:ForestVO", "matcher + pose transformer (visual odometry)")
+from .weights import WeightSpec
+
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "REGISTRY",
+    "Baseline",
+    "BaselineSource",
+    "WeightSpec",
+    "baseline_source",
+    "check_baseline_class",
+    "get_baseline",
+    "list_baselines",
+    "resolve",
+    "resolve_baseline",
+]
 
 
-def get_baseline(name: str, **conf):
-    """Build baseline ``name``; keyword arguments override its default_conf (checked)."""
-    cls = REGISTRY.get(name)
-    return cls(**conf)
-
-
-def list_baselines() -> list[str]:
-    return REGISTRY.names()
+def get_baseline(name: str, **conf) -> Baseline:
+    """Build baseline ``name`` (any form :func:`resolve_baseline` takes); keyword arguments override
+    its default_conf (checked)."""
+    return resolve_baseline(name)(**conf)

@@ -82,6 +82,7 @@ def save_random_weights(path: str | Path, model_name: str = "aliked-n16", seed: 
 
 class AlikedNN(NearestNeighbourMatching, Baseline):
     name = "aliked-nn"
+    summary = "kornia ALIKED + mutual nearest neighbour"
     kind = "sparse"
     default_conf = {
         "model_name": "aliked-n16",  # backbone variant: aliked-t16 | aliked-n16 | aliked-n16rot | aliked-n32
@@ -93,8 +94,8 @@ class AlikedNN(NearestNeighbourMatching, Baseline):
         "ratio_th": None,  # Lowe's ratio test on L2 descriptor distances; null disables it
         "max_distance": None,  # drop matches at or beyond this L2 distance (descriptors are unit norm)
     }
-    weights = catalog.specs(*catalog.BASELINES["aliked-nn"].weights)
-    licence = catalog.BASELINES["aliked-nn"].licence
+    weights = tuple(aliked_weight_spec(v) for v in VARIANTS)  # one per variant; a config loads one
+    licence = "BSD-3-Clause"
     needs_gpu = False
     extractor, extractor_input = "aliked", "rgb"
     extractor_keys = ("model_name", "detection_threshold", "nms_radius")

@@ -26,9 +26,18 @@ COMMON_CONF = {
 
 
 class Baseline:
+    """A matcher (or VO method) as forestbench runs it; subclass it to benchmark your own
+    (docs/your_matcher.md). The class attributes are the baseline's facts: `forestbench baselines`
+    lists them, runs.parquet records them, and there is no other table of them."""
+
+    #: Registered name ("sift-nn"); a class named by ``module:Class`` or an entry point may leave it
+    #: empty (its rows carry the name it was given).
     name: ClassVar[str] = ""
+    summary: ClassVar[str] = ""  # one line for `forestbench baselines`
     kind: ClassVar[str] = "sparse"  # "sparse" | "dense" | "vo"
     default_conf: ClassVar[dict] = {}
+    #: Every published weight file the baseline can load, under any config (``required_weights``
+    #: says which ones a config loads); each WeightSpec carries its licence, URL and sha256.
     weights: ClassVar[tuple[WeightSpec, ...]] = ()
     licence: ClassVar[str] = ""  # of the method's code/weights as used here
     needs_gpu: ClassVar[bool] = False  # True when CPU runs are impractical (still allowed)
@@ -43,9 +52,23 @@ class Baseline:
     extractor_keys: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, **conf):
-        self.conf = merge_config({**COMMON_CONF, **self.default_conf}, conf, f"baseline {self.name!r}")
+        what = self.name or f"{type(self).__module__}:{type(self).__qualname__}"
+        self.conf = merge_config({**COMMON_CONF, **self.default_conf}, conf, f"baseline {what!r}")
         self.device = str(self.conf["device"])
         self._setup()
+
+    @classmethod
+    def required_weights(cls, conf: dict) -> tuple[WeightSpec, ...]:
+        """The weight files a merged config loads (every file of ``weights`` unless a subclass knows
+        better: a variant key, a checkpoint path). A missing one stops a run at planning."""
+        return tuple(cls.weights)
+
+    @classmethod
+    def missing_inputs(cls, conf: dict) -> str:
+        """What a merged config lacks that no published file provides (a trained checkpoint, a
+        choice the defaults leave open): "" when nothing. `forestbench baselines` shows it and does
+        not call such a baseline ready."""
+        return ""
 
     @classmethod
     def extractor_config(cls, conf: dict) -> dict | None:
@@ -60,6 +83,11 @@ class Baseline:
     def extractor_weights(cls, conf: dict) -> tuple[WeightSpec, ...]:
         """The weight files the extractor of a merged config loads (a subset of the baseline's)."""
         return ()
+
+    @classmethod
+    def check_pairs(cls, conf: dict, pairset, pair_indices) -> None:
+        """Look at a planned run's pairs before any work (e.g. which pairs result files lack);
+        raise a ForestbenchError to refuse the run. Nothing by default."""
 
     # -- to implement -------------------------------------------------------------------------
     def _setup(self) -> None:
@@ -78,6 +106,12 @@ class Baseline:
     # -- shared -------------------------------------------------------------------------------
     def weight_path(self, spec: WeightSpec):
         return find_weight(spec, self.conf["weights_dir"])
+
+    def reported_ms(self, call: str, measured_ms: float) -> float:
+        """The time the tables record for one ``call`` ("extract", "match", "match_pair"): the one
+        the runner measured. A baseline replaying results computed elsewhere reports theirs (NaN:
+        unknown)."""
+        return measured_ms
 
     def synchronize(self) -> None:
         """Wait for queued device work, so timings are honest."""
@@ -103,9 +137,15 @@ class Baseline:
         return self.match_pair(v0, v1)
 
     @classmethod
+    def default_config(cls) -> dict:
+        """The merged default config (the common keys and ``default_conf``)."""
+        return merge_config({**COMMON_CONF, **cls.default_conf}, {}, f"baseline {cls.name!r}")
+
+    @classmethod
     def describe(cls) -> dict:
         return {
             "name": cls.name,
+            "summary": cls.summary,
             "kind": cls.kind,
             "licence": cls.licence,
             "needs_gpu": cls.needs_gpu,

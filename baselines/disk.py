@@ -82,6 +82,7 @@ def save_random_weights(path: str | Path, seed: int = 0) -> Path:
 
 class DiskNN(NearestNeighbourMatching, Baseline):
     name = "disk-nn"
+    summary = "kornia DISK + mutual nearest neighbour"
     kind = "sparse"
     default_conf = {
         "nms_window": 5,  # non-maximum suppression window (px) on the DISK heatmap
@@ -91,7 +92,7 @@ class DiskNN(NearestNeighbourMatching, Baseline):
         "max_distance": None,  # drop matches at or beyond this L2 distance (descriptors are unit norm)
     }
     weights = (DISK_WEIGHTS,)
-    licence = catalog.BASELINES["disk-nn"].licence
+    licence = "Apache-2.0"
     needs_gpu = False
     extractor, extractor_input = "disk", "rgb"
     extractor_keys = ("nms_window", "score_threshold")

@@ -39,7 +39,6 @@ from forestbench.core.types import Features, Matches, View
 from . import lightglue
 from .aliked import aliked_features
 from .base import Baseline
-from .catalog import BASELINES
 from .catalog import spec as catalog_spec
 from .lightglue import lightglue_match
 from .superglue import SUPERGLUE_WEIGHTS, build_superglue, superglue_match
@@ -403,11 +402,12 @@ _SUPERPOINT_OPTIONS = ("nms_radius", "detection_threshold", "remove_borders")
 
 class ForestGlue(Baseline):
     name = "forestglue"
+    summary = "multi-modal SuperPoint + retrained LightGlue/SuperGlue"
     kind = "sparse"
-    licence = BASELINES["forestglue"].licence
-    # Every published file it can start from (the catalog's list); required_weights() says which a
-    # config really reads, and an instance's ``weights`` are those it loaded.
-    weights = tuple(catalog_spec(f) for f in BASELINES["forestglue"].weights)
+    licence = "Magic Leap non-commercial (SuperPoint init) + GPL-3.0-or-later"
+    # Every published file it can start from; required_weights() says which a config really reads
+    # (a trained checkpoint is the user's file), and an instance's ``weights`` are those it loaded.
+    weights = (SUPERPOINT_WEIGHTS, SUPERPOINT_LIGHTGLUE_WEIGHTS, SUPERGLUE_WEIGHTS["outdoor"])
     default_conf = {
         "checkpoint": None,  # ForestGlue checkpoint (.pth); required unless from_official
         "from_official": False,  # build from superpoint_v1.pth + superpoint_lightglue.pth|superglue_outdoor.pth
@@ -425,6 +425,12 @@ class ForestGlue(Baseline):
         "sinkhorn_iterations": None,  # SuperGlue Sinkhorn iterations
         "match_threshold": None,  # SuperGlue minimum assignment probability
     }
+
+    @classmethod
+    def missing_inputs(cls, conf: dict) -> str:
+        if conf.get("checkpoint") is None and not conf.get("from_official"):
+            return "checkpoint=PATH (forestbench train forestglue) or from_official=true"
+        return ""
 
     @classmethod
     def required_weights(cls, conf: dict) -> tuple[WeightSpec, ...]:

@@ -215,6 +215,7 @@ class ForestVO(Baseline):
     """Registry entry ``forestvo``: a registry matcher + the pose transformer, chained into a trajectory."""
 
     name = "forestvo"
+    summary = "matcher + pose transformer (visual odometry)"
     kind = "vo"
     licence = "GPL-3.0-or-later (code); the matcher's own licence applies to its weights"
     default_conf = {
@@ -224,6 +225,12 @@ class ForestVO(Baseline):
         "max_matches": 2048,  # keep at most this many matches per pair (highest score first)
         "model": None,  # PoseTransformer conf dict, used only without a checkpoint (random weights: tests)
     }
+
+    @classmethod
+    def missing_inputs(cls, conf: dict) -> str:
+        if conf.get("checkpoint") is None:
+            return "checkpoint=PATH (a trained pose transformer: forestbench train forestvo)"
+        return ""
 
     def _setup(self) -> None:
         user = dict(self.conf["matcher_conf"] or {})

@@ -221,14 +221,15 @@ class _LightGlueBaseline(Baseline):
 
 class DiskLightGlue(_LightGlueBaseline):
     name = "disk-lightglue"
+    summary = "DISK + LightGlue"
     features = "disk"
     default_conf = {
         "nms_window": 5,  # non-maximum suppression window (px) on the DISK heatmap
         "score_threshold": 0.0,  # keep heatmap maxima strictly above this logit
         **_LG_CONF,
     }
-    weights = catalog.specs(*catalog.BASELINES["disk-lightglue"].weights)
-    licence = catalog.BASELINES["disk-lightglue"].licence
+    weights = (disk.DISK_WEIGHTS, lightglue_weight_spec("disk"))
+    licence = "Apache-2.0"
     extractor, extractor_input, extractor_keys = "disk", "rgb", ("nms_window", "score_threshold")  # disk-nn's
 
     @classmethod
@@ -247,6 +248,7 @@ class DiskLightGlue(_LightGlueBaseline):
 
 class AlikedLightGlue(_LightGlueBaseline):
     name = "aliked-lightglue"
+    summary = "ALIKED + LightGlue"
     features = "aliked"
     default_conf = {
         # <= 0: top-k mode (exactly max_keypoints maxima); > 0: maxima above this score, at most max_keypoints
@@ -254,8 +256,8 @@ class AlikedLightGlue(_LightGlueBaseline):
         "nms_radius": 2,  # non-maximum suppression radius in pixels
         **_LG_CONF,
     }
-    weights = catalog.specs(*catalog.BASELINES["aliked-lightglue"].weights)
-    licence = catalog.BASELINES["aliked-lightglue"].licence
+    weights = (aliked.aliked_weight_spec("aliked-n16"), lightglue_weight_spec("aliked"))
+    licence = "BSD-3-Clause (ALIKED) + Apache-2.0 (LightGlue)"
     #: aliked_lightglue.pth was trained on aliked-n16 descriptors (128-D); other variants do not fit it.
     model_name = "aliked-n16"
     extractor, extractor_input, extractor_keys = "aliked", "rgb", ("detection_threshold", "nms_radius")
@@ -285,6 +287,7 @@ class AlikedLightGlue(_LightGlueBaseline):
 
 class SuperPointLightGlue(_LightGlueBaseline):
     name = "superpoint-lightglue"
+    summary = "SuperPoint + LightGlue"
     features = "superpoint"
     default_conf = {
         "nms_radius": 4,  # SuperPoint non-maximum suppression radius in pixels
@@ -292,8 +295,8 @@ class SuperPointLightGlue(_LightGlueBaseline):
         "remove_borders": 4,  # drop keypoints this close (px) to the border
         **_LG_CONF,
     }
-    weights = catalog.specs(*catalog.BASELINES["superpoint-lightglue"].weights)
-    licence = catalog.BASELINES["superpoint-lightglue"].licence
+    weights = (catalog.spec("superpoint_v1.pth"), lightglue_weight_spec("superpoint"))
+    licence = "Magic Leap non-commercial (SuperPoint) + Apache-2.0 (LightGlue)"
     extractor, extractor_input = "superpoint", "gray"
     extractor_keys = ("nms_radius", "detection_threshold", "remove_borders")
 

@@ -80,13 +80,14 @@ def save_random_weights(path: str | Path, seed: int = 0) -> Path:
 
 class LoFTRBaseline(Baseline):
     name = "loftr"
+    summary = "kornia LoFTR (outdoor), dense"
     kind = "dense"
     default_conf = {
         "resize_long_side": None,  # resize so the long side is this many px before matching; null keeps size
         "match_threshold": 0.2,  # coarse dual-softmax confidence a match must exceed (LoFTR's thr)
     }
     weights = (LOFTR_WEIGHTS,)
-    licence = catalog.BASELINES["loftr"].licence
+    licence = "Apache-2.0"
     needs_gpu = False
 
     def _setup(self) -> None:

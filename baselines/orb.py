@@ -6,7 +6,6 @@ import numpy as np
 
 from forestbench.core.types import Features, View
 
-from . import catalog
 from .base import Baseline
 from .nn import NearestNeighbourMatching
 from .sift import _gray, opencv_features
@@ -15,6 +14,7 @@ from .sift import _gray, opencv_features
 class OrbNN(NearestNeighbourMatching, Baseline):
     nn_distance = "hamming"
     name = "orb-nn"
+    summary = "OpenCV ORB + Hamming mutual nearest neighbour"
     kind = "sparse"
     default_conf = {
         "scale_factor": 1.2,  # pyramid decimation ratio between levels
@@ -29,7 +29,7 @@ class OrbNN(NearestNeighbourMatching, Baseline):
     extractor, extractor_input = "orb", "gray"
     extractor_keys = ("scale_factor", "n_levels", "edge_threshold", "patch_size", "fast_threshold")
     weights = ()
-    licence = catalog.BASELINES["orb-nn"].licence
+    licence = "Apache-2.0 (OpenCV)"
     needs_gpu = False
 
     def _setup(self) -> None:

@@ -10,7 +10,6 @@ import numpy as np
 
 from forestbench.core.types import Features, View
 
-from . import catalog
 from .base import Baseline, image_size_wh
 from .nn import NearestNeighbourMatching
 
@@ -46,6 +45,7 @@ def opencv_features(kps, desc, empty_desc: np.ndarray, max_keypoints: int, image
 
 class SiftNN(NearestNeighbourMatching, Baseline):
     name = "sift-nn"
+    summary = "OpenCV SIFT + ratio-test mutual nearest neighbour"
     kind = "sparse"
     default_conf = {
         "n_octave_layers": 3,  # DoG layers per octave (OpenCV default)
@@ -60,7 +60,7 @@ class SiftNN(NearestNeighbourMatching, Baseline):
     extractor, extractor_input = "sift", "gray"
     extractor_keys = ("n_octave_layers", "contrast_threshold", "edge_threshold", "sigma", "root_sift")
     weights = ()
-    licence = catalog.BASELINES["sift-nn"].licence
+    licence = "Apache-2.0 (OpenCV; SIFT patent expired 2020)"
     needs_gpu = False
 
     def _setup(self) -> None:

@@ -27,7 +27,6 @@ from forestbench.core.errors import ConfigError, did_you_mean
 from forestbench.core.types import Features, Matches, View
 
 from .base import Baseline
-from .catalog import BASELINES
 from .catalog import spec as catalog_spec
 from .superpoint import SUPERPOINT_WEIGHTS, SuperPoint, load_state_strict, superpoint_features
 from .weights import WeightSpec, safe_torch_load
@@ -377,8 +376,9 @@ def superglue_match(model: SuperGlue, f0: Features, f1: Features, device="cpu") 
 
 class SuperPointSuperGlue(Baseline):
     name = "superpoint-superglue"
+    summary = "SuperPoint + SuperGlue (outdoor)"
     kind = "sparse"
-    licence = BASELINES["superpoint-superglue"].licence
+    licence = "Magic Leap non-commercial"
     default_conf = {
         "weights": "outdoor",  # superglue_outdoor.pth (MegaDepth) or "indoor" (ScanNet)
         # The official SuperGlue default is 100 iterations; its match_pairs.py/evaluation scripts use 20,
@@ -389,8 +389,9 @@ class SuperPointSuperGlue(Baseline):
         "detection_threshold": 0.005,  # SuperPoint keypoint probability threshold
         "remove_borders": 4,  # SuperPoint: drop keypoints this close to the border (pixels)
     }
-    # Class-level: the default (outdoor) files; an instance lists the files it really loaded.
-    weights = (SUPERPOINT_WEIGHTS, SUPERGLUE_WEIGHTS["outdoor"])
+    # Every file it can load; required_weights() says which a config reads, and an instance's
+    # ``weights`` are those it loaded.
+    weights = (SUPERPOINT_WEIGHTS, SUPERGLUE_WEIGHTS["outdoor"], SUPERGLUE_WEIGHTS["indoor"])
     extractor, extractor_input = "superpoint", "gray"  # as superpoint-lightglue's
     extractor_keys = ("nms_radius", "detection_threshold", "remove_borders")
 

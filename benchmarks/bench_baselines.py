@@ -65,8 +65,7 @@ def _write_random_weights(name: str, root: Path) -> None:
     """Random weights in the official file format for ``name``'s default config (only files not in ``root``)."""
     import torch
 
-    from forestbench.baselines import aliked, disk, lightglue, loftr
-    from forestbench.baselines.catalog import BASELINES
+    from forestbench.baselines import aliked, disk, lightglue, loftr, resolve_baseline
 
     writers = {
         "aliked-n16.pth": lambda p: aliked.save_random_weights(p, "aliked-n16"),
@@ -88,7 +87,8 @@ def _write_random_weights(name: str, root: Path) -> None:
         writers["superglue_outdoor.pth"] = lambda p: torch.save(SuperGlue().state_dict(), p)
     except ImportError:
         pass
-    for fname in BASELINES[name].default_weights:
+    cls = resolve_baseline(name)
+    for fname in (w.filename for w in cls.required_weights(cls.default_config())):
         if (root / fname).exists():
             continue
         if fname not in writers:

@@ -1,4 +1,4 @@
-"""Registry, catalog and `forestbench baselines` listing: names, errors, metadata, lazy imports."""
+"""Registry, class facts and `forestbench baselines` listing: names, errors, metadata, lazy imports."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from forestbench.baselines import REGISTRY, get_baseline, list_baselines
-from forestbench.baselines.catalog import BASELINES, WEIGHTS
+from forestbench.baselines import REGISTRY, get_baseline, list_baselines, resolve_baseline
+from forestbench.baselines.catalog import WEIGHTS
 from forestbench.core.errors import ConfigError
 
 #: Baselines whose classes live in this area's files (others are checked by their own tests).
@@ -39,8 +39,14 @@ NAMES = (
 
 
 def test_registry_holds_the_interface_names():
-    assert set(NAMES) <= set(list_baselines())
-    assert set(list_baselines()) <= set(BASELINES), "every registered baseline needs catalog metadata"
+    assert set(NAMES) <= set(list_baselines()) and REGISTRY.names() == list(NAMES[:5]) + [
+        "superpoint-superglue",
+        "superpoint-lightglue",
+        "disk-lightglue",
+        "aliked-lightglue",
+        "forestglue",
+        "forestvo",
+    ]
 
 
 def test_unknown_name_lists_valid_ones():
@@ -55,16 +61,32 @@ def test_unknown_config_key_lists_valid_ones():
     assert "ratio_th" in str(exc.value) and "max_keypoints" in str(exc.value)
 
 
-@pytest.mark.parametrize("name", OWN)
-def test_class_metadata_agrees_with_catalog(name):
-    cls = REGISTRY.get(name)
-    info = BASELINES[name]
-    assert cls.name == name
-    assert cls.kind == info.kind and cls.licence == info.licence and cls.needs_gpu == info.needs_gpu
-    assert tuple(w.filename for w in cls.weights) == info.weights
-    assert set(info.default_weights) <= set(info.weights)
+@pytest.mark.parametrize("name", NAMES)
+def test_every_builtin_states_its_facts(name):
+    """The class is the one source of a baseline's facts: name, summary, kind, licence and every weight
+    file it can load (each the catalog's spec of that published file); its default config loads a
+    subset of them."""
+    cls = resolve_baseline(name)
+    assert cls.name == name and cls.summary and cls.licence and cls.kind in ("sparse", "dense", "vo")
+    assert isinstance(cls.needs_gpu, bool)
     for w in cls.weights:
         assert WEIGHTS[w.filename] == w
+    default = cls.required_weights(cls.default_config())
+    assert {w.filename for w in default} <= {w.filename for w in cls.weights}
+
+
+def test_what_the_defaults_lack_is_stated():
+    """forestvo and forestglue need a file of your own (a trained checkpoint), which no weights folder
+    provides: their defaults say so, and the listing does not call them ready."""
+    for name, word in (("forestvo", "checkpoint"), ("forestglue", "from_official")):
+        cls = resolve_baseline(name)
+        assert word in cls.missing_inputs(cls.default_config())
+    cls = resolve_baseline("superpoint-superglue")
+    assert [w.filename for w in cls.required_weights(cls.default_config())] == [
+        "superpoint_v1.pth",
+        "superglue_outdoor.pth",
+    ]  # the indoor file is one it can load, not one its defaults need
+    assert "superglue_indoor.pth" in {w.filename for w in cls.weights}
 
 
 @pytest.mark.parametrize("name", OWN)
@@ -157,15 +179,3 @@ def test_baselines_cli_reports_present_weights(aliked_weights_dir, tmp_path, cap
     assert main(["baselines", "--weights-dir", str(tmp_path)]) == 0
     table = capsys.readouterr().out
     assert "aliked-nn" in table and "superpoint_v1.pth, superpoint_lightglue.pth*" in table
-
-
-@pytest.mark.parametrize("name", [n for n in NAMES if n not in OWN])
-def test_other_entries_agree_with_catalog(name):
-    """The listing reads the catalog; the classes of other areas must not contradict it."""
-    try:
-        cls = REGISTRY.get(name)
-    except ImportError as exc:
-        pytest.skip(f"{name} does not import yet: {exc}")
-    info = BASELINES[name]
-    assert (cls.kind, cls.licence, cls.needs_gpu) == (info.kind, info.licence, info.needs_gpu)
-    assert {w.filename for w in cls.weights} <= set(info.weights), "update baselines/catalog.py BASELINES"

@@ -8,6 +8,7 @@ import pandas as pd
 import pytest
 from conftest import build_synth_pairset
 
+from forestbench.baselines import Baseline
 from forestbench.core.errors import ConfigError, InputError, WeightsError
 from forestbench.metrics import pose_auc
 from forestbench.run import (
@@ -258,25 +259,14 @@ def test_runner_labels_equal_pairset_label(synth_pairset, tmp_path):
             assert idx["n_matches"] == len(with_pos)
 
 
-class OracleDense:
-    """A dense 'matcher' returning GT correspondences on a grid (depth reprojection), for the dense path."""
+class OracleDense(Baseline):
+    """A dense 'matcher' returning GT correspondences on a grid (depth reprojection), for the dense
+    path; named by module:Class, as an outside baseline is."""
 
-    name = "test-oracle-dense"
     kind = "dense"
-    default_conf = {}
-    weights = ()
     licence = "GPL-3.0-or-later"
     requires = frozenset({"depth"})
     calls = 0
-
-    def __init__(self, **conf):
-        from forestbench.baselines.base import COMMON_CONF
-        from forestbench.core.registry import merge_config
-
-        self.conf = merge_config(dict(COMMON_CONF), conf, self.name)
-
-    def synchronize(self):
-        pass
 
     def match_pair(self, v0, v1):
         from forestbench.core.types import Matches
@@ -298,26 +288,10 @@ class OracleDense:
         return Matches(k0[ok], proj[ok], np.ones(ok.sum()))
 
 
-@pytest.fixture
-def oracle_registered():
-    from forestbench.baselines import REGISTRY
-
-    REGISTRY.register("test-oracle-dense", f"{__name__}:OracleDense", "test only")
-    try:
-        yield
-    finally:
-        # Other tests compare the registry with the baseline catalogue: leave no trace.
-        REGISTRY._entries.pop("test-oracle-dense", None)
-        REGISTRY._loaded.pop("test-oracle-dense", None)
-
-
-def test_dense_path(synth_pairset, tmp_path, oracle_registered):
-    from forestbench.baselines import REGISTRY
-
-    assert "test-oracle-dense" in REGISTRY
+def test_dense_path(synth_pairset, tmp_path):
     conf = {"weights_dir": str(synth_pairset)}
     res = run_benchmark_detailed(
-        synth_pairset, "test-oracle-dense", conf, out_dir=tmp_path, max_pairs=4, progress=False
+        synth_pairset, f"{__name__}:OracleDense", conf, out_dir=tmp_path, max_pairs=4, progress=False
     )
     pp = res.per_pair
     assert OracleDense.calls == 4 and res.export.extract_calls == 0
@@ -373,10 +347,3 @@ def test_dataset_label(synth_pairset, tmp_path):
     assert set(t["summary"]["dataset"]) == {"synthforest"}
     assert t["runs"]["dataset"].item() == "synthforest" and t["runs"]["pairset_dataset"].item() == "tartanair"
     assert res.plan.ransac_th_px == 0.5  # the threshold still follows the pair set's dataset
-
-
-def test_oracle_left_no_trace():
-    # Runs after test_dense_path (file order).
-    from forestbench.baselines import REGISTRY
-
-    assert "test-oracle-dense" not in REGISTRY

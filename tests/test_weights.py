@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from forestbench.baselines import catalog, get_baseline
+from forestbench.baselines import Baseline, catalog, get_baseline
 from forestbench.baselines import weights as W
 from forestbench.baselines.weights import (
     SOURCE_FOLDER,
@@ -304,12 +304,18 @@ def _fake_catalog(monkeypatch, tmp_path, content: bytes, sha: str | None):
     src.write_bytes(content)
     spec = WeightSpec("fake_model.pth", sha, "MIT", "https://example.org/fake", download_url=src.as_uri())
     monkeypatch.setitem(catalog.WEIGHTS, spec.filename, spec)
-    monkeypatch.setitem(
-        catalog.BASELINES,
-        "fake-nn",
-        catalog.BaselineInfo("sparse", "MIT", False, (spec.filename,), (spec.filename,)),
-    )
+    monkeypatch.setattr(FakeNN, "weights", (spec,))
     return spec
+
+
+class FakeNN(Baseline):
+    """An outside baseline declaring one published file (set by _fake_catalog)."""
+
+    def extract(self, view):
+        raise NotImplementedError
+
+    def match(self, f0, f1):
+        raise NotImplementedError
 
 
 def test_fetch_from_file_url_verifies_sha256(tmp_path, monkeypatch, capsys):
@@ -317,7 +323,7 @@ def test_fetch_from_file_url_verifies_sha256(tmp_path, monkeypatch, capsys):
     spec = _fake_catalog(monkeypatch, tmp_path, content, hashlib.sha256(content).hexdigest())
     dest = tmp_path / "weights"
     dest.mkdir()
-    assert main(["weights", "fetch", "fake-nn", "--weights-dir", str(dest)]) == 0
+    assert main(["weights", "fetch", f"{__name__}:FakeNN", "--weights-dir", str(dest)]) == 0  # its files
     assert (dest / spec.filename).read_bytes() == content
     assert (
         main(["weights", "fetch", spec.filename, "--weights-dir", str(dest)]) == 1

@@ -50,7 +50,12 @@ def register(sub) -> None:
         help="pair sets x baselines x keypoint budgets x estimators (see configs/paper.toml); "
         "baselines whose weights are missing are skipped with a warning",
     )
-    p.add_argument("--baseline", metavar="NAME", help="baseline name (`forestbench baselines` lists them)")
+    p.add_argument(
+        "--baseline",
+        metavar="NAME",
+        help="a baseline: a name `forestbench baselines` lists, package.module:Class (on PYTHONPATH) or "
+        "files:DIR (hloc's features.h5/matches.h5; docs/your_matcher.md)",
+    )
     p.add_argument(
         "--set",
         dest="overrides",
@@ -268,6 +273,7 @@ def _run(args) -> int:
             weights_dir=args.weights_dir,
             progress=not args.no_progress,
             workers=args.workers,
+            threads=args.threads,
         )
         print(f"{len(run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet)")
         return 0
@@ -298,6 +304,7 @@ def _run(args) -> int:
         source_root=args.source_root,
         dataset_label=args.dataset_label,
         workers=args.workers,
+        threads=args.threads,
     )
     _print_summary(res)
     return 0

@@ -8,9 +8,9 @@ from __future__ import annotations
 import argparse
 import logging
 
-from forestbench.baselines import catalog, weights
+from forestbench.baselines import catalog, list_baselines, resolve_baseline, weights
 from forestbench.baselines.weights import WEIGHTS_PACKAGE, fetch_weight, resolve_weights_dir, weight_status
-from forestbench.core.errors import ConfigError
+from forestbench.core.errors import ConfigError, ForestbenchError
 
 log = logging.getLogger(__name__)
 
@@ -76,16 +76,33 @@ def register(sub) -> None:
     pf.set_defaults(func=run_fetch)
 
 
+def known_weights() -> tuple[dict, dict]:
+    """({file name: WeightSpec}, {file name: [baseline, ...]}): the catalog's files and every file a
+    listed baseline (built-in or installed) declares, with the baselines that can load each. A
+    baseline that does not import is left out here (`forestbench baselines` shows its error)."""
+    specs, used_by = dict(catalog.WEIGHTS), {name: [] for name in catalog.WEIGHTS}
+    for baseline in list_baselines():
+        try:
+            cls = resolve_baseline(baseline)
+        except ForestbenchError:
+            continue
+        for s in cls.weights:
+            specs.setdefault(s.filename, s)
+            used_by.setdefault(s.filename, []).append(baseline)
+    return specs, used_by
+
+
 def list_weights(weights_dir=None, check_sha: bool = True) -> list[dict]:
-    """One dict per catalog file: spec fields, the baselines using it, presence and sha256 status."""
+    """One dict per known file: spec fields, the baselines using it, presence and sha256 status."""
     rows = []
-    for name, spec in catalog.WEIGHTS.items():
+    specs, used_by = known_weights()
+    for name, spec in specs.items():
         st = weight_status(spec, weights_dir, check_sha=check_sha)
         rows.append(
             {
                 **st,
                 "expected_sha256": spec.sha256,
-                "used_by": catalog.baselines_using(name),
+                "used_by": used_by[name],
                 "licence": spec.licence,
                 "url": spec.url,
                 "download_url": spec.download_url,
@@ -153,21 +170,28 @@ def run_verify(args) -> int:
     return 0
 
 
-def run_fetch(args) -> int:
-    if args.name in catalog.WEIGHTS:
-        names = [args.name]
-    elif args.name in catalog.BASELINES:
-        names = list(catalog.BASELINES[args.name].default_weights)
-        if not names:
-            print(f"{args.name} needs no published weight files")
-            return 0
-    else:
+def _fetch_specs(name: str) -> list:
+    """The specs ``weights fetch NAME`` downloads: a known file, or the files a baseline's default
+    config loads."""
+    specs, _ = known_weights()
+    if name in specs:
+        return [specs[name]]
+    if ":" not in name and name not in list_baselines():
         raise ConfigError(
-            f"unknown weight file or baseline {args.name!r}; files: "
-            f"{', '.join(sorted(catalog.WEIGHTS))}; baselines: {', '.join(sorted(catalog.BASELINES))}"
+            f"unknown weight file or baseline {name!r}; files: {', '.join(sorted(specs))}; "
+            f"baselines: {', '.join(list_baselines())}"
         )
-    for name in names:
-        s = catalog.spec(name)
+    cls = resolve_baseline(name)
+    return list(cls.required_weights(cls.default_config()))
+
+
+def run_fetch(args) -> int:
+    todo = _fetch_specs(args.name)
+    if not todo:
+        print(f"{args.name} needs no published weight files")
+        return 0
+    for s in todo:
+        name = s.filename
         log.info("downloading %s from %s (%s)", name, s.download_url, s.licence)
         path = fetch_weight(s, args.weights_dir, overwrite=args.overwrite)
         print(f"{path}  ({s.licence}; see {s.url})")

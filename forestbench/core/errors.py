@@ -54,6 +54,11 @@ class WeightsError(ForestbenchError):
     """A weight file is missing, has the wrong checksum or cannot be loaded safely."""
 
 
+class BaselineError(ForestbenchError):
+    """A baseline named outside forestbench does not import, is not a usable Baseline class, or raised
+    while it ran (the message names it; ``-v`` shows the traceback of its own exception)."""
+
+
 class EstimationError(ForestbenchError):
     """A robust estimator could not be run on the given input."""
 

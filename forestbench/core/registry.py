@@ -1,10 +1,11 @@
 """A small registry with lazy imports and loud failures.
 
-Entries are registered as ``"module.path:Attribute"`` strings, so listing a
-registry imports nothing heavy; the object is imported on first ``get``. An
-unknown name raises ConfigError listing the valid ones; an entry whose module
-fails to import re-raises that ImportError with the entry named (no silent
-fallback to another entry).
+Entries are registered as ``"module.path:Attribute"`` strings, so building the
+registry imports nothing; the object is imported on first ``get``. An unknown
+name raises ConfigError listing the valid ones; an entry whose module fails to
+import re-raises that ImportError with the entry named (no silent fallback to
+another entry). What an entry is (its summary, kind, licence) lives on the
+object itself, never in the registry.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ from forestbench.core.errors import ConfigError, did_you_mean
 class Entry:
     name: str
     target: str  # "package.module:Attribute"
-    summary: str = ""
 
 
 class Registry:
@@ -29,12 +29,14 @@ class Registry:
         self._entries: dict[str, Entry] = {}
         self._loaded: dict[str, Any] = {}
 
-    def register(self, name: str, target: str, summary: str = "") -> None:
+    def register(self, name: str, target: str) -> None:
         if name in self._entries:
             raise ValueError(f"{self.kind} {name!r} is registered twice")
+        if ":" in name:
+            raise ValueError(f"{self.kind} {name!r}: a registered name has no ':' (that names module:Class)")
         if ":" not in target:
             raise ValueError(f"{self.kind} {name!r}: target must be 'module:Attribute', got {target!r}")
-        self._entries[name] = Entry(name, target, summary)
+        self._entries[name] = Entry(name, target)
 
     def names(self) -> list[str]:
         return list(self._entries)

@@ -73,8 +73,10 @@ def trajectory_specs(
     seqs = vo.bench.prepare_sequences(mx, out_dir)
     specs = []
     for entry in mx["method"]:
-        mp = vo.bench.plan_method(entry, bench, out_dir, weights_dir)
+        if entry["method"] == "files":
+            continue  # nothing to compute: the serial pass scores its files
         try:
+            mp = vo.bench.plan_method(entry, bench, out_dir, weights_dir, base)
             ckpt = vo.bench.method_checkpoint(entry, base)
         except (ForestbenchError, ImportError):
             continue  # the serial pass reports it (or skips an optional method)

@@ -14,7 +14,7 @@ from .. import __version__
 from .evaluate import evaluate
 from .export import ExportStats, export_predictions
 from .plan import RunPlan, plan_run
-from .provenance import run_row
+from .provenance import run_row, set_threads
 
 log = logging.getLogger(__name__)
 
@@ -41,10 +41,15 @@ def execute_plan(
     progress: bool = True,
     baseline_obj=None,
     workers: int = 1,
+    threads: int | None = None,
 ) -> RunResult:
     """Export (resuming), evaluate and store one planned run in ``plan.out_dir``; a run whose tables
     are stored there (same run id and forestbench version) is reused unless ``recompute`` (default:
-    ``overwrite``). overwrite, overwrite_features: as in :func:`export_predictions`."""
+    ``overwrite``). overwrite, overwrite_features: as in :func:`export_predictions`. threads: torch's
+    and OpenCV's CPU threads, set for this process as the CLI sets them (None: ``DEFAULT_THREADS``,
+    the CLI's default), so a run made from Python times what a CLI run times; runs.parquet records
+    the count the run ended with."""
+    set_threads(threads)
     if not (overwrite if recompute is None else recompute):
         stored = stored_run(plan.out_dir, plan.run_id, plan.pair_indices, __version__)
         if stored is not None:
@@ -102,6 +107,7 @@ def run_benchmark_detailed(
     source_root: str | Path | None = None,
     dataset_label: str | None = None,
     workers: int = 1,
+    threads: int | None = None,
 ) -> RunResult:
     """:func:`run_benchmark` returning the plan, stage statistics and tables as well."""
     plan = plan_run(
@@ -118,7 +124,12 @@ def run_benchmark_detailed(
         dataset_label=dataset_label,
     )
     return execute_plan(
-        plan, overwrite=overwrite, progress=progress, baseline_obj=baseline_obj, workers=workers
+        plan,
+        overwrite=overwrite,
+        progress=progress,
+        baseline_obj=baseline_obj,
+        workers=workers,
+        threads=threads,
     )
 
 
@@ -136,7 +147,8 @@ def run_benchmark(
 
     conf overrides the baseline's default_conf (unknown keys raise ConfigError); ransac_th None
     uses the paper's threshold of the pair set's dataset. Keyword options: max_pairs,
-    pair_stride, seed, progress, baseline_obj, source_root, dataset_label, workers.
+    pair_stride, seed, progress, baseline_obj, source_root, dataset_label, workers, threads
+    (None: the CLI's default, 1; set for this process).
     """
     return run_benchmark_detailed(
         pairset_path, baseline, conf, estimator, ransac_th, out_dir, overwrite, **kw

@@ -26,9 +26,9 @@ import numpy as np
 from tqdm import tqdm
 
 from forestbench import baselines
-from forestbench.core.errors import CacheExistsError
+from forestbench.core.errors import BaselineError, CacheExistsError, ForestbenchError
 from forestbench.core.stopping import finishing_items, stop_if_requested
-from forestbench.core.types import View
+from forestbench.core.types import Features, Matches, View
 
 from .predictions import (
     FEATURES_KIND,
@@ -181,9 +181,23 @@ def _export_matches(
                 _match_sparse(plan, built, h5, features, todo, kept, stats, progress)
 
 
+def _outside(plan) -> bool:
+    """Whether the plan's baseline comes from outside forestbench (its exceptions are its own)."""
+    return plan.source is not None and plan.source.origin != "registered"
+
+
+def _failed(plan, what: str, exc: Exception) -> BaselineError:
+    return BaselineError(f"baseline {plan.baseline!r} raised {what}: {type(exc).__name__}: {exc}")
+
+
 def _build_baseline(plan, stats: ExportStats):
     t0 = time.perf_counter()
-    model = baselines.get_baseline(plan.baseline, **plan.conf)
+    try:
+        model = baselines.get_baseline(plan.baseline, **plan.conf)
+    except Exception as exc:  # noqa: BLE001 - an outside baseline's failure is one line naming it
+        if isinstance(exc, ForestbenchError) or not _outside(plan):
+            raise
+        raise _failed(plan, "while it was built", exc) from exc
     stats.build_s = time.perf_counter() - t0
     log.info("built %s in %.2f s (device %s)", plan.baseline, stats.build_s, plan.conf.get("device"))
     return model
@@ -196,6 +210,40 @@ def _timed(model, fn, *args):
     out = fn(*args)
     model.synchronize()
     return out, (time.perf_counter() - t0) * 1e3
+
+
+#: What each model call must return, and how many keypoints each index of a Matches may reach.
+_RETURNS = {"extract": Features, "match": Matches, "match_pair": Matches}
+
+
+def _call(plan, model, call: str, what: str, *args):
+    """``model.<call>(*args)`` timed (:func:`_timed`), its time as the model reports it; an outside
+    baseline's exception or wrong return value is a BaselineError naming it, the call and the item
+    (nothing of the item is stored)."""
+    try:
+        out, ms = _timed(model, getattr(model, call), *args)
+    except Exception as exc:  # noqa: BLE001 - an outside baseline's failure is one line naming it
+        if isinstance(exc, ForestbenchError) or not _outside(plan):
+            raise
+        raise _failed(plan, f"in {call} on {what}", exc) from exc
+    if not isinstance(out, _RETURNS[call]):
+        raise BaselineError(
+            f"baseline {plan.baseline!r}: {call} on {what} returned {type(out).__name__}, expected "
+            f"forestbench.core.types.{_RETURNS[call].__name__}"
+        )
+    if call == "match" and out.idx0 is not None:
+        for idx, f, side in ((out.idx0, args[0], 0), (out.idx1, args[1], 1)):
+            if len(idx) and (idx.min() < 0 or idx.max() >= len(f)):
+                raise BaselineError(
+                    f"baseline {plan.baseline!r}: match on {what} returned idx{side} outside "
+                    f"0..{len(f) - 1} (image {side} has {len(f)} keypoints)"
+                )
+    return out, model.reported_ms(call, ms)
+
+
+def _pair_text(plan, p: int) -> str:
+    i0, i1 = (int(i) for i in np.asarray(plan.pairset.pair_frames)[p])
+    return f"pair {p} ({plan.pairset.frame_names[i0]}, {plan.pairset.frame_names[i1]})"
 
 
 def _account(stats: ExportStats, what: str, ms: float, first: bool) -> None:
@@ -259,7 +307,7 @@ def _extract_frames(plan, model, h5, frames: list[int], stats: ExportStats, prog
         disable=not progress,
     )
     for n, (f, view) in enumerate(views):
-        feats, ms = _timed(model, model.extract, view)
+        feats, ms = _call(plan, model, "extract", f"frame {f} ({view.name})", view)
         _account(stats, "extract", ms, n == 0)
         log.debug("extracted frame %d: %d keypoints in %.1f ms", f, len(feats), ms)
         write_features(h5, f, feats, ms, warmup=n == 0, session=stats.session)
@@ -295,7 +343,7 @@ def _match_sparse(
     pf = np.asarray(plan.pairset.pair_frames)
     for n, p in enumerate(tqdm(pairs, desc=f"match {plan.baseline}", unit="pair", disable=not progress)):
         f0, f1 = (_features(features_h5, kept, int(i)) for i in pf[p])
-        m, ms = _timed(model, model.match, f0, f1)
+        m, ms = _call(plan, model, "match", _pair_text(plan, p), f0, f1)
         _store_match(h5, p, m, ms, n, stats)
 
 
@@ -310,7 +358,7 @@ def _match_dense(plan, model, h5, pairs: list[int], stats: ExportStats, progress
         while not all(f in views for f in fs):
             k, v = next(loaded)
             views[k] = v
-        m, ms = _timed(model, model.match_pair, views[fs[0]], views[fs[1]])
+        m, ms = _call(plan, model, "match_pair", _pair_text(plan, p), views[fs[0]], views[fs[1]])
         _store_match(h5, p, m, ms, n, stats)
         for f in fs:
             if last_use[f] == n:

@@ -6,6 +6,7 @@ import logging
 import os
 from pathlib import Path
 
+from forestbench.baselines.files import FILES_PREFIX
 from forestbench.core.config import read_toml
 from forestbench.core.errors import InputError, WeightsError, did_you_mean
 from forestbench.metrics.estimation import ESTIMATORS
@@ -17,7 +18,8 @@ log = logging.getLogger(__name__)
 
 MATRIX_KEYS = {
     "pairsets": "list of pair-set files (relative to pairset_root, else to the TOML file; $VARS expanded)",
-    "baselines": "list of baseline names",
+    "baselines": "list of baselines: registered names, package.module:Class, entry points or files:DIR "
+    "(DIR relative to the TOML file)",
     "max_keypoints": "list of keypoint budgets (one run per budget)",
     "estimators": "list of estimators: poselib, opencv",
     "ransac_th_px": "RANSAC threshold in px; omit for the paper's per-dataset protocol",
@@ -96,8 +98,20 @@ def _resolve_pairset(entry: str, root: Path, matrix_path: Path) -> Path:
     return p
 
 
+def _baseline_name(entry: str, matrix_path: Path) -> str:
+    """A matrix's baseline as plan_run takes it: files:DIR with a relative DIR taken relative to the
+    TOML file; every other name as written."""
+    if not entry.startswith(FILES_PREFIX):
+        return entry
+    folder = Path(os.path.expanduser(entry[len(FILES_PREFIX) :]))
+    return f"{FILES_PREFIX}{folder if folder.is_absolute() else matrix_path.parent / folder}"
+
+
 def _budgets(m: dict, baseline: str) -> list:
-    """The keypoint budgets of a baseline: its [conf.<baseline>] max_keypoints, else matrix.max_keypoints."""
+    """The keypoint budgets of a baseline: its [conf.<baseline>] max_keypoints, else matrix.max_keypoints
+    (none for files:DIR, whose keypoints are scored as the files hold them)."""
+    if baseline.startswith(FILES_PREFIX):
+        return [None]
     own = m["conf"].get(baseline, {}).get("max_keypoints")
     return m["max_keypoints"] if own is None else own if isinstance(own, list) else [own]
 
@@ -158,7 +172,7 @@ def plan_cells(
                         plans.append(
                             plan_run(
                                 ps_path,
-                                baseline,
+                                _baseline_name(baseline, mpath),
                                 conf,
                                 estimator,
                                 m.get("ransac_th_px"),
@@ -182,12 +196,14 @@ def run_matrix(
     progress: bool = True,
     skipped: list | None = None,
     workers: int = 1,
+    threads: int | None = None,
 ) -> list[str]:
     """Run every (pair set x baseline x keypoint budget x estimator) of a matrix; returns the run ids.
 
     matrix: a TOML path or a :func:`validate_matrix` dict. A baseline whose weight files are
     missing is skipped with a warning naming the file (a single run raises instead) and appended
-    to ``skipped`` when given; every other error stops the matrix. workers: as in ``evaluate``.
+    to ``skipped`` when given; every other error stops the matrix. workers: as in ``evaluate``;
+    threads: as in :func:`execute_plan` (None: the CLI's default).
     """
     run_ids, overwritten = [], set()
     skipped = skipped if skipped is not None else []
@@ -208,6 +224,7 @@ def run_matrix(
                     recompute=overwrite,
                     progress=progress,
                     workers=workers,
+                    threads=threads,
                 ).run_id
             )
         except WeightsError as exc:  # when the model is built

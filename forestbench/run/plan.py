@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from forestbench.baselines import REGISTRY
+from forestbench.baselines import BaselineSource, resolve
 from forestbench.baselines.base import COMMON_CONF
 from forestbench.baselines.weights import find_weight
 from forestbench.core.cache import config_hash, file_digest
@@ -26,7 +27,7 @@ class RunPlan:
 
     pairset_path: Path
     pairset: object  # forestbench.loaders.PairSet
-    baseline: str
+    baseline: str  # the name it runs under (any form resolve_baseline takes; files:DIR absolute)
     baseline_cls: type
     conf: dict  # merged baseline config (weights_dir included)
     weights_sha256: dict  # {file name: sha256}
@@ -42,6 +43,7 @@ class RunPlan:
     dataset: str = ""  # label of the tables' dataset column: dataset_label, else the pair set's dataset
     features_config: dict | None = None  # the features cache's header config (sparse baselines)
     features_path: Path | None = None  # the features cache, shared by configs with one extractor config
+    source: BaselineSource | None = None  # where the baseline's class comes from (runs.parquet baseline_*)
 
     @property
     def kind(self) -> str:
@@ -63,33 +65,48 @@ def open_pairset(path: str | Path, source_root: str | Path | None = None):
 def weights_digests(baseline_cls, conf: dict) -> dict:
     """sha256 of the weight files a baseline config loads; WeightsError names a missing one.
 
-    Every file the config loads must be there, so a run with a missing file stops at planning,
-    before any work: ``required_weights(conf) -> specs`` where the class defines it (a class may
-    list variants of which a config loads one), else every file of ``cls.weights``.
+    Every file the config loads (``required_weights(conf)``: a class may list variants of which a
+    config loads one) must be there, so a run with a missing file stops at planning, before any work.
     """
-    required = getattr(baseline_cls, "required_weights", None)
-    specs = required(conf) if required is not None else baseline_cls.weights
+    specs = baseline_cls.required_weights(conf)
     return {s.filename: file_digest(find_weight(s, conf.get("weights_dir"))) for s in specs}
 
 
-def features_cache_config(cls, baseline: str, hashed: dict, pairset_hash: str, weights: dict) -> dict | None:
+def hash_name(source: BaselineSource) -> str:
+    """The baseline's name in cache and run hashes: its target, but plain "files" for files:DIR (the
+    files' digests identify it, so a moved folder keeps its run ids)."""
+    return "files" if source.origin == "files" else source.target
+
+
+def file_slug(source: BaselineSource) -> str:
+    """The baseline's part of a cache file name (a registered name as it is)."""
+    name = f"files-{source.label}" if source.origin == "files" else source.target
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
+
+
+def features_cache_config(
+    cls, baseline: str, hashed: dict, pairset_hash: str, weights: dict, code: dict | None = None
+) -> dict | None:
     """The features cache's config of a sparse run (None for a dense one): the pair set, the
     extractor config and the extractor's weight digests; a baseline that names no extractor keys
-    its features by its whole config."""
+    its features by its whole config. ``code``: the identity of a baseline from outside forestbench
+    (``BaselineSource.identity``), so features made by an edited module are not reused."""
     if getattr(cls, "kind", "sparse") != "sparse":
         return None
-    extractor = getattr(cls, "extractor_config", lambda conf: None)(hashed)
+    extractor = cls.extractor_config(hashed)
     if extractor is None:
-        return {
+        config = {
             "pairset_hash": pairset_hash,
             "extractor": {"baseline": baseline, "conf": hashed},
             "weights_sha256": weights,
         }
-    return {
-        "pairset_hash": pairset_hash,
-        "extractor": extractor,
-        "weights_sha256": {s.filename: weights[s.filename] for s in cls.extractor_weights(hashed)},
-    }
+    else:
+        config = {
+            "pairset_hash": pairset_hash,
+            "extractor": extractor,
+            "weights_sha256": {s.filename: weights[s.filename] for s in cls.extractor_weights(hashed)},
+        }
+    return config if code is None else {**config, "baseline_code": code}
 
 
 def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) -> np.ndarray:
@@ -104,14 +121,15 @@ def select_pairs(n_pairs: int, max_pairs: int | None = None, stride: int = 1) ->
     return idx
 
 
-def _baseline_config(baseline: str, conf: dict | None) -> tuple[type, dict]:
-    cls = REGISTRY.get(baseline)
-    if getattr(cls, "kind", "sparse") not in ("sparse", "dense"):
+def _baseline_config(baseline: str, conf: dict | None) -> tuple[type, BaselineSource, dict]:
+    cls, source = resolve(baseline)
+    if cls.kind not in ("sparse", "dense"):
         raise ConfigError(
             f"baseline {baseline!r} is a {cls.kind} method; `forestbench run` benchmarks "
             f"matchers (use `forestbench vo` for visual odometry)"
         )
-    return cls, merge_config({**COMMON_CONF, **cls.default_conf}, conf or {}, f"baseline {baseline!r}")
+    merged = merge_config({**COMMON_CONF, **cls.default_conf}, conf or {}, f"baseline {baseline!r}")
+    return cls, source, merged
 
 
 def plan_run(
@@ -132,9 +150,10 @@ def plan_run(
     """Resolve a run: merged config, weight digests, cache path and run id (builds no model).
 
     The matches cache is ``out_dir/cache/<pairset hash>-<baseline>-<run hash>.h5``, the run hash
-    covering the pair set, the baseline, its merged config, its weight digests and the features
-    cache's hash; a sparse run's features cache is ``out_dir/cache/features/<pairset hash>-
-    <extractor>-<features hash>.h5`` (:func:`features_cache_config`).
+    covering the pair set, the baseline, its merged config, its weight digests, the features
+    cache's hash and, for a baseline from outside forestbench, its code (module file sha256 and
+    version; the result files of files:DIR); a sparse run's features cache is
+    ``out_dir/cache/features/<pairset hash>-<extractor>-<features hash>.h5`` (:func:`features_cache_config`).
     pairset: an open PairSet of ``pairset_path`` (else it is opened). source_root: where the pair
     set's images are now, when they moved since it was built. dataset_label: name of the dataset
     in the tables (e.g. "synthforest"); the RANSAC default still follows the pair set's dataset.
@@ -143,27 +162,33 @@ def plan_run(
         raise ConfigError(f"unknown estimator {estimator!r}; valid: {', '.join(ESTIMATORS)}")
     pairset_path = Path(pairset_path).resolve()
     ps = pairset if pairset is not None else open_pairset(pairset_path, source_root)
-    cls, merged = _baseline_config(baseline, conf)
+    cls, source, merged = _baseline_config(baseline, conf)
     weights = weights_digests(cls, merged)
     hashed = {k: v for k, v in merged.items() if k not in UNHASHED_CONF_KEYS}
     out_dir = Path(out_dir)
-    features_config = features_cache_config(cls, baseline, hashed, str(ps.config_hash), weights)
+    code, slug = source.identity(), file_slug(source)
+    features_config = features_cache_config(
+        cls, hash_name(source), hashed, str(ps.config_hash), weights, code
+    )
     features_hash, features_path = None, None
     if features_config is not None:
         features_hash = config_hash(features_config)
-        name = features_config["extractor"].get("extractor", baseline)
+        name = features_config["extractor"].get("extractor", slug)
         features_path = out_dir / "cache" / "features" / f"{ps.config_hash}-{name}-{features_hash}.h5"
     cache_config = {
         "pairset_hash": str(ps.config_hash),
-        "baseline": baseline,
+        "baseline": hash_name(source),
         "conf": hashed,
         "weights_sha256": weights,
         "features_hash": features_hash,
     }
+    if code is not None:  # registered baselines: forestbench's version covers their code
+        cache_config["baseline_code"] = code
     run_hash = config_hash(cache_config)
-    cache_path = out_dir / "cache" / f"{ps.config_hash}-{baseline}-{run_hash}.h5"
+    cache_path = out_dir / "cache" / f"{ps.config_hash}-{slug}-{run_hash}.h5"
     th = float(ransac_th) if ransac_th is not None else default_ransac_th(ps.dataset)
     pairs = select_pairs(len(ps), max_pairs, pair_stride)
+    cls.check_pairs(merged, ps, pairs)
     run_id = config_hash(
         {
             "run_hash": run_hash,
@@ -176,7 +201,7 @@ def plan_run(
     return RunPlan(
         pairset_path,
         ps,
-        baseline,
+        source.target,
         cls,
         merged,
         weights,
@@ -192,4 +217,5 @@ def plan_run(
         str(dataset_label or ps.dataset),
         features_config,
         features_path,
+        source,
     )

@@ -68,6 +68,17 @@ def threads_used() -> int:
     return int(cv2.getNumThreads())
 
 
+def baseline_columns(source) -> dict:
+    """runs.parquet's columns of where a baseline's class comes from (``BaselineSource``): the name its
+    rows carry, ``baseline_source``, ``baseline_version`` and ``baseline_sha256``."""
+    return {
+        "baseline": source.label,
+        "baseline_source": source.column,
+        "baseline_version": source.version,
+        "baseline_sha256": source.sha256_json,
+    }
+
+
 def run_row(plan, started_at: str) -> dict:
     """The runs.parquet row of a run."""
     cache = (
@@ -77,7 +88,7 @@ def run_row(plan, started_at: str) -> dict:
     )
     return {
         "run_id": plan.run_id,
-        "baseline": plan.baseline,
+        **baseline_columns(plan.source),
         "kind": plan.kind,
         "config_json": canonical_json(plan.cache_config["conf"]),  # the hashed config (no weights_dir)
         "config_hash": plan.run_hash,

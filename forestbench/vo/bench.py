@@ -5,30 +5,45 @@ forestbench.run.results.upsert_rows), plots/traj_<run_id>_<sequence>.png (top vi
 aligned estimate, and the error along the path: forestbench.vo.plots) and the estimates under
 vo/<run_id>/ (reused by a rerun). A [[sequence]] is any folder the loaders read or a
 synthetic forest rendered on the spot.
+
+A [[method]] is ``geometric`` or ``forestvo`` (a matcher, named as every baseline is, plus an
+estimator) or ``files``: the trajectories another program wrote, ``path/<sequence name>.txt``
+(TartanAir or TUM rows, in the axes of the sequence's ground truth), each scored exactly as
+``forestbench vo eval SEQUENCE FILE`` scores it.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from forestbench.core.cache import canonical_json, config_hash
+from forestbench.baselines import baseline_source
+from forestbench.baselines.files import read_method
+from forestbench.core.cache import canonical_json, config_hash, file_digest
 from forestbench.core.config import read_toml
-from forestbench.core.conventions import T_to_pose7
+from forestbench.core.conventions import T_to_pose7, cv_to_ned, pose7_to_T
 from forestbench.core.errors import ConfigError, ForestbenchError, InputError, did_you_mean
 from forestbench.core.registry import merge_config
 from forestbench.loaders.synthetic import PRESETS, generate
 from forestbench.run.results import upsert_rows
 
 from .. import __version__
-from ..metrics.trajectory import evaluate_trajectory, parse_lengths
-from ..run.provenance import git_sha, package_version, threads_used
-from .files import read_estimate, timing_path_for, write_run
-from .plots import plot_trajectory
+from ..metrics.trajectory import evaluate_trajectory, parse_lengths, read_timed_pose_file
+from ..run.provenance import baseline_columns, git_sha, package_version, threads_used
+from .files import (
+    evaluate_paths,
+    has_own_times,
+    read_estimate,
+    read_ground_truth,
+    timing_path_for,
+    write_run,
+)
+from .plots import paired_poses, plot_trajectory
 from .sequences import read_sequence
 from .tracking import run_sequence
 
@@ -60,7 +75,19 @@ default_conf = {
     "device": "cpu",  # device of every method
     "kitti_lengths": "5..40",  # kitti_score segment lengths (m)
 }
-METHOD_KEYS = {"name", "method", "baseline", "set", "checkpoint", "train_config", "ransac_th_px", "optional"}
+METHOD_KEYS = {
+    "name",
+    "method",
+    "baseline",
+    "set",
+    "checkpoint",
+    "train_config",
+    "ransac_th_px",
+    "optional",
+    "path",
+}
+#: What a [[method]]'s ``method`` may be; ``files`` reads ``path/<sequence name>.txt``.
+METHODS = ("geometric", "forestvo", "files")
 SEQUENCE_KEYS = {"name", "path", "synthetic", "camera", "optional"}
 
 
@@ -83,13 +110,25 @@ def load_matrix(path: str | Path) -> dict:
         raise InputError("a matrix needs at least one [[method]] and one [[sequence]]", path)
     for k, e in enumerate(methods):
         bad = set(e) - METHOD_KEYS
-        if bad or "name" not in e or e.get("method") not in ("geometric", "forestvo"):
+        if bad or "name" not in e or e.get("method") not in METHODS:
             raise InputError(
-                f"[[method]] #{k + 1}: needs name and method = geometric|forestvo; "
+                f"[[method]] #{k + 1}: needs name and method = {'|'.join(METHODS)}; "
                 f"unknown keys {sorted(bad)}{did_you_mean(sorted(bad), METHOD_KEYS)} (valid: "
                 f"{sorted(METHOD_KEYS)})",
                 path,
             )
+        if ("path" in e) != (e["method"] == "files"):
+            raise InputError(
+                f'[[method]] #{k + 1} ({e["name"]!r}): path = DIR goes with method = "files" (and only '
+                f"with it): the folder of its <sequence name>.txt trajectories",
+                path,
+            )
+    if bench["max_frames"] and any(e["method"] == "files" for e in methods):
+        raise InputError(
+            '[bench] max_frames must be 0 with a method = "files": its trajectories are scored '
+            "against the whole sequence, as `forestbench vo eval` scores them",
+            path,
+        )
     for k, e in enumerate(seqs):
         bad = set(e) - SEQUENCE_KEYS
         if bad or "name" not in e or ("path" in e) == ("synthetic" in e):
@@ -147,10 +186,18 @@ def _method_row(entry: dict, bench: dict) -> dict:
 
 
 def _run_row(
-    run_id: str, entry: dict, conf_row: dict, device: str, started_at: str, dataset: str, threads: set
+    run_id: str,
+    entry: dict,
+    conf_row: dict,
+    device: str,
+    started_at: str,
+    dataset: str,
+    threads: set,
+    source: dict | None = None,
 ) -> dict:
     """The runs.parquet row; ``threads``: the counts the timing files record (this process's for
-    files written before they did; the largest, with a warning, when they differ)."""
+    files written before they did; the largest, with a warning, when they differ); ``source``: the
+    baseline_* columns of its matcher (or of its files)."""
     mconf = entry.get("set") or {}
     counts = sorted({threads_used() if t is None else int(t) for t in threads})
     if len(counts) > 1:
@@ -162,6 +209,7 @@ def _run_row(
         )
     return {
         "run_id": run_id,
+        **(source or {}),
         "baseline": entry["name"],
         "config_json": canonical_json(conf_row),
         "config_hash": config_hash(conf_row),
@@ -196,6 +244,23 @@ def prepare_sequences(mx: dict, out_dir: Path) -> list[tuple[dict, Path]]:
     return [(e, p) for e in mx["sequence"] if (p := _prepare_sequence(e, base, Path(out_dir))) is not None]
 
 
+#: The matcher of a geometric or forestvo method that names none (the paper's).
+DEFAULT_MATCHER = "superpoint-lightglue"
+
+
+def files_folder(entry: dict, base: Path) -> Path:
+    """The folder of a files method (``path``: absolute, else relative to the matrix file's folder)."""
+    return resolve_path(entry["path"], base)
+
+
+def files_digests(folder: Path) -> dict:
+    """{file name: sha256} of the trajectories (``*.txt``) and method.toml of a files method's folder."""
+    if not folder.is_dir():
+        raise InputError("method = files: trajectory folder not found", folder)
+    names = sorted(p.name for p in folder.iterdir() if p.suffix in (".txt", ".toml") and p.is_file())
+    return {n: file_digest(folder / n) for n in names}
+
+
 @dataclass(frozen=True)
 class MethodPlan:
     """What names one [[method]]'s run and configures its matcher; both engines use it."""
@@ -212,9 +277,22 @@ class MethodPlan:
         return self.vo_dir / f"{_slug(seq_name)}.txt"
 
 
-def plan_method(entry: dict, bench: dict, out_dir: Path, weights_dir=None) -> MethodPlan:
-    """The run id, estimate folder and matcher config of a [[method]] (builds and trains nothing)."""
+def plan_method(
+    entry: dict, bench: dict, out_dir: Path, weights_dir=None, base: Path | None = None
+) -> MethodPlan:
+    """The run id, estimate folder and matcher config of a [[method]] (builds and trains nothing).
+
+    The code of a matcher from outside forestbench (``BaselineSource.identity``) and the digests of
+    a files method's trajectories enter the run id, so an edited module or file makes a new run.
+    ``base``: the folder of the matrix file (a files method's relative path starts there).
+    """
     conf_row = _method_row(entry, bench)
+    if entry["method"] == "files":
+        conf_row["files_sha256"] = files_digests(files_folder(entry, base or Path(".")))
+    else:
+        code = baseline_source(entry.get("baseline") or DEFAULT_MATCHER).identity()
+        if code is not None:  # registered matchers: the run ids of earlier results are unchanged
+            conf_row["matcher_code"] = code
     run_id = f"vo-{_slug(entry['name'])}-{config_hash(conf_row)[:8]}"
     matcher_conf = dict(entry.get("set") or {})
     if weights_dir is not None:
@@ -222,7 +300,7 @@ def plan_method(entry: dict, bench: dict, out_dir: Path, weights_dir=None) -> Me
     return MethodPlan(
         run_id,
         conf_row,
-        entry.get("baseline") or "superpoint-lightglue",
+        entry.get("baseline") or DEFAULT_MATCHER,
         matcher_conf,
         float(entry.get("ransac_th_px", 0.5)),
         Path(out_dir) / "vo" / run_id,
@@ -304,8 +382,10 @@ def _bench_method(
     import datetime
 
     bench, base = mx["bench"], mx["path"].parent
-    mp = plan_method(entry, bench, out_dir, weights_dir)
+    mp = plan_method(entry, bench, out_dir, weights_dir, base)
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    if entry["method"] == "files":
+        return _files_method(entry, seqs, bench, base, out_dir, mp, started)
     ckpt = method_checkpoint(entry, base)
     rows, datasets, threads = [], set(), set()
     for seq_entry, seq_dir in seqs:
@@ -338,24 +418,90 @@ def _bench_method(
         fps = float(timing["fps"])
         threads.add(timing.get("threads"))
         rows.append(_sequence_row(mp.run_id, entry["name"], seq_entry["name"], seq, T, fps, bench, out_dir))
-    return rows, _run_row(mp.run_id, entry, mp.conf_row, device, started, ",".join(sorted(datasets)), threads)
+    source = baseline_columns(baseline_source(mp.matcher))
+    dataset = ",".join(sorted(datasets))
+    return rows, _run_row(mp.run_id, entry, mp.conf_row, device, started, dataset, threads, source)
+
+
+def _files_method(entry, seqs, bench, base, out_dir, mp, started) -> tuple[list, dict]:
+    """(per_sequence rows, runs row) of a files method: ``path/<sequence name>.txt`` of every
+    sequence, scored as `forestbench vo eval SEQUENCE FILE` scores it (time association where both
+    carry times); its frames/s are not known (NaN)."""
+    folder = files_folder(entry, base)
+    method = read_method(folder)
+    rows, datasets = [], set()
+    for seq_entry, seq_dir in seqs:
+        est = folder / f"{seq_entry['name']}.txt"
+        if not est.is_file():
+            raise InputError(
+                f"method {entry['name']!r}: no trajectory for sequence {seq_entry['name']!r} "
+                f"(method = files reads <path>/<sequence name>.txt)",
+                est,
+            )
+        camera = seq_entry.get("camera", "left")
+        seq = read_sequence(seq_dir, camera)
+        datasets.add(seq.dataset)
+        opts = {"scale": bench["scale"], "seed": bench["seed"], "kitti_lengths": bench["kitti_lengths"]}
+        met = evaluate_paths(seq_dir, est, camera, **opts)
+        gt7, gt_t = read_ground_truth(seq_dir, camera)
+        est7, est_t = read_timed_pose_file(est)
+        gt7, est7, _ = paired_poses(gt7, gt_t, est7, est_t, 0.01, str(seq_dir), str(est))
+        if has_own_times(seq):  # plotted in NED, as the bench plots every method
+            gt7, est7 = (T_to_pose7(cv_to_ned(pose7_to_T(x))) for x in (gt7, est7))
+        rows.append(
+            _scored_row(
+                mp.run_id,
+                entry["name"],
+                seq_entry["name"],
+                met,
+                len(gt7),
+                math.nan,
+                bench,
+                out_dir,
+                gt7,
+                est7,
+                seq.dataset,
+            )
+        )
+    source = {
+        "baseline_source": f"files:{folder.resolve()}",
+        "baseline_version": method.get("version", ""),
+        "baseline_sha256": json.dumps(mp.conf_row["files_sha256"], sort_keys=True),
+    }
+    row = _run_row(mp.run_id, entry, mp.conf_row, "", started, ",".join(sorted(datasets)), {None}, source)
+    return rows, {**row, "estimator": "files", "threads": None, "device": None}
 
 
 def _sequence_row(
     run_id: str, method: str, seq_name: str, seq, T: np.ndarray, fps: float, bench: dict, out_dir: Path
 ) -> dict:
     """Score one estimate (NED; the metrics do not depend on the axes), plot it, print a line."""
+    gt7, est7 = T_to_pose7(seq.T_c2w_ned), T_to_pose7(T)
     met = evaluate_trajectory(
-        T_to_pose7(seq.T_c2w_ned),
-        T_to_pose7(T),
-        scale=bench["scale"],
-        seed=bench["seed"],
-        kitti_lengths=bench["kitti_lengths"],
+        gt7, est7, scale=bench["scale"], seed=bench["seed"], kitti_lengths=bench["kitti_lengths"]
     )
+    return _scored_row(run_id, method, seq_name, met, len(seq), fps, bench, out_dir, gt7, est7, seq.dataset)
+
+
+def _scored_row(
+    run_id: str,
+    method: str,
+    seq_name: str,
+    met,
+    frames: int,
+    fps: float,
+    bench: dict,
+    out_dir: Path,
+    gt7: np.ndarray,
+    est7: np.ndarray,
+    dataset: str,
+) -> dict:
+    """The per_sequence row of metrics ``met`` of one trajectory; its plot (gt7, est7: the scored
+    pose pairs, NED) and its line are written too."""
     plot_trajectory(
         out_dir / "plots" / f"traj_{run_id}_{_slug(seq_name)}.png",
-        T_to_pose7(seq.T_c2w_ned),
-        T_to_pose7(T),
+        gt7,
+        est7,
         scale=bench["scale"],
         title=f"{method} on {seq_name}: ATE {met.ate_m:.3f} m",
         axis_names=NED_AXIS_NAMES,
@@ -368,18 +514,19 @@ def _sequence_row(
         else f"kitti n/a (GT path shorter than the shortest segment, "
         f"{min(parse_lengths(bench['kitti_lengths'])):g} m)"
     )
+    speed = f"{fps:.1f} frames/s" if np.isfinite(fps) else "frames/s n/a"
     print(
         f"  {seq_name}: ATE {met.ate_m:.3f} m, RPE1 {met.rpe1_trans_m:.3f} m / "
-        f"{met.rpe1_rot_deg:.2f} deg, {kitti}, {fps:.1f} frames/s",
+        f"{met.rpe1_rot_deg:.2f} deg, {kitti}, {speed}",
         flush=True,
     )
     return {
         "run_id": run_id,
         "method": method,
         "sequence": seq_name,
-        "frames": len(seq),
+        "frames": frames,
         **{k: d[k] for k in PER_SEQUENCE_COLUMNS if k in d},
         "fps": fps,
         "rpe_scale": d["rpe_scale"],
-        "dataset": seq.dataset,
+        "dataset": dataset,
     }  # the sequence's own (a run's sequences may span datasets)
