@@ -200,7 +200,7 @@ class FilesBaseline(Baseline):
             raise _bad(
                 path,
                 f"image {name}",
-                g.name + "/keypoints",
+                f"/{name}/keypoints",
                 f"has {int(outside.sum())} keypoints outside the {w}x{h} image (first ({x:g}, {y:g}); "
                 f"pixel centres run from 0 to {w - 1} x {h - 1})",
             )

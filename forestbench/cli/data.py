@@ -6,11 +6,15 @@ import argparse
 import json
 import logging
 
+from forestbench.core.errors import ConfigError
 from forestbench.loaders.finnforest import build_finnforest_pairset
+from forestbench.loaders.hloc_export import export_hloc
 from forestbench.loaders.labels import colour_filter_cost
 from forestbench.loaders.pairset import PairSet
 from forestbench.loaders.synthetic import generate
 from forestbench.loaders.tartanair import build_tartanair_pairset
+
+from ..run.plan import select_pairs
 
 logger = logging.getLogger(__name__)
 
@@ -124,6 +128,8 @@ def register(sub) -> None:
     )
     i.set_defaults(func=_info)
 
+    _register_export(dsub)
+
     s = dsub.add_parser(
         "synth",
         help="render a synthetic forest in TartanAir v1 layout",
@@ -154,6 +160,61 @@ def register(sub) -> None:
     s.add_argument("--height", type=int, default=480, metavar="H", help="image height (default 480)")
     s.add_argument("--overwrite", action="store_true", help="replace existing trajectories in OUT")
     s.set_defaults(func=_synth)
+
+
+_EXPORT_EPILOG = """\
+Writes IMAGES/<frame name>.png for every frame of the pairs (the pair set's PNG files as stored,
+sha1-checked) and PAIRS.txt with one `name0 name1` line per pair, the names relative to IMAGES:
+hloc's layout, so a method outside Python runs on exactly these pairs. Score what it writes (hloc's
+features.h5 and matches.h5, optionally method.toml) with `forestbench run --baseline files:DIR`
+(docs/your_matcher.md). --max-pairs / --pair-stride select pairs as `forestbench run` does.
+Example:
+  forestbench data export tartanair.h5 --images export/images --pairs export/pairs.txt
+"""
+
+
+def _register_export(dsub) -> None:
+    e = dsub.add_parser(
+        "export",
+        help="write a pair set's images and an hloc pairs file, for methods outside Python",
+        description="Export a pair set's images and pairs in hloc's layout.",
+        epilog=_EXPORT_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    e.add_argument("pairset", metavar="PAIRSET.h5", help="pair set built by `forestbench data build`")
+    e.add_argument("--images", required=True, metavar="DIR", help="folder to write the images into")
+    e.add_argument("--pairs", required=True, metavar="PAIRS.txt", help="hloc pairs file to write")
+    e.add_argument("--max-pairs", type=int, metavar="N", default=None, help="only the first N pairs")
+    e.add_argument("--pair-stride", type=int, metavar="K", default=1, help="every K-th pair")
+    e.add_argument(
+        "--source-root", metavar="DIR", default=None, help="the dataset folder, when the images moved"
+    )
+    e.add_argument("--threads", type=int, metavar="N", default=1, help="images written at once (default 1)")
+    e.add_argument("--overwrite", action="store_true", help="replace files that differ")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e.set_defaults(func=_export)
+
+
+def _export(args) -> int:
+    if args.threads < 1:
+        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+    with PairSet.open(args.pairset, source_root=args.source_root) as ps:
+        pairs = select_pairs(len(ps), args.max_pairs, args.pair_stride)
+    done = export_hloc(
+        args.pairset,
+        args.images,
+        args.pairs,
+        pair_indices=pairs,
+        source_root=args.source_root,
+        overwrite=args.overwrite,
+        threads=args.threads,
+        progress=not args.no_progress,
+    )
+    print(
+        f"{done['pairs']} pairs in {args.pairs}; {done['images']} images written to {args.images}"
+        + (f" ({done['kept']} already there)" if done["kept"] else "")
+    )
+    return 0
 
 
 def _pair_args(p) -> None:
