@@ -46,7 +46,8 @@ def test_files_method_gets_the_ate_vo_eval_gives(sequence, tmp_path, capsys):
         tmp_path,
         sequence,
         '[[method]]\nname = "orbslam3"\nmethod = "files"\npath = "orbslam"\n\n'
-        '[[method]]\nname = "geo"\nmethod = "geometric"\nbaseline = "orb-nn"\nset = { max_keypoints = 256 }\n',
+        '[[method]]\nname = "geo"\nmethod = "geometric"\nbaseline = "orb-nn"\n'
+        "set = { max_keypoints = 256 }\n",
     )
     assert (
         main(["vo", "bench", "--matrix", str(matrix), "--out", str(tmp_path / "res"), "--no-progress"]) == 0
