@@ -2,7 +2,8 @@
 
 The network is built without kornia's download path (``ALIKED(model_name=...)`` has random weights)
 and the official ``aliked-<variant>.pth`` is loaded strictly from the local weights directory.
-:func:`build_aliked` and :func:`aliked_features` are shared with ``aliked-lightglue``.
+:func:`build_aliked` (the one ALIKED builder: this baseline, ``aliked-lightglue`` and ForestGlue's
+ALIKED extractor) and :func:`aliked_features` are shared.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from .weights import WeightSpec, load_state_dict_strict, safe_torch_load
 logger = logging.getLogger(__name__)
 
 VARIANTS = ("aliked-t16", "aliked-n16", "aliked-n16rot", "aliked-n32")
+#: kornia ALIKED constructor keywords (what :func:`build_aliked` takes; a ForestGlue checkpoint stores them).
+ALIKED_CONF_KEYS = ("model_name", "max_num_keypoints", "detection_threshold", "nms_radius")
 
 
 def aliked_weight_spec(model_name: str) -> WeightSpec:
@@ -31,26 +34,32 @@ def aliked_weight_spec(model_name: str) -> WeightSpec:
     return catalog.spec(f"{model_name}.pth")
 
 
-def build_aliked(
-    path: str | Path,
-    model_name: str,
-    max_keypoints: int,
-    detection_threshold: float,
-    nms_radius: int,
-    device: str = "cpu",
-):
-    """kornia ALIKED with the state dict of ``path`` loaded strictly, in eval mode on ``device``."""
+def build_aliked(conf: dict, state_dict: dict | None = None, *, where: str = "aliked", device: str = "cpu"):
+    """kornia ALIKED from its keywords ``conf`` (:data:`ALIKED_CONF_KEYS`) on ``device``, with
+    ``state_dict`` loaded strictly (None: random weights); the mode is left to the caller."""
     from kornia.feature import ALIKED
 
-    model = ALIKED(
+    model = ALIKED(**conf)  # random weights, no download
+    if state_dict is not None:
+        load_state_dict_strict(model, state_dict, where)
+    return model.to(device)
+
+
+def load_aliked(path: str | Path, conf: dict, device: str = "cpu"):
+    """:func:`build_aliked` with the official file ``path`` loaded strictly, in eval mode."""
+    model = build_aliked(conf, safe_torch_load(path), where=str(path), device=device)
+    logger.info("loaded %s weights from %s", conf.get("model_name"), path)
+    return model.eval()
+
+
+def aliked_conf(model_name: str, conf: dict) -> dict:
+    """The kornia keywords of a baseline's merged config (``max_keypoints``, detection threshold, NMS)."""
+    return dict(
         model_name=model_name,
-        max_num_keypoints=int(max_keypoints),
-        detection_threshold=float(detection_threshold),
-        nms_radius=int(nms_radius),
+        max_num_keypoints=int(conf["max_keypoints"]),
+        detection_threshold=float(conf["detection_threshold"]),
+        nms_radius=int(conf["nms_radius"]),
     )
-    load_state_dict_strict(model, safe_torch_load(path), path)
-    logger.info("loaded %s weights from %s", model_name, path)
-    return model.eval().to(device)
 
 
 def aliked_features(model, view: View, device: str = "cpu") -> Features:
@@ -110,14 +119,7 @@ class AlikedNN(NearestNeighbourMatching, Baseline):
     def _setup(self) -> None:
         c = self.conf
         spec = aliked_weight_spec(c["model_name"])
-        self.model = build_aliked(
-            self.weight_path(spec),
-            c["model_name"],
-            c["max_keypoints"],
-            c["detection_threshold"],
-            c["nms_radius"],
-            self.device,
-        )
+        self.model = load_aliked(self.weight_path(spec), aliked_conf(c["model_name"], c), self.device)
 
     def extract(self, view: View) -> Features:
         return aliked_features(self.model, view, self.device)

@@ -118,6 +118,14 @@ WEIGHTS: dict[str, WeightSpec] = {
 }
 
 
+#: The two official SuperGlue releases (Magic Leap non-commercial), by the name SuperGlue's
+#: ``weights`` key gives them.
+SUPERGLUE_WEIGHTS: dict[str, WeightSpec] = {
+    "outdoor": WEIGHTS["superglue_outdoor.pth"],  # trained on MegaDepth
+    "indoor": WEIGHTS["superglue_indoor.pth"],  # trained on ScanNet
+}
+
+
 def spec(filename: str) -> WeightSpec:
     """The WeightSpec of an official file name; ConfigError listing the known ones otherwise."""
     try:

@@ -271,15 +271,8 @@ class AlikedLightGlue(_LightGlueBaseline):
         return (aliked.aliked_weight_spec(cls.model_name),)
 
     def _setup_extractor(self) -> None:
-        c = self.conf
-        self.extractor = aliked.build_aliked(
-            self.weight_path(aliked.aliked_weight_spec(self.model_name)),
-            self.model_name,
-            c["max_keypoints"],
-            c["detection_threshold"],
-            c["nms_radius"],
-            self.device,
-        )
+        path = self.weight_path(aliked.aliked_weight_spec(self.model_name))
+        self.extractor = aliked.load_aliked(path, aliked.aliked_conf(self.model_name, self.conf), self.device)
 
     def extract(self, view: View) -> Features:
         return aliked.aliked_features(self.extractor, view, self.device)

@@ -86,11 +86,11 @@ REGISTRY.register("orb-nn", f"{_B}.orb:OrbNN")
 REGISTRY.register("disk-nn", f"{_B}.disk:DiskNN")
 REGISTRY.register("aliked-nn", f"{_B}.aliked:AlikedNN")
 REGISTRY.register("loftr", f"{_B}.loftr:LoFTRBaseline")
-REGISTRY.register("superpoint-superglue", f"{_B}.superglue:SuperPointSuperGlue")
+REGISTRY.register("superpoint-superglue", f"{_B}.superpoint_superglue:SuperPointSuperGlue")
 REGISTRY.register("superpoint-lightglue", f"{_B}.lightglue:SuperPointLightGlue")
 REGISTRY.register("disk-lightglue", f"{_B}.lightglue:DiskLightGlue")
 REGISTRY.register("aliked-lightglue", f"{_B}.lightglue:AlikedLightGlue")
-REGISTRY.register("forestglue", f"{_B}.forestglue:ForestGlue")
+REGISTRY.register("forestglue", f"{_B}.forestglue_baseline:ForestGlue")
 REGISTRY.register("forestvo", f"{_B}.forestvo:ForestVO")
 
 

@@ -1,5 +1,4 @@
-"""SuperGlue feature matcher (Sarlin et al., CVPR 2020), written from the paper, and the
-``superpoint-superglue`` baseline.
+"""SuperGlue feature matcher (Sarlin et al., CVPR 2020), written from the paper.
 
 Architecture: a keypoint encoder MLP lifts (x, y, score) to the descriptor dimension and is added
 to the descriptors; an attentional graph network alternates self- and cross-attention layers
@@ -8,7 +7,8 @@ scores = <f0_i, f1_j> / sqrt(D); an optimal-transport assignment with one learne
 solved by log-space Sinkhorn iterations. Matches are mutual argmaxes of the assignment whose
 probability exceeds ``match_threshold``.
 
-Module names equal the official release (``kenc.encoder.{i}``, ``gnn.layers.{i}.attn.{merge,proj}``,
+The ``superpoint-superglue`` baseline is in ``baselines/superpoint_superglue.py``. Module names
+equal the official release (``kenc.encoder.{i}``, ``gnn.layers.{i}.attn.{merge,proj}``,
 ``gnn.layers.{i}.mlp``, ``final_proj``, ``bin_score``), so ``superglue_outdoor.pth`` and
 ``superglue_indoor.pth`` load with ``strict=True``. The official weights are under the Magic Leap
 non-commercial licence (this code: GPL-3.0-or-later).
@@ -24,20 +24,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from forestbench.core.errors import ConfigError, did_you_mean
-from forestbench.core.types import Features, Matches, View
+from forestbench.core.types import Features, Matches
 
-from .base import Baseline
-from .catalog import spec as catalog_spec
-from .superpoint import SUPERPOINT_WEIGHTS, SuperPoint, load_state_strict, superpoint_features
-from .weights import WeightSpec, safe_torch_load
+from .catalog import SUPERGLUE_WEIGHTS  # noqa: F401 - the releases, also imported from here
+from .weights import load_state_dict_strict
 
 logger = logging.getLogger(__name__)
-
-#: The two official SuperGlue releases (Magic Leap non-commercial), specs from the weights catalog.
-SUPERGLUE_WEIGHTS: dict[str, WeightSpec] = {
-    "outdoor": catalog_spec("superglue_outdoor.pth"),  # trained on MegaDepth
-    "indoor": catalog_spec("superglue_indoor.pth"),  # trained on ScanNet
-}
 
 #: Value given to padded (masked) entries in log space: exp() of it is 0 in float32 and float16.
 _MASKED = -1e4
@@ -343,7 +335,7 @@ def build_superglue(
         logger.warning("%s: ignoring config keys SuperGlue does not use: %s", where, ", ".join(extra))
     model = SuperGlue(**{k: v for k, v in conf.items() if k in SuperGlue.default_conf})
     if state_dict is not None:
-        load_state_strict(model, state_dict, where)
+        load_state_dict_strict(model, state_dict, where)
     return model
 
 
@@ -372,71 +364,3 @@ def superglue_match(model: SuperGlue, f0: Features, f1: Features, device="cpu") 
     s0 = out["matching_scores0"][0].float().cpu().numpy()
     idx0 = (m0 > -1).nonzero()[0]
     return Matches.from_indices(f0, f1, idx0, m0[idx0], s0[idx0])
-
-
-class SuperPointSuperGlue(Baseline):
-    name = "superpoint-superglue"
-    summary = "SuperPoint + SuperGlue (outdoor)"
-    kind = "sparse"
-    licence = "Magic Leap non-commercial"
-    default_conf = {
-        "weights": "outdoor",  # superglue_outdoor.pth (MegaDepth) or "indoor" (ScanNet)
-        # The official SuperGlue default is 100 iterations; its match_pairs.py/evaluation scripts use 20,
-        # which is what published SuperPoint+SuperGlue numbers (and the paper's timing) are based on.
-        "sinkhorn_iterations": 20,
-        "match_threshold": 0.2,  # minimum assignment probability of a mutual match (official value)
-        "nms_radius": 4,  # SuperPoint NMS radius in pixels (official match_pairs.py uses 4)
-        "detection_threshold": 0.005,  # SuperPoint keypoint probability threshold
-        "remove_borders": 4,  # SuperPoint: drop keypoints this close to the border (pixels)
-    }
-    # Every file it can load; required_weights() says which a config reads, and an instance's
-    # ``weights`` are those it loaded.
-    weights = (SUPERPOINT_WEIGHTS, SUPERGLUE_WEIGHTS["outdoor"], SUPERGLUE_WEIGHTS["indoor"])
-    extractor, extractor_input = "superpoint", "gray"  # as superpoint-lightglue's
-    extractor_keys = ("nms_radius", "detection_threshold", "remove_borders")
-
-    @classmethod
-    def extractor_weights(cls, conf: dict) -> tuple[WeightSpec, ...]:
-        return (SUPERPOINT_WEIGHTS,)
-
-    @classmethod
-    def required_weights(cls, conf: dict) -> tuple[WeightSpec, ...]:
-        """The two files a (merged) config reads: SuperPoint and the chosen SuperGlue release."""
-        variant = conf.get("weights", "outdoor")
-        if variant not in SUPERGLUE_WEIGHTS:
-            raise ConfigError(
-                f"baseline 'superpoint-superglue': weights must be one of "
-                f"{', '.join(SUPERGLUE_WEIGHTS)}, got {variant!r}"
-            )
-        return (SUPERPOINT_WEIGHTS, SUPERGLUE_WEIGHTS[variant])
-
-    def _setup(self) -> None:
-        variant = self.conf["weights"]
-        self.weights = self.required_weights(self.conf)
-        sp_path = self.weight_path(SUPERPOINT_WEIGHTS)
-        sg_path = self.weight_path(SUPERGLUE_WEIGHTS[variant])
-        self.superpoint = SuperPoint(
-            max_num_keypoints=self.conf["max_keypoints"],
-            nms_radius=self.conf["nms_radius"],
-            detection_threshold=self.conf["detection_threshold"],
-            remove_borders=self.conf["remove_borders"],
-        )
-        load_state_strict(self.superpoint, safe_torch_load(sp_path), sp_path)
-        self.superglue = build_superglue(
-            {
-                "weights": variant,
-                "sinkhorn_iterations": self.conf["sinkhorn_iterations"],
-                "match_threshold": self.conf["match_threshold"],
-            },
-            safe_torch_load(sg_path),
-            where=str(sg_path),
-        )
-        self.superpoint.eval().to(self.device)
-        self.superglue.eval().to(self.device)
-        logger.debug("superpoint-superglue: loaded %s and %s", sp_path, sg_path)
-
-    def extract(self, view: View) -> Features:
-        return superpoint_features(self.superpoint, view, "gray", self.device)
-
-    def match(self, f0: Features, f1: Features) -> Matches:
-        return superglue_match(self.superglue, f0, f1, self.device)

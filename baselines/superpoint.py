@@ -20,11 +20,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from forestbench.core.errors import ConfigError, InputError, WeightsError, did_you_mean
+from forestbench.core.errors import ConfigError, InputError, did_you_mean
 from forestbench.core.types import Features, View
 
 from .catalog import spec as catalog_spec
-from .weights import WeightSpec, safe_torch_load
+from .weights import WeightSpec, load_state_dict_strict, safe_torch_load
 
 logger = logging.getLogger(__name__)
 
@@ -334,17 +334,5 @@ def superpoint_features(model: SuperPoint, view: View, input_mode: str = "gray",
 def load_superpoint(path, **conf) -> SuperPoint:
     """A 1-channel SuperPoint in eval mode with the official file at ``path`` loaded strictly."""
     model = SuperPoint(**conf)
-    load_state_strict(model, safe_torch_load(path), path)
+    load_state_dict_strict(model, safe_torch_load(path), path)
     return model.eval()
-
-
-def load_state_strict(model: nn.Module, state_dict, path) -> None:
-    """``load_state_dict(strict=True)`` whose failure is a WeightsError naming the file and keys."""
-    if not isinstance(state_dict, dict):
-        raise WeightsError(
-            f"{path}: expected a state dict (dict of tensors), got {type(state_dict).__name__}"
-        )
-    try:
-        model.load_state_dict(state_dict, strict=True)
-    except RuntimeError as exc:
-        raise WeightsError(f"{path}: does not fit {type(model).__name__}: {exc}") from None

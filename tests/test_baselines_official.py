@@ -133,15 +133,15 @@ def sample_auc10(tartanair_sample, tmp_path_factory):
     (every file comes from the package), at 2 threads (CI's cores); the process's counts are restored."""
     import cv2
 
-    from forestbench.baselines.catalog import BASELINES, spec
+    from forestbench.baselines import resolve_baseline
+    from forestbench.baselines.catalog import spec
     from forestbench.loaders import build_tartanair_pairset
-    from forestbench.run import run_benchmark_detailed, set_threads
+    from forestbench.run import run_benchmark_detailed
 
     tmp = tmp_path_factory.mktemp("official")
     (tmp / "empty").mkdir()
     ps = build_tartanair_pairset(tartanair_sample, tmp / "p000.h5", progress=False)
     before = cv2.getNumThreads(), torch.get_num_threads()
-    set_threads(2)
     try:
         out = {}
         for name in MEASURED_AUC10:
@@ -152,9 +152,11 @@ def sample_auc10(tartanair_sample, tmp_path_factory):
                 out_dir=tmp / "res",
                 max_pairs=N_PAIRS,
                 progress=False,
+                threads=2,
             )
             digests = res.plan.weights_sha256  # the run's record: the package's official files
-            assert set(BASELINES[name].default_weights) <= set(digests)
+            cls = resolve_baseline(name)
+            assert {w.filename for w in cls.required_weights(cls.default_config())} <= set(digests)
             assert all(sha == spec(f).sha256 for f, sha in digests.items()), digests
             s = res.summary
             out[name] = float(s[(s["group"] == "all") & (s["metric"] == "pose_auc@10deg")]["value"].iloc[0])

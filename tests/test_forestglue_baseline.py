@@ -267,7 +267,7 @@ def test_aliked_checkpoint_extension(tmp_path):
 
 
 def test_runner_hashes_the_checkpoint_file(tmp_path):
-    from forestbench.baselines.forestglue import ForestGlue
+    from forestbench.baselines.forestglue_baseline import ForestGlue
     from forestbench.core.cache import file_digest
     from forestbench.run import weights_digests
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from forestbench.baselines.forestvo import (
+from forestbench.baselines.pose_transformer import (
     PoseTransformer,
     count_parameters,
     load_pose_transformer,
