@@ -36,7 +36,8 @@ class ForestGlue(Baseline):
     weights = (SUPERPOINT_WEIGHTS, SUPERPOINT_LIGHTGLUE_WEIGHTS, catalog.SUPERGLUE_WEIGHTS["outdoor"])
     default_conf = {
         "checkpoint": None,  # ForestGlue checkpoint (.pth); required unless from_official
-        "from_official": False,  # build from superpoint_v1.pth + superpoint_lightglue.pth|superglue_outdoor.pth
+        # build from superpoint_v1.pth + superpoint_lightglue.pth (or superglue_outdoor.pth)
+        "from_official": False,
         "input_mode": None,  # gray|rgb|rgbd|stereo; None: the checkpoint's (gray with from_official)
         "matcher": None,  # lightglue|superglue; None: the checkpoint's (lightglue with from_official)
         "max_keypoints": 512,  # the paper evaluates ForestGlue with the top 512 SuperPoint keypoints

@@ -25,7 +25,7 @@ class ForestVO(Baseline):
     kind = "vo"
     licence = "GPL-3.0-or-later (code); the matcher's own licence applies to its weights"
     default_conf = {
-        "matcher": "superpoint-lightglue",  # the matcher, named as any baseline is (the paper: SuperPoint+LightGlue)
+        "matcher": "superpoint-lightglue",  # the matcher, named as any baseline is (the paper's)
         "matcher_conf": None,  # dict of overrides for the matcher's default_conf (None: its defaults)
         "checkpoint": None,  # path of a trained PoseTransformer checkpoint (forestbench train forestvo)
         "max_matches": 2048,  # keep at most this many matches per pair (highest score first)

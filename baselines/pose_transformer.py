@@ -81,7 +81,8 @@ class PoseTransformer(nn.Module):
         "positional_encoding": True,  # add the sinusoidal encoding of the sequence index (paper: yes)
         "mean_over_padding": False,  # True: average padded tokens too, as the authors' release did
         "coord_norm": "none",  # "none": raw pixels (paper); "image": x/w*2-1, y/h*2-1 with image_size_wh;
-        # "flow": (x0, y0) as "image" plus the displacement (x1-x0, y1-y0) scaled the same way times flow_scale
+        # "flow": (x0, y0) as "image" plus the displacement (x1-x0, y1-y0) scaled the same way, times
+        # flow_scale
         "flow_scale": 10.0,  # coord_norm="flow": gain on the displacement, which is ~1/50 of the image
         "image_size_wh": [640, 480],  # image size used by coord_norm="image" (TartanAir: 640x480)
     }

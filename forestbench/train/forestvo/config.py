@@ -23,7 +23,7 @@ default_conf: dict = {
         "val_every": 1000,  # steps per epoch: validation, metrics row and checkpoints after each
         "val_batch_size": 256,  # pairs per validation forward
     },
-    "model": {},  # PoseTransformer conf overrides (empty: the paper's model; baselines/pose_transformer.py checks them)
+    "model": {},  # PoseTransformer conf overrides (empty: the paper's model; its module checks them)
     "data": {
         "source": "synthetic",  # "synthetic" | "trajectories" | "trainset"
         "trainset": "",  # path of a vo_trainset .h5 (source "trainset")

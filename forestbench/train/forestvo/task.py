@@ -18,7 +18,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from forestbench.baselines.pose_transformer import PoseTransformer, count_parameters, pad_batch, rotation_6d_to_matrix
+from forestbench.baselines.pose_transformer import (
+    PoseTransformer,
+    count_parameters,
+    pad_batch,
+    rotation_6d_to_matrix,
+)
 from forestbench.core.errors import InputError
 from forestbench.metrics.pose import angle_error_R
 
