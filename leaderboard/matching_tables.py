@@ -131,7 +131,8 @@ _POSE_PAPER_TABLES = ("pretrained_pose", "refined_pose", "epipolar_loss")
 
 
 def _method(results: Results, run_id: str) -> Cell:
-    return fmt_text(runinfo.variant_label(results, run_id))
+    """The run's variant label, with where its baseline came from when not a built-in."""
+    return fmt_text(runinfo.with_source(runinfo.variant_label(results, run_id), results.run_info(run_id)))
 
 
 def _metric_lookup(summary: pd.DataFrame) -> dict[tuple[str, str, str], dict[str, tuple]]:

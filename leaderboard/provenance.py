@@ -18,6 +18,7 @@ from .cells import (
     isna,
 )
 from .results import Results
+from .runinfo import with_source
 
 PROVENANCE_COLUMNS = [
     Column("run", "Run"),
@@ -53,7 +54,9 @@ def provenance_table(results: Results) -> Table:
                 MEASURED,
                 {
                     "run": fmt_text(rec.get("run_id")),
-                    "method": fmt_text(rec.get("baseline")),
+                    "method": fmt_text(
+                        None if isna(rec.get("baseline")) else with_source(str(rec["baseline"]), rec)
+                    ),
                     "dataset": fmt_text(rec.get("dataset")),
                     "pairset": fmt_text(_basename(rec.get("pairset"))),
                     "budget": budget_cell(rec),

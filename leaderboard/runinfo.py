@@ -5,7 +5,8 @@
   by a hash, and a label does not change when a baseline's defaults change.
 * :func:`pair_key` / :func:`describe_pairs` say which pairs a run was evaluated on (pair set,
   trajectories, number of pairs).
-* :func:`run_command` / :func:`vo_command` give the command line that reproduces a row.
+* :func:`source_text` says where a baseline from outside forestbench came from (beside its name);
+  :func:`run_command` / :func:`vo_command` give the command line that reproduces a row.
 
 Everything is read from runs.parquet / per_pair.parquet / summary.parquet; a value that is
 missing there is left out, never guessed.
@@ -110,6 +111,48 @@ def variant_label(results: Results, run_id: str) -> str:
     if "variant_labels" not in results.cache:
         results.cache["variant_labels"] = variant_labels(results.runs)
     return results.cache["variant_labels"].get(str(run_id), str(run_id))
+
+
+def source_text(info: dict) -> str:
+    """Where a run's baseline came from, for the page (runs.parquet ``baseline_source``,
+    ``baseline_version``, ``baseline_sha256``): "" for a built-in (or a results folder written before
+    these columns), ``entry point my-dist 1.2``, ``module, sha256 1a2b3c4d`` or ``files 2.1``."""
+    source = info.get("baseline_source")
+    if isna(source) or not str(source) or str(source) == "registered":
+        return ""
+    source, version = str(source), info.get("baseline_version")
+    version = "" if isna(version) else str(version)
+    if source.startswith("files:"):
+        return " ".join(("files", version)).strip()
+    if source.startswith("entry point"):
+        return " ".join((source, version)).strip()
+    digests = _json_dict(info.get("baseline_sha256"))
+    sha = f", sha256 {next(iter(digests.values()))[:8]}" if len(digests) == 1 else ""
+    return f"{source}{' ' + version if version else ''}{sha}"
+
+
+def with_source(name: str, info: dict) -> str:
+    """``name [source]`` for a baseline from outside forestbench, the name alone for a built-in."""
+    src = source_text(info)
+    return f"{name} [{src}]" if src else name
+
+
+def baseline_argument(info: dict) -> str:
+    """What ``--baseline`` takes to run the row again: the recorded name, or files:DIR for files."""
+    source = info.get("baseline_source")
+    if not isna(source) and str(source).startswith("files:"):
+        return str(source)
+    return str(info.get("baseline"))
+
+
+def _json_dict(v) -> dict:
+    if isinstance(v, dict):
+        return v
+    try:
+        d = json.loads(v) if isinstance(v, str) and v else {}
+    except ValueError:
+        return {}
+    return d if isinstance(d, dict) else {}
 
 
 # ---------------------------------------------------------------- pairs
@@ -238,7 +281,11 @@ def run_command(results: Results, run_id: str) -> str:
     info = results.run_info(run_id)
     if not info or isna(info.get("baseline")) or isna(info.get("pairset")):
         return ""
-    parts = ["forestbench run", f"--pairset {_q(info['pairset'])}", f"--baseline {_q(info['baseline'])}"]
+    parts = [
+        "forestbench run",
+        f"--pairset {_q(info['pairset'])}",
+        f"--baseline {_q(baseline_argument(info))}",
+    ]
     for k, v in labelled_config(info).items():  # every stored key: today's defaults may differ
         parts.append(f"--set {_q(f'{k}={_set_value(v)}')}")
     mk = info.get("max_keypoints")
@@ -262,6 +309,8 @@ def run_command(results: Results, run_id: str) -> str:
         if selection is not None
         else "\n# its pairs are no --pair-stride/--max-pairs selection: see per_pair.parquet"
     )
+    if info.get("baseline_source") == "module":
+        note += f"\n# {info['baseline']} is imported from the Python path ({source_text(info)})"
     return " \\\n    ".join(parts) + note
 
 

@@ -110,11 +110,13 @@ def _num(v) -> float:
 
 
 def _vo_method(rec: dict, info: dict) -> Cell:
+    """The method's name (and the bench's name of the run), with where its matcher or files came
+    from when not a built-in."""
     m = rec.get("method")
     b = info.get("baseline")
     if isna(m):
-        return fmt_text(b)
-    return fmt_text(m if isna(b) or str(b) == str(m) else f"{m} ({b})")
+        return fmt_text(None if isna(b) else runinfo.with_source(str(b), info))
+    return fmt_text(runinfo.with_source(str(m) if isna(b) or str(b) == str(m) else f"{m} ({b})", info))
 
 
 def _vo_pipeline(info: dict) -> Cell:
