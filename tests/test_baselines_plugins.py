@@ -27,6 +27,7 @@ from forestbench.run.predictions import done_items
 #: An OpenCV ORB matcher as a user writes it outside the repository.
 ORB_MODULE = """
 import cv2
+import numpy as np
 
 from forestbench.baselines import Baseline
 from forestbench.core.types import Features, Matches
@@ -207,7 +208,9 @@ def test_the_python_api_runs_at_the_cli_threads_or_records_its_own(plugin_path, 
     assert runs["threads"].tolist() == [1, 2]
 
 
-def test_a_plugin_raising_in_match_fails_its_run_and_keeps_what_is_stored(plugin_path, pairset, tmp_path):
+def test_a_plugin_raising_in_match_fails_its_run_and_keeps_what_is_stored(
+    plugin_path, pairset, tmp_path, capsys
+):
     """The error names the plugin, the call and the pair; the pairs before it are stored whole and
     flagged done, the failing one not at all (a rerun recomputes only what is missing)."""
     body = "if f0.keypoints[0, 0] == getattr(type(self), 'fail_at', -1): raise ValueError('boom')"
@@ -226,22 +229,15 @@ def test_a_plugin_raising_in_match_fails_its_run_and_keeps_what_is_stored(plugin
     with h5py.File(plan.cache_path, "r") as h5:
         assert done_items(h5["matches"]) == {0, 1} and set(h5["matches"]) == {"0", "1"}
     assert not (tmp_path / "runs.parquet").exists()
-    # the CLI prints it as one line, exit 1
-    rc = main(
-        [
-            "run",
-            "--pairset",
-            str(pairset),
-            "--baseline",
-            "my_flaky:MyOrb",
-            "--max-keypoints",
-            "64",
-            "--out",
-            str(tmp_path),
-            "--no-progress",
-        ]
-    )
-    assert rc == 1
+    # the CLI prints it as one line, exit 1; -v adds the plugin's own traceback
+    cmd = ["run", "--pairset", str(pairset), "--baseline", "my_flaky:MyOrb", "--max-keypoints", "64",
+           "--out", str(tmp_path), "--no-progress"]  # fmt: skip
+    assert main(cmd) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"forestbench: error: {msg}"]
+    assert main(["-v", *cmd]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "my_flaky.py" in err and err.strip().endswith(msg)
 
 
 def test_wrong_return_values_are_named(plugin_path, pairset, tmp_path):

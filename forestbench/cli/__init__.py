@@ -17,6 +17,7 @@ import importlib
 import logging
 import signal
 import sys
+import traceback
 
 from forestbench.core.errors import ForestbenchError
 
@@ -107,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
         _check_weights_dir(args)
         rc = args.func(args)
     except ForestbenchError as exc:
+        if args.verbose and exc.__cause__ is not None:  # e.g. the traceback of an outside baseline's error
+            traceback.print_exception(exc.__cause__)
         print(f"forestbench: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:

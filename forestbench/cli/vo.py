@@ -161,7 +161,8 @@ def _register_run(r) -> None:
         "--baseline",
         default="superpoint-lightglue",
         metavar="MATCHER",
-        help="registry matcher (default superpoint-lightglue, the paper's); e.g. sift-nn, aliked-nn",
+        help="the matcher, named as any baseline (`forestbench baselines`, module:Class; default "
+        "superpoint-lightglue, the paper's); e.g. sift-nn, aliked-nn",
     )
     r.add_argument("--checkpoint", metavar="F", help="pose transformer checkpoint (method forestvo)")
     r.add_argument(

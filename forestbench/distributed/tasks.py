@@ -13,6 +13,7 @@ import socket
 import time
 from pathlib import Path
 
+from forestbench.baselines.files import FILES_PREFIX
 from forestbench.core.cache import refuse_unless_half_written
 from forestbench.core.errors import ConfigError, InputError
 
@@ -51,11 +52,13 @@ def check_visible(paths: dict) -> None:
 
 def replan(spec: RunSpec):
     """The worker's own plan of ``spec``; ConfigError when it differs from the driver's."""
+    files = spec.baseline[len(FILES_PREFIX) :] if spec.baseline.startswith(FILES_PREFIX) else None
     check_visible(
         {
             "pair set": spec.pairset_path,
             "results folder": spec.out_dir,
             "weights folder": spec.conf.get("weights_dir"),
+            "result files (files:DIR)": files,
         }
     )
     if spec.forestbench_version != __version__:
@@ -82,7 +85,8 @@ def replan(spec: RunSpec):
         if mine != theirs:
             raise ConfigError(
                 f"{node_label()} plans {spec.baseline} with another {what} than the driver "
-                f"({mine} != {theirs}): different weights or code on this node"
+                f"({mine} != {theirs}): different weights or code on this node (a baseline from "
+                f"outside forestbench: another version or module file)"
             )
     return plan
 
