@@ -324,3 +324,14 @@ def test_listing_survives_a_broken_entry_point(plugin_path, pairset, tmp_path, c
     assert main(["run", "--pairset", str(pairset), "--baseline", "broken", "--out", str(tmp_path)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "entry point of broken-dist 0.0.1" in err[0] and "my_not_there" in err[0]
+
+
+def test_a_plugin_raising_during_vo_is_one_line_naming_it(plugin_path, tmp_path):
+    from forestbench import vo
+    from forestbench.loaders.synthetic import generate
+
+    seq_dir = generate(tmp_path / "data", frames=3, width=96, height=72, seed=1, progress=False)[0]
+    write_module(plugin_path, "my_vo_flaky", match_body="raise RuntimeError('no VO today')")
+    seq = vo.read_sequence(seq_dir)
+    with pytest.raises(BaselineError, match=r"'my_vo_flaky:MyOrb' raised during VO on .*RuntimeError: no VO"):
+        vo.run_sequence(seq, "geometric", "my_vo_flaky:MyOrb", {"max_keypoints": 64}, progress=False)

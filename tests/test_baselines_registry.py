@@ -39,14 +39,7 @@ NAMES = (
 
 
 def test_registry_holds_the_interface_names():
-    assert set(NAMES) <= set(list_baselines()) and REGISTRY.names() == list(NAMES[:5]) + [
-        "superpoint-superglue",
-        "superpoint-lightglue",
-        "disk-lightglue",
-        "aliked-lightglue",
-        "forestglue",
-        "forestvo",
-    ]
+    assert REGISTRY.names() == list(NAMES) and set(NAMES) <= set(list_baselines())
 
 
 def test_unknown_name_lists_valid_ones():

@@ -22,9 +22,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from forestbench.baselines import get_baseline
+from forestbench.baselines import baseline_source, get_baseline
 from forestbench.core.conventions import cv_to_ned, inv_T
-from forestbench.core.errors import ConfigError, InputError
+from forestbench.core.errors import BaselineError, ConfigError, ForestbenchError, InputError
 from forestbench.core.types import Matches, View
 
 from .sequences import LazyViews, views_and_start
@@ -229,6 +229,19 @@ def run_sequence(
     ``matcher_conf`` is the matcher's config (``weights_dir`` included); the trajectory is
     chained from the sequence's first ground-truth pose.
     """
+    try:
+        return _run_sequence(
+            seq, method, matcher_name, matcher_conf, checkpoint, ransac_th_px, device, progress
+        )
+    except Exception as exc:  # noqa: BLE001 - an outside matcher's failure is one line naming it
+        if isinstance(exc, ForestbenchError) or baseline_source(matcher_name).origin == "registered":
+            raise
+        raise BaselineError(
+            f"baseline {matcher_name!r} raised during VO on {seq.name}: {type(exc).__name__}: {exc}"
+        ) from exc
+
+
+def _run_sequence(seq, method, matcher_name, matcher_conf, checkpoint, ransac_th_px, device, progress):
     matcher_conf = dict(matcher_conf or {})
     views = LazyViews(seq)
     T0 = seq.T_c2w_ned[0]
