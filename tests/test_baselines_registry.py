@@ -137,6 +137,9 @@ def test_listing_baselines_imports_no_torch(tmp_path):
     )
     assert by_name["superpoint-lightglue"]["ready"] is False and by_name["loftr"]["ready"] is False
     assert by_name["sift-nn"]["ready"] is True
+    # a trained checkpoint is no weight file a folder provides: never "ready" by default, and said
+    for name in ("forestvo", "forestglue"):
+        assert by_name[name]["ready"] is False and "checkpoint=PATH" in by_name[name]["needs"]
     assert [w["file"] for w in by_name["disk-lightglue"]["weights"]] == [
         "depth-save.pth",
         "disk_lightglue.pth",
@@ -172,3 +175,20 @@ def test_baselines_cli_reports_present_weights(aliked_weights_dir, tmp_path, cap
     assert main(["baselines", "--weights-dir", str(tmp_path)]) == 0
     table = capsys.readouterr().out
     assert "aliked-nn" in table and "superpoint_v1.pth, superpoint_lightglue.pth*" in table
+
+
+def test_one_source_for_what_a_default_config_needs(tmp_path):
+    """The demo's skip line and the listing read the same class facts: superpoint-superglue's defaults
+    need superpoint_v1.pth and superglue_outdoor.pth, never the indoor file it can also load."""
+    from forestbench.cli.baselines import describe
+    from forestbench.cli.demo import missing_weight_files
+
+    assert missing_weight_files("superpoint-superglue", str(tmp_path)) == [
+        "superpoint_v1.pth",
+        "superglue_outdoor.pth",
+    ]
+    row = describe("superpoint-superglue", str(tmp_path))
+    assert [f["file"] for f in row["weights"] if f["default"]] == [
+        "superpoint_v1.pth",
+        "superglue_outdoor.pth",
+    ]
