@@ -1,6 +1,7 @@
 """``forestglue``: a ForestGlue checkpoint (or the paper's starting point, ``from_official``) run as a
-baseline; the models and the checkpoint format are ``baselines/forestglue.py``, loaded when the
-baseline is built, so listing baselines imports no torch.
+baseline; the models (``baselines/forestglue.py``) and the checkpoint format
+(``baselines/forestglue_checkpoint.py``) are loaded when the baseline is built, so listing baselines
+imports no torch.
 """
 
 from __future__ import annotations
@@ -76,7 +77,8 @@ class ForestGlue(Baseline):
 
     def _setup(self) -> None:
         # deferred: torch; this class's module is what `forestbench baselines` imports
-        from .forestglue import build_forestglue_models, load_forestglue_checkpoint, official_checkpoint
+        from .forestglue import build_forestglue_models, official_checkpoint
+        from .forestglue_checkpoint import load_forestglue_checkpoint
 
         c = self.conf
         if c["checkpoint"] is None and not c["from_official"]:

@@ -172,6 +172,7 @@ def build_pairset(
     depth_dtype: str = "float16",
     overwrite: bool = False,
     progress: bool = True,
+    attrs: dict | None = None,
 ) -> Path:
     """Write a pair set from trajectories (all frames of each; pairs within a trajectory only).
 
@@ -179,7 +180,8 @@ def build_pairset(
     pairs whose overlap is below ``min_overlap`` are dropped. ``config`` (the caller's
     build arguments) is stored with the file and hashed. The file appears only when
     complete; an existing ``out`` is refused unless ``overwrite``. Frame paths are stored
-    relative to ``source_root`` as given (symlinks inside it are kept, see :func:`_rel`).
+    relative to ``source_root`` as given (symlinks inside it are kept, see :func:`_rel`). ``attrs``:
+    more root attrs (a protocol's, forestbench.protocols.PAIRSET_ATTRS).
     """
     import h5py
 
@@ -211,6 +213,8 @@ def build_pairset(
         write_header(h5, KIND, SCHEMA_VERSION, full_config, dataset=dataset, source_root=str(source_root))
         h5.attrs["num_frames"] = len(frames["name"])
         h5.attrs["num_pairs"] = len(pairs["idx"])
+        for key, value in (attrs or {}).items():
+            h5.attrs[key] = value
         h5.attrs["complete"] = True
     logger.info("wrote %s: %d frames, %d pairs", out, len(frames["name"]), len(pairs["idx"]))
     return Path(out)
