@@ -77,12 +77,12 @@ def aliked_features(model, view: View, device: str = "cpu") -> Features:
 
 
 def save_random_weights(path: str | Path, model_name: str = "aliked-n16", seed: int = 0) -> Path:
-    """Write random weights in the official layout and file format (a plain state dict), for tests/benchmarks."""
+    """Write random weights in the official layout and file format (a plain state dict), for tests and
+    benchmarks."""
     import torch
-    from kornia.feature import ALIKED
 
     torch.manual_seed(seed)
-    state = ALIKED(model_name=model_name).state_dict()
+    state = build_aliked({"model_name": model_name}).state_dict()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(dict(state), path)

@@ -32,10 +32,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from forestbench.core.errors import ConfigError, WeightsError
+from forestbench.core.errors import ConfigError
 from forestbench.core.registry import merge_config
 
-from .weights import safe_torch_load
+from .weights import load_state_dict_strict, safe_torch_load
 
 
 # --------------------------------------------------------------------------------------------
@@ -194,10 +194,5 @@ def load_pose_transformer(path: str | Path, device: str = "cpu") -> PoseTransfor
     else:
         state, conf = ckpt, {}
     model = PoseTransformer(conf)
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:
-        raise WeightsError(
-            f"{path}: not a PoseTransformer state dict for conf {conf}: {str(exc).splitlines()[0]}"
-        ) from None
+    load_state_dict_strict(model, state, path)
     return model.to(device).eval()

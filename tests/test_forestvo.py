@@ -245,3 +245,21 @@ def test_coord_norms_keep_the_parameter_count_and_are_linear():
     assert torch.allclose(m.normalize_coords(c / 2, (320, 240)), m.normalize_coords(c), atol=1e-6)
     with pytest.raises(ConfigError, match="coord_norm"):
         PoseTransformer(coord_norm="K")
+
+
+def test_a_state_dict_that_does_not_fit_names_the_file(tmp_path):
+    """The pose transformer loads through the one strict loader: a file for another architecture is
+    one WeightsError naming the file and what does not fit, never a half-initialised model."""
+    from forestbench.core.errors import WeightsError
+
+    model = PoseTransformer(TINY_MODEL)
+    path = tmp_path / "other.pt"
+    torch.save({"model": model.state_dict(), "model_conf": {**TINY_MODEL, "d_model": 32}}, path)
+    with pytest.raises(WeightsError, match=rf"{path}: does not fit PoseTransformer: .*shape mismatches"):
+        load_pose_transformer(path)
+    state = dict(model.state_dict(), extra_key=torch.zeros(1))
+    torch.save({"model": state, "model_conf": TINY_MODEL}, path)
+    with pytest.raises(WeightsError, match=r"1 unexpected keys \(e.g. extra_key\)"):
+        load_pose_transformer(path)
+    torch.save({"model": model.state_dict(), "model_conf": TINY_MODEL}, path)
+    assert load_pose_transformer(path).conf["d_model"] == TINY_MODEL["d_model"]
