@@ -26,7 +26,18 @@ from ..baselines.weights import resolve_weights_dir
 from ..core import stopping
 
 # Command groups in the order --help lists them.
-GROUPS = ("data", "protocols", "baselines", "weights", "run", "leaderboard", "vo", "train", "demo")
+GROUPS = (
+    "data",
+    "protocols",
+    "baselines",
+    "new_baseline",
+    "weights",
+    "run",
+    "leaderboard",
+    "vo",
+    "train",
+    "demo",
+)
 
 
 class Parser(argparse.ArgumentParser):
@@ -85,7 +96,8 @@ class OwnInfoOnly(logging.Filter):
 
 
 def configure_logging(verbose: bool = False, quiet: bool = False) -> None:
-    """The CLI's logging: one letter, the logger, the message, on stderr (a no-op when logging is set up already)."""
+    """The CLI's logging: one letter, the logger, the message, on stderr (a no-op when logging is set
+    up already)."""
     level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
     handler = logging.StreamHandler(sys.stderr)
     if not verbose:
@@ -116,8 +128,8 @@ def main(argv: list[str] | None = None) -> int:
         stopped = exc if isinstance(exc, stopping.Stopped) else stopping.Stopped(signal.SIGINT)
         after = f" after storing {stopped.where}" if stopped.where else ""
         print(
-            f"forestbench: stopped by {signal.Signals(stopped.signum).name}{after}; every stored cache item and "
-            f"written table is kept; run the same command again to resume",
+            f"forestbench: stopped by {signal.Signals(stopped.signum).name}{after}; every stored cache "
+            f"item and written table is kept; run the same command again to resume",
             file=sys.stderr,
         )
         return stopped.exit_code
