@@ -35,11 +35,8 @@ def random_weights(tmp_path_factory):
 
 def _matrix(tmp_path, pairset, baselines, budget=128):
     path = tmp_path / "m.toml"
-    path.write_text(
-        f'[matrix]\npairsets = ["{pairset}"]\nbaselines = {baselines!r}\nmax_keypoints = [{budget}]\n'.replace(
-            "'", '"'
-        )
-    )
+    matrix = f'[matrix]\npairsets = ["{pairset}"]\nbaselines = {baselines!r}\nmax_keypoints = [{budget}]\n'
+    path.write_text(matrix.replace("'", '"'))
     return path
 
 
@@ -57,15 +54,15 @@ def test_equal_extractor_configs_give_equal_features(random_weights, synth_pairs
         ("sift-nn", "sift-nn", {"ratio_th": 0.6}),
     ):
         conf = {"max_keypoints": 128, "weights_dir": str(random_weights)}
-        (ca, ma), (cb, mb) = _baseline_config(a, conf), _baseline_config(b, {**conf, **conf_b})
+        (ca, _, ma), (cb, _, mb) = _baseline_config(a, conf), _baseline_config(b, {**conf, **conf_b})
         assert ca.extractor_config(ma) == cb.extractor_config(mb), (a, b)
         fa, fb = get_baseline(a, **conf).extract(view), get_baseline(b, **conf, **conf_b).extract(view)
         assert len(fa) > 50
         for field in ("keypoints", "scores", "descriptors"):
             np.testing.assert_array_equal(getattr(fa, field), getattr(fb, field))
     # A setting of the extractor gives another config, one of the matcher does not.
-    cls, merged = _baseline_config("aliked-nn", {"nms_radius": 3})
-    assert cls.extractor_config(merged) != cls.extractor_config(_baseline_config("aliked-nn", {})[1])
+    cls, _, merged = _baseline_config("aliked-nn", {"nms_radius": 3})
+    assert cls.extractor_config(merged) != cls.extractor_config(_baseline_config("aliked-nn", {})[2])
     assert REGISTRY.get("loftr").extractor_config({}) is None  # dense: no features of its own
 
 
