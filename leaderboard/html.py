@@ -26,9 +26,15 @@ def esc(s) -> str:
 
 
 CSS = """
-:root { --fg:#1d2421; --muted:#5b6660; --line:#d5dcd7; --head:#eef3ef; --rep:#fff6e0; --repline:#e3c77a; --acc:#2f6b45; }
+:root {
+  --fg:#1d2421; --muted:#5b6660; --line:#d5dcd7; --head:#eef3ef; --rep:#fff6e0; --repline:#e3c77a;
+  --acc:#2f6b45;
+}
 * { box-sizing: border-box; }
-body { font: 13px/1.45 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: var(--fg); margin: 0; background: #fbfcfb; }
+body {
+  font: 13px/1.45 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: var(--fg); margin: 0;
+  background: #fbfcfb;
+}
 header, main, footer { max-width: 1400px; margin: 0 auto; padding: 0 24px; }
 header { padding-top: 20px; border-bottom: 1px solid var(--line); }
 h1 { margin: 0 0 4px; font-size: 24px; color: var(--acc); }
@@ -38,12 +44,16 @@ p.caption, .meta { color: var(--muted); margin: 2px 0 8px; }
 p.note { color: var(--muted); margin: 4px 0 8px; font-size: 12px; }
 nav ul { display: flex; flex-wrap: wrap; gap: 4px 16px; padding: 0; list-style: none; margin: 8px 0 12px; }
 nav a, a { color: var(--acc); }
-.badge { display: inline-block; padding: 0 6px; border-radius: 8px; font-size: 12px; border: 1px solid var(--line); }
+.badge {
+  display: inline-block; padding: 0 6px; border-radius: 8px; font-size: 12px; border: 1px solid var(--line);
+}
 .badge.reported { background: var(--rep); border-color: var(--repline); }
 .badge.measured { background: #e6f2ea; border-color: #9cc8aa; }
 .scroll { overflow-x: auto; border: 1px solid var(--line); border-radius: 6px; background: #fff; }
 table.lb { border-collapse: collapse; width: 100%; font-variant-numeric: tabular-nums; }
-table.lb th, table.lb td { padding: 3px 7px; border-bottom: 1px solid var(--line); white-space: nowrap; text-align: left; }
+table.lb th, table.lb td {
+  padding: 3px 7px; border-bottom: 1px solid var(--line); white-space: nowrap; text-align: left;
+}
 table.lb td.num, table.lb th.num { text-align: right; }
 table.lb td.method { white-space: normal; min-width: 180px; max-width: 340px; }
 table.lb td strong { font-weight: 700; }
@@ -55,7 +65,9 @@ table.lb button.more { all: unset; cursor: pointer; color: var(--acc); font-size
 table.lb button.more:focus-visible { outline: 2px solid var(--acc); }
 p.pairs { margin: 2px 0 6px; }
 p.links { margin: 4px 0 10px; font-size: 12px; }
-table.lb thead th { background: var(--head); position: sticky; top: 0; white-space: normal; vertical-align: bottom; }
+table.lb thead th {
+  background: var(--head); position: sticky; top: 0; white-space: normal; vertical-align: bottom;
+}
 table.lb th button.sort { all: unset; cursor: pointer; font-weight: 600; }
 table.lb th button.sort::after { content: " \\2195"; color: #9aa6a0; font-size: 11px; }
 table.lb th[aria-sort=ascending] button.sort::after { content: " \\25B2"; color: var(--acc); }
@@ -69,7 +81,9 @@ figure { margin: 0; background: #fff; border: 1px solid var(--line); border-radi
 figure { max-width: 100%; }
 figure img { max-width: 100%; height: auto; display: block; }
 figcaption { font-size: 12px; color: var(--muted); }
-details { margin: 6px 0; border: 1px solid var(--line); border-radius: 6px; padding: 4px 10px; background: #fff; }
+details {
+  margin: 6px 0; border: 1px solid var(--line); border-radius: 6px; padding: 4px 10px; background: #fff;
+}
 summary { cursor: pointer; font-weight: 600; }
 dl { display: grid; grid-template-columns: max-content 1fr; gap: 2px 12px; margin: 8px 0; }
 dt { color: var(--muted); } dd { margin: 0; word-break: break-all; }
@@ -207,10 +221,13 @@ def _details_html(t: Table, r: Row, anchors: dict[str, str]) -> str:
     return f"<dl>{''.join(items)}</dl>" if items else ""
 
 
-def render_table(t: Table, anchors: dict[str, str] | None = None) -> str:
+def render_table(
+    t: Table, anchors: dict[str, str] | None = None, pair_pages: dict[str, str] | None = None
+) -> str:
     """One sortable table of the main columns; each row's details (the detail columns, the pairs,
-    the command that reproduces it) sit in a hidden row under it, opened by its "details" button."""
-    anchors = anchors or {}
+    the command that reproduces it) sit in a hidden row under it, opened by its "details" button.
+    pair_pages: run_id -> its gallery page (forestbench.show.site), linked from the method cell."""
+    anchors, pair_pages = anchors or {}, pair_pages or {}
     main = [c for c in t.columns if not c.detail]
     has_details = any(c.detail for c in t.columns) or any(r.extra or r.command for r in t.rows)
     num_attr, text_attr = ' class="num" data-type="num"', ' data-type="text"'
@@ -243,6 +260,10 @@ def render_table(t: Table, anchors: dict[str, str] | None = None) -> str:
             content = _cell_html(cell)
             if c.key == "run" and r.run_id in anchors:
                 content = f'<a href="#{anchors[r.run_id]}">{content}</a>'
+            if c.key == "method" and r.run_id in pair_pages:
+                content += (
+                    f' <a class="pairs-link" href="{esc(pair_pages[r.run_id])}" title="drawn pairs">pairs</a>'
+                )
             tds.append(f'<td{cls_attr} data-sort="{sort_attr}">{content}</td>')
         detail = ""
         if has_details:
@@ -308,11 +329,11 @@ def _provenance_details(results: Results, anchors: dict[str, str]) -> str:
     return "".join(out)
 
 
-def _table_block(t: Table, plots: list, anchors: dict[str, str]) -> list[str]:
+def _table_block(t: Table, plots: list, anchors: dict[str, str], pair_pages: dict[str, str]) -> list[str]:
     parts = [f'<h3 id="h-{esc(t.id)}">{esc(t.title)}</h3>']
     parts += [f'<p class="pairs"><strong>Pairs:</strong> {esc(line)}</p>' for line in t.pairsets]
     parts.append(f'<p class="caption">{esc(t.caption)}</p>')
-    parts.append(render_table(t, anchors))
+    parts.append(render_table(t, anchors, pair_pages))
     if t.note:
         parts.append(f'<p class="note">{esc(t.note)}</p>')
     parts.append(_links(t))
@@ -329,8 +350,10 @@ def render_html(
     sources: list[str],
     reported: bool,
     generated_at: str,
+    pair_pages: dict[str, str] | None = None,
 ) -> str:
-    """plots: (anchor, title, PNG path, SVG path or "") relative to the site."""
+    """plots: (anchor, title, PNG path, SVG path or "") relative to the site; pair_pages: run_id ->
+    its gallery page, linked from its rows."""
     sections: list[tuple[str, list[Table]]] = []
     for t in tables:
         if not sections or sections[-1][0] != t.section:
@@ -361,20 +384,23 @@ def render_html(
     )
     if reported:
         parts.append(
-            f'<p class="meta"><span class="badge measured">measured</span> rows were measured by forestbench. '
-            f'<span class="badge reported">{esc(REPORTED_LABEL)}</span> rows (shaded, italic) are the published '
-            "numbers of "
+            '<p class="meta"><span class="badge measured">measured</span> rows were measured by '
+            f'forestbench. <span class="badge reported">{esc(REPORTED_LABEL)}</span> rows (shaded, italic) '
+            "are the published numbers of "
             f"{esc(PAPER['authors'])}, <em>{esc(PAPER['title'])}</em>, "
-            f'<a href="{esc(PAPER["url"])}">arXiv:{esc(PAPER["arxiv"])}</a>; their hardware is the paper\'s. They '
-            "share a table with measured rows only where those were measured on the paper's scenes; the rest "
-            f'are in the part "{esc(REPORTED_SECTION)}".</p>'
+            f'<a href="{esc(PAPER["url"])}">arXiv:{esc(PAPER["arxiv"])}</a>; their hardware is the '
+            "paper's. They "
+            "share a table with measured rows only where those were all measured on a full pair set of the "
+            "paper's protocol (docs/protocols.md); the rest "
+            f'are in the part "{esc(REPORTED_SECTION)}". The paper\'s tables in its own shape, with the '
+            'measured numbers beside them: <a href="paper.html">paper.html</a>.</p>'
         )
     links = "".join(f'<li><a href="#{a}">{esc(n)}</a></li>' for a, n in nav)
     parts.append(f"<nav><ul>{links}</ul></nav></header><main>")
     for i, (name, ts) in enumerate(sections):
         parts.append(f'<section id="sec-{i}"><h2>{esc(name)}</h2>')
         for t in ts:
-            parts += _table_block(t, plots, anchors)
+            parts += _table_block(t, plots, anchors, pair_pages or {})
         parts.append("</section>")
     keys = {t.plot_key for t in tables if t.plot_key}
     orphans = [p for p in plots if p[0] not in keys and p[0] != "trajectories"]

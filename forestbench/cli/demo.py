@@ -133,7 +133,8 @@ def generate_forest(
 
 
 def _synth_matches(folder: Path, preset: str, frames: int, width: int, height: int) -> bool:
-    """Whether ``folder`` holds a complete trajectory rendered by the current generator with these arguments."""
+    """Whether ``folder`` holds a complete trajectory rendered by the current generator with these
+    arguments."""
     import json
 
     try:
@@ -212,7 +213,8 @@ def train_vo_methods(vo_toml: Path, progress: bool) -> list[Path]:
         config = resolve_path(entry["train_config"], vo_toml.parent)
         folder = checkpoint.parent
         print(
-            f"training {entry['name']} for the VO demo: forestbench train forestvo --config {config} --out {folder}",
+            f"training {entry['name']} for the VO demo: "
+            f"forestbench train forestvo --config {config} --out {folder}",
             flush=True,
         )
         try:
@@ -269,7 +271,8 @@ def skipped_line(skipped: list[str], weights_dir: str | None) -> str:
 
 
 class _WeightSkipWarnings(logging.Filter):
-    """Drops the matrix's per-cell "skipped for missing weights" warnings: the demo prints one line instead."""
+    """Drops the matrix's per-cell "skipped for missing weights" warnings: the demo prints one line
+    instead."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         args = record.args if isinstance(record.args, tuple) else ()
@@ -293,10 +296,14 @@ def _build_leaderboard(
     except ImportError as exc:
         missing.append(f"leaderboard (forestbench.leaderboard.build_site does not import: {exc})")
         return None
+    # deferred: the pair pages load matplotlib and h5py
+    from forestbench.show.site import build_pair_pages, gallery_links
+
     # One step (build_site reports no progress of its own), so this stage has a bar like the others.
     with tqdm(total=1, desc="leaderboard", unit="site", disable=not progress) as bar:
-        index = Path(build_site(results_dirs, site))
+        index = Path(build_site(results_dirs, site, pair_pages=gallery_links(results_dirs)))
         bar.update(1)
+    build_pair_pages(results_dirs, site, progress=progress)
     return index
 
 
@@ -313,7 +320,8 @@ def _print_table(results: Path) -> None:
     for rid, r in runs.sort_values(["baseline", "max_keypoints"]).iterrows():
         v = s.loc[rid]
         print(
-            f"{r['baseline']:24s} {int(r['max_keypoints']):5d} {v['pose_auc@5deg']:6.3f} {v['pose_auc@10deg']:6.3f} "
+            f"{r['baseline']:24s} {int(r['max_keypoints']):5d} "
+            f"{v['pose_auc@5deg']:6.3f} {v['pose_auc@10deg']:6.3f} "
             f"{v['pose_auc@20deg']:6.3f} {v['mean_n_matches']:8.1f} {v['median_time_per_pair_ms']:8.1f}"
         )
 

@@ -6,9 +6,13 @@ import argparse
 
 DESCRIPTION = """\
 Build a leaderboard site from one or more results folders (written by `forestbench run` and
-`forestbench vo bench`). Reads runs.parquet, summary.parquet and per_sequence.parquet from each
-folder (any may be missing; a run found in two folders is shown once) and the trajectory PNGs
-under RESULTS_DIR/plots/. Writes into SITE_DIR:
+`forestbench vo bench`) and bundles (`forestbench bundle`). Reads runs.parquet, summary.parquet
+and per_sequence.parquet from each folder (any may be missing; a run found in two inputs is shown
+once) and the trajectory PNGs under RESULTS_DIR/plots/. A bundle is verified before it is read:
+its manifest, schema version and the sha256 of every file must match, else the build stops with
+one line naming it; so does any input whose runs of a protocol version carry another protocol
+hash than the installed protocol's (or the first input's, for a protocol whose lengths come from
+the download). Writes into SITE_DIR:
 
   leaderboard.md   tables in the paper's shape (pose AUC, precision, VO RPE/kitti/ATE), each
                    ranked by its primary metric (AUC@10, P@1e-3) and naming its pair set
@@ -17,6 +21,11 @@ under RESULTS_DIR/plots/. Writes into SITE_DIR:
   plots/           PNG + SVG: precision vs threshold, AUC vs keypoint budget, AUC vs threshold,
                    accuracy vs runtime (log time), VO ATE, and the copied trajectory plots
   data/            every table as CSV and copies of the Parquet files
+  pairs/           per run a gallery of its worst, median and best pairs (matches drawn from
+                   the run's caches, linked as "pairs" from its table rows) and per pair set a
+                   comparison of the best run with each other run on the pairs where their pose
+                   errors differ most; drawings are reused while a run is unchanged (--no-pairs
+                   skips them; runs whose cache or pair set is not on disk get none)
 
 The paper's published numbers appear as rows labelled "reported in the paper" (their hardware
 is the paper's), beside measured rows only when those are on the paper's scenes, else in one
@@ -35,15 +44,15 @@ def register(sub) -> None:
     lsub.required = True
     b = lsub.add_parser(
         "build",
-        help="build leaderboard.md, index.html and plots from RESULTS_DIR...",
+        help="build leaderboard.md, index.html and plots from RESULTS (folders or bundles)...",
         description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     b.add_argument(
         "results_dirs",
         nargs="+",
-        metavar="RESULTS_DIR",
-        help="results folder(s) with *.parquet tables (and plots/*.png)",
+        metavar="RESULTS",
+        help="results folder(s) with *.parquet tables (and plots/*.png), or bundles (.zip)",
     )
     b.add_argument(
         "--out",
@@ -57,6 +66,12 @@ def register(sub) -> None:
         action="store_false",
         help="leave out the rows reported in the paper",
     )
+    b.add_argument(
+        "--no-pairs",
+        dest="pairs",
+        action="store_false",
+        help="skip the pair galleries and comparison pages (pairs/)",
+    )
     b.set_defaults(func=_build)
 
 
@@ -65,7 +80,13 @@ def _build(args) -> int:
 
     # deferred: the leaderboard loads pandas and pyarrow, kept out of `forestbench --help`
     from ..leaderboard import build_site
+    from ..show.site import build_pair_pages, gallery_links
 
-    index = build_site([Path(d) for d in args.results_dirs], Path(args.out), reported=args.reported)
+    dirs = [Path(d) for d in args.results_dirs]
+    links = gallery_links(dirs) if args.pairs else None
+    index = build_site(dirs, Path(args.out), reported=args.reported, pair_pages=links)
+    if args.pairs:
+        stats = build_pair_pages(dirs, Path(args.out), progress=not args.quiet)
+        print(f"pairs: {stats['pages']} pages, {stats['drawn']} drawn, {stats['reused']} reused")
     print(f"leaderboard: {index}  (and {index.parent / 'leaderboard.md'})")
     return 0

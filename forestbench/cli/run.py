@@ -75,14 +75,16 @@ def register(sub) -> None:
         type=float,
         metavar="PX",
         default=None,
-        help="RANSAC threshold in pixels (default: 0.5 TartanAir, 1.0 FinnForest, as in the paper)",
+        help="RANSAC threshold in pixels (default: that of the pair set's protocol when it was built with "
+        "--protocol, else 0.5 TartanAir, 1.0 FinnForest, as in the paper)",
     )
     p.add_argument(
         "--max-keypoints",
         type=int,
         metavar="N",
         default=None,
-        help="keypoint budget (dense matchers keep the N most confident matches)",
+        help="keypoint budget (default: that of the pair set's protocol for this baseline when it was built "
+        "with --protocol, else 2048; dense matchers keep the N most confident matches)",
     )
     p.add_argument(
         "--max-pairs",
@@ -206,8 +208,9 @@ def engine_args(p, shards: bool = True) -> None:
     )
 
 
-def _run_ray(args) -> int:
-    opts = EngineOptions(
+def engine_options(args) -> EngineOptions:
+    """The EngineOptions of the flags :func:`engine_args` added."""
+    return EngineOptions(
         args.address,
         args.shard_pairs,
         args.gpus_per_task,
@@ -216,6 +219,10 @@ def _run_ray(args) -> int:
         connect_timeout_s=args.connect_timeout,
         wait_nodes=args.wait_nodes,
     )
+
+
+def _run_ray(args) -> int:
+    opts = engine_options(args)
     report = run_matrix_ray(
         args.matrix,
         args.out,
@@ -326,12 +333,12 @@ def _print_summary(res) -> None:
     done = (
         "its stored tables reused; --overwrite recomputes them"
         if res.reused
-        else f"{e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames and "
-        f"{e.pairs_cached} pairs from the caches"
+        else f"{e.frames_computed} frames and {e.pairs_computed} pairs computed, {e.frames_cached} frames "
+        f"and {e.pairs_cached} pairs from the caches"
     )
     print(
-        f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, {len(res.plan.pair_indices)} pairs "
-        f"({done})"
+        f"run {res.run_id}: {res.plan.baseline} on {res.plan.pairset_path.name}, "
+        f"{len(res.plan.pair_indices)} pairs ({done})"
     )
     # deferred: leaderboard.cells loads pandas, kept out of `forestbench --help`
     from ..leaderboard.cells import fmt_metric  # the page's formats: fractions 3 decimals, counts integers
