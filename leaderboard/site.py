@@ -11,6 +11,8 @@ import logging
 import shutil
 from pathlib import Path
 
+from tqdm import tqdm
+
 from forestbench.core.cache import atomic_path
 from forestbench.core.errors import CacheExistsError
 
@@ -129,6 +131,7 @@ def build_site(
     *,
     reported: bool = True,
     pair_pages: dict[str, str] | None = None,
+    progress: bool = False,
 ) -> Path:
     """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG), ``data/`` (each table as CSV,
     copies of the results' Parquet files) and, with the paper's numbers, ``paper.html`` (its tables with
@@ -139,17 +142,22 @@ def build_site(
     bundle.py). reported: add the paper's published numbers as labelled rows.
     pair_pages: run_id -> its gallery page relative to ``out_dir`` (``forestbench.show.site``, which
     writes them after this build), linked from the run's table rows.
+    progress: a bar over the build's four steps (read, tables, plots, pages).
     """
     results_dirs = [Path(d) for d in results_dirs]
     out_dir = Path(out_dir)
+    steps = tqdm(total=4, desc="leaderboard", unit="step", disable=not progress, leave=False)
     with open_inputs(results_dirs) as folders:
         results = load_results(folders)
         paper = load_reported() if reported else []
+        steps.update()
         _prepare_out(out_dir, results_dirs)
         tables = build_tables(results, paper)
         provenance = provenance_table(results)
         _take_away(tables, provenance, results, out_dir)
+        steps.update()
         plots = make_plots(results, paper, out_dir)
+        steps.update()
     stamp = _generated_at()
     sources = [str(d) for d in results_dirs]
     _write_text(
@@ -172,6 +180,8 @@ def build_site(
     )
     if reported:
         _paper_page(results, paper, out_dir, sources, stamp)
+    steps.update()
+    steps.close()
     log.info("leaderboard: %d tables, %d plots -> %s", len(tables), len(plots), index)
     return index
 

@@ -291,6 +291,7 @@ def build_protocol_pairset(
     depth_dtype: str = "float16",
     overwrite: bool = False,
     progress: bool = True,
+    threads: int | None = None,
 ) -> Path:
     """Build the pair set of ``protocol`` from the download under ``root``; returns ``out``.
 
@@ -335,6 +336,7 @@ def build_protocol_pairset(
         depth_dtype=depth_dtype,
         overwrite=overwrite,
         progress=progress,
+        threads=threads,
         attrs=attrs,
     )
     logger.info(

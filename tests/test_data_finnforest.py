@@ -7,8 +7,13 @@ import pytest
 from test_data_fixtures import make_finnforest_seq
 
 from forestbench.core.errors import ConfigError, ForestbenchError, InputError
-from loaders.finnforest import build_finnforest_pairset, read_gt_file, read_sequence, read_stereo_yaml
-from loaders.pairset import PairSet
+from forestbench.loaders.finnforest import (
+    build_finnforest_pairset,
+    read_gt_file,
+    read_sequence,
+    read_stereo_yaml,
+)
+from forestbench.loaders.pairset import PairSet
 
 K_EXPECTED = np.array([[50.0, 0, 31.5], [0, 51.0, 23.5], [0, 0, 1]])
 
@@ -68,7 +73,8 @@ def test_yaml_variants(tmp_path):
     proj = (
         "%YAML:1.0\nP1: !!opencv-matrix\n  rows: 3\n  cols: 4\n  dt: d\n"
         "  data: [50, 0, 31.5, 0, 0, 51, 23.5, 0, 0, 0, 1, 0]\n"
-        "P2: !!opencv-matrix\n  rows: 3\n  cols: 4\n  dt: d\n  data: [50, 0, 31.5, -10, 0, 51, 23.5, 0, 0, 0, 1, 0]\n"
+        "P2: !!opencv-matrix\n  rows: 3\n  cols: 4\n  dt: d\n"
+        "  data: [50, 0, 31.5, -10, 0, 51, 23.5, 0, 0, 0, 1, 0]\n"
     )
     (tmp_path / "c.yaml").write_text(proj)
     c = read_stereo_yaml(tmp_path / "c.yaml")
@@ -115,7 +121,7 @@ def test_gt_errors(tmp_path):
 
 def test_timestamps(tmp_path):
     """timestampSecNanoSec_XX.txt (sec nsec) first; times_XX.txt when it is absent; bad lines are errors."""
-    from loaders.finnforest import read_times
+    from forestbench.loaders.finnforest import read_times
 
     seq = make_finnforest_seq(tmp_path / "S01_13Hz", n=3)
     ns = seq / "timestampSecNanoSec_S01.txt"

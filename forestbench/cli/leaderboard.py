@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .args import add_long_command_flags, output_dir
+
 DESCRIPTION = """\
 Build a leaderboard site from one or more results folders (written by `forestbench run` and
 `forestbench vo bench`) and bundles (`forestbench bundle`). Reads runs.parquet, summary.parquet
@@ -57,6 +59,7 @@ def register(sub) -> None:
     b.add_argument(
         "--out",
         required=True,
+        type=output_dir,
         metavar="SITE_DIR",
         help="site folder to write (new, empty, or made by an earlier build; rebuilt in full)",
     )
@@ -72,6 +75,9 @@ def register(sub) -> None:
         action="store_false",
         help="skip the pair galleries and comparison pages (pairs/)",
     )
+    add_long_command_flags(
+        b, "threads pyarrow reads the Parquet tables with (default: pyarrow's, every core)"
+    )
     b.set_defaults(func=_build)
 
 
@@ -82,11 +88,16 @@ def _build(args) -> int:
     from ..leaderboard import build_site
     from ..show.site import build_pair_pages, gallery_links
 
+    if args.threads is not None:
+        import pyarrow  # deferred: pyarrow loads only when a leaderboard is built
+
+        pyarrow.set_cpu_count(args.threads)
+    progress = not (args.no_progress or getattr(args, "quiet", False))
     dirs = [Path(d) for d in args.results_dirs]
     links = gallery_links(dirs) if args.pairs else None
-    index = build_site(dirs, Path(args.out), reported=args.reported, pair_pages=links)
+    index = build_site(dirs, Path(args.out), reported=args.reported, pair_pages=links, progress=progress)
     if args.pairs:
-        stats = build_pair_pages(dirs, Path(args.out), progress=not args.quiet)
+        stats = build_pair_pages(dirs, Path(args.out), progress=progress)
         print(f"pairs: {stats['pages']} pages, {stats['drawn']} drawn, {stats['reused']} reused")
     print(f"leaderboard: {index}  (and {index.parent / 'leaderboard.md'})")
     return 0

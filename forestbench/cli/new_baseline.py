@@ -11,6 +11,8 @@ from pathlib import Path
 from forestbench.baselines import REGISTRY
 from forestbench.core.errors import ConfigError
 
+from .args import output_dir
+
 _EPILOG = """\
 Writes DIR/pyproject.toml (a distribution declaring NAME in the entry-point group
 forestbench.baselines), DIR/<module>.py (a working sparse matcher: OpenCV ORB + mutual nearest
@@ -117,7 +119,9 @@ def register(sub) -> None:
     p.add_argument(
         "name", metavar="NAME", help="the baseline's name, e.g. my-matcher (lowercase, digits, '-')"
     )
-    p.add_argument("--out", metavar="DIR", default=None, help="folder to write (default: ./NAME)")
+    p.add_argument(
+        "--out", type=output_dir, metavar="DIR", default=None, help="folder to write (default: ./NAME)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace the skeleton's files if DIR has them")
     p.set_defaults(func=run)
 

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 from forestbench.baselines.files import FILES_PREFIX
-from forestbench.core.config import read_toml
+from forestbench.core.config import read_toml, resolve_matrix_path
 from forestbench.core.errors import InputError, WeightsError, did_you_mean
 from forestbench.metrics.estimation import ESTIMATORS
 
@@ -27,7 +26,9 @@ MATRIX_KEYS = {
     "pair_stride": "evaluate every n-th pair",
     "seed": "RANSAC seed",
     "device": "cpu or cuda[:N]",
-    "dataset_label": "dataset name in the tables for every pair set of the matrix (default: each pair set's own)",
+    "dataset_label": (
+        "dataset name in the tables for every pair set of the matrix (default: each pair set's own)"
+    ),
 }
 
 
@@ -88,12 +89,9 @@ def validate_matrix(data: dict, path: str | Path) -> dict:
 
 
 def _resolve_pairset(entry: str, root: Path, matrix_path: Path) -> Path:
-    expanded = os.path.expandvars(os.path.expanduser(entry))
-    p = Path(expanded)
-    if not p.is_absolute():
-        p = root / p
+    p = resolve_matrix_path(entry, root)
     if not p.exists():
-        hint = " (an unset $VARIABLE: see docs/running.md)" if "$" in expanded else ""
+        hint = " (an unset $VARIABLE: see docs/running.md)" if "$" in str(p) else ""
         raise InputError(f"pair set {entry!r} -> {p} not found{hint}", matrix_path, key="matrix.pairsets")
     return p
 
@@ -103,8 +101,7 @@ def _baseline_name(entry: str, matrix_path: Path) -> str:
     TOML file; every other name as written."""
     if not entry.startswith(FILES_PREFIX):
         return entry
-    folder = Path(os.path.expanduser(entry[len(FILES_PREFIX) :]))
-    return f"{FILES_PREFIX}{folder if folder.is_absolute() else matrix_path.parent / folder}"
+    return f"{FILES_PREFIX}{resolve_matrix_path(entry[len(FILES_PREFIX) :], matrix_path.parent)}"
 
 
 def _budgets(m: dict, baseline: str) -> list:

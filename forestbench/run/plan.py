@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from forestbench.baselines import BaselineSource, resolve
-from forestbench.baselines.base import COMMON_CONF
+from forestbench.baselines.base import COMMON_CONF, check_common_conf
 from forestbench.baselines.weights import find_weight
 from forestbench.core.cache import config_hash, file_digest
 from forestbench.core.errors import ConfigError
@@ -132,6 +132,7 @@ def _baseline_config(baseline: str, conf: dict | None) -> tuple[type, BaselineSo
             f"matchers (use `forestbench vo` for visual odometry)"
         )
     merged = merge_config({**COMMON_CONF, **cls.default_conf}, conf or {}, f"baseline {baseline!r}")
+    check_common_conf(merged, f"baseline {baseline!r}")  # before any cache file is made
     return cls, source, merged
 
 

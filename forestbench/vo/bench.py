@@ -25,7 +25,7 @@ import numpy as np
 from forestbench.baselines import baseline_source
 from forestbench.baselines.files import read_method
 from forestbench.core.cache import canonical_json, config_hash, file_digest
-from forestbench.core.config import read_toml
+from forestbench.core.config import read_toml, resolve_matrix_path
 from forestbench.core.conventions import T_to_pose7, cv_to_ned, pose7_to_T
 from forestbench.core.errors import ConfigError, ForestbenchError, InputError, did_you_mean
 from forestbench.core.registry import merge_config
@@ -46,7 +46,7 @@ from .files import (
 )
 from .plots import paired_poses, plot_trajectory
 from .sequences import read_sequence
-from .tracking import run_sequence
+from .tracking import DEFAULT_MATCHER, run_sequence
 
 logger = logging.getLogger(__name__)
 
@@ -143,18 +143,9 @@ def load_matrix(path: str | Path) -> dict:
     return {"bench": bench, "method": methods, "sequence": seqs, "path": path}
 
 
-def resolve_path(p: str, base: Path) -> Path:
-    """A matrix path: as given when absolute or existing, else relative to the matrix file when it
-    exists there, else as given (relative to the working directory)."""
-    q = Path(p).expanduser()
-    if q.is_absolute() or q.exists():
-        return q
-    return (base / q) if (base / q).exists() else q
-
-
 def _prepare_sequence(entry: dict, base: Path, out_dir: Path) -> Path | None:
     if "path" in entry:
-        p = resolve_path(entry["path"], base)
+        p = resolve_matrix_path(entry["path"], base)
         if not p.is_dir():
             if entry.get("optional"):
                 logger.warning("sequence %s: %s not found; skipped (optional)", entry["name"], p)
@@ -180,6 +171,7 @@ def _method_row(entry: dict, bench: dict) -> dict:
         k: entry.get(k)
         for k in ("method", "baseline", "set", "checkpoint", "train_config", "train_set", "ransac_th_px")
     }
+    keep["baseline"] = keep["baseline"] or DEFAULT_MATCHER  # a run of another default is another run
     row = {
         "name": entry["name"],
         **keep,
@@ -290,13 +282,9 @@ def prepare_sequences(mx: dict, out_dir: Path) -> list[tuple[dict, Path]]:
     return [(e, p) for e in mx["sequence"] if (p := _prepare_sequence(e, base, Path(out_dir))) is not None]
 
 
-#: The matcher of a geometric or forestvo method that names none (the paper's).
-DEFAULT_MATCHER = "superpoint-lightglue"
-
-
 def files_folder(entry: dict, base: Path) -> Path:
     """The folder of a files method (``path``: absolute, else relative to the matrix file's folder)."""
-    return resolve_path(entry["path"], base)
+    return resolve_matrix_path(entry["path"], base)
 
 
 def files_digests(folder: Path) -> dict:
@@ -359,15 +347,16 @@ def method_checkpoint(entry: dict, base: Path) -> str | None:
     if entry["method"] != "forestvo":
         return None
     ck = entry.get("checkpoint")
-    ck_path = resolve_path(ck, base) if ck else None
+    ck_path = resolve_matrix_path(ck, base) if ck else None
     if ck_path is not None and ck_path.is_file():
         return str(ck_path)
-    config = entry.get("train_config") or "configs/train/forestvo_tiny.toml"
+    given = entry.get("train_config")
+    config = resolve_matrix_path(given, base) if given else "configs/train/forestvo_tiny.toml"
     out = ck_path.parent if ck_path is not None else Path("runs/forestvo")
     raise ConfigError(
-        f"method {entry['name']!r}: checkpoint {ck!r} not found; vo bench does not train: run "
+        f"method {entry['name']!r}: checkpoint {ck!r} ({ck_path}) not found; vo bench does not train: run "
         f"`forestbench train forestvo --config {config} --out {out}` and set checkpoint = "
-        f'"{out / "best.pt"}"'
+        f'"{out / "best.pt"}" (relative paths: to the matrix file\'s folder)'
     )
 
 
@@ -531,6 +520,14 @@ def _files_method(entry, seqs, bench, base, out_dir, mp, started, protocol=None)
     return rows, {**row, "estimator": "files", "threads": None, "device": None}
 
 
+def kitti_text(trans_pct: float, rot_deg_per_m: float, lengths_m, decimals: tuple = (2, 3)) -> str:
+    """``kitti 1.23 % / 0.456 deg/m``, or why there is none: ``kitti n/a (GT path shorter than the
+    shortest segment, 5 m)`` (kitti_score averages segments of the given lengths along the GT path)."""
+    if not np.isfinite(trans_pct):
+        return f"kitti n/a (GT path shorter than the shortest segment, {min(lengths_m):g} m)"
+    return f"kitti {trans_pct:.{decimals[0]}f} % / {rot_deg_per_m:.{decimals[1]}f} deg/m"
+
+
 def _sequence_row(
     run_id: str, method: str, seq_name: str, seq, T: np.ndarray, fps: float, bench: dict, out_dir: Path
 ) -> dict:
@@ -567,12 +564,7 @@ def _scored_row(
         axes=(1, 0),
     )
     d = met.to_dict()
-    kitti = (
-        f"kitti {met.kitti_trans_pct:.2f} % / {met.kitti_rot_deg_per_m:.3f} deg/m"
-        if np.isfinite(met.kitti_trans_pct)
-        else f"kitti n/a (GT path shorter than the shortest segment, "
-        f"{min(parse_lengths(bench['kitti_lengths'])):g} m)"
-    )
+    kitti = kitti_text(met.kitti_trans_pct, met.kitti_rot_deg_per_m, parse_lengths(bench["kitti_lengths"]))
     speed = f"{fps:.1f} frames/s" if np.isfinite(fps) else "frames/s n/a"
     print(
         f"  {seq_name}: ATE {met.ate_m:.3f} m, RPE1 {met.rpe1_trans_m:.3f} m / "
