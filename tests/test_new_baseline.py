@@ -59,7 +59,7 @@ def test_the_skeleton_runs_as_written(tmp_path, monkeypatch, capsys, forget_skel
         (["-x"], None),  # argparse: a flag, not a name
         (["sift-nn"], "'sift-nn' is a built-in baseline"),
         (["numpy"], "a module 'numpy' is already importable"),
-        (["zz-ok", "--out", ""], "--out is empty"),
+        (["zz-ok", "--out", ""], None),  # argparse: no empty values
     ],
 )
 def test_a_name_it_cannot_use_is_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys, argv, words):
