@@ -14,6 +14,7 @@ from typing import ClassVar
 import numpy as np
 
 from forestbench.core.errors import ConfigError
+from forestbench.core.memory import tune_allocator
 from forestbench.core.registry import merge_config
 from forestbench.core.types import Features, Matches, View
 
@@ -92,6 +93,7 @@ class Baseline:
         self.conf = merge_config({**COMMON_CONF, **self.default_conf}, conf, f"baseline {what!r}")
         check_common_conf(self.conf, f"baseline {what!r}")
         self.device = str(self.conf["device"])
+        tune_allocator()  # every model, in any process (library calls, Ray workers): core/memory.py
         self._setup()
 
     @classmethod
