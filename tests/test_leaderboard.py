@@ -1342,7 +1342,7 @@ def test_numbers_fractions_times_and_counts():
 
 
 def test_run_summary_prints_the_page_formats(capsys):
-    """`forestbench run`'s closing line: fractions with 3 decimals, counts as integers, plain times."""
+    """`forestbench run`'s summary table: fractions with 3 decimals, counts as integers, plain times."""
     from types import SimpleNamespace
 
     from forestbench.cli.run import _print_summary
@@ -1356,22 +1356,30 @@ def test_run_summary_prints_the_page_formats(capsys):
         "inlier_pct": 44.44,
         "median_time_per_pair_ms": 11234.4,
     }
-    summary = pd.DataFrame({"group": "all", "metric": list(values), "value": list(values.values())})
+    summary = pd.DataFrame(
+        {"run_id": "r", "group": "all", "metric": list(values), "value": list(values.values()), "n": 68}
+    )
     plan = SimpleNamespace(
-        baseline="sift-nn", pairset_path=Path("ps.h5"), pair_indices=range(68), out_dir="out"
+        baseline="sift-nn",
+        pairset_path=Path("ps.h5"),
+        pair_indices=range(68),
+        out_dir="out",
+        conf={"max_keypoints": 1024},
+        estimator="poselib",
     )
     export = SimpleNamespace(frames_computed=1, pairs_computed=2, frames_cached=3, pairs_cached=4)
     _print_summary(SimpleNamespace(summary=summary, run_id="r", plan=plan, export=export, reused=False))
-    line = capsys.readouterr().out.splitlines()[1]
-    assert line.split() == [
-        "pose_auc@5deg=0.612",
-        "pose_auc@10deg=0.733",
-        "pose_auc@20deg=0.800",
-        "mean_n_kpts=1011",
-        "mean_n_matches=322",
-        "inlier_pct=44.4",
-        "median_time_per_pair_ms=11234",
-    ]
+    header, row = capsys.readouterr().out.splitlines()[1:3]
+    assert dict(zip(header.split()[-7:], row.split()[-7:])) == {
+        "pose_auc@5deg": "0.612",
+        "pose_auc@10deg": "0.733",
+        "pose_auc@20deg": "0.800",
+        "mean_n_kpts": "1011",
+        "mean_n_matches": "322",
+        "inlier_pct": "44.4",
+        "median_time_per_pair_ms": "11234",
+    }
+    assert row.split()[:6] == ["r", "sift-nn", "ps.h5", "1024", "poselib", "68"]
 
 
 def test_pair_set_lines_notes_and_commands_are_escaped(tmp_path):

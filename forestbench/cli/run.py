@@ -109,7 +109,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=NON_NEGATIVE, default=0, help="RANSAC seed (default 0)")
     p.add_argument(
         "--resize-long-side",
-        type=int,
+        type=IntRange(16),
         metavar="PX",
         default=None,
         help="the model sees each image whose long side is longer resized to PX (less memory and time); "
@@ -209,7 +209,7 @@ def engine_args(p, shards: bool = True) -> None:
         )
         g.add_argument(
             "--memory-per-task",
-            type=float,
+            type=FloatRange(0.0),
             default=None,
             metavar="MB",
             help="with --engine ray: memory (MiB) Ray reserves for each export task, so a node runs no "
