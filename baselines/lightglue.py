@@ -37,7 +37,8 @@ default_conf = {
     "descriptor_dim": 256,  # width of the transformer
     "n_layers": 9,  # transformer layers
     "num_heads": 4,  # attention heads
-    "depth_confidence": 0.95,  # adaptive depth: stop early when this share of points is confident; -1 disables
+    # adaptive depth: stop early when this share of points is confident; -1 disables
+    "depth_confidence": 0.95,
     "width_confidence": 0.99,  # adaptive width: prune points confidently unmatchable; -1 disables
     "filter_threshold": 0.1,  # minimum match score
     "flash": True,  # float16 FlashAttention where it can run (CUDA); always off on CPU

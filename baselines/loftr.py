@@ -48,7 +48,7 @@ def build_loftr(path: str | Path, match_threshold: float = 0.2, device: str = "c
 
 
 def resize_to_multiple(image: np.ndarray, long_side: int | None, multiple: int = 8):
-    """Resize so the long side is about ``long_side`` (None: keep) and both sides are multiples of ``multiple``.
+    """Resize so the long side is about ``long_side`` (None: keep), both sides multiples of ``multiple``.
 
     Returns the resized image and the (sx, sy) factors that take resized pixel corners back to original ones.
     """
@@ -94,7 +94,7 @@ class LoFTRBaseline(Baseline):
         self.model = build_loftr(self.weight_path(LOFTR_WEIGHTS), self.conf["match_threshold"], self.device)
 
     def match_pair(self, view0: View, view1: View) -> Matches:
-        """Dense matches (M, 2) in original pixels (centre of the top-left pixel = (0, 0)), top-K by confidence."""
+        """Dense matches (M, 2) in original pixels (top-left pixel centre = (0, 0)), top-K by confidence."""
         import torch
 
         long_side = self.conf["resize_long_side"]
@@ -110,7 +110,7 @@ class LoFTRBaseline(Baseline):
         k1 = out["keypoints1"].float().cpu().numpy().reshape(-1, 2)
         conf = out["confidence"].float().cpu().numpy().reshape(-1)
         order = np.argsort(-conf, kind="stable")[: int(self.conf["max_keypoints"])]
-        # LoFTR's frame puts pixel centres at +0.5 (corner-based), which scales exactly; then shift to centres.
+        # LoFTR's frame puts pixel centres at +0.5 (corner-based), which scales exactly; then shift.
         k0 = k0[order] * np.asarray(s0, np.float32) - 0.5
         k1 = k1[order] * np.asarray(s1, np.float32) - 0.5
         return Matches(k0, k1, conf[order])

@@ -76,7 +76,7 @@ class SiftNN(NearestNeighbourMatching, Baseline):
         )
 
     def extract(self, view: View) -> Features:
-        """Keypoints (N, 2) px, scores = DoG response, descriptors (N, 128) float32; extra: scales, oris (rad)."""
+        """Keypoints (N, 2) px, scores = DoG response, descriptors (N, 128) float32; extra: scales, oris."""
         kps, desc = self._sift.detectAndCompute(_gray(view.image), None)
         f = opencv_features(
             kps, desc, np.zeros((0, 128), np.float32), int(self.conf["max_keypoints"]), view.image

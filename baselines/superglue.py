@@ -243,7 +243,8 @@ def _inputs(data: dict, i: int) -> dict:
 class SuperGlue(nn.Module):
     default_conf = {
         "descriptor_dim": 256,  # SuperPoint descriptor size; also the width of every GNN layer
-        "weights": "outdoor",  # which release the architecture/weights follow: "outdoor" | "indoor" (same shapes)
+        # which release the architecture/weights follow: "outdoor" | "indoor" (same shapes)
+        "weights": "outdoor",
         "keypoint_encoder": [32, 64, 128, 256],  # hidden widths of the (x, y, score) encoder MLP
         "GNN_layers": ["self", "cross"] * 9,  # 18 alternating attention layers, as released
         "num_heads": 4,  # attention heads per layer

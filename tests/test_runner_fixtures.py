@@ -405,7 +405,8 @@ def measure(work: Path) -> None:
     for title, ref in (("vs the fixtures", None), ("vs the native 2-thread run", native)):
         print(
             f"\n{title}: pairs with an integer count changed / largest count change (relative) / "
-            f"largest pose-error change (deg) / largest ratio change / largest AUC change / float cells changed"
+            "largest pose-error change (deg) / largest ratio change / largest AUC change / "
+            "float cells changed"
         )
         print("| setting | " + " | ".join(f"{w} {b}" for w, b in CASES) + " |")
         print("|---" * (len(CASES) + 1) + "|")
@@ -435,5 +436,6 @@ if __name__ == "__main__":
         measure(Path(sys.argv[2]) if len(sys.argv) > 2 else Path("/tmp/forestbench-tolerance"))
     else:
         sys.exit(
-            "usage: python tests/test_runner_fixtures.py record | compute OUT_DIR THREADS | measure [WORK_DIR]"
+            "usage: python tests/test_runner_fixtures.py "
+            "record | compute OUT_DIR THREADS | measure [WORK_DIR]"
         )

@@ -1,9 +1,10 @@
 """`forestbench vo bench --engine ray`: one Ray task per (method, sequence) trajectory.
 
 The driver renders the matrix's synthetic sequences and checks every method's checkpoint as the
-serial bench does (a missing one is an error naming its train command), then submits a task for every trajectory that is not on disk yet; each task
-writes its own trajectory and timing files (OUT/vo/<run_id>/<sequence>.txt). The serial
-:func:`forestbench.vo.run_bench` then finds every trajectory done, evaluates them, draws the plots
+serial bench does (a missing one is an error naming its train command), then submits a task for
+every trajectory that is not on disk yet; each task writes its own trajectory and timing files
+(OUT/vo/<run_id>/<sequence>.txt). The serial :func:`forestbench.vo.run_bench` then finds every
+trajectory done, evaluates them, draws the plots
 and writes the tables, so the two engines give the same per_sequence rows (fps aside) and share
 the trajectories. A task that fails is handled by that serial pass: an optional method is skipped
 with its message, any other error stops the bench.

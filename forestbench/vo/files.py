@@ -78,7 +78,7 @@ def to_native(seq, T_c2w_ned: np.ndarray) -> np.ndarray:
 
 
 def sequence_times(seq) -> np.ndarray:
-    """The sequence's timestamps (s), or ``i / DEFAULT_RATE_HZ`` when it has none (a warning for FinnForest)."""
+    """The sequence's timestamps (s), or ``i / DEFAULT_RATE_HZ`` without them (FinnForest: a warning)."""
     if seq.timestamps is not None:
         return np.asarray(seq.timestamps, dtype=np.float64)
     if has_own_times(seq):
