@@ -37,7 +37,8 @@ default_conf = {
     "descriptor_dim": 256,  # width of the transformer
     "n_layers": 9,  # transformer layers
     "num_heads": 4,  # attention heads
-    "depth_confidence": 0.95,  # adaptive depth: stop early when this share of points is confident; -1 disables
+    # adaptive depth: stop early when this share of points is confident; -1 disables
+    "depth_confidence": 0.95,
     "width_confidence": 0.99,  # adaptive width: prune points confidently unmatchable; -1 disables
     "filter_threshold": 0.1,  # minimum match score
     "flash": True,  # float16 FlashAttention where it can run (CUDA); always off on CPU
@@ -221,14 +222,15 @@ class _LightGlueBaseline(Baseline):
 
 class DiskLightGlue(_LightGlueBaseline):
     name = "disk-lightglue"
+    summary = "DISK + LightGlue"
     features = "disk"
     default_conf = {
         "nms_window": 5,  # non-maximum suppression window (px) on the DISK heatmap
         "score_threshold": 0.0,  # keep heatmap maxima strictly above this logit
         **_LG_CONF,
     }
-    weights = catalog.specs(*catalog.BASELINES["disk-lightglue"].weights)
-    licence = catalog.BASELINES["disk-lightglue"].licence
+    weights = (disk.DISK_WEIGHTS, lightglue_weight_spec("disk"))
+    licence = "Apache-2.0"
     extractor, extractor_input, extractor_keys = "disk", "rgb", ("nms_window", "score_threshold")  # disk-nn's
 
     @classmethod
@@ -247,6 +249,7 @@ class DiskLightGlue(_LightGlueBaseline):
 
 class AlikedLightGlue(_LightGlueBaseline):
     name = "aliked-lightglue"
+    summary = "ALIKED + LightGlue"
     features = "aliked"
     default_conf = {
         # <= 0: top-k mode (exactly max_keypoints maxima); > 0: maxima above this score, at most max_keypoints
@@ -254,8 +257,8 @@ class AlikedLightGlue(_LightGlueBaseline):
         "nms_radius": 2,  # non-maximum suppression radius in pixels
         **_LG_CONF,
     }
-    weights = catalog.specs(*catalog.BASELINES["aliked-lightglue"].weights)
-    licence = catalog.BASELINES["aliked-lightglue"].licence
+    weights = (aliked.aliked_weight_spec("aliked-n16"), lightglue_weight_spec("aliked"))
+    licence = "BSD-3-Clause (ALIKED) + Apache-2.0 (LightGlue)"
     #: aliked_lightglue.pth was trained on aliked-n16 descriptors (128-D); other variants do not fit it.
     model_name = "aliked-n16"
     extractor, extractor_input, extractor_keys = "aliked", "rgb", ("detection_threshold", "nms_radius")
@@ -269,15 +272,8 @@ class AlikedLightGlue(_LightGlueBaseline):
         return (aliked.aliked_weight_spec(cls.model_name),)
 
     def _setup_extractor(self) -> None:
-        c = self.conf
-        self.extractor = aliked.build_aliked(
-            self.weight_path(aliked.aliked_weight_spec(self.model_name)),
-            self.model_name,
-            c["max_keypoints"],
-            c["detection_threshold"],
-            c["nms_radius"],
-            self.device,
-        )
+        path = self.weight_path(aliked.aliked_weight_spec(self.model_name))
+        self.extractor = aliked.load_aliked(path, aliked.aliked_conf(self.model_name, self.conf), self.device)
 
     def extract(self, view: View) -> Features:
         return aliked.aliked_features(self.extractor, view, self.device)
@@ -285,6 +281,7 @@ class AlikedLightGlue(_LightGlueBaseline):
 
 class SuperPointLightGlue(_LightGlueBaseline):
     name = "superpoint-lightglue"
+    summary = "SuperPoint + LightGlue"
     features = "superpoint"
     default_conf = {
         "nms_radius": 4,  # SuperPoint non-maximum suppression radius in pixels
@@ -292,8 +289,8 @@ class SuperPointLightGlue(_LightGlueBaseline):
         "remove_borders": 4,  # drop keypoints this close (px) to the border
         **_LG_CONF,
     }
-    weights = catalog.specs(*catalog.BASELINES["superpoint-lightglue"].weights)
-    licence = catalog.BASELINES["superpoint-lightglue"].licence
+    weights = (catalog.spec("superpoint_v1.pth"), lightglue_weight_spec("superpoint"))
+    licence = "Magic Leap non-commercial (SuperPoint) + Apache-2.0 (LightGlue)"
     extractor, extractor_input = "superpoint", "gray"
     extractor_keys = ("nms_radius", "detection_threshold", "remove_borders")
 

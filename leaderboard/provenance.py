@@ -18,6 +18,7 @@ from .cells import (
     isna,
 )
 from .results import Results
+from .runinfo import with_source
 
 # What identifies a run stays in the table (the git sha whole: 40 hex digits); the rest is in each
 # row's details, so the table fits 1400 px (tests/test_leaderboard_chromium.py) without scrolling.
@@ -56,7 +57,9 @@ def provenance_table(results: Results) -> Table:
                 MEASURED,
                 {
                     "run": fmt_text(rec.get("run_id")),
-                    "method": fmt_text(rec.get("baseline")),
+                    "method": fmt_text(
+                        None if isna(rec.get("baseline")) else with_source(str(rec["baseline"]), rec)
+                    ),
                     "dataset": fmt_text(rec.get("dataset")),
                     "pairset": fmt_text(_basename(rec.get("pairset"))),
                     "budget": budget_cell(rec),

@@ -123,9 +123,14 @@ def _gt_scaled(info: dict) -> bool:
 
 
 def _vo_method(rec: dict, info: dict) -> Cell:
+    """The method's name (and the bench's name of the run), with where its matcher or files came
+    from when not a built-in; geometric VO carries the GT-scale badge."""
     m = rec.get("method")
     b = info.get("baseline")
-    cell = fmt_text(b if isna(m) else m if isna(b) or str(b) == str(m) else f"{m} ({b})")
+    if isna(m):
+        cell = fmt_text(None if isna(b) else runinfo.with_source(str(b), info))
+    else:
+        cell = fmt_text(runinfo.with_source(str(m) if isna(b) or str(b) == str(m) else f"{m} ({b})", info))
     if _gt_scaled(info):
         cell.badge = GT_SCALE
     return cell

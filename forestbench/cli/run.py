@@ -62,7 +62,12 @@ def register(sub) -> None:
         help="pair sets x baselines x keypoint budgets x estimators (see configs/paper.toml); "
         "baselines whose weights are missing are skipped with a warning",
     )
-    p.add_argument("--baseline", metavar="NAME", help="baseline name (`forestbench baselines` lists them)")
+    p.add_argument(
+        "--baseline",
+        metavar="NAME",
+        help="a baseline: a name `forestbench baselines` lists, package.module:Class (on PYTHONPATH) or "
+        "files:DIR (hloc's features.h5/matches.h5; docs/your_matcher.md)",
+    )
     p.add_argument(
         "--set",
         dest="overrides",
@@ -104,7 +109,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=NON_NEGATIVE, default=0, help="RANSAC seed (default 0)")
     p.add_argument(
         "--resize-long-side",
-        type=int,
+        type=IntRange(16),
         metavar="PX",
         default=None,
         help="the model sees each image whose long side is longer resized to PX (less memory and time); "
@@ -204,7 +209,7 @@ def engine_args(p, shards: bool = True) -> None:
         )
         g.add_argument(
             "--memory-per-task",
-            type=float,
+            type=FloatRange(0.0),
             default=None,
             metavar="MB",
             help="with --engine ray: memory (MiB) Ray reserves for each export task, so a node runs no "
@@ -307,6 +312,7 @@ def _run(args) -> int:
             weights_dir=args.weights_dir,
             progress=not args.no_progress,
             workers=args.workers,
+            threads=args.threads,
         )
         print(f"{len(run_ids)} runs in {args.out} (runs.parquet, per_pair.parquet, summary.parquet)")
         _print_matrix_summary(args.out, run_ids)
@@ -338,6 +344,7 @@ def _run(args) -> int:
         source_root=args.source_root,
         dataset_label=args.dataset_label,
         workers=args.workers,
+        threads=args.threads,
         resize_long_side=args.resize_long_side,
     )
     _print_summary(res)

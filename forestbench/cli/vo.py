@@ -165,8 +165,9 @@ def _register_run(r) -> None:
         "--baseline",
         default=vo.DEFAULT_MATCHER,
         metavar="MATCHER",
-        help=f"registry matcher (default {vo.DEFAULT_MATCHER}, whose files come with the install; the paper "
-        "used superpoint-lightglue, a download); e.g. sift-nn, aliked-nn",
+        help="the matcher, named as any baseline (`forestbench baselines`, module:Class; default "
+        f"{vo.DEFAULT_MATCHER}, whose files come with the install; the paper used superpoint-lightglue, "
+        "a download); e.g. sift-nn, aliked-nn",
     )
     r.add_argument("--checkpoint", metavar="F", help="pose transformer checkpoint (method forestvo)")
     r.add_argument(

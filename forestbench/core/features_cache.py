@@ -31,30 +31,37 @@ FEATURES_SCHEMA_VERSION = 3
 HEADER_KEYS = ("pairset_hash", "weights_sha256")
 
 
-def features_cache_config(cls, baseline: str, hashed: dict, pairset_hash: str, weights: dict) -> dict | None:
+def features_cache_config(
+    cls, baseline: str, hashed: dict, pairset_hash: str, weights: dict, code: dict | None = None
+) -> dict | None:
     """The features cache's config of a sparse baseline (None for a dense one): the pair set, the
     extractor config (``cls.extractor_config`` of the merged config ``hashed``) and the extractor's
-    weight digests; a baseline that names no extractor keys its features by its whole config."""
+    weight digests; a baseline that names no extractor keys its features by its whole config.
+    ``code``: the identity of a baseline from outside forestbench (``BaselineSource.identity``: its
+    module file's sha256 and version), so features made by an edited module are not reused."""
     if getattr(cls, "kind", "sparse") != "sparse":
         return None
     extractor = getattr(cls, "extractor_config", lambda conf: None)(hashed)
     if extractor is None:
-        return {
+        config = {
             "pairset_hash": pairset_hash,
             "extractor": {"baseline": baseline, "conf": hashed},
             "weights_sha256": weights,
         }
-    return {
-        "pairset_hash": pairset_hash,
-        "extractor": extractor,
-        "weights_sha256": {s.filename: weights[s.filename] for s in cls.extractor_weights(hashed)},
-    }
+    else:
+        config = {
+            "pairset_hash": pairset_hash,
+            "extractor": extractor,
+            "weights_sha256": {s.filename: weights[s.filename] for s in cls.extractor_weights(hashed)},
+        }
+    return config if code is None else {**config, "baseline_code": code}
 
 
-def features_cache_path(cache_dir: str | Path, config: dict) -> Path:
+def features_cache_path(cache_dir: str | Path, config: dict, name: str | None = None) -> Path:
     """Where the features cache of ``config`` lives under a cache folder (the runner's ``<out>/cache``):
-    ``features/<pair set hash>-<extractor name>-<config hash>.h5``."""
-    name = config["extractor"].get("extractor") or config["extractor"].get("baseline", "features")
+    ``features/<pair set hash>-<extractor name>-<config hash>.h5``; ``name`` stands in for a
+    baseline's name when the extractor has none (a ``module:Class`` made safe for a file name)."""
+    name = config["extractor"].get("extractor") or name or config["extractor"].get("baseline", "features")
     return Path(cache_dir) / "features" / f"{config['pairset_hash']}-{name}-{config_hash(config)}.h5"
 
 

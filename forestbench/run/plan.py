@@ -4,12 +4,13 @@ built."""
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from forestbench.baselines import REGISTRY
+from forestbench.baselines import BaselineSource, resolve
 from forestbench.baselines.base import COMMON_CONF, check_common_conf
 from forestbench.baselines.weights import find_weight
 from forestbench.core.cache import config_hash, file_digest
@@ -31,7 +32,7 @@ class RunPlan:
 
     pairset_path: Path
     pairset: object  # forestbench.loaders.PairSet
-    baseline: str
+    baseline: str  # the name it runs under (any form resolve_baseline takes; files:DIR absolute)
     baseline_cls: type
     conf: dict  # merged baseline config (weights_dir included)
     weights_sha256: dict  # {file name: sha256}
@@ -48,6 +49,7 @@ class RunPlan:
     features_config: dict | None = None  # the features cache's header config (sparse baselines)
     features_path: Path | None = None  # the features cache, shared by configs with one extractor config
     resize_long_side: int | None = None  # images with a longer side are resized to it; None: native
+    source: BaselineSource | None = None  # where the baseline's class comes from (runs.parquet baseline_*)
 
     @property
     def kind(self) -> str:
@@ -69,13 +71,23 @@ def open_pairset(path: str | Path, source_root: str | Path | None = None):
 def weights_digests(baseline_cls, conf: dict) -> dict:
     """sha256 of the weight files a baseline config loads; WeightsError names a missing one.
 
-    Every file the config loads must be there, so a run with a missing file stops at planning,
-    before any work: ``required_weights(conf) -> specs`` where the class defines it (a class may
-    list variants of which a config loads one), else every file of ``cls.weights``.
+    Every file the config loads (``required_weights(conf)``: a class may list variants of which a
+    config loads one) must be there, so a run with a missing file stops at planning, before any work.
     """
-    required = getattr(baseline_cls, "required_weights", None)
-    specs = required(conf) if required is not None else baseline_cls.weights
+    specs = baseline_cls.required_weights(conf)
     return {s.filename: file_digest(find_weight(s, conf.get("weights_dir"))) for s in specs}
+
+
+def hash_name(source: BaselineSource) -> str:
+    """The baseline's name in cache and run hashes: its target, but plain "files" for files:DIR (the
+    files' digests identify it, so a moved folder keeps its run ids)."""
+    return "files" if source.origin == "files" else source.target
+
+
+def file_slug(source: BaselineSource) -> str:
+    """The baseline's part of a cache file name (a registered name as it is)."""
+    name = f"files-{source.label}" if source.origin == "files" else source.target
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
 
 
 def check_resize_long_side(value) -> int | None:
@@ -122,16 +134,16 @@ def protocol_defaults(
     return conf, th if ransac_th is None else ransac_th
 
 
-def _baseline_config(baseline: str, conf: dict | None) -> tuple[type, dict]:
-    cls = REGISTRY.get(baseline)
-    if getattr(cls, "kind", "sparse") not in ("sparse", "dense"):
+def _baseline_config(baseline: str, conf: dict | None) -> tuple[type, BaselineSource, dict]:
+    cls, source = resolve(baseline)
+    if cls.kind not in ("sparse", "dense"):
         raise ConfigError(
             f"baseline {baseline!r} is a {cls.kind} method; `forestbench run` benchmarks "
             f"matchers (use `forestbench vo` for visual odometry)"
         )
     merged = merge_config({**COMMON_CONF, **cls.default_conf}, conf or {}, f"baseline {baseline!r}")
     check_common_conf(merged, f"baseline {baseline!r}")  # before any cache file is made
-    return cls, merged
+    return cls, source, merged
 
 
 def plan_run(
@@ -153,9 +165,11 @@ def plan_run(
     """Resolve a run: merged config, weight digests, cache path and run id (builds no model).
 
     The matches cache is ``out_dir/cache/<pairset hash>-<baseline>-<run hash>.h5``, the run hash
-    covering the pair set, the baseline, its merged config, its weight digests and the features
-    cache's hash; a sparse run's features cache is ``out_dir/cache/features/<pairset hash>-
-    <extractor>-<features hash>.h5`` (``forestbench.core.features_cache``).
+    covering the pair set, the baseline, its merged config, its weight digests, the features
+    cache's hash and, for a baseline from outside forestbench, its code (module file sha256 and
+    version; the result files of files:DIR); a sparse run's features cache is
+    ``out_dir/cache/features/<pairset hash>-<extractor>-<features hash>.h5``
+    (``forestbench.core.features_cache``).
     pairset: an open PairSet of ``pairset_path`` (else it is opened). source_root: where the pair
     set's images are now, when they moved since it was built. dataset_label: name of the dataset
     in the tables (e.g. "synthforest"); the RANSAC default still follows the pair set's dataset.
@@ -168,31 +182,37 @@ def plan_run(
     pairset_path = Path(pairset_path).resolve()
     ps = pairset if pairset is not None else open_pairset(pairset_path, source_root)
     conf, ransac_th = protocol_defaults(ps, baseline, conf, ransac_th)
-    cls, merged = _baseline_config(baseline, conf)
+    cls, source, merged = _baseline_config(baseline, conf)
     weights = weights_digests(cls, merged)
     hashed = {k: v for k, v in merged.items() if k not in UNHASHED_CONF_KEYS}
     out_dir = Path(out_dir)
-    features_config = features_cache_config(cls, baseline, hashed, str(ps.config_hash), weights)
+    code, slug = source.identity(), file_slug(source)
+    features_config = features_cache_config(
+        cls, hash_name(source), hashed, str(ps.config_hash), weights, code
+    )
     resize = check_resize_long_side(resize_long_side)
     if features_config is not None and resize is not None:
         features_config["resize_long_side"] = resize
     features_hash, features_path = None, None
     if features_config is not None:
         features_hash = config_hash(features_config)
-        features_path = features_cache_path(out_dir / "cache", features_config)
+        features_path = features_cache_path(out_dir / "cache", features_config, slug)
     cache_config = {
         "pairset_hash": str(ps.config_hash),
-        "baseline": baseline,
+        "baseline": hash_name(source),
         "conf": hashed,
         "weights_sha256": weights,
         "features_hash": features_hash,
     }
+    if code is not None:  # registered baselines: forestbench's version covers their code
+        cache_config["baseline_code"] = code
     if resize is not None:  # only when set: the caches and run ids of native runs stay as they were
         cache_config["resize_long_side"] = resize
     run_hash = config_hash(cache_config)
-    cache_path = out_dir / "cache" / f"{ps.config_hash}-{baseline}-{run_hash}.h5"
+    cache_path = out_dir / "cache" / f"{ps.config_hash}-{slug}-{run_hash}.h5"
     th = float(ransac_th) if ransac_th is not None else default_ransac_th(ps.dataset)
     pairs = select_pairs(len(ps), max_pairs, pair_stride)
+    cls.check_pairs(merged, ps, pairs)
     run_id = config_hash(
         {
             "run_hash": run_hash,
@@ -205,7 +225,7 @@ def plan_run(
     return RunPlan(
         pairset_path,
         ps,
-        baseline,
+        source.target,
         cls,
         merged,
         weights,
@@ -222,4 +242,5 @@ def plan_run(
         features_config,
         features_path,
         resize,
+        source,
     )

@@ -24,7 +24,7 @@ default_conf: dict = {
         "beta": 100.0,  # weight of the rotation MSE (paper: 100)
         "val_batch_size": 256,  # pairs per validation forward
     },
-    "model": {},  # PoseTransformer conf overrides, checked by baselines/forestvo.py (empty: the paper's)
+    "model": {},  # PoseTransformer conf overrides, checked by pose_transformer.py (empty: the paper's)
     "data": {
         "source": "synthetic",  # "synthetic" | "trajectories" | "trainset"
         "trainset": "",  # path of a vo_trainset .h5 (source "trainset")
