@@ -87,10 +87,14 @@ class Baseline:
     extractor: ClassVar[str] = ""
     extractor_input: ClassVar[str] = ""
     extractor_keys: ClassVar[tuple[str, ...]] = ()
+    #: keys of ``default_conf`` that also take null although their default is not (null: off)
+    nullable_keys: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, **conf):
         what = self.name or f"{type(self).__module__}:{type(self).__qualname__}"
-        self.conf = merge_config({**COMMON_CONF, **self.default_conf}, conf, f"baseline {what!r}")
+        self.conf = merge_config(
+            {**COMMON_CONF, **self.default_conf}, conf, f"baseline {what!r}", self.nullable_keys
+        )
         check_common_conf(self.conf, f"baseline {what!r}")
         self.device = str(self.conf["device"])
         tune_allocator()  # every model, in any process (library calls, Ray workers): core/memory.py

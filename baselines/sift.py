@@ -47,6 +47,7 @@ class SiftNN(NearestNeighbourMatching, Baseline):
     name = "sift-nn"
     summary = "OpenCV SIFT + ratio-test mutual nearest neighbour"
     kind = "sparse"
+    nullable_keys = ("ratio_th",)
     default_conf = {
         "n_octave_layers": 3,  # DoG layers per octave (OpenCV default)
         "contrast_threshold": 0.04,  # reject weak DoG extrema; lower finds more keypoints in dim forest shade

@@ -32,7 +32,7 @@ def _results(tmp: Path, given: str | None) -> list[Path]:
     if given:
         sys.exit(f"{demo}: no results/runs.parquet (run `forestbench demo --out {demo}` first)")
     sys.path.insert(0, str(REPO / "tests"))
-    from conftest import build_synth_pairset
+    from helpers import build_synth_pairset
 
     print("(no demo_out: two runs, sift-nn and orb-nn, on a 10-frame synthetic pair set)")
     ps = build_synth_pairset(tmp, frames=10, dynamic=False)

@@ -12,7 +12,6 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import build_synth_pairset
 
 from forestbench.cli import main
 from forestbench.core.errors import CacheExistsError, ConfigError, InputError
@@ -20,6 +19,8 @@ from forestbench.core.hloc import find_pair, names_to_pair
 from forestbench.loaders import PairSet
 from forestbench.loaders.hloc_export import export_hloc
 from forestbench.run import plan_run, run_benchmark_detailed, run_matrix
+
+from helpers import build_synth_pairset
 
 #: A matcher outside the repository (cv2, h5py and numpy only): SIFT + mutual NN written as hloc
 #: writes it (float16 keypoints and scores, int16 matches0), every odd pair stored the other way

@@ -82,9 +82,9 @@ def test_paper_matrix_plans_every_baseline_whose_weights_are_here(tmp_path, monk
     DISK baselines (NN and LightGlue) run; only the ones needing downloads are skipped."""
     import shutil
 
-    from conftest import REPO, build_synth_pairset
-
     from forestbench.run.matrix import load_matrix, plan_cells
+
+    from helpers import REPO, build_synth_pairset
 
     pairs = tmp_path / "pairsets"
     pairs.mkdir()

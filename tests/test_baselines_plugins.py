@@ -9,7 +9,6 @@ import sys
 import h5py
 import pandas as pd
 import pytest
-from conftest import build_synth_pairset
 
 from forestbench.baselines import (
     REGISTRY,
@@ -23,6 +22,8 @@ from forestbench.core.errors import BaselineError, ConfigError
 from forestbench.run import plan_run, run_benchmark_detailed
 from forestbench.run.export import make_view
 from forestbench.run.predictions import done_items
+
+from helpers import build_synth_pairset
 
 #: An OpenCV ORB matcher as a user writes it outside the repository.
 ORB_MODULE = """

@@ -17,9 +17,9 @@ from forestbench.core.registry import check_value_type, merge_config
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """A 3-frame synthetic pair set (320x240, 2 pairs) and a 3-frame sequence folder (96x72)."""
-    from conftest import build_synth_pairset
-
     from forestbench.loaders.synthetic import generate
+
+    from helpers import build_synth_pairset
 
     root = tmp_path_factory.mktemp("tiny")
     return {
@@ -67,6 +67,16 @@ def test_merge_config_names_the_nested_key():
     with pytest.raises(ConfigError, match=r"config.train: config key 'lr' expects a number .* got 'fast'"):
         merge_config({"train": {"lr": 1e-3}}, {"train": {"lr": "fast"}}, "config")
     assert merge_config({"train": {"lr": 1e-3}}, {"train": {"lr": 1}}, "train") == {"train": {"lr": 1}}
+
+
+def test_null_is_taken_only_where_the_baseline_says_it_turns_a_step_off():
+    """sift-nn's ratio test defaults to 0.8 and null disables it; other keys keep their type."""
+    conf = {"ratio_th": 0.8, "sigma": 1.6}
+    assert merge_config(conf, {"ratio_th": None}, "b", nullable=("ratio_th",))["ratio_th"] is None
+    with pytest.raises(ConfigError, match=r"config key 'sigma' expects a number"):
+        merge_config(conf, {"sigma": None}, "b", nullable=("ratio_th",))
+    with pytest.raises(ConfigError, match=r"config key 'ratio_th' expects a number"):
+        merge_config(conf, {"ratio_th": None}, "b")
 
 
 def test_set_with_a_string_for_a_number_is_one_line(tiny, tmp_path, capsys, restore_process):

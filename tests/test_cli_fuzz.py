@@ -164,9 +164,9 @@ def _values(action) -> list[str]:
 def inputs(tmp_path_factory):
     """Tiny real inputs: a 3-frame synthetic sequence (96x72), its pair set, GT/EST pose files, a
     results folder with one run, a run matrix and a VO matrix."""
-    from conftest import build_synth_pairset
-
     from forestbench.loaders.synthetic import generate
+
+    from helpers import build_synth_pairset
 
     root = tmp_path_factory.mktemp("fuzz")
     ps = build_synth_pairset(root / "ps", frames=3, dynamic=False)

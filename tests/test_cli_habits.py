@@ -180,7 +180,7 @@ def test_threads_help_says_where_the_count_is_recorded():
 
 @pytest.fixture(scope="module")
 def tiny_pairset(tmp_path_factory):
-    from conftest import build_synth_pairset
+    from helpers import build_synth_pairset
 
     return build_synth_pairset(tmp_path_factory.mktemp("habits"), frames=3, dynamic=False)
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from test_data_fixtures import make_finnforest_seq, make_tartanair_traj
 
 from forestbench.cli import main
+
+from helpers import make_finnforest_seq, make_tartanair_traj
 
 
 def test_build_info_and_errors(tmp_path, capsys):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_data_fixtures import make_finnforest_seq
 
 from forestbench.core.errors import ConfigError, ForestbenchError, InputError
 from forestbench.loaders.finnforest import (
@@ -14,6 +13,8 @@ from forestbench.loaders.finnforest import (
     read_stereo_yaml,
 )
 from forestbench.loaders.pairset import PairSet
+
+from helpers import make_finnforest_seq
 
 K_EXPECTED = np.array([[50.0, 0, 31.5], [0, 51.0, 23.5], [0, 0, 1]])
 

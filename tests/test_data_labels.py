@@ -314,11 +314,11 @@ def test_colour_filter_cost_counts_removed_geometric_positives():
 
 
 def test_colour_filter_cost_on_a_static_synthetic_pair_set(tmp_path, capsys):
-    from conftest import build_synth_pairset
-
     from forestbench.cli import main as cli
     from forestbench.loaders.labels import colour_filter_cost
     from forestbench.loaders.pairset import PairSet
+
+    from helpers import build_synth_pairset
 
     path = build_synth_pairset(tmp_path, frames=4, dynamic=False, max_gap=2)
     with PairSet.open(path) as ps:

@@ -7,12 +7,13 @@ import shutil
 import h5py
 import numpy as np
 import pytest
-from test_data_fixtures import make_tartanair_traj
 
 from forestbench.core.errors import CacheExistsError, ForestbenchError, InputError, SchemaError
 from forestbench.core.types import View
 from forestbench.loaders import PairSet, build_tartanair_pairset, pairset_build
 from forestbench.loaders import pairset as pairset_mod
+
+from helpers import make_tartanair_traj
 
 
 @pytest.fixture

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_data_fixtures import make_tartanair_traj
 
 from forestbench.core.conventions import ned_to_cv, pose7_to_T
 from forestbench.core.errors import InputError
 from forestbench.loaders.frames import read_depth, read_image, read_pose_file
 from forestbench.loaders.tartanair import find_trajectories, read_trajectory
+
+from helpers import make_tartanair_traj
 
 
 def test_read_trajectory_fields(tmp_path):

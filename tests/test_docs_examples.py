@@ -9,7 +9,8 @@ import sys
 
 import pandas as pd
 import pytest
-from conftest import REPO, build_synth_pairset
+
+from helpers import REPO, build_synth_pairset
 
 EXAMPLES = REPO / "docs" / "examples"
 DOC = REPO / "docs" / "your_matcher.md"

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import build_synth_pairset
 
 from forestbench.core import memory
 from forestbench.core.errors import ConfigError, InputError
@@ -28,6 +27,8 @@ from forestbench.run.export import native_features, native_matches, resize_view
 from forestbench.run.matrix import validate_matrix
 from forestbench.run.plan import plan_run
 from forestbench.run.results import read_table
+
+from helpers import build_synth_pairset
 
 REPO = Path(__file__).resolve().parents[1]
 GLIBC = memory._glibc() is not None

@@ -9,10 +9,11 @@ import sys
 import pandas as pd
 import pytest
 import tomllib
-from conftest import build_synth_pairset
 
 from forestbench.baselines import baseline_source, resolve_baseline
 from forestbench.cli import main
+
+from helpers import build_synth_pairset
 
 
 @pytest.fixture

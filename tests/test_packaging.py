@@ -6,7 +6,8 @@ import subprocess
 import sys
 
 import tomllib
-from conftest import REPO
+
+from helpers import REPO
 
 MAPPING = {
     "forestbench": "forestbench",

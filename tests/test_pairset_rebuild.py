@@ -7,12 +7,12 @@ import shlex
 
 import h5py
 import pytest
-from conftest import build_synth_pairset
-from test_data_fixtures import make_finnforest_seq
 
 from forestbench.cli import main
 from forestbench.core.errors import SchemaError
 from forestbench.loaders import PairSet, build_finnforest_pairset
+
+from helpers import build_synth_pairset, make_finnforest_seq
 
 
 def _age(path, version=0) -> str:

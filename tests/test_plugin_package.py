@@ -23,7 +23,8 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from conftest import REPO, build_synth_pairset
+
+from helpers import REPO, build_synth_pairset
 
 pytestmark = pytest.mark.slow
 

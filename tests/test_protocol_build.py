@@ -9,7 +9,6 @@ import shutil
 import h5py
 import numpy as np
 import pytest
-from protocol_trees import cut_protocols, protocol_K, write_finnforest_tree, write_tartanair_tree
 
 from forestbench.cli import main
 from forestbench.core.conventions import relative_pose_0to1
@@ -18,6 +17,8 @@ from forestbench.loaders import PairSet
 from forestbench.loaders.pairset import rebuild_command
 from forestbench.loaders.protocol_pairsets import build_protocol_pairset, scan_download
 from forestbench.protocols import PAIRSET_ATTRS, TEST_FRAMES_ENV, get_protocol
+
+from protocol_trees import cut_protocols, protocol_K, write_finnforest_tree, write_tartanair_tree
 
 
 @pytest.fixture(autouse=True)

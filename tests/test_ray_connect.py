@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import REPO, build_synth_pairset
+
+from helpers import REPO, build_synth_pairset
 
 TOKEN = "0123456789abcdef0123456789abcdef"
 

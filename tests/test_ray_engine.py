@@ -26,9 +26,10 @@ os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
 # unless its "cluster mode" switch is off; off, every node, driver and worker uses the loopback address.
 os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
 import ray  # noqa: E402 - pinned in requirements.lock: these tests never skip (CI runs them)
-from conftest import REPO, build_synth_pairset  # noqa: E402
 
 from forestbench.distributed.engine import EngineOptions, run_matrix_ray  # noqa: E402
+
+from helpers import REPO, build_synth_pairset  # noqa: E402
 
 pytestmark = pytest.mark.slow
 BUDGETS = [128, 256]

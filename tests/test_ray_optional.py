@@ -5,7 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from conftest import REPO, build_synth_pairset
+from helpers import REPO, build_synth_pairset
 
 SCRIPT = """
 import sys

@@ -12,13 +12,14 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from protocol_trees import write_finnforest_tree, write_tartanair_tree
 
 from forestbench.cli import main
 from forestbench.core.errors import ConfigError, InputError
 from forestbench.protocols import TEST_FRAMES_ENV, get_protocol
 from forestbench.reproduce import PaperOptions, reproduce_paper
 from forestbench.reproduce import paper as paper_mod
+
+from protocol_trees import write_finnforest_tree, write_tartanair_tree
 
 FRAMES = 3  # per camera-trajectory: 2 pairs each
 pytestmark = pytest.mark.slow  # renders trees, trains a tiny ForestVO, runs the whole command

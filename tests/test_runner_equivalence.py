@@ -6,7 +6,6 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import build_synth_pairset
 
 from forestbench.loaders import label_depth, pairset, project_with_depth
 from forestbench.metrics.matching import (
@@ -21,6 +20,8 @@ from forestbench.metrics.matching import (
 from forestbench.metrics.pose import AUC_THRESHOLDS_PLOT_DEG, pose_auc, pose_error
 from forestbench.run import run_benchmark_detailed
 from forestbench.run.pairs import PER_PAIR_COLUMNS
+
+from helpers import build_synth_pairset
 
 SIFT = {"max_keypoints": 512}
 

@@ -6,7 +6,6 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import build_synth_pairset
 
 from forestbench.baselines import Baseline
 from forestbench.core.errors import ConfigError, InputError, WeightsError
@@ -20,6 +19,8 @@ from forestbench.run import (
     run_matrix,
 )
 from forestbench.run.results import read_results, remove_run, write_run
+
+from helpers import build_synth_pairset
 
 SIFT = {"max_keypoints": 256}
 

@@ -7,13 +7,14 @@ import logging
 import math
 
 import pytest
-from protocol_trees import write_tartanair_tree
 
 from forestbench.cli import main
 from forestbench.loaders.protocol_pairsets import build_protocol_pairset
 from forestbench.protocols import RUN_COLUMNS, TEST_FRAMES_ENV, load_protocol
 from forestbench.run import plan_run, run_benchmark
 from forestbench.run.results import read_results
+
+from protocol_trees import write_tartanair_tree
 
 #: A protocol whose threshold and budgets differ from every built-in default (0.5 px on TartanAir,
 #: 2048 keypoints, ForestGlue 512), so a run can only have them from the protocol.
@@ -103,7 +104,7 @@ def test_runs_record_the_protocol_columns(mini_pairset, tmp_path, capsys):
 
 
 def test_a_pair_set_without_a_protocol_gives_empty_columns(tmp_path):
-    from conftest import build_synth_pairset
+    from helpers import build_synth_pairset
 
     path = build_synth_pairset(tmp_path, frames=3, dynamic=False)
     plan = plan_run(path, "orb-nn", out_dir=tmp_path)

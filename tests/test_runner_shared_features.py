@@ -6,11 +6,12 @@ import logging
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import build_synth_pairset
 
 from forestbench.core.errors import WeightsError
 from forestbench.run import plan_cells, plan_run, run_benchmark_detailed, run_matrix
 from forestbench.run.results import read_results
+
+from helpers import build_synth_pairset
 
 TIMING = ["extract_ms", "match_ms", "estimate_ms"]
 

@@ -8,10 +8,11 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import build_synth_pairset
 
 from forestbench.run import evaluate, export_predictions, plan_run, run_benchmark_detailed
 from forestbench.run.predictions import FEATURES_KIND, MATCH_DTYPE_SPARSE, done_items, read_cache
+
+from helpers import build_synth_pairset
 
 SIFT = {"max_keypoints": 256}
 TIMING = ["extract_ms", "match_ms", "estimate_ms"]

@@ -157,9 +157,9 @@ def test_most_different_pairs_count_a_failure_as_180_degrees():
 @pytest.fixture(scope="module")
 def runs_dir(tmp_path_factory):
     """Two runs (sift-nn, orb-nn) on a 6-frame synthetic pair set with depth."""
-    from conftest import build_synth_pairset
-
     from forestbench.cli import main
+
+    from helpers import build_synth_pairset
 
     root = tmp_path_factory.mktemp("show")
     ps = build_synth_pairset(root, frames=6, dynamic=False)

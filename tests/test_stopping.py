@@ -13,10 +13,11 @@ import time
 
 import h5py
 import pytest
-from conftest import REPO, build_synth_pairset
 
 from forestbench.core import stopping
 from forestbench.run import done_items, run_benchmark_detailed
+
+from helpers import REPO, build_synth_pairset
 
 SIFT = {"max_keypoints": 256}
 

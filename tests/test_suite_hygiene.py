@@ -93,6 +93,7 @@ def test_the_clock_check_finds_sleeps_and_clock_reads():
 CLOCK_ALLOWED = {
     "test_ray_connect.py": "waits for Ray heads and drivers (deadlines of 10 to 60 s)",
     "test_ray_engine.py": "polls a shard file and a driver until it can kill them mid-write",
+    "test_plugin_package.py": "waits up to 30 s for the Ray processes it started to exit, then kills them",
     "test_runner_resume.py": "polls a child run until it has stored items (120 s deadline)",
     "test_stopping.py": "signals its own process and waits in a model call for the handler",
     "test_suite_hygiene.py": "this check's own examples",

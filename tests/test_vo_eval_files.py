@@ -112,7 +112,7 @@ def test_cli_warns_once_on_stderr(files, tmp_path):
     import subprocess
     import sys
 
-    from conftest import REPO
+    from helpers import REPO
 
     gt, est, _ = files
     out = subprocess.run(

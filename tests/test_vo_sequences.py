@@ -11,7 +11,6 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import REPO
 
 from forestbench import vo
 from forestbench.core.conventions import T_to_pose7
@@ -24,6 +23,8 @@ from forestbench.metrics.trajectory import (
     read_pose_file,
     read_timed_pose_file,
 )
+
+from helpers import REPO
 
 T0_S = 1000.0  # FinnForest clocks do not start at 0
 RATE_HZ = 13.0

@@ -87,7 +87,8 @@ def test_weights_package_is_installed_without_its_requirements():
     from importlib import metadata
 
     import tomllib
-    from conftest import REPO
+
+    from helpers import REPO
 
     dist = W.weights_package()
     assert dist is not None and dist.version == "0.2.9", "run `make install` (requirements-weights.lock)"

@@ -74,11 +74,15 @@ class Registry:
         return iter(self._entries.values())
 
 
-def merge_config(default_conf: dict, overrides: dict | None, what: str) -> dict:
+def merge_config(
+    default_conf: dict, overrides: dict | None, what: str, nullable: tuple[str, ...] = ()
+) -> dict:
     """Recursively apply ``overrides`` onto a copy of ``default_conf``.
 
     Unknown keys and values of another type than the default's (:func:`check_value_type`) raise
     ConfigError naming the key; this is how every baseline and trainer validates ``--set key=value``.
+    ``nullable``: top-level keys that also take null although their default is not (null turns a
+    step off, e.g. SIFT's ratio test).
     """
     import copy
 
@@ -89,8 +93,9 @@ def merge_config(default_conf: dict, overrides: dict | None, what: str) -> dict:
                 f"{what}: unknown config key {key!r}{did_you_mean(key, conf)}; valid: "
                 f"{', '.join(sorted(conf))}"
             )
-        check_value_type(conf[key], value, f"{what}: config key {key!r}")
-        if isinstance(conf[key], dict):
+        if not (value is None and key in nullable):
+            check_value_type(conf[key], value, f"{what}: config key {key!r}")
+        if isinstance(conf[key], dict) and value is not None:
             conf[key] = merge_config(conf[key], value, f"{what}.{key}")
         else:
             conf[key] = value

@@ -1,12 +1,54 @@
-"""Helpers (no tests) that write tiny datasets for the data-layer tests."""
+"""Helpers shared by the test files (no tests, no fixtures: those are in conftest.py).
+
+``REPO`` and ``SHARED`` (../shared beside the repository, or $FORESTBENCH_SHARED), a small synthetic
+pair set, the training loop's clock, and writers of tiny TartanAir/FinnForest folders for the data
+layer (tests/protocol_trees.py builds the protocols' trees).
+"""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
 from forestbench.core.conventions import R_to_quat_xyzw
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("FORESTBENCH_SHARED", REPO.parent / "shared"))
+
+
+def build_synth_pairset(root: Path, *, frames: int, dynamic: bool = True, max_gap: int | None = None) -> Path:
+    """A small synthetic-forest pair set (320x240) under ``root``: one static sequence and, with
+    ``dynamic``, one with falling leaves; ``max_gap`` as in build_tartanair_pairset. Shared by
+    the runner tests' module fixtures."""
+    from forestbench.loaders import build_tartanair_pairset
+    from forestbench.loaders.synthetic import generate
+
+    generate(root / "data", sequences=1, frames=frames, width=320, height=240, progress=False)
+    if dynamic:
+        generate(
+            root / "data", sequences=1, frames=frames, width=320, height=240, dynamic=True, progress=False
+        )
+    return build_tartanair_pairset(root / "data", root / "synth.h5", max_gap=max_gap, progress=False)
+
+
+class TrainingClock:
+    """The training loop's clock (``forestbench.train.loop.time.time``) as real time plus seconds that a
+    test adds with :meth:`advance`: a slow step or extraction without sleeping, so that an assert on
+    ``time_s`` compares seconds the test chose, far above what the machine's load can add."""
+
+    def __init__(self):
+        import time
+
+        self.offset = 0.0
+        self._real = time.time
+
+    def time(self) -> float:
+        return self._real() + self.offset
+
+    def advance(self, seconds: float) -> None:
+        self.offset += seconds
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
