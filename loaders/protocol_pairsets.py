@@ -35,8 +35,6 @@ from .tartanair import read_trajectory, trajectory_dirs
 
 logger = logging.getLogger(__name__)
 
-#: Frame ranges named per camera-trajectory in the refusal before "and N more".
-MAX_RANGES_NAMED = 4
 _FINN_IMAGE_EXT = (".png", ".jpg", ".jpeg")
 
 
@@ -125,9 +123,7 @@ class Download:
                 out.append(f"{it.name} ({it.problem})")
             elif not it.present.all():
                 ranges = [f"{a:06d}" if a == b else f"{a:06d}-{b:06d}" for a, b in it.missing_ranges()]
-                more = len(ranges) - MAX_RANGES_NAMED
-                text = ", ".join(ranges[:MAX_RANGES_NAMED]) + (f" and {more} more ranges" if more > 0 else "")
-                out.append(f"{it.name} frames {text}")
+                out.append(f"{it.name} frames {', '.join(ranges)}")
         return out
 
 

@@ -150,19 +150,19 @@ def test_missing_trajectory_camera_and_frames_are_one_line(tmp_path, monkeypatch
     assert f"protocol_hash   {get_protocol('tartanair-forest-val').protocol_hash()}" in text
 
 
-def test_many_holes_name_the_first_ranges_and_count_the_others(tmp_path):
-    """A camera-trajectory with six runs of missing frames: the line names the first four (a lone frame
-    as one number) and counts the other two, so it stays one readable line."""
-    from forestbench.loaders.protocol_pairsets import MAX_RANGES_NAMED, CameraTrajectory, Download
+def test_many_holes_are_each_named(tmp_path):
+    """A camera-trajectory with six runs of missing frames: the line names every one (a lone frame as
+    one number, a run as first-last), so the user knows all that is left to download."""
+    from forestbench.loaders.protocol_pairsets import CameraTrajectory, Download
 
     present = np.ones(40, bool)
     for a, b in ((2, 2), (5, 7), (10, 10), (20, 24), (30, 30), (39, 39)):
         present[a : b + 1] = False
     item = CameraTrajectory("seasonsforest/Easy/P001", "left", tmp_path, present)
     dl = Download(get_protocol("tartanair-forest-val"), tmp_path, [item], with_depth=False)
-    assert MAX_RANGES_NAMED == 4 and item.missing_ranges()[-1] == (39, 39)
+    assert item.missing_ranges()[-1] == (39, 39)
     assert dl.gaps() == [
-        "seasonsforest/Easy/P001/left frames 000002, 000005-000007, 000010, 000020-000024 and 2 more ranges"
+        "seasonsforest/Easy/P001/left frames 000002, 000005-000007, 000010, 000020-000024, 000030, 000039"
     ]
     # Pairs lost: (1,2) (2,3), (4,5)..(7,8), (9,10) (10,11), (19,20)..(24,25), (29,30) (30,31), (38,39).
     assert dl.pairs_present == 39 - (2 + 4 + 2 + 6 + 2 + 1)

@@ -39,9 +39,8 @@ records its absolute source root. See docs/datasets.md.
 docs/protocols.md): its trajectories, cameras (each camera its own group, named in the
 frame names), frames and consecutive pairs; --scene, --sequence, --camera, --stride,
 --max-gap and --min-overlap choose pairs and are refused with it. A download missing a
-trajectory, camera or frame range is refused in one line naming them (frame ranges: the
-first four of each camera-trajectory, then their count), unless --allow-partial, which
-builds what is there and records the coverage.
+trajectory, camera or frame range is refused in one line naming every one of them, unless
+--allow-partial, which builds what is there and records the coverage.
 """
 
 
