@@ -163,6 +163,18 @@ def test_an_unknown_set_key_names_the_target(plugin_path, pairset, tmp_path):
         plan_run(pairset, "my_orb:MyOrb", {"cross_chek": True}, out_dir=tmp_path)
 
 
+def test_a_set_value_of_the_wrong_type_names_the_target(plugin_path, pairset, tmp_path, capsys):
+    write_module(plugin_path, "my_orb")
+    with pytest.raises(
+        ConfigError, match=r"baseline 'my_orb:MyOrb': config key 'cross_check' expects a boolean"
+    ):
+        plan_run(pairset, "my_orb:MyOrb", {"cross_check": "yes"}, out_dir=tmp_path)
+    argv = ["run", "--pairset", str(pairset), "--baseline", "my_orb:MyOrb", "--set", "cross_check=3"]
+    assert main([*argv, "--out", str(tmp_path / "r"), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'my_orb:MyOrb'" in err[0] and "'cross_check'" in err[0], err
+
+
 def test_the_run_id_follows_the_module_file(plugin_path, pairset, tmp_path):
     """Editing the module makes a new run (new caches, new id); restoring it finds the old one again."""
     write_module(plugin_path, "my_orb")
