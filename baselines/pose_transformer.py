@@ -79,7 +79,8 @@ class PoseTransformer(nn.Module):
         "ff_dim": 256,  # feed-forward width (paper: 256)
         "dropout": 0.1,  # dropout inside every encoder layer (paper: 0.1)
         "positional_encoding": True,  # add the sinusoidal encoding of the sequence index (paper: yes)
-        "mean_over_padding": False,  # True: average padded tokens too, as the authors' release did
+        # True: average padded tokens too (github.com/AerialRoboticsGroup/forest-vo's code does)
+        "mean_over_padding": False,
         "coord_norm": "none",  # "none": raw pixels (paper); "image": x/w*2-1, y/h*2-1 with image_size_wh;
         # "flow": (x0, y0) as "image" plus the displacement (x1-x0, y1-y0) scaled the same way, times
         # flow_scale

@@ -226,8 +226,9 @@ def multimodal_from_pretrained(state_dict: dict, input_mode: str) -> dict:
     """Copy of a 1-channel SuperPoint state dict with conv1a widened for ``input_mode``.
 
     The pretrained (64, 1, 3, 3) kernel is repeated over the C input channels and divided by C
-    (REFERENCE.md section 6): an image whose C channels all equal a gray image then gives exactly
-    the 1-channel response, so the pretrained detector is the starting point of every mode.
+    (the ForestVO/ForestGlue paper's multi-modal initialisation): an image whose C channels all equal
+    a gray image then gives exactly the 1-channel response, so the pretrained detector is the starting
+    point of every mode.
     """
     c = input_channels(input_mode)
     w = state_dict.get("conv1a.weight")

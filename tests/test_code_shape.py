@@ -1,4 +1,4 @@
-"""Shape rules of the code that a review would otherwise have to re-check by hand (issue #22):
+"""Shape rules of the code that a review would otherwise have to re-check by hand:
 
 * one atomic-write helper: outputs are renamed into place only by ``forestbench.core.cache.atomic_path``;
 * one item store: only ``forestbench.core.cache.ItemStore`` writes an HDF5 item's ``done`` flag;

@@ -94,7 +94,7 @@ def test_table_matches_independent_poselib(baseline, conf, kw, sample_pairset, a
     run = read_results(out)["runs"].iloc[0]
     digests = json.loads(run["weights_sha256"])
     if baseline == "aliked-nn":
-        # the official file's sha256 (issue #21, the SHA256SUMS of the ALIKED release)
+        # the official file's sha256 (the SHA256SUMS of the ALIKED release)
         assert digests["aliked-t16.pth"] == "56782336919db220144a884e710e2b6af13b3b8f8da15b915a239078ab471085"
     else:
         assert digests == {}

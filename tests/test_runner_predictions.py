@@ -1,5 +1,5 @@
 """The prediction cache's primitives (forestbench.run.predictions): what they write, what they read,
-when an item counts as done; and the size rule of the runner's code (issue #13)."""
+when an item counts as done; and the size rule of the runner's code."""
 
 import ast
 from pathlib import Path

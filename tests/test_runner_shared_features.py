@@ -1,4 +1,4 @@
-"""Features shared across matchers (issue #21): one features cache per extractor config, matches
+"""Features shared across matchers: one features cache per extractor config, matches
 apart; weights checked before any work; stored tables reused by a rerun."""
 
 import logging
