@@ -1,12 +1,15 @@
 """Cost and separating power of `forestbench demo`'s data: stages 1-3 of the demo, timed, then its
 comparisons.
 
-    .venv/bin/python benchmarks/bench_demo.py [--design 8x4 --design 2x10 ...] [--out DIR] [--threads 1]
+    .venv/bin/python benchmarks/bench_demo.py [--design 16x3 --design 20x2 ...] [--width 320 --height 240]
+        [--out DIR] [--threads 1] [--baselines NAME ...]
 
 A design ``SxF`` is S trajectories per level (Easy and Hard) of F frames each (the demo's
-``--sequences S --frames F``); without ``--design`` the demo's defaults. For each design this
-renders the synthetic forest, builds the pair set and runs the demo matrix (forestbench/cli/demo.toml)
-into ``OUT/<design>/`` exactly as `forestbench demo --no-vo` does, and prints
+``--sequences S --frames F``), at ``--width`` x ``--height`` (default the demo's; the earlier
+design was ``--design 2x10 --width 640 --height 480``); without ``--design`` the demo's defaults.
+For each design this renders the synthetic forest, builds the pair set and runs the demo matrix
+(forestbench/cli/demo.toml) into ``OUT/<design>-<W>x<H>/`` exactly as `forestbench demo --no-vo`
+does, and prints
 
 * the wall and CPU time (user + sys of this process) of each stage: CPU time is the number to
   compare on a shared machine (the matching stage must not cost more than the old design's);
@@ -29,7 +32,9 @@ from pathlib import Path
 
 from forestbench.cli.demo import (
     DEFAULT_FRAMES,
+    DEFAULT_HEIGHT,
     DEFAULT_SEQUENCES,
+    DEFAULT_WIDTH,
     PAIRSET_NAME,
     build_demo_pairset,
     demo_matrix,
@@ -45,9 +50,9 @@ from forestbench.run.results import group_level
 
 def _design(text: str) -> tuple[int, int]:
     m = re.fullmatch(r"(\d+)x(\d+)", text.strip())
-    if not m or int(m.group(1)) < 1 or int(m.group(2)) < 3:
+    if not m or int(m.group(1)) < 1 or int(m.group(2)) < 2:
         raise argparse.ArgumentTypeError(
-            f"a design is SxF (S >= 1 trajectories per level, F >= 3 frames), got {text!r}"
+            f"a design is SxF (S >= 1 trajectories per level, F >= 2 frames), got {text!r}"
         )
     return int(m.group(1)), int(m.group(2))
 
@@ -99,7 +104,7 @@ def _comparisons(results_dir: Path) -> list[str]:
 
 
 def run_design(root: Path, sequences: int, frames: int, args) -> None:
-    out = root / f"{sequences}x{frames}"
+    out = root / f"{sequences}x{frames}-{args.width}x{args.height}"
     times: list = []
     _timed(
         "synthetic forest",
@@ -117,7 +122,10 @@ def run_design(root: Path, sequences: int, frames: int, args) -> None:
         lambda: run_matrix(matrix, out / "results", pairset_root=out, progress=False, skipped=[]),
         times,
     )
-    print(f"\n== design {sequences}x{frames}: {sequences} trajectories per level of {frames} frames ({out})")
+    print(
+        f"\n== design {sequences}x{frames}: {sequences} trajectories per level of {frames} frames "
+        f"at {args.width}x{args.height} ({out})"
+    )
     for label, wall, cpu in times:
         print(f"{label:20s} wall {wall:7.1f} s  CPU {cpu:7.1f} s")
     for line in _layout(pairset) + _comparisons(out / "results"):
@@ -139,8 +147,15 @@ def main() -> int:
         ),
     )
     ap.add_argument("--out", default=None, metavar="DIR", help="work folder (default: a new temporary one)")
-    ap.add_argument("--width", type=int, default=640, help="image width (default 640, the demo's)")
-    ap.add_argument("--height", type=int, default=480, help="image height (default 480, the demo's)")
+    ap.add_argument(
+        "--width", type=int, default=DEFAULT_WIDTH, help=f"image width (default {DEFAULT_WIDTH}, the demo's)"
+    )
+    ap.add_argument(
+        "--height",
+        type=int,
+        default=DEFAULT_HEIGHT,
+        help=f"image height (default {DEFAULT_HEIGHT}, the demo's)",
+    )
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default 1, the demo's)")
     ap.add_argument(
         "--baselines",

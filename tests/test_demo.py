@@ -181,9 +181,21 @@ def test_demo_gives_the_synthetic_forest_one_name_in_matching_and_vo(tmp_path):
 def test_demo_default_design_has_enough_trajectories_for_its_intervals():
     """The demo renders at least runinfo.FEW_TRAJECTORIES trajectories (both levels together), so
     its page's intervals resample enough of them to separate methods that differ
-    (benchmarks/bench_demo.py measures it), and the page prints no "intervals are wide" line."""
-    from forestbench.cli.demo import DEFAULT_FRAMES, DEFAULT_SEQUENCES
+    (benchmarks/bench_demo.py measures it), and the page prints no "intervals are wide" line. It
+    renders fewer pixels than the earlier 2 x 10 frames per level at 640x480 (whose matching stage
+    it must not out-cost: the measured CPU times are in docs/running.md), and `forestbench demo`
+    uses these defaults."""
+    from forestbench.cli import build_parser
+    from forestbench.cli.demo import DEFAULT_FRAMES, DEFAULT_HEIGHT, DEFAULT_SEQUENCES, DEFAULT_WIDTH
     from forestbench.leaderboard.runinfo import FEW_TRAJECTORIES
 
     assert 2 * DEFAULT_SEQUENCES >= FEW_TRAJECTORIES
     assert DEFAULT_FRAMES >= 3  # pairs at gaps 1 and 2 in every trajectory
+    assert 2 * DEFAULT_SEQUENCES * DEFAULT_FRAMES * DEFAULT_WIDTH * DEFAULT_HEIGHT < 2 * 2 * 10 * 640 * 480
+    args = build_parser().parse_args(["demo"])
+    assert (args.sequences, args.frames, args.width, args.height) == (
+        DEFAULT_SEQUENCES,
+        DEFAULT_FRAMES,
+        DEFAULT_WIDTH,
+        DEFAULT_HEIGHT,
+    )
