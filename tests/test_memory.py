@@ -21,9 +21,9 @@ import pytest
 from forestbench.core import memory
 from forestbench.core.errors import ConfigError, InputError
 from forestbench.core.geometry import apply_affine, resize_matrix, resized_size_wh
+from forestbench.core.resize import native_features, native_matches, resize_view
 from forestbench.core.types import View
 from forestbench.run import run_benchmark_detailed
-from forestbench.run.export import native_features, native_matches, resize_view
 from forestbench.run.matrix import validate_matrix
 from forestbench.run.plan import plan_run
 from forestbench.run.results import read_table
