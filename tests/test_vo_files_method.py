@@ -13,6 +13,10 @@ from forestbench.cli import main
 from forestbench.core.conventions import T_to_pose7
 from forestbench.core.errors import InputError
 from forestbench.loaders.synthetic import generate
+from forestbench.protocols import get_protocol
+from forestbench.vo.bench import protocol_columns
+
+from protocol_trees import cut_protocols, write_tartanair_tree
 
 
 @pytest.fixture(scope="module")
@@ -98,3 +102,84 @@ def test_files_method_config_errors(sequence, tmp_path, methods, bench, words):
     with pytest.raises(InputError) as exc:
         vo.load_matrix(write_matrix(tmp_path, sequence, methods, bench))
     assert all(w in str(exc.value) for w in words)
+
+
+# -- a files method on a bench that names a VO protocol ------------------------------------------
+VO200 = "tartanair-forest-vo200"
+CUT = 5  # frames per trajectory under the test-only protocol cut
+
+
+@pytest.fixture
+def protocol_bench(tmp_path, monkeypatch):
+    """(matrix, trajectory folder, protocol) of a files-only bench on every sequence of VO200, cut to
+    CUT frames; each trajectory is its ground truth, shifted and noisy."""
+    cut_protocols(monkeypatch, CUT)
+    protocol = get_protocol(VO200)
+    data = write_tartanair_tree(tmp_path / "data", protocol)
+    traj = tmp_path / "outside"
+    seqs = ""
+    for k, name in enumerate(protocol.trajectories):
+        (traj / name).parent.mkdir(parents=True, exist_ok=True)
+        outside_trajectory(data / name, traj / f"{name}.txt", 0.01, seed=k)
+        seqs += f'[[sequence]]\nname = "{name}"\npath = "{data / name}"\n\n'
+    matrix = tmp_path / "vo.toml"
+    matrix.write_text(
+        f'[bench]\nprotocol = "{VO200}"\n\n{seqs}[[method]]\nname = "outside"\nmethod = "files"\n'
+        'path = "outside"\n'
+    )
+    return matrix, traj, protocol
+
+
+def test_files_method_on_a_protocol_bench_gets_the_protocol_columns(protocol_bench, tmp_path):
+    matrix, traj, protocol = protocol_bench
+    res = vo.run_bench(matrix, tmp_path / "res")
+    assert len(res["rows"]) == len(protocol.trajectories) == 6
+    (row,) = pd.read_parquet(tmp_path / "res" / "runs.parquet").to_dict("records")
+    # the columns a geometric/forestvo run on the same sequences carries (protocol_columns), which
+    # differ from a run without a protocol ("" / NaN)
+    want = protocol_columns(protocol, {t: CUT for t in protocol.trajectories})
+    assert {k: row[k] for k in want} == want
+    assert want["protocol_version"].endswith(f"+test-frames-{CUT}") and want["protocol_coverage"] == 1.0
+    # the protocol names its trajectories with '/', so the files lie in subfolders: they are the run
+    assert set(json.loads(row["baseline_sha256"])) == {f"{t}.txt" for t in protocol.trajectories}
+    first = next(iter(protocol.trajectories))
+    outside_trajectory(tmp_path / "data" / first, traj / f"{first}.txt", 0.02, seed=9)
+    mx = vo.load_matrix(matrix)
+    again = vo.bench.plan_method(mx["method"][0], mx["bench"], tmp_path, base=tmp_path).run_id
+    assert again != row["run_id"]
+
+
+def test_files_trajectory_not_of_the_protocols_length_is_one_line(protocol_bench, tmp_path, capsys):
+    matrix, traj, protocol = protocol_bench
+    name = sorted(protocol.trajectories)[2]
+    rows = np.loadtxt(traj / f"{name}.txt")
+    np.savetxt(traj / f"{name}.txt", rows[:-1], fmt="%.9e")  # one pose short of the protocol's CUT
+    assert main(["vo", "bench", "--matrix", str(matrix), "--out", str(tmp_path / "res")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert f"sequence {name!r}" in err[0] and f"{CUT - 1} poses" in err[0] and str(CUT) in err[0]
+    assert VO200 in err[0]
+    assert not (tmp_path / "res" / "runs.parquet").exists()
+
+
+def test_files_method_on_a_sequence_longer_than_the_protocol_is_one_line(tmp_path, monkeypatch, capsys):
+    """The sequence folder itself is longer than the protocol: a files method cannot cut it
+    (max_frames must be 0), so the message does not send the user to max_frames."""
+    cut_protocols(monkeypatch, CUT)
+    protocol = get_protocol(VO200)
+    data = write_tartanair_tree(tmp_path / "data", protocol, frames=CUT + 2)
+    traj, seqs = tmp_path / "outside", ""
+    for name in protocol.trajectories:
+        (traj / name).parent.mkdir(parents=True, exist_ok=True)
+        outside_trajectory(data / name, traj / f"{name}.txt", 0.01)
+        seqs += f'[[sequence]]\nname = "{name}"\npath = "{data / name}"\n\n'
+    matrix = tmp_path / "vo.toml"
+    matrix.write_text(
+        f'[bench]\nprotocol = "{VO200}"\n\n{seqs}[[method]]\nname = "o"\nmethod = "files"\npath = "outside"\n'
+    )
+    assert main(["vo", "bench", "--matrix", str(matrix), "--out", str(tmp_path / "res")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    first = next(iter(protocol.trajectories))
+    assert len(err) == 1, err
+    assert f"sequence {first!r} has {CUT + 2} frames, the protocol {CUT}" in err[0]
+    assert "max_frames" not in err[0]

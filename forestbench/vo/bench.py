@@ -202,12 +202,17 @@ def check_protocol(name: str, seqs: list[tuple[dict, Path]]) -> Protocol:
     return p
 
 
-def _check_length(p: Protocol, seq_name: str, frames: int) -> None:
+def _check_length(p: Protocol, seq_name: str, frames: int, files: bool = False) -> None:
     want = p.trajectories[seq_name]
     if want is not None and frames != want:
+        # a files method is scored against the whole sequence (max_frames must be 0 with it)
+        fix = (
+            f"its folder must hold the protocol's {want} frames"
+            if files
+            else f"set [bench] max_frames = {want}"
+        )
         raise InputError(
-            f"protocol {p.name}: sequence {seq_name!r} has {frames} frames, the protocol {want} "
-            f"(set [bench] max_frames = {want})"
+            f"protocol {p.name}: sequence {seq_name!r} has {frames} frames, the protocol {want} ({fix})"
         )
 
 
@@ -287,10 +292,12 @@ def files_folder(entry: dict, base: Path) -> Path:
 
 
 def files_digests(folder: Path) -> dict:
-    """{file name: sha256} of the trajectories (``*.txt``) and method.toml of a files method's folder."""
+    """{path under the folder: sha256} of the trajectories (``*.txt``, in subfolders too: a protocol's
+    sequence names hold '/') and method.toml of a files method's folder."""
     if not folder.is_dir():
         raise InputError("method = files: trajectory folder not found", folder)
-    names = sorted(p.name for p in folder.iterdir() if p.suffix in (".txt", ".toml") and p.is_file())
+    found = (p for p in folder.rglob("*") if p.suffix in (".txt", ".toml") and p.is_file())
+    names = sorted(p.relative_to(folder).as_posix() for p in found)
     return {n: file_digest(folder / n) for n in names}
 
 
@@ -484,12 +491,18 @@ def _files_method(entry, seqs, bench, base, out_dir, mp, started, protocol=None)
         seq = read_sequence(seq_dir, camera)
         datasets.add(seq.dataset)
         frames[seq_entry["name"]] = len(seq)
-        if protocol is not None:
-            _check_length(protocol, seq_entry["name"], len(seq))
+        est7, est_t = read_timed_pose_file(est)
+        if protocol is not None:  # the sequence and its trajectory: every frame of the protocol
+            _check_length(protocol, seq_entry["name"], len(seq), files=True)
+            if len(est7) != len(seq):
+                raise InputError(
+                    f"protocol {protocol.name}: sequence {seq_entry['name']!r}: {len(est7)} poses for "
+                    f"its {len(seq)} frames; a protocol's trajectory has one pose per frame",
+                    est,
+                )
         opts = {"scale": bench["scale"], "seed": bench["seed"], "kitti_lengths": bench["kitti_lengths"]}
         met = evaluate_paths(seq_dir, est, camera, **opts)
         gt7, gt_t = read_ground_truth(seq_dir, camera)
-        est7, est_t = read_timed_pose_file(est)
         gt7, est7, _ = paired_poses(gt7, gt_t, est7, est_t, 0.01, str(seq_dir), str(est))
         if has_own_times(seq):  # plotted in NED, as the bench plots every method
             gt7, est7 = (T_to_pose7(cv_to_ned(pose7_to_T(x))) for x in (gt7, est7))
