@@ -136,7 +136,11 @@ def _cli_run(pairset: Path, out: Path, baseline: str, env: dict, *extra: str) ->
 def test_the_allocator_changes_no_result_and_each_run_records_it(
     baseline, extra, synth_pairset, aliked_weights_dir, tmp_path
 ):
-    """One command in two fresh processes, glibc's default and tuned: equal per-pair tables."""
+    """One command in two fresh processes, glibc's default and tuned: equal per-pair tables.
+
+    Exact equality is meant: both processes run on this machine, at one thread, on the same inputs,
+    and the setting only changes where freed buffers go, not what is computed (no reference value
+    from another machine is involved). The timing columns are dropped."""
     tables = {}
     for choice in memory.ALLOCATOR_CHOICES:
         out = tmp_path / choice
