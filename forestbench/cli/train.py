@@ -111,12 +111,14 @@ def _run(args) -> int:
         conf["train"]["init"] = args.init
     out = args.out or conf["train"]["out"]
     dist = ddp.init_from_env(conf["train"]["device"])
+    finished = False
     try:
         res = importlib.import_module(f"forestbench.train.{task_module}").train(
             conf, out, resume=args.resume, overwrite=args.overwrite
         )
+        finished = True
     finally:
-        ddp.shutdown()
+        ddp.shutdown(finished=finished)
     if not dist.is_main:  # under torchrun only rank 0 reports and evaluates
         return 0
     _report(res, conf)

@@ -15,6 +15,7 @@ single-process one up to float rounding. Rank 0 alone validates, logs and writes
 from __future__ import annotations
 
 import datetime
+import gc
 import logging
 import os
 from dataclasses import dataclass
@@ -90,10 +91,21 @@ def current() -> Dist:
     return Dist(tdist.get_rank(), tdist.get_world_size(), int(os.environ.get("LOCAL_RANK", tdist.get_rank())))
 
 
-def shutdown() -> None:
-    """Leave the process group if this process joined one."""
-    if tdist.is_available() and tdist.is_initialized():
-        tdist.destroy_process_group()
+def shutdown(*, finished: bool = True) -> None:
+    """Leave the process group if this process joined one.
+
+    After a finished run every rank first drops what still refers to the group (DistributedDataParallel's
+    reducer) and meets the others at a barrier, so that no rank tears down its gloo connections while a
+    peer still holds them: a rank that left early could make rank 0 abort at exit ("terminate called
+    without an active exception") after all its work was written. After an error there is no barrier,
+    since the other ranks may never arrive (torchrun stops them).
+    """
+    if not (tdist.is_available() and tdist.is_initialized()):
+        return
+    if finished:
+        gc.collect()
+        tdist.barrier()
+    tdist.destroy_process_group()
 
 
 def barrier(dist: Dist) -> None:
