@@ -9,6 +9,8 @@ BIN := $(VENV)/bin
 # them all (docs/weights.md).
 export FORESTBENCH_WEIGHTS ?= $(if $(wildcard ../shared/weights),$(abspath ../shared/weights),$(HOME)/.cache/forestbench/weights)
 DEMO_OUT ?= demo_out
+# pytest-xdist workers of `make test` (one per core of a 2-core CI machine); TEST_WORKERS=0 runs in one process.
+TEST_WORKERS ?= 2
 
 .PHONY: install test lint demo clean bench
 
@@ -26,8 +28,9 @@ $(VENV)/.installed: requirements.lock requirements-weights.lock pyproject.toml
 	touch $@
 
 # Lint and format check first (ruff, configured in pyproject.toml): a style slip fails in seconds.
+# loadfile: each test file runs whole on one worker; the files that start Ray share one (tests/conftest.py).
 test: install lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: install
 	$(BIN)/ruff check .

@@ -7,10 +7,30 @@ from pathlib import Path
 
 import pytest
 
-from helpers import SHARED, TrainingClock
+from helpers import RAY_FILES, SHARED, TrainingClock
 
-# Keep the suite predictable on 2-core CI machines.
-os.environ.setdefault("OMP_NUM_THREADS", "2")
+# Keep the suite predictable on 2-core CI machines: the cores are shared by the pytest-xdist workers
+# (`make test` runs two), so that two workers do not run four torch/OpenMP threads on two cores.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+os.environ.setdefault("OMP_NUM_THREADS", str(max(1, 2 // _WORKERS)))
+
+
+@pytest.hookimpl(optionalhook=True)  # a hook of pytest-xdist: unknown (and unused) without it
+def pytest_xdist_make_scheduler(config, log):
+    """`--dist loadfile` (make test), with the files that start Ray as one unit: each test file runs
+    whole on one worker, so its module fixtures are built once; RAY_FILES run one after the other on
+    one worker, so no two Ray instances run at once (test_ray_connect's `--address auto` must find
+    none). (xdist's own ``xdist_group`` marks do not reach its scheduler under pytest 9.)"""
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class RayFilesTogether(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            file = super()._split_scope(nodeid)
+            return "Ray instances" if Path(file).name in RAY_FILES else file
+
+    return RayFilesTogether(config, log)
 
 
 def _need(path: Path, what: str) -> Path:

@@ -16,6 +16,10 @@ from forestbench.core.conventions import R_to_quat_xyzw
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FORESTBENCH_SHARED", REPO.parent / "shared"))
+#: The test files that start Ray instances (each in a temp dir of its own: RAY_TMPDIR or --temp-dir).
+#: Under pytest-xdist they run on one worker, one after the other (conftest.py); test_suite_hygiene
+#: checks that the list names every file that sets a Ray temp dir.
+RAY_FILES = frozenset({"test_plugin_package.py", "test_ray_connect.py", "test_ray_engine.py"})
 
 
 def build_synth_pairset(root: Path, *, frames: int, dynamic: bool = True, max_gap: int | None = None) -> Path:

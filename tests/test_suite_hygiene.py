@@ -104,3 +104,33 @@ CLOCK_ALLOWED = {
 def test_no_test_measures_or_waits_on_the_wall_clock(path):
     if path.name not in CLOCK_ALLOWED:
         assert not clock_calls(path.read_text(encoding="utf-8")), path.name
+
+
+def ray_temp_dirs(source: str) -> list[int]:
+    """Lines of a module that give a Ray instance its temp dir (the RAY_TMPDIR variable or `ray start
+    --temp-dir`), or import the cluster utilities: every test that starts Ray does one of these."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Constant) and node.value in ("RAY_TMPDIR", "--temp-dir"):
+            found.append(node.lineno)
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("ray.cluster_utils"):
+            found.append(node.lineno)
+    return sorted(found)
+
+
+def test_the_ray_check_finds_a_temp_dir_and_the_cluster_utilities():
+    src = 'import os\nos.environ["RAY_TMPDIR"] = "/tmp/x"\n'
+    src += "def f():\n    from ray.cluster_utils import Cluster\n"
+    assert ray_temp_dirs(src) == [2, 4]
+    assert ray_temp_dirs('cmd = ["ray", "start", "--head", "--temp-dir", "/tmp/y"]\n') == [1]
+    assert ray_temp_dirs('import ray\nx = "RAY_TMPDIR is set"\n') == []
+
+
+def test_the_files_that_start_ray_share_one_xdist_worker():
+    """helpers.RAY_FILES (one unit of work under pytest-xdist, conftest.py) names every test module
+    that starts a Ray instance, so that no two instances run at once."""
+    from helpers import RAY_FILES
+
+    modules = [p for p in TESTS.glob("test_*.py") if p.name != Path(__file__).name]  # not these examples
+    starting = {p.name for p in modules if ray_temp_dirs(p.read_text(encoding="utf-8"))}
+    assert starting == RAY_FILES
