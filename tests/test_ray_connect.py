@@ -63,21 +63,17 @@ def matrix(tmp_path_factory) -> Path:
         ("ray://10.0.0.1:10001", "Ray Client (ray://) is not supported"),
     ],
 )
-def test_a_malformed_address_is_one_line_before_anything_runs(address, says, tmp_path):
-    """Checked before the matrix is even read (it does not exist here)."""
-    out = _cli(
-        "run",
-        "--matrix",
-        str(tmp_path / "missing.toml"),
-        "--out",
-        str(tmp_path / "r"),
-        "--engine",
-        "ray",
-        "--address",
-        address,
-    )
-    assert out.returncode == 1
-    assert out.stderr.splitlines() == [out.stderr.strip()] and says in out.stderr and address in out.stderr
+def test_a_malformed_address_is_one_line_before_anything_runs(
+    address, says, tmp_path, capfd, restore_process
+):
+    """Checked before the matrix is even read (it does not exist here). In this process (the CLI's
+    `main`, as `python -m forestbench` runs it): capfd holds all that the process wrote to fd 2."""
+    from forestbench.cli import main
+
+    argv = ["run", "--matrix", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "r")]
+    assert main([*argv, "--engine", "ray", "--address", address]) == 1
+    err = capfd.readouterr().err
+    assert err.splitlines() == [err.strip()] and says in err and address in err
 
 
 def test_check_address_forms():
