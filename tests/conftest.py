@@ -13,6 +13,11 @@ from helpers import RAY_FILES, SHARED, TrainingClock
 # (`make test` runs two), so that two workers do not run four torch/OpenMP threads on two cores.
 _WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 os.environ.setdefault("OMP_NUM_THREADS", str(max(1, 2 // _WORKERS)))
+# A torch call at 2 threads (a test may ask for them) whose idle thread sleeps instead of spinning on
+# a core the other worker needs: ALIKED on 3 real pairs at 2 threads beside other jobs took 3.3-3.5 s
+# of CPU time instead of 5.8-6.6 s (and less wall time). Set before any test imports torch; the
+# subprocesses the tests start (CLI, torchrun, Ray workers) inherit it.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 @pytest.hookimpl(optionalhook=True)  # a hook of pytest-xdist: unknown (and unused) without it
