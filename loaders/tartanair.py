@@ -100,9 +100,9 @@ def find_trajectories(root: str | Path, scenes: Iterable[str] | None = None) -> 
     found = _candidate_dirs(root)
     if scenes:
         scenes = [s.strip("/") for s in scenes]
-        keep = [p for p in found if any(_scene_matches(trajectory_name(p), s) for s in scenes)]
+        keep = [p for p in found if any(scene_matches(trajectory_name(p), s) for s in scenes)]
         for s in scenes:
-            if not any(_scene_matches(trajectory_name(p), s) for p in found):
+            if not any(scene_matches(trajectory_name(p), s) for p in found):
                 names = sorted({trajectory_name(p).split("/")[0] for p in found})
                 raise InputError(f"--scene {s!r} matches no trajectory (environments found: {names})", root)
         found = keep
@@ -115,7 +115,9 @@ def find_trajectories(root: str | Path, scenes: Iterable[str] | None = None) -> 
     return found
 
 
-def _scene_matches(name: str, scene: str) -> bool:
+def scene_matches(name: str, scene: str) -> bool:
+    """Whether trajectory ``name`` ("ENV/Level/Pxxx") lies in ``scene`` ("ENV", "ENV/Level" or the whole name;
+    the level's case ignored)."""
     a, b = name.split("/"), scene.split("/")
     if len(b) > len(a):
         return False

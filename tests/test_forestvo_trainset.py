@@ -152,3 +152,26 @@ def test_read_only_datasets_are_what_rank_zero_built(synth_root, tmp_path):
         for (ca, Ta), (cb, Tb) in zip(a, b):
             np.testing.assert_array_equal(ca, cb)
             np.testing.assert_array_equal(Ta, Tb)
+
+
+def test_the_paper_recipe_excludes_the_vo_protocol_by_name():
+    from pathlib import Path
+
+    from forestbench.core.errors import ConfigError
+    from forestbench.protocols import get_protocol
+
+    conf = vo_config.load_config(Path(__file__).resolve().parents[1] / "configs/train/forestvo_paper.toml")
+    d = conf["data"]
+    assert d["exclude_protocols"] == ["tartanair-forest-vo"] and d["exclude_scenes"] == []
+    tests = list(get_protocol("tartanair-forest-vo").trajectories)
+    assert len(tests) == 6
+    for t in tests:
+        env, level, traj = t.split("/")
+        assert trainer._excluded(Path("/data/tartanair") / t, d)
+        # the download nests ENV/ENV/ and writes the level in lower case
+        assert trainer._excluded(Path("/data/tartanair") / env / env / level.lower() / traj, d)
+    for t in ("gascola/Easy/P001", "seasonsforest/Hard/P001", "seasonsforest_winter/Easy/P008", "P008"):
+        assert not trainer._excluded(Path("/data/tartanair") / t, d), t
+    assert not trainer._excluded(Path("/data/tartanair/gascola/Easy/P008"), {**d, "exclude_protocols": []})
+    with pytest.raises(ConfigError, match="tartanair-forest-vo"):
+        vo_config.load_config(None, {"data": {"exclude_protocols": ["tartanair-forest-v0"]}})

@@ -6,6 +6,7 @@ import copy
 from pathlib import Path
 
 from forestbench.loaders import synthetic_matches
+from forestbench.protocols import get_protocol
 
 from .. import config as train_config
 from .. import loop
@@ -30,7 +31,9 @@ default_conf: dict = {
         "trainset": "",  # path of a vo_trainset .h5 (source "trainset")
         "roots": [],  # TartanAir-layout dataset roots or trajectory folders (source "trajectories")
         "scenes": [],  # filter, e.g. ["seasonsforest", "gascola/Easy"] (empty: all)
-        "exclude_scenes": [],  # trajectories never used (e.g. the paper's test sequences), path substrings
+        "exclude_protocols": [],  # protocols whose trajectories are never trained on, e.g.
+        # ["tartanair-forest-vo"] (the paper's VO test sequences; `forestbench protocols` lists them)
+        "exclude_scenes": [],  # further trajectories never used, path substrings
         "val_scenes": [],  # trajectories used for validation, path substrings (empty: last val_fraction)
         "val_fraction": 0.1,  # share of trajectories (or of pairs with one trajectory) held out
         "camera": "left",  # camera whose images are matched
@@ -65,4 +68,6 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     conf = train_config.load(default_conf, path, overrides, moved=MOVED, free=("model", "data.matcher_conf"))
     train_config.one_of(conf, "data.source", ("synthetic", "trajectories", "trainset"))
     train_config.one_of(conf, "train.best_mode", ("min", "max"))
+    for name in conf["data"]["exclude_protocols"]:
+        get_protocol(name)  # an unknown name is refused before any data is read (with did-you-mean)
     return conf

@@ -32,7 +32,8 @@ from forestbench.core.types import View
 from forestbench.loaders.frames import read_image
 from forestbench.loaders.sequence import synthetic_K
 from forestbench.loaders.synthetic_matches import synthetic_samples
-from forestbench.loaders.tartanair import find_trajectories, read_trajectory
+from forestbench.loaders.tartanair import find_trajectories, read_trajectory, scene_matches, trajectory_name
+from forestbench.protocols import get_protocol
 
 TRAINSET_KIND = "vo_trainset"
 TRAINSET_SCHEMA = 1
@@ -162,6 +163,17 @@ def _split_trajectories(trajs: list[dict], val_names: Sequence[str], val_fractio
     return pairs[:-n_val], pairs[-n_val:]
 
 
+def _excluded(path: Path, d: dict) -> bool:
+    """Whether a trajectory folder is one of data.exclude_protocols' trajectories (by its "ENV/Level/Pxxx"
+    name, the level's case ignored as TartanAir's downloads differ) or contains a data.exclude_scenes
+    substring."""
+    name = trajectory_name(path)
+    for protocol in d["exclude_protocols"]:
+        if any(scene_matches(name, t) for t in get_protocol(protocol).trajectories):
+            return True
+    return any(x in str(path) for x in d["exclude_scenes"])
+
+
 def make_datasets(
     conf: dict, out_dir: Path, progress: bool = True, *, build: bool = True
 ) -> tuple[list, list]:
@@ -179,10 +191,12 @@ def make_datasets(
         if not d["roots"]:
             raise ConfigError("data.source = 'trajectories' needs data.roots")
         dirs = [p for r in d["roots"] for p in find_trajectories(r, d["scenes"] or None)]
-        dirs = [p for p in dirs if not any(x in str(p) for x in d["exclude_scenes"])]
+        dirs = [p for p in dirs if not _excluded(p, d)]
         if not dirs:
             raise InputError(
-                f"no training trajectory left after data.exclude_scenes {d['exclude_scenes']}", d["roots"][0]
+                f"no training trajectory left after data.exclude_protocols {d['exclude_protocols']} and "
+                f"data.exclude_scenes {d['exclude_scenes']}",
+                d["roots"][0],
             )
         cache_dir = d["cache_dir"] or out_dir / "cache"
         if build:
