@@ -316,7 +316,7 @@ LAYERS: dict[str, set[str]] = {
     "loaders": {"core", "metrics", "protocols"},
     "baselines": {"core", "metrics"},
     "leaderboard": {"core", "metrics", "protocols"},
-    "train": {"core", "metrics", "loaders", "baselines"},
+    "train": {"core", "metrics", "protocols", "loaders", "baselines"},
     "run": {"core", "metrics", "protocols", "loaders", "baselines", "train"},
     "vo": {"core", "metrics", "protocols", "loaders", "baselines", "run"},
     "distributed": {"core", "metrics", "protocols", "loaders", "baselines", "run", "vo"},
