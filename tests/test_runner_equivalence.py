@@ -32,12 +32,13 @@ def synth_pairset(tmp_path_factory):
     return build_synth_pairset(tmp_path_factory.mktemp("synth_eq"), frames=5, max_gap=2)
 
 
-def _reference_per_pair(res) -> pd.DataFrame:
-    """Stage 2 without any reuse: every input read again and every metric recomputed per pair."""
+def _reference_per_pair(res) -> tuple[pd.DataFrame, dict]:
+    """Stage 2 without any reuse: every input read again and every metric recomputed per pair;
+    (the per-pair table, {pair: the estimator's inlier mask})."""
     from forestbench.metrics.estimation import estimate_relative_pose
 
     plan, ps = res.plan, res.plan.pairset
-    rows = []
+    rows, masks = [], {}
     with h5py.File(plan.cache_path, "r") as h5, h5py.File(plan.features_path, "r") as fh5:
         for p in plan.pair_indices.tolist():
             pair, g = ps[p], h5[f"matches/{p}"]
@@ -93,6 +94,7 @@ def _reference_per_pair(res) -> pd.DataFrame:
                 est.R, est.t, pair.T_0to1, est.success
             )
             row["n_inliers"], row["inlier_ratio"] = est.n_inliers, est.inlier_ratio
+            masks[p] = est.inliers
 
             def ms(grp, key):
                 return float("nan") if grp.attrs["warmup"] else float(grp.attrs[key])
@@ -106,7 +108,7 @@ def _reference_per_pair(res) -> pd.DataFrame:
     df = pd.DataFrame(rows, columns=PER_PAIR_COLUMNS)
     for c in ("pair_idx", "n_kpts0", "n_kpts1", "n_matches", "n_inliers"):
         df[c] = df[c].astype("int64")
-    return df
+    return df, masks
 
 
 def test_per_pair_table_equals_plain_recomputation(synth_pairset, tmp_path, monkeypatch):
@@ -138,7 +140,7 @@ def test_per_pair_table_equals_plain_recomputation(synth_pairset, tmp_path, monk
     monkeypatch.setattr(labels.DepthFrame, "__init__", orig_init)
     monkeypatch.setattr(labels, "reproject_frame", orig_reproject)
 
-    ref = _reference_per_pair(res)
+    ref, ref_masks = _reference_per_pair(res)
     got = res.per_pair.reset_index(drop=True)
     assert (got["label_precision"].notna()).all() and (got["n_matches"] > 20).all()  # a real, textured run
     assert got["reproj_prec@3px"].between(0, 1).all() and (got["reproj_prec@3px"] > 0).any()
@@ -146,6 +148,15 @@ def test_per_pair_table_equals_plain_recomputation(synth_pairset, tmp_path, monk
     pd.testing.assert_frame_equal(
         got.drop(columns="estimate_ms"), ref.drop(columns="estimate_ms"), check_exact=True
     )
+    # The inlier masks stage 2 stores for the drawings are the estimator's, match for match.
+    from forestbench.run.inliers import inliers_config, inliers_path, read_inliers
+
+    with h5py.File(res.plan.cache_path, "r") as h5:
+        matches_hash = h5.attrs["config_hash"]
+    stored = read_inliers(inliers_path(tmp_path, res.run_id), inliers_config(res.run_id, matches_hash))
+    assert any(m.any() and not m.all() for m in ref_masks.values())  # inliers and outliers both
+    for p, mask in ref_masks.items():
+        assert np.array_equal(stored.mask(p, len(mask)), mask), p
 
     # The summary from the stored table equals the definitions computed directly with pandas.
     s = res.summary

@@ -1,6 +1,7 @@
 """`forestbench show` and the site's pair pages: match labels on known geometry, colours read back
-from the rendered pixels, the pairs a gallery and a comparison pick, the CLI and the pages on real
-runs of a small synthetic pair set (drawn once, reused on a rebuild), and the pages in Chromium."""
+from the rendered pixels (the matplotlib Figure and the OpenCV drawing of the site), the pairs a
+gallery and a comparison pick, the stored inlier masks, the CLI and the pages on real runs of a
+small synthetic pair set (drawn once, reused on a rebuild), and the pages in Chromium."""
 
 from __future__ import annotations
 
@@ -15,7 +16,15 @@ from matplotlib.colors import to_hex, to_rgb
 
 from forestbench.leaderboard.palette import method_colour
 from forestbench.show import CORRECT, UNLABELLED, WRONG, classify_matches, gallery_pairs, most_different
-from forestbench.show.draw import LABEL_COLOURS, TITLE_PX, canvas, draw_pairs, render_rgb
+from forestbench.show.draw import (
+    LABEL_COLOURS,
+    OUTLIER_ALPHA,
+    TITLE_PX,
+    canvas,
+    draw_pairs,
+    render_pairs,
+    render_rgb,
+)
 from forestbench.show.matches import PairDrawing, RunRef
 
 # A plane at 10 m in front of camera 0; camera 1 is 1 m to its right (X_cam1 = X_cam0 - (1, 0, 0)),
@@ -76,9 +85,18 @@ def _pixel(rgb: np.ndarray, x: float, y: float) -> np.ndarray:
     return rgb[int(round(TITLE_PX + y)), int(round(x))].astype(float) / 255.0
 
 
-def test_a_correct_match_is_drawn_green_and_a_wrong_one_red():
+def _matplotlib(drawings, **kw) -> np.ndarray:
+    return render_rgb(draw_pairs(drawings, **kw))
+
+
+#: Both drawings of a pair: the Figure of `forestbench show` / show_figure, the site's OpenCV image.
+RENDERERS = pytest.mark.parametrize("render", [_matplotlib, render_pairs], ids=["matplotlib", "opencv"])
+
+
+@RENDERERS
+def test_a_correct_match_is_drawn_green_and_a_wrong_one_red(render):
     d = _drawing([CORRECT, WRONG])
-    rgb = render_rgb(draw_pairs([d], linewidth=4.0, antialiased=False))
+    rgb = render([d], linewidth=4.0, antialiased=False)
     _, offset = canvas(d.image0, d.image1, False)
     assert rgb.shape[:2] == (H + TITLE_PX, 2 * W + int(offset[0] - W))
     for k, label in enumerate((CORRECT, WRONG)):
@@ -88,9 +106,36 @@ def test_a_correct_match_is_drawn_green_and_a_wrong_one_red():
     # the background far from any line stays the image's grey
     assert np.abs(_pixel(rgb, 20, 140) - 128 / 255).max() < 0.02
     # swapping the labels swaps the colours: the colour comes from the label, not the position
-    rgb = render_rgb(draw_pairs([_drawing([WRONG, UNLABELLED])], linewidth=4.0, antialiased=False))
+    rgb = render([_drawing([WRONG, UNLABELLED])], linewidth=4.0, antialiased=False)
     (x0, y0), (x1, y1) = d.kpts0[1], d.kpts1[1] + offset
     assert np.abs(_pixel(rgb, (x0 + x1) / 2, y0) - to_rgb(LABEL_COLOURS[UNLABELLED])).max() < 0.05
+
+
+def test_the_opencv_drawing_fades_outliers_and_dots_inliers():
+    d = _drawing([CORRECT, CORRECT])
+    d.inliers = np.array([True, False])
+    rgb = render_pairs([d], linewidth=4.0, antialiased=False)
+    _, offset = canvas(d.image0, d.image1, False)
+    green, grey = np.array(to_rgb(LABEL_COLOURS[CORRECT])), 128 / 255
+    (x0, y0), x1 = d.kpts0[1], d.kpts1[1][0] + offset[0]
+    faded = OUTLIER_ALPHA * green + (1 - OUTLIER_ALPHA) * grey  # the outlier, blended over the image
+    assert np.abs(_pixel(rgb, (x0 + x1) / 2, y0) - faded).max() < 0.02
+    # the inlier has a dot at each end (wider than its line), the outlier none
+    (a0, b0), (a1, b1) = d.kpts0[0], d.kpts1[0] + offset
+    for x, y in ((a0, b0 - 4), (a1, b1 - 4)):
+        assert np.abs(_pixel(rgb, x, y) - green).max() < 0.05
+    assert np.abs(_pixel(rgb, x0, y0 - 4) - grey).max() < 0.02
+
+
+def test_the_opencv_drawing_is_scaled_to_its_width_and_its_title_fits():
+    d = _drawing([CORRECT, WRONG])
+    d.name0 = "a/" + "long-frame-name-" * 6  # a title line wider than the panel
+    rgb = render_pairs([d, _drawing([WRONG, CORRECT], "sift-nn")], width_px=300)
+    panel_w = 150
+    assert rgb.shape[1] == 300 and rgb.shape[0] == TITLE_PX + round(H * panel_w / (2 * W + 8))
+    # the first title is clipped to its panel: the second panel's title band left of its text is white
+    band = rgb[:TITLE_PX, panel_w : panel_w + 3]
+    assert (band == 255).all()
 
 
 def test_wide_images_are_stacked_and_others_side_by_side():
@@ -111,6 +156,21 @@ def test_panels_take_the_methods_palette_colour():
         title = ax._left_title  # set_title(loc="left")'s Text
         assert to_hex(title.get_color()) == method_colour(name)
         assert "pose error 1.50°" in title.get_text() and "1 correct, 1 wrong" in title.get_text()
+    # the OpenCV drawing: frames (the images' outer pixels) and title text in the same colours
+    rgb = render_pairs(
+        [_drawing([CORRECT, WRONG], "disk-lightglue"), _drawing([CORRECT, WRONG], "sift-nn")],
+        antialiased=False,
+    )
+    panel_w = rgb.shape[1] // 2
+    for c, name in enumerate(("disk-lightglue", "sift-nn")):
+        want = np.array(to_rgb(method_colour(name))) * 255
+        assert np.abs(rgb[TITLE_PX + H // 2, c * panel_w + 1] - want).max() <= 1
+        title = rgb[:TITLE_PX, c * panel_w : (c + 1) * panel_w].reshape(-1, 3)
+        ink = title[(title != 255).any(axis=1)].astype(float)
+        # OpenCV blends text into the white band: every text pixel lies between white and the colour
+        t = ((255 - ink) @ (255 - want)) / ((255 - want) @ (255 - want))
+        assert len(ink) > 200 and t.max() > 0.9
+        assert np.abs(255 - t[:, None] * (255 - want) - ink).max() <= 3
     # the label colours stay apart from every method colour, so a line never reads as a method
     from forestbench.leaderboard.palette import BUILTIN_COLOURS
 
@@ -188,6 +248,69 @@ def test_show_figure_reads_the_runs_caches(runs_dir):
     assert len(show_figure(root / "res", ps, ["orb-nn"], worst=2).axes) == 2
 
 
+def test_drawings_take_the_inlier_masks_stage_2_stored(runs_dir, tmp_path, monkeypatch, caplog):
+    import dataclasses
+    import logging
+    import shutil
+
+    from forestbench.loaders.pairset import PairSet
+    from forestbench.run.inliers import inliers_path
+    from forestbench.run.results import read_table
+    from forestbench.show import matches
+
+    root, ps_path = runs_dir
+    refs = matches.run_refs(root / "res", read_table(root / "res", "runs"))
+    pp = read_table(root / "res", "per_pair")
+    ref, other = refs
+    assert ref.inliers_path == inliers_path(root / "res", ref.run_id) and ref.inliers_path.is_file()
+    rows = pp[(pp["run_id"] == ref.run_id) & (pp["n_inliers"] > 0) & (pp["inlier_ratio"] < 1)]
+    row = rows.iloc[0].to_dict()
+    p = int(row["pair_idx"])
+    estimated, estimate = [], matches.estimate_relative_pose
+    monkeypatch.setattr(
+        matches, "estimate_relative_pose", lambda *a, **k: estimated.append(1) or estimate(*a, **k)
+    )
+    with PairSet.open(ps_path) as ps:
+        stored = matches.pair_drawing(ps, ref, p, row)
+        assert estimated == [] and int(stored.inliers.sum()) == row["n_inliers"] and not stored.inliers.all()
+        # a run evaluated before the masks were stored (no file): re-estimated, the same mask
+        old = dataclasses.replace(ref, inliers_path=tmp_path / "absent.h5")
+        assert np.array_equal(matches.pair_drawing(ps, old, p, row).inliers, stored.inliers)
+        assert estimated == [1]
+        # another run's file is refused with a warning naming it, and the mask re-estimated
+        shutil.copyfile(other.inliers_path, tmp_path / "other.h5")
+        wrong = dataclasses.replace(ref, inliers_path=tmp_path / "other.h5")
+        with caplog.at_level(logging.WARNING, logger="forestbench.show.matches"):
+            assert np.array_equal(matches.pair_drawing(ps, wrong, p, row).inliers, stored.inliers)
+        assert estimated == [1, 1] and "other.h5: inlier masks of another run" in caplog.text
+
+
+def test_an_inlier_file_is_read_only_when_it_fits(tmp_path):
+    import h5py
+
+    from forestbench.core.errors import SchemaError
+    from forestbench.run.inliers import inliers_config, read_inlier_mask, write_inliers
+
+    path, config = tmp_path / "r.h5", inliers_config("r" * 16, "m" * 16)
+    masks = [np.array([True, False, True]), np.zeros(0, bool), np.array([False, True])]
+    write_inliers(path, config, [4, 7, 9], masks)
+    assert [p.name for p in tmp_path.iterdir()] == ["r.h5"]  # written whole, no temporary left
+    for p, m in zip((4, 7, 9), masks):
+        assert np.array_equal(read_inlier_mask(path, config, p, len(m)), m)
+    with pytest.raises(SchemaError, match="pair 9 has 2 entries, the cache 3 matches"):
+        read_inlier_mask(path, config, 9, 3)
+    with pytest.raises(SchemaError, match="no inlier mask of pair 5"):
+        read_inlier_mask(path, config, 5, 0)
+    with pytest.raises(SchemaError, match="another run or matches cache"):
+        read_inlier_mask(path, inliers_config("r" * 16, "x" * 16), 4, 3)
+    with h5py.File(path, "a") as h5:
+        h5.attrs["schema_version"] = 99  # a file of a later forestbench
+    with pytest.raises(SchemaError, match="inliers schema_version 99 but this forestbench reads version 1"):
+        read_inlier_mask(path, config, 4, 3)
+    with pytest.raises(FileNotFoundError):
+        read_inlier_mask(tmp_path / "none.h5", config, 4, 3)
+
+
 def test_show_cli_writes_png_and_svg_and_fails_in_one_line(runs_dir, tmp_path, capsys):
     from forestbench.cli import main
 
@@ -229,7 +352,10 @@ def site(runs_dir):
 
 
 def test_site_has_a_gallery_per_run_and_reuses_drawings(site):
+    import cv2
+
     from forestbench.run.results import read_table
+    from forestbench.show.site import WIDTH_PX
 
     root, site_dir, first = site
     runs = read_table(root / "res", "runs")
@@ -242,6 +368,7 @@ def test_site_has_a_gallery_per_run_and_reuses_drawings(site):
             assert f'id="{kind}"' in html
         for src in re.findall(r'<img src="([^"]+)"', html):
             assert (page.parent / src).is_file()
+            assert cv2.imread(str(page.parent / src)).shape[1] == WIDTH_PX
     compare = (site_dir / "pairs" / "compare-synth.html").read_text()
     assert compare.count('<div class="row">') == 2  # best run vs the other, COMPARE_PAIRS pairs
     drawn = int(re.search(r"(\d+) drawn", first).group(1))

@@ -1,11 +1,13 @@
 """Stage 2: the per-pair table of a run, from the prediction cache and the pair set's GT only.
 
 Pass 1 estimates every pair's relative pose (``run.pairs.pose_metrics``, timed as
-``estimate_ms``) with nothing else running in the process. Pass 2 computes the untimed columns:
-depth labels, match precisions, keypoint counts and the cached model times, preparing each frame
-once for all its pairs (depth map, cleaned depth, image, keypoints and their unprojection with
-its KD-tree). Pass 2 runs here or, with ``workers > 1``, in that many processes, each scoring a
-contiguous run of pairs; the table is the same either way, in the plan's pair order.
+``estimate_ms``) with nothing else running in the process; its RANSAC inlier masks are stored
+for the drawings (``run.inliers``, ``cache/inliers/<run_id>.h5``), never read by a metric.
+Pass 2 computes the untimed columns: depth labels, match precisions, keypoint counts and the
+cached model times, preparing each frame once for all its pairs (depth map, cleaned depth,
+image, keypoints and their unprojection with its KD-tree). Pass 2 runs here or, with
+``workers > 1``, in that many processes, each scoring a contiguous run of pairs; the table is
+the same either way, in the plan's pair order.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from forestbench.loaders.labels import DepthFrame, clean_depth
 from forestbench.run.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
 
 from .export import usable_cores
+from .inliers import inliers_config, inliers_path, write_inliers
 from .plan import open_pairset
 from .predictions import FEATURES_KIND, item_ms, read_cache, read_matches
 
@@ -47,14 +50,17 @@ def evaluate(
     ``cache_path`` and ``features_path``).
 
     Every planned pair must be exported (CacheExistsError names the first that is not).
-    workers: processes for pass 2 (labels and metrics); 1 runs it in this process.
+    workers: processes for pass 2 (labels and metrics); 1 runs it in this process. The inlier
+    masks of pass 1 are written to the run's inlier file (``run.inliers.inliers_path``) once the
+    table is complete, unless ``cache_path`` names other matches than the run's cache.
     """
     if int(workers) < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     path = Path(cache_path) if cache_path is not None else plan.cache_path
     pairs = [int(p) for p in plan.pair_indices]
     with read_cache(path) as store:
-        poses = _estimate_poses(plan, store, pairs, progress)
+        poses, masks = _estimate_poses(plan, store, pairs, progress)
+        matches_hash = str(store.h5.attrs.get("config_hash", ""))
     fpath = features_path if features_path is not None else plan.features_path
     job = ScoreJob(
         str(plan.pairset_path),
@@ -64,7 +70,11 @@ def evaluate(
         pairs,
     )
     rows = score_pairs(job, plan.pairset) if workers == 1 else _score_in_processes(job, int(workers))
-    return per_pair_frame([{"run_id": plan.run_id, **row, **pose} for row, pose in zip(rows, poses)])
+    table = per_pair_frame([{"run_id": plan.run_id, **row, **pose} for row, pose in zip(rows, poses)])
+    if cache_path is None:
+        config = inliers_config(plan.run_id, matches_hash)
+        write_inliers(inliers_path(plan.out_dir, plan.run_id), config, pairs, masks)
+    return table
 
 
 def _matches(store, p: int):
@@ -75,21 +85,21 @@ def _matches(store, p: int):
     return read_matches(item), item
 
 
-def _estimate_poses(plan, store, pairs: list[int], progress: bool) -> list[dict]:
-    """Pass 1: the pose columns of every pair, each estimate timed alone."""
-    rows = []
+def _estimate_poses(plan, store, pairs: list[int], progress: bool) -> tuple[list[dict], list[np.ndarray]]:
+    """Pass 1: the pose columns of every pair, each estimate timed alone, and the inlier masks."""
+    rows, masks = [], []
     for p in tqdm(pairs, desc=f"estimate {plan.baseline}", unit="pair", disable=not progress):
         m, _ = _matches(store, p)
-        rows.append(
-            pose_metrics(
-                m,
-                pair_gt(plan.pairset, p),
-                estimator=plan.estimator,
-                ransac_th_px=plan.ransac_th_px,
-                seed=plan.seed,
-            )
+        row, inliers = pose_metrics(
+            m,
+            pair_gt(plan.pairset, p),
+            estimator=plan.estimator,
+            ransac_th_px=plan.ransac_th_px,
+            seed=plan.seed,
         )
-    return rows
+        rows.append(row)
+        masks.append(inliers)
+    return rows, masks
 
 
 @dataclass

@@ -218,8 +218,11 @@ def pair_metric_row(ps, frames, p: int, m: Matches, *, sparse: bool) -> dict:
     return row
 
 
-def pose_metrics(m: Matches, gt: PairGT, *, estimator: str, ransac_th_px: float, seed: int) -> dict:
-    """Robust relative pose of one pair (timed: estimate_ms) and its errors against the GT."""
+def pose_metrics(
+    m: Matches, gt: PairGT, *, estimator: str, ransac_th_px: float, seed: int
+) -> tuple[dict, np.ndarray]:
+    """Robust relative pose of one pair (timed: estimate_ms) and its errors against the GT: (the pose
+    columns of its row, the estimator's (M,) bool inlier mask over the matches)."""
     t0 = time.perf_counter()
     est = estimate_relative_pose(
         m.kpts0,
@@ -236,4 +239,4 @@ def pose_metrics(m: Matches, gt: PairGT, *, estimator: str, ransac_th_px: float,
     row["R_err_deg"], row["t_err_deg"], row["pose_err_deg"] = pose_error(est.R, est.t, gt.T_0to1, est.success)
     row["n_inliers"] = est.n_inliers
     row["inlier_ratio"] = est.inlier_ratio
-    return row
+    return row, np.asarray(est.inliers, bool)

@@ -1,4 +1,6 @@
-"""Draw one or more runs' matches on a pair with matplotlib: a Figure, no file, no cache.
+"""Draw one or more runs' matches on a pair: a matplotlib Figure (``draw_pairs``, what ``forestbench
+show`` and ``show_figure`` give) or an RGB image drawn with OpenCV (``render_pairs``, the site's
+drawings: several times faster, the same layout and colours).
 
 Each run is one panel: the two images side by side (stacked when they are wide), matches as lines
 coloured by their label, RANSAC inliers marked with a dot at both ends, a frame and title in the
@@ -27,6 +29,13 @@ STACK_ASPECT = 1.6
 GAP_PX = 8
 #: Title height of a panel, in pixels of the drawing.
 TITLE_PX = 58
+#: Outliers are drawn this opaque and this much thinner than inliers.
+OUTLIER_ALPHA, OUTLIER_WIDTH = 0.55, 0.6
+#: render_pairs: the title's font scale (OpenCV's Hershey simplex; smaller, down to the second, when
+#: a line is wider than the panel), its line pitch and first baseline, in pixels of the drawing.
+TITLE_FONT_SCALE, TITLE_MIN_SCALE, TITLE_LINE_PX, TITLE_TOP_PX = 0.42, 0.3, 17, 15
+#: render_pairs: width of a panel's frame, pixels.
+FRAME_PX = 3
 
 
 def stacked(image0: np.ndarray, image1: np.ndarray) -> bool:
@@ -64,6 +73,23 @@ def panel_title(d: PairDrawing) -> str:
     )
 
 
+def _grid(drawings) -> list[list[PairDrawing]]:
+    """draw_pairs' and render_pairs' ``drawings`` as rows of panels (ValueError when empty)."""
+    grid = [list(row) for row in drawings] if drawings and isinstance(drawings[0], list) else [list(drawings)]
+    if not grid or not any(grid):
+        raise ValueError("nothing to draw")
+    return grid
+
+
+def line_groups(d: PairDrawing):
+    """(label, outlier mask, inlier mask) in drawing order: unlabelled first, correct last, since
+    correct matches are the many and wrong ones show through at their ends."""
+    for label in (UNLABELLED, WRONG, CORRECT):
+        sel = d.labels == label
+        if sel.any():
+            yield label, sel & ~d.inliers, sel & d.inliers
+
+
 def draw_panel(ax, d: PairDrawing, *, linewidth: float = 1.0, antialiased: bool = True) -> None:
     """Draw one run's matches on one pair into the matplotlib Axes ``ax`` (pixel coordinates)."""
     from matplotlib.collections import LineCollection
@@ -74,14 +100,9 @@ def draw_panel(ax, d: PairDrawing, *, linewidth: float = 1.0, antialiased: bool 
     ax.imshow(img, interpolation="bilinear", extent=(-0.5, w - 0.5, h - 0.5, -0.5))
     k0 = np.asarray(d.kpts0, np.float64).reshape(-1, 2)
     k1 = np.asarray(d.kpts1, np.float64).reshape(-1, 2) + offset
-    # unlabelled first, correct last: correct matches are the many, wrong ones show through at their ends
-    for label in (UNLABELLED, WRONG, CORRECT):
-        sel = d.labels == label
-        if not sel.any():
-            continue
+    for label, out, inl in line_groups(d):
         colour = LABEL_COLOURS[label]
-        inl, out = sel & d.inliers, sel & ~d.inliers
-        for mask, alpha, lw in ((out, 0.55, 0.6 * linewidth), (inl, 1.0, linewidth)):
+        for mask, alpha, lw in ((out, OUTLIER_ALPHA, OUTLIER_WIDTH * linewidth), (inl, 1.0, linewidth)):
             if not mask.any():
                 continue
             segs = np.stack([k0[mask], k1[mask]], axis=1)
@@ -114,9 +135,7 @@ def draw_pairs(
     the figure's width in pixels (the drawing is then scaled to it)."""
     from matplotlib.figure import Figure
 
-    grid = [list(row) for row in drawings] if drawings and isinstance(drawings[0], list) else [list(drawings)]
-    if not grid or not any(grid):
-        raise ValueError("draw_pairs: nothing to draw")
+    grid = _grid(drawings)
     shapes = [
         [canvas(d.image0, d.image1, stacked(d.image0, d.image1))[0].shape[:2] for d in row] for row in grid
     ]
@@ -134,6 +153,117 @@ def draw_pairs(
             ax = fig.add_axes((left, top - h / fig_h, w / fig_w, h / fig_h))
             draw_panel(ax, d, linewidth=linewidth, antialiased=antialiased)
     return fig
+
+
+def _rgb(colour: str) -> tuple[int, int, int]:
+    """``#rrggbb`` as an (r, g, b) tuple of ints (the drawings are RGB arrays)."""
+    return tuple(int(colour[i : i + 2], 16) for i in (1, 3, 5))
+
+
+def ascii_title(text: str) -> str:
+    """A title in the characters OpenCV's Hershey fonts have (names outside ASCII become '?')."""
+    for a, b in (("—", "-"), ("·", "|"), ("°", " deg")):
+        text = text.replace(a, b)
+    return text.encode("ascii", "replace").decode()
+
+
+def render_pairs(
+    drawings,
+    *,
+    width_px: int | None = None,
+    linewidth: float = 1.0,
+    antialiased: bool = True,
+) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of PairDrawings drawn with OpenCV, laid out as :func:`draw_pairs` lays them
+    out (a list: one row of panels; a list of lists: one row per pair). Each panel is its TITLE_PX
+    title band over its images; the images are scaled so the drawing is ``width_px`` wide (None: one
+    drawing pixel per image pixel) and the matches drawn at that size, so a downscaled drawing costs
+    what its pixels cost. Lines as draw_pairs draws them: label colours, inliers solid with a dot at
+    both ends, outliers thinner and OUTLIER_ALPHA opaque; frame and title in the method's colour."""
+    import cv2
+
+    grid = _grid(drawings)
+    canvases = [[canvas(d.image0, d.image1, stacked(d.image0, d.image1)) for d in row] for row in grid]
+    ph = max(img.shape[0] for row in canvases for img, _ in row)
+    pw = max(img.shape[1] for row in canvases for img, _ in row)
+    cols = max(len(row) for row in grid)
+    scale = 1.0 if width_px is None else float(width_px) / (cols * pw)
+    cell_w, cell_h = round(pw * scale), round(ph * scale) + TITLE_PX
+    out = np.full((len(grid) * cell_h, cols * cell_w, 3), 255, np.uint8)
+    line_type = cv2.LINE_AA if antialiased else cv2.LINE_8
+    for r, row in enumerate(grid):
+        for c, d in enumerate(row):
+            img, offset = canvases[r][c]
+            if scale != 1.0:
+                size = (max(1, round(img.shape[1] * scale)), max(1, round(img.shape[0] * scale)))
+                img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+            else:
+                img = img.copy()
+            _draw_matches(img, d, offset, scale, linewidth, line_type)
+            x0, y0 = c * cell_w, r * cell_h
+            h, w = img.shape[:2]
+            out[y0 + TITLE_PX : y0 + TITLE_PX + h, x0 : x0 + w] = img
+            colour = _rgb(method_colour(d.run.baseline))
+            panel = out[y0 + TITLE_PX : y0 + TITLE_PX + h, x0 : x0 + w]
+            f = FRAME_PX  # the frame covers the images' outer pixels
+            panel[:f], panel[-f:], panel[:, :f], panel[:, -f:] = colour, colour, colour, colour
+            out[y0 : y0 + TITLE_PX, x0 : x0 + cell_w] = _title_band(
+                ascii_title(panel_title(d)), cell_w, colour, line_type
+            )
+    return out
+
+
+def _draw_matches(img: np.ndarray, d: PairDrawing, offset, scale: float, linewidth: float, line_type) -> None:
+    """Draw d's matches into the canvas ``img`` (scaled by ``scale`` from image pixels), in place."""
+    import cv2
+
+    shift = 4  # OpenCV's fixed-point bits: lines end at 1/16 px, not at whole pixels
+
+    def to_px(k):  # image pixel centres -> the scaled canvas's, in fixed point
+        return np.round(((np.asarray(k, np.float64).reshape(-1, 2) + 0.5) * scale - 0.5) * 16).astype(
+            np.int64
+        )
+
+    p0, p1 = to_px(d.kpts0), to_px(np.asarray(d.kpts1, np.float64).reshape(-1, 2) + offset)
+    width = max(1, round(linewidth))
+    dots = []
+    for label, outliers, inliers in line_groups(d):
+        colour = _rgb(LABEL_COLOURS[label])
+        if outliers.any():
+            faded = img.copy()
+            for a, b in zip(p0[outliers].tolist(), p1[outliers].tolist()):
+                cv2.line(faded, a, b, colour, max(1, round(OUTLIER_WIDTH * linewidth)), line_type, shift)
+            cv2.addWeighted(faded, OUTLIER_ALPHA, img, 1.0 - OUTLIER_ALPHA, 0.0, dst=img)
+        for a, b in zip(p0[inliers].tolist(), p1[inliers].tolist()):
+            cv2.line(img, a, b, colour, width, line_type, shift)
+        dots.append((colour, np.concatenate([p0[inliers], p1[inliers]])))
+    radius = max(1, round(1.25 * linewidth)) * 16
+    for colour, pts in dots:  # above every line, as draw_pairs puts them
+        for pt in pts.tolist():
+            cv2.circle(img, pt, radius, colour, -1, line_type, shift)
+
+
+def _title_band(text: str, width: int, colour, line_type) -> np.ndarray:
+    """(TITLE_PX, width, 3) uint8: a panel's title lines on white, the font shrunk (to no less than
+    TITLE_MIN_SCALE, still legible) so the widest line fits, and clipped to the panel beyond that."""
+    import cv2
+
+    band = np.full((TITLE_PX, width, 3), 255, np.uint8)
+    font, lines, fs = cv2.FONT_HERSHEY_SIMPLEX, text.splitlines(), TITLE_FONT_SCALE
+    for _ in range(4):  # a glyph's width is not quite proportional to the scale: shrink until it fits
+        widest = max(cv2.getTextSize(t, font, fs, 1)[0][0] for t in lines)
+        if widest <= width - 8 or fs <= TITLE_MIN_SCALE:
+            break
+        fs = max(TITLE_MIN_SCALE, fs * 0.97 * (width - 8) / widest)
+    for k, t in enumerate(lines):
+        cv2.putText(band, t, (4, TITLE_TOP_PX + k * TITLE_LINE_PX), font, fs, colour, 1, line_type)
+    return band
+
+
+def save_png(rgb: np.ndarray, path, *, overwrite: bool = True) -> None:
+    """Write an RGB image (:func:`render_pairs`) to ``path`` as PNG, atomically."""
+    with atomic_path(Path(path), overwrite=overwrite) as tmp:
+        write_png(rgb, tmp)
 
 
 def save_figure(fig, path, *, overwrite: bool = True) -> None:

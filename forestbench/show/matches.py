@@ -4,9 +4,10 @@ The matches come from the run's matches cache (``run.predictions``); the pose er
 inlier count from per_pair.parquet. Each match is classified against the pair set's ground truth:
 by the reprojection of its image-0 keypoint with depth (where the pair set has depth and the
 keypoint's depth is valid), else by its symmetric epipolar error; a match whose reprojection is
-undefined on a pair set with depth is unlabelled. The RANSAC inlier mask is not cached: it is the
-seeded estimator's on the cached matches, with the run's estimator, threshold and seed, and is
-checked against the stored inlier count.
+undefined on a pair set with depth is unlabelled. The RANSAC inlier mask is the one stage 2 stored
+(``run.inliers``, ``cache/inliers/<run_id>.h5``); for a run evaluated before the masks were
+stored (or a file that is not the run's) it is the seeded estimator's on the cached matches, with
+the run's estimator, threshold and seed, and is checked against the stored inlier count.
 """
 
 from __future__ import annotations
@@ -18,11 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from forestbench.core.errors import ConfigError, InputError
+from forestbench.core.errors import ConfigError, InputError, SchemaError
 from forestbench.core.types import Matches
 from forestbench.loaders.labels import project_with_depth
 from forestbench.metrics.estimation import estimate_relative_pose
 from forestbench.metrics.matching import reprojection_error, sym_epipolar_error
+from forestbench.run.inliers import inliers_config, inliers_path, read_inlier_mask
 from forestbench.run.predictions import read_cache, read_matches
 
 log = logging.getLogger(__name__)
@@ -50,6 +52,7 @@ class RunRef:
     ransac_th_px: float
     seed: int
     max_keypoints: int
+    inliers_path: Path | None = None  # stage 2's inlier masks (None: re-estimated for drawing)
 
     @property
     def label(self) -> str:
@@ -100,6 +103,7 @@ def run_refs(results_dir: str | Path, runs) -> list[RunRef]:
                 ransac_th_px=float(rec.get("ransac_th_px", 1.0)),
                 seed=int(rec.get("seed", 0)),
                 max_keypoints=int(rec.get("max_keypoints", -1)),
+                inliers_path=inliers_path(results_dir, str(rec["run_id"])),
             )
         )
     return out
@@ -170,8 +174,9 @@ def classify_matches(
     return labels.astype(np.int8), f"epi<{epi_th:g}"
 
 
-def read_run_matches(run: RunRef, pair_idx: int) -> Matches:
-    """The cached matches of one pair of a run; InputError when the cache or the pair is missing."""
+def read_run_matches(run: RunRef, pair_idx: int) -> tuple[Matches, str]:
+    """(the cached matches of one pair of a run, the matches cache's config hash); InputError when
+    the cache or the pair is missing."""
     if not run.cache_path.is_file():
         raise InputError(f"matches cache of run {run.run_id[:12]} ({run.baseline}) not found", run.cache_path)
     with read_cache(run.cache_path) as store:
@@ -180,7 +185,33 @@ def read_run_matches(run: RunRef, pair_idx: int) -> Matches:
             raise InputError(
                 f"pair {pair_idx} is not in the cache", run.cache_path, key=f"matches/{pair_idx}"
             )
-        return read_matches(item)
+        return read_matches(item), str(store.h5.attrs.get("config_hash", ""))
+
+
+def run_inliers(run: RunRef, pair_idx: int, m: Matches, matches_config_hash: str, pair, sizes) -> np.ndarray:
+    """Pair ``pair_idx``'s inlier mask as stage 2 stored it; re-estimated with the run's seeded
+    estimator on its cached matches ``m`` (logged) when the run has no stored masks or they are not
+    its own. pair: the pair set's Pair (K0, K1); sizes: the images' (w, h)."""
+    if run.inliers_path is not None:
+        config = inliers_config(run.run_id, matches_config_hash)
+        try:
+            return read_inlier_mask(run.inliers_path, config, pair_idx, len(m.kpts0))
+        except FileNotFoundError:
+            log.info("run %s: no stored inlier masks (evaluated before they were stored)", run.run_id)
+        except SchemaError as exc:
+            log.warning("%s; the inliers are re-estimated", exc)
+    est = estimate_relative_pose(
+        m.kpts0,
+        m.kpts1,
+        pair.K0,
+        pair.K1,
+        method=run.estimator,
+        th_px=run.ransac_th_px,
+        seed=run.seed,
+        image_size0_wh=sizes[0],
+        image_size1_wh=sizes[1],
+    )
+    return est.inliers
 
 
 def pair_drawing(
@@ -197,7 +228,7 @@ def pair_drawing(
     per_pair_row: the run's per_pair.parquet row of the pair (pose error, inlier count).
     """
     pair = ps[int(pair_idx)]
-    m = read_run_matches(run, pair_idx)
+    m, matches_hash = read_run_matches(run, pair_idx)
     size_wh = np.asarray(ps.size_wh)
     size0, size1 = (tuple(int(x) for x in size_wh[i]) for i in (pair.idx0, pair.idx1))
     labels, how = classify_matches(
@@ -211,24 +242,14 @@ def pair_drawing(
         reproj_th_px=reproj_th_px,
         epi_th=epi_th,
     )
-    est = estimate_relative_pose(
-        m.kpts0,
-        m.kpts1,
-        pair.K0,
-        pair.K1,
-        method=run.estimator,
-        th_px=run.ransac_th_px,
-        seed=run.seed,
-        image_size0_wh=size0,
-        image_size1_wh=size1,
-    )
+    inliers = run_inliers(run, int(pair_idx), m, matches_hash, pair, (size0, size1))
     stored = per_pair_row.get("n_inliers")
-    if stored is not None and int(stored) != est.n_inliers:
+    if stored is not None and int(stored) != int(inliers.sum()):
         log.warning(
             "run %s pair %d: %d inliers drawn, %d stored (another estimator build?)",
             run.run_id[:12],
             pair_idx,
-            est.n_inliers,
+            int(inliers.sum()),
             int(stored),
         )
     err = per_pair_row.get("pose_err_deg")
@@ -244,7 +265,7 @@ def pair_drawing(
         kpts0=m.kpts0,
         kpts1=m.kpts1,
         labels=labels,
-        inliers=est.inliers,
+        inliers=inliers,
         pose_err_deg=float("nan") if err is None else float(err),
         labelled_by=how,
     )

@@ -4,10 +4,11 @@
 pose error then match precision); ``SITE_DIR/pairs/compare-<pair set>.html`` puts the pair set's
 best run (highest pose_auc@10deg) beside each other run on the COMPARE_PAIRS pairs where their pose
 errors differ most. Each drawing is one run on one pair, ``pairs/img/<run>-p<pair>-v<version>.png``,
-WIDTH_PX wide: the run id names the run's config, weights and pairs, so a rebuild with unchanged
-runs reuses every drawing, and DRAW_VERSION changes when the drawing does. Drawings and pages of
-runs no longer in the results are removed. The pages use the index's CSP (no network resources)
-and escape every name.
+WIDTH_PX wide, drawn with OpenCV (``draw.render_pairs``) with the inlier masks stage 2 stored: the
+run id names the run's config, weights and pairs, so a rebuild with unchanged runs reuses every
+drawing, and DRAW_VERSION changes when the drawing does. Drawings and pages of runs no longer in
+the results are removed. The pages use the index's CSP (no network resources) and escape every
+name.
 """
 
 from __future__ import annotations
@@ -26,14 +27,14 @@ from forestbench.leaderboard.palette import method_colour
 from forestbench.loaders.pairset import PairSet
 from forestbench.run.results import read_table
 
-from .draw import draw_pairs, save_figure
+from .draw import render_pairs, save_png
 from .matches import RunRef, format_pose_err, pair_drawing, run_refs
 from .select import gallery_pairs, most_different
 
 log = logging.getLogger(__name__)
 
-#: Bump when a drawing changes, so a rebuild draws every pair again.
-DRAW_VERSION = 2
+#: Bump when a drawing changes, so a rebuild draws every pair again (3: drawn with OpenCV).
+DRAW_VERSION = 3
 #: Pairs per kind (worst, median, best) of a gallery.
 GALLERY_PAIRS = 2
 #: Pairs per run pair of a comparison page.
@@ -257,6 +258,6 @@ def _draw(todo: list[tuple[SiteRun, int]], img_dir: Path, progress: bool) -> Non
             with PairSet.open(ps_path) as ps:
                 for run, p in items:
                     row = run.per_pair[run.per_pair["pair_idx"] == p].iloc[0].to_dict()
-                    fig = draw_pairs([pair_drawing(ps, run.ref, p, row)], width_px=WIDTH_PX)
-                    save_figure(fig, img_dir / image_name(run.ref.run_id, p))
+                    rgb = render_pairs([pair_drawing(ps, run.ref, p, row)], width_px=WIDTH_PX)
+                    save_png(rgb, img_dir / image_name(run.ref.run_id, p))
                     bar.update()
