@@ -15,8 +15,9 @@ DRAWING_WIDTH = IntRange(64, 16384)
 
 DESCRIPTION = """\
 Draw one or more runs' matches on pairs of a pair set, read from the runs' caches in RESULTS_DIR
-(nothing is recomputed but the RANSAC inlier mask, from the cached matches with the run's
-estimator, threshold and seed). Each run is one panel, runs side by side, one row per pair:
+(nothing is recomputed; the RANSAC inlier masks are those stage 2 stored, re-estimated with the
+run's estimator, threshold and seed for a run evaluated before they were stored). Each run is one
+panel, runs side by side, one row per pair:
 both images side by side (stacked when wide), matches as lines coloured
 
   green   correct: the GT reprojection of keypoint 0 (with the pair set's depth) lies within
