@@ -149,14 +149,14 @@ def test_per_pair_table_equals_plain_recomputation(synth_pairset, tmp_path, monk
         got.drop(columns="estimate_ms"), ref.drop(columns="estimate_ms"), check_exact=True
     )
     # The inlier masks stage 2 stores for the drawings are the estimator's, match for match.
-    from forestbench.run.inliers import inliers_config, inliers_path, read_inliers
+    from forestbench.run.inliers import inliers_config, inliers_path, read_inlier_mask
 
     with h5py.File(res.plan.cache_path, "r") as h5:
-        matches_hash = h5.attrs["config_hash"]
-    stored = read_inliers(inliers_path(tmp_path, res.run_id), inliers_config(res.run_id, matches_hash))
+        config = inliers_config(res.run_id, h5.attrs["config_hash"])
+    path = inliers_path(tmp_path, res.run_id)
     assert any(m.any() and not m.all() for m in ref_masks.values())  # inliers and outliers both
     for p, mask in ref_masks.items():
-        assert np.array_equal(stored.mask(p, len(mask)), mask), p
+        assert np.array_equal(read_inlier_mask(path, config, p, len(mask)), mask), p
 
     # The summary from the stored table equals the definitions computed directly with pandas.
     s = res.summary

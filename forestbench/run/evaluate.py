@@ -2,7 +2,7 @@
 
 Pass 1 estimates every pair's relative pose (``run.pairs.pose_metrics``, timed as
 ``estimate_ms``) with nothing else running in the process; its RANSAC inlier masks are stored
-for the drawings (``run.inliers``, ``cache/inliers/<run_id>.h5``), never read by a metric.
+for the drawings (``run.inliers``, ``inliers/<run_id>.h5``), never read by a metric.
 Pass 2 computes the untimed columns: depth labels, match precisions, keypoint counts and the
 cached model times, preparing each frame once for all its pairs (depth map, cleaned depth,
 image, keypoints and their unprojection with its KD-tree). Pass 2 runs here or, with

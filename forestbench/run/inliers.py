@@ -5,7 +5,7 @@ per_pair.parquet; the drawings (``forestbench show``, the site's pair pages) mar
 the masks are stored too, one file per run (the matches cache is shared by runs that differ only
 in the estimator, its threshold or seed, so it cannot hold them)::
 
-    RESULTS_DIR/cache/inliers/<run_id>.h5
+    RESULTS_DIR/inliers/<run_id>.h5
     / attrs: kind="inliers", schema_version=1, config (JSON: run_id, matches cache config_hash),
              config_hash, forestbench_version
     /pair_idx   (P,) i8   the run's pairs, in its order
@@ -30,7 +30,7 @@ from forestbench.core.errors import SchemaError
 
 INLIERS_KIND = "inliers"
 INLIERS_SCHEMA_VERSION = 1
-INLIERS_DIR = Path("cache") / "inliers"
+INLIERS_DIR = Path("inliers")
 
 
 def inliers_path(results_dir: str | Path, run_id: str) -> Path:

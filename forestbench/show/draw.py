@@ -196,9 +196,9 @@ def render_pairs(
             img, offset = canvases[r][c]
             if scale != 1.0:
                 size = (max(1, round(img.shape[1] * scale)), max(1, round(img.shape[0] * scale)))
-                img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-            else:
-                img = img.copy()
+                # area averaging to shrink; it repeats pixels when enlarging, where bilinear does not
+                interp = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
+                img = cv2.resize(img, size, interpolation=interp)
             _draw_matches(img, d, offset, scale, linewidth, line_type)
             x0, y0 = c * cell_w, r * cell_h
             h, w = img.shape[:2]
@@ -213,34 +213,38 @@ def render_pairs(
     return out
 
 
+#: OpenCV's fixed-point bits for render_pairs' lines and dots: they end at 1/16 px, not whole pixels.
+SHIFT = 4
+
+
+def _fixed_point(kpts, scale: float) -> np.ndarray:
+    """(M, 2) int32 of image pixel centres in the canvas scaled by ``scale``, in SHIFT-bit fixed point."""
+    k = (np.asarray(kpts, np.float64).reshape(-1, 2) + 0.5) * scale - 0.5
+    return np.round(k * (1 << SHIFT)).astype(np.int32)
+
+
 def _draw_matches(img: np.ndarray, d: PairDrawing, offset, scale: float, linewidth: float, line_type) -> None:
     """Draw d's matches into the canvas ``img`` (scaled by ``scale`` from image pixels), in place."""
     import cv2
 
-    shift = 4  # OpenCV's fixed-point bits: lines end at 1/16 px, not at whole pixels
-
-    def to_px(k):  # image pixel centres -> the scaled canvas's, in fixed point
-        return np.round(((np.asarray(k, np.float64).reshape(-1, 2) + 0.5) * scale - 0.5) * 16).astype(
-            np.int64
-        )
-
-    p0, p1 = to_px(d.kpts0), to_px(np.asarray(d.kpts1, np.float64).reshape(-1, 2) + offset)
-    width = max(1, round(linewidth))
+    p0 = _fixed_point(d.kpts0, scale)
+    p1 = _fixed_point(np.asarray(d.kpts1, np.float64).reshape(-1, 2) + offset, scale)
+    segments = np.stack([p0, p1], axis=1)  # (M, 2, 2): one two-point polyline per match
+    thin, width = max(1, round(OUTLIER_WIDTH * linewidth)), max(1, round(linewidth))
     dots = []
     for label, outliers, inliers in line_groups(d):
         colour = _rgb(LABEL_COLOURS[label])
         if outliers.any():
             faded = img.copy()
-            for a, b in zip(p0[outliers].tolist(), p1[outliers].tolist()):
-                cv2.line(faded, a, b, colour, max(1, round(OUTLIER_WIDTH * linewidth)), line_type, shift)
+            cv2.polylines(faded, list(segments[outliers]), False, colour, thin, line_type, SHIFT)
             cv2.addWeighted(faded, OUTLIER_ALPHA, img, 1.0 - OUTLIER_ALPHA, 0.0, dst=img)
-        for a, b in zip(p0[inliers].tolist(), p1[inliers].tolist()):
-            cv2.line(img, a, b, colour, width, line_type, shift)
-        dots.append((colour, np.concatenate([p0[inliers], p1[inliers]])))
-    radius = max(1, round(1.25 * linewidth)) * 16
+        if inliers.any():
+            cv2.polylines(img, list(segments[inliers]), False, colour, width, line_type, SHIFT)
+            dots.append((colour, segments[inliers].reshape(-1, 2)))
+    radius = max(1, round(1.25 * linewidth)) << SHIFT
     for colour, pts in dots:  # above every line, as draw_pairs puts them
         for pt in pts.tolist():
-            cv2.circle(img, pt, radius, colour, -1, line_type, shift)
+            cv2.circle(img, pt, radius, colour, -1, line_type, SHIFT)
 
 
 def _title_band(text: str, width: int, colour, line_type) -> np.ndarray:
@@ -291,12 +295,25 @@ def render_rgb(fig) -> np.ndarray:
     return np.asarray(canvas_.buffer_rgba())[..., :3].copy()
 
 
+def png_params() -> list[int]:
+    """OpenCV's PNG settings for the drawings: zlib level 1 with run-length matching and the Paeth
+    filter on every row (where this OpenCV can choose the filter), measured against level 3 with
+    adaptive filters on the demo's drawings: about half the encoding time at the same file size
+    (large flat areas, few colours)."""
+    import cv2
+
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV 4.10 and later
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_PAETH]
+    return params
+
+
 def write_png(rgb: np.ndarray, path) -> None:
     """Write an RGB image as PNG with fast compression (matplotlib's own PNG writer is several times
     slower, and the site writes dozens of drawings)."""
     import cv2
 
-    ok, data = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), png_params())
     if not ok:
         raise OSError(f"could not encode the drawing for {path}")
     Path(path).write_bytes(data.tobytes())

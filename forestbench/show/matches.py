@@ -5,7 +5,7 @@ inlier count from per_pair.parquet. Each match is classified against the pair se
 by the reprojection of its image-0 keypoint with depth (where the pair set has depth and the
 keypoint's depth is valid), else by its symmetric epipolar error; a match whose reprojection is
 undefined on a pair set with depth is unlabelled. The RANSAC inlier mask is the one stage 2 stored
-(``run.inliers``, ``cache/inliers/<run_id>.h5``); for a run evaluated before the masks were
+(``run.inliers``, ``inliers/<run_id>.h5``); for a run evaluated before the masks were
 stored (or a file that is not the run's) it is the seeded estimator's on the cached matches, with
 the run's estimator, threshold and seed, and is checked against the stored inlier count.
 """
