@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from forestbench.core.cache import atomic_path, canonical_json, check_header, write_header
+from forestbench.core.cache import atomic_path, canonical_json, check_header, storage_error, write_header
 from forestbench.core.errors import SchemaError
 
 INLIERS_KIND = "inliers"
@@ -52,11 +52,16 @@ def write_inliers(path: str | Path, config: dict, pair_indices, masks: list[np.n
     lengths = np.array([len(m) for m in masks], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     flat = np.concatenate([np.asarray(m, bool).reshape(-1) for m in masks]) if masks else np.zeros(0, bool)
-    with atomic_path(path, overwrite=True) as tmp, h5py.File(tmp, "w") as h5:
-        write_header(h5, INLIERS_KIND, INLIERS_SCHEMA_VERSION, config)
-        h5.create_dataset("pair_idx", data=np.asarray(pair_indices, np.int64))
-        h5.create_dataset("offsets", data=offsets)
-        h5.create_dataset("inliers", data=flat)
+    try:
+        with atomic_path(path, overwrite=True) as tmp, h5py.File(tmp, "w") as h5:
+            write_header(h5, INLIERS_KIND, INLIERS_SCHEMA_VERSION, config)
+            h5.create_dataset("pair_idx", data=np.asarray(pair_indices, np.int64))
+            h5.create_dataset("offsets", data=offsets)
+            h5.create_dataset("inliers", data=flat)
+    except OSError as exc:
+        if exc.errno:  # permissions, a full disk: one line naming the file
+            raise storage_error(path, exc) from exc
+        raise
 
 
 def read_inlier_mask(path: str | Path, config: dict, pair_idx: int, n_matches: int) -> np.ndarray:
