@@ -62,16 +62,131 @@ def aliked_conf(model_name: str, conf: dict) -> dict:
     )
 
 
+def _dense_maps(model, image):
+    """kornia ALIKED's backbone and score head on ``image`` (1, 3, H, W), as ``extract_dense_map`` runs
+    them, but with the (1, C, H, W) feature map returned *before* its per-pixel L2 normalisation (a
+    view cropped out of the padding) and the score map (1, 1, H, W).
+
+    The four branches are made channels_last before they are upsampled and concatenated, so the map
+    comes out with each pixel's C channels side by side: the descriptor head then reads whole
+    pixels (from the default layout, one pixel's reads touch C planes, and they cost more than the
+    normalisation saved), and kornia itself transposes the whole map to that layout to normalise it."""
+    import torch
+    from kornia.feature.aliked.aliked import InputPadder
+
+    padder = InputPadder(image.shape[-2], image.shape[-1], 32)
+    image = padder.pad(image)
+    x1 = model.block1(image)
+    x2 = model.block2(model.pool2(x1))
+    x3 = model.block3(model.pool4(x2))
+    x4 = model.block4(model.pool4(x3))
+    cl = torch.channels_last  # see the docstring
+    x1 = model.gate(model.conv1(x1)).contiguous(memory_format=cl)
+    x2 = model.gate(model.conv2(x2)).contiguous(memory_format=cl)
+    x3 = model.gate(model.conv3(x3)).contiguous(memory_format=cl)
+    x4 = model.gate(model.conv4(x4)).contiguous(memory_format=cl)
+    x1234 = torch.cat([x1, model.upsample2(x2), model.upsample8(x3), model.upsample32(x4)], dim=1)
+    score_map = torch.sigmoid(model.score_head(x1234))
+    return padder.unpad(x1234), padder.unpad(score_map)
+
+
+def _normalized_at(fmap, ys, xs):
+    """The L2-normalised feature vectors of the (C, H, W) map ``fmap`` at integer pixels: (..., C)."""
+    import torch.nn.functional as F
+
+    return F.normalize(fmap.permute(1, 2, 0)[ys, xs], p=2.0, dim=-1)
+
+
+def _sample_normalized(fmap, ix, iy):
+    """Bilinear samples (M, C) of the L2-normalised ``fmap`` (C, H, W) at pixel positions ``ix``, ``iy``
+    (M,), zero outside the map: ``grid_sample(normalize(fmap), align_corners=True)`` with the four
+    corner vectors normalised as they are read, so the full map is never normalised."""
+    import torch
+
+    _c, h, w = fmap.shape
+    x0, y0 = ix.floor(), iy.floor()
+    x1, y1 = x0 + 1, y0 + 1
+    out = 0
+    for cx, cy, weight in (
+        (x0, y0, (x1 - ix) * (y1 - iy)),
+        (x1, y0, (ix - x0) * (y1 - iy)),
+        (x0, y1, (x1 - ix) * (iy - y0)),
+        (x1, y1, (ix - x0) * (iy - y0)),
+    ):
+        inside = (cx >= 0) & (cx <= w - 1) & (cy >= 0) & (cy <= h - 1)
+        xs = cx.clamp(0, w - 1).long()
+        ys = cy.clamp(0, h - 1).long()
+        out = out + _normalized_at(fmap, ys, xs) * torch.where(inside, weight, 0)[:, None]
+    return out
+
+
+def _sparse_descriptors(head, fmap, kpts_norm):
+    """kornia's SDDH descriptor head (no mask, aggregation weights) for one image's keypoints
+    ``kpts_norm`` (N, 2) in [-1, 1] on the unnormalised map ``fmap`` (C, H, W): (N, C)."""
+    import torch
+    import torch.nn.functional as F
+    from kornia.feature.aliked.aliked import get_patches
+
+    c, h, w = fmap.shape
+    wh = torch.tensor(
+        [[w - 1, h - 1]], device=fmap.device, dtype=torch.promote_types(fmap.dtype, torch.float32)
+    )
+    max_offset = max(h, w) / 4.0
+    conv_offset, gate, conv_offset_1x1 = head.offset_conv
+    kpts_wh = (kpts_norm / 2 + 0.5) * wh
+    n = len(kpts_wh)
+    patch = F.normalize(get_patches(fmap, kpts_wh.long(), head.kernel_size), p=2.0, dim=1)
+    offset = gate(
+        F.linear(patch.flatten(1), conv_offset.weight.flatten(1), conv_offset.bias)[:, :, None, None]
+    )
+    offset = F.linear(offset.flatten(1), conv_offset_1x1.weight.flatten(1), conv_offset_1x1.bias)
+    offset = offset.clamp(-max_offset, max_offset).view(n, 2, head.n_pos).permute(0, 2, 1)
+    pos = 2.0 * (kpts_wh.unsqueeze(1) + offset) / wh[None] - 1  # (N, n_pos, 2) in [-1, 1]
+    pos = pos.reshape(-1, 2).to(fmap.dtype)
+    # grid_sample's own mapping of a normalised coordinate to pixels (align_corners=True)
+    ix, iy = (pos[:, 0] + 1) / 2 * (w - 1), (pos[:, 1] + 1) / 2 * (h - 1)
+    features = _sample_normalized(fmap, ix, iy).reshape(n, head.n_pos, c)
+    features = torch.selu_(F.linear(features, head.sf_conv.weight.flatten(1), head.sf_conv.bias))
+    descs = features.flatten(1) @ head.agg_weights.flatten(0, 1)
+    return F.normalize(descs, p=2.0, dim=1)
+
+
+def aliked_maps(model, image):
+    """kornia ALIKED on ``image`` (1, 3, H, W): (keypoints (N, 2) px, scores (N,), descriptors (N, D)),
+    as ``model(image)[0]`` gives them.
+
+    kornia normalises the whole (C, H, W) feature map (C = 128 at full resolution) before its
+    descriptor head reads it at 9 + 16 pixels around each keypoint; here only the pixels the head
+    reads are normalised, as it reads them. Values differ from kornia's by float rounding only
+    (tests/test_baselines_speed.py). A head other than the official variants' (mask or 1x1
+    aggregation) runs through kornia's forward.
+    """
+    import torch
+
+    head = model.desc_head
+    if head.mask or head.conv2d or image.shape[1] != 3:
+        f = model(image)[0]
+        return f.keypoints, f.keypoint_scores, f.descriptors
+    fmap, score_map = _dense_maps(model, image)
+    keypoints, scores, _ = model.dkd(score_map)
+    desc = _sparse_descriptors(head, fmap[0], keypoints[0])
+    h, w = image.shape[2:]
+    wh = torch.tensor(
+        [w - 1, h - 1], device=image.device, dtype=torch.promote_types(image.dtype, torch.float32)
+    )
+    return wh * (keypoints[0] + 1) / 2.0, scores[0], desc
+
+
 def aliked_features(model, view: View, device: str = "cpu") -> Features:
     """Run ALIKED on one RGB view: keypoints (N, 2) px sorted by score, descriptors (N, D) L2-normalised."""
     import torch
 
     x = image_to_tensor(view.image, device)
     with torch.inference_mode():
-        f = model(x)[0]
-    kpts = f.keypoints.float().cpu().numpy()
-    scores = f.keypoint_scores.float().cpu().numpy()
-    desc = f.descriptors.float().cpu().numpy()
+        kpts, scores, desc = aliked_maps(model, x)
+    kpts = kpts.float().cpu().numpy()
+    scores = scores.float().cpu().numpy()
+    desc = desc.float().cpu().numpy()
     order = np.argsort(-scores, kind="stable")
     return Features(kpts[order], scores[order], desc[order], image_size_wh(view.image))
 
