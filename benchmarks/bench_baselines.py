@@ -5,6 +5,8 @@ with glibc's allocator as it comes and as forestbench sets it, against the bare 
     python benchmarks/bench_baselines.py --quick           # aliked-nn and sift-nn, 3 frames: a quick check
     python benchmarks/bench_baselines.py --harness         # also the runner's harness overhead per pair
     python benchmarks/bench_baselines.py --memory-table    # peak RSS at 640x480 and 2016x1200, 512/1024/2048
+    python benchmarks/bench_baselines.py --names aliked-nn disk-nn aliked-lightglue disk-lightglue \
+        --no-calls --against --check                       # frames per second against main before #31
 
 Every measurement runs in a fresh process (this script with ``--child``), started with
 ``FORESTBENCH_ALLOCATOR=default`` (glibc's behaviour, as on main before the allocator setting) or
@@ -15,25 +17,38 @@ faults), so a loop's numbers are per frame or per pair. ``forestbench`` mode tim
 ``extract(View)`` / ``match(Features, Features)``; ``bare`` mode times the library call inside it on
 inputs prepared before the clock starts (the torch module on an image tensor, OpenCV's
 ``detectAndCompute`` on a grey image, LightGlue on keypoint tensors): the ratio forestbench / bare is
-what forestbench's conversions cost. Peak RSS is the process's ``VmHWM`` at the end (interpreter,
-libraries, model and calls).
+what forestbench's conversions cost, less what its own ALIKED and DISK heads save (below 1 for those:
+baselines/aliked.py and disk.py compute the descriptors at the keypoints only). Peak RSS is the
+process's ``VmHWM`` at the end (interpreter, libraries, model and calls).
 
 Images: frames 0.. of ../shared's TartanAir sample (640x480, resized to --size), else a synthetic
 texture. Judge the allocator by system time and faults (load on the machine inflates wall time but
-hardly those); the wall-clock ratios need an idle machine. Exits 1 with --check when a target
-(system time < 5 % of wall, or of user + system time where that is smaller, as on a loaded
-machine, for learned baselines, >= 1.7x frames per second tuned vs default for the
-learned ones, harness overhead <= 15 % sift-nn / <= 3 % learned) is missed.
+hardly those); the wall-clock ratios need an idle machine.
+
+``--against REF`` runs the same frames with commit REF's code: a detached ``git worktree`` of REF
+(removed afterwards) on the child's PYTHONPATH, so the child imports that commit's forestbench and
+its glibc defaults (a commit from before forestbench/core/memory.py has no allocator setting). Both
+sides run in fresh processes, ``--rounds`` times, alternating which side goes first, so load on the
+machine falls on both; the ratio of the median per-frame times (one extract + one match) is printed
+for wall and for user + system time. Without REF it is ISSUE_BASELINE, main before the allocator
+and model-speed work, against which the learned baselines' target is 1.7x.
+
+Exits 1 with --check when a target (system time < 5 % of wall, or of user + system time where that
+is smaller, as on a loaded machine, for learned baselines; >= 1.7x frames per second against
+--against's commit for the learned ones, on --clock; harness overhead <= 15 % sift-nn / <= 3 %
+learned) is missed.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -48,7 +63,9 @@ DEFAULT_NAMES = ("sift-nn", "orb-nn", "disk-nn", "aliked-nn", "disk-lightglue", 
 QUICK_NAMES = ("sift-nn", "aliked-nn")
 ALLOCATORS = ("default", "tuned")
 SYS_TARGET_PCT = 5.0
-SPEEDUP_TARGET = 1.7
+SPEEDUP_TARGET = 1.7  # frames per second of a learned baseline against ISSUE_BASELINE's code
+#: main when the 1.7x target was set: the commit before the allocator setting and the model-speed work
+ISSUE_BASELINE = "301d2e4"
 HARNESS_TARGET_PCT = {"sift-nn": 15.0}  # every learned baseline: 3 %
 HARNESS_LEARNED_PCT = 3.0
 MEMORY_SIZES = ("640x480", "2016x1200")
@@ -148,14 +165,31 @@ def measure(calls) -> dict:
     }
 
 
+def vmhwm_mb() -> float:
+    """The process's peak RSS (``VmHWM``) in MiB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def child(job: dict) -> dict:
     """What one fresh process measures (module docstring)."""
     import cv2
     import torch
 
+    import forestbench
     from forestbench.baselines import get_baseline
-    from forestbench.core.memory import peak_rss_mb, tune_allocator
     from forestbench.core.types import View
+
+    try:
+        from forestbench.core.memory import peak_rss_mb, tune_allocator
+    except ImportError:  # a --against commit from before the allocator setting: glibc's defaults
+
+        def tune_allocator() -> str:
+            return "glibc:default (the commit has no allocator setting)"
+
+        peak_rss_mb = vmhwm_mb
 
     torch.set_num_threads(job["threads"])
     cv2.setNumThreads(job["threads"])
@@ -180,13 +214,17 @@ def child(job: dict) -> dict:
         "n_kpts": float(np.mean([len(f) for f in feats])),
         "allocator_setting": tune_allocator(),
         "torch_threads": torch.get_num_threads(),
+        "code": str(Path(forestbench.__file__).resolve().parents[1]),
     }
     out["peak_rss_mb"] = peak_rss_mb()
     return out
 
 
-def run_child(job: dict, allocator: str) -> dict:
+def run_child(job: dict, allocator: str, code: Path | None = None) -> dict:
+    """``job`` in a fresh process; ``code``: a checkout whose forestbench that process imports."""
     env = {**os.environ, "FORESTBENCH_ALLOCATOR": allocator}
+    if code is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(code), *filter(None, [os.environ.get("PYTHONPATH")])])
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(job)]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -277,23 +315,108 @@ def verdicts(rows: list[dict]) -> list[str]:
         )
         parts.append(f"system time {sys_pct:.1f} % of wall or CPU time (tuned)")
         if name in LEARNED:
-            ok_sys, ok_speed = sys_pct < SYS_TARGET_PCT, speedup >= SPEEDUP_TARGET
-            parts.append(
-                f"targets: sys < {SYS_TARGET_PCT:g} % {'met' if ok_sys else 'NOT MET'}, "
-                f">= {SPEEDUP_TARGET}x {'met' if ok_speed else 'NOT MET'}"
-            )
-            missed += [f"{name} K={k} system time"] * (not ok_sys) + [f"{name} K={k} speed-up"] * (
-                not ok_speed
-            )
+            ok_sys = sys_pct < SYS_TARGET_PCT
+            parts.append(f"target: sys < {SYS_TARGET_PCT:g} % {'met' if ok_sys else 'NOT MET'}")
+            missed += [f"{name} K={k} system time"] * (not ok_sys)
         print(f"{name:18s} K={k:<5d} " + "; ".join(parts))
+    return missed
+
+
+@contextlib.contextmanager
+def checkout(ref: str):
+    """A detached worktree of commit ``ref`` of this repository, importable as forestbench (its
+    loaders/, baselines/ and leaderboard/ linked under forestbench/ as the installed package maps
+    them), removed afterwards. Yields (path, full sha)."""
+
+    def git(*a):
+        return subprocess.run(["git", "-C", str(REPO), *a], capture_output=True, text=True, check=True)
+
+    try:
+        sha = git("rev-parse", "--verify", f"{ref}^{{commit}}").stdout.strip()
+    except subprocess.CalledProcessError as exc:
+        raise SystemExit(f"--against {ref}: not a commit of {REPO}: {exc.stderr.strip()}") from None
+    with tempfile.TemporaryDirectory(prefix=f"fb-bench-{sha[:12]}-") as tmp:
+        path = Path(tmp) / "tree"
+        git("worktree", "add", "--detach", str(path), sha)
+        try:
+            for sub in ("loaders", "baselines", "leaderboard"):
+                link = path / "forestbench" / sub
+                if (path / sub).is_dir() and not link.exists():
+                    link.symlink_to(path / sub, target_is_directory=True)
+            yield path, sha
+        finally:
+            git("worktree", "remove", "--force", str(path))
+
+
+def per_frame(r: dict) -> tuple[float, float]:
+    """(wall, user + system) ms per frame: one extract plus one match."""
+    return per_frame_ms(r), cpu_ms(r)
+
+
+def against(args, names) -> list[str]:
+    """Frames per second of this tree's baselines against commit ``args.against``, interleaved."""
+    missed = []
+    with checkout(args.against) as (ref_path, sha):
+        head = subprocess.run(
+            ["git", "-C", str(REPO), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
+        sides = {"this tree": None, sha[:12]: ref_path}
+        print(
+            f"\nagainst {args.against} ({sha[:12]}): this tree ({head}, allocator as it sets it) and that "
+            f"commit's code, each in a fresh process per baseline and round, {args.rounds} rounds, the two "
+            f"sides alternating which goes first; per frame = one extract + one match, median over rounds"
+        )
+        print(f"{'baseline':18s} {'K':>5s} {'round':>5s} {'side':14s} | wall ms  CPU ms | kpts | code")
+        times: dict[tuple, dict[str, list]] = {}
+        for rnd in range(args.rounds):
+            for name in names:
+                for k in args.keypoints:
+                    order = list(sides) if (rnd + names.index(name)) % 2 == 0 else list(sides)[::-1]
+                    for side in order:
+                        job = {
+                            "name": name,
+                            "k": k,
+                            "mode": "forestbench",
+                            "frames": args.frames,
+                            "size": args.size,
+                            "threads": args.threads,
+                            "weights_dir": args.weights_dir,
+                        }
+                        r = run_child(job, "tuned", sides[side])
+                        if "error" in r:
+                            print(
+                                f"{name:18s} {k:5d} {rnd:5d} {side:14s} | skipped: {r['error']}", flush=True
+                            )
+                            continue
+                        wall, cpu = per_frame(r)
+                        times.setdefault((name, k), {}).setdefault(side, []).append((wall, cpu))
+                        print(
+                            f"{name:18s} {k:5d} {rnd:5d} {side:14s} | {wall:7.0f} {cpu:7.0f} | "
+                            f"{r['n_kpts']:4.0f} | {r['code']} ({r['allocator_setting']})",
+                            flush=True,
+                        )
+        print(f"\nframes per second, this tree / {sha[:12]} (median per-frame time over rounds)")
+        for (name, k), by_side in times.items():
+            if len(by_side) != 2:
+                continue
+            med = {side: np.median(np.array(v), axis=0) for side, v in by_side.items()}
+            wall_x, cpu_x = (med[sha[:12]][i] / med["this tree"][i] for i in (0, 1))
+            judged = cpu_x if args.clock == "cpu" else wall_x
+            ok = judged >= SPEEDUP_TARGET
+            if name in LEARNED:
+                missed += [f"{name} K={k} speed-up against {sha[:12]}"] * (not ok)
+            verdict = f"{'met' if ok else 'NOT MET'} ({args.clock})" if name in LEARNED else "no target"
+            print(
+                f"{name:18s} K={k:<5d} wall {wall_x:5.2f}x  CPU time {cpu_x:5.2f}x  "
+                f"target >= {SPEEDUP_TARGET}x: {verdict}",
+                flush=True,
+            )
     return missed
 
 
 def harness(args, names) -> list[str]:
     """The runner's harness overhead per pair (benchmarks/bench_runner.py's measure), side by side."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import tempfile
-
     import bench_runner
 
     from forestbench.core.memory import tune_allocator
@@ -383,6 +506,22 @@ def main(argv=None) -> int:
         "--memory-table", action="store_true", help="also peak RSS at 640x480 / 2016x1200 x 512-2048"
     )
     p.add_argument("--no-calls", action="store_true", help="skip the per-call measurements")
+    p.add_argument(
+        "--against",
+        nargs="?",
+        const=ISSUE_BASELINE,
+        default=None,
+        metavar="REF",
+        help=f"also frames per second against commit REF's code on the same frames, interleaved "
+        f"(without REF: {ISSUE_BASELINE}, main before the allocator and model-speed work)",
+    )
+    p.add_argument("--rounds", type=int, default=3, help="--against: rounds of both sides (default 3)")
+    p.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="--against --check judges wall time (an idle machine) or user + system time (a loaded one)",
+    )
     p.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
     p.add_argument("--json", default=None, help="also write every row to this JSON file")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -407,6 +546,8 @@ def main(argv=None) -> int:
     if not args.no_calls:
         rows, failed = bench_calls(args, names, args.keypoints, args.size)
         missed += verdicts(rows)
+    if args.against:
+        missed += against(args, [n for n in names if n not in failed])
     if args.harness:
         missed += harness(args, [n for n in names if n not in failed])
     memory = memory_table(args, [n for n in names if n not in failed]) if args.memory_table else []
