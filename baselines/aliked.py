@@ -81,7 +81,7 @@ def _dense_maps(model, image):
     x3 = model.block3(model.pool4(x2))
     x4 = model.block4(model.pool4(x3))
     cl = torch.channels_last  # see the docstring
-    x1 = model.gate(model.conv1(x1)).contiguous(memory_format=cl)
+    x1 = model.gate(model.conv1(x1.contiguous(memory_format=cl)))
     x2 = model.gate(model.conv2(x2)).contiguous(memory_format=cl)
     x3 = model.gate(model.conv3(x3)).contiguous(memory_format=cl)
     x4 = model.gate(model.conv4(x4)).contiguous(memory_format=cl)
