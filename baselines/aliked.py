@@ -151,6 +151,25 @@ def _sparse_descriptors(head, fmap, kpts_norm):
     return F.normalize(descs, p=2.0, dim=1)
 
 
+def _reads_like_kornia_0_9(model) -> bool:
+    """Whether ``model`` has the modules :func:`aliked_maps` reads (kornia 0.9's ALIKED) and an SDDH
+    head without mask or 1x1 aggregation (the official variants')."""
+    try:
+        from kornia.feature.aliked.aliked import InputPadder, get_patches  # noqa: F401
+    except ImportError:
+        return False
+    head = getattr(model, "desc_head", None)
+    parts = ("block1", "block4", "conv4", "upsample32", "score_head", "dkd", "gate", "pool4")
+    return (
+        all(hasattr(model, a) for a in parts)
+        and head is not None
+        and not getattr(head, "mask", True)
+        and not getattr(head, "conv2d", True)
+        and hasattr(head, "agg_weights")
+        and len(getattr(head, "offset_conv", ())) == 3
+    )
+
+
 def aliked_maps(model, image):
     """kornia ALIKED on ``image`` (1, 3, H, W): (keypoints (N, 2) px, scores (N,), descriptors (N, D)),
     as ``model(image)[0]`` gives them.
@@ -159,12 +178,12 @@ def aliked_maps(model, image):
     descriptor head reads it at 9 + 16 pixels around each keypoint; here only the pixels the head
     reads are normalised, as it reads them. Values differ from kornia's by float rounding only
     (tests/test_baselines_speed.py). A head other than the official variants' (mask or 1x1
-    aggregation) runs through kornia's forward.
+    aggregation), or a kornia without the pieces used here, runs through kornia's forward.
     """
     import torch
 
-    head = model.desc_head
-    if head.mask or head.conv2d or image.shape[1] != 3:
+    head = getattr(model, "desc_head", None)
+    if not (_reads_like_kornia_0_9(model) and image.shape[1] == 3):
         f = model(image)[0]
         return f.keypoints, f.keypoint_scores, f.descriptors
     fmap, score_map = _dense_maps(model, image)

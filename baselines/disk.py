@@ -44,6 +44,10 @@ def _sparse_head(model):
     not built the way :func:`_disk_dense_input` reads it (then the whole network runs)."""
     import torch.nn as nn
 
+    try:
+        from kornia.feature.disk.detector import heatmap_to_keypoints  # noqa: F401 - what disk_maps uses
+    except ImportError:
+        return None
     up = getattr(getattr(model, "unet", None), "path_up", None)
     block = up[-1] if up is not None and len(up) else None
     layers = list(getattr(block, "conv", ()))
