@@ -46,6 +46,7 @@ import contextlib
 import json
 import os
 import resource
+import signal
 import subprocess
 import sys
 import tempfile
@@ -335,6 +336,8 @@ def checkout(ref: str):
         sha = git("rev-parse", "--verify", f"{ref}^{{commit}}").stdout.strip()
     except subprocess.CalledProcessError as exc:
         raise SystemExit(f"--against {ref}: not a commit of {REPO}: {exc.stderr.strip()}") from None
+    # a terminated benchmark still removes its worktree (the finally below); background jobs ignore SIGINT
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     with tempfile.TemporaryDirectory(prefix=f"fb-bench-{sha[:12]}-") as tmp:
         path = Path(tmp) / "tree"
         git("worktree", "add", "--detach", str(path), sha)
