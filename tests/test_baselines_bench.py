@@ -39,3 +39,41 @@ def test_bench_measures_each_allocator_and_mode_in_a_fresh_process(tmp_path, cap
             assert r["allocator_setting"].startswith(want)
     fb, bare = (r for r in rows[2:])
     assert fb["match"]["wall_ms"] > 0 and bare["match"] is None  # no library call inside the NN matcher
+
+
+def test_against_runs_the_commits_code_in_a_removed_worktree(tmp_path, capsys):
+    """--against REF: the REF side imports forestbench from a worktree of REF (the child says which tree
+    it imported), both sides measure the same frames, the ratio is printed, the worktree is gone after."""
+    pytest.importorskip("torch")
+    import subprocess
+
+    spec = importlib.util.spec_from_file_location("bench_baselines", BENCH)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    repo = BENCH.parents[1]
+    if subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True).returncode:
+        pytest.skip("not a git checkout")
+    out = tmp_path / "bench.json"
+    argv = ["--names", "sift-nn", "--keypoints", "64", "--frames", "2", "--size", "320x240", "--no-calls"]
+    argv += ["--against", "HEAD", "--rounds", "1", "--json", str(out)]
+    assert bench.main(argv) == 0
+    text = capsys.readouterr().out
+    sha = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True)
+    short = sha.stdout.strip()[:12]
+    assert f"against HEAD ({short})" in text
+    lines = [ln for ln in text.splitlines() if ln.startswith("sift-nn")]
+    this = [ln for ln in lines if " this tree " in ln]
+    ref = [ln for ln in lines if f" {short} " in ln and "| " in ln]
+    assert len(this) == 1 and str(repo) in this[0]
+    assert len(ref) == 1 and f"fb-bench-{short}-" in ref[0] and str(repo) not in ref[0]
+    assert any(ln.startswith("sift-nn            K=64    wall") and "no target" in ln for ln in lines)
+    worktrees = subprocess.run(["git", "-C", str(repo), "worktree", "list"], capture_output=True, text=True)
+    assert f"fb-bench-{short}-" not in worktrees.stdout
+
+
+def test_against_an_unknown_ref_is_one_line(capsys):
+    spec = importlib.util.spec_from_file_location("bench_baselines", BENCH)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    with pytest.raises(SystemExit, match=r"--against no-such-ref: not a commit of "):
+        bench.main(["--names", "sift-nn", "--no-calls", "--against", "no-such-ref"])
