@@ -488,6 +488,13 @@ def memory_table(args, names) -> list[dict]:
     return rows
 
 
+def at_least_one(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return n
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -518,7 +525,9 @@ def main(argv=None) -> int:
         help=f"also frames per second against commit REF's code on the same frames, interleaved "
         f"(without REF: {ISSUE_BASELINE}, main before the allocator and model-speed work)",
     )
-    p.add_argument("--rounds", type=int, default=3, help="--against: rounds of both sides (default 3)")
+    p.add_argument(
+        "--rounds", type=at_least_one, default=3, help="--against: rounds of both sides (default 3)"
+    )
     p.add_argument(
         "--clock",
         choices=("wall", "cpu"),
