@@ -498,11 +498,15 @@ def label_depth_frames(
     colour_th: float | None = 10.0,
     matches1: bool = True,
     reprojection0: FrameReprojection | None = None,
+    colours0: np.ndarray | None = None,
+    colours1: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """:func:`label_depth` of a pair from its two :class:`DepthFrame` (reusable across pairs).
 
     T_0to1 (4, 4) with X_cam1 = T_0to1 @ X_cam0; image0/image1 (H, W, 3) uint8 RGB for the
-    colour filter. Returns (matches0 (N0,), matches1 (N1,)) int64, identical to label_depth;
+    colour filter, or instead colours0/colours1 (N0, 3), (N1, 3): ``sample_image`` of the images at
+    the frames' keypoints (a features cache stores them); the same labels either way.
+    Returns (matches0 (N0,), matches1 (N1,)) int64, identical to label_depth;
     matches1=False returns (matches0, None) and skips the work only matches1 needs.
     reprojection0: ``reproject_frame(frame0, frame1.K, T_0to1, frame1.size_wh)`` when the
     caller has it (the runner shares it with the reprojection metric); the same labels.
@@ -529,18 +533,14 @@ def label_depth_frames(
         tree_k1=frame1.tree,
         unmatched1=matches1,
     )
-    if image0 is not None and image1 is not None and colour_th is not None:
-        colour_filter(
-            m0,
-            m1,
-            frame0.kpts,
-            frame1.kpts,
-            image0,
-            image1,
-            colour_th,
-            colours0=frame0.colours(image0),
-            colours1=frame1.colours(image1),
-        )
+    if colour_th is not None:
+        if colours0 is None or colours1 is None:
+            images = image0 is not None and image1 is not None
+            colours0, colours1 = (frame0.colours(image0), frame1.colours(image1)) if images else (None, None)
+        if colours0 is not None:
+            colour_filter(
+                m0, m1, frame0.kpts, frame1.kpts, None, None, colour_th, colours0=colours0, colours1=colours1
+            )
     return m0, (m1 if matches1 else None)
 
 

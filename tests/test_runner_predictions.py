@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from forestbench.core.errors import CacheExistsError, SchemaError
+from forestbench.core.features_cache import read_colours
 from forestbench.core.types import Features, Matches
 from forestbench.run import predictions as pr
 
@@ -24,6 +25,10 @@ def _feats(n=5, extra=False):
         (320, 240),
         {"sizes": np.arange(n, dtype=np.float32)} if extra else {},
     )
+
+
+#: A frame's image for write_features: the colours at the keypoints come from it.
+IMAGE = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
 
 
 def _matches(n=4, sparse=True):
@@ -43,7 +48,7 @@ def test_written_items_round_trip_with_the_schema_types(tmp_path):
     path, fpath = tmp_path / "c.h5", tmp_path / "f.h5"
     with pr.open_cache(fpath, FEATURES_CONFIG, kind=pr.FEATURES_KIND) as store:
         assert set(store.h5) == {"features"} and "baseline" not in store.h5.attrs
-        pr.write_features(store, 3, _feats(extra=True), 12.5, warmup=False, session="s1")
+        pr.write_features(store, 3, _feats(extra=True), 12.5, image=IMAGE, warmup=False, session="s1")
     with pr.open_cache(path, CONFIG) as store:
         assert set(store.h5) == {"matches"} and store.h5.attrs["baseline"] == "sift-nn"
         pr.write_matches(store, 7, _matches(), 3.0, warmup=True, session="s1")
@@ -54,8 +59,8 @@ def test_written_items_round_trip_with_the_schema_types(tmp_path):
     with pr.read_cache(path) as store, pr.read_cache(fpath, pr.FEATURES_KIND) as features:
         h5, fh5 = store.h5, features.h5
         g, m7 = fh5["features/3"], h5["matches/7"]
-        assert h5.attrs["kind"] == "predictions" and int(h5.attrs["schema_version"]) == 3
-        assert fh5.attrs["kind"] == "features" and int(fh5.attrs["schema_version"]) == 3
+        assert h5.attrs["kind"] == "predictions" and int(h5.attrs["schema_version"]) == 4
+        assert fh5.attrs["kind"] == "features" and int(fh5.attrs["schema_version"]) == 4
         assert g.attrs["extract_ms"].dtype == np.float64 and g.attrs["image_size_wh"].dtype == np.int64
         assert isinstance(g.attrs["session"], str) and g.attrs["done"].dtype == np.bool_
         assert m7.dtype == pr.MATCH_DTYPE_SPARSE and h5["matches/8"].dtype == pr.MATCH_DTYPE_DENSE
@@ -66,6 +71,11 @@ def test_written_items_round_trip_with_the_schema_types(tmp_path):
         np.testing.assert_array_equal(feats.keypoints, _feats().keypoints)
         np.testing.assert_array_equal(feats.extra["sizes"], np.arange(5, dtype=np.float32))
         assert feats.descriptors.dtype == np.uint8 and feats.image_size_wh == (320, 240)
+        # The colours are the image's nearest pixels (rounded, clipped to the image), stored as uint8.
+        k = np.clip(np.rint(_feats().keypoints).astype(int), 0, [319, 239])
+        assert g["colours"].dtype == np.uint8
+        np.testing.assert_array_equal(read_colours(g), IMAGE[k[:, 1], k[:, 0]].astype(np.float64))
+        assert read_colours(g).dtype == np.float64
         m = pr.read_matches(m7)
         np.testing.assert_array_equal(m.idx1, _matches().idx1)
         assert pr.read_matches(h5["matches/8"]).idx0 is None and len(pr.read_matches(h5["matches/9"])) == 0
@@ -103,12 +113,27 @@ def test_items_of_another_writer_are_read_by_field_name(tmp_path):
 
 def test_rewriting_an_item_replaces_it(tmp_path):
     with pr.open_cache(tmp_path / "c.h5", FEATURES_CONFIG, kind=pr.FEATURES_KIND) as store:
-        pr.write_features(store, 1, _feats(5), 1.0, warmup=False, session="a")
+        pr.write_features(store, 1, _feats(5), 1.0, image=IMAGE, warmup=False, session="a")
         del store.h5["features/1"].attrs["done"]  # as a kill before the flag leaves it
         assert pr.done_items(store.items) == set()
-        pr.write_features(store, 1, _feats(7), 2.0, warmup=False, session="b")
+        pr.write_features(store, 1, _feats(7), 2.0, image=IMAGE, warmup=False, session="b")
         assert len(store.h5["features/1/keypoints"]) == 7 and store.h5["features/1"].attrs["session"] == "b"
         assert pr.done_items(store.items) == {1}
+
+
+def test_features_without_colours_or_with_a_wrong_image_are_refused(tmp_path):
+    """A features item that lacks its colours (written by hand or by another tool) is a SchemaError
+    naming the file and the item, never read as a frame without a colour filter; write_features
+    refuses an image that is not (H, W, 3) uint8 RGB before it writes anything."""
+    with pr.open_cache(tmp_path / "f.h5", FEATURES_CONFIG, kind=pr.FEATURES_KIND) as store:
+        pr.write_features(store, 2, _feats(), 1.0, image=IMAGE, warmup=False, session="a")
+        del store.h5["features/2/colours"]
+        with pytest.raises(SchemaError, match=r"f\.h5: /features/2 has no colours dataset.*--overwrite"):
+            read_colours(store.get(2))
+        for bad in (IMAGE[..., 0], IMAGE.astype(np.float32), IMAGE[..., :2]):
+            with pytest.raises(ValueError, match=r"frame 5: image .* expected \(H, W, 3\) uint8 RGB"):
+                pr.write_features(store, 5, _feats(), 1.0, image=bad, warmup=False, session="a")
+        assert "5" not in store.items
 
 
 def test_cache_header_checks(tmp_path):
@@ -121,7 +146,7 @@ def test_cache_header_checks(tmp_path):
     with h5py.File(path, "a") as h5:
         h5.attrs["schema_version"] = 2  # a cache of before the features/matches split
     with pytest.raises(
-        SchemaError, match=r"c\.h5: predictions schema_version 2 .* reads version 3.*--overwrite"
+        SchemaError, match=r"c\.h5: predictions schema_version 2 .* reads version 4.*--overwrite"
     ):
         pr.open_cache(path, CONFIG)
     with pytest.raises(SchemaError, match="schema_version 2"):

@@ -3,15 +3,18 @@
 One file per (pair set, extractor config, extractor weights), an :class:`~forestbench.core.cache.ItemStore`
 of kind "features"::
 
-    / attrs: kind="features", schema_version=3, config (JSON), config_hash, pairset_hash,
+    / attrs: kind="features", schema_version=4, config (JSON), config_hash, pairset_hash,
              weights_sha256, forestbench_version
     /features/<frame>  group: keypoints (N, 2) f4, scores (N,) f4, descriptors (N, D),
-                       [extra/<name>]; attrs image_size_wh (2,) i8, extract_ms f8, warmup, session, done
+                       colours (N, 3) u1, [extra/<name>]; attrs image_size_wh (2,) i8, extract_ms f8,
+                       warmup, session, done
 
 ``<frame>`` is the frame's index in the pair set. The runner's stage 1 fills it (every baseline of
 one extractor config reads the same file) and so does ForestGlue training's data preparation on a
 pair set, so a frame is extracted once across benchmarking and training. ``extract_ms`` is the time
 of the call that extracted the frame, ``warmup`` whether it was the first call of its process.
+``colours`` are the frame's own RGB pixels nearest each keypoint (``geometry.nearest_pixels`` of the
+native image), written with the keypoints so the labels' colour filter never decodes the image again.
 The matches caches beside it are ``forestbench.run.predictions``'s.
 """
 
@@ -22,11 +25,14 @@ from pathlib import Path
 import numpy as np
 
 from forestbench.core.cache import ItemStore, config_hash
+from forestbench.core.errors import SchemaError
+from forestbench.core.geometry import nearest_pixels
 from forestbench.core.types import Features
 
 FEATURES_KIND = "features"
-#: Of the features and the matches caches (3: features apart from matches; 2: both in one file).
-FEATURES_SCHEMA_VERSION = 3
+#: Of the features and the matches caches (4: keypoint colours stored; 3: features apart from
+#: matches; 2: both in one file).
+FEATURES_SCHEMA_VERSION = 4
 #: The header attributes copied from a features cache's config (besides config and config_hash).
 HEADER_KEYS = ("pairset_hash", "weights_sha256")
 
@@ -85,13 +91,26 @@ def read_features_cache(path: str | Path) -> ItemStore:
 
 
 def write_features(
-    store: ItemStore, frame: int, feats: Features, ms: float, *, warmup: bool, session: str
+    store: ItemStore,
+    frame: int,
+    feats: Features,
+    ms: float,
+    *,
+    image: np.ndarray,
+    warmup: bool,
+    session: str,
 ) -> None:
-    """Store frame ``frame``'s features with its extract time and flag it done (replaces a stale item)."""
+    """Store frame ``frame``'s features, the colours of ``image`` (the frame's (H, W, 3) uint8 RGB at
+    native size: the pixels the keypoints are in) at its keypoints and its extract time, and flag it
+    done (replaces a stale item)."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"frame {frame}: image {image.dtype} {image.shape}, expected (H, W, 3) uint8 RGB")
     g = store.new_group(int(frame))
     g.create_dataset("keypoints", data=np.asarray(feats.keypoints, np.float32), track_times=False)
     g.create_dataset("scores", data=np.asarray(feats.scores, np.float32), track_times=False)
     g.create_dataset("descriptors", data=np.asarray(feats.descriptors), track_times=False)
+    g.create_dataset("colours", data=nearest_pixels(image, feats.keypoints), track_times=False)
     for k, v in (feats.extra or {}).items():
         g.create_dataset(f"extra/{k}", data=np.asarray(v), track_times=False)
     store.finish(
@@ -114,3 +133,14 @@ def read_features(group) -> Features:
         wh,
         extra,
     )
+
+
+def read_colours(group) -> np.ndarray:
+    """(N, 3) float64 RGB of a cached frame at its keypoints (:func:`write_features`), as
+    ``geometry.sample_image`` gives them; SchemaError naming the item when they are missing."""
+    if "colours" not in group:
+        raise SchemaError(
+            f"{group.file.filename}: {group.name} has no colours dataset (schema_version "
+            f"{FEATURES_SCHEMA_VERSION} stores one per frame); rerun with --overwrite to recompute the cache"
+        )
+    return np.asarray(group["colours"][()], np.float64)

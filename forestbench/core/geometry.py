@@ -131,13 +131,17 @@ def sample_image(image: np.ndarray, kpts: np.ndarray) -> np.ndarray:
 
     Points are clipped to the image, so callers must mask out-of-image points themselves.
     """
+    return nearest_pixels(image, kpts).astype(np.float64)
+
+
+def nearest_pixels(image: np.ndarray, kpts: np.ndarray) -> np.ndarray:
+    """:func:`sample_image` in the image's own dtype: (N, C), the pixels themselves (what a cache stores)."""
     image = np.asarray(image)
     kpts = _pts(kpts, 2, "sample_image kpts")
     h, w = image.shape[:2]
     u = np.clip(np.rint(np.nan_to_num(kpts[:, 0])).astype(np.int64), 0, w - 1)
     v = np.clip(np.rint(np.nan_to_num(kpts[:, 1])).astype(np.int64), 0, h - 1)
-    px = image[v, u].astype(np.float64)
-    return px.reshape(len(kpts), image.shape[2] if image.ndim == 3 else 1)  # (0, C) for no keypoint
+    return image[v, u].reshape(len(kpts), image.shape[2] if image.ndim == 3 else 1)  # (0, C): no keypoint
 
 
 def resized_size_wh(size_wh: tuple[int, int], long_side: int | None) -> tuple[int, int]:

@@ -3,9 +3,12 @@
 Pass 1 estimates every pair's relative pose (``run.pairs.pose_metrics``, timed as
 ``estimate_ms``) with nothing else running in the process. Pass 2 computes the untimed columns:
 depth labels, match precisions, keypoint counts and the cached model times, preparing each frame
-once for all its pairs (depth map, cleaned depth, image, keypoints and their unprojection with
-its KD-tree). Pass 2 runs here or, with ``workers > 1``, in that many processes, each scoring a
-contiguous run of pairs; the table is the same either way, in the plan's pair order.
+once for all its pairs (depth map, cleaned depth, keypoints with their colours from the features
+cache, and their unprojection with its KD-tree); it decodes no image. In this process the two
+passes take the pairs READ_PAIRS at a time: each match table is read once, estimated (one pair
+after another, each timed alone) and then scored. With ``workers > 1`` pass 1 runs here over all
+pairs first and pass 2 in that many processes, each scoring a contiguous run of pairs (reading its
+matches again); the table is the same either way, in the plan's pair order.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from __future__ import annotations
 import multiprocessing
 from collections import OrderedDict
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
-from contextlib import nullcontext
+from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -21,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from forestbench.core.errors import CacheExistsError, ConfigError
-from forestbench.loaders import pairset as pairset_module
+from forestbench.core.features_cache import read_colours
 from forestbench.loaders.labels import DepthFrame, clean_depth
 from forestbench.run.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
 
@@ -31,7 +34,7 @@ from .predictions import FEATURES_KIND, item_ms, read_cache, read_matches
 
 #: Frames whose prepared inputs pass 2 keeps (pairs come in frame order: gaps 1..k of a sequence).
 FRAMES_IN_MEMORY = 32
-#: Pairs whose frames pass 2 reads in one go (their frames stay well within FRAMES_IN_MEMORY).
+#: Pairs whose matches and frames are read in one go (their frames stay well within FRAMES_IN_MEMORY).
 READ_PAIRS = 8
 
 
@@ -52,44 +55,57 @@ def evaluate(
     if int(workers) < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     path = Path(cache_path) if cache_path is not None else plan.cache_path
-    pairs = [int(p) for p in plan.pair_indices]
-    with read_cache(path) as store:
-        poses = _estimate_poses(plan, store, pairs, progress)
     fpath = features_path if features_path is not None else plan.features_path
     job = ScoreJob(
         str(plan.pairset_path),
         str(plan.pairset.source_root),
         str(path),
         str(fpath) if plan.kind == "sparse" else "",
-        pairs,
+        [int(p) for p in plan.pair_indices],
     )
-    rows = score_pairs(job, plan.pairset) if workers == 1 else _score_in_processes(job, int(workers))
+    poses: list[dict] = []
+    with read_cache(path) as store:
+        blocks = _estimated_blocks(plan, store, job.pairs, poses, progress)
+        if workers == 1:
+            rows = score_pairs(job, plan.pairset, blocks)
+        else:
+            for _ in blocks:  # pass 1 alone; the workers read the matches again
+                pass
+            rows = _score_in_processes(job, int(workers))
     return per_pair_frame([{"run_id": plan.run_id, **row, **pose} for row, pose in zip(rows, poses)])
 
 
 def _matches(store, p: int):
     """Pair p's matches and their cache item; CacheExistsError when the pair is not exported."""
-    item = store.get(p)  # opened once: each HDF5 open costs ~0.3 ms, twice per pair and pass
+    item = store.get(p)  # opened once: each HDF5 open costs ~0.3 ms
     if item is None:
         raise CacheExistsError(f"{store.path}: pair {p} is not exported; rerun the export stage")
     return read_matches(item), item
 
 
-def _estimate_poses(plan, store, pairs: list[int], progress: bool) -> list[dict]:
-    """Pass 1: the pose columns of every pair, each estimate timed alone."""
-    rows = []
-    for p in tqdm(pairs, desc=f"estimate {plan.baseline}", unit="pair", disable=not progress):
-        m, _ = _matches(store, p)
-        rows.append(
-            pose_metrics(
-                m,
-                pair_gt(plan.pairset, p),
-                estimator=plan.estimator,
-                ransac_th_px=plan.ransac_th_px,
-                seed=plan.seed,
-            )
-        )
-    return rows
+def _read_blocks(store, pairs: list[int]):
+    """The pairs READ_PAIRS at a time, each a list of (pair, Matches, cache item)."""
+    for b in range(0, len(pairs), READ_PAIRS):
+        yield [(p, *_matches(store, p)) for p in pairs[b : b + READ_PAIRS]]
+
+
+def _estimated_blocks(plan, store, pairs: list[int], poses: list, progress: bool):
+    """:func:`_read_blocks`, each block yielded once pass 1 has appended its pairs' pose columns to
+    ``poses``: the estimates run one after another (pass 2's readers idle), each timed alone."""
+    with tqdm(total=len(pairs), desc=f"estimate {plan.baseline}", unit="pair", disable=not progress) as bar:
+        for block in _read_blocks(store, pairs):
+            poses += [
+                pose_metrics(
+                    m,
+                    pair_gt(plan.pairset, p),
+                    estimator=plan.estimator,
+                    ransac_th_px=plan.ransac_th_px,
+                    seed=plan.seed,
+                )
+                for p, m, _ in block
+            ]
+            bar.update(len(block))
+            yield block
 
 
 @dataclass
@@ -120,25 +136,24 @@ def _score_in_processes(job: ScoreJob, workers: int) -> list[dict]:
         return [row for rows in pool.map(score_pairs, jobs) for row in rows]
 
 
-def score_pairs(job: ScoreJob, pairset=None) -> list[dict]:
+def score_pairs(job: ScoreJob, pairset=None, blocks=None) -> list[dict]:
     """Pass 2 of ``job.pairs``: every column but run_id and the pose ones, one dict per pair in order.
 
     pairset: the open PairSet of ``job.pairset_path`` (opened here when None, as in a worker).
-    Frames are read READ_PAIRS pairs at a time by one thread per core (pass 2 is untimed).
+    blocks: the pairs' matches as :func:`_read_blocks` gives them (read here when None). The frames
+    of a block are read by one thread per core (pass 2 is untimed), then its pairs scored in order.
     """
     ps = pairset if pairset is not None else open_pairset(job.pairset_path, job.source_root)
-    images = job.sparse and ps.has_depth and pairset_module.default_conf["colour_th"] is not None
     pf, rows = np.asarray(ps.pair_frames), []
-    with (
-        read_cache(job.cache_path) as store,
-        ThreadPoolExecutor(usable_cores()) as pool,
-        read_cache(job.features_path, FEATURES_KIND) if job.sparse else nullcontext() as features,
-    ):
+    with ExitStack() as stack:
+        pool = stack.enter_context(ThreadPoolExecutor(usable_cores()))
+        features = stack.enter_context(read_cache(job.features_path, FEATURES_KIND)) if job.sparse else None
+        if blocks is None:
+            blocks = _read_blocks(stack.enter_context(read_cache(job.cache_path)), job.pairs)
         frames = FrameInputs(ps, features.items if job.sparse else None)
-        for b in range(0, len(job.pairs), READ_PAIRS):
-            part = job.pairs[b : b + READ_PAIRS]
-            frames.read_ahead(pf[part].reshape(-1), pool, images)
-            rows += [_pair_row(job, ps, store, frames, p) for p in part]
+        for block in blocks:
+            frames.read_ahead(pf[[p for p, _, _ in block]].reshape(-1), pool)
+            rows += [_pair_row(job, ps, frames, p, m, item) for p, m, item in block]
     return rows
 
 
@@ -162,9 +177,9 @@ class FrameInputs:
             items[what] = make(int(f))
         return items[what]
 
-    def read_ahead(self, frames, pool, images: bool) -> None:
-        """Read the depth maps (cleaned too) and, with ``images``, the images of these frames in the
-        pool's threads (HDF5's zlib and image decoding release the GIL)."""
+    def read_ahead(self, frames, pool) -> None:
+        """Read the depth maps (cleaned too) of these frames in the pool's threads (HDF5's zlib
+        releases the GIL)."""
 
         def depth_job(f):
             depth = self.ps.depth_stored(f)
@@ -175,8 +190,6 @@ class FrameInputs:
             have = self._items.get(f, {})
             if self.ps.has_depth and "depth" not in have:
                 jobs.append((f, pool.submit(depth_job, f)))
-            if images and "image" not in have:
-                jobs.append((f, pool.submit(lambda k: {"image": self.ps.image(k)}, f)))
         for f, fut in jobs:
             for what, value in fut.result().items():
                 self._get(f, what, lambda _k, v=value: v)
@@ -187,12 +200,13 @@ class FrameInputs:
     def clean_depth(self, f: int):
         return self._get(f, "clean_depth", lambda k: clean_depth(self.depth(k)))
 
-    def image(self, f: int):
-        return self._get(f, "image", self.ps.image)
-
     def keypoints(self, f: int) -> np.ndarray:
         """(N, 2) float32 keypoints of frame f from the prediction cache."""
         return self._get(f, "kpts", lambda k: np.asarray(self.feats_g[str(k)]["keypoints"][()], np.float32))
+
+    def colours(self, f: int) -> np.ndarray:
+        """(N, 3) float64 colours of frame f's cached keypoints (the features cache's, no image decoded)."""
+        return self._get(f, "colours", lambda k: read_colours(self.feats_g[str(k)]))
 
     def extract_ms(self, f: int) -> float:
         """Extraction time of frame f; NaN for a warm-up call."""
@@ -207,9 +221,9 @@ class FrameInputs:
         )
 
 
-def _pair_row(job: ScoreJob, ps, store, frames: FrameInputs, p: int) -> dict:
-    """Pair p's row without run_id and the pose columns: counts, labels, precisions and cached model times."""
-    m, item = _matches(store, p)
+def _pair_row(job: ScoreJob, ps, frames: FrameInputs, p: int, m, item) -> dict:
+    """Pair p's row without run_id and the pose columns: counts, labels, precisions and cached model
+    times, from its matches ``m`` and their cache ``item``."""
     i0, i1 = (int(x) for x in ps.pair_frames[p])
     row = pair_metric_row(ps, frames, p, m, sparse=job.sparse)
     row["extract_ms"] = frames.extract_ms(i0) + frames.extract_ms(i1) if job.sparse else 0.0

@@ -257,6 +257,12 @@ def _account(stats: ExportStats, what: str, ms: float, first: bool) -> None:
 def make_view(ps, frame_idx: int, requires=frozenset(), resize_long_side: int | None = None) -> View:
     """The View of a frame with only the inputs the baseline needs (depth, right image), resized
     when its long side exceeds ``resize_long_side`` (:func:`resize_view`)."""
+    return _read_view(ps, frame_idx, requires, resize_long_side)[0]
+
+
+def _read_view(ps, frame_idx: int, requires, resize_long_side: int | None) -> tuple[View, np.ndarray]:
+    """(:func:`make_view`, the frame's image at native size): the features cache stores the colours
+    at the keypoints from the native image, which a resized view no longer holds."""
     f = int(frame_idx)
     view = View(
         image=ps.image(f),
@@ -265,20 +271,20 @@ def make_view(ps, frame_idx: int, requires=frozenset(), resize_long_side: int | 
         image_right=ps.image_right(f) if "image_right" in requires else None,
         name=ps.frame_names[f],
     )
-    return resize_view(view, resize_long_side)
+    return resize_view(view, resize_long_side), view.image
 
 
 def _views(plan, frames: list[int]):
-    """Yield (frame, View) in order, read READ_BLOCK at a time between the caller's model calls (module
-    docstring); a failed read is raised after the views before it."""
+    """Yield (frame, View, native image) in order, read READ_BLOCK at a time between the caller's model
+    calls (module docstring); a failed read is raised after the views before it."""
     ps, requires = plan.pairset, frozenset(getattr(plan.baseline_cls, "requires", ()))
     with ThreadPoolExecutor(max_workers=usable_cores(), thread_name_prefix="forestbench-read") as pool:
         for b in range(0, len(frames), READ_BLOCK):
             part = frames[b : b + READ_BLOCK]
-            futures = [pool.submit(make_view, ps, f, requires, plan.resize_long_side) for f in part]
+            futures = [pool.submit(_read_view, ps, f, requires, plan.resize_long_side) for f in part]
             wait(futures)
             for f, fut in zip(part, futures):
-                yield f, fut.result()
+                yield (f, *fut.result())
 
 
 def usable_cores() -> int:
@@ -309,12 +315,12 @@ def _extract_frames(plan, model, store, frames: list[int], stats: ExportStats, p
         disable=not progress,
     )
     sizes = plan.pairset.size_wh
-    for n, (f, view) in enumerate(views):
+    for n, (f, view, image) in enumerate(views):
         feats, ms = _call(plan, model, "extract", f"frame {f} ({view.name})", view)
         feats = native_features(feats, view, sizes[f])
         _account(stats, "extract", ms, n == 0)
         log.debug("extracted frame %d: %d keypoints in %.1f ms", f, len(feats), ms)
-        write_features(store, f, feats, ms, warmup=n == 0, session=stats.session)
+        write_features(store, f, feats, ms, image=image, warmup=n == 0, session=stats.session)
         stats.frames_computed += 1
         log.debug("stored frame %d", f)  # the resume test reads these two lines: call returned / item on disk
         stop_if_requested(f"frame {f} in {store.path}")
@@ -361,7 +367,7 @@ def _match_dense(plan, model, store, pairs: list[int], stats: ExportStats, progr
         tqdm(list(zip(pairs, frames)), desc=f"match {plan.baseline}", unit="pair", disable=not progress)
     ):
         while not all(f in views for f in fs):
-            k, v = next(loaded)
+            k, v, _ = next(loaded)
             views[k] = v
         pair_views = (views[fs[0]], views[fs[1]])
         m, ms = _call(plan, model, "match_pair", _pair_text(plan, p), *pair_views)

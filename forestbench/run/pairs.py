@@ -92,11 +92,14 @@ def pair_gt(ps, p: int, depth0: np.ndarray | None = None) -> PairGT:
     )
 
 
-def depth_labels(frame0, frame1, T_0to1, *, image0=None, image1=None, reprojection0=None) -> np.ndarray:
+def depth_labels(
+    frame0, frame1, T_0to1, *, image0=None, image1=None, colours0=None, colours1=None, reprojection0=None
+) -> np.ndarray:
     """GT matches0 of a pair from its two ``DepthFrame``: ``PairSet.label`` with its defaults.
 
     The label settings are ``loaders.pairset.default_conf``.
-    image0/image1: (H, W, 3) uint8, needed when the label config's colour filter is on;
+    image0/image1: (H, W, 3) uint8, or colours0/colours1: the frames' colours at their keypoints
+    (the features cache's), needed when the label config's colour filter is on;
     reprojection0: ``loaders.labels.reproject_frame`` of frame0 into image 1, shared with the metrics.
     """
     c = pairset.default_conf
@@ -113,6 +116,8 @@ def depth_labels(frame0, frame1, T_0to1, *, image0=None, image1=None, reprojecti
         colour_th=c["colour_th"],
         matches1=False,
         reprojection0=reprojection0,
+        colours0=colours0,
+        colours1=colours1,
     )
     return m0
 
@@ -180,8 +185,8 @@ def _sparse_labels(ps, frames, p: int, i0: int, i1: int):
         frame0,
         frame1,
         ps.T_0to1[p],
-        image0=frames.image(i0) if rgb else None,
-        image1=frames.image(i1) if rgb else None,
+        colours0=frames.colours(i0) if rgb else None,
+        colours1=frames.colours(i1) if rgb else None,
         reprojection0=reproj0,
     )
     return frame0, gt_matches0, reproj0
@@ -191,8 +196,8 @@ def pair_metric_row(ps, frames, p: int, m: Matches, *, sparse: bool) -> dict:
     """Pair p's identity, keypoint counts, labels and match metrics (no pose, no times).
 
     ps: the PairSet; frames: its per-frame inputs, prepared once per frame
-    (``forestbench.run.evaluate.FrameInputs``: ``depth(f)``, ``image(f)``, ``keypoints(f)``
-    (N, 2) f4 and ``depth_frame(f)``, the DepthFrame of those keypoints); sparse: m indexes
+    (``forestbench.run.evaluate.FrameInputs``: ``depth(f)``, ``keypoints(f)`` (N, 2) f4, their
+    ``colours(f)`` (N, 3) and ``depth_frame(f)``, the DepthFrame of those keypoints); sparse: m indexes
     the frames' keypoints (labels are computed), else a dense matcher's keypoints are its matches.
     """
     i0, i1 = (int(x) for x in ps.pair_frames[p])

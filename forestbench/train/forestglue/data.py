@@ -324,7 +324,9 @@ class DepthFeatureData(_FeatureData):
                     out.append(read_features(item))
                     continue
                 feats, ms = _timed_extract(self.extractor, view)
-                write_features(store, f, feats, ms, warmup=self.extracted == 0, session=self.session)
+                write_features(
+                    store, f, feats, ms, image=view.image, warmup=self.extracted == 0, session=self.session
+                )
                 self.extracted += 1
                 out.append(feats)
         return out
