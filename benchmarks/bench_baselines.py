@@ -324,7 +324,10 @@ def harness(args, names) -> list[str]:
             print(
                 f"  {name:18s} wall {m['wall'] / 1e3:6.2f} s  model {m['model'] / 1e3:6.2f} s  harness "
                 f"{m['harness'] / 1e3:5.2f} s ({per_pair:.1f} ms a pair)  {m['pct']:5.1f} %  target <= "
-                f"{target:g} %: {'met' if ok else 'NOT MET'}  (load {m['load']:.1f})",
+                f"{target:g} %: {'met' if ok else 'NOT MET'}  (load {m['load']:.1f})\n"
+                f"  {'':18s} CPU  {m['cpu'] / 1e3:6.2f} s  model {m['cpu_model'] / 1e3:6.2f} s  harness "
+                f"{m['cpu_harness'] / 1e3:5.2f} s ({m['cpu_harness'] / m['n_pairs']:.1f} ms a pair)  "
+                f"{m['cpu_pct']:5.1f} %  (CPU time: what a loaded machine inflates least)",
                 flush=True,
             )
     return missed

@@ -11,7 +11,11 @@ fresh results folder --repeat times and prints, per run and as the median:
 * model: extract + match (warm-up calls included) + robust estimation + building the model,
 * harness = wall - model (image reading, HDF5 cache, labels, metrics, Parquet), split into the
   export stage, the evaluation and the rest, against the targets: <= 15 % for sift-nn
-  and <= 3 % for aliked-nn on 2 CPU cores.
+  and <= 3 % for aliked-nn on 2 CPU cores,
+* the same share in CPU time (user + system, every thread of the process): the process's CPU time
+  during the run against the CPU time inside the model calls, the estimates and the model's build
+  (the runner's timed functions wrapped for the run). Other processes on the machine inflate wall
+  times; CPU time much less, so on a loaded machine this is the figure to read.
 
 Exits 1 if a run's extract calls differ from its number of distinct frames. Weights of aliked-nn
 come from $FORESTBENCH_WEIGHTS, else ../shared/weights; a baseline without them is skipped.
@@ -20,6 +24,7 @@ come from $FORESTBENCH_WEIGHTS, else ../shared/weights; a baseline without them 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import tempfile
@@ -49,15 +54,52 @@ def make_pairset(tmp: Path, use_sample: bool, frames: int) -> Path:
     return path
 
 
+@contextlib.contextmanager
+def model_cpu_ms():
+    """Yield a one-item list that collects the process's CPU ms spent inside the model: the timed
+    calls (``export._timed``), building the model and the robust estimates (what ``estimate_ms``
+    times), each wrapped for the block."""
+    from forestbench.run import export, pairs
+
+    spent = [0.0]
+
+    def wrapped(fn):
+        def call(*a, **kw):
+            c0 = time.process_time()
+            try:
+                return fn(*a, **kw)
+            finally:
+                spent[0] += (time.process_time() - c0) * 1e3
+
+        return call
+
+    names = [(export, "_timed"), (export, "_build_baseline"), (pairs, "estimate_relative_pose")]
+    originals = [getattr(mod, name) for mod, name in names]
+    for (mod, name), fn in zip(names, originals):
+        setattr(mod, name, wrapped(fn))
+    try:
+        yield spent
+    finally:
+        for (mod, name), fn in zip(names, originals):
+            setattr(mod, name, fn)
+
+
 def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -> dict:
-    """One run into a fresh results folder; its times in ms."""
+    """One run into a fresh results folder; its times in ms (wall, and CPU time as cpu_*)."""
     from forestbench.run import run_benchmark_detailed
 
-    t0 = time.perf_counter()
-    res = run_benchmark_detailed(
-        ps_path, baseline, conf, out_dir=out_dir, max_pairs=args.pairs, progress=False, workers=args.workers
-    )
-    wall = (time.perf_counter() - t0) * 1e3
+    with model_cpu_ms() as model_cpu:
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = run_benchmark_detailed(
+            ps_path,
+            baseline,
+            conf,
+            out_dir=out_dir,
+            max_pairs=args.pairs,
+            progress=False,
+            workers=args.workers,
+        )
+        wall, cpu = (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
     e = res.export
     stage1_model = e.extract_ms + e.match_ms + sum(e.warmup.values())
     estimate = float(np.nansum(res.per_pair["estimate_ms"]))
@@ -72,6 +114,10 @@ def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -
         "eval": eval_h,
         "rest": wall - model - export_h - eval_h,
         "pct": 100 * (wall - model) / wall,
+        "cpu": cpu,
+        "cpu_model": model_cpu[0],
+        "cpu_harness": cpu - model_cpu[0],
+        "cpu_pct": 100 * (cpu - model_cpu[0]) / cpu,
         "extract_calls": e.extract_calls,
         "n_frames": len(res.plan.frame_indices),
         "n_pairs": len(res.plan.pair_indices),
@@ -109,15 +155,19 @@ def bench_baseline(ps_path: Path, baseline: str, args, tmp: Path) -> bool:
         print(
             f"{baseline} run {k + 1}: wall {r['wall']:7.0f} ms, model {r['model']:7.0f} ms, harness "
             f"{r['harness']:6.0f} ms = export {r['export']:5.0f} + evaluate {r['eval']:5.0f} + rest "
-            f"{r['rest']:5.0f} ({r['pct']:4.1f} %; load average {r['load']:.1f})"
+            f"{r['rest']:5.0f} ({r['pct']:4.1f} %); CPU time {r['cpu']:7.0f} ms, model "
+            f"{r['cpu_model']:7.0f} ms, "
+            f"harness {r['cpu_harness']:6.0f} ms ({r['cpu_pct']:4.1f} %); load average {r['load']:.1f}"
         )
     med = float(np.median([r["pct"] for r in runs]))
+    med_cpu = float(np.median([r["cpu_pct"] for r in runs]))
     target = TARGETS_PCT.get(baseline)
     verdict = "" if target is None else f" (target <= {target:.0f} %: {'OK' if med <= target else 'ABOVE'})"
     r = runs[0]
     print(
         f"{baseline}: {r['n_pairs']} pairs, {r['n_frames']} frames: "
-        f"harness overhead {med:.1f} % of wall time, median of {len(runs)}{verdict}"
+        f"harness overhead {med:.1f} % of wall time ({med_cpu:.1f} % of CPU time), median of "
+        f"{len(runs)}{verdict}"
     )
     ok = all(x["extract_calls"] == x["n_frames"] for x in runs)
     print(
