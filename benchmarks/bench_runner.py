@@ -17,6 +17,11 @@ fresh results folder --repeat times and prints, per run and as the median:
   (the runner's timed functions wrapped for the run). Other processes on the machine inflate wall
   times; CPU time much less, so on a loaded machine this is the figure to read.
 
+Before each run's clock starts the script hands the heap the previous run left back to the kernel
+(``forestbench.core.memory.reset_peak_rss``, which the run itself does first to measure its own
+peak RSS): a run in a fresh process, as a CLI run, has nothing to hand back, while a run that follows
+another in one process (a matrix) pays for it once (printed as "trim", not counted in the harness).
+
 Exits 1 if a run's extract calls differ from its number of distinct frames. Weights of aliked-nn
 come from $FORESTBENCH_WEIGHTS, else ../shared/weights; a baseline without them is skipped.
 """
@@ -88,6 +93,11 @@ def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -
     """One run into a fresh results folder; its times in ms (wall, and CPU time as cpu_*)."""
     from forestbench.run import run_benchmark_detailed
 
+    from forestbench.core.memory import reset_peak_rss
+
+    t0 = time.perf_counter()
+    reset_peak_rss()
+    trim = (time.perf_counter() - t0) * 1e3
     with model_cpu_ms() as model_cpu:
         t0, c0 = time.perf_counter(), time.process_time()
         res = run_benchmark_detailed(
@@ -114,6 +124,7 @@ def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -
         "eval": eval_h,
         "rest": wall - model - export_h - eval_h,
         "pct": 100 * (wall - model) / wall,
+        "trim": trim,
         "cpu": cpu,
         "cpu_model": model_cpu[0],
         "cpu_harness": cpu - model_cpu[0],
@@ -157,7 +168,8 @@ def bench_baseline(ps_path: Path, baseline: str, args, tmp: Path) -> bool:
             f"{r['harness']:6.0f} ms = export {r['export']:5.0f} + evaluate {r['eval']:5.0f} + rest "
             f"{r['rest']:5.0f} ({r['pct']:4.1f} %); CPU time {r['cpu']:7.0f} ms, model "
             f"{r['cpu_model']:7.0f} ms, "
-            f"harness {r['cpu_harness']:6.0f} ms ({r['cpu_pct']:4.1f} %); load average {r['load']:.1f}"
+            f"harness {r['cpu_harness']:6.0f} ms ({r['cpu_pct']:4.1f} %); trim {r['trim']:4.0f} ms; load average "
+            f"{r['load']:.1f}"
         )
     med = float(np.median([r["pct"] for r in runs]))
     med_cpu = float(np.median([r["cpu_pct"] for r in runs]))
