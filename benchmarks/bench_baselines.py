@@ -327,8 +327,8 @@ def harness(args, names) -> list[str]:
                 f"{target:g} %: {'met' if ok else 'NOT MET'}  (load {m['load']:.1f})\n"
                 f"  {'':18s} CPU  {m['cpu'] / 1e3:6.2f} s  model {m['cpu_model'] / 1e3:6.2f} s  harness "
                 f"{m['cpu_harness'] / 1e3:5.2f} s ({m['cpu_harness'] / m['n_pairs']:.1f} ms a pair)  "
-                f"{m['cpu_pct']:5.1f} %  (CPU time: what a loaded machine inflates least; the warm-up run's heap "
-                f"trimmed before the clock: {m['trim']:.0f} ms, see bench_runner.py)",
+                f"{m['cpu_pct']:5.1f} %  (CPU time: what a loaded machine inflates least; the warm-up "
+                f"run's heap trimmed before the clock: {m['trim']:.0f} ms, see bench_runner.py)",
                 flush=True,
             )
     return missed

@@ -91,9 +91,8 @@ def model_cpu_ms():
 
 def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -> dict:
     """One run into a fresh results folder; its times in ms (wall, and CPU time as cpu_*)."""
-    from forestbench.run import run_benchmark_detailed
-
     from forestbench.core.memory import reset_peak_rss
+    from forestbench.run import run_benchmark_detailed
 
     t0 = time.perf_counter()
     reset_peak_rss()
@@ -168,8 +167,8 @@ def bench_baseline(ps_path: Path, baseline: str, args, tmp: Path) -> bool:
             f"{r['harness']:6.0f} ms = export {r['export']:5.0f} + evaluate {r['eval']:5.0f} + rest "
             f"{r['rest']:5.0f} ({r['pct']:4.1f} %); CPU time {r['cpu']:7.0f} ms, model "
             f"{r['cpu_model']:7.0f} ms, "
-            f"harness {r['cpu_harness']:6.0f} ms ({r['cpu_pct']:4.1f} %); trim {r['trim']:4.0f} ms; load average "
-            f"{r['load']:.1f}"
+            f"harness {r['cpu_harness']:6.0f} ms ({r['cpu_pct']:4.1f} %); trim {r['trim']:4.0f} ms; "
+            f"load average {r['load']:.1f}"
         )
     med = float(np.median([r["pct"] for r in runs]))
     med_cpu = float(np.median([r["cpu_pct"] for r in runs]))
