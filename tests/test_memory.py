@@ -20,7 +20,7 @@ import pytest
 
 from forestbench.core import memory
 from forestbench.core.errors import ConfigError, InputError
-from forestbench.core.geometry import apply_affine, resize_matrix, resized_size_wh
+from forestbench.core.geometry import apply_affine, resize_matrix, resized_size_wh, sample_image
 from forestbench.core.resize import native_features, native_matches, resize_view
 from forestbench.core.types import View
 from forestbench.run import run_benchmark_detailed
@@ -232,6 +232,12 @@ def test_a_resized_run_scores_in_the_original_pixels_and_is_recorded(synth_pairs
     with h5py.File(half.plan.features_path, "r") as h5:
         kpts = np.concatenate([h5[f"features/{f}/keypoints"][()] for f in half.plan.frame_indices])
         assert tuple(h5["features/0"].attrs["image_size_wh"]) == (320, 240)
+        # The colours the labels filter by come from the native image at the native keypoints.
+        f = int(half.plan.frame_indices[1])
+        g = h5[f"features/{f}"]
+        np.testing.assert_array_equal(
+            g["colours"][()], sample_image(half.plan.pairset.image(f), g["keypoints"][()]).astype(np.uint8)
+        )
     assert kpts[:, 0].max() > 200 and kpts[:, 1].max() > 150  # beyond the 160x120 image the model saw
     # Metrics in native pixels: reprojection precision about the native run's. Keypoints left in the
     # half-size image's pixels would land about a factor 2 off and score near 0.

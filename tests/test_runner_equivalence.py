@@ -163,6 +163,39 @@ def test_per_pair_table_equals_plain_recomputation(synth_pairset, tmp_path, monk
         assert v.loc["inlier_pct", "value"] == (100.0 * sub["inlier_ratio"]).dropna().mean()
 
 
+def test_stage2_decodes_no_image_and_reads_each_match_table_once(synth_pairset, tmp_path, monkeypatch):
+    """Stage 2 in one process takes the colours for the labels from the features cache (no image is
+    decoded) and reads each pair's match table once for both passes; its table is the stored one."""
+    import importlib
+
+    from forestbench.loaders import PairSet
+    from forestbench.run import predictions
+
+    evaluate_module = importlib.import_module(
+        "forestbench.run.evaluate"
+    )  # the package re-exports the function
+    res = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, progress=False)
+
+    def no_image(self, frame_idx):
+        raise AssertionError(f"stage 2 decoded the image of frame {frame_idx}")
+
+    reads = []
+
+    def counted(dset):
+        reads.append(dset.name)
+        return predictions.read_matches(dset)
+
+    monkeypatch.setattr(PairSet, "image", no_image)
+    monkeypatch.setattr(evaluate_module, "read_matches", counted)
+    again = evaluate_module.evaluate(res.plan, progress=False)
+    pairs = res.plan.pair_indices.tolist()
+    assert sorted(reads) == sorted(f"/matches/{p}" for p in pairs) and len(reads) == len(set(reads))
+    pd.testing.assert_frame_equal(
+        again.drop(columns="estimate_ms"), res.per_pair.drop(columns="estimate_ms"), check_exact=True
+    )
+    assert (again["label_precision"].notna()).all()
+
+
 def test_frame_reuse_helpers_equal_the_one_pair_functions():
     from forestbench.loaders.labels import (
         DepthFrame,
