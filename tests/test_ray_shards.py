@@ -40,7 +40,8 @@ def _features_shard(tmp_path, n_frames=3):
                 (64, 48),
                 {},
             )
-            write_features(store, f, feats, 1.5, warmup=f == 0, session="s1")
+            image = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+            write_features(store, f, feats, 1.5, image=image, warmup=f == 0, session="s1")
         store.new_group(9)  # a half-written item: not done, never merged
     return shard
 
@@ -67,6 +68,7 @@ def test_merge_copies_done_items_with_their_attributes_then_deletes_the_shard(tm
     cache, fcache = tmp_path / "c.h5", tmp_path / "f.h5"
     with h5py.File(shard, "r") as src, h5py.File(fshard, "r") as fsrc:
         want = {f: read_features(fsrc["features"][str(f)]) for f in range(3)}
+        want_colours = {f: fsrc["features"][str(f)]["colours"][()] for f in range(3)}
         want_m = read_matches(src["matches"]["1"])
         attrs = dict(fsrc["features"]["0"].attrs)
     open_cache(cache, CONFIG).close()
@@ -87,6 +89,7 @@ def test_merge_copies_done_items_with_their_attributes_then_deletes_the_shard(tm
             assert np.array_equal(got.keypoints, feats.keypoints) and np.array_equal(
                 got.descriptors, feats.descriptors
             )
+            assert np.array_equal(fh5["features"][str(f)]["colours"][()], want_colours[f])
         assert np.array_equal(read_matches(h5["matches"]["1"]).idx1, want_m.idx1)
         assert {k: np.asarray(v).tolist() for k, v in fh5["features"]["0"].attrs.items()} == {
             k: np.asarray(v).tolist() for k, v in attrs.items()
