@@ -151,10 +151,10 @@ def test_cache_of_an_older_schema_is_refused_until_overwrite(synth_pairset, tmp_
     a = run_benchmark_detailed(synth_pairset, "sift-nn", SIFT, out_dir=tmp_path, max_pairs=2, progress=False)
     for path in (a.plan.cache_path, a.plan.features_path):
         with h5py.File(path, "a") as h5:
-            h5.attrs["schema_version"] = 2  # features and matches in one file (an older layout)
+            h5.attrs["schema_version"] = 3  # features without their keypoints' colours (an older layout)
         before = path.read_bytes()
         # another estimator: a run that reads the caches (a rerun of `a` reuses its stored tables)
-        with pytest.raises(SchemaError, match=rf"{path.name}.*schema_version 2.*--overwrite"):
+        with pytest.raises(SchemaError, match=rf"{path.name}.*schema_version 3.*--overwrite"):
             run_benchmark_detailed(
                 synth_pairset, "sift-nn", SIFT, "opencv", out_dir=tmp_path, max_pairs=2, progress=False
             )

@@ -400,3 +400,12 @@ def test_training_and_the_runner_share_a_pair_sets_frame_features(tmp_path):
     assert again.export.extract_calls == 0 and again.export.frames_cached == n_frames
     timing = ["extract_ms", "match_ms", "estimate_ms"]
     assert again.per_pair.drop(columns=timing).equals(run.per_pair.drop(columns=timing))
+    # A features cache of an older schema (3: no keypoint colours) is refused by the training too,
+    # with the remedy that works there (train's --overwrite keeps cached features).
+    old = tmp_path / "c" / "cache" / first.features_path.relative_to(tmp_path / "b" / "cache")
+    old.parent.mkdir(parents=True)
+    old.write_bytes(first.features_path.read_bytes())  # in a cache folder without training items
+    with h5py.File(old, "a") as h5:
+        h5.attrs["schema_version"] = 3
+    with pytest.raises(SchemaError, match=r"schema_version 3 .* reads version 4.*delete it to extract"):
+        DepthFeatureData(ps_path, extractor(), cache_dir=tmp_path / "c" / "cache").get(0)

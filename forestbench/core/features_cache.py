@@ -71,9 +71,15 @@ def features_cache_path(cache_dir: str | Path, config: dict, name: str | None = 
     return Path(cache_dir) / "features" / f"{config['pairset_hash']}-{name}-{config_hash(config)}.h5"
 
 
-def open_features(path: str | Path, config: dict, *, overwrite: bool = False) -> ItemStore:
+def open_features(
+    path: str | Path,
+    config: dict,
+    *,
+    overwrite: bool = False,
+    remedy: str = "pass --overwrite to recompute it",
+) -> ItemStore:
     """The features cache at ``path`` opened for appending (created when absent); another config or
-    schema raises unless ``overwrite`` (:meth:`ItemStore.open`)."""
+    schema raises unless ``overwrite`` (:meth:`ItemStore.open`), its message ending in ``remedy``."""
     return ItemStore.open(
         path,
         FEATURES_KIND,
@@ -82,6 +88,7 @@ def open_features(path: str | Path, config: dict, *, overwrite: bool = False) ->
         group="features",
         overwrite=overwrite,
         header={k: config[k] for k in HEADER_KEYS if k in config},
+        remedy=remedy,
     )
 
 

@@ -317,7 +317,9 @@ class DepthFeatureData(_FeatureData):
         if self.features_path is None:
             return [self.extractor(v) for v in views]
         out = []
-        with open_features(self.features_path, self.features_config) as store:
+        # train's --overwrite keeps cached features: the way to recompute them is to delete the file
+        remedy = "delete it to extract its frames again (or rerun the benchmark with --overwrite)"
+        with open_features(self.features_path, self.features_config, remedy=remedy) as store:
             for f, view in zip(frames, views):
                 item = store.get(f)
                 if item is not None:
