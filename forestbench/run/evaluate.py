@@ -92,7 +92,7 @@ def _read_blocks(store, pairs: list[int]):
 def _estimated_blocks(plan, store, pairs: list[int], poses: list, progress: bool):
     """:func:`_read_blocks`, each block yielded once pass 1 has appended its pairs' pose columns to
     ``poses``: the estimates run one after another (pass 2's readers idle), each timed alone."""
-    with tqdm(total=len(pairs), desc=f"estimate {plan.baseline}", unit="pair", disable=not progress) as bar:
+    with tqdm(total=len(pairs), desc=f"evaluate {plan.baseline}", unit="pair", disable=not progress) as bar:
         for block in _read_blocks(store, pairs):
             poses += [
                 pose_metrics(
