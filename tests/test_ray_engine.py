@@ -415,7 +415,7 @@ def _done_in_copy(h5_path: Path, scratch: Path, group: str = "features") -> int:
         shutil.copyfile(h5_path, copy)
         with h5py.File(copy, "r") as h5:
             return len(done_items(h5[group])) if group in h5 else 0
-    except (OSError, KeyError):
+    except (OSError, KeyError, RuntimeError):  # a copy taken mid-write: h5py's RuntimeError on torn metadata
         return 0
     finally:
         copy.unlink(missing_ok=True)
