@@ -1,20 +1,22 @@
 """Stage 2: the per-pair table of a run, from the prediction cache and the pair set's GT only.
 
 Pass 1 estimates every pair's relative pose (``run.pairs.pose_metrics``, timed as
-``estimate_ms``) with nothing else running in the process. Pass 2 computes the untimed columns:
-depth labels, match precisions, keypoint counts and the cached model times, preparing each frame
-once for all its pairs (depth map, cleaned depth, keypoints with their colours from the features
-cache, and their unprojection with its KD-tree); it decodes no image. In this process the two
-passes take the pairs READ_PAIRS at a time: each match table is read once, estimated (one pair
-after another, each timed alone) and then scored. With ``workers > 1`` pass 1 runs here over all
-pairs first and pass 2 in that many processes, each scoring a contiguous run of pairs (reading its
-matches again); the table is the same either way, in the plan's pair order.
+``estimate_ms``) with nothing else running in the process; its RANSAC inlier masks are stored
+for the drawings (``run.inliers``, ``inliers/<run_id>.h5``), never read by a metric. Pass 2
+computes the untimed columns: depth labels, match precisions, keypoint counts and the cached model
+times, preparing each frame once for all its pairs (depth map, cleaned depth, keypoints with their
+colours from the features cache, and their unprojection with its KD-tree); it decodes no image.
+In this process the two passes take the pairs READ_PAIRS at a time: each match table is read
+once, estimated (one pair after another, each timed alone) and then scored. With ``workers > 1``
+pass 1 runs here over all pairs first and pass 2 in that many processes, each scoring a
+contiguous run of pairs (reading its matches again); the table is the same either way, in the
+plan's pair order.
 """
 
 from __future__ import annotations
 
 import multiprocessing
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass, replace
@@ -29,6 +31,7 @@ from forestbench.loaders.labels import DepthFrame, clean_depth
 from forestbench.run.pairs import pair_gt, pair_metric_row, per_pair_frame, pose_metrics
 
 from .export import usable_cores
+from .inliers import inliers_config, inliers_path, write_inliers
 from .plan import open_pairset
 from .predictions import FEATURES_KIND, item_ms, read_cache, read_matches
 
@@ -50,7 +53,9 @@ def evaluate(
     ``cache_path`` and ``features_path``).
 
     Every planned pair must be exported (CacheExistsError names the first that is not).
-    workers: processes for pass 2 (labels and metrics); 1 runs it in this process.
+    workers: processes for pass 2 (labels and metrics); 1 runs it in this process. The inlier
+    masks of pass 1 are written to the run's inlier file (``run.inliers.inliers_path``) once the
+    table is complete, unless ``cache_path`` names other matches than the run's cache.
     """
     if int(workers) < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
@@ -63,16 +68,24 @@ def evaluate(
         str(fpath) if plan.kind == "sparse" else "",
         [int(p) for p in plan.pair_indices],
     )
-    poses: list[dict] = []
+    poses: list[tuple[dict, np.ndarray]] = []  # pass 1's (pose columns, inlier mask) of each pair
     with read_cache(path) as store:
+        matches_hash = str(store.h5.attrs.get("config_hash", ""))
         blocks = _estimated_blocks(plan, store, job.pairs, poses, progress)
         if workers == 1:
             rows = score_pairs(job, plan.pairset, blocks)
         else:
-            for _ in blocks:  # pass 1 alone; the workers read the matches again
-                pass
+            deque(blocks, maxlen=0)  # pass 1 alone (the blocks run and are dropped); the workers read again
             rows = _score_in_processes(job, int(workers))
-    return per_pair_frame([{"run_id": plan.run_id, **row, **pose} for row, pose in zip(rows, poses)])
+    table = per_pair_frame([{"run_id": plan.run_id, **row, **pose} for row, (pose, _) in zip(rows, poses)])
+    if cache_path is None:
+        write_inliers(
+            inliers_path(plan.out_dir, plan.run_id),
+            inliers_config(plan.run_id, matches_hash),
+            job.pairs,
+            [m for _, m in poses],
+        )
+    return table
 
 
 def _matches(store, p: int):
@@ -84,14 +97,18 @@ def _matches(store, p: int):
 
 
 def _read_blocks(store, pairs: list[int]):
-    """The pairs READ_PAIRS at a time, each a list of (pair, Matches, cache item)."""
-    for b in range(0, len(pairs), READ_PAIRS):
-        yield [(p, *_matches(store, p)) for p in pairs[b : b + READ_PAIRS]]
+    """The pairs READ_PAIRS at a time (read as they are asked for), each a list of (pair, Matches,
+    cache item)."""
+    return (
+        [(p, *_matches(store, p)) for p in pairs[b : b + READ_PAIRS]]
+        for b in range(0, len(pairs), READ_PAIRS)
+    )
 
 
 def _estimated_blocks(plan, store, pairs: list[int], poses: list, progress: bool):
-    """:func:`_read_blocks`, each block yielded once pass 1 has appended its pairs' pose columns to
-    ``poses``: the estimates run one after another (pass 2's readers idle), each timed alone."""
+    """:func:`_read_blocks`, each block yielded once pass 1 has appended its pairs' (pose columns,
+    inlier mask) to ``poses``: the estimates run one after another (pass 2's readers idle), each
+    timed alone."""
     with tqdm(total=len(pairs), desc=f"evaluate {plan.baseline}", unit="pair", disable=not progress) as bar:
         for block in _read_blocks(store, pairs):
             poses += [
@@ -148,8 +165,11 @@ def score_pairs(job: ScoreJob, pairset=None, blocks=None) -> list[dict]:
     with ExitStack() as stack:
         pool = stack.enter_context(ThreadPoolExecutor(usable_cores()))
         features = stack.enter_context(read_cache(job.features_path, FEATURES_KIND)) if job.sparse else None
-        if blocks is None:
-            blocks = _read_blocks(stack.enter_context(read_cache(job.cache_path)), job.pairs)
+        blocks = (
+            _read_blocks(stack.enter_context(read_cache(job.cache_path)), job.pairs)
+            if blocks is None
+            else blocks
+        )
         frames = FrameInputs(ps, features.items if job.sparse else None)
         for block in blocks:
             frames.read_ahead(pf[[p for p, _, _ in block]].reshape(-1), pool)

@@ -257,19 +257,18 @@ def _account(stats: ExportStats, what: str, ms: float, first: bool) -> None:
 def make_view(ps, frame_idx: int, requires=frozenset(), resize_long_side: int | None = None) -> View:
     """The View of a frame with only the inputs the baseline needs (depth, right image), resized
     when its long side exceeds ``resize_long_side`` (:func:`resize_view`)."""
-    return _read_view(ps, frame_idx, requires, resize_long_side)[0]
+    return _read_view(ps, int(frame_idx), requires, resize_long_side)[0]
 
 
 def _read_view(ps, frame_idx: int, requires, resize_long_side: int | None) -> tuple[View, np.ndarray]:
     """(:func:`make_view`, the frame's image at native size): the features cache stores the colours
     at the keypoints from the native image, which a resized view no longer holds."""
-    f = int(frame_idx)
     view = View(
-        image=ps.image(f),
-        K=np.asarray(ps.K[f], dtype=np.float64).copy(),
-        depth=ps.depth(f) if "depth" in requires else None,
-        image_right=ps.image_right(f) if "image_right" in requires else None,
-        name=ps.frame_names[f],
+        image=ps.image(frame_idx),
+        K=np.asarray(ps.K[frame_idx], dtype=np.float64).copy(),
+        depth=ps.depth(frame_idx) if "depth" in requires else None,
+        image_right=ps.image_right(frame_idx) if "image_right" in requires else None,
+        name=ps.frame_names[frame_idx],
     )
     return resize_view(view, resize_long_side), view.image
 
@@ -283,8 +282,7 @@ def _views(plan, frames: list[int]):
             part = frames[b : b + READ_BLOCK]
             futures = [pool.submit(_read_view, ps, f, requires, plan.resize_long_side) for f in part]
             wait(futures)
-            for f, fut in zip(part, futures):
-                yield (f, *fut.result())
+            yield from ((f, *fut.result()) for f, fut in zip(part, futures))
 
 
 def usable_cores() -> int:
