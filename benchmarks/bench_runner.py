@@ -142,6 +142,7 @@ def import_once(baselines) -> None:
     import poselib  # noqa: F401
     import pyarrow.parquet  # noqa: F401
     import scipy.spatial  # noqa: F401
+    import torch  # noqa: F401 - every run sets torch's threads (run.set_threads): 1.6 s on first import
 
     import forestbench.loaders.labels  # noqa: F401
     from forestbench.baselines import REGISTRY
