@@ -9,6 +9,7 @@ count as edges (they run whenever the function does); ``if TYPE_CHECKING:`` bloc
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,7 +46,13 @@ def _is_type_checking(node: ast.If) -> bool:
 
 def imports(name: str, path: Path, mods: dict) -> list[tuple[str, int, bool]]:
     """(imported project module, line, inside a function) of every import statement of one module."""
-    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    # The transitive walks ask for the same module many times: cached by its text and the module names.
+    return list(_imports(name, path.name == "__init__.py", path.read_text(), frozenset(mods)))
+
+
+@functools.lru_cache(maxsize=None)
+def _imports(name: str, is_package: bool, text: str, mods: frozenset) -> tuple[tuple[str, int, bool], ...]:
+    package = name if is_package else name.rpartition(".")[0]
     found = []
 
     def add(target: str, node, in_function: bool):
@@ -73,8 +80,8 @@ def imports(name: str, path: Path, mods: dict) -> list[tuple[str, int, bool]]:
                     add(f"{base}.{a.name}" if a.name != "*" else base, child, in_function)
             walk(child, inner)
 
-    walk(ast.parse(path.read_text()), False)
-    return found
+    walk(ast.parse(text), False)
+    return tuple(found)
 
 
 def runs(importer: str, target: str) -> list[str]:
@@ -182,6 +189,11 @@ HEAVY = {
 
 def external_imports(path: Path) -> set[str]:
     """Top-level names of the third-party modules a module imports when it is imported (not in functions)."""
+    return set(_external_imports(path.read_text()))
+
+
+@functools.lru_cache(maxsize=None)
+def _external_imports(text: str) -> frozenset[str]:
     found = set()
 
     def walk(node):
@@ -196,8 +208,8 @@ def external_imports(path: Path) -> set[str]:
                 found.add(child.module.split(".")[0])
             walk(child)
 
-    walk(ast.parse(path.read_text()))
-    return found - {"forestbench"}
+    walk(ast.parse(text))
+    return frozenset(found - {"forestbench"})
 
 
 def loads_heavy(target: str, mods: dict) -> set[str]:
