@@ -115,30 +115,26 @@ def bare_calls(b, name: str, views, feats):
     ]
     tensors = [image_to_tensor(v.image, b.device) for v in views]
     c = b.conf
-    extract = {
-        "sift-nn": lambda i: lambda: b._sift.detectAndCompute(gray[i], None),
-        "orb-nn": lambda i: lambda: b._orb.detectAndCompute(gray[i], None),
-        "aliked-nn": lambda i: under_inference(lambda: b.model(tensors[i])),
-        "aliked-lightglue": lambda i: under_inference(lambda: b.extractor(tensors[i])),
-        "disk-nn": lambda i: under_inference(
-            lambda: b.model(
+
+    def disk(attr: str):  # kornia's DISK forward (the baseline's ``attr``) with the baseline's settings
+        return lambda i: under_inference(
+            lambda: getattr(b, attr)(
                 tensors[i],
                 n=c["max_keypoints"],
                 window_size=c["nms_window"],
                 score_threshold=c["score_threshold"],
                 pad_if_not_divisible=True,
             )
-        ),
-    }
-    extract["disk-lightglue"] = lambda i: under_inference(
-        lambda: b.extractor(
-            tensors[i],
-            n=c["max_keypoints"],
-            window_size=c["nms_window"],
-            score_threshold=c["score_threshold"],
-            pad_if_not_divisible=True,
         )
-    )
+
+    extract = {
+        "sift-nn": lambda i: lambda: b._sift.detectAndCompute(gray[i], None),
+        "orb-nn": lambda i: lambda: b._orb.detectAndCompute(gray[i], None),
+        "aliked-nn": lambda i: under_inference(lambda: b.model(tensors[i])),
+        "aliked-lightglue": lambda i: under_inference(lambda: b.extractor(tensors[i])),
+        "disk-nn": disk("model"),
+        "disk-lightglue": disk("extractor"),
+    }
     match = None
     if name.endswith("-lightglue"):
         inputs = [_as_input(f, b.device) for f in feats]
