@@ -7,8 +7,10 @@ Tolerances, measured on frames 0 and 4 of the sample (640x480, 512 keypoints) an
   descriptor component); ours differs from kornia's at 1 thread by as much (3.1e-5 at 1 and at 2
   threads): the sub-pixel refinement and the descriptor head see feature values rounded differently.
   Tolerance 2e-4, the same keypoints in the same order.
-- DISK: keypoints and scores bit-equal (the heatmap is the same convolution channel), descriptors
-  within 5.2e-7 (a matrix product instead of the convolution). Tolerance 1e-5.
+- DISK: keypoints and scores bit-equal here (the heatmap is the same convolution channel), descriptors
+  within 5.2e-7 (a matrix product instead of the convolution). Tolerance 1e-5 for all three, not
+  equality: a one-channel convolution may take another oneDNN kernel (another summation order) on
+  another CPU.
 - Matches, measured on pairs (0, 4), (20, 24), (40, 44): kornia's own features at 2 threads give
   its 1-thread matches exactly; so do ours at 1 thread (ALIKED and DISK) and DISK's at 2. ALIKED's at
   2 threads changed 1 of 175 mutual-NN matches and 2 of 135 LightGlue matches of pair (0, 4) (the
@@ -97,9 +99,6 @@ def test_features_are_kornias_within_rounding(outputs, n_threads):
         assert got[0].shape == ref[0].shape and got[2].shape == ref[2].shape
         for name, a, b in zip(("keypoints", "scores", "descriptors"), ref, got):
             assert float((a - b).abs().max()) <= tol, (features, name)
-    if features == "disk":  # the heatmap channel is the same convolution: keypoints and scores exact
-        for ref, got in zip(out["kornia", 1], out["ours", 1]):
-            assert torch.equal(ref[0], got[0]) and torch.equal(ref[1], got[1])
 
 
 def test_the_baselines_extract_through_our_forward(outputs, frames, threads):
