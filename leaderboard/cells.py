@@ -263,6 +263,8 @@ INTERVALS_NOTE = (
     "A measured value followed by [low, high] carries its 95 % bootstrap confidence interval "
     "(docs/statistics.md); the paper's reported numbers carry none, and timings and counts have none."
 )
+# Said on both pages of a site built without its plots, so that no reader looks for missing figures.
+NO_PLOTS_NOTE = "No plots: this site was built with --no-plots (a build without it draws them)."
 
 
 def rank_and_bold(t: Table) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import html
 
-from .cells import INTERVALS_NOTE, MISSING, REPORTED, REPORTED_SECTION, Cell, Row, Table, plain
+from .cells import INTERVALS_NOTE, MISSING, NO_PLOTS_NOTE, REPORTED, REPORTED_SECTION, Cell, Row, Table, plain
 from .provenance import pretty_json
 from .reported import PAPER, REPORTED_LABEL
 from .results import RUNS_COLUMNS, Results
@@ -355,9 +355,10 @@ def render_html(
     reported: bool,
     generated_at: str,
     pair_pages: dict[str, str] | None = None,
+    plots_drawn: bool = True,
 ) -> str:
     """plots: (anchor, title, PNG path, SVG path or "") relative to the site; pair_pages: run_id ->
-    its gallery page, linked from its rows."""
+    its gallery page, linked from its rows; plots_drawn: False for a site built with --no-plots."""
     sections: list[tuple[str, list[Table]]] = []
     for t in tables:
         if not sections or sections[-1][0] != t.section:
@@ -386,6 +387,8 @@ def render_html(
         "measured rows; the best measured value of a column is bold. Click a column header to sort, "
         f'"details" for the rest of a row and the command that reproduces it. {esc(INTERVALS_NOTE)}</p>'
     )
+    if not plots_drawn:
+        parts.append(f'<p class="meta" id="no-plots">{esc(NO_PLOTS_NOTE)}</p>')
     if reported:
         parts.append(
             '<p class="meta"><span class="badge measured">measured</span> rows were measured by '

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import html
 
-from .cells import INTERVALS_NOTE, REPORTED, Table
+from .cells import INTERVALS_NOTE, NO_PLOTS_NOTE, REPORTED, Table
 from .reported import PAPER, REPORTED_LABEL
 
 
@@ -46,9 +46,16 @@ def render_table(t: Table) -> str:
 
 
 def render_markdown(
-    tables: list[Table], plots: list, *, sources: list[str], reported: bool, generated_at: str
+    tables: list[Table],
+    plots: list,
+    *,
+    sources: list[str],
+    reported: bool,
+    generated_at: str,
+    plots_drawn: bool = True,
 ) -> str:
-    """plots: (anchor, title, PNG path, SVG path or ""). Returns the whole document."""
+    """plots: (anchor, title, PNG path, SVG path or ""); plots_drawn: False for a site built with
+    --no-plots. Returns the whole document."""
     out = ["# forestbench leaderboard", ""]
     out.append(
         f"Generated {md_escape(generated_at)} from: " + ", ".join(f"`{md_escape(s)}`" for s in sources)
@@ -74,6 +81,8 @@ def render_markdown(
         INTERVALS_NOTE,
         "",
     ]
+    if not plots_drawn:
+        out += [NO_PLOTS_NOTE, ""]
     section = None
     keys = {t.plot_key for t in tables if t.plot_key}
     for t in tables:

@@ -132,6 +132,7 @@ def build_site(
     reported: bool = True,
     pair_pages: dict[str, str] | None = None,
     progress: bool = False,
+    plots: bool = True,
 ) -> Path:
     """Build ``leaderboard.md``, ``index.html``, ``plots/`` (PNG + SVG), ``data/`` (each table as CSV,
     copies of the results' Parquet files) and, with the paper's numbers, ``paper.html`` (its tables with
@@ -143,6 +144,8 @@ def build_site(
     pair_pages: run_id -> its gallery page relative to ``out_dir`` (``forestbench.show.site``, which
     writes them after this build), linked from the run's table rows.
     progress: a bar over the build's four steps (read, tables, plots, pages).
+    plots: draw the plots and copy the trajectory PNGs; without them ``plots/`` stays empty and both
+    pages say that the site was built with ``--no-plots``.
     """
     results_dirs = [Path(d) for d in results_dirs]
     out_dir = Path(out_dir)
@@ -156,13 +159,15 @@ def build_site(
         provenance = provenance_table(results)
         _take_away(tables, provenance, results, out_dir)
         steps.update()
-        plots = make_plots(results, paper, out_dir)
+        figures = make_plots(results, paper, out_dir) if plots else []
         steps.update()
     stamp = _generated_at()
     sources = [str(d) for d in results_dirs]
     _write_text(
         out_dir / "leaderboard.md",
-        render_markdown(tables, plots, sources=sources, reported=reported, generated_at=stamp),
+        render_markdown(
+            tables, figures, sources=sources, reported=reported, generated_at=stamp, plots_drawn=plots
+        ),
     )
     index = out_dir / "index.html"
     _write_text(
@@ -171,18 +176,19 @@ def build_site(
             tables,
             provenance,
             results,
-            plots,
+            figures,
             sources=sources,
             reported=reported,
             generated_at=stamp,
             pair_pages=pair_pages,
+            plots_drawn=plots,
         ),
     )
     if reported:
         _paper_page(results, paper, out_dir, sources, stamp)
     steps.update()
     steps.close()
-    log.info("leaderboard: %d tables, %d plots -> %s", len(tables), len(plots), index)
+    log.info("leaderboard: %d tables, %d plots -> %s", len(tables), len(figures), index)
     return index
 
 

@@ -551,7 +551,7 @@ def test_vo_paper_rows_join_only_runs_on_the_vo_protocol(tmp_path):
             protocol=p.name, protocol_version=p.version, protocol_hash=h, protocol_coverage=1.0
         )
         runs.to_parquet(res / "runs.parquet", index=False)
-        return _md(build_site([res], tmp_path / f"site-{name}").parent)
+        return _md(build_site([res], tmp_path / f"site-{name}", plots=False).parent)
 
     full = build("full", "tartanair-forest-vo")
     rpe = full["Visual odometry: per-sequence RPE and kitti_score"]
@@ -714,7 +714,9 @@ def test_tolerates_missing_columns_and_tables(tmp_path):
             "value": [0.25, 99.0],
         }
     ).to_parquet(res / "summary.parquet")
-    build_site([res, tmp_path], tmp_path / "site", reported=False)  # tmp_path holds no tables: a warning only
+    build_site(
+        [res, tmp_path], tmp_path / "site", reported=False, plots=False
+    )  # tmp_path holds no tables: a warning only
     rows = parse_md_tables((tmp_path / "site" / "leaderboard.md").read_text())[
         "Synthetic forest: relative pose"
     ]
@@ -735,7 +737,7 @@ def test_row_details_show_the_peak_memory_and_a_resize(tmp_path):
     runs["resize_long_side"] = [0, 1024]
     runs.to_parquet(new / "runs.parquet", index=False)
     old = write_results(tmp_path / "old", runs=RUNS[2:3], per_sequence=[], trajectories=False)
-    build_site([new, old], tmp_path / "site", reported=False)
+    build_site([new, old], tmp_path / "site", reported=False, plots=False)
     md = parse_md_tables((tmp_path / "site" / "leaderboard.md").read_text(encoding="utf-8"))
     for kind in ("TartanAir: relative pose", "TartanAir: epipolar precision"):
         memory = {r["Run"]: r["Peak memory"] for t, rows in md.items() if t.startswith(kind) for r in rows}
@@ -797,6 +799,33 @@ def test_cli_build_and_rebuild(tmp_path, capsys, monkeypatch):
     assert "reported in the paper" not in (site / "leaderboard.md").read_text()
     assert main(["leaderboard", "build", str(tmp_path / "missing"), "--out", str(site)]) == 1
     assert "missing" in capsys.readouterr().err
+
+
+def test_no_plots_draws_none_and_both_pages_say_so(tmp_path, capsys):
+    """--no-plots: nothing under plots/ (drawn or copied trajectory PNGs), no figure on either page,
+    the note on both and the same tables; over a site built with plots it removes them."""
+    from forestbench.cli import main
+    from forestbench.leaderboard.cells import NO_PLOTS_NOTE
+
+    with pytest.raises(SystemExit):
+        main(["leaderboard", "build", "--help"])
+    assert "--no-plots" in capsys.readouterr().out
+    res = write_results(tmp_path / "res", trajectories=True)
+    drawn, bare = tmp_path / "drawn", tmp_path / "bare"
+    assert main(["leaderboard", "build", str(res), "--out", str(drawn), "--no-progress"]) == 0
+    assert main(["leaderboard", "build", str(res), "--out", str(bare), "--no-plots", "--no-progress"]) == 0
+    assert (drawn / "plots" / "auc_vs_threshold_tartanair.png").is_file()
+    assert any((drawn / "plots" / "trajectories").glob("*.png"))
+    for out, note in ((drawn, False), (bare, True)):
+        md = (out / "leaderboard.md").read_text(encoding="utf-8")
+        page = (out / "index.html").read_text(encoding="utf-8")
+        assert (NO_PLOTS_NOTE in md, html.escape(NO_PLOTS_NOTE) in page) == (note, note), out
+        assert ("<img" in page, "](plots/" in md) == (not note, not note), out
+    assert not (bare / "plots").exists() or not any((bare / "plots").rglob("*"))
+    assert _md(bare) == _md(drawn)
+    assert main(["leaderboard", "build", str(res), "--out", str(drawn), "--no-plots", "--no-progress"]) == 0
+    assert not (drawn / "plots").exists() or not any((drawn / "plots").rglob("*"))
+    capsys.readouterr()
 
 
 def test_packaged_csv_equals_shared_numbers(shared_dir):
@@ -1039,7 +1068,7 @@ def test_smoke_run_is_not_the_best_of_full_runs(tmp_path):
     )
     assert sorted((g.n_pairs, g.runs) for g in groups) == [(50, ["smoke"]), (300, ["full-good", "full-bad"])]
 
-    site = build_site([res], tmp_path / "site").parent
+    site = build_site([res], tmp_path / "site", plots=False).parent
     md = (site / "leaderboard.md").read_text(encoding="utf-8")
     tables = parse_md_tables(md)
     full = tables["TartanAir: relative pose (tartanair-demo.h5, 300 pairs)"]
@@ -1189,7 +1218,9 @@ def test_paper_rows_share_a_table_only_on_the_papers_protocol(tmp_path):
         if protocol:
             runs = pd.read_parquet(res / "runs.parquet")
             runs.assign(**protocol).to_parquet(res / "runs.parquet", index=False)
-        text = (build_site([res], tmp_path / f"site-{name}").parent / "leaderboard.md").read_text()
+        text = (
+            build_site([res], tmp_path / f"site-{name}", plots=False).parent / "leaderboard.md"
+        ).read_text()
         return parse_md_tables(text), text
 
     full = dict(protocol=p.name, protocol_version=p.version, protocol_hash=p.protocol_hash())
@@ -1252,7 +1283,9 @@ def test_vo_mean_stays_within_one_dataset(tmp_path):
     df = _per_sequence_frame(rows)
     df["dataset"] = ["tartanair"] * 3 + ["finnforest"] * 2 + ["tartanair"]  # the sequence's own dataset
     df.to_parquet(res / "per_sequence.parquet", index=False)
-    tables = parse_md_tables((build_site([res], tmp_path / "site").parent / "leaderboard.md").read_text())
+    tables = parse_md_tables(
+        (build_site([res], tmp_path / "site", plots=False).parent / "leaderboard.md").read_text()
+    )
     ta = {r["Run"]: r for r in tables["Visual odometry: mean over tartanair sequences (measured)"]}
     ff = {r["Run"]: r for r in tables["Visual odometry: mean over finnforest sequences (measured)"]}
     assert ta["vo-x"]["ATE (m)"] == "2.000" and ta["vo-x"]["Sequences"] == "3"
@@ -1263,7 +1296,9 @@ def test_vo_mean_stays_within_one_dataset(tmp_path):
     ]
     # without the per-sequence column, a run over two datasets gets no mean
     df.drop(columns=["dataset"]).to_parquet(res / "per_sequence.parquet", index=False)
-    tables = parse_md_tables((build_site([res], tmp_path / "site").parent / "leaderboard.md").read_text())
+    tables = parse_md_tables(
+        (build_site([res], tmp_path / "site", plots=False).parent / "leaderboard.md").read_text()
+    )
     mixed = {
         r["Run"]: r for r in tables["Visual odometry: mean over finnforest,tartanair sequences (measured)"]
     }

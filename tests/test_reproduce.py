@@ -287,6 +287,11 @@ def test_engine_ray_passes_through(monkeypatch, tmp_path):
     from forestbench.cli.reproduce import options
 
     opts = options(args)
+    assert opts.plots is True
+    no_plots = main.__globals__["build_parser"]().parse_args(
+        ["reproduce", "paper", "--tartanair", str(tmp_path), "--out", str(tmp_path / "o"), "--no-plots"]
+    )
+    assert options(no_plots).plots is False
     cell = paper_mod.MatchingCell({"pairsets": [], "baselines": ["sift-nn"]})
     assert paper_mod.run_cell(opts, cell) == ["r1"]
     assert seen["options"].address == "auto" and seen["options"].cpus_per_task == 2
@@ -300,7 +305,7 @@ def test_a_bundle_of_the_reproduction_rebuilds_its_page(run, tmp_path):
         main(["bundle", str(out / "results"), "--protocol", "tartanair-forest-test", "--out", str(bundle)])
         == 0
     )
-    assert main(["leaderboard", "build", str(bundle), "--out", str(tmp_path / "site")]) == 0
+    assert main(["leaderboard", "build", str(bundle), "--out", str(tmp_path / "site"), "--no-plots"]) == 0
     mine = (out / "site" / "data" / "table-I.csv").read_text()
     assert (tmp_path / "site" / "data" / "table-I.csv").read_text() == mine
     aliked = next(r for r in _csv(out, "table-I") if r["Extractor"] == "ALIKED")
@@ -312,7 +317,10 @@ def test_a_partial_download_is_refused_or_labelled_and_rebuilt_once_complete(
 ):
     missing = "seasonsforest/Hard/P004"
     ta = write_tartanair_tree(tmp_path / "ta", "tartanair-forest-test", size_wh=(32, 24), omit=[missing])
-    opts = PaperOptions(out=tmp_path / "out", tartanair=ta, baselines=("aliked-nn",), progress=False)
+    # three site builds, none of them looked at: without plots (the module's `run` draws them)
+    opts = PaperOptions(
+        out=tmp_path / "out", tartanair=ta, baselines=("aliked-nn",), progress=False, plots=False
+    )
     with pytest.raises(InputError, match=rf"lacks part of protocol tartanair-forest-test .*{missing}"):
         reproduce_paper(opts)
     opts.allow_partial = True
@@ -328,6 +336,8 @@ def test_a_partial_download_is_refused_or_labelled_and_rebuilt_once_complete(
     reproduce_paper(opts)
     aliked = next(r for r in _csv(opts.out, "table-I") if r["Extractor"] == "ALIKED")
     assert float(aliked["AUC@10° difference"]) == pytest.approx(float(aliked["AUC@10° measured"]) - 0.865)
+    assert "--no-plots" in (opts.out / "site" / "index.html").read_text()
+    assert not (opts.out / "site" / "plots").exists() or not any((opts.out / "site" / "plots").rglob("*"))
 
 
 def test_the_site_sets_the_papers_rows_beside_the_protocol_runs(run):

@@ -22,6 +22,7 @@ the download). Writes into SITE_DIR:
                    reproduces a row), provenance per run, no network resources
   plots/           PNG + SVG: precision vs threshold, AUC vs keypoint budget, AUC vs threshold,
                    accuracy vs runtime (log time), VO ATE, and the copied trajectory plots
+                   (--no-plots leaves it empty; both pages then say so)
   data/            every table as CSV and copies of the Parquet files
   pairs/           per run a gallery of its worst, median and best pairs (matches drawn from
                    the run's caches, linked as "pairs" from its table rows) and per pair set a
@@ -75,6 +76,12 @@ def register(sub) -> None:
         action="store_false",
         help="skip the pair galleries and comparison pages (pairs/)",
     )
+    b.add_argument(
+        "--no-plots",
+        dest="plots",
+        action="store_false",
+        help="draw no plots and copy no trajectory PNGs (plots/ stays empty; the pages say so)",
+    )
     add_long_command_flags(
         b, "threads pyarrow reads the Parquet tables with (default: pyarrow's, every core)"
     )
@@ -95,7 +102,9 @@ def _build(args) -> int:
     progress = not (args.no_progress or getattr(args, "quiet", False))
     dirs = [Path(d) for d in args.results_dirs]
     links = gallery_links(dirs) if args.pairs else None
-    index = build_site(dirs, Path(args.out), reported=args.reported, pair_pages=links, progress=progress)
+    index = build_site(
+        dirs, Path(args.out), reported=args.reported, pair_pages=links, progress=progress, plots=args.plots
+    )
     if args.pairs:
         stats = build_pair_pages(dirs, Path(args.out), progress=progress)
         print(f"pairs: {stats['pages']} pages, {stats['drawn']} drawn, {stats['reused']} reused")

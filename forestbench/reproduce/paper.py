@@ -82,6 +82,7 @@ class PaperOptions:
     engine_options: EngineOptions | None = None
     workers: int = 1  # stage-2 processes of a serial run
     progress: bool = True
+    plots: bool = True  # draw the site's plots (--no-plots: the site says it has none)
 
     @property
     def pairset_dir(self) -> Path:
@@ -432,5 +433,5 @@ def reproduce_paper(opts: PaperOptions) -> PaperReport:
     if opts.tartanair is None:
         report.not_run.append("Tables I and IV (TartanAir): not run, they need --tartanair ROOT")
     report.tables = write_tables(opts, report.not_run)
-    report.site = build_site([opts.results_dir], opts.site_dir)
+    report.site = build_site([opts.results_dir], opts.site_dir, plots=opts.plots)
     return report
