@@ -1,10 +1,9 @@
-"""The examples of docs/your_matcher.md: shown there verbatim, and run as the page says, producing rows."""
+"""The examples of docs/your_matcher.md: shown there verbatim, and run as the page says, producing rows
+(the page's `PYTHONPATH=docs/examples forestbench run ...`, in this process: the folder on sys.path)."""
 
 from __future__ import annotations
 
-import os
 import re
-import subprocess
 import sys
 
 import pandas as pd
@@ -21,16 +20,24 @@ def pairset(tmp_path_factory):
     return build_synth_pairset(tmp_path_factory.mktemp("examples"), frames=5, dynamic=False)
 
 
-def forestbench(*args, cwd) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(EXAMPLES)}
-    return subprocess.run(
-        [sys.executable, "-m", "forestbench", *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+@pytest.fixture
+def on_the_path(tmp_path, monkeypatch, restore_process):
+    """In this process as `PYTHONPATH=docs/examples forestbench ...` run in tmp_path: the examples'
+    folder on sys.path, tmp_path the working directory; their modules are forgotten afterwards."""
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    monkeypatch.chdir(tmp_path)
+    yield tmp_path
+    for name in ("opencv_matcher", "torch_matcher"):
+        sys.modules.pop(name, None)
+
+
+def forestbench(*args, capsys) -> tuple[int, str]:
+    """`forestbench ARGS` (the CLI's main, in this process): its exit status and stderr."""
+    from forestbench.cli import main
+
+    capsys.readouterr()
+    rc = main(list(args))
+    return rc, capsys.readouterr().err
 
 
 def test_the_page_includes_both_examples_verbatim():
@@ -47,22 +54,17 @@ def test_the_page_includes_both_examples_verbatim():
         ("torch_matcher:HarrisPatches", ["--weights-dir", "weights", "--max-keypoints", "256"]),
     ],
 )
-def test_an_example_runs_and_produces_rows(pairset, tmp_path, target, extra):
+def test_an_example_runs_and_produces_rows(pairset, on_the_path, tmp_path, target, extra, capsys):
     if "torch" in target:
-        missing = forestbench(
-            "run", "--pairset", str(pairset), "--baseline", target, *extra[2:], "--out", "res", cwd=tmp_path
+        rc, err = forestbench(
+            "run", "--pairset", str(pairset), "--baseline", target, *extra[2:], "--out", "res", capsys=capsys
         )
-        assert missing.returncode == 1 and "harris_patches.pth" in missing.stderr  # stops at planning
+        assert rc == 1 and "harris_patches.pth" in err  # stops at planning
         (tmp_path / "weights").mkdir()
-        code = "import torch_matcher as t; t.write_weights('weights/harris_patches.pth')"
-        subprocess.run(
-            [sys.executable, "-c", code],
-            cwd=tmp_path,
-            env={**os.environ, "PYTHONPATH": str(EXAMPLES)},
-            check=True,
-            timeout=300,
-        )
-    r = forestbench(
+        import torch_matcher
+
+        torch_matcher.write_weights("weights/harris_patches.pth")
+    rc, err = forestbench(
         "run",
         "--pairset",
         str(pairset),
@@ -72,9 +74,9 @@ def test_an_example_runs_and_produces_rows(pairset, tmp_path, target, extra):
         "--out",
         "res",
         "--no-progress",
-        cwd=tmp_path,
+        capsys=capsys,
     )
-    assert r.returncode == 0, r.stderr
+    assert rc == 0, err
     pp = pd.read_parquet(tmp_path / "res" / "per_pair.parquet")
     runs = pd.read_parquet(tmp_path / "res" / "runs.parquet")
     assert len(pp) == 4 and (pp["n_matches"] > 20).all()  # one trajectory of 5 frames

@@ -6,7 +6,6 @@ small synthetic pair set (drawn once, reused on a rebuild), and the pages in Chr
 from __future__ import annotations
 
 import re
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -334,13 +333,26 @@ def test_show_cli_writes_png_and_svg_and_fails_in_one_line(runs_dir, tmp_path, c
 
 
 def _build(root: Path, site: Path, *extra: str) -> str:
-    out = subprocess.run(
-        [str(Path(__import__("sys").executable).parent / "forestbench"), "-q", "leaderboard", "build",
-         str(root / "res"), "--out", str(site), *extra],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert out.returncode == 0, out.stderr[-2000:]
-    return out.stdout
+    """`forestbench -q leaderboard build ... --no-plots` (no test here looks at the plots) in this
+    process, its signal handlers put back as they were; its stdout."""
+    import contextlib
+    import io
+    import signal
+
+    from forestbench.cli import main
+
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            rc = main(
+                ["-q", "leaderboard", "build", str(root / "res"), "--out", str(site), "--no-plots", *extra]
+            )
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    assert rc == 0
+    return out.getvalue()
 
 
 @pytest.fixture(scope="module")
