@@ -3,9 +3,11 @@ into a folder of its own, then used by every command that names a baseline (no m
 
 The package is docs/examples/opencv_matcher.py with a pyproject.toml; `pip install --no-deps
 --no-build-isolation --no-index --target SITE` installs it (offline, with this environment's
-setuptools) and SITE on PYTHONPATH makes it visible, its dist-info included, to the CLI, to Ray's
-workers and to nothing else. The Ray run starts a local instance on 127.0.0.1 in its own temp dir
-and stops what it started by pid.
+setuptools). SITE on PYTHONPATH makes it visible, its dist-info included, to the `forestbench`
+processes started here (the command a leaderboard row gives, the Ray run and Ray's workers); the
+other commands run in this process (the CLI's `main`) with SITE on sys.path, which is where the
+entry point lookup reads it from. The Ray run starts a local instance on 127.0.0.1 in its own temp
+dir and stops what it started by pid.
 """
 
 from __future__ import annotations
@@ -78,6 +80,24 @@ def pairset(tmp_path_factory) -> Path:
     return build_synth_pairset(tmp_path_factory.mktemp("package_ps"), frames=5)
 
 
+@pytest.fixture
+def installed(site, monkeypatch, restore_process):
+    """SITE on sys.path for this test, as PYTHONPATH puts it there in a new process; its module is
+    forgotten afterwards, so no later test of this process imports the copy in SITE."""
+    monkeypatch.syspath_prepend(str(site))
+    yield site
+    sys.modules.pop("opencv_matcher", None)
+
+
+def cli(*args, capsys) -> str:
+    """`forestbench ARGS` in this process (exit status 0); its stdout."""
+    from forestbench.cli import main
+
+    capsys.readouterr()
+    assert main([str(a) for a in args]) == 0, capsys.readouterr().err
+    return capsys.readouterr().out
+
+
 def forestbench(env: dict, *args, cwd=None) -> subprocess.CompletedProcess:
     r = subprocess.run(
         [sys.executable, "-m", "forestbench", *map(str, args)],
@@ -87,31 +107,32 @@ def forestbench(env: dict, *args, cwd=None) -> subprocess.CompletedProcess:
     return r
 
 
-def test_listed_with_its_distribution(env):
-    rows = {r["name"]: r for r in json.loads(forestbench(env, "baselines", "--json").stdout)}
+def test_listed_with_its_distribution(site, monkeypatch, capsys, restore_process):
+    with monkeypatch.context() as m:
+        m.syspath_prepend(str(site))
+        rows = {r["name"]: r for r in json.loads(cli("baselines", "--json", capsys=capsys))}
+    sys.modules.pop("opencv_matcher", None)
     assert rows[NAME]["source"] == SOURCE and rows[NAME]["ready"] is True and rows[NAME]["kind"] == "sparse"
-    assert NAME not in {
-        r["name"] for r in json.loads(forestbench(dict(os.environ), "baselines", "--json").stdout)
-    }
+    assert NAME not in {r["name"] for r in json.loads(cli("baselines", "--json", capsys=capsys))}
 
 
-def test_run_matrix_leaderboard_and_its_reproduce_command(env, pairset, tmp_path):
+def test_run_matrix_leaderboard_and_its_reproduce_command(env, installed, pairset, tmp_path, capsys):
     out = tmp_path / "results"
-    first = forestbench(env, "run", "--pairset", pairset, "--baseline", NAME, "--max-keypoints", 256,
-                        "--out", out, "--no-progress")  # fmt: skip
-    run_id = re.search(r"^run ([0-9a-f]+):", first.stdout, re.M).group(1)
+    first = cli("run", "--pairset", pairset, "--baseline", NAME, "--max-keypoints", 256,
+                "--out", out, "--no-progress", capsys=capsys)  # fmt: skip
+    run_id = re.search(r"^run ([0-9a-f]+):", first, re.M).group(1)
     matrix = tmp_path / "m.toml"
     matrix.write_text(
         f'[matrix]\npairsets = ["{pairset}"]\nbaselines = ["{NAME}", "sift-nn"]\nmax_keypoints = [128]\n'
     )
-    forestbench(env, "run", "--matrix", matrix, "--out", out, "--no-progress")
+    cli("run", "--matrix", matrix, "--out", out, "--no-progress", capsys=capsys)
     runs = pd.read_parquet(out / "runs.parquet").set_index("run_id")
     mine = runs[runs["baseline"] == NAME]
     assert len(mine) == 2 and set(mine["baseline_source"]) == {f"entry point {DIST}"}
     assert set(mine["baseline_version"]) == {VERSION}
     assert json.loads(mine.loc[run_id, "baseline_sha256"]).keys() == {"opencv_matcher.py"}
     # the leaderboard shows the source beside the name, and its command runs the row again
-    forestbench(dict(os.environ), "leaderboard", "build", out, "--out", tmp_path / "site")
+    cli("leaderboard", "build", out, "--out", tmp_path / "site", "--no-plots", "--no-progress", capsys=capsys)
     page = (tmp_path / "site" / "index.html").read_text()
     assert f"{NAME} [{SOURCE}]" in page
     from forestbench.leaderboard.results import load_results
@@ -132,13 +153,13 @@ def test_run_matrix_leaderboard_and_its_reproduce_command(env, pairset, tmp_path
     pd.testing.assert_frame_equal(a[cols].reset_index(drop=True), b[cols].reset_index(drop=True))
 
 
-def test_vo_run_with_the_installed_matcher(env, tmp_path):
+def test_vo_run_with_the_installed_matcher(installed, tmp_path, capsys):
     from forestbench.loaders.synthetic import generate
 
     seq = generate(tmp_path / "data", frames=6, width=160, height=120, seed=2, progress=False)[0]
-    r = forestbench(env, "vo", "run", "--sequence", seq, "--method", "geometric", "--baseline", NAME,
-                    "--set", "max_keypoints=256", "--out", tmp_path / "est.txt", "--no-progress")  # fmt: skip
-    assert f"geometric ({NAME})" in r.stdout and (tmp_path / "est.txt").is_file()
+    r = cli("vo", "run", "--sequence", seq, "--method", "geometric", "--baseline", NAME, "--set",
+            "max_keypoints=256", "--out", tmp_path / "est.txt", "--no-progress", capsys=capsys)  # fmt: skip
+    assert f"geometric ({NAME})" in r and (tmp_path / "est.txt").is_file()
 
 
 def _ray_processes(temp_dir: str) -> set[int]:
@@ -152,12 +173,12 @@ def _ray_processes(temp_dir: str) -> set[int]:
     return found
 
 
-def test_the_ray_engine_imports_it_on_its_workers(env, pairset, tmp_path):
+def test_the_ray_engine_imports_it_on_its_workers(env, installed, pairset, tmp_path, capsys):
     """Workers replan the run by its name in fresh processes: they find the entry point through the
     PYTHONPATH the local Ray instance inherited, and make the serial run's table."""
     matrix = tmp_path / "m.toml"
     matrix.write_text(f'[matrix]\npairsets = ["{pairset}"]\nbaselines = ["{NAME}"]\nmax_keypoints = [128]\n')
-    forestbench(env, "run", "--matrix", matrix, "--out", tmp_path / "serial", "--no-progress")
+    cli("run", "--matrix", matrix, "--out", tmp_path / "serial", "--no-progress", capsys=capsys)
     ray_tmp = tempfile.mkdtemp(prefix="fbpl", dir="/tmp")  # Unix socket paths must stay short
     ray_env = {
         **env,

@@ -87,27 +87,19 @@ def test_check_address_forms():
             check_address(bad)
 
 
-def test_nothing_listening_ends_at_the_connect_timeout_in_one_line(matrix, tmp_path):
+def test_nothing_listening_ends_at_the_connect_timeout_in_one_line(matrix, tmp_path, capfd, restore_process):
+    """In this process, as the malformed addresses: the port is probed before Ray is asked anything."""
+    from forestbench.cli import main
+
+    argv = ["run", "--matrix", str(matrix), "--out", str(tmp_path / "r"), "--engine", "ray"]
+    capfd.readouterr()
     t0 = time.monotonic()
-    out = _cli(
-        "run",
-        "--matrix",
-        str(matrix),
-        "--out",
-        str(tmp_path / "r"),
-        "--engine",
-        "ray",
-        "--address",
-        "127.0.0.1:1",
-        "--connect-timeout",
-        "3",
-    )
+    rc = main([*argv, "--address", "127.0.0.1:1", "--connect-timeout", "3"])
     took = time.monotonic() - t0
-    assert out.returncode == 1, out.stderr
-    assert _error_lines(out.stderr) == [out.stderr.strip()]
-    assert (
-        "no Ray head answers at 127.0.0.1:1 (Connection refused) within 3 s (--connect-timeout)" in out.stderr
-    )
+    err = capfd.readouterr().err
+    assert rc == 1, err
+    assert _error_lines(err) == [err.strip()]
+    assert "no Ray head answers at 127.0.0.1:1 (Connection refused) within 3 s (--connect-timeout)" in err
     assert 3 <= took < 30, took
     assert not (tmp_path / "r" / "runs.parquet").exists()
 
