@@ -143,7 +143,7 @@ def test_intervals_and_comparisons_sort_on_their_values(tmp_path):
     from forestbench.leaderboard.tables import VS_BEST_NOTE
 
     res, summary, _ = _ci_results(tmp_path / "results")
-    index = build_site([res], tmp_path / "site")
+    index = build_site([res], tmp_path / "site", plots=False)  # sorting needs the tables only
     from forestbench.leaderboard import load_reported, load_results
     from forestbench.leaderboard.tables import build_tables
 
@@ -540,7 +540,7 @@ def test_tables_on_few_trajectories_say_why_their_intervals_are_wide(tmp_path, n
     groups = [f"synthforest/{lvl}/P{k:03d}" for lvl in ("Easy", "Hard") for k in range(n_groups // 2)]
     pp["group"] = [groups[i * len(groups) // 68] for i in pp["pair_idx"]]
     pp.to_parquet(res / "per_pair.parquet", index=False)
-    dom = (build_site([res], tmp_path / "s")).read_text(encoding="utf-8")
+    dom = (build_site([res], tmp_path / "s", plots=False)).read_text(encoding="utf-8")
     lines = [_strip_tags(p) for p in re.findall(r'<p class="pairs">(.*?)</p>', dom, flags=re.S)]
     assert len(lines) >= 4 and all(f"{n_groups} trajectories" in ln for ln in lines), lines
     wide = [ln for ln in lines if "intervals are wide because they resample whole trajectories" in ln]

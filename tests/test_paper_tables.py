@@ -229,7 +229,7 @@ def test_markdown_and_csv_keep_the_shape(tables):
 def test_the_site_has_the_reproduction_page(tmp_path):
     from forestbench.leaderboard import build_site
 
-    index = build_site([write(tmp_path / "results")], tmp_path / "site")
+    index = build_site([write(tmp_path / "results")], tmp_path / "site", plots=False)  # the paper page only
     page = (index.parent / "paper.html").read_text()
     assert "Table VII" in page and "<script" not in page
     assert '<span class="meas" title="measured">0.613 [0.600, 0.630]</span>' in page
