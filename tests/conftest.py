@@ -20,6 +20,9 @@ os.environ.setdefault("OMP_NUM_THREADS", str(max(1, 2 // _WORKERS)))
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+RAY_UNIT = "Ray instances"
+
+
 @pytest.hookimpl(optionalhook=True)  # a hook of pytest-xdist: unknown (and unused) without it
 def pytest_xdist_make_scheduler(config, log):
     """`--dist loadfile` (make test), with the files that start Ray as one unit: each test file runs
@@ -33,7 +36,18 @@ def pytest_xdist_make_scheduler(config, log):
     class RayFilesTogether(LoadFileScheduling):
         def _split_scope(self, nodeid: str) -> str:
             file = super()._split_scope(nodeid)
-            return "Ray instances" if Path(file).name in RAY_FILES else file
+            return RAY_UNIT if Path(file).name in RAY_FILES else file
+
+        def schedule(self) -> None:
+            # The Ray unit is the longest by far (~240 s of the ~400 s each worker ran in the last
+            # profile): handed out first, the other worker runs the rest beside it, instead of it
+            # starting late and running alone at the end. xdist orders the units by test count; a
+            # key already in its queue keeps its place when xdist fills the queue.
+            if self.collection is None and not self.workqueue:
+                collected = next(iter(self.registered_collections.values()), [])
+                if any(self._split_scope(nodeid) == RAY_UNIT for nodeid in collected):
+                    self.workqueue[RAY_UNIT] = {}
+            super().schedule()
 
     return RayFilesTogether(config, log)
 
