@@ -151,27 +151,26 @@ def test_sigterm_while_waiting_for_the_head_stops_at_once(matrix, tmp_path):
     assert rest.strip().splitlines()[-1].startswith("forestbench: stopped by SIGTERM; ")
 
 
-def test_auto_without_a_cluster_names_where_it_looked(matrix, tmp_path):
+def test_auto_without_a_cluster_names_where_it_looked(matrix, tmp_path, monkeypatch, capfd, restore_process):
+    """In this process: `auto` is resolved (from $RAY_TMPDIR, read when it is resolved) before Ray is
+    asked anything."""
+    from forestbench.cli import main
+
     ray_tmp = tempfile.mkdtemp(prefix="fbauto", dir="/tmp")
+    for name in [k for k in os.environ if k.startswith(("RAY_AUTH", "RAY_ADDRESS"))]:
+        monkeypatch.delenv(name)
+    monkeypatch.setenv("RAY_TMPDIR", ray_tmp)
+    capfd.readouterr()
     try:
-        out = _cli(
-            "run",
-            "--matrix",
-            str(matrix),
-            "--out",
-            str(tmp_path / "r"),
-            "--engine",
-            "ray",
-            "--address",
-            "auto",
-            env=_env(RAY_TMPDIR=ray_tmp),
-        )
+        rc = main(["run", "--matrix", str(matrix), "--out", str(tmp_path / "r"), "--engine", "ray",
+                   "--address", "auto"])  # fmt: skip
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
-    if "no Ray cluster found" not in out.stderr:
+    err = capfd.readouterr().err
+    if "no Ray cluster found" not in err:
         pytest.skip("another Ray cluster runs on this machine (auto's fallback finds its GCS)")
-    assert out.returncode == 1 and out.stderr.splitlines() == [out.stderr.strip()]
-    assert "$RAY_TMPDIR/ray" in out.stderr
+    assert rc == 1 and err.splitlines() == [err.strip()]
+    assert "$RAY_TMPDIR/ray" in err
 
 
 def _free_port() -> int:
@@ -282,26 +281,28 @@ def test_with_the_token_it_joins_and_waits_for_the_nodes_asked(token_head, matri
 
 @pytest.mark.slow
 def test_runs_record_node_ids_and_a_rerun_that_computes_nothing_keeps_the_provenance(
-    token_head, matrix, tmp_path
+    token_head, matrix, tmp_path, capsys, restore_process
 ):
     """On the token cluster: export_hosts names the Ray node id; a Ray rerun of a run a serial run
-    computed, and of one the Ray run computed, computes nothing and leaves all three tables as they were."""
+    computed (in this process: no Ray in it), and of one the Ray run computed, computes nothing and
+    leaves all three tables as they were."""
     import json
     import re
 
     import pandas as pd
+
+    from forestbench.cli import main
 
     env = _env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=TOKEN)
     ray_run = ("run", "--matrix", str(matrix), "--engine", "ray", "--address", token_head, "--no-progress")
     tables = ("runs", "per_pair", "summary")
     for first_engine in ("serial", "ray"):
         out = tmp_path / first_engine
-        first = (
-            _cli("run", "--matrix", str(matrix), "--out", str(out), "--no-progress", env=env)
-            if first_engine == "serial"
-            else _cli(*ray_run, "--out", str(out), env=env)
-        )
-        assert first.returncode == 0, first.stderr
+        if first_engine == "serial":
+            assert main(["run", "--matrix", str(matrix), "--out", str(out), "--no-progress"]) == 0
+        else:
+            first = _cli(*ray_run, "--out", str(out), env=env)
+            assert first.returncode == 0, first.stderr
         before = {t: pd.read_parquet(out / f"{t}.parquet") for t in tables}
         assert list(before["runs"]["engine"]) == [first_engine]
         if first_engine == "ray":
