@@ -134,3 +134,43 @@ def test_the_files_that_start_ray_share_one_xdist_worker():
     modules = [p for p in TESTS.glob("test_*.py") if p.name != Path(__file__).name]  # not these examples
     starting = {p.name for p in modules if ray_temp_dirs(p.read_text(encoding="utf-8"))}
     assert starting == RAY_FILES
+
+
+def test_the_ray_unit_is_handed_out_first():
+    """Under `-n 2 --dist loadfile` the first unit sent to a worker is the Ray files' (the longest),
+    though xdist would order the units by test count and it has the fewest here."""
+    pytest.importorskip("xdist")
+    import types
+
+    from conftest import RAY_UNIT, pytest_xdist_make_scheduler
+
+    options = {"dist": "loadfile", "tx": ["2*popen"], "maxschedchunk": None}
+    config = types.SimpleNamespace(
+        getvalue=options.get, getoption=options.get, option=types.SimpleNamespace(loadscopereorder=True)
+    )
+    sched = pytest_xdist_make_scheduler(config, None)
+    collection = [f"tests/test_a.py::t{i}" for i in range(5)] + [f"tests/test_b.py::t{i}" for i in range(3)]
+    collection += ["tests/test_ray_connect.py::t0", "tests/test_ray_engine.py::t0"]
+
+    class Node:
+        shutting_down = False
+
+        def __init__(self):
+            self.sent = []
+            self.gateway = types.SimpleNamespace(id=str(id(self)))
+
+        def send_runtest_some(self, indices):
+            self.sent.append([collection[i] for i in indices])
+
+        def shutdown(self):
+            pass
+
+    nodes = [Node(), Node()]
+    for node in nodes:
+        sched.add_node(node)
+        sched.add_node_collection(node, collection)
+    sched.schedule()
+    first = nodes[0].sent[0]
+    assert first == ["tests/test_ray_connect.py::t0", "tests/test_ray_engine.py::t0"], nodes[0].sent
+    assert sched._split_scope(first[0]) == RAY_UNIT
+    assert nodes[1].sent[0] == [f"tests/test_a.py::t{i}" for i in range(5)]  # then by test count
