@@ -35,8 +35,15 @@ and model-speed work, against which the learned baselines' target is 1.7x.
 
 Exits 1 with --check when a target (system time < 5 % of wall, or of user + system time where that
 is smaller, as on a loaded machine, for learned baselines; >= 1.7x frames per second against
---against's commit for the learned ones, on --clock; harness overhead <= 15 % sift-nn / <= 3 %
-learned) is missed.
+--against's commit for the learned ones, on --clock; harness overhead per pair <= 15 % sift-nn /
+<= 3 % learned, on --clock) is missed.
+
+``--harness`` measures the runner on a synthetic forest at two run sizes (``--harness-frames``,
+default 16 and 64 frames: 29 and 125 pairs) and splits its harness time (everything but the model
+calls, the estimates and the model's build) into the cost of one more pair (the slope between the
+two runs: what the per-pair target judges) and the cost of a run whatever its size (the intercept:
+start-up, file opens, summary, Parquet), printed beside it; the share of the small run alone (what
+a 16-frame run showed before, fixed cost divided by 29 pairs) is printed too.
 """
 
 from __future__ import annotations
@@ -414,7 +421,10 @@ def against(args, names) -> list[str]:
 
 
 def harness(args, names) -> list[str]:
-    """The runner's harness overhead per pair (benchmarks/bench_runner.py's measure), side by side."""
+    """The runner's harness overhead per pair (benchmarks/bench_runner.py's measure), side by side:
+    per baseline a warm-up run, then a run of the forest's first ``small`` frames and one of all its
+    ``large`` frames, ``--harness-rounds`` times; the cost of one more pair is the slope between the
+    two runs (median over rounds), the cost of a run whatever its size the intercept."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import bench_runner
 
@@ -423,37 +433,66 @@ def harness(args, names) -> list[str]:
 
     tune_allocator()
     set_threads(args.threads)
+    small, large = sorted(args.harness_frames)
+    if small == large:
+        raise SystemExit(f"--harness-frames: two different sizes, got {small} and {large}")
     missed = []
-    print(
-        f"\nharness overhead per pair: a synthetic forest of {args.harness_frames} frames (640x480), gaps 1-2"
-    )
     with tempfile.TemporaryDirectory(prefix="fb-bench-harness-") as tmp:
-        ps = bench_runner.make_pairset(Path(tmp), False, args.harness_frames)
-        runner_args = argparse.Namespace(pairs=None, workers=1)
+        ps = bench_runner.make_pairset(Path(tmp), False, large)
+        n_small = bench_runner.pairs_within(ps, small)
+        print(
+            f"\nharness overhead per pair: a synthetic forest of {large} frames (640x480), gaps 1-2; runs of "
+            f"its first {small} frames ({n_small} pairs) and of all of them, {args.harness_rounds} round(s); "
+            f"per pair = the slope between the two runs (median over rounds; the targets judge it, "
+            f"on --clock {args.clock}), per run = the intercept (start-up, files, summary, Parquet)"
+        )
         for name in names:
             target = HARNESS_TARGET_PCT.get(name, HARNESS_LEARNED_PCT)
             try:
-                bench_runner.measure_run(
-                    ps, name, {"max_keypoints": 1024}, Path(tmp) / f"warm-{name}", runner_args
-                )
-                m = bench_runner.measure_run(ps, name, {"max_keypoints": 1024}, Path(tmp) / name, runner_args)
+                runs = harness_runs(bench_runner, ps, name, Path(tmp), n_small, args.harness_rounds)
             except Exception as exc:  # noqa: BLE001 - a baseline without weights is reported and skipped
                 print(f"  {name:18s} skipped: {exc}"[:200])
                 continue
-            ok = m["pct"] <= target
+            lines = [bench_runner.marginal(s, b) for s, b in runs]
+            med = {k: float(np.median([m[k] for m in lines])) for k in ("pct", "cpu_pct")}
+            pp = {k: float(np.median([m["per_pair"][k] for m in lines])) for k in bench_runner.TIMES}
+            pr = {k: float(np.median([m["per_run"][k] for m in lines])) for k in bench_runner.TIMES}
+            one = [s for s, _ in runs]  # the small run alone: what this printed before the slope
+            one_pct = float(np.median([s["pct"] for s in one]))
+            one_cpu_pct = float(np.median([s["cpu_pct"] for s in one]))
+            judged = med["cpu_pct"] if args.clock == "cpu" else med["pct"]
+            ok = judged <= target
             missed += [f"{name} harness"] * (not ok)
-            per_pair = m["harness"] / m["n_pairs"]
+            n0, n1 = lines[0]["n_pairs"]
+            big = {k: float(np.median([b[k] for _, b in runs])) for k in ("pct", "cpu_pct")}
+            trim = max(r["trim"] for both in runs for r in both)
             print(
-                f"  {name:18s} wall {m['wall'] / 1e3:6.2f} s  model {m['model'] / 1e3:6.2f} s  harness "
-                f"{m['harness'] / 1e3:5.2f} s ({per_pair:.1f} ms a pair)  {m['pct']:5.1f} %  target <= "
-                f"{target:g} %: {'met' if ok else 'NOT MET'}  (load {m['load']:.1f})\n"
-                f"  {'':18s} CPU  {m['cpu'] / 1e3:6.2f} s  model {m['cpu_model'] / 1e3:6.2f} s  harness "
-                f"{m['cpu_harness'] / 1e3:5.2f} s ({m['cpu_harness'] / m['n_pairs']:.1f} ms a pair)  "
-                f"{m['cpu_pct']:5.1f} %  (CPU time: what a loaded machine inflates least; the warm-up "
-                f"run's heap trimmed before the clock: {m['trim']:.0f} ms, see bench_runner.py)",
+                f"  {name:18s} per pair: wall {pp['wall']:6.1f} ms = model {pp['model']:6.1f} + harness "
+                f"{pp['harness']:5.1f} ms ({med['pct']:5.1f} %); CPU {pp['cpu']:6.1f} ms = model "
+                f"{pp['cpu_model']:6.1f} + harness {pp['cpu_harness']:5.1f} ms ({med['cpu_pct']:5.1f} %); "
+                f"target <= {target:g} %: {'met' if ok else 'NOT MET'} ({args.clock})\n"
+                f"  {'':18s} per run:  harness {pr['harness']:5.0f} ms wall, {pr['cpu_harness']:5.0f} ms CPU "
+                f"(fixed, whatever the run's size)\n"
+                f"  {'':18s} the {n0}-pair run alone: harness {one_pct:5.1f} % of wall, {one_cpu_pct:5.1f} % "
+                f"of CPU (its {n0} pairs share the fixed cost); the {n1}-pair run: {big['pct']:5.1f} % / "
+                f"{big['cpu_pct']:5.1f} %  (load {runs[-1][1]['load']:.1f}; heap trimmed before the clock: "
+                f"{trim:.0f} ms at most, see bench_runner.py)",
                 flush=True,
             )
     return missed
+
+
+def harness_runs(bench_runner, ps: Path, name: str, tmp: Path, n_small: int, rounds: int) -> list:
+    """[(small run, large run)] of ``rounds`` rounds, after a warm-up run of the small size; each run
+    into a fresh results folder (nothing cached)."""
+    conf = {"max_keypoints": 1024}
+
+    def run(tag: str, pairs: int | None) -> dict:
+        out = tmp / f"{name}-{tag}"
+        return bench_runner.measure_run(ps, name, conf, out, argparse.Namespace(pairs=pairs, workers=1))
+
+    run("warm", n_small)
+    return [(run(f"small-{r}", n_small), run(f"large-{r}", None)) for r in range(rounds)]
 
 
 def memory_table(args, names) -> list[dict]:
@@ -495,6 +534,13 @@ def at_least_one(text: str) -> int:
     return n
 
 
+def at_least_two(text: str) -> int:
+    n = int(text)
+    if n < 2:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 2 (frames of a run), got {text}")
+    return n
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -511,7 +557,17 @@ def main(argv=None) -> int:
     p.add_argument("--weights-dir", default=None, help="weights folder (default: $FORESTBENCH_WEIGHTS, ...)")
     p.add_argument("--quick", action="store_true", help=f"{' and '.join(QUICK_NAMES)}, 3 frames")
     p.add_argument("--harness", action="store_true", help="also the runner's harness overhead per pair")
-    p.add_argument("--harness-frames", type=int, default=16, help="frames of the harness run's forest")
+    p.add_argument(
+        "--harness-frames",
+        type=at_least_two,
+        nargs=2,
+        default=[16, 64],
+        metavar=("SMALL", "LARGE"),
+        help="--harness: the two run sizes in frames whose slope is the cost per pair (default 16 64)",
+    )
+    p.add_argument(
+        "--harness-rounds", type=at_least_one, default=1, help="--harness: rounds of both sizes (default 1)"
+    )
     p.add_argument(
         "--memory-table", action="store_true", help="also peak RSS at 640x480 / 2016x1200 x 512-2048"
     )
@@ -532,7 +588,8 @@ def main(argv=None) -> int:
         "--clock",
         choices=("wall", "cpu"),
         default="wall",
-        help="--against --check judges wall time (an idle machine) or user + system time (a loaded one)",
+        help="--check judges --against's speed-up and --harness's share on wall time (an idle machine) or "
+        "user + system time (a loaded one)",
     )
     p.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
     p.add_argument("--json", default=None, help="also write every row to this JSON file")

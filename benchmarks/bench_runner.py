@@ -135,6 +135,40 @@ def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -
     }
 
 
+#: The times of a run (measure_run's keys, ms) that marginal() splits into a cost per pair and per run.
+TIMES = ("wall", "model", "harness", "cpu", "cpu_model", "cpu_harness")
+
+
+def pairs_within(ps_path: Path, frames: int) -> int:
+    """How many leading pairs of the pair set use only its first ``frames`` frames (its pairs come in
+    frame order, so ``max_pairs`` of that many runs those frames alone)."""
+    import h5py
+
+    with h5py.File(ps_path, "r") as h5:
+        idx = h5["pairs/idx"][()]
+    inside = idx.max(axis=1) < frames
+    return int(np.argmin(inside)) if not inside.all() else len(idx)
+
+
+def marginal(small: dict, large: dict) -> dict:
+    """Each time of two runs of different sizes (measure_run's dicts) as a line over pairs:
+    ``per_pair[k]`` the slope (ms a pair, what one more pair costs) and ``per_run[k]`` the intercept
+    (ms a run whatever its size: start-up, opening files, summary, Parquet); ``pct`` and ``cpu_pct``
+    the harness share of the marginal wall and CPU time a pair, the figure a per-pair target judges."""
+    dn = large["n_pairs"] - small["n_pairs"]
+    if dn <= 0:
+        raise ValueError(f"the larger run has {large['n_pairs']} pairs, not more than {small['n_pairs']}")
+    per_pair = {k: (large[k] - small[k]) / dn for k in TIMES}
+    per_run = {k: small[k] - per_pair[k] * small["n_pairs"] for k in TIMES}
+    return {
+        "per_pair": per_pair,
+        "per_run": per_run,
+        "pct": 100 * per_pair["harness"] / per_pair["wall"],
+        "cpu_pct": 100 * per_pair["cpu_harness"] / per_pair["cpu"],
+        "n_pairs": (small["n_pairs"], large["n_pairs"]),
+    }
+
+
 def import_once(baselines) -> None:
     """Pay the process's one-off import costs (tables, estimator, KD-tree, the baselines' modules)
     before the first measured run: they are not the harness overhead of a run."""
