@@ -10,8 +10,11 @@ fresh results folder --repeat times and prints, per run and as the median:
 * wall: run_benchmark's wall time (export + evaluate + tables),
 * model: extract + match (warm-up calls included) + robust estimation + building the model,
 * harness = wall - model (image reading, HDF5 cache, labels, metrics, Parquet), split into the
-  export stage, the evaluation and the rest, against the targets: <= 15 % for sift-nn
-  and <= 3 % for aliked-nn on 2 CPU cores,
+  export stage, the evaluation and the rest, beside the targets (<= 15 % for sift-nn and <= 3 %
+  for aliked-nn on 2 CPU cores). A run's share includes its fixed cost (start-up, file opens,
+  summary, Parquet) divided by its pairs; the targets are per pair, which
+  ``bench_baselines.py --harness`` measures as the slope between runs of two sizes
+  (:func:`marginal`),
 * the same share in CPU time (user + system, every thread of the process): the process's CPU time
   during the run against the CPU time inside the model calls, the estimates and the model's build
   (the runner's timed functions wrapped for the run). Other processes on the machine inflate wall
@@ -208,7 +211,12 @@ def bench_baseline(ps_path: Path, baseline: str, args, tmp: Path) -> bool:
     med = float(np.median([r["pct"] for r in runs]))
     med_cpu = float(np.median([r["cpu_pct"] for r in runs]))
     target = TARGETS_PCT.get(baseline)
-    verdict = "" if target is None else f" (target <= {target:.0f} %: {'OK' if med <= target else 'ABOVE'})"
+    verdict = (
+        ""
+        if target is None
+        else f" (target <= {target:.0f} % a pair: {'OK' if med <= target else 'ABOVE'} for this run, its "
+        f"fixed cost included; bench_baselines.py --harness measures the cost per pair)"
+    )
     r = runs[0]
     print(
         f"{baseline}: {r['n_pairs']} pairs, {r['n_frames']} frames: "
