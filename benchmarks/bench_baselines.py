@@ -420,11 +420,12 @@ def against(args, names) -> list[str]:
     return missed
 
 
-def harness(args, names) -> list[str]:
+def harness(args, names) -> tuple[list[str], list[dict]]:
     """The runner's harness overhead per pair (benchmarks/bench_runner.py's measure), side by side:
     per baseline a warm-up run, then a run of the forest's first ``small`` frames and one of all its
     ``large`` frames, ``--harness-rounds`` times; the cost of one more pair is the slope between the
-    two runs (median over rounds), the cost of a run whatever its size the intercept."""
+    two runs (median over rounds), the cost of a run whatever its size the intercept. Returns (the
+    targets missed, one row per baseline: its runs and the medians printed)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import bench_runner
 
@@ -436,7 +437,7 @@ def harness(args, names) -> list[str]:
     small, large = sorted(args.harness_frames)
     if small == large:
         raise SystemExit(f"--harness-frames: two different sizes, got {small} and {large}")
-    missed = []
+    missed, rows = [], []
     with tempfile.TemporaryDirectory(prefix="fb-bench-harness-") as tmp:
         ps = bench_runner.make_pairset(Path(tmp), False, large)
         n_small = bench_runner.pairs_within(ps, small)
@@ -466,6 +467,17 @@ def harness(args, names) -> list[str]:
             n0, n1 = lines[0]["n_pairs"]
             big = {k: float(np.median([b[k] for _, b in runs])) for k in ("pct", "cpu_pct")}
             trim = max(r["trim"] for both in runs for r in both)
+            rows.append(
+                {
+                    "name": name,
+                    "per_pair": pp,
+                    "per_run": pr,
+                    **med,
+                    "ok": ok,
+                    "runs": runs,
+                    "clock": args.clock,
+                }
+            )
             print(
                 f"  {name:18s} per pair: wall {pp['wall']:6.1f} ms = model {pp['model']:6.1f} + harness "
                 f"{pp['harness']:5.1f} ms ({med['pct']:5.1f} %); CPU {pp['cpu']:6.1f} ms = model "
@@ -479,7 +491,7 @@ def harness(args, names) -> list[str]:
                 f"{trim:.0f} ms at most, see bench_runner.py)",
                 flush=True,
             )
-    return missed
+    return missed, rows
 
 
 def harness_runs(bench_runner, ps: Path, name: str, tmp: Path, n_small: int, rounds: int) -> list:
@@ -617,11 +629,15 @@ def main(argv=None) -> int:
         missed += verdicts(rows)
     if args.against:
         missed += against(args, [n for n in names if n not in failed])
+    harness_rows = []
     if args.harness:
-        missed += harness(args, [n for n in names if n not in failed])
+        harness_missed, harness_rows = harness(args, [n for n in names if n not in failed])
+        missed += harness_missed
     memory = memory_table(args, [n for n in names if n not in failed]) if args.memory_table else []
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "memory": memory}, indent=1))
+        Path(args.json).write_text(
+            json.dumps({"rows": rows, "memory": memory, "harness": harness_rows}, indent=1)
+        )
     print("\ntargets missed: " + (", ".join(missed) if missed else "none"))
     return 1 if args.check and missed else 0
 

@@ -77,3 +77,29 @@ def test_against_an_unknown_ref_is_one_line(capsys):
     spec.loader.exec_module(bench)
     with pytest.raises(SystemExit, match=r"--against no-such-ref: not a commit of "):
         bench.main(["--names", "sift-nn", "--no-calls", "--against", "no-such-ref"])
+
+
+def test_harness_reports_the_cost_per_pair_between_two_run_sizes(tmp_path, capsys):
+    """--harness: a warm-up run, then runs of the forest's first 3 frames and of all 5; the cost per
+    pair printed and stored is the slope between the two runs, the cost per run its intercept."""
+    pytest.importorskip("torch")
+    spec = importlib.util.spec_from_file_location("bench_baselines", BENCH)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "bench.json"
+    argv = ["--names", "sift-nn", "--no-calls", "--harness", "--harness-frames", "5", "3", "--json", str(out)]
+    assert bench.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "runs of its first 3 frames (3 pairs) and of all of them" in text
+    assert "sift-nn            per pair: wall" in text and "per run:  harness" in text
+    assert "the 3-pair run alone: harness" in text and "the 7-pair run:" in text
+    (row,) = json.loads(out.read_text())["harness"]
+    ((small, large),) = row["runs"]
+    assert (small["n_pairs"], large["n_pairs"]) == (3, 7)
+    assert small["n_frames"] == 3 and large["n_frames"] == 5
+    for k in ("harness", "cpu_harness", "wall"):
+        assert row["per_pair"][k] == pytest.approx((large[k] - small[k]) / 4)
+        assert row["per_run"][k] == pytest.approx(small[k] - 3 * row["per_pair"][k])
+    assert row["pct"] == pytest.approx(100 * row["per_pair"]["harness"] / row["per_pair"]["wall"])
+    with pytest.raises(SystemExit, match="two different sizes"):
+        bench.main(["--names", "sift-nn", "--no-calls", "--harness", "--harness-frames", "4", "4"])
