@@ -10,8 +10,11 @@ fresh results folder --repeat times and prints, per run and as the median:
 * wall: run_benchmark's wall time (export + evaluate + tables),
 * model: extract + match (warm-up calls included) + robust estimation + building the model,
 * harness = wall - model (image reading, HDF5 cache, labels, metrics, Parquet), split into the
-  export stage, the evaluation and the rest, against the targets: <= 15 % for sift-nn
-  and <= 3 % for aliked-nn on 2 CPU cores,
+  export stage, the evaluation and the rest, beside the targets (<= 15 % for sift-nn and <= 3 %
+  for aliked-nn on 2 CPU cores). A run's share includes its fixed cost (start-up, file opens,
+  summary, Parquet) divided by its pairs; the targets are per pair, which
+  ``bench_baselines.py --harness`` measures as the slope between runs of two sizes
+  (:func:`marginal`),
 * the same share in CPU time (user + system, every thread of the process): the process's CPU time
   during the run against the CPU time inside the model calls, the estimates and the model's build
   (the runner's timed functions wrapped for the run). Other processes on the machine inflate wall
@@ -135,6 +138,40 @@ def measure_run(ps_path: Path, baseline: str, conf: dict, out_dir: Path, args) -
     }
 
 
+#: The times of a run (measure_run's keys, ms) that marginal() splits into a cost per pair and per run.
+TIMES = ("wall", "model", "harness", "cpu", "cpu_model", "cpu_harness")
+
+
+def pairs_within(ps_path: Path, frames: int) -> int:
+    """How many leading pairs of the pair set use only its first ``frames`` frames (its pairs come in
+    frame order, so ``max_pairs`` of that many runs those frames alone)."""
+    import h5py
+
+    with h5py.File(ps_path, "r") as h5:
+        idx = h5["pairs/idx"][()]
+    inside = idx.max(axis=1) < frames
+    return int(np.argmin(inside)) if not inside.all() else len(idx)
+
+
+def marginal(small: dict, large: dict) -> dict:
+    """Each time of two runs of different sizes (measure_run's dicts) as a line over pairs:
+    ``per_pair[k]`` the slope (ms a pair, what one more pair costs) and ``per_run[k]`` the intercept
+    (ms a run whatever its size: start-up, opening files, summary, Parquet); ``pct`` and ``cpu_pct``
+    the harness share of the marginal wall and CPU time a pair, the figure a per-pair target judges."""
+    dn = large["n_pairs"] - small["n_pairs"]
+    if dn <= 0:
+        raise ValueError(f"the larger run has {large['n_pairs']} pairs, not more than {small['n_pairs']}")
+    per_pair = {k: (large[k] - small[k]) / dn for k in TIMES}
+    per_run = {k: small[k] - per_pair[k] * small["n_pairs"] for k in TIMES}
+    return {
+        "per_pair": per_pair,
+        "per_run": per_run,
+        "pct": 100 * per_pair["harness"] / per_pair["wall"],
+        "cpu_pct": 100 * per_pair["cpu_harness"] / per_pair["cpu"],
+        "n_pairs": (small["n_pairs"], large["n_pairs"]),
+    }
+
+
 def import_once(baselines) -> None:
     """Pay the process's one-off import costs (tables, estimator, KD-tree, the baselines' modules)
     before the first measured run: they are not the harness overhead of a run."""
@@ -174,7 +211,12 @@ def bench_baseline(ps_path: Path, baseline: str, args, tmp: Path) -> bool:
     med = float(np.median([r["pct"] for r in runs]))
     med_cpu = float(np.median([r["cpu_pct"] for r in runs]))
     target = TARGETS_PCT.get(baseline)
-    verdict = "" if target is None else f" (target <= {target:.0f} %: {'OK' if med <= target else 'ABOVE'})"
+    verdict = (
+        ""
+        if target is None
+        else f" (target <= {target:.0f} % a pair: {'OK' if med <= target else 'ABOVE'} for this run, its "
+        f"fixed cost included; bench_baselines.py --harness measures the cost per pair)"
+    )
     r = runs[0]
     print(
         f"{baseline}: {r['n_pairs']} pairs, {r['n_frames']} frames: "
