@@ -62,46 +62,117 @@ def aliked_conf(model_name: str, conf: dict) -> dict:
     )
 
 
+class _FeatureMap:
+    """kornia ALIKED's (C, H, W) feature map before its L2 normalisation, read at pixels without being
+    built.
+
+    kornia concatenates the gated full-resolution branch ``x1`` with the three coarser branches
+    upsampled to full resolution (bilinear, ``align_corners=True``) into a (C = 128, H, W) map: 128
+    floats a pixel, about 157 MB at 640x480 and 1.2 GB at 2016x1200, written and read once for a
+    descriptor head that reads 9 + 16 x 4 pixels a keypoint. :meth:`at` gives the same vectors at the
+    pixels asked for: ``x1`` read there, each coarse branch interpolated there as ``nn.Upsample``
+    interpolates it (the source index and weights in float32, as PyTorch's CPU kernel computes them).
+    Each branch is kept as rows of pixels (h * w, C/4), so a read copies one pixel's channels at once.
+    """
+
+    def __init__(self, x1, coarse, pad_top: int, pad_left: int, size_hw: tuple[int, int]):
+        self.padded_hw = tuple(x1.shape[2:])
+        self.rows1 = _pixel_rows(x1)  # (Hp * Wp, C/4): the padded full-resolution branch
+        self.coarse = [(_pixel_rows(x), tuple(x.shape[2:])) for x in coarse]  # (h * w, C/4), (h, w)
+        self.pad_top, self.pad_left = pad_top, pad_left
+        self.shape = (x1.shape[1] * (1 + len(coarse)), *size_hw)  # (C, H, W) of the unpadded map
+        self.dtype, self.device = x1.dtype, x1.device
+
+    def at(self, ys, xs):
+        """The map's vectors (..., C) at integer pixels ``ys``, ``xs`` (same shape) of the unpadded image."""
+        import torch
+
+        py, px = ys + self.pad_top, xs + self.pad_left
+        parts = [_rows_at(self.rows1, py * self.padded_hw[1] + px)]
+        for rows, hw in self.coarse:
+            parts.append(_upsampled_at(rows, hw, py, px, self.padded_hw))
+        return torch.cat(parts, dim=-1)
+
+
+def _pixel_rows(x):
+    """A (1, C, h, w) map as contiguous (h * w, C) rows, one pixel each (a view when ``x`` is
+    channels_last, else a copy: index_select on a strided view reads each channel apart)."""
+    return x[0].permute(1, 2, 0).contiguous().view(-1, x.shape[1])
+
+
+def _rows_at(rows, index):
+    """``rows[index]`` for an integer ``index`` of any shape: (..., C)."""
+    return rows.index_select(0, index.reshape(-1)).view(*index.shape, rows.shape[1])
+
+
+def _source_index(dst, in_size: int, out_size: int):
+    """``nn.Upsample(mode="bilinear", align_corners=True)``'s source of output indices ``dst`` along one
+    axis: (lower index, upper index, lower weight, upper weight)."""
+    import torch
+
+    f32 = torch.float32
+    scale = torch.tensor(in_size - 1, dtype=f32) / torch.tensor(max(out_size - 1, 1), dtype=f32)
+    src = scale * dst.to(f32)
+    i0 = src.long()  # src >= 0: truncation is floor
+    w1 = (src - i0.to(f32)).clamp(0, 1)
+    i1 = i0 + (i0 < in_size - 1).long()
+    return i0, i1, (1 - w1)[..., None], w1[..., None]
+
+
+def _upsampled_at(rows, in_hw, py, px, out_hw):
+    """The bilinear upsampling (``align_corners=True``) from ``in_hw`` to ``out_hw`` of a map held as
+    ``rows`` (h * w, C), at output pixels ``py``, ``px`` (same shape): (..., C)."""
+    y0, y1, wy0, wy1 = _source_index(py, in_hw[0], out_hw[0])
+    x0, x1, wx0, wx1 = _source_index(px, in_hw[1], out_hw[1])
+    w = in_hw[1]
+    top = wx0 * _rows_at(rows, y0 * w + x0) + wx1 * _rows_at(rows, y0 * w + x1)
+    bottom = wx0 * _rows_at(rows, y1 * w + x0) + wx1 * _rows_at(rows, y1 * w + x1)
+    return wy0 * top + wy1 * bottom
+
+
 def _dense_maps(model, image):
     """kornia ALIKED's backbone and score head on ``image`` (1, 3, H, W), as ``extract_dense_map`` runs
-    them, but with the (1, C, H, W) feature map returned *before* its per-pixel L2 normalisation (a
-    view cropped out of the padding) and the score map (1, 1, H, W).
+    them, without the full-resolution concatenated map: the feature map as a :class:`_FeatureMap`
+    and the score map (1, 1, H, W).
 
-    The four branches are made channels_last before they are upsampled and concatenated, so the map
-    comes out with each pixel's C channels side by side: the descriptor head then reads whole
-    pixels (from the default layout, one pixel's reads touch C planes, and they cost more than the
-    normalisation saved), and kornia itself transposes the whole map to that layout to normalise it."""
+    The score head's first layer is a 1x1 convolution without bias of the concatenated map, so it is
+    the sum of one 1x1 convolution per branch; a 1x1 convolution and bilinear upsampling are both
+    linear and act on different axes, so each coarse branch is convolved at its own resolution (to
+    8 channels instead of 32) and upsampled after. The padded image enters in the channels_last
+    layout, which the convolutions keep: PyTorch's CPU average pooling is several times faster on
+    it (the same values), and the full-resolution branch's pixel rows are then a view. Values
+    differ from kornia's by float rounding only (tests/test_baselines_speed.py)."""
     import torch
+    import torch.nn.functional as F
     from kornia.feature.aliked.aliked import InputPadder
 
     padder = InputPadder(image.shape[-2], image.shape[-1], 32)
-    image = padder.pad(image)
+    image = padder.pad(image).contiguous(memory_format=torch.channels_last)
     x1 = model.block1(image)
     x2 = model.block2(model.pool2(x1))
     x3 = model.block3(model.pool4(x2))
     x4 = model.block4(model.pool4(x3))
-    cl = torch.channels_last  # see the docstring
-    x1 = model.gate(model.conv1(x1.contiguous(memory_format=cl)))
-    x2 = model.gate(model.conv2(x2)).contiguous(memory_format=cl)
-    x3 = model.gate(model.conv3(x3)).contiguous(memory_format=cl)
-    x4 = model.gate(model.conv4(x4)).contiguous(memory_format=cl)
-    x1234 = torch.cat([x1, model.upsample2(x2), model.upsample8(x3), model.upsample32(x4)], dim=1)
-    score_map = torch.sigmoid(model.score_head(x1234))
-    return padder.unpad(x1234), padder.unpad(score_map)
-
-
-def _normalized_at(fmap, ys, xs):
-    """The L2-normalised feature vectors of the (C, H, W) map ``fmap`` at integer pixels: (..., C)."""
-    import torch.nn.functional as F
-
-    return F.normalize(fmap.permute(1, 2, 0)[ys, xs], p=2.0, dim=-1)
+    x1 = model.gate(model.conv1(x1))
+    x2 = model.gate(model.conv2(x2))
+    x3 = model.gate(model.conv3(x3))
+    x4 = model.gate(model.conv4(x4))
+    first, rest = model.score_head[0], model.score_head[1:]
+    w = first.weight.split(x1.shape[1], dim=1)  # one (8, C/4, 1, 1) block per branch, in cat order
+    s = F.conv2d(x1, w[0])
+    for x, wk, up in zip((x2, x3, x4), w[1:], (model.upsample2, model.upsample8, model.upsample32)):
+        s = s + up(F.conv2d(x, wk))
+    score_map = torch.sigmoid(rest(s))
+    pad_left, _, pad_top, _ = padder._pad
+    fmap = _FeatureMap(x1, (x2, x3, x4), pad_top, pad_left, (padder.ht, padder.wd))
+    return fmap, padder.unpad(score_map)
 
 
 def _sample_normalized(fmap, ix, iy):
-    """Bilinear samples (M, C) of the L2-normalised ``fmap`` (C, H, W) at pixel positions ``ix``, ``iy``
-    (M,), zero outside the map: ``grid_sample(normalize(fmap), align_corners=True)`` with the four
-    corner vectors normalised as they are read, so the full map is never normalised."""
+    """Bilinear samples (M, C) of the L2-normalised ``fmap`` (a :class:`_FeatureMap`) at pixel positions
+    ``ix``, ``iy`` (M,), zero outside the map: ``grid_sample(normalize(fmap), align_corners=True)``
+    with the four corner vectors normalised as they are read, so the full map is never normalised."""
     import torch
+    import torch.nn.functional as F
 
     _c, h, w = fmap.shape
     x0, y0 = ix.floor(), iy.floor()
@@ -116,16 +187,31 @@ def _sample_normalized(fmap, ix, iy):
         inside = (cx >= 0) & (cx <= w - 1) & (cy >= 0) & (cy <= h - 1)
         xs = cx.clamp(0, w - 1).long()
         ys = cy.clamp(0, h - 1).long()
-        out = out + _normalized_at(fmap, ys, xs) * torch.where(inside, weight, 0)[:, None]
+        out = out + F.normalize(fmap.at(ys, xs), p=2.0, dim=-1) * torch.where(inside, weight, 0)[:, None]
     return out
+
+
+def _patches(fmap, kpts_wh, ps: int):
+    """kornia's ``get_patches`` on ``fmap`` (a :class:`_FeatureMap`): the (N, C, ps, ps) pixels of the
+    ps x ps windows at keypoints ``kpts_wh`` (N, 2) (integer px), clamped inside the map as kornia
+    clamps them."""
+    import torch
+
+    _c, h, w = fmap.shape
+    corner = (kpts_wh - ps / 2 + 1).long()
+    cx = corner[:, 0].clamp(min=0, max=w - 1 - ps)
+    cy = corner[:, 1].clamp(min=0, max=h - 1 - ps)
+    offset = torch.arange(ps, device=corner.device)
+    ys = cy[:, None, None] + offset[None, :, None]
+    xs = cx[:, None, None] + offset[None, None, :]
+    return fmap.at(ys, xs).permute(0, 3, 1, 2)
 
 
 def _sparse_descriptors(head, fmap, kpts_norm):
     """kornia's SDDH descriptor head (no mask, aggregation weights) for one image's keypoints
-    ``kpts_norm`` (N, 2) in [-1, 1] on the unnormalised map ``fmap`` (C, H, W): (N, C)."""
+    ``kpts_norm`` (N, 2) in [-1, 1] on the unnormalised map ``fmap`` (a :class:`_FeatureMap`): (N, C)."""
     import torch
     import torch.nn.functional as F
-    from kornia.feature.aliked.aliked import get_patches
 
     c, h, w = fmap.shape
     wh = torch.tensor(
@@ -135,7 +221,7 @@ def _sparse_descriptors(head, fmap, kpts_norm):
     conv_offset, gate, conv_offset_1x1 = head.offset_conv
     kpts_wh = (kpts_norm / 2 + 0.5) * wh
     n = len(kpts_wh)
-    patch = F.normalize(get_patches(fmap, kpts_wh.long(), head.kernel_size), p=2.0, dim=1)
+    patch = F.normalize(_patches(fmap, kpts_wh.long(), head.kernel_size), p=2.0, dim=1)
     offset = gate(
         F.linear(patch.flatten(1), conv_offset.weight.flatten(1), conv_offset.bias)[:, :, None, None]
     )
@@ -152,13 +238,23 @@ def _sparse_descriptors(head, fmap, kpts_norm):
 
 
 def _reads_like_kornia_0_9(model) -> bool:
-    """Whether ``model`` has the modules :func:`aliked_maps` reads (kornia 0.9's ALIKED) and an SDDH
-    head without mask or 1x1 aggregation (the official variants')."""
+    """Whether ``model`` has the modules :func:`aliked_maps` reads (kornia 0.9's ALIKED), a score head
+    that starts with a bias-free 1x1 convolution of its four equal branches, and an SDDH head without
+    mask or 1x1 aggregation (the official variants')."""
     try:
-        from kornia.feature.aliked.aliked import InputPadder, get_patches  # noqa: F401
+        from kornia.feature.aliked.aliked import InputPadder  # noqa: F401
     except ImportError:
         return False
     head = getattr(model, "desc_head", None)
+    first = getattr(model, "score_head", [None])[0]
+    branches = [getattr(model, f"conv{i}", None) for i in range(1, 5)]
+    if not (
+        getattr(first, "kernel_size", None) == (1, 1)
+        and getattr(first, "bias", 0) is None
+        and len({getattr(b, "out_channels", None) for b in branches}) == 1
+        and first.in_channels == sum(b.out_channels for b in branches)
+    ):
+        return False  # the score head must start with a bias-free 1x1 convolution of the 4 equal branches
     parts = ("block1", "block4", "conv4", "upsample32", "score_head", "dkd", "gate", "pool4")
     return (
         all(hasattr(model, a) for a in parts)
@@ -174,9 +270,10 @@ def aliked_maps(model, image):
     """kornia ALIKED on ``image`` (1, 3, H, W): (keypoints (N, 2) px, scores (N,), descriptors (N, D)),
     as ``model(image)[0]`` gives them.
 
-    kornia normalises the whole (C, H, W) feature map (C = 128 at full resolution) before its
-    descriptor head reads it at 9 + 16 pixels around each keypoint; here only the pixels the head
-    reads are normalised, as it reads them. Values differ from kornia's by float rounding only
+    kornia builds and normalises the whole (C, H, W) feature map (C = 128 at full resolution) before
+    its descriptor head reads it at 9 + 16 x 4 pixels around each keypoint; here the map is never
+    built (:class:`_FeatureMap`, :func:`_dense_maps`) and only the pixels the head reads are
+    computed and normalised, as it reads them. Values differ from kornia's by float rounding only
     (tests/test_baselines_speed.py). A head other than the official variants' (mask or 1x1
     aggregation), or a kornia without the pieces used here, runs through kornia's forward.
     """
@@ -188,7 +285,7 @@ def aliked_maps(model, image):
         return f.keypoints, f.keypoint_scores, f.descriptors
     fmap, score_map = _dense_maps(model, image)
     keypoints, scores, _ = model.dkd(score_map)
-    desc = _sparse_descriptors(head, fmap[0], keypoints[0])
+    desc = _sparse_descriptors(head, fmap, keypoints[0])
     h, w = image.shape[2:]
     wh = torch.tensor(
         [w - 1, h - 1], device=image.device, dtype=torch.promote_types(image.dtype, torch.float32)

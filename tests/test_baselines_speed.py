@@ -121,3 +121,23 @@ def test_matches_are_kornias(outputs, frames, threads, n_threads):
         want, have = _pairs(b.match(*ref)), _pairs(b.match(*got))
         assert len(want) > 50  # a pair both match, so the share means something
         assert len(want & have) >= share * max(len(want), len(have)), (b.name, len(want), len(have))
+
+
+def test_aliked_feature_map_read_at_pixels_is_kornias_dense_map():
+    """The map ALIKED's descriptor head reads, never built (aliked._FeatureMap), equals kornia's dense
+    map at every pixel, and the score map kornia's, on an image whose sides are not multiples of 32
+    (padding on all four sides) and random weights. Tolerance 1e-5: float rounding of the score
+    head's first convolution split per branch and of the interpolation written out (measured: 1.5e-7
+    for the map, 6e-8 for the scores); the padding offset one pixel off moves the map by 0.34."""
+    torch.manual_seed(0)
+    model = aliked.build_aliked({"model_name": "aliked-n16"}).eval()
+    x = torch.rand(1, 3, 75, 110)
+    with torch.inference_mode():
+        want_map, want_score = model.extract_dense_map(x)
+        fmap, score = aliked._dense_maps(model, x)
+        c, h, w = fmap.shape
+        assert (c, h, w) == tuple(want_map.shape[1:])
+        ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+        got_map = torch.nn.functional.normalize(fmap.at(ys, xs), dim=-1).permute(2, 0, 1)
+    assert float((got_map - want_map[0]).abs().max()) <= 1e-5
+    assert float((score - want_score).abs().max()) <= 1e-5
