@@ -3,6 +3,7 @@ single-process run, resume included; rank 0 alone writes the files."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -61,10 +62,40 @@ def _torchrun(args: list[str], nproc: int = 2, timeout: float = 180) -> str:
         out, _ = proc.communicate(timeout=timeout)
     finally:
         if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)  # the session it leads: torchrun and its workers
-            proc.wait()
+            _stop(proc)
     assert proc.returncode == 0, out[-4000:]
     return out
+
+
+def _descendants(pid: int) -> list[int]:
+    """The processes below ``pid`` (Linux /proc; empty elsewhere)."""
+    found, todo = [], [pid]
+    while todo:
+        for task in Path(f"/proc/{todo.pop()}/task").glob("*"):
+            try:
+                kids = [int(k) for k in (task / "children").read_text().split()]
+            except OSError:
+                continue
+            found += kids
+            todo += kids
+    return found
+
+
+def _stop(proc: subprocess.Popen, grace: float = 10) -> None:
+    """Stop an overrunning torchrun: SIGTERM first (it stops its workers), then SIGKILL to its session
+    and, by pid, to every process it started (its workers lead sessions of their own)."""
+    workers = _descendants(proc.pid)
+    proc.terminate()
+    try:
+        proc.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        pass
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    for pid in workers:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    proc.wait()
 
 
 # -- the sampler --------------------------------------------------------------------------------
@@ -210,3 +241,34 @@ def test_forestglue_two_processes_follow_single_process_and_resume(tmp_path, fra
     ck = safe_torch_load(tmp_path / "ddp" / "last.pt")
     assert ck["train"]["epoch"] == 1 and ck["train"]["processes"] == 2
     assert not any(".tmp" in p.name for p in (tmp_path / "ddp").iterdir())
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads /proc")
+def test_an_overrunning_launcher_is_stopped_with_the_workers_it_started_in_their_own_sessions():
+    """_torchrun's clean-up: a launcher that ignores SIGTERM and whose worker leads a session of its
+    own (as torchrun's workers do) leaves no process behind."""
+    import time
+
+    worker = "import time; time.sleep(60)"
+    launcher = (
+        "import signal, subprocess, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+        f"subprocess.Popen([sys.executable, '-c', {worker!r}], start_new_session=True); "
+        "print('up', flush=True); "
+        "time.sleep(60)"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", launcher], stdout=subprocess.PIPE, text=True, start_new_session=True
+    )
+    assert proc.stdout.readline().strip() == "up"
+    (pid,) = _descendants(proc.pid)
+    _stop(proc, grace=0.5)
+    for _ in range(50):  # the worker is reaped by init once killed
+        if (
+            not Path(f"/proc/{pid}").exists()
+            or "Z" in Path(f"/proc/{pid}/stat").read_text().split(")")[1][:3]
+        ):
+            break
+        time.sleep(0.1)
+    else:
+        raise AssertionError(f"worker {pid} still running")
+    assert proc.returncode is not None
