@@ -141,3 +141,23 @@ def test_aliked_feature_map_read_at_pixels_is_kornias_dense_map():
         got_map = torch.nn.functional.normalize(fmap.at(ys, xs), dim=-1).permute(2, 0, 1)
     assert float((got_map - want_map[0]).abs().max()) <= 1e-5
     assert float((score - want_score).abs().max()) <= 1e-5
+
+
+def test_aliked_heads_it_cannot_split_run_through_kornias_forward():
+    """A score head whose first layer has a bias (the per-branch split would add it four times) or
+    an SDDH head with a mask is not what aliked_maps reads: it runs kornia's forward, bit-equal."""
+    torch.manual_seed(0)
+    x = torch.rand(1, 3, 64, 96)
+    model = aliked.build_aliked({"model_name": "aliked-n16", "max_num_keypoints": 64}).eval()
+    assert aliked._reads_like_kornia_0_9(model)
+    first = model.score_head[0]
+    model.score_head[0] = torch.nn.Conv2d(first.in_channels, first.out_channels, 1, bias=True)
+    assert not aliked._reads_like_kornia_0_9(model)
+    with torch.inference_mode():
+        want = model(x)[0]
+        got = aliked.aliked_maps(model, x)
+    for a, b in zip(got, (want.keypoints, want.keypoint_scores, want.descriptors)):
+        assert torch.equal(a, b)
+    model.score_head[0] = first
+    model.desc_head.mask = True
+    assert not aliked._reads_like_kornia_0_9(model)

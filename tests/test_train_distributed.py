@@ -243,11 +243,14 @@ def test_forestglue_two_processes_follow_single_process_and_resume(tmp_path, fra
     assert not any(".tmp" in p.name for p in (tmp_path / "ddp").iterdir())
 
 
-@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads /proc")
+@pytest.mark.skipif(
+    not (Path("/proc/self/task").exists() and hasattr(os, "pidfd_open")),
+    reason="reads /proc, waits on a pidfd",
+)
 def test_an_overrunning_launcher_is_stopped_with_the_workers_it_started_in_their_own_sessions():
     """_torchrun's clean-up: a launcher that ignores SIGTERM and whose worker leads a session of its
     own (as torchrun's workers do) leaves no process behind."""
-    import time
+    import select
 
     worker = "import time; time.sleep(60)"
     launcher = (
@@ -261,14 +264,11 @@ def test_an_overrunning_launcher_is_stopped_with_the_workers_it_started_in_their
     )
     assert proc.stdout.readline().strip() == "up"
     (pid,) = _descendants(proc.pid)
-    _stop(proc, grace=0.5)
-    for _ in range(50):  # the worker is reaped by init once killed
-        if (
-            not Path(f"/proc/{pid}").exists()
-            or "Z" in Path(f"/proc/{pid}/stat").read_text().split(")")[1][:3]
-        ):
-            break
-        time.sleep(0.1)
-    else:
-        raise AssertionError(f"worker {pid} still running")
+    pidfd = os.pidfd_open(pid)
+    try:
+        _stop(proc, grace=0.5)
+        exited, _, _ = select.select([pidfd], [], [], 30)  # readable once the worker has exited
+    finally:
+        os.close(pidfd)
+    assert exited, f"worker {pid} still running 30 s after the launcher was stopped"
     assert proc.returncode is not None
