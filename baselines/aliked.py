@@ -248,11 +248,13 @@ def _reads_like_kornia_0_9(model) -> bool:
     head = getattr(model, "desc_head", None)
     first = getattr(model, "score_head", [None])[0]
     branches = [getattr(model, f"conv{i}", None) for i in range(1, 5)]
+    widths = [getattr(b, "out_channels", None) for b in branches]
     if not (
         getattr(first, "kernel_size", None) == (1, 1)
         and getattr(first, "bias", 0) is None
-        and len({getattr(b, "out_channels", None) for b in branches}) == 1
-        and first.in_channels == sum(b.out_channels for b in branches)
+        and None not in widths
+        and len(set(widths)) == 1
+        and first.in_channels == sum(widths)
     ):
         return False  # the score head must start with a bias-free 1x1 convolution of the 4 equal branches
     parts = ("block1", "block4", "conv4", "upsample32", "score_head", "dkd", "gate", "pool4")

@@ -39,10 +39,10 @@ def pytest_xdist_make_scheduler(config, log):
             return RAY_UNIT if Path(file).name in RAY_FILES else file
 
         def schedule(self) -> None:
-            # The Ray unit is the longest by far (~240 s of the ~400 s each worker ran in the last
-            # profile): handed out first, the other worker runs the rest beside it, instead of it
-            # starting late and running alone at the end. xdist orders the units by test count; a
-            # key already in its queue keeps its place when xdist fills the queue.
+            # The Ray unit is the longest by far (over half of a worker's time): handed out first,
+            # the other worker runs the rest beside it, instead of it starting late and running
+            # alone at the end. xdist orders the units by test count; a key already in its queue
+            # keeps its place when xdist fills the queue.
             if self.collection is None and not self.workqueue:
                 collected = next(iter(self.registered_collections.values()), [])
                 if any(self._split_scope(nodeid) == RAY_UNIT for nodeid in collected):

@@ -161,3 +161,7 @@ def test_aliked_heads_it_cannot_split_run_through_kornias_forward():
     model.score_head[0] = first
     model.desc_head.mask = True
     assert not aliked._reads_like_kornia_0_9(model)
+    model.desc_head.mask = False
+    for i in range(1, 5):  # a model without the four branches the split reads
+        delattr(model, f"conv{i}")
+    assert not aliked._reads_like_kornia_0_9(model)
